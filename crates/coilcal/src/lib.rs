@@ -1,0 +1,47 @@
+//! # coilcal
+//!
+//! Calibration and localization of magnetic-field sensors (optically pumped magnetometers, fluxgates,
+//! any vector-sensing channel) from their responses to the fields of a set of electromagnetic coils,
+//! after Iivanainen et al., *Calibration and localization of optically pumped magnetometers using
+//! electromagnetic coils*, Sensors 2022.
+//!
+//! ## Conventions, stated once
+//!
+//! - **Units.** SI everywhere: metres, tesla, ampere, volt, seconds. Gains are V/T, coil models T/A.
+//! - **Frame.** All positions and directions are in the *mapping frame*, the frame of `mapping.tsv`.
+//!   Coil models are expanded about an origin in that frame; [`vsh`] works in coordinates relative to it.
+//! - **Coefficient order.** Vector spherical harmonic coefficients are ordered l = 1..lmax, and within a
+//!   degree m = −l..l; index k = l² − 1 + (m + l) ([`vsh::index`]). l = 1 holds the three homogeneous
+//!   fields, l = 2 the five independent first-order gradients.
+//! - **Basis.** The regular VSH in the bfieldtools "energy" normalisation with R = 1 m:
+//!   w_lm(r) = −√(μ0/l) ∇(r^l Y_lm), Y_lm real orthonormal (m < 0 ↔ cos|m|φ, m > 0 ↔ (−1)^m sin mφ).
+//! - **Jacobians.** J_ij = ∂B_i/∂x_j. For a source-free field it is symmetric and traceless.
+//! - **Sensor model.** A channel at r with unit axis n and gain g reads y = g·(n·B(r)); the vector gain
+//!   **g** = g·n (V/T) is the parameter the fits use.
+//!
+//! ## Modules, one per method
+//!
+//! - [`vsh`]: regular solid harmonics and VSH basis fields and Jacobians, exact at the origin and on the axis.
+//! - [`model`]: least-squares VSH models of coil fields from a reference-magnetometer mapping (Eq. 4).
+//! - [`currents`]: coil currents that make homogeneous and gradient fields (Eq. 7).
+//! - [`calibrate`]: first-order estimate (Eqs. 5–6), Levenberg–Marquardt fit (Eq. 2), uncertainty.
+//! - [`sim`]: Biot–Savart sources for synthetic experiments.
+//! - [`io`]: the file formats of `FORMATS.md`.
+
+pub mod calibrate;
+pub mod currents;
+pub mod error;
+pub mod io;
+pub mod model;
+pub mod sim;
+pub mod vsh;
+
+pub use error::Error;
+
+/// A 3-vector in the mapping frame (m, T, or V/T, as the context says).
+pub type Vec3 = nalgebra::Vector3<f64>;
+/// A 3×3 matrix; for fields, the Jacobian J_ij = ∂B_i/∂x_j (T/m).
+pub type Mat3 = nalgebra::Matrix3<f64>;
+
+/// Vacuum permeability μ0 = 4π·10⁻⁷ T·m/A, the value bfieldtools uses for its "energy" normalisation.
+pub const MU0: f64 = 4.0e-7 * std::f64::consts::PI;
