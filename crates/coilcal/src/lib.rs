@@ -36,7 +36,7 @@ pub mod model;
 pub mod sim;
 pub mod vsh;
 
-pub use error::Error;
+pub use error::{Error, Result};
 
 /// A 3-vector in the mapping frame (m, T, or V/T, as the context says).
 pub type Vec3 = nalgebra::Vector3<f64>;

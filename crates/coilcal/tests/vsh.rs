@@ -250,7 +250,7 @@ fn on_the_z_axis_equals_the_limit_of_nearby_points() {
         }
         (ws, js)
     };
-    for z in [-0.15, -0.01, 0.0, 0.02, 0.12] {
+    for z in [-0.15f64, -0.01, 0.0, 0.02, 0.12] {
         let (ws, js) = typical(f64::max(z.abs(), 1e-3));
         let on = fields_and_jacobians(&basis, Vec3::new(0.0, 0.0, z));
         for eps in [Vec3::new(1e-9, 0.0, 0.0), Vec3::new(0.0, -1e-9, 0.0), Vec3::new(7e-10, 7e-10, 0.0)] {

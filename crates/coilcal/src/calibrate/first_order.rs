@@ -1,0 +1,293 @@
+//! The closed-form first-order estimate (Eqs. 5–6) and the identifiability check.
+//!
+//! Truncated at l = 2, the field of an excitation about the origin o is B_e(r) ≈ H_e + G_e (r − o),
+//! with H_e the homogeneous part (l = 1) and G_e the symmetric, traceless gradient (l = 2). A channel
+//! with vector gain **g** reads y_e = **g**·H_e + (G_e **g**)·(r − o), so
+//!
+//! - from homogeneous excitations (G_e ≈ 0): **g** = H⁺ b_H, rows of H the H_eᵀ (Eq. 5);
+//! - from gradient excitations: r − o = G⁺ (b_G − H_G **g**), rows of G the (G_e **g**)ᵀ (Eq. 6).
+//!   Channels that share a position stack their rows into one G.
+//!
+//! An excitation is *homogeneous* when at least [`FirstOrderParams::homogeneous_share`] of its field
+//! energy in the reference ball is in l = 1, and usable as a *gradient* excitation when at most
+//! [`FirstOrderParams::higher_share`] is above l = 2 (its homogeneous part is accounted for by H_G) and
+//! at least [`FirstOrderParams::gradient_share`] is in l = 2. Classification is by VSH content, never by name.
+//!
+//! When the excitations present are not pure enough (only single coils were recorded, say), the same
+//! equations run on *virtual* excitations: responses are linear in the currents, so Σ_e a_e y_e is the
+//! response to the field Σ_e a_e β_e, and a = A⁺β̃ (Eq. 7 over the recorded excitations) makes the
+//! wanted homogeneous and gradient fields as well as the recordings allow.
+//!
+//! Position is identifiable only if the gradient parts span enough: {G_e **g**} must have rank 3. A
+//! three-axis Helmholtz set makes only the two independent diagonal gradients, so it cannot locate a
+//! sensor; [`identifiability`] says which l = 2 components are missing.
+
+use nalgebra::{DMatrix, DVector, SVD};
+
+use crate::vsh::{self, Basis};
+use crate::{Mat3, Vec3};
+
+/// Thresholds of the classification (shares of the field energy in the reference ball).
+#[derive(Clone, Debug)]
+pub struct FirstOrderParams {
+    /// Least l = 1 share of a homogeneous excitation.
+    pub homogeneous_share: f64,
+    /// Least l = 2 share of a gradient excitation.
+    pub gradient_share: f64,
+    /// Largest share above l = 2 of either kind.
+    pub higher_share: f64,
+}
+
+impl Default for FirstOrderParams {
+    fn default() -> Self {
+        FirstOrderParams { homogeneous_share: 0.95, gradient_share: 0.3, higher_share: 0.15 }
+    }
+}
+
+/// The l ≤ 2 part of the basis: w_k(0) for l = 1 and the constant Jacobians of l = 2.
+#[derive(Clone, Debug)]
+pub struct LowOrder {
+    homogeneous: [Vec3; 3],
+    gradients: [Mat3; 5],
+    radius: f64,
+}
+
+impl LowOrder {
+    /// The low-order part for a model with reference radius `radius` (m).
+    pub fn new(radius: f64) -> Self {
+        let basis = Basis::new(2).expect("lmax 2 is valid");
+        let mut w = vec![Vec3::zeros(); 8];
+        let mut j = vec![Mat3::zeros(); 8];
+        basis.fields_and_jacobians(&Vec3::zeros(), &mut w, &mut j);
+        LowOrder {
+            homogeneous: [w[0], w[1], w[2]],
+            gradients: [j[3], j[4], j[5], j[6], j[7]],
+            radius,
+        }
+    }
+
+    /// H_e: the homogeneous field of coefficients `beta`.
+    pub fn homogeneous(&self, beta: &[f64]) -> Vec3 {
+        (0..3).map(|k| self.homogeneous[k] * beta[k]).sum()
+    }
+
+    /// G_e: the first-order gradient of coefficients `beta` (zero if the model has lmax 1).
+    pub fn gradient(&self, beta: &[f64]) -> Mat3 {
+        (3..8.min(beta.len())).map(|k| self.gradients[k - 3] * beta[k]).sum()
+    }
+
+    /// Shares of the ball field energy in l = 1, l = 2 and above.
+    pub fn shares(&self, beta: &[f64]) -> [f64; 3] {
+        let lmax = (1..=60).find(|&l| vsh::n_coeffs(l) >= beta.len()).unwrap_or(1);
+        let e = crate::model::energy_per_degree(beta, lmax, self.radius, true);
+        let e1 = e[0];
+        let e2 = e.get(1).copied().unwrap_or(0.0);
+        [e1, e2, (1.0 - e1 - e2).max(0.0)]
+    }
+}
+
+/// What the first-order step found for one channel group.
+#[derive(Clone, Debug)]
+pub struct FirstOrder {
+    /// Shared position (m, mapping frame).
+    pub position: Vec3,
+    /// Vector gain per channel (V/T).
+    pub gains: Vec<Vec3>,
+    /// Whether virtual excitations (combinations of the recorded ones) were needed.
+    pub virtual_excitations: bool,
+}
+
+/// Relative singular-value threshold under which a direction counts as missing: a component made at
+/// under 2 % of the strength of the others would amplify noise into the estimate 50-fold, which is
+/// no calibration. (It also keeps the aliasing of unmodelled degrees into l ≤ 2 from passing for a
+/// real component.)
+const RANK_TOL: f64 = 2e-2;
+
+fn solve_ls(a: &DMatrix<f64>, b: &DVector<f64>) -> Option<(Vec3, f64)> {
+    if a.nrows() < 3 {
+        return None;
+    }
+    let svd = SVD::new(a.clone(), true, true);
+    let sv = &svd.singular_values;
+    let ratio = sv.min() / sv.max();
+    if !(ratio > RANK_TOL) {
+        return None;
+    }
+    let x = svd.solve(b, 0.0).ok()?;
+    Some((Vec3::new(x[0], x[1], x[2]), ratio))
+}
+
+/// Eq. 5 for one channel from its homogeneous readings.
+fn gain_from(homogeneous: &[(Vec3, f64)]) -> Option<Vec3> {
+    let a = DMatrix::from_fn(homogeneous.len(), 3, |i, j| homogeneous[i].0[j]);
+    let b = DVector::from_iterator(homogeneous.len(), homogeneous.iter().map(|h| h.1));
+    solve_ls(&a, &b).map(|x| x.0)
+}
+
+/// Split readings into homogeneous (H_e, y) and gradient (H_e, G_e, y) sets.
+#[allow(clippy::type_complexity)]
+fn classify(
+    low: &LowOrder,
+    params: &FirstOrderParams,
+    readings: &[(Vec<f64>, f64)],
+) -> (Vec<(Vec3, f64)>, Vec<(Vec3, Mat3, f64)>) {
+    let (mut h, mut g) = (Vec::new(), Vec::new());
+    for (beta, y) in readings {
+        let [s1, s2, s3] = low.shares(beta);
+        if s1 >= params.homogeneous_share {
+            h.push((low.homogeneous(beta), *y));
+        } else if s3 <= params.higher_share && s2 >= params.gradient_share {
+            g.push((low.homogeneous(beta), low.gradient(beta), *y));
+        }
+    }
+    (h, g)
+}
+
+/// Virtual excitations for the 8 components l ≤ 2 from the recorded ones (Eq. 7 over the recordings).
+fn virtual_readings(low: &LowOrder, readings: &[(Vec<f64>, f64)]) -> Vec<(Vec<f64>, f64)> {
+    let n = readings.iter().map(|r| r.0.len()).max().unwrap_or(0);
+    if readings.is_empty() || n < 8 {
+        return Vec::new();
+    }
+    let weight: Vec<f64> = (0..n).map(|k| low.radius.powi(vsh::degree_order(k).0 as i32 - 1)).collect();
+    let a = DMatrix::from_fn(n, readings.len(), |k, e| readings[e].0[k] * weight[k]);
+    let svd = SVD::new(a, true, true);
+    let tol = svd.singular_values.max() * 1e-8;
+    (0..8)
+        .filter_map(|k| {
+            let mut target = DVector::zeros(n);
+            target[k] = weight[k];
+            let w = svd.solve(&target, tol).ok()?;
+            let mut beta = vec![0.0; n];
+            let mut y = 0.0;
+            for (e, (b, ye)) in readings.iter().enumerate() {
+                for (acc, v) in beta.iter_mut().zip(b) {
+                    *acc += w[e] * v;
+                }
+                y += w[e] * ye;
+            }
+            Some((beta, y))
+        })
+        .collect()
+}
+
+/// Eqs. 5–6 for a group of channels sharing one position; `readings[i]` are channel i's
+/// (coefficients, response) pairs. `None` when the excitations cannot give a first-order estimate.
+pub fn estimate(
+    low: &LowOrder,
+    origin: &Vec3,
+    params: &FirstOrderParams,
+    readings: &[Vec<(Vec<f64>, f64)>],
+) -> Option<FirstOrder> {
+    let attempt = |sets: &[Vec<(Vec<f64>, f64)>]| -> Option<(Vec3, Vec<Vec3>)> {
+        let mut gains = Vec::new();
+        let mut rows: Vec<(Vec3, f64)> = Vec::new();
+        for channel in sets {
+            let (h, g) = classify(low, params, channel);
+            let gain = gain_from(&h)?;
+            for (he, ge, y) in g {
+                rows.push((ge * gain, y - he.dot(&gain)));
+            }
+            gains.push(gain);
+        }
+        let a = DMatrix::from_fn(rows.len(), 3, |i, j| rows[i].0[j]);
+        let b = DVector::from_iterator(rows.len(), rows.iter().map(|r| r.1));
+        let (rel, _) = solve_ls(&a, &b)?;
+        Some((origin + rel, gains))
+    };
+    if let Some((position, gains)) = attempt(readings) {
+        return Some(FirstOrder { position, gains, virtual_excitations: false });
+    }
+    let virtual_sets: Vec<_> = readings.iter().map(|r| virtual_readings(low, r)).collect();
+    attempt(&virtual_sets).map(|(position, gains)| FirstOrder {
+        position,
+        gains,
+        virtual_excitations: true,
+    })
+}
+
+/// Checks that the excitations `betas` can determine gain and orientation (homogeneous parts span 3
+/// directions) and position (the gradient parts make {G_e g} of rank 3 for the vector gain `g`, or a
+/// generic direction when `g` is unknown). The error names the missing components.
+pub fn identifiability(low: &LowOrder, betas: &[&[f64]], g: Option<Vec3>) -> Result<(), String> {
+    if betas.is_empty() {
+        return Err("no responses".into());
+    }
+    let r = low.radius;
+    // Scale of the whole set: the largest field energy of any excitation in the ball.
+    let scale = betas
+        .iter()
+        .map(|b| crate::model::energy_per_degree(b, lmax_for(b.len()), r, false).iter().sum::<f64>())
+        .fold(0.0, f64::max)
+        .sqrt();
+    if !(scale > 0.0) {
+        return Err("every excitation has a zero field in the model".into());
+    }
+    let ball = r.powf(1.5);
+    // l = 1 block in ball-energy units.
+    let a1 = DMatrix::from_fn(3, betas.len(), |k, e| betas[e][k] * ball / scale);
+    let s1 = a1.clone().svd(false, false).singular_values;
+    if s1.len() < 3 || s1[2] < RANK_TOL {
+        let missing = missing_components(&a1, 1);
+        return Err(format!(
+            "the homogeneous fields do not span three directions, so gain and orientation are \
+             undetermined; missing: {}. Add excitations with homogeneous fields along those axes",
+            missing.join(", ")
+        ));
+    }
+    if betas.iter().any(|b| b.len() < 8) {
+        return Err("the model has lmax 1 (homogeneous fields only): position needs lmax >= 2".into());
+    }
+    let a2 = DMatrix::from_fn(5, betas.len(), |k, e| betas[e][3 + k] * ball * r / scale);
+    let g = g.unwrap_or_else(|| Vec3::new(0.36, 0.48, 0.8)).normalize();
+    let rows = DMatrix::from_fn(betas.len(), 3, |e, i| {
+        let ge: Mat3 = (0..5).map(|k| low.gradients[k] * a2[(k, e)]).sum();
+        (ge * g)[i] / low.gradients[2].norm()
+    });
+    let s2 = rows.svd(false, false).singular_values;
+    if s2.len() < 3 || s2[2] < RANK_TOL * s2[0].max(f64::MIN_POSITIVE) || s2[0] < RANK_TOL {
+        let missing = missing_components(&a2, 2);
+        let transverse = [-1, 1, 2].iter().all(|m| missing.iter().any(|s| s.starts_with(&format!("l=2,m={m} "))));
+        let mut msg = format!(
+            "the gradient fields cannot determine the position: {{G_e g}} has rank below 3; \
+             missing gradient components: {}.",
+            if missing.is_empty() { "none individually, but their span is too small".into() } else { missing.join(", ") }
+        );
+        if transverse {
+            msg.push_str(
+                " A three-axis Helmholtz set gives only two independent diagonal gradients; add a \
+                 transverse gradient such as dBy/dx",
+            );
+        } else {
+            msg.push_str(" Add excitations that make them");
+        }
+        return Err(msg);
+    }
+    Ok(())
+}
+
+fn lmax_for(n: usize) -> usize {
+    (1..=60).find(|&l| vsh::n_coeffs(l) >= n).unwrap_or(1)
+}
+
+/// Components (l, m) of degree `l` whose unit vectors lie mostly outside the span of `block`'s columns.
+fn missing_components(block: &DMatrix<f64>, l: usize) -> Vec<String> {
+    let svd = block.clone().svd(true, false);
+    let u = svd.u.as_ref().expect("u requested");
+    let top = svd.singular_values.max();
+    let span: Vec<usize> = (0..svd.singular_values.len())
+        .filter(|&i| svd.singular_values[i] > RANK_TOL * top.max(f64::MIN_POSITIVE) && top >= RANK_TOL)
+        .collect();
+    (0..block.nrows())
+        .filter(|&k| {
+            let proj: f64 = span.iter().map(|&i| u[(k, i)].powi(2)).sum();
+            proj < 0.5
+        })
+        .map(|k| vsh::component_name(l, k as i32 - l as i32))
+        .collect()
+}
+
+/// The matrix whose rows are (G_e g)ᵀ, for tests.
+pub fn gradient_rows(low: &LowOrder, betas: &[&[f64]], g: &Vec3) -> Vec<Vec3> {
+    betas.iter().map(|b| low.gradient(b) * g).collect()
+}

@@ -1,0 +1,209 @@
+//! The full nonlinear fit of Eq. 2 by Levenberg–Marquardt, with the analytic Jacobian, and the
+//! covariance of its estimates.
+//!
+//! A group of channels c = 1..C shares the position r; channel c has the vector gain **g**_c. The
+//! weighted residuals are
+//!
+//! ρ_ce = w_ce (y_ce − **g**_c · B_e(r)),   B_e(r) = Σ_k β_ek w_k(r − o),
+//!
+//! with w_ce = 1/σ_ce when standard errors are known and 1/‖y_c‖ otherwise (so that channels of a group
+//! weigh alike). The derivatives are ∂ρ_ce/∂**g**_c = −w_ce B_e(r) and ∂ρ_ce/∂r = −w_ce J_e(r)ᵀ **g**_c,
+//! where J_e = ∇B_e is symmetric (it is the Hessian of the scalar potential). The solver works in scaled
+//! parameters, r = o + R·p_r and **g**_c = s_c·p_c (R the model's reference radius, s_c the size of the
+//! start gain), so that every parameter is O(1).
+//!
+//! The covariance of the physical parameters is (JᵀJ)⁻¹ for known σ, and σ̂²(JᵀJ)⁻¹ with
+//! σ̂² = Σρ²/(n − p) otherwise (residual-scaled).
+
+use levenberg_marquardt::{LeastSquaresProblem, LevenbergMarquardt, TerminationReason};
+use nalgebra::storage::Owned;
+use nalgebra::{DMatrix, DVector, Dyn};
+
+use crate::vsh::Basis;
+use crate::{Mat3, Vec3};
+
+/// One observation: channel (within the group), excitation (within the group's table), response, weight.
+#[derive(Clone, Copy, Debug)]
+pub struct Observation {
+    /// Channel index within the group.
+    pub channel: usize,
+    /// Row of the group's excitation table.
+    pub excitation: usize,
+    /// The response (V or V/A).
+    pub y: f64,
+    /// Weight w = 1/σ.
+    pub weight: f64,
+}
+
+/// A group's fitting problem.
+pub struct GroupProblem<'a> {
+    basis: &'a Basis,
+    origin: Vec3,
+    radius: f64,
+    /// Excitation coefficient table, row-major: `excitations × basis.len()`.
+    table: &'a [f64],
+    observations: &'a [Observation],
+    gain_scale: Vec<f64>,
+    p: DVector<f64>,
+    fields: Vec<Vec3>,
+    jacobians: Vec<Mat3>,
+    w: Vec<Vec3>,
+    j: Vec<Mat3>,
+}
+
+impl<'a> GroupProblem<'a> {
+    /// A problem from its start position and start gains.
+    pub fn new(
+        basis: &'a Basis,
+        origin: Vec3,
+        radius: f64,
+        table: &'a [f64],
+        observations: &'a [Observation],
+        position: Vec3,
+        gains: &[Vec3],
+    ) -> Self {
+        let n_exc = table.len() / basis.len();
+        let gain_scale: Vec<f64> = gains.iter().map(|g| g.norm().max(f64::MIN_POSITIVE)).collect();
+        let mut p = DVector::zeros(3 + 3 * gains.len());
+        let rel = (position - origin) / radius;
+        p.fixed_rows_mut::<3>(0).copy_from(&rel);
+        for (c, g) in gains.iter().enumerate() {
+            p.fixed_rows_mut::<3>(3 + 3 * c).copy_from(&(g / gain_scale[c]));
+        }
+        let mut problem = GroupProblem {
+            basis,
+            origin,
+            radius,
+            table,
+            observations,
+            gain_scale,
+            p: p.clone(),
+            fields: vec![Vec3::zeros(); n_exc],
+            jacobians: vec![Mat3::zeros(); n_exc],
+            w: vec![Vec3::zeros(); basis.len()],
+            j: vec![Mat3::zeros(); basis.len()],
+        };
+        problem.set_params(&p);
+        problem
+    }
+
+    /// Current position (m).
+    pub fn position(&self) -> Vec3 {
+        self.origin + self.p.fixed_rows::<3>(0) * self.radius
+    }
+
+    /// Current vector gain of channel `c` (V/T).
+    pub fn gain(&self, c: usize) -> Vec3 {
+        self.p.fixed_rows::<3>(3 + 3 * c) * self.gain_scale[c]
+    }
+
+    /// Model prediction for observation `o` at the current parameters.
+    pub fn predict(&self, o: &Observation) -> f64 {
+        self.gain(o.channel).dot(&self.fields[o.excitation])
+    }
+
+    /// Factors turning scaled parameters into physical ones.
+    fn units(&self) -> Vec<f64> {
+        let mut d = vec![self.radius; 3];
+        for s in &self.gain_scale {
+            d.extend([*s; 3]);
+        }
+        d
+    }
+
+    /// Covariance of the physical parameters [r, g_1, …] and the residual variance estimate used.
+    pub fn covariance(&self, known_noise: bool) -> Option<DMatrix<f64>> {
+        let jac = self.jacobian()?;
+        let n = self.observations.len();
+        let p = self.p.len();
+        let jtj = jac.transpose() * &jac;
+        let inv = jtj.try_inverse()?;
+        let s2 = if known_noise {
+            1.0
+        } else {
+            if n <= p {
+                return None;
+            }
+            self.residuals()?.norm_squared() / (n - p) as f64
+        };
+        let d = self.units();
+        Some(DMatrix::from_fn(p, p, |i, j| inv[(i, j)] * d[i] * d[j] * s2))
+    }
+}
+
+impl LeastSquaresProblem<f64, Dyn, Dyn> for GroupProblem<'_> {
+    type ResidualStorage = Owned<f64, Dyn>;
+    type JacobianStorage = Owned<f64, Dyn, Dyn>;
+    type ParameterStorage = Owned<f64, Dyn>;
+
+    fn set_params(&mut self, p: &DVector<f64>) {
+        self.p.copy_from(p);
+        let rel = self.p.fixed_rows::<3>(0) * self.radius;
+        self.basis.fields_and_jacobians(&rel, &mut self.w, &mut self.j);
+        let n = self.basis.len();
+        for (e, row) in self.table.chunks_exact(n).enumerate() {
+            let mut b = Vec3::zeros();
+            let mut jac = Mat3::zeros();
+            for k in 0..n {
+                b += self.w[k] * row[k];
+                jac += self.j[k] * row[k];
+            }
+            self.fields[e] = b;
+            self.jacobians[e] = jac;
+        }
+    }
+
+    fn params(&self) -> DVector<f64> {
+        self.p.clone()
+    }
+
+    fn residuals(&self) -> Option<DVector<f64>> {
+        let r = DVector::from_iterator(
+            self.observations.len(),
+            self.observations.iter().map(|o| o.weight * (o.y - self.predict(o))),
+        );
+        r.iter().all(|v| v.is_finite()).then_some(r)
+    }
+
+    fn jacobian(&self) -> Option<DMatrix<f64>> {
+        let mut jac = DMatrix::zeros(self.observations.len(), self.p.len());
+        for (i, o) in self.observations.iter().enumerate() {
+            let g = self.gain(o.channel);
+            let dr = self.jacobians[o.excitation].transpose() * g * (-o.weight * self.radius);
+            let dg = self.fields[o.excitation] * (-o.weight * self.gain_scale[o.channel]);
+            for a in 0..3 {
+                jac[(i, a)] = dr[a];
+                jac[(i, 3 + 3 * o.channel + a)] = dg[a];
+            }
+        }
+        Some(jac)
+    }
+}
+
+/// Options of the LM solver.
+#[derive(Clone, Debug)]
+pub struct LmParams {
+    /// Relative tolerance on the objective and on the parameters.
+    pub tolerance: f64,
+    /// Most residual evaluations per parameter (MINPACK's patience).
+    pub patience: usize,
+}
+
+impl Default for LmParams {
+    fn default() -> Self {
+        LmParams { tolerance: 1e-12, patience: 100 }
+    }
+}
+
+/// Runs LM on `problem`; returns it at the minimum and whether the solver reports convergence.
+pub fn minimize<'a>(problem: GroupProblem<'a>, params: &LmParams) -> (GroupProblem<'a>, bool, usize) {
+    let (problem, report) = LevenbergMarquardt::new()
+        .with_ftol(params.tolerance)
+        .with_xtol(params.tolerance)
+        .with_gtol(params.tolerance)
+        .with_patience(params.patience)
+        .minimize(problem);
+    let ok = report.termination.was_successful()
+        || matches!(report.termination, TerminationReason::NoImprovementPossible(_));
+    (problem, ok, report.number_of_evaluations)
+}

@@ -1,0 +1,143 @@
+//! From the files' records (responses, excitations, channels) to the calibration's inputs, checking
+//! that they fit together: every response names a known excitation, every excitation known coils.
+
+use std::collections::HashMap;
+
+use super::{Channel, Excitation, Nominal, Response};
+use crate::io::{ChannelInfo, Excitations, Responses};
+use crate::model::Model;
+use crate::Error;
+
+/// The calibration's inputs and the warnings met while assembling them.
+#[derive(Clone, Debug)]
+pub struct Assembled {
+    /// Every excitation the responses use, with its field coefficients.
+    pub excitations: Vec<Excitation>,
+    /// One entry per channel of the responses, in their order.
+    pub channels: Vec<Channel>,
+    /// Things worth telling the user that do not stop the calibration.
+    pub warnings: Vec<String>,
+}
+
+/// Builds the inputs. Each coil of the model is an implicit excitation (1 A in it, responses in V/A);
+/// `excitations` adds named current patterns; `channels` adds sensors, nominal geometry and exclusions.
+pub fn assemble(
+    model: &Model,
+    responses: &Responses,
+    excitations: Option<&Excitations>,
+    channels: Option<&[ChannelInfo]>,
+) -> Result<Assembled, Error> {
+    let mut warnings = Vec::new();
+    let mut known: HashMap<String, Vec<f64>> = HashMap::new();
+    for (c, name) in model.coils.iter().enumerate() {
+        known.insert(name.clone(), model.coefficients.column(c).iter().copied().collect());
+    }
+    if let Some(exc) = excitations {
+        let mut coil_index = Vec::new();
+        let mut unknown = Vec::new();
+        for name in &exc.coils {
+            match model.coils.iter().position(|c| c == name) {
+                Some(i) => coil_index.push(i),
+                None => unknown.push(name.clone()),
+            }
+        }
+        if !unknown.is_empty() {
+            return Err(Error::Inconsistent(format!(
+                "excitations name coils the model does not have: {}; the model's coils are {}",
+                unknown.join(", "),
+                model.coils.join(", ")
+            )));
+        }
+        let absent: Vec<&String> = model.coils.iter().filter(|c| !exc.coils.contains(c)).collect();
+        if !absent.is_empty() {
+            warnings.push(format!(
+                "excitations give no current for coils {}; taken as 0 A",
+                absent.iter().map(|s| s.as_str()).collect::<Vec<_>>().join(", ")
+            ));
+        }
+        for (e, name) in exc.names.iter().enumerate() {
+            if known.contains_key(name) {
+                return Err(Error::Inconsistent(format!(
+                    "excitation `{name}` has the name of a coil; coil names are reserved for single-coil responses (V/A)"
+                )));
+            }
+            let mut currents = vec![0.0; model.coils.len()];
+            for (j, &ci) in coil_index.iter().enumerate() {
+                currents[ci] = exc.currents[e][j];
+            }
+            known.insert(name.clone(), model.coefficients_for(&currents).iter().copied().collect());
+        }
+    }
+    let mut list = Vec::new();
+    let mut column_to_excitation = Vec::new();
+    let mut unknown = Vec::new();
+    for name in &responses.excitations {
+        match known.get(name) {
+            Some(beta) => {
+                column_to_excitation.push(list.len());
+                list.push(Excitation { name: name.clone(), beta: beta.clone() });
+            }
+            None => unknown.push(name.clone()),
+        }
+    }
+    if !unknown.is_empty() {
+        let mut names: Vec<&String> = known.keys().collect();
+        names.sort();
+        return Err(Error::Inconsistent(format!(
+            "responses name excitations that are neither coils of the model nor rows of the excitations file: {}; known: {}{}",
+            unknown.join(", "),
+            names.iter().map(|s| s.as_str()).collect::<Vec<_>>().join(", "),
+            if excitations.is_none() { " (pass --excitations excitations.tsv for designed excitations)" } else { "" }
+        )));
+    }
+    let info: HashMap<&str, &ChannelInfo> =
+        channels.unwrap_or(&[]).iter().map(|c| (c.channel.as_str(), c)).collect();
+    if let Some(chs) = channels {
+        let missing: Vec<&str> = chs
+            .iter()
+            .map(|c| c.channel.as_str())
+            .filter(|c| !responses.channels.iter().any(|r| r == c))
+            .collect();
+        if !missing.is_empty() {
+            warnings.push(format!("channels.tsv lists channels without responses: {}", missing.join(", ")));
+        }
+        let unlisted: Vec<&str> =
+            responses.channels.iter().map(|s| s.as_str()).filter(|c| !info.contains_key(c)).collect();
+        if !unlisted.is_empty() {
+            warnings.push(format!(
+                "channels missing from channels.tsv (each fitted as its own sensor): {}",
+                unlisted.join(", ")
+            ));
+        }
+    }
+    let channels = responses
+        .channels
+        .iter()
+        .enumerate()
+        .map(|(i, name)| {
+            let meta = info.get(name.as_str());
+            let responses = responses.values[i]
+                .iter()
+                .enumerate()
+                .filter_map(|(j, v)| {
+                    v.map(|value| Response {
+                        excitation: column_to_excitation[j],
+                        value,
+                        sd: responses.sd.as_ref().and_then(|sd| sd[i][j]),
+                    })
+                })
+                .collect();
+            Channel {
+                name: name.clone(),
+                sensor: meta.and_then(|m| m.sensor.clone()).unwrap_or_else(|| name.clone()),
+                responses,
+                nominal: meta.and_then(|m| match (m.nominal_position, m.nominal_axis) {
+                    (Some(position), Some(axis)) => Some(Nominal { position, axis }),
+                    _ => None,
+                }),
+                excluded: meta.is_some_and(|m| m.bad),
+            }
+        })
+        .collect();
+    Ok(Assembled { excitations: list, channels, warnings })
+}

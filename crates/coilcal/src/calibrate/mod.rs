@@ -1,0 +1,443 @@
+//! Sensor calibration: gain, position and orientation of every channel from its coil responses.
+//!
+//! A channel at r with vector gain **g** = g·n reads y_e = **g**·B_e(r) for excitation e (Eq. 1), B_e the
+//! current-weighted sum of the coil models. The estimate proceeds per *group* (the channels that share a
+//! position, by their `sensor`; or each channel alone with `joint = false`):
+//!
+//! 1. the identifiability check ([`first_order::identifiability`]): do the excitations present span the
+//!    homogeneous fields and enough gradients? If not, the group is `unidentifiable`, with the missing
+//!    components named;
+//! 2. the start: the closed-form first-order estimate (Eqs. 5–6, [`first_order`]), or else the nominal
+//!    geometry (with the gain fitted linearly), or else the group cannot start (`no-start`);
+//! 3. unless only the first order is wanted, Levenberg–Marquardt on Eq. 2 with the full models over every
+//!    excitation the channels have ([`fit`]), and the covariance of the result.
+//!
+//! A group that fails gets a status and the others go on. Groups are independent and run in parallel.
+
+pub mod first_order;
+pub mod fit;
+mod inputs;
+
+pub use first_order::FirstOrderParams;
+pub use fit::LmParams;
+pub use inputs::{assemble, Assembled};
+
+use rayon::prelude::*;
+
+use crate::model::Model;
+use crate::Vec3;
+use first_order::LowOrder;
+use fit::{GroupProblem, Observation};
+
+/// One excitation: a name and the coefficients of its field (Σ_c i_c β_c).
+#[derive(Clone, Debug)]
+pub struct Excitation {
+    /// Name, as in the responses.
+    pub name: String,
+    /// Field coefficients (T per unit response scale: per ampere for single coils).
+    pub beta: Vec<f64>,
+}
+
+/// A response of a channel to one excitation.
+#[derive(Clone, Copy, Debug)]
+pub struct Response {
+    /// Index into the excitation list.
+    pub excitation: usize,
+    /// The output (V, or V/A for a single coil).
+    pub value: f64,
+    /// One-sigma standard error, when known.
+    pub sd: Option<f64>,
+}
+
+/// Nominal (CAD) geometry of a channel.
+#[derive(Clone, Copy, Debug)]
+pub struct Nominal {
+    /// Position (m).
+    pub position: Vec3,
+    /// Unit sensitive axis.
+    pub axis: Vec3,
+}
+
+/// A channel to calibrate.
+#[derive(Clone, Debug)]
+pub struct Channel {
+    /// Unique name.
+    pub name: String,
+    /// Channels with the same sensor share one position in a joint fit.
+    pub sensor: String,
+    /// Its responses.
+    pub responses: Vec<Response>,
+    /// Nominal geometry, if known.
+    pub nominal: Option<Nominal>,
+    /// Excluded by the user (`status bad` in channels.tsv).
+    pub excluded: bool,
+}
+
+/// How far to go.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Stage {
+    /// The closed-form first-order estimate only (Eqs. 5–6).
+    FirstOrder,
+    /// The full nonlinear fit (Eq. 2) from the first-order start.
+    Full,
+}
+
+/// Options of [`calibrate`].
+#[derive(Clone, Debug)]
+pub struct CalibrateParams {
+    /// How far to go.
+    pub stage: Stage,
+    /// Fit channels of one sensor with a shared position.
+    pub joint: bool,
+    /// First-order classification thresholds.
+    pub first_order: FirstOrderParams,
+    /// LM options.
+    pub lm: LmParams,
+    /// A fitted position further than this many reference radii from the origin is `outside-model`.
+    pub max_radius: f64,
+}
+
+impl Default for CalibrateParams {
+    fn default() -> Self {
+        CalibrateParams {
+            stage: Stage::Full,
+            joint: true,
+            first_order: FirstOrderParams::default(),
+            lm: LmParams::default(),
+            max_radius: 1.25,
+        }
+    }
+}
+
+/// Outcome of a channel.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Status {
+    /// Calibrated.
+    Ok,
+    /// LM did not converge.
+    NotConverged,
+    /// The excitations cannot determine the parameters.
+    Unidentifiable,
+    /// The channel's data are unusable (no or all-zero responses, too few for the parameters).
+    BadInput,
+    /// The fitted position is outside the volume where the model holds.
+    OutsideModel,
+    /// Neither a first-order estimate nor a nominal geometry to start from.
+    NoStart,
+    /// Excluded by the user.
+    Excluded,
+}
+
+impl Status {
+    /// The word written in calibration.tsv.
+    pub fn as_str(&self) -> &'static str {
+        match self {
+            Status::Ok => "ok",
+            Status::NotConverged => "not-converged",
+            Status::Unidentifiable => "unidentifiable",
+            Status::BadInput => "bad-input",
+            Status::OutsideModel => "outside-model",
+            Status::NoStart => "no-start",
+            Status::Excluded => "excluded",
+        }
+    }
+}
+
+/// Where a fit started from.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Start {
+    /// Eqs. 5–6 on recorded homogeneous and gradient excitations.
+    FirstOrder,
+    /// Eqs. 5–6 on virtual excitations combined from the recorded ones.
+    VirtualFirstOrder,
+    /// The nominal geometry.
+    Nominal,
+    /// No start.
+    None,
+}
+
+/// The estimate of one channel. Numbers are NaN where the status says they could not be computed.
+#[derive(Clone, Debug)]
+pub struct ChannelResult {
+    /// Channel name.
+    pub channel: String,
+    /// Sensor name.
+    pub sensor: String,
+    /// Position (m).
+    pub position: Vec3,
+    /// Vector gain **g** = g·n (V/T).
+    pub gain_vector: Vec3,
+    /// One-sigma position uncertainty (m, RMS over axes).
+    pub sd_pos: f64,
+    /// One-sigma axis uncertainty (rad).
+    pub sd_angle: f64,
+    /// One-sigma relative gain uncertainty.
+    pub sd_gain: f64,
+    /// ‖y − ŷ‖ / ‖y‖ with the full models.
+    pub rel_residual: f64,
+    /// Outcome.
+    pub status: Status,
+    /// Why, when not ok.
+    pub message: Option<String>,
+    /// What the fit started from.
+    pub start: Start,
+}
+
+impl ChannelResult {
+    fn failed(channel: &Channel, status: Status, message: String) -> Self {
+        let nan = Vec3::repeat(f64::NAN);
+        ChannelResult {
+            channel: channel.name.clone(),
+            sensor: channel.sensor.clone(),
+            position: nan,
+            gain_vector: nan,
+            sd_pos: f64::NAN,
+            sd_angle: f64::NAN,
+            sd_gain: f64::NAN,
+            rel_residual: f64::NAN,
+            status,
+            message: Some(message),
+            start: Start::None,
+        }
+    }
+
+    /// Gain g = ‖**g**‖ (V/T).
+    pub fn gain(&self) -> f64 {
+        self.gain_vector.norm()
+    }
+
+    /// Unit sensitive axis n = **g**/‖**g**‖.
+    pub fn axis(&self) -> Vec3 {
+        self.gain_vector / self.gain()
+    }
+}
+
+/// Calibrates every channel; the result has one entry per channel, in input order.
+pub fn calibrate(
+    model: &Model,
+    excitations: &[Excitation],
+    channels: &[Channel],
+    params: &CalibrateParams,
+) -> Vec<ChannelResult> {
+    // Groups in order of first appearance, so that output order and grouping are deterministic.
+    let mut groups: Vec<Vec<usize>> = Vec::new();
+    let mut index = std::collections::HashMap::new();
+    for (i, c) in channels.iter().enumerate() {
+        let key = if params.joint { c.sensor.clone() } else { c.name.clone() };
+        let g = *index.entry(key).or_insert_with(|| {
+            groups.push(Vec::new());
+            groups.len() - 1
+        });
+        groups[g].push(i);
+    }
+    let low = LowOrder::new(model.reference_radius);
+    let results: Vec<Vec<(usize, ChannelResult)>> = groups
+        .par_iter()
+        .map(|members| {
+            let chans: Vec<&Channel> = members.iter().map(|&i| &channels[i]).collect();
+            let out = calibrate_group(model, &low, excitations, &chans, params);
+            members.iter().copied().zip(out).collect()
+        })
+        .collect();
+    let mut flat: Vec<(usize, ChannelResult)> = results.into_iter().flatten().collect();
+    flat.sort_by_key(|(i, _)| *i);
+    flat.into_iter().map(|(_, r)| r).collect()
+}
+
+/// Calibrates one group of channels sharing a position.
+fn calibrate_group(
+    model: &Model,
+    low: &LowOrder,
+    excitations: &[Excitation],
+    channels: &[&Channel],
+    params: &CalibrateParams,
+) -> Vec<ChannelResult> {
+    // Channels that can take part; the others get their status now.
+    let mut results: Vec<Option<ChannelResult>> = vec![None; channels.len()];
+    let mut active = Vec::new();
+    for (i, c) in channels.iter().enumerate() {
+        let usable: Vec<&Response> = c.responses.iter().filter(|r| r.value.is_finite()).collect();
+        if c.excluded {
+            results[i] = Some(ChannelResult::failed(c, Status::Excluded, "marked bad in channels.tsv".into()));
+        } else if usable.len() < 6 {
+            results[i] = Some(ChannelResult::failed(
+                c,
+                Status::BadInput,
+                format!("{} usable responses; at least 6 are needed for 3 position and 3 gain parameters", usable.len()),
+            ));
+        } else if usable.iter().all(|r| r.value == 0.0) {
+            results[i] = Some(ChannelResult::failed(c, Status::BadInput, "every response is zero (dead channel?)".into()));
+        } else {
+            active.push(i);
+        }
+    }
+    if active.is_empty() {
+        return results.into_iter().map(|r| r.expect("every channel has a status")).collect();
+    }
+    let fail_all = |results: &mut Vec<Option<ChannelResult>>, status: Status, msg: &str| {
+        for &i in &active {
+            results[i] = Some(ChannelResult::failed(channels[i], status, msg.to_string()));
+        }
+    };
+
+    // 1. Identifiability, per channel over its own excitations.
+    for &i in &active {
+        let betas: Vec<&[f64]> = channels[i]
+            .responses
+            .iter()
+            .filter(|r| r.value.is_finite())
+            .map(|r| excitations[r.excitation].beta.as_slice())
+            .collect();
+        let g = channels[i].nominal.map(|n| n.axis);
+        if let Err(why) = first_order::identifiability(low, &betas, g) {
+            fail_all(&mut results, Status::Unidentifiable, &why);
+            return results.into_iter().map(|r| r.expect("every channel has a status")).collect();
+        }
+    }
+
+    // 2. The start.
+    let readings: Vec<Vec<(Vec<f64>, f64)>> = active
+        .iter()
+        .map(|&i| {
+            channels[i]
+                .responses
+                .iter()
+                .filter(|r| r.value.is_finite())
+                .map(|r| (excitations[r.excitation].beta.clone(), r.value))
+                .collect()
+        })
+        .collect();
+    let first = first_order::estimate(low, &model.origin, &params.first_order, &readings);
+    let (position, gains, start) = match first {
+        Some(f) => {
+            let start = if f.virtual_excitations { Start::VirtualFirstOrder } else { Start::FirstOrder };
+            (f.position, f.gains, start)
+        }
+        None => {
+            let nominal: Option<Vec<Nominal>> = active.iter().map(|&i| channels[i].nominal).collect();
+            match nominal {
+                Some(n) => {
+                    let position = n.iter().map(|n| n.position).sum::<Vec3>() / n.len() as f64;
+                    let gains = active
+                        .iter()
+                        .zip(&n)
+                        .map(|(&i, n)| nominal_gain(model, excitations, channels[i], n))
+                        .collect();
+                    (position, gains, Start::Nominal)
+                }
+                None => {
+                    fail_all(
+                        &mut results,
+                        Status::NoStart,
+                        "no first-order estimate (the excitations lack homogeneous and gradient fields \
+                         pure enough for Eqs. 5-6) and no nominal geometry in channels.tsv to start from; \
+                         record the vsh_l1_*/vsh_l2_* excitations of `coilcal currents`, or give x y z nx ny nz",
+                    );
+                    return results.into_iter().map(|r| r.expect("every channel has a status")).collect();
+                }
+            }
+        }
+    };
+
+    // 3. The fit (or just evaluate the start).
+    let mut table = Vec::new();
+    let mut row_of = std::collections::HashMap::new();
+    let mut observations = Vec::new();
+    let known_noise = active
+        .iter()
+        .all(|&i| channels[i].responses.iter().filter(|r| r.value.is_finite()).all(|r| r.sd.is_some_and(|s| s > 0.0)));
+    for (c, &i) in active.iter().enumerate() {
+        let usable: Vec<&Response> = channels[i].responses.iter().filter(|r| r.value.is_finite()).collect();
+        let norm = usable.iter().map(|r| r.value * r.value).sum::<f64>().sqrt();
+        for r in usable {
+            let row = *row_of.entry(r.excitation).or_insert_with(|| {
+                table.extend_from_slice(&excitations[r.excitation].beta);
+                table.len() / model.basis().len() - 1
+            });
+            let weight = if known_noise { 1.0 / r.sd.unwrap_or(1.0) } else { 1.0 / norm };
+            observations.push(Observation { channel: c, excitation: row, y: r.value, weight });
+        }
+    }
+    let problem = GroupProblem::new(
+        model.basis(),
+        model.origin,
+        model.reference_radius,
+        &table,
+        &observations,
+        position,
+        &gains,
+    );
+    let (problem, converged, cov) = match params.stage {
+        Stage::FirstOrder => (problem, true, None),
+        Stage::Full => {
+            let (p, converged, _) = fit::minimize(problem, &params.lm);
+            let cov = p.covariance(known_noise);
+            (p, converged, cov)
+        }
+    };
+    let position = problem.position();
+    let outside = (position - model.origin).norm() > params.max_radius * model.reference_radius;
+    for (c, &i) in active.iter().enumerate() {
+        let g = problem.gain(c);
+        let (mut num, mut den) = (0.0, 0.0);
+        for o in observations.iter().filter(|o| o.channel == c) {
+            num += (o.y - problem.predict(o)).powi(2);
+            den += o.y * o.y;
+        }
+        let (sd_pos, sd_angle, sd_gain) = match &cov {
+            Some(cov) => {
+                let sd_pos = (cov.view((0, 0), (3, 3)).trace() / 3.0).sqrt();
+                let s = 3 + 3 * c;
+                let sg: crate::Mat3 = cov.fixed_view::<3, 3>(s, s).into_owned();
+                let n = g.normalize();
+                let p = nalgebra::Matrix3::identity() - n * n.transpose();
+                let sd_angle = (p * sg * p).trace().max(0.0).sqrt() / g.norm();
+                let sd_gain = (n.transpose() * sg * n)[(0, 0)].max(0.0).sqrt() / g.norm();
+                (sd_pos, sd_angle, sd_gain)
+            }
+            None => (f64::NAN, f64::NAN, f64::NAN),
+        };
+        let finite = position.iter().chain(g.iter()).all(|v| v.is_finite());
+        let (status, message) = if !finite || !converged {
+            (Status::NotConverged, Some("Levenberg-Marquardt did not converge".to_string()))
+        } else if outside {
+            (
+                Status::OutsideModel,
+                Some(format!(
+                    "fitted position is {:.1} mm from the model origin, beyond {:.2} x the mapped radius ({:.1} mm): the coil models do not hold there",
+                    (position - model.origin).norm() * 1e3,
+                    params.max_radius,
+                    model.reference_radius * 1e3
+                )),
+            )
+        } else {
+            (Status::Ok, None)
+        };
+        results[i] = Some(ChannelResult {
+            channel: channels[i].name.clone(),
+            sensor: channels[i].sensor.clone(),
+            position,
+            gain_vector: g,
+            sd_pos,
+            sd_angle,
+            sd_gain,
+            rel_residual: (num / den).sqrt(),
+            status,
+            message,
+            start,
+        });
+    }
+    results.into_iter().map(|r| r.expect("every channel has a status")).collect()
+}
+
+/// The gain vector along the nominal axis that best fits the responses at the nominal position.
+fn nominal_gain(model: &Model, excitations: &[Excitation], channel: &Channel, nominal: &Nominal) -> Vec3 {
+    let (mut num, mut den) = (0.0, 0.0);
+    for r in channel.responses.iter().filter(|r| r.value.is_finite()) {
+        let b = model.field(&excitations[r.excitation].beta, &nominal.position).dot(&nominal.axis);
+        num += b * r.value;
+        den += b * b;
+    }
+    let g = if den > 0.0 { num / den } else { 1.0 };
+    nominal.axis * g
+}

@@ -1,0 +1,883 @@
+//! `model.json`: the fitted coil field models, in exactly the layout of `FORMATS.md`.
+//!
+//! Reading checks the `format` and `basis` strings first (a different format version says so), then every
+//! field's type and shape, reporting the JSON path of the offending value (e.g. `coefficients[3][1]`), or
+//! serde's line and column for malformed JSON. Unknown keys are ignored. A `null` in `fit.nrmse` (how JSON
+//! writes NaN) reads as NaN.
+
+use std::collections::HashSet;
+use std::path::Path;
+
+use serde::{Deserialize, Serialize};
+
+use super::tsv::read_text;
+use super::{write_atomic, FileError};
+
+/// The `format` string of the model files this version reads and writes.
+pub const MODEL_FORMAT: &str = "coilcal-model/1";
+/// The `basis` string: regular VSH, bfieldtools "energy" normalisation, R = 1 m.
+pub const MODEL_BASIS: &str = "vsh-regular-bfieldtools-energy";
+
+/// `model.json`, exactly the `FORMATS.md` layout.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ModelFile {
+    /// [`MODEL_FORMAT`].
+    pub format: String,
+    /// [`MODEL_BASIS`].
+    pub basis: String,
+    /// Expansion origin in the mapping frame (m).
+    pub origin: [f64; 3],
+    /// Highest degree l.
+    pub lmax: usize,
+    /// Coil names, in coil order.
+    pub coils: Vec<String>,
+    /// `coefficients[k][coil]`, k = l² − 1 + (m + l), per ampere; `lmax·(lmax+2)` rows.
+    pub coefficients: Vec<Vec<f64>>,
+    /// Fit statistics.
+    pub fit: ModelFitInfo,
+}
+
+/// The `fit` object of `model.json`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ModelFitInfo {
+    /// Normalised RMS error of each coil's fit (one per coil; NaN is written as `null`).
+    pub nrmse: Vec<f64>,
+    /// Number of mapping readings used.
+    pub points: usize,
+    /// Radius (m) of the region the mapping covered, if recorded.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub reference_radius: Option<f64>,
+    /// Condition number of the least-squares problem, if recorded.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub condition: Option<f64>,
+}
+
+/// An error at a JSON path: (path, message, hint).
+type JsonErr = (String, String, Option<String>);
+
+fn err(at: impl Into<String>, msg: impl Into<String>) -> JsonErr {
+    (at.into(), msg.into(), None)
+}
+
+/// A JSON value that keeps each number's text, so that it can be parsed exactly: `serde_json` (without its
+/// `float_roundtrip` feature) may be off by one ulp, and model files must read back bit for bit.
+#[derive(Debug, Clone, PartialEq)]
+enum J {
+    Null,
+    Bool(bool),
+    Num(String),
+    Str(String),
+    Arr(Vec<J>),
+    Obj(Vec<(String, J)>),
+}
+
+/// A parser for JSON text that `serde_json` has already accepted (so nesting depth is bounded by its
+/// recursion limit); returns `None` on anything unexpected rather than panicking.
+struct Parser<'a> {
+    text: &'a str,
+    i: usize,
+}
+
+impl Parser<'_> {
+    fn peek(&self) -> Option<u8> {
+        self.text.as_bytes().get(self.i).copied()
+    }
+
+    fn ws(&mut self) {
+        while matches!(self.peek(), Some(b' ' | b'\t' | b'\n' | b'\r')) {
+            self.i += 1;
+        }
+    }
+
+    fn literal(&mut self, word: &str, v: J) -> Option<J> {
+        if self.text.get(self.i..)?.starts_with(word) {
+            self.i += word.len();
+            Some(v)
+        } else {
+            None
+        }
+    }
+
+    fn string(&mut self) -> Option<String> {
+        let start = self.i;
+        self.i += 1;
+        loop {
+            match self.peek()? {
+                b'\\' => self.i += 2,
+                b'"' => {
+                    self.i += 1;
+                    break;
+                }
+                _ => self.i += 1,
+            }
+        }
+        serde_json::from_str(self.text.get(start..self.i)?).ok()
+    }
+
+    fn value(&mut self) -> Option<J> {
+        self.ws();
+        match self.peek()? {
+            b'{' => {
+                self.i += 1;
+                let mut members = Vec::new();
+                self.ws();
+                if self.peek()? == b'}' {
+                    self.i += 1;
+                    return Some(J::Obj(members));
+                }
+                loop {
+                    self.ws();
+                    let key = self.string()?;
+                    self.ws();
+                    (self.peek()? == b':').then_some(())?;
+                    self.i += 1;
+                    members.push((key, self.value()?));
+                    self.ws();
+                    match self.peek()? {
+                        b',' => self.i += 1,
+                        b'}' => {
+                            self.i += 1;
+                            return Some(J::Obj(members));
+                        }
+                        _ => return None,
+                    }
+                }
+            }
+            b'[' => {
+                self.i += 1;
+                let mut items = Vec::new();
+                self.ws();
+                if self.peek()? == b']' {
+                    self.i += 1;
+                    return Some(J::Arr(items));
+                }
+                loop {
+                    items.push(self.value()?);
+                    self.ws();
+                    match self.peek()? {
+                        b',' => self.i += 1,
+                        b']' => {
+                            self.i += 1;
+                            return Some(J::Arr(items));
+                        }
+                        _ => return None,
+                    }
+                }
+            }
+            b'"' => self.string().map(J::Str),
+            b't' => self.literal("true", J::Bool(true)),
+            b'f' => self.literal("false", J::Bool(false)),
+            b'n' => self.literal("null", J::Null),
+            b'-' | b'0'..=b'9' => {
+                let start = self.i;
+                while matches!(
+                    self.peek(),
+                    Some(b'0'..=b'9' | b'-' | b'+' | b'.' | b'e' | b'E')
+                ) {
+                    self.i += 1;
+                }
+                Some(J::Num(self.text.get(start..self.i)?.to_string()))
+            }
+            _ => None,
+        }
+    }
+}
+
+fn kind(v: &J) -> String {
+    match v {
+        J::Null => "null".into(),
+        J::Bool(b) => format!("`{b}`"),
+        J::Num(n) => format!("the number {n}"),
+        J::Str(s) if s.chars().count() > 40 => "a string".into(),
+        J::Str(s) => format!("the string {s:?}"),
+        J::Arr(a) => format!("an array of {} elements", a.len()),
+        J::Obj(_) => "an object".into(),
+    }
+}
+
+type Obj = [(String, J)];
+
+fn join(parent: &str, key: &str) -> String {
+    if parent.is_empty() {
+        key.to_string()
+    } else {
+        format!("{parent}.{key}")
+    }
+}
+
+/// The member `key` of an object, if present; a key given twice is an error.
+fn find<'a>(o: &'a Obj, parent: &str, key: &str) -> Result<Option<&'a J>, JsonErr> {
+    let mut it = o.iter().filter(|(k, _)| k == key);
+    let first = it.next().map(|(_, v)| v);
+    if it.next().is_some() {
+        return Err(err(join(parent, key), format!("key `{key}` appears twice")));
+    }
+    Ok(first)
+}
+
+fn get<'a>(o: &'a Obj, parent: &str, key: &str) -> Result<&'a J, JsonErr> {
+    find(o, parent, key)?.ok_or_else(|| err(join(parent, key), format!("missing key `{key}`")))
+}
+
+fn as_str<'a>(v: &'a J, at: &str) -> Result<&'a str, JsonErr> {
+    match v {
+        J::Str(s) => Ok(s),
+        _ => Err(err(at, format!("expected a string, found {}", kind(v)))),
+    }
+}
+
+fn as_f64(v: &J, at: &str) -> Result<f64, JsonErr> {
+    match v {
+        J::Num(s) => match s.parse::<f64>() {
+            Ok(x) if x.is_finite() => Ok(x),
+            _ => Err(err(
+                at,
+                format!("expected a finite number, found {}", kind(v)),
+            )),
+        },
+        _ => Err(err(
+            at,
+            format!("expected a finite number, found {}", kind(v)),
+        )),
+    }
+}
+
+fn as_f64_or_null(v: &J, at: &str) -> Result<f64, JsonErr> {
+    if *v == J::Null {
+        Ok(f64::NAN)
+    } else {
+        as_f64(v, at)
+    }
+}
+
+fn as_usize(v: &J, at: &str) -> Result<usize, JsonErr> {
+    match v {
+        J::Num(s) => s.parse::<usize>().ok(),
+        _ => None,
+    }
+    .ok_or_else(|| {
+        err(
+            at,
+            format!("expected a whole number ≥ 0, found {}", kind(v)),
+        )
+    })
+}
+
+fn as_array<'a>(v: &'a J, at: &str) -> Result<&'a [J], JsonErr> {
+    match v {
+        J::Arr(a) => Ok(a),
+        _ => Err(err(at, format!("expected an array, found {}", kind(v)))),
+    }
+}
+
+fn as_object<'a>(v: &'a J, at: &str) -> Result<&'a Obj, JsonErr> {
+    match v {
+        J::Obj(o) => Ok(o),
+        _ => Err(err(at, format!("expected an object, found {}", kind(v)))),
+    }
+}
+
+fn check_tag(o: &Obj, key: &str, expected: &str) -> Result<(), JsonErr> {
+    let found = as_str(get(o, "", key)?, key)?;
+    check_tag_value(key, found, expected)
+}
+
+fn check_tag_value(key: &str, found: &str, expected: &str) -> Result<(), JsonErr> {
+    if found == expected {
+        return Ok(());
+    }
+    let family = expected.split('/').next().unwrap_or(expected);
+    if key == "format" && found.starts_with(&format!("{family}/")) {
+        Err((
+            key.into(),
+            format!("`{found}` is a different version of the model format; this coilcal reads `{expected}`"),
+            Some("use the coilcal version that wrote the file, or fit the model again with this one".into()),
+        ))
+    } else {
+        Err((
+            key.into(),
+            format!("unknown {key} `{found}`; expected `{expected}`"),
+            Some(if key == "format" {
+                "this does not look like a coilcal model.json; `coilcal model` writes one".into()
+            } else {
+                "coilcal only reads models in this basis; fit the model again with coilcal".into()
+            }),
+        ))
+    }
+}
+
+fn from_value(v: &J) -> Result<ModelFile, JsonErr> {
+    let o = as_object(v, "").map_err(|(_, m, _)| {
+        err(
+            "",
+            format!("the top level {}", m.replacen("expected", "should be", 1)),
+        )
+    })?;
+    check_tag(o, "format", MODEL_FORMAT)?;
+    check_tag(o, "basis", MODEL_BASIS)?;
+
+    let ov = as_array(get(o, "", "origin")?, "origin")?;
+    if ov.len() != 3 {
+        return Err(err(
+            "origin",
+            format!("expected 3 numbers [x, y, z] (m), found {}", ov.len()),
+        ));
+    }
+    let mut origin = [0.0; 3];
+    for (i, x) in ov.iter().enumerate() {
+        origin[i] = as_f64(x, &format!("origin[{i}]"))?;
+    }
+    let lmax = as_usize(get(o, "", "lmax")?, "lmax")?;
+    let coils = as_array(get(o, "", "coils")?, "coils")?
+        .iter()
+        .enumerate()
+        .map(|(i, c)| as_str(c, &format!("coils[{i}]")).map(str::to_string))
+        .collect::<Result<Vec<_>, _>>()?;
+    let coefficients = as_array(get(o, "", "coefficients")?, "coefficients")?
+        .iter()
+        .enumerate()
+        .map(|(k, row)| {
+            let at = format!("coefficients[{k}]");
+            as_array(row, &at)?
+                .iter()
+                .enumerate()
+                .map(|(c, x)| as_f64(x, &format!("{at}[{c}]")))
+                .collect::<Result<Vec<_>, _>>()
+        })
+        .collect::<Result<Vec<_>, _>>()?;
+    let fo = as_object(get(o, "", "fit")?, "fit")?;
+    let nrmse = as_array(get(fo, "fit", "nrmse")?, "fit.nrmse")?
+        .iter()
+        .enumerate()
+        .map(|(i, x)| as_f64_or_null(x, &format!("fit.nrmse[{i}]")))
+        .collect::<Result<Vec<_>, _>>()?;
+    let points = as_usize(get(fo, "fit", "points")?, "fit.points")?;
+    let opt = |key: &str| -> Result<Option<f64>, JsonErr> {
+        match find(fo, "fit", key)? {
+            None | Some(J::Null) => Ok(None),
+            Some(x) => as_f64(x, &format!("fit.{key}")).map(Some),
+        }
+    };
+    let m = ModelFile {
+        format: MODEL_FORMAT.into(),
+        basis: MODEL_BASIS.into(),
+        origin,
+        lmax,
+        coils,
+        coefficients,
+        fit: ModelFitInfo {
+            nrmse,
+            points,
+            reference_radius: opt("reference_radius")?,
+            condition: opt("condition")?,
+        },
+    };
+    validate(&m)?;
+    Ok(m)
+}
+
+/// The checks shared by reading and writing.
+fn validate(m: &ModelFile) -> Result<(), JsonErr> {
+    check_tag_value("format", &m.format, MODEL_FORMAT)?;
+    check_tag_value("basis", &m.basis, MODEL_BASIS)?;
+    for (i, x) in m.origin.iter().enumerate() {
+        if !x.is_finite() {
+            return Err(err(format!("origin[{i}]"), "expected a finite number"));
+        }
+    }
+    if m.lmax < 1 {
+        return Err(err(
+            "lmax",
+            format!("lmax is {}; expected at least 1", m.lmax),
+        ));
+    }
+    let nc = m.coils.len();
+    if nc == 0 {
+        return Err(err("coils", "no coils; expected at least one coil name"));
+    }
+    let mut seen = HashSet::new();
+    for (i, c) in m.coils.iter().enumerate() {
+        if c.is_empty() {
+            return Err(err(format!("coils[{i}]"), "empty coil name"));
+        }
+        if !seen.insert(c.as_str()) {
+            return Err(err(
+                format!("coils[{i}]"),
+                format!("coil `{c}` appears twice; coil names must be unique"),
+            ));
+        }
+    }
+    let k = m.lmax.saturating_mul(m.lmax.saturating_add(2));
+    if m.coefficients.len() != k {
+        let (at, msg, _) = err(
+            "coefficients",
+            format!(
+                "{} coefficient rows; lmax = {} needs lmax·(lmax+2) = {k}",
+                m.coefficients.len(),
+                m.lmax
+            ),
+        );
+        return Err((
+            at,
+            msg,
+            Some("the file may have been edited by hand or cut short; fit the model again".into()),
+        ));
+    }
+    for (ki, row) in m.coefficients.iter().enumerate() {
+        if row.len() != nc {
+            return Err(err(
+                format!("coefficients[{ki}]"),
+                format!("{} numbers; expected one per coil ({nc})", row.len()),
+            ));
+        }
+        if let Some(c) = row.iter().position(|x| !x.is_finite()) {
+            return Err(err(
+                format!("coefficients[{ki}][{c}]"),
+                "expected a finite number",
+            ));
+        }
+    }
+    if m.fit.nrmse.len() != nc {
+        return Err(err(
+            "fit.nrmse",
+            format!("{} values; expected one per coil ({nc})", m.fit.nrmse.len()),
+        ));
+    }
+    Ok(())
+}
+
+fn to_file_error(path: &Path, (at, msg, hint): JsonErr) -> FileError {
+    let mut e = FileError::new(path, msg);
+    if !at.is_empty() {
+        e = e.at_json(at);
+    }
+    match hint {
+        Some(h) => e.with_hint(h),
+        None => e,
+    }
+}
+
+/// Reads and validates `model.json`: the `format` and `basis` strings (a different format version says
+/// so), `lmax ≥ 1`, `lmax·(lmax+2)` coefficient rows of one finite number per coil, one `nrmse` per coil.
+pub fn read_model(path: &Path) -> Result<ModelFile, FileError> {
+    let text = read_text(path)?;
+    if text.trim().is_empty() {
+        return Err(
+            FileError::new(path, "the file is empty; expected a coilcal model (JSON)")
+                .with_hint("`coilcal model` writes this file; it may have been interrupted"),
+        );
+    }
+    match serde_json::from_str::<serde::de::IgnoredAny>(&text) {
+        Ok(_) => {}
+        Err(e) => {
+            let full = e.to_string();
+            let what = full
+                .rfind(" at line ")
+                .map_or(full.as_str(), |i| &full[..i])
+                .to_string();
+            let (msg, hint) = if e.classify() == serde_json::error::Category::Eof {
+                (
+                    format!("the file is truncated: the JSON ends before it is complete ({what})"),
+                    "the write was probably interrupted; fit the model again",
+                )
+            } else {
+                (
+                    format!("not valid JSON: {what}"),
+                    "if you edited the file by hand, check commas, brackets and quotes near this place",
+                )
+            };
+            return Err(FileError::new(path, msg)
+                .at_cell(e.line(), e.column(), None)
+                .with_hint(hint));
+        }
+    }
+    let mut parser = Parser { text: &text, i: 0 };
+    let v = parser.value().ok_or_else(|| {
+        FileError::new(
+            path,
+            "could not parse the JSON (internal parser disagreement)",
+        )
+    })?;
+    from_value(&v).map_err(|e| to_file_error(path, e))
+}
+
+fn json<T: Serialize + ?Sized>(x: &T) -> std::io::Result<String> {
+    serde_json::to_string(x).map_err(std::io::Error::other)
+}
+
+/// Writes `model.json` atomically: pretty-printed, one coefficient row per line. Refuses a model that
+/// [`read_model`] would reject.
+pub fn write_model(path: &Path, m: &ModelFile) -> Result<(), FileError> {
+    validate(m).map_err(|(at, msg, hint)| {
+        let mut e = to_file_error(path, (at, msg, hint));
+        e.message = format!("cannot write an invalid model: {}", e.message);
+        e
+    })?;
+    write_atomic(path, |w| {
+        writeln!(w, "{{")?;
+        writeln!(w, "  \"format\": {},", json(&m.format)?)?;
+        writeln!(w, "  \"basis\": {},", json(&m.basis)?)?;
+        writeln!(w, "  \"origin\": {},", json(&m.origin)?.replace(',', ", "))?;
+        writeln!(w, "  \"lmax\": {},", m.lmax)?;
+        let coils: Vec<String> = m.coils.iter().map(json).collect::<Result<_, _>>()?;
+        writeln!(w, "  \"coils\": [{}],", coils.join(", "))?;
+        writeln!(w, "  \"coefficients\": [")?;
+        for (k, row) in m.coefficients.iter().enumerate() {
+            let nums: Vec<String> = row.iter().map(json).collect::<Result<_, _>>()?;
+            let sep = if k + 1 < m.coefficients.len() {
+                ","
+            } else {
+                ""
+            };
+            writeln!(w, "    [{}]{sep}", nums.join(", "))?;
+        }
+        writeln!(w, "  ],")?;
+        let nrmse: Vec<String> = m.fit.nrmse.iter().map(json).collect::<Result<_, _>>()?;
+        write!(
+            w,
+            "  \"fit\": {{\"nrmse\": [{}], \"points\": {}",
+            nrmse.join(", "),
+            m.fit.points
+        )?;
+        if let Some(r) = m.fit.reference_radius {
+            write!(w, ", \"reference_radius\": {}", json(&r)?)?;
+        }
+        if let Some(c) = m.fit.condition {
+            write!(w, ", \"condition\": {}", json(&c)?)?;
+        }
+        writeln!(w, "}}")?;
+        writeln!(w, "}}")?;
+        Ok(())
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::super::Location;
+    use super::*;
+    use std::fs;
+    use std::path::PathBuf;
+
+    fn model(lmax: usize) -> ModelFile {
+        let k = lmax * (lmax + 2);
+        ModelFile {
+            format: MODEL_FORMAT.into(),
+            basis: MODEL_BASIS.into(),
+            origin: [0.02, -0.05, 0.1 + 0.2],
+            lmax,
+            coils: vec!["coil01".into(), "z\"grad".into()],
+            coefficients: (0..k)
+                .map(|i| vec![(i as f64 + 0.1) * 1e-9 / 3.0, -(i as f64) * 7e-13 - 5e-324])
+                .collect(),
+            fit: ModelFitInfo {
+                nrmse: vec![0.004, 1.0 / 3.0],
+                points: 324,
+                reference_radius: None,
+                condition: Some(1.2345e7),
+            },
+        }
+    }
+
+    fn write(dir: &tempfile::TempDir, content: &str) -> PathBuf {
+        let p = dir.path().join("model.json");
+        fs::write(&p, content).unwrap();
+        p
+    }
+
+    fn json_at(e: &FileError) -> String {
+        match &e.location {
+            Some(Location::Json(p)) => p.clone(),
+            other => panic!("expected a JSON path, got {other:?} in {e}"),
+        }
+    }
+
+    fn has(e: &FileError, words: &[&str]) {
+        let s = e.to_string();
+        for w in words {
+            assert!(s.contains(w), "`{w}` not in: {s}");
+        }
+    }
+
+    fn bits(m: &ModelFile) -> Vec<u64> {
+        m.origin
+            .iter()
+            .chain(m.coefficients.iter().flatten())
+            .chain(m.fit.nrmse.iter())
+            .chain(m.fit.reference_radius.iter())
+            .chain(m.fit.condition.iter())
+            .map(|x| x.to_bits())
+            .collect()
+    }
+
+    /// The written file with `from` replaced by `to`.
+    fn edited(from: &str, to: &str) -> String {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("m.json");
+        write_model(&p, &model(2)).unwrap();
+        let s = fs::read_to_string(&p).unwrap();
+        assert!(s.contains(from), "{from} not in {s}");
+        s.replacen(from, to, 1)
+    }
+
+    #[test]
+    fn round_trip_bitwise_and_layout() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("model.json");
+        for lmax in [1, 3] {
+            let mut m = model(lmax);
+            if lmax == 3 {
+                m.fit.reference_radius = Some(0.15);
+                m.fit.condition = None;
+            }
+            write_model(&p, &m).unwrap();
+            let back = read_model(&p).unwrap();
+            assert_eq!(back, m);
+            assert_eq!(bits(&back), bits(&m));
+            // Plain serde reads it too (though without serde_json's `float_roundtrip`, not bit for bit).
+            let via_serde: ModelFile =
+                serde_json::from_str(&fs::read_to_string(&p).unwrap()).unwrap();
+            assert_eq!((via_serde.lmax, &via_serde.coils), (m.lmax, &m.coils));
+        }
+        let text = fs::read_to_string(&p).unwrap();
+        let lines: Vec<&str> = text.lines().collect();
+        assert_eq!(lines[0], "{");
+        assert_eq!(lines[1], "  \"format\": \"coilcal-model/1\",");
+        assert_eq!(
+            lines[3],
+            "  \"origin\": [0.02, -0.05, 0.30000000000000004],"
+        );
+        assert_eq!(lines[6], "  \"coefficients\": [");
+        assert_eq!(text.lines().filter(|l| l.starts_with("    [")).count(), 15);
+    }
+
+    proptest::proptest! {
+        #[test]
+        fn coefficients_round_trip_bitwise(raw in proptest::collection::vec(proptest::num::u64::ANY, 16)) {
+            let dir = tempfile::tempdir().unwrap();
+            let p = dir.path().join("model.json");
+            let mut m = model(1);
+            let xs: Vec<f64> = raw
+                .iter()
+                .map(|&b| f64::from_bits(b))
+                .map(|x| if x.is_finite() { x } else { 1.0 })
+                .collect();
+            for (k, row) in m.coefficients.iter_mut().enumerate() {
+                row[0] = xs[2 * k];
+                row[1] = xs[2 * k + 1];
+            }
+            m.origin = [xs[6], xs[7], xs[8]];
+            m.fit.nrmse = vec![xs[9], xs[10]];
+            m.fit.condition = Some(xs[11]);
+            m.fit.reference_radius = Some(xs[12]);
+            write_model(&p, &m).unwrap();
+            let back = read_model(&p).unwrap();
+            proptest::prop_assert_eq!(bits(&back), bits(&m));
+        }
+    }
+
+    #[test]
+    fn duplicate_keys_are_errors() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = write(&dir, &edited("\"lmax\": 2", "\"lmax\": 2, \"lmax\": 3"));
+        let e = read_model(&p).unwrap_err();
+        assert_eq!(json_at(&e), "lmax");
+        has(&e, &["appears twice"]);
+    }
+
+    #[test]
+    fn nan_nrmse_reads_back_as_nan() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("model.json");
+        let mut m = model(1);
+        m.fit.nrmse[1] = f64::NAN;
+        write_model(&p, &m).unwrap();
+        assert!(fs::read_to_string(&p).unwrap().contains("null"));
+        let back = read_model(&p).unwrap();
+        assert!(back.fit.nrmse[1].is_nan());
+        assert_eq!(back.fit.nrmse[0], 0.004);
+    }
+
+    #[test]
+    fn version_and_basis_checked_first() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = write(
+            &dir,
+            "{\"format\": \"coilcal-model/2\", \"something\": \"else\"}",
+        );
+        let e = read_model(&p).unwrap_err();
+        assert_eq!(json_at(&e), "format");
+        has(
+            &e,
+            &[
+                "model.json, at `format`",
+                "different version",
+                "coilcal-model/1",
+            ],
+        );
+        let p = write(&dir, &edited("\"coilcal-model/1\"", "\"other\""));
+        has(
+            &read_model(&p).unwrap_err(),
+            &[
+                "unknown format `other`",
+                "does not look like a coilcal model",
+            ],
+        );
+        let p = write(&dir, &edited(MODEL_BASIS, "vsh-irregular"));
+        let e = read_model(&p).unwrap_err();
+        assert_eq!(json_at(&e), "basis");
+        has(&e, &["unknown basis `vsh-irregular`", MODEL_BASIS]);
+        let p = write(&dir, "{\"basis\": \"x\"}");
+        let e = read_model(&p).unwrap_err();
+        assert_eq!(json_at(&e), "format");
+        has(&e, &["missing key `format`"]);
+        let p = write(&dir, "[1, 2]");
+        has(
+            &read_model(&p).unwrap_err(),
+            &["top level should be an object"],
+        );
+    }
+
+    #[test]
+    fn shape_errors_carry_json_paths() {
+        let dir = tempfile::tempdir().unwrap();
+        let m = model(2);
+        let c31 = serde_json::to_string(&m.coefficients[3][1]).unwrap();
+        let cases: Vec<(String, &str, Vec<&str>)> = vec![
+            (
+                edited("\"lmax\": 2", "\"lmax\": 0"),
+                "lmax",
+                vec!["expected at least 1"],
+            ),
+            (
+                edited("\"lmax\": 2", "\"lmax\": 1.5"),
+                "lmax",
+                vec!["whole number"],
+            ),
+            (
+                edited("\"lmax\": 2", "\"lmax\": 3"),
+                "coefficients",
+                vec!["8 coefficient rows", "needs lmax·(lmax+2) = 15"],
+            ),
+            (
+                edited(&c31, "\"abc\""),
+                "coefficients[3][1]",
+                vec!["expected a finite number, found the string \"abc\""],
+            ),
+            (
+                edited(&c31, "null"),
+                "coefficients[3][1]",
+                vec!["found null"],
+            ),
+            (
+                edited(&format!(", {c31}"), ""),
+                "coefficients[3]",
+                vec!["1 numbers; expected one per coil (2)"],
+            ),
+            (
+                edited("[0.02, -0.05, ", "[0.02, "),
+                "origin",
+                vec!["expected 3 numbers"],
+            ),
+            (
+                edited("\"points\": 324", "\"points\": -1"),
+                "fit.points",
+                vec!["whole number"],
+            ),
+            (
+                edited("\"nrmse\": [0.004, ", "\"nrmse\": ["),
+                "fit.nrmse",
+                vec!["1 values; expected one per coil (2)"],
+            ),
+            (
+                edited("\"points\": 324, ", ""),
+                "fit.points",
+                vec!["missing key `points`"],
+            ),
+            (
+                edited("\"z\\\"grad\"", "\"coil01\""),
+                "coils[1]",
+                vec!["appears twice"],
+            ),
+            (
+                edited("\"z\\\"grad\"", "7"),
+                "coils[1]",
+                vec!["expected a string, found the number 7"],
+            ),
+            (
+                edited("\"condition\": 12345000.0", "\"condition\": \"high\""),
+                "fit.condition",
+                vec!["finite number"],
+            ),
+        ];
+        for (text, at, words) in cases {
+            let p = write(&dir, &text);
+            let e = read_model(&p).unwrap_err();
+            assert_eq!(json_at(&e), at, "{e}");
+            has(&e, &words);
+            has(&e, &[&format!("at `{at}`")]);
+        }
+        // Unknown keys are ignored; null optional fields are None.
+        let p = write(
+            &dir,
+            &edited(
+                "\"lmax\": 2",
+                "\"comment\": {\"by\": \"hand\"}, \"lmax\": 2",
+            ),
+        );
+        assert_eq!(read_model(&p).unwrap(), m);
+    }
+
+    #[test]
+    fn malformed_json_has_line_and_column() {
+        let dir = tempfile::tempdir().unwrap();
+        let full = edited("", "");
+        let p = write(&dir, &full[..full.len() / 2]);
+        let e = read_model(&p).unwrap_err();
+        has(&e, &["truncated"]);
+        assert!(
+            matches!(e.location, Some(Location::Cell { name: None, .. })),
+            "{e:?}"
+        );
+        let p = write(&dir, &edited("\"lmax\": 2,", "\"lmax\": 2,,"));
+        let e = read_model(&p).unwrap_err();
+        assert_eq!(
+            e.location,
+            Some(Location::Cell {
+                line: 5,
+                column: 13,
+                name: None
+            }),
+            "{e}"
+        );
+        has(&e, &["model.json:5:13", "not valid JSON", "commas"]);
+        assert!(!e.message.contains(" at line "), "{e}");
+        let p = write(&dir, "  \n");
+        has(&read_model(&p).unwrap_err(), &["empty"]);
+        let p = dir.path().join("absent.json");
+        has(&read_model(&p).unwrap_err(), &["absent.json", "not found"]);
+        let p = dir.path().join("bad.json");
+        fs::write(&p, b"{\"format\": \"\xFF\"}").unwrap();
+        has(
+            &read_model(&p).unwrap_err(),
+            &["bad.json:1", "not valid UTF-8"],
+        );
+    }
+
+    #[test]
+    fn write_refuses_invalid_models() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("model.json");
+        let mut m = model(2);
+        m.coefficients[4][0] = f64::NAN;
+        let e = write_model(&p, &m).unwrap_err();
+        assert_eq!(json_at(&e), "coefficients[4][0]");
+        has(&e, &["cannot write an invalid model"]);
+        let mut m = model(2);
+        m.coefficients.pop();
+        assert_eq!(json_at(&write_model(&p, &m).unwrap_err()), "coefficients");
+        let mut m = model(2);
+        m.format = "coilcal-model/0".into();
+        assert_eq!(json_at(&write_model(&p, &m).unwrap_err()), "format");
+        assert!(!p.exists());
+    }
+}

@@ -1,0 +1,425 @@
+//! Coil field models: least-squares VSH fits to a reference-magnetometer mapping (Eq. 4).
+//!
+//! ## The fit
+//!
+//! A reading k of the mapping is the field component along the unit axis n_k at r_k, per ampere in each
+//! coil. With the basis w_j of [`crate::vsh`] about the origin o, coil c's model is
+//!
+//! m_kc ≈ Σ_j S_kj β_jc,   S_kj = n_k · w_j(r_k − o),   β_c = S⁺ m_c   (Eq. 4).
+//!
+//! S is never formed in metres: w_j is homogeneous of degree l_j − 1, so with the reference radius
+//! R = max_k |r_k − o| the columns S_kj / R^{l_j−1} = n_k · w_j((r_k − o)/R) are all O(1); each is then
+//! divided by its norm (equilibration) and the system solved by SVD, never by normal equations. The
+//! reported condition number is that of the scaled, equilibrated S: the one that limits the fit.
+//!
+//! ## Reported quality
+//!
+//! - nRMSE_c = ‖m_c − Sβ_c‖ / ‖m_c‖ (RMS error over RMS data).
+//! - Energy per degree: the field energy of each degree inside the ball of radius R, as a share of the
+//!   coil's total. The regular VSH are orthogonal over any ball about the origin with
+//!   ∫|w_lm|² dV = μ0 R^{2l+1} ([`crate::vsh`]), so degree l holds R^{2l+1} Σ_m β_lm², and no
+//!   cross terms.
+//!
+//! ## Choosing lmax
+//!
+//! [`cross_validate`] holds out whole placements (a rigid reference sensor's readings together, so a
+//! placement error cannot be fitted away), k-fold, and reports the pooled held-out nRMSE per lmax.
+
+use nalgebra::{DMatrix, DVector};
+use rand::seq::SliceRandom;
+use rand::SeedableRng;
+
+use crate::io::{Mapping, ModelFile, ModelFitInfo, MODEL_BASIS, MODEL_FORMAT};
+use crate::vsh::{self, Basis};
+use crate::{Error, Mat3, Vec3};
+
+/// VSH models of a set of coils: coil c makes B(r) = Σ_k coefficients[(k, c)] w_k(r − origin) per ampere.
+#[derive(Clone, Debug)]
+pub struct Model {
+    /// Expansion origin in the mapping frame (m).
+    pub origin: Vec3,
+    /// Coil names, in the order of the coefficient columns.
+    pub coils: Vec<String>,
+    /// Coefficients per ampere, `n_coeffs(lmax) × coils` (bfieldtools energy basis, R = 1 m).
+    pub coefficients: DMatrix<f64>,
+    /// Reference radius R of the mapping (m): the largest distance of a reading from the origin.
+    pub reference_radius: f64,
+    basis: Basis,
+}
+
+/// Options of [`fit`].
+#[derive(Clone, Debug, Default)]
+pub struct FitParams {
+    /// Highest VSH degree (paper: 5).
+    pub lmax: usize,
+    /// Expansion origin; the mean of the reading positions when `None`.
+    pub origin: Option<Vec3>,
+}
+
+/// How well a model fits its mapping.
+#[derive(Clone, Debug)]
+pub struct FitReport {
+    /// Per coil: ‖m − Sβ‖ / ‖m‖.
+    pub nrmse: Vec<f64>,
+    /// Per coil, per degree l = 1..lmax: share of the field energy in the reference ball.
+    pub energy_share: Vec<Vec<f64>>,
+    /// Condition number of the scaled, equilibrated mapping matrix S.
+    pub condition: f64,
+    /// Number of readings.
+    pub points: usize,
+}
+
+impl Model {
+    /// A model from coefficients (`n_coeffs(lmax) × coils`, per ampere).
+    pub fn new(
+        origin: Vec3,
+        coils: Vec<String>,
+        coefficients: DMatrix<f64>,
+        reference_radius: f64,
+    ) -> Result<Self, Error> {
+        let lmax = lmax_of(coefficients.nrows()).ok_or_else(|| {
+            Error::Inconsistent(format!(
+                "{} coefficient rows is not lmax·(lmax+2) for any lmax",
+                coefficients.nrows()
+            ))
+        })?;
+        if coefficients.ncols() != coils.len() {
+            return Err(Error::Inconsistent(format!(
+                "{} coefficient columns for {} coils",
+                coefficients.ncols(),
+                coils.len()
+            )));
+        }
+        Ok(Model { origin, coils, coefficients, reference_radius, basis: Basis::new(lmax)? })
+    }
+
+    /// Highest degree.
+    pub fn lmax(&self) -> usize {
+        self.basis.lmax()
+    }
+
+    /// The basis the coefficients refer to.
+    pub fn basis(&self) -> &Basis {
+        &self.basis
+    }
+
+    /// Coefficients of the field made by `currents` (A, one per coil): Σ_c i_c β_c.
+    pub fn coefficients_for(&self, currents: &[f64]) -> DVector<f64> {
+        &self.coefficients * DVector::from_column_slice(currents)
+    }
+
+    /// The field (T) of coefficient vector `beta` at `r` (mapping frame).
+    pub fn field(&self, beta: &[f64], r: &Vec3) -> Vec3 {
+        let mut w = vec![Vec3::zeros(); self.basis.len()];
+        self.basis.fields(&(r - self.origin), &mut w);
+        w.iter().zip(beta).map(|(w, b)| w * *b).sum()
+    }
+
+    /// The field and its Jacobian ∂B_i/∂x_j (T/m) of coefficient vector `beta` at `r`.
+    pub fn field_and_jacobian(&self, beta: &[f64], r: &Vec3) -> (Vec3, Mat3) {
+        let n = self.basis.len();
+        let (mut w, mut j) = (vec![Vec3::zeros(); n], vec![Mat3::zeros(); n]);
+        self.basis.fields_and_jacobians(&(r - self.origin), &mut w, &mut j);
+        let b = w.iter().zip(beta).map(|(w, c)| w * *c).sum();
+        let jac = j.iter().zip(beta).map(|(j, c)| j * *c).sum();
+        (b, jac)
+    }
+
+    /// Share of the field energy per degree (l = 1..lmax) in the reference ball, for coefficients `beta`.
+    pub fn energy_share(&self, beta: &[f64]) -> Vec<f64> {
+        energy_per_degree(beta, self.lmax(), self.reference_radius, true)
+    }
+
+    /// The model as the `model.json` record.
+    pub fn to_file(&self, report: &FitReport) -> ModelFile {
+        ModelFile {
+            format: MODEL_FORMAT.to_string(),
+            basis: MODEL_BASIS.to_string(),
+            origin: [self.origin.x, self.origin.y, self.origin.z],
+            lmax: self.lmax(),
+            coils: self.coils.clone(),
+            coefficients: self
+                .coefficients
+                .row_iter()
+                .map(|row| row.iter().copied().collect())
+                .collect(),
+            fit: ModelFitInfo {
+                nrmse: report.nrmse.clone(),
+                points: report.points,
+                reference_radius: Some(self.reference_radius),
+                condition: Some(report.condition),
+            },
+        }
+    }
+
+    /// The model of a `model.json` record (already validated by [`crate::io::read_model`]).
+    pub fn from_file(file: &ModelFile) -> Result<Self, Error> {
+        let rows = file.coefficients.len();
+        let cols = file.coils.len();
+        let coefficients = DMatrix::from_fn(rows, cols, |k, c| file.coefficients[k][c]);
+        // Older files without a radius: use 0.1 m, a head-sized volume; only energy shares use it.
+        let radius = file.fit.reference_radius.unwrap_or(0.1);
+        let o = file.origin;
+        Model::new(Vec3::new(o[0], o[1], o[2]), file.coils.clone(), coefficients, radius)
+    }
+}
+
+/// lmax with lmax (lmax + 2) = n, if any.
+fn lmax_of(n: usize) -> Option<usize> {
+    (1..=60).find(|&l| vsh::n_coeffs(l) == n)
+}
+
+/// Energy per degree in the ball of radius `radius`: R^{2l+1} Σ_m β_lm² (shares of the total if `share`).
+pub fn energy_per_degree(beta: &[f64], lmax: usize, radius: f64, share: bool) -> Vec<f64> {
+    let mut e = vec![0.0; lmax];
+    for (k, b) in beta.iter().enumerate().take(vsh::n_coeffs(lmax)) {
+        let (l, _) = vsh::degree_order(k);
+        e[l - 1] += b * b * radius.powi(2 * l as i32 + 1);
+    }
+    if share {
+        let total: f64 = e.iter().sum();
+        if total > 0.0 {
+            e.iter_mut().for_each(|x| *x /= total);
+        }
+    }
+    e
+}
+
+/// The scaled, equilibrated mapping matrix for readings `rows` and the per-column factors that turn
+/// its solution back into coefficients: β_j = x_j · factor_j.
+fn scaled_system(
+    mapping: &Mapping,
+    rows: &[usize],
+    basis: &Basis,
+    origin: &Vec3,
+    radius: f64,
+) -> (DMatrix<f64>, Vec<f64>) {
+    let n = basis.len();
+    let mut s = DMatrix::zeros(rows.len(), n);
+    let mut row = vec![0.0; n];
+    for (i, &k) in rows.iter().enumerate() {
+        basis.projections(&((mapping.positions[k] - origin) / radius), &mapping.axes[k], &mut row);
+        for j in 0..n {
+            s[(i, j)] = row[j];
+        }
+    }
+    let mut factor = vec![0.0; n];
+    for j in 0..n {
+        let norm = s.column(j).norm();
+        let norm = if norm > 0.0 { norm } else { 1.0 };
+        s.column_mut(j).scale_mut(1.0 / norm);
+        let (l, _) = vsh::degree_order(j);
+        factor[j] = 1.0 / norm / radius.powi(l as i32 - 1);
+    }
+    (s, factor)
+}
+
+/// Least-squares solution of the scaled system for every coil; returns coefficients (n × coils) and
+/// the singular values.
+fn solve(
+    s: DMatrix<f64>,
+    factor: &[f64],
+    rhs: &DMatrix<f64>,
+) -> Result<(DMatrix<f64>, DVector<f64>), Error> {
+    let svd = s.svd(true, true);
+    let sv = svd.singular_values.clone();
+    let max = sv.max();
+    let x = svd
+        .solve(rhs, max * 1e-13)
+        .map_err(|e| Error::Numerical(format!("SVD solve of the mapping matrix failed: {e}")))?;
+    let mut beta = x;
+    for (j, f) in factor.iter().enumerate() {
+        beta.row_mut(j).scale_mut(*f);
+    }
+    Ok((beta, sv))
+}
+
+fn rhs_for(mapping: &Mapping, rows: &[usize]) -> DMatrix<f64> {
+    DMatrix::from_fn(rows.len(), mapping.coils.len(), |i, c| mapping.values[rows[i]][c])
+}
+
+/// Fits every coil of `mapping` (Eq. 4).
+pub fn fit(mapping: &Mapping, params: &FitParams) -> Result<(Model, FitReport), Error> {
+    let basis = Basis::new(params.lmax)?;
+    let m = mapping.positions.len();
+    if basis.len() > m {
+        return Err(Error::NotEnoughData(format!(
+            "lmax {} needs {} coefficients per coil but the mapping has only {m} readings; \
+             use a lower --lmax (at most {}) or map more points",
+            params.lmax,
+            basis.len(),
+            (1..=params.lmax).rev().find(|&l| vsh::n_coeffs(l) <= m).unwrap_or(0)
+        )));
+    }
+    let origin = params.origin.unwrap_or_else(|| mean(&mapping.positions));
+    let radius = mapping
+        .positions
+        .iter()
+        .map(|p| (p - origin).norm())
+        .fold(0.0, f64::max);
+    if radius <= 0.0 {
+        return Err(Error::NotEnoughData("all mapping readings are at the origin".into()));
+    }
+    let rows: Vec<usize> = (0..m).collect();
+    let (s, factor) = scaled_system(mapping, &rows, &basis, &origin, radius);
+    let (beta, sv) = solve(s, &factor, &rhs_for(mapping, &rows))?;
+    let condition = sv.max() / sv.min();
+    if !condition.is_finite() || condition > 1e12 {
+        return Err(Error::NotEnoughData(format!(
+            "the mapping cannot determine {} VSH coefficients (condition number {condition:.3e}): \
+             the readings do not cover enough directions and positions; lower --lmax or map more points",
+            basis.len()
+        )));
+    }
+    let model = Model::new(origin, mapping.coils.clone(), beta, radius)?;
+    let nrmse = residuals(&model, mapping, &rows);
+    let energy_share = (0..mapping.coils.len())
+        .map(|c| model.energy_share(model.coefficients.column(c).as_slice()))
+        .collect();
+    Ok((model, FitReport { nrmse, energy_share, condition, points: m }))
+}
+
+/// Per coil ‖m − Sβ‖/‖m‖ over the readings `rows`.
+fn residuals(model: &Model, mapping: &Mapping, rows: &[usize]) -> Vec<f64> {
+    let (err, data) = squared_errors(model, mapping, rows);
+    err.iter().zip(&data).map(|(e, d)| (e / d).sqrt()).collect()
+}
+
+/// Per coil, the sums of squared prediction errors and of squared data over `rows`.
+fn squared_errors(model: &Model, mapping: &Mapping, rows: &[usize]) -> (Vec<f64>, Vec<f64>) {
+    let n = model.basis.len();
+    let nc = mapping.coils.len();
+    let (mut err, mut data) = (vec![0.0; nc], vec![0.0; nc]);
+    let mut row = vec![0.0; n];
+    for &k in rows {
+        model
+            .basis
+            .projections(&(mapping.positions[k] - model.origin), &mapping.axes[k], &mut row);
+        for c in 0..nc {
+            let pred: f64 = row.iter().zip(model.coefficients.column(c).iter()).map(|(a, b)| a * b).sum();
+            let y = mapping.values[k][c];
+            err[c] += (y - pred).powi(2);
+            data[c] += y * y;
+        }
+    }
+    (err, data)
+}
+
+/// Mean of a set of points.
+pub fn mean(points: &[Vec3]) -> Vec3 {
+    points.iter().sum::<Vec3>() / points.len().max(1) as f64
+}
+
+/// Cross-validation error of one candidate lmax.
+#[derive(Clone, Debug)]
+pub struct CvPoint {
+    /// The degree tried.
+    pub lmax: usize,
+    /// Pooled held-out nRMSE over all coils: √(Σ err² / Σ m²).
+    pub cv_nrmse: f64,
+    /// In-sample nRMSE of the same pooled kind, for comparison.
+    pub fit_nrmse: f64,
+}
+
+/// Result of [`cross_validate`].
+#[derive(Clone, Debug)]
+pub struct CvReport {
+    /// One point per feasible lmax, ascending.
+    pub points: Vec<CvPoint>,
+    /// The lmax with the smallest held-out error.
+    pub best: usize,
+    /// Number of folds used and whether they were placements (true) or single readings.
+    pub folds: usize,
+    /// Whether the folds hold out whole placements.
+    pub by_placement: bool,
+}
+
+/// k-fold cross-validation of lmax = 1..=`max_lmax` over placements (over readings when the mapping
+/// has no `placement` column). The folds are drawn with a fixed seed, so the result is reproducible.
+pub fn cross_validate(
+    mapping: &Mapping,
+    max_lmax: usize,
+    folds: usize,
+    origin: Option<Vec3>,
+) -> Result<CvReport, Error> {
+    let m = mapping.positions.len();
+    // Groups of readings held out together.
+    let mut groups: Vec<Vec<usize>> = match &mapping.placements {
+        Some(p) => {
+            let mut names: Vec<&String> = p.iter().collect();
+            names.sort();
+            names.dedup();
+            names
+                .iter()
+                .map(|name| (0..m).filter(|&k| &p[k] == *name).collect())
+                .collect()
+        }
+        None => (0..m).map(|k| vec![k]).collect(),
+    };
+    let by_placement = mapping.placements.is_some();
+    let folds = folds.min(groups.len());
+    if folds < 2 {
+        return Err(Error::NotEnoughData(format!(
+            "cross-validation needs at least 2 {} to hold out, found {}",
+            if by_placement { "placements" } else { "readings" },
+            groups.len()
+        )));
+    }
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0x5eed);
+    groups.shuffle(&mut rng);
+    let fold_of: Vec<Vec<usize>> = (0..folds)
+        .map(|f| groups.iter().skip(f).step_by(folds).flatten().copied().collect())
+        .collect();
+    let origin = origin.unwrap_or_else(|| mean(&mapping.positions));
+    let mut points = Vec::new();
+    for lmax in 1..=max_lmax {
+        let basis = Basis::new(lmax)?;
+        let smallest_train = fold_of.iter().map(|f| m - f.len()).min().unwrap_or(0);
+        if basis.len() > smallest_train {
+            break;
+        }
+        let (mut err, mut data) = (0.0, 0.0);
+        for held in &fold_of {
+            let train: Vec<usize> = (0..m).filter(|k| !held.contains(k)).collect();
+            let sub = subset(mapping, &train);
+            let (model, _) = match fit(&sub, &FitParams { lmax, origin: Some(origin) }) {
+                Ok(x) => x,
+                Err(_) => {
+                    err = f64::INFINITY;
+                    break;
+                }
+            };
+            let (e, d) = squared_errors(&model, mapping, held);
+            err += e.iter().sum::<f64>();
+            data += d.iter().sum::<f64>();
+        }
+        if !err.is_finite() {
+            break;
+        }
+        let (model, _) = fit(mapping, &FitParams { lmax, origin: Some(origin) })?;
+        let all: Vec<usize> = (0..m).collect();
+        let (e, d) = squared_errors(&model, mapping, &all);
+        points.push(CvPoint {
+            lmax,
+            cv_nrmse: (err / data).sqrt(),
+            fit_nrmse: (e.iter().sum::<f64>() / d.iter().sum::<f64>()).sqrt(),
+        });
+    }
+    let best = points
+        .iter()
+        .min_by(|a, b| a.cv_nrmse.total_cmp(&b.cv_nrmse))
+        .map(|p| p.lmax)
+        .ok_or_else(|| Error::NotEnoughData("too few readings to cross-validate even lmax 1".into()))?;
+    Ok(CvReport { points, best, folds, by_placement })
+}
+
+/// The readings `rows` of a mapping.
+fn subset(mapping: &Mapping, rows: &[usize]) -> Mapping {
+    Mapping {
+        positions: rows.iter().map(|&k| mapping.positions[k]).collect(),
+        axes: rows.iter().map(|&k| mapping.axes[k]).collect(),
+        placements: mapping.placements.as_ref().map(|p| rows.iter().map(|&k| p[k].clone()).collect()),
+        coils: mapping.coils.clone(),
+        values: rows.iter().map(|&k| mapping.values[k].clone()).collect(),
+    }
+}

@@ -1,0 +1,233 @@
+//! Calibration against simulated truth: exact VSH models (parameters recovered to round-off), noise
+//! (errors shrink with it), Biot–Savart coils (the full fit beats the first-order estimate), joint
+//! sensors, identifiability, and the fit's Jacobian against finite differences.
+
+use coilcal::calibrate::{self, fit, CalibrateParams, Channel, Excitation, Response, Stage};
+use coilcal::currents::{self, CurrentsParams};
+use coilcal::model::{self, FitParams, Model};
+use coilcal::sim::lab::{self, CoilSet, TrueChannel};
+use coilcal::vsh;
+use coilcal::Vec3;
+use nalgebra::DMatrix;
+use rand::Rng;
+
+/// A random but realistic model: 17 coils, lmax 5, spectra falling with degree on the 0.1 m scale.
+fn synthetic_model(seed: u64) -> Model {
+    let lmax = 5;
+    let mut rng = lab::rng(seed);
+    let radius = 0.1f64;
+    let n = vsh::n_coeffs(lmax);
+    let coefficients = DMatrix::from_fn(n, 17, |k, _| {
+        let (l, _) = vsh::degree_order(k);
+        // Field of degree l at the rim ~ 1e-6 T/A × 0.3^(l-1); coefficient = field / R^(l-1) / 5e-4.
+        let field = 1e-6 * 0.3f64.powi(l as i32 - 1);
+        rng.random_range(-1.0..1.0) * field / radius.powi(l as i32 - 1) / 5e-4
+    });
+    Model::new(Vec3::new(0.01, -0.02, 0.03), (1..=17).map(|i| format!("coil{i:02}")).collect(), coefficients, radius).unwrap()
+}
+
+/// Excitations: every coil, plus the 8 designed l ≤ 2 fields.
+fn excitations(model: &Model) -> Vec<Excitation> {
+    let mut out: Vec<Excitation> = model
+        .coils
+        .iter()
+        .enumerate()
+        .map(|(c, name)| Excitation { name: name.clone(), beta: model.coefficients.column(c).iter().copied().collect() })
+        .collect();
+    let points = currents::sphere_points(&model.origin, model.reference_radius, 500);
+    let comps = currents::parse_components("l1,l2", model.lmax()).unwrap();
+    let report = currents::design(model, &points, &CurrentsParams { components: comps, peak: 12.5e-9, max_current: None }).unwrap();
+    for d in report.designs {
+        out.push(Excitation { name: d.name.clone(), beta: model.coefficients_for(&d.currents).iter().copied().collect() });
+    }
+    out
+}
+
+fn channels_from(model: &Model, exc: &[Excitation], truth: &[TrueChannel], noise_rel: f64, seed: u64) -> Vec<Channel> {
+    let mut rng = lab::rng(seed);
+    truth
+        .iter()
+        .map(|t| {
+            let responses = exc
+                .iter()
+                .enumerate()
+                .map(|(e, x)| {
+                    let y = t.gain * model.field(&x.beta, &t.position).dot(&t.axis);
+                    // Noise relative to the largest field of a designed excitation times the gain.
+                    let sd = noise_rel * t.gain * 12.5e-9;
+                    let noise: f64 = rng.sample::<f64, _>(rand_distr::StandardNormal) * sd;
+                    Response { excitation: e, value: y + noise, sd: None }
+                })
+                .collect();
+            Channel { name: t.name.clone(), sensor: t.sensor.clone(), responses, nominal: None, excluded: false }
+        })
+        .collect()
+}
+
+/// (position error m, angle error rad, relative gain error) per channel.
+fn errors(results: &[calibrate::ChannelResult], truth: &[TrueChannel]) -> Vec<(f64, f64, f64)> {
+    results
+        .iter()
+        .zip(truth)
+        .map(|(r, t)| {
+            assert_eq!(r.status, calibrate::Status::Ok, "{}: {:?}", r.channel, r.message);
+            let angle = r.axis().dot(&t.axis).clamp(-1.0, 1.0).acos();
+            ((r.position - t.position).norm(), angle, (r.gain() - t.gain).abs() / t.gain)
+        })
+        .collect()
+}
+
+#[test]
+fn exact_models_without_noise_recover_parameters_to_round_off() {
+    let model = synthetic_model(1);
+    let exc = excitations(&model);
+    let truth = lab::random_channels(40, 1, &model.origin, 0.07, 1e5, 2);
+    let channels = channels_from(&model, &exc, &truth, 0.0, 3);
+    let results = calibrate::calibrate(&model, &exc, &channels, &CalibrateParams::default());
+    for (pos, angle, gain) in errors(&results, &truth) {
+        assert!(pos < 1e-7, "position error {pos} m"); // 1e-4 mm
+        assert!(angle.to_degrees() < 1e-4, "angle error {}°", angle.to_degrees());
+        assert!(gain < 1e-7, "gain error {gain}");
+    }
+}
+
+fn rms(v: impl Iterator<Item = f64>) -> f64 {
+    let v: Vec<f64> = v.collect();
+    (v.iter().map(|x| x * x).sum::<f64>() / v.len() as f64).sqrt()
+}
+
+#[test]
+fn errors_shrink_with_the_noise() {
+    let model = synthetic_model(4);
+    let exc = excitations(&model);
+    let truth = lab::random_channels(60, 1, &model.origin, 0.07, 1e5, 5);
+    let mut previous = None;
+    for noise in [1e-2, 1e-3, 1e-4] {
+        let channels = channels_from(&model, &exc, &truth, noise, 6);
+        let results = calibrate::calibrate(&model, &exc, &channels, &CalibrateParams::default());
+        let e = errors(&results, &truth);
+        let now = (rms(e.iter().map(|x| x.0)), rms(e.iter().map(|x| x.1)), rms(e.iter().map(|x| x.2)));
+        // The reported uncertainty is of the size of the actual errors.
+        let sd_pos = rms(results.iter().map(|r| r.sd_pos));
+        assert!(now.0 < 3.0 * sd_pos && now.0 > sd_pos / 3.0, "rms {} vs sd {}", now.0, sd_pos);
+        if let Some(p) = previous {
+            let (a, b, c): (f64, f64, f64) = p;
+            assert!(now.0 < a / 5.0 && now.1 < b / 5.0 && now.2 < c / 5.0, "{now:?} vs {p:?}");
+        }
+        previous = Some(now);
+    }
+}
+
+#[test]
+fn joint_fit_shares_position_and_beats_separate_fits() {
+    let model = synthetic_model(7);
+    let exc = excitations(&model);
+    let truth = lab::random_channels(30, 2, &model.origin, 0.07, 1e5, 8);
+    let channels = channels_from(&model, &exc, &truth, 3e-3, 9);
+    let joint = calibrate::calibrate(&model, &exc, &channels, &CalibrateParams::default());
+    let separate = calibrate::calibrate(&model, &exc, &channels, &CalibrateParams { joint: false, ..Default::default() });
+    for pair in joint.chunks(2) {
+        assert_eq!(pair[0].position, pair[1].position);
+    }
+    let ej = rms(errors(&joint, &truth).iter().map(|x| x.0));
+    let es = rms(errors(&separate, &truth).iter().map(|x| x.0));
+    assert!(ej < es, "joint {ej} separate {es}");
+}
+
+#[test]
+fn first_order_alone_is_close_and_the_full_fit_improves_it() {
+    let model = synthetic_model(10);
+    let exc = excitations(&model);
+    let truth = lab::random_channels(20, 1, &model.origin, 0.07, 1e5, 11);
+    let channels = channels_from(&model, &exc, &truth, 0.0, 12);
+    let first = calibrate::calibrate(&model, &exc, &channels, &CalibrateParams { stage: Stage::FirstOrder, ..Default::default() });
+    let full = calibrate::calibrate(&model, &exc, &channels, &CalibrateParams::default());
+    for ((f, g), t) in errors(&first, &truth).iter().zip(errors(&full, &truth)).zip(&truth) {
+        assert!(f.0 < 0.04, "{}: first-order position error {} m", t.name, f.0);
+        assert!(g.0 < f.0 && g.2 <= f.2, "{}: full {g:?} first {f:?}", t.name);
+    }
+    assert!(first.iter().all(|r| matches!(r.start, calibrate::Start::FirstOrder | calibrate::Start::VirtualFirstOrder)));
+}
+
+fn biot_savart_setup(coils: &CoilSet, seed: u64) -> (Model, Vec<Excitation>, Vec<TrueChannel>, Vec<Channel>) {
+    let centre = Vec3::zeros();
+    let mapping = lab::triaxial_mapping(coils, 108, &centre, 0.1, 0.0, seed);
+    let (model, report) = model::fit(&mapping, &FitParams { lmax: 5, origin: None }).unwrap();
+    assert!(report.nrmse.iter().all(|e| *e < 0.01), "{:?}", report.nrmse);
+    let exc = excitations(&model);
+    let truth = lab::random_channels(24, 1, &centre, 0.06, 1e5, seed + 1);
+    // Responses from the true Biot–Savart fields, not from the model.
+    let channels = truth
+        .iter()
+        .map(|t| {
+            let responses = exc
+                .iter()
+                .enumerate()
+                .map(|(e, x)| {
+                    let currents = if e < coils.names.len() {
+                        (0..coils.names.len()).map(|j| if j == e { 1.0 } else { 0.0 }).collect()
+                    } else {
+                        // Recover the designed currents: solve model.coefficients · i = beta.
+                        let b = nalgebra::DVector::from_column_slice(&x.beta);
+                        model.coefficients.clone().svd(true, true).solve(&b, 1e-30).unwrap().iter().copied().collect::<Vec<_>>()
+                    };
+                    Response { excitation: e, value: t.gain * coils.field_of(&currents, &t.position).dot(&t.axis), sd: None }
+                })
+                .collect();
+            Channel { name: t.name.clone(), sensor: t.sensor.clone(), responses, nominal: None, excluded: false }
+        })
+        .collect();
+    (model, exc, truth, channels)
+}
+
+#[test]
+fn biot_savart_coils_full_fit_beats_first_order_for_every_channel() {
+    let coils = CoilSet::demo();
+    let (model, exc, truth, channels) = biot_savart_setup(&coils, 20);
+    let first = calibrate::calibrate(&model, &exc, &channels, &CalibrateParams { stage: Stage::FirstOrder, ..Default::default() });
+    let full = calibrate::calibrate(&model, &exc, &channels, &CalibrateParams::default());
+    let (ef, eg) = (errors(&first, &truth), errors(&full, &truth));
+    for ((f, g), t) in ef.iter().zip(&eg).zip(&truth) {
+        assert!(g.0 < f.0, "{}: position full {} m, first-order {} m", t.name, g.0, f.0);
+        assert!(g.0 < 1e-4, "{}: position error {} m", t.name, g.0);
+    }
+}
+
+#[test]
+fn helmholtz_set_is_reported_unidentifiable_with_the_missing_gradients() {
+    let coils = CoilSet::helmholtz();
+    let mapping = lab::triaxial_mapping(&coils, 60, &Vec3::zeros(), 0.1, 0.0, 30);
+    let (model, _) = model::fit(&mapping, &FitParams { lmax: 3, origin: None }).unwrap();
+    let exc: Vec<Excitation> = model
+        .coils
+        .iter()
+        .enumerate()
+        .map(|(c, name)| Excitation { name: name.clone(), beta: model.coefficients.column(c).iter().copied().collect() })
+        .collect();
+    let truth = lab::random_channels(3, 1, &Vec3::zeros(), 0.05, 1e5, 31);
+    let channels = channels_from(&model, &exc, &truth, 0.0, 32);
+    let results = calibrate::calibrate(&model, &exc, &channels, &CalibrateParams::default());
+    for r in &results {
+        assert_eq!(r.status, calibrate::Status::Unidentifiable);
+        let msg = r.message.as_deref().unwrap();
+        assert!(msg.contains("Helmholtz") && msg.contains("dBy/dx") && msg.contains("l=2,m=2"), "{msg}");
+        assert!(r.position.x.is_nan());
+    }
+}
+
+#[test]
+fn fit_jacobian_matches_finite_differences() {
+    use levenberg_marquardt::{differentiate_numerically, LeastSquaresProblem};
+    let model = synthetic_model(40);
+    let exc = excitations(&model);
+    let table: Vec<f64> = exc.iter().flat_map(|e| e.beta.iter().copied()).collect();
+    let obs: Vec<fit::Observation> = (0..exc.len())
+        .flat_map(|e| (0..2).map(move |c| fit::Observation { channel: c, excitation: e, y: 1e-3 * (e as f64 + c as f64).sin(), weight: 2.0 }))
+        .collect();
+    let gains = [Vec3::new(3e4, -5e4, 8e4), Vec3::new(-1e5, 2e4, 1e4)];
+    let mut problem = fit::GroupProblem::new(model.basis(), model.origin, model.reference_radius, &table, &obs, Vec3::new(0.03, -0.05, 0.06), &gains);
+    let analytic = problem.jacobian().unwrap();
+    let numeric = differentiate_numerically(&mut problem).unwrap();
+    let scale = analytic.abs().max();
+    assert!((analytic - numeric).abs().max() < 1e-6 * scale);
+}
