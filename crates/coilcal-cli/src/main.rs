@@ -1,1 +1,211 @@
-fn main(){}
+//! `coilcal`: calibrate and localize magnetometers with electromagnetic coils.
+//!
+//! Glue only: parse arguments, call the library, print reports, map errors to exit codes
+//! (0 success, 1 a computation that failed, 2 bad input or options).
+
+mod commands;
+mod report;
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use clap::{Parser, Subcommand, ValueEnum};
+
+/// Calibrate and localize magnetic-field sensors with electromagnetic coils (Iivanainen et al., Sensors 2022).
+#[derive(Parser, Debug)]
+#[command(name = "coilcal", version, about, long_about = None)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand, Debug)]
+enum Command {
+    /// Write the VSH basis fields at given points (bfieldtools "energy" convention, R = 1 m).
+    Basis {
+        /// Points table with columns x y z (m, relative to the expansion origin).
+        #[arg(long)]
+        points: PathBuf,
+        /// Highest degree l.
+        #[arg(long)]
+        lmax: usize,
+        /// Output table (x y z l m Bx By Bz).
+        #[arg(short, long)]
+        output: PathBuf,
+    },
+    /// Fit VSH models of every coil to a reference-magnetometer mapping (Eq. 4).
+    FitModel {
+        /// The mapping (mapping.tsv).
+        mapping: PathBuf,
+        /// Highest degree, or `auto` to choose it by cross-validation over placements.
+        #[arg(long, default_value = "5")]
+        lmax: String,
+        /// Largest degree tried by `--lmax auto`.
+        #[arg(long, default_value_t = 10)]
+        max_lmax: usize,
+        /// Number of cross-validation folds for `--lmax auto`.
+        #[arg(long, default_value_t = 10)]
+        folds: usize,
+        /// Expansion origin x,y,z (m); default: the mean of the reading positions.
+        #[arg(long, value_parser = parse_vec3)]
+        origin: Option<[f64; 3]>,
+        /// Output model (model.json).
+        #[arg(short, long)]
+        output: PathBuf,
+    },
+    /// Design coil currents for homogeneous and gradient fields (Eq. 7).
+    Currents {
+        /// The coil models (model.json).
+        model: PathBuf,
+        /// Largest field magnitude of each excitation over the mapped volume (T).
+        #[arg(long)]
+        peak: f64,
+        /// Components: degrees `l1,l2` or pairs `1:-1,2:0`.
+        #[arg(long, default_value = "l1,l2")]
+        components: String,
+        /// Reject designs that need more than this current in any coil (A).
+        #[arg(long)]
+        max_current: Option<f64>,
+        /// Evaluate the peak over this mapping's reading positions instead of the reference sphere.
+        #[arg(long)]
+        mapping: Option<PathBuf>,
+        /// Output excitations (excitations.tsv).
+        #[arg(short, long)]
+        output: PathBuf,
+    },
+    /// Estimate gain, position and orientation of every channel (Eqs. 5-6, then Eq. 2).
+    Calibrate {
+        /// The coil models (model.json).
+        #[arg(long)]
+        model: PathBuf,
+        /// Channel responses (responses.tsv; responses_sd.tsv beside it is used when present).
+        #[arg(long)]
+        responses: PathBuf,
+        /// Named current patterns the responses refer to (excitations.tsv).
+        #[arg(long)]
+        excitations: Option<PathBuf>,
+        /// Channel metadata: sensors, nominal geometry, exclusions (channels.tsv).
+        #[arg(long)]
+        channels: Option<PathBuf>,
+        /// Fit channels of one sensor independently instead of with a shared position.
+        #[arg(long)]
+        separate: bool,
+        /// How far to go.
+        #[arg(long, value_enum, default_value_t = StageArg::Full)]
+        stage: StageArg,
+        /// Also write the result as positions.tsv for MNE-Python (name Px Py Pz Ox Oy Oz).
+        #[arg(long)]
+        positions: Option<PathBuf>,
+        /// Output (calibration.tsv).
+        #[arg(short, long)]
+        output: PathBuf,
+    },
+}
+
+#[derive(Clone, Copy, Debug, ValueEnum)]
+enum StageArg {
+    /// The closed-form first-order estimate only (Eqs. 5-6).
+    FirstOrder,
+    /// The full nonlinear fit (Eq. 2).
+    Full,
+}
+
+fn parse_vec3(s: &str) -> Result<[f64; 3], String> {
+    let parts: Vec<&str> = s.split(',').map(str::trim).collect();
+    let bad =
+        || format!("`{s}` is not three comma-separated numbers in metres, e.g. 0.01,-0.02,0.03");
+    if parts.len() != 3 {
+        return Err(bad());
+    }
+    let mut v = [0.0; 3];
+    for (slot, p) in v.iter_mut().zip(parts) {
+        *slot = p
+            .parse::<f64>()
+            .ok()
+            .filter(|x| x.is_finite())
+            .ok_or_else(bad)?;
+    }
+    Ok(v)
+}
+
+/// Exit code 2 for bad input or options, 1 for a computation that failed.
+fn exit_code(err: &anyhow::Error) -> u8 {
+    use coilcal::Error as E;
+    for cause in err.chain() {
+        if let Some(e) = cause.downcast_ref::<E>() {
+            return match e {
+                E::File(_) | E::Inconsistent(_) | E::InvalidOption(_) | E::NotEnoughData(_) => 2,
+                _ => 1,
+            };
+        }
+        if cause.downcast_ref::<coilcal::io::FileError>().is_some()
+            || cause.downcast_ref::<commands::UsageError>().is_some()
+        {
+            return 2;
+        }
+    }
+    1
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    let result = match cli.command {
+        Command::Basis {
+            points,
+            lmax,
+            output,
+        } => commands::basis(&points, lmax, &output),
+        Command::FitModel {
+            mapping,
+            lmax,
+            max_lmax,
+            folds,
+            origin,
+            output,
+        } => commands::fit_model(&mapping, &lmax, max_lmax, folds, origin, &output),
+        Command::Currents {
+            model,
+            peak,
+            components,
+            max_current,
+            mapping,
+            output,
+        } => commands::currents(
+            &model,
+            peak,
+            &components,
+            max_current,
+            mapping.as_deref(),
+            &output,
+        ),
+        Command::Calibrate {
+            model,
+            responses,
+            excitations,
+            channels,
+            separate,
+            stage,
+            positions,
+            output,
+        } => commands::calibrate(commands::CalibrateArgs {
+            model: &model,
+            responses: &responses,
+            excitations: excitations.as_deref(),
+            channels: channels.as_deref(),
+            joint: !separate,
+            first_order_only: matches!(stage, StageArg::FirstOrder),
+            positions: positions.as_deref(),
+            output: &output,
+        }),
+    };
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(err) => {
+            eprintln!("error: {err}");
+            for cause in err.chain().skip(1) {
+                eprintln!("  caused by: {cause}");
+            }
+            ExitCode::from(exit_code(&err))
+        }
+    }
+}

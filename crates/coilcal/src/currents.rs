@@ -77,12 +77,21 @@ pub fn parse_components(text: &str, lmax: usize) -> Result<Vec<(usize, i32)>, Er
         if let Some(l) = item.strip_prefix('l') {
             let l: usize = l.parse().map_err(|_| bad(item, "not a degree"))?;
             if l == 0 || l > lmax {
-                return Err(bad(item, &format!("degree must be 1..={lmax} (the model's lmax)")));
+                return Err(bad(
+                    item,
+                    &format!("degree must be 1..={lmax} (the model's lmax)"),
+                ));
             }
             out.extend((-(l as i32)..=l as i32).map(|m| (l, m)));
         } else if let Some((l, m)) = item.split_once(':') {
-            let l: usize = l.trim().parse().map_err(|_| bad(item, "degree is not a number"))?;
-            let m: i32 = m.trim().parse().map_err(|_| bad(item, "order is not a number"))?;
+            let l: usize = l
+                .trim()
+                .parse()
+                .map_err(|_| bad(item, "degree is not a number"))?;
+            let m: i32 = m
+                .trim()
+                .parse()
+                .map_err(|_| bad(item, "order is not a number"))?;
             if l == 0 || l > lmax || m.unsigned_abs() as usize > l {
                 return Err(bad(item, &format!("need 1 <= l <= {lmax} and |m| <= l")));
             }
@@ -119,17 +128,28 @@ pub fn sphere_points(centre: &Vec3, radius: f64, n: usize) -> Vec<Vec3> {
 
 /// Designs one excitation per component (Eq. 7); `points` are where the peak field is evaluated
 /// (the mapping's positions, or [`sphere_points`] on the reference sphere).
-pub fn design(model: &Model, points: &[Vec3], params: &CurrentsParams) -> Result<CurrentsReport, Error> {
+pub fn design(
+    model: &Model,
+    points: &[Vec3],
+    params: &CurrentsParams,
+) -> Result<CurrentsReport, Error> {
     if !(params.peak > 0.0 && params.peak.is_finite()) {
-        return Err(Error::InvalidOption(format!("--peak must be a positive field in T, got {}", params.peak)));
+        return Err(Error::InvalidOption(format!(
+            "--peak must be a positive field in T, got {}",
+            params.peak
+        )));
     }
     if points.is_empty() {
-        return Err(Error::InvalidOption("no points to evaluate the peak field at".into()));
+        return Err(Error::InvalidOption(
+            "no points to evaluate the peak field at".into(),
+        ));
     }
     let lmax = model.lmax();
     let n = vsh::n_coeffs(lmax);
     let radius = model.reference_radius;
-    let weight: Vec<f64> = (0..n).map(|k| radius.powi(vsh::degree_order(k).0 as i32 - 1)).collect();
+    let weight: Vec<f64> = (0..n)
+        .map(|k| radius.powi(vsh::degree_order(k).0 as i32 - 1))
+        .collect();
     let mut scaled = model.coefficients.clone();
     for (k, w) in weight.iter().enumerate() {
         scaled.row_mut(k).scale_mut(*w);
@@ -140,7 +160,9 @@ pub fn design(model: &Model, points: &[Vec3], params: &CurrentsParams) -> Result
     let mut designs = Vec::new();
     for &(l, m) in &params.components {
         if l > lmax {
-            return Err(Error::InvalidOption(format!("component l={l} is above the model's lmax {lmax}")));
+            return Err(Error::InvalidOption(format!(
+                "component l={l} is above the model's lmax {lmax}"
+            )));
         }
         let k = vsh::index(l, m);
         let mut target = DVector::zeros(n);
@@ -179,7 +201,10 @@ pub fn design(model: &Model, points: &[Vec3], params: &CurrentsParams) -> Result
         let over: Vec<&Design> = designs.iter().filter(|d| d.max_current > limit).collect();
         if !over.is_empty() {
             let worst = over.iter().map(|d| d.max_current).fold(0.0, f64::max);
-            let list: Vec<String> = over.iter().map(|d| format!("{} ({:.4} A)", d.name, d.max_current)).collect();
+            let list: Vec<String> = over
+                .iter()
+                .map(|d| format!("{} ({:.4} A)", d.name, d.max_current))
+                .collect();
             return Err(Error::InvalidOption(format!(
                 "{} of {} designs need more than --max-current {limit} A: {}; \
                  lower --peak to at most {:.4e} T, or raise the limit if the drivers allow it",
@@ -195,6 +220,9 @@ pub fn design(model: &Model, points: &[Vec3], params: &CurrentsParams) -> Result
 
 /// The coefficient matrix of the designs (coefficients × designs), for tests and reports.
 pub fn realized_coefficients(model: &Model, designs: &[Design]) -> DMatrix<f64> {
-    let cols: Vec<DVector<f64>> = designs.iter().map(|d| model.coefficients_for(&d.currents)).collect();
+    let cols: Vec<DVector<f64>> = designs
+        .iter()
+        .map(|d| model.coefficients_for(&d.currents))
+        .collect();
     DMatrix::from_columns(&cols)
 }

@@ -23,7 +23,13 @@ fn synthetic_model(seed: u64) -> Model {
         let field = 1e-6 * 0.3f64.powi(l as i32 - 1);
         rng.random_range(-1.0..1.0) * field / radius.powi(l as i32 - 1) / 5e-4
     });
-    Model::new(Vec3::new(0.01, -0.02, 0.03), (1..=17).map(|i| format!("coil{i:02}")).collect(), coefficients, radius).unwrap()
+    Model::new(
+        Vec3::new(0.01, -0.02, 0.03),
+        (1..=17).map(|i| format!("coil{i:02}")).collect(),
+        coefficients,
+        radius,
+    )
+    .unwrap()
 }
 
 /// Excitations: every coil, plus the 8 designed l ≤ 2 fields.
@@ -32,18 +38,43 @@ fn excitations(model: &Model) -> Vec<Excitation> {
         .coils
         .iter()
         .enumerate()
-        .map(|(c, name)| Excitation { name: name.clone(), beta: model.coefficients.column(c).iter().copied().collect() })
+        .map(|(c, name)| Excitation {
+            name: name.clone(),
+            beta: model.coefficients.column(c).iter().copied().collect(),
+        })
         .collect();
     let points = currents::sphere_points(&model.origin, model.reference_radius, 500);
     let comps = currents::parse_components("l1,l2", model.lmax()).unwrap();
-    let report = currents::design(model, &points, &CurrentsParams { components: comps, peak: 12.5e-9, max_current: None }).unwrap();
+    let report = currents::design(
+        model,
+        &points,
+        &CurrentsParams {
+            components: comps,
+            peak: 12.5e-9,
+            max_current: None,
+        },
+    )
+    .unwrap();
     for d in report.designs {
-        out.push(Excitation { name: d.name.clone(), beta: model.coefficients_for(&d.currents).iter().copied().collect() });
+        out.push(Excitation {
+            name: d.name.clone(),
+            beta: model
+                .coefficients_for(&d.currents)
+                .iter()
+                .copied()
+                .collect(),
+        });
     }
     out
 }
 
-fn channels_from(model: &Model, exc: &[Excitation], truth: &[TrueChannel], noise_rel: f64, seed: u64) -> Vec<Channel> {
+fn channels_from(
+    model: &Model,
+    exc: &[Excitation],
+    truth: &[TrueChannel],
+    noise_rel: f64,
+    seed: u64,
+) -> Vec<Channel> {
     let mut rng = lab::rng(seed);
     truth
         .iter()
@@ -56,10 +87,20 @@ fn channels_from(model: &Model, exc: &[Excitation], truth: &[TrueChannel], noise
                     // Noise relative to the largest field of a designed excitation times the gain.
                     let sd = noise_rel * t.gain * 12.5e-9;
                     let noise: f64 = rng.sample::<f64, _>(rand_distr::StandardNormal) * sd;
-                    Response { excitation: e, value: y + noise, sd: None }
+                    Response {
+                        excitation: e,
+                        value: y + noise,
+                        sd: None,
+                    }
                 })
                 .collect();
-            Channel { name: t.name.clone(), sensor: t.sensor.clone(), responses, nominal: None, excluded: false }
+            Channel {
+                name: t.name.clone(),
+                sensor: t.sensor.clone(),
+                responses,
+                nominal: None,
+                excluded: false,
+            }
         })
         .collect()
 }
@@ -70,9 +111,19 @@ fn errors(results: &[calibrate::ChannelResult], truth: &[TrueChannel]) -> Vec<(f
         .iter()
         .zip(truth)
         .map(|(r, t)| {
-            assert_eq!(r.status, calibrate::Status::Ok, "{}: {:?}", r.channel, r.message);
+            assert_eq!(
+                r.status,
+                calibrate::Status::Ok,
+                "{}: {:?}",
+                r.channel,
+                r.message
+            );
             let angle = r.axis().dot(&t.axis).clamp(-1.0, 1.0).acos();
-            ((r.position - t.position).norm(), angle, (r.gain() - t.gain).abs() / t.gain)
+            (
+                (r.position - t.position).norm(),
+                angle,
+                (r.gain() - t.gain).abs() / t.gain,
+            )
         })
         .collect()
 }
@@ -86,7 +137,11 @@ fn exact_models_without_noise_recover_parameters_to_round_off() {
     let results = calibrate::calibrate(&model, &exc, &channels, &CalibrateParams::default());
     for (pos, angle, gain) in errors(&results, &truth) {
         assert!(pos < 1e-7, "position error {pos} m"); // 1e-4 mm
-        assert!(angle.to_degrees() < 1e-4, "angle error {}°", angle.to_degrees());
+        assert!(
+            angle.to_degrees() < 1e-4,
+            "angle error {}°",
+            angle.to_degrees()
+        );
         assert!(gain < 1e-7, "gain error {gain}");
     }
 }
@@ -106,13 +161,25 @@ fn errors_shrink_with_the_noise() {
         let channels = channels_from(&model, &exc, &truth, noise, 6);
         let results = calibrate::calibrate(&model, &exc, &channels, &CalibrateParams::default());
         let e = errors(&results, &truth);
-        let now = (rms(e.iter().map(|x| x.0)), rms(e.iter().map(|x| x.1)), rms(e.iter().map(|x| x.2)));
+        let now = (
+            rms(e.iter().map(|x| x.0)),
+            rms(e.iter().map(|x| x.1)),
+            rms(e.iter().map(|x| x.2)),
+        );
         // The reported uncertainty is of the size of the actual errors.
         let sd_pos = rms(results.iter().map(|r| r.sd_pos));
-        assert!(now.0 < 3.0 * sd_pos && now.0 > sd_pos / 3.0, "rms {} vs sd {}", now.0, sd_pos);
+        assert!(
+            now.0 < 3.0 * sd_pos && now.0 > sd_pos / 3.0,
+            "rms {} vs sd {}",
+            now.0,
+            sd_pos
+        );
         if let Some(p) = previous {
             let (a, b, c): (f64, f64, f64) = p;
-            assert!(now.0 < a / 5.0 && now.1 < b / 5.0 && now.2 < c / 5.0, "{now:?} vs {p:?}");
+            assert!(
+                now.0 < a / 5.0 && now.1 < b / 5.0 && now.2 < c / 5.0,
+                "{now:?} vs {p:?}"
+            );
         }
         previous = Some(now);
     }
@@ -125,7 +192,15 @@ fn joint_fit_shares_position_and_beats_separate_fits() {
     let truth = lab::random_channels(30, 2, &model.origin, 0.07, 1e5, 8);
     let channels = channels_from(&model, &exc, &truth, 3e-3, 9);
     let joint = calibrate::calibrate(&model, &exc, &channels, &CalibrateParams::default());
-    let separate = calibrate::calibrate(&model, &exc, &channels, &CalibrateParams { joint: false, ..Default::default() });
+    let separate = calibrate::calibrate(
+        &model,
+        &exc,
+        &channels,
+        &CalibrateParams {
+            joint: false,
+            ..Default::default()
+        },
+    );
     for pair in joint.chunks(2) {
         assert_eq!(pair[0].position, pair[1].position);
     }
@@ -140,19 +215,53 @@ fn first_order_alone_is_close_and_the_full_fit_improves_it() {
     let exc = excitations(&model);
     let truth = lab::random_channels(20, 1, &model.origin, 0.07, 1e5, 11);
     let channels = channels_from(&model, &exc, &truth, 0.0, 12);
-    let first = calibrate::calibrate(&model, &exc, &channels, &CalibrateParams { stage: Stage::FirstOrder, ..Default::default() });
+    let first = calibrate::calibrate(
+        &model,
+        &exc,
+        &channels,
+        &CalibrateParams {
+            stage: Stage::FirstOrder,
+            ..Default::default()
+        },
+    );
     let full = calibrate::calibrate(&model, &exc, &channels, &CalibrateParams::default());
-    for ((f, g), t) in errors(&first, &truth).iter().zip(errors(&full, &truth)).zip(&truth) {
-        assert!(f.0 < 0.04, "{}: first-order position error {} m", t.name, f.0);
-        assert!(g.0 < f.0 && g.2 <= f.2, "{}: full {g:?} first {f:?}", t.name);
+    for ((f, g), t) in errors(&first, &truth)
+        .iter()
+        .zip(errors(&full, &truth))
+        .zip(&truth)
+    {
+        assert!(
+            f.0 < 0.04,
+            "{}: first-order position error {} m",
+            t.name,
+            f.0
+        );
+        assert!(
+            g.0 < f.0 && g.2 <= f.2,
+            "{}: full {g:?} first {f:?}",
+            t.name
+        );
     }
-    assert!(first.iter().all(|r| matches!(r.start, calibrate::Start::FirstOrder | calibrate::Start::VirtualFirstOrder)));
+    assert!(first.iter().all(|r| matches!(
+        r.start,
+        calibrate::Start::FirstOrder | calibrate::Start::VirtualFirstOrder
+    )));
 }
 
-fn biot_savart_setup(coils: &CoilSet, seed: u64) -> (Model, Vec<Excitation>, Vec<TrueChannel>, Vec<Channel>) {
+fn biot_savart_setup(
+    coils: &CoilSet,
+    seed: u64,
+) -> (Model, Vec<Excitation>, Vec<TrueChannel>, Vec<Channel>) {
     let centre = Vec3::zeros();
     let mapping = lab::triaxial_mapping(coils, 108, &centre, 0.1, 0.0, seed);
-    let (model, report) = model::fit(&mapping, &FitParams { lmax: 5, origin: None }).unwrap();
+    let (model, report) = model::fit(
+        &mapping,
+        &FitParams {
+            lmax: 5,
+            origin: None,
+        },
+    )
+    .unwrap();
     assert!(report.nrmse.iter().all(|e| *e < 0.01), "{:?}", report.nrmse);
     let exc = excitations(&model);
     let truth = lab::random_channels(24, 1, &centre, 0.06, 1e5, seed + 1);
@@ -165,16 +274,36 @@ fn biot_savart_setup(coils: &CoilSet, seed: u64) -> (Model, Vec<Excitation>, Vec
                 .enumerate()
                 .map(|(e, x)| {
                     let currents = if e < coils.names.len() {
-                        (0..coils.names.len()).map(|j| if j == e { 1.0 } else { 0.0 }).collect()
+                        (0..coils.names.len())
+                            .map(|j| if j == e { 1.0 } else { 0.0 })
+                            .collect()
                     } else {
                         // Recover the designed currents: solve model.coefficients · i = beta.
                         let b = nalgebra::DVector::from_column_slice(&x.beta);
-                        model.coefficients.clone().svd(true, true).solve(&b, 1e-30).unwrap().iter().copied().collect::<Vec<_>>()
+                        model
+                            .coefficients
+                            .clone()
+                            .svd(true, true)
+                            .solve(&b, 1e-30)
+                            .unwrap()
+                            .iter()
+                            .copied()
+                            .collect::<Vec<_>>()
                     };
-                    Response { excitation: e, value: t.gain * coils.field_of(&currents, &t.position).dot(&t.axis), sd: None }
+                    Response {
+                        excitation: e,
+                        value: t.gain * coils.field_of(&currents, &t.position).dot(&t.axis),
+                        sd: None,
+                    }
                 })
                 .collect();
-            Channel { name: t.name.clone(), sensor: t.sensor.clone(), responses, nominal: None, excluded: false }
+            Channel {
+                name: t.name.clone(),
+                sensor: t.sensor.clone(),
+                responses,
+                nominal: None,
+                excluded: false,
+            }
         })
         .collect();
     (model, exc, truth, channels)
@@ -184,11 +313,25 @@ fn biot_savart_setup(coils: &CoilSet, seed: u64) -> (Model, Vec<Excitation>, Vec
 fn biot_savart_coils_full_fit_beats_first_order_for_every_channel() {
     let coils = CoilSet::demo();
     let (model, exc, truth, channels) = biot_savart_setup(&coils, 20);
-    let first = calibrate::calibrate(&model, &exc, &channels, &CalibrateParams { stage: Stage::FirstOrder, ..Default::default() });
+    let first = calibrate::calibrate(
+        &model,
+        &exc,
+        &channels,
+        &CalibrateParams {
+            stage: Stage::FirstOrder,
+            ..Default::default()
+        },
+    );
     let full = calibrate::calibrate(&model, &exc, &channels, &CalibrateParams::default());
     let (ef, eg) = (errors(&first, &truth), errors(&full, &truth));
     for ((f, g), t) in ef.iter().zip(&eg).zip(&truth) {
-        assert!(g.0 < f.0, "{}: position full {} m, first-order {} m", t.name, g.0, f.0);
+        assert!(
+            g.0 < f.0,
+            "{}: position full {} m, first-order {} m",
+            t.name,
+            g.0,
+            f.0
+        );
         assert!(g.0 < 1e-4, "{}: position error {} m", t.name, g.0);
     }
 }
@@ -197,12 +340,22 @@ fn biot_savart_coils_full_fit_beats_first_order_for_every_channel() {
 fn helmholtz_set_is_reported_unidentifiable_with_the_missing_gradients() {
     let coils = CoilSet::helmholtz();
     let mapping = lab::triaxial_mapping(&coils, 60, &Vec3::zeros(), 0.1, 0.0, 30);
-    let (model, _) = model::fit(&mapping, &FitParams { lmax: 3, origin: None }).unwrap();
+    let (model, _) = model::fit(
+        &mapping,
+        &FitParams {
+            lmax: 3,
+            origin: None,
+        },
+    )
+    .unwrap();
     let exc: Vec<Excitation> = model
         .coils
         .iter()
         .enumerate()
-        .map(|(c, name)| Excitation { name: name.clone(), beta: model.coefficients.column(c).iter().copied().collect() })
+        .map(|(c, name)| Excitation {
+            name: name.clone(),
+            beta: model.coefficients.column(c).iter().copied().collect(),
+        })
         .collect();
     let truth = lab::random_channels(3, 1, &Vec3::zeros(), 0.05, 1e5, 31);
     let channels = channels_from(&model, &exc, &truth, 0.0, 32);
@@ -210,7 +363,10 @@ fn helmholtz_set_is_reported_unidentifiable_with_the_missing_gradients() {
     for r in &results {
         assert_eq!(r.status, calibrate::Status::Unidentifiable);
         let msg = r.message.as_deref().unwrap();
-        assert!(msg.contains("Helmholtz") && msg.contains("dBy/dx") && msg.contains("l=2,m=2"), "{msg}");
+        assert!(
+            msg.contains("Helmholtz") && msg.contains("dBy/dx") && msg.contains("l=2,m=2"),
+            "{msg}"
+        );
         assert!(r.position.x.is_nan());
     }
 }
@@ -222,10 +378,25 @@ fn fit_jacobian_matches_finite_differences() {
     let exc = excitations(&model);
     let table: Vec<f64> = exc.iter().flat_map(|e| e.beta.iter().copied()).collect();
     let obs: Vec<fit::Observation> = (0..exc.len())
-        .flat_map(|e| (0..2).map(move |c| fit::Observation { channel: c, excitation: e, y: 1e-3 * (e as f64 + c as f64).sin(), weight: 2.0 }))
+        .flat_map(|e| {
+            (0..2).map(move |c| fit::Observation {
+                channel: c,
+                excitation: e,
+                y: 1e-3 * (e as f64 + c as f64).sin(),
+                weight: 2.0,
+            })
+        })
         .collect();
     let gains = [Vec3::new(3e4, -5e4, 8e4), Vec3::new(-1e5, 2e4, 1e4)];
-    let mut problem = fit::GroupProblem::new(model.basis(), model.origin, model.reference_radius, &table, &obs, Vec3::new(0.03, -0.05, 0.06), &gains);
+    let mut problem = fit::GroupProblem::new(
+        model.basis(),
+        model.origin,
+        model.reference_radius,
+        &table,
+        &obs,
+        Vec3::new(0.03, -0.05, 0.06),
+        &gains,
+    );
     let analytic = problem.jacobian().unwrap();
     let numeric = differentiate_numerically(&mut problem).unwrap();
     let scale = analytic.abs().max();

@@ -20,7 +20,10 @@ fn fields_and_jacobians(basis: &Basis, r: Vec3) -> (Vec<Vec3>, Vec<Mat3>) {
 
 /// Rows of the conformance file: (point, l, m, B).
 fn conformance() -> Vec<(Vec3, usize, i32, Vec3)> {
-    let path = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/data/vsh_bfieldtools_energy.tsv");
+    let path = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/tests/data/vsh_bfieldtools_energy.tsv"
+    );
     let text = std::fs::read_to_string(path).expect("conformance file is in the repo");
     text.lines()
         .filter(|l| !l.starts_with('#') && !l.starts_with('x'))
@@ -54,7 +57,11 @@ fn matches_bfieldtools_energy_basis_to_1e_10() {
         let w = fields(&basis, *p);
         let err = (w[k] - b).norm() / largest[k];
         worst = worst.max(err);
-        assert!(err < 1e-10, "l={l} m={m} at {p:?}: ours {:?}, bfieldtools {b:?}", w[k]);
+        assert!(
+            err < 1e-10,
+            "l={l} m={m} at {p:?}: ours {:?}, bfieldtools {b:?}",
+            w[k]
+        );
     }
     assert!(worst < 1e-10);
 }
@@ -73,7 +80,11 @@ fn unit_coefficient_carries_mu0_r_2l_plus_1_in_the_ball() {
             for k in 0..np {
                 let ph = 2.0 * std::f64::consts::PI * (k as f64 + 0.5) / np as f64;
                 let p = Vec3::new(r * t.sin() * ph.cos(), r * t.sin() * ph.sin(), r * t.cos());
-                let dv = r * r * t.sin() * (radius / nr as f64) * (std::f64::consts::PI / nt as f64)
+                let dv = r
+                    * r
+                    * t.sin()
+                    * (radius / nr as f64)
+                    * (std::f64::consts::PI / nt as f64)
                     * (2.0 * std::f64::consts::PI / np as f64);
                 for (acc, w) in integral.iter_mut().zip(fields(&basis, p)) {
                     *acc += w.norm_squared() * dv;
@@ -84,7 +95,10 @@ fn unit_coefficient_carries_mu0_r_2l_plus_1_in_the_ball() {
     for (k, value) in integral.iter().enumerate() {
         let (l, _) = vsh::degree_order(k);
         let expected = MU0 * radius.powi(2 * l as i32 + 1);
-        assert!((value / expected - 1.0).abs() < 5e-3, "k={k}: {value} vs {expected}");
+        assert!(
+            (value / expected - 1.0).abs() < 5e-3,
+            "k={k}: {value} vs {expected}"
+        );
     }
 }
 
@@ -240,7 +254,10 @@ fn on_the_z_axis_equals_the_limit_of_nearby_points() {
     let basis = Basis::new(10).unwrap();
     // Typical size of each degree's fields and Jacobians at radius ρ, from an off-axis point.
     let typical = |rho: f64| {
-        let (w, j) = fields_and_jacobians(&basis, Vec3::new(rho, 0.0, 0.0) * 0.6 + Vec3::new(0.0, rho, 0.0) * 0.8);
+        let (w, j) = fields_and_jacobians(
+            &basis,
+            Vec3::new(rho, 0.0, 0.0) * 0.6 + Vec3::new(0.0, rho, 0.0) * 0.8,
+        );
         let mut ws = vec![0.0f64; 11];
         let mut js = vec![0.0f64; 11];
         for k in 0..basis.len() {
@@ -253,13 +270,23 @@ fn on_the_z_axis_equals_the_limit_of_nearby_points() {
     for z in [-0.15f64, -0.01, 0.0, 0.02, 0.12] {
         let (ws, js) = typical(f64::max(z.abs(), 1e-3));
         let on = fields_and_jacobians(&basis, Vec3::new(0.0, 0.0, z));
-        for eps in [Vec3::new(1e-9, 0.0, 0.0), Vec3::new(0.0, -1e-9, 0.0), Vec3::new(7e-10, 7e-10, 0.0)] {
+        for eps in [
+            Vec3::new(1e-9, 0.0, 0.0),
+            Vec3::new(0.0, -1e-9, 0.0),
+            Vec3::new(7e-10, 7e-10, 0.0),
+        ] {
             let near = fields_and_jacobians(&basis, Vec3::new(0.0, 0.0, z) + eps);
             for k in 0..basis.len() {
                 let (l, _) = vsh::degree_order(k);
                 assert!(on.0[k].iter().chain(on.1[k].iter()).all(|v| v.is_finite()));
-                assert!((on.0[k] - near.0[k]).norm() <= 1e-5 * ws[l], "field k={k} z={z}");
-                assert!((on.1[k] - near.1[k]).norm() <= 1e-5 * js[l], "jacobian k={k} z={z}");
+                assert!(
+                    (on.0[k] - near.0[k]).norm() <= 1e-5 * ws[l],
+                    "field k={k} z={z}"
+                );
+                assert!(
+                    (on.1[k] - near.1[k]).norm() <= 1e-5 * js[l],
+                    "jacobian k={k} z={z}"
+                );
             }
         }
     }

@@ -40,7 +40,11 @@ pub struct FirstOrderParams {
 
 impl Default for FirstOrderParams {
     fn default() -> Self {
-        FirstOrderParams { homogeneous_share: 0.95, gradient_share: 0.3, higher_share: 0.15 }
+        FirstOrderParams {
+            homogeneous_share: 0.95,
+            gradient_share: 0.3,
+            higher_share: 0.15,
+        }
     }
 }
 
@@ -73,12 +77,16 @@ impl LowOrder {
 
     /// G_e: the first-order gradient of coefficients `beta` (zero if the model has lmax 1).
     pub fn gradient(&self, beta: &[f64]) -> Mat3 {
-        (3..8.min(beta.len())).map(|k| self.gradients[k - 3] * beta[k]).sum()
+        (3..8.min(beta.len()))
+            .map(|k| self.gradients[k - 3] * beta[k])
+            .sum()
     }
 
     /// Shares of the ball field energy in l = 1, l = 2 and above.
     pub fn shares(&self, beta: &[f64]) -> [f64; 3] {
-        let lmax = (1..=60).find(|&l| vsh::n_coeffs(l) >= beta.len()).unwrap_or(1);
+        let lmax = (1..=60)
+            .find(|&l| vsh::n_coeffs(l) >= beta.len())
+            .unwrap_or(1);
         let e = crate::model::energy_per_degree(beta, lmax, self.radius, true);
         let e1 = e[0];
         let e2 = e.get(1).copied().unwrap_or(0.0);
@@ -110,7 +118,7 @@ fn solve_ls(a: &DMatrix<f64>, b: &DVector<f64>) -> Option<(Vec3, f64)> {
     let svd = SVD::new(a.clone(), true, true);
     let sv = &svd.singular_values;
     let ratio = sv.min() / sv.max();
-    if !(ratio > RANK_TOL) {
+    if ratio.is_nan() || ratio <= RANK_TOL {
         return None;
     }
     let x = svd.solve(b, 0.0).ok()?;
@@ -149,7 +157,9 @@ fn virtual_readings(low: &LowOrder, readings: &[(Vec<f64>, f64)]) -> Vec<(Vec<f6
     if readings.is_empty() || n < 8 {
         return Vec::new();
     }
-    let weight: Vec<f64> = (0..n).map(|k| low.radius.powi(vsh::degree_order(k).0 as i32 - 1)).collect();
+    let weight: Vec<f64> = (0..n)
+        .map(|k| low.radius.powi(vsh::degree_order(k).0 as i32 - 1))
+        .collect();
     let a = DMatrix::from_fn(n, readings.len(), |k, e| readings[e].0[k] * weight[k]);
     let svd = SVD::new(a, true, true);
     let tol = svd.singular_values.max() * 1e-8;
@@ -196,7 +206,11 @@ pub fn estimate(
         Some((origin + rel, gains))
     };
     if let Some((position, gains)) = attempt(readings) {
-        return Some(FirstOrder { position, gains, virtual_excitations: false });
+        return Some(FirstOrder {
+            position,
+            gains,
+            virtual_excitations: false,
+        });
     }
     let virtual_sets: Vec<_> = readings.iter().map(|r| virtual_readings(low, r)).collect();
     attempt(&virtual_sets).map(|(position, gains)| FirstOrder {
@@ -217,10 +231,14 @@ pub fn identifiability(low: &LowOrder, betas: &[&[f64]], g: Option<Vec3>) -> Res
     // Scale of the whole set: the largest field energy of any excitation in the ball.
     let scale = betas
         .iter()
-        .map(|b| crate::model::energy_per_degree(b, lmax_for(b.len()), r, false).iter().sum::<f64>())
+        .map(|b| {
+            crate::model::energy_per_degree(b, lmax_for(b.len()), r, false)
+                .iter()
+                .sum::<f64>()
+        })
         .fold(0.0, f64::max)
         .sqrt();
-    if !(scale > 0.0) {
+    if scale.is_nan() || scale <= 0.0 {
         return Err("every excitation has a zero field in the model".into());
     }
     let ball = r.powf(1.5);
@@ -236,7 +254,9 @@ pub fn identifiability(low: &LowOrder, betas: &[&[f64]], g: Option<Vec3>) -> Res
         ));
     }
     if betas.iter().any(|b| b.len() < 8) {
-        return Err("the model has lmax 1 (homogeneous fields only): position needs lmax >= 2".into());
+        return Err(
+            "the model has lmax 1 (homogeneous fields only): position needs lmax >= 2".into(),
+        );
     }
     let a2 = DMatrix::from_fn(5, betas.len(), |k, e| betas[e][3 + k] * ball * r / scale);
     let g = g.unwrap_or_else(|| Vec3::new(0.36, 0.48, 0.8)).normalize();
@@ -247,11 +267,19 @@ pub fn identifiability(low: &LowOrder, betas: &[&[f64]], g: Option<Vec3>) -> Res
     let s2 = rows.svd(false, false).singular_values;
     if s2.len() < 3 || s2[2] < RANK_TOL * s2[0].max(f64::MIN_POSITIVE) || s2[0] < RANK_TOL {
         let missing = missing_components(&a2, 2);
-        let transverse = [-1, 1, 2].iter().all(|m| missing.iter().any(|s| s.starts_with(&format!("l=2,m={m} "))));
+        let transverse = [-1, 1, 2].iter().all(|m| {
+            missing
+                .iter()
+                .any(|s| s.starts_with(&format!("l=2,m={m} ")))
+        });
         let mut msg = format!(
             "the gradient fields cannot determine the position: {{G_e g}} has rank below 3; \
              missing gradient components: {}.",
-            if missing.is_empty() { "none individually, but their span is too small".into() } else { missing.join(", ") }
+            if missing.is_empty() {
+                "none individually, but their span is too small".into()
+            } else {
+                missing.join(", ")
+            }
         );
         if transverse {
             msg.push_str(
@@ -276,7 +304,9 @@ fn missing_components(block: &DMatrix<f64>, l: usize) -> Vec<String> {
     let u = svd.u.as_ref().expect("u requested");
     let top = svd.singular_values.max();
     let span: Vec<usize> = (0..svd.singular_values.len())
-        .filter(|&i| svd.singular_values[i] > RANK_TOL * top.max(f64::MIN_POSITIVE) && top >= RANK_TOL)
+        .filter(|&i| {
+            svd.singular_values[i] > RANK_TOL * top.max(f64::MIN_POSITIVE) && top >= RANK_TOL
+        })
         .collect();
     (0..block.nrows())
         .filter(|&k| {

@@ -63,12 +63,16 @@ impl<'a> GroupProblem<'a> {
         gains: &[Vec3],
     ) -> Self {
         let n_exc = table.len() / basis.len();
-        let gain_scale: Vec<f64> = gains.iter().map(|g| g.norm().max(f64::MIN_POSITIVE)).collect();
+        let gain_scale: Vec<f64> = gains
+            .iter()
+            .map(|g| g.norm().max(f64::MIN_POSITIVE))
+            .collect();
         let mut p = DVector::zeros(3 + 3 * gains.len());
         let rel = (position - origin) / radius;
         p.fixed_rows_mut::<3>(0).copy_from(&rel);
         for (c, g) in gains.iter().enumerate() {
-            p.fixed_rows_mut::<3>(3 + 3 * c).copy_from(&(g / gain_scale[c]));
+            p.fixed_rows_mut::<3>(3 + 3 * c)
+                .copy_from(&(g / gain_scale[c]));
         }
         let mut problem = GroupProblem {
             basis,
@@ -127,7 +131,9 @@ impl<'a> GroupProblem<'a> {
             self.residuals()?.norm_squared() / (n - p) as f64
         };
         let d = self.units();
-        Some(DMatrix::from_fn(p, p, |i, j| inv[(i, j)] * d[i] * d[j] * s2))
+        Some(DMatrix::from_fn(p, p, |i, j| {
+            inv[(i, j)] * d[i] * d[j] * s2
+        }))
     }
 }
 
@@ -139,14 +145,15 @@ impl LeastSquaresProblem<f64, Dyn, Dyn> for GroupProblem<'_> {
     fn set_params(&mut self, p: &DVector<f64>) {
         self.p.copy_from(p);
         let rel = self.p.fixed_rows::<3>(0) * self.radius;
-        self.basis.fields_and_jacobians(&rel, &mut self.w, &mut self.j);
+        self.basis
+            .fields_and_jacobians(&rel, &mut self.w, &mut self.j);
         let n = self.basis.len();
         for (e, row) in self.table.chunks_exact(n).enumerate() {
             let mut b = Vec3::zeros();
             let mut jac = Mat3::zeros();
-            for k in 0..n {
-                b += self.w[k] * row[k];
-                jac += self.j[k] * row[k];
+            for ((w, j), c) in self.w.iter().zip(&self.j).zip(row) {
+                b += w * *c;
+                jac += j * *c;
             }
             self.fields[e] = b;
             self.jacobians[e] = jac;
@@ -160,7 +167,9 @@ impl LeastSquaresProblem<f64, Dyn, Dyn> for GroupProblem<'_> {
     fn residuals(&self) -> Option<DVector<f64>> {
         let r = DVector::from_iterator(
             self.observations.len(),
-            self.observations.iter().map(|o| o.weight * (o.y - self.predict(o))),
+            self.observations
+                .iter()
+                .map(|o| o.weight * (o.y - self.predict(o))),
         );
         r.iter().all(|v| v.is_finite()).then_some(r)
     }
@@ -191,12 +200,18 @@ pub struct LmParams {
 
 impl Default for LmParams {
     fn default() -> Self {
-        LmParams { tolerance: 1e-12, patience: 100 }
+        LmParams {
+            tolerance: 1e-12,
+            patience: 100,
+        }
     }
 }
 
 /// Runs LM on `problem`; returns it at the minimum and whether the solver reports convergence.
-pub fn minimize<'a>(problem: GroupProblem<'a>, params: &LmParams) -> (GroupProblem<'a>, bool, usize) {
+pub fn minimize<'a>(
+    problem: GroupProblem<'a>,
+    params: &LmParams,
+) -> (GroupProblem<'a>, bool, usize) {
     let (problem, report) = LevenbergMarquardt::new()
         .with_ftol(params.tolerance)
         .with_xtol(params.tolerance)
@@ -204,6 +219,9 @@ pub fn minimize<'a>(problem: GroupProblem<'a>, params: &LmParams) -> (GroupProbl
         .with_patience(params.patience)
         .minimize(problem);
     let ok = report.termination.was_successful()
-        || matches!(report.termination, TerminationReason::NoImprovementPossible(_));
+        || matches!(
+            report.termination,
+            TerminationReason::NoImprovementPossible(_)
+        );
     (problem, ok, report.number_of_evaluations)
 }

@@ -30,7 +30,10 @@ pub fn assemble(
     let mut warnings = Vec::new();
     let mut known: HashMap<String, Vec<f64>> = HashMap::new();
     for (c, name) in model.coils.iter().enumerate() {
-        known.insert(name.clone(), model.coefficients.column(c).iter().copied().collect());
+        known.insert(
+            name.clone(),
+            model.coefficients.column(c).iter().copied().collect(),
+        );
     }
     if let Some(exc) = excitations {
         let mut coil_index = Vec::new();
@@ -48,11 +51,19 @@ pub fn assemble(
                 model.coils.join(", ")
             )));
         }
-        let absent: Vec<&String> = model.coils.iter().filter(|c| !exc.coils.contains(c)).collect();
+        let absent: Vec<&String> = model
+            .coils
+            .iter()
+            .filter(|c| !exc.coils.contains(c))
+            .collect();
         if !absent.is_empty() {
             warnings.push(format!(
                 "excitations give no current for coils {}; taken as 0 A",
-                absent.iter().map(|s| s.as_str()).collect::<Vec<_>>().join(", ")
+                absent
+                    .iter()
+                    .map(|s| s.as_str())
+                    .collect::<Vec<_>>()
+                    .join(", ")
             ));
         }
         for (e, name) in exc.names.iter().enumerate() {
@@ -65,7 +76,10 @@ pub fn assemble(
             for (j, &ci) in coil_index.iter().enumerate() {
                 currents[ci] = exc.currents[e][j];
             }
-            known.insert(name.clone(), model.coefficients_for(&currents).iter().copied().collect());
+            known.insert(
+                name.clone(),
+                model.coefficients_for(&currents).iter().copied().collect(),
+            );
         }
     }
     let mut list = Vec::new();
@@ -75,7 +89,10 @@ pub fn assemble(
         match known.get(name) {
             Some(beta) => {
                 column_to_excitation.push(list.len());
-                list.push(Excitation { name: name.clone(), beta: beta.clone() });
+                list.push(Excitation {
+                    name: name.clone(),
+                    beta: beta.clone(),
+                });
             }
             None => unknown.push(name.clone()),
         }
@@ -90,8 +107,11 @@ pub fn assemble(
             if excitations.is_none() { " (pass --excitations excitations.tsv for designed excitations)" } else { "" }
         )));
     }
-    let info: HashMap<&str, &ChannelInfo> =
-        channels.unwrap_or(&[]).iter().map(|c| (c.channel.as_str(), c)).collect();
+    let info: HashMap<&str, &ChannelInfo> = channels
+        .unwrap_or(&[])
+        .iter()
+        .map(|c| (c.channel.as_str(), c))
+        .collect();
     if let Some(chs) = channels {
         let missing: Vec<&str> = chs
             .iter()
@@ -99,10 +119,17 @@ pub fn assemble(
             .filter(|c| !responses.channels.iter().any(|r| r == c))
             .collect();
         if !missing.is_empty() {
-            warnings.push(format!("channels.tsv lists channels without responses: {}", missing.join(", ")));
+            warnings.push(format!(
+                "channels.tsv lists channels without responses: {}",
+                missing.join(", ")
+            ));
         }
-        let unlisted: Vec<&str> =
-            responses.channels.iter().map(|s| s.as_str()).filter(|c| !info.contains_key(c)).collect();
+        let unlisted: Vec<&str> = responses
+            .channels
+            .iter()
+            .map(|s| s.as_str())
+            .filter(|c| !info.contains_key(c))
+            .collect();
         if !unlisted.is_empty() {
             warnings.push(format!(
                 "channels missing from channels.tsv (each fitted as its own sensor): {}",
@@ -129,7 +156,9 @@ pub fn assemble(
                 .collect();
             Channel {
                 name: name.clone(),
-                sensor: meta.and_then(|m| m.sensor.clone()).unwrap_or_else(|| name.clone()),
+                sensor: meta
+                    .and_then(|m| m.sensor.clone())
+                    .unwrap_or_else(|| name.clone()),
                 responses,
                 nominal: meta.and_then(|m| match (m.nominal_position, m.nominal_axis) {
                     (Some(position), Some(axis)) => Some(Nominal { position, axis }),
@@ -139,5 +168,9 @@ pub fn assemble(
             }
         })
         .collect();
-    Ok(Assembled { excitations: list, channels, warnings })
+    Ok(Assembled {
+        excitations: list,
+        channels,
+        warnings,
+    })
 }

@@ -223,7 +223,11 @@ pub fn calibrate(
     let mut groups: Vec<Vec<usize>> = Vec::new();
     let mut index = std::collections::HashMap::new();
     for (i, c) in channels.iter().enumerate() {
-        let key = if params.joint { c.sensor.clone() } else { c.name.clone() };
+        let key = if params.joint {
+            c.sensor.clone()
+        } else {
+            c.name.clone()
+        };
         let g = *index.entry(key).or_insert_with(|| {
             groups.push(Vec::new());
             groups.len() - 1
@@ -258,7 +262,11 @@ fn calibrate_group(
     for (i, c) in channels.iter().enumerate() {
         let usable: Vec<&Response> = c.responses.iter().filter(|r| r.value.is_finite()).collect();
         if c.excluded {
-            results[i] = Some(ChannelResult::failed(c, Status::Excluded, "marked bad in channels.tsv".into()));
+            results[i] = Some(ChannelResult::failed(
+                c,
+                Status::Excluded,
+                "marked bad in channels.tsv".into(),
+            ));
         } else if usable.len() < 6 {
             results[i] = Some(ChannelResult::failed(
                 c,
@@ -266,13 +274,20 @@ fn calibrate_group(
                 format!("{} usable responses; at least 6 are needed for 3 position and 3 gain parameters", usable.len()),
             ));
         } else if usable.iter().all(|r| r.value == 0.0) {
-            results[i] = Some(ChannelResult::failed(c, Status::BadInput, "every response is zero (dead channel?)".into()));
+            results[i] = Some(ChannelResult::failed(
+                c,
+                Status::BadInput,
+                "every response is zero (dead channel?)".into(),
+            ));
         } else {
             active.push(i);
         }
     }
     if active.is_empty() {
-        return results.into_iter().map(|r| r.expect("every channel has a status")).collect();
+        return results
+            .into_iter()
+            .map(|r| r.expect("every channel has a status"))
+            .collect();
     }
     let fail_all = |results: &mut Vec<Option<ChannelResult>>, status: Status, msg: &str| {
         for &i in &active {
@@ -291,7 +306,10 @@ fn calibrate_group(
         let g = channels[i].nominal.map(|n| n.axis);
         if let Err(why) = first_order::identifiability(low, &betas, g) {
             fail_all(&mut results, Status::Unidentifiable, &why);
-            return results.into_iter().map(|r| r.expect("every channel has a status")).collect();
+            return results
+                .into_iter()
+                .map(|r| r.expect("every channel has a status"))
+                .collect();
         }
     }
 
@@ -310,11 +328,16 @@ fn calibrate_group(
     let first = first_order::estimate(low, &model.origin, &params.first_order, &readings);
     let (position, gains, start) = match first {
         Some(f) => {
-            let start = if f.virtual_excitations { Start::VirtualFirstOrder } else { Start::FirstOrder };
+            let start = if f.virtual_excitations {
+                Start::VirtualFirstOrder
+            } else {
+                Start::FirstOrder
+            };
             (f.position, f.gains, start)
         }
         None => {
-            let nominal: Option<Vec<Nominal>> = active.iter().map(|&i| channels[i].nominal).collect();
+            let nominal: Option<Vec<Nominal>> =
+                active.iter().map(|&i| channels[i].nominal).collect();
             match nominal {
                 Some(n) => {
                     let position = n.iter().map(|n| n.position).sum::<Vec3>() / n.len() as f64;
@@ -333,7 +356,10 @@ fn calibrate_group(
                          pure enough for Eqs. 5-6) and no nominal geometry in channels.tsv to start from; \
                          record the vsh_l1_*/vsh_l2_* excitations of `coilcal currents`, or give x y z nx ny nz",
                     );
-                    return results.into_iter().map(|r| r.expect("every channel has a status")).collect();
+                    return results
+                        .into_iter()
+                        .map(|r| r.expect("every channel has a status"))
+                        .collect();
                 }
             }
         }
@@ -343,19 +369,36 @@ fn calibrate_group(
     let mut table = Vec::new();
     let mut row_of = std::collections::HashMap::new();
     let mut observations = Vec::new();
-    let known_noise = active
-        .iter()
-        .all(|&i| channels[i].responses.iter().filter(|r| r.value.is_finite()).all(|r| r.sd.is_some_and(|s| s > 0.0)));
+    let known_noise = active.iter().all(|&i| {
+        channels[i]
+            .responses
+            .iter()
+            .filter(|r| r.value.is_finite())
+            .all(|r| r.sd.is_some_and(|s| s > 0.0))
+    });
     for (c, &i) in active.iter().enumerate() {
-        let usable: Vec<&Response> = channels[i].responses.iter().filter(|r| r.value.is_finite()).collect();
+        let usable: Vec<&Response> = channels[i]
+            .responses
+            .iter()
+            .filter(|r| r.value.is_finite())
+            .collect();
         let norm = usable.iter().map(|r| r.value * r.value).sum::<f64>().sqrt();
         for r in usable {
             let row = *row_of.entry(r.excitation).or_insert_with(|| {
                 table.extend_from_slice(&excitations[r.excitation].beta);
                 table.len() / model.basis().len() - 1
             });
-            let weight = if known_noise { 1.0 / r.sd.unwrap_or(1.0) } else { 1.0 / norm };
-            observations.push(Observation { channel: c, excitation: row, y: r.value, weight });
+            let weight = if known_noise {
+                1.0 / r.sd.unwrap_or(1.0)
+            } else {
+                1.0 / norm
+            };
+            observations.push(Observation {
+                channel: c,
+                excitation: row,
+                y: r.value,
+                weight,
+            });
         }
     }
     let problem = GroupProblem::new(
@@ -399,7 +442,10 @@ fn calibrate_group(
         };
         let finite = position.iter().chain(g.iter()).all(|v| v.is_finite());
         let (status, message) = if !finite || !converged {
-            (Status::NotConverged, Some("Levenberg-Marquardt did not converge".to_string()))
+            (
+                Status::NotConverged,
+                Some("Levenberg-Marquardt did not converge".to_string()),
+            )
         } else if outside {
             (
                 Status::OutsideModel,
@@ -427,14 +473,24 @@ fn calibrate_group(
             start,
         });
     }
-    results.into_iter().map(|r| r.expect("every channel has a status")).collect()
+    results
+        .into_iter()
+        .map(|r| r.expect("every channel has a status"))
+        .collect()
 }
 
 /// The gain vector along the nominal axis that best fits the responses at the nominal position.
-fn nominal_gain(model: &Model, excitations: &[Excitation], channel: &Channel, nominal: &Nominal) -> Vec3 {
+fn nominal_gain(
+    model: &Model,
+    excitations: &[Excitation],
+    channel: &Channel,
+    nominal: &Nominal,
+) -> Vec3 {
     let (mut num, mut den) = (0.0, 0.0);
     for r in channel.responses.iter().filter(|r| r.value.is_finite()) {
-        let b = model.field(&excitations[r.excitation].beta, &nominal.position).dot(&nominal.axis);
+        let b = model
+            .field(&excitations[r.excitation].beta, &nominal.position)
+            .dot(&nominal.axis);
         num += b * r.value;
         den += b * b;
     }

@@ -90,7 +90,13 @@ impl Model {
                 coils.len()
             )));
         }
-        Ok(Model { origin, coils, coefficients, reference_radius, basis: Basis::new(lmax)? })
+        Ok(Model {
+            origin,
+            coils,
+            coefficients,
+            reference_radius,
+            basis: Basis::new(lmax)?,
+        })
     }
 
     /// Highest degree.
@@ -119,7 +125,8 @@ impl Model {
     pub fn field_and_jacobian(&self, beta: &[f64], r: &Vec3) -> (Vec3, Mat3) {
         let n = self.basis.len();
         let (mut w, mut j) = (vec![Vec3::zeros(); n], vec![Mat3::zeros(); n]);
-        self.basis.fields_and_jacobians(&(r - self.origin), &mut w, &mut j);
+        self.basis
+            .fields_and_jacobians(&(r - self.origin), &mut w, &mut j);
         let b = w.iter().zip(beta).map(|(w, c)| w * *c).sum();
         let jac = j.iter().zip(beta).map(|(j, c)| j * *c).sum();
         (b, jac)
@@ -160,7 +167,12 @@ impl Model {
         // Older files without a radius: use 0.1 m, a head-sized volume; only energy shares use it.
         let radius = file.fit.reference_radius.unwrap_or(0.1);
         let o = file.origin;
-        Model::new(Vec3::new(o[0], o[1], o[2]), file.coils.clone(), coefficients, radius)
+        Model::new(
+            Vec3::new(o[0], o[1], o[2]),
+            file.coils.clone(),
+            coefficients,
+            radius,
+        )
     }
 }
 
@@ -198,19 +210,24 @@ fn scaled_system(
     let mut s = DMatrix::zeros(rows.len(), n);
     let mut row = vec![0.0; n];
     for (i, &k) in rows.iter().enumerate() {
-        basis.projections(&((mapping.positions[k] - origin) / radius), &mapping.axes[k], &mut row);
+        basis.projections(
+            &((mapping.positions[k] - origin) / radius),
+            &mapping.axes[k],
+            &mut row,
+        );
         for j in 0..n {
             s[(i, j)] = row[j];
         }
     }
-    let mut factor = vec![0.0; n];
-    for j in 0..n {
-        let norm = s.column(j).norm();
-        let norm = if norm > 0.0 { norm } else { 1.0 };
-        s.column_mut(j).scale_mut(1.0 / norm);
-        let (l, _) = vsh::degree_order(j);
-        factor[j] = 1.0 / norm / radius.powi(l as i32 - 1);
-    }
+    let factor = (0..n)
+        .map(|j| {
+            let norm = s.column(j).norm();
+            let norm = if norm > 0.0 { norm } else { 1.0 };
+            s.column_mut(j).scale_mut(1.0 / norm);
+            let (l, _) = vsh::degree_order(j);
+            1.0 / norm / radius.powi(l as i32 - 1)
+        })
+        .collect();
     (s, factor)
 }
 
@@ -235,7 +252,9 @@ fn solve(
 }
 
 fn rhs_for(mapping: &Mapping, rows: &[usize]) -> DMatrix<f64> {
-    DMatrix::from_fn(rows.len(), mapping.coils.len(), |i, c| mapping.values[rows[i]][c])
+    DMatrix::from_fn(rows.len(), mapping.coils.len(), |i, c| {
+        mapping.values[rows[i]][c]
+    })
 }
 
 /// Fits every coil of `mapping` (Eq. 4).
@@ -248,7 +267,10 @@ pub fn fit(mapping: &Mapping, params: &FitParams) -> Result<(Model, FitReport), 
              use a lower --lmax (at most {}) or map more points",
             params.lmax,
             basis.len(),
-            (1..=params.lmax).rev().find(|&l| vsh::n_coeffs(l) <= m).unwrap_or(0)
+            (1..=params.lmax)
+                .rev()
+                .find(|&l| vsh::n_coeffs(l) <= m)
+                .unwrap_or(0)
         )));
     }
     let origin = params.origin.unwrap_or_else(|| mean(&mapping.positions));
@@ -258,7 +280,9 @@ pub fn fit(mapping: &Mapping, params: &FitParams) -> Result<(Model, FitReport), 
         .map(|p| (p - origin).norm())
         .fold(0.0, f64::max);
     if radius <= 0.0 {
-        return Err(Error::NotEnoughData("all mapping readings are at the origin".into()));
+        return Err(Error::NotEnoughData(
+            "all mapping readings are at the origin".into(),
+        ));
     }
     let rows: Vec<usize> = (0..m).collect();
     let (s, factor) = scaled_system(mapping, &rows, &basis, &origin, radius);
@@ -276,7 +300,15 @@ pub fn fit(mapping: &Mapping, params: &FitParams) -> Result<(Model, FitReport), 
     let energy_share = (0..mapping.coils.len())
         .map(|c| model.energy_share(model.coefficients.column(c).as_slice()))
         .collect();
-    Ok((model, FitReport { nrmse, energy_share, condition, points: m }))
+    Ok((
+        model,
+        FitReport {
+            nrmse,
+            energy_share,
+            condition,
+            points: m,
+        },
+    ))
 }
 
 /// Per coil ‖m − Sβ‖/‖m‖ over the readings `rows`.
@@ -292,11 +324,17 @@ fn squared_errors(model: &Model, mapping: &Mapping, rows: &[usize]) -> (Vec<f64>
     let (mut err, mut data) = (vec![0.0; nc], vec![0.0; nc]);
     let mut row = vec![0.0; n];
     for &k in rows {
-        model
-            .basis
-            .projections(&(mapping.positions[k] - model.origin), &mapping.axes[k], &mut row);
+        model.basis.projections(
+            &(mapping.positions[k] - model.origin),
+            &mapping.axes[k],
+            &mut row,
+        );
         for c in 0..nc {
-            let pred: f64 = row.iter().zip(model.coefficients.column(c).iter()).map(|(a, b)| a * b).sum();
+            let pred: f64 = row
+                .iter()
+                .zip(model.coefficients.column(c).iter())
+                .map(|(a, b)| a * b)
+                .sum();
             let y = mapping.values[k][c];
             err[c] += (y - pred).powi(2);
             data[c] += y * y;
@@ -361,14 +399,26 @@ pub fn cross_validate(
     if folds < 2 {
         return Err(Error::NotEnoughData(format!(
             "cross-validation needs at least 2 {} to hold out, found {}",
-            if by_placement { "placements" } else { "readings" },
+            if by_placement {
+                "placements"
+            } else {
+                "readings"
+            },
             groups.len()
         )));
     }
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0x5eed);
     groups.shuffle(&mut rng);
     let fold_of: Vec<Vec<usize>> = (0..folds)
-        .map(|f| groups.iter().skip(f).step_by(folds).flatten().copied().collect())
+        .map(|f| {
+            groups
+                .iter()
+                .skip(f)
+                .step_by(folds)
+                .flatten()
+                .copied()
+                .collect()
+        })
         .collect();
     let origin = origin.unwrap_or_else(|| mean(&mapping.positions));
     let mut points = Vec::new();
@@ -382,7 +432,13 @@ pub fn cross_validate(
         for held in &fold_of {
             let train: Vec<usize> = (0..m).filter(|k| !held.contains(k)).collect();
             let sub = subset(mapping, &train);
-            let (model, _) = match fit(&sub, &FitParams { lmax, origin: Some(origin) }) {
+            let (model, _) = match fit(
+                &sub,
+                &FitParams {
+                    lmax,
+                    origin: Some(origin),
+                },
+            ) {
                 Ok(x) => x,
                 Err(_) => {
                     err = f64::INFINITY;
@@ -396,7 +452,13 @@ pub fn cross_validate(
         if !err.is_finite() {
             break;
         }
-        let (model, _) = fit(mapping, &FitParams { lmax, origin: Some(origin) })?;
+        let (model, _) = fit(
+            mapping,
+            &FitParams {
+                lmax,
+                origin: Some(origin),
+            },
+        )?;
         let all: Vec<usize> = (0..m).collect();
         let (e, d) = squared_errors(&model, mapping, &all);
         points.push(CvPoint {
@@ -409,8 +471,15 @@ pub fn cross_validate(
         .iter()
         .min_by(|a, b| a.cv_nrmse.total_cmp(&b.cv_nrmse))
         .map(|p| p.lmax)
-        .ok_or_else(|| Error::NotEnoughData("too few readings to cross-validate even lmax 1".into()))?;
-    Ok(CvReport { points, best, folds, by_placement })
+        .ok_or_else(|| {
+            Error::NotEnoughData("too few readings to cross-validate even lmax 1".into())
+        })?;
+    Ok(CvReport {
+        points,
+        best,
+        folds,
+        by_placement,
+    })
 }
 
 /// The readings `rows` of a mapping.
@@ -418,7 +487,10 @@ fn subset(mapping: &Mapping, rows: &[usize]) -> Mapping {
     Mapping {
         positions: rows.iter().map(|&k| mapping.positions[k]).collect(),
         axes: rows.iter().map(|&k| mapping.axes[k]).collect(),
-        placements: mapping.placements.as_ref().map(|p| rows.iter().map(|&k| p[k].clone()).collect()),
+        placements: mapping
+            .placements
+            .as_ref()
+            .map(|p| rows.iter().map(|&k| p[k].clone()).collect()),
         coils: mapping.coils.clone(),
         values: rows.iter().map(|&k| mapping.values[k].clone()).collect(),
     }

@@ -29,7 +29,11 @@ impl CoilSet {
 
     /// The field of the given currents (A, one per coil).
     pub fn field_of(&self, currents: &[f64], r: &Vec3) -> Vec3 {
-        currents.iter().enumerate().map(|(c, i)| self.field(c, r) * *i).sum()
+        currents
+            .iter()
+            .enumerate()
+            .map(|(c, i)| self.field(c, r) * *i)
+            .sum()
     }
 
     /// A compact coil set around a volume of ~0.1 m radius at the origin: on each face of a cube of
@@ -46,8 +50,13 @@ impl CoilSet {
                 let n = axes[a] * sign;
                 let (u, v) = (axes[(a + 1) % 3], axes[(a + 2) % 3]);
                 let centre = n * half;
-                let face = format!("{}{}", if sign > 0.0 { "p" } else { "m" }, ["x", "y", "z"][a]);
-                let square = Polyline::rectangle(centre, u, v, 0.4, 0.4, 1.0).expect("valid rectangle");
+                let face = format!(
+                    "{}{}",
+                    if sign > 0.0 { "p" } else { "m" },
+                    ["x", "y", "z"][a]
+                );
+                let square =
+                    Polyline::rectangle(centre, u, v, 0.4, 0.4, 1.0).expect("valid rectangle");
                 names.push(format!("sq_{face}"));
                 coils.push(Superposition::new().with(square));
                 let offset = if sign > 0.0 { u } else { v } * 0.15;
@@ -66,8 +75,13 @@ impl CoilSet {
         let mut coils = Vec::new();
         for (a, axis) in [Vec3::x(), Vec3::y(), Vec3::z()].iter().enumerate() {
             for sign in [1.0, -1.0] {
-                let lp = CircularLoop::new(axis * (0.25 * sign), *axis, 0.5, 1.0).expect("valid loop");
-                names.push(format!("helm_{}{}", ["x", "y", "z"][a], if sign > 0.0 { "p" } else { "m" }));
+                let lp =
+                    CircularLoop::new(axis * (0.25 * sign), *axis, 0.5, 1.0).expect("valid loop");
+                names.push(format!(
+                    "helm_{}{}",
+                    ["x", "y", "z"][a],
+                    if sign > 0.0 { "p" } else { "m" }
+                ));
                 coils.push(Superposition::new().with(lp));
             }
         }
@@ -103,20 +117,39 @@ fn gaussian(sd: f64) -> Normal<f64> {
 pub fn random_rotation(rng: &mut ChaCha8Rng) -> Mat3 {
     let n = gaussian(1.0);
     let q = nalgebra::Quaternion::new(n.sample(rng), n.sample(rng), n.sample(rng), n.sample(rng));
-    *nalgebra::UnitQuaternion::from_quaternion(q).to_rotation_matrix().matrix()
+    *nalgebra::UnitQuaternion::from_quaternion(q)
+        .to_rotation_matrix()
+        .matrix()
 }
 
 /// A mapping by a triaxial reference magnetometer at `placements` random poses inside a ball of
 /// radius `radius` about `centre`: three orthogonal channels 2 cm apart along the sensor's axis (as the
 /// paper's fluxgate), field noise `noise` (T per A of coil current).
-pub fn triaxial_mapping(coils: &CoilSet, placements: usize, centre: &Vec3, radius: f64, noise: f64, seed: u64) -> Mapping {
+pub fn triaxial_mapping(
+    coils: &CoilSet,
+    placements: usize,
+    centre: &Vec3,
+    radius: f64,
+    noise: f64,
+    seed: u64,
+) -> Mapping {
     let mut rng = rng(seed);
     let uniform = rand_distr::Uniform::new(-1.0f64, 1.0).expect("valid range");
     let noise = gaussian(noise);
-    let mut m = Mapping { positions: vec![], axes: vec![], placements: Some(vec![]), coils: coils.names.clone(), values: vec![] };
+    let mut m = Mapping {
+        positions: vec![],
+        axes: vec![],
+        placements: Some(vec![]),
+        coils: coils.names.clone(),
+        values: vec![],
+    };
     for p in 0..placements {
         let pos = loop {
-            let v = Vec3::new(uniform.sample(&mut rng), uniform.sample(&mut rng), uniform.sample(&mut rng));
+            let v = Vec3::new(
+                uniform.sample(&mut rng),
+                uniform.sample(&mut rng),
+                uniform.sample(&mut rng),
+            );
             if v.norm() <= 1.0 {
                 break centre + v * (radius - 0.02);
             }
@@ -127,21 +160,39 @@ pub fn triaxial_mapping(coils: &CoilSet, placements: usize, centre: &Vec3, radiu
             let n: Vec3 = rot.column(ch).into();
             m.positions.push(r);
             m.axes.push(n);
-            m.placements.as_mut().expect("set above").push(format!("p{:03}", p + 1));
-            m.values.push((0..coils.names.len()).map(|c| coils.field(c, &r).dot(&n) + noise.sample(&mut rng)).collect());
+            m.placements
+                .as_mut()
+                .expect("set above")
+                .push(format!("p{:03}", p + 1));
+            m.values.push(
+                (0..coils.names.len())
+                    .map(|c| coils.field(c, &r).dot(&n) + noise.sample(&mut rng))
+                    .collect(),
+            );
         }
     }
     m
 }
 
 /// Responses of `channels` to every single coil (V/A) and to the `excitations` (V), with white noise
-/// of `noise` V on each response, and the matching standard errors.
-pub fn responses(coils: &CoilSet, excitations: Option<&Excitations>, channels: &[TrueChannel], noise: f64, seed: u64) -> Responses {
+/// of standard deviation `noise_single` (V/A) and `noise_excitation` (V), and those standard errors.
+pub fn responses(
+    coils: &CoilSet,
+    excitations: Option<&Excitations>,
+    channels: &[TrueChannel],
+    noise_single: f64,
+    noise_excitation: f64,
+    seed: u64,
+) -> Responses {
     let mut rng = rng(seed);
-    let dist = gaussian(noise);
+    let n_single = coils.names.len();
     let mut names = coils.names.clone();
     let mut patterns: Vec<Vec<f64>> = (0..coils.names.len())
-        .map(|c| (0..coils.names.len()).map(|j| if j == c { 1.0 } else { 0.0 }).collect())
+        .map(|c| {
+            (0..coils.names.len())
+                .map(|j| if j == c { 1.0 } else { 0.0 })
+                .collect()
+        })
         .collect();
     if let Some(exc) = excitations {
         for (e, name) in exc.names.iter().enumerate() {
@@ -155,22 +206,50 @@ pub fn responses(coils: &CoilSet, excitations: Option<&Excitations>, channels: &
             patterns.push(currents);
         }
     }
+    let sds: Vec<f64> = (0..patterns.len())
+        .map(|e| {
+            if e < n_single {
+                noise_single
+            } else {
+                noise_excitation
+            }
+        })
+        .collect();
     let values = channels
         .iter()
         .map(|ch| {
             patterns
                 .iter()
-                .map(|i| Some(ch.gain * coils.field_of(i, &ch.position).dot(&ch.axis) + dist.sample(&mut rng)))
+                .zip(&sds)
+                .map(|(i, sd)| {
+                    Some(
+                        ch.gain * coils.field_of(i, &ch.position).dot(&ch.axis)
+                            + gaussian(*sd).sample(&mut rng),
+                    )
+                })
                 .collect()
         })
         .collect();
-    let sd = (noise > 0.0).then(|| vec![vec![Some(noise); names.len()]; channels.len()]);
-    Responses { channels: channels.iter().map(|c| c.name.clone()).collect(), excitations: names, values, sd }
+    let sd = (noise_single > 0.0 && noise_excitation > 0.0)
+        .then(|| vec![sds.iter().map(|s| Some(*s)).collect(); channels.len()]);
+    Responses {
+        channels: channels.iter().map(|c| c.name.clone()).collect(),
+        excitations: names,
+        values,
+        sd,
+    }
 }
 
 /// `n` channels at random positions within `radius` of `centre`, random axes, gains `gain` ± 5 %;
 /// with `per_sensor` > 1, consecutive channels share a sensor (and its position) with different axes.
-pub fn random_channels(n: usize, per_sensor: usize, centre: &Vec3, radius: f64, gain: f64, seed: u64) -> Vec<TrueChannel> {
+pub fn random_channels(
+    n: usize,
+    per_sensor: usize,
+    centre: &Vec3,
+    radius: f64,
+    gain: f64,
+    seed: u64,
+) -> Vec<TrueChannel> {
     let mut rng = rng(seed);
     let uniform = rand_distr::Uniform::new(-1.0f64, 1.0).expect("valid range");
     let per_sensor = per_sensor.max(1);
@@ -180,7 +259,11 @@ pub fn random_channels(n: usize, per_sensor: usize, centre: &Vec3, radius: f64, 
     for i in 0..n {
         if i % per_sensor == 0 {
             pos = loop {
-                let v = Vec3::new(uniform.sample(&mut rng), uniform.sample(&mut rng), uniform.sample(&mut rng));
+                let v = Vec3::new(
+                    uniform.sample(&mut rng),
+                    uniform.sample(&mut rng),
+                    uniform.sample(&mut rng),
+                );
                 if v.norm() <= 1.0 {
                     break centre + v * radius;
                 }
@@ -201,14 +284,21 @@ pub fn random_channels(n: usize, per_sensor: usize, centre: &Vec3, radius: f64, 
 
 /// channels.tsv records of `channels`: sensor names and, as the nominal geometry, the truth displaced
 /// by `position_error` m and rotated by about `angle_error` rad (seeded).
-pub fn channel_infos(channels: &[TrueChannel], position_error: f64, angle_error: f64, seed: u64) -> Vec<ChannelInfo> {
+pub fn channel_infos(
+    channels: &[TrueChannel],
+    position_error: f64,
+    angle_error: f64,
+    seed: u64,
+) -> Vec<ChannelInfo> {
     let mut rng = rng(seed);
     let n = gaussian(1.0);
     channels
         .iter()
         .map(|c| {
-            let dp = Vec3::new(n.sample(&mut rng), n.sample(&mut rng), n.sample(&mut rng)) * (position_error / 3f64.sqrt());
-            let da = Vec3::new(n.sample(&mut rng), n.sample(&mut rng), n.sample(&mut rng)) * (angle_error / 2f64.sqrt());
+            let dp = Vec3::new(n.sample(&mut rng), n.sample(&mut rng), n.sample(&mut rng))
+                * (position_error / 3f64.sqrt());
+            let da = Vec3::new(n.sample(&mut rng), n.sample(&mut rng), n.sample(&mut rng))
+                * (angle_error / 2f64.sqrt());
             ChannelInfo {
                 channel: c.name.clone(),
                 sensor: Some(c.sensor.clone()),

@@ -61,7 +61,11 @@ impl Basis {
                 scale[index(l, m)] = -(MU0 / l as f64).sqrt() * n;
             }
         }
-        Ok(Basis { lmax, recurrence, scale })
+        Ok(Basis {
+            lmax,
+            recurrence,
+            scale,
+        })
     }
 
     /// The highest degree.
@@ -129,7 +133,11 @@ impl Basis {
     /// The basis fields w_k(r) (T per unit coefficient), r relative to the expansion origin (m).
     /// `out` must hold [`len`](Self::len) vectors.
     pub fn fields(&self, r: &Vec3, out: &mut [Vec3]) {
-        assert_eq!(out.len(), self.len(), "output length must equal the basis length");
+        assert_eq!(
+            out.len(),
+            self.len(),
+            "output length must equal the basis length"
+        );
         self.potentials::<Jet1>([r.x, r.y, r.z], |k, j| {
             out[k] = Vec3::new(j.0[1], j.0[2], j.0[3]);
         });
@@ -138,8 +146,16 @@ impl Basis {
     /// The fields and their Jacobians J_k(r)_ij = ∂(w_k)_i/∂x_j (T/m per unit coefficient); each J_k is
     /// symmetric and traceless.
     pub fn fields_and_jacobians(&self, r: &Vec3, fields: &mut [Vec3], jacobians: &mut [Mat3]) {
-        assert_eq!(fields.len(), self.len(), "output length must equal the basis length");
-        assert_eq!(jacobians.len(), self.len(), "output length must equal the basis length");
+        assert_eq!(
+            fields.len(),
+            self.len(),
+            "output length must equal the basis length"
+        );
+        assert_eq!(
+            jacobians.len(),
+            self.len(),
+            "output length must equal the basis length"
+        );
         self.potentials::<Jet2>([r.x, r.y, r.z], |k, j| {
             fields[k] = Vec3::new(j.g[0], j.g[1], j.g[2]);
             let mut m = Mat3::zeros();
@@ -154,7 +170,11 @@ impl Basis {
     /// The projections n·w_k(r) of every basis field on the unit axis `n`: one row of the mapping
     /// matrix S of Eq. 4.
     pub fn projections(&self, r: &Vec3, n: &Vec3, out: &mut [f64]) {
-        assert_eq!(out.len(), self.len(), "output length must equal the basis length");
+        assert_eq!(
+            out.len(),
+            self.len(),
+            "output length must equal the basis length"
+        );
         self.potentials::<Jet1>([r.x, r.y, r.z], |k, j| {
             out[k] = n.x * j.0[1] + n.y * j.0[2] + n.z * j.0[3];
         });

@@ -31,7 +31,8 @@ pub(crate) struct Jet2 {
 }
 
 /// Index pairs (i, j) of the stored Hessian entries.
-pub(crate) const HESSIAN_PAIRS: [(usize, usize); 6] = [(0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2)];
+pub(crate) const HESSIAN_PAIRS: [(usize, usize); 6] =
+    [(0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2)];
 
 impl Jet for Jet1 {
     #[inline(always)]
@@ -78,7 +79,11 @@ impl Jet for Jet1 {
 impl Jet for Jet2 {
     #[inline(always)]
     fn constant(c: f64) -> Self {
-        Jet2 { v: c, g: [0.0; 3], h: [0.0; 6] }
+        Jet2 {
+            v: c,
+            g: [0.0; 3],
+            h: [0.0; 6],
+        }
     }
     #[inline(always)]
     fn coordinates(p: [f64; 3]) -> [Self; 4] {
@@ -110,14 +115,15 @@ impl Jet for Jet2 {
         for (n, &(i, j)) in HESSIAN_PAIRS.iter().enumerate() {
             h[n] = self.v * o.h[n] + o.v * self.h[n] + self.g[i] * o.g[j] + self.g[j] * o.g[i];
         }
-        Jet2 { v: self.v * o.v, g, h }
+        Jet2 {
+            v: self.v * o.v,
+            g,
+            h,
+        }
     }
     #[inline(always)]
     fn lincomb(self, a: f64, o: Self, b: f64) -> Self {
-        let mut h = [0.0; 6];
-        for n in 0..6 {
-            h[n] = self.h[n] * a + o.h[n] * b;
-        }
+        let h = std::array::from_fn(|n| self.h[n] * a + o.h[n] * b);
         Jet2 {
             v: self.v * a + o.v * b,
             g: [

@@ -1,0 +1,44 @@
+//! Plain-text tables for the terminal: right-aligned columns under a header.
+
+/// Prints `rows` under `header`, each column as wide as its widest cell.
+pub fn table(header: &[String], rows: &[Vec<String>]) {
+    let mut width: Vec<usize> = header.iter().map(|h| h.chars().count()).collect();
+    for row in rows {
+        for (w, cell) in width.iter_mut().zip(row) {
+            *w = (*w).max(cell.chars().count());
+        }
+    }
+    let line = |cells: &[String]| {
+        let parts: Vec<String> = cells
+            .iter()
+            .zip(&width)
+            .enumerate()
+            .map(|(i, (c, w))| {
+                if i == 0 {
+                    format!("{c:<w$}")
+                } else {
+                    format!("{c:>w$}")
+                }
+            })
+            .collect();
+        println!("  {}", parts.join("  "));
+    };
+    line(header);
+    for row in rows {
+        line(row);
+    }
+}
+
+/// Formats a share (0..1) as a percentage with two decimals.
+pub fn percent(x: f64) -> String {
+    format!("{:.2}", 100.0 * x)
+}
+
+/// Formats a number in scientific notation with 3 significant digits; `n/a` for NaN.
+pub fn sci(x: f64) -> String {
+    if x.is_nan() {
+        "n/a".into()
+    } else {
+        format!("{x:.3e}")
+    }
+}
