@@ -1,1 +1,162 @@
-fn main(){}
+//! Core benchmarks: VSH basis evaluation, one-channel calibration (single-threaded), and a 10,000-channel
+//! calibration on the global rayon pool.
+//!
+//! The set-up follows `tests/calibrate.rs`: a random but realistic 17-coil lmax-5 model, its 17 single-coil
+//! excitations plus the 8 designed l ≤ 2 fields (25 responses per channel), and noise-free responses.
+//! Every generator is seeded, so each run measures the same work.
+
+use std::hint::black_box;
+use std::time::Duration;
+
+use coilcal::calibrate::{self, CalibrateParams, Channel, Excitation, Response, Stage, Status};
+use coilcal::model::Model;
+use coilcal::sim::lab::{self, TrueChannel};
+use coilcal::vsh::Basis;
+use coilcal::{Mat3, Vec3};
+use criterion::{criterion_group, criterion_main, Criterion, Throughput};
+use rand::Rng;
+
+const LMAX: usize = 5;
+const POINTS: usize = 1000;
+const MANY_CHANNELS: usize = 10_000;
+
+/// The shared synthetic model: 17 coils, lmax 5.
+fn synthetic_model(seed: u64) -> Model {
+    lab::synthetic_model(17, 5, seed).expect("valid synthetic model")
+}
+
+/// Excitations: every coil, plus the 8 designed l ≤ 2 fields at 12.5 nT.
+fn excitations(model: &Model) -> Vec<Excitation> {
+    lab::protocol_excitations(model, 12.5e-9).expect("designable excitations")
+}
+
+/// Noise-free responses of the true channels to every excitation.
+fn channels_from(model: &Model, exc: &[Excitation], truth: &[TrueChannel]) -> Vec<Channel> {
+    truth
+        .iter()
+        .map(|t| {
+            let responses = exc
+                .iter()
+                .enumerate()
+                .map(|(e, x)| Response {
+                    excitation: e,
+                    value: t.gain * model.field(&x.beta, &t.position).dot(&t.axis),
+                    sd: None,
+                })
+                .collect();
+            Channel {
+                name: t.name.clone(),
+                sensor: t.sensor.clone(),
+                responses,
+                nominal: None,
+                excluded: false,
+            }
+        })
+        .collect()
+}
+
+/// `n` fixed pseudo-random points uniformly inside the ball of radius `radius` about the origin.
+fn ball_points(n: usize, radius: f64, seed: u64) -> Vec<Vec3> {
+    let mut rng = lab::rng(seed);
+    let mut out = Vec::with_capacity(n);
+    while out.len() < n {
+        let v = Vec3::new(
+            rng.random_range(-1.0..1.0),
+            rng.random_range(-1.0..1.0),
+            rng.random_range(-1.0..1.0),
+        );
+        if v.norm() <= 1.0 {
+            out.push(v * radius);
+        }
+    }
+    out
+}
+
+fn bench_vsh(c: &mut Criterion) {
+    let basis = Basis::new(LMAX).expect("valid lmax");
+    let points = ball_points(POINTS, 0.1, 100);
+    let mut w = vec![Vec3::zeros(); basis.len()];
+    let mut j = vec![Mat3::zeros(); basis.len()];
+
+    let mut group = c.benchmark_group("vsh");
+    group.throughput(Throughput::Elements(POINTS as u64));
+    group.measurement_time(Duration::from_secs(4));
+    group.bench_function("fields_lmax5", |b| {
+        b.iter(|| {
+            for p in &points {
+                basis.fields(black_box(p), &mut w);
+                black_box(&w);
+            }
+        })
+    });
+    group.bench_function("fields_and_jacobians_lmax5", |b| {
+        b.iter(|| {
+            for p in &points {
+                basis.fields_and_jacobians(black_box(p), &mut w, &mut j);
+                black_box((&w, &j));
+            }
+        })
+    });
+    group.finish();
+}
+
+fn bench_calibrate(c: &mut Criterion) {
+    let model = synthetic_model(1);
+    let exc = excitations(&model);
+    assert_eq!(exc.len(), 25, "17 coils + 8 designed excitations");
+    let full = CalibrateParams::default();
+    let first_order = CalibrateParams {
+        stage: Stage::FirstOrder,
+        ..Default::default()
+    };
+
+    // One channel, on a one-thread pool so that rayon adds no cross-thread hand-off.
+    let one_truth = lab::random_channels(1, 1, &model.origin, 0.07, 1e5, 2);
+    let one = channels_from(&model, &exc, &one_truth);
+    let single = rayon::ThreadPoolBuilder::new()
+        .num_threads(1)
+        .build()
+        .expect("one-thread pool");
+    let check = single.install(|| calibrate::calibrate(&model, &exc, &one, &full));
+    assert_eq!(check[0].status, Status::Ok, "{:?}", check[0].message);
+
+    let mut group = c.benchmark_group("calibrate");
+    group.throughput(Throughput::Elements(1));
+    group.measurement_time(Duration::from_secs(4));
+    group.bench_function("one_channel", |b| {
+        b.iter(|| {
+            single.install(|| {
+                calibrate::calibrate(black_box(&model), black_box(&exc), black_box(&one), &full)
+            })
+        })
+    });
+    group.bench_function("one_channel_first_order", |b| {
+        b.iter(|| {
+            single.install(|| {
+                calibrate::calibrate(
+                    black_box(&model),
+                    black_box(&exc),
+                    black_box(&one),
+                    &first_order,
+                )
+            })
+        })
+    });
+    group.finish();
+
+    // 10,000 channels (one sensor each) on the default global pool.
+    let many_truth = lab::random_channels(MANY_CHANNELS, 1, &model.origin, 0.07, 1e5, 3);
+    let many = channels_from(&model, &exc, &many_truth);
+    let mut group = c.benchmark_group("calibrate");
+    group.throughput(Throughput::Elements(MANY_CHANNELS as u64));
+    group.sample_size(10);
+    group.warm_up_time(Duration::from_secs(1));
+    group.measurement_time(Duration::from_secs(8));
+    group.bench_function("10000_channels", |b| {
+        b.iter(|| calibrate::calibrate(black_box(&model), black_box(&exc), black_box(&many), &full))
+    });
+    group.finish();
+}
+
+criterion_group!(benches, bench_vsh, bench_calibrate);
+criterion_main!(benches);

@@ -3,69 +3,19 @@
 //! sensors, identifiability, and the fit's Jacobian against finite differences.
 
 use coilcal::calibrate::{self, fit, CalibrateParams, Channel, Excitation, Response, Stage};
-use coilcal::currents::{self, CurrentsParams};
 use coilcal::model::{self, FitParams, Model};
 use coilcal::sim::lab::{self, CoilSet, TrueChannel};
-use coilcal::vsh;
 use coilcal::Vec3;
-use nalgebra::DMatrix;
 use rand::Rng;
 
-/// A random but realistic model: 17 coils, lmax 5, spectra falling with degree on the 0.1 m scale.
+/// The shared synthetic model: 17 coils, lmax 5.
 fn synthetic_model(seed: u64) -> Model {
-    let lmax = 5;
-    let mut rng = lab::rng(seed);
-    let radius = 0.1f64;
-    let n = vsh::n_coeffs(lmax);
-    let coefficients = DMatrix::from_fn(n, 17, |k, _| {
-        let (l, _) = vsh::degree_order(k);
-        // Field of degree l at the rim ~ 1e-6 T/A × 0.3^(l-1); coefficient = field / R^(l-1) / 5e-4.
-        let field = 1e-6 * 0.3f64.powi(l as i32 - 1);
-        rng.random_range(-1.0..1.0) * field / radius.powi(l as i32 - 1) / 5e-4
-    });
-    Model::new(
-        Vec3::new(0.01, -0.02, 0.03),
-        (1..=17).map(|i| format!("coil{i:02}")).collect(),
-        coefficients,
-        radius,
-    )
-    .unwrap()
+    lab::synthetic_model(17, 5, seed).expect("valid synthetic model")
 }
 
-/// Excitations: every coil, plus the 8 designed l ≤ 2 fields.
+/// Excitations: every coil, plus the 8 designed l ≤ 2 fields at 12.5 nT.
 fn excitations(model: &Model) -> Vec<Excitation> {
-    let mut out: Vec<Excitation> = model
-        .coils
-        .iter()
-        .enumerate()
-        .map(|(c, name)| Excitation {
-            name: name.clone(),
-            beta: model.coefficients.column(c).iter().copied().collect(),
-        })
-        .collect();
-    let points = currents::sphere_points(&model.origin, model.reference_radius, 500);
-    let comps = currents::parse_components("l1,l2", model.lmax()).unwrap();
-    let report = currents::design(
-        model,
-        &points,
-        &CurrentsParams {
-            components: comps,
-            peak: 12.5e-9,
-            max_current: None,
-        },
-    )
-    .unwrap();
-    for d in report.designs {
-        out.push(Excitation {
-            name: d.name.clone(),
-            beta: model
-                .coefficients_for(&d.currents)
-                .iter()
-                .copied()
-                .collect(),
-        });
-    }
-    out
+    lab::protocol_excitations(model, 12.5e-9).expect("designable excitations")
 }
 
 fn channels_from(
@@ -348,15 +298,7 @@ fn helmholtz_set_is_reported_unidentifiable_with_the_missing_gradients() {
         },
     )
     .unwrap();
-    let exc: Vec<Excitation> = model
-        .coils
-        .iter()
-        .enumerate()
-        .map(|(c, name)| Excitation {
-            name: name.clone(),
-            beta: model.coefficients.column(c).iter().copied().collect(),
-        })
-        .collect();
+    let exc = Excitation::single_coils(&model);
     let truth = lab::random_channels(3, 1, &Vec3::zeros(), 0.05, 1e5, 31);
     let channels = channels_from(&model, &exc, &truth, 0.0, 32);
     let results = calibrate::calibrate(&model, &exc, &channels, &CalibrateParams::default());

@@ -111,17 +111,28 @@ pub struct FirstOrder {
 /// real component.)
 const RANK_TOL: f64 = 2e-2;
 
+/// Least squares for 3 unknowns with every row scaled to unit norm first: excitations recorded at very
+/// different scales (single coils per ampere, designed fields at nanotesla) then weigh alike, and the
+/// rank test sees directions rather than amplitudes. `None` if the rows do not span three directions.
 fn solve_ls(a: &DMatrix<f64>, b: &DVector<f64>) -> Option<(Vec3, f64)> {
     if a.nrows() < 3 {
         return None;
     }
-    let svd = SVD::new(a.clone(), true, true);
+    let (mut a, mut b) = (a.clone(), b.clone());
+    for i in 0..a.nrows() {
+        let norm = a.row(i).norm();
+        if norm > 0.0 {
+            a.row_mut(i).scale_mut(1.0 / norm);
+            b[i] /= norm;
+        }
+    }
+    let svd = SVD::new(a, true, true);
     let sv = &svd.singular_values;
     let ratio = sv.min() / sv.max();
     if ratio.is_nan() || ratio <= RANK_TOL {
         return None;
     }
-    let x = svd.solve(b, 0.0).ok()?;
+    let x = svd.solve(&b, 0.0).ok()?;
     Some((Vec3::new(x[0], x[1], x[2]), ratio))
 }
 

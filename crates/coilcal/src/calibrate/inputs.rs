@@ -28,13 +28,10 @@ pub fn assemble(
     channels: Option<&[ChannelInfo]>,
 ) -> Result<Assembled, Error> {
     let mut warnings = Vec::new();
-    let mut known: HashMap<String, Vec<f64>> = HashMap::new();
-    for (c, name) in model.coils.iter().enumerate() {
-        known.insert(
-            name.clone(),
-            model.coefficients.column(c).iter().copied().collect(),
-        );
-    }
+    let mut known: HashMap<String, Vec<f64>> = Excitation::single_coils(model)
+        .into_iter()
+        .map(|e| (e.name, e.beta))
+        .collect();
     if let Some(exc) = excitations {
         let mut coil_index = Vec::new();
         let mut unknown = Vec::new();
@@ -78,7 +75,7 @@ pub fn assemble(
             }
             known.insert(
                 name.clone(),
-                model.coefficients_for(&currents).iter().copied().collect(),
+                Excitation::from_currents(model, name, &currents).beta,
             );
         }
     }

@@ -38,6 +38,29 @@ pub struct Excitation {
     pub beta: Vec<f64>,
 }
 
+impl Excitation {
+    /// The excitation made by `currents` (A, one per coil of `model`).
+    pub fn from_currents(model: &Model, name: &str, currents: &[f64]) -> Self {
+        Excitation {
+            name: name.to_string(),
+            beta: model.coefficients_for(currents).iter().copied().collect(),
+        }
+    }
+
+    /// One excitation per coil of `model`, named by the coil: 1 A in it (responses in V/A).
+    pub fn single_coils(model: &Model) -> Vec<Self> {
+        model
+            .coils
+            .iter()
+            .enumerate()
+            .map(|(c, name)| Excitation {
+                name: name.clone(),
+                beta: model.coefficients.column(c).iter().copied().collect(),
+            })
+            .collect()
+    }
+}
+
 /// A response of a channel to one excitation.
 #[derive(Clone, Copy, Debug)]
 pub struct Response {

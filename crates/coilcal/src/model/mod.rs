@@ -184,9 +184,12 @@ fn lmax_of(n: usize) -> Option<usize> {
 /// Energy per degree in the ball of radius `radius`: R^{2l+1} Σ_m β_lm² (shares of the total if `share`).
 pub fn energy_per_degree(beta: &[f64], lmax: usize, radius: f64, share: bool) -> Vec<f64> {
     let mut e = vec![0.0; lmax];
-    for (k, b) in beta.iter().enumerate().take(vsh::n_coeffs(lmax)) {
-        let (l, _) = vsh::degree_order(k);
-        e[l - 1] += b * b * radius.powi(2 * l as i32 + 1);
+    let mut weight = radius.powi(3);
+    for l in 1..=lmax {
+        let degree =
+            beta.get(vsh::index(l, -(l as i32))..(vsh::index(l, l as i32) + 1).min(beta.len()));
+        e[l - 1] = weight * degree.map_or(0.0, |d| d.iter().map(|b| b * b).sum());
+        weight *= radius * radius;
     }
     if share {
         let total: f64 = e.iter().sum();

@@ -10,8 +10,12 @@ use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};
 
 use super::biot_savart::{CircularLoop, FieldSource, Polyline, Superposition};
+use crate::calibrate::Excitation;
+use crate::currents::{self, CurrentsParams};
 use crate::io::{ChannelInfo, Excitations, Mapping, Responses};
-use crate::{Mat3, Vec3};
+use crate::model::Model;
+use crate::vsh;
+use crate::{Error, Mat3, Vec3};
 
 /// Named coils, each a set of sources carrying 1 A.
 pub struct CoilSet {
@@ -308,4 +312,45 @@ pub fn channel_infos(
             }
         })
         .collect()
+}
+
+/// A random but realistic coil model about (0.01, −0.02, 0.03) m with reference radius 0.1 m: `coils`
+/// coils named `coil01`…, degrees 1..=`lmax`, each degree's field at the rim ~ 1 µT/A × 0.3^(l−1)
+/// (far coils: the spectrum falls with degree). For tests and benchmarks of the calibration.
+pub fn synthetic_model(coils: usize, lmax: usize, seed: u64) -> Result<Model, Error> {
+    use rand::Rng;
+    let mut rng = rng(seed);
+    let radius = 0.1f64;
+    let coefficients = nalgebra::DMatrix::from_fn(vsh::n_coeffs(lmax), coils, |k, _| {
+        let (l, _) = vsh::degree_order(k);
+        // The energy-normalised l = 1 field is ~5e-4 T per unit coefficient.
+        let field = 1e-6 * 0.3f64.powi(l as i32 - 1);
+        rng.random_range(-1.0..1.0) * field / radius.powi(l as i32 - 1) / 5e-4
+    });
+    let names = (1..=coils).map(|i| format!("coil{i:02}")).collect();
+    Model::new(Vec3::new(0.01, -0.02, 0.03), names, coefficients, radius)
+}
+
+/// The excitations of the paper's protocol for `model`: every single coil (1 A), then the 8 designed
+/// l ≤ 2 fields (Eq. 7) at `peak` T over the reference sphere.
+pub fn protocol_excitations(model: &Model, peak: f64) -> Result<Vec<Excitation>, Error> {
+    let mut out = Excitation::single_coils(model);
+    let points = currents::sphere_points(&model.origin, model.reference_radius, 500);
+    let components = currents::parse_components("l1,l2", model.lmax())?;
+    let report = currents::design(
+        model,
+        &points,
+        &CurrentsParams {
+            components,
+            peak,
+            max_current: None,
+        },
+    )?;
+    out.extend(
+        report
+            .designs
+            .iter()
+            .map(|d| Excitation::from_currents(model, &d.name, &d.currents)),
+    );
+    Ok(out)
 }
