@@ -17,11 +17,22 @@ use crate::report::{percent, sci, table};
 #[error("{0}")]
 pub struct UsageError(pub String);
 
+/// The absolute form of `p` with its folder resolved, whether or not the file itself exists yet.
+fn normalized(p: &Path) -> Option<std::path::PathBuf> {
+    let abs = std::path::absolute(p).ok()?;
+    let folder = abs.parent()?.canonicalize().ok()?;
+    Some(folder.join(abs.file_name()?))
+}
+
+/// Whether two paths name the same file.
+fn same_file(a: &Path, b: &Path) -> bool {
+    a == b || (normalized(a).is_some() && normalized(a) == normalized(b))
+}
+
 /// Refuses an output path that is one of the inputs.
 fn check_output(output: &Path, inputs: &[&Path]) -> Result<()> {
-    let canon = |p: &Path| std::fs::canonicalize(p).ok();
     for input in inputs {
-        if output == *input || (canon(output).is_some() && canon(output) == canon(input)) {
+        if same_file(output, input) {
             return Err(UsageError(format!(
                 "the output {} is also an input; coilcal never overwrites its inputs: choose another -o",
                 output.display()
@@ -82,9 +93,19 @@ pub fn fit_model(
     output: &Path,
 ) -> Result<()> {
     check_output(output, &[mapping_path])?;
+    let fixed = match lmax {
+        "auto" => None,
+        text => Some(text.parse::<usize>().map_err(|_| {
+            UsageError(format!(
+                "--lmax must be a degree (e.g. 5) or `auto`, got `{text}`"
+            ))
+        })?),
+    };
     let mapping = io::read_mapping(mapping_path)?;
     let origin = origin.map(|o| Vec3::new(o[0], o[1], o[2]));
-    let lmax = if lmax == "auto" {
+    let lmax = if let Some(l) = fixed {
+        l
+    } else {
         let cv = model::cross_validate(&mapping, max_lmax, folds, origin)?;
         println!(
             "cross-validation: {} folds over {}",
@@ -121,12 +142,6 @@ pub fn fit_model(
             &rows,
         );
         cv.best
-    } else {
-        lmax.parse::<usize>().map_err(|_| {
-            UsageError(format!(
-                "--lmax must be a degree (e.g. 5) or `auto`, got `{lmax}`"
-            ))
-        })?
     };
     let (model, report) = model::fit(&mapping, &FitParams { lmax, origin })?;
     println!(
@@ -251,7 +266,7 @@ pub fn calibrate(args: CalibrateArgs) -> Result<()> {
     check_output(args.output, &inputs)?;
     if let Some(p) = args.positions {
         check_output(p, &inputs)?;
-        if p == args.output {
+        if same_file(p, args.output) {
             return Err(UsageError("--positions and -o name the same file".into()).into());
         }
     }
@@ -264,7 +279,15 @@ pub fn calibrate(args: CalibrateArgs) -> Result<()> {
         &responses,
         excitations.as_ref(),
         channels.as_deref(),
-    )?;
+    )
+    .with_context(|| {
+        format!(
+            "{} (with {})",
+            args.responses.display(),
+            args.excitations
+                .map_or("no --excitations".to_string(), |e| e.display().to_string())
+        )
+    })?;
     for w in &assembled.warnings {
         eprintln!("warning: {w}");
     }

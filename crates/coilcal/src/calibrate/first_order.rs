@@ -239,24 +239,40 @@ pub fn identifiability(low: &LowOrder, betas: &[&[f64]], g: Option<Vec3>) -> Res
         return Err("no responses".into());
     }
     let r = low.radius;
-    // Scale of the whole set: the largest field energy of any excitation in the ball.
-    let scale = betas
+    // Each excitation scaled to unit field energy in the ball, so that the span is judged by the
+    // directions the excitations make, not by their amplitudes (single coils are per ampere,
+    // designed fields a few nanotesla).
+    let ball = r.powf(1.5);
+    let unit: Vec<f64> = betas
         .iter()
         .map(|b| {
-            crate::model::energy_per_degree(b, lmax_for(b.len()), r, false)
+            let e: f64 = crate::model::energy_per_degree(b, lmax_for(b.len()), r, false)
                 .iter()
-                .sum::<f64>()
+                .sum();
+            if e > 0.0 {
+                ball / e.sqrt()
+            } else {
+                0.0
+            }
         })
-        .fold(0.0, f64::max)
-        .sqrt();
-    if scale.is_nan() || scale <= 0.0 {
+        .collect();
+    if unit.iter().all(|u| *u == 0.0) {
         return Err("every excitation has a zero field in the model".into());
     }
-    let ball = r.powf(1.5);
+    // Singular values of a k×3 or 3×k block from its 3×3 Gram matrix.
+    let singular = |gram: Mat3| {
+        let mut s: Vec<f64> = gram
+            .symmetric_eigenvalues()
+            .iter()
+            .map(|l| l.max(0.0).sqrt())
+            .collect();
+        s.sort_by(|a, b| b.total_cmp(a));
+        s
+    };
     // l = 1 block in ball-energy units.
-    let a1 = DMatrix::from_fn(3, betas.len(), |k, e| betas[e][k] * ball / scale);
-    let s1 = a1.clone().svd(false, false).singular_values;
-    if s1.len() < 3 || s1[2] < RANK_TOL {
+    let a1 = DMatrix::from_fn(3, betas.len(), |k, e| betas[e][k] * unit[e]);
+    let s1 = singular((&a1 * a1.transpose()).fixed_view::<3, 3>(0, 0).into_owned());
+    if s1[2] < RANK_TOL {
         let missing = missing_components(&a1, 1);
         return Err(format!(
             "the homogeneous fields do not span three directions, so gain and orientation are \
@@ -269,14 +285,16 @@ pub fn identifiability(low: &LowOrder, betas: &[&[f64]], g: Option<Vec3>) -> Res
             "the model has lmax 1 (homogeneous fields only): position needs lmax >= 2".into(),
         );
     }
-    let a2 = DMatrix::from_fn(5, betas.len(), |k, e| betas[e][3 + k] * ball * r / scale);
+    let a2 = DMatrix::from_fn(5, betas.len(), |k, e| betas[e][3 + k] * unit[e] * r);
     let g = g.unwrap_or_else(|| Vec3::new(0.36, 0.48, 0.8)).normalize();
-    let rows = DMatrix::from_fn(betas.len(), 3, |e, i| {
+    let mut gram = Mat3::zeros();
+    for e in 0..betas.len() {
         let ge: Mat3 = (0..5).map(|k| low.gradients[k] * a2[(k, e)]).sum();
-        (ge * g)[i] / low.gradients[2].norm()
-    });
-    let s2 = rows.svd(false, false).singular_values;
-    if s2.len() < 3 || s2[2] < RANK_TOL * s2[0].max(f64::MIN_POSITIVE) || s2[0] < RANK_TOL {
+        let row = ge * g / low.gradients[2].norm();
+        gram += row * row.transpose();
+    }
+    let s2 = singular(gram);
+    if s2[2] < RANK_TOL * s2[0].max(f64::MIN_POSITIVE) || s2[0] < RANK_TOL {
         let missing = missing_components(&a2, 2);
         let transverse = [-1, 1, 2].iter().all(|m| {
             missing

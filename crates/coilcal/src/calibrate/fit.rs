@@ -201,7 +201,7 @@ pub struct LmParams {
 impl Default for LmParams {
     fn default() -> Self {
         LmParams {
-            tolerance: 1e-12,
+            tolerance: 1e-10,
             patience: 100,
         }
     }

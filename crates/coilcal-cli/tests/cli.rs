@@ -1,0 +1,763 @@
+//! End-to-end tests of the `coilcal` binary: each runs the real executable in a fresh temporary folder
+//! and checks its outputs against independent truth (bfieldtools' values, the simulated geometry of the
+//! quick-start dataset, the physics of the designed fields), its exit codes and its error messages.
+
+use std::collections::{BTreeSet, HashMap};
+use std::ffi::OsStr;
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use coilcal::io::{self, CalibrationRow};
+use coilcal::sim::lab::{self, CoilSet};
+use coilcal::Vec3;
+
+// ------------------------------------------------------------------------------------------- helpers
+
+/// The result of one run of the binary.
+struct Run {
+    code: Option<i32>,
+    stdout: String,
+    stderr: String,
+}
+
+impl Run {
+    fn context(&self) -> String {
+        format!(
+            "exit code {:?}\n--- stdout\n{}\n--- stderr\n{}",
+            self.code, self.stdout, self.stderr
+        )
+    }
+
+    fn assert_code(&self, code: i32) -> &Self {
+        assert_eq!(self.code, Some(code), "{}", self.context());
+        self
+    }
+
+    fn assert_ok(&self) -> &Self {
+        self.assert_code(0)
+    }
+}
+
+/// Runs `coilcal ARGS` in `dir`, no shell involved.
+fn coilcal<I, S>(dir: &Path, args: I) -> Run
+where
+    I: IntoIterator<Item = S>,
+    S: AsRef<OsStr>,
+{
+    let out = Command::new(env!("CARGO_BIN_EXE_coilcal"))
+        .current_dir(dir)
+        .args(args)
+        .output()
+        .expect("the coilcal binary runs");
+    Run {
+        code: out.status.code(),
+        stdout: String::from_utf8_lossy(&out.stdout).into_owned(),
+        stderr: String::from_utf8_lossy(&out.stderr).into_owned(),
+    }
+}
+
+fn repo_root() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
+}
+
+fn quickstart(name: &str) -> PathBuf {
+    repo_root().join("examples/quickstart").join(name)
+}
+
+fn conformance_file() -> PathBuf {
+    PathBuf::from(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/../coilcal/tests/data/vsh_bfieldtools_energy.tsv"
+    ))
+}
+
+fn tempdir() -> tempfile::TempDir {
+    tempfile::tempdir().expect("a temporary folder")
+}
+
+/// The names of the files in `dir`.
+fn files_in(dir: &Path) -> BTreeSet<String> {
+    std::fs::read_dir(dir)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect()
+}
+
+/// A tab-separated table read independently of the library: header and rows of cells, `#` lines and
+/// blank lines skipped.
+struct Tsv {
+    header: Vec<String>,
+    rows: Vec<Vec<String>>,
+}
+
+impl Tsv {
+    fn read(path: &Path) -> Tsv {
+        let text = std::fs::read_to_string(path)
+            .unwrap_or_else(|e| panic!("cannot read {}: {e}", path.display()));
+        let mut lines = text
+            .lines()
+            .filter(|l| !l.trim().is_empty() && !l.trim_start().starts_with('#'));
+        let split = |l: &str| l.split('\t').map(|c| c.trim().to_string()).collect();
+        let header: Vec<String> = split(lines.next().expect("a header row"));
+        let rows: Vec<Vec<String>> = lines.map(split).collect();
+        for r in &rows {
+            assert_eq!(r.len(), header.len(), "ragged row in {}", path.display());
+        }
+        Tsv { header, rows }
+    }
+
+    fn col(&self, name: &str) -> usize {
+        self.header
+            .iter()
+            .position(|h| h == name)
+            .unwrap_or_else(|| panic!("no column `{name}` in {:?}", self.header))
+    }
+
+    fn num(&self, row: usize, name: &str) -> f64 {
+        let cell = &self.rows[row][self.col(name)];
+        cell.parse()
+            .unwrap_or_else(|_| panic!("`{cell}` in column `{name}` is not a number"))
+    }
+}
+
+/// Per-channel errors of `est` against `truth`: position (m), axis (rad), relative gain.
+struct Errors {
+    position: Vec<f64>,
+    angle: Vec<f64>,
+    gain: Vec<f64>,
+}
+
+fn mean(v: &[f64]) -> f64 {
+    v.iter().sum::<f64>() / v.len() as f64
+}
+
+fn max(v: &[f64]) -> f64 {
+    v.iter().copied().fold(0.0, f64::max)
+}
+
+impl Errors {
+    fn of(est: &[CalibrationRow], truth: &[CalibrationRow]) -> Errors {
+        assert_eq!(est.len(), truth.len());
+        let mut e = Errors {
+            position: vec![],
+            angle: vec![],
+            gain: vec![],
+        };
+        for t in truth {
+            let r = est
+                .iter()
+                .find(|r| r.channel == t.channel)
+                .unwrap_or_else(|| panic!("channel {} missing from the calibration", t.channel));
+            assert_eq!(r.sensor, t.sensor);
+            e.position.push((r.position - t.position).norm());
+            let cos = r.axis.dot(&t.axis) / (r.axis.norm() * t.axis.norm());
+            e.angle.push(cos.clamp(-1.0, 1.0).acos());
+            e.gain.push((r.gain / t.gain - 1.0).abs());
+        }
+        e
+    }
+
+    fn summary(&self, what: &str) -> String {
+        format!(
+            "{what}: position mean {:.4} max {:.4} mm; axis mean {:.4} max {:.4} deg; gain mean {:.4} max {:.4} %",
+            mean(&self.position) * 1e3,
+            max(&self.position) * 1e3,
+            mean(&self.angle).to_degrees(),
+            max(&self.angle).to_degrees(),
+            mean(&self.gain) * 100.0,
+            max(&self.gain) * 100.0
+        )
+    }
+}
+
+/// Runs fit-model (lmax 5) and currents (0.5 nT) on the quick-start mapping in `dir`.
+fn quickstart_model_and_excitations(dir: &Path) {
+    coilcal(
+        dir,
+        [
+            "fit-model".as_ref(),
+            quickstart("mapping.tsv").as_os_str(),
+            "--lmax".as_ref(),
+            "5".as_ref(),
+            "-o".as_ref(),
+            "model.json".as_ref(),
+        ],
+    )
+    .assert_ok();
+    coilcal(
+        dir,
+        [
+            "currents",
+            "model.json",
+            "--peak",
+            "0.5e-9",
+            "-o",
+            "excitations.tsv",
+        ],
+    )
+    .assert_ok();
+}
+
+/// `coilcal calibrate` on the quick-start responses with the model and excitations in `dir`.
+fn quickstart_calibrate(dir: &Path, output: &str, extra: &[&str]) -> Run {
+    let mut args: Vec<std::ffi::OsString> = vec![
+        "calibrate".into(),
+        "--model".into(),
+        "model.json".into(),
+        "--responses".into(),
+        quickstart("responses.tsv").into(),
+        "--excitations".into(),
+        "excitations.tsv".into(),
+        "--channels".into(),
+        quickstart("channels.tsv").into(),
+        "-o".into(),
+        output.into(),
+    ];
+    args.extend(extra.iter().map(|s| s.into()));
+    coilcal(dir, args)
+}
+
+// ------------------------------------------------------------------------------------------- 1. basis
+
+#[test]
+fn basis_matches_bfieldtools_conformance_values() {
+    let reference = Tsv::read(&conformance_file());
+    let cols = ["x", "y", "z", "l", "m", "Bx", "By", "Bz"].map(|c| reference.col(c));
+    // (point bits, l, m) -> B, and the unique points in file order.
+    let key = |p: [f64; 3], l: i64, m: i64| (p.map(f64::to_bits), l, m);
+    let mut expected = HashMap::new();
+    let mut points: Vec<[f64; 3]> = Vec::new();
+    let mut scale: HashMap<(i64, i64), f64> = HashMap::new();
+    for row in &reference.rows {
+        let f = |i: usize| row[cols[i]].parse::<f64>().unwrap();
+        let p = [f(0), f(1), f(2)];
+        let (l, m) = (row[cols[3]].parse().unwrap(), row[cols[4]].parse().unwrap());
+        let b = Vec3::new(f(5), f(6), f(7));
+        if !points.contains(&p) {
+            points.push(p);
+        }
+        let s = scale.entry((l, m)).or_insert(0.0);
+        *s = s.max(b.norm());
+        assert!(expected.insert(key(p, l, m), b).is_none(), "duplicate row");
+    }
+    assert_eq!(scale.len(), 63, "the file covers l = 1..7, every m");
+    assert_eq!(expected.len(), points.len() * 63);
+    assert!(points.len() >= 10);
+
+    let dir = tempdir();
+    let mut text = String::from("x\ty\tz\n");
+    for p in &points {
+        // `{:e}` of an f64 reads back bit for bit.
+        text.push_str(&format!("{:e}\t{:e}\t{:e}\n", p[0], p[1], p[2]));
+    }
+    std::fs::write(dir.path().join("points.tsv"), text).unwrap();
+    coilcal(
+        dir.path(),
+        [
+            "basis",
+            "--points",
+            "points.tsv",
+            "--lmax",
+            "7",
+            "-o",
+            "basis.tsv",
+        ],
+    )
+    .assert_ok();
+
+    let out = Tsv::read(&dir.path().join("basis.tsv"));
+    assert_eq!(out.header, ["x", "y", "z", "l", "m", "Bx", "By", "Bz"]);
+    assert_eq!(
+        out.rows.len(),
+        expected.len(),
+        "one row per point and function"
+    );
+    let mut seen = BTreeSet::new();
+    let mut worst = 0.0f64;
+    for (i, row) in out.rows.iter().enumerate() {
+        let p = [out.num(i, "x"), out.num(i, "y"), out.num(i, "z")];
+        let (l, m) = (
+            row[3].parse::<i64>().unwrap(),
+            row[4].parse::<i64>().unwrap(),
+        );
+        let k = key(p, l, m);
+        let want = expected
+            .get(&k)
+            .unwrap_or_else(|| panic!("row {i}: point {p:?} l={l} m={m} is not in the reference"));
+        assert!(seen.insert(k), "row {i} repeats a point and function");
+        let got = Vec3::new(out.num(i, "Bx"), out.num(i, "By"), out.num(i, "Bz"));
+        let err = (got - want).norm() / scale[&(l, m)];
+        assert!(
+            err <= 1e-10,
+            "point {p:?} l={l} m={m}: got {got:?}, bfieldtools {want:?}, relative error {err:e}"
+        );
+        worst = worst.max(err);
+    }
+    assert_eq!(seen.len(), expected.len());
+    println!("worst relative error against bfieldtools: {worst:e}");
+}
+
+// ------------------------------------------------------------------------------- 2. quick-start pipeline
+
+#[test]
+fn quickstart_pipeline_recovers_the_simulated_truth() {
+    let dir = tempdir();
+    let d = dir.path();
+    quickstart_model_and_excitations(d);
+    quickstart_calibrate(d, "calibration.tsv", &["--positions", "positions.tsv"]).assert_ok();
+
+    let truth = io::read_calibration(&quickstart("truth.tsv")).unwrap();
+    assert_eq!(truth.len(), 16);
+    let full = io::read_calibration(&d.join("calibration.tsv")).unwrap();
+    assert_eq!(full.len(), 16);
+    for r in &full {
+        assert_eq!(r.status, "ok", "channel {}", r.channel);
+        assert!(
+            (r.axis.norm() - 1.0).abs() < 1e-9,
+            "axis of {} not unit",
+            r.channel
+        );
+    }
+    let e = Errors::of(&full, &truth);
+    println!("{}", e.summary("full joint fit"));
+    // Measured: position max 0.150 mm (mean 0.094), axis max 0.105 deg (mean 0.050), gain max
+    // 0.136 % (mean 0.056); the bounds are ~3x the worst channel.
+    for (i, t) in truth.iter().enumerate() {
+        assert!(
+            e.position[i] < 0.45e-3,
+            "{}: position off by {:.3} mm",
+            t.channel,
+            e.position[i] * 1e3
+        );
+        assert!(
+            e.angle[i] < 0.3f64.to_radians(),
+            "{}: axis off by {:.3} deg",
+            t.channel,
+            e.angle[i].to_degrees()
+        );
+        assert!(
+            e.gain[i] < 0.4e-2,
+            "{}: gain off by {:.3} %",
+            t.channel,
+            e.gain[i] * 100.0
+        );
+    }
+    // Channels of one sensor share one position in the joint fit.
+    for a in &full {
+        for b in full.iter().filter(|b| b.sensor == a.sensor) {
+            assert_eq!(a.position, b.position, "{} and {}", a.channel, b.channel);
+        }
+    }
+    assert_eq!(
+        full.iter()
+            .map(|r| &r.sensor)
+            .collect::<BTreeSet<_>>()
+            .len(),
+        8
+    );
+
+    // positions.tsv: the MNE layout, the same geometry.
+    let pos = Tsv::read(&d.join("positions.tsv"));
+    assert_eq!(pos.header, ["name", "Px", "Py", "Pz", "Ox", "Oy", "Oz"]);
+    assert_eq!(pos.rows.len(), 16);
+    for (i, row) in pos.rows.iter().enumerate() {
+        let r = full.iter().find(|r| r.channel == row[0]).unwrap();
+        let p = Vec3::new(pos.num(i, "Px"), pos.num(i, "Py"), pos.num(i, "Pz"));
+        let o = Vec3::new(pos.num(i, "Ox"), pos.num(i, "Oy"), pos.num(i, "Oz"));
+        assert_eq!(p, r.position, "{}", row[0]);
+        assert_eq!(o, r.axis, "{}", row[0]);
+    }
+
+    // --stage first-order: runs, and is less accurate than the full fit.
+    let run = quickstart_calibrate(d, "first.tsv", &["--stage", "first-order"]);
+    run.assert_ok();
+    let first = io::read_calibration(&d.join("first.tsv")).unwrap();
+    assert!(first.iter().all(|r| r.status == "ok"), "{}", run.context());
+    let f = Errors::of(&first, &truth);
+    println!("{}", f.summary("first-order only"));
+    assert!(
+        mean(&f.position) > mean(&e.position),
+        "first-order {} mm vs full {} mm",
+        mean(&f.position) * 1e3,
+        mean(&e.position) * 1e3
+    );
+    assert!(mean(&f.angle) > mean(&e.angle));
+    assert!(mean(&f.gain) > mean(&e.gain));
+
+    // --separate: runs, and the two channels of a sensor get their own positions.
+    let run = quickstart_calibrate(d, "separate.tsv", &["--separate"]);
+    run.assert_ok();
+    let sep = io::read_calibration(&d.join("separate.tsv")).unwrap();
+    assert!(sep.iter().all(|r| r.status == "ok"), "{}", run.context());
+    for a in &sep {
+        let others: Vec<&CalibrationRow> = sep
+            .iter()
+            .filter(|b| b.sensor == a.sensor && b.channel != a.channel)
+            .collect();
+        assert_eq!(others.len(), 1, "two channels per sensor");
+        assert_ne!(a.position, others[0].position, "{}", a.sensor);
+    }
+    let s = Errors::of(&sep, &truth);
+    println!("{}", s.summary("separate fits"));
+    // Measured: position max 0.447 mm (a shared position is better determined), axis max 0.115 deg,
+    // gain max 0.136 %.
+    assert!(max(&s.position) < 1.5e-3, "{}", s.summary("separate"));
+    assert!(
+        max(&s.angle) < 0.35f64.to_radians(),
+        "{}",
+        s.summary("separate")
+    );
+    assert!(max(&s.gain) < 0.4e-2, "{}", s.summary("separate"));
+}
+
+// ---------------------------------------------------------------------------------- 3. --lmax auto
+
+#[test]
+fn fit_model_lmax_auto_reports_cross_validation_and_writes_the_chosen_degree() {
+    let dir = tempdir();
+    let run = coilcal(
+        dir.path(),
+        [
+            "fit-model".as_ref(),
+            quickstart("mapping.tsv").as_os_str(),
+            "--lmax".as_ref(),
+            "auto".as_ref(),
+            "-o".as_ref(),
+            "model.json".as_ref(),
+        ],
+    );
+    run.assert_ok();
+    // The table: lmax, fit nRMSE %, CV nRMSE %, and `<- chosen` on one row.
+    let lines: Vec<&str> = run.stdout.lines().collect();
+    let head = lines
+        .iter()
+        .position(|l| l.contains("CV nRMSE"))
+        .unwrap_or_else(|| panic!("no cross-validation table\n{}", run.context()));
+    let mut table = Vec::new();
+    for line in &lines[head + 1..] {
+        let cells: Vec<&str> = line.split_whitespace().collect();
+        match cells.first().and_then(|c| c.parse::<usize>().ok()) {
+            Some(l) => table.push((l, cells[2].parse::<f64>().unwrap(), line.contains("chosen"))),
+            None => break,
+        }
+    }
+    assert_eq!(
+        table.iter().map(|r| r.0).collect::<Vec<_>>(),
+        (1..=10).collect::<Vec<_>>(),
+        "{}",
+        run.context()
+    );
+    let chosen: Vec<_> = table.iter().filter(|r| r.2).collect();
+    assert_eq!(chosen.len(), 1, "one `chosen` marker\n{}", run.context());
+    let (lmax, cv, _) = *chosen[0];
+    // The chosen degree has the smallest cross-validation error, and that is small.
+    assert!(table.iter().all(|r| r.1 >= cv), "{}", run.context());
+    assert!(cv < 0.5, "CV nRMSE {cv} %");
+    // lmax 1 cannot describe these coils (their gradients are large).
+    assert!(table[0].1 > 10.0 * cv);
+
+    let model = io::read_model(&dir.path().join("model.json")).unwrap();
+    assert_eq!(model.lmax, lmax);
+    assert_eq!(model.coefficients.len(), lmax * (lmax + 2));
+    let mapping = io::read_mapping(&quickstart("mapping.tsv")).unwrap();
+    assert_eq!(model.coils, mapping.coils);
+    assert_eq!(model.fit.points, mapping.positions.len());
+    assert!(model.fit.nrmse.iter().all(|e| *e < 0.01), "{:?}", model.fit);
+}
+
+// -------------------------------------------------------------------------------------- 4. currents
+
+#[test]
+fn currents_report_purity_and_reject_a_current_limit_below_the_design() {
+    let dir = tempdir();
+    let d = dir.path();
+    quickstart_model_and_excitations(d);
+    let run = coilcal(
+        d,
+        [
+            "currents",
+            "model.json",
+            "--peak",
+            "0.5e-9",
+            "-o",
+            "again.tsv",
+        ],
+    );
+    run.assert_ok();
+    let file = io::read_model(&d.join("model.json")).unwrap();
+    let model = coilcal::model::Model::from_file(&file).unwrap();
+    let radius = file.fit.reference_radius.unwrap();
+    let exc = io::read_excitations(&d.join("excitations.tsv")).unwrap();
+    assert_eq!(exc.coils, file.coils);
+    assert_eq!(exc.names.len(), 8, "3 homogeneous fields and 5 gradients");
+
+    // The printed purity: the share of the field energy in the ball in the wanted component,
+    // recomputed here from model.json and excitations.tsv.
+    let lines: Vec<&str> = run.stdout.lines().collect();
+    let head = lines
+        .iter()
+        .position(|l| l.contains("purity %"))
+        .unwrap_or_else(|| panic!("no purity column\n{}", run.context()));
+    assert!(
+        lines[head].trim_end().ends_with("purity %  max |I| A"),
+        "columns: `{}`",
+        lines[head]
+    );
+    let mut printed = HashMap::new();
+    for line in &lines[head + 1..] {
+        let cells: Vec<&str> = line.split_whitespace().collect();
+        if !cells.first().is_some_and(|c| c.starts_with("vsh_")) {
+            break;
+        }
+        // The component description has spaces: purity is the second cell from the right.
+        let purity: f64 = cells[cells.len() - 2]
+            .parse()
+            .unwrap_or_else(|_| panic!("bad purity in `{line}`"));
+        printed.insert(cells[0].to_string(), purity);
+    }
+    assert_eq!(printed.len(), 8, "{}", run.context());
+
+    let mut rng = 12345u64;
+    let mut uniform = || {
+        rng = rng
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
+        (rng >> 11) as f64 / (1u64 << 53) as f64
+    };
+    let sphere: Vec<Vec3> = (0..20000)
+        .map(|_| {
+            let z = 2.0 * uniform() - 1.0;
+            let phi = 2.0 * std::f64::consts::PI * uniform();
+            let rho = (1.0 - z * z).sqrt();
+            model.origin + Vec3::new(rho * phi.cos(), rho * phi.sin(), z) * radius
+        })
+        .collect();
+    for (e, name) in exc.names.iter().enumerate() {
+        let beta = model.coefficients_for(&exc.currents[e]);
+        let (l, m) = {
+            let rest = name.strip_prefix("vsh_l").unwrap();
+            let (l, m) = rest.split_once("_m").unwrap();
+            (l.parse::<usize>().unwrap(), m.parse::<i32>().unwrap())
+        };
+        let energy = |k: usize| {
+            let (lk, _) = coilcal::vsh::degree_order(k);
+            beta[k] * beta[k] * radius.powi(2 * lk as i32 + 1)
+        };
+        let total: f64 = (0..beta.len()).map(energy).sum();
+        let purity = 100.0 * energy(coilcal::vsh::index(l, m)) / total;
+        assert!(
+            (purity - printed[name]).abs() <= 0.006,
+            "{name}: printed purity {} %, recomputed {purity} %",
+            printed[name]
+        );
+        assert!(purity > 85.0, "{name}: purity {purity} %");
+        if l == 1 {
+            assert!(purity > 99.0, "{name}: purity {purity} %");
+            // Homogeneous fields: along -x, -z, +y for m = -1, 0, 1.
+            let want = [-Vec3::x(), -Vec3::z(), Vec3::y()][(m + 1) as usize];
+            let b = model.field(beta.as_slice(), &model.origin);
+            assert!(b.normalize().dot(&want) > 0.99, "{name}: field {b:?}");
+        }
+        // Scaled to a 0.5 nT peak over the reference sphere (|B| is largest on the boundary).
+        let peak = sphere
+            .iter()
+            .map(|p| model.field(beta.as_slice(), p).norm())
+            .fold(0.0, f64::max);
+        println!("{name}: purity {purity:.3} %, peak on the sphere {peak:.4e} T");
+        assert!(
+            (peak / 0.5e-9 - 1.0).abs() < 0.005,
+            "{name}: peak {peak:e} T on the sphere"
+        );
+    }
+
+    let before = files_in(d);
+    let run = coilcal(
+        d,
+        [
+            "currents",
+            "model.json",
+            "--peak",
+            "0.5e-9",
+            "--max-current",
+            "1e-6",
+            "-o",
+            "limited.tsv",
+        ],
+    );
+    run.assert_code(2);
+    assert!(
+        run.stderr.contains("--max-current") && run.stderr.contains("--peak"),
+        "{}",
+        run.context()
+    );
+    assert_eq!(files_in(d), before, "nothing written on failure");
+}
+
+// ------------------------------------------------------------------------------------- 5. bad input
+
+#[test]
+fn bad_input_exits_2_names_the_problem_and_writes_nothing() {
+    let dir = tempdir();
+    let d = dir.path();
+    quickstart_model_and_excitations(d);
+    std::fs::copy(quickstart("mapping.tsv"), d.join("mapping.tsv")).unwrap();
+    let mapping_bytes = std::fs::read(d.join("mapping.tsv")).unwrap();
+    let files = files_in(d);
+
+    // A missing input file.
+    let missing = d.join("no-such-mapping.tsv");
+    let run = coilcal(
+        d,
+        [
+            "fit-model".as_ref(),
+            missing.as_os_str(),
+            "-o".as_ref(),
+            "m.json".as_ref(),
+        ],
+    );
+    run.assert_code(2);
+    assert!(
+        run.stderr.contains(&missing.display().to_string()),
+        "{}",
+        run.context()
+    );
+    assert_eq!(files_in(d), files);
+
+    // -o naming an input, spelled the same or differently: refused, the input untouched.
+    for output in ["mapping.tsv", "./mapping.tsv"] {
+        let run = coilcal(d, ["fit-model", "mapping.tsv", "-o", output]);
+        run.assert_code(2);
+        assert!(run.stderr.contains("input"), "{}", run.context());
+        assert_eq!(std::fs::read(d.join("mapping.tsv")).unwrap(), mapping_bytes);
+        assert_eq!(files_in(d), files);
+    }
+    let run = coilcal(
+        d,
+        [
+            "basis",
+            "--points",
+            "mapping.tsv",
+            "--lmax",
+            "2",
+            "-o",
+            "mapping.tsv",
+        ],
+    );
+    run.assert_code(2);
+    assert_eq!(std::fs::read(d.join("mapping.tsv")).unwrap(), mapping_bytes);
+
+    // responses.tsv naming an excitation that is neither a coil nor in excitations.tsv.
+    let text = std::fs::read_to_string(quickstart("responses.tsv")).unwrap();
+    let (header, body) = text.split_once('\n').unwrap();
+    assert!(header.contains("\tvsh_l2_m2"));
+    let bad = format!("{}\n{body}", header.replace("\tvsh_l2_m2", "\tvsh_bogus"));
+    std::fs::write(d.join("responses.tsv"), bad).unwrap();
+    let files = files_in(d);
+    let run = coilcal(
+        d,
+        [
+            "calibrate".as_ref(),
+            "--model".as_ref(),
+            "model.json".as_ref(),
+            "--responses".as_ref(),
+            "responses.tsv".as_ref(),
+            "--excitations".as_ref(),
+            "excitations.tsv".as_ref(),
+            "--channels".as_ref(),
+            quickstart("channels.tsv").as_os_str(),
+            "-o".as_ref(),
+            "calibration.tsv".as_ref(),
+            "--positions".as_ref(),
+            "positions.tsv".as_ref(),
+        ],
+    );
+    run.assert_code(2);
+    assert!(run.stderr.contains("vsh_bogus"), "{}", run.context());
+    assert_eq!(files_in(d), files, "no calibration.tsv or positions.tsv");
+
+    // A mapping with a cell that is not a number: file:line:col (column `name`).
+    let text = std::fs::read_to_string(quickstart("mapping.tsv")).unwrap();
+    let mut lines: Vec<String> = text.lines().map(str::to_string).collect();
+    let header: Vec<&str> = lines[0].split('\t').collect();
+    let column = header.iter().position(|h| *h == "lp_px").unwrap(); // 0-based
+    let line = 5; // 1-based line in the file: the fourth reading
+    let mut cells: Vec<String> = lines[line - 1].split('\t').map(str::to_string).collect();
+    cells[column] = "abc".into();
+    lines[line - 1] = cells.join("\t");
+    std::fs::write(d.join("bad-mapping.tsv"), lines.join("\n") + "\n").unwrap();
+    let files = files_in(d);
+    let run = coilcal(d, ["fit-model", "bad-mapping.tsv", "-o", "bad.json"]);
+    run.assert_code(2);
+    let location = format!("bad-mapping.tsv:{line}:{} (column `lp_px`)", column + 1);
+    assert!(
+        run.stderr.contains(&location),
+        "want `{location}`\n{}",
+        run.context()
+    );
+    assert!(run.stderr.contains("abc"), "{}", run.context());
+    assert_eq!(files_in(d), files);
+
+    // --lmax that is not a degree.
+    let run = coilcal(
+        d,
+        ["fit-model", "mapping.tsv", "--lmax", "abc", "-o", "m.json"],
+    );
+    run.assert_code(2);
+    assert!(run.stderr.contains("--lmax"), "{}", run.context());
+    assert_eq!(files_in(d), files);
+}
+
+// ------------------------------------------------------------------------- 6. unidentifiable coils
+
+#[test]
+fn helmholtz_set_is_unidentifiable_and_says_what_is_missing() {
+    let coils = CoilSet::helmholtz();
+    let centre = Vec3::zeros();
+    let mapping = lab::triaxial_mapping(&coils, 60, &centre, 0.1, 1e-10, 30);
+    let truth = lab::random_channels(6, 2, &centre, 0.05, 1e9, 31);
+    let responses = lab::responses(&coils, None, &truth, 1e-3, 1e-3, 32);
+    let dir = tempdir();
+    let d = dir.path();
+    io::write_mapping(&d.join("mapping.tsv"), &mapping).unwrap();
+    io::write_responses(&d.join("responses.tsv"), &responses).unwrap();
+    coilcal(
+        d,
+        [
+            "fit-model",
+            "mapping.tsv",
+            "--lmax",
+            "3",
+            "-o",
+            "model.json",
+        ],
+    )
+    .assert_ok();
+    let run = coilcal(
+        d,
+        [
+            "calibrate",
+            "--model",
+            "model.json",
+            "--responses",
+            "responses.tsv",
+            "-o",
+            "calibration.tsv",
+        ],
+    );
+    run.assert_code(1);
+    assert!(
+        run.stderr.contains("Helmholtz") && run.stderr.contains("dBy/dx"),
+        "{}",
+        run.context()
+    );
+    // The file is still written, every channel marked.
+    let rows = io::read_calibration(&d.join("calibration.tsv")).unwrap();
+    assert_eq!(
+        rows.iter().map(|r| r.channel.as_str()).collect::<Vec<_>>(),
+        truth.iter().map(|c| c.name.as_str()).collect::<Vec<_>>()
+    );
+    for r in &rows {
+        assert_eq!(r.status, "unidentifiable", "{}", r.channel);
+        assert!(r.position.x.is_nan(), "{}: no position claimed", r.channel);
+    }
+}
