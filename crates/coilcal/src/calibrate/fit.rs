@@ -19,7 +19,7 @@ use levenberg_marquardt::{LeastSquaresProblem, LevenbergMarquardt, TerminationRe
 use nalgebra::storage::Owned;
 use nalgebra::{DMatrix, DVector, Dyn};
 
-use crate::vsh::Basis;
+use crate::vsh::{Basis, HESSIAN_PAIRS};
 use crate::{Mat3, Vec3};
 
 /// One observation: channel (within the group), excitation (within the group's table), response, weight.
@@ -40,8 +40,12 @@ pub struct GroupProblem<'a> {
     basis: &'a Basis,
     origin: Vec3,
     radius: f64,
-    /// Excitation coefficient table, row-major: `excitations × basis.len()`.
-    table: &'a [f64],
+    /// Excitation coefficient table, `excitations × basis.len()`.
+    table: DMatrix<f64>,
+    /// Per basis function: its field (3) and the upper triangle of its Jacobian (6) at r.
+    block: DMatrix<f64>,
+    /// `table · block`: per excitation, B_e and the upper triangle of J_e.
+    product: DMatrix<f64>,
     observations: &'a [Observation],
     gain_scale: Vec<f64>,
     p: DVector<f64>,
@@ -63,6 +67,7 @@ impl<'a> GroupProblem<'a> {
         gains: &[Vec3],
     ) -> Self {
         let n_exc = table.len() / basis.len();
+        let table = DMatrix::from_row_slice(n_exc, basis.len(), table);
         let gain_scale: Vec<f64> = gains
             .iter()
             .map(|g| g.norm().max(f64::MIN_POSITIVE))
@@ -79,6 +84,8 @@ impl<'a> GroupProblem<'a> {
             origin,
             radius,
             table,
+            block: DMatrix::zeros(basis.len(), 9),
+            product: DMatrix::zeros(n_exc, 9),
             observations,
             gain_scale,
             p: p.clone(),
@@ -147,15 +154,24 @@ impl LeastSquaresProblem<f64, Dyn, Dyn> for GroupProblem<'_> {
         let rel = self.p.fixed_rows::<3>(0) * self.radius;
         self.basis
             .fields_and_jacobians(&rel, &mut self.w, &mut self.j);
-        let n = self.basis.len();
-        for (e, row) in self.table.chunks_exact(n).enumerate() {
-            let mut b = Vec3::zeros();
-            let mut jac = Mat3::zeros();
-            for ((w, j), c) in self.w.iter().zip(&self.j).zip(row) {
-                b += w * *c;
-                jac += j * *c;
+        for (k, (w, j)) in self.w.iter().zip(&self.j).enumerate() {
+            for a in 0..3 {
+                self.block[(k, a)] = w[a];
             }
-            self.fields[e] = b;
+            for (n, &(a, b)) in HESSIAN_PAIRS.iter().enumerate() {
+                self.block[(k, 3 + n)] = j[(a, b)];
+            }
+        }
+        // One matrix product for every excitation at once: B_e = Σ_k β_ek w_k, J_e = Σ_k β_ek J_k.
+        self.product.gemm(1.0, &self.table, &self.block, 0.0);
+        for e in 0..self.fields.len() {
+            let row = self.product.row(e);
+            self.fields[e] = Vec3::new(row[0], row[1], row[2]);
+            let mut jac = Mat3::zeros();
+            for (n, &(a, b)) in HESSIAN_PAIRS.iter().enumerate() {
+                jac[(a, b)] = row[3 + n];
+                jac[(b, a)] = row[3 + n];
+            }
             self.jacobians[e] = jac;
         }
     }

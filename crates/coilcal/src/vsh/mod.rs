@@ -40,6 +40,7 @@ mod basis;
 pub(crate) mod jet;
 
 pub use basis::Basis;
+pub(crate) use jet::HESSIAN_PAIRS;
 
 /// Number of basis functions for degrees 1..=lmax: lmax (lmax + 2).
 pub const fn n_coeffs(lmax: usize) -> usize {
