@@ -107,7 +107,9 @@ impl Similarity {
 
     /// The rotation angle (rad, 0..π): acos((tr R − 1)/2).
     pub fn angle(&self) -> f64 {
-        (0.5 * (self.rotation.trace() - 1.0)).clamp(-1.0, 1.0).acos()
+        (0.5 * (self.rotation.trace() - 1.0))
+            .clamp(-1.0, 1.0)
+            .acos()
     }
 
     /// Distances |y_i − (c R x_i + t)| (m), per point pair; pairs beyond the shorter slice are ignored.
@@ -149,7 +151,11 @@ pub fn umeyama(source: &[Vec3], target: &[Vec3], with_scale: bool) -> Result<Sim
         .chain(target)
         .position(|p| !p.iter().all(|v| v.is_finite()))
     {
-        let (which, k) = if i < n { ("source", i) } else { ("target", i - n) };
+        let (which, k) = if i < n {
+            ("source", i)
+        } else {
+            ("target", i - n)
+        };
         return Err(Error::InvalidOption(format!(
             "umeyama: {which} point {k} has a non-finite coordinate"
         )));
@@ -173,7 +179,7 @@ pub fn umeyama(source: &[Vec3], target: &[Vec3], with_scale: bool) -> Result<Sim
     var_x *= inv_n;
 
     let (u, d, v_t) = svd3(&sigma)?;
-    if !(d[1] > 1e-12 * d[0]) {
+    if d[1] <= 1e-12 * d[0] {
         return Err(Error::Unidentifiable(format!(
             "umeyama: the cross-covariance has rank < 2 (singular values {:.3e}, {:.3e}, {:.3e}); \
              the point sets do not correspond in a way that fixes the rotation",
@@ -187,11 +193,7 @@ pub fn umeyama(source: &[Vec3], target: &[Vec3], with_scale: bool) -> Result<Sim
     };
     let s = Vec3::new(1.0, 1.0, s3);
     let rotation = u * Mat3::from_diagonal(&s) * v_t;
-    let scale = if with_scale {
-        d.dot(&s) / var_x
-    } else {
-        1.0
-    };
+    let scale = if with_scale { d.dot(&s) / var_x } else { 1.0 };
     let translation = mu_y - rotation * mu_x * scale;
     let mut t = Similarity {
         rotation,
@@ -211,17 +213,21 @@ pub fn umeyama(source: &[Vec3], target: &[Vec3], with_scale: bool) -> Result<Sim
 /// Errors unless the points, centred on `mu`, span at least a plane.
 fn check_not_collinear(points: &[Vec3], mu: &Vec3, which: &str) -> Result<(), Error> {
     let centred = DMatrix::from_fn(points.len(), 3, |i, j| points[i][j] - mu[j]);
-    let svd = centred.try_svd(false, false, f64::EPSILON, 0).ok_or_else(|| {
-        Error::Numerical(format!("umeyama: SVD of the {which} points did not converge"))
-    })?;
+    let svd = centred
+        .try_svd(false, false, f64::EPSILON, 0)
+        .ok_or_else(|| {
+            Error::Numerical(format!(
+                "umeyama: SVD of the {which} points did not converge"
+            ))
+        })?;
     let mut sv: Vec<f64> = svd.singular_values.iter().copied().collect();
     sv.sort_by(|a, b| b.total_cmp(a));
-    if !(sv[0] > 0.0) {
+    if sv[0] <= 0.0 {
         return Err(Error::Unidentifiable(format!(
             "umeyama: all {which} points coincide; the rotation is undetermined"
         )));
     }
-    if !(sv[1] > COLLINEAR_TOLERANCE * sv[0]) {
+    if sv[1] <= COLLINEAR_TOLERANCE * sv[0] {
         return Err(Error::Unidentifiable(format!(
             "umeyama: the {which} points are collinear (relative width {:.1e}); the rotation about \
              their line is undetermined — add a point off the line",
@@ -234,8 +240,10 @@ fn check_not_collinear(points: &[Vec3], mu: &Vec3, which: &str) -> Result<(), Er
 /// SVD of a 3×3 matrix by the general (Golub–Kahan) algorithm, singular values in descending order.
 fn svd3(m: &Mat3) -> Result<(Mat3, Vec3, Mat3), Error> {
     let dm = DMatrix::from_fn(3, 3, |i, j| m[(i, j)]);
-    let svd: SVD<f64, Dyn, Dyn> = SVD::try_new(dm, true, true, f64::EPSILON, 0)
-        .ok_or_else(|| Error::Numerical("umeyama: SVD of the cross-covariance did not converge".into()))?;
+    let svd: SVD<f64, Dyn, Dyn> =
+        SVD::try_new(dm, true, true, f64::EPSILON, 0).ok_or_else(|| {
+            Error::Numerical("umeyama: SVD of the cross-covariance did not converge".into())
+        })?;
     let (Some(u), Some(v_t)) = (svd.u.as_ref(), svd.v_t.as_ref()) else {
         return Err(Error::Numerical(
             "umeyama: SVD returned no singular vectors".into(),

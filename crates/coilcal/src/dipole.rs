@@ -26,7 +26,7 @@
 //!    skipped (the model is singular there). The lattice point of largest gof(r₀) wins. To keep this
 //!    fast the search is coarse-to-fine: gof is first evaluated on the lattice of step
 //!    [`DipoleParams::coarse_spacing`] (default 2 cm), and then on every fine lattice point within
-//!    ± one coarse step (per axis) of the three best coarse points. With `coarse_spacing ≤ spacing`
+//!    ± (half a coarse step + one fine step), per axis, of the three best coarse points. With `coarse_spacing ≤ spacing`
 //!    the whole fine lattice is searched. For one dipole gof is smooth and unimodal on the scale of
 //!    centimetres away from the sensors, so the two give the same point in practice.
 //! 2. **Joint fit.** From the grid point and its moment, LM minimises Σ_i (y_i − ŷ_i)² over the six
@@ -308,7 +308,10 @@ fn validate(p: &DipoleParams) -> Result<(), Error> {
         }
     }
     if !(p.tolerance.is_finite() && p.tolerance > 0.0) {
-        return bad(format!("tolerance {} must be finite and positive", p.tolerance));
+        return bad(format!(
+            "tolerance {} must be finite and positive",
+            p.tolerance
+        ));
     }
     if p.patience == 0 {
         return bad("patience must be at least 1".into());
@@ -412,7 +415,7 @@ impl Prepared {
                 (lo.add_scalar(-margin), hi.add_scalar(margin))
             }
         };
-        if (0..3).any(|k| !(min[k] <= max[k])) {
+        if (0..3).any(|k| min[k] > max[k]) {
             return Err(Error::InvalidOption(
                 "dipole: the search region is empty (a negative margin larger than the array?)"
                     .into(),
@@ -421,63 +424,37 @@ impl Prepared {
         Ok((min, max))
     }
 
-    /// The explained sum of squares (Aᵀy)·m' and the moment m' = μ0/(4π) m at `r0`, or `None` if
-    /// `r0` is within √`min_d2` of a sensor or AᵀA is not positive definite.
-    fn linear_fit(&self, r0: &Vec3, min_d2: f64) -> Option<(f64, Vec3)> {
-        // The factor μ0/(4π) is left out of A (A' = A/(μ0/4π)) and put back into the moment.
-        let (mut s00, mut s01, mut s02, mut s11, mut s12, mut s22) = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0);
-        let mut aty = Vec3::zeros();
-        for ((p, g), &y) in self.pos.iter().zip(&self.gn).zip(&self.y) {
-            let d = p - r0;
-            let r2 = d.norm_squared();
-            if !(r2 >= min_d2) || r2 == 0.0 {
-                return None;
-            }
-            let inv2 = 1.0 / r2;
-            let inv3 = inv2 * inv2.sqrt();
-            let a = (d * (3.0 * g.dot(&d) * inv2) - g) * inv3;
-            s00 += a.x * a.x;
-            s01 += a.x * a.y;
-            s02 += a.x * a.z;
-            s11 += a.y * a.y;
-            s12 += a.y * a.z;
-            s22 += a.z * a.z;
-            aty += a * y;
-        }
-        let ata = Mat3::new(s00, s01, s02, s01, s11, s12, s02, s12, s22);
-        let m = ata.cholesky()?.solve(&aty);
-        let explained = aty.dot(&m);
-        explained.is_finite().then_some((explained, m))
-    }
-
     /// Step 1 of the module docs.
     fn grid(&self, params: &DipoleParams) -> Result<GridFit, Error> {
         let (min, max) = self.region(&params.region)?;
         let min_d2 = params.min_sensor_distance.powi(2);
-        let fine = Lattice::new(min, max, params.spacing)?;
+        let fine = Lattice::new(min, max, params.spacing);
+        let packed = Packed::new(self);
         let mut points = 0usize;
         let mut coarse_points = 0usize;
         let mut best: Option<(f64, Vec3, Vec3)> = None;
         let mut consider = |r0: Vec3, best: &mut Option<(f64, Vec3, Vec3)>| {
             points += 1;
-            if let Some((e, m)) = self.linear_fit(&r0, min_d2) {
+            if let Some((e, m)) = packed.linear_fit(&r0, min_d2) {
                 if best.is_none_or(|b| e > b.0) {
                     *best = Some((e, r0, m));
                 }
             }
         };
         if params.coarse_spacing <= params.spacing {
+            fine.checked_total()?;
             for idx in fine.indices(fine.full()) {
                 consider(fine.point(idx), &mut best);
             }
         } else {
-            let coarse = Lattice::new(min, max, params.coarse_spacing)?;
+            let coarse = Lattice::new(min, max, params.coarse_spacing);
+            coarse.checked_total()?;
             // The three best coarse points, best first.
             let mut top: Vec<(f64, Vec3)> = Vec::with_capacity(4);
             for idx in coarse.indices(coarse.full()) {
                 let r0 = coarse.point(idx);
                 coarse_points += 1;
-                if let Some((e, _)) = self.linear_fit(&r0, min_d2) {
+                if let Some((e, _)) = packed.linear_fit(&r0, min_d2) {
                     let at = top.iter().position(|t| e > t.0).unwrap_or(top.len());
                     if at < 3 {
                         top.insert(at, (e, r0));
@@ -487,7 +464,7 @@ impl Prepared {
             }
             let boxes: Vec<[[usize; 2]; 3]> = top
                 .iter()
-                .map(|(_, c)| fine.around(c, params.coarse_spacing))
+                .map(|(_, c)| fine.around(c, 0.5 * params.coarse_spacing + params.spacing))
                 .collect();
             for (k, b) in boxes.iter().enumerate() {
                 for idx in fine.indices(*b) {
@@ -514,6 +491,98 @@ impl Prepared {
     }
 }
 
+/// Lanes of the grid kernel (its loops over channels are written four channels at a time, which the
+/// compiler turns into SIMD code).
+const LANES: usize = 4;
+
+/// The used channels in structure-of-arrays form for the grid kernel, padded to a multiple of
+/// [`LANES`] with copies of channel 0 of zero gain and zero datum (they add exactly nothing).
+struct Packed {
+    px: Vec<f64>,
+    py: Vec<f64>,
+    pz: Vec<f64>,
+    gx: Vec<f64>,
+    gy: Vec<f64>,
+    gz: Vec<f64>,
+    y: Vec<f64>,
+}
+
+impl Packed {
+    fn new(prep: &Prepared) -> Self {
+        let n = prep.y.len();
+        let len = n.div_ceil(LANES) * LANES;
+        let pad = |v: &mut Vec<f64>, value: f64| v.resize(len, value);
+        let first = prep.pos.first().copied().unwrap_or_else(Vec3::zeros);
+        let mut out = Packed {
+            px: prep.pos.iter().map(|p| p.x).collect(),
+            py: prep.pos.iter().map(|p| p.y).collect(),
+            pz: prep.pos.iter().map(|p| p.z).collect(),
+            gx: prep.gn.iter().map(|g| g.x).collect(),
+            gy: prep.gn.iter().map(|g| g.y).collect(),
+            gz: prep.gn.iter().map(|g| g.z).collect(),
+            y: prep.y.clone(),
+        };
+        pad(&mut out.px, first.x);
+        pad(&mut out.py, first.y);
+        pad(&mut out.pz, first.z);
+        pad(&mut out.gx, 0.0);
+        pad(&mut out.gy, 0.0);
+        pad(&mut out.gz, 0.0);
+        pad(&mut out.y, 0.0);
+        out
+    }
+
+    /// The explained sum of squares (Aᵀy)·m' and the moment m' = μ0/(4π) m at `r0`, or `None` if
+    /// `r0` is within √`min_d2` of a sensor or AᵀA is not positive definite.
+    fn linear_fit(&self, r0: &Vec3, min_d2: f64) -> Option<(f64, Vec3)> {
+        // The factor μ0/(4π) is left out of A (A' = A/(μ0/4π)) and put back into the moment.
+        // Sums, per lane: AᵀA (00, 01, 02, 11, 12, 22) and Aᵀy (0, 1, 2); and the least r².
+        let mut s = [[0.0f64; LANES]; 9];
+        let mut r2min = [f64::INFINITY; LANES];
+        let chunks = self
+            .px
+            .chunks_exact(LANES)
+            .zip(self.py.chunks_exact(LANES))
+            .zip(self.pz.chunks_exact(LANES))
+            .zip(self.gx.chunks_exact(LANES))
+            .zip(self.gy.chunks_exact(LANES))
+            .zip(self.gz.chunks_exact(LANES))
+            .zip(self.y.chunks_exact(LANES));
+        for ((((((px, py), pz), gx), gy), gz), y) in chunks {
+            for l in 0..LANES {
+                let (dx, dy, dz) = (px[l] - r0.x, py[l] - r0.y, pz[l] - r0.z);
+                let r2 = dx * dx + dy * dy + dz * dz;
+                let inv2 = 1.0 / r2;
+                let inv3 = inv2 * inv2.sqrt();
+                let gd = 3.0 * (gx[l] * dx + gy[l] * dy + gz[l] * dz) * inv2;
+                let ax = (dx * gd - gx[l]) * inv3;
+                let ay = (dy * gd - gy[l]) * inv3;
+                let az = (dz * gd - gz[l]) * inv3;
+                s[0][l] += ax * ax;
+                s[1][l] += ax * ay;
+                s[2][l] += ax * az;
+                s[3][l] += ay * ay;
+                s[4][l] += ay * az;
+                s[5][l] += az * az;
+                s[6][l] += ax * y[l];
+                s[7][l] += ay * y[l];
+                s[8][l] += az * y[l];
+                r2min[l] = if r2 < r2min[l] { r2 } else { r2min[l] };
+            }
+        }
+        let r2 = r2min.iter().fold(f64::INFINITY, |a, &b| a.min(b));
+        if !(r2 >= min_d2 && r2 > 0.0) {
+            return None;
+        }
+        let t: [f64; 9] = std::array::from_fn(|k| s[k].iter().sum());
+        let ata = Mat3::new(t[0], t[1], t[2], t[1], t[3], t[4], t[2], t[4], t[5]);
+        let aty = Vec3::new(t[6], t[7], t[8]);
+        let m = ata.cholesky()?.solve(&aty);
+        let explained = aty.dot(&m);
+        explained.is_finite().then_some((explained, m))
+    }
+}
+
 /// A cubic lattice min + step·(i, j, k) filling a box.
 struct Lattice {
     min: Vec3,
@@ -522,23 +591,30 @@ struct Lattice {
 }
 
 impl Lattice {
-    fn new(min: Vec3, max: Vec3, step: f64) -> Result<Self, Error> {
-        let mut count = [0usize; 3];
+    fn new(min: Vec3, max: Vec3, step: f64) -> Self {
+        let mut count = [1usize; 3];
         for (k, c) in count.iter_mut().enumerate() {
-            // Saturating float-to-int conversion; the product check below catches huge values.
-            *c = ((max[k] - min[k]) / step + 1e-9).floor() as usize + 1;
+            // Saturating float-to-int conversion (NaN gives 0); `checked_total` catches huge values.
+            *c = (((max[k] - min[k]) / step + 1e-9).floor() as usize).saturating_add(1);
         }
-        let total = count
+        Lattice { min, step, count }
+    }
+
+    /// The number of points, or an error if it exceeds [`MAX_GRID_POINTS`].
+    fn checked_total(&self) -> Result<usize, Error> {
+        let total = self
+            .count
             .iter()
             .try_fold(1usize, |a, &c| a.checked_mul(c))
             .unwrap_or(usize::MAX);
         if total > MAX_GRID_POINTS {
             return Err(Error::InvalidOption(format!(
-                "dipole: a grid of step {step} m over the region has {total} points (limit \
-                 {MAX_GRID_POINTS}); use a larger spacing or coarse_spacing, or a smaller region"
+                "dipole: a grid of step {} m over the region has {total} points (limit \
+                 {MAX_GRID_POINTS}); use a larger spacing or coarse_spacing, or a smaller region",
+                self.step
             )));
         }
-        Ok(Lattice { min, step, count })
+        Ok(total)
     }
 
     fn full(&self) -> [[usize; 2]; 3] {
@@ -553,7 +629,9 @@ impl Lattice {
     fn around(&self, c: &Vec3, half: f64) -> [[usize; 2]; 3] {
         let mut out = [[0usize; 2]; 3];
         for (k, o) in out.iter_mut().enumerate() {
-            let lo = ((c[k] - half - self.min[k]) / self.step - 1e-9).ceil().max(0.0);
+            let lo = ((c[k] - half - self.min[k]) / self.step - 1e-9)
+                .ceil()
+                .max(0.0);
             let hi = ((c[k] + half - self.min[k]) / self.step + 1e-9).floor();
             let top = (self.count[k] - 1) as f64;
             *o = [lo.min(top) as usize, hi.clamp(0.0, top) as usize];
@@ -624,7 +702,13 @@ impl DipoleProblem {
         Ok(Self::from_parts(pos, gn, data.to_vec(), position, moment))
     }
 
-    fn from_parts(pos: Vec<Vec3>, gn: Vec<Vec3>, y: Vec<f64>, position: Vec3, moment: Vec3) -> Self {
+    fn from_parts(
+        pos: Vec<Vec3>,
+        gn: Vec<Vec3>,
+        y: Vec<f64>,
+        position: Vec3,
+        moment: Vec3,
+    ) -> Self {
         let y_norm = y.iter().map(|v| v * v).sum::<f64>().sqrt();
         let ms = moment.norm();
         let moment_scale = if ms.is_finite() && ms > 0.0 { ms } else { 1.0 };

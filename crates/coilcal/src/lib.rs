@@ -25,11 +25,15 @@
 //! - [`model`]: least-squares VSH models of coil fields from a reference-magnetometer mapping (Eq. 4).
 //! - [`currents`]: coil currents that make homogeneous and gradient fields (Eq. 7).
 //! - [`calibrate`]: first-order estimate (Eqs. 5–6), Levenberg–Marquardt fit (Eq. 2), uncertainty.
-//! - [`sim`]: Biot–Savart sources for synthetic experiments.
+//! - [`align`]: Umeyama rigid and similarity alignment of estimated to known geometry.
+//! - [`dipole`]: magnetic-dipole localization (phantom validation).
+//! - [`sim`]: Biot–Savart sources and simulated labs for synthetic experiments.
 //! - [`io`]: the file formats of `FORMATS.md`.
 
+pub mod align;
 pub mod calibrate;
 pub mod currents;
+pub mod dipole;
 pub mod error;
 pub mod io;
 pub mod model;
