@@ -3,12 +3,17 @@
 use std::path::Path;
 
 use anyhow::{Context, Result};
+use std::f64::consts::PI;
+
 use coilcal::calibrate::{self, CalibrateParams, Stage, Start, Status};
+use coilcal::compare::{Alignment, Record};
 use coilcal::currents::{self, CurrentsParams};
+use coilcal::dipole::{self, DipoleParams, SensorChannel};
 use coilcal::io::{self, fmt_num, CalibrationRow};
 use coilcal::model::{self, FitParams, Model};
 use coilcal::vsh::{self, Basis};
 use coilcal::Vec3;
+use rayon::prelude::*;
 
 use crate::report::{percent, sci, table};
 
@@ -415,6 +420,355 @@ pub fn calibrate(args: CalibrateArgs) -> Result<()> {
         return Err(anyhow::anyhow!(
             "no channel could be calibrated (see the reasons above)"
         ));
+    }
+    Ok(())
+}
+
+/// Sensor geometry for the dipole fit, from calibration.tsv (status ok rows) or channels.tsv (the
+/// nominal geometry, with one gain for all).
+fn read_sensors(path: &Path, gain: Option<f64>) -> Result<Vec<(String, SensorChannel)>> {
+    let table = io::Table::read(path)?;
+    if table.column("gain").is_some() {
+        let rows = io::read_calibration(path)?;
+        let skipped: Vec<&str> = rows
+            .iter()
+            .filter(|r| r.status != "ok")
+            .map(|r| r.channel.as_str())
+            .collect();
+        if !skipped.is_empty() {
+            eprintln!(
+                "warning: {} channels without status ok are left out: {}",
+                skipped.len(),
+                skipped.join(", ")
+            );
+        }
+        Ok(rows
+            .iter()
+            .filter(|r| r.status == "ok")
+            .map(|r| {
+                (
+                    r.channel.clone(),
+                    SensorChannel::new(r.position, r.axis, gain.unwrap_or(r.gain)),
+                )
+            })
+            .collect())
+    } else {
+        let gain = gain.ok_or_else(|| {
+            UsageError(format!(
+                "{} has no gain column (a channels.tsv with the nominal geometry): pass --gain V/T, the nominal gain",
+                path.display()
+            ))
+        })?;
+        let rows = io::read_channels(path)?;
+        let mut out = Vec::new();
+        for r in rows.iter().filter(|r| !r.bad) {
+            match (r.nominal_position, r.nominal_axis) {
+                (Some(p), Some(n)) => out.push((r.channel.clone(), SensorChannel::new(p, n, gain))),
+                _ => eprintln!(
+                    "warning: channel {} has no nominal geometry in {}; left out",
+                    r.channel,
+                    path.display()
+                ),
+            }
+        }
+        Ok(out)
+    }
+}
+
+/// A source's fit and the channels rejected as outliers on the way, or why it failed.
+type SourceFit = Result<(dipole::DipoleFit, Vec<String>), coilcal::Error>;
+
+pub struct LocalizeArgs<'a> {
+    pub sensors: &'a Path,
+    pub phantom: &'a Path,
+    pub gain: Option<f64>,
+    pub min_gof: f64,
+    pub exclude: &'a [String],
+    pub reject_outliers: Option<f64>,
+    pub output: &'a Path,
+}
+
+pub fn localize(args: LocalizeArgs) -> Result<()> {
+    check_output(args.output, &[args.sensors, args.phantom])?;
+    let sensors = read_sensors(args.sensors, args.gain)?;
+    let phantom = io::read_responses(args.phantom)?;
+    for name in args.exclude {
+        if !sensors.iter().any(|(n, _)| n == name) {
+            eprintln!("warning: --exclude names {name}, which is not among the sensors");
+        }
+    }
+    let unknown: Vec<&str> = phantom
+        .channels
+        .iter()
+        .map(|s| s.as_str())
+        .filter(|c| !sensors.iter().any(|(n, _)| n == c))
+        .collect();
+    if !unknown.is_empty() {
+        eprintln!(
+            "warning: phantom channels without sensor geometry are left out: {}",
+            unknown.join(", ")
+        );
+    }
+    let channels: Vec<SensorChannel> = sensors.iter().map(|(_, s)| *s).collect();
+    let row_of: Vec<Option<usize>> = sensors
+        .iter()
+        .map(|(n, _)| phantom.channels.iter().position(|c| c == n))
+        .collect();
+    let mask: Vec<bool> = sensors
+        .iter()
+        .map(|(n, _)| !args.exclude.contains(n))
+        .collect();
+    let fits: Vec<(String, SourceFit)> = phantom
+        .excitations
+        .par_iter()
+        .enumerate()
+        .map(|(s, source)| {
+            let data: Vec<f64> = row_of
+                .iter()
+                .map(|r| r.and_then(|i| phantom.values[i][s]).unwrap_or(f64::NAN))
+                .collect();
+            let mut params = DipoleParams {
+                mask: Some(mask.clone()),
+                min_gof: args.min_gof,
+                ..Default::default()
+            };
+            let mut rejected = Vec::new();
+            let result = loop {
+                let fit = match dipole::localize(&channels, &data, &params) {
+                    Ok(f) => f,
+                    Err(e) => break Err(e),
+                };
+                let Some(k) = args.reject_outliers else {
+                    break Ok((fit, rejected));
+                };
+                // Reject the channel with the largest residual if it exceeds k times the RMS residual.
+                let pred = dipole::forward(&channels, &fit.position, &fit.moment);
+                let used: Vec<usize> = (0..channels.len()).filter(|&i| fit.used[i]).collect();
+                let rms = (used
+                    .iter()
+                    .map(|&i| (data[i] - pred[i]).powi(2))
+                    .sum::<f64>()
+                    / used.len() as f64)
+                    .sqrt();
+                let worst = used.iter().copied().max_by(|&a, &b| {
+                    (data[a] - pred[a])
+                        .abs()
+                        .total_cmp(&(data[b] - pred[b]).abs())
+                });
+                match worst {
+                    Some(w) if (data[w] - pred[w]).abs() > k * rms && used.len() > 12 => {
+                        rejected.push(sensors[w].0.clone());
+                        if let Some(m) = params.mask.as_mut() {
+                            m[w] = false;
+                        }
+                    }
+                    _ => break Ok((fit, rejected)),
+                }
+            };
+            (source.clone(), result)
+        })
+        .collect();
+    let mut rows = Vec::new();
+    let mut table_rows = Vec::new();
+    let mut failed = 0;
+    for (source, result) in &fits {
+        match result {
+            Ok((fit, rejected)) => {
+                if !rejected.is_empty() {
+                    eprintln!(
+                        "{source}: rejected outlier channels {}",
+                        rejected.join(", ")
+                    );
+                }
+                table_rows.push(vec![
+                    source.clone(),
+                    format!("{:.2}", fit.position.x * 1e3),
+                    format!("{:.2}", fit.position.y * 1e3),
+                    format!("{:.2}", fit.position.z * 1e3),
+                    sci(fit.moment.norm()),
+                    format!("{:.4}", fit.gof),
+                    fit.sd_position
+                        .map_or("n/a".into(), |s| format!("{:.3}", s * 1e3)),
+                    fit.used.iter().filter(|u| **u).count().to_string(),
+                ]);
+                rows.push(io::DipoleRow {
+                    source: source.clone(),
+                    position: fit.position,
+                    moment: fit.moment,
+                    gof: fit.gof,
+                    sd_pos: fit.sd_position.unwrap_or(f64::NAN),
+                });
+            }
+            Err(e) => {
+                failed += 1;
+                eprintln!("{source}: not localized: {e}");
+                rows.push(io::DipoleRow {
+                    source: source.clone(),
+                    position: Vec3::repeat(f64::NAN),
+                    moment: Vec3::repeat(f64::NAN),
+                    gof: f64::NAN,
+                    sd_pos: f64::NAN,
+                });
+            }
+        }
+    }
+    println!(
+        "localized {} of {} sources with {} sensors:",
+        fits.len() - failed,
+        fits.len(),
+        channels.len()
+    );
+    table(
+        &[
+            "source", "x mm", "y mm", "z mm", "|m| A m2", "gof", "sd mm", "channels",
+        ]
+        .map(String::from),
+        &table_rows,
+    );
+    io::write_dipoles(args.output, &rows)?;
+    println!("wrote {}", args.output.display());
+    if failed == fits.len() {
+        return Err(anyhow::anyhow!(
+            "no source could be localized (see the reasons above)"
+        ));
+    }
+    Ok(())
+}
+
+/// Records of a calibration or dipole table, recognised by its `channel` or `source` column.
+fn read_records(path: &Path) -> Result<Vec<Record>> {
+    let table = io::Table::read(path)?;
+    if table.column("source").is_some() {
+        Ok(io::read_dipoles(path)?
+            .into_iter()
+            .map(|d| Record {
+                name: d.source,
+                position: d.position,
+                axis: (d.moment.norm() > 0.0).then(|| d.moment.normalize()),
+                gain: Some(d.moment.norm()),
+            })
+            .collect())
+    } else if table.column("gain").is_some() {
+        Ok(io::read_calibration(path)?
+            .into_iter()
+            .map(|r| Record {
+                name: r.channel,
+                position: r.position,
+                axis: Some(r.axis),
+                gain: Some(r.gain),
+            })
+            .collect())
+    } else {
+        Ok(io::read_channels(path)?
+            .into_iter()
+            .filter_map(|c| {
+                Some(Record {
+                    name: c.channel,
+                    position: c.nominal_position?,
+                    axis: c.nominal_axis,
+                    gain: None,
+                })
+            })
+            .collect())
+    }
+}
+
+pub fn compare(
+    estimated: &Path,
+    reference: &Path,
+    alignment: Alignment,
+    output: Option<&Path>,
+) -> Result<()> {
+    if let Some(o) = output {
+        check_output(o, &[estimated, reference])?;
+    }
+    let est = read_records(estimated)?;
+    let reference_records = read_records(reference)?;
+    let c = coilcal::compare::compare(&est, &reference_records, alignment)?;
+    if !c.unmatched.0.is_empty() {
+        eprintln!(
+            "warning: not in {}: {}",
+            reference.display(),
+            c.unmatched.0.join(", ")
+        );
+    }
+    if !c.unmatched.1.is_empty() {
+        eprintln!(
+            "warning: not in {}: {}",
+            estimated.display(),
+            c.unmatched.1.join(", ")
+        );
+    }
+    if alignment != Alignment::None {
+        println!(
+            "aligned {} to {} ({}): rotation {:.3} deg, translation {:.2} mm, scale {:.5}, residual RMS {:.3} mm",
+            estimated.display(),
+            reference.display(),
+            if alignment == Alignment::Rigid { "rigid" } else { "similarity" },
+            c.transform.angle().to_degrees(),
+            c.transform.translation.norm() * 1e3,
+            c.transform.scale,
+            c.transform.rms * 1e3
+        );
+    }
+    let opt = |v: Option<f64>, f: f64, d: usize| {
+        v.map_or("n/a".to_string(), |x| format!("{:.*}", d, x * f))
+    };
+    let rows: Vec<Vec<String>> = c
+        .errors
+        .iter()
+        .map(|e| {
+            vec![
+                e.name.clone(),
+                format!("{:.3}", e.position * 1e3),
+                opt(e.angle, 180.0 / PI, 3),
+                opt(e.gain, 100.0, 3),
+            ]
+        })
+        .collect();
+    let header = ["name", "position mm", "angle deg", "gain %"].map(String::from);
+    table(&header, &rows);
+    let stats = [
+        ("position mm", c.position(), 1e3),
+        ("angle deg", c.angle(), 180.0 / PI),
+        ("gain %", c.gain(), 100.0),
+    ];
+    let summary: Vec<Vec<String>> = stats
+        .iter()
+        .filter(|(_, s, _)| s.count > 0)
+        .map(|(n, s, f)| {
+            vec![
+                n.to_string(),
+                format!("{:.3}", s.mean * f),
+                format!("{:.3}", s.rms * f),
+                format!("{:.3}", s.max * f),
+                s.count.to_string(),
+            ]
+        })
+        .collect();
+    println!("summary:");
+    table(
+        &["error", "mean", "RMS", "max", "n"].map(String::from),
+        &summary,
+    );
+    if let Some(o) = output {
+        let header: Vec<String> = ["name", "position", "angle", "gain"]
+            .map(String::from)
+            .to_vec();
+        let lines: Vec<Vec<String>> = c
+            .errors
+            .iter()
+            .map(|e| {
+                vec![
+                    e.name.clone(),
+                    fmt_num(e.position),
+                    fmt_num(e.angle.unwrap_or(f64::NAN)),
+                    fmt_num(e.gain.unwrap_or(f64::NAN)),
+                ]
+            })
+            .collect();
+        io::write_table(o, &header, &lines)?;
+        println!("wrote {} (SI: m, rad, relative)", o.display());
     }
     Ok(())
 }

@@ -100,6 +100,54 @@ enum Command {
         #[arg(short, long)]
         output: PathBuf,
     },
+    /// Localize magnetic dipoles (phantom coils) with a calibrated or nominal array geometry.
+    Localize {
+        /// Sensor geometry: calibration.tsv, or channels.tsv with its nominal geometry (needs --gain).
+        #[arg(long)]
+        sensors: PathBuf,
+        /// Phantom data: one row per channel, one column per source (V).
+        #[arg(long)]
+        phantom: PathBuf,
+        /// Gain for every channel (V/T); required with channels.tsv, overrides calibrated gains.
+        #[arg(long)]
+        gain: Option<f64>,
+        /// Report a source as not localized when its goodness of fit is below this (0..1).
+        #[arg(long, default_value_t = 0.0)]
+        min_gof: f64,
+        /// Channels to leave out, comma-separated.
+        #[arg(long, value_delimiter = ',')]
+        exclude: Vec<String>,
+        /// Refit without the worst channel while its residual exceeds K times the RMS residual.
+        #[arg(long, value_name = "K")]
+        reject_outliers: Option<f64>,
+        /// Output (dipoles.tsv).
+        #[arg(short, long)]
+        output: PathBuf,
+    },
+    /// Position, orientation and gain errors of an estimate against a reference (calibration,
+    /// channels or dipole tables), optionally after Umeyama alignment.
+    Compare {
+        /// The estimate.
+        estimated: PathBuf,
+        /// The reference.
+        reference: PathBuf,
+        /// Align the estimate to the reference first.
+        #[arg(long, value_enum, default_value_t = AlignArg::None)]
+        align: AlignArg,
+        /// Also write the per-record errors (SI units).
+        #[arg(short, long)]
+        output: Option<PathBuf>,
+    },
+}
+
+#[derive(Clone, Copy, Debug, ValueEnum)]
+enum AlignArg {
+    /// Compare as given.
+    None,
+    /// Rotation and translation (Umeyama).
+    Rigid,
+    /// Rotation, translation and scale.
+    Similarity,
 }
 
 #[derive(Clone, Copy, Debug, ValueEnum)]
@@ -197,6 +245,36 @@ fn main() -> ExitCode {
             positions: positions.as_deref(),
             output: &output,
         }),
+        Command::Localize {
+            sensors,
+            phantom,
+            gain,
+            min_gof,
+            exclude,
+            reject_outliers,
+            output,
+        } => commands::localize(commands::LocalizeArgs {
+            sensors: &sensors,
+            phantom: &phantom,
+            gain,
+            min_gof,
+            exclude: &exclude,
+            reject_outliers,
+            output: &output,
+        }),
+        Command::Compare {
+            estimated,
+            reference,
+            align,
+            output,
+        } => {
+            let alignment = match align {
+                AlignArg::None => coilcal::compare::Alignment::None,
+                AlignArg::Rigid => coilcal::compare::Alignment::Rigid,
+                AlignArg::Similarity => coilcal::compare::Alignment::Similarity,
+            };
+            commands::compare(&estimated, &reference, alignment, output.as_deref())
+        }
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -27,11 +27,13 @@
 //! - [`calibrate`]: first-order estimate (Eqs. 5–6), Levenberg–Marquardt fit (Eq. 2), uncertainty.
 //! - [`align`]: Umeyama rigid and similarity alignment of estimated to known geometry.
 //! - [`dipole`]: magnetic-dipole localization (phantom validation).
+//! - [`compare`]: position, orientation and gain errors against a reference, after alignment.
 //! - [`sim`]: Biot–Savart sources and simulated labs for synthetic experiments.
 //! - [`io`]: the file formats of `FORMATS.md`.
 
 pub mod align;
 pub mod calibrate;
+pub mod compare;
 pub mod currents;
 pub mod dipole;
 pub mod error;

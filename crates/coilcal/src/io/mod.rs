@@ -16,6 +16,7 @@
 //! what was found, what was expected, and usually what to do about it.
 
 mod atomic;
+mod dipoles;
 mod model_json;
 mod tables;
 mod tsv;
@@ -24,6 +25,7 @@ use std::fmt;
 use std::path::{Path, PathBuf};
 
 pub use atomic::write_atomic;
+pub use dipoles::{read_dipoles, write_dipoles, DipoleRow};
 pub use model_json::{read_model, write_model, ModelFile, ModelFitInfo, MODEL_BASIS, MODEL_FORMAT};
 pub use tables::{
     read_calibration, read_channels, read_excitations, read_mapping, read_points, read_responses,

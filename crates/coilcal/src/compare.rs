@@ -1,0 +1,249 @@
+//! Comparison of estimated geometry with a reference: per-record position, orientation and gain errors,
+//! optionally after aligning the estimate to the reference ([`crate::align::umeyama`]).
+//!
+//! Records are matched by name. With alignment, the transform T (rigid, or with a scale) that best
+//! maps the estimated positions onto the reference ones is found first, then
+//!
+//! - position error ‖T(r̂) − r‖ (m),
+//! - orientation error ∠(R n̂, n) (rad), R the rotation of T,
+//! - gain error |ĝ − g| / g (relative),
+//!
+//! as in the paper's Sec. 3.4, where the OPM positions were aligned to the CAD model with the
+//! Umeyama algorithm before the distances were taken.
+
+use crate::align::{umeyama, Similarity};
+use crate::{Error, Vec3};
+
+/// One record to compare: a channel (position, axis, gain) or a dipole (position, moment as `axis`
+/// direction and its magnitude as `gain`).
+#[derive(Clone, Debug)]
+pub struct Record {
+    /// Channel or source name.
+    pub name: String,
+    /// Position (m).
+    pub position: Vec3,
+    /// Unit direction (sensitive axis or moment direction), if known.
+    pub axis: Option<Vec3>,
+    /// Gain (V/T) or moment magnitude (A m²), if known.
+    pub gain: Option<f64>,
+}
+
+/// How to align the estimate to the reference before comparing.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Alignment {
+    /// Compare in the given frames.
+    None,
+    /// Rotation and translation.
+    Rigid,
+    /// Rotation, translation and a common scale.
+    Similarity,
+}
+
+/// The errors of one matched record.
+#[derive(Clone, Debug)]
+pub struct RecordError {
+    /// Record name.
+    pub name: String,
+    /// Position error (m).
+    pub position: f64,
+    /// Orientation error (rad), when both have a direction.
+    pub angle: Option<f64>,
+    /// Relative gain error, when both have a gain.
+    pub gain: Option<f64>,
+}
+
+/// Mean, RMS and largest value of a set of errors.
+#[derive(Clone, Copy, Debug)]
+pub struct Stats {
+    /// Arithmetic mean.
+    pub mean: f64,
+    /// Root mean square.
+    pub rms: f64,
+    /// Largest value.
+    pub max: f64,
+    /// Number of values.
+    pub count: usize,
+}
+
+impl Stats {
+    /// Statistics of `values` (NaN for an empty set).
+    pub fn of(values: impl IntoIterator<Item = f64>) -> Stats {
+        let v: Vec<f64> = values.into_iter().collect();
+        let n = v.len();
+        if n == 0 {
+            return Stats {
+                mean: f64::NAN,
+                rms: f64::NAN,
+                max: f64::NAN,
+                count: 0,
+            };
+        }
+        Stats {
+            mean: v.iter().sum::<f64>() / n as f64,
+            rms: (v.iter().map(|x| x * x).sum::<f64>() / n as f64).sqrt(),
+            max: v.iter().cloned().fold(f64::NEG_INFINITY, f64::max),
+            count: n,
+        }
+    }
+}
+
+/// The result of [`compare`].
+#[derive(Clone, Debug)]
+pub struct Comparison {
+    /// Per matched record, in the order of the estimate.
+    pub errors: Vec<RecordError>,
+    /// The alignment applied (identity for [`Alignment::None`]).
+    pub transform: Similarity,
+    /// Names in the estimate without a reference, and in the reference without an estimate.
+    pub unmatched: (Vec<String>, Vec<String>),
+}
+
+impl Comparison {
+    /// Statistics of the position errors (m).
+    pub fn position(&self) -> Stats {
+        Stats::of(self.errors.iter().map(|e| e.position))
+    }
+    /// Statistics of the orientation errors (rad).
+    pub fn angle(&self) -> Stats {
+        Stats::of(self.errors.iter().filter_map(|e| e.angle))
+    }
+    /// Statistics of the relative gain errors.
+    pub fn gain(&self) -> Stats {
+        Stats::of(self.errors.iter().filter_map(|e| e.gain))
+    }
+}
+
+/// Compares `estimated` with `reference`, matching records by name. Records with a non-finite
+/// position are skipped (failed channels).
+pub fn compare(
+    estimated: &[Record],
+    reference: &[Record],
+    alignment: Alignment,
+) -> Result<Comparison, Error> {
+    let mut pairs = Vec::new();
+    let mut missing_ref = Vec::new();
+    for e in estimated
+        .iter()
+        .filter(|e| e.position.iter().all(|v| v.is_finite()))
+    {
+        match reference.iter().find(|r| r.name == e.name) {
+            Some(r) => pairs.push((e, r)),
+            None => missing_ref.push(e.name.clone()),
+        }
+    }
+    let missing_est: Vec<String> = reference
+        .iter()
+        .filter(|r| !estimated.iter().any(|e| e.name == r.name))
+        .map(|r| r.name.clone())
+        .collect();
+    if pairs.is_empty() {
+        return Err(Error::Inconsistent(
+            "no record of the estimate has a reference of the same name (names must match exactly)"
+                .into(),
+        ));
+    }
+    let transform = match alignment {
+        Alignment::None => Similarity::identity(),
+        Alignment::Rigid | Alignment::Similarity => {
+            let src: Vec<Vec3> = pairs.iter().map(|(e, _)| e.position).collect();
+            let dst: Vec<Vec3> = pairs.iter().map(|(_, r)| r.position).collect();
+            umeyama(&src, &dst, alignment == Alignment::Similarity)?
+        }
+    };
+    let errors = pairs
+        .iter()
+        .map(|(e, r)| RecordError {
+            name: e.name.clone(),
+            position: (transform.apply(&e.position) - r.position).norm(),
+            angle: match (e.axis, r.axis) {
+                (Some(a), Some(b)) if a.iter().chain(b.iter()).all(|v| v.is_finite()) => Some(
+                    transform
+                        .rotate(&a)
+                        .normalize()
+                        .dot(&b.normalize())
+                        .clamp(-1.0, 1.0)
+                        .acos(),
+                ),
+                _ => None,
+            },
+            gain: match (e.gain, r.gain) {
+                (Some(a), Some(b)) if a.is_finite() && b.is_finite() && b != 0.0 => {
+                    Some((a - b).abs() / b.abs())
+                }
+                _ => None,
+            },
+        })
+        .collect();
+    Ok(Comparison {
+        errors,
+        transform,
+        unmatched: (missing_ref, missing_est),
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use nalgebra::{Rotation3, Vector3};
+
+    fn rec(name: &str, p: Vec3, n: Vec3, g: f64) -> Record {
+        Record {
+            name: name.into(),
+            position: p,
+            axis: Some(n),
+            gain: Some(g),
+        }
+    }
+
+    #[test]
+    fn rigid_alignment_removes_a_frame_change_and_keeps_real_errors() {
+        let rot = *Rotation3::from_axis_angle(&Vector3::y_axis(), 0.3).matrix();
+        let t = Vec3::new(0.1, -0.2, 0.05);
+        let pts = [
+            Vec3::new(0.0, 0.0, 0.0),
+            Vec3::new(0.05, 0.0, 0.0),
+            Vec3::new(0.0, 0.04, 0.0),
+            Vec3::new(0.0, 0.0, 0.03),
+        ];
+        let reference: Vec<Record> = pts
+            .iter()
+            .enumerate()
+            .map(|(i, p)| rec(&format!("c{i}"), *p, Vec3::x(), 1.0))
+            .collect();
+        // The estimate: the same geometry in another frame, with a 2 % gain error on one channel.
+        let estimated: Vec<Record> = pts
+            .iter()
+            .enumerate()
+            .map(|(i, p)| {
+                rec(
+                    &format!("c{i}"),
+                    rot * p + t,
+                    rot * Vec3::x(),
+                    if i == 2 { 1.02 } else { 1.0 },
+                )
+            })
+            .collect();
+        let c = compare(&estimated, &reference, Alignment::Rigid).unwrap();
+        assert!(c.position().max < 1e-12 && c.angle().max < 1e-7);
+        assert!((c.gain().max - 0.02).abs() < 1e-12);
+        let raw = compare(&estimated, &reference, Alignment::None).unwrap();
+        assert!(raw.position().mean > 0.05);
+    }
+
+    #[test]
+    fn unmatched_names_are_reported_and_failed_records_skipped() {
+        let reference = vec![
+            rec("a", Vec3::zeros(), Vec3::z(), 1.0),
+            rec("b", Vec3::x(), Vec3::z(), 1.0),
+        ];
+        let estimated = vec![
+            rec("a", Vec3::zeros(), Vec3::z(), 1.0),
+            rec("c", Vec3::repeat(f64::NAN), Vec3::z(), 1.0),
+            rec("d", Vec3::y(), Vec3::z(), 1.0),
+        ];
+        let c = compare(&estimated, &reference, Alignment::None).unwrap();
+        assert_eq!(c.errors.len(), 1);
+        assert_eq!(c.unmatched, (vec!["d".to_string()], vec!["b".to_string()]));
+        assert!(compare(&estimated[1..], &reference, Alignment::None).is_err());
+    }
+}

@@ -1,0 +1,102 @@
+//! `dipoles.tsv`: localized sources, `source x y z mx my mz gof` (m, A m², 0..1), plus an optional
+//! `sd_pos` column (one-sigma position uncertainty, m, RMS over axes).
+
+use std::path::Path;
+
+use super::tsv::{fmt_num, write_table, Table};
+use super::FileError;
+use crate::Vec3;
+
+/// One localized (or true) source.
+#[derive(Clone, Debug, PartialEq)]
+pub struct DipoleRow {
+    /// Source name, as in phantom.tsv.
+    pub source: String,
+    /// Position (m).
+    pub position: Vec3,
+    /// Moment (A m²).
+    pub moment: Vec3,
+    /// Goodness of fit, 1 − ‖y − ŷ‖²/‖y‖².
+    pub gof: f64,
+    /// One-sigma position uncertainty (m), NaN if unknown.
+    pub sd_pos: f64,
+}
+
+/// Writes dipoles.tsv (NaN as n/a).
+pub fn write_dipoles(path: &Path, rows: &[DipoleRow]) -> Result<(), FileError> {
+    let header: Vec<String> = ["source", "x", "y", "z", "mx", "my", "mz", "gof", "sd_pos"]
+        .iter()
+        .map(|s| s.to_string())
+        .collect();
+    let lines: Vec<Vec<String>> = rows
+        .iter()
+        .map(|r| {
+            let mut line = vec![r.source.clone()];
+            line.extend(
+                r.position
+                    .iter()
+                    .chain(r.moment.iter())
+                    .map(|v| fmt_num(*v)),
+            );
+            line.push(fmt_num(r.gof));
+            line.push(fmt_num(r.sd_pos));
+            line
+        })
+        .collect();
+    write_table(path, &header, &lines)
+}
+
+/// Reads dipoles.tsv; `gof` and `sd_pos` are optional (NaN when absent or n/a).
+pub fn read_dipoles(path: &Path) -> Result<Vec<DipoleRow>, FileError> {
+    let t = Table::read(path)?;
+    let c = t.require_all(&["source", "x", "y", "z", "mx", "my", "mz"])?;
+    let names = t.unique_names(c[0], "source")?;
+    let gof = t.column("gof");
+    let sd = t.column("sd_pos");
+    let opt = |row: usize, col: Option<usize>| -> Result<f64, FileError> {
+        Ok(match col {
+            Some(col) => t.optional_number(row, col)?.unwrap_or(f64::NAN),
+            None => f64::NAN,
+        })
+    };
+    names
+        .into_iter()
+        .enumerate()
+        .map(|(row, source)| {
+            let n = |i: usize| t.number(row, c[i]);
+            Ok(DipoleRow {
+                source,
+                position: Vec3::new(n(1)?, n(2)?, n(3)?),
+                moment: Vec3::new(n(4)?, n(5)?, n(6)?),
+                gof: opt(row, gof)?,
+                sd_pos: opt(row, sd)?,
+            })
+        })
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn round_trip_and_missing_columns() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("dipoles.tsv");
+        let rows = vec![DipoleRow {
+            source: "d1".into(),
+            position: Vec3::new(0.01, -0.02, 1.5e-5),
+            moment: Vec3::new(1e-7, 0.0, -3e-7),
+            gof: 0.999,
+            sd_pos: f64::NAN,
+        }];
+        write_dipoles(&p, &rows).unwrap();
+        let back = read_dipoles(&p).unwrap();
+        assert_eq!(back[0].position, rows[0].position);
+        assert_eq!(back[0].moment, rows[0].moment);
+        assert!(back[0].sd_pos.is_nan());
+        std::fs::write(&p, "source\tx\ty\tz\nd1\t0\t0\t0\n").unwrap();
+        let err = read_dipoles(&p).unwrap_err().to_string();
+        assert!(err.contains("mx"), "{err}");
+    }
+}
