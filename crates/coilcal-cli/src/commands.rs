@@ -258,6 +258,7 @@ pub struct CalibrateArgs<'a> {
     pub channels: Option<&'a Path>,
     pub joint: bool,
     pub first_order_only: bool,
+    pub keep_all_excitations: bool,
     pub positions: Option<&'a Path>,
     pub output: &'a Path,
 }
@@ -306,9 +307,26 @@ pub fn calibrate(args: CalibrateArgs) -> Result<()> {
         ..Default::default()
     };
     let started = std::time::Instant::now();
-    let results =
-        calibrate::calibrate(&model, &assembled.excitations, &assembled.channels, &params);
+    let robust = calibrate::RobustParams {
+        max_excluded: if args.keep_all_excitations { 0 } else { 3 },
+        ..Default::default()
+    };
+    let calibration = calibrate::calibrate_robust(
+        &model,
+        &assembled.excitations,
+        &assembled.channels,
+        &params,
+        &robust,
+    );
     let elapsed = started.elapsed();
+    for x in &calibration.excluded {
+        eprintln!(
+            "warning: excitation {} looks broken and was left out: in the median channel its residual is {:.0} times \
+             the channel's typical residual; check that coil's connector and drive (--keep-all-excitations keeps it)",
+            x.name, x.score
+        );
+    }
+    let results = calibration.results;
     let rows: Vec<CalibrationRow> = results
         .iter()
         .map(|r| CalibrationRow {

@@ -93,6 +93,9 @@ enum Command {
         /// How far to go.
         #[arg(long, value_enum, default_value_t = StageArg::Full)]
         stage: StageArg,
+        /// Keep excitations whose residuals say they are broken (by default up to 3 are left out).
+        #[arg(long)]
+        keep_all_excitations: bool,
         /// Also write the result as positions.tsv for MNE-Python (name Px Py Pz Ox Oy Oz).
         #[arg(long)]
         positions: Option<PathBuf>,
@@ -233,6 +236,7 @@ fn main() -> ExitCode {
             channels,
             separate,
             stage,
+            keep_all_excitations,
             positions,
             output,
         } => commands::calibrate(commands::CalibrateArgs {
@@ -242,6 +246,7 @@ fn main() -> ExitCode {
             channels: channels.as_deref(),
             joint: !separate,
             first_order_only: matches!(stage, StageArg::FirstOrder),
+            keep_all_excitations,
             positions: positions.as_deref(),
             output: &output,
         }),

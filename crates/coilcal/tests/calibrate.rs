@@ -344,3 +344,58 @@ fn fit_jacobian_matches_finite_differences() {
     let scale = analytic.abs().max();
     assert!((analytic - numeric).abs().max() < 1e-6 * scale);
 }
+
+#[test]
+fn a_broken_coil_is_found_excluded_and_the_errors_stay_within_twice_the_clean_ones() {
+    use calibrate::{calibrate_robust, RobustParams};
+    let coils = CoilSet::demo();
+    let (model, exc, truth, clean) = biot_savart_setup(&coils, 50);
+    // Noise on every response, so that the clean errors are not zero.
+    let mut rng = lab::rng(51);
+    let noisy: Vec<Channel> = clean
+        .iter()
+        .map(|c| {
+            let mut c = c.clone();
+            for r in &mut c.responses {
+                r.value += r.value.abs().max(1e-3)
+                    * 1e-4
+                    * rng.sample::<f64, _>(rand_distr::StandardNormal);
+            }
+            c
+        })
+        .collect();
+    let params = CalibrateParams::default();
+    let clean_run = calibrate_robust(&model, &exc, &noisy, &params, &RobustParams::default());
+    assert!(clean_run.excluded.is_empty(), "{:?}", clean_run.excluded);
+    // Coil 3's connector is broken: its responses are noise of the size of a real response.
+    let broken: Vec<Channel> = noisy
+        .iter()
+        .map(|c| {
+            let mut c = c.clone();
+            let typical =
+                c.responses.iter().map(|r| r.value.abs()).sum::<f64>() / c.responses.len() as f64;
+            for r in c.responses.iter_mut().filter(|r| r.excitation == 3) {
+                r.value = typical * rng.sample::<f64, _>(rand_distr::StandardNormal);
+            }
+            c
+        })
+        .collect();
+    let plain = calibrate::calibrate(&model, &exc, &broken, &params);
+    let robust = calibrate_robust(&model, &exc, &broken, &params, &RobustParams::default());
+    assert_eq!(robust.excluded.len(), 1, "{:?}", robust.excluded);
+    assert_eq!(robust.excluded[0].name, exc[3].name);
+    let e_clean = rms(errors(&clean_run.results, &truth).iter().map(|x| x.0));
+    let e_robust = rms(errors(&robust.results, &truth).iter().map(|x| x.0));
+    let e_plain = rms(plain
+        .iter()
+        .zip(&truth)
+        .map(|(r, t)| (r.position - t.position).norm()));
+    assert!(
+        e_robust <= 2.0 * e_clean,
+        "robust {e_robust} clean {e_clean}"
+    );
+    assert!(
+        e_plain > 5.0 * e_robust,
+        "without exclusion {e_plain} vs {e_robust}"
+    );
+}

@@ -13,14 +13,17 @@
 //!    excitation the channels have ([`fit`]), and the covariance of the result.
 //!
 //! A group that fails gets a status and the others go on. Groups are independent and run in parallel.
+//! [`calibrate_robust`] adds the detection and exclusion of broken excitations ([`robust`]).
 
 pub mod first_order;
 pub mod fit;
 mod inputs;
+pub mod robust;
 
 pub use first_order::FirstOrderParams;
 pub use fit::LmParams;
 pub use inputs::{assemble, Assembled};
+pub use robust::{calibrate_robust, Calibration, RobustParams};
 
 use rayon::prelude::*;
 
