@@ -17,6 +17,13 @@ use rayon::prelude::*;
 
 use crate::report::{percent, sci, table};
 
+/// Whether to check that positions are metres and fields T/A (`--no-unit-check` turns it off).
+pub static UNIT_CHECK: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(true);
+
+fn unit_check() -> bool {
+    UNIT_CHECK.load(std::sync::atomic::Ordering::Relaxed)
+}
+
 /// A misuse of the command line that clap cannot see (exit code 2).
 #[derive(Debug, thiserror::Error)]
 #[error("{0}")]
@@ -107,6 +114,9 @@ pub fn fit_model(
         })?),
     };
     let mapping = io::read_mapping(mapping_path)?;
+    if unit_check() {
+        io::units::check_mapping(mapping_path, &mapping)?;
+    }
     let origin = origin.map(|o| Vec3::new(o[0], o[1], o[2]));
     let lmax = if let Some(l) = fixed {
         l
@@ -197,7 +207,13 @@ pub fn currents(
     let model = load_model(model_path)?;
     let components = currents::parse_components(components, model.lmax())?;
     let (points, where_) = match mapping {
-        Some(p) => (io::read_mapping(p)?.positions, "the mapped points"),
+        Some(p) => {
+            let positions = io::read_mapping(p)?.positions;
+            if unit_check() {
+                io::units::check_positions(p, "reading positions", &positions)?;
+            }
+            (positions, "the mapped points")
+        }
         None => (
             currents::sphere_points(&model.origin, model.reference_radius, 2000),
             "the sphere bounding the mapped points",
@@ -259,6 +275,7 @@ pub struct CalibrateArgs<'a> {
     pub joint: bool,
     pub first_order_only: bool,
     pub keep_all_excitations: bool,
+    pub max_model_nrmse: f64,
     pub positions: Option<&'a Path>,
     pub output: &'a Path,
 }
@@ -276,10 +293,35 @@ pub fn calibrate(args: CalibrateArgs) -> Result<()> {
             return Err(UsageError("--positions and -o name the same file".into()).into());
         }
     }
-    let model = load_model(args.model)?;
+    let model_file = io::read_model(args.model)?;
+    let poor: Vec<String> = model_file
+        .coils
+        .iter()
+        .zip(&model_file.fit.nrmse)
+        .filter(|(_, e)| e.is_nan() || **e > args.max_model_nrmse)
+        .map(|(c, e)| format!("{c} ({:.2} %)", e * 100.0))
+        .collect();
+    if !poor.is_empty() {
+        return Err(UsageError(format!(
+            "{}: the models of {} fit their mapping worse than --max-model-nrmse {} %: {}; a poor model gives a \
+             wrong calibration that looks right. Refit with another --lmax (try --lmax auto), check the mapping \
+             of those coils, or raise --max-model-nrmse if you accept it",
+            args.model.display(),
+            poor.len(),
+            args.max_model_nrmse * 100.0,
+            poor.join(", ")
+        ))
+        .into());
+    }
+    let model =
+        Model::from_file(&model_file).with_context(|| format!("in {}", args.model.display()))?;
     let responses = io::read_responses(args.responses)?;
     let excitations = args.excitations.map(io::read_excitations).transpose()?;
     let channels = args.channels.map(io::read_channels).transpose()?;
+    if let (Some(path), Some(chs), true) = (args.channels, &channels, unit_check()) {
+        let nominal: Vec<Vec3> = chs.iter().filter_map(|c| c.nominal_position).collect();
+        io::units::check_positions(path, "nominal channel positions", &nominal)?;
+    }
     let assembled = calibrate::assemble(
         &model,
         &responses,
@@ -509,6 +551,10 @@ pub struct LocalizeArgs<'a> {
 pub fn localize(args: LocalizeArgs) -> Result<()> {
     check_output(args.output, &[args.sensors, args.phantom])?;
     let sensors = read_sensors(args.sensors, args.gain)?;
+    if unit_check() {
+        let points: Vec<Vec3> = sensors.iter().map(|(_, s)| s.position).collect();
+        io::units::check_positions(args.sensors, "sensor positions", &points)?;
+    }
     let phantom = io::read_responses(args.phantom)?;
     for name in args.exclude {
         if !sensors.iter().any(|(n, _)| n == name) {

@@ -207,7 +207,8 @@ fn render<F: Figure>(dir: &Path, name: &str, size: (u32, u32), fig: &F) -> Resul
     {
         let root = BitMapBackend::new(&png, size).into_drawing_area();
         root.fill(&WHITE).ctx("background")?;
-        fig.draw(&root).with_context(|| format!("drawing {}", png.display()))?;
+        fig.draw(&root)
+            .with_context(|| format!("drawing {}", png.display()))?;
         root.present()
             .ctx("PNG")
             .with_context(|| format!("writing {}", png.display()))?;
@@ -215,7 +216,8 @@ fn render<F: Figure>(dir: &Path, name: &str, size: (u32, u32), fig: &F) -> Resul
     {
         let root = SVGBackend::new(&svg, size).into_drawing_area();
         root.fill(&WHITE).ctx("background")?;
-        fig.draw(&root).with_context(|| format!("drawing {}", svg.display()))?;
+        fig.draw(&root)
+            .with_context(|| format!("drawing {}", svg.display()))?;
         root.present()
             .ctx("SVG")
             .with_context(|| format!("writing {}", svg.display()))?;
@@ -234,7 +236,7 @@ fn bold(size: f64) -> TextStyle<'static> {
 /// Sizes of the label areas and the margin of every chart (pixels).
 const MARGIN: u32 = 10;
 const XLAB: u32 = 50;
-const YLAB: u32 = 72;
+const YLAB: u32 = 64;
 
 fn chart_builder<'a, 'b, DB: DrawingBackend>(area: &'a Area<DB>) -> ChartBuilder<'a, 'b, DB> {
     let mut b = ChartBuilder::on(area);
@@ -258,17 +260,17 @@ fn titled<DB: DrawingBackend>(area: &Area<DB>, title: &str, size: f64) -> Result
     area.titled(title, bold(size)).ctx("title")
 }
 
-/// Writes "no data" in the middle of a chart.
-fn no_data<DB: DrawingBackend>(chart: &mut Chart2<'_, DB>) -> Result<()> {
-    let (xr, yr) = (chart.x_range(), chart.y_range());
-    let at = ((xr.start + xr.end) / 2.0, (yr.start + yr.end) / 2.0);
-    chart
-        .draw_series(std::iter::once(Text::new(
-            "no data",
-            at,
-            font(20).color(&GREY_C).pos(Pos::new(HPos::Center, VPos::Center)),
-        )))
-        .ctx("no-data note")?;
+/// Writes "no data" in the middle of an area.
+fn no_data<DB: DrawingBackend>(area: &Area<DB>) -> Result<()> {
+    let (w, h) = area.dim_in_pixel();
+    area.draw(&Text::new(
+        "no data",
+        (w as i32 / 2, h as i32 / 2),
+        font(20.0)
+            .color(&GREY_C)
+            .pos(Pos::new(HPos::Center, VPos::Center)),
+    ))
+    .ctx("no-data note")?;
     Ok(())
 }
 
@@ -314,8 +316,16 @@ fn value_range(values: &[f64], include_zero: bool, pad: f64) -> (f64, f64) {
     };
     let (lo, hi) = widen(lo, hi, 1.0);
     let p = (hi - lo) * pad;
-    let lo = if include_zero && lo >= 0.0 { lo } else { lo - p };
-    let hi = if include_zero && hi <= 0.0 { hi } else { hi + p };
+    let lo = if include_zero && lo >= 0.0 {
+        lo
+    } else {
+        lo - p
+    };
+    let hi = if include_zero && hi <= 0.0 {
+        hi
+    } else {
+        hi + p
+    };
     (lo, hi)
 }
 
@@ -423,12 +433,20 @@ impl Bins {
             None => (0.0, 1.0),
             Some((lo, hi)) => (lo.min(0.0), hi.max(0.0)),
         };
-        let (lo, hi) = widen(lo, hi, 1.0);
+        if widen(lo, hi, 1.0) != (lo, hi) {
+            // All values equal (and zero): nine bins over ±1, the value centred.
+            let c = (lo + hi) / 2.0;
+            return Bins {
+                lo: c - 1.125,
+                width: 0.25,
+                n: 9,
+            };
+        }
         let target = (2.0 * (v.len() as f64).sqrt().ceil()).clamp(6.0, 24.0);
         let width = nice_step((hi - lo) / target);
         let start = (lo / width).floor() * width;
-        let n = (((hi - start) / width).ceil() as usize).clamp(1, 400);
-        // A value exactly at the upper edge falls into the last bin.
+        // Bins are [a, b); the maximum gets a bin even when it sits on an edge.
+        let n = (((hi - start) / width).floor() as usize + 1).clamp(1, 400);
         Bins {
             lo: start,
             width,
@@ -444,7 +462,11 @@ impl Bins {
         let mut c = vec![0u32; self.n];
         for v in values.iter().filter(|v| v.is_finite()) {
             let i = ((v - self.lo) / self.width).floor();
-            let i = if i < 0.0 { 0 } else { (i as usize).min(self.n - 1) };
+            let i = if i < 0.0 {
+                0
+            } else {
+                (i as usize).min(self.n - 1)
+            };
             c[i] += 1;
         }
         c
@@ -479,16 +501,19 @@ struct HistSet<'a> {
 /// With one set the mean is written next to its line, otherwise in a legend.
 fn hist_panel<DB: DrawingBackend>(
     area: &Area<DB>,
-    title: &str,
+    title: Option<&str>,
     xlabel: &str,
     unit: &str,
     bins: Bins,
     sets: &[HistSet<'_>],
 ) -> Result<()> {
-    let area = titled(area, title, 18.0)?;
+    let area = match title {
+        Some(t) => titled(area, t, 18.0)?,
+        None => area.clone(),
+    };
     let counts: Vec<Vec<u32>> = sets.iter().map(|s| bins.counts(&s.values)).collect();
     let cmax = counts.iter().flatten().copied().max().unwrap_or(0);
-    let ytop = (f64::from(cmax) * 1.18).ceil().max(f64::from(cmax) + 1.0);
+    let ytop = (f64::from(cmax) * 1.35).ceil().max(f64::from(cmax) + 1.0);
     let mut chart = chart_builder(&area)
         .build_cartesian_2d(bins.lo..bins.hi(), 0.0..ytop)
         .ctx("histogram axes")?;
@@ -512,8 +537,11 @@ fn hist_panel<DB: DrawingBackend>(
         .axis_desc_style(font(17.0))
         .draw()
         .ctx("histogram mesh")?;
-    if sets.iter().all(|s| finite(s.values.iter().copied()).is_empty()) {
-        return no_data(&mut chart);
+    if sets
+        .iter()
+        .all(|s| finite(s.values.iter().copied()).is_empty())
+    {
+        return no_data(&area);
     }
     let nsets = sets.len().max(1) as f64;
     let sub = bins.width * 0.9 / nsets;
@@ -529,7 +557,7 @@ fn hist_panel<DB: DrawingBackend>(
             .ctx("histogram bars")?;
         if let Some(m) = mean(&set.values) {
             if sets.len() > 1 {
-                series.label(format!("{} (mean {} {unit})", set.label, fmt_num(m)));
+                series.label(format!("{} (mean {})", set.label, with_unit(m, unit)));
                 let col = set.colour;
                 series.legend(move |(x, y)| {
                     Rectangle::new([(x, y - 6), (x + 18, y + 6)], col.mix(0.75).filled())
@@ -545,12 +573,16 @@ fn hist_panel<DB: DrawingBackend>(
                 .ctx("mean line")?;
             if sets.len() == 1 {
                 let right = m > bins.lo + 0.62 * (bins.hi() - bins.lo);
-                let (dx, h) = if right { (-6, HPos::Right) } else { (6, HPos::Left) };
+                let (dx, h) = if right {
+                    (-6, HPos::Right)
+                } else {
+                    (6, HPos::Left)
+                };
                 chart
                     .draw_series(std::iter::once(
                         EmptyElement::at((m, ytop))
                             + Text::new(
-                                format!("mean {} {unit}", fmt_num(m)),
+                                format!("mean {}", with_unit(m, unit)),
                                 (dx, 4),
                                 font(16.0).pos(Pos::new(h, VPos::Top)),
                             ),
@@ -570,6 +602,15 @@ fn hist_panel<DB: DrawingBackend>(
             .ctx("legend")?;
     }
     Ok(())
+}
+
+/// A value with its unit ("0.81 %", "0.12°").
+fn with_unit(v: f64, unit: &str) -> String {
+    match unit {
+        "" => fmt_num(v),
+        "°" => format!("{}°", fmt_num(v)),
+        _ => format!("{} {unit}", fmt_num(v)),
+    }
 }
 
 /// Axis tick label without trailing noise ("0.30000000004" → "0.3").
@@ -605,7 +646,7 @@ fn spectrum_panel<DB: DrawingBackend>(
     let (ylo, yhi) = match min_max(&positive) {
         None => (1e-6, 1.0),
         Some((lo, hi)) => {
-            let lo = lo.max(hi * 1e-8) * 0.5;
+            let lo = lo.max(hi * 1e-8).min(hi * 1e-3) * 0.5;
             (10f64.powf(lo.log10().floor()), hi * 6.0)
         }
     };
@@ -642,7 +683,7 @@ fn spectrum_panel<DB: DrawingBackend>(
         }))
         .ctx("degree separators")?;
     if positive.is_empty() {
-        return no_data(&mut chart);
+        return no_data(&area);
     }
     let bar = |k: usize| {
         let (l, m) = degree_order(k);
@@ -683,10 +724,7 @@ fn spectrum_panel<DB: DrawingBackend>(
                 .draw_series(std::iter::once(
                     EmptyElement::at((lmax as f64 + 0.5, yhi))
                         + Text::new(
-                            format!(
-                                "wanted (l, m) = ({l}, {m}): {:.1} % of energy",
-                                100.0 * v
-                            ),
+                            format!("wanted (l, m) = ({l}, {m}): {:.1} % of energy", 100.0 * v),
                             (-8, 6),
                             font(16.0).pos(Pos::new(HPos::Right, VPos::Top)),
                         ),
@@ -697,28 +735,38 @@ fn spectrum_panel<DB: DrawingBackend>(
     Ok(())
 }
 
-/// Bar chart with one labelled bar per coil; `highlight` gets another colour.
+/// Bar chart with one labelled bar per coil; the bar of `highlight` gets
+/// another colour and, with `show_mean`, a dashed line marks the mean.
 fn coil_bar_panel<DB: DrawingBackend>(
     area: &Area<DB>,
     title: &str,
     ylabel: &str,
+    unit: &str,
     bars: &[(String, f64)],
     highlight: Option<&str>,
+    show_mean: bool,
 ) -> Result<()> {
     let area = titled(area, title, 18.0)?;
-    let n = bars.len().max(1) as i32;
+    let n = bars.len().max(1);
     let values = finite(bars.iter().map(|b| b.1));
     let (ylo, yhi) = value_range(&values, true, 0.1);
+    // Headroom for the notes above the bars.
+    let yhi = if show_mean || highlight.is_some() {
+        yhi + 0.15 * (yhi - ylo)
+    } else {
+        yhi
+    };
     let names: Vec<String> = bars.iter().map(|b| b.0.clone()).collect();
     let (pw, _) = plot_size(&area);
     let longest = names.iter().map(|s| s.chars().count()).max().unwrap_or(1);
-    let rotate = longest as f64 * 8.5 > pw / f64::from(n) * 0.95;
+    let rotate = longest as f64 * 8.5 > pw / n as f64 * 0.95;
     let mut builder = chart_builder(&area);
     if rotate {
         builder.x_label_area_size(XLAB + (longest as u32 * 8).min(90));
     }
+    let xr = (-0.5, n as f64 - 0.5);
     let mut chart = builder
-        .build_cartesian_2d((0..n).into_segmented(), ylo..yhi)
+        .build_cartesian_2d(xr.0..xr.1, ylo..yhi)
         .ctx("bar axes")?;
     let label_style = if rotate {
         font(14.0).transform(FontTransform::Rotate90)
@@ -730,10 +778,14 @@ fn coil_bar_panel<DB: DrawingBackend>(
         .disable_x_mesh()
         .bold_line_style(BLACK.mix(0.12))
         .light_line_style(TRANSPARENT)
-        .x_labels(n as usize + 1)
-        .x_label_formatter(&|v| match v {
-            SegmentValue::CenterOf(i) => names.get(*i as usize).cloned().unwrap_or_default(),
-            _ => String::new(),
+        .x_labels(n + 1)
+        .x_label_formatter(&|v| {
+            let r = v.round();
+            if (v - r).abs() < 1e-6 && r >= 0.0 {
+                names.get(r as usize).cloned().unwrap_or_default()
+            } else {
+                String::new()
+            }
         })
         .x_label_style(label_style)
         .y_label_style(font(15.0))
@@ -744,7 +796,7 @@ fn coil_bar_panel<DB: DrawingBackend>(
         .draw()
         .ctx("bar mesh")?;
     if values.is_empty() {
-        return no_data(&mut chart);
+        return no_data(&area);
     }
     chart
         .draw_series(
@@ -752,28 +804,57 @@ fn coil_bar_panel<DB: DrawingBackend>(
                 .enumerate()
                 .filter(|(_, b)| b.1.is_finite())
                 .map(|(i, (name, v))| {
-                    let i = i as i32;
                     let c = if Some(name.as_str()) == highlight {
                         VERMILION_C
                     } else {
                         BLUE_C
                     };
-                    let mut r = Rectangle::new(
-                        [(SegmentValue::Exact(i), 0.0), (SegmentValue::Exact(i + 1), *v)],
-                        c.filled(),
-                    );
-                    r.set_margin(0, 0, 3, 3);
-                    r
+                    let x = i as f64;
+                    Rectangle::new([(x - 0.38, 0.0), (x + 0.38, *v)], c.filled())
                 }),
         )
         .ctx("bars")?;
     if ylo < 0.0 {
         chart
             .draw_series(std::iter::once(PathElement::new(
-                vec![(SegmentValue::Exact(0), 0.0), (SegmentValue::Exact(n), 0.0)],
+                vec![(xr.0, 0.0), (xr.1, 0.0)],
                 BLACK.stroke_width(1),
             )))
             .ctx("zero line")?;
+    }
+    if let Some(h) = highlight.filter(|h| names.iter().any(|n| n == h)) {
+        chart
+            .draw_series(std::iter::once(
+                EmptyElement::at((xr.0, yhi))
+                    + Text::new(
+                        format!("orange: coil {h}"),
+                        (8, 6),
+                        font(15.0)
+                            .color(&VERMILION_C)
+                            .pos(Pos::new(HPos::Left, VPos::Top)),
+                    ),
+            ))
+            .ctx("highlight note")?;
+    }
+    if let (true, Some(m)) = (show_mean, mean(&values)) {
+        chart
+            .draw_series(DashedLineSeries::new(
+                [(xr.0, m), (xr.1, m)],
+                9,
+                6,
+                BLACK.mix(0.7).stroke_width(2),
+            ))
+            .ctx("mean line")?;
+        chart
+            .draw_series(std::iter::once(
+                EmptyElement::at((xr.1, yhi))
+                    + Text::new(
+                        format!("mean {} (dashed)", with_unit(m, unit)),
+                        (-8, 6),
+                        font(15.0).pos(Pos::new(HPos::Right, VPos::Top)),
+                    ),
+            ))
+            .ctx("mean label")?;
     }
     Ok(())
 }
@@ -844,14 +925,21 @@ fn arrow_paths((ux, uy): (f64, f64), len: f64) -> Vec<Vec<(i32, i32)>> {
     let px = |x: f64, y: f64| (x.round() as i32, y.round() as i32);
     vec![
         vec![px(0.0, 0.0), px(dx, dy)],
-        vec![px(dx + h1.0, dy + h1.1), px(dx, dy), px(dx + h2.0, dy + h2.1)],
+        vec![
+            px(dx + h1.0, dy + h1.1),
+            px(dx, dy),
+            px(dx + h2.0, dy + h2.1),
+        ],
     ]
 }
+
+/// An arrow: base point (data) and projected direction.
+type Arrow2 = ((f64, f64), (f64, f64));
 
 /// Draws arrows (pixel-sized) at data points.
 fn draw_arrows<DB: DrawingBackend>(
     chart: &mut Chart2<'_, DB>,
-    items: &[((f64, f64), (f64, f64))],
+    items: &[Arrow2],
     len: f64,
     style: ShapeStyle,
 ) -> Result<()> {
@@ -920,15 +1008,21 @@ fn legend_row<DB: DrawingBackend>(area: &Area<DB>, items: &[(Mark, &str)]) -> Re
                 area.draw(&Circle::new(c, 5, col.filled())).ctx("legend")?;
             }
             Mark::Cross(col) => {
-                area.draw(&Cross::new(c, 5, col.stroke_width(2))).ctx("legend")?;
+                area.draw(&Cross::new(c, 5, col.stroke_width(2)))
+                    .ctx("legend")?;
             }
             Mark::Diamond(col) => {
-                area.draw(&(EmptyElement::at(c) + PathElement::new(diamond(7), col.stroke_width(2))))
-                    .ctx("legend")?;
+                area.draw(
+                    &(EmptyElement::at(c) + PathElement::new(diamond(7), col.stroke_width(2))),
+                )
+                .ctx("legend")?;
             }
             Mark::Square(col) => {
-                area.draw(&Rectangle::new([(c.0 - 5, c.1 - 5), (c.0 + 5, c.1 + 5)], col.filled()))
-                    .ctx("legend")?;
+                area.draw(&Rectangle::new(
+                    [(c.0 - 5, c.1 - 5), (c.0 + 5, c.1 + 5)],
+                    col.filled(),
+                ))
+                .ctx("legend")?;
                 area.draw(&Rectangle::new(
                     [(c.0 - 5, c.1 - 5), (c.0 + 5, c.1 + 5)],
                     BLACK.stroke_width(1),
@@ -963,7 +1057,11 @@ fn legend_row<DB: DrawingBackend>(area: &Area<DB>, items: &[(Mark, &str)]) -> Re
 
 impl Figure for Fig2 {
     fn draw<DB: DrawingBackend>(&self, root: &Area<DB>) -> Result<()> {
-        let root = titled(root, "Vector-spherical-harmonic models of the coil fields", 22.0)?;
+        let root = titled(
+            root,
+            "Vector-spherical-harmonic models of the coil fields",
+            22.0,
+        )?;
         let (top, bottom) = root.split_vertically(root.dim_in_pixel().1 / 2);
         let (left, right) = bottom.split_horizontally(bottom.dim_in_pixel().0 * 11 / 20);
         spectrum_panel(
@@ -974,7 +1072,9 @@ impl Figure for Fig2 {
             None,
         )?;
         let ncoils = self.nrmse.len();
-        let mean_title = if ncoils > 0 {
+        let mean_title = if ncoils == 1 {
+            "Mean VSH spectrum (1 coil)".to_string()
+        } else if ncoils > 0 {
             format!("Mean VSH spectrum over {ncoils} coils")
         } else {
             "Mean VSH spectrum over the coils".to_string()
@@ -989,8 +1089,10 @@ impl Figure for Fig2 {
             &right,
             "Normalized RMS error of the fits",
             "nRMSE (%)",
+            "%",
             &bars,
             Some(&self.coil),
+            true,
         )
     }
 }
@@ -1001,7 +1103,11 @@ impl Figure for Fig2 {
 
 impl Figure for Fig3 {
     fn draw<DB: DrawingBackend>(&self, root: &Area<DB>) -> Result<()> {
-        let root = titled(root, "Coil currents producing selected VSH components", 22.0)?;
+        let root = titled(
+            root,
+            "Coil currents producing selected VSH components",
+            22.0,
+        )?;
         let rows = root.split_evenly((2, 1));
         for (row, ex) in rows.iter().zip([&self.homogeneous, &self.gradient]) {
             let (left, right) = row.split_horizontally(row.dim_in_pixel().0 * 9 / 20);
@@ -1022,8 +1128,10 @@ impl Figure for Fig3 {
                 &left,
                 &format!("{}: coil currents", ex.name),
                 "current (mA)",
+                "mA",
                 &bars,
                 None,
+                false,
             )?;
             spectrum_panel(
                 &right,
@@ -1045,36 +1153,52 @@ struct Fig4<'a>(&'a [StageErrors]);
 
 impl Figure for Fig4<'_> {
     fn draw<DB: DrawingBackend>(&self, root: &Area<DB>) -> Result<()> {
-        let root = titled(root, "Fluxgate calibration errors per estimation stage", 22.0)?;
+        let root = titled(
+            root,
+            "Fluxgate calibration errors per estimation stage",
+            22.0,
+        )?;
         let stages = self.0;
         if stages.is_empty() {
             root.draw(&Text::new(
                 "no stages",
-                (root.dim_in_pixel().0 as i32 / 2, root.dim_in_pixel().1 as i32 / 2),
+                (
+                    root.dim_in_pixel().0 as i32 / 2,
+                    root.dim_in_pixel().1 as i32 / 2,
+                ),
                 font(20.0).pos(Pos::new(HPos::Center, VPos::Center)),
             ))
             .ctx("no-data note")?;
             return Ok(());
         }
         type Pick = fn(&StageErrors) -> &Vec<f64>;
-        let rows: [(&str, &str, &str, Pick); 3] = [
-            ("gain", "gain error (%)", "%", |s| &s.gain_pct),
-            ("orientation", "orientation error (°)", "°", |s| &s.angle_deg),
-            ("position", "position error (mm)", "mm", |s| &s.position_mm),
+        let rows: [(&str, &str, Pick); 3] = [
+            ("gain error (%)", "%", |s| &s.gain_pct),
+            ("orientation error (°)", "°", |s| &s.angle_deg),
+            ("position error (mm)", "mm", |s| &s.position_mm),
         ];
-        let cells = root.split_evenly((3, stages.len()));
-        for (r, (what, xlabel, unit, pick)) in rows.iter().enumerate() {
-            let all: Vec<f64> = stages.iter().flat_map(|s| pick(s).iter().copied()).collect();
+        let (header, grid) = root.split_vertically(30);
+        let columns = header.split_evenly((1, stages.len()));
+        for (col, stage) in columns.iter().zip(stages) {
+            let (w, h) = col.dim_in_pixel();
+            col.draw(&Text::new(
+                stage.stage.clone(),
+                (w as i32 / 2, h as i32 / 2),
+                bold(18.0).pos(Pos::new(HPos::Center, VPos::Center)),
+            ))
+            .ctx("stage title")?;
+        }
+        let cells = grid.split_evenly((3, stages.len()));
+        for (r, (xlabel, unit, pick)) in rows.iter().enumerate() {
+            let all: Vec<f64> = stages
+                .iter()
+                .flat_map(|s| pick(s).iter().copied())
+                .collect();
             let bins = Bins::for_values(&all);
             for (c, stage) in stages.iter().enumerate() {
-                let title = if r == 0 {
-                    format!("{}: {what}", stage.stage)
-                } else {
-                    format!("{what}")
-                };
                 hist_panel(
                     &cells[r * stages.len() + c],
-                    &title,
+                    None,
                     xlabel,
                     unit,
                     bins,
@@ -1129,18 +1253,32 @@ impl Figure for Fig5 {
             let area = titled(cell, &format!("Positions and orientations, {name}"), 18.0)?;
             let mut chart = projection_chart(&area, *axes, &all)?;
             if all.is_empty() {
-                no_data(&mut chart)?;
+                no_data(&area)?;
                 continue;
             }
             let p2 = |p: &[f64; 3]| (p[axes.0], p[axes.1]);
-            let arrows = |set: &[([f64; 3], [f64; 3])]| -> Vec<((f64, f64), (f64, f64))> {
+            let arrows = |set: &[([f64; 3], [f64; 3])]| -> Vec<Arrow2> {
                 set.iter().map(|(p, a)| (p2(p), p2(a))).collect()
             };
-            draw_arrows(&mut chart, &arrows(&cad), 26.0, RED_C.mix(0.6).stroke_width(1))?;
-            draw_arrows(&mut chart, &arrows(&separate), 26.0, GREEN_C.stroke_width(1))?;
+            draw_arrows(
+                &mut chart,
+                &arrows(&cad),
+                26.0,
+                RED_C.mix(0.6).stroke_width(1),
+            )?;
+            draw_arrows(
+                &mut chart,
+                &arrows(&separate),
+                26.0,
+                GREEN_C.stroke_width(1),
+            )?;
             draw_arrows(&mut chart, &arrows(&joint), 26.0, BLUE_C.stroke_width(2))?;
             chart
-                .draw_series(joint.iter().map(|(p, _)| Circle::new(p2(p), 4, BLUE_C.filled())))
+                .draw_series(
+                    joint
+                        .iter()
+                        .map(|(p, _)| Circle::new(p2(p), 4, BLUE_C.filled())),
+                )
                 .ctx("joint positions")?;
             chart
                 .draw_series(
@@ -1158,7 +1296,7 @@ impl Figure for Fig5 {
         let bins = Bins::for_values(&self.cad_distance_mm);
         hist_panel(
             &cells[3],
-            "Joint fit vs CAD: sensor position distance",
+            Some("Joint fit vs CAD: sensor position distance"),
             "distance (mm)",
             "mm",
             bins,
@@ -1184,7 +1322,11 @@ fn viridis(t: f64) -> RGBColor {
         (94.0, 201.0, 98.0),
         (253.0, 231.0, 37.0),
     ];
-    let t = if t.is_finite() { t.clamp(0.0, 1.0) } else { 0.0 };
+    let t = if t.is_finite() {
+        t.clamp(0.0, 1.0)
+    } else {
+        0.0
+    };
     let x = t * (STOPS.len() - 1) as f64;
     let i = (x.floor() as usize).min(STOPS.len() - 2);
     let f = x - i as f64;
@@ -1241,8 +1383,8 @@ impl Figure for Fig6 {
         let (h, _) = (root.dim_in_pixel().1, ());
         let (views, bottom) = root.split_vertically(h * 3 / 5);
         let w = views.dim_in_pixel().0;
-        let (views, cbar) = views.split_horizontally(w - 110);
-        let (top_view, side_view) = views.split_horizontally((w - 110) / 2);
+        let (views, cbar) = views.split_horizontally(w.saturating_sub(120));
+        let (top_view, side_view) = views.split_horizontally(w.saturating_sub(120) / 2);
         for (area, axes, name) in [
             (&top_view, (0usize, 1usize), "Top view (x–y)"),
             (&side_view, (0, 2), "Side view (x–z)"),
@@ -1250,14 +1392,14 @@ impl Figure for Fig6 {
             let area = titled(area, name, 18.0)?;
             let mut chart = projection_chart(&area, axes, &all)?;
             if all.is_empty() {
-                no_data(&mut chart)?;
+                no_data(&area)?;
                 continue;
             }
             let p2 = |p: [f64; 3]| {
                 let p = mm(p);
                 (p[axes.0], p[axes.1])
             };
-            let arrows = |set: &[Dipole3d]| -> Vec<((f64, f64), (f64, f64))> {
+            let arrows = |set: &[Dipole3d]| -> Vec<Arrow2> {
                 set.iter()
                     .filter(|d| is_finite3(&d.position))
                     .map(|d| {
@@ -1266,8 +1408,18 @@ impl Figure for Fig6 {
                     })
                     .collect()
             };
-            draw_arrows(&mut chart, &arrows(&self.truth), 30.0, RED_C.stroke_width(2))?;
-            draw_arrows(&mut chart, &arrows(&self.calibrated), 30.0, BLACK.stroke_width(2))?;
+            draw_arrows(
+                &mut chart,
+                &arrows(&self.truth),
+                30.0,
+                RED_C.stroke_width(2),
+            )?;
+            draw_arrows(
+                &mut chart,
+                &arrows(&self.calibrated),
+                30.0,
+                BLACK.stroke_width(2),
+            )?;
             chart
                 .draw_series(
                     self.truth
@@ -1313,10 +1465,10 @@ impl Figure for Fig6 {
         let cbar = titled(&cbar, " ", 18.0)?;
         let mut chart = ChartBuilder::on(&cbar)
             .margin(MARGIN)
-            .margin_left(4)
-            .margin_right(36)
+            .margin_left(14)
+            .margin_right(10)
             .x_label_area_size(XLAB)
-            .y_label_area_size(50)
+            .set_label_area_size(LabelAreaPosition::Right, 62)
             .build_cartesian_2d(0.0..1.0, 0.0..emax)
             .ctx("colour bar axes")?;
         chart
@@ -1342,7 +1494,7 @@ impl Figure for Fig6 {
         let bins = Bins::for_values(&finite(err_cal.iter().chain(&err_cad).copied()));
         hist_panel(
             &bottom,
-            "Dipole position errors",
+            Some("Dipole position errors"),
             "position error (mm)",
             "mm",
             bins,

@@ -96,10 +96,9 @@ fn write_table(out: &mut String, table: &ReportTable) {
 /// A number, optionally with a unit or a range ("0.8 %", "1.1–5.7 mm", "-3e-4").
 fn looks_numeric(cell: &str) -> bool {
     let c = cell.trim();
-    c.chars()
-        .next()
-        .is_some_and(|ch| ch.is_ascii_digit() || ((ch == '-' || ch == '+' || ch == '−') && c.len() > 1))
-        && c.chars().filter(|ch| ch.is_alphabetic()).count() <= 3
+    c.chars().next().is_some_and(|ch| {
+        ch.is_ascii_digit() || ((ch == '-' || ch == '+' || ch == '−') && c.len() > 1)
+    }) && c.chars().filter(|ch| ch.is_alphabetic()).count() <= 3
 }
 
 fn inline_figure(path: &Path) -> Result<String> {
@@ -155,8 +154,7 @@ fn escape(s: &str) -> String {
 
 /// Standard base64 (RFC 4648) with padding.
 fn base64(bytes: &[u8]) -> String {
-    const ALPHABET: &[u8; 64] =
-        b"ABCDEFGHIJKLMNOPQRSTUVWXYZabcdefghijklmnopqrstuvwxyz0123456789+/";
+    const ALPHABET: &[u8; 64] = b"ABCDEFGHIJKLMNOPQRSTUVWXYZabcdefghijklmnopqrstuvwxyz0123456789+/";
     let mut out = String::with_capacity(bytes.len().div_ceil(3) * 4);
     for chunk in bytes.chunks(3) {
         let b = [

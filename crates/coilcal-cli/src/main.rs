@@ -15,6 +15,9 @@ use clap::{Parser, Subcommand, ValueEnum};
 #[derive(Parser, Debug)]
 #[command(name = "coilcal", version, about, long_about = None)]
 struct Cli {
+    /// Skip the checks that positions are in metres and coil fields in T/A.
+    #[arg(long, global = true)]
+    no_unit_check: bool,
     #[command(subcommand)]
     command: Command,
 }
@@ -93,6 +96,9 @@ enum Command {
         /// How far to go.
         #[arg(long, value_enum, default_value_t = StageArg::Full)]
         stage: StageArg,
+        /// Refuse coil models whose fit to the mapping is worse than this nRMSE (fraction).
+        #[arg(long, default_value_t = 0.05)]
+        max_model_nrmse: f64,
         /// Keep excitations whose residuals say they are broken (by default up to 3 are left out).
         #[arg(long)]
         keep_all_excitations: bool,
@@ -200,6 +206,7 @@ fn exit_code(err: &anyhow::Error) -> u8 {
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
+    commands::UNIT_CHECK.store(!cli.no_unit_check, std::sync::atomic::Ordering::Relaxed);
     let result = match cli.command {
         Command::Basis {
             points,
@@ -237,6 +244,7 @@ fn main() -> ExitCode {
             separate,
             stage,
             keep_all_excitations,
+            max_model_nrmse,
             positions,
             output,
         } => commands::calibrate(commands::CalibrateArgs {
@@ -247,6 +255,7 @@ fn main() -> ExitCode {
             joint: !separate,
             first_order_only: matches!(stage, StageArg::FirstOrder),
             keep_all_excitations,
+            max_model_nrmse,
             positions: positions.as_deref(),
             output: &output,
         }),

@@ -20,6 +20,7 @@ mod dipoles;
 mod model_json;
 mod tables;
 mod tsv;
+pub mod units;
 
 use std::fmt;
 use std::path::{Path, PathBuf};
