@@ -769,7 +769,9 @@ fn coil_bar_panel<DB: DrawingBackend>(
         .build_cartesian_2d(xr.0..xr.1, ylo..yhi)
         .ctx("bar axes")?;
     let label_style = if rotate {
-        font(14.0).transform(FontTransform::Rotate90)
+        font(14.0)
+            .transform(FontTransform::Rotate90)
+            .pos(Pos::new(HPos::Left, VPos::Center))
     } else {
         font(14.0)
     };
@@ -781,13 +783,13 @@ fn coil_bar_panel<DB: DrawingBackend>(
         .x_labels(n + 1)
         .x_label_formatter(&|v| {
             let r = v.round();
-            if (v - r).abs() < 1e-6 && r >= 0.0 {
-                names.get(r as usize).cloned().unwrap_or_default()
-            } else {
+            if rotate || (v - r).abs() > 1e-6 || r < 0.0 {
                 String::new()
+            } else {
+                names.get(r as usize).cloned().unwrap_or_default()
             }
         })
-        .x_label_style(label_style)
+        .x_label_style(label_style.clone())
         .y_label_style(font(15.0))
         .y_label_formatter(&|v| fmt_axis(*v))
         .x_desc("coil")
@@ -795,6 +797,15 @@ fn coil_bar_panel<DB: DrawingBackend>(
         .axis_desc_style(font(17.0))
         .draw()
         .ctx("bar mesh")?;
+    if rotate {
+        // Plotters misplaces rotated tick labels; draw them below the axis.
+        chart
+            .draw_series(names.iter().enumerate().map(|(i, name)| {
+                EmptyElement::at((i as f64, ylo))
+                    + Text::new(name.clone(), (0, 8), label_style.clone())
+            }))
+            .ctx("coil labels")?;
+    }
     if values.is_empty() {
         return no_data(&area);
     }
@@ -1537,6 +1548,73 @@ mod tests {
         assert_eq!(b.counts(&[2.0, 2.0, 2.0]).iter().sum::<u32>(), 3);
         let b = Bins::for_values(&[0.0]);
         assert!(b.lo < 0.0 && b.hi() > 0.0);
+    }
+
+    #[test]
+    fn draws_every_figure_from_empty_and_degenerate_data() {
+        let dir = std::env::temp_dir().join(format!("coilcal-figures-{}", std::process::id()));
+        let empty = || Excitation {
+            name: "none".into(),
+            currents: vec![],
+            spectrum: vec![],
+            wanted: 3,
+        };
+        let f2 = Fig2 {
+            coil: "c".into(),
+            spectrum: vec![],
+            mean_spectrum: vec![0.0, f64::NAN],
+            lmax: 0,
+            nrmse: vec![("c".into(), 0.01)],
+        };
+        let f3 = Fig3 {
+            coils: vec![],
+            homogeneous: empty(),
+            gradient: Excitation {
+                currents: vec![f64::INFINITY, 1.0],
+                spectrum: vec![1.0],
+                ..empty()
+            },
+            lmax: 2,
+        };
+        let stage = StageErrors {
+            stage: "s".into(),
+            gain_pct: vec![1.0; 4],
+            angle_deg: vec![],
+            position_mm: vec![0.0, f64::NAN],
+        };
+        let ch = || Channel3d {
+            position: [0.01, 0.0, 0.0],
+            axis: [0.0, 0.0, 0.0],
+        };
+        let f5 = Fig5 {
+            joint: vec![ch()],
+            separate: vec![],
+            cad: vec![ch()],
+            cad_distance_mm: vec![],
+        };
+        let d = || Dipole3d {
+            position: [0.0; 3],
+            moment: [0.0, 0.0, 1.0],
+        };
+        let f6 = Fig6 {
+            truth: vec![d(), d()],
+            calibrated: vec![d()],
+            cad: vec![],
+        };
+        let mut files = fig2_models(&dir, &f2).unwrap();
+        files.extend(fig3_currents(&dir, &f3).unwrap());
+        files.extend(fig4_stages(&dir, &[]).unwrap());
+        files.extend(fig4_stages(&dir, &[stage]).unwrap());
+        files.extend(fig5_sensors(&dir, &f5).unwrap());
+        files.extend(fig6_phantom(&dir, &f6).unwrap());
+        for f in &files {
+            assert!(
+                std::fs::metadata(f).unwrap().len() > 1000,
+                "{}",
+                f.display()
+            );
+        }
+        std::fs::remove_dir_all(&dir).unwrap();
     }
 
     #[test]

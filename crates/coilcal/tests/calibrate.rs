@@ -399,3 +399,46 @@ fn a_broken_coil_is_found_excluded_and_the_errors_stay_within_twice_the_clean_on
         "without exclusion {e_plain} vs {e_robust}"
     );
 }
+
+#[test]
+fn dead_stuck_clipped_and_sparse_channels_are_isolated_not_fatal() {
+    let model = synthetic_model(60);
+    let exc = excitations(&model);
+    let truth = lab::random_channels(8, 1, &model.origin, 0.07, 1e5, 61);
+    let mut channels = channels_from(&model, &exc, &truth, 0.0, 62);
+    channels[0].responses.iter_mut().for_each(|r| r.value = 0.0); // dead
+    channels[1]
+        .responses
+        .iter_mut()
+        .for_each(|r| r.value = 0.37); // stuck
+    let peak = channels[2]
+        .responses
+        .iter()
+        .map(|r| r.value.abs())
+        .fold(0.0, f64::max)
+        * 0.3;
+    channels[2]
+        .responses
+        .iter_mut()
+        .for_each(|r| r.value = r.value.clamp(-peak, peak)); // clipped
+    channels[3].responses.truncate(5); // too few
+    channels[4].responses.retain(|r| r.excitation % 4 != 0); // a few n/a: still fine
+    let results = calibrate::calibrate(&model, &exc, &channels, &CalibrateParams::default());
+    for (i, word) in [(0, "zero"), (1, "stuck"), (2, "clipped"), (3, "at least 6")] {
+        assert_eq!(
+            results[i].status,
+            calibrate::Status::BadInput,
+            "channel {i}"
+        );
+        assert!(
+            results[i].message.as_deref().unwrap().contains(word),
+            "{:?}",
+            results[i].message
+        );
+        assert!(results[i].position.x.is_nan());
+    }
+    for (r, t) in results[4..].iter().zip(&truth[4..]) {
+        assert_eq!(r.status, calibrate::Status::Ok, "{:?}", r.message);
+        assert!((r.position - t.position).norm() < 1e-7);
+    }
+}

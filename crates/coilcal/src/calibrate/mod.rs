@@ -287,26 +287,14 @@ fn calibrate_group(
     let mut active = Vec::new();
     for (i, c) in channels.iter().enumerate() {
         let usable: Vec<&Response> = c.responses.iter().filter(|r| r.value.is_finite()).collect();
-        if c.excluded {
-            results[i] = Some(ChannelResult::failed(
-                c,
-                Status::Excluded,
-                "marked bad in channels.tsv".into(),
-            ));
-        } else if usable.len() < 6 {
-            results[i] = Some(ChannelResult::failed(
-                c,
-                Status::BadInput,
-                format!("{} usable responses; at least 6 are needed for 3 position and 3 gain parameters", usable.len()),
-            ));
-        } else if usable.iter().all(|r| r.value == 0.0) {
-            results[i] = Some(ChannelResult::failed(
-                c,
-                Status::BadInput,
-                "every response is zero (dead channel?)".into(),
-            ));
+        let status = if c.excluded {
+            Some((Status::Excluded, "marked bad in channels.tsv".to_string()))
         } else {
-            active.push(i);
+            channel_fault(&usable).map(|why| (Status::BadInput, why))
+        };
+        match status {
+            Some((status, why)) => results[i] = Some(ChannelResult::failed(c, status, why)),
+            None => active.push(i),
         }
     }
     if active.is_empty() {
@@ -503,6 +491,35 @@ fn calibrate_group(
         .into_iter()
         .map(|r| r.expect("every channel has a status"))
         .collect()
+}
+
+/// Why a channel's responses cannot be calibrated, if they cannot: too few, all zero (dead), all the
+/// same value (stuck), or several at one largest magnitude (clipped by a saturated output stage).
+fn channel_fault(usable: &[&Response]) -> Option<String> {
+    if usable.len() < 6 {
+        return Some(format!(
+            "{} usable responses; at least 6 are needed for 3 position and 3 gain parameters",
+            usable.len()
+        ));
+    }
+    if usable.iter().all(|r| r.value == 0.0) {
+        return Some("every response is zero (dead channel?)".into());
+    }
+    let first = usable[0].value;
+    if usable.iter().all(|r| r.value == first) {
+        return Some(format!("every response is {first} (stuck output?)"));
+    }
+    let peak = usable.iter().map(|r| r.value.abs()).fold(0.0, f64::max);
+    let at_peak = usable
+        .iter()
+        .filter(|r| (r.value.abs() - peak).abs() <= 1e-9 * peak)
+        .count();
+    if at_peak >= 3 {
+        return Some(format!(
+            "{at_peak} responses have the same largest magnitude {peak:e} (clipped: saturated output?)"
+        ));
+    }
+    None
 }
 
 /// The gain vector along the nominal axis that best fits the responses at the nominal position.
