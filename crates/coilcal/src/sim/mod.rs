@@ -2,3 +2,4 @@
 
 pub mod biot_savart;
 pub mod lab;
+pub mod paper;
