@@ -267,6 +267,22 @@ pub fn currents(
     Ok(())
 }
 
+/// The calibration.tsv row of a channel's result.
+pub fn calibration_row(r: &calibrate::ChannelResult) -> CalibrationRow {
+    CalibrationRow {
+        channel: r.channel.clone(),
+        sensor: r.sensor.clone(),
+        position: r.position,
+        axis: r.axis(),
+        gain: r.gain(),
+        sd_pos: r.sd_pos,
+        sd_angle: r.sd_angle,
+        sd_gain: r.sd_gain,
+        rel_residual: r.rel_residual,
+        status: r.status.as_str().to_string(),
+    }
+}
+
 pub struct CalibrateArgs<'a> {
     pub model: &'a Path,
     pub responses: &'a Path,
@@ -369,21 +385,7 @@ pub fn calibrate(args: CalibrateArgs) -> Result<()> {
         );
     }
     let results = calibration.results;
-    let rows: Vec<CalibrationRow> = results
-        .iter()
-        .map(|r| CalibrationRow {
-            channel: r.channel.clone(),
-            sensor: r.sensor.clone(),
-            position: r.position,
-            axis: r.axis(),
-            gain: r.gain(),
-            sd_pos: r.sd_pos,
-            sd_angle: r.sd_angle,
-            sd_gain: r.sd_gain,
-            rel_residual: r.rel_residual,
-            status: r.status.as_str().to_string(),
-        })
-        .collect();
+    let rows: Vec<CalibrationRow> = results.iter().map(calibration_row).collect();
     let ok = results.iter().filter(|r| r.status == Status::Ok).count();
     println!(
         "calibrated {ok} of {} channels ({}, {}) in {:.1} ms",
@@ -545,6 +547,7 @@ pub struct LocalizeArgs<'a> {
     pub min_gof: f64,
     pub exclude: &'a [String],
     pub reject_outliers: Option<f64>,
+    pub region: Option<&'a [f64]>,
     pub output: &'a Path,
 }
 
@@ -582,6 +585,19 @@ pub fn localize(args: LocalizeArgs) -> Result<()> {
         .iter()
         .map(|(n, _)| !args.exclude.contains(n))
         .collect();
+    let region = match args.region {
+        None => dipole::SearchRegion::SensorBox { margin: 0.05 },
+        Some(b) => {
+            let (min, max) = (Vec3::new(b[0], b[1], b[2]), Vec3::new(b[3], b[4], b[5]));
+            if (0..3).any(|k| min[k].is_nan() || max[k].is_nan() || min[k] >= max[k]) {
+                return Err(UsageError(format!(
+                    "--region {b:?}: each minimum must be below its maximum (m)"
+                ))
+                .into());
+            }
+            dipole::SearchRegion::Box { min, max }
+        }
+    };
     let fits: Vec<(String, SourceFit)> = phantom
         .excitations
         .par_iter()
@@ -594,6 +610,7 @@ pub fn localize(args: LocalizeArgs) -> Result<()> {
             let mut params = DipoleParams {
                 mask: Some(mask.clone()),
                 min_gof: args.min_gof,
+                region,
                 ..Default::default()
             };
             let mut rejected = Vec::new();
@@ -834,5 +851,28 @@ pub fn compare(
         io::write_table(o, &header, &lines)?;
         println!("wrote {} (SI: m, rad, relative)", o.display());
     }
+    Ok(())
+}
+
+pub fn simulate(
+    config: Option<&Path>,
+    seed: Option<u64>,
+    excitations: Option<&Path>,
+    output: &Path,
+) -> Result<()> {
+    let config = crate::demo::load_config(config, seed)?;
+    let exc = excitations.map(io::read_excitations).transpose()?;
+    let lab = coilcal::sim::paper::PaperLab::new(&config)?;
+    lab.write_dataset(output, exc.as_ref())?;
+    println!(
+        "simulated the paper's lab (seed {}): {} coils, {} mapping readings, {} OPM and {} fluxgate channels, {} phantom dipoles",
+        config.seed,
+        lab.coils.names.len(),
+        lab.mapping.positions.len(),
+        lab.opm.len(),
+        lab.fluxgate.len(),
+        lab.phantom.len()
+    );
+    println!("wrote the dataset to {}", output.display());
     Ok(())
 }

@@ -4,6 +4,9 @@
 //! (0 success, 1 a computation that failed, 2 bad input or options).
 
 mod commands;
+mod demo;
+mod figures;
+mod html;
 mod report;
 
 use std::path::PathBuf;
@@ -126,6 +129,10 @@ enum Command {
         /// Channels to leave out, comma-separated.
         #[arg(long, value_delimiter = ',')]
         exclude: Vec<String>,
+        /// Search box for the grid search, xmin,ymin,zmin,xmax,ymax,zmax (m); default: the sensors'
+        /// bounding box grown by 5 cm. Restrict it to the side of the array the sources are on.
+        #[arg(long, value_delimiter = ',', num_args = 6)]
+        region: Option<Vec<f64>>,
         /// Refit without the worst channel while its residual exceeds K times the RMS residual.
         #[arg(long, value_name = "K")]
         reject_outliers: Option<f64>,
@@ -147,6 +154,43 @@ enum Command {
         #[arg(short, long)]
         output: Option<PathBuf>,
     },
+    /// Run the paper's whole experiment on the simulated lab: models, excitations, fluxgate validation,
+    /// OPM calibration, phantom localization; figures and report.html.
+    Demo {
+        /// Output folder.
+        #[arg(short, long, default_value = "coilcal-demo")]
+        output: PathBuf,
+        /// Lab configuration (TOML; see `coilcal simulate` and the dataset's config.toml).
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// Random seed (overrides the configuration's).
+        #[arg(long)]
+        seed: Option<u64>,
+    },
+    /// Simulate the paper's lab and write a dataset folder in the FORMATS.md layout.
+    Simulate {
+        /// The lab to simulate.
+        #[arg(long, value_enum, default_value_t = PresetArg::Paper)]
+        preset: PresetArg,
+        /// Lab configuration (TOML); every key defaults to the preset.
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// Random seed (overrides the configuration's).
+        #[arg(long)]
+        seed: Option<u64>,
+        /// Also simulate the responses to these excitations (from `coilcal currents`).
+        #[arg(long)]
+        excitations: Option<PathBuf>,
+        /// Output folder.
+        #[arg(short, long)]
+        output: PathBuf,
+    },
+}
+
+#[derive(Clone, Copy, Debug, ValueEnum)]
+enum PresetArg {
+    /// The experiment of Iivanainen et al. 2022.
+    Paper,
 }
 
 #[derive(Clone, Copy, Debug, ValueEnum)]
@@ -265,6 +309,7 @@ fn main() -> ExitCode {
             gain,
             min_gof,
             exclude,
+            region,
             reject_outliers,
             output,
         } => commands::localize(commands::LocalizeArgs {
@@ -274,6 +319,7 @@ fn main() -> ExitCode {
             min_gof,
             exclude: &exclude,
             reject_outliers,
+            region: region.as_deref(),
             output: &output,
         }),
         Command::Compare {
@@ -289,6 +335,22 @@ fn main() -> ExitCode {
             };
             commands::compare(&estimated, &reference, alignment, output.as_deref())
         }
+        Command::Demo {
+            output,
+            config,
+            seed,
+        } => demo::demo(demo::DemoArgs {
+            output: &output,
+            config: config.as_deref(),
+            seed,
+        }),
+        Command::Simulate {
+            preset: PresetArg::Paper,
+            config,
+            seed,
+            excitations,
+            output,
+        } => commands::simulate(config.as_deref(), seed, excitations.as_deref(), &output),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

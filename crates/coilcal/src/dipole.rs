@@ -233,14 +233,37 @@ pub fn localize(
 ) -> Result<DipoleFit, Error> {
     validate(params)?;
     let prep = Prepared::new(channels, data, params.mask.as_deref())?;
-    let grid = prep.grid(params)?;
-    let problem = DipoleProblem::from_parts(prep.pos, prep.gn, prep.y, grid.position, grid.moment);
-    let (problem, report) = LevenbergMarquardt::new()
-        .with_ftol(params.tolerance)
-        .with_xtol(params.tolerance)
-        .with_gtol(params.tolerance)
-        .with_patience(params.patience)
-        .minimize(problem);
+    let candidates = prep.candidates(params)?;
+    // LM from every candidate; the best final fit wins.
+    let mut best: Option<(
+        DipoleProblem,
+        levenberg_marquardt::MinimizationReport<f64>,
+        GridFit,
+    )> = None;
+    for grid in candidates {
+        let problem = DipoleProblem::from_parts(
+            prep.pos.clone(),
+            prep.gn.clone(),
+            prep.y.clone(),
+            grid.position,
+            grid.moment,
+        );
+        let (problem, report) = LevenbergMarquardt::new()
+            .with_ftol(params.tolerance)
+            .with_xtol(params.tolerance)
+            .with_gtol(params.tolerance)
+            .with_patience(params.patience)
+            .minimize(problem);
+        let r = problem.residual_norm();
+        if r.is_finite() && best.as_ref().is_none_or(|b| r < b.0.residual_norm()) {
+            best = Some((problem, report, grid));
+        }
+    }
+    let Some((problem, report, grid)) = best else {
+        return Err(Error::Numerical(
+            "dipole fit: LM ended at a non-finite point from every start; check the channel geometry".into(),
+        ));
+    };
     let converged = report.termination.was_successful()
         || matches!(
             report.termination,
@@ -426,13 +449,21 @@ impl Prepared {
 
     /// Step 1 of the module docs.
     fn grid(&self, params: &DipoleParams) -> Result<GridFit, Error> {
+        self.candidates(params)?
+            .into_iter()
+            .next()
+            .ok_or_else(|| Error::Numerical("dipole grid search: no candidate".into()))
+    }
+
+    /// The grid search's candidates, best first: the best fine-lattice point around each of the
+    /// [`COARSE_CANDIDATES`] best coarse points (or the single best point of a full fine search).
+    fn candidates(&self, params: &DipoleParams) -> Result<Vec<GridFit>, Error> {
         let (min, max) = self.region(&params.region)?;
         let min_d2 = params.min_sensor_distance.powi(2);
         let fine = Lattice::new(min, max, params.spacing);
         let packed = Packed::new(self);
         let mut points = 0usize;
-        let mut coarse_points = 0usize;
-        let mut best: Option<(f64, Vec3, Vec3)> = None;
+        let mut found: Vec<(f64, Vec3, Vec3)> = Vec::new();
         let mut consider = |r0: Vec3, best: &mut Option<(f64, Vec3, Vec3)>| {
             points += 1;
             if let Some((e, m)) = packed.linear_fit(&r0, min_d2) {
@@ -443,53 +474,62 @@ impl Prepared {
         };
         if params.coarse_spacing <= params.spacing {
             fine.checked_total()?;
+            let mut best = None;
             for idx in fine.indices(fine.full()) {
                 consider(fine.point(idx), &mut best);
             }
+            found.extend(best);
         } else {
             let coarse = Lattice::new(min, max, params.coarse_spacing);
             coarse.checked_total()?;
-            // The three best coarse points, best first.
-            let mut top: Vec<(f64, Vec3)> = Vec::with_capacity(4);
+            // The best coarse points, best first.
+            let mut top: Vec<(f64, Vec3)> = Vec::with_capacity(COARSE_CANDIDATES + 1);
+            let mut coarse_points = 0usize;
             for idx in coarse.indices(coarse.full()) {
                 let r0 = coarse.point(idx);
                 coarse_points += 1;
                 if let Some((e, _)) = packed.linear_fit(&r0, min_d2) {
                     let at = top.iter().position(|t| e > t.0).unwrap_or(top.len());
-                    if at < 3 {
+                    if at < COARSE_CANDIDATES {
                         top.insert(at, (e, r0));
-                        top.truncate(3);
+                        top.truncate(COARSE_CANDIDATES);
                     }
                 }
             }
-            let boxes: Vec<[[usize; 2]; 3]> = top
-                .iter()
-                .map(|(_, c)| fine.around(c, 0.5 * params.coarse_spacing + params.spacing))
-                .collect();
-            for (k, b) in boxes.iter().enumerate() {
-                for idx in fine.indices(*b) {
-                    if boxes[..k].iter().any(|o| Lattice::contains(o, idx)) {
-                        continue;
-                    }
+            for (_, c) in &top {
+                let mut best = None;
+                for idx in
+                    fine.indices(fine.around(c, 0.5 * params.coarse_spacing + params.spacing))
+                {
                     consider(fine.point(idx), &mut best);
                 }
+                found.extend(best);
             }
+            points += coarse_points;
         }
-        let points = points + coarse_points;
-        let Some((explained, position, m)) = best else {
+        if found.is_empty() {
             return Err(Error::Numerical(format!(
                 "dipole grid search: none of {points} lattice points is admissible (all within \
                  min_sensor_distance of a sensor, or the moment is undetermined)"
             )));
-        };
-        Ok(GridFit {
-            position,
-            moment: m / MU0_4PI,
-            gof: explained / self.y_norm2(),
-            points,
-        })
+        }
+        found.sort_by(|a, b| b.0.total_cmp(&a.0));
+        Ok(found
+            .into_iter()
+            .map(|(explained, position, m)| GridFit {
+                position,
+                moment: m / MU0_4PI,
+                gof: explained / self.y_norm2(),
+                points,
+            })
+            .collect())
     }
 }
+
+/// How many coarse-lattice points the grid search refines, each then started from by LM: the fit
+/// landscape of a dipole close to the sensors has several basins, and the best coarse point is not
+/// always in the right one.
+pub const COARSE_CANDIDATES: usize = 6;
 
 /// Lanes of the grid kernel (its loops over channels are written four channels at a time, which the
 /// compiler turns into SIMD code).
@@ -637,10 +677,6 @@ impl Lattice {
             *o = [lo.min(top) as usize, hi.clamp(0.0, top) as usize];
         }
         out
-    }
-
-    fn contains(b: &[[usize; 2]; 3], idx: [usize; 3]) -> bool {
-        (0..3).all(|k| b[k][0] <= idx[k] && idx[k] <= b[k][1])
     }
 
     fn indices(&self, b: [[usize; 2]; 3]) -> impl Iterator<Item = [usize; 3]> {

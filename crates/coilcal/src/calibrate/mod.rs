@@ -121,6 +121,9 @@ pub struct CalibrateParams {
     pub lm: LmParams,
     /// A fitted position further than this many reference radii from the origin is `outside-model`.
     pub max_radius: f64,
+    /// Start from the nominal geometry (when every channel of the group has one) rather than from the
+    /// first-order estimate: to continue from an earlier estimate, or from a trusted CAD model.
+    pub prefer_nominal: bool,
 }
 
 impl Default for CalibrateParams {
@@ -131,6 +134,7 @@ impl Default for CalibrateParams {
             first_order: FirstOrderParams::default(),
             lm: LmParams::default(),
             max_radius: 1.25,
+            prefer_nominal: false,
         }
     }
 }
@@ -339,7 +343,12 @@ fn calibrate_group(
                 .collect()
         })
         .collect();
-    let first = first_order::estimate(low, &model.origin, &params.first_order, &readings);
+    let all_nominal = active.iter().all(|&i| channels[i].nominal.is_some());
+    let first = if params.prefer_nominal && all_nominal {
+        None
+    } else {
+        first_order::estimate(low, &model.origin, &params.first_order, &readings)
+    };
     let (position, gains, start) = match first {
         Some(f) => {
             let start = if f.virtual_excitations {

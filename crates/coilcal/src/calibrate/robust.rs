@@ -8,8 +8,12 @@
 //! z_ce = |y_ce − ŷ_ce| / median_e′ |y_ce′ − ŷ_ce′|,
 //!
 //! the residual in units of the channel's typical residual (robust to the outlier itself), and
-//! Z_e = median_c z_ce over the calibrated channels. An excitation with Z_e above
-//! [`RobustParams::threshold`] is excluded, the worst first, and everything is calibrated again; up to
+//! Z_e = median_c z_ce over the calibrated channels. Standing out is not enough: with low noise the
+//! residuals are the model's own errors, which differ from coil to coil by a factor of ten and more.
+//! So the residual must also be a real part of the response, R_e = median_c |y_ce − ŷ_ce| /
+//! median_c |y_ce| above [`RobustParams::min_relative`] (a broken coil gives R_e ~ 1; a model error
+//! R_e ~ its nRMSE, under 5 % for any model `coilcal calibrate` accepts). An excitation with both above
+//! their thresholds is excluded, the worst Z_e first, and everything is calibrated again; up to
 //! [`RobustParams::max_excluded`] excitations. A single bad channel cannot trigger it (the median over
 //! channels), nor can a single bad response of one channel; those show in that channel's residual.
 //!
@@ -25,6 +29,8 @@ use crate::model::Model;
 pub struct RobustParams {
     /// Z_e above which an excitation counts as broken.
     pub threshold: f64,
+    /// R_e above which an excitation counts as broken.
+    pub min_relative: f64,
     /// Most excitations excluded.
     pub max_excluded: usize,
     /// Least number of calibrated channels for the statistic to be trusted.
@@ -35,6 +41,7 @@ impl Default for RobustParams {
     fn default() -> Self {
         RobustParams {
             threshold: 8.0,
+            min_relative: 0.2,
             max_excluded: 3,
             min_channels: 4,
         }
@@ -72,14 +79,16 @@ fn median(v: &mut [f64]) -> f64 {
     }
 }
 
-/// Z_e for every excitation (NaN where no calibrated channel has it).
+/// (Z_e, R_e) for every excitation (NaN where no calibrated channel has it).
 pub fn excitation_scores(
     model: &Model,
     excitations: &[Excitation],
     channels: &[Channel],
     results: &[ChannelResult],
-) -> Vec<f64> {
+) -> Vec<(f64, f64)> {
     let mut per_exc: Vec<Vec<f64>> = vec![Vec::new(); excitations.len()];
+    let mut abs_res: Vec<Vec<f64>> = vec![Vec::new(); excitations.len()];
+    let mut abs_y: Vec<Vec<f64>> = vec![Vec::new(); excitations.len()];
     for (c, r) in channels.iter().zip(results) {
         if r.status != Status::Ok {
             continue;
@@ -90,16 +99,27 @@ pub fn excitation_scores(
             .filter(|x| x.value.is_finite())
             .map(|x| {
                 let b = model.field(&excitations[x.excitation].beta, &r.position);
+                abs_y[x.excitation].push(x.value.abs());
                 (x.excitation, (x.value - r.gain_vector.dot(&b)).abs())
             })
             .collect();
+        for &(e, v) in &res {
+            abs_res[e].push(v);
+        }
         let mut abs: Vec<f64> = res.iter().map(|x| x.1).collect();
         let typical = median(&mut abs).max(f64::MIN_POSITIVE);
         for (e, v) in res {
             per_exc[e].push(v / typical);
         }
     }
-    per_exc.iter_mut().map(|v| median(v)).collect()
+    (0..excitations.len())
+        .map(|e| {
+            (
+                median(&mut per_exc[e]),
+                median(&mut abs_res[e]) / median(&mut abs_y[e]),
+            )
+        })
+        .collect()
 }
 
 /// [`calibrate`], then the exclusion of broken excitations described in the module doc.
@@ -122,12 +142,11 @@ pub fn calibrate_robust(
         let worst = scores
             .iter()
             .enumerate()
-            .filter(|(_, s)| s.is_finite())
-            .max_by(|a, b| a.1.total_cmp(b.1));
-        let Some((e, &score)) = worst else { break };
-        if score <= robust.threshold {
-            break;
-        }
+            .filter(|(_, (z, rel))| {
+                z.is_finite() && *z > robust.threshold && *rel > robust.min_relative
+            })
+            .max_by(|a, b| a.1 .0.total_cmp(&b.1 .0));
+        let Some((e, &(score, _))) = worst else { break };
         excluded.push(Excluded {
             name: excitations[e].name.clone(),
             score,

@@ -1,0 +1,659 @@
+//! `coilcal demo`: the paper's experiment end to end on the simulated lab, with its figures and a
+//! report. Glue over the library: every number comes from `coilcal::…`, nothing is computed here
+//! that the commands would not compute.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result};
+use coilcal::calibrate::{
+    self, CalibrateParams, Channel, ChannelResult, Excitation, Nominal, Stage, Status,
+};
+use coilcal::compare::{self, Alignment, Comparison, Record};
+use coilcal::currents::{self, CurrentsParams, Design};
+use coilcal::dipole::{self, DipoleParams, SensorChannel};
+use coilcal::io::{self, Excitations};
+use coilcal::model::{self, FitParams, Model};
+use coilcal::sim::lab::TrueChannel;
+use coilcal::sim::paper::{PaperConfig, PaperLab};
+use coilcal::vsh;
+use indicatif::{ProgressBar, ProgressStyle};
+
+use crate::figures::{self, Channel3d, Dipole3d, StageErrors};
+use crate::html::{self, ReportTable};
+use crate::report::table;
+
+/// Options of the demo.
+pub struct DemoArgs<'a> {
+    pub output: &'a Path,
+    pub config: Option<&'a Path>,
+    pub seed: Option<u64>,
+}
+
+/// The lab's configuration from `--config` (TOML) or the paper preset, with `--seed` applied.
+pub fn load_config(config: Option<&Path>, seed: Option<u64>) -> Result<PaperConfig> {
+    let mut c = match config {
+        Some(p) => PaperConfig::from_toml_file(p)?,
+        None => PaperConfig::default(),
+    };
+    if let Some(s) = seed {
+        c.seed = s;
+    }
+    Ok(c)
+}
+
+fn records(results: &[ChannelResult]) -> Vec<Record> {
+    results
+        .iter()
+        .filter(|r| r.status == Status::Ok)
+        .map(|r| Record {
+            name: r.channel.clone(),
+            position: r.position,
+            axis: Some(r.axis()),
+            gain: Some(r.gain()),
+        })
+        .collect()
+}
+
+fn truth_records(truth: &[TrueChannel]) -> Vec<Record> {
+    truth
+        .iter()
+        .map(|t| Record {
+            name: t.name.clone(),
+            position: t.position,
+            axis: Some(t.axis),
+            gain: Some(t.gain),
+        })
+        .collect()
+}
+
+/// Calibration inputs for `responses`, restricted to the excitations `keep` accepts.
+fn channels_for(
+    model: &Model,
+    responses: &io::Responses,
+    excitations: &Excitations,
+    keep: impl Fn(&str) -> bool,
+    start: Option<&[ChannelResult]>,
+) -> Result<(Vec<Excitation>, Vec<Channel>)> {
+    let assembled = calibrate::assemble(model, responses, Some(excitations), None)?;
+    let mut channels = assembled.channels;
+    for (i, c) in channels.iter_mut().enumerate() {
+        c.responses
+            .retain(|r| keep(&assembled.excitations[r.excitation].name));
+        if let Some(s) = start {
+            let s = &s[i];
+            c.nominal = (s.status == Status::Ok).then(|| Nominal {
+                position: s.position,
+                axis: s.axis(),
+            });
+        }
+    }
+    Ok((assembled.excitations, channels))
+}
+
+fn stage_errors(name: &str, c: &Comparison) -> StageErrors {
+    StageErrors {
+        stage: name.to_string(),
+        gain_pct: c
+            .errors
+            .iter()
+            .filter_map(|e| e.gain)
+            .map(|g| g * 100.0)
+            .collect(),
+        angle_deg: c
+            .errors
+            .iter()
+            .filter_map(|e| e.angle)
+            .map(f64::to_degrees)
+            .collect(),
+        position_mm: c.errors.iter().map(|e| e.position * 1e3).collect(),
+    }
+}
+
+fn f3(x: f64) -> String {
+    format!("{x:.3}")
+}
+
+/// Spectrum of coefficients as energy in the reference ball per coefficient.
+fn ball_spectrum(beta: &[f64], radius: f64) -> Vec<f64> {
+    beta.iter()
+        .enumerate()
+        .map(|(k, b)| b * b * radius.powi(2 * vsh::degree_order(k).0 as i32 + 1))
+        .collect()
+}
+
+fn to3(v: &coilcal::Vec3) -> [f64; 3] {
+    [v.x, v.y, v.z]
+}
+
+pub fn demo(args: DemoArgs) -> Result<()> {
+    let started = std::time::Instant::now();
+    let out = args.output;
+    std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
+    let config = load_config(args.config, args.seed)?;
+    let bar = ProgressBar::new(8);
+    bar.set_style(
+        ProgressStyle::with_template("{spinner} [{elapsed_precise}] {bar:30} {pos}/{len} {msg}")
+            .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    );
+    let step = |msg: &str| {
+        bar.set_message(msg.to_string());
+        bar.inc(1);
+    };
+
+    // 1. The lab and its mapping; the coil models (Eq. 4).
+    step("simulating the lab");
+    let lab = PaperLab::new(&config)?;
+    step("fitting coil models");
+    let (model, fit) = model::fit(
+        &lab.mapping,
+        &FitParams {
+            lmax: 5,
+            origin: None,
+        },
+    )?;
+    io::write_model(&out.join("model.json"), &model.to_file(&fit))?;
+
+    // 2. Excitations (Eq. 7): 12.5 nT for the fluxgate, the same patterns scaled to 0.5 nT for the OPMs.
+    step("designing excitations");
+    let points = lab.mapping.positions.clone();
+    let components = currents::parse_components("l1,l2", model.lmax())?;
+    let peak_fg = config.fluxgate.drive_peak;
+    let design = currents::design(
+        &model,
+        &points,
+        &CurrentsParams {
+            components,
+            peak: peak_fg,
+            max_current: None,
+        },
+    )?;
+    let scaled = |designs: &[Design], s: f64| Excitations {
+        names: designs.iter().map(|d| d.name.clone()).collect(),
+        coils: model.coils.clone(),
+        currents: designs
+            .iter()
+            .map(|d| d.currents.iter().map(|i| i * s).collect())
+            .collect(),
+    };
+    let exc_fg = scaled(&design.designs, 1.0);
+    let exc_opm = scaled(&design.designs, config.opm.drive_peak / peak_fg);
+    io::write_excitations(&out.join("excitations_fluxgate.tsv"), &exc_fg)?;
+    io::write_excitations(&out.join("excitations.tsv"), &exc_opm)?;
+    let is_designed = |name: &str| name.starts_with("vsh_");
+
+    // 3. Fluxgate validation in three stages (paper Fig. 4).
+    step("calibrating the fluxgate in three stages");
+    let fg_resp = lab.fluxgate_responses(Some(&exc_fg))?;
+    let fg_truth = truth_records(&lab.fluxgate);
+    let separate = CalibrateParams {
+        joint: false,
+        ..Default::default()
+    };
+    let (e, ch) = channels_for(&model, &fg_resp, &exc_fg, is_designed, None)?;
+    let first = calibrate::calibrate(
+        &model,
+        &e,
+        &ch,
+        &CalibrateParams {
+            stage: Stage::FirstOrder,
+            ..separate.clone()
+        },
+    );
+    let tuned = calibrate::calibrate(&model, &e, &ch, &separate);
+    let (e, ch) = channels_for(&model, &fg_resp, &exc_fg, |n| !is_designed(n), Some(&tuned))?;
+    let last = calibrate::calibrate(
+        &model,
+        &e,
+        &ch,
+        &CalibrateParams {
+            prefer_nominal: true,
+            ..separate.clone()
+        },
+    );
+    let stages = [
+        ("first-order (Eqs. 5-6)", &first),
+        ("fine-tuned on superpositions", &tuned),
+        ("final, single coils", &last),
+    ];
+    let mut stage_cmp = Vec::new();
+    for (name, results) in stages {
+        stage_cmp.push((
+            name,
+            compare::compare(&records(results), &fg_truth, Alignment::None)?,
+        ));
+    }
+    write_calibration(&out.join("fluxgate_calibration.tsv"), &last)?;
+
+    // 4. OPM calibration, joint and separate, against the CAD (rigid alignment, paper Sec. 3.4).
+    step("calibrating the OPM array");
+    let opm_resp = lab.opm_responses(Some(&exc_opm))?;
+    let assembled = calibrate::assemble(&model, &opm_resp, Some(&exc_opm), Some(&lab.opm_cad))?;
+    let robust = calibrate::RobustParams::default();
+    let joint = calibrate::calibrate_robust(
+        &model,
+        &assembled.excitations,
+        &assembled.channels,
+        &CalibrateParams::default(),
+        &robust,
+    );
+    let sep = calibrate::calibrate_robust(
+        &model,
+        &assembled.excitations,
+        &assembled.channels,
+        &separate,
+        &robust,
+    );
+    write_calibration(&out.join("calibration.tsv"), &joint.results)?;
+    write_calibration(&out.join("calibration_separate.tsv"), &sep.results)?;
+    let cad: Vec<Record> = lab
+        .opm_cad
+        .iter()
+        .filter_map(|c| {
+            Some(Record {
+                name: c.channel.clone(),
+                position: c.nominal_position?,
+                axis: c.nominal_axis,
+                gain: None,
+            })
+        })
+        .collect();
+    let vs_cad = compare::compare(&records(&joint.results), &cad, Alignment::Rigid)?;
+    let opm_truth = truth_records(&lab.opm);
+    let vs_truth = compare::compare(&records(&joint.results), &opm_truth, Alignment::None)?;
+    let sep_truth = compare::compare(&records(&sep.results), &opm_truth, Alignment::None)?;
+    let cad_truth = compare::compare(&cad, &opm_truth, Alignment::None)?;
+
+    // 5. Phantom localization with the CAD and the calibrated geometry (paper Fig. 6).
+    step("localizing the phantom dipoles");
+    let (ph_channels, sources, data) = lab.phantom();
+    let geometry_cal: Vec<Option<SensorChannel>> = ph_channels
+        .iter()
+        .map(|n| {
+            joint
+                .results
+                .iter()
+                .find(|r| &r.channel == n && r.status == Status::Ok)
+                .map(|r| SensorChannel::new(r.position, r.axis(), r.gain()))
+        })
+        .collect();
+    let geometry_cad: Vec<Option<SensorChannel>> = ph_channels
+        .iter()
+        .map(|n| {
+            lab.opm_cad.iter().find(|c| &c.channel == n).and_then(|c| {
+                Some(SensorChannel::new(
+                    c.nominal_position?,
+                    c.nominal_axis?,
+                    config.opm.gain,
+                ))
+            })
+        })
+        .collect();
+    // The phantom sits under the array (−y): search there, as an experimenter would (FieldTrip's grid
+    // is the head volume). A planar array of tangential channels also fits a mirror dipole on the
+    // other side of the array nearly as well, so an unbounded search can pick the wrong side.
+    let cad_positions: Vec<coilcal::Vec3> = lab
+        .opm_cad
+        .iter()
+        .filter_map(|c| c.nominal_position)
+        .collect();
+    let (lo, hi) = cad_positions.iter().fold(
+        (
+            coilcal::Vec3::repeat(f64::INFINITY),
+            coilcal::Vec3::repeat(f64::NEG_INFINITY),
+        ),
+        |(lo, hi), p| (lo.inf(p), hi.sup(p)),
+    );
+    let region = dipole::SearchRegion::Box {
+        min: coilcal::Vec3::new(lo.x - 0.05, lo.y - 0.08, lo.z - 0.05),
+        max: coilcal::Vec3::new(hi.x + 0.05, lo.y - 0.005, hi.z + 0.05),
+    };
+    let localize = |geometry: &[Option<SensorChannel>]| -> Result<Vec<io::DipoleRow>> {
+        let mask: Vec<bool> = geometry.iter().map(Option::is_some).collect();
+        let channels: Vec<SensorChannel> = geometry
+            .iter()
+            .map(|g| {
+                g.unwrap_or_else(|| {
+                    SensorChannel::new(coilcal::Vec3::zeros(), coilcal::Vec3::x(), 1.0)
+                })
+            })
+            .collect();
+        let params = DipoleParams {
+            mask: Some(mask),
+            region,
+            ..Default::default()
+        };
+        sources
+            .iter()
+            .enumerate()
+            .map(|(s, name)| {
+                let y: Vec<f64> = data.iter().map(|row| row[s]).collect();
+                let fit = dipole::localize(&channels, &y, &params)?;
+                Ok(io::DipoleRow {
+                    source: name.clone(),
+                    position: fit.position,
+                    moment: fit.moment,
+                    gof: fit.gof,
+                    sd_pos: fit.sd_position.unwrap_or(f64::NAN),
+                })
+            })
+            .collect()
+    };
+    let dip_cal = localize(&geometry_cal)?;
+    let dip_cad = localize(&geometry_cad)?;
+    io::write_dipoles(&out.join("dipoles.tsv"), &dip_cal)?;
+    io::write_dipoles(&out.join("dipoles_cad.tsv"), &dip_cad)?;
+    let dip_records = |rows: &[io::DipoleRow]| -> Vec<Record> {
+        rows.iter()
+            .map(|d| Record {
+                name: d.source.clone(),
+                position: d.position,
+                axis: Some(d.moment.normalize()),
+                gain: Some(d.moment.norm()),
+            })
+            .collect()
+    };
+    let ph_truth: Vec<Record> = lab
+        .phantom
+        .iter()
+        .map(|p| Record {
+            name: p.name.clone(),
+            position: p.position,
+            axis: Some(p.moment.normalize()),
+            gain: Some(p.moment.norm()),
+        })
+        .collect();
+    let ph_cal = compare::compare(&dip_records(&dip_cal), &ph_truth, Alignment::Rigid)?;
+    let ph_cad = compare::compare(&dip_records(&dip_cad), &ph_truth, Alignment::Rigid)?;
+    let ph_cal_raw = compare::compare(&dip_records(&dip_cal), &ph_truth, Alignment::None)?;
+
+    // 6. The dataset itself, for the individual commands.
+    step("writing the dataset");
+    lab.write_dataset(&out.join("dataset"), Some(&exc_opm))?;
+
+    // 7. Figures.
+    step("drawing figures");
+    let mut figs: Vec<(PathBuf, String)> = Vec::new();
+    let radius = model.reference_radius;
+    let spectra: Vec<Vec<f64>> = (0..model.coils.len())
+        .map(|c| ball_spectrum(model.coefficients.column(c).as_slice(), radius))
+        .collect();
+    let mean: Vec<f64> = (0..spectra[0].len())
+        .map(|k| {
+            spectra
+                .iter()
+                .map(|s| s[k] / s.iter().sum::<f64>())
+                .sum::<f64>()
+                / spectra.len() as f64
+        })
+        .collect();
+    let f2 = figures::fig2_models(
+        out,
+        &figures::Fig2 {
+            coil: model.coils[0].clone(),
+            spectrum: spectra[0].clone(),
+            mean_spectrum: mean,
+            lmax: model.lmax(),
+            nrmse: model
+                .coils
+                .iter()
+                .cloned()
+                .zip(fit.nrmse.iter().copied())
+                .collect(),
+        },
+    )?;
+    figs.push((f2[1].clone(), format!("VSH models of the {} coils from {} fluxgate readings: field energy per component in the mapped ball for {} and averaged over the coils, and the normalized RMS error of every fit (paper Fig. 2).", model.coils.len(), fit.points, model.coils[0])));
+    let pick = |name: &str| -> Result<figures::Excitation> {
+        let d = design
+            .designs
+            .iter()
+            .find(|d| d.name == name)
+            .context("designed excitation")?;
+        Ok(figures::Excitation {
+            name: d.name.clone(),
+            currents: d.currents.clone(),
+            spectrum: ball_spectrum(model.coefficients_for(&d.currents).as_slice(), radius),
+            wanted: vsh::index(d.l, d.m),
+        })
+    };
+    let f3p = figures::fig3_currents(
+        out,
+        &figures::Fig3 {
+            coils: model.coils.clone(),
+            homogeneous: pick("vsh_l1_m0")?,
+            gradient: pick("vsh_l2_m2")?,
+            lmax: model.lmax(),
+        },
+    )?;
+    figs.push((f3p[1].clone(), format!("Coil currents (Eq. 7) for a homogeneous field and a transverse gradient at {:.1} nT peak, and the spectra of the fields they make (paper Fig. 3).", peak_fg * 1e9)));
+    let f4 = figures::fig4_stages(
+        out,
+        &stage_cmp
+            .iter()
+            .map(|(n, c)| stage_errors(n, c))
+            .collect::<Vec<_>>(),
+    )?;
+    figs.push((f4[1].clone(), format!("Fluxgate validation: gain, orientation and position errors of the {} channels against the truth after each stage (paper Fig. 4).", lab.fluxgate.len())));
+    let ch3 = |results: &[ChannelResult]| -> Vec<Channel3d> {
+        results
+            .iter()
+            .filter(|r| r.status == Status::Ok)
+            .map(|r| Channel3d {
+                position: to3(&vs_cad.transform.apply(&r.position)),
+                axis: to3(&vs_cad.transform.rotate(&r.axis())),
+            })
+            .collect()
+    };
+    let f5 = figures::fig5_sensors(
+        out,
+        &figures::Fig5 {
+            joint: ch3(&joint.results),
+            separate: ch3(&sep.results),
+            cad: lab
+                .opm_cad
+                .iter()
+                .filter_map(|c| {
+                    Some(Channel3d {
+                        position: to3(&c.nominal_position?),
+                        axis: to3(&c.nominal_axis?),
+                    })
+                })
+                .collect(),
+            cad_distance_mm: vs_cad
+                .errors
+                .iter()
+                .step_by(2)
+                .map(|e| e.position * 1e3)
+                .collect(),
+        },
+    )?;
+    figs.push((f5[1].clone(), "OPM geometry: calibrated (joint and separate fits, aligned rigidly to the CAD) against the CAD model, and the distances between the joint positions and the CAD (paper Fig. 5).".to_string()));
+    let d3 = |rows: &[io::DipoleRow]| -> Vec<Dipole3d> {
+        rows.iter()
+            .map(|d| Dipole3d {
+                position: to3(&d.position),
+                moment: to3(&d.moment),
+            })
+            .collect()
+    };
+    let f6 = figures::fig6_phantom(
+        out,
+        &figures::Fig6 {
+            truth: lab
+                .phantom
+                .iter()
+                .map(|p| Dipole3d {
+                    position: to3(&p.position),
+                    moment: to3(&p.moment),
+                })
+                .collect(),
+            calibrated: d3(&dip_cal),
+            cad: d3(&dip_cad),
+        },
+    )?;
+    figs.push((f6[1].clone(), "Phantom: the nine dipoles localized with the calibrated and with the CAD geometry, against their true positions (paper Fig. 6).".to_string()));
+
+    // 8. The summary table, printed and in the report.
+    step("writing the report");
+    let final_fg = &stage_cmp[2].1;
+    let summary = ReportTable {
+        title: "The paper's results beside the simulation".into(),
+        header: ["quantity", "paper", "simulated"]
+            .map(String::from)
+            .to_vec(),
+        rows: vec![
+            vec![
+                "fluxgate RMS position error (mm)".into(),
+                "1.0".into(),
+                f3(final_fg.position().rms * 1e3),
+            ],
+            vec![
+                "fluxgate RMS orientation error (deg)".into(),
+                "0.2".into(),
+                f3(final_fg.angle().rms.to_degrees()),
+            ],
+            vec![
+                "fluxgate RMS gain error (%)".into(),
+                "0.8".into(),
+                f3(final_fg.gain().rms * 100.0),
+            ],
+            vec![
+                "OPM vs CAD mean distance (mm)".into(),
+                "2.8".into(),
+                f3(vs_cad.position().mean * 1e3),
+            ],
+            vec![
+                "OPM vs truth mean distance, joint (mm)".into(),
+                "n/a".into(),
+                f3(vs_truth.position().mean * 1e3),
+            ],
+            vec![
+                "OPM vs truth mean distance, separate (mm)".into(),
+                "n/a".into(),
+                f3(sep_truth.position().mean * 1e3),
+            ],
+            vec![
+                "CAD vs truth mean distance (mm)".into(),
+                "n/a".into(),
+                f3(cad_truth.position().mean * 1e3),
+            ],
+            vec![
+                "phantom mean error, calibrated geometry (mm)".into(),
+                "3.3".into(),
+                f3(ph_cal.position().mean * 1e3),
+            ],
+            vec![
+                "phantom mean error, CAD geometry (mm)".into(),
+                "n/a".into(),
+                f3(ph_cad.position().mean * 1e3),
+            ],
+            vec![
+                "phantom mean error, calibrated, no alignment (mm)".into(),
+                "n/a".into(),
+                f3(ph_cal_raw.position().mean * 1e3),
+            ],
+        ],
+    };
+    let stage_table = ReportTable {
+        title: "Fluxgate validation per stage (RMS over channels)".into(),
+        header: ["stage", "position mm", "orientation deg", "gain %"]
+            .map(String::from)
+            .to_vec(),
+        rows: stage_cmp
+            .iter()
+            .map(|(n, c)| {
+                vec![
+                    n.to_string(),
+                    f3(c.position().rms * 1e3),
+                    f3(c.angle().rms.to_degrees()),
+                    f3(c.gain().rms * 100.0),
+                ]
+            })
+            .collect(),
+    };
+    let coil_table = ReportTable {
+        title: format!(
+            "Coil models (lmax {}, condition of S {:.2})",
+            model.lmax(),
+            fit.condition
+        ),
+        header: ["coil", "nRMSE %"].map(String::from).to_vec(),
+        rows: model
+            .coils
+            .iter()
+            .zip(&fit.nrmse)
+            .map(|(c, e)| vec![c.clone(), format!("{:.3}", e * 100.0)])
+            .collect(),
+    };
+    let exc_table = ReportTable {
+        title: format!(
+            "Excitations (Eq. 7; condition of B {:.1})",
+            design.condition
+        ),
+        header: ["excitation", "component", "purity %", "max |I| mA"]
+            .map(String::from)
+            .to_vec(),
+        rows: design
+            .designs
+            .iter()
+            .map(|d| {
+                vec![
+                    d.name.clone(),
+                    vsh::component_name(d.l, d.m),
+                    format!("{:.2}", d.purity * 100.0),
+                    format!("{:.3}", d.max_current * 1e3),
+                ]
+            })
+            .collect(),
+    };
+    bar.finish_and_clear();
+    println!(
+        "coilcal demo: the paper's experiment on the simulated lab (seed {})",
+        config.seed
+    );
+    for t in [&coil_table, &exc_table, &stage_table, &summary] {
+        println!("\n{}:", t.title);
+        table(&t.header, &t.rows);
+    }
+    if !joint.excluded.is_empty() {
+        println!(
+            "excitations excluded as broken: {:?}",
+            joint.excluded.iter().map(|x| &x.name).collect::<Vec<_>>()
+        );
+    }
+    let intro = format!(
+        "coilcal ran the experiment of Iivanainen et al. (Sensors 2022) on a simulated lab: {} working coils in a cylindrical \
+         shield mapped by a triaxial fluxgate at {} readings, VSH models to lmax {}, homogeneous and gradient excitations by \
+         Eq. 7, the fluxgate validated at {} channels, {} OPM channels calibrated, and {} phantom dipoles localized.\n\n\
+         Everything here can be rerun command by command on the dataset written beside this page.",
+        model.coils.len(),
+        fit.points,
+        model.lmax(),
+        lab.fluxgate.len(),
+        lab.opm.len(),
+        lab.phantom.len()
+    );
+    let report = out.join("report.html");
+    html::write_report(
+        &report,
+        "coilcal demo",
+        &intro,
+        &[summary, stage_table, coil_table, exc_table],
+        &figs,
+    )?;
+    println!(
+        "\nwrote {} with the figures (PNG and SVG) and the dataset in {} ({:.1} s)",
+        report.display(),
+        out.join("dataset").display(),
+        started.elapsed().as_secs_f64()
+    );
+    Ok(())
+}
+
+fn write_calibration(path: &Path, results: &[ChannelResult]) -> Result<()> {
+    let rows: Vec<io::CalibrationRow> = results
+        .iter()
+        .map(crate::commands::calibration_row)
+        .collect();
+    io::write_calibration(path, &rows)?;
+    Ok(())
+}
