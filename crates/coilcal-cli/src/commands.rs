@@ -587,6 +587,13 @@ pub fn localize(args: LocalizeArgs) -> Result<()> {
         .collect();
     let region = match args.region {
         None => dipole::SearchRegion::SensorBox { margin: 0.05 },
+        Some(b) if b.len() != 6 => {
+            return Err(UsageError(format!(
+                "--region takes six numbers xmin,ymin,zmin,xmax,ymax,zmax (m), got {}",
+                b.len()
+            ))
+            .into());
+        }
         Some(b) => {
             let (min, max) = (Vec3::new(b[0], b[1], b[2]), Vec3::new(b[3], b[4], b[5]));
             if (0..3).any(|k| min[k].is_nan() || max[k].is_nan() || min[k] >= max[k]) {

@@ -131,7 +131,7 @@ enum Command {
         exclude: Vec<String>,
         /// Search box for the grid search, xmin,ymin,zmin,xmax,ymax,zmax (m); default: the sensors'
         /// bounding box grown by 5 cm. Restrict it to the side of the array the sources are on.
-        #[arg(long, value_delimiter = ',', num_args = 6)]
+        #[arg(long, value_delimiter = ',', allow_hyphen_values = true)]
         region: Option<Vec<f64>>,
         /// Refit without the worst channel while its residual exceeds K times the RMS residual.
         #[arg(long, value_name = "K")]

@@ -761,3 +761,184 @@ fn helmholtz_set_is_unidentifiable_and_says_what_is_missing() {
         assert!(r.position.x.is_nan(), "{}: no position claimed", r.channel);
     }
 }
+
+// ------------------------------------------------------------------------------ simulator and demo
+
+/// Mean distance (m) between the dipoles of `estimated` and their true positions, matched by name.
+fn mean_dipole_error(estimated: &Path, truth: &Path) -> f64 {
+    let est = io::read_dipoles(estimated).unwrap();
+    let truth = io::read_dipoles(truth).unwrap();
+    let d: Vec<f64> = est
+        .iter()
+        .map(|e| {
+            let t = truth
+                .iter()
+                .find(|t| t.source == e.source)
+                .expect("same sources");
+            (e.position - t.position).norm()
+        })
+        .collect();
+    mean(&d)
+}
+
+#[test]
+fn demo_runs_the_paper_and_the_calibrated_array_localizes_better_than_the_cad() {
+    let dir = tempdir();
+    let run = coilcal(dir.path(), ["demo", "-o", "out"]);
+    run.assert_ok();
+    for row in [
+        "fluxgate RMS position error (mm)",
+        "OPM vs CAD mean distance (mm)",
+        "phantom mean error, calibrated geometry (mm)",
+    ] {
+        assert!(run.stdout.contains(row), "{}", run.context());
+    }
+    let out = dir.path().join("out");
+    for fig in [
+        "fig2_vsh_models",
+        "fig3_excitations",
+        "fig4_fluxgate_stages",
+        "fig5_opm_geometry",
+        "fig6_phantom",
+    ] {
+        for ext in ["png", "svg"] {
+            let p = out.join(format!("{fig}.{ext}"));
+            assert!(
+                std::fs::metadata(&p)
+                    .map(|m| m.len() > 1000)
+                    .unwrap_or(false),
+                "{}",
+                p.display()
+            );
+        }
+    }
+    let report = std::fs::read_to_string(out.join("report.html")).unwrap();
+    assert!(report.matches("<svg").count() >= 5 && report.contains("Figure 5"));
+    // Against the simulator's truth: the fluxgate after the final stage, and the phantom.
+    let fluxgate = io::read_calibration(&out.join("fluxgate_calibration.tsv")).unwrap();
+    let truth = io::read_calibration(&out.join("dataset/fluxgate_truth.tsv")).unwrap();
+    let errors: Vec<f64> = fluxgate
+        .iter()
+        .map(|r| {
+            (r.position
+                - truth
+                    .iter()
+                    .find(|t| t.channel == r.channel)
+                    .unwrap()
+                    .position)
+                .norm()
+        })
+        .collect();
+    assert!(
+        mean(&errors) < 2e-3,
+        "fluxgate mean position error {} m",
+        mean(&errors)
+    );
+    let truth = out.join("dataset/phantom_truth.tsv");
+    let calibrated = mean_dipole_error(&out.join("dipoles.tsv"), &truth);
+    let cad = mean_dipole_error(&out.join("dipoles_cad.tsv"), &truth);
+    assert!(
+        calibrated < 0.7 * cad,
+        "calibrated {calibrated} m vs CAD {cad} m"
+    );
+}
+
+#[test]
+fn simulate_then_localize_with_the_true_geometry_is_within_0_05_mm() {
+    let dir = tempdir();
+    coilcal(dir.path(), ["simulate", "--seed", "7", "-o", "lab"]).assert_ok();
+    let lab = dir.path().join("lab");
+    for f in [
+        "mapping.tsv",
+        "responses.tsv",
+        "channels.tsv",
+        "phantom.tsv",
+        "truth.tsv",
+        "phantom_truth.tsv",
+        "config.toml",
+    ] {
+        assert!(lab.join(f).exists(), "{f}");
+    }
+    // The phantom is under the array (-y); bound the search to that side.
+    let truth = io::read_calibration(&lab.join("truth.tsv")).unwrap();
+    let ymin = truth
+        .iter()
+        .map(|r| r.position.y)
+        .fold(f64::INFINITY, f64::min);
+    let region = format!("-0.15,{},-0.1,0.15,{},0.2", ymin - 0.08, ymin - 0.005);
+    coilcal(
+        dir.path(),
+        [
+            "localize",
+            "--sensors",
+            "lab/truth.tsv",
+            "--phantom",
+            "lab/phantom.tsv",
+            "--region",
+            &region,
+            "-o",
+            "dipoles.tsv",
+        ],
+    )
+    .assert_ok();
+    let est = io::read_dipoles(&dir.path().join("dipoles.tsv")).unwrap();
+    let reference = io::read_dipoles(&lab.join("phantom_truth.tsv")).unwrap();
+    assert_eq!(est.len(), reference.len());
+    for e in &est {
+        let t = reference.iter().find(|t| t.source == e.source).unwrap();
+        assert!(
+            (e.position - t.position).norm() < 5e-5,
+            "{}: {} m",
+            e.source,
+            (e.position - t.position).norm()
+        );
+        assert!(e.gof > 0.999);
+    }
+    // compare agrees, and the same config gives the same files.
+    let run = coilcal(
+        dir.path(),
+        [
+            "compare",
+            "dipoles.tsv",
+            "lab/phantom_truth.tsv",
+            "-o",
+            "errors.tsv",
+        ],
+    );
+    run.assert_ok();
+    assert!(run.stdout.contains("position mm"));
+    coilcal(
+        dir.path(),
+        ["simulate", "--config", "lab/config.toml", "-o", "again"],
+    )
+    .assert_ok();
+    for f in ["mapping.tsv", "responses.tsv", "phantom.tsv"] {
+        assert_eq!(
+            std::fs::read(lab.join(f)).unwrap(),
+            std::fs::read(dir.path().join("again").join(f)).unwrap(),
+            "{f}"
+        );
+    }
+}
+
+#[test]
+fn outputs_are_byte_identical_whatever_the_thread_count() {
+    let dir = tempdir();
+    quickstart_model_and_excitations(dir.path());
+    let mut outputs = Vec::new();
+    for threads in ["1", "2"] {
+        let out = Command::new(env!("CARGO_BIN_EXE_coilcal"))
+            .current_dir(dir.path())
+            .env("RAYON_NUM_THREADS", threads)
+            .args(["calibrate", "--model", "model.json", "--responses"])
+            .arg(quickstart("responses.tsv"))
+            .args(["--excitations", "excitations.tsv", "--channels"])
+            .arg(quickstart("channels.tsv"))
+            .args(["-o", &format!("cal{threads}.tsv")])
+            .output()
+            .unwrap();
+        assert!(out.status.success());
+        outputs.push(std::fs::read(dir.path().join(format!("cal{threads}.tsv"))).unwrap());
+    }
+    assert_eq!(outputs[0], outputs[1]);
+}
