@@ -87,7 +87,7 @@ pub fn basis(points: &Path, lmax: usize, output: &Path) -> Result<()> {
         }
     }
     io::write_table(output, &header, &rows)?;
-    println!(
+    crate::out!(
         "wrote {} basis functions at {} points to {}",
         basis.len(),
         pts.len(),
@@ -122,7 +122,7 @@ pub fn fit_model(
         l
     } else {
         let cv = model::cross_validate(&mapping, max_lmax, folds, origin)?;
-        println!(
+        crate::out!(
             "cross-validation: {} folds over {}",
             cv.folds,
             if cv.by_placement {
@@ -159,7 +159,7 @@ pub fn fit_model(
         cv.best
     };
     let (model, report) = model::fit(&mapping, &FitParams { lmax, origin })?;
-    println!(
+    crate::out!(
         "fitted {} coils with lmax {} ({} coefficients each) to {} readings; origin ({:.4}, {:.4}, {:.4}) m, reference radius {:.4} m",
         model.coils.len(),
         lmax,
@@ -170,7 +170,7 @@ pub fn fit_model(
         model.origin.z,
         model.reference_radius
     );
-    println!(
+    crate::out!(
         "condition number of the (scaled) mapping matrix S: {:.3e}",
         report.condition
     );
@@ -186,10 +186,10 @@ pub fn fit_model(
             row
         })
         .collect();
-    println!("per coil: fit error, and share of field energy per degree in the mapped ball:");
+    crate::out!("per coil: fit error, and share of field energy per degree in the mapped ball:");
     table(&header, &rows);
     io::write_model(output, &model.to_file(&report))?;
-    println!("wrote {}", output.display());
+    crate::out!("wrote {}", output.display());
     Ok(())
 }
 
@@ -228,11 +228,11 @@ pub fn currents(
             max_current,
         },
     )?;
-    println!(
+    crate::out!(
         "condition number of the (energy-scaled) coil coefficient matrix B: {:.3e}",
         report.condition
     );
-    println!(
+    crate::out!(
         "each excitation scaled to a peak of {} T over {where_}:",
         sci(peak)
     );
@@ -263,7 +263,7 @@ pub fn currents(
         currents: report.designs.iter().map(|d| d.currents.clone()).collect(),
     };
     io::write_excitations(output, &exc)?;
-    println!("wrote {}", output.display());
+    crate::out!("wrote {}", output.display());
     Ok(())
 }
 
@@ -387,7 +387,7 @@ pub fn calibrate(args: CalibrateArgs) -> Result<()> {
     let results = calibration.results;
     let rows: Vec<CalibrationRow> = results.iter().map(calibration_row).collect();
     let ok = results.iter().filter(|r| r.status == Status::Ok).count();
-    println!(
+    crate::out!(
         "calibrated {ok} of {} channels ({}, {}) in {:.1} ms",
         results.len(),
         if args.first_order_only {
@@ -416,7 +416,7 @@ pub fn calibrate(args: CalibrateArgs) -> Result<()> {
     for (kind, what) in starts {
         let n = results.iter().filter(|r| r.start == kind).count();
         if n > 0 {
-            println!("  {n} started from the {what}");
+            crate::out!("  {n} started from the {what}");
         }
     }
     let good: Vec<&calibrate::ChannelResult> =
@@ -431,7 +431,7 @@ pub fn calibrate(args: CalibrateArgs) -> Result<()> {
             v.sort_by(f64::total_cmp);
             v.get(v.len() / 2).copied().unwrap_or(f64::NAN)
         };
-        println!(
+        crate::out!(
             "  median one-sigma uncertainty: position {:.3} mm, axis {:.4} deg, gain {:.4} %; median relative residual {:.2e}",
             med(&|r| r.sd_pos) * 1e3,
             med(&|r| r.sd_angle).to_degrees(),
@@ -460,7 +460,7 @@ pub fn calibrate(args: CalibrateArgs) -> Result<()> {
         eprintln!("{}: {list}: {msg}", status.as_str());
     }
     io::write_calibration(args.output, &rows)?;
-    println!("wrote {}", args.output.display());
+    crate::out!("wrote {}", args.output.display());
     if let Some(p) = args.positions {
         let header: Vec<String> = ["name", "Px", "Py", "Pz", "Ox", "Oy", "Oz"]
             .iter()
@@ -476,7 +476,7 @@ pub fn calibrate(args: CalibrateArgs) -> Result<()> {
             })
             .collect();
         io::write_table(p, &header, &lines)?;
-        println!("wrote {}", p.display());
+        crate::out!("wrote {}", p.display());
     }
     if ok == 0 && !results.is_empty() {
         return Err(anyhow::anyhow!(
@@ -700,7 +700,7 @@ pub fn localize(args: LocalizeArgs) -> Result<()> {
             }
         }
     }
-    println!(
+    crate::out!(
         "localized {} of {} sources with {} sensors:",
         fits.len() - failed,
         fits.len(),
@@ -714,7 +714,7 @@ pub fn localize(args: LocalizeArgs) -> Result<()> {
         &table_rows,
     );
     io::write_dipoles(args.output, &rows)?;
-    println!("wrote {}", args.output.display());
+    crate::out!("wrote {}", args.output.display());
     if failed == fits.len() {
         return Err(anyhow::anyhow!(
             "no source could be localized (see the reasons above)"
@@ -788,7 +788,7 @@ pub fn compare(
         );
     }
     if alignment != Alignment::None {
-        println!(
+        crate::out!(
             "aligned {} to {} ({}): rotation {:.3} deg, translation {:.2} mm, scale {:.5}, residual RMS {:.3} mm",
             estimated.display(),
             reference.display(),
@@ -834,7 +834,7 @@ pub fn compare(
             ]
         })
         .collect();
-    println!("summary:");
+    crate::out!("summary:");
     table(
         &["error", "mean", "RMS", "max", "n"].map(String::from),
         &summary,
@@ -856,7 +856,7 @@ pub fn compare(
             })
             .collect();
         io::write_table(o, &header, &lines)?;
-        println!("wrote {} (SI: m, rad, relative)", o.display());
+        crate::out!("wrote {} (SI: m, rad, relative)", o.display());
     }
     Ok(())
 }
@@ -871,7 +871,7 @@ pub fn simulate(
     let exc = excitations.map(io::read_excitations).transpose()?;
     let lab = coilcal::sim::paper::PaperLab::new(&config)?;
     lab.write_dataset(output, exc.as_ref())?;
-    println!(
+    crate::out!(
         "simulated the paper's lab (seed {}): {} coils, {} mapping readings, {} OPM and {} fluxgate channels, {} phantom dipoles",
         config.seed,
         lab.coils.names.len(),
@@ -880,6 +880,6 @@ pub fn simulate(
         lab.fluxgate.len(),
         lab.phantom.len()
     );
-    println!("wrote the dataset to {}", output.display());
+    crate::out!("wrote the dataset to {}", output.display());
     Ok(())
 }

@@ -606,16 +606,16 @@ pub fn demo(args: DemoArgs) -> Result<()> {
             .collect(),
     };
     bar.finish_and_clear();
-    println!(
+    crate::out!(
         "coilcal demo: the paper's experiment on the simulated lab (seed {})",
         config.seed
     );
     for t in [&coil_table, &exc_table, &stage_table, &summary] {
-        println!("\n{}:", t.title);
+        crate::out!("\n{}:", t.title);
         table(&t.header, &t.rows);
     }
     if !joint.excluded.is_empty() {
-        println!(
+        crate::out!(
             "excitations excluded as broken: {:?}",
             joint.excluded.iter().map(|x| &x.name).collect::<Vec<_>>()
         );
@@ -640,7 +640,7 @@ pub fn demo(args: DemoArgs) -> Result<()> {
         &[summary, stage_table, coil_table, exc_table],
         &figs,
     )?;
-    println!(
+    crate::out!(
         "\nwrote {} with the figures (PNG and SVG) and the dataset in {} ({:.1} s)",
         report.display(),
         out.join("dataset").display(),

@@ -1,4 +1,14 @@
-//! Plain-text tables for the terminal: right-aligned columns under a header.
+//! Plain-text output for the terminal: the [`out!`] macro and right-aligned tables.
+
+/// `println!` that never panics: when stdout is closed (`coilcal demo | head`), output is dropped and
+/// the command goes on to write its files.
+#[macro_export]
+macro_rules! out {
+    ($($arg:tt)*) => {{
+        use std::io::Write as _;
+        let _ = writeln!(std::io::stdout(), $($arg)*);
+    }};
+}
 
 /// Prints `rows` under `header`, each column as wide as its widest cell.
 pub fn table(header: &[String], rows: &[Vec<String>]) {
@@ -21,7 +31,7 @@ pub fn table(header: &[String], rows: &[Vec<String>]) {
                 }
             })
             .collect();
-        println!("  {}", parts.join("  "));
+        crate::out!("  {}", parts.join("  "));
     };
     line(header);
     for row in rows {

@@ -148,7 +148,7 @@ fn gain_from(homogeneous: &[(Vec3, f64)]) -> Option<Vec3> {
 fn classify(
     low: &LowOrder,
     params: &FirstOrderParams,
-    readings: &[(Vec<f64>, f64)],
+    readings: &[(&[f64], f64)],
 ) -> (Vec<(Vec3, f64)>, Vec<(Vec3, Mat3, f64)>) {
     let (mut h, mut g) = (Vec::new(), Vec::new());
     for (beta, y) in readings {
@@ -163,7 +163,7 @@ fn classify(
 }
 
 /// Virtual excitations for the 8 components l ≤ 2 from the recorded ones (Eq. 7 over the recordings).
-fn virtual_readings(low: &LowOrder, readings: &[(Vec<f64>, f64)]) -> Vec<(Vec<f64>, f64)> {
+fn virtual_readings(low: &LowOrder, readings: &[(&[f64], f64)]) -> Vec<(Vec<f64>, f64)> {
     let n = readings.iter().map(|r| r.0.len()).max().unwrap_or(0);
     if readings.is_empty() || n < 8 {
         return Vec::new();
@@ -182,7 +182,7 @@ fn virtual_readings(low: &LowOrder, readings: &[(Vec<f64>, f64)]) -> Vec<(Vec<f6
             let mut beta = vec![0.0; n];
             let mut y = 0.0;
             for (e, (b, ye)) in readings.iter().enumerate() {
-                for (acc, v) in beta.iter_mut().zip(b) {
+                for (acc, v) in beta.iter_mut().zip(b.iter()) {
                     *acc += w[e] * v;
                 }
                 y += w[e] * ye;
@@ -198,9 +198,9 @@ pub fn estimate(
     low: &LowOrder,
     origin: &Vec3,
     params: &FirstOrderParams,
-    readings: &[Vec<(Vec<f64>, f64)>],
+    readings: &[Vec<(&[f64], f64)>],
 ) -> Option<FirstOrder> {
-    let attempt = |sets: &[Vec<(Vec<f64>, f64)>]| -> Option<(Vec3, Vec<Vec3>)> {
+    let attempt = |sets: &[Vec<(&[f64], f64)>]| -> Option<(Vec3, Vec<Vec3>)> {
         let mut gains = Vec::new();
         let mut rows: Vec<(Vec3, f64)> = Vec::new();
         for channel in sets {
@@ -223,7 +223,12 @@ pub fn estimate(
             virtual_excitations: false,
         });
     }
-    let virtual_sets: Vec<_> = readings.iter().map(|r| virtual_readings(low, r)).collect();
+    let owned: Vec<Vec<(Vec<f64>, f64)>> =
+        readings.iter().map(|r| virtual_readings(low, r)).collect();
+    let virtual_sets: Vec<Vec<(&[f64], f64)>> = owned
+        .iter()
+        .map(|set| set.iter().map(|(b, y)| (b.as_slice(), *y)).collect())
+        .collect();
     attempt(&virtual_sets).map(|(position, gains)| FirstOrder {
         position,
         gains,

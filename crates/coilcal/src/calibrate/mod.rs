@@ -332,14 +332,14 @@ fn calibrate_group(
     }
 
     // 2. The start.
-    let readings: Vec<Vec<(Vec<f64>, f64)>> = active
+    let readings: Vec<Vec<(&[f64], f64)>> = active
         .iter()
         .map(|&i| {
             channels[i]
                 .responses
                 .iter()
                 .filter(|r| r.value.is_finite())
-                .map(|r| (excitations[r.excitation].beta.clone(), r.value))
+                .map(|r| (excitations[r.excitation].beta.as_slice(), r.value))
                 .collect()
         })
         .collect();
