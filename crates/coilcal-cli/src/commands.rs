@@ -41,6 +41,24 @@ fn same_file(a: &Path, b: &Path) -> bool {
     a == b || (normalized(a).is_some() && normalized(a) == normalized(b))
 }
 
+/// Refuses an output whose folder does not exist, before any work is done, so that no output of a
+/// command is written when another of its outputs cannot be.
+fn check_folder(output: &Path) -> Result<()> {
+    let folder = match output.parent() {
+        Some(f) if !f.as_os_str().is_empty() => f,
+        _ => return Ok(()),
+    };
+    if !folder.is_dir() {
+        return Err(UsageError(format!(
+            "cannot write {}: the folder {} does not exist; create it first or choose another output path",
+            output.display(),
+            folder.display()
+        ))
+        .into());
+    }
+    Ok(())
+}
+
 /// Refuses an output path that is one of the inputs.
 fn check_output(output: &Path, inputs: &[&Path]) -> Result<()> {
     for input in inputs {
@@ -303,11 +321,20 @@ pub fn calibrate(args: CalibrateArgs) -> Result<()> {
     let sd_path = io::sidecar_path(args.responses, "sd");
     inputs.push(&sd_path);
     check_output(args.output, &inputs)?;
+    check_folder(args.output)?;
     if let Some(p) = args.positions {
+        check_folder(p)?;
         check_output(p, &inputs)?;
         if same_file(p, args.output) {
             return Err(UsageError("--positions and -o name the same file".into()).into());
         }
+    }
+    if args.max_model_nrmse.is_nan() || args.max_model_nrmse < 0.0 {
+        return Err(UsageError(format!(
+            "--max-model-nrmse must be a non-negative fraction (0.05 is 5 %), got {}",
+            args.max_model_nrmse
+        ))
+        .into());
     }
     let model_file = io::read_model(args.model)?;
     let poor: Vec<String> = model_file
@@ -459,6 +486,11 @@ pub fn calibrate(args: CalibrateArgs) -> Result<()> {
         };
         eprintln!("{}: {list}: {msg}", status.as_str());
     }
+    if ok == 0 && !results.is_empty() {
+        return Err(anyhow::anyhow!(
+            "no channel could be calibrated (see the reasons above); nothing was written"
+        ));
+    }
     io::write_calibration(args.output, &rows)?;
     crate::out!("wrote {}", args.output.display());
     if let Some(p) = args.positions {
@@ -477,11 +509,6 @@ pub fn calibrate(args: CalibrateArgs) -> Result<()> {
             .collect();
         io::write_table(p, &header, &lines)?;
         crate::out!("wrote {}", p.display());
-    }
-    if ok == 0 && !results.is_empty() {
-        return Err(anyhow::anyhow!(
-            "no channel could be calibrated (see the reasons above)"
-        ));
     }
     Ok(())
 }
@@ -553,6 +580,21 @@ pub struct LocalizeArgs<'a> {
 
 pub fn localize(args: LocalizeArgs) -> Result<()> {
     check_output(args.output, &[args.sensors, args.phantom])?;
+    check_folder(args.output)?;
+    if !(0.0..=1.0).contains(&args.min_gof) {
+        return Err(UsageError(format!(
+            "--min-gof must be between 0 and 1, got {}",
+            args.min_gof
+        ))
+        .into());
+    }
+    if let Some(g) = args.gain {
+        if !(g.is_finite() && g > 0.0) {
+            return Err(
+                UsageError(format!("--gain must be a positive gain in V/T, got {g}")).into(),
+            );
+        }
+    }
     let sensors = read_sensors(args.sensors, args.gain)?;
     if unit_check() {
         let points: Vec<Vec3> = sensors.iter().map(|(_, s)| s.position).collect();
@@ -713,13 +755,13 @@ pub fn localize(args: LocalizeArgs) -> Result<()> {
         .map(String::from),
         &table_rows,
     );
-    io::write_dipoles(args.output, &rows)?;
-    crate::out!("wrote {}", args.output.display());
     if failed == fits.len() {
         return Err(anyhow::anyhow!(
-            "no source could be localized (see the reasons above)"
+            "no source could be localized (see the reasons above); nothing was written"
         ));
     }
+    io::write_dipoles(args.output, &rows)?;
+    crate::out!("wrote {}", args.output.display());
     Ok(())
 }
 

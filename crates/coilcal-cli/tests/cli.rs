@@ -750,16 +750,10 @@ fn helmholtz_set_is_unidentifiable_and_says_what_is_missing() {
         "{}",
         run.context()
     );
-    // The file is still written, every channel marked.
-    let rows = io::read_calibration(&d.join("calibration.tsv")).unwrap();
-    assert_eq!(
-        rows.iter().map(|r| r.channel.as_str()).collect::<Vec<_>>(),
-        truth.iter().map(|c| c.name.as_str()).collect::<Vec<_>>()
-    );
-    for r in &rows {
-        assert_eq!(r.status, "unidentifiable", "{}", r.channel);
-        assert!(r.position.x.is_nan(), "{}: no position claimed", r.channel);
-    }
+    // A computation that calibrated nothing writes nothing (an older output would stay as it was).
+    assert!(!d.join("calibration.tsv").exists(), "{}", run.context());
+    assert!(run.stderr.contains("unidentifiable"), "{}", run.context());
+    let _ = &truth;
 }
 
 // ------------------------------------------------------------------------------ simulator and demo

@@ -144,6 +144,13 @@ pub fn design(
             "no points to evaluate the peak field at".into(),
         ));
     }
+    if let Some(limit) = params.max_current {
+        if limit.is_nan() || limit <= 0.0 {
+            return Err(Error::InvalidOption(format!(
+                "--max-current must be a positive current in A, got {limit}"
+            )));
+        }
+    }
     let lmax = model.lmax();
     let n = vsh::n_coeffs(lmax);
     let radius = model.reference_radius;

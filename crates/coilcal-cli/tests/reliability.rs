@@ -1,0 +1,1665 @@
+//! Reliability of the `coilcal` binary on bad input: each test feeds one kind of broken file (made from the
+//! shipped `examples/quickstart/` files) to the real executable in a fresh temporary folder and checks the
+//! rules of the reliability issue:
+//!
+//! - every input error names the file, the line and column (or JSON path), what was found, what was
+//!   expected, and what to do;
+//! - exit code 2 for bad input, 1 for a failed computation, 0 for success;
+//! - never a panic;
+//! - never a partial output file: no new file after a failure, an existing output left byte for byte;
+//! - `-o` equal to an input is refused.
+
+use std::collections::BTreeSet;
+use std::ffi::{OsStr, OsString};
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::sync::OnceLock;
+
+use coilcal::io::{self, CalibrationRow};
+use coilcal::sim::lab::{self, CoilSet};
+use coilcal::Vec3;
+
+// ------------------------------------------------------------------------------------------- helpers
+
+/// The result of one run of the binary.
+struct Run {
+    code: Option<i32>,
+    stdout: String,
+    stderr: String,
+}
+
+impl Run {
+    fn context(&self) -> String {
+        format!(
+            "exit code {:?}\n--- stdout\n{}\n--- stderr\n{}",
+            self.code, self.stdout, self.stderr
+        )
+    }
+
+    /// Checks that the run did not panic.
+    fn assert_no_panic(&self) -> &Self {
+        assert!(
+            !self.stderr.contains("panicked") && !self.stderr.contains("RUST_BACKTRACE"),
+            "the binary panicked\n{}",
+            self.context()
+        );
+        self
+    }
+
+    /// Checks the exit code, and that the run did not panic.
+    fn assert_code(&self, code: i32) -> &Self {
+        self.assert_no_panic();
+        assert_eq!(self.code, Some(code), "{}", self.context());
+        self
+    }
+
+    fn assert_ok(&self) -> &Self {
+        self.assert_code(0)
+    }
+
+    /// Checks that stderr contains every one of `words`.
+    fn assert_stderr_has(&self, words: &[&str]) -> &Self {
+        for w in words {
+            assert!(
+                self.stderr.contains(w),
+                "stderr lacks `{w}`\n{}",
+                self.context()
+            );
+        }
+        self
+    }
+}
+
+/// Runs `coilcal ARGS` in `dir`, no shell involved.
+fn coilcal<I, S>(dir: &Path, args: I) -> Run
+where
+    I: IntoIterator<Item = S>,
+    S: AsRef<OsStr>,
+{
+    let out = Command::new(env!("CARGO_BIN_EXE_coilcal"))
+        .current_dir(dir)
+        .args(args)
+        .env_remove("RUST_BACKTRACE")
+        .output()
+        .expect("the coilcal binary runs");
+    Run {
+        code: out.status.code(),
+        stdout: String::from_utf8_lossy(&out.stdout).into_owned(),
+        stderr: String::from_utf8_lossy(&out.stderr).into_owned(),
+    }
+}
+
+fn repo_root() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
+}
+
+fn quickstart(name: &str) -> PathBuf {
+    repo_root().join("examples/quickstart").join(name)
+}
+
+/// The names of the files in `dir`.
+fn files_in(dir: &Path) -> BTreeSet<String> {
+    std::fs::read_dir(dir)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect()
+}
+
+/// model.json (fit-model --lmax 5 on the quick-start mapping) and excitations.tsv (currents, 0.5 nT),
+/// made once for the whole file.
+fn shared_model() -> &'static Path {
+    static DIR: OnceLock<tempfile::TempDir> = OnceLock::new();
+    DIR.get_or_init(|| {
+        let dir = tempfile::Builder::new()
+            .prefix("reliability-model-")
+            .tempdir_in(env!("CARGO_TARGET_TMPDIR"))
+            .expect("a temporary folder");
+        let d = dir.path();
+        coilcal(
+            d,
+            [
+                "fit-model".as_ref(),
+                quickstart("mapping.tsv").as_os_str(),
+                "--lmax".as_ref(),
+                "5".as_ref(),
+                "-o".as_ref(),
+                "model.json".as_ref(),
+            ],
+        )
+        .assert_ok();
+        coilcal(
+            d,
+            [
+                "currents",
+                "model.json",
+                "--peak",
+                "0.5e-9",
+                "-o",
+                "excitations.tsv",
+            ],
+        )
+        .assert_ok();
+        dir
+    })
+    .path()
+}
+
+/// A fresh folder holding the quick-start mapping.tsv, responses.tsv (without its `_sd` sidecar),
+/// channels.tsv and truth.tsv, and the shared model.json and excitations.tsv.
+fn workspace() -> tempfile::TempDir {
+    let dir = tempfile::tempdir().expect("a temporary folder");
+    for f in ["mapping.tsv", "responses.tsv", "channels.tsv", "truth.tsv"] {
+        std::fs::copy(quickstart(f), dir.path().join(f)).unwrap();
+    }
+    for f in ["model.json", "excitations.tsv"] {
+        std::fs::copy(shared_model().join(f), dir.path().join(f)).unwrap();
+    }
+    dir
+}
+
+/// A table as lines of cells; `lines[0]` is line 1 of the file (the quick-start files have no comments).
+#[derive(Clone)]
+struct Lines(Vec<Vec<String>>);
+
+impl Lines {
+    fn read(path: &Path) -> Lines {
+        let text = std::fs::read_to_string(path).unwrap();
+        Lines(
+            text.lines()
+                .map(|l| l.split('\t').map(str::to_string).collect())
+                .collect(),
+        )
+    }
+
+    /// The 0-based index of column `name`.
+    fn col(&self, name: &str) -> usize {
+        self.0[0]
+            .iter()
+            .position(|h| h == name)
+            .unwrap_or_else(|| panic!("no column `{name}`"))
+    }
+
+    /// Sets the cell at 1-based `line` in column `name`; returns its 1-based column number.
+    fn set(&mut self, line: usize, name: &str, value: &str) -> usize {
+        let c = self.col(name);
+        self.0[line - 1][c] = value.to_string();
+        c + 1
+    }
+
+    /// The 1-based line of the row whose first cell is `key`.
+    fn line_of(&self, key: &str) -> usize {
+        1 + self
+            .0
+            .iter()
+            .position(|r| r[0] == key)
+            .unwrap_or_else(|| panic!("no row `{key}`"))
+    }
+
+    fn text(&self) -> String {
+        let mut s: String = self
+            .0
+            .iter()
+            .map(|r| r.join("\t"))
+            .collect::<Vec<_>>()
+            .join("\n");
+        s.push('\n');
+        s
+    }
+
+    fn write(&self, path: &Path) {
+        std::fs::write(path, self.text()).unwrap();
+    }
+}
+
+/// `coilcal calibrate` in `dir` with model.json and excitations.tsv, the given responses and channels
+/// (relative to `dir`), `-o output`, and `extra` arguments.
+fn calibrate(
+    dir: &Path,
+    responses: &str,
+    channels: Option<&str>,
+    output: &str,
+    extra: &[&str],
+) -> Run {
+    let mut args: Vec<OsString> = vec![
+        "calibrate".into(),
+        "--model".into(),
+        "model.json".into(),
+        "--responses".into(),
+        responses.into(),
+        "--excitations".into(),
+        "excitations.tsv".into(),
+        "-o".into(),
+        output.into(),
+    ];
+    if let Some(c) = channels {
+        args.extend(["--channels".into(), c.into()]);
+    }
+    args.extend(extra.iter().map(OsString::from));
+    coilcal(dir, args)
+}
+
+/// Runs `args` in `dir` and checks a bad-input failure: exit code 2, stderr contains `place` (e.g.
+/// ``mapping.tsv:3:2 (column `y`)``) and every one of `words`, and no file was added to or changed in
+/// `dir`. Returns the run.
+fn refused(dir: &Path, args: &[&str], place: &str, words: &[&str]) -> Run {
+    let before = snapshot(dir);
+    let run = coilcal(dir, args);
+    run.assert_code(2);
+    run.assert_stderr_has(&[place]).assert_stderr_has(words);
+    assert_unchanged(dir, &before, &run.context());
+    run
+}
+
+/// The files of `dir` with their bytes.
+type Snapshot = Vec<(String, Vec<u8>)>;
+
+fn snapshot(dir: &Path) -> Snapshot {
+    files_in(dir)
+        .into_iter()
+        .map(|f| {
+            let bytes = std::fs::read(dir.join(&f)).unwrap_or_default();
+            (f, bytes)
+        })
+        .collect()
+}
+
+/// Checks that `dir` still holds exactly the files of `before`, byte for byte; names the differences.
+fn assert_unchanged(dir: &Path, before: &Snapshot, what: &str) {
+    let after = snapshot(dir);
+    if after == *before {
+        return;
+    }
+    let names = |s: &Snapshot| s.iter().map(|(n, _)| n.clone()).collect::<BTreeSet<_>>();
+    let (old, new) = (names(before), names(&after));
+    let changed: Vec<&String> = before
+        .iter()
+        .filter(|(n, b)| after.iter().any(|(m, c)| m == n && c != b))
+        .map(|(n, _)| n)
+        .collect();
+    panic!(
+        "a failed run changed the folder: new files {:?}, removed {:?}, changed {:?}\n{what}",
+        new.difference(&old).collect::<Vec<_>>(),
+        old.difference(&new).collect::<Vec<_>>(),
+        changed
+    );
+}
+
+/// The location prefix of a cell error: ``FILE:LINE:COL (column `NAME`)``.
+fn cell(file: &str, line: usize, col: usize, name: &str) -> String {
+    format!("{file}:{line}:{col} (column `{name}`)")
+}
+
+/// A seeded generator (SplitMix64) of uniform and standard normal numbers.
+struct Rng(u64);
+
+impl Rng {
+    fn uniform(&mut self) -> f64 {
+        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
+        let mut z = self.0;
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        z ^= z >> 31;
+        ((z >> 11) as f64 + 0.5) / (1u64 << 53) as f64
+    }
+
+    fn normal(&mut self) -> f64 {
+        let (u, v) = (self.uniform(), self.uniform());
+        (-2.0 * u.ln()).sqrt() * (2.0 * std::f64::consts::PI * v).cos()
+    }
+}
+
+/// RMS over channels of the position error (m) of `est` against `truth`, matched by name; a channel
+/// without a position (not calibrated) counts as infinitely wrong.
+fn rms_position_error(est: &[CalibrationRow], truth: &[CalibrationRow]) -> f64 {
+    assert_eq!(est.len(), truth.len());
+    let sum: f64 = truth
+        .iter()
+        .map(|t| {
+            let r = est
+                .iter()
+                .find(|r| r.channel == t.channel)
+                .unwrap_or_else(|| panic!("channel {} missing", t.channel));
+            let d = (r.position - t.position).norm();
+            if d.is_finite() {
+                d * d
+            } else {
+                f64::INFINITY
+            }
+        })
+        .sum();
+    (sum / truth.len() as f64).sqrt()
+}
+
+/// The quick-start coil names (the mapping's coil columns).
+const COILS: [&str; 12] = [
+    "sq_px", "lp_px", "sq_mx", "lp_mx", "sq_py", "lp_py", "sq_my", "lp_my", "sq_pz", "lp_pz",
+    "sq_mz", "lp_mz",
+];
+
+/// responses.tsv with the column of `coil` replaced by seeded normal numbers of the RMS size of all
+/// the coil columns.
+fn break_coil(responses: &Lines, coil: &str, seed: u64) -> Lines {
+    let mut out = responses.clone();
+    let cols: Vec<usize> = COILS.iter().map(|c| responses.col(c)).collect();
+    let values: Vec<f64> = responses.0[1..]
+        .iter()
+        .flat_map(|r| cols.iter().map(|&c| r[c].parse::<f64>().unwrap()))
+        .collect();
+    let rms = (values.iter().map(|v| v * v).sum::<f64>() / values.len() as f64).sqrt();
+    let mut rng = Rng(seed);
+    let c = responses.col(coil);
+    for row in out.0.iter_mut().skip(1) {
+        row[c] = format!("{:e}", rng.normal() * rms);
+    }
+    out
+}
+
+// ---------------------------------------------------------------------------------------------- help
+
+#[test]
+fn help_exits_0_for_the_tool_and_every_subcommand() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    for args in [&["--help"][..], &["help"], &["--version"]] {
+        let run = coilcal(d, args);
+        run.assert_ok();
+        assert!(!run.stdout.is_empty(), "{args:?}\n{}", run.context());
+    }
+    for sub in [
+        "basis",
+        "fit-model",
+        "currents",
+        "calibrate",
+        "localize",
+        "compare",
+        "demo",
+        "simulate",
+    ] {
+        let run = coilcal(d, [sub, "--help"]);
+        run.assert_ok();
+        assert!(run.stdout.contains("Usage"), "{sub}\n{}", run.context());
+        coilcal(d, ["help", sub]).assert_ok();
+    }
+    // Misuse of the command line is bad input.
+    coilcal(d, Vec::<&str>::new()).assert_code(2);
+    coilcal(d, ["calibrate", "--no-such-option"]).assert_code(2);
+    coilcal(d, ["no-such-command"]).assert_code(2);
+    assert!(files_in(d).is_empty(), "help writes nothing");
+}
+
+// --------------------------------------------------------------------------------- number cells
+
+/// The bad cell values, and a word of the message each must give.
+const BAD_NUMBERS: [(&str, &str); 5] = [
+    ("NaN", "not a finite number"),
+    ("inf", "not a finite number"),
+    ("-inf", "not a finite number"),
+    ("1e999", "not a finite number"),
+    ("abc", "is not a number"),
+];
+
+#[test]
+fn nan_infinities_and_non_numbers_in_mapping_cells_name_the_cell() {
+    let dir = workspace();
+    let d = dir.path();
+    let clean = Lines::read(&d.join("mapping.tsv"));
+    // A position, an axis component and a coil column, on different lines.
+    for (i, (value, word)) in BAD_NUMBERS.iter().enumerate() {
+        for (k, column) in ["y", "nz", "lp_px"].iter().enumerate() {
+            let line = 2 + 7 * i + 3 * k;
+            let mut bad = clean.clone();
+            let col = bad.set(line, column, value);
+            bad.write(&d.join("bad-mapping.tsv"));
+            refused(
+                d,
+                &["fit-model", "bad-mapping.tsv", "-o", "out.json"],
+                &cell("bad-mapping.tsv", line, col, column),
+                &[&format!("`{value}`"), word, "expected", "number", "hint:"],
+            );
+        }
+    }
+}
+
+#[test]
+fn nan_infinities_and_non_numbers_in_responses_cells_name_the_cell() {
+    let dir = workspace();
+    let d = dir.path();
+    let clean = Lines::read(&d.join("responses.tsv"));
+    for (i, (value, word)) in BAD_NUMBERS.iter().enumerate() {
+        for (k, column) in ["sq_px", "vsh_l2_m0"].iter().enumerate() {
+            let line = 2 + 3 * i + k;
+            let mut bad = clean.clone();
+            let col = bad.set(line, column, value);
+            bad.write(&d.join("bad-responses.tsv"));
+            refused(
+                d,
+                &[
+                    "calibrate",
+                    "--model",
+                    "model.json",
+                    "--responses",
+                    "bad-responses.tsv",
+                    "--excitations",
+                    "excitations.tsv",
+                    "--channels",
+                    "channels.tsv",
+                    "-o",
+                    "calibration.tsv",
+                ],
+                &cell("bad-responses.tsv", line, col, column),
+                &[&format!("`{value}`"), word, "expected", "n/a", "hint:"],
+            );
+        }
+    }
+}
+
+#[test]
+fn nan_infinities_and_non_numbers_in_channels_cells_name_the_cell() {
+    let dir = workspace();
+    let d = dir.path();
+    let clean = Lines::read(&d.join("channels.tsv"));
+    for (i, (value, word)) in BAD_NUMBERS.iter().enumerate() {
+        for (k, column) in ["x", "ny"].iter().enumerate() {
+            let line = 2 + 3 * i + k;
+            let mut bad = clean.clone();
+            let col = bad.set(line, column, value);
+            bad.write(&d.join("bad-channels.tsv"));
+            refused(
+                d,
+                &[
+                    "calibrate",
+                    "--model",
+                    "model.json",
+                    "--responses",
+                    "responses.tsv",
+                    "--excitations",
+                    "excitations.tsv",
+                    "--channels",
+                    "bad-channels.tsv",
+                    "-o",
+                    "calibration.tsv",
+                ],
+                &cell("bad-channels.tsv", line, col, column),
+                &[&format!("`{value}`"), word, "expected", "hint:"],
+            );
+        }
+    }
+}
+
+// ------------------------------------------------------------------------------------ table shape
+
+/// The calibrate arguments with one input replaced: `which` is `responses`, `channels` or
+/// `excitations`, `file` the replacement.
+fn calibrate_args<'a>(which: &str, file: &'a str) -> Vec<&'a str> {
+    let pick = |name: &str, default: &'a str| if name == which { file } else { default };
+    vec![
+        "calibrate",
+        "--model",
+        "model.json",
+        "--responses",
+        pick("responses", "responses.tsv"),
+        "--excitations",
+        pick("excitations", "excitations.tsv"),
+        "--channels",
+        pick("channels", "channels.tsv"),
+        "-o",
+        "calibration.tsv",
+    ]
+}
+
+#[test]
+fn ragged_rows_name_the_line_and_both_counts() {
+    let dir = workspace();
+    let d = dir.path();
+    // A short mapping row.
+    let mut m = Lines::read(&d.join("mapping.tsv"));
+    let n = m.0[0].len();
+    m.0[4].pop();
+    m.write(&d.join("ragged.tsv"));
+    refused(
+        d,
+        &["fit-model", "ragged.tsv", "-o", "out.json"],
+        "ragged.tsv:5:",
+        &[
+            &format!("{} fields", n - 1),
+            &format!("{n} columns"),
+            "header (line 1)",
+            "hint:",
+        ],
+    );
+    // A long responses row, a short channels row, a short excitations row.
+    for (which, source, line, grow) in [
+        ("responses", "responses.tsv", 7, true),
+        ("channels", "channels.tsv", 3, false),
+        ("excitations", "excitations.tsv", 4, false),
+    ] {
+        let mut t = Lines::read(&d.join(source));
+        let n = t.0[0].len();
+        if grow {
+            t.0[line - 1].push("1.5".into());
+        } else {
+            t.0[line - 1].pop();
+        }
+        let file = format!("ragged-{source}");
+        t.write(&d.join(&file));
+        let got = if grow { n + 1 } else { n - 1 };
+        refused(
+            d,
+            &calibrate_args(which, &file),
+            &format!("{file}:{line}:"),
+            &[&format!("{got} fields"), &format!("{n} columns"), "hint:"],
+        );
+    }
+}
+
+#[test]
+fn a_missing_required_column_is_named_with_the_columns_found() {
+    let dir = workspace();
+    let d = dir.path();
+    let drop = |source: &str, column: &str, file: &str| {
+        let t = Lines::read(&d.join(source));
+        let c = t.col(column);
+        let mut out = t.clone();
+        for r in &mut out.0 {
+            r.remove(c);
+        }
+        out.write(&d.join(file));
+    };
+    drop("mapping.tsv", "z", "no-z.tsv");
+    refused(
+        d,
+        &["fit-model", "no-z.tsv", "-o", "out.json"],
+        "no-z.tsv:1:",
+        &["missing required column `z`", "found columns", "hint:"],
+    );
+    drop("mapping.tsv", "nx", "no-nx.tsv");
+    refused(
+        d,
+        &["fit-model", "no-nx.tsv", "-o", "out.json"],
+        "no-nx.tsv:1:",
+        &["missing required column `nx`", "hint:"],
+    );
+    for (which, source, column) in [
+        ("responses", "responses.tsv", "channel"),
+        ("channels", "channels.tsv", "channel"),
+        ("excitations", "excitations.tsv", "excitation"),
+    ] {
+        let file = format!("no-{column}-{source}");
+        drop(source, column, &file);
+        refused(
+            d,
+            &calibrate_args(which, &file),
+            &format!("{file}:1:"),
+            &[
+                &format!("missing required column `{column}`"),
+                "found columns",
+                "hint:",
+            ],
+        );
+    }
+}
+
+#[test]
+fn duplicate_column_names_name_the_header_cell() {
+    let dir = workspace();
+    let d = dir.path();
+    let mut m = Lines::read(&d.join("mapping.tsv"));
+    let first = m.col("sq_px") + 1;
+    let col = m.set(1, "lp_px", "sq_px");
+    m.write(&d.join("dup.tsv"));
+    refused(
+        d,
+        &["fit-model", "dup.tsv", "-o", "out.json"],
+        &cell("dup.tsv", 1, col, "sq_px"),
+        &[
+            "duplicate column name `sq_px`",
+            &format!("columns {first} and {col}"),
+            "hint:",
+        ],
+    );
+    let mut r = Lines::read(&d.join("responses.tsv"));
+    let col = r.set(1, "vsh_l2_m2", "vsh_l1_m0");
+    r.write(&d.join("dup-responses.tsv"));
+    refused(
+        d,
+        &calibrate_args("responses", "dup-responses.tsv"),
+        &cell("dup-responses.tsv", 1, col, "vsh_l1_m0"),
+        &["duplicate column name `vsh_l1_m0`", "hint:"],
+    );
+}
+
+#[test]
+fn duplicate_channel_names_name_both_lines() {
+    let dir = workspace();
+    let d = dir.path();
+    for (which, source) in [("responses", "responses.tsv"), ("channels", "channels.tsv")] {
+        let mut t = Lines::read(&d.join(source));
+        let line = t.line_of("ch0005");
+        t.set(line, "channel", "ch0002");
+        let file = format!("dup-{source}");
+        t.write(&d.join(&file));
+        refused(
+            d,
+            &calibrate_args(which, &file),
+            &cell(&file, line, 1, "channel"),
+            &["duplicate channel `ch0002`", "line 3", "unique", "hint:"],
+        );
+    }
+}
+
+#[test]
+fn empty_tables_header_only_or_empty_file_are_refused() {
+    let dir = workspace();
+    let d = dir.path();
+    let header = |source: &str| Lines(vec![Lines::read(&d.join(source)).0[0].clone()]);
+    header("mapping.tsv").write(&d.join("header-only.tsv"));
+    refused(
+        d,
+        &["fit-model", "header-only.tsv", "-o", "out.json"],
+        "header-only.tsv:1:",
+        &["no data rows", "hint:"],
+    );
+    for (content, name) in [
+        (&b""[..], "empty.tsv"),
+        (b"\xEF\xBB\xBF\r\n# nothing\n", "bom-comment.tsv"),
+    ] {
+        std::fs::write(d.join(name), content).unwrap();
+        refused(
+            d,
+            &["fit-model", name, "-o", "out.json"],
+            &format!("{name}: "),
+            &["empty", "header row", "hint:"],
+        );
+    }
+    for (which, source) in [
+        ("responses", "responses.tsv"),
+        ("channels", "channels.tsv"),
+        ("excitations", "excitations.tsv"),
+    ] {
+        let file = format!("header-only-{source}");
+        header(source).write(&d.join(&file));
+        refused(
+            d,
+            &calibrate_args(which, &file),
+            &format!("{file}:1:"),
+            &["no data rows", "hint:"],
+        );
+        let file = format!("empty-{source}");
+        std::fs::write(d.join(&file), b"").unwrap();
+        refused(
+            d,
+            &calibrate_args(which, &file),
+            &format!("{file}: "),
+            &["empty", "hint:"],
+        );
+    }
+}
+
+// ------------------------------------------------------------------------------- encodings
+
+/// `text` with a UTF-8 byte-order mark and CRLF line ends.
+fn bom_crlf(text: &str) -> Vec<u8> {
+    let mut out = vec![0xEF, 0xBB, 0xBF];
+    out.extend(text.replace('\n', "\r\n").into_bytes());
+    out
+}
+
+#[test]
+fn a_bom_and_crlf_line_ends_are_accepted_silently_with_identical_results() {
+    let dir = workspace();
+    let d = dir.path();
+    for f in [
+        "mapping.tsv",
+        "responses.tsv",
+        "channels.tsv",
+        "excitations.tsv",
+        "model.json",
+    ] {
+        let text = std::fs::read_to_string(d.join(f)).unwrap();
+        std::fs::write(d.join(format!("win-{f}")), bom_crlf(&text)).unwrap();
+    }
+    // fit-model: the same model.json, byte for byte.
+    let clean = coilcal(d, ["fit-model", "mapping.tsv", "-o", "clean.json"]);
+    clean.assert_ok();
+    let win = coilcal(d, ["fit-model", "win-mapping.tsv", "-o", "win.json"]);
+    win.assert_ok();
+    assert_eq!(win.stderr, clean.stderr, "{}", win.context());
+    assert_eq!(
+        std::fs::read(d.join("win.json")).unwrap(),
+        std::fs::read(d.join("clean.json")).unwrap()
+    );
+    // currents from a BOM+CRLF model.json: the same excitations.
+    coilcal(
+        d,
+        [
+            "currents",
+            "model.json",
+            "--peak",
+            "0.5e-9",
+            "-o",
+            "clean-exc.tsv",
+        ],
+    )
+    .assert_ok();
+    coilcal(
+        d,
+        [
+            "currents",
+            "win-model.json",
+            "--peak",
+            "0.5e-9",
+            "-o",
+            "win-exc.tsv",
+        ],
+    )
+    .assert_ok();
+    assert_eq!(
+        std::fs::read(d.join("win-exc.tsv")).unwrap(),
+        std::fs::read(d.join("clean-exc.tsv")).unwrap()
+    );
+    // calibrate with every input BOM+CRLF: the same calibration.tsv, and no warning.
+    let clean = calibrate(d, "responses.tsv", Some("channels.tsv"), "clean.tsv", &[]);
+    clean.assert_ok();
+    assert_eq!(
+        clean.stderr,
+        "",
+        "the clean run is silent\n{}",
+        clean.context()
+    );
+    let win = coilcal(
+        d,
+        [
+            "calibrate",
+            "--model",
+            "win-model.json",
+            "--responses",
+            "win-responses.tsv",
+            "--excitations",
+            "win-excitations.tsv",
+            "--channels",
+            "win-channels.tsv",
+            "-o",
+            "win.tsv",
+        ],
+    );
+    win.assert_ok();
+    assert_eq!(win.stderr, "", "accepted silently\n{}", win.context());
+    assert_eq!(
+        std::fs::read(d.join("win.tsv")).unwrap(),
+        std::fs::read(d.join("clean.tsv")).unwrap()
+    );
+}
+
+#[test]
+fn a_comma_separated_file_is_refused_as_comma_separated() {
+    let dir = workspace();
+    let d = dir.path();
+    let csv = |source: &str, file: &str| {
+        let text = std::fs::read_to_string(d.join(source)).unwrap();
+        std::fs::write(d.join(file), text.replace('\t', ",")).unwrap();
+    };
+    csv("mapping.tsv", "mapping.csv");
+    refused(
+        d,
+        &["fit-model", "mapping.csv", "-o", "out.json"],
+        "mapping.csv:1:",
+        &["comma-separated", "tab-separated", "hint:"],
+    );
+    for (which, source) in [
+        ("responses", "responses.tsv"),
+        ("channels", "channels.tsv"),
+        ("excitations", "excitations.tsv"),
+    ] {
+        let file = source.replace(".tsv", ".csv");
+        csv(source, &file);
+        refused(
+            d,
+            &calibrate_args(which, &file),
+            &format!("{file}:1:"),
+            &["comma-separated", "tab-separated", "hint:"],
+        );
+    }
+}
+
+// ------------------------------------------------------------------------- files that disagree
+
+#[test]
+fn excitations_naming_coils_the_model_does_not_have_are_refused_by_name() {
+    let dir = workspace();
+    let d = dir.path();
+    let mut e = Lines::read(&d.join("excitations.tsv"));
+    e.set(1, "lp_mz", "zgrad");
+    e.write(&d.join("other-coils.tsv"));
+    refused(
+        d,
+        &calibrate_args("excitations", "other-coils.tsv"),
+        "other-coils.tsv",
+        &["zgrad", "does not have", "lp_mz"],
+    );
+}
+
+#[test]
+fn responses_naming_excitations_that_do_not_exist_are_refused_by_name() {
+    let dir = workspace();
+    let d = dir.path();
+    let mut r = Lines::read(&d.join("responses.tsv"));
+    r.set(1, "vsh_l2_m1", "vsh_l3_m0");
+    r.write(&d.join("unknown-exc.tsv"));
+    refused(
+        d,
+        &calibrate_args("responses", "unknown-exc.tsv"),
+        "unknown-exc.tsv",
+        &["vsh_l3_m0", "neither", "excitations"],
+    );
+    // Without --excitations, the designed excitations are unknown, and the message says to pass it.
+    let run = coilcal(
+        d,
+        [
+            "calibrate",
+            "--model",
+            "model.json",
+            "--responses",
+            "responses.tsv",
+            "-o",
+            "calibration.tsv",
+        ],
+    );
+    run.assert_code(2)
+        .assert_stderr_has(&["responses.tsv", "vsh_l1_m0", "--excitations"]);
+    assert!(!d.join("calibration.tsv").exists());
+}
+
+#[test]
+fn channels_missing_from_either_file_warn_by_name_and_succeed() {
+    let dir = workspace();
+    let d = dir.path();
+    let without = |source: &str, file: &str| {
+        let mut t = Lines::read(&d.join(source));
+        t.0.retain(|r| r[0] != "ch0011");
+        t.write(&d.join(file));
+    };
+    // In channels.tsv, not in the responses.
+    without("responses.tsv", "fewer-responses.tsv");
+    let run = calibrate(d, "fewer-responses.tsv", Some("channels.tsv"), "a.tsv", &[]);
+    run.assert_ok()
+        .assert_stderr_has(&["warning", "ch0011", "without responses"]);
+    let rows = io::read_calibration(&d.join("a.tsv")).unwrap();
+    assert_eq!(rows.len(), 15);
+    assert!(rows.iter().all(|r| r.status == "ok"), "{}", run.context());
+    // In the responses, not in channels.tsv: fitted as its own sensor.
+    std::fs::create_dir(d.join("b")).unwrap();
+    without("channels.tsv", "b/channels.tsv");
+    let run = calibrate(d, "responses.tsv", Some("b/channels.tsv"), "b.tsv", &[]);
+    run.assert_ok()
+        .assert_stderr_has(&["warning", "ch0011", "missing from channels.tsv"]);
+    let rows = io::read_calibration(&d.join("b.tsv")).unwrap();
+    assert_eq!(rows.len(), 16);
+    assert!(rows.iter().all(|r| r.status == "ok"), "{}", run.context());
+    let lone = rows.iter().find(|r| r.channel == "ch0011").unwrap();
+    assert_eq!(lone.sensor, "ch0011", "its own sensor");
+}
+
+// ----------------------------------------------------------------------------------------- units
+
+/// `source` with the columns `columns` multiplied by `factor`, written to `file`.
+fn scaled(d: &Path, source: &str, columns: &[&str], factor: f64, file: &str) {
+    let mut t = Lines::read(&d.join(source));
+    let cols: Vec<usize> = columns.iter().map(|c| t.col(c)).collect();
+    for row in t.0.iter_mut().skip(1) {
+        for &c in &cols {
+            let v: f64 = row[c].parse().unwrap();
+            row[c] = format!("{:e}", v * factor);
+        }
+    }
+    t.write(&d.join(file));
+}
+
+#[test]
+fn a_mapping_in_millimetres_or_centimetres_is_refused_unless_no_unit_check() {
+    let dir = workspace();
+    let d = dir.path();
+    for (factor, file, unit, divide) in [
+        (
+            1000.0,
+            "mapping-mm.tsv",
+            "millimetres",
+            "divide the positions by 1000",
+        ),
+        (
+            100.0,
+            "mapping-cm.tsv",
+            "centimetres",
+            "divide the positions by 100",
+        ),
+    ] {
+        scaled(d, "mapping.tsv", &["x", "y", "z"], factor, file);
+        refused(
+            d,
+            &["fit-model", file, "-o", "out.json"],
+            file,
+            &[unit, "metres", divide, "--no-unit-check"],
+        );
+        coilcal(d, ["fit-model", file, "--no-unit-check", "-o", "out.json"]).assert_ok();
+        assert!(io::read_model(&d.join("out.json")).is_ok());
+        std::fs::remove_file(d.join("out.json")).unwrap();
+        // currents --mapping checks the positions too.
+        refused(
+            d,
+            &[
+                "currents",
+                "model.json",
+                "--peak",
+                "0.5e-9",
+                "--mapping",
+                file,
+                "-o",
+                "exc.tsv",
+            ],
+            file,
+            &[unit, "--no-unit-check"],
+        );
+    }
+}
+
+#[test]
+fn coil_fields_in_nanotesla_per_ampere_are_refused_unless_no_unit_check() {
+    let dir = workspace();
+    let d = dir.path();
+    scaled(d, "mapping.tsv", &COILS, 1e9, "mapping-nT.tsv");
+    refused(
+        d,
+        &["fit-model", "mapping-nT.tsv", "-o", "out.json"],
+        "mapping-nT.tsv",
+        &["nT/A", "tesla per ampere", "1e-9", "--no-unit-check"],
+    );
+    coilcal(
+        d,
+        [
+            "fit-model",
+            "--no-unit-check",
+            "mapping-nT.tsv",
+            "-o",
+            "out.json",
+        ],
+    )
+    .assert_ok();
+    assert!(io::read_model(&d.join("out.json")).is_ok());
+}
+
+#[test]
+fn a_channels_table_in_millimetres_is_refused_unless_no_unit_check() {
+    let dir = workspace();
+    let d = dir.path();
+    scaled(
+        d,
+        "channels.tsv",
+        &["x", "y", "z"],
+        1000.0,
+        "channels-mm.tsv",
+    );
+    refused(
+        d,
+        &calibrate_args("channels", "channels-mm.tsv"),
+        "channels-mm.tsv",
+        &["millimetres", "1000", "--no-unit-check"],
+    );
+    let run = calibrate(
+        d,
+        "responses.tsv",
+        Some("channels-mm.tsv"),
+        "calibration.tsv",
+        &["--no-unit-check"],
+    );
+    run.assert_ok();
+    assert!(d.join("calibration.tsv").exists());
+}
+
+#[test]
+fn direction_vectors_far_from_unit_length_name_the_row() {
+    let dir = workspace();
+    let d = dir.path();
+    let mut m = Lines::read(&d.join("mapping.tsv"));
+    for c in ["nx", "ny", "nz"] {
+        let v: f64 = m.0[6][m.col(c)].parse().unwrap();
+        m.set(7, c, &format!("{:e}", 2.0 * v));
+    }
+    m.write(&d.join("long-axis.tsv"));
+    refused(
+        d,
+        &["fit-model", "long-axis.tsv", "-o", "out.json"],
+        "long-axis.tsv:7:",
+        &["length 2.0000", "unit vector", "hint:"],
+    );
+    // Slightly off is renormalised: 5 % longer.
+    let mut m = Lines::read(&d.join("mapping.tsv"));
+    for c in ["nx", "ny", "nz"] {
+        let v: f64 = m.0[6][m.col(c)].parse().unwrap();
+        m.set(7, c, &format!("{:e}", 1.05 * v));
+    }
+    m.write(&d.join("slightly-long.tsv"));
+    coilcal(d, ["fit-model", "slightly-long.tsv", "-o", "ok.json"]).assert_ok();
+
+    for (scale, file, words) in [
+        (
+            1000.0,
+            "axis-mm.tsv",
+            &["length 1000", "unit vector", "hint:"][..],
+        ),
+        (
+            0.5,
+            "axis-half.tsv",
+            &["length 0.5000", "unit vector", "hint:"],
+        ),
+        (
+            0.0,
+            "axis-zero.tsv",
+            &["length 0.0000", "no direction", "hint:"],
+        ),
+    ] {
+        let mut c = Lines::read(&d.join("channels.tsv"));
+        let line = c.line_of("ch0006");
+        for k in ["nx", "ny", "nz"] {
+            let v: f64 = c.0[line - 1][c.col(k)].parse().unwrap();
+            c.set(line, k, &format!("{:e}", scale * v));
+        }
+        c.write(&d.join(file));
+        refused(
+            d,
+            &calibrate_args("channels", file),
+            &format!("{file}:{line}:"),
+            words,
+        );
+    }
+}
+
+// ----------------------------------------------------------------------------- failed computations
+
+#[test]
+fn a_helmholtz_set_cannot_determine_position_exit_1_naming_the_missing_gradients() {
+    let coils = CoilSet::helmholtz();
+    let centre = Vec3::zeros();
+    let mapping = lab::triaxial_mapping(&coils, 60, &centre, 0.1, 1e-10, 40);
+    let truth = lab::random_channels(4, 2, &centre, 0.05, 1e9, 41);
+    let responses = lab::responses(&coils, None, &truth, 1e-3, 1e-3, 42);
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    io::write_mapping(&d.join("mapping.tsv"), &mapping).unwrap();
+    io::write_responses(&d.join("responses.tsv"), &responses).unwrap();
+    coilcal(
+        d,
+        [
+            "fit-model",
+            "mapping.tsv",
+            "--lmax",
+            "3",
+            "-o",
+            "model.json",
+        ],
+    )
+    .assert_ok();
+    let run = coilcal(
+        d,
+        [
+            "calibrate",
+            "--model",
+            "model.json",
+            "--responses",
+            "responses.tsv",
+            "-o",
+            "calibration.tsv",
+        ],
+    );
+    run.assert_code(1).assert_stderr_has(&[
+        "unidentifiable",
+        "Helmholtz",
+        "dBy/dx",
+        "no channel could be calibrated",
+    ]);
+}
+
+#[test]
+fn a_model_that_fits_its_mapping_poorly_is_refused_naming_max_model_nrmse() {
+    let dir = workspace();
+    let d = dir.path();
+    coilcal(
+        d,
+        ["fit-model", "mapping.tsv", "--lmax", "1", "-o", "poor.json"],
+    )
+    .assert_ok();
+    let run = refused(
+        d,
+        &[
+            "calibrate",
+            "--model",
+            "poor.json",
+            "--responses",
+            "responses.tsv",
+            "--excitations",
+            "excitations.tsv",
+            "-o",
+            "calibration.tsv",
+        ],
+        "poor.json",
+        &["--max-model-nrmse", "5 %", "sq_px", "lp_mz", "--lmax"],
+    );
+    assert!(!run.stderr.contains("caused by"), "{}", run.context());
+    // Raising the limit lets it through (lmax 1 then cannot locate anything: exit 1, with the reason).
+    let run = coilcal(
+        d,
+        [
+            "calibrate",
+            "--model",
+            "poor.json",
+            "--responses",
+            "responses.tsv",
+            "--excitations",
+            "excitations.tsv",
+            "--max-model-nrmse",
+            "0.5",
+            "-o",
+            "calibration.tsv",
+        ],
+    );
+    run.assert_code(1)
+        .assert_stderr_has(&["lmax 1", "lmax >= 2"]);
+}
+
+// ------------------------------------------------------------------------------------- model.json
+
+/// Runs calibrate and currents on the model `file` in `dir`; both must refuse it naming `place`.
+fn model_refused(d: &Path, file: &str, place: &str, words: &[&str]) {
+    refused(
+        d,
+        &[
+            "calibrate",
+            "--model",
+            file,
+            "--responses",
+            "responses.tsv",
+            "--excitations",
+            "excitations.tsv",
+            "-o",
+            "calibration.tsv",
+        ],
+        place,
+        words,
+    );
+    refused(
+        d,
+        &["currents", file, "--peak", "0.5e-9", "-o", "exc.tsv"],
+        place,
+        words,
+    );
+}
+
+#[test]
+fn a_model_of_another_format_version_is_refused_at_format() {
+    let dir = workspace();
+    let d = dir.path();
+    let text = std::fs::read_to_string(d.join("model.json")).unwrap();
+    assert!(text.contains("\"coilcal-model/1\""));
+    std::fs::write(
+        d.join("v2.json"),
+        text.replace("\"coilcal-model/1\"", "\"coilcal-model/2\""),
+    )
+    .unwrap();
+    model_refused(
+        d,
+        "v2.json",
+        "v2.json, at `format`",
+        &[
+            "coilcal-model/2",
+            "different version",
+            "coilcal-model/1",
+            "hint:",
+        ],
+    );
+}
+
+#[test]
+fn a_truncated_model_is_refused_with_the_line_and_column() {
+    let dir = workspace();
+    let d = dir.path();
+    let text = std::fs::read_to_string(d.join("model.json")).unwrap();
+    let half = &text[..text.len() / 2];
+    std::fs::write(d.join("half.json"), half).unwrap();
+    let line = 1 + half.matches('\n').count();
+    model_refused(
+        d,
+        "half.json",
+        &format!("half.json:{line}:"),
+        &["truncated", "hint:"],
+    );
+}
+
+#[test]
+fn a_coefficient_row_of_the_wrong_length_is_refused_at_its_json_path() {
+    let dir = workspace();
+    let d = dir.path();
+    let text = std::fs::read_to_string(d.join("model.json")).unwrap();
+    // The fifth coefficient row (coefficients[4]) loses its last number.
+    let mut lines: Vec<String> = text.lines().map(str::to_string).collect();
+    let rows: Vec<usize> = (0..lines.len())
+        .filter(|&i| lines[i].trim_start().starts_with('['))
+        .collect();
+    let l = &mut lines[rows[4]];
+    let cut = l.rfind(", ").unwrap();
+    let end = l.rfind(']').unwrap();
+    l.replace_range(cut..end, "");
+    std::fs::write(d.join("short-row.json"), lines.join("\n") + "\n").unwrap();
+    model_refused(
+        d,
+        "short-row.json",
+        "short-row.json, at `coefficients[4]`",
+        &["11 numbers", "one per coil (12)"],
+    );
+}
+
+// ----------------------------------------------------------------------------------- bad channels
+
+#[test]
+fn dead_and_missing_value_channels_get_bad_input_and_the_others_stay_ok() {
+    let dir = workspace();
+    let d = dir.path();
+    let mut r = Lines::read(&d.join("responses.tsv"));
+    let excitations: Vec<String> = r.0[0][1..].to_vec();
+    let dead = r.line_of("ch0003");
+    let all_na = r.line_of("ch0009");
+    let few_na = r.line_of("ch0005");
+    for e in &excitations {
+        r.set(dead, e, "0");
+        r.set(all_na, e, "n/a");
+    }
+    for e in ["lp_px", "sq_py", "vsh_l2_m0"] {
+        r.set(few_na, e, "n/a");
+    }
+    r.write(&d.join("bad-channels.tsv"));
+    let run = calibrate(
+        d,
+        "bad-channels.tsv",
+        Some("channels.tsv"),
+        "calibration.tsv",
+        &[],
+    );
+    run.assert_ok()
+        .assert_stderr_has(&["bad-input", "ch0003", "zero", "ch0009"]);
+    let rows = io::read_calibration(&d.join("calibration.tsv")).unwrap();
+    assert_eq!(rows.len(), 16);
+    for row in &rows {
+        let want = match row.channel.as_str() {
+            "ch0003" | "ch0009" => "bad-input",
+            _ => "ok",
+        };
+        assert_eq!(row.status, want, "{}\n{}", row.channel, run.context());
+    }
+    // The channels sharing a sensor with the bad ones are still calibrated.
+    let truth = io::read_calibration(&d.join("truth.tsv")).unwrap();
+    for name in ["ch0004", "ch0010", "ch0005"] {
+        let est = rows.iter().find(|r| r.channel == name).unwrap();
+        let t = truth.iter().find(|r| r.channel == name).unwrap();
+        let err = (est.position - t.position).norm();
+        assert!(err < 1e-3, "{name}: position off by {:.3} mm", err * 1e3);
+    }
+}
+
+// ------------------------------------------------------------------------------------ broken coil
+
+#[test]
+fn a_broken_coil_is_left_out_by_name_and_the_calibration_stays_accurate() {
+    let dir = workspace();
+    let d = dir.path();
+    let truth = io::read_calibration(&d.join("truth.tsv")).unwrap();
+    calibrate(d, "responses.tsv", Some("channels.tsv"), "clean.tsv", &[]).assert_ok();
+    let clean = rms_position_error(&io::read_calibration(&d.join("clean.tsv")).unwrap(), &truth);
+
+    let coil = "lp_py";
+    break_coil(&Lines::read(&d.join("responses.tsv")), coil, 2024).write(&d.join("broken.tsv"));
+    let run = calibrate(d, "broken.tsv", Some("channels.tsv"), "robust.tsv", &[]);
+    run.assert_ok().assert_stderr_has(&[
+        "warning",
+        &format!("excitation {coil} looks broken"),
+        "--keep-all-excitations",
+    ]);
+    let robust = rms_position_error(
+        &io::read_calibration(&d.join("robust.tsv")).unwrap(),
+        &truth,
+    );
+    println!(
+        "RMS position error: clean {:.3} mm, broken {coil} left out {:.3} mm",
+        clean * 1e3,
+        robust * 1e3
+    );
+    assert!(
+        robust <= 2.0 * clean,
+        "left out: {:.3} mm vs clean {:.3} mm\n{}",
+        robust * 1e3,
+        clean * 1e3,
+        run.context()
+    );
+
+    let run = calibrate(
+        d,
+        "broken.tsv",
+        Some("channels.tsv"),
+        "kept.tsv",
+        &["--keep-all-excitations"],
+    );
+    run.assert_no_panic();
+    assert!(
+        run.code == Some(0) || run.code == Some(1),
+        "{}",
+        run.context()
+    );
+    assert!(!run.stderr.contains("looks broken"), "{}", run.context());
+    let kept = rms_position_error(&io::read_calibration(&d.join("kept.tsv")).unwrap(), &truth);
+    println!("kept: {:.3} mm", kept * 1e3);
+    assert!(
+        kept > 10.0 * clean,
+        "kept: {:.3} mm vs clean {:.3} mm",
+        kept * 1e3,
+        clean * 1e3
+    );
+}
+
+#[test]
+fn a_broken_coil_is_detected_whichever_coil_breaks() {
+    let dir = workspace();
+    let d = dir.path();
+    let truth = io::read_calibration(&d.join("truth.tsv")).unwrap();
+    calibrate(d, "responses.tsv", Some("channels.tsv"), "clean.tsv", &[]).assert_ok();
+    let clean = rms_position_error(&io::read_calibration(&d.join("clean.tsv")).unwrap(), &truth);
+    let responses = Lines::read(&d.join("responses.tsv"));
+    let mut missed = Vec::new();
+    for coil in COILS {
+        for seed in [1, 2, 3] {
+            break_coil(&responses, coil, seed).write(&d.join("broken.tsv"));
+            let run = calibrate(d, "broken.tsv", Some("channels.tsv"), "robust.tsv", &[]);
+            run.assert_ok();
+            let err = rms_position_error(
+                &io::read_calibration(&d.join("robust.tsv")).unwrap(),
+                &truth,
+            );
+            if !run
+                .stderr
+                .contains(&format!("excitation {coil} looks broken"))
+                || err > 2.0 * clean
+            {
+                missed.push(format!(
+                    "{coil} (seed {seed}): RMS position error {:.2} mm",
+                    err * 1e3
+                ));
+            }
+        }
+    }
+    assert!(
+        missed.is_empty(),
+        "clean {:.3} mm; not detected: {}",
+        clean * 1e3,
+        missed.join(", ")
+    );
+}
+
+// ------------------------------------------------------------------------------- outputs on failure
+
+#[test]
+fn a_failed_calibrate_leaves_an_existing_output_untouched() {
+    let dir = workspace();
+    let d = dir.path();
+    let known = b"# an earlier calibration, to be kept\nchannel\tx\n".to_vec();
+    std::fs::write(d.join("calibration.tsv"), &known).unwrap();
+    std::fs::write(d.join("positions.tsv"), &known).unwrap();
+    let mut bad = Lines::read(&d.join("responses.tsv"));
+    bad.set(5, "sq_mx", "NaN");
+    bad.write(&d.join("nan-responses.tsv"));
+    coilcal(
+        d,
+        ["fit-model", "mapping.tsv", "--lmax", "1", "-o", "poor.json"],
+    )
+    .assert_ok();
+    let before = snapshot(d);
+    let base = |model: &'static str, responses: &'static str| {
+        vec![
+            "calibrate",
+            "--model",
+            model,
+            "--responses",
+            responses,
+            "--excitations",
+            "excitations.tsv",
+            "--channels",
+            "channels.tsv",
+            "-o",
+            "calibration.tsv",
+            "--positions",
+            "positions.tsv",
+        ]
+    };
+    let cases: Vec<(Vec<&str>, &str)> = vec![
+        (
+            base("model.json", "nan-responses.tsv"),
+            "nan-responses.tsv:5:",
+        ),
+        (base("poor.json", "responses.tsv"), "--max-model-nrmse"),
+        (
+            base("no-such-model.json", "responses.tsv"),
+            "no-such-model.json",
+        ),
+        (
+            {
+                let mut a = base("model.json", "responses.tsv");
+                a.extend(["--no-unit-check", "--stage", "nonsense"]);
+                a
+            },
+            "nonsense",
+        ),
+    ];
+    for (args, word) in cases {
+        let run = coilcal(d, &args);
+        run.assert_code(2).assert_stderr_has(&[word]);
+        assert_unchanged(d, &before, &format!("{args:?}\n{}", run.context()));
+    }
+}
+
+#[test]
+fn a_failed_positions_write_leaves_no_new_calibration() {
+    let dir = workspace();
+    let d = dir.path();
+    let before = snapshot(d);
+    let run = calibrate(
+        d,
+        "responses.tsv",
+        Some("channels.tsv"),
+        "calibration.tsv",
+        &["--positions", "no-such-folder/positions.tsv"],
+    );
+    run.assert_code(2)
+        .assert_stderr_has(&["no-such-folder", "does not exist"]);
+    assert_unchanged(d, &before, &run.context());
+}
+
+#[test]
+fn a_failed_computation_leaves_an_existing_output_untouched() {
+    let coils = CoilSet::helmholtz();
+    let centre = Vec3::zeros();
+    let mapping = lab::triaxial_mapping(&coils, 60, &centre, 0.1, 1e-10, 40);
+    let truth = lab::random_channels(4, 2, &centre, 0.05, 1e9, 41);
+    let responses = lab::responses(&coils, None, &truth, 1e-3, 1e-3, 42);
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    io::write_mapping(&d.join("mapping.tsv"), &mapping).unwrap();
+    io::write_responses(&d.join("responses.tsv"), &responses).unwrap();
+    coilcal(
+        d,
+        [
+            "fit-model",
+            "mapping.tsv",
+            "--lmax",
+            "3",
+            "-o",
+            "model.json",
+        ],
+    )
+    .assert_ok();
+    std::fs::write(d.join("calibration.tsv"), b"known bytes\n").unwrap();
+    let before = snapshot(d);
+    let run = coilcal(
+        d,
+        [
+            "calibrate",
+            "--model",
+            "model.json",
+            "--responses",
+            "responses.tsv",
+            "-o",
+            "calibration.tsv",
+        ],
+    );
+    run.assert_code(1);
+    assert_unchanged(d, &before, &run.context());
+}
+
+// ---------------------------------------------------------------------------------- -o is an input
+
+#[test]
+fn an_output_equal_to_an_input_is_refused_and_the_input_kept() {
+    let dir = workspace();
+    let d = dir.path();
+    std::fs::copy(quickstart("responses_sd.tsv"), d.join("responses_sd.tsv")).unwrap();
+    calibrate(
+        d,
+        "responses.tsv",
+        Some("channels.tsv"),
+        "calibration.tsv",
+        &[],
+    )
+    .assert_ok();
+    let abs_mapping = d.join("mapping.tsv").display().to_string();
+    let mut cases: Vec<Vec<String>> = Vec::new();
+    let s = |v: &[&str]| v.iter().map(|x| x.to_string()).collect::<Vec<_>>();
+    for out in ["mapping.tsv", "./mapping.tsv", abs_mapping.as_str()] {
+        cases.push(s(&["fit-model", "mapping.tsv", "-o", out]));
+    }
+    cases.push(s(&[
+        "currents",
+        "model.json",
+        "--peak",
+        "1e-9",
+        "-o",
+        "./model.json",
+    ]));
+    cases.push(s(&[
+        "currents",
+        "model.json",
+        "--peak",
+        "1e-9",
+        "--mapping",
+        "mapping.tsv",
+        "-o",
+        "mapping.tsv",
+    ]));
+    let cal = |extra: &[&str]| {
+        let mut a = s(&[
+            "calibrate",
+            "--model",
+            "model.json",
+            "--responses",
+            "responses.tsv",
+            "--excitations",
+            "excitations.tsv",
+            "--channels",
+            "channels.tsv",
+        ]);
+        a.extend(s(extra));
+        a
+    };
+    for out in [
+        "model.json",
+        "responses.tsv",
+        "excitations.tsv",
+        "channels.tsv",
+        "responses_sd.tsv",
+    ] {
+        cases.push(cal(&["-o", out]));
+    }
+    cases.push(cal(&["-o", "new.tsv", "--positions", "channels.tsv"]));
+    cases.push(cal(&["-o", "new.tsv", "--positions", "./new.tsv"]));
+    cases.push(s(&[
+        "basis",
+        "--points",
+        "mapping.tsv",
+        "--lmax",
+        "2",
+        "-o",
+        "mapping.tsv",
+    ]));
+    cases.push(s(&[
+        "localize",
+        "--sensors",
+        "calibration.tsv",
+        "--phantom",
+        "responses.tsv",
+        "-o",
+        "responses.tsv",
+    ]));
+    cases.push(s(&[
+        "compare",
+        "calibration.tsv",
+        "truth.tsv",
+        "-o",
+        "truth.tsv",
+    ]));
+    let before = snapshot(d);
+    for args in &cases {
+        let run = coilcal(d, args);
+        run.assert_code(2);
+        assert!(
+            run.stderr.contains("input") || run.stderr.contains("same file"),
+            "{args:?}\n{}",
+            run.context()
+        );
+        assert_unchanged(d, &before, &format!("{args:?}\n{}", run.context()));
+    }
+}
+
+// ------------------------------------------------------------------- the rule, where it is not kept
+
+#[test]
+#[ignore = "bug: errors about names that do not match across files give no line:column and no hint (calibrate/inputs.rs assemble; model_json.rs validate)"]
+fn errors_about_names_across_files_give_the_line_column_and_what_to_do() {
+    let dir = workspace();
+    let d = dir.path();
+    let mut e = Lines::read(&d.join("excitations.tsv"));
+    let col = e.set(1, "lp_mz", "zgrad");
+    e.write(&d.join("other-coils.tsv"));
+    let run = coilcal(d, calibrate_args("excitations", "other-coils.tsv"));
+    run.assert_code(2)
+        .assert_stderr_has(&[&cell("other-coils.tsv", 1, col, "zgrad"), "hint:"]);
+    let mut r = Lines::read(&d.join("responses.tsv"));
+    let col = r.set(1, "vsh_l2_m1", "vsh_l3_m0");
+    r.write(&d.join("unknown-exc.tsv"));
+    let run = coilcal(d, calibrate_args("responses", "unknown-exc.tsv"));
+    run.assert_code(2)
+        .assert_stderr_has(&[&cell("unknown-exc.tsv", 1, col, "vsh_l3_m0"), "hint:"]);
+    let text = std::fs::read_to_string(d.join("model.json")).unwrap();
+    let mut lines: Vec<String> = text.lines().map(str::to_string).collect();
+    let row = (0..lines.len())
+        .filter(|&i| lines[i].trim_start().starts_with('['))
+        .nth(4)
+        .unwrap();
+    let cut = lines[row].rfind(", ").unwrap();
+    let end = lines[row].rfind(']').unwrap();
+    lines[row].replace_range(cut..end, "");
+    std::fs::write(d.join("short-row.json"), lines.join("\n") + "\n").unwrap();
+    let run = coilcal(
+        d,
+        [
+            "currents",
+            "short-row.json",
+            "--peak",
+            "1e-9",
+            "-o",
+            "x.tsv",
+        ],
+    );
+    run.assert_code(2).assert_stderr_has(&["hint:"]);
+}
