@@ -925,3 +925,101 @@ pub fn simulate(
     crate::out!("wrote the dataset to {}", output.display());
     Ok(())
 }
+
+pub struct LockinArgs<'a> {
+    pub recording: &'a Path,
+    pub line_frequency: &'a str,
+    pub harmonics: usize,
+    pub no_slope: bool,
+    pub min_correlation: Option<f64>,
+    pub output: &'a Path,
+}
+
+pub fn lockin(args: LockinArgs) -> Result<()> {
+    let sidecar = io::raw::sidecar_json(args.recording);
+    check_output(args.output, &[args.recording, &sidecar])?;
+    check_folder(args.output)?;
+    let line_frequency = match args.line_frequency {
+        "none" => None,
+        text => Some(text.parse::<f64>().ok().filter(|f| f.is_finite() && *f > 0.0).ok_or_else(|| {
+            UsageError(format!("--line-frequency must be a frequency in Hz (50, 60) or `none`, got `{text}`"))
+        })?),
+    };
+    if let Some(c) = args.min_correlation {
+        if !(-1.0..=1.0).contains(&c) {
+            return Err(UsageError(format!(
+                "--min-correlation must be between -1 and 1, got {c}"
+            ))
+            .into());
+        }
+    }
+    let rec = io::read_recording(args.recording)?;
+    let options = coilcal::lockin::LockinOptions {
+        line_frequency,
+        harmonics: args.harmonics,
+        slope: !args.no_slope,
+    };
+    let mut result = coilcal::lockin::lockin(&rec, &options)
+        .with_context(|| format!("lock-in detection of {}", args.recording.display()))?;
+    crate::out!(
+        "{} channels, {} excitations, {:.1} s at {} Hz:",
+        rec.channels.len(),
+        rec.excitations.len(),
+        rec.duration(),
+        rec.sampling_frequency
+    );
+    let rows: Vec<Vec<String>> = result
+        .windows
+        .iter()
+        .map(|w| {
+            vec![
+                w.excitation.clone(),
+                format!("{}", w.samples.len()),
+                w.terms.to_string(),
+                if w.concurrent.is_empty() {
+                    "-".into()
+                } else {
+                    w.concurrent.join(",")
+                },
+                sci(w.condition),
+            ]
+        })
+        .collect();
+    table(
+        &[
+            "excitation",
+            "samples",
+            "terms",
+            "concurrent drives",
+            "condition",
+        ]
+        .map(String::from),
+        &rows,
+    );
+    if let Some(min) = args.min_correlation {
+        let low = result.low_correlation(min);
+        for &(c, e) in &low {
+            eprintln!(
+                "warning: {} / {}: correlation {:.3} with the drive reference is below --min-correlation {min}; response set to n/a",
+                rec.channels[c],
+                rec.excitations[e].name,
+                result.diagnostics[c][e].reference_correlation
+            );
+            result.responses.values[c][e] = None;
+            if let Some(sd) = result.responses.sd.as_mut() {
+                sd[c][e] = None;
+            }
+            result.quadrature.values[c][e] = None;
+        }
+    }
+    io::write_responses(
+        &io::sidecar_path(args.output, "quadrature"),
+        &result.quadrature,
+    )?;
+    io::write_responses(args.output, &result.responses)?;
+    crate::out!(
+        "wrote {} (+ _sd and _quadrature: one-sigma errors and out-of-phase amplitudes)",
+        args.output.display()
+    );
+    Ok(())
+}

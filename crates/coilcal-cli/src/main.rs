@@ -154,6 +154,27 @@ enum Command {
         #[arg(short, long)]
         output: Option<PathBuf>,
     },
+    /// Response amplitudes from a raw recording (NAME.npy + NAME.json) by lock-in detection.
+    Lockin {
+        /// The recording: NAME.npy (channels x samples), with NAME.json beside it.
+        recording: PathBuf,
+        /// Mains frequency to fit and remove (Hz), or `none`.
+        #[arg(long, default_value = "50")]
+        line_frequency: String,
+        /// Mains harmonics to fit (1 = the fundamental only).
+        #[arg(long, default_value_t = 3)]
+        harmonics: usize,
+        /// Do not fit a linear drift.
+        #[arg(long)]
+        no_slope: bool,
+        /// Set to n/a the responses whose correlation with the drive reference is below this (the
+        /// paper used 0.9).
+        #[arg(long)]
+        min_correlation: Option<f64>,
+        /// Output (responses.tsv; responses_sd.tsv and responses_quadrature.tsv beside it).
+        #[arg(short, long)]
+        output: PathBuf,
+    },
     /// Run the paper's whole experiment on the simulated lab: models, excitations, fluxgate validation,
     /// OPM calibration, phantom localization; figures and report.html.
     Demo {
@@ -335,6 +356,21 @@ fn main() -> ExitCode {
             };
             commands::compare(&estimated, &reference, alignment, output.as_deref())
         }
+        Command::Lockin {
+            recording,
+            line_frequency,
+            harmonics,
+            no_slope,
+            min_correlation,
+            output,
+        } => commands::lockin(commands::LockinArgs {
+            recording: &recording,
+            line_frequency: &line_frequency,
+            harmonics,
+            no_slope,
+            min_correlation,
+            output: &output,
+        }),
         Command::Demo {
             output,
             config,

@@ -936,3 +936,59 @@ fn outputs_are_byte_identical_whatever_the_thread_count() {
     }
     assert_eq!(outputs[0], outputs[1]);
 }
+
+#[test]
+fn lockin_recovers_the_responses_of_a_raw_recording() {
+    use coilcal::io::{Drive, Recording};
+    use rand::Rng;
+    let fs = 1000.0;
+    let drives: Vec<Drive> = (0..3)
+        .map(|e| Drive {
+            name: format!("coil0{}", e + 1),
+            start: 2.0 * e as f64,
+            stop: 2.0 * e as f64 + 2.0,
+            frequency: 20.0,
+            amplitude: 0.01,
+            phase: if e == 1 { std::f64::consts::PI } else { 0.0 },
+        })
+        .collect();
+    let gains = [[120.0, -35.0, 8.0], [-4.0, 60.0, 210.0]]; // V/A, per channel and drive
+    let n = (6.0 * fs) as usize;
+    let mut rng = lab::rng(90);
+    let data = ndarray::Array2::from_shape_fn((2, n), |(c, i)| {
+        let t = i as f64 / fs;
+        let mut y = 0.3 + 0.01 * t + 0.05 * (2.0 * std::f64::consts::PI * 50.0 * t).sin();
+        for (e, d) in drives.iter().enumerate() {
+            if t >= d.start && t < d.stop {
+                y += gains[c][e]
+                    * d.amplitude
+                    * (2.0 * std::f64::consts::PI * d.frequency * t + d.phase).sin();
+            }
+        }
+        y + 1e-3 * rng.sample::<f64, _>(rand_distr::StandardNormal)
+    });
+    let rec = Recording {
+        sampling_frequency: fs,
+        channels: vec!["a".into(), "b".into()],
+        excitations: drives,
+        data,
+    };
+    let dir = tempdir();
+    io::write_recording(&dir.path().join("run.npy"), &rec).unwrap();
+    coilcal(dir.path(), ["lockin", "run.npy", "-o", "responses.tsv"]).assert_ok();
+    let r = io::read_responses(&dir.path().join("responses.tsv")).unwrap();
+    let sd = r.sd.as_ref().expect("responses_sd.tsv written");
+    assert!(dir.path().join("responses_quadrature.tsv").exists());
+    for c in 0..2 {
+        for e in 0..3 {
+            let got = r.values[c][e].unwrap();
+            let s = sd[c][e].unwrap();
+            assert!(
+                (got - gains[c][e]).abs() < 5.0 * s,
+                "{c},{e}: {got} vs {} (sd {s})",
+                gains[c][e]
+            );
+            assert!(s < 0.01, "sd {s}");
+        }
+    }
+}

@@ -158,5 +158,39 @@ fn bench_calibrate(c: &mut Criterion) {
     group.finish();
 }
 
-criterion_group!(benches, bench_vsh, bench_calibrate);
+/// One phantom dipole from the paper lab's 48 OPM channels (true geometry), searched under the
+/// array as `coilcal demo` does.
+fn bench_dipole(c: &mut Criterion) {
+    use coilcal::dipole::{self, DipoleParams, SearchRegion, SensorChannel};
+    use coilcal::sim::paper::{PaperConfig, PaperLab};
+    let lab = PaperLab::new(&PaperConfig::default()).expect("the paper lab builds");
+    let (_, _, data) = lab.phantom();
+    let channels: Vec<SensorChannel> = lab
+        .opm
+        .iter()
+        .map(|t| SensorChannel::new(t.position, t.axis, t.gain))
+        .collect();
+    let (lo, hi) = channels.iter().fold(
+        (Vec3::repeat(f64::INFINITY), Vec3::repeat(f64::NEG_INFINITY)),
+        |(lo, hi), ch| (lo.inf(&ch.position), hi.sup(&ch.position)),
+    );
+    let params = DipoleParams {
+        region: SearchRegion::Box {
+            min: Vec3::new(lo.x - 0.05, lo.y - 0.08, lo.z - 0.05),
+            max: Vec3::new(hi.x + 0.05, lo.y - 0.005, hi.z + 0.05),
+        },
+        ..Default::default()
+    };
+    let y: Vec<f64> = data.iter().map(|row| row[0]).collect();
+    let mut group = c.benchmark_group("dipole");
+    group.throughput(Throughput::Elements(1));
+    group.bench_function("localize_48_channels", |b| {
+        b.iter(|| {
+            dipole::localize(black_box(&channels), black_box(&y), &params).expect("localizes")
+        })
+    });
+    group.finish();
+}
+
+criterion_group!(benches, bench_vsh, bench_calibrate, bench_dipole);
 criterion_main!(benches);

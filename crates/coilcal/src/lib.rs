@@ -29,6 +29,7 @@
 //! - [`dipole`]: magnetic-dipole localization (phantom validation).
 //! - [`compare`]: position, orientation and gain errors against a reference, after alignment.
 //! - [`sim`]: Biot–Savart sources and simulated labs for synthetic experiments.
+//! - [`lockin`]: response amplitudes from raw recordings by least-squares lock-in detection.
 //! - [`io`]: the file formats of `FORMATS.md`.
 
 pub mod align;
@@ -38,6 +39,7 @@ pub mod currents;
 pub mod dipole;
 pub mod error;
 pub mod io;
+pub mod lockin;
 pub mod model;
 pub mod sim;
 pub mod vsh;

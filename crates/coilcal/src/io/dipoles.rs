@@ -3,7 +3,7 @@
 
 use std::path::Path;
 
-use super::tsv::{fmt_num, write_table, Table};
+use super::tsv::{fmt_num, read_text, write_table, Table};
 use super::FileError;
 use crate::Vec3;
 
@@ -48,7 +48,12 @@ pub fn write_dipoles(path: &Path, rows: &[DipoleRow]) -> Result<(), FileError> {
 
 /// Reads dipoles.tsv; `gof` and `sd_pos` are optional (NaN when absent or n/a).
 pub fn read_dipoles(path: &Path) -> Result<Vec<DipoleRow>, FileError> {
-    let t = Table::read(path)?;
+    parse_dipoles(path, &read_text(path)?)
+}
+
+/// Parses the text of dipoles.tsv (see [`read_dipoles`]); `path` is only used in errors.
+pub fn parse_dipoles(path: &Path, text: &str) -> Result<Vec<DipoleRow>, FileError> {
+    let t = Table::parse_nonempty(path, text)?;
     let c = t.require_all(&["source", "x", "y", "z", "mx", "my", "mz"])?;
     let names = t.unique_names(c[0], "source")?;
     let gof = t.column("gof");

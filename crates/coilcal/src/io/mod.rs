@@ -18,6 +18,7 @@
 mod atomic;
 mod dipoles;
 mod model_json;
+pub mod raw;
 mod tables;
 mod tsv;
 pub mod units;
@@ -26,14 +27,22 @@ use std::fmt;
 use std::path::{Path, PathBuf};
 
 pub use atomic::write_atomic;
-pub use dipoles::{read_dipoles, write_dipoles, DipoleRow};
-pub use model_json::{read_model, write_model, ModelFile, ModelFitInfo, MODEL_BASIS, MODEL_FORMAT};
-pub use tables::{
-    read_calibration, read_channels, read_excitations, read_mapping, read_points, read_responses,
-    sidecar_path, write_calibration, write_channels, write_excitations, write_mapping,
-    write_responses, CalibrationRow, ChannelInfo, Excitations, Mapping, Responses,
+pub use dipoles::{parse_dipoles, read_dipoles, write_dipoles, DipoleRow};
+pub use model_json::{
+    model_text, parse_model, read_model, write_model, ModelFile, ModelFitInfo, MODEL_BASIS,
+    MODEL_FORMAT,
 };
-pub use tsv::{fmt_num, write_table, Row, Table};
+pub use raw::{
+    parse_recording, read_recording, write_recording, write_recording_as, Drive, NpyDtype,
+    NpyOrder, Recording,
+};
+pub use tables::{
+    parse_calibration, parse_channels, parse_excitations, parse_mapping, parse_points,
+    parse_responses, read_calibration, read_channels, read_excitations, read_mapping, read_points,
+    read_responses, sidecar_path, write_calibration, write_channels, write_excitations,
+    write_mapping, write_responses, CalibrationRow, ChannelInfo, Excitations, Mapping, Responses,
+};
+pub use tsv::{decode_text, fmt_num, write_table, Row, Table};
 
 /// Where in a file a [`FileError`] is.
 #[derive(Debug, Clone, PartialEq, Eq)]

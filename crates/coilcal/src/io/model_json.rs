@@ -6,6 +6,7 @@
 //! writes NaN) reads as NaN.
 
 use std::collections::HashSet;
+use std::io::Write;
 use std::path::Path;
 
 use serde::{Deserialize, Serialize};
@@ -460,14 +461,18 @@ fn to_file_error(path: &Path, (at, msg, hint): JsonErr) -> FileError {
 /// Reads and validates `model.json`: the `format` and `basis` strings (a different format version says
 /// so), `lmax ≥ 1`, `lmax·(lmax+2)` coefficient rows of one finite number per coil, one `nrmse` per coil.
 pub fn read_model(path: &Path) -> Result<ModelFile, FileError> {
-    let text = read_text(path)?;
+    parse_model(path, &read_text(path)?)
+}
+
+/// Parses and validates the text of `model.json` (see [`read_model`]); `path` is only used in errors.
+pub fn parse_model(path: &Path, text: &str) -> Result<ModelFile, FileError> {
     if text.trim().is_empty() {
         return Err(
             FileError::new(path, "the file is empty; expected a coilcal model (JSON)")
                 .with_hint("`coilcal model` writes this file; it may have been interrupted"),
         );
     }
-    match serde_json::from_str::<serde::de::IgnoredAny>(&text) {
+    match serde_json::from_str::<serde::de::IgnoredAny>(text) {
         Ok(_) => {}
         Err(e) => {
             let full = e.to_string();
@@ -491,7 +496,7 @@ pub fn read_model(path: &Path) -> Result<ModelFile, FileError> {
                 .with_hint(hint));
         }
     }
-    let mut parser = Parser { text: &text, i: 0 };
+    let mut parser = Parser { text, i: 0 };
     let v = parser.value().ok_or_else(|| {
         FileError::new(
             path,
@@ -513,42 +518,53 @@ pub fn write_model(path: &Path, m: &ModelFile) -> Result<(), FileError> {
         e.message = format!("cannot write an invalid model: {}", e.message);
         e
     })?;
-    write_atomic(path, |w| {
-        writeln!(w, "{{")?;
-        writeln!(w, "  \"format\": {},", json(&m.format)?)?;
-        writeln!(w, "  \"basis\": {},", json(&m.basis)?)?;
-        writeln!(w, "  \"origin\": {},", json(&m.origin)?.replace(',', ", "))?;
-        writeln!(w, "  \"lmax\": {},", m.lmax)?;
-        let coils: Vec<String> = m.coils.iter().map(json).collect::<Result<_, _>>()?;
-        writeln!(w, "  \"coils\": [{}],", coils.join(", "))?;
-        writeln!(w, "  \"coefficients\": [")?;
-        for (k, row) in m.coefficients.iter().enumerate() {
-            let nums: Vec<String> = row.iter().map(json).collect::<Result<_, _>>()?;
-            let sep = if k + 1 < m.coefficients.len() {
-                ","
-            } else {
-                ""
-            };
-            writeln!(w, "    [{}]{sep}", nums.join(", "))?;
-        }
-        writeln!(w, "  ],")?;
-        let nrmse: Vec<String> = m.fit.nrmse.iter().map(json).collect::<Result<_, _>>()?;
-        write!(
-            w,
-            "  \"fit\": {{\"nrmse\": [{}], \"points\": {}",
-            nrmse.join(", "),
-            m.fit.points
-        )?;
-        if let Some(r) = m.fit.reference_radius {
-            write!(w, ", \"reference_radius\": {}", json(&r)?)?;
-        }
-        if let Some(c) = m.fit.condition {
-            write!(w, ", \"condition\": {}", json(&c)?)?;
-        }
-        writeln!(w, "}}")?;
-        writeln!(w, "}}")?;
-        Ok(())
-    })
+    write_atomic(path, |w| render(w, m))
+}
+
+/// The text [`write_model`] writes, without its checks: for tests and fuzzing, which compare what is
+/// read back with what was written.
+pub fn model_text(m: &ModelFile) -> String {
+    let mut out = Vec::new();
+    // Writing into a `Vec` cannot fail, and `serde_json` writes NaN as `null` rather than failing.
+    let _ = render(&mut out, m);
+    String::from_utf8_lossy(&out).into_owned()
+}
+
+fn render(w: &mut dyn Write, m: &ModelFile) -> std::io::Result<()> {
+    writeln!(w, "{{")?;
+    writeln!(w, "  \"format\": {},", json(&m.format)?)?;
+    writeln!(w, "  \"basis\": {},", json(&m.basis)?)?;
+    writeln!(w, "  \"origin\": {},", json(&m.origin)?.replace(',', ", "))?;
+    writeln!(w, "  \"lmax\": {},", m.lmax)?;
+    let coils: Vec<String> = m.coils.iter().map(json).collect::<Result<_, _>>()?;
+    writeln!(w, "  \"coils\": [{}],", coils.join(", "))?;
+    writeln!(w, "  \"coefficients\": [")?;
+    for (k, row) in m.coefficients.iter().enumerate() {
+        let nums: Vec<String> = row.iter().map(json).collect::<Result<_, _>>()?;
+        let sep = if k + 1 < m.coefficients.len() {
+            ","
+        } else {
+            ""
+        };
+        writeln!(w, "    [{}]{sep}", nums.join(", "))?;
+    }
+    writeln!(w, "  ],")?;
+    let nrmse: Vec<String> = m.fit.nrmse.iter().map(json).collect::<Result<_, _>>()?;
+    write!(
+        w,
+        "  \"fit\": {{\"nrmse\": [{}], \"points\": {}",
+        nrmse.join(", "),
+        m.fit.points
+    )?;
+    if let Some(r) = m.fit.reference_radius {
+        write!(w, ", \"reference_radius\": {}", json(&r)?)?;
+    }
+    if let Some(c) = m.fit.condition {
+        write!(w, ", \"condition\": {}", json(&c)?)?;
+    }
+    writeln!(w, "}}")?;
+    writeln!(w, "}}")?;
+    Ok(())
 }
 
 #[cfg(test)]

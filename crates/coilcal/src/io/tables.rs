@@ -1,10 +1,10 @@
 //! The tables of `FORMATS.md`: `mapping.tsv`, `excitations.tsv`, `responses.tsv` (with its `_sd`
 //! sidecar), `channels.tsv`, `calibration.tsv` and `points.tsv`.
 
-use std::collections::HashMap;
+use std::collections::{HashMap, HashSet};
 use std::path::{Path, PathBuf};
 
-use super::tsv::is_na;
+use super::tsv::{is_na, read_text};
 use super::{fmt_num, write_table, FileError, Table};
 use crate::Vec3;
 
@@ -167,7 +167,12 @@ fn unit_axis(t: &Table, row: usize, n: Vec3) -> Result<Vec3, FileError> {
 /// Reads `mapping.tsv`. Columns `x y z nx ny nz` are required and `placement` optional; every other
 /// column is a coil, in file order. No value may be `n/a`; axes are renormalised.
 pub fn read_mapping(path: &Path) -> Result<Mapping, FileError> {
-    let t = Table::read(path)?;
+    parse_mapping(path, &read_text(path)?)
+}
+
+/// Parses the text of `mapping.tsv` (see [`read_mapping`]); `path` is only used in errors.
+pub fn parse_mapping(path: &Path, text: &str) -> Result<Mapping, FileError> {
+    let t = Table::parse_nonempty(path, text)?;
     let geo = t.require_all(&GEOMETRY)?;
     let placement = t.column("placement");
     let coil_cols: Vec<usize> = (0..t.columns.len())
@@ -287,7 +292,12 @@ pub fn write_mapping(path: &Path, m: &Mapping) -> Result<(), FileError> {
 
 /// Reads `excitations.tsv`: column `excitation` (unique names), every other column a coil (A).
 pub fn read_excitations(path: &Path) -> Result<Excitations, FileError> {
-    let t = Table::read(path)?;
+    parse_excitations(path, &read_text(path)?)
+}
+
+/// Parses the text of `excitations.tsv` (see [`read_excitations`]); `path` is only used in errors.
+pub fn parse_excitations(path: &Path, text: &str) -> Result<Excitations, FileError> {
+    let t = Table::parse_nonempty(path, text)?;
     let ec = t.require("excitation")?;
     let coil_cols: Vec<usize> = (0..t.columns.len()).filter(|&c| c != ec).collect();
     if coil_cols.is_empty() {
@@ -384,8 +394,8 @@ struct ResponseTable {
     exc_cols: Vec<usize>,
 }
 
-fn read_response_table(path: &Path) -> Result<ResponseTable, FileError> {
-    let t = Table::read(path)?;
+fn parse_response_table(path: &Path, text: &str) -> Result<ResponseTable, FileError> {
+    let t = Table::parse_nonempty(path, text)?;
     let cc = t.require("channel")?;
     let exc_cols: Vec<usize> = (0..t.columns.len()).filter(|&c| c != cc).collect();
     if exc_cols.is_empty() {
@@ -407,20 +417,11 @@ fn read_response_table(path: &Path) -> Result<ResponseTable, FileError> {
 /// beside it, `NAME_sd.tsv`, which must have the same channels and excitation columns (in any order) and
 /// values > 0 or `n/a`.
 pub fn read_responses(path: &Path) -> Result<Responses, FileError> {
-    let main = read_response_table(path)?;
-    let mut values = Vec::with_capacity(main.channels.len());
-    for row in 0..main.channels.len() {
-        let r = main
-            .exc_cols
-            .iter()
-            .map(|&c| main.table.optional_number(row, c))
-            .collect::<Result<Vec<_>, _>>()?;
-        values.push(r);
-    }
-
+    let (main, values) = parse_response_values(path, &read_text(path)?)?;
     let sd_path = sidecar_path(path, "sd");
     let sd = if sd_path.is_file() {
-        Some(read_sd(&main, path, &sd_path)?)
+        let sd_text = read_text(&sd_path)?;
+        Some(parse_sd(&main, path, &sd_path, &sd_text)?)
     } else {
         None
     };
@@ -432,18 +433,58 @@ pub fn read_responses(path: &Path) -> Result<Responses, FileError> {
     })
 }
 
-fn read_sd(
+/// Parses the text of `NAME.tsv` and, if given, of its `NAME_sd.tsv` sidecar (`(sd_path, sd_text)`), with
+/// the rules of [`read_responses`]; the paths are only used in errors (no file is read).
+pub fn parse_responses(
+    path: &Path,
+    text: &str,
+    sd: Option<(&Path, &str)>,
+) -> Result<Responses, FileError> {
+    let (main, values) = parse_response_values(path, text)?;
+    let sd = match sd {
+        Some((sd_path, sd_text)) => Some(parse_sd(&main, path, sd_path, sd_text)?),
+        None => None,
+    };
+    Ok(Responses {
+        channels: main.channels,
+        excitations: main.excitations,
+        values,
+        sd,
+    })
+}
+
+type Grid = Vec<Vec<Option<f64>>>;
+
+fn parse_response_values(path: &Path, text: &str) -> Result<(ResponseTable, Grid), FileError> {
+    let main = parse_response_table(path, text)?;
+    let mut values = Vec::with_capacity(main.channels.len());
+    for row in 0..main.channels.len() {
+        let r = main
+            .exc_cols
+            .iter()
+            .map(|&c| main.table.optional_number(row, c))
+            .collect::<Result<Vec<_>, _>>()?;
+        values.push(r);
+    }
+    Ok((main, values))
+}
+
+fn parse_sd(
     main: &ResponseTable,
     main_path: &Path,
     sd_path: &Path,
-) -> Result<Vec<Vec<Option<f64>>>, FileError> {
-    let sd = read_response_table(sd_path)?;
+    sd_text: &str,
+) -> Result<Grid, FileError> {
+    let sd = parse_response_table(sd_path, sd_text)?;
     let main_name = main_path
         .file_name()
         .map_or_else(String::new, |n| n.to_string_lossy().into_owned());
     let hint = format!(
         "the sidecar must have the same `channel` rows and excitation columns as {main_name}"
     );
+    // Sets, not `Vec::contains`: a sidecar of many channels must not take quadratic time.
+    let main_exc: HashSet<&str> = main.excitations.iter().map(String::as_str).collect();
+    let main_channels: HashSet<&str> = main.channels.iter().map(String::as_str).collect();
     // Excitation columns: same set, any order.
     let sd_exc: HashMap<&str, usize> = sd
         .excitations
@@ -469,7 +510,7 @@ fn read_sd(
         .excitations
         .iter()
         .enumerate()
-        .find(|(_, n)| !main.excitations.contains(n))
+        .find(|(_, n)| !main_exc.contains(n.as_str()))
     {
         return Err(
             FileError::new(sd_path, format!("column `{extra}` is not in {main_name}"))
@@ -488,7 +529,7 @@ fn read_sd(
         .channels
         .iter()
         .enumerate()
-        .find(|(_, n)| !main.channels.contains(n))
+        .find(|(_, n)| !main_channels.contains(n.as_str()))
     {
         return Err(sd
             .table
@@ -618,7 +659,12 @@ pub fn write_responses(path: &Path, r: &Responses) -> Result<(), FileError> {
 /// `x y z nx ny nz` all six or none (`n/a` in all of a triple → `None` for that row); `status` optional,
 /// one of `ok`, `good`, `bad`, `n/a` (case-insensitive).
 pub fn read_channels(path: &Path) -> Result<Vec<ChannelInfo>, FileError> {
-    let t = Table::read(path)?;
+    parse_channels(path, &read_text(path)?)
+}
+
+/// Parses the text of `channels.tsv` (see [`read_channels`]); `path` is only used in errors.
+pub fn parse_channels(path: &Path, text: &str) -> Result<Vec<ChannelInfo>, FileError> {
+    let t = Table::parse_nonempty(path, text)?;
     let cc = t.require("channel")?;
     let names = t.unique_names(cc, "channel")?;
     let sensor = t.column("sensor");
@@ -800,7 +846,12 @@ pub fn write_calibration(path: &Path, rows: &[CalibrationRow]) -> Result<(), Fil
 /// `sd_pos sd_angle sd_gain rel_residual` missing → NaN; `status` missing or empty → `ok`. Any number may
 /// be `n/a`, read as NaN. Axes are taken as written (not renormalised).
 pub fn read_calibration(path: &Path) -> Result<Vec<CalibrationRow>, FileError> {
-    let t = Table::read(path)?;
+    parse_calibration(path, &read_text(path)?)
+}
+
+/// Parses the text of `calibration.tsv` (see [`read_calibration`]); `path` is only used in errors.
+pub fn parse_calibration(path: &Path, text: &str) -> Result<Vec<CalibrationRow>, FileError> {
+    let t = Table::parse_nonempty(path, text)?;
     let req = t.require_all(&["channel", "x", "y", "z", "nx", "ny", "nz", "gain"])?;
     let names = t.unique_names(req[0], "channel")?;
     let sensor = t.column("sensor");
@@ -843,7 +894,12 @@ pub fn read_calibration(path: &Path) -> Result<Vec<CalibrationRow>, FileError> {
 
 /// Reads `points.tsv`: columns `x y z` (m), no missing values.
 pub fn read_points(path: &Path) -> Result<Vec<Vec3>, FileError> {
-    let t = Table::read(path)?;
+    parse_points(path, &read_text(path)?)
+}
+
+/// Parses the text of `points.tsv` (see [`read_points`]); `path` is only used in errors.
+pub fn parse_points(path: &Path, text: &str) -> Result<Vec<Vec3>, FileError> {
+    let t = Table::parse_nonempty(path, text)?;
     let c = t.require_all(&["x", "y", "z"])?;
     (0..t.rows.len()).map(|row| vec3(&t, row, &c)).collect()
 }

@@ -38,10 +38,12 @@ pub(crate) fn read_text(path: &Path) -> Result<String, FileError> {
         }
         Err(e) => return Err(FileError::from_io(path, "read", &e)),
     };
-    decode_utf8(path, bytes)
+    decode_text(path, bytes)
 }
 
-fn decode_utf8(path: &Path, bytes: Vec<u8>) -> Result<String, FileError> {
+/// Decodes a file's bytes as UTF-8 text (BOM removed), exactly as the readers do; `path` is only used in
+/// errors. UTF-16 and invalid UTF-8 are errors naming the line of the first bad byte.
+pub fn decode_text(path: &Path, bytes: Vec<u8>) -> Result<String, FileError> {
     if bytes.starts_with(&[0xFF, 0xFE]) || bytes.starts_with(&[0xFE, 0xFF]) {
         return Err(
             FileError::new(path, "the file is UTF-16 encoded; expected UTF-8")
@@ -106,19 +108,24 @@ fn quote_list(names: &[String]) -> String {
 impl Table {
     /// Reads and shape-checks a table; a table without data rows is an error.
     pub fn read(path: &Path) -> Result<Table, FileError> {
-        let t = Table::read_maybe_empty(path)?;
-        if t.rows.is_empty() {
-            return Err(FileError::new(path, "the table has a header row but no data rows")
-                .at_line(t.header_line)
-                .with_hint("add one row per record below the header (lines starting with `#` are comments)"));
-        }
-        Ok(t)
+        Table::parse_nonempty(path, &read_text(path)?)
     }
 
     /// Like [`Table::read`], but a header without data rows is allowed.
     pub fn read_maybe_empty(path: &Path) -> Result<Table, FileError> {
         let text = read_text(path)?;
         Table::parse(path, &text)
+    }
+
+    /// Like [`Table::parse`], but a table without data rows is an error (what [`Table::read`] does).
+    pub fn parse_nonempty(path: &Path, text: &str) -> Result<Table, FileError> {
+        let t = Table::parse(path, text)?;
+        if t.rows.is_empty() {
+            return Err(FileError::new(path, "the table has a header row but no data rows")
+                .at_line(t.header_line)
+                .with_hint("add one row per record below the header (lines starting with `#` are comments)"));
+        }
+        Ok(t)
     }
 
     /// Parses table text; `path` is only used in errors.

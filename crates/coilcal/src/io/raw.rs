@@ -1,0 +1,1145 @@
+//! Raw recordings for `coilcal lockin`: `NAME.npy`, a (channels × samples) float32 or float64 array, and
+//! its `NAME.json` sidecar (sampling frequency, channel names, coil drives), as in `FORMATS.md`.
+//!
+//! The `.npy` reader is our own small one rather than `ndarray_npy::ReadNpyExt`, for three reasons: its
+//! error for a wrong dtype does not say which dtype it found, its header reader allocates whatever length
+//! the header claims before reading it (up to 4 GiB from eight fuzzed bytes), and its header parser
+//! recurses into nested Python literals. Ours reads format versions 1.0, 2.0 and 3.0, little- and
+//! big-endian `f4`/`f8`, C and Fortran order; everything else is an error that names what was found.
+//! Writing ([`write_recording_as`]) goes through `ndarray_npy`, so the tests check one against the other.
+//!
+//! Time is counted from the first sample: sample `i` is at `t = i / sampling_frequency`, the recording
+//! lasts `samples / sampling_frequency` seconds, and a drive's window holds the samples with
+//! `start ≤ t < stop` ([`Recording::window`]).
+
+use std::ops::Range;
+use std::path::{Path, PathBuf};
+
+use ndarray::Array2;
+use serde_json::Value;
+
+use super::{write_atomic, FileError};
+
+/// One coil drive: the current `amplitude · sin(2π·frequency·t + phase)` (A) between `start` and `stop` (s).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Drive {
+    /// The excitation's name (a name from `excitations.tsv` or a coil name); a column of `responses.tsv`.
+    pub name: String,
+    /// Start of the drive (s, from the first sample), ≥ 0.
+    pub start: f64,
+    /// End of the drive (s, from the first sample), > `start`, at most the recording's duration.
+    pub stop: f64,
+    /// Drive frequency (Hz), > 0 and below the Nyquist frequency.
+    pub frequency: f64,
+    /// Peak current (A), non-zero; the response is the in-phase output amplitude divided by it.
+    pub amplitude: f64,
+    /// Phase of the drive current (rad) at t = 0.
+    pub phase: f64,
+}
+
+/// A raw recording: `NAME.npy` with its `NAME.json` sidecar.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Recording {
+    /// Sampling frequency (Hz), > 0.
+    pub sampling_frequency: f64,
+    /// Channel names, one per row of `data`, unique.
+    pub channels: Vec<String>,
+    /// The coil drives, in file order; names unique.
+    pub excitations: Vec<Drive>,
+    /// The samples (V), channels × samples, standard (row-major) layout when read from a file.
+    pub data: Array2<f64>,
+}
+
+impl Recording {
+    /// Number of samples per channel.
+    pub fn n_samples(&self) -> usize {
+        self.data.ncols()
+    }
+
+    /// Duration (s): samples / sampling frequency.
+    pub fn duration(&self) -> f64 {
+        self.n_samples() as f64 / self.sampling_frequency
+    }
+
+    /// Time of sample `i` (s).
+    pub fn time(&self, i: usize) -> f64 {
+        i as f64 / self.sampling_frequency
+    }
+
+    /// The samples of a drive's window: indices `i` with `start ≤ i / fs < stop`, clipped to the recording
+    /// (a tolerance of 10⁻⁶ sample absorbs rounding in `start · fs`).
+    pub fn window(&self, d: &Drive) -> Range<usize> {
+        window_of(d, self.sampling_frequency, self.n_samples())
+    }
+}
+
+pub(crate) fn window_of(d: &Drive, fs: f64, n: usize) -> Range<usize> {
+    let idx = |t: f64| -> usize {
+        let x = (t * fs - 1e-6).ceil();
+        if x.is_nan() || x <= 0.0 {
+            0
+        } else if x >= n as f64 {
+            n
+        } else {
+            x as usize
+        }
+    };
+    let a = idx(d.start);
+    let b = idx(d.stop).max(a);
+    a..b
+}
+
+/// The sidecar of `NAME.npy`: `NAME.json` in the same folder.
+pub fn sidecar_json(npy: &Path) -> PathBuf {
+    npy.with_extension("json")
+}
+
+/// Reads `NAME.npy` and its sidecar `NAME.json` (see [`parse_recording`] for the checks).
+pub fn read_recording(npy: &Path) -> Result<Recording, FileError> {
+    let bytes = std::fs::read(npy).map_err(|e| FileError::from_io(npy, "read", &e))?;
+    let json = sidecar_json(npy);
+    let text = match std::fs::read(&json) {
+        Ok(b) => String::from_utf8(b).map_err(|e| {
+            FileError::new(&json, "not UTF-8 text")
+                .at_byte(e.utf8_error().valid_up_to() as u64)
+                .with_hint("save the sidecar as UTF-8 JSON")
+        })?,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
+            return Err(FileError::new(
+                &json,
+                format!(
+                    "the sidecar of `{}` is missing: no such file",
+                    npy.display()
+                ),
+            )
+            .with_hint(
+                "write the JSON sidecar beside the .npy, with the same name: \
+                 {\"sampling_frequency\": ..., \"channels\": [...], \"excitations\": [...]} \
+                 (FORMATS.md, \"Raw recordings\")",
+            ))
+        }
+        Err(e) => return Err(FileError::from_io(&json, "read", &e)),
+    };
+    parse_recording(&bytes, &text, npy)
+}
+
+/// Parses a recording from the bytes of `NAME.npy` and the text of `NAME.json`; `npy_path` (and the
+/// sidecar path derived from it) are only used in errors. Never panics.
+///
+/// Checks, each failure a [`FileError`] naming the file, the place and what to do: the `.npy` magic,
+/// version and header; dtype float32 or float64 (else says which was found); two dimensions
+/// (channels, samples), neither empty; a payload exactly as long as the header says; the JSON syntax
+/// (line and column), the keys and their types (JSON path, e.g. `excitations[2].frequency`);
+/// sampling frequency > 0; as many channel names as array rows; unique, non-empty channel and
+/// excitation names that fit in a table cell; each drive window inside the recording
+/// (0 ≤ start < stop ≤ duration) and holding at least one sample; 0 < frequency < Nyquist; amplitude ≠ 0;
+/// every sample finite (names channel, sample index and byte offset).
+pub fn parse_recording(
+    npy_bytes: &[u8],
+    json_text: &str,
+    npy_path: &Path,
+) -> Result<Recording, FileError> {
+    let npy = parse_npy(npy_bytes, npy_path)?;
+    let json_path = sidecar_json(npy_path);
+    let side = parse_sidecar(json_text, &json_path)?;
+    let (rows, cols) = (npy.rows, npy.cols);
+    if side.channels.len() != rows {
+        let mut e = FileError::new(
+            &json_path,
+            format!(
+                "lists {} channel name(s), but `{}` has {rows} row(s) (shape ({rows}, {cols}))",
+                side.channels.len(),
+                npy_path.display()
+            ),
+        )
+        .at_json("channels");
+        e = if cols == side.channels.len() {
+            e.with_hint("the array looks transposed: save `array.T`, shape (channels, samples)")
+        } else {
+            e.with_hint("give one name per row of the array, in row order")
+        };
+        return Err(e);
+    }
+    let fs = side.sampling_frequency;
+    check_drives(&side.excitations, fs, cols, &json_path)?;
+    let data = npy.decode();
+    // Every sample finite; report the first bad one in file order.
+    if let Some((r, c)) = first_non_finite(&data) {
+        let k = if npy.fortran {
+            c * rows + r
+        } else {
+            r * cols + c
+        };
+        let offset =
+            (npy.data_start as u64).saturating_add((k as u64).saturating_mul(npy.itemsize));
+        let x = data[(r, c)];
+        return Err(FileError::new(
+            npy_path,
+            format!(
+                "channel `{}` (row {r}) has the non-finite value {x} at sample {c} (t = {} s)",
+                side.channels[r],
+                c as f64 / fs
+            ),
+        )
+        .at_byte(offset)
+        .with_hint(
+            "remove or interpolate the bad samples (dropouts, saturation) before lock-in, \
+             or mark the channel bad and leave it out of the array",
+        ));
+    }
+    Ok(Recording {
+        sampling_frequency: fs,
+        channels: side.channels,
+        excitations: side.excitations,
+        data,
+    })
+}
+
+fn first_non_finite(data: &Array2<f64>) -> Option<(usize, usize)> {
+    data.rows()
+        .into_iter()
+        .enumerate()
+        .find_map(|(r, row)| row.iter().position(|x| !x.is_finite()).map(|c| (r, c)))
+}
+
+/// The element type of a written `.npy`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum NpyDtype {
+    /// `<f4`; samples are rounded to single precision.
+    Float32,
+    /// `<f8`.
+    Float64,
+}
+
+/// The memory order of a written `.npy`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum NpyOrder {
+    /// Row-major (`fortran_order: False`), NumPy's default.
+    C,
+    /// Column-major (`fortran_order: True`).
+    Fortran,
+}
+
+/// Writes `NAME.npy` (float64, C order) and its `NAME.json` sidecar; see [`write_recording_as`].
+pub fn write_recording(npy: &Path, rec: &Recording) -> Result<(), FileError> {
+    write_recording_as(npy, rec, NpyDtype::Float64, NpyOrder::C)
+}
+
+/// Writes `NAME.npy` with the given dtype and order, and its `NAME.json` sidecar, each atomically.
+///
+/// Refuses (writing nothing) a recording that would not read back: the checks of [`parse_recording`]
+/// on the sidecar fields and the samples. Numbers in the sidecar are written with serde_json's shortest
+/// round-trip form; they read back to within one unit in the last place.
+pub fn write_recording_as(
+    npy: &Path,
+    rec: &Recording,
+    dtype: NpyDtype,
+    order: NpyOrder,
+) -> Result<(), FileError> {
+    use ndarray_npy::WriteNpyExt;
+    let json_path = sidecar_json(npy);
+    if json_path == npy {
+        return Err(FileError::new(
+            npy,
+            "cannot write: the array and its sidecar would have the same name",
+        )
+        .with_hint("name the array NAME.npy"));
+    }
+    let refuse = |e: FileError| FileError {
+        message: format!("cannot write: {}", e.message),
+        ..e
+    };
+    let fs = rec.sampling_frequency;
+    if !(fs.is_finite() && fs > 0.0) {
+        return Err(refuse(
+            FileError::new(
+                &json_path,
+                format!("the sampling frequency {fs} is not > 0"),
+            )
+            .at_json("sampling_frequency"),
+        ));
+    }
+    check_names(
+        &rec.channels.iter().map(String::as_str).collect::<Vec<_>>(),
+        "channels",
+        "channel",
+        &json_path,
+    )
+    .map_err(refuse)?;
+    if rec.channels.len() != rec.data.nrows() {
+        return Err(refuse(
+            FileError::new(
+                &json_path,
+                format!(
+                    "{} channel name(s) for {} data row(s)",
+                    rec.channels.len(),
+                    rec.data.nrows()
+                ),
+            )
+            .at_json("channels"),
+        ));
+    }
+    if rec.data.ncols() == 0 {
+        return Err(refuse(FileError::new(npy, "the recording has no samples")));
+    }
+    check_drives(&rec.excitations, fs, rec.data.ncols(), &json_path).map_err(refuse)?;
+    if let Some((r, c)) = first_non_finite(&rec.data) {
+        return Err(refuse(FileError::new(
+            npy,
+            format!(
+                "channel `{}` has the non-finite value {} at sample {c}",
+                rec.channels[r],
+                rec.data[(r, c)]
+            ),
+        )));
+    }
+
+    let excitations: Vec<Value> = rec
+        .excitations
+        .iter()
+        .map(|d| {
+            serde_json::json!({
+                "name": d.name, "start": d.start, "stop": d.stop, "frequency": d.frequency,
+                "amplitude": d.amplitude, "phase": d.phase,
+            })
+        })
+        .collect();
+    let side = serde_json::json!({
+        "sampling_frequency": fs,
+        "channels": rec.channels,
+        "excitations": excitations,
+    });
+    let text = serde_json::to_string_pretty(&side)
+        .map_err(|e| FileError::new(&json_path, format!("cannot write: {e}")))?
+        + "\n";
+
+    let to_io = |e: ndarray_npy::WriteNpyError| std::io::Error::other(e.to_string());
+    write_atomic(npy, |w| match (dtype, order) {
+        (NpyDtype::Float64, NpyOrder::C) => {
+            rec.data.as_standard_layout().write_npy(w).map_err(to_io)
+        }
+        (NpyDtype::Float64, NpyOrder::Fortran) => fortran(&rec.data).write_npy(w).map_err(to_io),
+        (NpyDtype::Float32, NpyOrder::C) => rec.data.mapv(|x| x as f32).write_npy(w).map_err(to_io),
+        (NpyDtype::Float32, NpyOrder::Fortran) => fortran(&rec.data.mapv(|x| x as f32))
+            .write_npy(w)
+            .map_err(to_io),
+    })?;
+    write_atomic(&json_path, |w| w.write_all(text.as_bytes()))
+}
+
+/// A copy of `a` in column-major (Fortran) memory order, same shape.
+fn fortran<T: Clone>(a: &Array2<T>) -> Array2<T> {
+    a.t().as_standard_layout().into_owned().reversed_axes()
+}
+
+// ---------------------------------------------------------------------------------------------------
+// The .npy header and payload.
+
+const MAGIC: &[u8] = b"\x93NUMPY";
+
+struct Npy<'a> {
+    rows: usize,
+    cols: usize,
+    fortran: bool,
+    big_endian: bool,
+    itemsize: u64,
+    data_start: usize,
+    payload: &'a [u8],
+}
+
+impl Npy<'_> {
+    /// The samples as f64 in standard layout. The payload length was checked against the shape.
+    fn decode(&self) -> Array2<f64> {
+        let (rows, cols) = (self.rows, self.cols);
+        let vals: Vec<f64> = match (self.itemsize, self.big_endian) {
+            (8, false) => self
+                .payload
+                .chunks_exact(8)
+                .map(|c| f64::from_le_bytes(c.try_into().unwrap_or([0; 8])))
+                .collect(),
+            (8, true) => self
+                .payload
+                .chunks_exact(8)
+                .map(|c| f64::from_be_bytes(c.try_into().unwrap_or([0; 8])))
+                .collect(),
+            (_, false) => self
+                .payload
+                .chunks_exact(4)
+                .map(|c| f32::from_le_bytes(c.try_into().unwrap_or([0; 4])) as f64)
+                .collect(),
+            (_, true) => self
+                .payload
+                .chunks_exact(4)
+                .map(|c| f32::from_be_bytes(c.try_into().unwrap_or([0; 4])) as f64)
+                .collect(),
+        };
+        let shape = ndarray::ShapeBuilder::set_f(ndarray::Ix2(rows, cols), self.fortran);
+        match Array2::from_shape_vec(shape, vals) {
+            Ok(a) if self.fortran => a.as_standard_layout().into_owned(),
+            Ok(a) => a,
+            // Unreachable: parse_npy checked rows · cols · itemsize == payload length.
+            Err(_) => Array2::zeros((rows, cols)),
+        }
+    }
+}
+
+fn shape_text(shape: &[u64]) -> String {
+    match shape {
+        [n] => format!("({n},)"),
+        _ => format!(
+            "({})",
+            shape
+                .iter()
+                .map(u64::to_string)
+                .collect::<Vec<_>>()
+                .join(", ")
+        ),
+    }
+}
+
+fn parse_npy<'a>(b: &'a [u8], path: &Path) -> Result<Npy<'a>, FileError> {
+    let err = |m: String| FileError::new(path, m);
+    if b.len() < MAGIC.len() || &b[..MAGIC.len()] != MAGIC {
+        let mut e = if b.is_empty() {
+            err("the file is empty; expected a NumPy .npy array".into())
+        } else {
+            err(
+                "not a NumPy .npy file: it does not start with the .npy magic bytes `\\x93NUMPY`"
+                    .into(),
+            )
+        }
+        .at_byte(0);
+        e = if b.starts_with(b"PK") {
+            e.with_hint(
+                "this looks like a .npz (zip) archive; save the one array with `numpy.save`",
+            )
+        } else {
+            e.with_hint(
+                "save the array with `numpy.save(\"NAME.npy\", array)`, shape (channels, samples)",
+            )
+        };
+        return Err(e);
+    }
+    let truncated_header = || {
+        err(format!(
+            "the file is truncated: it ends inside the .npy header ({} bytes)",
+            b.len()
+        ))
+        .at_byte(b.len() as u64)
+        .with_hint("the file was probably cut short when written or copied; save it again")
+    };
+    let (major, minor) = match (b.get(6), b.get(7)) {
+        (Some(&a), Some(&m)) => (a, m),
+        _ => return Err(truncated_header()),
+    };
+    let (hlen, hstart) = match major {
+        1 => match b.get(8..10) {
+            Some(s) => (u16::from_le_bytes([s[0], s[1]]) as usize, 10usize),
+            None => return Err(truncated_header()),
+        },
+        2 | 3 => match b.get(8..12) {
+            Some(s) => (
+                u32::from_le_bytes([s[0], s[1], s[2], s[3]]) as usize,
+                12usize,
+            ),
+            None => return Err(truncated_header()),
+        },
+        _ => {
+            return Err(err(format!(
+                "unsupported .npy format version {major}.{minor}; expected 1.0, 2.0 or 3.0"
+            ))
+            .at_byte(6)
+            .with_hint("save the array with a current NumPy (`numpy.save`)"))
+        }
+    };
+    let hend = match hstart.checked_add(hlen) {
+        Some(e) if e <= b.len() => e,
+        _ => {
+            return Err(err(format!(
+                "the file is truncated: the .npy header says it is {hlen} bytes long, \
+                 but the file has only {} bytes after byte {hstart}",
+                b.len() - hstart
+            ))
+            .at_byte(b.len() as u64)
+            .with_hint("the file was probably cut short when written or copied; save it again"))
+        }
+    };
+    let header = std::str::from_utf8(&b[hstart..hend]).map_err(|e| {
+        err("the .npy header is not text".into())
+            .at_byte((hstart + e.valid_up_to()) as u64)
+            .with_hint("the file is corrupt; save it again with `numpy.save`")
+    })?;
+    let bad_header = |m: String| {
+        err(format!("malformed .npy header: {m}"))
+            .at_byte(hstart as u64)
+            .with_hint(
+                "the file is corrupt or not written by NumPy; save it again with `numpy.save`",
+            )
+    };
+    let dict = parse_header_dict(header).map_err(bad_header)?;
+    let mut descr = None;
+    let mut fortran = None;
+    let mut shape = None;
+    for (k, v) in dict {
+        match (k.as_str(), v) {
+            ("descr", HVal::Str(s)) => descr = Some(s),
+            ("descr", HVal::Other(s)) => {
+                return Err(err(format!(
+                    "the array has a structured or compound dtype `{s}`; expected float32 or float64"
+                ))
+                .at_byte(hstart as u64)
+                .with_hint(
+                    "save a plain 2-D float array, shape (channels, samples): e.g. \
+                     `numpy.save(path, numpy.vstack([rec[name] for name in rec.dtype.names]).astype(numpy.float64))`",
+                ))
+            }
+            ("fortran_order", HVal::Bool(f)) => fortran = Some(f),
+            ("shape", HVal::Tuple(s)) => shape = Some(s),
+            ("descr" | "fortran_order" | "shape", v) => {
+                return Err(bad_header(format!("`{k}` has an unexpected value {}", v.describe())))
+            }
+            _ => {} // Unknown keys: ignore, as NumPy's own reader would fail only on missing ones.
+        }
+    }
+    let descr = descr.ok_or_else(|| bad_header("no `descr` (dtype)".into()))?;
+    let fortran = fortran.ok_or_else(|| bad_header("no `fortran_order`".into()))?;
+    let shape = shape.ok_or_else(|| bad_header("no `shape`".into()))?;
+
+    let (big_endian, itemsize) = match dtype_of(&descr) {
+        Ok(x) => x,
+        Err((name, hint)) => {
+            return Err(err(format!(
+                "the array has dtype {name} (`{descr}`); expected float32 or float64"
+            ))
+            .at_byte(hstart as u64)
+            .with_hint(hint))
+        }
+    };
+    if shape.len() != 2 {
+        let hint = match shape.len() {
+            0 => "save the samples as a 2-D array, shape (channels, samples)",
+            1 => "for a single channel, save `array.reshape(1, -1)`, shape (1, samples)",
+            _ => "save one recording per file as a 2-D array, shape (channels, samples)",
+        };
+        return Err(err(format!(
+            "the array has {} dimension(s) (shape {}); expected 2: (channels, samples)",
+            shape.len(),
+            shape_text(&shape)
+        ))
+        .at_byte(hstart as u64)
+        .with_hint(hint));
+    }
+    let (r64, c64) = (shape[0], shape[1]);
+    if r64 == 0 || c64 == 0 {
+        return Err(err(format!(
+            "the array is empty (shape {}); expected (channels, samples), both at least 1",
+            shape_text(&shape)
+        ))
+        .at_byte(hstart as u64)
+        .with_hint("check that the recording was saved after acquisition"));
+    }
+    let nbytes = r64
+        .checked_mul(c64)
+        .and_then(|n| n.checked_mul(itemsize))
+        .filter(|&n| n <= isize::MAX as u64);
+    let available = (b.len() - hend) as u64;
+    let nbytes = match nbytes {
+        Some(n) => n,
+        None => {
+            return Err(err(format!(
+                "the header's shape {} is too large to be real",
+                shape_text(&shape)
+            ))
+            .at_byte(hstart as u64)
+            .with_hint("the file is corrupt; save it again with `numpy.save`"))
+        }
+    };
+    if available < nbytes {
+        return Err(err(format!(
+            "the file is truncated: the header says shape {} of {} bytes per sample, {nbytes} bytes of \
+             data, but the file has only {available} bytes after the header",
+            shape_text(&shape),
+            itemsize
+        ))
+        .at_byte(b.len() as u64)
+        .with_hint("the file was probably cut short when written or copied; save it again"));
+    }
+    if available > nbytes {
+        return Err(err(format!(
+            "the file has {} bytes after the end of the array data (shape {}); expected none",
+            available - nbytes,
+            shape_text(&shape)
+        ))
+        .at_byte(hend as u64 + nbytes)
+        .with_hint("the file may be corrupt or hold several appended arrays; save one array with `numpy.save`"));
+    }
+    Ok(Npy {
+        rows: r64 as usize,
+        cols: c64 as usize,
+        fortran,
+        big_endian,
+        itemsize,
+        data_start: hend,
+        payload: &b[hend..],
+    })
+}
+
+/// `(big_endian, itemsize)` for float32/float64 descriptors, else the dtype's name and a hint.
+fn dtype_of(descr: &str) -> Result<(bool, u64), (String, &'static str)> {
+    let (order, rest) = match descr.chars().next() {
+        Some(c @ ('<' | '>' | '=' | '|' | '!')) => (Some(c), &descr[1..]),
+        _ => (None, descr),
+    };
+    let big = match order {
+        Some('>' | '!') => true,
+        Some('=') => cfg!(target_endian = "big"),
+        _ => false,
+    };
+    let kind = rest.chars().next().unwrap_or(' ');
+    let size: Option<u32> = rest.get(kind.len_utf8()..).and_then(|s| s.parse().ok());
+    let float_hint = "convert it to float64 in Python: \
+                      `numpy.save(path, array.astype(numpy.float64))` (in volts)";
+    match (kind, size) {
+        ('f', Some(8)) | ('d', None) => Ok((big, 8)),
+        ('f', Some(4)) => Ok((big, 4)),
+        ('f', Some(s)) => Err((format!("float{}", s * 8), float_hint)),
+        ('i', Some(s)) => Err((
+            format!("int{}", s * 8),
+            "convert it to float64 (scaled to volts if these are ADC counts): \
+             `numpy.save(path, (array * volts_per_count).astype(numpy.float64))`",
+        )),
+        ('u', Some(s)) => Err((
+            format!("uint{}", s * 8),
+            "convert it to float64 (scaled to volts if these are ADC counts): \
+             `numpy.save(path, (array * volts_per_count).astype(numpy.float64))`",
+        )),
+        ('c', Some(s)) => Err((
+            format!("complex{}", s * 8),
+            "lock-in needs the real-valued raw signal; save `array.real.astype(numpy.float64)` \
+             if the imaginary part is zero",
+        )),
+        ('b', Some(1)) | ('?', _) => Err(("bool".into(), float_hint)),
+        ('U', _) | ('S', _) | ('a', _) => Err((
+            "string".into(),
+            "the array holds text; save the numeric samples as float64",
+        )),
+        ('O', _) => Err((
+            "object".into(),
+            "the array holds Python objects; save `numpy.asarray(data, dtype=numpy.float64)`",
+        )),
+        ('M', _) | ('m', _) => Err(("datetime".into(), float_hint)),
+        _ => Err(("unknown".into(), float_hint)),
+    }
+}
+
+/// A value in the `.npy` header dictionary.
+enum HVal {
+    Str(String),
+    Bool(bool),
+    Tuple(Vec<u64>),
+    /// Anything else, as its source text (e.g. a list for a structured dtype).
+    Other(String),
+}
+
+impl HVal {
+    fn describe(&self) -> String {
+        match self {
+            HVal::Str(s) => format!("'{s}'"),
+            HVal::Bool(b) => format!("{b}"),
+            HVal::Tuple(t) => shape_text(t),
+            HVal::Other(s) => s.clone(),
+        }
+    }
+}
+
+/// Parses the header's Python dict literal, e.g. `{'descr': '<f8', 'fortran_order': False, 'shape': (3, 4), }`.
+/// No recursion: nested values other than a tuple of integers are skipped as text.
+fn parse_header_dict(h: &str) -> Result<Vec<(String, HVal)>, String> {
+    let s = h.as_bytes();
+    let mut i = 0;
+    let ws = |i: &mut usize| {
+        while *i < s.len() && s[*i].is_ascii_whitespace() {
+            *i += 1;
+        }
+    };
+    let string = |i: &mut usize| -> Result<String, String> {
+        let q = s[*i];
+        let start = *i + 1;
+        let mut j = start;
+        while j < s.len() && s[j] != q {
+            if s[j] == b'\\' {
+                j += 1;
+            }
+            j += 1;
+        }
+        if j >= s.len() {
+            return Err("an unterminated string".into());
+        }
+        *i = j + 1;
+        Ok(String::from_utf8_lossy(&s[start..j]).into_owned())
+    };
+    ws(&mut i);
+    if s.get(i) != Some(&b'{') {
+        return Err("it is not a dictionary `{...}`".into());
+    }
+    i += 1;
+    let mut out = Vec::new();
+    loop {
+        ws(&mut i);
+        match s.get(i) {
+            Some(b'}') => break,
+            Some(b'\'' | b'"') => {}
+            Some(_) => {
+                return Err(format!(
+                    "unexpected text at character {i}; expected a quoted key"
+                ))
+            }
+            None => return Err("it ends before the closing `}`".into()),
+        }
+        let key = string(&mut i)?;
+        ws(&mut i);
+        if s.get(i) != Some(&b':') {
+            return Err(format!("no `:` after the key '{key}'"));
+        }
+        i += 1;
+        ws(&mut i);
+        let val = match s.get(i) {
+            Some(b'\'' | b'"') => HVal::Str(string(&mut i)?),
+            Some(b'T') if s[i..].starts_with(b"True") => {
+                i += 4;
+                HVal::Bool(true)
+            }
+            Some(b'F') if s[i..].starts_with(b"False") => {
+                i += 5;
+                HVal::Bool(false)
+            }
+            Some(b'(') => {
+                let start = i;
+                i += 1;
+                let mut dims = Vec::new();
+                let mut ok = true;
+                loop {
+                    ws(&mut i);
+                    match s.get(i) {
+                        Some(b')') => {
+                            i += 1;
+                            break;
+                        }
+                        Some(c) if c.is_ascii_digit() => {
+                            let mut n: u64 = 0;
+                            while let Some(c) = s.get(i).filter(|c| c.is_ascii_digit()) {
+                                n = match n
+                                    .checked_mul(10)
+                                    .and_then(|n| n.checked_add((c - b'0') as u64))
+                                {
+                                    Some(n) => n,
+                                    None => {
+                                        return Err("a dimension in `shape` is too large".into())
+                                    }
+                                };
+                                i += 1;
+                            }
+                            if matches!(s.get(i), Some(b'L' | b'l')) {
+                                i += 1;
+                            }
+                            dims.push(n);
+                            ws(&mut i);
+                            if s.get(i) == Some(&b',') {
+                                i += 1;
+                            }
+                        }
+                        Some(_) => {
+                            ok = false;
+                            i = skip_balanced(s, start)?;
+                            break;
+                        }
+                        None => return Err("it ends inside a tuple".into()),
+                    }
+                }
+                if ok {
+                    HVal::Tuple(dims)
+                } else {
+                    HVal::Other(String::from_utf8_lossy(&s[start..i]).into_owned())
+                }
+            }
+            Some(_) => {
+                let start = i;
+                i = skip_balanced(s, start)?;
+                HVal::Other(String::from_utf8_lossy(&s[start..i]).trim().to_string())
+            }
+            None => return Err("it ends after a key".into()),
+        };
+        out.push((key, val));
+        ws(&mut i);
+        match s.get(i) {
+            Some(b',') => i += 1,
+            Some(b'}') => break,
+            _ => {
+                return Err(format!(
+                    "expected `,` or `}}` after the value of '{}'",
+                    out.last().map_or("", |(k, _)| k.as_str())
+                ))
+            }
+        }
+    }
+    Ok(out)
+}
+
+/// From `start`, skips one value: up to the `,` or `}` that ends it at bracket depth 0 (quotes respected).
+/// Returns the index of that terminator.
+fn skip_balanced(s: &[u8], start: usize) -> Result<usize, String> {
+    let mut depth: usize = 0;
+    let mut i = start;
+    while i < s.len() {
+        match s[i] {
+            b'\'' | b'"' => {
+                let q = s[i];
+                i += 1;
+                while i < s.len() && s[i] != q {
+                    if s[i] == b'\\' {
+                        i += 1;
+                    }
+                    i += 1;
+                }
+            }
+            b'(' | b'[' | b'{' => depth += 1,
+            b')' | b']' | b'}' if depth > 0 => {
+                depth -= 1;
+                if depth == 0 && (s[start] == b'(' || s[start] == b'[') {
+                    return Ok(i + 1);
+                }
+            }
+            b',' | b'}' if depth == 0 => return Ok(i),
+            _ => {}
+        }
+        i += 1;
+    }
+    Err("it ends inside a value".into())
+}
+
+// ---------------------------------------------------------------------------------------------------
+// The JSON sidecar.
+
+struct Sidecar {
+    sampling_frequency: f64,
+    channels: Vec<String>,
+    excitations: Vec<Drive>,
+}
+
+fn kind_of(v: &Value) -> &'static str {
+    match v {
+        Value::Null => "null",
+        Value::Bool(_) => "true/false",
+        Value::Number(_) => "a number",
+        Value::String(_) => "a string",
+        Value::Array(_) => "a list",
+        Value::Object(_) => "an object",
+    }
+}
+
+fn parse_sidecar(text: &str, path: &Path) -> Result<Sidecar, FileError> {
+    let text = text.strip_prefix('\u{feff}').unwrap_or(text);
+    if text.trim().is_empty() {
+        return Err(FileError::new(path, "the file is empty; expected the JSON sidecar of the recording")
+            .with_hint("write {\"sampling_frequency\": ..., \"channels\": [...], \"excitations\": [...]} (FORMATS.md)"));
+    }
+    let root: Value = serde_json::from_str(text).map_err(|e| {
+        let full = e.to_string();
+        let what = full
+            .rfind(" at line ")
+            .map_or(full.as_str(), |i| &full[..i])
+            .to_string();
+        let (msg, hint) = if e.classify() == serde_json::error::Category::Eof {
+            (
+                format!("the JSON ends before it is complete ({what})"),
+                "the file was probably cut short; check the closing brackets",
+            )
+        } else {
+            (
+                format!("not valid JSON: {what}"),
+                "check commas, brackets and quotes near this place",
+            )
+        };
+        FileError::new(path, msg)
+            .at_cell(e.line(), e.column(), None)
+            .with_hint(hint)
+    })?;
+    let obj = root.as_object().ok_or_else(|| {
+        FileError::new(
+            path,
+            format!(
+                "the top level is {}; expected an object {{...}}",
+                kind_of(&root)
+            ),
+        )
+        .with_hint(
+            "write {\"sampling_frequency\": ..., \"channels\": [...], \"excitations\": [...]}",
+        )
+    })?;
+    let get =
+        |o: &serde_json::Map<String, Value>, key: &str, at: &str| -> Result<Value, FileError> {
+            o.get(key).cloned().ok_or_else(|| {
+                let place = if at.is_empty() {
+                    key.to_string()
+                } else {
+                    format!("{at}.{key}")
+                };
+                FileError::new(path, format!("the key `{key}` is missing"))
+                    .at_json(place)
+                    .with_hint("see FORMATS.md, \"Raw recordings\", for the keys a sidecar needs")
+            })
+        };
+    let number = |v: &Value, at: &str| -> Result<f64, FileError> {
+        match v {
+            Value::Number(n) => n.as_f64().filter(|x| x.is_finite()).ok_or_else(|| {
+                FileError::new(path, format!("the number {n} is out of range")).at_json(at)
+            }),
+            Value::String(s) => Err(FileError::new(
+                path,
+                format!("found the string \"{s}\"; expected a number"),
+            )
+            .at_json(at)
+            .with_hint("remove the quotes")),
+            other => Err(FileError::new(
+                path,
+                format!("found {}; expected a number", kind_of(other)),
+            )
+            .at_json(at)),
+        }
+    };
+
+    let fs_at = "sampling_frequency";
+    let fs = number(&get(obj, fs_at, "")?, fs_at)?;
+    if fs <= 0.0 {
+        return Err(FileError::new(
+            path,
+            format!("the sampling frequency is {fs} Hz; expected > 0"),
+        )
+        .at_json(fs_at)
+        .with_hint("give the sampling rate of the recording in Hz, e.g. 1000.0"));
+    }
+
+    let ch_v = get(obj, "channels", "")?;
+    let ch_list = ch_v.as_array().ok_or_else(|| {
+        FileError::new(
+            path,
+            format!("found {}; expected a list of channel names", kind_of(&ch_v)),
+        )
+        .at_json("channels")
+    })?;
+    let mut channels = Vec::with_capacity(ch_list.len());
+    for (i, v) in ch_list.iter().enumerate() {
+        match v {
+            Value::String(s) => channels.push(s.clone()),
+            other => {
+                return Err(FileError::new(
+                    path,
+                    format!(
+                        "found {}; expected a channel name (a string)",
+                        kind_of(other)
+                    ),
+                )
+                .at_json(format!("channels[{i}]")))
+            }
+        }
+    }
+    check_names(
+        &channels.iter().map(String::as_str).collect::<Vec<_>>(),
+        "channels",
+        "channel",
+        path,
+    )?;
+
+    let ex_v = get(obj, "excitations", "")?;
+    let ex_list = ex_v.as_array().ok_or_else(|| {
+        FileError::new(
+            path,
+            format!("found {}; expected a list of excitations", kind_of(&ex_v)),
+        )
+        .at_json("excitations")
+    })?;
+    if ex_list.is_empty() {
+        return Err(FileError::new(path, "the list of excitations is empty; there is nothing to lock in to")
+            .at_json("excitations")
+            .with_hint("add one entry per coil drive: {\"name\", \"start\", \"stop\", \"frequency\", \"amplitude\", \"phase\"}"));
+    }
+    let mut excitations = Vec::with_capacity(ex_list.len());
+    for (i, v) in ex_list.iter().enumerate() {
+        let at = format!("excitations[{i}]");
+        let o = v.as_object().ok_or_else(|| {
+            FileError::new(
+                path,
+                format!(
+                    "found {}; expected an object {{\"name\": ..., ...}}",
+                    kind_of(v)
+                ),
+            )
+            .at_json(&at)
+        })?;
+        let name = match get(o, "name", &at)? {
+            Value::String(s) => s,
+            other => {
+                return Err(FileError::new(
+                    path,
+                    format!(
+                        "found {}; expected the excitation's name (a string)",
+                        kind_of(&other)
+                    ),
+                )
+                .at_json(format!("{at}.name")))
+            }
+        };
+        let num = |key: &str| -> Result<f64, FileError> {
+            number(&get(o, key, &at)?, &format!("{at}.{key}"))
+        };
+        excitations.push(Drive {
+            name,
+            start: num("start")?,
+            stop: num("stop")?,
+            frequency: num("frequency")?,
+            amplitude: num("amplitude")?,
+            phase: num("phase")?,
+        });
+    }
+    Ok(Sidecar {
+        sampling_frequency: fs,
+        channels,
+        excitations,
+    })
+}
+
+/// Names must be unique, non-empty, free of tabs and line breaks, without surrounding spaces, and not
+/// start with `#`: they become table cells (channels) or column headers (excitations) of `responses.tsv`.
+fn check_names(names: &[&str], list: &str, what: &str, path: &Path) -> Result<(), FileError> {
+    let mut seen = std::collections::HashMap::new();
+    for (i, &n) in names.iter().enumerate() {
+        let at = if list == "channels" {
+            format!("channels[{i}]")
+        } else {
+            format!("excitations[{i}].name")
+        };
+        let bad = if n.trim().is_empty() {
+            Some(format!("the {what} name is empty"))
+        } else if n.contains(['\t', '\n', '\r']) {
+            Some(format!(
+                "the {what} name {n:?} contains a tab or line break"
+            ))
+        } else if n.trim() != n {
+            Some(format!(
+                "the {what} name {n:?} has leading or trailing spaces"
+            ))
+        } else if n.starts_with('#') {
+            Some(format!("the {what} name `{n}` starts with `#`, which would make it a comment in responses.tsv"))
+        } else if list == "excitations" && n == "channel" {
+            Some("the excitation name `channel` would clash with the `channel` column of responses.tsv".into())
+        } else {
+            None
+        };
+        if let Some(m) = bad {
+            return Err(FileError::new(path, m)
+                .at_json(at)
+                .with_hint(format!("give every {what} a plain, unique name")));
+        }
+        if let Some(j) = seen.insert(n, i) {
+            return Err(FileError::new(
+                path,
+                format!("the {what} name `{n}` appears twice (also at index {j})"),
+            )
+            .at_json(at)
+            .with_hint(format!("{what} names must be unique")));
+        }
+    }
+    Ok(())
+}
+
+fn check_drives(drives: &[Drive], fs: f64, n: usize, path: &Path) -> Result<(), FileError> {
+    check_names(
+        &drives.iter().map(|d| d.name.as_str()).collect::<Vec<_>>(),
+        "excitations",
+        "excitation",
+        path,
+    )?;
+    let duration = n as f64 / fs;
+    let nyquist = fs / 2.0;
+    for (i, d) in drives.iter().enumerate() {
+        let at = |k: &str| format!("excitations[{i}].{k}");
+        let e = |k: &str, m: String, h: &str| {
+            Err(
+                FileError::new(path, format!("excitation `{}`: {m}", d.name))
+                    .at_json(at(k))
+                    .with_hint(h),
+            )
+        };
+        for (k, x) in [
+            ("start", d.start),
+            ("stop", d.stop),
+            ("frequency", d.frequency),
+            ("amplitude", d.amplitude),
+            ("phase", d.phase),
+        ] {
+            if !x.is_finite() {
+                return e(
+                    k,
+                    format!("`{k}` is {x}; expected a finite number"),
+                    "give a finite number",
+                );
+            }
+        }
+        if d.start < 0.0 {
+            return e(
+                "start",
+                format!("starts at {} s, before the first sample", d.start),
+                "times are in seconds from the first sample; start must be ≥ 0",
+            );
+        }
+        if d.stop <= d.start {
+            return e(
+                "stop",
+                format!(
+                    "stops at {} s, not after its start at {} s",
+                    d.stop, d.start
+                ),
+                "check start and stop (s); stop must be later than start",
+            );
+        }
+        if d.stop * fs > n as f64 + 1e-6 {
+            return e(
+                "stop",
+                format!("stops at {} s, after the end of the recording at {duration} s ({n} samples at {fs} Hz)", d.stop),
+                "check stop and sampling_frequency, and that the array is the whole recording",
+            );
+        }
+        if window_of(d, fs, n).is_empty() {
+            return e(
+                "stop",
+                format!(
+                    "its window {}..{} s holds no sample at {fs} Hz",
+                    d.start, d.stop
+                ),
+                "lengthen the window",
+            );
+        }
+        if d.frequency <= 0.0 {
+            return e(
+                "frequency",
+                format!("the frequency is {} Hz; expected > 0", d.frequency),
+                "give the drive frequency in Hz",
+            );
+        }
+        if d.frequency >= nyquist {
+            return e(
+                "frequency",
+                format!("the frequency {} Hz is at or above the Nyquist frequency {nyquist} Hz (sampling at {fs} Hz)", d.frequency),
+                "check frequency and sampling_frequency (both Hz); drive below half the sampling rate",
+            );
+        }
+        if d.amplitude == 0.0 {
+            return e(
+                "amplitude",
+                "the amplitude is 0 A; the response is divided by it".into(),
+                "give the peak drive current in A",
+            );
+        }
+    }
+    Ok(())
+}
