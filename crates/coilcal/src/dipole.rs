@@ -26,9 +26,12 @@
 //!    skipped (the model is singular there). The lattice point of largest gof(r₀) wins. To keep this
 //!    fast the search is coarse-to-fine: gof is first evaluated on the lattice of step
 //!    [`DipoleParams::coarse_spacing`] (default 2 cm), and then on every fine lattice point within
-//!    ± (half a coarse step + one fine step), per axis, of the three best coarse points. With `coarse_spacing ≤ spacing`
-//!    the whole fine lattice is searched. For one dipole gof is smooth and unimodal on the scale of
-//!    centimetres away from the sensors, so the two give the same point in practice.
+//!    ± half a coarse step, per axis, of each of the [`COARSE_CANDIDATES`] best coarse points; each
+//!    of these refined candidates starts an LM fit (step 2) and the best final fit wins. Several
+//!    starts, because the landscape has more than one basin: a planar array of tangential channels
+//!    fits a mirror dipole on the other side of the array nearly as well, and the best coarse point
+//!    is not always in the right basin. With `coarse_spacing ≤ spacing` the whole fine lattice is
+//!    searched and its best point is the one start.
 //! 2. **Joint fit.** From the grid point and its moment, LM minimises Σ_i (y_i − ŷ_i)² over the six
 //!    parameters (r₀, m) with the analytic Jacobian
 //!
@@ -498,9 +501,7 @@ impl Prepared {
             }
             for (_, c) in &top {
                 let mut best = None;
-                for idx in
-                    fine.indices(fine.around(c, 0.5 * params.coarse_spacing + params.spacing))
-                {
+                for idx in fine.indices(fine.around(c, 0.5 * params.coarse_spacing)) {
                     consider(fine.point(idx), &mut best);
                 }
                 found.extend(best);
@@ -526,10 +527,9 @@ impl Prepared {
     }
 }
 
-/// How many coarse-lattice points the grid search refines, each then started from by LM: the fit
-/// landscape of a dipole close to the sensors has several basins, and the best coarse point is not
-/// always in the right one.
-pub const COARSE_CANDIDATES: usize = 6;
+/// How many coarse-lattice points the grid search refines, each then started from by LM (module
+/// docs, step 1).
+pub const COARSE_CANDIDATES: usize = 4;
 
 /// Lanes of the grid kernel (its loops over channels are written four channels at a time, which the
 /// compiler turns into SIMD code).
