@@ -59,12 +59,25 @@ fn check_folder(output: &Path) -> Result<()> {
     Ok(())
 }
 
+/// An error at the header cell of column `name` of the table `path` (without a position if the table
+/// cannot be read again).
+fn header_cell_error(path: &Path, name: &str, message: String, hint: String) -> io::FileError {
+    let err = io::FileError::new(path, message).with_hint(hint);
+    match io::Table::read_maybe_empty(path) {
+        Ok(t) => match t.column(name) {
+            Some(col) => err.at_cell(t.header_line, col + 1, Some(name)),
+            None => err,
+        },
+        Err(_) => err,
+    }
+}
+
 /// Refuses an output path that is one of the inputs.
 fn check_output(output: &Path, inputs: &[&Path]) -> Result<()> {
     for input in inputs {
         if same_file(output, input) {
             return Err(UsageError(format!(
-                "the output {} is also an input; coilcal never overwrites its inputs: choose another -o",
+                "the output {} is also an input; coilcal never overwrites its inputs: choose another output path",
                 output.display()
             ))
             .into());
@@ -360,6 +373,37 @@ pub fn calibrate(args: CalibrateArgs) -> Result<()> {
         Model::from_file(&model_file).with_context(|| format!("in {}", args.model.display()))?;
     let responses = io::read_responses(args.responses)?;
     let excitations = args.excitations.map(io::read_excitations).transpose()?;
+    // Names that must match across files, reported at their header cell.
+    if let (Some(path), Some(exc)) = (args.excitations, &excitations) {
+        if let Some(bad) = exc.coils.iter().find(|c| !model.coils.contains(c)) {
+            return Err(header_cell_error(
+                path,
+                bad,
+                format!("`{bad}` names a coil that the model {} does not have", args.model.display()),
+                format!("the model's coils are {}; rename the column, or fit a model whose mapping has this coil", model.coils.join(", ")),
+            )
+            .into());
+        }
+    }
+    let known = |name: &String| {
+        model.coils.contains(name) || excitations.as_ref().is_some_and(|e| e.names.contains(name))
+    };
+    if let Some(bad) = responses.excitations.iter().find(|n| !known(n)) {
+        return Err(header_cell_error(
+            args.responses,
+            bad,
+            format!("`{bad}` is neither a coil of the model nor an excitation{}", match args.excitations {
+                Some(p) => format!(" of {}", p.display()),
+                None => String::new(),
+            }),
+            if args.excitations.is_some() {
+                "rename the column to a coil or excitation name, or add the excitation to the excitations file".to_string()
+            } else {
+                "designed excitations (vsh_l1_m0, ...) need --excitations excitations.tsv, the file `coilcal currents` wrote".to_string()
+            },
+        )
+        .into());
+    }
     let channels = args.channels.map(io::read_channels).transpose()?;
     if let (Some(path), Some(chs), true) = (args.channels, &channels, unit_check()) {
         let nominal: Vec<Vec3> = chs.iter().filter_map(|c| c.nominal_position).collect();

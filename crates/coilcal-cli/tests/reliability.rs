@@ -1624,7 +1624,6 @@ fn an_output_equal_to_an_input_is_refused_and_the_input_kept() {
 // ------------------------------------------------------------------- the rule, where it is not kept
 
 #[test]
-#[ignore = "bug: errors about names that do not match across files give no line:column and no hint (calibrate/inputs.rs assemble; model_json.rs validate)"]
 fn errors_about_names_across_files_give_the_line_column_and_what_to_do() {
     let dir = workspace();
     let d = dir.path();

@@ -299,7 +299,8 @@ fn check_tag_value(key: &str, found: &str, expected: &str) -> Result<(), JsonErr
             key.into(),
             format!("unknown {key} `{found}`; expected `{expected}`"),
             Some(if key == "format" {
-                "this does not look like a coilcal model.json; `coilcal model` writes one".into()
+                "this does not look like a coilcal model.json; `coilcal fit-model` writes one"
+                    .into()
             } else {
                 "coilcal only reads models in this basis; fit the model again with coilcal".into()
             }),
@@ -426,9 +427,10 @@ fn validate(m: &ModelFile) -> Result<(), JsonErr> {
     }
     for (ki, row) in m.coefficients.iter().enumerate() {
         if row.len() != nc {
-            return Err(err(
+            return Err((
                 format!("coefficients[{ki}]"),
                 format!("{} numbers; expected one per coil ({nc})", row.len()),
+                Some("the file may have been edited by hand or cut short; fit the model again with `coilcal fit-model`".into()),
             ));
         }
         if let Some(c) = row.iter().position(|x| !x.is_finite()) {
@@ -469,7 +471,7 @@ pub fn parse_model(path: &Path, text: &str) -> Result<ModelFile, FileError> {
     if text.trim().is_empty() {
         return Err(
             FileError::new(path, "the file is empty; expected a coilcal model (JSON)")
-                .with_hint("`coilcal model` writes this file; it may have been interrupted"),
+                .with_hint("`coilcal fit-model` writes this file; it may have been interrupted"),
         );
     }
     match serde_json::from_str::<serde::de::IgnoredAny>(text) {

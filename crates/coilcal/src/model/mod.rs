@@ -398,6 +398,11 @@ pub fn cross_validate(
         None => (0..m).map(|k| vec![k]).collect(),
     };
     let by_placement = mapping.placements.is_some();
+    if folds < 2 {
+        return Err(Error::InvalidOption(format!(
+            "cross-validation needs at least 2 folds, got {folds} (--folds)"
+        )));
+    }
     let folds = folds.min(groups.len());
     if folds < 2 {
         return Err(Error::NotEnoughData(format!(
