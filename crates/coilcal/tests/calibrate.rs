@@ -442,3 +442,41 @@ fn dead_stuck_clipped_and_sparse_channels_are_isolated_not_fatal() {
         assert!((r.position - t.position).norm() < 1e-7);
     }
 }
+
+#[test]
+fn a_channel_outside_the_mapped_volume_is_reported_not_silently_extrapolated() {
+    let model = synthetic_model(70);
+    let exc = excitations(&model);
+    let mut truth = lab::random_channels(3, 1, &model.origin, 0.05, 1e5, 71);
+    // Three reference radii from the origin: the VSH models are an extrapolation there.
+    truth[1].position = model.origin + Vec3::new(0.3, 0.0, 0.0);
+    let mut channels = channels_from(&model, &exc, &truth, 0.0, 72);
+    // Start it from its nominal geometry, as a first-order estimate would not reach that far.
+    channels[1].nominal = Some(calibrate::Nominal {
+        position: truth[1].position,
+        axis: truth[1].axis,
+    });
+    let results = calibrate::calibrate(
+        &model,
+        &exc,
+        &channels,
+        &CalibrateParams {
+            prefer_nominal: true,
+            ..Default::default()
+        },
+    );
+    assert_eq!(
+        results[1].status,
+        calibrate::Status::OutsideModel,
+        "{:?}",
+        results[1].message
+    );
+    assert!(results[1]
+        .message
+        .as_deref()
+        .unwrap()
+        .contains("mapped radius"));
+    for i in [0, 2] {
+        assert_eq!(results[i].status, calibrate::Status::Ok);
+    }
+}
