@@ -8,7 +8,7 @@
 use std::hint::black_box;
 use std::time::Duration;
 
-use coilcal::calibrate::{self, CalibrateParams, Channel, Excitation, Response, Stage, Status};
+use coilcal::calibrate::{self, CalibrateParams, Channel, Excitation, Stage, Status};
 use coilcal::model::Model;
 use coilcal::sim::lab::{self, TrueChannel};
 use coilcal::vsh::Basis;
@@ -32,27 +32,7 @@ fn excitations(model: &Model) -> Vec<Excitation> {
 
 /// Noise-free responses of the true channels to every excitation.
 fn channels_from(model: &Model, exc: &[Excitation], truth: &[TrueChannel]) -> Vec<Channel> {
-    truth
-        .iter()
-        .map(|t| {
-            let responses = exc
-                .iter()
-                .enumerate()
-                .map(|(e, x)| Response {
-                    excitation: e,
-                    value: t.gain * model.field(&x.beta, &t.position).dot(&t.axis),
-                    sd: None,
-                })
-                .collect();
-            Channel {
-                name: t.name.clone(),
-                sensor: t.sensor.clone(),
-                responses,
-                nominal: None,
-                excluded: false,
-            }
-        })
-        .collect()
+    lab::model_channels(model, exc, truth, 0.0, 0)
 }
 
 /// `n` fixed pseudo-random points uniformly inside the ball of radius `radius` about the origin.

@@ -25,34 +25,8 @@ fn channels_from(
     noise_rel: f64,
     seed: u64,
 ) -> Vec<Channel> {
-    let mut rng = lab::rng(seed);
-    truth
-        .iter()
-        .map(|t| {
-            let responses = exc
-                .iter()
-                .enumerate()
-                .map(|(e, x)| {
-                    let y = t.gain * model.field(&x.beta, &t.position).dot(&t.axis);
-                    // Noise relative to the largest field of a designed excitation times the gain.
-                    let sd = noise_rel * t.gain * 12.5e-9;
-                    let noise: f64 = rng.sample::<f64, _>(rand_distr::StandardNormal) * sd;
-                    Response {
-                        excitation: e,
-                        value: y + noise,
-                        sd: None,
-                    }
-                })
-                .collect();
-            Channel {
-                name: t.name.clone(),
-                sensor: t.sensor.clone(),
-                responses,
-                nominal: None,
-                excluded: false,
-            }
-        })
-        .collect()
+    // Noise relative to the largest field of a designed excitation (12.5 nT) times the gain.
+    lab::model_channels(model, exc, truth, noise_rel * 12.5e-9, seed)
 }
 
 /// (position error m, angle error rad, relative gain error) per channel.

@@ -354,3 +354,39 @@ pub fn protocol_excitations(model: &Model, peak: f64) -> Result<Vec<Excitation>,
     );
     Ok(out)
 }
+
+/// Calibration inputs for `truth` whose responses come from the *model* itself (exact VSH fields),
+/// with white field noise of `noise` T on every response (sd = gain · noise). For tests and
+/// benchmarks where the model must be exact.
+pub fn model_channels(
+    model: &Model,
+    excitations: &[Excitation],
+    truth: &[TrueChannel],
+    noise: f64,
+    seed: u64,
+) -> Vec<crate::calibrate::Channel> {
+    use rand::Rng;
+    let mut rng = rng(seed);
+    truth
+        .iter()
+        .map(|t| crate::calibrate::Channel {
+            name: t.name.clone(),
+            sensor: t.sensor.clone(),
+            responses: excitations
+                .iter()
+                .enumerate()
+                .map(|(e, x)| {
+                    let y = t.gain * model.field(&x.beta, &t.position).dot(&t.axis);
+                    let n: f64 = rng.sample(rand_distr::StandardNormal);
+                    crate::calibrate::Response {
+                        excitation: e,
+                        value: y + n * noise * t.gain,
+                        sd: None,
+                    }
+                })
+                .collect(),
+            nominal: None,
+            excluded: false,
+        })
+        .collect()
+}
