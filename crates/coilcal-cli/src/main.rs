@@ -16,7 +16,7 @@ use clap::{Parser, Subcommand, ValueEnum};
 
 /// Calibrate and localize magnetic-field sensors with electromagnetic coils (Iivanainen et al., Sensors 2022).
 #[derive(Parser, Debug)]
-#[command(name = "coilcal", version, about, long_about = None)]
+#[command(name = "coilcal", version, long_about = None)]
 struct Cli {
     /// Skip the checks that positions are in metres and coil fields in T/A.
     #[arg(long, global = true)]
