@@ -1,19 +1,54 @@
 //! Regressions found by fuzzing the file readers (`fuzz/` at the workspace root), and a replay of the
-//! fuzz corpora and crash artifacts through every parser: each reader must return an error for bad
-//! input, never panic.
+//! fuzz corpora and crash artifacts through every parser (and accepted raw recordings through lock-in):
+//! each reader must return an error for bad input, never panic.
 
 use std::fs;
 use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
+use coilcal::io::raw::Recording;
 use coilcal::io::{
     decode_text, model_text, parse_calibration, parse_channels, parse_dipoles, parse_excitations,
-    parse_mapping, parse_model, parse_points, parse_responses, units, Table,
+    parse_mapping, parse_model, parse_points, parse_recording, parse_responses, units, Table,
 };
+use coilcal::lockin::{lockin, LockinOptions, LockinResult};
+
+/// Splits a `raw_recording` fuzz input into (.npy bytes, JSON text), as `fuzz_targets/raw_recording.rs`
+/// does: a 2-byte little-endian length `n`, `n` bytes of JSON (decoded lossily), then the `.npy` bytes.
+fn split_recording(data: &[u8]) -> (&[u8], String) {
+    if data.len() < 2 {
+        return (data, String::new());
+    }
+    let n = (u16::from_le_bytes([data[0], data[1]]) as usize).min(data.len() - 2);
+    let (json, npy) = data[2..].split_at(n);
+    (npy, String::from_utf8_lossy(json).into_owned())
+}
+
+/// The fuzz target's bound on lock-in's work (QR of an N × p design per excitation, then one fit per
+/// channel).
+fn lockin_is_cheap(rec: &Recording) -> bool {
+    let (n, nch, nex) = (rec.n_samples(), rec.channels.len(), rec.excitations.len());
+    let p = 10 + 2 * nex;
+    n <= 20_000
+        && nex <= 16
+        && nex
+            .saturating_mul(n)
+            .saturating_mul(p * p + nch.saturating_mul(p))
+            <= 50_000_000
+}
+
+/// `parse_recording` on a `raw_recording` fuzz input, then lock-in (default options) if the recording
+/// was accepted and is small enough: `None` when not parsed or not run.
+fn parse_and_lockin(bytes: &[u8]) -> Option<Result<LockinResult, coilcal::Error>> {
+    let (npy, json) = split_recording(bytes);
+    let rec = parse_recording(npy, &json, Path::new("rec.npy")).ok()?;
+    lockin_is_cheap(&rec).then(|| lockin(&rec, &LockinOptions::default()))
+}
 
 /// Feeds `bytes` to every parser, as the fuzz targets do.
 fn parse_everything(bytes: &[u8]) {
+    let _ = parse_and_lockin(bytes);
     let p = Path::new("fuzz.tsv");
     if let Ok(text) = std::str::from_utf8(bytes) {
         if let Ok(m) = parse_model(Path::new("model.json"), text) {
@@ -50,10 +85,11 @@ fn parse_everything(bytes: &[u8]) {
     let _ = parse_dipoles(p, &text);
 }
 
-/// Files larger than this are skipped by the replay (the fuzzers run with `-max_len=8192`).
+/// Files larger than this are skipped by the replay (the fuzzers run with `-max_len=8192`, or 65536
+/// for `raw_recording`).
 const MAX_REPLAY_BYTES: u64 = 64 * 1024;
 /// At most this many files are replayed, so that the test stays fast.
-const MAX_REPLAY_FILES: usize = 3000;
+const MAX_REPLAY_FILES: usize = 5000;
 
 fn replay_files() -> Vec<PathBuf> {
     let root = Path::new(env!("CARGO_MANIFEST_DIR"));
@@ -104,6 +140,57 @@ fn corpus_and_artifacts_replay_without_panics() {
         files.len(),
         start.elapsed()
     );
+}
+
+/// The `raw_recording` corpus must keep inputs that `parse_recording` accepts and lock-in fits (its
+/// seeds, written by `write_recording_as`), else the replay would test only the error paths, e.g. after
+/// a change of the input encoding in the fuzz target that this file did not follow.
+#[test]
+fn raw_recording_corpus_holds_recordings_that_lock_in() {
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../fuzz/corpus/raw_recording");
+    let locked_in = fs::read_dir(&dir)
+        .unwrap()
+        .flatten()
+        .filter(|e| e.metadata().is_ok_and(|m| m.len() <= MAX_REPLAY_BYTES))
+        .filter(|e| matches!(parse_and_lockin(&fs::read(e.path()).unwrap()), Some(Ok(_))))
+        .count();
+    assert!(locked_in > 0, "no input of {} locks in", dir.display());
+}
+
+/// Found by fuzzing (`raw_recording`): a `.npy` descr `<f536870912` (float, 536 870 912 bytes per
+/// item) overflowed `u32` when `parse_npy` turned the item size into bits for its error message
+/// (a panic in debug builds, a wrong "float0" in release). Kept as
+/// `tests/data/fuzz/raw_recording_dtype_item_size_overflow` (fuzz input encoding: empty sidecar, then
+/// the `.npy`).
+#[test]
+fn npy_dtype_item_size_overflow() {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let bytes =
+        fs::read(root.join("tests/data/fuzz/raw_recording_dtype_item_size_overflow")).unwrap();
+    let (npy, json) = split_recording(&bytes);
+    assert!(json.is_empty());
+    let e = parse_recording(npy, &json, Path::new("rec.npy")).unwrap_err();
+    assert!(
+        e.message.contains("dtype float4294967296 (`<f536870912`)"),
+        "{e}"
+    );
+    for (descr, name) in [
+        ("<i4294967295", "int34359738360"),
+        (">u4294967295", "uint34359738360"),
+        ("<c4294967295", "complex34359738360"),
+        ("<f4294967295", "float34359738360"),
+    ] {
+        let h = format!("{{'descr': '{descr}', 'fortran_order': False, 'shape': (1, 1), }}\n");
+        let mut npy = b"\x93NUMPY\x01\x00".to_vec();
+        npy.extend_from_slice(&(h.len() as u16).to_le_bytes());
+        npy.extend_from_slice(h.as_bytes());
+        npy.extend_from_slice(&[0; 8]);
+        let e = parse_recording(&npy, "{}", Path::new("rec.npy")).unwrap_err();
+        assert!(
+            e.message.contains(&format!("dtype {name} (`{descr}`)")),
+            "{e}"
+        );
+    }
 }
 
 /// Found by review while writing the fuzz targets (the fuzzers' 8 KB inputs are too small to time out

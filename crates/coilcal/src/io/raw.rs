@@ -596,7 +596,11 @@ fn dtype_of(descr: &str) -> Result<(bool, u64), (String, &'static str)> {
         _ => false,
     };
     let kind = rest.chars().next().unwrap_or(' ');
-    let size: Option<u32> = rest.get(kind.len_utf8()..).and_then(|s| s.parse().ok());
+    // Widened before `· 8` (bits): a fuzzed `<f536870912` overflowed `u32` multiplication.
+    let size: Option<u64> = rest
+        .get(kind.len_utf8()..)
+        .and_then(|s| s.parse::<u32>().ok())
+        .map(u64::from);
     let float_hint = "convert it to float64 in Python: \
                       `numpy.save(path, array.astype(numpy.float64))` (in volts)";
     match (kind, size) {
