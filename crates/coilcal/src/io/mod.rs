@@ -44,6 +44,30 @@ pub use tables::{
 };
 pub use tsv::{decode_text, fmt_num, write_table, Row, Table};
 
+/// The error for JSON that does not parse, at serde's line and column: "truncated" when the text ends
+/// early (with `truncated_hint`), else "not valid JSON" (with a hint about commas and brackets).
+pub fn json_syntax_error(path: &Path, e: &serde_json::Error, truncated_hint: &str) -> FileError {
+    let full = e.to_string();
+    let what = full
+        .rfind(" at line ")
+        .map_or(full.as_str(), |i| &full[..i])
+        .to_string();
+    let (msg, hint) = if e.classify() == serde_json::error::Category::Eof {
+        (
+            format!("the file is truncated: the JSON ends before it is complete ({what})"),
+            truncated_hint,
+        )
+    } else {
+        (
+            format!("not valid JSON: {what}"),
+            "if you edited the file by hand, check commas, brackets and quotes near this place",
+        )
+    };
+    FileError::new(path, msg)
+        .at_cell(e.line(), e.column(), None)
+        .with_hint(hint)
+}
+
 /// Where in a file a [`FileError`] is.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub enum Location {

@@ -474,29 +474,12 @@ pub fn parse_model(path: &Path, text: &str) -> Result<ModelFile, FileError> {
                 .with_hint("`coilcal fit-model` writes this file; it may have been interrupted"),
         );
     }
-    match serde_json::from_str::<serde::de::IgnoredAny>(text) {
-        Ok(_) => {}
-        Err(e) => {
-            let full = e.to_string();
-            let what = full
-                .rfind(" at line ")
-                .map_or(full.as_str(), |i| &full[..i])
-                .to_string();
-            let (msg, hint) = if e.classify() == serde_json::error::Category::Eof {
-                (
-                    format!("the file is truncated: the JSON ends before it is complete ({what})"),
-                    "the write was probably interrupted; fit the model again",
-                )
-            } else {
-                (
-                    format!("not valid JSON: {what}"),
-                    "if you edited the file by hand, check commas, brackets and quotes near this place",
-                )
-            };
-            return Err(FileError::new(path, msg)
-                .at_cell(e.line(), e.column(), None)
-                .with_hint(hint));
-        }
+    if let Err(e) = serde_json::from_str::<serde::de::IgnoredAny>(text) {
+        return Err(super::json_syntax_error(
+            path,
+            &e,
+            "the write was probably interrupted; fit the model again",
+        ));
     }
     let mut parser = Parser { text, i: 0 };
     let v = parser.value().ok_or_else(|| {

@@ -848,25 +848,11 @@ fn parse_sidecar(text: &str, path: &Path) -> Result<Sidecar, FileError> {
             .with_hint("write {\"sampling_frequency\": ..., \"channels\": [...], \"excitations\": [...]} (FORMATS.md)"));
     }
     let root: Value = serde_json::from_str(text).map_err(|e| {
-        let full = e.to_string();
-        let what = full
-            .rfind(" at line ")
-            .map_or(full.as_str(), |i| &full[..i])
-            .to_string();
-        let (msg, hint) = if e.classify() == serde_json::error::Category::Eof {
-            (
-                format!("the JSON ends before it is complete ({what})"),
-                "the file was probably cut short; check the closing brackets",
-            )
-        } else {
-            (
-                format!("not valid JSON: {what}"),
-                "check commas, brackets and quotes near this place",
-            )
-        };
-        FileError::new(path, msg)
-            .at_cell(e.line(), e.column(), None)
-            .with_hint(hint)
+        super::json_syntax_error(
+            path,
+            &e,
+            "the file was probably cut short; check the closing brackets",
+        )
     })?;
     let obj = root.as_object().ok_or_else(|| {
         FileError::new(
