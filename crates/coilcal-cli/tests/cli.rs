@@ -992,3 +992,85 @@ fn lockin_recovers_the_responses_of_a_raw_recording() {
         }
     }
 }
+
+#[test]
+fn lockin_refuses_bad_recordings_naming_the_file_and_the_fault() {
+    use coilcal::io::{Drive, NpyDtype, NpyOrder, Recording};
+    let dir = tempdir();
+    let d = dir.path();
+    let rec = Recording {
+        sampling_frequency: 1000.0,
+        channels: vec!["a".into(), "b".into()],
+        excitations: vec![Drive {
+            name: "coil01".into(),
+            start: 0.0,
+            stop: 1.0,
+            frequency: 20.0,
+            amplitude: 0.01,
+            phase: 0.0,
+        }],
+        data: ndarray::Array2::from_shape_fn((2, 1000), |(c, i)| {
+            (c as f64 + 1.0) * (i as f64 * 0.1257).sin()
+        }),
+    };
+    // Fortran order and float32 are fine.
+    io::write_recording_as(
+        &d.join("good.npy"),
+        &rec,
+        NpyDtype::Float32,
+        NpyOrder::Fortran,
+    )
+    .unwrap();
+    coilcal(d, ["lockin", "good.npy", "-o", "good.tsv"]).assert_ok();
+    let good = std::fs::read(d.join("good.npy")).unwrap();
+    let sidecar = std::fs::read_to_string(d.join("good.json")).unwrap();
+    let cases: Vec<(&str, Vec<u8>, String, &str)> = vec![
+        (
+            "truncated",
+            good[..good.len() - 100].to_vec(),
+            sidecar.clone(),
+            "truncated.npy",
+        ),
+        (
+            "int16",
+            String::from_utf8_lossy(&good)
+                .replace("<f4", "<i2")
+                .into_bytes(),
+            sidecar.clone(),
+            "int16",
+        ),
+        (
+            "magic",
+            b"not an npy file at all".to_vec(),
+            sidecar.clone(),
+            "magic.npy",
+        ),
+        (
+            "channels",
+            good.clone(),
+            sidecar.replace("\"b\"", "\"b\", \"c\""),
+            "channel",
+        ),
+    ];
+    for (name, npy, json, needle) in cases {
+        std::fs::write(d.join(format!("{name}.npy")), &npy).unwrap();
+        std::fs::write(d.join(format!("{name}.json")), &json).unwrap();
+        let run = coilcal(
+            d,
+            [
+                "lockin",
+                &format!("{name}.npy"),
+                "-o",
+                &format!("{name}.tsv"),
+            ],
+        );
+        run.assert_code(2);
+        assert!(
+            run.stderr.contains(name) && run.stderr.contains(needle),
+            "{name}: {}",
+            run.context()
+        );
+        assert!(!run.stderr.contains("panicked"), "{}", run.context());
+        assert!(!d.join(format!("{name}.tsv")).exists());
+    }
+}
