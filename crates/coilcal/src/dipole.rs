@@ -58,10 +58,11 @@
 
 use std::f64::consts::PI;
 
-use levenberg_marquardt::{LeastSquaresProblem, LevenbergMarquardt, TerminationReason};
+use levenberg_marquardt::LeastSquaresProblem;
 use nalgebra::storage::Owned;
 use nalgebra::{Dyn, Matrix6, OMatrix, Vector6, U6};
 
+use crate::calibrate::fit::{converged, solver};
 use crate::sim::biot_savart::{Dipole, FieldSource};
 use crate::{Error, Mat3, Vec3, MU0};
 
@@ -251,12 +252,7 @@ pub fn localize(
             grid.position,
             grid.moment,
         );
-        let (problem, report) = LevenbergMarquardt::new()
-            .with_ftol(params.tolerance)
-            .with_xtol(params.tolerance)
-            .with_gtol(params.tolerance)
-            .with_patience(params.patience)
-            .minimize(problem);
+        let (problem, report) = solver(params.tolerance, params.patience).minimize(problem);
         let r = problem.residual_norm();
         if r.is_finite() && best.as_ref().is_none_or(|b| r < b.0.residual_norm()) {
             best = Some((problem, report, grid));
@@ -267,11 +263,7 @@ pub fn localize(
             "dipole fit: LM ended at a non-finite point from every start; check the channel geometry".into(),
         ));
     };
-    let converged = report.termination.was_successful()
-        || matches!(
-            report.termination,
-            TerminationReason::NoImprovementPossible(_)
-        );
+    let converged = converged(&report.termination);
     let position = problem.position();
     let moment = problem.moment();
     let residual = problem.residual_norm();

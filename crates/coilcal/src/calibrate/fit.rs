@@ -223,21 +223,32 @@ impl Default for LmParams {
     }
 }
 
+/// The LM solver with one relative `tolerance` on the objective, the parameters and the gradient, and
+/// `patience` evaluations per parameter; shared by every fit of the crate.
+pub fn solver(tolerance: f64, patience: usize) -> LevenbergMarquardt<f64> {
+    LevenbergMarquardt::new()
+        .with_ftol(tolerance)
+        .with_xtol(tolerance)
+        .with_gtol(tolerance)
+        .with_patience(patience)
+}
+
+/// Whether a termination counts as converged: the solver's own criteria, or no further improvement
+/// possible at machine precision (the tolerances are tighter than the data can support).
+pub fn converged(termination: &TerminationReason) -> bool {
+    termination.was_successful()
+        || matches!(termination, TerminationReason::NoImprovementPossible(_))
+}
+
 /// Runs LM on `problem`; returns it at the minimum and whether the solver reports convergence.
 pub fn minimize<'a>(
     problem: GroupProblem<'a>,
     params: &LmParams,
 ) -> (GroupProblem<'a>, bool, usize) {
-    let (problem, report) = LevenbergMarquardt::new()
-        .with_ftol(params.tolerance)
-        .with_xtol(params.tolerance)
-        .with_gtol(params.tolerance)
-        .with_patience(params.patience)
-        .minimize(problem);
-    let ok = report.termination.was_successful()
-        || matches!(
-            report.termination,
-            TerminationReason::NoImprovementPossible(_)
-        );
-    (problem, ok, report.number_of_evaluations)
+    let (problem, report) = solver(params.tolerance, params.patience).minimize(problem);
+    (
+        problem,
+        converged(&report.termination),
+        report.number_of_evaluations,
+    )
 }
