@@ -288,11 +288,7 @@ pub fn currents(
         ],
         &rows,
     );
-    let exc = io::Excitations {
-        names: report.designs.iter().map(|d| d.name.clone()).collect(),
-        coils: model.coils.clone(),
-        currents: report.designs.iter().map(|d| d.currents.clone()).collect(),
-    };
+    let exc = report.excitations(&model.coils, 1.0);
     io::write_excitations(output, &exc)?;
     crate::out!("wrote {}", output.display());
     Ok(())

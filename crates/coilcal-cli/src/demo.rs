@@ -9,7 +9,7 @@ use coilcal::calibrate::{
     self, CalibrateParams, Channel, ChannelResult, Excitation, Nominal, Stage, Status,
 };
 use coilcal::compare::{self, Alignment, Comparison, Record};
-use coilcal::currents::{self, CurrentsParams, Design};
+use coilcal::currents::{self, CurrentsParams};
 use coilcal::dipole::{self, DipoleParams, SensorChannel};
 use coilcal::io::{self, Excitations};
 use coilcal::model::{self, FitParams, Model};
@@ -167,16 +167,8 @@ pub fn demo(args: DemoArgs) -> Result<()> {
             max_current: None,
         },
     )?;
-    let scaled = |designs: &[Design], s: f64| Excitations {
-        names: designs.iter().map(|d| d.name.clone()).collect(),
-        coils: model.coils.clone(),
-        currents: designs
-            .iter()
-            .map(|d| d.currents.iter().map(|i| i * s).collect())
-            .collect(),
-    };
-    let exc_fg = scaled(&design.designs, 1.0);
-    let exc_opm = scaled(&design.designs, config.opm.drive_peak / peak_fg);
+    let exc_fg = design.excitations(&model.coils, 1.0);
+    let exc_opm = design.excitations(&model.coils, config.opm.drive_peak / peak_fg);
     io::write_excitations(&out.join("excitations_fluxgate.tsv"), &exc_fg)?;
     io::write_excitations(&out.join("excitations.tsv"), &exc_opm)?;
     let is_designed = |name: &str| name.starts_with("vsh_");

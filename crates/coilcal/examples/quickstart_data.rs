@@ -10,7 +10,7 @@
 use std::path::PathBuf;
 
 use coilcal::currents::{self, CurrentsParams};
-use coilcal::io::{self, CalibrationRow, Excitations};
+use coilcal::io::{self, CalibrationRow};
 use coilcal::model::{self, FitParams};
 use coilcal::sim::lab::{self, CoilSet};
 use coilcal::Vec3;
@@ -45,11 +45,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             max_current: None,
         },
     )?;
-    let exc = Excitations {
-        names: design.designs.iter().map(|d| d.name.clone()).collect(),
-        coils: model.coils.clone(),
-        currents: design.designs.iter().map(|d| d.currents.clone()).collect(),
-    };
+    let exc = design.excitations(&model.coils, 1.0);
     // 8 sensors of 2 channels (Bx, By of one cell), gain 2.7 V/nT ± 5 %, within 6 cm of the centre.
     let truth = lab::random_channels(16, 2, &Vec3::zeros(), 0.06, 2.7e9, 2);
     // Noise: 1 mV on a 0.5 nT excitation (about 1.35 V); single coils driven at 0.5 mA, so 2 V/A.

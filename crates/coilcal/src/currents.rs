@@ -48,6 +48,22 @@ pub struct CurrentsReport {
     pub designs: Vec<Design>,
 }
 
+impl CurrentsReport {
+    /// The designs as the `excitations.tsv` record for the model's `coils`, every current multiplied
+    /// by `scale` (the field is linear in the currents: 0.04 turns a 12.5 nT design into 0.5 nT).
+    pub fn excitations(&self, coils: &[String], scale: f64) -> crate::io::Excitations {
+        crate::io::Excitations {
+            names: self.designs.iter().map(|d| d.name.clone()).collect(),
+            coils: coils.to_vec(),
+            currents: self
+                .designs
+                .iter()
+                .map(|d| d.currents.iter().map(|i| i * scale).collect())
+                .collect(),
+        }
+    }
+}
+
 /// Options of [`design`].
 #[derive(Clone, Debug)]
 pub struct CurrentsParams {

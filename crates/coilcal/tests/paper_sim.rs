@@ -52,11 +52,7 @@ fn design(model: &Model, lab: &PaperLab, peak: f64) -> (Excitations, Vec<f64>) {
         },
     )
     .expect("the coils make every l <= 2 component");
-    let exc = Excitations {
-        names: report.designs.iter().map(|d| d.name.clone()).collect(),
-        coils: model.coils.clone(),
-        currents: report.designs.iter().map(|d| d.currents.clone()).collect(),
-    };
+    let exc = report.excitations(&model.coils, 1.0);
     (exc, report.designs.iter().map(|d| d.purity).collect())
 }
 
