@@ -56,19 +56,6 @@ fn design(model: &Model, lab: &PaperLab, peak: f64) -> (Excitations, Vec<f64>) {
     (exc, report.designs.iter().map(|d| d.purity).collect())
 }
 
-fn own_sensors(channels: &[TrueChannel]) -> Vec<ChannelInfo> {
-    channels
-        .iter()
-        .map(|c| ChannelInfo {
-            channel: c.name.clone(),
-            sensor: Some(c.sensor.clone()),
-            nominal_position: None,
-            nominal_axis: None,
-            bad: false,
-        })
-        .collect()
-}
-
 fn calibrate_channels(
     model: &Model,
     responses: &Responses,
@@ -135,7 +122,12 @@ fn pipeline(lab: &PaperLab) -> Summary {
     let (model, nrmse) = fit_model(lab);
     let (exc, purity) = design(&model, lab, 12.5e-9);
     let fg = lab.fluxgate_responses(Some(&exc)).unwrap();
-    let res = calibrate_channels(&model, &fg, &exc, &own_sensors(&lab.fluxgate));
+    let res = calibrate_channels(
+        &model,
+        &fg,
+        &exc,
+        &coilcal::sim::lab::sensor_infos(&lab.fluxgate),
+    );
     let fluxgate = rms3(&errors(&res, &lab.fluxgate));
     let opm = lab.opm_responses(Some(&exc)).unwrap();
     let res = calibrate_channels(&model, &opm, &exc, &lab.opm_cad);

@@ -390,3 +390,17 @@ pub fn model_channels(
         })
         .collect()
 }
+
+/// channels.tsv records that give each channel its sensor and no nominal geometry.
+pub fn sensor_infos(channels: &[TrueChannel]) -> Vec<ChannelInfo> {
+    channels
+        .iter()
+        .map(|c| ChannelInfo {
+            channel: c.name.clone(),
+            sensor: Some(c.sensor.clone()),
+            nominal_position: None,
+            nominal_axis: None,
+            bad: false,
+        })
+        .collect()
+}

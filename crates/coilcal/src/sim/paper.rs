@@ -1423,17 +1423,7 @@ impl PaperLab {
             &dir.join("fluxgate_responses.tsv"),
             &self.fluxgate_responses(excitations)?,
         )?;
-        let fg_info: Vec<ChannelInfo> = self
-            .fluxgate
-            .iter()
-            .map(|c| ChannelInfo {
-                channel: c.name.clone(),
-                sensor: Some(c.sensor.clone()),
-                nominal_position: None,
-                nominal_axis: None,
-                bad: false,
-            })
-            .collect();
+        let fg_info = super::lab::sensor_infos(&self.fluxgate);
         io::write_channels(&dir.join("fluxgate_channels.tsv"), &fg_info)?;
         if let Some(exc) = excitations {
             io::write_excitations(&dir.join("excitations.tsv"), exc)?;
