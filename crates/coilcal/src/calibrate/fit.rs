@@ -19,6 +19,7 @@ use levenberg_marquardt::{LeastSquaresProblem, LevenbergMarquardt, TerminationRe
 use nalgebra::storage::Owned;
 use nalgebra::{DMatrix, DVector, Dyn};
 
+use crate::model::ModelError;
 use crate::vsh::{Basis, HESSIAN_PAIRS};
 use crate::{Mat3, Vec3};
 
@@ -122,25 +123,121 @@ impl<'a> GroupProblem<'a> {
         d
     }
 
-    /// Covariance of the physical parameters [r, g_1, …] and the residual variance estimate used.
-    pub fn covariance(&self, known_noise: bool) -> Option<DMatrix<f64>> {
+    /// The uncertainty of the estimate at the current parameters (the minimum): noise and model error
+    /// propagated into the parameters, and each channel's residual against what they predict (see the
+    /// module doc). `known_noise`: the weights are 1/σ of known standard errors; otherwise the noise
+    /// level is estimated from the residual. `model_error`: the coils' error covariance and, per row of
+    /// the group's excitation table, u_e = Uᵀ i_e with C = U Uᵀ ([`ModelErrorFactor`]).
+    pub fn uncertainty(
+        &self,
+        known_noise: bool,
+        model_error: Option<(&ModelError, &[&[f64]])>,
+        channels: usize,
+    ) -> Option<Uncertainty> {
         let jac = self.jacobian()?;
+        let rho = self.residuals()?;
         let n = self.observations.len();
         let p = self.p.len();
-        let jtj = jac.transpose() * &jac;
-        let inv = jtj.try_inverse()?;
-        let s2 = if known_noise {
+        let inv = (jac.transpose() * &jac).try_inverse()?;
+        // A = (JᵀJ)⁻¹Jᵀ maps residual perturbations to parameter changes; 1 − h_ii = diag(I − JA).
+        let a = &inv * jac.transpose();
+        let leverage: Vec<f64> = (0..n).map(|i| (jac.row(i) * a.column(i))[(0, 0)]).collect();
+        // Ω_m = L Lᵀ: L[i, (c, k)] = w_i u_{e_i, c} (Vᵀ g_{ch_i})_k, with Γ = V Vᵀ the spatial factor.
+        let l = model_error.and_then(|(err, u)| {
+            let gamma = err.spatial_factor(&self.w);
+            let v = gamma.cholesky()?.l();
+            let nc = u.first().map_or(0, |x| x.len());
+            let vg: Vec<Vec3> = (0..channels)
+                .map(|c| v.transpose() * self.gain(c))
+                .collect();
+            Some(DMatrix::from_fn(n, 3 * nc, |i, j| {
+                let o = &self.observations[i];
+                o.weight * u[o.excitation][j / 3] * vg[o.channel][j % 3]
+            }))
+        });
+        // Residuals the model error leaves: (I − H) L = L − J (A L).
+        let (al, ql) = match &l {
+            Some(l) => {
+                let al = &a * l;
+                let ql = l - &jac * &al;
+                (Some(al), Some(ql))
+            }
+            None => (None, None),
+        };
+        let model_part = |i: usize| ql.as_ref().map_or(0.0, |q| q.row(i).norm_squared());
+        let rss = rho.norm_squared();
+        let noise_variance = if known_noise {
             1.0
         } else {
             if n <= p {
                 return None;
             }
-            self.residuals()?.norm_squared() / (n - p) as f64
+            let model_rss: f64 = (0..n).map(model_part).sum();
+            ((rss - model_rss) / (n - p) as f64).max(0.0)
         };
+        let (mut chi2, mut expected) = (vec![0.0; channels], vec![0.0; channels]);
+        for (i, o) in self.observations.iter().enumerate() {
+            chi2[o.channel] += rho[i] * rho[i];
+            expected[o.channel] += noise_variance * (1.0 - leverage[i]).max(0.0) + model_part(i);
+        }
+        let total_expected: f64 = expected.iter().sum();
+        let inflation = if total_expected > 0.0 {
+            (rss / total_expected).max(1.0)
+        } else {
+            1.0
+        };
+        let mut cov = &inv * noise_variance;
+        if let Some(al) = &al {
+            cov += al * al.transpose();
+        }
+        cov *= inflation;
         let d = self.units();
-        Some(DMatrix::from_fn(p, p, |i, j| {
-            inv[(i, j)] * d[i] * d[j] * s2
-        }))
+        Some(Uncertainty {
+            covariance: DMatrix::from_fn(p, p, |i, j| cov[(i, j)] * d[i] * d[j]),
+            chi2,
+            expected,
+            inflation,
+        })
+    }
+}
+
+/// The uncertainty of a group's estimate ([`GroupProblem::uncertainty`]).
+#[derive(Clone, Debug)]
+pub struct Uncertainty {
+    /// Covariance of the physical parameters [r (m), **g**_1 (V/T), …].
+    pub covariance: DMatrix<f64>,
+    /// Per channel, Σ ρ² of its weighted residuals.
+    pub chi2: Vec<f64>,
+    /// Per channel, E[Σ ρ²] predicted by the noise and the model error.
+    pub expected: Vec<f64>,
+    /// The factor (≥ 1) by which the residual of the group exceeds its prediction; the covariance
+    /// includes it.
+    pub inflation: f64,
+}
+
+/// C = U Uᵀ for the coils' error covariance C (symmetric eigen-decomposition, negative eigenvalues of
+/// rounding set to zero), to give each excitation its u_e = Uᵀ i_e once.
+pub struct ModelErrorFactor {
+    u: DMatrix<f64>,
+}
+
+impl ModelErrorFactor {
+    /// The factor of `err`'s C.
+    pub fn new(err: &ModelError) -> Self {
+        let eig = err.covariance.clone().symmetric_eigen();
+        let nc = eig.eigenvalues.len();
+        let u = DMatrix::from_fn(nc, nc, |i, j| {
+            eig.eigenvectors[(i, j)] * eig.eigenvalues[j].max(0.0).sqrt()
+        });
+        ModelErrorFactor { u }
+    }
+
+    /// u = Uᵀ i for the coil currents `currents` (A).
+    pub fn project(&self, currents: &[f64]) -> Vec<f64> {
+        (self.u.transpose() * DVector::from_column_slice(currents))
+            .iter()
+            .copied()
+            .collect()
     }
 }
 

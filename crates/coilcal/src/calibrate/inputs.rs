@@ -28,9 +28,9 @@ pub fn assemble(
     channels: Option<&[ChannelInfo]>,
 ) -> Result<Assembled, Error> {
     let mut warnings = Vec::new();
-    let mut known: HashMap<String, Vec<f64>> = Excitation::single_coils(model)
+    let mut known: HashMap<String, Excitation> = Excitation::single_coils(model)
         .into_iter()
-        .map(|e| (e.name, e.beta))
+        .map(|e| (e.name.clone(), e))
         .collect();
     if let Some(exc) = excitations {
         let mut coil_index = Vec::new();
@@ -75,7 +75,7 @@ pub fn assemble(
             }
             known.insert(
                 name.clone(),
-                Excitation::from_currents(model, name, &currents).beta,
+                Excitation::from_currents(model, name, &currents),
             );
         }
     }
@@ -84,12 +84,9 @@ pub fn assemble(
     let mut unknown = Vec::new();
     for name in &responses.excitations {
         match known.get(name) {
-            Some(beta) => {
+            Some(excitation) => {
                 column_to_excitation.push(list.len());
-                list.push(Excitation {
-                    name: name.clone(),
-                    beta: beta.clone(),
-                });
+                list.push(excitation.clone());
             }
             None => unknown.push(name.clone()),
         }

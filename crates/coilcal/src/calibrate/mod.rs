@@ -27,7 +27,7 @@ pub use robust::{calibrate_robust, Calibration, RobustParams};
 
 use rayon::prelude::*;
 
-use crate::model::Model;
+use crate::model::{Model, ModelError};
 use crate::Vec3;
 use first_order::LowOrder;
 use fit::{GroupProblem, Observation};
@@ -39,6 +39,9 @@ pub struct Excitation {
     pub name: String,
     /// Field coefficients (T per unit response scale: per ampere for single coils).
     pub beta: Vec<f64>,
+    /// The current in each coil of the model (A; 1 in its coil for a single coil): what carries the
+    /// coils' model errors into this excitation's.
+    pub currents: Vec<f64>,
 }
 
 impl Excitation {
@@ -47,6 +50,7 @@ impl Excitation {
         Excitation {
             name: name.to_string(),
             beta: model.coefficients_for(currents).iter().copied().collect(),
+            currents: currents.to_vec(),
         }
     }
 
@@ -59,6 +63,9 @@ impl Excitation {
             .map(|(c, name)| Excitation {
                 name: name.clone(),
                 beta: model.coefficients.column(c).iter().copied().collect(),
+                currents: (0..model.coils.len())
+                    .map(|j| if j == c { 1.0 } else { 0.0 })
+                    .collect(),
             })
             .collect()
     }
@@ -265,11 +272,21 @@ pub fn calibrate(
         groups[g].push(i);
     }
     let low = LowOrder::new(model.reference_radius);
+    // Each excitation's share of the coils' model errors, u_e = Uᵀ i_e, once for all groups.
+    let error_terms: Option<(&ModelError, Vec<Vec<f64>>)> = model.error.as_ref().map(|err| {
+        let factor = fit::ModelErrorFactor::new(err);
+        let u = excitations
+            .iter()
+            .map(|e| factor.project(&e.currents))
+            .collect();
+        (err, u)
+    });
+    let error_terms = error_terms.as_ref().map(|(e, u)| (*e, u.as_slice()));
     let results: Vec<Vec<(usize, ChannelResult)>> = groups
         .par_iter()
         .map(|members| {
             let chans: Vec<&Channel> = members.iter().map(|&i| &channels[i]).collect();
-            let out = calibrate_group(model, &low, excitations, &chans, params);
+            let out = calibrate_group(model, &low, excitations, error_terms, &chans, params);
             members.iter().copied().zip(out).collect()
         })
         .collect();
@@ -283,6 +300,7 @@ fn calibrate_group(
     model: &Model,
     low: &LowOrder,
     excitations: &[Excitation],
+    error_terms: Option<(&ModelError, &[Vec<f64>])>,
     channels: &[&Channel],
     params: &CalibrateParams,
 ) -> Vec<ChannelResult> {
@@ -433,14 +451,25 @@ fn calibrate_group(
         position,
         &gains,
     );
-    let (problem, converged, cov) = match params.stage {
+    let (problem, converged, unc) = match params.stage {
         Stage::FirstOrder => (problem, true, None),
         Stage::Full => {
             let (p, converged, _) = fit::minimize(problem, &params.lm);
-            let cov = p.covariance(known_noise);
-            (p, converged, cov)
+            // The table's rows in order, with their excitations' shares of the model error.
+            let mut row_exc = vec![0; row_of.len()];
+            for (&e, &row) in &row_of {
+                row_exc[row] = e;
+            }
+            let u_rows: Option<Vec<&[f64]>> =
+                error_terms.map(|(_, u)| row_exc.iter().map(|&e| u[e].as_slice()).collect());
+            let term = error_terms
+                .zip(u_rows.as_deref())
+                .map(|((err, _), u)| (err, u));
+            let unc = p.uncertainty(known_noise, term, active.len());
+            (p, converged, unc)
         }
     };
+    let cov = unc.as_ref().map(|u| &u.covariance);
     let position = problem.position();
     let outside = (position - model.origin).norm() > params.max_radius * model.reference_radius;
     for (c, &i) in active.iter().enumerate() {
@@ -450,7 +479,7 @@ fn calibrate_group(
             num += (o.y - problem.predict(o)).powi(2);
             den += o.y * o.y;
         }
-        let (sd_pos, sd_angle, sd_gain) = match &cov {
+        let (sd_pos, sd_angle, sd_gain) = match cov {
             Some(cov) => {
                 let sd_pos = (cov.view((0, 0), (3, 3)).trace() / 3.0).sqrt();
                 let s = 3 + 3 * c;

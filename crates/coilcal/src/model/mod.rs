@@ -44,7 +44,67 @@ pub struct Model {
     pub coefficients: DMatrix<f64>,
     /// Reference radius R of the mapping (m): the largest distance of a reading from the origin.
     pub reference_radius: f64,
+    /// What the mapping says about the models' own errors, when known.
+    pub error: Option<ModelError>,
     basis: Basis,
+}
+
+/// τ of [`ModelError`]: the share of a held-out mapping reading's error that is the model's own error
+/// at a point (its truncation), beyond the error of its coefficients.
+pub const POINT_ERROR_SHARE: f64 = 0.1;
+
+/// The models' own errors, as their mapping shows them: the model-error term of a calibration's
+/// covariance ([`crate::calibrate::fit`]).
+///
+/// The model error of coil c at r, δB_c(r) = B_c(r) − B̂_c(r), is taken as a zero-mean random field
+/// with, at any one point,
+///
+/// E[δB_c(r) δB_c'(r)ᵀ] = C_cc' (τ I₃ + W(r) G W(r)ᵀ),
+///
+/// W(r) the 3 × K matrix of basis fields at r. The second term is the error of the fitted
+/// coefficients, Cov(β_c, β_c') = C_cc' G with G = (SᵀS)⁻¹: largest where the mapping is sparse (its
+/// edge), and smooth in r, so that much of it moves the fitted position and gain rather than showing
+/// in the residual. The first is the model's error at a point beyond that, its truncation at lmax:
+/// a share τ ([`POINT_ERROR_SHARE`]) of the error that a held-out reading shows. The rest of a
+/// held-out reading's error belongs to the reading (the reference sensor's placement error and noise),
+/// not to the model. τ is the one constant of the estimator not read off the data: on simulated labs
+/// whose truth is known (placement-error-dominated and truncation-dominated, `tests/uncertainty.rs`),
+/// τ = 0.1 puts the actual position and angle errors at 0.6–1.8 times the reported ones, with and
+/// without known noise, where τ = 0 or τ = 1 misses by up to 3 times.
+///
+/// C is the covariance of the per-reading residuals between coils, RᵀR / (M − K) for the residual
+/// matrix R (readings × coils) of the fit to all M readings, rescaled per coil so that its diagonal is
+/// the mean-square residual of readings *held out* by placement (k-fold cross-validation): a placement
+/// error that the fit absorbs in-sample shows in full when its placement is held out. Coils share the
+/// reference sensor's placement errors, so their residuals correlate, and so do the errors of
+/// excitations that combine them.
+#[derive(Clone, Debug, PartialEq)]
+pub struct ModelError {
+    /// C, coils × coils ((T/A)² per field component).
+    pub covariance: DMatrix<f64>,
+    /// G = (SᵀS)⁻¹ in coefficient units, K × K (K = lmax (lmax + 2)).
+    pub gram_inverse: DMatrix<f64>,
+    /// Per coil, the nRMSE of readings held out by placement (cross-validated), when it could be
+    /// computed.
+    pub cv_nrmse: Vec<f64>,
+}
+
+impl ModelError {
+    /// E[δB_e δB_e'ᵀ] / (τ I₃ + W G Wᵀ) for excitations with coil currents `a` and `b` (A): aᵀ C b.
+    pub fn excitation_covariance(&self, a: &[f64], b: &[f64]) -> f64 {
+        let a = DVector::from_column_slice(a);
+        let b = DVector::from_column_slice(b);
+        (a.transpose() * &self.covariance * b)[(0, 0)]
+    }
+
+    /// The 3 × 3 spatial factor τ I₃ + W G Wᵀ at a point whose basis fields are `w` (T per coefficient).
+    pub fn spatial_factor(&self, w: &[Vec3]) -> Mat3 {
+        let k = w.len();
+        let wm = nalgebra::Matrix3xX::from_fn(k, |i, j| w[j][i]);
+        let mut f = &wm * &self.gram_inverse * wm.transpose();
+        f += Mat3::identity() * POINT_ERROR_SHARE;
+        f
+    }
 }
 
 /// Options of [`fit`].
@@ -67,6 +127,10 @@ pub struct FitReport {
     pub condition: f64,
     /// Number of readings.
     pub points: usize,
+    /// Per coil, the cross-validated nRMSE (readings held out by placement), when it could be
+    /// computed: the error to expect away from the mapped points. Far above `nrmse`, the model
+    /// follows its readings rather than the field.
+    pub cv_nrmse: Option<Vec<f64>>,
 }
 
 impl Model {
@@ -95,6 +159,7 @@ impl Model {
             coils,
             coefficients,
             reference_radius,
+            error: None,
             basis: Basis::new(lmax)?,
         })
     }
@@ -234,13 +299,13 @@ fn scaled_system(
     (s, factor)
 }
 
-/// Least-squares solution of the scaled system for every coil; returns coefficients (n × coils) and
-/// the singular values.
+/// Least-squares solution of the scaled system for every coil: the coefficients (n × coils), the
+/// singular values, and G = (SᵀS)⁻¹ in coefficient units (β_j = x_j · factor_j, so G = D V Σ⁻² Vᵀ D).
 fn solve(
     s: DMatrix<f64>,
     factor: &[f64],
     rhs: &DMatrix<f64>,
-) -> Result<(DMatrix<f64>, DVector<f64>), Error> {
+) -> Result<(DMatrix<f64>, DVector<f64>, DMatrix<f64>), Error> {
     let svd = s.svd(true, true);
     let sv = svd.singular_values.clone();
     let max = sv.max();
@@ -251,7 +316,21 @@ fn solve(
     for (j, f) in factor.iter().enumerate() {
         beta.row_mut(j).scale_mut(*f);
     }
-    Ok((beta, sv))
+    let v_t = svd
+        .v_t
+        .ok_or_else(|| Error::Numerical("SVD of the mapping matrix gave no V".into()))?;
+    let n = factor.len();
+    // Rows of Σ⁻¹ Vᵀ D, then G = (Σ⁻¹ Vᵀ D)ᵀ (Σ⁻¹ Vᵀ D); singular values below the solve's cut-off
+    // contribute nothing, as in the solve.
+    let scaled = DMatrix::from_fn(v_t.nrows(), n, |i, j| {
+        if sv[i] > max * 1e-13 {
+            v_t[(i, j)] * factor[j] / sv[i]
+        } else {
+            0.0
+        }
+    });
+    let gram_inverse = scaled.transpose() * scaled;
+    Ok((beta, sv, gram_inverse))
 }
 
 fn rhs_for(mapping: &Mapping, rows: &[usize]) -> DMatrix<f64> {
@@ -260,8 +339,59 @@ fn rhs_for(mapping: &Mapping, rows: &[usize]) -> DMatrix<f64> {
     })
 }
 
-/// Fits every coil of `mapping` (Eq. 4).
+/// Fits every coil of `mapping` (Eq. 4), and estimates the models' own errors ([`ModelError`]) from
+/// the residuals and a 10-fold cross-validation over placements.
 pub fn fit(mapping: &Mapping, params: &FitParams) -> Result<(Model, FitReport), Error> {
+    let (mut model, mut report, gram_inverse) = fit_core(mapping, params)?;
+    let m = mapping.positions.len();
+    let k = model.basis.len();
+    let nc = mapping.coils.len();
+    let all: Vec<usize> = (0..m).collect();
+    let r = residual_matrix(&model, mapping, &all);
+    // In-sample residual covariance between coils, with the degrees of freedom the fit used.
+    let dof = m.saturating_sub(k).max(1) as f64;
+    let mut c = r.transpose() * &r / dof;
+    // Held-out (cross-validated) mean-square errors, per coil.
+    let held = held_out_errors(mapping, params.lmax, model.origin, 10);
+    let cv_nrmse = held.as_ref().map(|(err, data)| {
+        err.iter()
+            .zip(data)
+            .map(|(e, d)| (e / d).sqrt())
+            .collect::<Vec<f64>>()
+    });
+    if let Some((err, _)) = &held {
+        // Rescale C so that its diagonal is the held-out mean square (its correlations kept).
+        let scale: Vec<f64> = (0..nc)
+            .map(|i| {
+                let held_ms = err[i] / m as f64;
+                if c[(i, i)] > 0.0 && held_ms.is_finite() {
+                    (held_ms / c[(i, i)]).max(1.0).sqrt()
+                } else {
+                    1.0
+                }
+            })
+            .collect();
+        for i in 0..nc {
+            for j in 0..nc {
+                c[(i, j)] *= scale[i] * scale[j];
+            }
+        }
+    }
+    report.cv_nrmse = cv_nrmse.clone();
+
+    model.error = Some(ModelError {
+        covariance: c,
+        gram_inverse,
+        cv_nrmse: cv_nrmse.unwrap_or_else(|| vec![f64::NAN; nc]),
+    });
+    Ok((model, report))
+}
+
+/// The fit of Eq. 4 alone (no error estimate): the model, its report, and G = (SᵀS)⁻¹.
+fn fit_core(
+    mapping: &Mapping,
+    params: &FitParams,
+) -> Result<(Model, FitReport, DMatrix<f64>), Error> {
     let basis = Basis::new(params.lmax)?;
     let m = mapping.positions.len();
     if basis.len() > m {
@@ -289,7 +419,7 @@ pub fn fit(mapping: &Mapping, params: &FitParams) -> Result<(Model, FitReport), 
     }
     let rows: Vec<usize> = (0..m).collect();
     let (s, factor) = scaled_system(mapping, &rows, &basis, &origin, radius);
-    let (beta, sv) = solve(s, &factor, &rhs_for(mapping, &rows))?;
+    let (beta, sv, gram_inverse) = solve(s, &factor, &rhs_for(mapping, &rows))?;
     let condition = sv.max() / sv.min();
     if !condition.is_finite() || condition > 1e12 {
         return Err(Error::NotEnoughData(format!(
@@ -310,7 +440,9 @@ pub fn fit(mapping: &Mapping, params: &FitParams) -> Result<(Model, FitReport), 
             energy_share,
             condition,
             points: m,
+            cv_nrmse: None,
         },
+        gram_inverse,
     ))
 }
 
@@ -320,13 +452,13 @@ fn residuals(model: &Model, mapping: &Mapping, rows: &[usize]) -> Vec<f64> {
     err.iter().zip(&data).map(|(e, d)| (e / d).sqrt()).collect()
 }
 
-/// Per coil, the sums of squared prediction errors and of squared data over `rows`.
-fn squared_errors(model: &Model, mapping: &Mapping, rows: &[usize]) -> (Vec<f64>, Vec<f64>) {
+/// The residuals m_kc − (Sβ)_kc of the readings `rows` (rows × coils).
+fn residual_matrix(model: &Model, mapping: &Mapping, rows: &[usize]) -> DMatrix<f64> {
     let n = model.basis.len();
     let nc = mapping.coils.len();
-    let (mut err, mut data) = (vec![0.0; nc], vec![0.0; nc]);
+    let mut out = DMatrix::zeros(rows.len(), nc);
     let mut row = vec![0.0; n];
-    for &k in rows {
+    for (i, &k) in rows.iter().enumerate() {
         model.basis.projections(
             &(mapping.positions[k] - model.origin),
             &mapping.axes[k],
@@ -338,11 +470,20 @@ fn squared_errors(model: &Model, mapping: &Mapping, rows: &[usize]) -> (Vec<f64>
                 .zip(model.coefficients.column(c).iter())
                 .map(|(a, b)| a * b)
                 .sum();
-            let y = mapping.values[k][c];
-            err[c] += (y - pred).powi(2);
-            data[c] += y * y;
+            out[(i, c)] = mapping.values[k][c] - pred;
         }
     }
+    out
+}
+
+/// Per coil, the sums of squared prediction errors and of squared data over `rows`.
+fn squared_errors(model: &Model, mapping: &Mapping, rows: &[usize]) -> (Vec<f64>, Vec<f64>) {
+    let r = residual_matrix(model, mapping, rows);
+    let nc = mapping.coils.len();
+    let err = (0..nc).map(|c| r.column(c).norm_squared()).collect();
+    let data = (0..nc)
+        .map(|c| rows.iter().map(|&k| mapping.values[k][c].powi(2)).sum())
+        .collect();
     (err, data)
 }
 
@@ -375,29 +516,21 @@ pub struct CvReport {
     pub by_placement: bool,
 }
 
-/// k-fold cross-validation of lmax = 1..=`max_lmax` over placements (over readings when the mapping
-/// has no `placement` column). The folds are drawn with a fixed seed, so the result is reproducible.
-pub fn cross_validate(
-    mapping: &Mapping,
-    max_lmax: usize,
-    folds: usize,
-    origin: Option<Vec3>,
-) -> Result<CvReport, Error> {
+/// The k-fold partition of the readings: whole placements held out together (single readings when the
+/// mapping has no `placement` column), drawn with a fixed seed. Fewer than 2 groups gives an error.
+fn folds_of(mapping: &Mapping, folds: usize) -> Result<(Vec<Vec<usize>>, bool), Error> {
     let m = mapping.positions.len();
-    // Groups of readings held out together.
+    let by_placement = mapping.placements.is_some();
     let mut groups: Vec<Vec<usize>> = match &mapping.placements {
         Some(p) => {
-            let mut names: Vec<&String> = p.iter().collect();
-            names.sort();
-            names.dedup();
-            names
-                .iter()
-                .map(|name| (0..m).filter(|&k| &p[k] == *name).collect())
-                .collect()
+            let mut index: std::collections::BTreeMap<&String, Vec<usize>> = Default::default();
+            for (k, name) in p.iter().enumerate() {
+                index.entry(name).or_default().push(k);
+            }
+            index.into_values().collect()
         }
         None => (0..m).map(|k| vec![k]).collect(),
     };
-    let by_placement = mapping.placements.is_some();
     if folds < 2 {
         return Err(Error::InvalidOption(format!(
             "cross-validation needs at least 2 folds, got {folds} (--folds)"
@@ -417,7 +550,7 @@ pub fn cross_validate(
     }
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0x5eed);
     groups.shuffle(&mut rng);
-    let fold_of: Vec<Vec<usize>> = (0..folds)
+    let fold_of = (0..folds)
         .map(|f| {
             groups
                 .iter()
@@ -428,6 +561,64 @@ pub fn cross_validate(
                 .collect()
         })
         .collect();
+    Ok((fold_of, by_placement))
+}
+
+/// Per coil, the sums of squared held-out errors and of squared data over the k-fold partition
+/// [`folds_of`] at degree `lmax`; `None` when a fold cannot be fitted (too few readings left).
+fn held_out_errors(
+    mapping: &Mapping,
+    lmax: usize,
+    origin: Vec3,
+    folds: usize,
+) -> Option<(Vec<f64>, Vec<f64>)> {
+    let (fold_of, _) = folds_of(mapping, folds).ok()?;
+    held_out_over(mapping, lmax, origin, &fold_of)
+}
+
+fn held_out_over(
+    mapping: &Mapping,
+    lmax: usize,
+    origin: Vec3,
+    fold_of: &[Vec<usize>],
+) -> Option<(Vec<f64>, Vec<f64>)> {
+    let m = mapping.positions.len();
+    let nc = mapping.coils.len();
+    let (mut err, mut data) = (vec![0.0; nc], vec![0.0; nc]);
+    let mut held_mask = vec![false; m];
+    for held in fold_of {
+        held.iter().for_each(|&k| held_mask[k] = true);
+        let train: Vec<usize> = (0..m).filter(|&k| !held_mask[k]).collect();
+        held.iter().for_each(|&k| held_mask[k] = false);
+        let sub = subset(mapping, &train);
+        let (model, _, _) = fit_core(
+            &sub,
+            &FitParams {
+                lmax,
+                origin: Some(origin),
+            },
+        )
+        .ok()?;
+        let (e, d) = squared_errors(&model, mapping, held);
+        for c in 0..nc {
+            err[c] += e[c];
+            data[c] += d[c];
+        }
+    }
+    Some((err, data))
+}
+
+/// k-fold cross-validation of lmax = 1..=`max_lmax` over placements (over readings when the mapping
+/// has no `placement` column). The folds are drawn with a fixed seed, so the result is reproducible.
+pub fn cross_validate(
+    mapping: &Mapping,
+    max_lmax: usize,
+    folds: usize,
+    origin: Option<Vec3>,
+) -> Result<CvReport, Error> {
+    let m = mapping.positions.len();
+    let (fold_of, by_placement) = folds_of(mapping, folds)?;
+    let folds = fold_of.len();
     let origin = origin.unwrap_or_else(|| mean(&mapping.positions));
     let mut points = Vec::new();
     for lmax in 1..=max_lmax {
@@ -436,31 +627,10 @@ pub fn cross_validate(
         if basis.len() > smallest_train {
             break;
         }
-        let (mut err, mut data) = (0.0, 0.0);
-        for held in &fold_of {
-            let train: Vec<usize> = (0..m).filter(|k| !held.contains(k)).collect();
-            let sub = subset(mapping, &train);
-            let (model, _) = match fit(
-                &sub,
-                &FitParams {
-                    lmax,
-                    origin: Some(origin),
-                },
-            ) {
-                Ok(x) => x,
-                Err(_) => {
-                    err = f64::INFINITY;
-                    break;
-                }
-            };
-            let (e, d) = squared_errors(&model, mapping, held);
-            err += e.iter().sum::<f64>();
-            data += d.iter().sum::<f64>();
-        }
-        if !err.is_finite() {
+        let Some((err, data)) = held_out_over(mapping, lmax, origin, &fold_of) else {
             break;
-        }
-        let (model, _) = fit(
+        };
+        let (model, _, _) = fit_core(
             mapping,
             &FitParams {
                 lmax,
@@ -471,7 +641,7 @@ pub fn cross_validate(
         let (e, d) = squared_errors(&model, mapping, &all);
         points.push(CvPoint {
             lmax,
-            cv_nrmse: (err / data).sqrt(),
+            cv_nrmse: (err.iter().sum::<f64>() / data.iter().sum::<f64>()).sqrt(),
             fit_nrmse: (e.iter().sum::<f64>() / d.iter().sum::<f64>()).sqrt(),
         });
     }
