@@ -301,11 +301,7 @@ fn scaled_system(
 
 /// Least-squares solution of the scaled system for every coil: the coefficients (n × coils), the
 /// singular values, and G = (SᵀS)⁻¹ in coefficient units (β_j = x_j · factor_j, so G = D V Σ⁻² Vᵀ D).
-fn solve(
-    s: DMatrix<f64>,
-    factor: &[f64],
-    rhs: &DMatrix<f64>,
-) -> Result<(DMatrix<f64>, DVector<f64>, DMatrix<f64>), Error> {
+fn solve(s: DMatrix<f64>, factor: &[f64], rhs: &DMatrix<f64>) -> Result<Solution, Error> {
     let svd = s.svd(true, true);
     let sv = svd.singular_values.clone();
     let max = sv.max();
@@ -330,7 +326,21 @@ fn solve(
         }
     });
     let gram_inverse = scaled.transpose() * scaled;
-    Ok((beta, sv, gram_inverse))
+    Ok(Solution {
+        beta,
+        singular_values: sv,
+        gram_inverse,
+    })
+}
+
+/// What [`solve`] gives.
+struct Solution {
+    /// Coefficients, n × coils.
+    beta: DMatrix<f64>,
+    /// Singular values of the scaled, equilibrated S.
+    singular_values: DVector<f64>,
+    /// G = (SᵀS)⁻¹ in coefficient units.
+    gram_inverse: DMatrix<f64>,
 }
 
 fn rhs_for(mapping: &Mapping, rows: &[usize]) -> DMatrix<f64> {
@@ -419,7 +429,11 @@ fn fit_core(
     }
     let rows: Vec<usize> = (0..m).collect();
     let (s, factor) = scaled_system(mapping, &rows, &basis, &origin, radius);
-    let (beta, sv, gram_inverse) = solve(s, &factor, &rhs_for(mapping, &rows))?;
+    let Solution {
+        beta,
+        singular_values: sv,
+        gram_inverse,
+    } = solve(s, &factor, &rhs_for(mapping, &rows))?;
     let condition = sv.max() / sv.min();
     if !condition.is_finite() || condition > 1e12 {
         return Err(Error::NotEnoughData(format!(
