@@ -131,6 +131,16 @@ pub struct CalibrateParams {
     /// Start from the nominal geometry (when every channel of the group has one) rather than from the
     /// first-order estimate: to continue from an earlier estimate, or from a trusted CAD model.
     pub prefer_nominal: bool,
+    /// A channel whose residual exceeds this many times (in sum of squares) what its noise and the
+    /// coil models' errors predict is `poor-fit` (where the prediction has a reference: known noise,
+    /// or other channels of its sensor).
+    pub max_misfit: f64,
+    /// A channel whose relative residual ‖y − ŷ‖/‖y‖ after the full fit exceeds this is `poor-fit`:
+    /// the fit explains less than 1 − x² of its data's power.
+    pub max_rel_residual: f64,
+    /// The same for the first-order estimate alone (Eqs. 5–6 neglect the fields' curvature, so its
+    /// residual with the full models is larger: 0.02–0.3 on simulated labs).
+    pub max_rel_residual_first_order: f64,
 }
 
 impl Default for CalibrateParams {
@@ -142,6 +152,9 @@ impl Default for CalibrateParams {
             lm: LmParams::default(),
             max_radius: 1.25,
             prefer_nominal: false,
+            max_misfit: 100.0,
+            max_rel_residual: 0.2,
+            max_rel_residual_first_order: 0.5,
         }
     }
 }
@@ -163,6 +176,10 @@ pub enum Status {
     NoStart,
     /// Excluded by the user.
     Excluded,
+    /// The fit does not explain the channel's data: its residual is far above what the noise and the
+    /// coil models' errors predict (a broken coil, wrong excitation currents, a wrong model, not a
+    /// magnetometer at all). Its numbers are written but are not to be trusted.
+    PoorFit,
 }
 
 impl Status {
@@ -176,6 +193,7 @@ impl Status {
             Status::OutsideModel => "outside-model",
             Status::NoStart => "no-start",
             Status::Excluded => "excluded",
+            Status::PoorFit => "poor-fit",
         }
     }
 }
@@ -212,6 +230,9 @@ pub struct ChannelResult {
     pub sd_gain: f64,
     /// ‖y − ŷ‖ / ‖y‖ with the full models.
     pub rel_residual: f64,
+    /// The channel's weighted residual sum of squares over the one its noise and the coil models'
+    /// errors predict (about 1 for a fit that explains its data; NaN where no prediction was made).
+    pub misfit: f64,
     /// Outcome.
     pub status: Status,
     /// Why, when not ok.
@@ -232,6 +253,7 @@ impl ChannelResult {
             sd_angle: f64::NAN,
             sd_gain: f64::NAN,
             rel_residual: f64::NAN,
+            misfit: f64::NAN,
             status,
             message: Some(message),
             start: Start::None,
@@ -493,6 +515,15 @@ fn calibrate_group(
             None => (f64::NAN, f64::NAN, f64::NAN),
         };
         let finite = position.iter().chain(g.iter()).all(|v| v.is_finite());
+        let rel_residual = (num / den).sqrt();
+        let misfit = unc
+            .as_ref()
+            .filter(|_| known_noise || active.len() > 1)
+            .map_or(f64::NAN, |u| u.chi2[c] / u.expected[c]);
+        let max_rel = match params.stage {
+            Stage::Full => params.max_rel_residual,
+            Stage::FirstOrder => params.max_rel_residual_first_order,
+        };
         let (status, message) = if !finite || !converged {
             (
                 Status::NotConverged,
@@ -508,6 +539,31 @@ fn calibrate_group(
                     model.reference_radius * 1e3
                 )),
             )
+        } else if rel_residual > max_rel || rel_residual.is_nan() {
+            (
+                Status::PoorFit,
+                Some(format!(
+                    "the {} leaves {:.0} % of the responses unexplained (relative residual {:.3}, at most {} accepted): \
+                     check the responses, the excitations and the coil models",
+                    match params.stage {
+                        Stage::Full => "fit",
+                        Stage::FirstOrder => "first-order estimate",
+                    },
+                    100.0 * rel_residual.min(9.99),
+                    rel_residual,
+                    max_rel
+                )),
+            )
+        } else if misfit > params.max_misfit {
+            (
+                Status::PoorFit,
+                Some(format!(
+                    "the residual is {:.0} times (in RMS) what the noise and the coil models' errors predict \
+                     (relative residual {rel_residual:.2e}): a broken coil, wrong excitation currents or a wrong \
+                     model; the numbers are not to be trusted",
+                    misfit.sqrt()
+                )),
+            )
         } else {
             (Status::Ok, None)
         };
@@ -519,7 +575,8 @@ fn calibrate_group(
             sd_pos,
             sd_angle,
             sd_gain,
-            rel_residual: (num / den).sqrt(),
+            rel_residual,
+            misfit,
             status,
             message,
             start,

@@ -29,8 +29,8 @@ use std::path::{Path, PathBuf};
 pub use atomic::write_atomic;
 pub use dipoles::{parse_dipoles, read_dipoles, write_dipoles, DipoleRow};
 pub use model_json::{
-    model_text, parse_model, read_model, write_model, ModelFile, ModelFitInfo, MODEL_BASIS,
-    MODEL_FORMAT,
+    model_text, parse_model, read_model, write_model, ModelErrorInfo, ModelFile, ModelFitInfo,
+    MODEL_BASIS, MODEL_FORMAT,
 };
 pub use raw::{
     parse_recording, read_recording, write_recording, write_recording_as, Drive, NpyDtype,

@@ -51,6 +51,22 @@ pub struct ModelFitInfo {
     /// Condition number of the least-squares problem, if recorded.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub condition: Option<f64>,
+    /// The models' error estimate (`crate::model::ModelError`), if recorded.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub error: Option<ModelErrorInfo>,
+}
+
+/// The `fit.error` object of `model.json`: what the mapping says about the models' own errors.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ModelErrorInfo {
+    /// C, coils × coils: covariance of the coils' model errors per field component ((T/A)²).
+    pub covariance: Vec<Vec<f64>>,
+    /// G = (SᵀS)⁻¹, K × K, in coefficient units.
+    pub gram_inverse: Vec<Vec<f64>>,
+    /// Per coil, the nRMSE of readings held out by placement (`null` where unknown).
+    pub cv_nrmse: Vec<f64>,
+    /// τ: the share of a held-out reading's error that is the model's error at a point.
+    pub point_share: f64,
 }
 
 /// An error at a JSON path: (path, message, hint).
@@ -360,6 +376,10 @@ fn from_value(v: &J) -> Result<ModelFile, JsonErr> {
             Some(x) => as_f64(x, &format!("fit.{key}")).map(Some),
         }
     };
+    let error = match find(fo, "fit", "error")? {
+        None | Some(J::Null) => None,
+        Some(ev) => Some(error_from_value(ev)?),
+    };
     let m = ModelFile {
         format: MODEL_FORMAT.into(),
         basis: MODEL_BASIS.into(),
@@ -372,10 +392,114 @@ fn from_value(v: &J) -> Result<ModelFile, JsonErr> {
             points,
             reference_radius: opt("reference_radius")?,
             condition: opt("condition")?,
+            error,
         },
     };
     validate(&m)?;
     Ok(m)
+}
+
+/// A matrix of numbers at `at` (rows of arrays).
+fn matrix_from_value(v: &J, at: &str) -> Result<Vec<Vec<f64>>, JsonErr> {
+    as_array(v, at)?
+        .iter()
+        .enumerate()
+        .map(|(i, row)| {
+            let at = format!("{at}[{i}]");
+            as_array(row, &at)?
+                .iter()
+                .enumerate()
+                .map(|(j, x)| as_f64(x, &format!("{at}[{j}]")))
+                .collect::<Result<Vec<_>, _>>()
+        })
+        .collect()
+}
+
+fn error_from_value(v: &J) -> Result<ModelErrorInfo, JsonErr> {
+    let eo = as_object(v, "fit.error")?;
+    let cv_nrmse = as_array(get(eo, "fit.error", "cv_nrmse")?, "fit.error.cv_nrmse")?
+        .iter()
+        .enumerate()
+        .map(|(i, x)| as_f64_or_null(x, &format!("fit.error.cv_nrmse[{i}]")))
+        .collect::<Result<Vec<_>, _>>()?;
+    Ok(ModelErrorInfo {
+        covariance: matrix_from_value(get(eo, "fit.error", "covariance")?, "fit.error.covariance")?,
+        gram_inverse: matrix_from_value(
+            get(eo, "fit.error", "gram_inverse")?,
+            "fit.error.gram_inverse",
+        )?,
+        cv_nrmse,
+        point_share: as_f64(
+            get(eo, "fit.error", "point_share")?,
+            "fit.error.point_share",
+        )?,
+    })
+}
+
+/// The shape and numbers of `fit.error`: C coils × coils and G K × K, both finite and symmetric
+/// with a non-negative diagonal, τ in [0, 1].
+fn validate_error(e: &ModelErrorInfo, nc: usize, k: usize) -> Result<(), JsonErr> {
+    let hint = || {
+        Some(
+            "the file may have been edited by hand; fit the model again with `coilcal fit-model`"
+                .to_string(),
+        )
+    };
+    for (name, mat, n, what) in [
+        (
+            "covariance",
+            &e.covariance,
+            nc,
+            "one row and column per coil",
+        ),
+        (
+            "gram_inverse",
+            &e.gram_inverse,
+            k,
+            "one row and column per coefficient",
+        ),
+    ] {
+        let at = format!("fit.error.{name}");
+        if mat.len() != n || mat.iter().any(|r| r.len() != n) {
+            return Err((at, format!("expected a {n} × {n} matrix ({what})"), hint()));
+        }
+        for i in 0..n {
+            for j in 0..n {
+                let x = mat[i][j];
+                if !x.is_finite() {
+                    return Err(err(format!("{at}[{i}][{j}]"), "expected a finite number"));
+                }
+                let y = mat[j][i];
+                if (x - y).abs() > 1e-9 * (x.abs() + y.abs()) {
+                    return Err((
+                        format!("{at}[{i}][{j}]"),
+                        format!("{x} differs from its mirror [{j}][{i}] = {y}; the matrix must be symmetric"),
+                        hint(),
+                    ));
+                }
+            }
+            if mat[i][i] < 0.0 {
+                return Err((
+                    format!("{at}[{i}][{i}]"),
+                    format!("a variance of {}; expected at least 0", mat[i][i]),
+                    hint(),
+                ));
+            }
+        }
+    }
+    if e.cv_nrmse.len() != nc {
+        return Err(err(
+            "fit.error.cv_nrmse",
+            format!("{} values; expected one per coil ({nc})", e.cv_nrmse.len()),
+        ));
+    }
+    if !(0.0..=1.0).contains(&e.point_share) {
+        return Err(err(
+            "fit.error.point_share",
+            format!("{}; expected a share between 0 and 1", e.point_share),
+        ));
+    }
+    Ok(())
 }
 
 /// The checks shared by reading and writing.
@@ -445,6 +569,9 @@ fn validate(m: &ModelFile) -> Result<(), JsonErr> {
             "fit.nrmse",
             format!("{} values; expected one per coil ({nc})", m.fit.nrmse.len()),
         ));
+    }
+    if let Some(e) = &m.fit.error {
+        validate_error(e, nc, k)?;
     }
     Ok(())
 }
@@ -547,6 +674,28 @@ fn render(w: &mut dyn Write, m: &ModelFile) -> std::io::Result<()> {
     if let Some(c) = m.fit.condition {
         write!(w, ", \"condition\": {}", json(&c)?)?;
     }
+    if let Some(e) = &m.fit.error {
+        let cv: Vec<String> = e.cv_nrmse.iter().map(json).collect::<Result<_, _>>()?;
+        write!(
+            w,
+            ",\n    \"error\": {{\"cv_nrmse\": [{}], \"point_share\": {},",
+            cv.join(", "),
+            json(&e.point_share)?
+        )?;
+        for (name, mat) in [
+            ("covariance", &e.covariance),
+            ("gram_inverse", &e.gram_inverse),
+        ] {
+            write!(w, "\n      \"{name}\": [")?;
+            for (i, row) in mat.iter().enumerate() {
+                let nums: Vec<String> = row.iter().map(json).collect::<Result<_, _>>()?;
+                let sep = if i + 1 < mat.len() { "," } else { "" };
+                write!(w, "\n        [{}]{sep}", nums.join(", "))?;
+            }
+            write!(w, "]{}", if name == "covariance" { "," } else { "" })?;
+        }
+        write!(w, "}}")?;
+    }
     writeln!(w, "}}")?;
     writeln!(w, "}}")?;
     Ok(())
@@ -575,6 +724,7 @@ mod tests {
                 points: 324,
                 reference_radius: None,
                 condition: Some(1.2345e7),
+                error: None,
             },
         }
     }

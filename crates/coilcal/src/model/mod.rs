@@ -29,7 +29,7 @@ use nalgebra::{DMatrix, DVector};
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
 
-use crate::io::{Mapping, ModelFile, ModelFitInfo, MODEL_BASIS, MODEL_FORMAT};
+use crate::io::{Mapping, ModelErrorInfo, ModelFile, ModelFitInfo, MODEL_BASIS, MODEL_FORMAT};
 use crate::vsh::{self, Basis};
 use crate::{Error, Mat3, Vec3};
 
@@ -87,6 +87,8 @@ pub struct ModelError {
     /// Per coil, the nRMSE of readings held out by placement (cross-validated), when it could be
     /// computed.
     pub cv_nrmse: Vec<f64>,
+    /// τ ([`POINT_ERROR_SHARE`] for models this version fits).
+    pub point_share: f64,
 }
 
 impl ModelError {
@@ -102,7 +104,7 @@ impl ModelError {
         let k = w.len();
         let wm = nalgebra::Matrix3xX::from_fn(k, |i, j| w[j][i]);
         let mut f = &wm * &self.gram_inverse * wm.transpose();
-        f += Mat3::identity() * POINT_ERROR_SHARE;
+        f += Mat3::identity() * self.point_share;
         f
     }
 }
@@ -220,6 +222,12 @@ impl Model {
                 points: report.points,
                 reference_radius: Some(self.reference_radius),
                 condition: Some(report.condition),
+                error: self.error.as_ref().map(|e| ModelErrorInfo {
+                    covariance: rows_of(&e.covariance),
+                    gram_inverse: rows_of(&e.gram_inverse),
+                    cv_nrmse: e.cv_nrmse.clone(),
+                    point_share: e.point_share,
+                }),
             },
         }
     }
@@ -232,13 +240,28 @@ impl Model {
         // Older files without a radius: use 0.1 m, a head-sized volume; only energy shares use it.
         let radius = file.fit.reference_radius.unwrap_or(0.1);
         let o = file.origin;
-        Model::new(
+        let mut model = Model::new(
             Vec3::new(o[0], o[1], o[2]),
             file.coils.clone(),
             coefficients,
             radius,
-        )
+        )?;
+        model.error = file.fit.error.as_ref().map(|e| {
+            let matrix = |m: &Vec<Vec<f64>>| DMatrix::from_fn(m.len(), m.len(), |i, j| m[i][j]);
+            ModelError {
+                covariance: matrix(&e.covariance),
+                gram_inverse: matrix(&e.gram_inverse),
+                cv_nrmse: e.cv_nrmse.clone(),
+                point_share: e.point_share,
+            }
+        });
+        Ok(model)
     }
+}
+
+/// The rows of a matrix, as model.json writes them.
+fn rows_of(m: &DMatrix<f64>) -> Vec<Vec<f64>> {
+    m.row_iter().map(|r| r.iter().copied().collect()).collect()
 }
 
 /// lmax with lmax (lmax + 2) = n, if any.
@@ -393,6 +416,7 @@ pub fn fit(mapping: &Mapping, params: &FitParams) -> Result<(Model, FitReport), 
         covariance: c,
         gram_inverse,
         cv_nrmse: cv_nrmse.unwrap_or_else(|| vec![f64::NAN; nc]),
+        point_share: POINT_ERROR_SHARE,
     });
     Ok((model, report))
 }
