@@ -463,9 +463,8 @@ fn validate_error(e: &ModelErrorInfo, nc: usize, k: usize) -> Result<(), JsonErr
         if mat.len() != n || mat.iter().any(|r| r.len() != n) {
             return Err((at, format!("expected a {n} × {n} matrix ({what})"), hint()));
         }
-        for i in 0..n {
-            for j in 0..n {
-                let x = mat[i][j];
+        for (i, row) in mat.iter().enumerate() {
+            for (j, &x) in row.iter().enumerate() {
                 if !x.is_finite() {
                     return Err(err(format!("{at}[{i}][{j}]"), "expected a finite number"));
                 }
@@ -478,10 +477,10 @@ fn validate_error(e: &ModelErrorInfo, nc: usize, k: usize) -> Result<(), JsonErr
                     ));
                 }
             }
-            if mat[i][i] < 0.0 {
+            if row[i] < 0.0 {
                 return Err((
                     format!("{at}[{i}][{i}]"),
-                    format!("a variance of {}; expected at least 0", mat[i][i]),
+                    format!("a variance of {}; expected at least 0", row[i]),
                     hint(),
                 ));
             }
