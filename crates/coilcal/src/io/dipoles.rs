@@ -3,8 +3,9 @@
 
 use std::path::Path;
 
-use super::tsv::{fmt_num, read_text, write_table, Table};
+use super::tsv::{fmt_num, read_text, Table};
 use super::FileError;
+use super::Outputs;
 use crate::Vec3;
 
 /// One localized (or true) source.
@@ -24,26 +25,33 @@ pub struct DipoleRow {
 
 /// Writes dipoles.tsv (NaN as n/a).
 pub fn write_dipoles(path: &Path, rows: &[DipoleRow]) -> Result<(), FileError> {
-    let header: Vec<String> = ["source", "x", "y", "z", "mx", "my", "mz", "gof", "sd_pos"]
-        .iter()
-        .map(|s| s.to_string())
-        .collect();
-    let lines: Vec<Vec<String>> = rows
-        .iter()
-        .map(|r| {
-            let mut line = vec![r.source.clone()];
-            line.extend(
-                r.position
-                    .iter()
-                    .chain(r.moment.iter())
-                    .map(|v| fmt_num(*v)),
-            );
-            line.push(fmt_num(r.gof));
-            line.push(fmt_num(r.sd_pos));
-            line
-        })
-        .collect();
-    write_table(path, &header, &lines)
+    Outputs::atomically(|tx| tx.stage_dipoles(path, rows))
+}
+
+impl Outputs {
+    /// Stages dipoles.tsv (see [`write_dipoles`]) in this transaction.
+    pub fn stage_dipoles(&mut self, path: &Path, rows: &[DipoleRow]) -> Result<(), FileError> {
+        let header: Vec<String> = ["source", "x", "y", "z", "mx", "my", "mz", "gof", "sd_pos"]
+            .iter()
+            .map(|s| s.to_string())
+            .collect();
+        let lines: Vec<Vec<String>> = rows
+            .iter()
+            .map(|r| {
+                let mut line = vec![r.source.clone()];
+                line.extend(
+                    r.position
+                        .iter()
+                        .chain(r.moment.iter())
+                        .map(|v| fmt_num(*v)),
+                );
+                line.push(fmt_num(r.gof));
+                line.push(fmt_num(r.sd_pos));
+                line
+            })
+            .collect();
+        self.stage_table(path, &header, &lines)
+    }
 }
 
 /// Reads dipoles.tsv; `gof` and `sd_pos` are optional (NaN when absent or n/a).

@@ -10,7 +10,8 @@
 //! - Column names are case-sensitive, order does not matter (except coil columns, whose order is the coil
 //!   order), and unknown extra columns are ignored.
 //! - Numbers are written with [`fmt_num`], which reads back bit for bit; every file is written with
-//!   [`write_atomic`], so a failed write never leaves a partial file behind.
+//!   an [`Outputs`] transaction ([`write_atomic`] for one file), so a failed write never leaves a partial
+//!   file behind, and a command with several outputs writes all of them or none.
 //!
 //! Every failure is a [`FileError`] that names the file, the place in it (line and column, or a JSON path),
 //! what was found, what was expected, and usually what to do about it.
@@ -26,7 +27,9 @@ pub mod units;
 use std::fmt;
 use std::path::{Path, PathBuf};
 
-pub use atomic::write_atomic;
+pub use atomic::{
+    file_id, live_temporaries, remove_temporaries, same_file, write_atomic, FileId, Outputs,
+};
 pub use dipoles::{parse_dipoles, read_dipoles, write_dipoles, DipoleRow};
 pub use model_json::{
     model_text, parse_model, read_model, write_model, ModelFile, ModelFitInfo, MODEL_BASIS,

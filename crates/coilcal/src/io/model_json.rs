@@ -12,7 +12,7 @@ use std::path::Path;
 use serde::{Deserialize, Serialize};
 
 use super::tsv::read_text;
-use super::{write_atomic, FileError};
+use super::{FileError, Outputs};
 
 /// The `format` string of the model files this version reads and writes.
 pub const MODEL_FORMAT: &str = "coilcal-model/1";
@@ -498,12 +498,19 @@ fn json<T: Serialize + ?Sized>(x: &T) -> std::io::Result<String> {
 /// Writes `model.json` atomically: pretty-printed, one coefficient row per line. Refuses a model that
 /// [`read_model`] would reject.
 pub fn write_model(path: &Path, m: &ModelFile) -> Result<(), FileError> {
-    validate(m).map_err(|(at, msg, hint)| {
-        let mut e = to_file_error(path, (at, msg, hint));
-        e.message = format!("cannot write an invalid model: {}", e.message);
-        e
-    })?;
-    write_atomic(path, |w| render(w, m))
+    Outputs::atomically(|tx| tx.stage_model(path, m))
+}
+
+impl Outputs {
+    /// Stages `model.json` (see [`write_model`]) in this transaction.
+    pub fn stage_model(&mut self, path: &Path, m: &ModelFile) -> Result<(), FileError> {
+        validate(m).map_err(|(at, msg, hint)| {
+            let mut e = to_file_error(path, (at, msg, hint));
+            e.message = format!("cannot write an invalid model: {}", e.message);
+            e
+        })?;
+        self.stage(path, |w| render(w, m))
+    }
 }
 
 /// The text [`write_model`] writes, without its checks: for tests and fuzzing, which compare what is

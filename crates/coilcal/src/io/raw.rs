@@ -18,7 +18,7 @@ use std::path::{Path, PathBuf};
 use ndarray::Array2;
 use serde_json::Value;
 
-use super::{write_atomic, FileError};
+use super::{FileError, Outputs};
 
 /// One coil drive: the current `amplitude · sin(2π·frequency·t + phase)` (A) between `start` and `stop` (s).
 #[derive(Debug, Clone, PartialEq)]
@@ -236,95 +236,112 @@ pub fn write_recording_as(
     dtype: NpyDtype,
     order: NpyOrder,
 ) -> Result<(), FileError> {
-    use ndarray_npy::WriteNpyExt;
-    let json_path = sidecar_json(npy);
-    if json_path == npy {
-        return Err(FileError::new(
-            npy,
-            "cannot write: the array and its sidecar would have the same name",
-        )
-        .with_hint("name the array NAME.npy"));
-    }
-    let refuse = |e: FileError| FileError {
-        message: format!("cannot write: {}", e.message),
-        ..e
-    };
-    let fs = rec.sampling_frequency;
-    if !(fs.is_finite() && fs > 0.0) {
-        return Err(refuse(
-            FileError::new(
-                &json_path,
-                format!("the sampling frequency {fs} is not > 0"),
-            )
-            .at_json("sampling_frequency"),
-        ));
-    }
-    check_names(
-        &rec.channels.iter().map(String::as_str).collect::<Vec<_>>(),
-        "channels",
-        "channel",
-        &json_path,
-    )
-    .map_err(refuse)?;
-    if rec.channels.len() != rec.data.nrows() {
-        return Err(refuse(
-            FileError::new(
-                &json_path,
-                format!(
-                    "{} channel name(s) for {} data row(s)",
-                    rec.channels.len(),
-                    rec.data.nrows()
-                ),
-            )
-            .at_json("channels"),
-        ));
-    }
-    if rec.data.ncols() == 0 {
-        return Err(refuse(FileError::new(npy, "the recording has no samples")));
-    }
-    check_drives(&rec.excitations, fs, rec.data.ncols(), &json_path).map_err(refuse)?;
-    if let Some((r, c)) = first_non_finite(&rec.data) {
-        return Err(refuse(FileError::new(
-            npy,
-            format!(
-                "channel `{}` has the non-finite value {} at sample {c}",
-                rec.channels[r],
-                rec.data[(r, c)]
-            ),
-        )));
-    }
+    Outputs::atomically(|tx| tx.stage_recording(npy, rec, dtype, order))
+}
 
-    let excitations: Vec<Value> = rec
-        .excitations
-        .iter()
-        .map(|d| {
-            serde_json::json!({
-                "name": d.name, "start": d.start, "stop": d.stop, "frequency": d.frequency,
-                "amplitude": d.amplitude, "phase": d.phase,
-            })
-        })
-        .collect();
-    let side = serde_json::json!({
-        "sampling_frequency": fs,
-        "channels": rec.channels,
-        "excitations": excitations,
-    });
-    let text = serde_json::to_string_pretty(&side)
-        .map_err(|e| FileError::new(&json_path, format!("cannot write: {e}")))?
-        + "\n";
-
-    let to_io = |e: ndarray_npy::WriteNpyError| std::io::Error::other(e.to_string());
-    write_atomic(npy, |w| match (dtype, order) {
-        (NpyDtype::Float64, NpyOrder::C) => {
-            rec.data.as_standard_layout().write_npy(w).map_err(to_io)
+impl Outputs {
+    /// Stages `NAME.npy` and its `NAME.json` sidecar (see [`write_recording_as`]) in this transaction.
+    pub fn stage_recording(
+        &mut self,
+        npy: &Path,
+        rec: &Recording,
+        dtype: NpyDtype,
+        order: NpyOrder,
+    ) -> Result<(), FileError> {
+        use ndarray_npy::WriteNpyExt;
+        let json_path = sidecar_json(npy);
+        if json_path == npy {
+            return Err(FileError::new(
+                npy,
+                "cannot write: the array and its sidecar would have the same name",
+            )
+            .with_hint("name the array NAME.npy"));
         }
-        (NpyDtype::Float64, NpyOrder::Fortran) => fortran(&rec.data).write_npy(w).map_err(to_io),
-        (NpyDtype::Float32, NpyOrder::C) => rec.data.mapv(|x| x as f32).write_npy(w).map_err(to_io),
-        (NpyDtype::Float32, NpyOrder::Fortran) => fortran(&rec.data.mapv(|x| x as f32))
-            .write_npy(w)
-            .map_err(to_io),
-    })?;
-    write_atomic(&json_path, |w| w.write_all(text.as_bytes()))
+        let refuse = |e: FileError| FileError {
+            message: format!("cannot write: {}", e.message),
+            ..e
+        };
+        let fs = rec.sampling_frequency;
+        if !(fs.is_finite() && fs > 0.0) {
+            return Err(refuse(
+                FileError::new(
+                    &json_path,
+                    format!("the sampling frequency {fs} is not > 0"),
+                )
+                .at_json("sampling_frequency"),
+            ));
+        }
+        check_names(
+            &rec.channels.iter().map(String::as_str).collect::<Vec<_>>(),
+            "channels",
+            "channel",
+            &json_path,
+        )
+        .map_err(refuse)?;
+        if rec.channels.len() != rec.data.nrows() {
+            return Err(refuse(
+                FileError::new(
+                    &json_path,
+                    format!(
+                        "{} channel name(s) for {} data row(s)",
+                        rec.channels.len(),
+                        rec.data.nrows()
+                    ),
+                )
+                .at_json("channels"),
+            ));
+        }
+        if rec.data.ncols() == 0 {
+            return Err(refuse(FileError::new(npy, "the recording has no samples")));
+        }
+        check_drives(&rec.excitations, fs, rec.data.ncols(), &json_path).map_err(refuse)?;
+        if let Some((r, c)) = first_non_finite(&rec.data) {
+            return Err(refuse(FileError::new(
+                npy,
+                format!(
+                    "channel `{}` has the non-finite value {} at sample {c}",
+                    rec.channels[r],
+                    rec.data[(r, c)]
+                ),
+            )));
+        }
+
+        let excitations: Vec<Value> = rec
+            .excitations
+            .iter()
+            .map(|d| {
+                serde_json::json!({
+                    "name": d.name, "start": d.start, "stop": d.stop, "frequency": d.frequency,
+                    "amplitude": d.amplitude, "phase": d.phase,
+                })
+            })
+            .collect();
+        let side = serde_json::json!({
+            "sampling_frequency": fs,
+            "channels": rec.channels,
+            "excitations": excitations,
+        });
+        let text = serde_json::to_string_pretty(&side)
+            .map_err(|e| FileError::new(&json_path, format!("cannot write: {e}")))?
+            + "\n";
+
+        let to_io = |e: ndarray_npy::WriteNpyError| std::io::Error::other(e.to_string());
+        self.stage(npy, |w| match (dtype, order) {
+            (NpyDtype::Float64, NpyOrder::C) => {
+                rec.data.as_standard_layout().write_npy(w).map_err(to_io)
+            }
+            (NpyDtype::Float64, NpyOrder::Fortran) => {
+                fortran(&rec.data).write_npy(w).map_err(to_io)
+            }
+            (NpyDtype::Float32, NpyOrder::C) => {
+                rec.data.mapv(|x| x as f32).write_npy(w).map_err(to_io)
+            }
+            (NpyDtype::Float32, NpyOrder::Fortran) => fortran(&rec.data.mapv(|x| x as f32))
+                .write_npy(w)
+                .map_err(to_io),
+        })?;
+        self.stage(&json_path, |w| w.write_all(text.as_bytes()))
+    }
 }
 
 /// A copy of `a` in column-major (Fortran) memory order, same shape.

@@ -5,7 +5,7 @@ use std::collections::{HashMap, HashSet};
 use std::path::{Path, PathBuf};
 
 use super::tsv::{is_na, read_text};
-use super::{fmt_num, write_table, FileError, Table};
+use super::{fmt_num, FileError, Outputs, Table};
 use crate::Vec3;
 
 /// `mapping.tsv`: readings of a reference magnetometer, one per row.
@@ -227,65 +227,72 @@ pub fn parse_mapping(path: &Path, text: &str) -> Result<Mapping, FileError> {
 
 /// Writes `mapping.tsv`: `x y z nx ny nz [placement]` then the coils. Refuses non-finite values.
 pub fn write_mapping(path: &Path, m: &Mapping) -> Result<(), FileError> {
-    let n = m.positions.len();
-    if m.axes.len() != n || m.values.len() != n {
-        return Err(inconsistent(
-            path,
-            format!(
-                "{n} positions, {} axes and {} value rows",
-                m.axes.len(),
-                m.values.len()
-            ),
-        ));
-    }
-    if let Some(p) = &m.placements {
-        if p.len() != n {
-            return Err(inconsistent(
-                path,
-                format!("{n} readings but {} placements", p.len()),
-            ));
-        }
-    }
-    let mut header = strings(&GEOMETRY);
-    if m.placements.is_some() {
-        header.push("placement".into());
-    }
-    header.extend(m.coils.iter().cloned());
-    let mut rows = Vec::with_capacity(n);
-    for i in 0..n {
-        if m.values[i].len() != m.coils.len() {
+    Outputs::atomically(|tx| tx.stage_mapping(path, m))
+}
+
+impl Outputs {
+    /// Stages mapping.tsv (see [`write_mapping`]) in this transaction.
+    pub fn stage_mapping(&mut self, path: &Path, m: &Mapping) -> Result<(), FileError> {
+        let n = m.positions.len();
+        if m.axes.len() != n || m.values.len() != n {
             return Err(inconsistent(
                 path,
                 format!(
-                    "reading {} has {} values for {} coils",
-                    i + 1,
-                    m.values[i].len(),
-                    m.coils.len()
+                    "{n} positions, {} axes and {} value rows",
+                    m.axes.len(),
+                    m.values.len()
                 ),
             ));
         }
-        let nums = m.positions[i]
-            .iter()
-            .chain(m.axes[i].iter())
-            .chain(m.values[i].iter());
-        if nums.clone().any(|x| !x.is_finite()) {
-            return Err(inconsistent(
-                path,
-                format!("reading {} has a non-finite number", i + 1),
-            ));
-        }
-        let mut row: Vec<String> = m.positions[i]
-            .iter()
-            .chain(m.axes[i].iter())
-            .map(|&x| fmt_num(x))
-            .collect();
         if let Some(p) = &m.placements {
-            row.push(p[i].clone());
+            if p.len() != n {
+                return Err(inconsistent(
+                    path,
+                    format!("{n} readings but {} placements", p.len()),
+                ));
+            }
         }
-        row.extend(m.values[i].iter().map(|&x| fmt_num(x)));
-        rows.push(row);
+        let mut header = strings(&GEOMETRY);
+        if m.placements.is_some() {
+            header.push("placement".into());
+        }
+        header.extend(m.coils.iter().cloned());
+        let mut rows = Vec::with_capacity(n);
+        for i in 0..n {
+            if m.values[i].len() != m.coils.len() {
+                return Err(inconsistent(
+                    path,
+                    format!(
+                        "reading {} has {} values for {} coils",
+                        i + 1,
+                        m.values[i].len(),
+                        m.coils.len()
+                    ),
+                ));
+            }
+            let nums = m.positions[i]
+                .iter()
+                .chain(m.axes[i].iter())
+                .chain(m.values[i].iter());
+            if nums.clone().any(|x| !x.is_finite()) {
+                return Err(inconsistent(
+                    path,
+                    format!("reading {} has a non-finite number", i + 1),
+                ));
+            }
+            let mut row: Vec<String> = m.positions[i]
+                .iter()
+                .chain(m.axes[i].iter())
+                .map(|&x| fmt_num(x))
+                .collect();
+            if let Some(p) = &m.placements {
+                row.push(p[i].clone());
+            }
+            row.extend(m.values[i].iter().map(|&x| fmt_num(x)));
+            rows.push(row);
+        }
+        self.stage_table(path, &header, &rows)
     }
-    write_table(path, &header, &rows)
 }
 
 // ------------------------------------------------------------------------------------------ excitations
@@ -335,41 +342,48 @@ pub fn parse_excitations(path: &Path, text: &str) -> Result<Excitations, FileErr
 
 /// Writes `excitations.tsv`. Refuses non-finite currents.
 pub fn write_excitations(path: &Path, e: &Excitations) -> Result<(), FileError> {
-    if e.currents.len() != e.names.len() {
-        return Err(inconsistent(
-            path,
-            format!(
-                "{} names but {} current rows",
-                e.names.len(),
-                e.currents.len()
-            ),
-        ));
-    }
-    let mut header = vec!["excitation".to_string()];
-    header.extend(e.coils.iter().cloned());
-    let mut rows = Vec::with_capacity(e.names.len());
-    for (name, cur) in e.names.iter().zip(&e.currents) {
-        if cur.len() != e.coils.len() {
+    Outputs::atomically(|tx| tx.stage_excitations(path, e))
+}
+
+impl Outputs {
+    /// Stages excitations.tsv (see [`write_excitations`]) in this transaction.
+    pub fn stage_excitations(&mut self, path: &Path, e: &Excitations) -> Result<(), FileError> {
+        if e.currents.len() != e.names.len() {
             return Err(inconsistent(
                 path,
                 format!(
-                    "excitation `{name}` has {} currents for {} coils",
-                    cur.len(),
-                    e.coils.len()
+                    "{} names but {} current rows",
+                    e.names.len(),
+                    e.currents.len()
                 ),
             ));
         }
-        if cur.iter().any(|x| !x.is_finite()) {
-            return Err(inconsistent(
-                path,
-                format!("excitation `{name}` has a non-finite current"),
-            ));
+        let mut header = vec!["excitation".to_string()];
+        header.extend(e.coils.iter().cloned());
+        let mut rows = Vec::with_capacity(e.names.len());
+        for (name, cur) in e.names.iter().zip(&e.currents) {
+            if cur.len() != e.coils.len() {
+                return Err(inconsistent(
+                    path,
+                    format!(
+                        "excitation `{name}` has {} currents for {} coils",
+                        cur.len(),
+                        e.coils.len()
+                    ),
+                ));
+            }
+            if cur.iter().any(|x| !x.is_finite()) {
+                return Err(inconsistent(
+                    path,
+                    format!("excitation `{name}` has a non-finite current"),
+                ));
+            }
+            let mut row = vec![name.clone()];
+            row.extend(cur.iter().map(|&x| fmt_num(x)));
+            rows.push(row);
         }
-        let mut row = vec![name.clone()];
-        row.extend(cur.iter().map(|&x| fmt_num(x)));
-        rows.push(row);
+        self.stage_table(path, &header, &rows)
     }
-    write_table(path, &header, &rows)
 }
 
 // -------------------------------------------------------------------------------------------- responses
@@ -620,36 +634,35 @@ fn response_rows(channels: &[String], v: &[Vec<Option<f64>>]) -> Vec<Vec<String>
 /// from an earlier run is removed, since it would be read back as belonging to the new responses.
 /// `None` and NaN values are written as `n/a`.
 pub fn write_responses(path: &Path, r: &Responses) -> Result<(), FileError> {
-    check_grid(path, "values", &r.channels, &r.excitations, &r.values)?;
-    let sd_path = sidecar_path(path, "sd");
-    if let Some(sd) = &r.sd {
-        check_grid(&sd_path, "standard errors", &r.channels, &r.excitations, sd)?;
-        if let Some((ch, _)) = r
-            .channels
-            .iter()
-            .zip(sd)
-            .find(|(_, row)| row.iter().flatten().any(|&x| x <= 0.0))
-        {
-            return Err(inconsistent(
-                &sd_path,
-                format!("channel `{ch}` has a standard error ≤ 0"),
-            ));
+    Outputs::atomically(|tx| tx.stage_responses(path, r))
+}
+
+impl Outputs {
+    /// Stages responses (and their `_sd` sidecar) (see [`write_responses`]) in this transaction.
+    pub fn stage_responses(&mut self, path: &Path, r: &Responses) -> Result<(), FileError> {
+        check_grid(path, "values", &r.channels, &r.excitations, &r.values)?;
+        let sd_path = sidecar_path(path, "sd");
+        if let Some(sd) = &r.sd {
+            check_grid(&sd_path, "standard errors", &r.channels, &r.excitations, sd)?;
+            if let Some((ch, _)) = r
+                .channels
+                .iter()
+                .zip(sd)
+                .find(|(_, row)| row.iter().flatten().any(|&x| x <= 0.0))
+            {
+                return Err(inconsistent(
+                    &sd_path,
+                    format!("channel `{ch}` has a standard error ≤ 0"),
+                ));
+            }
         }
-    }
-    let mut header = vec!["channel".to_string()];
-    header.extend(r.excitations.iter().cloned());
-    write_table(path, &header, &response_rows(&r.channels, &r.values))?;
-    match &r.sd {
-        Some(sd) => write_table(&sd_path, &header, &response_rows(&r.channels, sd)),
-        None => match std::fs::remove_file(&sd_path) {
-            Ok(()) => Ok(()),
-            Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(()),
-            Err(e) => Err(FileError::from_io(
-                &sd_path,
-                "remove the stale standard-error file",
-                &e,
-            )),
-        },
+        let mut header = vec!["channel".to_string()];
+        header.extend(r.excitations.iter().cloned());
+        self.stage_table(path, &header, &response_rows(&r.channels, &r.values))?;
+        match &r.sd {
+            Some(sd) => self.stage_table(&sd_path, &header, &response_rows(&r.channels, sd)),
+            None => self.stage_removal(&sd_path),
+        }
     }
 }
 
@@ -754,45 +767,54 @@ pub fn parse_channels(path: &Path, text: &str) -> Result<Vec<ChannelInfo>, FileE
 /// Writes `channels.tsv`: `channel`, `sensor` if any channel has one, the nominal geometry if any channel
 /// has some, and `status` (`ok` or `bad`).
 pub fn write_channels(path: &Path, c: &[ChannelInfo]) -> Result<(), FileError> {
-    let with_sensor = c.iter().any(|ch| ch.sensor.is_some());
-    let with_geo = c
-        .iter()
-        .any(|ch| ch.nominal_position.is_some() || ch.nominal_axis.is_some());
-    let mut header = vec!["channel".to_string()];
-    if with_sensor {
-        header.push("sensor".into());
-    }
-    if with_geo {
-        header.extend(strings(&GEOMETRY));
-    }
-    header.push("status".into());
-    let triple = |v: &Option<Vec3>, row: &mut Vec<String>| -> Result<(), FileError> {
-        match v {
-            Some(v) if v.iter().all(|x| x.is_finite()) => row.extend(v.iter().map(|&x| fmt_num(x))),
-            Some(_) => {
-                return Err(inconsistent(
-                    path,
-                    "a nominal position or axis is not finite",
-                ))
-            }
-            None => row.extend(std::iter::repeat_n("n/a".to_string(), 3)),
-        }
-        Ok(())
-    };
-    let mut rows = Vec::with_capacity(c.len());
-    for ch in c {
-        let mut row = vec![ch.channel.clone()];
+    Outputs::atomically(|tx| tx.stage_channels(path, c))
+}
+
+impl Outputs {
+    /// Stages channels.tsv (see [`write_channels`]) in this transaction.
+    pub fn stage_channels(&mut self, path: &Path, c: &[ChannelInfo]) -> Result<(), FileError> {
+        let with_sensor = c.iter().any(|ch| ch.sensor.is_some());
+        let with_geo = c
+            .iter()
+            .any(|ch| ch.nominal_position.is_some() || ch.nominal_axis.is_some());
+        let mut header = vec!["channel".to_string()];
         if with_sensor {
-            row.push(ch.sensor.clone().unwrap_or_else(|| "n/a".into()));
+            header.push("sensor".into());
         }
         if with_geo {
-            triple(&ch.nominal_position, &mut row)?;
-            triple(&ch.nominal_axis, &mut row)?;
+            header.extend(strings(&GEOMETRY));
         }
-        row.push(if ch.bad { "bad" } else { "ok" }.into());
-        rows.push(row);
+        header.push("status".into());
+        let triple = |v: &Option<Vec3>, row: &mut Vec<String>| -> Result<(), FileError> {
+            match v {
+                Some(v) if v.iter().all(|x| x.is_finite()) => {
+                    row.extend(v.iter().map(|&x| fmt_num(x)))
+                }
+                Some(_) => {
+                    return Err(inconsistent(
+                        path,
+                        "a nominal position or axis is not finite",
+                    ))
+                }
+                None => row.extend(std::iter::repeat_n("n/a".to_string(), 3)),
+            }
+            Ok(())
+        };
+        let mut rows = Vec::with_capacity(c.len());
+        for ch in c {
+            let mut row = vec![ch.channel.clone()];
+            if with_sensor {
+                row.push(ch.sensor.clone().unwrap_or_else(|| "n/a".into()));
+            }
+            if with_geo {
+                triple(&ch.nominal_position, &mut row)?;
+                triple(&ch.nominal_axis, &mut row)?;
+            }
+            row.push(if ch.bad { "bad" } else { "ok" }.into());
+            rows.push(row);
+        }
+        self.stage_table(path, &header, &rows)
     }
-    write_table(path, &header, &rows)
 }
 
 // ------------------------------------------------------------------------------------------ calibration
@@ -817,29 +839,40 @@ const CALIBRATION: [&str; 14] = [
 /// Writes `calibration.tsv`, one row per channel. Non-finite numbers (NaN, and infinite uncertainties of
 /// unidentifiable parameters) are written as `n/a`.
 pub fn write_calibration(path: &Path, rows: &[CalibrationRow]) -> Result<(), FileError> {
-    let header = strings(&CALIBRATION);
-    let num = |x: f64| {
-        if x.is_finite() {
-            fmt_num(x)
-        } else {
-            "n/a".to_string()
-        }
-    };
-    let out = rows
-        .iter()
-        .map(|r| {
-            let mut row = vec![r.channel.clone(), r.sensor.clone()];
-            row.extend(r.position.iter().chain(r.axis.iter()).map(|&x| num(x)));
-            row.extend([r.gain, r.sd_pos, r.sd_angle, r.sd_gain, r.rel_residual].map(num));
-            row.push(if r.status.is_empty() {
-                "ok".into()
+    Outputs::atomically(|tx| tx.stage_calibration(path, rows))
+}
+
+impl Outputs {
+    /// Stages calibration.tsv (see [`write_calibration`]) in this transaction.
+    pub fn stage_calibration(
+        &mut self,
+        path: &Path,
+        rows: &[CalibrationRow],
+    ) -> Result<(), FileError> {
+        let header = strings(&CALIBRATION);
+        let num = |x: f64| {
+            if x.is_finite() {
+                fmt_num(x)
             } else {
-                r.status.clone()
-            });
-            row
-        })
-        .collect::<Vec<_>>();
-    write_table(path, &header, &out)
+                "n/a".to_string()
+            }
+        };
+        let out = rows
+            .iter()
+            .map(|r| {
+                let mut row = vec![r.channel.clone(), r.sensor.clone()];
+                row.extend(r.position.iter().chain(r.axis.iter()).map(|&x| num(x)));
+                row.extend([r.gain, r.sd_pos, r.sd_angle, r.sd_gain, r.rel_residual].map(num));
+                row.push(if r.status.is_empty() {
+                    "ok".into()
+                } else {
+                    r.status.clone()
+                });
+                row
+            })
+            .collect::<Vec<_>>();
+        self.stage_table(path, &header, &out)
+    }
 }
 
 /// Reads `calibration.tsv`. Required: `channel x y z nx ny nz gain`; `sensor` missing → the channel name;

@@ -4,7 +4,7 @@
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
-use super::{write_atomic, FileError};
+use super::{FileError, Outputs};
 
 /// One data row of a [`Table`].
 #[derive(Debug, Clone, PartialEq)]
@@ -450,64 +450,76 @@ pub fn fmt_num(x: f64) -> String {
 /// header's, a cell holds a tab or line break, a header name is empty or repeated, or the first cell of a
 /// line would make it a comment (`#...`) or blank.
 pub fn write_table(path: &Path, header: &[String], rows: &[Vec<String>]) -> Result<(), FileError> {
-    let refuse = |m: String| FileError::new(path, format!("cannot write: {m}"));
-    if header.is_empty() {
-        return Err(refuse("the table has no columns".into()));
-    }
-    let mut seen = std::collections::HashSet::new();
-    for h in header {
-        if h.trim().is_empty() {
-            return Err(refuse("a column name is empty".into()));
+    Outputs::atomically(|tx| tx.stage_table(path, header, rows))
+}
+
+impl Outputs {
+    /// Stages a table (see [`write_table`]) in this transaction.
+    pub fn stage_table(
+        &mut self,
+        path: &Path,
+        header: &[String],
+        rows: &[Vec<String>],
+    ) -> Result<(), FileError> {
+        let refuse = |m: String| FileError::new(path, format!("cannot write: {m}"));
+        if header.is_empty() {
+            return Err(refuse("the table has no columns".into()));
         }
-        if !seen.insert(h.as_str()) {
-            return Err(refuse(format!("the column name `{h}` appears twice")));
+        let mut seen = std::collections::HashSet::new();
+        for h in header {
+            if h.trim().is_empty() {
+                return Err(refuse("a column name is empty".into()));
+            }
+            if !seen.insert(h.as_str()) {
+                return Err(refuse(format!("the column name `{h}` appears twice")));
+            }
         }
-    }
-    for (i, row) in std::iter::once(header)
-        .chain(rows.iter().map(|r| r.as_slice()))
-        .enumerate()
-    {
-        let what = if i == 0 {
-            "the header".to_string()
-        } else {
-            format!("row {i}")
-        };
-        if row.len() != header.len() {
-            return Err(refuse(format!(
-                "{what} has {} cells but the header has {}",
-                row.len(),
-                header.len()
-            )));
-        }
-        for (j, c) in row.iter().enumerate() {
-            if c.contains(['\t', '\n', '\r']) {
+        for (i, row) in std::iter::once(header)
+            .chain(rows.iter().map(|r| r.as_slice()))
+            .enumerate()
+        {
+            let what = if i == 0 {
+                "the header".to_string()
+            } else {
+                format!("row {i}")
+            };
+            if row.len() != header.len() {
                 return Err(refuse(format!(
-                    "{what}, column `{}`: `{}` contains a tab or line break",
-                    header[j],
-                    c.escape_debug()
+                    "{what} has {} cells but the header has {}",
+                    row.len(),
+                    header.len()
                 )));
             }
-            if c.trim() != c {
-                return Err(refuse(format!(
+            for (j, c) in row.iter().enumerate() {
+                if c.contains(['\t', '\n', '\r']) {
+                    return Err(refuse(format!(
+                        "{what}, column `{}`: `{}` contains a tab or line break",
+                        header[j],
+                        c.escape_debug()
+                    )));
+                }
+                if c.trim() != c {
+                    return Err(refuse(format!(
                     "{what}, column `{}`: `{c}` has leading or trailing spaces, which would be lost",
                     header[j]
                 )));
+                }
+            }
+            if is_skipped(&row.join("\t")) {
+                return Err(refuse(format!(
+                    "{what} would read back as a comment or blank line (first cell `{}`)",
+                    row[0]
+                )));
             }
         }
-        if is_skipped(&row.join("\t")) {
-            return Err(refuse(format!(
-                "{what} would read back as a comment or blank line (first cell `{}`)",
-                row[0]
-            )));
-        }
+        self.stage(path, |w| {
+            writeln!(w, "{}", header.join("\t"))?;
+            for row in rows {
+                writeln!(w, "{}", row.join("\t"))?;
+            }
+            Ok(())
+        })
     }
-    write_atomic(path, |w| {
-        writeln!(w, "{}", header.join("\t"))?;
-        for row in rows {
-            writeln!(w, "{}", row.join("\t"))?;
-        }
-        Ok(())
-    })
 }
 
 #[cfg(test)]

@@ -126,8 +126,7 @@ use serde::{Deserialize, Serialize};
 use super::biot_savart::{Dipole, FieldSource, Polyline, Superposition};
 use super::lab::{CoilSet, TrueChannel};
 use crate::io::{
-    self, fmt_num, write_table, CalibrationRow, ChannelInfo, Excitations, FileError, Mapping,
-    Responses,
+    fmt_num, CalibrationRow, ChannelInfo, Excitations, FileError, Mapping, Outputs, Responses,
 };
 use crate::{Error, Mat3, Vec3};
 
@@ -1411,22 +1410,45 @@ impl PaperLab {
         dir: &Path,
         excitations: Option<&Excitations>,
     ) -> Result<(), Error> {
+        let created = !dir.exists();
         std::fs::create_dir_all(dir)
             .map_err(|e| FileError::from_io(dir, "create the folder", &e))?;
-        io::write_mapping(&dir.join("mapping.tsv"), &self.mapping)?;
-        io::write_responses(
+        let mut tx = Outputs::new();
+        let result = self
+            .stage_dataset(&mut tx, dir, excitations)
+            .and_then(|()| Ok(tx.commit()?));
+        if result.is_err() && created {
+            // Only removes the folder if nothing else is in it.
+            let _ = std::fs::remove_dir(dir);
+        }
+        result
+    }
+
+    /// Stages the files of [`write_dataset`](Self::write_dataset) into `dir` (which must exist) in the
+    /// transaction `tx`: nothing is visible until `tx` is committed.
+    ///
+    /// # Errors
+    /// As [`write_dataset`](Self::write_dataset).
+    pub fn stage_dataset(
+        &self,
+        tx: &mut Outputs,
+        dir: &Path,
+        excitations: Option<&Excitations>,
+    ) -> Result<(), Error> {
+        tx.stage_mapping(&dir.join("mapping.tsv"), &self.mapping)?;
+        tx.stage_responses(
             &dir.join("responses.tsv"),
             &self.opm_responses(excitations)?,
         )?;
-        io::write_channels(&dir.join("channels.tsv"), &self.opm_cad)?;
-        io::write_responses(
+        tx.stage_channels(&dir.join("channels.tsv"), &self.opm_cad)?;
+        tx.stage_responses(
             &dir.join("fluxgate_responses.tsv"),
             &self.fluxgate_responses(excitations)?,
         )?;
         let fg_info = super::lab::sensor_infos(&self.fluxgate);
-        io::write_channels(&dir.join("fluxgate_channels.tsv"), &fg_info)?;
+        tx.stage_channels(&dir.join("fluxgate_channels.tsv"), &fg_info)?;
         if let Some(exc) = excitations {
-            io::write_excitations(&dir.join("excitations.tsv"), exc)?;
+            tx.stage_excitations(&dir.join("excitations.tsv"), exc)?;
         }
         let (channels, sources, values) = self.phantom();
         let mut header = vec!["channel".to_string()];
@@ -1440,9 +1462,9 @@ impl PaperLab {
                     .collect()
             })
             .collect();
-        write_table(&dir.join("phantom.tsv"), &header, &rows)?;
-        io::write_calibration(&dir.join("truth.tsv"), &truth_rows(&self.opm))?;
-        io::write_calibration(&dir.join("fluxgate_truth.tsv"), &truth_rows(&self.fluxgate))?;
+        tx.stage_table(&dir.join("phantom.tsv"), &header, &rows)?;
+        tx.stage_calibration(&dir.join("truth.tsv"), &truth_rows(&self.opm))?;
+        tx.stage_calibration(&dir.join("fluxgate_truth.tsv"), &truth_rows(&self.fluxgate))?;
         let header: Vec<String> = ["source", "x", "y", "z", "mx", "my", "mz", "gof"]
             .map(String::from)
             .to_vec();
@@ -1461,10 +1483,10 @@ impl PaperLab {
                     .collect()
             })
             .collect();
-        write_table(&dir.join("phantom_truth.tsv"), &header, &rows)?;
+        tx.stage_table(&dir.join("phantom_truth.tsv"), &header, &rows)?;
         let text = self.config.to_toml_string();
         let path = dir.join("config.toml");
-        io::write_atomic(&path, |w| w.write_all(text.as_bytes()))?;
+        tx.stage(&path, |w| w.write_all(text.as_bytes()))?;
         Ok(())
     }
 }
