@@ -29,18 +29,6 @@ fn unit_check() -> bool {
 #[error("{0}")]
 pub struct UsageError(pub String);
 
-/// The absolute form of `p` with its folder resolved, whether or not the file itself exists yet.
-fn normalized(p: &Path) -> Option<std::path::PathBuf> {
-    let abs = std::path::absolute(p).ok()?;
-    let folder = abs.parent()?.canonicalize().ok()?;
-    Some(folder.join(abs.file_name()?))
-}
-
-/// Whether two paths name the same file.
-fn same_file(a: &Path, b: &Path) -> bool {
-    a == b || (normalized(a).is_some() && normalized(a) == normalized(b))
-}
-
 /// Refuses an output whose folder does not exist, before any work is done, so that no output of a
 /// command is written when another of its outputs cannot be.
 fn check_folder(output: &Path) -> Result<()> {
@@ -74,15 +62,43 @@ fn header_cell_error(path: &Path, name: &str, message: String, hint: String) -> 
 
 /// Refuses an output path that is one of the inputs.
 fn check_output(output: &Path, inputs: &[&Path]) -> Result<()> {
-    for input in inputs {
-        if same_file(output, input) {
+    check_outputs(&[output], inputs)
+}
+
+/// Refuses outputs that are inputs, and two outputs that are one file. Files are compared by identity
+/// (device and inode), so a symbolic or hard link, `./x` and `x` are all seen to be the same file.
+fn check_outputs(outputs: &[&Path], inputs: &[&Path]) -> Result<()> {
+    for (k, output) in outputs.iter().enumerate() {
+        if let Some(input) = inputs.iter().find(|i| io::same_file(output, i)) {
+            let also = if output == input {
+                String::new()
+            } else {
+                format!(" (the same file as {})", input.display())
+            };
             return Err(UsageError(format!(
-                "the output {} is also an input; coilcal never overwrites its inputs: choose another output path",
+                "the output {} is also an input{also}; coilcal never overwrites its inputs: choose another output path",
+                output.display()
+            ))
+            .into());
+        }
+        if let Some(other) = outputs[..k].iter().find(|o| io::same_file(output, o)) {
+            return Err(UsageError(format!(
+                "the outputs {} and {} are the same file: give them different names",
+                other.display(),
                 output.display()
             ))
             .into());
         }
     }
+    Ok(())
+}
+
+/// Commits the outputs staged in `tx`, after checking that none of the files it writes or removes
+/// (sidecars included) is one of the `inputs`; otherwise nothing is written.
+fn commit(tx: io::Outputs, inputs: &[&Path]) -> Result<()> {
+    let staged: Vec<&Path> = tx.paths().collect();
+    check_outputs(&staged, inputs)?;
+    tx.commit()?;
     Ok(())
 }
 
@@ -117,7 +133,9 @@ pub fn basis(points: &Path, lmax: usize, output: &Path) -> Result<()> {
             ]);
         }
     }
-    io::write_table(output, &header, &rows)?;
+    let mut tx = io::Outputs::new();
+    tx.stage_table(output, &header, &rows)?;
+    commit(tx, &[points])?;
     crate::out!(
         "wrote {} basis functions at {} points to {}",
         basis.len(),
@@ -219,7 +237,9 @@ pub fn fit_model(
         .collect();
     crate::out!("per coil: fit error, and share of field energy per degree in the mapped ball:");
     table(&header, &rows);
-    io::write_model(output, &model.to_file(&report))?;
+    let mut tx = io::Outputs::new();
+    tx.stage_model(output, &model.to_file(&report))?;
+    commit(tx, &[mapping_path])?;
     crate::out!("wrote {}", output.display());
     Ok(())
 }
@@ -289,7 +309,9 @@ pub fn currents(
         &rows,
     );
     let exc = report.excitations(&model.coils, 1.0);
-    io::write_excitations(output, &exc)?;
+    let mut tx = io::Outputs::new();
+    tx.stage_excitations(output, &exc)?;
+    commit(tx, &inputs)?;
     crate::out!("wrote {}", output.display());
     Ok(())
 }
@@ -329,14 +351,11 @@ pub fn calibrate(args: CalibrateArgs) -> Result<()> {
     inputs.extend(args.channels);
     let sd_path = io::sidecar_path(args.responses, "sd");
     inputs.push(&sd_path);
-    check_output(args.output, &inputs)?;
-    check_folder(args.output)?;
-    if let Some(p) = args.positions {
-        check_folder(p)?;
-        check_output(p, &inputs)?;
-        if same_file(p, args.output) {
-            return Err(UsageError("--positions and -o name the same file".into()).into());
-        }
+    let mut outputs = vec![args.output];
+    outputs.extend(args.positions);
+    check_outputs(&outputs, &inputs)?;
+    for o in &outputs {
+        check_folder(o)?;
     }
     if args.max_model_nrmse.is_nan() || args.max_model_nrmse < 0.0 {
         return Err(UsageError(format!(
@@ -531,8 +550,9 @@ pub fn calibrate(args: CalibrateArgs) -> Result<()> {
             "no channel could be calibrated (see the reasons above); nothing was written"
         ));
     }
-    io::write_calibration(args.output, &rows)?;
-    crate::out!("wrote {}", args.output.display());
+    // calibration.tsv and positions.tsv together or neither.
+    let mut tx = io::Outputs::new();
+    tx.stage_calibration(args.output, &rows)?;
     if let Some(p) = args.positions {
         let header: Vec<String> = ["name", "Px", "Py", "Pz", "Ox", "Oy", "Oz"]
             .iter()
@@ -547,8 +567,11 @@ pub fn calibrate(args: CalibrateArgs) -> Result<()> {
                 line
             })
             .collect();
-        io::write_table(p, &header, &lines)?;
-        crate::out!("wrote {}", p.display());
+        tx.stage_table(p, &header, &lines)?;
+    }
+    commit(tx, &inputs)?;
+    for o in &outputs {
+        crate::out!("wrote {}", o.display());
     }
     Ok(())
 }
@@ -800,7 +823,9 @@ pub fn localize(args: LocalizeArgs) -> Result<()> {
             "no source could be localized (see the reasons above); nothing was written"
         ));
     }
-    io::write_dipoles(args.output, &rows)?;
+    let mut tx = io::Outputs::new();
+    tx.stage_dipoles(args.output, &rows)?;
+    commit(tx, &[args.sensors, args.phantom])?;
     crate::out!("wrote {}", args.output.display());
     Ok(())
 }
@@ -937,7 +962,9 @@ pub fn compare(
                 ]
             })
             .collect();
-        io::write_table(o, &header, &lines)?;
+        let mut tx = io::Outputs::new();
+        tx.stage_table(o, &header, &lines)?;
+        commit(tx, &[estimated, reference])?;
         crate::out!("wrote {} (SI: m, rad, relative)", o.display());
     }
     Ok(())
@@ -949,10 +976,16 @@ pub fn simulate(
     excitations: Option<&Path>,
     output: &Path,
 ) -> Result<()> {
+    let inputs: Vec<&Path> = config.into_iter().chain(excitations).collect();
+    check_dataset_folder(output, &inputs)?;
     let config = crate::demo::load_config(config, seed)?;
     let exc = excitations.map(io::read_excitations).transpose()?;
     let lab = coilcal::sim::paper::PaperLab::new(&config)?;
-    lab.write_dataset(output, exc.as_ref())?;
+    // The whole dataset or nothing: a failure part-way leaves an old dataset as it was.
+    let mut tx = io::Outputs::new();
+    tx.create_folder(output)?;
+    lab.stage_dataset(&mut tx, output, exc.as_ref())?;
+    commit(tx, &inputs)?;
     crate::out!(
         "simulated the paper's lab (seed {}): {} coils, {} mapping readings, {} OPM and {} fluxgate channels, {} phantom dipoles",
         config.seed,
@@ -963,6 +996,27 @@ pub fn simulate(
         lab.phantom.len()
     );
     crate::out!("wrote the dataset to {}", output.display());
+    Ok(())
+}
+
+/// Refuses, before any work, an output folder that is an input or a file. That no file of the dataset is an
+/// input (e.g. a `--config` inside the folder it would overwrite) is checked on every staged file at commit.
+pub fn check_dataset_folder(folder: &Path, inputs: &[&Path]) -> Result<()> {
+    if let Some(input) = inputs.iter().find(|i| io::same_file(folder, i)) {
+        return Err(UsageError(format!(
+            "the output folder {} is the input {}: choose another output folder",
+            folder.display(),
+            input.display()
+        ))
+        .into());
+    }
+    if folder.exists() && !folder.is_dir() {
+        return Err(UsageError(format!(
+            "the output {} is a file, not a folder: choose a folder to write into",
+            folder.display()
+        ))
+        .into());
+    }
     Ok(())
 }
 
@@ -977,7 +1031,12 @@ pub struct LockinArgs<'a> {
 
 pub fn lockin(args: LockinArgs) -> Result<()> {
     let sidecar = io::raw::sidecar_json(args.recording);
-    check_output(args.output, &[args.recording, &sidecar])?;
+    let inputs = [args.recording, sidecar.as_path()];
+    // Every file lockin writes: NAME, NAME_sd, NAME_quadrature (and the NAME_quadrature_sd it removes).
+    let sd = io::sidecar_path(args.output, "sd");
+    let quadrature = io::sidecar_path(args.output, "quadrature");
+    let quadrature_sd = io::sidecar_path(&quadrature, "sd");
+    check_outputs(&[args.output, &sd, &quadrature, &quadrature_sd], &inputs)?;
     check_folder(args.output)?;
     let line_frequency = match args.line_frequency {
         "none" => None,
@@ -1052,11 +1111,10 @@ pub fn lockin(args: LockinArgs) -> Result<()> {
             result.quadrature.values[c][e] = None;
         }
     }
-    io::write_responses(
-        &io::sidecar_path(args.output, "quadrature"),
-        &result.quadrature,
-    )?;
-    io::write_responses(args.output, &result.responses)?;
+    let mut tx = io::Outputs::new();
+    tx.stage_responses(args.output, &result.responses)?;
+    tx.stage_responses(&quadrature, &result.quadrature)?;
+    commit(tx, &inputs)?;
     crate::out!(
         "wrote {} (+ _sd and _quadrature: one-sigma errors and out-of-phase amplitudes)",
         args.output.display()

@@ -269,8 +269,28 @@ fn exit_code(err: &anyhow::Error) -> u8 {
     1
 }
 
+/// On SIGINT or SIGTERM: remove the temporaries of the outputs being written (nothing is left half
+/// written, no `.NAME.tmp-PID-N` file stays behind), then exit with 128 + the signal (130, 143).
+fn handle_signals() {
+    use signal_hook::consts::{SIGINT, SIGTERM};
+    match signal_hook::iterator::Signals::new([SIGINT, SIGTERM]) {
+        Ok(mut signals) => {
+            std::thread::spawn(move || {
+                if let Some(signal) = signals.forever().next() {
+                    coilcal::io::remove_temporaries();
+                    std::process::exit(128 + signal);
+                }
+            });
+        }
+        Err(e) => eprintln!(
+            "warning: cannot handle SIGINT/SIGTERM ({e}); an interrupted run may leave temporary files"
+        ),
+    }
+}
+
 fn main() -> ExitCode {
     let cli = Cli::parse();
+    handle_signals();
     commands::UNIT_CHECK.store(!cli.no_unit_check, std::sync::atomic::Ordering::Relaxed);
     let result = match cli.command {
         Command::Basis {

@@ -1662,3 +1662,431 @@ fn errors_about_names_across_files_give_the_line_column_and_what_to_do() {
     );
     run.assert_code(2).assert_stderr_has(&["hint:"]);
 }
+
+// ------------------------------------------------------------------------ files are never damaged
+
+/// Every `.NAME.tmp-PID-N` temporary under `dir`, at any depth.
+fn temporaries_under(dir: &Path) -> Vec<PathBuf> {
+    let mut found = Vec::new();
+    let mut stack = vec![dir.to_path_buf()];
+    while let Some(d) = stack.pop() {
+        let Ok(entries) = std::fs::read_dir(&d) else {
+            continue;
+        };
+        for e in entries.flatten() {
+            let p = e.path();
+            if p.is_dir() {
+                stack.push(p);
+            } else if e.file_name().to_string_lossy().contains(".tmp-") {
+                found.push(p);
+            }
+        }
+    }
+    found
+}
+
+#[cfg(unix)]
+fn is_symlink(p: &Path) -> bool {
+    std::fs::symlink_metadata(p).is_ok_and(|m| m.file_type().is_symlink())
+}
+
+/// `fit-model mapping.tsv --lmax 3 -o OUT` in `dir`.
+fn fit_model_to(dir: &Path, out: &str) -> Run {
+    coilcal(dir, ["fit-model", "mapping.tsv", "--lmax", "3", "-o", out])
+}
+
+#[cfg(unix)]
+#[test]
+fn an_input_reached_through_a_link_or_another_spelling_is_not_overwritten() {
+    let dir = workspace();
+    let d = dir.path();
+    std::os::unix::fs::symlink("responses.tsv", d.join("link.tsv")).unwrap();
+    std::os::unix::fs::symlink(d.join("mapping.tsv"), d.join("abs-link.tsv")).unwrap();
+    std::fs::hard_link(d.join("responses.tsv"), d.join("hard.tsv")).unwrap();
+    std::fs::create_dir(d.join("sub")).unwrap();
+    let cal = |responses: &str, out: &str, extra: &[&str]| {
+        let mut a: Vec<String> = [
+            "calibrate",
+            "--model",
+            "model.json",
+            "--responses",
+            responses,
+            "--excitations",
+            "excitations.tsv",
+            "--channels",
+            "channels.tsv",
+            "-o",
+            out,
+        ]
+        .map(String::from)
+        .to_vec();
+        a.extend(extra.iter().map(|s| s.to_string()));
+        a
+    };
+    let s = |v: &[&str]| v.iter().map(|x| x.to_string()).collect::<Vec<_>>();
+    let cases: Vec<Vec<String>> = vec![
+        // The case of the issue: the responses through a link, -o the file itself.
+        cal("link.tsv", "responses.tsv", &[]),
+        cal("responses.tsv", "link.tsv", &[]),
+        cal("responses.tsv", "hard.tsv", &[]),
+        cal("responses.tsv", "sub/../responses.tsv", &[]),
+        cal("responses.tsv", "new.tsv", &["--positions", "hard.tsv"]),
+        cal(
+            "responses.tsv",
+            "new.tsv",
+            &["--positions", "sub/../new.tsv"],
+        ),
+        s(&["fit-model", "abs-link.tsv", "-o", "mapping.tsv"]),
+        s(&["fit-model", "mapping.tsv", "-o", "abs-link.tsv"]),
+        s(&[
+            "basis",
+            "--points",
+            "abs-link.tsv",
+            "--lmax",
+            "1",
+            "-o",
+            "./mapping.tsv",
+        ]),
+        s(&[
+            "currents",
+            "model.json",
+            "--peak",
+            "1e-9",
+            "--mapping",
+            "abs-link.tsv",
+            "-o",
+            "sub/../mapping.tsv",
+        ]),
+        s(&["compare", "truth.tsv", "link.tsv", "-o", "hard.tsv"]),
+        s(&[
+            "localize",
+            "--sensors",
+            "truth.tsv",
+            "--phantom",
+            "link.tsv",
+            "-o",
+            "hard.tsv",
+        ]),
+    ];
+    let before = snapshot(d);
+    for args in &cases {
+        let run = coilcal(d, args);
+        run.assert_code(2);
+        assert!(
+            run.stderr.contains("input") || run.stderr.contains("same file"),
+            "{args:?}\n{}",
+            run.context()
+        );
+        assert_unchanged(d, &before, &format!("{args:?}\n{}", run.context()));
+        assert!(is_symlink(&d.join("link.tsv")));
+    }
+}
+
+#[cfg(unix)]
+#[test]
+fn an_output_through_a_symlink_keeps_the_link_and_replaces_its_target() {
+    let dir = workspace();
+    let d = dir.path();
+    fit_model_to(d, "plain.json").assert_ok();
+    std::fs::create_dir(d.join("store")).unwrap();
+    std::fs::write(d.join("store/model.json"), b"old model").unwrap();
+    std::os::unix::fs::symlink("store/model.json", d.join("link.json")).unwrap();
+    fit_model_to(d, "link.json").assert_ok();
+    assert!(is_symlink(&d.join("link.json")), "the link was replaced");
+    assert_eq!(
+        std::fs::read(d.join("store/model.json")).unwrap(),
+        std::fs::read(d.join("plain.json")).unwrap(),
+        "the link's target holds the new model"
+    );
+    assert_eq!(
+        files_in(&d.join("store")),
+        BTreeSet::from(["model.json".into()])
+    );
+    assert!(temporaries_under(d).is_empty());
+}
+
+#[cfg(unix)]
+#[test]
+fn an_output_that_is_a_fifo_is_written_through_and_stays_a_fifo() {
+    use std::os::unix::fs::FileTypeExt;
+    let dir = workspace();
+    let d = dir.path();
+    fit_model_to(d, "plain.json").assert_ok();
+    let fifo = d.join("pipe.json");
+    let made = Command::new("mkfifo")
+        .arg(&fifo)
+        .status()
+        .expect("mkfifo runs");
+    assert!(made.success());
+    let reader = {
+        let fifo = fifo.clone();
+        std::thread::spawn(move || std::fs::read(fifo).unwrap())
+    };
+    fit_model_to(d, "pipe.json").assert_ok();
+    let got = reader.join().unwrap();
+    assert_eq!(got, std::fs::read(d.join("plain.json")).unwrap());
+    assert!(std::fs::symlink_metadata(&fifo)
+        .unwrap()
+        .file_type()
+        .is_fifo());
+    assert!(temporaries_under(d).is_empty());
+}
+
+#[cfg(unix)]
+#[test]
+fn writing_to_dev_full_reports_the_error_and_replaces_nothing() {
+    use std::os::unix::fs::FileTypeExt;
+    let full = Path::new("/dev/full");
+    if !std::fs::metadata(full).is_ok_and(|m| m.file_type().is_char_device()) {
+        eprintln!("no /dev/full here; skipped");
+        return;
+    }
+    let dir = workspace();
+    let d = dir.path();
+    std::fs::write(d.join("calibration.tsv"), b"an earlier calibration\n").unwrap();
+    let before = snapshot(d);
+    // One output to the full device: a clear error naming it.
+    let run = fit_model_to(d, "/dev/full");
+    run.assert_code(2)
+        .assert_stderr_has(&["/dev/full", "cannot write"]);
+    assert!(
+        run.stderr.contains("No space left") || run.stderr.contains("space"),
+        "{}",
+        run.context()
+    );
+    // Two outputs, the second to the full device: the first (calibration.tsv) is left as it was.
+    let run = calibrate(
+        d,
+        "responses.tsv",
+        Some("channels.tsv"),
+        "calibration.tsv",
+        &["--positions", "/dev/full"],
+    );
+    run.assert_code(2).assert_stderr_has(&["/dev/full"]);
+    assert_unchanged(d, &before, &run.context());
+    assert!(std::fs::metadata(full)
+        .unwrap()
+        .file_type()
+        .is_char_device());
+}
+
+#[test]
+fn lockin_never_writes_its_sidecars_over_the_recordings_own_files() {
+    use coilcal::io::{Drive, Recording};
+    let fs = 1000.0;
+    let n = 2000;
+    let data = ndarray::Array2::from_shape_fn((1, n), |(_, k)| {
+        let t = k as f64 / fs;
+        0.2 * (2.0 * std::f64::consts::PI * 17.0 * t).sin()
+    });
+    let rec = Recording {
+        sampling_frequency: fs,
+        channels: vec!["a".into()],
+        excitations: vec![Drive {
+            name: "c1".into(),
+            start: 0.0,
+            stop: 2.0,
+            frequency: 17.0,
+            amplitude: 1.0,
+            phase: 0.0,
+        }],
+        data,
+    };
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    // a_sd.npy's sidecar is a_sd.json, which `-o a.json` would write as its `_sd` file; likewise
+    // a_quadrature.npy and `_quadrature`.
+    for name in ["a_sd.npy", "a_quadrature.npy", "a_quadrature_sd.npy"] {
+        io::write_recording(&d.join(name), &rec).unwrap();
+    }
+    let before = snapshot(d);
+    for input in ["a_sd.npy", "a_quadrature.npy", "a_quadrature_sd.npy"] {
+        for out in ["a.json", "./a.json"] {
+            let run = coilcal(d, ["lockin", input, "-o", out]);
+            run.assert_code(2).assert_stderr_has(&["input"]);
+            assert_unchanged(d, &before, &format!("{input} -o {out}\n{}", run.context()));
+        }
+    }
+    // The recording reads back, and a harmless output name works.
+    coilcal(d, ["lockin", "a_sd.npy", "-o", "r.tsv"]).assert_ok();
+    assert!(d.join("r_sd.tsv").exists() && d.join("r_quadrature.tsv").exists());
+}
+
+#[test]
+fn simulate_failing_part_way_leaves_the_old_dataset_untouched() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    coilcal(d, ["simulate", "-o", "ds"]).assert_ok();
+    // Excitations naming a coil the lab does not drive fail after the mapping is simulated.
+    std::fs::write(d.join("bad.tsv"), "excitation\tno_such_coil\nx\t1\n").unwrap();
+    let before = snapshot(&d.join("ds"));
+    let run = coilcal(
+        d,
+        [
+            "simulate",
+            "--seed",
+            "7",
+            "--excitations",
+            "bad.tsv",
+            "-o",
+            "ds",
+        ],
+    );
+    run.assert_code(2).assert_stderr_has(&["no_such_coil"]);
+    assert_unchanged(&d.join("ds"), &before, &run.context());
+    // Into a new folder: no folder is left behind.
+    let run = coilcal(d, ["simulate", "--excitations", "bad.tsv", "-o", "new/ds"]);
+    run.assert_code(2);
+    assert!(!d.join("new").exists(), "{}", run.context());
+    assert!(temporaries_under(d).is_empty());
+}
+
+#[test]
+fn simulate_refuses_a_dataset_folder_that_would_overwrite_its_config() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    coilcal(d, ["simulate", "-o", "ds"]).assert_ok();
+    let before = snapshot(&d.join("ds"));
+    let run = coilcal(
+        d,
+        [
+            "simulate",
+            "--config",
+            "ds/config.toml",
+            "--seed",
+            "9",
+            "-o",
+            "./ds",
+        ],
+    );
+    run.assert_code(2)
+        .assert_stderr_has(&["config.toml", "input"]);
+    assert_unchanged(&d.join("ds"), &before, &run.context());
+    // A config elsewhere, or in the folder under another name, is fine.
+    std::fs::copy(d.join("ds/config.toml"), d.join("ds/lab.toml")).unwrap();
+    coilcal(d, ["simulate", "--config", "ds/lab.toml", "-o", "ds"]).assert_ok();
+    // The output folder may not be the config file itself.
+    let run = coilcal(
+        d,
+        ["simulate", "--config", "ds/lab.toml", "-o", "ds/lab.toml"],
+    );
+    run.assert_code(2);
+}
+
+/// A points table of `n` points spread over a 10 cm cube, written in `dir`.
+fn many_points(dir: &Path, n: usize) {
+    let mut text = String::from("x\ty\tz\n");
+    let mut rng = Rng(11);
+    for _ in 0..n {
+        let p: Vec<String> = (0..3)
+            .map(|_| format!("{}", 0.1 * rng.uniform() - 0.05))
+            .collect();
+        text.push_str(&p.join("\t"));
+        text.push('\n');
+    }
+    std::fs::write(dir.join("points.tsv"), text).unwrap();
+}
+
+#[cfg(unix)]
+#[test]
+fn sigint_or_sigterm_while_writing_leaves_no_temporary_file() {
+    use std::time::{Duration, Instant};
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    // About 25 MB of output: long enough to be caught while it is being written.
+    many_points(d, 2000);
+    let args = [
+        "basis",
+        "--points",
+        "points.tsv",
+        "--lmax",
+        "9",
+        "-o",
+        "basis.tsv",
+    ];
+    let spawn = || {
+        Command::new(env!("CARGO_BIN_EXE_coilcal"))
+            .current_dir(d)
+            .args(args)
+            .stdout(std::process::Stdio::null())
+            .stderr(std::process::Stdio::null())
+            .spawn()
+            .expect("the coilcal binary runs")
+    };
+    let kill = |pid: u32, signal: &str| {
+        let ok = Command::new("kill")
+            .args([signal, &pid.to_string()])
+            .status()
+            .expect("kill runs");
+        // The process may have ended just before: then there is nothing to signal.
+        let _ = ok;
+    };
+    let mut caught_mid_write = 0;
+    let mut finished_anyway = 0;
+    for (signal, code) in [("-INT", 130), ("-TERM", 143)] {
+        // 1. Caught while the temporary exists: wait for it to appear, then signal.
+        for _attempt in 0..5 {
+            let mut child = spawn();
+            let started = Instant::now();
+            let mut seen = false;
+            while started.elapsed() < Duration::from_secs(60) {
+                if !temporaries_under(d).is_empty() {
+                    seen = true;
+                    kill(child.id(), signal);
+                    break;
+                }
+                if child.try_wait().unwrap().is_some() {
+                    break;
+                }
+                std::thread::sleep(Duration::from_millis(1));
+            }
+            let status = child.wait().unwrap();
+            assert!(
+                temporaries_under(d).is_empty(),
+                "{signal}: a temporary file was left: {:?}",
+                temporaries_under(d)
+            );
+            if seen {
+                // Either the signal came while writing (exit 128 + signal, nothing written), or the
+                // write had just been committed (exit 0, the whole file).
+                match status.code() {
+                    Some(c) if c == code => {
+                        caught_mid_write += 1;
+                        assert!(!d.join("basis.tsv").exists(), "{signal}: a partial output");
+                    }
+                    Some(0) => finished_anyway += 1,
+                    other => panic!("{signal}: exit {other:?}"),
+                }
+                let _ = std::fs::remove_file(d.join("basis.tsv"));
+                break;
+            }
+        }
+        // 2. Signals at moments spread over a run: whatever the moment, no temporary remains.
+        for k in 0..8u64 {
+            let mut child = spawn();
+            std::thread::sleep(Duration::from_millis(40 * k));
+            kill(child.id(), signal);
+            let status = child.wait().unwrap();
+            // Exit 0 (done before the signal), 128 + signal (handled), or killed by the signal before
+            // the handler was installed (nothing had been staged yet).
+            use std::os::unix::process::ExitStatusExt;
+            assert!(
+                matches!(status.code(), Some(0))
+                    || status.code() == Some(code)
+                    || status.signal().is_some(),
+                "{signal} after {} ms: {status:?}",
+                40 * k
+            );
+            assert!(
+                temporaries_under(d).is_empty(),
+                "{signal} after {} ms: a temporary file was left",
+                40 * k
+            );
+            let _ = std::fs::remove_file(d.join("basis.tsv"));
+        }
+    }
+    assert!(
+        caught_mid_write > 0,
+        "no run was interrupted while writing ({finished_anyway} finished first); make the output bigger"
+    );
+}

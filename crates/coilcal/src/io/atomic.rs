@@ -236,6 +236,8 @@ enum Staged {
 pub struct Outputs {
     /// Staged outputs, each with the path as the caller gave it (for messages).
     staged: Vec<(PathBuf, Destination, Staged)>,
+    /// Folders this transaction created, outermost first: removed again (if empty) on roll-back.
+    created: Vec<PathBuf>,
 }
 
 impl Outputs {
@@ -257,6 +259,29 @@ impl Outputs {
     /// The output paths staged so far, as given.
     pub fn paths(&self) -> impl Iterator<Item = &Path> {
         self.staged.iter().map(|(p, _, _)| p.as_path())
+    }
+
+    /// Creates the folder `dir` and any missing parents now, so outputs can be staged in it; a roll-back
+    /// removes the folders it created again (those left empty).
+    pub fn create_folder(&mut self, dir: &Path) -> Result<(), FileError> {
+        let mut missing = Vec::new();
+        let mut d = dir;
+        while !d.as_os_str().is_empty() && !d.exists() {
+            missing.push(d.to_path_buf());
+            match d.parent() {
+                Some(p) => d = p,
+                None => break,
+            }
+        }
+        fs::create_dir_all(dir).map_err(|e| FileError::from_io(dir, "create the folder", &e))?;
+        self.created.extend(missing.into_iter().rev());
+        if !dir.is_dir() {
+            return Err(FileError::new(
+                dir,
+                "cannot write into it: it is a file, not a folder",
+            ));
+        }
+        Ok(())
     }
 
     /// Refuses a destination already in the transaction (two outputs of one command naming one file).
@@ -410,6 +435,7 @@ impl Outputs {
                 return Err(e);
             }
         }
+        self.created.clear();
         // Make the renames durable; not all platforms allow opening a folder, so best effort.
         folders.sort();
         folders.dedup();
@@ -428,6 +454,9 @@ impl Drop for Outputs {
             if let Staged::File { tmp, .. } = s {
                 discard_temporary(tmp);
             }
+        }
+        for d in self.created.iter().rev() {
+            let _ = fs::remove_dir(d);
         }
     }
 }
@@ -648,6 +677,24 @@ mod tests {
         std::os::unix::fs::symlink("new.tsv", &dangling).unwrap();
         assert!(same_file(&new, &dangling));
         assert!(!same_file(&new, &x));
+    }
+
+    #[test]
+    fn created_folders_are_removed_on_roll_back() {
+        let dir = tempfile::tempdir().unwrap();
+        let deep = dir.path().join("a").join("b");
+        let result = Outputs::atomically(|tx| {
+            tx.create_folder(&deep)?;
+            tx.stage(&deep.join("x.tsv"), |_| Err(io::Error::other("fails")))
+        });
+        assert!(result.is_err());
+        assert_eq!(entries(dir.path()), Vec::<String>::new());
+        Outputs::atomically(|tx| {
+            tx.create_folder(&deep)?;
+            tx.stage(&deep.join("x.tsv"), |w| w.write_all(b"x"))
+        })
+        .unwrap();
+        assert_eq!(fs::read(deep.join("x.tsv")).unwrap(), b"x");
     }
 
     #[test]

@@ -1397,7 +1397,7 @@ impl PaperLab {
         self.opm.iter().map(|c| c.gain * sd).collect()
     }
 
-    /// Writes the dataset into `dir` (created if needed): `mapping.tsv`; `responses.tsv` (+`_sd`) and
+    /// Writes the dataset into `dir` (created if needed), all files or none: `mapping.tsv`; `responses.tsv` (+`_sd`) and
     /// `channels.tsv` (CAD) of the OPMs; `fluxgate_responses.tsv` (+`_sd`) and `fluxgate_channels.tsv`;
     /// `phantom.tsv`; the truths `truth.tsv` (OPMs) and `fluxgate_truth.tsv` (calibration.tsv layout)
     /// and `phantom_truth.tsv` (dipoles.tsv layout, gof 1); `config.toml`; and, when `excitations`
@@ -1410,18 +1410,10 @@ impl PaperLab {
         dir: &Path,
         excitations: Option<&Excitations>,
     ) -> Result<(), Error> {
-        let created = !dir.exists();
-        std::fs::create_dir_all(dir)
-            .map_err(|e| FileError::from_io(dir, "create the folder", &e))?;
         let mut tx = Outputs::new();
-        let result = self
-            .stage_dataset(&mut tx, dir, excitations)
-            .and_then(|()| Ok(tx.commit()?));
-        if result.is_err() && created {
-            // Only removes the folder if nothing else is in it.
-            let _ = std::fs::remove_dir(dir);
-        }
-        result
+        tx.create_folder(dir)?;
+        self.stage_dataset(&mut tx, dir, excitations)?;
+        Ok(tx.commit()?)
     }
 
     /// Stages the files of [`write_dataset`](Self::write_dataset) into `dir` (which must exist) in the
