@@ -95,7 +95,7 @@ fn check_outputs(outputs: &[&Path], inputs: &[&Path]) -> Result<()> {
 
 /// Commits the outputs staged in `tx`, after checking that none of the files it writes or removes
 /// (sidecars included) is one of the `inputs`; otherwise nothing is written.
-fn commit(tx: io::Outputs, inputs: &[&Path]) -> Result<()> {
+pub(crate) fn commit(tx: io::Outputs, inputs: &[&Path]) -> Result<()> {
     let staged: Vec<&Path> = tx.paths().collect();
     check_outputs(&staged, inputs)?;
     tx.commit()?;

@@ -2,7 +2,7 @@
 //! report. Glue over the library: every number comes from `coilcal::…`, nothing is computed here
 //! that the commands would not compute.
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use anyhow::{Context, Result};
 use coilcal::calibrate::{
@@ -128,8 +128,12 @@ fn to3(v: &coilcal::Vec3) -> [f64; 3] {
 pub fn demo(args: DemoArgs) -> Result<()> {
     let started = std::time::Instant::now();
     let out = args.output;
-    std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
+    let inputs: Vec<&Path> = args.config.into_iter().collect();
+    crate::commands::check_dataset_folder(out, &inputs)?;
     let config = load_config(args.config, args.seed)?;
+    // Every file of the demo is staged here and committed at the end: all of them or none.
+    let mut tx = io::Outputs::new();
+    tx.create_folder(out)?;
     let bar = ProgressBar::new(8);
     bar.set_style(
         ProgressStyle::with_template("{spinner} [{elapsed_precise}] {bar:30} {pos}/{len} {msg}")
@@ -151,7 +155,7 @@ pub fn demo(args: DemoArgs) -> Result<()> {
             origin: None,
         },
     )?;
-    io::write_model(&out.join("model.json"), &model.to_file(&fit))?;
+    tx.stage_model(&out.join("model.json"), &model.to_file(&fit))?;
 
     // 2. Excitations (Eq. 7): 12.5 nT for the fluxgate, the same patterns scaled to 0.5 nT for the OPMs.
     step("designing excitations");
@@ -169,8 +173,8 @@ pub fn demo(args: DemoArgs) -> Result<()> {
     )?;
     let exc_fg = design.excitations(&model.coils, 1.0);
     let exc_opm = design.excitations(&model.coils, config.opm.drive_peak / peak_fg);
-    io::write_excitations(&out.join("excitations_fluxgate.tsv"), &exc_fg)?;
-    io::write_excitations(&out.join("excitations.tsv"), &exc_opm)?;
+    tx.stage_excitations(&out.join("excitations_fluxgate.tsv"), &exc_fg)?;
+    tx.stage_excitations(&out.join("excitations.tsv"), &exc_opm)?;
     let is_designed = |name: &str| name.starts_with("vsh_");
 
     // 3. Fluxgate validation in three stages (paper Fig. 4).
@@ -214,7 +218,7 @@ pub fn demo(args: DemoArgs) -> Result<()> {
             compare::compare(&records(results), &fg_truth, Alignment::None)?,
         ));
     }
-    write_calibration(&out.join("fluxgate_calibration.tsv"), &last)?;
+    stage_calibration(&mut tx, &out.join("fluxgate_calibration.tsv"), &last)?;
 
     // 4. OPM calibration, joint and separate, against the CAD (rigid alignment, paper Sec. 3.4).
     step("calibrating the OPM array");
@@ -235,8 +239,8 @@ pub fn demo(args: DemoArgs) -> Result<()> {
         &separate,
         &robust,
     );
-    write_calibration(&out.join("calibration.tsv"), &joint.results)?;
-    write_calibration(&out.join("calibration_separate.tsv"), &sep.results)?;
+    stage_calibration(&mut tx, &out.join("calibration.tsv"), &joint.results)?;
+    stage_calibration(&mut tx, &out.join("calibration_separate.tsv"), &sep.results)?;
     let cad: Vec<Record> = lab
         .opm_cad
         .iter()
@@ -332,8 +336,8 @@ pub fn demo(args: DemoArgs) -> Result<()> {
     };
     let dip_cal = localize(&geometry_cal)?;
     let dip_cad = localize(&geometry_cad)?;
-    io::write_dipoles(&out.join("dipoles.tsv"), &dip_cal)?;
-    io::write_dipoles(&out.join("dipoles_cad.tsv"), &dip_cad)?;
+    tx.stage_dipoles(&out.join("dipoles.tsv"), &dip_cal)?;
+    tx.stage_dipoles(&out.join("dipoles_cad.tsv"), &dip_cad)?;
     let dip_records = |rows: &[io::DipoleRow]| -> Vec<Record> {
         rows.iter()
             .map(|d| Record {
@@ -360,11 +364,13 @@ pub fn demo(args: DemoArgs) -> Result<()> {
 
     // 6. The dataset itself, for the individual commands.
     step("writing the dataset");
-    lab.write_dataset(&out.join("dataset"), Some(&exc_opm))?;
+    let dataset = out.join("dataset");
+    tx.create_folder(&dataset)?;
+    lab.stage_dataset(&mut tx, &dataset, Some(&exc_opm))?;
 
     // 7. Figures.
     step("drawing figures");
-    let mut figs: Vec<(PathBuf, String)> = Vec::new();
+    let mut figs: Vec<(figures::Drawn, String)> = Vec::new();
     let radius = model.reference_radius;
     let spectra: Vec<Vec<f64>> = (0..model.coils.len())
         .map(|c| ball_spectrum(model.coefficients.column(c).as_slice(), radius))
@@ -379,6 +385,7 @@ pub fn demo(args: DemoArgs) -> Result<()> {
         })
         .collect();
     let f2 = figures::fig2_models(
+        &mut tx,
         out,
         &figures::Fig2 {
             coil: model.coils[0].clone(),
@@ -408,6 +415,7 @@ pub fn demo(args: DemoArgs) -> Result<()> {
         })
     };
     let f3p = figures::fig3_currents(
+        &mut tx,
         out,
         &figures::Fig3 {
             coils: model.coils.clone(),
@@ -418,6 +426,7 @@ pub fn demo(args: DemoArgs) -> Result<()> {
     )?;
     figs.push((f3p[1].clone(), format!("Coil currents (Eq. 7) for a homogeneous field and a transverse gradient at {:.1} nT peak, and the spectra of the fields they make (paper Fig. 3).", peak_fg * 1e9)));
     let f4 = figures::fig4_stages(
+        &mut tx,
         out,
         &stage_cmp
             .iter()
@@ -436,6 +445,7 @@ pub fn demo(args: DemoArgs) -> Result<()> {
             .collect()
     };
     let f5 = figures::fig5_sensors(
+        &mut tx,
         out,
         &figures::Fig5 {
             joint: ch3(&joint.results),
@@ -468,6 +478,7 @@ pub fn demo(args: DemoArgs) -> Result<()> {
             .collect()
     };
     let f6 = figures::fig6_phantom(
+        &mut tx,
         out,
         &figures::Fig6 {
             truth: lab
@@ -626,12 +637,14 @@ pub fn demo(args: DemoArgs) -> Result<()> {
     );
     let report = out.join("report.html");
     html::write_report(
+        &mut tx,
         &report,
         "coilcal demo",
         &intro,
         &[summary, stage_table, coil_table, exc_table],
         &figs,
     )?;
+    crate::commands::commit(tx, &inputs)?;
     crate::out!(
         "\nwrote {} with the figures (PNG and SVG) and the dataset in {} ({:.1} s)",
         report.display(),
@@ -641,11 +654,11 @@ pub fn demo(args: DemoArgs) -> Result<()> {
     Ok(())
 }
 
-fn write_calibration(path: &Path, results: &[ChannelResult]) -> Result<()> {
+fn stage_calibration(tx: &mut io::Outputs, path: &Path, results: &[ChannelResult]) -> Result<()> {
     let rows: Vec<io::CalibrationRow> = results
         .iter()
         .map(crate::commands::calibration_row)
         .collect();
-    io::write_calibration(path, &rows)?;
+    tx.stage_calibration(path, &rows)?;
     Ok(())
 }

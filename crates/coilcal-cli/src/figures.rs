@@ -8,6 +8,8 @@
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 
+use coilcal::io::Outputs;
+
 use anyhow::{anyhow, Context, Result};
 use plotters::coord::types::RangedCoordf64;
 use plotters::coord::Shift;
@@ -109,35 +111,35 @@ pub struct Fig6 {
 
 /// "fig2_vsh_models": VSH spectrum of one coil, the mean spectrum over the
 /// coils, and the normalized RMS error of the fit per coil.
-pub fn fig2_models(dir: &Path, f: &Fig2) -> Result<Vec<PathBuf>> {
-    render(dir, "fig2_vsh_models", (W, H), f)
+pub fn fig2_models(tx: &mut Outputs, dir: &Path, f: &Fig2) -> Result<Vec<Drawn>> {
+    render(tx, dir, "fig2_vsh_models", (W, H), f)
 }
 
 /// "fig3_excitations": coil currents (mA) and the resulting VSH spectrum, with
 /// the wanted component marked, for the homogeneous and the gradient field.
-pub fn fig3_currents(dir: &Path, f: &Fig3) -> Result<Vec<PathBuf>> {
-    render(dir, "fig3_excitations", (W, H), f)
+pub fn fig3_currents(tx: &mut Outputs, dir: &Path, f: &Fig3) -> Result<Vec<Drawn>> {
+    render(tx, dir, "fig3_excitations", (W, H), f)
 }
 
 /// "fig4_fluxgate_stages": histograms of gain (%), orientation (°) and
 /// position (mm) errors, one column per estimation stage, dashed line at the mean.
-pub fn fig4_stages(dir: &Path, stages: &[StageErrors]) -> Result<Vec<PathBuf>> {
+pub fn fig4_stages(tx: &mut Outputs, dir: &Path, stages: &[StageErrors]) -> Result<Vec<Drawn>> {
     let width = W.max(320 * stages.len() as u32 + 80);
-    render(dir, "fig4_fluxgate_stages", (width, H), &Fig4(stages))
+    render(tx, dir, "fig4_fluxgate_stages", (width, H), &Fig4(stages))
 }
 
 /// "fig5_opm_geometry": channel positions and orientations in the x–y, x–z
 /// and y–z projections (joint fit, separate fit, CAD), and the histogram of
 /// the joint-fit-to-CAD distances.
-pub fn fig5_sensors(dir: &Path, f: &Fig5) -> Result<Vec<PathBuf>> {
-    render(dir, "fig5_opm_geometry", (W, H), f)
+pub fn fig5_sensors(tx: &mut Outputs, dir: &Path, f: &Fig5) -> Result<Vec<Drawn>> {
+    render(tx, dir, "fig5_opm_geometry", (W, H), f)
 }
 
 /// "fig6_phantom": top (x–y) and side (x–z) views of the true and estimated
 /// dipoles (calibrated and CAD sensor geometry) coloured by position error,
 /// moment directions as arrows, and the histogram of the position errors.
-pub fn fig6_phantom(dir: &Path, f: &Fig6) -> Result<Vec<PathBuf>> {
-    render(dir, "fig6_phantom", (W, H), f)
+pub fn fig6_phantom(tx: &mut Outputs, dir: &Path, f: &Fig6) -> Result<Vec<Drawn>> {
+    render(tx, dir, "fig6_phantom", (W, H), f)
 }
 
 // ---------------------------------------------------------------------------
@@ -199,30 +201,77 @@ fn ensure_fonts() -> Result<()> {
         .map_err(|e| anyhow!(e))
 }
 
-fn render<F: Figure>(dir: &Path, name: &str, size: (u32, u32), fig: &F) -> Result<Vec<PathBuf>> {
+/// A figure drawn in memory and staged in the outputs: the file it becomes and its bytes.
+#[derive(Debug, Clone)]
+pub struct Drawn {
+    /// Where the figure is written (`.png` or `.svg`).
+    pub path: PathBuf,
+    /// The encoded image.
+    pub bytes: Vec<u8>,
+}
+
+/// Draws `fig` as `dir/NAME.png` and `dir/NAME.svg` in memory and stages both in `tx`.
+fn render<F: Figure>(
+    tx: &mut Outputs,
+    dir: &Path,
+    name: &str,
+    size: (u32, u32),
+    fig: &F,
+) -> Result<Vec<Drawn>> {
     ensure_fonts()?;
-    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    tx.create_folder(dir)?;
     let png = dir.join(format!("{name}.png"));
     let svg = dir.join(format!("{name}.svg"));
+    let mut rgb = vec![0u8; 3 * size.0 as usize * size.1 as usize];
     {
-        let root = BitMapBackend::new(&png, size).into_drawing_area();
+        let root = BitMapBackend::with_buffer(&mut rgb, size).into_drawing_area();
         root.fill(&WHITE).ctx("background")?;
         fig.draw(&root)
             .with_context(|| format!("drawing {}", png.display()))?;
         root.present()
             .ctx("PNG")
-            .with_context(|| format!("writing {}", png.display()))?;
+            .with_context(|| format!("drawing {}", png.display()))?;
     }
+    let png_bytes =
+        encode_png(&rgb, size).with_context(|| format!("encoding {}", png.display()))?;
+    let mut svg_text = String::new();
     {
-        let root = SVGBackend::new(&svg, size).into_drawing_area();
+        let root = SVGBackend::with_string(&mut svg_text, size).into_drawing_area();
         root.fill(&WHITE).ctx("background")?;
         fig.draw(&root)
             .with_context(|| format!("drawing {}", svg.display()))?;
         root.present()
             .ctx("SVG")
-            .with_context(|| format!("writing {}", svg.display()))?;
+            .with_context(|| format!("drawing {}", svg.display()))?;
     }
-    Ok(vec![png, svg])
+    let drawn = vec![
+        Drawn {
+            path: png,
+            bytes: png_bytes,
+        },
+        Drawn {
+            path: svg,
+            bytes: svg_text.into_bytes(),
+        },
+    ];
+    for d in &drawn {
+        tx.stage(&d.path, |w| w.write_all(&d.bytes))?;
+    }
+    Ok(drawn)
+}
+
+/// 8-bit RGB pixels, row by row, as a PNG file.
+fn encode_png(rgb: &[u8], (w, h): (u32, u32)) -> Result<Vec<u8>> {
+    let mut out = Vec::new();
+    {
+        let mut encoder = png::Encoder::new(&mut out, w, h);
+        encoder.set_color(png::ColorType::Rgb);
+        encoder.set_depth(png::BitDepth::Eight);
+        let mut writer = encoder.write_header()?;
+        writer.write_image_data(rgb)?;
+        writer.finish()?;
+    }
+    Ok(out)
 }
 
 fn font(size: f64) -> TextStyle<'static> {
@@ -1601,18 +1650,22 @@ mod tests {
             calibrated: vec![d()],
             cad: vec![],
         };
-        let mut files = fig2_models(&dir, &f2).unwrap();
-        files.extend(fig3_currents(&dir, &f3).unwrap());
-        files.extend(fig4_stages(&dir, &[]).unwrap());
-        files.extend(fig4_stages(&dir, &[stage]).unwrap());
-        files.extend(fig5_sensors(&dir, &f5).unwrap());
-        files.extend(fig6_phantom(&dir, &f6).unwrap());
+        let tx = &mut Outputs::new();
+        let mut files = fig2_models(tx, &dir, &f2).unwrap();
+        files.extend(fig3_currents(tx, &dir, &f3).unwrap());
+        let empty_stages = fig4_stages(tx, &dir.join("empty"), &[]).unwrap();
+        assert!(empty_stages.iter().all(|f| !f.bytes.is_empty()));
+        files.extend(fig4_stages(tx, &dir, &[stage]).unwrap());
+        files.extend(fig5_sensors(tx, &dir, &f5).unwrap());
+        files.extend(fig6_phantom(tx, &dir, &f6).unwrap());
         for f in &files {
-            assert!(
-                std::fs::metadata(f).unwrap().len() > 1000,
-                "{}",
-                f.display()
-            );
+            assert!(f.bytes.len() > 1000, "{}", f.path.display());
+            assert!(!f.path.exists(), "staged, not yet written");
+        }
+        assert!(files[0].bytes.starts_with(b"\x89PNG"));
+        std::mem::take(tx).commit().unwrap();
+        for f in &files {
+            assert_eq!(std::fs::read(&f.path).unwrap(), f.bytes);
         }
         std::fs::remove_dir_all(&dir).unwrap();
     }

@@ -1,9 +1,12 @@
 //! A self-contained HTML report: tables and figures inlined in one page.
 
 use std::fmt::Write as _;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use anyhow::{bail, Context, Result};
+use coilcal::io::Outputs;
+
+use crate::figures::Drawn;
 
 /// A table of the report; cells are plain text (escaped when written).
 pub struct ReportTable {
@@ -16,11 +19,12 @@ pub struct ReportTable {
 /// a short intro paragraph, the tables, and every figure inlined (SVG text
 /// inline, PNG as a base64 data URI), each with its caption.
 pub fn write_report(
+    tx: &mut Outputs,
     path: &Path,
     title: &str,
     intro: &str,
     tables: &[ReportTable],
-    figures: &[(PathBuf, String)],
+    figures: &[(Drawn, String)],
 ) -> Result<()> {
     let mut out = String::new();
     let t = escape(title);
@@ -48,10 +52,10 @@ pub fn write_report(
     }
     out.push_str("</main>\n</body>\n</html>\n");
     if let Some(parent) = path.parent().filter(|p| !p.as_os_str().is_empty()) {
-        std::fs::create_dir_all(parent)
-            .with_context(|| format!("creating {}", parent.display()))?;
+        tx.create_folder(parent)?;
     }
-    std::fs::write(path, out).with_context(|| format!("writing {}", path.display()))
+    tx.stage(path, |w| w.write_all(out.as_bytes()))?;
+    Ok(())
 }
 
 const STYLE: &str = "body { font-family: 'DejaVu Sans', 'Helvetica Neue', Arial, sans-serif; \
@@ -101,15 +105,16 @@ fn looks_numeric(cell: &str) -> bool {
     }) && c.chars().filter(|ch| ch.is_alphabetic()).count() <= 3
 }
 
-fn inline_figure(path: &Path) -> Result<String> {
+fn inline_figure(fig: &Drawn) -> Result<String> {
+    let path = &fig.path;
     let ext = path
         .extension()
         .and_then(|e| e.to_str())
         .map(|e| e.to_ascii_lowercase());
     match ext.as_deref() {
         Some("svg") => {
-            let text = std::fs::read_to_string(path)
-                .with_context(|| format!("reading {}", path.display()))?;
+            let text = std::str::from_utf8(&fig.bytes)
+                .with_context(|| format!("{} is not UTF-8 text", path.display()))?;
             // Drop any XML prolog or doctype; keep the <svg> element.
             let start = text
                 .find("<svg")
@@ -117,8 +122,6 @@ fn inline_figure(path: &Path) -> Result<String> {
             Ok(text[start..].trim_end().to_string())
         }
         Some("png") => {
-            let bytes =
-                std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
             let alt = path
                 .file_stem()
                 .and_then(|s| s.to_str())
@@ -126,7 +129,7 @@ fn inline_figure(path: &Path) -> Result<String> {
             Ok(format!(
                 "<img alt=\"{}\" src=\"data:image/png;base64,{}\">",
                 escape(alt),
-                base64(&bytes)
+                base64(&fig.bytes)
             ))
         }
         _ => bail!(
@@ -215,23 +218,38 @@ mod tests {
     fn report_inlines_svg_and_rejects_other_files() {
         let dir = std::env::temp_dir().join(format!("coilcal-html-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
-        let svg = dir.join("f.svg");
-        std::fs::write(&svg, "<?xml version=\"1.0\"?>\n<svg width=\"1\"></svg>\n").unwrap();
+        let svg = Drawn {
+            path: dir.join("f.svg"),
+            bytes: b"<?xml version=\"1.0\"?>\n<svg width=\"1\"></svg>\n".to_vec(),
+        };
         let page = dir.join("r.html");
         let table = ReportTable {
             title: "T<1>".into(),
             header: vec!["a".into()],
             rows: vec![vec!["1.0".into()]],
         };
-        write_report(&page, "R&D", "intro", &[table], &[(svg, "cap <x>".into())]).unwrap();
+        let mut tx = Outputs::new();
+        write_report(
+            &mut tx,
+            &page,
+            "R&D",
+            "intro",
+            &[table],
+            &[(svg, "cap <x>".into())],
+        )
+        .unwrap();
+        tx.commit().unwrap();
         let html = std::fs::read_to_string(&page).unwrap();
         assert!(html.contains("<svg width=\"1\"></svg>"));
         assert!(!html.contains("<?xml"));
         assert!(html.contains("R&amp;D") && html.contains("cap &lt;x&gt;"));
         assert!(html.contains("T&lt;1&gt;"));
-        let bad = dir.join("f.txt");
-        std::fs::write(&bad, "x").unwrap();
-        assert!(write_report(&page, "R", "", &[], &[(bad, String::new())]).is_err());
+        let bad = Drawn {
+            path: dir.join("f.txt"),
+            bytes: b"x".to_vec(),
+        };
+        let mut tx = Outputs::new();
+        assert!(write_report(&mut tx, &page, "R", "", &[], &[(bad, String::new())]).is_err());
         std::fs::remove_dir_all(&dir).unwrap();
     }
 }

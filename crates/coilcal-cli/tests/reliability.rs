@@ -2090,3 +2090,35 @@ fn sigint_or_sigterm_while_writing_leaves_no_temporary_file() {
         "no run was interrupted while writing ({finished_anyway} finished first); make the output bigger"
     );
 }
+
+#[test]
+fn demo_writes_all_its_files_or_none_and_never_over_its_config() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    coilcal(d, ["demo", "-o", "out"]).assert_ok();
+    let (top, dataset) = (snapshot(&d.join("out")), snapshot(&d.join("out/dataset")));
+    assert!(top.iter().any(|(n, _)| n == "report.html"));
+    assert!(top.iter().any(|(n, _)| n == "fig6_phantom.png"));
+    // The config inside the folder the demo rewrites: refused after the run, nothing replaced.
+    let run = coilcal(
+        d,
+        [
+            "demo",
+            "--config",
+            "out/dataset/config.toml",
+            "--seed",
+            "5",
+            "-o",
+            "out",
+        ],
+    );
+    run.assert_code(2)
+        .assert_stderr_has(&["config.toml", "input"]);
+    assert_unchanged(&d.join("out"), &top, &run.context());
+    assert_unchanged(&d.join("out/dataset"), &dataset, &run.context());
+    assert!(temporaries_under(d).is_empty());
+    // An output that is a file is bad input, and the file is kept.
+    std::fs::write(d.join("file"), b"keep").unwrap();
+    coilcal(d, ["demo", "-o", "file"]).assert_code(2);
+    assert_eq!(std::fs::read(d.join("file")).unwrap(), b"keep");
+}
