@@ -126,6 +126,18 @@ fn resolve(path: &Path) -> Result<Destination, FileError> {
         }
         match fs::symlink_metadata(&p) {
             Ok(m) if m.file_type().is_symlink() => {
+                // What the link reaches, as the kernel resolves it (this also handles links such as
+                // /dev/stdout -> /proc/self/fd/1 -> `pipe:[N]`, whose text is not a path).
+                match fs::metadata(&p) {
+                    Ok(t) if t.is_file() => {
+                        let target = fs::canonicalize(&p)
+                            .map_err(|e| FileError::from_io(path, "write", &e))?;
+                        return Ok(Destination::Regular(target));
+                    }
+                    Ok(t) if !t.is_dir() => return Ok(Destination::Special(p)),
+                    // A folder is refused below; a dangling link is followed by hand.
+                    _ => {}
+                }
                 let target =
                     fs::read_link(&p).map_err(|e| FileError::from_io(path, "write", &e))?;
                 p = match p.parent() {
