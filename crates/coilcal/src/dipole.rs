@@ -18,21 +18,22 @@
 //! best moment solves the 3×3 normal equations AᵀA m = Aᵀy (Cholesky), and the explained fraction
 //! of the data is gof(r₀) = (Aᵀy)·m / ‖y‖² = 1 − ‖y − A m‖²/‖y‖².
 //!
-//! # Position: grid search, then Levenberg–Marquardt
+//! # Position: grid search, then Levenberg–Marquardt from every basin
 //!
 //! 1. **Grid.** The search region ([`SearchRegion`]; by default the bounding box of the used
 //!    sensors grown by 5 cm on every side) carries a lattice of step [`DipoleParams::spacing`]
 //!    (default 5 mm). Points closer than [`DipoleParams::min_sensor_distance`] to a sensor are
-//!    skipped (the model is singular there). The lattice point of largest gof(r₀) wins. To keep this
-//!    fast the search is coarse-to-fine: gof is first evaluated on the lattice of step
-//!    [`DipoleParams::coarse_spacing`] (default 2 cm), and then on every fine lattice point within
-//!    ± half a coarse step, per axis, of each of the [`COARSE_CANDIDATES`] best coarse points; each
-//!    of these refined candidates starts an LM fit (step 2) and the best final fit wins. Several
-//!    starts, because the landscape has more than one basin: a planar array of tangential channels
-//!    fits a mirror dipole on the other side of the array nearly as well, and the best coarse point
-//!    is not always in the right basin. With `coarse_spacing ≤ spacing` the whole fine lattice is
-//!    searched and its best point is the one start.
-//! 2. **Joint fit.** From the grid point and its moment, LM minimises Σ_i (y_i − ŷ_i)² over the six
+//!    skipped (the model is singular there). gof is first evaluated on the lattice of step
+//!    [`DipoleParams::coarse_spacing`] (default 2 cm). The landscape has more than one basin (a
+//!    planar array of tangential channels fits a mirror dipole on the other side of the array
+//!    nearly as well, and a coarse lattice samples a deep, narrow basin worse than a wide, shallow
+//!    one), so the starts are the coarse lattice's *local maxima* (no better point among the 26
+//!    neighbours), best first, at most [`MAX_STARTS`] of them, not simply its best points (which
+//!    are neighbours in one basin). Each is refined to the best fine-lattice point within ± half a
+//!    coarse step per axis and then climbed to a local maximum of the fine lattice. With
+//!    `coarse_spacing ≤ spacing` the whole fine lattice is searched and its local maxima are the
+//!    starts.
+//! 2. **Joint fit.** From each start and its moment, LM minimises Σ_i (y_i − ŷ_i)² over the six
 //!    parameters (r₀, m) with the analytic Jacobian
 //!
 //!    ```text
@@ -42,7 +43,37 @@
 //!
 //!    i.e. moving the dipole is moving every field point the other way. The solver works in scaled
 //!    parameters r₀ = r_start + L p_r (L = 1 cm) and m = |m_start| p_m, with residuals divided by
-//!    ‖y‖, so that all are O(1).
+//!    ‖y‖, so that all are O(1). One more start is the mirror image of the best fit through the
+//!    plane of the sensors (principal axes of their positions), position and moment reflected, so
+//!    that the mirror basin is always examined.
+//! 3. **The region bounds the result.** A fit that leaves the region is redone with the position
+//!    constrained to the box by the transform r₀,k = c_k + h_k sin p_k (c the box centre, h its
+//!    half-widths; the bound transform of MINUIT), so every result lies in the region. A result
+//!    within [`BOUNDARY_TOLERANCE`] of a face is flagged ([`DipoleFit::at_region_boundary`]): the
+//!    data would fit better outside, and the region, not the data, placed the source.
+//! 4. **Distinct candidates.** Fits closer than [`CANDIDATE_SEPARATION`] are one candidate (the
+//!    best kept). The best candidate by gof is the answer unless others tie with it (next section).
+//!
+//! # Mirror ambiguity and the side rule
+//!
+//! For channels in one plane measuring tangential components the ambiguity is exact: with P the
+//! reflection through the plane, a dipole (P r₀, P m) gives the field P B at every point of the
+//! plane, whose tangential components are those of B. A curved array breaks the tie only weakly,
+//! and noise or a calibration error can undo that. Another candidate *ties* with the best when its
+//! residual sum of squares is at most [`DipoleParams::ambiguity_ratio`] (default 2) times the best
+//! one's: 2 is about the 99 % point of the F(40, 40) distribution of the ratio of two residual sums
+//! of squares of equally good fits, so the data cannot tell them apart. Among tied candidates,
+//! [`DipoleParams::side`] chooses — never the noise:
+//!
+//! - [`Side::Head`] (default): the candidate nearest the centre of the sphere fitted to the used
+//!   sensor positions ([`array_centre_of_curvature`], the head an array is wrapped around, i.e. on
+//!   its concave side). If the array is too flat to say, a tie is an [`Error::Unidentifiable`] that
+//!   names both candidates and asks for a direction;
+//! - [`Side::Away`]: the candidate farthest from that centre;
+//! - [`Side::Toward`]`(d)`: the candidate farthest along d;
+//! - [`Side::BestFit`]: the larger gof, however small the difference.
+//!
+//! The other tied candidates are reported in [`DipoleFit::rivals`].
 //!
 //! # Uncertainty
 //!
@@ -54,7 +85,9 @@
 //! # Channels used
 //!
 //! A channel enters the fit when [`DipoleParams::mask`] keeps it (all do without a mask) and its
-//! datum is finite (NaN marks a missing or rejected reading). At least six channels must remain.
+//! datum is finite (NaN marks a missing or rejected reading). At least six channels must remain;
+//! with exactly six the fit has no degrees of freedom ([`DipoleFit::dof`] = 0): it reproduces any
+//! data, so its gof of 1 says nothing.
 
 use std::f64::consts::PI;
 
@@ -119,6 +152,20 @@ pub enum SearchRegion {
     },
 }
 
+/// Which of several tied candidates (module docs, "Mirror ambiguity and the side rule") is reported.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Side {
+    /// The candidate nearest the centre of the sphere fitted to the used sensor positions (the
+    /// array's concave side, where the head is); an error on a tie if the array is too flat to say.
+    Head,
+    /// The candidate farthest from that centre (the convex side).
+    Away,
+    /// The candidate farthest along this direction (any length but zero).
+    Toward(Vec3),
+    /// The candidate of larger gof, however small the difference.
+    BestFit,
+}
+
 /// Options of [`localize`] and [`grid_search`].
 #[derive(Debug, Clone, PartialEq)]
 pub struct DipoleParams {
@@ -140,6 +187,11 @@ pub struct DipoleParams {
     pub tolerance: f64,
     /// LM's most residual evaluations per parameter (default 100).
     pub patience: usize,
+    /// Candidates whose residual sum of squares is at most this times the best one's tie with it
+    /// (default 2, ≥ 1; module docs).
+    pub ambiguity_ratio: f64,
+    /// Which tied candidate is reported (default [`Side::Head`]).
+    pub side: Side,
 }
 
 impl Default for DipoleParams {
@@ -154,6 +206,8 @@ impl Default for DipoleParams {
             noise_sd: None,
             tolerance: 1e-12,
             patience: 100,
+            ambiguity_ratio: 2.0,
+            side: Side::Head,
         }
     }
 }
@@ -169,6 +223,17 @@ pub struct GridFit {
     pub gof: f64,
     /// How many lattice points were evaluated.
     pub points: usize,
+}
+
+/// A local best fit of the search (module docs, step 4).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Candidate {
+    /// Dipole position (m).
+    pub position: Vec3,
+    /// Dipole moment (A m²).
+    pub moment: Vec3,
+    /// Goodness of fit 1 − ‖y − ŷ‖²/‖y‖².
+    pub gof: f64,
 }
 
 /// The result of [`localize`].
@@ -195,6 +260,14 @@ pub struct DipoleFit {
     pub grid: GridFit,
     /// Which channels were used (mask kept them and their data are finite).
     pub used: Vec<bool>,
+    /// Degrees of freedom, used channels − 6; at 0 the fit reproduces any data and gof means nothing.
+    pub dof: usize,
+    /// Whether the result is within [`BOUNDARY_TOLERANCE`] of the search region's boundary (the
+    /// free fit would leave the region; module docs, step 3).
+    pub at_region_boundary: bool,
+    /// The other candidates that tie with the result (the mirror image, typically), best first;
+    /// empty when the data single out one. [`DipoleParams::side`] chose among them.
+    pub rivals: Vec<Candidate>,
 }
 
 /// The outputs ŷ_i = **g**_i · B_dip(r_i) (V) of `channels` for a dipole of `moment` (A m²) at
@@ -218,16 +291,23 @@ pub fn grid_search(
 ) -> Result<GridFit, Error> {
     validate(params)?;
     let prep = Prepared::new(channels, data, params.mask.as_deref())?;
-    prep.grid(params)
+    let (min, max) = prep.region(&params.region)?;
+    prep.candidates(&Packed::new(&prep), params, min, max)?
+        .into_iter()
+        .next()
+        .ok_or_else(|| Error::Numerical("dipole grid search: no candidate".into()))
 }
 
-/// Localizes one dipole from one output per channel (V): grid search, then LM (module docs).
+/// Localizes one dipole from one output per channel (V): grid search, LM from every basin, the
+/// side rule among tied candidates (module docs).
 ///
 /// # Errors
 /// - [`Error::Inconsistent`] if `data` or the mask do not have one entry per channel;
 /// - [`Error::InvalidOption`] for option values out of range or a used channel with a non-finite
 ///   position or gain or a zero axis;
 /// - [`Error::NotEnoughData`] if fewer than 6 channels are usable or all their data are zero;
+/// - [`Error::Unidentifiable`] if candidates tie and [`Side::Head`] cannot tell the head side of a
+///   flat array (the message names the candidates);
 /// - [`Error::Numerical`] if no lattice point is admissible, the fit becomes non-finite, or its gof
 ///   is below [`DipoleParams::min_gof`] (the message gives the fit).
 pub fn localize(
@@ -237,42 +317,78 @@ pub fn localize(
 ) -> Result<DipoleFit, Error> {
     validate(params)?;
     let prep = Prepared::new(channels, data, params.mask.as_deref())?;
-    let candidates = prep.candidates(params)?;
-    // LM from every candidate; the best final fit wins.
-    let mut best: Option<(
-        DipoleProblem,
-        levenberg_marquardt::MinimizationReport<f64>,
-        GridFit,
-    )> = None;
-    for grid in candidates {
-        let problem = DipoleProblem::from_parts(
-            prep.pos.clone(),
-            prep.gn.clone(),
-            prep.y.clone(),
-            grid.position,
-            grid.moment,
-        );
-        let (problem, report) = solver(params.tolerance, params.patience).minimize(problem);
-        let r = problem.residual_norm();
-        if r.is_finite() && best.as_ref().is_none_or(|b| r < b.0.residual_norm()) {
-            best = Some((problem, report, grid));
+    let (min, max) = prep.region(&params.region)?;
+    let packed = Packed::new(&prep);
+    let starts = prep.candidates(&packed, params, min, max)?;
+    let mut fits: Vec<LocalFit> = starts
+        .iter()
+        .filter_map(|g| prep.fit_from(g, min, max, params))
+        .collect();
+    // The mirror image of the best fit through the sensors' plane: one more start.
+    if let (Some(best), Some((centroid, normal))) = (
+        fits.iter().min_by(|a, b| a.residual.total_cmp(&b.residual)),
+        plane(&prep.pos),
+    ) {
+        let reflect = |v: Vec3| v - normal * (2.0 * normal.dot(&v));
+        let p = (centroid + reflect(best.position - centroid))
+            .sup(&min)
+            .inf(&max);
+        let min_d2 = params.min_sensor_distance.powi(2);
+        if let Some((e, m)) = packed.linear_fit(&p, min_d2) {
+            let grid = GridFit {
+                position: p,
+                moment: m / MU0_4PI,
+                gof: e / prep.y_norm2(),
+                points: best.grid.points,
+            };
+            fits.extend(prep.fit_from(&grid, min, max, params));
         }
     }
-    let Some((problem, report, grid)) = best else {
+    // Distinct candidates, best first.
+    fits.sort_by(|a, b| a.residual.total_cmp(&b.residual));
+    let mut distinct: Vec<LocalFit> = Vec::new();
+    for f in fits {
+        if distinct
+            .iter()
+            .all(|d| (d.position - f.position).norm() > CANDIDATE_SEPARATION)
+        {
+            distinct.push(f);
+        }
+    }
+    if distinct.is_empty() {
         return Err(Error::Numerical(
             "dipole fit: LM ended at a non-finite point from every start; check the channel geometry".into(),
         ));
+    }
+    let y2 = prep.y_norm2();
+    let gof = |f: &LocalFit| 1.0 - f.residual * f.residual / y2;
+    let best_r2 = distinct[0].residual.powi(2);
+    let tied = distinct
+        .iter()
+        .take_while(|f| f.residual.powi(2) <= params.ambiguity_ratio * best_r2)
+        .count();
+    let chosen = if tied > 1 {
+        choose_side(params.side, &prep.pos, &distinct[..tied], &gof)?
+    } else {
+        0
     };
-    let converged = converged(&report.termination);
-    let position = problem.position();
-    let moment = problem.moment();
-    let residual = problem.residual_norm();
-    let gof = 1.0 - (residual / problem.y_norm).powi(2);
+    let rivals: Vec<Candidate> = distinct[..tied]
+        .iter()
+        .enumerate()
+        .filter(|(i, _)| *i != chosen)
+        .map(|(_, f)| Candidate {
+            position: f.position,
+            moment: f.moment,
+            gof: gof(f),
+        })
+        .collect();
+    let fit = distinct.swap_remove(chosen);
+    let (position, moment, residual) = (fit.position, fit.moment, fit.residual);
+    let gof = gof(&fit);
     if !(gof.is_finite() && position.iter().chain(moment.iter()).all(|v| v.is_finite())) {
-        return Err(Error::Numerical(format!(
-            "dipole fit: LM ended at a non-finite point ({:?}); check the channel geometry",
-            report.termination
-        )));
+        return Err(Error::Numerical(
+            "dipole fit: LM ended at a non-finite point; check the channel geometry".into(),
+        ));
     }
     if gof < params.min_gof {
         return Err(Error::Numerical(format!(
@@ -281,22 +397,153 @@ pub fn localize(
             params.min_gof, position.x, position.y, position.z
         )));
     }
-    let covariance = problem.covariance(params.noise_sd);
+    let covariance = DipoleProblem::from_parts(
+        prep.pos.clone(),
+        prep.gn.clone(),
+        prep.y.clone(),
+        position,
+        moment,
+    )
+    .covariance(params.noise_sd);
     let sd_position = covariance
         .as_ref()
         .map(|c| ((c[(0, 0)] + c[(1, 1)] + c[(2, 2)]) / 3.0).sqrt());
+    let at_region_boundary = (0..3).any(|k| {
+        position[k] - min[k] < BOUNDARY_TOLERANCE || max[k] - position[k] < BOUNDARY_TOLERANCE
+    });
     Ok(DipoleFit {
         position,
         moment,
         gof,
         residual,
-        evaluations: report.number_of_evaluations,
-        converged,
+        evaluations: fit.evaluations,
+        converged: fit.converged,
         covariance,
         sd_position,
-        grid,
+        grid: fit.grid,
+        dof: prep.y.len() - 6,
         used: prep.used,
+        at_region_boundary,
+        rivals,
     })
+}
+
+/// Fits closer than this are one candidate (m).
+pub const CANDIDATE_SEPARATION: f64 = 0.01;
+
+/// A result closer than this to a face of the search region is flagged as on its boundary (m).
+pub const BOUNDARY_TOLERANCE: f64 = 1e-4;
+
+/// One LM fit from one start (module docs, steps 2–3).
+struct LocalFit {
+    position: Vec3,
+    moment: Vec3,
+    residual: f64,
+    evaluations: usize,
+    converged: bool,
+    grid: GridFit,
+}
+
+/// The index in `tied` (best first) of the candidate `side` picks (module docs).
+fn choose_side(
+    side: Side,
+    positions: &[Vec3],
+    tied: &[LocalFit],
+    gof: &dyn Fn(&LocalFit) -> f64,
+) -> Result<usize, Error> {
+    let argmax = |score: &dyn Fn(&Vec3) -> f64| {
+        (0..tied.len())
+            .max_by(|&a, &b| score(&tied[a].position).total_cmp(&score(&tied[b].position)))
+            .unwrap_or(0)
+    };
+    match side {
+        Side::BestFit => Ok(0),
+        Side::Toward(d) => Ok(argmax(&|p| p.dot(&d))),
+        Side::Head | Side::Away => {
+            let Some(c) = array_centre_of_curvature(positions) else {
+                let list: Vec<String> = tied
+                    .iter()
+                    .map(|f| {
+                        format!(
+                            "({:.4}, {:.4}, {:.4}) m gof {:.4}",
+                            f.position.x,
+                            f.position.y,
+                            f.position.z,
+                            gof(f)
+                        )
+                    })
+                    .collect();
+                return Err(Error::Unidentifiable(format!(
+                    "dipole: the data fit equally well at {} (mirror images through the array), \
+                     and the array is too flat to tell its head side; give the side as a direction",
+                    list.join(" and ")
+                )));
+            };
+            let sign = if side == Side::Head { -1.0 } else { 1.0 };
+            Ok(argmax(&|p| sign * (p - c).norm()))
+        }
+    }
+}
+
+/// The plane of `points` by principal axes: their centroid and the unit normal (the axis of least
+/// spread); `None` for fewer than 3 points or non-finite values.
+fn plane(points: &[Vec3]) -> Option<(Vec3, Vec3)> {
+    if points.len() < 3 {
+        return None;
+    }
+    let c = points.iter().sum::<Vec3>() / points.len() as f64;
+    let cov = points
+        .iter()
+        .map(|p| (p - c) * (p - c).transpose())
+        .sum::<Mat3>();
+    let eig = cov.try_symmetric_eigen(1e-12, 100)?;
+    let k = eig.eigenvalues.imin();
+    let n: Vec3 = eig.eigenvectors.column(k).into();
+    (n.iter().chain(c.iter()).all(|v| v.is_finite())).then_some((c, n.normalize()))
+}
+
+/// Least curvature sag an array must show for [`array_centre_of_curvature`] to trust it (m).
+pub const MIN_ARRAY_SAG: f64 = 1e-4;
+
+/// The centre of the sphere fitted to `points` (sensor positions, m): the head an array is wrapped
+/// around is on this side. `None` when the array is too flat to say: its sag over its extent
+/// (R − √(R² − ρ²), ρ the largest distance from the centroid, capped at R) is below
+/// [`MIN_ARRAY_SAG`] or below 4 times the RMS distance of the points from the sphere.
+///
+/// The fit is linear: |p|² = 2 c·p + k in coordinates about the centroid, R² = k + |c|².
+pub fn array_centre_of_curvature(points: &[Vec3]) -> Option<Vec3> {
+    if points.len() < 4 {
+        return None;
+    }
+    let centroid = points.iter().sum::<Vec3>() / points.len() as f64;
+    let mut ata = nalgebra::Matrix4::<f64>::zeros();
+    let mut atb = nalgebra::Vector4::<f64>::zeros();
+    for p in points {
+        let q = p - centroid;
+        let row = nalgebra::Vector4::new(2.0 * q.x, 2.0 * q.y, 2.0 * q.z, 1.0);
+        ata += row * row.transpose();
+        atb += row * q.norm_squared();
+    }
+    let sol = ata.cholesky()?.solve(&atb);
+    let c = Vec3::new(sol[0], sol[1], sol[2]);
+    let r2 = sol[3] + c.norm_squared();
+    if !(r2.is_finite() && r2 > 0.0) {
+        return None;
+    }
+    let r = r2.sqrt();
+    let rho = points
+        .iter()
+        .map(|p| (p - centroid).norm())
+        .fold(0.0, f64::max)
+        .min(r);
+    let sag = r - (r2 - rho * rho).max(0.0).sqrt();
+    let rms = (points
+        .iter()
+        .map(|p| ((p - centroid - c).norm() - r).powi(2))
+        .sum::<f64>()
+        / points.len() as f64)
+        .sqrt();
+    (sag >= MIN_ARRAY_SAG && sag > 4.0 * rms).then_some(centroid + c)
 }
 
 /// Checks the option values.
@@ -333,6 +580,20 @@ fn validate(p: &DipoleParams) -> Result<(), Error> {
     }
     if p.patience == 0 {
         return bad("patience must be at least 1".into());
+    }
+    if !(p.ambiguity_ratio.is_finite() && p.ambiguity_ratio >= 1.0) {
+        return bad(format!(
+            "ambiguity_ratio {} must be finite and at least 1",
+            p.ambiguity_ratio
+        ));
+    }
+    if let Side::Toward(d) = p.side {
+        if !(d.iter().all(|v| v.is_finite()) && d.norm() > 0.0) {
+            return bad(format!(
+                "side direction {:?} must be finite and not zero",
+                d.as_slice()
+            ));
+        }
     }
     match p.region {
         SearchRegion::SensorBox { margin } if !margin.is_finite() => {
@@ -442,63 +703,144 @@ impl Prepared {
         Ok((min, max))
     }
 
-    /// Step 1 of the module docs.
-    fn grid(&self, params: &DipoleParams) -> Result<GridFit, Error> {
-        self.candidates(params)?
-            .into_iter()
-            .next()
-            .ok_or_else(|| Error::Numerical("dipole grid search: no candidate".into()))
+    /// LM from the grid point `g` (module docs, step 2), redone bounded to [`min`, `max`] if it
+    /// leaves the region (step 3); `None` if LM ends at a non-finite point.
+    fn fit_from(
+        &self,
+        g: &GridFit,
+        min: Vec3,
+        max: Vec3,
+        params: &DipoleParams,
+    ) -> Option<LocalFit> {
+        let run = |bounds: Option<(Vec3, Vec3)>| {
+            let mut problem = DipoleProblem::from_parts(
+                self.pos.clone(),
+                self.gn.clone(),
+                self.y.clone(),
+                g.position,
+                g.moment,
+            );
+            if let Some((lo, hi)) = bounds {
+                problem.bound(lo, hi);
+            }
+            let (problem, report) = solver(params.tolerance, params.patience).minimize(problem);
+            let position = problem.position();
+            let residual = problem.residual_norm();
+            let finite = residual.is_finite()
+                && position
+                    .iter()
+                    .chain(problem.moment().iter())
+                    .all(|v| v.is_finite());
+            finite.then(|| LocalFit {
+                position,
+                moment: problem.moment(),
+                residual,
+                evaluations: report.number_of_evaluations,
+                converged: converged(&report.termination),
+                grid: *g,
+            })
+        };
+        let inside = |p: &Vec3| (0..3).all(|k| min[k] <= p[k] && p[k] <= max[k]);
+        match run(None) {
+            Some(f) if inside(&f.position) => Some(f),
+            free => {
+                let bounded = run(Some((min, max)));
+                // Evaluations of both runs count.
+                bounded.map(|mut b| {
+                    b.evaluations += free.map_or(0, |f| f.evaluations);
+                    b.position = b.position.sup(&min).inf(&max);
+                    b
+                })
+            }
+        }
     }
 
-    /// The grid search's candidates, best first: the best fine-lattice point around each of the
-    /// [`COARSE_CANDIDATES`] best coarse points (or the single best point of a full fine search).
-    fn candidates(&self, params: &DipoleParams) -> Result<Vec<GridFit>, Error> {
-        let (min, max) = self.region(&params.region)?;
+    /// The grid search's starts, best first (module docs, step 1): the coarse lattice's local
+    /// maxima of gof, at most [`MAX_STARTS`], each refined on the fine lattice (or the fine
+    /// lattice's own local maxima when `coarse_spacing ≤ spacing`).
+    fn candidates(
+        &self,
+        packed: &Packed,
+        params: &DipoleParams,
+        min: Vec3,
+        max: Vec3,
+    ) -> Result<Vec<GridFit>, Error> {
         let min_d2 = params.min_sensor_distance.powi(2);
+        let y2 = self.y_norm2();
+        let full = params.coarse_spacing <= params.spacing;
         let fine = Lattice::new(min, max, params.spacing);
-        let packed = Packed::new(self);
-        let mut points = 0usize;
-        let mut found: Vec<(f64, Vec3, Vec3)> = Vec::new();
-        let mut consider = |r0: Vec3, best: &mut Option<(f64, Vec3, Vec3)>| {
-            points += 1;
-            if let Some((e, m)) = packed.linear_fit(&r0, min_d2) {
-                if best.is_none_or(|b| e > b.0) {
-                    *best = Some((e, r0, m));
-                }
-            }
-        };
-        if params.coarse_spacing <= params.spacing {
-            fine.checked_total()?;
-            let mut best = None;
-            for idx in fine.indices(fine.full()) {
-                consider(fine.point(idx), &mut best);
-            }
-            found.extend(best);
+        let coarse = if full {
+            Lattice::new(min, max, params.spacing)
         } else {
-            let coarse = Lattice::new(min, max, params.coarse_spacing);
-            coarse.checked_total()?;
-            // The best coarse points, best first.
-            let mut top: Vec<(f64, Vec3)> = Vec::with_capacity(COARSE_CANDIDATES + 1);
-            let mut coarse_points = 0usize;
-            for idx in coarse.indices(coarse.full()) {
-                let r0 = coarse.point(idx);
-                coarse_points += 1;
-                if let Some((e, _)) = packed.linear_fit(&r0, min_d2) {
-                    let at = top.iter().position(|t| e > t.0).unwrap_or(top.len());
-                    if at < COARSE_CANDIDATES {
-                        top.insert(at, (e, r0));
-                        top.truncate(COARSE_CANDIDATES);
+            Lattice::new(min, max, params.coarse_spacing)
+        };
+        let total = coarse.checked_total()?;
+        // gof on the (coarse) lattice, in the order of `indices`; −∞ where inadmissible. f32 keeps
+        // the largest allowed lattice at 200 MB; the values only rank the starts.
+        let values: Vec<f32> = coarse
+            .indices(coarse.full())
+            .map(|idx| {
+                packed
+                    .linear_fit(&coarse.point(idx), min_d2)
+                    .map_or(f32::NEG_INFINITY, |(e, _)| (e / y2) as f32)
+            })
+            .collect();
+        let mut points = total;
+        let [_, nj, nk] = coarse.count;
+        let at = |i: usize, j: usize, k: usize| (i * nj + j) * nk + k;
+        let mut maxima: Vec<(f32, [usize; 3])> = Vec::new();
+        for idx in coarse.indices(coarse.full()) {
+            let [i, j, k] = idx;
+            let v = values[at(i, j, k)];
+            if v == f32::NEG_INFINITY {
+                continue;
+            }
+            let own = at(i, j, k);
+            let is_max = coarse.indices(coarse.around_index(idx)).all(|[a, b, c]| {
+                let o = at(a, b, c);
+                let w = values[o];
+                o == own || w < v || (w == v && o > own)
+            });
+            if is_max {
+                maxima.push((v, idx));
+            }
+        }
+        maxima.sort_by(|a, b| b.0.total_cmp(&a.0));
+        maxima.truncate(MAX_STARTS);
+        let mut found: Vec<(f64, Vec3, Vec3)> = Vec::new();
+        for (_, idx) in &maxima {
+            let c = coarse.point(*idx);
+            let window = if full {
+                [[idx[0], idx[0]], [idx[1], idx[1]], [idx[2], idx[2]]]
+            } else {
+                fine.around(&c, 0.5 * params.coarse_spacing)
+            };
+            let mut best: Option<(f64, [usize; 3], Vec3)> = None;
+            let mut visit = |f: [usize; 3], best: &mut Option<(f64, [usize; 3], Vec3)>| {
+                if !full {
+                    points += 1;
+                }
+                if let Some((e, m)) = packed.linear_fit(&fine.point(f), min_d2) {
+                    if best.is_none_or(|b| e > b.0) {
+                        *best = Some((e, f, m));
+                    }
+                }
+            };
+            for f in fine.indices(window) {
+                visit(f, &mut best);
+            }
+            // Climb to a local maximum of the fine lattice (the window's best can sit on its edge).
+            if !full {
+                while let Some((_, at, _)) = best {
+                    for f in fine.indices(fine.around_index(at)) {
+                        visit(f, &mut best);
+                    }
+                    if best.is_some_and(|b| b.1 == at) {
+                        break;
                     }
                 }
             }
-            for (_, c) in &top {
-                let mut best = None;
-                for idx in fine.indices(fine.around(c, 0.5 * params.coarse_spacing)) {
-                    consider(fine.point(idx), &mut best);
-                }
-                found.extend(best);
-            }
-            points += coarse_points;
+            found.extend(best.map(|(e, f, m)| (e, fine.point(f), m)));
         }
         if found.is_empty() {
             return Err(Error::Numerical(format!(
@@ -512,16 +854,15 @@ impl Prepared {
             .map(|(explained, position, m)| GridFit {
                 position,
                 moment: m / MU0_4PI,
-                gof: explained / self.y_norm2(),
+                gof: explained / y2,
                 points,
             })
             .collect())
     }
 }
 
-/// How many coarse-lattice points the grid search refines, each then started from by LM (module
-/// docs, step 1).
-pub const COARSE_CANDIDATES: usize = 4;
+/// Most starts of LM from the grid (module docs, step 1); one more is the mirror image of the best.
+pub const MAX_STARTS: usize = 8;
 
 /// Lanes of the grid kernel (its loops over channels are written four channels at a time, which the
 /// compiler turns into SIMD code).
@@ -671,6 +1012,16 @@ impl Lattice {
         out
     }
 
+    /// Index ranges (inclusive) of `idx` and its up to 26 neighbours.
+    fn around_index(&self, idx: [usize; 3]) -> [[usize; 2]; 3] {
+        std::array::from_fn(|k| {
+            [
+                idx[k].saturating_sub(1),
+                (idx[k] + 1).min(self.count[k] - 1),
+            ]
+        })
+    }
+
     fn indices(&self, b: [[usize; 2]; 3]) -> impl Iterator<Item = [usize; 3]> {
         (b[0][0]..=b[0][1]).flat_map(move |i| {
             (b[1][0]..=b[1][1]).flat_map(move |j| (b[2][0]..=b[2][1]).map(move |k| [i, j, k]))
@@ -693,6 +1044,8 @@ pub struct DipoleProblem {
     origin: Vec3,
     moment_scale: f64,
     p: Vector6<f64>,
+    /// Box centre c and half-widths h when the position is bounded: r₀,k = c_k + h_k sin p_k.
+    bounds: Option<(Vec3, Vec3)>,
 }
 
 impl DipoleProblem {
@@ -750,12 +1103,41 @@ impl DipoleProblem {
             origin: position,
             moment_scale,
             p,
+            bounds: None,
         }
+    }
+
+    /// Bounds the position to the box [`lo`, `hi`] from now on (module docs, step 3), keeping the
+    /// current position (moved just inside the box if it is not strictly inside).
+    pub fn bound(&mut self, lo: Vec3, hi: Vec3) {
+        let start = self.position();
+        let c = (lo + hi) * 0.5;
+        let h = (hi - lo) * 0.5;
+        for k in 0..3 {
+            let u = if h[k] > 0.0 {
+                ((start[k] - c[k]) / h[k]).clamp(-1.0 + 1e-6, 1.0 - 1e-6)
+            } else {
+                0.0
+            };
+            self.p[k] = u.asin();
+        }
+        self.bounds = Some((c, h));
     }
 
     /// Current position r₀ (m).
     pub fn position(&self) -> Vec3 {
-        self.origin + self.p.fixed_rows::<3>(0) * LENGTH_SCALE
+        match self.bounds {
+            None => self.origin + self.p.fixed_rows::<3>(0) * LENGTH_SCALE,
+            Some((c, h)) => Vec3::from_fn(|k, _| c[k] + h[k] * self.p[k].sin()),
+        }
+    }
+
+    /// ∂r₀,k/∂p_k (m).
+    fn position_derivative(&self) -> Vec3 {
+        match self.bounds {
+            None => Vec3::repeat(LENGTH_SCALE),
+            Some((_, h)) => Vec3::from_fn(|k, _| h[k] * self.p[k].cos()),
+        }
     }
 
     /// Current moment m (A m²).
@@ -783,8 +1165,19 @@ impl DipoleProblem {
             .sqrt()
     }
 
-    /// Covariance of the physical (r₀, m): `noise_sd`² (JᵀJ)⁻¹, or residual-scaled when `None`.
+    /// Covariance of the physical (r₀, m): `noise_sd`² (JᵀJ)⁻¹, or residual-scaled when `None`
+    /// (of the unbounded parametrisation, whatever the bounds).
     pub fn covariance(&self, noise_sd: Option<f64>) -> Option<Matrix6<f64>> {
+        if self.bounds.is_some() {
+            return Self::from_parts(
+                self.pos.clone(),
+                self.gn.clone(),
+                self.y.clone(),
+                self.position(),
+                self.moment(),
+            )
+            .covariance(noise_sd);
+        }
         let n = self.y.len();
         let jac = self.jacobian()?;
         // In scaled form, ρ = (y − ŷ)/‖y‖, so Cov_p = s²/‖y‖² (J_ρᵀ J_ρ)⁻¹.
@@ -832,13 +1225,13 @@ impl LeastSquaresProblem<f64, Dyn, U6> for DipoleProblem {
 
     fn jacobian(&self) -> Option<OMatrix<f64, Dyn, U6>> {
         let dip = Dipole::new(self.position(), self.moment());
-        let cr = LENGTH_SCALE / self.y_norm;
+        let cr = self.position_derivative() / self.y_norm;
         let cm = -self.moment_scale / self.y_norm;
         let mut jac = OMatrix::<f64, Dyn, U6>::zeros(self.y.len());
         for (i, (p, g)) in self.pos.iter().zip(&self.gn).enumerate() {
             let (_, jf) = dip.field_and_jacobian(p);
-            // ∂ρ/∂p_r = −(L/‖y‖) ∂ŷ/∂r₀ = (L/‖y‖) Jᵀ g.
-            let dr = jf.transpose() * g * cr;
+            // ∂ρ/∂p_r = −(∂r₀/∂p_r/‖y‖) ∂ŷ/∂r₀ = (∂r₀/∂p_r/‖y‖) Jᵀ g, ∂r₀/∂p_r = L unbounded.
+            let dr = (jf.transpose() * g).component_mul(&cr);
             // ∂ρ/∂p_m = −(|m₀|/‖y‖) K g.
             let dm = kernel(&(p - dip.position)) * g * cm;
             for a in 0..3 {

@@ -5,7 +5,8 @@ use std::f64::consts::PI;
 use std::time::Instant;
 
 use coilcal::dipole::{
-    forward, grid_search, localize, DipoleParams, DipoleProblem, SearchRegion, SensorChannel,
+    array_centre_of_curvature, forward, grid_search, localize, DipoleParams, DipoleProblem,
+    SearchRegion, SensorChannel, Side,
 };
 use coilcal::sim::biot_savart::{Dipole, FieldSource};
 use coilcal::{Error, Vec3};
@@ -301,6 +302,14 @@ fn bad_inputs_are_errors() {
             region: SearchRegion::SensorBox { margin: -1.0 },
             ..DipoleParams::default()
         },
+        DipoleParams {
+            ambiguity_ratio: 0.5,
+            ..DipoleParams::default()
+        },
+        DipoleParams {
+            side: Side::Toward(Vec3::zeros()),
+            ..DipoleParams::default()
+        },
     ] {
         assert!(
             matches!(localize(&ch, &y, &bad), Err(Error::InvalidOption(_))),
@@ -340,4 +349,222 @@ fn timing_per_dipole() {
         grid * 1e3,
         evals as f64 / ys.len() as f64
     );
+}
+
+/// The paper phantom (sim::paper) with the TRUE OPM geometry: channels and per-source data.
+fn paper_phantom(
+    seed: u64,
+) -> (
+    coilcal::sim::paper::PaperLab,
+    Vec<SensorChannel>,
+    Vec<Vec<f64>>,
+) {
+    let lab = coilcal::sim::paper::PaperLab::new(&coilcal::sim::paper::PaperConfig {
+        seed,
+        ..Default::default()
+    })
+    .unwrap();
+    let chans: Vec<SensorChannel> = lab
+        .opm
+        .iter()
+        .map(|c| SensorChannel::new(c.position, c.axis, c.gain))
+        .collect();
+    let (_, _, values) = lab.phantom();
+    let ys = (0..lab.phantom.len())
+        .map(|s| values.iter().map(|v| v[s]).collect())
+        .collect();
+    (lab, chans, ys)
+}
+
+/// Regression: with the default region, 4 of 9 dipoles landed ~10 cm away on the mirror side (gof
+/// 0.96–0.99) because the 4 refined coarse points were neighbours in the mirror basin.
+#[test]
+fn paper_phantom_true_geometry_default_region_finds_the_global_best() {
+    for seed in [1u64, 2, 7] {
+        let (lab, chans, ys) = paper_phantom(seed);
+        for (src, y) in lab.phantom.iter().zip(&ys) {
+            let fit = localize(&chans, y, &DipoleParams::default()).unwrap();
+            let truth = DipoleProblem::new(&chans, y, src.position, src.moment).unwrap();
+            let y2: f64 = y.iter().map(|v| v * v).sum();
+            let truth_gof = 1.0 - truth.residual_norm().powi(2) / y2;
+            let err = (fit.position - src.position).norm();
+            assert!(
+                err < 5e-5,
+                "seed {seed} {}: {err} m, gof {}",
+                src.name,
+                fit.gof
+            );
+            assert!(
+                fit.gof >= truth_gof - 1e-12,
+                "{} < truth {truth_gof}",
+                fit.gof
+            );
+            // The curved array and the small noise single the true side out: no tie.
+            assert!(fit.rivals.is_empty(), "{:?}", fit.rivals);
+            assert!(!fit.at_region_boundary);
+        }
+    }
+}
+
+/// Channels measuring x and z on a 7 × 7 plane y = 0 of 1 cm pitch: the exact mirror case.
+fn planar_tangential() -> Vec<SensorChannel> {
+    let mut out = Vec::new();
+    for i in -3..=3 {
+        for j in -3..=3 {
+            let p = Vec3::new(i as f64 * 0.01, 0.0, j as f64 * 0.01);
+            out.push(SensorChannel::new(p, Vec3::x(), GAIN));
+            out.push(SensorChannel::new(p, Vec3::z(), GAIN));
+        }
+    }
+    out
+}
+
+#[test]
+fn mirror_tie_of_a_planar_tangential_array_is_reported_and_the_side_rule_chooses() {
+    let ch = planar_tangential();
+    let d = Dipole::new(
+        Vec3::new(0.005, -0.03, -0.004),
+        Vec3::new(2e-7, 0.5e-7, -1e-7),
+    );
+    let mirror = Vec3::new(d.position.x, -d.position.y, d.position.z);
+    let y = data(&ch, &d);
+    let with = |side| DipoleParams {
+        side,
+        ..DipoleParams::default()
+    };
+    // Below the array (−y): the truth; above it: the mirror; each names the other as its rival.
+    for (dir, want, other) in [(-1.0, d.position, mirror), (1.0, mirror, d.position)] {
+        let fit = localize(&ch, &y, &with(Side::Toward(Vec3::y() * dir))).unwrap();
+        assert!((fit.position - want).norm() < 1e-6, "{:?}", fit.position);
+        assert_eq!(fit.rivals.len(), 1, "{:?}", fit.rivals);
+        assert!((fit.rivals[0].position - other).norm() < 1e-6);
+        assert!(fit.gof > 1.0 - 1e-9 && fit.rivals[0].gof > 1.0 - 1e-9);
+    }
+    // A flat array has no head side: the tie is an error that names both candidates.
+    match localize(&ch, &y, &with(Side::Head)) {
+        Err(Error::Unidentifiable(m)) => {
+            assert!(m.contains("-0.0300") && m.contains("0.0300"), "{m}")
+        }
+        other => panic!("{other:?}"),
+    }
+    assert!(
+        array_centre_of_curvature(&ch.iter().map(|c| c.position).collect::<Vec<_>>()).is_none()
+    );
+    // BestFit reports one of the two and the other as rival.
+    let fit = localize(&ch, &y, &with(Side::BestFit)).unwrap();
+    assert_eq!(fit.rivals.len(), 1);
+}
+
+#[test]
+fn head_side_rule_picks_the_concave_side_of_a_curved_array_when_noise_ties_the_mirror() {
+    let (lab, chans, _) = paper_phantom(3);
+    let centre = array_centre_of_curvature(&chans.iter().map(|c| c.position).collect::<Vec<_>>())
+        .expect("the paper array is curved");
+    // The slots sit on a sphere of radius 0.1 m about the head centre.
+    let head = Vec3::from(lab.config.array.centre) - Vec3::y() * lab.config.array.radius;
+    assert!((centre - head).norm() < 0.01, "{centre:?} vs {head:?}");
+    let mut rng = ChaCha8Rng::seed_from_u64(11);
+    let mut ties = 0;
+    for src in &lab.phantom {
+        let d = Dipole::new(src.position, src.moment);
+        let clean = data(&chans, &d);
+        let rms = (clean.iter().map(|v| v * v).sum::<f64>() / clean.len() as f64).sqrt();
+        // Noise of 20 % of the signal RMS: the weak curvature no longer decides.
+        let y: Vec<f64> = clean
+            .iter()
+            .map(|v| v + 0.2 * rms * rng.sample::<f64, _>(StandardNormal))
+            .collect();
+        let fit = localize(&chans, &y, &DipoleParams::default()).unwrap();
+        assert!(
+            (fit.position - src.position).norm() < 0.02,
+            "{}: {:?}",
+            src.name,
+            fit.position
+        );
+        if let Some(r) = fit.rivals.first() {
+            ties += 1;
+            // The rival is on the far side of the array and farther from the head centre.
+            assert!((r.position - centre).norm() > (fit.position - centre).norm());
+            let away = localize(
+                &chans,
+                &y,
+                &DipoleParams {
+                    side: Side::Away,
+                    ..DipoleParams::default()
+                },
+            )
+            .unwrap();
+            assert!((away.position - r.position).norm() < 1e-6);
+        }
+    }
+    assert!(
+        ties >= 3,
+        "only {ties} of 9 sources tied; the test needs ties"
+    );
+}
+
+#[test]
+fn region_bounds_the_result_and_flags_the_boundary() {
+    let ch = helmet();
+    let mut rng = ChaCha8Rng::seed_from_u64(12);
+    let d = sources(&mut rng, 1)[0];
+    let y = data(&ch, &d);
+    // A box that stops 1 cm short of the source in z.
+    let top = d.position.z - 0.01;
+    let (min, max) = (Vec3::new(-0.1, -0.1, -0.05), Vec3::new(0.1, 0.1, top));
+    let fit = localize(
+        &ch,
+        &y,
+        &DipoleParams {
+            region: SearchRegion::Box { min, max },
+            ..DipoleParams::default()
+        },
+    )
+    .unwrap();
+    assert!(
+        (0..3).all(|k| min[k] <= fit.position[k] && fit.position[k] <= max[k]),
+        "{:?}",
+        fit.position
+    );
+    assert!(fit.at_region_boundary);
+    assert!((fit.position.z - top).abs() < 1e-4, "{:?}", fit.position);
+    assert!(fit.gof < 1.0 - 1e-6);
+    // The free fit, in a region that holds the source, is not flagged.
+    let free = localize(&ch, &y, &DipoleParams::default()).unwrap();
+    assert!(!free.at_region_boundary && (free.position - d.position).norm() < 1e-9);
+}
+
+#[test]
+fn six_channels_give_zero_dof_and_no_uncertainty() {
+    let ch = helmet();
+    let mut rng = ChaCha8Rng::seed_from_u64(13);
+    let d = sources(&mut rng, 1)[0];
+    let y = data(&ch, &d);
+    let mut mask = vec![false; ch.len()];
+    for i in [0, 9, 17, 26, 35, 47] {
+        mask[i] = true;
+    }
+    let fit = localize(
+        &ch,
+        &y,
+        &DipoleParams {
+            mask: Some(mask),
+            ..DipoleParams::default()
+        },
+    )
+    .unwrap();
+    assert_eq!(fit.dof, 0);
+    assert!(fit.sd_position.is_none());
+    assert_eq!(localize(&ch, &y, &DipoleParams::default()).unwrap().dof, 42);
+}
+
+#[test]
+fn array_centre_of_curvature_recovers_a_sphere() {
+    let ch = helmet();
+    let pts: Vec<Vec3> = ch
+        .iter()
+        .map(|c| c.position + Vec3::new(0.01, -0.02, 0.03))
+        .collect();
+    let c = array_centre_of_curvature(&pts).unwrap();
+    assert!((c - Vec3::new(0.01, -0.02, 0.03)).norm() < 1e-12, "{c:?}");
 }
