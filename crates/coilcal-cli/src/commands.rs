@@ -615,7 +615,18 @@ pub struct LocalizeArgs<'a> {
     pub exclude: &'a [String],
     pub reject_outliers: Option<f64>,
     pub region: Option<&'a [f64]>,
+    pub side: dipole::Side,
     pub output: &'a Path,
+}
+
+/// The side rule as the user wrote it.
+fn side_text(side: dipole::Side) -> String {
+    match side {
+        dipole::Side::Head => "head".into(),
+        dipole::Side::Away => "away".into(),
+        dipole::Side::BestFit => "best-fit".into(),
+        dipole::Side::Toward(d) => format!("{},{},{}", d.x, d.y, d.z),
+    }
 }
 
 pub fn localize(args: LocalizeArgs) -> Result<()> {
@@ -635,38 +646,25 @@ pub fn localize(args: LocalizeArgs) -> Result<()> {
             );
         }
     }
-    let sensors = read_sensors(args.sensors, args.gain)?;
-    if unit_check() {
-        let points: Vec<Vec3> = sensors.iter().map(|(_, s)| s.position).collect();
-        io::units::check_positions(args.sensors, "sensor positions", &points)?;
-    }
-    let phantom = io::read_responses(args.phantom)?;
-    for name in args.exclude {
-        if !sensors.iter().any(|(n, _)| n == name) {
-            eprintln!("warning: --exclude names {name}, which is not among the sensors");
+    if let Some(k) = args.reject_outliers {
+        // K ≤ 1 rejects a channel at or below the RMS residual, i.e. every fit down to 12 channels.
+        if !(k.is_finite() && k > 1.0) {
+            return Err(UsageError(format!(
+                "--reject-outliers K must be a finite number above 1 (a channel is rejected when its \
+                 residual exceeds K times the RMS residual; 3 to 5 is usual), got {k}"
+            ))
+            .into());
         }
     }
-    let unknown: Vec<&str> = phantom
-        .channels
-        .iter()
-        .map(|s| s.as_str())
-        .filter(|c| !sensors.iter().any(|(n, _)| n == c))
-        .collect();
-    if !unknown.is_empty() {
-        eprintln!(
-            "warning: phantom channels without sensor geometry are left out: {}",
-            unknown.join(", ")
-        );
+    if let dipole::Side::Toward(d) = args.side {
+        if !(d.iter().all(|v| v.is_finite()) && d.norm() > 0.0) {
+            return Err(UsageError(format!(
+                "--side {}: a direction must be finite and not zero",
+                side_text(args.side)
+            ))
+            .into());
+        }
     }
-    let channels: Vec<SensorChannel> = sensors.iter().map(|(_, s)| *s).collect();
-    let row_of: Vec<Option<usize>> = sensors
-        .iter()
-        .map(|(n, _)| phantom.channels.iter().position(|c| c == n))
-        .collect();
-    let mask: Vec<bool> = sensors
-        .iter()
-        .map(|(n, _)| !args.exclude.contains(n))
-        .collect();
     let region = match args.region {
         None => dipole::SearchRegion::SensorBox { margin: 0.05 },
         Some(b) if b.len() != 6 => {
@@ -678,15 +676,75 @@ pub fn localize(args: LocalizeArgs) -> Result<()> {
         }
         Some(b) => {
             let (min, max) = (Vec3::new(b[0], b[1], b[2]), Vec3::new(b[3], b[4], b[5]));
-            if (0..3).any(|k| min[k].is_nan() || max[k].is_nan() || min[k] >= max[k]) {
+            if b.iter().any(|v| !v.is_finite()) {
                 return Err(UsageError(format!(
-                    "--region {b:?}: each minimum must be below its maximum (m)"
+                    "--region {}: every bound must be a finite number (m)",
+                    b.iter()
+                        .map(|v| v.to_string())
+                        .collect::<Vec<_>>()
+                        .join(",")
+                ))
+                .into());
+            }
+            if let Some(k) = (0..3).find(|&k| min[k] >= max[k]) {
+                return Err(UsageError(format!(
+                    "--region: the {} minimum {} m is not below its maximum {} m (the order is \
+                     xmin,ymin,zmin,xmax,ymax,zmax)",
+                    ["x", "y", "z"][k],
+                    min[k],
+                    max[k]
                 ))
                 .into());
             }
             dipole::SearchRegion::Box { min, max }
         }
     };
+    let sensors = read_sensors(args.sensors, args.gain)?;
+    if unit_check() {
+        let points: Vec<Vec3> = sensors.iter().map(|(_, s)| s.position).collect();
+        io::units::check_positions(args.sensors, "sensor positions", &points)?;
+    }
+    let phantom = io::read_responses(args.phantom)?;
+    let names: Vec<&str> = sensors.iter().map(|(n, _)| n.as_str()).collect();
+    for (name, found) in args
+        .exclude
+        .iter()
+        .zip(dipole::match_names(args.exclude, &names))
+    {
+        if found.is_none() {
+            eprintln!("warning: --exclude names {name}, which is not among the sensors");
+        }
+    }
+    let unknown: Vec<&str> = phantom
+        .channels
+        .iter()
+        .zip(dipole::match_names(&phantom.channels, &names))
+        .filter(|(_, f)| f.is_none())
+        .map(|(c, _)| c.as_str())
+        .collect();
+    if !unknown.is_empty() {
+        eprintln!(
+            "warning: phantom channels without sensor geometry are left out: {}",
+            unknown.join(", ")
+        );
+    }
+    let channels: Vec<SensorChannel> = sensors.iter().map(|(_, s)| *s).collect();
+    let row_of: Vec<Option<usize>> = dipole::match_names(&names, &phantom.channels);
+    let excluded = dipole::match_names(&names, args.exclude);
+    let mask: Vec<bool> = excluded.iter().map(Option::is_none).collect();
+    // Fewer channels than parameters is bad input whatever the data; as many leaves no check.
+    let usable = (0..channels.len())
+        .filter(|&i| mask[i] && row_of[i].is_some())
+        .count();
+    if usable < 6 {
+        return Err(UsageError(format!(
+            "{} and {} share {usable} channels (after --exclude); a dipole has 6 parameters, so at \
+             least 6 channels are needed, and more than 6 for the goodness of fit to mean anything",
+            args.phantom.display(),
+            args.sensors.display()
+        ))
+        .into());
+    }
     let fits: Vec<(String, SourceFit)> = phantom
         .excitations
         .par_iter()
@@ -700,6 +758,7 @@ pub fn localize(args: LocalizeArgs) -> Result<()> {
                 mask: Some(mask.clone()),
                 min_gof: args.min_gof,
                 region,
+                side: args.side,
                 ..Default::default()
             };
             let mut rejected = Vec::new();
@@ -741,6 +800,8 @@ pub fn localize(args: LocalizeArgs) -> Result<()> {
     let mut rows = Vec::new();
     let mut table_rows = Vec::new();
     let mut failed = 0;
+    let mut bad_input = 0;
+    let mm = |p: &Vec3| format!("({:.2}, {:.2}, {:.2}) mm", p.x * 1e3, p.y * 1e3, p.z * 1e3);
     for (source, result) in &fits {
         match result {
             Ok((fit, rejected)) => {
@@ -750,6 +811,41 @@ pub fn localize(args: LocalizeArgs) -> Result<()> {
                         rejected.join(", ")
                     );
                 }
+                let status = if fit.dof == 0 {
+                    eprintln!(
+                        "warning: {source}: fitted with 6 channels for 6 parameters; any data fit \
+                         exactly, so its gof {:.4} means nothing (status no-dof)",
+                        fit.gof
+                    );
+                    "no-dof"
+                } else if fit.at_region_boundary {
+                    eprintln!(
+                        "warning: {source}: the fit at {} is on the boundary of the search \
+                         region; it would fit better outside (status region-boundary): widen \
+                         --region if the source can be there",
+                        mm(&fit.position)
+                    );
+                    "region-boundary"
+                } else if !fit.rivals.is_empty() {
+                    let others: Vec<String> = fit
+                        .rivals
+                        .iter()
+                        .map(|r| format!("{} (gof {:.4})", mm(&r.position), r.gof))
+                        .collect();
+                    eprintln!(
+                        "warning: {source}: the data fit equally well at {} (gof {:.4}) and at {} \
+                         — mirror images through the array; --side {} chose {} (status \
+                         side-rule)",
+                        mm(&fit.position),
+                        fit.gof,
+                        others.join(" and "),
+                        side_text(args.side),
+                        mm(&fit.position)
+                    );
+                    "side-rule"
+                } else {
+                    "ok"
+                };
                 table_rows.push(vec![
                     source.clone(),
                     format!("{:.2}", fit.position.x * 1e3),
@@ -760,6 +856,7 @@ pub fn localize(args: LocalizeArgs) -> Result<()> {
                     fit.sd_position
                         .map_or("n/a".into(), |s| format!("{:.3}", s * 1e3)),
                     fit.used.iter().filter(|u| **u).count().to_string(),
+                    status.to_string(),
                 ]);
                 rows.push(io::DipoleRow {
                     source: source.clone(),
@@ -767,17 +864,32 @@ pub fn localize(args: LocalizeArgs) -> Result<()> {
                     moment: fit.moment,
                     gof: fit.gof,
                     sd_pos: fit.sd_position.unwrap_or(f64::NAN),
+                    status: status.into(),
                 });
             }
             Err(e) => {
                 failed += 1;
-                eprintln!("{source}: not localized: {e}");
+                if matches!(
+                    e,
+                    coilcal::Error::NotEnoughData(_)
+                        | coilcal::Error::InvalidOption(_)
+                        | coilcal::Error::Inconsistent(_)
+                ) {
+                    bad_input += 1;
+                }
+                let hint = if matches!(e, coilcal::Error::Unidentifiable(_)) {
+                    " (pass --side X,Y,Z, the direction from the array toward the sources)"
+                } else {
+                    ""
+                };
+                eprintln!("{source}: not localized: {e}{hint}");
                 rows.push(io::DipoleRow {
                     source: source.clone(),
                     position: Vec3::repeat(f64::NAN),
                     moment: Vec3::repeat(f64::NAN),
                     gof: f64::NAN,
                     sd_pos: f64::NAN,
+                    status: "not-localized".into(),
                 });
             }
         }
@@ -790,15 +902,17 @@ pub fn localize(args: LocalizeArgs) -> Result<()> {
     );
     table(
         &[
-            "source", "x mm", "y mm", "z mm", "|m| A m2", "gof", "sd mm", "channels",
+            "source", "x mm", "y mm", "z mm", "|m| A m2", "gof", "sd mm", "channels", "status",
         ]
         .map(String::from),
         &table_rows,
     );
     if failed == fits.len() {
-        return Err(anyhow::anyhow!(
-            "no source could be localized (see the reasons above); nothing was written"
-        ));
+        let msg = "no source could be localized (see the reasons above); nothing was written";
+        if bad_input == failed {
+            return Err(UsageError(msg.into()).into());
+        }
+        return Err(anyhow::anyhow!(msg));
     }
     io::write_dipoles(args.output, &rows)?;
     crate::out!("wrote {}", args.output.display());
@@ -816,6 +930,7 @@ fn read_records(path: &Path) -> Result<Vec<Record>> {
                 position: d.position,
                 axis: (d.moment.norm() > 0.0).then(|| d.moment.normalize()),
                 gain: Some(d.moment.norm()),
+                status: Some(d.status),
             })
             .collect())
     } else if table.column("gain").is_some() {
@@ -826,6 +941,7 @@ fn read_records(path: &Path) -> Result<Vec<Record>> {
                 position: r.position,
                 axis: Some(r.axis),
                 gain: Some(r.gain),
+                status: Some(r.status),
             })
             .collect())
     } else {
@@ -837,6 +953,7 @@ fn read_records(path: &Path) -> Result<Vec<Record>> {
                     position: c.nominal_position?,
                     axis: c.nominal_axis,
                     gain: None,
+                    status: None,
                 })
             })
             .collect())
@@ -869,6 +986,31 @@ pub fn compare(
             c.unmatched.1.join(", ")
         );
     }
+    let (no_est, no_ref) = &c.no_position;
+    for (list, file) in [(no_est, estimated), (no_ref, reference)] {
+        if !list.is_empty() {
+            eprintln!(
+                "warning: {} rows without a position (n/a) in {} are not compared: {}",
+                list.len(),
+                file.display(),
+                list.join(", ")
+            );
+        }
+    }
+    if !c.excluded.is_empty() {
+        let named: Vec<String> = c
+            .excluded
+            .iter()
+            .map(|(n, s)| format!("{n} ({s})"))
+            .collect();
+        eprintln!(
+            "warning: {} rows of {} whose status is not ok are left out of the alignment and the \
+             summary: {}",
+            c.excluded.len(),
+            estimated.display(),
+            named.join(", ")
+        );
+    }
     if alignment != Alignment::None {
         crate::out!(
             "aligned {} to {} ({}): rotation {:.3} deg, translation {:.2} mm, scale {:.5}, residual RMS {:.3} mm",
@@ -893,10 +1035,11 @@ pub fn compare(
                 format!("{:.3}", e.position * 1e3),
                 opt(e.angle, 180.0 / PI, 3),
                 opt(e.gain, 100.0, 3),
+                e.status.clone(),
             ]
         })
         .collect();
-    let header = ["name", "position mm", "angle deg", "gain %"].map(String::from);
+    let header = ["name", "position mm", "angle deg", "gain %", "status"].map(String::from);
     table(&header, &rows);
     let stats = [
         ("position mm", c.position(), 1e3),
@@ -916,7 +1059,19 @@ pub fn compare(
             ]
         })
         .collect();
-    crate::out!("summary:");
+    crate::out!(
+        "summary over the {} rows with status ok{}:",
+        c.errors.len() - c.excluded.len(),
+        if c.excluded.is_empty() && no_est.is_empty() && no_ref.is_empty() {
+            String::new()
+        } else {
+            format!(
+                " ({} not ok and {} without a position left out)",
+                c.excluded.len(),
+                no_est.len() + no_ref.len()
+            )
+        }
+    );
     table(
         &["error", "mean", "RMS", "max", "n"].map(String::from),
         &summary,

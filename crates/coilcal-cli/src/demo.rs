@@ -50,6 +50,7 @@ fn records(results: &[ChannelResult]) -> Vec<Record> {
             position: r.position,
             axis: Some(r.axis()),
             gain: Some(r.gain()),
+            status: None,
         })
         .collect()
 }
@@ -62,6 +63,7 @@ fn truth_records(truth: &[TrueChannel]) -> Vec<Record> {
             position: t.position,
             axis: Some(t.axis),
             gain: Some(t.gain),
+            status: None,
         })
         .collect()
 }
@@ -246,6 +248,7 @@ pub fn demo(args: DemoArgs) -> Result<()> {
                 position: c.nominal_position?,
                 axis: c.nominal_axis,
                 gain: None,
+                status: None,
             })
         })
         .collect();
@@ -280,25 +283,10 @@ pub fn demo(args: DemoArgs) -> Result<()> {
             })
         })
         .collect();
-    // The phantom sits under the array (−y): search there, as an experimenter would (FieldTrip's grid
-    // is the head volume). A planar array of tangential channels also fits a mirror dipole on the
-    // other side of the array nearly as well, so an unbounded search can pick the wrong side.
-    let cad_positions: Vec<coilcal::Vec3> = lab
-        .opm_cad
-        .iter()
-        .filter_map(|c| c.nominal_position)
-        .collect();
-    let (lo, hi) = cad_positions.iter().fold(
-        (
-            coilcal::Vec3::repeat(f64::INFINITY),
-            coilcal::Vec3::repeat(f64::NEG_INFINITY),
-        ),
-        |(lo, hi), p| (lo.inf(p), hi.sup(p)),
-    );
-    let region = dipole::SearchRegion::Box {
-        min: coilcal::Vec3::new(lo.x - 0.05, lo.y - 0.08, lo.z - 0.05),
-        max: coilcal::Vec3::new(hi.x + 0.05, lo.y - 0.005, hi.z + 0.05),
-    };
+    // The phantom sits under the array (−y), on its concave (head) side. A planar array of
+    // tangential channels fits a mirror dipole on the other side nearly as well; when the data
+    // cannot tell the two apart, the side rule (the default, `Side::Head`) picks the head side.
+    let region = dipole::SearchRegion::SensorBox { margin: 0.05 };
     let localize = |geometry: &[Option<SensorChannel>]| -> Result<Vec<io::DipoleRow>> {
         let mask: Vec<bool> = geometry.iter().map(Option::is_some).collect();
         let channels: Vec<SensorChannel> = geometry
@@ -326,6 +314,12 @@ pub fn demo(args: DemoArgs) -> Result<()> {
                     moment: fit.moment,
                     gof: fit.gof,
                     sd_pos: fit.sd_position.unwrap_or(f64::NAN),
+                    status: if fit.rivals.is_empty() {
+                        "ok"
+                    } else {
+                        "side-rule"
+                    }
+                    .into(),
                 })
             })
             .collect()
@@ -341,6 +335,7 @@ pub fn demo(args: DemoArgs) -> Result<()> {
                 position: d.position,
                 axis: Some(d.moment.normalize()),
                 gain: Some(d.moment.norm()),
+                status: None,
             })
             .collect()
     };
@@ -352,6 +347,7 @@ pub fn demo(args: DemoArgs) -> Result<()> {
             position: p.position,
             axis: Some(p.moment.normalize()),
             gain: Some(p.moment.norm()),
+            status: None,
         })
         .collect();
     let ph_cal = compare::compare(&dip_records(&dip_cal), &ph_truth, Alignment::Rigid)?;

@@ -129,10 +129,17 @@ enum Command {
         /// Channels to leave out, comma-separated.
         #[arg(long, value_delimiter = ',')]
         exclude: Vec<String>,
-        /// Search box for the grid search, xmin,ymin,zmin,xmax,ymax,zmax (m); default: the sensors'
-        /// bounding box grown by 5 cm. Restrict it to the side of the array the sources are on.
+        /// Search box xmin,ymin,zmin,xmax,ymax,zmax (m): it bounds the result, not only the grid (a
+        /// fit on its boundary gets status region-boundary); default: the sensors' bounding box
+        /// grown by 5 cm.
         #[arg(long, value_delimiter = ',', allow_hyphen_values = true)]
         region: Option<Vec<f64>>,
+        /// Which of two candidates that fit equally well (a dipole and its mirror image through the
+        /// array) to report: `head` (the concave side of the array, where the centre of the sphere
+        /// fitted to the sensors is), `away` (the convex side), `best-fit` (the larger gof, however
+        /// small the difference), or a direction X,Y,Z (the candidate farthest along it).
+        #[arg(long, default_value = "head", value_parser = parse_side, allow_hyphen_values = true)]
+        side: coilcal::dipole::Side,
         /// Refit without the worst channel while its residual exceeds K times the RMS residual.
         #[arg(long, value_name = "K")]
         reject_outliers: Option<f64>,
@@ -251,6 +258,36 @@ fn parse_vec3(s: &str) -> Result<[f64; 3], String> {
 }
 
 /// Exit code 2 for bad input or options, 1 for a computation that failed.
+/// `--side`: head, away, best-fit, or a direction X,Y,Z.
+fn parse_side(text: &str) -> Result<coilcal::dipole::Side, String> {
+    use coilcal::dipole::Side;
+    match text {
+        "head" => return Ok(Side::Head),
+        "away" => return Ok(Side::Away),
+        "best-fit" => return Ok(Side::BestFit),
+        _ => {}
+    }
+    let v: Vec<f64> = text
+        .split(',')
+        .map(|t| t.trim().parse::<f64>())
+        .collect::<Result<_, _>>()
+        .map_err(|_| format!("`{text}` is not head, away, best-fit or a direction X,Y,Z"))?;
+    let d = match v[..] {
+        [x, y, z] => coilcal::Vec3::new(x, y, z),
+        _ => {
+            return Err(format!(
+                "a direction takes three numbers X,Y,Z, got `{text}`"
+            ))
+        }
+    };
+    if !(d.iter().all(|c| c.is_finite()) && d.norm() > 0.0) {
+        return Err(format!(
+            "the direction `{text}` must be finite and not zero"
+        ));
+    }
+    Ok(Side::Toward(d))
+}
+
 fn exit_code(err: &anyhow::Error) -> u8 {
     use coilcal::Error as E;
     for cause in err.chain() {
@@ -332,6 +369,7 @@ fn main() -> ExitCode {
             exclude,
             region,
             reject_outliers,
+            side,
             output,
         } => commands::localize(commands::LocalizeArgs {
             sensors: &sensors,
@@ -341,6 +379,7 @@ fn main() -> ExitCode {
             exclude: &exclude,
             reject_outliers,
             region: region.as_deref(),
+            side,
             output: &output,
         }),
         Command::Compare {

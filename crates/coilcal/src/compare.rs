@@ -10,6 +10,18 @@
 //!
 //! as in the paper's Sec. 3.4, where the OPM positions were aligned to the CAD model with the
 //! Umeyama algorithm before the distances were taken.
+//!
+//! # What the summary counts
+//!
+//! Only matched records whose estimate has status `ok` (or no status) enter the alignment and the
+//! statistics: a channel that failed (`outside-model`, `poor-fit`, …) or a source that was not
+//! cleanly localized says its own position is not to be trusted, and one such row would otherwise
+//! dominate the mean. They are still compared one by one ([`Comparison::errors`]) and listed in
+//! [`Comparison::excluded`]. Records with a non-finite position (`n/a`, a failed fit) cannot be
+//! compared at all and are listed in [`Comparison::no_position`], estimate and reference alike.
+//! Matching is by hashing the names, so a comparison is linear in the number of records.
+
+use std::collections::HashMap;
 
 use crate::align::{umeyama, Similarity};
 use crate::{Error, Vec3};
@@ -26,6 +38,15 @@ pub struct Record {
     pub axis: Option<Vec3>,
     /// Gain (V/T) or moment magnitude (A m²), if known.
     pub gain: Option<f64>,
+    /// Status of the estimate (`ok`, or what went wrong), if the table has one; `None` counts as ok.
+    pub status: Option<String>,
+}
+
+impl Record {
+    /// Whether the record's status is `ok` or absent.
+    pub fn is_ok(&self) -> bool {
+        self.status.as_deref().is_none_or(|s| s == "ok")
+    }
 }
 
 /// How to align the estimate to the reference before comparing.
@@ -50,6 +71,8 @@ pub struct RecordError {
     pub angle: Option<f64>,
     /// Relative gain error, when both have a gain.
     pub gain: Option<f64>,
+    /// The estimate's status (`ok` when it has none); only `ok` records enter the statistics.
+    pub status: String,
 }
 
 /// Mean, RMS and largest value of a set of errors.
@@ -96,57 +119,95 @@ pub struct Comparison {
     pub transform: Similarity,
     /// Names in the estimate without a reference, and in the reference without an estimate.
     pub unmatched: (Vec<String>, Vec<String>),
+    /// Matched records left out of the alignment and the statistics: (name, status), status not ok.
+    pub excluded: Vec<(String, String)>,
+    /// Records with a non-finite position: in the estimate, and in the reference.
+    pub no_position: (Vec<String>, Vec<String>),
 }
 
 impl Comparison {
-    /// Statistics of the position errors (m).
+    fn ok(&self) -> impl Iterator<Item = &RecordError> {
+        self.errors.iter().filter(|e| e.status == "ok")
+    }
+    /// Statistics of the position errors of the `ok` records (m).
     pub fn position(&self) -> Stats {
-        Stats::of(self.errors.iter().map(|e| e.position))
+        Stats::of(self.ok().map(|e| e.position))
     }
-    /// Statistics of the orientation errors (rad).
+    /// Statistics of the orientation errors of the `ok` records (rad).
     pub fn angle(&self) -> Stats {
-        Stats::of(self.errors.iter().filter_map(|e| e.angle))
+        Stats::of(self.ok().filter_map(|e| e.angle))
     }
-    /// Statistics of the relative gain errors.
+    /// Statistics of the relative gain errors of the `ok` records.
     pub fn gain(&self) -> Stats {
-        Stats::of(self.errors.iter().filter_map(|e| e.gain))
+        Stats::of(self.ok().filter_map(|e| e.gain))
     }
 }
 
-/// Compares `estimated` with `reference`, matching records by name. Records with a non-finite
-/// position are skipped (failed channels).
+/// Compares `estimated` with `reference`, matching records by name (module docs: which records
+/// the alignment and the statistics use).
+///
+/// # Errors
+/// [`Error::Inconsistent`] if no record with a finite position matches, or if a name repeats.
 pub fn compare(
     estimated: &[Record],
     reference: &[Record],
     alignment: Alignment,
 ) -> Result<Comparison, Error> {
+    let finite = |r: &Record| r.position.iter().all(|v| v.is_finite());
+    let index = |records: &[Record], which: &str| -> Result<HashMap<String, usize>, Error> {
+        let mut map = HashMap::with_capacity(records.len());
+        for (i, r) in records.iter().enumerate() {
+            if map.insert(r.name.clone(), i).is_some() {
+                return Err(Error::Inconsistent(format!(
+                    "the {which} names `{}` twice; names must be unique",
+                    r.name
+                )));
+            }
+        }
+        Ok(map)
+    };
+    let ref_index = index(reference, "reference")?;
+    let est_index = index(estimated, "estimate")?;
     let mut pairs = Vec::new();
     let mut missing_ref = Vec::new();
-    for e in estimated
-        .iter()
-        .filter(|e| e.position.iter().all(|v| v.is_finite()))
-    {
-        match reference.iter().find(|r| r.name == e.name) {
-            Some(r) => pairs.push((e, r)),
+    let mut no_position = (Vec::new(), Vec::new());
+    for e in estimated {
+        match ref_index.get(&e.name).map(|&i| &reference[i]) {
             None => missing_ref.push(e.name.clone()),
+            Some(_) if !finite(e) => no_position.0.push(e.name.clone()),
+            Some(r) if !finite(r) => no_position.1.push(r.name.clone()),
+            Some(r) => pairs.push((e, r)),
         }
     }
     let missing_est: Vec<String> = reference
         .iter()
-        .filter(|r| !estimated.iter().any(|e| e.name == r.name))
+        .filter(|r| !est_index.contains_key(&r.name))
         .map(|r| r.name.clone())
         .collect();
     if pairs.is_empty() {
         return Err(Error::Inconsistent(
-            "no record of the estimate has a reference of the same name (names must match exactly)"
+            "no record of the estimate with a position has a reference of the same name (names \
+             must match exactly)"
                 .into(),
         ));
     }
+    let excluded: Vec<(String, String)> = pairs
+        .iter()
+        .filter(|(e, _)| !e.is_ok())
+        .map(|(e, _)| (e.name.clone(), e.status.clone().unwrap_or_default()))
+        .collect();
     let transform = match alignment {
         Alignment::None => Similarity::identity(),
         Alignment::Rigid | Alignment::Similarity => {
-            let src: Vec<Vec3> = pairs.iter().map(|(e, _)| e.position).collect();
-            let dst: Vec<Vec3> = pairs.iter().map(|(_, r)| r.position).collect();
+            // Align on the ok records; all of them if there are too few for a transform.
+            let ok: Vec<_> = pairs.iter().filter(|(e, _)| e.is_ok()).collect();
+            let use_pairs: Vec<_> = if ok.len() >= 3 {
+                ok
+            } else {
+                pairs.iter().collect()
+            };
+            let src: Vec<Vec3> = use_pairs.iter().map(|(e, _)| e.position).collect();
+            let dst: Vec<Vec3> = use_pairs.iter().map(|(_, r)| r.position).collect();
             umeyama(&src, &dst, alignment == Alignment::Similarity)?
         }
     };
@@ -172,12 +233,15 @@ pub fn compare(
                 }
                 _ => None,
             },
+            status: e.status.clone().unwrap_or_else(|| "ok".into()),
         })
         .collect();
     Ok(Comparison {
         errors,
         transform,
         unmatched: (missing_ref, missing_est),
+        excluded,
+        no_position,
     })
 }
 
@@ -192,6 +256,7 @@ mod tests {
             position: p,
             axis: Some(n),
             gain: Some(g),
+            status: None,
         }
     }
 
@@ -243,7 +308,59 @@ mod tests {
         ];
         let c = compare(&estimated, &reference, Alignment::None).unwrap();
         assert_eq!(c.errors.len(), 1);
-        assert_eq!(c.unmatched, (vec!["d".to_string()], vec!["b".to_string()]));
+        assert_eq!(
+            c.unmatched,
+            (
+                vec!["c".to_string(), "d".to_string()],
+                vec!["b".to_string()]
+            )
+        );
         assert!(compare(&estimated[1..], &reference, Alignment::None).is_err());
+    }
+
+    /// Regression: one `outside-model` row 0.1 m off turned a 0.24 mm mean into 21 mm.
+    #[test]
+    fn rows_not_ok_and_rows_without_position_stay_out_of_the_summary_by_name() {
+        let mut reference = Vec::new();
+        let mut estimated = Vec::new();
+        for i in 0..8 {
+            let p = Vec3::new(
+                i as f64 * 0.01,
+                (i * i) as f64 * 0.003,
+                (i % 3) as f64 * 0.01,
+            );
+            reference.push(rec(&format!("c{i}"), p, Vec3::z(), 1.0));
+            estimated.push(rec(
+                &format!("c{i}"),
+                p + Vec3::new(2.4e-4, 0.0, 0.0),
+                Vec3::z(),
+                1.0,
+            ));
+        }
+        estimated[3].position.y += 0.1;
+        estimated[3].status = Some("outside-model".into());
+        estimated[4].position = Vec3::repeat(f64::NAN);
+        reference[1].position = Vec3::repeat(f64::NAN);
+        for alignment in [Alignment::None, Alignment::Rigid] {
+            let c = compare(&estimated, &reference, alignment).unwrap();
+            let s = c.position();
+            assert_eq!(s.count, 5, "{alignment:?}");
+            if alignment == Alignment::None {
+                assert!((s.mean - 2.4e-4).abs() < 1e-12, "{}", s.mean);
+            }
+            assert_eq!(
+                c.excluded,
+                vec![("c3".to_string(), "outside-model".to_string())]
+            );
+            assert_eq!(
+                c.no_position,
+                (vec!["c4".to_string()], vec!["c1".to_string()])
+            );
+            // The excluded row is still compared on its own.
+            assert!(c.errors.iter().any(|e| e.name == "c3" && e.position > 0.09));
+        }
+        let mut twice = estimated.clone();
+        twice.push(rec("c0", Vec3::zeros(), Vec3::z(), 1.0));
+        assert!(compare(&twice, &reference, Alignment::None).is_err());
     }
 }

@@ -1249,3 +1249,18 @@ fn kernel(d: &Vec3) -> Mat3 {
     let inv3 = 1.0 / (r2 * r2.sqrt());
     (d * d.transpose() * (3.0 / r2) - Mat3::identity()) * (MU0_4PI * inv3)
 }
+
+/// For each of `wanted`, the index of the same name in `names` (the first, if it repeats), by
+/// hashing: linear in the number of names, as matching phantom rows to sensors must be at 10⁵
+/// channels.
+pub fn match_names<S: AsRef<str>, T: AsRef<str>>(wanted: &[S], names: &[T]) -> Vec<Option<usize>> {
+    let mut index: std::collections::HashMap<&str, usize> =
+        std::collections::HashMap::with_capacity(names.len());
+    for (i, n) in names.iter().enumerate() {
+        index.entry(n.as_ref()).or_insert(i);
+    }
+    wanted
+        .iter()
+        .map(|w| index.get(w.as_ref()).copied())
+        .collect()
+}

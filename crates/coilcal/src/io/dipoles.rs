@@ -1,5 +1,6 @@
 //! `dipoles.tsv`: localized sources, `source x y z mx my mz gof` (m, A m², 0..1), plus an optional
-//! `sd_pos` column (one-sigma position uncertainty, m, RMS over axes).
+//! `sd_pos` column (one-sigma position uncertainty, m, RMS over axes) and an optional `status` column
+//! (`ok` when absent; docs/FORMATS.md lists the words).
 
 use std::path::Path;
 
@@ -20,14 +21,18 @@ pub struct DipoleRow {
     pub gof: f64,
     /// One-sigma position uncertainty (m), NaN if unknown.
     pub sd_pos: f64,
+    /// `ok`, or why the position is not to be trusted (docs/FORMATS.md).
+    pub status: String,
 }
 
 /// Writes dipoles.tsv (NaN as n/a).
 pub fn write_dipoles(path: &Path, rows: &[DipoleRow]) -> Result<(), FileError> {
-    let header: Vec<String> = ["source", "x", "y", "z", "mx", "my", "mz", "gof", "sd_pos"]
-        .iter()
-        .map(|s| s.to_string())
-        .collect();
+    let header: Vec<String> = [
+        "source", "x", "y", "z", "mx", "my", "mz", "gof", "sd_pos", "status",
+    ]
+    .iter()
+    .map(|s| s.to_string())
+    .collect();
     let lines: Vec<Vec<String>> = rows
         .iter()
         .map(|r| {
@@ -40,6 +45,7 @@ pub fn write_dipoles(path: &Path, rows: &[DipoleRow]) -> Result<(), FileError> {
             );
             line.push(fmt_num(r.gof));
             line.push(fmt_num(r.sd_pos));
+            line.push(r.status.clone());
             line
         })
         .collect();
@@ -58,6 +64,7 @@ pub fn parse_dipoles(path: &Path, text: &str) -> Result<Vec<DipoleRow>, FileErro
     let names = t.unique_names(c[0], "source")?;
     let gof = t.column("gof");
     let sd = t.column("sd_pos");
+    let status = t.column("status");
     let opt = |row: usize, col: Option<usize>| -> Result<f64, FileError> {
         Ok(match col {
             Some(col) => t.optional_number(row, col)?.unwrap_or(f64::NAN),
@@ -75,6 +82,7 @@ pub fn parse_dipoles(path: &Path, text: &str) -> Result<Vec<DipoleRow>, FileErro
                 moment: Vec3::new(n(4)?, n(5)?, n(6)?),
                 gof: opt(row, gof)?,
                 sd_pos: opt(row, sd)?,
+                status: status.map_or("ok".into(), |c| t.text(row, c).to_string()),
             })
         })
         .collect()
@@ -94,12 +102,14 @@ mod tests {
             moment: Vec3::new(1e-7, 0.0, -3e-7),
             gof: 0.999,
             sd_pos: f64::NAN,
+            status: "side-rule".into(),
         }];
         write_dipoles(&p, &rows).unwrap();
         let back = read_dipoles(&p).unwrap();
         assert_eq!(back[0].position, rows[0].position);
         assert_eq!(back[0].moment, rows[0].moment);
         assert!(back[0].sd_pos.is_nan());
+        assert_eq!(back[0].status, "side-rule");
         std::fs::write(&p, "source\tx\ty\tz\nd1\t0\t0\t0\n").unwrap();
         let err = read_dipoles(&p).unwrap_err().to_string();
         assert!(err.contains("mx"), "{err}");
