@@ -474,7 +474,7 @@ fn choose_side(
                     })
                     .collect();
                 return Err(Error::Unidentifiable(format!(
-                    "dipole: the data fit equally well at {} (mirror images through the array), \
+                    "dipole: the data fit equally well at {} (mirror images through the array, typically), \
                      and the array is too flat to tell its head side; give the side as a direction",
                     list.join(" and ")
                 )));

@@ -52,7 +52,8 @@ pub fn write_dipoles(path: &Path, rows: &[DipoleRow]) -> Result<(), FileError> {
     write_table(path, &header, &lines)
 }
 
-/// Reads dipoles.tsv; `gof` and `sd_pos` are optional (NaN when absent or n/a).
+/// Reads dipoles.tsv; `gof`, `sd_pos` and `status` are optional (NaN or `ok` when absent); n/a
+/// positions, moments and gofs read as NaN (a source that was not localized).
 pub fn read_dipoles(path: &Path) -> Result<Vec<DipoleRow>, FileError> {
     parse_dipoles(path, &read_text(path)?)
 }
@@ -75,7 +76,8 @@ pub fn parse_dipoles(path: &Path, text: &str) -> Result<Vec<DipoleRow>, FileErro
         .into_iter()
         .enumerate()
         .map(|(row, source)| {
-            let n = |i: usize| t.number(row, c[i]);
+            // n/a positions and moments are sources that were not localized.
+            let n = |i: usize| opt(row, Some(c[i]));
             Ok(DipoleRow {
                 source,
                 position: Vec3::new(n(1)?, n(2)?, n(3)?),
