@@ -172,5 +172,65 @@ fn bench_dipole(c: &mut Criterion) {
     group.finish();
 }
 
-criterion_group!(benches, bench_vsh, bench_calibrate, bench_dipole);
+/// Scale of `localize`: one dipole from 10,000 and from 100,000 channels (a spherical cap of
+/// radius 0.1 m, two tangential channels per site, the default region), and the name matching of
+/// phantom rows to sensors that `coilcal localize` does. Per-element throughput equal at both sizes
+/// is a linear slope.
+fn bench_dipole_scale(c: &mut Criterion) {
+    use coilcal::dipole::{self, DipoleParams, SensorChannel};
+    use coilcal::sim::biot_savart::{Dipole, FieldSource};
+    let cap = |n: usize| -> Vec<SensorChannel> {
+        let sites = n / 2;
+        let golden = std::f64::consts::PI * (3.0 - 5f64.sqrt());
+        let mut out = Vec::with_capacity(n);
+        for k in 0..sites {
+            let y = 1.0 - (1.0 - 0.6f64.cos()) * (k as f64 + 0.5) / sites as f64;
+            let s = (1.0 - y * y).sqrt();
+            let phi = golden * k as f64;
+            let u = Vec3::new(s * phi.cos(), y, s * phi.sin());
+            let e1 = (Vec3::x() - u * u.x).normalize();
+            let e2 = u.cross(&e1);
+            out.push(SensorChannel::new(u * 0.1, e1, 2.7e9));
+            out.push(SensorChannel::new(u * 0.1, e2, 2.7e9));
+        }
+        out
+    };
+    let source = Dipole::new(Vec3::new(0.005, 0.055, 0.003), Vec3::new(2e-8, 0.0, 1e-8));
+    let mut group = c.benchmark_group("dipole_scale");
+    group.sample_size(10);
+    group.measurement_time(Duration::from_secs(8));
+    for n in [10_000usize, 100_000] {
+        let channels = cap(n);
+        let y: Vec<f64> = channels
+            .iter()
+            .map(|c| c.gain * c.axis.dot(&source.field(&c.position)))
+            .collect();
+        let names: Vec<String> = (0..n).map(|i| format!("C{i}")).collect();
+        let mut shuffled = names.clone();
+        shuffled.reverse();
+        group.throughput(Throughput::Elements(n as u64));
+        group.bench_function(format!("localize_{n}_channels"), |b| {
+            b.iter(|| {
+                dipole::localize(
+                    black_box(&channels),
+                    black_box(&y),
+                    &DipoleParams::default(),
+                )
+                .expect("localizes")
+            })
+        });
+        group.bench_function(format!("match_names_{n}_channels"), |b| {
+            b.iter(|| dipole::match_names(black_box(&names), black_box(&shuffled)))
+        });
+    }
+    group.finish();
+}
+
+criterion_group!(
+    benches,
+    bench_vsh,
+    bench_calibrate,
+    bench_dipole,
+    bench_dipole_scale
+);
 criterion_main!(benches);
