@@ -151,9 +151,16 @@ pub fn fit_model(
     max_lmax: usize,
     folds: usize,
     origin: Option<[f64; 3]>,
+    max_model_nrmse: f64,
     output: &Path,
 ) -> Result<()> {
     check_output(output, &[mapping_path])?;
+    if !(max_model_nrmse >= 0.0) {
+        return Err(UsageError(format!(
+            "--max-model-nrmse must be a non-negative fraction (0.05 is 5 %), got {max_model_nrmse}"
+        ))
+        .into());
+    }
     let fixed = match lmax {
         "auto" => None,
         text => Some(text.parse::<usize>().map_err(|_| {
@@ -223,20 +230,69 @@ pub fn fit_model(
         "condition number of the (scaled) mapping matrix S: {:.3e}",
         report.condition
     );
-    let mut header = vec!["coil".to_string(), "nRMSE %".to_string()];
+    let mut header = vec![
+        "coil".to_string(),
+        "nRMSE %".to_string(),
+        "CV nRMSE %".to_string(),
+    ];
     header.extend((1..=lmax).map(|l| format!("E(l={l}) %")));
+    let cv = report.cv_nrmse.clone();
     let rows: Vec<Vec<String>> = model
         .coils
         .iter()
         .enumerate()
         .map(|(c, name)| {
-            let mut row = vec![name.clone(), percent(report.nrmse[c])];
+            let mut row = vec![
+                name.clone(),
+                percent(report.nrmse[c]),
+                cv.as_ref().map_or("n/a".into(), |v| percent(v[c])),
+            ];
             row.extend(report.energy_share[c].iter().map(|e| percent(*e)));
             row
         })
         .collect();
-    crate::out!("per coil: fit error, and share of field energy per degree in the mapped ball:");
+    crate::out!(
+        "per coil: fit error, cross-validated error (placements held out), and share of field energy per degree in the mapped ball:"
+    );
     table(&header, &rows);
+    // A model is only as good as its error away from the mapped points: judge it by the
+    // cross-validated error, which an over-fitted model (too few placements for lmax) cannot hide.
+    match &cv {
+        None => {
+            return Err(UsageError(format!(
+                "{}: the mapping cannot support lmax {lmax}: with a tenth of its placements held out, the \
+                 rest cannot determine the {} coefficients per coil, so the model's error away from the mapped \
+                 points is unknown (its in-sample nRMSE says nothing); map more placements or lower --lmax \
+                 (--lmax auto chooses by cross-validation)",
+                mapping_path.display(),
+                vsh::n_coeffs(lmax)
+            ))
+            .into())
+        }
+        Some(cv) => {
+            let poor: Vec<String> = model
+                .coils
+                .iter()
+                .zip(cv)
+                .filter(|(_, e)| !(**e <= max_model_nrmse))
+                .map(|(c, e)| format!("{c} ({:.2} %)", e * 100.0))
+                .collect();
+            if !poor.is_empty() {
+                return Err(UsageError(format!(
+                    "{}: the models of {} of {} coils predict held-out placements worse than --max-model-nrmse \
+                     {} %: {}; the mapping cannot support lmax {lmax} (too few placements, or placements that \
+                     miss part of the volume). Map more placements, lower --lmax (--lmax auto chooses by \
+                     cross-validation), or raise --max-model-nrmse if you accept it; nothing was written",
+                    mapping_path.display(),
+                    poor.len(),
+                    model.coils.len(),
+                    max_model_nrmse * 100.0,
+                    poor.join(", ")
+                ))
+                .into());
+            }
+        }
+    }
     let mut tx = io::Outputs::new();
     tx.stage_model(output, &model.to_file(&report))?;
     commit(tx, &[mapping_path])?;
@@ -365,16 +421,27 @@ pub fn calibrate(args: CalibrateArgs) -> Result<()> {
         .into());
     }
     let model_file = io::read_model(args.model)?;
+    // The cross-validated error where the model has one (the in-sample nRMSE of an over-fitted model
+    // is small), else the in-sample one.
+    let errors: Vec<f64> = match &model_file.fit.error {
+        Some(e) => e
+            .cv_nrmse
+            .iter()
+            .zip(&model_file.fit.nrmse)
+            .map(|(cv, fit)| if cv.is_nan() { f64::NAN } else { cv.max(*fit) })
+            .collect(),
+        None => model_file.fit.nrmse.clone(),
+    };
     let poor: Vec<String> = model_file
         .coils
         .iter()
-        .zip(&model_file.fit.nrmse)
+        .zip(&errors)
         .filter(|(_, e)| e.is_nan() || **e > args.max_model_nrmse)
         .map(|(c, e)| format!("{c} ({:.2} %)", e * 100.0))
         .collect();
     if !poor.is_empty() {
         return Err(UsageError(format!(
-            "{}: the models of {} fit their mapping worse than --max-model-nrmse {} %: {}; a poor model gives a \
+            "{}: the models of {} fit their mapping (cross-validated where the model says) worse than --max-model-nrmse {} %: {}; a poor model gives a \
              wrong calibration that looks right. Refit with another --lmax (try --lmax auto), check the mapping \
              of those coils, or raise --max-model-nrmse if you accept it",
             args.model.display(),

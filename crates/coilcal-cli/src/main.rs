@@ -55,6 +55,10 @@ enum Command {
         /// Expansion origin x,y,z (m); default: the mean of the reading positions.
         #[arg(long, value_parser = parse_vec3)]
         origin: Option<[f64; 3]>,
+        /// Refuse a model whose cross-validated nRMSE (readings held out by placement) exceeds this
+        /// fraction for any coil: the error to expect away from the mapped points.
+        #[arg(long, default_value_t = 0.05)]
+        max_model_nrmse: f64,
         /// Output model (model.json).
         #[arg(short, long)]
         output: PathBuf,
@@ -341,8 +345,17 @@ fn main() -> ExitCode {
             max_lmax,
             folds,
             origin,
+            max_model_nrmse,
             output,
-        } => commands::fit_model(&mapping, &lmax, max_lmax, folds, origin, &output),
+        } => commands::fit_model(
+            &mapping,
+            &lmax,
+            max_lmax,
+            folds,
+            origin,
+            max_model_nrmse,
+            &output,
+        ),
         Command::Currents {
             model,
             peak,

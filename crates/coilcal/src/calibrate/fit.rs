@@ -172,8 +172,7 @@ impl<'a> GroupProblem<'a> {
             if n <= p {
                 return None;
             }
-            let model_rss: f64 = (0..n).map(model_part).sum();
-            ((rss - model_rss) / (n - p) as f64).max(0.0)
+            rss / (n - p) as f64
         };
         let (mut chi2, mut expected) = (vec![0.0; channels], vec![0.0; channels]);
         for (i, o) in self.observations.iter().enumerate() {

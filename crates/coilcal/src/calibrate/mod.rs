@@ -54,6 +54,12 @@ impl Excitation {
         }
     }
 
+    /// Whether this is 1 A in one coil (responses in V/A) rather than a designed pattern (V).
+    pub fn is_single_coil(&self) -> bool {
+        self.currents.iter().filter(|&&i| i != 0.0).count() == 1
+            && self.currents.iter().any(|&i| i == 1.0)
+    }
+
     /// One excitation per coil of `model`, named by the coil: 1 A in it (responses in V/A).
     pub fn single_coils(model: &Model) -> Vec<Self> {
         model
@@ -445,7 +451,18 @@ fn calibrate_group(
             .iter()
             .filter(|r| r.value.is_finite())
             .collect();
-        let norm = usable.iter().map(|r| r.value * r.value).sum::<f64>().sqrt();
+        // Without known noise, responses are weighted by the size of their kind (single coils in V/A,
+        // designed excitations in V: different quantities whose noise differs), so that both kinds
+        // weigh alike and the residual variance is one number for comparable residuals.
+        let norm_of = |single: bool| {
+            usable
+                .iter()
+                .filter(|r| excitations[r.excitation].is_single_coil() == single)
+                .map(|r| r.value * r.value)
+                .sum::<f64>()
+                .sqrt()
+        };
+        let norms = [norm_of(false), norm_of(true)];
         for r in usable {
             let row = *row_of.entry(r.excitation).or_insert_with(|| {
                 table.extend_from_slice(&excitations[r.excitation].beta);
@@ -454,7 +471,12 @@ fn calibrate_group(
             let weight = if known_noise {
                 1.0 / r.sd.unwrap_or(1.0)
             } else {
-                1.0 / norm
+                let norm = norms[excitations[r.excitation].is_single_coil() as usize];
+                if norm > 0.0 {
+                    1.0 / norm
+                } else {
+                    1.0
+                }
             };
             observations.push(Observation {
                 channel: c,

@@ -1,0 +1,318 @@
+//! Honest uncertainties: on simulated labs whose truth is known, the reported one-sigma uncertainties
+//! match the actual errors, whether the noise or the coil models dominate; and an `ok` is right.
+
+use coilcal::calibrate::{self, CalibrateParams, ChannelResult, Status};
+use coilcal::currents::{self, CurrentsParams};
+use coilcal::io::{ChannelInfo, Excitations, Responses};
+use coilcal::model::{self, FitParams, Model};
+use coilcal::sim::lab::TrueChannel;
+use coilcal::sim::paper::{PaperConfig, PaperLab};
+
+fn design(model: &Model, positions: &[coilcal::Vec3], peak: f64) -> Excitations {
+    let report = currents::design(
+        model,
+        positions,
+        &CurrentsParams {
+            components: currents::parse_components("l1,l2", model.lmax()).unwrap(),
+            peak,
+            max_current: None,
+        },
+    )
+    .unwrap();
+    report.excitations(&model.coils, 1.0)
+}
+
+fn run(
+    model: &Model,
+    responses: &Responses,
+    exc: &Excitations,
+    info: &[ChannelInfo],
+) -> Vec<ChannelResult> {
+    let a = calibrate::assemble(model, responses, Some(exc), Some(info)).unwrap();
+    calibrate::calibrate(
+        model,
+        &a.excitations,
+        &a.channels,
+        &CalibrateParams::default(),
+    )
+}
+
+/// Actual and reported: (actual per-axis position error², sd_pos², actual angle², sd_angle², gain², sd_gain²).
+#[derive(Default, Debug, Clone, Copy)]
+struct Tally {
+    n: usize,
+    not_ok: usize,
+    pos: f64,
+    sd_pos: f64,
+    ang: f64,
+    sd_ang: f64,
+    gain: f64,
+    sd_gain: f64,
+}
+
+impl Tally {
+    fn add(&mut self, results: &[ChannelResult], truth: &[TrueChannel]) {
+        for (r, t) in results.iter().zip(truth) {
+            assert_eq!(r.channel, t.name);
+            if r.status != Status::Ok {
+                self.not_ok += 1;
+                continue;
+            }
+            self.n += 1;
+            self.pos += (r.position - t.position).norm_squared() / 3.0;
+            self.sd_pos += r.sd_pos * r.sd_pos;
+            self.ang += r.axis().dot(&t.axis).clamp(-1.0, 1.0).acos().powi(2);
+            self.sd_ang += r.sd_angle * r.sd_angle;
+            self.gain += ((r.gain() - t.gain) / t.gain).powi(2);
+            self.sd_gain += r.sd_gain * r.sd_gain;
+        }
+    }
+    fn ratios(&self) -> (f64, f64, f64) {
+        (
+            (self.pos / self.sd_pos).sqrt(),
+            (self.ang / self.sd_ang).sqrt(),
+            (self.gain / self.sd_gain).sqrt(),
+        )
+    }
+}
+
+fn strip_sd(mut r: Responses) -> Responses {
+    r.sd = None;
+    r
+}
+
+/// The paper's lab (17 coils in a shield, fluxgate mapping with placement errors, drift, DAC): model
+/// error dominates. Returns the OPM and fluxgate tallies with and without the known noise.
+fn paper_labs(seeds: std::ops::RangeInclusive<u64>) -> [(&'static str, Tally); 4] {
+    let mut t = [
+        ("OPM, known noise", Tally::default()),
+        ("OPM, noise unknown", Tally::default()),
+        ("fluxgate, known noise", Tally::default()),
+        ("fluxgate, noise unknown", Tally::default()),
+    ];
+    for seed in seeds {
+        let lab = PaperLab::new(&PaperConfig {
+            seed,
+            ..Default::default()
+        })
+        .unwrap();
+        let (model, _) = model::fit(
+            &lab.mapping,
+            &FitParams {
+                lmax: 5,
+                origin: None,
+            },
+        )
+        .unwrap();
+        let exc = design(&model, &lab.mapping.positions, 12.5e-9);
+        let opm = lab.opm_responses(Some(&exc)).unwrap();
+        t[0].1.add(&run(&model, &opm, &exc, &lab.opm_cad), &lab.opm);
+        t[1].1
+            .add(&run(&model, &strip_sd(opm), &exc, &lab.opm_cad), &lab.opm);
+        let fg = lab.fluxgate_responses(Some(&exc)).unwrap();
+        let info = coilcal::sim::lab::sensor_infos(&lab.fluxgate);
+        t[2].1.add(&run(&model, &fg, &exc, &info), &lab.fluxgate);
+        t[3].1
+            .add(&run(&model, &strip_sd(fg), &exc, &info), &lab.fluxgate);
+    }
+    t
+}
+
+/// A compact Biot–Savart coil set (12 loops) mapped at 60 placements without placement errors: the
+/// models' truncation at lmax 5 dominates, or the responses' noise when `noise` scales it up.
+fn coil_labs(seeds: std::ops::RangeInclusive<u64>, noise: f64) -> [(&'static str, Tally); 2] {
+    use coilcal::sim::lab::{self, CoilSet};
+    use coilcal::Vec3;
+    let coils = CoilSet::demo();
+    let mut t = [
+        ("coil lab, known noise", Tally::default()),
+        ("coil lab, noise unknown", Tally::default()),
+    ];
+    for seed in seeds {
+        let mapping = lab::triaxial_mapping(&coils, 60, &Vec3::zeros(), 0.1, 1e-10, seed);
+        let (model, _) = model::fit(
+            &mapping,
+            &FitParams {
+                lmax: 5,
+                origin: None,
+            },
+        )
+        .unwrap();
+        let exc = design(&model, &mapping.positions, 0.5e-9);
+        let truth = lab::random_channels(48, 2, &Vec3::zeros(), 0.07, 2.7e9, seed + 10);
+        // Single coils in V/A (≈ 2700 V/A), excitations in V (≈ 1.35 V).
+        let responses = lab::responses(
+            &coils,
+            Some(&exc),
+            &truth,
+            0.02 * noise,
+            1e-5 * noise,
+            seed + 20,
+        );
+        let info = lab::channel_infos(&truth, 1e-3, 0.03, seed + 30);
+        t[0].1.add(&run(&model, &responses, &exc, &info), &truth);
+        t[1].1
+            .add(&run(&model, &strip_sd(responses), &exc, &info), &truth);
+    }
+    t
+}
+
+fn check(tallies: &[(&str, Tally)], low: f64, high: f64, max_not_ok: f64) {
+    let mut failures = Vec::new();
+    for (name, t) in tallies {
+        let (pos, ang, gain) = t.ratios();
+        eprintln!(
+            "{name}: {} ok, {} not; actual/reported RMS: position {pos:.2}, angle {ang:.2}, gain {gain:.2}",
+            t.n, t.not_ok
+        );
+        for (what, r) in [("position", pos), ("angle", ang)] {
+            if !(low..=high).contains(&r) {
+                failures.push(format!(
+                    "{name}: {what} ratio {r:.2} outside [{low}, {high}]"
+                ));
+            }
+        }
+        if t.not_ok as f64 > max_not_ok * (t.n + t.not_ok) as f64 {
+            failures.push(format!(
+                "{name}: {} of {} fits not ok",
+                t.not_ok,
+                t.n + t.not_ok
+            ));
+        }
+    }
+    assert!(failures.is_empty(), "{}", failures.join("\n"));
+}
+
+#[test]
+fn reported_uncertainty_matches_actual_errors_when_model_error_dominates() {
+    // Before the model-error term the OPMs' sd_pos was 385 times too small with known noise and the
+    // fluxgate's 3.6 times without it.
+    let mut all: Vec<(&str, Tally)> = paper_labs(1..=4).to_vec();
+    all.extend(coil_labs(1..=4, 1.0));
+    check(&all, 0.5, 2.0, 0.0);
+}
+
+#[test]
+fn reported_uncertainty_matches_actual_errors_when_noise_dominates() {
+    // 300 times the noise: about 0.2 % of every response, ten times the models' error.
+    check(&coil_labs(1..=6, 300.0), 0.8, 1.25, 0.01);
+}
+
+#[test]
+fn every_ok_channel_is_within_five_sd_of_the_truth() {
+    // An `ok` is right: no channel of the simulated labs is ok and far from the truth by its own sd.
+    let lab = PaperLab::new(&PaperConfig {
+        seed: 11,
+        ..Default::default()
+    })
+    .unwrap();
+    let (model, _) = model::fit(
+        &lab.mapping,
+        &FitParams {
+            lmax: 5,
+            origin: None,
+        },
+    )
+    .unwrap();
+    let exc = design(&model, &lab.mapping.positions, 12.5e-9);
+    for responses in [
+        lab.opm_responses(Some(&exc)).unwrap(),
+        strip_sd(lab.opm_responses(Some(&exc)).unwrap()),
+    ] {
+        for (r, t) in run(&model, &responses, &exc, &lab.opm_cad)
+            .iter()
+            .zip(&lab.opm)
+        {
+            assert_eq!(r.status, Status::Ok, "{}: {:?}", r.channel, r.message);
+            let e = (r.position - t.position).norm() / 3f64.sqrt();
+            assert!(
+                e < 5.0 * r.sd_pos,
+                "{}: {e:e} m off, sd {:e}",
+                r.channel,
+                r.sd_pos
+            );
+        }
+    }
+}
+
+#[test]
+fn random_responses_are_poor_fit_not_ok() {
+    // Responses that no magnetometer would give: a first-order estimate and a full fit both exist,
+    // but neither explains the data.
+    use rand::{Rng, SeedableRng};
+    let lab = PaperLab::new(&PaperConfig {
+        seed: 3,
+        ..Default::default()
+    })
+    .unwrap();
+    let (model, _) = model::fit(
+        &lab.mapping,
+        &FitParams {
+            lmax: 5,
+            origin: None,
+        },
+    )
+    .unwrap();
+    let exc = design(&model, &lab.mapping.positions, 12.5e-9);
+    let mut responses = lab.opm_responses(Some(&exc)).unwrap();
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+    for row in responses.values.iter_mut().take(12) {
+        let scale = row.iter().flatten().map(|v| v.abs()).fold(0.0, f64::max);
+        for v in row.iter_mut().flatten() {
+            *v = scale * rng.random_range(-1.0..1.0);
+        }
+    }
+    for sd in [true, false] {
+        let r = if sd {
+            responses.clone()
+        } else {
+            strip_sd(responses.clone())
+        };
+        let a = calibrate::assemble(&model, &r, Some(&exc), Some(&lab.opm_cad)).unwrap();
+        for stage in [calibrate::Stage::FirstOrder, calibrate::Stage::Full] {
+            let params = CalibrateParams {
+                stage,
+                ..Default::default()
+            };
+            let res = calibrate::calibrate(&model, &a.excitations, &a.channels, &params);
+            for (i, x) in res.iter().enumerate() {
+                if i < 12 {
+                    assert_ne!(
+                        x.status,
+                        Status::Ok,
+                        "{stage:?}, sd {sd}: random {} is ok",
+                        x.channel
+                    );
+                } else if x.sensor != res[i.min(11)].sensor {
+                    // Untouched sensors stay ok.
+                    assert_eq!(
+                        x.status,
+                        Status::Ok,
+                        "{stage:?}, sd {sd}: {}: {:?}",
+                        x.channel,
+                        x.message
+                    );
+                }
+            }
+        }
+    }
+}
+
+#[test]
+fn model_error_survives_model_json() {
+    let lab = PaperLab::new(&PaperConfig::default()).unwrap();
+    let (model, report) = model::fit(
+        &lab.mapping,
+        &FitParams {
+            lmax: 5,
+            origin: None,
+        },
+    )
+    .unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path().join("model.json");
+    coilcal::io::write_model(&p, &model.to_file(&report)).unwrap();
+    let back = Model::from_file(&coilcal::io::read_model(&p).unwrap()).unwrap();
+    assert!(model.error.is_some());
+    assert_eq!(back.error, model.error);
+}
