@@ -24,6 +24,7 @@
 //! - [`vsh`]: regular solid harmonics and VSH basis fields and Jacobians, exact at the origin and on the axis.
 //! - [`model`]: least-squares VSH models of coil fields from a reference-magnetometer mapping (Eq. 4).
 //! - [`currents`]: coil currents that make homogeneous and gradient fields (Eq. 7).
+//! - [`design`]: predicted accuracy (Cramér–Rao) of a coil set before measuring, and mapping design.
 //! - [`calibrate`]: first-order estimate (Eqs. 5–6), Levenberg–Marquardt fit (Eq. 2), uncertainty.
 //! - [`align`]: Umeyama rigid and similarity alignment of estimated to known geometry.
 //! - [`dipole`]: magnetic-dipole localization (phantom validation).
@@ -36,6 +37,7 @@ pub mod align;
 pub mod calibrate;
 pub mod compare;
 pub mod currents;
+pub mod design;
 pub mod dipole;
 pub mod error;
 pub mod io;
