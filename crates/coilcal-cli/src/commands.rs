@@ -20,7 +20,7 @@ use crate::report::{percent, sci, table};
 /// Whether to check that positions are metres and fields T/A (`--no-unit-check` turns it off).
 pub static UNIT_CHECK: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(true);
 
-fn unit_check() -> bool {
+pub(crate) fn unit_check() -> bool {
     UNIT_CHECK.load(std::sync::atomic::Ordering::Relaxed)
 }
 
@@ -43,7 +43,7 @@ fn same_file(a: &Path, b: &Path) -> bool {
 
 /// Refuses an output whose folder does not exist, before any work is done, so that no output of a
 /// command is written when another of its outputs cannot be.
-fn check_folder(output: &Path) -> Result<()> {
+pub(crate) fn check_folder(output: &Path) -> Result<()> {
     let folder = match output.parent() {
         Some(f) if !f.as_os_str().is_empty() => f,
         _ => return Ok(()),
@@ -61,7 +61,12 @@ fn check_folder(output: &Path) -> Result<()> {
 
 /// An error at the header cell of column `name` of the table `path` (without a position if the table
 /// cannot be read again).
-fn header_cell_error(path: &Path, name: &str, message: String, hint: String) -> io::FileError {
+pub(crate) fn header_cell_error(
+    path: &Path,
+    name: &str,
+    message: String,
+    hint: String,
+) -> io::FileError {
     let err = io::FileError::new(path, message).with_hint(hint);
     match io::Table::read_maybe_empty(path) {
         Ok(t) => match t.column(name) {
@@ -73,7 +78,7 @@ fn header_cell_error(path: &Path, name: &str, message: String, hint: String) -> 
 }
 
 /// Refuses an output path that is one of the inputs.
-fn check_output(output: &Path, inputs: &[&Path]) -> Result<()> {
+pub(crate) fn check_output(output: &Path, inputs: &[&Path]) -> Result<()> {
     for input in inputs {
         if same_file(output, input) {
             return Err(UsageError(format!(
@@ -86,7 +91,7 @@ fn check_output(output: &Path, inputs: &[&Path]) -> Result<()> {
     Ok(())
 }
 
-fn load_model(path: &Path) -> Result<Model> {
+pub(crate) fn load_model(path: &Path) -> Result<Model> {
     let file = io::read_model(path)?;
     Model::from_file(&file).with_context(|| format!("in {}", path.display()))
 }

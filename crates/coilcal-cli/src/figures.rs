@@ -15,6 +15,9 @@ use plotters::prelude::*;
 use plotters::style::text_anchor::{HPos, Pos, VPos};
 use plotters::style::FontTransform;
 
+mod design;
+pub use design::{design_map, DesignMap};
+
 // ---------------------------------------------------------------------------
 // Public data types
 // ---------------------------------------------------------------------------

@@ -5,6 +5,7 @@
 
 mod commands;
 mod demo;
+mod design;
 mod figures;
 mod html;
 mod report;
@@ -109,6 +110,71 @@ enum Command {
         #[arg(long)]
         positions: Option<PathBuf>,
         /// Output (calibration.tsv).
+        #[arg(short, long)]
+        output: PathBuf,
+    },
+    /// Predicted accuracy (Cramér–Rao) of every channel before measuring, for a coil model, a drive
+    /// and a noise level; identifiability; `--suggest` ranks components or coils to add.
+    Design {
+        /// The coil models (model.json).
+        #[arg(long)]
+        model: PathBuf,
+        /// The geometry: channels.tsv or calibration.tsv (channel, sensor, x y z nx ny nz, gain optional).
+        #[arg(long)]
+        channels: Option<PathBuf>,
+        /// Instead of --channels: triaxial sensors on a cubic grid of this spacing (m) over the mapped ball.
+        #[arg(long)]
+        grid: Option<f64>,
+        /// Designed excitations, used at their currents as given (excitations.tsv).
+        #[arg(long)]
+        excitations: Option<PathBuf>,
+        /// Evaluate the single-coil peak over this mapping's points instead of the reference sphere.
+        #[arg(long)]
+        mapping: Option<PathBuf>,
+        /// White field noise on every response (T, one-sigma).
+        #[arg(long)]
+        noise: f64,
+        /// Every single coil is driven so that its largest field over the mapped volume is this (T).
+        #[arg(long)]
+        peak: f64,
+        /// Rank the pure VSH components (l, m) that would most reduce the worst predicted sd_pos.
+        #[arg(long)]
+        suggest: bool,
+        /// Rank the coils of this model (same origin) instead of the VSH components (implies --suggest).
+        #[arg(long)]
+        candidates: Option<PathBuf>,
+        /// Output (design.tsv); the figure NAME_sd_pos.png/.svg is written beside it.
+        #[arg(short, long)]
+        output: PathBuf,
+    },
+    /// Choose N mapping placements that determine the coil models best (greedy D- or A-optimal).
+    DesignMapping {
+        /// Candidate placements: a points table (x y z; a triaxial reading at each) or a table of
+        /// readings with nx ny nz (and placement) such as mapping.tsv.
+        #[arg(long)]
+        candidates: Option<PathBuf>,
+        /// Instead of --candidates: triaxial placements on a cubic grid of this spacing (m).
+        #[arg(long)]
+        grid: Option<f64>,
+        /// Radius of the grid's ball (m).
+        #[arg(long)]
+        radius: Option<f64>,
+        /// Centre of the grid's ball x,y,z (m); default the origin.
+        #[arg(long, value_parser = parse_vec3, allow_hyphen_values = true)]
+        centre: Option<[f64; 3]>,
+        /// Highest VSH degree of the models to be fitted.
+        #[arg(long, default_value_t = 5)]
+        lmax: usize,
+        /// Number of placements to choose.
+        #[arg(long)]
+        count: usize,
+        /// A-optimal (smallest summed coefficient variance) instead of D-optimal (largest det).
+        #[arg(long)]
+        a_optimal: bool,
+        /// Expansion origin x,y,z (m); default the mean of the candidate readings.
+        #[arg(long, value_parser = parse_vec3, allow_hyphen_values = true)]
+        origin: Option<[f64; 3]>,
+        /// Output (design_mapping.tsv).
         #[arg(short, long)]
         output: PathBuf,
     },
@@ -322,6 +388,50 @@ fn main() -> ExitCode {
             keep_all_excitations,
             max_model_nrmse,
             positions: positions.as_deref(),
+            output: &output,
+        }),
+        Command::Design {
+            model,
+            channels,
+            grid,
+            excitations,
+            mapping,
+            noise,
+            peak,
+            suggest,
+            candidates,
+            output,
+        } => design::design(design::DesignArgs {
+            model: &model,
+            channels: channels.as_deref(),
+            grid,
+            excitations: excitations.as_deref(),
+            mapping: mapping.as_deref(),
+            noise,
+            peak,
+            suggest,
+            candidates: candidates.as_deref(),
+            output: &output,
+        }),
+        Command::DesignMapping {
+            candidates,
+            grid,
+            radius,
+            centre,
+            lmax,
+            count,
+            a_optimal,
+            origin,
+            output,
+        } => design::design_mapping(design::DesignMappingArgs {
+            candidates: candidates.as_deref(),
+            grid,
+            radius,
+            centre,
+            lmax,
+            count,
+            a_optimal,
+            origin,
             output: &output,
         }),
         Command::Localize {

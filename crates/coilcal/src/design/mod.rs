@@ -132,14 +132,14 @@ pub struct GroupBound {
 const RANK_TOL: f64 = 1e-9;
 
 /// The Cramér–Rao bound of a group of channels sharing one position, every response with field noise
-/// `noise` (T). Channels of `group` must share their position (the first one's is used).
+/// `noise` (T). The group's position is the mean of its channels' (as `calibrate`'s nominal start).
 pub fn group_bound(
     model: &Model,
     excitations: &[Excitation],
     group: &[&DesignChannel],
     noise: f64,
 ) -> GroupBound {
-    let position = group[0].position;
+    let position = group.iter().map(|c| c.position).sum::<Vec3>() / group.len() as f64;
     let gains: Vec<Vec3> = group.iter().map(|c| c.axis * c.gain).collect();
     let table: Vec<f64> = excitations
         .iter()
@@ -261,29 +261,16 @@ fn check(
             model.basis().len()
         )));
     }
-    for g in groups(channels) {
-        let first = &channels[g[0]];
-        if let Some(other) = g
-            .iter()
-            .map(|&i| &channels[i])
-            .find(|c| (c.position - first.position).norm() > 1e-9)
-        {
-            return Err(Error::Inconsistent(format!(
-                "channels {} and {} share sensor `{}` but not their position; a joint fit needs one position per sensor",
-                first.name, other.name, first.sensor
-            )));
-        }
-        if let Some(bad) = g.iter().map(|&i| &channels[i]).find(|c| {
-            c.gain == 0.0
-                || !c.gain.is_finite()
-                || !c.axis.iter().all(|a| a.is_finite())
-                || c.axis.norm() == 0.0
-        }) {
-            return Err(Error::Inconsistent(format!(
-                "channel {} has a zero or non-finite gain or axis",
-                bad.name
-            )));
-        }
+    if let Some(bad) = channels.iter().find(|c| {
+        c.gain == 0.0
+            || !c.gain.is_finite()
+            || !c.axis.iter().all(|a| a.is_finite())
+            || c.axis.norm() == 0.0
+    }) {
+        return Err(Error::Inconsistent(format!(
+            "channel {} has a zero or non-finite gain, axis or position",
+            bad.name
+        )));
     }
     Ok(())
 }

@@ -1,0 +1,546 @@
+//! `coilcal design` and `coilcal design-mapping`: predicted accuracy of a coil set and a drive before
+//! measuring, and the choice of mapping placements (library: `coilcal::design`).
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result};
+use coilcal::calibrate::Excitation;
+use coilcal::design::mapping::{self, Criterion, MappingParams, Placement};
+use coilcal::design::{self, DesignChannel, DesignStatus, Prediction};
+use coilcal::io::{self, fmt_num};
+use coilcal::model::Model;
+use coilcal::{currents, Vec3};
+
+use crate::commands::{
+    check_folder, check_output, header_cell_error, load_model, unit_check, UsageError,
+};
+use crate::figures;
+use crate::report::{sci, table};
+
+/// Options of `coilcal design`.
+pub struct DesignArgs<'a> {
+    pub model: &'a Path,
+    pub channels: Option<&'a Path>,
+    pub grid: Option<f64>,
+    pub excitations: Option<&'a Path>,
+    pub mapping: Option<&'a Path>,
+    pub noise: f64,
+    pub peak: f64,
+    pub suggest: bool,
+    pub candidates: Option<&'a Path>,
+    pub output: &'a Path,
+}
+
+/// Reads the geometry to predict for: any table with `channel`, `x y z`, `nx ny nz`, optionally
+/// `sensor` (default: the channel alone), `gain` (default 1 V/T) and `status` (rows other than `ok`,
+/// `good`, empty or `n/a` are left out, as are the failed rows of a calibration.tsv).
+fn read_geometry(path: &Path) -> Result<Vec<DesignChannel>> {
+    let t = io::Table::read(path)?;
+    let c = t.require_all(&["channel", "x", "y", "z", "nx", "ny", "nz"])?;
+    let sensor = t.column("sensor");
+    let gain = t.column("gain");
+    let status = t.column("status");
+    let mut out = Vec::new();
+    let mut skipped = Vec::new();
+    for row in 0..t.rows.len() {
+        let name = t.text(row, c[0]).to_string();
+        if let Some(s) = status {
+            let s = t.text(row, s).to_ascii_lowercase();
+            if !["", "ok", "good", "n/a"].contains(&s.as_str()) {
+                skipped.push(name);
+                continue;
+            }
+        }
+        let v = |k: usize| -> Result<Vec3, io::FileError> {
+            Ok(Vec3::new(
+                t.number(row, c[k])?,
+                t.number(row, c[k + 1])?,
+                t.number(row, c[k + 2])?,
+            ))
+        };
+        let position = v(1)?;
+        let axis = v(4)?;
+        if axis.norm() < 1e-6 {
+            return Err(t
+                .cell_error(row, c[4], "the axis nx ny nz is zero")
+                .with_hint("give the channel's sensitive axis as a unit vector")
+                .into());
+        }
+        let g = match gain {
+            Some(col) => match t.optional_number(row, col)? {
+                Some(g) if g > 0.0 => g,
+                Some(g) => {
+                    return Err(t
+                        .cell_error(row, col, format!("gain {g} is not positive"))
+                        .with_hint("give the gain in V/T, or n/a for 1 V/T")
+                        .into())
+                }
+                None => 1.0,
+            },
+            None => 1.0,
+        };
+        let sensor = sensor
+            .map(|s| t.text(row, s).to_string())
+            .filter(|s| !s.is_empty() && s != "n/a")
+            .unwrap_or_else(|| name.clone());
+        out.push(DesignChannel {
+            name,
+            sensor,
+            position,
+            axis: axis.normalize(),
+            gain: g,
+        });
+    }
+    if !skipped.is_empty() {
+        eprintln!(
+            "warning: {} channels of {} are left out by their status: {}",
+            skipped.len(),
+            path.display(),
+            skipped.join(", ")
+        );
+    }
+    if out.is_empty() {
+        return Err(UsageError(format!(
+            "{} has no channel to predict for (every row is left out by its status)",
+            path.display()
+        ))
+        .into());
+    }
+    Ok(out)
+}
+
+/// The designed excitations of `path` at their currents as given.
+fn read_excitations(model: &Model, path: &Path) -> Result<Vec<Excitation>> {
+    let exc = io::read_excitations(path)?;
+    let mut index = Vec::new();
+    for coil in &exc.coils {
+        match model.coils.iter().position(|c| c == coil) {
+            Some(i) => index.push(i),
+            None => {
+                return Err(header_cell_error(
+                    path,
+                    coil,
+                    format!("`{coil}` names a coil that the model does not have"),
+                    format!(
+                        "the model's coils are {}; rename the column, or fit a model whose mapping has this coil",
+                        model.coils.join(", ")
+                    ),
+                )
+                .into())
+            }
+        }
+    }
+    Ok(exc
+        .names
+        .iter()
+        .zip(&exc.currents)
+        .map(|(name, row)| {
+            let mut currents = vec![0.0; model.coils.len()];
+            for (j, &i) in index.iter().enumerate() {
+                currents[i] += row[j];
+            }
+            Excitation::from_currents(model, name, &currents)
+        })
+        .collect())
+}
+
+/// Median of the finite values.
+fn median(v: impl Iterator<Item = f64>) -> f64 {
+    let mut v: Vec<f64> = v.filter(|x| x.is_finite()).collect();
+    v.sort_by(f64::total_cmp);
+    v.get(v.len() / 2).copied().unwrap_or(f64::NAN)
+}
+
+/// A number for design.tsv: `n/a` for an infinite bound.
+fn cell(x: f64) -> String {
+    if x.is_finite() {
+        fmt_num(x)
+    } else {
+        "n/a".into()
+    }
+}
+
+pub fn design(args: DesignArgs) -> Result<()> {
+    let mut inputs = vec![args.model];
+    inputs.extend(args.channels);
+    inputs.extend(args.excitations);
+    inputs.extend(args.mapping);
+    inputs.extend(args.candidates);
+    check_output(args.output, &inputs)?;
+    check_folder(args.output)?;
+    if args.channels.is_some() == args.grid.is_some() {
+        return Err(UsageError(
+            "give exactly one of --channels (a channels.tsv or calibration.tsv) and --grid STEP (m)".into(),
+        )
+        .into());
+    }
+    let model = load_model(args.model)?;
+    let (points, where_) = match args.mapping {
+        Some(p) => {
+            let positions = io::read_mapping(p)?.positions;
+            if unit_check() {
+                io::units::check_positions(p, "reading positions", &positions)?;
+            }
+            (positions, "the mapped points")
+        }
+        None => (
+            currents::sphere_points(&model.origin, model.reference_radius, 2000),
+            "the sphere bounding the mapped points",
+        ),
+    };
+    let channels = match (args.channels, args.grid) {
+        (Some(p), _) => {
+            let c = read_geometry(p)?;
+            if unit_check() {
+                let pos: Vec<Vec3> = c.iter().map(|c| c.position).collect();
+                io::units::check_positions(p, "channel positions", &pos)?;
+            }
+            c
+        }
+        (None, Some(step)) => design::grid_channels(&model, step)?,
+        (None, None) => unreachable!("checked above"),
+    };
+    let (mut excitations, currents) = design::peak_drives(&model, &points, args.peak)?;
+    let n_single = excitations.len();
+    if let Some(p) = args.excitations {
+        excitations.extend(read_excitations(&model, p)?);
+    }
+    let candidates = match (args.candidates, args.suggest) {
+        (Some(p), _) => Some(
+            design::coil_candidates(&model, &load_model(p)?, &points, args.peak)
+                .with_context(|| format!("candidate coils of {}", p.display()))?,
+        ),
+        (None, true) => Some(design::component_candidates(&model, &points, args.peak)),
+        (None, false) => None,
+    };
+    let pred = design::predict(&model, &excitations, &channels, args.noise)?;
+    crate::out!(
+        "{} single coils at {}..{} A (each peaking at {} T over {where_}) and {} excitations as given; \
+         white noise {} T on every response",
+        n_single,
+        sci(currents.iter().copied().fold(f64::INFINITY, f64::min)),
+        sci(currents.iter().copied().fold(0.0, f64::max)),
+        sci(args.peak),
+        excitations.len() - n_single,
+        sci(args.noise)
+    );
+    summarize(&pred);
+    let rows: Vec<Vec<String>> = channels
+        .iter()
+        .zip(&pred)
+        .map(|(c, p)| {
+            let mut row = vec![c.name.clone(), c.sensor.clone()];
+            row.extend(c.position.iter().chain(c.axis.iter()).map(|v| fmt_num(*v)));
+            row.extend([
+                fmt_num(c.gain),
+                cell(p.sd_pos),
+                cell(p.sd_angle),
+                cell(p.sd_gain),
+                p.rank.to_string(),
+                p.params.to_string(),
+                cell(p.condition),
+                p.status.as_str().to_string(),
+                p.message.clone().unwrap_or_else(|| "n/a".into()),
+            ]);
+            row
+        })
+        .collect();
+    let header: Vec<String> = [
+        "channel",
+        "sensor",
+        "x",
+        "y",
+        "z",
+        "nx",
+        "ny",
+        "nz",
+        "gain",
+        "sd_pos",
+        "sd_angle",
+        "sd_gain",
+        "rank",
+        "params",
+        "condition",
+        "status",
+        "note",
+    ]
+    .iter()
+    .map(|s| s.to_string())
+    .collect();
+    if let Some(cands) = &candidates {
+        let s = design::suggest(&model, &excitations, &channels, args.noise, cands)?;
+        let base = design::worst(&pred);
+        crate::out!(
+            "adding one candidate ({}) at {} T: best first; now worst sd_pos {:.4} mm, sd_angle {:.4} deg, sd_gain {:.4} %",
+            if args.candidates.is_some() { "coils of the candidate set" } else { "pure VSH components" },
+            sci(args.peak),
+            base.0 * 1e3,
+            base.1.to_degrees(),
+            base.2 * 100.0
+        );
+        let lines: Vec<Vec<String>> = s
+            .iter()
+            .take(10)
+            .map(|x| {
+                vec![
+                    x.name.clone(),
+                    format!("{:.4}", x.worst.0 * 1e3),
+                    format!("{:.4}", x.worst.1.to_degrees()),
+                    format!("{:.4}", x.worst.2 * 100.0),
+                    x.unidentifiable.to_string(),
+                ]
+            })
+            .collect();
+        table(
+            &[
+                "candidate".into(),
+                "worst sd_pos mm".into(),
+                "worst sd_angle deg".into(),
+                "worst sd_gain %".into(),
+                "unidentifiable".into(),
+            ],
+            &lines,
+        );
+    }
+    // The figure first, so that a figure that cannot be drawn leaves no design.tsv behind.
+    let stem = args
+        .output
+        .file_stem()
+        .map_or("design".into(), |s| s.to_string_lossy().to_string());
+    let dir = match args.output.parent() {
+        Some(d) if !d.as_os_str().is_empty() => d.to_path_buf(),
+        _ => PathBuf::from("."),
+    };
+    let mut sensors: Vec<([f64; 3], f64)> = Vec::new();
+    let mut seen = std::collections::HashSet::new();
+    for (c, p) in channels.iter().zip(&pred) {
+        if seen.insert(c.sensor.as_str()) {
+            sensors.push(([c.position.x, c.position.y, c.position.z], p.sd_pos));
+        }
+    }
+    let map = figures::DesignMap {
+        points: sensors,
+        slice: args
+            .grid
+            .map(|g| ([model.origin.x, model.origin.y, model.origin.z], g / 2.0)),
+        title: format!(
+            "Predicted position sd: noise {} T, peak {} T",
+            sci(args.noise),
+            sci(args.peak)
+        ),
+    };
+    let files = figures::design_map(&dir, &format!("{stem}_sd_pos"), &map)?;
+    io::write_table(args.output, &header, &rows)?;
+    crate::out!("wrote {}", args.output.display());
+    for f in files {
+        crate::out!("wrote {}", f.display());
+    }
+    Ok(())
+}
+
+/// Prints the medians and the worst predictions, and the unidentifiable channels by reason.
+fn summarize(pred: &[Prediction]) {
+    let ok: Vec<&Prediction> = pred
+        .iter()
+        .filter(|p| p.status == DesignStatus::Ok)
+        .collect();
+    crate::out!("{} of {} channels identifiable", ok.len(), pred.len());
+    if !ok.is_empty() {
+        let w = ok.iter().fold((0.0f64, 0.0f64, 0.0f64), |a, p| {
+            (a.0.max(p.sd_pos), a.1.max(p.sd_angle), a.2.max(p.sd_gain))
+        });
+        crate::out!(
+            "  predicted one-sigma (Cramér–Rao): position median {:.4} mm, worst {:.4} mm; axis median {:.4} deg, \
+             worst {:.4} deg; gain median {:.4} %, worst {:.4} %",
+            median(ok.iter().map(|p| p.sd_pos)) * 1e3,
+            w.0 * 1e3,
+            median(ok.iter().map(|p| p.sd_angle)).to_degrees(),
+            w.1.to_degrees(),
+            median(ok.iter().map(|p| p.sd_gain)) * 100.0,
+            w.2 * 100.0
+        );
+        crate::out!(
+            "  condition of the linearised system: median {:.3e}, worst {:.3e}",
+            median(ok.iter().map(|p| p.condition)),
+            ok.iter().map(|p| p.condition).fold(0.0, f64::max)
+        );
+    }
+    let mut reasons: Vec<(String, Vec<&str>)> = Vec::new();
+    for p in pred.iter().filter(|p| p.status != DesignStatus::Ok) {
+        let msg = p.message.clone().unwrap_or_default();
+        match reasons.iter_mut().find(|(m, _)| *m == msg) {
+            Some(e) => e.1.push(&p.channel),
+            None => reasons.push((msg, vec![&p.channel])),
+        }
+    }
+    for (msg, chans) in &reasons {
+        let list = if chans.len() > 6 {
+            format!("{} and {} more", chans[..6].join(", "), chans.len() - 6)
+        } else {
+            chans.join(", ")
+        };
+        eprintln!("unidentifiable: {list}: {msg}");
+    }
+}
+
+/// Options of `coilcal design-mapping`.
+pub struct DesignMappingArgs<'a> {
+    pub candidates: Option<&'a Path>,
+    pub grid: Option<f64>,
+    pub radius: Option<f64>,
+    pub centre: Option<[f64; 3]>,
+    pub lmax: usize,
+    pub count: usize,
+    pub a_optimal: bool,
+    pub origin: Option<[f64; 3]>,
+    pub output: &'a Path,
+}
+
+/// Candidate placements from a table: with `nx ny nz`, each row a reading (rows sharing `placement`
+/// are one placement, as in mapping.tsv); without, each row `x y z` a triaxial placement.
+fn read_candidates(path: &Path) -> Result<Vec<Placement>> {
+    let t = io::Table::read(path)?;
+    let c = t.require_all(&["x", "y", "z"])?;
+    let axes = ["nx", "ny", "nz"].map(|n| t.column(n));
+    let placement = t.column("placement");
+    let mut points = Vec::new();
+    let mut readings = Vec::new();
+    for row in 0..t.rows.len() {
+        let p = Vec3::new(
+            t.number(row, c[0])?,
+            t.number(row, c[1])?,
+            t.number(row, c[2])?,
+        );
+        points.push(p);
+        if let [Some(a), Some(b), Some(d)] = axes {
+            let n = Vec3::new(t.number(row, a)?, t.number(row, b)?, t.number(row, d)?);
+            if n.norm() < 1e-6 {
+                return Err(t.cell_error(row, a, "the axis nx ny nz is zero").into());
+            }
+            let name = placement
+                .map(|k| t.text(row, k).to_string())
+                .unwrap_or_else(|| format!("r{:04}", row + 1));
+            readings.push((name, p, n.normalize()));
+        }
+    }
+    if unit_check() {
+        io::units::check_positions(path, "candidate positions", &points)?;
+    }
+    if axes.iter().all(|a| a.is_none()) {
+        return Ok(mapping::triaxial_placements(&points));
+    }
+    if axes.iter().any(|a| a.is_none()) {
+        return Err(io::FileError::new(path, "has some but not all of the columns nx ny nz")
+            .at_line(t.header_line)
+            .with_hint("give all three axis columns (one reading per row), or none (a triaxial reading at each point)")
+            .into());
+    }
+    let mut out: Vec<Placement> = Vec::new();
+    for (name, p, n) in readings {
+        match out.iter_mut().find(|q| q.name == name) {
+            Some(q) => q.readings.push((p, n)),
+            None => out.push(Placement {
+                name,
+                readings: vec![(p, n)],
+            }),
+        }
+    }
+    Ok(out)
+}
+
+pub fn design_mapping(args: DesignMappingArgs) -> Result<()> {
+    let inputs: Vec<&Path> = args.candidates.into_iter().collect();
+    check_output(args.output, &inputs)?;
+    check_folder(args.output)?;
+    let placements = match (args.candidates, args.grid) {
+        (Some(p), None) => read_candidates(p)?,
+        (None, Some(step)) => {
+            let radius = args.radius.ok_or_else(|| {
+                UsageError("--grid needs --radius R (m), the radius of the volume to map".into())
+            })?;
+            let centre = args.centre.map_or(Vec3::zeros(), Vec3::from);
+            mapping::triaxial_placements(&mapping::grid_points(&centre, radius, step)?)
+        }
+        _ => {
+            return Err(UsageError(
+                "give exactly one of --candidates (a points table or mapping.tsv) and --grid STEP (m) with --radius"
+                    .into(),
+            )
+            .into())
+        }
+    };
+    let params = MappingParams {
+        lmax: args.lmax,
+        origin: args.origin.map(Vec3::from),
+        count: args.count,
+        criterion: if args.a_optimal {
+            Criterion::A
+        } else {
+            Criterion::D
+        },
+    };
+    let d = mapping::choose(&placements, &params)?;
+    let (dr, ar) = (
+        *d.d_ratio.last().expect("count >= 1"),
+        *d.a_ratio.last().expect("count >= 1"),
+    );
+    crate::out!(
+        "chose {} of {} candidate placements ({}-optimal, lmax {}: {} coefficients per coil; origin ({:.4}, {:.4}, {:.4}) m, radius {:.4} m)",
+        d.chosen.len(),
+        placements.len(),
+        if args.a_optimal { "A" } else { "D" },
+        args.lmax,
+        d.coefficients,
+        d.origin.x,
+        d.origin.y,
+        d.origin.z,
+        d.radius
+    );
+    match d.d_ratio.iter().position(|r| *r > 0.0) {
+        Some(k) => crate::out!(
+            "  against all candidates: (det M / det M_all)^(1/n) = {dr:.4}, tr M^-1 / tr M_all^-1 = {ar:.4} \
+             (coefficient variance {ar:.2}x that of mapping every candidate); all coefficients determined from placement {}",
+            k + 1
+        ),
+        None => crate::out!(
+            "  the {} chosen placements cannot determine all {} coefficients: choose more (--count) or lower --lmax",
+            d.chosen.len(),
+            d.coefficients
+        ),
+    }
+    let header: Vec<String> = [
+        "order",
+        "placement",
+        "x",
+        "y",
+        "z",
+        "readings",
+        "d_ratio",
+        "a_ratio",
+    ]
+    .iter()
+    .map(|s| s.to_string())
+    .collect();
+    let rows: Vec<Vec<String>> = d
+        .chosen
+        .iter()
+        .enumerate()
+        .map(|(k, &i)| {
+            let p = &placements[i];
+            let c = p.centre();
+            vec![
+                (k + 1).to_string(),
+                p.name.clone(),
+                fmt_num(c.x),
+                fmt_num(c.y),
+                fmt_num(c.z),
+                p.readings.len().to_string(),
+                fmt_num(d.d_ratio[k]),
+                cell(d.a_ratio[k]),
+            ]
+        })
+        .collect();
+    io::write_table(args.output, &header, &rows)?;
+    crate::out!("wrote {}", args.output.display());
+    Ok(())
+}
