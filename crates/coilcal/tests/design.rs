@@ -347,3 +347,62 @@ fn thirty_chosen_placements_calibrate_within_one_and_a_half_times_the_full_mappi
     assert!(part.0 <= 1.5 * full.0, "position {} vs {}", part.0, full.0);
     assert!(part.1 <= 1.5 * full.1, "angle {} vs {}", part.1, full.1);
 }
+
+/// What `coilcal design` promises for the protocol as recorded: single-coil responses reported per
+/// ampere (V/A, standard error σ/I_c at the peak-drive current I_c) and designed excitations at their
+/// currents. The Monte Carlo of `calibrate` on such data (200 runs) matches the prediction made with
+/// the peak-scaled drives within 0.8–1.25 per channel.
+#[test]
+fn design_agrees_with_calibrate_on_per_ampere_single_coil_responses() {
+    let model = lab::synthetic_model(10, 4, 21).unwrap();
+    let peak = 5e-9;
+    let noise = 1e-12;
+    let points = currents::sphere_points(&model.origin, model.reference_radius, 500);
+    let scaled = protocol(&model, peak);
+    let (_, current) = design::peak_drives(&model, &points, peak).unwrap();
+    // The same excitations as calibrate sees them: single coils per ampere, then the designs.
+    let mut per_ampere = Excitation::single_coils(&model);
+    per_ampere.extend(scaled[model.coils.len()..].iter().cloned());
+    let truth = lab::random_channels(6, 2, &model.origin, 0.07, 1e8, 8);
+    let pred = design::predict(&model, &scaled, &design_channels(&truth), noise).unwrap();
+    let runs = 200;
+    let mut sq = vec![[0.0f64; 3]; truth.len()];
+    for run in 0..runs {
+        // Field noise σ_B at the drive I_c is σ_B / I_c per ampere.
+        let unit = lab::model_channels(&model, &per_ampere, &truth, 0.0, 0);
+        let noisy = lab::model_channels(&model, &scaled, &truth, noise, 5000 + run);
+        let channels: Vec<calibrate::Channel> = unit
+            .into_iter()
+            .zip(&noisy)
+            .zip(&truth)
+            .map(|((mut c, n), t)| {
+                for (e, r) in c.responses.iter_mut().enumerate() {
+                    let s = if e < current.len() { current[e] } else { 1.0 };
+                    let exact = r.value;
+                    let err = n.responses[e].value - exact * s;
+                    r.value = exact + err / s;
+                    r.sd = Some(noise * t.gain / s);
+                }
+                c
+            })
+            .collect();
+        let res = calibrate::calibrate(&model, &per_ampere, &channels, &CalibrateParams::default());
+        for ((r, t), acc) in res.iter().zip(&truth).zip(sq.iter_mut()) {
+            assert_eq!(r.status, Status::Ok);
+            acc[0] += (r.position - t.position).norm_squared() / 3.0;
+            acc[1] += r.axis().dot(&t.axis).clamp(-1.0, 1.0).acos().powi(2);
+            acc[2] += ((r.gain() - t.gain) / t.gain).powi(2);
+        }
+    }
+    for (acc, p) in sq.iter().zip(&pred) {
+        let bound = [p.sd_pos, p.sd_angle, p.sd_gain];
+        for k in 0..3 {
+            let ratio = (acc[k] / runs as f64).sqrt() / bound[k];
+            assert!(
+                (0.8..=1.25).contains(&ratio),
+                "{} param {k}: {ratio:.3}",
+                p.channel
+            );
+        }
+    }
+}
