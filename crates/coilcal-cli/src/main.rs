@@ -168,9 +168,10 @@ enum Command {
         /// Number of placements to choose.
         #[arg(long)]
         count: usize,
-        /// A-optimal (smallest summed coefficient variance) instead of D-optimal (largest det).
-        #[arg(long)]
-        a_optimal: bool,
+        /// A-optimal: smallest summed coefficient variance, i.e. the model's field variance over the
+        /// mapped ball; D-optimal: largest det of the information.
+        #[arg(long, value_enum, default_value_t = CriterionArg::A)]
+        criterion: CriterionArg,
         /// Expansion origin x,y,z (m); default the mean of the candidate readings.
         #[arg(long, value_parser = parse_vec3, allow_hyphen_values = true)]
         origin: Option<[f64; 3]>,
@@ -288,6 +289,14 @@ enum AlignArg {
     Rigid,
     /// Rotation, translation and scale.
     Similarity,
+}
+
+#[derive(Clone, Copy, Debug, ValueEnum)]
+enum CriterionArg {
+    /// Minimise tr M⁻¹ (the model's field variance over the mapped ball).
+    A,
+    /// Maximise det M.
+    D,
 }
 
 #[derive(Clone, Copy, Debug, ValueEnum)]
@@ -420,7 +429,7 @@ fn main() -> ExitCode {
             centre,
             lmax,
             count,
-            a_optimal,
+            criterion,
             origin,
             output,
         } => design::design_mapping(design::DesignMappingArgs {
@@ -430,7 +439,7 @@ fn main() -> ExitCode {
             centre,
             lmax,
             count,
-            a_optimal,
+            a_optimal: matches!(criterion, CriterionArg::A),
             origin,
             output: &output,
         }),

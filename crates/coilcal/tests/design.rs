@@ -67,6 +67,9 @@ fn calibrate_reaches_the_cramer_rao_bound_with_exact_models() {
     }
     let runs = 300;
     let mut sq = vec![[0.0f64; 3]; truth.len()];
+    // calibrate's own reported sd, squared, for the report (not asserted: its covariance has its own
+    // tests).
+    let mut reported = [0.0f64; 3];
     let mut not_ok = 0;
     for run in 0..runs {
         let mut channels = lab::model_channels(&model, &exc, &truth, noise, 1000 + run);
@@ -84,6 +87,11 @@ fn calibrate_reaches_the_cramer_rao_bound_with_exact_models() {
             acc[0] += (r.position - t.position).norm_squared() / 3.0;
             acc[1] += r.axis().dot(&t.axis).clamp(-1.0, 1.0).acos().powi(2);
             acc[2] += ((r.gain() - t.gain) / t.gain).powi(2);
+        }
+        for (r, p) in res.iter().zip(&pred) {
+            reported[0] += (r.sd_pos / p.sd_pos).powi(2);
+            reported[1] += (r.sd_angle / p.sd_angle).powi(2);
+            reported[2] += (r.sd_gain / p.sd_gain).powi(2);
         }
     }
     assert_eq!(not_ok, 0, "every fit of a noise-only exact model ends ok");
@@ -107,11 +115,13 @@ fn calibrate_reaches_the_cramer_rao_bound_with_exact_models() {
     for k in 0..3 {
         let ratio = pooled[k].sqrt();
         println!(
-            "{}: empirical RMS / CRB pooled {ratio:.4}, per channel {:.3}..{:.3} ({runs} runs, {} channels)",
+            "{}: empirical RMS / CRB pooled {ratio:.4}, per channel {:.3}..{:.3} ({runs} runs, {} channels); \
+             calibrate's reported sd / CRB (RMS) {:.4}",
             names[k],
             range[k].0,
             range[k].1,
-            truth.len()
+            truth.len(),
+            (reported[k] / (runs as f64 * truth.len() as f64)).sqrt()
         );
         assert!(
             (0.9..=1.1).contains(&ratio),
@@ -267,85 +277,131 @@ fn greedy_placements_beat_random_ones() {
     assert!((rd / dd - 1.0).abs() < 1e-9 && (ra / da - 1.0).abs() < 1e-9);
 }
 
-/// Issue 8: on the simulated lab, 30 placements chosen D-optimally from the 108 of the fluxgate
-/// mapping give a fluxgate-validation calibration within 1.5× the accuracy (RMS position and angle
-/// error against the truth) of the full mapping.
-#[test]
-fn thirty_chosen_placements_calibrate_within_one_and_a_half_times_the_full_mapping() {
-    let lab = PaperLab::new(&PaperConfig::default()).unwrap();
-    let cands = mapping::placements_of(&lab.mapping);
-    let chosen = mapping::choose(
-        &cands,
-        &MappingParams {
+/// RMS fluxgate-validation errors (position m, angle rad, relative gain) squared and summed over the
+/// channels, and their count, of the paper pipeline with the coil models fitted to `m`.
+fn validation_errors(lab: &PaperLab, m: &coilcal::io::Mapping, origin: Vec3) -> ([f64; 3], usize) {
+    let (model, _) = model::fit(
+        m,
+        &FitParams {
             lmax: 5,
-            origin: None,
-            count: 30,
-            criterion: Criterion::D,
+            origin: Some(origin),
         },
     )
     .unwrap();
-    let sub = mapping::subset(&lab.mapping, &cands, &chosen.chosen);
-    assert_eq!(sub.positions.len(), 90);
-    let run = |m: &coilcal::io::Mapping| -> (f64, f64, f64) {
-        let (model, _) = model::fit(
-            m,
-            &FitParams {
-                lmax: 5,
-                origin: Some(chosen.origin),
-            },
-        )
-        .unwrap();
-        let report = currents::design(
-            &model,
-            &lab.mapping.positions,
-            &CurrentsParams {
-                components: currents::parse_components("l1,l2", 5).unwrap(),
-                peak: 12.5e-9,
-                max_current: None,
-            },
-        )
-        .unwrap();
-        let exc = report.excitations(&model.coils, 1.0);
-        let fg = lab.fluxgate_responses(Some(&exc)).unwrap();
-        let a = calibrate::assemble(
-            &model,
-            &fg,
-            Some(&exc),
-            Some(&lab::sensor_infos(&lab.fluxgate)),
-        )
-        .unwrap();
-        let res = calibrate::calibrate(
-            &model,
-            &a.excitations,
-            &a.channels,
-            &CalibrateParams::default(),
-        );
-        let mut e = [0.0; 3];
-        for (r, t) in res.iter().zip(&lab.fluxgate) {
-            assert_eq!(r.status, Status::Ok, "{}: {:?}", r.channel, r.message);
-            e[0] += (r.position - t.position).norm_squared();
-            e[1] += r.axis().dot(&t.axis).clamp(-1.0, 1.0).acos().powi(2);
-            e[2] += ((r.gain() - t.gain) / t.gain).powi(2);
-        }
-        let n = res.len() as f64;
-        ((e[0] / n).sqrt(), (e[1] / n).sqrt(), (e[2] / n).sqrt())
-    };
-    let full = run(&lab.mapping);
-    let part = run(&sub);
-    println!(
-        "108 placements: position {:.3} mm, angle {:.3} deg, gain {:.3} %; 30 D-optimal: {:.3} mm, {:.3} deg, {:.3} % \
-         (d_ratio {:.3}, a_ratio {:.3})",
-        full.0 * 1e3,
-        full.1.to_degrees(),
-        full.2 * 100.0,
-        part.0 * 1e3,
-        part.1.to_degrees(),
-        part.2 * 100.0,
-        chosen.d_ratio.last().unwrap(),
-        chosen.a_ratio.last().unwrap()
+    let report = currents::design(
+        &model,
+        &lab.mapping.positions,
+        &CurrentsParams {
+            components: currents::parse_components("l1,l2", 5).unwrap(),
+            peak: 12.5e-9,
+            max_current: None,
+        },
+    )
+    .unwrap();
+    let exc = report.excitations(&model.coils, 1.0);
+    let fg = lab.fluxgate_responses(Some(&exc)).unwrap();
+    let a = calibrate::assemble(
+        &model,
+        &fg,
+        Some(&exc),
+        Some(&lab::sensor_infos(&lab.fluxgate)),
+    )
+    .unwrap();
+    let res = calibrate::calibrate(
+        &model,
+        &a.excitations,
+        &a.channels,
+        &CalibrateParams::default(),
     );
-    assert!(part.0 <= 1.5 * full.0, "position {} vs {}", part.0, full.0);
-    assert!(part.1 <= 1.5 * full.1, "angle {} vs {}", part.1, full.1);
+    let mut e = [0.0; 3];
+    for (r, t) in res.iter().zip(&lab.fluxgate) {
+        assert_eq!(r.status, Status::Ok, "{}: {:?}", r.channel, r.message);
+        e[0] += (r.position - t.position).norm_squared();
+        e[1] += r.axis().dot(&t.axis).clamp(-1.0, 1.0).acos().powi(2);
+        e[2] += ((r.gain() - t.gain) / t.gain).powi(2);
+    }
+    (e, res.len())
+}
+
+/// Issue 8: on the simulated lab, 30 placements chosen A-optimally (the default of `design-mapping`)
+/// from the 108 of the fluxgate mapping give a fluxgate-validation calibration within 1.5× the
+/// accuracy of the full mapping: RMS position and angle errors against the truth, pooled over 8 labs
+/// (seeds 0..8; one lab's 18 validation channels are too few for a stable RMS), and better than 30
+/// placements drawn at random.
+#[test]
+fn thirty_chosen_placements_calibrate_within_one_and_a_half_times_the_full_mapping() {
+    let mut full = [0.0; 3];
+    let mut chosen = [0.0; 3];
+    let mut random = [0.0; 3];
+    let mut count = 0;
+    for seed in 0..8 {
+        let lab = PaperLab::new(&PaperConfig {
+            seed,
+            ..Default::default()
+        })
+        .unwrap();
+        let cands = mapping::placements_of(&lab.mapping);
+        let design = mapping::choose(
+            &cands,
+            &MappingParams {
+                lmax: 5,
+                origin: None,
+                count: 30,
+                criterion: Criterion::A,
+            },
+        )
+        .unwrap();
+        let sub = mapping::subset(&lab.mapping, &cands, &design.chosen);
+        assert_eq!(sub.positions.len(), 90);
+        let mut idx: Vec<usize> = (0..cands.len()).collect();
+        idx.shuffle(&mut lab::rng(seed));
+        let rnd = mapping::subset(&lab.mapping, &cands, &idx[..30]);
+        let (f, n) = validation_errors(&lab, &lab.mapping, design.origin);
+        let (c, _) = validation_errors(&lab, &sub, design.origin);
+        let (r, _) = validation_errors(&lab, &rnd, design.origin);
+        for k in 0..3 {
+            full[k] += f[k];
+            chosen[k] += c[k];
+            random[k] += r[k];
+        }
+        count += n;
+        println!(
+            "seed {seed}: position {:.3} / {:.3} / {:.3} mm, angle {:.3} / {:.3} / {:.3} deg (108 / 30 chosen / 30 random); \
+             d_ratio {:.3}, a_ratio {:.3}",
+            (f[0] / n as f64).sqrt() * 1e3,
+            (c[0] / n as f64).sqrt() * 1e3,
+            (r[0] / n as f64).sqrt() * 1e3,
+            (f[1] / n as f64).sqrt().to_degrees(),
+            (c[1] / n as f64).sqrt().to_degrees(),
+            (r[1] / n as f64).sqrt().to_degrees(),
+            design.d_ratio.last().unwrap(),
+            design.a_ratio.last().unwrap()
+        );
+    }
+    let rms = |e: &[f64; 3], k: usize| (e[k] / count as f64).sqrt();
+    println!(
+        "pooled: position {:.3} / {:.3} / {:.3} mm, angle {:.3} / {:.3} / {:.3} deg, gain {:.3} / {:.3} / {:.3} % \
+         (108 / 30 chosen / 30 random)",
+        rms(&full, 0) * 1e3,
+        rms(&chosen, 0) * 1e3,
+        rms(&random, 0) * 1e3,
+        rms(&full, 1).to_degrees(),
+        rms(&chosen, 1).to_degrees(),
+        rms(&random, 1).to_degrees(),
+        rms(&full, 2) * 100.0,
+        rms(&chosen, 2) * 100.0,
+        rms(&random, 2) * 100.0
+    );
+    for (k, what) in [(0, "position"), (1, "angle")] {
+        let ratio = rms(&chosen, k) / rms(&full, k);
+        assert!(ratio <= 1.5, "{what}: 30 chosen / 108 = {ratio:.3}");
+        assert!(
+            rms(&chosen, k) < rms(&random, k),
+            "{what}: chosen {} vs random {}",
+            rms(&chosen, k),
+            rms(&random, k)
+        );
+    }
 }
 
 /// What `coilcal design` promises for the protocol as recorded: single-coil responses reported per

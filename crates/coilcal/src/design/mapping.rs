@@ -7,7 +7,13 @@
 //! σ² M⁻¹, M = Σ_p S_pᵀ S_p the information of the chosen placements. Two classical criteria:
 //!
 //! - **D-optimal**: maximise log det M (the volume of the confidence ellipsoid of the coefficients);
-//! - **A-optimal**: minimise tr M⁻¹ (the summed coefficient variance, in the scaled units).
+//! - **A-optimal**: minimise tr M⁻¹ (the summed coefficient variance, in the scaled units). Since the
+//!   scaled basis functions are orthogonal over the reference ball with ∫|w_k(x/R)|² dV = μ0 R³ for every
+//!   k ([`crate::vsh`]), σ² μ0 R³ tr M⁻¹ is the variance of the model field integrated over the ball: the
+//!   A-optimal design minimises the model's mean squared field error over the mapped volume. It is the
+//!   default of `coilcal design-mapping`: on the paper's lab, 30 A-optimal placements of the 108 calibrate
+//!   the fluxgate with 1.07× the position and 1.41× the angle error of all 108 (D-optimal: 1.28× and
+//!   1.53×; 30 at random: 1.68× and 2.28×; RMS over the labs of seeds 0–9).
 //!
 //! [`choose`] is greedy: starting from M₀ = δI (δ = 10⁻⁹ tr M_all / n, so that the first steps, which
 //! cannot yet determine every coefficient, add the directions not yet covered), it adds the placement
