@@ -160,6 +160,7 @@ fn bound_matches_the_closed_form_for_pure_components_at_the_origin() {
             Excitation {
                 name: format!("l{l}m{m}"),
                 beta,
+                currents: vec![0.0; model.coils.len()],
             }
         })
         .collect();

@@ -382,7 +382,11 @@ pub fn peak_drives(
                 e.name
             ))
         })?;
-        out.push(Excitation { name: e.name, beta });
+        out.push(Excitation {
+            name: e.name,
+            beta,
+            currents: e.currents.iter().map(|i| i * s).collect(),
+        });
         currents.push(s);
     }
     Ok((out, currents))
@@ -513,9 +517,11 @@ pub fn suggest(
         .iter()
         .map(|cand| {
             let mut exc = excitations.to_vec();
+            // A candidate is not a coil of the model: no current in the model's coils.
             exc.push(Excitation {
                 name: cand.name.clone(),
                 beta: cand.beta.clone(),
+                currents: vec![0.0; model.coils.len()],
             });
             let p = predict(model, &exc, channels, noise)?;
             Ok(Suggestion {
