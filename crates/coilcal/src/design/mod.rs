@@ -21,7 +21,12 @@
 //!   estimated and the true axis (rad), from the 2 × 2 tangent-plane covariance of the unit axis;
 //! - `sd_gain` = √(nᵀ Σ_g n) / |**g**|: the relative gain error.
 //!
-//! None of them depends on the gain: scaling **g** scales the responses and their noise alike.
+//! None of them depends on the gain: scaling **g** scales the responses and their noise alike. A group
+//! whose channels give different positions is predicted at their mean (as `calibrate`'s nominal start).
+//!
+//! The bound covers the noise only: the coil models are taken as exact. Their errors (mapping placement
+//! errors, truncation at lmax) come on top and often dominate; `calibrate`'s reported uncertainties
+//! include them, this prediction cannot, since it is made before the coils are measured.
 //!
 //! ## Drive
 //!
