@@ -463,3 +463,29 @@ fn design_agrees_with_calibrate_on_per_ampere_single_coil_responses() {
         }
     }
 }
+
+/// The grid of `design --grid`: with spacing R/2, the integer points of norm ≤ 2 (33 of them, counted
+/// directly), each a triaxial sensor at the origin + offset, inside the reference ball; the same count
+/// for the candidate grid of `design-mapping`.
+#[test]
+fn grid_holds_the_lattice_points_of_the_ball() {
+    let model = lab::synthetic_model(3, 2, 1).unwrap();
+    let r = model.reference_radius;
+    let expected = (-2i32..=2)
+        .flat_map(|i| {
+            (-2i32..=2).flat_map(move |j| (-2i32..=2).map(move |k| i * i + j * j + k * k))
+        })
+        .filter(|n| *n <= 4)
+        .count();
+    assert_eq!(expected, 33);
+    let g = design::grid_channels(&model, r / 2.0).unwrap();
+    assert_eq!(g.len(), 3 * expected);
+    for c in &g {
+        assert!((c.position - model.origin).norm() <= r * (1.0 + 1e-9));
+        assert!((c.axis.norm() - 1.0).abs() < 1e-15);
+    }
+    let p = mapping::grid_points(&model.origin, r, r / 2.0).unwrap();
+    assert_eq!(p.len(), expected);
+    assert!(design::grid_channels(&model, 0.0).is_err());
+    assert!(design::grid_channels(&model, r / 1000.0).is_err());
+}
