@@ -20,7 +20,7 @@ use crate::report::{percent, sci, table};
 /// Whether to check that positions are metres and fields T/A (`--no-unit-check` turns it off).
 pub static UNIT_CHECK: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(true);
 
-fn unit_check() -> bool {
+pub(crate) fn unit_check() -> bool {
     UNIT_CHECK.load(std::sync::atomic::Ordering::Relaxed)
 }
 
@@ -31,7 +31,7 @@ pub struct UsageError(pub String);
 
 /// Refuses an output whose folder does not exist, before any work is done, so that no output of a
 /// command is written when another of its outputs cannot be.
-fn check_folder(output: &Path) -> Result<()> {
+pub(crate) fn check_folder(output: &Path) -> Result<()> {
     let folder = match output.parent() {
         Some(f) if !f.as_os_str().is_empty() => f,
         _ => return Ok(()),
@@ -49,7 +49,12 @@ fn check_folder(output: &Path) -> Result<()> {
 
 /// An error at the header cell of column `name` of the table `path` (without a position if the table
 /// cannot be read again).
-fn header_cell_error(path: &Path, name: &str, message: String, hint: String) -> io::FileError {
+pub(crate) fn header_cell_error(
+    path: &Path,
+    name: &str,
+    message: String,
+    hint: String,
+) -> io::FileError {
     let err = io::FileError::new(path, message).with_hint(hint);
     match io::Table::read_maybe_empty(path) {
         Ok(t) => match t.column(name) {
@@ -61,7 +66,7 @@ fn header_cell_error(path: &Path, name: &str, message: String, hint: String) -> 
 }
 
 /// Refuses an output path that is one of the inputs.
-fn check_output(output: &Path, inputs: &[&Path]) -> Result<()> {
+pub(crate) fn check_output(output: &Path, inputs: &[&Path]) -> Result<()> {
     check_outputs(&[output], inputs)
 }
 
@@ -102,7 +107,7 @@ pub(crate) fn commit(tx: io::Outputs, inputs: &[&Path]) -> Result<()> {
     Ok(())
 }
 
-fn load_model(path: &Path) -> Result<Model> {
+pub(crate) fn load_model(path: &Path) -> Result<Model> {
     let file = io::read_model(path)?;
     Model::from_file(&file).with_context(|| format!("in {}", path.display()))
 }
@@ -155,7 +160,7 @@ pub fn fit_model(
     output: &Path,
 ) -> Result<()> {
     check_output(output, &[mapping_path])?;
-    if !(max_model_nrmse >= 0.0) {
+    if max_model_nrmse.is_nan() || max_model_nrmse < 0.0 {
         return Err(UsageError(format!(
             "--max-model-nrmse must be a non-negative fraction (0.05 is 5 %), got {max_model_nrmse}"
         ))
@@ -274,7 +279,7 @@ pub fn fit_model(
                 .coils
                 .iter()
                 .zip(cv)
-                .filter(|(_, e)| !(**e <= max_model_nrmse))
+                .filter(|(_, e)| e.is_nan() || **e > max_model_nrmse)
                 .map(|(c, e)| format!("{c} ({:.2} %)", e * 100.0))
                 .collect();
             if !poor.is_empty() {

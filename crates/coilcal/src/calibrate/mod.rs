@@ -56,8 +56,7 @@ impl Excitation {
 
     /// Whether this is 1 A in one coil (responses in V/A) rather than a designed pattern (V).
     pub fn is_single_coil(&self) -> bool {
-        self.currents.iter().filter(|&&i| i != 0.0).count() == 1
-            && self.currents.iter().any(|&i| i == 1.0)
+        self.currents.iter().filter(|&&i| i != 0.0).count() == 1 && self.currents.contains(&1.0)
     }
 
     /// One excitation per coil of `model`, named by the coil: 1 A in it (responses in V/A).
