@@ -1123,7 +1123,16 @@ fn a_model_that_fits_its_mapping_poorly_is_refused_naming_max_model_nrmse() {
     let d = dir.path();
     coilcal(
         d,
-        ["fit-model", "mapping.tsv", "--lmax", "1", "-o", "poor.json"],
+        [
+            "fit-model",
+            "mapping.tsv",
+            "--lmax",
+            "1",
+            "--max-model-nrmse",
+            "1",
+            "-o",
+            "poor.json",
+        ],
     )
     .assert_ok();
     let run = refused(
@@ -1413,7 +1422,16 @@ fn a_failed_calibrate_leaves_an_existing_output_untouched() {
     bad.write(&d.join("nan-responses.tsv"));
     coilcal(
         d,
-        ["fit-model", "mapping.tsv", "--lmax", "1", "-o", "poor.json"],
+        [
+            "fit-model",
+            "mapping.tsv",
+            "--lmax",
+            "1",
+            "--max-model-nrmse",
+            "1",
+            "-o",
+            "poor.json",
+        ],
     )
     .assert_ok();
     let before = snapshot(d);
@@ -2121,4 +2139,102 @@ fn demo_writes_all_its_files_or_none_and_never_over_its_config() {
     std::fs::write(d.join("file"), b"keep").unwrap();
     coilcal(d, ["demo", "-o", "file"]).assert_code(2);
     assert_eq!(std::fs::read(d.join("file")).unwrap(), b"keep");
+}
+
+#[test]
+fn fit_model_refuses_a_model_that_too_few_placements_cannot_support() {
+    // 8 placements (24 readings) for 24 coefficients per coil at lmax 4: the in-sample fit is exact,
+    // and says nothing; with a placement held out the rest cannot even determine the coefficients.
+    let dir = workspace();
+    let d = dir.path();
+    let text = std::fs::read_to_string(d.join("mapping.tsv")).unwrap();
+    let few: Vec<&str> = text.lines().take(25).collect();
+    std::fs::write(d.join("few.tsv"), few.join("\n") + "\n").unwrap();
+    let run = refused(
+        d,
+        &["fit-model", "few.tsv", "--lmax", "4", "-o", "few.json"],
+        "few.tsv",
+        &["cannot support lmax 4", "held out", "lower --lmax"],
+    );
+    assert!(!d.join("few.json").exists(), "{}", run.context());
+    // A model whose held-out error is above the limit is refused by that error, naming the coils.
+    let run = refused(
+        d,
+        &[
+            "fit-model",
+            "few.tsv",
+            "--lmax",
+            "3",
+            "--max-model-nrmse",
+            "0.001",
+            "-o",
+            "few.json",
+        ],
+        "few.tsv",
+        &["held-out placements", "--max-model-nrmse", "sq_px"],
+    );
+    assert!(!d.join("few.json").exists(), "{}", run.context());
+    // Accepting the error of a lower degree is the user's choice.
+    coilcal(
+        d,
+        [
+            "fit-model",
+            "few.tsv",
+            "--lmax",
+            "2",
+            "--max-model-nrmse",
+            "0.2",
+            "-o",
+            "few.json",
+        ],
+    )
+    .assert_ok();
+}
+
+#[test]
+fn calibrate_reports_honest_uncertainties_on_the_quick_start() {
+    // The reported sd against the quick start's truth: within a factor 2 either way, in RMS.
+    let dir = workspace();
+    let d = dir.path();
+    coilcal(
+        d,
+        ["fit-model", "mapping.tsv", "--lmax", "5", "-o", "m5.json"],
+    )
+    .assert_ok();
+    coilcal(
+        d,
+        [
+            "calibrate",
+            "--model",
+            "m5.json",
+            "--responses",
+            "responses.tsv",
+            "--excitations",
+            "excitations.tsv",
+            "--channels",
+            "channels.tsv",
+            "-o",
+            "calibration.tsv",
+        ],
+    )
+    .assert_ok();
+    let cal = Lines::read(&d.join("calibration.tsv"));
+    let truth = Lines::read(&d.join("truth.tsv"));
+    let col = |l: &Lines, name: &str| l.0[0].iter().position(|c| c == name).unwrap();
+    let (mut err2, mut sd2) = (0.0, 0.0);
+    for (row, t) in cal.0[1..].iter().zip(&truth.0[1..]) {
+        assert_eq!(row[col(&cal, "channel")], t[col(&truth, "channel")]);
+        assert_eq!(row[col(&cal, "status")], "ok");
+        for a in ["x", "y", "z"] {
+            let e: f64 = row[col(&cal, a)].parse::<f64>().unwrap()
+                - t[col(&truth, a)].parse::<f64>().unwrap();
+            err2 += e * e / 3.0;
+        }
+        sd2 += row[col(&cal, "sd_pos")].parse::<f64>().unwrap().powi(2);
+    }
+    let ratio = (err2 / sd2).sqrt();
+    assert!(
+        (0.5..=2.0).contains(&ratio),
+        "actual/reported position RMS {ratio}"
+    );
 }
