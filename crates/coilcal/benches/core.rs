@@ -110,6 +110,29 @@ fn bench_calibrate(c: &mut Criterion) {
             })
         })
     });
+    // The same with a model-error term (as every model `coilcal fit-model` writes has): the sandwich
+    // covariance and the residual prediction on top of the fit.
+    let mut with_error = model.clone();
+    let k = with_error.basis().len();
+    let nc = with_error.coils.len();
+    with_error.error = Some(coilcal::model::ModelError {
+        covariance: nalgebra::DMatrix::identity(nc, nc) * 1e-20,
+        gram_inverse: nalgebra::DMatrix::identity(k, k) * 1e-6,
+        cv_nrmse: vec![0.01; nc],
+        point_share: coilcal::model::POINT_ERROR_SHARE,
+    });
+    group.bench_function("one_channel_model_error", |b| {
+        b.iter(|| {
+            single.install(|| {
+                calibrate::calibrate(
+                    black_box(&with_error),
+                    black_box(&exc),
+                    black_box(&one),
+                    &full,
+                )
+            })
+        })
+    });
     group.bench_function("one_channel_first_order", |b| {
         b.iter(|| {
             single.install(|| {
