@@ -422,6 +422,8 @@ pub fn calibrate(args: CalibrateArgs) -> Result<()> {
     for w in &assembled.warnings {
         eprintln!("warning: {w}");
     }
+    // The tables are no longer needed: free them before the calibration's own allocations.
+    drop((responses, channels, excitations));
     let params = CalibrateParams {
         stage: if args.first_order_only {
             Stage::FirstOrder
@@ -507,16 +509,18 @@ pub fn calibrate(args: CalibrateArgs) -> Result<()> {
         );
     }
     // Failures, one line per distinct reason.
-    let mut reasons: Vec<(Status, String, Vec<&str>)> = Vec::new();
+    // Indexed by (status, message), not searched: 10^5 failures with distinct messages stay linear.
+    let mut reasons: Vec<(Status, &str, Vec<&str>)> = Vec::new();
+    let mut reason_index = std::collections::HashMap::new();
     for r in results.iter().filter(|r| r.status != Status::Ok) {
-        let msg = r.message.clone().unwrap_or_default();
-        match reasons
-            .iter_mut()
-            .find(|(s, m, _)| *s == r.status && *m == msg)
-        {
-            Some(entry) => entry.2.push(&r.channel),
-            None => reasons.push((r.status, msg, vec![&r.channel])),
-        }
+        let msg = r.message.as_deref().unwrap_or_default();
+        let i = *reason_index
+            .entry((r.status.as_str(), msg))
+            .or_insert_with(|| {
+                reasons.push((r.status, msg, Vec::new()));
+                reasons.len() - 1
+            });
+        reasons[i].2.push(&r.channel);
     }
     for (status, msg, chans) in &reasons {
         let list = if chans.len() > 6 {

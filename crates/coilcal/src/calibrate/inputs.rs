@@ -1,7 +1,7 @@
 //! From the files' records (responses, excitations, channels) to the calibration's inputs, checking
 //! that they fit together: every response names a known excitation, every excitation known coils.
 
-use std::collections::HashMap;
+use std::collections::{HashMap, HashSet};
 
 use super::{Channel, Excitation, Nominal, Response};
 use crate::io::{ChannelInfo, Excitations, Responses};
@@ -110,15 +110,18 @@ pub fn assemble(
         .map(|c| (c.channel.as_str(), c))
         .collect();
     if let Some(chs) = channels {
+        // A set, not `Vec::contains`: 10^5 channels must not take quadratic time.
+        let with_responses: HashSet<&str> = responses.channels.iter().map(String::as_str).collect();
         let missing: Vec<&str> = chs
             .iter()
             .map(|c| c.channel.as_str())
-            .filter(|c| !responses.channels.iter().any(|r| r == c))
+            .filter(|c| !with_responses.contains(c))
             .collect();
         if !missing.is_empty() {
             warnings.push(format!(
-                "channels.tsv lists channels without responses: {}",
-                missing.join(", ")
+                "channels.tsv lists {} channels without responses: {}",
+                missing.len(),
+                name_list(&missing)
             ));
         }
         let unlisted: Vec<&str> = responses
@@ -129,8 +132,9 @@ pub fn assemble(
             .collect();
         if !unlisted.is_empty() {
             warnings.push(format!(
-                "channels missing from channels.tsv (each fitted as its own sensor): {}",
-                unlisted.join(", ")
+                "{} channels missing from channels.tsv (each fitted as its own sensor): {}",
+                unlisted.len(),
+                name_list(&unlisted)
             ));
         }
     }
@@ -140,17 +144,17 @@ pub fn assemble(
         .enumerate()
         .map(|(i, name)| {
             let meta = info.get(name.as_str());
-            let responses = responses.values[i]
-                .iter()
-                .enumerate()
-                .filter_map(|(j, v)| {
-                    v.map(|value| Response {
-                        excitation: column_to_excitation[j],
-                        value,
-                        sd: responses.sd.as_ref().and_then(|sd| sd[i][j]),
-                    })
+            // Allocated once at its final size: 10^5 channels' responses are most of the memory.
+            let row = &responses.values[i];
+            let mut list = Vec::with_capacity(row.iter().flatten().count());
+            list.extend(row.iter().enumerate().filter_map(|(j, v)| {
+                v.map(|value| Response {
+                    excitation: column_to_excitation[j],
+                    value,
+                    sd: responses.sd.as_ref().and_then(|sd| sd[i][j]),
                 })
-                .collect();
+            }));
+            let responses = list;
             Channel {
                 name: name.clone(),
                 sensor: meta
@@ -170,4 +174,18 @@ pub fn assemble(
         channels,
         warnings,
     })
+}
+
+/// At most the first ten of `names`, then how many more: a warning about 10^5 channels stays one line.
+fn name_list(names: &[&str]) -> String {
+    const SHOWN: usize = 10;
+    if names.len() > SHOWN {
+        format!(
+            "{} and {} more",
+            names[..SHOWN].join(", "),
+            names.len() - SHOWN
+        )
+    } else {
+        names.join(", ")
+    }
 }

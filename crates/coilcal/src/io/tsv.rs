@@ -11,8 +11,10 @@ use super::{write_atomic, FileError};
 pub struct Row {
     /// 1-based line of the row in the file (comments and blank lines counted).
     pub line: usize,
-    /// The cells, trimmed of surrounding spaces; exactly one per column.
-    pub cells: Vec<String>,
+    /// The byte ranges of the cells in the table's text, trimmed of surrounding spaces; exactly one per
+    /// column. Read them with [`Table::text`]. (Ranges, not `String`s: a table of 10^5 rows × 25
+    /// columns would otherwise be 2.5 million allocations, several times the file's size.)
+    pub cells: Vec<std::ops::Range<usize>>,
 }
 
 /// A tab-separated table as read from a file: header names and data rows, checked for shape
@@ -27,6 +29,8 @@ pub struct Table {
     pub columns: Vec<String>,
     /// Data rows, in file order.
     pub rows: Vec<Row>,
+    /// The text the table was parsed from; the cells are ranges of it.
+    source: String,
 }
 
 /// Reads a file as UTF-8 text (BOM removed), with errors that name the file.
@@ -175,7 +179,15 @@ impl Table {
 
         let mut rows = Vec::new();
         for (line, l) in lines {
-            let mut cells: Vec<String> = l.split('\t').map(|c| c.trim().to_string()).collect();
+            let mut cells: Vec<std::ops::Range<usize>> = l
+                .split('\t')
+                .map(|c| {
+                    let c = c.trim();
+                    // `c` is a slice of `text`, so its offset is a pointer difference.
+                    let start = c.as_ptr() as usize - text.as_ptr() as usize;
+                    start..start + c.len()
+                })
+                .collect();
             while cells.len() > columns.len() && cells.last().is_some_and(|c| c.is_empty()) {
                 cells.pop();
             }
@@ -202,6 +214,7 @@ impl Table {
             header_line,
             columns,
             rows,
+            source: text.to_string(),
         })
     }
 
@@ -257,7 +270,8 @@ impl Table {
         self.rows
             .get(row)
             .and_then(|r| r.cells.get(col))
-            .map_or("", |s| s.as_str())
+            .and_then(|span| self.source.get(span.clone()))
+            .unwrap_or("")
     }
 
     /// An error placed at a cell (row index into `rows`, 0-based column index).
