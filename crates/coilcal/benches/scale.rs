@@ -17,18 +17,33 @@ use std::path::Path;
 use std::time::Duration;
 
 use coilcal::calibrate::{self, CalibrateParams, RobustParams, Stage};
-use coilcal::io::{self, Responses};
+use coilcal::currents::{self, CurrentsParams};
+use coilcal::io::{self, Excitations, Responses};
+use coilcal::model::Model;
 use coilcal::sim::lab;
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
 
 const SIZES: [usize; 2] = [10_000, 100_000];
 
+/// The designed excitations of `lab::protocol_excitations`, as excitations.tsv records.
+fn excitations_table(model: &Model) -> Excitations {
+    let points = currents::sphere_points(&model.origin, model.reference_radius, 500);
+    let components = currents::parse_components("l1,l2", model.lmax()).expect("l ≤ 2 components");
+    let params = CurrentsParams {
+        components,
+        peak: 12.5e-9,
+        max_current: None,
+    };
+    currents::design(model, &points, &params)
+        .expect("designable excitations")
+        .excitations(&model.coils, 1.0)
+}
+
 /// The text of responses.tsv, responses_sd.tsv and channels.tsv for `n` channels, two per sensor.
-fn dataset(n: usize) -> (String, String, String) {
-    let model = lab::synthetic_model(17, 5, 1).expect("valid synthetic model");
-    let exc = lab::protocol_excitations(&model, 12.5e-9).expect("designable excitations");
+fn dataset(model: &Model, n: usize) -> (String, String, String) {
+    let exc = lab::protocol_excitations(model, 12.5e-9).expect("designable excitations");
     let truth = lab::random_channels(n, 2, &model.origin, 0.07, 1e5, 3);
-    let channels = lab::model_channels(&model, &exc, &truth, 1e-13, 4);
+    let channels = lab::model_channels(model, &exc, &truth, 1e-13, 4);
     let values: Vec<Vec<Option<f64>>> = channels
         .iter()
         .map(|c| c.responses.iter().map(|r| Some(r.value)).collect())
@@ -58,6 +73,7 @@ fn dataset(n: usize) -> (String, String, String) {
 
 fn bench_scale(c: &mut Criterion) {
     let model = lab::synthetic_model(17, 5, 1).expect("valid synthetic model");
+    let excitations = excitations_table(&model);
     let first_order = CalibrateParams {
         stage: Stage::FirstOrder,
         ..Default::default()
@@ -67,7 +83,7 @@ fn bench_scale(c: &mut Criterion) {
     group.warm_up_time(Duration::from_secs(1));
     group.measurement_time(Duration::from_secs(10));
     for n in SIZES {
-        let (responses, sd, channels) = dataset(n);
+        let (responses, sd, channels) = dataset(&model, n);
         let read_and_assemble = || {
             let r = io::parse_responses(
                 Path::new("responses.tsv"),
@@ -77,7 +93,8 @@ fn bench_scale(c: &mut Criterion) {
             .expect("valid responses");
             let ch =
                 io::parse_channels(Path::new("channels.tsv"), &channels).expect("valid channels");
-            calibrate::assemble(&model, &r, None, Some(&ch)).expect("consistent inputs")
+            calibrate::assemble(&model, &r, Some(&excitations), Some(&ch))
+                .expect("consistent inputs")
         };
         let assembled = read_and_assemble();
         assert_eq!(assembled.channels.len(), n);

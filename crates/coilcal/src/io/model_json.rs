@@ -11,7 +11,7 @@ use std::path::Path;
 
 use serde::{Deserialize, Serialize};
 
-use super::tsv::read_text;
+use super::tsv::{fmt_num, read_text};
 use super::{write_atomic, FileError};
 
 /// The `format` string of the model files this version reads and writes.
@@ -378,7 +378,26 @@ fn from_value(v: &J) -> Result<ModelFile, JsonErr> {
     Ok(m)
 }
 
-/// The checks shared by reading and writing.
+/// Largest |origin coordinate| (m) a model may have: coilcal works in metres about a lab-sized set-up.
+pub const MAX_ORIGIN: f64 = 1e3;
+/// The range of `fit.reference_radius` (m): the radius of the mapped volume.
+pub const REFERENCE_RADIUS_RANGE: (f64, f64) = (1e-4, 1e3);
+/// Largest |β_lm|·R^(l−1) of a coefficient (R the reference radius): about a field of 1 T per ampere
+/// at the rim of the mapped volume (the energy-normalised l = 1 function is ~5e-4 T per unit
+/// coefficient), where real coils make micro- to millitesla per ampere.
+pub const MAX_SCALED_COEFFICIENT: f64 = 1e3;
+
+/// The hint for numbers that only a hand edit (or another program) can have put in a model file.
+const EDITED_HINT: &str =
+    "the file may have been edited by hand; fit the model again with `coilcal fit-model`";
+
+fn with_hint(at: impl Into<String>, msg: impl Into<String>, hint: &str) -> JsonErr {
+    (at.into(), msg.into(), Some(hint.into()))
+}
+
+/// The checks shared by reading and writing. Every number is bounded, so that no later computation
+/// (field evaluation, excitation design, the calibration's fits) meets an overflow or a degenerate
+/// model that it would report as an unrelated failure, or spin on.
 fn validate(m: &ModelFile) -> Result<(), JsonErr> {
     check_tag_value("format", &m.format, MODEL_FORMAT)?;
     check_tag_value("basis", &m.basis, MODEL_BASIS)?;
@@ -386,12 +405,44 @@ fn validate(m: &ModelFile) -> Result<(), JsonErr> {
         if !x.is_finite() {
             return Err(err(format!("origin[{i}]"), "expected a finite number"));
         }
+        if x.abs() > MAX_ORIGIN {
+            return Err(with_hint(
+                format!("origin[{i}]"),
+                format!(
+                    "the expansion origin's coordinate {} m is outside the allowed range \
+                     [-{MAX_ORIGIN:e}, {MAX_ORIGIN:e}] m (coilcal works in metres)",
+                    fmt_num(*x)
+                ),
+                EDITED_HINT,
+            ));
+        }
     }
-    if m.lmax < 1 {
-        return Err(err(
+    if m.lmax < 1 || m.lmax > crate::vsh::MAX_LMAX {
+        return Err(with_hint(
             "lmax",
-            format!("lmax is {}; expected at least 1", m.lmax),
+            format!(
+                "lmax is {}; expected a degree from 1 to {}",
+                m.lmax,
+                crate::vsh::MAX_LMAX
+            ),
+            EDITED_HINT,
         ));
+    }
+    let radius = m.fit.reference_radius;
+    if let Some(r) = radius {
+        let (lo, hi) = REFERENCE_RADIUS_RANGE;
+        if !(lo..=hi).contains(&r) {
+            return Err(with_hint(
+                "fit.reference_radius",
+                format!(
+                    "the reference radius (of the mapped volume) is {} m; expected a radius from \
+                     {lo:e} to {hi:e} m",
+                    fmt_num(r)
+                ),
+                "the file may have been edited by hand; fit the model again with `coilcal fit-model`, \
+                 or remove the key (then 0.1 m is used)",
+            ));
+        }
     }
     let nc = m.coils.len();
     if nc == 0 {
@@ -439,11 +490,67 @@ fn validate(m: &ModelFile) -> Result<(), JsonErr> {
                 "expected a finite number",
             ));
         }
+        // `lmax` and the row count are checked, so this is the row's degree l.
+        let (l, _) = crate::vsh::degree_order(ki);
+        let scale = radius.unwrap_or(0.1).powi(l as i32 - 1);
+        if let Some(c) = row
+            .iter()
+            .position(|x| x.abs() * scale > MAX_SCALED_COEFFICIENT)
+        {
+            return Err(with_hint(
+                format!("coefficients[{ki}][{c}]"),
+                format!(
+                    "coefficient {} of coil `{}` (degree l = {l}) is far too large: |β|·R^(l−1) = {} \
+                     exceeds {MAX_SCALED_COEFFICIENT:e}, a field of the order of 1 T per ampere at the \
+                     reference radius R = {} m{}, where coils make micro- to millitesla per ampere",
+                    fmt_num(row[c]),
+                    m.coils[c],
+                    fmt_num(row[c].abs() * scale),
+                    fmt_num(radius.unwrap_or(0.1)),
+                    if radius.is_some() { " (fit.reference_radius)" } else { " (the default; the file has no fit.reference_radius)" }
+                ),
+                "the file may have been edited by hand, or the mapping was not in T/A; convert the \
+                 mapping to T/A and fit the model again with `coilcal fit-model`",
+            ));
+        }
+    }
+    if let Some(c) = (0..nc).find(|&c| m.coefficients.iter().all(|row| row[c] == 0.0)) {
+        return Err(with_hint(
+            format!("coefficients[*][{c}]"),
+            format!(
+                "every coefficient of coil `{}` is 0: the model says this coil makes no field, \
+                 which cannot be calibrated with or designed for",
+                m.coils[c]
+            ),
+            "the file may have been edited by hand, or the coil's mapping column was all zero; \
+             check the coil's mapping and fit the model again, or remove the coil from the model",
+        ));
     }
     if m.fit.nrmse.len() != nc {
         return Err(err(
             "fit.nrmse",
             format!("{} values; expected one per coil ({nc})", m.fit.nrmse.len()),
+        ));
+    }
+    if let Some(i) = m.fit.nrmse.iter().position(|&e| e < 0.0) {
+        return Err(with_hint(
+            format!("fit.nrmse[{i}]"),
+            format!(
+                "the fit error of coil `{}` is {}; a normalised RMS error is ≥ 0 (or null)",
+                m.coils[i],
+                fmt_num(m.fit.nrmse[i])
+            ),
+            EDITED_HINT,
+        ));
+    }
+    if let Some(c) = m.fit.condition.filter(|c| c.is_nan() || *c < 1.0) {
+        return Err(with_hint(
+            "fit.condition",
+            format!(
+                "the condition number is {}; a condition number is ≥ 1",
+                fmt_num(c)
+            ),
+            EDITED_HINT,
         ));
     }
     Ok(())
@@ -620,6 +727,91 @@ mod tests {
         s.replacen(from, to, 1)
     }
 
+    /// A hand-edited model whose numbers would make later steps overflow or spin (issue 7) is refused
+    /// when read, at the field's JSON path, with the allowed range.
+    #[test]
+    fn hand_edited_out_of_range_model_numbers_are_refused_at_their_field() {
+        let dir = tempfile::tempdir().unwrap();
+        type Edit = Box<dyn Fn(&mut ModelFile)>;
+        let cases: Vec<(Edit, &str, &[&str])> = vec![
+            (
+                Box::new(|m| m.fit.reference_radius = Some(1e100)),
+                "fit.reference_radius",
+                &["1e100", "1e-4 to 1e3 m"],
+            ),
+            (
+                Box::new(|m| m.fit.reference_radius = Some(0.0)),
+                "fit.reference_radius",
+                &["is 0 m"],
+            ),
+            (
+                Box::new(|m| m.fit.reference_radius = Some(-0.1)),
+                "fit.reference_radius",
+                &["-0.1"],
+            ),
+            (
+                Box::new(|m| m.origin[2] = 1e30),
+                "origin[2]",
+                &["1e30", "metres"],
+            ),
+            (
+                Box::new(|m| m.coefficients[4][1] = 1e300),
+                "coefficients[4][1]",
+                &["z\"grad", "degree l = 2", "far too large"],
+            ),
+            (
+                Box::new(|m| m.coefficients.iter_mut().for_each(|r| r[0] = 0.0)),
+                "coefficients[*][0]",
+                &["coil01", "no field"],
+            ),
+            (
+                Box::new(|m| m.fit.nrmse[1] = -0.5),
+                "fit.nrmse[1]",
+                &["-0.5", "≥ 0"],
+            ),
+            (
+                Box::new(|m| m.fit.condition = Some(0.5)),
+                "fit.condition",
+                &["≥ 1"],
+            ),
+        ];
+        for (edit, at, words) in cases {
+            let mut m = model(2);
+            m.fit.reference_radius = Some(0.1);
+            edit(&mut m);
+            let p = write(&dir, &model_text(&m));
+            let e = read_model(&p).unwrap_err();
+            assert_eq!(json_at(&e), at, "{e}");
+            has(&e, words);
+            assert!(e.hint.is_some(), "{e}");
+            // The writer refuses what the reader refuses.
+            assert!(write_model(&dir.path().join("w.json"), &m).is_err());
+        }
+        // lmax beyond the basis's range is named as such, not as a row-count mismatch.
+        for lmax in ["61", "18446744073709551615"] {
+            let p = write(&dir, &edited("\"lmax\": 2", &format!("\"lmax\": {lmax}")));
+            let e = read_model(&p).unwrap_err();
+            assert_eq!(json_at(&e), "lmax", "{e}");
+            has(&e, &[lmax, "from 1 to 60"]);
+        }
+        // The bounds keep every later computation finite: the largest accepted model's field is.
+        let mut m = model(3);
+        m.fit.reference_radius = Some(REFERENCE_RADIUS_RANGE.1);
+        m.origin = [MAX_ORIGIN; 3];
+        for (k, row) in m.coefficients.iter_mut().enumerate() {
+            let (l, _) = crate::vsh::degree_order(k);
+            let largest = MAX_SCALED_COEFFICIENT / REFERENCE_RADIUS_RANGE.1.powi(l as i32 - 1);
+            row.iter_mut().for_each(|x| *x = largest);
+        }
+        let p = write(&dir, &model_text(&m));
+        let back = read_model(&p).unwrap();
+        let model = crate::model::Model::from_file(&back).unwrap();
+        let far = crate::Vec3::repeat(-MAX_ORIGIN);
+        let beta: Vec<f64> = model.coefficients.column(0).iter().copied().collect();
+        let (b, j) = model.field_and_jacobian(&beta, &far);
+        assert!(b.iter().chain(j.iter()).all(|x| x.is_finite()), "{b} {j}");
+    }
+
     #[test]
     fn round_trip_bitwise_and_layout() {
         let dir = tempfile::tempdir().unwrap();
@@ -657,19 +849,19 @@ mod tests {
             let dir = tempfile::tempdir().unwrap();
             let p = dir.path().join("model.json");
             let mut m = model(1);
-            let xs: Vec<f64> = raw
-                .iter()
-                .map(|&b| f64::from_bits(b))
-                .map(|x| if x.is_finite() { x } else { 1.0 })
-                .collect();
+            // Any bit pattern, brought into the allowed range exactly (`%` of finite numbers is exact).
+            let within = |x: f64, hi: f64| if x.is_finite() { x % hi } else { 1e-3 };
+            let xs: Vec<f64> = raw.iter().map(|&b| f64::from_bits(b)).collect();
             for (k, row) in m.coefficients.iter_mut().enumerate() {
-                row[0] = xs[2 * k];
-                row[1] = xs[2 * k + 1];
+                // lmax 1: |β|·R^0 ≤ MAX_SCALED_COEFFICIENT.
+                row[0] = within(xs[2 * k], MAX_SCALED_COEFFICIENT);
+                row[1] = within(xs[2 * k + 1], MAX_SCALED_COEFFICIENT);
             }
-            m.origin = [xs[6], xs[7], xs[8]];
-            m.fit.nrmse = vec![xs[9], xs[10]];
-            m.fit.condition = Some(xs[11]);
-            m.fit.reference_radius = Some(xs[12]);
+            m.origin = [xs[6], xs[7], xs[8]].map(|x| within(x, MAX_ORIGIN));
+            m.fit.nrmse = vec![within(xs[9], 1e300).abs(), within(xs[10], 1e300).abs()];
+            m.fit.condition = Some(within(xs[11], 1e300).abs().max(1.0));
+            let (lo, hi) = REFERENCE_RADIUS_RANGE;
+            m.fit.reference_radius = Some(within(xs[12], hi).abs().max(lo));
             write_model(&p, &m).unwrap();
             let back = read_model(&p).unwrap();
             proptest::prop_assert_eq!(bits(&back), bits(&m));
@@ -747,7 +939,7 @@ mod tests {
             (
                 edited("\"lmax\": 2", "\"lmax\": 0"),
                 "lmax",
-                vec!["expected at least 1"],
+                vec!["expected a degree from 1 to 60"],
             ),
             (
                 edited("\"lmax\": 2", "\"lmax\": 1.5"),

@@ -27,9 +27,10 @@ pub struct Basis {
 impl Basis {
     /// The basis for degrees 1..=lmax. Errors if lmax is 0 or above 60 (where factorials overflow f64).
     pub fn new(lmax: usize) -> Result<Self, Error> {
-        if lmax == 0 || lmax > 60 {
+        if lmax == 0 || lmax > super::MAX_LMAX {
             return Err(Error::InvalidOption(format!(
-                "lmax must be between 1 and 60, got {lmax}"
+                "lmax must be between 1 and {}, got {lmax}",
+                super::MAX_LMAX
             )));
         }
         let mut recurrence = Vec::new();

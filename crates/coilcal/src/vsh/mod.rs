@@ -40,6 +40,9 @@ mod basis;
 pub(crate) mod jet;
 
 pub use basis::Basis;
+
+/// The highest degree a [`Basis`] supports: above it the normalising factorials overflow f64.
+pub const MAX_LMAX: usize = 60;
 pub(crate) use jet::HESSIAN_PAIRS;
 
 /// Number of basis functions for degrees 1..=lmax: lmax (lmax + 2).
