@@ -261,6 +261,66 @@ fn bad_keys_and_values_are_reported_with_line_and_column() {
     assert!(PaperLab::new(&c).is_err());
 }
 
+/// Config values that size allocations or loops (issue 7: `arc_segments = 1e8` aborted out of memory)
+/// are refused before the lab is built, at the value's line and column, with the allowed range.
+#[test]
+fn config_counts_that_size_allocations_are_bounded_and_placed() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("lab.toml");
+    let cases = [
+        (
+            "[coils]\narc_segments = 100000000\n",
+            "coils.arc_segments",
+            (2, 16),
+            "1 to 10000",
+        ),
+        (
+            "coils.loop_sides = 2\n",
+            "coils.loop_sides",
+            (1, 20),
+            "3 to 10000",
+        ),
+        (
+            "# many offsets\n[fluxgate]\nmapping_offsets = 9223372036854775807\n",
+            "fluxgate.mapping_offsets",
+            (3, 19),
+            "1 to 1000",
+        ),
+        (
+            "[drive]\ndac_rate = 1e15\n",
+            "drive.dac_rate",
+            (2, 12),
+            "at most 1000000",
+        ),
+        (
+            "[coils]\nloop_z = [0.0, 1e9]\n",
+            "coils.loop_z",
+            (2, 10),
+            "inside the shield",
+        ),
+        (
+            "[opm]\ngain_spread = 1.5\n",
+            "opm.gain_spread",
+            (2, 15),
+            "[0, 1)",
+        ),
+    ];
+    for (text, key, at, range) in cases {
+        std::fs::write(&path, text).unwrap();
+        let e = PaperConfig::from_toml_file(&path).unwrap_err();
+        assert_eq!(cell(&e), at, "{e}");
+        let s = e.to_string();
+        assert!(s.contains(key) && s.contains(range), "{s}");
+        // The same bound holds for configurations built in code.
+        let c = PaperConfig::from_toml_str(&path, text).unwrap();
+        assert!(PaperLab::new(&c).is_err(), "{key}");
+    }
+    // Out-of-range values print as short numbers, never as 300-digit decimals.
+    std::fs::write(&path, "[shield]\nradius = -1e300\n").unwrap();
+    let e = PaperConfig::from_toml_file(&path).unwrap_err().to_string();
+    assert!(e.contains("-1e300") && e.len() < 300, "{e}");
+}
+
 // ------------------------------------------------------------------------------------------ counts
 
 #[test]

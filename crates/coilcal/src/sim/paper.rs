@@ -450,13 +450,24 @@ impl Default for PhantomConfig {
 
 impl PaperConfig {
     /// Reads a TOML file; missing keys take their defaults, unknown keys and ill-typed values are
-    /// errors naming the file, line and column. The values are then checked ([`PaperConfig::validate`]).
+    /// errors naming the file, line and column. The values are then checked ([`PaperConfig::validate`]);
+    /// a value out of range is reported at its line and column, with the key and the allowed range.
     pub fn from_toml_file(path: &Path) -> Result<Self, FileError> {
         let text =
             std::fs::read_to_string(path).map_err(|e| FileError::from_io(path, "read", &e))?;
         let config = Self::from_toml_str(path, &text)?;
-        config.validate().map_err(|e| {
-            FileError::new(path, e.to_string()).with_hint(
+        config.check().map_err(|(key, why)| {
+            let mut err = FileError::new(path, format!("`{key}`: {why}"));
+            match value_span(&text, &key) {
+                Some(span) => {
+                    let (line, column) = line_column(&text, span.start);
+                    err = err.at_cell(line, column, None);
+                }
+                None => err
+                    .message
+                    .push_str(" (the default value, with the file's other values)"),
+            }
+            err.with_hint(
                 "fix the value; the `PaperConfig` documentation gives the ranges and defaults",
             )
         })?;
@@ -480,9 +491,16 @@ impl PaperConfig {
         toml::to_string_pretty(self).expect("the configuration serialises to TOML")
     }
 
-    /// Checks the values: positive sizes, coils inside the shield, slots in range, and so on.
+    /// Checks the values: positive sizes, coils inside the shield, slots in range, counts bounded (so
+    /// that no value makes the simulation allocate or loop without end), and so on.
     pub fn validate(&self) -> Result<(), Error> {
-        let bad = |key: &str, why: String| Err(Error::InvalidOption(format!("`{key}`: {why}")));
+        self.check()
+            .map_err(|(key, why)| Error::InvalidOption(format!("`{key}`: {why}")))
+    }
+
+    /// [`PaperConfig::validate`]'s checks; the error is (the offending key, what is wrong).
+    fn check(&self) -> Result<(), (String, String)> {
+        let bad = |key: &str, why: String| Err((key.to_string(), why));
         let positive = [
             ("shield.radius", self.shield.radius),
             ("shield.length", self.shield.length),
@@ -507,7 +525,10 @@ impl PaperConfig {
         ];
         for (key, v) in positive {
             if !(v.is_finite() && v > 0.0) {
-                return bad(key, format!("must be finite and positive, got {v}"));
+                return bad(
+                    key,
+                    format!("must be finite and positive, got {}", fmt_num(v)),
+                );
             }
         }
         let non_negative = [
@@ -545,7 +566,7 @@ impl PaperConfig {
         ];
         for (key, v) in non_negative {
             if !(v.is_finite() && v >= 0.0) {
-                return bad(key, format!("must be finite and ≥ 0, got {v}"));
+                return bad(key, format!("must be finite and ≥ 0, got {}", fmt_num(v)));
             }
         }
         if !(self.shield.relative_permeability.is_finite()
@@ -553,14 +574,22 @@ impl PaperConfig {
         {
             return bad(
                 "shield.relative_permeability",
-                format!("must be ≥ 1, got {}", self.shield.relative_permeability),
+                format!(
+                    "must be ≥ 1, got {}",
+                    fmt_num(self.shield.relative_permeability)
+                ),
             );
         }
-        if self.opm.gain_spread >= 1.0 || self.fluxgate.gain_error >= 1.0 {
-            return bad(
-                "opm.gain_spread / fluxgate.gain_error",
-                "must be below 1 (a relative spread)".into(),
-            );
+        for (key, v) in [
+            ("opm.gain_spread", self.opm.gain_spread),
+            ("fluxgate.gain_error", self.fluxgate.gain_error),
+        ] {
+            if v >= 1.0 {
+                return bad(
+                    key,
+                    format!("must be in [0, 1) (a relative spread), got {}", fmt_num(v)),
+                );
+            }
         }
         let c = &self.coils;
         let margin = 4.0 * c.winding_error + 1e-3;
@@ -580,15 +609,19 @@ impl PaperConfig {
                 "needs at least 2 strictly increasing values".into(),
             );
         }
-        if c.saddle_z_edges
-            .iter()
-            .chain(&c.loop_z)
-            .any(|z| !z.is_finite() || z.abs() >= half)
-        {
-            return bad(
-                "coils.saddle_z_edges / coils.loop_z",
-                format!("coils must lie inside the shield, |z| < {half:.3} m"),
-            );
+        for (key, zs) in [
+            ("coils.saddle_z_edges", &c.saddle_z_edges),
+            ("coils.loop_z", &c.loop_z),
+        ] {
+            if let Some(z) = zs.iter().find(|z| !z.is_finite() || z.abs() >= half) {
+                return bad(
+                    key,
+                    format!(
+                        "coils must lie inside the shield, |z| < {half:.3} m; got {} m",
+                        fmt_num(*z)
+                    ),
+                );
+            }
         }
         if c.row_azimuth_deg.len() != c.saddle_z_edges.len() - 1 {
             return bad(
@@ -606,11 +639,40 @@ impl PaperConfig {
                 "saddles of a row would overlap (must be below 90)".into(),
             );
         }
-        if c.arc_segments < 1 || c.loop_sides < 3 {
-            return bad(
-                "coils.arc_segments / coils.loop_sides",
-                "need ≥ 1 and ≥ 3".into(),
-            );
+        // Counts that size allocations and loops: bounded far above any useful value.
+        let counts = [
+            ("coils.arc_segments", c.arc_segments, 1, MAX_SEGMENTS),
+            ("coils.loop_sides", c.loop_sides, 3, MAX_SEGMENTS),
+            (
+                "coils.saddle_z_edges",
+                c.saddle_z_edges.len(),
+                2,
+                MAX_SADDLE_ROWS + 1,
+            ),
+            ("coils.loop_z", c.loop_z.len(), 0, MAX_LOOPS),
+            (
+                "fluxgate.mapping_depths",
+                self.fluxgate.mapping_depths.len(),
+                1,
+                MAX_PLACEMENT_COUNT,
+            ),
+            (
+                "fluxgate.mapping_offsets",
+                self.fluxgate.mapping_offsets,
+                1,
+                MAX_PLACEMENT_COUNT,
+            ),
+            (
+                "fluxgate.validation",
+                self.fluxgate.validation.len(),
+                0,
+                MAX_PLACEMENT_COUNT,
+            ),
+        ];
+        for (key, n, lo, hi) in counts {
+            if !(lo..=hi).contains(&n) {
+                return bad(key, format!("must be from {lo} to {hi}, got {n}"));
+            }
         }
         let names = coil_names(c);
         for b in &c.broken {
@@ -636,12 +698,7 @@ impl PaperConfig {
         if self.array.empty_slots.len() == 9 {
             return bad("array.empty_slots", "no slot left for an OPM".into());
         }
-        if self.fluxgate.mapping_depths.is_empty() || self.fluxgate.mapping_offsets == 0 {
-            return bad(
-                "fluxgate.mapping_depths / mapping_offsets",
-                "the mapping needs at least one depth and one offset".into(),
-            );
-        }
+
         for v in &self.fluxgate.validation {
             if !(1..=9).contains(&v.slot) || !v.depth.is_finite() || !v.roll_deg.is_finite() {
                 return bad(
@@ -667,12 +724,53 @@ impl PaperConfig {
             return bad(
                 "drive.dac_rate",
                 format!(
-                    "must be an integer multiple (≥ 8) of drive.frequency, got {n} samples per period"
+                    "must be an integer multiple (≥ 8) of drive.frequency, got {} samples per period",
+                    fmt_num(n)
+                ),
+            );
+        }
+        if n > MAX_DAC_SAMPLES_PER_PERIOD as f64 {
+            return bad(
+                "drive.dac_rate",
+                format!(
+                    "makes {} DAC samples per drive period; at most {MAX_DAC_SAMPLES_PER_PERIOD} \
+                     (lower drive.dac_rate or raise drive.frequency)",
+                    fmt_num(n)
                 ),
             );
         }
         Ok(())
     }
+}
+
+/// Most segments of a saddle arc or sides of a circular coil's polygon.
+pub const MAX_SEGMENTS: usize = 10_000;
+/// Most saddle rows (4 saddles each).
+pub const MAX_SADDLE_ROWS: usize = 64;
+/// Most coaxial circular coils.
+pub const MAX_LOOPS: usize = 256;
+/// Most mapping depths, lateral offsets per depth, or validation placements.
+pub const MAX_PLACEMENT_COUNT: usize = 1000;
+/// Most DAC samples per drive period (`drive.dac_rate / drive.frequency`).
+pub const MAX_DAC_SAMPLES_PER_PERIOD: usize = 1_000_000;
+
+/// The byte range of the value of the dotted `key` (e.g. `coils.arc_segments`) in TOML `text`, if
+/// the file sets it.
+fn value_span(text: &str, key: &str) -> Option<std::ops::Range<usize>> {
+    let root = toml::de::DeTable::parse(text).ok()?;
+    let mut table = root.get_ref();
+    let mut parts = key.split('.').peekable();
+    while let Some(part) = parts.next() {
+        let (_, value) = table.iter().find(|(k, _)| k.get_ref().as_ref() == part)?;
+        if parts.peek().is_none() {
+            return Some(value.span());
+        }
+        match value.get_ref() {
+            toml::de::DeValue::Table(t) => table = t,
+            _ => return None,
+        }
+    }
+    None
 }
 
 /// 1-based line and character column of byte `offset` in `text`.
