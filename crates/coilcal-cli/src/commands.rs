@@ -976,6 +976,7 @@ pub struct LockinArgs<'a> {
     pub harmonics: usize,
     pub no_slope: bool,
     pub min_correlation: Option<f64>,
+    pub allow_line_collision: bool,
     pub output: &'a Path,
 }
 
@@ -992,7 +993,8 @@ pub fn lockin(args: LockinArgs) -> Result<()> {
     if let Some(c) = args.min_correlation {
         if !(-1.0..=1.0).contains(&c) {
             return Err(UsageError(format!(
-                "--min-correlation must be between -1 and 1, got {c}"
+                "--min-correlation must be between -1 and 1, got {}",
+                fmt_num(c)
             ))
             .into());
         }
@@ -1002,9 +1004,23 @@ pub fn lockin(args: LockinArgs) -> Result<()> {
         line_frequency,
         harmonics: args.harmonics,
         slope: !args.no_slope,
+        allow_line_collision: args.allow_line_collision,
     };
     let mut result = coilcal::lockin::lockin(&rec, &options)
         .with_context(|| format!("lock-in detection of {}", args.recording.display()))?;
+    for w in result
+        .windows
+        .iter()
+        .filter(|w| !w.line_collisions.is_empty())
+    {
+        let at: Vec<String> = w.line_collisions.iter().map(|f| fmt_num(*f)).collect();
+        eprintln!(
+            "warning: excitation {} is driven at the mains frequency {} Hz (accepted with --allow-line-collision): \
+             its responses include the mains pickup there",
+            w.excitation,
+            at.join(", ")
+        );
+    }
     crate::out!(
         "{} channels, {} excitations, {:.1} s at {} Hz:",
         rec.channels.len(),

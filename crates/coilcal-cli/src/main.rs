@@ -161,9 +161,13 @@ enum Command {
         /// Mains frequency to fit and remove (Hz), or `none`.
         #[arg(long, default_value = "50")]
         line_frequency: String,
-        /// Mains harmonics to fit (1 = the fundamental only).
-        #[arg(long, default_value_t = 3)]
+        /// Mains harmonics to fit (1 = the fundamental only; 0 to 1000).
+        #[arg(long, default_value_t = 3, value_parser = clap::builder::RangedU64ValueParser::<usize>::new().range(0..=coilcal::lockin::MAX_HARMONICS as u64))]
         harmonics: usize,
+        /// Accept drives at the line frequency or a fitted harmonic: their responses then include the
+        /// mains pickup (by default such a recording is refused).
+        #[arg(long)]
+        allow_line_collision: bool,
         /// Do not fit a linear drift.
         #[arg(long)]
         no_slope: bool,
@@ -360,6 +364,7 @@ fn main() -> ExitCode {
             recording,
             line_frequency,
             harmonics,
+            allow_line_collision,
             no_slope,
             min_correlation,
             output,
@@ -367,6 +372,7 @@ fn main() -> ExitCode {
             recording: &recording,
             line_frequency: &line_frequency,
             harmonics,
+            allow_line_collision,
             no_slope,
             min_correlation,
             output: &output,

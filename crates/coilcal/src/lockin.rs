@@ -48,7 +48,7 @@ use nalgebra::DMatrix;
 use rayon::prelude::*;
 
 use crate::io::raw::{Drive, Recording};
-use crate::io::Responses;
+use crate::io::{fmt_num, Responses};
 use crate::{Error, Result};
 
 /// Options of [`lockin`].
@@ -60,7 +60,15 @@ pub struct LockinOptions {
     pub harmonics: usize,
     /// Fit a linear drift across each window (else only an offset).
     pub slope: bool,
+    /// Accept a drive within the frequency resolution of the line frequency or of a fitted harmonic.
+    /// The mains pickup there cannot be told from the drive and adds to its response, so by default
+    /// such a recording is an error ([`lockin`]); with this set, the harmonic is left out and the
+    /// collision is listed in [`WindowInfo::line_collisions`].
+    pub allow_line_collision: bool,
 }
+
+/// The most mains harmonics [`lockin`] fits (`LockinOptions::harmonics`); far above any useful value.
+pub const MAX_HARMONICS: usize = 1000;
 
 impl Default for LockinOptions {
     fn default() -> Self {
@@ -68,6 +76,7 @@ impl Default for LockinOptions {
             line_frequency: Some(50.0),
             harmonics: 3,
             slope: true,
+            allow_line_collision: false,
         }
     }
 }
@@ -104,8 +113,13 @@ pub struct WindowInfo {
     pub terms: usize,
     /// Mains harmonic frequencies fitted (Hz).
     pub line_harmonics: Vec<f64>,
-    /// Mains harmonic frequencies left out, because at or above Nyquist or within 1/T of a drive (Hz).
+    /// Mains harmonic frequencies left out, because at or above Nyquist or within 1/T of a concurrent
+    /// drive or (with [`LockinOptions::allow_line_collision`]) of the excitation's own (Hz).
     pub skipped_harmonics: Vec<f64>,
+    /// Mains frequencies (the line frequency or a fitted harmonic, Hz) at the excitation's own drive
+    /// frequency, accepted with [`LockinOptions::allow_line_collision`]: its response includes the
+    /// mains pickup there.
+    pub line_collisions: Vec<f64>,
     /// Other drives fitted jointly because they were on during part of the window.
     pub concurrent: Vec<String>,
     /// Condition number of the column-normalised design matrix.
@@ -178,9 +192,17 @@ fn check(rec: &Recording, opts: &LockinOptions) -> Result<()> {
     if let Some(f) = opts.line_frequency {
         if !(f.is_finite() && f > 0.0) {
             return Err(Error::InvalidOption(format!(
-                "line frequency {f} Hz; expected > 0 (50 or 60), or none"
+                "line frequency {} Hz; expected > 0 (50 or 60), or none",
+                fmt_num(f)
             )));
         }
+    }
+    if opts.harmonics > MAX_HARMONICS {
+        return Err(Error::InvalidOption(format!(
+            "{} mains harmonics; expected 0 to {MAX_HARMONICS} (harmonics at or above the Nyquist \
+             frequency are left out anyway)",
+            opts.harmonics
+        )));
     }
     for d in &rec.excitations {
         let ok = [d.start, d.stop, d.frequency, d.amplitude, d.phase]
@@ -193,9 +215,14 @@ fn check(rec: &Recording, opts: &LockinOptions) -> Result<()> {
             && d.stop > d.start;
         if !ok {
             return Err(Error::Inconsistent(format!(
-                "excitation `{}`: expected finite values, 0 < frequency < {} Hz, amplitude ≠ 0, 0 ≤ start < stop",
+                "excitation `{}`: expected finite values, 0 < frequency < {} Hz (the Nyquist frequency), \
+                 amplitude ≠ 0, 0 ≤ start < stop; got frequency {} Hz, amplitude {}, start {} s, stop {} s",
                 d.name,
-                fs / 2.0
+                fmt_num(fs / 2.0),
+                fmt_num(d.frequency),
+                fmt_num(d.amplitude),
+                fmt_num(d.start),
+                fmt_num(d.stop)
             )));
         }
     }
@@ -224,8 +251,8 @@ fn plan(rec: &Recording, e: usize, opts: &LockinOptions) -> Result<(Vec<Term>, W
             "excitation `{}`: its window of {} s holds less than one cycle of {} Hz, so the drive \
              cannot be told from the offset and drift; lengthen the window",
             d.name,
-            n as f64 / fs,
-            d.frequency
+            fmt_num(n as f64 / fs),
+            fmt_num(d.frequency)
         )));
     }
     let mut terms = vec![
@@ -259,7 +286,11 @@ fn plan(rec: &Recording, e: usize, opts: &LockinOptions) -> Result<(Vec<Term>, W
                 "excitations `{}` ({} Hz) and `{}` ({} Hz) are on at the same time at frequencies closer \
                  than the resolution 1/T = {resolution:.3} Hz of `{}`'s window, so they cannot be told apart; \
                  drive them at different frequencies or at different times",
-                d.name, d.frequency, od.name, od.frequency, d.name
+                d.name,
+                fmt_num(d.frequency),
+                od.name,
+                fmt_num(od.frequency),
+                d.name
             )));
         }
         drive_freqs.push(od.frequency);
@@ -274,6 +305,34 @@ fn plan(rec: &Recording, e: usize, opts: &LockinOptions) -> Result<(Vec<Term>, W
             phase: od.phase,
             on,
         });
+    }
+    // The drive at the line frequency or a fitted harmonic: the pickup there would be taken for the
+    // drive's response (the fundamental is always checked: the mains is there whether fitted or not).
+    let mut line_collisions = Vec::new();
+    if let Some(fl) = opts.line_frequency {
+        for h in 1..=opts.harmonics.max(1) {
+            let f = fl * h as f64;
+            if f >= fs / 2.0 {
+                break;
+            }
+            if (d.frequency - f).abs() < resolution {
+                if !opts.allow_line_collision {
+                    return Err(Error::Inconsistent(format!(
+                        "excitation `{}` is driven at {} Hz, within the frequency resolution 1/T = {} Hz \
+                         of its window of the mains {} ({} Hz): the mains pickup cannot be told from the \
+                         drive there and would be added to the response; drive the coils at a frequency \
+                         away from the line frequency and its harmonics (the paper used 20 Hz), or accept \
+                         the bias explicitly (--allow-line-collision)",
+                        d.name,
+                        fmt_num(d.frequency),
+                        fmt_num(resolution),
+                        if h == 1 { "line frequency".to_string() } else { format!("harmonic {h}") },
+                        fmt_num(f)
+                    )));
+                }
+                line_collisions.push(f);
+            }
+        }
     }
     let mut line_harmonics = Vec::new();
     let mut skipped_harmonics = Vec::new();
@@ -312,6 +371,7 @@ fn plan(rec: &Recording, e: usize, opts: &LockinOptions) -> Result<(Vec<Term>, W
         terms: p,
         line_harmonics,
         skipped_harmonics,
+        line_collisions,
         concurrent,
         condition: f64::NAN,
     };

@@ -181,6 +181,7 @@ fn nuisance_terms_matter() {
             line_frequency: None,
             harmonics: 0,
             slope: false,
+            allow_line_collision: false,
         },
     )
     .unwrap();
@@ -297,16 +298,55 @@ fn quadrature_measures_phase_lag() {
 }
 
 #[test]
-fn mains_harmonic_at_a_drive_frequency_is_skipped() {
-    let ds = vec![drive("at50", 0.0, 2.0, 50.0, 0.01, 0.0)];
+fn a_drive_at_the_mains_frequency_or_a_fitted_harmonic_is_refused_unless_allowed() {
     let truth = Truth {
         gains: vec![vec![10.0]],
         lag: vec![0.0],
     };
+    // The line frequency and a fitted harmonic: refused, naming the drive and the mains frequency.
+    for (f, what) in [
+        (50.0, "line frequency (50 Hz)"),
+        (100.0, "harmonic 2 (100 Hz)"),
+    ] {
+        let ds = vec![drive("atmains", 0.0, 2.0, f, 0.01, 0.0)];
+        let rec = simulate(&ds, &truth, 2.0, 0.01, 5);
+        match lockin(&rec, &LockinOptions::default()) {
+            Err(Error::Inconsistent(m)) => {
+                assert!(m.contains("`atmains`") && m.contains(what), "{m}");
+                assert!(m.contains("--allow-line-collision"), "{m}");
+            }
+            other => panic!("{other:?}"),
+        }
+    }
+    // A harmonic that is not fitted (--harmonics 1) and a drive just outside the resolution pass.
+    let ds = vec![drive("at100", 0.0, 2.0, 100.0, 0.01, 0.0)];
     let rec = simulate(&ds, &truth, 2.0, 0.01, 5);
-    let out = lockin(&rec, &LockinOptions::default()).unwrap();
+    let one = LockinOptions {
+        harmonics: 1,
+        ..Default::default()
+    };
+    assert!(lockin(&rec, &one).is_ok());
+    let ds = vec![drive("near50", 0.0, 2.0, 51.0, 0.01, 0.0)];
+    assert!(lockin(
+        &simulate(&ds, &truth, 2.0, 0.01, 5),
+        &LockinOptions::default()
+    )
+    .is_ok());
+    // Allowed: the harmonic is left out, the collision is listed, and the response carries the
+    // pickup (0.2 V of 50 Hz mains on a 0.1 V drive response: off by ~0.2/0.01 = 20 V/A), which is
+    // why it is refused by default.
+    let ds = vec![drive("at50", 0.0, 2.0, 50.0, 0.01, 0.0)];
+    let rec = simulate(&ds, &truth, 2.0, 0.01, 5);
+    let allow = LockinOptions {
+        allow_line_collision: true,
+        ..Default::default()
+    };
+    let out = lockin(&rec, &allow).unwrap();
     assert_eq!(out.windows[0].skipped_harmonics, vec![50.0]);
+    assert_eq!(out.windows[0].line_collisions, vec![50.0]);
     assert_eq!(out.windows[0].line_harmonics, vec![100.0, 150.0]);
+    let err = (value(&out.responses, 0, 0) - 10.0).hypot(value(&out.quadrature, 0, 0));
+    assert!((err - 20.0).abs() < 1.0, "{err}");
     let sixty = LockinOptions {
         line_frequency: Some(60.0),
         harmonics: 10,
@@ -415,6 +455,17 @@ fn indistinguishable_or_too_short_windows_are_errors() {
         lockin(&rec, &bad_line),
         Err(Error::InvalidOption(_))
     ));
+    // A harmonic count that would loop (and allocate) without end is refused before any work.
+    for harmonics in [coilcal::lockin::MAX_HARMONICS + 1, usize::MAX] {
+        let many = LockinOptions {
+            harmonics,
+            ..Default::default()
+        };
+        match lockin(&rec, &many) {
+            Err(Error::InvalidOption(m)) => assert!(m.contains("0 to 1000"), "{m}"),
+            other => panic!("{other:?}"),
+        }
+    }
 }
 
 #[test]
