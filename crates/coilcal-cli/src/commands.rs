@@ -138,11 +138,17 @@ pub fn fit_model(
     check_output(output, &[mapping_path])?;
     let fixed = match lmax {
         "auto" => None,
-        text => Some(text.parse::<usize>().map_err(|_| {
-            UsageError(format!(
-                "--lmax must be a degree (e.g. 5) or `auto`, got `{text}`"
-            ))
-        })?),
+        text => Some(
+            text.parse::<usize>()
+                .ok()
+                .filter(|l| (1..=vsh::MAX_LMAX).contains(l))
+                .ok_or_else(|| {
+                    UsageError(format!(
+                        "--lmax must be a degree from 1 to {} (e.g. 5) or `auto`, got `{text}`",
+                        vsh::MAX_LMAX
+                    ))
+                })?,
+        ),
     };
     let mapping = io::read_mapping(mapping_path)?;
     if unit_check() {
@@ -341,7 +347,7 @@ pub fn calibrate(args: CalibrateArgs) -> Result<()> {
     if args.max_model_nrmse.is_nan() || args.max_model_nrmse < 0.0 {
         return Err(UsageError(format!(
             "--max-model-nrmse must be a non-negative fraction (0.05 is 5 %), got {}",
-            args.max_model_nrmse
+            fmt_num(args.max_model_nrmse)
         ))
         .into());
     }
@@ -360,7 +366,7 @@ pub fn calibrate(args: CalibrateArgs) -> Result<()> {
              of those coils, or raise --max-model-nrmse if you accept it",
             args.model.display(),
             poor.len(),
-            args.max_model_nrmse * 100.0,
+            fmt_num(args.max_model_nrmse * 100.0),
             poor.join(", ")
         ))
         .into());
@@ -447,10 +453,22 @@ pub fn calibrate(args: CalibrateArgs) -> Result<()> {
     );
     let elapsed = started.elapsed();
     for x in &calibration.excluded {
+        // The score is the relative prediction error R_e (robust.rs): shown in %, with a precision
+        // that suits its size, never rounded to "0 times".
+        let pct = 100.0 * x.score;
+        let shown = if pct >= 10.0 {
+            format!("{pct:.0} %")
+        } else if pct >= 0.1 {
+            format!("{pct:.2} %")
+        } else {
+            format!("{pct:.1e} %")
+        };
         eprintln!(
-            "warning: excitation {} looks broken and was left out: in the median channel its residual is {:.0} times \
-             the channel's typical residual; check that coil's connector and drive (--keep-all-excitations keeps it)",
-            x.name, x.score
+            "warning: excitation {} looks broken and was left out: its responses, predicted from the other \
+             excitations' fit, miss the measured ones by {shown} (median over the sampled channels; a healthy \
+             excitation is predicted to the coil models' accuracy, a few %); check that coil's connector and \
+             drive (--keep-all-excitations keeps it)",
+            x.name
         );
     }
     let results = calibration.results;

@@ -128,7 +128,15 @@ fn to3(v: &coilcal::Vec3) -> [f64; 3] {
 pub fn demo(args: DemoArgs) -> Result<()> {
     let started = std::time::Instant::now();
     let out = args.output;
-    std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
+    if out.exists() && !out.is_dir() {
+        return Err(crate::commands::UsageError(format!(
+            "{} exists and is not a folder; the demo writes a folder of files: choose another -o",
+            out.display()
+        ))
+        .into());
+    }
+    std::fs::create_dir_all(out)
+        .map_err(|e| io::FileError::from_io(out, "create the folder", &e))?;
     let config = load_config(args.config, args.seed)?;
     let bar = ProgressBar::new(8);
     bar.set_style(

@@ -32,8 +32,8 @@ enum Command {
         /// Points table with columns x y z (m, relative to the expansion origin).
         #[arg(long)]
         points: PathBuf,
-        /// Highest degree l.
-        #[arg(long)]
+        /// Highest degree l (1 to 60).
+        #[arg(long, value_parser = degree_parser())]
         lmax: usize,
         /// Output table (x y z l m Bx By Bz).
         #[arg(short, long)]
@@ -46,11 +46,11 @@ enum Command {
         /// Highest degree, or `auto` to choose it by cross-validation over placements.
         #[arg(long, default_value = "5")]
         lmax: String,
-        /// Largest degree tried by `--lmax auto`.
-        #[arg(long, default_value_t = 10)]
+        /// Largest degree tried by `--lmax auto` (1 to 60).
+        #[arg(long, default_value_t = 10, value_parser = degree_parser())]
         max_lmax: usize,
-        /// Number of cross-validation folds for `--lmax auto`.
-        #[arg(long, default_value_t = 10)]
+        /// Number of cross-validation folds for `--lmax auto` (at least 2; at most one per placement).
+        #[arg(long, default_value_t = 10, value_parser = clap::builder::RangedU64ValueParser::<usize>::new().range(2..))]
         folds: usize,
         /// Expansion origin x,y,z (m); default: the mean of the reading positions.
         #[arg(long, value_parser = parse_vec3)]
@@ -64,13 +64,13 @@ enum Command {
         /// The coil models (model.json).
         model: PathBuf,
         /// Largest field magnitude of each excitation over the mapped volume (T).
-        #[arg(long)]
+        #[arg(long, value_parser = positive)]
         peak: f64,
         /// Components: degrees `l1,l2` or pairs `1:-1,2:0`.
         #[arg(long, default_value = "l1,l2")]
         components: String,
         /// Reject designs that need more than this current in any coil (A).
-        #[arg(long)]
+        #[arg(long, value_parser = positive)]
         max_current: Option<f64>,
         /// Evaluate the peak over this mapping's reading positions instead of the reference sphere.
         #[arg(long)]
@@ -100,7 +100,7 @@ enum Command {
         #[arg(long, value_enum, default_value_t = StageArg::Full)]
         stage: StageArg,
         /// Refuse coil models whose fit to the mapping is worse than this nRMSE (fraction).
-        #[arg(long, default_value_t = 0.05)]
+        #[arg(long, default_value_t = 0.05, value_parser = non_negative)]
         max_model_nrmse: f64,
         /// Keep excitations whose residuals say they are broken (by default up to 3 are left out).
         #[arg(long)]
@@ -173,7 +173,7 @@ enum Command {
         no_slope: bool,
         /// Set to n/a the responses whose correlation with the drive reference is below this (the
         /// paper used 0.9).
-        #[arg(long)]
+        #[arg(long, value_parser = correlation)]
         min_correlation: Option<f64>,
         /// Output (responses.tsv; responses_sd.tsv and responses_quadrature.tsv beside it).
         #[arg(short, long)]
@@ -254,6 +254,40 @@ fn parse_vec3(s: &str) -> Result<[f64; 3], String> {
     Ok(v)
 }
 
+/// `--lmax`-like options: a degree from 1 to [`coilcal::vsh::MAX_LMAX`].
+fn degree_parser() -> clap::builder::RangedU64ValueParser<usize> {
+    clap::builder::RangedU64ValueParser::<usize>::new().range(1..=coilcal::vsh::MAX_LMAX as u64)
+}
+
+/// A finite number in `range`, or a message that names the range (clap adds the option's name).
+fn number_in(s: &str, ok: impl Fn(f64) -> bool, range: &str) -> Result<f64, String> {
+    match s.trim().parse::<f64>() {
+        Ok(x) if x.is_finite() && ok(x) => Ok(x),
+        Ok(_) => Err(format!("expected {range}")),
+        Err(_) => Err(format!("not a number; expected {range}")),
+    }
+}
+
+fn positive(s: &str) -> Result<f64, String> {
+    number_in(s, |x| x > 0.0, "a finite number > 0 (SI units, e.g. 1e-9)")
+}
+
+fn non_negative(s: &str) -> Result<f64, String> {
+    number_in(
+        s,
+        |x| x >= 0.0,
+        "a finite number ≥ 0 (a fraction: 0.05 is 5 %)",
+    )
+}
+
+fn correlation(s: &str) -> Result<f64, String> {
+    number_in(
+        s,
+        |x| (-1.0..=1.0).contains(&x),
+        "a correlation from -1 to 1",
+    )
+}
+
 /// Exit code 2 for bad input or options, 1 for a computation that failed.
 fn exit_code(err: &anyhow::Error) -> u8 {
     use coilcal::Error as E;
@@ -273,8 +307,27 @@ fn exit_code(err: &anyhow::Error) -> u8 {
     1
 }
 
+/// The demo's exit code: its inputs are the configuration and the output folder (exit 2 when they are
+/// bad); everything else it computes from its own simulated data, so any other failure is a failed
+/// computation (exit 1), whatever the library calls it.
+fn demo_exit_code(err: &anyhow::Error) -> u8 {
+    let bad_input = err.chain().any(|cause| {
+        matches!(
+            cause.downcast_ref::<coilcal::Error>(),
+            Some(coilcal::Error::File(_))
+        ) || cause.downcast_ref::<coilcal::io::FileError>().is_some()
+            || cause.downcast_ref::<commands::UsageError>().is_some()
+    });
+    if bad_input {
+        2
+    } else {
+        1
+    }
+}
+
 fn main() -> ExitCode {
     let cli = Cli::parse();
+    let is_demo = matches!(cli.command, Command::Demo { .. });
     commands::UNIT_CHECK.store(!cli.no_unit_check, std::sync::atomic::Ordering::Relaxed);
     let result = match cli.command {
         Command::Basis {
@@ -401,7 +454,11 @@ fn main() -> ExitCode {
             for cause in err.chain().skip(1) {
                 eprintln!("  caused by: {cause}");
             }
-            ExitCode::from(exit_code(&err))
+            ExitCode::from(if is_demo {
+                demo_exit_code(&err)
+            } else {
+                exit_code(&err)
+            })
         }
     }
 }

@@ -386,6 +386,8 @@ pub const REFERENCE_RADIUS_RANGE: (f64, f64) = (1e-4, 1e3);
 /// at the rim of the mapped volume (the energy-normalised l = 1 function is ~5e-4 T per unit
 /// coefficient), where real coils make micro- to millitesla per ampere.
 pub const MAX_SCALED_COEFFICIENT: f64 = 1e3;
+/// Smallest largest-|β_lm|·R^(l−1) of a coil: about 5e-19 T per ampere, far below anything measurable.
+pub const MIN_SCALED_COEFFICIENT: f64 = 1e-15;
 
 /// The hint for numbers that only a hand edit (or another program) can have put in a model file.
 const EDITED_HINT: &str =
@@ -514,12 +516,30 @@ fn validate(m: &ModelFile) -> Result<(), JsonErr> {
             ));
         }
     }
-    if let Some(c) = (0..nc).find(|&c| m.coefficients.iter().all(|row| row[c] == 0.0)) {
+    let scaled_max = |c: usize| {
+        m.coefficients
+            .iter()
+            .enumerate()
+            .map(|(k, row)| {
+                let (l, _) = crate::vsh::degree_order(k);
+                row[c].abs() * radius.unwrap_or(0.1).powi(l as i32 - 1)
+            })
+            .fold(0.0, f64::max)
+    };
+    if let Some(c) = (0..nc).find(|&c| scaled_max(c) < MIN_SCALED_COEFFICIENT) {
+        let what = if scaled_max(c) == 0.0 {
+            "every coefficient is 0".to_string()
+        } else {
+            format!(
+                "its largest |β|·R^(l−1) is {}, below {MIN_SCALED_COEFFICIENT:e}",
+                fmt_num(scaled_max(c))
+            )
+        };
         return Err(with_hint(
             format!("coefficients[*][{c}]"),
             format!(
-                "every coefficient of coil `{}` is 0: the model says this coil makes no field, \
-                 which cannot be calibrated with or designed for",
+                "coil `{}`: {what}: the model says this coil makes no measurable field, which \
+                 cannot be calibrated with or designed for (the excitation currents would overflow)",
                 m.coils[c]
             ),
             "the file may have been edited by hand, or the coil's mapping column was all zero; \
@@ -762,7 +782,12 @@ mod tests {
             (
                 Box::new(|m| m.coefficients.iter_mut().for_each(|r| r[0] = 0.0)),
                 "coefficients[*][0]",
-                &["coil01", "no field"],
+                &["coil01", "every coefficient is 0"],
+            ),
+            (
+                Box::new(|m| m.coefficients.iter_mut().for_each(|r| r[1] *= 1e-300)),
+                "coefficients[*][1]",
+                &["no measurable field"],
             ),
             (
                 Box::new(|m| m.fit.nrmse[1] = -0.5),
@@ -856,6 +881,12 @@ mod tests {
                 // lmax 1: |β|·R^0 ≤ MAX_SCALED_COEFFICIENT.
                 row[0] = within(xs[2 * k], MAX_SCALED_COEFFICIENT);
                 row[1] = within(xs[2 * k + 1], MAX_SCALED_COEFFICIENT);
+                // Every coil needs a measurable field somewhere.
+                if k == 0 {
+                    for x in row.iter_mut().filter(|x| x.abs() < MIN_SCALED_COEFFICIENT) {
+                        *x = 1.0;
+                    }
+                }
             }
             m.origin = [xs[6], xs[7], xs[8]].map(|x| within(x, MAX_ORIGIN));
             m.fit.nrmse = vec![within(xs[9], 1e300).abs(), within(xs[10], 1e300).abs()];

@@ -222,6 +222,31 @@ pub fn parse_mapping(path: &Path, text: &str) -> Result<Mapping, FileError> {
             .collect::<Result<Vec<_>, _>>()?;
         m.values.push(vals);
     }
+    // A coil column without a field (all 0) or with the same value at every reading cannot be a coil's
+    // field read along changing axes: it would fit a model of nothing (an nRMSE of NaN %) or of a fill
+    // value. Refused here, at its header cell.
+    for (j, &c) in coil_cols.iter().enumerate() {
+        let first = m.values[0][j];
+        let constant = m.values.iter().all(|row| row[j] == first);
+        if constant && (first == 0.0 || m.values.len() > 1) {
+            let what = if first == 0.0 {
+                "is 0 at every reading: the coil made no field".to_string()
+            } else {
+                format!(
+                    "has the same value {} at all {} readings, which no coil field read along \
+                     different axes and positions has",
+                    fmt_num(first),
+                    m.values.len()
+                )
+            };
+            return Err(FileError::new(path, format!("coil column `{}` {what}", t.columns[c]))
+                .at_cell(t.header_line, c + 1, Some(&t.columns[c]))
+                .with_hint(
+                    "check that the coil was connected and driven during the mapping and that the \
+                     column holds its readings; remove the column to fit the other coils",
+                ));
+        }
+    }
     Ok(m)
 }
 
@@ -465,6 +490,34 @@ fn parse_response_values(path: &Path, text: &str) -> Result<(ResponseTable, Grid
             .map(|&c| main.table.optional_number(row, c))
             .collect::<Result<Vec<_>, _>>()?;
         values.push(r);
+    }
+    // A table with no non-zero response cannot calibrate anything: say so here, as bad input, rather
+    // than failing every channel later.
+    if !values.iter().flatten().flatten().any(|&v| v != 0.0) {
+        let any_number = values.iter().flatten().any(Option::is_some);
+        let (what, hint) = if any_number {
+            (
+                "every response is 0",
+                "a channel that reads 0 for every excitation was not connected or not recorded; \
+                 check the acquisition, or the export that wrote this file",
+            )
+        } else {
+            (
+                "every response is `n/a`",
+                "there is nothing to calibrate; if `coilcal lockin --min-correlation` wrote this \
+                 file, every response fell below the threshold: check the recording or lower it",
+            )
+        };
+        return Err(FileError::new(
+            path,
+            format!(
+                "{what} ({} channels × {} excitations): no channel can be calibrated",
+                main.channels.len(),
+                main.excitations.len()
+            ),
+        )
+        .at_line(main.table.header_line)
+        .with_hint(hint));
     }
     Ok((main, values))
 }
@@ -901,7 +954,27 @@ pub fn read_points(path: &Path) -> Result<Vec<Vec3>, FileError> {
 pub fn parse_points(path: &Path, text: &str) -> Result<Vec<Vec3>, FileError> {
     let t = Table::parse_nonempty(path, text)?;
     let c = t.require_all(&["x", "y", "z"])?;
-    (0..t.rows.len()).map(|row| vec3(&t, row, &c)).collect()
+    let limit = super::model_json::MAX_ORIGIN;
+    (0..t.rows.len())
+        .map(|row| {
+            let p = vec3(&t, row, &c)?;
+            // Far points make the basis fields of high degree overflow (r^l): refuse them here, at
+            // their cell, rather than writing `inf` or `n/a` fields.
+            if let Some(k) = (0..3).find(|&k| p[k].abs() > limit) {
+                return Err(t
+                    .cell_error(
+                        row,
+                        c[k],
+                        format!(
+                            "{} m is outside the allowed range [-{limit:e}, {limit:e}] m (coilcal works in metres)",
+                            fmt_num(p[k])
+                        ),
+                    )
+                    .with_hint("give the points in metres, relative to the expansion origin"));
+            }
+            Ok(p)
+        })
+        .collect()
 }
 
 #[cfg(test)]

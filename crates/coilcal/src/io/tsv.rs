@@ -155,6 +155,7 @@ impl Table {
         if columns.len() == 1 {
             check_separator(path, header_line, &columns[0])?;
         }
+        check_header_not_data(path, text, header_line, &columns)?;
         let mut seen: HashMap<&str, usize> = HashMap::new();
         for (i, c) in columns.iter().enumerate() {
             if c.is_empty() {
@@ -422,6 +423,56 @@ impl Table {
         }
         Ok(out)
     }
+}
+
+/// Refuses a "header" whose cells are all numbers: every table has named columns, so the header is
+/// missing, most often because it was written as a comment (`numpy.savetxt(..., header="x\ty\tz")`
+/// writes `# x\ty\tz`). The error names the commented-out line when there is one.
+fn check_header_not_data(
+    path: &Path,
+    text: &str,
+    header_line: usize,
+    columns: &[String],
+) -> Result<(), FileError> {
+    let numeric = |c: &str| is_na(c) || c.parse::<f64>().is_ok();
+    if !columns.iter().all(|c| numeric(c)) {
+        return Ok(());
+    }
+    // The last comment line before the first data line, if its cells could be the column names.
+    let commented = text
+        .split('\n')
+        .take(header_line - 1)
+        .enumerate()
+        .filter_map(|(i, l)| {
+            let t = l.trim().strip_prefix('#')?.trim();
+            let cells: Vec<&str> = t.split('\t').map(str::trim).collect();
+            (cells.len() == columns.len() && !cells.iter().any(|c| numeric(c) || c.is_empty()))
+                .then(|| (i + 1, t.to_string()))
+        })
+        .last();
+    Err(match commented {
+        Some((line, names)) => FileError::new(
+            path,
+            format!(
+                "the header row is commented out: line {line} `# {names}` names the columns, but lines \
+                 starting with `#` are comments, and the first uncommented line, line {header_line}, \
+                 holds numbers"
+            ),
+        )
+        .at_line(line)
+        .with_hint(
+            "remove the `#` (and the space after it) from the header line; with numpy, write the file \
+             with `numpy.savetxt(path, data, delimiter=\"\\t\", header=\"...\", comments=\"\")`",
+        ),
+        None => FileError::new(
+            path,
+            format!(
+                "the first row holds numbers, not column names: the header row is missing (line {header_line})"
+            ),
+        )
+        .at_line(header_line)
+        .with_hint("add a header row of tab-separated column names above the data (see FORMATS.md)"),
+    })
 }
 
 fn check_separator(path: &Path, line: usize, header: &str) -> Result<(), FileError> {
