@@ -1662,3 +1662,266 @@ fn errors_about_names_across_files_give_the_line_column_and_what_to_do() {
     );
     run.assert_code(2).assert_stderr_has(&["hint:"]);
 }
+
+// ------------------------------------------------------------------------------ issue 7: runaways
+
+/// Options that size allocations or loops are refused before any work, naming the option and its
+/// range (issue 7: `lockin --harmonics 18446744073709551615` grew memory until it aborted), and
+/// out-of-range numbers never print as 300-digit decimals.
+#[test]
+fn unbounded_option_values_are_refused_naming_the_option_and_range() {
+    let ws = workspace();
+    let d = ws.path();
+    let cases: &[(&[&str], &[&str])] = &[
+        (
+            &[
+                "lockin",
+                "x.npy",
+                "--harmonics",
+                "18446744073709551615",
+                "-o",
+                "r.tsv",
+            ],
+            &["--harmonics", "0..=1000"],
+        ),
+        (
+            &[
+                "basis", "--points", "p.tsv", "--lmax", "100000", "-o", "b.tsv",
+            ],
+            &["--lmax", "1..=60"],
+        ),
+        (
+            &[
+                "fit-model",
+                "mapping.tsv",
+                "--lmax",
+                "auto",
+                "--max-lmax",
+                "1000000",
+                "-o",
+                "m.json",
+            ],
+            &["--max-lmax", "1..=60"],
+        ),
+        (
+            &[
+                "fit-model",
+                "mapping.tsv",
+                "--lmax",
+                "auto",
+                "--folds",
+                "1",
+                "-o",
+                "m.json",
+            ],
+            &["--folds"],
+        ),
+        (
+            &[
+                "fit-model",
+                "mapping.tsv",
+                "--lmax",
+                "18446744073709551615",
+                "-o",
+                "m.json",
+            ],
+            &["--lmax", "from 1 to 60"],
+        ),
+        (
+            &["currents", "model.json", "--peak=-1e300", "-o", "e.tsv"],
+            &["--peak", "> 0"],
+        ),
+        (
+            &[
+                "currents",
+                "model.json",
+                "--peak",
+                "1e-9",
+                "--max-current",
+                "inf",
+                "-o",
+                "e.tsv",
+            ],
+            &["--max-current", "finite"],
+        ),
+        (
+            &["lockin", "x.npy", "--min-correlation", "2", "-o", "r.tsv"],
+            &["--min-correlation", "-1 to 1"],
+        ),
+    ];
+    for (args, words) in cases {
+        let run = refused(d, args, words[0], &words[1..]);
+        assert!(run.stderr.len() < 600, "{}", run.context());
+    }
+    let run = calibrate(
+        d,
+        "responses.tsv",
+        None,
+        "cal.tsv",
+        &["--max-model-nrmse=1e-300"],
+    );
+    run.assert_code(2).assert_stderr_has(&["1e-298 %"]);
+    assert!(
+        !run.stderr.contains("00000000000000000000"),
+        "{}",
+        run.context()
+    );
+}
+
+/// A hand-edited model.json whose numbers would make `currents` and `calibrate` spin (issue 7:
+/// `reference_radius` 1e100) or fail with an unrelated message is refused when read, naming the
+/// field, with exit code 2.
+#[test]
+fn hand_edited_model_numbers_are_refused_by_currents_and_calibrate_naming_the_field() {
+    let ws = workspace();
+    let d = ws.path();
+    let text = std::fs::read_to_string(d.join("model.json")).unwrap();
+    let radius = text
+        .split("\"reference_radius\": ")
+        .nth(1)
+        .and_then(|s| s.split([',', '}']).next())
+        .unwrap()
+        .to_string();
+    for (value, words) in [
+        (
+            "1e100",
+            &["fit.reference_radius", "1e100", "1e-4 to 1e3 m"][..],
+        ),
+        ("0", &["fit.reference_radius", "is 0 m"][..]),
+        ("-0.1", &["fit.reference_radius", "-0.1"][..]),
+    ] {
+        let edited = text.replacen(
+            &format!("\"reference_radius\": {radius}"),
+            &format!("\"reference_radius\": {value}"),
+            1,
+        );
+        std::fs::write(d.join("bad.json"), &edited).unwrap();
+        refused(
+            d,
+            &["currents", "bad.json", "--peak", "1e-9", "-o", "e.tsv"],
+            "bad.json",
+            words,
+        );
+        let run = coilcal(
+            d,
+            [
+                "calibrate",
+                "--model",
+                "bad.json",
+                "--responses",
+                "responses.tsv",
+                "--excitations",
+                "excitations.tsv",
+                "-o",
+                "cal.tsv",
+            ],
+        );
+        run.assert_code(2).assert_stderr_has(words);
+    }
+    // An lmax beyond the basis is named as such.
+    let edited = text.replacen("\"lmax\": 5", "\"lmax\": 61", 1);
+    std::fs::write(d.join("bad.json"), edited).unwrap();
+    refused(
+        d,
+        &["currents", "bad.json", "--peak", "1e-9", "-o", "e.tsv"],
+        "`lmax`",
+        &["from 1 to 60"],
+    );
+}
+
+/// Responses without a single usable number are bad input (exit 2), said at the file, not a failed
+/// computation (issue 7: exit 1 with every channel failing).
+#[test]
+fn all_zero_or_all_na_responses_are_bad_input() {
+    let ws = workspace();
+    let d = ws.path();
+    let responses = Lines::read(&d.join("responses.tsv"));
+    for (fill, words) in [
+        ("0", &["every response is 0"][..]),
+        ("n/a", &["every response is `n/a`"][..]),
+    ] {
+        let mut r = responses.clone();
+        for row in r.0.iter_mut().skip(1) {
+            for cell in row.iter_mut().skip(1) {
+                *cell = fill.to_string();
+            }
+        }
+        r.write(&d.join("flat.tsv"));
+        let run = calibrate(d, "flat.tsv", None, "cal.tsv", &[]);
+        run.assert_code(2)
+            .assert_stderr_has(&["flat.tsv:1"])
+            .assert_stderr_has(words);
+        assert!(!d.join("cal.tsv").exists());
+    }
+}
+
+/// A coil column of a mapping that is 0 (or one value) at every reading is refused by fit-model at its
+/// header cell with what to do (issue 7: accepted, then "NaN %").
+#[test]
+fn a_constant_coil_column_in_a_mapping_is_refused_at_its_header_cell() {
+    let ws = workspace();
+    let d = ws.path();
+    let mapping = Lines::read(&d.join("mapping.tsv"));
+    let coil = mapping.0[0].last().unwrap().clone();
+    for (fill, words) in [
+        ("0", "is 0 at every reading"),
+        ("2.5e-6", "same value 2.5e-6"),
+    ] {
+        let mut m = mapping.clone();
+        let c = m.col(&coil);
+        for row in m.0.iter_mut().skip(1) {
+            row[c] = fill.to_string();
+        }
+        m.write(&d.join("flat.tsv"));
+        let place = cell("flat.tsv", 1, c + 1, &coil);
+        refused(
+            d,
+            &["fit-model", "flat.tsv", "-o", "m.json"],
+            &place,
+            &[words, "remove the column"],
+        );
+    }
+}
+
+/// A header written by `numpy.savetxt(..., header=...)` is a comment line; the error says that the
+/// header is commented out and how to write it.
+#[test]
+fn a_commented_out_numpy_header_is_named_as_such() {
+    let ws = workspace();
+    let d = ws.path();
+    std::fs::write(d.join("p.tsv"), "# x\ty\tz\n0.01\t0.02\t0.03\n0\t0\t0.05\n").unwrap();
+    refused(
+        d,
+        &["basis", "--points", "p.tsv", "--lmax", "2", "-o", "b.tsv"],
+        "p.tsv:1",
+        &["header row is commented out", "comments=\"\""],
+    );
+    std::fs::write(d.join("p.tsv"), "0.01\t0.02\t0.03\n").unwrap();
+    refused(
+        d,
+        &["basis", "--points", "p.tsv", "--lmax", "2", "-o", "b.tsv"],
+        "p.tsv:1",
+        &["header row is missing"],
+    );
+    // A point so far away that the basis fields would overflow is blamed on its cell, not written
+    // as `inf`.
+    std::fs::write(d.join("p.tsv"), "x\ty\tz\n1e100\t0.02\t0.03\n").unwrap();
+    refused(
+        d,
+        &["basis", "--points", "p.tsv", "--lmax", "5", "-o", "b.tsv"],
+        &cell("p.tsv", 2, 1, "x"),
+        &["1e100", "metres"],
+    );
+}
+
+/// `demo -o` naming an existing file is bad input (exit 2), said before any work.
+#[test]
+fn demo_output_that_is_a_file_is_bad_input() {
+    let ws = workspace();
+    let d = ws.path();
+    std::fs::write(d.join("existing"), "keep").unwrap();
+    let run = coilcal(d, ["demo", "-o", "existing"]);
+    run.assert_code(2)
+        .assert_stderr_has(&["existing", "not a folder"]);
+    assert_eq!(std::fs::read_to_string(d.join("existing")).unwrap(), "keep");
+}
