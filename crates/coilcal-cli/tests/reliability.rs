@@ -1320,6 +1320,16 @@ fn a_broken_coil_is_left_out_by_name_and_the_calibration_stays_accurate() {
         &format!("excitation {coil} looks broken"),
         "--keep-all-excitations",
     ]);
+    // The warning gives the relative prediction error as a meaningful percentage (issue 7: "0 times"):
+    // a broken coil's responses are not predicted at all, tens of % off or more.
+    let miss: f64 = run
+        .stderr
+        .split("miss the measured ones by ")
+        .nth(1)
+        .and_then(|s| s.split(" %").next())
+        .and_then(|s| s.parse().ok())
+        .unwrap_or_else(|| panic!("no percentage in the warning\n{}", run.context()));
+    assert!(miss > 20.0, "{miss} %\n{}", run.context());
     let robust = rms_position_error(
         &io::read_calibration(&d.join("robust.tsv")).unwrap(),
         &truth,

@@ -382,10 +382,11 @@ fn from_value(v: &J) -> Result<ModelFile, JsonErr> {
 pub const MAX_ORIGIN: f64 = 1e3;
 /// The range of `fit.reference_radius` (m): the radius of the mapped volume.
 pub const REFERENCE_RADIUS_RANGE: (f64, f64) = (1e-4, 1e3);
-/// Largest |β_lm|·R^(l−1) of a coefficient (R the reference radius): about a field of 1 T per ampere
-/// at the rim of the mapped volume (the energy-normalised l = 1 function is ~5e-4 T per unit
-/// coefficient), where real coils make micro- to millitesla per ampere.
-pub const MAX_SCALED_COEFFICIENT: f64 = 1e3;
+/// Largest |β_lm|·R^(l−1) of a coefficient (R the reference radius): the energy-normalised l = 1
+/// function is ~5e-4 T per unit coefficient, so this is a field of the order of 1e8 T per ampere at
+/// the rim of the mapped volume, beyond any coil in any unit (a mapping in nT/A read with
+/// `--no-unit-check` gives ~1e6), while keeping every later product finite.
+pub const MAX_SCALED_COEFFICIENT: f64 = 1e12;
 /// Smallest largest-|β_lm|·R^(l−1) of a coil: about 5e-19 T per ampere, far below anything measurable.
 pub const MIN_SCALED_COEFFICIENT: f64 = 1e-15;
 
@@ -503,7 +504,7 @@ fn validate(m: &ModelFile) -> Result<(), JsonErr> {
                 format!("coefficients[{ki}][{c}]"),
                 format!(
                     "coefficient {} of coil `{}` (degree l = {l}) is far too large: |β|·R^(l−1) = {} \
-                     exceeds {MAX_SCALED_COEFFICIENT:e}, a field of the order of 1 T per ampere at the \
+                     exceeds {MAX_SCALED_COEFFICIENT:e}, a field of the order of 1e8 T per ampere at the \
                      reference radius R = {} m{}, where coils make micro- to millitesla per ampere",
                     fmt_num(row[c]),
                     m.coils[c],

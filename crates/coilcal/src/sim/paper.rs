@@ -183,11 +183,11 @@ pub struct CoilsConfig {
     pub row_azimuth_deg: Vec<f64>,
     /// Azimuthal extent of a saddle (degrees).
     pub saddle_width_deg: f64,
-    /// Segments per saddle arc.
+    /// Segments per saddle arc (1 to [`MAX_SEGMENTS`]).
     pub arc_segments: usize,
     /// Axial positions of the coaxial circular coils (m).
     pub loop_z: Vec<f64>,
-    /// Sides of the polygons that model the circular coils.
+    /// Sides of the polygons that model the circular coils (3 to [`MAX_SEGMENTS`]).
     pub loop_sides: usize,
     /// Winding imperfection (m): RMS rigid displacement of each coil and RMS displacement of each vertex.
     pub winding_error: f64,
@@ -271,7 +271,7 @@ pub struct FluxgateConfig {
     pub placement_angle_error_deg: f64,
     /// Mapping: probe-centre depths along each slot normal (m).
     pub mapping_depths: Vec<f64>,
-    /// Mapping: lateral placements per depth.
+    /// Mapping: lateral placements per depth (1 to [`MAX_PLACEMENT_COUNT`]).
     pub mapping_offsets: usize,
     /// Mapping: lateral offset from the slot axis (m).
     pub mapping_offset_radius: f64,
@@ -291,7 +291,8 @@ pub struct DriveConfig {
     pub dac_bits: u32,
     /// DAC full scale ± (A).
     pub dac_range: f64,
-    /// DAC update rate (samples/s).
+    /// DAC update rate (samples/s): an integer multiple, from 8 to [`MAX_DAC_SAMPLES_PER_PERIOD`],
+    /// of `frequency`.
     pub dac_rate: f64,
     /// Relative change of every coil current from one measurement session to the next (RMS step of
     /// a random walk, common to all coils).
