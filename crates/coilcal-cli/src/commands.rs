@@ -168,11 +168,17 @@ pub fn fit_model(
     }
     let fixed = match lmax {
         "auto" => None,
-        text => Some(text.parse::<usize>().map_err(|_| {
-            UsageError(format!(
-                "--lmax must be a degree (e.g. 5) or `auto`, got `{text}`"
-            ))
-        })?),
+        text => Some(
+            text.parse::<usize>()
+                .ok()
+                .filter(|l| (1..=vsh::MAX_LMAX).contains(l))
+                .ok_or_else(|| {
+                    UsageError(format!(
+                        "--lmax must be a degree from 1 to {} (e.g. 5) or `auto`, got `{text}`",
+                        vsh::MAX_LMAX
+                    ))
+                })?,
+        ),
     };
     let mapping = io::read_mapping(mapping_path)?;
     if unit_check() {
@@ -421,7 +427,7 @@ pub fn calibrate(args: CalibrateArgs) -> Result<()> {
     if args.max_model_nrmse.is_nan() || args.max_model_nrmse < 0.0 {
         return Err(UsageError(format!(
             "--max-model-nrmse must be a non-negative fraction (0.05 is 5 %), got {}",
-            args.max_model_nrmse
+            fmt_num(args.max_model_nrmse)
         ))
         .into());
     }
@@ -451,7 +457,7 @@ pub fn calibrate(args: CalibrateArgs) -> Result<()> {
              of those coils, or raise --max-model-nrmse if you accept it",
             args.model.display(),
             poor.len(),
-            args.max_model_nrmse * 100.0,
+            fmt_num(args.max_model_nrmse * 100.0),
             poor.join(", ")
         ))
         .into());
@@ -513,6 +519,8 @@ pub fn calibrate(args: CalibrateArgs) -> Result<()> {
     for w in &assembled.warnings {
         eprintln!("warning: {w}");
     }
+    // The tables are no longer needed: free them before the calibration's own allocations.
+    drop((responses, channels, excitations));
     let params = CalibrateParams {
         stage: if args.first_order_only {
             Stage::FirstOrder
@@ -536,10 +544,22 @@ pub fn calibrate(args: CalibrateArgs) -> Result<()> {
     );
     let elapsed = started.elapsed();
     for x in &calibration.excluded {
+        // The score is the relative prediction error R_e (robust.rs): shown in %, with a precision
+        // that suits its size, never rounded to "0 times".
+        let pct = 100.0 * x.score;
+        let shown = if pct >= 10.0 {
+            format!("{pct:.0} %")
+        } else if pct >= 0.1 {
+            format!("{pct:.2} %")
+        } else {
+            format!("{pct:.1e} %")
+        };
         eprintln!(
-            "warning: excitation {} looks broken and was left out: in the median channel its residual is {:.0} times \
-             the channel's typical residual; check that coil's connector and drive (--keep-all-excitations keeps it)",
-            x.name, x.score
+            "warning: excitation {} looks broken and was left out: its responses, predicted from the other \
+             excitations' fit, miss the measured ones by {shown} (median over the sampled channels; a healthy \
+             excitation is predicted to the coil models' accuracy, a few %); check that coil's connector and \
+             drive (--keep-all-excitations keeps it)",
+            x.name
         );
     }
     let results = calibration.results;
@@ -598,16 +618,18 @@ pub fn calibrate(args: CalibrateArgs) -> Result<()> {
         );
     }
     // Failures, one line per distinct reason.
-    let mut reasons: Vec<(Status, String, Vec<&str>)> = Vec::new();
+    // Indexed by (status, message), not searched: 10^5 failures with distinct messages stay linear.
+    let mut reasons: Vec<(Status, &str, Vec<&str>)> = Vec::new();
+    let mut reason_index = std::collections::HashMap::new();
     for r in results.iter().filter(|r| r.status != Status::Ok) {
-        let msg = r.message.clone().unwrap_or_default();
-        match reasons
-            .iter_mut()
-            .find(|(s, m, _)| *s == r.status && *m == msg)
-        {
-            Some(entry) => entry.2.push(&r.channel),
-            None => reasons.push((r.status, msg, vec![&r.channel])),
-        }
+        let msg = r.message.as_deref().unwrap_or_default();
+        let i = *reason_index
+            .entry((r.status.as_str(), msg))
+            .or_insert_with(|| {
+                reasons.push((r.status, msg, Vec::new()));
+                reasons.len() - 1
+            });
+        reasons[i].2.push(&r.channel);
     }
     for (status, msg, chans) in &reasons {
         let list = if chans.len() > 6 {
@@ -1253,6 +1275,7 @@ pub struct LockinArgs<'a> {
     pub harmonics: usize,
     pub no_slope: bool,
     pub min_correlation: Option<f64>,
+    pub allow_line_collision: bool,
     pub output: &'a Path,
 }
 
@@ -1274,7 +1297,8 @@ pub fn lockin(args: LockinArgs) -> Result<()> {
     if let Some(c) = args.min_correlation {
         if !(-1.0..=1.0).contains(&c) {
             return Err(UsageError(format!(
-                "--min-correlation must be between -1 and 1, got {c}"
+                "--min-correlation must be between -1 and 1, got {}",
+                fmt_num(c)
             ))
             .into());
         }
@@ -1284,9 +1308,23 @@ pub fn lockin(args: LockinArgs) -> Result<()> {
         line_frequency,
         harmonics: args.harmonics,
         slope: !args.no_slope,
+        allow_line_collision: args.allow_line_collision,
     };
     let mut result = coilcal::lockin::lockin(&rec, &options)
         .with_context(|| format!("lock-in detection of {}", args.recording.display()))?;
+    for w in result
+        .windows
+        .iter()
+        .filter(|w| !w.line_collisions.is_empty())
+    {
+        let at: Vec<String> = w.line_collisions.iter().map(|f| fmt_num(*f)).collect();
+        eprintln!(
+            "warning: excitation {} is driven at the mains frequency {} Hz (accepted with --allow-line-collision): \
+             its responses include the mains pickup there",
+            w.excitation,
+            at.join(", ")
+        );
+    }
     crate::out!(
         "{} channels, {} excitations, {:.1} s at {} Hz:",
         rec.channels.len(),

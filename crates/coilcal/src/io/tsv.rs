@@ -11,8 +11,10 @@ use super::{FileError, Outputs};
 pub struct Row {
     /// 1-based line of the row in the file (comments and blank lines counted).
     pub line: usize,
-    /// The cells, trimmed of surrounding spaces; exactly one per column.
-    pub cells: Vec<String>,
+    /// The byte ranges of the cells in the table's text, trimmed of surrounding spaces; exactly one per
+    /// column. Read them with [`Table::text`]. (Ranges, not `String`s: a table of 10^5 rows × 25
+    /// columns would otherwise be 2.5 million allocations, several times the file's size.)
+    pub cells: Vec<std::ops::Range<usize>>,
 }
 
 /// A tab-separated table as read from a file: header names and data rows, checked for shape
@@ -27,6 +29,8 @@ pub struct Table {
     pub columns: Vec<String>,
     /// Data rows, in file order.
     pub rows: Vec<Row>,
+    /// The text the table was parsed from; the cells are ranges of it.
+    source: String,
 }
 
 /// Reads a file as UTF-8 text (BOM removed), with errors that name the file.
@@ -151,6 +155,7 @@ impl Table {
         if columns.len() == 1 {
             check_separator(path, header_line, &columns[0])?;
         }
+        check_header_not_data(path, text, header_line, &columns)?;
         let mut seen: HashMap<&str, usize> = HashMap::new();
         for (i, c) in columns.iter().enumerate() {
             if c.is_empty() {
@@ -175,7 +180,15 @@ impl Table {
 
         let mut rows = Vec::new();
         for (line, l) in lines {
-            let mut cells: Vec<String> = l.split('\t').map(|c| c.trim().to_string()).collect();
+            let mut cells: Vec<std::ops::Range<usize>> = l
+                .split('\t')
+                .map(|c| {
+                    let c = c.trim();
+                    // `c` is a slice of `text`, so its offset is a pointer difference.
+                    let start = c.as_ptr() as usize - text.as_ptr() as usize;
+                    start..start + c.len()
+                })
+                .collect();
             while cells.len() > columns.len() && cells.last().is_some_and(|c| c.is_empty()) {
                 cells.pop();
             }
@@ -202,6 +215,7 @@ impl Table {
             header_line,
             columns,
             rows,
+            source: text.to_string(),
         })
     }
 
@@ -257,7 +271,8 @@ impl Table {
         self.rows
             .get(row)
             .and_then(|r| r.cells.get(col))
-            .map_or("", |s| s.as_str())
+            .and_then(|span| self.source.get(span.clone()))
+            .unwrap_or("")
     }
 
     /// An error placed at a cell (row index into `rows`, 0-based column index).
@@ -408,6 +423,56 @@ impl Table {
         }
         Ok(out)
     }
+}
+
+/// Refuses a "header" whose cells are all numbers: every table has named columns, so the header is
+/// missing, most often because it was written as a comment (`numpy.savetxt(..., header="x\ty\tz")`
+/// writes `# x\ty\tz`). The error names the commented-out line when there is one.
+fn check_header_not_data(
+    path: &Path,
+    text: &str,
+    header_line: usize,
+    columns: &[String],
+) -> Result<(), FileError> {
+    let numeric = |c: &str| is_na(c) || c.parse::<f64>().is_ok();
+    if !columns.iter().all(|c| numeric(c)) {
+        return Ok(());
+    }
+    // The last comment line before the first data line, if its cells could be the column names.
+    let commented = text
+        .split('\n')
+        .take(header_line - 1)
+        .enumerate()
+        .filter_map(|(i, l)| {
+            let t = l.trim().strip_prefix('#')?.trim();
+            let cells: Vec<&str> = t.split('\t').map(str::trim).collect();
+            (cells.len() == columns.len() && !cells.iter().any(|c| numeric(c) || c.is_empty()))
+                .then(|| (i + 1, t.to_string()))
+        })
+        .last();
+    Err(match commented {
+        Some((line, names)) => FileError::new(
+            path,
+            format!(
+                "the header row is commented out: line {line} `# {names}` names the columns, but lines \
+                 starting with `#` are comments, and the first uncommented line, line {header_line}, \
+                 holds numbers"
+            ),
+        )
+        .at_line(line)
+        .with_hint(
+            "remove the `#` (and the space after it) from the header line; with numpy, write the file \
+             with `numpy.savetxt(path, data, delimiter=\"\\t\", header=\"...\", comments=\"\")`",
+        ),
+        None => FileError::new(
+            path,
+            format!(
+                "the first row holds numbers, not column names: the header row is missing (line {header_line})"
+            ),
+        )
+        .at_line(header_line)
+        .with_hint("add a header row of tab-separated column names above the data (see FORMATS.md)"),
+    })
 }
 
 fn check_separator(path: &Path, line: usize, header: &str) -> Result<(), FileError> {
