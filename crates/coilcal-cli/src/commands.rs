@@ -340,6 +340,7 @@ pub struct CalibrateArgs<'a> {
     pub joint: bool,
     pub first_order_only: bool,
     pub keep_all_excitations: bool,
+    pub max_excluded: usize,
     pub max_model_nrmse: f64,
     pub positions: Option<&'a Path>,
     pub output: &'a Path,
@@ -452,7 +453,12 @@ pub fn calibrate(args: CalibrateArgs) -> Result<()> {
     };
     let started = std::time::Instant::now();
     let robust = calibrate::RobustParams {
-        max_excluded: if args.keep_all_excitations { 0 } else { 3 },
+        max_excluded: if args.keep_all_excitations {
+            0
+        } else {
+            args.max_excluded
+        },
+        check_consistency: !args.keep_all_excitations,
         ..Default::default()
     };
     let calibration = calibrate::calibrate_robust(
@@ -463,11 +469,46 @@ pub fn calibrate(args: CalibrateArgs) -> Result<()> {
         &robust,
     );
     let elapsed = started.elapsed();
+    let through = args
+        .excitations
+        .map_or("the excitations".to_string(), |p| p.display().to_string());
+    for x in &calibration.inconsistent {
+        eprintln!(
+            "warning: excitation {} reads {:.3} x what the single-coil responses predict through {through} \
+             (median over {} channels; within {:.1} % expected from noise and drift): a wrong drive amplitude or \
+             wrong currents in {through}; left out (--keep-all-excitations keeps it)",
+            x.name,
+            x.ratio,
+            x.channels,
+            100.0 * x.tolerance
+        );
+    }
     for x in &calibration.excluded {
         eprintln!(
-            "warning: excitation {} looks broken and was left out: in the median channel its residual is {:.0} times \
-             the channel's typical residual; check that coil's connector and drive (--keep-all-excitations keeps it)",
-            x.name, x.score
+            "warning: excitation {} looks broken and was left out: the other excitations predict its responses \
+             with a median error of {:.0} % of their size (a healthy one: a few %); check that coil's connector and \
+             drive (--keep-all-excitations keeps it)",
+            x.name,
+            100.0 * x.score
+        );
+    }
+    if let Some(x) = &calibration.limit_reached {
+        let spoiled = calibration
+            .results
+            .iter()
+            .filter(|r| {
+                r.message
+                    .as_deref()
+                    .is_some_and(|m| m.contains("was kept: the limit"))
+            })
+            .count();
+        eprintln!(
+            "warning: excitation {} also looks broken (the others predict its responses with a median error of {:.0} %) \
+             but was kept: the limit of --max-excluded {} excitations was reached; {spoiled} channels that depend on it \
+             are poor-fit. Check the coils' connectors and drives, or raise --max-excluded",
+            x.name,
+            100.0 * x.score,
+            robust.max_excluded
         );
     }
     let results = calibration.results;

@@ -102,9 +102,13 @@ enum Command {
         /// Refuse coil models whose fit to the mapping is worse than this nRMSE (fraction).
         #[arg(long, default_value_t = 0.05)]
         max_model_nrmse: f64,
-        /// Keep excitations whose residuals say they are broken (by default up to 3 are left out).
+        /// Keep every excitation: no search for broken ones, no check of the designed excitations
+        /// against the single-coil responses.
         #[arg(long)]
         keep_all_excitations: bool,
+        /// Most excitations left out as broken.
+        #[arg(long, default_value_t = 3, value_name = "N")]
+        max_excluded: usize,
         /// Also write the result as positions.tsv for MNE-Python (name Px Py Pz Ox Oy Oz).
         #[arg(long)]
         positions: Option<PathBuf>,
@@ -329,6 +333,7 @@ fn main() -> ExitCode {
             separate,
             stage,
             keep_all_excitations,
+            max_excluded,
             max_model_nrmse,
             positions,
             output,
@@ -340,6 +345,7 @@ fn main() -> ExitCode {
             joint: !separate,
             first_order_only: matches!(stage, StageArg::FirstOrder),
             keep_all_excitations,
+            max_excluded,
             max_model_nrmse,
             positions: positions.as_deref(),
             output: &output,

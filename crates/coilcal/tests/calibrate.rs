@@ -374,6 +374,162 @@ fn a_broken_coil_is_found_excluded_and_the_errors_stay_within_twice_the_clean_on
     );
 }
 
+/// `channels` with noise of 1e-4 of each response (at least of 1e-3) added, seeded.
+fn with_noise(channels: &[Channel], seed: u64) -> Vec<Channel> {
+    let mut rng = lab::rng(seed);
+    channels
+        .iter()
+        .map(|c| {
+            let mut c = c.clone();
+            for r in &mut c.responses {
+                r.value += r.value.abs().max(1e-3)
+                    * 1e-4
+                    * rng.sample::<f64, _>(rand_distr::StandardNormal);
+            }
+            c
+        })
+        .collect()
+}
+
+/// `channels` with the responses to excitation `e` replaced by noise of their channel's typical size.
+fn break_excitation(channels: &[Channel], e: usize, seed: u64) -> Vec<Channel> {
+    let mut rng = lab::rng(seed);
+    channels
+        .iter()
+        .map(|c| {
+            let mut c = c.clone();
+            let typical =
+                c.responses.iter().map(|r| r.value.abs()).sum::<f64>() / c.responses.len() as f64;
+            for r in c.responses.iter_mut().filter(|r| r.excitation == e) {
+                r.value = typical * rng.sample::<f64, _>(rand_distr::StandardNormal);
+            }
+            c
+        })
+        .collect()
+}
+
+#[test]
+fn linearized_leave_one_out_scores_match_real_refits() {
+    use calibrate::robust;
+    // Exact models, noise 1e-3 of the designed field, joint sensors of 2 channels: the fit without
+    // one excitation moves by O(noise), where the linearization is exact to second order.
+    let model = synthetic_model(70);
+    let exc = excitations(&model);
+    let truth = lab::random_channels(8, 2, &model.origin, 0.07, 1e5, 71);
+    // Known standard errors: weights that do not change when an excitation is left out (with
+    // 1/‖y_c‖ weights, the joint channels' relative weights move by O(y_e²/‖y‖²)).
+    let mut channels = channels_from(&model, &exc, &truth, 1e-3, 72);
+    for (c, t) in channels.iter_mut().zip(&truth) {
+        for r in &mut c.responses {
+            r.sd = Some(1e-3 * 12.5e-9 * t.gain);
+        }
+    }
+    for joint in [true, false] {
+        let params = CalibrateParams {
+            joint,
+            ..Default::default()
+        };
+        let linear = robust::excitation_scores(&model, &exc, &channels, &params);
+        for (e, &(f, r)) in linear.iter().enumerate() {
+            let (f_real, r_real) = robust::refit_score(&model, &exc, &channels, &params, e);
+            assert!(
+                (f - f_real).abs() <= 0.02 * f_real && (r - r_real).abs() <= 0.02 * r_real,
+                "joint {joint}, {}: linear F {f:.4e} R {r:.4e}, refit F {f_real:.4e} R {r_real:.4e}",
+                exc[e].name
+            );
+        }
+    }
+}
+
+#[test]
+fn four_broken_coils_hit_the_exclusion_limit_which_is_reported_and_no_ok_channel_is_wrong() {
+    use calibrate::{calibrate_robust, RobustParams};
+    let coils = CoilSet::demo();
+    let (model, exc, truth, clean) = biot_savart_setup(&coils, 80);
+    let noisy = with_noise(&clean, 81);
+    let params = CalibrateParams::default();
+    let clean_run = calibrate_robust(&model, &exc, &noisy, &params, &RobustParams::default());
+    assert!(clean_run.limit_reached.is_none());
+    let e_clean = rms(errors(&clean_run.results, &truth).iter().map(|x| x.0));
+    let mut broken = noisy.clone();
+    let bad = [1, 4, 6, 9];
+    for (k, &e) in bad.iter().enumerate() {
+        broken = break_excitation(&broken, e, 82 + k as u64);
+    }
+    let bad_names: Vec<&str> = bad.iter().map(|&e| exc[e].name.as_str()).collect();
+    let run = calibrate_robust(&model, &exc, &broken, &params, &RobustParams::default());
+    assert_eq!(run.excluded.len(), 3, "{:?}", run.excluded);
+    for x in &run.excluded {
+        assert!(bad_names.contains(&x.name.as_str()), "{} excluded", x.name);
+    }
+    let left = run.limit_reached.as_ref().expect("the limit is reported");
+    assert!(
+        bad_names.contains(&left.name.as_str()) && left.score > 0.2,
+        "{left:?}"
+    );
+    // Against the truth: an `ok` channel is accurate (within 3 x the clean RMS, and 1 mm).
+    let limit = (3.0 * e_clean).max(1e-3);
+    for (r, t) in run.results.iter().zip(&truth) {
+        let err = (r.position - t.position).norm();
+        assert!(
+            r.status != calibrate::Status::Ok || err < limit,
+            "{}: ok but {:.2} mm off (clean RMS {:.3} mm)",
+            r.channel,
+            err * 1e3,
+            e_clean * 1e3
+        );
+    }
+    // With the limit raised, all four go and the calibration is accurate again.
+    let raised = RobustParams {
+        max_excluded: 4,
+        ..Default::default()
+    };
+    let run = calibrate_robust(&model, &exc, &broken, &params, &raised);
+    assert_eq!(run.excluded.len(), 4, "{:?}", run.excluded);
+    assert!(run.limit_reached.is_none());
+    let e = rms(errors(&run.results, &truth).iter().map(|x| x.0));
+    assert!(e <= 3.0 * e_clean, "four left out {e} vs clean {e_clean}");
+}
+
+#[test]
+fn a_designed_excitation_with_a_wrong_amplitude_is_named_and_left_out() {
+    use calibrate::{calibrate_robust, RobustParams};
+    let coils = CoilSet::demo();
+    let (model, exc, truth, clean) = biot_savart_setup(&coils, 90);
+    let noisy = with_noise(&clean, 91);
+    let params = CalibrateParams::default();
+    let clean_run = calibrate_robust(&model, &exc, &noisy, &params, &RobustParams::default());
+    assert!(
+        clean_run.inconsistent.is_empty() && clean_run.excluded.is_empty(),
+        "{:?} {:?}",
+        clean_run.inconsistent,
+        clean_run.excluded
+    );
+    let e_clean = rms(errors(&clean_run.results, &truth).iter().map(|x| x.0));
+    // The drive of one gradient design was 25 % too strong.
+    let wrong = exc
+        .iter()
+        .position(|x| x.name.starts_with("vsh_l2"))
+        .expect("a gradient design");
+    let mut bad = noisy.clone();
+    for c in &mut bad {
+        for r in c.responses.iter_mut().filter(|r| r.excitation == wrong) {
+            r.value *= 1.25;
+        }
+    }
+    let run = calibrate_robust(&model, &exc, &bad, &params, &RobustParams::default());
+    assert_eq!(run.inconsistent.len(), 1, "{:?}", run.inconsistent);
+    assert_eq!(run.inconsistent[0].name, exc[wrong].name);
+    assert!(
+        (run.inconsistent[0].ratio - 1.25).abs() < 0.01,
+        "{:?}",
+        run.inconsistent[0]
+    );
+    assert!(run.excluded.is_empty(), "{:?}", run.excluded);
+    let e = rms(errors(&run.results, &truth).iter().map(|x| x.0));
+    assert!(e <= 2.0 * e_clean, "left out {e} vs clean {e_clean}");
+}
+
 #[test]
 fn dead_stuck_clipped_and_sparse_channels_are_isolated_not_fatal() {
     let model = synthetic_model(60);

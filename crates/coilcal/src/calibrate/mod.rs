@@ -635,3 +635,79 @@ fn nominal_gain(
     let g = if den > 0.0 { num / den } else { 1.0 };
     nominal.axis * g
 }
+
+/// The observations of a group of channels as the fit of [`calibrate_group`] weighs them: the
+/// group's excitation table, one [`Observation`] per finite response, and whether the weights are
+/// 1/σ of known standard errors (else 1/‖y_c‖ per channel). For the linearized leave-one-out of
+/// [`robust`], which needs the fit's Jacobian and residuals at its estimate.
+pub(crate) struct GroupData {
+    /// Coefficient rows of the group's excitations, `row_excitation.len() × basis.len()`.
+    pub table: Vec<f64>,
+    /// The weighted observations.
+    pub observations: Vec<Observation>,
+    /// Per row of the table, its index in the excitation list.
+    pub row_excitation: Vec<usize>,
+}
+
+impl GroupData {
+    /// The data of `channels` (all active: not excluded, usable).
+    pub fn new(excitations: &[Excitation], channels: &[&Channel]) -> Self {
+        let known_noise = channels.iter().all(|c| {
+            c.responses
+                .iter()
+                .filter(|r| r.value.is_finite())
+                .all(|r| r.sd.is_some_and(|s| s > 0.0))
+        });
+        let mut row_of = std::collections::HashMap::new();
+        let (mut table, mut observations, mut row_excitation) =
+            (Vec::new(), Vec::new(), Vec::new());
+        for (c, ch) in channels.iter().enumerate() {
+            let usable: Vec<&Response> = ch
+                .responses
+                .iter()
+                .filter(|r| r.value.is_finite())
+                .collect();
+            let norm = usable.iter().map(|r| r.value * r.value).sum::<f64>().sqrt();
+            for r in usable {
+                let row = *row_of.entry(r.excitation).or_insert_with(|| {
+                    table.extend_from_slice(&excitations[r.excitation].beta);
+                    row_excitation.push(r.excitation);
+                    row_excitation.len() - 1
+                });
+                observations.push(Observation {
+                    channel: c,
+                    excitation: row,
+                    y: r.value,
+                    weight: if known_noise {
+                        1.0 / r.sd.unwrap_or(1.0)
+                    } else {
+                        1.0 / norm
+                    },
+                });
+            }
+        }
+        GroupData {
+            table,
+            observations,
+            row_excitation,
+        }
+    }
+
+    /// The group's problem at the estimate `position` (m), `gains` (V/T, one per channel).
+    pub fn problem<'a>(
+        &'a self,
+        model: &'a Model,
+        position: Vec3,
+        gains: &[Vec3],
+    ) -> GroupProblem<'a> {
+        GroupProblem::new(
+            model.basis(),
+            model.origin,
+            model.reference_radius,
+            &self.table,
+            &self.observations,
+            position,
+            gains,
+        )
+    }
+}
