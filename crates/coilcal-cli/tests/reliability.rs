@@ -2122,3 +2122,107 @@ fn demo_writes_all_its_files_or_none_and_never_over_its_config() {
     coilcal(d, ["demo", "-o", "file"]).assert_code(2);
     assert_eq!(std::fs::read(d.join("file")).unwrap(), b"keep");
 }
+
+/// The largest position error (m) of the `ok` rows of `est` against the truth.
+fn worst_ok_error(est: &[CalibrationRow], truth: &[CalibrationRow]) -> f64 {
+    est.iter()
+        .filter(|r| r.status == "ok")
+        .map(|r| {
+            let t = truth.iter().find(|t| t.channel == r.channel).unwrap();
+            (r.position - t.position).norm()
+        })
+        .fold(0.0, f64::max)
+}
+
+#[test]
+fn four_broken_coils_past_the_exclusion_limit_are_reported_and_leave_no_wrong_ok_channel() {
+    let dir = workspace();
+    let d = dir.path();
+    let truth = io::read_calibration(&d.join("truth.tsv")).unwrap();
+    calibrate(d, "responses.tsv", Some("channels.tsv"), "clean.tsv", &[]).assert_ok();
+    let clean = rms_position_error(&io::read_calibration(&d.join("clean.tsv")).unwrap(), &truth);
+    let mut broken = Lines::read(&d.join("responses.tsv"));
+    for (k, coil) in ["sq_px", "lp_my", "sq_pz", "lp_mz"].iter().enumerate() {
+        broken = break_coil(&broken, coil, 40 + k as u64);
+    }
+    broken.write(&d.join("broken.tsv"));
+    let run = calibrate(d, "broken.tsv", Some("channels.tsv"), "robust.tsv", &[]);
+    run.assert_no_panic();
+    run.assert_stderr_has(&["lp_my also looks broken", "--max-excluded 3", "poor-fit"]);
+    // Either some channels are ok, and they are accurate, or none is and nothing is written (exit 1).
+    match run.code {
+        Some(0) => {
+            let rows = io::read_calibration(&d.join("robust.tsv")).unwrap();
+            let worst = worst_ok_error(&rows, &truth);
+            assert!(
+                worst <= (5.0 * clean).max(1e-3),
+                "an ok channel is {:.2} mm off (clean RMS {:.3} mm)\n{}",
+                worst * 1e3,
+                clean * 1e3,
+                run.context()
+            );
+        }
+        Some(1) => {
+            run.assert_stderr_has(&["no channel could be calibrated"]);
+            assert!(!d.join("robust.tsv").exists(), "{}", run.context());
+        }
+        _ => panic!("{}", run.context()),
+    }
+    // Raising the limit removes all four and the calibration is accurate again.
+    let run = calibrate(
+        d,
+        "broken.tsv",
+        Some("channels.tsv"),
+        "raised.tsv",
+        &["--max-excluded", "4"],
+    );
+    run.assert_ok();
+    assert!(!run.stderr.contains("limit"), "{}", run.context());
+    let raised = rms_position_error(
+        &io::read_calibration(&d.join("raised.tsv")).unwrap(),
+        &truth,
+    );
+    assert!(
+        raised <= 3.0 * clean,
+        "four left out: {:.3} mm vs clean {:.3} mm\n{}",
+        raised * 1e3,
+        clean * 1e3,
+        run.context()
+    );
+}
+
+#[test]
+fn a_designed_excitation_with_a_wrong_drive_amplitude_is_named_with_its_ratio_and_left_out() {
+    let dir = workspace();
+    let d = dir.path();
+    let truth = io::read_calibration(&d.join("truth.tsv")).unwrap();
+    let run = calibrate(d, "responses.tsv", Some("channels.tsv"), "clean.tsv", &[]);
+    run.assert_ok();
+    assert!(!run.stderr.contains("single-coil"), "{}", run.context());
+    let clean = rms_position_error(&io::read_calibration(&d.join("clean.tsv")).unwrap(), &truth);
+    // The drive of vsh_l2_m1 was 25 % too strong.
+    let mut wrong = Lines::read(&d.join("responses.tsv"));
+    let c = wrong.col("vsh_l2_m1");
+    for row in wrong.0.iter_mut().skip(1) {
+        row[c] = format!("{:e}", 1.25 * row[c].parse::<f64>().unwrap());
+    }
+    wrong.write(&d.join("wrong.tsv"));
+    let run = calibrate(d, "wrong.tsv", Some("channels.tsv"), "robust.tsv", &[]);
+    run.assert_ok().assert_stderr_has(&[
+        "excitation vsh_l2_m1 reads 1.2",
+        "excitations.tsv",
+        "left out",
+        "--keep-all-excitations",
+    ]);
+    let robust = rms_position_error(
+        &io::read_calibration(&d.join("robust.tsv")).unwrap(),
+        &truth,
+    );
+    assert!(
+        robust <= 2.0 * clean,
+        "left out: {:.3} mm vs clean {:.3} mm\n{}",
+        robust * 1e3,
+        clean * 1e3,
+        run.context()
+    );
+}
