@@ -573,3 +573,32 @@ fn dataset_is_written_and_reads_back() {
         lab.config
     );
 }
+
+/// The check of designed against single-coil responses tolerates the simulated lab's realistic
+/// imperfections (0.4 % session drift, 16-bit DAC quantization, noise): no excitation is flagged,
+/// for the fluxgate nor the OPMs, on three labs.
+#[test]
+fn session_drift_and_dac_quantization_do_not_trip_the_designed_excitation_check() {
+    for seed in [1, 2, 3] {
+        let lab = lab(seed);
+        let (model, _) = fit_model(&lab);
+        let (exc, _) = design(&model, &lab, 12.5e-9);
+        let params = calibrate::RobustParams::default();
+        let sets = [
+            (
+                lab.fluxgate_responses(Some(&exc)).unwrap(),
+                coilcal::sim::lab::sensor_infos(&lab.fluxgate),
+            ),
+            (lab.opm_responses(Some(&exc)).unwrap(), lab.opm_cad.clone()),
+        ];
+        for (responses, info) in &sets {
+            let a = calibrate::assemble(&model, responses, Some(&exc), Some(info)).unwrap();
+            let flagged = calibrate::robust::consistency(&a.excitations, &a.channels, &params);
+            assert!(
+                flagged.is_empty(),
+                "seed {seed}: {:?}",
+                flagged.iter().map(|x| &x.1).collect::<Vec<_>>()
+            );
+        }
+    }
+}

@@ -14,7 +14,8 @@
 //! |k − 1| > [`RobustParams::max_inconsistency`] + 3 σ_k,
 //!
 //! the first term the drift of the drives between sessions and the DAC quantization (the paper
-//! simulator: 0.4 % common drift per session, 16-bit DACs; about 1 % at the OPM's small currents),
+//! simulator, 0.4 % common drift per session and 16-bit DACs, gives |k − 1| up to 1 % at the
+//! fluxgate's currents and up to 4 % at the OPMs' 25 times smaller ones; 8 % allowed),
 //! σ_k = 1.2533 s/√N the standard error of the median of N ratios of spread s: from the standard errors
 //! of the responses when they are known (s the median of the ratios' standard errors), else 1.4826 × the
 //! ratios' median absolute deviation. Inconsistent excitations are left out before the broken-coil
@@ -99,7 +100,7 @@ impl Default for RobustParams {
             sample: 8,
             confirm: 3,
             check_consistency: true,
-            max_inconsistency: 0.03,
+            max_inconsistency: 0.08,
             min_prediction: 0.2,
         }
     }
