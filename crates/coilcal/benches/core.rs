@@ -172,5 +172,57 @@ fn bench_dipole(c: &mut Criterion) {
     group.finish();
 }
 
-criterion_group!(benches, bench_vsh, bench_calibrate, bench_dipole);
+criterion_group!(
+    benches,
+    bench_vsh,
+    bench_calibrate,
+    bench_dipole,
+    bench_robust
+);
 criterion_main!(benches);
+
+/// The broken-excitation search (`calibrate_robust`) against the number of excitations: 17 single
+/// coils, random current patterns up to E in all, one of them broken (one exclusion, then the check
+/// of the rest), 16 single-channel sensors. Linear in E: one fit of the sample per round.
+fn bench_robust(c: &mut Criterion) {
+    use calibrate::{calibrate_robust, RobustParams};
+    let model = synthetic_model(5);
+    let truth = lab::random_channels(16, 1, &model.origin, 0.07, 1e5, 6);
+    let params = CalibrateParams::default();
+    let mut group = c.benchmark_group("calibrate_robust");
+    group.sample_size(10);
+    group.warm_up_time(Duration::from_secs(1));
+    group.measurement_time(Duration::from_secs(6));
+    for n in [100, 500, 2000] {
+        let mut rng = lab::rng(7);
+        let mut exc = Excitation::single_coils(&model);
+        while exc.len() < n {
+            let currents: Vec<f64> = (0..model.coils.len())
+                .map(|_| rng.random_range(-1.0..1.0))
+                .collect();
+            let name = format!("pattern{}", exc.len());
+            exc.push(Excitation::from_currents(&model, &name, &currents));
+        }
+        let mut channels = lab::model_channels(&model, &exc, &truth, 1e-4 * 12.5e-9, 8);
+        for ch in &mut channels {
+            for r in ch.responses.iter_mut().filter(|r| r.excitation == 3) {
+                r.value = -r.value * 3.0;
+            }
+        }
+        let check = calibrate_robust(&model, &exc, &channels, &params, &RobustParams::default());
+        assert_eq!(check.excluded.len(), 1, "{:?}", check.excluded);
+        group.throughput(Throughput::Elements(n as u64));
+        group.bench_function(format!("{n}_excitations"), |b| {
+            b.iter(|| {
+                calibrate_robust(
+                    black_box(&model),
+                    black_box(&exc),
+                    black_box(&channels),
+                    &params,
+                    &RobustParams::default(),
+                )
+            })
+        });
+    }
+    group.finish();
+}
