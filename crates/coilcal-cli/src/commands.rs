@@ -407,6 +407,7 @@ pub struct CalibrateArgs<'a> {
     pub joint: bool,
     pub first_order_only: bool,
     pub keep_all_excitations: bool,
+    pub max_excluded: usize,
     pub max_model_nrmse: f64,
     pub positions: Option<&'a Path>,
     pub output: &'a Path,
@@ -532,7 +533,12 @@ pub fn calibrate(args: CalibrateArgs) -> Result<()> {
     };
     let started = std::time::Instant::now();
     let robust = calibrate::RobustParams {
-        max_excluded: if args.keep_all_excitations { 0 } else { 3 },
+        max_excluded: if args.keep_all_excitations {
+            0
+        } else {
+            args.max_excluded
+        },
+        check_consistency: !args.keep_all_excitations,
         ..Default::default()
     };
     let calibration = calibrate::calibrate_robust(
@@ -543,6 +549,20 @@ pub fn calibrate(args: CalibrateArgs) -> Result<()> {
         &robust,
     );
     let elapsed = started.elapsed();
+    let through = args
+        .excitations
+        .map_or("the excitations".to_string(), |p| p.display().to_string());
+    for x in &calibration.inconsistent {
+        eprintln!(
+            "warning: excitation {} reads {:.3} x what the single-coil responses predict through {through} \
+             (median over {} channels; within {:.1} % expected from noise and drift): a wrong drive amplitude or \
+             wrong currents in {through}; left out (--keep-all-excitations keeps it)",
+            x.name,
+            x.ratio,
+            x.channels,
+            100.0 * x.tolerance
+        );
+    }
     for x in &calibration.excluded {
         // The score is the relative prediction error R_e (robust.rs): shown in %, with a precision
         // that suits its size, never rounded to "0 times".
@@ -555,11 +575,29 @@ pub fn calibrate(args: CalibrateArgs) -> Result<()> {
             format!("{pct:.1e} %")
         };
         eprintln!(
-            "warning: excitation {} looks broken and was left out: its responses, predicted from the other \
-             excitations' fit, miss the measured ones by {shown} (median over the sampled channels; a healthy \
-             excitation is predicted to the coil models' accuracy, a few %); check that coil's connector and \
+            "warning: excitation {} looks broken and was left out: the other excitations predict its responses \
+             with a median error of {shown} of their size (a healthy one: a few %); check that coil's connector and \
              drive (--keep-all-excitations keeps it)",
             x.name
+        );
+    }
+    if let Some(x) = &calibration.limit_reached {
+        let spoiled = calibration
+            .results
+            .iter()
+            .filter(|r| {
+                r.message
+                    .as_deref()
+                    .is_some_and(|m| m.contains("was kept: the limit"))
+            })
+            .count();
+        eprintln!(
+            "warning: excitation {} also looks broken (the others predict its responses with a median error of {:.0} %) \
+             but was kept: the limit of --max-excluded {} excitations was reached; {spoiled} channels that depend on it \
+             are poor-fit. Check the coils' connectors and drives, or raise --max-excluded",
+            x.name,
+            100.0 * x.score,
+            robust.max_excluded
         );
     }
     let results = calibration.results;
