@@ -434,77 +434,22 @@ fn calibrate_group(
     };
 
     // 3. The fit (or just evaluate the start).
-    let mut table = Vec::new();
-    let mut row_of = std::collections::HashMap::new();
-    let mut observations = Vec::new();
-    let known_noise = active.iter().all(|&i| {
-        channels[i]
-            .responses
-            .iter()
-            .filter(|r| r.value.is_finite())
-            .all(|r| r.sd.is_some_and(|s| s > 0.0))
-    });
-    for (c, &i) in active.iter().enumerate() {
-        let usable: Vec<&Response> = channels[i]
-            .responses
-            .iter()
-            .filter(|r| r.value.is_finite())
-            .collect();
-        // Without known noise, responses are weighted by the size of their kind (single coils in V/A,
-        // designed excitations in V: different quantities whose noise differs), so that both kinds
-        // weigh alike and the residual variance is one number for comparable residuals.
-        let norm_of = |single: bool| {
-            usable
-                .iter()
-                .filter(|r| excitations[r.excitation].is_single_coil() == single)
-                .map(|r| r.value * r.value)
-                .sum::<f64>()
-                .sqrt()
-        };
-        let norms = [norm_of(false), norm_of(true)];
-        for r in usable {
-            let row = *row_of.entry(r.excitation).or_insert_with(|| {
-                table.extend_from_slice(&excitations[r.excitation].beta);
-                table.len() / model.basis().len() - 1
-            });
-            let weight = if known_noise {
-                1.0 / r.sd.unwrap_or(1.0)
-            } else {
-                let norm = norms[excitations[r.excitation].is_single_coil() as usize];
-                if norm > 0.0 {
-                    1.0 / norm
-                } else {
-                    1.0
-                }
-            };
-            observations.push(Observation {
-                channel: c,
-                excitation: row,
-                y: r.value,
-                weight,
-            });
-        }
-    }
-    let problem = GroupProblem::new(
-        model.basis(),
-        model.origin,
-        model.reference_radius,
-        &table,
-        &observations,
-        position,
-        &gains,
-    );
+    let active_channels: Vec<&Channel> = active.iter().map(|&i| channels[i]).collect();
+    let data = GroupData::new(excitations, &active_channels);
+    let known_noise = data.known_noise;
+    let observations = &data.observations;
+    let problem = data.problem(model, position, &gains);
     let (problem, converged, unc) = match params.stage {
         Stage::FirstOrder => (problem, true, None),
         Stage::Full => {
             let (p, converged, _) = fit::minimize(problem, &params.lm);
             // The table's rows in order, with their excitations' shares of the model error.
-            let mut row_exc = vec![0; row_of.len()];
-            for (&e, &row) in &row_of {
-                row_exc[row] = e;
-            }
-            let u_rows: Option<Vec<&[f64]>> =
-                error_terms.map(|(_, u)| row_exc.iter().map(|&e| u[e].as_slice()).collect());
+            let u_rows: Option<Vec<&[f64]>> = error_terms.map(|(_, u)| {
+                data.row_excitation
+                    .iter()
+                    .map(|&e| u[e].as_slice())
+                    .collect()
+            });
             let term = error_terms
                 .zip(u_rows.as_deref())
                 .map(|((err, _), u)| (err, u));
@@ -668,6 +613,8 @@ pub(crate) struct GroupData {
     pub observations: Vec<Observation>,
     /// Per row of the table, its index in the excitation list.
     pub row_excitation: Vec<usize>,
+    /// Whether every response has a known standard error (the weights are then 1/σ).
+    pub known_noise: bool,
 }
 
 impl GroupData {
@@ -688,21 +635,35 @@ impl GroupData {
                 .iter()
                 .filter(|r| r.value.is_finite())
                 .collect();
-            let norm = usable.iter().map(|r| r.value * r.value).sum::<f64>().sqrt();
+            // Without known noise, responses are weighted by the size of their kind (single coils
+            // in V/A, designed excitations in V: different quantities whose noise differs), so that
+            // both kinds weigh alike and the residual variance is one number for comparable residuals.
+            let norm_of = |single: bool| {
+                usable
+                    .iter()
+                    .filter(|r| excitations[r.excitation].is_single_coil() == single)
+                    .map(|r| r.value * r.value)
+                    .sum::<f64>()
+                    .sqrt()
+            };
+            let norms = [norm_of(false), norm_of(true)];
             for r in usable {
                 let row = *row_of.entry(r.excitation).or_insert_with(|| {
                     table.extend_from_slice(&excitations[r.excitation].beta);
                     row_excitation.push(r.excitation);
                     row_excitation.len() - 1
                 });
+                let norm = norms[excitations[r.excitation].is_single_coil() as usize];
                 observations.push(Observation {
                     channel: c,
                     excitation: row,
                     y: r.value,
                     weight: if known_noise {
                         1.0 / r.sd.unwrap_or(1.0)
-                    } else {
+                    } else if norm > 0.0 {
                         1.0 / norm
+                    } else {
+                        1.0
                     },
                 });
             }
@@ -711,6 +672,7 @@ impl GroupData {
             table,
             observations,
             row_excitation,
+            known_noise,
         }
     }
 
