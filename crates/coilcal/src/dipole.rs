@@ -41,7 +41,10 @@
 //!    ∂ŷ_i/∂r₀ = −J(r_i)ᵀ **g**_i,      J_jk = ∂B_j/∂x_k at the field point (symmetric off the dipole),
 //!    ```
 //!
-//!    i.e. moving the dipole is moving every field point the other way. The solver works in scaled
+//!    i.e. moving the dipole is moving every field point the other way. Each LM step needs only
+//!    the normal equations JᵀJ (6 × 6), Jᵀρ and ρᵀρ, summed over the channels in one pass, in
+//!    parallel in fixed chunks so that the result does not depend on the number of threads (a
+//!    tall n × 6 Jacobian and its QR would dominate the cost at 10⁵ channels). The solver works in scaled
 //!    parameters r₀ = r_start + L p_r (L = 1 cm) and m = |m_start| p_m, with residuals divided by
 //!    ‖y‖, so that all are O(1). One more start is the mirror image of the best fit through the
 //!    plane of the sensors (principal axes of their positions), position and moment reflected, so
@@ -95,9 +98,9 @@ use levenberg_marquardt::LeastSquaresProblem;
 use nalgebra::storage::Owned;
 use nalgebra::{Dyn, Matrix6, OMatrix, Vector6, U6};
 
-use crate::calibrate::fit::{converged, solver};
 use crate::sim::biot_savart::{Dipole, FieldSource};
 use crate::{Error, Mat3, Vec3, MU0};
+use rayon::prelude::*;
 
 /// μ0/(4π).
 const MU0_4PI: f64 = MU0 / (4.0 * PI);
@@ -247,7 +250,8 @@ pub struct DipoleFit {
     pub gof: f64,
     /// ‖y − ŷ‖ over the used channels (V).
     pub residual: f64,
-    /// Residual evaluations made by LM (the `levenberg-marquardt` crate counts these, not steps).
+    /// Passes over the channels made by LM (each evaluates the residuals and the Jacobian once,
+    /// summed into the normal equations), over all the fits of its candidate.
     pub evaluations: usize,
     /// Whether LM reported convergence.
     pub converged: bool,
@@ -723,7 +727,7 @@ impl Prepared {
             if let Some((lo, hi)) = bounds {
                 problem.bound(lo, hi);
             }
-            let (problem, report) = solver(params.tolerance, params.patience).minimize(problem);
+            let report = levenberg_marquardt(&mut problem, params.tolerance, params.patience)?;
             let position = problem.position();
             let residual = problem.residual_norm();
             let finite = residual.is_finite()
@@ -735,8 +739,8 @@ impl Prepared {
                 position,
                 moment: problem.moment(),
                 residual,
-                evaluations: report.number_of_evaluations,
-                converged: converged(&report.termination),
+                evaluations: report.evaluations,
+                converged: report.converged,
                 grid: *g,
             })
         };
@@ -908,19 +912,43 @@ impl Packed {
     /// The explained sum of squares (Aᵀy)·m' and the moment m' = μ0/(4π) m at `r0`, or `None` if
     /// `r0` is within √`min_d2` of a sensor or AᵀA is not positive definite.
     fn linear_fit(&self, r0: &Vec3, min_d2: f64) -> Option<(f64, Vec3)> {
+        // Sums AᵀA (00, 01, 02, 11, 12, 22), Aᵀy (0, 1, 2) and the least r², per chunk of
+        // channels ([`chunked_sum`]; CHUNK is a multiple of LANES, so chunks keep the padding whole).
+        let (t, r2) = chunked_sum(
+            self.y.len(),
+            ([0.0f64; 9], f64::INFINITY),
+            |acc, part| {
+                for (a, p) in acc.0.iter_mut().zip(&part.0) {
+                    *a += p;
+                }
+                acc.1 = acc.1.min(part.1);
+            },
+            |range| self.linear_sums(range, r0),
+        );
+        if !(r2 >= min_d2 && r2 > 0.0) {
+            return None;
+        }
+        let ata = Mat3::new(t[0], t[1], t[2], t[1], t[3], t[4], t[2], t[4], t[5]);
+        let aty = Vec3::new(t[6], t[7], t[8]);
+        let m = ata.cholesky()?.solve(&aty);
+        let explained = aty.dot(&m);
+        explained.is_finite().then_some((explained, m))
+    }
+
+    /// The sums of [`Packed::linear_fit`] over the channels in `range` (whole groups of LANES).
+    fn linear_sums(&self, range: std::ops::Range<usize>, r0: &Vec3) -> ([f64; 9], f64) {
         // The factor μ0/(4π) is left out of A (A' = A/(μ0/4π)) and put back into the moment.
-        // Sums, per lane: AᵀA (00, 01, 02, 11, 12, 22) and Aᵀy (0, 1, 2); and the least r².
         let mut s = [[0.0f64; LANES]; 9];
         let mut r2min = [f64::INFINITY; LANES];
-        let chunks = self
-            .px
+        let r = range;
+        let chunks = self.px[r.clone()]
             .chunks_exact(LANES)
-            .zip(self.py.chunks_exact(LANES))
-            .zip(self.pz.chunks_exact(LANES))
-            .zip(self.gx.chunks_exact(LANES))
-            .zip(self.gy.chunks_exact(LANES))
-            .zip(self.gz.chunks_exact(LANES))
-            .zip(self.y.chunks_exact(LANES));
+            .zip(self.py[r.clone()].chunks_exact(LANES))
+            .zip(self.pz[r.clone()].chunks_exact(LANES))
+            .zip(self.gx[r.clone()].chunks_exact(LANES))
+            .zip(self.gy[r.clone()].chunks_exact(LANES))
+            .zip(self.gz[r.clone()].chunks_exact(LANES))
+            .zip(self.y[r].chunks_exact(LANES));
         for ((((((px, py), pz), gx), gy), gz), y) in chunks {
             for l in 0..LANES {
                 let (dx, dy, dz) = (px[l] - r0.x, py[l] - r0.y, pz[l] - r0.z);
@@ -944,15 +972,7 @@ impl Packed {
             }
         }
         let r2 = r2min.iter().fold(f64::INFINITY, |a, &b| a.min(b));
-        if !(r2 >= min_d2 && r2 > 0.0) {
-            return None;
-        }
-        let t: [f64; 9] = std::array::from_fn(|k| s[k].iter().sum());
-        let ata = Mat3::new(t[0], t[1], t[2], t[1], t[3], t[4], t[2], t[4], t[5]);
-        let aty = Vec3::new(t[6], t[7], t[8]);
-        let m = ata.cholesky()?.solve(&aty);
-        let explained = aty.dot(&m);
-        explained.is_finite().then_some((explained, m))
+        (std::array::from_fn(|k| s[k].iter().sum()), r2)
     }
 }
 
@@ -1179,12 +1199,12 @@ impl DipoleProblem {
             .covariance(noise_sd);
         }
         let n = self.y.len();
-        let jac = self.jacobian()?;
+        let ne = self.normal_equations()?;
         // In scaled form, ρ = (y − ŷ)/‖y‖, so Cov_p = s²/‖y‖² (J_ρᵀ J_ρ)⁻¹.
-        let inv = (jac.transpose() * &jac).cholesky()?.inverse();
+        let inv = ne.jtj.cholesky()?.inverse();
         let s2 = match noise_sd {
             Some(s) => s * s,
-            None if n > 6 => self.residual_norm().powi(2) / (n - 6) as f64,
+            None if n > 6 => ne.rr * self.y_norm * self.y_norm / (n - 6) as f64,
             None => return None,
         };
         let units = [
@@ -1198,6 +1218,45 @@ impl DipoleProblem {
         let f = s2 / (self.y_norm * self.y_norm);
         let cov = Matrix6::from_fn(|i, j| inv[(i, j)] * units[i] * units[j] * f);
         cov.iter().all(|v| v.is_finite()).then_some(cov)
+    }
+
+    /// The dipole and the factors of [`jacobian_row`] at the current parameters.
+    fn row_factors(&self) -> (Dipole, Vec3, f64) {
+        (
+            Dipole::new(self.position(), self.moment()),
+            self.position_derivative() / self.y_norm,
+            -self.moment_scale / self.y_norm,
+        )
+    }
+
+    /// JᵀJ, Jᵀρ and ρᵀρ at the current parameters in one pass over the channels, in parallel in
+    /// fixed chunks ([`chunked_sum`]); `None` if any is not finite.
+    fn normal_equations(&self) -> Option<NormalEquations> {
+        let (dip, cr, cm) = self.row_factors();
+        let ne = chunked_sum(
+            self.y.len(),
+            NormalEquations::zero(),
+            NormalEquations::add,
+            |range| {
+                let mut s = NormalEquations::zero();
+                for i in range {
+                    let (f, row) = jacobian_row(&dip, cr, cm, &self.pos[i], &self.gn[i]);
+                    let r = (self.y[i] - f) / self.y_norm;
+                    s.jtj.syger(1.0, &row, &row, 1.0);
+                    s.jtr += row * r;
+                    s.rr += r * r;
+                }
+                s
+            },
+        );
+        let finite = ne.rr.is_finite()
+            && ne.jtr.iter().all(|v| v.is_finite())
+            && ne.jtj.lower_triangle().iter().all(|v| v.is_finite());
+        finite.then(|| NormalEquations {
+            jtj: ne.jtj.lower_triangle() + ne.jtj.lower_triangle().transpose()
+                - Matrix6::from_diagonal(&ne.jtj.diagonal()),
+            ..ne
+        })
     }
 }
 
@@ -1224,22 +1283,173 @@ impl LeastSquaresProblem<f64, Dyn, U6> for DipoleProblem {
     }
 
     fn jacobian(&self) -> Option<OMatrix<f64, Dyn, U6>> {
-        let dip = Dipole::new(self.position(), self.moment());
-        let cr = self.position_derivative() / self.y_norm;
-        let cm = -self.moment_scale / self.y_norm;
+        let (dip, cr, cm) = self.row_factors();
         let mut jac = OMatrix::<f64, Dyn, U6>::zeros(self.y.len());
         for (i, (p, g)) in self.pos.iter().zip(&self.gn).enumerate() {
-            let (_, jf) = dip.field_and_jacobian(p);
-            // ∂ρ/∂p_r = −(∂r₀/∂p_r/‖y‖) ∂ŷ/∂r₀ = (∂r₀/∂p_r/‖y‖) Jᵀ g, ∂r₀/∂p_r = L unbounded.
-            let dr = (jf.transpose() * g).component_mul(&cr);
-            // ∂ρ/∂p_m = −(|m₀|/‖y‖) K g.
-            let dm = kernel(&(p - dip.position)) * g * cm;
-            for a in 0..3 {
-                jac[(i, a)] = dr[a];
-                jac[(i, 3 + a)] = dm[a];
-            }
+            let (_, row) = jacobian_row(&dip, cr, cm, p, g);
+            jac.row_mut(i).copy_from(&row.transpose());
         }
         jac.iter().all(|v| v.is_finite()).then_some(jac)
+    }
+}
+
+/// ∂ρ_i/∂p (the row of channel i of the Jacobian, module docs, step 2) and the model output ŷ_i
+/// (V), for the dipole `dip` and the factors of [`DipoleProblem::row_factors`]:
+/// ∂ρ/∂p_r = (∂r₀/∂p_r/‖y‖) Jᵀ g (moving the dipole is moving the field point the other way) and
+/// ∂ρ/∂p_m = −(|m₀|/‖y‖) K g.
+fn jacobian_row(dip: &Dipole, cr: Vec3, cm: f64, p: &Vec3, g: &Vec3) -> (f64, Vector6<f64>) {
+    let (b, jf) = dip.field_and_jacobian(p);
+    let dr = (jf.transpose() * g).component_mul(&cr);
+    let dm = kernel(&(p - dip.position)) * g * cm;
+    (
+        g.dot(&b),
+        Vector6::new(dr[0], dr[1], dr[2], dm[0], dm[1], dm[2]),
+    )
+}
+
+/// Channels per chunk of the parallel sums over channels. Fixed, and the chunks' partial sums are
+/// added in chunk order, so a result does not depend on the number of threads; up to one chunk
+/// the sums run on the calling thread.
+const CHUNK: usize = 4096;
+
+/// The sums over channels `f(i)` for i in `0..n`, chunk by chunk in parallel (rayon), the chunks'
+/// partial sums added in order: deterministic whatever the number of threads ([`CHUNK`]).
+fn chunked_sum<T, F>(n: usize, zero: T, add: impl Fn(&mut T, &T) + Sync, f: F) -> T
+where
+    T: Send + Clone,
+    F: Fn(std::ops::Range<usize>) -> T + Sync,
+{
+    if n <= CHUNK {
+        return f(0..n);
+    }
+    let parts: Vec<T> = (0..n.div_ceil(CHUNK))
+        .into_par_iter()
+        .map(|c| f(c * CHUNK..((c + 1) * CHUNK).min(n)))
+        .collect();
+    parts.iter().fold(zero, |mut acc, p| {
+        add(&mut acc, p);
+        acc
+    })
+}
+
+/// The Gauss–Newton normal equations of the scaled problem at one parameter vector: JᵀJ, Jᵀρ and
+/// ρᵀρ (ρ the scaled residuals).
+#[derive(Debug, Clone, Copy)]
+struct NormalEquations {
+    jtj: Matrix6<f64>,
+    jtr: Vector6<f64>,
+    rr: f64,
+}
+
+impl NormalEquations {
+    fn zero() -> Self {
+        NormalEquations {
+            jtj: Matrix6::zeros(),
+            jtr: Vector6::zeros(),
+            rr: 0.0,
+        }
+    }
+
+    fn add(&mut self, o: &Self) {
+        self.jtj += o.jtj;
+        self.jtr += o.jtr;
+        self.rr += o.rr;
+    }
+}
+
+/// How [`levenberg_marquardt`] ended.
+#[derive(Debug, Clone, Copy)]
+struct LmReport {
+    /// Passes over the channels (each evaluates residuals and Jacobian at one point).
+    evaluations: usize,
+    /// Whether a convergence test was met (or no step could improve at machine precision).
+    converged: bool,
+}
+
+/// Levenberg–Marquardt on the normal equations of `problem`, from its current parameters.
+///
+/// The `levenberg-marquardt` crate needs the residual vector and the n × 6 Jacobian and
+/// QR-factors it at every step, which for 10⁵ channels is most of the cost of a fit. With six
+/// parameters everything a step needs is JᵀJ (6 × 6), Jᵀρ and ρᵀρ, summed in one pass
+/// ([`DipoleProblem::normal_equations`]); the step solves (JᵀJ + λ diag JᵀJ) δ = −Jᵀρ by Cholesky
+/// (Marquardt's scaling; λ ÷ 10 after a successful step, × 10 after a failed one). The problem is
+/// scaled so that all parameters are O(1) and JᵀJ is well conditioned enough for the normal
+/// equations (a fit's accuracy is set by Jᵀρ = 0, which the pass computes to rounding).
+///
+/// The tests are MINPACK's, at `tolerance`: relative actual and predicted reductions of ρᵀρ both
+/// below it, a step below it relative to |p|, or the largest cosine between ρ and a column of J
+/// below it; a step that cannot reduce ρᵀρ even at λ = 10¹⁶ means no improvement is possible at
+/// machine precision (counted as converged, as in the crate). At most `patience` × 7 passes.
+/// `None` if the start is not finite.
+fn levenberg_marquardt(
+    problem: &mut DipoleProblem,
+    tolerance: f64,
+    patience: usize,
+) -> Option<LmReport> {
+    let max_evaluations = patience.saturating_mul(7);
+    let mut ne = problem.normal_equations()?;
+    let mut evaluations = 1;
+    let mut lambda = 1e-3;
+    let done = |evaluations, converged| {
+        Some(LmReport {
+            evaluations,
+            converged,
+        })
+    };
+    loop {
+        if ne.rr == 0.0 {
+            return done(evaluations, true);
+        }
+        let diag = Vector6::from_fn(|k, _| ne.jtj[(k, k)]);
+        let cosine = (0..6)
+            .map(|k| ne.jtr[k].abs() / (diag[k] * ne.rr).sqrt())
+            .fold(0.0, f64::max);
+        if cosine <= tolerance {
+            return done(evaluations, true);
+        }
+        if evaluations >= max_evaluations {
+            return done(evaluations, false);
+        }
+        let floor = diag.max() * f64::EPSILON;
+        let mut a = ne.jtj;
+        for k in 0..6 {
+            a[(k, k)] += lambda * diag[k].max(floor);
+        }
+        let Some(chol) = a.cholesky() else {
+            lambda *= 10.0;
+            if lambda > 1e16 {
+                return done(evaluations, true);
+            }
+            continue;
+        };
+        let delta = -chol.solve(&ne.jtr);
+        // Predicted reduction of ρᵀρ by the linear model: −2 δ·Jᵀρ − δᵀ JᵀJ δ.
+        let predicted = (-2.0 * delta.dot(&ne.jtr) - (ne.jtj * delta).dot(&delta)) / ne.rr;
+        let p = problem.p;
+        problem.p = p + delta;
+        let trial = problem.normal_equations();
+        evaluations += 1;
+        let actual = trial.map_or(f64::NEG_INFINITY, |t| (ne.rr - t.rr) / ne.rr);
+        let small_step = delta.norm() <= tolerance * (p.norm() + tolerance);
+        match trial {
+            Some(t) if t.rr < ne.rr => {
+                ne = t;
+                lambda = (lambda / 10.0).max(1e-20);
+                if (actual <= tolerance && predicted <= tolerance) || small_step {
+                    return done(evaluations, true);
+                }
+            }
+            _ => {
+                problem.p = p;
+                if (actual.abs() <= tolerance && predicted <= tolerance) || small_step {
+                    return done(evaluations, true);
+                }
+                lambda *= 10.0;
+                if lambda > 1e16 {
+                    return done(evaluations, true);
+                }
+            }
+        }
     }
 }
 
