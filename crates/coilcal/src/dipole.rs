@@ -844,7 +844,13 @@ impl Prepared {
                     }
                 }
             }
-            found.extend(best.map(|(e, f, m)| (e, fine.point(f), m)));
+            // Starts in one basin often climb to the same fine point: fit it once.
+            if let Some((e, f, m)) = best {
+                let p = fine.point(f);
+                if found.iter().all(|(_, q, _)| *q != p) {
+                    found.push((e, p, m));
+                }
+            }
         }
         if found.is_empty() {
             return Err(Error::Numerical(format!(
@@ -1296,14 +1302,35 @@ impl LeastSquaresProblem<f64, Dyn, U6> for DipoleProblem {
 /// ∂ρ_i/∂p (the row of channel i of the Jacobian, module docs, step 2) and the model output ŷ_i
 /// (V), for the dipole `dip` and the factors of [`DipoleProblem::row_factors`]:
 /// ∂ρ/∂p_r = (∂r₀/∂p_r/‖y‖) Jᵀ g (moving the dipole is moving the field point the other way) and
-/// ∂ρ/∂p_m = −(|m₀|/‖y‖) K g.
+/// ∂ρ/∂p_m = −(|m₀|/‖y‖) K g. With d = r_i − r₀, r = |d| and the scalars m·d, d·g, m·g these are
+///
+/// ```text
+/// ŷ   = μ0/(4π) ( 3 (m·d)(d·g)/r⁵ − (m·g)/r³ ),
+/// K g = μ0/(4π) ( 3 d (d·g)/r⁵ − g/r³ ),
+/// J g = μ0/(4π) ( 3 ((m·d) g + (m·g) d + (d·g) m)/r⁵ − 15 (m·d)(d·g) d/r⁷ )   (J symmetric),
+/// ```
+///
+/// so no 3 × 3 matrix is formed.
 fn jacobian_row(dip: &Dipole, cr: Vec3, cm: f64, p: &Vec3, g: &Vec3) -> (f64, Vector6<f64>) {
-    let (b, jf) = dip.field_and_jacobian(p);
-    let dr = (jf.transpose() * g).component_mul(&cr);
-    let dm = kernel(&(p - dip.position)) * g * cm;
+    let m = &dip.moment;
+    let d = p - dip.position;
+    let r2 = d.norm_squared();
+    let inv3 = MU0_4PI / (r2 * r2.sqrt());
+    let inv5 = inv3 / r2;
+    let (md, dg, mg) = (m.dot(&d), d.dot(g), m.dot(g));
+    let f = 3.0 * md * dg * inv5 - mg * inv3;
+    let jg = (g * md + d * mg + m * dg) * (3.0 * inv5) - d * (15.0 * md * dg * inv5 / r2);
+    let kg = d * (3.0 * dg * inv5) - g * inv3;
     (
-        g.dot(&b),
-        Vector6::new(dr[0], dr[1], dr[2], dm[0], dm[1], dm[2]),
+        f,
+        Vector6::new(
+            jg.x * cr.x,
+            jg.y * cr.y,
+            jg.z * cr.z,
+            kg.x * cm,
+            kg.y * cm,
+            kg.z * cm,
+        ),
     )
 }
 
@@ -1451,13 +1478,6 @@ fn levenberg_marquardt(
             }
         }
     }
-}
-
-/// K(d) = μ0/(4π) (3 d dᵀ/|d|⁵ − I/|d|³), so that B = K m.
-fn kernel(d: &Vec3) -> Mat3 {
-    let r2 = d.norm_squared();
-    let inv3 = 1.0 / (r2 * r2.sqrt());
-    (d * d.transpose() * (3.0 / r2) - Mat3::identity()) * (MU0_4PI * inv3)
 }
 
 /// For each of `wanted`, the index of the same name in `names` (the first, if it repeats), by
