@@ -324,10 +324,20 @@ pub fn localize(
     let (min, max) = prep.region(&params.region)?;
     let packed = Packed::new(&prep);
     let starts = prep.candidates(&packed, params, min, max)?;
-    let mut fits: Vec<LocalFit> = starts
-        .iter()
-        .filter_map(|g| prep.fit_from(g, min, max, params))
-        .collect();
+    // Screen: every start fitted to a loose tolerance (module docs, step 2).
+    let screen = params.tolerance.max(SCREEN_TOLERANCE);
+    let fit = |g: &GridFit| {
+        prep.fit_from(
+            g,
+            (g.position, g.moment),
+            false,
+            min,
+            max,
+            screen,
+            params.patience,
+        )
+    };
+    let mut fits: Vec<LocalFit> = starts.iter().filter_map(fit).collect();
     // The mirror image of the best fit through the sensors' plane: one more start.
     if let (Some(best), Some((centroid, normal))) = (
         fits.iter().min_by(|a, b| a.residual.total_cmp(&b.residual)),
@@ -345,20 +355,32 @@ pub fn localize(
                 gof: e / prep.y_norm2(),
                 points: best.grid.points,
             };
-            fits.extend(prep.fit_from(&grid, min, max, params));
+            fits.extend(fit(&grid));
         }
     }
-    // Distinct candidates, best first.
-    fits.sort_by(|a, b| a.residual.total_cmp(&b.residual));
-    let mut distinct: Vec<LocalFit> = Vec::new();
-    for f in fits {
-        if distinct
-            .iter()
-            .all(|d| (d.position - f.position).norm() > CANDIDATE_SEPARATION)
-        {
-            distinct.push(f);
-        }
-    }
+    // Polish: the distinct screened fits that could tie with the best, to full tolerance.
+    let screened = distinct_candidates(fits);
+    let limit = screened.first().map_or(0.0, |f| f.residual.powi(2))
+        * params.ambiguity_ratio
+        * POLISH_RATIO;
+    let polished: Vec<LocalFit> = screened
+        .into_iter()
+        .take_while(|f| f.residual.powi(2) <= limit)
+        .filter_map(|f| {
+            let mut p = prep.fit_from(
+                &f.grid,
+                (f.position, f.moment),
+                f.bounded,
+                min,
+                max,
+                params.tolerance,
+                params.patience,
+            )?;
+            p.evaluations += f.evaluations;
+            Some(p)
+        })
+        .collect();
+    let mut distinct = distinct_candidates(polished);
     if distinct.is_empty() {
         return Err(Error::Numerical(
             "dipole fit: LM ended at a non-finite point from every start; check the channel geometry".into(),
@@ -432,6 +454,33 @@ pub fn localize(
     })
 }
 
+/// `fits` sorted best first, those closer than [`CANDIDATE_SEPARATION`] to a better one left out.
+fn distinct_candidates(mut fits: Vec<LocalFit>) -> Vec<LocalFit> {
+    fits.sort_by(|a, b| a.residual.total_cmp(&b.residual));
+    let mut distinct: Vec<LocalFit> = Vec::new();
+    for f in fits {
+        if distinct
+            .iter()
+            .all(|d| (d.position - f.position).norm() > CANDIDATE_SEPARATION)
+        {
+            distinct.push(f);
+        }
+    }
+    distinct
+}
+
+/// A free fit farther outside the region than this fraction of its size, per axis, is stopped as
+/// running away and redone bounded (module docs, step 3).
+pub const ESCAPE_MARGIN: f64 = 0.1;
+
+/// LM tolerance of the screening fits from every start (module docs, step 2).
+pub const SCREEN_TOLERANCE: f64 = 1e-6;
+
+/// Screened fits whose residual sum of squares is at most this times
+/// [`DipoleParams::ambiguity_ratio`] times the best screened one's are polished to full tolerance
+/// (module docs, step 2).
+pub const POLISH_RATIO: f64 = 4.0;
+
 /// Fits closer than this are one candidate (m).
 pub const CANDIDATE_SEPARATION: f64 = 0.01;
 
@@ -445,6 +494,8 @@ struct LocalFit {
     residual: f64,
     evaluations: usize,
     converged: bool,
+    /// Whether the fit ended in the bounded parametrisation (step 3).
+    bounded: bool,
     grid: GridFit,
 }
 
@@ -707,27 +758,38 @@ impl Prepared {
         Ok((min, max))
     }
 
-    /// LM from the grid point `g` (module docs, step 2), redone bounded to [`min`, `max`] if it
-    /// leaves the region (step 3); `None` if LM ends at a non-finite point.
+    /// LM at `tolerance` from `start` (position, moment) of the grid point `g` (module docs, step
+    /// 2), bounded to [`min`, `max`] from the outset if `bounded`, else redone bounded (from
+    /// `start`) if it leaves the region (step 3; a free fit that gets farther outside the region
+    /// than [`ESCAPE_MARGIN`] times its size is stopped there, as running away); `None` if LM
+    /// ends at a non-finite point.
+    #[allow(clippy::too_many_arguments)]
     fn fit_from(
         &self,
         g: &GridFit,
+        start: (Vec3, Vec3),
+        bounded: bool,
         min: Vec3,
         max: Vec3,
-        params: &DipoleParams,
+        tolerance: f64,
+        patience: usize,
     ) -> Option<LocalFit> {
         let run = |bounds: Option<(Vec3, Vec3)>| {
             let mut problem = DipoleProblem::from_parts(
                 self.pos.clone(),
                 self.gn.clone(),
                 self.y.clone(),
-                g.position,
-                g.moment,
+                start.0,
+                start.1,
             );
             if let Some((lo, hi)) = bounds {
                 problem.bound(lo, hi);
             }
-            let report = levenberg_marquardt(&mut problem, params.tolerance, params.patience)?;
+            // A free fit well outside the region (by a tenth of its size) is running away; it
+            // is redone bounded anyway, so it stops there.
+            let grow = (max - min) * ESCAPE_MARGIN;
+            let escape = bounds.is_none().then(|| (min - grow, max + grow));
+            let report = levenberg_marquardt(&mut problem, tolerance, patience, escape)?;
             let position = problem.position();
             let residual = problem.residual_norm();
             let finite = residual.is_finite()
@@ -741,11 +803,13 @@ impl Prepared {
                 residual,
                 evaluations: report.evaluations,
                 converged: report.converged,
+                bounded: bounds.is_some(),
                 grid: *g,
             })
         };
         let inside = |p: &Vec3| (0..3).all(|k| min[k] <= p[k] && p[k] <= max[k]);
-        match run(None) {
+        let free = if bounded { None } else { run(None) };
+        match free {
             Some(f) if inside(&f.position) => Some(f),
             free => {
                 let bounded = run(Some((min, max)));
@@ -1407,11 +1471,13 @@ struct LmReport {
 /// below it, a step below it relative to |p|, or the largest cosine between ρ and a column of J
 /// below it; a step that cannot reduce ρᵀρ even at λ = 10¹⁶ means no improvement is possible at
 /// machine precision (counted as converged, as in the crate). At most `patience` × 7 passes.
-/// `None` if the start is not finite.
+/// With `escape` = (lo, hi), LM stops, not converged, after a step that takes the position
+/// outside that box. `None` if the start is not finite.
 fn levenberg_marquardt(
     problem: &mut DipoleProblem,
     tolerance: f64,
     patience: usize,
+    escape: Option<(Vec3, Vec3)>,
 ) -> Option<LmReport> {
     let max_evaluations = patience.saturating_mul(7);
     let mut ne = problem.normal_equations()?;
@@ -1462,6 +1528,12 @@ fn levenberg_marquardt(
             Some(t) if t.rr < ne.rr => {
                 ne = t;
                 lambda = (lambda / 10.0).max(1e-20);
+                if let Some((lo, hi)) = escape {
+                    let r = problem.position();
+                    if (0..3).any(|k| !(lo[k] <= r[k] && r[k] <= hi[k])) {
+                        return done(evaluations, false);
+                    }
+                }
                 if (actual <= tolerance && predicted <= tolerance) || small_step {
                     return done(evaluations, true);
                 }
