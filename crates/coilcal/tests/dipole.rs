@@ -568,3 +568,52 @@ fn array_centre_of_curvature_recovers_a_sphere() {
     let c = array_centre_of_curvature(&pts).unwrap();
     assert!((c - Vec3::new(0.01, -0.02, 0.03)).norm() < 1e-12, "{c:?}");
 }
+
+/// `sites` sensors on a spherical cap of radius 0.1 m (polar angle up to 0.6 rad about +y,
+/// Fibonacci spiral), each with two tangential channels.
+fn dense_cap(sites: usize) -> Vec<SensorChannel> {
+    let golden = PI * (3.0 - 5f64.sqrt());
+    let mut out = Vec::with_capacity(2 * sites);
+    for k in 0..sites {
+        let y = 1.0 - (1.0 - 0.6f64.cos()) * (k as f64 + 0.5) / sites as f64;
+        let s = (1.0 - y * y).sqrt();
+        let phi = golden * k as f64;
+        let u = Vec3::new(s * phi.cos(), y, s * phi.sin());
+        let e1 = (Vec3::x() - u * u.x).normalize();
+        out.push(SensorChannel::new(u * 0.1, e1, GAIN));
+        out.push(SensorChannel::new(u * 0.1, u.cross(&e1), GAIN));
+    }
+    out
+}
+
+/// The sums over channels run in parallel in fixed chunks of 4096 channels added in order: with
+/// more channels than one chunk, the fit on one thread and on two is the same to the last bit,
+/// and it recovers the source.
+#[test]
+fn localize_on_many_channels_is_bitwise_identical_on_one_and_two_threads() {
+    let ch = dense_cap(5000);
+    let d = Dipole::new(Vec3::new(0.005, 0.055, 0.003), Vec3::new(2e-8, 0.0, 1e-8));
+    let mut rng = ChaCha8Rng::seed_from_u64(11);
+    let sd = 20e-15 * GAIN;
+    let y: Vec<f64> = data(&ch, &d)
+        .iter()
+        .map(|v| v + sd * rng.sample::<f64, _>(StandardNormal))
+        .collect();
+    let params = DipoleParams {
+        noise_sd: Some(sd),
+        ..DipoleParams::default()
+    };
+    let on = |threads: usize| {
+        rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .unwrap()
+            .install(|| localize(&ch, &y, &params).unwrap())
+    };
+    let (one, two) = (on(1), on(2));
+    assert_eq!(one, two);
+    let err = (one.position - d.position).norm();
+    let sd_pos = one.sd_position.unwrap();
+    assert!(err < 5.0 * sd_pos.max(1e-9), "error {err} m, sd {sd_pos} m");
+    assert!(one.converged && one.rivals.is_empty());
+}
