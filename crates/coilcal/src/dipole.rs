@@ -48,7 +48,15 @@
 //!    parameters r₀ = r_start + L p_r (L = 1 cm) and m = |m_start| p_m, with residuals divided by
 //!    ‖y‖, so that all are O(1). One more start is the mirror image of the best fit through the
 //!    plane of the sensors (principal axes of their positions), position and moment reflected, so
-//!    that the mirror basin is always examined.
+//!    that the mirror basin is always examined. Every start is first *screened*: fitted to the
+//!    loose tolerance [`SCREEN_TOLERANCE`] (a free fit that runs away farther than
+//!    [`ESCAPE_MARGIN`] of the region's size outside it is stopped there and redone bounded,
+//!    step 3). Screened fits closer than [`CANDIDATE_SEPARATION`] are one basin; only the basins
+//!    whose screened residual sum of squares is within [`POLISH_RATIO`] × the ambiguity ratio of
+//!    the best one's — the only ones that can win or tie — are *polished* from their screened
+//!    state to [`DipoleParams::tolerance`]. A screened fit stops when a step gains less than
+//!    10⁻⁶ of its residual, so its residual is within a small fraction of its basin's minimum,
+//!    far from the factor 4 that separates the basins left out.
 //! 3. **The region bounds the result.** A fit that leaves the region is redone with the position
 //!    constrained to the box by the transform r₀,k = c_k + h_k sin p_k (c the box centre, h its
 //!    half-widths; the bound transform of MINUIT), so every result lies in the region. A result
