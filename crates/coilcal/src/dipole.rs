@@ -41,11 +41,22 @@
 //!    ∂ŷ_i/∂r₀ = −J(r_i)ᵀ **g**_i,      J_jk = ∂B_j/∂x_k at the field point (symmetric off the dipole),
 //!    ```
 //!
-//!    i.e. moving the dipole is moving every field point the other way. The solver works in scaled
+//!    i.e. moving the dipole is moving every field point the other way. Each LM step needs only
+//!    the normal equations JᵀJ (6 × 6), Jᵀρ and ρᵀρ, summed over the channels in one pass, in
+//!    parallel in fixed chunks so that the result does not depend on the number of threads (a
+//!    tall n × 6 Jacobian and its QR would dominate the cost at 10⁵ channels). The solver works in scaled
 //!    parameters r₀ = r_start + L p_r (L = 1 cm) and m = |m_start| p_m, with residuals divided by
 //!    ‖y‖, so that all are O(1). One more start is the mirror image of the best fit through the
 //!    plane of the sensors (principal axes of their positions), position and moment reflected, so
-//!    that the mirror basin is always examined.
+//!    that the mirror basin is always examined. Every start is first *screened*: fitted to the
+//!    loose tolerance [`SCREEN_TOLERANCE`] (a free fit that runs away farther than
+//!    [`ESCAPE_MARGIN`] of the region's size outside it is stopped there and redone bounded,
+//!    step 3). Screened fits closer than [`CANDIDATE_SEPARATION`] are one basin; only the basins
+//!    whose screened residual sum of squares is within [`POLISH_RATIO`] × the ambiguity ratio of
+//!    the best one's — the only ones that can win or tie — are *polished* from their screened
+//!    state to [`DipoleParams::tolerance`]. A screened fit stops when a step gains less than
+//!    10⁻⁶ of its residual, so its residual is within a small fraction of its basin's minimum,
+//!    far from the factor 4 that separates the basins left out.
 //! 3. **The region bounds the result.** A fit that leaves the region is redone with the position
 //!    constrained to the box by the transform r₀,k = c_k + h_k sin p_k (c the box centre, h its
 //!    half-widths; the bound transform of MINUIT), so every result lies in the region. A result
@@ -95,9 +106,9 @@ use levenberg_marquardt::LeastSquaresProblem;
 use nalgebra::storage::Owned;
 use nalgebra::{Dyn, Matrix6, OMatrix, Vector6, U6};
 
-use crate::calibrate::fit::{converged, solver};
 use crate::sim::biot_savart::{Dipole, FieldSource};
 use crate::{Error, Mat3, Vec3, MU0};
+use rayon::prelude::*;
 
 /// μ0/(4π).
 const MU0_4PI: f64 = MU0 / (4.0 * PI);
@@ -247,7 +258,8 @@ pub struct DipoleFit {
     pub gof: f64,
     /// ‖y − ŷ‖ over the used channels (V).
     pub residual: f64,
-    /// Residual evaluations made by LM (the `levenberg-marquardt` crate counts these, not steps).
+    /// Passes over the channels made by LM (each evaluates the residuals and the Jacobian once,
+    /// summed into the normal equations), over all the fits of its candidate.
     pub evaluations: usize,
     /// Whether LM reported convergence.
     pub converged: bool,
@@ -320,10 +332,20 @@ pub fn localize(
     let (min, max) = prep.region(&params.region)?;
     let packed = Packed::new(&prep);
     let starts = prep.candidates(&packed, params, min, max)?;
-    let mut fits: Vec<LocalFit> = starts
-        .iter()
-        .filter_map(|g| prep.fit_from(g, min, max, params))
-        .collect();
+    // Screen: every start fitted to a loose tolerance (module docs, step 2).
+    let screen = params.tolerance.max(SCREEN_TOLERANCE);
+    let fit = |g: &GridFit| {
+        prep.fit_from(
+            g,
+            (g.position, g.moment),
+            false,
+            min,
+            max,
+            screen,
+            params.patience,
+        )
+    };
+    let mut fits: Vec<LocalFit> = starts.iter().filter_map(fit).collect();
     // The mirror image of the best fit through the sensors' plane: one more start.
     if let (Some(best), Some((centroid, normal))) = (
         fits.iter().min_by(|a, b| a.residual.total_cmp(&b.residual)),
@@ -341,20 +363,32 @@ pub fn localize(
                 gof: e / prep.y_norm2(),
                 points: best.grid.points,
             };
-            fits.extend(prep.fit_from(&grid, min, max, params));
+            fits.extend(fit(&grid));
         }
     }
-    // Distinct candidates, best first.
-    fits.sort_by(|a, b| a.residual.total_cmp(&b.residual));
-    let mut distinct: Vec<LocalFit> = Vec::new();
-    for f in fits {
-        if distinct
-            .iter()
-            .all(|d| (d.position - f.position).norm() > CANDIDATE_SEPARATION)
-        {
-            distinct.push(f);
-        }
-    }
+    // Polish: the distinct screened fits that could tie with the best, to full tolerance.
+    let screened = distinct_candidates(fits);
+    let limit = screened.first().map_or(0.0, |f| f.residual.powi(2))
+        * params.ambiguity_ratio
+        * POLISH_RATIO;
+    let polished: Vec<LocalFit> = screened
+        .into_iter()
+        .take_while(|f| f.residual.powi(2) <= limit)
+        .filter_map(|f| {
+            let mut p = prep.fit_from(
+                &f.grid,
+                (f.position, f.moment),
+                f.bounded,
+                min,
+                max,
+                params.tolerance,
+                params.patience,
+            )?;
+            p.evaluations += f.evaluations;
+            Some(p)
+        })
+        .collect();
+    let mut distinct = distinct_candidates(polished);
     if distinct.is_empty() {
         return Err(Error::Numerical(
             "dipole fit: LM ended at a non-finite point from every start; check the channel geometry".into(),
@@ -428,6 +462,33 @@ pub fn localize(
     })
 }
 
+/// `fits` sorted best first, those closer than [`CANDIDATE_SEPARATION`] to a better one left out.
+fn distinct_candidates(mut fits: Vec<LocalFit>) -> Vec<LocalFit> {
+    fits.sort_by(|a, b| a.residual.total_cmp(&b.residual));
+    let mut distinct: Vec<LocalFit> = Vec::new();
+    for f in fits {
+        if distinct
+            .iter()
+            .all(|d| (d.position - f.position).norm() > CANDIDATE_SEPARATION)
+        {
+            distinct.push(f);
+        }
+    }
+    distinct
+}
+
+/// A free fit farther outside the region than this fraction of its size, per axis, is stopped as
+/// running away and redone bounded (module docs, step 3).
+pub const ESCAPE_MARGIN: f64 = 0.1;
+
+/// LM tolerance of the screening fits from every start (module docs, step 2).
+pub const SCREEN_TOLERANCE: f64 = 1e-6;
+
+/// Screened fits whose residual sum of squares is at most this times
+/// [`DipoleParams::ambiguity_ratio`] times the best screened one's are polished to full tolerance
+/// (module docs, step 2).
+pub const POLISH_RATIO: f64 = 4.0;
+
 /// Fits closer than this are one candidate (m).
 pub const CANDIDATE_SEPARATION: f64 = 0.01;
 
@@ -441,6 +502,8 @@ struct LocalFit {
     residual: f64,
     evaluations: usize,
     converged: bool,
+    /// Whether the fit ended in the bounded parametrisation (step 3).
+    bounded: bool,
     grid: GridFit,
 }
 
@@ -703,27 +766,38 @@ impl Prepared {
         Ok((min, max))
     }
 
-    /// LM from the grid point `g` (module docs, step 2), redone bounded to [`min`, `max`] if it
-    /// leaves the region (step 3); `None` if LM ends at a non-finite point.
+    /// LM at `tolerance` from `start` (position, moment) of the grid point `g` (module docs, step
+    /// 2), bounded to [`min`, `max`] from the outset if `bounded`, else redone bounded (from
+    /// `start`) if it leaves the region (step 3; a free fit that gets farther outside the region
+    /// than [`ESCAPE_MARGIN`] times its size is stopped there, as running away); `None` if LM
+    /// ends at a non-finite point.
+    #[allow(clippy::too_many_arguments)]
     fn fit_from(
         &self,
         g: &GridFit,
+        start: (Vec3, Vec3),
+        bounded: bool,
         min: Vec3,
         max: Vec3,
-        params: &DipoleParams,
+        tolerance: f64,
+        patience: usize,
     ) -> Option<LocalFit> {
         let run = |bounds: Option<(Vec3, Vec3)>| {
             let mut problem = DipoleProblem::from_parts(
                 self.pos.clone(),
                 self.gn.clone(),
                 self.y.clone(),
-                g.position,
-                g.moment,
+                start.0,
+                start.1,
             );
             if let Some((lo, hi)) = bounds {
                 problem.bound(lo, hi);
             }
-            let (problem, report) = solver(params.tolerance, params.patience).minimize(problem);
+            // A free fit well outside the region (by a tenth of its size) is running away; it
+            // is redone bounded anyway, so it stops there.
+            let grow = (max - min) * ESCAPE_MARGIN;
+            let escape = bounds.is_none().then(|| (min - grow, max + grow));
+            let report = levenberg_marquardt(&mut problem, tolerance, patience, escape)?;
             let position = problem.position();
             let residual = problem.residual_norm();
             let finite = residual.is_finite()
@@ -735,13 +809,15 @@ impl Prepared {
                 position,
                 moment: problem.moment(),
                 residual,
-                evaluations: report.number_of_evaluations,
-                converged: converged(&report.termination),
+                evaluations: report.evaluations,
+                converged: report.converged,
+                bounded: bounds.is_some(),
                 grid: *g,
             })
         };
         let inside = |p: &Vec3| (0..3).all(|k| min[k] <= p[k] && p[k] <= max[k]);
-        match run(None) {
+        let free = if bounded { None } else { run(None) };
+        match free {
             Some(f) if inside(&f.position) => Some(f),
             free => {
                 let bounded = run(Some((min, max)));
@@ -840,7 +916,13 @@ impl Prepared {
                     }
                 }
             }
-            found.extend(best.map(|(e, f, m)| (e, fine.point(f), m)));
+            // Starts in one basin often climb to the same fine point: fit it once.
+            if let Some((e, f, m)) = best {
+                let p = fine.point(f);
+                if found.iter().all(|(_, q, _)| *q != p) {
+                    found.push((e, p, m));
+                }
+            }
         }
         if found.is_empty() {
             return Err(Error::Numerical(format!(
@@ -908,19 +990,43 @@ impl Packed {
     /// The explained sum of squares (Aᵀy)·m' and the moment m' = μ0/(4π) m at `r0`, or `None` if
     /// `r0` is within √`min_d2` of a sensor or AᵀA is not positive definite.
     fn linear_fit(&self, r0: &Vec3, min_d2: f64) -> Option<(f64, Vec3)> {
+        // Sums AᵀA (00, 01, 02, 11, 12, 22), Aᵀy (0, 1, 2) and the least r², per chunk of
+        // channels ([`chunked_sum`]; CHUNK is a multiple of LANES, so chunks keep the padding whole).
+        let (t, r2) = chunked_sum(
+            self.y.len(),
+            ([0.0f64; 9], f64::INFINITY),
+            |acc, part| {
+                for (a, p) in acc.0.iter_mut().zip(&part.0) {
+                    *a += p;
+                }
+                acc.1 = acc.1.min(part.1);
+            },
+            |range| self.linear_sums(range, r0),
+        );
+        if !(r2 >= min_d2 && r2 > 0.0) {
+            return None;
+        }
+        let ata = Mat3::new(t[0], t[1], t[2], t[1], t[3], t[4], t[2], t[4], t[5]);
+        let aty = Vec3::new(t[6], t[7], t[8]);
+        let m = ata.cholesky()?.solve(&aty);
+        let explained = aty.dot(&m);
+        explained.is_finite().then_some((explained, m))
+    }
+
+    /// The sums of [`Packed::linear_fit`] over the channels in `range` (whole groups of LANES).
+    fn linear_sums(&self, range: std::ops::Range<usize>, r0: &Vec3) -> ([f64; 9], f64) {
         // The factor μ0/(4π) is left out of A (A' = A/(μ0/4π)) and put back into the moment.
-        // Sums, per lane: AᵀA (00, 01, 02, 11, 12, 22) and Aᵀy (0, 1, 2); and the least r².
         let mut s = [[0.0f64; LANES]; 9];
         let mut r2min = [f64::INFINITY; LANES];
-        let chunks = self
-            .px
+        let r = range;
+        let chunks = self.px[r.clone()]
             .chunks_exact(LANES)
-            .zip(self.py.chunks_exact(LANES))
-            .zip(self.pz.chunks_exact(LANES))
-            .zip(self.gx.chunks_exact(LANES))
-            .zip(self.gy.chunks_exact(LANES))
-            .zip(self.gz.chunks_exact(LANES))
-            .zip(self.y.chunks_exact(LANES));
+            .zip(self.py[r.clone()].chunks_exact(LANES))
+            .zip(self.pz[r.clone()].chunks_exact(LANES))
+            .zip(self.gx[r.clone()].chunks_exact(LANES))
+            .zip(self.gy[r.clone()].chunks_exact(LANES))
+            .zip(self.gz[r.clone()].chunks_exact(LANES))
+            .zip(self.y[r].chunks_exact(LANES));
         for ((((((px, py), pz), gx), gy), gz), y) in chunks {
             for l in 0..LANES {
                 let (dx, dy, dz) = (px[l] - r0.x, py[l] - r0.y, pz[l] - r0.z);
@@ -944,15 +1050,7 @@ impl Packed {
             }
         }
         let r2 = r2min.iter().fold(f64::INFINITY, |a, &b| a.min(b));
-        if !(r2 >= min_d2 && r2 > 0.0) {
-            return None;
-        }
-        let t: [f64; 9] = std::array::from_fn(|k| s[k].iter().sum());
-        let ata = Mat3::new(t[0], t[1], t[2], t[1], t[3], t[4], t[2], t[4], t[5]);
-        let aty = Vec3::new(t[6], t[7], t[8]);
-        let m = ata.cholesky()?.solve(&aty);
-        let explained = aty.dot(&m);
-        explained.is_finite().then_some((explained, m))
+        (std::array::from_fn(|k| s[k].iter().sum()), r2)
     }
 }
 
@@ -1179,12 +1277,12 @@ impl DipoleProblem {
             .covariance(noise_sd);
         }
         let n = self.y.len();
-        let jac = self.jacobian()?;
+        let ne = self.normal_equations()?;
         // In scaled form, ρ = (y − ŷ)/‖y‖, so Cov_p = s²/‖y‖² (J_ρᵀ J_ρ)⁻¹.
-        let inv = (jac.transpose() * &jac).cholesky()?.inverse();
+        let inv = ne.jtj.cholesky()?.inverse();
         let s2 = match noise_sd {
             Some(s) => s * s,
-            None if n > 6 => self.residual_norm().powi(2) / (n - 6) as f64,
+            None if n > 6 => ne.rr * self.y_norm * self.y_norm / (n - 6) as f64,
             None => return None,
         };
         let units = [
@@ -1198,6 +1296,45 @@ impl DipoleProblem {
         let f = s2 / (self.y_norm * self.y_norm);
         let cov = Matrix6::from_fn(|i, j| inv[(i, j)] * units[i] * units[j] * f);
         cov.iter().all(|v| v.is_finite()).then_some(cov)
+    }
+
+    /// The dipole and the factors of [`jacobian_row`] at the current parameters.
+    fn row_factors(&self) -> (Dipole, Vec3, f64) {
+        (
+            Dipole::new(self.position(), self.moment()),
+            self.position_derivative() / self.y_norm,
+            -self.moment_scale / self.y_norm,
+        )
+    }
+
+    /// JᵀJ, Jᵀρ and ρᵀρ at the current parameters in one pass over the channels, in parallel in
+    /// fixed chunks ([`chunked_sum`]); `None` if any is not finite.
+    fn normal_equations(&self) -> Option<NormalEquations> {
+        let (dip, cr, cm) = self.row_factors();
+        let ne = chunked_sum(
+            self.y.len(),
+            NormalEquations::zero(),
+            NormalEquations::add,
+            |range| {
+                let mut s = NormalEquations::zero();
+                for i in range {
+                    let (f, row) = jacobian_row(&dip, cr, cm, &self.pos[i], &self.gn[i]);
+                    let r = (self.y[i] - f) / self.y_norm;
+                    s.jtj.syger(1.0, &row, &row, 1.0);
+                    s.jtr += row * r;
+                    s.rr += r * r;
+                }
+                s
+            },
+        );
+        let finite = ne.rr.is_finite()
+            && ne.jtr.iter().all(|v| v.is_finite())
+            && ne.jtj.lower_triangle().iter().all(|v| v.is_finite());
+        finite.then(|| NormalEquations {
+            jtj: ne.jtj.lower_triangle() + ne.jtj.lower_triangle().transpose()
+                - Matrix6::from_diagonal(&ne.jtj.diagonal()),
+            ..ne
+        })
     }
 }
 
@@ -1224,30 +1361,203 @@ impl LeastSquaresProblem<f64, Dyn, U6> for DipoleProblem {
     }
 
     fn jacobian(&self) -> Option<OMatrix<f64, Dyn, U6>> {
-        let dip = Dipole::new(self.position(), self.moment());
-        let cr = self.position_derivative() / self.y_norm;
-        let cm = -self.moment_scale / self.y_norm;
+        let (dip, cr, cm) = self.row_factors();
         let mut jac = OMatrix::<f64, Dyn, U6>::zeros(self.y.len());
         for (i, (p, g)) in self.pos.iter().zip(&self.gn).enumerate() {
-            let (_, jf) = dip.field_and_jacobian(p);
-            // ∂ρ/∂p_r = −(∂r₀/∂p_r/‖y‖) ∂ŷ/∂r₀ = (∂r₀/∂p_r/‖y‖) Jᵀ g, ∂r₀/∂p_r = L unbounded.
-            let dr = (jf.transpose() * g).component_mul(&cr);
-            // ∂ρ/∂p_m = −(|m₀|/‖y‖) K g.
-            let dm = kernel(&(p - dip.position)) * g * cm;
-            for a in 0..3 {
-                jac[(i, a)] = dr[a];
-                jac[(i, 3 + a)] = dm[a];
-            }
+            let (_, row) = jacobian_row(&dip, cr, cm, p, g);
+            jac.row_mut(i).copy_from(&row.transpose());
         }
         jac.iter().all(|v| v.is_finite()).then_some(jac)
     }
 }
 
-/// K(d) = μ0/(4π) (3 d dᵀ/|d|⁵ − I/|d|³), so that B = K m.
-fn kernel(d: &Vec3) -> Mat3 {
+/// ∂ρ_i/∂p (the row of channel i of the Jacobian, module docs, step 2) and the model output ŷ_i
+/// (V), for the dipole `dip` and the factors of [`DipoleProblem::row_factors`]:
+/// ∂ρ/∂p_r = (∂r₀/∂p_r/‖y‖) Jᵀ g (moving the dipole is moving the field point the other way) and
+/// ∂ρ/∂p_m = −(|m₀|/‖y‖) K g. With d = r_i − r₀, r = |d| and the scalars m·d, d·g, m·g these are
+///
+/// ```text
+/// ŷ   = μ0/(4π) ( 3 (m·d)(d·g)/r⁵ − (m·g)/r³ ),
+/// K g = μ0/(4π) ( 3 d (d·g)/r⁵ − g/r³ ),
+/// J g = μ0/(4π) ( 3 ((m·d) g + (m·g) d + (d·g) m)/r⁵ − 15 (m·d)(d·g) d/r⁷ )   (J symmetric),
+/// ```
+///
+/// so no 3 × 3 matrix is formed.
+fn jacobian_row(dip: &Dipole, cr: Vec3, cm: f64, p: &Vec3, g: &Vec3) -> (f64, Vector6<f64>) {
+    let m = &dip.moment;
+    let d = p - dip.position;
     let r2 = d.norm_squared();
-    let inv3 = 1.0 / (r2 * r2.sqrt());
-    (d * d.transpose() * (3.0 / r2) - Mat3::identity()) * (MU0_4PI * inv3)
+    let inv3 = MU0_4PI / (r2 * r2.sqrt());
+    let inv5 = inv3 / r2;
+    let (md, dg, mg) = (m.dot(&d), d.dot(g), m.dot(g));
+    let f = 3.0 * md * dg * inv5 - mg * inv3;
+    let jg = (g * md + d * mg + m * dg) * (3.0 * inv5) - d * (15.0 * md * dg * inv5 / r2);
+    let kg = d * (3.0 * dg * inv5) - g * inv3;
+    (
+        f,
+        Vector6::new(
+            jg.x * cr.x,
+            jg.y * cr.y,
+            jg.z * cr.z,
+            kg.x * cm,
+            kg.y * cm,
+            kg.z * cm,
+        ),
+    )
+}
+
+/// Channels per chunk of the parallel sums over channels. Fixed, and the chunks' partial sums are
+/// added in chunk order, so a result does not depend on the number of threads; up to one chunk
+/// the sums run on the calling thread.
+const CHUNK: usize = 4096;
+
+/// The sums over channels `f(i)` for i in `0..n`, chunk by chunk in parallel (rayon), the chunks'
+/// partial sums added in order: deterministic whatever the number of threads ([`CHUNK`]).
+fn chunked_sum<T, F>(n: usize, zero: T, add: impl Fn(&mut T, &T) + Sync, f: F) -> T
+where
+    T: Send + Clone,
+    F: Fn(std::ops::Range<usize>) -> T + Sync,
+{
+    if n <= CHUNK {
+        return f(0..n);
+    }
+    let parts: Vec<T> = (0..n.div_ceil(CHUNK))
+        .into_par_iter()
+        .map(|c| f(c * CHUNK..((c + 1) * CHUNK).min(n)))
+        .collect();
+    parts.iter().fold(zero, |mut acc, p| {
+        add(&mut acc, p);
+        acc
+    })
+}
+
+/// The Gauss–Newton normal equations of the scaled problem at one parameter vector: JᵀJ, Jᵀρ and
+/// ρᵀρ (ρ the scaled residuals).
+#[derive(Debug, Clone, Copy)]
+struct NormalEquations {
+    jtj: Matrix6<f64>,
+    jtr: Vector6<f64>,
+    rr: f64,
+}
+
+impl NormalEquations {
+    fn zero() -> Self {
+        NormalEquations {
+            jtj: Matrix6::zeros(),
+            jtr: Vector6::zeros(),
+            rr: 0.0,
+        }
+    }
+
+    fn add(&mut self, o: &Self) {
+        self.jtj += o.jtj;
+        self.jtr += o.jtr;
+        self.rr += o.rr;
+    }
+}
+
+/// How [`levenberg_marquardt`] ended.
+#[derive(Debug, Clone, Copy)]
+struct LmReport {
+    /// Passes over the channels (each evaluates residuals and Jacobian at one point).
+    evaluations: usize,
+    /// Whether a convergence test was met (or no step could improve at machine precision).
+    converged: bool,
+}
+
+/// Levenberg–Marquardt on the normal equations of `problem`, from its current parameters.
+///
+/// The `levenberg-marquardt` crate needs the residual vector and the n × 6 Jacobian and
+/// QR-factors it at every step, which for 10⁵ channels is most of the cost of a fit. With six
+/// parameters everything a step needs is JᵀJ (6 × 6), Jᵀρ and ρᵀρ, summed in one pass
+/// ([`DipoleProblem::normal_equations`]); the step solves (JᵀJ + λ diag JᵀJ) δ = −Jᵀρ by Cholesky
+/// (Marquardt's scaling; λ ÷ 10 after a successful step, × 10 after a failed one). The problem is
+/// scaled so that all parameters are O(1) and JᵀJ is well conditioned enough for the normal
+/// equations (a fit's accuracy is set by Jᵀρ = 0, which the pass computes to rounding).
+///
+/// The tests are MINPACK's, at `tolerance`: relative actual and predicted reductions of ρᵀρ both
+/// below it, a step below it relative to |p|, or the largest cosine between ρ and a column of J
+/// below it; a step that cannot reduce ρᵀρ even at λ = 10¹⁶ means no improvement is possible at
+/// machine precision (counted as converged, as in the crate). At most `patience` × 7 passes.
+/// With `escape` = (lo, hi), LM stops, not converged, after a step that takes the position
+/// outside that box. `None` if the start is not finite.
+fn levenberg_marquardt(
+    problem: &mut DipoleProblem,
+    tolerance: f64,
+    patience: usize,
+    escape: Option<(Vec3, Vec3)>,
+) -> Option<LmReport> {
+    let max_evaluations = patience.saturating_mul(7);
+    let mut ne = problem.normal_equations()?;
+    let mut evaluations = 1;
+    let mut lambda = 1e-3;
+    let done = |evaluations, converged| {
+        Some(LmReport {
+            evaluations,
+            converged,
+        })
+    };
+    loop {
+        if ne.rr == 0.0 {
+            return done(evaluations, true);
+        }
+        let diag = Vector6::from_fn(|k, _| ne.jtj[(k, k)]);
+        let cosine = (0..6)
+            .map(|k| ne.jtr[k].abs() / (diag[k] * ne.rr).sqrt())
+            .fold(0.0, f64::max);
+        if cosine <= tolerance {
+            return done(evaluations, true);
+        }
+        if evaluations >= max_evaluations {
+            return done(evaluations, false);
+        }
+        let floor = diag.max() * f64::EPSILON;
+        let mut a = ne.jtj;
+        for k in 0..6 {
+            a[(k, k)] += lambda * diag[k].max(floor);
+        }
+        let Some(chol) = a.cholesky() else {
+            lambda *= 10.0;
+            if lambda > 1e16 {
+                return done(evaluations, true);
+            }
+            continue;
+        };
+        let delta = -chol.solve(&ne.jtr);
+        // Predicted reduction of ρᵀρ by the linear model: −2 δ·Jᵀρ − δᵀ JᵀJ δ.
+        let predicted = (-2.0 * delta.dot(&ne.jtr) - (ne.jtj * delta).dot(&delta)) / ne.rr;
+        let p = problem.p;
+        problem.p = p + delta;
+        let trial = problem.normal_equations();
+        evaluations += 1;
+        let actual = trial.map_or(f64::NEG_INFINITY, |t| (ne.rr - t.rr) / ne.rr);
+        let small_step = delta.norm() <= tolerance * (p.norm() + tolerance);
+        match trial {
+            Some(t) if t.rr < ne.rr => {
+                ne = t;
+                lambda = (lambda / 10.0).max(1e-20);
+                if let Some((lo, hi)) = escape {
+                    let r = problem.position();
+                    if (0..3).any(|k| !(lo[k] <= r[k] && r[k] <= hi[k])) {
+                        return done(evaluations, false);
+                    }
+                }
+                if (actual <= tolerance && predicted <= tolerance) || small_step {
+                    return done(evaluations, true);
+                }
+            }
+            _ => {
+                problem.p = p;
+                if (actual.abs() <= tolerance && predicted <= tolerance) || small_step {
+                    return done(evaluations, true);
+                }
+                lambda *= 10.0;
+                if lambda > 1e16 {
+                    return done(evaluations, true);
+                }
+            }
+        }
+    }
 }
 
 /// For each of `wanted`, the index of the same name in `names` (the first, if it repeats), by
