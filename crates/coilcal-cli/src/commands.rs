@@ -311,6 +311,27 @@ pub fn fit_model(
     Ok(())
 }
 
+/// Where a drive's peak field is taken: the reading positions of `mapping` when given, else 2000
+/// points on the sphere bounding the mapped points; and how to say so.
+pub(crate) fn peak_points(
+    model: &Model,
+    mapping: Option<&Path>,
+) -> Result<(Vec<Vec3>, &'static str)> {
+    Ok(match mapping {
+        Some(p) => {
+            let positions = io::read_mapping(p)?.positions;
+            if unit_check() {
+                io::units::check_positions(p, "reading positions", &positions)?;
+            }
+            (positions, "the mapped points")
+        }
+        None => (
+            currents::sphere_points(&model.origin, model.reference_radius, 2000),
+            "the sphere bounding the mapped points",
+        ),
+    })
+}
+
 pub fn currents(
     model_path: &Path,
     peak: f64,
@@ -324,19 +345,7 @@ pub fn currents(
     check_output(output, &inputs)?;
     let model = load_model(model_path)?;
     let components = currents::parse_components(components, model.lmax())?;
-    let (points, where_) = match mapping {
-        Some(p) => {
-            let positions = io::read_mapping(p)?.positions;
-            if unit_check() {
-                io::units::check_positions(p, "reading positions", &positions)?;
-            }
-            (positions, "the mapped points")
-        }
-        None => (
-            currents::sphere_points(&model.origin, model.reference_radius, 2000),
-            "the sphere bounding the mapped points",
-        ),
-    };
+    let (points, where_) = peak_points(&model, mapping)?;
     let report = currents::design(
         &model,
         &points,

@@ -9,7 +9,7 @@ use coilcal::design::mapping::{self, Criterion, MappingParams, Placement};
 use coilcal::design::{self, DesignChannel, DesignStatus, Prediction};
 use coilcal::io::{self, fmt_num};
 use coilcal::model::Model;
-use coilcal::{currents, Vec3};
+use coilcal::Vec3;
 
 use crate::commands::{
     check_folder, check_output, header_cell_error, load_model, unit_check, UsageError,
@@ -175,19 +175,7 @@ pub fn design(args: DesignArgs) -> Result<()> {
         .into());
     }
     let model = load_model(args.model)?;
-    let (points, where_) = match args.mapping {
-        Some(p) => {
-            let positions = io::read_mapping(p)?.positions;
-            if unit_check() {
-                io::units::check_positions(p, "reading positions", &positions)?;
-            }
-            (positions, "the mapped points")
-        }
-        None => (
-            currents::sphere_points(&model.origin, model.reference_radius, 2000),
-            "the sphere bounding the mapped points",
-        ),
-    };
+    let (points, where_) = crate::commands::peak_points(&model, args.mapping)?;
     let channels = match (args.channels, args.grid) {
         (Some(p), _) => {
             let c = read_geometry(p)?;

@@ -1333,7 +1333,7 @@ fn a_broken_coil_is_left_out_by_name_and_the_calibration_stays_accurate() {
     // a broken coil's responses are not predicted at all, tens of % off or more.
     let miss: f64 = run
         .stderr
-        .split("miss the measured ones by ")
+        .split("with a median error of ")
         .nth(1)
         .and_then(|s| s.split(" %").next())
         .and_then(|s| s.parse().ok())

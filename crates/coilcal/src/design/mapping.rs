@@ -349,14 +349,5 @@ pub fn subset(mapping: &Mapping, placements: &[Placement], chosen: &[usize]) -> 
             names.contains(name)
         })
         .collect();
-    Mapping {
-        positions: keep.iter().map(|&k| mapping.positions[k]).collect(),
-        axes: keep.iter().map(|&k| mapping.axes[k]).collect(),
-        placements: mapping
-            .placements
-            .as_ref()
-            .map(|p| keep.iter().map(|&k| p[k].clone()).collect()),
-        coils: mapping.coils.clone(),
-        values: keep.iter().map(|&k| mapping.values[k].clone()).collect(),
-    }
+    mapping.readings(&keep)
 }

@@ -23,6 +23,22 @@ pub struct Mapping {
     pub values: Vec<Vec<f64>>,
 }
 
+impl Mapping {
+    /// The readings `rows` (indices, in the order given) as a mapping of their own.
+    pub fn readings(&self, rows: &[usize]) -> Mapping {
+        Mapping {
+            positions: rows.iter().map(|&k| self.positions[k]).collect(),
+            axes: rows.iter().map(|&k| self.axes[k]).collect(),
+            placements: self
+                .placements
+                .as_ref()
+                .map(|p| rows.iter().map(|&k| p[k].clone()).collect()),
+            coils: self.coils.clone(),
+            values: rows.iter().map(|&k| self.values[k].clone()).collect(),
+        }
+    }
+}
+
 /// `excitations.tsv`: named current patterns.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Excitations {

@@ -628,7 +628,7 @@ fn held_out_over(
         held.iter().for_each(|&k| held_mask[k] = true);
         let train: Vec<usize> = (0..m).filter(|&k| !held_mask[k]).collect();
         held.iter().for_each(|&k| held_mask[k] = false);
-        let sub = subset(mapping, &train);
+        let sub = mapping.readings(&train);
         let (model, _, _) = fit_core(
             &sub,
             &FitParams {
@@ -696,18 +696,4 @@ pub fn cross_validate(
         folds,
         by_placement,
     })
-}
-
-/// The readings `rows` of a mapping.
-fn subset(mapping: &Mapping, rows: &[usize]) -> Mapping {
-    Mapping {
-        positions: rows.iter().map(|&k| mapping.positions[k]).collect(),
-        axes: rows.iter().map(|&k| mapping.axes[k]).collect(),
-        placements: mapping
-            .placements
-            .as_ref()
-            .map(|p| rows.iter().map(|&k| p[k].clone()).collect()),
-        coils: mapping.coils.clone(),
-        values: rows.iter().map(|&k| mapping.values[k].clone()).collect(),
-    }
 }
