@@ -442,6 +442,14 @@ pub fn calibrate(args: CalibrateArgs) -> Result<()> {
         .into());
     }
     let model_file = io::read_model(args.model)?;
+    if model_file.fit.error.is_none() {
+        eprintln!(
+            "warning: {} has no error estimate (fit.error; it was written by an older coilcal or by hand): \
+             the uncertainties count the noise alone and the coil models' errors not at all, and the model is \
+             judged by its in-sample fit; refit it with `coilcal fit-model` for honest uncertainties",
+            args.model.display()
+        );
+    }
     // The cross-validated error where the model has one (the in-sample nRMSE of an over-fitted model
     // is small), else the in-sample one.
     let errors: Vec<f64> = match &model_file.fit.error {

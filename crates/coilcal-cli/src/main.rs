@@ -104,7 +104,8 @@ enum Command {
         /// How far to go.
         #[arg(long, value_enum, default_value_t = StageArg::Full)]
         stage: StageArg,
-        /// Refuse coil models whose fit to the mapping is worse than this nRMSE (fraction).
+        /// Refuse coil models whose error is above this nRMSE (fraction): the cross-validated error
+        /// (placements held out) where model.json has one, else the in-sample fit error.
         #[arg(long, default_value_t = 0.05, value_parser = non_negative)]
         max_model_nrmse: f64,
         /// Keep every excitation: no search for broken ones, no check of the designed excitations

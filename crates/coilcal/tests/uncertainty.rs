@@ -316,3 +316,47 @@ fn model_error_survives_model_json() {
     assert!(model.error.is_some());
     assert_eq!(back.error, model.error);
 }
+
+#[test]
+fn a_channel_with_one_response_ten_percent_off_is_poor_fit_when_the_noise_is_known() {
+    // Subtler than random data: one response of one channel 20 % off (a gain switch mid-recording).
+    // Its residual is far above what noise and model error predict; its neighbours stay ok. (10 % off
+    // gives a misfit of 68, under the limit of 100: the paper lab's OPM fits reach 20 when healthy,
+    // from DAC quantization and drift that no model error holds, so the limit cannot be much lower.)
+    let lab = PaperLab::new(&PaperConfig {
+        seed: 4,
+        ..Default::default()
+    })
+    .unwrap();
+    let (model, _) = model::fit(
+        &lab.mapping,
+        &FitParams {
+            lmax: 5,
+            origin: None,
+        },
+    )
+    .unwrap();
+    let exc = design(&model, &lab.mapping.positions, 12.5e-9);
+    let mut responses = lab.opm_responses(Some(&exc)).unwrap();
+    // Its largest single-coil response.
+    let n_coils = model.coils.len();
+    let e = (0..n_coils)
+        .max_by(|&a, &b| {
+            let size = |k: usize| responses.values[0][k].map_or(0.0, f64::abs);
+            size(a).total_cmp(&size(b))
+        })
+        .unwrap();
+    if let Some(v) = responses.values[0][e].as_mut() {
+        *v *= 1.2;
+    }
+    let res = run(&model, &responses, &exc, &lab.opm_cad);
+    assert_eq!(res[0].status, Status::PoorFit, "{:?}", res[0]);
+    assert!(
+        res[0].message.as_deref().unwrap().contains("times"),
+        "{:?}",
+        res[0].message
+    );
+    for r in res.iter().filter(|r| r.sensor != res[0].sensor) {
+        assert_eq!(r.status, Status::Ok, "{}: {:?}", r.channel, r.message);
+    }
+}

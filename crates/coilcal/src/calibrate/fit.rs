@@ -144,8 +144,10 @@ impl<'a> GroupProblem<'a> {
         let leverage: Vec<f64> = (0..n).map(|i| (jac.row(i) * a.column(i))[(0, 0)]).collect();
         // Ω_m = L Lᵀ: L[i, (c, k)] = w_i u_{e_i, c} (Vᵀ g_{ch_i})_k, with Γ = V Vᵀ the spatial factor.
         let l = model_error.and_then(|(err, u)| {
-            let gamma = err.spatial_factor(&self.w);
-            let v = gamma.cholesky()?.l();
+            // Γ = V Vᵀ by its eigen-decomposition (rounding can leave it semi-definite).
+            let eig = err.spatial_factor(&self.w).symmetric_eigen();
+            let v =
+                Mat3::from_fn(|i, j| eig.eigenvectors[(i, j)] * eig.eigenvalues[j].max(0.0).sqrt());
             let nc = u.first().map_or(0, |x| x.len());
             let vg: Vec<Vec3> = (0..channels)
                 .map(|c| v.transpose() * self.gain(c))
@@ -180,7 +182,9 @@ impl<'a> GroupProblem<'a> {
             expected[o.channel] += noise_variance * (1.0 - leverage[i]).max(0.0) + model_part(i);
         }
         let total_expected: f64 = expected.iter().sum();
-        let inflation = if total_expected > 0.0 {
+        // With no degree of freedom left (n = p) the residual is zero whatever the data: no test.
+        let testable = n > p && total_expected > 1e-12 * rss;
+        let inflation = if testable {
             (rss / total_expected).max(1.0)
         } else {
             1.0
@@ -196,6 +200,7 @@ impl<'a> GroupProblem<'a> {
             chi2,
             expected,
             inflation,
+            testable,
         })
     }
 }
@@ -212,6 +217,19 @@ pub struct Uncertainty {
     /// The factor (≥ 1) by which the residual of the group exceeds its prediction; the covariance
     /// includes it.
     pub inflation: f64,
+    /// Whether the residual can be tested at all (more observations than parameters).
+    pub testable: bool,
+}
+
+impl Uncertainty {
+    /// Channel `c`'s residual over its prediction (NaN where the residual cannot be tested).
+    pub fn misfit(&self, c: usize) -> f64 {
+        if self.testable && self.expected[c] > 0.0 {
+            self.chi2[c] / self.expected[c]
+        } else {
+            f64::NAN
+        }
+    }
 }
 
 /// C = U Uᵀ for the coils' error covariance C (symmetric eigen-decomposition, negative eigenvalues of

@@ -136,12 +136,12 @@ pub struct CalibrateParams {
     /// Start from the nominal geometry (when every channel of the group has one) rather than from the
     /// first-order estimate: to continue from an earlier estimate, or from a trusted CAD model.
     pub prefer_nominal: bool,
-    /// A channel whose residual exceeds this many times (in sum of squares) what its noise and the
-    /// coil models' errors predict is `poor-fit` (where the prediction has a reference: known noise,
-    /// or other channels of its sensor).
+    /// With known noise and a model with an error estimate, a channel whose residual exceeds this many
+    /// times (in sum of squares) what its noise and the coil models' errors predict is `poor-fit`.
     pub max_misfit: f64,
-    /// A channel whose relative residual ‖y − ŷ‖/‖y‖ after the full fit exceeds this is `poor-fit`:
-    /// the fit explains less than 1 − x² of its data's power.
+    /// Otherwise (noise unknown, or a model without an error estimate), a channel whose relative
+    /// residual ‖y − ŷ‖/‖y‖ after the full fit exceeds this is `poor-fit`: the fit explains less than
+    /// 1 − x² of its data's power.
     pub max_rel_residual: f64,
     /// The same for the first-order estimate alone (Eqs. 5–6 neglect the fields' curvature, so its
     /// residual with the full models is larger: 0.02–0.3 on simulated labs).
@@ -482,11 +482,16 @@ fn calibrate_group(
         };
         let finite = position.iter().chain(g.iter()).all(|v| v.is_finite());
         let rel_residual = (num / den).sqrt();
+        // The residual against its prediction is a test only where the prediction stands on its own:
+        // known noise and a model with an error estimate. Without known noise the noise level is fitted
+        // to the same residual, so only the relative residual can judge the fit.
+        let judged_by_misfit = known_noise && error_terms.is_some() && params.stage == Stage::Full;
         let misfit = unc
             .as_ref()
-            .filter(|_| known_noise || active.len() > 1)
-            .map_or(f64::NAN, |u| u.chi2[c] / u.expected[c]);
+            .filter(|_| judged_by_misfit)
+            .map_or(f64::NAN, |u| u.misfit(c));
         let max_rel = match params.stage {
+            Stage::Full if judged_by_misfit => f64::INFINITY,
             Stage::Full => params.max_rel_residual,
             Stage::FirstOrder => params.max_rel_residual_first_order,
         };
@@ -635,16 +640,15 @@ impl GroupData {
                 .iter()
                 .filter(|r| r.value.is_finite())
                 .collect();
-            // Without known noise, responses are weighted by the size of their kind (single coils
-            // in V/A, designed excitations in V: different quantities whose noise differs), so that
-            // both kinds weigh alike and the residual variance is one number for comparable residuals.
+            // Without known noise, each response is weighted by the RMS size of its kind (single
+            // coils in V/A, designed excitations in V: different quantities), so that a relative noise
+            // common to all responses gives weighted residuals of one variance.
             let norm_of = |single: bool| {
-                usable
+                let (sum, n) = usable
                     .iter()
                     .filter(|r| excitations[r.excitation].is_single_coil() == single)
-                    .map(|r| r.value * r.value)
-                    .sum::<f64>()
-                    .sqrt()
+                    .fold((0.0, 0usize), |(s, n), r| (s + r.value * r.value, n + 1));
+                (sum / n.max(1) as f64).sqrt()
             };
             let norms = [norm_of(false), norm_of(true)];
             for r in usable {

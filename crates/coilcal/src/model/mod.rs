@@ -409,6 +409,13 @@ pub fn fit(mapping: &Mapping, params: &FitParams) -> Result<(Model, FitReport), 
                 c[(i, j)] *= scale[i] * scale[j];
             }
         }
+        // A coil fitted exactly in-sample (no residual to correlate) keeps its held-out error alone.
+        for i in 0..nc {
+            let held_ms = err[i] / m as f64;
+            if c[(i, i)] <= 0.0 && held_ms.is_finite() {
+                c[(i, i)] = held_ms;
+            }
+        }
     }
     report.cv_nrmse = cv_nrmse.clone();
 
