@@ -143,7 +143,7 @@ impl<'a> GroupProblem<'a> {
         let a = &inv * jac.transpose();
         let leverage: Vec<f64> = (0..n).map(|i| (jac.row(i) * a.column(i))[(0, 0)]).collect();
         // Ω_m = L Lᵀ: L[i, (c, k)] = w_i u_{e_i, c} (Vᵀ g_{ch_i})_k, with Γ = V Vᵀ the spatial factor.
-        let l = model_error.and_then(|(err, u)| {
+        let l = model_error.map(|(err, u)| {
             // Γ = V Vᵀ by its eigen-decomposition (rounding can leave it semi-definite).
             let eig = err.spatial_factor(&self.w).symmetric_eigen();
             let v =
@@ -152,10 +152,10 @@ impl<'a> GroupProblem<'a> {
             let vg: Vec<Vec3> = (0..channels)
                 .map(|c| v.transpose() * self.gain(c))
                 .collect();
-            Some(DMatrix::from_fn(n, 3 * nc, |i, j| {
+            DMatrix::from_fn(n, 3 * nc, |i, j| {
                 let o = &self.observations[i];
                 o.weight * u[o.excitation][j / 3] * vg[o.channel][j % 3]
-            }))
+            })
         });
         // Residuals the model error leaves: (I − H) L = L − J (A L).
         let (al, ql) = match &l {
