@@ -150,6 +150,16 @@ pub fn basis(points: &Path, lmax: usize, output: &Path) -> Result<()> {
     Ok(())
 }
 
+/// The coils whose model error (nRMSE, NaN when unknown) is above `max`, as `name (x.xx %)`.
+fn poor_models(coils: &[String], errors: &[f64], max: f64) -> Vec<String> {
+    coils
+        .iter()
+        .zip(errors)
+        .filter(|(_, e)| e.is_nan() || **e > max)
+        .map(|(c, e)| format!("{c} ({:.2} %)", e * 100.0))
+        .collect()
+}
+
 pub fn fit_model(
     mapping_path: &Path,
     lmax: &str,
@@ -160,12 +170,6 @@ pub fn fit_model(
     output: &Path,
 ) -> Result<()> {
     check_output(output, &[mapping_path])?;
-    if max_model_nrmse.is_nan() || max_model_nrmse < 0.0 {
-        return Err(UsageError(format!(
-            "--max-model-nrmse must be a non-negative fraction (0.05 is 5 %), got {max_model_nrmse}"
-        ))
-        .into());
-    }
     let fixed = match lmax {
         "auto" => None,
         text => Some(
@@ -281,13 +285,7 @@ pub fn fit_model(
             .into())
         }
         Some(cv) => {
-            let poor: Vec<String> = model
-                .coils
-                .iter()
-                .zip(cv)
-                .filter(|(_, e)| e.is_nan() || **e > max_model_nrmse)
-                .map(|(c, e)| format!("{c} ({:.2} %)", e * 100.0))
-                .collect();
+            let poor = poor_models(&model.coils, cv, max_model_nrmse);
             if !poor.is_empty() {
                 return Err(UsageError(format!(
                     "{}: the models of {} of {} coils predict held-out placements worse than --max-model-nrmse \
@@ -434,13 +432,6 @@ pub fn calibrate(args: CalibrateArgs) -> Result<()> {
     for o in &outputs {
         check_folder(o)?;
     }
-    if args.max_model_nrmse.is_nan() || args.max_model_nrmse < 0.0 {
-        return Err(UsageError(format!(
-            "--max-model-nrmse must be a non-negative fraction (0.05 is 5 %), got {}",
-            fmt_num(args.max_model_nrmse)
-        ))
-        .into());
-    }
     let model_file = io::read_model(args.model)?;
     if model_file.fit.error.is_none() {
         eprintln!(
@@ -461,13 +452,7 @@ pub fn calibrate(args: CalibrateArgs) -> Result<()> {
             .collect(),
         None => model_file.fit.nrmse.clone(),
     };
-    let poor: Vec<String> = model_file
-        .coils
-        .iter()
-        .zip(&errors)
-        .filter(|(_, e)| e.is_nan() || **e > args.max_model_nrmse)
-        .map(|(c, e)| format!("{c} ({:.2} %)", e * 100.0))
-        .collect();
+    let poor = poor_models(&model_file.coils, &errors, args.max_model_nrmse);
     if !poor.is_empty() {
         return Err(UsageError(format!(
             "{}: the models of {} fit their mapping (cross-validated where the model says) worse than --max-model-nrmse {} %: {}; a poor model gives a \

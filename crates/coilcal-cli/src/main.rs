@@ -58,7 +58,7 @@ enum Command {
         origin: Option<[f64; 3]>,
         /// Refuse a model whose cross-validated nRMSE (readings held out by placement) exceeds this
         /// fraction for any coil: the error to expect away from the mapped points.
-        #[arg(long, default_value_t = 0.05)]
+        #[arg(long, default_value_t = 0.05, value_parser = non_negative)]
         max_model_nrmse: f64,
         /// Output model (model.json).
         #[arg(short, long)]

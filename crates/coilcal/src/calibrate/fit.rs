@@ -6,14 +6,28 @@
 //!
 //! ρ_ce = w_ce (y_ce − **g**_c · B_e(r)),   B_e(r) = Σ_k β_ek w_k(r − o),
 //!
-//! with w_ce = 1/σ_ce when standard errors are known and 1/‖y_c‖ otherwise (so that channels of a group
-//! weigh alike). The derivatives are ∂ρ_ce/∂**g**_c = −w_ce B_e(r) and ∂ρ_ce/∂r = −w_ce J_e(r)ᵀ **g**_c,
-//! where J_e = ∇B_e is symmetric (it is the Hessian of the scalar potential). The solver works in scaled
-//! parameters, r = o + R·p_r and **g**_c = s_c·p_c (R the model's reference radius, s_c the size of the
-//! start gain), so that every parameter is O(1).
+//! with w_ce = 1/σ_ce when standard errors are known and otherwise 1/RMS of the channel's responses of
+//! the same kind (single coils in V/A, designed excitations in V), so that a relative noise common to
+//! all responses gives weighted residuals of one variance. The derivatives are ∂ρ_ce/∂**g**_c =
+//! −w_ce B_e(r) and ∂ρ_ce/∂r = −w_ce J_e(r)ᵀ **g**_c, where J_e = ∇B_e is symmetric (it is the Hessian of
+//! the scalar potential). The solver works in scaled parameters, r = o + R·p_r and **g**_c = s_c·p_c (R
+//! the model's reference radius, s_c the size of the start gain), so that every parameter is O(1).
 //!
-//! The covariance of the physical parameters is (JᵀJ)⁻¹ for known σ, and σ̂²(JᵀJ)⁻¹ with
-//! σ̂² = Σρ²/(n − p) otherwise (residual-scaled).
+//! ## Uncertainty ([`GroupProblem::uncertainty`])
+//!
+//! With J the Jacobian of ρ at the estimate, A = (JᵀJ)⁻¹Jᵀ and H = JA, the covariance of the
+//! parameters is the sandwich Σ = k · A Ω Aᵀ, Ω the covariance of ρ:
+//!
+//! - noise: I for known σ; σ̂² I with σ̂² = Σρ²/(n − p) otherwise (residual-scaled);
+//! - model error (when the model has [`ModelError`]): Ω_m = L Lᵀ with
+//!   L[(c, e), (k, j)] = w_ce u_ek (Vᵀ **g**_c)_j, u_e = Uᵀ i_e (C = U Uᵀ, i_e the excitation's coil
+//!   currents) and Γ = V Vᵀ the spatial factor τ I₃ + W G Wᵀ at r, so that
+//!   Cov(δy_ae, δy_be') = (i_eᵀ C i_e') **g**_aᵀ Γ **g**_b;
+//! - k = max(1, ρᵀρ / E[ρᵀρ]), E[ρᵀρ] = tr((I − H) Ω (I − H)): the chi-square test of the fit against
+//!   its prediction, inflating when it fails (no test when n = p).
+//!
+//! Per channel, Σρ² over its prediction is its misfit ([`Uncertainty::misfit`]), and
+//! [`standard_deviations`] turns Σ into the `sd_pos`, `sd_angle`, `sd_gain` of calibration.tsv.
 
 use levenberg_marquardt::{LeastSquaresProblem, LevenbergMarquardt, TerminationReason};
 use nalgebra::storage::Owned;
@@ -144,10 +158,13 @@ impl<'a> GroupProblem<'a> {
         let leverage: Vec<f64> = (0..n).map(|i| (jac.row(i) * a.column(i))[(0, 0)]).collect();
         // Ω_m = L Lᵀ: L[i, (c, k)] = w_i u_{e_i, c} (Vᵀ g_{ch_i})_k, with Γ = V Vᵀ the spatial factor.
         let l = model_error.map(|(err, u)| {
-            // Γ = V Vᵀ by its eigen-decomposition (rounding can leave it semi-definite).
-            let eig = err.spatial_factor(&self.w).symmetric_eigen();
-            let v =
-                Mat3::from_fn(|i, j| eig.eigenvectors[(i, j)] * eig.eigenvalues[j].max(0.0).sqrt());
+            // Γ = V Vᵀ (rounding can leave Γ semi-definite).
+            let gamma = err.spatial_factor(&self.w);
+            let v = Mat3::from_iterator(
+                psd_factor(DMatrix::from_iterator(3, 3, gamma.iter().copied()))
+                    .iter()
+                    .copied(),
+            );
             let nc = u.first().map_or(0, |x| x.len());
             let vg: Vec<Vec3> = (0..channels)
                 .map(|c| v.transpose() * self.gain(c))
@@ -232,8 +249,34 @@ impl Uncertainty {
     }
 }
 
-/// C = U Uᵀ for the coils' error covariance C (symmetric eigen-decomposition, negative eigenvalues of
-/// rounding set to zero), to give each excitation its u_e = Uᵀ i_e once.
+/// U with M = U Uᵀ for a symmetric positive semi-definite M, by its eigen-decomposition: U = Q Λ^½,
+/// eigenvalues that rounding left negative taken as zero.
+fn psd_factor(m: DMatrix<f64>) -> DMatrix<f64> {
+    let eig = m.symmetric_eigen();
+    let n = eig.eigenvalues.len();
+    DMatrix::from_fn(n, n, |i, j| {
+        eig.eigenvectors[(i, j)] * eig.eigenvalues[j].max(0.0).sqrt()
+    })
+}
+
+/// `sd_pos`, `sd_angle`, `sd_gain` of channel `c` of a group, whose vector gain is `gain`, from the
+/// covariance `cov` of [r, **g**_1, …] (definitions in docs/FORMATS.md, calibration.tsv): with
+/// n = **g**/|**g**| and P = I − nnᵀ, √(tr Σ_r / 3), √(tr(P Σ_g P))/|**g**| and √(nᵀ Σ_g n)/|**g**|.
+/// A variance that rounding left negative counts as zero; a NaN stays NaN.
+pub fn standard_deviations(cov: &DMatrix<f64>, c: usize, gain: &Vec3) -> (f64, f64, f64) {
+    let sqrt = |v: f64| if v < 0.0 { 0.0 } else { v.sqrt() };
+    let sd_pos = sqrt(cov.view((0, 0), (3, 3)).trace() / 3.0);
+    let s = 3 + 3 * c;
+    let sg: Mat3 = cov.fixed_view::<3, 3>(s, s).into_owned();
+    let n = gain.normalize();
+    let p = Mat3::identity() - n * n.transpose();
+    let sd_angle = sqrt((p * sg * p).trace()) / gain.norm();
+    let sd_gain = sqrt((n.transpose() * sg * n)[(0, 0)]) / gain.norm();
+    (sd_pos, sd_angle, sd_gain)
+}
+
+/// C = U Uᵀ for the coils' error covariance C ([`psd_factor`]), to give each excitation its
+/// u_e = Uᵀ i_e once.
 pub struct ModelErrorFactor {
     u: DMatrix<f64>,
 }
@@ -241,12 +284,9 @@ pub struct ModelErrorFactor {
 impl ModelErrorFactor {
     /// The factor of `err`'s C.
     pub fn new(err: &ModelError) -> Self {
-        let eig = err.covariance.clone().symmetric_eigen();
-        let nc = eig.eigenvalues.len();
-        let u = DMatrix::from_fn(nc, nc, |i, j| {
-            eig.eigenvectors[(i, j)] * eig.eigenvalues[j].max(0.0).sqrt()
-        });
-        ModelErrorFactor { u }
+        ModelErrorFactor {
+            u: psd_factor(err.covariance.clone()),
+        }
     }
 
     /// u = Uᵀ i for the coil currents `currents` (A).

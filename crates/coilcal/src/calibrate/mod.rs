@@ -54,9 +54,19 @@ impl Excitation {
         }
     }
 
-    /// Whether this is 1 A in one coil (responses in V/A) rather than a designed pattern (V).
+    /// The coil this excitation drives alone at 1 A (responses in V/A), if it is one rather than a
+    /// designed pattern (V).
+    pub fn single_coil(&self) -> Option<usize> {
+        let mut driven = self.currents.iter().enumerate().filter(|(_, &i)| i != 0.0);
+        match (driven.next(), driven.next()) {
+            (Some((c, &1.0)), None) => Some(c),
+            _ => None,
+        }
+    }
+
+    /// Whether this is 1 A in one coil ([`Excitation::single_coil`]).
     pub fn is_single_coil(&self) -> bool {
-        self.currents.iter().filter(|&&i| i != 0.0).count() == 1 && self.currents.contains(&1.0)
+        self.single_coil().is_some()
     }
 
     /// One excitation per coil of `model`, named by the coil: 1 A in it (responses in V/A).
@@ -468,16 +478,7 @@ fn calibrate_group(
             den += o.y * o.y;
         }
         let (sd_pos, sd_angle, sd_gain) = match cov {
-            Some(cov) => {
-                let sd_pos = (cov.view((0, 0), (3, 3)).trace() / 3.0).sqrt();
-                let s = 3 + 3 * c;
-                let sg: crate::Mat3 = cov.fixed_view::<3, 3>(s, s).into_owned();
-                let n = g.normalize();
-                let p = nalgebra::Matrix3::identity() - n * n.transpose();
-                let sd_angle = (p * sg * p).trace().max(0.0).sqrt() / g.norm();
-                let sd_gain = (n.transpose() * sg * n)[(0, 0)].max(0.0).sqrt() / g.norm();
-                (sd_pos, sd_angle, sd_gain)
-            }
+            Some(cov) => fit::standard_deviations(cov, c, &g),
             None => (f64::NAN, f64::NAN, f64::NAN),
         };
         let finite = position.iter().chain(g.iter()).all(|v| v.is_finite());
@@ -607,9 +608,9 @@ fn nominal_gain(
     nominal.axis * g
 }
 
-/// The observations of a group of channels as the fit of [`calibrate_group`] weighs them: the
+/// The observations of a group of channels as the fit weighs them ([`fit`]'s module doc): the
 /// group's excitation table, one [`Observation`] per finite response, and whether the weights are
-/// 1/σ of known standard errors (else 1/‖y_c‖ per channel). For the linearized leave-one-out of
+/// 1/σ of known standard errors. Shared by [`calibrate_group`] and the linearized leave-one-out of
 /// [`robust`], which needs the fit's Jacobian and residuals at its estimate.
 pub(crate) struct GroupData {
     /// Coefficient rows of the group's excitations, `row_excitation.len() × basis.len()`.

@@ -370,13 +370,8 @@ pub fn consistency(
     // The single-coil excitation of each coil: 1 A in it and nothing elsewhere.
     let mut single: HashMap<usize, usize> = HashMap::new();
     for (e, x) in excitations.iter().enumerate() {
-        let nonzero: Vec<usize> = (0..x.currents.len())
-            .filter(|&c| x.currents[c] != 0.0)
-            .collect();
-        if let [c] = nonzero[..] {
-            if x.currents[c] == 1.0 {
-                single.entry(c).or_insert(e);
-            }
+        if let Some(c) = x.single_coil() {
+            single.entry(c).or_insert(e);
         }
     }
     let singles: HashSet<usize> = single.values().copied().collect();

@@ -61,7 +61,7 @@ use crate::calibrate::fit::{GroupProblem, Observation};
 use crate::calibrate::Excitation;
 use crate::model::Model;
 use crate::vsh;
-use crate::{Error, Mat3, Vec3};
+use crate::{Error, Vec3};
 
 /// A channel of the geometry to predict for.
 #[derive(Clone, Debug)]
@@ -212,18 +212,6 @@ pub fn group_bound(
     }
 }
 
-/// `sd_pos`, `sd_angle`, `sd_gain` (module docs) of channel `c` of a group from its covariance.
-pub fn standard_deviations(cov: &DMatrix<f64>, c: usize, gain: &Vec3) -> (f64, f64, f64) {
-    let sd_pos = (cov.view((0, 0), (3, 3)).trace() / 3.0).max(0.0).sqrt();
-    let s = 3 + 3 * c;
-    let sg: Mat3 = cov.fixed_view::<3, 3>(s, s).into_owned();
-    let n = gain.normalize();
-    let p = Mat3::identity() - n * n.transpose();
-    let sd_angle = (p * sg * p).trace().max(0.0).sqrt() / gain.norm();
-    let sd_gain = (n.transpose() * sg * n)[(0, 0)].max(0.0).sqrt() / gain.norm();
-    (sd_pos, sd_angle, sd_gain)
-}
-
 /// Channels grouped by sensor, in order of first appearance.
 fn groups(channels: &[DesignChannel]) -> Vec<Vec<usize>> {
     let mut out: Vec<Vec<usize>> = Vec::new();
@@ -315,7 +303,11 @@ pub fn predict(
                 .map(|(c, &i)| {
                     let ch = &channels[i];
                     let (sd_pos, sd_angle, sd_gain) = match &bound.covariance {
-                        Some(cov) => standard_deviations(cov, c, &(ch.axis * ch.gain)),
+                        Some(cov) => crate::calibrate::fit::standard_deviations(
+                            cov,
+                            c,
+                            &(ch.axis * ch.gain),
+                        ),
                         None => (f64::INFINITY, f64::INFINITY, f64::INFINITY),
                     };
                     (

@@ -92,13 +92,6 @@ pub struct ModelError {
 }
 
 impl ModelError {
-    /// E[δB_e δB_e'ᵀ] / (τ I₃ + W G Wᵀ) for excitations with coil currents `a` and `b` (A): aᵀ C b.
-    pub fn excitation_covariance(&self, a: &[f64], b: &[f64]) -> f64 {
-        let a = DVector::from_column_slice(a);
-        let b = DVector::from_column_slice(b);
-        (a.transpose() * &self.covariance * b)[(0, 0)]
-    }
-
     /// The 3 × 3 spatial factor τ I₃ + W G Wᵀ at a point whose basis fields are `w` (T per coefficient).
     pub fn spatial_factor(&self, w: &[Vec3]) -> Mat3 {
         let k = w.len();
