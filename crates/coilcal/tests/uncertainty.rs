@@ -81,6 +81,26 @@ fn strip_sd(mut r: Responses) -> Responses {
     r
 }
 
+/// The paper's lab of `seed`, its lmax-5 coil models fitted to its mapping, and the Eq. 7 designs of
+/// the 3 homogeneous and 5 gradient fields at 12.5 nT.
+fn paper_lab(seed: u64) -> (PaperLab, Model, Excitations) {
+    let lab = PaperLab::new(&PaperConfig {
+        seed,
+        ..Default::default()
+    })
+    .unwrap();
+    let (model, _) = model::fit(
+        &lab.mapping,
+        &FitParams {
+            lmax: 5,
+            origin: None,
+        },
+    )
+    .unwrap();
+    let exc = design(&model, &lab.mapping.positions, 12.5e-9);
+    (lab, model, exc)
+}
+
 /// The paper's lab (17 coils in a shield, fluxgate mapping with placement errors, drift, DAC): model
 /// error dominates. Returns the OPM and fluxgate tallies with and without the known noise.
 fn paper_labs(seeds: std::ops::RangeInclusive<u64>) -> [(&'static str, Tally); 4] {
@@ -91,20 +111,7 @@ fn paper_labs(seeds: std::ops::RangeInclusive<u64>) -> [(&'static str, Tally); 4
         ("fluxgate, noise unknown", Tally::default()),
     ];
     for seed in seeds {
-        let lab = PaperLab::new(&PaperConfig {
-            seed,
-            ..Default::default()
-        })
-        .unwrap();
-        let (model, _) = model::fit(
-            &lab.mapping,
-            &FitParams {
-                lmax: 5,
-                origin: None,
-            },
-        )
-        .unwrap();
-        let exc = design(&model, &lab.mapping.positions, 12.5e-9);
+        let (lab, model, exc) = paper_lab(seed);
         let opm = lab.opm_responses(Some(&exc)).unwrap();
         t[0].1.add(&run(&model, &opm, &exc, &lab.opm_cad), &lab.opm);
         t[1].1
@@ -201,20 +208,7 @@ fn reported_uncertainty_matches_actual_errors_when_noise_dominates() {
 #[test]
 fn every_ok_channel_is_within_five_sd_of_the_truth() {
     // An `ok` is right: no channel of the simulated labs is ok and far from the truth by its own sd.
-    let lab = PaperLab::new(&PaperConfig {
-        seed: 11,
-        ..Default::default()
-    })
-    .unwrap();
-    let (model, _) = model::fit(
-        &lab.mapping,
-        &FitParams {
-            lmax: 5,
-            origin: None,
-        },
-    )
-    .unwrap();
-    let exc = design(&model, &lab.mapping.positions, 12.5e-9);
+    let (lab, model, exc) = paper_lab(11);
     for responses in [
         lab.opm_responses(Some(&exc)).unwrap(),
         strip_sd(lab.opm_responses(Some(&exc)).unwrap()),
@@ -240,20 +234,7 @@ fn random_responses_are_poor_fit_not_ok() {
     // Responses that no magnetometer would give: a first-order estimate and a full fit both exist,
     // but neither explains the data.
     use rand::{Rng, SeedableRng};
-    let lab = PaperLab::new(&PaperConfig {
-        seed: 3,
-        ..Default::default()
-    })
-    .unwrap();
-    let (model, _) = model::fit(
-        &lab.mapping,
-        &FitParams {
-            lmax: 5,
-            origin: None,
-        },
-    )
-    .unwrap();
-    let exc = design(&model, &lab.mapping.positions, 12.5e-9);
+    let (lab, model, exc) = paper_lab(3);
     let mut responses = lab.opm_responses(Some(&exc)).unwrap();
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
     for row in responses.values.iter_mut().take(12) {
@@ -323,20 +304,7 @@ fn a_channel_with_one_response_ten_percent_off_is_poor_fit_when_the_noise_is_kno
     // Its residual is far above what noise and model error predict; its neighbours stay ok. (10 % off
     // gives a misfit of 68, under the limit of 100: the paper lab's OPM fits reach 20 when healthy,
     // from DAC quantization and drift that no model error holds, so the limit cannot be much lower.)
-    let lab = PaperLab::new(&PaperConfig {
-        seed: 4,
-        ..Default::default()
-    })
-    .unwrap();
-    let (model, _) = model::fit(
-        &lab.mapping,
-        &FitParams {
-            lmax: 5,
-            origin: None,
-        },
-    )
-    .unwrap();
-    let exc = design(&model, &lab.mapping.positions, 12.5e-9);
+    let (lab, model, exc) = paper_lab(4);
     let mut responses = lab.opm_responses(Some(&exc)).unwrap();
     // Its largest single-coil response.
     let n_coils = model.coils.len();
