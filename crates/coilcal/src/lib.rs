@@ -22,6 +22,8 @@
 //! ## Modules, one per method
 //!
 //! - [`vsh`]: regular solid harmonics and VSH basis fields and Jacobians, exact at the origin and on the axis.
+//! - [`field`]: the one interface of coil models (field and Jacobian of coil c at r), Biot–Savart sources.
+//! - [`geometry`]: geometric coil models (loops, polylines, dipoles) and their refinement from a mapping.
 //! - [`model`]: least-squares VSH models of coil fields from a reference-magnetometer mapping (Eq. 4).
 //! - [`currents`]: coil currents that make homogeneous and gradient fields (Eq. 7).
 //! - [`design`]: predicted accuracy (Cramér–Rao) of a coil set before measuring, and mapping design.
@@ -29,7 +31,7 @@
 //! - [`align`]: Umeyama rigid and similarity alignment of estimated to known geometry.
 //! - [`dipole`]: magnetic-dipole localization (phantom validation).
 //! - [`compare`]: position, orientation and gain errors against a reference, after alignment.
-//! - [`sim`]: Biot–Savart sources and simulated labs for synthetic experiments.
+//! - [`sim`]: simulated labs for synthetic experiments.
 //! - [`lockin`]: response amplitudes from raw recordings by least-squares lock-in detection.
 //! - [`io`]: the file formats of `FORMATS.md`.
 
@@ -40,6 +42,8 @@ pub mod currents;
 pub mod design;
 pub mod dipole;
 pub mod error;
+pub mod field;
+pub mod geometry;
 pub mod io;
 pub mod lockin;
 pub mod model;

@@ -4,14 +4,19 @@
 //! A group of channels c = 1..C shares the position r; channel c has the vector gain **g**_c. The
 //! weighted residuals are
 //!
-//! ρ_ce = w_ce (y_ce − **g**_c · B_e(r)),   B_e(r) = Σ_k β_ek w_k(r − o),
+//! ρ_ce = w_ce (y_ce − **g**_c · B_e(r)),   B_e(r) = Σ_k t_ek f_k(r),
+//!
+//! with t_e the excitation's terms in the model's linear representation ([`crate::field`]): for a VSH
+//! model its coefficients β_e and f_k = w_k(· − o) the basis, for a geometric model its currents and
+//! f_k the coils' Biot–Savart fields.
 //!
 //! with w_ce = 1/σ_ce when standard errors are known and otherwise 1/RMS of the channel's responses of
 //! the same kind (single coils in V/A, designed excitations in V), so that a relative noise common to
 //! all responses gives weighted residuals of one variance. The derivatives are ∂ρ_ce/∂**g**_c =
 //! −w_ce B_e(r) and ∂ρ_ce/∂r = −w_ce J_e(r)ᵀ **g**_c, where J_e = ∇B_e is symmetric (it is the Hessian of
-//! the scalar potential). The solver works in scaled parameters, r = o + R·p_r and **g**_c = s_c·p_c (R
-//! the model's reference radius, s_c the size of the start gain), so that every parameter is O(1).
+//! the scalar potential). The solver works in scaled parameters, r = o + R·p_r and **g**_c = s_c·p_c (o, R
+//! the model's centre and scale, [`CoilField::centre`] and [`CoilField::scale`]: a VSH model's origin
+//! and reference radius; s_c the size of the start gain), so that every parameter is O(1).
 //!
 //! ## Uncertainty ([`GroupProblem::uncertainty`])
 //!
@@ -19,7 +24,8 @@
 //! parameters is the sandwich Σ = k · A Ω Aᵀ, Ω the covariance of ρ:
 //!
 //! - noise: I for known σ; σ̂² I with σ̂² = Σρ²/(n − p) otherwise (residual-scaled);
-//! - model error (when the model has [`ModelError`]): Ω_m = L Lᵀ with
+//! - model error (when the model has [`ModelError`]: a VSH model fitted by this version; a geometric
+//!   model has none, and its uncertainty is the noise term with the inflation k below): Ω_m = L Lᵀ with
 //!   L[(c, e), (k, j)] = w_ce u_ek (Vᵀ **g**_c)_j, u_e = Uᵀ i_e (C = U Uᵀ, i_e the excitation's coil
 //!   currents) and Γ = V Vᵀ the spatial factor τ I₃ + W G Wᵀ at r, so that
 //!   Cov(δy_ae, δy_be') = (i_eᵀ C i_e') **g**_aᵀ Γ **g**_b;
@@ -33,9 +39,13 @@ use levenberg_marquardt::{LeastSquaresProblem, LevenbergMarquardt, TerminationRe
 use nalgebra::storage::Owned;
 use nalgebra::{DMatrix, DVector, Dyn};
 
+use crate::field::CoilField;
 use crate::model::ModelError;
-use crate::vsh::{Basis, HESSIAN_PAIRS};
+use crate::vsh::HESSIAN_PAIRS;
 use crate::{Mat3, Vec3};
+
+/// Relative singular value below which a direction of the fit's Jacobian counts as lost.
+pub const RANK_TOL: f64 = 1e-9;
 
 /// One observation: channel (within the group), excitation (within the group's table), response, weight.
 #[derive(Clone, Copy, Debug)]
@@ -52,12 +62,12 @@ pub struct Observation {
 
 /// A group's fitting problem.
 pub struct GroupProblem<'a> {
-    basis: &'a Basis,
+    model: &'a dyn CoilField,
     origin: Vec3,
     radius: f64,
-    /// Excitation coefficient table, `excitations × basis.len()`.
+    /// Excitation table: per row the excitation's terms, `excitations × model.terms()`.
     table: DMatrix<f64>,
-    /// Per basis function: its field (3) and the upper triangle of its Jacobian (6) at r.
+    /// Per term: its field (3) and the upper triangle of its Jacobian (6) at r.
     block: DMatrix<f64>,
     /// `table · block`: per excitation, B_e and the upper triangle of J_e.
     product: DMatrix<f64>,
@@ -71,18 +81,19 @@ pub struct GroupProblem<'a> {
 }
 
 impl<'a> GroupProblem<'a> {
-    /// A problem from its start position and start gains.
+    /// A problem from its start position and start gains; `table` holds the terms of each row's
+    /// excitation ([`CoilField::terms_for`]), row after row.
     pub fn new(
-        basis: &'a Basis,
-        origin: Vec3,
-        radius: f64,
+        model: &'a dyn CoilField,
         table: &'a [f64],
         observations: &'a [Observation],
         position: Vec3,
         gains: &[Vec3],
     ) -> Self {
-        let n_exc = table.len() / basis.len();
-        let table = DMatrix::from_row_slice(n_exc, basis.len(), table);
+        let (origin, radius) = (model.centre(), model.scale());
+        let k = model.terms();
+        let n_exc = table.len() / k;
+        let table = DMatrix::from_row_slice(n_exc, k, table);
         let gain_scale: Vec<f64> = gains
             .iter()
             .map(|g| g.norm().max(f64::MIN_POSITIVE))
@@ -95,19 +106,19 @@ impl<'a> GroupProblem<'a> {
                 .copy_from(&(g / gain_scale[c]));
         }
         let mut problem = GroupProblem {
-            basis,
+            model,
             origin,
             radius,
             table,
-            block: DMatrix::zeros(basis.len(), 9),
+            block: DMatrix::zeros(k, 9),
             product: DMatrix::zeros(n_exc, 9),
             observations,
             gain_scale,
             p: p.clone(),
             fields: vec![Vec3::zeros(); n_exc],
             jacobians: vec![Mat3::zeros(); n_exc],
-            w: vec![Vec3::zeros(); basis.len()],
-            j: vec![Mat3::zeros(); basis.len()],
+            w: vec![Vec3::zeros(); k],
+            j: vec![Mat3::zeros(); k],
         };
         problem.set_params(&p);
         problem
@@ -126,6 +137,21 @@ impl<'a> GroupProblem<'a> {
     /// Model prediction for observation `o` at the current parameters.
     pub fn predict(&self, o: &Observation) -> f64 {
         self.gain(o.channel).dot(&self.fields[o.excitation])
+    }
+
+    /// The rank of the fit's Jacobian at the current parameters (singular values above
+    /// [`RANK_TOL`] times the largest, in scaled parameters) and the number of parameters.
+    pub fn rank(&self) -> (usize, usize) {
+        let p = self.p.len();
+        let Some(jac) = self.jacobian().filter(|j| j.iter().all(|v| v.is_finite())) else {
+            return (0, p);
+        };
+        let sv = jac.singular_values();
+        let top = sv.max();
+        if !(top > 0.0) {
+            return (0, p);
+        }
+        (sv.iter().filter(|s| **s > RANK_TOL * top).count(), p)
     }
 
     /// Factors turning scaled parameters into physical ones.
@@ -305,9 +331,9 @@ impl LeastSquaresProblem<f64, Dyn, Dyn> for GroupProblem<'_> {
 
     fn set_params(&mut self, p: &DVector<f64>) {
         self.p.copy_from(p);
-        let rel = self.p.fixed_rows::<3>(0) * self.radius;
-        self.basis
-            .fields_and_jacobians(&rel, &mut self.w, &mut self.j);
+        let r = self.position();
+        self.model
+            .term_fields_and_jacobians(&r, &mut self.w, &mut self.j);
         for (k, (w, j)) in self.w.iter().zip(&self.j).enumerate() {
             for a in 0..3 {
                 self.block[(k, a)] = w[a];
@@ -316,7 +342,7 @@ impl LeastSquaresProblem<f64, Dyn, Dyn> for GroupProblem<'_> {
                 self.block[(k, 3 + n)] = j[(a, b)];
             }
         }
-        // One matrix product for every excitation at once: B_e = Σ_k β_ek w_k, J_e = Σ_k β_ek J_k.
+        // One matrix product for every excitation at once: B_e = Σ_k t_ek f_k, J_e = Σ_k t_ek J_k.
         self.product.gemm(1.0, &self.table, &self.block, 0.0);
         for e in 0..self.fields.len() {
             let row = self.product.row(e);

@@ -5,7 +5,7 @@ use std::collections::{HashMap, HashSet};
 
 use super::{Channel, Excitation, Nominal, Response};
 use crate::io::{ChannelInfo, Excitations, Responses};
-use crate::model::Model;
+use crate::field::CoilField;
 use crate::Error;
 
 /// The calibration's inputs and the warnings met while assembling them.
@@ -22,7 +22,7 @@ pub struct Assembled {
 /// Builds the inputs. Each coil of the model is an implicit excitation (1 A in it, responses in V/A);
 /// `excitations` adds named current patterns; `channels` adds sensors, nominal geometry and exclusions.
 pub fn assemble(
-    model: &Model,
+    model: &dyn CoilField,
     responses: &Responses,
     excitations: Option<&Excitations>,
     channels: Option<&[ChannelInfo]>,
@@ -36,7 +36,7 @@ pub fn assemble(
         let mut coil_index = Vec::new();
         let mut unknown = Vec::new();
         for name in &exc.coils {
-            match model.coils.iter().position(|c| c == name) {
+            match model.coils().iter().position(|c| c == name) {
                 Some(i) => coil_index.push(i),
                 None => unknown.push(name.clone()),
             }
@@ -45,11 +45,11 @@ pub fn assemble(
             return Err(Error::Inconsistent(format!(
                 "excitations name coils the model does not have: {}; the model's coils are {}",
                 unknown.join(", "),
-                model.coils.join(", ")
+                model.coils().join(", ")
             )));
         }
         let absent: Vec<&String> = model
-            .coils
+            .coils()
             .iter()
             .filter(|c| !exc.coils.contains(c))
             .collect();
@@ -69,7 +69,7 @@ pub fn assemble(
                     "excitation `{name}` has the name of a coil; coil names are reserved for single-coil responses (V/A)"
                 )));
             }
-            let mut currents = vec![0.0; model.coils.len()];
+            let mut currents = vec![0.0; model.coils().len()];
             for (j, &ci) in coil_index.iter().enumerate() {
                 currents[ci] = exc.currents[e][j];
             }

@@ -8,7 +8,10 @@
 //!    homogeneous fields and enough gradients? If not, the group is `unidentifiable`, with the missing
 //!    components named;
 //! 2. the start: the closed-form first-order estimate (Eqs. 5–6, [`first_order`]), or else the nominal
-//!    geometry (with the gain fitted linearly), or else the group cannot start (`no-start`);
+//!    geometry (with the gain fitted linearly), or else, for a model without the homogeneous and
+//!    gradient parts that Eqs. 5–6 need (a geometric model, [`crate::field`]), a coarse search over the
+//!    model's region ([`search`]), or else the group cannot start (`no-start`). Without Eqs. 5–6 the
+//!    identifiability is that of the fit's Jacobian at the start (its rank);
 //! 3. unless only the first order is wanted, Levenberg–Marquardt on Eq. 2 with the full models over every
 //!    excitation the channels have ([`fit`]), and the covariance of the result.
 //!
@@ -19,6 +22,7 @@ pub mod first_order;
 pub mod fit;
 mod inputs;
 pub mod robust;
+pub mod search;
 
 pub use first_order::FirstOrderParams;
 pub use fit::LmParams;
@@ -27,17 +31,21 @@ pub use robust::{calibrate_robust, Calibration, RobustParams};
 
 use rayon::prelude::*;
 
-use crate::model::{Model, ModelError};
+use crate::field::CoilField;
+use crate::model::ModelError;
 use crate::Vec3;
 use first_order::LowOrder;
 use fit::{GroupProblem, Observation};
+use levenberg_marquardt::LeastSquaresProblem;
 
-/// One excitation: a name and the coefficients of its field (Σ_c i_c β_c).
+/// One excitation: a name and the terms of its field (Σ_c i_c t_c, [`crate::field`]).
 #[derive(Clone, Debug)]
 pub struct Excitation {
     /// Name, as in the responses.
     pub name: String,
-    /// Field coefficients (T per unit response scale: per ampere for single coils).
+    /// The terms of its field in the model's linear representation ([`CoilField::terms_for`]): the
+    /// VSH coefficients Σ_c i_c β_c for a VSH model, the currents for a geometric model (per unit
+    /// response scale: per ampere for single coils).
     pub beta: Vec<f64>,
     /// The current in each coil of the model (A; 1 in its coil for a single coil): what carries the
     /// coils' model errors into this excitation's.
@@ -46,10 +54,10 @@ pub struct Excitation {
 
 impl Excitation {
     /// The excitation made by `currents` (A, one per coil of `model`).
-    pub fn from_currents(model: &Model, name: &str, currents: &[f64]) -> Self {
+    pub fn from_currents(model: &dyn CoilField, name: &str, currents: &[f64]) -> Self {
         Excitation {
             name: name.to_string(),
-            beta: model.coefficients_for(currents).iter().copied().collect(),
+            beta: model.terms_for(currents),
             currents: currents.to_vec(),
         }
     }
@@ -70,17 +78,15 @@ impl Excitation {
     }
 
     /// One excitation per coil of `model`, named by the coil: 1 A in it (responses in V/A).
-    pub fn single_coils(model: &Model) -> Vec<Self> {
+    pub fn single_coils(model: &dyn CoilField) -> Vec<Self> {
+        let n = model.coils().len();
         model
-            .coils
+            .coils()
             .iter()
             .enumerate()
-            .map(|(c, name)| Excitation {
-                name: name.clone(),
-                beta: model.coefficients.column(c).iter().copied().collect(),
-                currents: (0..model.coils.len())
-                    .map(|j| if j == c { 1.0 } else { 0.0 })
-                    .collect(),
+            .map(|(c, name)| {
+                let currents: Vec<f64> = (0..n).map(|j| if j == c { 1.0 } else { 0.0 }).collect();
+                Excitation::from_currents(model, name, &currents)
             })
             .collect()
     }
@@ -156,6 +162,9 @@ pub struct CalibrateParams {
     /// The same for the first-order estimate alone (Eqs. 5–6 neglect the fields' curvature, so its
     /// residual with the full models is larger: 0.02–0.3 on simulated labs).
     pub max_rel_residual_first_order: f64,
+    /// The coarse search ([`search`]): grid spacing as a fraction of the model's scale, and how
+    /// many of the best grid points the fit starts from.
+    pub search: search::SearchParams,
 }
 
 impl Default for CalibrateParams {
@@ -170,6 +179,7 @@ impl Default for CalibrateParams {
             max_misfit: 100.0,
             max_rel_residual: 0.2,
             max_rel_residual_first_order: 0.5,
+            search: search::SearchParams::default(),
         }
     }
 }
@@ -222,6 +232,8 @@ pub enum Start {
     VirtualFirstOrder,
     /// The nominal geometry.
     Nominal,
+    /// The best points of a coarse search over the model's region ([`search`]).
+    Search,
     /// No start.
     None,
 }
@@ -288,7 +300,7 @@ impl ChannelResult {
 
 /// Calibrates every channel; the result has one entry per channel, in input order.
 pub fn calibrate(
-    model: &Model,
+    model: &dyn CoilField,
     excitations: &[Excitation],
     channels: &[Channel],
     params: &CalibrateParams,
@@ -308,9 +320,14 @@ pub fn calibrate(
         });
         groups[g].push(i);
     }
-    let low = LowOrder::new(model.reference_radius);
+    // Eqs. 5-6 and the model error need a VSH model.
+    let low = model.vsh().map(|m| LowOrder::new(m.reference_radius));
+    // The search grid, once for all groups, where some group may need it.
+    let grid = (model.vsh().is_none() && channels.iter().any(|c| c.nominal.is_none()))
+        .then(|| search::Grid::new(model, &params.search));
     // Each excitation's share of the coils' model errors, u_e = Uᵀ i_e, once for all groups.
-    let error_terms: Option<(&ModelError, Vec<Vec<f64>>)> = model.error.as_ref().map(|err| {
+    let model_error = model.vsh().and_then(|m| m.error.as_ref());
+    let error_terms: Option<(&ModelError, Vec<Vec<f64>>)> = model_error.map(|err| {
         let factor = fit::ModelErrorFactor::new(err);
         let u = excitations
             .iter()
@@ -323,7 +340,15 @@ pub fn calibrate(
         .par_iter()
         .map(|members| {
             let chans: Vec<&Channel> = members.iter().map(|&i| &channels[i]).collect();
-            let out = calibrate_group(model, &low, excitations, error_terms, &chans, params);
+            let out = calibrate_group(
+                model,
+                low.as_ref(),
+                grid.as_ref(),
+                excitations,
+                error_terms,
+                &chans,
+                params,
+            );
             members.iter().copied().zip(out).collect()
         })
         .collect();
@@ -333,9 +358,11 @@ pub fn calibrate(
 }
 
 /// Calibrates one group of channels sharing a position.
+#[allow(clippy::too_many_arguments)]
 fn calibrate_group(
-    model: &Model,
-    low: &LowOrder,
+    model: &dyn CoilField,
+    low: Option<&LowOrder>,
+    grid: Option<&search::Grid>,
     excitations: &[Excitation],
     error_terms: Option<(&ModelError, &[Vec<f64>])>,
     channels: &[&Channel],
@@ -368,8 +395,9 @@ fn calibrate_group(
         }
     };
 
-    // 1. Identifiability, per channel over its own excitations.
-    for &i in &active {
+    // 1. Identifiability, per channel over its own excitations (Eqs. 5-6; without them, at the start).
+    for &i in active.iter().filter(|_| low.is_some()) {
+        let low = low.expect("filtered");
         let betas: Vec<&[f64]> = channels[i]
             .responses
             .iter()
@@ -399,11 +427,16 @@ fn calibrate_group(
         })
         .collect();
     let all_nominal = active.iter().all(|&i| channels[i].nominal.is_some());
-    let first = if params.prefer_nominal && all_nominal {
-        None
-    } else {
-        first_order::estimate(low, &model.origin, &params.first_order, &readings)
+    let first = match low {
+        Some(low) if !(params.prefer_nominal && all_nominal) => {
+            first_order::estimate(low, &model.centre(), &params.first_order, &readings)
+        }
+        _ => None,
     };
+    let active_channels: Vec<&Channel> = active.iter().map(|&i| channels[i]).collect();
+    let data = GroupData::new(excitations, &active_channels);
+    // Further starts for the fit to try (a coarse search gives several).
+    let mut more_starts: Vec<(Vec3, Vec<Vec3>)> = Vec::new();
     let (position, gains, start) = match first {
         Some(f) => {
             let start = if f.virtual_excitations {
@@ -426,6 +459,28 @@ fn calibrate_group(
                         .collect();
                     (position, gains, Start::Nominal)
                 }
+                None if grid.is_some() => {
+                    let mut starts = search::starts(
+                        grid.expect("checked"),
+                        &data,
+                        active.len(),
+                        params.search.starts,
+                    );
+                    if starts.is_empty() {
+                        fail_all(
+                            &mut results,
+                            Status::NoStart,
+                            "the coarse search over the model's region found no point where the responses can be fitted",
+                        );
+                        return results
+                            .into_iter()
+                            .map(|r| r.expect("every channel has a status"))
+                            .collect();
+                    }
+                    let (position, gains) = starts.remove(0);
+                    more_starts = starts;
+                    (position, gains, Start::Search)
+                }
                 None => {
                     fail_all(
                         &mut results,
@@ -443,16 +498,38 @@ fn calibrate_group(
         }
     };
 
+    // Without Eqs. 5-6, identifiability is the rank of the fit's Jacobian at the start.
+    if low.is_none() {
+        let (rank, p) = data.problem(model, position, &gains).rank();
+        if rank < p {
+            let msg = format!(
+                "the excitations cannot determine every parameter with this {}: the fit's Jacobian at the start                  has rank {rank} of {p}; record more coils, or coils whose fields differ more at the sensor",
+                model.kind().as_str()
+            );
+            fail_all(&mut results, Status::Unidentifiable, &msg);
+            return results
+                .into_iter()
+                .map(|r| r.expect("every channel has a status"))
+                .collect();
+        }
+    }
+
     // 3. The fit (or just evaluate the start).
-    let active_channels: Vec<&Channel> = active.iter().map(|&i| channels[i]).collect();
-    let data = GroupData::new(excitations, &active_channels);
     let known_noise = data.known_noise;
     let observations = &data.observations;
     let problem = data.problem(model, position, &gains);
     let (problem, converged, unc) = match params.stage {
         Stage::FirstOrder => (problem, true, None),
         Stage::Full => {
-            let (p, converged, _) = fit::minimize(problem, &params.lm);
+            let (mut p, mut converged, _) = fit::minimize(problem, &params.lm);
+            // Of several starts, the fit that ends lowest.
+            let cost = |p: &GroupProblem| p.residuals().map_or(f64::INFINITY, |r| r.norm_squared());
+            for (position, gains) in &more_starts {
+                let (q, c, _) = fit::minimize(data.problem(model, *position, gains), &params.lm);
+                if c && cost(&q) < cost(&p) {
+                    (p, converged) = (q, c);
+                }
+            }
             // The table's rows in order, with their excitations' shares of the model error.
             let u_rows: Option<Vec<&[f64]>> = error_terms.map(|(_, u)| {
                 data.row_excitation
@@ -469,7 +546,7 @@ fn calibrate_group(
     };
     let cov = unc.as_ref().map(|u| &u.covariance);
     let position = problem.position();
-    let outside = (position - model.origin).norm() > params.max_radius * model.reference_radius;
+    let outside = (position - model.centre()).norm() > params.max_radius * model.scale();
     for (c, &i) in active.iter().enumerate() {
         let g = problem.gain(c);
         let (mut num, mut den) = (0.0, 0.0);
@@ -504,12 +581,20 @@ fn calibrate_group(
         } else if outside {
             (
                 Status::OutsideModel,
-                Some(format!(
-                    "fitted position is {:.1} mm from the model origin, beyond {:.2} x the mapped radius ({:.1} mm): the coil models do not hold there",
-                    (position - model.origin).norm() * 1e3,
-                    params.max_radius,
-                    model.reference_radius * 1e3
-                )),
+                Some(match model.kind() {
+                    crate::field::ModelKind::Vsh => format!(
+                        "fitted position is {:.1} mm from the model origin, beyond {:.2} x the mapped radius ({:.1} mm): the coil models do not hold there",
+                        (position - model.centre()).norm() * 1e3,
+                        params.max_radius,
+                        model.scale() * 1e3
+                    ),
+                    crate::field::ModelKind::Geometry => format!(
+                        "fitted position is {:.1} mm from the centre of the geometric model's region, beyond {:.2} x its radius ({:.1} mm): not where the sensors are meant to be",
+                        (position - model.centre()).norm() * 1e3,
+                        params.max_radius,
+                        model.scale() * 1e3
+                    ),
+                }),
             )
         } else if rel_residual > max_rel || rel_residual.is_nan() {
             (
@@ -591,7 +676,7 @@ fn channel_fault(usable: &[&Response]) -> Option<String> {
 
 /// The gain vector along the nominal axis that best fits the responses at the nominal position.
 fn nominal_gain(
-    model: &Model,
+    model: &dyn CoilField,
     excitations: &[Excitation],
     channel: &Channel,
     nominal: &Nominal,
@@ -599,7 +684,7 @@ fn nominal_gain(
     let (mut num, mut den) = (0.0, 0.0);
     for r in channel.responses.iter().filter(|r| r.value.is_finite()) {
         let b = model
-            .field(&excitations[r.excitation].beta, &nominal.position)
+            .excitation_field(&excitations[r.excitation].beta, &nominal.position)
             .dot(&nominal.axis);
         num += b * r.value;
         den += b * b;
@@ -613,7 +698,7 @@ fn nominal_gain(
 /// 1/σ of known standard errors. Shared by [`calibrate_group`] and the linearized leave-one-out of
 /// [`robust`], which needs the fit's Jacobian and residuals at its estimate.
 pub(crate) struct GroupData {
-    /// Coefficient rows of the group's excitations, `row_excitation.len() × basis.len()`.
+    /// Term rows of the group's excitations, `row_excitation.len() × model.terms()`.
     pub table: Vec<f64>,
     /// The weighted observations.
     pub observations: Vec<Observation>,
@@ -684,14 +769,12 @@ impl GroupData {
     /// The group's problem at the estimate `position` (m), `gains` (V/T, one per channel).
     pub fn problem<'a>(
         &'a self,
-        model: &'a Model,
+        model: &'a dyn CoilField,
         position: Vec3,
         gains: &[Vec3],
     ) -> GroupProblem<'a> {
         GroupProblem::new(
-            model.basis(),
-            model.origin,
-            model.reference_radius,
+            model,
             &self.table,
             &self.observations,
             position,

@@ -70,7 +70,7 @@ use levenberg_marquardt::LeastSquaresProblem;
 use nalgebra::{DMatrix, DVector};
 
 use super::{calibrate, CalibrateParams, Channel, ChannelResult, Excitation, GroupData, Status};
-use crate::model::Model;
+use crate::field::CoilField;
 
 /// Options of [`calibrate_robust`].
 #[derive(Clone, Debug)]
@@ -203,7 +203,7 @@ fn fitted(r: &ChannelResult) -> bool {
 /// (F_e, R_e) of excitation `e` by re-fitting `sampled` without it (NaN where no sampled channel has
 /// it or none calibrates without it).
 pub fn refit_score(
-    model: &Model,
+    model: &dyn CoilField,
     excitations: &[Excitation],
     sampled: &[Channel],
     params: &CalibrateParams,
@@ -235,7 +235,7 @@ pub fn refit_score(
             .iter()
             .filter(|x| x.excitation == e && x.value.is_finite())
         {
-            let b = model.field(&excitations[e].beta, &r.position);
+            let b = model.excitation_field(&excitations[e].beta, &r.position);
             err.push((x.value - r.gain_vector.dot(&b)).abs());
             size.push(x.value.abs());
         }
@@ -255,7 +255,7 @@ struct ChannelSums {
 /// The linearized (F_e, R_e) of every excitation from one fit of `sampled` (see the module doc;
 /// NaN where no fitted sampled channel has e).
 pub fn excitation_scores(
-    model: &Model,
+    model: &dyn CoilField,
     excitations: &[Excitation],
     sampled: &[Channel],
     params: &CalibrateParams,
@@ -457,7 +457,7 @@ pub fn consistency(
 /// The best candidate for exclusion among `current`'s excitations and its real (F_e, R_e): the
 /// [`RobustParams::confirm`] best by the linear F_e, re-fitted.
 fn best_candidate(
-    model: &Model,
+    model: &dyn CoilField,
     excitations: &[Excitation],
     current: &[Channel],
     params: &CalibrateParams,
@@ -486,7 +486,7 @@ fn best_candidate(
 /// [`calibrate`], then the exclusion of inconsistent and broken excitations described in the module
 /// doc.
 pub fn calibrate_robust(
-    model: &Model,
+    model: &dyn CoilField,
     excitations: &[Excitation],
     channels: &[Channel],
     params: &CalibrateParams,
@@ -580,7 +580,7 @@ pub fn calibrate_robust(
 /// angle or gain) depends on it and is `poor-fit`; the channels `e` does not move stay `ok`.
 #[allow(clippy::too_many_arguments)]
 fn mark_dependent(
-    model: &Model,
+    model: &dyn CoilField,
     excitations: &[Excitation],
     current: &[Channel],
     params: &CalibrateParams,

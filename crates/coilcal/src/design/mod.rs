@@ -59,6 +59,7 @@ use rayon::prelude::*;
 use crate::calibrate::first_order::{self, LowOrder};
 use crate::calibrate::fit::{GroupProblem, Observation};
 use crate::calibrate::Excitation;
+use crate::field::CoilField;
 use crate::model::Model;
 use crate::vsh;
 use crate::{Error, Vec3};
@@ -133,13 +134,12 @@ pub struct GroupBound {
     pub condition: f64,
 }
 
-/// Relative singular value below which a direction of J counts as lost.
-const RANK_TOL: f64 = 1e-9;
+use crate::calibrate::fit::RANK_TOL;
 
 /// The Cramér–Rao bound of a group of channels sharing one position, every response with field noise
 /// `noise` (T). The group's position is the mean of its channels' (as `calibrate`'s nominal start).
 pub fn group_bound(
-    model: &Model,
+    model: &dyn CoilField,
     excitations: &[Excitation],
     group: &[&DesignChannel],
     noise: f64,
@@ -164,9 +164,7 @@ pub fn group_bound(
         })
         .collect();
     let problem = GroupProblem::new(
-        model.basis(),
-        model.origin,
-        model.reference_radius,
+        model,
         &table,
         &observations,
         position,
@@ -194,7 +192,7 @@ pub fn group_bound(
     }
     // F⁻¹ = V S⁻² Vᵀ in scaled parameters, then to physical units.
     let v = svd.v_t.as_ref().expect("v requested").transpose();
-    let mut units = vec![model.reference_radius; 3];
+    let mut units = vec![model.scale(); 3];
     for g in &gains {
         units.extend([g.norm(); 3]);
     }
@@ -228,7 +226,7 @@ fn groups(channels: &[DesignChannel]) -> Vec<Vec<usize>> {
 
 /// Checks the inputs of [`predict`].
 fn check(
-    model: &Model,
+    model: &dyn CoilField,
     excitations: &[Excitation],
     channels: &[DesignChannel],
     noise: f64,
@@ -245,13 +243,13 @@ fn check(
     }
     if let Some(e) = excitations
         .iter()
-        .find(|e| e.beta.len() != model.basis().len())
+        .find(|e| e.beta.len() != model.terms())
     {
         return Err(Error::Inconsistent(format!(
-            "excitation `{}` has {} coefficients, the model {}",
+            "excitation `{}` has {} terms, the model {}",
             e.name,
             e.beta.len(),
-            model.basis().len()
+            model.terms()
         )));
     }
     if let Some(bad) = channels.iter().find(|c| {
@@ -271,22 +269,25 @@ fn check(
 /// The predicted accuracy of every channel (in input order), with white field noise `noise` (T) on
 /// every response to `excitations` (coefficients at the drive used; see [`peak_drives`]).
 pub fn predict(
-    model: &Model,
+    model: &dyn CoilField,
     excitations: &[Excitation],
     channels: &[DesignChannel],
     noise: f64,
 ) -> Result<Vec<Prediction>, Error> {
     check(model, excitations, channels, noise)?;
-    let low = LowOrder::new(model.reference_radius);
+    // The first-order identifiability check needs a VSH model; otherwise the rank alone decides.
+    let low = model.vsh().map(|m| LowOrder::new(m.reference_radius));
     let betas: Vec<&[f64]> = excitations.iter().map(|e| e.beta.as_slice()).collect();
     let per_group: Vec<Vec<(usize, Prediction)>> = groups(channels)
         .par_iter()
         .map(|members| {
             let group: Vec<&DesignChannel> = members.iter().map(|&i| &channels[i]).collect();
             let bound = group_bound(model, excitations, &group, noise);
-            let message = group
-                .iter()
-                .find_map(|c| first_order::identifiability(&low, &betas, Some(c.axis)).err());
+            let message = low.as_ref().and_then(|low| {
+                group
+                    .iter()
+                    .find_map(|c| first_order::identifiability(low, &betas, Some(c.axis)).err())
+            });
             let singular = bound.covariance.is_none();
             let message = message.or_else(|| {
                 singular.then(|| {

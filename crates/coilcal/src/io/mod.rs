@@ -18,6 +18,7 @@
 
 mod atomic;
 mod dipoles;
+mod geometry_json;
 mod model_json;
 pub mod raw;
 mod tables;
@@ -31,6 +32,10 @@ pub use atomic::{
     file_id, live_temporaries, remove_temporaries, same_file, write_atomic, FileId, Outputs,
 };
 pub use dipoles::{parse_dipoles, read_dipoles, write_dipoles, DipoleRow};
+pub use geometry_json::{
+    geometry_text, parse_geometry, read_geometry, sniff_model_kind, write_geometry, CoilFitInfo,
+    GeometryFile, GEOMETRY_FORMAT,
+};
 pub use model_json::{
     model_text, parse_model, read_model, write_model, ModelErrorInfo, ModelFile, ModelFitInfo,
     MODEL_BASIS, MODEL_FORMAT,

@@ -70,16 +70,16 @@ pub struct ModelErrorInfo {
 }
 
 /// An error at a JSON path: (path, message, hint).
-type JsonErr = (String, String, Option<String>);
+pub(super) type JsonErr = (String, String, Option<String>);
 
-fn err(at: impl Into<String>, msg: impl Into<String>) -> JsonErr {
+pub(super) fn err(at: impl Into<String>, msg: impl Into<String>) -> JsonErr {
     (at.into(), msg.into(), None)
 }
 
 /// A JSON value that keeps each number's text, so that it can be parsed exactly: `serde_json` (without its
 /// `float_roundtrip` feature) may be off by one ulp, and model files must read back bit for bit.
 #[derive(Debug, Clone, PartialEq)]
-enum J {
+pub(super) enum J {
     Null,
     Bool(bool),
     Num(String),
@@ -90,9 +90,9 @@ enum J {
 
 /// A parser for JSON text that `serde_json` has already accepted (so nesting depth is bounded by its
 /// recursion limit); returns `None` on anything unexpected rather than panicking.
-struct Parser<'a> {
-    text: &'a str,
-    i: usize,
+pub(super) struct Parser<'a> {
+    pub(super) text: &'a str,
+    pub(super) i: usize,
 }
 
 impl Parser<'_> {
@@ -131,7 +131,7 @@ impl Parser<'_> {
         serde_json::from_str(self.text.get(start..self.i)?).ok()
     }
 
-    fn value(&mut self) -> Option<J> {
+    pub(super) fn value(&mut self) -> Option<J> {
         self.ws();
         match self.peek()? {
             b'{' => {
@@ -200,7 +200,7 @@ impl Parser<'_> {
     }
 }
 
-fn kind(v: &J) -> String {
+pub(super) fn kind(v: &J) -> String {
     match v {
         J::Null => "null".into(),
         J::Bool(b) => format!("`{b}`"),
@@ -212,9 +212,9 @@ fn kind(v: &J) -> String {
     }
 }
 
-type Obj = [(String, J)];
+pub(super) type Obj = [(String, J)];
 
-fn join(parent: &str, key: &str) -> String {
+pub(super) fn join(parent: &str, key: &str) -> String {
     if parent.is_empty() {
         key.to_string()
     } else {
@@ -223,7 +223,7 @@ fn join(parent: &str, key: &str) -> String {
 }
 
 /// The member `key` of an object, if present; a key given twice is an error.
-fn find<'a>(o: &'a Obj, parent: &str, key: &str) -> Result<Option<&'a J>, JsonErr> {
+pub(super) fn find<'a>(o: &'a Obj, parent: &str, key: &str) -> Result<Option<&'a J>, JsonErr> {
     let mut it = o.iter().filter(|(k, _)| k == key);
     let first = it.next().map(|(_, v)| v);
     if it.next().is_some() {
@@ -232,18 +232,18 @@ fn find<'a>(o: &'a Obj, parent: &str, key: &str) -> Result<Option<&'a J>, JsonEr
     Ok(first)
 }
 
-fn get<'a>(o: &'a Obj, parent: &str, key: &str) -> Result<&'a J, JsonErr> {
+pub(super) fn get<'a>(o: &'a Obj, parent: &str, key: &str) -> Result<&'a J, JsonErr> {
     find(o, parent, key)?.ok_or_else(|| err(join(parent, key), format!("missing key `{key}`")))
 }
 
-fn as_str<'a>(v: &'a J, at: &str) -> Result<&'a str, JsonErr> {
+pub(super) fn as_str<'a>(v: &'a J, at: &str) -> Result<&'a str, JsonErr> {
     match v {
         J::Str(s) => Ok(s),
         _ => Err(err(at, format!("expected a string, found {}", kind(v)))),
     }
 }
 
-fn as_f64(v: &J, at: &str) -> Result<f64, JsonErr> {
+pub(super) fn as_f64(v: &J, at: &str) -> Result<f64, JsonErr> {
     match v {
         J::Num(s) => match s.parse::<f64>() {
             Ok(x) if x.is_finite() => Ok(x),
@@ -259,7 +259,7 @@ fn as_f64(v: &J, at: &str) -> Result<f64, JsonErr> {
     }
 }
 
-fn as_f64_or_null(v: &J, at: &str) -> Result<f64, JsonErr> {
+pub(super) fn as_f64_or_null(v: &J, at: &str) -> Result<f64, JsonErr> {
     if *v == J::Null {
         Ok(f64::NAN)
     } else {
@@ -267,7 +267,7 @@ fn as_f64_or_null(v: &J, at: &str) -> Result<f64, JsonErr> {
     }
 }
 
-fn as_usize(v: &J, at: &str) -> Result<usize, JsonErr> {
+pub(super) fn as_usize(v: &J, at: &str) -> Result<usize, JsonErr> {
     match v {
         J::Num(s) => s.parse::<usize>().ok(),
         _ => None,
@@ -280,14 +280,14 @@ fn as_usize(v: &J, at: &str) -> Result<usize, JsonErr> {
     })
 }
 
-fn as_array<'a>(v: &'a J, at: &str) -> Result<&'a [J], JsonErr> {
+pub(super) fn as_array<'a>(v: &'a J, at: &str) -> Result<&'a [J], JsonErr> {
     match v {
         J::Arr(a) => Ok(a),
         _ => Err(err(at, format!("expected an array, found {}", kind(v)))),
     }
 }
 
-fn as_object<'a>(v: &'a J, at: &str) -> Result<&'a Obj, JsonErr> {
+pub(super) fn as_object<'a>(v: &'a J, at: &str) -> Result<&'a Obj, JsonErr> {
     match v {
         J::Obj(o) => Ok(o),
         _ => Err(err(at, format!("expected an object, found {}", kind(v)))),
@@ -517,7 +517,7 @@ pub const MIN_SCALED_COEFFICIENT: f64 = 1e-15;
 const EDITED_HINT: &str =
     "the file may have been edited by hand; fit the model again with `coilcal fit-model`";
 
-fn with_hint(at: impl Into<String>, msg: impl Into<String>, hint: &str) -> JsonErr {
+pub(super) fn with_hint(at: impl Into<String>, msg: impl Into<String>, hint: &str) -> JsonErr {
     (at.into(), msg.into(), Some(hint.into()))
 }
 
@@ -703,7 +703,7 @@ fn validate(m: &ModelFile) -> Result<(), JsonErr> {
     Ok(())
 }
 
-fn to_file_error(path: &Path, (at, msg, hint): JsonErr) -> FileError {
+pub(super) fn to_file_error(path: &Path, (at, msg, hint): JsonErr) -> FileError {
     let mut e = FileError::new(path, msg);
     if !at.is_empty() {
         e = e.at_json(at);
@@ -722,27 +722,38 @@ pub fn read_model(path: &Path) -> Result<ModelFile, FileError> {
 
 /// Parses and validates the text of `model.json` (see [`read_model`]); `path` is only used in errors.
 pub fn parse_model(path: &Path, text: &str) -> Result<ModelFile, FileError> {
+    let v = parse_value(
+        path,
+        text,
+        "the file is empty; expected a coilcal model (JSON)",
+        "`coilcal fit-model` writes this file; it may have been interrupted",
+        "the write was probably interrupted; fit the model again",
+    )?;
+    from_value(&v).map_err(|e| to_file_error(path, e))
+}
+
+/// JSON text as a [`J`] value: an error for empty text (`empty`, `empty_hint`), for malformed JSON at
+/// serde's line and column (`truncated_hint` when it ends early).
+pub(super) fn parse_value(
+    path: &Path,
+    text: &str,
+    empty: &str,
+    empty_hint: &str,
+    truncated_hint: &str,
+) -> Result<J, FileError> {
     if text.trim().is_empty() {
-        return Err(
-            FileError::new(path, "the file is empty; expected a coilcal model (JSON)")
-                .with_hint("`coilcal fit-model` writes this file; it may have been interrupted"),
-        );
+        return Err(FileError::new(path, empty).with_hint(empty_hint));
     }
     if let Err(e) = serde_json::from_str::<serde::de::IgnoredAny>(text) {
-        return Err(super::json_syntax_error(
-            path,
-            &e,
-            "the write was probably interrupted; fit the model again",
-        ));
+        return Err(super::json_syntax_error(path, &e, truncated_hint));
     }
     let mut parser = Parser { text, i: 0 };
-    let v = parser.value().ok_or_else(|| {
+    parser.value().ok_or_else(|| {
         FileError::new(
             path,
             "could not parse the JSON (internal parser disagreement)",
         )
-    })?;
-    from_value(&v).map_err(|e| to_file_error(path, e))
+    })
 }
 
 fn json<T: Serialize + ?Sized>(x: &T) -> std::io::Result<String> {

@@ -355,11 +355,11 @@ pub fn protocol_excitations(model: &Model, peak: f64) -> Result<Vec<Excitation>,
     Ok(out)
 }
 
-/// Calibration inputs for `truth` whose responses come from the *model* itself (exact VSH fields),
+/// Calibration inputs for `truth` whose responses come from the *model* itself (its exact fields),
 /// with white field noise of `noise` T on every response (sd = gain · noise). For tests and
 /// benchmarks where the model must be exact.
 pub fn model_channels(
-    model: &Model,
+    model: &dyn crate::field::CoilField,
     excitations: &[Excitation],
     truth: &[TrueChannel],
     noise: f64,
@@ -376,7 +376,7 @@ pub fn model_channels(
                 .iter()
                 .enumerate()
                 .map(|(e, x)| {
-                    let y = t.gain * model.field(&x.beta, &t.position).dot(&t.axis);
+                    let y = t.gain * model.excitation_field(&x.beta, &t.position).dot(&t.axis);
                     let n: f64 = rng.sample(rand_distr::StandardNormal);
                     crate::calibrate::Response {
                         excitation: e,

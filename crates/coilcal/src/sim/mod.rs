@@ -1,5 +1,7 @@
-//! Simulation of the experiment: Biot–Savart sources for synthetic coil sets, phantoms and tests.
+//! Simulation of the experiment: simulated labs and phantoms for synthetic experiments. The Biot–Savart
+//! sources live in [`crate::field::biot_savart`] (real geometric coil models use them too); they are
+//! re-exported here under their old path.
 
-pub mod biot_savart;
+pub use crate::field::biot_savart;
 pub mod lab;
 pub mod paper;

@@ -1,0 +1,531 @@
+//! Geometric coil models: coils described by their conductors, fields by the exact Biot–Savart law.
+//!
+//! Coil c is a list of elements, each per ampere in the coil ([`Element`]):
+//!
+//! - a circular **loop** of `turns` filaments (centre, unit normal, radius): B = n_t · B_loop, by
+//!   elliptic integrals ([`crate::field::biot_savart::CircularLoop`]);
+//! - a **polyline** of straight segments, `turns` times, open or closed (closed form of Hanson &
+//!   Hirshman, [`crate::field::biot_savart::Polyline`]);
+//! - a point **dipole** of moment m (A·m² per A) ([`crate::field::biot_savart::Dipole`]).
+//!
+//! Its field and Jacobian are the sums over its elements ([`crate::field::CoilField`]); they hold
+//! anywhere off the wires, so a geometric model serves small coils a few centimetres from the sensors,
+//! where no VSH expansion converges.
+//!
+//! ## Pose of a coil ([`Pose`])
+//!
+//! A built coil differs from its drawing by a rigid motion and a winding error. With the coil's anchor
+//! a (the mean of its elements' centres), a pose (t, ω, s) maps every point p of the drawing to
+//! a + t + R(ω)(p − a), every direction d to R(ω) d, and every current (turns, moment) by the factor s,
+//! R(ω) = exp([ω]_×) the rotation by |ω| about ω/|ω|. The field of the posed coil is
+//!
+//! B'(r) = s R B(Rᵀ(r − a − t) + a),
+//!
+//! and its derivatives at any pose ([`Coil::pose_jacobian`]), with B, J the posed coil's field and
+//! Jacobian at r and a' = a + t:
+//!
+//! ∂B'/∂t = −J,   ∂B'/∂φ_k = e_k × B − J (e_k × (r − a')),   ∂B'/∂s = B/s,
+//!
+//! where φ is a small rotation applied after R(ω) about a'. Since δ(R v) = (J_l(ω) δω) × R v with the
+//! left Jacobian of SO(3), J_l(ω) = I + (1 − cos θ)/θ² [ω]_× + (θ − sin θ)/θ³ [ω]_×², θ = |ω|, the
+//! derivative with respect to ω is ∂B'/∂φ · J_l(ω). A coil whose elements are all loops and dipoles on
+//! one axis ([`Coil::axis`]) does not change under rotation about that axis; its pose uses the two
+//! rotations about axes perpendicular to it.
+//!
+//! The effective moment of a coil is m = Σ turns·π a² n (loops) + Σ turns·½ Σ_i v_i × v_{i+1}
+//! (closed polylines) + Σ m (dipoles) per ampere ([`Coil::moment`]).
+
+// pub mod refine;
+
+use nalgebra::Rotation3;
+
+use crate::field::biot_savart::{CircularLoop, Dipole, FieldSource, Polyline};
+use crate::field::{CoilField, ModelKind};
+use crate::{Error, Mat3, Vec3};
+
+/// One conductor of a coil, per ampere in the coil (module doc).
+#[derive(Clone, Debug, PartialEq)]
+pub enum Element {
+    /// A circular loop of `turns` filaments.
+    Loop {
+        /// Centre (m).
+        centre: Vec3,
+        /// Unit normal; the current is counter-clockwise seen from +normal.
+        normal: Vec3,
+        /// Radius (m).
+        radius: f64,
+        /// Number of turns (the current in the filament per ampere in the coil; may be fractional).
+        turns: f64,
+    },
+    /// Straight segments through `points`, `turns` times, closed back to the first point if `closed`.
+    Polyline {
+        /// Vertices (m), in the direction of the current.
+        points: Vec<Vec3>,
+        /// Whether a last segment joins the last point to the first.
+        closed: bool,
+        /// Number of turns.
+        turns: f64,
+    },
+    /// A point dipole.
+    Dipole {
+        /// Position (m).
+        position: Vec3,
+        /// Moment per ampere in the coil (A·m²/A).
+        moment: Vec3,
+    },
+}
+
+impl Element {
+    /// The element's Biot–Savart source at 1 A in the coil.
+    fn source(&self) -> Source {
+        match self {
+            Element::Loop {
+                centre,
+                normal,
+                radius,
+                turns,
+            } => Source::Loop(CircularLoop {
+                centre: *centre,
+                normal: *normal,
+                radius: *radius,
+                current: *turns,
+            }),
+            Element::Polyline {
+                points,
+                closed,
+                turns,
+            } => Source::Polyline(Polyline::new(points.clone(), *closed, *turns)),
+            Element::Dipole { position, moment } => Source::Dipole(Dipole::new(*position, *moment)),
+        }
+    }
+
+    /// The element's centre: a loop's centre, a dipole's position, a polyline's mean vertex.
+    pub fn centre(&self) -> Vec3 {
+        match self {
+            Element::Loop { centre, .. } => *centre,
+            Element::Dipole { position, .. } => *position,
+            Element::Polyline { points, .. } => crate::model::mean(points),
+        }
+    }
+
+    /// The element's magnetic moment per ampere (A·m²/A); an open polyline's is that of the closed
+    /// one.
+    pub fn moment(&self) -> Vec3 {
+        match self {
+            Element::Loop {
+                normal,
+                radius,
+                turns,
+                ..
+            } => normal * (turns * std::f64::consts::PI * radius * radius),
+            Element::Dipole { moment, .. } => *moment,
+            Element::Polyline { points, turns, .. } => {
+                let n = points.len();
+                let a: Vec3 = (0..n)
+                    .map(|i| points[i].cross(&points[(i + 1) % n]))
+                    .sum();
+                a * (0.5 * turns)
+            }
+        }
+    }
+
+    /// The element moved by `pose` about the anchor `anchor` (module doc).
+    pub fn posed(&self, pose: &Pose, anchor: &Vec3) -> Element {
+        let rot = pose.rotation();
+        let point = |p: &Vec3| anchor + pose.translation + rot * (p - anchor);
+        match self {
+            Element::Loop {
+                centre,
+                normal,
+                radius,
+                turns,
+            } => Element::Loop {
+                centre: point(centre),
+                normal: (rot * normal).normalize(),
+                radius: *radius,
+                turns: turns * pose.scale,
+            },
+            Element::Polyline {
+                points,
+                closed,
+                turns,
+            } => Element::Polyline {
+                points: points.iter().map(point).collect(),
+                closed: *closed,
+                turns: turns * pose.scale,
+            },
+            Element::Dipole { position, moment } => Element::Dipole {
+                position: point(position),
+                moment: rot * moment * pose.scale,
+            },
+        }
+    }
+}
+
+/// A Biot–Savart source of one element.
+#[derive(Clone, Debug)]
+enum Source {
+    Loop(CircularLoop),
+    Polyline(Polyline),
+    Dipole(Dipole),
+}
+
+impl Source {
+    fn field_and_jacobian(&self, r: &Vec3) -> (Vec3, Mat3) {
+        match self {
+            Source::Loop(s) => s.field_and_jacobian(r),
+            Source::Polyline(s) => s.field_and_jacobian(r),
+            Source::Dipole(s) => s.field_and_jacobian(r),
+        }
+    }
+}
+
+/// A rigid motion and winding factor of a coil (module doc).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Pose {
+    /// Translation t (m).
+    pub translation: Vec3,
+    /// Rotation vector ω (rad): the rotation by |ω| about ω/|ω|.
+    pub rotation: Vec3,
+    /// Current factor s (turns × area relative to the drawing).
+    pub scale: f64,
+}
+
+impl Default for Pose {
+    fn default() -> Self {
+        Pose {
+            translation: Vec3::zeros(),
+            rotation: Vec3::zeros(),
+            scale: 1.0,
+        }
+    }
+}
+
+impl Pose {
+    /// R(ω).
+    pub fn rotation(&self) -> Mat3 {
+        *Rotation3::new(self.rotation).matrix()
+    }
+
+    /// The rotation angle |ω| (rad).
+    pub fn angle(&self) -> f64 {
+        self.rotation.norm()
+    }
+}
+
+/// The left Jacobian of SO(3) at ω: δ(R(ω) v) = (J_l(ω) δω) × R(ω) v.
+fn left_jacobian(w: &Vec3) -> Mat3 {
+    let th = w.norm();
+    let k = w.cross_matrix();
+    if th < 1e-8 {
+        return Mat3::identity() + k * 0.5 + k * k / 6.0;
+    }
+    Mat3::identity() + k * ((1.0 - th.cos()) / (th * th)) + k * k * ((th - th.sin()) / th.powi(3))
+}
+
+/// One coil: a name and its elements, per ampere.
+#[derive(Clone, Debug)]
+pub struct Coil {
+    /// Name, as in the responses and mappings.
+    pub name: String,
+    /// Its conductors.
+    pub elements: Vec<Element>,
+    sources: Vec<Source>,
+}
+
+impl Coil {
+    /// A coil from its elements, checked: at least one element, finite numbers, unit normals (made
+    /// so), positive radii, polylines of at least two points.
+    pub fn new(name: &str, elements: Vec<Element>) -> Result<Self, Error> {
+        let bad = |what: String| Error::InvalidOption(format!("coil {name}: {what}"));
+        if elements.is_empty() {
+            return Err(bad("has no elements".into()));
+        }
+        let mut checked = Vec::with_capacity(elements.len());
+        for (i, e) in elements.into_iter().enumerate() {
+            let finite = |v: &Vec3| v.iter().all(|x| x.is_finite());
+            match e {
+                Element::Loop {
+                    centre,
+                    normal,
+                    radius,
+                    turns,
+                } => {
+                    let n = normal.norm();
+                    if !(finite(&centre) && finite(&normal) && n > 0.0) {
+                        return Err(bad(format!(
+                            "element {i}: loop centre and normal must be finite, the normal non-zero"
+                        )));
+                    }
+                    if !(radius.is_finite() && radius > 0.0 && turns.is_finite()) {
+                        return Err(bad(format!(
+                            "element {i}: loop radius {radius} must be positive, turns {turns} finite"
+                        )));
+                    }
+                    checked.push(Element::Loop {
+                        centre,
+                        normal: normal / n,
+                        radius,
+                        turns,
+                    });
+                }
+                Element::Polyline {
+                    ref points, turns, ..
+                } => {
+                    if points.len() < 2 || !points.iter().all(finite) || !turns.is_finite() {
+                        return Err(bad(format!(
+                            "element {i}: a polyline needs at least 2 finite points and finite turns"
+                        )));
+                    }
+                    checked.push(e);
+                }
+                Element::Dipole { position, moment } => {
+                    if !(finite(&position) && finite(&moment)) {
+                        return Err(bad(format!(
+                            "element {i}: dipole position and moment must be finite"
+                        )));
+                    }
+                    checked.push(e);
+                }
+            }
+        }
+        let sources = checked.iter().map(Element::source).collect();
+        Ok(Coil {
+            name: name.to_string(),
+            elements: checked,
+            sources,
+        })
+    }
+
+    /// B (T/A) and J (T/(A·m)) at `r`.
+    pub fn field_and_jacobian(&self, r: &Vec3) -> (Vec3, Mat3) {
+        self.sources
+            .iter()
+            .map(|s| s.field_and_jacobian(r))
+            .fold((Vec3::zeros(), Mat3::zeros()), |(b, j), (db, dj)| {
+                (b + db, j + dj)
+            })
+    }
+
+    /// The anchor a: the mean of the elements' centres.
+    pub fn anchor(&self) -> Vec3 {
+        let c: Vec<Vec3> = self.elements.iter().map(Element::centre).collect();
+        crate::model::mean(&c)
+    }
+
+    /// The effective moment per ampere (A·m²/A, module doc).
+    pub fn moment(&self) -> Vec3 {
+        self.elements.iter().map(Element::moment).sum()
+    }
+
+    /// The symmetry axis, if every element is a loop or dipole centred on one line along its own
+    /// (parallel) axis: the coil does not change under rotation about it.
+    pub fn axis(&self) -> Option<Vec3> {
+        let a = self.anchor();
+        let dir = |e: &Element| match e {
+            Element::Loop { normal, .. } => Some(*normal),
+            Element::Dipole { moment, .. } => (moment.norm() > 0.0).then(|| moment.normalize()),
+            Element::Polyline { .. } => None,
+        };
+        let n = dir(&self.elements[0])?;
+        let scale = self
+            .elements
+            .iter()
+            .map(|e| match e {
+                Element::Loop { radius, .. } => *radius,
+                _ => 0.0,
+            })
+            .fold(1e-6, f64::max);
+        for e in &self.elements {
+            let d = dir(e)?;
+            let off = e.centre() - a;
+            if d.cross(&n).norm() > 1e-9 || off.cross(&n).norm() > 1e-9 * scale {
+                return None;
+            }
+        }
+        Some(n)
+    }
+
+    /// The coil moved by `pose` about its anchor.
+    pub fn posed(&self, pose: &Pose) -> Coil {
+        let a = self.anchor();
+        let elements: Vec<Element> = self.elements.iter().map(|e| e.posed(pose, &a)).collect();
+        let sources = elements.iter().map(Element::source).collect();
+        Coil {
+            name: self.name.clone(),
+            elements,
+            sources,
+        }
+    }
+
+    /// At `r`, the field B' of the coil posed by `pose` (from this coil as drawn) and its derivatives
+    /// with respect to (t, ω, s): 7 columns, module doc. `posed` must be `self.posed(pose)`, and the
+    /// scale non-zero.
+    pub fn pose_jacobian(&self, posed: &Coil, pose: &Pose, r: &Vec3) -> (Vec3, [Vec3; 7]) {
+        let (b, j) = posed.field_and_jacobian(r);
+        let anchor = self.anchor() + pose.translation;
+        let mut cols = [Vec3::zeros(); 7];
+        for k in 0..3 {
+            cols[k] = -j.column(k);
+        }
+        let d = r - anchor;
+        // ∂B/∂φ as a 3 × 3 matrix, columns k = e_k × B − J (e_k × d).
+        let mut dphi = Mat3::zeros();
+        for k in 0..3 {
+            let e = Vec3::ith(k, 1.0);
+            dphi.set_column(k, &(e.cross(&b) - j * e.cross(&d)));
+        }
+        let domega = dphi * left_jacobian(&pose.rotation);
+        for k in 0..3 {
+            cols[3 + k] = domega.column(k).into_owned();
+        }
+        cols[6] = b / pose.scale;
+        (b, cols)
+    }
+}
+
+impl FieldSource for Coil {
+    fn field(&self, r: &Vec3) -> Vec3 {
+        self.field_and_jacobian(r).0
+    }
+
+    fn field_and_jacobian(&self, r: &Vec3) -> (Vec3, Mat3) {
+        Coil::field_and_jacobian(self, r)
+    }
+}
+
+/// The region a geometric model is meant for: where the sensors are (the mapped volume, or the
+/// inside of the helmet).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Region {
+    /// Centre (m).
+    pub centre: Vec3,
+    /// Radius (m).
+    pub radius: f64,
+}
+
+/// A set of coils with their conductors ([`CoilField`] by Biot–Savart).
+#[derive(Clone, Debug)]
+pub struct GeometricModel {
+    /// The coils, in model order.
+    pub coils: Vec<Coil>,
+    names: Vec<String>,
+    /// The region given in the file, if any.
+    pub region: Option<Region>,
+    default_region: Region,
+}
+
+impl GeometricModel {
+    /// A model of `coils` (distinct names, at least one) and an optional region; without one, the
+    /// region is the smallest ball about the coils' mean anchor that holds every anchor.
+    pub fn new(coils: Vec<Coil>, region: Option<Region>) -> Result<Self, Error> {
+        if coils.is_empty() {
+            return Err(Error::InvalidOption(
+                "a geometric model needs at least one coil".into(),
+            ));
+        }
+        let names: Vec<String> = coils.iter().map(|c| c.name.clone()).collect();
+        for (i, n) in names.iter().enumerate() {
+            if names[..i].contains(n) {
+                return Err(Error::InvalidOption(format!(
+                    "coil name `{n}` appears twice"
+                )));
+            }
+        }
+        if let Some(r) = &region {
+            if !(r.radius.is_finite() && r.radius > 0.0 && r.centre.iter().all(|x| x.is_finite()))
+            {
+                return Err(Error::InvalidOption(format!(
+                    "region radius {} must be finite and positive, its centre finite",
+                    r.radius
+                )));
+            }
+        }
+        let anchors: Vec<Vec3> = coils.iter().map(Coil::anchor).collect();
+        let centre = crate::model::mean(&anchors);
+        let extent = coils
+            .iter()
+            .flat_map(|c| c.elements.iter())
+            .map(|e| match e {
+                Element::Loop { centre: c, radius, .. } => (c - centre).norm() + radius,
+                Element::Polyline { points, .. } => points
+                    .iter()
+                    .map(|p| (p - centre).norm())
+                    .fold(0.0, f64::max),
+                Element::Dipole { position, .. } => (position - centre).norm(),
+            })
+            .fold(0.0, f64::max);
+        let default_region = Region {
+            centre,
+            radius: if extent > 0.0 { extent } else { 1.0 },
+        };
+        Ok(GeometricModel {
+            coils,
+            names,
+            region,
+            default_region,
+        })
+    }
+
+    /// The region in use: the given one, else the ball around the coils.
+    pub fn region(&self) -> Region {
+        self.region.unwrap_or(self.default_region)
+    }
+
+    /// The index of the coil named `name`.
+    pub fn coil_index(&self, name: &str) -> Option<usize> {
+        self.names.iter().position(|n| n == name)
+    }
+}
+
+impl CoilField for GeometricModel {
+    fn kind(&self) -> ModelKind {
+        ModelKind::Geometry
+    }
+
+    fn coils(&self) -> &[String] {
+        &self.names
+    }
+
+    fn coil_field_and_jacobian(&self, coil: usize, r: &Vec3) -> (Vec3, Mat3) {
+        self.coils[coil].field_and_jacobian(r)
+    }
+
+    fn terms(&self) -> usize {
+        self.coils.len()
+    }
+
+    fn terms_for(&self, currents: &[f64]) -> Vec<f64> {
+        currents.to_vec()
+    }
+
+    fn term_fields_and_jacobians(&self, r: &Vec3, w: &mut [Vec3], j: &mut [Mat3]) {
+        for (c, coil) in self.coils.iter().enumerate() {
+            let (b, jac) = coil.field_and_jacobian(r);
+            w[c] = b;
+            j[c] = jac;
+        }
+    }
+
+    fn centre(&self) -> Vec3 {
+        self.region().centre
+    }
+
+    fn scale(&self) -> f64 {
+        self.region().radius
+    }
+
+    fn describe(&self) -> String {
+        let n: usize = self.coils.iter().map(|c| c.elements.len()).sum();
+        let r = self.region();
+        format!(
+            "geometric model of {} coils ({n} elements, Biot-Savart), region centre ({:.1}, {:.1}, {:.1}) mm, radius {:.1} mm{}",
+            self.coils.len(),
+            r.centre.x * 1e3,
+            r.centre.y * 1e3,
+            r.centre.z * 1e3,
+            r.radius * 1e3,
+            if self.region.is_some() { "" } else { " (around the coils; no region in the file)" }
+        )
+    }
+}
