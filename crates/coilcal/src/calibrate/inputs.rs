@@ -4,8 +4,8 @@
 use std::collections::{HashMap, HashSet};
 
 use super::{Channel, Excitation, Nominal, Response};
-use crate::io::{ChannelInfo, Excitations, Responses};
 use crate::field::CoilField;
+use crate::io::{ChannelInfo, Excitations, Responses};
 use crate::Error;
 
 /// The calibration's inputs and the warnings met while assembling them.

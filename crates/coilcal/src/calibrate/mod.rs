@@ -773,12 +773,6 @@ impl GroupData {
         position: Vec3,
         gains: &[Vec3],
     ) -> GroupProblem<'a> {
-        GroupProblem::new(
-            model,
-            &self.table,
-            &self.observations,
-            position,
-            gains,
-        )
+        GroupProblem::new(model, &self.table, &self.observations, position, gains)
     }
 }

@@ -163,13 +163,7 @@ pub fn group_bound(
             })
         })
         .collect();
-    let problem = GroupProblem::new(
-        model,
-        &table,
-        &observations,
-        position,
-        &gains,
-    );
+    let problem = GroupProblem::new(model, &table, &observations, position, &gains);
     let p = 3 + 3 * group.len();
     let Some(jac) = problem.jacobian() else {
         return GroupBound {
@@ -241,10 +235,7 @@ fn check(
             "no excitations to predict with".into(),
         ));
     }
-    if let Some(e) = excitations
-        .iter()
-        .find(|e| e.beta.len() != model.terms())
-    {
+    if let Some(e) = excitations.iter().find(|e| e.beta.len() != model.terms()) {
         return Err(Error::Inconsistent(format!(
             "excitation `{}` has {} terms, the model {}",
             e.name,

@@ -123,8 +123,7 @@ impl CoilField for Model {
     }
 
     fn term_fields_and_jacobians(&self, r: &Vec3, w: &mut [Vec3], j: &mut [Mat3]) {
-        self.basis()
-            .fields_and_jacobians(&(r - self.origin), w, j);
+        self.basis().fields_and_jacobians(&(r - self.origin), w, j);
     }
 
     fn centre(&self) -> Vec3 {

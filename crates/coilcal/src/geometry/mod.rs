@@ -121,9 +121,7 @@ impl Element {
             Element::Dipole { moment, .. } => *moment,
             Element::Polyline { points, turns, .. } => {
                 let n = points.len();
-                let a: Vec3 = (0..n)
-                    .map(|i| points[i].cross(&points[(i + 1) % n]))
-                    .sum();
+                let a: Vec3 = (0..n).map(|i| points[i].cross(&points[(i + 1) % n])).sum();
                 a * (0.5 * turns)
             }
         }
@@ -433,8 +431,7 @@ impl GeometricModel {
             }
         }
         if let Some(r) = &region {
-            if !(r.radius.is_finite() && r.radius > 0.0 && r.centre.iter().all(|x| x.is_finite()))
-            {
+            if !(r.radius.is_finite() && r.radius > 0.0 && r.centre.iter().all(|x| x.is_finite())) {
                 return Err(Error::InvalidOption(format!(
                     "region radius {} must be finite and positive, its centre finite",
                     r.radius
@@ -447,7 +444,9 @@ impl GeometricModel {
             .iter()
             .flat_map(|c| c.elements.iter())
             .map(|e| match e {
-                Element::Loop { centre: c, radius, .. } => (c - centre).norm() + radius,
+                Element::Loop {
+                    centre: c, radius, ..
+                } => (c - centre).norm() + radius,
                 Element::Polyline { points, .. } => points
                     .iter()
                     .map(|p| (p - centre).norm())

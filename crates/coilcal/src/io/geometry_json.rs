@@ -71,13 +71,10 @@ pub fn sniff_model_kind(path: &Path) -> Result<crate::field::ModelKind, FileErro
         "the write was probably interrupted",
     )?;
     let format = match &v {
-        J::Obj(o) => find(o, "", "format")
-            .ok()
-            .flatten()
-            .and_then(|f| match f {
-                J::Str(s) => Some(s.clone()),
-                _ => None,
-            }),
+        J::Obj(o) => find(o, "", "format").ok().flatten().and_then(|f| match f {
+            J::Str(s) => Some(s.clone()),
+            _ => None,
+        }),
         _ => None,
     };
     match format.as_deref() {
@@ -134,7 +131,11 @@ fn element(v: &J, at: &str) -> Result<Element, JsonErr> {
     let kind = as_str(get(o, at, "type")?, &format!("{at}.type"))?;
     match kind {
         "loop" => {
-            let normal = vec3(get(o, at, "normal")?, &format!("{at}.normal"), "unit normal")?;
+            let normal = vec3(
+                get(o, at, "normal")?,
+                &format!("{at}.normal"),
+                "unit normal",
+            )?;
             if normal.norm() == 0.0 {
                 return Err(with_hint(
                     format!("{at}.normal"),
@@ -167,7 +168,10 @@ fn element(v: &J, at: &str) -> Result<Element, JsonErr> {
                 other => {
                     return Err(err(
                         format!("{at}.closed"),
-                        format!("expected true or false, found {}", super::model_json::kind(other)),
+                        format!(
+                            "expected true or false, found {}",
+                            super::model_json::kind(other)
+                        ),
                     ))
                 }
             };
@@ -179,7 +183,11 @@ fn element(v: &J, at: &str) -> Result<Element, JsonErr> {
         }
         "dipole" => Ok(Element::Dipole {
             position: vec3(get(o, at, "position")?, &format!("{at}.position"), "m")?,
-            moment: vec3(get(o, at, "moment")?, &format!("{at}.moment"), "A m^2 per A")?,
+            moment: vec3(
+                get(o, at, "moment")?,
+                &format!("{at}.moment"),
+                "A m^2 per A",
+            )?,
         }),
         other => Err(with_hint(
             format!("{at}.type"),
@@ -239,7 +247,10 @@ fn from_value(v: &J) -> Result<GeometryFile, JsonErr> {
         }
         let els = as_array(get(co, &at, "elements")?, &format!("{at}.elements"))?;
         if els.is_empty() {
-            return Err(err(format!("{at}.elements"), "a coil needs at least one element"));
+            return Err(err(
+                format!("{at}.elements"),
+                "a coil needs at least one element",
+            ));
         }
         let elements = els
             .iter()
@@ -276,7 +287,12 @@ fn json<T: serde::Serialize + ?Sized>(x: &T) -> std::io::Result<String> {
 }
 
 fn v3(v: &Vec3) -> std::io::Result<String> {
-    Ok(format!("[{}, {}, {}]", json(&v.x)?, json(&v.y)?, json(&v.z)?))
+    Ok(format!(
+        "[{}, {}, {}]",
+        json(&v.x)?,
+        json(&v.y)?,
+        json(&v.z)?
+    ))
 }
 
 fn render(w: &mut dyn Write, g: &GeometryFile) -> std::io::Result<()> {
@@ -451,11 +467,23 @@ mod tests {
     fn bad_values_are_refused_at_their_json_path() {
         let good = geometry_text(&sample());
         let cases = [
-            ("\"radius\": 0.008", "\"radius\": -0.008", "coils[0].elements[0].radius"),
+            (
+                "\"radius\": 0.008",
+                "\"radius\": -0.008",
+                "coils[0].elements[0].radius",
+            ),
             ("\"normal\": [0, 0.6", "\"normal\": [0, 0", "normal"),
-            ("\"type\": \"dipole\"", "\"type\": \"dipol\"", "coils[1].elements[1].type"),
+            (
+                "\"type\": \"dipole\"",
+                "\"type\": \"dipol\"",
+                "coils[1].elements[1].type",
+            ),
             ("\"name\": \"b\"", "\"name\": \"a\"", "appears twice"),
-            ("\"closed\": true", "\"closed\": 1", "coils[1].elements[0].closed"),
+            (
+                "\"closed\": true",
+                "\"closed\": 1",
+                "coils[1].elements[0].closed",
+            ),
             ("coilcal-geometry/1", "coilcal-model/1", "VSH model.json"),
         ];
         for (from, to, want) in cases {

@@ -3,5 +3,6 @@
 //! re-exported here under their old path.
 
 pub use crate::field::biot_savart;
+pub mod halo;
 pub mod lab;
 pub mod paper;

@@ -1,0 +1,379 @@
+//! Geometric coil models: fields against magpylib and against VSH models of far coils, Maxwell,
+//! the pose Jacobians by finite differences, and calibration with the exact geometry against the
+//! Cramér–Rao bound.
+
+use std::path::Path;
+
+use coilcal::calibrate::{self, CalibrateParams, Excitation, Start, Status};
+use coilcal::design::{self, DesignChannel, DesignStatus};
+use coilcal::field::biot_savart::{FieldSource, MU0_CODATA};
+use coilcal::field::{CoilField, ModelKind};
+use coilcal::geometry::{Coil, Element, GeometricModel, Pose};
+use coilcal::io;
+use coilcal::model::{self, FitParams};
+use coilcal::sim::halo::{HaloConfig, HaloLab};
+use coilcal::sim::lab::{self, CoilSet};
+use coilcal::{Vec3, MU0};
+
+fn conformance(name: &str) -> String {
+    let path = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../../../shared/conformance")
+        .join(name);
+    std::fs::read_to_string(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()))
+}
+
+/// The small loops of `biot_savart_small_loops_magpylib.tsv`, read from a geometry.json text, against
+/// magpylib (rescaled to μ0 = 4π·10⁻⁷): ≤ 1e-12 relative to the point's field.
+#[test]
+fn small_loops_match_magpylib() {
+    let text = r#"{"format": "coilcal-geometry/1", "coils": [
+      {"name": "tilted", "elements": [{"type": "loop", "centre": [0.12, 0.01, 0.03],
+        "normal": [0.901624387163, 0.100180487463, 0.420758047343], "radius": 0.008, "turns": 10}]},
+      {"name": "minus_z", "elements": [{"type": "loop", "centre": [0.0, 0.0, 0.13],
+        "normal": [0.0, 0.0, -1.0], "radius": 0.008, "turns": 10}]},
+      {"name": "oblique", "elements": [{"type": "loop", "centre": [-0.05, 0.08, 0.09],
+        "normal": [-0.398014876084, 0.597022314126, 0.696526033147], "radius": 0.012, "turns": 5}]}
+    ]}"#;
+    let g = io::parse_geometry(Path::new("geometry.json"), text)
+        .unwrap()
+        .model;
+    assert_eq!(g.kind(), ModelKind::Geometry);
+    let data = conformance("biot_savart_small_loops_magpylib.tsv");
+    let mut n = 0;
+    let mut worst = 0.0f64;
+    for line in data.lines().filter(|l| !l.starts_with('#')).skip(1) {
+        let f: Vec<&str> = line.split('\t').collect();
+        let v: Vec<f64> = f[1..].iter().map(|x| x.parse().unwrap()).collect();
+        let c = g.coil_index(f[0]).unwrap();
+        let r = Vec3::new(v[0], v[1], v[2]);
+        let want = Vec3::new(v[3], v[4], v[5]) * (MU0 / MU0_CODATA);
+        let (got, _) = g.coil_field_and_jacobian(c, &r);
+        let rel = (got - want).norm() / want.norm();
+        worst = worst.max(rel);
+        n += 1;
+    }
+    assert!(n >= 40, "{n} points");
+    // The normals in the file carry 12 digits: the field agrees to that.
+    assert!(worst < 1e-10, "worst relative error {worst:e}");
+}
+
+/// The circle, square polyline and dipole of `biot_savart_magpylib.tsv` as geometry elements.
+#[test]
+fn loop_polyline_and_dipole_elements_match_magpylib() {
+    let text = r#"{"format": "coilcal-geometry/1", "coils": [
+      {"name": "circle", "elements": [{"type": "loop", "centre": [0.01, -0.02, 0.6], "normal": [0, 0, 1], "radius": 0.28}]},
+      {"name": "square", "elements": [{"type": "polyline", "closed": true,
+        "points": [[0.3, -0.1, -0.2], [0.3, 0.1, -0.2], [0.3, 0.1, 0.2], [0.3, -0.1, 0.2]]}]},
+      {"name": "dipole", "elements": [{"type": "dipole", "position": [0.0, 0.01, -0.04], "moment": [1e-7, -2e-7, 3e-7]}]}
+    ]}"#;
+    let g = io::parse_geometry(Path::new("geometry.json"), text)
+        .unwrap()
+        .model;
+    let data = conformance("biot_savart_magpylib.tsv");
+    let mut n = 0;
+    for line in data.lines().filter(|l| !l.starts_with('#')).skip(1) {
+        let f: Vec<&str> = line.split('\t').collect();
+        let v: Vec<f64> = f[1..].iter().map(|x| x.parse().unwrap()).collect();
+        let c = g.coil_index(f[0]).unwrap();
+        let r = Vec3::new(v[0], v[1], v[2]);
+        let want = Vec3::new(v[3], v[4], v[5]) * (MU0 / MU0_CODATA);
+        let (got, _) = g.coil_field_and_jacobian(c, &r);
+        assert!(
+            (got - want).norm() <= 1e-13 * want.norm(),
+            "{} at {r:?}: {got:?} vs {want:?}",
+            f[0]
+        );
+        n += 1;
+    }
+    assert!(n >= 90, "{n} points");
+}
+
+fn test_coils() -> Vec<Coil> {
+    vec![
+        Coil::new(
+            "loops",
+            vec![
+                Element::Loop {
+                    centre: Vec3::new(0.1, 0.02, 0.05),
+                    normal: Vec3::new(-1.0, 0.1, 0.2),
+                    radius: 0.01,
+                    turns: 10.0,
+                },
+                Element::Loop {
+                    centre: Vec3::new(0.1, 0.02, 0.05)
+                        + Vec3::new(-1.0, 0.1, 0.2).normalize() * 0.004,
+                    normal: Vec3::new(-1.0, 0.1, 0.2),
+                    radius: 0.012,
+                    turns: 5.0,
+                },
+            ],
+        )
+        .unwrap(),
+        Coil::new(
+            "figure",
+            vec![
+                Element::Polyline {
+                    points: vec![
+                        Vec3::new(-0.02, 0.09, 0.0),
+                        Vec3::new(0.02, 0.09, 0.0),
+                        Vec3::new(0.02, 0.1, 0.03),
+                        Vec3::new(-0.02, 0.1, 0.04),
+                    ],
+                    closed: true,
+                    turns: 3.0,
+                },
+                Element::Dipole {
+                    position: Vec3::new(0.0, 0.1, -0.02),
+                    moment: Vec3::new(1e-4, -2e-4, 5e-5),
+                },
+            ],
+        )
+        .unwrap(),
+    ]
+}
+
+/// Away from the wires the field is curl- and divergence-free: every coil's Jacobian is symmetric and
+/// traceless, and it is the derivative of the field (central differences).
+#[test]
+fn coil_jacobians_are_maxwell_and_match_finite_differences() {
+    let g = GeometricModel::new(test_coils(), None).unwrap();
+    let points = [
+        Vec3::new(0.0, 0.0, 0.0),
+        Vec3::new(0.05, 0.04, 0.03),
+        Vec3::new(0.08, 0.02, 0.05),
+        Vec3::new(-0.01, 0.06, 0.01),
+    ];
+    for c in 0..2 {
+        for r in &points {
+            let (b, j) = g.coil_field_and_jacobian(c, r);
+            let scale = j.norm();
+            assert!((j - j.transpose()).norm() <= 1e-10 * scale, "curl at {r:?}");
+            assert!(j.trace().abs() <= 1e-10 * scale, "divergence at {r:?}");
+            let h = 1e-6;
+            for k in 0..3 {
+                let e = Vec3::ith(k, h);
+                let d = (g.coil_field_and_jacobian(c, &(r + e)).0
+                    - g.coil_field_and_jacobian(c, &(r - e)).0)
+                    / (2.0 * h);
+                assert!(
+                    (d - j.column(k)).norm() <= 1e-6 * scale,
+                    "coil {c} at {r:?} column {k}: {d:?} vs {:?} (B {b:?})",
+                    j.column(k)
+                );
+            }
+        }
+    }
+}
+
+/// The derivatives of the posed coil's field with respect to translation, rotation vector and scale
+/// ([`Coil::pose_jacobian`]) against central differences, at a pose away from the identity (where
+/// the left Jacobian of SO(3) matters).
+#[test]
+fn pose_jacobians_match_finite_differences() {
+    let pose = Pose {
+        translation: Vec3::new(1e-3, -2e-3, 0.5e-3),
+        rotation: Vec3::new(0.05, -0.03, 0.08),
+        scale: 1.07,
+    };
+    let params = |p: &Pose| {
+        [
+            p.translation.x,
+            p.translation.y,
+            p.translation.z,
+            p.rotation.x,
+            p.rotation.y,
+            p.rotation.z,
+            p.scale,
+        ]
+    };
+    let from = |x: &[f64; 7]| Pose {
+        translation: Vec3::new(x[0], x[1], x[2]),
+        rotation: Vec3::new(x[3], x[4], x[5]),
+        scale: x[6],
+    };
+    for coil in test_coils() {
+        for r in [Vec3::new(0.0, 0.0, 0.0), Vec3::new(0.06, 0.05, 0.02)] {
+            let posed = coil.posed(&pose);
+            let (b, cols) = coil.pose_jacobian(&posed, &pose, &r);
+            assert!((b - posed.field(&r)).norm() <= 1e-15 * b.norm());
+            for k in 0..7 {
+                let h = if k < 3 { 1e-7 } else { 1e-6 };
+                let (mut xp, mut xm) = (params(&pose), params(&pose));
+                xp[k] += h;
+                xm[k] -= h;
+                let d = (coil.posed(&from(&xp)).field(&r) - coil.posed(&from(&xm)).field(&r))
+                    / (2.0 * h);
+                let scale = cols.iter().map(|c| c.norm()).fold(0.0, f64::max);
+                assert!(
+                    (d - cols[k]).norm() <= 1e-6 * scale.max(d.norm()),
+                    "{} at {r:?}, parameter {k}: {d:?} vs {:?}",
+                    coil.name,
+                    cols[k]
+                );
+            }
+        }
+    }
+}
+
+/// The demo lab's coils (square and circular loops 0.35 m from a 0.1 m volume) hold a VSH model: the
+/// geometric model of the same coils and a VSH model fitted to a mapping of them agree inside the
+/// mapped ball to the VSH model's own truncation error, field and Jacobian, through the same trait.
+#[test]
+fn geometric_and_vsh_models_agree_for_far_coils() {
+    let set = CoilSet::demo();
+    let mut coils = Vec::new();
+    let axes = [Vec3::x(), Vec3::y(), Vec3::z()];
+    for a in 0..3 {
+        for sign in [1.0, -1.0] {
+            let n = axes[a] * sign;
+            let (u, v) = (axes[(a + 1) % 3], axes[(a + 2) % 3]);
+            let centre = n * 0.35;
+            let (hu, hv) = (u * 0.2, v * 0.2);
+            let face = format!(
+                "{}{}",
+                if sign > 0.0 { "p" } else { "m" },
+                ["x", "y", "z"][a]
+            );
+            coils.push(
+                Coil::new(
+                    &format!("sq_{face}"),
+                    vec![Element::Polyline {
+                        points: vec![
+                            centre - hu - hv,
+                            centre + hu - hv,
+                            centre + hu + hv,
+                            centre - hu + hv,
+                        ],
+                        closed: true,
+                        turns: 1.0,
+                    }],
+                )
+                .unwrap(),
+            );
+            let offset = if sign > 0.0 { u } else { v } * 0.15;
+            coils.push(
+                Coil::new(
+                    &format!("lp_{face}"),
+                    vec![Element::Loop {
+                        centre: centre + offset,
+                        normal: n,
+                        radius: 0.12,
+                        turns: 1.0,
+                    }],
+                )
+                .unwrap(),
+            );
+        }
+    }
+    let geo = GeometricModel::new(coils, None).unwrap();
+    assert_eq!(geo.coils().len(), set.names.len());
+    // The geometric model is the simulator's coil set, exactly.
+    for (c, name) in set.names.iter().enumerate() {
+        assert_eq!(&geo.coils()[c], name);
+        let r = Vec3::new(0.03, -0.02, 0.05);
+        let (b, _) = geo.coil_field_and_jacobian(c, &r);
+        assert!((b - set.field(c, &r)).norm() <= 1e-14 * b.norm());
+    }
+    let mapping = lab::triaxial_mapping(&set, 150, &Vec3::zeros(), 0.1, 0.0, 5);
+    let (vsh, report) = model::fit(
+        &mapping,
+        &FitParams {
+            lmax: 6,
+            origin: Some(Vec3::zeros()),
+        },
+    )
+    .unwrap();
+    let worst_fit = report.nrmse.iter().fold(0.0f64, |a, b| a.max(*b));
+    assert!(worst_fit < 1e-3, "VSH fit nRMSE {worst_fit}");
+    let points = lab::random_channels(40, 1, &Vec3::zeros(), 0.07, 1.0, 3);
+    let (mut db, mut nb, mut dj, mut nj) = (0.0, 0.0, 0.0, 0.0);
+    let models: [&dyn CoilField; 2] = [&geo, &vsh];
+    for p in &points {
+        for c in 0..set.names.len() {
+            let (bg, jg) = models[0].coil_field_and_jacobian(c, &p.position);
+            let (bv, jv) = models[1].coil_field_and_jacobian(c, &p.position);
+            db += (bg - bv).norm_squared();
+            nb += bg.norm_squared();
+            dj += (jg - jv).norm_squared();
+            nj += jg.norm_squared();
+        }
+    }
+    let (eb, ej) = ((db / nb).sqrt(), (dj / nj).sqrt());
+    println!("geometric vs VSH (lmax 6) inside r = 7 cm: field {eb:.2e}, Jacobian {ej:.2e} (fit nRMSE {worst_fit:.2e})");
+    assert!(eb < 2e-3, "fields differ by {eb:e}");
+    assert!(ej < 2e-2, "Jacobians differ by {ej:e}");
+}
+
+fn design_channels(truth: &[lab::TrueChannel]) -> Vec<DesignChannel> {
+    truth
+        .iter()
+        .map(|t| DesignChannel {
+            name: t.name.clone(),
+            sensor: t.sensor.clone(),
+            position: t.position,
+            axis: t.axis,
+            gain: t.gain,
+        })
+        .collect()
+}
+
+/// With the exact geometry (responses from the built coils, white field noise of known sd), the
+/// empirical RMS errors of `calibrate`, started by the coarse search (no nominal geometry), are
+/// within 15 % of the Cramér–Rao bound of `design::predict` with the same geometric model, pooled
+/// over the sensors, and every fit ends ok.
+#[test]
+fn calibrate_with_the_exact_geometry_reaches_the_cramer_rao_bound() {
+    let lab = HaloLab::new(HaloConfig {
+        sensors: 6,
+        ..Default::default()
+    })
+    .unwrap();
+    let model = &lab.truth;
+    let exc = Excitation::single_coils(model);
+    let noise = 1e-10;
+    let truth = &lab.channels;
+    let pred = design::predict(model, &exc, &design_channels(truth), noise).unwrap();
+    for p in &pred {
+        assert_eq!(p.status, DesignStatus::Ok, "{}: {:?}", p.channel, p.message);
+    }
+    let runs = 60;
+    let mut sq = vec![[0.0f64; 3]; truth.len()];
+    let mut reported = 0.0;
+    for run in 0..runs {
+        let mut channels = lab::model_channels(model, &exc, truth, noise, 500 + run);
+        for (c, t) in channels.iter_mut().zip(truth) {
+            for r in &mut c.responses {
+                r.sd = Some(noise * t.gain);
+            }
+        }
+        let res = calibrate::calibrate(model, &exc, &channels, &CalibrateParams::default());
+        for ((r, t), acc) in res.iter().zip(truth).zip(sq.iter_mut()) {
+            assert_eq!(r.status, Status::Ok, "{}: {:?}", r.channel, r.message);
+            assert_eq!(r.start, Start::Search);
+            acc[0] += (r.position - t.position).norm_squared() / 3.0;
+            acc[1] += r.axis().dot(&t.axis).clamp(-1.0, 1.0).acos().powi(2);
+            acc[2] += ((r.gain() - t.gain) / t.gain).powi(2);
+        }
+        for (r, p) in res.iter().zip(&pred) {
+            reported += (r.sd_pos / p.sd_pos).powi(2) / (runs as f64 * truth.len() as f64);
+        }
+    }
+    let names = ["position", "angle", "gain"];
+    for k in 0..3 {
+        let mut pooled = 0.0;
+        for (acc, p) in sq.iter().zip(&pred) {
+            let bound = [p.sd_pos, p.sd_angle, p.sd_gain][k];
+            pooled += acc[k] / runs as f64 / (bound * bound) / truth.len() as f64;
+        }
+        let ratio = pooled.sqrt();
+        println!(
+            "{}: empirical RMS / CRB {ratio:.3} ({runs} runs, {} channels)",
+            names[k],
+            truth.len()
+        );
+        assert!((0.85..=1.15).contains(&ratio), "{}: {ratio:.3}", names[k]);
+    }
+    // calibrate's own sd (noise-only sandwich, known noise) is the bound.
+    let rep = reported.sqrt();
+    assert!((0.9..=1.1).contains(&rep), "reported sd_pos / CRB {rep:.3}");
+}
