@@ -377,3 +377,148 @@ fn calibrate_with_the_exact_geometry_reaches_the_cramer_rao_bound() {
     let rep = reported.sqrt();
     assert!((0.9..=1.1).contains(&rep), "reported sd_pos / CRB {rep:.3}");
 }
+
+/// RMS over sensors of the position error of the `ok` channels, and how many are not ok.
+fn rms_position_error(model: &dyn CoilField, lab: &HaloLab) -> (f64, usize) {
+    let assembled =
+        calibrate::assemble(model, &lab.responses, None, Some(&lab.channel_infos)).unwrap();
+    let res = calibrate::calibrate(
+        model,
+        &assembled.excitations,
+        &assembled.channels,
+        &CalibrateParams::default(),
+    );
+    let (mut sum, mut n, mut bad) = (0.0, 0, 0);
+    for (r, t) in res.iter().zip(&lab.channels) {
+        if r.status != Status::Ok {
+            bad += 1;
+            continue;
+        }
+        assert_eq!(r.start, Start::Nominal);
+        sum += (r.position - t.position).norm_squared();
+        n += 1;
+    }
+    ((sum / n.max(1) as f64).sqrt(), bad)
+}
+
+/// The acceptance test of issue 12: with 1 mm / 1° / 1 % of build error per coil, the calibration's
+/// RMS position error with the geometry refined by `fit-geometry` from the fluxgate mapping is within
+/// 2× of the exact geometry's, and at least 5× better than with the drawn geometry; the refinement
+/// recovers each coil's displacement and tilt.
+#[test]
+fn fit_geometry_recovers_the_build_errors_and_the_calibration_accuracy() {
+    use coilcal::geometry::refine::{self, RefineParams, RefineStatus};
+    let lab = HaloLab::new(HaloConfig::default()).unwrap();
+    let (refined, reports) =
+        refine::refine(&lab.design, &lab.mapping, &RefineParams::default()).unwrap();
+    let mut worst = [0.0f64; 2];
+    for ((rep, truth), (built, drawn)) in reports
+        .iter()
+        .zip(&lab.build_errors)
+        .zip(lab.truth.coils.iter().zip(&lab.design.coils))
+    {
+        assert_eq!(
+            rep.status,
+            RefineStatus::Refined,
+            "{}: {:?}",
+            rep.coil,
+            rep.message
+        );
+        // What is left is the fluxgate's noise: the RMS residual is its sd.
+        let j = lab
+            .mapping
+            .coils
+            .iter()
+            .position(|c| *c == rep.coil)
+            .unwrap();
+        let rms = (lab.mapping.values.iter().map(|v| v[j] * v[j]).sum::<f64>()
+            / lab.mapping.values.len() as f64)
+            .sqrt();
+        let left = rep.nrmse_after * rms / lab.config.mapping_noise;
+        assert!(
+            (0.85..1.15).contains(&left),
+            "{}: residual {left:.3} x the noise ({} -> {})",
+            rep.coil,
+            rep.nrmse_before,
+            rep.nrmse_after
+        );
+        let r = refined.coils.iter().find(|c| c.name == rep.coil).unwrap();
+        worst[0] = worst[0].max((r.anchor() - built.anchor()).norm());
+        let (
+            coilcal::geometry::Element::Loop { normal: a, .. },
+            coilcal::geometry::Element::Loop { normal: b, .. },
+        ) = (&r.elements[0], &built.elements[0])
+        else {
+            panic!("loops")
+        };
+        worst[1] = worst[1].max(a.dot(b).clamp(-1.0, 1.0).acos());
+        assert!(truth.translation.norm() > 0.9e-3 && drawn.name == rep.coil);
+    }
+    println!(
+        "fit-geometry: worst coil centre error {:.1} um, worst normal error {:.4} deg",
+        worst[0] * 1e6,
+        worst[1].to_degrees()
+    );
+    assert!(worst[0] < 0.1e-3 && worst[1] < 0.1f64.to_radians());
+    let (exact, bad_exact) = rms_position_error(&lab.truth, &lab);
+    let (drawn, bad_drawn) = rms_position_error(&lab.design, &lab);
+    let (fitted, bad_fitted) = rms_position_error(&refined, &lab);
+    println!(
+        "RMS position error: exact geometry {:.1} um, drawn {:.1} um ({bad_drawn} not ok), refined {:.1} um; refined/exact {:.2}, drawn/refined {:.1}",
+        exact * 1e6, drawn * 1e6, fitted * 1e6, fitted / exact, drawn / fitted
+    );
+    assert_eq!(bad_exact + bad_fitted, 0);
+    assert!(
+        fitted <= 2.0 * exact,
+        "refined {fitted:e} vs exact {exact:e}"
+    );
+    assert!(
+        drawn >= 5.0 * fitted,
+        "drawn {drawn:e} vs refined {fitted:e}"
+    );
+}
+
+/// fit-geometry refuses what the mapping cannot determine: readings at one point only (three numbers
+/// for six parameters, however many axes) and too few readings leave the coil as given, named.
+#[test]
+fn fit_geometry_refuses_undetermined_coils() {
+    use coilcal::geometry::refine::{self, RefineParams, RefineStatus};
+    let lab = HaloLab::new(HaloConfig {
+        coils: 4,
+        sensors: 1,
+        ..Default::default()
+    })
+    .unwrap();
+    let mut one_point = lab.mapping.readings(&(0..30).collect::<Vec<_>>());
+    let r0 = one_point.positions[0];
+    let set = coilcal::sim::halo::coil_set(&lab.truth);
+    for k in 0..30 {
+        one_point.positions[k] = r0;
+        for c in 0..4 {
+            one_point.values[k][c] = set.field(c, &r0).dot(&one_point.axes[k]);
+        }
+    }
+    let (refined, reports) =
+        refine::refine(&lab.design, &one_point, &RefineParams::default()).unwrap();
+    for (rep, (a, b)) in reports
+        .iter()
+        .zip(refined.coils.iter().zip(&lab.design.coils))
+    {
+        assert_eq!(rep.status, RefineStatus::NotDetermined, "{}", rep.coil);
+        assert!(
+            rep.message.as_deref().unwrap().contains("cannot determine"),
+            "{:?}",
+            rep.message
+        );
+        assert_eq!(a.elements, b.elements, "kept as given");
+    }
+    let few = lab.mapping.readings(&[0, 1, 2, 3, 4, 5]);
+    let (_, reports) = refine::refine(&lab.design, &few, &RefineParams::default()).unwrap();
+    assert!(reports
+        .iter()
+        .all(|r| r.status == RefineStatus::NotDetermined
+            && r.message
+                .as_deref()
+                .unwrap()
+                .contains("6 readings for 6 parameters")));
+}

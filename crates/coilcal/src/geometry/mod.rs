@@ -35,7 +35,7 @@
 //! The effective moment of a coil is m = Σ turns·π a² n (loops) + Σ turns·½ Σ_i v_i × v_{i+1}
 //! (closed polylines) + Σ m (dipoles) per ampere ([`Coil::moment`]).
 
-// pub mod refine;
+pub mod refine;
 
 use nalgebra::Rotation3;
 

@@ -75,12 +75,12 @@ impl Default for HaloConfig {
             angle_error: 1f64.to_radians(),
             moment_error: 0.01,
             gain: 2.7e9,
-            opm_noise: 2e-11,
+            opm_noise: 5e-10,
             nominal_position_error: 3e-3,
             nominal_angle_error: 3f64.to_radians(),
-            mapping_placements: 120,
+            mapping_placements: 200,
             mapping_radius: 0.085,
-            mapping_noise: 2e-10,
+            mapping_noise: 5e-10,
             seed: 12,
         }
     }
