@@ -108,6 +108,7 @@ pub(crate) fn commit(tx: io::Outputs, inputs: &[&Path]) -> Result<()> {
 }
 
 pub(crate) fn load_model(path: &Path) -> Result<Model> {
+    crate::geometry::require_vsh(path, "currents/design")?;
     let file = io::read_model(path)?;
     Model::from_file(&file).with_context(|| format!("in {}", path.display()))
 }
@@ -420,25 +421,15 @@ pub struct CalibrateArgs<'a> {
     pub output: &'a Path,
 }
 
-pub fn calibrate(args: CalibrateArgs) -> Result<()> {
-    let mut inputs = vec![args.model, args.responses];
-    inputs.extend(args.excitations);
-    inputs.extend(args.channels);
-    let sd_path = io::sidecar_path(args.responses, "sd");
-    inputs.push(&sd_path);
-    let mut outputs = vec![args.output];
-    outputs.extend(args.positions);
-    check_outputs(&outputs, &inputs)?;
-    for o in &outputs {
-        check_folder(o)?;
-    }
-    let model_file = io::read_model(args.model)?;
+/// The checks of a VSH model before calibrating: a warning without an error estimate, a refusal of
+/// coils whose models fit worse than `max_model_nrmse`.
+fn check_vsh_model(model_file: &io::ModelFile, path: &Path, max_model_nrmse: f64) -> Result<()> {
     if model_file.fit.error.is_none() {
         eprintln!(
             "warning: {} has no error estimate (fit.error; it was written by an older coilcal or by hand): \
              the uncertainties count the noise alone and the coil models' errors not at all, and the model is \
              judged by its in-sample fit; refit it with `coilcal fit-model` for honest uncertainties",
-            args.model.display()
+            path.display()
         );
     }
     // The cross-validated error where the model has one (the in-sample nRMSE of an over-fitted model
@@ -452,37 +443,61 @@ pub fn calibrate(args: CalibrateArgs) -> Result<()> {
             .collect(),
         None => model_file.fit.nrmse.clone(),
     };
-    let poor = poor_models(&model_file.coils, &errors, args.max_model_nrmse);
+    let poor = poor_models(&model_file.coils, &errors, max_model_nrmse);
     if !poor.is_empty() {
         return Err(UsageError(format!(
             "{}: the models of {} fit their mapping (cross-validated where the model says) worse than --max-model-nrmse {} %: {}; a poor model gives a \
              wrong calibration that looks right. Refit with another --lmax (try --lmax auto), check the mapping \
              of those coils, or raise --max-model-nrmse if you accept it",
-            args.model.display(),
+            path.display(),
             poor.len(),
-            fmt_num(args.max_model_nrmse * 100.0),
+            fmt_num(max_model_nrmse * 100.0),
             poor.join(", ")
         ))
         .into());
     }
-    let model =
-        Model::from_file(&model_file).with_context(|| format!("in {}", args.model.display()))?;
+    Ok(())
+}
+
+pub fn calibrate(args: CalibrateArgs) -> Result<()> {
+    let mut inputs = vec![args.model, args.responses];
+    inputs.extend(args.excitations);
+    inputs.extend(args.channels);
+    let sd_path = io::sidecar_path(args.responses, "sd");
+    inputs.push(&sd_path);
+    let mut outputs = vec![args.output];
+    outputs.extend(args.positions);
+    check_outputs(&outputs, &inputs)?;
+    for o in &outputs {
+        check_folder(o)?;
+    }
+    let loaded = crate::geometry::load_any_model(args.model)?;
+    if let crate::geometry::LoadedModel::Vsh(b) = &loaded {
+        check_vsh_model(&b.1, args.model, args.max_model_nrmse)?;
+    } else {
+        crate::out!(
+            "  a geometric model has no first-order closed form (Eqs. 5-6) and no model-error estimate: each sensor \
+             starts from its nominal geometry in channels.tsv, or from a coarse search over the model's region, and \
+             its uncertainty is the noise's alone (known sd or residual-scaled), inflated where the residual exceeds it"
+        );
+    }
+    let model = loaded.field();
     let responses = io::read_responses(args.responses)?;
     let excitations = args.excitations.map(io::read_excitations).transpose()?;
     // Names that must match across files, reported at their header cell.
     if let (Some(path), Some(exc)) = (args.excitations, &excitations) {
-        if let Some(bad) = exc.coils.iter().find(|c| !model.coils.contains(c)) {
+        if let Some(bad) = exc.coils.iter().find(|c| !model.coils().contains(c)) {
             return Err(header_cell_error(
                 path,
                 bad,
                 format!("`{bad}` names a coil that the model {} does not have", args.model.display()),
-                format!("the model's coils are {}; rename the column, or fit a model whose mapping has this coil", model.coils.join(", ")),
+                format!("the model's coils are {}; rename the column, or fit a model whose mapping has this coil", model.coils().join(", ")),
             )
             .into());
         }
     }
     let known = |name: &String| {
-        model.coils.contains(name) || excitations.as_ref().is_some_and(|e| e.names.contains(name))
+        model.coils().contains(name) || excitations.as_ref().is_some_and(|e| e.names.contains(name))
     };
     if let Some(bad) = responses.excitations.iter().find(|n| !known(n)) {
         return Err(header_cell_error(
@@ -505,20 +520,16 @@ pub fn calibrate(args: CalibrateArgs) -> Result<()> {
         let nominal: Vec<Vec3> = chs.iter().filter_map(|c| c.nominal_position).collect();
         io::units::check_positions(path, "nominal channel positions", &nominal)?;
     }
-    let assembled = calibrate::assemble(
-        &model,
-        &responses,
-        excitations.as_ref(),
-        channels.as_deref(),
-    )
-    .with_context(|| {
-        format!(
-            "{} (with {})",
-            args.responses.display(),
-            args.excitations
-                .map_or("no --excitations".to_string(), |e| e.display().to_string())
-        )
-    })?;
+    let assembled =
+        calibrate::assemble(model, &responses, excitations.as_ref(), channels.as_deref())
+            .with_context(|| {
+                format!(
+                    "{} (with {})",
+                    args.responses.display(),
+                    args.excitations
+                        .map_or("no --excitations".to_string(), |e| e.display().to_string())
+                )
+            })?;
     for w in &assembled.warnings {
         eprintln!("warning: {w}");
     }
@@ -544,7 +555,7 @@ pub fn calibrate(args: CalibrateArgs) -> Result<()> {
         ..Default::default()
     };
     let calibration = calibrate::calibrate_robust(
-        &model,
+        model,
         &assembled.excitations,
         &assembled.channels,
         &params,
@@ -630,6 +641,10 @@ pub fn calibrate(args: CalibrateArgs) -> Result<()> {
             "first-order estimate from virtual excitations (combinations of the recorded ones)",
         ),
         (Start::Nominal, "nominal geometry of channels.tsv"),
+        (
+            Start::Search,
+            "best points of a coarse search over the model's region",
+        ),
     ];
     for (kind, what) in starts {
         let n = results.iter().filter(|r| r.start == kind).count();

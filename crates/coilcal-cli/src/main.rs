@@ -7,6 +7,7 @@ mod commands;
 mod demo;
 mod design;
 mod figures;
+mod geometry;
 mod html;
 mod report;
 
@@ -274,6 +275,28 @@ enum Command {
         /// Random seed (overrides the configuration's).
         #[arg(long)]
         seed: Option<u64>,
+        /// The lab: the paper's chain, or the head-mounted coil array's (geometry, fit-geometry,
+        /// calibrate, phantom).
+        #[arg(long, value_enum, default_value_t = PresetArg::Paper)]
+        preset: PresetArg,
+    },
+    /// Refine a geometric coil model (geometry.json) from a mapping: each coil's centre, normal and
+    /// turns x area; reports the corrections and the residual before and after.
+    FitGeometry {
+        /// The coils as drawn (geometry.json).
+        geometry: PathBuf,
+        /// Reference-magnetometer readings of the coils inside the array (mapping.tsv).
+        #[arg(long)]
+        mapping: PathBuf,
+        /// Leave a coil as given when the mapping determines its pose worse than this condition number.
+        #[arg(long, default_value_t = 1e6, value_parser = positive)]
+        max_condition: f64,
+        /// Keep each coil's turns x area; fit only its centre and normal.
+        #[arg(long)]
+        fixed_moment: bool,
+        /// Output (geometry.json).
+        #[arg(short, long)]
+        output: PathBuf,
     },
     /// Simulate the paper's lab and write a dataset folder in the FORMATS.md layout.
     Simulate {
@@ -299,6 +322,8 @@ enum Command {
 enum PresetArg {
     /// The experiment of Iivanainen et al. 2022.
     Paper,
+    /// A head-mounted array of 24 small loops around an OPM array 3-5 cm away (HALO-like).
+    Halo,
 }
 
 #[derive(Clone, Copy, Debug, ValueEnum)]
@@ -630,8 +655,19 @@ fn main() -> ExitCode {
         }),
         Command::Demo {
             output,
+            config: None,
+            seed,
+            preset: PresetArg::Halo,
+        } => geometry::demo_halo(seed, &output),
+        Command::Demo {
+            preset: PresetArg::Halo,
+            ..
+        } => Err(commands::UsageError("--preset halo takes no --config".into()).into()),
+        Command::Demo {
+            output,
             config,
             seed,
+            preset: PresetArg::Paper,
         } => demo::demo(demo::DemoArgs {
             output: &output,
             config: config.as_deref(),
@@ -644,6 +680,26 @@ fn main() -> ExitCode {
             excitations,
             output,
         } => commands::simulate(config.as_deref(), seed, excitations.as_deref(), &output),
+        Command::Simulate {
+            preset: PresetArg::Halo,
+            config,
+            seed,
+            excitations,
+            output,
+        } => match (config, excitations) {
+            (None, None) => geometry::simulate_halo(seed, &output),
+            _ => Err(commands::UsageError(
+                "--preset halo takes no --config or --excitations (its coils are driven one at a time)".into(),
+            )
+            .into()),
+        },
+        Command::FitGeometry {
+            geometry: g,
+            mapping,
+            max_condition,
+            fixed_moment,
+            output,
+        } => geometry::fit_geometry(&g, &mapping, max_condition, fixed_moment, &output),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -13,14 +13,19 @@
 //! - **Mapping**: a triaxial fluxgate at `mapping_placements` random poses inside the ball of radius
 //!   `mapping_radius`, noise `mapping_noise` T/A ([`super::lab::triaxial_mapping`]).
 //!
+//! - **Phantom**: three current dipoles (20 nA·m, tangential) 4–6 cm from the centre of the head,
+//!   read by the OPMs with white noise of `phantom_noise` T.
+//!
 //! All random draws come from seeded ChaCha generators: a run is reproducible bit for bit.
 
 use rand_distr::{Distribution, Normal, Uniform};
 
-use super::biot_savart::Superposition;
+use std::path::Path;
+
+use super::biot_savart::{Dipole, FieldSource, Superposition};
 use super::lab::{self, CoilSet, TrueChannel};
 use crate::geometry::{Coil, Element, GeometricModel, Pose, Region};
-use crate::io::{ChannelInfo, Mapping, Responses};
+use crate::io::{fmt_num, ChannelInfo, GeometryFile, Mapping, Outputs, Responses};
 use crate::{Error, Vec3};
 
 /// The parameters of the simulated helmet (module doc).
@@ -58,6 +63,8 @@ pub struct HaloConfig {
     pub mapping_radius: f64,
     /// Fluxgate noise (T per A of coil current).
     pub mapping_noise: f64,
+    /// OPM field noise of the phantom recordings (T).
+    pub phantom_noise: f64,
     /// Seed of every random draw.
     pub seed: u64,
 }
@@ -81,6 +88,7 @@ impl Default for HaloConfig {
             mapping_placements: 200,
             mapping_radius: 0.085,
             mapping_noise: 5e-10,
+            phantom_noise: 10e-15,
             seed: 12,
         }
     }
@@ -104,6 +112,8 @@ pub struct HaloLab {
     pub responses: Responses,
     /// The fluxgate mapping inside the helmet (T/A).
     pub mapping: Mapping,
+    /// The phantom's dipoles: (name, position m, moment A·m).
+    pub phantom: Vec<(String, Vec3, Vec3)>,
 }
 
 /// `n` points of a Fibonacci lattice on the unit sphere's cap z ≥ `zmin`.
@@ -220,7 +230,21 @@ impl HaloLab {
             config.mapping_noise,
             config.seed + 4,
         );
+        let phantom = [(0.04, 0.3, 0.5), (0.05, 1.2, 2.4), (0.06, 0.9, 4.2)]
+            .iter()
+            .enumerate()
+            .map(|(i, &(r, theta, phi)): (usize, &(f64, f64, f64))| {
+                let dir = Vec3::new(
+                    theta.sin() * phi.cos(),
+                    theta.sin() * phi.sin(),
+                    theta.cos(),
+                );
+                let (u, _) = tangents(&dir);
+                (format!("dip{}", i + 1), dir * r, u * 20e-9)
+            })
+            .collect();
         Ok(HaloLab {
+            phantom,
             config,
             design,
             truth,
@@ -230,6 +254,83 @@ impl HaloLab {
             responses,
             mapping,
         })
+    }
+}
+
+impl HaloLab {
+    /// The phantom recordings: (channels, sources, values V per channel and source).
+    pub fn phantom_values(&self) -> (Vec<String>, Vec<String>, Vec<Vec<f64>>) {
+        let mut rng = lab::rng(self.config.seed + 5);
+        let noise = Normal::new(0.0, self.config.phantom_noise).expect("valid sd");
+        let values = self
+            .channels
+            .iter()
+            .map(|ch| {
+                self.phantom
+                    .iter()
+                    .map(|(_, p, m)| {
+                        ch.gain
+                            * (ch.axis.dot(&Dipole::new(*p, *m).field(&ch.position))
+                                + noise.sample(&mut rng))
+                    })
+                    .collect()
+            })
+            .collect();
+        (
+            self.channels.iter().map(|c| c.name.clone()).collect(),
+            self.phantom.iter().map(|d| d.0.clone()).collect(),
+            values,
+        )
+    }
+
+    /// Stages the dataset into `dir` (which must exist) in `tx`: `geometry.json` (the drawing),
+    /// `geometry_true.json` (as built), `mapping.tsv`, `responses.tsv` (+`_sd`), `channels.tsv`
+    /// (sensors and nominal geometry), `truth.tsv`, `phantom.tsv`, `phantom_truth.tsv`.
+    ///
+    /// # Errors
+    /// [`Error::File`] if a file cannot be staged.
+    pub fn stage_dataset(&self, tx: &mut Outputs, dir: &Path) -> Result<(), Error> {
+        let geometry = |m: &GeometricModel| GeometryFile {
+            model: m.clone(),
+            fit: Vec::new(),
+        };
+        tx.stage_geometry(&dir.join("geometry.json"), &geometry(&self.design))?;
+        tx.stage_geometry(&dir.join("geometry_true.json"), &geometry(&self.truth))?;
+        tx.stage_mapping(&dir.join("mapping.tsv"), &self.mapping)?;
+        tx.stage_responses(&dir.join("responses.tsv"), &self.responses)?;
+        tx.stage_channels(&dir.join("channels.tsv"), &self.channel_infos)?;
+        tx.stage_calibration(
+            &dir.join("truth.tsv"),
+            &super::paper::truth_rows(&self.channels),
+        )?;
+        let (channels, sources, values) = self.phantom_values();
+        let mut header = vec!["channel".to_string()];
+        header.extend(sources);
+        let rows: Vec<Vec<String>> = channels
+            .into_iter()
+            .zip(&values)
+            .map(|(ch, v)| {
+                std::iter::once(ch)
+                    .chain(v.iter().map(|x| fmt_num(*x)))
+                    .collect()
+            })
+            .collect();
+        tx.stage_table(&dir.join("phantom.tsv"), &header, &rows)?;
+        let header: Vec<String> = ["source", "x", "y", "z", "mx", "my", "mz", "gof"]
+            .map(String::from)
+            .to_vec();
+        let rows: Vec<Vec<String>> = self
+            .phantom
+            .iter()
+            .map(|(name, p, m)| {
+                std::iter::once(name.clone())
+                    .chain(p.iter().chain(m.iter()).map(|x| fmt_num(*x)))
+                    .chain(std::iter::once("1".to_string()))
+                    .collect()
+            })
+            .collect();
+        tx.stage_table(&dir.join("phantom_truth.tsv"), &header, &rows)?;
+        Ok(())
     }
 }
 

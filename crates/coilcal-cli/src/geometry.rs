@@ -1,0 +1,294 @@
+//! Geometric coil models in the CLI: reading either kind of `--model`, `fit-geometry`, the halo
+//! preset of `simulate` and its `demo` chain.
+
+use std::path::Path;
+
+use anyhow::{Context, Result};
+
+use coilcal::calibrate::{self, CalibrateParams, Status};
+use coilcal::field::{CoilField, ModelKind};
+use coilcal::geometry::refine::{self, RefineParams, RefineStatus};
+use coilcal::io::{self, CoilFitInfo, GeometryFile};
+use coilcal::model::Model;
+use coilcal::sim::halo::{HaloConfig, HaloLab};
+
+use crate::commands::{check_dataset_folder, check_output, commit, UsageError};
+use crate::report::table;
+
+/// A `--model` file of either kind.
+pub enum LoadedModel {
+    /// model.json, with its file record (fit statistics).
+    Vsh(Box<(Model, io::ModelFile)>),
+    /// geometry.json.
+    Geometry(Box<GeometryFile>),
+}
+
+impl LoadedModel {
+    /// The model as the fits use it.
+    pub fn field(&self) -> &dyn CoilField {
+        match self {
+            LoadedModel::Vsh(b) => &b.0,
+            LoadedModel::Geometry(g) => &g.model,
+        }
+    }
+}
+
+/// Reads `path` as model.json or geometry.json by its `format` string, and says which it read.
+pub fn load_any_model(path: &Path) -> Result<LoadedModel> {
+    let loaded = match io::sniff_model_kind(path)? {
+        ModelKind::Vsh => {
+            let file = io::read_model(path)?;
+            let model =
+                Model::from_file(&file).with_context(|| format!("in {}", path.display()))?;
+            LoadedModel::Vsh(Box::new((model, file)))
+        }
+        ModelKind::Geometry => LoadedModel::Geometry(Box::new(io::read_geometry(path)?)),
+    };
+    crate::out!("read {} from {}", loaded.field().describe(), path.display());
+    Ok(loaded)
+}
+
+/// Refuses a geometric model for a command that needs VSH coefficients, naming what to do instead.
+pub fn require_vsh(path: &Path, command: &str) -> Result<()> {
+    if io::sniff_model_kind(path)? == ModelKind::Geometry {
+        return Err(UsageError(format!(
+            "{} is a geometric model (geometry.json); `coilcal {command}` works on VSH coefficients (model.json): \
+             fit one with `coilcal fit-model` from a mapping of the coils, or use `calibrate`, which takes either kind",
+            path.display()
+        ))
+        .into());
+    }
+    Ok(())
+}
+
+/// `coilcal fit-geometry`.
+pub fn fit_geometry(
+    geometry: &Path,
+    mapping: &Path,
+    max_condition: f64,
+    fixed_moment: bool,
+    output: &Path,
+) -> Result<()> {
+    let inputs = [geometry, mapping];
+    check_output(output, &inputs)?;
+    let file = io::read_geometry(geometry)?;
+    crate::out!("read {} from {}", file.model.describe(), geometry.display());
+    let map = io::read_mapping(mapping)?;
+    if crate::commands::unit_check() {
+        io::units::check_positions(mapping, "mapping positions", &map.positions)?;
+    }
+    let params = RefineParams {
+        max_condition,
+        fit_moment: !fixed_moment,
+        ..Default::default()
+    };
+    let (refined, reports) = refine::refine(&file.model, &map, &params)
+        .with_context(|| format!("{} with {}", geometry.display(), mapping.display()))?;
+    let header: Vec<String> = [
+        "coil",
+        "status",
+        "readings",
+        "shift_mm",
+        "tilt_deg",
+        "moment_%",
+        "sd_shift_mm",
+        "sd_tilt_deg",
+        "nrmse_before",
+        "nrmse_after",
+    ]
+    .map(String::from)
+    .to_vec();
+    let rows: Vec<Vec<String>> = reports
+        .iter()
+        .map(|r| {
+            let refined = r.status == RefineStatus::Refined;
+            let num = |x: f64, d: usize| {
+                if refined {
+                    format!("{x:.d$}")
+                } else {
+                    "-".into()
+                }
+            };
+            vec![
+                r.coil.clone(),
+                r.status.as_str().into(),
+                r.readings.to_string(),
+                num(r.shift * 1e3, 3),
+                num(r.tilt.to_degrees(), 3),
+                num(r.moment_change * 100.0, 2),
+                num(r.sd[0] * 1e3, 4),
+                num(r.sd[1].to_degrees(), 4),
+                format!("{:.2e}", r.nrmse_before),
+                format!("{:.2e}", r.nrmse_after),
+            ]
+        })
+        .collect();
+    table(&header, &rows);
+    for r in reports.iter().filter(|r| r.status != RefineStatus::Refined) {
+        eprintln!(
+            "{}: {}: {} (kept as given)",
+            r.status.as_str(),
+            r.coil,
+            r.message.as_deref().unwrap_or_default()
+        );
+    }
+    let done = reports
+        .iter()
+        .filter(|r| r.status == RefineStatus::Refined)
+        .count();
+    if done == 0 {
+        return Err(anyhow::anyhow!(
+            "no coil could be refined (see the reasons above); nothing was written"
+        ));
+    }
+    crate::out!(
+        "refined {done} of {} coils (centre, normal{}) from {} readings",
+        reports.len(),
+        if fixed_moment { "" } else { ", turns x area" },
+        map.positions.len()
+    );
+    let out = GeometryFile {
+        model: refined,
+        fit: reports
+            .iter()
+            .map(|r| CoilFitInfo {
+                coil: r.coil.clone(),
+                status: r.status.as_str().into(),
+                nrmse_before: r.nrmse_before,
+                nrmse_after: r.nrmse_after,
+            })
+            .collect(),
+    };
+    let mut tx = io::Outputs::new();
+    tx.stage_geometry(output, &out)?;
+    commit(tx, &inputs)?;
+    crate::out!("wrote {}", output.display());
+    Ok(())
+}
+
+fn halo_config(seed: Option<u64>) -> HaloConfig {
+    let mut c = HaloConfig::default();
+    if let Some(s) = seed {
+        c.seed = s;
+    }
+    c
+}
+
+/// `coilcal simulate --preset halo`.
+pub fn simulate_halo(seed: Option<u64>, output: &Path) -> Result<()> {
+    check_dataset_folder(output, &[])?;
+    let lab = HaloLab::new(halo_config(seed))?;
+    let mut tx = io::Outputs::new();
+    tx.create_folder(output)?;
+    lab.stage_dataset(&mut tx, output)?;
+    commit(tx, &[])?;
+    crate::out!(
+        "simulated a head-mounted coil array (seed {}): {} loops of {} mm radius and {} turns on a {} mm helmet, \
+         built with {} mm / {} deg / {} % errors; {} OPM channels {}-{} mm inside; {} fluxgate mapping readings",
+        lab.config.seed,
+        lab.config.coils,
+        lab.config.loop_radius * 1e3,
+        lab.config.turns,
+        lab.config.helmet_radius * 1e3,
+        lab.config.position_error * 1e3,
+        lab.config.angle_error.to_degrees(),
+        lab.config.moment_error * 100.0,
+        lab.channels.len(),
+        lab.config.sensor_depth.0 * 1e3,
+        lab.config.sensor_depth.1 * 1e3,
+        lab.mapping.positions.len()
+    );
+    crate::out!("wrote the dataset to {}", output.display());
+    Ok(())
+}
+
+/// `coilcal demo --preset halo`: simulate, fit-geometry, calibrate with the drawn, refined and true
+/// geometry, localize the phantom with each calibration; a table (halo_summary.tsv) of the errors.
+pub fn demo_halo(seed: Option<u64>, output: &Path) -> Result<()> {
+    simulate_halo(seed, output)?;
+    let data = output.join("geometry.json");
+    let refined = output.join("geometry_refined.json");
+    fit_geometry(&data, &output.join("mapping.tsv"), 1e6, false, &refined)?;
+    let lab = HaloLab::new(halo_config(seed))?;
+    let models = [
+        ("drawn", io::read_geometry(&data)?.model),
+        ("refined", io::read_geometry(&refined)?.model),
+        ("true", lab.truth.clone()),
+    ];
+    let (_, _, phantom) = lab.phantom_values();
+    let header: Vec<String> = [
+        "geometry",
+        "ok",
+        "rms_pos_um",
+        "rms_angle_deg",
+        "rms_gain_%",
+        "phantom_rms_pos_mm",
+    ]
+    .map(String::from)
+    .to_vec();
+    let mut rows = Vec::new();
+    let mut tx = io::Outputs::new();
+    for (label, model) in &models {
+        let assembled = calibrate::assemble(model, &lab.responses, None, Some(&lab.channel_infos))?;
+        let res = calibrate::calibrate(
+            model,
+            &assembled.excitations,
+            &assembled.channels,
+            &CalibrateParams::default(),
+        );
+        let (mut p, mut a, mut g, mut n) = (0.0, 0.0, 0.0, 0usize);
+        for (r, t) in res.iter().zip(&lab.channels) {
+            if r.status == Status::Ok {
+                p += (r.position - t.position).norm_squared();
+                a += r.axis().dot(&t.axis).clamp(-1.0, 1.0).acos().powi(2);
+                g += ((r.gain() - t.gain) / t.gain).powi(2);
+                n += 1;
+            }
+        }
+        let nn = n.max(1) as f64;
+        let calib: Vec<io::CalibrationRow> =
+            res.iter().map(crate::commands::calibration_row).collect();
+        tx.stage_calibration(&output.join(format!("calibration_{label}.tsv")), &calib)?;
+        // The phantom dipoles localized with this calibration's geometry.
+        let sensors: Vec<coilcal::dipole::SensorChannel> = res
+            .iter()
+            .filter(|r| r.status == Status::Ok)
+            .map(|r| coilcal::dipole::SensorChannel {
+                position: r.position,
+                axis: r.axis(),
+                gain: r.gain(),
+            })
+            .collect();
+        let index: Vec<usize> = res
+            .iter()
+            .enumerate()
+            .filter(|(_, r)| r.status == Status::Ok)
+            .map(|(i, _)| i)
+            .collect();
+        let mut dsum = 0.0;
+        for (s, (_, pos, _)) in lab.phantom.iter().enumerate() {
+            let y: Vec<f64> = index.iter().map(|&i| phantom[i][s]).collect();
+            let fit =
+                coilcal::dipole::localize(&sensors, &y, &coilcal::dipole::DipoleParams::default())?;
+            dsum += (fit.position - pos).norm_squared();
+        }
+        rows.push(vec![
+            label.to_string(),
+            format!("{n}/{}", res.len()),
+            format!("{:.1}", (p / nn).sqrt() * 1e6),
+            format!("{:.4}", (a / nn).sqrt().to_degrees()),
+            format!("{:.3}", (g / nn).sqrt() * 100.0),
+            format!("{:.3}", (dsum / lab.phantom.len() as f64).sqrt() * 1e3),
+        ]);
+    }
+    crate::out!("halo chain: calibration and phantom errors against the truth, per geometry used:");
+    table(&header, &rows);
+    let lines: Vec<Vec<String>> = rows.clone();
+    tx.stage_table(&output.join("halo_summary.tsv"), &header, &lines)?;
+    commit(tx, &[])?;
+    crate::out!(
+        "wrote calibration_{{drawn,refined,true}}.tsv and halo_summary.tsv to {}",
+        output.display()
+    );
+    Ok(())
+}
