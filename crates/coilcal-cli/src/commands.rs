@@ -108,7 +108,7 @@ pub(crate) fn commit(tx: io::Outputs, inputs: &[&Path]) -> Result<()> {
 }
 
 pub(crate) fn load_model(path: &Path) -> Result<Model> {
-    crate::geometry::require_vsh(path, "currents/design")?;
+    crate::geometry::require_vsh(path)?;
     let file = io::read_model(path)?;
     Model::from_file(&file).with_context(|| format!("in {}", path.display()))
 }
@@ -619,10 +619,11 @@ pub fn calibrate(args: CalibrateArgs) -> Result<()> {
     crate::out!(
         "calibrated {ok} of {} channels ({}, {}) in {:.1} ms",
         results.len(),
-        if args.first_order_only {
-            "first-order estimate only"
-        } else {
-            "first-order start, then full fit"
+        match (args.first_order_only, model.vsh().is_some()) {
+            (true, true) => "first-order estimate only",
+            (false, true) => "first-order start, then full fit",
+            (true, false) => "the start only",
+            (false, false) => "full fit from the start below",
         },
         if args.joint {
             "channels of a sensor share a position"

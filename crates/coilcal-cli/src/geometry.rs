@@ -49,10 +49,10 @@ pub fn load_any_model(path: &Path) -> Result<LoadedModel> {
 }
 
 /// Refuses a geometric model for a command that needs VSH coefficients, naming what to do instead.
-pub fn require_vsh(path: &Path, command: &str) -> Result<()> {
+pub fn require_vsh(path: &Path) -> Result<()> {
     if io::sniff_model_kind(path)? == ModelKind::Geometry {
         return Err(UsageError(format!(
-            "{} is a geometric model (geometry.json); `coilcal {command}` works on VSH coefficients (model.json): \
+            "{} is a geometric model (geometry.json); `coilcal currents` and `coilcal design` work on VSH coefficients (model.json): \
              fit one with `coilcal fit-model` from a mapping of the coils, or use `calibrate`, which takes either kind",
             path.display()
         ))

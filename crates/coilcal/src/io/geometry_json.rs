@@ -472,7 +472,11 @@ mod tests {
                 "\"radius\": -0.008",
                 "coils[0].elements[0].radius",
             ),
-            ("\"normal\": [0, 0.6", "\"normal\": [0, 0", "normal"),
+            (
+                "\"normal\": [0.0, 0.6",
+                "\"normal\": [0.0, 0.0, 0.0], \"x\": [0.0, 0.6",
+                "normal is zero",
+            ),
             (
                 "\"type\": \"dipole\"",
                 "\"type\": \"dipol\"",
@@ -495,8 +499,11 @@ mod tests {
         // Syntax errors carry line and column.
         let cut = &good[..good.len() / 2];
         let msg = error_of(cut);
-        assert!(msg.contains("truncated") && msg.contains("line"), "{msg}");
+        assert!(
+            msg.contains("truncated") && msg.starts_with("geometry.json:"),
+            "{msg}"
+        );
         let msg = error_of(&good.replacen("\"coils\": [", "\"coils\": [,", 1));
-        assert!(msg.contains("line 4"), "{msg}");
+        assert!(msg.starts_with("geometry.json:4:"), "{msg}");
     }
 }

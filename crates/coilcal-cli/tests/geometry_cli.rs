@@ -1,0 +1,155 @@
+//! The geometric-model commands through the real binary: `simulate --preset halo`, `fit-geometry`,
+//! `calibrate --model geometry.json`, and their refusals.
+
+use std::path::Path;
+use std::process::Command;
+
+fn coilcal(dir: &Path, args: &[&str]) -> (bool, String, String) {
+    let out = Command::new(env!("CARGO_BIN_EXE_coilcal"))
+        .current_dir(dir)
+        .args(args)
+        .output()
+        .expect("runs");
+    (
+        out.status.success(),
+        String::from_utf8_lossy(&out.stdout).into_owned(),
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    )
+}
+
+/// Position error (m, RMS over channels) of a calibration.tsv against truth.tsv.
+fn rms_error(cal: &Path, truth: &Path) -> f64 {
+    let a = coilcal::io::read_calibration(cal).unwrap();
+    let b = coilcal::io::read_calibration(truth).unwrap();
+    let mut s = 0.0;
+    for (x, y) in a.iter().zip(&b) {
+        assert_eq!(x.channel, y.channel);
+        s += (x.position - y.position).norm_squared();
+    }
+    (s / a.len() as f64).sqrt()
+}
+
+#[test]
+fn halo_dataset_fit_geometry_then_calibrate() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let (ok, out, err) = coilcal(d, &["simulate", "--preset", "halo", "-o", "halo"]);
+    assert!(ok, "{out}{err}");
+    let (ok, out, err) = coilcal(
+        d,
+        &[
+            "fit-geometry",
+            "halo/geometry.json",
+            "--mapping",
+            "halo/mapping.tsv",
+            "-o",
+            "refined.json",
+        ],
+    );
+    assert!(ok, "{out}{err}");
+    assert!(out.contains("read geometric model of 24 coils"), "{out}");
+    assert!(out.contains("refined 24 of 24 coils"), "{out}");
+    let text = std::fs::read_to_string(d.join("refined.json")).unwrap();
+    assert!(text.contains("\"status\": \"refined\""));
+    let mut errors = Vec::new();
+    for (model, name) in [
+        ("halo/geometry.json", "drawn.tsv"),
+        ("refined.json", "refined.tsv"),
+    ] {
+        let (ok, out, err) = coilcal(
+            d,
+            &[
+                "calibrate",
+                "--model",
+                model,
+                "--responses",
+                "halo/responses.tsv",
+                "--channels",
+                "halo/channels.tsv",
+                "-o",
+                name,
+            ],
+        );
+        assert!(ok, "{out}{err}");
+        assert!(
+            out.contains("geometric model") && out.contains("started from the nominal geometry"),
+            "{out}"
+        );
+        assert!(out.contains("calibrated 48 of 48"), "{out}");
+        errors.push(rms_error(&d.join(name), &d.join("halo/truth.tsv")));
+    }
+    assert!(
+        errors[1] * 5.0 < errors[0],
+        "drawn {:e}, refined {:e}",
+        errors[0],
+        errors[1]
+    );
+    // A VSH-only command names what it needs.
+    let (ok, _, err) = coilcal(
+        d,
+        &[
+            "currents",
+            "refined.json",
+            "--peak",
+            "1e-9",
+            "-o",
+            "exc.tsv",
+        ],
+    );
+    assert!(
+        !ok && err.contains("geometric model") && err.contains("model.json"),
+        "{err}"
+    );
+    assert!(!d.join("exc.tsv").exists());
+}
+
+#[test]
+fn bad_geometry_is_refused_at_its_json_path_and_nothing_is_written() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    std::fs::write(
+        d.join("g.json"),
+        r#"{"format": "coilcal-geometry/1", "coils": [{"name": "a", "elements": [{"type": "loop", "centre": [0, 0, 0.1], "normal": [0, 0, 1], "radius": -0.01}]}]}"#,
+    )
+    .unwrap();
+    std::fs::write(
+        d.join("m.tsv"),
+        "x\ty\tz\tnx\tny\tnz\ta\n0\t0\t0\t0\t0\t1\t1e-6\n",
+    )
+    .unwrap();
+    let (ok, _, err) = coilcal(
+        d,
+        &[
+            "fit-geometry",
+            "g.json",
+            "--mapping",
+            "m.tsv",
+            "-o",
+            "out.json",
+        ],
+    );
+    assert!(!ok);
+    assert!(
+        err.contains("g.json") && err.contains("coils[0].elements[0].radius"),
+        "{err}"
+    );
+    assert!(!d.join("out.json").exists());
+    std::fs::write(
+        d.join("g.json"),
+        "{\"format\": \"coilcal-geometry/1\",\n \"coils\": [\n  {\"name\": }]}",
+    )
+    .unwrap();
+    let (ok, _, err) = coilcal(
+        d,
+        &[
+            "calibrate",
+            "--model",
+            "g.json",
+            "--responses",
+            "m.tsv",
+            "-o",
+            "c.tsv",
+        ],
+    );
+    assert!(!ok && err.contains("g.json:3:"), "{err}");
+}
