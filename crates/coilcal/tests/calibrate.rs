@@ -304,15 +304,8 @@ fn fit_jacobian_matches_finite_differences() {
         })
         .collect();
     let gains = [Vec3::new(3e4, -5e4, 8e4), Vec3::new(-1e5, 2e4, 1e4)];
-    let mut problem = fit::GroupProblem::new(
-        model.basis(),
-        model.origin,
-        model.reference_radius,
-        &table,
-        &obs,
-        Vec3::new(0.03, -0.05, 0.06),
-        &gains,
-    );
+    let mut problem =
+        fit::GroupProblem::new(&model, &table, &obs, Vec3::new(0.03, -0.05, 0.06), &gains);
     let analytic = problem.jacobian().unwrap();
     let numeric = differentiate_numerically(&mut problem).unwrap();
     let scale = analytic.abs().max();

@@ -148,7 +148,7 @@ impl<'a> GroupProblem<'a> {
         };
         let sv = jac.singular_values();
         let top = sv.max();
-        if !(top > 0.0) {
+        if top.is_nan() || top <= 0.0 {
             return (0, p);
         }
         (sv.iter().filter(|s| **s > RANK_TOL * top).count(), p)

@@ -363,8 +363,8 @@ impl Coil {
         let (b, j) = posed.field_and_jacobian(r);
         let anchor = self.anchor() + pose.translation;
         let mut cols = [Vec3::zeros(); 7];
-        for k in 0..3 {
-            cols[k] = -j.column(k);
+        for (k, col) in cols.iter_mut().take(3).enumerate() {
+            *col = -j.column(k);
         }
         let d = r - anchor;
         // ∂B/∂φ as a 3 × 3 matrix, columns k = e_k × B − J (e_k × d).

@@ -341,7 +341,7 @@ fn refine_coil(coil: &Coil, mapping: &Mapping, params: &RefineParams) -> (Coil, 
     let sv = &svd.singular_values;
     let condition = sv.max() / sv.min();
     report.condition = condition;
-    if !(condition <= params.max_condition) {
+    if condition.is_nan() || condition > params.max_condition {
         let names = problem.names();
         let worst = svd
             .v_t
