@@ -549,3 +549,81 @@ fn fit_jacobian_with_a_geometric_model_matches_finite_differences() {
     let scale = analytic.abs().max();
     assert!((analytic - numeric).abs().max() < 1e-6 * scale);
 }
+
+/// Shield images: with κ = 1 (μ_r → ∞) the tangential field vanishes on the wall, the images keep
+/// the field curl- and divergence-free, and the pose Jacobian (images moving with the coil) matches
+/// central differences.
+#[test]
+fn shield_images_satisfy_the_wall_condition_and_their_pose_jacobians() {
+    use coilcal::geometry::{Plane, Shield};
+    let plane = Plane {
+        point: Vec3::new(0.0, 0.0, 0.15),
+        normal: Vec3::new(0.1, -0.2, 1.0).normalize(),
+    };
+    let g = GeometricModel::new(test_coils(), None)
+        .unwrap()
+        .with_shield(Some(Shield {
+            kappa: 1.0,
+            planes: vec![plane],
+        }))
+        .unwrap();
+    let (u, v) = {
+        let a = plane.normal.cross(&Vec3::x()).normalize();
+        (a, plane.normal.cross(&a))
+    };
+    for c in 0..2 {
+        for (x, y) in [(0.0, 0.0), (0.05, -0.03), (-0.1, 0.08)] {
+            let on = plane.point + u * x + v * y;
+            let (b, j) = g.coil_field_and_jacobian(c, &on);
+            let tangential = (b - plane.normal * plane.normal.dot(&b)).norm();
+            assert!(
+                tangential <= 1e-12 * b.norm(),
+                "coil {c}: tangential {tangential:e} of {:e}",
+                b.norm()
+            );
+            assert!(
+                (j - j.transpose()).norm() <= 1e-10 * j.norm()
+                    && j.trace().abs() <= 1e-10 * j.norm()
+            );
+        }
+    }
+    let pose = Pose {
+        translation: Vec3::new(1e-3, 2e-3, -1e-3),
+        rotation: Vec3::new(-0.04, 0.02, 0.06),
+        scale: 0.95,
+    };
+    for coil in &g.coils {
+        let r = Vec3::new(0.03, 0.04, 0.1);
+        let posed = coil.posed(&pose);
+        let (b, cols) = coil.pose_jacobian(&posed, &pose, &r);
+        assert!((b - posed.field(&r)).norm() <= 1e-14 * b.norm());
+        let base = [
+            pose.translation.x,
+            pose.translation.y,
+            pose.translation.z,
+            pose.rotation.x,
+            pose.rotation.y,
+            pose.rotation.z,
+            pose.scale,
+        ];
+        let at = |x: &[f64; 7]| Pose {
+            translation: Vec3::new(x[0], x[1], x[2]),
+            rotation: Vec3::new(x[3], x[4], x[5]),
+            scale: x[6],
+        };
+        let scale = cols.iter().map(|c| c.norm()).fold(0.0, f64::max);
+        for k in 0..7 {
+            let h = if k < 3 { 1e-7 } else { 1e-6 };
+            let (mut xp, mut xm) = (base, base);
+            xp[k] += h;
+            xm[k] -= h;
+            let d = (coil.posed(&at(&xp)).field(&r) - coil.posed(&at(&xm)).field(&r)) / (2.0 * h);
+            assert!(
+                (d - cols[k]).norm() <= 1e-6 * scale,
+                "{} parameter {k}: {d:?} vs {:?}",
+                coil.name,
+                cols[k]
+            );
+        }
+    }
+}

@@ -32,6 +32,18 @@
 //! one axis ([`Coil::axis`]) does not change under rotation about that axis; its pose uses the two
 //! rotations about axes perpendicular to it.
 //!
+//! ## Shield images ([`Shield`])
+//!
+//! Near the wall of a magnetically shielded room, a coil's field includes that of its image in the
+//! high-permeability wall. For a plane wall through p with unit normal n, the reflection
+//! x ↦ M x + b (M = I − 2nnᵀ, b = 2(n·p)n) maps each conductor to its image, which carries κ times
+//! the current along the mirrored path (κ = (μ_r − 1)/(μ_r + 1); κ = 1, μ_r → ∞, is exact for an
+//! infinite plane and makes the tangential field vanish on it). A loop's image has centre Mc + b and
+//! normal −Mn, a dipole's moment −κMm (pseudovectors). Only single reflections are modelled (no images
+//! of images between two walls). The image of the posed coil is the image coil posed by
+//! (Mt, −Mω, s) about its own anchor Ma + b (M R(ω) M = R(−Mω)), so its pose derivatives are those of
+//! the image coil times M (translation) and −M (rotation).
+//!
 //! The effective moment of a coil is m = Σ turns·π a² n (loops) + Σ turns·½ Σ_i v_i × v_{i+1}
 //! (closed polylines) + Σ m (dipoles) per ampere ([`Coil::moment`]).
 
@@ -76,6 +88,38 @@ pub enum Element {
 }
 
 impl Element {
+    /// The element's image in the plane wall `plane` with strength `kappa` (module doc).
+    pub fn mirrored(&self, plane: &Plane, kappa: f64) -> Element {
+        let m = plane.reflection();
+        let point = |p: &Vec3| plane.reflect(p);
+        match self {
+            Element::Loop {
+                centre,
+                normal,
+                radius,
+                turns,
+            } => Element::Loop {
+                centre: point(centre),
+                normal: -(m * normal),
+                radius: *radius,
+                turns: turns * kappa,
+            },
+            Element::Polyline {
+                points,
+                closed,
+                turns,
+            } => Element::Polyline {
+                points: points.iter().map(point).collect(),
+                closed: *closed,
+                turns: turns * kappa,
+            },
+            Element::Dipole { position, moment } => Element::Dipole {
+                position: point(position),
+                moment: -(m * moment) * kappa,
+            },
+        }
+    }
+
     /// The element's Biot–Savart source at 1 A in the coil.
     fn source(&self) -> Source {
         match self {
@@ -221,7 +265,37 @@ fn left_jacobian(w: &Vec3) -> Mat3 {
     Mat3::identity() + k * ((1.0 - th.cos()) / (th * th)) + k * k * ((th - th.sin()) / th.powi(3))
 }
 
-/// One coil: a name and its elements, per ampere.
+/// A plane wall of a magnetic shield: a point on it and its unit normal.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Plane {
+    /// A point of the plane (m).
+    pub point: Vec3,
+    /// Unit normal.
+    pub normal: Vec3,
+}
+
+impl Plane {
+    /// M = I − 2nnᵀ.
+    pub fn reflection(&self) -> Mat3 {
+        Mat3::identity() - self.normal * self.normal.transpose() * 2.0
+    }
+
+    /// The mirror image of the point `p`.
+    pub fn reflect(&self, p: &Vec3) -> Vec3 {
+        p - self.normal * (2.0 * self.normal.dot(&(p - self.point)))
+    }
+}
+
+/// The high-permeability walls whose images the coils' fields include (module doc).
+#[derive(Clone, Debug, PartialEq)]
+pub struct Shield {
+    /// Image strength κ = (μ_r − 1)/(μ_r + 1), in [0, 1].
+    pub kappa: f64,
+    /// The walls.
+    pub planes: Vec<Plane>,
+}
+
+/// One coil: a name and its elements, per ampere, and its shield images.
 #[derive(Clone, Debug)]
 pub struct Coil {
     /// Name, as in the responses and mappings.
@@ -229,6 +303,9 @@ pub struct Coil {
     /// Its conductors.
     pub elements: Vec<Element>,
     sources: Vec<Source>,
+    /// The shield the images are of, and per wall its reflection matrix and image coil.
+    shield: Option<std::sync::Arc<Shield>>,
+    images: Vec<(Mat3, Coil)>,
 }
 
 impl Coil {
@@ -287,16 +364,60 @@ impl Coil {
                 }
             }
         }
-        let sources = checked.iter().map(Element::source).collect();
-        Ok(Coil {
-            name: name.to_string(),
-            elements: checked,
-            sources,
-        })
+        Ok(Coil::assemble(name, checked, None))
     }
 
-    /// B (T/A) and J (T/(A·m)) at `r`.
+    /// A coil of checked elements, with the images of `shield`.
+    fn assemble(
+        name: &str,
+        elements: Vec<Element>,
+        shield: Option<std::sync::Arc<Shield>>,
+    ) -> Coil {
+        let sources = elements.iter().map(Element::source).collect();
+        let images = shield
+            .iter()
+            .flat_map(|s| {
+                s.planes.iter().map(|plane| {
+                    let mirrored: Vec<Element> = elements
+                        .iter()
+                        .map(|e| e.mirrored(plane, s.kappa))
+                        .collect();
+                    (plane.reflection(), Coil::assemble(name, mirrored, None))
+                })
+            })
+            .collect();
+        Coil {
+            name: name.to_string(),
+            elements,
+            sources,
+            shield,
+            images,
+        }
+    }
+
+    /// The coil with the images of `shield` (replacing any it had).
+    pub fn with_shield(&self, shield: Option<std::sync::Arc<Shield>>) -> Coil {
+        Coil::assemble(&self.name, self.elements.clone(), shield)
+    }
+
+    /// The shield whose images the coil's field includes.
+    pub fn shield(&self) -> Option<&Shield> {
+        self.shield.as_deref()
+    }
+
+    /// B (T/A) and J (T/(A·m)) at `r`, shield images included.
     pub fn field_and_jacobian(&self, r: &Vec3) -> (Vec3, Mat3) {
+        let (mut b, mut j) = self.own_field_and_jacobian(r);
+        for (_, image) in &self.images {
+            let (db, dj) = image.field_and_jacobian(r);
+            b += db;
+            j += dj;
+        }
+        (b, j)
+    }
+
+    /// B and J of the coil's own conductors, without images.
+    fn own_field_and_jacobian(&self, r: &Vec3) -> (Vec3, Mat3) {
         self.sources
             .iter()
             .map(|s| s.field_and_jacobian(r))
@@ -348,19 +469,37 @@ impl Coil {
     pub fn posed(&self, pose: &Pose) -> Coil {
         let a = self.anchor();
         let elements: Vec<Element> = self.elements.iter().map(|e| e.posed(pose, &a)).collect();
-        let sources = elements.iter().map(Element::source).collect();
-        Coil {
-            name: self.name.clone(),
-            elements,
-            sources,
-        }
+        Coil::assemble(&self.name, elements, self.shield.clone())
     }
 
     /// At `r`, the field B' of the coil posed by `pose` (from this coil as drawn) and its derivatives
     /// with respect to (t, ω, s): 7 columns, module doc. `posed` must be `self.posed(pose)`, and the
     /// scale non-zero.
     pub fn pose_jacobian(&self, posed: &Coil, pose: &Pose, r: &Vec3) -> (Vec3, [Vec3; 7]) {
-        let (b, j) = posed.field_and_jacobian(r);
+        let (mut b, mut cols) = self.own_pose_jacobian(posed, pose, r);
+        // Each image is the image coil posed by (Mt, −Mω, s): chain rule through M and −M.
+        for ((m, image), (_, posed_image)) in self.images.iter().zip(&posed.images) {
+            let image_pose = Pose {
+                translation: m * pose.translation,
+                rotation: -(m * pose.rotation),
+                scale: pose.scale,
+            };
+            let (bi, ci) = image.own_pose_jacobian(posed_image, &image_pose, r);
+            b += bi;
+            for k in 0..3 {
+                for a in 0..3 {
+                    cols[k] += ci[a] * m[(a, k)];
+                    cols[3 + k] -= ci[3 + a] * m[(a, k)];
+                }
+            }
+            cols[6] += ci[6];
+        }
+        (b, cols)
+    }
+
+    /// [`Coil::pose_jacobian`] of the coil's own conductors, without images.
+    fn own_pose_jacobian(&self, posed: &Coil, pose: &Pose, r: &Vec3) -> (Vec3, [Vec3; 7]) {
+        let (b, j) = posed.own_field_and_jacobian(r);
         let anchor = self.anchor() + pose.translation;
         let mut cols = [Vec3::zeros(); 7];
         for (k, col) in cols.iter_mut().take(3).enumerate() {
@@ -411,6 +550,47 @@ pub struct GeometricModel {
     /// The region given in the file, if any.
     pub region: Option<Region>,
     default_region: Region,
+}
+
+impl GeometricModel {
+    /// The model with every coil's field including the images of `shield` (module doc), or none.
+    ///
+    /// # Errors
+    /// [`Error::InvalidOption`] for κ outside [0, 1], a zero or non-finite normal or point.
+    pub fn with_shield(mut self, shield: Option<Shield>) -> Result<Self, Error> {
+        let shield = match shield {
+            Some(mut s) => {
+                if !(0.0..=1.0).contains(&s.kappa) {
+                    return Err(Error::InvalidOption(format!(
+                        "shield kappa {} must be in [0, 1] (kappa = (mu_r - 1)/(mu_r + 1))",
+                        s.kappa
+                    )));
+                }
+                for p in &mut s.planes {
+                    let n = p.normal.norm();
+                    if !(n > 0.0 && n.is_finite() && p.point.iter().all(|x| x.is_finite())) {
+                        return Err(Error::InvalidOption(
+                            "a shield plane needs a finite point and a non-zero normal".into(),
+                        ));
+                    }
+                    p.normal /= n;
+                }
+                Some(std::sync::Arc::new(s))
+            }
+            None => None,
+        };
+        self.coils = self
+            .coils
+            .iter()
+            .map(|c| c.with_shield(shield.clone()))
+            .collect();
+        Ok(self)
+    }
+
+    /// The shield whose images the coils' fields include.
+    pub fn shield(&self) -> Option<&Shield> {
+        self.coils.first().and_then(|c| c.shield())
+    }
 }
 
 impl GeometricModel {
@@ -525,6 +705,8 @@ impl CoilField for GeometricModel {
             r.centre.z * 1e3,
             r.radius * 1e3,
             if self.region.is_some() { "" } else { " (around the coils; no region in the file)" }
-        )
+        ) + &self.shield().map_or(String::new(), |s| {
+            format!(", with images in {} shield walls (kappa {})", s.planes.len(), s.kappa)
+        })
     }
 }

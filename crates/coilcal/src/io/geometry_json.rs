@@ -14,7 +14,7 @@ use super::model_json::{
 };
 use super::tsv::read_text;
 use super::{FileError, Outputs};
-use crate::geometry::{Coil, Element, GeometricModel, Region};
+use crate::geometry::{Coil, Element, GeometricModel, Plane, Region, Shield};
 use crate::Vec3;
 
 /// The `format` string of the geometry files this version reads and writes.
@@ -278,7 +278,44 @@ fn from_value(v: &J) -> Result<GeometryFile, JsonErr> {
             });
         }
     }
-    let model = GeometricModel::new(coils, region).map_err(|e| err("coils", e.to_string()))?;
+    let shield = match find(o, "", "shield")? {
+        None | Some(J::Null) => None,
+        Some(v) => {
+            let so = as_object(v, "shield")?;
+            let kappa = as_f64(get(so, "shield", "kappa")?, "shield.kappa")?;
+            if !(0.0..=1.0).contains(&kappa) {
+                return Err(with_hint(
+                    "shield.kappa",
+                    format!("kappa must be in [0, 1], found {kappa}"),
+                    "kappa = (mu_r - 1)/(mu_r + 1): 1 for an ideal high-permeability wall",
+                ));
+            }
+            let planes = as_array(get(so, "shield", "planes")?, "shield.planes")?
+                .iter()
+                .enumerate()
+                .map(|(i, p)| {
+                    let at = format!("shield.planes[{i}]");
+                    let po = as_object(p, &at)?;
+                    let normal = vec3(
+                        get(po, &at, "normal")?,
+                        &format!("{at}.normal"),
+                        "unit normal",
+                    )?;
+                    if normal.norm() == 0.0 {
+                        return Err(err(format!("{at}.normal"), "the normal is zero"));
+                    }
+                    Ok(Plane {
+                        point: vec3(get(po, &at, "point")?, &format!("{at}.point"), "m")?,
+                        normal: normal.normalize(),
+                    })
+                })
+                .collect::<Result<Vec<_>, _>>()?;
+            Some(Shield { kappa, planes })
+        }
+    };
+    let model = GeometricModel::new(coils, region)
+        .and_then(|m| m.with_shield(shield))
+        .map_err(|e| err("coils", e.to_string()))?;
     Ok(GeometryFile { model, fit })
 }
 
@@ -304,6 +341,25 @@ fn render(w: &mut dyn Write, g: &GeometryFile) -> std::io::Result<()> {
             "  \"region\": {{\"centre\": {}, \"radius\": {}}},",
             v3(&r.centre)?,
             json(&r.radius)?
+        )?;
+    }
+    if let Some(sh) = g.model.shield() {
+        let planes: Vec<String> = sh
+            .planes
+            .iter()
+            .map(|p| {
+                Ok(format!(
+                    "{{\"point\": {}, \"normal\": {}}}",
+                    v3(&p.point)?,
+                    v3(&p.normal)?
+                ))
+            })
+            .collect::<std::io::Result<_>>()?;
+        writeln!(
+            w,
+            "  \"shield\": {{\"kappa\": {}, \"planes\": [{}]}},",
+            json(&sh.kappa)?,
+            planes.join(", ")
         )?;
     }
     writeln!(w, "  \"coils\": [")?;
@@ -432,6 +488,14 @@ mod tests {
                     radius: 0.12,
                 }),
             )
+            .unwrap()
+            .with_shield(Some(Shield {
+                kappa: 0.998,
+                planes: vec![Plane {
+                    point: Vec3::new(0.0, 0.0, 0.4),
+                    normal: Vec3::new(0.0, 0.0, 1.0),
+                }],
+            }))
             .unwrap(),
             fit: vec![CoilFitInfo {
                 coil: "a".into(),
@@ -452,6 +516,8 @@ mod tests {
             assert_eq!(a.elements, b.elements);
         }
         assert_eq!(g.model.region, back.model.region);
+        assert_eq!(g.model.shield(), back.model.shield());
+        assert!(back.model.shield().is_some());
         assert_eq!(back.fit[0].status, "refined");
         assert!(back.fit[0].nrmse_after.is_nan());
         assert_eq!(geometry_text(&back), text);
@@ -504,6 +570,6 @@ mod tests {
             "{msg}"
         );
         let msg = error_of(&good.replacen("\"coils\": [", "\"coils\": [,", 1));
-        assert!(msg.starts_with("geometry.json:4:"), "{msg}");
+        assert!(msg.starts_with("geometry.json:5:"), "{msg}");
     }
 }
