@@ -312,18 +312,21 @@ pub fn fit_model(
 
 /// Where a drive's peak field is taken: the reading positions of `mapping` when given, else 2000
 /// points on the sphere bounding the mapped points; and how to say so.
+/// The reading positions of the mapping `p` (unit-checked), for the single-coil peak.
+pub(crate) fn peak_points_of_mapping(p: &Path) -> Result<(Vec<Vec3>, &'static str)> {
+    let positions = io::read_mapping(p)?.positions;
+    if unit_check() {
+        io::units::check_positions(p, "reading positions", &positions)?;
+    }
+    Ok((positions, "the mapped points"))
+}
+
 pub(crate) fn peak_points(
     model: &Model,
     mapping: Option<&Path>,
 ) -> Result<(Vec<Vec3>, &'static str)> {
     Ok(match mapping {
-        Some(p) => {
-            let positions = io::read_mapping(p)?.positions;
-            if unit_check() {
-                io::units::check_positions(p, "reading positions", &positions)?;
-            }
-            (positions, "the mapped points")
-        }
+        Some(p) => peak_points_of_mapping(p)?,
         None => (
             currents::sphere_points(&model.origin, model.reference_radius, 2000),
             "the sphere bounding the mapped points",

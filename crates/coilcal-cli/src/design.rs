@@ -7,8 +7,8 @@ use anyhow::{Context, Result};
 use coilcal::calibrate::Excitation;
 use coilcal::design::mapping::{self, Criterion, MappingParams, Placement};
 use coilcal::design::{self, DesignChannel, DesignStatus, Prediction};
+use coilcal::field::CoilField;
 use coilcal::io::{self, fmt_num};
-use coilcal::model::Model;
 use coilcal::Vec3;
 
 use crate::commands::{
@@ -110,11 +110,11 @@ fn read_geometry(path: &Path) -> Result<Vec<DesignChannel>> {
 }
 
 /// The designed excitations of `path` at their currents as given.
-fn read_excitations(model: &Model, path: &Path) -> Result<Vec<Excitation>> {
+fn read_excitations(model: &dyn CoilField, path: &Path) -> Result<Vec<Excitation>> {
     let exc = io::read_excitations(path)?;
     let mut index = Vec::new();
     for coil in &exc.coils {
-        match model.coils.iter().position(|c| c == coil) {
+        match model.coils().iter().position(|c| c == coil) {
             Some(i) => index.push(i),
             None => {
                 return Err(header_cell_error(
@@ -123,7 +123,7 @@ fn read_excitations(model: &Model, path: &Path) -> Result<Vec<Excitation>> {
                     format!("`{coil}` names a coil that the model does not have"),
                     format!(
                         "the model's coils are {}; rename the column, or fit a model whose mapping has this coil",
-                        model.coils.join(", ")
+                        model.coils().join(", ")
                     ),
                 )
                 .into())
@@ -135,7 +135,7 @@ fn read_excitations(model: &Model, path: &Path) -> Result<Vec<Excitation>> {
         .iter()
         .zip(&exc.currents)
         .map(|(name, row)| {
-            let mut currents = vec![0.0; model.coils.len()];
+            let mut currents = vec![0.0; model.coils().len()];
             for (j, &i) in index.iter().enumerate() {
                 currents[i] += row[j];
             }
@@ -174,8 +174,17 @@ pub fn design(args: DesignArgs) -> Result<()> {
         )
         .into());
     }
-    let model = load_model(args.model)?;
-    let (points, where_) = crate::commands::peak_points(&model, args.mapping)?;
+    let loaded = crate::geometry::load_any_model(args.model)?;
+    let vsh = loaded.field().vsh();
+    let model = loaded.field();
+    if vsh.is_none() && (args.grid.is_some() || args.suggest || args.candidates.is_some()) {
+        return Err(UsageError(format!(
+            "{} is a geometric model: --grid, --suggest and --candidates work on VSH models (model.json); give \
+             --channels (the sensors' geometry) and, optionally, --mapping (where the single-coil peak is taken)",
+            args.model.display()
+        ))
+        .into());
+    }
     let channels = match (args.channels, args.grid) {
         (Some(p), _) => {
             let c = read_geometry(p)?;
@@ -185,23 +194,43 @@ pub fn design(args: DesignArgs) -> Result<()> {
             }
             c
         }
-        (None, Some(step)) => design::grid_channels(&model, step)?,
+        (None, Some(step)) => design::grid_channels(vsh.expect("checked above"), step)?,
         (None, None) => unreachable!("checked above"),
     };
-    let (mut excitations, currents) = design::peak_drives(&model, &points, args.peak)?;
+    // Where each single coil's peak field is taken: the mapped points, else for a VSH model the sphere
+    // bounding its mapping, for a geometric model the channels' positions (near small coils the field
+    // varies too fast for any other choice to mean much).
+    let (points, where_) = match (vsh, args.mapping) {
+        (Some(m), _) => crate::commands::peak_points(m, args.mapping)?,
+        (None, Some(_)) => crate::commands::peak_points_of_mapping(args.mapping.expect("matched"))?,
+        (None, None) => (
+            channels.iter().map(|c| c.position).collect(),
+            "the channels' positions",
+        ),
+    };
+    let (mut excitations, currents) = design::peak_drives(model, &points, args.peak)?;
     let n_single = excitations.len();
     if let Some(p) = args.excitations {
-        excitations.extend(read_excitations(&model, p)?);
+        excitations.extend(read_excitations(model, p)?);
     }
     let candidates = match (args.candidates, args.suggest) {
         (Some(p), _) => Some(
-            design::coil_candidates(&model, &load_model(p)?, &points, args.peak)
-                .with_context(|| format!("candidate coils of {}", p.display()))?,
+            design::coil_candidates(
+                vsh.expect("checked above"),
+                &load_model(p)?,
+                &points,
+                args.peak,
+            )
+            .with_context(|| format!("candidate coils of {}", p.display()))?,
         ),
-        (None, true) => Some(design::component_candidates(&model, &points, args.peak)),
+        (None, true) => Some(design::component_candidates(
+            vsh.expect("checked above"),
+            &points,
+            args.peak,
+        )),
         (None, false) => None,
     };
-    let pred = design::predict(&model, &excitations, &channels, args.noise)?;
+    let pred = design::predict(model, &excitations, &channels, args.noise)?;
     crate::out!(
         "{} single coils at {}..{} A (each peaking at {} T over {where_}) and {} excitations as given; \
          white noise {} T on every response",
@@ -256,7 +285,13 @@ pub fn design(args: DesignArgs) -> Result<()> {
     .map(|s| s.to_string())
     .collect();
     if let Some(cands) = &candidates {
-        let s = design::suggest(&model, &excitations, &channels, args.noise, cands)?;
+        let s = design::suggest(
+            vsh.expect("checked above"),
+            &excitations,
+            &channels,
+            args.noise,
+            cands,
+        )?;
         let base = design::worst(&pred);
         crate::out!(
             "adding one candidate ({}) at {} T: best first; now worst sd_pos {:.4} mm, sd_angle {:.4} deg, sd_gain {:.4} %",
@@ -308,9 +343,12 @@ pub fn design(args: DesignArgs) -> Result<()> {
     }
     let map = figures::DesignMap {
         points: sensors,
-        slice: args
-            .grid
-            .map(|g| ([model.origin.x, model.origin.y, model.origin.z], g / 2.0)),
+        slice: args.grid.map(|g| {
+            (
+                [model.centre().x, model.centre().y, model.centre().z],
+                g / 2.0,
+            )
+        }),
         title: format!(
             "Predicted position sd: noise {} T, peak {} T",
             sci(args.noise),

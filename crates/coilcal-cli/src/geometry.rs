@@ -52,8 +52,8 @@ pub fn load_any_model(path: &Path) -> Result<LoadedModel> {
 pub fn require_vsh(path: &Path) -> Result<()> {
     if io::sniff_model_kind(path)? == ModelKind::Geometry {
         return Err(UsageError(format!(
-            "{} is a geometric model (geometry.json); `coilcal currents` and `coilcal design` work on VSH coefficients (model.json): \
-             fit one with `coilcal fit-model` from a mapping of the coils, or use `calibrate`, which takes either kind",
+            "{} is a geometric model (geometry.json); `coilcal currents` (Eq. 7) and `design --candidates` work on VSH coefficients (model.json): \
+             fit one with `coilcal fit-model` from a mapping of the coils, or use `calibrate` or `design --channels`, which take either kind",
             path.display()
         ))
         .into());

@@ -84,6 +84,42 @@ fn halo_dataset_fit_geometry_then_calibrate() {
         errors[0],
         errors[1]
     );
+    // design predicts with the geometric model (the Cramér–Rao bound); --grid needs a VSH model.
+    let (ok, out, err) = coilcal(
+        d,
+        &[
+            "design",
+            "--model",
+            "refined.json",
+            "--channels",
+            "halo/truth.tsv",
+            "--noise",
+            "1e-13",
+            "--peak",
+            "1e-9",
+            "-o",
+            "design.tsv",
+        ],
+    );
+    assert!(ok, "{out}{err}");
+    assert!(out.contains("48 of 48 channels identifiable"), "{out}");
+    let (ok, _, err) = coilcal(
+        d,
+        &[
+            "design",
+            "--model",
+            "refined.json",
+            "--grid",
+            "0.02",
+            "--noise",
+            "1e-13",
+            "--peak",
+            "1e-9",
+            "-o",
+            "g.tsv",
+        ],
+    );
+    assert!(!ok && err.contains("--grid"), "{err}");
     // A VSH-only command names what it needs.
     let (ok, _, err) = coilcal(
         d,

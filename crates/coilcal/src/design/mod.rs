@@ -333,14 +333,14 @@ pub fn predict(
 /// The coefficients `beta` scaled so that the largest field magnitude over `points` is `peak` (T), and
 /// the scale factor; `None` if the field vanishes there.
 pub fn scale_to_peak(
-    model: &Model,
+    model: &dyn CoilField,
     beta: &[f64],
     points: &[Vec3],
     peak: f64,
 ) -> Option<(Vec<f64>, f64)> {
     let max = points
         .iter()
-        .map(|p| model.field(beta, p).norm())
+        .map(|p| model.excitation_field(beta, p).norm())
         .fold(0.0, f64::max);
     if !(max > 0.0 && max.is_finite()) {
         return None;
@@ -353,7 +353,7 @@ pub fn scale_to_peak(
 /// largest field magnitude over `points` (the mapped points, or the reference sphere) equal `peak` (T):
 /// the single-coil drive of the calibration protocol.
 pub fn peak_drives(
-    model: &Model,
+    model: &dyn CoilField,
     points: &[Vec3],
     peak: f64,
 ) -> Result<(Vec<Excitation>, Vec<f64>), Error> {
