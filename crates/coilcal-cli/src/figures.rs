@@ -128,7 +128,31 @@ pub fn fig3_currents(tx: &mut Outputs, dir: &Path, f: &Fig3) -> Result<Vec<Drawn
 /// position (mm) errors, one column per estimation stage, dashed line at the mean.
 pub fn fig4_stages(tx: &mut Outputs, dir: &Path, stages: &[StageErrors]) -> Result<Vec<Drawn>> {
     let width = W.max(320 * stages.len() as u32 + 80);
-    render(tx, dir, "fig4_fluxgate_stages", (width, H), &Fig4(stages))
+    render(
+        tx,
+        dir,
+        "fig4_fluxgate_stages",
+        (width, H),
+        &Fig4(stages, "Fluxgate calibration errors per estimation stage"),
+    )
+}
+
+/// The histograms of [`fig4_stages`] for any set of calibrations (one column each), as `NAME.png` and
+/// `NAME.svg` under `title`.
+pub fn error_histograms(
+    tx: &mut Outputs,
+    dir: &Path,
+    name: &str,
+    title: &str,
+    stages: &[StageErrors],
+) -> Result<Vec<Drawn>> {
+    let width = W.max(320 * stages.len() as u32 + 80);
+    render(tx, dir, name, (width, H), &Fig4(stages, title))
+}
+
+/// [`fig6_phantom`] as `NAME.png` and `NAME.svg`.
+pub fn phantom_as(tx: &mut Outputs, dir: &Path, name: &str, f: &Fig6) -> Result<Vec<Drawn>> {
+    render(tx, dir, name, (W, H), f)
 }
 
 /// "fig5_opm_geometry": channel positions and orientations in the x–y, x–z
@@ -1212,15 +1236,11 @@ impl Figure for Fig3 {
 // Figure 4
 // ---------------------------------------------------------------------------
 
-struct Fig4<'a>(&'a [StageErrors]);
+struct Fig4<'a>(&'a [StageErrors], &'a str);
 
 impl Figure for Fig4<'_> {
     fn draw<DB: DrawingBackend>(&self, root: &Area<DB>) -> Result<()> {
-        let root = titled(
-            root,
-            "Fluxgate calibration errors per estimation stage",
-            22.0,
-        )?;
+        let root = titled(root, self.1, 22.0)?;
         let stages = self.0;
         if stages.is_empty() {
             root.draw(&Text::new(

@@ -228,6 +228,8 @@ pub fn demo_halo(seed: Option<u64>, output: &Path) -> Result<()> {
     .to_vec();
     let mut rows = Vec::new();
     let mut tx = io::Outputs::new();
+    let mut stages = Vec::new();
+    let mut located: Vec<Vec<crate::figures::Dipole3d>> = Vec::new();
     for (label, model) in &models {
         let assembled = calibrate::assemble(model, &lab.responses, None, Some(&lab.channel_infos))?;
         let res = calibrate::calibrate(
@@ -237,14 +239,29 @@ pub fn demo_halo(seed: Option<u64>, output: &Path) -> Result<()> {
             &CalibrateParams::default(),
         );
         let (mut p, mut a, mut g, mut n) = (0.0, 0.0, 0.0, 0usize);
+        let mut errors = crate::figures::StageErrors {
+            stage: format!("{label} geometry"),
+            gain_pct: Vec::new(),
+            angle_deg: Vec::new(),
+            position_mm: Vec::new(),
+        };
         for (r, t) in res.iter().zip(&lab.channels) {
             if r.status == Status::Ok {
-                p += (r.position - t.position).norm_squared();
-                a += r.axis().dot(&t.axis).clamp(-1.0, 1.0).acos().powi(2);
-                g += ((r.gain() - t.gain) / t.gain).powi(2);
+                let (dp, da, dg) = (
+                    (r.position - t.position).norm(),
+                    r.axis().dot(&t.axis).clamp(-1.0, 1.0).acos(),
+                    (r.gain() - t.gain) / t.gain,
+                );
+                p += dp * dp;
+                a += da * da;
+                g += dg * dg;
                 n += 1;
+                errors.position_mm.push(dp * 1e3);
+                errors.angle_deg.push(da.to_degrees());
+                errors.gain_pct.push(dg * 100.0);
             }
         }
+        stages.push(errors);
         let nn = n.max(1) as f64;
         let calib: Vec<io::CalibrationRow> =
             res.iter().map(crate::commands::calibration_row).collect();
@@ -266,12 +283,18 @@ pub fn demo_halo(seed: Option<u64>, output: &Path) -> Result<()> {
             .map(|(i, _)| i)
             .collect();
         let mut dsum = 0.0;
+        let mut found = Vec::new();
         for (s, (_, pos, _)) in lab.phantom.iter().enumerate() {
             let y: Vec<f64> = index.iter().map(|&i| phantom[i][s]).collect();
             let fit =
                 coilcal::dipole::localize(&sensors, &y, &coilcal::dipole::DipoleParams::default())?;
             dsum += (fit.position - pos).norm_squared();
+            found.push(crate::figures::Dipole3d {
+                position: fit.position.into(),
+                moment: fit.moment.into(),
+            });
         }
+        located.push(found);
         rows.push(vec![
             label.to_string(),
             format!("{n}/{}", res.len()),
@@ -281,13 +304,42 @@ pub fn demo_halo(seed: Option<u64>, output: &Path) -> Result<()> {
             format!("{:.3}", (dsum / lab.phantom.len() as f64).sqrt() * 1e3),
         ]);
     }
+    crate::figures::error_histograms(
+        &mut tx,
+        output,
+        "halo_calibration_errors",
+        "OPM calibration errors with the drawn, refined (fit-geometry) and true coil geometry",
+        &stages,
+    )?;
+    let truth = lab
+        .phantom
+        .iter()
+        .map(|(_, p, m)| crate::figures::Dipole3d {
+            position: (*p).into(),
+            moment: (*m).into(),
+        })
+        .collect();
+    let mut located = located.into_iter();
+    let drawn = located.next().unwrap_or_default();
+    let refined = located.next().unwrap_or_default();
+    crate::figures::phantom_as(
+        &mut tx,
+        output,
+        "halo_phantom",
+        &crate::figures::Fig6 {
+            truth,
+            calibrated: refined,
+            cad: drawn,
+        },
+    )?;
     crate::out!("halo chain: calibration and phantom errors against the truth, per geometry used:");
     table(&header, &rows);
     let lines: Vec<Vec<String>> = rows.clone();
     tx.stage_table(&output.join("halo_summary.tsv"), &header, &lines)?;
     commit(tx, &[])?;
     crate::out!(
-        "wrote calibration_{{drawn,refined,true}}.tsv and halo_summary.tsv to {}",
+        "wrote calibration_{{drawn,refined,true}}.tsv, halo_summary.tsv and the figures halo_calibration_errors and \
+         halo_phantom (.png, .svg; in the phantom figure \"calibrated\" is the refined geometry, \"CAD\" the drawn one) to {}",
         output.display()
     );
     Ok(())

@@ -189,3 +189,28 @@ fn bad_geometry_is_refused_at_its_json_path_and_nothing_is_written() {
     );
     assert!(!ok && err.contains("g.json:3:"), "{err}");
 }
+
+/// `demo --preset halo` runs its chain and writes its table and figures; the refined geometry's
+/// calibration is near the true geometry's and far better than the drawn one's.
+#[test]
+fn halo_demo_writes_its_table_and_figures() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let (ok, out, err) = coilcal(d, &["demo", "--preset", "halo", "-o", "demo"]);
+    assert!(ok, "{out}{err}");
+    for f in [
+        "halo_summary.tsv",
+        "halo_calibration_errors.png",
+        "halo_phantom.svg",
+        "geometry_refined.json",
+    ] {
+        assert!(d.join("demo").join(f).exists(), "{f}");
+    }
+    let table = std::fs::read_to_string(d.join("demo/halo_summary.tsv")).unwrap();
+    let rms = |label: &str| -> f64 {
+        let line = table.lines().find(|l| l.starts_with(label)).unwrap();
+        line.split('\t').nth(2).unwrap().parse().unwrap()
+    };
+    let (drawn, refined, exact) = (rms("drawn"), rms("refined"), rms("true"));
+    assert!(refined <= 2.0 * exact && drawn >= 5.0 * refined, "{table}");
+}
