@@ -10,7 +10,7 @@ use coilcal::compare::{Alignment, Record};
 use coilcal::currents::{self, CurrentsParams};
 use coilcal::dipole::{self, DipoleParams, SensorChannel};
 use coilcal::io::{self, fmt_num, CalibrationRow};
-use coilcal::model::{self, FitParams, Model};
+use coilcal::model::{self, poor_models, FitParams, Model};
 use coilcal::vsh::{self, Basis};
 use coilcal::Vec3;
 use rayon::prelude::*;
@@ -148,16 +148,6 @@ pub fn basis(points: &Path, lmax: usize, output: &Path) -> Result<()> {
         output.display()
     );
     Ok(())
-}
-
-/// The coils whose model error (nRMSE, NaN when unknown) is above `max`, as `name (x.xx %)`.
-fn poor_models(coils: &[String], errors: &[f64], max: f64) -> Vec<String> {
-    coils
-        .iter()
-        .zip(errors)
-        .filter(|(_, e)| e.is_nan() || **e > max)
-        .map(|(c, e)| format!("{c} ({:.2} %)", e * 100.0))
-        .collect()
 }
 
 pub fn fit_model(
@@ -392,18 +382,7 @@ pub fn currents(
 
 /// The calibration.tsv row of a channel's result.
 pub fn calibration_row(r: &calibrate::ChannelResult) -> CalibrationRow {
-    CalibrationRow {
-        channel: r.channel.clone(),
-        sensor: r.sensor.clone(),
-        position: r.position,
-        axis: r.axis(),
-        gain: r.gain(),
-        sd_pos: r.sd_pos,
-        sd_angle: r.sd_angle,
-        sd_gain: r.sd_gain,
-        rel_residual: r.rel_residual,
-        status: r.status.as_str().to_string(),
-    }
+    CalibrationRow::from(r)
 }
 
 pub struct CalibrateArgs<'a> {
@@ -443,15 +422,7 @@ pub fn calibrate(args: CalibrateArgs) -> Result<()> {
     }
     // The cross-validated error where the model has one (the in-sample nRMSE of an over-fitted model
     // is small), else the in-sample one.
-    let errors: Vec<f64> = match &model_file.fit.error {
-        Some(e) => e
-            .cv_nrmse
-            .iter()
-            .zip(&model_file.fit.nrmse)
-            .map(|(cv, fit)| if cv.is_nan() { f64::NAN } else { cv.max(*fit) })
-            .collect(),
-        None => model_file.fit.nrmse.clone(),
-    };
+    let errors = model::judged_errors(&model_file);
     let poor = poor_models(&model_file.coils, &errors, args.max_model_nrmse);
     if !poor.is_empty() {
         return Err(UsageError(format!(
@@ -688,20 +659,7 @@ pub fn calibrate(args: CalibrateArgs) -> Result<()> {
     let mut tx = io::Outputs::new();
     tx.stage_calibration(args.output, &rows)?;
     if let Some(p) = args.positions {
-        let header: Vec<String> = ["name", "Px", "Py", "Pz", "Ox", "Oy", "Oz"]
-            .iter()
-            .map(|s| s.to_string())
-            .collect();
-        let lines: Vec<Vec<String>> = rows
-            .iter()
-            .filter(|r| r.status == "ok")
-            .map(|r| {
-                let mut line = vec![r.channel.clone()];
-                line.extend(r.position.iter().chain(r.axis.iter()).map(|v| fmt_num(*v)));
-                line
-            })
-            .collect();
-        tx.stage_table(p, &header, &lines)?;
+        tx.stage_positions(p, &rows, None, io::export::LengthUnit::Metre)?;
     }
     commit(tx, &inputs)?;
     for o in &outputs {

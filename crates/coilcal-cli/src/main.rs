@@ -6,6 +6,7 @@
 mod commands;
 mod demo;
 mod design;
+mod export;
 mod figures;
 mod html;
 mod report;
@@ -293,6 +294,47 @@ enum Command {
         #[arg(short, long)]
         output: PathBuf,
     },
+    /// Export a calibration for MNE-Python: the FIL-OPMEG files mne.io.read_raw_fil reads
+    /// (ROOT_positions.tsv, bad channels in ROOT_channels.tsv, ROOT_coordsystem.json) and/or a
+    /// fine-calibration file for mne.preprocessing.maxwell_filter.
+    Export {
+        /// The calibration (calibration.tsv).
+        calibration: PathBuf,
+        /// FIL recording ROOT (ROOT_meg.bin): writes ROOT_positions.tsv and rewrites the status of
+        /// ROOT_channels.tsv when it exists.
+        #[arg(long, value_name = "ROOT")]
+        fil: Option<PathBuf>,
+        /// Length unit of the FIL files (FIL's own use mm).
+        #[arg(long, value_enum, default_value_t = UnitsArg::M)]
+        units: UnitsArg,
+        /// Localized fiducials or HPI coils (dipoles.tsv from `coilcal localize`), for --fiducials.
+        #[arg(long)]
+        dipoles: Option<PathBuf>,
+        /// Which sources of --dipoles are the fiducials: nas=SRC,lpa=SRC,rpa=SRC; writes
+        /// ROOT_coordsystem.json, from which read_raw_fil sets dev_head_t.
+        #[arg(long, value_name = "nas=SRC,lpa=SRC,rpa=SRC")]
+        fiducials: Option<String>,
+        /// Write a fine-calibration file (mne.preprocessing.read_fine_calibration): axes and
+        /// nominal / calibrated gain, never positions.
+        #[arg(long, value_name = "OUT.dat")]
+        fine_cal: Option<PathBuf>,
+        /// The gain (V/T) with which the recording's data were scaled to tesla (for --fine-cal).
+        #[arg(long, value_parser = positive)]
+        nominal_gain: Option<f64>,
+        /// The recording's channels, so that --fine-cal lists every MEG channel (nominal geometry,
+        /// factor 1, where not calibrated): a coilcal channels.tsv or a FIL _channels.tsv (geometry
+        /// from the _positions.tsv beside it). A FIF file: from Python only.
+        #[arg(long, value_name = "CHANNELS.tsv")]
+        info: Option<PathBuf>,
+    },
+}
+
+#[derive(Clone, Copy, Debug, ValueEnum)]
+enum UnitsArg {
+    /// Metres.
+    M,
+    /// Millimetres.
+    Mm,
 }
 
 #[derive(Clone, Copy, Debug, ValueEnum)]
@@ -644,6 +686,28 @@ fn main() -> ExitCode {
             excitations,
             output,
         } => commands::simulate(config.as_deref(), seed, excitations.as_deref(), &output),
+        Command::Export {
+            calibration,
+            fil,
+            units,
+            dipoles,
+            fiducials,
+            fine_cal,
+            nominal_gain,
+            info,
+        } => export::export(export::ExportArgs {
+            calibration: &calibration,
+            fil: fil.as_deref(),
+            units: match units {
+                UnitsArg::M => coilcal::io::export::LengthUnit::Metre,
+                UnitsArg::Mm => coilcal::io::export::LengthUnit::Millimetre,
+            },
+            dipoles: dipoles.as_deref(),
+            fiducials: fiducials.as_deref(),
+            fine_cal: fine_cal.as_deref(),
+            nominal_gain,
+            info: info.as_deref(),
+        }),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -18,6 +18,7 @@
 
 mod atomic;
 mod dipoles;
+pub mod export;
 mod model_json;
 pub mod raw;
 mod tables;
@@ -42,8 +43,9 @@ pub use raw::{
 pub use tables::{
     parse_calibration, parse_channels, parse_excitations, parse_mapping, parse_points,
     parse_responses, read_calibration, read_channels, read_excitations, read_mapping, read_points,
-    read_responses, sidecar_path, write_calibration, write_channels, write_excitations,
-    write_mapping, write_responses, CalibrationRow, ChannelInfo, Excitations, Mapping, Responses,
+    read_responses, renormalised, sidecar_path, write_calibration, write_channels,
+    write_excitations, write_mapping, write_responses, CalibrationRow, ChannelInfo, Excitations,
+    Mapping, Responses,
 };
 pub use tsv::{decode_text, fmt_num, write_table, Row, Table};
 

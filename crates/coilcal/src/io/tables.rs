@@ -171,11 +171,17 @@ fn unit_axis(t: &Table, row: usize, n: Vec3) -> Result<Vec3, FileError> {
                 "check for a typo or swapped columns; the axis is a direction, not a field value"
             }));
     }
-    // Within a few ulps of unit length: keep as written, so that written unit axes read back bit for bit.
+    Ok(renormalised(n))
+}
+
+/// `n / |n|`, except within a few ulps of unit length, where `n` is kept as written so that written
+/// unit axes read back bit for bit: how every reader renormalises an axis.
+pub fn renormalised(n: Vec3) -> Vec3 {
+    let len = n.norm();
     if (len - 1.0).abs() < 1e-15 {
-        return Ok(n);
+        return n;
     }
-    Ok(n / len)
+    n / len
 }
 
 // ---------------------------------------------------------------------------------------------- mapping

@@ -525,6 +525,32 @@ fn squared_errors(model: &Model, mapping: &Mapping, rows: &[usize]) -> (Vec<f64>
     (err, data)
 }
 
+/// The coils whose model error (nRMSE, NaN when unknown) is above `max`, as `name (x.xx %)`: what
+/// `fit-model` and `calibrate` refuse.
+pub fn poor_models(coils: &[String], errors: &[f64], max: f64) -> Vec<String> {
+    coils
+        .iter()
+        .zip(errors)
+        .filter(|(_, e)| e.is_nan() || **e > max)
+        .map(|(c, e)| format!("{c} ({:.2} %)", e * 100.0))
+        .collect()
+}
+
+/// The error by which `calibrate` judges each coil's model: the larger of the cross-validated and the
+/// in-sample nRMSE where the file has an error estimate (NaN where cross-validation could not be done),
+/// else the in-sample nRMSE.
+pub fn judged_errors(file: &ModelFile) -> Vec<f64> {
+    match &file.fit.error {
+        Some(e) => e
+            .cv_nrmse
+            .iter()
+            .zip(&file.fit.nrmse)
+            .map(|(cv, fit)| if cv.is_nan() { f64::NAN } else { cv.max(*fit) })
+            .collect(),
+        None => file.fit.nrmse.clone(),
+    }
+}
+
 /// Mean of a set of points.
 pub fn mean(points: &[Vec3]) -> Vec3 {
     points.iter().sum::<Vec3>() / points.len().max(1) as f64

@@ -1,0 +1,277 @@
+//! `coilcal export`: a calibration into the files MNE-Python reads (the writers are in
+//! `coilcal::io::export`): FIL-OPMEG `ROOT_positions.tsv`, the `status` of `ROOT_channels.tsv` and
+//! `ROOT_coordsystem.json`, and a fine-calibration `.dat`.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::Result;
+use coilcal::io::{self, export};
+
+use crate::commands::{check_folder, commit, UsageError};
+
+pub struct ExportArgs<'a> {
+    pub calibration: &'a Path,
+    pub fil: Option<&'a Path>,
+    pub units: export::LengthUnit,
+    pub dipoles: Option<&'a Path>,
+    pub fiducials: Option<&'a str>,
+    pub fine_cal: Option<&'a Path>,
+    pub nominal_gain: Option<f64>,
+    pub info: Option<&'a Path>,
+}
+
+/// `nas=SRC,lpa=SRC,rpa=SRC`.
+fn parse_fiducials(text: &str) -> Result<[String; 3]> {
+    let mut out: [Option<String>; 3] = [None, None, None];
+    for part in text.split(',') {
+        let (k, v) = part.split_once('=').ok_or_else(|| {
+            UsageError(format!(
+                "--fiducials takes nas=SOURCE,lpa=SOURCE,rpa=SOURCE (sources of --dipoles), got `{text}`"
+            ))
+        })?;
+        let i = match k.trim().to_lowercase().as_str() {
+            "nas" | "nasion" => 0,
+            "lpa" => 1,
+            "rpa" => 2,
+            other => {
+                return Err(UsageError(format!(
+                    "--fiducials: `{other}` is not a fiducial; use nas, lpa and rpa (MNE's FIL reader knows no others)"
+                ))
+                .into())
+            }
+        };
+        out[i] = Some(v.trim().to_string());
+    }
+    match out {
+        [Some(a), Some(b), Some(c)] => Ok([a, b, c]),
+        _ => Err(UsageError(format!(
+            "--fiducials needs all three of nas, lpa and rpa, got `{text}`"
+        ))
+        .into()),
+    }
+}
+
+/// The recording's channels for the fine-calibration file, from `--info`: a coilcal channels.tsv
+/// (every row; CAD geometry from its x y z nx ny nz) or a FIL `_channels.tsv` (its MEGMAG and
+/// MEGREFMAG rows; CAD geometry from the `_positions.tsv` beside it, when there is one).
+fn recording_channels(path: &Path) -> Result<Vec<export::RecordingChannel>> {
+    let table = io::Table::read(path)?;
+    if table.column("channel").is_some() {
+        let rows = io::read_channels(path)?;
+        let sensors: Vec<String> = rows
+            .iter()
+            .map(|c| c.sensor.clone().unwrap_or_else(|| c.channel.clone()))
+            .collect();
+        let s: Vec<&str> = sensors.iter().map(String::as_str).collect();
+        let axes: Vec<coilcal::Vec3> = rows
+            .iter()
+            .map(|c| c.nominal_axis.unwrap_or(coilcal::Vec3::repeat(f64::NAN)))
+            .collect();
+        let frames = export::frames(&s, &axes);
+        return Ok(rows
+            .iter()
+            .zip(frames)
+            .map(|(c, f)| export::RecordingChannel {
+                name: c.channel.clone(),
+                loc: c
+                    .nominal_position
+                    .filter(|_| c.nominal_axis.is_some())
+                    .map(|p| export::loc(&p, &f)),
+            })
+            .collect());
+    }
+    let name = table.require("name").map_err(|e| {
+        e.with_hint("--info takes a coilcal channels.tsv (column `channel`) or a FIL `_channels.tsv` (columns `name`, `type`); a FIF file only from Python (coilcal.write_fine_calibration(..., info=raw.info))")
+    })?;
+    let names = table.unique_names(name, "channel name")?;
+    let kind = table.require("type")?;
+    let meg: Vec<String> = names
+        .into_iter()
+        .enumerate()
+        .filter(|(j, _)| matches!(table.text(*j, kind), "MEGMAG" | "MEGREFMAG"))
+        .map(|(_, n)| n)
+        .collect();
+    let text = path.to_string_lossy();
+    let positions = text
+        .strip_suffix("_channels.tsv")
+        .map(|root| PathBuf::from(format!("{root}_positions.tsv")));
+    let cad = match positions.as_deref().filter(|p| p.is_file()) {
+        Some(p) => export::read_fil_positions(p)?,
+        None => Vec::new(),
+    };
+    let sensors: Vec<&str> = cad.iter().map(|(n, _, _)| n.as_str()).collect();
+    let axes: Vec<coilcal::Vec3> = cad.iter().map(|(_, _, a)| *a).collect();
+    let frames = export::frames(&sensors, &axes);
+    Ok(meg
+        .into_iter()
+        .map(|n| {
+            let loc = cad
+                .iter()
+                .position(|(c, _, _)| *c == n)
+                .map(|k| export::loc(&cad[k].1, &frames[k]));
+            export::RecordingChannel { name: n, loc }
+        })
+        .collect())
+}
+
+fn list(pairs: &[(String, String)]) -> String {
+    pairs
+        .iter()
+        .map(|(a, b)| format!("{a} ({b})"))
+        .collect::<Vec<_>>()
+        .join(", ")
+}
+
+pub fn export(args: ExportArgs) -> Result<()> {
+    if args.fil.is_none() && args.fine_cal.is_none() {
+        return Err(UsageError(
+            "nothing to export: give --fil ROOT (FIL-OPMEG files for mne.io.read_raw_fil) and/or --fine-cal OUT.dat \
+             (a fine-calibration file for mne.preprocessing.maxwell_filter)"
+                .into(),
+        )
+        .into());
+    }
+    if args.fiducials.is_some() != args.dipoles.is_some() {
+        return Err(UsageError(
+            "--fiducials nas=..,lpa=..,rpa=.. and --dipoles dipoles.tsv go together".into(),
+        )
+        .into());
+    }
+    if args.fiducials.is_some() && args.fil.is_none() {
+        return Err(
+            UsageError("--fiducials writes ROOT_coordsystem.json: give --fil ROOT".into()).into(),
+        );
+    }
+    if args.fine_cal.is_some() != args.nominal_gain.is_some() {
+        return Err(UsageError(
+            "--fine-cal needs --nominal-gain G: the gain (V/T) with which the recording's data were scaled to tesla \
+             (the file holds nominal gain / calibrated gain)"
+                .into(),
+        )
+        .into());
+    }
+    if args.info.is_some() && args.fine_cal.is_none() {
+        return Err(UsageError("--info is the recording for --fine-cal".into()).into());
+    }
+    let mut inputs: Vec<&Path> = vec![args.calibration];
+    inputs.extend(args.dipoles);
+    // `--info ROOT_channels.tsv` with `--fil ROOT` is read first and rewritten on purpose.
+    let fil_channels = args.fil.map(|r| export::fil_paths(r).1);
+    inputs.extend(
+        args.info
+            .filter(|i| !fil_channels.as_deref().is_some_and(|c| io::same_file(i, c))),
+    );
+    if let Some(o) = args.fine_cal {
+        check_folder(o)?;
+    }
+    let rows = io::read_calibration(args.calibration)?;
+    let fiducials = match (args.dipoles, args.fiducials) {
+        (Some(path), Some(text)) => {
+            let [nas, lpa, rpa] = parse_fiducials(text)?;
+            let dips = io::read_dipoles(path)?;
+            Some(export::Fiducials::from_dipoles(
+                path, &dips, &nas, &lpa, &rpa,
+            )?)
+        }
+        _ => None,
+    };
+    let recording = args.info.map(recording_channels).transpose()?;
+    let mut tx = io::Outputs::new();
+    let mut lines = Vec::new();
+    if let Some(root) = args.fil {
+        let (positions, _, _) = export::fil_paths(root);
+        check_folder(&positions)?;
+        let r = tx.stage_fil(root, &rows, args.units, fiducials.as_ref())?;
+        if !r.renamed.is_empty() {
+            eprintln!(
+                "warning: names matched by the OPM suffix conventions: {}",
+                r.renamed
+                    .iter()
+                    .map(|(a, b)| format!("{a} -> {b}"))
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            );
+        }
+        if !r.unmatched.is_empty() {
+            eprintln!(
+                "warning: {} calibrated channels are not in {} and were left out (MNE's reader stops at a name it does \
+                 not know): {}",
+                r.unmatched.len(),
+                r.channels.as_ref().map_or("the recording".into(), |p| p.display().to_string()),
+                r.unmatched.join(", ")
+            );
+        }
+        match &r.channels {
+            Some(p) => {
+                if !r.marked_bad.is_empty() {
+                    eprintln!(
+                        "{} channels set to status bad in {}: {}",
+                        r.marked_bad.len(),
+                        p.display(),
+                        list(&r.marked_bad)
+                    );
+                }
+                lines.push(format!("wrote {}", p.display()));
+            }
+            None => eprintln!(
+                "warning: no {} beside the recording, so the channels that failed calibration cannot be marked bad there; \
+                 mne.io.read_raw_fil will give them NaN positions without marking them bad",
+                export::fil_paths(root).1.display()
+            ),
+        }
+        lines.push(format!(
+            "wrote {} ({} channels, {})",
+            r.positions.display(),
+            r.written,
+            args.units.symbol()
+        ));
+        if let Some(c) = &r.coordsystem {
+            lines.push(format!("wrote {} (nas, lpa, rpa)", c.display()));
+        }
+    }
+    if let (Some(out), Some(gain)) = (args.fine_cal, args.nominal_gain) {
+        let r = export::fine_calibration(&rows, gain, recording.as_deref())?;
+        if !r.renamed.is_empty() {
+            eprintln!(
+                "warning: names matched by the OPM suffix conventions: {}",
+                r.renamed
+                    .iter()
+                    .map(|(a, b)| format!("{a} -> {b}"))
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            );
+        }
+        if !r.unmatched.is_empty() {
+            eprintln!(
+                "warning: {} calibrated channels are not in the recording and were left out: {}",
+                r.unmatched.len(),
+                r.unmatched.join(", ")
+            );
+        }
+        if !r.cad.is_empty() {
+            eprintln!(
+                "{} channels written with their nominal geometry and factor 1: {}",
+                r.cad.len(),
+                list(&r.cad)
+            );
+        }
+        if recording.is_none() {
+            eprintln!(
+                "note: only the {} calibrated channels were written; maxwell_filter(calibration=) needs every MEG \
+                 channel of the recording: give --info (a channels table) or use coilcal.write_fine_calibration(..., info=raw.info)",
+                r.entries.len()
+            );
+        }
+        tx.stage_fine_calibration(out, &r.entries)?;
+        lines.push(format!(
+            "wrote {} ({} channels)",
+            out.display(),
+            r.entries.len()
+        ));
+    }
+    commit(tx, &inputs)?;
+    for l in lines {
+        crate::out!("{l}");
+    }
+    Ok(())
+}

@@ -1,0 +1,806 @@
+//! Outputs for MNE-Python: the files `mne.io.read_raw_fil` reads beside a FIL-OPMEG recording
+//! (`ROOT_positions.tsv`, the `status` of `ROOT_channels.tsv`, `ROOT_coordsystem.json`) and the
+//! fine-calibration `.dat` of `mne.preprocessing.read_fine_calibration` (MaxFilter's format).
+//!
+//! What each carries (docs/FORMATS.md says the same):
+//!
+//! - **FIL files**: position and sensitive axis of every `ok` channel, and `bad` for the others; the
+//!   reader builds the in-plane axes itself and takes `cal` from the `units` column, so gains are lost.
+//! - **fine calibration**: per channel the position, a right-handed frame (ex, ey, ez) with ez the
+//!   sensitive axis, and one factor, nominal gain / calibrated gain (what multiplies data scaled with
+//!   the nominal gain to give tesla); `maxwell_filter` applies orientation and factor, never positions.
+//!
+//! The in-plane axes of a channel ([`frames`]) come from the sensor's other channel where there is one,
+//! as MNE's OPM readers lay them out: with ez = n the channel's axis and m the next calibrated
+//! channel of the same sensor, ey = (m − (m·ez) ez)/‖·‖ and ex = ey × ez, so that (ex, ey, ez) is
+//! orthonormal and right-handed (ex × ey = ez). A channel alone in its sensor gets the frame of MNE's
+//! `_get_plane_vectors` (ex along the coordinate axis least aligned with ez, orthogonalised).
+//!
+//! Names of a calibration and of a recording are matched by [`match_channels`]: exactly, else through
+//! the common OPM axis-suffix conventions (`-bx`, `-X`, `_x`, `[X]`, case-insensitive).
+
+use std::collections::HashMap;
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+
+use super::{fmt_num, CalibrationRow, DipoleRow, FileError, Outputs, Table};
+use crate::calibrate::ChannelResult;
+use crate::Vec3;
+
+impl From<&ChannelResult> for CalibrationRow {
+    /// The calibration.tsv row of a channel's result.
+    fn from(r: &ChannelResult) -> Self {
+        CalibrationRow {
+            channel: r.channel.clone(),
+            sensor: r.sensor.clone(),
+            position: r.position,
+            axis: r.axis(),
+            gain: r.gain(),
+            sd_pos: r.sd_pos,
+            sd_angle: r.sd_angle,
+            sd_gain: r.sd_gain,
+            rel_residual: r.rel_residual,
+            status: r.status.as_str().to_string(),
+        }
+    }
+}
+
+/// The length unit of exported positions.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum LengthUnit {
+    /// Metres (SI, coilcal's own).
+    Metre,
+    /// Millimetres (what FIL's own files use).
+    Millimetre,
+}
+
+impl LengthUnit {
+    /// Numbers per metre.
+    pub fn per_metre(self) -> f64 {
+        match self {
+            LengthUnit::Metre => 1.0,
+            LengthUnit::Millimetre => 1e3,
+        }
+    }
+
+    /// The unit's symbol.
+    pub fn symbol(self) -> &'static str {
+        match self {
+            LengthUnit::Metre => "m",
+            LengthUnit::Millimetre => "mm",
+        }
+    }
+}
+
+/// How a name was matched by [`match_channels`].
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum MatchKind {
+    /// The same name.
+    Exact,
+    /// The same sensor and axis under another OPM suffix convention (`S1A-bx` and `S1A-X`).
+    Suffix,
+}
+
+/// The (sensor, axis) key of an OPM channel name under the common suffix conventions, lower-cased:
+/// `S1A-bx`, `S1A-BX`, `S1A-X`, `S1A_x`, `S1A [X]`, `S1A-[X]`, `S1Ax` all give `("s1a", 'x')`.
+pub fn channel_key(name: &str) -> Option<(String, char)> {
+    let lower = name.trim().to_lowercase();
+    let (stem, axis) = if let Some(s) = lower.strip_suffix(']') {
+        let (stem, inner) = s.rsplit_once('[')?;
+        let inner = inner.trim();
+        let axis = inner.strip_prefix('b').unwrap_or(inner);
+        if axis.len() != 1 {
+            return None;
+        }
+        (stem, axis.chars().next()?)
+    } else {
+        let axis = lower.chars().last()?;
+        let stem = &lower[..lower.len() - 1];
+        // `-bx`: drop the `b` only after a separator, so that a sensor named `...b` keeps its name.
+        let stem = match stem.strip_suffix('b') {
+            Some(s) if s.ends_with(['-', '_', ' ']) => s,
+            _ => stem,
+        };
+        (stem, axis)
+    };
+    if !matches!(axis, 'x' | 'y' | 'z') {
+        return None;
+    }
+    let stem = stem.trim_end_matches(['-', '_', ' ']).trim();
+    if stem.is_empty() {
+        return None;
+    }
+    Some((stem.to_string(), axis))
+}
+
+/// For each of `ours`, the index in `theirs` of the same channel and how it was matched: the same
+/// name, else the same [`channel_key`] when exactly one of each side has it. Linear in the names.
+pub fn match_channels<S: AsRef<str>, T: AsRef<str>>(
+    ours: &[S],
+    theirs: &[T],
+) -> Vec<Option<(usize, MatchKind)>> {
+    let exact = crate::dipole::match_names(ours, theirs);
+    let mut taken = vec![false; theirs.len()];
+    for j in exact.iter().flatten() {
+        taken[*j] = true;
+    }
+    // Keys seen once on each side among the names not matched exactly; a repeated key matches nothing.
+    let count = |names: &mut dyn Iterator<Item = (usize, &str)>| {
+        let mut m: HashMap<(String, char), Option<usize>> = HashMap::new();
+        for (i, n) in names {
+            if let Some(k) = channel_key(n) {
+                m.entry(k).and_modify(|v| *v = None).or_insert(Some(i));
+            }
+        }
+        m
+    };
+    let theirs_keys = count(
+        &mut theirs
+            .iter()
+            .enumerate()
+            .filter(|(j, _)| !taken[*j])
+            .map(|(j, n)| (j, n.as_ref())),
+    );
+    let ours_keys = count(
+        &mut ours
+            .iter()
+            .enumerate()
+            .filter(|(i, _)| exact[*i].is_none())
+            .map(|(i, n)| (i, n.as_ref())),
+    );
+    exact
+        .iter()
+        .enumerate()
+        .map(|(i, e)| match e {
+            Some(j) => Some((*j, MatchKind::Exact)),
+            None => {
+                let k = channel_key(ours[i].as_ref())?;
+                match (ours_keys.get(&k), theirs_keys.get(&k)) {
+                    (Some(Some(_)), Some(Some(j))) => Some((*j, MatchKind::Suffix)),
+                    _ => None,
+                }
+            }
+        })
+        .collect()
+}
+
+/// Two unit vectors orthogonal to the unit `ez`, as MNE's `mne.io.fil.sensors._get_plane_vectors`:
+/// ex along the coordinate axis chosen there, orthogonalised, and ey = ez × ex.
+pub fn plane_vectors(ez: &Vec3) -> (Vec3, Vec3) {
+    let mut ex = Vec3::zeros();
+    if (1.0 - ez.z.abs()).abs() < 1e-5 {
+        ex.x = 1.0;
+    } else if ez.y < ez.z {
+        ex[if ez.x < ez.y { 0 } else { 1 }] = 1.0;
+    } else {
+        ex[if ez.x < ez.z { 0 } else { 2 }] = 1.0;
+    }
+    ex -= ez * ez.dot(&ex);
+    ex /= ex.norm();
+    (ex, ez.cross(&ex))
+}
+
+/// The frame (ex, ey, ez) of each channel: ez its unit axis, the in-plane axes from the next channel
+/// of the same sensor (in the order given, cyclically) whose axis is finite and not parallel to it,
+/// else [`plane_vectors`]. NaN where the axis is not finite.
+pub fn frames(sensors: &[&str], axes: &[Vec3]) -> Vec<[Vec3; 3]> {
+    let mut members: HashMap<&str, Vec<usize>> = HashMap::new();
+    for (i, s) in sensors.iter().enumerate() {
+        members.entry(s).or_default().push(i);
+    }
+    (0..axes.len())
+        .map(|i| {
+            let ez = axes[i] / axes[i].norm();
+            if !ez.iter().all(|v| v.is_finite()) {
+                return [Vec3::repeat(f64::NAN); 3];
+            }
+            let group = &members[sensors[i]];
+            let at = group.iter().position(|&k| k == i).unwrap_or(0);
+            let other = (1..group.len())
+                .map(|s| axes[group[(at + s) % group.len()]])
+                .find_map(|m| {
+                    let m = m / m.norm();
+                    let t = m - ez * ez.dot(&m);
+                    (t.iter().all(|v| v.is_finite()) && t.norm() > 1e-6).then(|| t / t.norm())
+                });
+            let (ex, ey) = match other {
+                Some(ey) => (ey.cross(&ez), ey),
+                None => plane_vectors(&ez),
+            };
+            [ex, ey, ez]
+        })
+        .collect()
+}
+
+/// The unit MNE's FIL reader infers from positions (`mne.io.fil.sensors._size2units`): the norm of
+/// the per-axis spread between the 10th and 90th percentile (NumPy's linear interpolation), read as
+/// m from 0.05 to 0.5, dm to 5, cm to 50, mm to 500; outside those, as it stands.
+fn mne_length_scale(size: f64) -> f64 {
+    if (0.05..0.5).contains(&size) {
+        1.0
+    } else if (0.5..5.0).contains(&size) {
+        10.0
+    } else if (5.0..50.0).contains(&size) {
+        100.0
+    } else if (50.0..500.0).contains(&size) {
+        1000.0
+    } else {
+        1.0
+    }
+}
+
+fn percentile(sorted: &[f64], q: f64) -> f64 {
+    let h = q * (sorted.len() - 1) as f64;
+    let lo = h.floor() as usize;
+    let hi = (lo + 1).min(sorted.len() - 1);
+    sorted[lo] + (h - lo as f64) * (sorted[hi] - sorted[lo])
+}
+
+/// The spread statistic of `_get_pos_units` of the points (in file units).
+fn spread(points: &[Vec3]) -> f64 {
+    let mut s2 = 0.0;
+    for k in 0..3 {
+        let mut v: Vec<f64> = points.iter().map(|p| p[k]).collect();
+        v.sort_by(f64::total_cmp);
+        let r = percentile(&v, 0.9) - percentile(&v, 0.1);
+        s2 += r * r;
+    }
+    s2.sqrt()
+}
+
+/// Refuses positions that MNE's unit guess would read in another unit than `unit`.
+fn check_mne_unit(
+    path: &Path,
+    what: &str,
+    size_in_unit: f64,
+    unit: LengthUnit,
+) -> Result<(), FileError> {
+    let scale = mne_length_scale(size_in_unit);
+    if scale == unit.per_metre() {
+        return Ok(());
+    }
+    let other = match unit {
+        LengthUnit::Metre => "--units mm",
+        LengthUnit::Millimetre => "--units m",
+    };
+    Err(FileError::new(
+        path,
+        format!(
+            "cannot write: MNE-Python guesses the unit of {what} from their spread ({} {}; read as {} only from {} to {}), \
+             and would read these as 1/{} m",
+            fmt_num(size_in_unit),
+            unit.symbol(),
+            unit.symbol(),
+            0.05 * unit.per_metre(),
+            0.5 * unit.per_metre(),
+            scale
+        ),
+    )
+    .with_hint(format!("write them with {other}")))
+}
+
+/// What [`Outputs::stage_fil`] wrote and matched.
+#[derive(Clone, Debug, Default)]
+pub struct FilReport {
+    /// `ROOT_positions.tsv`.
+    pub positions: PathBuf,
+    /// `ROOT_channels.tsv`, when it existed and was rewritten.
+    pub channels: Option<PathBuf>,
+    /// `ROOT_coordsystem.json`, when fiducials were given.
+    pub coordsystem: Option<PathBuf>,
+    /// Channels written to positions.tsv.
+    pub written: usize,
+    /// (our name, the recording's name) matched through a suffix convention.
+    pub renamed: Vec<(String, String)>,
+    /// (recording's name, why) of the channels set `bad` in channels.tsv.
+    pub marked_bad: Vec<(String, String)>,
+    /// Our channels that the recording does not have (left out).
+    pub unmatched: Vec<String>,
+}
+
+/// Nasion, left and right pre-auricular points (m, in the calibration's frame).
+#[derive(Clone, Copy, Debug)]
+pub struct Fiducials {
+    /// Nasion.
+    pub nas: Vec3,
+    /// Left pre-auricular point.
+    pub lpa: Vec3,
+    /// Right pre-auricular point.
+    pub rpa: Vec3,
+}
+
+impl Fiducials {
+    /// The fiducials named `nas`, `lpa`, `rpa` among localized dipoles (rows whose status is not `ok`
+    /// are refused).
+    pub fn from_dipoles(
+        path: &Path,
+        rows: &[DipoleRow],
+        nas: &str,
+        lpa: &str,
+        rpa: &str,
+    ) -> Result<Fiducials, FileError> {
+        let get = |name: &str| -> Result<Vec3, FileError> {
+            let r = rows.iter().find(|r| r.source == name).ok_or_else(|| {
+                FileError::new(path, format!("no source `{name}`")).with_hint(format!(
+                    "its sources are {}",
+                    rows.iter()
+                        .map(|r| r.source.as_str())
+                        .collect::<Vec<_>>()
+                        .join(", ")
+                ))
+            })?;
+            if r.status != "ok" || !r.position.iter().all(|v| v.is_finite()) {
+                return Err(FileError::new(
+                    path,
+                    format!(
+                        "source `{name}` has status `{}` and cannot be a fiducial",
+                        r.status
+                    ),
+                )
+                .with_hint("localize it again (see `coilcal localize --help`) or choose another"));
+            }
+            Ok(r.position)
+        };
+        Ok(Fiducials {
+            nas: get(nas)?,
+            lpa: get(lpa)?,
+            rpa: get(rpa)?,
+        })
+    }
+}
+
+/// `ROOT_positions.tsv`, `_channels.tsv`, `_coordsystem.json` beside `ROOT_meg.bin`.
+pub fn fil_paths(root: &Path) -> (PathBuf, PathBuf, PathBuf) {
+    let with = |suffix: &str| {
+        let mut s = root.as_os_str().to_os_string();
+        s.push(suffix);
+        PathBuf::from(s)
+    };
+    (
+        with("_positions.tsv"),
+        with("_channels.tsv"),
+        with("_coordsystem.json"),
+    )
+}
+
+/// One line of a fine-calibration file.
+#[derive(Clone, Debug, PartialEq)]
+pub struct FineCalEntry {
+    /// Channel name (whitespace is removed when written, as MNE matches names).
+    pub name: String,
+    /// Position (m), then ex, ey, ez.
+    pub loc: [f64; 12],
+    /// Nominal gain / calibrated gain: multiplies data scaled with the nominal gain.
+    pub factor: f64,
+}
+
+/// The `loc` of MNE: position, then ex, ey, ez.
+pub fn loc(position: &Vec3, frame: &[Vec3; 3]) -> [f64; 12] {
+    let mut l = [0.0; 12];
+    for k in 0..3 {
+        l[k] = position[k];
+        l[3 + k] = frame[0][k];
+        l[6 + k] = frame[1][k];
+        l[9 + k] = frame[2][k];
+    }
+    l
+}
+
+/// One recording channel for a fine-calibration file: its name and the `loc` to write when it has no
+/// calibration (its CAD geometry).
+#[derive(Clone, Debug)]
+pub struct RecordingChannel {
+    /// Name in the recording.
+    pub name: String,
+    /// CAD position and frame, if known.
+    pub loc: Option<[f64; 12]>,
+}
+
+/// What [`fine_calibration`] wrote.
+#[derive(Clone, Debug, Default)]
+pub struct FineCalReport {
+    /// The lines, in the recording's order (or the calibration's without one).
+    pub entries: Vec<FineCalEntry>,
+    /// Recording channels written with their CAD values (factor 1): (name, why).
+    pub cad: Vec<(String, String)>,
+    /// (our name, the recording's name) matched through a suffix convention.
+    pub renamed: Vec<(String, String)>,
+    /// Our channels that the recording does not have (left out).
+    pub unmatched: Vec<String>,
+}
+
+/// The fine-calibration lines of `rows`: calibrated position and frame ([`frames`]), factor
+/// `nominal_gain / gain`. With `recording`, one line per recording channel in its order, the CAD `loc`
+/// and factor 1 for those without an `ok` calibration (an error if one has no CAD geometry); without
+/// it, one line per `ok` channel.
+pub fn fine_calibration(
+    rows: &[CalibrationRow],
+    nominal_gain: f64,
+    recording: Option<&[RecordingChannel]>,
+) -> Result<FineCalReport, crate::Error> {
+    if !(nominal_gain.is_finite() && nominal_gain > 0.0) {
+        return Err(crate::Error::InvalidOption(format!(
+            "the nominal gain must be a positive number of V/T, got {nominal_gain}"
+        )));
+    }
+    let sensors: Vec<&str> = rows.iter().map(|r| r.sensor.as_str()).collect();
+    let ok: Vec<bool> = rows.iter().map(|r| r.status == "ok").collect();
+    // Frames from the ok channels only: a failed channel's axis is NaN.
+    let axes: Vec<Vec3> = rows
+        .iter()
+        .zip(&ok)
+        .map(|(r, &ok)| if ok { r.axis } else { Vec3::repeat(f64::NAN) })
+        .collect();
+    let frames = frames(&sensors, &axes);
+    let entry = |i: usize, name: &str| FineCalEntry {
+        name: name.to_string(),
+        loc: loc(&rows[i].position, &frames[i]),
+        factor: nominal_gain / rows[i].gain,
+    };
+    let mut report = FineCalReport::default();
+    match recording {
+        None => {
+            for (i, r) in rows.iter().enumerate().filter(|(i, _)| ok[*i]) {
+                report.entries.push(entry(i, &r.channel));
+            }
+        }
+        Some(rec) => {
+            let ours: Vec<&str> = rows.iter().map(|r| r.channel.as_str()).collect();
+            let theirs: Vec<&str> = rec.iter().map(|c| c.name.as_str()).collect();
+            let matched = match_channels(&ours, &theirs);
+            let mut of_theirs: Vec<Option<usize>> = vec![None; rec.len()];
+            for (i, m) in matched.iter().enumerate() {
+                match m {
+                    Some((j, kind)) => {
+                        of_theirs[*j] = Some(i);
+                        if *kind == MatchKind::Suffix {
+                            report
+                                .renamed
+                                .push((ours[i].to_string(), theirs[*j].to_string()));
+                        }
+                    }
+                    None => report.unmatched.push(ours[i].to_string()),
+                }
+            }
+            let mut missing = Vec::new();
+            for (j, c) in rec.iter().enumerate() {
+                match of_theirs[j] {
+                    Some(i) if ok[i] => report.entries.push(entry(i, &c.name)),
+                    other => {
+                        let why = match other {
+                            Some(i) => format!("calibration status `{}`", rows[i].status),
+                            None => "not in the calibration".to_string(),
+                        };
+                        match c.loc {
+                            Some(loc) => {
+                                report.entries.push(FineCalEntry {
+                                    name: c.name.clone(),
+                                    loc,
+                                    factor: 1.0,
+                                });
+                                report.cad.push((c.name.clone(), why));
+                            }
+                            None => missing.push(format!("{} ({why})", c.name)),
+                        }
+                    }
+                }
+            }
+            if !missing.is_empty() {
+                return Err(crate::Error::Inconsistent(format!(
+                    "{} channels of the recording have no calibration and no nominal geometry to write in their place: {}; \
+                     maxwell_filter needs every MEG channel in the file: give a channels table with their x y z nx ny nz",
+                    missing.len(),
+                    missing.join(", ")
+                )));
+            }
+        }
+    }
+    Ok(report)
+}
+
+/// The text of a fine-calibration file: per line the name (whitespace removed), the 12 numbers of
+/// `loc` and the factor, each with six decimals (as `mne.preprocessing.write_fine_calibration`).
+pub fn fine_calibration_text(entries: &[FineCalEntry]) -> String {
+    let mut s = String::new();
+    for e in entries {
+        let name: String = e.name.split_whitespace().collect();
+        s.push_str(&name);
+        for v in e.loc.iter().chain(std::iter::once(&e.factor)) {
+            // `{:.6}` rounds the exact binary value, as Python's `f"{v:0.6f}"`.
+            let _ = write!(s, " {v:.6}");
+        }
+        s.push('\n');
+    }
+    s
+}
+
+/// The channels of a FIL `_positions.tsv` (`name Px Py Pz Ox Oy Oz`): name, position in metres (the
+/// unit read as MNE's FIL reader guesses it from the spread) and unit axis.
+pub fn read_fil_positions(path: &Path) -> Result<Vec<(String, Vec3, Vec3)>, FileError> {
+    let t = Table::read(path)?;
+    let name = t.require("name")?;
+    let cols = t.require_all(&["Px", "Py", "Pz", "Ox", "Oy", "Oz"])?;
+    let names = t.unique_names(name, "channel name")?;
+    let mut out = Vec::with_capacity(names.len());
+    for (j, n) in names.into_iter().enumerate() {
+        let v: Vec<f64> = cols
+            .iter()
+            .map(|&c| t.number(j, c))
+            .collect::<Result<_, _>>()?;
+        let axis = Vec3::new(v[3], v[4], v[5]);
+        if axis.norm().is_nan() || axis.norm() == 0.0 {
+            return Err(t.row_error(j, "the orientation Ox Oy Oz is zero"));
+        }
+        out.push((n, Vec3::new(v[0], v[1], v[2]), axis / axis.norm()));
+    }
+    let points: Vec<Vec3> = out.iter().map(|(_, p, _)| *p).collect();
+    let scale = if points.len() >= 2 {
+        mne_length_scale(spread(&points))
+    } else {
+        1.0
+    };
+    for (_, p, _) in &mut out {
+        *p /= scale;
+    }
+    Ok(out)
+}
+
+impl Outputs {
+    /// Stages `positions.tsv` (`name Px Py Pz Ox Oy Oz`) of the `ok` rows, positions in `unit`,
+    /// named by `names` (one per row) when given.
+    pub fn stage_positions(
+        &mut self,
+        path: &Path,
+        rows: &[CalibrationRow],
+        names: Option<&[String]>,
+        unit: LengthUnit,
+    ) -> Result<usize, FileError> {
+        let header: Vec<String> = ["name", "Px", "Py", "Pz", "Ox", "Oy", "Oz"]
+            .iter()
+            .map(|s| s.to_string())
+            .collect();
+        let s = unit.per_metre();
+        let lines: Vec<Vec<String>> = rows
+            .iter()
+            .enumerate()
+            .filter(|(_, r)| r.status == "ok")
+            .map(|(i, r)| {
+                let mut line = vec![names.map_or(r.channel.clone(), |n| n[i].clone())];
+                line.extend(r.position.iter().map(|v| fmt_num(v * s)));
+                line.extend(r.axis.iter().map(|v| fmt_num(*v)));
+                line
+            })
+            .collect();
+        self.stage_table(path, &header, &lines)?;
+        Ok(lines.len())
+    }
+
+    /// Stages the FIL files of recording `ROOT` (`ROOT_meg.bin`): `ROOT_positions.tsv` with the `ok`
+    /// channels; when `ROOT_channels.tsv` exists, it again with `status` `bad` (and `status_description`
+    /// when it has that column) for its channels whose calibration failed or that have none, every other
+    /// cell kept, and our channel names matched to its names ([`match_channels`]; ours that it lacks
+    /// are left out, since MNE's reader stops at a name it does not know); with `fiducials`,
+    /// `ROOT_coordsystem.json`.
+    pub fn stage_fil(
+        &mut self,
+        root: &Path,
+        rows: &[CalibrationRow],
+        unit: LengthUnit,
+        fiducials: Option<&Fiducials>,
+    ) -> Result<FilReport, FileError> {
+        let (positions, channels, coordsystem) = fil_paths(root);
+        let mut report = FilReport {
+            positions: positions.clone(),
+            ..Default::default()
+        };
+        let mut names: Vec<String> = rows.iter().map(|r| r.channel.clone()).collect();
+        let mut keep: Vec<bool> = vec![true; rows.len()];
+        if channels.is_file() {
+            let table = Table::read(&channels)?;
+            let name_col = table.require("name")?;
+            let theirs: Vec<String> = table.unique_names(name_col, "channel name")?;
+            let matched = match_channels(&names, &theirs);
+            let mut of_theirs: Vec<Option<usize>> = vec![None; theirs.len()];
+            for (i, m) in matched.iter().enumerate() {
+                match m {
+                    Some((j, kind)) => {
+                        of_theirs[*j] = Some(i);
+                        if *kind == MatchKind::Suffix {
+                            report.renamed.push((names[i].clone(), theirs[*j].clone()));
+                        }
+                        names[i] = theirs[*j].clone();
+                    }
+                    None => {
+                        report.unmatched.push(rows[i].channel.clone());
+                        keep[i] = false;
+                    }
+                }
+            }
+            let type_col = table.column("type");
+            let mut header = table.columns.clone();
+            let status_col = match table.column("status") {
+                Some(c) => c,
+                None => {
+                    header.push("status".into());
+                    header.len() - 1
+                }
+            };
+            let desc_col = table.column("status_description");
+            let mut lines = Vec::with_capacity(table.rows.len());
+            for (j, _) in table.rows.iter().enumerate() {
+                let mut line: Vec<String> = (0..table.columns.len())
+                    .map(|c| table.text(j, c).to_string())
+                    .collect();
+                if status_col == line.len() {
+                    line.push("good".into());
+                }
+                let is_meg =
+                    type_col.is_none_or(|c| matches!(table.text(j, c), "MEGMAG" | "MEGREFMAG"));
+                let why = match of_theirs[j] {
+                    Some(i) if rows[i].status == "ok" => None,
+                    Some(i) => Some(format!("coilcal calibration: {}", rows[i].status)),
+                    None if is_meg => Some("coilcal calibration: not calibrated".to_string()),
+                    None => None,
+                };
+                if let Some(why) = why {
+                    line[status_col] = "bad".into();
+                    if let Some(d) = desc_col {
+                        line[d] = why.clone();
+                    }
+                    report.marked_bad.push((theirs[j].clone(), why));
+                }
+                lines.push(line);
+            }
+            self.stage_table(&channels, &header, &lines)?;
+            report.channels = Some(channels);
+        }
+        let kept: Vec<CalibrationRow> = rows
+            .iter()
+            .zip(&keep)
+            .filter(|(_, &k)| k)
+            .map(|(r, _)| r.clone())
+            .collect();
+        let kept_names: Vec<String> = names
+            .iter()
+            .zip(&keep)
+            .filter(|(_, &k)| k)
+            .map(|(n, _)| n.clone())
+            .collect();
+        let points: Vec<Vec3> = kept
+            .iter()
+            .filter(|r| r.status == "ok")
+            .map(|r| r.position * unit.per_metre())
+            .collect();
+        if points.len() >= 2 {
+            check_mne_unit(&positions, "sensor positions", spread(&points), unit)?;
+        }
+        report.written = self.stage_positions(&positions, &kept, Some(&kept_names), unit)?;
+        if let Some(f) = fiducials {
+            self.stage_coordsystem(&coordsystem, f, unit)?;
+            report.coordsystem = Some(coordsystem);
+        }
+        Ok(report)
+    }
+
+    /// Stages a FIL/BIDS `_coordsystem.json` with the fiducials as `HeadCoilCoordinates` (`nas`, `lpa`,
+    /// `rpa`, in `unit`), from which `read_raw_fil` sets `dev_head_t`.
+    pub fn stage_coordsystem(
+        &mut self,
+        path: &Path,
+        f: &Fiducials,
+        unit: LengthUnit,
+    ) -> Result<(), FileError> {
+        let s = unit.per_metre();
+        // MNE takes the fiducials' unit from |nas − rpa| the same way as the positions'.
+        check_mne_unit(path, "fiducials", (f.nas - f.rpa).norm() * s, unit)?;
+        let v = |p: &Vec3| {
+            serde_json::Value::Array(
+                p.iter()
+                    .map(|x| {
+                        serde_json::Number::from_f64(x * s)
+                            .map_or(serde_json::Value::Null, serde_json::Value::Number)
+                    })
+                    .collect(),
+            )
+        };
+        let doc = serde_json::json!({
+            "MEGCoordinateSystem": "Other",
+            "MEGCoordinateUnits": unit.symbol(),
+            "MEGCoordinateSystemDescription": "the coilcal calibration's frame (the mapping frame), as the device frame",
+            "HeadCoilCoordinates": {"nas": v(&f.nas), "lpa": v(&f.lpa), "rpa": v(&f.rpa)},
+            "HeadCoilCoordinateSystem": "Other",
+            "HeadCoilCoordinateUnits": unit.symbol(),
+        });
+        let text = serde_json::to_string_pretty(&doc).expect("a JSON value serialises") + "\n";
+        self.stage(path, |w| std::io::Write::write_all(w, text.as_bytes()))
+    }
+
+    /// Stages a fine-calibration file ([`fine_calibration_text`]).
+    pub fn stage_fine_calibration(
+        &mut self,
+        path: &Path,
+        entries: &[FineCalEntry],
+    ) -> Result<(), FileError> {
+        let text = fine_calibration_text(entries);
+        self.stage(path, |w| std::io::Write::write_all(w, text.as_bytes()))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn keys_of_the_suffix_conventions() {
+        for n in [
+            "S1A-bx", "S1A-BX", "S1A-X", "s1a_x", "S1A [X]", "S1A-[X]", "S1A-[bX]",
+        ] {
+            assert_eq!(channel_key(n), Some(("s1a".into(), 'x')), "{n}");
+        }
+        assert_eq!(channel_key("S1A-bq"), None);
+        assert_eq!(channel_key("x"), None);
+        assert_eq!(channel_key("[Z]"), None);
+        // A `b` without a separator is part of the sensor's name.
+        assert_eq!(channel_key("Sbx"), Some(("sb".into(), 'x')));
+    }
+
+    #[test]
+    fn matching_prefers_exact_and_refuses_ambiguous_keys() {
+        let ours = ["S1A-bx", "S1A-by", "S2-bx", "S3-bz", "S3-Z"];
+        let theirs = ["S1A-X", "S1A-by", "S2-X", "S2-[X]", "S3-z"];
+        let m = match_channels(&ours, &theirs);
+        assert_eq!(m[0], Some((0, MatchKind::Suffix)));
+        assert_eq!(m[1], Some((1, MatchKind::Exact)));
+        // Two of theirs are S2 x: neither is chosen.
+        assert_eq!(m[2], None);
+        // Two of ours are S3 z: neither is chosen.
+        assert_eq!(m[3], None);
+        assert_eq!(m[4], None);
+    }
+
+    #[test]
+    fn frames_are_right_handed_with_the_other_channel_in_plane() {
+        let a = Vec3::new(0.3, 0.2, 0.9).normalize();
+        let b = Vec3::new(0.1, -0.95, 0.2).normalize();
+        let c = Vec3::new(0.0, 0.0, -1.0);
+        let f = frames(&["s", "s", "t"], &[a, b, c]);
+        for (i, fr) in f.iter().enumerate() {
+            let [ex, ey, ez] = fr;
+            for (u, v) in [(ex, ey), (ey, ez), (ex, ez)] {
+                assert!(u.dot(v).abs() < 1e-14, "{i}");
+            }
+            assert!((ex.cross(ey) - ez).norm() < 1e-14, "{i}");
+        }
+        assert!((f[0][2] - a).norm() < 1e-15);
+        // ey of channel 0 lies in the plane of a and b.
+        assert!(f[0][1].dot(&a.cross(&b)).abs() < 1e-14);
+        assert!(f[0][1].dot(&b) > 0.0);
+        assert!((f[2][0] - Vec3::x()).norm() < 1e-15);
+    }
+
+    #[test]
+    fn mne_unit_guess() {
+        assert_eq!(mne_length_scale(0.12), 1.0);
+        assert_eq!(mne_length_scale(120.0), 1000.0);
+        assert_eq!(mne_length_scale(40.0), 100.0);
+        let sorted = [1.0, 2.0, 3.0, 4.0, 10.0];
+        // numpy.percentile([1, 2, 3, 4, 10], [10, 90]) = [1.4, 7.6]
+        assert!((percentile(&sorted, 0.1) - 1.4).abs() < 1e-12);
+        assert!((percentile(&sorted, 0.9) - 7.6).abs() < 1e-12);
+    }
+
+    #[test]
+    fn fine_calibration_lines() {
+        let e = FineCalEntry {
+            name: "MEG 0113".into(),
+            loc: [
+                0.1, -0.0000004, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0,
+            ],
+            factor: 1.0123456789,
+        };
+        assert_eq!(
+            fine_calibration_text(&[e]),
+            "MEG0113 0.100000 -0.000000 0.000000 1.000000 0.000000 0.000000 0.000000 1.000000 0.000000 0.000000 0.000000 1.000000 1.012346\n"
+        );
+    }
+}

@@ -1,0 +1,887 @@
+"""coilcal: calibrate and localize magnetometers (OPMs) with electromagnetic coils.
+
+The Python face of the coilcal Rust library (Iivanainen et al., Sensors 2022): the same readers,
+writers and estimators as the ``coilcal`` command line, with NumPy arrays in and out. SI units
+everywhere (m, T, A, V); positions and directions in the frame of the coil mapping.
+
+Typical use::
+
+    import coilcal
+    mapping = coilcal.read_mapping("mapping.tsv")
+    model = coilcal.fit_model(mapping, lmax=5)
+    cal = coilcal.calibrate(model, coilcal.read_responses("responses.tsv"),
+                            sensors=coilcal.read_channels("channels.tsv"))
+    info = coilcal.mne.apply_calibration(raw.info, cal, nominal_gain=2.7e9)
+
+Bad input raises :class:`ValueError` with the command line's message (file, line, column and what to
+do); a failed computation raises :class:`RuntimeError`; a channel that cannot be calibrated does not
+raise: its ``status`` says why.
+"""
+
+from dataclasses import dataclass
+import os
+from typing import Optional
+
+import numpy as np
+
+from . import _coilcal
+from ._logging import logger, name_list, set_log_level, step as _step, use_log_level
+
+__version__ = _coilcal.__version__
+
+__all__ = [
+    "Calibration",
+    "Channels",
+    "Excitations",
+    "Mapping",
+    "Model",
+    "Responses",
+    "calibrate",
+    "compare",
+    "design_currents",
+    "export_fil",
+    "fit_model",
+    "localize",
+    "lockin",
+    "read_calibration",
+    "read_channels",
+    "read_dipoles",
+    "read_excitations",
+    "read_mapping",
+    "read_model",
+    "read_recording",
+    "read_responses",
+    "set_log_level",
+    "write_calibration",
+    "write_excitations",
+    "write_fine_calibration",
+    "write_positions",
+    "write_responses",
+]
+
+
+def _path(p):
+    return os.fspath(p)
+
+
+def _f2(a, name, cols=None):
+    a = np.ascontiguousarray(a, dtype=np.float64)
+    if a.ndim != 2 or (cols is not None and a.shape[1] != cols):
+        want = f"(n, {cols})" if cols else "2-D"
+        raise ValueError(f"{name} must be a {want} array, got shape {a.shape}")
+    return a
+
+
+# --------------------------------------------------------------------------------------------------
+# Tables
+
+
+@dataclass
+class Mapping:
+    """A coil mapping (``mapping.tsv``): readings of a reference magnetometer.
+
+    Attributes
+    ----------
+    positions : ndarray, shape (n_readings, 3)
+        Position of each reading (m).
+    directions : ndarray, shape (n_readings, 3)
+        Unit sensitive axis of each reading.
+    values : ndarray, shape (n_readings, n_coils)
+        Field along the axis per ampere in each coil (T/A).
+    coils : list of str
+        Coil names, in coil order.
+    placements : list of str | None
+        Readings taken together by one rigid reference sensor share a value.
+    """
+
+    positions: np.ndarray
+    directions: np.ndarray
+    values: np.ndarray
+    coils: list
+    placements: Optional[list] = None
+
+
+@dataclass
+class Responses:
+    """Channel responses (``responses.tsv``, with ``responses_sd.tsv`` when present).
+
+    Attributes
+    ----------
+    channels : list of str
+        Channel names.
+    excitations : list of str
+        Excitation (or coil) name of each column.
+    values : ndarray, shape (n_channels, n_excitations)
+        Outputs (V, or V/A for a coil name); NaN where ``n/a``.
+    sd : ndarray | None
+        One-sigma standard errors in the same layout (NaN where unknown).
+    """
+
+    channels: list
+    excitations: list
+    values: np.ndarray
+    sd: Optional[np.ndarray] = None
+
+
+@dataclass
+class Excitations:
+    """Named coil current patterns (``excitations.tsv``).
+
+    Attributes
+    ----------
+    names : list of str
+        Excitation names.
+    coils : list of str
+        Coil name of each column.
+    currents : ndarray, shape (n_excitations, n_coils)
+        Current in each coil (A).
+    """
+
+    names: list
+    coils: list
+    currents: np.ndarray
+
+
+@dataclass
+class Channels:
+    """Channel metadata (``channels.tsv``): sensors, nominal (CAD) geometry and exclusions.
+
+    Attributes
+    ----------
+    channels : list of str
+        Channel names.
+    sensors : list of (str | None)
+        Channels of one sensor share a position in a joint fit.
+    positions : ndarray, shape (n, 3)
+        Nominal positions (m), NaN where not given.
+    orientations : ndarray, shape (n, 3)
+        Nominal unit axes, NaN where not given.
+    bad : list of bool
+        ``status bad``: excluded from the calibration.
+    """
+
+    channels: list
+    sensors: list
+    positions: np.ndarray
+    orientations: np.ndarray
+    bad: list
+
+
+def read_mapping(fname):
+    """Read a ``mapping.tsv`` (the same parser as the command line).
+
+    Parameters
+    ----------
+    fname : path-like
+        The file.
+
+    Returns
+    -------
+    mapping : Mapping
+        The readings.
+    """
+    return Mapping(**_coilcal.read_mapping(_path(fname)))
+
+
+def read_responses(fname):
+    """Read a ``responses.tsv`` and, when present, the ``responses_sd.tsv`` beside it.
+
+    Parameters
+    ----------
+    fname : path-like
+        The file.
+
+    Returns
+    -------
+    responses : Responses
+        Values with NaN for ``n/a``, and the standard errors when the sidecar exists.
+    """
+    return Responses(**_coilcal.read_responses(_path(fname)))
+
+
+def write_responses(fname, responses):
+    """Write a ``responses.tsv`` (and ``_sd.tsv`` when ``responses.sd`` is set), atomically.
+
+    Parameters
+    ----------
+    fname : path-like
+        The output.
+    responses : Responses
+        What to write; NaN is written as ``n/a``.
+    """
+    sd = None if responses.sd is None else _f2(responses.sd, "sd")
+    _coilcal.write_responses(
+        _path(fname),
+        list(responses.channels),
+        list(responses.excitations),
+        _f2(responses.values, "values"),
+        sd,
+    )
+
+
+def read_excitations(fname):
+    """Read an ``excitations.tsv``.
+
+    Parameters
+    ----------
+    fname : path-like
+        The file.
+
+    Returns
+    -------
+    excitations : Excitations
+        Names, coils and currents (A).
+    """
+    return Excitations(**_coilcal.read_excitations(_path(fname)))
+
+
+def write_excitations(fname, excitations):
+    """Write an ``excitations.tsv`` atomically.
+
+    Parameters
+    ----------
+    fname : path-like
+        The output.
+    excitations : Excitations
+        What to write.
+    """
+    _coilcal.write_excitations(
+        _path(fname),
+        list(excitations.names),
+        list(excitations.coils),
+        _f2(excitations.currents, "currents"),
+    )
+
+
+def read_channels(fname):
+    """Read a ``channels.tsv``.
+
+    Parameters
+    ----------
+    fname : path-like
+        The file.
+
+    Returns
+    -------
+    channels : Channels
+        Sensors, nominal geometry (NaN where absent) and ``bad`` flags.
+    """
+    return Channels(**_coilcal.read_channels(_path(fname)))
+
+
+# --------------------------------------------------------------------------------------------------
+# Models
+
+
+class Model:
+    """Vector-spherical-harmonic models of a set of coils (``model.json``).
+
+    Coil ``c`` makes the field ``B(r) = sum_k coefficients[k, c] w_k(r - origin)`` per ampere, ``w_k``
+    the regular VSH basis in the bfieldtools "energy" normalisation (docs/FORMATS.md). Made by
+    :func:`fit_model` or :func:`read_model`.
+
+    Attributes
+    ----------
+    coils : list of str
+        Coil names.
+    lmax : int
+        Highest degree.
+    origin : ndarray, shape (3,)
+        Expansion origin (m).
+    reference_radius : float
+        Radius of the mapped volume (m).
+    coefficients : ndarray, shape (lmax * (lmax + 2), n_coils)
+        Coefficients per ampere.
+    nrmse : ndarray, shape (n_coils,)
+        In-sample normalised RMS error of each coil's fit.
+    cv_nrmse : ndarray | None
+        Cross-validated nRMSE (placements held out), when known.
+    """
+
+    def __init__(self, _inner):
+        if not isinstance(_inner, _coilcal.Model):
+            raise TypeError("make a Model with coilcal.fit_model or coilcal.read_model")
+        self._m = _inner
+
+    coils = property(lambda self: self._m.coils)
+    lmax = property(lambda self: self._m.lmax)
+    origin = property(lambda self: self._m.origin)
+    reference_radius = property(lambda self: self._m.reference_radius)
+    coefficients = property(lambda self: self._m.coefficients)
+    nrmse = property(lambda self: self._m.nrmse)
+    cv_nrmse = property(lambda self: self._m.cv_nrmse)
+
+    def field(self, points, currents=None):
+        """Coil fields at points.
+
+        Parameters
+        ----------
+        points : array-like, shape (n_points, 3)
+            Where (m).
+        currents : array-like, shape (n_coils,) | None
+            If given, the field made by these currents (A) together.
+
+        Returns
+        -------
+        field : ndarray, shape (n_points, n_coils, 3) or (n_points, 3)
+            Field of each coil per ampere (T/A), or the field of ``currents`` (T).
+        """
+        f = self._m.field(_f2(points, "points", 3))
+        if currents is None:
+            return f
+        currents = np.asarray(currents, float)
+        if currents.shape != (len(self.coils),):
+            raise ValueError(f"currents must have shape ({len(self.coils)},), got {currents.shape}")
+        return np.einsum("pck,c->pk", f, currents)
+
+    def basis(self, points):
+        """The VSH basis fields at points.
+
+        Parameters
+        ----------
+        points : array-like, shape (n_points, 3)
+            Where (m, in the mapping frame; the origin is subtracted).
+
+        Returns
+        -------
+        basis : ndarray, shape (n_points, lmax * (lmax + 2), 3)
+            Basis field k at each point (T per unit coefficient), k = l**2 - 1 + (m + l).
+        """
+        return self._m.basis(_f2(points, "points", 3))
+
+    def save(self, fname):
+        """Write ``model.json`` atomically (the same bytes as ``coilcal fit-model``).
+
+        Parameters
+        ----------
+        fname : path-like
+            The output.
+        """
+        self._m.save(_path(fname))
+
+    def to_json(self):
+        """The ``model.json`` text."""
+        return self._m.to_json()
+
+    def __repr__(self):
+        return (
+            f"<Model | {len(self.coils)} coils, lmax {self.lmax}, "
+            f"median nRMSE {np.nanmedian(self.nrmse) * 100:.2f} %>"
+        )
+
+
+def read_model(fname):
+    """Read a ``model.json`` (checking every field as the command line does).
+
+    Parameters
+    ----------
+    fname : path-like
+        The file.
+
+    Returns
+    -------
+    model : Model
+        The coil models.
+    """
+    return Model(_coilcal.read_model(_path(fname)))
+
+
+def fit_model(
+    positions,
+    directions=None,
+    values=None,
+    lmax=5,
+    origin=None,
+    placements=None,
+    *,
+    coils=None,
+    max_model_nrmse=0.05,
+    verbose=None,
+):
+    """Fit VSH models of the coils to a mapping (Eq. 4 of the paper), as ``coilcal fit-model``.
+
+    Parameters
+    ----------
+    positions : array-like, shape (n_readings, 3) | Mapping
+        Reading positions (m), or a :class:`Mapping` (then ``directions``, ``values``, ``coils`` and
+        ``placements`` come from it).
+    directions : array-like, shape (n_readings, 3)
+        Sensitive axis of each reading (renormalised).
+    values : array-like, shape (n_readings, n_coils)
+        Field along the axis per ampere in each coil (T/A).
+    lmax : int
+        Highest VSH degree (the paper used 5).
+    origin : array-like, shape (3,) | None
+        Expansion origin (m); the mean reading position when None.
+    placements : list of str | None
+        Readings of one rigid reference-sensor placement share a value; cross-validation holds out
+        whole placements.
+    coils : list of str | None
+        Coil names; ``coil01``, ``coil02``, ... when None.
+    max_model_nrmse : float | None
+        Refuse (``ValueError``) models whose cross-validated nRMSE exceeds this, as the command line's
+        ``--max-model-nrmse``; None skips the check.
+    verbose : bool | str | int | None
+        Control verbosity of the logging output. If None, use the ``coilcal`` logger's level.
+
+    Returns
+    -------
+    model : Model
+        The fitted models, with their fit statistics and error estimate.
+    """
+    if isinstance(positions, Mapping):
+        m = positions
+        positions, directions, values = m.positions, m.directions, m.values
+        coils = m.coils if coils is None else coils
+        placements = m.placements if placements is None else placements
+    if directions is None or values is None:
+        raise ValueError("give directions and values, or a Mapping as the first argument")
+    values = _f2(values, "values")
+    if coils is None:
+        coils = [f"coil{c + 1:02d}" for c in range(values.shape[1])]
+    with use_log_level(verbose):
+        with _step(f"Fitting VSH models of {len(coils)} coils, lmax {lmax}, to {len(values)} readings"):
+            inner = _coilcal.fit_model(
+                _f2(positions, "positions", 3),
+                _f2(directions, "directions", 3),
+                values,
+                list(coils),
+                int(lmax),
+                None if origin is None else [float(x) for x in origin],
+                None if placements is None else [str(p) for p in placements],
+                max_model_nrmse,
+            )
+        model = Model(inner)
+        logger.info(f"    {model!r}")
+    return model
+
+
+# --------------------------------------------------------------------------------------------------
+# Calibration
+
+
+class Calibration:
+    """A calibration: per channel position, axis, gain, uncertainties and status.
+
+    Made by :func:`calibrate` or :func:`read_calibration`; written by :func:`write_calibration`.
+
+    Attributes
+    ----------
+    channels : list of str
+        Channel names.
+    sensors : list of str
+        Sensor of each channel (channels of a sensor share a position in a joint fit).
+    positions : ndarray, shape (n_channels, 3)
+        Estimated positions (m); NaN where the status says they could not be computed.
+    orientations : ndarray, shape (n_channels, 3)
+        Estimated unit sensitive axes.
+    gains : ndarray, shape (n_channels,)
+        Estimated gains (V/T).
+    sd_pos, sd_angle, sd_gain : ndarray, shape (n_channels,)
+        One-sigma uncertainties: position (m, RMS per axis), axis (rad), relative gain.
+    rel_residual : ndarray, shape (n_channels,)
+        ``|y - y_hat| / |y|`` of the final fit.
+    status : ndarray of str, shape (n_channels,)
+        ``ok``, or what went wrong (``poor-fit``, ``unidentifiable``, ``bad-input``, ...).
+    messages : list of (str | None)
+        Why, for the channels that are not ``ok`` (None when read from a file).
+    """
+
+    _columns = ("gains", "sd_pos", "sd_angle", "sd_gain", "rel_residual")
+
+    def __init__(self, channels, sensors, positions, orientations, gains, sd_pos, sd_angle, sd_gain,
+                 rel_residual, status, messages=None):
+        self.channels = list(channels)
+        self.sensors = list(sensors)
+        self.positions = _f2(positions, "positions", 3)
+        self.orientations = _f2(orientations, "orientations", 3)
+        for name, v in zip(self._columns, (gains, sd_pos, sd_angle, sd_gain, rel_residual)):
+            setattr(self, name, np.ascontiguousarray(v, dtype=np.float64))
+        self.status = np.asarray(status, dtype=str)
+        self.messages = list(messages) if messages is not None else [None] * len(self.channels)
+        n = len(self.channels)
+        for name in ("sensors", "positions", "orientations", *self._columns, "status", "messages"):
+            if len(getattr(self, name)) != n:
+                raise ValueError(f"{n} channels but {len(getattr(self, name))} {name}")
+
+    @property
+    def ok(self):
+        """Boolean mask of the channels whose status is ``ok``."""
+        return self.status == "ok"
+
+    def __len__(self):
+        return len(self.channels)
+
+    def __repr__(self):
+        return f"<Calibration | {int(self.ok.sum())} of {len(self)} channels ok>"
+
+    def to_dataframe(self):
+        """The calibration as a :class:`pandas.DataFrame`, one row per channel (needs pandas).
+
+        Returns
+        -------
+        df : pandas.DataFrame
+            Columns as ``calibration.tsv``: channel, sensor, x, y, z, nx, ny, nz, gain, sd_pos,
+            sd_angle, sd_gain, rel_residual, status (and message).
+        """
+        try:
+            import pandas as pd
+        except ImportError as e:  # pragma: no cover - depends on the environment
+            raise ImportError("to_dataframe needs pandas: pip install pandas") from e
+        p, o = self.positions, self.orientations
+        return pd.DataFrame(
+            {
+                "channel": self.channels,
+                "sensor": self.sensors,
+                "x": p[:, 0], "y": p[:, 1], "z": p[:, 2],
+                "nx": o[:, 0], "ny": o[:, 1], "nz": o[:, 2],
+                "gain": self.gains,
+                "sd_pos": self.sd_pos,
+                "sd_angle": self.sd_angle,
+                "sd_gain": self.sd_gain,
+                "rel_residual": self.rel_residual,
+                "status": self.status,
+                "message": self.messages,
+            }
+        )
+
+
+def read_calibration(fname):
+    """Read a ``calibration.tsv``.
+
+    Parameters
+    ----------
+    fname : path-like
+        The file.
+
+    Returns
+    -------
+    calibration : Calibration
+        The calibration (``messages`` are None: the file does not carry them).
+    """
+    return Calibration(**_coilcal.read_calibration(_path(fname)))
+
+
+def write_calibration(fname, calibration):
+    """Write a ``calibration.tsv`` atomically (the same bytes as ``coilcal calibrate``).
+
+    Parameters
+    ----------
+    fname : path-like
+        The output.
+    calibration : Calibration
+        What to write; NaN is written as ``n/a``.
+    """
+    _coilcal.write_calibration(_path(fname), calibration)
+
+
+def write_positions(fname, calibration, units="m"):
+    """Write the ``ok`` channels as ``positions.tsv`` (``name Px Py Pz Ox Oy Oz``).
+
+    This is the layout of FIL's ``<root>_positions.tsv``; :func:`export_fil` writes it under that
+    name and also marks failed channels bad in ``<root>_channels.tsv``.
+
+    Parameters
+    ----------
+    fname : path-like
+        The output.
+    calibration : Calibration
+        The calibration.
+    units : "m" | "mm"
+        Unit of the positions.
+
+    Returns
+    -------
+    n : int
+        Channels written.
+    """
+    return _coilcal.write_positions(_path(fname), calibration, units)
+
+
+def _excitations_arg(excitations, model):
+    if excitations is None:
+        return None
+    if isinstance(excitations, dict):
+        names = list(excitations)
+        currents = np.array([np.asarray(excitations[n], float) for n in names])
+        return names, list(model.coils), _f2(currents, "excitation currents", len(model.coils))
+    if isinstance(excitations, Excitations):
+        return list(excitations.names), list(excitations.coils), _f2(excitations.currents, "currents")
+    raise TypeError(
+        "excitations must be an Excitations (read_excitations, design_currents) or a dict "
+        "{name: currents per coil of the model (A)}"
+    )
+
+
+def calibrate(
+    model,
+    responses,
+    excitations=None,
+    sensors=None,
+    nominal=None,
+    joint=True,
+    responses_sd=None,
+    *,
+    channels=None,
+    excitation_names=None,
+    bad=None,
+    stage="full",
+    keep_all_excitations=False,
+    max_excluded=3,
+    max_model_nrmse=0.05,
+    verbose=None,
+):
+    """Estimate gain, position and orientation of every channel, as ``coilcal calibrate``.
+
+    The first-order estimate (Eqs. 5-6 of the paper) starts a Levenberg-Marquardt fit of the full
+    coil models (Eq. 2); broken excitations are found and left out (at most ``max_excluded``) and
+    designed excitations whose responses disagree with the single-coil responses are dropped. The
+    work runs in parallel with the GIL released.
+
+    Parameters
+    ----------
+    model : Model
+        The coil models.
+    responses : Responses | array-like, shape (n_channels, n_excitations)
+        Channel outputs (V; V/A for single coils), NaN where missing. An array needs ``channels``
+        and, unless its columns are the model's coils in order, ``excitation_names``.
+    excitations : Excitations | dict | None
+        Named current patterns that response columns refer to (coil names are implicit
+        excitations: 1 A in that coil).
+    sensors : Channels | list of str | None
+        A :class:`Channels` table (sensors, nominal geometry, ``bad``), or the sensor of each channel.
+        Channels of one sensor share a position when ``joint``.
+    nominal : tuple of (ndarray, ndarray) | None
+        Nominal (CAD) positions (m) and axes, shape (n_channels, 3) each, NaN rows where unknown: a
+        fallback start. Only with ``sensors`` given as a list (a :class:`Channels` carries its own).
+    joint : bool
+        Fit the channels of one sensor with a shared position.
+    responses_sd : array-like | None
+        One-sigma standard errors of the responses (same shape, NaN where unknown); taken from
+        ``responses.sd`` when None.
+    channels : list of str | None
+        Channel names, for an array ``responses``.
+    excitation_names : list of str | None
+        Column names of an array ``responses``.
+    bad : array-like of bool | None
+        Channels to exclude, with ``sensors`` given as a list.
+    stage : "full" | "first-order"
+        Stop after the closed-form first-order estimate with ``"first-order"``.
+    keep_all_excitations : bool
+        No search for broken excitations, no consistency check of designed ones.
+    max_excluded : int
+        Most excitations left out as broken.
+    max_model_nrmse : float | None
+        Refuse models worse than this (cross-validated where the model has it); None skips.
+    verbose : bool | str | int | None
+        Control verbosity of the logging output. If None, use the ``coilcal`` logger's level.
+
+    Returns
+    -------
+    calibration : Calibration
+        One entry per channel, in the order of the responses. Channels that failed have a status
+        other than ``ok`` and a message; they never raise.
+    """
+    if not isinstance(model, Model):
+        raise TypeError("model must be a coilcal.Model (fit_model or read_model)")
+    if stage not in ("full", "first-order"):
+        raise ValueError(f'stage must be "full" or "first-order", got {stage!r}')
+    exc = _excitations_arg(excitations, model)
+    if isinstance(responses, Responses):
+        names, columns = list(responses.channels), list(responses.excitations)
+        values = _f2(responses.values, "responses")
+        if responses_sd is None:
+            responses_sd = responses.sd
+    else:
+        values = _f2(responses, "responses")
+        if channels is None:
+            raise ValueError("give the channel names (channels=...) with an array of responses")
+        names = [str(c) for c in channels]
+        if excitation_names is not None:
+            columns = [str(e) for e in excitation_names]
+        elif values.shape[1] == len(model.coils):
+            columns = list(model.coils)
+        elif exc is not None and values.shape[1] == len(exc[0]):
+            columns = list(exc[0])
+        else:
+            raise ValueError(
+                f"the responses have {values.shape[1]} columns: give excitation_names (the model has "
+                f"{len(model.coils)} coils)"
+            )
+    sd = None if responses_sd is None else _f2(responses_sd, "responses_sd")
+    info = None
+    if isinstance(sensors, Channels):
+        if nominal is not None or bad is not None:
+            raise ValueError("nominal and bad come from the Channels table; do not give them too")
+        info = (
+            list(sensors.channels),
+            list(sensors.sensors),
+            _f2(sensors.positions, "positions", 3),
+            _f2(sensors.orientations, "orientations", 3),
+            [bool(b) for b in sensors.bad],
+        )
+    elif sensors is not None or nominal is not None or bad is not None:
+        n = len(names)
+        s = [None] * n if sensors is None else [None if x is None else str(x) for x in sensors]
+        nan = np.full((n, 3), np.nan)
+        pos, axes = (nan, nan) if nominal is None else (_f2(nominal[0], "nominal positions", 3),
+                                                        _f2(nominal[1], "nominal axes", 3))
+        b = [False] * n if bad is None else [bool(x) for x in bad]
+        if not (len(s) == len(pos) == len(axes) == len(b) == n):
+            raise ValueError(f"sensors, nominal and bad need one entry per channel ({n})")
+        info = (names, s, pos, axes, b)
+    with use_log_level(verbose):
+        with _step(f"Calibrating {len(names)} channels from {len(columns)} excitations"):
+            out = _coilcal.calibrate(
+                model._m, names, columns, values, sd, exc, info, bool(joint), stage == "first-order",
+                bool(keep_all_excitations), int(max_excluded), max_model_nrmse,
+            )
+        for w in out.pop("warnings"):
+            logger.warning(f"warning: {w}")
+        for name, score in out.pop("excluded"):
+            logger.warning(
+                f"warning: excitation {name} looks broken and was left out (the others predict its "
+                f"responses with a median error of {score * 100:.2g} %)"
+            )
+        for name, ratio, tol in out.pop("inconsistent"):
+            logger.warning(
+                f"warning: excitation {name} reads {ratio:.3f} x what the single-coil responses predict "
+                f"(within {tol * 100:.1f} % expected): left out"
+            )
+        limit = out.pop("limit_reached")
+        if limit is not None:
+            logger.warning(
+                f"warning: excitation {limit[0]} also looks broken but was kept: max_excluded reached"
+            )
+        cal = Calibration(**out)
+        logger.info(f"    calibrated {int(cal.ok.sum())} of {len(cal)} channels")
+        reasons = {}
+        for ch, st, msg in zip(cal.channels, cal.status, cal.messages):
+            if st != "ok":
+                reasons.setdefault((st, msg), []).append(ch)
+        for (st, msg), chans in reasons.items():
+            shown = ", ".join(chans[:6]) + (f" and {len(chans) - 6} more" if len(chans) > 6 else "")
+            logger.warning(f"{st}: {shown}: {msg}")
+    return cal
+
+
+# --------------------------------------------------------------------------------------------------
+# Export
+
+
+def export_fil(root, calibration, *, units="m", fiducials=None, verbose=None):
+    """Write the FIL-OPMEG files that :func:`mne.io.read_raw_fil` reads beside ``<root>_meg.bin``.
+
+    Writes ``<root>_positions.tsv`` (the ``ok`` channels); when ``<root>_channels.tsv`` exists, rewrites
+    it (atomically, every other cell kept) with ``status`` ``bad`` for the channels whose calibration
+    failed or that have none, so that ``read_raw_fil`` marks them bad, and our names matched to its
+    names (exactly, else by the OPM suffix conventions ``-bx``/``-X``/``[X]``); with ``fiducials``,
+    ``<root>_coordsystem.json``, from which ``read_raw_fil`` sets ``dev_head_t``. All files or none
+    are written. Gains are not carried by these files: use :func:`coilcal.mne.apply_calibration` or
+    :func:`write_fine_calibration` for them.
+
+    Parameters
+    ----------
+    root : path-like
+        The recording's name without ``_meg.bin``, e.g. ``data/sub-01_task-rest``.
+    calibration : Calibration
+        The calibration.
+    units : "m" | "mm"
+        Length unit of the files (FIL's own use mm). MNE guesses the unit from the spread of the
+        positions; a unit it would misread is refused.
+    fiducials : array-like, shape (3, 3) | dict | None
+        Nasion, LPA and RPA (m, in the calibration's frame), e.g. from :func:`localize` of the HPI
+        coils; a dict with keys ``nas``, ``lpa``, ``rpa`` also works.
+    verbose : bool | str | int | None
+        Control verbosity of the logging output.
+
+    Returns
+    -------
+    report : dict
+        ``positions``, ``channels``, ``coordsystem`` (paths written or None), ``written`` (channels),
+        ``marked_bad`` (name, why), ``renamed`` (ours, theirs), ``unmatched`` (ours left out).
+    """
+    if isinstance(fiducials, dict):
+        fiducials = [fiducials[k] for k in ("nas", "lpa", "rpa")]
+    fid = None if fiducials is None else _f2(fiducials, "fiducials", 3)
+    with use_log_level(verbose):
+        r = _coilcal.export_fil(_path(root), calibration, units, fid)
+        _log_matching(r)
+        for name, why in r["marked_bad"]:
+            logger.info(f"    {name}: status bad ({why})")
+        logger.info(f"    wrote {r['written']} channels to {r['positions']}")
+    return r
+
+
+def _log_matching(r):
+    if r["renamed"]:
+        logger.warning(
+            f"warning: {len(r['renamed'])} channels matched by the OPM suffix conventions: "
+            + name_list(f"{a} -> {b}" for a, b in r["renamed"])
+        )
+    if r["unmatched"]:
+        logger.warning(
+            f"warning: {len(r['unmatched'])} calibrated channels are not in the recording and were left "
+            "out: " + ", ".join(r["unmatched"])
+        )
+
+
+def write_fine_calibration(fname, calibration, nominal_gain, info=None, *, verbose=None):
+    """Write an MNE/MaxFilter fine-calibration file (``.dat``).
+
+    One line per channel: name, position (m), ex, ey, ez (ez the calibrated sensitive axis, the
+    in-plane axes from the sensor's other channel), and the factor nominal gain / calibrated gain,
+    with six decimals as :func:`mne.preprocessing.write_fine_calibration`. ``maxwell_filter`` applies
+    orientation and factor only, never positions: positions go in through
+    :func:`coilcal.mne.apply_calibration` or :func:`export_fil`.
+
+    Parameters
+    ----------
+    fname : path-like
+        The output (``.dat``).
+    calibration : Calibration
+        The calibration.
+    nominal_gain : float
+        The gain (V/T) with which the recording's data were scaled to tesla.
+    info : mne.Info | None
+        The recording: then every MEG channel of it is written (``maxwell_filter`` needs them all),
+        in its order, with its own ``loc`` and factor 1 where there is no ``ok`` calibration (logged).
+        Without it, only the ``ok`` channels.
+    verbose : bool | str | int | None
+        Control verbosity of the logging output.
+
+    Returns
+    -------
+    report : dict
+        ``written``, ``cad`` (name, why: written with the recording's values), ``renamed``,
+        ``unmatched``.
+    """
+    rec = None
+    if info is not None:
+        import mne
+
+        picks = mne.pick_types(info, meg=True, ref_meg=True, exclude=())
+        names = [info["ch_names"][p] for p in picks]
+        locs = np.array([info["chs"][p]["loc"][:12] for p in picks], float).reshape(len(picks), 12)
+        rec = (names, locs)
+    with use_log_level(verbose):
+        r = _coilcal.write_fine_calibration(_path(fname), calibration, float(nominal_gain), rec)
+        _log_matching(r)
+        if r["cad"]:
+            logger.warning(
+                f"warning: {len(r['cad'])} channels written with the recording's own geometry and factor 1: "
+                + ", ".join(f"{n} ({why})" for n, why in r["cad"])
+            )
+        logger.info(f"    wrote {r['written']} channels to {fname}")
+    return r
+
+
+from ._more import (  # noqa: E402
+    compare,
+    design_currents,
+    localize,
+    lockin,
+    read_dipoles,
+    read_recording,
+)
+from . import mne  # noqa: E402,F401

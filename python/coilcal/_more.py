@@ -1,0 +1,316 @@
+"""Lock-in detection, excitation design, dipole localization and comparison."""
+
+import os
+
+import numpy as np
+
+from . import _coilcal
+from ._logging import logger, step as _step, use_log_level
+
+
+def _f2(a, name, cols=None):
+    from . import _f2
+
+    return _f2(a, name, cols)
+
+
+def read_recording(fname):
+    """Read a raw recording ``NAME.npy`` with its ``NAME.json`` sidecar (as ``coilcal lockin``).
+
+    Parameters
+    ----------
+    fname : path-like
+        The ``.npy`` file.
+
+    Returns
+    -------
+    recording : dict
+        ``data`` (n_channels, n_samples; V), ``sfreq`` (Hz), ``channels`` (names) and ``schedule``
+        (list of dicts with ``name``, ``start``, ``stop``, ``frequency``, ``amplitude``, ``phase``),
+        the arguments of :func:`lockin`.
+    """
+    r = _coilcal.read_recording(os.fspath(fname))
+    keys = ("name", "start", "stop", "frequency", "amplitude", "phase")
+    r["schedule"] = [dict(zip(keys, d)) for d in r["schedule"]]
+    return r
+
+
+def lockin(
+    data,
+    sfreq,
+    schedule,
+    channels=None,
+    *,
+    line_frequency=50.0,
+    harmonics=3,
+    slope=True,
+    allow_line_collision=False,
+    min_correlation=None,
+    verbose=None,
+):
+    """Response amplitudes from a raw recording by least-squares lock-in detection, as ``coilcal lockin``.
+
+    Over each drive's window, fits sin and cos at the drive frequency (and any drive on at the same
+    time), an offset, a linear drift and mains harmonics, and returns the in-phase amplitude divided by
+    the drive amplitude.
+
+    Parameters
+    ----------
+    data : array-like, shape (n_channels, n_samples)
+        The samples (V).
+    sfreq : float
+        Sampling frequency (Hz).
+    schedule : list of dict
+        One dict per excitation: ``name``, ``start`` and ``stop`` (s from the first sample),
+        ``frequency`` (Hz), ``amplitude`` (A) and ``phase`` (rad, default 0) of the drive current
+        ``amplitude * sin(2 pi frequency t + phase)``.
+    channels : list of str | None
+        Channel names; ``ch000``, ``ch001``, ... when None.
+    line_frequency : float | None
+        Mains frequency to fit and remove (Hz), or None.
+    harmonics : int
+        Mains harmonics fitted (1 = the fundamental only).
+    slope : bool
+        Fit a linear drift over each window.
+    allow_line_collision : bool
+        Accept drives at the mains frequency or a fitted harmonic (their responses include the pickup).
+    min_correlation : float | None
+        Set to NaN the responses whose correlation with the drive is below this (the paper used 0.9).
+    verbose : bool | str | int | None
+        Control verbosity of the logging output.
+
+    Returns
+    -------
+    responses : Responses
+        Amplitudes (V/A for single coils) with their standard errors in ``sd``; the fit's
+        ``quadrature``, ``correlation``, ``phase_lag`` and ``residual_rms`` (channels x excitations)
+        are attributes of it too.
+    """
+    from . import Responses
+
+    data = _f2(data, "data")
+    if channels is None:
+        channels = [f"ch{i:03d}" for i in range(data.shape[0])]
+    sched = []
+    for d in schedule:
+        try:
+            sched.append((str(d["name"]), float(d["start"]), float(d["stop"]), float(d["frequency"]),
+                          float(d["amplitude"]), float(d.get("phase", 0.0))))
+        except KeyError as e:
+            raise ValueError(f"schedule entry {d!r} has no {e}") from None
+    with use_log_level(verbose):
+        with _step(f"Lock-in of {data.shape[0]} channels, {len(sched)} excitations"):
+            r = _coilcal.lockin(data, float(sfreq), [str(c) for c in channels], sched,
+                                line_frequency, int(harmonics), bool(slope), bool(allow_line_collision),
+                                min_correlation)
+        if r["low_correlation"]:
+            logger.warning(f"warning: {len(r['low_correlation'])} responses below min_correlation set to NaN")
+    out = Responses(channels=r["channels"], excitations=r["excitations"], values=r["values"], sd=r["sd"])
+    for k in ("quadrature", "correlation", "phase_lag", "residual_rms"):
+        setattr(out, k, r[k])
+    return out
+
+
+def design_currents(model, components=None, peak=0.5e-9, *, points=None, max_current=None, verbose=None):
+    """Coil currents that make homogeneous and gradient fields (Eq. 7), as ``coilcal currents``.
+
+    Parameters
+    ----------
+    model : Model
+        The coil models.
+    components : str | None
+        Wanted VSH components, e.g. ``"l1,l2"`` (default: the 3 homogeneous and 5 gradient fields)
+        or ``"l1m0,l2m-1"``.
+    peak : float
+        Largest field magnitude (T) over ``points``.
+    points : array-like, shape (n, 3) | None
+        Where the peak is taken (m); 2000 points on the sphere bounding the mapped volume when None.
+    max_current : float | None
+        Refuse designs needing more than this current (A) in any coil.
+    verbose : bool | str | int | None
+        Control verbosity of the logging output.
+
+    Returns
+    -------
+    excitations : Excitations
+        One named pattern per component (``vsh_l1_m0``, ...); ``purity`` (share of the field energy in
+        the wanted component), ``max_current`` and ``condition`` (of the coil coefficient matrix) are
+        attributes of it too.
+    """
+    from . import Excitations
+
+    pts = None if points is None else _f2(points, "points", 3)
+    with use_log_level(verbose):
+        r = _coilcal.design_currents(model._m, components or "l1,l2", float(peak), pts, max_current)
+        logger.info(f"    condition number of B: {r['condition']:.3e}")
+    out = Excitations(names=r["names"], coils=r["coils"], currents=r["currents"])
+    out.purity, out.max_current, out.condition = r["purity"], r["max_current"], r["condition"]
+    return out
+
+
+class Dipoles:
+    """Localized dipoles (``dipoles.tsv``).
+
+    Attributes
+    ----------
+    sources : list of str
+        Source names.
+    positions : ndarray, shape (n, 3)
+        Positions (m); NaN where not localized.
+    moments : ndarray, shape (n, 3)
+        Moments (A m^2).
+    gof : ndarray, shape (n,)
+        Goodness of fit, 0..1.
+    sd_pos : ndarray, shape (n,)
+        One-sigma position uncertainty (m).
+    status : list of str
+        ``ok``, ``side-rule``, ``region-boundary``, ``no-dof`` or ``not-localized``.
+    messages : list of (str | None)
+        Why a source was not localized.
+    """
+
+    def __init__(self, sources, positions, moments, gof, sd_pos, status, messages=None):
+        self.sources = list(sources)
+        self.positions, self.moments = np.asarray(positions), np.asarray(moments)
+        self.gof, self.sd_pos = np.asarray(gof), np.asarray(sd_pos)
+        self.status = list(status)
+        self.messages = list(messages) if messages is not None else [None] * len(self.sources)
+
+    def __len__(self):
+        return len(self.sources)
+
+    def __repr__(self):
+        return f"<Dipoles | {sum(s == 'ok' for s in self.status)} of {len(self)} ok>"
+
+
+def read_dipoles(fname):
+    """Read a ``dipoles.tsv`` (written by ``coilcal localize``).
+
+    Parameters
+    ----------
+    fname : path-like
+        The file.
+
+    Returns
+    -------
+    dipoles : Dipoles
+        The sources.
+    """
+    return Dipoles(**_coilcal.read_dipoles(os.fspath(fname)))
+
+
+def localize(calibration, data, sources=None, *, gain=None, region=None, side="head", min_gof=0.0,
+             exclude=None, verbose=None):
+    """Fit one magnetic dipole to each column of ``data``, as ``coilcal localize``.
+
+    A grid search over the region, then Levenberg-Marquardt (moment solved linearly). Not done here:
+    the command line's ``--reject-outliers`` loop.
+
+    Parameters
+    ----------
+    calibration : Calibration | Channels
+        The sensor geometry: the ``ok`` channels of a calibration (its gains), or a channels table's
+        nominal geometry (then ``gain`` is required).
+    data : array-like, shape (n_channels, n_sources)
+        Channel outputs (V) per source, rows in the order of ``calibration``.
+    sources : list of str | None
+        Source names; ``dip1``, ``dip2``, ... when None.
+    gain : float | None
+        One gain (V/T) for every channel, overriding the calibrated ones.
+    region : array-like, shape (6,) | None
+        Search box xmin, ymin, zmin, xmax, ymax, zmax (m); the sensors' box grown by 5 cm when None.
+    side : str
+        Which of two mirror-image candidates to report: ``"head"``, ``"away"``, ``"best-fit"``, or a
+        direction ``"x,y,z"``.
+    min_gof : float
+        Report a source as not localized below this goodness of fit.
+    exclude : list of str | None
+        Channels to leave out.
+    verbose : bool | str | int | None
+        Control verbosity of the logging output.
+
+    Returns
+    -------
+    dipoles : Dipoles
+        One per source.
+    """
+    from . import Calibration, Channels
+
+    data = _f2(data, "data")
+    if isinstance(calibration, Calibration):
+        names, pos, ori = calibration.channels, calibration.positions, calibration.orientations
+        gains = calibration.gains if gain is None else np.full(len(names), float(gain))
+        usable = calibration.ok
+    elif isinstance(calibration, Channels):
+        if gain is None:
+            raise ValueError("localizing with a channels table's nominal geometry needs gain=")
+        names, pos, ori = calibration.channels, calibration.positions, calibration.orientations
+        gains = np.full(len(names), float(gain))
+        usable = ~np.asarray(calibration.bad, bool) & np.isfinite(pos).all(1) & np.isfinite(ori).all(1)
+    else:
+        raise TypeError("calibration must be a Calibration or a Channels table")
+    if data.shape[0] != len(names):
+        raise ValueError(f"data has {data.shape[0]} rows for {len(names)} channels")
+    excluded = set(exclude or ())
+    unknown = excluded - set(names)
+    if unknown:
+        raise ValueError(f"exclude names channels that are not in the geometry: {sorted(unknown)}")
+    keep = np.array([u and n not in excluded for n, u in zip(names, usable)], bool)
+    if sources is None:
+        sources = [f"dip{k + 1}" for k in range(data.shape[1])]
+    with use_log_level(verbose):
+        with _step(f"Localizing {data.shape[1]} sources with {int(keep.sum())} channels"):
+            r = _coilcal.localize(
+                np.ascontiguousarray(pos[keep]), np.ascontiguousarray(ori[keep]),
+                [float(g) for g in gains[keep]], np.ascontiguousarray(data[keep]),
+                None if region is None else [float(x) for x in region], side, float(min_gof), None,
+            )
+        for s, st, msg in zip(sources, r["status"], r["messages"]):
+            if st != "ok":
+                logger.warning(f"{s}: status {st}" + (f": {msg}" if msg else ""))
+    return Dipoles(sources=sources, **r)
+
+
+def _side(x, what):
+    from . import Calibration, Channels
+
+    if isinstance(x, Calibration):
+        return (list(x.channels), x.positions, x.orientations, [float(g) for g in x.gains], list(x.status))
+    if isinstance(x, Channels):
+        return (list(x.channels), x.positions, x.orientations, None, None)
+    if isinstance(x, Dipoles):
+        m = np.linalg.norm(x.moments, axis=1)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            axes = x.moments / m[:, None]
+        return (list(x.sources), x.positions, axes, [float(v) for v in m], list(x.status))
+    raise TypeError(f"{what} must be a Calibration, Channels or Dipoles")
+
+
+def compare(estimated, reference, align="none"):
+    """Position, orientation and gain errors of an estimate against a reference, as ``coilcal compare``.
+
+    Records are matched by name; those whose status is not ``ok`` are left out of the alignment and
+    the statistics.
+
+    Parameters
+    ----------
+    estimated : Calibration | Channels | Dipoles
+        The estimate.
+    reference : Calibration | Channels | Dipoles
+        The reference (e.g. the truth, or the CAD).
+    align : "none" | "rigid" | "similarity"
+        Align the estimate to the reference first (Umeyama).
+
+    Returns
+    -------
+    comparison : dict
+        Per matched record ``names``, ``position`` (m), ``angle`` (rad), ``gain`` (relative) errors and
+        ``status``; ``position_stats``, ``angle_stats``, ``gain_stats`` as (mean, rms, max, count) of
+        the ``ok`` records; the alignment ``rotation``, ``translation``, ``scale``; ``unmatched`` and
+        ``excluded`` names.
+    """
+    def arr(side):
+        n, p, o, g, s = side
+        return (n, np.ascontiguousarray(p, float), None if o is None else np.ascontiguousarray(o, float), g, s)
+
+    return _coilcal.compare(arr(_side(estimated, "estimated")), arr(_side(reference, "reference")), align)

@@ -1,0 +1,836 @@
+//! `coilcal._coilcal`: the thin PyO3 layer under the `coilcal` Python package.
+//!
+//! Every function here converts NumPy arrays and Python lists to the library's types, calls the same
+//! library code as the `coilcal` command line (readers and writers of `coilcal::io`, `model::fit`,
+//! `calibrate::calibrate_robust`, `lockin`, `dipole::localize`, `compare`, `io::export`) with the GIL
+//! released for the long parts, and converts back. Docstrings, defaults and the `Calibration` class
+//! live in the Python package (`coilcal/__init__.py`); this module is not meant to be used directly.
+//!
+//! Errors: a [`FileError`] or inconsistent inputs raise `ValueError` with the CLI's message (file,
+//! line, column, hint); a numerical failure raises `RuntimeError`.
+
+use std::path::{Path, PathBuf};
+
+use numpy::ndarray::{Array1, Array2, Array3, ArrayView2};
+use numpy::{IntoPyArray, PyArray1, PyArray2, PyArray3, PyReadonlyArray1, PyReadonlyArray2};
+use pyo3::exceptions::{PyRuntimeError, PyValueError};
+use pyo3::prelude::*;
+use pyo3::types::{PyDict, PyList};
+
+use coilcal::calibrate::{self, CalibrateParams, RobustParams, Stage};
+use coilcal::io::export::{self as export, Fiducials, LengthUnit, MatchKind, RecordingChannel};
+use coilcal::io::{
+    self, CalibrationRow, ChannelInfo, Excitations, FileError, ModelFile, Responses,
+};
+use coilcal::model::{self, FitParams};
+use coilcal::{Error, Vec3};
+
+mod more;
+
+pub(crate) fn file_err(e: FileError) -> PyErr {
+    PyValueError::new_err(e.to_string())
+}
+
+pub(crate) fn lib_err(e: Error) -> PyErr {
+    match e {
+        Error::Numerical(_) => PyRuntimeError::new_err(e.to_string()),
+        _ => PyValueError::new_err(e.to_string()),
+    }
+}
+
+pub(crate) fn vec3s(a: &ArrayView2<f64>, what: &str) -> PyResult<Vec<Vec3>> {
+    if a.ncols() != 3 {
+        return Err(PyValueError::new_err(format!(
+            "{what} must have shape (n, 3), got {:?}",
+            a.shape()
+        )));
+    }
+    Ok(a.rows()
+        .into_iter()
+        .map(|r| Vec3::new(r[0], r[1], r[2]))
+        .collect())
+}
+
+/// Unit axes as the readers make them ([`io::renormalised`]); a length off by more than 10 % is refused.
+fn unit_axes(v: Vec<Vec3>, what: &str) -> PyResult<Vec<Vec3>> {
+    v.into_iter()
+        .enumerate()
+        .map(|(i, a)| {
+            let len = a.norm();
+            if !(len.is_finite() && (len - 1.0).abs() <= 0.1) {
+                return Err(PyValueError::new_err(format!(
+                    "{what}[{i}] has length {len:.4}; expected a unit vector (lengths within 10 % of 1 are renormalised)"
+                )));
+            }
+            Ok(io::renormalised(a))
+        })
+        .collect()
+}
+
+pub(crate) fn array_n3<'py>(py: Python<'py>, v: &[Vec3]) -> Bound<'py, PyArray2<f64>> {
+    Array2::from_shape_fn((v.len(), 3), |(i, k)| v[i][k]).into_pyarray(py)
+}
+
+pub(crate) fn array1<'py>(py: Python<'py>, v: Vec<f64>) -> Bound<'py, PyArray1<f64>> {
+    Array1::from(v).into_pyarray(py)
+}
+
+fn nan_to_none(x: f64) -> Option<f64> {
+    (!x.is_nan()).then_some(x)
+}
+
+fn option_matrix(a: &ArrayView2<f64>) -> Vec<Vec<Option<f64>>> {
+    a.rows()
+        .into_iter()
+        .map(|r| r.iter().map(|&x| nan_to_none(x)).collect())
+        .collect()
+}
+
+fn none_to_nan<'py>(
+    py: Python<'py>,
+    v: &[Vec<Option<f64>>],
+    cols: usize,
+) -> Bound<'py, PyArray2<f64>> {
+    Array2::from_shape_fn((v.len(), cols), |(i, j)| v[i][j].unwrap_or(f64::NAN)).into_pyarray(py)
+}
+
+/// Coil field models: the library's `Model` and the `model.json` record it came from or makes.
+#[pyclass(module = "coilcal._coilcal", name = "Model", frozen)]
+pub struct PyModel {
+    pub(crate) model: model::Model,
+    pub(crate) file: ModelFile,
+}
+
+impl PyModel {
+    fn from_file(file: ModelFile, path: &Path) -> PyResult<Self> {
+        let model = model::Model::from_file(&file)
+            .map_err(|e| PyValueError::new_err(format!("in {}: {e}", path.display())))?;
+        Ok(PyModel { model, file })
+    }
+}
+
+#[pymethods]
+impl PyModel {
+    #[getter]
+    fn coils(&self) -> Vec<String> {
+        self.model.coils.clone()
+    }
+    #[getter]
+    fn lmax(&self) -> usize {
+        self.model.lmax()
+    }
+    #[getter]
+    fn origin<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray1<f64>> {
+        array1(py, self.model.origin.iter().copied().collect())
+    }
+    #[getter]
+    fn reference_radius(&self) -> f64 {
+        self.model.reference_radius
+    }
+    #[getter]
+    fn nrmse<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray1<f64>> {
+        array1(py, self.file.fit.nrmse.clone())
+    }
+    #[getter]
+    fn cv_nrmse<'py>(&self, py: Python<'py>) -> Option<Bound<'py, PyArray1<f64>>> {
+        self.file
+            .fit
+            .error
+            .as_ref()
+            .map(|e| array1(py, e.cv_nrmse.clone()))
+    }
+    #[getter]
+    fn coefficients<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray2<f64>> {
+        let c = &self.model.coefficients;
+        Array2::from_shape_fn((c.nrows(), c.ncols()), |(i, j)| c[(i, j)]).into_pyarray(py)
+    }
+    /// field[i, c, :] = field of coil c per ampere at points[i] (T/A).
+    fn field<'py>(
+        &self,
+        py: Python<'py>,
+        points: PyReadonlyArray2<'py, f64>,
+    ) -> PyResult<Bound<'py, PyArray3<f64>>> {
+        let pts = vec3s(&points.as_array(), "points")?;
+        let m = &self.model;
+        let nc = m.coils.len();
+        let out = py.detach(|| {
+            let mut out = Array3::zeros((pts.len(), nc, 3));
+            for (i, p) in pts.iter().enumerate() {
+                for c in 0..nc {
+                    let beta: Vec<f64> = m.coefficients.column(c).iter().copied().collect();
+                    let b = m.field(&beta, p);
+                    for k in 0..3 {
+                        out[(i, c, k)] = b[k];
+                    }
+                }
+            }
+            out
+        });
+        Ok(out.into_pyarray(py))
+    }
+    /// basis[i, k, :] = VSH basis field k at points[i] − origin (T per unit coefficient).
+    fn basis<'py>(
+        &self,
+        py: Python<'py>,
+        points: PyReadonlyArray2<'py, f64>,
+    ) -> PyResult<Bound<'py, PyArray3<f64>>> {
+        let pts = vec3s(&points.as_array(), "points")?;
+        let b = self.model.basis();
+        let n = b.len();
+        let mut out = Array3::zeros((pts.len(), n, 3));
+        let mut w = vec![Vec3::zeros(); n];
+        for (i, p) in pts.iter().enumerate() {
+            b.fields(&(p - self.model.origin), &mut w);
+            for (k, v) in w.iter().enumerate() {
+                for d in 0..3 {
+                    out[(i, k, d)] = v[d];
+                }
+            }
+        }
+        Ok(out.into_pyarray(py))
+    }
+    /// Writes model.json atomically.
+    fn save(&self, path: PathBuf) -> PyResult<()> {
+        io::write_model(&path, &self.file).map_err(file_err)
+    }
+    /// The model.json text.
+    fn to_json(&self) -> String {
+        io::model_text(&self.file)
+    }
+}
+
+#[pyfunction]
+#[pyo3(signature = (positions, directions, values, coils, lmax, origin=None, placements=None, max_model_nrmse=None))]
+#[allow(clippy::too_many_arguments)]
+fn fit_model(
+    py: Python<'_>,
+    positions: PyReadonlyArray2<'_, f64>,
+    directions: PyReadonlyArray2<'_, f64>,
+    values: PyReadonlyArray2<'_, f64>,
+    coils: Vec<String>,
+    lmax: usize,
+    origin: Option<[f64; 3]>,
+    placements: Option<Vec<String>>,
+    max_model_nrmse: Option<f64>,
+) -> PyResult<PyModel> {
+    let positions = vec3s(&positions.as_array(), "positions")?;
+    let axes = unit_axes(vec3s(&directions.as_array(), "directions")?, "directions")?;
+    let v = values.as_array();
+    if v.nrows() != positions.len() || axes.len() != positions.len() || v.ncols() != coils.len() {
+        return Err(PyValueError::new_err(format!(
+            "positions ({}), directions ({}) and values ({} x {}) must have one row per reading, and values one column per coil ({} coils)",
+            positions.len(),
+            axes.len(),
+            v.nrows(),
+            v.ncols(),
+            coils.len()
+        )));
+    }
+    if let Some(p) = &placements {
+        if p.len() != positions.len() {
+            return Err(PyValueError::new_err(format!(
+                "placements has {} entries, the readings {}",
+                p.len(),
+                positions.len()
+            )));
+        }
+    }
+    let mapping = io::Mapping {
+        positions,
+        axes,
+        placements,
+        coils,
+        values: v.rows().into_iter().map(|r| r.to_vec()).collect(),
+    };
+    let origin = origin.map(|o| Vec3::new(o[0], o[1], o[2]));
+    let (m, report) = py
+        .detach(|| model::fit(&mapping, &FitParams { lmax, origin }))
+        .map_err(lib_err)?;
+    if let Some(max) = max_model_nrmse {
+        let errors = report
+            .cv_nrmse
+            .clone()
+            .unwrap_or_else(|| vec![f64::NAN; m.coils.len()]);
+        let poor = model::poor_models(&m.coils, &errors, max);
+        if !poor.is_empty() {
+            return Err(PyValueError::new_err(format!(
+                "the models of {} of {} coils predict held-out placements worse than max_model_nrmse {} % \
+                 (NaN: the mapping cannot support lmax {lmax} with placements held out): {}; map more placements, \
+                 lower lmax, or raise max_model_nrmse (None skips the check)",
+                poor.len(),
+                m.coils.len(),
+                max * 100.0,
+                poor.join(", ")
+            )));
+        }
+    }
+    let file = m.to_file(&report);
+    Ok(PyModel { model: m, file })
+}
+
+#[pyfunction]
+fn read_model(path: PathBuf) -> PyResult<PyModel> {
+    let file = io::read_model(&path).map_err(file_err)?;
+    PyModel::from_file(file, &path)
+}
+
+#[pyfunction]
+fn model_from_json(text: &str) -> PyResult<PyModel> {
+    let path = Path::new("<model JSON>");
+    let file = io::parse_model(path, text).map_err(file_err)?;
+    PyModel::from_file(file, path)
+}
+
+#[pyfunction]
+fn read_mapping<'py>(py: Python<'py>, path: PathBuf) -> PyResult<Bound<'py, PyDict>> {
+    let m = io::read_mapping(&path).map_err(file_err)?;
+    let d = PyDict::new(py);
+    d.set_item("positions", array_n3(py, &m.positions))?;
+    d.set_item("directions", array_n3(py, &m.axes))?;
+    d.set_item("placements", m.placements)?;
+    let nc = m.coils.len();
+    d.set_item(
+        "values",
+        Array2::from_shape_fn((m.values.len(), nc), |(i, j)| m.values[i][j]).into_pyarray(py),
+    )?;
+    d.set_item("coils", m.coils)?;
+    Ok(d)
+}
+
+#[pyfunction]
+fn read_responses<'py>(py: Python<'py>, path: PathBuf) -> PyResult<Bound<'py, PyDict>> {
+    let r = io::read_responses(&path).map_err(file_err)?;
+    let d = PyDict::new(py);
+    let n = r.excitations.len();
+    d.set_item("values", none_to_nan(py, &r.values, n))?;
+    d.set_item("sd", r.sd.as_ref().map(|s| none_to_nan(py, s, n)))?;
+    d.set_item("channels", r.channels)?;
+    d.set_item("excitations", r.excitations)?;
+    Ok(d)
+}
+
+#[pyfunction]
+#[pyo3(signature = (path, channels, excitations, values, sd=None))]
+fn write_responses(
+    path: PathBuf,
+    channels: Vec<String>,
+    excitations: Vec<String>,
+    values: PyReadonlyArray2<'_, f64>,
+    sd: Option<PyReadonlyArray2<'_, f64>>,
+) -> PyResult<()> {
+    let r = Responses {
+        channels,
+        excitations,
+        values: option_matrix(&values.as_array()),
+        sd: sd.map(|s| option_matrix(&s.as_array())),
+    };
+    io::write_responses(&path, &r).map_err(file_err)
+}
+
+#[pyfunction]
+fn read_excitations<'py>(py: Python<'py>, path: PathBuf) -> PyResult<Bound<'py, PyDict>> {
+    let e = io::read_excitations(&path).map_err(file_err)?;
+    let d = PyDict::new(py);
+    let nc = e.coils.len();
+    d.set_item(
+        "currents",
+        Array2::from_shape_fn((e.names.len(), nc), |(i, j)| e.currents[i][j]).into_pyarray(py),
+    )?;
+    d.set_item("names", e.names)?;
+    d.set_item("coils", e.coils)?;
+    Ok(d)
+}
+
+#[pyfunction]
+fn write_excitations(
+    path: PathBuf,
+    names: Vec<String>,
+    coils: Vec<String>,
+    currents: PyReadonlyArray2<'_, f64>,
+) -> PyResult<()> {
+    let e = Excitations {
+        names,
+        coils,
+        currents: currents
+            .as_array()
+            .rows()
+            .into_iter()
+            .map(|r| r.to_vec())
+            .collect(),
+    };
+    io::write_excitations(&path, &e).map_err(file_err)
+}
+
+fn nan3(v: Option<Vec3>) -> Vec3 {
+    v.unwrap_or_else(|| Vec3::repeat(f64::NAN))
+}
+
+#[pyfunction]
+fn read_channels<'py>(py: Python<'py>, path: PathBuf) -> PyResult<Bound<'py, PyDict>> {
+    let c = io::read_channels(&path).map_err(file_err)?;
+    let d = PyDict::new(py);
+    let pos: Vec<Vec3> = c.iter().map(|c| nan3(c.nominal_position)).collect();
+    let axes: Vec<Vec3> = c.iter().map(|c| nan3(c.nominal_axis)).collect();
+    d.set_item("positions", array_n3(py, &pos))?;
+    d.set_item("orientations", array_n3(py, &axes))?;
+    d.set_item("bad", c.iter().map(|c| c.bad).collect::<Vec<_>>())?;
+    d.set_item(
+        "sensors",
+        c.iter().map(|c| c.sensor.clone()).collect::<Vec<_>>(),
+    )?;
+    d.set_item(
+        "channels",
+        c.into_iter().map(|c| c.channel).collect::<Vec<_>>(),
+    )?;
+    Ok(d)
+}
+
+fn rows_dict<'py>(py: Python<'py>, rows: &[CalibrationRow]) -> PyResult<Bound<'py, PyDict>> {
+    let d = PyDict::new(py);
+    let col = |f: &dyn Fn(&CalibrationRow) -> f64| array1(py, rows.iter().map(f).collect());
+    d.set_item(
+        "channels",
+        rows.iter().map(|r| r.channel.clone()).collect::<Vec<_>>(),
+    )?;
+    d.set_item(
+        "sensors",
+        rows.iter().map(|r| r.sensor.clone()).collect::<Vec<_>>(),
+    )?;
+    d.set_item(
+        "positions",
+        array_n3(py, &rows.iter().map(|r| r.position).collect::<Vec<_>>()),
+    )?;
+    d.set_item(
+        "orientations",
+        array_n3(py, &rows.iter().map(|r| r.axis).collect::<Vec<_>>()),
+    )?;
+    d.set_item("gains", col(&|r| r.gain))?;
+    d.set_item("sd_pos", col(&|r| r.sd_pos))?;
+    d.set_item("sd_angle", col(&|r| r.sd_angle))?;
+    d.set_item("sd_gain", col(&|r| r.sd_gain))?;
+    d.set_item("rel_residual", col(&|r| r.rel_residual))?;
+    d.set_item(
+        "status",
+        rows.iter().map(|r| r.status.clone()).collect::<Vec<_>>(),
+    )?;
+    Ok(d)
+}
+
+/// The calibration rows of a Python `Calibration` (any object with its attributes).
+pub(crate) fn rows_of(cal: &Bound<'_, PyAny>) -> PyResult<Vec<CalibrationRow>> {
+    let strings = |name: &str| -> PyResult<Vec<String>> { cal.getattr(name)?.extract() };
+    let floats = |name: &str| -> PyResult<Vec<f64>> {
+        let a: PyReadonlyArray1<f64> = cal.getattr(name)?.extract()?;
+        Ok(a.as_array().to_vec())
+    };
+    let points = |name: &str| -> PyResult<Vec<Vec3>> {
+        let a: PyReadonlyArray2<f64> = cal.getattr(name)?.extract()?;
+        vec3s(&a.as_array(), name)
+    };
+    let channels = strings("channels")?;
+    let sensors = strings("sensors")?;
+    let status = strings("status")?;
+    let (pos, axes) = (points("positions")?, points("orientations")?);
+    let (gain, sd_pos, sd_angle, sd_gain, rel) = (
+        floats("gains")?,
+        floats("sd_pos")?,
+        floats("sd_angle")?,
+        floats("sd_gain")?,
+        floats("rel_residual")?,
+    );
+    let n = channels.len();
+    for (name, len) in [
+        ("sensors", sensors.len()),
+        ("status", status.len()),
+        ("positions", pos.len()),
+        ("orientations", axes.len()),
+        ("gains", gain.len()),
+        ("sd_pos", sd_pos.len()),
+        ("sd_angle", sd_angle.len()),
+        ("sd_gain", sd_gain.len()),
+        ("rel_residual", rel.len()),
+    ] {
+        if len != n {
+            return Err(PyValueError::new_err(format!(
+                "the calibration has {n} channels but {len} {name}"
+            )));
+        }
+    }
+    Ok((0..n)
+        .map(|i| CalibrationRow {
+            channel: channels[i].clone(),
+            sensor: sensors[i].clone(),
+            position: pos[i],
+            axis: axes[i],
+            gain: gain[i],
+            sd_pos: sd_pos[i],
+            sd_angle: sd_angle[i],
+            sd_gain: sd_gain[i],
+            rel_residual: rel[i],
+            status: status[i].clone(),
+        })
+        .collect())
+}
+
+#[pyfunction]
+fn read_calibration<'py>(py: Python<'py>, path: PathBuf) -> PyResult<Bound<'py, PyDict>> {
+    let rows = io::read_calibration(&path).map_err(file_err)?;
+    rows_dict(py, &rows)
+}
+
+#[pyfunction]
+fn write_calibration(path: PathBuf, calibration: &Bound<'_, PyAny>) -> PyResult<()> {
+    let rows = rows_of(calibration)?;
+    io::write_calibration(&path, &rows).map_err(file_err)
+}
+
+#[pyfunction]
+#[pyo3(signature = (path, calibration, units="m"))]
+fn write_positions(path: PathBuf, calibration: &Bound<'_, PyAny>, units: &str) -> PyResult<usize> {
+    let rows = rows_of(calibration)?;
+    let unit = length_unit(units)?;
+    io::Outputs::atomically(|tx| tx.stage_positions(&path, &rows, None, unit)).map_err(file_err)
+}
+
+fn length_unit(units: &str) -> PyResult<LengthUnit> {
+    match units {
+        "m" => Ok(LengthUnit::Metre),
+        "mm" => Ok(LengthUnit::Millimetre),
+        u => Err(PyValueError::new_err(format!(
+            "units must be \"m\" or \"mm\", got {u:?}"
+        ))),
+    }
+}
+
+/// (channel, sensor, nominal positions, nominal axes, bad) per channel: a channels.tsv as arrays.
+type ChannelInfoArgs<'py> = (
+    Vec<String>,
+    Vec<Option<String>>,
+    PyReadonlyArray2<'py, f64>,
+    PyReadonlyArray2<'py, f64>,
+    Vec<bool>,
+);
+
+/// Calibrates; the same steps as `coilcal calibrate` after it has read its files.
+#[pyfunction]
+#[pyo3(name = "calibrate", signature = (model, channels, excitation_names, values, sd=None, excitations=None, info=None,
+    joint=true, first_order_only=false, keep_all_excitations=false, max_excluded=3, max_model_nrmse=Some(0.05)))]
+#[allow(clippy::too_many_arguments)]
+fn calibrate_py<'py>(
+    py: Python<'py>,
+    model: &PyModel,
+    channels: Vec<String>,
+    excitation_names: Vec<String>,
+    values: PyReadonlyArray2<'py, f64>,
+    sd: Option<PyReadonlyArray2<'py, f64>>,
+    excitations: Option<(Vec<String>, Vec<String>, PyReadonlyArray2<'py, f64>)>,
+    info: Option<ChannelInfoArgs<'py>>,
+    joint: bool,
+    first_order_only: bool,
+    keep_all_excitations: bool,
+    max_excluded: usize,
+    max_model_nrmse: Option<f64>,
+) -> PyResult<Bound<'py, PyDict>> {
+    if let Some(max) = max_model_nrmse {
+        let errors = model::judged_errors(&model.file);
+        let poor = model::poor_models(&model.file.coils, &errors, max);
+        if !poor.is_empty() {
+            return Err(PyValueError::new_err(format!(
+                "the models of {} fit their mapping (cross-validated where the model says) worse than max_model_nrmse {} %: {}; \
+                 a poor model gives a wrong calibration that looks right. Refit with another lmax, check the mapping of \
+                 those coils, or raise max_model_nrmse (None skips the check)",
+                poor.len(),
+                io::fmt_num(max * 100.0),
+                poor.join(", ")
+            )));
+        }
+    }
+    let v = values.as_array();
+    if v.nrows() != channels.len() || v.ncols() != excitation_names.len() {
+        return Err(PyValueError::new_err(format!(
+            "responses must have one row per channel ({}) and one column per excitation ({}), got {:?}",
+            channels.len(),
+            excitation_names.len(),
+            v.shape()
+        )));
+    }
+    let sd = match sd {
+        Some(s) => {
+            let s = s.as_array();
+            if s.shape() != v.shape() {
+                return Err(PyValueError::new_err(format!(
+                    "responses_sd must have the shape of responses {:?}, got {:?}",
+                    v.shape(),
+                    s.shape()
+                )));
+            }
+            if s.iter().any(|x| !(x.is_nan() || *x > 0.0 && x.is_finite())) {
+                return Err(PyValueError::new_err(
+                    "responses_sd must be positive and finite, or NaN where unknown",
+                ));
+            }
+            Some(option_matrix(&s))
+        }
+        None => None,
+    };
+    if v.iter().any(|x| x.is_infinite()) {
+        return Err(PyValueError::new_err(
+            "responses must be finite (NaN marks a missing response)",
+        ));
+    }
+    let responses = Responses {
+        channels,
+        excitations: excitation_names,
+        values: option_matrix(&v),
+        sd,
+    };
+    let excitations = excitations.map(|(names, coils, currents)| Excitations {
+        names,
+        coils,
+        currents: currents
+            .as_array()
+            .rows()
+            .into_iter()
+            .map(|r| r.to_vec())
+            .collect(),
+    });
+    let info: Option<Vec<ChannelInfo>> = match info {
+        None => None,
+        Some((names, sensors, pos, axes, bad)) => {
+            let pos = vec3s(&pos.as_array(), "nominal positions")?;
+            let axes: Vec<Vec3> = vec3s(&axes.as_array(), "nominal orientations")?
+                .into_iter()
+                .map(|a| {
+                    if a.iter().all(|x| x.is_finite()) {
+                        io::renormalised(a)
+                    } else {
+                        a
+                    }
+                })
+                .collect();
+            let finite = |v: &Vec3| v.iter().all(|x| x.is_finite());
+            Some(
+                (0..names.len())
+                    .map(|i| ChannelInfo {
+                        channel: names[i].clone(),
+                        sensor: sensors[i].clone(),
+                        nominal_position: Some(pos[i]).filter(finite),
+                        nominal_axis: Some(axes[i]).filter(finite),
+                        bad: bad[i],
+                    })
+                    .collect(),
+            )
+        }
+    };
+    let m = &model.model;
+    let assembled = calibrate::assemble(m, &responses, excitations.as_ref(), info.as_deref())
+        .map_err(lib_err)?;
+    let params = CalibrateParams {
+        stage: if first_order_only {
+            Stage::FirstOrder
+        } else {
+            Stage::Full
+        },
+        joint,
+        ..Default::default()
+    };
+    let robust = RobustParams {
+        max_excluded: if keep_all_excitations {
+            0
+        } else {
+            max_excluded
+        },
+        check_consistency: !keep_all_excitations,
+        ..Default::default()
+    };
+    let cal = py.detach(|| {
+        calibrate::calibrate_robust(
+            m,
+            &assembled.excitations,
+            &assembled.channels,
+            &params,
+            &robust,
+        )
+    });
+    let rows: Vec<CalibrationRow> = cal.results.iter().map(CalibrationRow::from).collect();
+    let d = rows_dict(py, &rows)?;
+    d.set_item(
+        "messages",
+        cal.results
+            .iter()
+            .map(|r| r.message.clone())
+            .collect::<Vec<_>>(),
+    )?;
+    d.set_item("warnings", assembled.warnings)?;
+    let excluded = PyList::empty(py);
+    for x in &cal.excluded {
+        excluded.append((x.name.clone(), x.score))?;
+    }
+    d.set_item("excluded", excluded)?;
+    let inconsistent = PyList::empty(py);
+    for x in &cal.inconsistent {
+        inconsistent.append((x.name.clone(), x.ratio, x.tolerance))?;
+    }
+    d.set_item("inconsistent", inconsistent)?;
+    d.set_item(
+        "limit_reached",
+        cal.limit_reached
+            .as_ref()
+            .map(|x| (x.name.clone(), x.score)),
+    )?;
+    Ok(d)
+}
+
+/// For each of ours: (index into theirs, "exact" | "suffix") or None.
+#[pyfunction]
+fn match_channels(ours: Vec<String>, theirs: Vec<String>) -> Vec<Option<(usize, &'static str)>> {
+    export::match_channels(&ours, &theirs)
+        .into_iter()
+        .map(|m| {
+            m.map(|(j, k)| {
+                (
+                    j,
+                    match k {
+                        MatchKind::Exact => "exact",
+                        MatchKind::Suffix => "suffix",
+                    },
+                )
+            })
+        })
+        .collect()
+}
+
+/// frames[i] = [ex, ey, ez] (rows) of each channel.
+#[pyfunction]
+fn frames<'py>(
+    py: Python<'py>,
+    sensors: Vec<String>,
+    axes: PyReadonlyArray2<'py, f64>,
+) -> PyResult<Bound<'py, PyArray3<f64>>> {
+    let axes = vec3s(&axes.as_array(), "orientations")?;
+    if sensors.len() != axes.len() {
+        return Err(PyValueError::new_err("one sensor name per orientation"));
+    }
+    let s: Vec<&str> = sensors.iter().map(String::as_str).collect();
+    let f = export::frames(&s, &axes);
+    Ok(Array3::from_shape_fn((f.len(), 3, 3), |(i, a, k)| f[i][a][k]).into_pyarray(py))
+}
+
+fn report_dict<'py>(
+    py: Python<'py>,
+    renamed: &[(String, String)],
+    unmatched: &[String],
+) -> PyResult<Bound<'py, PyDict>> {
+    let d = PyDict::new(py);
+    d.set_item("renamed", renamed.to_vec())?;
+    d.set_item("unmatched", unmatched.to_vec())?;
+    Ok(d)
+}
+
+#[pyfunction]
+#[pyo3(signature = (root, calibration, units="m", fiducials=None))]
+fn export_fil<'py>(
+    py: Python<'py>,
+    root: PathBuf,
+    calibration: &Bound<'py, PyAny>,
+    units: &str,
+    fiducials: Option<PyReadonlyArray2<'py, f64>>,
+) -> PyResult<Bound<'py, PyDict>> {
+    let rows = rows_of(calibration)?;
+    let unit = length_unit(units)?;
+    let fid = match fiducials {
+        None => None,
+        Some(a) => {
+            let p = vec3s(&a.as_array(), "fiducials")?;
+            if p.len() != 3 || !p.iter().all(|v| v.iter().all(|x| x.is_finite())) {
+                return Err(PyValueError::new_err(
+                    "fiducials must be 3 finite points: nasion, lpa, rpa (m)",
+                ));
+            }
+            Some(Fiducials {
+                nas: p[0],
+                lpa: p[1],
+                rpa: p[2],
+            })
+        }
+    };
+    let r = io::Outputs::atomically(|tx| tx.stage_fil(&root, &rows, unit, fid.as_ref()))
+        .map_err(file_err)?;
+    let d = report_dict(py, &r.renamed, &r.unmatched)?;
+    d.set_item("positions", r.positions)?;
+    d.set_item("channels", r.channels)?;
+    d.set_item("coordsystem", r.coordsystem)?;
+    d.set_item("written", r.written)?;
+    d.set_item("marked_bad", r.marked_bad)?;
+    Ok(d)
+}
+
+#[pyfunction]
+#[pyo3(signature = (path, calibration, nominal_gain, recording=None))]
+fn write_fine_calibration<'py>(
+    py: Python<'py>,
+    path: PathBuf,
+    calibration: &Bound<'py, PyAny>,
+    nominal_gain: f64,
+    recording: Option<(Vec<String>, PyReadonlyArray2<'py, f64>)>,
+) -> PyResult<Bound<'py, PyDict>> {
+    let rows = rows_of(calibration)?;
+    let rec: Option<Vec<RecordingChannel>> = match recording {
+        None => None,
+        Some((names, locs)) => {
+            let l = locs.as_array();
+            if l.nrows() != names.len() || l.ncols() != 12 {
+                return Err(PyValueError::new_err(format!(
+                    "the recording's locs must have shape ({}, 12), got {:?}",
+                    names.len(),
+                    l.shape()
+                )));
+            }
+            Some(
+                names
+                    .into_iter()
+                    .zip(l.rows())
+                    .map(|(name, r)| {
+                        let mut loc = [0.0; 12];
+                        loc.iter_mut().zip(r.iter()).for_each(|(a, b)| *a = *b);
+                        RecordingChannel {
+                            name,
+                            loc: loc.iter().all(|x| x.is_finite()).then_some(loc),
+                        }
+                    })
+                    .collect(),
+            )
+        }
+    };
+    let r = export::fine_calibration(&rows, nominal_gain, rec.as_deref()).map_err(lib_err)?;
+    io::Outputs::atomically(|tx| tx.stage_fine_calibration(&path, &r.entries)).map_err(file_err)?;
+    let d = report_dict(py, &r.renamed, &r.unmatched)?;
+    d.set_item("cad", r.cad)?;
+    d.set_item("written", r.entries.len())?;
+    Ok(d)
+}
+
+#[pymodule]
+fn _coilcal(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add_class::<PyModel>()?;
+    m.add_function(wrap_pyfunction!(fit_model, m)?)?;
+    m.add_function(wrap_pyfunction!(read_model, m)?)?;
+    m.add_function(wrap_pyfunction!(model_from_json, m)?)?;
+    m.add_function(wrap_pyfunction!(read_mapping, m)?)?;
+    m.add_function(wrap_pyfunction!(read_responses, m)?)?;
+    m.add_function(wrap_pyfunction!(write_responses, m)?)?;
+    m.add_function(wrap_pyfunction!(read_excitations, m)?)?;
+    m.add_function(wrap_pyfunction!(write_excitations, m)?)?;
+    m.add_function(wrap_pyfunction!(read_channels, m)?)?;
+    m.add_function(wrap_pyfunction!(read_calibration, m)?)?;
+    m.add_function(wrap_pyfunction!(write_calibration, m)?)?;
+    m.add_function(wrap_pyfunction!(write_positions, m)?)?;
+    m.add_function(wrap_pyfunction!(calibrate_py, m)?)?;
+    m.add_function(wrap_pyfunction!(match_channels, m)?)?;
+    m.add_function(wrap_pyfunction!(frames, m)?)?;
+    m.add_function(wrap_pyfunction!(export_fil, m)?)?;
+    m.add_function(wrap_pyfunction!(write_fine_calibration, m)?)?;
+    more::register(m)?;
+    m.add("__version__", env!("CARGO_PKG_VERSION"))?;
+    Ok(())
+}

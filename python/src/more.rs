@@ -1,0 +1,432 @@
+//! Bindings of lock-in detection, excitation design, dipole localization and comparison.
+
+use numpy::ndarray::Array2;
+use numpy::{IntoPyArray, PyReadonlyArray2};
+use pyo3::exceptions::PyValueError;
+use pyo3::prelude::*;
+use pyo3::types::PyDict;
+
+use coilcal::compare::{self, Alignment, Record};
+use coilcal::currents::{self, CurrentsParams};
+use coilcal::dipole::{self, DipoleParams, SearchRegion, SensorChannel, Side};
+use coilcal::io::{self, Drive, Recording};
+use coilcal::lockin::{self, LockinOptions};
+use coilcal::Vec3;
+
+use crate::{array1, array_n3, file_err, lib_err, vec3s, PyModel};
+
+fn none_to_nan<'py>(
+    py: Python<'py>,
+    v: &[Vec<Option<f64>>],
+    cols: usize,
+) -> Bound<'py, numpy::PyArray2<f64>> {
+    Array2::from_shape_fn((v.len(), cols), |(i, j)| v[i][j].unwrap_or(f64::NAN)).into_pyarray(py)
+}
+
+/// (name, start, stop, frequency, amplitude, phase) per drive.
+type DriveTuple = (String, f64, f64, f64, f64, f64);
+
+#[pyfunction]
+#[pyo3(name = "lockin", signature = (data, sfreq, channels, schedule, line_frequency=Some(50.0), harmonics=3, slope=true, allow_line_collision=false, min_correlation=None))]
+#[allow(clippy::too_many_arguments)]
+fn lockin_py<'py>(
+    py: Python<'py>,
+    data: PyReadonlyArray2<'py, f64>,
+    sfreq: f64,
+    channels: Vec<String>,
+    schedule: Vec<DriveTuple>,
+    line_frequency: Option<f64>,
+    harmonics: usize,
+    slope: bool,
+    allow_line_collision: bool,
+    min_correlation: Option<f64>,
+) -> PyResult<Bound<'py, PyDict>> {
+    let rec = Recording {
+        sampling_frequency: sfreq,
+        channels,
+        excitations: schedule
+            .into_iter()
+            .map(|(name, start, stop, frequency, amplitude, phase)| Drive {
+                name,
+                start,
+                stop,
+                frequency,
+                amplitude,
+                phase,
+            })
+            .collect(),
+        data: data.as_array().to_owned(),
+    };
+    if let Some((c, t)) = rec
+        .data
+        .indexed_iter()
+        .find(|(_, v)| !v.is_finite())
+        .map(|(i, _)| i)
+    {
+        return Err(PyValueError::new_err(format!(
+            "data[{c}, {t}] (channel {}, sample {t}) is not finite",
+            rec.channels.get(c).map_or("?", |s| s.as_str())
+        )));
+    }
+    let opts = LockinOptions {
+        line_frequency,
+        harmonics,
+        slope,
+        allow_line_collision,
+    };
+    let mut r = py.detach(|| lockin::lockin(&rec, &opts)).map_err(lib_err)?;
+    let mut low = Vec::new();
+    if let Some(min) = min_correlation {
+        for (c, e) in r.low_correlation(min) {
+            r.responses.values[c][e] = None;
+            if let Some(sd) = r.responses.sd.as_mut() {
+                sd[c][e] = None;
+            }
+            low.push((
+                r.responses.channels[c].clone(),
+                r.responses.excitations[e].clone(),
+            ));
+        }
+    }
+    let n = r.responses.excitations.len();
+    let d = PyDict::new(py);
+    d.set_item("values", none_to_nan(py, &r.responses.values, n))?;
+    d.set_item("sd", r.responses.sd.as_ref().map(|s| none_to_nan(py, s, n)))?;
+    d.set_item("quadrature", none_to_nan(py, &r.quadrature.values, n))?;
+    let corr = |f: &dyn Fn(&lockin::Diagnostic) -> f64| {
+        let rows = &r.diagnostics;
+        Array2::from_shape_fn((rows.len(), n), |(i, j)| f(&rows[i][j])).into_pyarray(py)
+    };
+    d.set_item("correlation", corr(&|x| x.correlation))?;
+    d.set_item("phase_lag", corr(&|x| x.phase_lag))?;
+    d.set_item("residual_rms", corr(&|x| x.residual_rms))?;
+    d.set_item("low_correlation", low)?;
+    d.set_item("channels", r.responses.channels.clone())?;
+    d.set_item("excitations", r.responses.excitations.clone())?;
+    Ok(d)
+}
+
+#[pyfunction]
+fn read_recording<'py>(py: Python<'py>, path: std::path::PathBuf) -> PyResult<Bound<'py, PyDict>> {
+    let rec = io::read_recording(&path).map_err(file_err)?;
+    let d = PyDict::new(py);
+    d.set_item("sfreq", rec.sampling_frequency)?;
+    d.set_item("channels", rec.channels)?;
+    let sched: Vec<DriveTuple> = rec
+        .excitations
+        .into_iter()
+        .map(|e| (e.name, e.start, e.stop, e.frequency, e.amplitude, e.phase))
+        .collect();
+    d.set_item("schedule", sched)?;
+    d.set_item("data", rec.data.into_pyarray(py))?;
+    Ok(d)
+}
+
+#[pyfunction]
+#[pyo3(signature = (model, components="l1,l2", peak=0.5e-9, points=None, max_current=None))]
+fn design_currents<'py>(
+    py: Python<'py>,
+    model: &PyModel,
+    components: &str,
+    peak: f64,
+    points: Option<PyReadonlyArray2<'py, f64>>,
+    max_current: Option<f64>,
+) -> PyResult<Bound<'py, PyDict>> {
+    let m = &model.model;
+    let components = currents::parse_components(components, m.lmax()).map_err(lib_err)?;
+    let pts = match points {
+        Some(p) => vec3s(&p.as_array(), "points")?,
+        None => currents::sphere_points(&m.origin, m.reference_radius, 2000),
+    };
+    let report = py
+        .detach(|| {
+            currents::design(
+                m,
+                &pts,
+                &CurrentsParams {
+                    components,
+                    peak,
+                    max_current,
+                },
+            )
+        })
+        .map_err(lib_err)?;
+    let exc = report.excitations(&m.coils, 1.0);
+    let d = PyDict::new(py);
+    let nc = exc.coils.len();
+    d.set_item(
+        "currents",
+        Array2::from_shape_fn((exc.names.len(), nc), |(i, j)| exc.currents[i][j]).into_pyarray(py),
+    )?;
+    d.set_item("names", exc.names)?;
+    d.set_item("coils", exc.coils)?;
+    d.set_item("condition", report.condition)?;
+    d.set_item(
+        "purity",
+        array1(py, report.designs.iter().map(|x| x.purity).collect()),
+    )?;
+    d.set_item(
+        "max_current",
+        array1(py, report.designs.iter().map(|x| x.max_current).collect()),
+    )?;
+    Ok(d)
+}
+
+fn parse_side(side: &str) -> PyResult<Side> {
+    Ok(match side {
+        "head" => Side::Head,
+        "away" => Side::Away,
+        "best-fit" => Side::BestFit,
+        s => {
+            let v: Vec<f64> = s
+                .split(',')
+                .map(|x| x.trim().parse::<f64>())
+                .collect::<Result<_, _>>()
+                .map_err(|_| {
+                    PyValueError::new_err(format!(
+                        "side must be \"head\", \"away\", \"best-fit\" or a direction \"x,y,z\", got {s:?}"
+                    ))
+                })?;
+            if v.len() != 3 {
+                return Err(PyValueError::new_err("side direction must have 3 numbers"));
+            }
+            Side::Toward(Vec3::new(v[0], v[1], v[2]))
+        }
+    })
+}
+
+/// Dipole fits of each column of `data` (channels × sources); the same library call and status
+/// words as `coilcal localize` (without its `--reject-outliers` loop).
+#[pyfunction]
+#[pyo3(signature = (positions, orientations, gains, data, region=None, side="head", min_gof=0.0, exclude=None))]
+#[allow(clippy::too_many_arguments)]
+fn localize<'py>(
+    py: Python<'py>,
+    positions: PyReadonlyArray2<'py, f64>,
+    orientations: PyReadonlyArray2<'py, f64>,
+    gains: Vec<f64>,
+    data: PyReadonlyArray2<'py, f64>,
+    region: Option<[f64; 6]>,
+    side: &str,
+    min_gof: f64,
+    exclude: Option<Vec<bool>>,
+) -> PyResult<Bound<'py, PyDict>> {
+    let pos = vec3s(&positions.as_array(), "positions")?;
+    let axes = vec3s(&orientations.as_array(), "orientations")?;
+    let data = data.as_array();
+    if axes.len() != pos.len() || gains.len() != pos.len() || data.nrows() != pos.len() {
+        return Err(PyValueError::new_err(format!(
+            "positions ({}), orientations ({}), gains ({}) and data rows ({}) must have one entry per channel",
+            pos.len(),
+            axes.len(),
+            gains.len(),
+            data.nrows()
+        )));
+    }
+    let channels: Vec<SensorChannel> = (0..pos.len())
+        .map(|i| SensorChannel::new(pos[i], axes[i], gains[i]))
+        .collect();
+    let params = DipoleParams {
+        region: match region {
+            None => SearchRegion::SensorBox { margin: 0.05 },
+            Some(r) => SearchRegion::Box {
+                min: Vec3::new(r[0], r[1], r[2]),
+                max: Vec3::new(r[3], r[4], r[5]),
+            },
+        },
+        side: parse_side(side)?,
+        min_gof,
+        mask: exclude.map(|e| e.iter().map(|x| !x).collect()),
+        ..Default::default()
+    };
+    let columns: Vec<Vec<f64>> = data.columns().into_iter().map(|c| c.to_vec()).collect();
+    let fits = py.detach(|| {
+        columns
+            .iter()
+            .map(|col| dipole::localize(&channels, col, &params))
+            .collect::<Vec<_>>()
+    });
+    let n = fits.len();
+    let mut p = vec![Vec3::repeat(f64::NAN); n];
+    let mut mo = vec![Vec3::repeat(f64::NAN); n];
+    let (mut gof, mut sd) = (vec![f64::NAN; n], vec![f64::NAN; n]);
+    let mut status = Vec::with_capacity(n);
+    let mut messages = Vec::with_capacity(n);
+    for (k, f) in fits.into_iter().enumerate() {
+        match f {
+            Ok(fit) => {
+                p[k] = fit.position;
+                mo[k] = fit.moment;
+                gof[k] = fit.gof;
+                sd[k] = fit.sd_position.unwrap_or(f64::NAN);
+                status.push(fit.status().to_string());
+                messages.push(None);
+            }
+            Err(e) => {
+                status.push("not-localized".to_string());
+                messages.push(Some(e.to_string()));
+            }
+        }
+    }
+    let d = PyDict::new(py);
+    d.set_item("positions", array_n3(py, &p))?;
+    d.set_item("moments", array_n3(py, &mo))?;
+    d.set_item("gof", array1(py, gof))?;
+    d.set_item("sd_pos", array1(py, sd))?;
+    d.set_item("status", status)?;
+    d.set_item("messages", messages)?;
+    Ok(d)
+}
+
+#[pyfunction]
+fn read_dipoles<'py>(py: Python<'py>, path: std::path::PathBuf) -> PyResult<Bound<'py, PyDict>> {
+    let rows = io::read_dipoles(&path).map_err(file_err)?;
+    let d = PyDict::new(py);
+    d.set_item(
+        "positions",
+        array_n3(py, &rows.iter().map(|r| r.position).collect::<Vec<_>>()),
+    )?;
+    d.set_item(
+        "moments",
+        array_n3(py, &rows.iter().map(|r| r.moment).collect::<Vec<_>>()),
+    )?;
+    d.set_item("gof", array1(py, rows.iter().map(|r| r.gof).collect()))?;
+    d.set_item(
+        "sd_pos",
+        array1(py, rows.iter().map(|r| r.sd_pos).collect()),
+    )?;
+    d.set_item(
+        "status",
+        rows.iter().map(|r| r.status.clone()).collect::<Vec<_>>(),
+    )?;
+    d.set_item(
+        "sources",
+        rows.into_iter().map(|r| r.source).collect::<Vec<_>>(),
+    )?;
+    Ok(d)
+}
+
+/// (names, positions, axes or None, gains or None, status or None) of one side of a comparison.
+type Side5<'py> = (
+    Vec<String>,
+    PyReadonlyArray2<'py, f64>,
+    Option<PyReadonlyArray2<'py, f64>>,
+    Option<Vec<f64>>,
+    Option<Vec<String>>,
+);
+
+fn records(side: Side5<'_>, what: &str) -> PyResult<Vec<Record>> {
+    let (names, pos, axes, gains, status) = side;
+    let pos = vec3s(&pos.as_array(), what)?;
+    let axes = axes.map(|a| vec3s(&a.as_array(), what)).transpose()?;
+    let n = names.len();
+    if pos.len() != n
+        || axes.as_ref().is_some_and(|a| a.len() != n)
+        || gains.as_ref().is_some_and(|g| g.len() != n)
+        || status.as_ref().is_some_and(|s| s.len() != n)
+    {
+        return Err(PyValueError::new_err(format!(
+            "{what}: one position, orientation, gain and status per name ({n})"
+        )));
+    }
+    Ok((0..n)
+        .map(|i| Record {
+            name: names[i].clone(),
+            position: pos[i],
+            axis: axes
+                .as_ref()
+                .map(|a| a[i])
+                .filter(|a| a.iter().all(|x| x.is_finite()) && a.norm() > 0.0)
+                .map(|a| a.normalize()),
+            gain: gains.as_ref().map(|g| g[i]).filter(|g| g.is_finite()),
+            status: status.as_ref().map(|s| s[i].clone()),
+        })
+        .collect())
+}
+
+#[pyfunction]
+#[pyo3(name = "compare", signature = (estimated, reference, align="none"))]
+fn compare_py<'py>(
+    py: Python<'py>,
+    estimated: Side5<'py>,
+    reference: Side5<'py>,
+    align: &str,
+) -> PyResult<Bound<'py, PyDict>> {
+    let alignment = match align {
+        "none" => Alignment::None,
+        "rigid" => Alignment::Rigid,
+        "similarity" => Alignment::Similarity,
+        a => {
+            return Err(PyValueError::new_err(format!(
+                "align must be \"none\", \"rigid\" or \"similarity\", got {a:?}"
+            )))
+        }
+    };
+    let est = records(estimated, "estimated")?;
+    let refr = records(reference, "reference")?;
+    let c = compare::compare(&est, &refr, alignment).map_err(lib_err)?;
+    let d = PyDict::new(py);
+    d.set_item(
+        "names",
+        c.errors.iter().map(|e| e.name.clone()).collect::<Vec<_>>(),
+    )?;
+    d.set_item(
+        "position",
+        array1(py, c.errors.iter().map(|e| e.position).collect()),
+    )?;
+    d.set_item(
+        "angle",
+        array1(
+            py,
+            c.errors
+                .iter()
+                .map(|e| e.angle.unwrap_or(f64::NAN))
+                .collect(),
+        ),
+    )?;
+    d.set_item(
+        "gain",
+        array1(
+            py,
+            c.errors
+                .iter()
+                .map(|e| e.gain.unwrap_or(f64::NAN))
+                .collect(),
+        ),
+    )?;
+    d.set_item(
+        "status",
+        c.errors
+            .iter()
+            .map(|e| e.status.clone())
+            .collect::<Vec<_>>(),
+    )?;
+    let t = &c.transform;
+    let r = t.rotation;
+    d.set_item(
+        "rotation",
+        Array2::from_shape_fn((3, 3), |(i, j)| r[(i, j)]).into_pyarray(py),
+    )?;
+    d.set_item(
+        "translation",
+        array1(py, t.translation.iter().copied().collect()),
+    )?;
+    d.set_item("scale", t.scale)?;
+    let stats = |s: compare::Stats| (s.mean, s.rms, s.max, s.count);
+    d.set_item("position_stats", stats(c.position()))?;
+    d.set_item("angle_stats", stats(c.angle()))?;
+    d.set_item("gain_stats", stats(c.gain()))?;
+    d.set_item("unmatched", c.unmatched)?;
+    d.set_item("excluded", c.excluded)?;
+    Ok(d)
+}
+
+pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add_function(wrap_pyfunction!(lockin_py, m)?)?;
+    m.add_function(wrap_pyfunction!(read_recording, m)?)?;
+    m.add_function(wrap_pyfunction!(design_currents, m)?)?;
+    m.add_function(wrap_pyfunction!(localize, m)?)?;
+    m.add_function(wrap_pyfunction!(read_dipoles, m)?)?;
+    m.add_function(wrap_pyfunction!(compare_py, m)?)?;
+    Ok(())
+}

@@ -1,0 +1,125 @@
+"""The core API: the same results as the command line on the same files, physics and truth, and
+errors that name the place."""
+
+import numpy as np
+import pytest
+
+import coilcal
+
+
+def test_fit_model_equals_cli_bit_for_bit(dataset, cli_run, tmp_path):
+    mapping = coilcal.read_mapping(dataset / "mapping.tsv")
+    model = coilcal.fit_model(mapping, lmax=5)
+    model.save(tmp_path / "model.json")
+    assert (tmp_path / "model.json").read_bytes() == (cli_run / "model.json").read_bytes()
+    # The same model from the arrays, as a user would pass them.
+    again = coilcal.fit_model(
+        mapping.positions, mapping.directions, mapping.values, 5,
+        placements=mapping.placements, coils=mapping.coils,
+    )
+    assert again.to_json() == model.to_json()
+
+
+def test_calibrate_equals_cli_bit_for_bit(dataset, cli_run, tmp_path):
+    model = coilcal.read_model(cli_run / "model.json")
+    responses = coilcal.read_responses(dataset / "responses.tsv")
+    assert responses.sd is not None  # responses_sd.tsv beside it, as the CLI reads it
+    cal = coilcal.calibrate(model, responses, sensors=coilcal.read_channels(dataset / "channels.tsv"))
+    coilcal.write_calibration(tmp_path / "calibration.tsv", cal)
+    assert (tmp_path / "calibration.tsv").read_bytes() == (cli_run / "calibration.tsv").read_bytes()
+    coilcal.write_positions(tmp_path / "positions.tsv", cal)
+    assert (tmp_path / "positions.tsv").read_bytes() == (cli_run / "positions.tsv").read_bytes()
+    back = coilcal.read_calibration(cli_run / "calibration.tsv")
+    for name in ("positions", "orientations", "gains", "sd_pos", "sd_angle", "sd_gain", "rel_residual"):
+        np.testing.assert_array_equal(getattr(back, name), getattr(cal, name), err_msg=name)
+    assert list(back.status) == list(cal.status)
+    assert back.channels == cal.channels and back.sensors == cal.sensors
+
+
+def test_calibration_recovers_the_simulated_truth(dataset, cli_run):
+    model = coilcal.read_model(cli_run / "model.json")
+    cal = coilcal.calibrate(
+        model, coilcal.read_responses(dataset / "responses.tsv"),
+        sensors=coilcal.read_channels(dataset / "channels.tsv"),
+    )
+    truth = coilcal.read_calibration(dataset / "truth.tsv")
+    cad = coilcal.read_channels(dataset / "channels.tsv")
+    assert cal.ok.all(), list(zip(cal.channels, cal.status))
+    c = coilcal.compare(cal, truth)
+    c_cad = coilcal.compare(cad, truth)
+    # Position and axis errors well below the CAD's, and the uncertainties honest (errors within
+    # 3 sd for nearly all channels).
+    pos_rms, cad_rms = c["position_stats"][1], c_cad["position_stats"][1]
+    assert pos_rms < 1e-3 and pos_rms < 0.25 * cad_rms, (pos_rms, cad_rms)
+    assert c["angle_stats"][1] < 0.3 * c_cad["angle_stats"][1]
+    assert np.median(np.abs(c["gain"])) < 0.01
+    per_axis = c["position"] / np.sqrt(3)
+    assert np.mean(per_axis < 3 * cal.sd_pos) > 0.9
+
+
+def test_model_field_is_the_basis_times_the_coefficients_and_fits_the_mapping(dataset, cli_run):
+    model = coilcal.read_model(cli_run / "model.json")
+    mapping = coilcal.read_mapping(dataset / "mapping.tsv")
+    f = model.field(mapping.positions)
+    assert f.shape == (len(mapping.positions), len(model.coils), 3)
+    b = model.basis(mapping.positions)
+    np.testing.assert_allclose(np.einsum("pkd,kc->pcd", b, model.coefficients), f, rtol=1e-12, atol=1e-22)
+    pred = np.einsum("pcd,pd->pc", f, mapping.directions)
+    nrmse = np.linalg.norm(pred - mapping.values, axis=0) / np.linalg.norm(mapping.values, axis=0)
+    np.testing.assert_allclose(nrmse, model.nrmse, rtol=1e-9)
+    # A field of currents is the current-weighted sum of the coils'.
+    i = np.linspace(-1, 1, len(model.coils))
+    np.testing.assert_allclose(model.field(mapping.positions[:3], i), np.einsum("pcd,c->pd", f[:3], i))
+    # Curl-free: the finite-difference Jacobian of a coil's field is symmetric and traceless.
+    p, h = mapping.positions[0], 1e-5
+    jac = np.stack([(model.field([p + h * e])[0, 0] - model.field([p - h * e])[0, 0]) / (2 * h) for e in np.eye(3)], 1)
+    scale = np.abs(jac).max()
+    assert np.abs(jac - jac.T).max() < 1e-6 * scale and abs(np.trace(jac)) < 1e-6 * scale
+
+
+def test_bad_input_raises_value_error_with_the_cli_message(dataset, tmp_path, cli):
+    lines = (dataset / "mapping.tsv").read_text().splitlines()
+    cells = lines[2].split("\t")
+    cells[3] = "abc"
+    lines[2] = "\t".join(cells)
+    bad = tmp_path / "mapping.tsv"
+    bad.write_text("\n".join(lines) + "\n")
+    with pytest.raises(ValueError) as e:
+        coilcal.read_mapping(bad)
+    msg = str(e.value)
+    assert f"{bad}:3:4 (column `nx`)" in msg
+    r = cli("fit-model", bad, "--lmax", "5", "-o", tmp_path / "m.json", check=False)
+    assert r.returncode == 2 and msg in r.stderr
+
+
+def test_failed_channel_has_a_status_and_the_others_go_on(dataset, cli_run):
+    model = coilcal.read_model(cli_run / "model.json")
+    r = coilcal.read_responses(dataset / "responses.tsv")
+    r.values[3, :] = np.nan  # a dead channel: no responses at all
+    cal = coilcal.calibrate(model, r, sensors=coilcal.read_channels(dataset / "channels.tsv"), joint=False)
+    assert cal.status[3] == "bad-input" and cal.messages[3]
+    assert np.isnan(cal.positions[3]).all()
+    assert (np.delete(cal.status, 3) == "ok").all()
+
+
+def test_calibrate_from_arrays_and_the_model_check(dataset, cli_run):
+    model = coilcal.read_model(cli_run / "model.json")
+    r = coilcal.read_responses(dataset / "responses.tsv")
+    ch = coilcal.read_channels(dataset / "channels.tsv")
+    a = coilcal.calibrate(model, r.values, channels=r.channels, sensors=ch.sensors,
+                          nominal=(ch.positions, ch.orientations), responses_sd=r.sd)
+    b = coilcal.calibrate(model, r, sensors=ch)
+    np.testing.assert_array_equal(a.positions, b.positions)
+    with pytest.raises(ValueError, match="max_model_nrmse"):
+        coilcal.calibrate(model, r, sensors=ch, max_model_nrmse=1e-6)
+    with pytest.raises(ValueError, match="neither coils of the model"):
+        coilcal.calibrate(model, r.values, channels=r.channels, excitation_names=["nope"] + r.excitations[1:])
+
+
+def test_to_dataframe(dataset, cli_run):
+    pd = pytest.importorskip("pandas")
+    cal = coilcal.read_calibration(cli_run / "calibration.tsv")
+    df = cal.to_dataframe()
+    assert isinstance(df, pd.DataFrame) and len(df) == len(cal)
+    np.testing.assert_array_equal(df[["x", "y", "z"]].to_numpy(), cal.positions)
+    assert list(df["status"]) == list(cal.status)
