@@ -82,6 +82,7 @@ fn lockin_py<'py>(
             if let Some(sd) = r.responses.sd.as_mut() {
                 sd[c][e] = None;
             }
+            r.quadrature.values[c][e] = None;
             low.push((
                 r.responses.channels[c].clone(),
                 r.responses.excitations[e].clone(),

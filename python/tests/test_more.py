@@ -1,0 +1,97 @@
+"""Excitation design, lock-in detection, dipole localization and comparison: the same results as
+the command line on the same inputs, and the known truth recovered."""
+
+import json
+
+import numpy as np
+import pytest
+
+import coilcal
+
+
+def test_design_currents_equals_cli(cli_run, cli, tmp_path):
+    model = coilcal.read_model(cli_run / "model.json")
+    exc = coilcal.design_currents(model, peak=0.5e-9)
+    coilcal.write_excitations(tmp_path / "py.tsv", exc)
+    cli("currents", cli_run / "model.json", "--peak", "0.5e-9", "-o", tmp_path / "cli.tsv")
+    assert (tmp_path / "py.tsv").read_bytes() == (tmp_path / "cli.tsv").read_bytes()
+    assert exc.names[:3] == ["vsh_l1_m-1", "vsh_l1_m0", "vsh_l1_m1"]
+    # Each design makes its component: purity near 1, and the peak field over the sphere is `peak`.
+    assert (exc.purity > 0.9).all()
+    back = coilcal.read_excitations(tmp_path / "cli.tsv")
+    np.testing.assert_array_equal(back.currents, exc.currents)
+
+
+def test_localize_equals_cli_and_finds_the_phantom(dataset, cli_run, cli, tmp_path):
+    cal = coilcal.read_calibration(cli_run / "calibration.tsv")
+    phantom = coilcal.read_responses(dataset / "phantom.tsv")
+    assert phantom.channels == cal.channels
+    dips = coilcal.localize(cal, phantom.values, sources=phantom.excitations)
+    cli("localize", "--sensors", cli_run / "calibration.tsv", "--phantom", dataset / "phantom.tsv",
+        "-o", tmp_path / "dipoles.tsv")
+    ref = coilcal.read_dipoles(tmp_path / "dipoles.tsv")
+    assert ref.sources == dips.sources and ref.status == dips.status
+    np.testing.assert_array_equal(ref.positions, dips.positions)
+    np.testing.assert_array_equal(ref.moments, dips.moments)
+    truth = coilcal.read_dipoles(dataset / "phantom_truth.tsv")
+    err = np.linalg.norm(dips.positions - truth.positions, axis=1)
+    assert np.median(err) < 2e-3, err
+    c = coilcal.compare(dips, truth)
+    np.testing.assert_allclose(c["position"], err, rtol=1e-15)
+
+
+def test_compare_is_the_distance_and_angle(dataset, cli_run):
+    cal = coilcal.read_calibration(cli_run / "calibration.tsv")
+    truth = coilcal.read_calibration(dataset / "truth.tsv")
+    c = coilcal.compare(cal, truth)
+    assert c["names"] == cal.channels
+    np.testing.assert_allclose(c["position"], np.linalg.norm(cal.positions - truth.positions, axis=1), rtol=1e-12)
+    cosang = np.clip(np.sum(cal.orientations * truth.orientations, axis=1), -1, 1)
+    np.testing.assert_allclose(c["angle"], np.arccos(cosang), rtol=1e-6, atol=1e-12)
+    rigid = coilcal.compare(cal, truth, align="rigid")
+    assert rigid["position_stats"][1] <= c["position_stats"][1] + 1e-12
+    np.testing.assert_allclose(rigid["rotation"] @ rigid["rotation"].T, np.eye(3), atol=1e-12)
+
+
+def _recording(tmp_path):
+    """Two channels, three drives (two at once), mains pickup and drift; known responses."""
+    sfreq, n = 1000.0, 4000
+    t = np.arange(n) / sfreq
+    schedule = [
+        dict(name="coil01", start=0.0, stop=2.0, frequency=20.0, amplitude=0.012, phase=0.0),
+        dict(name="coil02", start=2.0, stop=4.0, frequency=20.0, amplitude=0.010, phase=0.3),
+        dict(name="coil03", start=2.0, stop=4.0, frequency=33.0, amplitude=0.008, phase=0.0),
+    ]
+    truth = np.array([[150.0, -80.0, 40.0], [-30.0, 60.0, 210.0]])  # V/A
+    rng = np.random.default_rng(3)
+    data = np.zeros((2, n))
+    for c in range(2):
+        data[c] += 1e-3 * np.sin(2 * np.pi * 50 * t) + 2e-4 * t + rng.normal(scale=2e-4, size=n)
+        for e, d in enumerate(schedule):
+            on = (t >= d["start"]) & (t < d["stop"])
+            drive = d["amplitude"] * np.sin(2 * np.pi * d["frequency"] * t + d["phase"])
+            data[c] += np.where(on, truth[c, e] * drive, 0.0)
+    npy = tmp_path / "rec.npy"
+    np.save(npy, data)
+    (tmp_path / "rec.json").write_text(json.dumps(
+        {"sampling_frequency": sfreq, "channels": ["A-bx", "A-by"], "excitations": schedule}))
+    return npy, truth
+
+
+def test_lockin_equals_cli_and_recovers_the_responses(tmp_path, cli):
+    npy, truth = _recording(tmp_path)
+    rec = coilcal.read_recording(npy)
+    r = coilcal.lockin(rec["data"], rec["sfreq"], rec["schedule"], rec["channels"])
+    coilcal.write_responses(tmp_path / "py.tsv", r)
+    cli("lockin", npy, "-o", tmp_path / "cli.tsv")
+    assert (tmp_path / "py.tsv").read_bytes() == (tmp_path / "cli.tsv").read_bytes()
+    assert (tmp_path / "py_sd.tsv").read_bytes() == (tmp_path / "cli_sd.tsv").read_bytes()
+    err = np.abs(r.values - truth)
+    assert (err < 5 * r.sd).all(), (err, r.sd)
+    assert (r.correlation > 0.9).all()
+
+
+def test_lockin_refuses_a_drive_at_the_mains_frequency():
+    data = np.zeros((1, 2000))
+    with pytest.raises(ValueError, match="mains|line"):
+        coilcal.lockin(data, 1000.0, [dict(name="c", start=0, stop=2, frequency=50.0, amplitude=1.0)])
