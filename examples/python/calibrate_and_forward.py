@@ -39,7 +39,7 @@ names = [n.replace("-b", "-").upper() for n in cal.channels]
 
 
 def blank_info():
-    info = blank_info()
+    info = mne.create_info(names, 1000.0, "mag")
     with info._unlock():
         info["dev_head_t"] = mne.transforms.Transform("meg", "head")  # the device frame as head frame
     return info

@@ -95,3 +95,20 @@ def test_lockin_refuses_a_drive_at_the_mains_frequency():
     data = np.zeros((1, 2000))
     with pytest.raises(ValueError, match="mains|line"):
         coilcal.lockin(data, 1000.0, [dict(name="c", start=0, stop=2, frequency=50.0, amplitude=1.0)])
+
+
+def test_the_example_runs_on_the_demo_dataset(dataset, tmp_path):
+    import shutil
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    data = tmp_path / "dataset"
+    shutil.copytree(dataset, data)
+    example = Path(__file__).resolve().parents[2] / "examples" / "python" / "calibrate_and_forward.py"
+    r = subprocess.run([sys.executable, str(example), str(data)], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    assert (data / "calibrated_sensors.png").stat().st_size > 10_000
+    cad, cal = (float(line.split("forward error ")[1].rstrip("%")) for line in r.stdout.splitlines()
+                if "forward error" in line)
+    assert cal < 0.2 * cad
