@@ -32,6 +32,7 @@ __version__ = _coilcal.__version__
 __all__ = [
     "Calibration",
     "Channels",
+    "Dipoles",
     "Excitations",
     "Mapping",
     "Model",
@@ -877,6 +878,7 @@ def write_fine_calibration(fname, calibration, nominal_gain, info=None, *, verbo
 
 
 from ._more import (  # noqa: E402
+    Dipoles,
     compare,
     design_currents,
     localize,

@@ -1,0 +1,142 @@
+"""Type stubs of the coilcal package (docstrings are in the package itself)."""
+
+from dataclasses import dataclass
+from os import PathLike
+from typing import Any, Callable, Optional, Sequence, Union
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from . import mne as mne
+from ._logging import set_log_level as set_log_level
+
+__version__: str
+
+_Path = Union[str, PathLike[str]]
+_Verbose = Union[bool, str, int, None]
+F64 = NDArray[np.float64]
+
+@dataclass
+class Mapping:
+    positions: F64
+    directions: F64
+    values: F64
+    coils: list[str]
+    placements: Optional[list[str]] = ...
+
+@dataclass
+class Responses:
+    channels: list[str]
+    excitations: list[str]
+    values: F64
+    sd: Optional[F64] = ...
+
+@dataclass
+class Excitations:
+    names: list[str]
+    coils: list[str]
+    currents: F64
+
+@dataclass
+class Channels:
+    channels: list[str]
+    sensors: list[Optional[str]]
+    positions: F64
+    orientations: F64
+    bad: list[bool]
+
+class Model:
+    coils: list[str]
+    lmax: int
+    origin: F64
+    reference_radius: float
+    coefficients: F64
+    nrmse: F64
+    cv_nrmse: Optional[F64]
+    def field(self, points: ArrayLike, currents: Optional[ArrayLike] = ...) -> F64: ...
+    def basis(self, points: ArrayLike) -> F64: ...
+    def save(self, fname: _Path) -> None: ...
+    def to_json(self) -> str: ...
+
+class Calibration:
+    channels: list[str]
+    sensors: list[str]
+    positions: F64
+    orientations: F64
+    gains: F64
+    sd_pos: F64
+    sd_angle: F64
+    sd_gain: F64
+    rel_residual: F64
+    status: NDArray[np.str_]
+    messages: list[Optional[str]]
+    def __init__(
+        self, channels: Sequence[str], sensors: Sequence[str], positions: ArrayLike, orientations: ArrayLike,
+        gains: ArrayLike, sd_pos: ArrayLike, sd_angle: ArrayLike, sd_gain: ArrayLike, rel_residual: ArrayLike,
+        status: Sequence[str], messages: Optional[Sequence[Optional[str]]] = ...,
+    ) -> None: ...
+    @property
+    def ok(self) -> NDArray[np.bool_]: ...
+    def __len__(self) -> int: ...
+    def to_dataframe(self) -> Any: ...
+
+class Dipoles:
+    sources: list[str]
+    positions: F64
+    moments: F64
+    gof: F64
+    sd_pos: F64
+    status: list[str]
+    messages: list[Optional[str]]
+    def __len__(self) -> int: ...
+
+def read_mapping(fname: _Path) -> Mapping: ...
+def read_responses(fname: _Path) -> Responses: ...
+def write_responses(fname: _Path, responses: Responses) -> None: ...
+def read_excitations(fname: _Path) -> Excitations: ...
+def write_excitations(fname: _Path, excitations: Excitations) -> None: ...
+def read_channels(fname: _Path) -> Channels: ...
+def read_model(fname: _Path) -> Model: ...
+def read_calibration(fname: _Path) -> Calibration: ...
+def write_calibration(fname: _Path, calibration: Calibration) -> None: ...
+def write_positions(fname: _Path, calibration: Calibration, units: str = ...) -> int: ...
+def read_dipoles(fname: _Path) -> Dipoles: ...
+def read_recording(fname: _Path) -> dict[str, Any]: ...
+def fit_model(
+    positions: Union[ArrayLike, Mapping], directions: Optional[ArrayLike] = ..., values: Optional[ArrayLike] = ...,
+    lmax: int = ..., origin: Optional[ArrayLike] = ..., placements: Optional[Sequence[str]] = ..., *,
+    coils: Optional[Sequence[str]] = ..., max_model_nrmse: Optional[float] = ..., verbose: _Verbose = ...,
+) -> Model: ...
+def design_currents(
+    model: Model, components: Optional[str] = ..., peak: float = ..., *, points: Optional[ArrayLike] = ...,
+    max_current: Optional[float] = ..., verbose: _Verbose = ...,
+) -> Excitations: ...
+def calibrate(
+    model: Model, responses: Union[Responses, ArrayLike], excitations: Union[Excitations, dict, None] = ...,
+    sensors: Union[Channels, Sequence[Optional[str]], None] = ..., nominal: Optional[tuple[ArrayLike, ArrayLike]] = ...,
+    joint: bool = ..., responses_sd: Optional[ArrayLike] = ..., *, channels: Optional[Sequence[str]] = ...,
+    excitation_names: Optional[Sequence[str]] = ..., bad: Optional[Sequence[bool]] = ..., stage: str = ...,
+    keep_all_excitations: bool = ..., max_excluded: int = ..., max_model_nrmse: Optional[float] = ...,
+    verbose: _Verbose = ...,
+) -> Calibration: ...
+def lockin(
+    data: ArrayLike, sfreq: float, schedule: Sequence[dict], channels: Optional[Sequence[str]] = ..., *,
+    line_frequency: Optional[float] = ..., harmonics: int = ..., slope: bool = ...,
+    allow_line_collision: bool = ..., min_correlation: Optional[float] = ..., verbose: _Verbose = ...,
+) -> Responses: ...
+def localize(
+    calibration: Union[Calibration, Channels], data: ArrayLike, sources: Optional[Sequence[str]] = ..., *,
+    gain: Optional[float] = ..., region: Optional[Sequence[float]] = ..., side: str = ..., min_gof: float = ...,
+    exclude: Optional[Sequence[str]] = ..., verbose: _Verbose = ...,
+) -> Dipoles: ...
+def compare(
+    estimated: Union[Calibration, Channels, Dipoles], reference: Union[Calibration, Channels, Dipoles],
+    align: str = ...,
+) -> dict[str, Any]: ...
+def export_fil(
+    root: _Path, calibration: Calibration, *, units: str = ..., fiducials: Union[ArrayLike, dict, None] = ...,
+    verbose: _Verbose = ...,
+) -> dict[str, Any]: ...
+def write_fine_calibration(
+    fname: _Path, calibration: Calibration, nominal_gain: float, info: Any = ..., *, verbose: _Verbose = ...,
+) -> dict[str, Any]: ...
