@@ -179,3 +179,58 @@ fn fine_calibration_lists_every_recording_channel() {
         lines[4]
     );
 }
+
+#[test]
+fn fine_calibration_from_a_fil_channels_table_takes_cad_from_its_positions_in_mm() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    calibration(d);
+    let mut channels = String::from("name\ttype\tunits\tstatus\n");
+    let mut positions = String::from("name\tPx\tPy\tPz\tOx\tOy\tOz\n");
+    for s in 1..=4 {
+        for (a, o) in [("X", "1\t0\t0"), ("Y", "0\t1\t0")] {
+            channels.push_str(&format!("S{s}-{a}\tMEGMAG\tfT\tgood\n"));
+            // A 10 cm patch in mm, as FIL writes it.
+            positions.push_str(&format!(
+                "S{s}-{a}\t{}\t{}\t50\t{o}\n",
+                100 * (s % 2),
+                100 * (s / 3)
+            ));
+        }
+    }
+    channels.push_str("TRIG1\tTRIG\tV\tgood\n");
+    std::fs::write(d.join("rec_channels.tsv"), channels).unwrap();
+    std::fs::write(d.join("rec_positions.tsv"), positions).unwrap();
+    let (code, _, err) = run(
+        d,
+        &[
+            "export",
+            "calibration.tsv",
+            "--fine-cal",
+            "sss_cal.dat",
+            "--nominal-gain",
+            "2e9",
+            "--info",
+            "rec_channels.tsv",
+        ],
+    );
+    assert_eq!(code, 0, "{err}");
+    let dat = std::fs::read_to_string(d.join("sss_cal.dat")).unwrap();
+    let lines: Vec<&str> = dat.lines().collect();
+    // Every MEG channel (not the trigger), named as the recording names them.
+    assert_eq!(lines.len(), 8, "{dat}");
+    assert!(
+        lines[0].starts_with("S1-X 0.000000 0.000000 0.050000 "),
+        "{dat}"
+    );
+    // S2-Y failed: its CAD position from rec_positions.tsv, read in mm as MNE reads it.
+    assert!(
+        lines[3].starts_with("S2-Y 0.000000 0.000000 0.050000 "),
+        "{dat}"
+    );
+    assert!(lines[3].ends_with(" 1.000000"), "{dat}");
+    assert!(
+        err.contains("S2-Y (calibration status `bad-input`)"),
+        "{err}"
+    );
+}
