@@ -53,7 +53,10 @@ __all__ = [
     "read_recording",
     "read_responses",
     "set_log_level",
+    "read_points",
     "write_calibration",
+    "write_channels",
+    "write_mapping",
     "write_excitations",
     "write_fine_calibration",
     "write_positions",
@@ -184,6 +187,39 @@ def read_mapping(fname):
     return Mapping(**_coilcal.read_mapping(_path(fname)))
 
 
+def write_mapping(fname, mapping):
+    """Write a ``mapping.tsv`` atomically.
+
+    Parameters
+    ----------
+    fname : path-like
+        The output.
+    mapping : Mapping
+        What to write.
+    """
+    _coilcal.write_mapping(
+        _path(fname), _f2(mapping.positions, "positions", 3), _f2(mapping.directions, "directions", 3),
+        _f2(mapping.values, "values"), list(mapping.coils),
+        None if mapping.placements is None else [str(p) for p in mapping.placements],
+    )
+
+
+def read_points(fname):
+    """Read a ``points.tsv`` (columns ``x y z``, m).
+
+    Parameters
+    ----------
+    fname : path-like
+        The file.
+
+    Returns
+    -------
+    points : ndarray, shape (n, 3)
+        The points.
+    """
+    return _coilcal.read_points(_path(fname))
+
+
 def read_responses(fname):
     """Read a ``responses.tsv`` and, when present, the ``responses_sd.tsv`` beside it.
 
@@ -268,6 +304,23 @@ def read_channels(fname):
         Sensors, nominal geometry (NaN where absent) and ``bad`` flags.
     """
     return Channels(**_coilcal.read_channels(_path(fname)))
+
+
+def write_channels(fname, channels):
+    """Write a ``channels.tsv`` atomically (NaN geometry is left out).
+
+    Parameters
+    ----------
+    fname : path-like
+        The output.
+    channels : Channels
+        What to write.
+    """
+    _coilcal.write_channels(_path(fname), (
+        list(channels.channels), [None if s is None else str(s) for s in channels.sensors],
+        _f2(channels.positions, "positions", 3), _f2(channels.orientations, "orientations", 3),
+        [bool(b) for b in channels.bad],
+    ))
 
 
 # --------------------------------------------------------------------------------------------------

@@ -502,6 +502,78 @@ fn length_unit(units: &str) -> PyResult<LengthUnit> {
     }
 }
 
+#[pyfunction]
+#[pyo3(signature = (path, positions, directions, values, coils, placements=None))]
+fn write_mapping(
+    path: PathBuf,
+    positions: PyReadonlyArray2<'_, f64>,
+    directions: PyReadonlyArray2<'_, f64>,
+    values: PyReadonlyArray2<'_, f64>,
+    coils: Vec<String>,
+    placements: Option<Vec<String>>,
+) -> PyResult<()> {
+    let positions = vec3s(&positions.as_array(), "positions")?;
+    let axes = vec3s(&directions.as_array(), "directions")?;
+    let v = values.as_array();
+    if axes.len() != positions.len() || v.nrows() != positions.len() || v.ncols() != coils.len() {
+        return Err(PyValueError::new_err(
+            "positions, directions and values need one row per reading, values one column per coil",
+        ));
+    }
+    let m = io::Mapping {
+        positions,
+        axes,
+        placements,
+        coils,
+        values: v.rows().into_iter().map(|r| r.to_vec()).collect(),
+    };
+    io::write_mapping(&path, &m).map_err(file_err)
+}
+
+#[pyfunction]
+fn write_channels(path: PathBuf, info: ChannelInfoArgs<'_>) -> PyResult<()> {
+    let rows = channel_infos(info)?;
+    io::write_channels(&path, &rows).map_err(file_err)
+}
+
+#[pyfunction]
+fn read_points<'py>(py: Python<'py>, path: PathBuf) -> PyResult<Bound<'py, PyArray2<f64>>> {
+    let p = io::read_points(&path).map_err(file_err)?;
+    Ok(array_n3(py, &p))
+}
+
+/// The channels.tsv rows of [`ChannelInfoArgs`] (NaN geometry: not given).
+fn channel_infos(info: ChannelInfoArgs<'_>) -> PyResult<Vec<ChannelInfo>> {
+    let (names, sensors, pos, axes, bad) = info;
+    let pos = vec3s(&pos.as_array(), "nominal positions")?;
+    let axes: Vec<Vec3> = vec3s(&axes.as_array(), "nominal orientations")?
+        .into_iter()
+        .map(|a| {
+            if a.iter().all(|x| x.is_finite()) {
+                io::renormalised(a)
+            } else {
+                a
+            }
+        })
+        .collect();
+    let n = names.len();
+    if sensors.len() != n || pos.len() != n || axes.len() != n || bad.len() != n {
+        return Err(PyValueError::new_err(format!(
+            "channels: one sensor, nominal position, orientation and bad flag per channel ({n})"
+        )));
+    }
+    let finite = |v: &Vec3| v.iter().all(|x| x.is_finite());
+    Ok((0..n)
+        .map(|i| ChannelInfo {
+            channel: names[i].clone(),
+            sensor: sensors[i].clone(),
+            nominal_position: Some(pos[i]).filter(finite),
+            nominal_axis: Some(axes[i]).filter(finite),
+            bad: bad[i],
+        })
+        .collect())
+}
+
 /// (channel, sensor, nominal positions, nominal axes, bad) per channel: a channels.tsv as arrays.
 type ChannelInfoArgs<'py> = (
     Vec<String>,
@@ -594,34 +666,7 @@ fn calibrate_py<'py>(
             .map(|r| r.to_vec())
             .collect(),
     });
-    let info: Option<Vec<ChannelInfo>> = match info {
-        None => None,
-        Some((names, sensors, pos, axes, bad)) => {
-            let pos = vec3s(&pos.as_array(), "nominal positions")?;
-            let axes: Vec<Vec3> = vec3s(&axes.as_array(), "nominal orientations")?
-                .into_iter()
-                .map(|a| {
-                    if a.iter().all(|x| x.is_finite()) {
-                        io::renormalised(a)
-                    } else {
-                        a
-                    }
-                })
-                .collect();
-            let finite = |v: &Vec3| v.iter().all(|x| x.is_finite());
-            Some(
-                (0..names.len())
-                    .map(|i| ChannelInfo {
-                        channel: names[i].clone(),
-                        sensor: sensors[i].clone(),
-                        nominal_position: Some(pos[i]).filter(finite),
-                        nominal_axis: Some(axes[i]).filter(finite),
-                        bad: bad[i],
-                    })
-                    .collect(),
-            )
-        }
-    };
+    let info: Option<Vec<ChannelInfo>> = info.map(channel_infos).transpose()?;
     let m = &model.model;
     let assembled = calibrate::assemble(m, &responses, excitations.as_ref(), info.as_deref())
         .map_err(lib_err)?;
@@ -822,6 +867,9 @@ fn _coilcal(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(read_excitations, m)?)?;
     m.add_function(wrap_pyfunction!(write_excitations, m)?)?;
     m.add_function(wrap_pyfunction!(read_channels, m)?)?;
+    m.add_function(wrap_pyfunction!(write_channels, m)?)?;
+    m.add_function(wrap_pyfunction!(write_mapping, m)?)?;
+    m.add_function(wrap_pyfunction!(read_points, m)?)?;
     m.add_function(wrap_pyfunction!(read_calibration, m)?)?;
     m.add_function(wrap_pyfunction!(write_calibration, m)?)?;
     m.add_function(wrap_pyfunction!(write_positions, m)?)?;

@@ -123,3 +123,16 @@ def test_to_dataframe(dataset, cli_run):
     assert isinstance(df, pd.DataFrame) and len(df) == len(cal)
     np.testing.assert_array_equal(df[["x", "y", "z"]].to_numpy(), cal.positions)
     assert list(df["status"]) == list(cal.status)
+
+
+def test_tables_round_trip_as_the_cli_writes_them(dataset, tmp_path):
+    for name, read, write in (
+        ("mapping.tsv", coilcal.read_mapping, coilcal.write_mapping),
+        ("channels.tsv", coilcal.read_channels, coilcal.write_channels),
+        ("responses.tsv", coilcal.read_responses, coilcal.write_responses),
+    ):
+        a = read(dataset / name)
+        write(tmp_path / name, a)
+        assert (tmp_path / name).read_bytes() == (dataset / name).read_bytes(), name
+    (tmp_path / "points.tsv").write_text("x\ty\tz\n0.01\t0\t-0.02\n0\t0\t0\n")
+    np.testing.assert_array_equal(coilcal.read_points(tmp_path / "points.tsv"), [[0.01, 0, -0.02], [0, 0, 0]])
