@@ -112,3 +112,21 @@ def test_the_example_runs_on_the_demo_dataset(dataset, tmp_path):
     cad, cal = (float(line.split("forward error ")[1].rstrip("%")) for line in r.stdout.splitlines()
                 if "forward error" in line)
     assert cal < 0.2 * cad
+
+
+def test_long_work_releases_the_gil(dataset, cli_run):
+    """While localize runs in a thread, the main thread keeps running Python code (with the GIL held
+    it could run none until the call returned)."""
+    import threading
+
+    cal = coilcal.read_calibration(cli_run / "calibration.tsv")
+    data = np.tile(coilcal.read_responses(dataset / "phantom.tsv").values, (1, 40))
+    out = []
+    t = threading.Thread(target=lambda: out.append(coilcal.localize(cal, data, verbose=False)))
+    t.start()
+    count = 0
+    while t.is_alive():
+        count += 1
+    t.join()
+    assert len(out[0]) == data.shape[1]
+    assert count > 100, count
