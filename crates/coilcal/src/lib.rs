@@ -31,6 +31,8 @@
 //! - [`compare`]: position, orientation and gain errors against a reference, after alignment.
 //! - [`sim`]: Biot–Savart sources and simulated labs for synthetic experiments.
 //! - [`lockin`]: response amplitudes from raw recordings by least-squares lock-in detection.
+//! - [`track`]: real-time tracking of a moving array from multiplexed drives (first-order or LM
+//!   updates, Kalman motion priors, rigid head movement).
 //! - [`io`]: the file formats of `FORMATS.md`.
 
 pub mod align;
@@ -44,6 +46,7 @@ pub mod io;
 pub mod lockin;
 pub mod model;
 pub mod sim;
+pub mod track;
 pub mod vsh;
 
 pub use error::{Error, Result};

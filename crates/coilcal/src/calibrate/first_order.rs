@@ -54,6 +54,10 @@ pub struct LowOrder {
     homogeneous: [Vec3; 3],
     gradients: [Mat3; 5],
     radius: f64,
+    /// Inverse of the 3×3 map from the l = 1 coefficients to the homogeneous field.
+    homogeneous_inverse: Mat3,
+    /// Pseudo-inverse (5 × 9) of the map from the l = 2 coefficients to the gradient's 9 entries.
+    gradient_pinv: DMatrix<f64>,
 }
 
 impl LowOrder {
@@ -63,11 +67,31 @@ impl LowOrder {
         let mut w = vec![Vec3::zeros(); 8];
         let mut j = vec![Mat3::zeros(); 8];
         basis.fields_and_jacobians(&Vec3::zeros(), &mut w, &mut j);
+        let h = Mat3::from_columns(&[w[0], w[1], w[2]]);
+        let g = DMatrix::from_fn(9, 5, |i, k| j[3 + k][(i % 3, i / 3)]);
         LowOrder {
             homogeneous: [w[0], w[1], w[2]],
             gradients: [j[3], j[4], j[5], j[6], j[7]],
             radius,
+            homogeneous_inverse: h
+                .try_inverse()
+                .expect("the l = 1 fields span three directions"),
+            gradient_pinv: g
+                .pseudo_inverse(1e-12)
+                .expect("the l = 2 Jacobians are independent"),
         }
+    }
+
+    /// The l ≤ 2 coefficients (8) of the field whose value at the expansion point is `field` and whose
+    /// Jacobian there is `jacobian` (symmetric and traceless for a source-free field; any other part
+    /// is dropped by least squares): the first-order model of a field re-expanded about a new point,
+    /// B(r) ≈ field + jacobian·(r − point), in the coefficients [`LowOrder::homogeneous`] and
+    /// [`LowOrder::gradient`] read.
+    pub fn coefficients_of(&self, field: &Vec3, jacobian: &Mat3) -> [f64; 8] {
+        let h = self.homogeneous_inverse * field;
+        let jv = DVector::from_fn(9, |i, _| jacobian[(i % 3, i / 3)]);
+        let g = &self.gradient_pinv * jv;
+        [h[0], h[1], h[2], g[0], g[1], g[2], g[3], g[4]]
     }
 
     /// H_e: the homogeneous field of coefficients `beta`.
@@ -162,34 +186,64 @@ fn classify(
     (h, g)
 }
 
-/// Virtual excitations for the 8 components l ≤ 2 from the recorded ones (Eq. 7 over the recordings).
-fn virtual_readings(low: &LowOrder, readings: &[(&[f64], f64)]) -> Vec<(Vec<f64>, f64)> {
-    let n = readings.iter().map(|r| r.0.len()).max().unwrap_or(0);
-    if readings.is_empty() || n < 8 {
-        return Vec::new();
-    }
-    let weight: Vec<f64> = (0..n)
-        .map(|k| low.radius.powi(vsh::degree_order(k).0 as i32 - 1))
-        .collect();
-    let a = DMatrix::from_fn(n, readings.len(), |k, e| readings[e].0[k] * weight[k]);
-    let svd = SVD::new(a, true, true);
-    let tol = svd.singular_values.max() * 1e-8;
-    (0..8)
-        .filter_map(|k| {
+/// Virtual excitations: the 8 components l ≤ 2, each as a combination of the recorded excitations
+/// (Eq. 7 over the recordings, in ball-field units: weights R^(l−1)). Responses are linear in the
+/// currents, so the response to virtual excitation k is Σ_e a_ke y_e.
+#[derive(Clone, Debug)]
+pub struct Virtual {
+    /// Per component k (l ≤ 2, in coefficient order), the weights a_ke over the recorded excitations.
+    pub weights: Vec<Vec<f64>>,
+    /// Per component, the coefficients Σ_e a_ke β_e of the field it makes.
+    pub betas: Vec<Vec<f64>>,
+}
+
+impl Virtual {
+    /// The virtual excitations of the recorded ones, `betas` (one coefficient vector per excitation);
+    /// none when there are no excitations or the models have lmax 1.
+    pub fn new(low: &LowOrder, betas: &[&[f64]]) -> Self {
+        let n = betas.iter().map(|b| b.len()).max().unwrap_or(0);
+        let mut out = Virtual {
+            weights: Vec::new(),
+            betas: Vec::new(),
+        };
+        if betas.is_empty() || n < 8 {
+            return out;
+        }
+        let weight: Vec<f64> = (0..n)
+            .map(|k| low.radius.powi(vsh::degree_order(k).0 as i32 - 1))
+            .collect();
+        let a = DMatrix::from_fn(n, betas.len(), |k, e| {
+            betas[e].get(k).copied().unwrap_or(0.0) * weight[k]
+        });
+        let svd = SVD::new(a, true, true);
+        let tol = svd.singular_values.max() * 1e-8;
+        for k in 0..8 {
             let mut target = DVector::zeros(n);
             target[k] = weight[k];
-            let w = svd.solve(&target, tol).ok()?;
+            let Ok(w) = svd.solve(&target, tol) else {
+                continue;
+            };
             let mut beta = vec![0.0; n];
-            let mut y = 0.0;
-            for (e, (b, ye)) in readings.iter().enumerate() {
+            for (e, b) in betas.iter().enumerate() {
                 for (acc, v) in beta.iter_mut().zip(b.iter()) {
                     *acc += w[e] * v;
                 }
-                y += w[e] * ye;
             }
-            Some((beta, y))
-        })
-        .collect()
+            out.weights.push(w.iter().copied().collect());
+            out.betas.push(beta);
+        }
+        out
+    }
+
+    /// The (coefficients, response) pairs of the virtual excitations for the responses `y` to the
+    /// recorded excitations (in the order given to [`Virtual::new`]).
+    pub fn readings(&self, y: &[f64]) -> Vec<(&[f64], f64)> {
+        self.weights
+            .iter()
+            .zip(&self.betas)
+            .map(|(w, b)| (b.as_slice(), w.iter().zip(y).map(|(a, y)| a * y).sum()))
+            .collect()
+    }
 }
 
 /// Eqs. 5–6 for a group of channels sharing one position; `readings[i]` are channel i's
@@ -200,40 +254,68 @@ pub fn estimate(
     params: &FirstOrderParams,
     readings: &[Vec<(&[f64], f64)>],
 ) -> Option<FirstOrder> {
-    let attempt = |sets: &[Vec<(&[f64], f64)>]| -> Option<(Vec3, Vec<Vec3>)> {
-        let mut gains = Vec::new();
-        let mut rows: Vec<(Vec3, f64)> = Vec::new();
-        for channel in sets {
-            let (h, g) = classify(low, params, channel);
-            let gain = gain_from(&h)?;
-            for (he, ge, y) in g {
-                rows.push((ge * gain, y - he.dot(&gain)));
-            }
-            gains.push(gain);
-        }
-        let a = DMatrix::from_fn(rows.len(), 3, |i, j| rows[i].0[j]);
-        let b = DVector::from_iterator(rows.len(), rows.iter().map(|r| r.1));
-        let (rel, _) = solve_ls(&a, &b)?;
-        Some((origin + rel, gains))
-    };
-    if let Some((position, gains)) = attempt(readings) {
+    if let Some((position, gains)) = solve(low, origin, params, readings) {
         return Some(FirstOrder {
             position,
             gains,
             virtual_excitations: false,
         });
     }
-    let owned: Vec<Vec<(Vec<f64>, f64)>> =
-        readings.iter().map(|r| virtual_readings(low, r)).collect();
-    let virtual_sets: Vec<Vec<(&[f64], f64)>> = owned
+    let virtuals: Vec<(Virtual, Vec<f64>)> = readings
         .iter()
-        .map(|set| set.iter().map(|(b, y)| (b.as_slice(), *y)).collect())
+        .map(|r| {
+            let betas: Vec<&[f64]> = r.iter().map(|x| x.0).collect();
+            let y: Vec<f64> = r.iter().map(|x| x.1).collect();
+            (Virtual::new(low, &betas), y)
+        })
         .collect();
-    attempt(&virtual_sets).map(|(position, gains)| FirstOrder {
+    let virtual_sets: Vec<Vec<(&[f64], f64)>> =
+        virtuals.iter().map(|(v, y)| v.readings(y)).collect();
+    solve(low, origin, params, &virtual_sets).map(|(position, gains)| FirstOrder {
         position,
         gains,
         virtual_excitations: true,
     })
+}
+
+/// Eqs. 5–6 on the virtual excitations `virt` shared by every channel of a group, `y[i]` channel i's
+/// responses to the recorded excitations virt was made from: one factorization for the whole group.
+pub fn estimate_virtual(
+    low: &LowOrder,
+    origin: &Vec3,
+    params: &FirstOrderParams,
+    virt: &Virtual,
+    y: &[&[f64]],
+) -> Option<FirstOrder> {
+    let sets: Vec<Vec<(&[f64], f64)>> = y.iter().map(|y| virt.readings(y)).collect();
+    solve(low, origin, params, &sets).map(|(position, gains)| FirstOrder {
+        position,
+        gains,
+        virtual_excitations: true,
+    })
+}
+
+/// Eq. 5 per channel from its homogeneous readings, then Eq. 6 from the stacked gradient rows.
+fn solve(
+    low: &LowOrder,
+    origin: &Vec3,
+    params: &FirstOrderParams,
+    sets: &[Vec<(&[f64], f64)>],
+) -> Option<(Vec3, Vec<Vec3>)> {
+    let mut gains = Vec::new();
+    let mut rows: Vec<(Vec3, f64)> = Vec::new();
+    for channel in sets {
+        let (h, g) = classify(low, params, channel);
+        let gain = gain_from(&h)?;
+        for (he, ge, y) in g {
+            rows.push((ge * gain, y - he.dot(&gain)));
+        }
+        gains.push(gain);
+    }
+    let a = DMatrix::from_fn(rows.len(), 3, |i, j| rows[i].0[j]);
+    let b = DVector::from_iterator(rows.len(), rows.iter().map(|r| r.1));
+    let (rel, _) = solve_ls(&a, &b)?;
+    Some((origin + rel, gains))
 }
 
 /// Checks that the excitations `betas` can determine gain and orientation (homogeneous parts span 3

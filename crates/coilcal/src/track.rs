@@ -1,0 +1,783 @@
+//! Real-time tracking of a moving array: coils driven at once at distinct frequencies, lock-in
+//! amplitudes per window, and an update of every sensor's position and vector gains per window from
+//! the previous estimate (the paper's proposal, Discussion: "for real-time tracking, the sensor
+//! parameters can then be updated with the first-order model ... some priors based on how fast the
+//! sensor parameters are likely to change").
+//!
+//! ## The measurement of one window
+//!
+//! In window k every coil e is driven alone at its own frequency, so the lock-in gives, per channel c
+//! and coil e, the response y_ce (V/A) with standard error σ_ce, and y_ce = **g**_c · B_e(r) + noise,
+//! B_e the coil's model field per ampere ([`crate::calibrate`]'s sensor model, Eq. 1). A group (the
+//! channels of one sensor, sharing r) has parameters θ = [r, **g**_1, …, **g**_C]. The update starts
+//! from the predicted estimate θ⁻ (the previous one, or the motion prior's prediction) and gives a
+//! new estimate θ̂ with covariance R:
+//!
+//! - **first order** ([`Update::FirstOrder`], Eqs. 5–6 about the previous position). Each coil's
+//!   field is re-expanded about r⁻ to first order, B_e(r) ≈ B_e(r⁻) + J_e(r⁻)(r − r⁻), which is an
+//!   l ≤ 2 field about r⁻ ([`LowOrder::coefficients_of`]). The virtual excitations of these
+//!   (combinations a_k of the coils that make each of the 8 l ≤ 2 components exactly,
+//!   [`first_order::Virtual`]) are shared by every channel, and Eqs. 5–6 ([`first_order::estimate_virtual`])
+//!   give **g**_c from the three homogeneous ones and r − r⁻ from the five gradient ones. The error of
+//!   the expansion is O(|r − r⁻|²): for a step of 0.1 mm at coil fields varying over 0.1 m, 10⁻⁶ of
+//!   the step. Its covariance is propagated through the same linear maps: **g**_c = M y_c with
+//!   M = H_v⁻¹ A_H (H_v the virtual homogeneous fields, A_H their weights), and
+//!   r − r⁻ = N⁻¹ Σ_ck d_ck a_ck (A_k − H_kᵀ M) y_c with a_ck = G_k **g**_c the gradient rows,
+//!   d_ck = 1/|a_ck|² the row scaling of Eq. 6's solve and N = Σ d_ck a_ck a_ckᵀ; so
+//!   R = Σ_c J_c diag(σ_c²) J_cᵀ with J_c the rows above (the change of a_ck with **g**_c moves r by
+//!   O(σ_g/g · |r − r⁻|) and is left out).
+//! - **Levenberg–Marquardt** ([`Update::Lm`]): a few iterations of the group's full problem Eq. 2
+//!   ([`fit::GroupProblem`]) over this window's responses, weights 1/σ_ce, from θ⁻, and its covariance
+//!   (JᵀJ)⁻¹ with known noise ([`fit::GroupProblem::uncertainty`]).
+//!
+//! The covariance counts the window's noise only. The coil models' own errors are the same in every
+//! window (the array moves slowly through a fixed, slightly wrong field), so they bias the whole trace
+//! alike rather than scatter it; `calibrate` reports them.
+//!
+//! ## The motion prior
+//!
+//! With [`Prior::None`] the estimate is θ̂. Otherwise a Kalman filter runs per group on the state
+//! x = [r, **g**_1, …] ([`Prior::Position`]: constant position, a random walk) or x = [r, v, **g**_1, …]
+//! ([`Prior::Velocity`]: constant velocity, white acceleration), with the window's θ̂ as its
+//! measurement z = H x + ν, Cov ν = R (this is exact to first order: θ̂ is the window's maximum
+//! likelihood, and R its inverse information). Over a step Δt:
+//!
+//! ```text
+//! position:  x⁻ = x,                     Q_r = q² Δt I₃
+//! velocity:  r⁻ = r + Δt v,  v⁻ = v,     Q_[r,v] = q² [Δt³/3 I₃, Δt²/2 I₃; Δt²/2 I₃, Δt I₃]
+//! gains:     g_c⁻ = g_c,                 Q_g = (α |g_c|)² Δt I₃
+//! update:    S = H P⁻ Hᵀ + R,  K = P⁻ Hᵀ S⁻¹,  x = x⁻ + K (z − H x⁻),  P = (I − K H) P⁻
+//! ```
+//!
+//! q is [`TrackParams::process_noise`] (m/√s for a random walk, m/s^{3/2} for white acceleration) and α
+//! [`TrackParams::axis_noise`] (rad/√s: how fast an axis turns, or a gain drifts, relative to |**g**|).
+//! The first window initialises the filter with x = θ̂, P = R (and, for the velocity, v = 0 with sd
+//! [`INITIAL_VELOCITY_SD`]).
+//!
+//! ## Rigid head movement
+//!
+//! [`head_position`] fits one rigid motion of the whole array per window, from the sensors' initial
+//! positions p_i⁰ (the calibration) to their tracked ones p_i, by Umeyama ([`crate::align`]):
+//! p_i ≈ R p_i⁰ + t. It is reported the way MEG users read cHPI head-position files: the rotation R
+//! (as a rotation vector and its angle) and the displacement of the array's initial centroid c⁰,
+//! d = R c⁰ + t − c⁰ (so a pure rotation about the array's centre shows no translation).
+//!
+//! ## Status per channel
+//!
+//! [`Status::BadInput`] when its responses in the window are missing or not finite (then the group is
+//! updated from its other channels and this channel's gain is predicted only), [`Status::Unidentifiable`]
+//! when the first-order step cannot solve (the coils do not span the l ≤ 2 components at the
+//! sensor), [`Status::NotConverged`] when LM does not converge or gives no finite covariance,
+//! [`Status::OutsideModel`] beyond [`TrackParams::max_radius`] reference radii, [`Status::PoorFit`] when
+//! the relative residual ‖y − ŷ‖/‖y‖ at the written estimate exceeds
+//! [`TrackParams::max_rel_residual`]. A group that cannot be updated keeps its prediction for the
+//! next window and writes NaN for this one.
+
+use nalgebra::{DMatrix, DVector, UnitQuaternion};
+use rayon::prelude::*;
+
+use crate::align::{self, Similarity};
+use crate::calibrate::first_order::{self, FirstOrderParams, LowOrder, Virtual};
+use crate::calibrate::fit::{self, GroupProblem, LmParams, Observation};
+use crate::calibrate::Status;
+use crate::model::Model;
+use crate::{Error, Mat3, Result, Vec3};
+
+/// Standard deviation (m/s) of the velocity when a [`Prior::Velocity`] filter starts: head movements
+/// are at most a few cm/s.
+pub const INITIAL_VELOCITY_SD: f64 = 0.05;
+
+/// How each window updates the estimate.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Update {
+    /// Eqs. 5–6 with the models re-expanded to first order about the previous position.
+    FirstOrder,
+    /// A few Levenberg–Marquardt iterations of Eq. 2 with the full models.
+    Lm,
+}
+
+/// The motion prior.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Prior {
+    /// Every window on its own.
+    None,
+    /// Constant position (random walk), Kalman-filtered.
+    Position,
+    /// Constant velocity (white acceleration), Kalman-filtered.
+    Velocity,
+}
+
+/// Options of [`Tracker`].
+#[derive(Clone, Debug)]
+pub struct TrackParams {
+    /// The update step.
+    pub update: Update,
+    /// The motion prior.
+    pub prior: Prior,
+    /// q: m/√s ([`Prior::Position`]) or m/s^{3/2} ([`Prior::Velocity`]).
+    pub process_noise: f64,
+    /// α: rad/√s, the random walk of every vector gain relative to its size.
+    pub axis_noise: f64,
+    /// LM options (patience: evaluations per parameter).
+    pub lm: LmParams,
+    /// First-order classification thresholds (the virtual excitations are pure, so these matter
+    /// only for degenerate coil sets).
+    pub first_order: FirstOrderParams,
+    /// Positions further than this many reference radii from the model origin are `outside-model`.
+    pub max_radius: f64,
+    /// Channels whose relative residual exceeds this are `poor-fit`.
+    pub max_rel_residual: f64,
+}
+
+impl Default for TrackParams {
+    fn default() -> Self {
+        TrackParams {
+            update: Update::FirstOrder,
+            prior: Prior::None,
+            process_noise: 1e-3,
+            axis_noise: 1e-2,
+            lm: LmParams {
+                tolerance: 1e-8,
+                patience: 5,
+            },
+            first_order: FirstOrderParams::default(),
+            max_radius: 1.25,
+            max_rel_residual: 0.2,
+        }
+    }
+}
+
+/// Where a channel starts: its calibration.
+#[derive(Clone, Debug)]
+pub struct StartChannel {
+    /// Channel name.
+    pub name: String,
+    /// Sensor name: channels of one sensor share a position.
+    pub sensor: String,
+    /// Position (m).
+    pub position: Vec3,
+    /// Vector gain g·n (V/T).
+    pub gain_vector: Vec3,
+}
+
+/// One window's lock-in responses: `values[(channel, coil)]` (V/A, the in-phase amplitude over the
+/// drive amplitude) and their standard errors `sd` (V/A), channels in the tracker's order and coils in
+/// the model's. A missing response is NaN.
+#[derive(Clone, Debug)]
+pub struct Amplitudes {
+    /// Responses (V/A).
+    pub values: DMatrix<f64>,
+    /// One-sigma standard errors (V/A), > 0.
+    pub sd: DMatrix<f64>,
+}
+
+/// One channel after one window.
+#[derive(Clone, Debug)]
+pub struct ChannelStep {
+    /// Position (m; NaN when the group could not be updated).
+    pub position: Vec3,
+    /// Vector gain (V/T).
+    pub gain_vector: Vec3,
+    /// One-sigma position uncertainty (m, RMS over axes) of the written estimate.
+    pub sd_pos: f64,
+    /// ‖y − ŷ‖ / ‖y‖ of this window's responses at the written estimate.
+    pub rel_residual: f64,
+    /// Outcome.
+    pub status: Status,
+}
+
+/// The result of one window.
+#[derive(Clone, Debug)]
+pub struct Step {
+    /// Time of the window (s, its centre).
+    pub time: f64,
+    /// One per channel, in the tracker's order.
+    pub channels: Vec<ChannelStep>,
+}
+
+/// The rigid movement of the whole array since the calibration ([`head_position`]).
+#[derive(Clone, Debug)]
+pub struct HeadPosition {
+    /// The fitted p ↦ R p + t from the initial to the current sensor positions.
+    pub transform: Similarity,
+    /// Displacement of the initial centroid, R c⁰ + t − c⁰ (m).
+    pub translation: Vec3,
+    /// Rotation vector of R: axis × angle (rad).
+    pub rotation: Vec3,
+    /// The rotation as MNE's head-position quaternion (q1, q2, q3; q0 = √(1 − |q|²) ≥ 0).
+    pub quaternion: Vec3,
+    /// RMS distance of the sensors from the rigid fit (m).
+    pub rms: f64,
+    /// Number of sensors fitted.
+    pub sensors: usize,
+}
+
+struct Group {
+    /// Channel indices.
+    members: Vec<usize>,
+    /// Sensor name.
+    sensor: String,
+    /// State [r, (v), g_1, …].
+    x: DVector<f64>,
+    /// Its covariance; `None` before the first measurement.
+    p: Option<DMatrix<f64>>,
+    /// Position at the start (the calibration).
+    initial: Vec3,
+    /// Whether the last window updated it.
+    ok: bool,
+}
+
+/// Tracks every sensor group of an array from window to window (see the module doc).
+pub struct Tracker<'m> {
+    model: &'m Model,
+    low: LowOrder,
+    params: TrackParams,
+    channels: Vec<StartChannel>,
+    groups: Vec<Group>,
+    /// Coil coefficients as the rows of an excitation table (coils × K, row-major).
+    table: Vec<f64>,
+    last_time: Option<f64>,
+}
+
+/// Fields B_e(r) and Jacobians J_e(r) of every coil at r.
+fn coil_fields(model: &Model, r: &Vec3) -> (Vec<Vec3>, Vec<Mat3>) {
+    let basis = model.basis();
+    let n = basis.len();
+    let (mut w, mut j) = (vec![Vec3::zeros(); n], vec![Mat3::zeros(); n]);
+    basis.fields_and_jacobians(&(r - model.origin), &mut w, &mut j);
+    let coef = &model.coefficients;
+    (0..coef.ncols())
+        .map(|e| {
+            let col = coef.column(e);
+            let mut b = Vec3::zeros();
+            let mut jac = Mat3::zeros();
+            for k in 0..n {
+                b += w[k] * col[k];
+                jac += j[k] * col[k];
+            }
+            (b, jac)
+        })
+        .unzip()
+}
+
+impl<'m> Tracker<'m> {
+    /// A tracker starting from `start` (grouped by sensor, in order of first appearance).
+    ///
+    /// # Errors
+    /// [`Error::InvalidOption`] for a non-finite or negative process noise; [`Error::Inconsistent`] for
+    /// a start that is not finite, duplicate channel names, or a model with lmax < 2 (position is not
+    /// identifiable from homogeneous fields).
+    pub fn new(model: &'m Model, start: &[StartChannel], params: TrackParams) -> Result<Self> {
+        for (what, v) in [
+            ("process noise", params.process_noise),
+            ("axis noise", params.axis_noise),
+        ] {
+            if !(v.is_finite() && v >= 0.0) {
+                return Err(Error::InvalidOption(format!(
+                    "{what} {v}; expected a finite value >= 0"
+                )));
+            }
+        }
+        if model.lmax() < 2 {
+            return Err(Error::Inconsistent(
+                "the coil models have lmax 1 (homogeneous fields only): tracking a position needs lmax >= 2"
+                    .into(),
+            ));
+        }
+        if start.is_empty() {
+            return Err(Error::NotEnoughData("no channels to track".into()));
+        }
+        let mut seen = std::collections::HashSet::new();
+        let mut groups: Vec<Group> = Vec::new();
+        let offset = if params.prior == Prior::Velocity {
+            6
+        } else {
+            3
+        };
+        for (i, c) in start.iter().enumerate() {
+            if !seen.insert(c.name.as_str()) {
+                return Err(Error::Inconsistent(format!(
+                    "channel `{}` appears twice in the start geometry",
+                    c.name
+                )));
+            }
+            if !c
+                .position
+                .iter()
+                .chain(c.gain_vector.iter())
+                .all(|v| v.is_finite())
+                || c.gain_vector.norm() == 0.0
+            {
+                return Err(Error::Inconsistent(format!(
+                    "channel `{}` has no finite start position and gain; track only calibrated channels",
+                    c.name
+                )));
+            }
+            match groups.iter_mut().find(|g| g.sensor == c.sensor) {
+                Some(g) => g.members.push(i),
+                None => groups.push(Group {
+                    members: vec![i],
+                    sensor: c.sensor.clone(),
+                    x: DVector::zeros(0),
+                    p: None,
+                    initial: c.position,
+                    ok: true,
+                }),
+            }
+        }
+        for g in &mut groups {
+            let mut x = DVector::zeros(offset + 3 * g.members.len());
+            let pos: Vec3 =
+                g.members.iter().map(|&i| start[i].position).sum::<Vec3>() / g.members.len() as f64;
+            g.initial = pos;
+            x.fixed_rows_mut::<3>(0).copy_from(&pos);
+            for (c, &i) in g.members.iter().enumerate() {
+                x.fixed_rows_mut::<3>(offset + 3 * c)
+                    .copy_from(&start[i].gain_vector);
+            }
+            g.x = x;
+        }
+        let (k, e) = model.coefficients.shape();
+        let table = (0..e)
+            .flat_map(|e| (0..k).map(move |k| (e, k)))
+            .map(|(e, k)| model.coefficients[(k, e)])
+            .collect();
+        Ok(Tracker {
+            model,
+            low: LowOrder::new(model.reference_radius),
+            params,
+            channels: start.to_vec(),
+            groups,
+            table,
+            last_time: None,
+        })
+    }
+
+    /// The channels, in the order of [`Amplitudes`] rows and [`Step::channels`].
+    pub fn channels(&self) -> &[StartChannel] {
+        &self.channels
+    }
+
+    /// The initial and current position of every sensor that the last window updated.
+    pub fn sensor_positions(&self) -> (Vec<Vec3>, Vec<Vec3>) {
+        self.groups
+            .iter()
+            .filter(|g| g.ok)
+            .map(|g| (g.initial, Vec3::new(g.x[0], g.x[1], g.x[2])))
+            .unzip()
+    }
+
+    /// Updates every group with the responses of the window centred at `time` (s; increasing).
+    ///
+    /// # Errors
+    /// [`Error::Inconsistent`] for amplitudes of the wrong shape or a time not after the last one.
+    pub fn update(&mut self, time: f64, amp: &Amplitudes) -> Result<Step> {
+        let shape = (self.channels.len(), self.model.coils.len());
+        if amp.values.shape() != shape || amp.sd.shape() != shape {
+            return Err(Error::Inconsistent(format!(
+                "amplitudes of shape {:?} (sd {:?}); expected {shape:?} (channels × coils)",
+                amp.values.shape(),
+                amp.sd.shape()
+            )));
+        }
+        let dt = match self.last_time {
+            Some(t) if time.partial_cmp(&t) != Some(std::cmp::Ordering::Greater) => {
+                return Err(Error::Inconsistent(format!(
+                    "window time {time} s is not after the previous one ({t} s)"
+                )))
+            }
+            Some(t) => time - t,
+            None => 0.0,
+        };
+        self.last_time = Some(time);
+        let ctx = Ctx {
+            model: self.model,
+            low: &self.low,
+            params: &self.params,
+            table: &self.table,
+        };
+        let results: Vec<Vec<(usize, ChannelStep)>> = self
+            .groups
+            .par_iter_mut()
+            .map(|g| ctx.update_group(g, dt, amp))
+            .collect();
+        let mut channels = vec![None; self.channels.len()];
+        for (i, s) in results.into_iter().flatten() {
+            channels[i] = Some(s);
+        }
+        Ok(Step {
+            time,
+            channels: channels
+                .into_iter()
+                .map(|c| c.expect("every channel belongs to a group"))
+                .collect(),
+        })
+    }
+}
+
+struct Ctx<'a> {
+    model: &'a Model,
+    low: &'a LowOrder,
+    params: &'a TrackParams,
+    table: &'a [f64],
+}
+
+/// A window's estimate of a group's [r, g_active…] and its covariance.
+struct Measurement {
+    z: DVector<f64>,
+    r: DMatrix<f64>,
+    converged: bool,
+}
+
+impl Ctx<'_> {
+    fn offset(&self) -> usize {
+        if self.params.prior == Prior::Velocity {
+            6
+        } else {
+            3
+        }
+    }
+
+    /// The motion prior's prediction over `dt`.
+    fn predict(&self, g: &mut Group, dt: f64) {
+        let Some(p) = g.p.as_mut() else { return };
+        let n = g.x.len();
+        let off = self.offset();
+        let q = self.params.process_noise;
+        let mut f = DMatrix::<f64>::identity(n, n);
+        let mut qm = DMatrix::<f64>::zeros(n, n);
+        match self.params.prior {
+            Prior::None => return,
+            Prior::Position => {
+                for a in 0..3 {
+                    qm[(a, a)] = q * q * dt;
+                }
+            }
+            Prior::Velocity => {
+                for a in 0..3 {
+                    f[(a, 3 + a)] = dt;
+                    qm[(a, a)] = q * q * dt.powi(3) / 3.0;
+                    qm[(a, 3 + a)] = q * q * dt * dt / 2.0;
+                    qm[(3 + a, a)] = q * q * dt * dt / 2.0;
+                    qm[(3 + a, 3 + a)] = q * q * dt;
+                }
+            }
+        }
+        for c in 0..g.members.len() {
+            let s = off + 3 * c;
+            let size = g.x.fixed_rows::<3>(s).norm();
+            for a in 0..3 {
+                qm[(s + a, s + a)] = (self.params.axis_noise * size).powi(2) * dt;
+            }
+        }
+        g.x = &f * &g.x;
+        *p = &f * &*p * f.transpose() + qm;
+    }
+
+    fn update_group(&self, g: &mut Group, dt: f64, amp: &Amplitudes) -> Vec<(usize, ChannelStep)> {
+        let off = self.offset();
+        self.predict(g, dt);
+        let nc = self.model.coils.len();
+        // Channels with a full set of usable responses.
+        let active: Vec<usize> = (0..g.members.len())
+            .filter(|&c| {
+                let i = g.members[c];
+                (0..nc).all(|e| {
+                    let (y, s) = (amp.values[(i, e)], amp.sd[(i, e)]);
+                    y.is_finite() && s.is_finite() && s > 0.0
+                })
+            })
+            .collect();
+        let r0 = Vec3::new(g.x[0], g.x[1], g.x[2]);
+        let gain = |x: &DVector<f64>, c: usize| -> Vec3 { x.fixed_rows::<3>(off + 3 * c).into() };
+        let y: Vec<Vec<f64>> = active
+            .iter()
+            .map(|&c| (0..nc).map(|e| amp.values[(g.members[c], e)]).collect())
+            .collect();
+        let sd: Vec<Vec<f64>> = active
+            .iter()
+            .map(|&c| (0..nc).map(|e| amp.sd[(g.members[c], e)]).collect())
+            .collect();
+        let start: Vec<Vec3> = active.iter().map(|&c| gain(&g.x, c)).collect();
+        let measured = if active.is_empty() {
+            Err(Status::BadInput)
+        } else {
+            match self.params.update {
+                Update::FirstOrder => self.first_order(&r0, &y, &sd).ok_or(Status::Unidentifiable),
+                Update::Lm => self.lm(&r0, &start, &y, &sd).ok_or(Status::NotConverged),
+            }
+        };
+        let failed = |g: &mut Group, status: Status| {
+            g.ok = false;
+            let nan = Vec3::repeat(f64::NAN);
+            g.members
+                .iter()
+                .map(|&i| {
+                    (
+                        i,
+                        ChannelStep {
+                            position: nan,
+                            gain_vector: nan,
+                            sd_pos: f64::NAN,
+                            rel_residual: f64::NAN,
+                            status,
+                        },
+                    )
+                })
+                .collect::<Vec<_>>()
+        };
+        let m = match measured {
+            Ok(m) if m.z.iter().all(|v| v.is_finite()) => m,
+            Ok(_) => return failed(g, Status::NotConverged),
+            Err(status) => return failed(g, status),
+        };
+        // Measurement matrix: z = [r, g_active…] picks from x = [r, (v), g_1…].
+        let n = g.x.len();
+        let mut h = DMatrix::<f64>::zeros(m.z.len(), n);
+        for a in 0..3 {
+            h[(a, a)] = 1.0;
+        }
+        for (k, &c) in active.iter().enumerate() {
+            for a in 0..3 {
+                h[(3 + 3 * k + a, off + 3 * c + a)] = 1.0;
+            }
+        }
+        let filtered = match (&g.p, self.params.prior) {
+            (Some(p), Prior::Position | Prior::Velocity) => {
+                let s = &h * p * h.transpose() + &m.r;
+                s.cholesky().map(|chol| {
+                    let k = p * h.transpose() * chol.inverse();
+                    let x = &g.x + &k * (&m.z - &h * &g.x);
+                    let pn = (DMatrix::identity(n, n) - &k * &h) * p;
+                    (x, (&pn + pn.transpose()) * 0.5)
+                })
+            }
+            _ => None,
+        };
+        let (x, p) = filtered.unwrap_or_else(|| {
+            // No prior (or a first window, or a singular innovation): the window's estimate.
+            let mut x = g.x.clone();
+            x += h.transpose() * (&m.z - &h * &g.x);
+            let mut p = h.transpose() * &m.r * &h;
+            if let Some(old) = &g.p {
+                // Channels left out of this window keep their predicted variance.
+                for c in (0..g.members.len()).filter(|c| !active.contains(c)) {
+                    let s = off + 3 * c;
+                    p.view_mut((s, s), (3, 3))
+                        .copy_from(&old.view((s, s), (3, 3)));
+                }
+            } else {
+                for c in (0..g.members.len()).filter(|c| !active.contains(c)) {
+                    let s = off + 3 * c;
+                    for a in 0..3 {
+                        p[(s + a, s + a)] = (gain(&g.x, c).norm() * 0.1).powi(2);
+                    }
+                }
+            }
+            if off == 6 {
+                let v = if g.p.is_some() {
+                    g.p.as_ref().map_or(0.0, |o| o[(3, 3)])
+                } else {
+                    INITIAL_VELOCITY_SD * INITIAL_VELOCITY_SD
+                };
+                for a in 0..3 {
+                    p[(3 + a, 3 + a)] = v;
+                }
+            }
+            (x, p)
+        });
+        g.x = x;
+        g.p = Some(p);
+        g.ok = true;
+
+        // The written estimate: residuals and statuses.
+        let pos = Vec3::new(g.x[0], g.x[1], g.x[2]);
+        let (fields, _) = coil_fields(self.model, &pos);
+        let p = g.p.as_ref().expect("just set");
+        let sd_pos = (p.view((0, 0), (3, 3)).trace() / 3.0).max(0.0).sqrt();
+        let outside =
+            (pos - self.model.origin).norm() > self.params.max_radius * self.model.reference_radius;
+        (0..g.members.len())
+            .map(|c| {
+                let i = g.members[c];
+                let gv = gain(&g.x, c);
+                let status_rel = active.iter().position(|&a| a == c).map(|k| {
+                    let (mut num, mut den) = (0.0, 0.0);
+                    for (e, b) in fields.iter().enumerate() {
+                        num += (y[k][e] - gv.dot(b)).powi(2);
+                        den += y[k][e] * y[k][e];
+                    }
+                    (num / den).sqrt()
+                });
+                let rel_residual = status_rel.unwrap_or(f64::NAN);
+                let status = if status_rel.is_none() {
+                    Status::BadInput
+                } else if !m.converged {
+                    Status::NotConverged
+                } else if outside {
+                    Status::OutsideModel
+                } else if rel_residual.is_nan() || rel_residual > self.params.max_rel_residual {
+                    Status::PoorFit
+                } else {
+                    Status::Ok
+                };
+                (
+                    i,
+                    ChannelStep {
+                        position: pos,
+                        gain_vector: gv,
+                        sd_pos,
+                        rel_residual,
+                        status,
+                    },
+                )
+            })
+            .collect()
+    }
+
+    /// Eqs. 5–6 about r0 and the propagated covariance (module doc).
+    fn first_order(&self, r0: &Vec3, y: &[Vec<f64>], sd: &[Vec<f64>]) -> Option<Measurement> {
+        let low = self.low;
+        let (fields, jacobians) = coil_fields(self.model, r0);
+        let coefs: Vec<[f64; 8]> = fields
+            .iter()
+            .zip(&jacobians)
+            .map(|(b, j)| low.coefficients_of(b, j))
+            .collect();
+        let betas: Vec<&[f64]> = coefs.iter().map(|c| c.as_slice()).collect();
+        let virt = Virtual::new(low, &betas);
+        if virt.weights.len() != 8 {
+            return None;
+        }
+        let ys: Vec<&[f64]> = y.iter().map(|v| v.as_slice()).collect();
+        let est = first_order::estimate_virtual(low, r0, &self.params.first_order, &virt, &ys)?;
+        let ne = betas.len();
+        // g_c = M y_c, M = H_v⁻¹ A_H.
+        let hv = Mat3::from_rows(&[
+            low.homogeneous(&virt.betas[0]).transpose(),
+            low.homogeneous(&virt.betas[1]).transpose(),
+            low.homogeneous(&virt.betas[2]).transpose(),
+        ]);
+        let hinv = hv.try_inverse()?;
+        let ah = DMatrix::from_fn(3, ne, |k, e| virt.weights[k][e]);
+        let m = DMatrix::from_fn(3, 3, |i, j| hinv[(i, j)]) * ah;
+        // Gradient rows a_ck = G_k g_c, weights d_ck, N = Σ d a aᵀ; per channel the 3 × E map J_c.
+        let nch = y.len();
+        let mut nmat = Mat3::zeros();
+        let mut rows: Vec<Vec<(Vec3, f64, usize)>> = vec![Vec::new(); nch];
+        for (c, gc) in est.gains.iter().enumerate() {
+            for k in 3..8 {
+                let a = low.gradient(&virt.betas[k]) * gc;
+                let n2 = a.norm_squared();
+                if n2 > 0.0 {
+                    nmat += a * a.transpose() / n2;
+                    rows[c].push((a, 1.0 / n2, k));
+                }
+            }
+        }
+        let ninv = nmat.try_inverse()?;
+        let np = 3 + 3 * nch;
+        let mut cov = DMatrix::<f64>::zeros(np, np);
+        for c in 0..nch {
+            // J_r,c (3 × E) = N⁻¹ Σ_k d_ck a_ck (A_k − H_kᵀ M).
+            let mut jr = DMatrix::<f64>::zeros(3, ne);
+            for &(a, d, k) in &rows[c] {
+                let hk = low.homogeneous(&virt.betas[k]);
+                let u = ninv * a * d;
+                for e in 0..ne {
+                    let mut coef = virt.weights[k][e];
+                    for i in 0..3 {
+                        coef -= hk[i] * m[(i, e)];
+                    }
+                    for i in 0..3 {
+                        jr[(i, e)] += u[i] * coef;
+                    }
+                }
+            }
+            let s2 =
+                DMatrix::from_diagonal(&DVector::from_iterator(ne, sd[c].iter().map(|s| s * s)));
+            let jrs = &jr * &s2;
+            let ms = &m * &s2;
+            let s = 3 + 3 * c;
+            let rr = &jrs * jr.transpose();
+            let rg = &jrs * m.transpose();
+            let gg = &ms * m.transpose();
+            let mut v = cov.view_mut((0, 0), (3, 3));
+            v += &rr;
+            cov.view_mut((0, s), (3, 3)).copy_from(&rg);
+            cov.view_mut((s, 0), (3, 3)).copy_from(&rg.transpose());
+            cov.view_mut((s, s), (3, 3)).copy_from(&gg);
+        }
+        let mut z = DVector::zeros(np);
+        z.fixed_rows_mut::<3>(0).copy_from(&est.position);
+        for (c, gc) in est.gains.iter().enumerate() {
+            z.fixed_rows_mut::<3>(3 + 3 * c).copy_from(gc);
+        }
+        Some(Measurement {
+            z,
+            r: cov,
+            converged: true,
+        })
+    }
+
+    /// A few LM iterations of Eq. 2 from (r0, g0) and the covariance with known noise.
+    fn lm(&self, r0: &Vec3, g0: &[Vec3], y: &[Vec<f64>], sd: &[Vec<f64>]) -> Option<Measurement> {
+        let observations: Vec<Observation> = y
+            .iter()
+            .enumerate()
+            .flat_map(|(c, yc)| {
+                yc.iter().enumerate().map(move |(e, &v)| Observation {
+                    channel: c,
+                    excitation: e,
+                    y: v,
+                    weight: 1.0 / sd[c][e],
+                })
+            })
+            .collect();
+        let problem = GroupProblem::new(
+            self.model.basis(),
+            self.model.origin,
+            self.model.reference_radius,
+            self.table,
+            &observations,
+            *r0,
+            g0,
+        );
+        let (problem, converged, _) = fit::minimize(problem, &self.params.lm);
+        let unc = problem.uncertainty(true, None, y.len())?;
+        let np = 3 + 3 * y.len();
+        let mut z = DVector::zeros(np);
+        z.fixed_rows_mut::<3>(0).copy_from(&problem.position());
+        for c in 0..y.len() {
+            z.fixed_rows_mut::<3>(3 + 3 * c).copy_from(&problem.gain(c));
+        }
+        Some(Measurement {
+            z,
+            r: unc.covariance,
+            converged,
+        })
+    }
+}
+
+/// The rigid movement from the `initial` sensor positions to the `current` ones (module doc).
+///
+/// # Errors
+/// As [`align::umeyama`]: fewer than 3 sensors, collinear sets, non-finite positions.
+pub fn head_position(initial: &[Vec3], current: &[Vec3]) -> Result<HeadPosition> {
+    let t = align::umeyama(initial, current, false)?;
+    let c0 = initial.iter().sum::<Vec3>() / initial.len() as f64;
+    let q = UnitQuaternion::from_matrix(&t.rotation);
+    let q = if q.w < 0.0 {
+        UnitQuaternion::new_unchecked(-q.into_inner())
+    } else {
+        q
+    };
+    Ok(HeadPosition {
+        translation: t.rotation * c0 + t.translation - c0,
+        rotation: q.scaled_axis(),
+        quaternion: q.imag(),
+        rms: t.rms,
+        sensors: initial.len(),
+        transform: t,
+    })
+}
