@@ -694,10 +694,12 @@ impl Ctx<'_> {
                     }
                 }
             }
-            let s2 =
-                DMatrix::from_diagonal(&DVector::from_iterator(ne, sd[c].iter().map(|s| s * s)));
-            let jrs = &jr * &s2;
-            let ms = &m * &s2;
+            // J diag(σ²): scale the columns.
+            let (mut jrs, mut ms) = (jr.clone(), m.clone());
+            for (e, s) in sd[c].iter().enumerate() {
+                jrs.column_mut(e).scale_mut(s * s);
+                ms.column_mut(e).scale_mut(s * s);
+            }
             let s = 3 + 3 * c;
             let rr = &jrs * jr.transpose();
             let rg = &jrs * m.transpose();

@@ -215,13 +215,32 @@ impl Virtual {
         let a = DMatrix::from_fn(n, betas.len(), |k, e| {
             betas[e].get(k).copied().unwrap_or(0.0) * weight[k]
         });
-        let svd = SVD::new(a, true, true);
-        let tol = svd.singular_values.max() * 1e-8;
+        // With as many excitations as coefficients or more and a well-conditioned A (the tracking
+        // case: 8 coefficients, all coils), the minimum-norm solution Aᵀ(AAᵀ)⁻¹t from the eigen-
+        // decomposition of the small Gram matrix AAᵀ; otherwise (or when cond A > 10⁶, nearer the
+        // cut) the SVD of A with singular values below 10⁻⁸ of the largest dropped. Both give the same
+        // solution where both apply.
+        let gram = (n <= betas.len())
+            .then(|| (&a * a.transpose()).symmetric_eigen())
+            .filter(|eig| {
+                let (lo, hi) = (eig.eigenvalues.min(), eig.eigenvalues.max());
+                hi > 0.0 && lo > 1e-12 * hi
+            })
+            .map(|eig| {
+                let inv = DVector::from_iterator(n, eig.eigenvalues.iter().map(|l| 1.0 / l));
+                &eig.eigenvectors * DMatrix::from_diagonal(&inv) * eig.eigenvectors.transpose()
+            });
+        let svd = gram.is_none().then(|| SVD::new(a.clone(), true, true));
         for k in 0..8 {
             let mut target = DVector::zeros(n);
             target[k] = weight[k];
-            let Ok(w) = svd.solve(&target, tol) else {
-                continue;
+            let w = match (&gram, &svd) {
+                (Some(inv), _) => a.transpose() * (inv * &target),
+                (None, Some(svd)) => match svd.solve(&target, svd.singular_values.max() * 1e-8) {
+                    Ok(w) => w,
+                    Err(_) => continue,
+                },
+                (None, None) => continue,
             };
             let mut beta = vec![0.0; n];
             for (e, b) in betas.iter().enumerate() {
