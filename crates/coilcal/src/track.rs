@@ -74,12 +74,15 @@
 //! next window and writes NaN for this one.
 
 use nalgebra::{DMatrix, DVector, UnitQuaternion};
+use ndarray::ArrayView2;
 use rayon::prelude::*;
 
 use crate::align::{self, Similarity};
 use crate::calibrate::first_order::{self, FirstOrderParams, LowOrder, Virtual};
 use crate::calibrate::fit::{self, GroupProblem, LmParams, Observation};
 use crate::calibrate::Status;
+use crate::io::raw::Drive;
+use crate::lockin::{self, LockinOptions};
 use crate::model::Model;
 use crate::{Error, Mat3, Result, Vec3};
 
@@ -782,4 +785,229 @@ pub fn head_position(initial: &[Vec3], current: &[Vec3]) -> Result<HeadPosition>
         sensors: initial.len(),
         transform: t,
     })
+}
+
+// ------------------------------------------------------------------------------------ recordings
+
+/// Sliding windows over a multiplexed recording.
+#[derive(Clone, Debug)]
+pub struct Windowing {
+    /// Window length (s).
+    pub window: f64,
+    /// Step between window starts (s).
+    pub step: f64,
+    /// The lock-in's nuisance terms (mains, slope).
+    pub lockin: LockinOptions,
+}
+
+/// Tracking over a recording's samples as they come ([`Session::advance`]): the lock-in window
+/// primitive ([`lockin::fit_window`]) on each window of `window` s every `step` s, inside the time when
+/// every drive is on, then [`Tracker::update`] at the window's centre.
+pub struct Session<'m> {
+    tracker: Tracker<'m>,
+    /// Recording row of each tracked channel.
+    rows: Vec<usize>,
+    /// The drives, in the tracker's coil order.
+    drives: Vec<Drive>,
+    fs: f64,
+    len: usize,
+    step: usize,
+    next: usize,
+    /// End of the time every drive is on (sample index, exclusive).
+    end: usize,
+    windowing: Windowing,
+}
+
+/// The model restricted to the coils named by `drives`, in the drives' order, and the drives: every
+/// drive must name a coil of the model, once.
+///
+/// # Errors
+/// [`Error::Inconsistent`] naming the drive that is not a coil, or a coil driven twice.
+pub fn driven_model(model: &Model, drives: &[Drive]) -> Result<Model> {
+    let mut cols = Vec::with_capacity(drives.len());
+    for d in drives {
+        let c = model.coils.iter().position(|c| *c == d.name).ok_or_else(|| {
+            Error::Inconsistent(format!(
+                "the recording's drive `{}` is not a coil of the model (coils: {}); track needs one drive \
+                 per coil, named after it, every coil at its own frequency",
+                d.name,
+                model.coils.join(", ")
+            ))
+        })?;
+        if cols.contains(&c) {
+            return Err(Error::Inconsistent(format!(
+                "coil `{}` is driven twice in the recording; track needs one drive per coil",
+                d.name
+            )));
+        }
+        cols.push(c);
+    }
+    let coefficients = model.coefficients.select_columns(&cols);
+    Model::new(
+        model.origin,
+        drives.iter().map(|d| d.name.clone()).collect(),
+        coefficients,
+        model.reference_radius,
+    )
+}
+
+impl<'m> Session<'m> {
+    /// A session for a recording with channel names `channels`, `drives` and sampling frequency `fs`
+    /// (Hz); `model` must be [`driven_model`]'s (its coils the drives, in order) and `start` the
+    /// calibrated channels to track, each a channel of the recording.
+    ///
+    /// # Errors
+    /// [`Error::Inconsistent`] when a tracked channel is not in the recording, the model's coils are
+    /// not the drives, or the drives are never all on together (a sequential recording);
+    /// [`Error::InvalidOption`] for a window or step that is not > 0 or a window holding less than one
+    /// cycle of the slowest drive or fewer samples than the lock-in fits; as [`Tracker::new`].
+    pub fn new(
+        model: &'m Model,
+        start: &[StartChannel],
+        channels: &[String],
+        drives: &[Drive],
+        fs: f64,
+        windowing: Windowing,
+        params: TrackParams,
+    ) -> Result<Self> {
+        if model.coils.len() != drives.len()
+            || model.coils.iter().zip(drives).any(|(c, d)| *c != d.name)
+        {
+            return Err(Error::Inconsistent(
+                "the model's coils are not the recording's drives (use track::driven_model)".into(),
+            ));
+        }
+        let rows = start
+            .iter()
+            .map(|s| {
+                channels.iter().position(|c| *c == s.name).ok_or_else(|| {
+                    Error::Inconsistent(format!("channel `{}` is not in the recording", s.name))
+                })
+            })
+            .collect::<Result<Vec<_>>>()?;
+        let (w, st) = (windowing.window, windowing.step);
+        if !(w.is_finite() && w > 0.0 && st.is_finite() && st > 0.0) {
+            return Err(Error::InvalidOption(format!(
+                "window {w} s and step {st} s; both must be > 0"
+            )));
+        }
+        if let Some(slow) = drives.iter().map(|d| d.frequency).reduce(f64::min) {
+            if slow * w < 1.0 {
+                return Err(Error::InvalidOption(format!(
+                    "a window of {} s holds less than one cycle of the slowest drive ({} Hz), so its \
+                     amplitude cannot be told from the offset and drift; use a window of at least {} s",
+                    crate::io::fmt_num(w),
+                    crate::io::fmt_num(slow),
+                    crate::io::fmt_num(1.0 / slow)
+                )));
+            }
+        }
+        // Samples where every drive is on.
+        let on = |d: &Drive| {
+            let a = (d.start * fs - 1e-6).ceil().max(0.0) as usize;
+            let b = (d.stop * fs - 1e-6).ceil().max(0.0) as usize;
+            (a, b)
+        };
+        let begin = drives.iter().map(|d| on(d).0).max().unwrap_or(0);
+        let end = drives.iter().map(|d| on(d).1).min().unwrap_or(0);
+        let len = (w * fs).round() as usize;
+        if end <= begin || end - begin < len {
+            let sequential = drives.windows(2).all(|p| p[1].start >= p[0].stop - 1e-9);
+            return Err(Error::Inconsistent(format!(
+                "the recording's drives are {} on all together for a window of {} s, so the coils cannot \
+                 be told apart in one window; track needs multiplexed drives: every coil driven at once at \
+                 its own frequency{}",
+                if end <= begin { "never" } else { "not" },
+                crate::io::fmt_num(w),
+                if sequential {
+                    " (this recording drives them one after another: use `coilcal lockin` and `calibrate`)"
+                } else {
+                    ""
+                }
+            )));
+        }
+        let tracker = Tracker::new(model, start, params)?;
+        Ok(Session {
+            tracker,
+            rows,
+            drives: drives.to_vec(),
+            fs,
+            len,
+            step: ((st * fs).round() as usize).max(1),
+            next: begin,
+            end,
+            windowing,
+        })
+    }
+
+    /// The tracker.
+    pub fn tracker(&self) -> &Tracker<'m> {
+        &self.tracker
+    }
+
+    /// Samples in one window.
+    pub fn window_samples(&self) -> usize {
+        self.len
+    }
+
+    /// Whether every window has been processed (the drives' common time is over).
+    pub fn finished(&self) -> bool {
+        self.next + self.len > self.end
+    }
+
+    /// Index of the first sample the next window needs.
+    pub fn next_sample(&self) -> usize {
+        self.next
+    }
+
+    /// Processes every window that lies within `data` (channels × samples, all channels of the
+    /// recording; its column 0 is sample `offset` of the recording) and returns the steps, in order;
+    /// `on_step` sees each step as it is made (with the tracker after it).
+    ///
+    /// # Errors
+    /// As [`lockin::fit_window`] (a non-finite sample names its row and sample) and [`Tracker::update`].
+    pub fn advance(
+        &mut self,
+        data: ArrayView2<f64>,
+        offset: usize,
+        mut on_step: impl FnMut(&Step, &Tracker<'m>),
+    ) -> Result<usize> {
+        let mut done = 0;
+        let avail = offset + data.ncols();
+        while !self.finished() && self.next >= offset && self.next + self.len <= avail {
+            let a = self.next - offset;
+            let view = data.slice(ndarray::s![.., a..a + self.len]);
+            let fit = lockin::fit_window(
+                view,
+                self.next,
+                self.fs,
+                &self.drives,
+                &self.windowing.lockin,
+            )
+            .map_err(|e| match e {
+                Error::Inconsistent(m) => Error::Inconsistent(format!(
+                    "window at {} s: {m}",
+                    crate::io::fmt_num(self.next as f64 / self.fs)
+                )),
+                e => e,
+            })?;
+            let nc = self.drives.len();
+            let n = self.rows.len();
+            let mut values = DMatrix::from_element(n, nc, f64::NAN);
+            let mut sd = DMatrix::from_element(n, nc, f64::NAN);
+            for (i, &row) in self.rows.iter().enumerate() {
+                for e in 0..nc {
+                    let d = &fit.amplitudes[row][e];
+                    values[(i, e)] = d.in_phase;
+                    sd[(i, e)] = d.sd_in_phase;
+                }
+            }
+            let time = (self.next as f64 + self.len as f64 / 2.0) / self.fs;
+            let step = self.tracker.update(time, &Amplitudes { values, sd })?;
+            on_step(&step, &self.tracker);
+            done += 1;
+            self.next += self.step;
+        }
+        Ok(done)
+    }
 }

@@ -195,6 +195,71 @@ pub fn parse_recording(
     })
 }
 
+/// A recording being written ([`parse_recording_growing`]).
+#[derive(Debug, Clone, PartialEq)]
+pub struct GrowingRecording {
+    /// The complete samples so far (`data` may have no columns), with the sidecar's fields.
+    pub recording: Recording,
+    /// The number of samples the header declares: the recording's final length.
+    pub declared_samples: usize,
+}
+
+/// Parses a recording that may still be being written (`coilcal track --follow`; FORMATS.md, "A
+/// recording being written"): the header declares the final shape (channels, samples), the payload
+/// holds the samples written so far, in Fortran order (each sample's channels together), and a
+/// partially written last sample is ignored. The drives are checked against the declared duration.
+/// A complete file parses as with [`parse_recording`]. Never panics.
+pub fn parse_recording_growing(
+    npy_bytes: &[u8],
+    json_text: &str,
+    npy_path: &Path,
+) -> Result<GrowingRecording, FileError> {
+    let npy = parse_npy_as(npy_bytes, npy_path, true)?;
+    let json_path = sidecar_json(npy_path);
+    let side = parse_sidecar(json_text, &json_path)?;
+    let declared = npy.declared_cols;
+    if side.channels.len() != npy.rows {
+        return Err(FileError::new(
+            &json_path,
+            format!(
+                "lists {} channel name(s), but `{}` has {} row(s)",
+                side.channels.len(),
+                npy_path.display(),
+                npy.rows
+            ),
+        )
+        .at_json("channels")
+        .with_hint("give one name per row of the array, in row order"));
+    }
+    let fs = side.sampling_frequency;
+    check_drives(&side.excitations, fs, declared, &json_path)?;
+    let data = npy.decode();
+    if let Some((r, c)) = first_non_finite(&data) {
+        return Err(FileError::new(
+            npy_path,
+            format!(
+                "channel `{}` (row {r}) has the non-finite value {} at sample {c} (t = {} s)",
+                side.channels[r],
+                data[(r, c)],
+                c as f64 / fs
+            ),
+        )
+        .at_byte(npy.data_start as u64 + (c * npy.rows + r) as u64 * npy.itemsize)
+        .with_hint(
+            "remove or interpolate the bad samples (dropouts, saturation) before tracking",
+        ));
+    }
+    Ok(GrowingRecording {
+        recording: Recording {
+            sampling_frequency: fs,
+            channels: side.channels,
+            excitations: side.excitations,
+            data,
+        },
+        declared_samples: declared,
+    })
+}
+
 fn first_non_finite(data: &Array2<f64>) -> Option<(usize, usize)> {
     data.rows()
         .into_iter()
@@ -362,6 +427,8 @@ struct Npy<'a> {
     itemsize: u64,
     data_start: usize,
     payload: &'a [u8],
+    /// The samples the header declares (`cols` unless the file is still being written).
+    declared_cols: usize,
 }
 
 impl Npy<'_> {
@@ -415,6 +482,13 @@ fn shape_text(shape: &[u64]) -> String {
 }
 
 fn parse_npy<'a>(b: &'a [u8], path: &Path) -> Result<Npy<'a>, FileError> {
+    parse_npy_as(b, path, false)
+}
+
+/// As [`parse_npy`]; with `growing`, a file whose payload is shorter than the header's shape is a
+/// recording being written: it must be in Fortran order (sample after sample), and only its complete
+/// samples are kept (`cols` is their number, possibly 0).
+fn parse_npy_as<'a>(b: &'a [u8], path: &Path, growing: bool) -> Result<Npy<'a>, FileError> {
     let err = |m: String| FileError::new(path, m);
     if b.len() < MAGIC.len() || &b[..MAGIC.len()] != MAGIC {
         let mut e = if b.is_empty() {
@@ -571,6 +645,33 @@ fn parse_npy<'a>(b: &'a [u8], path: &Path) -> Result<Npy<'a>, FileError> {
             .with_hint("the file is corrupt; save it again with `numpy.save`"))
         }
     };
+    if growing && available < nbytes {
+        if !fortran && r64 > 1 {
+            return Err(err(format!(
+                "the recording is being written in C order (shape {}): its channels are stored one \
+                 after another, so a partly written file holds no complete sample",
+                shape_text(&shape)
+            ))
+            .at_byte(hstart as u64)
+            .with_hint(
+                "write a growing recording in Fortran order (`fortran_order: True`), sample after \
+                 sample, with the header's shape the final (channels, samples) (FORMATS.md)",
+            ));
+        }
+        let per_sample = r64 * itemsize;
+        let cols = available / per_sample;
+        let end = hend + (cols * per_sample) as usize;
+        return Ok(Npy {
+            rows: r64 as usize,
+            cols: cols as usize,
+            fortran: true,
+            big_endian,
+            itemsize,
+            data_start: hend,
+            payload: &b[hend..end],
+            declared_cols: c64 as usize,
+        });
+    }
     if available < nbytes {
         return Err(err(format!(
             "the file is truncated: the header says shape {} of {} bytes per sample, {nbytes} bytes of \
@@ -598,6 +699,7 @@ fn parse_npy<'a>(b: &'a [u8], path: &Path) -> Result<Npy<'a>, FileError> {
         itemsize,
         data_start: hend,
         payload: &b[hend..],
+        declared_cols: c64 as usize,
     })
 }
 
