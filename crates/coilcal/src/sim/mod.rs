@@ -3,3 +3,4 @@
 pub mod biot_savart;
 pub mod lab;
 pub mod paper;
+pub mod recording;

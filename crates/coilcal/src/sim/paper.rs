@@ -153,6 +153,9 @@ pub struct PaperConfig {
     pub drive: DriveConfig,
     /// The dipole phantom.
     pub phantom: PhantomConfig,
+    /// Raw recordings: sampling, interference and noise beyond the white level, multiplexed drives
+    /// and motion (`sim::recording`).
+    pub recording: super::recording::RecordingConfig,
 }
 
 /// The cylindrical shield (axis z, centred at the origin).
@@ -330,6 +333,7 @@ impl Default for PaperConfig {
             fluxgate: FluxgateConfig::default(),
             drive: DriveConfig::default(),
             phantom: PhantomConfig::default(),
+            recording: Default::default(),
         }
     }
 }
@@ -739,7 +743,7 @@ impl PaperConfig {
                 ),
             );
         }
-        Ok(())
+        self.recording.check(&self.drive)
     }
 }
 
@@ -1059,9 +1063,9 @@ pub struct PaperLab {
 }
 
 /// A current pattern: name, per-coil currents in the lab's coil order, and whether it is a single coil.
-struct Pattern {
-    name: String,
-    currents: Vec<f64>,
+pub(crate) struct Pattern {
+    pub(crate) name: String,
+    pub(crate) currents: Vec<f64>,
 }
 
 impl PaperLab {
@@ -1248,7 +1252,7 @@ impl PaperLab {
         })
     }
 
-    fn single_patterns(&self) -> Vec<Pattern> {
+    pub(crate) fn single_patterns(&self) -> Vec<Pattern> {
         let n = self.coils.names.len();
         (0..n)
             .map(|c| Pattern {
@@ -1258,7 +1262,7 @@ impl PaperLab {
             .collect()
     }
 
-    fn excitation_patterns(&self, exc: &Excitations) -> Result<Vec<Pattern>, Error> {
+    pub(crate) fn excitation_patterns(&self, exc: &Excitations) -> Result<Vec<Pattern>, Error> {
         let mut index = Vec::new();
         for coil in &exc.coils {
             match self.coils.names.iter().position(|n| n == coil) {
@@ -1290,7 +1294,7 @@ impl PaperLab {
 
     /// The drive of a pattern at `peak`: the scale s (pattern · s is driven), and the realised
     /// currents divided by s (what the reported response corresponds to).
-    fn drive(&self, p: &Pattern, peak: f64) -> Result<(f64, Vec<f64>), Error> {
+    pub(crate) fn drive(&self, p: &Pattern, peak: f64) -> Result<(f64, Vec<f64>), Error> {
         let max = (0..self.drive_fields[0].len())
             .map(|k| {
                 p.currents
