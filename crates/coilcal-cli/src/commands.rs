@@ -72,7 +72,7 @@ pub(crate) fn check_output(output: &Path, inputs: &[&Path]) -> Result<()> {
 
 /// Refuses outputs that are inputs, and two outputs that are one file. Files are compared by identity
 /// (device and inode), so a symbolic or hard link, `./x` and `x` are all seen to be the same file.
-fn check_outputs(outputs: &[&Path], inputs: &[&Path]) -> Result<()> {
+pub(crate) fn check_outputs(outputs: &[&Path], inputs: &[&Path]) -> Result<()> {
     for (k, output) in outputs.iter().enumerate() {
         if let Some(input) = inputs.iter().find(|i| io::same_file(output, i)) {
             let also = if output == input {

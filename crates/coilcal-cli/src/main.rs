@@ -9,6 +9,7 @@ mod design;
 mod figures;
 mod html;
 mod report;
+mod track;
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -262,6 +263,56 @@ enum Command {
         #[arg(short, long)]
         output: PathBuf,
     },
+    /// Track a moving array from a multiplexed recording (every coil driven at once at its own
+    /// frequency): sliding-window lock-in, then an update of every sensor's position and gains per
+    /// window from the previous estimate; optionally a rigid head-movement trace.
+    Track {
+        /// The recording: NAME.npy (channels x samples), with NAME.json beside it.
+        recording: PathBuf,
+        /// The coil models (model.json); the recording's drives are named after its coils.
+        #[arg(long)]
+        model: PathBuf,
+        /// The array's calibration (calibration.tsv): the start of the tracking.
+        #[arg(long)]
+        calibration: PathBuf,
+        /// Window length (s): at least one cycle of the slowest drive and 1/(frequency spacing).
+        #[arg(long, default_value_t = 1.0, value_parser = positive)]
+        window: f64,
+        /// Step between windows (s).
+        #[arg(long, default_value_t = 0.1, value_parser = positive)]
+        step: f64,
+        /// The update step.
+        #[arg(long, value_enum, default_value_t = UpdateArg::FirstOrder)]
+        update: UpdateArg,
+        /// Motion prior (Kalman filter per sensor).
+        #[arg(long, value_enum, default_value_t = PriorArg::None)]
+        prior: PriorArg,
+        /// Process noise of the prior: m/sqrt(s) (position: random walk) or m/s^1.5 (velocity:
+        /// white acceleration).
+        #[arg(long, default_value_t = 1e-3, value_parser = non_negative)]
+        process_noise: f64,
+        /// Random walk of every sensor axis and gain (rad/sqrt(s), relative to the gain).
+        #[arg(long, default_value_t = 1e-2, value_parser = non_negative)]
+        axis_noise: f64,
+        /// Also write the rigid head-movement trace of the whole array (head.tsv).
+        #[arg(long)]
+        rigid: Option<PathBuf>,
+        /// Mains frequency to fit and remove (Hz), or `none`.
+        #[arg(long, default_value = "50")]
+        line_frequency: String,
+        /// Mains harmonics to fit (0 to 1000).
+        #[arg(long, default_value_t = 3, value_parser = clap::builder::RangedU64ValueParser::<usize>::new().range(0..=coilcal::lockin::MAX_HARMONICS as u64))]
+        harmonics: usize,
+        /// Read the recording while it is being written (FORMATS.md), printing each update.
+        #[arg(long)]
+        follow: bool,
+        /// With --follow: stop after this many seconds without new samples.
+        #[arg(long, default_value_t = 10.0, value_parser = positive)]
+        idle: f64,
+        /// Output (track.tsv).
+        #[arg(short, long)]
+        output: PathBuf,
+    },
     /// Run the paper's whole experiment on the simulated lab: models, excitations, fluxgate validation,
     /// OPM calibration, phantom localization; figures and report.html.
     Demo {
@@ -317,6 +368,24 @@ enum CriterionArg {
     A,
     /// Maximise det M.
     D,
+}
+
+#[derive(Clone, Copy, Debug, ValueEnum)]
+enum UpdateArg {
+    /// Eqs. 5-6 with the models re-expanded about the previous position.
+    FirstOrder,
+    /// A few Levenberg-Marquardt iterations of Eq. 2 with the full models.
+    Lm,
+}
+
+#[derive(Clone, Copy, Debug, ValueEnum)]
+enum PriorArg {
+    /// Each window on its own.
+    None,
+    /// Constant position (random walk).
+    Position,
+    /// Constant velocity (white acceleration).
+    Velocity,
 }
 
 #[derive(Clone, Copy, Debug, ValueEnum)]
@@ -626,6 +695,46 @@ fn main() -> ExitCode {
             allow_line_collision,
             no_slope,
             min_correlation,
+            output: &output,
+        }),
+        Command::Track {
+            recording,
+            model,
+            calibration,
+            window,
+            step,
+            update,
+            prior,
+            process_noise,
+            axis_noise,
+            rigid,
+            line_frequency,
+            harmonics,
+            follow,
+            idle,
+            output,
+        } => track::track(track::TrackArgs {
+            recording: &recording,
+            model: &model,
+            calibration: &calibration,
+            window,
+            step,
+            update: match update {
+                UpdateArg::FirstOrder => coilcal::track::Update::FirstOrder,
+                UpdateArg::Lm => coilcal::track::Update::Lm,
+            },
+            prior: match prior {
+                PriorArg::None => coilcal::track::Prior::None,
+                PriorArg::Position => coilcal::track::Prior::Position,
+                PriorArg::Velocity => coilcal::track::Prior::Velocity,
+            },
+            process_noise,
+            axis_noise,
+            rigid: rigid.as_deref(),
+            line_frequency: &line_frequency,
+            harmonics,
+            follow,
+            idle,
             output: &output,
         }),
         Command::Demo {

@@ -1002,7 +1002,7 @@ impl<'m> Session<'m> {
                     sd[(i, e)] = d.sd_in_phase;
                 }
             }
-            let time = (self.next as f64 + self.len as f64 / 2.0) / self.fs;
+            let time = (self.next as f64 + (self.len as f64 - 1.0) / 2.0) / self.fs;
             let step = self.tracker.update(time, &Amplitudes { values, sd })?;
             on_step(&step, &self.tracker);
             done += 1;

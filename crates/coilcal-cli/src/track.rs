@@ -1,0 +1,387 @@
+//! `coilcal track`: sliding-window tracking of a moving array from a multiplexed recording
+//! (`coilcal::track`), offline or while the recording is being written (`--follow`).
+
+use std::path::Path;
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, Result};
+
+use coilcal::io::{self, fmt_num};
+use coilcal::track::{
+    self, Prior, Session, StartChannel, Step, TrackParams, Tracker, Update, Windowing,
+};
+
+use crate::commands::{check_folder, commit, load_model, UsageError};
+
+/// Columns of track.tsv (FORMATS.md).
+pub const TRACK_HEADER: [&str; 13] = [
+    "time",
+    "channel",
+    "sensor",
+    "x",
+    "y",
+    "z",
+    "nx",
+    "ny",
+    "nz",
+    "gain",
+    "sd_pos",
+    "rel_residual",
+    "status",
+];
+
+/// Columns of the head-movement trace (`--rigid`, FORMATS.md).
+pub const HEAD_HEADER: [&str; 14] = [
+    "time",
+    "dx_mm",
+    "dy_mm",
+    "dz_mm",
+    "rx_deg",
+    "ry_deg",
+    "rz_deg",
+    "translation_mm",
+    "rotation_deg",
+    "q1",
+    "q2",
+    "q3",
+    "rms_mm",
+    "sensors",
+];
+
+/// How long `--follow` waits between reads of the growing file.
+const POLL: Duration = Duration::from_millis(100);
+
+pub struct TrackArgs<'a> {
+    pub recording: &'a Path,
+    pub model: &'a Path,
+    pub calibration: &'a Path,
+    pub window: f64,
+    pub step: f64,
+    pub update: Update,
+    pub prior: Prior,
+    pub process_noise: f64,
+    pub axis_noise: f64,
+    pub rigid: Option<&'a Path>,
+    pub line_frequency: &'a str,
+    pub harmonics: usize,
+    pub follow: bool,
+    pub idle: f64,
+    pub output: &'a Path,
+}
+
+/// Rows of track.tsv for one step.
+pub fn track_rows(step: &Step, tracker: &Tracker) -> Vec<Vec<String>> {
+    step.channels
+        .iter()
+        .zip(tracker.channels())
+        .map(|(c, s)| {
+            let g = c.gain_vector.norm();
+            let n = c.gain_vector / g;
+            let mut row = vec![fmt_num(step.time), s.name.clone(), s.sensor.clone()];
+            row.extend(c.position.iter().map(|v| fmt_num(*v)));
+            row.extend(n.iter().map(|v| fmt_num(*v)));
+            row.extend([g, c.sd_pos, c.rel_residual].map(fmt_num));
+            row.push(c.status.as_str().to_string());
+            row
+        })
+        .collect()
+}
+
+/// The head-movement row of one step, or `None` when fewer than three non-collinear sensors were
+/// updated.
+pub fn head_row(time: f64, tracker: &Tracker) -> Option<(Vec<String>, track::HeadPosition)> {
+    let (initial, current) = tracker.sensor_positions();
+    let h = track::head_position(&initial, &current).ok()?;
+    let mut row = vec![fmt_num(time)];
+    row.extend(h.translation.iter().map(|v| fmt_num(v * 1e3)));
+    row.extend(h.rotation.iter().map(|v| fmt_num(v.to_degrees())));
+    row.push(fmt_num(h.translation.norm() * 1e3));
+    row.push(fmt_num(h.rotation.norm().to_degrees()));
+    row.extend(h.quaternion.iter().map(|v| fmt_num(*v)));
+    row.push(fmt_num(h.rms * 1e3));
+    row.push(h.sensors.to_string());
+    Some((row, h))
+}
+
+/// The calibrated channels of the recording, in recording order; a recording channel missing from
+/// the calibration is an error, one whose calibration failed is left out with a warning.
+fn start_channels(
+    calibration_path: &Path,
+    rows: &[io::CalibrationRow],
+    channels: &[String],
+) -> Result<Vec<StartChannel>> {
+    let mut out = Vec::new();
+    for name in channels {
+        let row = rows.iter().find(|r| r.channel == *name).ok_or_else(|| {
+            UsageError(format!(
+                "channel `{name}` of the recording is not in {}; calibrate every channel of the array \
+                 first (coilcal calibrate), or remove the channel from the recording",
+                calibration_path.display()
+            ))
+        })?;
+        if row.status != "ok" {
+            eprintln!(
+                "warning: channel {name} is `{}` in {}: not tracked",
+                row.status,
+                calibration_path.display()
+            );
+            continue;
+        }
+        out.push(StartChannel {
+            name: name.clone(),
+            sensor: row.sensor.clone(),
+            position: row.position,
+            gain_vector: row.axis * row.gain,
+        });
+    }
+    if out.is_empty() {
+        return Err(UsageError(format!(
+            "no channel of the recording is `ok` in {}: nothing to track",
+            calibration_path.display()
+        ))
+        .into());
+    }
+    Ok(out)
+}
+
+/// What the tracking produced.
+struct Trace {
+    rows: Vec<Vec<String>>,
+    head: Vec<Vec<String>>,
+    windows: usize,
+    ok: usize,
+    total: usize,
+    peak: Option<(f64, f64)>,
+}
+
+impl Trace {
+    fn add(&mut self, step: &Step, tracker: &Tracker, rigid: bool, print: bool) {
+        self.rows.extend(track_rows(step, tracker));
+        self.windows += 1;
+        let ok = step
+            .channels
+            .iter()
+            .filter(|c| c.status == coilcal::calibrate::Status::Ok)
+            .count();
+        self.ok += ok;
+        self.total += step.channels.len();
+        let head = rigid.then(|| head_row(step.time, tracker)).flatten();
+        let mut line = format!("t = {:8.3} s  ok {ok}/{}", step.time, step.channels.len());
+        match head {
+            Some((row, h)) => {
+                let (t, r) = (h.translation.norm() * 1e3, h.rotation.norm().to_degrees());
+                let p = self.peak.get_or_insert((0.0, 0.0));
+                p.0 = p.0.max(t);
+                p.1 = p.1.max(r);
+                line.push_str(&format!(
+                    "  head {t:.3} mm {r:.3} deg (rms {:.3} mm)",
+                    h.rms * 1e3
+                ));
+                self.head.push(row);
+            }
+            None if rigid => {
+                line.push_str("  head n/a (fewer than 3 sensors)");
+                let mut row = vec![fmt_num(step.time)];
+                row.extend((0..12).map(|_| "n/a".to_string()));
+                row.push("0".into());
+                self.head.push(row);
+            }
+            None => {}
+        }
+        if print {
+            crate::out!("{line}");
+        }
+    }
+}
+
+pub fn track(args: TrackArgs) -> Result<()> {
+    let sidecar = io::raw::sidecar_json(args.recording);
+    let inputs = [
+        args.recording,
+        sidecar.as_path(),
+        args.model,
+        args.calibration,
+    ];
+    let outputs: Vec<&Path> = std::iter::once(args.output).chain(args.rigid).collect();
+    crate::commands::check_outputs(&outputs, &inputs)?;
+    for o in &outputs {
+        check_folder(o)?;
+    }
+    let line_frequency = match args.line_frequency {
+        "none" => None,
+        text => Some(text.parse::<f64>().ok().filter(|f| f.is_finite() && *f > 0.0).ok_or_else(|| {
+            UsageError(format!("--line-frequency must be a frequency in Hz (50, 60) or `none`, got `{text}`"))
+        })?),
+    };
+    let model = load_model(args.model)?;
+    let calibration = io::read_calibration(args.calibration)?;
+    let params = TrackParams {
+        update: args.update,
+        prior: args.prior,
+        process_noise: args.process_noise,
+        axis_noise: args.axis_noise,
+        ..Default::default()
+    };
+    let windowing = Windowing {
+        window: args.window,
+        step: args.step,
+        lockin: coilcal::lockin::LockinOptions {
+            line_frequency,
+            harmonics: args.harmonics,
+            ..Default::default()
+        },
+    };
+    let mut trace = Trace {
+        rows: Vec::new(),
+        head: Vec::new(),
+        windows: 0,
+        ok: 0,
+        total: 0,
+        peak: None,
+    };
+    let rigid = args.rigid.is_some();
+    let context = || format!("tracking {}", args.recording.display());
+    let duration = if !args.follow {
+        let rec = io::read_recording(args.recording)?;
+        let driven = track::driven_model(&model, &rec.excitations).with_context(context)?;
+        let start = start_channels(args.calibration, &calibration, &rec.channels)?;
+        let mut session = Session::new(
+            &driven,
+            &start,
+            &rec.channels,
+            &rec.excitations,
+            rec.sampling_frequency,
+            windowing,
+            params,
+        )
+        .with_context(context)?;
+        session
+            .advance(rec.data.view(), 0, |s, t| trace.add(s, t, rigid, false))
+            .with_context(context)?;
+        rec.duration()
+    } else {
+        follow(&args, &model, &calibration, windowing, params, &mut trace)?
+    };
+    if trace.windows == 0 {
+        return Err(UsageError(format!(
+            "{} holds no complete window of {} s: nothing tracked",
+            args.recording.display(),
+            fmt_num(args.window)
+        ))
+        .into());
+    }
+    let mut tx = io::Outputs::new();
+    tx.stage_table(args.output, &TRACK_HEADER.map(String::from), &trace.rows)?;
+    if let Some(path) = args.rigid {
+        tx.stage_table(path, &HEAD_HEADER.map(String::from), &trace.head)?;
+    }
+    commit(tx, &inputs)?;
+    crate::out!(
+        "{} windows of {} s every {} s over {:.1} s; {:.1} % of channel updates ok",
+        trace.windows,
+        fmt_num(args.window),
+        fmt_num(args.step),
+        duration,
+        100.0 * trace.ok as f64 / trace.total.max(1) as f64
+    );
+    if let Some((t, r)) = trace.peak {
+        crate::out!("head movement: up to {t:.2} mm and {r:.2} deg from the calibration");
+    }
+    crate::out!(
+        "wrote {}{}",
+        args.output.display(),
+        args.rigid
+            .map(|p| format!(" and {}", p.display()))
+            .unwrap_or_default()
+    );
+    Ok(())
+}
+
+/// `--follow`: reads the recording as it grows (FORMATS.md, "A recording being written"), tracking
+/// and printing each window as its samples arrive, until the declared samples are in or nothing new
+/// arrived for `--idle` s. Returns the duration read.
+fn follow(
+    args: &TrackArgs,
+    model: &coilcal::model::Model,
+    calibration: &[io::CalibrationRow],
+    windowing: Windowing,
+    params: TrackParams,
+    trace: &mut Trace,
+) -> Result<f64> {
+    let sidecar = io::raw::sidecar_json(args.recording);
+    let rigid = args.rigid.is_some();
+    let read = || -> Result<io::raw::GrowingRecording> {
+        let bytes = std::fs::read(args.recording)
+            .map_err(|e| io::FileError::from_io(args.recording, "read", &e))?;
+        let json = std::fs::read_to_string(&sidecar)
+            .map_err(|e| io::FileError::from_io(&sidecar, "read", &e))?;
+        Ok(io::raw::parse_recording_growing(
+            &bytes,
+            &json,
+            args.recording,
+        )?)
+    };
+    let timed_out = |since: Instant| since.elapsed().as_secs_f64() > args.idle;
+    // 1. Wait for a readable header and sidecar: a file not yet there or half written is retried,
+    // and reported if it stays so for --idle s.
+    let since = Instant::now();
+    let first = loop {
+        match read() {
+            Ok(g) => break g,
+            Err(e) if timed_out(since) => {
+                return Err(e.context(format!(
+                    "--follow: {} did not become readable within --idle {} s",
+                    args.recording.display(),
+                    fmt_num(args.idle)
+                )))
+            }
+            Err(_) => std::thread::sleep(POLL),
+        }
+    };
+    let rec = &first.recording;
+    let fs = rec.sampling_frequency;
+    let driven = track::driven_model(model, &rec.excitations)?;
+    let start = start_channels(args.calibration, calibration, &rec.channels)?;
+    let mut session = Session::new(
+        &driven,
+        &start,
+        &rec.channels,
+        &rec.excitations,
+        fs,
+        windowing,
+        params,
+    )?;
+    // 2. Track every window as its samples arrive.
+    let mut seen = 0usize;
+    let mut last_growth = Instant::now();
+    let mut g = first;
+    loop {
+        let n = g.recording.n_samples();
+        if n > seen {
+            seen = n;
+            last_growth = Instant::now();
+            session
+                .advance(g.recording.data.view(), 0, |st, t| {
+                    trace.add(st, t, rigid, true)
+                })
+                .with_context(|| format!("tracking {}", args.recording.display()))?;
+        }
+        if session.finished() || n >= g.declared_samples {
+            return Ok(n as f64 / fs);
+        }
+        if timed_out(last_growth) {
+            eprintln!(
+                "warning: no new samples in {} for {} s (--idle): stopping after {seen} of {} samples",
+                args.recording.display(),
+                fmt_num(args.idle),
+                g.declared_samples
+            );
+            return Ok(seen as f64 / fs);
+        }
+        std::thread::sleep(POLL);
+        // A read that fails now (the writer replacing the file, say) is retried at the next poll.
+        if let Ok(next) = read() {
+            g = next;
+        }
+    }
+}
