@@ -28,11 +28,13 @@
 //!   O(σ_g/g · |r − r⁻|) and is left out).
 //! - **Levenberg–Marquardt** ([`Update::Lm`]): a few iterations of the group's full problem Eq. 2
 //!   ([`fit::GroupProblem`]) over this window's responses, weights 1/σ_ce, from θ⁻, and its covariance
-//!   (JᵀJ)⁻¹ with known noise ([`fit::GroupProblem::uncertainty`]).
+//!   (JᵀJ)⁻¹ with known noise ([`fit::GroupProblem::uncertainty`], without its chi-square inflation).
 //!
-//! The covariance counts the window's noise only. The coil models' own errors are the same in every
-//! window (the array moves slowly through a fixed, slightly wrong field), so they bias the whole trace
-//! alike rather than scatter it; `calibrate` reports them.
+//! The covariance counts the window's noise only, as the lock-in's standard errors σ_ce give it. The
+//! coil models' own errors are the same in every window (the array moves slowly through a fixed,
+//! slightly wrong field), so they bias the whole trace alike rather than scatter it; `calibrate`
+//! reports them. (On a moving array the lock-in's σ_ce, taken from its window residual, also hold the
+//! responses' unmodelled ramp across the window, so they can exceed the white noise's.)
 //!
 //! ## The motion prior
 //!
@@ -756,9 +758,12 @@ impl Ctx<'_> {
         for c in 0..y.len() {
             z.fixed_rows_mut::<3>(3 + 3 * c).copy_from(&problem.gain(c));
         }
+        // The noise's covariance alone, (JᵀJ)⁻¹ with known noise: the chi-square inflation that
+        // `calibrate` applies when the residual exceeds the noise would count the models' error,
+        // which is the same in every window (a bias of the trace, not a scatter).
         Some(Measurement {
             z,
-            r: unc.covariance,
+            r: unc.covariance / unc.inflation,
             converged,
         })
     }
