@@ -278,13 +278,14 @@ fn tracking_a_moving_recording_matches_the_trajectory_within_the_noise() {
 }
 
 /// The tracking error against the window length (printed; run with `--ignored --nocapture` in
-/// release): 0.25 s needs drives 4 Hz apart, the others use the lab's 2 Hz spacing.
+/// release): 0.25 s needs drives at least 4 Hz apart (5 Hz: 4 Hz would put one within 4 Hz of the
+/// mains), the others use the lab's 2 Hz spacing.
 #[test]
 #[ignore]
 fn tracking_error_versus_window_length() {
     eprintln!("| window (s) | update | prior | noise error rms (µm) | mean z²/3 | lock-in motion error rms (µm) | model error rms (µm) | total rms (µm) | rigid rot. noise err rms (deg) | ok |");
     eprintln!("|---|---|---|---|---|---|---|---|---|---|");
-    for (window, spacing) in [(0.25, 4.0), (0.5, 2.0), (1.0, 2.0), (2.0, 2.0)] {
+    for (window, spacing) in [(0.25, 5.0), (0.5, 2.0), (1.0, 2.0), (2.0, 2.0)] {
         let lab = lab(21, spacing, 30.0);
         let model = fitted_model(&lab);
         let rec = lab.motion_recording().unwrap();
