@@ -490,6 +490,9 @@ pub fn demo(args: DemoArgs) -> Result<()> {
         },
     )?;
     figs.push((f6[1].clone(), "Phantom: the nine dipoles localized with the calibrated and with the CAD geometry, against their true positions (paper Fig. 6).".to_string()));
+    let (f7, caption, _, _) =
+        crate::demo_track::tracking(&mut tx, out, &lab, &model, &joint.results)?;
+    figs.push((f7, caption));
 
     // 8. The summary table, printed and in the report.
     step("writing the report");

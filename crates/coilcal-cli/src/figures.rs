@@ -18,7 +18,9 @@ use plotters::style::text_anchor::{HPos, Pos, VPos};
 use plotters::style::FontTransform;
 
 mod design;
+mod track;
 pub use design::{design_map, DesignMap};
+pub use track::{track_figure, TrackFig};
 
 // ---------------------------------------------------------------------------
 // Public data types

@@ -5,6 +5,7 @@
 
 mod commands;
 mod demo;
+mod demo_track;
 mod design;
 mod figures;
 mod html;

@@ -76,5 +76,82 @@ fn bench_update(c: &mut Criterion) {
     group.finish();
 }
 
-criterion_group!(benches, bench_update);
+/// The whole tracking of a 60 s recording (paper lab: 48 OPM channels, 17 multiplexed coils, 1 kHz,
+/// the array moving), as `coilcal track` does it: read the .npy and its sidecar, then lock-in on 1 s
+/// windows every 0.1 s (591 windows) and a first-order update per window. Real time is 60 s.
+fn bench_recording(c: &mut Criterion) {
+    use coilcal::model::{self, FitParams};
+    use coilcal::sim::paper::{PaperConfig, PaperLab};
+    use coilcal::track::{self, Session, Windowing};
+    let mut config = PaperConfig {
+        seed: 5,
+        ..Default::default()
+    };
+    config.recording.motion_duration = 60.0;
+    let lab = PaperLab::new(&config).expect("the lab");
+    let (m, _) = model::fit(
+        &lab.mapping,
+        &FitParams {
+            lmax: 5,
+            origin: None,
+        },
+    )
+    .expect("a model");
+    let (s, _) = lab.motion_recording().expect("a recording");
+    let dir = tempfile::tempdir().expect("a temporary folder");
+    let path = dir.path().join("motion.npy");
+    coilcal::io::raw::write_recording_as(
+        &path,
+        &s.recording,
+        coilcal::io::raw::NpyDtype::Float32,
+        coilcal::io::raw::NpyOrder::C,
+    )
+    .expect("written");
+    let start: Vec<StartChannel> = lab
+        .opm
+        .iter()
+        .map(|c| StartChannel {
+            name: c.name.clone(),
+            sensor: c.sensor.clone(),
+            position: c.position,
+            gain_vector: c.axis * c.gain,
+        })
+        .collect();
+    let mut group = c.benchmark_group("track_command");
+    group.sample_size(10);
+    group.measurement_time(Duration::from_secs(20));
+    for (name, update) in [("first_order", Update::FirstOrder), ("lm", Update::Lm)] {
+        group.bench_function(format!("60s_48_channels_{name}"), |b| {
+            b.iter(|| {
+                let rec = coilcal::io::read_recording(&path).expect("readable");
+                let driven = track::driven_model(&m, &rec.excitations).expect("coils");
+                let mut session = Session::new(
+                    &driven,
+                    &start,
+                    &rec.channels,
+                    &rec.excitations,
+                    rec.sampling_frequency,
+                    Windowing {
+                        window: 1.0,
+                        step: 0.1,
+                        lockin: Default::default(),
+                    },
+                    TrackParams {
+                        update,
+                        ..Default::default()
+                    },
+                )
+                .expect("a session");
+                let mut n = 0;
+                session
+                    .advance(rec.data.view(), 0, |_, _| n += 1)
+                    .expect("tracked");
+                black_box(n)
+            })
+        });
+    }
+    group.finish();
+}
+
+criterion_group!(benches, bench_update, bench_recording);
 criterion_main!(benches);

@@ -228,7 +228,7 @@ struct Group {
     p: Option<DMatrix<f64>>,
     /// Position at the start (the calibration).
     initial: Vec3,
-    /// Whether the last window updated it.
+    /// Whether the last window updated it with every channel `ok`.
     ok: bool,
 }
 
@@ -363,7 +363,8 @@ impl<'m> Tracker<'m> {
         &self.channels
     }
 
-    /// The initial and current position of every sensor that the last window updated.
+    /// The initial and current position of every sensor whose channels were all `ok` in the last
+    /// window (the sensors [`head_position`] should fit).
     pub fn sensor_positions(&self) -> (Vec<Vec3>, Vec<Vec3>) {
         self.groups
             .iter()
@@ -602,7 +603,7 @@ impl Ctx<'_> {
         let sd_pos = (p.view((0, 0), (3, 3)).trace() / 3.0).max(0.0).sqrt();
         let outside =
             (pos - self.model.origin).norm() > self.params.max_radius * self.model.reference_radius;
-        (0..g.members.len())
+        let out: Vec<(usize, ChannelStep)> = (0..g.members.len())
             .map(|c| {
                 let i = g.members[c];
                 let gv = gain(&g.x, c);
@@ -637,7 +638,10 @@ impl Ctx<'_> {
                     },
                 )
             })
-            .collect()
+            .collect();
+        // Only sensors whose every channel is ok enter the rigid fit.
+        g.ok = out.iter().all(|(_, s)| s.status == Status::Ok);
+        out
     }
 
     /// Eqs. 5–6 about r0 and the propagated covariance (module doc).
