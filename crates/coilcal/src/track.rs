@@ -798,6 +798,9 @@ pub fn head_position(initial: &[Vec3], current: &[Vec3]) -> Result<HeadPosition>
 
 // ------------------------------------------------------------------------------------ recordings
 
+/// Windows whose lock-in [`Session::advance`] runs at once, in parallel.
+const WINDOWS_PER_CHUNK: usize = 64;
+
 /// Sliding windows over a multiplexed recording.
 #[derive(Clone, Debug)]
 pub struct Windowing {
@@ -981,41 +984,53 @@ impl<'m> Session<'m> {
         offset: usize,
         mut on_step: impl FnMut(&Step, &Tracker<'m>),
     ) -> Result<usize> {
-        let mut done = 0;
         let avail = offset + data.ncols();
-        while !self.finished() && self.next >= offset && self.next + self.len <= avail {
-            let a = self.next - offset;
-            let view = data.slice(ndarray::s![.., a..a + self.len]);
-            let fit = lockin::fit_window(
-                view,
-                self.next,
-                self.fs,
-                &self.drives,
-                &self.windowing.lockin,
-            )
-            .map_err(|e| match e {
-                Error::Inconsistent(m) => Error::Inconsistent(format!(
-                    "window at {} s: {m}",
-                    crate::io::fmt_num(self.next as f64 / self.fs)
-                )),
-                e => e,
-            })?;
-            let nc = self.drives.len();
-            let n = self.rows.len();
-            let mut values = DMatrix::from_element(n, nc, f64::NAN);
-            let mut sd = DMatrix::from_element(n, nc, f64::NAN);
-            for (i, &row) in self.rows.iter().enumerate() {
-                for e in 0..nc {
-                    let d = &fit.amplitudes[row][e];
-                    values[(i, e)] = d.in_phase;
-                    sd[(i, e)] = d.sd_in_phase;
+        // The windows that lie in `data`; their lock-in runs in parallel (each is independent), the
+        // updates in order.
+        let mut starts = Vec::new();
+        let mut next = self.next;
+        while next + self.len <= self.end && next >= offset && next + self.len <= avail {
+            starts.push(next);
+            next += self.step;
+        }
+        let (fs, len) = (self.fs, self.len);
+        let mut done = 0;
+        // In chunks, so that memory stays bounded on long recordings.
+        for chunk in starts.chunks(WINDOWS_PER_CHUNK) {
+            let fits: Vec<Result<lockin::WindowFit>> = chunk
+                .par_iter()
+                .map(|&first| {
+                    let a = first - offset;
+                    let view = data.slice(ndarray::s![.., a..a + len]);
+                    lockin::fit_window(view, first, fs, &self.drives, &self.windowing.lockin)
+                        .map_err(|e| match e {
+                            Error::Inconsistent(m) => Error::Inconsistent(format!(
+                                "window at {} s: {m}",
+                                crate::io::fmt_num(first as f64 / fs)
+                            )),
+                            e => e,
+                        })
+                })
+                .collect();
+            for (&first, fit) in chunk.iter().zip(fits) {
+                let fit = fit?;
+                let nc = self.drives.len();
+                let n = self.rows.len();
+                let mut values = DMatrix::from_element(n, nc, f64::NAN);
+                let mut sd = DMatrix::from_element(n, nc, f64::NAN);
+                for (i, &row) in self.rows.iter().enumerate() {
+                    for e in 0..nc {
+                        let d = &fit.amplitudes[row][e];
+                        values[(i, e)] = d.in_phase;
+                        sd[(i, e)] = d.sd_in_phase;
+                    }
                 }
+                let time = (first as f64 + (len as f64 - 1.0) / 2.0) / fs;
+                let step = self.tracker.update(time, &Amplitudes { values, sd })?;
+                on_step(&step, &self.tracker);
+                done += 1;
+                self.next = first + self.step;
             }
-            let time = (self.next as f64 + (self.len as f64 - 1.0) / 2.0) / self.fs;
-            let step = self.tracker.update(time, &Amplitudes { values, sd })?;
-            on_step(&step, &self.tracker);
-            done += 1;
-            self.next += self.step;
         }
         Ok(done)
     }
