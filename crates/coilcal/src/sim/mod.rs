@@ -6,3 +6,4 @@ pub use crate::field::biot_savart;
 pub mod halo;
 pub mod lab;
 pub mod paper;
+pub mod recording;
