@@ -104,7 +104,9 @@
 //! responses come from different sessions, or joint channels from different sessions, as position
 //! and angle errors. Sessions, in time order: fluxgate validation single coils (1) and excitations
 //! (2); OPM B_x single coils (3) and excitations (4), B_y single coils (5) and excitations (6) — the
-//! paper's "four measurements" of the OPMs ([`PaperLab::session_drift`]).
+//! paper's "four measurements" of the OPMs ([`PaperLab::session_drift`]). The truths
+//! (`truth.tsv`, [`PaperLab::opm`]) hold the sensors' own gains; a calibration finds gain × drift of
+//! its sessions (seed 2022: +0.97 % on average over the OPMs), which is the error the drift models.
 //!
 //! # Random streams
 //!
