@@ -25,6 +25,8 @@
 //! [`cross_validate`] holds out whole placements (a rigid reference sensor's readings together, so a
 //! placement error cannot be fitted away), k-fold, and reports the pooled held-out nRMSE per lmax.
 
+pub mod refine;
+
 use nalgebra::{DMatrix, DVector};
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
