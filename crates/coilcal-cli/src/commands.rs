@@ -160,6 +160,7 @@ fn poor_models(coils: &[String], errors: &[f64], max: f64) -> Vec<String> {
         .collect()
 }
 
+#[allow(clippy::too_many_arguments)]
 pub fn fit_model(
     mapping_path: &Path,
     lmax: &str,
@@ -168,8 +169,11 @@ pub fn fit_model(
     origin: Option<[f64; 3]>,
     max_model_nrmse: f64,
     output: &Path,
+    refine: Option<&crate::refine::RefineArgs>,
 ) -> Result<()> {
-    check_output(output, &[mapping_path])?;
+    let mut outputs = vec![output];
+    outputs.extend(refine.and_then(|r| r.table.as_deref()));
+    check_outputs(&outputs, &[mapping_path])?;
     let fixed = match lmax {
         "auto" => None,
         text => Some(
@@ -229,7 +233,17 @@ pub fn fit_model(
         );
         cv.best
     };
-    let (model, report) = model::fit(&mapping, &FitParams { lmax, origin })?;
+    let (model, report, refined) = match refine {
+        None => {
+            let (model, report) = model::fit(&mapping, &FitParams { lmax, origin })?;
+            (model, report, None)
+        }
+        Some(args) => {
+            let (model, report, refined) =
+                crate::refine::run(mapping_path, &mapping, lmax, origin, folds, args)?;
+            (model, report, Some(refined))
+        }
+    };
     crate::out!(
         "fitted {} coils with lmax {} ({} coefficients each) to {} readings; origin ({:.4}, {:.4}, {:.4}) m, reference radius {:.4} m",
         model.coils.len(),
@@ -303,9 +317,19 @@ pub fn fit_model(
         }
     }
     let mut tx = io::Outputs::new();
-    tx.stage_model(output, &model.to_file(&report))?;
+    let mut file = model.to_file(&report);
+    if let (Some(args), Some(refined)) = (refine, &refined) {
+        file.fit.refinement = Some(refined.info.clone());
+        if let Some(table_path) = &args.table {
+            tx.stage_table(table_path, &refined.header, &refined.rows)?;
+        }
+    }
+    tx.stage_model(output, &file)?;
     commit(tx, &[mapping_path])?;
     crate::out!("wrote {}", output.display());
+    if let Some(path) = refine.and_then(|r| r.table.as_deref()) {
+        crate::out!("wrote {}", path.display());
+    }
     Ok(())
 }
 

@@ -8,6 +8,7 @@ mod demo;
 mod design;
 mod figures;
 mod html;
+mod refine;
 mod report;
 
 use std::path::PathBuf;
@@ -60,6 +61,19 @@ enum Command {
         /// fraction for any coil: the error to expect away from the mapped points.
         #[arg(long, default_value_t = 0.05, value_parser = non_negative)]
         max_model_nrmse: f64,
+        /// Estimate each placement's pose error (3 translations, 3 rotations) jointly with the
+        /// coefficients; needs the mapping's `placement` column.
+        #[arg(long)]
+        refine_placements: bool,
+        /// Prior sd of a placement's correction, per axis: `POSITION,ANGLE` with units, e.g. `1mm,1deg`.
+        #[arg(long, default_value = "1mm,1deg", value_parser = refine::parse_pose_prior, requires = "refine_placements")]
+        pose_prior: (f64, f64),
+        /// Hold this placement at its nominal pose (the gauge); default: mean correction zero.
+        #[arg(long, requires = "refine_placements")]
+        reference_placement: Option<String>,
+        /// Write the pose corrections, one row per placement (placements.tsv, FORMATS.md).
+        #[arg(long, requires = "refine_placements")]
+        placements_output: Option<PathBuf>,
         /// Output model (model.json).
         #[arg(short, long)]
         output: PathBuf,
@@ -483,16 +497,29 @@ fn main() -> ExitCode {
             folds,
             origin,
             max_model_nrmse,
+            refine_placements,
+            pose_prior,
+            reference_placement,
+            placements_output,
             output,
-        } => commands::fit_model(
-            &mapping,
-            &lmax,
-            max_lmax,
-            folds,
-            origin,
-            max_model_nrmse,
-            &output,
-        ),
+        } => {
+            let refine = refine_placements.then_some(refine::RefineArgs {
+                prior_position: pose_prior.0,
+                prior_angle: pose_prior.1,
+                reference: reference_placement,
+                table: placements_output,
+            });
+            commands::fit_model(
+                &mapping,
+                &lmax,
+                max_lmax,
+                folds,
+                origin,
+                max_model_nrmse,
+                &output,
+                refine.as_ref(),
+            )
+        }
         Command::Currents {
             model,
             peak,

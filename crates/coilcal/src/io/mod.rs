@@ -33,7 +33,7 @@ pub use atomic::{
 pub use dipoles::{parse_dipoles, read_dipoles, write_dipoles, DipoleRow};
 pub use model_json::{
     model_text, parse_model, read_model, write_model, ModelErrorInfo, ModelFile, ModelFitInfo,
-    MODEL_BASIS, MODEL_FORMAT,
+    ModelRefinementInfo, MODEL_BASIS, MODEL_FORMAT,
 };
 pub use raw::{
     parse_recording, read_recording, write_recording, write_recording_as, Drive, NpyDtype,

@@ -54,6 +54,36 @@ pub struct ModelFitInfo {
     /// The models' error estimate (`crate::model::ModelError`), if recorded.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub error: Option<ModelErrorInfo>,
+    /// The placement refinement the model was fitted after (`crate::model::refine`), if any.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub refinement: Option<ModelRefinementInfo>,
+}
+
+/// The `fit.refinement` object of `model.json`: a record of the placement refinement (the model's
+/// coefficients already are those at the corrected poses; nothing here is needed to use it).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ModelRefinementInfo {
+    /// Number of placements refined.
+    pub placements: usize,
+    /// Prior sd of a correction's translation (m, per axis) and rotation (rad, per axis).
+    pub prior_position: f64,
+    /// See `prior_position`.
+    pub prior_angle: f64,
+    /// The placement held at its nominal pose, or `null` for the mean-zero gauge.
+    pub reference: Option<String>,
+    /// RMS translation (m, 3-D length) and rotation (rad) of the corrections.
+    pub rms_translation: f64,
+    /// See `rms_translation`.
+    pub rms_rotation: f64,
+    /// Per coil, the nRMSE of the fit at the nominal poses (`fit.nrmse` is the one after).
+    pub nrmse_before: Vec<f64>,
+    /// Pooled held-out nRMSE (placements held out, predicted at their nominal poses) without and
+    /// with refinement; `null` when not computed.
+    pub cv_nrmse_before: Option<f64>,
+    /// See `cv_nrmse_before`.
+    pub cv_nrmse_after: Option<f64>,
+    /// Pose directions whose data information is below the prior's.
+    pub prior_dominated: usize,
 }
 
 /// The `fit.error` object of `model.json`: what the mapping says about the models' own errors.
@@ -380,6 +410,10 @@ fn from_value(v: &J) -> Result<ModelFile, JsonErr> {
         None | Some(J::Null) => None,
         Some(ev) => Some(error_from_value(ev)?),
     };
+    let refinement = match find(fo, "fit", "refinement")? {
+        None | Some(J::Null) => None,
+        Some(rv) => Some(refinement_from_value(rv)?),
+    };
     let m = ModelFile {
         format: MODEL_FORMAT.into(),
         basis: MODEL_BASIS.into(),
@@ -393,6 +427,7 @@ fn from_value(v: &J) -> Result<ModelFile, JsonErr> {
             reference_radius: opt("reference_radius")?,
             condition: opt("condition")?,
             error,
+            refinement,
         },
     };
     validate(&m)?;
@@ -433,6 +468,39 @@ fn error_from_value(v: &J) -> Result<ModelErrorInfo, JsonErr> {
             get(eo, "fit.error", "point_share")?,
             "fit.error.point_share",
         )?,
+    })
+}
+
+fn refinement_from_value(v: &J) -> Result<ModelRefinementInfo, JsonErr> {
+    let at = "fit.refinement";
+    let o = as_object(v, at)?;
+    let path = |k: &str| format!("{at}.{k}");
+    let number = |k: &str| as_f64(get(o, at, k)?, &path(k));
+    let maybe = |k: &str| -> Result<Option<f64>, JsonErr> {
+        match find(o, at, k)? {
+            None | Some(J::Null) => Ok(None),
+            Some(x) => as_f64(x, &path(k)).map(Some),
+        }
+    };
+    let reference = match find(o, at, "reference")? {
+        None | Some(J::Null) => None,
+        Some(x) => Some(as_str(x, &path("reference"))?.to_string()),
+    };
+    Ok(ModelRefinementInfo {
+        placements: as_usize(get(o, at, "placements")?, &path("placements"))?,
+        prior_position: number("prior_position")?,
+        prior_angle: number("prior_angle")?,
+        reference,
+        rms_translation: number("rms_translation")?,
+        rms_rotation: number("rms_rotation")?,
+        nrmse_before: as_array(get(o, at, "nrmse_before")?, &path("nrmse_before"))?
+            .iter()
+            .enumerate()
+            .map(|(i, x)| as_f64_or_null(x, &format!("{at}.nrmse_before[{i}]")))
+            .collect::<Result<Vec<_>, _>>()?,
+        cv_nrmse_before: maybe("cv_nrmse_before")?,
+        cv_nrmse_after: maybe("cv_nrmse_after")?,
+        prior_dominated: as_usize(get(o, at, "prior_dominated")?, &path("prior_dominated"))?,
     })
 }
 
@@ -830,6 +898,9 @@ fn render(w: &mut dyn Write, m: &ModelFile) -> std::io::Result<()> {
         }
         write!(w, "}}")?;
     }
+    if let Some(r) = &m.fit.refinement {
+        write!(w, ",\n    \"refinement\": {}", json(r)?)?;
+    }
     writeln!(w, "}}")?;
     writeln!(w, "}}")?;
     Ok(())
@@ -859,6 +930,7 @@ mod tests {
                 reference_radius: None,
                 condition: Some(1.2345e7),
                 error: None,
+                refinement: None,
             },
         }
     }

@@ -223,6 +223,7 @@ impl Model {
                     cv_nrmse: e.cv_nrmse.clone(),
                     point_share: e.point_share,
                 }),
+                refinement: None,
             },
         }
     }

@@ -72,7 +72,7 @@
 use nalgebra::{DMatrix, DVector, Rotation3};
 
 use super::{fit, fit_core, folds_of, mean, scaled_system, FitParams, FitReport, Model};
-use crate::io::Mapping;
+use crate::io::{fmt_num, Mapping, ModelRefinementInfo};
 use crate::vsh::Basis;
 use crate::{Error, Vec3};
 
@@ -162,6 +162,75 @@ pub struct RefineReport {
     pub warnings: Vec<String>,
 }
 
+impl RefineReport {
+    /// The `fit.refinement` record of `model.json` for this refinement made with `params`.
+    pub fn to_info(&self, params: &RefineParams) -> ModelRefinementInfo {
+        ModelRefinementInfo {
+            placements: self.corrections.len(),
+            prior_position: params.prior_position,
+            prior_angle: params.prior_angle,
+            reference: self.reference.clone(),
+            rms_translation: self.rms_translation,
+            rms_rotation: self.rms_rotation,
+            nrmse_before: self.nrmse_before.clone(),
+            cv_nrmse_before: self.cv_nrmse_before,
+            cv_nrmse_after: self.cv_nrmse_after,
+            prior_dominated: self.prior_dominated,
+        }
+    }
+}
+
+/// The header and rows of the corrections table (`placements.tsv`, FORMATS.md; SI units).
+pub fn correction_table(corrections: &[PoseCorrection]) -> (Vec<String>, Vec<Vec<String>>) {
+    let header = [
+        "placement",
+        "readings",
+        "cx",
+        "cy",
+        "cz",
+        "tx",
+        "ty",
+        "tz",
+        "wx",
+        "wy",
+        "wz",
+        "translation",
+        "angle",
+        "sd_translation",
+        "sd_angle",
+        "residual_before",
+        "residual_after",
+    ]
+    .map(String::from)
+    .to_vec();
+    let rows = corrections
+        .iter()
+        .map(|c| {
+            let mut row = vec![c.placement.clone(), c.readings.to_string()];
+            row.extend(
+                c.centre
+                    .iter()
+                    .chain(c.translation.iter())
+                    .chain(c.rotation.iter())
+                    .map(|x| fmt_num(*x)),
+            );
+            row.extend(
+                [
+                    c.translation.norm(),
+                    c.rotation.norm(),
+                    c.sd_translation,
+                    c.sd_rotation,
+                    c.residual_before,
+                    c.residual_after,
+                ]
+                .map(fmt_num),
+            );
+            row
+        })
+        .collect();
+    (header, rows)
+}
+
 /// Refines the placements of `mapping` and fits the coil models at the corrected poses.
 ///
 /// Returns the model (fitted by [`super::fit`] to the corrected mapping, with its error estimate),
@@ -191,10 +260,17 @@ pub fn refine(
         report.cv_nrmse_after = Some(after);
         if after > before {
             report.warnings.push(format!(
-                "the refined models predict held-out placements worse than the unrefined ones \
-                 ({:.3} % against {:.3} %): the refinement over-fits; tighten --pose-prior or map more placements",
+                "the refined models predict held-out placements (at their nominal poses) worse than the \
+                 unrefined ones ({:.3} % against {:.3} %): the refinement over-fits (tighten --pose-prior or map \
+                 more placements){}",
                 after * 100.0,
-                before * 100.0
+                before * 100.0,
+                if params.reference.is_some() {
+                    ", or the held reference placement's own pose error moves the frame off the nominal \
+                     one (the mean gauge, without --reference-placement, does not)"
+                } else {
+                    ""
+                }
             ));
         }
     }

@@ -1,0 +1,177 @@
+//! `coilcal fit-model --refine-placements`: the options, and the report of
+//! [`coilcal::model::refine`] printed for the user.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result};
+use coilcal::io::{Mapping, ModelRefinementInfo};
+use coilcal::model::refine::{self, RefineParams};
+use coilcal::model::{FitReport, Model};
+use coilcal::Vec3;
+
+use crate::report::table;
+
+/// The refinement options of `fit-model`.
+pub struct RefineArgs {
+    /// Prior sd of a correction's translation per axis (m).
+    pub prior_position: f64,
+    /// Prior sd of a correction's rotation per axis (rad).
+    pub prior_angle: f64,
+    /// The placement held at its nominal pose, if any.
+    pub reference: Option<String>,
+    /// Where to write the corrections table, if anywhere.
+    pub table: Option<PathBuf>,
+}
+
+/// What the refinement gives `fit-model` to write.
+pub struct Refined {
+    /// `model.json`'s `fit.refinement`.
+    pub info: ModelRefinementInfo,
+    /// The corrections table.
+    pub header: Vec<String>,
+    /// See `header`.
+    pub rows: Vec<Vec<String>>,
+}
+
+/// `--pose-prior POSITION,ANGLE`, each with its unit: m, mm, um (or µm); rad, mrad, deg.
+pub fn parse_pose_prior(s: &str) -> Result<(f64, f64), String> {
+    let bad = || {
+        format!("`{s}` is not POSITION,ANGLE with units, e.g. 1mm,1deg (positions in m, mm or um; angles in rad, mrad or deg), both > 0")
+    };
+    let parts: Vec<&str> = s.split(',').map(str::trim).collect();
+    if parts.len() != 2 {
+        return Err(bad());
+    }
+    let value = |text: &str, units: &[(&str, f64)]| -> Option<f64> {
+        // Longest unit first, so that `mrad` is not read as `rad` and `mm` not as `m`.
+        let mut units = units.to_vec();
+        units.sort_by_key(|(u, _)| std::cmp::Reverse(u.len()));
+        units.iter().find_map(|(u, f)| {
+            text.strip_suffix(u)
+                .and_then(|n| n.trim().parse::<f64>().ok())
+                .map(|x| x * f)
+        })
+    };
+    let position = value(
+        parts[0],
+        &[("m", 1.0), ("mm", 1e-3), ("um", 1e-6), ("µm", 1e-6)],
+    );
+    let angle = value(
+        parts[1],
+        &[
+            ("rad", 1.0),
+            ("mrad", 1e-3),
+            ("deg", std::f64::consts::PI / 180.0),
+        ],
+    );
+    match (position, angle) {
+        (Some(p), Some(a)) if p.is_finite() && p > 0.0 && a.is_finite() && a > 0.0 => Ok((p, a)),
+        _ => Err(bad()),
+    }
+}
+
+/// Refines the placements, prints what it found, and returns the model at the corrected poses.
+pub fn run(
+    mapping_path: &Path,
+    mapping: &Mapping,
+    lmax: usize,
+    origin: Option<Vec3>,
+    folds: usize,
+    args: &RefineArgs,
+) -> Result<(Model, FitReport, Refined)> {
+    let params = RefineParams {
+        lmax,
+        origin,
+        prior_position: args.prior_position,
+        prior_angle: args.prior_angle,
+        reference: args.reference.clone(),
+        folds,
+        ..Default::default()
+    };
+    let (model, report, _, refined) = refine::refine(mapping, &params)
+        .with_context(|| format!("{}: refining the placements", mapping_path.display()))?;
+    let pooled = |v: &[f64]| (v.iter().map(|x| x * x).sum::<f64>() / v.len() as f64).sqrt();
+    crate::out!(
+        "placement refinement: {} placements, prior {:.3} mm / {:.3} deg per axis, gauge {}; {} iterations{}",
+        refined.corrections.len(),
+        args.prior_position * 1e3,
+        args.prior_angle.to_degrees(),
+        match &refined.reference {
+            Some(r) => format!("placement `{r}` held"),
+            None => "mean correction zero".into(),
+        },
+        refined.iterations,
+        if refined.converged { "" } else { " (not converged)" }
+    );
+    let cv = |x: Option<f64>| x.map_or("n/a".to_string(), |v| format!("{:.3}", v * 100.0));
+    table(
+        &["".into(), "before".into(), "after".into()],
+        &[
+            vec![
+                "nRMSE % (RMS over coils)".into(),
+                format!("{:.3}", pooled(&refined.nrmse_before) * 100.0),
+                format!("{:.3}", pooled(&refined.nrmse_after) * 100.0),
+            ],
+            vec![
+                "CV nRMSE % (placements held out)".into(),
+                cv(refined.cv_nrmse_before),
+                cv(refined.cv_nrmse_after),
+            ],
+        ],
+    );
+    crate::out!(
+        "corrections: RMS {:.3} mm, {:.3} deg; largest {:.3} mm, {:.3} deg",
+        refined.rms_translation * 1e3,
+        refined.rms_rotation.to_degrees(),
+        refined
+            .corrections
+            .iter()
+            .map(|c| c.translation.norm())
+            .fold(0.0, f64::max)
+            * 1e3,
+        refined
+            .corrections
+            .iter()
+            .map(|c| c.rotation.norm())
+            .fold(0.0, f64::max)
+            .to_degrees()
+    );
+    for w in &refined.warnings {
+        eprintln!("warning: {w}");
+    }
+    let (header, rows) = refine::correction_table(&refined.corrections);
+    Ok((
+        model,
+        report,
+        Refined {
+            info: refined.to_info(&params),
+            header,
+            rows,
+        },
+    ))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::parse_pose_prior;
+
+    #[test]
+    fn pose_prior_units() {
+        let (p, a) = parse_pose_prior("1mm,1deg").unwrap();
+        assert!((p - 1e-3).abs() < 1e-15 && (a - 1f64.to_radians()).abs() < 1e-15);
+        let (p, a) = parse_pose_prior(" 500um , 2mrad ").unwrap();
+        assert!((p - 5e-4).abs() < 1e-15 && (a - 2e-3).abs() < 1e-15);
+        assert_eq!(parse_pose_prior("0.002m,0.01rad").unwrap(), (0.002, 0.01));
+        for bad in [
+            "1,1",
+            "1mm",
+            "1mm,1deg,1",
+            "-1mm,1deg",
+            "0mm,1deg",
+            "1mm,xdeg",
+            "1in,1deg",
+        ] {
+            assert!(parse_pose_prior(bad).is_err(), "{bad}");
+        }
+    }
+}

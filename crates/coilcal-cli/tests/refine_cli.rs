@@ -1,0 +1,102 @@
+//! End-to-end tests of `coilcal fit-model --refine-placements`: the real binary in a temporary folder
+//! on the quick-start mapping; its outputs (model.json's `fit.refinement`, placements.tsv) and its
+//! refusals (exit 2, nothing written).
+
+use std::ffi::OsStr;
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+fn coilcal<I, S>(dir: &Path, args: I) -> (Option<i32>, String)
+where
+    I: IntoIterator<Item = S>,
+    S: AsRef<OsStr>,
+{
+    let out = Command::new(env!("CARGO_BIN_EXE_coilcal"))
+        .current_dir(dir)
+        .args(args)
+        .output()
+        .expect("the coilcal binary runs");
+    let text = format!(
+        "{}\n{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    (out.status.code(), text)
+}
+
+fn mapping() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../../examples/quickstart/mapping.tsv")
+}
+
+#[test]
+fn refine_placements_writes_the_corrections_and_records_them_in_the_model() {
+    let dir = tempfile::tempdir().unwrap();
+    let m = mapping();
+    let (code, out) = coilcal(
+        dir.path(),
+        [
+            OsStr::new("fit-model"),
+            m.as_os_str(),
+            OsStr::new("--refine-placements"),
+            OsStr::new("--pose-prior"),
+            OsStr::new("0.5mm,0.5deg"),
+            OsStr::new("--placements-output"),
+            OsStr::new("placements.tsv"),
+            OsStr::new("-o"),
+            OsStr::new("model.json"),
+        ],
+    );
+    assert_eq!(code, Some(0), "{out}");
+    assert!(out.contains("placement refinement:"), "{out}");
+    assert!(out.contains("CV nRMSE"), "{out}");
+    let model = coilcal::io::read_model(&dir.path().join("model.json")).unwrap();
+    let r = model.fit.refinement.expect("fit.refinement is written");
+    assert!((r.prior_position - 5e-4).abs() < 1e-12);
+    assert!((r.prior_angle - 0.5f64.to_radians()).abs() < 1e-12);
+    assert!(r.cv_nrmse_before.is_some() && r.cv_nrmse_after.is_some());
+    let text = std::fs::read_to_string(dir.path().join("placements.tsv")).unwrap();
+    let lines: Vec<&str> = text.lines().collect();
+    assert_eq!(lines.len(), r.placements + 1);
+    assert!(lines[0].starts_with("placement\treadings\tcx\tcy\tcz\ttx\tty\ttz\twx\twy\twz"));
+    // Every row: 17 cells, the numbers finite, and the stated translation the length of t.
+    for line in &lines[1..] {
+        let cells: Vec<&str> = line.split('\t').collect();
+        assert_eq!(cells.len(), 17, "{line}");
+        let x: Vec<f64> = cells[2..].iter().map(|c| c.parse().unwrap()).collect();
+        assert!(x.iter().all(|v| v.is_finite()));
+        let t = (x[3] * x[3] + x[4] * x[4] + x[5] * x[5]).sqrt();
+        assert!((t - x[9]).abs() <= 1e-12 + 1e-9 * t, "{line}");
+    }
+}
+
+#[test]
+fn refine_placements_refusals_write_nothing() {
+    let dir = tempfile::tempdir().unwrap();
+    let m = mapping();
+    let run = |extra: &[&str]| {
+        let mut args: Vec<&OsStr> = vec![OsStr::new("fit-model"), m.as_os_str()];
+        args.extend(extra.iter().map(OsStr::new));
+        args.extend([OsStr::new("-o"), OsStr::new("model.json")]);
+        coilcal(dir.path(), args)
+    };
+    // An unknown reference placement: exit 2, named.
+    let (code, out) = run(&["--refine-placements", "--reference-placement", "nope"]);
+    assert_eq!(code, Some(2), "{out}");
+    assert!(out.contains("`nope` is not a placement"), "{out}");
+    // A prior without units, and refinement options without --refine-placements.
+    let (code, out) = run(&["--refine-placements", "--pose-prior", "1,1"]);
+    assert_eq!(code, Some(2), "{out}");
+    assert!(out.contains("POSITION,ANGLE"), "{out}");
+    let (code, out) = run(&["--placements-output", "p.tsv"]);
+    assert_eq!(code, Some(2), "{out}");
+    // The corrections table may not be the mapping itself.
+    let (code, out) = run(&[
+        "--refine-placements",
+        "--placements-output",
+        m.to_str().unwrap(),
+    ]);
+    assert_eq!(code, Some(2), "{out}");
+    assert!(out.contains("also an input"), "{out}");
+    assert!(!dir.path().join("model.json").exists());
+    assert!(!dir.path().join("p.tsv").exists());
+}

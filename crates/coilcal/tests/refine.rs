@@ -1,0 +1,273 @@
+//! Placement refinement (`model::refine`) on the paper's simulated lab, whose true placements are
+//! known: it moves the mapping's readings to their true poses, the models it fits calibrate the
+//! fluxgate and the OPMs better, and it does no harm when the placements are exact.
+
+use coilcal::align::umeyama;
+use coilcal::calibrate::{self, CalibrateParams, Status};
+use coilcal::currents::{self, CurrentsParams};
+use coilcal::io::{ChannelInfo, Excitations, Mapping, Responses};
+use coilcal::model::refine::{self, RefineParams};
+use coilcal::model::{self, FitParams, Model};
+use coilcal::sim::lab::{sensor_infos, TrueChannel};
+use coilcal::sim::paper::{PaperConfig, PaperLab};
+use coilcal::{Error, Vec3};
+
+/// The paper lab with placement errors of `size` mm and degrees (RMS); `clean`: no other error of
+/// the mapping or the drives (no drift, ideal DAC, an exact fluxgate), so that the placements are
+/// the mapping's only error.
+fn lab(size: f64, clean: bool) -> PaperLab {
+    let mut c = PaperConfig::default();
+    c.fluxgate.placement_position_error = size * 1e-3;
+    c.fluxgate.placement_angle_error_deg = size;
+    if clean {
+        c.drive.drift_common = 0.0;
+        c.drive.drift_per_coil = 0.0;
+        c.drive.dac_bits = 0;
+        c.fluxgate.element_position_error = 0.0;
+        c.fluxgate.orthogonality_deg = 0.0;
+        c.fluxgate.gain_error = 0.0;
+    }
+    PaperLab::new(&c).unwrap()
+}
+
+fn params() -> RefineParams {
+    RefineParams {
+        folds: 0,
+        ..Default::default()
+    }
+}
+
+fn design(model: &Model, lab: &PaperLab) -> Excitations {
+    currents::design(
+        model,
+        &lab.mapping.positions,
+        &CurrentsParams {
+            components: currents::parse_components("l1,l2", model.lmax()).unwrap(),
+            peak: 12.5e-9,
+            max_current: None,
+        },
+    )
+    .unwrap()
+    .excitations(&model.coils, 1.0)
+}
+
+/// RMS position error (m) of the calibrated channels after a rigid alignment to the truth: their
+/// relative geometry, the paper's fluxgate measure.
+fn relative_error(
+    model: &Model,
+    resp: &Responses,
+    exc: &Excitations,
+    info: &[ChannelInfo],
+    truth: &[TrueChannel],
+) -> f64 {
+    let a = calibrate::assemble(model, resp, Some(exc), Some(info)).unwrap();
+    let res = calibrate::calibrate(
+        model,
+        &a.excitations,
+        &a.channels,
+        &CalibrateParams::default(),
+    );
+    let (mut est, mut tru) = (Vec::new(), Vec::new());
+    for (r, t) in res.iter().zip(truth) {
+        assert_eq!(r.status, Status::Ok, "{}: {:?}", r.channel, r.message);
+        est.push(r.position);
+        tru.push(t.position);
+    }
+    umeyama(&est, &tru, false).unwrap().rms
+}
+
+/// (fluxgate, OPM) relative RMS position errors with `model`.
+fn errors(lab: &PaperLab, model: &Model) -> (f64, f64) {
+    let exc = design(model, lab);
+    let fg = lab.fluxgate_responses(Some(&exc)).unwrap();
+    let opm = lab.opm_responses(Some(&exc)).unwrap();
+    (
+        relative_error(
+            model,
+            &fg,
+            &exc,
+            &sensor_infos(&lab.fluxgate),
+            &lab.fluxgate,
+        ),
+        relative_error(model, &opm, &exc, &lab.opm_cad, &lab.opm),
+    )
+}
+
+fn plain(lab: &PaperLab) -> Model {
+    model::fit(
+        &lab.mapping,
+        &FitParams {
+            lmax: 5,
+            origin: None,
+        },
+    )
+    .unwrap()
+    .0
+}
+
+/// RMS distance (m) and angle (rad) of a mapping's readings from their true positions and axes,
+/// after the best similarity transform (the gauge the refinement cannot see).
+fn reading_errors(mapping: &Mapping, truth: &[TrueChannel]) -> (f64, f64) {
+    let tru: Vec<Vec3> = truth.iter().map(|t| t.position).collect();
+    let fit = umeyama(&mapping.positions, &tru, true).unwrap();
+    let angle = (mapping
+        .axes
+        .iter()
+        .zip(truth)
+        .map(|(n, t)| fit.rotate(n).dot(&t.axis).clamp(-1.0, 1.0).acos().powi(2))
+        .sum::<f64>()
+        / truth.len() as f64)
+        .sqrt();
+    (fit.rms, angle)
+}
+
+#[test]
+fn refinement_finds_the_true_placements_and_lowers_the_calibration_errors() {
+    let lab = lab(2.0, true);
+    let (refined, _, corrected, report) = refine::refine(&lab.mapping, &params()).unwrap();
+    assert!(report.converged, "{:?}", report.warnings);
+    assert_eq!(report.prior_dominated, 0);
+    assert_eq!(report.corrections.len(), 108);
+    // The corrections are of the size of the errors (2 mm, 2° RMS) ...
+    assert!(
+        (1.5e-3..2.5e-3).contains(&report.rms_translation),
+        "{}",
+        report.rms_translation
+    );
+    // ... and put the readings where they were: 2 mm / 1.7° before, within 0.2 mm / 0.2° after.
+    let (p0, a0) = reading_errors(&lab.mapping, &lab.mapping_truth);
+    let (p1, a1) = reading_errors(&corrected, &lab.mapping_truth);
+    assert!(p0 > 1.5e-3 && a0 > 1.2f64.to_radians(), "{p0} {a0}");
+    assert!(
+        p1 < 0.1 * p0 && a1 < 0.15 * a0,
+        "reading errors {:.3} mm {:.3} deg -> {:.3} mm {:.3} deg",
+        p0 * 1e3,
+        a0.to_degrees(),
+        p1 * 1e3,
+        a1.to_degrees()
+    );
+    // The fit at the corrected poses explains the mapping to its noise and truncation.
+    let pooled = |v: &[f64]| (v.iter().map(|x| x * x).sum::<f64>() / v.len() as f64).sqrt();
+    assert!(pooled(&report.nrmse_after) < 0.15 * pooled(&report.nrmse_before));
+    // The calibrations with the refined models: the relative position errors fall by a third
+    // (fluxgate) and by half (OPM).
+    let (fp, op) = errors(&lab, &plain(&lab));
+    let (fr, or) = errors(&lab, &refined);
+    // (Three seeds at 2 mm / 2°: 0.42 and 0.38; at 1 mm / 1°: 0.53 and 0.44; this seed's fluxgate,
+    // 18 channels, gains least.)
+    assert!(
+        fr <= 0.7 * fp && or <= 0.5 * op,
+        "fluxgate {:.3} -> {:.3} mm, OPM {:.3} -> {:.3} mm",
+        fp * 1e3,
+        fr * 1e3,
+        op * 1e3,
+        or * 1e3
+    );
+}
+
+#[test]
+fn refinement_does_no_harm_when_the_placements_are_exact() {
+    // The paper lab with every other error (drift, DAC, the fluxgate's own errors) but exact
+    // placements: the corrections stay small and the calibrations are no worse.
+    let lab = lab(0.0, false);
+    let (refined, _, _, report) = refine::refine(&lab.mapping, &params()).unwrap();
+    assert!(
+        report.rms_translation < 0.4e-3,
+        "{}",
+        report.rms_translation
+    );
+    assert!(
+        report.rms_rotation < 0.3f64.to_radians(),
+        "{}",
+        report.rms_rotation
+    );
+    let (fp, op) = errors(&lab, &plain(&lab));
+    let (fr, or) = errors(&lab, &refined);
+    assert!(
+        fr <= 1.1 * fp && or <= 1.1 * op,
+        "fluxgate {:.3} -> {:.3} mm, OPM {:.3} -> {:.3} mm",
+        fp * 1e3,
+        fr * 1e3,
+        op * 1e3,
+        or * 1e3
+    );
+}
+
+#[test]
+fn refinement_refuses_what_it_cannot_identify() {
+    let lab = lab(1.0, false);
+    // No placement column.
+    let mut m = lab.mapping.clone();
+    m.placements = None;
+    assert!(matches!(
+        refine::refine(&m, &params()),
+        Err(Error::InvalidOption(msg)) if msg.contains("placement")
+    ));
+    // Every reading its own placement, 45 readings: 45 × 17 data cannot hold 17 × 35 coefficients
+    // and 6 × 44 poses.
+    let single = |n: usize| {
+        let mut m = lab.mapping.readings(&(0..n).collect::<Vec<_>>());
+        m.placements = Some((0..n).map(|k| format!("r{k}")).collect());
+        m
+    };
+    assert!(matches!(
+        refine::refine(&single(45), &params()),
+        Err(Error::NotEnoughData(msg)) if msg.contains("pose parameters")
+    ));
+    // 90 such placements are enough data, but a single reading cannot see a rotation about its own
+    // axis through its own point: one direction per placement rests on the prior, and says so.
+    let (_, _, _, report) = refine::refine(&single(90), &params()).unwrap();
+    assert!(report.prior_dominated >= 90, "{}", report.prior_dominated);
+    assert!(report.warnings.iter().any(|w| w.contains("prior")));
+    // An unknown reference placement, and a prior of zero.
+    let bad = RefineParams {
+        reference: Some("p999".into()),
+        ..params()
+    };
+    assert!(matches!(
+        refine::refine(&lab.mapping, &bad),
+        Err(Error::InvalidOption(_))
+    ));
+    let bad = RefineParams {
+        prior_angle: 0.0,
+        ..params()
+    };
+    assert!(matches!(
+        refine::refine(&lab.mapping, &bad),
+        Err(Error::InvalidOption(_))
+    ));
+}
+
+#[test]
+fn a_held_reference_placement_stays_nominal_and_the_model_file_records_the_refinement() {
+    let lab = lab(1.0, false);
+    let p = RefineParams {
+        reference: Some("p050".into()),
+        folds: 4,
+        ..params()
+    };
+    let (model, fit, _, report) = refine::refine(&lab.mapping, &p).unwrap();
+    let held = report
+        .corrections
+        .iter()
+        .find(|c| c.placement == "p050")
+        .unwrap();
+    assert!(held.translation.norm() < 1e-12 && held.rotation.norm() < 1e-12);
+    assert!(report.cv_nrmse_before.is_some() && report.cv_nrmse_after.is_some());
+    let mut file = model.to_file(&fit);
+    file.fit.refinement = Some(report.to_info(&p));
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("model.json");
+    coilcal::io::write_model(&path, &file).unwrap();
+    let back = coilcal::io::read_model(&path).unwrap();
+    assert_eq!(back.fit.refinement, file.fit.refinement);
+    assert_eq!(
+        back.fit.refinement.unwrap().reference.as_deref(),
+        Some("p050")
+    );
+    // The table has one row per placement, 17 columns.
+    let (header, rows) = refine::correction_table(&report.corrections);
+    assert_eq!(header.len(), 17);
+    assert_eq!(rows.len(), 108);
+    assert!(rows.iter().all(|r| r.len() == 17));
+}
