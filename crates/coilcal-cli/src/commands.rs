@@ -1284,6 +1284,7 @@ pub fn compare(
 }
 
 pub fn simulate(
+    preset: coilcal::sim::paper::Preset,
     config: Option<&Path>,
     seed: Option<u64>,
     excitations: Option<&Path>,
@@ -1291,7 +1292,7 @@ pub fn simulate(
 ) -> Result<()> {
     let inputs: Vec<&Path> = config.into_iter().chain(excitations).collect();
     check_dataset_folder(output, &inputs)?;
-    let config = crate::demo::load_config(config, seed)?;
+    let config = crate::demo::load_preset_config(preset, config, seed)?;
     let exc = excitations.map(io::read_excitations).transpose()?;
     let lab = coilcal::sim::paper::PaperLab::new(&config)?;
     // The whole dataset or nothing: a failure part-way leaves an old dataset as it was.

@@ -14,7 +14,7 @@ use coilcal::dipole::{self, DipoleParams, SensorChannel};
 use coilcal::io::{self, Excitations};
 use coilcal::model::{self, FitParams, Model};
 use coilcal::sim::lab::TrueChannel;
-use coilcal::sim::paper::{PaperConfig, PaperLab};
+use coilcal::sim::paper::{PaperConfig, PaperLab, Preset};
 use coilcal::vsh;
 use indicatif::{ProgressBar, ProgressStyle};
 
@@ -27,13 +27,33 @@ pub struct DemoArgs<'a> {
     pub output: &'a Path,
     pub config: Option<&'a Path>,
     pub seed: Option<u64>,
+    /// The lab to start from.
+    pub preset: Preset,
+    /// Fit the coil models with placement refinement (`fit-model --refine-placements`).
+    pub refine_placements: bool,
 }
 
-/// The lab's configuration from `--config` (TOML) or the paper preset, with `--seed` applied.
-pub fn load_config(config: Option<&Path>, seed: Option<u64>) -> Result<PaperConfig> {
+/// The lab's configuration from `--config` (TOML; keys it leaves out take the paper preset's
+/// values) or from `preset`, with `--seed` applied.
+pub fn load_preset_config(
+    preset: Preset,
+    config: Option<&Path>,
+    seed: Option<u64>,
+) -> Result<PaperConfig> {
     let mut c = match config {
-        Some(p) => PaperConfig::from_toml_file(p)?,
-        None => PaperConfig::default(),
+        Some(p) => {
+            if preset != Preset::Paper {
+                return Err(crate::commands::UsageError(format!(
+                    "--config {} and --preset {preset:?} together: the keys a configuration file leaves out \
+                     take the `paper` preset's values; start from the config.toml of a dataset simulated with \
+                     that preset instead (it lists every key)",
+                    p.display()
+                ))
+                .into());
+            }
+            PaperConfig::from_toml_file(p)?
+        }
+        None => PaperConfig::preset(preset),
     };
     if let Some(s) = seed {
         c.seed = s;
@@ -132,7 +152,7 @@ pub fn demo(args: DemoArgs) -> Result<()> {
     let out = args.output;
     let inputs: Vec<&Path> = args.config.into_iter().collect();
     crate::commands::check_dataset_folder(out, &inputs)?;
-    let config = load_config(args.config, args.seed)?;
+    let config = load_preset_config(args.preset, args.config, args.seed)?;
     // Every file of the demo is staged here and committed at the end: all of them or none.
     let mut tx = io::Outputs::new();
     tx.create_folder(out)?;
@@ -157,6 +177,42 @@ pub fn demo(args: DemoArgs) -> Result<()> {
             origin: None,
         },
     )?;
+    // With --refine-placements every later step uses the models fitted at the refined poses.
+    let (model, fit, refinement) = if args.refine_placements {
+        let params = model::refine::RefineParams::default();
+        let (refined, refined_fit, _, report) = model::refine::refine(&lab.mapping, &params)?;
+        let pooled = |v: &[f64]| (v.iter().map(|x| x * x).sum::<f64>() / v.len() as f64).sqrt();
+        let pct = |x: Option<f64>| x.map_or("n/a".to_string(), |v| format!("{:.3}", v * 100.0));
+        let table = ReportTable {
+            title: format!(
+                "Placement refinement ({} placements, prior 1 mm / 1 deg; corrections RMS {:.3} mm, {:.3} deg)",
+                report.corrections.len(),
+                report.rms_translation * 1e3,
+                report.rms_rotation.to_degrees()
+            ),
+            header: ["", "before", "after"].map(String::from).to_vec(),
+            rows: vec![
+                vec![
+                    "mapping nRMSE % (RMS over coils)".into(),
+                    format!("{:.3}", pooled(&report.nrmse_before) * 100.0),
+                    format!("{:.3}", pooled(&report.nrmse_after) * 100.0),
+                ],
+                vec![
+                    "CV nRMSE % (placements held out)".into(),
+                    pct(report.cv_nrmse_before),
+                    pct(report.cv_nrmse_after),
+                ],
+            ],
+        };
+        let (header, rows) = model::refine::correction_table(&report.corrections);
+        tx.stage_table(&out.join("placements.tsv"), &header, &rows)?;
+        let mut file = refined.to_file(&refined_fit);
+        file.fit.refinement = Some(report.to_info(&params));
+        tx.stage_model(&out.join("model_refined.json"), &file)?;
+        (refined, refined_fit, Some(table))
+    } else {
+        (model, fit, None)
+    };
     tx.stage_model(&out.join("model.json"), &model.to_file(&fit))?;
 
     // 2. Excitations (Eq. 7): 12.5 nT for the fluxgate, the same patterns scaled to 0.5 nT for the OPMs.
@@ -606,10 +662,15 @@ pub fn demo(args: DemoArgs) -> Result<()> {
     };
     bar.finish_and_clear();
     crate::out!(
-        "coilcal demo: the paper's experiment on the simulated lab (seed {})",
-        config.seed
+        "coilcal demo: the paper's experiment on the simulated lab (preset {:?}, seed {}, placement refinement {})",
+        args.preset,
+        config.seed,
+        if args.refine_placements { "on" } else { "off" }
     );
-    for t in [&coil_table, &exc_table, &stage_table, &summary] {
+    for t in refinement
+        .iter()
+        .chain([&coil_table, &exc_table, &stage_table, &summary])
+    {
         crate::out!("\n{}:", t.title);
         table(&t.header, &t.rows);
     }
@@ -637,7 +698,10 @@ pub fn demo(args: DemoArgs) -> Result<()> {
         &report,
         "coilcal demo",
         &intro,
-        &[summary, stage_table, coil_table, exc_table],
+        &[summary, stage_table, coil_table, exc_table]
+            .into_iter()
+            .chain(refinement)
+            .collect::<Vec<_>>(),
         &figs,
     )?;
     crate::commands::commit(tx, &inputs)?;

@@ -288,6 +288,12 @@ enum Command {
         /// Random seed (overrides the configuration's).
         #[arg(long)]
         seed: Option<u64>,
+        /// The lab to simulate.
+        #[arg(long, value_enum, default_value_t = PresetArg::Paper)]
+        preset: PresetArg,
+        /// Fit the coil models with placement refinement (as `fit-model --refine-placements`).
+        #[arg(long)]
+        refine_placements: bool,
     },
     /// Simulate the paper's lab and write a dataset folder in the FORMATS.md layout.
     Simulate {
@@ -313,6 +319,18 @@ enum Command {
 enum PresetArg {
     /// The experiment of Iivanainen et al. 2022.
     Paper,
+    /// The same lab with the error sources the paper names at the sizes it gives or implies.
+    PaperRealistic,
+}
+
+impl PresetArg {
+    fn preset(self) -> coilcal::sim::paper::Preset {
+        use coilcal::sim::paper::Preset;
+        match self {
+            PresetArg::Paper => Preset::Paper,
+            PresetArg::PaperRealistic => Preset::PaperRealistic,
+        }
+    }
 }
 
 #[derive(Clone, Copy, Debug, ValueEnum)]
@@ -659,18 +677,28 @@ fn main() -> ExitCode {
             output,
             config,
             seed,
+            preset,
+            refine_placements,
         } => demo::demo(demo::DemoArgs {
             output: &output,
             config: config.as_deref(),
             seed,
+            preset: preset.preset(),
+            refine_placements,
         }),
         Command::Simulate {
-            preset: PresetArg::Paper,
+            preset,
             config,
             seed,
             excitations,
             output,
-        } => commands::simulate(config.as_deref(), seed, excitations.as_deref(), &output),
+        } => commands::simulate(
+            preset.preset(),
+            config.as_deref(),
+            seed,
+            excitations.as_deref(),
+            &output,
+        ),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

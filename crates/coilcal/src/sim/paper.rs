@@ -450,7 +450,60 @@ impl Default for PhantomConfig {
     }
 }
 
+/// A named configuration of the lab to start from (`--preset`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[non_exhaustive]
+pub enum Preset {
+    /// [`PaperConfig::default`]: the paper's lab, its error sources at modest sizes.
+    Paper,
+    /// [`PaperConfig::paper_realistic`]: the error sources the paper names, at the sizes it gives or implies.
+    PaperRealistic,
+}
+
 impl PaperConfig {
+    /// The configuration of `preset`.
+    pub fn preset(preset: Preset) -> Self {
+        match preset {
+            Preset::Paper => Self::default(),
+            Preset::PaperRealistic => Self::paper_realistic(),
+        }
+    }
+
+    /// The paper's lab with its error sources at the sizes the paper gives or implies; each value's
+    /// source is beside it ("paper": Iivanainen et al. 2022; "assumed": the paper names the effect
+    /// but gives no size, so the value is a plausible one for the hardware it describes).
+    ///
+    /// Not yet as hard as the paper's lab: on seed 2022 the demo gives fluxgate 0.30 mm / 0.21° /
+    /// 0.25 % (paper 1.0 mm / 0.2° / 0.8 %), OPM–CAD 1.4 mm (2.8 mm) and phantom 0.7 mm (3.3 mm). Two
+    /// of the sources the paper names are not modelled: the OPMs' cross-axis projection error in the
+    /// shield's residual field (Borna et al. 2021) and the hand-wound phantom coils' own position and
+    /// moment errors.
+    pub fn paper_realistic() -> Self {
+        let mut c = Self::default();
+        // Fluxgate mapping and validation placements: the probe sits in the 3D-printed holder's slots
+        // and a jig by hand; the paper's Discussion blames the mapping for the residual errors, and a
+        // ~1 mm / ~1° pose error per placement is what a printed slot with a loose probe allows
+        // (assumed; issue 11: "each placement off by about a millimetre and a degree").
+        c.fluxgate.placement_position_error = 1.0e-3;
+        c.fluxgate.placement_angle_error_deg = 1.0;
+        // The magnetic centre of a cell is shifted from the beam centre toward the pump side (paper,
+        // Discussion: "shifting the center-of-mass of the channel towards the cell wall"); the
+        // cells are a few mm across, so up to half of that (assumed 1.5 mm).
+        c.opm.centre_shift = 1.5e-3;
+        c.opm.centre_scatter = 0.5e-3;
+        // Sensor-holder seating: the OPMs sit in printed slots (paper Sec. 2.3); the calibrated
+        // positions scatter about the CAD by 0.9-5.4 mm, mean 2.8 mm (paper Fig. 5C), most of it seating
+        // and centre shift (assumed 1.5 mm / 1.5° RMS).
+        c.opm.seat_position_error = 1.5e-3;
+        c.opm.seat_angle_error_deg = 1.5;
+        // Coil-current DAC: the paper suspects its bit resolution limited the OPM excitations
+        // (Discussion); a 16-bit DAC over ±2 A (a wider driver range than the default) gives an LSB of
+        // 61 µA against OPM currents of 0.2-2 mA (assumed).
+        c.drive.dac_bits = 16;
+        c.drive.dac_range = 2.0;
+        c
+    }
+
     /// Reads a TOML file; missing keys take their defaults, unknown keys and ill-typed values are
     /// errors naming the file, line and column. The values are then checked ([`PaperConfig::validate`]);
     /// a value out of range is reported at its line and column, with the key and the allowed range.

@@ -1,0 +1,51 @@
+//! The lab presets: `paper-realistic` is a valid configuration that survives its own TOML, and its
+//! larger error sources show where they should (the OPMs sit farther from their CAD, the mapping's
+//! placements are farther from their nominal poses).
+
+use std::path::Path;
+
+use coilcal::sim::paper::{PaperConfig, PaperLab, Preset};
+
+fn rms(v: impl Iterator<Item = f64>) -> f64 {
+    let (s, n) = v.fold((0.0, 0usize), |(s, n), x| (s + x * x, n + 1));
+    (s / n as f64).sqrt()
+}
+
+#[test]
+fn paper_realistic_is_valid_and_round_trips() {
+    let c = PaperConfig::preset(Preset::PaperRealistic);
+    c.validate().unwrap();
+    assert_eq!(c, PaperConfig::paper_realistic());
+    assert_eq!(PaperConfig::preset(Preset::Paper), PaperConfig::default());
+    assert_ne!(c, PaperConfig::default());
+    let back = PaperConfig::from_toml_str(Path::new("x.toml"), &c.to_toml_string()).unwrap();
+    assert_eq!(back, c);
+}
+
+#[test]
+fn paper_realistic_errors_are_larger_where_configured() {
+    let paper = PaperLab::new(&PaperConfig::default()).unwrap();
+    let real = PaperLab::new(&PaperConfig::paper_realistic()).unwrap();
+    let cad_distance = |lab: &PaperLab| {
+        rms(lab
+            .opm_cad
+            .iter()
+            .zip(&lab.opm)
+            .map(|(c, t)| (c.nominal_position.unwrap() - t.position).norm()))
+    };
+    // Seating 1.5 mm and centre shift 1.5 mm (+0.5 mm scatter) against 1 mm, 1 mm, 0.3 mm.
+    let (a, b) = (cad_distance(&paper), cad_distance(&real));
+    assert!(b > 1.2 * a, "CAD-truth RMS {a} -> {b}");
+    assert!((1.5e-3..4.0e-3).contains(&b), "{b}");
+    // Mapping placements: 1° instead of 0.5° RMS, so the reading axes are off by about twice as much.
+    let axis_error = |lab: &PaperLab| {
+        rms(lab
+            .mapping
+            .axes
+            .iter()
+            .zip(&lab.mapping_truth)
+            .map(|(n, t)| n.dot(&t.axis).clamp(-1.0, 1.0).acos()))
+    };
+    let (a, b) = (axis_error(&paper), axis_error(&real));
+    assert!(b > 1.6 * a && b < 2.4 * a, "mapping axis RMS {a} -> {b}");
+}
