@@ -399,8 +399,10 @@ pub fn demo(args: DemoArgs) -> Result<()> {
             })
             .collect()
     };
+    // The paper compares the dipole fits with the phantom's CAD (equal to the truth unless the
+    // preset gives the hand-wound coils their own errors).
     let ph_truth: Vec<Record> = lab
-        .phantom
+        .phantom_cad
         .iter()
         .map(|p| Record {
             name: p.name.clone(),

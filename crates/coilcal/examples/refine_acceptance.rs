@@ -1,6 +1,8 @@
 //! Placement refinement on the paper's simulated lab: fluxgate-validation and OPM RMS position errors
 //! with and without `fit-model --refine-placements`, at several sizes of the mapping's placement
-//! errors. `cargo run --release -p coilcal --example refine_acceptance [SEEDS]`.
+//! errors. `MODE=… cargo run --release -p coilcal --example refine_acceptance [SEEDS]`, MODE a list of
+//! `realistic` (start from `PaperConfig::paper_realistic`), `nodrift`, `nodac`, `noprobe` (an exact
+//! fluxgate): with all three of the latter the placements are the mapping's only error.
 
 use coilcal::calibrate::{self, CalibrateParams, ChannelResult, Status};
 use coilcal::currents::{self, CurrentsParams};
@@ -89,10 +91,12 @@ fn main() {
     for size in [0.0, 0.5, 1.0, 2.0] {
         let mut sums = [[0.0; 4]; 2];
         for seed in 0..seeds {
-            let mut config = PaperConfig {
-                seed: 2022 + seed,
-                ..Default::default()
+            let mut config = if mode.contains("realistic") {
+                PaperConfig::paper_realistic()
+            } else {
+                PaperConfig::default()
             };
+            config.seed = 2022 + seed;
             config.fluxgate.placement_position_error = size * 1e-3;
             config.fluxgate.placement_angle_error_deg = size;
             if mode.contains("nodrift") {

@@ -49,3 +49,32 @@ fn paper_realistic_errors_are_larger_where_configured() {
     let (a, b) = (axis_error(&paper), axis_error(&real));
     assert!(b > 1.6 * a && b < 2.4 * a, "mapping axis RMS {a} -> {b}");
 }
+
+#[test]
+fn hand_wound_phantom_coils_sit_off_their_cad_by_the_configured_errors() {
+    let paper = PaperLab::new(&PaperConfig::default()).unwrap();
+    assert_eq!(paper.phantom, paper.phantom_cad);
+    let real = PaperLab::new(&PaperConfig::paper_realistic()).unwrap();
+    let pos = rms(real
+        .phantom
+        .iter()
+        .zip(&real.phantom_cad)
+        .map(|(t, c)| (t.position - c.position).norm()));
+    let tilt = rms(real.phantom.iter().zip(&real.phantom_cad).map(|(t, c)| {
+        t.moment
+            .normalize()
+            .dot(&c.moment.normalize())
+            .clamp(-1.0, 1.0)
+            .acos()
+    }));
+    // 1.5 mm and 5° RMS, from nine draws: within a factor of two.
+    assert!((0.75e-3..3e-3).contains(&pos), "{pos}");
+    assert!(
+        (2.5f64.to_radians()..10f64.to_radians()).contains(&tilt),
+        "{tilt}"
+    );
+    for (t, c) in real.phantom.iter().zip(&real.phantom_cad) {
+        assert_eq!(t.name, c.name);
+        assert!((t.moment.norm() - c.moment.norm()).abs() < 1e-20);
+    }
+}

@@ -68,7 +68,10 @@
 //! - **Phantom**: 9 point dipoles (the paper's 5-mm coils) on a 3 × 3 grid of 2 cm pitch in the plane
 //!   4.5 cm below the middle cell (normal ŷ), moments 2·10⁻⁸ A m² (e.g. 10 turns of 5 mm diameter at
 //!   0.1 mA; ~10–20 pT at the nearest cells) tangential (in the plane) at
-//!   azimuths 0°, 90°, 45°, 135°, … from x̂ ([`PhantomConfig`]); driven one at a time.
+//!   azimuths 0°, 90°, 45°, 135°, … from x̂ ([`PhantomConfig`]); driven one at a time. That grid
+//!   is the phantom's CAD ([`PaperLab::phantom_cad`]); the true hand-wound coils
+//!   ([`PaperLab::phantom`]) may sit off it by [`PhantomConfig::position_error`] and be tilted by
+//!   [`PhantomConfig::moment_error_deg`] (0 by default).
 //!
 //! # Drive, lock-in and noise
 //!
@@ -319,6 +322,10 @@ pub struct PhantomConfig {
     pub elevation_deg: f64,
     /// Lock-in window per dipole (s).
     pub window: f64,
+    /// RMS error of each hand-wound coil's true position against the phantom's CAD grid (m, 3-D).
+    pub position_error: f64,
+    /// RMS tilt of each coil's true moment from its CAD direction (degrees).
+    pub moment_error_deg: f64,
 }
 
 impl Default for PaperConfig {
@@ -446,6 +453,8 @@ impl Default for PhantomConfig {
             azimuth_deg: vec![0.0, 90.0, 45.0, 135.0, 0.0, 90.0, 45.0, 135.0, 0.0],
             elevation_deg: 0.0,
             window: 2.0,
+            position_error: 0.0,
+            moment_error_deg: 0.0,
         }
     }
 }
@@ -474,10 +483,10 @@ impl PaperConfig {
     /// but gives no size, so the value is a plausible one for the hardware it describes).
     ///
     /// Not yet as hard as the paper's lab: on seed 2022 the demo gives fluxgate 0.30 mm / 0.21° /
-    /// 0.25 % (paper 1.0 mm / 0.2° / 0.8 %), OPM–CAD 1.4 mm (2.8 mm) and phantom 0.7 mm (3.3 mm). Two
-    /// of the sources the paper names are not modelled: the OPMs' cross-axis projection error in the
-    /// shield's residual field (Borna et al. 2021) and the hand-wound phantom coils' own position and
-    /// moment errors.
+    /// 0.25 % (paper 1.0 mm / 0.2° / 0.8 %), OPM–CAD 1.4 mm (2.8 mm) and phantom 1.1 mm against its
+    /// CAD (3.3 mm). One of the sources the paper
+    /// names is not modelled: the OPMs' cross-axis projection error in the shield's residual field
+    /// (Borna et al. 2021), with its phase offset.
     pub fn paper_realistic() -> Self {
         let mut c = Self::default();
         // Fluxgate mapping and validation placements: the probe sits in the 3D-printed holder's slots
@@ -501,6 +510,12 @@ impl PaperConfig {
         // 61 µA against OPM currents of 0.2-2 mA (assumed).
         c.drive.dac_bits = 16;
         c.drive.dac_range = 2.0;
+        // The phantom's nine 5-mm coils are hand-wound and glued into a 3D-printed phantom (paper
+        // Sec. 2.5, Fig. 6A); the paper compares the fits with the phantom's CAD. A coil's centre is
+        // off its CAD place by ~1 mm (its diameter is 5 mm, its winding not centred) and its axis by
+        // a few degrees (assumed 1.5 mm, 5°).
+        c.phantom.position_error = 1.5e-3;
+        c.phantom.moment_error_deg = 5.0;
         c
     }
 
@@ -596,6 +611,8 @@ impl PaperConfig {
             ("opm.seat_angle_error_deg", self.opm.seat_angle_error_deg),
             ("opm.centre_scatter", self.opm.centre_scatter),
             ("opm.noise", self.opm.noise),
+            ("phantom.position_error", self.phantom.position_error),
+            ("phantom.moment_error_deg", self.phantom.moment_error_deg),
             ("fluxgate.gain_error", self.fluxgate.gain_error),
             (
                 "fluxgate.orthogonality_deg",
@@ -864,6 +881,7 @@ const STREAM_VALIDATION_NOISE: u64 = 6;
 const STREAM_OPM: u64 = 7;
 const STREAM_OPM_NOISE: u64 = 8;
 const STREAM_PHANTOM_NOISE: u64 = 9;
+const STREAM_PHANTOM: u64 = 10;
 /// Session drift steps: stream STREAM_DRIFT + step.
 const STREAM_DRIFT: u64 = 100;
 /// Added to a noise stream for the excitations (the single coils use the stream itself).
@@ -1107,8 +1125,11 @@ pub struct PaperLab {
     pub opm: Vec<TrueChannel>,
     /// The OPM CAD geometry (channels.tsv rows).
     pub opm_cad: Vec<ChannelInfo>,
-    /// The phantom dipoles.
+    /// The phantom dipoles (truth).
     pub phantom: Vec<PhantomSource>,
+    /// The phantom's CAD: the dipoles where the drawing puts them (equal to `phantom` when
+    /// `phantom.position_error` and `phantom.moment_error_deg` are 0).
+    pub phantom_cad: Vec<PhantomSource>,
     /// Field of each coil at each nominal mapping position, for the drive levels: `[coil][point]`.
     drive_fields: Vec<Vec<Vec3>>,
 }
@@ -1242,7 +1263,7 @@ impl PaperLab {
         let ph = &config.phantom;
         let centre = Vec3::from(config.array.centre) - Vec3::y() * ph.depth;
         let el = ph.elevation_deg.to_radians();
-        let phantom = (0..9)
+        let phantom_cad: Vec<PhantomSource> = (0..9)
             .map(|s| {
                 let (i, j) = ((s % 3) as f64 - 1.0, (s / 3) as f64 - 1.0);
                 let az = ph.azimuth_deg[s].to_radians();
@@ -1255,6 +1276,23 @@ impl PaperLab {
                 }
             })
             .collect();
+        // Hand-wound coils glued into a printed phantom: each off its CAD place and tilted.
+        let phantom = {
+            let mut rng = stream(seed, STREAM_PHANTOM);
+            phantom_cad
+                .iter()
+                .map(|c| {
+                    let shift = normal3(&mut rng, ph.position_error / 3f64.sqrt());
+                    let axis = c.moment.normalize();
+                    let tilted = tilt_gaussian(&mut rng, &axis, ph.moment_error_deg.to_radians());
+                    PhantomSource {
+                        name: c.name.clone(),
+                        position: c.position + shift,
+                        moment: tilted * c.moment.norm(),
+                    }
+                })
+                .collect()
+        };
 
         let mut lab = PaperLab {
             config: config.clone(),
@@ -1273,6 +1311,7 @@ impl PaperLab {
             opm,
             opm_cad,
             phantom,
+            phantom_cad,
             drive_fields,
         };
         lab.mapping = lab.make_mapping(nominal_readings)?;
@@ -1554,7 +1593,7 @@ impl PaperLab {
     /// Writes the dataset into `dir` (created if needed), all files or none: `mapping.tsv`; `responses.tsv` (+`_sd`) and
     /// `channels.tsv` (CAD) of the OPMs; `fluxgate_responses.tsv` (+`_sd`) and `fluxgate_channels.tsv`;
     /// `phantom.tsv`; the truths `truth.tsv` (OPMs) and `fluxgate_truth.tsv` (calibration.tsv layout)
-    /// and `phantom_truth.tsv` (dipoles.tsv layout, gof 1); `config.toml`; and, when `excitations`
+    /// and `phantom_truth.tsv` (dipoles.tsv layout, gof 1), and the phantom's CAD `phantom_cad.tsv`; `config.toml`; and, when `excitations`
     /// are given, `excitations.tsv` (the designed currents the responses refer to).
     ///
     /// # Errors
@@ -1630,6 +1669,22 @@ impl PaperLab {
             })
             .collect();
         tx.stage_table(&dir.join("phantom_truth.tsv"), &header, &rows)?;
+        let cad_rows: Vec<Vec<String>> = self
+            .phantom_cad
+            .iter()
+            .map(|s| {
+                std::iter::once(s.name.clone())
+                    .chain(
+                        s.position
+                            .iter()
+                            .chain(s.moment.iter())
+                            .map(|x| fmt_num(*x)),
+                    )
+                    .chain(std::iter::once("1".to_string()))
+                    .collect()
+            })
+            .collect();
+        tx.stage_table(&dir.join("phantom_cad.tsv"), &header, &cad_rows)?;
         let text = self.config.to_toml_string();
         let path = dir.join("config.toml");
         tx.stage(&path, |w| w.write_all(text.as_bytes()))?;
