@@ -26,7 +26,7 @@ fn design(model: &Model, lab: &PaperLab) -> Excitations {
     .excitations(&model.coils, 1.0)
 }
 
-/// RMS position error of the `ok` channels against the truth: as estimated, and after a rigid
+/// RMS position error of the `ok` and `poor-fit` channels against the truth: as estimated, and after a rigid
 /// (Umeyama) alignment to the truth (relative geometry, the paper's fluxgate measure).
 fn rms_position(
     model: &Model,
@@ -43,8 +43,12 @@ fn rms_position(
         &CalibrateParams::default(),
     );
     let (mut est, mut tru) = (Vec::new(), Vec::new());
+    // Every channel with an estimate (a `poor-fit` too: on paper-realistic the DAC's coarse OPM
+    // currents leave many of them so, and their error is what is measured here).
     for (r, t) in res.iter().zip(truth) {
-        if r.status == Status::Ok {
+        if r.status == Status::Ok
+            || (r.status == Status::PoorFit && r.position.iter().all(|x| x.is_finite()))
+        {
             est.push(r.position);
             tru.push(t.position);
         }
