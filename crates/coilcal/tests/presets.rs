@@ -78,3 +78,45 @@ fn hand_wound_phantom_coils_sit_off_their_cad_by_the_configured_errors() {
         assert!((t.moment.norm() - c.moment.norm()).abs() < 1e-20);
     }
 }
+
+#[test]
+fn cross_axis_projection_tilts_each_sessions_axis_by_the_residual_field_over_the_linewidth() {
+    use coilcal::sim::biot_savart::{Dipole, FieldSource};
+    let mut c = PaperConfig::default();
+    c.opm.residual_field = 1e-9;
+    c.opm.linewidth = 10e-9;
+    c.opm.cross_axis_phase_deg = 60.0;
+    c.opm.noise = 0.0;
+    let lab = PaperLab::new(&c).unwrap();
+    let mut tilts = Vec::new();
+    for k in 0..lab.opm.len() {
+        let a = lab.opm[k].axis;
+        let b = lab.opm[k ^ 1].axis;
+        assert_eq!(lab.opm[k].sensor, lab.opm[k ^ 1].sensor);
+        for session in [3, 5, 7] {
+            let d = lab.opm_axis(k, session) - a;
+            // Along the cell's other channel, of size |B0| / linewidth · cos 60°.
+            assert!(d.cross(&b).norm() <= 1e-12 * d.norm().max(1e-30));
+            tilts.push(d.norm() / 0.5 * c.opm.linewidth);
+        }
+        // The two channels of a cell see the same residual field in a session.
+        let e = (lab.opm_axis(k ^ 1, 3) - b).norm();
+        assert!((e - (lab.opm_axis(k, 3) - a).norm()).abs() < 1e-12);
+        // A new session zeroes the field anew.
+        assert_ne!(lab.opm_axis(k, 3), lab.opm_axis(k, 5));
+    }
+    // |B0| is half-normal with sd 1 nT: RMS 1 nT.
+    let b0 = rms(tilts.into_iter());
+    assert!((0.8e-9..1.2e-9).contains(&b0), "{b0}");
+    // The phantom (session 7) reads along the session's effective axis, exactly (no noise).
+    let (_, _, values) = lab.phantom();
+    for (k, ch) in lab.opm.iter().enumerate() {
+        let src = &lab.phantom[0];
+        let field = Dipole::new(src.position, src.moment).field(&ch.position);
+        let expected = ch.gain * lab.opm_axis(k, 7).dot(&field);
+        assert!((values[k][0] - expected).abs() <= 1e-12 * expected.abs().max(1e-30));
+    }
+    // Off by default.
+    let plain = PaperLab::new(&PaperConfig::default()).unwrap();
+    assert_eq!(plain.opm_axis(0, 3), plain.opm[0].axis);
+}

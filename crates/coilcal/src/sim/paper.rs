@@ -111,6 +111,16 @@
 //! (`truth.tsv`, [`PaperLab::opm`]) hold the sensors' own gains; a calibration finds gain × drift of
 //! its sessions (seed 2022: +0.97 % on average over the OPMs), which is the error the drift models.
 //!
+//! **Cross-axis projection error** (Borna et al. 2021). A SERF cell pumped along n and read along a
+//! tangential axis a answers, to first order in the fields, B_a + (B₀/Γ) B_b: a static residual field
+//! B₀ along the pump axis (left by the field zeroing, up to a few nT) projects the other tangential
+//! component B_b into the reading, Γ the resonance half-width in field units
+//! ([`OpmConfig::linewidth`]). At the drive frequency the cross term lags the direct one by
+//! [`OpmConfig::cross_axis_phase_deg`], and the lock-in's in-phase amplitude keeps its cosine. B₀ is
+//! drawn per cell and per session ([`OpmConfig::residual_field`], 0 by default), so the effective
+//! axis a + (B₀/Γ) cos φ b ([`PaperLab::opm_axis`]) differs between the B_x and B_y sessions, the
+//! calibration's and the phantom's (session 7): the truths keep the cell's own axis a.
+//!
 //! # Random streams
 //!
 //! Every random part draws from its own ChaCha8 stream of `seed` ([`stream`]): coil windings,
@@ -237,6 +247,15 @@ pub struct OpmConfig {
     pub noise: f64,
     /// Peak field of every drive over the mapped volume (T).
     pub drive_peak: f64,
+    /// RMS static residual field along a cell's pump axis left by each session's field zeroing (T),
+    /// drawn per cell and per measurement session: the cause of the cross-axis projection error
+    /// (module docs). 0 switches it off.
+    pub residual_field: f64,
+    /// Half-width of the cells' zero-field resonance in field units (T): ε = B₀/linewidth.
+    pub linewidth: f64,
+    /// Phase of the cross-axis term against the direct response at the drive frequency (degrees);
+    /// the lock-in's in-phase output keeps cos of it.
+    pub cross_axis_phase_deg: f64,
 }
 
 /// One validation placement of the fluxgate.
@@ -394,6 +413,9 @@ impl Default for OpmConfig {
             centre_scatter: 0.3e-3,
             noise: 15e-15,
             drive_peak: 0.5e-9,
+            residual_field: 0.0,
+            linewidth: 15e-9,
+            cross_axis_phase_deg: 0.0,
         }
     }
 }
@@ -483,10 +505,8 @@ impl PaperConfig {
     /// but gives no size, so the value is a plausible one for the hardware it describes).
     ///
     /// Not yet as hard as the paper's lab: on seed 2022 the demo gives fluxgate 0.30 mm / 0.21° /
-    /// 0.25 % (paper 1.0 mm / 0.2° / 0.8 %), OPM–CAD 1.4 mm (2.8 mm) and phantom 1.1 mm against its
-    /// CAD (3.3 mm). One of the sources the paper
-    /// names is not modelled: the OPMs' cross-axis projection error in the shield's residual field
-    /// (Borna et al. 2021), with its phase offset.
+    /// 0.25 % (paper 1.0 mm / 0.2° / 0.8 %), OPM–CAD 1.3 mm (2.8 mm) and phantom 1.4 mm against its
+    /// CAD (3.3 mm).
     pub fn paper_realistic() -> Self {
         let mut c = Self::default();
         // Fluxgate mapping and validation placements: the probe sits in the 3D-printed holder's slots
@@ -516,6 +536,15 @@ impl PaperConfig {
         // a few degrees (assumed 1.5 mm, 5°).
         c.phantom.position_error = 1.5e-3;
         c.phantom.moment_error_deg = 5.0;
+        // Cross-axis projection error (paper, Methods and Discussion, citing Borna et al. 2021):
+        // SERF operation tolerates residual fields up to ±5 nT (Borna et al. 2021); after each
+        // session's field zeroing ~0.5 nT RMS along the pump axis is left (assumed), against a
+        // resonance half-width of 15 nT (assumed, typical of Rb SERF cells), with the cross term
+        // lagging by 30° at 20 Hz (assumed; the paper discards channels whose phase offset lowers
+        // their correlation with the drive below 0.9).
+        c.opm.residual_field = 0.5e-9;
+        c.opm.linewidth = 15e-9;
+        c.opm.cross_axis_phase_deg = 30.0;
         c
     }
 
@@ -581,6 +610,7 @@ impl PaperConfig {
             ("opm.gain", self.opm.gain),
             ("opm.cell_spacing", self.opm.cell_spacing),
             ("opm.drive_peak", self.opm.drive_peak),
+            ("opm.linewidth", self.opm.linewidth),
             ("fluxgate.gain", self.fluxgate.gain),
             ("fluxgate.spacing", self.fluxgate.spacing),
             ("fluxgate.drive_peak", self.fluxgate.drive_peak),
@@ -611,6 +641,7 @@ impl PaperConfig {
             ("opm.seat_angle_error_deg", self.opm.seat_angle_error_deg),
             ("opm.centre_scatter", self.opm.centre_scatter),
             ("opm.noise", self.opm.noise),
+            ("opm.residual_field", self.opm.residual_field),
             ("phantom.position_error", self.phantom.position_error),
             ("phantom.moment_error_deg", self.phantom.moment_error_deg),
             ("fluxgate.gain_error", self.fluxgate.gain_error),
@@ -640,6 +671,15 @@ impl PaperConfig {
             if !(v.is_finite() && v >= 0.0) {
                 return bad(key, format!("must be finite and ≥ 0, got {}", fmt_num(v)));
             }
+        }
+        if !self.opm.cross_axis_phase_deg.is_finite() {
+            return bad(
+                "opm.cross_axis_phase_deg",
+                format!(
+                    "must be finite, got {}",
+                    fmt_num(self.opm.cross_axis_phase_deg)
+                ),
+            );
         }
         if !(self.shield.relative_permeability.is_finite()
             && self.shield.relative_permeability >= 1.0)
@@ -884,6 +924,10 @@ const STREAM_PHANTOM_NOISE: u64 = 9;
 const STREAM_PHANTOM: u64 = 10;
 /// Session drift steps: stream STREAM_DRIFT + step.
 const STREAM_DRIFT: u64 = 100;
+/// Residual fields of the OPM cells in a session: stream STREAM_RESIDUAL + session.
+const STREAM_RESIDUAL: u64 = 200;
+/// The session of the phantom measurement (after the OPM calibration's four).
+const PHANTOM_SESSION: u64 = 7;
 /// Added to a noise stream for the excitations (the single coils use the stream itself).
 const EXCITATION_STREAM_OFFSET: u64 = 1 << 32;
 
@@ -1482,6 +1526,7 @@ impl PaperLab {
         noise_density: f64,
         noise_stream: u64,
         session: impl Fn(usize, usize) -> u64,
+        axis: impl Fn(usize, u64) -> Vec3,
     ) -> Result<Responses, Error> {
         let fields = self.fields_at(channels);
         let window = self.config.drive.window.sqrt();
@@ -1500,6 +1545,9 @@ impl PaperLab {
             let drifts: Vec<Vec<f64>> = (0..channels.len())
                 .map(|k| self.session_drift(session(k, group)))
                 .collect();
+            let axes: Vec<Vec3> = (0..channels.len())
+                .map(|k| axis(k, session(k, group)))
+                .collect();
             for p in &patterns {
                 names.push(p.name.clone());
                 let (scale, realised) = self.drive(p, peak)?;
@@ -1511,7 +1559,7 @@ impl PaperLab {
                         .map(|((f, i), d)| f * (*i * *d))
                         .sum();
                     let sigma = ch.gain * noise_density / window / scale;
-                    values[k].push(Some(ch.gain * ch.axis.dot(&b) + normal(&mut rng, sigma)));
+                    values[k].push(Some(ch.gain * axes[k].dot(&b) + normal(&mut rng, sigma)));
                     sd[k].push(Some(sigma));
                 }
             }
@@ -1544,6 +1592,7 @@ impl PaperLab {
             fg.noise,
             STREAM_VALIDATION_NOISE,
             |_, group| 1 + group as u64,
+            |k, _| self.fluxgate[k].axis,
         )
     }
 
@@ -1560,7 +1609,28 @@ impl PaperLab {
             o.noise,
             STREAM_OPM_NOISE,
             |k, group| 3 + 2 * u64::from(self.opm[k].name.ends_with("-by")) + group as u64,
+            |k, session| self.opm_axis(k, session),
         )
+    }
+
+    /// The effective sensitive axis of OPM channel `k` in `session`, with the cross-axis projection
+    /// error (module docs): a + ε cos φ b, ε = B₀/linewidth, B₀ the cell's residual field along its
+    /// pump axis in that session, b the axis of the cell's other channel.
+    pub fn opm_axis(&self, k: usize, session: u64) -> Vec3 {
+        let o = &self.config.opm;
+        let ch = &self.opm[k];
+        if o.residual_field == 0.0 {
+            return ch.axis;
+        }
+        // Channels come in pairs per cell (B_x, B_y), cells in order.
+        let cell = k / 2;
+        let mut rng = stream(self.config.seed, STREAM_RESIDUAL + session);
+        let b0 = (0..=cell)
+            .map(|_| normal(&mut rng, o.residual_field))
+            .last()
+            .unwrap_or(0.0);
+        let partner = &self.opm[k ^ 1];
+        ch.axis + partner.axis * (b0 / o.linewidth * o.cross_axis_phase_deg.to_radians().cos())
     }
 
     /// Phantom data: OPM channel names, source names, and `values[channel][source]`, the signed
@@ -1573,8 +1643,9 @@ impl PaperLab {
         for (s, src) in self.phantom.iter().enumerate() {
             let dip = Dipole::new(src.position, src.moment);
             for (k, ch) in self.opm.iter().enumerate() {
+                let axis = self.opm_axis(k, PHANTOM_SESSION);
                 values[k][s] =
-                    ch.gain * (ch.axis.dot(&dip.field(&ch.position)) + normal(&mut rng, sd));
+                    ch.gain * (axis.dot(&dip.field(&ch.position)) + normal(&mut rng, sd));
             }
         }
         (
