@@ -1518,6 +1518,7 @@ impl PaperLab {
 
     /// `session(channel, group)` numbers the measurement session of a channel's single-coil
     /// (group 0) and excitation (group 1) responses.
+    #[allow(clippy::too_many_arguments)]
     fn responses(
         &self,
         channels: &[TrueChannel],
