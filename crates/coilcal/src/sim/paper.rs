@@ -1517,7 +1517,8 @@ impl PaperLab {
     }
 
     /// `session(channel, group)` numbers the measurement session of a channel's single-coil
-    /// (group 0) and excitation (group 1) responses.
+    /// (group 0) and excitation (group 1) responses; `axis(channel, session)` is the channel's
+    /// effective sensitive axis in that session.
     #[allow(clippy::too_many_arguments)]
     fn responses(
         &self,
