@@ -151,6 +151,7 @@ pub fn basis(points: &Path, lmax: usize, output: &Path) -> Result<()> {
     Ok(())
 }
 
+#[allow(clippy::too_many_arguments)]
 pub fn fit_model(
     mapping_path: &Path,
     lmax: &str,
@@ -159,8 +160,11 @@ pub fn fit_model(
     origin: Option<[f64; 3]>,
     max_model_nrmse: f64,
     output: &Path,
+    refine: Option<&crate::refine::RefineArgs>,
 ) -> Result<()> {
-    check_output(output, &[mapping_path])?;
+    let mut outputs = vec![output];
+    outputs.extend(refine.and_then(|r| r.table.as_deref()));
+    check_outputs(&outputs, &[mapping_path])?;
     let fixed = match lmax {
         "auto" => None,
         text => Some(
@@ -220,7 +224,17 @@ pub fn fit_model(
         );
         cv.best
     };
-    let (model, report) = model::fit(&mapping, &FitParams { lmax, origin })?;
+    let (model, report, refined) = match refine {
+        None => {
+            let (model, report) = model::fit(&mapping, &FitParams { lmax, origin })?;
+            (model, report, None)
+        }
+        Some(args) => {
+            let (model, report, refined) =
+                crate::refine::run(mapping_path, &mapping, lmax, origin, folds, args)?;
+            (model, report, Some(refined))
+        }
+    };
     crate::out!(
         "fitted {} coils with lmax {} ({} coefficients each) to {} readings; origin ({:.4}, {:.4}, {:.4}) m, reference radius {:.4} m",
         model.coils.len(),
@@ -294,9 +308,19 @@ pub fn fit_model(
         }
     }
     let mut tx = io::Outputs::new();
-    tx.stage_model(output, &model.to_file(&report))?;
+    let mut file = model.to_file(&report);
+    if let (Some(args), Some(refined)) = (refine, &refined) {
+        file.fit.refinement = Some(refined.info.clone());
+        if let Some(table_path) = &args.table {
+            tx.stage_table(table_path, &refined.header, &refined.rows)?;
+        }
+    }
+    tx.stage_model(output, &file)?;
     commit(tx, &[mapping_path])?;
     crate::out!("wrote {}", output.display());
+    if let Some(path) = refine.and_then(|r| r.table.as_deref()) {
+        crate::out!("wrote {}", path.display());
+    }
     Ok(())
 }
 
@@ -1237,6 +1261,7 @@ pub fn compare(
 }
 
 pub fn simulate(
+    preset: coilcal::sim::paper::Preset,
     config: Option<&Path>,
     seed: Option<u64>,
     excitations: Option<&Path>,
@@ -1244,7 +1269,7 @@ pub fn simulate(
 ) -> Result<()> {
     let inputs: Vec<&Path> = config.into_iter().chain(excitations).collect();
     check_dataset_folder(output, &inputs)?;
-    let config = crate::demo::load_config(config, seed)?;
+    let config = crate::demo::load_preset_config(preset, config, seed)?;
     let exc = excitations.map(io::read_excitations).transpose()?;
     let lab = coilcal::sim::paper::PaperLab::new(&config)?;
     // The whole dataset or nothing: a failure part-way leaves an old dataset as it was.

@@ -11,6 +11,7 @@ mod export;
 mod figures;
 mod geometry;
 mod html;
+mod refine;
 mod report;
 mod track;
 
@@ -64,6 +65,19 @@ enum Command {
         /// fraction for any coil: the error to expect away from the mapped points.
         #[arg(long, default_value_t = 0.05, value_parser = non_negative)]
         max_model_nrmse: f64,
+        /// Estimate each placement's pose error (3 translations, 3 rotations) jointly with the
+        /// coefficients; needs the mapping's `placement` column.
+        #[arg(long)]
+        refine_placements: bool,
+        /// Prior sd of a placement's correction, per axis: `POSITION,ANGLE` with units, e.g. `1mm,1deg`.
+        #[arg(long, default_value = "1mm,1deg", value_parser = refine::parse_pose_prior, requires = "refine_placements")]
+        pose_prior: (f64, f64),
+        /// Hold this placement at its nominal pose (the gauge); default: mean correction zero.
+        #[arg(long, requires = "refine_placements")]
+        reference_placement: Option<String>,
+        /// Write the pose corrections, one row per placement (placements.tsv, FORMATS.md).
+        #[arg(long, requires = "refine_placements")]
+        placements_output: Option<PathBuf>,
         /// Output model (model.json).
         #[arg(short, long)]
         output: PathBuf,
@@ -328,10 +342,13 @@ enum Command {
         /// Random seed (overrides the configuration's).
         #[arg(long)]
         seed: Option<u64>,
-        /// The lab: the paper's chain, or the head-mounted coil array's (geometry, fit-geometry,
-        /// calibrate, phantom).
+        /// The lab: the paper's chain (as published, or with the error sources the paper names at
+        /// realistic sizes), or the head-mounted coil array's (geometry, fit-geometry, calibrate, phantom).
         #[arg(long, value_enum, default_value_t = PresetArg::Paper)]
         preset: PresetArg,
+        /// Fit the coil models with placement refinement (as `fit-model --refine-placements`).
+        #[arg(long)]
+        refine_placements: bool,
     },
     /// Refine a geometric coil model (geometry.json) from a mapping: each coil's centre, normal and
     /// turns x area; reports the corrections and the residual before and after.
@@ -416,8 +433,22 @@ enum UnitsArg {
 enum PresetArg {
     /// The experiment of Iivanainen et al. 2022.
     Paper,
+    /// The same lab with the error sources the paper names at the sizes it gives or implies.
+    PaperRealistic,
     /// A head-mounted array of 24 small loops around an OPM array 3-5 cm away (HALO-like).
     Halo,
+}
+
+impl PresetArg {
+    /// The paper lab's preset, or `None` for the head-mounted array (a lab of its own).
+    fn paper(self) -> Option<coilcal::sim::paper::Preset> {
+        use coilcal::sim::paper::Preset;
+        match self {
+            PresetArg::Paper => Some(Preset::Paper),
+            PresetArg::PaperRealistic => Some(Preset::PaperRealistic),
+            PresetArg::Halo => None,
+        }
+    }
 }
 
 #[derive(Clone, Copy, Debug, ValueEnum)]
@@ -620,16 +651,29 @@ fn main() -> ExitCode {
             folds,
             origin,
             max_model_nrmse,
+            refine_placements,
+            pose_prior,
+            reference_placement,
+            placements_output,
             output,
-        } => commands::fit_model(
-            &mapping,
-            &lmax,
-            max_lmax,
-            folds,
-            origin,
-            max_model_nrmse,
-            &output,
-        ),
+        } => {
+            let refine = refine_placements.then_some(refine::RefineArgs {
+                prior_position: pose_prior.0,
+                prior_angle: pose_prior.1,
+                reference: reference_placement,
+                table: placements_output,
+            });
+            commands::fit_model(
+                &mapping,
+                &lmax,
+                max_lmax,
+                folds,
+                origin,
+                max_model_nrmse,
+                &output,
+                refine.as_ref(),
+            )
+        }
         Command::Currents {
             model,
             peak,
@@ -807,40 +851,42 @@ fn main() -> ExitCode {
         }),
         Command::Demo {
             output,
-            config: None,
-            seed,
-            preset: PresetArg::Halo,
-        } => geometry::demo_halo(seed, &output),
-        Command::Demo {
-            preset: PresetArg::Halo,
-            ..
-        } => Err(commands::UsageError("--preset halo takes no --config".into()).into()),
-        Command::Demo {
-            output,
             config,
             seed,
-            preset: PresetArg::Paper,
-        } => demo::demo(demo::DemoArgs {
-            output: &output,
-            config: config.as_deref(),
-            seed,
-        }),
+            preset,
+            refine_placements,
+        } => match (preset.paper(), config, refine_placements) {
+            (Some(preset), config, refine_placements) => demo::demo(demo::DemoArgs {
+                output: &output,
+                config: config.as_deref(),
+                seed,
+                preset,
+                refine_placements,
+            }),
+            (None, None, false) => geometry::demo_halo(seed, &output),
+            (None, _, _) => Err(commands::UsageError(
+                "--preset halo takes no --config or --refine-placements (its coils are modelled by geometry, \
+                 not by a mapping's VSH fit)"
+                    .into(),
+            )
+            .into()),
+        },
         Command::Simulate {
-            preset: PresetArg::Paper,
+            preset,
             config,
             seed,
             excitations,
             output,
-        } => commands::simulate(config.as_deref(), seed, excitations.as_deref(), &output),
-        Command::Simulate {
-            preset: PresetArg::Halo,
-            config,
-            seed,
-            excitations,
-            output,
-        } => match (config, excitations) {
-            (None, None) => geometry::simulate_halo(seed, &output),
-            _ => Err(commands::UsageError(
+        } => match (preset.paper(), config, excitations) {
+            (Some(preset), config, excitations) => commands::simulate(
+                preset,
+                config.as_deref(),
+                seed,
+                excitations.as_deref(),
+                &output,
+            ),
+            (None, None, None) => geometry::simulate_halo(seed, &output),
+            (None, _, _) => Err(commands::UsageError(
                 "--preset halo takes no --config or --excitations (its coils are driven one at a time)".into(),
             )
             .into()),

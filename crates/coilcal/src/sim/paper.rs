@@ -68,7 +68,10 @@
 //! - **Phantom**: 9 point dipoles (the paper's 5-mm coils) on a 3 × 3 grid of 2 cm pitch in the plane
 //!   4.5 cm below the middle cell (normal ŷ), moments 2·10⁻⁸ A m² (e.g. 10 turns of 5 mm diameter at
 //!   0.1 mA; ~10–20 pT at the nearest cells) tangential (in the plane) at
-//!   azimuths 0°, 90°, 45°, 135°, … from x̂ ([`PhantomConfig`]); driven one at a time.
+//!   azimuths 0°, 90°, 45°, 135°, … from x̂ ([`PhantomConfig`]); driven one at a time. That grid
+//!   is the phantom's CAD ([`PaperLab::phantom_cad`]); the true hand-wound coils
+//!   ([`PaperLab::phantom`]) may sit off it by [`PhantomConfig::position_error`] and be tilted by
+//!   [`PhantomConfig::moment_error_deg`] (0 by default).
 //!
 //! # Drive, lock-in and noise
 //!
@@ -104,7 +107,19 @@
 //! responses come from different sessions, or joint channels from different sessions, as position
 //! and angle errors. Sessions, in time order: fluxgate validation single coils (1) and excitations
 //! (2); OPM B_x single coils (3) and excitations (4), B_y single coils (5) and excitations (6) — the
-//! paper's "four measurements" of the OPMs ([`PaperLab::session_drift`]).
+//! paper's "four measurements" of the OPMs ([`PaperLab::session_drift`]). The truths
+//! (`truth.tsv`, [`PaperLab::opm`]) hold the sensors' own gains; a calibration finds gain × drift of
+//! its sessions (seed 2022: +0.97 % on average over the OPMs), which is the error the drift models.
+//!
+//! **Cross-axis projection error** (Borna et al. 2021). A SERF cell pumped along n and read along a
+//! tangential axis a answers, to first order in the fields, B_a + (B₀/Γ) B_b: a static residual field
+//! B₀ along the pump axis (left by the field zeroing, up to a few nT) projects the other tangential
+//! component B_b into the reading, Γ the resonance half-width in field units
+//! ([`OpmConfig::linewidth`]). At the drive frequency the cross term lags the direct one by
+//! [`OpmConfig::cross_axis_phase_deg`], and the lock-in's in-phase amplitude keeps its cosine. B₀ is
+//! drawn per cell and per session ([`OpmConfig::residual_field`], 0 by default), so the effective
+//! axis a + (B₀/Γ) cos φ b ([`PaperLab::opm_axis`]) differs between the B_x and B_y sessions, the
+//! calibration's and the phantom's (session 7): the truths keep the cell's own axis a.
 //!
 //! # Random streams
 //!
@@ -235,6 +250,15 @@ pub struct OpmConfig {
     pub noise: f64,
     /// Peak field of every drive over the mapped volume (T).
     pub drive_peak: f64,
+    /// RMS static residual field along a cell's pump axis left by each session's field zeroing (T),
+    /// drawn per cell and per measurement session: the cause of the cross-axis projection error
+    /// (module docs). 0 switches it off.
+    pub residual_field: f64,
+    /// Half-width of the cells' zero-field resonance in field units (T): ε = B₀/linewidth.
+    pub linewidth: f64,
+    /// Phase of the cross-axis term against the direct response at the drive frequency (degrees);
+    /// the lock-in's in-phase output keeps cos of it.
+    pub cross_axis_phase_deg: f64,
 }
 
 /// One validation placement of the fluxgate.
@@ -320,6 +344,10 @@ pub struct PhantomConfig {
     pub elevation_deg: f64,
     /// Lock-in window per dipole (s).
     pub window: f64,
+    /// RMS error of each hand-wound coil's true position against the phantom's CAD grid (m, 3-D).
+    pub position_error: f64,
+    /// RMS tilt of each coil's true moment from its CAD direction (degrees).
+    pub moment_error_deg: f64,
 }
 
 impl Default for PaperConfig {
@@ -389,6 +417,9 @@ impl Default for OpmConfig {
             centre_scatter: 0.3e-3,
             noise: 15e-15,
             drive_peak: 0.5e-9,
+            residual_field: 0.0,
+            linewidth: 15e-9,
+            cross_axis_phase_deg: 0.0,
         }
     }
 }
@@ -448,11 +479,79 @@ impl Default for PhantomConfig {
             azimuth_deg: vec![0.0, 90.0, 45.0, 135.0, 0.0, 90.0, 45.0, 135.0, 0.0],
             elevation_deg: 0.0,
             window: 2.0,
+            position_error: 0.0,
+            moment_error_deg: 0.0,
         }
     }
 }
 
+/// A named configuration of the lab to start from (`--preset`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[non_exhaustive]
+pub enum Preset {
+    /// [`PaperConfig::default`]: the paper's lab, its error sources at modest sizes.
+    Paper,
+    /// [`PaperConfig::paper_realistic`]: the error sources the paper names, at the sizes it gives or implies.
+    PaperRealistic,
+}
+
 impl PaperConfig {
+    /// The configuration of `preset`.
+    pub fn preset(preset: Preset) -> Self {
+        match preset {
+            Preset::Paper => Self::default(),
+            Preset::PaperRealistic => Self::paper_realistic(),
+        }
+    }
+
+    /// The paper's lab with its error sources at the sizes the paper gives or implies; each value's
+    /// source is beside it ("paper": Iivanainen et al. 2022; "assumed": the paper names the effect
+    /// but gives no size, so the value is a plausible one for the hardware it describes).
+    ///
+    /// Not yet as hard as the paper's lab: on seed 2022 the demo gives fluxgate 0.30 mm / 0.21° /
+    /// 0.25 % (paper 1.0 mm / 0.2° / 0.8 %), OPM–CAD 1.3 mm (2.8 mm) and phantom 1.4 mm against its
+    /// CAD (3.3 mm).
+    pub fn paper_realistic() -> Self {
+        let mut c = Self::default();
+        // Fluxgate mapping and validation placements: the probe sits in the 3D-printed holder's slots
+        // and a jig by hand; the paper's Discussion blames the mapping for the residual errors, and a
+        // ~1 mm / ~1° pose error per placement is what a printed slot with a loose probe allows
+        // (assumed; issue 11: "each placement off by about a millimetre and a degree").
+        c.fluxgate.placement_position_error = 1.0e-3;
+        c.fluxgate.placement_angle_error_deg = 1.0;
+        // The magnetic centre of a cell is shifted from the beam centre toward the pump side (paper,
+        // Discussion: "shifting the center-of-mass of the channel towards the cell wall"); the
+        // cells are a few mm across, so up to half of that (assumed 1.5 mm).
+        c.opm.centre_shift = 1.5e-3;
+        c.opm.centre_scatter = 0.5e-3;
+        // Sensor-holder seating: the OPMs sit in printed slots (paper Sec. 2.3); the calibrated
+        // positions scatter about the CAD by 0.9-5.4 mm, mean 2.8 mm (paper Fig. 5C), most of it seating
+        // and centre shift (assumed 1.5 mm / 1.5° RMS).
+        c.opm.seat_position_error = 1.5e-3;
+        c.opm.seat_angle_error_deg = 1.5;
+        // Coil-current DAC: the paper suspects its bit resolution limited the OPM excitations
+        // (Discussion); a 16-bit DAC over ±2 A (a wider driver range than the default) gives an LSB of
+        // 61 µA against OPM currents of 0.2-2 mA (assumed).
+        c.drive.dac_bits = 16;
+        c.drive.dac_range = 2.0;
+        // The phantom's nine 5-mm coils are hand-wound and glued into a 3D-printed phantom (paper
+        // Sec. 2.5, Fig. 6A); the paper compares the fits with the phantom's CAD. A coil's centre is
+        // off its CAD place by ~1 mm (its diameter is 5 mm, its winding not centred) and its axis by
+        // a few degrees (assumed 1.5 mm, 5°).
+        c.phantom.position_error = 1.5e-3;
+        c.phantom.moment_error_deg = 5.0;
+        // Cross-axis projection error (paper, Methods and Discussion, citing Borna et al. 2021):
+        // SERF operation tolerates residual fields up to ±5 nT (Borna et al. 2021); after each
+        // session's field zeroing ~0.5 nT RMS along the pump axis is left (assumed), against a
+        // resonance half-width of 15 nT (assumed, typical of Rb SERF cells), with the cross term
+        // lagging by 30° at 20 Hz (assumed; the paper discards channels whose phase offset lowers
+        // their correlation with the drive below 0.9).
+        c.opm.residual_field = 0.5e-9;
+        c.opm.linewidth = 15e-9;
+        c.opm.cross_axis_phase_deg = 30.0;
+        c
+    }
+
     /// Reads a TOML file; missing keys take their defaults, unknown keys and ill-typed values are
     /// errors naming the file, line and column. The values are then checked ([`PaperConfig::validate`]);
     /// a value out of range is reported at its line and column, with the key and the allowed range.
@@ -515,6 +614,7 @@ impl PaperConfig {
             ("opm.gain", self.opm.gain),
             ("opm.cell_spacing", self.opm.cell_spacing),
             ("opm.drive_peak", self.opm.drive_peak),
+            ("opm.linewidth", self.opm.linewidth),
             ("fluxgate.gain", self.fluxgate.gain),
             ("fluxgate.spacing", self.fluxgate.spacing),
             ("fluxgate.drive_peak", self.fluxgate.drive_peak),
@@ -545,6 +645,9 @@ impl PaperConfig {
             ("opm.seat_angle_error_deg", self.opm.seat_angle_error_deg),
             ("opm.centre_scatter", self.opm.centre_scatter),
             ("opm.noise", self.opm.noise),
+            ("opm.residual_field", self.opm.residual_field),
+            ("phantom.position_error", self.phantom.position_error),
+            ("phantom.moment_error_deg", self.phantom.moment_error_deg),
             ("fluxgate.gain_error", self.fluxgate.gain_error),
             (
                 "fluxgate.orthogonality_deg",
@@ -572,6 +675,15 @@ impl PaperConfig {
             if !(v.is_finite() && v >= 0.0) {
                 return bad(key, format!("must be finite and ≥ 0, got {}", fmt_num(v)));
             }
+        }
+        if !self.opm.cross_axis_phase_deg.is_finite() {
+            return bad(
+                "opm.cross_axis_phase_deg",
+                format!(
+                    "must be finite, got {}",
+                    fmt_num(self.opm.cross_axis_phase_deg)
+                ),
+            );
         }
         if !(self.shield.relative_permeability.is_finite()
             && self.shield.relative_permeability >= 1.0)
@@ -813,8 +925,13 @@ const STREAM_VALIDATION_NOISE: u64 = 6;
 const STREAM_OPM: u64 = 7;
 const STREAM_OPM_NOISE: u64 = 8;
 const STREAM_PHANTOM_NOISE: u64 = 9;
+const STREAM_PHANTOM: u64 = 10;
 /// Session drift steps: stream STREAM_DRIFT + step.
 const STREAM_DRIFT: u64 = 100;
+/// Residual fields of the OPM cells in a session: stream STREAM_RESIDUAL + session.
+const STREAM_RESIDUAL: u64 = 200;
+/// The session of the phantom measurement (after the OPM calibration's four).
+const PHANTOM_SESSION: u64 = 7;
 /// Added to a noise stream for the excitations (the single coils use the stream itself).
 const EXCITATION_STREAM_OFFSET: u64 = 1 << 32;
 
@@ -1056,8 +1173,11 @@ pub struct PaperLab {
     pub opm: Vec<TrueChannel>,
     /// The OPM CAD geometry (channels.tsv rows).
     pub opm_cad: Vec<ChannelInfo>,
-    /// The phantom dipoles.
+    /// The phantom dipoles (truth).
     pub phantom: Vec<PhantomSource>,
+    /// The phantom's CAD: the dipoles where the drawing puts them (equal to `phantom` when
+    /// `phantom.position_error` and `phantom.moment_error_deg` are 0).
+    pub phantom_cad: Vec<PhantomSource>,
     /// Field of each coil at each nominal mapping position, for the drive levels: `[coil][point]`.
     drive_fields: Vec<Vec<Vec3>>,
 }
@@ -1191,7 +1311,7 @@ impl PaperLab {
         let ph = &config.phantom;
         let centre = Vec3::from(config.array.centre) - Vec3::y() * ph.depth;
         let el = ph.elevation_deg.to_radians();
-        let phantom = (0..9)
+        let phantom_cad: Vec<PhantomSource> = (0..9)
             .map(|s| {
                 let (i, j) = ((s % 3) as f64 - 1.0, (s / 3) as f64 - 1.0);
                 let az = ph.azimuth_deg[s].to_radians();
@@ -1204,6 +1324,23 @@ impl PaperLab {
                 }
             })
             .collect();
+        // Hand-wound coils glued into a printed phantom: each off its CAD place and tilted.
+        let phantom = {
+            let mut rng = stream(seed, STREAM_PHANTOM);
+            phantom_cad
+                .iter()
+                .map(|c| {
+                    let shift = normal3(&mut rng, ph.position_error / 3f64.sqrt());
+                    let axis = c.moment.normalize();
+                    let tilted = tilt_gaussian(&mut rng, &axis, ph.moment_error_deg.to_radians());
+                    PhantomSource {
+                        name: c.name.clone(),
+                        position: c.position + shift,
+                        moment: tilted * c.moment.norm(),
+                    }
+                })
+                .collect()
+        };
 
         let mut lab = PaperLab {
             config: config.clone(),
@@ -1222,6 +1359,7 @@ impl PaperLab {
             opm,
             opm_cad,
             phantom,
+            phantom_cad,
             drive_fields,
         };
         lab.mapping = lab.make_mapping(nominal_readings)?;
@@ -1383,7 +1521,9 @@ impl PaperLab {
     }
 
     /// `session(channel, group)` numbers the measurement session of a channel's single-coil
-    /// (group 0) and excitation (group 1) responses.
+    /// (group 0) and excitation (group 1) responses; `axis(channel, session)` is the channel's
+    /// effective sensitive axis in that session.
+    #[allow(clippy::too_many_arguments)]
     fn responses(
         &self,
         channels: &[TrueChannel],
@@ -1392,6 +1532,7 @@ impl PaperLab {
         noise_density: f64,
         noise_stream: u64,
         session: impl Fn(usize, usize) -> u64,
+        axis: impl Fn(usize, u64) -> Vec3,
     ) -> Result<Responses, Error> {
         let fields = self.fields_at(channels);
         let window = self.config.drive.window.sqrt();
@@ -1410,6 +1551,9 @@ impl PaperLab {
             let drifts: Vec<Vec<f64>> = (0..channels.len())
                 .map(|k| self.session_drift(session(k, group)))
                 .collect();
+            let axes: Vec<Vec3> = (0..channels.len())
+                .map(|k| axis(k, session(k, group)))
+                .collect();
             for p in &patterns {
                 names.push(p.name.clone());
                 let (scale, realised) = self.drive(p, peak)?;
@@ -1421,7 +1565,7 @@ impl PaperLab {
                         .map(|((f, i), d)| f * (*i * *d))
                         .sum();
                     let sigma = ch.gain * noise_density / window / scale;
-                    values[k].push(Some(ch.gain * ch.axis.dot(&b) + normal(&mut rng, sigma)));
+                    values[k].push(Some(ch.gain * axes[k].dot(&b) + normal(&mut rng, sigma)));
                     sd[k].push(Some(sigma));
                 }
             }
@@ -1454,6 +1598,7 @@ impl PaperLab {
             fg.noise,
             STREAM_VALIDATION_NOISE,
             |_, group| 1 + group as u64,
+            |k, _| self.fluxgate[k].axis,
         )
     }
 
@@ -1470,7 +1615,28 @@ impl PaperLab {
             o.noise,
             STREAM_OPM_NOISE,
             |k, group| 3 + 2 * u64::from(self.opm[k].name.ends_with("-by")) + group as u64,
+            |k, session| self.opm_axis(k, session),
         )
+    }
+
+    /// The effective sensitive axis of OPM channel `k` in `session`, with the cross-axis projection
+    /// error (module docs): a + ε cos φ b, ε = B₀/linewidth, B₀ the cell's residual field along its
+    /// pump axis in that session, b the axis of the cell's other channel.
+    pub fn opm_axis(&self, k: usize, session: u64) -> Vec3 {
+        let o = &self.config.opm;
+        let ch = &self.opm[k];
+        if o.residual_field == 0.0 {
+            return ch.axis;
+        }
+        // Channels come in pairs per cell (B_x, B_y), cells in order.
+        let cell = k / 2;
+        let mut rng = stream(self.config.seed, STREAM_RESIDUAL + session);
+        let b0 = (0..=cell)
+            .map(|_| normal(&mut rng, o.residual_field))
+            .last()
+            .unwrap_or(0.0);
+        let partner = &self.opm[k ^ 1];
+        ch.axis + partner.axis * (b0 / o.linewidth * o.cross_axis_phase_deg.to_radians().cos())
     }
 
     /// Phantom data: OPM channel names, source names, and `values[channel][source]`, the signed
@@ -1483,8 +1649,9 @@ impl PaperLab {
         for (s, src) in self.phantom.iter().enumerate() {
             let dip = Dipole::new(src.position, src.moment);
             for (k, ch) in self.opm.iter().enumerate() {
+                let axis = self.opm_axis(k, PHANTOM_SESSION);
                 values[k][s] =
-                    ch.gain * (ch.axis.dot(&dip.field(&ch.position)) + normal(&mut rng, sd));
+                    ch.gain * (axis.dot(&dip.field(&ch.position)) + normal(&mut rng, sd));
             }
         }
         (
@@ -1503,7 +1670,7 @@ impl PaperLab {
     /// Writes the dataset into `dir` (created if needed), all files or none: `mapping.tsv`; `responses.tsv` (+`_sd`) and
     /// `channels.tsv` (CAD) of the OPMs; `fluxgate_responses.tsv` (+`_sd`) and `fluxgate_channels.tsv`;
     /// `phantom.tsv`; the truths `truth.tsv` (OPMs) and `fluxgate_truth.tsv` (calibration.tsv layout)
-    /// and `phantom_truth.tsv` (dipoles.tsv layout, gof 1); `config.toml`; and, when `excitations`
+    /// and `phantom_truth.tsv` (dipoles.tsv layout, gof 1), and the phantom's CAD `phantom_cad.tsv`; `config.toml`; and, when `excitations`
     /// are given, `excitations.tsv` (the designed currents the responses refer to).
     ///
     /// # Errors
@@ -1579,6 +1746,22 @@ impl PaperLab {
             })
             .collect();
         tx.stage_table(&dir.join("phantom_truth.tsv"), &header, &rows)?;
+        let cad_rows: Vec<Vec<String>> = self
+            .phantom_cad
+            .iter()
+            .map(|s| {
+                std::iter::once(s.name.clone())
+                    .chain(
+                        s.position
+                            .iter()
+                            .chain(s.moment.iter())
+                            .map(|x| fmt_num(*x)),
+                    )
+                    .chain(std::iter::once("1".to_string()))
+                    .collect()
+            })
+            .collect();
+        tx.stage_table(&dir.join("phantom_cad.tsv"), &header, &cad_rows)?;
         let text = self.config.to_toml_string();
         let path = dir.join("config.toml");
         tx.stage(&path, |w| w.write_all(text.as_bytes()))?;
