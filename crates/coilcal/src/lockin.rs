@@ -45,8 +45,8 @@
 //!   register-blocked kernel through `ndarray`). Blocks are independent: they are summed in block order
 //!   whatever the number of threads (rayon), so the result is bitwise the same on 1 or many cores, and
 //!   windows are fitted in parallel too.
-//! - **Solve.** With the columns scaled to unit norm (D = diag(G)^{-1/2}, G̃ = D G D), the symmetric
-//!   eigendecomposition G̃ = VΛVᵀ gives the condition number of the scaled X, κ = √(λ_max/λ_min), and
+//! - **Solve.** With the columns scaled to unit norm (D = diag(G)^{-1/2}, G̃ = D G D), the eigenvalues
+//!   of G̃ give the condition number of the scaled X, κ = √(λ_max/λ_min), and its Cholesky factor
 //!   G̃⁻¹; β = D G̃⁻¹ D z, the residual sum of squares RSS = ‖y − y₀‖² − βᵀz, and
 //!   Cov β = s² D G̃⁻¹ D. The normal equations square the condition number, so a window with
 //!   κ > [`NORMAL_EQUATIONS_MAX_CONDITION`] is refitted from X itself by Householder QR
@@ -106,10 +106,10 @@ use crate::{Error, Result};
 
 /// Samples per block of the streamed fit (module doc): the design rows of one block and the block of
 /// every channel stay in the core's cache.
-pub const BLOCK: usize = 512;
+pub const BLOCK: usize = 1024;
 
 /// Blocks per unit of parallel work; units are summed in order, so results do not depend on threads.
-const BLOCKS_PER_TASK: usize = 2;
+const BLOCKS_PER_TASK: usize = 1;
 
 /// Above this condition number of the column-scaled design, a window is fitted by QR of the design
 /// itself rather than by the normal equations (module doc).
@@ -684,24 +684,47 @@ fn rotate_into(theta0: f64, omega: f64, sin: &mut [f64], cos: &mut [f64]) {
     }
 }
 
-/// Copies `y − y0` into `out` and returns Σ(y − y0)².
+/// Copies `y − y0` into `out` and returns Σ(y − y0)² (eight lanes, so that it vectorizes).
 fn shifted_copy(y: &[f64], y0: f64, out: &mut [f64]) -> f64 {
-    let mut acc = [0.0f64; 4];
-    let mut oc = out.chunks_exact_mut(4);
-    let mut yc = y.chunks_exact(4);
+    const L: usize = 8;
+    let mut acc = [0.0f64; L];
+    let mut oc = out.chunks_exact_mut(L);
+    let mut yc = y.chunks_exact(L);
     for (o, v) in (&mut oc).zip(&mut yc) {
-        for l in 0..4 {
+        let v: &[f64; L] = v.try_into().expect("a chunk of L");
+        let o: &mut [f64; L] = o.try_into().expect("a chunk of L");
+        for l in 0..L {
             let d = v[l] - y0;
             o[l] = d;
             acc[l] += d * d;
         }
     }
+    let mut tail = 0.0;
     for (o, v) in oc.into_remainder().iter_mut().zip(yc.remainder()) {
         let d = v - y0;
         *o = d;
-        acc[0] += d * d;
+        tail += d * d;
     }
-    (acc[0] + acc[1]) + (acc[2] + acc[3])
+    acc.iter().sum::<f64>() + tail
+}
+
+/// Σ a_k b_k in four independent lanes (vectorizable, unlike a single running sum).
+fn dot4(a: &[f64], b: &[f64]) -> f64 {
+    let mut acc = [0.0f64; 4];
+    let mut ac = a.chunks_exact(4);
+    let mut bc = b.chunks_exact(4);
+    for (x, y) in (&mut ac).zip(&mut bc) {
+        for l in 0..4 {
+            acc[l] += x[l] * y[l];
+        }
+    }
+    let tail: f64 = ac
+        .remainder()
+        .iter()
+        .zip(bc.remainder())
+        .map(|(x, y)| x * y)
+        .sum();
+    (acc[0] + acc[1]) + (acc[2] + acc[3]) + tail
 }
 
 /// Partial sums over some blocks: Z = (Y − y₀)X (channels × p), Σ(y − y₀)² per channel, Σ τ x_j.
@@ -714,6 +737,14 @@ struct Sums {
 struct Scratch {
     x: Vec<f64>,
     y: Vec<f64>,
+}
+
+thread_local! {
+    /// Each thread's block buffers, kept between windows (allocating and faulting in ~1 MB per task
+    /// cost as much as a tenth of the fit).
+    static SCRATCH: std::cell::RefCell<Scratch> = const {
+        std::cell::RefCell::new(Scratch { x: Vec::new(), y: Vec::new() })
+    };
 }
 
 /// The sums over samples `k0..k1` of the window, block by block.
@@ -762,7 +793,7 @@ fn stream_sums(
             let drift = &scratch.x[(p - 1) * rows..p * rows];
             for (j, t) in sums.tau.iter_mut().enumerate() {
                 let col = &scratch.x[j * rows..(j + 1) * rows];
-                *t += col.iter().zip(drift).map(|(a, b)| a * b).sum::<f64>();
+                *t += dot4(col, drift);
             }
         }
         k += rows;
@@ -826,13 +857,19 @@ fn solve_normal(
     let tasks = n.div_ceil(task);
     let parts: Vec<Sums> = (0..tasks)
         .into_par_iter()
-        .map_init(
-            || Scratch {
-                x: Vec::new(),
-                y: Vec::new(),
-            },
-            |scratch, t| stream_sums(plan, data, y0, t * task, ((t + 1) * task).min(n), scratch),
-        )
+        .map(|t| {
+            SCRATCH.with(|s| {
+                let mut scratch = s.borrow_mut();
+                stream_sums(
+                    plan,
+                    data,
+                    y0,
+                    t * task,
+                    ((t + 1) * task).min(n),
+                    &mut scratch,
+                )
+            })
+        })
         .collect();
     let mut z = Array2::<f64>::zeros((nch, p));
     let mut ss = vec![0.0; nch];
@@ -863,9 +900,8 @@ fn solve_normal(
     }
     let d: Vec<f64> = scale.iter().map(|v| 1.0 / v.sqrt()).collect();
     let gn = DMatrix::from_fn(p, p, |i, j| g[(i, j)] * d[i] * d[j]);
-    let eig = gn.symmetric_eigen();
-    let (lmin, lmax) = eig
-        .eigenvalues
+    let eigenvalues = gn.symmetric_eigenvalues();
+    let (lmin, lmax) = eigenvalues
         .iter()
         .fold((f64::INFINITY, 0.0f64), |(lo, hi), &l| {
             (lo.min(l), hi.max(l))
@@ -878,9 +914,10 @@ fn solve_normal(
     if condition.is_nan() || condition > NORMAL_EQUATIONS_MAX_CONDITION {
         return Ok(None);
     }
-    let v = &eig.eigenvectors;
-    let inv_l = DMatrix::from_diagonal(&eig.eigenvalues.map(|l| 1.0 / l));
-    let gn_inv = v * inv_l * v.transpose();
+    let Some(chol) = gn.cholesky() else {
+        return Ok(None);
+    };
+    let gn_inv = chol.inverse();
     let cov = DMatrix::from_fn(p, p, |i, j| gn_inv[(i, j)] * d[i] * d[j]);
     let zm = DMatrix::from_fn(nch, p, |c, j| z[(c, j)]);
     let beta = &zm * &cov; // cov is symmetric: βᵀ = zᵀ cov
@@ -1201,6 +1238,63 @@ pub fn lockin(rec: &Recording, opts: &LockinOptions) -> Result<LockinResult> {
         },
         diagnostics,
         windows: windows.into_iter().flatten().collect(),
+    })
+}
+
+/// Responses of several recordings as one table (e.g. the B_x and B_y sessions of an OPM array, single
+/// coils and designed excitations recorded apart): channels in order of first appearance, then
+/// excitations likewise; a pair not in any part is `n/a`. Standard errors are kept when every part
+/// has them.
+///
+/// Errors: [`Error::Inconsistent`] when two parts both give a channel's response to one excitation.
+pub fn merge(parts: &[Responses]) -> Result<Responses> {
+    let mut channels: Vec<String> = Vec::new();
+    let mut excitations: Vec<String> = Vec::new();
+    for r in parts {
+        for c in &r.channels {
+            if !channels.contains(c) {
+                channels.push(c.clone());
+            }
+        }
+        for e in &r.excitations {
+            if !excitations.contains(e) {
+                excitations.push(e.clone());
+            }
+        }
+    }
+    let with_sd = parts.iter().all(|r| r.sd.is_some());
+    let mut values = vec![vec![None; excitations.len()]; channels.len()];
+    let mut sd = vec![vec![None; excitations.len()]; channels.len()];
+    let mut given = vec![vec![false; excitations.len()]; channels.len()];
+    for r in parts {
+        let cols: Vec<usize> = r
+            .excitations
+            .iter()
+            .map(|e| excitations.iter().position(|x| x == e).unwrap_or(0))
+            .collect();
+        for (i, c) in r.channels.iter().enumerate() {
+            let row = channels.iter().position(|x| x == c).unwrap_or(0);
+            for (j, &col) in cols.iter().enumerate() {
+                if given[row][col] {
+                    return Err(Error::Inconsistent(format!(
+                        "the response of channel `{c}` to `{}` is given by two recordings; \
+                         keep one of them",
+                        excitations[col]
+                    )));
+                }
+                given[row][col] = true;
+                values[row][col] = r.values[i][j];
+                if let Some(s) = &r.sd {
+                    sd[row][col] = s[i][j];
+                }
+            }
+        }
+    }
+    Ok(Responses {
+        channels,
+        excitations,
+        values,
+        sd: with_sd.then_some(sd),
     })
 }
 

@@ -724,6 +724,30 @@ impl PaperLab {
             .collect()
     }
 
+    /// The sequential drives of the coil patterns (single coils, or `excitations`) at the OPM peak
+    /// field, back to back for `drive.window` s each at `drive.frequency`, with the coil currents of
+    /// drift session `session` ([`PaperLab::session_drift`]).
+    ///
+    /// # Errors
+    /// As [`PaperLab::opm_responses`].
+    pub fn sequential_drives(
+        &self,
+        excitations: Option<&Excitations>,
+        session: u64,
+    ) -> Result<Vec<DriveSpec>, Error> {
+        let d = &self.config.drive;
+        Ok(sequential(
+            self.coil_sources(excitations, session)?,
+            d.window,
+            d.frequency,
+        ))
+    }
+
+    /// The OPM channels reading one component: `label` is `bx` or `by`.
+    pub fn opm_channels_reading(&self, label: &str) -> Vec<TrueChannel> {
+        self.opm_component(&format!("-{label}"))
+    }
+
     /// The paper's sequential OPM recordings (module doc): `opm_bx_coils`, `opm_by_coils` and, with
     /// `excitations`, `opm_bx_excitations`, `opm_by_excitations`; single coils and excitations in
     /// the sessions of [`PaperLab::opm_responses`].
@@ -737,7 +761,6 @@ impl PaperLab {
         let rc = &self.config.recording;
         let fs = rc.sampling_frequency;
         let noise = rc.noise(self.config.opm.noise);
-        let d = &self.config.drive;
         let mut out = Vec::new();
         for (k, (label, base)) in [("bx", 3u64), ("by", 5u64)].into_iter().enumerate() {
             let channels = self.opm_component(&format!("-{label}"));
@@ -746,11 +769,7 @@ impl PaperLab {
                 if g == 1 && exc.is_none() {
                     continue;
                 }
-                let drives = sequential(
-                    self.coil_sources(exc, base + g as u64)?,
-                    d.window,
-                    d.frequency,
-                );
+                let drives = self.sequential_drives(exc, base + g as u64)?;
                 let n = samples_for(&drives, fs);
                 let id = recording_stream(2 * k as u64 + g as u64);
                 let s = synthesize(
@@ -926,6 +945,26 @@ pub const TRAJECTORY_HEADER: [&str; 7] = ["time", "tx", "ty", "tz", "rx", "ry", 
 /// Rate of the rows of `trajectory.tsv` (Hz).
 pub const TRAJECTORY_RATE: f64 = 100.0;
 
+/// Stages synthesized recordings into `dir` as `NAME.npy` (float32, C order) + `NAME.json`.
+///
+/// # Errors
+/// [`FileError`] if a file cannot be staged.
+pub fn stage_synthesized(
+    tx: &mut Outputs,
+    dir: &Path,
+    recordings: &[(String, Synthesized)],
+) -> Result<(), FileError> {
+    for (name, s) in recordings {
+        tx.stage_recording(
+            &dir.join(format!("{name}.npy")),
+            &s.recording,
+            NpyDtype::Float32,
+            NpyOrder::C,
+        )?;
+    }
+    Ok(())
+}
+
 /// Stages the lab's recordings into `dir` (float32 `.npy`, C order, with their `.json`): the
 /// sequential OPM and phantom recordings, `multiplexed`, and with `motion` also `motion` and
 /// `trajectory.tsv`. Returns the names written (without extension).
@@ -942,26 +981,14 @@ pub fn stage_recordings(
     let mut all = lab.opm_recordings(excitations)?;
     all.extend(lab.phantom_recordings()?);
     all.push(("multiplexed".into(), lab.multiplexed_recording()?));
-    let mut names = Vec::new();
-    let write = |tx: &mut Outputs, name: &str, s: &Synthesized| -> Result<(), FileError> {
-        tx.stage_recording(
-            &dir.join(format!("{name}.npy")),
-            &s.recording,
-            NpyDtype::Float32,
-            NpyOrder::C,
-        )
-    };
-    for (name, s) in &all {
-        write(tx, name, s)?;
-        names.push(name.clone());
-    }
     if motion {
         let (s, trajectory) = lab.motion_recording()?;
-        write(tx, "motion", &s)?;
-        names.push("motion".into());
         let header: Vec<String> = TRAJECTORY_HEADER.map(String::from).to_vec();
         let rows = trajectory_rows(&trajectory, s.recording.duration(), TRAJECTORY_RATE);
         tx.stage_table(&dir.join("trajectory.tsv"), &header, &rows)?;
+        all.push(("motion".into(), s));
     }
+    stage_synthesized(tx, dir, &all)?;
+    let names = all.into_iter().map(|(n, _)| n).collect();
     Ok(names)
 }

@@ -1,0 +1,93 @@
+//! Lock-in benchmarks (`coilcal::lockin`), each beside a plain sum over the same array so that the
+//! ratio of samples/s says how close the fit comes to reading memory. All run with
+//! `Throughput::Elements(channels × samples)`, on a rayon pool of 1 thread (`1_thread`) and of 2.
+//!
+//! - `lockin/sum_sequential`, `lockin/sum_multiplexed`: Σ y over the recording's array, element by
+//!   element in order (one dependent addition per sample: the plain loop anyone would write).
+//! - `lockin/sum4_*`: the same sum in four independent lanes (vectorizable; near the memory/cache
+//!   bandwidth), a stricter yardstick.
+//! - `lockin/sequential`: [`lockin::lockin`] on the paper lab's sequential recording, 48 channels
+//!   (the B_x and B_y sessions side by side), 17 coils one after another for 2 s each at 20 Hz,
+//!   34 s at 1 kHz, 10 terms per window.
+//! - `lockin/multiplexed`: [`lockin::lockin`] on the 17-drive multiplexed recording (48 channels,
+//!   10 s at 1 kHz, all drives at once: one window of 42 terms).
+//!
+//! The recordings come from `sim::recording` (white and 1/f OPM noise, mains, offsets, drift).
+
+use std::hint::black_box;
+use std::time::Duration;
+
+use coilcal::io::raw::Recording;
+use coilcal::lockin::{self, LockinOptions};
+use coilcal::sim::paper::{PaperConfig, PaperLab};
+use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
+use ndarray::{concatenate, Axis};
+
+fn recordings() -> Vec<(&'static str, Recording)> {
+    let lab = PaperLab::new(&PaperConfig::default()).expect("the paper lab");
+    let seq = lab.opm_recordings(None).expect("sequential recordings");
+    let (bx, by) = (&seq[0].1.recording, &seq[1].1.recording);
+    let sequential = Recording {
+        sampling_frequency: bx.sampling_frequency,
+        channels: bx.channels.iter().chain(&by.channels).cloned().collect(),
+        excitations: bx.excitations.clone(),
+        data: concatenate(Axis(0), &[bx.data.view(), by.data.view()]).expect("same length"),
+    };
+    let multiplexed = lab.multiplexed_recording().expect("multiplexed").recording;
+    vec![("sequential", sequential), ("multiplexed", multiplexed)]
+}
+
+/// Σ y in order: one dependent addition per sample.
+fn plain_sum(data: &[f64]) -> f64 {
+    let mut s = 0.0;
+    for x in data {
+        s += x;
+    }
+    s
+}
+
+/// Σ y in four lanes.
+fn sum4(data: &[f64]) -> f64 {
+    let mut acc = [0.0; 4];
+    let mut chunks = data.chunks_exact(4);
+    for c in &mut chunks {
+        for l in 0..4 {
+            acc[l] += c[l];
+        }
+    }
+    (acc[0] + acc[1]) + (acc[2] + acc[3]) + chunks.remainder().iter().sum::<f64>()
+}
+
+fn bench(c: &mut Criterion) {
+    let recs = recordings();
+    let opts = LockinOptions::default();
+    let mut g = c.benchmark_group("lockin");
+    g.measurement_time(Duration::from_secs(4));
+    g.sample_size(30);
+    for threads in [1usize, 2] {
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .expect("a rayon pool");
+        let tag = format!("{threads}_thread");
+        for (name, rec) in &recs {
+            let data = rec.data.as_slice().expect("standard layout");
+            g.throughput(Throughput::Elements(data.len() as u64));
+            if threads == 1 {
+                g.bench_function(BenchmarkId::new(format!("sum_{name}"), &tag), |b| {
+                    b.iter(|| plain_sum(black_box(data)))
+                });
+                g.bench_function(BenchmarkId::new(format!("sum4_{name}"), &tag), |b| {
+                    b.iter(|| sum4(black_box(data)))
+                });
+            }
+            g.bench_function(BenchmarkId::new(*name, &tag), |b| {
+                b.iter(|| pool.install(|| lockin::lockin(black_box(rec), &opts).expect("lock-in")))
+            });
+        }
+    }
+    g.finish();
+}
+
+criterion_group!(benches, bench);
+criterion_main!(benches);
