@@ -1263,6 +1263,7 @@ pub fn simulate(
     config: Option<&Path>,
     seed: Option<u64>,
     excitations: Option<&Path>,
+    motion: bool,
     output: &Path,
 ) -> Result<()> {
     let inputs: Vec<&Path> = config.into_iter().chain(excitations).collect();
@@ -1274,6 +1275,15 @@ pub fn simulate(
     let mut tx = io::Outputs::new();
     tx.create_folder(output)?;
     lab.stage_dataset(&mut tx, output, exc.as_ref())?;
+    let recordings = output.join("recordings");
+    tx.create_folder(&recordings)?;
+    let written = coilcal::sim::recording::stage_recordings(
+        &mut tx,
+        &recordings,
+        &lab,
+        exc.as_ref(),
+        motion,
+    )?;
     commit(tx, &inputs)?;
     crate::out!(
         "simulated the paper's lab (seed {}): {} coils, {} mapping readings, {} OPM and {} fluxgate channels, {} phantom dipoles",
@@ -1283,6 +1293,13 @@ pub fn simulate(
         lab.opm.len(),
         lab.fluxgate.len(),
         lab.phantom.len()
+    );
+    crate::out!(
+        "raw recordings (NAME.npy + NAME.json, {} Hz) in {}: {}{}",
+        config.recording.sampling_frequency,
+        recordings.display(),
+        written.join(", "),
+        if motion { " (+ trajectory.tsv)" } else { "" }
     );
     crate::out!("wrote the dataset to {}", output.display());
     Ok(())
@@ -1386,6 +1403,7 @@ pub fn lockin(args: LockinArgs) -> Result<()> {
                     w.concurrent.join(",")
                 },
                 sci(w.condition),
+                format!("{:.2}", w.phase_lag.to_degrees()),
             ]
         })
         .collect();
@@ -1396,6 +1414,7 @@ pub fn lockin(args: LockinArgs) -> Result<()> {
             "terms",
             "concurrent drives",
             "condition",
+            "phase lag (deg)",
         ]
         .map(String::from),
         &rows,

@@ -224,7 +224,11 @@ pub fn demo(args: DemoArgs) -> Result<()> {
 
     // 4. OPM calibration, joint and separate, against the CAD (rigid alignment, paper Sec. 3.4).
     step("calibrating the OPM array");
-    let opm_resp = lab.opm_responses(Some(&exc_opm))?;
+    // From raw recordings, as in the lab: the B_x and B_y sessions, single coils and excitations,
+    // each locked in and merged into one table (the fluxgate's responses above stay synthetic).
+    let line = config.recording.line_frequency;
+    let opm_recordings = lab.opm_recordings(Some(&exc_opm))?;
+    let opm_resp = lock_in(&opm_recordings, line)?;
     let assembled = calibrate::assemble(&model, &opm_resp, Some(&exc_opm), Some(&lab.opm_cad))?;
     let robust = calibrate::RobustParams::default();
     let joint = calibrate::calibrate_robust(
@@ -264,7 +268,14 @@ pub fn demo(args: DemoArgs) -> Result<()> {
 
     // 5. Phantom localization with the CAD and the calibrated geometry (paper Fig. 6).
     step("localizing the phantom dipoles");
-    let (ph_channels, sources, data) = lab.phantom();
+    let phantom_recordings = lab.phantom_recordings()?;
+    let ph = lock_in(&phantom_recordings, line)?;
+    let (ph_channels, sources) = (ph.channels.clone(), ph.excitations.clone());
+    let data: Vec<Vec<f64>> = ph
+        .values
+        .iter()
+        .map(|row| row.iter().map(|v| v.unwrap_or(f64::NAN)).collect())
+        .collect();
     let geometry_cal: Vec<Option<SensorChannel>> = ph_channels
         .iter()
         .map(|n| {
@@ -363,6 +374,10 @@ pub fn demo(args: DemoArgs) -> Result<()> {
     let dataset = out.join("dataset");
     tx.create_folder(&dataset)?;
     lab.stage_dataset(&mut tx, &dataset, Some(&exc_opm))?;
+    let recordings = dataset.join("recordings");
+    tx.create_folder(&recordings)?;
+    coilcal::sim::recording::stage_synthesized(&mut tx, &recordings, &opm_recordings)?;
+    coilcal::sim::recording::stage_synthesized(&mut tx, &recordings, &phantom_recordings)?;
 
     // 7. Figures.
     step("drawing figures");
@@ -613,6 +628,12 @@ pub fn demo(args: DemoArgs) -> Result<()> {
         crate::out!("\n{}:", t.title);
         table(&t.header, &t.rows);
     }
+    crate::out!(
+        "\nOPM and phantom responses by lock-in of {} raw recordings ({} Hz, white and 1/f noise, mains, \
+         offsets, drift), written to dataset/recordings; fluxgate responses synthesized directly",
+        opm_recordings.len() + phantom_recordings.len(),
+        config.recording.sampling_frequency
+    );
     if !joint.excluded.is_empty() {
         crate::out!(
             "excitations excluded as broken: {:?}",
@@ -648,6 +669,26 @@ pub fn demo(args: DemoArgs) -> Result<()> {
         started.elapsed().as_secs_f64()
     );
     Ok(())
+}
+
+/// Lock-in of every recording (mains at `line` Hz), merged into one responses table.
+fn lock_in(
+    recordings: &[(String, coilcal::sim::recording::Synthesized)],
+    line: f64,
+) -> Result<io::Responses> {
+    let opts = coilcal::lockin::LockinOptions {
+        line_frequency: Some(line),
+        ..Default::default()
+    };
+    let parts = recordings
+        .iter()
+        .map(|(name, s)| {
+            Ok(coilcal::lockin::lockin(&s.recording, &opts)
+                .with_context(|| format!("lock-in of the recording {name}"))?
+                .responses)
+        })
+        .collect::<Result<Vec<_>>>()?;
+    Ok(coilcal::lockin::merge(&parts)?)
 }
 
 fn stage_calibration(tx: &mut io::Outputs, path: &Path, results: &[ChannelResult]) -> Result<()> {

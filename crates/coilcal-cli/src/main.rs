@@ -289,6 +289,10 @@ enum Command {
         /// Also simulate the responses to these excitations (from `coilcal currents`).
         #[arg(long)]
         excitations: Option<PathBuf>,
+        /// Also write `recordings/motion.npy` (the array moving along a smooth head movement, every
+        /// coil driven at its own frequency) and its true pose, `recordings/trajectory.tsv`.
+        #[arg(long)]
+        motion: bool,
         /// Output folder.
         #[arg(short, long)]
         output: PathBuf,
@@ -642,8 +646,15 @@ fn main() -> ExitCode {
             config,
             seed,
             excitations,
+            motion,
             output,
-        } => commands::simulate(config.as_deref(), seed, excitations.as_deref(), &output),
+        } => commands::simulate(
+            config.as_deref(),
+            seed,
+            excitations.as_deref(),
+            motion,
+            &output,
+        ),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,
