@@ -155,3 +155,94 @@ fn an_unmoved_array_gives_the_static_recording_and_a_moving_one_follows_its_traj
     );
     assert!(matches!(drives[0].source, Source::Currents(_)));
 }
+
+/// erf(x), Abramowitz & Stegun 7.1.26 (|error| < 1.5e-7).
+fn erf(x: f64) -> f64 {
+    let t = 1.0 / (1.0 + 0.327_591_1 * x.abs());
+    let y = 1.0
+        - (((((1.061_405_429 * t - 1.453_152_027) * t) + 1.421_413_741) * t - 0.284_496_736) * t
+            + 0.254_829_592)
+            * t
+            * (-x * x).exp();
+    y.copysign(x)
+}
+
+/// The standard errors are honest: over many noise draws of the same lab, |lock-in − truth| < 1 sd in
+/// ~68 % and < 2 sd in ~95 % of (channel, drive) pairs, sequential and multiplexed, with white and
+/// 1/f noise, mains, offsets and drift. The lock-in's s² averages the noise over the band while the
+/// estimate sees the density at f_e, so with 1/f noise the coverage is expected slightly below
+/// nominal: for each drive, r² = S(f_e) / mean S over [1/T, f_s/2] (the offset and drift absorb
+/// the rest) and P(|z| < k) = erf(k / (r√2)); the observed fractions must match that within 4
+/// binomial standard errors (+0.5 %), and the nominal 68.3 % / 95.4 % within 3 % / 1.5 %.
+#[test]
+fn standard_errors_cover_the_truth_over_many_noise_draws() {
+    let lab = lab(2022);
+    let rc = lab.config.recording.clone();
+    let fs = rc.sampling_frequency;
+    let noise = rc.noise(lab.config.opm.noise);
+    assert!(noise.flicker_corner > 0.0 && !noise.mains.is_empty() && noise.dc_offset > 0.0);
+    let bx = lab.opm_channels_reading("bx");
+    let seq = lab.sequential_drives(None, 3).unwrap();
+    let mux = lab.multiplexed_drives(rc.multiplex_duration, 7).unwrap();
+    let band_mean = |t: f64| {
+        let (lo, hi) = (1.0 / t, fs / 2.0);
+        let m = 4000;
+        let h = (hi - lo) / m as f64;
+        (0..=m)
+            .map(|k| {
+                let w = if k == 0 || k == m { 0.5 } else { 1.0 };
+                w * noise.psd(lo + k as f64 * h, fs)
+            })
+            .sum::<f64>()
+            * h
+            / (hi - lo)
+    };
+    for (label, channels, drives, seeds) in [
+        ("sequential", &bx, &seq, 24u64),
+        ("multiplexed", &lab.opm, &mux, 12),
+    ] {
+        let n = (drives.iter().map(|d| d.drive.stop).fold(0.0, f64::max) * fs).round() as usize;
+        let (mut within, mut expected, mut total) = ([0usize; 2], [0.0f64; 2], 0usize);
+        for seed in 0..seeds {
+            let s = synthesize(&lab, channels, drives, n, fs, &noise, None, 500 + seed, 0).unwrap();
+            let out = lockin(&s.recording, &LockinOptions::default()).unwrap();
+            for (e, d) in drives.iter().enumerate() {
+                let t = d.drive.stop - d.drive.start;
+                let r = (noise.psd(d.drive.frequency, fs) / band_mean(t)).sqrt();
+                for c in 0..channels.len() {
+                    let est = out.responses.values[c][e].unwrap();
+                    let sd = out.responses.sd.as_ref().unwrap()[c][e].unwrap();
+                    let z = ((est - s.responses[c][e]) / sd).abs();
+                    for (k, w) in within.iter_mut().enumerate() {
+                        let kk = (k + 1) as f64;
+                        *w += usize::from(z < kk);
+                        expected[k] += erf(kk / (r * 2f64.sqrt()));
+                    }
+                    total += 1;
+                }
+            }
+        }
+        for k in 0..2 {
+            let (obs, exp) = (within[k] as f64 / total as f64, expected[k] / total as f64);
+            let tol = 4.0 * (exp * (1.0 - exp) / total as f64).sqrt() + 0.005;
+            eprintln!(
+                "{label}: {} of {total} within {} sd = {:.2} % (expected {:.2} %, nominal {:.2} %)",
+                within[k],
+                k + 1,
+                100.0 * obs,
+                100.0 * exp,
+                100.0 * erf((k + 1) as f64 / 2f64.sqrt())
+            );
+            assert!(
+                (obs - exp).abs() < tol,
+                "{label}, {} sd: {obs} vs {exp} ± {tol}",
+                k + 1
+            );
+            let nominal = erf((k + 1) as f64 / 2f64.sqrt());
+            assert!(
+                (obs - nominal).abs() < [0.03, 0.015][k],
+                "{label}: {obs} vs nominal {nominal}"
+            );
+        }
+    }
+}
