@@ -71,6 +71,12 @@
 //! channels ([`WindowFit::phase_lag`]). [`lockin`] is this primitive applied to every excitation's
 //! window; the tracker calls it on sliding windows of a multiplexed recording.
 //!
+//! The model holds each amplitude constant over the window. When the array moves, an amplitude κ_o
+//! that ramps across the window leaks into the fit of another drive e by up to
+//! |dκ_o/dt| / (2π|f_o − f_e|) (the projection of t·sin θ_o on e's columns over whole beat cycles),
+//! however long the window: with multiplexed drives 2 Hz apart and a few mm/s of movement this is
+//! a few standard errors of a 1 s window (`tests/recording.rs` checks this bound).
+//!
 //! ## What is reported
 //!
 //! - **Response** (`responses.tsv`): a / A_e, the signed in-phase output amplitude divided by the drive
