@@ -382,6 +382,10 @@ enum Command {
         /// Also simulate the responses to these excitations (from `coilcal currents`).
         #[arg(long)]
         excitations: Option<PathBuf>,
+        /// Also write `recordings/motion.npy` (the array moving along a smooth head movement, every
+        /// coil driven at its own frequency) and its true pose, `recordings/trajectory.tsv`.
+        #[arg(long)]
+        motion: bool,
         /// Output folder.
         #[arg(short, long)]
         output: PathBuf,
@@ -876,18 +880,21 @@ fn main() -> ExitCode {
             config,
             seed,
             excitations,
+            motion,
             output,
-        } => match (preset.paper(), config, excitations) {
-            (Some(preset), config, excitations) => commands::simulate(
+        } => match (preset.paper(), config, excitations, motion) {
+            (Some(preset), config, excitations, motion) => commands::simulate(
                 preset,
                 config.as_deref(),
                 seed,
                 excitations.as_deref(),
+                motion,
                 &output,
             ),
-            (None, None, None) => geometry::simulate_halo(seed, &output),
-            (None, _, _) => Err(commands::UsageError(
-                "--preset halo takes no --config or --excitations (its coils are driven one at a time)".into(),
+            (None, None, None, false) => geometry::simulate_halo(seed, &output),
+            (None, _, _, _) => Err(commands::UsageError(
+                "--preset halo takes no --config, --excitations or --motion (its coils are driven one at a time)"
+                    .into(),
             )
             .into()),
         },
