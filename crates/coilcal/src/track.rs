@@ -745,13 +745,7 @@ impl Ctx<'_> {
                 })
             })
             .collect();
-        let problem = GroupProblem::new(
-            self.model,
-            self.table,
-            &observations,
-            *r0,
-            g0,
-        );
+        let problem = GroupProblem::new(self.model, self.table, &observations, *r0, g0);
         let (problem, converged, _) = fit::minimize(problem, &self.params.lm);
         let unc = problem.uncertainty(true, None, y.len())?;
         let np = 3 + 3 * y.len();
