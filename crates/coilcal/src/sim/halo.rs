@@ -25,7 +25,7 @@ use std::path::Path;
 use super::biot_savart::{Dipole, FieldSource, Superposition};
 use super::lab::{self, CoilSet, TrueChannel};
 use crate::geometry::{Coil, Element, GeometricModel, Pose, Region};
-use crate::io::{fmt_num, ChannelInfo, GeometryFile, Mapping, Outputs, Responses};
+use crate::io::{ChannelInfo, GeometryFile, Mapping, Outputs, Responses};
 use crate::{Error, Vec3};
 
 /// The parameters of the simulated helmet (module doc).
@@ -304,32 +304,14 @@ impl HaloLab {
             &super::paper::truth_rows(&self.channels),
         )?;
         let (channels, sources, values) = self.phantom_values();
-        let mut header = vec!["channel".to_string()];
-        header.extend(sources);
-        let rows: Vec<Vec<String>> = channels
-            .into_iter()
-            .zip(&values)
-            .map(|(ch, v)| {
-                std::iter::once(ch)
-                    .chain(v.iter().map(|x| fmt_num(*x)))
-                    .collect()
-            })
-            .collect();
-        tx.stage_table(&dir.join("phantom.tsv"), &header, &rows)?;
-        let header: Vec<String> = ["source", "x", "y", "z", "mx", "my", "mz", "gof"]
-            .map(String::from)
-            .to_vec();
-        let rows: Vec<Vec<String>> = self
-            .phantom
-            .iter()
-            .map(|(name, p, m)| {
-                std::iter::once(name.clone())
-                    .chain(p.iter().chain(m.iter()).map(|x| fmt_num(*x)))
-                    .chain(std::iter::once("1".to_string()))
-                    .collect()
-            })
-            .collect();
-        tx.stage_table(&dir.join("phantom_truth.tsv"), &header, &rows)?;
+        super::paper::stage_phantom_values(
+            tx,
+            &dir.join("phantom.tsv"),
+            channels,
+            sources,
+            &values,
+        )?;
+        super::paper::stage_dipole_table(tx, &dir.join("phantom_truth.tsv"), &self.phantom)?;
         Ok(())
     }
 }

@@ -1713,60 +1713,72 @@ impl PaperLab {
             tx.stage_excitations(&dir.join("excitations.tsv"), exc)?;
         }
         let (channels, sources, values) = self.phantom();
-        let mut header = vec!["channel".to_string()];
-        header.extend(sources);
-        let rows: Vec<Vec<String>> = channels
-            .into_iter()
-            .zip(&values)
-            .map(|(ch, v)| {
-                std::iter::once(ch)
-                    .chain(v.iter().map(|x| fmt_num(*x)))
-                    .collect()
-            })
-            .collect();
-        tx.stage_table(&dir.join("phantom.tsv"), &header, &rows)?;
+        stage_phantom_values(tx, &dir.join("phantom.tsv"), channels, sources, &values)?;
         tx.stage_calibration(&dir.join("truth.tsv"), &truth_rows(&self.opm))?;
         tx.stage_calibration(&dir.join("fluxgate_truth.tsv"), &truth_rows(&self.fluxgate))?;
-        let header: Vec<String> = ["source", "x", "y", "z", "mx", "my", "mz", "gof"]
-            .map(String::from)
-            .to_vec();
-        let rows: Vec<Vec<String>> = self
-            .phantom
-            .iter()
-            .map(|s| {
-                std::iter::once(s.name.clone())
-                    .chain(
-                        s.position
-                            .iter()
-                            .chain(s.moment.iter())
-                            .map(|x| fmt_num(*x)),
-                    )
-                    .chain(std::iter::once("1".to_string()))
-                    .collect()
-            })
-            .collect();
-        tx.stage_table(&dir.join("phantom_truth.tsv"), &header, &rows)?;
-        let cad_rows: Vec<Vec<String>> = self
-            .phantom_cad
-            .iter()
-            .map(|s| {
-                std::iter::once(s.name.clone())
-                    .chain(
-                        s.position
-                            .iter()
-                            .chain(s.moment.iter())
-                            .map(|x| fmt_num(*x)),
-                    )
-                    .chain(std::iter::once("1".to_string()))
-                    .collect()
-            })
-            .collect();
-        tx.stage_table(&dir.join("phantom_cad.tsv"), &header, &cad_rows)?;
+        let dipoles = |sources: &[PhantomSource]| -> Vec<(String, Vec3, Vec3)> {
+            sources
+                .iter()
+                .map(|s| (s.name.clone(), s.position, s.moment))
+                .collect()
+        };
+        stage_dipole_table(tx, &dir.join("phantom_truth.tsv"), &dipoles(&self.phantom))?;
+        stage_dipole_table(
+            tx,
+            &dir.join("phantom_cad.tsv"),
+            &dipoles(&self.phantom_cad),
+        )?;
         let text = self.config.to_toml_string();
         let path = dir.join("config.toml");
         tx.stage(&path, |w| w.write_all(text.as_bytes()))?;
         Ok(())
     }
+}
+
+/// Stages a phantom recording table (`phantom.tsv`): a `channel` column, then one column per
+/// source, one row per channel, values in T. Shared by the paper lab and the halo dataset.
+pub(crate) fn stage_phantom_values(
+    tx: &mut Outputs,
+    path: &Path,
+    channels: Vec<String>,
+    sources: Vec<String>,
+    values: &[Vec<f64>],
+) -> Result<(), FileError> {
+    let mut header = vec!["channel".to_string()];
+    header.extend(sources);
+    let rows: Vec<Vec<String>> = channels
+        .into_iter()
+        .zip(values)
+        .map(|(ch, v)| {
+            std::iter::once(ch)
+                .chain(v.iter().map(|x| fmt_num(*x)))
+                .collect()
+        })
+        .collect();
+    tx.stage_table(path, &header, &rows)
+}
+
+/// Stages a dipole table (`phantom_truth.tsv`, `phantom_cad.tsv`): `source x y z mx my mz gof`,
+/// one row per `(name, position [m], moment [A m²])`, goodness of fit 1. Shared by the paper lab
+/// and the halo dataset.
+pub(crate) fn stage_dipole_table(
+    tx: &mut Outputs,
+    path: &Path,
+    dipoles: &[(String, Vec3, Vec3)],
+) -> Result<(), FileError> {
+    let header: Vec<String> = ["source", "x", "y", "z", "mx", "my", "mz", "gof"]
+        .map(String::from)
+        .to_vec();
+    let rows: Vec<Vec<String>> = dipoles
+        .iter()
+        .map(|(name, p, m)| {
+            std::iter::once(name.clone())
+                .chain(p.iter().chain(m.iter()).map(|x| fmt_num(*x)))
+                .chain(std::iter::once("1".to_string()))
+                .collect()
+        })
+        .collect();
+    tx.stage_table(path, &header, &rows)
 }
 
 /// calibration.tsv rows of a truth: zero uncertainties and residual, status ok.
