@@ -3,7 +3,6 @@
 //! quick-start dataset, the physics of the designed fields), its exit codes and its error messages.
 
 use std::collections::{BTreeSet, HashMap};
-use std::ffi::OsStr;
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
@@ -11,50 +10,10 @@ use coilcal::io::{self, CalibrationRow};
 use coilcal::sim::lab::{self, CoilSet};
 use coilcal::Vec3;
 
+mod common;
+use common::{coilcal, Run};
+
 // ------------------------------------------------------------------------------------------- helpers
-
-/// The result of one run of the binary.
-struct Run {
-    code: Option<i32>,
-    stdout: String,
-    stderr: String,
-}
-
-impl Run {
-    fn context(&self) -> String {
-        format!(
-            "exit code {:?}\n--- stdout\n{}\n--- stderr\n{}",
-            self.code, self.stdout, self.stderr
-        )
-    }
-
-    fn assert_code(&self, code: i32) -> &Self {
-        assert_eq!(self.code, Some(code), "{}", self.context());
-        self
-    }
-
-    fn assert_ok(&self) -> &Self {
-        self.assert_code(0)
-    }
-}
-
-/// Runs `coilcal ARGS` in `dir`, no shell involved.
-fn coilcal<I, S>(dir: &Path, args: I) -> Run
-where
-    I: IntoIterator<Item = S>,
-    S: AsRef<OsStr>,
-{
-    let out = Command::new(env!("CARGO_BIN_EXE_coilcal"))
-        .current_dir(dir)
-        .args(args)
-        .output()
-        .expect("the coilcal binary runs");
-    Run {
-        code: out.status.code(),
-        stdout: String::from_utf8_lossy(&out.stdout).into_owned(),
-        stderr: String::from_utf8_lossy(&out.stderr).into_owned(),
-    }
-}
 
 fn repo_root() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")

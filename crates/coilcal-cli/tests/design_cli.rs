@@ -4,27 +4,11 @@
 
 use std::ffi::OsStr;
 use std::path::{Path, PathBuf};
-use std::process::Command;
+
+mod common;
+use common::coilcal_text as coilcal;
 
 use coilcal::io::Table;
-
-fn coilcal<I, S>(dir: &Path, args: I) -> (Option<i32>, String)
-where
-    I: IntoIterator<Item = S>,
-    S: AsRef<OsStr>,
-{
-    let out = Command::new(env!("CARGO_BIN_EXE_coilcal"))
-        .current_dir(dir)
-        .args(args)
-        .output()
-        .expect("the coilcal binary runs");
-    let text = format!(
-        "{}\n{}",
-        String::from_utf8_lossy(&out.stdout),
-        String::from_utf8_lossy(&out.stderr)
-    );
-    (out.status.code(), text)
-}
 
 fn quickstart() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../../examples/quickstart")

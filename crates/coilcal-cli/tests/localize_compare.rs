@@ -2,48 +2,12 @@
 //! global best in the default region, the mirror tie and `--side`, the bounds of `--region`, bad
 //! options (exit 2, nothing written), and compare's summary over `ok` rows only.
 
-use std::ffi::OsStr;
 use std::path::Path;
-use std::process::Command;
 
 use coilcal::io;
 
-struct Run {
-    code: Option<i32>,
-    stdout: String,
-    stderr: String,
-}
-
-impl Run {
-    fn check(&self, code: i32) -> &Self {
-        assert!(!self.stderr.contains("panicked"), "{}", self.stderr);
-        assert_eq!(
-            self.code,
-            Some(code),
-            "stdout:\n{}\nstderr:\n{}",
-            self.stdout,
-            self.stderr
-        );
-        self
-    }
-}
-
-fn coilcal<I, S>(dir: &Path, args: I) -> Run
-where
-    I: IntoIterator<Item = S>,
-    S: AsRef<OsStr>,
-{
-    let out = Command::new(env!("CARGO_BIN_EXE_coilcal"))
-        .current_dir(dir)
-        .args(args)
-        .output()
-        .expect("the binary runs");
-    Run {
-        code: out.status.code(),
-        stdout: String::from_utf8_lossy(&out.stdout).into_owned(),
-        stderr: String::from_utf8_lossy(&out.stderr).into_owned(),
-    }
-}
+mod common;
+use common::{coilcal, Run};
 
 /// A simulated paper lab in `dir/lab`.
 fn lab() -> tempfile::TempDir {

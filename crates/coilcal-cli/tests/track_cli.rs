@@ -1,51 +1,16 @@
 //! End-to-end tests of `coilcal track`: the real binary on a synthesized moving-array recording of the
 //! paper lab, offline and `--follow` on a file being written, and its refusals of bad inputs.
 
-use std::ffi::OsStr;
 use std::io::Write;
 use std::path::Path;
-use std::process::Command;
 
 use coilcal::io::{self, Table};
 use coilcal::model::{self, FitParams};
 use coilcal::sim::paper::{truth_rows, PaperConfig, PaperLab};
 use coilcal::sim::recording::Trajectory;
 
-struct Run {
-    code: Option<i32>,
-    stdout: String,
-    stderr: String,
-}
-
-impl Run {
-    fn assert_code(&self, code: i32) -> &Self {
-        assert_eq!(
-            self.code,
-            Some(code),
-            "--- stdout\n{}\n--- stderr\n{}",
-            self.stdout,
-            self.stderr
-        );
-        self
-    }
-}
-
-fn coilcal<I, S>(dir: &Path, args: I) -> Run
-where
-    I: IntoIterator<Item = S>,
-    S: AsRef<OsStr>,
-{
-    let out = Command::new(env!("CARGO_BIN_EXE_coilcal"))
-        .current_dir(dir)
-        .args(args)
-        .output()
-        .expect("the coilcal binary runs");
-    Run {
-        code: out.status.code(),
-        stdout: String::from_utf8_lossy(&out.stdout).into_owned(),
-        stderr: String::from_utf8_lossy(&out.stderr).into_owned(),
-    }
-}
+mod common;
+use common::coilcal;
 
 /// The lab, its fitted model, a 6 s moving recording and its trajectory, written to `dir`:
 /// `model.json`, `calibration.tsv` (the truth at t = 0), `motion.npy` + `.json`.

@@ -1,0 +1,76 @@
+//! Helpers shared by the end-to-end tests of the `coilcal` binary: running the real executable in a
+//! folder (no shell involved) and checking its exit code with its output as the failure message.
+//!
+//! Each test file is its own crate and uses only some of these, hence `allow(dead_code)`.
+#![allow(dead_code)]
+
+use std::ffi::OsStr;
+use std::path::Path;
+use std::process::Command;
+
+/// The result of one run of the binary.
+pub struct Run {
+    pub code: Option<i32>,
+    pub stdout: String,
+    pub stderr: String,
+}
+
+impl Run {
+    /// The exit code, stdout and stderr, for failure messages.
+    pub fn context(&self) -> String {
+        format!(
+            "exit code {:?}\n--- stdout\n{}\n--- stderr\n{}",
+            self.code, self.stdout, self.stderr
+        )
+    }
+
+    /// Checks the exit code.
+    pub fn assert_code(&self, code: i32) -> &Self {
+        assert_eq!(self.code, Some(code), "{}", self.context());
+        self
+    }
+
+    /// Checks that the run succeeded (exit code 0).
+    pub fn assert_ok(&self) -> &Self {
+        self.assert_code(0)
+    }
+
+    /// Checks that the run did not panic, then the exit code.
+    pub fn check(&self, code: i32) -> &Self {
+        assert!(!self.stderr.contains("panicked"), "{}", self.stderr);
+        self.assert_code(code)
+    }
+
+    /// stdout and stderr joined by a newline.
+    pub fn text(&self) -> String {
+        format!("{}\n{}", self.stdout, self.stderr)
+    }
+}
+
+/// Runs `coilcal ARGS` in `dir`, no shell involved.
+pub fn coilcal<I, S>(dir: &Path, args: I) -> Run
+where
+    I: IntoIterator<Item = S>,
+    S: AsRef<OsStr>,
+{
+    let out = Command::new(env!("CARGO_BIN_EXE_coilcal"))
+        .current_dir(dir)
+        .args(args)
+        .output()
+        .expect("the coilcal binary runs");
+    Run {
+        code: out.status.code(),
+        stdout: String::from_utf8_lossy(&out.stdout).into_owned(),
+        stderr: String::from_utf8_lossy(&out.stderr).into_owned(),
+    }
+}
+
+/// [`coilcal`], as its exit code and its stdout and stderr in one text.
+pub fn coilcal_text<I, S>(dir: &Path, args: I) -> (Option<i32>, String)
+where
+    I: IntoIterator<Item = S>,
+    S: AsRef<OsStr>,
+{
+    let run = coilcal(dir, args);
+    (run.code, run.text())
+}
