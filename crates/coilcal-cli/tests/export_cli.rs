@@ -2,22 +2,16 @@
 //! writes. (That MNE-Python reads these files right is tested in python/tests with the real MNE.)
 
 use std::path::Path;
-use std::process::Command;
 
 use coilcal::io::{self, CalibrationRow};
 use coilcal::Vec3;
 
+mod common;
+
+/// The exit code (-1 if killed by a signal), stdout and stderr of `coilcal ARGS` in `dir`.
 fn run(dir: &Path, args: &[&str]) -> (i32, String, String) {
-    let out = Command::new(env!("CARGO_BIN_EXE_coilcal"))
-        .args(args)
-        .current_dir(dir)
-        .output()
-        .expect("run coilcal");
-    (
-        out.status.code().unwrap_or(-1),
-        String::from_utf8_lossy(&out.stdout).into_owned(),
-        String::from_utf8_lossy(&out.stderr).into_owned(),
-    )
+    let r = common::coilcal(dir, args);
+    (r.code.unwrap_or(-1), r.stdout, r.stderr)
 }
 
 /// Four sensors of two channels on a 10 cm patch; `S2-by` failed.

@@ -2,19 +2,13 @@
 //! `calibrate --model geometry.json`, and their refusals.
 
 use std::path::Path;
-use std::process::Command;
 
+mod common;
+
+/// Whether `coilcal ARGS` in `dir` succeeded, its stdout and stderr.
 fn coilcal(dir: &Path, args: &[&str]) -> (bool, String, String) {
-    let out = Command::new(env!("CARGO_BIN_EXE_coilcal"))
-        .current_dir(dir)
-        .args(args)
-        .output()
-        .expect("runs");
-    (
-        out.status.success(),
-        String::from_utf8_lossy(&out.stdout).into_owned(),
-        String::from_utf8_lossy(&out.stderr).into_owned(),
-    )
+    let r = common::coilcal(dir, args);
+    (r.code == Some(0), r.stdout, r.stderr)
 }
 
 /// Position error (m, RMS over channels) of a calibration.tsv against truth.tsv.
