@@ -114,6 +114,21 @@ fn recording_channels(path: &Path) -> Result<Vec<export::RecordingChannel>> {
         .collect())
 }
 
+/// Warns (stderr) of the calibrated names matched to the recording's by the OPM suffix
+/// conventions, as `calibrated -> recording`; silent when there are none.
+fn warn_renamed(renamed: &[(String, String)]) {
+    if !renamed.is_empty() {
+        eprintln!(
+            "warning: names matched by the OPM suffix conventions: {}",
+            renamed
+                .iter()
+                .map(|(a, b)| format!("{a} -> {b}"))
+                .collect::<Vec<_>>()
+                .join(", ")
+        );
+    }
+}
+
 fn list(pairs: &[(String, String)]) -> String {
     pairs
         .iter()
@@ -182,16 +197,7 @@ pub fn export(args: ExportArgs) -> Result<()> {
         let (positions, _, _) = export::fil_paths(root);
         check_folder(&positions)?;
         let r = tx.stage_fil(root, &rows, args.units, fiducials.as_ref())?;
-        if !r.renamed.is_empty() {
-            eprintln!(
-                "warning: names matched by the OPM suffix conventions: {}",
-                r.renamed
-                    .iter()
-                    .map(|(a, b)| format!("{a} -> {b}"))
-                    .collect::<Vec<_>>()
-                    .join(", ")
-            );
-        }
+        warn_renamed(&r.renamed);
         if !r.unmatched.is_empty() {
             eprintln!(
                 "warning: {} calibrated channels are not in {} and were left out (MNE's reader stops at a name it does \
@@ -231,16 +237,7 @@ pub fn export(args: ExportArgs) -> Result<()> {
     }
     if let (Some(out), Some(gain)) = (args.fine_cal, args.nominal_gain) {
         let r = export::fine_calibration(&rows, gain, recording.as_deref())?;
-        if !r.renamed.is_empty() {
-            eprintln!(
-                "warning: names matched by the OPM suffix conventions: {}",
-                r.renamed
-                    .iter()
-                    .map(|(a, b)| format!("{a} -> {b}"))
-                    .collect::<Vec<_>>()
-                    .join(", ")
-            );
-        }
+        warn_renamed(&r.renamed);
         if !r.unmatched.is_empty() {
             eprintln!(
                 "warning: {} calibrated channels are not in the recording and were left out: {}",
