@@ -79,6 +79,11 @@ fn nan_to_none(x: f64) -> Option<f64> {
     (!x.is_nan()).then_some(x)
 }
 
+/// The rows of a 2-D array as nested vectors.
+fn matrix(a: &ArrayView2<f64>) -> Vec<Vec<f64>> {
+    a.rows().into_iter().map(|r| r.to_vec()).collect()
+}
+
 fn option_matrix(a: &ArrayView2<f64>) -> Vec<Vec<Option<f64>>> {
     a.rows()
         .into_iter()
@@ -240,7 +245,7 @@ fn fit_model(
         axes,
         placements,
         coils,
-        values: v.rows().into_iter().map(|r| r.to_vec()).collect(),
+        values: matrix(&v),
     };
     let origin = origin.map(|o| Vec3::new(o[0], o[1], o[2]));
     let (m, report) = py
@@ -351,12 +356,7 @@ fn write_excitations(
     let e = Excitations {
         names,
         coils,
-        currents: currents
-            .as_array()
-            .rows()
-            .into_iter()
-            .map(|r| r.to_vec())
-            .collect(),
+        currents: matrix(&currents.as_array()),
     };
     io::write_excitations(&path, &e).map_err(file_err)
 }
@@ -525,7 +525,7 @@ fn write_mapping(
         axes,
         placements,
         coils,
-        values: v.rows().into_iter().map(|r| r.to_vec()).collect(),
+        values: matrix(&v),
     };
     io::write_mapping(&path, &m).map_err(file_err)
 }
@@ -659,12 +659,7 @@ fn calibrate_py<'py>(
     let excitations = excitations.map(|(names, coils, currents)| Excitations {
         names,
         coils,
-        currents: currents
-            .as_array()
-            .rows()
-            .into_iter()
-            .map(|r| r.to_vec())
-            .collect(),
+        currents: matrix(&currents.as_array()),
     });
     let info: Option<Vec<ChannelInfo>> = info.map(channel_infos).transpose()?;
     let m = &model.model;
