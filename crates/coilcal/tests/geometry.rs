@@ -15,9 +15,11 @@ use coilcal::sim::halo::{HaloConfig, HaloLab};
 use coilcal::sim::lab::{self, CoilSet};
 use coilcal::{Vec3, MU0};
 
+/// A conformance table of `../shared/conformance/`, copied with its provenance header into `tests/data/`
+/// so that the tests run from a clone of this repository alone.
 fn conformance(name: &str) -> String {
     let path = Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("../../../shared/conformance")
+        .join("tests/data")
         .join(name);
     std::fs::read_to_string(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()))
 }
