@@ -91,18 +91,32 @@ impl Element {
     /// The element's image in the plane wall `plane` with strength `kappa` (module doc).
     pub fn mirrored(&self, plane: &Plane, kappa: f64) -> Element {
         let m = plane.reflection();
-        let point = |p: &Vec3| plane.reflect(p);
+        // An axial vector (normal, moment) under a reflection: −M v.
+        let axial = |v: &Vec3| -(m * v);
+        self.transformed(|p| plane.reflect(p), axial, axial, kappa)
+    }
+
+    /// The element with its points mapped by `point`, a loop's normal by `normal`, a dipole's moment
+    /// by `moment`, and its turns and moment scaled by `factor`: the one shape of [`Self::mirrored`]
+    /// and [`Self::posed`].
+    fn transformed(
+        &self,
+        point: impl Fn(&Vec3) -> Vec3,
+        normal: impl Fn(&Vec3) -> Vec3,
+        moment: impl Fn(&Vec3) -> Vec3,
+        factor: f64,
+    ) -> Element {
         match self {
             Element::Loop {
                 centre,
-                normal,
+                normal: n,
                 radius,
                 turns,
             } => Element::Loop {
                 centre: point(centre),
-                normal: -(m * normal),
+                normal: normal(n),
                 radius: *radius,
-                turns: turns * kappa,
+                turns: turns * factor,
             },
             Element::Polyline {
                 points,
@@ -111,11 +125,14 @@ impl Element {
             } => Element::Polyline {
                 points: points.iter().map(point).collect(),
                 closed: *closed,
-                turns: turns * kappa,
+                turns: turns * factor,
             },
-            Element::Dipole { position, moment } => Element::Dipole {
+            Element::Dipole {
+                position,
+                moment: v,
+            } => Element::Dipole {
                 position: point(position),
-                moment: -(m * moment) * kappa,
+                moment: moment(v) * factor,
             },
         }
     }
@@ -174,33 +191,12 @@ impl Element {
     /// The element moved by `pose` about the anchor `anchor` (module doc).
     pub fn posed(&self, pose: &Pose, anchor: &Vec3) -> Element {
         let rot = pose.rotation();
-        let point = |p: &Vec3| anchor + pose.translation + rot * (p - anchor);
-        match self {
-            Element::Loop {
-                centre,
-                normal,
-                radius,
-                turns,
-            } => Element::Loop {
-                centre: point(centre),
-                normal: (rot * normal).normalize(),
-                radius: *radius,
-                turns: turns * pose.scale,
-            },
-            Element::Polyline {
-                points,
-                closed,
-                turns,
-            } => Element::Polyline {
-                points: points.iter().map(point).collect(),
-                closed: *closed,
-                turns: turns * pose.scale,
-            },
-            Element::Dipole { position, moment } => Element::Dipole {
-                position: point(position),
-                moment: rot * moment * pose.scale,
-            },
-        }
+        self.transformed(
+            |p| anchor + pose.translation + rot * (p - anchor),
+            |n| (rot * n).normalize(),
+            |v| rot * v,
+            pose.scale,
+        )
     }
 }
 
