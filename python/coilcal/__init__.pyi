@@ -88,6 +88,7 @@ class Dipoles:
     sd_pos: F64
     status: list[str]
     messages: list[Optional[str]]
+    rejected: list[list[str]]
     def __len__(self) -> int: ...
 
 def read_mapping(fname: _Path) -> Mapping: ...
@@ -130,7 +131,7 @@ def lockin(
 def localize(
     calibration: Union[Calibration, Channels], data: ArrayLike, sources: Optional[Sequence[str]] = ..., *,
     gain: Optional[float] = ..., region: Optional[Sequence[float]] = ..., side: str = ..., min_gof: float = ...,
-    exclude: Optional[Sequence[str]] = ..., verbose: _Verbose = ...,
+    exclude: Optional[Sequence[str]] = ..., reject_outliers: Optional[float] = ..., verbose: _Verbose = ...,
 ) -> Dipoles: ...
 def compare(
     estimated: Union[Calibration, Channels, Dipoles], reference: Union[Calibration, Channels, Dipoles],

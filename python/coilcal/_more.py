@@ -167,14 +167,20 @@ class Dipoles:
         ``ok``, ``side-rule``, ``region-boundary``, ``no-dof`` or ``not-localized``.
     messages : list of (str | None)
         Why a source was not localized.
+    rejected : list of list of str
+        Per source, the channels rejected as outliers (``localize(reject_outliers=K)``), in the
+        order they were dropped; empty lists otherwise.
     """
 
-    def __init__(self, sources, positions, moments, gof, sd_pos, status, messages=None):
+    def __init__(self, sources, positions, moments, gof, sd_pos, status, messages=None,
+                 rejected=None):
         self.sources = list(sources)
         self.positions, self.moments = np.asarray(positions), np.asarray(moments)
         self.gof, self.sd_pos = np.asarray(gof), np.asarray(sd_pos)
         self.status = list(status)
         self.messages = list(messages) if messages is not None else [None] * len(self.sources)
+        self.rejected = ([list(r) for r in rejected] if rejected is not None
+                         else [[] for _ in self.sources])
 
     def __len__(self):
         return len(self.sources)
@@ -200,11 +206,10 @@ def read_dipoles(fname):
 
 
 def localize(calibration, data, sources=None, *, gain=None, region=None, side="head", min_gof=0.0,
-             exclude=None, verbose=None):
+             exclude=None, reject_outliers=None, verbose=None):
     """Fit one magnetic dipole to each column of ``data``, as ``coilcal localize``.
 
-    A grid search over the region, then Levenberg-Marquardt (moment solved linearly). Not done here:
-    the command line's ``--reject-outliers`` loop.
+    A grid search over the region, then Levenberg-Marquardt (moment solved linearly).
 
     Parameters
     ----------
@@ -226,6 +231,11 @@ def localize(calibration, data, sources=None, *, gain=None, region=None, side="h
         Report a source as not localized below this goodness of fit.
     exclude : list of str | None
         Channels to leave out.
+    reject_outliers : float | None
+        As ``coilcal localize --reject-outliers K``: after each fit, drop the channel with the
+        largest residual if it exceeds K times the RMS residual, and fit again (down to 12
+        channels). K must be above 1; 3 to 5 is usual. The dropped channels are in
+        ``Dipoles.rejected``.
     verbose : bool | str | int | None
         Control verbosity of the logging output.
 
@@ -264,8 +274,13 @@ def localize(calibration, data, sources=None, *, gain=None, region=None, side="h
                 np.ascontiguousarray(pos[keep]), np.ascontiguousarray(ori[keep]),
                 [float(g) for g in gains[keep]], np.ascontiguousarray(data[keep]),
                 None if region is None else [float(x) for x in region], side, float(min_gof), None,
+                None if reject_outliers is None else float(reject_outliers),
             )
-        for s, st, msg in zip(sources, r["status"], r["messages"]):
+        kept = [n for n, k in zip(names, keep) if k]
+        r["rejected"] = [[kept[i] for i in idx] for idx in r["rejected"]]
+        for s, st, msg, rej in zip(sources, r["status"], r["messages"], r["rejected"]):
+            if rej:
+                logger.info(f"{s}: rejected outlier channels {', '.join(rej)}")
             if st != "ok":
                 logger.warning(f"{s}: status {st}" + (f": {msg}" if msg else ""))
     return Dipoles(sources=sources, **r)

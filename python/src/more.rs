@@ -197,9 +197,10 @@ fn parse_side(side: &str) -> PyResult<Side> {
 }
 
 /// Dipole fits of each column of `data` (channels × sources); the same library call and status
-/// words as `coilcal localize` (without its `--reject-outliers` loop).
+/// words as `coilcal localize`, with its outlier rejection when `reject_outliers` is given (the
+/// indices of the rejected channels per source are returned as `rejected`).
 #[pyfunction]
-#[pyo3(signature = (positions, orientations, gains, data, region=None, side="head", min_gof=0.0, exclude=None))]
+#[pyo3(signature = (positions, orientations, gains, data, region=None, side="head", min_gof=0.0, exclude=None, reject_outliers=None))]
 #[allow(clippy::too_many_arguments)]
 fn localize<'py>(
     py: Python<'py>,
@@ -211,7 +212,16 @@ fn localize<'py>(
     side: &str,
     min_gof: f64,
     exclude: Option<Vec<bool>>,
+    reject_outliers: Option<f64>,
 ) -> PyResult<Bound<'py, PyDict>> {
+    if let Some(k) = reject_outliers {
+        if !(k.is_finite() && k > 1.0) {
+            return Err(PyValueError::new_err(format!(
+                "reject_outliers must be a finite number above 1 (a channel is rejected when its \
+                 residual exceeds that many times the RMS residual; 3 to 5 is usual), got {k}"
+            )));
+        }
+    }
     let pos = vec3s(&positions.as_array(), "positions")?;
     let axes = vec3s(&orientations.as_array(), "orientations")?;
     let data = data.as_array();
@@ -244,7 +254,10 @@ fn localize<'py>(
     let fits = py.detach(|| {
         columns
             .iter()
-            .map(|col| dipole::localize(&channels, col, &params))
+            .map(|col| match reject_outliers {
+                None => dipole::localize(&channels, col, &params).map(|f| (f, Vec::new())),
+                Some(k) => dipole::localize_rejecting(&channels, col, &params, k),
+            })
             .collect::<Vec<_>>()
     });
     let n = fits.len();
@@ -253,9 +266,11 @@ fn localize<'py>(
     let (mut gof, mut sd) = (vec![f64::NAN; n], vec![f64::NAN; n]);
     let mut status = Vec::with_capacity(n);
     let mut messages = Vec::with_capacity(n);
+    let mut rejected = Vec::with_capacity(n);
     for (k, f) in fits.into_iter().enumerate() {
         match f {
-            Ok(fit) => {
+            Ok((fit, dropped)) => {
+                rejected.push(dropped);
                 p[k] = fit.position;
                 mo[k] = fit.moment;
                 gof[k] = fit.gof;
@@ -264,12 +279,14 @@ fn localize<'py>(
                 messages.push(None);
             }
             Err(e) => {
+                rejected.push(Vec::new());
                 status.push("not-localized".to_string());
                 messages.push(Some(e.to_string()));
             }
         }
     }
     let d = PyDict::new(py);
+    d.set_item("rejected", rejected)?;
     d.set_item("positions", array_n3(py, &p))?;
     d.set_item("moments", array_n3(py, &mo))?;
     d.set_item("gof", array1(py, gof))?;

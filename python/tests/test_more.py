@@ -40,6 +40,29 @@ def test_localize_equals_cli_and_finds_the_phantom(dataset, cli_run, cli, tmp_pa
     np.testing.assert_allclose(c["position"], err, rtol=1e-15)
 
 
+def test_reject_outliers_equals_cli_and_drops_the_broken_channel(dataset, cli_run, cli, tmp_path):
+    """One channel's phantom data broken (sign flipped, offset): reject_outliers=4 drops it, as
+    the command line's --reject-outliers 4 does, and the fits agree exactly."""
+    cal = coilcal.read_calibration(cli_run / "calibration.tsv")
+    phantom = coilcal.read_responses(dataset / "phantom.tsv")
+    broken = cal.channels[5]
+    values = phantom.values.copy()
+    values[5] = -values[5] + 0.5 * np.abs(values).max(axis=0)
+    phantom.values = values
+    coilcal.write_responses(tmp_path / "phantom_broken.tsv", phantom)
+    dips = coilcal.localize(cal, values, sources=phantom.excitations, reject_outliers=4)
+    assert all(broken in r for r in dips.rejected), dips.rejected
+    cli("localize", "--sensors", cli_run / "calibration.tsv", "--phantom",
+        tmp_path / "phantom_broken.tsv", "--reject-outliers", "4", "-o", tmp_path / "dipoles.tsv")
+    ref = coilcal.read_dipoles(tmp_path / "dipoles.tsv")
+    assert ref.status == dips.status
+    np.testing.assert_array_equal(ref.positions, dips.positions)
+    truth = coilcal.read_dipoles(dataset / "phantom_truth.tsv")
+    assert np.median(np.linalg.norm(dips.positions - truth.positions, axis=1)) < 2e-3
+    with pytest.raises(ValueError, match="above 1"):
+        coilcal.localize(cal, values, reject_outliers=1.0)
+
+
 def test_compare_is_the_distance_and_angle(dataset, cli_run):
     cal = coilcal.read_calibration(cli_run / "calibration.tsv")
     truth = coilcal.read_calibration(dataset / "truth.tsv")

@@ -912,44 +912,20 @@ pub fn localize(args: LocalizeArgs) -> Result<()> {
                 .iter()
                 .map(|r| r.and_then(|i| phantom.values[i][s]).unwrap_or(f64::NAN))
                 .collect();
-            let mut params = DipoleParams {
+            let params = DipoleParams {
                 mask: Some(mask.clone()),
                 min_gof: args.min_gof,
                 region,
                 side: args.side,
                 ..Default::default()
             };
-            let mut rejected = Vec::new();
-            let result = loop {
-                let fit = match dipole::localize(&channels, &data, &params) {
-                    Ok(f) => f,
-                    Err(e) => break Err(e),
-                };
-                let Some(k) = args.reject_outliers else {
-                    break Ok((fit, rejected));
-                };
-                // Reject the channel with the largest residual if it exceeds k times the RMS residual.
-                let pred = dipole::forward(&channels, &fit.position, &fit.moment);
-                let used: Vec<usize> = (0..channels.len()).filter(|&i| fit.used[i]).collect();
-                let rms = (used
-                    .iter()
-                    .map(|&i| (data[i] - pred[i]).powi(2))
-                    .sum::<f64>()
-                    / used.len() as f64)
-                    .sqrt();
-                let worst = used.iter().copied().max_by(|&a, &b| {
-                    (data[a] - pred[a])
-                        .abs()
-                        .total_cmp(&(data[b] - pred[b]).abs())
-                });
-                match worst {
-                    Some(w) if (data[w] - pred[w]).abs() > k * rms && used.len() > 12 => {
-                        rejected.push(sensors[w].0.clone());
-                        if let Some(m) = params.mask.as_mut() {
-                            m[w] = false;
-                        }
-                    }
-                    _ => break Ok((fit, rejected)),
+            let result = match args.reject_outliers {
+                None => dipole::localize(&channels, &data, &params).map(|f| (f, Vec::new())),
+                Some(k) => {
+                    dipole::localize_rejecting(&channels, &data, &params, k).map(|(f, rejected)| {
+                        let names = rejected.iter().map(|&i| sensors[i].0.clone()).collect();
+                        (f, names)
+                    })
                 }
             };
             (source.clone(), result)

@@ -309,6 +309,55 @@ pub fn forward(channels: &[SensorChannel], position: &Vec3, moment: &Vec3) -> Ve
         .collect()
 }
 
+/// [`localize`] with outlier rejection: after each fit, the used channel with the largest
+/// residual |y_i − ŷ_i| is dropped if it exceeds `k` times the RMS residual of the used channels,
+/// and the source is fitted again, until no channel exceeds that or 12 channels are left (so that
+/// a dipole's 6 parameters stay well over-determined). Returns the last fit and the indices of the
+/// rejected channels in the order they were dropped.
+///
+/// # Errors
+/// As [`localize`]; [`Error::InvalidOption`] if `k` is not a finite number above 1 (at or below 1
+/// every channel at the RMS residual would go).
+pub fn localize_rejecting(
+    channels: &[SensorChannel],
+    data: &[f64],
+    params: &DipoleParams,
+    k: f64,
+) -> Result<(DipoleFit, Vec<usize>), Error> {
+    if !(k.is_finite() && k > 1.0) {
+        return Err(Error::InvalidOption(format!(
+            "outlier rejection: K must be a finite number above 1 (a channel is rejected when its \
+             residual exceeds K times the RMS residual; 3 to 5 is usual), got {k}"
+        )));
+    }
+    let mut params = params.clone();
+    let mut mask = params
+        .mask
+        .clone()
+        .unwrap_or_else(|| vec![true; channels.len()]);
+    let mut rejected = Vec::new();
+    loop {
+        params.mask = Some(mask.clone());
+        let fit = localize(channels, data, &params)?;
+        let pred = forward(channels, &fit.position, &fit.moment);
+        let used: Vec<usize> = (0..channels.len()).filter(|&i| fit.used[i]).collect();
+        let residual = |i: usize| (data[i] - pred[i]).abs();
+        let rms =
+            (used.iter().map(|&i| residual(i).powi(2)).sum::<f64>() / used.len() as f64).sqrt();
+        let worst = used
+            .iter()
+            .copied()
+            .max_by(|&a, &b| residual(a).total_cmp(&residual(b)));
+        match worst {
+            Some(w) if residual(w) > k * rms && used.len() > 12 => {
+                rejected.push(w);
+                mask[w] = false;
+            }
+            _ => return Ok((fit, rejected)),
+        }
+    }
+}
+
 /// The grid search alone (step 1 of the module docs) over the channels [`localize`] would use.
 ///
 /// # Errors

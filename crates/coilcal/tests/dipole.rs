@@ -5,8 +5,8 @@ use std::f64::consts::PI;
 use std::time::Instant;
 
 use coilcal::dipole::{
-    array_centre_of_curvature, forward, grid_search, localize, DipoleParams, DipoleProblem,
-    SearchRegion, SensorChannel, Side,
+    array_centre_of_curvature, forward, grid_search, localize, localize_rejecting, DipoleParams,
+    DipoleProblem, SearchRegion, SensorChannel, Side,
 };
 use coilcal::sim::biot_savart::{Dipole, FieldSource};
 use coilcal::{Error, Vec3};
@@ -616,4 +616,53 @@ fn localize_on_many_channels_is_bitwise_identical_on_one_and_two_threads() {
     let sd_pos = one.sd_position.unwrap();
     assert!(err < 5.0 * sd_pos.max(1e-9), "error {err} m, sd {sd_pos} m");
     assert!(one.converged && one.rivals.is_empty());
+}
+
+/// Outlier rejection drops exactly the channels whose data were corrupted (a dead and a mis-wired
+/// one), recovers the noise-limited position, keeps every channel of clean data, and refuses K ≤ 1.
+#[test]
+fn outlier_rejection_drops_the_corrupted_channels_and_only_them() {
+    let ch = helmet();
+    let mut rng = ChaCha8Rng::seed_from_u64(31);
+    let sd_v = 20e-15 * GAIN;
+    let params = DipoleParams::default();
+    for d in sources(&mut rng, 6) {
+        let clean: Vec<f64> = data(&ch, &d)
+            .iter()
+            .map(|v| v + sd_v * rng.sample::<f64, _>(StandardNormal))
+            .collect();
+        let (fit, rejected) = localize_rejecting(&ch, &clean, &params, 5.0).unwrap();
+        assert!(rejected.is_empty(), "clean data lost channels {rejected:?}");
+        assert!((fit.position - d.position).norm() < 5e-5);
+
+        let peak = clean.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+        let mut bad = clean.clone();
+        bad[7] = 0.0; // a dead channel
+        bad[30] = -bad[30] + 0.5 * peak; // a sign flip plus an offset
+        let plain = localize(&ch, &bad, &params).unwrap();
+        let (fit, rejected) = localize_rejecting(&ch, &bad, &params, 5.0).unwrap();
+        // A corruption far above the noise must go; nothing but the corrupted channels may.
+        for i in [7, 30] {
+            if (clean[i] - bad[i]).abs() > 20.0 * sd_v {
+                assert!(
+                    rejected.contains(&i),
+                    "channel {i} kept: rejected {rejected:?}"
+                );
+                assert!(!fit.used[i]);
+            }
+        }
+        assert!(rejected.iter().all(|i| [7, 30].contains(i)), "{rejected:?}");
+        let e_plain = (plain.position - d.position).norm();
+        let e_rej = (fit.position - d.position).norm();
+        assert!(
+            e_rej < 5e-5,
+            "after rejection {e_rej} m (without {e_plain} m)"
+        );
+    }
+    for k in [1.0, 0.5, f64::INFINITY, f64::NAN] {
+        assert!(matches!(
+            localize_rejecting(&ch, &data(&ch, &sources(&mut rng, 1)[0]), &params, k),
+            Err(Error::InvalidOption(_))
+        ));
+    }
 }
