@@ -318,8 +318,9 @@ pub fn demo(args: DemoArgs) -> Result<()> {
         .collect();
     let vs_cad = compare::compare(&records(&joint.results), &cad, Alignment::Rigid)?;
     let opm_truth = truth_records(&lab.opm);
-    let vs_truth = compare::compare(&records(&joint.results), &opm_truth, Alignment::None)?;
-    let sep_truth = compare::compare(&records(&sep.results), &opm_truth, Alignment::None)?;
+    // Joint against separate on the channels both estimate (each fit's `ok` channels differ: the
+    // separate fit flags its worst ones `poor-fit`), and the check of the shared positions.
+    let versus = crate::demo_joint::JointSeparate::new(&joint.results, &sep.results, &lab.opm);
     let cad_truth = compare::compare(&cad, &opm_truth, Alignment::None)?;
 
     // 5. Phantom localization with the CAD and the calibrated geometry (paper Fig. 6).
@@ -395,6 +396,9 @@ pub fn demo(args: DemoArgs) -> Result<()> {
             })
             .collect()
     };
+    // The separate fit's geometry on the same channels (paper, Discussion: 3.3 mm joint, 4.0 separate).
+    let geometry_sep = versus.separate_geometry(&ph_channels, &geometry_cal, &sep.results);
+    let dip_sep = localize(&geometry_sep)?;
     let dip_cal = localize(&geometry_cal)?;
     let dip_cad = localize(&geometry_cad)?;
     tx.stage_dipoles(&out.join("dipoles.tsv"), &dip_cal)?;
@@ -426,6 +430,7 @@ pub fn demo(args: DemoArgs) -> Result<()> {
     let ph_cal = compare::compare(&dip_records(&dip_cal), &ph_truth, Alignment::Rigid)?;
     let ph_cad = compare::compare(&dip_records(&dip_cad), &ph_truth, Alignment::Rigid)?;
     let ph_cal_raw = compare::compare(&dip_records(&dip_cal), &ph_truth, Alignment::None)?;
+    let ph_sep = compare::compare(&dip_records(&dip_sep), &ph_truth, Alignment::Rigid)?;
 
     // 6. The dataset itself, for the individual commands.
     step("writing the dataset");
@@ -596,16 +601,9 @@ pub fn demo(args: DemoArgs) -> Result<()> {
                 "2.8".into(),
                 f3(vs_cad.position().mean * 1e3),
             ],
-            vec![
-                "OPM vs truth mean distance, joint (mm)".into(),
-                "n/a".into(),
-                f3(vs_truth.position().mean * 1e3),
-            ],
-            vec![
-                "OPM vs truth mean distance, separate (mm)".into(),
-                "n/a".into(),
-                f3(sep_truth.position().mean * 1e3),
-            ],
+            versus.row_joint(),
+            versus.row_separate(),
+            versus.row_check(),
             vec![
                 "CAD vs truth mean distance (mm)".into(),
                 "n/a".into(),
@@ -615,6 +613,11 @@ pub fn demo(args: DemoArgs) -> Result<()> {
                 "phantom mean error, calibrated geometry (mm)".into(),
                 "3.3".into(),
                 f3(ph_cal.position().mean * 1e3),
+            ],
+            vec![
+                "phantom mean error, separate fits' geometry (mm)".into(),
+                "4.0".into(),
+                f3(ph_sep.position().mean * 1e3),
             ],
             vec![
                 "phantom mean error, CAD geometry (mm)".into(),

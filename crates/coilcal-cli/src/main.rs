@@ -5,6 +5,7 @@
 
 mod commands;
 mod demo;
+mod demo_joint;
 mod demo_track;
 mod design;
 mod export;
