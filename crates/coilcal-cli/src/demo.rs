@@ -277,6 +277,13 @@ pub fn demo(args: DemoArgs) -> Result<()> {
         ));
     }
     stage_calibration(&mut tx, &out.join("fluxgate_calibration.tsv"), &last)?;
+    // Against the geometry a lab knows (the holder's nominal placements, the probe's specified
+    // element spacing and axes), aligned rigidly: what the paper could compare with.
+    let fg_nominal = compare::compare(
+        &records(&last),
+        &truth_records(&lab.fluxgate_nominal),
+        Alignment::Rigid,
+    )?;
 
     // 4. OPM calibration, joint and separate, against the CAD (rigid alignment, paper Sec. 3.4).
     step("calibrating the OPM array");
@@ -595,6 +602,15 @@ pub fn demo(args: DemoArgs) -> Result<()> {
                 "fluxgate RMS gain error (%)".into(),
                 "0.8".into(),
                 f3(final_fg.gain().rms * 100.0),
+            ],
+            vec![
+                "fluxgate RMS position / orientation error against the nominal placements, rigidly aligned (mm / deg)".into(),
+                "1.0 / 0.2".into(),
+                format!(
+                    "{:.3} / {:.3}",
+                    fg_nominal.position().rms * 1e3,
+                    fg_nominal.angle().rms.to_degrees()
+                ),
             ],
             vec![
                 "OPM vs CAD mean distance (mm)".into(),

@@ -101,7 +101,9 @@
 //! by 1 + Σ_{j ≤ k} (c_j + d_{j,coil}), with steps c_j ~ N(0, [`DriveConfig::drift_common`] = 0.4 %)
 //! common to all coils and d_{j,coil} ~ N(0, [`DriveConfig::drift_per_coil`] = 0.05 %) per coil.
 //! Voltage-driven copper coils change resistance by 0.39 %/K, so a coil or driver temperature that
-//! wanders by ~1 K per session does this. The model (from the mapping) does not know it: it shows up
+//! wanders by ~1 K per session does this. When the mapping was made long before the other sessions
+//! (the paper's: 2019 against 2021), [`DriveConfig::drift_since_mapping`] adds a further common step
+//! c₀ ~ N(0, drift_since_mapping) to the first one. The model (from the mapping) does not know it: it shows up
 //! as gain errors common to a session (the paper's fluxgate gains were off by 0.8 % on average, far
 //! above the instrument's specified 0.1 %), and, where a channel's single-coil and excitation
 //! responses come from different sessions, or joint channels from different sessions, as position
@@ -326,6 +328,9 @@ pub struct DriveConfig {
     /// Relative change of each coil's current from one session to the next (RMS step per coil, on
     /// top of the common part).
     pub drift_per_coil: f64,
+    /// A further common change (RMS) of every coil current between the mapping and the first later
+    /// session, when the mapping was made long before (0 by default).
+    pub drift_since_mapping: f64,
 }
 
 /// The dipole phantom.
@@ -466,6 +471,7 @@ impl Default for DriveConfig {
             dac_rate: 10_000.0,
             drift_common: 0.004,
             drift_per_coil: 0.0005,
+            drift_since_mapping: 0.0,
         }
     }
 }
@@ -549,6 +555,12 @@ impl PaperConfig {
         c.opm.residual_field = 0.5e-9;
         c.opm.linewidth = 15e-9;
         c.opm.cross_axis_phase_deg = 30.0;
+        // The coil fields were mapped in 2019 and the validation and OPM calibration made in 2021
+        // (paper, Discussion), the shield opened and degaussed in between. The fluxgate's gains then
+        // came out 0.8 % off on average (0.1-1.1 %, paper Sec. 4.2) against its specified 0.1 %: a
+        // common change of the coil fields of that size between the mapping and the later sessions
+        // explains it (size inferred from that result, not measured independently).
+        c.drive.drift_since_mapping = 0.008;
         c
     }
 
@@ -640,6 +652,7 @@ impl PaperConfig {
             ("opm.gain_spread", self.opm.gain_spread),
             ("drive.drift_common", self.drive.drift_common),
             ("drive.drift_per_coil", self.drive.drift_per_coil),
+            ("drive.drift_since_mapping", self.drive.drift_since_mapping),
             ("opm.axis_error_deg", self.opm.axis_error_deg),
             ("opm.seat_position_error", self.opm.seat_position_error),
             ("opm.seat_angle_error_deg", self.opm.seat_angle_error_deg),
@@ -1169,6 +1182,10 @@ pub struct PaperLab {
     pub mapping_truth: Vec<TrueChannel>,
     /// The 18 fluxgate validation channels (truth; gains in V/T).
     pub fluxgate: Vec<TrueChannel>,
+    /// The 18 fluxgate validation channels where the holder and the probe's specification put them
+    /// (nominal pose, elements 2 cm apart with orthogonal axes, nominal gain): the "known" geometry
+    /// a lab can compare its calibration with, off the truth by the placement and probe errors.
+    pub fluxgate_nominal: Vec<TrueChannel>,
     /// The 48 OPM channels (truth).
     pub opm: Vec<TrueChannel>,
     /// The OPM CAD geometry (channels.tsv rows).
@@ -1290,6 +1307,7 @@ impl PaperLab {
 
         // The validation placements.
         let mut fluxgate = Vec::new();
+        let mut fluxgate_nominal = Vec::new();
         {
             let mut rng = stream(seed, STREAM_VALIDATION_POSE);
             for (i, v) in fg.validation.iter().enumerate() {
@@ -1301,6 +1319,13 @@ impl PaperLab {
                 );
                 let truth = nominal.disturbed(&mut rng, fg.placement_position_error, angle_rms);
                 fluxgate.extend(placed(&truth, &format!("FG{}", i + 1), 1.0));
+                fluxgate_nominal.extend((0..3).map(|k| TrueChannel {
+                    name: format!("FG{}-{}", i + 1, ["x", "y", "z"][k]),
+                    sensor: format!("FG{}-{}", i + 1, ["x", "y", "z"][k]),
+                    position: nominal.rotation * nominal_offsets[k] + nominal.translation,
+                    axis: nominal.rotation * nominal_axes[k],
+                    gain: fg.gain,
+                }));
             }
         }
 
@@ -1356,6 +1381,7 @@ impl PaperLab {
             },
             mapping_truth,
             fluxgate,
+            fluxgate_nominal,
             opm,
             opm_cad,
             phantom,
@@ -1511,6 +1537,13 @@ impl PaperLab {
             let common = normal(&mut rng, d.drift_common);
             for t in &mut total {
                 *t += common + normal(&mut rng, d.drift_per_coil);
+            }
+            if step == 1 && d.drift_since_mapping > 0.0 {
+                // Drawn after the step's own parts, so that 0 leaves every other draw as it was.
+                let since = normal(&mut rng, d.drift_since_mapping);
+                for t in &mut total {
+                    *t += since;
+                }
             }
         }
         self.coils
