@@ -31,6 +31,8 @@ pub struct DemoArgs<'a> {
     pub preset: Preset,
     /// Fit the coil models with placement refinement (`fit-model --refine-placements`).
     pub refine_placements: bool,
+    /// Print nothing (`demo --compare-presets` prints its own table).
+    pub quiet: bool,
 }
 
 /// The lab's configuration from `--config` (TOML; keys it leaves out take the paper preset's
@@ -148,6 +150,11 @@ fn to3(v: &coilcal::Vec3) -> [f64; 3] {
 }
 
 pub fn demo(args: DemoArgs) -> Result<()> {
+    run(args).map(|_| ())
+}
+
+/// The demo; returns its summary table ("The paper's results beside the simulation").
+pub fn run(args: DemoArgs) -> Result<ReportTable> {
     let started = std::time::Instant::now();
     let out = args.output;
     let inputs: Vec<&Path> = args.config.into_iter().collect();
@@ -156,7 +163,11 @@ pub fn demo(args: DemoArgs) -> Result<()> {
     // Every file of the demo is staged here and committed at the end: all of them or none.
     let mut tx = io::Outputs::new();
     tx.create_folder(out)?;
-    let bar = ProgressBar::new(8);
+    let bar = if args.quiet {
+        ProgressBar::hidden()
+    } else {
+        ProgressBar::new(8)
+    };
     bar.set_style(
         ProgressStyle::with_template("{spinner} [{elapsed_precise}] {bar:30} {pos}/{len} {msg}")
             .unwrap_or_else(|_| ProgressStyle::default_bar()),
@@ -700,30 +711,33 @@ pub fn demo(args: DemoArgs) -> Result<()> {
             .collect(),
     };
     bar.finish_and_clear();
-    crate::out!(
+    let returned = summary.clone();
+    if !args.quiet {
+        crate::out!(
         "coilcal demo: the paper's experiment on the simulated lab (preset {:?}, seed {}, placement refinement {})",
         args.preset,
         config.seed,
         if args.refine_placements { "on" } else { "off" }
     );
-    for t in refinement
-        .iter()
-        .chain([&coil_table, &exc_table, &stage_table, &summary])
-    {
-        crate::out!("\n{}:", t.title);
-        table(&t.header, &t.rows);
-    }
-    crate::out!(
+        for t in refinement
+            .iter()
+            .chain([&coil_table, &exc_table, &stage_table, &summary])
+        {
+            crate::out!("\n{}:", t.title);
+            table(&t.header, &t.rows);
+        }
+        crate::out!(
         "\nOPM and phantom responses by lock-in of {} raw recordings ({} Hz, white and 1/f noise, mains, \
          offsets, drift), written to dataset/recordings; fluxgate responses synthesized directly",
         opm_recordings.len() + phantom_recordings.len(),
         config.recording.sampling_frequency
     );
-    if !joint.excluded.is_empty() {
-        crate::out!(
-            "excitations excluded as broken: {:?}",
-            joint.excluded.iter().map(|x| &x.name).collect::<Vec<_>>()
-        );
+        if !joint.excluded.is_empty() {
+            crate::out!(
+                "excitations excluded as broken: {:?}",
+                joint.excluded.iter().map(|x| &x.name).collect::<Vec<_>>()
+            );
+        }
     }
     let intro = format!(
         "coilcal ran the experiment of Iivanainen et al. (Sensors 2022) on a simulated lab: {} working coils in a cylindrical \
@@ -750,13 +764,15 @@ pub fn demo(args: DemoArgs) -> Result<()> {
         &figs,
     )?;
     crate::commands::commit(tx, &inputs)?;
-    crate::out!(
-        "\nwrote {} with the figures (PNG and SVG) and the dataset in {} ({:.1} s)",
-        report.display(),
-        out.join("dataset").display(),
-        started.elapsed().as_secs_f64()
-    );
-    Ok(())
+    if !args.quiet {
+        crate::out!(
+            "\nwrote {} with the figures (PNG and SVG) and the dataset in {} ({:.1} s)",
+            report.display(),
+            out.join("dataset").display(),
+            started.elapsed().as_secs_f64()
+        );
+    }
+    Ok(returned)
 }
 
 /// Lock-in of every recording (mains at `line` Hz), merged into one responses table.

@@ -49,30 +49,30 @@ impl JointSeparate {
 
     pub fn row_joint(&self) -> Vec<String> {
         vec![
-            format!(
-                "OPM vs truth mean distance, joint, {} channels both fits estimate ({} ok) (mm)",
-                self.common, self.joint_ok
-            ),
+            "OPM vs truth mean distance, joint, on the channels both fits estimate (mm; channels, ok)"
+                .into(),
             "n/a".into(),
-            format!("{:.3}", self.joint_mean * 1e3),
+            format!(
+                "{:.3} ({}, {} ok)",
+                self.joint_mean * 1e3,
+                self.common,
+                self.joint_ok
+            ),
         ]
     }
 
     pub fn row_separate(&self) -> Vec<String> {
         vec![
-            format!(
-                "OPM vs truth mean distance, separate, same channels ({} ok) (mm)",
-                self.separate_ok
-            ),
+            "OPM vs truth mean distance, separate, same channels (mm; ok)".into(),
             "n/a".into(),
-            format!("{:.3}", self.separate_mean * 1e3),
+            format!("{:.3} ({} ok)", self.separate_mean * 1e3, self.separate_ok),
         ]
     }
 
     pub fn row_check(&self) -> Vec<String> {
         let largest = self.check.iter().map(|c| c.spread).fold(0.0, f64::max);
         vec![
-            "cells whose B_x, B_y fits disagree on the position (largest separate spread, mm)"
+            "cells whose B_x, B_y fits disagree on the position (of cells; largest separate spread, mm)"
                 .into(),
             "4.2 max".into(),
             format!(

@@ -9,6 +9,7 @@ use coilcal::io::Outputs;
 use crate::figures::Drawn;
 
 /// A table of the report; cells are plain text (escaped when written).
+#[derive(Clone)]
 pub struct ReportTable {
     pub title: String,
     pub header: Vec<String>,

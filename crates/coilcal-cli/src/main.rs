@@ -5,6 +5,7 @@
 
 mod commands;
 mod demo;
+mod demo_compare;
 mod demo_joint;
 mod demo_track;
 mod design;
@@ -350,6 +351,10 @@ enum Command {
         /// Fit the coil models with placement refinement (as `fit-model --refine-placements`).
         #[arg(long)]
         refine_placements: bool,
+        /// Run the demo on the `paper` and `paper-realistic` labs, refinement off and on, into four
+        /// subfolders, and print and write (compare.html) their results side by side.
+        #[arg(long, conflicts_with_all = ["config", "preset", "refine_placements"])]
+        compare_presets: bool,
     },
     /// Refine a geometric coil model (geometry.json) from a mapping: each coil's centre, normal and
     /// turns x area; reports the corrections and the residual before and after.
@@ -860,13 +865,16 @@ fn main() -> ExitCode {
             seed,
             preset,
             refine_placements,
+            compare_presets,
         } => match (preset.paper(), config, refine_placements) {
+            _ if compare_presets => demo_compare::compare_presets(&output, seed),
             (Some(preset), config, refine_placements) => demo::demo(demo::DemoArgs {
                 output: &output,
                 config: config.as_deref(),
                 seed,
                 preset,
                 refine_placements,
+                quiet: false,
             }),
             (None, None, false) => geometry::demo_halo(seed, &output),
             (None, _, _) => Err(commands::UsageError(

@@ -1033,3 +1033,57 @@ fn lockin_refuses_bad_recordings_naming_the_file_and_the_fault() {
         assert!(!d.join(format!("{name}.tsv")).exists());
     }
 }
+
+#[test]
+fn demo_compare_presets_puts_both_labs_and_refinement_side_by_side() {
+    let dir = tempdir();
+    let run = coilcal(dir.path(), ["demo", "--compare-presets", "-o", "out"]);
+    run.assert_ok();
+    let header = run
+        .stdout
+        .lines()
+        .find(|l| l.trim_start().starts_with("quantity"))
+        .unwrap_or_else(|| panic!("{}", run.context()));
+    for column in [
+        "paper-refined",
+        "paper-realistic",
+        "paper-realistic-refined",
+    ] {
+        assert!(header.contains(column), "{}", run.context());
+    }
+    let out = dir.path().join("out");
+    let page = std::fs::read_to_string(out.join("compare.html")).unwrap();
+    assert!(page.contains("phantom mean error, separate fits"));
+    for folder in [
+        "paper",
+        "paper-refined",
+        "paper-realistic",
+        "paper-realistic-refined",
+    ] {
+        assert!(out.join(folder).join("report.html").is_file(), "{folder}");
+    }
+    // The realistic lab is the harder one: its phantom error (unrefined) exceeds the paper preset's.
+    let row = run
+        .stdout
+        .lines()
+        .find(|l| l.contains("phantom mean error, calibrated geometry"))
+        .unwrap();
+    let v: Vec<f64> = row
+        .split_whitespace()
+        .filter_map(|w| w.parse().ok())
+        .collect();
+    // paper's value, then the four runs.
+    assert_eq!(v.len(), 5, "{row}");
+    assert!(v[3] > v[1], "{row}");
+    let run = coilcal(
+        dir.path(),
+        [
+            "demo",
+            "--compare-presets",
+            "--refine-placements",
+            "-o",
+            "x",
+        ],
+    );
+    run.assert_code(2);
+}
