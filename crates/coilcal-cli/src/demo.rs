@@ -357,7 +357,18 @@ pub fn run(args: DemoArgs) -> Result<ReportTable> {
             joint
                 .results
                 .iter()
-                .find(|r| &r.channel == n && r.status == Status::Ok)
+                // Every channel with an estimate, `poor-fit` too: the paper localized with all its
+                // calibrated channels (dropping only those whose phase spoiled the phantom's
+                // correlation), and on paper-realistic the DAC and cross-axis errors, which the
+                // misfit test does not budget for, flag most channels `poor-fit`.
+                .find(|r| {
+                    &r.channel == n
+                        && matches!(r.status, Status::Ok | Status::PoorFit)
+                        && r.position
+                            .iter()
+                            .chain(r.gain_vector.iter())
+                            .all(|x| x.is_finite())
+                })
                 .map(|r| SensorChannel::new(r.position, r.axis(), r.gain()))
         })
         .collect();

@@ -148,6 +148,9 @@ fn main() {
             };
             let mut config = variant(name);
             config.seed = 2022 + seed;
+            if let Some(r) = std::env::var("DAC_RANGE").ok().and_then(|r| r.parse().ok()) {
+                config.drive.dac_range = r;
+            }
             let mut lab = PaperLab::new(&config).unwrap();
             if split > 0.0 {
                 // The B_y channel of every cell `split` metres from its B_x channel, along B_x's axis.

@@ -246,3 +246,38 @@ fn standard_errors_cover_the_truth_over_many_noise_draws() {
         }
     }
 }
+
+/// Regression: the raw recordings (what the demo locks in) left out the OPM cross-axis projection
+/// error that the synthetic responses have, so on `paper-realistic` the demo never saw it.
+#[test]
+fn recordings_carry_the_cross_axis_projection_error_of_their_session() {
+    let mut config = PaperConfig::paper_realistic();
+    config.recording = Default::default();
+    let lab = PaperLab::new(&config).unwrap();
+    assert!(lab.config.opm.residual_field > 0.0);
+    let lab_resp = lab.opm_responses(None).unwrap();
+    let seq = lab.opm_recordings(None).unwrap();
+    let (mut worst, mut moved) = (0.0f64, 0.0f64);
+    for (_, rec) in &seq {
+        for (c, name) in rec.recording.channels.iter().enumerate() {
+            let r = lab_resp.channels.iter().position(|n| n == name).unwrap();
+            let k = lab.opm.iter().position(|t| &t.name == name).unwrap();
+            for e in 0..rec.responses[c].len() {
+                let sd = lab_resp.sd.as_ref().unwrap()[r][e].unwrap();
+                let diff = (lab_resp.values[r][e].unwrap() - rec.responses[c][e]) / sd;
+                worst = worst.max(diff.abs());
+                // What the cell's own axis would read instead: many sd away.
+                let session = if name.ends_with("-bx") { 3 } else { 5 };
+                let own = lab.opm[k].axis;
+                let eff = lab.opm_axis(k, session);
+                moved = moved.max((eff - own).norm());
+            }
+        }
+    }
+    assert!(
+        worst < 6.0,
+        "recordings differ from the responses by {worst} sd"
+    );
+    // ε = B0/linewidth · cos 30° with B0 ~ 0.5 nT RMS against 15 nT: some cell's axis moves by > 1 %.
+    assert!(moved > 0.01, "{moved}");
+}

@@ -944,7 +944,7 @@ const STREAM_DRIFT: u64 = 100;
 /// Residual fields of the OPM cells in a session: stream STREAM_RESIDUAL + session.
 const STREAM_RESIDUAL: u64 = 200;
 /// The session of the phantom measurement (after the OPM calibration's four).
-const PHANTOM_SESSION: u64 = 7;
+pub(crate) const PHANTOM_SESSION: u64 = 7;
 /// Added to a noise stream for the excitations (the single coils use the stream itself).
 const EXCITATION_STREAM_OFFSET: u64 = 1 << 32;
 

@@ -724,6 +724,21 @@ impl PaperLab {
             .collect()
     }
 
+    /// [`Self::opm_component`] as read in `session`: each channel with its effective axis, the
+    /// cross-axis projection error of that session included ([`PaperLab::opm_axis`]), as the
+    /// synthetic responses have it.
+    fn opm_component_in(&self, label: &str, session: u64) -> Vec<TrueChannel> {
+        self.opm
+            .iter()
+            .enumerate()
+            .filter(|(_, c)| c.name.ends_with(label))
+            .map(|(k, c)| TrueChannel {
+                axis: self.opm_axis(k, session),
+                ..c.clone()
+            })
+            .collect()
+    }
+
     /// The sequential drives of the coil patterns (single coils, or `excitations`) at the OPM peak
     /// field, back to back for `drive.window` s each at `drive.frequency`, with the coil currents of
     /// drift session `session` ([`PaperLab::session_drift`]).
@@ -763,12 +778,12 @@ impl PaperLab {
         let noise = rc.noise(self.config.opm.noise);
         let mut out = Vec::new();
         for (k, (label, base)) in [("bx", 3u64), ("by", 5u64)].into_iter().enumerate() {
-            let channels = self.opm_component(&format!("-{label}"));
             let groups = [(None, "coils"), (excitations, "excitations")];
             for (g, (exc, what)) in groups.into_iter().enumerate() {
                 if g == 1 && exc.is_none() {
                     continue;
                 }
+                let channels = self.opm_component_in(&format!("-{label}"), base + g as u64);
                 let drives = self.sequential_drives(exc, base + g as u64)?;
                 let n = samples_for(&drives, fs);
                 let id = recording_stream(2 * k as u64 + g as u64);
@@ -819,7 +834,8 @@ impl PaperLab {
             .into_iter()
             .enumerate()
             .map(|(k, label)| {
-                let channels = self.opm_component(&format!("-{label}"));
+                let channels =
+                    self.opm_component_in(&format!("-{label}"), super::paper::PHANTOM_SESSION);
                 let id = recording_stream(4 + k as u64);
                 let s = synthesize(
                     self,
