@@ -514,9 +514,16 @@ impl PaperConfig {
     /// source is beside it ("paper": Iivanainen et al. 2022; "assumed": the paper names the effect
     /// but gives no size, so the value is a plausible one for the hardware it describes).
     ///
-    /// Not yet as hard as the paper's lab: on seed 2022 the demo gives fluxgate 0.30 mm / 0.21° /
-    /// 0.25 % (paper 1.0 mm / 0.2° / 0.8 %), OPM–CAD 1.3 mm (2.8 mm) and phantom 1.4 mm against its
-    /// CAD (3.3 mm).
+    /// Not yet as hard as the paper's lab: over seeds 2022–2026 the demo gives fluxgate 0.26–0.49 mm /
+    /// 0.15–0.26° / 0.22–1.03 % (paper 1.0 mm / 0.2° / 0.8 %; against the nominal placements, the
+    /// reference the paper had, 0.66–0.99 mm / 0.7–1.1°), OPM–CAD 0.84–1.57 mm (2.8 mm) and phantom
+    /// 1.10–1.42 mm joint, 1.38–2.32 mm separate, against its CAD (3.3 and 4.0 mm): the joint fit is
+    /// the better on every seed, as in the paper.
+    ///
+    /// The OPM figures depend most on the DAC, whose range is assumed: on synthetic responses (five
+    /// seeds, `examples/joint_separate.rs`) the joint OPM–truth distance is 0.60 mm at ±0.5 A,
+    /// 0.94 mm at ±1 A and 1.71 mm at ±2 A, and alone (every other source off) the ±2 A DAC gives
+    /// 1.7 mm, more than all the other sources together.
     pub fn paper_realistic() -> Self {
         let mut c = Self::default();
         // Fluxgate mapping and validation placements: the probe sits in the 3D-printed holder's slots
