@@ -641,6 +641,7 @@ pub fn run(args: DemoArgs) -> Result<ReportTable> {
             ],
             versus.row_joint(),
             versus.row_separate(),
+            versus.row_difference(),
             versus.row_check(),
             vec![
                 "CAD vs truth mean distance (mm)".into(),

@@ -15,6 +15,8 @@ pub struct JointSeparate {
     common: usize,
     joint_ok: usize,
     separate_ok: usize,
+    /// Largest distance between a channel's joint and separate positions (m).
+    largest_difference: f64,
     check: Vec<SensorSpread>,
 }
 
@@ -22,6 +24,10 @@ impl JointSeparate {
     pub fn new(joint: &[ChannelResult], separate: &[ChannelResult], truth: &[TrueChannel]) -> Self {
         let common = shared::common_estimates(joint, separate);
         let at = |name: &str| truth.iter().find(|t| t.name == name).map(|t| t.position);
+        let largest_difference = common
+            .iter()
+            .map(|(_, pj, ps)| (pj - ps).norm())
+            .fold(0.0, f64::max);
         let (mut j, mut s, mut n) = (0.0, 0.0, 0usize);
         for (name, pj, ps) in &common {
             if let Some(t) = at(name) {
@@ -43,6 +49,7 @@ impl JointSeparate {
             common: n,
             joint_ok: ok(joint),
             separate_ok: ok(separate),
+            largest_difference,
             check: shared::shared_position_check(joint, separate, &Default::default()),
         }
     }
@@ -74,13 +81,21 @@ impl JointSeparate {
         vec![
             "cells whose B_x, B_y fits disagree on the position (of cells; largest separate spread, mm)"
                 .into(),
-            "4.2 max".into(),
+            "n/a".into(),
             format!(
                 "{} of {} ({:.3})",
                 self.check.iter().filter(|c| c.inconsistent).count(),
                 self.check.len(),
                 largest * 1e3
             ),
+        ]
+    }
+
+    pub fn row_difference(&self) -> Vec<String> {
+        vec![
+            "largest distance between a channel's joint and separate positions (mm)".into(),
+            "4.2".into(),
+            format!("{:.3}", self.largest_difference * 1e3),
         ]
     }
 
