@@ -3,7 +3,11 @@
 //! joint fit (the two channels of a cell share a position) and the separate one.
 //! `cargo run --release -p coilcal --example joint_separate [SEEDS] [VARIANT...]`; a variant is
 //! `realistic` or `realistic-X` (paper_realistic without source X) or `only-X` (an ideal lab with
-//! source X at its paper_realistic size), X one of drift, dac, cape, centre, seat, axis, placement.
+//! source X at its paper_realistic size), X one of drift, dac, cape, centre, seat, axis, placement;
+//! or `paper`. A suffix `+splitN` moves every B_y channel N mm from its B_x channel (channels that do
+//! not share a position); `DAC_RANGE=A` overrides the DAC's full scale. Per seed it prints (stderr) the
+//! shared-position check and the mean errors over all estimated channels and over the `ok` ones only
+//! (the latter is how the demo once compared the fits, and why joint looked worse).
 
 use coilcal::calibrate::{self, shared, CalibrateParams, ChannelResult, Status};
 use coilcal::currents::{self, CurrentsParams};
