@@ -31,6 +31,8 @@ pub struct DemoArgs<'a> {
     pub preset: Preset,
     /// Fit the coil models with placement refinement (`fit-model --refine-placements`).
     pub refine_placements: bool,
+    /// Print nothing (`demo --compare-presets` prints its own table).
+    pub quiet: bool,
 }
 
 /// The lab's configuration from `--config` (TOML; keys it leaves out take the paper preset's
@@ -148,6 +150,11 @@ fn to3(v: &coilcal::Vec3) -> [f64; 3] {
 }
 
 pub fn demo(args: DemoArgs) -> Result<()> {
+    run(args).map(|_| ())
+}
+
+/// The demo; returns its summary table ("The paper's results beside the simulation").
+pub fn run(args: DemoArgs) -> Result<ReportTable> {
     let started = std::time::Instant::now();
     let out = args.output;
     let inputs: Vec<&Path> = args.config.into_iter().collect();
@@ -156,7 +163,11 @@ pub fn demo(args: DemoArgs) -> Result<()> {
     // Every file of the demo is staged here and committed at the end: all of them or none.
     let mut tx = io::Outputs::new();
     tx.create_folder(out)?;
-    let bar = ProgressBar::new(8);
+    let bar = if args.quiet {
+        ProgressBar::hidden()
+    } else {
+        ProgressBar::new(8)
+    };
     bar.set_style(
         ProgressStyle::with_template("{spinner} [{elapsed_precise}] {bar:30} {pos}/{len} {msg}")
             .unwrap_or_else(|_| ProgressStyle::default_bar()),
@@ -277,6 +288,13 @@ pub fn demo(args: DemoArgs) -> Result<()> {
         ));
     }
     stage_calibration(&mut tx, &out.join("fluxgate_calibration.tsv"), &last)?;
+    // Against the geometry a lab knows (the holder's nominal placements, the probe's specified
+    // element spacing and axes), aligned rigidly: what the paper could compare with.
+    let fg_nominal = compare::compare(
+        &records(&last),
+        &truth_records(&lab.fluxgate_nominal),
+        Alignment::Rigid,
+    )?;
 
     // 4. OPM calibration, joint and separate, against the CAD (rigid alignment, paper Sec. 3.4).
     step("calibrating the OPM array");
@@ -318,8 +336,9 @@ pub fn demo(args: DemoArgs) -> Result<()> {
         .collect();
     let vs_cad = compare::compare(&records(&joint.results), &cad, Alignment::Rigid)?;
     let opm_truth = truth_records(&lab.opm);
-    let vs_truth = compare::compare(&records(&joint.results), &opm_truth, Alignment::None)?;
-    let sep_truth = compare::compare(&records(&sep.results), &opm_truth, Alignment::None)?;
+    // Joint against separate on the channels both estimate (each fit's `ok` channels differ: the
+    // separate fit flags its worst ones `poor-fit`), and the check of the shared positions.
+    let versus = crate::demo_joint::JointSeparate::new(&joint.results, &sep.results, &lab.opm);
     let cad_truth = compare::compare(&cad, &opm_truth, Alignment::None)?;
 
     // 5. Phantom localization with the CAD and the calibrated geometry (paper Fig. 6).
@@ -338,7 +357,18 @@ pub fn demo(args: DemoArgs) -> Result<()> {
             joint
                 .results
                 .iter()
-                .find(|r| &r.channel == n && r.status == Status::Ok)
+                // Every channel with an estimate, `poor-fit` too: the paper localized with all its
+                // calibrated channels (dropping only those whose phase spoiled the phantom's
+                // correlation), and on paper-realistic the DAC and cross-axis errors, which the
+                // misfit test does not budget for, flag most channels `poor-fit`.
+                .find(|r| {
+                    &r.channel == n
+                        && matches!(r.status, Status::Ok | Status::PoorFit)
+                        && r.position
+                            .iter()
+                            .chain(r.gain_vector.iter())
+                            .all(|x| x.is_finite())
+                })
                 .map(|r| SensorChannel::new(r.position, r.axis(), r.gain()))
         })
         .collect();
@@ -395,6 +425,9 @@ pub fn demo(args: DemoArgs) -> Result<()> {
             })
             .collect()
     };
+    // The separate fit's geometry on the same channels (paper, Discussion: 3.3 mm joint, 4.0 separate).
+    let geometry_sep = versus.separate_geometry(&ph_channels, &geometry_cal, &sep.results);
+    let dip_sep = localize(&geometry_sep)?;
     let dip_cal = localize(&geometry_cal)?;
     let dip_cad = localize(&geometry_cad)?;
     tx.stage_dipoles(&out.join("dipoles.tsv"), &dip_cal)?;
@@ -426,6 +459,7 @@ pub fn demo(args: DemoArgs) -> Result<()> {
     let ph_cal = compare::compare(&dip_records(&dip_cal), &ph_truth, Alignment::Rigid)?;
     let ph_cad = compare::compare(&dip_records(&dip_cad), &ph_truth, Alignment::Rigid)?;
     let ph_cal_raw = compare::compare(&dip_records(&dip_cal), &ph_truth, Alignment::None)?;
+    let ph_sep = compare::compare(&dip_records(&dip_sep), &ph_truth, Alignment::Rigid)?;
 
     // 6. The dataset itself, for the individual commands.
     step("writing the dataset");
@@ -592,20 +626,23 @@ pub fn demo(args: DemoArgs) -> Result<()> {
                 f3(final_fg.gain().rms * 100.0),
             ],
             vec![
+                "fluxgate RMS position / orientation error against the nominal placements, rigidly aligned (mm / deg)".into(),
+                "1.0 / 0.2".into(),
+                format!(
+                    "{:.3} / {:.3}",
+                    fg_nominal.position().rms * 1e3,
+                    fg_nominal.angle().rms.to_degrees()
+                ),
+            ],
+            vec![
                 "OPM vs CAD mean distance (mm)".into(),
                 "2.8".into(),
                 f3(vs_cad.position().mean * 1e3),
             ],
-            vec![
-                "OPM vs truth mean distance, joint (mm)".into(),
-                "n/a".into(),
-                f3(vs_truth.position().mean * 1e3),
-            ],
-            vec![
-                "OPM vs truth mean distance, separate (mm)".into(),
-                "n/a".into(),
-                f3(sep_truth.position().mean * 1e3),
-            ],
+            versus.row_joint(),
+            versus.row_separate(),
+            versus.row_difference(),
+            versus.row_check(),
             vec![
                 "CAD vs truth mean distance (mm)".into(),
                 "n/a".into(),
@@ -615,6 +652,11 @@ pub fn demo(args: DemoArgs) -> Result<()> {
                 "phantom mean error, calibrated geometry (mm)".into(),
                 "3.3".into(),
                 f3(ph_cal.position().mean * 1e3),
+            ],
+            vec![
+                "phantom mean error, separate fits' geometry (mm)".into(),
+                "4.0".into(),
+                f3(ph_sep.position().mean * 1e3),
             ],
             vec![
                 "phantom mean error, CAD geometry (mm)".into(),
@@ -681,30 +723,33 @@ pub fn demo(args: DemoArgs) -> Result<()> {
             .collect(),
     };
     bar.finish_and_clear();
-    crate::out!(
+    let returned = summary.clone();
+    if !args.quiet {
+        crate::out!(
         "coilcal demo: the paper's experiment on the simulated lab (preset {:?}, seed {}, placement refinement {})",
         args.preset,
         config.seed,
         if args.refine_placements { "on" } else { "off" }
     );
-    for t in refinement
-        .iter()
-        .chain([&coil_table, &exc_table, &stage_table, &summary])
-    {
-        crate::out!("\n{}:", t.title);
-        table(&t.header, &t.rows);
-    }
-    crate::out!(
+        for t in refinement
+            .iter()
+            .chain([&coil_table, &exc_table, &stage_table, &summary])
+        {
+            crate::out!("\n{}:", t.title);
+            table(&t.header, &t.rows);
+        }
+        crate::out!(
         "\nOPM and phantom responses by lock-in of {} raw recordings ({} Hz, white and 1/f noise, mains, \
          offsets, drift), written to dataset/recordings; fluxgate responses synthesized directly",
         opm_recordings.len() + phantom_recordings.len(),
         config.recording.sampling_frequency
     );
-    if !joint.excluded.is_empty() {
-        crate::out!(
-            "excitations excluded as broken: {:?}",
-            joint.excluded.iter().map(|x| &x.name).collect::<Vec<_>>()
-        );
+        if !joint.excluded.is_empty() {
+            crate::out!(
+                "excitations excluded as broken: {:?}",
+                joint.excluded.iter().map(|x| &x.name).collect::<Vec<_>>()
+            );
+        }
     }
     let intro = format!(
         "coilcal ran the experiment of Iivanainen et al. (Sensors 2022) on a simulated lab: {} working coils in a cylindrical \
@@ -731,13 +776,15 @@ pub fn demo(args: DemoArgs) -> Result<()> {
         &figs,
     )?;
     crate::commands::commit(tx, &inputs)?;
-    crate::out!(
-        "\nwrote {} with the figures (PNG and SVG) and the dataset in {} ({:.1} s)",
-        report.display(),
-        out.join("dataset").display(),
-        started.elapsed().as_secs_f64()
-    );
-    Ok(())
+    if !args.quiet {
+        crate::out!(
+            "\nwrote {} with the figures (PNG and SVG) and the dataset in {} ({:.1} s)",
+            report.display(),
+            out.join("dataset").display(),
+            started.elapsed().as_secs_f64()
+        );
+    }
+    Ok(returned)
 }
 
 /// Lock-in of every recording (mains at `line` Hz), merged into one responses table.
