@@ -311,6 +311,10 @@ enum Command {
         /// Random walk of every sensor axis and gain (rad/sqrt(s), relative to the gain).
         #[arg(long, default_value_t = 1e-2, value_parser = non_negative)]
         axis_noise: f64,
+        /// False-alarm probability of the per-window residual test: a sensor whose residual is less
+        /// likely than this under the lock-in noise and the models' error is `poor-fit`.
+        #[arg(long, default_value_t = 1e-3, value_parser = probability)]
+        false_alarm: f64,
         /// Also write the rigid head-movement trace of the whole array (head.tsv).
         #[arg(long)]
         rigid: Option<PathBuf>,
@@ -540,6 +544,14 @@ fn non_negative(s: &str) -> Result<f64, String> {
         s,
         |x| x >= 0.0,
         "a finite number ≥ 0 (a fraction: 0.05 is 5 %)",
+    )
+}
+
+fn probability(s: &str) -> Result<f64, String> {
+    number_in(
+        s,
+        |x| x > 0.0 && x < 1.0,
+        "a probability between 0 and 1 (exclusive)",
     )
 }
 
@@ -823,6 +835,7 @@ fn main() -> ExitCode {
             prior,
             process_noise,
             axis_noise,
+            false_alarm,
             rigid,
             line_frequency,
             harmonics,
@@ -846,6 +859,7 @@ fn main() -> ExitCode {
             },
             process_noise,
             axis_noise,
+            false_alarm,
             rigid: rigid.as_deref(),
             line_frequency: &line_frequency,
             harmonics,

@@ -14,7 +14,7 @@ use coilcal::track::{
 use crate::commands::{check_folder, commit, load_model, UsageError};
 
 /// Columns of track.tsv (FORMATS.md).
-pub const TRACK_HEADER: [&str; 13] = [
+pub const TRACK_HEADER: [&str; 14] = [
     "time",
     "channel",
     "sensor",
@@ -27,6 +27,7 @@ pub const TRACK_HEADER: [&str; 13] = [
     "gain",
     "sd_pos",
     "rel_residual",
+    "misfit",
     "status",
 ];
 
@@ -61,6 +62,7 @@ pub struct TrackArgs<'a> {
     pub prior: Prior,
     pub process_noise: f64,
     pub axis_noise: f64,
+    pub false_alarm: f64,
     pub rigid: Option<&'a Path>,
     pub line_frequency: &'a str,
     pub harmonics: usize,
@@ -80,7 +82,7 @@ pub fn track_rows(step: &Step, tracker: &Tracker) -> Vec<Vec<String>> {
             let mut row = vec![fmt_num(step.time), s.name.clone(), s.sensor.clone()];
             row.extend(c.position.iter().map(|v| fmt_num(*v)));
             row.extend(n.iter().map(|v| fmt_num(*v)));
-            row.extend([g, c.sd_pos, c.rel_residual].map(fmt_num));
+            row.extend([g, c.sd_pos, c.rel_residual, c.misfit].map(fmt_num));
             row.push(c.status.as_str().to_string());
             row
         })
@@ -220,6 +222,7 @@ pub fn track(args: TrackArgs) -> Result<()> {
         prior: args.prior,
         process_noise: args.process_noise,
         axis_noise: args.axis_noise,
+        false_alarm: args.false_alarm,
         ..Default::default()
     };
     let windowing = Windowing {
@@ -299,7 +302,9 @@ pub fn track(args: TrackArgs) -> Result<()> {
 
 /// `--follow`: reads the recording as it grows (FORMATS.md, "A recording being written"), tracking
 /// and printing each window as its samples arrive, until the declared samples are in or nothing new
-/// arrived for `--idle` s. Returns the duration read.
+/// arrived for `--idle` s. Each poll reads only the samples appended since the last one
+/// ([`io::raw::GrowingReader`]), and only the samples the next windows need are kept. Returns the
+/// duration read.
 fn follow(
     args: &TrackArgs,
     model: &coilcal::model::Model,
@@ -308,28 +313,16 @@ fn follow(
     params: TrackParams,
     trace: &mut Trace,
 ) -> Result<f64> {
-    let sidecar = io::raw::sidecar_json(args.recording);
     let rigid = args.rigid.is_some();
-    let read = || -> Result<io::raw::GrowingRecording> {
-        let bytes = std::fs::read(args.recording)
-            .map_err(|e| io::FileError::from_io(args.recording, "read", &e))?;
-        let json = std::fs::read_to_string(&sidecar)
-            .map_err(|e| io::FileError::from_io(&sidecar, "read", &e))?;
-        Ok(io::raw::parse_recording_growing(
-            &bytes,
-            &json,
-            args.recording,
-        )?)
-    };
     let timed_out = |since: Instant| since.elapsed().as_secs_f64() > args.idle;
     // 1. Wait for a readable header and sidecar: a file not yet there or half written is retried,
     // and reported if it stays so for --idle s.
     let since = Instant::now();
-    let first = loop {
-        match read() {
-            Ok(g) => break g,
+    let mut reader = loop {
+        match io::raw::GrowingReader::open(args.recording) {
+            Ok(r) => break r,
             Err(e) if timed_out(since) => {
-                return Err(e.context(format!(
+                return Err(anyhow::Error::from(e).context(format!(
                     "--follow: {} did not become readable within --idle {} s",
                     args.recording.display(),
                     fmt_num(args.idle)
@@ -338,8 +331,9 @@ fn follow(
             Err(_) => std::thread::sleep(POLL),
         }
     };
-    let rec = &first.recording;
+    let rec = reader.header().clone();
     let fs = rec.sampling_frequency;
+    let declared = reader.declared_samples();
     let driven = track::driven_model(model, &rec.excitations)?;
     let start = start_channels(args.calibration, calibration, &rec.channels)?;
     let mut session = Session::new(
@@ -351,37 +345,42 @@ fn follow(
         windowing,
         params,
     )?;
-    // 2. Track every window as its samples arrive.
-    let mut seen = 0usize;
+    // 2. Track every window as its samples arrive; `buffer` holds samples `offset..` of the
+    // recording, from the first one the next window needs.
+    let mut buffer = ndarray::Array2::<f64>::zeros((rec.channels.len(), 0));
+    let mut offset = 0usize;
     let mut last_growth = Instant::now();
-    let mut g = first;
     loop {
-        let n = g.recording.n_samples();
-        if n > seen {
-            seen = n;
+        let new = reader.read_new()?;
+        if new.ncols() > 0 {
             last_growth = Instant::now();
+            buffer = ndarray::concatenate(ndarray::Axis(1), &[buffer.view(), new.view()])
+                .context("appending the new samples")?;
             session
-                .advance(g.recording.data.view(), 0, |st, t| {
-                    trace.add(st, t, rigid, true)
-                })
+                .advance(buffer.view(), offset, |st, t| trace.add(st, t, rigid, true))
                 .with_context(|| format!("tracking {}", args.recording.display()))?;
+            let keep = session.next_sample().clamp(offset, offset + buffer.ncols());
+            buffer = buffer.slice(ndarray::s![.., keep - offset..]).to_owned();
+            offset = keep;
         }
-        if session.finished() || n >= g.declared_samples {
+        let n = reader.samples();
+        if session.finished() || n >= declared {
+            let (bytes, reads) = reader.bytes_read();
+            eprintln!(
+                "read {} samples ({bytes} bytes) of {} in {reads} reads",
+                n,
+                args.recording.display()
+            );
             return Ok(n as f64 / fs);
         }
         if timed_out(last_growth) {
             eprintln!(
-                "warning: no new samples in {} for {} s (--idle): stopping after {seen} of {} samples",
+                "warning: no new samples in {} for {} s (--idle): stopping after {n} of {declared} samples",
                 args.recording.display(),
                 fmt_num(args.idle),
-                g.declared_samples
             );
-            return Ok(seen as f64 / fs);
+            return Ok(n as f64 / fs);
         }
         std::thread::sleep(POLL);
-        // A read that fails now (the writer replacing the file, say) is retried at the next poll.
-        if let Ok(next) = read() {
-            g = next;
-        }
     }
 }

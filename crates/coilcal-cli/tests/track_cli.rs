@@ -75,6 +75,7 @@ fn track_follows_a_moving_recording_offline_and_while_it_is_written() {
             "gain",
             "sd_pos",
             "rel_residual",
+            "misfit",
             "status"
         ]
     );
@@ -156,6 +157,24 @@ fn track_follows_a_moving_recording_offline_and_while_it_is_written() {
     live.assert_code(0);
     // Each update was printed as it came.
     assert_eq!(live.stdout.matches("t = ").count(), 21, "{}", live.stdout);
+    // The file was read in pieces, each byte once: "read N samples (B bytes) of … in K reads".
+    let report = live
+        .stderr
+        .lines()
+        .find(|l| l.starts_with("read "))
+        .unwrap_or_else(|| panic!("no read report in {}", live.stderr));
+    let number = |after: &str| -> u64 {
+        let rest = &report[report.find(after).unwrap() + after.len()..];
+        rest.split(|c: char| !c.is_ascii_digit())
+            .next()
+            .unwrap()
+            .parse()
+            .unwrap()
+    };
+    let (read, reads) = (number("("), number(" in "));
+    assert!(read >= bytes.len() as u64, "{report}");
+    assert!(read < (bytes.len() + rows * 8) as u64, "{report}");
+    assert!(reads >= 3, "{report}");
     assert_eq!(
         std::fs::read_to_string(d.join("live.tsv")).unwrap(),
         std::fs::read_to_string(d.join("track.tsv")).unwrap()

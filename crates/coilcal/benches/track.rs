@@ -9,34 +9,10 @@
 use std::hint::black_box;
 use std::time::Duration;
 
-use coilcal::model::Model;
-use coilcal::sim::lab::{self, TrueChannel};
-use coilcal::track::{Amplitudes, StartChannel, TrackParams, Tracker, Update};
+use coilcal::sim::lab;
+use coilcal::sim::tracking::{self, MovingLab};
+use coilcal::track::{TrackParams, Tracker, Update};
 use criterion::{criterion_group, criterion_main, Criterion};
-use nalgebra::DMatrix;
-use rand::Rng;
-
-fn amplitudes(model: &Model, truth: &[TrueChannel], rel: f64, seed: u64) -> Amplitudes {
-    let mut rng = lab::rng(seed);
-    let nc = model.coils.len();
-    let mut values = DMatrix::zeros(truth.len(), nc);
-    let mut sd = DMatrix::zeros(truth.len(), nc);
-    for (i, c) in truth.iter().enumerate() {
-        let y: Vec<f64> = (0..nc)
-            .map(|e| {
-                let beta: Vec<f64> = model.coefficients.column(e).iter().copied().collect();
-                c.gain * model.field(&beta, &c.position).dot(&c.axis)
-            })
-            .collect();
-        let rms = (y.iter().map(|v| v * v).sum::<f64>() / nc as f64).sqrt();
-        for e in 0..nc {
-            let n: f64 = rng.sample(rand_distr::StandardNormal);
-            values[(i, e)] = y[e] + n * rel * rms;
-            sd[(i, e)] = rel * rms;
-        }
-    }
-    Amplitudes { values, sd }
-}
 
 fn bench_update(c: &mut Criterion) {
     let model = lab::synthetic_model(17, 5, 11).expect("valid model");
@@ -48,16 +24,8 @@ fn bench_update(c: &mut Criterion) {
     group.measurement_time(Duration::from_secs(4));
     for n in [48usize, 500] {
         let truth = lab::random_channels(n, 2, &model.origin, 0.06, 1e9, 12);
-        let start: Vec<StartChannel> = truth
-            .iter()
-            .map(|c| StartChannel {
-                name: c.name.clone(),
-                sensor: c.sensor.clone(),
-                position: c.position,
-                gain_vector: c.axis * c.gain,
-            })
-            .collect();
-        let amp = amplitudes(&model, &truth, 1e-3, 13);
+        let start = tracking::start_channels(&truth);
+        let amp = tracking::model_amplitudes(&model, &truth, 1e-3, &mut lab::rng(13));
         for (name, update) in [("first_order", Update::FirstOrder), ("lm", Update::Lm)] {
             let params = TrackParams {
                 update,
@@ -80,24 +48,9 @@ fn bench_update(c: &mut Criterion) {
 /// the array moving), as `coilcal track` does it: read the .npy and its sidecar, then lock-in on 1 s
 /// windows every 0.1 s (591 windows) and a first-order update per window. Real time is 60 s.
 fn bench_recording(c: &mut Criterion) {
-    use coilcal::model::{self, FitParams};
-    use coilcal::sim::paper::{PaperConfig, PaperLab};
     use coilcal::track::{self, Session, Windowing};
-    let mut config = PaperConfig {
-        seed: 5,
-        ..Default::default()
-    };
-    config.recording.motion_duration = 60.0;
-    let lab = PaperLab::new(&config).expect("the lab");
-    let (m, _) = model::fit(
-        &lab.mapping,
-        &FitParams {
-            lmax: 5,
-            origin: None,
-        },
-    )
-    .expect("a model");
-    let (s, _) = lab.motion_recording().expect("a recording");
+    let moving = MovingLab::new(5, 2.0, 60.0).expect("the lab");
+    let (m, (s, _)) = (&moving.model, &moving.recording);
     let dir = tempfile::tempdir().expect("a temporary folder");
     let path = dir.path().join("motion.npy");
     coilcal::io::raw::write_recording_as(
@@ -107,16 +60,7 @@ fn bench_recording(c: &mut Criterion) {
         coilcal::io::raw::NpyOrder::C,
     )
     .expect("written");
-    let start: Vec<StartChannel> = lab
-        .opm
-        .iter()
-        .map(|c| StartChannel {
-            name: c.name.clone(),
-            sensor: c.sensor.clone(),
-            position: c.position,
-            gain_vector: c.axis * c.gain,
-        })
-        .collect();
+    let start = moving.start();
     let mut group = c.benchmark_group("track_command");
     group.sample_size(10);
     group.measurement_time(Duration::from_secs(20));
@@ -124,7 +68,7 @@ fn bench_recording(c: &mut Criterion) {
         group.bench_function(format!("60s_48_channels_{name}"), |b| {
             b.iter(|| {
                 let rec = coilcal::io::read_recording(&path).expect("readable");
-                let driven = track::driven_model(&m, &rec.excitations).expect("coils");
+                let driven = track::driven_model(m, &rec.excitations).expect("coils");
                 let mut session = Session::new(
                     &driven,
                     &start,

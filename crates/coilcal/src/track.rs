@@ -71,9 +71,40 @@
 //! when the first-order step cannot solve (the coils do not span the l ≤ 2 components at the
 //! sensor), [`Status::NotConverged`] when LM does not converge or gives no finite covariance,
 //! [`Status::OutsideModel`] beyond [`TrackParams::max_radius`] reference radii, [`Status::PoorFit`] when
+//! the group's window residual fails the chi-square test below (or, where it cannot be tested, when
 //! the relative residual ‖y − ŷ‖/‖y‖ at the written estimate exceeds
-//! [`TrackParams::max_rel_residual`]. A group that cannot be updated keeps its prediction for the
+//! [`TrackParams::max_rel_residual`]). A group that cannot be updated keeps its prediction for the
 //! next window and writes NaN for this one.
+//!
+//! ## The residual test
+//!
+//! A sensor that slipped within the window, a broken or miswired coil, or coil models that do not
+//! hold where the sensor is leave a residual that the window's noise cannot explain; a good sensor in
+//! a noisy window leaves a large residual too, but one its standard errors σ_ce predict. So each
+//! group's weighted residual ρ_ce = (y_ce − **g**_c · B_e(r))/σ_ce at the window's own estimate θ̂
+//! (before the motion prior) is tested as `calibrate` tests a fit ([`fit::GroupProblem::residual_test`]):
+//! χ² = ‖(I − H)ρ‖² (the minimum's residual to first order, so that it holds at the first-order
+//! estimate as well as at LM's), against the noise's n − p degrees of freedom and the coil models'
+//! error allowance, the covariance Ω_m = L Lᵀ of the residuals that the models' error estimate
+//! ([`crate::model::ModelError`]) predicts, each coil driven at 1 A (u_e = Uᵀ **e**_e). With
+//! M = (I − H)(I + Ω_m)(I − H), χ² has mean tr M and variance 2 tr M²; it is compared with the
+//! scaled chi-square law of that mean and variance (Satterthwaite: exact when the models have no
+//! error), and the group is `poor-fit` when its tail probability is below
+//! [`TrackParams::false_alarm`] (so that a good sensor is flagged in that share of its windows).
+//!
+//! The allowance's scale is not known well: the models' error estimate holds to within a factor of
+//! about 2 in RMS ([`crate::model::ModelError`]), and a lab's coil currents drift from the mapping's
+//! by parts per thousand, which no model holds. In a lab whose responses are a thousand times the
+//! window noise that is what χ² sees. So in each window the law is scaled by the array itself:
+//! k = the median over the window's tested sensors of χ²/E[χ²], at least 1 and at most
+//! [`TrackParams::max_misfit`] (calibrate's bound on the misfit), and each group is tested against
+//! k·(mean, sd). A sensor that stands out from the array (one that slipped, or whose channel broke)
+//! is flagged; one whose residual is what the others' is, is not; and when the whole array is
+//! beyond the bound (a coil that is dead or miswired, a wrong model file) every sensor is flagged,
+//! since its misfit exceeds what k can allow. With an exact model and white noise the median is
+//! below 1 and k = 1: the test is the plain one.
+//! Without a models' error estimate (a model file without one) the test would hold the models'
+//! error against the noise alone, so the relative-residual rule is used instead.
 
 use nalgebra::{DMatrix, DVector, UnitQuaternion};
 use ndarray::ArrayView2;
@@ -130,7 +161,15 @@ pub struct TrackParams {
     pub first_order: FirstOrderParams,
     /// Positions further than this many reference radii from the model origin are `outside-model`.
     pub max_radius: f64,
-    /// Channels whose relative residual exceeds this are `poor-fit`.
+    /// False-alarm probability of the residual test: a group whose window residual is less likely
+    /// than this under the lock-in's noise and the models' error is `poor-fit` (module doc).
+    pub false_alarm: f64,
+    /// The largest scale of the models' error allowance that the array can set (module doc): a
+    /// window whose sensors' median misfit exceeds it (a dead coil, a wrong model) flags them all.
+    /// Calibrate's `max_misfit`.
+    pub max_misfit: f64,
+    /// Where the residual cannot be tested (a model without an error estimate, or no degree of
+    /// freedom), channels whose relative residual exceeds this are `poor-fit`.
     pub max_rel_residual: f64,
 }
 
@@ -147,6 +186,8 @@ impl Default for TrackParams {
             },
             first_order: FirstOrderParams::default(),
             max_radius: 1.25,
+            false_alarm: 1e-3,
+            max_misfit: 100.0,
             max_rel_residual: 0.2,
         }
     }
@@ -187,6 +228,12 @@ pub struct ChannelStep {
     pub sd_pos: f64,
     /// ‖y − ŷ‖ / ‖y‖ of this window's responses at the written estimate.
     pub rel_residual: f64,
+    /// The group's window residual χ² over what the lock-in's noise and the models' error predict
+    /// ([`fit::ResidualTest::misfit`]; NaN where it cannot be tested).
+    pub misfit: f64,
+    /// Its tail probability under that prediction ([`fit::ResidualTest::p_value`]; NaN where it
+    /// cannot be tested).
+    pub p_value: f64,
     /// Outcome.
     pub status: Status,
 }
@@ -196,6 +243,9 @@ pub struct ChannelStep {
 pub struct Step {
     /// Time of the window (s, its centre).
     pub time: f64,
+    /// The scale k of the models' error allowance in this window's residual tests (module doc; 1
+    /// when there is no test).
+    pub allowance_scale: f64,
     /// One per channel, in the tracker's order.
     pub channels: Vec<ChannelStep>,
 }
@@ -241,6 +291,9 @@ pub struct Tracker<'m> {
     groups: Vec<Group>,
     /// Coil coefficients as the rows of an excitation table (coils × K, row-major).
     table: Vec<f64>,
+    /// Per coil at 1 A, its share u_e = Uᵀ i_e of the models' error ([`fit::ModelErrorFactor`]),
+    /// when the model has an error estimate.
+    error_rows: Option<Vec<Vec<f64>>>,
     last_time: Option<f64>,
 }
 
@@ -282,6 +335,18 @@ impl<'m> Tracker<'m> {
                     "{what} {v}; expected a finite value >= 0"
                 )));
             }
+        }
+        if params.max_misfit.is_nan() || params.max_misfit < 1.0 {
+            return Err(Error::InvalidOption(format!(
+                "largest allowance scale {}; expected a value >= 1, such as 100",
+                params.max_misfit
+            )));
+        }
+        if !(params.false_alarm > 0.0 && params.false_alarm < 1.0) {
+            return Err(Error::InvalidOption(format!(
+                "false-alarm probability {}; expected a value in (0, 1), such as 0.001",
+                params.false_alarm
+            )));
         }
         if model.lmax() < 2 {
             return Err(Error::Inconsistent(
@@ -347,10 +412,21 @@ impl<'m> Tracker<'m> {
             .flat_map(|e| (0..k).map(move |k| (e, k)))
             .map(|(e, k)| model.coefficients[(k, e)])
             .collect();
+        let error_rows = model.error.as_ref().map(|err| {
+            let factor = fit::ModelErrorFactor::new(err);
+            (0..e)
+                .map(|c| {
+                    let mut i = vec![0.0; e];
+                    i[c] = 1.0;
+                    factor.project(&i)
+                })
+                .collect()
+        });
         Ok(Tracker {
             model,
             low: LowOrder::new(model.reference_radius),
             params,
+            error_rows,
             channels: start.to_vec(),
             groups,
             table,
@@ -396,23 +472,52 @@ impl<'m> Tracker<'m> {
             None => 0.0,
         };
         self.last_time = Some(time);
+        let error_rows: Option<Vec<&[f64]>> = self
+            .error_rows
+            .as_ref()
+            .map(|rows| rows.iter().map(|r| r.as_slice()).collect());
         let ctx = Ctx {
             model: self.model,
             low: &self.low,
             params: &self.params,
             table: &self.table,
+            error: self.model.error.as_ref().zip(error_rows.as_deref()),
         };
-        let results: Vec<Vec<(usize, ChannelStep)>> = self
+        let results: Vec<GroupUpdate> = self
             .groups
             .par_iter_mut()
             .map(|g| ctx.update_group(g, dt, amp))
             .collect();
+        // The allowance's scale from the array: the median misfit of the tested groups.
+        let mut misfits: Vec<f64> = results
+            .iter()
+            .filter_map(|(_, t)| t.map(|t| t.misfit()))
+            .filter(|m| m.is_finite())
+            .collect();
+        misfits.sort_by(f64::total_cmp);
+        let scale = match misfits.len() {
+            0 => 1.0,
+            n if n % 2 == 1 => misfits[n / 2],
+            n => 0.5 * (misfits[n / 2 - 1] + misfits[n / 2]),
+        }
+        .clamp(1.0, self.params.max_misfit.max(1.0));
         let mut channels = vec![None; self.channels.len()];
-        for (i, s) in results.into_iter().flatten() {
-            channels[i] = Some(s);
+        for (g, (steps, test)) in self.groups.iter_mut().zip(results) {
+            let p = test.map_or(f64::NAN, |t| t.p_value_scaled(scale));
+            for (i, mut s) in steps {
+                if test.is_some() {
+                    s.p_value = p;
+                    if s.status == Status::Ok && (p.is_nan() || p < self.params.false_alarm) {
+                        s.status = Status::PoorFit;
+                    }
+                }
+                g.ok &= s.status == Status::Ok;
+                channels[i] = Some(s);
+            }
         }
         Ok(Step {
             time,
+            allowance_scale: scale,
             channels: channels
                 .into_iter()
                 .map(|c| c.expect("every channel belongs to a group"))
@@ -421,11 +526,16 @@ impl<'m> Tracker<'m> {
     }
 }
 
+/// A group's channel steps and its residual test.
+type GroupUpdate = (Vec<(usize, ChannelStep)>, Option<fit::ResidualTest>);
+
 struct Ctx<'a> {
     model: &'a Model,
     low: &'a LowOrder,
     params: &'a TrackParams,
     table: &'a [f64],
+    /// The models' error and each coil's share of it.
+    error: Option<(&'a crate::model::ModelError, &'a [&'a [f64]])>,
 }
 
 /// A window's estimate of a group's [r, g_active…] and its covariance.
@@ -433,6 +543,23 @@ struct Measurement {
     z: DVector<f64>,
     r: DMatrix<f64>,
     converged: bool,
+    /// The chi-square test of the window's residual at z.
+    test: Option<fit::ResidualTest>,
+}
+
+/// The window's observations of a group: one per active channel and coil, weights 1/σ.
+fn observations(y: &[Vec<f64>], sd: &[Vec<f64>]) -> Vec<Observation> {
+    y.iter()
+        .enumerate()
+        .flat_map(|(c, yc)| {
+            yc.iter().enumerate().map(move |(e, &v)| Observation {
+                channel: c,
+                excitation: e,
+                y: v,
+                weight: 1.0 / sd[c][e],
+            })
+        })
+        .collect()
 }
 
 impl Ctx<'_> {
@@ -480,7 +607,9 @@ impl Ctx<'_> {
         *p = &f * &*p * f.transpose() + qm;
     }
 
-    fn update_group(&self, g: &mut Group, dt: f64, amp: &Amplitudes) -> Vec<(usize, ChannelStep)> {
+    /// Updates a group; its statuses but the residual test's, and the test (which
+    /// [`Tracker::update`] decides with the array's allowance scale).
+    fn update_group(&self, g: &mut Group, dt: f64, amp: &Amplitudes) -> GroupUpdate {
         let off = self.offset();
         self.predict(g, dt);
         let nc = self.model.coils.len();
@@ -526,6 +655,8 @@ impl Ctx<'_> {
                             gain_vector: nan,
                             sd_pos: f64::NAN,
                             rel_residual: f64::NAN,
+                            misfit: f64::NAN,
+                            p_value: f64::NAN,
                             status,
                         },
                     )
@@ -534,8 +665,8 @@ impl Ctx<'_> {
         };
         let m = match measured {
             Ok(m) if m.z.iter().all(|v| v.is_finite()) => m,
-            Ok(_) => return failed(g, Status::NotConverged),
-            Err(status) => return failed(g, status),
+            Ok(_) => return (failed(g, Status::NotConverged), None),
+            Err(status) => return (failed(g, status), None),
         };
         // Measurement matrix: z = [r, g_active…] picks from x = [r, (v), g_1…].
         let n = g.x.len();
@@ -603,6 +734,12 @@ impl Ctx<'_> {
         let sd_pos = (p.view((0, 0), (3, 3)).trace() / 3.0).max(0.0).sqrt();
         let outside =
             (pos - self.model.origin).norm() > self.params.max_radius * self.model.reference_radius;
+        // The residual test, where the models' error is known and a degree of freedom is left;
+        // otherwise the relative residual judges the fit.
+        let test = m
+            .test
+            .filter(|t| self.error.is_some() && !t.p_value().is_nan());
+        let misfit = test.map_or(f64::NAN, |t| t.misfit());
         let out: Vec<(usize, ChannelStep)> = (0..g.members.len())
             .map(|c| {
                 let i = g.members[c];
@@ -622,7 +759,12 @@ impl Ctx<'_> {
                     Status::NotConverged
                 } else if outside {
                     Status::OutsideModel
-                } else if rel_residual.is_nan() || rel_residual > self.params.max_rel_residual {
+                } else if rel_residual.is_nan() {
+                    Status::PoorFit
+                } else if test.is_some() {
+                    // Decided by `Tracker::update` with the array's allowance scale.
+                    Status::Ok
+                } else if rel_residual > self.params.max_rel_residual {
                     Status::PoorFit
                 } else {
                     Status::Ok
@@ -634,6 +776,8 @@ impl Ctx<'_> {
                         gain_vector: gv,
                         sd_pos,
                         rel_residual,
+                        misfit,
+                        p_value: f64::NAN,
                         status,
                     },
                 )
@@ -641,7 +785,7 @@ impl Ctx<'_> {
             .collect();
         // Only sensors whose every channel is ok enter the rigid fit.
         g.ok = out.iter().all(|(_, s)| s.status == Status::Ok);
-        out
+        (out, test)
     }
 
     /// Eqs. 5–6 about r0 and the propagated covariance (module doc).
@@ -724,27 +868,21 @@ impl Ctx<'_> {
         for (c, gc) in est.gains.iter().enumerate() {
             z.fixed_rows_mut::<3>(3 + 3 * c).copy_from(gc);
         }
+        // The residual test at the estimate, with the full models.
+        let obs = observations(y, sd);
+        let problem = GroupProblem::new(self.model, self.table, &obs, est.position, &est.gains);
+        let test = problem.residual_test(self.error, nch);
         Some(Measurement {
             z,
             r: cov,
             converged: true,
+            test,
         })
     }
 
     /// A few LM iterations of Eq. 2 from (r0, g0) and the covariance with known noise.
     fn lm(&self, r0: &Vec3, g0: &[Vec3], y: &[Vec<f64>], sd: &[Vec<f64>]) -> Option<Measurement> {
-        let observations: Vec<Observation> = y
-            .iter()
-            .enumerate()
-            .flat_map(|(c, yc)| {
-                yc.iter().enumerate().map(move |(e, &v)| Observation {
-                    channel: c,
-                    excitation: e,
-                    y: v,
-                    weight: 1.0 / sd[c][e],
-                })
-            })
-            .collect();
+        let observations = observations(y, sd);
         let problem = GroupProblem::new(self.model, self.table, &observations, *r0, g0);
         let (problem, converged, _) = fit::minimize(problem, &self.params.lm);
         let unc = problem.uncertainty(true, None, y.len())?;
@@ -761,6 +899,7 @@ impl Ctx<'_> {
             z,
             r: unc.covariance / unc.inflation,
             converged,
+            test: problem.residual_test(self.error, y.len()),
         })
     }
 }
@@ -847,12 +986,24 @@ pub fn driven_model(model: &Model, drives: &[Drive]) -> Result<Model> {
         cols.push(c);
     }
     let coefficients = model.coefficients.select_columns(&cols);
-    Model::new(
+    let mut driven = Model::new(
         model.origin,
         drives.iter().map(|d| d.name.clone()).collect(),
         coefficients,
         model.reference_radius,
-    )
+    )?;
+    // The models' error, of the driven coils.
+    driven.error = model.error.as_ref().map(|err| crate::model::ModelError {
+        covariance: err.covariance.select_rows(&cols).select_columns(&cols),
+        gram_inverse: err.gram_inverse.clone(),
+        cv_nrmse: if err.cv_nrmse.len() == model.coils.len() {
+            cols.iter().map(|&c| err.cv_nrmse[c]).collect()
+        } else {
+            Vec::new()
+        },
+        point_share: err.point_share,
+    });
+    Ok(driven)
 }
 
 impl<'m> Session<'m> {

@@ -8,6 +8,7 @@
 use coilcal::calibrate::Status;
 use coilcal::model::Model;
 use coilcal::sim::lab::{self, TrueChannel};
+use coilcal::sim::tracking;
 use coilcal::track::{self, Amplitudes, Prior, StartChannel, TrackParams, Tracker, Update};
 use coilcal::{Mat3, Vec3};
 use nalgebra::{DMatrix, Rotation3, Unit};
@@ -60,39 +61,12 @@ impl Lab {
     }
 
     fn start(&self) -> Vec<StartChannel> {
-        self.truth
-            .iter()
-            .map(|c| StartChannel {
-                name: c.name.clone(),
-                sensor: c.sensor.clone(),
-                position: c.position,
-                gain_vector: c.axis * c.gain,
-            })
-            .collect()
+        tracking::start_channels(&self.truth)
     }
 
     /// Responses at time t with relative noise `rel` (of each channel's RMS response).
     fn amplitudes(&self, t: f64, rel: f64, rng: &mut impl Rng) -> Amplitudes {
-        let now = self.at(t);
-        let nc = self.model.coils.len();
-        let mut values = DMatrix::zeros(now.len(), nc);
-        let mut sd = DMatrix::zeros(now.len(), nc);
-        for (i, c) in now.iter().enumerate() {
-            let y: Vec<f64> = (0..nc)
-                .map(|e| {
-                    let beta: Vec<f64> =
-                        self.model.coefficients.column(e).iter().copied().collect();
-                    c.gain * self.model.field(&beta, &c.position).dot(&c.axis)
-                })
-                .collect();
-            let rms = (y.iter().map(|v| v * v).sum::<f64>() / nc as f64).sqrt();
-            for e in 0..nc {
-                let n: f64 = rng.sample(rand_distr::StandardNormal);
-                values[(i, e)] = y[e] + n * rel * rms;
-                sd[(i, e)] = rel * rms;
-            }
-        }
-        Amplitudes { values, sd }
+        tracking::model_amplitudes(&self.model, &self.at(t), rel, rng)
     }
 }
 

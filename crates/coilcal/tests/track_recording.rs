@@ -14,23 +14,12 @@
 
 use coilcal::calibrate::Status;
 use coilcal::lockin::fit_window;
-use coilcal::model::{self, FitParams, Model};
-use coilcal::sim::paper::{PaperConfig, PaperLab};
+use coilcal::model::Model;
+use coilcal::sim::paper::PaperLab;
 use coilcal::sim::recording::{responses_at, synthesize, Noise, Synthesized, Trajectory};
-use coilcal::track::{
-    self, Amplitudes, Prior, Session, StartChannel, TrackParams, Tracker, Update, Windowing,
-};
+use coilcal::sim::tracking::{start_channels, MovingLab};
+use coilcal::track::{self, Amplitudes, Prior, Session, TrackParams, Tracker, Update, Windowing};
 use nalgebra::DMatrix;
-
-fn lab(seed: u64, spacing: f64, duration: f64) -> PaperLab {
-    let mut config = PaperConfig {
-        seed,
-        ..Default::default()
-    };
-    config.recording.multiplex_spacing = spacing;
-    config.recording.motion_duration = duration;
-    PaperLab::new(&config).unwrap()
-}
 
 struct Errors {
     /// Tracked − reference (noise), per sensor and window: |e|²/sd².
@@ -68,16 +57,7 @@ fn track(
     let (s, traj) = rec;
     let r = &s.recording;
     let driven = track::driven_model(model, &r.excitations).unwrap();
-    let start: Vec<StartChannel> = lab
-        .opm
-        .iter()
-        .map(|c| StartChannel {
-            name: c.name.clone(),
-            sensor: c.sensor.clone(),
-            position: c.position,
-            gain_vector: c.axis * c.gain,
-        })
-        .collect();
+    let start = start_channels(&lab.opm);
     let windowing = Windowing {
         window,
         step,
@@ -215,18 +195,6 @@ fn track(
     out
 }
 
-fn fitted_model(lab: &PaperLab) -> Model {
-    model::fit(
-        &lab.mapping,
-        &FitParams {
-            lmax: 5,
-            origin: None,
-        },
-    )
-    .unwrap()
-    .0
-}
-
 /// Tracked positions follow the trajectory within the noise: against the same recording without
 /// noise, every sensor within 6 of its reported sd (3-D, P(χ²₃ > 36) ≈ 1e-7) and the mean |e|²/sd²
 /// at most 1.5 × 3. The sd is conservative here (mean |e|²/sd² ≈ 0.03 × 3): the lock-in's standard
@@ -235,14 +203,13 @@ fn fitted_model(lab: &PaperLab) -> Model {
 /// hold white noise only, `tests/track.rs`, the mean is 3 within 2 %.)
 #[test]
 fn tracking_a_moving_recording_matches_the_trajectory_within_the_noise() {
-    let lab = lab(21, 2.0, 8.0);
-    let model = fitted_model(&lab);
-    let rec = lab.motion_recording().unwrap();
+    let moving = MovingLab::new(21, 2.0, 8.0).unwrap();
+    let (lab, model, rec) = (&moving.lab, &moving.model, &moving.recording);
     for update in [Update::FirstOrder, Update::Lm] {
         let e = track(
-            &lab,
-            &model,
-            &rec,
+            lab,
+            model,
+            rec,
             1.0,
             0.25,
             TrackParams {
@@ -286,18 +253,17 @@ fn tracking_error_versus_window_length() {
     eprintln!("| window (s) | update | prior | noise error rms (µm) | mean z²/3 | lock-in motion error rms (µm) | model error rms (µm) | total rms (µm) | rigid rot. noise err rms (deg) | ok |");
     eprintln!("|---|---|---|---|---|---|---|---|---|---|");
     for (window, spacing) in [(0.25, 5.0), (0.5, 2.0), (1.0, 2.0), (2.0, 2.0)] {
-        let lab = lab(21, spacing, 30.0);
-        let model = fitted_model(&lab);
-        let rec = lab.motion_recording().unwrap();
+        let moving = MovingLab::new(21, spacing, 30.0).unwrap();
+        let (lab, model, rec) = (&moving.lab, &moving.model, &moving.recording);
         for (update, prior) in [
             (Update::FirstOrder, Prior::None),
             (Update::Lm, Prior::None),
             (Update::FirstOrder, Prior::Velocity),
         ] {
             let e = track(
-                &lab,
-                &model,
-                &rec,
+                lab,
+                model,
+                rec,
                 window,
                 0.1,
                 TrackParams {

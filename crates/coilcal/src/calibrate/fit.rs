@@ -182,24 +182,7 @@ impl<'a> GroupProblem<'a> {
         // A = (JᵀJ)⁻¹Jᵀ maps residual perturbations to parameter changes; 1 − h_ii = diag(I − JA).
         let a = &inv * jac.transpose();
         let leverage: Vec<f64> = (0..n).map(|i| (jac.row(i) * a.column(i))[(0, 0)]).collect();
-        // Ω_m = L Lᵀ: L[i, (c, k)] = w_i u_{e_i, c} (Vᵀ g_{ch_i})_k, with Γ = V Vᵀ the spatial factor.
-        let l = model_error.map(|(err, u)| {
-            // Γ = V Vᵀ (rounding can leave Γ semi-definite).
-            let gamma = err.spatial_factor(&self.w);
-            let v = Mat3::from_iterator(
-                psd_factor(DMatrix::from_iterator(3, 3, gamma.iter().copied()))
-                    .iter()
-                    .copied(),
-            );
-            let nc = u.first().map_or(0, |x| x.len());
-            let vg: Vec<Vec3> = (0..channels)
-                .map(|c| v.transpose() * self.gain(c))
-                .collect();
-            DMatrix::from_fn(n, 3 * nc, |i, j| {
-                let o = &self.observations[i];
-                o.weight * u[o.excitation][j / 3] * vg[o.channel][j % 3]
-            })
-        });
+        let l = model_error.map(|(err, u)| self.model_error_rows(err, u, channels));
         // Residuals the model error leaves: (I − H) L = L − J (A L).
         let (al, ql) = match &l {
             Some(l) => {
@@ -245,6 +228,111 @@ impl<'a> GroupProblem<'a> {
             inflation,
             testable,
         })
+    }
+}
+
+impl GroupProblem<'_> {
+    /// L with Ω_m = L Lᵀ the model error's covariance of the weighted residuals (module doc):
+    /// L[i, (c, k)] = w_i u_{e_i, c} (Vᵀ g_{ch_i})_k, with Γ = V Vᵀ the spatial factor at r.
+    fn model_error_rows(&self, err: &ModelError, u: &[&[f64]], channels: usize) -> DMatrix<f64> {
+        // Γ = V Vᵀ (rounding can leave Γ semi-definite).
+        let gamma = err.spatial_factor(&self.w);
+        let v = Mat3::from_iterator(
+            psd_factor(DMatrix::from_iterator(3, 3, gamma.iter().copied()))
+                .iter()
+                .copied(),
+        );
+        let nc = u.first().map_or(0, |x| x.len());
+        let vg: Vec<Vec3> = (0..channels)
+            .map(|c| v.transpose() * self.gain(c))
+            .collect();
+        DMatrix::from_fn(self.observations.len(), 3 * nc, |i, j| {
+            let o = &self.observations[i];
+            o.weight * u[o.excitation][j / 3] * vg[o.channel][j % 3]
+        })
+    }
+
+    /// The chi-square test of the group's residual against known standard errors (weights 1/σ) and
+    /// the coil models' error allowance ([`ResidualTest`]), at the current parameters.
+    ///
+    /// The statistic is the residual of one Gauss–Newton step from here, χ² = ‖(I − H) ρ‖², H the
+    /// hat matrix of the Jacobian J: the minimum's Σρ² to first order, so the test also holds at an
+    /// estimate near the minimum that is not the minimum itself (a first-order one). Under the noise
+    /// and the model error, (I − H) ρ has the covariance M = (I − H) + Q Qᵀ, Q = (I − H) L, so
+    /// E[χ²] = tr M = (n − p) + ‖Q‖²_F and Var[χ²] = 2 tr M² = 2 ((n − p) + 2 ‖Q‖²_F + ‖QᵀQ‖²_F).
+    /// `None` when the Jacobian is singular or not finite.
+    pub fn residual_test(
+        &self,
+        model_error: Option<(&ModelError, &[&[f64]])>,
+        channels: usize,
+    ) -> Option<ResidualTest> {
+        let jac = self.jacobian()?;
+        let rho = self.residuals()?;
+        let (n, p) = (self.observations.len(), self.p.len());
+        let inv = (jac.transpose() * &jac).try_inverse()?;
+        // (I − H) x = x − J (JᵀJ)⁻¹ Jᵀ x.
+        let project = |x: &DMatrix<f64>| x - &jac * (&inv * (jac.transpose() * x));
+        let r = project(&DMatrix::from_column_slice(n, 1, rho.as_slice()));
+        let chi2 = r.norm_squared();
+        let dof = n.saturating_sub(p);
+        let (q2, qtq2) = match model_error {
+            Some((err, u)) => {
+                let q = project(&self.model_error_rows(err, u, channels));
+                (q.norm_squared(), (q.transpose() * &q).norm_squared())
+            }
+            None => (0.0, 0.0),
+        };
+        let mean = dof as f64 + q2;
+        let square = dof as f64 + 2.0 * q2 + qtq2;
+        chi2.is_finite().then_some(ResidualTest {
+            chi2,
+            dof,
+            mean,
+            variance: 2.0 * square,
+        })
+    }
+}
+
+/// The chi-square test of a group's residual ([`GroupProblem::residual_test`]): χ² against a scaled
+/// chi-square law c·χ²_ν with its mean and variance (Satterthwaite), c = Var / (2 E) and
+/// ν = 2 E² / Var, exact (c = 1, ν = n − p) when the models have no error.
+#[derive(Clone, Copy, Debug)]
+pub struct ResidualTest {
+    /// ‖(I − H) ρ‖² of the weighted residuals ρ.
+    pub chi2: f64,
+    /// Degrees of freedom of the noise alone, n − p.
+    pub dof: usize,
+    /// E[χ²] under the noise and the models' error.
+    pub mean: f64,
+    /// Var[χ²] under the noise and the models' error.
+    pub variance: f64,
+}
+
+impl ResidualTest {
+    /// χ² over its expectation (1 on average for a fit that the noise and the models explain).
+    pub fn misfit(&self) -> f64 {
+        self.chi2 / self.mean
+    }
+
+    /// The probability of a χ² at least this large if the noise and the models' error are all there
+    /// is; NaN when there is no degree of freedom to test.
+    pub fn p_value(&self) -> f64 {
+        self.p_value_scaled(1.0)
+    }
+
+    /// As [`ResidualTest::p_value`] with the predicted law scaled by `k` (mean k·E, sd k·√Var): an
+    /// allowance whose scale is known only to within a factor.
+    pub fn p_value_scaled(&self, k: f64) -> f64 {
+        use statrs::distribution::{ChiSquared, ContinuousCDF};
+        if self.dof == 0 || !(self.mean > 0.0 && self.variance > 0.0) {
+            return f64::NAN;
+        }
+        let c = self.variance / (2.0 * self.mean);
+        let nu = 2.0 * self.mean * self.mean / self.variance;
+        match ChiSquared::new(nu) {
+            Ok(law) => law.sf(self.chi2 / (c * k)),
+            Err(_) => f64::NAN,
+        }
     }
 }
 

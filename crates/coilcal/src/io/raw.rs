@@ -267,6 +267,178 @@ fn first_non_finite(data: &Array2<f64>) -> Option<(usize, usize)> {
         .find_map(|(r, row)| row.iter().position(|x| !x.is_finite()).map(|c| (r, c)))
 }
 
+/// The most bytes [`GrowingReader::open`] reads to find the header: a NumPy header is at most a
+/// few hundred bytes; a longer one (or a C-order file) is read whole.
+const HEADER_PREFIX: u64 = 64 * 1024;
+
+/// Reads a recording while it is being written (FORMATS.md, "A recording being written"), each byte
+/// once: the header and sidecar when opened, then at every [`GrowingReader::read_new`] only the
+/// complete samples appended since, from where the last read ended (a Fortran-order file grows
+/// sample after sample, so the new samples are one contiguous range of bytes). A file that is
+/// complete when opened, in either order, is read whole at once.
+pub struct GrowingReader {
+    path: PathBuf,
+    file: std::fs::File,
+    /// The sidecar's fields, with no samples.
+    header: Recording,
+    declared: usize,
+    rows: usize,
+    itemsize: u64,
+    big_endian: bool,
+    data_start: u64,
+    /// Complete samples read so far.
+    samples: usize,
+    /// Samples read at `open` not yet returned (a complete file, or samples in the header's read).
+    pending: Option<Array2<f64>>,
+    bytes_read: u64,
+    reads: usize,
+}
+
+impl GrowingReader {
+    /// Opens `npy` and its sidecar and reads the header (and whatever complete samples came with
+    /// it).
+    ///
+    /// # Errors
+    /// As [`parse_recording_growing`] for the header and sidecar (a file not yet readable is an error
+    /// the caller may retry), and the file's I/O errors.
+    pub fn open(npy: &Path) -> Result<Self, FileError> {
+        use std::io::Read;
+        let json_path = sidecar_json(npy);
+        let json = std::fs::read_to_string(&json_path)
+            .map_err(|e| FileError::from_io(&json_path, "read", &e))?;
+        let mut file = std::fs::File::open(npy).map_err(|e| FileError::from_io(npy, "read", &e))?;
+        let mut prefix = Vec::new();
+        (&mut file)
+            .take(HEADER_PREFIX)
+            .read_to_end(&mut prefix)
+            .map_err(|e| FileError::from_io(npy, "read", &e))?;
+        let mut bytes_read = prefix.len() as u64;
+        let (g, data_start, rows, itemsize, big_endian) = match parse_npy_as(&prefix, npy, true) {
+            Ok(h) if h.fortran || h.rows == 1 => {
+                let g = parse_recording_growing(&prefix, &json, npy)?;
+                (g, h.data_start as u64, h.rows, h.itemsize, h.big_endian)
+            }
+            _ => {
+                // A long header or a C-order file: only a complete one can be read, whole.
+                let all = std::fs::read(npy).map_err(|e| FileError::from_io(npy, "read", &e))?;
+                bytes_read += all.len() as u64;
+                let h = parse_npy_as(&all, npy, true)?;
+                let g = parse_recording_growing(&all, &json, npy)?;
+                (g, h.data_start as u64, h.rows, h.itemsize, h.big_endian)
+            }
+        };
+        let samples = g.recording.n_samples();
+        let mut header = g.recording;
+        let pending =
+            (samples > 0).then(|| std::mem::replace(&mut header.data, Array2::zeros((rows, 0))));
+        Ok(GrowingReader {
+            path: npy.to_path_buf(),
+            file,
+            header,
+            declared: g.declared_samples,
+            rows,
+            itemsize,
+            big_endian,
+            data_start,
+            samples,
+            pending,
+            bytes_read,
+            reads: 1,
+        })
+    }
+
+    /// The recording's sampling frequency, channels and drives (its `data` has no samples).
+    pub fn header(&self) -> &Recording {
+        &self.header
+    }
+
+    /// The samples the header declares: the recording's final length.
+    pub fn declared_samples(&self) -> usize {
+        self.declared
+    }
+
+    /// Complete samples read so far.
+    pub fn samples(&self) -> usize {
+        self.samples
+    }
+
+    /// Bytes read from the recording so far, and the number of reads.
+    pub fn bytes_read(&self) -> (u64, usize) {
+        (self.bytes_read, self.reads)
+    }
+
+    /// The complete samples appended since the last call (channels × new samples, possibly none);
+    /// their first column is sample [`GrowingReader::samples`] before the call.
+    ///
+    /// # Errors
+    /// The file's I/O errors; a non-finite sample (naming its channel, sample and byte); a file that
+    /// shrank (it was rewritten rather than appended to).
+    pub fn read_new(&mut self) -> Result<Array2<f64>, FileError> {
+        use std::io::{Read, Seek, SeekFrom};
+        if let Some(p) = self.pending.take() {
+            return Ok(p);
+        }
+        let per_sample = self.rows as u64 * self.itemsize;
+        let at = self.data_start + self.samples as u64 * per_sample;
+        let len = self
+            .file
+            .metadata()
+            .map_err(|e| FileError::from_io(&self.path, "read", &e))?
+            .len();
+        if len < at {
+            return Err(FileError::new(
+                &self.path,
+                format!(
+                    "the file shrank to {len} bytes while being read ({} samples, {at} bytes, were in)",
+                    self.samples
+                ),
+            )
+            .with_hint("a growing recording must only be appended to, never rewritten (FORMATS.md)"));
+        }
+        let new = (((len - at) / per_sample) as usize).min(self.declared - self.samples);
+        if new == 0 {
+            return Ok(Array2::zeros((self.rows, 0)));
+        }
+        let mut payload = vec![0u8; new * per_sample as usize];
+        self.file
+            .seek(SeekFrom::Start(at))
+            .and_then(|_| self.file.read_exact(&mut payload))
+            .map_err(|e| FileError::from_io(&self.path, "read", &e))?;
+        self.bytes_read += payload.len() as u64;
+        self.reads += 1;
+        let data = Npy {
+            rows: self.rows,
+            cols: new,
+            fortran: true,
+            big_endian: self.big_endian,
+            itemsize: self.itemsize,
+            data_start: at as usize,
+            payload: &payload,
+            declared_cols: self.declared,
+        }
+        .decode();
+        if let Some((r, c)) = first_non_finite(&data) {
+            let fs = self.header.sampling_frequency;
+            let sample = self.samples + c;
+            return Err(FileError::new(
+                &self.path,
+                format!(
+                    "channel `{}` (row {r}) has the non-finite value {} at sample {sample} (t = {} s)",
+                    self.header.channels[r],
+                    data[(r, c)],
+                    sample as f64 / fs
+                ),
+            )
+            .at_byte(at + (c * self.rows + r) as u64 * self.itemsize)
+            .with_hint(
+                "remove or interpolate the bad samples (dropouts, saturation) before tracking",
+            ));
+        }
+        self.samples += new;
+        Ok(data)
+    }
+}
+
 /// The element type of a written `.npy`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum NpyDtype {

@@ -7,3 +7,4 @@ pub mod halo;
 pub mod lab;
 pub mod paper;
 pub mod recording;
+pub mod tracking;
