@@ -252,15 +252,37 @@ impl GroupProblem<'_> {
         })
     }
 
+    /// Ω_m = L Lᵀ ([`GroupProblem::model_error_rows`]) formed directly, n × n:
+    /// Ω_m[i, j] = w_i w_j (u_{e_i} · u_{e_j}) (**g**_{c_i}ᵀ Γ **g**_{c_j}).
+    fn model_error_covariance(
+        &self,
+        err: &ModelError,
+        u: &[&[f64]],
+        channels: usize,
+    ) -> DMatrix<f64> {
+        let gamma = err.spatial_factor(&self.w);
+        let g: Vec<Vec3> = (0..channels).map(|c| self.gain(c)).collect();
+        let gg = DMatrix::from_fn(channels, channels, |a, b| g[a].dot(&(gamma * g[b])));
+        let ne = u.len();
+        let uu = DMatrix::from_fn(ne, ne, |a, b| {
+            u[a].iter().zip(u[b]).map(|(x, y)| x * y).sum::<f64>()
+        });
+        let obs = self.observations;
+        DMatrix::from_fn(obs.len(), obs.len(), |i, j| {
+            let (a, b) = (&obs[i], &obs[j]);
+            a.weight * b.weight * uu[(a.excitation, b.excitation)] * gg[(a.channel, b.channel)]
+        })
+    }
+
     /// The chi-square test of the group's residual against known standard errors (weights 1/σ) and
     /// the coil models' error allowance ([`ResidualTest`]), at the current parameters.
     ///
-    /// The statistic is the residual of one Gauss–Newton step from here, χ² = ‖(I − H) ρ‖², H the
-    /// hat matrix of the Jacobian J: the minimum's Σρ² to first order, so the test also holds at an
-    /// estimate near the minimum that is not the minimum itself (a first-order one). Under the noise
-    /// and the model error, (I − H) ρ has the covariance M = (I − H) + Q Qᵀ, Q = (I − H) L, so
-    /// E[χ²] = tr M = (n − p) + ‖Q‖²_F and Var[χ²] = 2 tr M² = 2 ((n − p) + 2 ‖Q‖²_F + ‖QᵀQ‖²_F).
-    /// `None` when the Jacobian is singular or not finite.
+    /// The statistic is the residual of one Gauss–Newton step from here, χ² = ‖P ρ‖², P = I − H and H
+    /// the hat matrix of the Jacobian J: the minimum's Σρ² to first order, so the test also holds at
+    /// an estimate near the minimum that is not the minimum itself (a first-order one). Under the
+    /// noise and the model error, P ρ has the covariance M = P (I + Ω_m) P, so E[χ²] = tr M =
+    /// (n − p) + tr(P Ω_m) and Var[χ²] = 2 tr M² = 2 ((n − p) + 2 tr(P Ω_m) + tr(P Ω_m P Ω_m)) (P is
+    /// idempotent). `None` when the Jacobian is singular or not finite.
     pub fn residual_test(
         &self,
         model_error: Option<(&ModelError, &[&[f64]])>,
@@ -269,21 +291,24 @@ impl GroupProblem<'_> {
         let jac = self.jacobian()?;
         let rho = self.residuals()?;
         let (n, p) = (self.observations.len(), self.p.len());
-        let inv = (jac.transpose() * &jac).try_inverse()?;
-        // (I − H) x = x − J (JᵀJ)⁻¹ Jᵀ x.
-        let project = |x: &DMatrix<f64>| x - &jac * (&inv * (jac.transpose() * x));
-        let r = project(&DMatrix::from_column_slice(n, 1, rho.as_slice()));
+        // Hx = J (A x) with A = (JᵀJ)⁻¹Jᵀ (p × n).
+        let a = (jac.transpose() * &jac).try_inverse()? * jac.transpose();
+        let r = &rho - &jac * (&a * &rho);
         let chi2 = r.norm_squared();
         let dof = n.saturating_sub(p);
-        let (q2, qtq2) = match model_error {
+        let (tr, tr2) = match model_error {
             Some((err, u)) => {
-                let q = project(&self.model_error_rows(err, u, channels));
-                (q.norm_squared(), (q.transpose() * &q).norm_squared())
+                let omega = self.model_error_covariance(err, u, channels);
+                let po = &omega - &jac * (&a * &omega);
+                let tr2: f64 = (0..n)
+                    .map(|i| (0..n).map(|j| po[(i, j)] * po[(j, i)]).sum::<f64>())
+                    .sum();
+                (po.trace(), tr2)
             }
             None => (0.0, 0.0),
         };
-        let mean = dof as f64 + q2;
-        let square = dof as f64 + 2.0 * q2 + qtq2;
+        let mean = dof as f64 + tr;
+        let square = dof as f64 + 2.0 * tr + tr2;
         chi2.is_finite().then_some(ResidualTest {
             chi2,
             dof,
@@ -519,4 +544,73 @@ pub fn minimize<'a>(
         converged(&report.termination),
         report.number_of_evaluations,
     )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::sim::lab;
+
+    /// The residual test's moments from Ω_m formed directly equal those from L (Ω_m = L Lᵀ) through
+    /// the eigenvalues of M = P (I + L Lᵀ) P: tr M and tr M².
+    #[test]
+    fn residual_test_moments_match_the_factor_form() {
+        let model = lab::synthetic_model(9, 3, 4).unwrap();
+        let truth = lab::random_channels(2, 2, &model.origin, 0.05, 1e9, 5);
+        let (k, e) = model.coefficients.shape();
+        let table: Vec<f64> = (0..e)
+            .flat_map(|c| (0..k).map(move |j| (c, j)))
+            .map(|(c, j)| model.coefficients[(j, c)])
+            .collect();
+        let y = crate::sim::tracking::model_responses(&model, &truth);
+        let obs: Vec<Observation> = (0..2)
+            .flat_map(|c| {
+                let y = &y;
+                (0..e).map(move |x| Observation {
+                    channel: c,
+                    excitation: x,
+                    y: y[c][x] * (1.0 + 0.01 * ((c * e + x) as f64).sin()),
+                    weight: 1e-9 / (1.0 + x as f64),
+                })
+            })
+            .collect();
+        let gains: Vec<Vec3> = truth.iter().map(|c| c.axis * c.gain).collect();
+        let problem = GroupProblem::new(&model, &table, &obs, truth[0].position, &gains);
+        let mut rng = lab::rng(6);
+        let c = DMatrix::from_fn(e, e, |_, _| rand::Rng::random_range(&mut rng, -1.0..1.0));
+        let err = ModelError {
+            covariance: &c * c.transpose() * 100.0,
+            gram_inverse: DMatrix::identity(k, k) * 1e-6,
+            cv_nrmse: Vec::new(),
+            point_share: 0.1,
+        };
+        let factor = ModelErrorFactor::new(&err);
+        let u: Vec<Vec<f64>> = (0..e)
+            .map(|x| {
+                let mut i = vec![0.0; e];
+                i[x] = 1.0;
+                factor.project(&i)
+            })
+            .collect();
+        let u: Vec<&[f64]> = u.iter().map(|r| r.as_slice()).collect();
+        let t = problem.residual_test(Some((&err, &u)), 2).unwrap();
+        // The factor form.
+        let jac = problem.jacobian().unwrap();
+        let n = obs.len();
+        let h = &jac * (jac.transpose() * &jac).try_inverse().unwrap() * jac.transpose();
+        let pm = DMatrix::<f64>::identity(n, n) - h;
+        let l = problem.model_error_rows(&err, &u, 2);
+        let m = &pm * (DMatrix::<f64>::identity(n, n) + &l * l.transpose()) * &pm;
+        let (tr, tr2) = (m.trace(), (&m * &m).trace());
+        assert_eq!(t.dof, n - 9);
+        assert!((t.mean - tr).abs() < 1e-9 * tr, "{} vs {tr}", t.mean);
+        assert!(
+            (t.variance - 2.0 * tr2).abs() < 1e-9 * tr2,
+            "{} vs {}",
+            t.variance,
+            2.0 * tr2
+        );
+        // The model error is a real share of it.
+        assert!(t.mean > 1.5 * t.dof as f64, "mean {}", t.mean);
+    }
 }
