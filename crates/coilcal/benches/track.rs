@@ -4,7 +4,8 @@
 //! at 10 Hz and more runs in real time.
 //!
 //! Set-up as `tests/track.rs`: a random 17-coil lmax-5 model, responses from the model itself at the
-//! calibrated pose with relative noise 1e-3; each iteration updates from the previous estimate.
+//! calibrated pose with relative noise 1e-3 (the model stating that it is exact, so that each
+//! update runs the residual test); each iteration updates from the previous estimate.
 
 use std::hint::black_box;
 use std::time::Duration;
@@ -15,7 +16,9 @@ use coilcal::track::{TrackParams, Tracker, Update};
 use criterion::{criterion_group, criterion_main, Criterion};
 
 fn bench_update(c: &mut Criterion) {
-    let model = lab::synthetic_model(17, 5, 11).expect("valid model");
+    let mut model = lab::synthetic_model(17, 5, 11).expect("valid model");
+    // An exact model that says so: the residual test runs in every update.
+    model.error = Some(tracking::pointwise_error(&model, 0.0));
     let single = rayon::ThreadPoolBuilder::new()
         .num_threads(1)
         .build()

@@ -868,10 +868,13 @@ impl Ctx<'_> {
         for (c, gc) in est.gains.iter().enumerate() {
             z.fixed_rows_mut::<3>(3 + 3 * c).copy_from(gc);
         }
-        // The residual test at the estimate, with the full models.
-        let obs = observations(y, sd);
-        let problem = GroupProblem::new(self.model, self.table, &obs, est.position, &est.gains);
-        let test = problem.residual_test(self.error, nch);
+        // The residual test at the estimate, with the full models (only where it can judge: a
+        // model with an error estimate).
+        let test = self.error.and_then(|error| {
+            let obs = observations(y, sd);
+            GroupProblem::new(self.model, self.table, &obs, est.position, &est.gains)
+                .residual_test(Some(error), nch)
+        });
         Some(Measurement {
             z,
             r: cov,
@@ -899,7 +902,9 @@ impl Ctx<'_> {
             z,
             r: unc.covariance / unc.inflation,
             converged,
-            test: problem.residual_test(self.error, y.len()),
+            test: self
+                .error
+                .and_then(|error| problem.residual_test(Some(error), y.len())),
         })
     }
 }

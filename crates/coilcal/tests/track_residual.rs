@@ -9,27 +9,14 @@
 //! sensor's results unchanged and is tracked to its new place (but is not flagged: see that test).
 
 use coilcal::calibrate::Status;
-use coilcal::model::{Model, ModelError};
+use coilcal::model::Model;
 use coilcal::sim::lab::{self, TrueChannel};
 use coilcal::sim::paper::{PaperConfig, PaperLab};
 use coilcal::sim::recording::{synthesize, Source};
-use coilcal::sim::tracking::{model_amplitudes, model_responses, start_channels};
+use coilcal::sim::tracking::{model_amplitudes, model_responses, pointwise_error, start_channels};
 use coilcal::track::{self, Amplitudes, Session, Step, TrackParams, Tracker, Update, Windowing};
 use coilcal::Vec3;
-use nalgebra::DMatrix;
 use rand::Rng;
-
-/// A model error C = s² I between coils, with only the pointwise term (τ = 1, no coefficient
-/// error): δB_e(r) independent N(0, s² I₃) per coil. s = 0 says the model is exact.
-fn pointwise_error(model: &Model, s: f64) -> ModelError {
-    let (k, e) = model.coefficients.shape();
-    ModelError {
-        covariance: DMatrix::identity(e, e) * (s * s),
-        gram_inverse: DMatrix::zeros(k, k),
-        cv_nrmse: Vec::new(),
-        point_share: 1.0,
-    }
-}
 
 struct Tally {
     /// Sensor-windows tested and flagged `poor-fit`.

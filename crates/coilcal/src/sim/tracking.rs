@@ -10,7 +10,7 @@
 use nalgebra::DMatrix;
 use rand::Rng;
 
-use crate::model::{self, FitParams, Model};
+use crate::model::{self, FitParams, Model, ModelError};
 use crate::sim::lab::TrueChannel;
 use crate::sim::paper::{PaperConfig, PaperLab};
 use crate::sim::recording::{Synthesized, Trajectory};
@@ -28,6 +28,19 @@ pub fn start_channels(channels: &[TrueChannel]) -> Vec<StartChannel> {
             gain_vector: c.axis * c.gain,
         })
         .collect()
+}
+
+/// A models' error estimate C = s² I between coils with only the pointwise term (τ = 1, no
+/// coefficient error): δB_e(r) independent N(0, s² I₃) per coil (T/A). s = 0 states that the model
+/// is exact (the responses of [`model_amplitudes`]), so that the tracker's residual test runs.
+pub fn pointwise_error(model: &Model, s: f64) -> ModelError {
+    let (k, e) = model.coefficients.shape();
+    ModelError {
+        covariance: DMatrix::identity(e, e) * (s * s),
+        gram_inverse: DMatrix::zeros(k, k),
+        cv_nrmse: Vec::new(),
+        point_share: 1.0,
+    }
 }
 
 /// The noiseless responses `[channel][coil]` (V/A) of `channels` to every coil of `model`.
