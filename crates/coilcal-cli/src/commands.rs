@@ -164,6 +164,7 @@ pub fn fit_model(
 ) -> Result<()> {
     let mut outputs = vec![output];
     outputs.extend(refine.and_then(|r| r.table.as_deref()));
+    outputs.extend(refine.and_then(|r| r.sensor_table.as_deref()));
     check_outputs(&outputs, &[mapping_path])?;
     let fixed = match lmax {
         "auto" => None,
@@ -314,11 +315,17 @@ pub fn fit_model(
         if let Some(table_path) = &args.table {
             tx.stage_table(table_path, &refined.header, &refined.rows)?;
         }
+        if let (Some(path), Some((header, rows))) = (&args.sensor_table, &refined.sensor) {
+            tx.stage_table(path, header, rows)?;
+        }
     }
     tx.stage_model(output, &file)?;
     commit(tx, &[mapping_path])?;
     crate::out!("wrote {}", output.display());
     if let Some(path) = refine.and_then(|r| r.table.as_deref()) {
+        crate::out!("wrote {}", path.display());
+    }
+    if let Some(path) = refine.and_then(|r| r.sensor_table.as_deref()) {
         crate::out!("wrote {}", path.display());
     }
     Ok(())

@@ -78,6 +78,16 @@ enum Command {
         /// Write the pose corrections, one row per placement (placements.tsv, FORMATS.md).
         #[arg(long, requires = "refine_placements")]
         placements_output: Option<PathBuf>,
+        /// Also estimate the reference magnetometer's own element offsets, axis tilts and relative
+        /// gains (the same probe, readings in the same order, in every placement).
+        #[arg(long, requires = "refine_placements")]
+        refine_sensor: bool,
+        /// Prior sd of an element's correction: `POSITION,ANGLE,GAIN`, e.g. `1mm,1deg,1%`.
+        #[arg(long, default_value = "1mm,1deg,1%", value_parser = refine::parse_sensor_prior, requires = "refine_sensor")]
+        sensor_prior: coilcal::model::refine::SensorPrior,
+        /// Write the element corrections, one row per element (sensor.tsv, FORMATS.md).
+        #[arg(long, requires = "refine_sensor")]
+        sensor_output: Option<PathBuf>,
         /// Output model (model.json).
         #[arg(short, long)]
         output: PathBuf,
@@ -659,6 +669,9 @@ fn main() -> ExitCode {
             pose_prior,
             reference_placement,
             placements_output,
+            refine_sensor,
+            sensor_prior,
+            sensor_output,
             output,
         } => {
             let refine = refine_placements.then_some(refine::RefineArgs {
@@ -666,6 +679,8 @@ fn main() -> ExitCode {
                 prior_angle: pose_prior.1,
                 reference: reference_placement,
                 table: placements_output,
+                sensor: refine_sensor.then_some(sensor_prior),
+                sensor_table: sensor_output,
             });
             commands::fit_model(
                 &mapping,

@@ -21,6 +21,10 @@ pub struct RefineArgs {
     pub reference: Option<String>,
     /// Where to write the corrections table, if anywhere.
     pub table: Option<PathBuf>,
+    /// `--refine-sensor`: the prior of the reference magnetometer's element corrections.
+    pub sensor: Option<refine::SensorPrior>,
+    /// Where to write the element corrections (`--sensor-output`), if anywhere.
+    pub sensor_table: Option<PathBuf>,
 }
 
 /// What the refinement gives `fit-model` to write.
@@ -31,6 +35,29 @@ pub struct Refined {
     pub header: Vec<String>,
     /// See `header`.
     pub rows: Vec<Vec<String>>,
+    /// The element corrections table (header, rows), with `--refine-sensor`.
+    pub sensor: Option<(Vec<String>, Vec<Vec<String>>)>,
+}
+
+/// `--sensor-prior POSITION,ANGLE,GAIN`: as `--pose-prior`, then the gain sd as a fraction or in %.
+pub fn parse_sensor_prior(s: &str) -> Result<refine::SensorPrior, String> {
+    let bad = || {
+        format!("`{s}` is not POSITION,ANGLE,GAIN with units, e.g. 1mm,1deg,1% (the gain as a fraction or in %), all > 0")
+    };
+    let (head, gain) = s.rsplit_once(',').ok_or_else(bad)?;
+    let (position, angle) = parse_pose_prior(head).map_err(|_| bad())?;
+    let gain = gain.trim();
+    let gain = match gain.strip_suffix('%') {
+        Some(g) => g.trim().parse::<f64>().ok().map(|x| x / 100.0),
+        None => gain.parse::<f64>().ok(),
+    }
+    .filter(|g| g.is_finite() && *g > 0.0)
+    .ok_or_else(bad)?;
+    Ok(refine::SensorPrior {
+        position,
+        angle,
+        gain,
+    })
 }
 
 /// `--pose-prior POSITION,ANGLE`, each with its unit: m, mm, um (or µm); rad, mrad, deg.
@@ -86,6 +113,7 @@ pub fn run(
         prior_angle: args.prior_angle,
         reference: args.reference.clone(),
         folds,
+        sensor: args.sensor,
         ..Default::default()
     };
     let (model, report, _, refined) = refine::refine(mapping, &params)
@@ -136,6 +164,43 @@ pub fn run(
             .fold(0.0, f64::max)
             .to_degrees()
     );
+    if let Some(sensor) = &refined.sensor {
+        let rows: Vec<Vec<String>> = sensor
+            .elements
+            .iter()
+            .map(|e| {
+                vec![
+                    e.element.to_string(),
+                    format!("{:.3} ± {:.3}", e.offset.norm() * 1e3, e.sd_offset * 1e3),
+                    format!(
+                        "{:.3} ± {:.3}",
+                        e.axis
+                            .dot(&e.nominal_axis)
+                            .clamp(-1.0, 1.0)
+                            .acos()
+                            .to_degrees(),
+                        e.sd_tilt.to_degrees()
+                    ),
+                    format!("{:+.3} ± {:.3}", e.gain * 100.0, e.sd_gain * 100.0),
+                ]
+            })
+            .collect();
+        crate::out!(
+            "reference magnetometer ({} elements; gauge: mean offset, common axis rotation and mean gain zero; {} of {} directions prior-dominated):",
+            sensor.elements.len(),
+            sensor.prior_dominated,
+            sensor.identifiable
+        );
+        table(
+            &[
+                "element".into(),
+                "offset mm".into(),
+                "axis tilt deg".into(),
+                "gain %".into(),
+            ],
+            &rows,
+        );
+    }
     for w in &refined.warnings {
         eprintln!("warning: {w}");
     }
@@ -147,13 +212,31 @@ pub fn run(
             info: refined.to_info(&params),
             header,
             rows,
+            sensor: refined.sensor.as_ref().map(refine::sensor_table),
         },
     ))
 }
 
 #[cfg(test)]
 mod tests {
-    use super::parse_pose_prior;
+    use super::{parse_pose_prior, parse_sensor_prior};
+
+    #[test]
+    fn sensor_prior_units() {
+        let p = parse_sensor_prior("1mm,1deg,1%").unwrap();
+        assert!((p.position - 1e-3).abs() < 1e-15 && (p.gain - 0.01).abs() < 1e-15);
+        assert!((p.angle - 1f64.to_radians()).abs() < 1e-15);
+        assert_eq!(parse_sensor_prior("0.5mm,2mrad,0.002").unwrap().gain, 0.002);
+        for bad in [
+            "1mm,1deg",
+            "1mm,1deg,0",
+            "1mm,1deg,-1%",
+            "1mm,1deg,x",
+            "1mm,1,1%",
+        ] {
+            assert!(parse_sensor_prior(bad).is_err(), "{bad}");
+        }
+    }
 
     #[test]
     fn pose_prior_units() {

@@ -20,7 +20,8 @@
 //! M the readings × coils mapping, W = diag(1/rms_c) per coil (every coil is driven to the same peak
 //! field, so the reading noise relative to a coil's field is alike), σ_t, σ_ω the prior sd of a
 //! correction (`--pose-prior`), and s² the residual variance, re-estimated after every accepted step as
-//! RSS / (N − K·C − 6(P − 1)) (N = M·C data, K coefficients per coil, C coils, P placements).
+//! RSS / (N − K·C − 6(P − 1)) (N = M·C data, K coefficients per coil, C coils, P placements; less
+//! 6E − 7 more with `--refine-sensor`, below).
 //!
 //! ## Variable projection
 //!
@@ -52,6 +53,44 @@
 //! does not fight the rigid gauge). The
 //! constraints are imposed on each step by Lagrange multipliers (first order in ω).
 //!
+//! ## The reference magnetometer's elements (`--refine-sensor`)
+//!
+//! A triaxial fluxgate's three elements sit a few cm apart, each with its own small offset from its
+//! nominal place, an axis a little off orthogonal, and a gain a little off nominal; the same in every
+//! placement. With `--refine-sensor` these are estimated with the poses. Element e is the e-th
+//! reading of every placement (the mapping must list them in the same order); the probe frame is the
+//! first placement's orientation (its reading axes, for a triaxial probe), F_p the rotation from it to
+//! placement p's nominal orientation (found by a rigid fit of the probe's nominal geometry, which
+//! must agree in every placement), a_e and o_e the nominal axis and offset in that frame, b_e1, b_e2
+//! two unit tangents ⊥ a_e. Per element: an offset δ_e (probe frame), tilts u_e = (u₁, u₂) and a
+//! relative gain γ_e, so that
+//!
+//! x_k = c_p + t_p + R_p (x⁰_k − c_p + F_p δ_e),   n_k = R_p normalise(n⁰_k + F_p (ñ_e − a_e)),
+//! ñ_e = normalise(a_e + u₁ b_e1 + u₂ b_e2),   m̃_kc = m_kc / (1 + γ_e):
+//!
+//! the readings are divided by the element's gain (the corrected mapping holds those values). The
+//! derivatives (D of prediction − corrected reading, as above; B = Σ_j w_j β_j, G = Σ_j J_j β_j):
+//!
+//! ∂/∂δ_e = (R_p F_p)ᵀ G n_k,   ∂/∂u_i = (R_p ∂n/∂u_i)·B,   ∂/∂γ_e = m_kc / (1 + γ_e)²,
+//!
+//! the last exact (the data depend on γ, the projector does not). Three combinations are exactly
+//! those of other unknowns and are fixed by gauge constraints on the sensor parameters:
+//! - a common offset of all elements is a translation R_p F_p δ of every placement: Σ_e δ_e = 0
+//!   (the probe's origin is its elements' centroid);
+//! - a common rotation of the probe's elements is a rotation of every placement: the axes' tilts have
+//!   no common rotation, Σ_e Σ_i (b_ei·(ê_m × a_e)) u_ei = 0 for m = x, y, z (what is left is the
+//!   axes' non-orthogonality; the offsets' rotational part follows from the poses);
+//! - a common gain is the scale of every coil's coefficients: Σ_e γ_e = 0. The mapping cannot give
+//!   the probe's absolute gain; its mean gain error stays in the coil models, as without refinement.
+//!
+//! That leaves 6E − 7 element parameters (11 for a triaxial probe), each with a Gaussian prior
+//! (`--sensor-prior`: offset, tilt, gain sd). Their identifiability is judged marginally: the
+//! information matrix with the poses profiled out (Schur complement of the pose block, pose prior
+//! included), restricted to the gauge-free directions; a direction whose data information is below
+//! its prior's is reported ([`SensorReport::prior_dominated`]), and the marginal posterior sds come
+//! from its inverse. The element spacing (a dilation of the probe alone) is seen only through the
+//! field's variation over the probe, the weakest of them.
+//!
 //! ## Identifiability
 //!
 //! Refused when the data cannot hold the unknowns: N ≤ K·C + 6(P − 1). Otherwise, per placement, the
@@ -74,7 +113,7 @@ use nalgebra::{DMatrix, DVector, Rotation3};
 use super::{fit, fit_core, folds_of, mean, scaled_system, FitParams, FitReport, Model};
 use crate::io::{fmt_num, Mapping, ModelRefinementInfo};
 use crate::vsh::Basis;
-use crate::{Error, Vec3};
+use crate::{Error, Mat3, Vec3};
 
 /// Options of [`refine`].
 #[derive(Clone, Debug)]
@@ -93,6 +132,69 @@ pub struct RefineParams {
     pub max_iterations: usize,
     /// Cross-validation folds over placements (0: none).
     pub folds: usize,
+    /// Also estimate the reference magnetometer's own element offsets, axes and gains, with this
+    /// prior (`--refine-sensor`); `None`: the probe is taken as nominal.
+    pub sensor: Option<SensorPrior>,
+}
+
+/// Prior sds of the reference magnetometer's element corrections (`--sensor-prior`).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct SensorPrior {
+    /// Of each element's position offset (m, per axis).
+    pub position: f64,
+    /// Of each element's axis tilt (rad, per tangent direction).
+    pub angle: f64,
+    /// Of each element's relative gain.
+    pub gain: f64,
+}
+
+impl Default for SensorPrior {
+    fn default() -> Self {
+        SensorPrior {
+            position: 1e-3,
+            angle: 1f64.to_radians(),
+            gain: 0.01,
+        }
+    }
+}
+
+/// The estimated geometry of one element of the reference magnetometer (`--refine-sensor`), in the
+/// probe frame ([`SensorReport::frame`]).
+#[derive(Clone, Debug, PartialEq)]
+pub struct ElementCorrection {
+    /// 1-based: the element is this reading of every placement.
+    pub element: usize,
+    /// Nominal position relative to the placement centre (m).
+    pub nominal_offset: Vec3,
+    /// Correction δ_e of the position (m); the elements' mean correction is 0 (gauge).
+    pub offset: Vec3,
+    /// Nominal axis (unit).
+    pub nominal_axis: Vec3,
+    /// Corrected axis (unit); the axes have no common rotation from the nominal ones (gauge).
+    pub axis: Vec3,
+    /// Relative gain correction γ_e: the element reads (1 + γ_e) times the nominal gain's
+    /// reading; the elements' mean is 0 (gauge: a common gain is the coil models' scale).
+    pub gain: f64,
+    /// Marginal posterior sd of the offset, RMS per axis (m).
+    pub sd_offset: f64,
+    /// Marginal posterior sd of the tilt, RMS per tangent direction (rad).
+    pub sd_tilt: f64,
+    /// Marginal posterior sd of the gain correction.
+    pub sd_gain: f64,
+}
+
+/// What [`refine`] found about the reference magnetometer (`--refine-sensor`).
+#[derive(Clone, Debug, PartialEq)]
+pub struct SensorReport {
+    /// Per element.
+    pub elements: Vec<ElementCorrection>,
+    /// The probe frame: its axes in mapping coordinates at the first placement's nominal pose (the
+    /// columns; that placement's reading axes for a triaxial probe, else the identity).
+    pub frame: Mat3,
+    /// Element parameters the gauge leaves (6 per element less 7).
+    pub identifiable: usize,
+    /// Of those, the directions whose data information (poses profiled out) is below the prior's.
+    pub prior_dominated: usize,
 }
 
 impl Default for RefineParams {
@@ -105,6 +207,7 @@ impl Default for RefineParams {
             reference: None,
             max_iterations: 50,
             folds: 10,
+            sensor: None,
         }
     }
 }
@@ -137,6 +240,8 @@ pub struct PoseCorrection {
 pub struct RefineReport {
     /// One correction per placement, in order of first appearance in the mapping.
     pub corrections: Vec<PoseCorrection>,
+    /// The reference magnetometer's element corrections, with `--refine-sensor`.
+    pub sensor: Option<SensorReport>,
     /// Per coil, the nRMSE of the fit at the nominal poses.
     pub nrmse_before: Vec<f64>,
     /// Per coil, the nRMSE of the fit at the corrected poses.
@@ -231,6 +336,51 @@ pub fn correction_table(corrections: &[PoseCorrection]) -> (Vec<String>, Vec<Vec
     (header, rows)
 }
 
+/// The header and rows of the sensor table (`sensor.tsv`, FORMATS.md; SI units, probe frame).
+pub fn sensor_table(sensor: &SensorReport) -> (Vec<String>, Vec<Vec<String>>) {
+    let header = [
+        "element",
+        "ox",
+        "oy",
+        "oz",
+        "dx",
+        "dy",
+        "dz",
+        "ax",
+        "ay",
+        "az",
+        "nx",
+        "ny",
+        "nz",
+        "tilt",
+        "gain",
+        "sd_offset",
+        "sd_tilt",
+        "sd_gain",
+    ]
+    .map(String::from)
+    .to_vec();
+    let rows = sensor
+        .elements
+        .iter()
+        .map(|e| {
+            let mut row = vec![e.element.to_string()];
+            row.extend(
+                e.nominal_offset
+                    .iter()
+                    .chain(e.offset.iter())
+                    .chain(e.nominal_axis.iter())
+                    .chain(e.axis.iter())
+                    .map(|x| fmt_num(*x)),
+            );
+            let tilt = e.axis.dot(&e.nominal_axis).clamp(-1.0, 1.0).acos();
+            row.extend([tilt, e.gain, e.sd_offset, e.sd_tilt, e.sd_gain].map(fmt_num));
+            row
+        })
+        .collect();
+    (header, rows)
+}
+
 /// Refines the placements of `mapping` and fits the coil models at the corrected poses.
 ///
 /// Returns the model (fitted by [`super::fit`] to the corrected mapping, with its error estimate),
@@ -246,7 +396,8 @@ pub fn refine(
 ) -> Result<(Model, FitReport, Mapping, RefineReport), Error> {
     let origin = params.origin.unwrap_or_else(|| mean(&mapping.positions));
     let mut report = refine_poses(mapping, params, origin)?;
-    let corrected = corrected_mapping(mapping, &report.corrections)?;
+    let corrected =
+        corrected_mapping_with_sensor(mapping, &report.corrections, report.sensor.as_ref())?;
     let (model, fit_report) = fit(
         &corrected,
         &FitParams {
@@ -285,26 +436,71 @@ pub fn corrected_mapping(
     mapping: &Mapping,
     corrections: &[PoseCorrection],
 ) -> Result<Mapping, Error> {
+    corrected_mapping_with_sensor(mapping, corrections, None)
+}
+
+/// The mapping with every placement's readings moved to its corrected pose and, with `sensor`,
+/// every element's reading moved by its offset, its axis turned to the corrected one, and its value
+/// divided by its relative gain 1 + γ_e.
+///
+/// # Errors
+/// [`Error::Inconsistent`] if the mapping has no placements or a correction names an unknown one;
+/// [`Error::InvalidOption`] if `sensor` is given and the placements are not one probe.
+pub fn corrected_mapping_with_sensor(
+    mapping: &Mapping,
+    corrections: &[PoseCorrection],
+    sensor: Option<&SensorReport>,
+) -> Result<Mapping, Error> {
     let groups = placements(mapping)?;
-    let mut out = mapping.clone();
-    for g in &groups {
-        let c = corrections
-            .iter()
-            .find(|c| c.placement == g.name)
-            .ok_or_else(|| {
-                Error::Inconsistent(format!("no correction for placement `{}`", g.name))
-            })?;
-        let pose = Pose {
-            t: c.translation,
-            r: Rotation3::new(c.rotation),
-        };
-        for &k in &g.readings {
-            let (x, n) = pose.apply(&g.centre, &mapping.positions[k], &mapping.axes[k]);
-            out.positions[k] = x;
-            out.axes[k] = n;
+    let poses = groups
+        .iter()
+        .map(|g| {
+            let c = corrections
+                .iter()
+                .find(|c| c.placement == g.name)
+                .ok_or_else(|| {
+                    Error::Inconsistent(format!("no correction for placement `{}`", g.name))
+                })?;
+            Ok(Pose {
+                t: c.translation,
+                r: Rotation3::new(c.rotation),
+            })
+        })
+        .collect::<Result<Vec<Pose>, Error>>()?;
+    let probe = match sensor {
+        None => None,
+        Some(report) => {
+            let probe = probe_geometry(mapping, &groups)?;
+            if report.elements.len() != probe.elements() {
+                return Err(Error::Inconsistent(format!(
+                    "the sensor corrections are for {} elements but the mapping's placements have {}",
+                    report.elements.len(),
+                    probe.elements()
+                )));
+            }
+            // The tilt parameters of a corrected axis ñ: u_i = b_i·ñ / a·ñ.
+            let params = SensorParams {
+                offset: report.elements.iter().map(|e| e.offset).collect(),
+                tilt: report
+                    .elements
+                    .iter()
+                    .enumerate()
+                    .map(|(e, c)| {
+                        let along = probe.axes[e].dot(&c.axis);
+                        [0, 1].map(|i| probe.tangents[e][i].dot(&c.axis) / along)
+                    })
+                    .collect(),
+                gain: report.elements.iter().map(|e| e.gain).collect(),
+            };
+            Some((probe, params))
         }
-    }
-    Ok(out)
+    };
+    Ok(apply_corrections(
+        mapping,
+        &groups,
+        &poses,
+        probe.as_ref().map(|(g, s)| (g, s)),
+    ))
 }
 
 /// One placement: its name, centre (mean nominal position) and readings.
@@ -377,6 +573,223 @@ impl Pose {
     }
 }
 
+/// The nominal geometry of the reference magnetometer, shared by every placement (`--refine-sensor`).
+///
+/// Element e is the e-th reading of every placement. The probe frame is the first placement's
+/// orientation, with its axes along that placement's three reading axes when they are orthonormal
+/// (a triaxial fluxgate: the x, y, z elements), else the mapping's axes.
+#[derive(Clone, Debug)]
+struct ProbeGeometry {
+    /// Probe frame → mapping frame at each placement's nominal pose (F_p).
+    frames: Vec<Mat3>,
+    /// The element of each reading.
+    element: Vec<usize>,
+    /// Nominal element offsets from the placement centre (probe frame, m).
+    offsets: Vec<Vec3>,
+    /// Nominal element axes (probe frame, unit).
+    axes: Vec<Vec3>,
+    /// Two unit tangents ⊥ each axis (probe frame): the directions of its tilt parameters.
+    tangents: Vec<[Vec3; 2]>,
+    /// The probe frame in mapping coordinates at the first placement (F_1).
+    frame0: Mat3,
+}
+
+/// The probe geometry of a mapping whose placements are one rigid probe read in the same order.
+fn probe_geometry(mapping: &Mapping, groups: &[Group]) -> Result<ProbeGeometry, Error> {
+    let first = &groups[0];
+    let ne = first.readings.len();
+    if ne < 2 {
+        return Err(Error::InvalidOption(format!(
+            "--refine-sensor needs placements of two or more readings (the elements of one probe), but \
+             placement `{}` has {ne}",
+            first.name
+        )));
+    }
+    if let Some(g) = groups.iter().find(|g| g.readings.len() != ne) {
+        return Err(Error::InvalidOption(format!(
+            "--refine-sensor needs every placement to hold the same probe elements, but placement `{}` \
+             has {} readings and `{}` has {ne}; refine the placements alone (without --refine-sensor)",
+            g.name,
+            g.readings.len(),
+            first.name
+        )));
+    }
+    let axes0: Vec<Vec3> = first.readings.iter().map(|&k| mapping.axes[k]).collect();
+    let frame0 = {
+        let f = if ne == 3 {
+            Mat3::from_columns(&[axes0[0], axes0[1], axes0[2]])
+        } else {
+            Mat3::identity()
+        };
+        if (f.transpose() * f - Mat3::identity()).amax() < 1e-6 && f.determinant() > 0.0 {
+            f
+        } else {
+            Mat3::identity()
+        }
+    };
+    let offsets: Vec<Vec3> = first
+        .readings
+        .iter()
+        .map(|&k| frame0.transpose() * (mapping.positions[k] - first.centre))
+        .collect();
+    let axes: Vec<Vec3> = axes0.iter().map(|n| frame0.transpose() * n).collect();
+    let size = (offsets.iter().map(|o| o.norm_squared()).sum::<f64>() / ne as f64)
+        .sqrt()
+        .max(1e-3);
+    let source: Vec<Vec3> = offsets
+        .iter()
+        .copied()
+        .chain(axes.iter().map(|a| a * size))
+        .collect();
+    let mut frames = Vec::with_capacity(groups.len());
+    let mut element = vec![0; mapping.positions.len()];
+    for g in groups {
+        let target: Vec<Vec3> = g
+            .readings
+            .iter()
+            .map(|&k| mapping.positions[k] - g.centre)
+            .chain(g.readings.iter().map(|&k| mapping.axes[k] * size))
+            .collect();
+        let f = crate::align::umeyama(&source, &target, false)?.rotation;
+        for (e, &k) in g.readings.iter().enumerate() {
+            element[k] = e;
+            let dx = (f * offsets[e] - (mapping.positions[k] - g.centre)).norm();
+            let dn = (f * axes[e] - mapping.axes[k]).norm();
+            if dx > 1e-6 + 1e-4 * offsets[e].norm() || dn > 1e-4 {
+                return Err(Error::InvalidOption(format!(
+                    "--refine-sensor needs one rigid probe read in the same order in every placement, but \
+                     reading {} of placement `{}` (mapping reading {}) is {:.3} mm / {:.3} deg off where \
+                     the probe of placement `{}` puts it; give the readings of every placement in the same \
+                     element order, or refine the placements alone",
+                    e + 1,
+                    g.name,
+                    k + 1,
+                    dx * 1e3,
+                    dn.to_degrees(),
+                    first.name
+                )));
+            }
+        }
+        frames.push(f);
+    }
+    let tangents = axes
+        .iter()
+        .map(|a| {
+            // The two probe-frame axes least along a, made orthonormal to it.
+            let mut order = [0, 1, 2];
+            order.sort_by(|&i, &j| a[i].abs().total_cmp(&a[j].abs()));
+            let e1 = Vec3::ith(order[0], 1.0);
+            let e2 = Vec3::ith(order[1], 1.0);
+            let b1 = (e1 - a * a.dot(&e1)).normalize();
+            let b2 = (e2 - a * a.dot(&e2) - b1 * b1.dot(&e2)).normalize();
+            [b1, b2]
+        })
+        .collect();
+    Ok(ProbeGeometry {
+        frames,
+        element,
+        offsets,
+        axes,
+        tangents,
+        frame0,
+    })
+}
+
+impl ProbeGeometry {
+    fn elements(&self) -> usize {
+        self.offsets.len()
+    }
+
+    /// The corrected unit axis of element e (probe frame): normalise(a_e + u₁ b₁ + u₂ b₂).
+    fn axis(&self, e: usize, u: &[f64; 2]) -> Vec3 {
+        (self.axes[e] + self.tangents[e][0] * u[0] + self.tangents[e][1] * u[1]).normalize()
+    }
+
+    /// The gauge rows of the sensor parameters (module docs), over the 6E sensor parameters
+    /// (δ, u, γ per element): Σ_e δ_e = 0 (3), no common rotation of the axes (3), Σ_e γ_e = 0 (1).
+    fn gauge_rows(&self) -> Vec<Vec<f64>> {
+        let ne = self.elements();
+        let mut rows = vec![vec![0.0; 6 * ne]; 7];
+        for e in 0..ne {
+            for a in 0..3 {
+                rows[a][6 * e + a] = 1.0;
+                let rot = Vec3::ith(a, 1.0).cross(&self.axes[e]);
+                for i in 0..2 {
+                    rows[3 + a][6 * e + 3 + i] = self.tangents[e][i].dot(&rot);
+                }
+            }
+            rows[6][6 * e + 5] = 1.0;
+        }
+        rows
+    }
+}
+
+/// The reference magnetometer's element corrections (`--refine-sensor`): per element e, the
+/// offset δ_e (probe frame, m), the tilt parameters u_e (rad, along the element's tangents) and
+/// the relative gain γ_e.
+#[derive(Clone, Debug, PartialEq)]
+struct SensorParams {
+    offset: Vec<Vec3>,
+    tilt: Vec<[f64; 2]>,
+    gain: Vec<f64>,
+}
+
+impl SensorParams {
+    fn zero(ne: usize) -> Self {
+        SensorParams {
+            offset: vec![Vec3::zeros(); ne],
+            tilt: vec![[0.0; 2]; ne],
+            gain: vec![0.0; ne],
+        }
+    }
+
+    /// The six parameters of element e, in order δ, u, γ.
+    fn values(&self, e: usize) -> [f64; 6] {
+        let (d, u) = (self.offset[e], self.tilt[e]);
+        [d.x, d.y, d.z, u[0], u[1], self.gain[e]]
+    }
+
+    fn incremented(&self, step: &[f64]) -> Self {
+        let mut out = self.clone();
+        for e in 0..self.gain.len() {
+            let s = &step[6 * e..6 * e + 6];
+            out.offset[e] += Vec3::new(s[0], s[1], s[2]);
+            out.tilt[e][0] += s[3];
+            out.tilt[e][1] += s[4];
+            out.gain[e] += s[5];
+        }
+        out
+    }
+}
+
+/// The mapping at the given poses (and sensor corrections): readings moved, axes turned, values
+/// divided by the element's relative gain 1 + γ_e (module docs).
+fn apply_corrections(
+    mapping: &Mapping,
+    groups: &[Group],
+    poses: &[Pose],
+    sensor: Option<(&ProbeGeometry, &SensorParams)>,
+) -> Mapping {
+    let mut out = mapping.clone();
+    for ((g, group), pose) in groups.iter().enumerate().zip(poses) {
+        for &k in &group.readings {
+            let (mut x0, mut n0) = (mapping.positions[k], mapping.axes[k]);
+            if let Some((probe, s)) = sensor {
+                let e = probe.element[k];
+                let f = probe.frames[g];
+                x0 += f * s.offset[e];
+                n0 = (n0 + f * (probe.axis(e, &s.tilt[e]) - probe.axes[e])).normalize();
+                let scale = 1.0 / (1.0 + s.gain[e]);
+                out.values[k].iter_mut().for_each(|v| *v *= scale);
+            }
+            let (x, n) = pose.apply(&group.centre, &x0, &n0);
+            out.positions[k] = x;
+            out.axes[k] = n;
+        }
+    }
+    out
+}
+
 /// The fixed parts of the problem.
 struct Problem<'a> {
     mapping: &'a Mapping,
@@ -386,15 +799,20 @@ struct Problem<'a> {
     radius: f64,
     /// 1 / rms of each coil's readings.
     weight: Vec<f64>,
-    /// Prior sd of the six parameters (t then ω).
+    /// Prior sd of the six pose parameters (t then ω).
     prior: [f64; 6],
     /// The held placement, if any.
     reference: Option<usize>,
+    /// With `--refine-sensor`: the probe geometry and the prior sd of the six parameters of an
+    /// element (δ, u, γ).
+    sensor: Option<(ProbeGeometry, [f64; 6])>,
 }
 
 /// The fit at one set of poses.
 struct State {
     poses: Vec<Pose>,
+    /// The sensor corrections (`--refine-sensor`).
+    sensor: Option<SensorParams>,
     /// The mapping at these poses.
     mapping: Mapping,
     /// Coefficients (K × C, physical units).
@@ -405,38 +823,61 @@ struct State {
     resid: DMatrix<f64>,
     /// ‖resid‖².
     rss: f64,
-    /// Σ_p |θ'_p|² (scaled by the prior).
+    /// |θ'|² (parameters scaled by the prior).
     prior_term: f64,
 }
 
 impl<'a> Problem<'a> {
     fn new(mapping: &'a Mapping, params: &RefineParams, origin: Vec3) -> Result<Self, Error> {
-        for (name, v) in [
-            ("position", params.prior_position),
-            ("angle", params.prior_angle),
-        ] {
+        let mut priors = vec![
+            ("pose prior's position", params.prior_position),
+            ("pose prior's angle", params.prior_angle),
+        ];
+        if let Some(s) = &params.sensor {
+            priors.extend([
+                ("sensor prior's position", s.position),
+                ("sensor prior's angle", s.angle),
+                ("sensor prior's gain", s.gain),
+            ]);
+        }
+        for (name, v) in priors {
             if !(v.is_finite() && v > 0.0) {
                 return Err(Error::InvalidOption(format!(
-                    "the pose prior's {name} sd must be finite and positive (--pose-prior), got {v}"
+                    "the {name} sd must be finite and positive (--pose-prior, --sensor-prior), got {v}"
                 )));
             }
         }
         let groups = placements(mapping)?;
         let basis = Basis::new(params.lmax)?;
+        let sensor = match &params.sensor {
+            None => None,
+            Some(s) => Some((
+                probe_geometry(mapping, &groups)?,
+                [s.position, s.position, s.position, s.angle, s.angle, s.gain],
+            )),
+        };
         let (m, nc, k, p) = (
             mapping.positions.len(),
             mapping.coils.len(),
             basis.len(),
             groups.len(),
         );
-        let unknowns = nc * k + 6 * p.saturating_sub(1);
+        let sensor_unknowns = sensor
+            .as_ref()
+            .map_or(0, |(g, _)| (6 * g.elements()).saturating_sub(7));
+        let unknowns = nc * k + 6 * p.saturating_sub(1) + sensor_unknowns;
         if m * nc <= unknowns || p < 2 {
             return Err(Error::NotEnoughData(format!(
                 "refining {p} placements at lmax {} needs more than {unknowns} data ({k} coefficients for \
-                 each of {nc} coils and 6 pose parameters per placement, less the 6 of the gauge), but the \
-                 mapping has {m} readings × {nc} coils = {}; lower --lmax, map more placements, or fit \
+                 each of {nc} coils and 6 pose parameters per placement, less the 6 of the gauge{}), but \
+                 the mapping has {m} readings × {nc} coils = {}; lower --lmax, map more placements, or fit \
                  without --refine-placements",
                 params.lmax,
+                if sensor_unknowns > 0 {
+                    format!(", and {sensor_unknowns} of the probe's elements")
+                } else {
+                    String::new()
+                },
                 m * nc
             )));
         }
@@ -479,26 +920,84 @@ impl<'a> Problem<'a> {
             weight,
             prior: [st, st, st, sw, sw, sw],
             reference,
+            sensor,
         })
     }
 
-    /// The scaled parameters θ' of a pose (t/σ_t, ω/σ_ω).
-    fn scaled(&self, pose: &Pose) -> [f64; 6] {
-        let w = pose.r.scaled_axis();
-        let v = [pose.t.x, pose.t.y, pose.t.z, w.x, w.y, w.z];
-        std::array::from_fn(|i| v[i] / self.prior[i])
+    /// Number of parameters: 6 per placement, then 6 per element with `--refine-sensor`.
+    fn parameters(&self) -> usize {
+        6 * self.groups.len() + self.sensor.as_ref().map_or(0, |(g, _)| 6 * g.elements())
     }
 
-    fn state(&self, poses: Vec<Pose>) -> Result<State, Error> {
-        let mut mapping = self.mapping.clone();
-        for (g, pose) in self.groups.iter().zip(&poses) {
-            for &k in &g.readings {
-                let (x, n) =
-                    pose.apply(&g.centre, &self.mapping.positions[k], &self.mapping.axes[k]);
-                mapping.positions[k] = x;
-                mapping.axes[k] = n;
+    /// The scaled parameters θ' (t/σ_t, ω/σ_ω per placement; δ/σ_δ, u/σ_u, γ/σ_γ per element).
+    fn scaled(&self, poses: &[Pose], sensor: Option<&SensorParams>) -> DVector<f64> {
+        let mut out = DVector::zeros(self.parameters());
+        for (g, pose) in poses.iter().enumerate() {
+            let w = pose.r.scaled_axis();
+            let v = [pose.t.x, pose.t.y, pose.t.z, w.x, w.y, w.z];
+            for i in 0..6 {
+                out[6 * g + i] = v[i] / self.prior[i];
             }
         }
+        if let (Some((probe, prior)), Some(s)) = (&self.sensor, sensor) {
+            let base = 6 * self.groups.len();
+            for e in 0..probe.elements() {
+                let v = s.values(e);
+                for i in 0..6 {
+                    out[base + 6 * e + i] = v[i] / prior[i];
+                }
+            }
+        }
+        out
+    }
+
+    /// The gauge constraints C θ' = 0 (module docs), rows over the scaled parameters.
+    fn gauge(&self) -> DMatrix<f64> {
+        let np = self.groups.len();
+        let n = self.parameters();
+        let sensor_rows = self.sensor.as_ref().map(|(g, _)| g.gauge_rows());
+        let q = 7 + sensor_rows.as_ref().map_or(0, Vec::len);
+        let mut c = DMatrix::zeros(q, n);
+        for a in 0..6 {
+            match self.reference {
+                Some(r) => c[(a, 6 * r + a)] = 1.0,
+                None => (0..np).for_each(|p| c[(a, 6 * p + a)] = 1.0),
+            }
+        }
+        // No net dilation, with arms from the placements' centroid so that it does not fight the
+        // rigid gauge (Σ_p arm_p = 0: a common translation leaves it unchanged).
+        let centroid = self.groups.iter().map(|g| g.centre).sum::<Vec3>() / np as f64;
+        let arms: Vec<Vec3> = self.groups.iter().map(|g| g.centre - centroid).collect();
+        let scale = arms
+            .iter()
+            .map(|a| a.norm_squared())
+            .sum::<f64>()
+            .sqrt()
+            .max(1e-30);
+        for (p, arm) in arms.iter().enumerate() {
+            for a in 0..3 {
+                c[(6, 6 * p + a)] = arm[a] / scale;
+            }
+        }
+        if let Some(rows) = sensor_rows {
+            for (i, row) in rows.iter().enumerate() {
+                let norm = row.iter().map(|x| x * x).sum::<f64>().sqrt().max(1e-30);
+                for (j, v) in row.iter().enumerate() {
+                    c[(7 + i, 6 * np + j)] = v / norm;
+                }
+            }
+        }
+        c
+    }
+
+    fn state(&self, poses: Vec<Pose>, sensor: Option<SensorParams>) -> Result<State, Error> {
+        let probe = self.sensor.as_ref().map(|(g, _)| g);
+        let mapping = apply_corrections(
+            self.mapping,
+            &self.groups,
+            &poses,
+            probe.zip(sensor.as_ref()),
+        );
         let m = mapping.positions.len();
         let rows: Vec<usize> = (0..m).collect();
         let (model, _, _) = fit_core(
@@ -523,12 +1022,10 @@ impl<'a> Problem<'a> {
             resid.column_mut(c).scale_mut(*w);
         }
         let rss = resid.norm_squared();
-        let prior_term = poses
-            .iter()
-            .map(|p| self.scaled(p).iter().map(|x| x * x).sum::<f64>())
-            .sum();
+        let prior_term = self.scaled(&poses, sensor.as_ref()).norm_squared();
         Ok(State {
             poses,
+            sensor,
             mapping,
             beta: model.coefficients,
             u,
@@ -538,37 +1035,75 @@ impl<'a> Problem<'a> {
         })
     }
 
-    /// Per reading of a placement and per parameter (t then ω, scaled by the prior sd), the weighted
-    /// derivative of the predicted reading of every coil: `[reading][param][coil]`.
-    fn derivatives(&self, state: &State, g: usize) -> Vec<[Vec<f64>; 6]> {
+    /// Per reading of placement `g`: the global indices of its parameters (its placement's six,
+    /// then its element's six with `--refine-sensor`) and, per parameter (scaled by its prior sd),
+    /// the weighted derivative D of prediction − corrected reading for every coil, the coefficients
+    /// held (module docs): `[reading] → (indices, [param][coil])`.
+    fn derivatives(&self, state: &State, g: usize) -> Vec<(Vec<usize>, Vec<Vec<f64>>)> {
         let group = &self.groups[g];
         let pose = &state.poses[g];
         let nb = self.basis.len();
+        let nc = self.weight.len();
+        let base = 6 * self.groups.len();
         let (mut w, mut j) = (vec![Vec3::zeros(); nb], vec![crate::Mat3::zeros(); nb]);
+        let sensor = self.sensor.as_ref().zip(state.sensor.as_ref());
         group
             .readings
             .iter()
             .map(|&k| {
                 let x = state.mapping.positions[k];
                 let n = state.mapping.axes[k];
-                let d = pose.r * (self.mapping.positions[k] - group.centre);
+                // d_k = R_p (x⁰_k − c_p + F_p δ_e): the reading's arm about the rotated centre.
+                let d = x - group.centre - pose.t;
                 self.basis
                     .fields_and_jacobians(&(x - self.origin), &mut w, &mut j);
-                // Rows a_i[j] = ∂(n·w_j)/∂θ_i for the six parameters.
-                let mut a = vec![[0.0; 6]; nb];
-                for b in 0..nb {
-                    let at = j[b] * n;
-                    let aw = n.cross(&w[b]) + d.cross(&at);
-                    a[b] = [at.x, at.y, at.z, aw.x, aw.y, aw.z];
+                let mut index: Vec<usize> = (6 * g..6 * g + 6).collect();
+                let mut prior: Vec<f64> = self.prior.to_vec();
+                if let Some(((probe, sp), _)) = sensor {
+                    let e = probe.element[k];
+                    index.extend(base + 6 * e..base + 6 * e + 6);
+                    prior.extend_from_slice(sp);
                 }
-                std::array::from_fn(|i| {
-                    (0..self.weight.len())
-                        .map(|c| {
-                            let s: f64 = (0..nb).map(|b| a[b][i] * state.beta[(b, c)]).sum();
-                            s * self.weight[c] * self.prior[i]
-                        })
-                        .collect()
-                })
+                let mut out = vec![vec![0.0; nc]; index.len()];
+                for (c, &weight) in self.weight.iter().enumerate() {
+                    let (mut b, mut gm) = (Vec3::zeros(), crate::Mat3::zeros());
+                    for q in 0..nb {
+                        let beta = state.beta[(q, c)];
+                        b += w[q] * beta;
+                        gm += j[q] * beta;
+                    }
+                    let gn = gm * n;
+                    let aw = n.cross(&b) + d.cross(&gn);
+                    let mut v = [gn.x, gn.y, gn.z, aw.x, aw.y, aw.z].to_vec();
+                    if let Some(((probe, _), s)) = sensor {
+                        let e = probe.element[k];
+                        let rf = pose.r.matrix() * probe.frames[g];
+                        // Offsets: ∂x/∂δ = R_p F_p.
+                        let dd = rf.transpose() * gn;
+                        v.extend([dd.x, dd.y, dd.z]);
+                        // Tilts: n = R_p m, m = v/|v|, v = n⁰ + F_p(ñ_e − a_e), ñ_e = normalise(a + u·b).
+                        let raw = probe.axes[e]
+                            + probe.tangents[e][0] * s.tilt[e][0]
+                            + probe.tangents[e][1] * s.tilt[e][1];
+                        let nt = raw / raw.norm();
+                        let vv = self.mapping.axes[k] + probe.frames[g] * (nt - probe.axes[e]);
+                        let mm = vv / vv.norm();
+                        for i in 0..2 {
+                            let t = probe.tangents[e][i];
+                            let dnt = (t - nt * nt.dot(&t)) / raw.norm();
+                            let fv = probe.frames[g] * dnt;
+                            let dm = (fv - mm * mm.dot(&fv)) / vv.norm();
+                            v.push((pose.r * dm).dot(&b));
+                        }
+                        // Gain: the corrected reading m/(1 + γ) falls as γ grows.
+                        let g1 = 1.0 + s.gain[e];
+                        v.push(self.mapping.values[k][c] / (g1 * g1));
+                    }
+                    for (i, vi) in v.iter().enumerate() {
+                        out[i][c] = vi * weight * prior[i];
+                    }
+                }
+                (index, out)
             })
             .collect()
     }
@@ -585,23 +1120,27 @@ fn refine_poses(
     let (np, nc) = (groups.len(), mapping.coils.len());
     let m = mapping.positions.len();
     let nb = problem.basis.len();
-    let dof = (m * nc).saturating_sub(nc * nb + 6 * (np - 1)).max(1) as f64;
-    let initial = problem.state(vec![Pose::identity(); np])?;
+    let n = problem.parameters();
+    let ns = n - 6 * np;
+    let dof = (m * nc)
+        .saturating_sub(nc * nb + 6 * (np - 1) + ns.saturating_sub(7))
+        .max(1) as f64;
+    let sensor0 = problem
+        .sensor
+        .as_ref()
+        .map(|(g, _)| SensorParams::zero(g.elements()));
+    let initial = problem.state(vec![Pose::identity(); np], sensor0)?;
     let nrmse_before = per_coil_nrmse(&initial, mapping, &problem.weight);
     let residual_before: Vec<f64> = groups
         .iter()
         .map(|g| group_residual(&initial, mapping, g, &problem.weight))
         .collect();
+    let gauge = problem.gauge();
     let mut state = initial;
     let mut mu = 1e-3;
     let mut iterations = 0;
     let mut converged = false;
-    let n = 6 * np;
-    let mut blocks: Vec<nalgebra::Matrix6<f64>> = vec![nalgebra::Matrix6::zeros(); np];
-    // Dilation arms from the placements' centroid, so that the scale constraint does not fight the
-    // rigid gauge (Σ_p arm_p = 0: a common translation leaves it unchanged).
-    let centroid = groups.iter().map(|g| g.centre).sum::<Vec3>() / np as f64;
-    let arms: Vec<Vec3> = groups.iter().map(|g| g.centre - centroid).collect();
+    let mut information = DMatrix::<f64>::zeros(n, n);
     while iterations < params.max_iterations {
         iterations += 1;
         let s2 = (state.rss / dof).max(f64::MIN_POSITIVE);
@@ -611,33 +1150,27 @@ fn refine_poses(
         let mut grad = DVector::<f64>::zeros(n);
         let mut h = DMatrix::<f64>::zeros(n, n);
         for (g, group) in groups.iter().enumerate() {
-            let d = problem.derivatives(&state, g);
-            for i in 0..6 {
-                let row = 6 * g + i;
-                for (r, &k) in group.readings.iter().enumerate() {
+            for (&k, (index, d)) in group.readings.iter().zip(problem.derivatives(&state, g)) {
+                for (i, &gi) in index.iter().enumerate() {
                     for c in 0..nc {
-                        let v = d[r][i][c];
-                        grad[row] += v * state.resid[(k, c)];
+                        let v = d[i][c];
+                        grad[gi] += v * state.resid[(k, c)];
                         for q in 0..rank {
-                            f[(row, q * nc + c)] += state.u[(k, q)] * v;
+                            f[(gi, q * nc + c)] += state.u[(k, q)] * v;
                         }
                     }
-                }
-                for jj in 0..6 {
-                    h[(row, 6 * g + jj)] = (0..group.readings.len())
-                        .map(|r| (0..nc).map(|c| d[r][i][c] * d[r][jj][c]).sum::<f64>())
-                        .sum();
+                    for (jj, &gj) in index.iter().enumerate() {
+                        h[(gi, gj)] += (0..nc).map(|c| d[i][c] * d[jj][c]).sum::<f64>();
+                    }
                 }
             }
         }
         h -= &f * f.transpose();
-        for (g, block) in blocks.iter_mut().enumerate() {
-            *block = h.fixed_view::<6, 6>(6 * g, 6 * g).into_owned() / s2;
-        }
+        information = &h / s2;
         // Normal equations with the prior (scaled parameters: precision I).
-        let theta: Vec<[f64; 6]> = state.poses.iter().map(|p| problem.scaled(p)).collect();
-        let mut a = &h / s2;
-        let b = DVector::from_fn(n, |i, _| grad[i] / s2 - theta[i / 6][i % 6]);
+        let theta = problem.scaled(&state.poses, state.sensor.as_ref());
+        let mut a = information.clone();
+        let b = &grad / s2 - &theta;
         for i in 0..n {
             a[(i, i)] += 1.0;
         }
@@ -647,7 +1180,7 @@ fn refine_poses(
             for i in 0..n {
                 lhs[(i, i)] += mu * a[(i, i)];
             }
-            let step = solve_step(&lhs, &b, &theta, &arms, problem.reference)?;
+            let step = solve_step(&lhs, &b, &theta, &gauge)?;
             let poses: Vec<Pose> = state
                 .poses
                 .iter()
@@ -657,7 +1190,15 @@ fn refine_poses(
                     p.incremented(&Vec3::new(s(0), s(1), s(2)), &Vec3::new(s(3), s(4), s(5)))
                 })
                 .collect();
-            let trial = problem.state(poses)?;
+            let sensor = match (&problem.sensor, &state.sensor) {
+                (Some((_, prior)), Some(s)) => {
+                    let scaled: Vec<f64> =
+                        (0..ns).map(|i| step[6 * np + i] * prior[i % 6]).collect();
+                    Some(s.incremented(&scaled))
+                }
+                _ => None,
+            };
+            let trial = problem.state(poses, sensor)?;
             let phi_old = state.rss / s2 + state.prior_term;
             let phi_new = trial.rss / s2 + trial.prior_term;
             if phi_new.is_finite() && phi_new <= phi_old {
@@ -688,9 +1229,10 @@ fn refine_poses(
         let (sd_t, sd_w) = if held {
             (0.0, 0.0)
         } else {
-            let eig = blocks[g].symmetric_eigen();
+            let block = information.fixed_view::<6, 6>(6 * g, 6 * g).into_owned();
+            let eig = block.symmetric_eigen();
             prior_dominated += eig.eigenvalues.iter().filter(|&&e| e < 1.0).count();
-            let post = (blocks[g] + nalgebra::Matrix6::identity())
+            let post = (block + nalgebra::Matrix6::identity())
                 .try_inverse()
                 .unwrap_or_else(nalgebra::Matrix6::identity);
             let sd = |range: std::ops::Range<usize>, s: f64| {
@@ -711,6 +1253,18 @@ fn refine_poses(
             residual_after: group_residual(&state, mapping, group, &problem.weight),
         });
     }
+    let sensor = match (&problem.sensor, &state.sensor) {
+        (Some((probe, prior)), Some(s)) => Some(sensor_report(
+            probe,
+            prior,
+            s,
+            &information,
+            &gauge
+                .view((7, 6 * np), (gauge.nrows() - 7, ns))
+                .into_owned(),
+        )?),
+        _ => None,
+    };
     let rms = |f: &dyn Fn(&PoseCorrection) -> f64| {
         (corrections.iter().map(|c| f(c).powi(2)).sum::<f64>() / np as f64).sqrt()
     };
@@ -725,6 +1279,15 @@ fn refine_poses(
             6 * (np - usize::from(problem.reference.is_some()))
         ));
     }
+    if let Some(s) = &sensor {
+        if s.prior_dominated > 0 {
+            warnings.push(format!(
+                "{} of the probe's {} identifiable element directions are determined more by the prior \
+                 (--sensor-prior) than by the readings (after the poses are profiled out)",
+                s.prior_dominated, s.identifiable
+            ));
+        }
+    }
     if !converged {
         warnings.push(format!(
             "the placement refinement did not converge in {iterations} iterations; the corrections are \
@@ -733,6 +1296,7 @@ fn refine_poses(
     }
     Ok(RefineReport {
         corrections,
+        sensor,
         nrmse_before,
         nrmse_after,
         cv_nrmse_before: None,
@@ -747,56 +1311,99 @@ fn refine_poses(
     })
 }
 
-/// Solves the damped normal equations `lhs δ = b` under the gauge (module docs) by Lagrange
-/// multipliers: the reference placement's six parameters held (δ = 0), or Σ_p δt'_p = −Σ_p t'_p and
-/// Σ_p δω'_p = −Σ_p ω'_p; and in both, no net dilation, Σ_p (c_p − c̄)·(t'_p + δt'_p) = 0.
-/// `arms[p]` is c_p − c̄, from the centroid of the placement centres.
+/// The sensor part of the report: the corrections and their marginal posterior sds, from the
+/// information matrix (data, scaled) with the poses profiled out (Schur complement, the poses' prior
+/// included), restricted to the directions the sensor gauge leaves free (`gauge`: its rows over the
+/// 6E sensor parameters).
+fn sensor_report(
+    probe: &ProbeGeometry,
+    prior: &[f64; 6],
+    s: &SensorParams,
+    information: &DMatrix<f64>,
+    gauge: &DMatrix<f64>,
+) -> Result<SensorReport, Error> {
+    let n = information.nrows();
+    let ns = gauge.ncols();
+    let np6 = n - ns;
+    let mut a = information.clone();
+    for i in 0..n {
+        a[(i, i)] += 1.0;
+    }
+    let app = a.view((0, 0), (np6, np6)).into_owned();
+    let aps = a.view((0, np6), (np6, ns)).into_owned();
+    let ass = a.view((np6, np6), (ns, ns)).into_owned();
+    let chol = app.cholesky().ok_or_else(|| {
+        Error::Numerical("the placement-refinement information is not positive definite".into())
+    })?;
+    let schur = &ass - aps.transpose() * chol.solve(&aps);
+    // The free directions: an orthonormal basis of the null space of the gauge rows (gaugeᵀ = U Σ Vᵀ,
+    // U's leading columns span the constrained directions).
+    let full = gauge.transpose().svd(true, false);
+    let u = full
+        .u
+        .ok_or_else(|| Error::Numerical("SVD of the sensor gauge gave no U".into()))?;
+    let rank = full
+        .singular_values
+        .iter()
+        .filter(|&&x| x > 1e-9 * full.singular_values.max())
+        .count();
+    let proj =
+        DMatrix::<f64>::identity(ns, ns) - u.columns(0, rank) * u.columns(0, rank).transpose();
+    let eig = proj.symmetric_eigen();
+    let free: Vec<usize> = (0..ns).filter(|&i| eig.eigenvalues[i] > 0.5).collect();
+    let z = DMatrix::from_fn(ns, free.len(), |r, c| eig.eigenvectors[(r, free[c])]);
+    let reduced = z.transpose() * &schur * &z;
+    let data = &reduced - DMatrix::<f64>::identity(free.len(), free.len());
+    let prior_dominated = data
+        .symmetric_eigen()
+        .eigenvalues
+        .iter()
+        .filter(|&&e| e < 1.0)
+        .count();
+    let cov = &z
+        * reduced
+            .try_inverse()
+            .ok_or_else(|| Error::Numerical("the sensor information is singular".into()))?
+        * z.transpose();
+    let sd = |i: usize| cov[(i, i)].max(0.0).sqrt() * prior[i % 6];
+    let elements = (0..probe.elements())
+        .map(|e| ElementCorrection {
+            element: e + 1,
+            nominal_offset: probe.offsets[e],
+            offset: s.offset[e],
+            nominal_axis: probe.axes[e],
+            axis: probe.axis(e, &s.tilt[e]),
+            gain: s.gain[e],
+            sd_offset: ((0..3).map(|i| sd(6 * e + i).powi(2)).sum::<f64>() / 3.0).sqrt(),
+            sd_tilt: ((3..5).map(|i| sd(6 * e + i).powi(2)).sum::<f64>() / 2.0).sqrt(),
+            sd_gain: sd(6 * e + 5),
+        })
+        .collect();
+    Ok(SensorReport {
+        elements,
+        frame: probe.frame0,
+        identifiable: free.len(),
+        prior_dominated,
+    })
+}
+
+/// Solves the damped normal equations `lhs δ = b` under the gauge C (θ' + δ) = 0 (module docs) by
+/// Lagrange multipliers.
 fn solve_step(
     lhs: &DMatrix<f64>,
     b: &DVector<f64>,
-    theta: &[[f64; 6]],
-    arms: &[Vec3],
-    reference: Option<usize>,
+    theta: &DVector<f64>,
+    gauge: &DMatrix<f64>,
 ) -> Result<DVector<f64>, Error> {
     let n = lhs.nrows();
-    let np = n / 6;
-    let q = 7;
+    let q = gauge.nrows();
     let mut kkt = DMatrix::<f64>::zeros(n + q, n + q);
     kkt.view_mut((0, 0), (n, n)).copy_from(lhs);
+    kkt.view_mut((n, 0), (q, n)).copy_from(gauge);
+    kkt.view_mut((0, n), (n, q)).copy_from(&gauge.transpose());
     let mut rhs = DVector::<f64>::zeros(n + q);
     rhs.rows_mut(0, n).copy_from(b);
-    let mut set = |row: usize, col: usize, v: f64| {
-        kkt[(n + row, col)] = v;
-        kkt[(col, n + row)] = v;
-    };
-    for a in 0..6 {
-        match reference {
-            Some(r) => {
-                set(a, 6 * r + a, 1.0);
-                rhs[n + a] = -theta[r][a];
-            }
-            None => {
-                for p in 0..np {
-                    set(a, 6 * p + a, 1.0);
-                }
-                rhs[n + a] = -theta.iter().map(|t| t[a]).sum::<f64>();
-            }
-        }
-    }
-    let scale = arms
-        .iter()
-        .map(|a| a.norm_squared())
-        .sum::<f64>()
-        .sqrt()
-        .max(1e-30);
-    let mut dilation = 0.0;
-    for (p, arm) in arms.iter().enumerate() {
-        for a in 0..3 {
-            set(6, 6 * p + a, arm[a] / scale);
-            dilation += arm[a] / scale * theta[p][a];
-        }
-    }
-    rhs[n + 6] = -dilation;
+    rhs.rows_mut(n, q).copy_from(&(-(gauge * theta)));
     let x = kkt
         .lu()
         .solve(&rhs)
@@ -860,7 +1467,8 @@ fn cross_validate_refinement(
             }
         }
         let report = refine_poses(&sub, &sub_params, origin)?;
-        let corrected = corrected_mapping(&sub, &report.corrections)?;
+        let corrected =
+            corrected_mapping_with_sensor(&sub, &report.corrections, report.sensor.as_ref())?;
         let (refined, _, _) = fit_core(&corrected, &fit_params)?;
         let (eb, d) = super::squared_errors(&plain, mapping, held);
         let (ea, _) = super::squared_errors(&refined, mapping, held);
@@ -878,6 +1486,49 @@ mod tests {
     /// A small mapping: `np` placements of a triaxial probe (three readings 2 cm apart along its axis)
     /// in a 3 cm ball, of six coils with fields of degrees 1–3.
     fn toy(np: usize) -> (Mapping, DMatrix<f64>) {
+        let (mapping, _, beta) = toy_probe(np, 0.0, &Probe::exact());
+        (mapping, beta)
+    }
+
+    /// The true element geometry of a toy probe (its frame: elements along z, axes x, y, z).
+    struct Probe {
+        offsets: [Vec3; 3],
+        axes: [Vec3; 3],
+        gains: [f64; 3],
+    }
+
+    impl Probe {
+        fn exact() -> Self {
+            Probe {
+                offsets: [-1.0, 0.0, 1.0].map(|k| Vec3::z() * 0.02 * k),
+                axes: [Vec3::x(), Vec3::y(), Vec3::z()],
+                gains: [1.0; 3],
+            }
+        }
+
+        /// Offsets off by ~0.5 mm, axes non-orthogonal by ~0.5°, gains off by ~0.5 %.
+        fn disturbed(seed: u64) -> Self {
+            use rand::{Rng, SeedableRng};
+            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+            let mut p = Probe::exact();
+            for e in 0..3 {
+                p.offsets[e] += Vec3::from_fn(|_, _| rng.random_range(-0.5e-3..0.5e-3));
+                p.axes[e] =
+                    Rotation3::new(Vec3::from_fn(|_, _| rng.random_range(-0.01..0.01))) * p.axes[e];
+                p.gains[e] = 1.0 + rng.random_range(-0.005..0.005);
+            }
+            p
+        }
+    }
+
+    /// A toy mapping of a probe with true element geometry `probe`, each placement off its nominal
+    /// pose by up to `pose_error` (m and rad, uniform per axis): the nominal mapping and the truth
+    /// (positions, axes, gains per reading), and the coefficients.
+    fn toy_probe(
+        np: usize,
+        pose_error: f64,
+        probe: &Probe,
+    ) -> (Mapping, Vec<TrueReading>, DMatrix<f64>) {
         use rand::{Rng, SeedableRng};
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
         let basis = Basis::new(3).unwrap();
@@ -889,88 +1540,215 @@ mod tests {
             coils: (0..6).map(|c| format!("c{c}")).collect(),
             values: vec![],
         };
+        let mut truth = Vec::new();
+        let nominal = Probe::exact();
+        let mut perturb = rand_chacha::ChaCha8Rng::seed_from_u64(13);
         for p in 0..np {
             let c = Vec3::from_fn(|_, _| rng.random_range(-0.03..0.03));
             let r = Rotation3::new(Vec3::from_fn(|_, _| rng.random_range(-3.0..3.0)));
+            let mut err = || Vec3::from_fn(|_, _| perturb.random_range(-1.0..=1.0) * pose_error);
+            let (dt, dw) = (err(), err());
+            let rt = Rotation3::new(dw) * r;
             for e in 0..3 {
-                let x = c + r * (Vec3::z() * (0.02 * (e as f64 - 1.0)));
-                let n = r * Vec3::ith(e, 1.0);
+                let x = c + r * nominal.offsets[e];
+                let n = r * nominal.axes[e];
+                let xt = c + dt + rt * probe.offsets[e];
+                let nt = rt * probe.axes[e];
                 let mut row = vec![0.0; basis.len()];
-                basis.projections(&x, &n, &mut row);
+                basis.projections(&xt, &nt, &mut row);
                 mapping.positions.push(x);
                 mapping.axes.push(n);
                 mapping.placements.as_mut().unwrap().push(format!("p{p}"));
                 mapping.values.push(
                     (0..6)
-                        .map(|k| (0..row.len()).map(|j| row[j] * beta[(j, k)]).sum())
+                        .map(|k| {
+                            probe.gains[e]
+                                * (0..row.len()).map(|j| row[j] * beta[(j, k)]).sum::<f64>()
+                        })
                         .collect(),
                 );
+                truth.push(TrueReading {
+                    position: xt,
+                    axis: nt,
+                    gain: probe.gains[e],
+                });
             }
         }
-        (mapping, beta)
+        (mapping, truth, beta)
     }
 
-    /// The analytic derivatives of the predicted readings match central differences of the pose.
+    struct TrueReading {
+        position: Vec3,
+        axis: Vec3,
+        gain: f64,
+    }
+
+    /// The analytic derivatives of prediction − corrected reading (coefficients held) match
+    /// central differences in every pose and sensor parameter.
     #[test]
-    fn pose_derivatives_match_finite_differences() {
+    fn derivatives_match_finite_differences() {
         let (mapping, _) = toy(30);
         let params = RefineParams {
             lmax: 3,
             origin: Some(Vec3::zeros()),
+            sensor: Some(SensorPrior::default()),
             ..Default::default()
         };
         let problem = Problem::new(&mapping, &params, Vec3::zeros()).unwrap();
-        // A non-trivial current pose for every placement.
+        // A non-trivial current pose for every placement, and non-trivial sensor corrections.
         let poses: Vec<Pose> = (0..problem.groups.len())
             .map(|g| Pose {
                 t: Vec3::new(1e-3, -2e-3, 0.5e-3) * (g as f64 * 0.1 + 1.0),
                 r: Rotation3::new(Vec3::new(0.01, -0.02, 0.015)),
             })
             .collect();
-        let state = problem.state(poses.clone()).unwrap();
+        let sensor = SensorParams {
+            offset: vec![
+                Vec3::new(0.3e-3, -0.2e-3, 0.1e-3),
+                Vec3::new(-0.1e-3, 0.4e-3, -0.3e-3),
+                Vec3::new(0.2e-3, 0.1e-3, 0.5e-3),
+            ],
+            tilt: vec![[0.01, -0.02], [0.015, 0.005], [-0.01, 0.02]],
+            gain: vec![0.003, -0.002, 0.004],
+        };
+        let state = problem.state(poses.clone(), Some(sensor.clone())).unwrap();
+        let (probe, sprior) = problem.sensor.as_ref().unwrap();
         let g = 3;
         let analytic = problem.derivatives(&state, g);
         let beta = &state.beta;
-        let predict = |pose: &Pose| -> Vec<Vec<f64>> {
-            let group = &problem.groups[g];
+        let group = &problem.groups[g];
+        let misfit = |poses: &[Pose], s: &SensorParams| -> Vec<Vec<f64>> {
+            let m = apply_corrections(&mapping, &problem.groups, poses, Some((probe, s)));
             group
                 .readings
                 .iter()
                 .map(|&k| {
-                    let (x, n) = pose.apply(&group.centre, &mapping.positions[k], &mapping.axes[k]);
                     let mut row = vec![0.0; problem.basis.len()];
-                    problem.basis.projections(&x, &n, &mut row);
+                    problem
+                        .basis
+                        .projections(&m.positions[k], &m.axes[k], &mut row);
                     (0..6)
                         .map(|c| {
-                            (0..row.len()).map(|j| row[j] * beta[(j, c)]).sum::<f64>()
-                                * problem.weight[c]
+                            let pred: f64 = (0..row.len()).map(|j| row[j] * beta[(j, c)]).sum();
+                            (pred - m.values[k][c]) * problem.weight[c]
                         })
                         .collect()
                 })
                 .collect()
         };
-        for i in 0..6 {
-            let h = 1e-4;
-            let mut dv = [0.0; 6];
-            dv[i] = h * problem.prior[i];
-            let step = |s: f64| {
-                poses[g].incremented(
-                    &(Vec3::new(dv[0], dv[1], dv[2]) * s),
-                    &(Vec3::new(dv[3], dv[4], dv[5]) * s),
-                )
+        let base = 6 * problem.groups.len();
+        let params: Vec<usize> = (6 * g..6 * g + 6).chain(base..base + 18).collect();
+        let h = 1e-4;
+        for &gi in &params {
+            let step = |sign: f64| -> (Vec<Pose>, SensorParams) {
+                let mut poses = poses.clone();
+                let mut s = sensor.clone();
+                if gi < base {
+                    let i = gi - 6 * g;
+                    let mut dv = [0.0; 6];
+                    dv[i] = sign * h * problem.prior[i];
+                    poses[g] = poses[g].incremented(
+                        &Vec3::new(dv[0], dv[1], dv[2]),
+                        &Vec3::new(dv[3], dv[4], dv[5]),
+                    );
+                } else {
+                    let mut dv = vec![0.0; 18];
+                    dv[gi - base] = sign * h * sprior[(gi - base) % 6];
+                    s = s.incremented(&dv);
+                }
+                (poses, s)
             };
-            let (plus, minus) = (predict(&step(1.0)), predict(&step(-1.0)));
-            for r in 0..3 {
+            let (pp, sp) = step(1.0);
+            let (pm, sm) = step(-1.0);
+            let (plus, minus) = (misfit(&pp, &sp), misfit(&pm, &sm));
+            for (r, (index, d)) in analytic.iter().enumerate() {
                 for c in 0..6 {
                     let fd = (plus[r][c] - minus[r][c]) / (2.0 * h);
-                    let an = analytic[r][i][c];
+                    let an = index.iter().position(|&i| i == gi).map_or(0.0, |i| d[i][c]);
                     assert!(
                         (fd - an).abs() <= 1e-6 * an.abs().max(1e-3),
-                        "param {i}, reading {r}, coil {c}: analytic {an}, finite difference {fd}"
+                        "param {gi}, reading {r}, coil {c}: analytic {an}, finite difference {fd}"
                     );
                 }
             }
         }
+    }
+
+    /// A probe whose elements are off their nominal geometry, placed with pose errors, on an exactly
+    /// representable field: `--refine-sensor` recovers the readings' true positions, axes and
+    /// relative gains up to the gauge (one similarity of all readings, a common gain), and the fit
+    /// becomes exact; the placements alone cannot.
+    #[test]
+    fn recovers_the_probe_geometry() {
+        let (mapping, truth, _) = toy_probe(40, 1e-3, &Probe::disturbed(5));
+        let params = RefineParams {
+            lmax: 3,
+            origin: Some(Vec3::zeros()),
+            prior_position: 10e-3,
+            prior_angle: 0.2,
+            folds: 0,
+            sensor: Some(SensorPrior {
+                position: 5e-3,
+                angle: 0.1,
+                gain: 0.05,
+            }),
+            ..Default::default()
+        };
+        let errors = |m: &Mapping| -> (f64, f64, f64) {
+            let tru: Vec<Vec3> = truth.iter().map(|t| t.position).collect();
+            let fit = crate::align::umeyama(&m.positions, &tru, true).unwrap();
+            let worst_x = m
+                .positions
+                .iter()
+                .zip(&tru)
+                .map(|(e, t)| (fit.apply(e) - t).norm())
+                .fold(0.0, f64::max);
+            let worst_n = m
+                .axes
+                .iter()
+                .zip(&truth)
+                .map(|(n, t)| fit.rotate(n).dot(&t.axis).clamp(-1.0, 1.0).acos())
+                .fold(0.0, f64::max);
+            // Gains: the corrected values against the true-gain readings, up to one common factor.
+            let ratio: Vec<f64> = (0..3)
+                .map(|e| mapping.values[e][0] / m.values[e][0] / truth[e].gain)
+                .collect();
+            let mean = ratio.iter().sum::<f64>() / 3.0;
+            let worst_g = ratio
+                .iter()
+                .map(|r| (r / mean - 1.0).abs())
+                .fold(0.0, f64::max);
+            (worst_x, worst_n, worst_g)
+        };
+        let poses_only = RefineParams {
+            sensor: None,
+            ..params.clone()
+        };
+        let alone = refine_poses(&mapping, &poses_only, Vec3::zeros()).unwrap();
+        let report = refine_poses(&mapping, &params, Vec3::zeros()).unwrap();
+        assert!(report.converged, "{:?}", report.warnings);
+        let sensor = report.sensor.as_ref().unwrap();
+        assert_eq!(sensor.identifiable, 11);
+        assert!(
+            report.nrmse_after.iter().all(|e| *e < 1e-6),
+            "{:?}",
+            report.nrmse_after
+        );
+        assert!(
+            alone.nrmse_after.iter().all(|e| *e > 1e-4),
+            "{:?}",
+            alone.nrmse_after
+        );
+        let corrected =
+            corrected_mapping_with_sensor(&mapping, &report.corrections, Some(sensor)).unwrap();
+        let (x, n, g) = errors(&corrected);
+        assert!(x < 1e-6 && n < 1e-6 && g < 1e-7, "{x} m, {n} rad, {g}");
+        let (x0, n0, g0) = errors(&mapping);
+        assert!(x0 > 0.5e-3 && n0 > 0.005 && g0 > 1e-3, "{x0} {n0} {g0}");
+        // The gauge: mean offset and mean gain zero.
+        let mean_offset: Vec3 = sensor.elements.iter().map(|e| e.offset).sum();
+        let mean_gain: f64 = sensor.elements.iter().map(|e| e.gain).sum();
+        assert!(mean_offset.norm() < 1e-12 && mean_gain.abs() < 1e-12);
     }
 
     /// Known pose errors on an exactly representable field are recovered (mean gauge), and the
