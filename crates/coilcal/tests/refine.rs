@@ -2,15 +2,13 @@
 //! known: it moves the mapping's readings to their true poses, the models it fits calibrate the
 //! fluxgate and the OPMs better, and it does no harm when the placements are exact.
 
-use coilcal::align::umeyama;
-use coilcal::calibrate::{self, CalibrateParams, Status};
-use coilcal::currents::{self, CurrentsParams};
-use coilcal::io::{ChannelInfo, Excitations, Mapping, Responses};
+use coilcal::io::Mapping;
 use coilcal::model::refine::{self, RefineParams};
 use coilcal::model::{self, FitParams, Model};
-use coilcal::sim::lab::{sensor_infos, TrueChannel};
+use coilcal::sim::acceptance;
+use coilcal::sim::lab::TrueChannel;
 use coilcal::sim::paper::{PaperConfig, PaperLab};
-use coilcal::{Error, Vec3};
+use coilcal::Error;
 
 /// The paper lab with placement errors of `size` mm and degrees (RMS); `clean`: no other error of
 /// the mapping or the drives (no drift, ideal DAC, an exact fluxgate), so that the placements are
@@ -37,60 +35,13 @@ fn params() -> RefineParams {
     }
 }
 
-fn design(model: &Model, lab: &PaperLab) -> Excitations {
-    currents::design(
-        model,
-        &lab.mapping.positions,
-        &CurrentsParams {
-            components: currents::parse_components("l1,l2", model.lmax()).unwrap(),
-            peak: 12.5e-9,
-            max_current: None,
-        },
-    )
-    .unwrap()
-    .excitations(&model.coils, 1.0)
-}
-
-/// RMS position error (m) of the calibrated channels after a rigid alignment to the truth: their
-/// relative geometry, the paper's fluxgate measure.
-fn relative_error(
-    model: &Model,
-    resp: &Responses,
-    exc: &Excitations,
-    info: &[ChannelInfo],
-    truth: &[TrueChannel],
-) -> f64 {
-    let a = calibrate::assemble(model, resp, Some(exc), Some(info)).unwrap();
-    let res = calibrate::calibrate(
-        model,
-        &a.excitations,
-        &a.channels,
-        &CalibrateParams::default(),
-    );
-    let (mut est, mut tru) = (Vec::new(), Vec::new());
-    for (r, t) in res.iter().zip(truth) {
-        assert_eq!(r.status, Status::Ok, "{}: {:?}", r.channel, r.message);
-        est.push(r.position);
-        tru.push(t.position);
-    }
-    umeyama(&est, &tru, false).unwrap().rms
-}
-
-/// (fluxgate, OPM) relative RMS position errors with `model`.
+/// (fluxgate, OPM) relative RMS position errors with `model`; every channel calibrates `ok`.
 fn errors(lab: &PaperLab, model: &Model) -> (f64, f64) {
-    let exc = design(model, lab);
-    let fg = lab.fluxgate_responses(Some(&exc)).unwrap();
-    let opm = lab.opm_responses(Some(&exc)).unwrap();
-    (
-        relative_error(
-            model,
-            &fg,
-            &exc,
-            &sensor_infos(&lab.fluxgate),
-            &lab.fluxgate,
-        ),
-        relative_error(model, &opm, &exc, &lab.opm_cad, &lab.opm),
-    )
+    let e = acceptance::lab_errors(lab, model).unwrap();
+    for set in [&e.fluxgate, &e.opm] {
+        assert!(set.not_ok.is_empty(), "not ok: {:?}", set.not_ok);
+    }
+    (e.fluxgate.aligned, e.opm.aligned)
 }
 
 fn plain(lab: &PaperLab) -> Model {
@@ -105,20 +56,8 @@ fn plain(lab: &PaperLab) -> Model {
     .0
 }
 
-/// RMS distance (m) and angle (rad) of a mapping's readings from their true positions and axes,
-/// after the best similarity transform (the gauge the refinement cannot see).
 fn reading_errors(mapping: &Mapping, truth: &[TrueChannel]) -> (f64, f64) {
-    let tru: Vec<Vec3> = truth.iter().map(|t| t.position).collect();
-    let fit = umeyama(&mapping.positions, &tru, true).unwrap();
-    let angle = (mapping
-        .axes
-        .iter()
-        .zip(truth)
-        .map(|(n, t)| fit.rotate(n).dot(&t.axis).clamp(-1.0, 1.0).acos().powi(2))
-        .sum::<f64>()
-        / truth.len() as f64)
-        .sqrt();
-    (fit.rms, angle)
+    acceptance::reading_errors(mapping, truth).unwrap()
 }
 
 #[test]

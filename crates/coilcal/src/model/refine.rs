@@ -103,10 +103,16 @@
 //! ## Over-fitting
 //!
 //! [`RefineReport::cv_nrmse_before`] and [`RefineReport::cv_nrmse_after`] hold out whole placements
-//! (the folds of [`super::cross_validate`]), fit the rest with and without refinement, and predict the
-//! held-out readings at their *nominal* poses: the error of a model at a new placement. Both contain
-//! the held-out placements' own pose errors; refinement that over-fits shows as an `after` above the
-//! `before`.
+//! (the folds of [`super::cross_validate`]), fit the rest without and with refinement (and sensor
+//! refinement, whose element corrections are then applied to the held-out readings), and score each
+//! held-out placement after refitting *its own pose* to the fold's model, the coefficients held
+//! (Levenberg–Marquardt on its six parameters with the same prior, the residual variance of the
+//! fold's fit): the error of a model at a new placement whose pose is found as the refinement finds
+//! it, without the held-out placement's own pose error, which would otherwise dominate. Refinement
+//! that over-fits shows as an `after` above the `before`; a model that over-fits the mapping (lmax
+//! too high for the readings) as a held-out error far above the in-sample one: more than
+//! [`OVERFIT_RATIO`] times [`RefineReport::expected_held_out`], what an honest fit of this size
+//! would give (in-sample nRMSE × √((N + U_m − 6P)/(N − U)), U all unknowns, U_m the model's own).
 
 use nalgebra::{DMatrix, DVector, Rotation3};
 
@@ -263,11 +269,31 @@ pub struct RefineReport {
     pub rms_rotation: f64,
     /// The gauge: the reference placement held, or `None` for mean correction zero.
     pub reference: Option<String>,
-    /// Warnings for the user (prior-dominated directions, no convergence).
+    /// Warnings for the user (prior-dominated directions, no convergence, over-fitting).
     pub warnings: Vec<String>,
+    /// Data and unknowns of the refined fit (N = readings × coils; coefficients, poses less the
+    /// gauge, and element parameters less theirs).
+    pub data: usize,
+    /// See `data`.
+    pub unknowns: usize,
+    /// Whether the cross-validated error shows over-fitting ([`OVERFIT_RATIO`]); false without it.
+    pub over_fitted: bool,
 }
 
 impl RefineReport {
+    /// The held-out nRMSE an honest fit of this size would show (module docs: Over-fitting): with
+    /// σ² = RSS/(N − U) from the in-sample fit, a held-out reading's prediction error has variance
+    /// σ²(1 + leverage), the leverages of the model's own unknowns U_m (coefficients and element
+    /// parameters, not the training poses) summing to U_m, and refitting each of the P held-out poses
+    /// takes 6 degrees of freedom: RSS_held ≈ σ²(N + U_m − 6P).
+    pub fn expected_held_out(&self) -> f64 {
+        let n = self.data as f64;
+        let p = self.corrections.len() as f64;
+        let u = self.unknowns as f64;
+        let um = u - 6.0 * (p - 1.0);
+        pooled(&self.nrmse_after) * ((n + um - 6.0 * p).max(0.0) / (n - u).max(1.0)).sqrt()
+    }
+
     /// The `fit.refinement` record of `model.json` for this refinement made with `params`.
     pub fn to_info(&self, params: &RefineParams) -> ModelRefinementInfo {
         ModelRefinementInfo {
@@ -381,6 +407,15 @@ pub fn sensor_table(sensor: &SensorReport) -> (Vec<String>, Vec<Vec<String>>) {
     (header, rows)
 }
 
+/// A refined fit whose held-out error (poses refitted) exceeds its in-sample error, degrees of
+/// freedom allowed for, by more than this factor over-fits the mapping (module docs: Over-fitting).
+pub const OVERFIT_RATIO: f64 = 2.0;
+
+/// RMS over coils.
+fn pooled(v: &[f64]) -> f64 {
+    (v.iter().map(|x| x * x).sum::<f64>() / v.len().max(1) as f64).sqrt()
+}
+
 /// Refines the placements of `mapping` and fits the coil models at the corrected poses.
 ///
 /// Returns the model (fitted by [`super::fit`] to the corrected mapping, with its error estimate),
@@ -411,7 +446,7 @@ pub fn refine(
         report.cv_nrmse_after = Some(after);
         if after > before {
             report.warnings.push(format!(
-                "the refined models predict held-out placements (at their nominal poses) worse than the \
+                "the refined models predict held-out placements (their poses refitted) worse than the \
                  unrefined ones ({:.3} % against {:.3} %): the refinement over-fits (tighten --pose-prior or map \
                  more placements){}",
                 after * 100.0,
@@ -422,6 +457,17 @@ pub fn refine(
                 } else {
                     ""
                 }
+            ));
+        }
+        let ratio = after / report.expected_held_out();
+        report.over_fitted = ratio > OVERFIT_RATIO;
+        if report.over_fitted {
+            report.warnings.push(format!(
+                "the refined models predict held-out placements (their poses refitted) {ratio:.1} times worse \
+                 than an honest fit of this size would (held-out {:.3} % against in-sample {:.3} %): the model \
+                 over-fits the mapping; lower --lmax or map more placements",
+                after * 100.0,
+                pooled(&report.nrmse_after) * 100.0
             ));
         }
     }
@@ -1045,6 +1091,7 @@ impl<'a> Problem<'a> {
         let nb = self.basis.len();
         let nc = self.weight.len();
         let base = 6 * self.groups.len();
+        debug_assert_eq!(state.beta.nrows(), nb);
         let (mut w, mut j) = (vec![Vec3::zeros(); nb], vec![crate::Mat3::zeros(); nb]);
         let sensor = self.sensor.as_ref().zip(state.sensor.as_ref());
         group
@@ -1066,15 +1113,9 @@ impl<'a> Problem<'a> {
                 }
                 let mut out = vec![vec![0.0; nc]; index.len()];
                 for (c, &weight) in self.weight.iter().enumerate() {
-                    let (mut b, mut gm) = (Vec3::zeros(), crate::Mat3::zeros());
-                    for q in 0..nb {
-                        let beta = state.beta[(q, c)];
-                        b += w[q] * beta;
-                        gm += j[q] * beta;
-                    }
+                    let (b, gm) = field_and_gradient(&w, &j, &state.beta, c);
                     let gn = gm * n;
-                    let aw = n.cross(&b) + d.cross(&gn);
-                    let mut v = [gn.x, gn.y, gn.z, aw.x, aw.y, aw.z].to_vec();
+                    let mut v = pose_row(&n, &d, &b, &gm).to_vec();
                     if let Some(((probe, _), s)) = sensor {
                         let e = probe.element[k];
                         let rf = pose.r.matrix() * probe.frames[g];
@@ -1107,6 +1148,124 @@ impl<'a> Problem<'a> {
             })
             .collect()
     }
+}
+
+/// Coil c's field B = Σ_j w_j β_jc and gradient G = Σ_j J_j β_jc from the basis fields and Jacobians.
+fn field_and_gradient(w: &[Vec3], j: &[Mat3], beta: &DMatrix<f64>, c: usize) -> (Vec3, Mat3) {
+    let (mut b, mut g) = (Vec3::zeros(), Mat3::zeros());
+    for q in 0..w.len() {
+        b += w[q] * beta[(q, c)];
+        g += j[q] * beta[(q, c)];
+    }
+    (b, g)
+}
+
+/// The derivatives of a reading n·B(x) under the left increments (δt, δω) of its placement's pose
+/// (module docs): G n and n × B + d × (G n), d the reading's arm from the rotated centre.
+fn pose_row(n: &Vec3, d: &Vec3, b: &Vec3, g: &Mat3) -> [f64; 6] {
+    let gn = g * n;
+    let aw = n.cross(b) + d.cross(&gn);
+    [gn.x, gn.y, gn.z, aw.x, aw.y, aw.z]
+}
+
+/// The held-out error of one placement (`readings`: its readings at the nominal pose, the sensor
+/// corrections of the training fold applied): its pose refitted to `model` with the coefficients
+/// held (Levenberg–Marquardt on the six parameters, the refinement's prior, residual variance `s2`
+/// of the weighted readings), then the squared errors and the squared data, summed over readings and
+/// coils (weighted by `weight`, 1/rms of each coil's readings).
+fn refit_held_out(
+    model: &Model,
+    readings: &Mapping,
+    prior: &[f64; 6],
+    s2: f64,
+    weight: &[f64],
+) -> (f64, f64) {
+    let nb = model.basis.len();
+    let m = readings.positions.len();
+    let centre = readings.positions.iter().sum::<Vec3>() / m as f64;
+    let (mut w, mut j) = (vec![Vec3::zeros(); nb], vec![Mat3::zeros(); nb]);
+    let beta = &model.coefficients;
+    // Weighted residuals, and with `jac` their Jacobian rows (scaled parameters), at a pose.
+    let mut eval = |pose: &Pose, jac: Option<&mut Vec<[f64; 6]>>| -> Vec<f64> {
+        let mut r = Vec::with_capacity(m * weight.len());
+        let mut rows = Vec::new();
+        for k in 0..m {
+            let (x, n) = pose.apply(&centre, &readings.positions[k], &readings.axes[k]);
+            model
+                .basis
+                .fields_and_jacobians(&(x - model.origin), &mut w, &mut j);
+            let d = x - centre - pose.t;
+            for (c, wc) in weight.iter().enumerate() {
+                let (b, g) = field_and_gradient(&w, &j, beta, c);
+                r.push((readings.values[k][c] - n.dot(&b)) * wc);
+                let row = pose_row(&n, &d, &b, &g);
+                rows.push(std::array::from_fn(|i| row[i] * wc * prior[i]));
+            }
+        }
+        if let Some(out) = jac {
+            *out = rows;
+        }
+        r
+    };
+    let scaled = |p: &Pose| -> nalgebra::Vector6<f64> {
+        let a = p.r.scaled_axis();
+        nalgebra::Vector6::from_fn(|i, _| [p.t.x, p.t.y, p.t.z, a.x, a.y, a.z][i] / prior[i])
+    };
+    let phi =
+        |r: &[f64], p: &Pose| r.iter().map(|x| x * x).sum::<f64>() / s2 + scaled(p).norm_squared();
+    let mut pose = Pose::identity();
+    let mut rows = Vec::new();
+    let mut r = eval(&pose, Some(&mut rows));
+    let mut mu = 1e-3;
+    for _ in 0..30 {
+        // r = data − prediction and rows = ∂prediction: the step solves (JᵀJ/s² + I) δ = Jᵀr/s² − θ'.
+        let mut a = nalgebra::Matrix6::<f64>::identity();
+        let mut g = -scaled(&pose);
+        for (row, ri) in rows.iter().zip(&r) {
+            for p in 0..6 {
+                g[p] += row[p] * ri / s2;
+                for q in 0..6 {
+                    a[(p, q)] += row[p] * row[q] / s2;
+                }
+            }
+        }
+        let mut accepted = false;
+        for _ in 0..10 {
+            let mut lhs = a;
+            for i in 0..6 {
+                lhs[(i, i)] += mu * a[(i, i)];
+            }
+            let Some(step) = lhs.cholesky().map(|c| c.solve(&g)) else {
+                mu *= 4.0;
+                continue;
+            };
+            let s = |i: usize| step[i] * prior[i];
+            let trial =
+                pose.incremented(&Vec3::new(s(0), s(1), s(2)), &Vec3::new(s(3), s(4), s(5)));
+            let mut trial_rows = Vec::new();
+            let tr = eval(&trial, Some(&mut trial_rows));
+            if phi(&tr, &trial) <= phi(&r, &pose) {
+                let small = step.amax() < 1e-4;
+                pose = trial;
+                r = tr;
+                rows = trial_rows;
+                mu = (mu / 3.0).max(1e-9);
+                accepted = !small;
+                break;
+            }
+            mu *= 4.0;
+        }
+        if !accepted {
+            break;
+        }
+    }
+    let err: f64 = r
+        .iter()
+        .enumerate()
+        .map(|(i, x)| (x / weight[i % weight.len()]).powi(2))
+        .sum();
+    let data: f64 = readings.values.iter().flatten().map(|v| v * v).sum();
+    (err, data)
 }
 
 /// Estimates the corrections (no final model fit, no cross-validation).
@@ -1308,6 +1467,9 @@ fn refine_poses(
         rms_rotation,
         reference: params.reference.clone(),
         warnings,
+        data: m * nc,
+        unknowns: nc * nb + 6 * (np - 1) + ns.saturating_sub(7),
+        over_fitted: false,
     })
 }
 
@@ -1437,15 +1599,36 @@ fn group_residual(state: &State, mapping: &Mapping, g: &Group, weight: &[f64]) -
     (e / d).sqrt()
 }
 
-/// Pooled held-out nRMSE without and with refinement (module docs), over the placement folds.
+/// Pooled held-out nRMSE without and with refinement (module docs), over the placement folds: each
+/// held-out placement is scored after its own pose is refitted to the fold's model.
 fn cross_validate_refinement(
     mapping: &Mapping,
     params: &RefineParams,
     origin: Vec3,
 ) -> Result<(f64, f64), Error> {
     let (folds, _) = folds_of(mapping, params.folds)?;
+    let groups = placements(mapping)?;
     let m = mapping.positions.len();
+    let nc = mapping.coils.len();
     let lmax = params.lmax;
+    let weight: Vec<f64> = (0..nc)
+        .map(|c| {
+            let ms = mapping.values.iter().map(|v| v[c] * v[c]).sum::<f64>() / m as f64;
+            if ms > 0.0 {
+                1.0 / ms.sqrt()
+            } else {
+                1.0
+            }
+        })
+        .collect();
+    let (st, sw) = (params.prior_position, params.prior_angle);
+    let prior = [st, st, st, sw, sw, sw];
+    // The weighted residual variance per datum of a fit, from its per-coil nRMSE (the weighted
+    // readings have unit mean square per coil) and its degrees of freedom.
+    let variance = |nrmse: &[f64], readings: usize, unknowns: usize| {
+        let rss: f64 = nrmse.iter().map(|e| e * e).sum::<f64>() * readings as f64;
+        (rss / (readings * nc).saturating_sub(unknowns).max(1) as f64).max(f64::MIN_POSITIVE)
+    };
     let (mut before, mut after, mut data) = (0.0, 0.0, 0.0);
     let mut held_mask = vec![false; m];
     for held in &folds {
@@ -1457,7 +1640,7 @@ fn cross_validate_refinement(
             lmax,
             origin: Some(origin),
         };
-        let (plain, _, _) = fit_core(&sub, &fit_params)?;
+        let (plain, plain_report, _) = fit_core(&sub, &fit_params)?;
         let mut sub_params = params.clone();
         sub_params.folds = 0;
         if let Some(r) = &params.reference {
@@ -1470,11 +1653,54 @@ fn cross_validate_refinement(
         let corrected =
             corrected_mapping_with_sensor(&sub, &report.corrections, report.sensor.as_ref())?;
         let (refined, _, _) = fit_core(&corrected, &fit_params)?;
-        let (eb, d) = super::squared_errors(&plain, mapping, held);
-        let (ea, _) = super::squared_errors(&refined, mapping, held);
-        before += eb.iter().sum::<f64>();
-        after += ea.iter().sum::<f64>();
-        data += d.iter().sum::<f64>();
+        let k = plain.basis.len() * nc;
+        let np = report.corrections.len();
+        let s2_plain = variance(&plain_report.nrmse, train.len(), k);
+        let s2_refined = variance(&report.nrmse_after, train.len(), k + 6 * (np - 1));
+        // The held-out placements, one at a time.
+        let first_train = groups
+            .iter()
+            .find(|g| !held.contains(&g.readings[0]))
+            .ok_or_else(|| Error::NotEnoughData("a fold holds out every placement".into()))?;
+        for g in groups.iter().filter(|g| held.contains(&g.readings[0])) {
+            let nominal = mapping.readings(&g.readings);
+            let (eb, d) = refit_held_out(&plain, &nominal, &prior, s2_plain, &weight);
+            // The fold's sensor corrections, in the fold's probe frame (its first placement's).
+            let readings = match &report.sensor {
+                None => nominal,
+                Some(sensor) => {
+                    let rows: Vec<usize> = first_train
+                        .readings
+                        .iter()
+                        .chain(&g.readings)
+                        .copied()
+                        .collect();
+                    let pair = mapping.readings(&rows);
+                    let zero = |name: &String, readings: usize| PoseCorrection {
+                        placement: name.clone(),
+                        readings,
+                        centre: Vec3::zeros(),
+                        translation: Vec3::zeros(),
+                        rotation: Vec3::zeros(),
+                        sd_translation: 0.0,
+                        sd_rotation: 0.0,
+                        residual_before: 0.0,
+                        residual_after: 0.0,
+                    };
+                    let zeros = [
+                        zero(&first_train.name, first_train.readings.len()),
+                        zero(&g.name, g.readings.len()),
+                    ];
+                    let fixed = corrected_mapping_with_sensor(&pair, &zeros, Some(sensor))?;
+                    let n0 = first_train.readings.len();
+                    fixed.readings(&(n0..rows.len()).collect::<Vec<_>>())
+                }
+            };
+            let (ea, _) = refit_held_out(&refined, &readings, &prior, s2_refined, &weight);
+            before += eb;
+            after += ea;
+            data += d;
+        }
     }
     Ok(((before / data).sqrt(), (after / data).sqrt()))
 }

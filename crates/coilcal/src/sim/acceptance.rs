@@ -1,0 +1,149 @@
+//! The errors of a coil model on the paper's simulated lab, measured against the lab's truth: what
+//! the placement-refinement acceptance (issue 11; `tests/refine.rs`, `examples/refine_acceptance.rs`,
+//! `benches/refine.rs`) compares with and without refinement.
+//!
+//! - [`lab_errors`]: with `model`, design the l = 1, 2 excitations at the fluxgate's drive level
+//!   over the mapped points, simulate the 18 fluxgate-validation and 48 OPM channels' responses,
+//!   calibrate them, and take the RMS distance of the estimated channel positions from the true
+//!   ones, as estimated and after the best rigid (Umeyama) alignment — the relative geometry, the
+//!   paper's fluxgate measure.
+//! - [`reading_errors`]: the RMS distance and angle of a mapping's readings from their true
+//!   positions and axes after the best similarity transform (the gauge a refinement cannot see).
+
+use crate::align::umeyama;
+use crate::calibrate::{self, CalibrateParams, Status};
+use crate::currents::{self, CurrentsParams};
+use crate::io::{ChannelInfo, Excitations, Mapping, Responses};
+use crate::model::Model;
+use crate::sim::lab::{sensor_infos, TrueChannel};
+use crate::sim::paper::PaperLab;
+use crate::{Error, Vec3};
+
+/// RMS position errors of one set of calibrated channels against their truth.
+#[derive(Clone, Debug, PartialEq)]
+pub struct PositionErrors {
+    /// As estimated (m).
+    pub rms: f64,
+    /// After the best rigid alignment to the truth (m).
+    pub aligned: f64,
+    /// Channels with a position estimate (status `ok`, or `poor-fit` with a finite position).
+    pub channels: usize,
+    /// The channels whose status is not `ok` (counted above when they have a position).
+    pub not_ok: Vec<String>,
+}
+
+/// [`PositionErrors`] of the fluxgate-validation and the OPM channels.
+#[derive(Clone, Debug, PartialEq)]
+pub struct LabErrors {
+    /// The 18 fluxgate-validation channels.
+    pub fluxgate: PositionErrors,
+    /// The 48 OPM channels.
+    pub opm: PositionErrors,
+}
+
+/// The l = 1, 2 excitations of `model` at the fluxgate's peak field over the mapped points.
+///
+/// # Errors
+/// Those of [`currents::design`].
+pub fn design_excitations(model: &Model, lab: &PaperLab) -> Result<Excitations, Error> {
+    Ok(currents::design(
+        model,
+        &lab.mapping.positions,
+        &CurrentsParams {
+            components: currents::parse_components("l1,l2", model.lmax())?,
+            peak: lab.config.fluxgate.drive_peak,
+            max_current: None,
+        },
+    )?
+    .excitations(&model.coils, 1.0))
+}
+
+/// Calibrates `responses` with `model` and measures the positions against `truth` (module docs).
+///
+/// # Errors
+/// Those of [`calibrate::assemble`]; [`Error::NotEnoughData`] when fewer than three channels have
+/// a position estimate.
+pub fn position_errors(
+    model: &Model,
+    responses: &Responses,
+    excitations: &Excitations,
+    info: &[ChannelInfo],
+    truth: &[TrueChannel],
+) -> Result<PositionErrors, Error> {
+    let a = calibrate::assemble(model, responses, Some(excitations), Some(info))?;
+    let results = calibrate::calibrate(
+        model,
+        &a.excitations,
+        &a.channels,
+        &CalibrateParams::default(),
+    );
+    let (mut est, mut tru, mut not_ok) = (Vec::new(), Vec::new(), Vec::new());
+    for r in &results {
+        if r.status != Status::Ok {
+            not_ok.push(r.channel.clone());
+        }
+        let usable = r.status == Status::Ok
+            || (r.status == Status::PoorFit && r.position.iter().all(|x| x.is_finite()));
+        if !usable {
+            continue;
+        }
+        let t = truth.iter().find(|t| t.name == r.channel).ok_or_else(|| {
+            Error::Inconsistent(format!("no truth for calibrated channel `{}`", r.channel))
+        })?;
+        est.push(r.position);
+        tru.push(t.position);
+    }
+    let rms = (est
+        .iter()
+        .zip(&tru)
+        .map(|(p, q)| (p - q).norm_squared())
+        .sum::<f64>()
+        / est.len().max(1) as f64)
+        .sqrt();
+    let aligned = umeyama(&est, &tru, false)?.rms;
+    Ok(PositionErrors {
+        rms,
+        aligned,
+        channels: est.len(),
+        not_ok,
+    })
+}
+
+/// The fluxgate-validation and OPM position errors of `model` on `lab` (module docs).
+///
+/// # Errors
+/// Those of [`design_excitations`], the lab's responses and [`position_errors`].
+pub fn lab_errors(lab: &PaperLab, model: &Model) -> Result<LabErrors, Error> {
+    let exc = design_excitations(model, lab)?;
+    let fg = lab.fluxgate_responses(Some(&exc))?;
+    let opm = lab.opm_responses(Some(&exc))?;
+    Ok(LabErrors {
+        fluxgate: position_errors(
+            model,
+            &fg,
+            &exc,
+            &sensor_infos(&lab.fluxgate),
+            &lab.fluxgate,
+        )?,
+        opm: position_errors(model, &opm, &exc, &lab.opm_cad, &lab.opm)?,
+    })
+}
+
+/// RMS distance (m) and angle (rad) of a mapping's readings from their true positions and axes,
+/// after the best similarity transform.
+///
+/// # Errors
+/// Those of [`umeyama`] (too few or collinear readings, or a truth of another length).
+pub fn reading_errors(mapping: &Mapping, truth: &[TrueChannel]) -> Result<(f64, f64), Error> {
+    let tru: Vec<Vec3> = truth.iter().map(|t| t.position).collect();
+    let fit = umeyama(&mapping.positions, &tru, true)?;
+    let angle = (mapping
+        .axes
+        .iter()
+        .zip(truth)
+        .map(|(n, t)| fit.rotate(n).dot(&t.axis).clamp(-1.0, 1.0).acos().powi(2))
+        .sum::<f64>()
+        / truth.len().max(1) as f64)
+        .sqrt();
+    Ok((fit.rms, angle))
+}
