@@ -3,12 +3,12 @@
 //! fluxgate and the OPMs better, and it does no harm when the placements are exact.
 
 use coilcal::io::Mapping;
-use coilcal::model::refine::{self, RefineParams};
+use coilcal::model::refine::{self, RefineParams, SensorPrior};
 use coilcal::model::{self, FitParams, Model};
 use coilcal::sim::acceptance;
 use coilcal::sim::lab::TrueChannel;
 use coilcal::sim::paper::{PaperConfig, PaperLab};
-use coilcal::Error;
+use coilcal::{Error, Vec3};
 
 /// The paper lab with placement errors of `size` mm and degrees (RMS); `clean`: no other error of
 /// the mapping or the drives (no drift, ideal DAC, an exact fluxgate), so that the placements are
@@ -209,4 +209,125 @@ fn a_held_reference_placement_stays_nominal_and_the_model_file_records_the_refin
     assert_eq!(header.len(), 17);
     assert_eq!(rows.len(), 108);
     assert!(rows.iter().all(|r| r.len() == 17));
+}
+
+/// The pairwise distances of the three readings of placement `p` (3k, 3k+1, 3k+2), the pairwise
+/// angles of their axes, and the ratios of their gains (from `values` against `truth` values):
+/// the probe's own geometry, which no pose or gauge changes.
+fn probe_invariants(positions: &[Vec3], axes: &[Vec3], p: usize) -> [f64; 6] {
+    let k = 3 * p;
+    let d = |a: usize, b: usize| (positions[k + a] - positions[k + b]).norm();
+    let c = |a: usize, b: usize| axes[k + a].dot(&axes[k + b]);
+    [d(0, 1), d(1, 2), d(0, 2), c(0, 1), c(1, 2), c(0, 2)]
+}
+
+#[test]
+fn sensor_refinement_recovers_the_fluxgate_elements_and_lowers_the_errors_further() {
+    // The paper lab at 1 mm / 1°: the fluxgate's elements are 0.5 mm (RMS) off their nominal places,
+    // its axes non-orthogonal within ±0.5°, its gains within ±0.1 %.
+    let lab = lab(1.0, false);
+    let (poses, _, by_pose, _) = refine::refine(&lab.mapping, &params()).unwrap();
+    let sensor_params = RefineParams {
+        sensor: Some(SensorPrior::default()),
+        ..params()
+    };
+    let (both, _, corrected, report) = refine::refine(&lab.mapping, &sensor_params).unwrap();
+    assert!(report.converged, "{:?}", report.warnings);
+    let sensor = report.sensor.as_ref().unwrap();
+    assert_eq!((sensor.identifiable, sensor.prior_dominated), (11, 0));
+    // The readings: 0.44 mm from their true places with the poses alone, 0.07 mm with the sensor.
+    let (p_pose, _) = reading_errors(&by_pose, &lab.mapping_truth);
+    let (p_both, a_both) = reading_errors(&corrected, &lab.mapping_truth);
+    assert!(
+        p_both < 0.25 * p_pose && p_both < 0.1e-3 && a_both < 0.1f64.to_radians(),
+        "readings {:.3} mm (poses alone) -> {:.3} mm, {:.3} deg",
+        p_pose * 1e3,
+        p_both * 1e3,
+        a_both.to_degrees()
+    );
+    // The probe's own geometry (element distances, axis angles): within 60 µm and 0.02°, where the
+    // nominal one is off by up to 0.54 mm. (The distances are the weakest part: a dilation of the
+    // probe alone is seen only through the field's variation over its 4 cm.)
+    let tp: Vec<Vec3> = lab.mapping_truth.iter().map(|t| t.position).collect();
+    let ta: Vec<Vec3> = lab.mapping_truth.iter().map(|t| t.axis).collect();
+    let truth = probe_invariants(&tp, &ta, 0);
+    let est = probe_invariants(&corrected.positions, &corrected.axes, 0);
+    let nominal = probe_invariants(&lab.mapping.positions, &lab.mapping.axes, 0);
+    for i in 0..3 {
+        assert!(
+            (est[i] - truth[i]).abs() < 60e-6,
+            "distance {i}: {est:?} {truth:?}"
+        );
+        assert!(
+            (est[i + 3] - truth[i + 3]).abs() < 0.02f64.to_radians(),
+            "angle {i}: {est:?} {truth:?}"
+        );
+    }
+    assert!((0..3).any(|i| (nominal[i] - truth[i]).abs() > 0.5e-3));
+    // The relative gains: the corrected readings, divided by the true relative gains, agree across
+    // the elements better than the uncorrected ones.
+    let spread = |v: &[f64]| {
+        v.iter().cloned().fold(f64::MIN, f64::max) / v.iter().cloned().fold(f64::MAX, f64::min)
+            - 1.0
+    };
+    let ratio = |values: &[Vec<f64>]| -> Vec<f64> {
+        (0..3)
+            .map(|e| lab.mapping.values[e][0] / values[e][0] / lab.mapping_truth[e].gain)
+            .collect()
+    };
+    let (g_est, g_nominal) = (
+        spread(&ratio(&corrected.values)),
+        spread(&ratio(&lab.mapping.values)),
+    );
+    assert!(
+        g_est < 0.5 * g_nominal,
+        "gain spread {g_nominal} -> {g_est}"
+    );
+    // And the calibrations are better than with the poses alone.
+    let (fp, op) = errors(&lab, &poses);
+    let (fb, ob) = errors(&lab, &both);
+    assert!(
+        fb < fp && ob < op,
+        "fluxgate {:.3} -> {:.3} mm, OPM {:.3} -> {:.3} mm",
+        fp * 1e3,
+        fb * 1e3,
+        op * 1e3,
+        ob * 1e3
+    );
+}
+
+#[test]
+fn cross_validation_passes_a_good_fit_and_flags_an_over_fitted_one() {
+    let lab = lab(1.0, false);
+    let cv = |lmax: usize| {
+        let p = RefineParams {
+            lmax,
+            folds: 4,
+            sensor: Some(SensorPrior::default()),
+            ..Default::default()
+        };
+        refine::refine(&lab.mapping, &p).unwrap().3
+    };
+    // lmax 5: held-out placements (their poses refitted) are predicted as well as an honest fit of
+    // that size predicts, and better than by the unrefined models.
+    let good = cv(5);
+    let (before, after) = (good.cv_nrmse_before.unwrap(), good.cv_nrmse_after.unwrap());
+    assert!(!good.over_fitted, "{:?}", good.warnings);
+    assert!(after < before, "{after} {before}");
+    assert!(
+        after < 1.2 * good.expected_held_out(),
+        "{after} {}",
+        good.expected_held_out()
+    );
+    // lmax 10: 120 coefficients per coil from 324 readings fit the mapping better in-sample and
+    // predict held-out placements worse.
+    let bad = cv(10);
+    let pooled = |v: &[f64]| (v.iter().map(|x| x * x).sum::<f64>() / v.len() as f64).sqrt();
+    assert!(pooled(&bad.nrmse_after) < pooled(&good.nrmse_after));
+    assert!(bad.cv_nrmse_after.unwrap() > after);
+    assert!(bad.over_fitted, "{:?}", bad.warnings);
+    assert!(bad
+        .warnings
+        .iter()
+        .any(|w| w.contains("over-fits the mapping")));
 }
