@@ -31,6 +31,8 @@ pub struct DemoArgs<'a> {
     pub preset: Preset,
     /// Fit the coil models with placement refinement (`fit-model --refine-placements`).
     pub refine_placements: bool,
+    /// With it, refine the fluxgate's elements too (`--refine-sensor`; writes `sensor.tsv`).
+    pub refine_sensor: bool,
 }
 
 /// The lab's configuration from `--config` (TOML; keys it leaves out take the paper preset's
@@ -61,10 +63,22 @@ pub fn load_preset_config(
     Ok(c)
 }
 
+/// A channel whose estimate the demo uses: `ok`, or `poor-fit` with a finite estimate. On the
+/// paper-realistic lab the OPM residuals are dominated by errors no coil model carries (the DAC's
+/// coarse currents at 0.5 nT, the cross-axis projection), so a better model (a smaller model-error
+/// estimate: placement and sensor refinement) turns more channels `poor-fit`; counting only `ok` ones
+/// would compare the presets and the refinements over different channels.
+fn usable(r: &ChannelResult) -> bool {
+    r.status == Status::Ok
+        || (r.status == Status::PoorFit
+            && r.position.iter().all(|x| x.is_finite())
+            && r.gain().is_finite())
+}
+
 fn records(results: &[ChannelResult]) -> Vec<Record> {
     results
         .iter()
-        .filter(|r| r.status == Status::Ok)
+        .filter(|r| usable(r))
         .map(|r| Record {
             name: r.channel.clone(),
             position: r.position,
@@ -179,8 +193,15 @@ pub fn demo(args: DemoArgs) -> Result<()> {
     )?;
     // With --refine-placements every later step uses the models fitted at the refined poses.
     let (model, fit, refinement) = if args.refine_placements {
-        let params = model::refine::RefineParams::default();
+        let params = model::refine::RefineParams {
+            sensor: args.refine_sensor.then(model::refine::SensorPrior::default),
+            ..Default::default()
+        };
         let (refined, refined_fit, _, report) = model::refine::refine(&lab.mapping, &params)?;
+        if let Some(sensor) = &report.sensor {
+            let (header, rows) = model::refine::sensor_table(sensor);
+            tx.stage_table(&out.join("sensor.tsv"), &header, &rows)?;
+        }
         let pooled = |v: &[f64]| (v.iter().map(|x| x * x).sum::<f64>() / v.len() as f64).sqrt();
         let pct = |x: Option<f64>| x.map_or("n/a".to_string(), |v| format!("{:.3}", v * 100.0));
         let table = ReportTable {
@@ -338,7 +359,7 @@ pub fn demo(args: DemoArgs) -> Result<()> {
             joint
                 .results
                 .iter()
-                .find(|r| &r.channel == n && r.status == Status::Ok)
+                .find(|r| &r.channel == n && usable(r))
                 .map(|r| SensorChannel::new(r.position, r.axis(), r.gain()))
         })
         .collect();
@@ -506,7 +527,7 @@ pub fn demo(args: DemoArgs) -> Result<()> {
     let ch3 = |results: &[ChannelResult]| -> Vec<Channel3d> {
         results
             .iter()
-            .filter(|r| r.status == Status::Ok)
+            .filter(|r| usable(r))
             .map(|r| Channel3d {
                 position: to3(&vs_cad.transform.apply(&r.position)),
                 axis: to3(&vs_cad.transform.rotate(&r.axis())),
@@ -685,7 +706,11 @@ pub fn demo(args: DemoArgs) -> Result<()> {
         "coilcal demo: the paper's experiment on the simulated lab (preset {:?}, seed {}, placement refinement {})",
         args.preset,
         config.seed,
-        if args.refine_placements { "on" } else { "off" }
+        match (args.refine_placements, args.refine_sensor) {
+            (true, true) => "on, with the fluxgate's elements",
+            (true, false) => "on",
+            _ => "off",
+        }
     );
     for t in refinement
         .iter()

@@ -359,6 +359,9 @@ enum Command {
         /// Fit the coil models with placement refinement (as `fit-model --refine-placements`).
         #[arg(long)]
         refine_placements: bool,
+        /// With --refine-placements, also refine the fluxgate's own elements (`--refine-sensor`).
+        #[arg(long, requires = "refine_placements")]
+        refine_sensor: bool,
     },
     /// Refine a geometric coil model (geometry.json) from a mapping: each coil's centre, normal and
     /// turns x area; reports the corrections and the residual before and after.
@@ -874,6 +877,7 @@ fn main() -> ExitCode {
             seed,
             preset,
             refine_placements,
+            refine_sensor,
         } => match (preset.paper(), config, refine_placements) {
             (Some(preset), config, refine_placements) => demo::demo(demo::DemoArgs {
                 output: &output,
@@ -881,6 +885,7 @@ fn main() -> ExitCode {
                 seed,
                 preset,
                 refine_placements,
+                refine_sensor,
             }),
             (None, None, false) => geometry::demo_halo(seed, &output),
             (None, _, _) => Err(commands::UsageError(

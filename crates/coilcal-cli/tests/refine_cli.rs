@@ -84,3 +84,65 @@ fn refine_placements_refusals_write_nothing() {
     assert!(!dir.path().join("model.json").exists());
     assert!(!dir.path().join("p.tsv").exists());
 }
+
+#[test]
+fn refine_sensor_writes_the_element_corrections() {
+    let dir = tempfile::tempdir().unwrap();
+    let m = mapping();
+    let (code, out) = coilcal(
+        dir.path(),
+        [
+            OsStr::new("fit-model"),
+            m.as_os_str(),
+            OsStr::new("--refine-placements"),
+            OsStr::new("--refine-sensor"),
+            OsStr::new("--sensor-prior"),
+            OsStr::new("0.5mm,0.5deg,0.5%"),
+            OsStr::new("--sensor-output"),
+            OsStr::new("sensor.tsv"),
+            OsStr::new("-o"),
+            OsStr::new("model.json"),
+        ],
+    );
+    assert_eq!(code, Some(0), "{out}");
+    assert!(out.contains("reference magnetometer (3 elements"), "{out}");
+    let text = std::fs::read_to_string(dir.path().join("sensor.tsv")).unwrap();
+    let lines: Vec<&str> = text.lines().collect();
+    assert_eq!(lines.len(), 4, "{text}");
+    assert!(
+        lines[0].starts_with("element\tox\toy\toz\tdx\tdy\tdz\tax\tay\taz\tnx\tny\tnz\ttilt\tgain")
+    );
+    // The gauge: the offsets and the gains have mean zero; the axes are unit vectors.
+    let rows: Vec<Vec<f64>> = lines[1..]
+        .iter()
+        .map(|l| l.split('\t').map(|c| c.parse().unwrap()).collect())
+        .collect();
+    for r in &rows {
+        assert_eq!(r.len(), 18);
+        assert!(r.iter().all(|v| v.is_finite()));
+        assert!(((r[10] * r[10] + r[11] * r[11] + r[12] * r[12]).sqrt() - 1.0).abs() < 1e-9);
+    }
+    for col in [4, 5, 6, 14] {
+        let sum: f64 = rows.iter().map(|r| r[col]).sum();
+        assert!(sum.abs() < 1e-9, "column {col}: {sum}");
+    }
+    // Refusals: a gain prior without a value, and sensor options without --refine-sensor.
+    for extra in [
+        &[
+            "--refine-placements",
+            "--refine-sensor",
+            "--sensor-prior",
+            "1mm,1deg",
+        ][..],
+        &["--refine-placements", "--sensor-output", "s.tsv"][..],
+        &["--refine-sensor"][..],
+    ] {
+        let mut args: Vec<&OsStr> = vec![OsStr::new("fit-model"), m.as_os_str()];
+        args.extend(extra.iter().map(OsStr::new));
+        args.extend([OsStr::new("-o"), OsStr::new("other.json")]);
+        let (code, out) = coilcal(dir.path(), args);
+        assert_eq!(code, Some(2), "{extra:?}: {out}");
+    }
+    assert!(!dir.path().join("other.json").exists());
+    assert!(!dir.path().join("s.tsv").exists());
+}
