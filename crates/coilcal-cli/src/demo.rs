@@ -68,7 +68,7 @@ pub fn load_preset_config(
 /// coarse currents at 0.5 nT, the cross-axis projection), so a better model (a smaller model-error
 /// estimate: placement and sensor refinement) turns more channels `poor-fit`; counting only `ok` ones
 /// would compare the presets and the refinements over different channels.
-fn usable(r: &ChannelResult) -> bool {
+pub(crate) fn usable(r: &ChannelResult) -> bool {
     r.status == Status::Ok
         || (r.status == Status::PoorFit
             && r.position.iter().all(|x| x.is_finite())

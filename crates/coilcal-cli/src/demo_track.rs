@@ -6,7 +6,7 @@ use std::path::Path;
 
 use anyhow::Result;
 
-use coilcal::calibrate::{ChannelResult, Status};
+use coilcal::calibrate::ChannelResult;
 use coilcal::io;
 use coilcal::model::Model;
 use coilcal::sim::paper::PaperLab;
@@ -40,7 +40,7 @@ pub fn tracking(
     let rec = &s.recording;
     let start: Vec<StartChannel> = calibration
         .iter()
-        .filter(|c| c.status == Status::Ok)
+        .filter(|c| crate::demo::usable(c))
         .map(|c| StartChannel {
             name: c.channel.clone(),
             sensor: c.sensor.clone(),
