@@ -33,6 +33,8 @@ pub struct DemoArgs<'a> {
     pub refine_placements: bool,
     /// Print nothing (`demo --compare-presets` prints its own table).
     pub quiet: bool,
+    /// With it, refine the fluxgate's elements too (`--refine-sensor`; writes `sensor.tsv`).
+    pub refine_sensor: bool,
 }
 
 /// The lab's configuration from `--config` (TOML; keys it leaves out take the paper preset's
@@ -63,10 +65,22 @@ pub fn load_preset_config(
     Ok(c)
 }
 
+/// A channel whose estimate the demo uses: `ok`, or `poor-fit` with a finite estimate. On the
+/// paper-realistic lab the OPM residuals are dominated by errors no coil model carries (the DAC's
+/// coarse currents at 0.5 nT, the cross-axis projection), so a better model (a smaller model-error
+/// estimate: placement and sensor refinement) turns more channels `poor-fit`; counting only `ok` ones
+/// would compare the presets and the refinements over different channels.
+pub(crate) fn usable(r: &ChannelResult) -> bool {
+    r.status == Status::Ok
+        || (r.status == Status::PoorFit
+            && r.position.iter().all(|x| x.is_finite())
+            && r.gain().is_finite())
+}
+
 fn records(results: &[ChannelResult]) -> Vec<Record> {
     results
         .iter()
-        .filter(|r| r.status == Status::Ok)
+        .filter(|r| usable(r))
         .map(|r| Record {
             name: r.channel.clone(),
             position: r.position,
@@ -190,8 +204,15 @@ pub fn run(args: DemoArgs) -> Result<ReportTable> {
     )?;
     // With --refine-placements every later step uses the models fitted at the refined poses.
     let (model, fit, refinement) = if args.refine_placements {
-        let params = model::refine::RefineParams::default();
+        let params = model::refine::RefineParams {
+            sensor: args.refine_sensor.then(model::refine::SensorPrior::default),
+            ..Default::default()
+        };
         let (refined, refined_fit, _, report) = model::refine::refine(&lab.mapping, &params)?;
+        if let Some(sensor) = &report.sensor {
+            let (header, rows) = model::refine::sensor_table(sensor);
+            tx.stage_table(&out.join("sensor.tsv"), &header, &rows)?;
+        }
         let pooled = |v: &[f64]| (v.iter().map(|x| x * x).sum::<f64>() / v.len() as f64).sqrt();
         let pct = |x: Option<f64>| x.map_or("n/a".to_string(), |v| format!("{:.3}", v * 100.0));
         let table = ReportTable {
@@ -357,18 +378,10 @@ pub fn run(args: DemoArgs) -> Result<ReportTable> {
             joint
                 .results
                 .iter()
-                // Every channel with an estimate, `poor-fit` too: the paper localized with all its
-                // calibrated channels (dropping only those whose phase spoiled the phantom's
-                // correlation), and on paper-realistic the DAC and cross-axis errors, which the
-                // misfit test does not budget for, flag most channels `poor-fit`.
-                .find(|r| {
-                    &r.channel == n
-                        && matches!(r.status, Status::Ok | Status::PoorFit)
-                        && r.position
-                            .iter()
-                            .chain(r.gain_vector.iter())
-                            .all(|x| x.is_finite())
-                })
+                // Every channel with an estimate, `poor-fit` too (`usable`): the paper localized
+                // with all its calibrated channels, and on paper-realistic the DAC and cross-axis
+                // errors, which the misfit test does not budget for, flag most channels `poor-fit`.
+                .find(|r| &r.channel == n && usable(r))
                 .map(|r| SensorChannel::new(r.position, r.axis(), r.gain()))
         })
         .collect();
@@ -540,7 +553,7 @@ pub fn run(args: DemoArgs) -> Result<ReportTable> {
     let ch3 = |results: &[ChannelResult]| -> Vec<Channel3d> {
         results
             .iter()
-            .filter(|r| r.status == Status::Ok)
+            .filter(|r| usable(r))
             .map(|r| Channel3d {
                 position: to3(&vs_cad.transform.apply(&r.position)),
                 axis: to3(&vs_cad.transform.rotate(&r.axis())),
@@ -729,7 +742,11 @@ pub fn run(args: DemoArgs) -> Result<ReportTable> {
         "coilcal demo: the paper's experiment on the simulated lab (preset {:?}, seed {}, placement refinement {})",
         args.preset,
         config.seed,
-        if args.refine_placements { "on" } else { "off" }
+        match (args.refine_placements, args.refine_sensor) {
+            (true, true) => "on, with the fluxgate's elements",
+            (true, false) => "on",
+            _ => "off",
+        }
     );
         for t in refinement
             .iter()

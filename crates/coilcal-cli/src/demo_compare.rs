@@ -46,6 +46,7 @@ pub fn compare_presets(output: &Path, seed: Option<u64>) -> Result<()> {
             preset: *preset,
             refine_placements: *refine,
             quiet: true,
+            refine_sensor: false,
         })?);
     }
     let merged = merge(&summaries)?;

@@ -80,6 +80,16 @@ enum Command {
         /// Write the pose corrections, one row per placement (placements.tsv, FORMATS.md).
         #[arg(long, requires = "refine_placements")]
         placements_output: Option<PathBuf>,
+        /// Also estimate the reference magnetometer's own element offsets, axis tilts and relative
+        /// gains (the same probe, readings in the same order, in every placement).
+        #[arg(long, requires = "refine_placements")]
+        refine_sensor: bool,
+        /// Prior sd of an element's correction: `POSITION,ANGLE,GAIN`, e.g. `1mm,1deg,1%`.
+        #[arg(long, default_value = "1mm,1deg,1%", value_parser = refine::parse_sensor_prior, requires = "refine_sensor")]
+        sensor_prior: coilcal::model::refine::SensorPrior,
+        /// Write the element corrections, one row per element (sensor.tsv, FORMATS.md).
+        #[arg(long, requires = "refine_sensor")]
+        sensor_output: Option<PathBuf>,
         /// Output model (model.json).
         #[arg(short, long)]
         output: PathBuf,
@@ -359,6 +369,9 @@ enum Command {
         /// subfolders, and print and write (compare.html) their results side by side.
         #[arg(long, conflicts_with_all = ["config", "preset", "refine_placements"])]
         compare_presets: bool,
+        /// With --refine-placements, also refine the fluxgate's own elements (`--refine-sensor`).
+        #[arg(long, requires = "refine_placements")]
+        refine_sensor: bool,
     },
     /// Refine a geometric coil model (geometry.json) from a mapping: each coil's centre, normal and
     /// turns x area; reports the corrections and the residual before and after.
@@ -677,6 +690,9 @@ fn main() -> ExitCode {
             pose_prior,
             reference_placement,
             placements_output,
+            refine_sensor,
+            sensor_prior,
+            sensor_output,
             output,
         } => {
             let refine = refine_placements.then_some(refine::RefineArgs {
@@ -684,6 +700,8 @@ fn main() -> ExitCode {
                 prior_angle: pose_prior.1,
                 reference: reference_placement,
                 table: placements_output,
+                sensor: refine_sensor.then_some(sensor_prior),
+                sensor_table: sensor_output,
             });
             commands::fit_model(
                 &mapping,
@@ -880,6 +898,7 @@ fn main() -> ExitCode {
             preset,
             refine_placements,
             compare_presets,
+            refine_sensor,
         } => match (preset.paper(), config, refine_placements) {
             _ if compare_presets => demo_compare::compare_presets(&output, seed),
             (Some(preset), config, refine_placements) => demo::demo(demo::DemoArgs {
@@ -889,6 +908,7 @@ fn main() -> ExitCode {
                 preset,
                 refine_placements,
                 quiet: false,
+                refine_sensor,
             }),
             (None, None, false) => geometry::demo_halo(seed, &output),
             (None, _, _) => Err(commands::UsageError(
