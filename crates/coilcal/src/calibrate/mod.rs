@@ -23,6 +23,7 @@ pub mod fit;
 mod inputs;
 pub mod robust;
 pub mod search;
+pub mod selfcal;
 
 pub use first_order::FirstOrderParams;
 pub use fit::LmParams;

@@ -1,0 +1,1373 @@
+//! Array self-calibration: the coils' VSH coefficients and every channel's position, axis and gain
+//! estimated together from the responses of all channels to all coils, given a few reference channels
+//! whose geometry and gain are known.
+//!
+//! ## The model
+//!
+//! Channel c at r_c with vector gain **g**_c = g_c n_c reads, for excitation e with coil currents i_e,
+//!
+//! y_ce = **g**_c · Σ_j i_ej Σ_k β_kj w_k(r_c − o)   (Eq. 1 with Eq. 4's model),
+//!
+//! β (K × N, K = lmax(lmax + 2) coefficients of N coils) unknown as well as every non-reference
+//! (r_c, **g**_c). With a_ck = **g**_c · w_k(r_c − o) the response is a_cᵀ β i_e: linear in β for given
+//! channels, and for given β the per-channel problem of [`super::fit`].
+//!
+//! ## What the data determine, what the references fix
+//!
+//! The responses are unchanged by any transformation of the whole problem that maps harmonic fields of
+//! degree ≤ lmax about o onto themselves (a *gauge*):
+//! - a translation of every channel by t with the fields moved along (a translated regular solid
+//!   harmonic of degree l is a sum of degrees ≤ l: β changes, the responses do not): 3 parameters;
+//! - a rotation of every position about o and of every axis by Q, with the fields rotated alike: 3;
+//! - a dilation r − o ↦ s(r − o), the degree-l coefficients divided by s^(l−1): 1;
+//! - a common gain scale, every **g** times s and every β divided by s: 1.
+//!
+//! The data determine the array's shape and the coil fields only up to these 8 parameters (and a
+//! mirror image, which no start near the truth meets). The reference channels, held at their known
+//! (r, n, g), fix them if and only if no combination of the 8 infinitesimal motions leaves every
+//! reference unmoved: with the generators δr = t + ω × (r − o) + ε (r − o), δ**g** = ω × **g** + η **g**,
+//! the 6R × 8 matrix of the references' motions (positions in units of the reference radius, gains
+//! relative) must have full rank ([`gauge_modes`]). One triaxial sensor fixes translation, rotation
+//! and gain but not the dilation about it; two reference positions fix the dilation too; references
+//! whose positions all lie on one line and whose axes are all along it leave the rotation about that
+//! line free. A free mode is an error naming it, never an arbitrary answer.
+//!
+//! Beyond the gauge, the data must outnumber the unknowns: K N coefficients plus 3 per free sensor
+//! position and 3 per free channel gain, against at most min(responses, N) independent responses per
+//! channel (designed excitations are combinations of the coils). Too few is refused before fitting,
+//! with the largest lmax that the channels could carry.
+//!
+//! ## The fit
+//!
+//! Weighted residuals ρ_ce = w_ce (y_ce − **g**_c · B_e(r_c)) (weights as in [`super::fit`]), minimised
+//! jointly over β and the free channels by Levenberg–Marquardt with the analytic Jacobian:
+//! ∂ρ/∂β_kj = −w i_ej a_ck, and the per-group derivatives of [`GroupProblem`] (∂/∂**g**_c = −w B_e,
+//! ∂/∂r = −w J_eᵀ **g**_c). The normal matrix has the structure of a bundle adjustment: per sensor group
+//! a small block U_g, a dense coefficient block V = Σ_e (i_e i_eᵀ) ⊗ (Σ_c w² a_c a_cᵀ) and couplings
+//! W_g; each step eliminates the groups (Schur complement S = V − Σ_g W_g U_g⁻¹ W_gᵀ), solves for the
+//! coefficients, then back-substitutes every group. The start is a prior model (each channel calibrated
+//! with it by [`super::calibrate`]) or the nominal geometry of the channels (coefficients linear, then
+//! each channel alone, twice), the references always at their known values.
+//!
+//! ## Uncertainty
+//!
+//! The covariance of the estimate is σ² (JᵀJ)⁻¹ at the minimum, its group blocks from the Schur
+//! complement: Σ_gg = U_g⁻¹ + U_g⁻¹ W_gᵀ S⁻¹ W_g U_g⁻¹. σ² is the residual variance ρᵀρ/(n − p) when
+//! the noise is unknown, and max(1, ρᵀρ/(n − p)) for known standard errors; the coefficients' own
+//! uncertainty is thereby in every channel's. The truncation of the fields at lmax shows only as
+//! residual, so the residual-scaled σ² is what carries it.
+
+use std::collections::HashMap;
+
+use levenberg_marquardt::LeastSquaresProblem;
+use nalgebra::{DMatrix, DVector};
+
+use super::fit::{self, GroupProblem};
+use super::{calibrate, CalibrateParams, Channel, ChannelResult, Excitation, GroupData};
+use super::{Nominal, Start, Status};
+use crate::model::Model;
+use crate::vsh;
+use crate::{Error, Mat3, Vec3};
+
+/// The known geometry and gain of a reference channel.
+#[derive(Clone, Copy, Debug)]
+pub struct Reference {
+    /// Position (m).
+    pub position: Vec3,
+    /// Unit sensitive axis.
+    pub axis: Vec3,
+    /// Gain (V/T).
+    pub gain: f64,
+}
+
+/// Where the fit starts.
+#[derive(Clone, Copy)]
+pub enum SelfStart<'a> {
+    /// A prior model (e.g. from a mapping): its coefficients (truncated or padded to lmax) and each
+    /// channel calibrated with it.
+    Prior(&'a Model),
+    /// The channels' nominal geometry (channels.tsv), coefficients fitted to it.
+    Nominal,
+}
+
+/// Options of [`self_calibrate`].
+#[derive(Clone, Debug)]
+pub struct SelfCalParams {
+    /// Highest VSH degree of the coils' fields.
+    pub lmax: usize,
+    /// Expansion origin; the prior's, else the mean of the start positions, when `None`.
+    pub origin: Option<Vec3>,
+    /// Most LM iterations.
+    pub max_iterations: usize,
+    /// Relative decrease of the cost below which the fit has converged.
+    pub tolerance: f64,
+    /// Relative singular value of the references' gauge matrix below which a gauge mode is free.
+    pub gauge_tolerance: f64,
+    /// Relative eigenvalue of the equilibrated reduced normal matrix below which the coefficients are
+    /// not determined.
+    pub rank_tolerance: f64,
+    /// The per-channel calibration of the start, and the thresholds of the statuses.
+    pub calibrate: CalibrateParams,
+}
+
+impl Default for SelfCalParams {
+    fn default() -> Self {
+        SelfCalParams {
+            lmax: 3,
+            origin: None,
+            max_iterations: 100,
+            tolerance: 1e-10,
+            gauge_tolerance: 1e-6,
+            rank_tolerance: 1e-13,
+            calibrate: CalibrateParams::default(),
+        }
+    }
+}
+
+/// What a self-calibration did, and how well the data determine it.
+#[derive(Clone, Debug)]
+pub struct SelfCalReport {
+    /// Unknowns: coefficients, free positions and gains.
+    pub unknowns: usize,
+    /// Independent responses (per channel at most the number of coils).
+    pub data: usize,
+    /// Responses used (observations).
+    pub observations: usize,
+    /// Reference channels used.
+    pub references: usize,
+    /// Free channels fitted.
+    pub fitted: usize,
+    /// Singular values of the references' gauge matrix (translation, rotation, dilation, gain), largest
+    /// first: how firmly the references fix the 8 gauge parameters.
+    pub gauge_singular_values: Vec<f64>,
+    /// LM iterations.
+    pub iterations: usize,
+    /// Whether the cost stopped decreasing within the tolerance.
+    pub converged: bool,
+    /// Weighted cost ρᵀρ at the start and at the end.
+    pub cost_start: f64,
+    /// See `cost_start`.
+    pub cost_end: f64,
+    /// σ̂ of the weighted residuals, √(ρᵀρ/(n − p)).
+    pub residual_sd: f64,
+    /// Condition number of the equilibrated coefficient block after eliminating the channels (S).
+    pub condition: f64,
+    /// Per coil, ‖y − ŷ‖/‖y‖ of the single-coil responses of the fitted and reference channels.
+    pub coil_nrmse: Vec<f64>,
+    /// Single-coil responses behind `coil_nrmse`.
+    pub points: usize,
+    /// The reference radius of the result (m): the largest distance of a channel from the origin.
+    pub reference_radius: f64,
+}
+
+/// The result of [`self_calibrate`].
+#[derive(Clone, Debug)]
+pub struct SelfCalibration {
+    /// The coils' fields as estimated (VSH about the origin, per ampere).
+    pub model: Model,
+    /// One result per input channel, in input order; references are written at their given geometry
+    /// with zero uncertainty.
+    pub results: Vec<ChannelResult>,
+    /// What was done.
+    pub report: SelfCalReport,
+}
+
+/// The names of the 8 gauge parameters, in the order of [`gauge_matrix`]'s columns.
+pub const GAUGE_NAMES: [&str; 8] = [
+    "translation x",
+    "translation y",
+    "translation z",
+    "rotation about x",
+    "rotation about y",
+    "rotation about z",
+    "dilation",
+    "gain scale",
+];
+
+/// The references' motions under the 8 gauge generators (module doc): rows δr/R (3) and δ**g**/|**g**|
+/// (3) per reference, columns as [`GAUGE_NAMES`].
+pub fn gauge_matrix(references: &[Reference], origin: &Vec3, radius: f64) -> DMatrix<f64> {
+    let mut m = DMatrix::zeros(6 * references.len(), 8);
+    for (i, r) in references.iter().enumerate() {
+        let u = (r.position - origin) / radius;
+        let n = r.axis.normalize();
+        for a in 0..3 {
+            let e = Vec3::ith(a, 1.0);
+            let dr = e.cross(&u);
+            let dg = e.cross(&n);
+            for b in 0..3 {
+                m[(6 * i + b, a)] = e[b];
+                m[(6 * i + b, 3 + a)] = dr[b];
+                m[(6 * i + 3 + b, 3 + a)] = dg[b];
+            }
+        }
+        for b in 0..3 {
+            m[(6 * i + b, 6)] = u[b];
+            m[(6 * i + 3 + b, 7)] = n[b];
+        }
+    }
+    m
+}
+
+/// The gauge modes the references leave free, each described in words, and the singular values of
+/// the gauge matrix (largest first).
+pub fn gauge_modes(
+    references: &[Reference],
+    origin: &Vec3,
+    radius: f64,
+    tolerance: f64,
+) -> (Vec<String>, Vec<f64>) {
+    if references.is_empty() {
+        return (
+            vec!["all 8: 3 translations, 3 rotations, a dilation and the gain scale".to_string()],
+            vec![0.0; 8],
+        );
+    }
+    let m = gauge_matrix(references, origin, radius);
+    let svd = m.clone().svd(false, false);
+    let mut order: Vec<usize> = (0..svd.singular_values.len()).collect();
+    order.sort_by(|&a, &b| svd.singular_values[b].total_cmp(&svd.singular_values[a]));
+    let mut sv: Vec<f64> = order.iter().map(|&i| svd.singular_values[i]).collect();
+    sv.resize(8, 0.0);
+    let top = sv[0].max(f64::MIN_POSITIVE);
+    let mut free = Vec::new();
+    // Directions of the 8-space outside the row space of m (rank-deficient m has fewer rows than 8).
+    let rank = sv.iter().filter(|s| **s > tolerance * top).count();
+    if rank < 8 {
+        // Null space: complete the row space by the eigenvectors of mᵀm with small eigenvalues.
+        let eig = (m.transpose() * &m).symmetric_eigen();
+        let mut idx: Vec<usize> = (0..8).collect();
+        idx.sort_by(|&a, &b| eig.eigenvalues[a].total_cmp(&eig.eigenvalues[b]));
+        for &i in idx.iter().take(8 - rank) {
+            let v = eig.eigenvectors.column(i).into_owned();
+            free.push(describe_mode(&v, origin, radius));
+        }
+    }
+    (free, sv)
+}
+
+/// A unit-vector component rounded to 3 decimals, without a negative zero.
+fn clean(x: f64) -> f64 {
+    let v = (x * 1e3).round() / 1e3;
+    if v == 0.0 {
+        0.0
+    } else {
+        v
+    }
+}
+
+/// A point in mm, without negative zeros.
+fn mm(p: &Vec3) -> String {
+    let c = |x: f64| {
+        let v = (x * 1e4).round() / 10.0;
+        if v == 0.0 {
+            0.0
+        } else {
+            v
+        }
+    };
+    format!("({:.1}, {:.1}, {:.1}) mm", c(p.x), c(p.y), c(p.z))
+}
+
+/// A gauge direction in words: the gain scale, a dilation about a point, a rotation about an axis
+/// through a point, or a translation.
+fn describe_mode(v: &DVector<f64>, origin: &Vec3, radius: f64) -> String {
+    let t = Vec3::new(v[0], v[1], v[2]);
+    let w = Vec3::new(v[3], v[4], v[5]);
+    let (eps, eta) = (v[6], v[7]);
+    let big = v.amax();
+    let mut parts = Vec::new();
+    if eps.abs() > 1e-3 * big {
+        // δr = t + ε u vanishes at u = −t/ε: a dilation about that point.
+        let p = origin - t / eps * radius;
+        parts.push(format!("a dilation about {}", mm(&p)));
+    } else if w.norm() > 1e-3 * big {
+        let a = w.normalize();
+        // δr = t + ω × u vanishes on the axis through u⊥ = ω × t / |ω|².
+        let p = origin + a.cross(&t) / w.norm() * radius;
+        // The axis's sign is arbitrary: show its largest component positive.
+        let a = if a[a.iamax()] < 0.0 { -a } else { a };
+        parts.push(format!(
+            "a rotation about the axis ({:.3}, {:.3}, {:.3}) through {}",
+            clean(a.x),
+            clean(a.y),
+            clean(a.z),
+            mm(&p)
+        ));
+    } else if t.norm() > 1e-3 * big {
+        let d = t.normalize();
+        let d = if d[d.iamax()] < 0.0 { -d } else { d };
+        parts.push(format!(
+            "a translation along ({:.3}, {:.3}, {:.3})",
+            clean(d.x),
+            clean(d.y),
+            clean(d.z)
+        ));
+    }
+    if eta.abs() > 1e-3 * big {
+        parts.push("the common gain scale (gains against coil-field strength)".to_string());
+    }
+    parts.join(" with ")
+}
+
+/// A sensor group of free channels: shared position, one gain vector per channel.
+struct Group {
+    /// Indices into the channel list.
+    members: Vec<usize>,
+    data: GroupData,
+    position: Vec3,
+    gains: Vec<Vec3>,
+}
+
+/// A reference channel in the fit: its data, fixed geometry.
+struct Fixed {
+    index: usize,
+    data: GroupData,
+    position: Vec3,
+    gain: Vec3,
+}
+
+/// The normal equations of the joint problem at one point.
+struct Normal {
+    cost: f64,
+    v: DMatrix<f64>,
+    b: DVector<f64>,
+    /// Per group: U_g, b_g, W_g.
+    groups: Vec<(DMatrix<f64>, DVector<f64>, DMatrix<f64>)>,
+}
+
+/// The fixed parts of the problem: excitation currents, basis, origin, radius.
+struct Frame<'a> {
+    coils: &'a [String],
+    currents: Vec<Vec<f64>>,
+    names: Vec<String>,
+    origin: Vec3,
+    radius: f64,
+    lmax: usize,
+}
+
+impl Frame<'_> {
+    fn k(&self) -> usize {
+        vsh::n_coeffs(self.lmax)
+    }
+
+    fn model(&self, beta: &DMatrix<f64>) -> Model {
+        Model::new(self.origin, self.coils.to_vec(), beta.clone(), self.radius)
+            .expect("coefficient shape set by the frame")
+    }
+
+    fn excitations(&self, model: &Model) -> Vec<Excitation> {
+        self.names
+            .iter()
+            .zip(&self.currents)
+            .map(|(n, i)| Excitation::from_currents(model, n, i))
+            .collect()
+    }
+
+    /// R^(l−1) per coefficient: β_k = x_k / R^(l−1) with x the coefficient of the field at unit radius.
+    fn coefficient_scale(&self) -> Vec<f64> {
+        (0..self.k())
+            .map(|k| self.radius.powi(vsh::degree_order(k).0 as i32 - 1))
+            .collect()
+    }
+
+    /// a_k = **g** · w_k((r − o)/R) for each coefficient.
+    fn lead(&self, model: &Model, r: &Vec3, g: &Vec3) -> DVector<f64> {
+        let mut w = vec![Vec3::zeros(); self.k()];
+        model
+            .basis()
+            .fields(&((r - self.origin) / self.radius), &mut w);
+        DVector::from_iterator(self.k(), w.iter().map(|w| g.dot(w)))
+    }
+}
+
+/// Rebuilds the term rows of a group's table for the excitations `exc`.
+fn refresh_table(data: &mut GroupData, exc: &[Excitation]) {
+    data.table.clear();
+    for &e in &data.row_excitation {
+        data.table.extend_from_slice(&exc[e].beta);
+    }
+}
+
+/// Adds one channel's observations (rows of its group problem) to V and b (coefficient part).
+#[allow(clippy::too_many_arguments)]
+fn add_coefficient_terms(
+    frame: &Frame,
+    data: &GroupData,
+    rho: &DVector<f64>,
+    leads: &[DVector<f64>],
+    v: &mut DMatrix<f64>,
+    b: &mut DVector<f64>,
+    jg: Option<&DMatrix<f64>>,
+    w_g: Option<&mut DMatrix<f64>>,
+) {
+    let (k, n) = (frame.k(), frame.coils.len());
+    // Per global excitation: M_e = Σ w² a aᵀ, m_e = Σ w ρ a, Q_e = Σ (−w a) J_row.
+    let mut per: HashMap<usize, (DMatrix<f64>, DVector<f64>, Option<DMatrix<f64>>)> =
+        HashMap::new();
+    let pg = jg.map_or(0, |j| j.ncols());
+    for (i, o) in data.observations.iter().enumerate() {
+        let e = data.row_excitation[o.excitation];
+        let a = &leads[o.channel];
+        let entry = per.entry(e).or_insert_with(|| {
+            (
+                DMatrix::zeros(k, k),
+                DVector::zeros(k),
+                jg.map(|_| DMatrix::zeros(k, pg)),
+            )
+        });
+        entry.0.ger(o.weight * o.weight, a, a, 1.0);
+        entry.1.axpy(o.weight * rho[i], a, 1.0);
+        if let (Some(q), Some(j)) = (entry.2.as_mut(), jg) {
+            q.ger(-o.weight, a, &j.row(i).transpose(), 1.0);
+        }
+    }
+    let mut w_g = w_g;
+    for (e, (m, mv, q)) in per {
+        let i_e = &frame.currents[e];
+        for (jc, &ij) in i_e.iter().enumerate() {
+            if ij == 0.0 {
+                continue;
+            }
+            // b = J_Bᵀ ρ with ∂ρ/∂x_kj = −w i_j a_k.
+            let mut bj = b.rows_mut(jc * k, k);
+            bj.axpy(-ij, &mv, 1.0);
+            for (jd, &id) in i_e.iter().enumerate() {
+                if id == 0.0 {
+                    continue;
+                }
+                let mut blk = v.view_mut((jc * k, jd * k), (k, k));
+                blk += &m * (ij * id);
+            }
+            if let (Some(wg), Some(q)) = (w_g.as_deref_mut(), q.as_ref()) {
+                let mut blk = wg.view_mut((jc * k, 0), (k, q.ncols()));
+                blk += q * ij;
+            }
+        }
+    }
+    let _ = n;
+}
+
+/// The cost and normal equations at the current state.
+fn normal(
+    frame: &Frame,
+    beta: &DMatrix<f64>,
+    groups: &mut [Group],
+    fixed: &mut [Fixed],
+) -> Option<Normal> {
+    let model = frame.model(beta);
+    let exc = frame.excitations(&model);
+    let kn = frame.k() * frame.coils.len();
+    let mut v = DMatrix::zeros(kn, kn);
+    let mut b = DVector::zeros(kn);
+    let mut cost = 0.0;
+    for f in fixed.iter_mut() {
+        refresh_table(&mut f.data, &exc);
+        let p = f.data.problem(&model, f.position, &[f.gain]);
+        let rho = p.residuals()?;
+        cost += rho.norm_squared();
+        let leads = [frame.lead(&model, &f.position, &f.gain)];
+        add_coefficient_terms(frame, &f.data, &rho, &leads, &mut v, &mut b, None, None);
+    }
+    let mut out = Vec::with_capacity(groups.len());
+    for g in groups.iter_mut() {
+        refresh_table(&mut g.data, &exc);
+        let p = g.data.problem(&model, g.position, &g.gains);
+        let rho = p.residuals()?;
+        let jac = p.jacobian()?;
+        cost += rho.norm_squared();
+        let leads: Vec<DVector<f64>> = g
+            .gains
+            .iter()
+            .map(|gc| frame.lead(&model, &g.position, gc))
+            .collect();
+        let mut w_g = DMatrix::zeros(kn, jac.ncols());
+        add_coefficient_terms(
+            frame,
+            &g.data,
+            &rho,
+            &leads,
+            &mut v,
+            &mut b,
+            Some(&jac),
+            Some(&mut w_g),
+        );
+        let u = jac.transpose() * &jac;
+        let bg = jac.transpose() * &rho;
+        out.push((u, bg, w_g));
+    }
+    Some(Normal {
+        cost,
+        v,
+        b,
+        groups: out,
+    })
+}
+
+/// Solves a symmetric positive-definite system after Jacobi equilibration; `None` if not definite.
+fn spd_solve(a: &DMatrix<f64>, rhs: &DVector<f64>) -> Option<DVector<f64>> {
+    let d: Vec<f64> = (0..a.nrows())
+        .map(|i| {
+            let x = a[(i, i)];
+            if x > 0.0 {
+                1.0 / x.sqrt()
+            } else {
+                1.0
+            }
+        })
+        .collect();
+    let scaled = DMatrix::from_fn(a.nrows(), a.ncols(), |i, j| a[(i, j)] * d[i] * d[j]);
+    let chol = scaled.cholesky()?;
+    let y = chol.solve(&DVector::from_fn(rhs.len(), |i, _| rhs[i] * d[i]));
+    Some(DVector::from_fn(y.len(), |i, _| y[i] * d[i]))
+}
+
+/// The LM step (δx for the coefficients at unit radius, δp per group) at damping λ (relative to the
+/// diagonal); with `coefficients_only` the groups stay fixed.
+fn step(
+    nm: &Normal,
+    lambda: f64,
+    coefficients_only: bool,
+) -> Option<(DVector<f64>, Vec<DVector<f64>>)> {
+    let damp = |m: &DMatrix<f64>| {
+        let mut m = m.clone();
+        for i in 0..m.nrows() {
+            let d = m[(i, i)];
+            m[(i, i)] = d + lambda * d.max(1e-300);
+        }
+        m
+    };
+    let mut s = damp(&nm.v);
+    let mut rhs = -nm.b.clone();
+    if coefficients_only {
+        // A zero coefficient column (a coil no channel sees) stays zero.
+        for i in 0..s.nrows() {
+            if s[(i, i)] == 0.0 {
+                s[(i, i)] = 1.0;
+            }
+        }
+        return Some((spd_solve(&s, &rhs)?, vec![]));
+    }
+    let mut solved = Vec::with_capacity(nm.groups.len());
+    for (u, bg, w) in &nm.groups {
+        let u = damp(u);
+        let chol = u.cholesky()?;
+        let uinv_wt = chol.solve(&w.transpose());
+        let uinv_b = chol.solve(bg);
+        s -= w * &uinv_wt;
+        rhs += w * &uinv_b;
+        solved.push((uinv_wt, uinv_b));
+    }
+    for i in 0..s.nrows() {
+        if s[(i, i)] <= 0.0 {
+            s[(i, i)] = 1e-300;
+        }
+    }
+    let dx = spd_solve(&s, &rhs)?;
+    let dp = solved
+        .iter()
+        .map(|(uinv_wt, uinv_b)| -(uinv_b + uinv_wt * &dx))
+        .collect();
+    Some((dx, dp))
+}
+
+/// Applies a step to the coefficients (at unit radius) and the groups.
+fn apply(
+    frame: &Frame,
+    beta: &DMatrix<f64>,
+    groups: &[Group],
+    dx: &DVector<f64>,
+    dp: &[DVector<f64>],
+) -> (DMatrix<f64>, Vec<(Vec3, Vec<Vec3>)>) {
+    let k = frame.k();
+    let scale = frame.coefficient_scale();
+    let mut nb = beta.clone();
+    for j in 0..frame.coils.len() {
+        for kk in 0..k {
+            nb[(kk, j)] += dx[j * k + kk] / scale[kk];
+        }
+    }
+    let model = frame.model(beta);
+    let states = groups
+        .iter()
+        .zip(dp)
+        .map(|(g, d)| {
+            let mut p = g.data.problem(&model, g.position, &g.gains);
+            let q = p.params() + d;
+            p.set_params(&q);
+            (
+                p.position(),
+                (0..g.gains.len()).map(|c| p.gain(c)).collect(),
+            )
+        })
+        .collect();
+    (nb, states)
+}
+
+/// Estimates the coils' fields and the free channels' geometry and gains together (module doc).
+///
+/// `excitations`: every excitation the responses use, with its coil currents (its `beta` is not used);
+/// `references[i]`: the known geometry of channel i, if it is a reference.
+///
+/// # Errors
+/// - [`Error::Unidentifiable`] when the references leave a gauge mode free (named), or the channels
+///   cannot determine the coefficients (the reduced normal matrix is singular);
+/// - [`Error::NotEnoughData`] when the unknowns outnumber the independent responses;
+/// - [`Error::Inconsistent`] for mismatched inputs;
+/// - [`Error::Numerical`] if the fit fails.
+pub fn self_calibrate(
+    coils: &[String],
+    excitations: &[Excitation],
+    channels: &[Channel],
+    references: &[Option<Reference>],
+    start: SelfStart,
+    params: &SelfCalParams,
+) -> Result<SelfCalibration, Error> {
+    if references.len() != channels.len() {
+        return Err(Error::Inconsistent(format!(
+            "{} reference entries for {} channels",
+            references.len(),
+            channels.len()
+        )));
+    }
+    if params.lmax == 0 || params.lmax > vsh::MAX_LMAX {
+        return Err(Error::InvalidOption(format!(
+            "lmax {} is outside 1..={}",
+            params.lmax,
+            vsh::MAX_LMAX
+        )));
+    }
+    if excitations.iter().any(|e| e.currents.len() != coils.len()) {
+        return Err(Error::Inconsistent(
+            "an excitation's currents do not match the coils".into(),
+        ));
+    }
+    let n_coils = coils.len();
+    let k = vsh::n_coeffs(params.lmax);
+    let mut results: Vec<Option<ChannelResult>> = vec![None; channels.len()];
+    fn usable(c: &Channel) -> Vec<&super::Response> {
+        c.responses.iter().filter(|r| r.value.is_finite()).collect()
+    }
+    // Channels that can take part.
+    let mut refs = Vec::new();
+    let mut free = Vec::new();
+    for (i, c) in channels.iter().enumerate() {
+        let resp = usable(c);
+        if c.excluded {
+            results[i] = Some(ChannelResult::failed(
+                c,
+                Status::Excluded,
+                "marked bad in channels.tsv".into(),
+            ));
+        } else if let Some(why) = super::channel_fault(&resp) {
+            results[i] = Some(ChannelResult::failed(c, Status::BadInput, why));
+        } else if references[i].is_some() {
+            refs.push(i);
+        } else {
+            free.push(i);
+        }
+    }
+    let ref_list: Vec<Reference> = refs.iter().map(|&i| references[i].expect("ref")).collect();
+
+    // The start: positions and gains of the free channels, the coefficients, the origin.
+    let prior = match start {
+        SelfStart::Prior(m) => Some(m),
+        SelfStart::Nominal => None,
+    };
+    let mut starts: Vec<Option<(Vec3, Vec3)>> = vec![None; channels.len()];
+    let mut start_kind = Start::Nominal;
+    if let Some(prior) = prior {
+        if prior.coils != coils {
+            return Err(Error::Inconsistent(format!(
+                "the prior model's coils ({}) are not the excitations' ({})",
+                prior.coils.join(", "),
+                coils.join(", ")
+            )));
+        }
+        let exc: Vec<Excitation> = excitations
+            .iter()
+            .map(|e| Excitation::from_currents(prior, &e.name, &e.currents))
+            .collect();
+        let chans: Vec<Channel> = free.iter().map(|&i| channels[i].clone()).collect();
+        let res = calibrate(prior, &exc, &chans, &params.calibrate);
+        for (&i, r) in free.iter().zip(res) {
+            if matches!(r.status, Status::Ok | Status::PoorFit) {
+                starts[i] = Some((r.position, r.gain_vector));
+            } else {
+                let mut r = r;
+                r.message = Some(format!(
+                    "the start (calibration with the prior model) failed: {}",
+                    r.message.clone().unwrap_or_default()
+                ));
+                results[i] = Some(r);
+            }
+        }
+        start_kind = Start::FirstOrder;
+    } else {
+        let g0 = if ref_list.is_empty() {
+            1.0
+        } else {
+            ref_list.iter().map(|r| r.gain).sum::<f64>() / ref_list.len() as f64
+        };
+        for &i in &free {
+            match channels[i].nominal {
+                Some(Nominal { position, axis }) => starts[i] = Some((position, axis * g0)),
+                None => {
+                    results[i] = Some(ChannelResult::failed(
+                        &channels[i],
+                        Status::NoStart,
+                        "no nominal geometry in channels.tsv and no prior model to start from"
+                            .into(),
+                    ))
+                }
+            }
+        }
+    }
+    free.retain(|&i| starts[i].is_some());
+    let mut positions: Vec<Vec3> = free.iter().map(|&i| starts[i].expect("kept").0).collect();
+    positions.extend(ref_list.iter().map(|r| r.position));
+    if positions.is_empty() {
+        return Err(Error::NotEnoughData(
+            "no channel could take part in the self-calibration".into(),
+        ));
+    }
+    let origin = params
+        .origin
+        .or(prior.map(|m| m.origin))
+        .unwrap_or_else(|| crate::model::mean(&positions));
+    let radius = positions
+        .iter()
+        .map(|p| (p - origin).norm())
+        .fold(0.0, f64::max)
+        .max(1e-3);
+
+    // What the references fix.
+    let (modes, gauge_sv) = gauge_modes(&ref_list, &origin, radius, params.gauge_tolerance);
+    if !modes.is_empty() {
+        return Err(Error::Unidentifiable(format!(
+            "the {} reference channels do not fix the gauge of the self-calibration: the responses cannot tell \
+             the array and coil fields as estimated from their image under {}; give references at two or more \
+             positions, with axes not all along one line (e.g. one triaxial sensor at each of two places, or three \
+             single channels not on one line), each with known position, axis and gain",
+            ref_list.len(),
+            modes.join("; or ")
+        )));
+    }
+
+    // Groups of free channels by sensor.
+    let mut group_of: HashMap<&str, usize> = HashMap::new();
+    let mut members: Vec<Vec<usize>> = Vec::new();
+    for &i in &free {
+        let key = if params.calibrate.joint {
+            channels[i].sensor.as_str()
+        } else {
+            channels[i].name.as_str()
+        };
+        let g = *group_of.entry(key).or_insert_with(|| {
+            members.push(Vec::new());
+            members.len() - 1
+        });
+        members[g].push(i);
+    }
+
+    // Unknowns against data.
+    let unknowns = k * n_coils + 3 * members.len() + 3 * free.len();
+    let data: usize = free
+        .iter()
+        .chain(&refs)
+        .map(|&i| usable(&channels[i]).len().min(n_coils))
+        .sum();
+    let observations: usize = free
+        .iter()
+        .chain(&refs)
+        .map(|&i| usable(&channels[i]).len())
+        .sum();
+    if unknowns >= data {
+        let fits = (1..params.lmax)
+            .rev()
+            .find(|&l| vsh::n_coeffs(l) * n_coils + unknowns - k * n_coils < data);
+        return Err(Error::NotEnoughData(format!(
+            "{unknowns} unknowns ({k} coefficients for each of {n_coils} coils at lmax {}, 3 per position of {} \
+             sensors, 3 per gain of {} channels) against {data} independent responses ({} channels, each at most \
+             one per coil); {}",
+            params.lmax,
+            members.len(),
+            free.len(),
+            free.len() + refs.len(),
+            match fits {
+                Some(l) => format!("lower --lmax to {l} or less, or add channels"),
+                None => "add channels or references: no lmax fits".to_string(),
+            }
+        )));
+    }
+
+    let frame = Frame {
+        coils,
+        currents: excitations.iter().map(|e| e.currents.clone()).collect(),
+        names: excitations.iter().map(|e| e.name.clone()).collect(),
+        origin,
+        radius,
+        lmax: params.lmax,
+    };
+    let mut beta = DMatrix::zeros(k, n_coils);
+    if let Some(prior) = prior {
+        let rows = prior.coefficients.nrows().min(k);
+        // The prior about its own origin; about another origin it is only a start through the
+        // first coefficient solve below.
+        if (prior.origin - origin).norm() == 0.0 {
+            beta.view_mut((0, 0), (rows, n_coils))
+                .copy_from(&prior.coefficients.rows(0, rows));
+        }
+    }
+    let exc0 = frame.excitations(&frame.model(&beta));
+    let chan_refs: Vec<&Channel> = channels.iter().collect();
+    let mut groups: Vec<Group> = members
+        .iter()
+        .map(|m| {
+            let chans: Vec<&Channel> = m.iter().map(|&i| chan_refs[i]).collect();
+            let position =
+                m.iter().map(|&i| starts[i].expect("kept").0).sum::<Vec3>() / m.len() as f64;
+            Group {
+                members: m.clone(),
+                data: GroupData::new(&exc0, &chans),
+                position,
+                gains: m.iter().map(|&i| starts[i].expect("kept").1).collect(),
+            }
+        })
+        .collect();
+    let mut fixed: Vec<Fixed> = refs
+        .iter()
+        .zip(&ref_list)
+        .map(|(&i, r)| Fixed {
+            index: i,
+            data: GroupData::new(&exc0, &[chan_refs[i]]),
+            position: r.position,
+            gain: r.axis.normalize() * r.gain,
+        })
+        .collect();
+
+    // Without a prior at the origin: coefficients linear, then each channel alone, twice.
+    let numerical = |what: &str| Error::Numerical(format!("self-calibration: {what}"));
+    let prior_usable = prior.is_some_and(|m| (m.origin - origin).norm() == 0.0);
+    let rounds = if prior_usable { 0 } else { 2 };
+    for round in 0..=rounds {
+        let nm = normal(&frame, &beta, &mut groups, &mut fixed)
+            .ok_or_else(|| numerical("non-finite residuals at the start"))?;
+        let (dx, _) = step(&nm, 0.0, true).ok_or_else(|| {
+            numerical("the coefficients cannot be solved at the start geometry (too few channels?)")
+        })?;
+        beta = apply(&frame, &beta, &[], &dx, &[]).0;
+        if round == rounds {
+            break;
+        }
+        let model = frame.model(&beta);
+        let exc = frame.excitations(&model);
+        let mut cp = params.calibrate.clone();
+        cp.prefer_nominal = true;
+        let chans: Vec<Channel> = groups
+            .iter()
+            .flat_map(|g| {
+                g.members.iter().zip(&g.gains).map(|(&i, gv)| {
+                    let mut c = channels[i].clone();
+                    c.nominal = Some(Nominal {
+                        position: g.position,
+                        axis: gv.normalize(),
+                    });
+                    c
+                })
+            })
+            .collect();
+        let res = calibrate(&model, &exc, &chans, &cp);
+        let mut it = res.into_iter();
+        for g in groups.iter_mut() {
+            let rs: Vec<ChannelResult> = (0..g.members.len())
+                .map(|_| it.next().expect("one per channel"))
+                .collect();
+            let good = rs.iter().all(|r| {
+                r.position
+                    .iter()
+                    .chain(r.gain_vector.iter())
+                    .all(|v| v.is_finite())
+            });
+            if good {
+                g.position = rs[0].position;
+                g.gains = rs.iter().map(|r| r.gain_vector).collect();
+            }
+        }
+    }
+
+    // The joint fit.
+    let mut nm = normal(&frame, &beta, &mut groups, &mut fixed)
+        .ok_or_else(|| numerical("non-finite residuals at the start"))?;
+    let cost_start = nm.cost;
+    let mut lambda = 1e-3;
+    let (mut iterations, mut converged) = (0, false);
+    while iterations < params.max_iterations {
+        iterations += 1;
+        let mut accepted = None;
+        while lambda < 1e12 {
+            if let Some((dx, dp)) = step(&nm, lambda, false) {
+                let (nb, states) = apply(&frame, &beta, &groups, &dx, &dp);
+                let mut trial: Vec<Group> = Vec::new();
+                for (g, (p, gs)) in groups.iter().zip(&states) {
+                    trial.push(Group {
+                        members: g.members.clone(),
+                        data: GroupData {
+                            table: g.data.table.clone(),
+                            observations: g.data.observations.clone(),
+                            row_excitation: g.data.row_excitation.clone(),
+                            known_noise: g.data.known_noise,
+                        },
+                        position: *p,
+                        gains: gs.clone(),
+                    });
+                }
+                if let Some(tn) = normal(&frame, &nb, &mut trial, &mut fixed) {
+                    if tn.cost < nm.cost {
+                        accepted = Some((nb, trial, tn));
+                        break;
+                    }
+                }
+            }
+            lambda *= 4.0;
+        }
+        match accepted {
+            Some((nb, trial, tn)) => {
+                let decrease = nm.cost - tn.cost;
+                beta = nb;
+                groups = trial;
+                let done = decrease <= params.tolerance * nm.cost;
+                nm = tn;
+                lambda = (lambda / 3.0).max(1e-12);
+                if done {
+                    converged = true;
+                    break;
+                }
+            }
+            None => {
+                // No step lowers the cost: at the minimum within rounding.
+                converged = true;
+                break;
+            }
+        }
+    }
+
+    // Uncertainty: Schur complement at λ = 0.
+    let n_obs = observations;
+    let p = unknowns;
+    let rss = nm.cost;
+    let known_noise =
+        groups.iter().all(|g| g.data.known_noise) && fixed.iter().all(|f| f.data.known_noise);
+    let dof = n_obs.saturating_sub(p).max(1);
+    let sigma2 = if known_noise {
+        (rss / dof as f64).max(1.0)
+    } else {
+        rss / dof as f64
+    };
+    let mut s = nm.v.clone();
+    let mut group_parts = Vec::with_capacity(groups.len());
+    let mut singular_groups = vec![false; groups.len()];
+    for (gi, (u, _, w)) in nm.groups.iter().enumerate() {
+        match u.clone().try_inverse() {
+            Some(uinv) => {
+                let uinv_wt = &uinv * w.transpose();
+                s -= w * &uinv_wt;
+                group_parts.push(Some((uinv, uinv_wt)));
+            }
+            None => {
+                singular_groups[gi] = true;
+                group_parts.push(None);
+            }
+        }
+    }
+    let d: Vec<f64> = (0..s.nrows())
+        .map(|i| {
+            if s[(i, i)] > 0.0 {
+                1.0 / s[(i, i)].sqrt()
+            } else {
+                0.0
+            }
+        })
+        .collect();
+    let eq = DMatrix::from_fn(s.nrows(), s.ncols(), |i, j| s[(i, j)] * d[i] * d[j]);
+    let eig = eq.symmetric_eigen();
+    let (emin, emax) = eig
+        .eigenvalues
+        .iter()
+        .fold((f64::INFINITY, 0.0f64), |(a, b), &x| (a.min(x), b.max(x)));
+    let condition = emax / emin.max(f64::MIN_POSITIVE);
+    let unseen = d.iter().filter(|x| **x == 0.0).count();
+    if unseen > 0 || emin <= params.rank_tolerance * emax {
+        return Err(Error::Unidentifiable(format!(
+            "the channels cannot determine the coils' coefficients at lmax {} (condition of the reduced normal \
+             matrix {:.1e}{}): the channels do not sample the fields in enough independent places; lower --lmax \
+             or add channels spread over the volume",
+            params.lmax,
+            condition,
+            if unseen > 0 {
+                format!(", {unseen} coefficients seen by no channel")
+            } else {
+                String::new()
+            }
+        )));
+    }
+    // S⁻¹ from the eigen-decomposition of the equilibrated S.
+    let inv_eq = {
+        let q = &eig.eigenvectors;
+        let lam = DMatrix::from_diagonal(&eig.eigenvalues.map(|x| 1.0 / x));
+        q * lam * q.transpose()
+    };
+    let s_inv = DMatrix::from_fn(s.nrows(), s.ncols(), |i, j| inv_eq[(i, j)] * d[i] * d[j]);
+
+    // Results.
+    let model = frame.model(&beta);
+    let exc = frame.excitations(&model);
+    let converged_all = converged;
+    for (gi, g) in groups.iter_mut().enumerate() {
+        refresh_table(&mut g.data, &exc);
+        let prob = g.data.problem(&model, g.position, &g.gains);
+        let cov = group_parts[gi].as_ref().map(|(uinv, uinv_wt)| {
+            let c = uinv + uinv_wt.transpose() * &s_inv * uinv_wt;
+            // Scaled → physical: position by R (the model's scale), gains by their size.
+            let mut units = vec![radius; 3];
+            for gv in &g.gains {
+                units.extend([gv.norm(); 3]);
+            }
+            DMatrix::from_fn(c.nrows(), c.ncols(), |i, j| {
+                c[(i, j)] * units[i] * units[j] * sigma2
+            })
+        });
+        for (c, &i) in g.members.iter().enumerate() {
+            let gv = prob.gain(c);
+            let (mut num, mut den) = (0.0, 0.0);
+            for o in g.data.observations.iter().filter(|o| o.channel == c) {
+                num += (o.y - prob.predict(o)).powi(2);
+                den += o.y * o.y;
+            }
+            let rel = (num / den).sqrt();
+            let (sd_pos, sd_angle, sd_gain) =
+                cov.as_ref().map_or((f64::NAN, f64::NAN, f64::NAN), |cv| {
+                    fit::standard_deviations(cv, c, &gv)
+                });
+            let outside = (g.position - origin).norm() > params.calibrate.max_radius * radius;
+            let finite = g.position.iter().chain(gv.iter()).all(|v| v.is_finite());
+            let (status, message) = if !finite || !converged_all {
+                (
+                    Status::NotConverged,
+                    Some("the joint fit did not converge".to_string()),
+                )
+            } else if singular_groups[gi] {
+                (
+                    Status::Unidentifiable,
+                    Some(
+                        "the responses cannot determine this sensor's parameters (singular block)"
+                            .to_string(),
+                    ),
+                )
+            } else if outside {
+                (
+                    Status::OutsideModel,
+                    Some(format!(
+                        "fitted position is {:.1} mm from the origin, beyond {:.2} x the array's radius",
+                        (g.position - origin).norm() * 1e3,
+                        params.calibrate.max_radius
+                    )),
+                )
+            } else if !(rel <= params.calibrate.max_rel_residual) {
+                (
+                    Status::PoorFit,
+                    Some(format!(
+                        "the joint fit leaves a relative residual of {rel:.3} (at most {} accepted)",
+                        params.calibrate.max_rel_residual
+                    )),
+                )
+            } else {
+                (Status::Ok, None)
+            };
+            results[i] = Some(ChannelResult {
+                channel: channels[i].name.clone(),
+                sensor: channels[i].sensor.clone(),
+                position: g.position,
+                gain_vector: gv,
+                sd_pos,
+                sd_angle,
+                sd_gain,
+                rel_residual: rel,
+                misfit: f64::NAN,
+                status,
+                message,
+                start: start_kind,
+            });
+        }
+    }
+    // Per-coil nRMSE over single-coil responses; references' results.
+    let (mut num, mut den) = (vec![0.0; n_coils], vec![0.0; n_coils]);
+    let mut points = 0;
+    let mut tally = |data: &GroupData, prob: &GroupProblem| {
+        for o in &data.observations {
+            if let Some(c) = exc[data.row_excitation[o.excitation]].single_coil() {
+                num[c] += (o.y - prob.predict(o)).powi(2);
+                den[c] += o.y * o.y;
+                points += 1;
+            }
+        }
+    };
+    for g in &groups {
+        tally(&g.data, &g.data.problem(&model, g.position, &g.gains));
+    }
+    for f in fixed.iter_mut() {
+        refresh_table(&mut f.data, &exc);
+        let prob = f.data.problem(&model, f.position, &[f.gain]);
+        tally(&f.data, &prob);
+        let (mut a, mut b) = (0.0, 0.0);
+        for o in &f.data.observations {
+            a += (o.y - prob.predict(o)).powi(2);
+            b += o.y * o.y;
+        }
+        let c = &channels[f.index];
+        results[f.index] = Some(ChannelResult {
+            channel: c.name.clone(),
+            sensor: c.sensor.clone(),
+            position: f.position,
+            gain_vector: f.gain,
+            sd_pos: 0.0,
+            sd_angle: 0.0,
+            sd_gain: 0.0,
+            rel_residual: (a / b).sqrt(),
+            misfit: f64::NAN,
+            status: Status::Ok,
+            message: Some("reference: held at its given geometry and gain".into()),
+            start: Start::Nominal,
+        });
+    }
+    let coil_nrmse = num
+        .iter()
+        .zip(&den)
+        .map(|(n, d)| if *d > 0.0 { (n / d).sqrt() } else { f64::NAN })
+        .collect();
+    let _ = Mat3::identity();
+    Ok(SelfCalibration {
+        model,
+        results: results
+            .into_iter()
+            .map(|r| r.expect("every channel has a result"))
+            .collect(),
+        report: SelfCalReport {
+            unknowns,
+            data,
+            observations: n_obs,
+            references: refs.len(),
+            fitted: free.len(),
+            gauge_singular_values: gauge_sv,
+            iterations,
+            converged,
+            cost_start,
+            cost_end: rss,
+            residual_sd: (rss / dof as f64).sqrt(),
+            condition,
+            coil_nrmse,
+            points,
+            reference_radius: radius,
+        },
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::sim::lab::{random_channels, synthetic_model};
+
+    /// The weighted residuals of the whole problem: references first, then the groups.
+    fn residual_vector(
+        frame: &Frame,
+        beta: &DMatrix<f64>,
+        groups: &mut [Group],
+        fixed: &mut [Fixed],
+    ) -> DVector<f64> {
+        let model = frame.model(beta);
+        let exc = frame.excitations(&model);
+        let mut out = Vec::new();
+        for f in fixed.iter_mut() {
+            refresh_table(&mut f.data, &exc);
+            out.extend(
+                f.data
+                    .problem(&model, f.position, &[f.gain])
+                    .residuals()
+                    .unwrap()
+                    .iter(),
+            );
+        }
+        for g in groups.iter_mut() {
+            refresh_table(&mut g.data, &exc);
+            out.extend(
+                g.data
+                    .problem(&model, g.position, &g.gains)
+                    .residuals()
+                    .unwrap()
+                    .iter(),
+            );
+        }
+        DVector::from_vec(out)
+    }
+
+    /// The normal equations (V, W_g, U_g, b) against JᵀJ and Jᵀρ with J by central differences of
+    /// the residuals in the solver's own parameters (coefficients at unit radius, group parameters
+    /// scaled as in [`GroupProblem`]).
+    #[test]
+    fn normal_equations_match_finite_differences() {
+        let truth_model = synthetic_model(6, 2, 7).unwrap();
+        let exc = Excitation::single_coils(&truth_model);
+        let truth = random_channels(6, 2, &truth_model.origin, 0.08, 2.0, 3);
+        let chans = crate::sim::lab::model_channels(&truth_model, &exc, &truth, 1e-3, 5);
+        let frame = Frame {
+            coils: &truth_model.coils,
+            currents: exc.iter().map(|e| e.currents.clone()).collect(),
+            names: exc.iter().map(|e| e.name.clone()).collect(),
+            origin: truth_model.origin,
+            radius: 0.1,
+            lmax: 2,
+        };
+        // Off the truth, so that the residuals are not small.
+        let mut beta = truth_model.coefficients.clone();
+        beta[(0, 0)] *= 1.1;
+        let mk_groups = || -> Vec<Group> {
+            (0..2)
+                .map(|s| {
+                    let m: Vec<usize> = vec![2 * s + 2, 2 * s + 3];
+                    let cs: Vec<&Channel> = m.iter().map(|&i| &chans[i]).collect();
+                    Group {
+                        data: GroupData::new(&exc, &cs),
+                        position: truth[m[0]].position + Vec3::new(0.003, -0.002, 0.001),
+                        gains: m
+                            .iter()
+                            .map(|&i| {
+                                (truth[i].axis + Vec3::new(0.02, 0.01, -0.03)) * truth[i].gain
+                            })
+                            .collect(),
+                        members: m,
+                    }
+                })
+                .collect()
+        };
+        let mk_fixed = || -> Vec<Fixed> {
+            (0..2)
+                .map(|i| Fixed {
+                    index: i,
+                    data: GroupData::new(&exc, &[&chans[i]]),
+                    position: truth[i].position,
+                    gain: truth[i].axis * truth[i].gain,
+                })
+                .collect()
+        };
+        let (mut groups, mut fixed) = (mk_groups(), mk_fixed());
+        let nm = normal(&frame, &beta, &mut groups, &mut fixed).unwrap();
+        let rho = residual_vector(&frame, &beta, &mut groups, &mut fixed);
+        assert!((rho.norm_squared() - nm.cost).abs() <= 1e-12 * nm.cost);
+        let kn = frame.k() * frame.coils.len();
+        let pg: Vec<usize> = groups.iter().map(|g| 3 + 3 * g.gains.len()).collect();
+        let np = kn + pg.iter().sum::<usize>();
+        let mut jac = DMatrix::zeros(rho.len(), np);
+        let h = 1e-6;
+        for col in 0..np {
+            let mut d = DVector::zeros(np);
+            d[col] = h;
+            let eval = |d: &DVector<f64>| {
+                let dx = d.rows(0, kn).into_owned();
+                let mut off = kn;
+                let dp: Vec<DVector<f64>> = pg
+                    .iter()
+                    .map(|&p| {
+                        let v = d.rows(off, p).into_owned();
+                        off += p;
+                        v
+                    })
+                    .collect();
+                let base = mk_groups();
+                let (nb, states) = apply(&frame, &beta, &base, &dx, &dp);
+                let mut gs = mk_groups();
+                for (g, (p, gains)) in gs.iter_mut().zip(states) {
+                    g.position = p;
+                    g.gains = gains;
+                }
+                residual_vector(&frame, &nb, &mut gs, &mut mk_fixed())
+            };
+            let plus = eval(&d);
+            let minus = eval(&(-d));
+            jac.set_column(col, &((plus - minus) / (2.0 * h)));
+        }
+        let jtj = jac.transpose() * &jac;
+        let jtr = jac.transpose() * &rho;
+        let close = |a: f64, b: f64, scale: f64| (a - b).abs() <= 1e-5 * scale;
+        let vscale = jtj.amax();
+        for i in 0..kn {
+            assert!(
+                close(nm.b[i], jtr[i], jtr.amax()),
+                "b[{i}]: {} vs {}",
+                nm.b[i],
+                jtr[i]
+            );
+            for j in 0..kn {
+                assert!(close(nm.v[(i, j)], jtj[(i, j)], vscale), "V[{i},{j}]");
+            }
+        }
+        let mut off = kn;
+        for (g, (u, bg, w)) in nm.groups.iter().enumerate() {
+            for a in 0..pg[g] {
+                assert!(close(bg[a], jtr[off + a], jtr.amax()), "b_g[{g}][{a}]");
+                for b in 0..pg[g] {
+                    assert!(close(u[(a, b)], jtj[(off + a, off + b)], vscale), "U");
+                }
+                for i in 0..kn {
+                    assert!(
+                        close(w[(i, a)], jtj[(i, off + a)], vscale),
+                        "W[{g}][{i},{a}]"
+                    );
+                }
+            }
+            off += pg[g];
+        }
+    }
+
+    #[test]
+    fn gauge_matrix_rank_names_what_the_references_leave_free() {
+        let o = Vec3::zeros();
+        let tri = |p: Vec3| -> Vec<Reference> {
+            (0..3)
+                .map(|a| Reference {
+                    position: p,
+                    axis: Vec3::ith(a, 1.0),
+                    gain: 1.0,
+                })
+                .collect()
+        };
+        // One triaxial sensor: only the dilation about it is free.
+        let (free, _) = gauge_modes(&tri(Vec3::new(0.02, 0.0, 0.0)), &o, 0.1, 1e-6);
+        assert_eq!(free.len(), 1, "{free:?}");
+        assert!(
+            free[0].contains("dilation about (20.0, 0.0, 0.0)"),
+            "{free:?}"
+        );
+        // Two: all fixed.
+        let mut two = tri(Vec3::new(0.02, 0.0, 0.0));
+        two.extend(tri(Vec3::new(-0.03, 0.05, 0.0)));
+        assert!(gauge_modes(&two, &o, 0.1, 1e-6).0.is_empty());
+        // Collinear single-axis references with axes along their line: the rotation about it.
+        let line: Vec<Reference> = [0.0, 0.03, 0.07]
+            .iter()
+            .map(|&z| Reference {
+                position: Vec3::new(0.01, 0.0, z),
+                axis: Vec3::z(),
+                gain: 2.0,
+            })
+            .collect();
+        let (free, _) = gauge_modes(&line, &o, 0.1, 1e-6);
+        assert_eq!(free.len(), 1, "{free:?}");
+        assert!(
+            free[0].contains("rotation about the axis (0.000, 0.000, 1.000)"),
+            "{free:?}"
+        );
+        assert!(free[0].contains("through (10.0, 0.0"), "{free:?}");
+        // None: everything.
+        assert!(gauge_modes(&[], &o, 0.1, 1e-6).0[0].contains("all 8"));
+    }
+}
