@@ -67,7 +67,7 @@ use super::{calibrate, CalibrateParams, Channel, ChannelResult, Excitation, Grou
 use super::{Nominal, Start, Status};
 use crate::model::Model;
 use crate::vsh;
-use crate::{Error, Mat3, Vec3};
+use crate::{Error, Vec3};
 
 /// The known geometry and gain of a reference channel.
 #[derive(Clone, Copy, Debug)]
@@ -389,6 +389,9 @@ fn refresh_table(data: &mut GroupData, exc: &[Excitation]) {
     }
 }
 
+/// Per excitation: Σ w² a aᵀ, Σ w ρ a and Σ (−w a) J_row.
+type ExcitationSums = (DMatrix<f64>, DVector<f64>, Option<DMatrix<f64>>);
+
 /// Adds one channel's observations (rows of its group problem) to V and b (coefficient part).
 #[allow(clippy::too_many_arguments)]
 fn add_coefficient_terms(
@@ -401,10 +404,9 @@ fn add_coefficient_terms(
     jg: Option<&DMatrix<f64>>,
     w_g: Option<&mut DMatrix<f64>>,
 ) {
-    let (k, n) = (frame.k(), frame.coils.len());
+    let k = frame.k();
     // Per global excitation: M_e = Σ w² a aᵀ, m_e = Σ w ρ a, Q_e = Σ (−w a) J_row.
-    let mut per: HashMap<usize, (DMatrix<f64>, DVector<f64>, Option<DMatrix<f64>>)> =
-        HashMap::new();
+    let mut per: HashMap<usize, ExcitationSums> = HashMap::new();
     let pg = jg.map_or(0, |j| j.ncols());
     for (i, o) in data.observations.iter().enumerate() {
         let e = data.row_excitation[o.excitation];
@@ -445,7 +447,6 @@ fn add_coefficient_terms(
             }
         }
     }
-    let _ = n;
 }
 
 /// The cost and normal equations at the current state.
@@ -1027,7 +1028,7 @@ pub fn self_calibrate(
         refresh_table(&mut g.data, &exc);
         let prob = g.data.problem(&model, g.position, &g.gains);
         let cov = group_parts[gi].as_ref().map(|(uinv, uinv_wt)| {
-            let c = uinv + uinv_wt.transpose() * &s_inv * uinv_wt;
+            let c = uinv + uinv_wt * &s_inv * uinv_wt.transpose();
             // Scaled → physical: position by R (the model's scale), gains by their size.
             let mut units = vec![radius; 3];
             for gv in &g.gains {
@@ -1073,7 +1074,7 @@ pub fn self_calibrate(
                         params.calibrate.max_radius
                     )),
                 )
-            } else if !(rel <= params.calibrate.max_rel_residual) {
+            } else if rel.is_nan() || rel > params.calibrate.max_rel_residual {
                 (
                     Status::PoorFit,
                     Some(format!(
@@ -1145,7 +1146,6 @@ pub fn self_calibrate(
         .zip(&den)
         .map(|(n, d)| if *d > 0.0 { (n / d).sqrt() } else { f64::NAN })
         .collect();
-    let _ = Mat3::identity();
     Ok(SelfCalibration {
         model,
         results: results
