@@ -13,6 +13,7 @@ mod geometry;
 mod html;
 mod refine;
 mod report;
+mod selfcal;
 mod track;
 
 use std::path::PathBuf;
@@ -140,6 +141,9 @@ enum Command {
         #[arg(short, long)]
         output: PathBuf,
     },
+    /// Estimate the coils' fields and every channel's gain, position and orientation together from the
+    /// responses of all channels to all coils, with a few reference channels of known geometry.
+    SelfCalibrate(selfcal::SelfCalibrateArgs),
     /// Predicted accuracy (Cramér–Rao) of every channel before measuring, for a coil model, a drive
     /// and a noise level; identifiability; `--suggest` ranks components or coils to add.
     Design {
@@ -718,6 +722,7 @@ fn main() -> ExitCode {
             positions: positions.as_deref(),
             output: &output,
         }),
+        Command::SelfCalibrate(args) => selfcal::run(&args),
         Command::Design {
             model,
             channels,

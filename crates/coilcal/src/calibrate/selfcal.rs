@@ -172,6 +172,19 @@ pub struct SelfCalibration {
     pub report: SelfCalReport,
 }
 
+/// A model of `coils` with no field (lmax 1, zero coefficients, origin 0): what
+/// [`super::assemble`] needs to turn responses into channels and excitations when no prior model is
+/// given (only the coil names and currents matter to [`self_calibrate`]).
+pub fn coil_template(coils: Vec<String>) -> Result<Model, Error> {
+    let n = coils.len();
+    Model::new(
+        Vec3::zeros(),
+        coils,
+        DMatrix::zeros(vsh::n_coeffs(1), n),
+        0.1,
+    )
+}
+
 /// The names of the 8 gauge parameters, in the order of [`gauge_matrix`]'s columns.
 pub const GAUGE_NAMES: [&str; 8] = [
     "translation x",

@@ -1,0 +1,295 @@
+//! `coilcal self-calibrate`: the coils' fields and every channel's geometry and gain from the
+//! responses of all channels to all coils, with a few reference channels of known geometry
+//! ([`coilcal::calibrate::selfcal`]).
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result};
+use clap::Args;
+use coilcal::calibrate::selfcal::{self, Reference, SelfCalParams, SelfStart};
+use coilcal::calibrate::{self, CalibrateParams, Status};
+use coilcal::io::{self, fmt_num, CalibrationRow};
+use coilcal::model::FitReport;
+
+use crate::commands::{calibration_row, check_folder, check_outputs, commit, UsageError};
+
+/// The options of `self-calibrate`.
+#[derive(Args, Debug)]
+pub struct SelfCalibrateArgs {
+    /// Channel responses to every coil (responses.tsv; responses_sd.tsv beside it is used when present).
+    #[arg(long)]
+    pub responses: PathBuf,
+    /// The reference channels: a table with `channel x y z nx ny nz gain` (a calibration.tsv or
+    /// truth.tsv; rows whose status is not `ok` are ignored). Their geometry and gain are held.
+    #[arg(long)]
+    pub references: PathBuf,
+    /// Channel metadata: sensors, nominal geometry (the start without --model), exclusions.
+    #[arg(long)]
+    pub channels: Option<PathBuf>,
+    /// Named current patterns the responses refer to (excitations.tsv).
+    #[arg(long)]
+    pub excitations: Option<PathBuf>,
+    /// A prior coil model (model.json, e.g. from a mapping) to start from; without it every channel
+    /// starts from its nominal geometry in --channels.
+    #[arg(long)]
+    pub model: Option<PathBuf>,
+    /// Highest VSH degree of the estimated coil fields.
+    #[arg(long, default_value_t = 3)]
+    pub lmax: usize,
+    /// Fit channels of one sensor with their own positions instead of a shared one.
+    #[arg(long)]
+    pub separate: bool,
+    /// Output (calibration.tsv).
+    #[arg(short, long)]
+    pub output: PathBuf,
+    /// Also write the estimated coil models (model.json).
+    #[arg(long)]
+    pub model_output: Option<PathBuf>,
+}
+
+/// The reference rows of `path`, by channel.
+fn read_references(path: &Path) -> Result<HashMap<String, Reference>> {
+    let rows = io::read_calibration(path)?;
+    let mut out = HashMap::new();
+    let mut skipped = 0;
+    for (i, r) in rows.iter().enumerate() {
+        if r.status != "ok" {
+            skipped += 1;
+            continue;
+        }
+        let finite = r
+            .position
+            .iter()
+            .chain(r.axis.iter())
+            .all(|v| v.is_finite());
+        let len = r.axis.norm();
+        if !finite || !(r.gain.is_finite() && r.gain > 0.0) || (len - 1.0).abs() > 0.1 {
+            return Err(UsageError(format!(
+                "{}: reference `{}` (data row {}) needs a finite position, a unit axis and a positive gain; it has \
+                 ({}, {}, {}), axis length {len:.3}, gain {}: a reference's geometry and gain must be known",
+                path.display(),
+                r.channel,
+                i + 1,
+                fmt_num(r.position.x),
+                fmt_num(r.position.y),
+                fmt_num(r.position.z),
+                fmt_num(r.gain)
+            ))
+            .into());
+        }
+        out.insert(
+            r.channel.clone(),
+            Reference {
+                position: r.position,
+                axis: r.axis.normalize(),
+                gain: r.gain,
+            },
+        );
+    }
+    if skipped > 0 {
+        eprintln!(
+            "warning: {}: {skipped} rows whose status is not `ok` are not used as references",
+            path.display()
+        );
+    }
+    Ok(out)
+}
+
+/// `coilcal self-calibrate`.
+pub fn run(args: &SelfCalibrateArgs) -> Result<()> {
+    let mut inputs: Vec<&Path> = vec![&args.responses, &args.references];
+    inputs.extend(args.channels.as_deref());
+    inputs.extend(args.excitations.as_deref());
+    inputs.extend(args.model.as_deref());
+    let sd_path = io::sidecar_path(&args.responses, "sd");
+    inputs.push(&sd_path);
+    let mut outputs: Vec<&Path> = vec![&args.output];
+    outputs.extend(args.model_output.as_deref());
+    check_outputs(&outputs, &inputs)?;
+    for o in &outputs {
+        check_folder(o)?;
+    }
+    let responses = io::read_responses(&args.responses)?;
+    let excitations = args
+        .excitations
+        .as_deref()
+        .map(io::read_excitations)
+        .transpose()?;
+    let channels = args
+        .channels
+        .as_deref()
+        .map(io::read_channels)
+        .transpose()?;
+    let references = read_references(&args.references)?;
+    let prior = args
+        .model
+        .as_deref()
+        .map(crate::commands::load_model)
+        .transpose()?;
+    // The coils: the prior's, else every response column that is not a designed excitation, then
+    // the coils the excitations name.
+    let template = match &prior {
+        Some(m) => m.clone(),
+        None => {
+            let designed: Vec<&String> = excitations.iter().flat_map(|e| &e.names).collect();
+            let mut coils: Vec<String> = responses
+                .excitations
+                .iter()
+                .filter(|n| !designed.contains(n))
+                .cloned()
+                .collect();
+            for c in excitations.iter().flat_map(|e| &e.coils) {
+                if !coils.contains(c) {
+                    coils.push(c.clone());
+                }
+            }
+            if coils.is_empty() {
+                return Err(UsageError(format!(
+                    "{}: no single-coil column: without --model the coils are the response columns that are not \
+                     excitations of --excitations",
+                    args.responses.display()
+                ))
+                .into());
+            }
+            selfcal::coil_template(coils)?
+        }
+    };
+    let assembled = calibrate::assemble(
+        &template,
+        &responses,
+        excitations.as_ref(),
+        channels.as_deref(),
+    )
+    .with_context(|| args.responses.display().to_string())?;
+    for w in &assembled.warnings {
+        eprintln!("warning: {w}");
+    }
+    let unknown: Vec<&String> = references
+        .keys()
+        .filter(|k| !responses.channels.contains(k))
+        .collect();
+    if !unknown.is_empty() {
+        eprintln!(
+            "warning: {}: {} reference channels have no responses and are not used: {}",
+            args.references.display(),
+            unknown.len(),
+            unknown
+                .iter()
+                .take(6)
+                .map(|s| s.as_str())
+                .collect::<Vec<_>>()
+                .join(", ")
+        );
+    }
+    let refs: Vec<Option<Reference>> = assembled
+        .channels
+        .iter()
+        .map(|c| references.get(&c.name).copied())
+        .collect();
+    let params = SelfCalParams {
+        lmax: args.lmax,
+        calibrate: CalibrateParams {
+            joint: !args.separate,
+            ..Default::default()
+        },
+        ..Default::default()
+    };
+    let start = match &prior {
+        Some(m) => SelfStart::Prior(m),
+        None => SelfStart::Nominal,
+    };
+    let started = std::time::Instant::now();
+    let out = selfcal::self_calibrate(
+        &template.coils,
+        &assembled.excitations,
+        &assembled.channels,
+        &refs,
+        start,
+        &params,
+    )?;
+    let rep = &out.report;
+    crate::out!(
+        "self-calibrated {} channels with {} references in {:.2} s ({} LM iterations{}): {} unknowns (coil \
+         coefficients at lmax {}, positions, gains) from {} independent responses",
+        rep.fitted,
+        rep.references,
+        started.elapsed().as_secs_f64(),
+        rep.iterations,
+        if rep.converged {
+            ""
+        } else {
+            ", NOT converged"
+        },
+        rep.unknowns,
+        args.lmax,
+        rep.data
+    );
+    crate::out!(
+        "  the responses determine the array and the coil fields up to a similarity (3 translations, 3 rotations, \
+         a dilation) and a common gain scale; the references fix these 8 (singular values of their gauge matrix \
+         {:.2} .. {:.2}: small means weakly fixed)",
+        rep.gauge_singular_values.first().copied().unwrap_or(f64::NAN),
+        rep.gauge_singular_values.last().copied().unwrap_or(f64::NAN)
+    );
+    crate::out!(
+        "  weighted residual sd {:.2e}, coil nRMSE {:.2e} .. {:.2e}, condition of the coefficients given the channels {:.1e}",
+        rep.residual_sd,
+        rep.coil_nrmse.iter().copied().fold(f64::INFINITY, f64::min),
+        rep.coil_nrmse.iter().copied().fold(0.0, f64::max),
+        rep.condition
+    );
+    let results = &out.results;
+    let good: Vec<&calibrate::ChannelResult> = results
+        .iter()
+        .filter(|r| r.status == Status::Ok && r.sd_pos > 0.0)
+        .collect();
+    if !good.is_empty() {
+        let med = |f: &dyn Fn(&calibrate::ChannelResult) -> f64| {
+            let mut v: Vec<f64> = good
+                .iter()
+                .map(|r| f(r))
+                .filter(|x| x.is_finite())
+                .collect();
+            v.sort_by(f64::total_cmp);
+            v.get(v.len() / 2).copied().unwrap_or(f64::NAN)
+        };
+        crate::out!(
+            "  median one-sigma uncertainty of the fitted channels: position {:.3} mm, axis {:.4} deg, gain {:.4} %",
+            med(&|r| r.sd_pos) * 1e3,
+            med(&|r| r.sd_angle).to_degrees(),
+            med(&|r| r.sd_gain) * 100.0
+        );
+    }
+    for r in results.iter().filter(|r| r.status != Status::Ok) {
+        eprintln!(
+            "{}: {}: {}",
+            r.status.as_str(),
+            r.channel,
+            r.message.as_deref().unwrap_or_default()
+        );
+    }
+    let rows: Vec<CalibrationRow> = results.iter().map(calibration_row).collect();
+    let mut tx = io::Outputs::new();
+    tx.stage_calibration(&args.output, &rows)?;
+    if let Some(path) = &args.model_output {
+        let report = FitReport {
+            nrmse: rep.coil_nrmse.clone(),
+            energy_share: (0..out.model.coils.len())
+                .map(|c| {
+                    let beta: Vec<f64> = out.model.coefficients.column(c).iter().copied().collect();
+                    out.model.energy_share(&beta)
+                })
+                .collect(),
+            condition: rep.condition,
+            points: rep.points,
+            cv_nrmse: None,
+        };
+        tx.stage_model(path, &out.model.to_file(&report))?;
+    }
+    commit(tx, &inputs)?;
+    for o in &outputs {
+        crate::out!("wrote {}", o.display());
+    }
+    Ok(())
+}

@@ -1,0 +1,212 @@
+//! Array self-calibration on the paper's simulated lab, next to the mapping-based calibration of
+//! the same lab: RMS position, orientation and gain errors against the truth, versus the number of
+//! array channels and of reference channels.
+//!
+//! `cargo run --release -p coilcal --example selfcal_acceptance [SEED]`. Arrays: the lab's own 48
+//! OPM channels (24 cells), and helmets of 50-150 two-channel cells on the head sphere ([`helmet`]),
+//! whose responses the lab's coils make with the OPM's relative noise. References: whole cells, from
+//! the truth. The mapping-based calibration uses the lab's fluxgate mapping (lmax 5) and the same
+//! responses; the self-calibration starts from that model.
+
+use coilcal::calibrate::selfcal::{self, Reference, SelfCalParams, SelfStart};
+use coilcal::calibrate::{self, CalibrateParams, Channel, ChannelResult, Excitation, Status};
+use coilcal::currents::{self, CurrentsParams};
+use coilcal::io::{Excitations, Responses};
+use coilcal::model::{self, FitParams, Model};
+use coilcal::sim::lab::{self, sensor_infos, TrueChannel};
+use coilcal::sim::paper::{PaperConfig, PaperLab};
+use coilcal::Vec3;
+use rand::Rng;
+
+fn design(model: &Model, lab: &PaperLab) -> Excitations {
+    currents::design(
+        model,
+        &lab.mapping.positions,
+        &CurrentsParams {
+            components: currents::parse_components("l1,l2", model.lmax()).unwrap(),
+            peak: 12.5e-9,
+            max_current: None,
+        },
+    )
+    .unwrap()
+    .excitations(&model.coils, 1.0)
+}
+
+/// `cells` two-channel OPM cells on the head sphere (radius 0.1 m about the centre of the paper's
+/// holder sphere), a Fibonacci cap up to 70° from the top, channels along the two tangential axes
+/// off by ~2°, gains 2.7 V/nT ± 10 %.
+pub fn helmet(lab: &PaperLab, cells: usize, seed: u64) -> Vec<TrueChannel> {
+    let a = &lab.config.array;
+    let head = Vec3::from(a.centre) - Vec3::y() * a.radius;
+    let mut rng = lab::rng(seed);
+    let mut out = Vec::new();
+    let cap = 1.0 - 70f64.to_radians().cos();
+    for i in 0..cells {
+        let h = 1.0 - cap * (i as f64 + 0.5) / cells as f64;
+        let phi = i as f64 * std::f64::consts::PI * (3.0 - 5f64.sqrt());
+        let s = (1.0 - h * h).sqrt();
+        // Sphere's pole along +y.
+        let n = Vec3::new(s * phi.cos(), h, s * phi.sin());
+        let e1 = (Vec3::x() - n * n.x).normalize();
+        let e2 = n.cross(&e1);
+        let position = head + n * a.radius;
+        for (k, e) in [e1, e2].iter().enumerate() {
+            let tilt = Vec3::new(
+                rng.random_range(-1.0..1.0),
+                rng.random_range(-1.0..1.0),
+                rng.random_range(-1.0..1.0),
+            ) * 2f64.to_radians();
+            out.push(TrueChannel {
+                name: format!("H{:03}-{}", i + 1, ["bx", "by"][k]),
+                sensor: format!("H{:03}", i + 1),
+                position,
+                axis: (e + tilt.cross(e)).normalize(),
+                gain: 2.7e9 * (1.0 + 0.1 * rng.random_range(-1.0..1.0)),
+            });
+        }
+    }
+    out
+}
+
+/// RMS errors (position m, angle rad, relative gain) and RMS z-scores of the channels in `which`
+/// with an estimate; and how many.
+fn errors(res: &[ChannelResult], truth: &[TrueChannel], which: &[usize]) -> ([f64; 6], usize) {
+    let (mut s, mut n) = ([0.0; 6], 0);
+    for &i in which {
+        let (r, t) = (&res[i], &truth[i]);
+        if !matches!(r.status, Status::Ok | Status::PoorFit)
+            || !r.position.iter().all(|x| x.is_finite())
+        {
+            continue;
+        }
+        let dp = (r.position - t.position).norm();
+        let da = r.axis().angle(&t.axis);
+        let dg = r.gain() / t.gain - 1.0;
+        s[0] += dp * dp;
+        s[1] += da * da;
+        s[2] += dg * dg;
+        s[3] += dp * dp / (3.0 * r.sd_pos.powi(2));
+        s[4] += da * da / r.sd_angle.powi(2);
+        s[5] += dg * dg / r.sd_gain.powi(2);
+        n += 1;
+    }
+    (s.map(|x| (x / n.max(1) as f64).sqrt()), n)
+}
+
+fn row(label: &str, e: ([f64; 6], usize)) -> String {
+    let (e, n) = e;
+    format!(
+        "{label:<11} {n:>4} | {:>6.3} mm {:>6.3} deg {:>6.3} % | z {:>4.2} {:>4.2} {:>4.2}",
+        e[0] * 1e3,
+        e[1].to_degrees(),
+        e[2] * 100.0,
+        e[3],
+        e[4],
+        e[5]
+    )
+}
+
+fn main() {
+    let seed: u64 = std::env::args()
+        .nth(1)
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(2022);
+    let lmax: usize = std::env::var("SC_LMAX")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(4);
+    let mut config = PaperConfig::default();
+    config.seed = seed;
+    let lab = PaperLab::new(&config).unwrap();
+    let (mapped, _) = model::fit(
+        &lab.mapping,
+        &FitParams {
+            lmax: 5,
+            origin: None,
+        },
+    )
+    .unwrap();
+    let exc = design(&mapped, &lab);
+    println!("self-calibration lmax {lmax}, seed {seed}; RMS errors against the truth of the non-reference channels");
+    println!("array, refs   | method      n |  position   angle     gain   | z: pos angle gain");
+    let arrays: Vec<(String, Vec<TrueChannel>, Responses)> = {
+        let mut v = vec![(
+            "paper 48".to_string(),
+            lab.opm.clone(),
+            lab.opm_responses(Some(&exc)).unwrap(),
+        )];
+        for cells in [50, 100, 150] {
+            let truth = helmet(&lab, cells, seed + cells as u64);
+            // The OPM's relative noise: 10.6 fT in a 0.5 nT drive (single coils, V/A at ~2 mA), and
+            // in the designed excitations (V).
+            let resp = lab::responses(
+                &lab.coils,
+                Some(&exc),
+                &truth,
+                2.7e9 * 4e-13,
+                2.7e9 * 2.1e-14 * 25.0,
+                seed,
+            );
+            v.push((format!("helmet {}", 2 * cells), truth, resp));
+        }
+        v
+    };
+    for (name, truth, resp) in &arrays {
+        let info = sensor_infos(truth);
+        let a = calibrate::assemble(&mapped, resp, Some(&exc), Some(&info)).unwrap();
+        let res = calibrate::calibrate(
+            &mapped,
+            &a.excitations,
+            &a.channels,
+            &CalibrateParams::default(),
+        );
+        let all: Vec<usize> = (0..truth.len()).collect();
+        for refs_cells in [2usize, 4, 8] {
+            let which: Vec<usize> = (2 * refs_cells..truth.len()).collect();
+            let refs: Vec<Option<Reference>> = truth
+                .iter()
+                .enumerate()
+                .map(|(i, t)| {
+                    (i < 2 * refs_cells).then_some(Reference {
+                        position: t.position,
+                        axis: t.axis,
+                        gain: t.gain,
+                    })
+                })
+                .collect();
+            let started = std::time::Instant::now();
+            let out = selfcal::self_calibrate(
+                &mapped.coils,
+                &a.excitations,
+                &a.channels,
+                &refs,
+                SelfStart::Prior(&mapped),
+                &SelfCalParams {
+                    lmax,
+                    ..Default::default()
+                },
+            );
+            let label = format!("{name}, {:>2} refs", 2 * refs_cells);
+            println!(
+                "{label:<22}| {}",
+                row("mapping", errors(&res, truth, &which))
+            );
+            match out {
+                Ok(out) => {
+                    println!(
+                        "{:<22}| {}   ({} iterations, {:.2} s, cond {:.1e}, coil nRMSE {:.2e})",
+                        "",
+                        row("self-cal", errors(&out.results, truth, &which)),
+                        out.report.iterations,
+                        started.elapsed().as_secs_f64(),
+                        out.report.condition,
+                        out.report.coil_nrmse.iter().sum::<f64>()
+                            / out.report.coil_nrmse.len() as f64
+                    );
+                }
+                Err(e) => println!("{:<22}| self-cal refused: {e}", ""),
+            }
+        }
+        let _ = (&all, Excitation::single_coils(&mapped), Channel::clone);
+    }
+}
