@@ -64,7 +64,7 @@ fn read_references(path: &Path) -> Result<HashMap<String, Reference>> {
             .chain(r.axis.iter())
             .all(|v| v.is_finite());
         let len = r.axis.norm();
-        if !finite || !(r.gain.is_finite() && r.gain > 0.0) || (len - 1.0).abs() > 0.1 {
+        if !(finite && r.gain.is_finite() && r.gain > 0.0) || (len - 1.0).abs() > 0.1 {
             return Err(UsageError(format!(
                 "{}: reference `{}` (data row {}) needs a finite position, a unit axis and a positive gain; it has \
                  ({}, {}, {}), axis length {len:.3}, gain {}: a reference's geometry and gain must be known",

@@ -9,7 +9,7 @@
 //! responses; the self-calibration starts from that model.
 
 use coilcal::calibrate::selfcal::{self, Reference, SelfCalParams, SelfStart};
-use coilcal::calibrate::{self, CalibrateParams, Channel, ChannelResult, Excitation, Status};
+use coilcal::calibrate::{self, CalibrateParams, ChannelResult, Status};
 use coilcal::currents::{self, CurrentsParams};
 use coilcal::io::{Excitations, Responses};
 use coilcal::model::{self, FitParams, Model};
@@ -115,8 +115,10 @@ fn main() {
         .ok()
         .and_then(|s| s.parse().ok())
         .unwrap_or(4);
-    let mut config = PaperConfig::default();
-    config.seed = seed;
+    let config = PaperConfig {
+        seed,
+        ..Default::default()
+    };
     let lab = PaperLab::new(&config).unwrap();
     let (mapped, _) = model::fit(
         &lab.mapping,
@@ -127,7 +129,7 @@ fn main() {
     )
     .unwrap();
     let exc = design(&mapped, &lab);
-    println!("self-calibration lmax {lmax}, seed {seed}; RMS errors against the truth of the non-reference channels");
+    println!("seed {seed}; RMS errors against the truth of the non-reference channels");
     println!("array, refs   | method      n |  position   angle     gain   | z: pos angle gain");
     let arrays: Vec<(String, Vec<TrueChannel>, Responses)> = {
         let mut v = vec![(
@@ -160,7 +162,6 @@ fn main() {
             &a.channels,
             &CalibrateParams::default(),
         );
-        let all: Vec<usize> = (0..truth.len()).collect();
         for refs_cells in [2usize, 4, 8] {
             let which: Vec<usize> = (2 * refs_cells..truth.len()).collect();
             let refs: Vec<Option<Reference>> = truth
@@ -186,15 +187,19 @@ fn main() {
                     ..Default::default()
                 },
             );
-            let label = format!("{name}, {:>2} refs", 2 * refs_cells);
+            let label = format!(
+                "{name}, {:>2} refs, lmax {}",
+                2 * refs_cells,
+                lmax_of(truth.len())
+            );
             println!(
-                "{label:<22}| {}",
+                "{label:<30}| {}",
                 row("mapping", errors(&res, truth, &which))
             );
             match out {
                 Ok(out) => {
                     println!(
-                        "{:<22}| {}   ({} iterations, {:.2} s, cond {:.1e}, coil nRMSE {:.2e})",
+                        "{:<30}| {}   ({} iterations, {:.2} s, cond {:.1e}, coil nRMSE {:.2e})",
                         "",
                         row("self-cal", errors(&out.results, truth, &which)),
                         out.report.iterations,
@@ -204,9 +209,8 @@ fn main() {
                             / out.report.coil_nrmse.len() as f64
                     );
                 }
-                Err(e) => println!("{:<22}| self-cal refused: {e}", ""),
+                Err(e) => println!("{:<30}| self-cal refused: {e}", ""),
             }
         }
-        let _ = (&all, Excitation::single_coils(&mapped), Channel::clone);
     }
 }

@@ -115,7 +115,7 @@ impl Default for SelfCalParams {
         SelfCalParams {
             lmax: 3,
             origin: None,
-            max_iterations: 100,
+            max_iterations: 300,
             tolerance: 1e-10,
             gauge_tolerance: 1e-6,
             rank_tolerance: 1e-13,
@@ -402,64 +402,42 @@ fn refresh_table(data: &mut GroupData, exc: &[Excitation]) {
     }
 }
 
-/// Per excitation: Σ w² a aᵀ, Σ w ρ a and Σ (−w a) J_row.
-type ExcitationSums = (DMatrix<f64>, DVector<f64>, Option<DMatrix<f64>>);
-
-/// Adds one channel's observations (rows of its group problem) to V and b (coefficient part).
-#[allow(clippy::too_many_arguments)]
+/// Adds a group's observations to the per-excitation sums M_e = Σ w² a aᵀ and m_e = Σ w ρ a (over
+/// every channel), and, for a free group with Jacobian `jg`, returns W_g = J_Bᵀ J_g.
 fn add_coefficient_terms(
     frame: &Frame,
     data: &GroupData,
     rho: &DVector<f64>,
     leads: &[DVector<f64>],
-    v: &mut DMatrix<f64>,
-    b: &mut DVector<f64>,
+    sums: &mut [(DMatrix<f64>, DVector<f64>)],
     jg: Option<&DMatrix<f64>>,
-    w_g: Option<&mut DMatrix<f64>>,
-) {
+) -> Option<DMatrix<f64>> {
     let k = frame.k();
-    // Per global excitation: M_e = Σ w² a aᵀ, m_e = Σ w ρ a, Q_e = Σ (−w a) J_row.
-    let mut per: HashMap<usize, ExcitationSums> = HashMap::new();
-    let pg = jg.map_or(0, |j| j.ncols());
+    // Q_e = Σ (−w a) J_row per excitation of the group.
+    let mut q: HashMap<usize, DMatrix<f64>> = HashMap::new();
     for (i, o) in data.observations.iter().enumerate() {
         let e = data.row_excitation[o.excitation];
         let a = &leads[o.channel];
-        let entry = per.entry(e).or_insert_with(|| {
-            (
-                DMatrix::zeros(k, k),
-                DVector::zeros(k),
-                jg.map(|_| DMatrix::zeros(k, pg)),
-            )
-        });
-        entry.0.ger(o.weight * o.weight, a, a, 1.0);
-        entry.1.axpy(o.weight * rho[i], a, 1.0);
-        if let (Some(q), Some(j)) = (entry.2.as_mut(), jg) {
-            q.ger(-o.weight, a, &j.row(i).transpose(), 1.0);
+        let (m, mv) = &mut sums[e];
+        m.ger(o.weight * o.weight, a, a, 1.0);
+        mv.axpy(o.weight * rho[i], a, 1.0);
+        if let Some(j) = jg {
+            q.entry(e)
+                .or_insert_with(|| DMatrix::zeros(k, j.ncols()))
+                .ger(-o.weight, a, &j.row(i).transpose(), 1.0);
         }
     }
-    let mut w_g = w_g;
-    for (e, (m, mv, q)) in per {
-        let i_e = &frame.currents[e];
-        for (jc, &ij) in i_e.iter().enumerate() {
-            if ij == 0.0 {
-                continue;
-            }
-            // b = J_Bᵀ ρ with ∂ρ/∂x_kj = −w i_j a_k.
-            let mut bj = b.rows_mut(jc * k, k);
-            bj.axpy(-ij, &mv, 1.0);
-            for (jd, &id) in i_e.iter().enumerate() {
-                if id == 0.0 {
-                    continue;
-                }
-                let mut blk = v.view_mut((jc * k, jd * k), (k, k));
-                blk += &m * (ij * id);
-            }
-            if let (Some(wg), Some(q)) = (w_g.as_deref_mut(), q.as_ref()) {
-                let mut blk = wg.view_mut((jc * k, 0), (k, q.ncols()));
-                blk += q * ij;
+    let j = jg?;
+    let mut w_g = DMatrix::zeros(k * frame.coils.len(), j.ncols());
+    for (e, q) in q {
+        for (jc, &ij) in frame.currents[e].iter().enumerate() {
+            if ij != 0.0 {
+                let mut blk = w_g.view_mut((jc * k, 0), (k, q.ncols()));
+                blk += &q * ij;
             }
         }
     }
+    Some(w_g)
 }
 
 /// The cost and normal equations at the current state.
@@ -471,9 +449,9 @@ fn normal(
 ) -> Option<Normal> {
     let model = frame.model(beta);
     let exc = frame.excitations(&model);
-    let kn = frame.k() * frame.coils.len();
-    let mut v = DMatrix::zeros(kn, kn);
-    let mut b = DVector::zeros(kn);
+    let k = frame.k();
+    let kn = k * frame.coils.len();
+    let mut sums = vec![(DMatrix::zeros(k, k), DVector::zeros(k)); exc.len()];
     let mut cost = 0.0;
     for f in fixed.iter_mut() {
         refresh_table(&mut f.data, &exc);
@@ -481,7 +459,7 @@ fn normal(
         let rho = p.residuals()?;
         cost += rho.norm_squared();
         let leads = [frame.lead(&model, &f.position, &f.gain)];
-        add_coefficient_terms(frame, &f.data, &rho, &leads, &mut v, &mut b, None, None);
+        add_coefficient_terms(frame, &f.data, &rho, &leads, &mut sums, None);
     }
     let mut out = Vec::with_capacity(groups.len());
     for g in groups.iter_mut() {
@@ -495,20 +473,29 @@ fn normal(
             .iter()
             .map(|gc| frame.lead(&model, &g.position, gc))
             .collect();
-        let mut w_g = DMatrix::zeros(kn, jac.ncols());
-        add_coefficient_terms(
-            frame,
-            &g.data,
-            &rho,
-            &leads,
-            &mut v,
-            &mut b,
-            Some(&jac),
-            Some(&mut w_g),
-        );
+        let w_g = add_coefficient_terms(frame, &g.data, &rho, &leads, &mut sums, Some(&jac))
+            .expect("a Jacobian was given");
         let u = jac.transpose() * &jac;
         let bg = jac.transpose() * &rho;
         out.push((u, bg, w_g));
+    }
+    // V = Σ_e (i_e i_eᵀ) ⊗ M_e and b = J_Bᵀ ρ = −Σ_e i_e ⊗ m_e (∂ρ/∂x_kj = −w i_ej a_k).
+    let mut v = DMatrix::zeros(kn, kn);
+    let mut b = DVector::zeros(kn);
+    for (e, (m, mv)) in sums.iter().enumerate() {
+        let i_e = &frame.currents[e];
+        for (jc, &ij) in i_e.iter().enumerate() {
+            if ij == 0.0 {
+                continue;
+            }
+            b.rows_mut(jc * k, k).axpy(-ij, mv, 1.0);
+            for (jd, &id) in i_e.iter().enumerate() {
+                if id != 0.0 {
+                    let mut blk = v.view_mut((jc * k, jd * k), (k, k));
+                    blk += m * (ij * id);
+                }
+            }
+        }
     }
     Some(Normal {
         cost,
