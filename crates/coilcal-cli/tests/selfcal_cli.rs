@@ -1,0 +1,116 @@
+//! `coilcal self-calibrate` end to end on the simulated paper lab: the files it writes, their
+//! accuracy against the truth, and a reference set that cannot fix the gauge refused with nothing
+//! written.
+
+use std::path::Path;
+
+use coilcal::io;
+
+mod common;
+
+/// The simulated dataset and a mapping-based model in `dir`; a references table of the truth rows of
+/// `sensors`.
+fn setup(dir: &Path, sensors: &[&str]) {
+    common::coilcal(dir, ["simulate", "-o", "ds"]).assert_ok();
+    common::coilcal(
+        dir,
+        [
+            "fit-model",
+            "ds/mapping.tsv",
+            "--lmax",
+            "5",
+            "-o",
+            "model.json",
+        ],
+    )
+    .assert_ok();
+    let truth = std::fs::read_to_string(dir.join("ds/truth.tsv")).unwrap();
+    let mut lines = truth.lines();
+    let mut out = vec![lines.next().unwrap().to_string()];
+    out.extend(
+        lines
+            .filter(|l| sensors.iter().any(|s| l.starts_with(&format!("{s}-"))))
+            .map(str::to_string),
+    );
+    std::fs::write(dir.join("refs.tsv"), out.join("\n") + "\n").unwrap();
+}
+
+#[test]
+fn self_calibrates_the_paper_array_from_the_mapping_model() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    setup(d, &["S1A", "S4D", "S6B", "S3C"]);
+    let run = common::coilcal(
+        d,
+        [
+            "self-calibrate",
+            "--responses",
+            "ds/responses.tsv",
+            "--references",
+            "refs.tsv",
+            "--channels",
+            "ds/channels.tsv",
+            "--model",
+            "model.json",
+            "--lmax",
+            "4",
+            "-o",
+            "cal.tsv",
+            "--model-output",
+            "sc_model.json",
+        ],
+    );
+    run.assert_ok();
+    assert!(
+        run.stdout.contains("the references fix these 8"),
+        "{}",
+        run.text()
+    );
+    let cal = io::read_calibration(&d.join("cal.tsv")).unwrap();
+    let truth = io::read_calibration(&d.join("ds/truth.tsv")).unwrap();
+    assert_eq!(cal.len(), 48);
+    let mut sum = 0.0;
+    for (c, t) in cal.iter().zip(&truth) {
+        assert_eq!(c.channel, t.channel);
+        assert_eq!(c.status, "ok", "{}", c.channel);
+        sum += (c.position - t.position).norm_squared();
+    }
+    // The lab's drift between sessions and its other error sources leave ~0.6 mm (the start, from
+    // the mapping model, 0.5 mm); a failed fit would be centimetres off.
+    let rms = (sum / 48.0).sqrt();
+    assert!(rms < 1.5e-3, "RMS position error {rms} m");
+    // The references are written as given.
+    let s1a = cal.iter().find(|c| c.channel == "S1A-bx").unwrap();
+    let t1a = truth.iter().find(|c| c.channel == "S1A-bx").unwrap();
+    assert_eq!(s1a.position, t1a.position);
+    assert_eq!(s1a.sd_pos, 0.0);
+    // The model reads back as a model.json of 17 coils at lmax 4.
+    let m = io::read_model(&d.join("sc_model.json")).unwrap();
+    assert_eq!((m.lmax, m.coils.len()), (4, 17));
+}
+
+#[test]
+fn one_reference_sensor_is_refused_naming_the_free_dilation() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    setup(d, &["S1A"]);
+    let run = common::coilcal(
+        d,
+        [
+            "self-calibrate",
+            "--responses",
+            "ds/responses.tsv",
+            "--references",
+            "refs.tsv",
+            "--channels",
+            "ds/channels.tsv",
+            "--model",
+            "model.json",
+            "-o",
+            "cal.tsv",
+        ],
+    );
+    assert_ne!(run.code, Some(0), "{}", run.text());
+    assert!(run.stderr.contains("dilation about"), "{}", run.text());
+    assert!(!d.join("cal.tsv").exists());
+}
