@@ -31,6 +31,8 @@ pub struct DemoArgs<'a> {
     pub preset: Preset,
     /// Fit the coil models with placement refinement (`fit-model --refine-placements`).
     pub refine_placements: bool,
+    /// Also self-calibrate the OPM array and draw `fig8_selfcal` (`demo --self-calibrate`).
+    pub self_calibrate: bool,
 }
 
 /// The lab's configuration from `--config` (TOML; keys it leaves out take the paper preset's
@@ -566,6 +568,17 @@ pub fn demo(args: DemoArgs) -> Result<()> {
     let (f7, caption, _, _) =
         crate::demo_track::tracking(&mut tx, out, &lab, &model, &joint.results)?;
     figs.push((f7, caption));
+    if args.self_calibrate {
+        step("self-calibrating the OPM array");
+        figs.push(crate::demo_selfcal::figure(
+            &mut tx,
+            out,
+            &lab.opm,
+            &model,
+            &assembled,
+            &joint.results,
+        )?);
+    }
 
     // 8. The summary table, printed and in the report.
     step("writing the report");

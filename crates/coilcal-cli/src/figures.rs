@@ -18,8 +18,10 @@ use plotters::style::text_anchor::{HPos, Pos, VPos};
 use plotters::style::FontTransform;
 
 mod design;
+mod selfcal;
 mod track;
 pub use design::{design_map, DesignMap};
+pub use selfcal::{selfcal_figure, SelfCalFig};
 pub use track::{track_figure, TrackFig};
 
 // ---------------------------------------------------------------------------

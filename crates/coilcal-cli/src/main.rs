@@ -5,6 +5,7 @@
 
 mod commands;
 mod demo;
+mod demo_selfcal;
 mod demo_track;
 mod design;
 mod export;
@@ -353,6 +354,10 @@ enum Command {
         /// Fit the coil models with placement refinement (as `fit-model --refine-placements`).
         #[arg(long)]
         refine_placements: bool,
+        /// Also self-calibrate the OPM array (as `self-calibrate`) with 4, 8 and 16 reference channels and
+        /// draw fig8_selfcal.
+        #[arg(long)]
+        self_calibrate: bool,
     },
     /// Refine a geometric coil model (geometry.json) from a mapping: each coil's centre, normal and
     /// turns x area; reports the corrections and the residual before and after.
@@ -864,17 +869,19 @@ fn main() -> ExitCode {
             seed,
             preset,
             refine_placements,
-        } => match (preset.paper(), config, refine_placements) {
-            (Some(preset), config, refine_placements) => demo::demo(demo::DemoArgs {
+            self_calibrate,
+        } => match (preset.paper(), config, refine_placements || self_calibrate) {
+            (Some(preset), config, _) => demo::demo(demo::DemoArgs {
                 output: &output,
                 config: config.as_deref(),
                 seed,
                 preset,
                 refine_placements,
+                self_calibrate,
             }),
             (None, None, false) => geometry::demo_halo(seed, &output),
             (None, _, _) => Err(commands::UsageError(
-                "--preset halo takes no --config or --refine-placements (its coils are modelled by geometry, \
+                "--preset halo takes no --config, --refine-placements or --self-calibrate (its coils are modelled by geometry, \
                  not by a mapping's VSH fit)"
                     .into(),
             )

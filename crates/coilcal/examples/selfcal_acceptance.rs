@@ -111,10 +111,14 @@ fn main() {
         .nth(1)
         .and_then(|s| s.parse().ok())
         .unwrap_or(2022);
-    let lmax: usize = std::env::var("SC_LMAX")
-        .ok()
-        .and_then(|s| s.parse().ok())
-        .unwrap_or(4);
+    // The paper's 48 channels carry lmax 4 (at lmax 5 the unknowns nearly equal the responses); a
+    // helmet's wider cap needs lmax 6 to bring the truncation near the noise.
+    let lmax_of = |channels: usize| -> usize {
+        std::env::var("SC_LMAX")
+            .ok()
+            .and_then(|s| s.parse().ok())
+            .unwrap_or(if channels <= 48 { 4 } else { 6 })
+    };
     let config = PaperConfig {
         seed,
         ..Default::default()
@@ -162,13 +166,21 @@ fn main() {
             &a.channels,
             &CalibrateParams::default(),
         );
-        for refs_cells in [2usize, 4, 8] {
-            let which: Vec<usize> = (2 * refs_cells..truth.len()).collect();
+        let ref_cells: &[usize] = if truth.len() <= 48 {
+            &[2, 4, 8]
+        } else {
+            &[2, 8]
+        };
+        for &refs_cells in ref_cells {
+            // Reference cells spread over the array (two channels per cell, in truth order).
+            let cells = lab::spread_indices(truth.len() / 2, refs_cells);
+            let is_ref = |i: usize| cells.contains(&(i / 2));
+            let which: Vec<usize> = (0..truth.len()).filter(|&i| !is_ref(i)).collect();
             let refs: Vec<Option<Reference>> = truth
                 .iter()
                 .enumerate()
                 .map(|(i, t)| {
-                    (i < 2 * refs_cells).then_some(Reference {
+                    is_ref(i).then_some(Reference {
                         position: t.position,
                         axis: t.axis,
                         gain: t.gain,
@@ -183,7 +195,7 @@ fn main() {
                 &refs,
                 SelfStart::Prior(&mapped),
                 &SelfCalParams {
-                    lmax,
+                    lmax: lmax_of(truth.len()),
                     ..Default::default()
                 },
             );

@@ -404,3 +404,10 @@ pub fn sensor_infos(channels: &[TrueChannel]) -> Vec<ChannelInfo> {
         })
         .collect()
 }
+
+/// `k` of the indices 0..`n`, spread evenly (0, n/k, 2n/k, …): e.g. which sensors of an array to take
+/// as references so that they span it.
+pub fn spread_indices(n: usize, k: usize) -> Vec<usize> {
+    let k = k.min(n);
+    (0..k).map(|i| i * n / k.max(1)).collect()
+}

@@ -1,0 +1,111 @@
+//! `demo --self-calibrate`: the demo's OPM array self-calibrated ([`coilcal::calibrate::selfcal`])
+//! from the mapping model with 4, 8 and 16 of its channels (2, 4, 8 cells spread over the array, from
+//! the truth) as references, next to the mapping-based calibration of the same channels: the figure
+//! `fig8_selfcal` and a line per case.
+
+use std::path::Path;
+
+use anyhow::Result;
+use coilcal::calibrate::selfcal::{self, Reference, SelfCalParams, SelfStart};
+use coilcal::calibrate::{Assembled, ChannelResult, Status};
+use coilcal::io;
+use coilcal::model::Model;
+use coilcal::sim::lab::TrueChannel;
+
+use crate::figures::{self, Drawn, SelfCalFig};
+
+/// RMS position (mm), angle (deg) and relative gain (%) errors of the channels with an estimate that
+/// are not references.
+fn rms(
+    results: &[ChannelResult],
+    truth: &[TrueChannel],
+    is_ref: &dyn Fn(usize) -> bool,
+) -> [f64; 3] {
+    let (mut s, mut n) = ([0.0; 3], 0.0);
+    for r in results {
+        let Some(k) = truth.iter().position(|t| t.name == r.channel) else {
+            continue;
+        };
+        let t = &truth[k];
+        if !is_ref(k) && (r.status == Status::Ok || r.status == Status::PoorFit) {
+            s[0] += (r.position - t.position).norm_squared() * 1e6;
+            s[1] += r.axis().angle(&t.axis).to_degrees().powi(2);
+            s[2] += (1e2 * (r.gain() / t.gain - 1.0)).powi(2);
+            n += 1.0;
+        }
+    }
+    s.map(|x| (x / n).sqrt())
+}
+
+/// Runs the cases and draws the figure; returns it with its caption.
+pub fn figure(
+    tx: &mut io::Outputs,
+    dir: &Path,
+    truth: &[TrueChannel],
+    model: &Model,
+    assembled: &Assembled,
+    mapping_results: &[ChannelResult],
+) -> Result<(Drawn, String)> {
+    let mut fig = SelfCalFig {
+        references: vec![],
+        mapping: vec![],
+        selfcal: vec![],
+        title: "Array self-calibration (lmax 4) vs the mapping-based calibration, OPM channels"
+            .into(),
+    };
+    for cells in [2usize, 4, 8] {
+        let n_ref = 2 * cells;
+        // Reference cells spread over the array (two channels per cell, in truth order).
+        let spread = coilcal::sim::lab::spread_indices(truth.len() / 2, cells);
+        let is_ref = |k: usize| spread.contains(&(k / 2));
+        let refs: Vec<Option<Reference>> = assembled
+            .channels
+            .iter()
+            .map(|c| {
+                truth
+                    .iter()
+                    .enumerate()
+                    .find(|(k, t)| t.name == c.name && is_ref(*k))
+                    .map(|(_, t)| t)
+                    .map(|t| Reference {
+                        position: t.position,
+                        axis: t.axis,
+                        gain: t.gain,
+                    })
+            })
+            .collect();
+        let out = selfcal::self_calibrate(
+            &model.coils,
+            &assembled.excitations,
+            &assembled.channels,
+            &refs,
+            SelfStart::Prior(model),
+            &SelfCalParams {
+                lmax: 4,
+                ..Default::default()
+            },
+        );
+        let m = rms(mapping_results, truth, &is_ref);
+        let s = match &out {
+            Ok(o) => rms(&o.results, truth, &is_ref),
+            Err(e) => {
+                eprintln!("  self-calibration with {n_ref} references refused: {e}");
+                [f64::NAN; 3]
+            }
+        };
+        crate::out!(
+            "  self-calibration, {n_ref} reference channels: {:.2} mm / {:.2} deg / {:.2} % RMS (mapping-based {:.2} / {:.2} / {:.2})",
+            s[0], s[1], s[2], m[0], m[1], m[2]
+        );
+        fig.references.push(n_ref as f64);
+        fig.mapping.push(m);
+        fig.selfcal.push(s);
+    }
+    let drawn = figures::selfcal_figure(tx, dir, &fig)?;
+    Ok((
+        drawn[0].clone(),
+        "Array self-calibration: RMS errors of the non-reference OPM channels against the truth versus the number of \
+         reference channels, next to the mapping-based calibration of the same channels."
+            .to_string(),
+    ))
+}
