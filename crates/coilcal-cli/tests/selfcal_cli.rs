@@ -113,4 +113,47 @@ fn one_reference_sensor_is_refused_naming_the_free_dilation() {
     assert_ne!(run.code, Some(0), "{}", run.text());
     assert!(run.stderr.contains("dilation about"), "{}", run.text());
     assert!(!d.join("cal.tsv").exists());
+    // A reference without a gain: refused naming the file, the channel and its row.
+    let text = std::fs::read_to_string(d.join("refs.tsv")).unwrap();
+    let mut lines: Vec<String> = text.lines().map(str::to_string).collect();
+    let gain = lines[0].split('\t').position(|c| c == "gain").unwrap();
+    let mut cells: Vec<String> = lines[1].split('\t').map(str::to_string).collect();
+    cells[gain] = "n/a".into();
+    lines[1] = cells.join("\t");
+    std::fs::write(d.join("refs.tsv"), lines.join("\n") + "\n").unwrap();
+    let run = common::coilcal(
+        d,
+        [
+            "self-calibrate",
+            "--responses",
+            "ds/responses.tsv",
+            "--references",
+            "refs.tsv",
+            "-o",
+            "cal.tsv",
+        ],
+    );
+    assert_eq!(run.code, Some(2), "{}", run.text());
+    assert!(
+        run.stderr.contains("refs.tsv")
+            && run.stderr.contains("S1A-bx")
+            && run.stderr.contains("data row 1"),
+        "{}",
+        run.text()
+    );
+    // An output that is an input.
+    let run = common::coilcal(
+        d,
+        [
+            "self-calibrate",
+            "--responses",
+            "ds/responses.tsv",
+            "--references",
+            "refs.tsv",
+            "-o",
+            "refs.tsv",
+        ],
+    );
+    assert_eq!(run.code, Some(2), "{}", run.text());
+    assert!(run.stderr.contains("also an input"), "{}", run.text());
 }
