@@ -1328,6 +1328,59 @@ mod tests {
         }
     }
 
+    /// Without references the joint normal matrix has exactly 8 null directions (3 translations, 3
+    /// rotations, the dilation, the gain scale: the module doc's gauge), and no more.
+    #[test]
+    fn without_references_exactly_the_8_gauge_directions_are_free() {
+        let model = synthetic_model(6, 2, 21).unwrap();
+        let exc = Excitation::single_coils(&model);
+        let truth = random_channels(40, 2, &model.origin, 0.08, 2.0, 22);
+        let chans = crate::sim::lab::model_channels(&model, &exc, &truth, 0.0, 23);
+        let frame = Frame {
+            coils: &model.coils,
+            currents: exc.iter().map(|e| e.currents.clone()).collect(),
+            names: exc.iter().map(|e| e.name.clone()).collect(),
+            origin: model.origin,
+            radius: 0.1,
+            lmax: 2,
+        };
+        let mut groups: Vec<Group> = (0..20)
+            .map(|s| {
+                let m = vec![2 * s, 2 * s + 1];
+                let cs: Vec<&Channel> = m.iter().map(|&i| &chans[i]).collect();
+                Group {
+                    data: GroupData::new(&exc, &cs),
+                    position: truth[2 * s].position,
+                    gains: m.iter().map(|&i| truth[i].axis * truth[i].gain).collect(),
+                    members: m,
+                }
+            })
+            .collect();
+        let nm = normal(&frame, &model.coefficients, &mut groups, &mut []).unwrap();
+        let kn = nm.v.nrows();
+        let np = kn + 9 * groups.len();
+        let mut h = DMatrix::zeros(np, np);
+        h.view_mut((0, 0), (kn, kn)).copy_from(&nm.v);
+        let mut off = kn;
+        for (u, _, w) in &nm.groups {
+            h.view_mut((off, off), (9, 9)).copy_from(u);
+            h.view_mut((0, off), (kn, 9)).copy_from(w);
+            h.view_mut((off, 0), (9, kn)).copy_from(&w.transpose());
+            off += 9;
+        }
+        let d: Vec<f64> = (0..np).map(|i| 1.0 / h[(i, i)].sqrt()).collect();
+        let eq = DMatrix::from_fn(np, np, |i, j| h[(i, j)] * d[i] * d[j]);
+        let mut ev: Vec<f64> = eq.symmetric_eigen().eigenvalues.iter().copied().collect();
+        ev.sort_by(f64::total_cmp);
+        let top = ev[np - 1];
+        assert!(ev[7] < 1e-10 * top, "8th smallest {:e} of {top:e}", ev[7]);
+        assert!(
+            ev[8] > 1e-7 * top,
+            "9th smallest {:e} of {top:e}: more than the gauge is free",
+            ev[8]
+        );
+    }
+
     #[test]
     fn gauge_matrix_rank_names_what_the_references_leave_free() {
         let o = Vec3::zeros();
