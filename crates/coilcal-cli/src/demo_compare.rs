@@ -47,6 +47,7 @@ pub fn compare_presets(output: &Path, seed: Option<u64>) -> Result<()> {
             refine_placements: *refine,
             quiet: true,
             refine_sensor: false,
+            self_calibrate: false,
         })?);
     }
     let merged = merge(&summaries)?;

@@ -7,6 +7,7 @@ mod commands;
 mod demo;
 mod demo_compare;
 mod demo_joint;
+mod demo_selfcal;
 mod demo_track;
 mod design;
 mod export;
@@ -15,6 +16,7 @@ mod geometry;
 mod html;
 mod refine;
 mod report;
+mod selfcal;
 mod track;
 
 use std::path::PathBuf;
@@ -152,6 +154,9 @@ enum Command {
         #[arg(short, long)]
         output: PathBuf,
     },
+    /// Estimate the coils' fields and every channel's gain, position and orientation together from the
+    /// responses of all channels to all coils, with a few reference channels of known geometry.
+    SelfCalibrate(selfcal::SelfCalibrateArgs),
     /// Predicted accuracy (Cramér–Rao) of every channel before measuring, for a coil model, a drive
     /// and a noise level; identifiability; `--suggest` ranks components or coils to add.
     Design {
@@ -367,11 +372,15 @@ enum Command {
         refine_placements: bool,
         /// Run the demo on the `paper` and `paper-realistic` labs, refinement off and on, into four
         /// subfolders, and print and write (compare.html) their results side by side.
-        #[arg(long, conflicts_with_all = ["config", "preset", "refine_placements"])]
+        #[arg(long, conflicts_with_all = ["config", "preset", "refine_placements", "self_calibrate"])]
         compare_presets: bool,
         /// With --refine-placements, also refine the fluxgate's own elements (`--refine-sensor`).
         #[arg(long, requires = "refine_placements")]
         refine_sensor: bool,
+        /// Also self-calibrate the OPM array (as `self-calibrate`) with 4, 8 and 16 reference channels and
+        /// draw fig8_selfcal.
+        #[arg(long)]
+        self_calibrate: bool,
     },
     /// Refine a geometric coil model (geometry.json) from a mapping: each coil's centre, normal and
     /// turns x area; reports the corrections and the residual before and after.
@@ -754,6 +763,7 @@ fn main() -> ExitCode {
             positions: positions.as_deref(),
             output: &output,
         }),
+        Command::SelfCalibrate(args) => selfcal::run(&args),
         Command::Design {
             model,
             channels,
@@ -899,9 +909,10 @@ fn main() -> ExitCode {
             refine_placements,
             compare_presets,
             refine_sensor,
-        } => match (preset.paper(), config, refine_placements) {
+            self_calibrate,
+        } => match (preset.paper(), config, refine_placements || self_calibrate) {
             _ if compare_presets => demo_compare::compare_presets(&output, seed),
-            (Some(preset), config, refine_placements) => demo::demo(demo::DemoArgs {
+            (Some(preset), config, _) => demo::demo(demo::DemoArgs {
                 output: &output,
                 config: config.as_deref(),
                 seed,
@@ -909,10 +920,11 @@ fn main() -> ExitCode {
                 refine_placements,
                 quiet: false,
                 refine_sensor,
+                self_calibrate,
             }),
             (None, None, false) => geometry::demo_halo(seed, &output),
             (None, _, _) => Err(commands::UsageError(
-                "--preset halo takes no --config or --refine-placements (its coils are modelled by geometry, \
+                "--preset halo takes no --config, --refine-placements or --self-calibrate (its coils are modelled by geometry, \
                  not by a mapping's VSH fit)"
                     .into(),
             )
