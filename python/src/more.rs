@@ -73,6 +73,7 @@ fn lockin_py<'py>(
         harmonics,
         slope,
         allow_line_collision,
+        ..Default::default()
     };
     let mut r = py.detach(|| lockin::lockin(&rec, &opts)).map_err(lib_err)?;
     let mut low = Vec::new();

@@ -1333,6 +1333,7 @@ pub struct LockinArgs<'a> {
     pub line_frequency: &'a str,
     pub harmonics: usize,
     pub no_slope: bool,
+    pub amplitude_slope: coilcal::lockin::AmplitudeSlope,
     pub min_correlation: Option<f64>,
     pub allow_line_collision: bool,
     pub output: &'a Path,
@@ -1368,6 +1369,7 @@ pub fn lockin(args: LockinArgs) -> Result<()> {
         harmonics: args.harmonics,
         slope: !args.no_slope,
         allow_line_collision: args.allow_line_collision,
+        amplitude_slope: args.amplitude_slope,
     };
     let mut result = coilcal::lockin::lockin(&rec, &options)
         .with_context(|| format!("lock-in detection of {}", args.recording.display()))?;

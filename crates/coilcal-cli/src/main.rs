@@ -272,6 +272,12 @@ enum Command {
         /// Do not fit a linear drift.
         #[arg(long)]
         no_slope: bool,
+        /// Fit each drive's amplitude slope (t·sin, t·cos about the window's centre), so that a
+        /// response that changes across the window (a moving array) does not leak into the other
+        /// drives; the response is then the one at the window's centre. `auto`: in windows where
+        /// several drives are on together (multiplexed) only.
+        #[arg(long, value_enum, default_value_t = AmplitudeSlopeArg::Auto)]
+        amplitude_slope: AmplitudeSlopeArg,
         /// Set to n/a the responses whose correlation with the drive reference is below this (the
         /// paper used 0.9).
         #[arg(long, value_parser = correlation)]
@@ -471,6 +477,27 @@ enum CriterionArg {
     A,
     /// Maximise det M.
     D,
+}
+
+/// `--amplitude-slope` (lockin; `coilcal::lockin::AmplitudeSlope`).
+#[derive(Clone, Copy, Debug, ValueEnum)]
+pub(crate) enum AmplitudeSlopeArg {
+    /// Only in windows where two or more drives are on together (multiplexed).
+    Auto,
+    /// In every window.
+    On,
+    /// Never: amplitudes constant over each window.
+    Off,
+}
+
+impl From<AmplitudeSlopeArg> for coilcal::lockin::AmplitudeSlope {
+    fn from(a: AmplitudeSlopeArg) -> Self {
+        match a {
+            AmplitudeSlopeArg::Auto => Self::Auto,
+            AmplitudeSlopeArg::On => Self::On,
+            AmplitudeSlopeArg::Off => Self::Off,
+        }
+    }
 }
 
 #[derive(Clone, Copy, Debug, ValueEnum)]
@@ -802,6 +829,7 @@ fn main() -> ExitCode {
             harmonics,
             allow_line_collision,
             no_slope,
+            amplitude_slope,
             min_correlation,
             output,
         } => commands::lockin(commands::LockinArgs {
@@ -810,6 +838,7 @@ fn main() -> ExitCode {
             harmonics,
             allow_line_collision,
             no_slope,
+            amplitude_slope: amplitude_slope.into(),
             min_correlation,
             output: &output,
         }),

@@ -71,11 +71,46 @@
 //! channels ([`WindowFit::phase_lag`]). [`lockin`] is this primitive applied to every excitation's
 //! window; the tracker calls it on sliding windows of a multiplexed recording.
 //!
-//! The model holds each amplitude constant over the window. When the array moves, an amplitude κ_o
-//! that ramps across the window leaks into the fit of another drive e by up to
+//! ## A moving array: the amplitude slope
+//!
+//! The model above holds each amplitude constant over the window. When the array moves, an amplitude
+//! κ_o that ramps across the window leaks into the fit of another drive e by up to
 //! |dκ_o/dt| / (2π|f_o − f_e|) (the projection of t·sin θ_o on e's columns over whole beat cycles),
-//! however long the window: with multiplexed drives 2 Hz apart and a few mm/s of movement this is
-//! a few standard errors of a 1 s window (`tests/recording.rs` checks this bound).
+//! however long the window, and the ramp left in the residual inflates s² and so every standard
+//! error: with multiplexed drives 2 Hz apart and a few mm/s of movement, ten times the noise error
+//! of a 1 s window. So, with [`LockinOptions::amplitude_slope`], every drive on throughout the window
+//! also gets an amplitude slope,
+//!
+//! ```text
+//! y(t) = … + Σ_e [a_e + a′_e τ(t)] sin θ_e(t) + [b_e + b′_e τ(t)] cos θ_e(t) + …
+//! ```
+//!
+//! with the drift's τ (−1 at the first sample, +1 at the last; columns τ·sin θ_e, τ·cos θ_e after
+//! the waves'). A response linear in time over the window is then fitted exactly and a_e, b_e are
+//! its values at the window's centre. What is left of a smooth motion is its curvature: a response
+//! κ(t) = κ_c + κ̇(t − t_c) + ½κ̈(t − t_c)² reads, for its own drive, the window mean
+//! κ_c + κ̈T²/24 (as without the slope), and leaks into another drive by ~|κ̈|/(2πΔf)² per
+//! neighbour (∫ t² cos(2πΔf t) over whole beat cycles), a factor ~|κ̈/κ̇|/(2πΔf) below the
+//! ramp's leak. For a static array the slope columns are nearly orthogonal to the constant ones
+//! (Σ τ sin²θ = −½ Σ τ cos 2θ ≈ 0, τ odd about the centre), so the standard errors of a_e, b_e
+//! barely change; the fit has 2 more terms per drive (p = 76 instead of 42 for the paper's 17
+//! drives). The slopes need a longer window than the constant amplitudes: the slope of one drive is
+//! nearly a combination of its neighbours' waves when they are close (17 drives 1/T apart: the design
+//! is singular; 1.5/T: condition 4·10⁵; 2/T: 2.3), so they are fitted only for drives at least
+//! [`RAMP_RESOLUTION`]/T = 2/T apart, a window of 2/Δf (1 s for the paper lab's 2 Hz spacing).
+//! The default, [`AmplitudeSlope::Auto`], fits the slopes in windows with two or more drives on
+//! throughout (multiplexed: the case of tracking) that far apart, and never with one drive at a
+//! time, so sequential recordings are fitted as without it. Drives on for part of the window only (another
+//! excitation's edge) keep constant amplitudes.
+//!
+//! G stays in closed form: an entry of a slope column against a wave, a slope or the offset is
+//! Σ_k τ_k^q e^{i(Ωk+ψ)} (q = 1, 2) over the overlap r. About r's centre c (k = c + j, j =
+//! −(n−1)/2, …, (n−1)/2), τ = (j + δ)/H with δ = c − (N−1)/2 and H = (N−1)/2, so the sums are
+//! e^{i(Ωc+ψ)} (F₁ + δF₀)/H and e^{i(Ωc+ψ)} (F₂ + 2δF₁ + δ²F₀)/H², where F₀ = D(Ω) is the centred
+//! Dirichlet kernel Σ_j cos Ωj = sin(nΩ/2)/sin(Ω/2), F₁ = Σ_j j e^{iΩj} = −i D′(Ω) and
+//! F₂ = Σ_j j² e^{iΩj} = −D″(Ω): its derivatives in closed form where |nΩ/2| > 1, and its Taylor
+//! series Σ_m (−1)^m Ω^{2m} Σ_j j^{2m}/(2m)! below (where the closed form would cancel).
+//! The drift row is streamed as before.
 //!
 //! ## What is reported
 //!
@@ -140,7 +175,34 @@ pub struct LockinOptions {
     /// such a recording is an error ([`lockin`]); with this set, the harmonic is left out and the
     /// collision is listed in [`WindowInfo::line_collisions`].
     pub allow_line_collision: bool,
+    /// When to fit each drive's amplitude slope (module doc, "A moving array"): by default
+    /// ([`AmplitudeSlope::Auto`]) in the windows of multiplexed drives only.
+    pub amplitude_slope: AmplitudeSlope,
 }
+
+/// When the fit gives every drive on throughout a window an amplitude slope, τ·sin θ and τ·cos θ
+/// (module doc, "A moving array"), so that a response that ramps across the window neither leaks into
+/// the other drives nor inflates the residual, and the amplitude reported is the one at the window's
+/// centre.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum AmplitudeSlope {
+    /// In windows where two or more drives are on throughout (frequency multiplexing, where a ramp
+    /// leaks into the neighbouring frequencies) and every two of them are at least
+    /// [`RAMP_RESOLUTION`]/T apart (a window of 2/Δf or more: 1 s for drives 2 Hz apart); never with
+    /// one drive at a time, so sequential recordings are fitted exactly as with
+    /// [`AmplitudeSlope::Off`].
+    #[default]
+    Auto,
+    /// In every window, for every drive on throughout it; a window whose drives are closer than
+    /// [`RAMP_RESOLUTION`]/T is an error.
+    On,
+    /// Never: every amplitude is held constant over its window.
+    Off,
+}
+
+/// Amplitude slopes are fitted only for drives at least this many times the frequency resolution 1/T
+/// apart ([`AmplitudeSlope`]; module doc, "A moving array").
+pub const RAMP_RESOLUTION: f64 = 2.0;
 
 /// The most mains harmonics [`lockin`] fits (`LockinOptions::harmonics`); far above any useful value.
 pub const MAX_HARMONICS: usize = 1000;
@@ -152,6 +214,7 @@ impl Default for LockinOptions {
             harmonics: 3,
             slope: true,
             allow_line_collision: false,
+            amplitude_slope: AmplitudeSlope::Auto,
         }
     }
 }
@@ -199,6 +262,9 @@ pub struct WindowInfo {
     pub concurrent: Vec<String>,
     /// Condition number of the column-normalised design matrix.
     pub condition: f64,
+    /// Whether the excitation's amplitude slope was fitted ([`LockinOptions::amplitude_slope`]): its
+    /// response is then the one at the window's centre.
+    pub amplitude_slope: bool,
     /// The window's phase estimate for this excitation: the amplitude-weighted lag of the outputs
     /// behind the drive over all channels (rad; module doc, "Window phase"). Near 0 when the drive
     /// chain and the sensors have no latency at f_e; NaN when every in-phase amplitude is 0.
@@ -272,6 +338,10 @@ pub struct WindowFit {
     pub terms: usize,
     /// Condition number of the column-normalised design matrix.
     pub condition: f64,
+    /// Per drive, whether its amplitude slope was fitted ([`LockinOptions::amplitude_slope`]; only
+    /// drives on throughout the window have one): its amplitudes are then those at the window's
+    /// centre.
+    pub amplitude_slope: Vec<bool>,
     /// Mains harmonic frequencies fitted (Hz).
     pub line_harmonics: Vec<f64>,
     /// Mains harmonic frequencies left out (at or above Nyquist or within 1/T of a drive; Hz).
@@ -383,6 +453,9 @@ struct Plan {
     fs: f64,
     waves: Vec<Wave>,
     drives: usize,
+    /// The waves (drives on throughout the window) with an amplitude slope: columns τ·sin, τ·cos
+    /// after all the waves' own.
+    ramps: Vec<usize>,
     slope: bool,
     line_harmonics: Vec<f64>,
     skipped_harmonics: Vec<f64>,
@@ -393,10 +466,14 @@ struct Plan {
 
 impl Plan {
     fn terms(&self) -> usize {
-        2 * self.waves.len() + 1 + usize::from(self.slope)
+        2 * self.waves.len() + 2 * self.ramps.len() + 1 + usize::from(self.slope)
+    }
+    /// The τ·sin column of ramp `r` (τ·cos is the next).
+    fn ramp_column(&self, r: usize) -> usize {
+        2 * self.waves.len() + 2 * r
     }
     fn offset(&self) -> usize {
-        2 * self.waves.len()
+        2 * self.waves.len() + 2 * self.ramps.len()
     }
     /// The phase of a wave at sample `k` of the window, reduced as the recording's time base: θ =
     /// 2π·frac(f·i/f_s) + φ with i the sample index in the recording.
@@ -547,12 +624,52 @@ fn plan_window(
             }
         }
     }
+    // Amplitude slopes for the drives on throughout the window (module doc, "A moving array").
+    let full: Vec<usize> = (0..drives.len())
+        .filter(|&u| waves[u].on == (0..n))
+        .collect();
+    // Slopes of drives closer than 2/T are nearly collinear with the neighbours' waves (17 drives
+    // 1/T apart: singular; 1.5/T: condition 4e5; 2/T: 2.3), so they need a window of 2/Δf.
+    let closest = full
+        .iter()
+        .flat_map(|&u| full.iter().filter(move |&&v| v > u).map(move |&v| (u, v)))
+        .min_by(|a, b| {
+            let d = |(u, v): (usize, usize)| (drives[u].frequency - drives[v].frequency).abs();
+            d(*a).total_cmp(&d(*b))
+        });
+    let resolved = match closest {
+        Some((u, v)) => {
+            (drives[u].frequency - drives[v].frequency).abs()
+                >= RAMP_RESOLUTION * resolution * (1.0 - 1e-9)
+        }
+        None => true,
+    };
+    let ramps = match opts.amplitude_slope {
+        AmplitudeSlope::Off => Vec::new(),
+        AmplitudeSlope::Auto if full.len() < 2 || !resolved => Vec::new(),
+        AmplitudeSlope::Auto => full,
+        AmplitudeSlope::On => {
+            if let (false, Some((u, v))) = (resolved, closest) {
+                return Err(Error::Inconsistent(format!(
+                    "{label}: amplitude slopes need the drives on throughout the window at least                      {RAMP_RESOLUTION}/T = {} Hz apart, but `{}` ({} Hz) and `{}` ({} Hz) are closer;                      lengthen the window to {} s or more, or fit constant amplitudes (amplitude                      slope `auto` or `off`)",
+                    fmt_num(RAMP_RESOLUTION * resolution),
+                    drives[u].name,
+                    fmt_num(drives[u].frequency),
+                    drives[v].name,
+                    fmt_num(drives[v].frequency),
+                    fmt_num(RAMP_RESOLUTION / (drives[u].frequency - drives[v].frequency).abs())
+                )));
+            }
+            full
+        }
+    };
     let plan = Plan {
         first,
         n,
         fs,
         waves,
         drives: drives.len(),
+        ramps,
         slope: opts.slope,
         line_harmonics,
         skipped_harmonics,
@@ -563,7 +680,7 @@ fn plan_window(
     if n <= p {
         return Err(Error::NotEnoughData(format!(
             "{}: its window holds {n} sample(s), but {p} terms are fitted; \
-             lengthen the window or fit fewer terms (harmonics, slope)",
+             lengthen the window or fit fewer terms (harmonics, drift, amplitude slopes)",
             plan.label
         )));
     }
@@ -592,21 +709,152 @@ fn exp_sum(omega: f64, psi: f64, r: &Range<usize>) -> (f64, f64) {
     (dirichlet * c, dirichlet * s)
 }
 
-/// G = XᵀX in closed form for the wave and offset columns; the drift row and column are left at 0
-/// (they are summed while streaming).
+/// The centred Dirichlet kernel D(w) = Σ_j cos(wj) over the n points j = −(n−1)/2, …, (n−1)/2, and
+/// its first two derivatives in w: D′ = −Σ j sin(wj), D″ = −Σ j² cos(wj) (module doc, "A moving
+/// array"). `w` is reduced to (−π, π].
+///
+/// With a = w/2 and x = n·a, D = sin x / sin a; for |x| > 1 its derivatives in closed form,
+/// dD/da = P / sin²a with P = n cos x sin a − sin x cos a, and
+/// d²D/da² = [(1 − n²) sin x sin²a − 2P cos a] / sin³a (no worse than a factor ~3 of cancellation
+/// there); for |x| ≤ 1 the Taylor series in w, D = Σ_m (−1)^m w^{2m} Σ_j j^{2m} / (2m)!, summed with
+/// the power sums of the points (exact to rounding, 13 terms for |x| ≤ 1).
+fn dirichlet_derivatives(n: usize, w: f64, powers: &mut PowerSums) -> [f64; 3] {
+    let nf = n as f64;
+    let a = 0.5 * w;
+    let x = nf * a;
+    if x.abs() > 1.0 {
+        let (sa, ca) = a.sin_cos();
+        let (sx, cx) = x.sin_cos();
+        let d0 = sx / sa;
+        let pp = nf * cx * sa - sx * ca;
+        let d1 = pp / (sa * sa);
+        let d2 = ((1.0 - nf * nf) * sx * sa * sa - 2.0 * pp * ca) / (sa * sa * sa);
+        // d/dw = ½ d/da.
+        return [d0, 0.5 * d1, 0.25 * d2];
+    }
+    // Σ_j j^{2m} = h^{2m} Q_{2m} with h = n/2 and Q_q = Σ_j (j/h)^q ≤ n; y = w·h = x.
+    let q = powers.get(n);
+    let h = 0.5 * nf;
+    let y = x;
+    let (mut d0, mut d1, mut d2) = (0.0, 0.0, 0.0);
+    // term_m = (−1)^m y^{2m} Q_{2m} / (2m)!, and its first two derivatives in y.
+    let mut prev = 1.0; // y^{2m−2}
+    let mut fact = 1.0; // (2m)!
+    for (m, q2m) in q.iter().enumerate() {
+        let sign = if m % 2 == 0 { 1.0 } else { -1.0 };
+        let mf = m as f64;
+        if m == 0 {
+            d0 += q2m;
+        } else {
+            d0 += sign * prev * y * y * q2m / fact;
+            d1 += sign * 2.0 * mf * prev * y * q2m / fact;
+            d2 += sign * 2.0 * mf * (2.0 * mf - 1.0) * prev * q2m / fact;
+            prev *= y * y;
+        }
+        fact *= (2.0 * mf + 1.0) * (2.0 * mf + 2.0);
+    }
+    [d0, h * d1, h * h * d2]
+}
+
+/// Terms of the Taylor series in [`dirichlet_derivatives`].
+const POWER_TERMS: usize = 14;
+
+/// Q_{2m} = Σ_j (j/h)^{2m}, m = 0..[`POWER_TERMS`], over the centred points of n samples (h = n/2),
+/// per n, computed once.
+#[derive(Default)]
+struct PowerSums {
+    cache: Vec<(usize, [f64; POWER_TERMS])>,
+}
+
+impl PowerSums {
+    fn get(&mut self, n: usize) -> [f64; POWER_TERMS] {
+        if let Some((_, q)) = self.cache.iter().find(|(m, _)| *m == n) {
+            return *q;
+        }
+        let h = 0.5 * n as f64;
+        let mut q = [0.0; POWER_TERMS];
+        let c = 0.5 * (n as f64 - 1.0);
+        for k in 0..n {
+            let u2 = ((k as f64 - c) / h).powi(2);
+            let mut p = 1.0;
+            for v in q.iter_mut() {
+                *v += p;
+                p *= u2;
+            }
+        }
+        self.cache.push((n, q));
+        q
+    }
+}
+
+/// Σ_{k∈r} τ_k^q e^{i(Ωk+ψ)} for q = 1, 2 (re, im), with τ the window's drift variable (k relative to
+/// the window; module doc, "A moving array"): about the centre c of r, k = c + j and
+/// τ = (j + δ)/H with δ = c − (N−1)/2 and H the window's half-length, so
+/// Σ τ e^{iΩk} = e^{iΩc} (F₁ + δF₀)/H and Σ τ² e^{iΩk} = e^{iΩc} (F₂ + 2δF₁ + δ²F₀)/H², with
+/// F₀ = D, F₁ = Σ j e^{iΩj} = −iD′, F₂ = Σ j² e^{iΩj} = −D″.
+fn tau_exp_sum(
+    plan: &Plan,
+    omega: f64,
+    psi: f64,
+    r: &Range<usize>,
+    q: usize,
+    powers: &mut PowerSums,
+) -> (f64, f64) {
+    let n = r.len();
+    if n == 0 {
+        return (0.0, 0.0);
+    }
+    let w = omega - TAU * (omega / TAU).round();
+    let [d0, d1, d2] = dirichlet_derivatives(n, w, powers);
+    let mid = (plan.n as f64 - 1.0) / 2.0;
+    let half = mid.max(1.0);
+    let centre = r.start as f64 + 0.5 * (n as f64 - 1.0);
+    let delta = centre - mid;
+    // Σ (j + δ)^q e^{iwj} as (re, im): F₀ = (d0, 0), F₁ = (0, −d1), F₂ = (−d2, 0).
+    let (re, im) = match q {
+        1 => (delta * d0 / half, -d1 / half),
+        _ => (
+            (-d2 + delta * delta * d0) / (half * half),
+            -2.0 * delta * d1 / (half * half),
+        ),
+    };
+    let (s, c) = (w * centre + psi).sin_cos();
+    (re * c - im * s, re * s + im * c)
+}
+
+/// G = XᵀX in closed form for the wave, amplitude-slope and offset columns; the drift row and column
+/// are left at 0 (they are summed while streaming).
 fn gram(plan: &Plan) -> DMatrix<f64> {
     let p = plan.terms();
     let mut g = DMatrix::<f64>::zeros(p, p);
     let w = &plan.waves;
-    for u in 0..w.len() {
-        for v in u..w.len() {
+    let mut powers = PowerSums::default();
+    // Column families: (wave, power of τ, first column): the waves, then their amplitude slopes.
+    let families: Vec<(usize, usize, usize)> = (0..w.len())
+        .map(|u| (u, 0, 2 * u))
+        .chain(
+            plan.ramps
+                .iter()
+                .enumerate()
+                .map(|(r, &u)| (u, 1, plan.ramp_column(r))),
+        )
+        .collect();
+    for (i, &(u, mu, cu0)) in families.iter().enumerate() {
+        for &(v, mv, cv0) in &families[i..] {
             let r = overlap(&w[u].on, &w[v].on);
             if r.is_empty() {
                 continue;
             }
-            let (cm, sm) = exp_sum(w[u].omega - w[v].omega, w[u].psi - w[v].psi, &r);
-            let (cp, sp) = exp_sum(w[u].omega + w[v].omega, w[u].psi + w[v].psi, &r);
-            let (su, cu, sv, cv) = (2 * u, 2 * u + 1, 2 * v, 2 * v + 1);
+            let (dm, dpsi_m) = (w[u].omega - w[v].omega, w[u].psi - w[v].psi);
+            let (sm_, spsi_p) = (w[u].omega + w[v].omega, w[u].psi + w[v].psi);
+            let ((cm, sm), (cp, sp)) = match mu + mv {
+                0 => (exp_sum(dm, dpsi_m, &r), exp_sum(sm_, spsi_p, &r)),
+                q => (
+                    tau_exp_sum(plan, dm, dpsi_m, &r, q, &mut powers),
+                    tau_exp_sum(plan, sm_, spsi_p, &r, q, &mut powers),
+                ),
+            };
+            let (su, cu, sv, cv) = (cu0, cu0 + 1, cv0, cv0 + 1);
             let ss = 0.5 * (cm - cp);
             let sc = 0.5 * (sp + sm); // Σ sin θ_u cos θ_v
             let cs = 0.5 * (sp - sm); // Σ cos θ_u sin θ_v
@@ -618,9 +866,13 @@ fn gram(plan: &Plan) -> DMatrix<f64> {
         }
     }
     let off = plan.offset();
-    for (u, wu) in w.iter().enumerate() {
-        let (c, s) = exp_sum(wu.omega, wu.psi, &wu.on);
-        for (j, x) in [(2 * u, s), (2 * u + 1, c)] {
+    for &(u, m, c0) in &families {
+        let wu = &w[u];
+        let (c, s) = match m {
+            0 => exp_sum(wu.omega, wu.psi, &wu.on),
+            q => tau_exp_sum(plan, wu.omega, wu.psi, &wu.on, q, &mut powers),
+        };
+        for (j, x) in [(c0, s), (c0 + 1, c)] {
             g[(off, j)] = x;
             g[(j, off)] = x;
         }
@@ -648,6 +900,20 @@ fn fill_design(plan: &Plan, k0: usize, rows: usize, x: &mut [f64]) {
                 &mut sin_col[a - k0..e - k0],
                 &mut cos_col[a - k0..e - k0],
             );
+        }
+    }
+    // The amplitude slopes: τ times the wave's columns (τ affine in k, as `Plan::tau`).
+    let mid = (plan.n as f64 - 1.0) / 2.0;
+    let inv_half = 1.0 / mid.max(1.0);
+    let base = k0 as f64 - mid;
+    for (r, &u) in plan.ramps.iter().enumerate() {
+        let (waves, ramp) = x.split_at_mut(plan.ramp_column(r) * rows);
+        let (src_s, src_c) = waves[2 * u * rows..(2 * u + 2) * rows].split_at(rows);
+        let (dst_s, dst_c) = ramp[..2 * rows].split_at_mut(rows);
+        for i in 0..rows {
+            let t = (base + i as f64) * inv_half;
+            dst_s[i] = t * src_s[i];
+            dst_c[i] = t * src_c[i];
         }
     }
     x[off * rows..(off + 1) * rows].fill(1.0);
@@ -1054,6 +1320,7 @@ fn assemble(plan: &Plan, drives: &[Drive], s: &Solved) -> WindowFit {
             .collect(),
         terms: p,
         condition: s.condition,
+        amplitude_slope: (0..plan.drives).map(|e| plan.ramps.contains(&e)).collect(),
         line_harmonics: plan.line_harmonics.clone(),
         skipped_harmonics: plan.skipped_harmonics.clone(),
         line_collisions: plan.line_collisions.clone(),
@@ -1222,6 +1489,7 @@ pub fn lockin(rec: &Recording, opts: &LockinOptions) -> Result<LockinResult> {
                     .map(|&o| rec.excitations[o].name.clone())
                     .collect(),
                 condition: fit.condition,
+                amplitude_slope: fit.amplitude_slope[k],
                 phase_lag: fit.phase_lag[k],
             });
         }
@@ -1365,6 +1633,155 @@ mod tests {
                 assert!((x[(k, 2 * u)] - s).abs() < 1e-12 && (x[(k, 2 * u + 1)] - c).abs() < 1e-12);
             }
         }
+    }
+
+    #[test]
+    fn dirichlet_derivatives_match_direct_sums() {
+        let mut powers = PowerSums::default();
+        for n in [1usize, 2, 7, 8, 1000, 1001, 30_000] {
+            let c = 0.5 * (n as f64 - 1.0);
+            // Both branches (|n w/2| below and above 1), near the switch and near ±π.
+            for x in [0.0, 1e-9, 1e-3, 0.3, 0.999, 1.001, 2.0, 7.5, 40.0] {
+                for w in [
+                    2.0 * x / n as f64,
+                    -2.0 * x / n as f64,
+                    3.1,
+                    -(std::f64::consts::PI - 1e-3),
+                ] {
+                    if w.abs() > std::f64::consts::PI {
+                        continue;
+                    }
+                    let (mut d0, mut d1, mut d2) = (0.0, 0.0, 0.0);
+                    for k in 0..n {
+                        let j = k as f64 - c;
+                        let (s, co) = (w * j).sin_cos();
+                        d0 += co;
+                        d1 -= j * s;
+                        d2 -= j * j * co;
+                    }
+                    let got = dirichlet_derivatives(n, w, &mut powers);
+                    let nf = n as f64;
+                    let scale = [nf, nf * nf, nf * nf * nf];
+                    for (q, want) in [d0, d1, d2].into_iter().enumerate() {
+                        assert!(
+                            (got[q] - want).abs() <= 1e-12 * scale[q] * (1.0 + nf.sqrt() * 1e-3),
+                            "n {n}, w {w}: D^({q}) = {} vs {want}",
+                            got[q]
+                        );
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn closed_form_gram_with_amplitude_slopes_matches_the_explicit_design() {
+        // Drives a and c are on throughout the window (amplitude slopes), b on part of it.
+        let drives = vec![
+            drive("a", 1.0, 3.5, 23.0, 0.01, 0.4),
+            drive("b", 1.7, 3.1, 31.0, -0.02, 2.0),
+            drive("c", 0.5, 9.0, 97.3, 0.01, -1.0),
+            drive("d", 0.0, 9.0, 23.5, 0.01, 0.1),
+        ];
+        for (n, mode) in [(2500, AmplitudeSlope::On), (2501, AmplitudeSlope::Auto)] {
+            let opts = LockinOptions {
+                amplitude_slope: mode,
+                ..Default::default()
+            };
+            let plan = plan_window(
+                1000,
+                n,
+                1000.0,
+                &drives,
+                &[true, false, false, false],
+                &opts,
+            )
+            .unwrap();
+            // With 2501 samples drive a stops one sample before the window's end: no slope.
+            let ramps = if n == 2500 { vec![0, 2, 3] } else { vec![2, 3] };
+            assert_eq!(plan.ramps, ramps);
+            let p = plan.terms();
+            assert_eq!(p, 2 * 4 + 2 * 3 + 2 * ramps.len() + 2);
+            let mut x = vec![0.0; n * p];
+            fill_design(&plan, 0, n, &mut x);
+            let x = DMatrix::from_column_slice(n, p, &x);
+            // The slope columns are τ times the wave's.
+            for (r, &u) in plan.ramps.iter().enumerate() {
+                for k in [0, 17, n - 1] {
+                    let t = plan.tau(k);
+                    let j = plan.ramp_column(r);
+                    assert!((x[(k, j)] - t * x[(k, 2 * u)]).abs() < 1e-12);
+                    assert!((x[(k, j + 1)] - t * x[(k, 2 * u + 1)]).abs() < 1e-12);
+                }
+            }
+            let explicit = x.transpose() * &x;
+            let g = gram(&plan);
+            for i in 0..p - 1 {
+                for j in 0..p - 1 {
+                    assert!(
+                        (g[(i, j)] - explicit[(i, j)]).abs() < 1e-10 * n as f64,
+                        "n {n}: G[{i},{j}] = {} vs {}",
+                        g[(i, j)],
+                        explicit[(i, j)]
+                    );
+                }
+            }
+        }
+        // Auto: only with two drives on throughout; Off: never.
+        let one = [drive("a", 1.0, 3.5, 23.0, 0.01, 0.4)];
+        let plan = plan_window(1000, 2500, 1000.0, &one, &[true], &Default::default()).unwrap();
+        assert!(plan.ramps.is_empty());
+        let off = LockinOptions {
+            amplitude_slope: AmplitudeSlope::Off,
+            ..Default::default()
+        };
+        let plan = plan_window(1000, 2500, 1000.0, &drives, &[true; 4], &off);
+        assert!(plan.unwrap().ramps.is_empty());
+    }
+
+    #[test]
+    fn amplitude_slopes_remove_a_ramp_and_report_the_centre() {
+        // Three drives 2 Hz apart over 1 s, each amplitude ramping linearly: without the slope the
+        // ramps leak into the neighbours by ~|dκ/dt|/(2πΔf); with it the centre amplitude is exact.
+        let (fs, first, n) = (1000.0, 3000, 1000);
+        let drives = vec![
+            drive("a", 0.0, 10.0, 21.0, 0.5, 0.3),
+            drive("b", 0.0, 10.0, 23.0, 1.0, 1.1),
+            drive("c", 0.0, 10.0, 25.0, 2.0, 2.0),
+        ];
+        let kappa = [(1.0, 3.0), (-2.0, -4.0), (0.5, 2.5)]; // (at the centre, per second)
+        let t_mid = (first as f64 + (n as f64 - 1.0) / 2.0) / fs;
+        let data = Array2::from_shape_fn((1, n), |(_, k)| {
+            let t = (first + k) as f64 / fs;
+            let mut y = 0.7 + 0.01 * t;
+            for (d, (k0, k1)) in drives.iter().zip(kappa) {
+                let th = TAU * (d.frequency * t).fract() + d.phase;
+                y += (k0 + k1 * (t - t_mid)) * d.amplitude * th.sin();
+            }
+            y
+        });
+        let fit = |mode| {
+            let opts = LockinOptions {
+                amplitude_slope: mode,
+                ..Default::default()
+            };
+            fit_window(data.view(), first, fs, &drives, &opts).unwrap()
+        };
+        let with = fit(AmplitudeSlope::Auto);
+        let without = fit(AmplitudeSlope::Off);
+        assert_eq!(with.amplitude_slope, vec![true; 3]);
+        assert_eq!(without.amplitude_slope, vec![false; 3]);
+        assert_eq!(with.terms, without.terms + 6);
+        let mut worst_without = 0.0f64;
+        for (e, (k0, _)) in kappa.iter().enumerate() {
+            let a = with.amplitudes[0][e];
+            assert!((a.in_phase - k0).abs() < 1e-9, "{e}: {}", a.in_phase);
+            assert!(a.quadrature.abs() < 1e-9);
+            worst_without = worst_without.max((without.amplitudes[0][e].in_phase - k0).abs());
+        }
+        // The leak is of the order of |dκ/dt|/(2π·2 Hz) ≈ 0.2: far above the exact fit.
+        assert!(worst_without > 0.02, "{worst_without}");
+        assert!(with.residual_rms[0] < 1e-4 * without.residual_rms[0]);
     }
 
     #[test]

@@ -9,7 +9,7 @@ use coilcal::io::raw::{
     parse_recording, read_recording, write_recording, write_recording_as, Drive, NpyDtype,
     NpyOrder, Recording,
 };
-use coilcal::lockin::{lockin, LockinOptions};
+use coilcal::lockin::{lockin, AmplitudeSlope, LockinOptions};
 use coilcal::Error;
 use ndarray::Array2;
 use rand::{Rng, SeedableRng};
@@ -182,6 +182,7 @@ fn nuisance_terms_matter() {
             harmonics: 0,
             slope: false,
             allow_line_collision: false,
+            amplitude_slope: AmplitudeSlope::Off,
         },
     )
     .unwrap();
@@ -359,14 +360,37 @@ fn a_drive_at_the_mains_frequency_or_a_fitted_harmonic_is_refused_unless_allowed
 }
 
 /// An independent implementation: the design built sample by sample from the formula, solved per channel
-/// by SVD of the full matrix; compared with the fast path on the multiplexed windows.
+/// by SVD of the full matrix; compared with the fast path on the multiplexed windows, with constant
+/// amplitudes and with the default amplitude slopes ((t − t_mid)·sin, (t − t_mid)·cos of every drive
+/// on throughout a window that two or more drives share: mux27's window, where mux23 is on too).
 #[test]
 fn matches_naive_reference() {
     let truth = truth3();
     let rec = simulate(&drives(), &truth, 10.0, 0.05, 6);
-    let out = lockin(&rec, &LockinOptions::default()).unwrap();
+    for mode in [AmplitudeSlope::Off, AmplitudeSlope::Auto] {
+        let opts = LockinOptions {
+            amplitude_slope: mode,
+            ..Default::default()
+        };
+        matches_naive_reference_with(&rec, &opts);
+    }
+}
+
+fn matches_naive_reference_with(rec: &Recording, opts: &LockinOptions) {
+    let out = lockin(rec, opts).unwrap();
     for (e, d) in rec.excitations.iter().enumerate() {
         let win = rec.window(d);
+        let full: Vec<&Drive> = rec
+            .excitations
+            .iter()
+            .filter(|o| o.start <= d.start && o.stop >= d.stop)
+            .collect();
+        let ramps = opts.amplitude_slope == AmplitudeSlope::Auto && full.len() >= 2;
+        assert_eq!(out.windows[e].amplitude_slope, ramps, "{}", d.name);
+        if opts.amplitude_slope == AmplitudeSlope::Auto {
+            assert_eq!(ramps, d.name == "mux27");
+        }
+        let t_mid = (win.start as f64 + (win.len() as f64 - 1.0) / 2.0) / FS;
         let mut cols: Vec<Box<dyn Fn(f64) -> f64>> = Vec::new();
         let (f, ph) = (d.frequency, d.phase);
         cols.push(Box::new(move |t| (TAU * f * t + ph).sin()));
@@ -392,6 +416,13 @@ fn matches_naive_reference() {
             };
             cols.push(Box::new(move |t| on(t) * (TAU * fo * t + po).sin()));
             cols.push(Box::new(move |t| on(t) * (TAU * fo * t + po).cos()));
+        }
+        if ramps {
+            for o in &full {
+                let (fo, po) = (o.frequency, o.phase);
+                cols.push(Box::new(move |t| (t - t_mid) * (TAU * fo * t + po).sin()));
+                cols.push(Box::new(move |t| (t - t_mid) * (TAU * fo * t + po).cos()));
+            }
         }
         let n = win.len();
         let p = cols.len();

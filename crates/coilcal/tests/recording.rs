@@ -4,7 +4,7 @@
 //! moving array's recording follows its trajectory.
 
 use coilcal::io::raw::Drive;
-use coilcal::lockin::{fit_window, lockin, LockinOptions};
+use coilcal::lockin::{fit_window, lockin, AmplitudeSlope, LockinOptions};
 use coilcal::sim::paper::{PaperConfig, PaperLab};
 use coilcal::sim::recording::{responses_at, synthesize, RigidPose, Source, Synthesized};
 
@@ -64,7 +64,9 @@ fn sequential_and_multiplexed_recordings_lock_in_to_the_truth() {
     assert_eq!(f.len(), 17);
     assert!(f.windows(2).all(|w| w[1] - w[0] >= 2.0) && f[0] >= 11.0);
     let out = lockin(&mux.recording, &LockinOptions::default()).unwrap();
-    assert_eq!(out.windows[0].terms, 42);
+    // 17 drives, 3 mains harmonics, offset and drift (42 terms) and the drives' amplitude slopes.
+    assert_eq!(out.windows[0].terms, 42 + 2 * 17);
+    assert!(out.windows[0].amplitude_slope);
     let (mut tally, mut worst) = ([0; 3], 0.0f64);
     for (_, s) in &seq {
         z_scores(s, &mut tally, &mut worst);
@@ -242,6 +244,274 @@ fn standard_errors_cover_the_truth_over_many_noise_draws() {
             assert!(
                 (obs - nominal).abs() < [0.03, 0.015][k],
                 "{label}: {obs} vs nominal {nominal}"
+            );
+        }
+    }
+}
+
+/// The moving array's recording without noise, and one with noise, over `duration` s of the lab's
+/// multiplexed drives, with the samples of the noise alone (the lab's noise, per channel times its
+/// gain, from `seed`), so that many noise draws share one synthesis.
+struct Moving {
+    lab: PaperLab,
+    drives: Vec<coilcal::sim::recording::DriveSpec>,
+    trajectory: coilcal::sim::recording::Trajectory,
+    clean: ndarray::Array2<f64>,
+}
+
+fn moving(seed: u64, duration: f64) -> Moving {
+    let lab = lab(seed);
+    let rc = &lab.config.recording;
+    let fs = rc.sampling_frequency;
+    let drives = lab.multiplexed_drives(duration, 8).unwrap();
+    let trajectory = coilcal::sim::recording::Trajectory::from_config(&lab);
+    let quiet = coilcal::sim::recording::Noise {
+        density: 0.0,
+        flicker_corner: 0.0,
+        line_frequency: rc.line_frequency,
+        mains: Vec::new(),
+        dc_offset: 0.0,
+        drift_rate: 0.0,
+    };
+    let pose = |t: f64| trajectory.pose(t);
+    let n = (duration * fs).round() as usize;
+    let clean = synthesize(&lab, &lab.opm, &drives, n, fs, &quiet, Some(&pose), 1, 1)
+        .unwrap()
+        .recording
+        .data;
+    Moving {
+        lab,
+        drives,
+        trajectory,
+        clean,
+    }
+}
+
+impl Moving {
+    fn noisy(&self, seed: u64) -> ndarray::Array2<f64> {
+        use rand::SeedableRng;
+        let fs = self.lab.config.recording.sampling_frequency;
+        let noise = self.lab.config.recording.noise(self.lab.config.opm.noise);
+        let mut data = self.clean.clone();
+        for (c, mut row) in data.rows_mut().into_iter().enumerate() {
+            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed * 1000 + c as u64);
+            let gain = self.lab.opm[c].gain;
+            for (v, w) in row
+                .iter_mut()
+                .zip(noise.samples(self.clean.ncols(), fs, &mut rng))
+            {
+                *v += gain * w;
+            }
+        }
+        data
+    }
+
+    /// The lock-in of samples `first..first + len` of `data`, and the truth at the window's centre.
+    fn window(
+        &self,
+        data: &ndarray::Array2<f64>,
+        first: usize,
+        len: usize,
+        mode: AmplitudeSlope,
+    ) -> (coilcal::lockin::WindowFit, Vec<Vec<f64>>) {
+        let fs = self.lab.config.recording.sampling_frequency;
+        let drives: Vec<Drive> = self.drives.iter().map(|d| d.drive.clone()).collect();
+        let fit = fit_window(
+            data.slice(ndarray::s![.., first..first + len]),
+            first,
+            fs,
+            &drives,
+            &LockinOptions {
+                amplitude_slope: mode,
+                ..Default::default()
+            },
+        )
+        .unwrap();
+        let t_mid = (first as f64 + (len as f64 - 1.0) / 2.0) / fs;
+        let truth = responses_at(
+            &self.lab,
+            &self.lab.opm,
+            &self.drives,
+            &self.trajectory.pose(t_mid),
+        );
+        (fit, truth)
+    }
+}
+
+/// The window mean of the couplings over samples `first..first + len` (trapezoid rule over 41
+/// poses; the couplings are smooth in time).
+fn window_mean(m: &Moving, first: usize, len: usize) -> Vec<Vec<f64>> {
+    let fs = m.lab.config.recording.sampling_frequency;
+    let pts = 41;
+    let mut mean = vec![vec![0.0; m.drives.len()]; m.lab.opm.len()];
+    for q in 0..pts {
+        let t = (first as f64 + (len as f64 - 1.0) * q as f64 / (pts - 1) as f64) / fs;
+        let w = if q == 0 || q == pts - 1 { 0.5 } else { 1.0 } / (pts - 1) as f64;
+        let k = responses_at(&m.lab, &m.lab.opm, &m.drives, &m.trajectory.pose(t));
+        for (row, krow) in mean.iter_mut().zip(&k) {
+            for (v, x) in row.iter_mut().zip(krow) {
+                *v += w * x;
+            }
+        }
+    }
+    mean
+}
+
+fn rms(v: &[f64]) -> f64 {
+    (v.iter().map(|x| x * x).sum::<f64>() / v.len() as f64).sqrt()
+}
+
+/// On a moving array the amplitude slope removes the lock-in's motion bias: the noiseless
+/// recording's lock-in against the couplings at the window's centre and against their mean over
+/// the window, in units of the noisy window's standard error, over 1 and 2 s windows along the lab's
+/// trajectory. Without the slope a response's ramp leaks into the neighbouring frequencies (rms
+/// 8-13 sd) and the ramp left in the residual inflates the standard errors (3-7×). With it the
+/// lock-in is the window mean of the response within the noise (rms < 1 sd: what is left is the
+/// curvature's leak, ~|κ̈|/(2πΔf)²), and at 1 s also the response at the centre (rms < 0.75 sd,
+/// every one < 2.5 sd); at 2 s the window mean itself is off the centre value by the curvature,
+/// κ̈T²/24, several sd (module doc: the slope takes out the first order of the motion, not the
+/// second).
+#[test]
+fn the_amplitude_slope_removes_the_moving_arrays_lockin_bias() {
+    let m = moving(7, 12.0);
+    let noisy = m.noisy(5);
+    let fs = m.lab.config.recording.sampling_frequency;
+    // At 0.5 s the 2 Hz spacing is 1/T: too close for slopes (module doc), auto falls back.
+    let (short, _) = m.window(&noisy, 500, 500, AmplitudeSlope::Auto);
+    assert!(short.amplitude_slope.iter().all(|s| !s));
+    for window in [1.0, 2.0] {
+        let len = (window * fs) as usize;
+        let (mut centre, mut mean, mut without, mut inflation) =
+            (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+        for first in [500, 3300, 6100, 8900] {
+            let (clean_on, truth) = m.window(&m.clean, first, len, AmplitudeSlope::Auto);
+            let (clean_off, _) = m.window(&m.clean, first, len, AmplitudeSlope::Off);
+            let (noisy_on, _) = m.window(&noisy, first, len, AmplitudeSlope::Auto);
+            let (noisy_off, _) = m.window(&noisy, first, len, AmplitudeSlope::Off);
+            assert!(clean_on.amplitude_slope.iter().all(|s| *s));
+            assert_eq!(clean_on.terms, clean_off.terms + 2 * m.drives.len());
+            let averaged = window_mean(&m, first, len);
+            for (c, row) in truth.iter().enumerate() {
+                for (e, k) in row.iter().enumerate() {
+                    let sd = noisy_on.amplitudes[c][e].sd_in_phase;
+                    let est = clean_on.amplitudes[c][e].in_phase;
+                    centre.push((est - k) / sd);
+                    mean.push((est - averaged[c][e]) / sd);
+                    without.push((clean_off.amplitudes[c][e].in_phase - k) / sd);
+                    inflation.push(noisy_off.amplitudes[c][e].sd_in_phase / sd);
+                }
+            }
+        }
+        let worst = centre.iter().fold(0.0f64, |w, x| w.max(x.abs()));
+        inflation.sort_by(f64::total_cmp);
+        let median_inflation = inflation[inflation.len() / 2];
+        eprintln!(
+            "{window} s: bias with the slope: against the centre rms {:.3} sd (worst {worst:.2}), \
+             against the window mean rms {:.3} sd; without the slope {:.2} sd; median sd without / \
+             with {median_inflation:.2}",
+            rms(&centre),
+            rms(&mean),
+            rms(&without)
+        );
+        assert!(rms(&mean) < 1.0, "{window} s: {}", rms(&mean));
+        if window == 1.0 {
+            assert!(
+                rms(&centre) < 0.75 && worst < 2.5,
+                "{} {worst}",
+                rms(&centre)
+            );
+        }
+        assert!(rms(&without) > 5.0, "{window} s: the motion did not matter");
+        assert!(median_inflation > 2.0, "{window} s: {median_inflation}");
+    }
+}
+
+/// The standard errors stay honest on a moving array: over many noise draws of the lab's moving
+/// recording, 1 s windows (amplitude slopes, the default for multiplexed drives). The lock-in's
+/// error from noise, noisy − noiseless recording's lock-in, is within 1 sd in ~68 % and within 2 sd
+/// in ~95 % of (channel, drive) pairs, as expected from the 1/f spectrum (as in
+/// `standard_errors_cover_the_truth_over_many_noise_draws`); against the truth at each window's
+/// centre the fractions match those expected with each pair's motion bias b (the noiseless
+/// recording's error, ~0.5 sd rms): P(|b + rZ| < k).
+#[test]
+fn standard_errors_cover_the_truth_on_a_moving_array() {
+    let m = moving(11, 8.0);
+    let rc = &m.lab.config.recording;
+    let fs = rc.sampling_frequency;
+    let noise = rc.noise(m.lab.config.opm.noise);
+    let len = 1000;
+    let band_mean = {
+        let (lo, hi) = (fs / len as f64, fs / 2.0);
+        let k = 4000;
+        let h = (hi - lo) / k as f64;
+        (0..=k)
+            .map(|i| {
+                let w = if i == 0 || i == k { 0.5 } else { 1.0 };
+                w * noise.psd(lo + i as f64 * h, fs)
+            })
+            .sum::<f64>()
+            * h
+            / (hi - lo)
+    };
+    let windows: Vec<(usize, coilcal::lockin::WindowFit, Vec<Vec<f64>>)> = (0..7)
+        .map(|w| {
+            let first = 500 + w * len;
+            let (clean, truth) = m.window(&m.clean, first, len, AmplitudeSlope::Auto);
+            (first, clean, truth)
+        })
+        .collect();
+    // [noise, truth] × [1 sd, 2 sd].
+    let (mut within, mut expected, mut total) = ([[0usize; 2]; 2], [[0.0f64; 2]; 2], 0usize);
+    let mut bias = Vec::new();
+    for seed in 0..6 {
+        let data = m.noisy(100 + seed);
+        for (first, clean, truth) in &windows {
+            let (fit, _) = m.window(&data, *first, len, AmplitudeSlope::Auto);
+            for (c, row) in truth.iter().enumerate() {
+                for (e, k) in row.iter().enumerate() {
+                    let a = fit.amplitudes[c][e];
+                    let sd = a.sd_in_phase;
+                    let reference = clean.amplitudes[c][e].in_phase;
+                    let b = (reference - k) / sd;
+                    bias.push(b);
+                    let z = [(a.in_phase - reference) / sd, (a.in_phase - k) / sd];
+                    let r = (noise.psd(m.drives[e].drive.frequency, fs) / band_mean).sqrt();
+                    for j in 0..2 {
+                        let kk = (j + 1) as f64;
+                        let s = r * 2f64.sqrt();
+                        for (q, shift) in [0.0, b].into_iter().enumerate() {
+                            within[q][j] += usize::from(z[q].abs() < kk);
+                            expected[q][j] += 0.5 * (erf((kk - shift) / s) + erf((kk + shift) / s));
+                        }
+                    }
+                    total += 1;
+                }
+            }
+        }
+    }
+    eprintln!("moving, 1 s windows: motion bias rms {:.3} sd", rms(&bias));
+    for (q, label) in ["noise (vs the noiseless lock-in)", "total (vs the truth)"]
+        .iter()
+        .enumerate()
+    {
+        for j in 0..2 {
+            let (obs, exp) = (
+                within[q][j] as f64 / total as f64,
+                expected[q][j] / total as f64,
+            );
+            let tol = 4.0 * (exp * (1.0 - exp) / total as f64).sqrt() + 0.005;
+            eprintln!(
+                "moving, 1 s windows, {label}: {} of {total} within {} sd = {:.2} % (expected \
+                 {:.2} %)",
+                within[q][j],
+                j + 1,
+                100.0 * obs,
+                100.0 * exp
+            );
+            assert!(
+                (obs - exp).abs() < tol,
+                "{label}, {} sd: {obs} vs {exp} ± {tol}",
+                j + 1
             );
         }
     }

@@ -229,10 +229,10 @@ fn fitted_model(lab: &PaperLab) -> Model {
 
 /// Tracked positions follow the trajectory within the noise: against the same recording without
 /// noise, every sensor within 6 of its reported sd (3-D, P(χ²₃ > 36) ≈ 1e-7) and the mean |e|²/sd²
-/// at most 1.5 × 3. The sd is conservative here (mean |e|²/sd² ≈ 0.03 × 3): the lock-in's standard
-/// errors come from its window residual, which on a moving array also holds the responses'
-/// unmodelled ramp, at 15 fT/√Hz larger than the white noise. Both updates. (With responses that
-/// hold white noise only, `tests/track.rs`, the mean is 3 within 2 %.)
+/// at most 1.5 × 3. With the lock-in's amplitude slopes (the default for multiplexed drives) the
+/// window residual no longer holds the responses' ramp, and the sd is honest: mean |e|²/sd² ≈ 1.0 × 3
+/// (it was ≈ 0.03 × 3 with constant amplitudes, the ramp inflating every standard error). Both
+/// updates. (With responses that hold white noise only, `tests/track.rs`, the mean is 3 within 2 %.)
 #[test]
 fn tracking_a_moving_recording_matches_the_trajectory_within_the_noise() {
     let lab = lab(21, 2.0, 8.0);
