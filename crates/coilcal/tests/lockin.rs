@@ -499,14 +499,17 @@ fn indistinguishable_or_too_short_windows_are_errors() {
     }
 }
 
+/// A large recording (48 channels × 60 s × 1 kHz, 30 sequential 2 s drives) of white noise alone:
+/// every response is 0 within its standard error, mean z² = 1 within 4 of its standard errors
+/// (√(2/N)) and none beyond 5 sd. (Its speed is a criterion benchmark, `benches/lockin.rs`
+/// `lockin/sequential`, not a timed test.)
 #[test]
-fn large_recording_is_fast() {
-    // 48 channels × 60 s × 1 kHz, 30 sequential 2 s drives.
+fn large_noise_recording_gives_zero_within_the_standard_errors() {
     let nch = 48;
     let n = 60_000;
     let mut rng = ChaCha8Rng::seed_from_u64(9);
     let data = Array2::from_shape_fn((nch, n), |_| rng.sample::<f64, _>(StandardNormal));
-    let excitations = (0..30)
+    let excitations: Vec<Drive> = (0..30)
         .map(|k| {
             drive(
                 &format!("e{k}"),
@@ -524,13 +527,25 @@ fn large_recording_is_fast() {
         excitations,
         data,
     };
-    let t0 = std::time::Instant::now();
     let out = lockin(&rec, &LockinOptions::default()).unwrap();
-    let dt = t0.elapsed().as_secs_f64();
-    eprintln!("48 channels x 60 s x 1 kHz: {dt:.3} s");
     assert_eq!(out.responses.values.len(), nch);
-    let limit = if cfg!(debug_assertions) { 30.0 } else { 2.0 };
-    assert!(dt < limit, "{dt} s");
+    assert!(out
+        .windows
+        .iter()
+        .all(|w| w.terms == 10 && !w.amplitude_slope));
+    let mut z2 = Vec::new();
+    for c in 0..nch {
+        for e in 0..30 {
+            z2.push((value(&out.responses, c, e) / sd(&out.responses, c, e)).powi(2));
+        }
+    }
+    let m = z2.iter().sum::<f64>() / z2.len() as f64;
+    let worst = z2.iter().cloned().fold(0.0, f64::max).sqrt();
+    assert!(
+        (m - 1.0).abs() < 4.0 * (2.0 / z2.len() as f64).sqrt(),
+        "mean z² {m}"
+    );
+    assert!(worst < 5.0, "worst {worst} sd");
 }
 
 // ---------------------------------------------------------------------------------------------------
