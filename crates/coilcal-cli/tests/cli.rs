@@ -950,6 +950,44 @@ fn lockin_recovers_the_responses_of_a_raw_recording() {
             assert!(s < 0.01, "sd {s}");
         }
     }
+    // --amplitude-slope on fits each drive's slope even one at a time: the same truth within the
+    // noise, other numbers (auto, the default, leaves sequential drives at constant amplitudes).
+    coilcal(
+        dir.path(),
+        [
+            "lockin",
+            "run.npy",
+            "--amplitude-slope",
+            "on",
+            "-o",
+            "slope.tsv",
+        ],
+    )
+    .assert_ok();
+    let s = io::read_responses(&dir.path().join("slope.tsv")).unwrap();
+    let ssd = s.sd.as_ref().unwrap();
+    for c in 0..2 {
+        for e in 0..3 {
+            let got = s.values[c][e].unwrap();
+            assert!((got - gains[c][e]).abs() < 5.0 * ssd[c][e].unwrap());
+            assert_ne!(got, r.values[c][e].unwrap());
+        }
+    }
+    let out = Command::new(env!("CARGO_BIN_EXE_coilcal"))
+        .current_dir(dir.path())
+        .args([
+            "lockin",
+            "run.npy",
+            "--amplitude-slope",
+            "yes",
+            "-o",
+            "x.tsv",
+        ])
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("auto"));
+    assert!(!dir.path().join("x.tsv").exists());
 }
 
 #[test]

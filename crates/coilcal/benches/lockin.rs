@@ -10,7 +10,12 @@
 //!   (the B_x and B_y sessions side by side), 17 coils one after another for 2 s each at 20 Hz,
 //!   34 s at 1 kHz, 10 terms per window.
 //! - `lockin/multiplexed`: [`lockin::lockin`] on the 17-drive multiplexed recording (48 channels,
-//!   10 s at 1 kHz, all drives at once: one window of 42 terms).
+//!   10 s at 1 kHz, all drives at once: one window of 76 terms, the default with the drives'
+//!   amplitude slopes).
+//! - `lockin/multiplexed_constant`: the same with constant amplitudes
+//!   (`AmplitudeSlope::Off`: 42 terms).
+//!
+//! The large sequential recording that `tests/lockin.rs` once timed is `lockin/sequential` here.
 //!
 //! The recordings come from `sim::recording` (white and 1/f OPM noise, mains, offsets, drift).
 
@@ -18,7 +23,7 @@ use std::hint::black_box;
 use std::time::Duration;
 
 use coilcal::io::raw::Recording;
-use coilcal::lockin::{self, LockinOptions};
+use coilcal::lockin::{self, AmplitudeSlope, LockinOptions};
 use coilcal::sim::paper::{PaperConfig, PaperLab};
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
 use ndarray::{concatenate, Axis};
@@ -34,7 +39,11 @@ fn recordings() -> Vec<(&'static str, Recording)> {
         data: concatenate(Axis(0), &[bx.data.view(), by.data.view()]).expect("same length"),
     };
     let multiplexed = lab.multiplexed_recording().expect("multiplexed").recording;
-    vec![("sequential", sequential), ("multiplexed", multiplexed)]
+    vec![
+        ("sequential", sequential),
+        ("multiplexed", multiplexed.clone()),
+        ("multiplexed_constant", multiplexed),
+    ]
 }
 
 /// Σ y in order: one dependent addition per sample.
@@ -60,7 +69,10 @@ fn sum4(data: &[f64]) -> f64 {
 
 fn bench(c: &mut Criterion) {
     let recs = recordings();
-    let opts = LockinOptions::default();
+    let constant = LockinOptions {
+        amplitude_slope: AmplitudeSlope::Off,
+        ..Default::default()
+    };
     let mut g = c.benchmark_group("lockin");
     g.measurement_time(Duration::from_secs(4));
     g.sample_size(30);
@@ -73,7 +85,12 @@ fn bench(c: &mut Criterion) {
         for (name, rec) in &recs {
             let data = rec.data.as_slice().expect("standard layout");
             g.throughput(Throughput::Elements(data.len() as u64));
-            if threads == 1 {
+            let opts = if *name == "multiplexed_constant" {
+                constant.clone()
+            } else {
+                LockinOptions::default()
+            };
+            if threads == 1 && *name != "multiplexed_constant" {
                 g.bench_function(BenchmarkId::new(format!("sum_{name}"), &tag), |b| {
                     b.iter(|| plain_sum(black_box(data)))
                 });
