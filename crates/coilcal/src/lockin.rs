@@ -990,25 +990,33 @@ fn reduce(acc: &[f64; LANES]) -> f64 {
     h[0]
 }
 
-/// (Σ a_k, Σ a_k b_k) in one pass, in [`LANES`] lanes each; `b` empty for the first only.
+/// Lanes of [`sum_and_dot`]: two sums of this many lanes fill eight 128-bit registers (the
+/// portable build's SSE2) without spilling.
+const DOT_LANES: usize = 8;
+
+/// (Σ a_k, Σ a_k b_k) in one pass, in [`DOT_LANES`] lanes each; `b` empty for the first only.
 fn sum_and_dot(a: &[f64], b: &[f64]) -> (f64, f64) {
-    let mut sa = [0.0f64; LANES];
-    let mut sb = [0.0f64; LANES];
-    let mut ac = a.chunks_exact(LANES);
+    const L: usize = DOT_LANES;
+    let fold = |acc: &[f64; L]| {
+        ((acc[0] + acc[4]) + (acc[2] + acc[6])) + ((acc[1] + acc[5]) + (acc[3] + acc[7]))
+    };
+    let mut sa = [0.0f64; L];
+    let mut sb = [0.0f64; L];
+    let mut ac = a.chunks_exact(L);
     if b.is_empty() {
         for x in &mut ac {
-            let x: &[f64; LANES] = x.try_into().expect("a chunk of LANES");
-            for l in 0..LANES {
+            let x: &[f64; L] = x.try_into().expect("a chunk of L");
+            for l in 0..L {
                 sa[l] += x[l];
             }
         }
-        return (reduce(&sa) + ac.remainder().iter().sum::<f64>(), 0.0);
+        return (fold(&sa) + ac.remainder().iter().sum::<f64>(), 0.0);
     }
-    let mut bc = b.chunks_exact(LANES);
+    let mut bc = b.chunks_exact(L);
     for (x, y) in (&mut ac).zip(&mut bc) {
-        let x: &[f64; LANES] = x.try_into().expect("a chunk of LANES");
-        let y: &[f64; LANES] = y.try_into().expect("a chunk of LANES");
-        for l in 0..LANES {
+        let x: &[f64; L] = x.try_into().expect("a chunk of L");
+        let y: &[f64; L] = y.try_into().expect("a chunk of L");
+        for l in 0..L {
             sa[l] += x[l];
             sb[l] += x[l] * y[l];
         }
@@ -1018,7 +1026,7 @@ fn sum_and_dot(a: &[f64], b: &[f64]) -> (f64, f64) {
         .iter()
         .zip(bc.remainder())
         .fold((0.0, 0.0), |(s, d), (x, y)| (s + x, d + x * y));
-    (reduce(&sa) + ta, reduce(&sb) + tb)
+    (fold(&sa) + ta, fold(&sb) + tb)
 }
 
 /// Partial sums over some blocks: Z = Y X (channels × p), Σ(y − y₀)² per channel, and per column
