@@ -57,7 +57,12 @@
 //!   the statistical error of s² for any signal-to-noise ratio below ~10⁵ per sample.
 //!
 //! Cost per window: the product, 2·C·p operations per sample, dominates; generating X is ~6 operations
-//! per sinusoid and sample and the closed-form G ~p² sin/cos evaluations per window.
+//! per sinusoid and sample and the closed-form G ~p² sin/cos evaluations per window. With amplitude
+//! slopes p grows from 42 to 76 for the paper lab's 17 drives: the product costs ~1.8× as much and the
+//! per-window work (closed-form G, its eigenvalues and Cholesky inverse, O(p³)) about 1 ms, which
+//! dominates short sliding windows (tracking). Windows of one length could share that work (a window
+//! shifted by s samples has G′ = Rᵀ G R, R rotating each sin/cos pair by Ω·s, the same condition
+//! number and (G′)⁻¹ = Rᵀ G⁻¹ R); not done yet.
 //!
 //! ## The window primitive: [`fit_window`]
 //!
