@@ -61,8 +61,8 @@
 //! slopes p grows from 42 to 76 for the paper lab's 17 drives: the product costs ~1.8× as much and the
 //! per-window work (closed-form G, its eigenvalues and Cholesky inverse, O(p³)) about 1 ms, which
 //! dominates short sliding windows (tracking). Windows of one length could share that work (a window
-//! shifted by s samples has G′ = Rᵀ G R, R rotating each sin/cos pair by Ω·s, the same condition
-//! number and (G′)⁻¹ = Rᵀ G⁻¹ R); not done yet.
+//! shifted by s samples has G′ = Rᵀ G R, R rotating each sin/cos pair by Ω·s: the same eigenvalues
+//! and (G′)⁻¹ = Rᵀ G⁻¹ R); not done yet.
 //!
 //! ## The window primitive: [`fit_window`]
 //!
