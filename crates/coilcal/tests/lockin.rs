@@ -9,7 +9,7 @@ use coilcal::io::raw::{
     parse_recording, read_recording, write_recording, write_recording_as, Drive, NpyDtype,
     NpyOrder, Recording,
 };
-use coilcal::lockin::{lockin, LockinOptions};
+use coilcal::lockin::{lockin, AmplitudeSlope, LockinOptions};
 use coilcal::Error;
 use ndarray::Array2;
 use rand::{Rng, SeedableRng};
@@ -182,6 +182,7 @@ fn nuisance_terms_matter() {
             harmonics: 0,
             slope: false,
             allow_line_collision: false,
+            amplitude_slope: AmplitudeSlope::Off,
         },
     )
     .unwrap();
@@ -359,14 +360,37 @@ fn a_drive_at_the_mains_frequency_or_a_fitted_harmonic_is_refused_unless_allowed
 }
 
 /// An independent implementation: the design built sample by sample from the formula, solved per channel
-/// by SVD of the full matrix; compared with the fast path on the multiplexed windows.
+/// by SVD of the full matrix; compared with the fast path on the multiplexed windows, with constant
+/// amplitudes and with the default amplitude slopes ((t − t_mid)·sin, (t − t_mid)·cos of every drive
+/// on throughout a window that two or more drives share: mux27's window, where mux23 is on too).
 #[test]
 fn matches_naive_reference() {
     let truth = truth3();
     let rec = simulate(&drives(), &truth, 10.0, 0.05, 6);
-    let out = lockin(&rec, &LockinOptions::default()).unwrap();
+    for mode in [AmplitudeSlope::Off, AmplitudeSlope::Auto] {
+        let opts = LockinOptions {
+            amplitude_slope: mode,
+            ..Default::default()
+        };
+        matches_naive_reference_with(&rec, &opts);
+    }
+}
+
+fn matches_naive_reference_with(rec: &Recording, opts: &LockinOptions) {
+    let out = lockin(rec, opts).unwrap();
     for (e, d) in rec.excitations.iter().enumerate() {
         let win = rec.window(d);
+        let full: Vec<&Drive> = rec
+            .excitations
+            .iter()
+            .filter(|o| o.start <= d.start && o.stop >= d.stop)
+            .collect();
+        let ramps = opts.amplitude_slope == AmplitudeSlope::Auto && full.len() >= 2;
+        assert_eq!(out.windows[e].amplitude_slope, ramps, "{}", d.name);
+        if opts.amplitude_slope == AmplitudeSlope::Auto {
+            assert_eq!(ramps, d.name == "mux27");
+        }
+        let t_mid = (win.start as f64 + (win.len() as f64 - 1.0) / 2.0) / FS;
         let mut cols: Vec<Box<dyn Fn(f64) -> f64>> = Vec::new();
         let (f, ph) = (d.frequency, d.phase);
         cols.push(Box::new(move |t| (TAU * f * t + ph).sin()));
@@ -392,6 +416,13 @@ fn matches_naive_reference() {
             };
             cols.push(Box::new(move |t| on(t) * (TAU * fo * t + po).sin()));
             cols.push(Box::new(move |t| on(t) * (TAU * fo * t + po).cos()));
+        }
+        if ramps {
+            for o in &full {
+                let (fo, po) = (o.frequency, o.phase);
+                cols.push(Box::new(move |t| (t - t_mid) * (TAU * fo * t + po).sin()));
+                cols.push(Box::new(move |t| (t - t_mid) * (TAU * fo * t + po).cos()));
+            }
         }
         let n = win.len();
         let p = cols.len();
@@ -468,14 +499,17 @@ fn indistinguishable_or_too_short_windows_are_errors() {
     }
 }
 
+/// A large recording (48 channels × 60 s × 1 kHz, 30 sequential 2 s drives) of white noise alone:
+/// every response is 0 within its standard error, mean z² = 1 within 4 of its standard errors
+/// (√(2/N)) and none beyond 5 sd. (Its speed is a criterion benchmark, `benches/lockin.rs`
+/// `lockin/sequential`, not a timed test.)
 #[test]
-fn large_recording_is_fast() {
-    // 48 channels × 60 s × 1 kHz, 30 sequential 2 s drives.
+fn large_noise_recording_gives_zero_within_the_standard_errors() {
     let nch = 48;
     let n = 60_000;
     let mut rng = ChaCha8Rng::seed_from_u64(9);
     let data = Array2::from_shape_fn((nch, n), |_| rng.sample::<f64, _>(StandardNormal));
-    let excitations = (0..30)
+    let excitations: Vec<Drive> = (0..30)
         .map(|k| {
             drive(
                 &format!("e{k}"),
@@ -493,13 +527,25 @@ fn large_recording_is_fast() {
         excitations,
         data,
     };
-    let t0 = std::time::Instant::now();
     let out = lockin(&rec, &LockinOptions::default()).unwrap();
-    let dt = t0.elapsed().as_secs_f64();
-    eprintln!("48 channels x 60 s x 1 kHz: {dt:.3} s");
     assert_eq!(out.responses.values.len(), nch);
-    let limit = if cfg!(debug_assertions) { 30.0 } else { 2.0 };
-    assert!(dt < limit, "{dt} s");
+    assert!(out
+        .windows
+        .iter()
+        .all(|w| w.terms == 10 && !w.amplitude_slope));
+    let mut z2 = Vec::new();
+    for c in 0..nch {
+        for e in 0..30 {
+            z2.push((value(&out.responses, c, e) / sd(&out.responses, c, e)).powi(2));
+        }
+    }
+    let m = z2.iter().sum::<f64>() / z2.len() as f64;
+    let worst = z2.iter().cloned().fold(0.0, f64::max).sqrt();
+    assert!(
+        (m - 1.0).abs() < 4.0 * (2.0 / z2.len() as f64).sqrt(),
+        "mean z² {m}"
+    );
+    assert!(worst < 5.0, "worst {worst} sd");
 }
 
 // ---------------------------------------------------------------------------------------------------
