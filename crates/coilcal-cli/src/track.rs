@@ -14,7 +14,7 @@ use coilcal::track::{
 use crate::commands::{check_folder, commit, load_model, UsageError};
 
 /// Columns of track.tsv (FORMATS.md).
-pub const TRACK_HEADER: [&str; 14] = [
+pub const TRACK_HEADER: [&str; 15] = [
     "time",
     "channel",
     "sensor",
@@ -28,6 +28,7 @@ pub const TRACK_HEADER: [&str; 14] = [
     "sd_pos",
     "rel_residual",
     "misfit",
+    "noise_ratio",
     "status",
 ];
 
@@ -82,7 +83,7 @@ pub fn track_rows(step: &Step, tracker: &Tracker) -> Vec<Vec<String>> {
             let mut row = vec![fmt_num(step.time), s.name.clone(), s.sensor.clone()];
             row.extend(c.position.iter().map(|v| fmt_num(*v)));
             row.extend(n.iter().map(|v| fmt_num(*v)));
-            row.extend([g, c.sd_pos, c.rel_residual, c.misfit].map(fmt_num));
+            row.extend([g, c.sd_pos, c.rel_residual, c.misfit, c.noise_ratio].map(fmt_num));
             row.push(c.status.as_str().to_string());
             row
         })

@@ -76,6 +76,7 @@ fn track_follows_a_moving_recording_offline_and_while_it_is_written() {
             "sd_pos",
             "rel_residual",
             "misfit",
+            "noise_ratio",
             "status"
         ]
     );

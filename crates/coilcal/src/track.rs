@@ -105,6 +105,22 @@
 //! below 1 and k = 1: the test is the plain one.
 //! Without a models' error estimate (a model file without one) the test would hold the models'
 //! error against the noise alone, so the relative-residual rule is used instead.
+//!
+//! # Unsteady windows
+//!
+//! The residual test has a blind spot: the lock-in's standard errors come from each window's own
+//! residual, so a response that *jumps* within the window (a sensor that slips, a channel that
+//! glitches) raises σ_ce with it, and the residual is what the inflated σ_ce predict. A slip of 5 mm
+//! in the middle of a window gave an `ok` estimate between the two places with a 30 µm sd. What
+//! gives it away is the noise level itself: in windows of one length, a channel's standard errors
+//! are its noise density times a factor of the design, so they stay put from window to window
+//! (within a few per cent for ~10³ samples) unless the data stop being stationary. So each channel
+//! keeps a baseline level b_i, the geometric running mean (weight 1/8) of its window level
+//! l_i = median_e σ_ie over the windows it was steady in, and a window whose l_i > ρ b_i
+//! ([`TrackParams::max_noise_ratio`], default 2) makes the channel's whole group `poor-fit`. After
+//! [`UNSTEADY_RESET`] unsteady windows in a row the new level is taken as the baseline (the noise
+//! has changed for good, not for the windows holding one event). This assumes windows of one
+//! length, as [`Session`] makes them; set ρ to infinity for anything else.
 
 use nalgebra::{DMatrix, DVector, UnitQuaternion};
 use ndarray::ArrayView2;
@@ -171,7 +187,13 @@ pub struct TrackParams {
     /// Where the residual cannot be tested (a model without an error estimate, or no degree of
     /// freedom), channels whose relative residual exceeds this are `poor-fit`.
     pub max_rel_residual: f64,
+    /// ρ: a channel whose window noise level exceeds ρ times its baseline makes its group
+    /// `poor-fit` (module doc, "Unsteady windows"); infinity turns the check off.
+    pub max_noise_ratio: f64,
 }
+
+/// Unsteady windows in a row after which a channel's new noise level becomes its baseline.
+pub const UNSTEADY_RESET: usize = 30;
 
 impl Default for TrackParams {
     fn default() -> Self {
@@ -189,6 +211,7 @@ impl Default for TrackParams {
             false_alarm: 1e-3,
             max_misfit: 100.0,
             max_rel_residual: 0.2,
+            max_noise_ratio: 2.0,
         }
     }
 }
@@ -234,6 +257,9 @@ pub struct ChannelStep {
     /// Its tail probability under that prediction ([`fit::ResidualTest::p_value`]; NaN where it
     /// cannot be tested).
     pub p_value: f64,
+    /// The channel's window noise level over its baseline (module doc, "Unsteady windows"; NaN
+    /// where it has no finite standard errors).
+    pub noise_ratio: f64,
     /// Outcome.
     pub status: Status,
 }
@@ -295,6 +321,8 @@ pub struct Tracker<'m> {
     /// when the model has an error estimate.
     error_rows: Option<Vec<Vec<f64>>>,
     last_time: Option<f64>,
+    /// Per channel, its noise baseline and how many unsteady windows in a row it has had.
+    noise: Vec<(Option<f64>, usize)>,
 }
 
 /// Fields B_e(r) and Jacobians J_e(r) of every coil at r.
@@ -431,6 +459,7 @@ impl<'m> Tracker<'m> {
             groups,
             table,
             last_time: None,
+            noise: vec![(None, 0); start.len()],
         })
     }
 
@@ -447,6 +476,39 @@ impl<'m> Tracker<'m> {
             .filter(|g| g.ok)
             .map(|g| (g.initial, Vec3::new(g.x[0], g.x[1], g.x[2])))
             .unzip()
+    }
+
+    /// Each channel's window noise level l_i = median_e σ_ie over its baseline, and the baselines
+    /// moved on (module doc, "Unsteady windows"); NaN where the window has no finite σ.
+    fn noise_ratios(&mut self, amp: &Amplitudes) -> Vec<f64> {
+        let rho = self.params.max_noise_ratio;
+        (0..self.channels.len())
+            .map(|i| {
+                let mut sd: Vec<f64> = (0..amp.sd.ncols())
+                    .map(|e| amp.sd[(i, e)])
+                    .filter(|s| s.is_finite() && *s > 0.0)
+                    .collect();
+                if sd.is_empty() {
+                    return f64::NAN;
+                }
+                sd.sort_by(f64::total_cmp);
+                let level = sd[sd.len() / 2];
+                let (base, over) = &mut self.noise[i];
+                let ratio = base.map_or(1.0, |b| level / b);
+                if ratio > rho {
+                    *over += 1;
+                    if *over >= UNSTEADY_RESET {
+                        *base = Some(level);
+                        *over = 0;
+                    }
+                } else {
+                    *over = 0;
+                    *base =
+                        Some(base.map_or(level, |b| (0.875 * b.ln() + 0.125 * level.ln()).exp()));
+                }
+                ratio
+            })
+            .collect()
     }
 
     /// Updates every group with the responses of the window centred at `time` (s; increasing).
@@ -501,15 +563,23 @@ impl<'m> Tracker<'m> {
             n => 0.5 * (misfits[n / 2 - 1] + misfits[n / 2]),
         }
         .clamp(1.0, self.params.max_misfit.max(1.0));
+        let ratios = self.noise_ratios(amp);
         let mut channels = vec![None; self.channels.len()];
         for (g, (steps, test)) in self.groups.iter_mut().zip(results) {
             let p = test.map_or(f64::NAN, |t| t.p_value_scaled(scale));
+            let unsteady = steps
+                .iter()
+                .any(|(i, _)| ratios[*i] > self.params.max_noise_ratio);
             for (i, mut s) in steps {
                 if test.is_some() {
                     s.p_value = p;
                     if s.status == Status::Ok && (p.is_nan() || p < self.params.false_alarm) {
                         s.status = Status::PoorFit;
                     }
+                }
+                s.noise_ratio = ratios[i];
+                if s.status == Status::Ok && unsteady {
+                    s.status = Status::PoorFit;
                 }
                 g.ok &= s.status == Status::Ok;
                 channels[i] = Some(s);
@@ -657,6 +727,7 @@ impl Ctx<'_> {
                             rel_residual: f64::NAN,
                             misfit: f64::NAN,
                             p_value: f64::NAN,
+                            noise_ratio: f64::NAN,
                             status,
                         },
                     )
@@ -778,6 +849,7 @@ impl Ctx<'_> {
                         rel_residual,
                         misfit,
                         p_value: f64::NAN,
+                        noise_ratio: f64::NAN,
                         status,
                     },
                 )

@@ -293,11 +293,10 @@ fn track_recording(
 }
 
 /// A sensor that slips by 5 mm at half time: every other sensor's results are bitwise those of the
-/// recording without the slip, the windows that hold the slip report a position sd at least 10
-/// times the good recording's (the lock-in's standard errors take up the step), and once the windows
-/// are past the slip the sensor is tracked at its new place. The residual test does *not* flag the
-/// windows holding the slip: with standard errors that large their residual is what they predict (a
-/// known gap: it needs a lock-in whose standard errors come from the noise alone). Both updates.
+/// recording without the slip, the windows that hold the slip are `poor-fit`, and once the windows
+/// are past the slip the sensor is tracked at its new place. The residual test alone does not flag
+/// the windows holding the slip (with standard errors that large their residual is what they
+/// predict); the channel's noise level against its baseline does (`poor-fit`). Both updates.
 #[test]
 fn a_sensor_that_slips_leaves_the_others_unchanged_and_is_tracked_to_its_new_place() {
     let lab = paper_lab();
@@ -348,13 +347,13 @@ fn a_sensor_that_slips_leaves_the_others_unchanged_and_is_tracked_to_its_new_pla
                 if lo + 0.1 * WINDOW < slip && slip < hi - 0.1 * WINDOW {
                     holding.0 += 1;
                     holding.1 += usize::from(cs.status == Status::PoorFit);
-                    assert!(
-                        cs.sd_pos > 10.0 * cb.sd_pos,
-                        "{update:?} at {} s: sd {} against {}",
-                        s.time,
-                        cs.sd_pos,
-                        cb.sd_pos
+                    // The lock-in's standard errors take up the step, so the residual test passes;
+                    // the noise level, several times the channel's baseline, flags it.
+                    eprintln!(
+                        "{update:?} at {} s: {:?}, noise ratio {:.2}, sd {:.2e} m against {:.2e} m",
+                        s.time, cs.status, cs.noise_ratio, cs.sd_pos, cb.sd_pos
                     );
+                    assert_eq!(cs.status, Status::PoorFit, "{update:?} at {} s", s.time);
                 }
                 // Two windows after the slip: tracked at the new place, within 0.5 mm.
                 if lo > slip + 2.0 * STEP {
