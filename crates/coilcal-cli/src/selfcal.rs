@@ -260,6 +260,14 @@ pub fn run(args: &SelfCalibrateArgs) -> Result<()> {
             med(&|r| r.sd_angle).to_degrees(),
             med(&|r| r.sd_gain) * 100.0
         );
+        eprintln!(
+            "warning: these sd count the noise and the coil coefficients' uncertainty only, not the coil \
+             fields' part above lmax {} nor current drift between sessions: on simulated helmets with \
+             fields of higher degree they were 3 to 11 times too small; check against a mapping-based \
+             calibration, or that the estimates hold at lmax {}",
+            args.lmax,
+            args.lmax + 1
+        );
     }
     for r in results.iter().filter(|r| r.status != Status::Ok) {
         eprintln!(
