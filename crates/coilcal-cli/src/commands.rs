@@ -661,15 +661,7 @@ pub fn calibrate(args: CalibrateArgs) -> Result<()> {
     let good: Vec<&calibrate::ChannelResult> =
         results.iter().filter(|r| r.status == Status::Ok).collect();
     if !good.is_empty() && !args.first_order_only {
-        let med = |f: &dyn Fn(&calibrate::ChannelResult) -> f64| {
-            let mut v: Vec<f64> = good
-                .iter()
-                .map(|r| f(r))
-                .filter(|x| x.is_finite())
-                .collect();
-            v.sort_by(f64::total_cmp);
-            v.get(v.len() / 2).copied().unwrap_or(f64::NAN)
-        };
+        let med = |f: &dyn Fn(&calibrate::ChannelResult) -> f64| median_of(&good, f);
         crate::out!(
             "  median one-sigma uncertainty: position {:.3} mm, axis {:.4} deg, gain {:.4} %; median relative residual {:.2e}",
             med(&|r| r.sd_pos) * 1e3,
@@ -1431,4 +1423,18 @@ pub fn lockin(args: LockinArgs) -> Result<()> {
         args.output.display()
     );
     Ok(())
+}
+
+/// The median of `f` over `results`, leaving out non-finite values (NaN when none is left).
+pub fn median_of(
+    results: &[&calibrate::ChannelResult],
+    f: &dyn Fn(&calibrate::ChannelResult) -> f64,
+) -> f64 {
+    let mut v: Vec<f64> = results
+        .iter()
+        .map(|r| f(r))
+        .filter(|x| x.is_finite())
+        .collect();
+    v.sort_by(f64::total_cmp);
+    v.get(v.len() / 2).copied().unwrap_or(f64::NAN)
 }

@@ -245,15 +245,8 @@ pub fn run(args: &SelfCalibrateArgs) -> Result<()> {
         .filter(|r| r.status == Status::Ok && r.sd_pos > 0.0)
         .collect();
     if !good.is_empty() {
-        let med = |f: &dyn Fn(&calibrate::ChannelResult) -> f64| {
-            let mut v: Vec<f64> = good
-                .iter()
-                .map(|r| f(r))
-                .filter(|x| x.is_finite())
-                .collect();
-            v.sort_by(f64::total_cmp);
-            v.get(v.len() / 2).copied().unwrap_or(f64::NAN)
-        };
+        let med =
+            |f: &dyn Fn(&calibrate::ChannelResult) -> f64| crate::commands::median_of(&good, f);
         crate::out!(
             "  median one-sigma uncertainty of the fitted channels: position {:.3} mm, axis {:.4} deg, gain {:.4} %",
             med(&|r| r.sd_pos) * 1e3,
