@@ -60,9 +60,26 @@
 //! per sinusoid and sample and the closed-form G ~p² sin/cos evaluations per window. With amplitude
 //! slopes p grows from 42 to 76 for the paper lab's 17 drives: the product costs ~1.8× as much and the
 //! per-window work (closed-form G, its eigenvalues and Cholesky inverse, O(p³)) about 1 ms, which
-//! dominates short sliding windows (tracking). Windows of one length could share that work (a window
-//! shifted by s samples has G′ = Rᵀ G R, R rotating each sin/cos pair by Ω·s: the same eigenvalues
-//! and (G′)⁻¹ = Rᵀ G⁻¹ R); not done yet.
+//! dominates short sliding windows (tracking). Windows of one length share that work
+//! ([`SlidingWindows`], below).
+//!
+//! ## Sliding windows: [`SlidingWindows`]
+//!
+//! Windows of one length N over the same drives, every drive on throughout, differ only in their
+//! first sample. In the window shifted by s samples each wave's phase is advanced by φ = Ω·s (the
+//! change of its ψ), so its columns are (sin θ′, cos θ′) = (sin θ cos φ + cos θ sin φ, cos θ cos φ −
+//! sin θ sin φ), and its amplitude slopes (τ is counted from the window's own first sample) turn the
+//! same way; the offset and the drift do not change. So X′ = X R with R block-diagonal orthogonal
+//! (a 2 × 2 rotation by the wave's φ on each wave pair and its slope pair, 1 on offset and drift),
+//! and G′ = Rᵀ G R, (G′)⁻¹ = Rᵀ G⁻¹ R: O(p²) per window instead of the closed-form G, its
+//! eigenvalues and its inverse (O(p³)). [`SlidingWindows`] keeps G and G⁻¹ of the first window where
+//! every drive is on throughout (the reference) and rotates them to each later window of the same
+//! length and terms; z and ‖y − y₀‖² are streamed as before, so β, RSS, the standard errors and the
+//! correlations equal [`fit_window`]'s to rounding, ~ε·κ. The eigenvalues of G are shared, but not
+//! those of the column-scaled G̃ (the rotation changes the column norms a little), so a reused
+//! window reports the reference's condition; a reference with κ above a tenth of
+//! [`NORMAL_EQUATIONS_MAX_CONDITION`] is not kept, and a window with a drive switching inside it,
+//! or other terms, takes [`fit_window`]'s path.
 //!
 //! ## The window primitive: [`fit_window`]
 //!
@@ -1144,14 +1161,14 @@ fn non_finite(plan: &Plan, data: &ArrayView2<f64>, c: usize, names: Option<&[Str
     }
 }
 
-/// The fit by the normal equations (module doc); `None` when the design is too ill-conditioned for
-/// them.
-fn solve_normal(
+/// The streamed sums of a window (module doc): z of the shifted data, ‖y − y₀‖² and the drift's
+/// Σ τ x_j, checked finite.
+fn streamed(
     plan: &Plan,
     data: &ArrayView2<f64>,
     y0: &[f64],
     names: Option<&[String]>,
-) -> Result<Option<Solved>> {
+) -> Result<(Array2<f64>, Vec<f64>, Vec<f64>)> {
     let nch = data.nrows();
     let p = plan.terms();
     let n = plan.n;
@@ -1198,6 +1215,19 @@ fn solve_normal(
     if let Some(c) = ss.iter().position(|s| !s.is_finite()) {
         return Err(non_finite(plan, data, c, names));
     }
+    Ok((z, ss, tau))
+}
+
+/// The fit by the normal equations (module doc); `None` when the design is too ill-conditioned for
+/// them.
+fn solve_normal(
+    plan: &Plan,
+    data: &ArrayView2<f64>,
+    y0: &[f64],
+    names: Option<&[String]>,
+) -> Result<Option<Solved>> {
+    let p = plan.terms();
+    let (z, ss, tau) = streamed(plan, data, y0, names)?;
     let mut g = gram(plan);
     if plan.slope {
         let d = p - 1;
@@ -1231,6 +1261,18 @@ fn solve_normal(
     };
     let gn_inv = chol.inverse();
     let cov = DMatrix::from_fn(p, p, |i, j| gn_inv[(i, j)] * d[i] * d[j]);
+    Ok(Some(solved_from(&z, &ss, cov, g, condition)))
+}
+
+/// β = z (XᵀX)⁻¹ and RSS = ‖y − y₀‖² − βᵀz per channel, from the streamed sums and the inverse.
+fn solved_from(
+    z: &Array2<f64>,
+    ss: &[f64],
+    cov: DMatrix<f64>,
+    g: DMatrix<f64>,
+    condition: f64,
+) -> Solved {
+    let (nch, p) = (z.nrows(), z.ncols());
     let zm = DMatrix::from_fn(nch, p, |c, j| z[(c, j)]);
     let beta = &zm * &cov; // cov is symmetric: βᵀ = zᵀ cov
     let rss = (0..nch)
@@ -1239,13 +1281,13 @@ fn solve_normal(
             (ss[c] - fit).max(0.0)
         })
         .collect();
-    Ok(Some(Solved {
+    Solved {
         beta,
         rss,
         cov,
         g,
         condition,
-    }))
+    }
 }
 
 /// The reference fit: X formed explicitly, columns scaled to unit norm, Householder QR, β = R⁻¹Qᵀy and
@@ -1372,14 +1414,10 @@ fn assemble(plan: &Plan, drives: &[Drive], s: &Solved) -> WindowFit {
     }
 }
 
-fn fit_planned(
-    plan: &Plan,
-    data: &ArrayView2<f64>,
-    drives: &[Drive],
-    names: Option<&[String]>,
-) -> Result<WindowFit> {
-    // Each channel is shifted by its first sample (the offset term absorbs it).
-    let y0: Vec<f64> = (0..data.nrows())
+/// Each channel's first sample in the window, y₀ (0 where it is not finite: the streamed sums then
+/// report the channel): the shift that the offset term absorbs.
+fn first_samples(data: &ArrayView2<f64>) -> Vec<f64> {
+    (0..data.nrows())
         .map(|c| {
             let v = data[(c, 0)];
             if v.is_finite() {
@@ -1388,12 +1426,30 @@ fn fit_planned(
                 0.0
             }
         })
-        .collect();
-    let solved = match solve_normal(plan, data, &y0, names)? {
-        Some(s) => s,
-        None => solve_qr(plan, data, &y0)?,
-    };
-    Ok(assemble(plan, drives, &solved))
+        .collect()
+}
+
+/// The fit of a planned window: the normal equations, or QR where they are too ill-conditioned.
+fn solve(
+    plan: &Plan,
+    data: &ArrayView2<f64>,
+    y0: &[f64],
+    names: Option<&[String]>,
+) -> Result<Solved> {
+    match solve_normal(plan, data, y0, names)? {
+        Some(s) => Ok(s),
+        None => solve_qr(plan, data, y0),
+    }
+}
+
+fn fit_planned(
+    plan: &Plan,
+    data: &ArrayView2<f64>,
+    drives: &[Drive],
+    names: Option<&[String]>,
+) -> Result<WindowFit> {
+    let y0 = first_samples(data);
+    Ok(assemble(plan, drives, &solve(plan, data, &y0, names)?))
 }
 
 /// Fits `drives` and the nuisance terms (offset, drift, mains harmonics; module doc) to every channel
@@ -1418,6 +1474,18 @@ pub fn fit_window(
     drives: &[Drive],
     opts: &LockinOptions,
 ) -> Result<WindowFit> {
+    let plan = plan_of(&data, first_sample, sampling_frequency, drives, opts)?;
+    fit_planned(&plan, &data, drives, None)
+}
+
+/// The checks and the plan of [`fit_window`].
+fn plan_of(
+    data: &ArrayView2<f64>,
+    first_sample: usize,
+    sampling_frequency: f64,
+    drives: &[Drive],
+    opts: &LockinOptions,
+) -> Result<Plan> {
     check_sampling(sampling_frequency)?;
     check_options(opts)?;
     if drives.is_empty() {
@@ -1436,8 +1504,131 @@ pub fn fit_window(
                 && window_of(d, sampling_frequency, win.end).end >= win.end
         })
         .collect();
-    let plan = plan_window(first_sample, n, sampling_frequency, drives, &primary, opts)?;
-    fit_planned(&plan, &data, drives, None)
+    plan_window(first_sample, n, sampling_frequency, drives, &primary, opts)
+}
+
+/// Above this condition number of the column-scaled design, [`SlidingWindows`] does not reuse a
+/// window's inverse: a tenth of [`NORMAL_EQUATIONS_MAX_CONDITION`], so that a shifted window (whose
+/// scaled condition differs from the reference's only through its columns' norms) would also have
+/// been fitted by the normal equations.
+const REUSE_MAX_CONDITION: f64 = NORMAL_EQUATIONS_MAX_CONDITION / 10.0;
+
+/// [`fit_window`] on sliding windows of one length over the same drives (module doc, "Sliding
+/// windows"): the Gram matrix and its inverse are formed once, for the first window where every drive
+/// is on throughout, and rotated to each later such window; other windows (a drive switching inside)
+/// and an ill-conditioned reference take [`fit_window`]'s path. `fit` takes `&self` and may be called
+/// from several threads.
+pub struct SlidingWindows {
+    fs: f64,
+    drives: Vec<Drive>,
+    opts: LockinOptions,
+    reference: std::sync::OnceLock<Reference>,
+}
+
+/// The window whose G and (XᵀX)⁻¹ are reused.
+struct Reference {
+    n: usize,
+    freqs: Vec<f64>,
+    psi: Vec<f64>,
+    ramps: Vec<usize>,
+    slope: bool,
+    g: DMatrix<f64>,
+    cov: DMatrix<f64>,
+    condition: f64,
+}
+
+impl Reference {
+    fn matches(&self, plan: &Plan) -> bool {
+        self.n == plan.n
+            && self.slope == plan.slope
+            && self.ramps == plan.ramps
+            && self.freqs.len() == plan.waves.len()
+            && self
+                .freqs
+                .iter()
+                .zip(&plan.waves)
+                .all(|(f, w)| *f == w.freq)
+    }
+
+    /// Rᵀ M R for the window `plan` (module doc): each wave's (sin, cos) pair and its slope pair
+    /// rotated by the wave's phase advance since the reference.
+    fn rotated(&self, m: &DMatrix<f64>, plan: &Plan) -> DMatrix<f64> {
+        let mut m = m.clone();
+        let p = m.nrows();
+        let mut pairs: Vec<(usize, f64)> = (0..plan.waves.len())
+            .map(|u| (2 * u, plan.waves[u].psi - self.psi[u]))
+            .collect();
+        for (r, &u) in plan.ramps.iter().enumerate() {
+            pairs.push((plan.ramp_column(r), plan.waves[u].psi - self.psi[u]));
+        }
+        for &(j, phi) in &pairs {
+            let (sn, cs) = phi.sin_cos();
+            // Columns: M R (new sin column = cos φ·sin + sin φ·cos, new cos = cos φ·cos − sin φ·sin).
+            for i in 0..p {
+                let (a, b) = (m[(i, j)], m[(i, j + 1)]);
+                m[(i, j)] = cs * a + sn * b;
+                m[(i, j + 1)] = cs * b - sn * a;
+            }
+            // Rows: Rᵀ (M R), the same combination.
+            for i in 0..p {
+                let (a, b) = (m[(j, i)], m[(j + 1, i)]);
+                m[(j, i)] = cs * a + sn * b;
+                m[(j + 1, i)] = cs * b - sn * a;
+            }
+        }
+        m
+    }
+}
+
+impl SlidingWindows {
+    /// Windows of a recording sampled at `sampling_frequency` (Hz), fitting `drives` with `opts` as
+    /// [`fit_window`] does.
+    pub fn new(sampling_frequency: f64, drives: &[Drive], opts: &LockinOptions) -> Self {
+        Self {
+            fs: sampling_frequency,
+            drives: drives.to_vec(),
+            opts: opts.clone(),
+            reference: std::sync::OnceLock::new(),
+        }
+    }
+
+    /// [`fit_window`]`(data, first_sample, …)` with this set's drives and options: the same result to
+    /// rounding (the reported [`WindowFit::condition`] of a reused window is the reference
+    /// window's), and the same errors.
+    pub fn fit(&self, data: ArrayView2<f64>, first_sample: usize) -> Result<WindowFit> {
+        let plan = plan_of(&data, first_sample, self.fs, &self.drives, &self.opts)?;
+        let y0 = first_samples(&data);
+        let rotatable = plan.waves.iter().all(|w| w.on == (0..plan.n));
+        if let Some(r) = self
+            .reference
+            .get()
+            .filter(|r| rotatable && r.matches(&plan))
+        {
+            let (z, ss, _) = streamed(&plan, &data, &y0, None)?;
+            let solved = solved_from(
+                &z,
+                &ss,
+                r.rotated(&r.cov, &plan),
+                r.rotated(&r.g, &plan),
+                r.condition,
+            );
+            return Ok(assemble(&plan, &self.drives, &solved));
+        }
+        let solved = solve(&plan, &data, &y0, None)?;
+        if rotatable && solved.condition <= REUSE_MAX_CONDITION && self.reference.get().is_none() {
+            let _ = self.reference.set(Reference {
+                n: plan.n,
+                freqs: plan.waves.iter().map(|w| w.freq).collect(),
+                psi: plan.waves.iter().map(|w| w.psi).collect(),
+                ramps: plan.ramps.clone(),
+                slope: plan.slope,
+                g: solved.g.clone(),
+                cov: solved.cov.clone(),
+                condition: solved.condition,
+            });
+        }
+        Ok(assemble(&plan, &self.drives, &solved))
+    }
 }
 
 /// Lock-in amplitudes of every channel for every excitation of a recording (see the module doc).
@@ -1824,6 +2015,95 @@ mod tests {
         // The leak is of the order of |dκ/dt|/(2π·2 Hz) ≈ 0.2: far above the exact fit.
         assert!(worst_without > 0.02, "{worst_without}");
         assert!(with.residual_rms[0] < 1e-4 * without.residual_rms[0]);
+    }
+
+    /// Relative agreement of two numbers to `tol` (absolute below 1e-300).
+    fn close(a: f64, b: f64, tol: f64) -> bool {
+        (a - b).abs() <= tol * a.abs().max(b.abs()).max(1e-300)
+    }
+
+    #[test]
+    fn sliding_windows_match_fit_window_and_fall_back_where_a_drive_switches() {
+        // Four multiplexed drives 2.4 Hz apart (slopes fitted in 1 s windows), one of them switched
+        // off at 4.2 s; mains at 50 and 100 Hz, offsets, drift, ramping amplitudes and noise.
+        let fs = 1000.0;
+        let drives = vec![
+            drive("a", 0.0, 8.0, 11.3, 0.02, 0.3),
+            drive("b", 0.0, 8.0, 13.7, -0.05, 1.1),
+            drive("c", 0.0, 4.2, 16.1, 0.03, -0.7),
+            drive("d", 0.0, 8.0, 18.5, 0.04, 2.9),
+        ];
+        let nch = 5;
+        let mut rng = ChaCha8Rng::seed_from_u64(21);
+        let data = Array2::from_shape_fn((nch, 8000), |(c, k)| {
+            let t = k as f64 / fs;
+            let mut y = 3.0 * c as f64 + 0.05 * t + 0.2 * (TAU * 50.0 * t + 0.1).sin();
+            for (e, d) in drives.iter().enumerate() {
+                if t >= d.start && t < d.stop {
+                    let gain = (1.0 + c as f64 + e as f64) * (1.0 + 0.03 * t);
+                    y += gain * d.amplitude * (TAU * d.frequency * t + d.phase).sin();
+                }
+            }
+            y + rng.random_range(-0.01..0.01)
+        });
+        let opts = LockinOptions {
+            line_frequency: Some(50.0),
+            harmonics: 2,
+            ..Default::default()
+        };
+        let sliding = SlidingWindows::new(fs, &drives, &opts);
+        let len = 1000;
+        let (mut reused, mut fallback) = (0, 0);
+        for first in (0..4200).step_by(101) {
+            let v = data.slice(s![.., first..first + len]);
+            let want = fit_window(v, first, fs, &drives, &opts).unwrap();
+            let rotatable = want.on.iter().all(|r| *r == (first..first + len));
+            let got = sliding.fit(v, first).unwrap();
+            if !rotatable || sliding.reference.get().is_none() {
+                assert_eq!(
+                    got, want,
+                    "window at {first}: the fallback is fit_window itself"
+                );
+                fallback += 1;
+                continue;
+            }
+            reused += 1;
+            assert_eq!(got.samples, want.samples);
+            assert_eq!(got.on, want.on);
+            assert_eq!(got.terms, want.terms);
+            assert_eq!(got.amplitude_slope, want.amplitude_slope);
+            assert!(got.amplitude_slope.iter().all(|&x| x), "slopes fitted");
+            assert_eq!(got.line_harmonics, want.line_harmonics);
+            // The reference's condition: the shifted windows' differs through the column norms only.
+            assert!(close(got.condition, want.condition, 0.05));
+            for c in 0..nch {
+                assert!(close(got.residual_rms[c], want.residual_rms[c], 1e-9));
+                for e in 0..drives.len() {
+                    let (g, w) = (got.amplitudes[c][e], want.amplitudes[c][e]);
+                    for (x, y) in [
+                        (g.in_phase, w.in_phase),
+                        (g.quadrature, w.quadrature),
+                        (g.sd_in_phase, w.sd_in_phase),
+                        (g.sd_quadrature, w.sd_quadrature),
+                        (g.correlation, w.correlation),
+                        (g.reference_correlation, w.reference_correlation),
+                    ] {
+                        assert!(
+                            close(x, y, 1e-9),
+                            "window at {first}, channel {c}, drive {e}: {x} vs {y}"
+                        );
+                    }
+                }
+            }
+            for e in 0..drives.len() {
+                assert!((got.phase_lag[e] - want.phase_lag[e]).abs() < 1e-9);
+            }
+        }
+        // Windows across c's switch-off take fit_window's path.
+        assert!(
+            reused > 20 && fallback >= 8,
+            "{reused} reused, {fallback} fallback"
+        );
     }
 
     #[test]

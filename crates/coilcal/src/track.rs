@@ -963,7 +963,8 @@ pub struct Session<'m> {
     next: usize,
     /// End of the time every drive is on (sample index, exclusive).
     end: usize,
-    windowing: Windowing,
+    /// The lock-in of the windows, which all have one length and the same drives.
+    windows: lockin::SlidingWindows,
 }
 
 /// The model restricted to the coils named by `drives`, in the drives' order, and the drives: every
@@ -1091,12 +1092,12 @@ impl<'m> Session<'m> {
             tracker,
             rows,
             drives: drives.to_vec(),
+            windows: lockin::SlidingWindows::new(fs, drives, &windowing.lockin),
             fs,
             len,
             step: ((st * fs).round() as usize).max(1),
             next: begin,
             end,
-            windowing,
         })
     }
 
@@ -1150,14 +1151,13 @@ impl<'m> Session<'m> {
                 .map(|&first| {
                     let a = first - offset;
                     let view = data.slice(ndarray::s![.., a..a + len]);
-                    lockin::fit_window(view, first, fs, &self.drives, &self.windowing.lockin)
-                        .map_err(|e| match e {
-                            Error::Inconsistent(m) => Error::Inconsistent(format!(
-                                "window at {} s: {m}",
-                                crate::io::fmt_num(first as f64 / fs)
-                            )),
-                            e => e,
-                        })
+                    self.windows.fit(view, first).map_err(|e| match e {
+                        Error::Inconsistent(m) => Error::Inconsistent(format!(
+                            "window at {} s: {m}",
+                            crate::io::fmt_num(first as f64 / fs)
+                        )),
+                        e => e,
+                    })
                 })
                 .collect();
             for (&first, fit) in chunk.iter().zip(fits) {
