@@ -72,14 +72,16 @@
 //! same way; the offset and the drift do not change. So X′ = X R with R block-diagonal orthogonal
 //! (a 2 × 2 rotation by the wave's φ on each wave pair and its slope pair, 1 on offset and drift),
 //! and G′ = Rᵀ G R, (G′)⁻¹ = Rᵀ G⁻¹ R: O(p²) per window instead of the closed-form G, its
-//! eigenvalues and its inverse (O(p³)). [`SlidingWindows`] keeps G and G⁻¹ of the first window where
-//! every drive is on throughout (the reference) and rotates them to each later window of the same
-//! length and terms; z and ‖y − y₀‖² are streamed as before, so β, RSS, the standard errors and the
-//! correlations equal [`fit_window`]'s to rounding, ~ε·κ. The eigenvalues of G are shared, but not
-//! those of the column-scaled G̃ (the rotation changes the column norms a little), so a reused
-//! window reports the reference's condition; a reference with κ above a tenth of
-//! [`NORMAL_EQUATIONS_MAX_CONDITION`] is not kept, and a window with a drive switching inside it,
-//! or other terms, takes [`fit_window`]'s path.
+//! eigenvalues and its inverse (O(p³)). G depends on the terms and the window's first sample only,
+//! not on the data, so [`SlidingWindows`] forms G (its drift row summed from the design) and G⁻¹ once
+//! per window length and terms for a window starting at sample 0 (the reference) and rotates them to
+//! every window where all drives are on throughout; the result then does not depend on the order or
+//! threads the windows are fitted in. z and ‖y − y₀‖² are streamed as before, so β, RSS, the standard
+//! errors and the correlations equal [`fit_window`]'s to rounding, ~ε·κ (10⁻¹² relative in the
+//! tests). The eigenvalues of G are shared, but not those of the column-scaled G̃ (the rotation
+//! changes the column norms a little), so a rotated window reports the reference's condition; a
+//! reference with κ above a tenth of [`NORMAL_EQUATIONS_MAX_CONDITION`] is not reused, and a window
+//! with a drive switching inside it takes [`fit_window`]'s path.
 //!
 //! ## The window primitive: [`fit_window`]
 //!
@@ -1236,6 +1238,16 @@ fn solve_normal(
             g[(j, d)] = *t;
         }
     }
+    let Some((cov, condition)) = invert(plan, &g)? else {
+        return Ok(None);
+    };
+    Ok(Some(solved_from(&z, &ss, cov, g, condition)))
+}
+
+/// (XᵀX)⁻¹ and the scaled condition κ from G (module doc, "Solve"); `None` when κ is too large for
+/// the normal equations.
+fn invert(plan: &Plan, g: &DMatrix<f64>) -> Result<Option<(DMatrix<f64>, f64)>> {
+    let p = g.nrows();
     let scale: Vec<f64> = (0..p).map(|j| g[(j, j)]).collect();
     if scale.iter().any(|v| !(v.is_finite() && *v > 0.0)) {
         return Err(singular(plan, f64::INFINITY));
@@ -1261,7 +1273,24 @@ fn solve_normal(
     };
     let gn_inv = chol.inverse();
     let cov = DMatrix::from_fn(p, p, |i, j| gn_inv[(i, j)] * d[i] * d[j]);
-    Ok(Some(solved_from(&z, &ss, cov, g, condition)))
+    Ok(Some((cov, condition)))
+}
+
+/// G = XᵀX of a window, the drift row summed from the design itself (no data needed).
+fn full_gram(plan: &Plan) -> DMatrix<f64> {
+    let mut g = gram(plan);
+    if plan.slope {
+        let (n, p) = (plan.n, plan.terms());
+        let mut x = vec![0.0; n * p];
+        fill_design(plan, 0, n, &mut x);
+        let drift = &x[(p - 1) * n..];
+        for j in 0..p {
+            let t = sum_and_dot(&x[j * n..(j + 1) * n], drift).1;
+            g[(p - 1, j)] = t;
+            g[(j, p - 1)] = t;
+        }
+    }
+    g
 }
 
 /// β = z (XᵀX)⁻¹ and RSS = ‖y − y₀‖² − βᵀz per channel, from the streamed sums and the inverse.
@@ -1514,18 +1543,21 @@ fn plan_of(
 const REUSE_MAX_CONDITION: f64 = NORMAL_EQUATIONS_MAX_CONDITION / 10.0;
 
 /// [`fit_window`] on sliding windows of one length over the same drives (module doc, "Sliding
-/// windows"): the Gram matrix and its inverse are formed once, for the first window where every drive
-/// is on throughout, and rotated to each later such window; other windows (a drive switching inside)
-/// and an ill-conditioned reference take [`fit_window`]'s path. `fit` takes `&self` and may be called
-/// from several threads.
+/// windows"): for the windows where every drive is on throughout, the Gram matrix and its inverse are
+/// formed once per window length and terms, for a window starting at sample 0 (the reference; it
+/// depends on nothing else, so results do not depend on the order or the threads the windows are
+/// fitted in), and rotated to each window; other windows (a drive switching inside) and an
+/// ill-conditioned reference take [`fit_window`]'s path. `fit` takes `&self` and may be called from
+/// several threads.
 pub struct SlidingWindows {
     fs: f64,
     drives: Vec<Drive>,
     opts: LockinOptions,
-    reference: std::sync::OnceLock<Reference>,
+    references: std::sync::Mutex<Vec<std::sync::Arc<Reference>>>,
 }
 
-/// The window whose G and (XᵀX)⁻¹ are reused.
+/// The window at sample 0 whose G and (XᵀX)⁻¹ are reused; `inverse` is `None` when it is too
+/// ill-conditioned to be reused.
 struct Reference {
     n: usize,
     freqs: Vec<f64>,
@@ -1533,11 +1565,41 @@ struct Reference {
     ramps: Vec<usize>,
     slope: bool,
     g: DMatrix<f64>,
-    cov: DMatrix<f64>,
-    condition: f64,
+    inverse: Option<(DMatrix<f64>, f64)>,
 }
 
 impl Reference {
+    /// The reference for the terms of `plan` (every wave on throughout).
+    fn new(plan: &Plan) -> Result<Self> {
+        let mut at0 = Plan {
+            first: 0,
+            n: plan.n,
+            fs: plan.fs,
+            waves: plan.waves.clone(),
+            drives: plan.drives,
+            ramps: plan.ramps.clone(),
+            slope: plan.slope,
+            line_harmonics: Vec::new(),
+            skipped_harmonics: Vec::new(),
+            line_collisions: Vec::new(),
+            label: plan.label.clone(),
+        };
+        for w in &mut at0.waves {
+            *w = wave(w.freq, w.phase, 0..plan.n, 0, plan.fs);
+        }
+        let g = full_gram(&at0);
+        let inverse = invert(&at0, &g)?.filter(|(_, k)| *k <= REUSE_MAX_CONDITION);
+        Ok(Self {
+            n: plan.n,
+            freqs: plan.waves.iter().map(|w| w.freq).collect(),
+            psi: at0.waves.iter().map(|w| w.psi).collect(),
+            ramps: plan.ramps.clone(),
+            slope: plan.slope,
+            g,
+            inverse,
+        })
+    }
+
     fn matches(&self, plan: &Plan) -> bool {
         self.n == plan.n
             && self.slope == plan.slope
@@ -1547,7 +1609,7 @@ impl Reference {
                 .freqs
                 .iter()
                 .zip(&plan.waves)
-                .all(|(f, w)| *f == w.freq)
+                .all(|(f, w)| f.to_bits() == w.freq.to_bits())
     }
 
     /// Rᵀ M R for the window `plan` (module doc): each wave's (sin, cos) pair and its slope pair
@@ -1588,46 +1650,50 @@ impl SlidingWindows {
             fs: sampling_frequency,
             drives: drives.to_vec(),
             opts: opts.clone(),
-            reference: std::sync::OnceLock::new(),
+            references: std::sync::Mutex::new(Vec::new()),
         }
     }
 
+    /// The reference for `plan`'s terms, made on first use.
+    fn reference(&self, plan: &Plan) -> Result<std::sync::Arc<Reference>> {
+        let find =
+            |refs: &[std::sync::Arc<Reference>]| refs.iter().find(|r| r.matches(plan)).cloned();
+        // A poisoned lock only means another thread panicked; the list itself is always whole.
+        if let Some(r) = find(&self.references.lock().unwrap_or_else(|e| e.into_inner())) {
+            return Ok(r);
+        }
+        let made = std::sync::Arc::new(Reference::new(plan)?);
+        let mut refs = self.references.lock().unwrap_or_else(|e| e.into_inner());
+        Ok(match find(&refs) {
+            Some(r) => r,
+            None => {
+                refs.push(made.clone());
+                made
+            }
+        })
+    }
+
     /// [`fit_window`]`(data, first_sample, …)` with this set's drives and options: the same result to
-    /// rounding (the reported [`WindowFit::condition`] of a reused window is the reference
-    /// window's), and the same errors.
+    /// rounding (the reported [`WindowFit::condition`] of a window fitted by rotation is the
+    /// reference's), and the same errors.
     pub fn fit(&self, data: ArrayView2<f64>, first_sample: usize) -> Result<WindowFit> {
         let plan = plan_of(&data, first_sample, self.fs, &self.drives, &self.opts)?;
         let y0 = first_samples(&data);
-        let rotatable = plan.waves.iter().all(|w| w.on == (0..plan.n));
-        if let Some(r) = self
-            .reference
-            .get()
-            .filter(|r| rotatable && r.matches(&plan))
-        {
-            let (z, ss, _) = streamed(&plan, &data, &y0, None)?;
-            let solved = solved_from(
-                &z,
-                &ss,
-                r.rotated(&r.cov, &plan),
-                r.rotated(&r.g, &plan),
-                r.condition,
-            );
-            return Ok(assemble(&plan, &self.drives, &solved));
+        if plan.waves.iter().all(|w| w.on == (0..plan.n)) {
+            let r = self.reference(&plan)?;
+            if let Some((cov, condition)) = &r.inverse {
+                let (z, ss, _) = streamed(&plan, &data, &y0, None)?;
+                let solved = solved_from(
+                    &z,
+                    &ss,
+                    r.rotated(cov, &plan),
+                    r.rotated(&r.g, &plan),
+                    *condition,
+                );
+                return Ok(assemble(&plan, &self.drives, &solved));
+            }
         }
-        let solved = solve(&plan, &data, &y0, None)?;
-        if rotatable && solved.condition <= REUSE_MAX_CONDITION && self.reference.get().is_none() {
-            let _ = self.reference.set(Reference {
-                n: plan.n,
-                freqs: plan.waves.iter().map(|w| w.freq).collect(),
-                psi: plan.waves.iter().map(|w| w.psi).collect(),
-                ramps: plan.ramps.clone(),
-                slope: plan.slope,
-                g: solved.g.clone(),
-                cov: solved.cov.clone(),
-                condition: solved.condition,
-            });
-        }
-        Ok(assemble(&plan, &self.drives, &solved))
+        fit_planned(&plan, &data, &self.drives, None)
     }
 }
 
@@ -2059,7 +2125,7 @@ mod tests {
             let want = fit_window(v, first, fs, &drives, &opts).unwrap();
             let rotatable = want.on.iter().all(|r| *r == (first..first + len));
             let got = sliding.fit(v, first).unwrap();
-            if !rotatable || sliding.reference.get().is_none() {
+            if !rotatable {
                 assert_eq!(
                     got, want,
                     "window at {first}: the fallback is fit_window itself"
@@ -2104,6 +2170,26 @@ mod tests {
             reused > 20 && fallback >= 8,
             "{reused} reused, {fallback} fallback"
         );
+        // The reference depends only on the terms: fitting the windows in parallel, in any order,
+        // from a fresh set gives the same bits as one after another.
+        let firsts: Vec<usize> = (0..4200).step_by(101).rev().collect();
+        let fresh = SlidingWindows::new(fs, &drives, &opts);
+        let two = rayon::ThreadPoolBuilder::new()
+            .num_threads(2)
+            .build()
+            .unwrap();
+        let parallel: Vec<WindowFit> = two.install(|| {
+            firsts
+                .par_iter()
+                .map(|&f| fresh.fit(data.slice(s![.., f..f + len]), f).unwrap())
+                .collect()
+        });
+        for (&f, got) in firsts.iter().zip(&parallel) {
+            assert_eq!(
+                *got,
+                sliding.fit(data.slice(s![.., f..f + len]), f).unwrap()
+            );
+        }
     }
 
     #[test]
