@@ -271,7 +271,11 @@ pub fn run(args: DemoArgs) -> Result<ReportTable> {
 
     // 3. Fluxgate validation in three stages (paper Fig. 4).
     step("calibrating the fluxgate in three stages");
-    let fg_resp = lab.fluxgate_responses(Some(&exc_fg))?;
+    // From the fluxgate's raw recordings (single coils, then the excitations), locked in as the
+    // OPMs' below.
+    let line = config.recording.line_frequency;
+    let fluxgate_recordings = lab.fluxgate_recordings(Some(&exc_fg))?;
+    let fg_resp = lock_in(&fluxgate_recordings, line)?;
     let fg_truth = truth_records(&lab.fluxgate);
     let separate = CalibrateParams {
         joint: false,
@@ -322,8 +326,7 @@ pub fn run(args: DemoArgs) -> Result<ReportTable> {
     // 4. OPM calibration, joint and separate, against the CAD (rigid alignment, paper Sec. 3.4).
     step("calibrating the OPM array");
     // From raw recordings, as in the lab: the B_x and B_y sessions, single coils and excitations,
-    // each locked in and merged into one table (the fluxgate's responses above stay synthetic).
-    let line = config.recording.line_frequency;
+    // each locked in and merged into one table.
     let opm_recordings = lab.opm_recordings(Some(&exc_opm))?;
     let opm_resp = lock_in(&opm_recordings, line)?;
     let assembled = calibrate::assemble(&model, &opm_resp, Some(&exc_opm), Some(&lab.opm_cad))?;
@@ -483,6 +486,7 @@ pub fn run(args: DemoArgs) -> Result<ReportTable> {
     lab.stage_dataset(&mut tx, &dataset, Some(&exc_opm))?;
     let recordings = dataset.join("recordings");
     tx.create_folder(&recordings)?;
+    coilcal::sim::recording::stage_synthesized(&mut tx, &recordings, &fluxgate_recordings)?;
     coilcal::sim::recording::stage_synthesized(&mut tx, &recordings, &opm_recordings)?;
     coilcal::sim::recording::stage_synthesized(&mut tx, &recordings, &phantom_recordings)?;
 
@@ -769,9 +773,9 @@ pub fn run(args: DemoArgs) -> Result<ReportTable> {
             table(&t.header, &t.rows);
         }
         crate::out!(
-        "\nOPM and phantom responses by lock-in of {} raw recordings ({} Hz, white and 1/f noise, mains, \
-         offsets, drift), written to dataset/recordings; fluxgate responses synthesized directly",
-        opm_recordings.len() + phantom_recordings.len(),
+        "\nFluxgate, OPM and phantom responses by lock-in of {} raw recordings ({} Hz, white and 1/f noise, \
+         mains, offsets, drift), written to dataset/recordings",
+        fluxgate_recordings.len() + opm_recordings.len() + phantom_recordings.len(),
         config.recording.sampling_frequency
     );
         if !joint.excluded.is_empty() {

@@ -76,6 +76,35 @@ fn sequential_and_multiplexed_recordings_lock_in_to_the_truth() {
     eprintln!("one seed: {tally:?}, worst {worst:.2} sd");
 }
 
+/// The fluxgate validation's recordings hold the lab's noiseless fluxgate responses (the same
+/// sessions' drift, the fluxgate's drive peak), and their lock-in recovers them within its sd.
+#[test]
+fn fluxgate_recordings_lock_in_to_the_fluxgate_responses() {
+    let lab = lab(2022);
+    let rec = lab.fluxgate_recordings(None).unwrap();
+    let names: Vec<&str> = rec.iter().map(|(n, _)| n.as_str()).collect();
+    assert_eq!(names, ["fluxgate_coils"]);
+    let (_, s) = &rec[0];
+    assert_eq!(s.recording.channels.len(), lab.fluxgate.len());
+    assert_eq!(s.recording.excitations.len(), 17);
+    let lab_resp = lab.fluxgate_responses(None).unwrap();
+    for (c, name) in s.recording.channels.iter().enumerate() {
+        let r = lab_resp.channels.iter().position(|n| n == name).unwrap();
+        for e in 0..17 {
+            let sd = lab_resp.sd.as_ref().unwrap()[r][e].unwrap();
+            let diff = (lab_resp.values[r][e].unwrap() - s.responses[c][e]) / sd;
+            assert!(diff.abs() < 6.0, "{name} {e}: {diff} sd");
+        }
+    }
+    let (mut tally, mut worst) = ([0; 3], 0.0f64);
+    z_scores(s, &mut tally, &mut worst);
+    assert!(worst < 5.0, "worst {worst} sd");
+    // About 68 % within 1 sd and 95 % within 2 (306 responses).
+    let n = tally[2] as f64;
+    assert!((tally[0] as f64 / n - 0.683).abs() < 0.1, "{tally:?}");
+    assert!((tally[1] as f64 / n - 0.954).abs() < 0.05, "{tally:?}");
+}
+
 #[test]
 fn an_unmoved_array_gives_the_static_recording_and_a_moving_one_follows_its_trajectory() {
     let lab = lab(7);

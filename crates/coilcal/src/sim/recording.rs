@@ -700,6 +700,7 @@ impl PaperLab {
         &self,
         excitations: Option<&Excitations>,
         session: u64,
+        peak: f64,
     ) -> Result<Vec<(String, f64, Source)>, Error> {
         let patterns = match excitations {
             None => self.single_patterns(),
@@ -709,7 +710,7 @@ impl PaperLab {
         patterns
             .iter()
             .map(|p| {
-                let (scale, realised) = self.drive(p, self.config.opm.drive_peak)?;
+                let (scale, realised) = self.drive(p, peak)?;
                 let currents = realised.iter().zip(&drift).map(|(i, d)| i * d).collect();
                 Ok((p.name.clone(), scale, Source::Currents(currents)))
             })
@@ -750,12 +751,64 @@ impl PaperLab {
         excitations: Option<&Excitations>,
         session: u64,
     ) -> Result<Vec<DriveSpec>, Error> {
+        self.sequential_drives_at(excitations, session, self.config.opm.drive_peak)
+    }
+
+    /// [`Self::sequential_drives`] with every drive scaled to `peak` (T) over the mapped volume.
+    fn sequential_drives_at(
+        &self,
+        excitations: Option<&Excitations>,
+        session: u64,
+        peak: f64,
+    ) -> Result<Vec<DriveSpec>, Error> {
         let d = &self.config.drive;
         Ok(sequential(
-            self.coil_sources(excitations, session)?,
+            self.coil_sources(excitations, session, peak)?,
             d.window,
             d.frequency,
         ))
+    }
+
+    /// The fluxgate validation's sequential recordings `fluxgate_coils` and, with `excitations`,
+    /// `fluxgate_excitations`: the 18 validation channels at the fluxgate's drive peak and noise
+    /// density, in the sessions of [`PaperLab::fluxgate_responses`] (1 and 2).
+    ///
+    /// # Errors
+    /// As [`PaperLab::fluxgate_responses`].
+    pub fn fluxgate_recordings(
+        &self,
+        excitations: Option<&Excitations>,
+    ) -> Result<Vec<(String, Synthesized)>, Error> {
+        let rc = &self.config.recording;
+        let fs = rc.sampling_frequency;
+        let noise = rc.noise(self.config.fluxgate.noise);
+        let mut out = Vec::new();
+        for (g, (exc, what)) in [(None, "coils"), (excitations, "excitations")]
+            .into_iter()
+            .enumerate()
+        {
+            if g == 1 && exc.is_none() {
+                continue;
+            }
+            let session = 1 + g as u64;
+            let drives =
+                self.sequential_drives_at(exc, session, self.config.fluxgate.drive_peak)?;
+            let n = samples_for(&drives, fs);
+            let id = recording_stream(8 + g as u64);
+            let s = synthesize(
+                self,
+                &self.fluxgate,
+                &drives,
+                n,
+                fs,
+                &noise,
+                None,
+                self.config.seed,
+                id,
+            )?;
+            out.push((format!("fluxgate_{what}"), s));
+        }
+        Ok(out)
     }
 
     /// The OPM channels reading one component: `label` is `bx` or `by`.
@@ -861,7 +914,7 @@ impl PaperLab {
     /// # Errors
     /// As [`PaperLab::multiplexed_recording`].
     pub fn multiplexed_drives(&self, duration: f64, session: u64) -> Result<Vec<DriveSpec>, Error> {
-        let sources = self.coil_sources(None, session)?;
+        let sources = self.coil_sources(None, session, self.config.opm.drive_peak)?;
         let freqs = self
             .config
             .recording
@@ -994,7 +1047,8 @@ pub fn stage_recordings(
     excitations: Option<&Excitations>,
     motion: bool,
 ) -> Result<Vec<String>, Error> {
-    let mut all = lab.opm_recordings(excitations)?;
+    let mut all = lab.fluxgate_recordings(excitations)?;
+    all.extend(lab.opm_recordings(excitations)?);
     all.extend(lab.phantom_recordings()?);
     all.push(("multiplexed".into(), lab.multiplexed_recording()?));
     if motion {
