@@ -7,8 +7,8 @@
 //! carry the drift of their own sessions; with the drift switched off the bias is gone.
 
 use coilcal::calibrate::{self, CalibrateParams, Status};
-use coilcal::currents::{self, CurrentsParams};
 use coilcal::model::{self, FitParams};
+use coilcal::sim::acceptance::design_excitations;
 use coilcal::sim::paper::{PaperConfig, PaperLab};
 
 /// Per OPM channel (name, calibrated gain / true gain − 1).
@@ -22,17 +22,7 @@ fn gain_errors(config: &PaperConfig) -> (PaperLab, Vec<(String, f64)>) {
         },
     )
     .unwrap();
-    let exc = currents::design(
-        &model,
-        &lab.mapping.positions,
-        &CurrentsParams {
-            components: currents::parse_components("l1,l2", model.lmax()).unwrap(),
-            peak: 12.5e-9,
-            max_current: None,
-        },
-    )
-    .unwrap()
-    .excitations(&model.coils, 1.0);
+    let exc = design_excitations(&model, &lab).unwrap();
     let resp = lab.opm_responses(Some(&exc)).unwrap();
     let a = calibrate::assemble(&model, &resp, Some(&exc), Some(&lab.opm_cad)).unwrap();
     let res = calibrate::calibrate(

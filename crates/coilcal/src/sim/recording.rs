@@ -779,9 +779,34 @@ impl PaperLab {
         &self,
         excitations: Option<&Excitations>,
     ) -> Result<Vec<(String, Synthesized)>, Error> {
+        let fg = &self.config.fluxgate;
+        self.coil_session_recordings(
+            "fluxgate",
+            excitations,
+            1,
+            (fg.drive_peak, fg.noise),
+            8,
+            &|_| self.fluxgate.clone(),
+        )
+    }
+
+    /// `{prefix}_coils` (the working coils one at a time, session `session`) and, with
+    /// `excitations`, `{prefix}_excitations` (session `session + 1`): sequential drives scaled to
+    /// `peak` (T), white-noise density `density` (T/√Hz) with the `[recording]` noise, the
+    /// channels as read in each session, recordings `stream` and `stream + 1` of the lab's random
+    /// streams ([`recording_stream`]).
+    fn coil_session_recordings(
+        &self,
+        prefix: &str,
+        excitations: Option<&Excitations>,
+        session: u64,
+        (peak, density): (f64, f64),
+        stream: u64,
+        channels: &dyn Fn(u64) -> Vec<TrueChannel>,
+    ) -> Result<Vec<(String, Synthesized)>, Error> {
         let rc = &self.config.recording;
         let fs = rc.sampling_frequency;
-        let noise = rc.noise(self.config.fluxgate.noise);
+        let noise = rc.noise(density);
         let mut out = Vec::new();
         for (g, (exc, what)) in [(None, "coils"), (excitations, "excitations")]
             .into_iter()
@@ -790,23 +815,21 @@ impl PaperLab {
             if g == 1 && exc.is_none() {
                 continue;
             }
-            let session = 1 + g as u64;
-            let drives =
-                self.sequential_drives_at(exc, session, self.config.fluxgate.drive_peak)?;
+            let session = session + g as u64;
+            let drives = self.sequential_drives_at(exc, session, peak)?;
             let n = samples_for(&drives, fs);
-            let id = recording_stream(8 + g as u64);
             let s = synthesize(
                 self,
-                &self.fluxgate,
+                &channels(session),
                 &drives,
                 n,
                 fs,
                 &noise,
                 None,
                 self.config.seed,
-                id,
+                recording_stream(stream + g as u64),
             )?;
-            out.push((format!("fluxgate_{what}"), s));
+            out.push((format!("{prefix}_{what}"), s));
         }
         Ok(out)
     }
@@ -826,33 +849,17 @@ impl PaperLab {
         &self,
         excitations: Option<&Excitations>,
     ) -> Result<Vec<(String, Synthesized)>, Error> {
-        let rc = &self.config.recording;
-        let fs = rc.sampling_frequency;
-        let noise = rc.noise(self.config.opm.noise);
+        let o = &self.config.opm;
         let mut out = Vec::new();
         for (k, (label, base)) in [("bx", 3u64), ("by", 5u64)].into_iter().enumerate() {
-            let groups = [(None, "coils"), (excitations, "excitations")];
-            for (g, (exc, what)) in groups.into_iter().enumerate() {
-                if g == 1 && exc.is_none() {
-                    continue;
-                }
-                let channels = self.opm_component_in(&format!("-{label}"), base + g as u64);
-                let drives = self.sequential_drives(exc, base + g as u64)?;
-                let n = samples_for(&drives, fs);
-                let id = recording_stream(2 * k as u64 + g as u64);
-                let s = synthesize(
-                    self,
-                    &channels,
-                    &drives,
-                    n,
-                    fs,
-                    &noise,
-                    None,
-                    self.config.seed,
-                    id,
-                )?;
-                out.push((format!("opm_{label}_{what}"), s));
-            }
+            out.extend(self.coil_session_recordings(
+                &format!("opm_{label}"),
+                excitations,
+                base,
+                (o.drive_peak, o.noise),
+                2 * k as u64,
+                &|session| self.opm_component_in(&format!("-{label}"), session),
+            )?);
         }
         Ok(out)
     }
