@@ -216,12 +216,8 @@ fn localize<'py>(
     reject_outliers: Option<f64>,
 ) -> PyResult<Bound<'py, PyDict>> {
     if let Some(k) = reject_outliers {
-        if !(k.is_finite() && k > 1.0) {
-            return Err(PyValueError::new_err(format!(
-                "reject_outliers must be a finite number above 1 (a channel is rejected when its \
-                 residual exceeds that many times the RMS residual; 3 to 5 is usual), got {k}"
-            )));
-        }
+        dipole::check_rejection_factor(k)
+            .map_err(|e| PyValueError::new_err(format!("reject_outliers: {e}")))?;
     }
     let pos = vec3s(&positions.as_array(), "positions")?;
     let axes = vec3s(&orientations.as_array(), "orientations")?;

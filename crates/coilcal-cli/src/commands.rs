@@ -804,14 +804,8 @@ pub fn localize(args: LocalizeArgs) -> Result<()> {
         }
     }
     if let Some(k) = args.reject_outliers {
-        // K ≤ 1 rejects a channel at or below the RMS residual, i.e. every fit down to 12 channels.
-        if !(k.is_finite() && k > 1.0) {
-            return Err(UsageError(format!(
-                "--reject-outliers K must be a finite number above 1 (a channel is rejected when its \
-                 residual exceeds K times the RMS residual; 3 to 5 is usual), got {k}"
-            ))
-            .into());
-        }
+        dipole::check_rejection_factor(k)
+            .map_err(|e| UsageError(format!("--reject-outliers: {e}")))?;
     }
     if let dipole::Side::Toward(d) = args.side {
         if !(d.iter().all(|v| v.is_finite()) && d.norm() > 0.0) {

@@ -309,6 +309,21 @@ pub fn forward(channels: &[SensorChannel], position: &Vec3, moment: &Vec3) -> Ve
         .collect()
 }
 
+/// The outlier-rejection factor K of [`localize_rejecting`] must be a finite number above 1 (at or
+/// below 1 every channel at the RMS residual would go).
+///
+/// # Errors
+/// [`Error::InvalidOption`] otherwise, saying why and what is usual.
+pub fn check_rejection_factor(k: f64) -> Result<(), Error> {
+    if k.is_finite() && k > 1.0 {
+        return Ok(());
+    }
+    Err(Error::InvalidOption(format!(
+        "the outlier-rejection factor K must be a finite number above 1 (a channel is rejected \
+         when its residual exceeds K times the RMS residual; 3 to 5 is usual), got {k}"
+    )))
+}
+
 /// [`localize`] with outlier rejection: after each fit, the used channel with the largest
 /// residual |y_i − ŷ_i| is dropped if it exceeds `k` times the RMS residual of the used channels,
 /// and the source is fitted again, until no channel exceeds that or 12 channels are left (so that
@@ -324,12 +339,7 @@ pub fn localize_rejecting(
     params: &DipoleParams,
     k: f64,
 ) -> Result<(DipoleFit, Vec<usize>), Error> {
-    if !(k.is_finite() && k > 1.0) {
-        return Err(Error::InvalidOption(format!(
-            "outlier rejection: K must be a finite number above 1 (a channel is rejected when its \
-             residual exceeds K times the RMS residual; 3 to 5 is usual), got {k}"
-        )));
-    }
+    check_rejection_factor(k)?;
     let mut params = params.clone();
     let mut mask = params
         .mask
