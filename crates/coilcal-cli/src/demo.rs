@@ -22,6 +22,12 @@ use crate::figures::{self, Channel3d, Dipole3d, StageErrors};
 use crate::html::{self, ReportTable};
 use crate::report::table;
 
+/// The length (m) at which the fluxgate validation's relative comparison weighs the channels' axes
+/// against their positions (`compare::compare_per_body`): at 1 m a 0.1° axis error costs as much as
+/// 1.7 mm of position, so the axes (known to ~0.1°) fix each placement's rotation and the positions
+/// (known to ~1 mm on a 2-cm lever) its translation.
+const RELATIVE_AXIS_LENGTH: f64 = 1.0;
+
 /// Options of the demo.
 pub struct DemoArgs<'a> {
     pub output: &'a Path,
@@ -316,11 +322,24 @@ pub fn run(args: DemoArgs) -> Result<ReportTable> {
     }
     stage_calibration(&mut tx, &out.join("fluxgate_calibration.tsv"), &last)?;
     // Against the geometry a lab knows (the holder's nominal placements, the probe's specified
-    // element spacing and axes), aligned rigidly: what the paper could compare with.
+    // element spacing and axes), aligned rigidly as one set.
     let fg_nominal = compare::compare(
         &records(&last),
         &truth_records(&lab.fluxgate_nominal),
         Alignment::Rigid,
+    )?;
+    // What the paper computed (Sec. 3.3: "the known gains and relative positions/orientations of the
+    // fluxgate channels"): each placement's three channels aligned on their own to the probe's known
+    // geometry (elements `spacing` apart on its axis, orthogonal axes), gains against the nominal
+    // one. No truth: the placement's own pose error drops out, and what is left is the error of the
+    // channels' relative geometry. The axes are weighed at RELATIVE_AXIS_LENGTH, so that the rotation
+    // is the axes' (positions 2 cm apart, each ~0.5 mm off, would tilt it by ~1°).
+    let placement_of = |name: &str| name.rsplit_once('-').map_or(name, |(p, _)| p).to_string();
+    let (fg_relative, _) = compare::compare_per_body(
+        &records(&last),
+        &truth_records(&lab.fluxgate_nominal),
+        placement_of,
+        RELATIVE_AXIS_LENGTH,
     )?;
 
     // 4. OPM calibration, joint and separate, against the CAD (rigid alignment, paper Sec. 3.4).
@@ -641,23 +660,37 @@ pub fn run(args: DemoArgs) -> Result<ReportTable> {
             .to_vec(),
         rows: vec![
             vec![
-                "fluxgate RMS position error (mm)".into(),
+                "fluxgate RMS position error, relative: each placement's 3 channels aligned to the probe's known geometry (mm)".into(),
                 "1.0".into(),
+                f3(fg_relative.position().rms * 1e3),
+            ],
+            vec![
+                "fluxgate RMS orientation error, relative, as above (deg)".into(),
+                "0.2".into(),
+                f3(fg_relative.angle().rms.to_degrees()),
+            ],
+            vec![
+                "fluxgate RMS gain error against the nominal gain (%)".into(),
+                "0.8".into(),
+                f3(fg_relative.gain().rms * 100.0),
+            ],
+            vec![
+                "fluxgate RMS position error (mm), against the truth".into(),
+                "n/a".into(),
                 f3(final_fg.position().rms * 1e3),
             ],
             vec![
-                "fluxgate RMS orientation error (deg)".into(),
-                "0.2".into(),
-                f3(final_fg.angle().rms.to_degrees()),
+                "fluxgate RMS orientation / gain error against the truth (deg / %)".into(),
+                "n/a".into(),
+                format!(
+                    "{:.3} / {:.3}",
+                    final_fg.angle().rms.to_degrees(),
+                    final_fg.gain().rms * 100.0
+                ),
             ],
             vec![
-                "fluxgate RMS gain error (%)".into(),
-                "0.8".into(),
-                f3(final_fg.gain().rms * 100.0),
-            ],
-            vec![
-                "fluxgate RMS position / orientation error against the nominal placements, rigidly aligned (mm / deg)".into(),
-                "1.0 / 0.2".into(),
+                "fluxgate RMS position / orientation error against the nominal placements, all rigidly aligned as one (mm / deg)".into(),
+                "n/a".into(),
                 format!(
                     "{:.3} / {:.3}",
                     fg_nominal.position().rms * 1e3,

@@ -210,6 +210,94 @@ pub fn umeyama(source: &[Vec3], target: &[Vec3], with_scale: bool) -> Result<Sim
     Ok(t)
 }
 
+/// The least-squares rigid transform mapping a small rigid body's `source` points and unit axes
+/// onto `target`'s, point i and axis i onto point i and axis i: with a length ℓ = `axis_length`,
+///
+/// ```text
+/// min over R, t of  Σ_i |y_i − (R x_i + t)|² + ℓ² Σ_i |m_i − R n_i|²,
+/// ```
+///
+/// x_i, n_i the source points and axes, y_i, m_i the target's. For any R the best t is
+/// μ_y − R μ_x, and what is left is Kabsch's problem on the cross-covariance
+/// Σ = Σ_i (y_i − μ_y)(x_i − μ_x)ᵀ + ℓ² Σ_i m_i n_iᵀ, solved as in [`umeyama`] (R = U S Vᵀ). A
+/// rotation of θ then costs as much at the axes as at points ℓ from the centroid. The axes fix the
+/// rotation where the points cannot: three collinear channels of a triaxial fluxgate with their
+/// three axes determine it fully. `rms` is the RMS point distance.
+///
+/// # Errors
+/// - [`Error::Inconsistent`] if the four slices differ in length, or is empty;
+/// - [`Error::InvalidOption`] for a non-finite coordinate or `axis_length`, or `axis_length` ≤ 0;
+/// - [`Error::Unidentifiable`] if Σ has rank < 2 (e.g. one point with one axis), so the rotation is
+///   undetermined;
+/// - [`Error::Numerical`] if the SVD does not converge.
+pub fn rigid_with_axes(
+    source: &[Vec3],
+    source_axes: &[Vec3],
+    target: &[Vec3],
+    target_axes: &[Vec3],
+    axis_length: f64,
+) -> Result<Similarity, Error> {
+    let n = source.len();
+    if n == 0 || [source_axes.len(), target.len(), target_axes.len()] != [n; 3] {
+        return Err(Error::Inconsistent(format!(
+            "rigid_with_axes: {n} source points, {} source axes, {} target points and {} target \
+             axes; give at least one corresponding point and axis each",
+            source_axes.len(),
+            target.len(),
+            target_axes.len()
+        )));
+    }
+    if !(axis_length.is_finite() && axis_length > 0.0) {
+        return Err(Error::InvalidOption(format!(
+            "rigid_with_axes: the axis length must be finite and positive, got {axis_length}"
+        )));
+    }
+    if [source, source_axes, target, target_axes]
+        .iter()
+        .any(|s| s.iter().any(|p| !p.iter().all(|v| v.is_finite())))
+    {
+        return Err(Error::InvalidOption(
+            "rigid_with_axes: a point or axis has a non-finite coordinate".into(),
+        ));
+    }
+    let inv_n = 1.0 / n as f64;
+    let mu_x = source.iter().sum::<Vec3>() * inv_n;
+    let mu_y = target.iter().sum::<Vec3>() * inv_n;
+    let l2 = axis_length * axis_length;
+    let mut sigma = Mat3::zeros();
+    for i in 0..n {
+        sigma += (target[i] - mu_y) * (source[i] - mu_x).transpose();
+        sigma += target_axes[i] * source_axes[i].transpose() * l2;
+    }
+    let (u, d, v_t) = svd3(&sigma)?;
+    if d[1] <= 1e-12 * d[0] {
+        return Err(Error::Unidentifiable(format!(
+            "rigid_with_axes: the cross-covariance has rank < 2 (singular values {:.3e}, {:.3e}, \
+             {:.3e}); the points and axes do not fix the rotation",
+            d[0], d[1], d[2]
+        )));
+    }
+    let s3 = if u.determinant() * v_t.determinant() < 0.0 {
+        -1.0
+    } else {
+        1.0
+    };
+    let rotation = u * Mat3::from_diagonal(&Vec3::new(1.0, 1.0, s3)) * v_t;
+    let mut t = Similarity {
+        rotation,
+        translation: mu_y - rotation * mu_x,
+        scale: 1.0,
+        rms: 0.0,
+    };
+    let sum2: f64 = source
+        .iter()
+        .zip(target)
+        .map(|(x, y)| (y - t.apply(x)).norm_squared())
+        .sum();
+    t.rms = (sum2 * inv_n).sqrt();
+    Ok(t)
+}
+
 /// Errors unless the points, centred on `mu`, span at least a plane.
 fn check_not_collinear(points: &[Vec3], mu: &Vec3, which: &str) -> Result<(), Error> {
     let centred = DMatrix::from_fn(points.len(), 3, |i, j| points[i][j] - mu[j]);

@@ -23,7 +23,7 @@
 
 use std::collections::HashMap;
 
-use crate::align::{umeyama, Similarity};
+use crate::align::{rigid_with_axes, umeyama, Similarity};
 use crate::{Error, Vec3};
 
 /// One record to compare: a channel (position, axis, gain) or a dipole (position, moment as `axis`
@@ -243,6 +243,93 @@ pub fn compare(
         excluded,
         no_position,
     })
+}
+
+/// Compares `estimated` with `reference` rigid body by rigid body: the records whose names `group`
+/// maps to one key (the three channels of one fluxgate placement) are aligned on their own, by
+/// [`rigid_with_axes`] on their positions and axes (`axis_length` ℓ weighs the axes), and then
+/// compared as by [`compare`] without alignment. What is left is the error of the bodies' *relative*
+/// geometry — the distances and angles between the channels of a body — which a reference that
+/// knows only each body's own shape (a probe's element spacing and axes, not where it was placed)
+/// can check: the paper's fluxgate validation (Sec. 3.3: "the known gains and relative
+/// positions/orientations of the fluxgate channels are used to estimate the calibration error").
+///
+/// Only `ok` records with an axis on both sides enter a body's alignment; a body whose records do
+/// not fix a rotation (one channel left) is not aligned and its records are counted as excluded with
+/// status `unaligned`. Returns the comparison (its `transform` is the identity) and each aligned
+/// body's transform, by key in first-seen order.
+///
+/// # Errors
+/// As [`compare`]; an alignment that fails numerically.
+pub fn compare_per_body(
+    estimated: &[Record],
+    reference: &[Record],
+    group: impl Fn(&str) -> String,
+    axis_length: f64,
+) -> Result<(Comparison, Vec<(String, Similarity)>), Error> {
+    let by_name: HashMap<&str, &Record> = reference.iter().map(|r| (r.name.as_str(), r)).collect();
+    let finite = |v: &Vec3| v.iter().all(|x| x.is_finite());
+    let mut keys: Vec<String> = Vec::new();
+    let mut members: HashMap<String, Vec<usize>> = HashMap::new();
+    for (i, e) in estimated.iter().enumerate() {
+        let Some(r) = by_name.get(e.name.as_str()) else {
+            continue;
+        };
+        let usable = e.is_ok()
+            && finite(&e.position)
+            && finite(&r.position)
+            && matches!((e.axis, r.axis), (Some(a), Some(b)) if finite(&a) && finite(&b));
+        if usable {
+            let key = group(&e.name);
+            if !members.contains_key(&key) {
+                keys.push(key.clone());
+            }
+            members.entry(key).or_default().push(i);
+        }
+    }
+    let mut moved: Vec<Record> = estimated
+        .iter()
+        .map(|e| Record {
+            status: Some(e.status.clone().unwrap_or_else(|| "ok".into())),
+            ..e.clone()
+        })
+        .collect();
+    // Until its body is aligned, a record is `unaligned` (or keeps its own non-ok status).
+    for m in moved.iter_mut().filter(|m| m.is_ok()) {
+        m.status = Some("unaligned".into());
+    }
+    let mut transforms = Vec::new();
+    for key in keys {
+        let idx = &members[&key];
+        let src: Vec<Vec3> = idx.iter().map(|&i| estimated[i].position).collect();
+        let src_axes: Vec<Vec3> = idx
+            .iter()
+            .map(|&i| estimated[i].axis.unwrap_or_default().normalize())
+            .collect();
+        let refs: Vec<&Record> = idx
+            .iter()
+            .map(|&i| by_name[estimated[i].name.as_str()])
+            .collect();
+        let dst: Vec<Vec3> = refs.iter().map(|r| r.position).collect();
+        let dst_axes: Vec<Vec3> = refs
+            .iter()
+            .map(|r| r.axis.unwrap_or_default().normalize())
+            .collect();
+        let t = match rigid_with_axes(&src, &src_axes, &dst, &dst_axes, axis_length) {
+            Ok(t) => t,
+            Err(Error::Unidentifiable(_)) => continue,
+            Err(e) => return Err(e),
+        };
+        for &i in idx {
+            let e = &estimated[i];
+            moved[i].position = t.apply(&e.position);
+            moved[i].axis = e.axis.map(|a| t.rotate(&a));
+            moved[i].status = Some("ok".into());
+        }
+        transforms.push((key, t));
+    }
+    let comparison = compare(&moved, reference, Alignment::None)?;
+    Ok((comparison, transforms))
 }
 
 #[cfg(test)]

@@ -103,7 +103,8 @@
 //! Voltage-driven copper coils change resistance by 0.39 %/K, so a coil or driver temperature that
 //! wanders by ~1 K per session does this. When the mapping was made long before the other sessions
 //! (the paper's: 2019 against 2021), [`DriveConfig::drift_since_mapping`] adds a further common step
-//! c₀ ~ N(0, drift_since_mapping) to the first one. The model (from the mapping) does not know it: it shows up
+//! c₀ ~ N(0, drift_since_mapping) to the first one, and [`DriveConfig::change_since_mapping`] a fixed
+//! one (signed; a lab whose change is known, as the paper's is from its result). The model (from the mapping) does not know it: it shows up
 //! as gain errors common to a session (the paper's fluxgate gains were off by 0.8 % on average, far
 //! above the instrument's specified 0.1 %), and, where a channel's single-coil and excitation
 //! responses come from different sessions, or joint channels from different sessions, as position
@@ -331,6 +332,9 @@ pub struct DriveConfig {
     /// A further common change (RMS) of every coil current between the mapping and the first later
     /// session, when the mapping was made long before (0 by default).
     pub drift_since_mapping: f64,
+    /// A further fixed common change (signed, relative) of every coil current between the mapping
+    /// and the first later session, on top of `drift_since_mapping`'s random one (0 by default).
+    pub change_since_mapping: f64,
 }
 
 /// The dipole phantom.
@@ -472,6 +476,7 @@ impl Default for DriveConfig {
             drift_common: 0.004,
             drift_per_coil: 0.0005,
             drift_since_mapping: 0.0,
+            change_since_mapping: 0.0,
         }
     }
 }
@@ -702,6 +707,17 @@ impl PaperConfig {
                 format!(
                     "must be finite, got {}",
                     fmt_num(self.opm.cross_axis_phase_deg)
+                ),
+            );
+        }
+        if !(self.drive.change_since_mapping.is_finite()
+            && self.drive.change_since_mapping.abs() < 0.5)
+        {
+            return bad(
+                "drive.change_since_mapping",
+                format!(
+                    "must be finite and within ±0.5 (a relative change), got {}",
+                    fmt_num(self.drive.change_since_mapping)
                 ),
             );
         }
@@ -1550,6 +1566,11 @@ impl PaperLab {
                 let since = normal(&mut rng, d.drift_since_mapping);
                 for t in &mut total {
                     *t += since;
+                }
+            }
+            if step == 1 {
+                for t in &mut total {
+                    *t += d.change_since_mapping;
                 }
             }
         }
