@@ -29,6 +29,7 @@ use crate::report::table;
 const RELATIVE_AXIS_LENGTH: f64 = 1.0;
 
 /// Options of the demo.
+#[derive(Clone, Copy)]
 pub struct DemoArgs<'a> {
     pub output: &'a Path,
     pub config: Option<&'a Path>,
@@ -424,7 +425,29 @@ pub fn run(args: DemoArgs) -> Result<ReportTable> {
     // The phantom sits under the array (−y), on its concave (head) side. A planar array of
     // tangential channels fits a mirror dipole on the other side nearly as well; when the data
     // cannot tell the two apart, the side rule (the default, `Side::Head`) picks the head side.
-    let region = dipole::SearchRegion::SensorBox { margin: 0.05 };
+    // The search is over the phantom's side only, as the paper's FieldTrip fit searched a grid in the
+    // phantom's volume: the CAD cells' bounding box grown by 5 cm, cut at the lowest cell. Over the
+    // whole box a mirror dipole above the array can win outright (gof 0.975 against the true side's
+    // ~0.97 on paper-realistic seed 2024, separate geometry), with no rival left for the side rule.
+    let cells: Vec<coilcal::Vec3> = lab
+        .opm_cad
+        .iter()
+        .filter_map(|c| c.nominal_position)
+        .collect();
+    let corner = |pick: fn(f64, f64) -> f64, start: f64| {
+        cells.iter().fold(coilcal::Vec3::repeat(start), |a, p| {
+            coilcal::Vec3::new(pick(a.x, p.x), pick(a.y, p.y), pick(a.z, p.z))
+        })
+    };
+    let (low, high) = (
+        corner(f64::min, f64::INFINITY),
+        corner(f64::max, f64::NEG_INFINITY),
+    );
+    let margin = coilcal::Vec3::repeat(0.05);
+    let region = dipole::SearchRegion::Box {
+        min: low - margin,
+        max: coilcal::Vec3::new(high.x + margin.x, low.y, high.z + margin.z),
+    };
     let localize = |geometry: &[Option<SensorChannel>]| -> Result<Vec<io::DipoleRow>> {
         let mask: Vec<bool> = geometry.iter().map(Option::is_some).collect();
         let channels: Vec<SensorChannel> = geometry
@@ -469,6 +492,7 @@ pub fn run(args: DemoArgs) -> Result<ReportTable> {
     let dip_cad = localize(&geometry_cad)?;
     tx.stage_dipoles(&out.join("dipoles.tsv"), &dip_cal)?;
     tx.stage_dipoles(&out.join("dipoles_cad.tsv"), &dip_cad)?;
+    tx.stage_dipoles(&out.join("dipoles_separate.tsv"), &dip_sep)?;
     let dip_records = |rows: &[io::DipoleRow]| -> Vec<Record> {
         rows.iter()
             .map(|d| Record {

@@ -7,6 +7,7 @@ mod commands;
 mod demo;
 mod demo_compare;
 mod demo_joint;
+mod demo_seeds;
 mod demo_selfcal;
 mod demo_track;
 mod design;
@@ -380,6 +381,10 @@ enum Command {
         /// subfolders, and print and write (compare.html) their results side by side.
         #[arg(long, conflicts_with_all = ["config", "preset", "refine_placements", "self_calibrate"])]
         compare_presets: bool,
+        /// Run the demo once per seed (`A-B` or a list) into `seed-S/` subfolders, and print and
+        /// write (seeds.html, seeds.tsv) the paper's rows per seed with their means.
+        #[arg(long, conflicts_with_all = ["seed", "compare_presets"])]
+        seeds: Option<String>,
         /// With --refine-placements, also refine the fluxgate's own elements (`--refine-sensor`).
         #[arg(long, requires = "refine_placements")]
         refine_sensor: bool,
@@ -937,20 +942,32 @@ fn main() -> ExitCode {
             preset,
             refine_placements,
             compare_presets,
+            seeds,
             refine_sensor,
             self_calibrate,
         } => match (preset.paper(), config, refine_placements || self_calibrate) {
             _ if compare_presets => demo_compare::compare_presets(&output, seed),
-            (Some(preset), config, _) => demo::demo(demo::DemoArgs {
-                output: &output,
-                config: config.as_deref(),
-                seed,
-                preset,
-                refine_placements,
-                quiet: false,
-                refine_sensor,
-                self_calibrate,
-            }),
+            (None, _, _) if seeds.is_some() => Err(commands::UsageError(
+                "--seeds runs the paper's demo; --preset halo takes no --seeds".into(),
+            )
+            .into()),
+            (Some(preset), config, _) => {
+                let args = demo::DemoArgs {
+                    output: &output,
+                    config: config.as_deref(),
+                    seed,
+                    preset,
+                    refine_placements,
+                    quiet: false,
+                    refine_sensor,
+                    self_calibrate,
+                };
+                match seeds {
+                    Some(s) => demo_seeds::parse_seeds(&s)
+                        .and_then(|list| demo_seeds::run_seeds(&args, &list)),
+                    None => demo::demo(args),
+                }
+            }
             (None, None, false) => geometry::demo_halo(seed, &output),
             (None, _, _) => Err(commands::UsageError(
                 "--preset halo takes no --config, --refine-placements or --self-calibrate (its coils are modelled by geometry, \

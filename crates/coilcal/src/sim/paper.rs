@@ -517,35 +517,49 @@ impl PaperConfig {
 
     /// The paper's lab with its error sources at the sizes the paper gives or implies; each value's
     /// source is beside it ("paper": Iivanainen et al. 2022; "assumed": the paper names the effect
-    /// but gives no size, so the value is a plausible one for the hardware it describes).
+    /// but gives no size, so the value is a plausible one for the hardware it describes; "inferred":
+    /// no size is published, so the value is the one that reproduces the paper's own result, checked
+    /// to stay plausible for the hardware).
     ///
-    /// Not yet as hard as the paper's lab: over seeds 2022–2026 the demo gives fluxgate 0.26–0.49 mm /
-    /// 0.15–0.26° / 0.22–1.03 % (paper 1.0 mm / 0.2° / 0.8 %; against the nominal placements, the
-    /// reference the paper had, 0.66–0.99 mm / 0.7–1.1°), OPM–CAD 0.84–1.57 mm (2.8 mm) and phantom
-    /// 1.10–1.42 mm joint, 1.38–2.32 mm separate, against its CAD (3.3 and 4.0 mm): the joint fit is
-    /// the better on every seed, as in the paper.
-    ///
-    /// The OPM figures depend most on the DAC, whose range is assumed: on synthetic responses (five
-    /// seeds, `examples/joint_separate.rs`) the joint OPM–truth distance is 0.60 mm at ±0.5 A,
-    /// 0.94 mm at ±1 A and 1.71 mm at ±2 A, and alone (every other source off) the ±2 A DAC gives
-    /// 1.7 mm, more than all the other sources together.
+    /// Over seeds 2022–2026 (`coilcal demo --preset paper-realistic --seeds 2022-2026`) the demo's
+    /// means are: fluxgate 1.00 mm / 0.20° / 0.81 % by the paper's definition (each placement's
+    /// channels against the probe's known geometry, gains against the nominal one; paper 1.0 mm /
+    /// 0.2° / 0.8 %), OPM–CAD 3.0 mm (2.8 mm), phantom 2.75 mm joint and 3.17 mm separate against
+    /// its CAD (3.3 and 4.0 mm): every one within ±30 % of the paper, the joint fit the better on
+    /// average (not on every seed), and the coil-model nRMSE 1.3–1.9 % (paper: 1.0 % for its example
+    /// coil, < 2 % for all).
     pub fn paper_realistic() -> Self {
         let mut c = Self::default();
         // Fluxgate mapping and validation placements: the probe sits in the 3D-printed holder's slots
         // and a jig by hand; the paper's Discussion blames the mapping for the residual errors, and a
         // ~1 mm / ~1° pose error per placement is what a printed slot with a loose probe allows
-        // (assumed; issue 11: "each placement off by about a millimetre and a degree").
+        // (assumed; issue 11: "each placement off by about a millimetre and a degree"). Larger ones
+        // (1.5°) push the coil-model nRMSE past the paper's "< 2 % for all coils".
         c.fluxgate.placement_position_error = 1.0e-3;
         c.fluxgate.placement_angle_error_deg = 1.0;
+        // The fluxgate's elements: the paper gives their spacing (2 cm) but no tolerance on where
+        // each element's magnetic centre sits. Its validation compares the calibrated channels with
+        // that known spacing (Sec. 3.3), so the element offsets are part of its 1.0 mm relative
+        // position error; 1.5 mm RMS (3-D; 0.9 mm per axis, for cores ~1-2 cm long in a hand-held
+        // probe) reproduces it (inferred from that result; 0.5 mm gives 0.38 mm).
+        c.fluxgate.element_position_error = 1.5e-3;
+        // "orthogonal within ±0.5°" (paper Sec. 3.1), read as each axis within 0.5° of its nominal
+        // direction (pairs then within ±1°); the relative orientation error 0.2° RMS (0.01-0.4°,
+        // paper Sec. 4.2) is the triad's non-orthogonality as calibrated, and the stricter reading
+        // (pairs within ±0.5°) gives 0.12° (inferred from that result).
+        c.fluxgate.orthogonality_deg = 1.0;
         // The magnetic centre of a cell is shifted from the beam centre toward the pump side (paper,
         // Discussion: "shifting the center-of-mass of the channel towards the cell wall"); the
         // cells are a few mm across, so up to half of that (assumed 1.5 mm).
         c.opm.centre_shift = 1.5e-3;
         c.opm.centre_scatter = 0.5e-3;
-        // Sensor-holder seating: the OPMs sit in printed slots (paper Sec. 2.3); the calibrated
-        // positions scatter about the CAD by 0.9-5.4 mm, mean 2.8 mm (paper Fig. 5C), most of it seating
-        // and centre shift (assumed 1.5 mm / 1.5° RMS).
-        c.opm.seat_position_error = 1.5e-3;
+        // Sensor-holder seating and the cell's place inside the sensor housing: the OPMs sit in
+        // printed slots (paper Sec. 2.3), and the Sandia sensors are hand-assembled, the cell on its
+        // heater inside the housing; both move all four channels of a sensor together. The
+        // calibrated positions scatter about the CAD by 0.9-5.4 mm, mean 2.8 mm (paper Fig. 5C);
+        // 2.5 mm RMS (3-D, ~1.4 mm per axis: ~1 mm of slot play and ~1 mm of cell placement) with
+        // 1.5° reproduces it with the other sources (inferred from that result; 1.5 mm gives 2.1).
+        c.opm.seat_position_error = 2.5e-3;
         c.opm.seat_angle_error_deg = 1.5;
         // Coil-current DAC: the paper suspects its bit resolution limited the OPM excitations
         // (Discussion); a 16-bit DAC over ±2 A (a wider driver range than the default) gives an LSB of
@@ -553,26 +567,33 @@ impl PaperConfig {
         c.drive.dac_bits = 16;
         c.drive.dac_range = 2.0;
         // The phantom's nine 5-mm coils are hand-wound and glued into a 3D-printed phantom (paper
-        // Sec. 2.5, Fig. 6A); the paper compares the fits with the phantom's CAD. A coil's centre is
-        // off its CAD place by ~1 mm (its diameter is 5 mm, its winding not centred) and its axis by
-        // a few degrees (assumed 1.5 mm, 5°).
-        c.phantom.position_error = 1.5e-3;
+        // Sec. 2.5, Fig. 6A); the paper compares the fits with the phantom's CAD (3.3 mm, range
+        // 1.1-5.7). A coil's magnetic centre is off its CAD place by its winding's eccentricity, its
+        // depth in the printed hole and the glue (~1.4 mm per axis), its axis by a few degrees
+        // (2.5 mm RMS 3-D inferred from that result: 1.5 mm gives 2.3 mm joint; 5° assumed).
+        c.phantom.position_error = 2.5e-3;
         c.phantom.moment_error_deg = 5.0;
         // Cross-axis projection error (paper, Methods and Discussion, citing Borna et al. 2021):
-        // SERF operation tolerates residual fields up to ±5 nT (Borna et al. 2021); after each
-        // session's field zeroing ~0.5 nT RMS along the pump axis is left (assumed), against a
-        // resonance half-width of 15 nT (assumed, typical of Rb SERF cells), with the cross term
-        // lagging by 30° at 20 Hz (assumed; the paper discards channels whose phase offset lowers
-        // their correlation with the drive below 0.9).
-        c.opm.residual_field = 0.5e-9;
+        // SERF operation tolerates residual fields up to ±5 nT (Borna et al. 2021), and the paper
+        // blames the effect for the phase offsets that made it discard phantom channels and for the
+        // joint/separate difference (4.2 mm at most); after each session's field zeroing 2 nT RMS
+        // along the pump axis is left (inferred, within that ±5 nT: 0.5 nT gives OPM–CAD 2.1 mm and
+        // phantom 2.3 mm), against a resonance half-width of 15 nT (assumed, typical of Rb SERF
+        // cells), with the cross term lagging by 30° at 20 Hz (assumed; the paper discards channels
+        // whose phase offset lowers their correlation with the drive below 0.9).
+        c.opm.residual_field = 2e-9;
         c.opm.linewidth = 15e-9;
         c.opm.cross_axis_phase_deg = 30.0;
         // The coil fields were mapped in 2019 and the validation and OPM calibration made in 2021
         // (paper, Discussion), the shield opened and degaussed in between. The fluxgate's gains then
         // came out 0.8 % off on average (0.1-1.1 %, paper Sec. 4.2) against its specified 0.1 %: a
-        // common change of the coil fields of that size between the mapping and the later sessions
-        // explains it (size inferred from that result, not measured independently).
-        c.drive.drift_since_mapping = 0.008;
+        // common change of the coil fields between the mapping and the later sessions explains it.
+        // That 0.8 % is one lab's one realisation, so the change is a fixed one, not a draw (a draw
+        // of RMS 0.8 % gives |c| ≈ 0.64 % on average, from ~0 to 2 % over seeds): +0.5 %, which with
+        // the sessions' own 0.4 % steps (`drift_common`) gives the fluxgate's 0.8 % RMS (inferred
+        // from that result, not measured independently).
+        c.drive.drift_since_mapping = 0.0;
+        c.drive.change_since_mapping = 0.005;
         c
     }
 
