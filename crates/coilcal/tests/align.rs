@@ -188,3 +188,106 @@ fn degenerate_inputs_are_errors() {
         Err(Error::InvalidOption(_))
     ));
 }
+
+/// A triaxial probe: three channels on one line (collinear, so positions alone leave the roll free)
+/// with orthogonal axes.
+fn probe() -> (Vec<Vec3>, Vec<Vec3>) {
+    (
+        [-0.02, 0.0, 0.02].map(|z| Vec3::new(0.0, 0.0, z)).to_vec(),
+        vec![Vec3::x(), Vec3::y(), Vec3::z()],
+    )
+}
+
+#[test]
+fn rigid_with_axes_recovers_a_collinear_probe_pose_that_positions_alone_cannot() {
+    use coilcal::align::rigid_with_axes;
+    let mut rng = ChaCha8Rng::seed_from_u64(11);
+    let (points, axes) = probe();
+    assert!(matches!(
+        umeyama(&points, &points, false),
+        Err(Error::Unidentifiable(_))
+    ));
+    for _ in 0..20 {
+        let r = random_rotation(&mut rng);
+        let t = Vec3::new(
+            rng.random_range(-0.1..0.1),
+            rng.random_range(-0.1..0.1),
+            rng.random_range(-0.1..0.1),
+        );
+        let target: Vec<Vec3> = points.iter().map(|p| r * p + t).collect();
+        let target_axes: Vec<Vec3> = axes.iter().map(|a| r * a).collect();
+        for length in [0.01, 1.0] {
+            let fit = rigid_with_axes(&points, &axes, &target, &target_axes, length).unwrap();
+            assert_proper(&fit.rotation);
+            assert!((fit.rotation - r).abs().max() < 1e-12);
+            assert!((fit.translation - t).norm() < 1e-12);
+            assert!(fit.rms < 1e-12);
+        }
+    }
+}
+
+#[test]
+fn rigid_with_axes_minimises_its_stated_cost() {
+    use coilcal::align::rigid_with_axes;
+    // Perturbed targets: the returned pose is a minimum of Σ|y − (R x + t)|² + ℓ² Σ|m − R n|²; any
+    // small rotation or translation away from it costs more.
+    let mut rng = ChaCha8Rng::seed_from_u64(12);
+    let (points, axes) = probe();
+    let noise = |rng: &mut ChaCha8Rng, s: f64| {
+        Vec3::new(
+            rng.sample::<f64, _>(StandardNormal),
+            rng.sample(StandardNormal),
+            rng.sample(StandardNormal),
+        ) * s
+    };
+    let target: Vec<Vec3> = points.iter().map(|p| p + noise(&mut rng, 1e-3)).collect();
+    let target_axes: Vec<Vec3> = axes
+        .iter()
+        .map(|a| (a + noise(&mut rng, 0.01)).normalize())
+        .collect();
+    let length = 0.05;
+    let cost = |r: &Mat3, t: &Vec3| {
+        points
+            .iter()
+            .zip(&target)
+            .map(|(x, y)| (y - (r * x + t)).norm_squared())
+            .sum::<f64>()
+            + length
+                * length
+                * axes
+                    .iter()
+                    .zip(&target_axes)
+                    .map(|(n, m)| (m - r * n).norm_squared())
+                    .sum::<f64>()
+    };
+    let fit = rigid_with_axes(&points, &axes, &target, &target_axes, length).unwrap();
+    let best = cost(&fit.rotation, &fit.translation);
+    for k in 0..3 {
+        let mut w = Vec3::zeros();
+        w[k] = 1e-4;
+        for sign in [-1.0, 1.0] {
+            let dr = nalgebra::Rotation3::new(w * sign).into_inner();
+            assert!(cost(&(dr * fit.rotation), &fit.translation) > best);
+            assert!(cost(&fit.rotation, &(fit.translation + w * sign)) > best);
+        }
+    }
+}
+
+#[test]
+fn rigid_with_axes_refuses_what_does_not_fix_a_rotation() {
+    use coilcal::align::rigid_with_axes;
+    let p = [Vec3::zeros()];
+    let a = [Vec3::z()];
+    assert!(matches!(
+        rigid_with_axes(&p, &a, &p, &a, 1.0),
+        Err(Error::Unidentifiable(_))
+    ));
+    assert!(matches!(
+        rigid_with_axes(&p, &a, &p, &a, 0.0),
+        Err(Error::InvalidOption(_))
+    ));
+    assert!(matches!(
+        rigid_with_axes(&p, &a, &[], &a, 1.0),
+        Err(Error::Inconsistent(_))
+    ));
+}

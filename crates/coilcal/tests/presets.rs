@@ -33,10 +33,24 @@ fn paper_realistic_errors_are_larger_where_configured() {
             .zip(&lab.opm)
             .map(|(c, t)| (c.nominal_position.unwrap() - t.position).norm()))
     };
-    // Seating 1.5 mm and centre shift 1.5 mm (+0.5 mm scatter) against 1 mm, 1 mm, 0.3 mm.
+    // Seating (3-D RMS, all cells of a sensor together), centre shift along the pump axis and its
+    // scatter add in quadrature: 2.5, 1.5 and 0.5 mm against 1, 1 and 0.3 mm. Six sensors' seating
+    // draws: within 40 %.
+    let expected = |c: &PaperConfig| {
+        (c.opm.seat_position_error.powi(2)
+            + c.opm.centre_shift.powi(2)
+            + c.opm.centre_scatter.powi(2))
+        .sqrt()
+    };
     let (a, b) = (cad_distance(&paper), cad_distance(&real));
-    assert!(b > 1.2 * a, "CAD-truth RMS {a} -> {b}");
-    assert!((1.5e-3..4.0e-3).contains(&b), "{b}");
+    assert!(b > 1.5 * a, "CAD-truth RMS {a} -> {b}");
+    for (lab, got) in [(&paper, a), (&real, b)] {
+        let e = expected(&lab.config);
+        assert!(
+            (0.6 * e..1.4 * e).contains(&got),
+            "CAD-truth RMS {got}, configured {e}"
+        );
+    }
     // Mapping placements: 1° instead of 0.5° RMS, so the reading axes are off by about twice as much.
     let axis_error = |lab: &PaperLab| {
         rms(lab
@@ -67,8 +81,9 @@ fn hand_wound_phantom_coils_sit_off_their_cad_by_the_configured_errors() {
             .clamp(-1.0, 1.0)
             .acos()
     }));
-    // 1.5 mm and 5° RMS, from nine draws: within a factor of two.
-    assert!((0.75e-3..3e-3).contains(&pos), "{pos}");
+    // The configured RMS (2.5 mm and 5°), from nine draws: within a factor of two.
+    let e = real.config.phantom.position_error;
+    assert!((0.5 * e..2.0 * e).contains(&pos), "{pos} against {e}");
     assert!(
         (2.5f64.to_radians()..10f64.to_radians()).contains(&tilt),
         "{tilt}"
@@ -119,4 +134,37 @@ fn cross_axis_projection_tilts_each_sessions_axis_by_the_residual_field_over_the
     // Off by default.
     let plain = PaperLab::new(&PaperConfig::default()).unwrap();
     assert_eq!(plain.opm_axis(0, 3), plain.opm[0].axis);
+}
+
+/// The fixed change since the mapping (`drive.change_since_mapping`) multiplies every coil's current
+/// from the first later session on by exactly 1 + c more than without it, and leaves the mapping
+/// session and every random draw as they were.
+#[test]
+fn change_since_mapping_is_a_fixed_common_step_after_the_mapping() {
+    let mut plain = PaperConfig::default();
+    plain.drive.drift_common = 0.004;
+    let mut changed = plain.clone();
+    changed.drive.change_since_mapping = 0.005;
+    changed.validate().unwrap();
+    let (a, b) = (
+        PaperLab::new(&plain).unwrap(),
+        PaperLab::new(&changed).unwrap(),
+    );
+    assert_eq!(a.session_drift(0), b.session_drift(0));
+    for session in 1..=7 {
+        for (x, y) in a
+            .session_drift(session)
+            .iter()
+            .zip(b.session_drift(session))
+        {
+            assert!((y - x - 0.005).abs() < 1e-15, "session {session}: {x} {y}");
+        }
+    }
+    for (x, y) in a.opm.iter().zip(&b.opm) {
+        assert_eq!((x.position, x.axis, x.gain), (y.position, y.axis, y.gain));
+    }
+    assert_eq!(a.mapping.values, b.mapping.values);
+    let mut bad = changed.clone();
+    bad.drive.change_since_mapping = f64::NAN;
+    assert!(bad.validate().is_err());
 }
