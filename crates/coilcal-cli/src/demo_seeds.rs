@@ -90,7 +90,7 @@ pub fn run_seeds(base: &DemoArgs, seeds: &[u64]) -> Result<()> {
 }
 
 /// One row per summary row with a paper value: quantity, paper, one column per seed, mean,
-/// mean / paper.
+/// mean/paper.
 fn tabulate(summaries: &[ReportTable], seeds: &[u64]) -> Result<ReportTable> {
     let first = &summaries[0];
     if summaries.iter().any(|s| s.rows.len() != first.rows.len()) {
@@ -98,7 +98,7 @@ fn tabulate(summaries: &[ReportTable], seeds: &[u64]) -> Result<ReportTable> {
     }
     let mut header = vec!["quantity".to_string(), "paper".to_string()];
     header.extend(seeds.iter().map(|s| s.to_string()));
-    header.extend(["mean", "mean / paper"].map(String::from));
+    header.extend(["mean", "mean/paper"].map(String::from));
     let mut rows = Vec::new();
     for (r, row) in first.rows.iter().enumerate() {
         let Some(paper) = leading_number(&row[1]) else {
@@ -181,7 +181,7 @@ mod tests {
         .unwrap();
         assert_eq!(
             t.header,
-            ["quantity", "paper", "1", "2", "mean", "mean / paper"]
+            ["quantity", "paper", "1", "2", "mean", "mean/paper"]
         );
         assert_eq!(t.rows.len(), 2, "the row without a paper value is left out");
         assert_eq!(

@@ -1125,3 +1125,68 @@ fn demo_compare_presets_puts_both_labs_and_refinement_side_by_side() {
     );
     run.assert_code(2);
 }
+
+#[test]
+fn demo_seeds_tabulates_the_paper_rows_per_seed_with_their_means() {
+    let dir = tempdir();
+    let run = coilcal(
+        dir.path(),
+        [
+            "demo",
+            "--preset",
+            "paper-realistic",
+            "--seeds",
+            "2022-2023",
+            "-o",
+            "out",
+        ],
+    );
+    run.assert_ok();
+    let out = dir.path().join("out");
+    for seed in ["seed-2022", "seed-2023"] {
+        assert!(out.join(seed).join("report.html").is_file(), "{seed}");
+    }
+    assert!(out.join("seeds.html").is_file());
+    let text = std::fs::read_to_string(out.join("seeds.tsv")).unwrap();
+    let mut lines = text.lines();
+    assert_eq!(
+        lines.next().unwrap(),
+        "quantity\tpaper\t2022\t2023\tmean\tmean/paper"
+    );
+    let rows: Vec<Vec<&str>> = lines.map(|l| l.split('\t').collect()).collect();
+    // The paper's rows: fluxgate (3), OPM-CAD, joint-separate distance, phantom joint and separate.
+    assert_eq!(rows.len(), 7, "{text}");
+    assert!(rows[0][0].contains("relative"), "{text}");
+    for r in &rows {
+        let v: Vec<f64> = r[1..].iter().map(|x| x.parse().unwrap()).collect();
+        let mean = (v[1] + v[2]) / 2.0;
+        assert!((v[3] - mean).abs() < 1.5e-3, "{r:?}");
+        assert!((v[4] - v[3] / v[0]).abs() < 1e-2, "{r:?}");
+    }
+    // The same seed's demo alone prints the same numbers.
+    let single = coilcal(
+        dir.path(),
+        [
+            "demo",
+            "--preset",
+            "paper-realistic",
+            "--seed",
+            "2023",
+            "-o",
+            "one",
+        ],
+    );
+    single.assert_ok();
+    let line = single
+        .stdout
+        .lines()
+        .find(|l| l.contains("OPM vs CAD mean distance"))
+        .unwrap();
+    let opm = rows.iter().find(|r| r[0].contains("OPM vs CAD")).unwrap();
+    assert!(line.trim_end().ends_with(opm[3]), "{line} vs {opm:?}");
+    let clash = coilcal(
+        dir.path(),
+        ["demo", "--seeds", "1-2", "--seed", "3", "-o", "x"],
+    );
+    clash.assert_code(2);
+}

@@ -30,6 +30,8 @@ fn set(c: &mut PaperConfig, from: &PaperConfig, name: &str) {
         "drift" => {
             c.drive.drift_common = from.drive.drift_common;
             c.drive.drift_per_coil = from.drive.drift_per_coil;
+            c.drive.drift_since_mapping = from.drive.drift_since_mapping;
+            c.drive.change_since_mapping = from.drive.change_since_mapping;
         }
         "dac" => {
             c.drive.dac_bits = from.drive.dac_bits;

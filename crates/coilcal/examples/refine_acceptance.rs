@@ -36,6 +36,8 @@ fn main() {
             if mode.contains("nodrift") {
                 config.drive.drift_common = 0.0;
                 config.drive.drift_per_coil = 0.0;
+                config.drive.drift_since_mapping = 0.0;
+                config.drive.change_since_mapping = 0.0;
             }
             if mode.contains("nodac") {
                 config.drive.dac_bits = 0;
