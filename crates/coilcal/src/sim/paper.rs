@@ -524,10 +524,20 @@ impl PaperConfig {
     /// Over seeds 2022–2026 (`coilcal demo --preset paper-realistic --seeds 2022-2026`) the demo's
     /// means are: fluxgate 1.00 mm / 0.20° / 0.81 % by the paper's definition (each placement's
     /// channels against the probe's known geometry, gains against the nominal one; paper 1.0 mm /
-    /// 0.2° / 0.8 %), OPM–CAD 3.0 mm (2.8 mm), phantom 2.75 mm joint and 3.17 mm separate against
+    /// 0.2° / 0.8 %), OPM–CAD 2.71 mm (2.8 mm), phantom 2.81 mm joint and 3.12 mm separate against
     /// its CAD (3.3 and 4.0 mm): every one within ±30 % of the paper, the joint fit the better on
-    /// average (not on every seed), and the coil-model nRMSE 1.3–1.9 % (paper: 1.0 % for its example
-    /// coil, < 2 % for all).
+    /// average (on four seeds of five), and the coil-model nRMSE 1.3–1.9 % (paper: 1.0 % for its
+    /// example coil, < 2 % for all). The calibrated OPM positions are nearer the truth than the CAD
+    /// (2.1 against 2.8 mm), as the paper's Discussion expects. The largest distance between a
+    /// channel's joint and separate positions does not land (7.9 mm against 4.2): the separate fits
+    /// scatter more than the paper's.
+    ///
+    /// The split between calibration errors (the DAC, the cross-axis projection) and CAD errors
+    /// (seating, magnetic centres) is chosen so that the calibration beats the CAD: with a ±2 A DAC
+    /// (the rest as here) the figures land too (OPM–CAD 3.2, phantom 2.9 / 3.6 mm) but the
+    /// calibration is then farther from the truth than the CAD (3.5 against 2.8 mm); with a 1 nT
+    /// residual field the joint–separate distance is the paper's (4.3 mm) but the phantom errors
+    /// fall short (2.2 / 2.4 mm).
     pub fn paper_realistic() -> Self {
         let mut c = Self::default();
         // Fluxgate mapping and validation placements: the probe sits in the 3D-printed holder's slots
@@ -546,39 +556,41 @@ impl PaperConfig {
         // "orthogonal within ±0.5°" (paper Sec. 3.1), read as each axis within 0.5° of its nominal
         // direction (pairs then within ±1°); the relative orientation error 0.2° RMS (0.01-0.4°,
         // paper Sec. 4.2) is the triad's non-orthogonality as calibrated, and the stricter reading
-        // (pairs within ±0.5°) gives 0.12° (inferred from that result).
+        // (pairs within ±0.5°) gives 0.125° (inferred from that result).
         c.fluxgate.orthogonality_deg = 1.0;
         // The magnetic centre of a cell is shifted from the beam centre toward the pump side (paper,
-        // Discussion: "shifting the center-of-mass of the channel towards the cell wall"); the
-        // cells are a few mm across, so up to half of that (assumed 1.5 mm).
-        c.opm.centre_shift = 1.5e-3;
+        // Discussion: "shifting the center-of-mass of the channel towards the cell wall", which it
+        // expects to inflate its OPM–CAD distances); the cells are a few mm deep along the pump
+        // beam, so up to half of that (assumed 2 mm, half of a ~4 mm optical path).
+        c.opm.centre_shift = 2e-3;
         c.opm.centre_scatter = 0.5e-3;
         // Sensor-holder seating and the cell's place inside the sensor housing: the OPMs sit in
         // printed slots (paper Sec. 2.3), and the Sandia sensors are hand-assembled, the cell on its
         // heater inside the housing; both move all four channels of a sensor together. The
         // calibrated positions scatter about the CAD by 0.9-5.4 mm, mean 2.8 mm (paper Fig. 5C);
-        // 2.5 mm RMS (3-D, ~1.4 mm per axis: ~1 mm of slot play and ~1 mm of cell placement) with
-        // 1.5° reproduces it with the other sources (inferred from that result; 1.5 mm gives 2.1).
-        c.opm.seat_position_error = 2.5e-3;
+        // 3 mm RMS (3-D, ~1.7 mm per axis: ~1 mm of slot play and ~1.4 mm of cell placement) with
+        // 1.5° reproduces it with the other sources (inferred from that result; 1.5 mm gives 2.3).
+        c.opm.seat_position_error = 3e-3;
         c.opm.seat_angle_error_deg = 1.5;
         // Coil-current DAC: the paper suspects its bit resolution limited the OPM excitations
-        // (Discussion); a 16-bit DAC over ±2 A (a wider driver range than the default) gives an LSB of
-        // 61 µA against OPM currents of 0.2-2 mA (assumed).
+        // (Discussion); a 16-bit DAC over ±1 A (a wider driver range than the default) gives an LSB of
+        // 31 µA against OPM currents of 0.2-2 mA (assumed; ±2 A makes the calibration worse than
+        // the CAD, see above).
         c.drive.dac_bits = 16;
-        c.drive.dac_range = 2.0;
+        c.drive.dac_range = 1.0;
         // The phantom's nine 5-mm coils are hand-wound and glued into a 3D-printed phantom (paper
         // Sec. 2.5, Fig. 6A); the paper compares the fits with the phantom's CAD (3.3 mm, range
         // 1.1-5.7). A coil's magnetic centre is off its CAD place by its winding's eccentricity, its
-        // depth in the printed hole and the glue (~1.4 mm per axis), its axis by a few degrees
-        // (2.5 mm RMS 3-D inferred from that result: 1.5 mm gives 2.3 mm joint; 5° assumed).
-        c.phantom.position_error = 2.5e-3;
+        // depth in the printed hole and the glue (~1.7 mm per axis), its axis by a few degrees
+        // (3 mm RMS 3-D inferred from that result: 2 mm gives 2.4 mm joint; 5° assumed).
+        c.phantom.position_error = 3e-3;
         c.phantom.moment_error_deg = 5.0;
         // Cross-axis projection error (paper, Methods and Discussion, citing Borna et al. 2021):
         // SERF operation tolerates residual fields up to ±5 nT (Borna et al. 2021), and the paper
         // blames the effect for the phase offsets that made it discard phantom channels and for the
         // joint/separate difference (4.2 mm at most); after each session's field zeroing 2 nT RMS
-        // along the pump axis is left (inferred, within that ±5 nT: 0.5 nT gives OPM–CAD 2.1 mm and
-        // phantom 2.3 mm), against a resonance half-width of 15 nT (assumed, typical of Rb SERF
+        // along the pump axis is left (inferred, within that ±5 nT: 1 nT gives OPM–CAD 2.2 mm and
+        // phantom 2.2 / 2.4 mm joint / separate), against a resonance half-width of 15 nT (assumed, typical of Rb SERF
         // cells), with the cross term lagging by 30° at 20 Hz (assumed; the paper discards channels
         // whose phase offset lowers their correlation with the drive below 0.9).
         c.opm.residual_field = 2e-9;
