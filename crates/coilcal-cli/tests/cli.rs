@@ -1126,8 +1126,13 @@ fn demo_compare_presets_puts_both_labs_and_refinement_side_by_side() {
     run.assert_code(2);
 }
 
+/// `demo --seeds` tabulates the demos' own numbers, and on them the acceptance of issue 11: on
+/// `paper-realistic` the mean over seeds 2022-2026 of each of the paper's results (fluxgate position,
+/// orientation and gain by the paper's definition, OPM-CAD, phantom joint and separate) is within
+/// ±30 % of the published value, and the joint geometry localizes the phantom better than the
+/// separate one.
 #[test]
-fn demo_seeds_tabulates_the_paper_rows_per_seed_with_their_means() {
+fn demo_seeds_tabulates_the_paper_rows_and_paper_realistic_lands_within_30_percent() {
     let dir = tempdir();
     let run = coilcal(
         dir.path(),
@@ -1136,33 +1141,62 @@ fn demo_seeds_tabulates_the_paper_rows_per_seed_with_their_means() {
             "--preset",
             "paper-realistic",
             "--seeds",
-            "2022-2023",
+            "2022-2026",
             "-o",
             "out",
         ],
     );
     run.assert_ok();
     let out = dir.path().join("out");
-    for seed in ["seed-2022", "seed-2023"] {
-        assert!(out.join(seed).join("report.html").is_file(), "{seed}");
+    for seed in 2022..=2026 {
+        assert!(
+            out.join(format!("seed-{seed}"))
+                .join("report.html")
+                .is_file(),
+            "{seed}"
+        );
     }
     assert!(out.join("seeds.html").is_file());
     let text = std::fs::read_to_string(out.join("seeds.tsv")).unwrap();
     let mut lines = text.lines();
     assert_eq!(
         lines.next().unwrap(),
-        "quantity\tpaper\t2022\t2023\tmean\tmean/paper"
+        "quantity\tpaper\t2022\t2023\t2024\t2025\t2026\tmean\tmean/paper"
     );
     let rows: Vec<Vec<&str>> = lines.map(|l| l.split('\t').collect()).collect();
     // The paper's rows: fluxgate (3), OPM-CAD, joint-separate distance, phantom joint and separate.
     assert_eq!(rows.len(), 7, "{text}");
     assert!(rows[0][0].contains("relative"), "{text}");
+    let mut means = HashMap::new();
     for r in &rows {
         let v: Vec<f64> = r[1..].iter().map(|x| x.parse().unwrap()).collect();
-        let mean = (v[1] + v[2]) / 2.0;
-        assert!((v[3] - mean).abs() < 1.5e-3, "{r:?}");
-        assert!((v[4] - v[3] / v[0]).abs() < 1e-2, "{r:?}");
+        let mean = v[1..6].iter().sum::<f64>() / 5.0;
+        assert!((v[6] - mean).abs() < 1.5e-3, "{r:?}");
+        assert!((v[7] - v[6] / v[0]).abs() < 1e-2, "{r:?}");
+        means.insert(r[0], (v[0], v[6]));
     }
+    let lands = |label: &str| {
+        let (_, (paper, mean)) = means
+            .iter()
+            .find(|(k, _)| k.contains(label))
+            .unwrap_or_else(|| panic!("{label}: {text}"));
+        assert!(
+            (0.7 * paper..=1.3 * paper).contains(mean),
+            "{label}: mean {mean} against the paper's {paper}\n{text}"
+        );
+        *mean
+    };
+    for label in [
+        "fluxgate RMS position error, relative",
+        "fluxgate RMS orientation error, relative",
+        "fluxgate RMS gain error against the nominal",
+        "OPM vs CAD mean distance",
+    ] {
+        lands(label);
+    }
+    let joint = lands("phantom mean error, calibrated geometry");
+    let separate = lands("phantom mean error, separate");
+    assert!(joint < separate, "joint {joint} separate {separate}");
     // The same seed's demo alone prints the same numbers.
     let single = coilcal(
         dir.path(),
