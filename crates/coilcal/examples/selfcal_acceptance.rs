@@ -68,10 +68,22 @@ pub fn helmet(lab: &PaperLab, cells: usize, seed: u64) -> Vec<TrueChannel> {
     out
 }
 
-/// RMS errors (position m, angle rad, relative gain) and RMS z-scores of the channels in `which`
-/// with an estimate; and how many.
-fn errors(res: &[ChannelResult], truth: &[TrueChannel], which: &[usize]) -> ([f64; 6], usize) {
-    let (mut s, mut n) = ([0.0; 6], 0);
+/// The accuracy of `res` on the channels in `which` against the truth, and the honesty of its sd.
+struct Score {
+    /// Channels with an estimate.
+    n: usize,
+    /// RMS position error (m), angle error (rad), relative gain error.
+    rms: [f64; 3],
+    /// RMS z-score of position (per axis, error/sd_pos), angle (error/sd_angle), gain.
+    z: [f64; 3],
+    /// Fraction of |z| within 1 and within 2 (position per axis component, angle, gain).
+    within: [[f64; 2]; 3],
+}
+
+fn score(res: &[ChannelResult], truth: &[TrueChannel], which: &[usize]) -> Score {
+    let mut zs: [Vec<f64>; 3] = [vec![], vec![], vec![]];
+    let mut s = [0.0; 3];
+    let mut n = 0;
     for &i in which {
         let (r, t) = (&res[i], &truth[i]);
         if !matches!(r.status, Status::Ok | Status::PoorFit)
@@ -79,30 +91,47 @@ fn errors(res: &[ChannelResult], truth: &[TrueChannel], which: &[usize]) -> ([f6
         {
             continue;
         }
-        let dp = (r.position - t.position).norm();
+        let d = r.position - t.position;
         let da = r.axis().angle(&t.axis);
         let dg = r.gain() / t.gain - 1.0;
-        s[0] += dp * dp;
+        s[0] += d.norm_squared();
         s[1] += da * da;
         s[2] += dg * dg;
-        s[3] += dp * dp / (3.0 * r.sd_pos.powi(2));
-        s[4] += da * da / r.sd_angle.powi(2);
-        s[5] += dg * dg / r.sd_gain.powi(2);
+        zs[0].extend(d.iter().map(|x| x / r.sd_pos));
+        zs[1].push(da / r.sd_angle);
+        // sd_gain is relative.
+        zs[2].push(dg / r.sd_gain);
         n += 1;
     }
-    (s.map(|x| (x / n.max(1) as f64).sqrt()), n)
+    let rms = |v: &[f64]| (v.iter().map(|x| x * x).sum::<f64>() / v.len().max(1) as f64).sqrt();
+    let frac = |v: &[f64], k: f64| {
+        v.iter().filter(|x| x.abs() <= k).count() as f64 / v.len().max(1) as f64
+    };
+    Score {
+        n,
+        rms: s.map(|x| (x / n.max(1) as f64).sqrt()),
+        z: [rms(&zs[0]), rms(&zs[1]), rms(&zs[2])],
+        within: [0, 1, 2].map(|q| [frac(&zs[q], 1.0), frac(&zs[q], 2.0)]),
+    }
 }
 
-fn row(label: &str, e: ([f64; 6], usize)) -> String {
-    let (e, n) = e;
+fn row(label: &str, e: &Score) -> String {
+    let pc = |x: f64| (x * 100.0).round() as i64;
     format!(
-        "{label:<11} {n:>4} | {:>6.3} mm {:>6.3} deg {:>6.3} % | z {:>4.2} {:>4.2} {:>4.2}",
-        e[0] * 1e3,
-        e[1].to_degrees(),
-        e[2] * 100.0,
-        e[3],
-        e[4],
-        e[5]
+        "{label:<9} {:>4} | {:>6.3} mm {:>6.3} deg {:>6.3} % | z {:>5.2} {:>5.2} {:>5.2} | in 1/2 sd % {:>3}/{:>3} {:>3}/{:>3} {:>3}/{:>3}",
+        e.n,
+        e.rms[0] * 1e3,
+        e.rms[1].to_degrees(),
+        e.rms[2] * 100.0,
+        e.z[0],
+        e.z[1],
+        e.z[2],
+        pc(e.within[0][0]),
+        pc(e.within[0][1]),
+        pc(e.within[1][0]),
+        pc(e.within[1][1]),
+        pc(e.within[2][0]),
+        pc(e.within[2][1]),
     )
 }
 
@@ -134,7 +163,12 @@ fn main() {
     .unwrap();
     let exc = design(&mapped, &lab);
     println!("seed {seed}; RMS errors against the truth of the non-reference channels");
-    println!("array, refs   | method      n |  position   angle     gain   | z: pos angle gain");
+    println!(
+        "array, refs, lmax             | method       n |  position   angle     gain   | RMS z: pos angle gain | within 1/2 sd: pos angle gain"
+    );
+    println!(
+        "  (honest: RMS z near 1; within 1/2 sd 68/95 % for position per axis and gain, 63/98 % for the angle)"
+    );
     let arrays: Vec<(String, Vec<TrueChannel>, Responses)> = {
         let mut v = vec![(
             "paper 48".to_string(),
@@ -206,14 +240,14 @@ fn main() {
             );
             println!(
                 "{label:<30}| {}",
-                row("mapping", errors(&res, truth, &which))
+                row("mapping", &score(&res, truth, &which))
             );
             match out {
                 Ok(out) => {
                     println!(
                         "{:<30}| {}   ({} iterations, {:.2} s, cond {:.1e}, coil nRMSE {:.2e})",
                         "",
-                        row("self-cal", errors(&out.results, truth, &which)),
+                        row("self-cal", &score(&out.results, truth, &which)),
                         out.report.iterations,
                         started.elapsed().as_secs_f64(),
                         out.report.condition,
