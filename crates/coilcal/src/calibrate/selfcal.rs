@@ -108,6 +108,12 @@ pub struct SelfCalParams {
     pub rank_tolerance: f64,
     /// The per-channel calibration of the start, and the thresholds of the statuses.
     pub calibrate: CalibrateParams,
+    /// Per input channel, the session it was recorded in (channels recorded together share one);
+    /// empty: all in one session. Each session beyond the first gets its own scale per coil.
+    pub sessions: Vec<usize>,
+    /// Whether a session's single-coil responses and its designed-excitation responses are two
+    /// separate recordings (runs), each with its own coil currents.
+    pub separate_runs: bool,
 }
 
 impl Default for SelfCalParams {
@@ -120,6 +126,8 @@ impl Default for SelfCalParams {
             gauge_tolerance: 1e-6,
             rank_tolerance: 1e-13,
             calibrate: CalibrateParams::default(),
+            sessions: Vec::new(),
+            separate_runs: false,
         }
     }
 }
@@ -158,6 +166,11 @@ pub struct SelfCalReport {
     pub points: usize,
     /// The reference radius of the result (m): the largest distance of a channel from the origin.
     pub reference_radius: f64,
+    /// The runs (recordings with their own coil currents), in order; the first is the model's.
+    pub runs: Vec<String>,
+    /// Per run, per coil, the relative change d_rj of the coil's current from the first run (0 for
+    /// the first).
+    pub drift: Vec<Vec<f64>>,
 }
 
 /// The result of [`self_calibrate`].
@@ -349,7 +362,9 @@ struct Normal {
     groups: Vec<(DMatrix<f64>, DVector<f64>, DMatrix<f64>)>,
 }
 
-/// The fixed parts of the problem: excitation currents, basis, origin, radius.
+/// The fixed parts of the problem: excitation currents, basis, origin, radius, and the run of each
+/// excitation (the fit's excitations are the pairs of an input excitation and a run it was recorded
+/// in; run 0 holds the coils' currents as given, every other run r scales coil j by 1 + d_rj).
 struct Frame<'a> {
     coils: &'a [String],
     currents: Vec<Vec<f64>>,
@@ -357,6 +372,10 @@ struct Frame<'a> {
     origin: Vec3,
     radius: f64,
     lmax: usize,
+    /// Per excitation, its run.
+    run: Vec<usize>,
+    /// Number of runs (1: no drift parameters).
+    runs: usize,
 }
 
 impl Frame<'_> {
@@ -369,12 +388,31 @@ impl Frame<'_> {
             .expect("coefficient shape set by the frame")
     }
 
-    fn excitations(&self, model: &Model) -> Vec<Excitation> {
-        self.names
+    /// The currents of excitation `e` as they flowed in its run: i_ej (1 + d_rj).
+    fn effective(&self, e: usize, drift: &DMatrix<f64>) -> Vec<f64> {
+        let r = self.run[e];
+        self.currents[e]
             .iter()
-            .zip(&self.currents)
-            .map(|(n, i)| Excitation::from_currents(model, n, i))
+            .enumerate()
+            .map(|(j, i)| {
+                if r == 0 {
+                    *i
+                } else {
+                    i * (1.0 + drift[(r, j)])
+                }
+            })
             .collect()
+    }
+
+    fn excitations(&self, model: &Model, drift: &DMatrix<f64>) -> Vec<Excitation> {
+        (0..self.names.len())
+            .map(|e| Excitation::from_currents(model, &self.names[e], &self.effective(e, drift)))
+            .collect()
+    }
+
+    /// Global parameters: the K N coefficients, then (runs − 1) N drifts.
+    fn n_global(&self) -> usize {
+        (self.k() + self.runs - 1) * self.coils.len()
     }
 
     /// R^(l−1) per coefficient: β_k = x_k / R^(l−1) with x the coefficient of the field at unit radius.
@@ -394,6 +432,86 @@ impl Frame<'_> {
     }
 }
 
+/// A run's key: (session, 0 for single coils or 1 for designed excitations when runs are separate).
+type RunKey = (usize, usize);
+
+/// A run in words.
+fn describe_run(key: &RunKey, separate: bool) -> String {
+    if separate {
+        format!(
+            "session {}'s {} run",
+            key.0,
+            ["single-coil", "designed-excitation"][key.1]
+        )
+    } else {
+        format!("session {}", key.0)
+    }
+}
+
+/// The runs of the responses, each excitation's run, and the fit's excitations (one per pair of
+/// an input excitation and a run it was recorded in, in input order) with the channels' responses
+/// renumbered to them.
+#[allow(clippy::type_complexity)]
+fn runs(
+    excitations: &[Excitation],
+    channels: &[Channel],
+    sessions: &[usize],
+    separate: bool,
+) -> Result<(Vec<RunKey>, Vec<usize>, Vec<Excitation>, Vec<Channel>), Error> {
+    if !sessions.is_empty() && sessions.len() != channels.len() {
+        return Err(Error::Inconsistent(format!(
+            "{} session entries for {} channels",
+            sessions.len(),
+            channels.len()
+        )));
+    }
+    let key = |c: usize, e: usize| -> RunKey {
+        let s = sessions.get(c).copied().unwrap_or(0);
+        let kind = usize::from(separate && excitations[e].single_coil().is_none());
+        (s, kind)
+    };
+    let mut keys: Vec<RunKey> = Vec::new();
+    let mut pairs: Vec<(usize, RunKey)> = Vec::new();
+    for (c, ch) in channels.iter().enumerate() {
+        for r in &ch.responses {
+            if r.excitation >= excitations.len() {
+                return Err(Error::Inconsistent(format!(
+                    "channel {}: a response to excitation {} of {}",
+                    ch.name,
+                    r.excitation,
+                    excitations.len()
+                )));
+            }
+            let k = key(c, r.excitation);
+            keys.push(k);
+            pairs.push((r.excitation, k));
+        }
+    }
+    keys.sort_unstable();
+    keys.dedup();
+    pairs.sort_unstable();
+    pairs.dedup();
+    let run_of = |k: &RunKey| keys.binary_search(k).expect("a listed run");
+    let index = |e: usize, k: &RunKey| pairs.binary_search(&(e, *k)).expect("a listed pair");
+    let fit_exc = pairs.iter().map(|(e, _)| excitations[*e].clone()).collect();
+    let run = pairs.iter().map(|(_, k)| run_of(k)).collect();
+    let chans = channels
+        .iter()
+        .enumerate()
+        .map(|(c, ch)| {
+            let mut ch = ch.clone();
+            for r in ch.responses.iter_mut() {
+                r.excitation = index(r.excitation, &key(c, r.excitation));
+            }
+            ch
+        })
+        .collect();
+    if keys.is_empty() {
+        keys.push((0, 0));
+    }
+    Ok((keys, run, fit_exc, chans))
+}
+
 /// Rebuilds the term rows of a group's table for the excitations `exc`.
 fn refresh_table(data: &mut GroupData, exc: &[Excitation]) {
     data.table.clear();
@@ -406,6 +524,8 @@ fn refresh_table(data: &mut GroupData, exc: &[Excitation]) {
 /// every channel), and, for a free group with Jacobian `jg`, returns W_g = J_Bᵀ J_g.
 fn add_coefficient_terms(
     frame: &Frame,
+    x: &DMatrix<f64>,
+    drift: &DMatrix<f64>,
     data: &GroupData,
     rho: &DVector<f64>,
     leads: &[DVector<f64>],
@@ -428,12 +548,21 @@ fn add_coefficient_terms(
         }
     }
     let j = jg?;
-    let mut w_g = DMatrix::zeros(k * frame.coils.len(), j.ncols());
+    let n = frame.coils.len();
+    let mut w_g = DMatrix::zeros(frame.n_global(), j.ncols());
     for (e, q) in q {
-        for (jc, &ij) in frame.currents[e].iter().enumerate() {
+        let eff = frame.effective(e, drift);
+        let r = frame.run[e];
+        for (jc, (&ij, &ie)) in frame.currents[e].iter().zip(&eff).enumerate() {
             if ij != 0.0 {
                 let mut blk = w_g.view_mut((jc * k, 0), (k, q.ncols()));
-                blk += &q * ij;
+                blk += &q * ie;
+                if r > 0 {
+                    // ∂ρ/∂d_rj = −w i_ej a·x_j: row x_jᵀ Q_e i_ej.
+                    let row = x.column(jc).transpose() * &q * ij;
+                    let mut dst = w_g.row_mut(k * n + (r - 1) * n + jc);
+                    dst += row;
+                }
             }
         }
     }
@@ -444,13 +573,19 @@ fn add_coefficient_terms(
 fn normal(
     frame: &Frame,
     beta: &DMatrix<f64>,
+    drift: &DMatrix<f64>,
     groups: &mut [Group],
     fixed: &mut [Fixed],
 ) -> Option<Normal> {
     let model = frame.model(beta);
-    let exc = frame.excitations(&model);
+    let exc = frame.excitations(&model, drift);
     let k = frame.k();
-    let kn = k * frame.coils.len();
+    let n = frame.coils.len();
+    let kn = k * n;
+    let ng = frame.n_global();
+    // The coefficients at unit radius, x_kj = β_kj R^(l−1): the leads' units.
+    let scale = frame.coefficient_scale();
+    let x = DMatrix::from_fn(k, n, |kk, j| beta[(kk, j)] * scale[kk]);
     let mut sums = vec![(DMatrix::zeros(k, k), DVector::zeros(k)); exc.len()];
     let mut cost = 0.0;
     for f in fixed.iter_mut() {
@@ -459,7 +594,7 @@ fn normal(
         let rho = p.residuals()?;
         cost += rho.norm_squared();
         let leads = [frame.lead(&model, &f.position, &f.gain)];
-        add_coefficient_terms(frame, &f.data, &rho, &leads, &mut sums, None);
+        add_coefficient_terms(frame, &x, drift, &f.data, &rho, &leads, &mut sums, None);
     }
     let mut out = Vec::with_capacity(groups.len());
     for g in groups.iter_mut() {
@@ -473,26 +608,57 @@ fn normal(
             .iter()
             .map(|gc| frame.lead(&model, &g.position, gc))
             .collect();
-        let w_g = add_coefficient_terms(frame, &g.data, &rho, &leads, &mut sums, Some(&jac))
-            .expect("a Jacobian was given");
+        let w_g = add_coefficient_terms(
+            frame,
+            &x,
+            drift,
+            &g.data,
+            &rho,
+            &leads,
+            &mut sums,
+            Some(&jac),
+        )
+        .expect("a Jacobian was given");
         let u = jac.transpose() * &jac;
         let bg = jac.transpose() * &rho;
         out.push((u, bg, w_g));
     }
-    // V = Σ_e (i_e i_eᵀ) ⊗ M_e and b = J_Bᵀ ρ = −Σ_e i_e ⊗ m_e (∂ρ/∂x_kj = −w i_ej a_k).
-    let mut v = DMatrix::zeros(kn, kn);
-    let mut b = DVector::zeros(kn);
+    // V = Σ_e (ĩ_e ĩ_eᵀ) ⊗ M_e and b = J_Bᵀ ρ = −Σ_e ĩ_e ⊗ m_e (∂ρ/∂x_kj = −w ĩ_ej a_k, ĩ the
+    // currents as they flowed); for the drifts of run r > 0, ∂ρ/∂d_rj = −w i_ej a·x_j.
+    let mut v = DMatrix::zeros(ng, ng);
+    let mut b = DVector::zeros(ng);
     for (e, (m, mv)) in sums.iter().enumerate() {
         let i_e = &frame.currents[e];
+        let eff = frame.effective(e, drift);
+        let r = frame.run[e];
+        // M x_j and m·x_j per coil, for the drift rows.
+        let mx: Vec<DVector<f64>> = if r > 0 {
+            (0..n).map(|j| m * x.column(j)).collect()
+        } else {
+            vec![]
+        };
+        let drow = |j: usize| kn + (r - 1) * n + j;
         for (jc, &ij) in i_e.iter().enumerate() {
             if ij == 0.0 {
                 continue;
             }
-            b.rows_mut(jc * k, k).axpy(-ij, mv, 1.0);
+            b.rows_mut(jc * k, k).axpy(-eff[jc], mv, 1.0);
+            if r > 0 {
+                b[drow(jc)] -= ij * x.column(jc).dot(mv);
+            }
             for (jd, &id) in i_e.iter().enumerate() {
                 if id != 0.0 {
                     let mut blk = v.view_mut((jc * k, jd * k), (k, k));
-                    blk += m * (ij * id);
+                    blk += m * (eff[jc] * eff[jd]);
+                    if r > 0 {
+                        // d_rjc against x_jd, both ways, and d against d.
+                        let c = &mx[jc] * (ij * eff[jd]);
+                        for kk in 0..k {
+                            v[(drow(jc), jd * k + kk)] += c[kk];
+                            v[(jd * k + kk, drow(jc))] += c[kk];
+                        }
+                        v[(drow(jc), drow(jd))] += ij * id * x.column(jc).dot(&mx[jd]);
+                    }
                 }
             }
         }
@@ -573,19 +739,30 @@ fn step(
 }
 
 /// Applies a step to the coefficients (at unit radius) and the groups.
+#[allow(clippy::type_complexity)]
 fn apply(
     frame: &Frame,
     beta: &DMatrix<f64>,
+    drift: &DMatrix<f64>,
     groups: &[Group],
     dx: &DVector<f64>,
     dp: &[DVector<f64>],
-) -> (DMatrix<f64>, Vec<(Vec3, Vec<Vec3>)>) {
+) -> (DMatrix<f64>, DMatrix<f64>, Vec<(Vec3, Vec<Vec3>)>) {
     let k = frame.k();
+    let n = frame.coils.len();
     let scale = frame.coefficient_scale();
     let mut nb = beta.clone();
-    for j in 0..frame.coils.len() {
+    for j in 0..n {
         for kk in 0..k {
             nb[(kk, j)] += dx[j * k + kk] / scale[kk];
+        }
+    }
+    let mut nd = drift.clone();
+    if dx.len() > k * n {
+        for r in 1..frame.runs {
+            for j in 0..n {
+                nd[(r, j)] += dx[k * n + (r - 1) * n + j];
+            }
         }
     }
     let model = frame.model(beta);
@@ -602,7 +779,7 @@ fn apply(
             )
         })
         .collect();
-    (nb, states)
+    (nb, nd, states)
 }
 
 /// Estimates the coils' fields and the free channels' geometry and gains together (module doc).
@@ -645,6 +822,15 @@ pub fn self_calibrate(
     }
     let n_coils = coils.len();
     let k = vsh::n_coeffs(params.lmax);
+    // Runs and the fit's excitations (pairs of an input excitation and its run), the channels'
+    // responses renumbered to them.
+    let (run_keys, run, fit_excitations, fit_channels) = runs(
+        excitations,
+        channels,
+        &params.sessions,
+        params.separate_runs,
+    )?;
+    let (excitations, channels) = (&fit_excitations[..], &fit_channels[..]);
     let mut results: Vec<Option<ChannelResult>> = vec![None; channels.len()];
     fn usable(c: &Channel) -> Vec<&super::Response> {
         c.responses.iter().filter(|r| r.value.is_finite()).collect()
@@ -771,8 +957,37 @@ pub fn self_calibrate(
         members[g].push(i);
     }
 
+    // Every run beyond the first needs what fixes its common scale (module doc).
+    let runs_n = run_keys.len();
+    for r in 1..runs_n {
+        let in_run = |i: usize| {
+            channels[i]
+                .responses
+                .iter()
+                .any(|x| x.value.is_finite() && run[x.excitation] == r)
+        };
+        let elsewhere = |i: usize| {
+            channels[i]
+                .responses
+                .iter()
+                .any(|x| x.value.is_finite() && run[x.excitation] != r)
+        };
+        let tied = refs.iter().any(|&i| in_run(i))
+            || members
+                .iter()
+                .any(|m| m.iter().any(|&i| in_run(i)) && m.iter().any(|&i| elsewhere(i)));
+        if !tied {
+            return Err(Error::Unidentifiable(format!(
+                "{} has no reference channel and no sensor also recorded in another run: the drift of its \
+                 coil currents cannot be told from its channels' gains; give it a reference channel, or do \
+                 not model drift (one session)",
+                describe_run(&run_keys[r], params.separate_runs)
+            )));
+        }
+    }
+
     // Unknowns against data.
-    let unknowns = k * n_coils + 3 * members.len() + 3 * free.len();
+    let unknowns = k * n_coils + (runs_n - 1) * n_coils + 3 * members.len() + 3 * free.len();
     let data: usize = free
         .iter()
         .chain(&refs)
@@ -809,7 +1024,10 @@ pub fn self_calibrate(
         origin,
         radius,
         lmax: params.lmax,
+        run: run.clone(),
+        runs: runs_n,
     };
+    let mut drift = DMatrix::zeros(runs_n, n_coils);
     let mut beta = DMatrix::zeros(k, n_coils);
     if let Some(prior) = prior {
         let rows = prior.coefficients.nrows().min(k);
@@ -820,7 +1038,7 @@ pub fn self_calibrate(
                 .copy_from(&prior.coefficients.rows(0, rows));
         }
     }
-    let exc0 = frame.excitations(&frame.model(&beta));
+    let exc0 = frame.excitations(&frame.model(&beta), &drift);
     let chan_refs: Vec<&Channel> = channels.iter().collect();
     let mut groups: Vec<Group> = members
         .iter()
@@ -852,17 +1070,17 @@ pub fn self_calibrate(
     let prior_usable = prior.is_some_and(|m| (m.origin - origin).norm() == 0.0);
     let rounds = if prior_usable { 0 } else { 2 };
     for round in 0..=rounds {
-        let nm = normal(&frame, &beta, &mut groups, &mut fixed)
+        let nm = normal(&frame, &beta, &drift, &mut groups, &mut fixed)
             .ok_or_else(|| numerical("non-finite residuals at the start"))?;
         let (dx, _) = step(&nm, 0.0, true).ok_or_else(|| {
             numerical("the coefficients cannot be solved at the start geometry (too few channels?)")
         })?;
-        beta = apply(&frame, &beta, &[], &dx, &[]).0;
+        (beta, drift, _) = apply(&frame, &beta, &drift, &[], &dx, &[]);
         if round == rounds {
             break;
         }
         let model = frame.model(&beta);
-        let exc = frame.excitations(&model);
+        let exc = frame.excitations(&model, &drift);
         let mut cp = params.calibrate.clone();
         cp.prefer_nominal = true;
         let chans: Vec<Channel> = groups
@@ -898,7 +1116,7 @@ pub fn self_calibrate(
     }
 
     // The joint fit.
-    let mut nm = normal(&frame, &beta, &mut groups, &mut fixed)
+    let mut nm = normal(&frame, &beta, &drift, &mut groups, &mut fixed)
         .ok_or_else(|| numerical("non-finite residuals at the start"))?;
     let cost_start = nm.cost;
     let mut lambda = 1e-3;
@@ -908,7 +1126,7 @@ pub fn self_calibrate(
         let mut accepted = None;
         while lambda < 1e12 {
             if let Some((dx, dp)) = step(&nm, lambda, false) {
-                let (nb, states) = apply(&frame, &beta, &groups, &dx, &dp);
+                let (nb, ndrift, states) = apply(&frame, &beta, &drift, &groups, &dx, &dp);
                 let mut trial: Vec<Group> = Vec::new();
                 for (g, (p, gs)) in groups.iter().zip(&states) {
                     trial.push(Group {
@@ -923,9 +1141,9 @@ pub fn self_calibrate(
                         gains: gs.clone(),
                     });
                 }
-                if let Some(tn) = normal(&frame, &nb, &mut trial, &mut fixed) {
+                if let Some(tn) = normal(&frame, &nb, &ndrift, &mut trial, &mut fixed) {
                     if tn.cost < nm.cost {
-                        accepted = Some((nb, trial, tn));
+                        accepted = Some((nb, ndrift, trial, tn));
                         break;
                     }
                 }
@@ -933,9 +1151,10 @@ pub fn self_calibrate(
             lambda *= 4.0;
         }
         match accepted {
-            Some((nb, trial, tn)) => {
+            Some((nb, ndrift, trial, tn)) => {
                 let decrease = nm.cost - tn.cost;
                 beta = nb;
+                drift = ndrift;
                 groups = trial;
                 let done = decrease <= params.tolerance * nm.cost;
                 nm = tn;
@@ -1022,7 +1241,7 @@ pub fn self_calibrate(
 
     // Results.
     let model = frame.model(&beta);
-    let exc = frame.excitations(&model);
+    let exc = frame.excitations(&model, &drift);
     let converged_all = converged;
     for (gi, g) in groups.iter_mut().enumerate() {
         refresh_table(&mut g.data, &exc);
@@ -1168,6 +1387,13 @@ pub fn self_calibrate(
             coil_nrmse,
             points,
             reference_radius: radius,
+            runs: run_keys
+                .iter()
+                .map(|k| describe_run(k, params.separate_runs))
+                .collect(),
+            drift: (0..runs_n)
+                .map(|r| drift.row(r).iter().copied().collect())
+                .collect(),
         },
     })
 }
@@ -1181,11 +1407,12 @@ mod tests {
     fn residual_vector(
         frame: &Frame,
         beta: &DMatrix<f64>,
+        drift: &DMatrix<f64>,
         groups: &mut [Group],
         fixed: &mut [Fixed],
     ) -> DVector<f64> {
         let model = frame.model(beta);
-        let exc = frame.excitations(&model);
+        let exc = frame.excitations(&model, drift);
         let mut out = Vec::new();
         for f in fixed.iter_mut() {
             refresh_table(&mut f.data, &exc);
@@ -1219,6 +1446,25 @@ mod tests {
         let exc = Excitation::single_coils(&truth_model);
         let truth = random_channels(6, 2, &truth_model.origin, 0.08, 2.0, 3);
         let chans = crate::sim::lab::model_channels(&truth_model, &exc, &truth, 1e-3, 5);
+        // Two sessions, each group and the references in both, the runs of single coils and of
+        // designed excitations separate: 4 runs, 3 of them with drift parameters.
+        let mut exc = exc;
+        exc.push(Excitation::from_currents(
+            &truth_model,
+            "pattern",
+            &[0.5, -1.0, 0.2, 0.0, 0.7, 0.3],
+        ));
+        let mut chans = chans;
+        for c in chans.iter_mut() {
+            let y = c.responses.iter().map(|r| r.value).sum::<f64>() * 0.4;
+            c.responses.push(crate::calibrate::Response {
+                excitation: 6,
+                value: y,
+                sd: Some(1e-3),
+            });
+        }
+        let (keys, run, exc, chans) = runs(&exc, &chans, &[0, 1, 0, 1, 0, 1], true).unwrap();
+        assert_eq!(keys.len(), 4);
         let frame = Frame {
             coils: &truth_model.coils,
             currents: exc.iter().map(|e| e.currents.clone()).collect(),
@@ -1226,10 +1472,19 @@ mod tests {
             origin: truth_model.origin,
             radius: 0.1,
             lmax: 2,
+            run,
+            runs: 4,
         };
         // Off the truth, so that the residuals are not small.
         let mut beta = truth_model.coefficients.clone();
         beta[(0, 0)] *= 1.1;
+        let drift = DMatrix::from_fn(4, 6, |r, j| {
+            if r == 0 {
+                0.0
+            } else {
+                0.01 * (r as f64) - 0.003 * j as f64
+            }
+        });
         let mk_groups = || -> Vec<Group> {
             (0..2)
                 .map(|s| {
@@ -1260,10 +1515,10 @@ mod tests {
                 .collect()
         };
         let (mut groups, mut fixed) = (mk_groups(), mk_fixed());
-        let nm = normal(&frame, &beta, &mut groups, &mut fixed).unwrap();
-        let rho = residual_vector(&frame, &beta, &mut groups, &mut fixed);
+        let nm = normal(&frame, &beta, &drift, &mut groups, &mut fixed).unwrap();
+        let rho = residual_vector(&frame, &beta, &drift, &mut groups, &mut fixed);
         assert!((rho.norm_squared() - nm.cost).abs() <= 1e-12 * nm.cost);
-        let kn = frame.k() * frame.coils.len();
+        let kn = frame.n_global();
         let pg: Vec<usize> = groups.iter().map(|g| 3 + 3 * g.gains.len()).collect();
         let np = kn + pg.iter().sum::<usize>();
         let mut jac = DMatrix::zeros(rho.len(), np);
@@ -1283,13 +1538,13 @@ mod tests {
                     })
                     .collect();
                 let base = mk_groups();
-                let (nb, states) = apply(&frame, &beta, &base, &dx, &dp);
+                let (nb, nd, states) = apply(&frame, &beta, &drift, &base, &dx, &dp);
                 let mut gs = mk_groups();
                 for (g, (p, gains)) in gs.iter_mut().zip(states) {
                     g.position = p;
                     g.gains = gains;
                 }
-                residual_vector(&frame, &nb, &mut gs, &mut mk_fixed())
+                residual_vector(&frame, &nb, &nd, &mut gs, &mut mk_fixed())
             };
             let plus = eval(&d);
             let minus = eval(&(-d));
@@ -1343,6 +1598,8 @@ mod tests {
             origin: model.origin,
             radius: 0.1,
             lmax: 2,
+            run: vec![0; exc.len()],
+            runs: 1,
         };
         let mut groups: Vec<Group> = (0..20)
             .map(|s| {
@@ -1356,7 +1613,8 @@ mod tests {
                 }
             })
             .collect();
-        let nm = normal(&frame, &model.coefficients, &mut groups, &mut []).unwrap();
+        let drift = DMatrix::zeros(1, model.coils.len());
+        let nm = normal(&frame, &model.coefficients, &drift, &mut groups, &mut []).unwrap();
         let kn = nm.v.nrows();
         let np = kn + 9 * groups.len();
         let mut h = DMatrix::zeros(np, np);
