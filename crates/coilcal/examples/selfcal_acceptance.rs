@@ -191,7 +191,14 @@ fn main() {
         }
         v
     };
+    let only = std::env::var("SC_ARRAYS").ok();
     for (name, truth, resp) in &arrays {
+        if only
+            .as_ref()
+            .is_some_and(|o| !o.split(',').any(|w| name.contains(w)))
+        {
+            continue;
+        }
         let info = sensor_infos(truth);
         let a = calibrate::assemble(&mapped, resp, Some(&exc), Some(&info)).unwrap();
         let res = calibrate::calibrate(
@@ -204,6 +211,19 @@ fn main() {
             &[2, 4, 8]
         } else {
             &[2, 8]
+        };
+        // The simulator's sessions (sim::paper): the OPM B_x and B_y channels are recorded in
+        // different sessions, each in a single-coil and a designed-excitation run whose coil
+        // currents drift apart. The helmets' responses have no drift: one run.
+        let drift =
+            std::env::var("SC_DRIFT").map_or(true, |v| v != "0") && name.starts_with("paper");
+        let sessions: Vec<usize> = if drift {
+            truth
+                .iter()
+                .map(|t| usize::from(t.name.ends_with("-by")))
+                .collect()
+        } else {
+            vec![]
         };
         for &refs_cells in ref_cells {
             // Reference cells spread over the array (two channels per cell, in truth order).
@@ -230,6 +250,9 @@ fn main() {
                 SelfStart::Prior(&mapped),
                 &SelfCalParams {
                     lmax: lmax_of(truth.len()),
+                    sessions: sessions.clone(),
+                    separate_runs: drift,
+                    common_drift: std::env::var("SC_COMMON").is_ok_and(|v| v == "1"),
                     ..Default::default()
                 },
             );

@@ -114,6 +114,12 @@ pub struct SelfCalParams {
     /// Whether a session's single-coil responses and its designed-excitation responses are two
     /// separate recordings (runs), each with its own coil currents.
     pub separate_runs: bool,
+    /// Whether a run's coil currents drift by one scale common to all coils (a common supply or
+    /// temperature) rather than each coil by its own.
+    pub common_drift: bool,
+    /// Degrees beyond lmax whose omitted fields the uncertainty counts (module doc; 0: none, the
+    /// residual-scaled σ² alone). Used with known standard errors only.
+    pub tail_degrees: usize,
 }
 
 impl Default for SelfCalParams {
@@ -128,6 +134,8 @@ impl Default for SelfCalParams {
             calibrate: CalibrateParams::default(),
             sessions: Vec::new(),
             separate_runs: false,
+            common_drift: false,
+            tail_degrees: 3,
         }
     }
 }
@@ -171,6 +179,9 @@ pub struct SelfCalReport {
     /// Per run, per coil, the relative change d_rj of the coil's current from the first run (0 for
     /// the first).
     pub drift: Vec<Vec<f64>>,
+    /// Share of the residual ρᵀρ beyond the noise's (n − p) that the uncertainty attributes to the
+    /// fields omitted beyond lmax (0 when not modelled).
+    pub model_error_share: f64,
 }
 
 /// The result of [`self_calibrate`].
@@ -376,6 +387,8 @@ struct Frame<'a> {
     run: Vec<usize>,
     /// Number of runs (1: no drift parameters).
     runs: usize,
+    /// Whether a run's drift is one scale common to all coils rather than one per coil.
+    common: bool,
 }
 
 impl Frame<'_> {
@@ -410,9 +423,37 @@ impl Frame<'_> {
             .collect()
     }
 
-    /// Global parameters: the K N coefficients, then (runs − 1) N drifts.
-    fn n_global(&self) -> usize {
+    /// Global parameters of the per-coil layout: the K N coefficients, then (runs − 1) N drifts.
+    fn n_global_full(&self) -> usize {
         (self.k() + self.runs - 1) * self.coils.len()
+    }
+
+    /// Global parameters of the fit: the per-coil layout, or one drift per run if common.
+    fn n_global(&self) -> usize {
+        if self.common {
+            self.k() * self.coils.len() + self.runs - 1
+        } else {
+            self.n_global_full()
+        }
+    }
+
+    /// T with (per-coil layout) = T (fit's layout): the identity, or each run's common drift
+    /// copied to all its coils.
+    fn reduction(&self) -> Option<DMatrix<f64>> {
+        if !self.common || self.runs == 1 {
+            return None;
+        }
+        let (kn, n) = (self.k() * self.coils.len(), self.coils.len());
+        let mut t = DMatrix::zeros(self.n_global_full(), self.n_global());
+        for i in 0..kn {
+            t[(i, i)] = 1.0;
+        }
+        for r in 1..self.runs {
+            for j in 0..n {
+                t[(kn + (r - 1) * n + j, kn + r - 1)] = 1.0;
+            }
+        }
+        Some(t)
     }
 
     /// R^(l−1) per coefficient: β_k = x_k / R^(l−1) with x the coefficient of the field at unit radius.
@@ -549,7 +590,7 @@ fn add_coefficient_terms(
     }
     let j = jg?;
     let n = frame.coils.len();
-    let mut w_g = DMatrix::zeros(frame.n_global(), j.ncols());
+    let mut w_g = DMatrix::zeros(frame.n_global_full(), j.ncols());
     for (e, q) in q {
         let eff = frame.effective(e, drift);
         let r = frame.run[e];
@@ -582,7 +623,7 @@ fn normal(
     let k = frame.k();
     let n = frame.coils.len();
     let kn = k * n;
-    let ng = frame.n_global();
+    let ng = frame.n_global_full();
     // The coefficients at unit radius, x_kj = β_kj R^(l−1): the leads' units.
     let scale = frame.coefficient_scale();
     let x = DMatrix::from_fn(k, n, |kk, j| beta[(kk, j)] * scale[kk]);
@@ -663,6 +704,14 @@ fn normal(
             }
         }
     }
+    if let Some(t) = frame.reduction() {
+        let tt = t.transpose();
+        v = &tt * v * &t;
+        b = &tt * b;
+        for (_, _, w) in out.iter_mut() {
+            *w = &tt * &*w;
+        }
+    }
     Some(Normal {
         cost,
         v,
@@ -738,6 +787,133 @@ fn step(
     Some((dx, dp))
 }
 
+/// The truncation term of the uncertainty (module doc, "Uncertainty"): for the omitted degrees
+/// lmax + 1 ..= lmax + `degrees`, with prior sd σ_t per omitted coefficient from the fitted spectrum,
+/// G = Jᵀ J_t diag(σ) and Z = H⁻¹ G by the Schur complement. Returns tr((I − P) F Fᵀ) = ‖F‖² −
+/// tr(Gᵀ Z) (the residual the omitted fields leave, at unit amplitude) and Z's group blocks (`None`
+/// for a singular group), in the solver's scaled parameters.
+#[allow(clippy::too_many_arguments, clippy::type_complexity)]
+fn truncation_term(
+    frame: &Frame,
+    beta: &DMatrix<f64>,
+    drift: &DMatrix<f64>,
+    groups: &mut [Group],
+    fixed: &mut [Fixed],
+    group_parts: &[Option<(DMatrix<f64>, DMatrix<f64>)>],
+    s_inv: &DMatrix<f64>,
+    degrees: usize,
+) -> Option<(f64, Vec<Option<DMatrix<f64>>>)> {
+    let lmax_ext = (frame.lmax + degrees).min(vsh::MAX_LMAX);
+    if lmax_ext == frame.lmax {
+        return None;
+    }
+    let ext = Frame {
+        coils: frame.coils,
+        currents: frame.currents.clone(),
+        names: frame.names.clone(),
+        origin: frame.origin,
+        radius: frame.radius,
+        lmax: lmax_ext,
+        run: frame.run.clone(),
+        runs: frame.runs,
+        common: frame.common,
+    };
+    let (k, kx, n) = (frame.k(), ext.k(), frame.coils.len());
+    let mut beta_ext = DMatrix::zeros(kx, n);
+    beta_ext.view_mut((0, 0), (k, n)).copy_from(beta);
+    let nx = normal(&ext, &beta_ext, drift, groups, fixed)?;
+    // Fit index → extended index; the omitted coefficients with their prior sd.
+    let ng = frame.n_global();
+    let map: Vec<usize> = (0..ng)
+        .map(|i| {
+            if i < k * n {
+                (i / k) * kx + i % k
+            } else {
+                kx * n + (i - k * n)
+            }
+        })
+        .collect();
+    let sigma = tail_sd(frame, beta, lmax_ext);
+    let tail: Vec<(usize, f64)> = (0..n)
+        .flat_map(|j| (k..kx).map(move |kk| (j * kx + kk, kk, j)))
+        .map(|(t, kk, j)| (t, sigma[(kk - k, j)]))
+        .filter(|(_, s)| *s > 0.0)
+        .collect();
+    if tail.is_empty() {
+        return None;
+    }
+    let m = tail.len();
+    let norm_f2: f64 = tail.iter().map(|&(t, s)| nx.v[(t, t)] * s * s).sum();
+    let g_b = DMatrix::from_fn(ng, m, |i, c| nx.v[(map[i], tail[c].0)] * tail[c].1);
+    let g_g: Vec<DMatrix<f64>> = nx
+        .groups
+        .iter()
+        .map(|(_, _, w)| DMatrix::from_fn(w.ncols(), m, |a, c| w[(tail[c].0, a)] * tail[c].1))
+        .collect();
+    let mut rhs = g_b.clone();
+    for (part, gg) in group_parts.iter().zip(&g_g) {
+        if let Some((_, uinv_wt)) = part {
+            rhs -= uinv_wt.transpose() * gg;
+        }
+    }
+    let z_b = s_inv * rhs;
+    let mut explained = g_b.dot(&z_b);
+    let z_g = group_parts
+        .iter()
+        .zip(&g_g)
+        .map(|(part, gg)| {
+            part.as_ref().map(|(uinv, uinv_wt)| {
+                let z = uinv * gg - uinv_wt * &z_b;
+                explained += gg.dot(&z);
+                z
+            })
+        })
+        .collect();
+    Some(((norm_f2 - explained).max(0.0), z_g))
+}
+
+/// Prior sd of the omitted coefficients (at unit radius; rows lmax + 1 ..= `lmax_ext` by
+/// coefficient, columns coils): per coil, the fitted per-degree mean square v_l = mean_m x_lm²
+/// extrapolated geometrically, v_l = v_lmax q^(l − lmax), q the least-squares slope of ln v_l over
+/// the degrees 2..=lmax (1 and 2 for lmax 2), at most 1 (a spectrum that does not decay is
+/// continued flat). Only the shape matters: the amplitude is fitted to the residual.
+fn tail_sd(frame: &Frame, beta: &DMatrix<f64>, lmax_ext: usize) -> DMatrix<f64> {
+    let (k, n) = (frame.k(), frame.coils.len());
+    let scale = frame.coefficient_scale();
+    let lmax = frame.lmax;
+    let kx = vsh::n_coeffs(lmax_ext);
+    let mut out = DMatrix::zeros(kx - k, n);
+    for j in 0..n {
+        let mut v = vec![0.0; lmax + 1];
+        for kk in 0..k {
+            let l = vsh::degree_order(kk).0;
+            v[l] += (beta[(kk, j)] * scale[kk]).powi(2);
+        }
+        // Mean over the 2l + 1 coefficients of degree l.
+        for (l, x) in v.iter_mut().enumerate().skip(1) {
+            *x /= (2 * l + 1) as f64;
+        }
+        let from = if lmax >= 3 { 2 } else { 1 };
+        let pts: Vec<(f64, f64)> = (from..=lmax)
+            .filter(|&l| v[l] > 0.0)
+            .map(|l| (l as f64, v[l].ln()))
+            .collect();
+        if pts.len() < 2 || v[lmax] <= 0.0 {
+            continue;
+        }
+        let mx = pts.iter().map(|p| p.0).sum::<f64>() / pts.len() as f64;
+        let my = pts.iter().map(|p| p.1).sum::<f64>() / pts.len() as f64;
+        let sxy: f64 = pts.iter().map(|p| (p.0 - mx) * (p.1 - my)).sum();
+        let sxx: f64 = pts.iter().map(|p| (p.0 - mx).powi(2)).sum();
+        let ln_q = (sxy / sxx).min(0.0);
+        for kk in k..kx {
+            let l = vsh::degree_order(kk).0;
+            out[(kk - k, j)] = (v[lmax] * (ln_q * (l - lmax) as f64).exp()).sqrt();
+        }
+    }
+    out
+}
+
 /// Applies a step to the coefficients (at unit radius) and the groups.
 #[allow(clippy::type_complexity)]
 fn apply(
@@ -758,10 +934,11 @@ fn apply(
         }
     }
     let mut nd = drift.clone();
-    if dx.len() > k * n {
+    if frame.runs > 1 && dx.len() > k * n {
+        let full = frame.reduction().map_or_else(|| dx.clone(), |t| t * dx);
         for r in 1..frame.runs {
             for j in 0..n {
-                nd[(r, j)] += dx[k * n + (r - 1) * n + j];
+                nd[(r, j)] += full[k * n + (r - 1) * n + j];
             }
         }
     }
@@ -987,7 +1164,8 @@ pub fn self_calibrate(
     }
 
     // Unknowns against data.
-    let unknowns = k * n_coils + (runs_n - 1) * n_coils + 3 * members.len() + 3 * free.len();
+    let drifts = (runs_n - 1) * if params.common_drift { 1 } else { n_coils };
+    let unknowns = k * n_coils + drifts + 3 * members.len() + 3 * free.len();
     let data: usize = free
         .iter()
         .chain(&refs)
@@ -1004,11 +1182,16 @@ pub fn self_calibrate(
             .find(|&l| vsh::n_coeffs(l) * n_coils + unknowns - k * n_coils < data);
         return Err(Error::NotEnoughData(format!(
             "{unknowns} unknowns ({k} coefficients for each of {n_coils} coils at lmax {}, 3 per position of {} \
-             sensors, 3 per gain of {} channels) against {data} independent responses ({} channels, each at most \
-             one per coil); {}",
+             sensors, 3 per gain of {} channels{}) against {data} independent responses ({} channels, each at \
+             most one per coil); {}",
             params.lmax,
             members.len(),
             free.len(),
+            if drifts > 0 {
+                format!(", {drifts} drifts of the coil currents")
+            } else {
+                String::new()
+            },
             free.len() + refs.len(),
             match fits {
                 Some(l) => format!("lower --lmax to {l} or less, or add channels"),
@@ -1026,6 +1209,7 @@ pub fn self_calibrate(
         lmax: params.lmax,
         run: run.clone(),
         runs: runs_n,
+        common: params.common_drift,
     };
     let mut drift = DMatrix::zeros(runs_n, n_coils);
     let mut beta = DMatrix::zeros(k, n_coils);
@@ -1239,6 +1423,30 @@ pub fn self_calibrate(
     };
     let s_inv = DMatrix::from_fn(s.nrows(), s.ncols(), |i, j| inv_eq[(i, j)] * d[i] * d[j]);
 
+    // The truncation's share: τ² fitted so that the expected residual, dof σ₀² + τ² tr((I − P) F Fᵀ),
+    // is the residual found (σ₀² = 1 for known standard errors).
+    let tail = if known_noise && params.tail_degrees > 0 {
+        truncation_term(
+            &frame,
+            &beta,
+            &drift,
+            &mut groups,
+            &mut fixed,
+            &group_parts,
+            &s_inv,
+            params.tail_degrees,
+        )
+    } else {
+        None
+    };
+    let (sigma2, tau2, model_share) = match &tail {
+        Some((resid, _)) if *resid > 0.0 => {
+            let excess = (rss - dof as f64).max(0.0);
+            (1.0, excess / resid, excess / rss)
+        }
+        _ => (sigma2, 0.0, 0.0),
+    };
+
     // Results.
     let model = frame.model(&beta);
     let exc = frame.excitations(&model, &drift);
@@ -1247,7 +1455,10 @@ pub fn self_calibrate(
         refresh_table(&mut g.data, &exc);
         let prob = g.data.problem(&model, g.position, &g.gains);
         let cov = group_parts[gi].as_ref().map(|(uinv, uinv_wt)| {
-            let c = uinv + uinv_wt * &s_inv * uinv_wt.transpose();
+            let mut c = uinv + uinv_wt * &s_inv * uinv_wt.transpose();
+            if let Some(Some(z)) = tail.as_ref().map(|(_, z)| &z[gi]) {
+                c += z * z.transpose() * (tau2 / sigma2);
+            }
             // Scaled → physical: position by R (the model's scale), gains by their size.
             let mut units = vec![radius; 3];
             for gv in &g.gains {
@@ -1394,6 +1605,7 @@ pub fn self_calibrate(
             drift: (0..runs_n)
                 .map(|r| drift.row(r).iter().copied().collect())
                 .collect(),
+            model_error_share: model_share,
         },
     })
 }
@@ -1442,6 +1654,11 @@ mod tests {
     /// scaled as in [`GroupProblem`]).
     #[test]
     fn normal_equations_match_finite_differences() {
+        normal_equations_match_finite_differences_with(false);
+        normal_equations_match_finite_differences_with(true);
+    }
+
+    fn normal_equations_match_finite_differences_with(common: bool) {
         let truth_model = synthetic_model(6, 2, 7).unwrap();
         let exc = Excitation::single_coils(&truth_model);
         let truth = random_channels(6, 2, &truth_model.origin, 0.08, 2.0, 3);
@@ -1474,6 +1691,7 @@ mod tests {
             lmax: 2,
             run,
             runs: 4,
+            common,
         };
         // Off the truth, so that the residuals are not small.
         let mut beta = truth_model.coefficients.clone();
@@ -1600,6 +1818,7 @@ mod tests {
             lmax: 2,
             run: vec![0; exc.len()],
             runs: 1,
+            common: false,
         };
         let mut groups: Vec<Group> = (0..20)
             .map(|s| {
