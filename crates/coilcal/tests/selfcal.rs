@@ -205,3 +205,163 @@ fn refuses_what_the_references_cannot_fix() {
         "{m}"
     );
 }
+
+/// Every response's standard error set to the simulated field noise `noise` (T).
+fn with_sd(chans: &mut [Channel], truth: &[TrueChannel], noise: f64) {
+    for (c, t) in chans.iter_mut().zip(truth) {
+        for r in c.responses.iter_mut() {
+            r.sd = Some(noise * t.gain);
+        }
+    }
+}
+
+/// Sums of squared z-scores (position per axis component, angle, gain) and their counts over the
+/// fitted channels with an estimate.
+fn z_sums(
+    res: &[coilcal::calibrate::ChannelResult],
+    truth: &[TrueChannel],
+    refs: &[Option<Reference>],
+    acc: &mut [(f64, usize); 3],
+) {
+    for ((r, t), rf) in res.iter().zip(truth).zip(refs) {
+        if rf.is_some() || !matches!(r.status, Status::Ok | Status::PoorFit) {
+            continue;
+        }
+        let d = r.position - t.position;
+        for x in d.iter() {
+            acc[0].0 += (x / r.sd_pos).powi(2);
+            acc[0].1 += 1;
+        }
+        acc[1].0 += (r.axis().angle(&t.axis) / r.sd_angle).powi(2);
+        acc[1].1 += 1;
+        acc[2].0 += ((r.gain() / t.gain - 1.0) / r.sd_gain).powi(2);
+        acc[2].1 += 1;
+    }
+}
+
+fn rms(acc: &[(f64, usize); 3]) -> [f64; 3] {
+    acc.map(|(s, n)| (s / n.max(1) as f64).sqrt())
+}
+
+/// Fields of degree ≤ 5 (falling by 0.3 per degree) fitted at lmax 3: the omitted degrees move the
+/// estimates far beyond the noise, and the residual alone does not show by how much. With the
+/// truncation term the z-scores against the truth are near 1 over seeds; without it they are not.
+#[test]
+fn the_fields_omitted_beyond_lmax_are_counted_in_the_sd() {
+    let (mut with, mut without) = ([(0.0, 0); 3], [(0.0, 0); 3]);
+    for seed in 0..3u64 {
+        let model = synthetic_model(12, 5, 100 + seed).unwrap();
+        let exc = Excitation::single_coils(&model);
+        let truth = random_channels(80, 2, &model.origin, 0.08, 2.7e9, 200 + seed);
+        let noise = 1e-11;
+        let mut chans = model_channels(&model, &exc, &truth, noise, 300 + seed);
+        with_sd(&mut chans, &truth, noise);
+        let refs = refs_of(&truth, &[0, 1, 2, 3, 4, 5, 6, 7]);
+        for (tail, acc) in [(3, &mut with), (0, &mut without)] {
+            let out = selfcal::self_calibrate(
+                &model.coils,
+                &exc,
+                &chans,
+                &refs,
+                SelfStart::Prior(&model),
+                &SelfCalParams {
+                    lmax: 3,
+                    tail_degrees: tail,
+                    ..Default::default()
+                },
+            )
+            .unwrap();
+            assert!(out.report.converged);
+            if tail > 0 {
+                assert!(out.report.model_error_share > 0.5, "{:?}", out.report);
+            }
+            z_sums(&out.results, &truth, &refs, acc);
+        }
+    }
+    let (zw, zo) = (rms(&with), rms(&without));
+    for z in zw {
+        assert!((0.5..2.0).contains(&z), "with the truncation term: {zw:?}");
+    }
+    // Without it, the residual-scaled σ² alone: the sd are too small (seeds 0..3: RMS z 1.6-2.1
+    // against 1.1-1.4 with it).
+    assert!(
+        zo.iter().zip(&zw).all(|(o, w)| *o > 1.15 * w),
+        "without the truncation term the sd should be smaller: {zo:?} against {zw:?}"
+    );
+}
+
+/// The second channel of every sensor is recorded in a second session whose coil currents are off
+/// by a common 0.5 % and 0.1 % per coil: the per-coil drift of that session is recovered, and the
+/// sd stay honest; without the sessions the drift stays in the residual and in the estimates.
+#[test]
+fn session_drift_is_estimated_per_coil_and_keeps_the_sd_honest() {
+    let model = synthetic_model(12, 3, 31).unwrap();
+    let exc = Excitation::single_coils(&model);
+    let truth = random_channels(80, 2, &model.origin, 0.08, 2.7e9, 32);
+    let mut rng = coilcal::sim::lab::rng(33);
+    use rand::Rng;
+    let d: Vec<f64> = (0..12)
+        .map(|_| 0.005 + 0.001 * rng.random_range(-1.0..1.0))
+        .collect();
+    let drifted: Vec<Excitation> = exc
+        .iter()
+        .map(|e| {
+            let i: Vec<f64> = e
+                .currents
+                .iter()
+                .zip(&d)
+                .map(|(i, d)| i * (1.0 + d))
+                .collect();
+            Excitation::from_currents(&model, &e.name, &i)
+        })
+        .collect();
+    let noise = 1e-10;
+    let first = model_channels(&model, &exc, &truth, noise, 34);
+    let second = model_channels(&model, &drifted, &truth, noise, 35);
+    let mut chans: Vec<Channel> = first
+        .into_iter()
+        .zip(second)
+        .enumerate()
+        .map(|(i, (a, b))| if i % 2 == 0 { a } else { b })
+        .collect();
+    with_sd(&mut chans, &truth, noise);
+    let sessions: Vec<usize> = (0..chans.len()).map(|i| i % 2).collect();
+    let refs = refs_of(&truth, &[0, 1, 2, 3]);
+    let run = |sessions: Vec<usize>| {
+        selfcal::self_calibrate(
+            &model.coils,
+            &exc,
+            &chans,
+            &refs,
+            SelfStart::Prior(&model),
+            &SelfCalParams {
+                lmax: 3,
+                sessions,
+                ..Default::default()
+            },
+        )
+        .unwrap()
+    };
+    let out = run(sessions);
+    assert_eq!(out.report.runs.len(), 2, "{:?}", out.report.runs);
+    for (j, (est, truth)) in out.report.drift[1].iter().zip(&d).enumerate() {
+        // Within a tenth of the drift; the common part carries the references' gain-scale
+        // uncertainty (~3e-4 at this noise).
+        assert!((est - truth).abs() < 5e-4, "coil {j}: {est} vs {truth}");
+    }
+    let mut acc = [(0.0, 0); 3];
+    z_sums(&out.results, &truth, &refs, &mut acc);
+    let z = rms(&acc);
+    assert!(z.iter().all(|z| (0.5..2.0).contains(z)), "{z:?}");
+    let e = errors(&out.results, &truth, &refs);
+    assert!(e[0] < 3e-4 && e[2] < 1e-3, "{e:?}");
+    // One session: the drift stays in the residual.
+    let one = run(vec![]);
+    // (seed 33: residual sd 2.9 against 1.07, position errors 2.0 mm against 0.11 mm).
+    assert!(one.report.residual_sd > 2.0 * out.report.residual_sd);
+    let e1 = errors(&one.results, &truth, &refs);
+    assert!(
+        e1[0] > 5.0 * e[0] && e1[2] > 2.0 * e[2],
+        "{e1:?} against {e:?}"
+    );
+}

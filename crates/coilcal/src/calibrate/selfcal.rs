@@ -563,6 +563,7 @@ fn refresh_table(data: &mut GroupData, exc: &[Excitation]) {
 
 /// Adds a group's observations to the per-excitation sums M_e = Σ w² a aᵀ and m_e = Σ w ρ a (over
 /// every channel), and, for a free group with Jacobian `jg`, returns W_g = J_Bᵀ J_g.
+#[allow(clippy::too_many_arguments)]
 fn add_coefficient_terms(
     frame: &Frame,
     x: &DMatrix<f64>,
@@ -1136,7 +1137,7 @@ pub fn self_calibrate(
 
     // Every run beyond the first needs what fixes its common scale (module doc).
     let runs_n = run_keys.len();
-    for r in 1..runs_n {
+    for (r, key) in run_keys.iter().enumerate().skip(1) {
         let in_run = |i: usize| {
             channels[i]
                 .responses
@@ -1158,7 +1159,7 @@ pub fn self_calibrate(
                 "{} has no reference channel and no sensor also recorded in another run: the drift of its \
                  coil currents cannot be told from its channels' gains; give it a reference channel, or do \
                  not model drift (one session)",
-                describe_run(&run_keys[r], params.separate_runs)
+                describe_run(key, params.separate_runs)
             )));
         }
     }
