@@ -148,10 +148,22 @@ fn main() {
             .and_then(|s| s.parse().ok())
             .unwrap_or(if channels <= 48 { 4 } else { 6 })
     };
-    let config = PaperConfig {
+    let mut config = PaperConfig {
         seed,
         ..Default::default()
     };
+    // Diagnostics: the lab without its DAC quantization (SC_DAC_BITS=0) or its drift
+    // (SC_SIM_DRIFT=0), to see which error source the residual comes from.
+    if let Some(b) = std::env::var("SC_DAC_BITS")
+        .ok()
+        .and_then(|s| s.parse().ok())
+    {
+        config.drive.dac_bits = b;
+    }
+    if std::env::var("SC_SIM_DRIFT").is_ok_and(|v| v == "0") {
+        config.drive.drift_common = 0.0;
+        config.drive.drift_per_coil = 0.0;
+    }
     let lab = PaperLab::new(&config).unwrap();
     let (mapped, _) = model::fit(
         &lab.mapping,

@@ -1443,7 +1443,9 @@ pub fn self_calibrate(
     let (sigma2, tau2, model_share) = match &tail {
         Some((resid, _)) if *resid > 0.0 => {
             let excess = (rss - dof as f64).max(0.0);
-            (1.0, excess / resid, excess / rss)
+            let tau2 = (excess / resid).min(1.0);
+            let white = ((rss - tau2 * resid) / dof as f64).max(1.0);
+            (white, tau2, tau2 * resid / rss)
         }
         _ => (sigma2, 0.0, 0.0),
     };
