@@ -7,6 +7,15 @@
 //! whose responses the lab's coils make with the OPM's relative noise. References: whole cells, from
 //! the truth. The mapping-based calibration uses the lab's fluxgate mapping (lmax 5) and the same
 //! responses; the self-calibration starts from that model.
+//!
+//! Besides the errors it measures how honest the reported sd are: the RMS z-score (error / sd:
+//! position per axis component, angle, gain; 1 when honest) and the share of the errors within 1
+//! and 2 sd. Environment: `SC_ARRAYS=paper,200` only the arrays whose names contain a word;
+//! `SC_LMAX`; `SC_DRIFT=0` no session drift model (the paper lab's B_x and B_y sessions, each in a
+//! single-coil and a designed-excitation run, are modelled by default); `SC_COMMON=1` one drift per
+//! run common to all coils instead of one per coil; `SC_TAIL=n` degrees beyond lmax counted in the
+//! sd (3; 0: none); `SC_DAC_BITS=0`, `SC_SIM_DRIFT=0` the lab without its DAC quantization or
+//! current drift. `SC_DRIFT=0 SC_TAIL=0` is the self-calibration without either uncertainty model.
 
 use coilcal::calibrate::selfcal::{self, Reference, SelfCalParams, SelfStart};
 use coilcal::calibrate::{self, CalibrateParams, ChannelResult, Status};
@@ -265,6 +274,10 @@ fn main() {
                     sessions: sessions.clone(),
                     separate_runs: drift,
                     common_drift: std::env::var("SC_COMMON").is_ok_and(|v| v == "1"),
+                    tail_degrees: std::env::var("SC_TAIL")
+                        .ok()
+                        .and_then(|s| s.parse().ok())
+                        .unwrap_or(3),
                     ..Default::default()
                 },
             );

@@ -49,13 +49,45 @@
 //! with it by [`super::calibrate`]) or the nominal geometry of the channels (coefficients linear, then
 //! each channel alone, twice), the references always at their known values.
 //!
+//! ## Session drift
+//!
+//! Coil currents drift between recordings (a coil's resistance follows its temperature): the
+//! responses of a *run* (one recording: a session given per channel in
+//! [`SelfCalParams::sessions`], split into its single-coil and designed-excitation runs with
+//! [`SelfCalParams::separate_runs`]) were made by currents i_ej (1 + d_rj). The first run (in the
+//! order of (session, kind)) holds the coils' fields as estimated, d_0j = 0; every other run adds N
+//! unknowns d_rj (or one d_r common to all coils, [`SelfCalParams::common_drift`]), global
+//! parameters next to the coefficients: ∂ρ/∂d_rj = −w i_ej a·x_j (x_j coil j's coefficients at unit
+//! radius), and the coefficients' derivatives take the drifted currents. A run's common scale is
+//! told from its channels' gains only through a reference channel in it or a sensor recorded in
+//! another run too; a run without either is refused, naming it. Without drift parameters, such a
+//! drift is a misfit that the residual-scaled σ² spreads over every parameter.
+//!
 //! ## Uncertainty
 //!
 //! The covariance of the estimate is σ² (JᵀJ)⁻¹ at the minimum, its group blocks from the Schur
-//! complement: Σ_gg = U_g⁻¹ + U_g⁻¹ W_gᵀ S⁻¹ W_g U_g⁻¹. σ² is the residual variance ρᵀρ/(n − p) when
-//! the noise is unknown, and max(1, ρᵀρ/(n − p)) for known standard errors; the coefficients' own
-//! uncertainty is thereby in every channel's. The truncation of the fields at lmax shows only as
-//! residual, so the residual-scaled σ² is what carries it.
+//! complement: Σ_gg = U_g⁻¹ + U_g⁻¹ W_gᵀ S⁻¹ W_g U_g⁻¹ (the coefficients' own uncertainty is thereby
+//! in every channel's). That counts white noise only. The fields' degrees above lmax are not white:
+//! they are smooth over the array, much of them is absorbed by the estimates (moving them) and only
+//! the rest shows as residual, so a residual-scaled σ² alone is far too small where truncation
+//! dominates. They are counted as a model error (as [`crate::model::ModelError`] counts a mapped
+//! model's): the omitted coefficients x_t of degrees lmax + 1 ..= lmax + L
+//! ([`SelfCalParams::tail_degrees`]) are taken as independent, zero-mean, with variance τ² s_t²,
+//! s_t² = v_lmax,j q_j^(l − lmax) the per-coil spectrum v_l,j = mean_m x_lm,j² of the fit extrapolated
+//! geometrically (q_j from a least-squares line through ln v_l,j, l = 2..lmax, at most 1). With F = J_t
+//! diag(s) (J_t the Jacobian columns of the omitted coefficients, at the same channels), the
+//! weighted residuals are ρ = ε + τ F ξ (ε the noise, ξ standard normal), and the estimate's
+//! covariance is the sandwich
+//!
+//! Σ = H⁻¹ Jᵀ Ω J H⁻¹ = σ₀² H⁻¹ + τ² Z Zᵀ,  Ω = σ₀² I + τ² F Fᵀ,  H = JᵀJ,  Z = H⁻¹ G,  G = Jᵀ F,
+//!
+//! Z by the same Schur complement (Z_B = S⁻¹ (G_B − Σ_g W_g U_g⁻¹ G_g), Z_g = U_g⁻¹ (G_g − W_gᵀ Z_B)),
+//! G from the normal equations at lmax + L with the omitted coefficients at zero. The expected
+//! residual is E\[ρᵀρ\] = σ₀² (n − p) + τ² R, R = tr((I − P) F Fᵀ) = ‖F‖² − tr(Gᵀ Z) (P the projection
+//! onto J's columns): τ² = min(1, (ρᵀρ − (n − p)) / R) (the tail at most the extrapolated spectrum,
+//! at most the residual beyond the noise), and σ₀² = max(1, (ρᵀρ − τ² R)/(n − p)) carries what else
+//! the residual holds. This needs known standard errors (σ₀ = 1 is their scale); without them σ² =
+//! ρᵀρ/(n − p) alone, and with known standard errors and L = 0, max(1, ρᵀρ/(n − p)).
 
 use std::collections::HashMap;
 
