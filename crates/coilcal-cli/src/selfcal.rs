@@ -40,6 +40,18 @@ pub struct SelfCalibrateArgs {
     /// Fit channels of one sensor with their own positions instead of a shared one.
     #[arg(long)]
     pub separate: bool,
+    /// The single-coil and the designed-excitation responses are separate recordings whose coil
+    /// currents may have drifted apart: fit a scale per coil for the second.
+    #[arg(long)]
+    pub separate_runs: bool,
+    /// With --separate-runs (or sessions): one drift scale per recording common to all coils instead
+    /// of one per coil (fewer unknowns; for few references).
+    #[arg(long)]
+    pub common_drift: bool,
+    /// Degrees above --lmax whose fields the sd count as model error (0: the residual-scaled noise
+    /// alone). Needs standard errors (responses_sd.tsv).
+    #[arg(long, default_value_t = 3)]
+    pub tail_degrees: usize,
     /// Output (calibration.tsv).
     #[arg(short, long)]
     pub output: PathBuf,
@@ -193,6 +205,9 @@ pub fn run(args: &SelfCalibrateArgs) -> Result<()> {
             joint: !args.separate,
             ..Default::default()
         },
+        separate_runs: args.separate_runs,
+        common_drift: args.common_drift,
+        tail_degrees: args.tail_degrees,
         ..Default::default()
     };
     let start = match &prior {
@@ -253,14 +268,50 @@ pub fn run(args: &SelfCalibrateArgs) -> Result<()> {
             med(&|r| r.sd_angle).to_degrees(),
             med(&|r| r.sd_gain) * 100.0
         );
-        eprintln!(
-            "warning: these sd count the noise and the coil coefficients' uncertainty only, not the coil \
-             fields' part above lmax {} nor current drift between sessions: on simulated helmets with \
-             fields of higher degree they were 3 to 11 times too small; check against a mapping-based \
-             calibration, or that the estimates hold at lmax {}",
-            args.lmax,
-            args.lmax + 1
-        );
+        if rep.known_noise && rep.model_error_share > 0.0 {
+            crate::out!(
+                "  the sd count the noise (x {:.2}), the coefficients' uncertainty and the fields above lmax {} \
+                 ({:.0} % of the residual, from the fitted spectrum's decay)",
+                rep.noise_scale,
+                args.lmax,
+                rep.model_error_share * 100.0
+            );
+        } else {
+            eprintln!(
+                "warning: these sd count the noise (scaled by the residual) and the coefficients' uncertainty, \
+                 not the coil fields above lmax {}{}: where those matter the sd are too small (3 to 11 times on \
+                 simulated helmets); check that the estimates hold at lmax {}",
+                args.lmax,
+                if rep.known_noise {
+                    ""
+                } else {
+                    " (counting those needs the responses' standard errors, responses_sd.tsv)"
+                },
+                args.lmax + 1
+            );
+        }
+        if rep.known_noise && rep.noise_scale > 3.0 {
+            eprintln!(
+                "warning: the residual is {:.1} times the noise beyond what the fields above lmax explain: an \
+                 error the model does not have (current drift between recordings: --separate-runs; the \
+                 resolution of the coil currents) is spread over every sd as if it were noise, and those sd \
+                 are then likely too large",
+                rep.noise_scale
+            );
+        }
+        if rep.runs.len() > 1 {
+            let worst = rep
+                .drift
+                .iter()
+                .flatten()
+                .fold(0.0f64, |a, d| a.max(d.abs()));
+            crate::out!(
+                "  {} recordings ({}); the coil currents of the others differ from the first's by up to {:.3} %",
+                rep.runs.len(),
+                rep.runs.join(", "),
+                worst * 100.0
+            );
+        }
     }
     for r in results.iter().filter(|r| r.status != Status::Ok) {
         eprintln!(

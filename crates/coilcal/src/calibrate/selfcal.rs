@@ -211,9 +211,14 @@ pub struct SelfCalReport {
     /// Per run, per coil, the relative change d_rj of the coil's current from the first run (0 for
     /// the first).
     pub drift: Vec<Vec<f64>>,
-    /// Share of the residual ρᵀρ beyond the noise's (n − p) that the uncertainty attributes to the
-    /// fields omitted beyond lmax (0 when not modelled).
+    /// Share of the residual ρᵀρ that the uncertainty attributes to the fields omitted beyond lmax
+    /// (τ² R / ρᵀρ, module doc; 0 when not modelled).
     pub model_error_share: f64,
+    /// σ₀: the factor on the responses' standard errors that the rest of the residual needs (1 when
+    /// the noise explains it; NaN without standard errors).
+    pub noise_scale: f64,
+    /// Whether the responses came with standard errors.
+    pub known_noise: bool,
 }
 
 /// The result of [`self_calibrate`].
@@ -1641,6 +1646,8 @@ pub fn self_calibrate(
                 .map(|r| drift.row(r).iter().copied().collect())
                 .collect(),
             model_error_share: model_share,
+            noise_scale: if known_noise { sigma2.sqrt() } else { f64::NAN },
+            known_noise,
         },
     })
 }
