@@ -365,3 +365,31 @@ fn session_drift_is_estimated_per_coil_and_keeps_the_sd_honest() {
         "{e1:?} against {e:?}"
     );
 }
+
+/// A session whose channels are all its own (no reference, no sensor recorded elsewhere too): its
+/// drift cannot be told from its gains, and the fit is refused naming it.
+#[test]
+fn refuses_a_session_nothing_ties_to_the_others() {
+    let (model, exc, truth, chans) = lab(3, 12, 40, 1e-10);
+    let refs = refs_of(&truth, &[0, 1, 2, 3]);
+    // Sensors 20..39 (channels 40..79) in session 1, the references in session 0.
+    let sessions: Vec<usize> = (0..chans.len()).map(|i| usize::from(i >= 40)).collect();
+    let err = selfcal::self_calibrate(
+        &model.coils,
+        &exc,
+        &chans,
+        &refs,
+        SelfStart::Prior(&model),
+        &SelfCalParams {
+            sessions,
+            ..Default::default()
+        },
+    )
+    .err()
+    .expect("refused");
+    let m = err.to_string();
+    assert!(
+        m.contains("session 1") && m.contains("no reference channel"),
+        "{m}"
+    );
+}
