@@ -1343,6 +1343,7 @@ pub fn self_calibrate(
     let cost_start = nm.cost;
     let mut lambda = 1e-3;
     let (mut iterations, mut converged) = (0, false);
+    let mut last_decrease = f64::NAN;
     while iterations < params.max_iterations {
         iterations += 1;
         let mut accepted = None;
@@ -1375,6 +1376,7 @@ pub fn self_calibrate(
         match accepted {
             Some((nb, ndrift, trial, tn)) => {
                 let decrease = nm.cost - tn.cost;
+                last_decrease = decrease / nm.cost;
                 beta = nb;
                 drift = ndrift;
                 groups = trial;
@@ -1525,7 +1527,17 @@ pub fn self_calibrate(
             let (status, message) = if !finite || !converged_all {
                 (
                     Status::NotConverged,
-                    Some("the joint fit did not converge".to_string()),
+                    Some(if finite {
+                        format!(
+                            "the joint fit did not converge in {iterations} iterations (the cost still falls by \
+                             {last_decrease:.1e} of itself per iteration): the data fix the array weakly (smallest \
+                             singular value of the references' gauge matrix {:.2}, condition of the coefficients \
+                             {condition:.1e}); add references at more places, lower lmax, or allow more iterations",
+                            gauge_sv.last().copied().unwrap_or(f64::NAN)
+                        )
+                    } else {
+                        "the joint fit did not converge (non-finite parameters)".to_string()
+                    }),
                 )
             } else if singular_groups[gi] {
                 (
