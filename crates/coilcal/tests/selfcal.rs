@@ -385,8 +385,7 @@ fn refuses_a_session_nothing_ties_to_the_others() {
             ..Default::default()
         },
     )
-    .err()
-    .expect("refused");
+    .expect_err("refused");
     let m = err.to_string();
     assert!(
         m.contains("session 1") && m.contains("no reference channel"),
