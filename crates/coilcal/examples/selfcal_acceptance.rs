@@ -15,7 +15,7 @@
 //! single-coil and a designed-excitation run, are modelled by default); `SC_COMMON=1` one drift per
 //! run common to all coils instead of one per coil; `SC_TAIL=n` degrees beyond lmax counted in the
 //! sd (3; 0: none); `SC_DAC_BITS=0`, `SC_SIM_DRIFT=0` the lab without its DAC quantization or
-//! current drift; `SC_ITER` the most LM iterations (300). `SC_DRIFT=0 SC_TAIL=0` is the self-calibration without either uncertainty model.
+//! current drift; `SC_ITER` the most LM iterations (1000). `SC_DRIFT=0 SC_TAIL=0` is the self-calibration without either uncertainty model.
 
 use coilcal::calibrate::selfcal::{self, Reference, SelfCalParams, SelfStart};
 use coilcal::calibrate::{self, CalibrateParams, ChannelResult, Status};
@@ -277,7 +277,7 @@ fn main() {
                     max_iterations: std::env::var("SC_ITER")
                         .ok()
                         .and_then(|s| s.parse().ok())
-                        .unwrap_or(300),
+                        .unwrap_or(1000),
                     tail_degrees: std::env::var("SC_TAIL")
                         .ok()
                         .and_then(|s| s.parse().ok())

@@ -129,7 +129,8 @@ pub struct SelfCalParams {
     pub lmax: usize,
     /// Expansion origin; the prior's, else the mean of the start positions, when `None`.
     pub origin: Option<Vec3>,
-    /// Most LM iterations.
+    /// Most LM iterations (1000: with few references the gauge is weakly fixed and LM creeps, e.g.
+    /// 756 iterations for the 100-channel helmet with 4 references).
     pub max_iterations: usize,
     /// Relative decrease of the cost below which the fit has converged.
     pub tolerance: f64,
@@ -159,7 +160,7 @@ impl Default for SelfCalParams {
         SelfCalParams {
             lmax: 3,
             origin: None,
-            max_iterations: 300,
+            max_iterations: 1000,
             tolerance: 1e-10,
             gauge_tolerance: 1e-6,
             rank_tolerance: 1e-13,
