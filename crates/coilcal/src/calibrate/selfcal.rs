@@ -49,13 +49,45 @@
 //! with it by [`super::calibrate`]) or the nominal geometry of the channels (coefficients linear, then
 //! each channel alone, twice), the references always at their known values.
 //!
+//! ## Session drift
+//!
+//! Coil currents drift between recordings (a coil's resistance follows its temperature): the
+//! responses of a *run* (one recording: a session given per channel in
+//! [`SelfCalParams::sessions`], split into its single-coil and designed-excitation runs with
+//! [`SelfCalParams::separate_runs`]) were made by currents i_ej (1 + d_rj). The first run (in the
+//! order of (session, kind)) holds the coils' fields as estimated, d_0j = 0; every other run adds N
+//! unknowns d_rj (or one d_r common to all coils, [`SelfCalParams::common_drift`]), global
+//! parameters next to the coefficients: ∂ρ/∂d_rj = −w i_ej a·x_j (x_j coil j's coefficients at unit
+//! radius), and the coefficients' derivatives take the drifted currents. A run's common scale is
+//! told from its channels' gains only through a reference channel in it or a sensor recorded in
+//! another run too; a run without either is refused, naming it. Without drift parameters, such a
+//! drift is a misfit that the residual-scaled σ² spreads over every parameter.
+//!
 //! ## Uncertainty
 //!
 //! The covariance of the estimate is σ² (JᵀJ)⁻¹ at the minimum, its group blocks from the Schur
-//! complement: Σ_gg = U_g⁻¹ + U_g⁻¹ W_gᵀ S⁻¹ W_g U_g⁻¹. σ² is the residual variance ρᵀρ/(n − p) when
-//! the noise is unknown, and max(1, ρᵀρ/(n − p)) for known standard errors; the coefficients' own
-//! uncertainty is thereby in every channel's. The truncation of the fields at lmax shows only as
-//! residual, so the residual-scaled σ² is what carries it.
+//! complement: Σ_gg = U_g⁻¹ + U_g⁻¹ W_gᵀ S⁻¹ W_g U_g⁻¹ (the coefficients' own uncertainty is thereby
+//! in every channel's). That counts white noise only. The fields' degrees above lmax are not white:
+//! they are smooth over the array, much of them is absorbed by the estimates (moving them) and only
+//! the rest shows as residual, so a residual-scaled σ² alone is far too small where truncation
+//! dominates. They are counted as a model error (as [`crate::model::ModelError`] counts a mapped
+//! model's): the omitted coefficients x_t of degrees lmax + 1 ..= lmax + L
+//! ([`SelfCalParams::tail_degrees`]) are taken as independent, zero-mean, with variance τ² s_t²,
+//! s_t² = v_lmax,j q_j^(l − lmax) the per-coil spectrum v_l,j = mean_m x_lm,j² of the fit extrapolated
+//! geometrically (q_j from a least-squares line through ln v_l,j, l = 2..lmax, at most 1). With F = J_t
+//! diag(s) (J_t the Jacobian columns of the omitted coefficients, at the same channels), the
+//! weighted residuals are ρ = ε + τ F ξ (ε the noise, ξ standard normal), and the estimate's
+//! covariance is the sandwich
+//!
+//! Σ = H⁻¹ Jᵀ Ω J H⁻¹ = σ₀² H⁻¹ + τ² Z Zᵀ,  Ω = σ₀² I + τ² F Fᵀ,  H = JᵀJ,  Z = H⁻¹ G,  G = Jᵀ F,
+//!
+//! Z by the same Schur complement (Z_B = S⁻¹ (G_B − Σ_g W_g U_g⁻¹ G_g), Z_g = U_g⁻¹ (G_g − W_gᵀ Z_B)),
+//! G from the normal equations at lmax + L with the omitted coefficients at zero. The expected
+//! residual is E\[ρᵀρ\] = σ₀² (n − p) + τ² R, R = tr((I − P) F Fᵀ) = ‖F‖² − tr(Gᵀ Z) (P the projection
+//! onto J's columns): τ² = min(1, (ρᵀρ − (n − p)) / R) (the tail at most the extrapolated spectrum,
+//! at most the residual beyond the noise), and σ₀² = max(1, (ρᵀρ − τ² R)/(n − p)) carries what else
+//! the residual holds. This needs known standard errors (σ₀ = 1 is their scale); without them σ² =
+//! ρᵀρ/(n − p) alone, and with known standard errors and L = 0, max(1, ρᵀρ/(n − p)).
 
 use std::collections::HashMap;
 
@@ -97,7 +129,8 @@ pub struct SelfCalParams {
     pub lmax: usize,
     /// Expansion origin; the prior's, else the mean of the start positions, when `None`.
     pub origin: Option<Vec3>,
-    /// Most LM iterations.
+    /// Most LM iterations (1000: with few references the gauge is weakly fixed and LM creeps, e.g.
+    /// 756 iterations for the 100-channel helmet with 4 references).
     pub max_iterations: usize,
     /// Relative decrease of the cost below which the fit has converged.
     pub tolerance: f64,
@@ -108,6 +141,18 @@ pub struct SelfCalParams {
     pub rank_tolerance: f64,
     /// The per-channel calibration of the start, and the thresholds of the statuses.
     pub calibrate: CalibrateParams,
+    /// Per input channel, the session it was recorded in (channels recorded together share one);
+    /// empty: all in one session. Each session beyond the first gets its own scale per coil.
+    pub sessions: Vec<usize>,
+    /// Whether a session's single-coil responses and its designed-excitation responses are two
+    /// separate recordings (runs), each with its own coil currents.
+    pub separate_runs: bool,
+    /// Whether a run's coil currents drift by one scale common to all coils (a common supply or
+    /// temperature) rather than each coil by its own.
+    pub common_drift: bool,
+    /// Degrees beyond lmax whose omitted fields the uncertainty counts (module doc; 0: none, the
+    /// residual-scaled σ² alone). Used with known standard errors only.
+    pub tail_degrees: usize,
 }
 
 impl Default for SelfCalParams {
@@ -115,11 +160,15 @@ impl Default for SelfCalParams {
         SelfCalParams {
             lmax: 3,
             origin: None,
-            max_iterations: 300,
+            max_iterations: 1000,
             tolerance: 1e-10,
             gauge_tolerance: 1e-6,
             rank_tolerance: 1e-13,
             calibrate: CalibrateParams::default(),
+            sessions: Vec::new(),
+            separate_runs: false,
+            common_drift: false,
+            tail_degrees: 3,
         }
     }
 }
@@ -158,6 +207,19 @@ pub struct SelfCalReport {
     pub points: usize,
     /// The reference radius of the result (m): the largest distance of a channel from the origin.
     pub reference_radius: f64,
+    /// The runs (recordings with their own coil currents), in order; the first is the model's.
+    pub runs: Vec<String>,
+    /// Per run, per coil, the relative change d_rj of the coil's current from the first run (0 for
+    /// the first).
+    pub drift: Vec<Vec<f64>>,
+    /// Share of the residual ρᵀρ that the uncertainty attributes to the fields omitted beyond lmax
+    /// (τ² R / ρᵀρ, module doc; 0 when not modelled).
+    pub model_error_share: f64,
+    /// σ₀: the factor on the responses' standard errors that the rest of the residual needs (1 when
+    /// the noise explains it; NaN without standard errors).
+    pub noise_scale: f64,
+    /// Whether the responses came with standard errors.
+    pub known_noise: bool,
 }
 
 /// The result of [`self_calibrate`].
@@ -349,7 +411,9 @@ struct Normal {
     groups: Vec<(DMatrix<f64>, DVector<f64>, DMatrix<f64>)>,
 }
 
-/// The fixed parts of the problem: excitation currents, basis, origin, radius.
+/// The fixed parts of the problem: excitation currents, basis, origin, radius, and the run of each
+/// excitation (the fit's excitations are the pairs of an input excitation and a run it was recorded
+/// in; run 0 holds the coils' currents as given, every other run r scales coil j by 1 + d_rj).
 struct Frame<'a> {
     coils: &'a [String],
     currents: Vec<Vec<f64>>,
@@ -357,6 +421,12 @@ struct Frame<'a> {
     origin: Vec3,
     radius: f64,
     lmax: usize,
+    /// Per excitation, its run.
+    run: Vec<usize>,
+    /// Number of runs (1: no drift parameters).
+    runs: usize,
+    /// Whether a run's drift is one scale common to all coils rather than one per coil.
+    common: bool,
 }
 
 impl Frame<'_> {
@@ -369,12 +439,59 @@ impl Frame<'_> {
             .expect("coefficient shape set by the frame")
     }
 
-    fn excitations(&self, model: &Model) -> Vec<Excitation> {
-        self.names
+    /// The currents of excitation `e` as they flowed in its run: i_ej (1 + d_rj).
+    fn effective(&self, e: usize, drift: &DMatrix<f64>) -> Vec<f64> {
+        let r = self.run[e];
+        self.currents[e]
             .iter()
-            .zip(&self.currents)
-            .map(|(n, i)| Excitation::from_currents(model, n, i))
+            .enumerate()
+            .map(|(j, i)| {
+                if r == 0 {
+                    *i
+                } else {
+                    i * (1.0 + drift[(r, j)])
+                }
+            })
             .collect()
+    }
+
+    fn excitations(&self, model: &Model, drift: &DMatrix<f64>) -> Vec<Excitation> {
+        (0..self.names.len())
+            .map(|e| Excitation::from_currents(model, &self.names[e], &self.effective(e, drift)))
+            .collect()
+    }
+
+    /// Global parameters of the per-coil layout: the K N coefficients, then (runs − 1) N drifts.
+    fn n_global_full(&self) -> usize {
+        (self.k() + self.runs - 1) * self.coils.len()
+    }
+
+    /// Global parameters of the fit: the per-coil layout, or one drift per run if common.
+    fn n_global(&self) -> usize {
+        if self.common {
+            self.k() * self.coils.len() + self.runs - 1
+        } else {
+            self.n_global_full()
+        }
+    }
+
+    /// T with (per-coil layout) = T (fit's layout): the identity, or each run's common drift
+    /// copied to all its coils.
+    fn reduction(&self) -> Option<DMatrix<f64>> {
+        if !self.common || self.runs == 1 {
+            return None;
+        }
+        let (kn, n) = (self.k() * self.coils.len(), self.coils.len());
+        let mut t = DMatrix::zeros(self.n_global_full(), self.n_global());
+        for i in 0..kn {
+            t[(i, i)] = 1.0;
+        }
+        for r in 1..self.runs {
+            for j in 0..n {
+                t[(kn + (r - 1) * n + j, kn + r - 1)] = 1.0;
+            }
+        }
+        Some(t)
     }
 
     /// R^(l−1) per coefficient: β_k = x_k / R^(l−1) with x the coefficient of the field at unit radius.
@@ -394,6 +511,86 @@ impl Frame<'_> {
     }
 }
 
+/// A run's key: (session, 0 for single coils or 1 for designed excitations when runs are separate).
+type RunKey = (usize, usize);
+
+/// A run in words.
+fn describe_run(key: &RunKey, separate: bool) -> String {
+    if separate {
+        format!(
+            "session {}'s {} run",
+            key.0,
+            ["single-coil", "designed-excitation"][key.1]
+        )
+    } else {
+        format!("session {}", key.0)
+    }
+}
+
+/// The runs of the responses, each excitation's run, and the fit's excitations (one per pair of
+/// an input excitation and a run it was recorded in, in input order) with the channels' responses
+/// renumbered to them.
+#[allow(clippy::type_complexity)]
+fn runs(
+    excitations: &[Excitation],
+    channels: &[Channel],
+    sessions: &[usize],
+    separate: bool,
+) -> Result<(Vec<RunKey>, Vec<usize>, Vec<Excitation>, Vec<Channel>), Error> {
+    if !sessions.is_empty() && sessions.len() != channels.len() {
+        return Err(Error::Inconsistent(format!(
+            "{} session entries for {} channels",
+            sessions.len(),
+            channels.len()
+        )));
+    }
+    let key = |c: usize, e: usize| -> RunKey {
+        let s = sessions.get(c).copied().unwrap_or(0);
+        let kind = usize::from(separate && excitations[e].single_coil().is_none());
+        (s, kind)
+    };
+    let mut keys: Vec<RunKey> = Vec::new();
+    let mut pairs: Vec<(usize, RunKey)> = Vec::new();
+    for (c, ch) in channels.iter().enumerate() {
+        for r in &ch.responses {
+            if r.excitation >= excitations.len() {
+                return Err(Error::Inconsistent(format!(
+                    "channel {}: a response to excitation {} of {}",
+                    ch.name,
+                    r.excitation,
+                    excitations.len()
+                )));
+            }
+            let k = key(c, r.excitation);
+            keys.push(k);
+            pairs.push((r.excitation, k));
+        }
+    }
+    keys.sort_unstable();
+    keys.dedup();
+    pairs.sort_unstable();
+    pairs.dedup();
+    let run_of = |k: &RunKey| keys.binary_search(k).expect("a listed run");
+    let index = |e: usize, k: &RunKey| pairs.binary_search(&(e, *k)).expect("a listed pair");
+    let fit_exc = pairs.iter().map(|(e, _)| excitations[*e].clone()).collect();
+    let run = pairs.iter().map(|(_, k)| run_of(k)).collect();
+    let chans = channels
+        .iter()
+        .enumerate()
+        .map(|(c, ch)| {
+            let mut ch = ch.clone();
+            for r in ch.responses.iter_mut() {
+                r.excitation = index(r.excitation, &key(c, r.excitation));
+            }
+            ch
+        })
+        .collect();
+    if keys.is_empty() {
+        keys.push((0, 0));
+    }
+    Ok((keys, run, fit_exc, chans))
+}
+
 /// Rebuilds the term rows of a group's table for the excitations `exc`.
 fn refresh_table(data: &mut GroupData, exc: &[Excitation]) {
     data.table.clear();
@@ -404,8 +601,11 @@ fn refresh_table(data: &mut GroupData, exc: &[Excitation]) {
 
 /// Adds a group's observations to the per-excitation sums M_e = Σ w² a aᵀ and m_e = Σ w ρ a (over
 /// every channel), and, for a free group with Jacobian `jg`, returns W_g = J_Bᵀ J_g.
+#[allow(clippy::too_many_arguments)]
 fn add_coefficient_terms(
     frame: &Frame,
+    x: &DMatrix<f64>,
+    drift: &DMatrix<f64>,
     data: &GroupData,
     rho: &DVector<f64>,
     leads: &[DVector<f64>],
@@ -428,12 +628,21 @@ fn add_coefficient_terms(
         }
     }
     let j = jg?;
-    let mut w_g = DMatrix::zeros(k * frame.coils.len(), j.ncols());
+    let n = frame.coils.len();
+    let mut w_g = DMatrix::zeros(frame.n_global_full(), j.ncols());
     for (e, q) in q {
-        for (jc, &ij) in frame.currents[e].iter().enumerate() {
+        let eff = frame.effective(e, drift);
+        let r = frame.run[e];
+        for (jc, (&ij, &ie)) in frame.currents[e].iter().zip(&eff).enumerate() {
             if ij != 0.0 {
                 let mut blk = w_g.view_mut((jc * k, 0), (k, q.ncols()));
-                blk += &q * ij;
+                blk += &q * ie;
+                if r > 0 {
+                    // ∂ρ/∂d_rj = −w i_ej a·x_j: row x_jᵀ Q_e i_ej.
+                    let row = x.column(jc).transpose() * &q * ij;
+                    let mut dst = w_g.row_mut(k * n + (r - 1) * n + jc);
+                    dst += row;
+                }
             }
         }
     }
@@ -444,13 +653,19 @@ fn add_coefficient_terms(
 fn normal(
     frame: &Frame,
     beta: &DMatrix<f64>,
+    drift: &DMatrix<f64>,
     groups: &mut [Group],
     fixed: &mut [Fixed],
 ) -> Option<Normal> {
     let model = frame.model(beta);
-    let exc = frame.excitations(&model);
+    let exc = frame.excitations(&model, drift);
     let k = frame.k();
-    let kn = k * frame.coils.len();
+    let n = frame.coils.len();
+    let kn = k * n;
+    let ng = frame.n_global_full();
+    // The coefficients at unit radius, x_kj = β_kj R^(l−1): the leads' units.
+    let scale = frame.coefficient_scale();
+    let x = DMatrix::from_fn(k, n, |kk, j| beta[(kk, j)] * scale[kk]);
     let mut sums = vec![(DMatrix::zeros(k, k), DVector::zeros(k)); exc.len()];
     let mut cost = 0.0;
     for f in fixed.iter_mut() {
@@ -459,7 +674,7 @@ fn normal(
         let rho = p.residuals()?;
         cost += rho.norm_squared();
         let leads = [frame.lead(&model, &f.position, &f.gain)];
-        add_coefficient_terms(frame, &f.data, &rho, &leads, &mut sums, None);
+        add_coefficient_terms(frame, &x, drift, &f.data, &rho, &leads, &mut sums, None);
     }
     let mut out = Vec::with_capacity(groups.len());
     for g in groups.iter_mut() {
@@ -473,28 +688,67 @@ fn normal(
             .iter()
             .map(|gc| frame.lead(&model, &g.position, gc))
             .collect();
-        let w_g = add_coefficient_terms(frame, &g.data, &rho, &leads, &mut sums, Some(&jac))
-            .expect("a Jacobian was given");
+        let w_g = add_coefficient_terms(
+            frame,
+            &x,
+            drift,
+            &g.data,
+            &rho,
+            &leads,
+            &mut sums,
+            Some(&jac),
+        )
+        .expect("a Jacobian was given");
         let u = jac.transpose() * &jac;
         let bg = jac.transpose() * &rho;
         out.push((u, bg, w_g));
     }
-    // V = Σ_e (i_e i_eᵀ) ⊗ M_e and b = J_Bᵀ ρ = −Σ_e i_e ⊗ m_e (∂ρ/∂x_kj = −w i_ej a_k).
-    let mut v = DMatrix::zeros(kn, kn);
-    let mut b = DVector::zeros(kn);
+    // V = Σ_e (ĩ_e ĩ_eᵀ) ⊗ M_e and b = J_Bᵀ ρ = −Σ_e ĩ_e ⊗ m_e (∂ρ/∂x_kj = −w ĩ_ej a_k, ĩ the
+    // currents as they flowed); for the drifts of run r > 0, ∂ρ/∂d_rj = −w i_ej a·x_j.
+    let mut v = DMatrix::zeros(ng, ng);
+    let mut b = DVector::zeros(ng);
     for (e, (m, mv)) in sums.iter().enumerate() {
         let i_e = &frame.currents[e];
+        let eff = frame.effective(e, drift);
+        let r = frame.run[e];
+        // M x_j and m·x_j per coil, for the drift rows.
+        let mx: Vec<DVector<f64>> = if r > 0 {
+            (0..n).map(|j| m * x.column(j)).collect()
+        } else {
+            vec![]
+        };
+        let drow = |j: usize| kn + (r - 1) * n + j;
         for (jc, &ij) in i_e.iter().enumerate() {
             if ij == 0.0 {
                 continue;
             }
-            b.rows_mut(jc * k, k).axpy(-ij, mv, 1.0);
+            b.rows_mut(jc * k, k).axpy(-eff[jc], mv, 1.0);
+            if r > 0 {
+                b[drow(jc)] -= ij * x.column(jc).dot(mv);
+            }
             for (jd, &id) in i_e.iter().enumerate() {
                 if id != 0.0 {
                     let mut blk = v.view_mut((jc * k, jd * k), (k, k));
-                    blk += m * (ij * id);
+                    blk += m * (eff[jc] * eff[jd]);
+                    if r > 0 {
+                        // d_rjc against x_jd, both ways, and d against d.
+                        let c = &mx[jc] * (ij * eff[jd]);
+                        for kk in 0..k {
+                            v[(drow(jc), jd * k + kk)] += c[kk];
+                            v[(jd * k + kk, drow(jc))] += c[kk];
+                        }
+                        v[(drow(jc), drow(jd))] += ij * id * x.column(jc).dot(&mx[jd]);
+                    }
                 }
             }
+        }
+    }
+    if let Some(t) = frame.reduction() {
+        let tt = t.transpose();
+        v = &tt * v * &t;
+        b = &tt * b;
+        for (_, _, w) in out.iter_mut() {
+            *w = &tt * &*w;
         }
     }
     Some(Normal {
@@ -572,20 +826,159 @@ fn step(
     Some((dx, dp))
 }
 
+/// The truncation term of the uncertainty (module doc, "Uncertainty"): for the omitted degrees
+/// lmax + 1 ..= lmax + `degrees`, with prior sd σ_t per omitted coefficient from the fitted spectrum,
+/// G = Jᵀ J_t diag(σ) and Z = H⁻¹ G by the Schur complement. Returns tr((I − P) F Fᵀ) = ‖F‖² −
+/// tr(Gᵀ Z) (the residual the omitted fields leave, at unit amplitude) and Z's group blocks (`None`
+/// for a singular group), in the solver's scaled parameters.
+#[allow(clippy::too_many_arguments, clippy::type_complexity)]
+fn truncation_term(
+    frame: &Frame,
+    beta: &DMatrix<f64>,
+    drift: &DMatrix<f64>,
+    groups: &mut [Group],
+    fixed: &mut [Fixed],
+    group_parts: &[Option<(DMatrix<f64>, DMatrix<f64>)>],
+    s_inv: &DMatrix<f64>,
+    degrees: usize,
+) -> Option<(f64, Vec<Option<DMatrix<f64>>>)> {
+    let lmax_ext = (frame.lmax + degrees).min(vsh::MAX_LMAX);
+    if lmax_ext == frame.lmax {
+        return None;
+    }
+    let ext = Frame {
+        coils: frame.coils,
+        currents: frame.currents.clone(),
+        names: frame.names.clone(),
+        origin: frame.origin,
+        radius: frame.radius,
+        lmax: lmax_ext,
+        run: frame.run.clone(),
+        runs: frame.runs,
+        common: frame.common,
+    };
+    let (k, kx, n) = (frame.k(), ext.k(), frame.coils.len());
+    let mut beta_ext = DMatrix::zeros(kx, n);
+    beta_ext.view_mut((0, 0), (k, n)).copy_from(beta);
+    let nx = normal(&ext, &beta_ext, drift, groups, fixed)?;
+    // Fit index → extended index; the omitted coefficients with their prior sd.
+    let ng = frame.n_global();
+    let map: Vec<usize> = (0..ng)
+        .map(|i| {
+            if i < k * n {
+                (i / k) * kx + i % k
+            } else {
+                kx * n + (i - k * n)
+            }
+        })
+        .collect();
+    let sigma = tail_sd(frame, beta, lmax_ext);
+    let tail: Vec<(usize, f64)> = (0..n)
+        .flat_map(|j| (k..kx).map(move |kk| (j * kx + kk, kk, j)))
+        .map(|(t, kk, j)| (t, sigma[(kk - k, j)]))
+        .filter(|(_, s)| *s > 0.0)
+        .collect();
+    if tail.is_empty() {
+        return None;
+    }
+    let m = tail.len();
+    let norm_f2: f64 = tail.iter().map(|&(t, s)| nx.v[(t, t)] * s * s).sum();
+    let g_b = DMatrix::from_fn(ng, m, |i, c| nx.v[(map[i], tail[c].0)] * tail[c].1);
+    let g_g: Vec<DMatrix<f64>> = nx
+        .groups
+        .iter()
+        .map(|(_, _, w)| DMatrix::from_fn(w.ncols(), m, |a, c| w[(tail[c].0, a)] * tail[c].1))
+        .collect();
+    let mut rhs = g_b.clone();
+    for (part, gg) in group_parts.iter().zip(&g_g) {
+        if let Some((_, uinv_wt)) = part {
+            rhs -= uinv_wt.transpose() * gg;
+        }
+    }
+    let z_b = s_inv * rhs;
+    let mut explained = g_b.dot(&z_b);
+    let z_g = group_parts
+        .iter()
+        .zip(&g_g)
+        .map(|(part, gg)| {
+            part.as_ref().map(|(uinv, uinv_wt)| {
+                let z = uinv * gg - uinv_wt * &z_b;
+                explained += gg.dot(&z);
+                z
+            })
+        })
+        .collect();
+    Some(((norm_f2 - explained).max(0.0), z_g))
+}
+
+/// Prior sd of the omitted coefficients (at unit radius; rows lmax + 1 ..= `lmax_ext` by
+/// coefficient, columns coils): per coil, the fitted per-degree mean square v_l = mean_m x_lm²
+/// extrapolated geometrically, v_l = v_lmax q^(l − lmax), q the least-squares slope of ln v_l over
+/// the degrees 2..=lmax (1 and 2 for lmax 2), at most 1 (a spectrum that does not decay is
+/// continued flat). Only the shape matters: the amplitude is fitted to the residual.
+fn tail_sd(frame: &Frame, beta: &DMatrix<f64>, lmax_ext: usize) -> DMatrix<f64> {
+    let (k, n) = (frame.k(), frame.coils.len());
+    let scale = frame.coefficient_scale();
+    let lmax = frame.lmax;
+    let kx = vsh::n_coeffs(lmax_ext);
+    let mut out = DMatrix::zeros(kx - k, n);
+    for j in 0..n {
+        let mut v = vec![0.0; lmax + 1];
+        for kk in 0..k {
+            let l = vsh::degree_order(kk).0;
+            v[l] += (beta[(kk, j)] * scale[kk]).powi(2);
+        }
+        // Mean over the 2l + 1 coefficients of degree l.
+        for (l, x) in v.iter_mut().enumerate().skip(1) {
+            *x /= (2 * l + 1) as f64;
+        }
+        let from = if lmax >= 3 { 2 } else { 1 };
+        let pts: Vec<(f64, f64)> = (from..=lmax)
+            .filter(|&l| v[l] > 0.0)
+            .map(|l| (l as f64, v[l].ln()))
+            .collect();
+        if pts.len() < 2 || v[lmax] <= 0.0 {
+            continue;
+        }
+        let mx = pts.iter().map(|p| p.0).sum::<f64>() / pts.len() as f64;
+        let my = pts.iter().map(|p| p.1).sum::<f64>() / pts.len() as f64;
+        let sxy: f64 = pts.iter().map(|p| (p.0 - mx) * (p.1 - my)).sum();
+        let sxx: f64 = pts.iter().map(|p| (p.0 - mx).powi(2)).sum();
+        let ln_q = (sxy / sxx).min(0.0);
+        for kk in k..kx {
+            let l = vsh::degree_order(kk).0;
+            out[(kk - k, j)] = (v[lmax] * (ln_q * (l - lmax) as f64).exp()).sqrt();
+        }
+    }
+    out
+}
+
 /// Applies a step to the coefficients (at unit radius) and the groups.
+#[allow(clippy::type_complexity)]
 fn apply(
     frame: &Frame,
     beta: &DMatrix<f64>,
+    drift: &DMatrix<f64>,
     groups: &[Group],
     dx: &DVector<f64>,
     dp: &[DVector<f64>],
-) -> (DMatrix<f64>, Vec<(Vec3, Vec<Vec3>)>) {
+) -> (DMatrix<f64>, DMatrix<f64>, Vec<(Vec3, Vec<Vec3>)>) {
     let k = frame.k();
+    let n = frame.coils.len();
     let scale = frame.coefficient_scale();
     let mut nb = beta.clone();
-    for j in 0..frame.coils.len() {
+    for j in 0..n {
         for kk in 0..k {
             nb[(kk, j)] += dx[j * k + kk] / scale[kk];
+        }
+    }
+    let mut nd = drift.clone();
+    if frame.runs > 1 && dx.len() > k * n {
+        let full = frame.reduction().map_or_else(|| dx.clone(), |t| t * dx);
+        for r in 1..frame.runs {
+            for j in 0..n {
+                nd[(r, j)] += full[k * n + (r - 1) * n + j];
+            }
         }
     }
     let model = frame.model(beta);
@@ -602,7 +995,7 @@ fn apply(
             )
         })
         .collect();
-    (nb, states)
+    (nb, nd, states)
 }
 
 /// Estimates the coils' fields and the free channels' geometry and gains together (module doc).
@@ -645,6 +1038,15 @@ pub fn self_calibrate(
     }
     let n_coils = coils.len();
     let k = vsh::n_coeffs(params.lmax);
+    // Runs and the fit's excitations (pairs of an input excitation and its run), the channels'
+    // responses renumbered to them.
+    let (run_keys, run, fit_excitations, fit_channels) = runs(
+        excitations,
+        channels,
+        &params.sessions,
+        params.separate_runs,
+    )?;
+    let (excitations, channels) = (&fit_excitations[..], &fit_channels[..]);
     let mut results: Vec<Option<ChannelResult>> = vec![None; channels.len()];
     fn usable(c: &Channel) -> Vec<&super::Response> {
         c.responses.iter().filter(|r| r.value.is_finite()).collect()
@@ -771,8 +1173,38 @@ pub fn self_calibrate(
         members[g].push(i);
     }
 
+    // Every run beyond the first needs what fixes its common scale (module doc).
+    let runs_n = run_keys.len();
+    for (r, key) in run_keys.iter().enumerate().skip(1) {
+        let in_run = |i: usize| {
+            channels[i]
+                .responses
+                .iter()
+                .any(|x| x.value.is_finite() && run[x.excitation] == r)
+        };
+        let elsewhere = |i: usize| {
+            channels[i]
+                .responses
+                .iter()
+                .any(|x| x.value.is_finite() && run[x.excitation] != r)
+        };
+        let tied = refs.iter().any(|&i| in_run(i))
+            || members
+                .iter()
+                .any(|m| m.iter().any(|&i| in_run(i)) && m.iter().any(|&i| elsewhere(i)));
+        if !tied {
+            return Err(Error::Unidentifiable(format!(
+                "{} has no reference channel and no sensor also recorded in another run: the drift of its \
+                 coil currents cannot be told from its channels' gains; give it a reference channel, or do \
+                 not model drift (one session)",
+                describe_run(key, params.separate_runs)
+            )));
+        }
+    }
+
     // Unknowns against data.
-    let unknowns = k * n_coils + 3 * members.len() + 3 * free.len();
+    let drifts = (runs_n - 1) * if params.common_drift { 1 } else { n_coils };
+    let unknowns = k * n_coils + drifts + 3 * members.len() + 3 * free.len();
     let data: usize = free
         .iter()
         .chain(&refs)
@@ -789,11 +1221,16 @@ pub fn self_calibrate(
             .find(|&l| vsh::n_coeffs(l) * n_coils + unknowns - k * n_coils < data);
         return Err(Error::NotEnoughData(format!(
             "{unknowns} unknowns ({k} coefficients for each of {n_coils} coils at lmax {}, 3 per position of {} \
-             sensors, 3 per gain of {} channels) against {data} independent responses ({} channels, each at most \
-             one per coil); {}",
+             sensors, 3 per gain of {} channels{}) against {data} independent responses ({} channels, each at \
+             most one per coil); {}",
             params.lmax,
             members.len(),
             free.len(),
+            if drifts > 0 {
+                format!(", {drifts} drifts of the coil currents")
+            } else {
+                String::new()
+            },
             free.len() + refs.len(),
             match fits {
                 Some(l) => format!("lower --lmax to {l} or less, or add channels"),
@@ -809,7 +1246,11 @@ pub fn self_calibrate(
         origin,
         radius,
         lmax: params.lmax,
+        run: run.clone(),
+        runs: runs_n,
+        common: params.common_drift,
     };
+    let mut drift = DMatrix::zeros(runs_n, n_coils);
     let mut beta = DMatrix::zeros(k, n_coils);
     if let Some(prior) = prior {
         let rows = prior.coefficients.nrows().min(k);
@@ -820,7 +1261,7 @@ pub fn self_calibrate(
                 .copy_from(&prior.coefficients.rows(0, rows));
         }
     }
-    let exc0 = frame.excitations(&frame.model(&beta));
+    let exc0 = frame.excitations(&frame.model(&beta), &drift);
     let chan_refs: Vec<&Channel> = channels.iter().collect();
     let mut groups: Vec<Group> = members
         .iter()
@@ -852,17 +1293,17 @@ pub fn self_calibrate(
     let prior_usable = prior.is_some_and(|m| (m.origin - origin).norm() == 0.0);
     let rounds = if prior_usable { 0 } else { 2 };
     for round in 0..=rounds {
-        let nm = normal(&frame, &beta, &mut groups, &mut fixed)
+        let nm = normal(&frame, &beta, &drift, &mut groups, &mut fixed)
             .ok_or_else(|| numerical("non-finite residuals at the start"))?;
         let (dx, _) = step(&nm, 0.0, true).ok_or_else(|| {
             numerical("the coefficients cannot be solved at the start geometry (too few channels?)")
         })?;
-        beta = apply(&frame, &beta, &[], &dx, &[]).0;
+        (beta, drift, _) = apply(&frame, &beta, &drift, &[], &dx, &[]);
         if round == rounds {
             break;
         }
         let model = frame.model(&beta);
-        let exc = frame.excitations(&model);
+        let exc = frame.excitations(&model, &drift);
         let mut cp = params.calibrate.clone();
         cp.prefer_nominal = true;
         let chans: Vec<Channel> = groups
@@ -898,17 +1339,18 @@ pub fn self_calibrate(
     }
 
     // The joint fit.
-    let mut nm = normal(&frame, &beta, &mut groups, &mut fixed)
+    let mut nm = normal(&frame, &beta, &drift, &mut groups, &mut fixed)
         .ok_or_else(|| numerical("non-finite residuals at the start"))?;
     let cost_start = nm.cost;
     let mut lambda = 1e-3;
     let (mut iterations, mut converged) = (0, false);
+    let mut last_decrease = f64::NAN;
     while iterations < params.max_iterations {
         iterations += 1;
         let mut accepted = None;
         while lambda < 1e12 {
             if let Some((dx, dp)) = step(&nm, lambda, false) {
-                let (nb, states) = apply(&frame, &beta, &groups, &dx, &dp);
+                let (nb, ndrift, states) = apply(&frame, &beta, &drift, &groups, &dx, &dp);
                 let mut trial: Vec<Group> = Vec::new();
                 for (g, (p, gs)) in groups.iter().zip(&states) {
                     trial.push(Group {
@@ -923,9 +1365,9 @@ pub fn self_calibrate(
                         gains: gs.clone(),
                     });
                 }
-                if let Some(tn) = normal(&frame, &nb, &mut trial, &mut fixed) {
+                if let Some(tn) = normal(&frame, &nb, &ndrift, &mut trial, &mut fixed) {
                     if tn.cost < nm.cost {
-                        accepted = Some((nb, trial, tn));
+                        accepted = Some((nb, ndrift, trial, tn));
                         break;
                     }
                 }
@@ -933,9 +1375,11 @@ pub fn self_calibrate(
             lambda *= 4.0;
         }
         match accepted {
-            Some((nb, trial, tn)) => {
+            Some((nb, ndrift, trial, tn)) => {
                 let decrease = nm.cost - tn.cost;
+                last_decrease = decrease / nm.cost;
                 beta = nb;
+                drift = ndrift;
                 groups = trial;
                 let done = decrease <= params.tolerance * nm.cost;
                 nm = tn;
@@ -1020,15 +1464,44 @@ pub fn self_calibrate(
     };
     let s_inv = DMatrix::from_fn(s.nrows(), s.ncols(), |i, j| inv_eq[(i, j)] * d[i] * d[j]);
 
+    // The truncation's share: τ² fitted so that the expected residual, dof σ₀² + τ² tr((I − P) F Fᵀ),
+    // is the residual found (σ₀² = 1 for known standard errors).
+    let tail = if known_noise && params.tail_degrees > 0 {
+        truncation_term(
+            &frame,
+            &beta,
+            &drift,
+            &mut groups,
+            &mut fixed,
+            &group_parts,
+            &s_inv,
+            params.tail_degrees,
+        )
+    } else {
+        None
+    };
+    let (sigma2, tau2, model_share) = match &tail {
+        Some((resid, _)) if *resid > 0.0 => {
+            let excess = (rss - dof as f64).max(0.0);
+            let tau2 = (excess / resid).min(1.0);
+            let white = ((rss - tau2 * resid) / dof as f64).max(1.0);
+            (white, tau2, tau2 * resid / rss)
+        }
+        _ => (sigma2, 0.0, 0.0),
+    };
+
     // Results.
     let model = frame.model(&beta);
-    let exc = frame.excitations(&model);
+    let exc = frame.excitations(&model, &drift);
     let converged_all = converged;
     for (gi, g) in groups.iter_mut().enumerate() {
         refresh_table(&mut g.data, &exc);
         let prob = g.data.problem(&model, g.position, &g.gains);
         let cov = group_parts[gi].as_ref().map(|(uinv, uinv_wt)| {
-            let c = uinv + uinv_wt * &s_inv * uinv_wt.transpose();
+            let mut c = uinv + uinv_wt * &s_inv * uinv_wt.transpose();
+            if let Some(Some(z)) = tail.as_ref().map(|(_, z)| &z[gi]) {
+                c += z * z.transpose() * (tau2 / sigma2);
+            }
             // Scaled → physical: position by R (the model's scale), gains by their size.
             let mut units = vec![radius; 3];
             for gv in &g.gains {
@@ -1055,7 +1528,17 @@ pub fn self_calibrate(
             let (status, message) = if !finite || !converged_all {
                 (
                     Status::NotConverged,
-                    Some("the joint fit did not converge".to_string()),
+                    Some(if finite {
+                        format!(
+                            "the joint fit did not converge in {iterations} iterations (the cost still falls by \
+                             {last_decrease:.1e} of itself per iteration): the data fix the array weakly (smallest \
+                             singular value of the references' gauge matrix {:.2}, condition of the coefficients \
+                             {condition:.1e}); add references at more places, lower lmax, or allow more iterations",
+                            gauge_sv.last().copied().unwrap_or(f64::NAN)
+                        )
+                    } else {
+                        "the joint fit did not converge (non-finite parameters)".to_string()
+                    }),
                 )
             } else if singular_groups[gi] {
                 (
@@ -1168,6 +1651,16 @@ pub fn self_calibrate(
             coil_nrmse,
             points,
             reference_radius: radius,
+            runs: run_keys
+                .iter()
+                .map(|k| describe_run(k, params.separate_runs))
+                .collect(),
+            drift: (0..runs_n)
+                .map(|r| drift.row(r).iter().copied().collect())
+                .collect(),
+            model_error_share: model_share,
+            noise_scale: if known_noise { sigma2.sqrt() } else { f64::NAN },
+            known_noise,
         },
     })
 }
@@ -1181,11 +1674,12 @@ mod tests {
     fn residual_vector(
         frame: &Frame,
         beta: &DMatrix<f64>,
+        drift: &DMatrix<f64>,
         groups: &mut [Group],
         fixed: &mut [Fixed],
     ) -> DVector<f64> {
         let model = frame.model(beta);
-        let exc = frame.excitations(&model);
+        let exc = frame.excitations(&model, drift);
         let mut out = Vec::new();
         for f in fixed.iter_mut() {
             refresh_table(&mut f.data, &exc);
@@ -1215,10 +1709,34 @@ mod tests {
     /// scaled as in [`GroupProblem`]).
     #[test]
     fn normal_equations_match_finite_differences() {
+        normal_equations_match_finite_differences_with(false);
+        normal_equations_match_finite_differences_with(true);
+    }
+
+    fn normal_equations_match_finite_differences_with(common: bool) {
         let truth_model = synthetic_model(6, 2, 7).unwrap();
         let exc = Excitation::single_coils(&truth_model);
         let truth = random_channels(6, 2, &truth_model.origin, 0.08, 2.0, 3);
         let chans = crate::sim::lab::model_channels(&truth_model, &exc, &truth, 1e-3, 5);
+        // Two sessions, each group and the references in both, the runs of single coils and of
+        // designed excitations separate: 4 runs, 3 of them with drift parameters.
+        let mut exc = exc;
+        exc.push(Excitation::from_currents(
+            &truth_model,
+            "pattern",
+            &[0.5, -1.0, 0.2, 0.0, 0.7, 0.3],
+        ));
+        let mut chans = chans;
+        for c in chans.iter_mut() {
+            let y = c.responses.iter().map(|r| r.value).sum::<f64>() * 0.4;
+            c.responses.push(crate::calibrate::Response {
+                excitation: 6,
+                value: y,
+                sd: Some(1e-3),
+            });
+        }
+        let (keys, run, exc, chans) = runs(&exc, &chans, &[0, 1, 0, 1, 0, 1], true).unwrap();
+        assert_eq!(keys.len(), 4);
         let frame = Frame {
             coils: &truth_model.coils,
             currents: exc.iter().map(|e| e.currents.clone()).collect(),
@@ -1226,10 +1744,20 @@ mod tests {
             origin: truth_model.origin,
             radius: 0.1,
             lmax: 2,
+            run,
+            runs: 4,
+            common,
         };
         // Off the truth, so that the residuals are not small.
         let mut beta = truth_model.coefficients.clone();
         beta[(0, 0)] *= 1.1;
+        let drift = DMatrix::from_fn(4, 6, |r, j| {
+            if r == 0 {
+                0.0
+            } else {
+                0.01 * (r as f64) - 0.003 * j as f64
+            }
+        });
         let mk_groups = || -> Vec<Group> {
             (0..2)
                 .map(|s| {
@@ -1260,10 +1788,10 @@ mod tests {
                 .collect()
         };
         let (mut groups, mut fixed) = (mk_groups(), mk_fixed());
-        let nm = normal(&frame, &beta, &mut groups, &mut fixed).unwrap();
-        let rho = residual_vector(&frame, &beta, &mut groups, &mut fixed);
+        let nm = normal(&frame, &beta, &drift, &mut groups, &mut fixed).unwrap();
+        let rho = residual_vector(&frame, &beta, &drift, &mut groups, &mut fixed);
         assert!((rho.norm_squared() - nm.cost).abs() <= 1e-12 * nm.cost);
-        let kn = frame.k() * frame.coils.len();
+        let kn = frame.n_global();
         let pg: Vec<usize> = groups.iter().map(|g| 3 + 3 * g.gains.len()).collect();
         let np = kn + pg.iter().sum::<usize>();
         let mut jac = DMatrix::zeros(rho.len(), np);
@@ -1283,13 +1811,13 @@ mod tests {
                     })
                     .collect();
                 let base = mk_groups();
-                let (nb, states) = apply(&frame, &beta, &base, &dx, &dp);
+                let (nb, nd, states) = apply(&frame, &beta, &drift, &base, &dx, &dp);
                 let mut gs = mk_groups();
                 for (g, (p, gains)) in gs.iter_mut().zip(states) {
                     g.position = p;
                     g.gains = gains;
                 }
-                residual_vector(&frame, &nb, &mut gs, &mut mk_fixed())
+                residual_vector(&frame, &nb, &nd, &mut gs, &mut mk_fixed())
             };
             let plus = eval(&d);
             let minus = eval(&(-d));
@@ -1343,6 +1871,9 @@ mod tests {
             origin: model.origin,
             radius: 0.1,
             lmax: 2,
+            run: vec![0; exc.len()],
+            runs: 1,
+            common: false,
         };
         let mut groups: Vec<Group> = (0..20)
             .map(|s| {
@@ -1356,7 +1887,8 @@ mod tests {
                 }
             })
             .collect();
-        let nm = normal(&frame, &model.coefficients, &mut groups, &mut []).unwrap();
+        let drift = DMatrix::zeros(1, model.coils.len());
+        let nm = normal(&frame, &model.coefficients, &drift, &mut groups, &mut []).unwrap();
         let kn = nm.v.nrows();
         let np = kn + 9 * groups.len();
         let mut h = DMatrix::zeros(np, np);
