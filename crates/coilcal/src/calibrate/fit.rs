@@ -155,7 +155,7 @@ impl<'a> GroupProblem<'a> {
     }
 
     /// Factors turning scaled parameters into physical ones.
-    fn units(&self) -> Vec<f64> {
+    pub(crate) fn units(&self) -> Vec<f64> {
         let mut d = vec![self.radius; 3];
         for s in &self.gain_scale {
             d.extend([*s; 3]);

@@ -22,6 +22,7 @@ pub mod first_order;
 pub mod fit;
 mod inputs;
 pub mod robust;
+pub mod scales;
 pub mod search;
 pub mod selfcal;
 pub mod shared;

@@ -1,0 +1,930 @@
+//! The coil currents' session scales, estimated jointly over the array with every sensor's
+//! parameters (`coilcal calibrate --coil-scales`).
+//!
+//! ## Why
+//!
+//! A coil's current drifts between measurement sessions (the copper's resistance with temperature), and
+//! a DAC realises each single-coil drive with a small relative error; for a single-coil excitation both
+//! are a pure scale of that coil's field in that session:
+//!
+//! y_ce = s_{e,σ(c)} · **g**_c · B_e(r_c),
+//!
+//! σ(c) the session in which channel c recorded its single-coil responses (the `session` column of
+//! channels.tsv; all one session by default). No coil model (mapped in another session) can know
+//! s_{e,σ}, and no single channel can tell it from its own gain and position; but every channel of a
+//! session sees the same s_{e,σ}, so the array can.
+//!
+//! ## The estimate
+//!
+//! One unknown θ_k = log s_k per (single-coil excitation, session) k, estimated with every sensor
+//! group's position and gains (as in [`super::fit`]) by minimising
+//!
+//! Σ_{c,e} ρ_ce² + Σ_k (w_p θ_k)²,   ρ_ce = w_ce (y_ce − s_k(c,e) **g**_c · B_e(r_c)),
+//!
+//! where designed excitations (superpositions from `coilcal currents`) keep their given currents
+//! (s = 1: they are recorded in sessions of their own, whose drift their channels' gains absorb).
+//! The derivatives are those of [`super::fit::GroupProblem`] with the single-coil rows of the table scaled by
+//! s_k, and ∂ρ_ce/∂θ_k = −w_ce ŷ_ce (ŷ the scaled prediction). The Gaussian prior on log s has
+//! w_p = σ̂ / σ_p, σ_p the prior's relative size ([`ScaleParams::prior`]) and σ̂ the residual scale of
+//! the weighted residuals (√(ρᵀρ/(n − p)), at least 1 for known standard errors; taken from the
+//! fit without the prior's help first, then the fit is repeated), so that the prior term is θ²/σ_p²
+//! in the units of the data's χ².
+//!
+//! The normal equations have the structure of a bundle adjustment: per sensor group g a small block
+//! U_g = J_gᵀJ_g (3 + 3 channels), a diagonal block V of the scales (each response depends on one
+//! scale at most) and couplings W_g = J_θᵀ J_g. Each Levenberg–Marquardt step eliminates the groups
+//! (Schur complement S = V − Σ_g W_g U_g⁻¹ W_gᵀ), solves for δθ and back-substitutes
+//! δp_g = −U_g⁻¹(b_g + W_gᵀ δθ). The start is the ordinary calibration ([`super::calibrate`], scales
+//! 1); only channels whose start is `ok` take part in the scales' estimate.
+//!
+//! ## The gauge
+//!
+//! A factor common to every scale of a session, with every gain of that session's channels divided by
+//! it, leaves the single-coil responses unchanged. Where the session's channels also have
+//! designed-excitation responses (whose currents are held), those fix it and the gains refer to the
+//! designed excitations' currents. Where they have none, the common factor is fixed by the constraint
+//! Σ_{k ∈ session} θ_k = 0 (the geometric mean of the session's scales is 1): the gains then refer to
+//! the mean coil current of the session. Each step is taken in the constraint's null space, δθ = Z δφ
+//! (Z orthonormal, ZᵀZ = I), and S is reduced to ZᵀSZ.
+//!
+//! ## Uncertainty
+//!
+//! The scales' covariance is Σ_θ = σ̂² Z (ZᵀSZ)⁻¹ Zᵀ at the minimum (S at λ = 0), reported as
+//! sd(s_k) = s_k √Σ_θ,kk. Too few channels in a session, or channels that do not see the fields in
+//! enough different ways, make ZᵀSZ singular: refused ([`Error::Unidentifiable`], naming the
+//! session), never an arbitrary answer. The channels' results are then those of the ordinary
+//! calibration with the estimated scales applied to their single-coil excitations (so the status rules
+//! and the per-group covariance are unchanged), with the share of the scales' uncertainty added to
+//! each group's covariance: Σ_gg = Σ_gg|θ + U_g⁻¹ W_gᵀ Σ_θ W_g U_g⁻¹ (the marginal of the joint
+//! covariance).
+
+use std::collections::HashMap;
+
+use levenberg_marquardt::LeastSquaresProblem;
+use nalgebra::{DMatrix, DVector};
+
+use super::fit::{self, Observation};
+use super::{calibrate, CalibrateParams, Channel, ChannelResult, Excitation, GroupData};
+use super::{Nominal, Status};
+use crate::field::CoilField;
+use crate::{Error, Vec3};
+
+/// Options of [`calibrate_with_scales`].
+#[derive(Clone, Debug)]
+pub struct ScaleParams {
+    /// Relative size σ_p of the Gaussian prior on log s (e.g. 0.01 for 1 %); `None`: no prior.
+    pub prior: Option<f64>,
+    /// Most LM iterations per pass.
+    pub max_iterations: usize,
+    /// Relative decrease of the cost below which a pass has converged.
+    pub tolerance: f64,
+    /// Relative eigenvalue of the equilibrated reduced scale block below which a scale is not
+    /// determined.
+    pub rank_tolerance: f64,
+    /// The ordinary calibration of the start and of the result.
+    pub calibrate: CalibrateParams,
+}
+
+impl Default for ScaleParams {
+    fn default() -> Self {
+        ScaleParams {
+            prior: Some(0.01),
+            max_iterations: 200,
+            tolerance: 1e-12,
+            rank_tolerance: 1e-10,
+            calibrate: CalibrateParams::default(),
+        }
+    }
+}
+
+/// The estimated scale of one coil's current in one session.
+#[derive(Clone, Debug, PartialEq)]
+pub struct CoilScale {
+    /// The session, as in channels.tsv.
+    pub session: String,
+    /// The single-coil excitation (the coil's name).
+    pub coil: String,
+    /// s: the coil's field in that session over its model's.
+    pub scale: f64,
+    /// One-sigma uncertainty of s.
+    pub sd: f64,
+    /// Channels of the session that took part in the estimate.
+    pub channels: usize,
+}
+
+/// A session of the estimate.
+#[derive(Clone, Debug, PartialEq)]
+pub struct SessionReport {
+    /// Its name.
+    pub session: String,
+    /// Channels that took part.
+    pub channels: usize,
+    /// Sensor groups that took part.
+    pub sensors: usize,
+    /// Whether its common factor was fixed by the constraint (geometric mean of its scales 1) rather
+    /// than by designed excitations.
+    pub gauge_fixed: bool,
+}
+
+/// What the joint estimate did.
+#[derive(Clone, Debug)]
+pub struct ScaleReport {
+    /// Per session.
+    pub sessions: Vec<SessionReport>,
+    /// LM iterations, over both passes.
+    pub iterations: usize,
+    /// Whether the last pass converged.
+    pub converged: bool,
+    /// Weighted cost (with the prior) at the start (all scales 1) and at the end.
+    pub cost_start: f64,
+    /// See `cost_start`.
+    pub cost_end: f64,
+    /// σ̂ of the weighted residuals at the end.
+    pub residual_sd: f64,
+    /// Condition number of the equilibrated reduced scale block ZᵀSZ.
+    pub condition: f64,
+}
+
+/// The result of [`calibrate_with_scales`].
+#[derive(Clone, Debug)]
+pub struct ScaleCalibration {
+    /// One result per input channel, in input order.
+    pub results: Vec<ChannelResult>,
+    /// One per (session, single-coil excitation) seen by the channels that took part.
+    pub scales: Vec<CoilScale>,
+    /// What was done.
+    pub report: ScaleReport,
+}
+
+/// A sensor group in the joint fit: the rows of its table are (excitation, scale) pairs.
+struct Group {
+    /// Indices into the channel list.
+    members: Vec<usize>,
+    data: GroupData,
+    /// Per row of `data.table`: the excitation and its scale, if it has one.
+    rows: Vec<(usize, Option<usize>)>,
+    position: Vec3,
+    gains: Vec<Vec3>,
+}
+
+impl Group {
+    /// Sets the table's rows to the excitations' terms times their scales exp θ.
+    fn refresh(&mut self, excitations: &[Excitation], theta: &DVector<f64>) {
+        self.data.table.clear();
+        for &(e, k) in &self.rows {
+            let s = k.map_or(1.0, |k| theta[k].exp());
+            self.data
+                .table
+                .extend(excitations[e].beta.iter().map(|b| b * s));
+        }
+    }
+
+    /// The scale of observation `o`, if it has one.
+    fn scale_of(&self, o: &Observation) -> Option<usize> {
+        self.rows[o.excitation].1
+    }
+}
+
+/// The cost and normal equations at one point.
+struct Normal {
+    cost: f64,
+    /// Diagonal of V.
+    v: DVector<f64>,
+    b: DVector<f64>,
+    /// Per group: U_g, b_g, W_g (scales × group parameters).
+    groups: Vec<(DMatrix<f64>, DVector<f64>, DMatrix<f64>)>,
+}
+
+/// The cost and normal equations of the joint problem (module doc), with prior weight `wp`.
+fn normal(
+    model: &dyn CoilField,
+    excitations: &[Excitation],
+    theta: &DVector<f64>,
+    groups: &mut [Group],
+    wp: f64,
+) -> Option<Normal> {
+    let ns = theta.len();
+    let mut v = DVector::zeros(ns);
+    let mut b = DVector::zeros(ns);
+    let mut cost = 0.0;
+    let mut out = Vec::with_capacity(groups.len());
+    for g in groups.iter_mut() {
+        g.refresh(excitations, theta);
+        let p = g.data.problem(model, g.position, &g.gains);
+        let rho = p.residuals()?;
+        let jac = p.jacobian()?;
+        cost += rho.norm_squared();
+        let mut w = DMatrix::zeros(ns, jac.ncols());
+        for (i, o) in g.data.observations.iter().enumerate() {
+            if let Some(k) = g.scale_of(o) {
+                let jt = -o.weight * p.predict(o);
+                v[k] += jt * jt;
+                b[k] += jt * rho[i];
+                for a in 0..jac.ncols() {
+                    w[(k, a)] += jt * jac[(i, a)];
+                }
+            }
+        }
+        out.push((jac.transpose() * &jac, jac.transpose() * &rho, w));
+    }
+    let w2 = wp * wp;
+    for k in 0..ns {
+        cost += w2 * theta[k] * theta[k];
+        v[k] += w2;
+        b[k] += w2 * theta[k];
+    }
+    cost.is_finite().then_some(Normal {
+        cost,
+        v,
+        b,
+        groups: out,
+    })
+}
+
+/// The reduced scale block S = V − Σ_g W_g U_g⁻¹ W_gᵀ and right-hand side −b + Σ_g W_g U_g⁻¹ b_g at
+/// damping λ (relative to the diagonals), with U_g⁻¹W_gᵀ and U_g⁻¹b_g per group for the
+/// back-substitution; `None` if a group block is not positive definite.
+#[allow(clippy::type_complexity)]
+fn reduce(
+    nm: &Normal,
+    lambda: f64,
+) -> Option<(
+    DMatrix<f64>,
+    DVector<f64>,
+    Vec<(DMatrix<f64>, DVector<f64>)>,
+)> {
+    let mut s = DMatrix::from_diagonal(&nm.v.map(|d| d + lambda * d.max(1e-300)));
+    let mut rhs = -nm.b.clone();
+    let mut solved = Vec::with_capacity(nm.groups.len());
+    for (u, bg, w) in &nm.groups {
+        let mut u = u.clone();
+        for i in 0..u.nrows() {
+            let d = u[(i, i)];
+            u[(i, i)] = d + lambda * d.max(1e-300);
+        }
+        let chol = u.cholesky()?;
+        let uinv_wt = chol.solve(&w.transpose());
+        let uinv_b = chol.solve(bg);
+        s -= w * &uinv_wt;
+        rhs += w * &uinv_b;
+        solved.push((uinv_wt, uinv_b));
+    }
+    Some((s, rhs, solved))
+}
+
+/// Eigen-decomposition of the equilibrated reduced block ZᵀSZ: (D, eigenvalues, eigenvectors) with
+/// ZᵀSZ = D⁻¹ Q Λ Qᵀ D⁻¹.
+fn equilibrated(szz: &DMatrix<f64>) -> (Vec<f64>, DVector<f64>, DMatrix<f64>) {
+    let d: Vec<f64> = (0..szz.nrows())
+        .map(|i| {
+            let x = szz[(i, i)];
+            if x > 0.0 {
+                1.0 / x.sqrt()
+            } else {
+                1.0
+            }
+        })
+        .collect();
+    let eq = DMatrix::from_fn(szz.nrows(), szz.ncols(), |i, j| szz[(i, j)] * d[i] * d[j]);
+    let eig = eq.symmetric_eigen();
+    (d, eig.eigenvalues, eig.eigenvectors)
+}
+
+/// The LM step at damping λ: δθ (in the gauge's null space) and δp per group.
+fn step(nm: &Normal, z: &DMatrix<f64>, lambda: f64) -> Option<(DVector<f64>, Vec<DVector<f64>>)> {
+    let (s, rhs, solved) = reduce(nm, lambda)?;
+    let szz = z.transpose() * &s * z;
+    let (d, ev, q) = equilibrated(&szz);
+    let top = ev.max();
+    if top.is_nan() || top <= 0.0 || ev.min() <= 1e-14 * top {
+        return None;
+    }
+    let r = DVector::from_fn(d.len(), |i, _| (z.transpose() * &rhs)[i] * d[i]);
+    let y = &q * DVector::from_fn(ev.len(), |i, _| (q.column(i).dot(&r)) / ev[i]);
+    let dphi = DVector::from_fn(d.len(), |i, _| y[i] * d[i]);
+    let dtheta = z * dphi;
+    let dp = solved
+        .iter()
+        .map(|(uinv_wt, uinv_b)| -(uinv_b + uinv_wt * &dtheta))
+        .collect();
+    Some((dtheta, dp))
+}
+
+/// The groups moved by `dp` (in [`GroupProblem`]'s scaled parameters).
+fn moved(model: &dyn CoilField, groups: &[Group], dp: &[DVector<f64>]) -> Vec<(Vec3, Vec<Vec3>)> {
+    groups
+        .iter()
+        .zip(dp)
+        .map(|(g, d)| {
+            let mut p = g.data.problem(model, g.position, &g.gains);
+            let q = p.params() + d;
+            p.set_params(&q);
+            (
+                p.position(),
+                (0..g.gains.len()).map(|c| p.gain(c)).collect(),
+            )
+        })
+        .collect()
+}
+
+/// Z: per gauge-fixed session an orthonormal basis of the complement of its ones vector, per other
+/// session the identity (module doc, "The gauge").
+fn gauge_basis(ns: usize, session_of_scale: &[usize], gauge_fixed: &[bool]) -> DMatrix<f64> {
+    let mut cols: Vec<DVector<f64>> = Vec::new();
+    for (s, &fixed) in gauge_fixed.iter().enumerate() {
+        let idx: Vec<usize> = (0..ns).filter(|&k| session_of_scale[k] == s).collect();
+        if !fixed {
+            cols.extend(idx.iter().map(|&k| {
+                let mut c = DVector::zeros(ns);
+                c[k] = 1.0;
+                c
+            }));
+            continue;
+        }
+        // The projector I − 11ᵀ/n on the session's indices: eigenvalue 1 on the wanted complement.
+        let n = idx.len();
+        let proj = DMatrix::from_fn(n, n, |i, j| f64::from(u8::from(i == j)) - 1.0 / n as f64);
+        let eig = proj.symmetric_eigen();
+        for (i, &lam) in eig.eigenvalues.iter().enumerate() {
+            if lam > 0.5 {
+                let mut c = DVector::zeros(ns);
+                for (a, &k) in idx.iter().enumerate() {
+                    c[k] = eig.eigenvectors[(a, i)];
+                }
+                cols.push(c);
+            }
+        }
+    }
+    if cols.is_empty() {
+        return DMatrix::zeros(ns, 0);
+    }
+    DMatrix::from_columns(&cols)
+}
+
+/// Runs LM on the joint problem from the current state; returns (iterations, converged, normal
+/// equations at the end).
+#[allow(clippy::too_many_arguments)]
+fn minimize(
+    model: &dyn CoilField,
+    excitations: &[Excitation],
+    theta: &mut DVector<f64>,
+    groups: &mut Vec<Group>,
+    z: &DMatrix<f64>,
+    wp: f64,
+    params: &ScaleParams,
+) -> Result<(usize, bool, Normal), Error> {
+    let numerical = |what: &str| Error::Numerical(format!("coil scales: {what}"));
+    let mut nm = normal(model, excitations, theta, groups, wp)
+        .ok_or_else(|| numerical("non-finite residuals at the start"))?;
+    let mut lambda = 1e-3;
+    let (mut iterations, mut converged) = (0, false);
+    while iterations < params.max_iterations {
+        iterations += 1;
+        let mut accepted = None;
+        while lambda < 1e12 {
+            if let Some((dt, dp)) = step(&nm, z, lambda) {
+                let nt = &*theta + dt;
+                let states = moved(model, groups, &dp);
+                let mut trial: Vec<Group> = groups
+                    .iter()
+                    .zip(states)
+                    .map(|(g, (p, gs))| Group {
+                        members: g.members.clone(),
+                        data: GroupData {
+                            table: g.data.table.clone(),
+                            observations: g.data.observations.clone(),
+                            row_excitation: g.data.row_excitation.clone(),
+                            known_noise: g.data.known_noise,
+                        },
+                        rows: g.rows.clone(),
+                        position: p,
+                        gains: gs,
+                    })
+                    .collect();
+                if let Some(tn) = normal(model, excitations, &nt, &mut trial, wp) {
+                    if tn.cost < nm.cost {
+                        accepted = Some((nt, trial, tn));
+                        break;
+                    }
+                }
+            }
+            lambda *= 4.0;
+        }
+        match accepted {
+            Some((nt, trial, tn)) => {
+                let decrease = nm.cost - tn.cost;
+                *theta = nt;
+                *groups = trial;
+                let done = decrease <= params.tolerance * nm.cost;
+                nm = tn;
+                lambda = (lambda / 3.0).max(1e-12);
+                if done {
+                    converged = true;
+                    break;
+                }
+            }
+            None => {
+                // No step lowers the cost: at the minimum within rounding.
+                converged = true;
+                break;
+            }
+        }
+    }
+    // Leave the groups' tables at the final scales.
+    for g in groups.iter_mut() {
+        g.refresh(excitations, theta);
+    }
+    Ok((iterations, converged, nm))
+}
+
+/// Calibrates every channel with one scale per (single-coil excitation, session) estimated jointly
+/// over the array (module doc). `sessions[i]` is the session of channel i's single-coil responses.
+///
+/// # Errors
+/// - [`Error::Inconsistent`] when `sessions` does not match `channels`;
+/// - [`Error::InvalidOption`] for a prior that is not positive and finite;
+/// - [`Error::NotEnoughData`] when a session has fewer than two sensors whose start calibration is
+///   `ok`, or no session has a single-coil response;
+/// - [`Error::Unidentifiable`] when the channels cannot determine a session's scales;
+/// - [`Error::Numerical`] if the fit fails.
+pub fn calibrate_with_scales(
+    model: &dyn CoilField,
+    excitations: &[Excitation],
+    channels: &[Channel],
+    sessions: &[String],
+    params: &ScaleParams,
+) -> Result<ScaleCalibration, Error> {
+    if sessions.len() != channels.len() {
+        return Err(Error::Inconsistent(format!(
+            "{} sessions for {} channels",
+            sessions.len(),
+            channels.len()
+        )));
+    }
+    if let Some(p) = params.prior {
+        if !(p.is_finite() && p > 0.0) {
+            return Err(Error::InvalidOption(format!(
+                "the scale prior {p} is not a positive relative size (e.g. 0.01 for 1 %)"
+            )));
+        }
+    }
+    let cp = &params.calibrate;
+    let start = calibrate(model, excitations, channels, cp);
+
+    // Sensor groups of the channels whose start is ok.
+    let mut group_of: HashMap<&str, usize> = HashMap::new();
+    let mut members: Vec<Vec<usize>> = Vec::new();
+    for (i, r) in start.iter().enumerate() {
+        if r.status != Status::Ok {
+            continue;
+        }
+        let key = if cp.joint {
+            channels[i].sensor.as_str()
+        } else {
+            channels[i].name.as_str()
+        };
+        let g = *group_of.entry(key).or_insert_with(|| {
+            members.push(Vec::new());
+            members.len() - 1
+        });
+        members[g].push(i);
+    }
+
+    // Sessions in order of first appearance among the channels that take part, and their scales.
+    let mut session_index: HashMap<&str, usize> = HashMap::new();
+    let mut names: Vec<String> = Vec::new();
+    let mut reports: Vec<SessionReport> = Vec::new();
+    let mut scale_index: HashMap<(usize, usize), usize> = HashMap::new();
+    let mut scale_key: Vec<(usize, usize)> = Vec::new();
+    for m in &members {
+        let mut seen = Vec::new();
+        for &i in m {
+            let s = *session_index
+                .entry(sessions[i].as_str())
+                .or_insert_with(|| {
+                    names.push(sessions[i].clone());
+                    reports.push(SessionReport {
+                        session: sessions[i].clone(),
+                        channels: 0,
+                        sensors: 0,
+                        gauge_fixed: true,
+                    });
+                    names.len() - 1
+                });
+            reports[s].channels += 1;
+            if !seen.contains(&s) {
+                seen.push(s);
+                reports[s].sensors += 1;
+            }
+            for r in channels[i].responses.iter().filter(|r| r.value.is_finite()) {
+                if excitations[r.excitation].is_single_coil() {
+                    scale_index.entry((s, r.excitation)).or_insert_with(|| {
+                        scale_key.push((s, r.excitation));
+                        scale_key.len() - 1
+                    });
+                } else {
+                    reports[s].gauge_fixed = false;
+                }
+            }
+        }
+    }
+    if scale_key.is_empty() {
+        return Err(Error::NotEnoughData(
+            "no channel with an ok start calibration has a single-coil response: there is no coil scale to estimate"
+                .into(),
+        ));
+    }
+    if let Some(s) = reports.iter().find(|s| s.sensors < 2) {
+        return Err(Error::NotEnoughData(format!(
+            "session `{}` has {} sensor(s) with an ok start calibration ({} channels): its coil scales cannot be \
+             told from the sensors' own gains and positions; the scales need at least 2 sensors per session (many \
+             more for a useful estimate). Merge it with another session in channels.tsv's `session` column, or \
+             calibrate without --coil-scales",
+            s.session, s.sensors, s.channels
+        )));
+    }
+    // A session whose scales were all given no response cannot be: every session met above has one.
+    let ns = scale_key.len();
+    let session_of_scale: Vec<usize> = scale_key.iter().map(|&(s, _)| s).collect();
+    let gauge: Vec<bool> = reports.iter().map(|r| r.gauge_fixed).collect();
+    let z = gauge_basis(ns, &session_of_scale, &gauge);
+
+    // The groups' data with their single-coil rows split by session.
+    let mut groups: Vec<Group> = members
+        .iter()
+        .map(|m| {
+            let chans: Vec<&Channel> = m.iter().map(|&i| &channels[i]).collect();
+            let base = GroupData::new(excitations, &chans);
+            let mut row_of: HashMap<(usize, Option<usize>), usize> = HashMap::new();
+            let mut rows = Vec::new();
+            let observations = base
+                .observations
+                .iter()
+                .map(|o| {
+                    let e = base.row_excitation[o.excitation];
+                    let s = session_index[sessions[m[o.channel]].as_str()];
+                    let k = scale_index.get(&(s, e)).copied();
+                    let row = *row_of.entry((e, k)).or_insert_with(|| {
+                        rows.push((e, k));
+                        rows.len() - 1
+                    });
+                    Observation {
+                        excitation: row,
+                        ..*o
+                    }
+                })
+                .collect();
+            let position = start[m[0]].position;
+            Group {
+                members: m.clone(),
+                data: GroupData {
+                    table: Vec::new(),
+                    observations,
+                    row_excitation: rows.iter().map(|r| r.0).collect(),
+                    known_noise: base.known_noise,
+                },
+                rows,
+                position,
+                gains: m.iter().map(|&i| start[i].gain_vector).collect(),
+            }
+        })
+        .collect();
+    let known_noise = groups.iter().all(|g| g.data.known_noise);
+    let n_obs: usize = groups.iter().map(|g| g.data.observations.len()).sum();
+    let n_par: usize = groups.iter().map(|g| 3 + 3 * g.gains.len()).sum::<usize>() + z.ncols();
+    let dof = n_obs.saturating_sub(n_par).max(1);
+    let sigma_of = |rss: f64| {
+        let s = (rss / dof as f64).sqrt();
+        if known_noise {
+            s.max(1.0)
+        } else {
+            s
+        }
+    };
+
+    // Pass 1 without the prior's weight known: σ̂ from the start; pass 2 with σ̂ of pass 1's end.
+    let mut theta = DVector::zeros(ns);
+    let nm0 = normal(model, excitations, &theta, &mut groups, 0.0)
+        .ok_or_else(|| Error::Numerical("coil scales: non-finite residuals at the start".into()))?;
+    let mut sigma = sigma_of(nm0.cost);
+    let passes = if params.prior.is_some() { 2 } else { 1 };
+    let mut iterations = 0;
+    let mut last = None;
+    let mut cost_start = f64::NAN;
+    for pass in 0..passes {
+        let wp = params.prior.map_or(0.0, |p| sigma / p);
+        let (it, conv, nm) = minimize(model, excitations, &mut theta, &mut groups, &z, wp, params)?;
+        if pass == 0 {
+            cost_start = nm0.cost;
+        }
+        iterations += it;
+        // σ̂ of the data alone.
+        let prior_cost = wp * wp * theta.norm_squared();
+        sigma = sigma_of(nm.cost - prior_cost);
+        last = Some((conv, nm, wp));
+    }
+    let (converged, nm, _wp) = last.expect("at least one pass");
+
+    // Uncertainty of the scales at λ = 0.
+    let (s, _, solved) = reduce(&nm, 0.0)
+        .ok_or_else(|| Error::Numerical("coil scales: a sensor's block is singular".into()))?;
+    let szz = z.transpose() * &s * &z;
+    let (d, ev, q) = equilibrated(&szz);
+    let top = ev.max();
+    let (imin, emin) =
+        ev.iter().copied().enumerate().fold(
+            (0, f64::INFINITY),
+            |a, (i, x)| if x < a.1 { (i, x) } else { a },
+        );
+    let condition = top / emin.max(f64::MIN_POSITIVE);
+    if top.is_nan() || top <= 0.0 || emin <= params.rank_tolerance * top {
+        // The sessions in the weakest direction.
+        let dir = &z * DVector::from_fn(d.len(), |i, _| q[(i, imin)] * d[i]);
+        let big = dir.amax();
+        let mut weak: Vec<&str> = Vec::new();
+        for (k, &(s, _)) in scale_key.iter().enumerate() {
+            if dir[k].abs() > 0.1 * big && !weak.contains(&names[s].as_str()) {
+                weak.push(&names[s]);
+            }
+        }
+        return Err(Error::Unidentifiable(format!(
+            "the channels cannot determine the coil scales of session(s) {} (condition of the reduced scale \
+             block {condition:.1e}): their sensors do not see the coils' fields in enough different ways to tell a \
+             coil's current from their gains and positions; add sensors to the session, give --scale-prior, or \
+             calibrate without --coil-scales",
+            weak.join(", ")
+        )));
+    }
+    let inv = {
+        let lam = DMatrix::from_diagonal(&ev.map(|x| 1.0 / x));
+        let e = &q * lam * q.transpose();
+        DMatrix::from_fn(e.nrows(), e.ncols(), |i, j| e[(i, j)] * d[i] * d[j])
+    };
+    let cov_theta = &z * inv * z.transpose() * (sigma * sigma);
+    let scales: Vec<CoilScale> = scale_key
+        .iter()
+        .enumerate()
+        .map(|(k, &(s, e))| {
+            let v = theta[k].exp();
+            CoilScale {
+                session: names[s].clone(),
+                coil: excitations[e].name.clone(),
+                scale: v,
+                sd: v * cov_theta[(k, k)].max(0.0).sqrt(),
+                channels: reports[s].channels,
+            }
+        })
+        .collect();
+
+    // The channels: the ordinary calibration with the scaled single-coil excitations, from the joint
+    // estimate (every channel with a finite start takes part, its session's scales applied).
+    let mut exc: Vec<Excitation> = excitations.to_vec();
+    let mut scaled_index = HashMap::new();
+    for (k, &(s, e)) in scale_key.iter().enumerate() {
+        let v = theta[k].exp();
+        let src = &excitations[e];
+        scaled_index.insert((s, e), exc.len());
+        exc.push(Excitation {
+            name: format!("{}@{}", src.name, names[s]),
+            beta: src.beta.iter().map(|b| b * v).collect(),
+            // The currents stay 1 A: the excitation stays a single coil (weighted by its kind), and
+            // the model error of s · coil is that of the coil within the scale's per cent.
+            currents: src.currents.clone(),
+        });
+    }
+    let mut estimate: HashMap<usize, (Vec3, Vec3)> = HashMap::new();
+    for g in &groups {
+        for (&i, gv) in g.members.iter().zip(&g.gains) {
+            estimate.insert(i, (g.position, *gv));
+        }
+    }
+    let mut redo = Vec::new();
+    let mut chans = Vec::new();
+    for (i, r) in start.iter().enumerate() {
+        let finite = r
+            .position
+            .iter()
+            .chain(r.gain_vector.iter())
+            .all(|v| v.is_finite());
+        if !(finite && matches!(r.status, Status::Ok | Status::PoorFit)) {
+            continue;
+        }
+        let s = session_index.get(sessions[i].as_str()).copied();
+        let mut c = channels[i].clone();
+        for resp in c.responses.iter_mut() {
+            if let Some(&j) = s.and_then(|s| scaled_index.get(&(s, resp.excitation))) {
+                resp.excitation = j;
+            }
+        }
+        let (p, g) = estimate
+            .get(&i)
+            .copied()
+            .unwrap_or((r.position, r.gain_vector));
+        c.nominal = Some(Nominal {
+            position: p,
+            axis: g.normalize(),
+        });
+        redo.push(i);
+        chans.push(c);
+    }
+    let mut cpn = cp.clone();
+    cpn.prefer_nominal = true;
+    let again = calibrate(model, &exc, &chans, &cpn);
+    let mut results = start;
+    for (&i, r) in redo.iter().zip(again) {
+        results[i] = r;
+    }
+    // The scales' share of each group's covariance.
+    for (g, (uinv_wt, _)) in groups.iter().zip(&solved) {
+        let p = g.data.problem(model, g.position, &g.gains);
+        let units = p.units();
+        let c = uinv_wt * &cov_theta * uinv_wt.transpose();
+        let c = DMatrix::from_fn(c.nrows(), c.ncols(), |a, b| c[(a, b)] * units[a] * units[b]);
+        for (ci, &i) in g.members.iter().enumerate() {
+            let r = &mut results[i];
+            let (dp, da, dg) = fit::standard_deviations(&c, ci, &r.gain_vector);
+            let add = |x: &mut f64, y: f64| *x = (*x * *x + y * y).sqrt();
+            add(&mut r.sd_pos, dp);
+            add(&mut r.sd_angle, da);
+            add(&mut r.sd_gain, dg);
+        }
+    }
+    Ok(ScaleCalibration {
+        results,
+        scales,
+        report: ScaleReport {
+            sessions: reports,
+            iterations,
+            converged,
+            cost_start,
+            cost_end: nm.cost,
+            residual_sd: sigma,
+            condition,
+        },
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::sim::lab::{model_channels, protocol_excitations, random_channels, synthetic_model};
+
+    /// All weighted residuals, with the prior's rows last.
+    fn residuals(
+        model: &dyn CoilField,
+        exc: &[Excitation],
+        theta: &DVector<f64>,
+        groups: &mut [Group],
+        wp: f64,
+    ) -> DVector<f64> {
+        let mut out = Vec::new();
+        for g in groups.iter_mut() {
+            g.refresh(exc, theta);
+            let p = g.data.problem(model, g.position, &g.gains);
+            out.extend(p.residuals().unwrap().iter());
+        }
+        out.extend(theta.iter().map(|t| wp * t));
+        DVector::from_vec(out)
+    }
+
+    /// V (diagonal), b, U_g, b_g and W_g against JᵀJ and Jᵀρ with J by central differences of the
+    /// residuals in the solver's parameters (θ, then each group's scaled parameters), and the cost.
+    #[test]
+    fn normal_equations_match_finite_differences() {
+        let model = synthetic_model(5, 2, 61).unwrap();
+        let exc = protocol_excitations(&model, 1e-6).unwrap();
+        let truth = random_channels(6, 2, &model.origin, 0.07, 2.0, 62);
+        let chans = model_channels(&model, &exc, &truth, 1e-9, 63);
+        // Two sessions: sensors 1, 2 in 0 and sensor 3 in 1; scales for the 5 single coils each.
+        let session = [0usize, 0, 0, 0, 1, 1];
+        let single: Vec<usize> = (0..exc.len())
+            .filter(|&e| exc[e].is_single_coil())
+            .collect();
+        let ns = 2 * single.len();
+        let mk = || -> Vec<Group> {
+            (0..3)
+                .map(|s| {
+                    let m = vec![2 * s, 2 * s + 1];
+                    let cs: Vec<&Channel> = m.iter().map(|&i| &chans[i]).collect();
+                    let base = GroupData::new(&exc, &cs);
+                    let mut rows = Vec::new();
+                    let mut row_of = HashMap::new();
+                    let observations = base
+                        .observations
+                        .iter()
+                        .map(|o| {
+                            let e = base.row_excitation[o.excitation];
+                            let k = single
+                                .iter()
+                                .position(|&x| x == e)
+                                .map(|j| j + single.len() * session[m[o.channel]]);
+                            let row = *row_of.entry((e, k)).or_insert_with(|| {
+                                rows.push((e, k));
+                                rows.len() - 1
+                            });
+                            Observation {
+                                excitation: row,
+                                ..*o
+                            }
+                        })
+                        .collect();
+                    Group {
+                        data: GroupData {
+                            table: Vec::new(),
+                            observations,
+                            row_excitation: rows.iter().map(|r| r.0).collect(),
+                            known_noise: base.known_noise,
+                        },
+                        rows,
+                        // Off the truth, so that the residuals are not small.
+                        position: truth[m[0]].position + Vec3::new(0.002, -0.001, 0.003),
+                        gains: m
+                            .iter()
+                            .map(|&i| {
+                                (truth[i].axis + Vec3::new(0.03, -0.02, 0.01)) * truth[i].gain
+                            })
+                            .collect(),
+                        members: m,
+                    }
+                })
+                .collect()
+        };
+        let theta = DVector::from_fn(ns, |k, _| 0.01 * ((k as f64) * 1.7).sin());
+        let wp = 3.0;
+        let mut groups = mk();
+        let nm = normal(&model, &exc, &theta, &mut groups, wp).unwrap();
+        let rho = residuals(&model, &exc, &theta, &mut mk(), wp);
+        assert!((rho.norm_squared() - nm.cost).abs() <= 1e-12 * nm.cost);
+        let np = ns + 9 * 3;
+        let h = 1e-6;
+        let mut jac = DMatrix::zeros(rho.len(), np);
+        for col in 0..np {
+            let eval = |sign: f64| {
+                let mut t = theta.clone();
+                let mut dp = vec![DVector::zeros(9); 3];
+                if col < ns {
+                    t[col] += sign * h;
+                } else {
+                    dp[(col - ns) / 9][(col - ns) % 9] = sign * h;
+                }
+                let mut gs = mk();
+                for g in gs.iter_mut() {
+                    g.refresh(&exc, &theta);
+                }
+                let states = moved(&model, &gs, &dp);
+                for (g, (p, gains)) in gs.iter_mut().zip(states) {
+                    g.position = p;
+                    g.gains = gains;
+                }
+                residuals(&model, &exc, &t, &mut gs, wp)
+            };
+            jac.set_column(col, &((eval(1.0) - eval(-1.0)) / (2.0 * h)));
+        }
+        let jtj = jac.transpose() * &jac;
+        let jtr = jac.transpose() * &rho;
+        let (sj, sr) = (jtj.amax(), jtr.amax());
+        let close = |a: f64, b: f64, s: f64| (a - b).abs() <= 1e-6 * s;
+        for k in 0..ns {
+            assert!(
+                close(nm.b[k], jtr[k], sr),
+                "b[{k}] {} vs {}",
+                nm.b[k],
+                jtr[k]
+            );
+            assert!(close(nm.v[k], jtj[(k, k)], sj), "V[{k}]");
+            for l in 0..ns {
+                if l != k {
+                    assert!(close(0.0, jtj[(k, l)], sj), "V is diagonal: [{k},{l}]");
+                }
+            }
+        }
+        for (g, (u, bg, w)) in nm.groups.iter().enumerate() {
+            let off = ns + 9 * g;
+            for a in 0..9 {
+                assert!(close(bg[a], jtr[off + a], sr), "b_g[{g}][{a}]");
+                for b in 0..9 {
+                    assert!(close(u[(a, b)], jtj[(off + a, off + b)], sj), "U[{g}]");
+                }
+                for k in 0..ns {
+                    assert!(close(w[(k, a)], jtj[(k, off + a)], sj), "W[{g}][{k},{a}]");
+                }
+            }
+        }
+    }
+
+    /// Z spans exactly the directions that keep each gauge-fixed session's Σθ, orthonormally.
+    #[test]
+    fn gauge_basis_is_the_orthonormal_complement_of_the_session_sums() {
+        let of = [0, 0, 1, 1, 1, 2, 2];
+        let z = gauge_basis(7, &of, &[true, false, true]);
+        assert_eq!(z.ncols(), 1 + 3 + 1);
+        let ztz = z.transpose() * &z;
+        assert!((ztz - DMatrix::identity(5, 5)).amax() < 1e-12);
+        for (s, idx) in [(0, vec![0, 1]), (2, vec![5, 6])] {
+            for c in 0..z.ncols() {
+                let sum: f64 = idx.iter().map(|&k| z[(k, c)]).sum();
+                assert!(sum.abs() < 1e-12, "session {s} column {c}: {sum}");
+            }
+        }
+    }
+}

@@ -1,0 +1,215 @@
+//! The coil currents' session scales estimated jointly over the array (`calibrate::scales`): known
+//! scales recovered from a simulated lab, positions better than without them, scales 1 on exact
+//! data, the gauge of a session without designed excitations, and the unidentifiable cases refused.
+
+use coilcal::calibrate::scales::{calibrate_with_scales, ScaleParams};
+use coilcal::calibrate::{calibrate, CalibrateParams, Channel, ChannelResult, Excitation, Status};
+use coilcal::model::Model;
+use coilcal::sim::lab::{
+    model_channels, protocol_excitations, random_channels, rng, synthetic_model, TrueChannel,
+};
+use coilcal::Error;
+use rand::Rng;
+
+/// A lab whose coil fields are exactly the model's: `sensors` two-channel sensors in a ball of 8 cm,
+/// their responses to every coil (and, with `designed`, the 8 designed l ≤ 2 fields) with field
+/// noise `noise` (T). The first half of the sensors record in session `a`, the rest in `b`; each
+/// coil's single-coil responses in session s are multiplied by `scales[s][coil]`.
+fn lab(
+    sensors: usize,
+    noise: f64,
+    designed: bool,
+    scales: &[Vec<f64>; 2],
+) -> (
+    Model,
+    Vec<Excitation>,
+    Vec<TrueChannel>,
+    Vec<Channel>,
+    Vec<String>,
+) {
+    let model = synthetic_model(12, 3, 31).unwrap();
+    let exc = if designed {
+        protocol_excitations(&model, 1e-6).unwrap()
+    } else {
+        Excitation::single_coils(&model)
+    };
+    let truth = random_channels(2 * sensors, 2, &model.origin, 0.08, 2.7e9, 32);
+    let mut chans = model_channels(&model, &exc, &truth, noise, 33);
+    let sessions: Vec<String> = (0..chans.len())
+        .map(|i| if i < sensors { "a" } else { "b" }.to_string())
+        .collect();
+    for (c, s) in chans.iter_mut().zip(&sessions) {
+        let s = usize::from(s == "b");
+        for r in c.responses.iter_mut() {
+            if let Some(coil) = exc[r.excitation].single_coil() {
+                r.value *= scales[s][coil];
+            }
+        }
+    }
+    (model, exc, truth, chans, sessions)
+}
+
+/// Per coil 1 + N(0, sd), seeded.
+fn random_scales(sd: f64, seed: u64) -> Vec<f64> {
+    let mut r = rng(seed);
+    (0..12)
+        .map(|_| 1.0 + sd * r.sample::<f64, _>(rand_distr::StandardNormal))
+        .collect()
+}
+
+/// RMS position error (m) of the `ok` channels, and how many are `ok`.
+fn position_rms(res: &[ChannelResult], truth: &[TrueChannel]) -> (f64, usize) {
+    let d: Vec<f64> = res
+        .iter()
+        .zip(truth)
+        .filter(|(r, _)| r.status == Status::Ok)
+        .map(|(r, t)| (r.position - t.position).norm_squared())
+        .collect();
+    ((d.iter().sum::<f64>() / d.len() as f64).sqrt(), d.len())
+}
+
+/// The true scales of `scales` by (session, coil name).
+fn truth_of(scales: &[Vec<f64>; 2], session: &str, coil: &str) -> f64 {
+    let s = usize::from(session == "b");
+    let c: usize = coil.trim_start_matches("coil").parse::<usize>().unwrap() - 1;
+    scales[s][c]
+}
+
+#[test]
+fn recovers_two_per_cent_coil_scales_and_improves_positions() {
+    let truth_scales = [random_scales(0.02, 41), random_scales(0.02, 42)];
+    let (model, exc, truth, chans, sessions) = lab(30, 2e-12, true, &truth_scales);
+    let plain = calibrate(&model, &exc, &chans, &CalibrateParams::default());
+    let params = ScaleParams {
+        prior: None,
+        ..Default::default()
+    };
+    let est = calibrate_with_scales(&model, &exc, &chans, &sessions, &params).unwrap();
+    assert!(est.report.converged);
+    assert_eq!(est.scales.len(), 24);
+    // Designed excitations fix the common factor of both sessions: no gauge constraint.
+    assert!(est.report.sessions.iter().all(|s| !s.gauge_fixed));
+    let mut z2 = 0.0;
+    for s in &est.scales {
+        let t = truth_of(&truth_scales, &s.session, &s.coil);
+        let z = (s.scale - t) / s.sd;
+        assert!(
+            z.abs() < 4.5,
+            "{} {}: {} vs {t} (sd {})",
+            s.session,
+            s.coil,
+            s.scale,
+            s.sd
+        );
+        assert!(s.sd < 0.002, "sd {} of {}", s.sd, s.coil);
+        z2 += z * z;
+    }
+    // The uncertainties are honest: RMS z about 1.
+    let rms_z = (z2 / est.scales.len() as f64).sqrt();
+    assert!((0.4..2.0).contains(&rms_z), "RMS z {rms_z}");
+    let (before, n0) = position_rms(&plain, &truth);
+    let (after, n1) = position_rms(&est.results, &truth);
+    eprintln!(
+        "RMS z of the scales {rms_z:.2}; positions {before:e} m -> {after:e} m ({n0} -> {n1} ok)"
+    );
+    assert!(n1 >= n0, "{n1} ok against {n0}");
+    assert!(
+        after < 0.2 * before,
+        "RMS {after:e} m with scales, {before:e} m without"
+    );
+    // The joint covariance includes the scales' share: positions within their sd.
+    let z2: f64 = est
+        .results
+        .iter()
+        .zip(&truth)
+        .map(|(r, t)| (r.position - t.position).norm_squared() / (3.0 * r.sd_pos * r.sd_pos))
+        .sum::<f64>()
+        / truth.len() as f64;
+    assert!(z2.sqrt() < 2.5, "RMS position z {}", z2.sqrt());
+}
+
+#[test]
+fn exact_data_give_scales_one_within_their_sd() {
+    let ones = [vec![1.0; 12], vec![1.0; 12]];
+    let (model, exc, truth, chans, sessions) = lab(20, 2e-12, true, &ones);
+    let est =
+        calibrate_with_scales(&model, &exc, &chans, &sessions, &ScaleParams::default()).unwrap();
+    for s in &est.scales {
+        assert!(
+            (s.scale - 1.0).abs() < 4.0 * s.sd,
+            "{} {}: {} (sd {})",
+            s.session,
+            s.coil,
+            s.scale,
+            s.sd
+        );
+    }
+    // And no worse positions than the plain calibration.
+    let plain = calibrate(&model, &exc, &chans, &CalibrateParams::default());
+    let (before, _) = position_rms(&plain, &truth);
+    let (after, n) = position_rms(&est.results, &truth);
+    assert_eq!(n, truth.len());
+    assert!(after < 1.5 * before, "{after:e} vs {before:e}");
+}
+
+#[test]
+fn without_designed_excitations_each_session_geometric_mean_is_one() {
+    let truth_scales = [random_scales(0.02, 51), random_scales(0.02, 52)];
+    let (model, exc, _, chans, sessions) = lab(30, 2e-12, false, &truth_scales);
+    let params = ScaleParams {
+        prior: None,
+        ..Default::default()
+    };
+    let est = calibrate_with_scales(&model, &exc, &chans, &sessions, &params).unwrap();
+    assert!(est.report.sessions.iter().all(|s| s.gauge_fixed));
+    for session in ["a", "b"] {
+        let of: Vec<_> = est.scales.iter().filter(|s| s.session == session).collect();
+        let log_mean: f64 = of.iter().map(|s| s.scale.ln()).sum::<f64>() / of.len() as f64;
+        assert!(log_mean.abs() < 1e-12, "{session}: {log_mean:e}");
+        let t: Vec<f64> = of
+            .iter()
+            .map(|s| truth_of(&truth_scales, session, &s.coil))
+            .collect();
+        let t_mean: f64 = t.iter().map(|x| x.ln()).sum::<f64>() / t.len() as f64;
+        for (s, t) in of.iter().zip(&t) {
+            let want = t / t_mean.exp();
+            assert!(
+                (s.scale - want).abs() < 4.5 * s.sd,
+                "{session} {}: {} vs {want} (sd {})",
+                s.coil,
+                s.scale,
+                s.sd
+            );
+        }
+    }
+}
+
+#[test]
+fn a_session_with_one_sensor_is_refused() {
+    let ones = [vec![1.0; 12], vec![1.0; 12]];
+    let (model, exc, _, chans, mut sessions) = lab(10, 2e-12, true, &ones);
+    for s in sessions.iter_mut().skip(2) {
+        *s = "a".into();
+    }
+    // Sensor 1 (channels 0, 1) alone in session `b`.
+    sessions[0] = "b".into();
+    sessions[1] = "b".into();
+    match calibrate_with_scales(&model, &exc, &chans, &sessions, &ScaleParams::default()) {
+        Err(Error::NotEnoughData(m)) => {
+            assert!(m.contains("session `b` has 1 sensor"), "{m}")
+        }
+        other => panic!(
+            "expected a refusal, got {:?}",
+            other.map(|c| c.scales.len())
+        ),
+    }
+    // A prior that is no size.
+    let bad = ScaleParams {
+        prior: Some(-0.01),
+        ..Default::default()
+    };
+    assert!(matches!(
+        calibrate_with_scales(&model, &exc, &chans, &sessions, &bad),
+        Err(Error::InvalidOption(_))
+    ));
+}
