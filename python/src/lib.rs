@@ -570,6 +570,7 @@ fn channel_infos(info: ChannelInfoArgs<'_>) -> PyResult<Vec<ChannelInfo>> {
             nominal_position: Some(pos[i]).filter(finite),
             nominal_axis: Some(axes[i]).filter(finite),
             bad: bad[i],
+            session: None,
         })
         .collect())
 }

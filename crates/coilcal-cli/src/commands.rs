@@ -431,6 +431,8 @@ pub struct CalibrateArgs<'a> {
     pub max_excluded: usize,
     pub max_model_nrmse: f64,
     pub positions: Option<&'a Path>,
+    /// `--coil-scales` and its options.
+    pub coil_scales: Option<crate::scales::ScaleOptions<'a>>,
     pub output: &'a Path,
 }
 
@@ -472,6 +474,7 @@ pub fn calibrate(args: CalibrateArgs) -> Result<()> {
     inputs.push(&sd_path);
     let mut outputs = vec![args.output];
     outputs.extend(args.positions);
+    outputs.extend(args.coil_scales.as_ref().and_then(|s| s.output));
     check_outputs(&outputs, &inputs)?;
     for o in &outputs {
         check_folder(o)?;
@@ -538,6 +541,10 @@ pub fn calibrate(args: CalibrateArgs) -> Result<()> {
     for w in &assembled.warnings {
         eprintln!("warning: {w}");
     }
+    let sessions = args
+        .coil_scales
+        .as_ref()
+        .map(|_| crate::scales::sessions(&assembled, channels.as_deref()));
     // The tables are no longer needed: free them before the calibration's own allocations.
     drop((responses, channels, excitations));
     let params = CalibrateParams {
@@ -559,13 +566,28 @@ pub fn calibrate(args: CalibrateArgs) -> Result<()> {
         check_consistency: !args.keep_all_excitations,
         ..Default::default()
     };
-    let calibration = calibrate::calibrate_robust(
-        model,
-        &assembled.excitations,
-        &assembled.channels,
-        &params,
-        &robust,
-    );
+    let mut coil_scales = None;
+    let calibration = match (&args.coil_scales, &sessions) {
+        (Some(options), Some(sessions)) => {
+            // The joint estimate calibrates with every excitation as given (no search for broken ones).
+            let (results, scales) =
+                crate::scales::run(model, &assembled, sessions, params.clone(), options)?;
+            coil_scales = Some(scales);
+            calibrate::Calibration {
+                results,
+                excluded: Vec::new(),
+                inconsistent: Vec::new(),
+                limit_reached: None,
+            }
+        }
+        _ => calibrate::calibrate_robust(
+            model,
+            &assembled.excitations,
+            &assembled.channels,
+            &params,
+            &robust,
+        ),
+    };
     let elapsed = started.elapsed();
     let through = args
         .excitations
@@ -702,6 +724,17 @@ pub fn calibrate(args: CalibrateArgs) -> Result<()> {
     tx.stage_calibration(args.output, &rows)?;
     if let Some(p) = args.positions {
         tx.stage_positions(p, &rows, None, io::export::LengthUnit::Metre)?;
+    }
+    if let (Some(p), Some(scales)) = (
+        args.coil_scales.as_ref().and_then(|s| s.output),
+        &coil_scales,
+    ) {
+        let header: Vec<String> = calibrate::scales::CoilScale::HEADER
+            .iter()
+            .map(|h| h.to_string())
+            .collect();
+        let rows: Vec<Vec<String>> = scales.iter().map(|s| s.row()).collect();
+        tx.stage_table(p, &header, &rows)?;
     }
     commit(tx, &inputs)?;
     for o in &outputs {

@@ -16,6 +16,7 @@ mod geometry;
 mod html;
 mod refine;
 mod report;
+mod scales;
 mod selfcal;
 mod track;
 
@@ -150,6 +151,20 @@ enum Command {
         /// Also write the result as positions.tsv for MNE-Python (name Px Py Pz Ox Oy Oz).
         #[arg(long)]
         positions: Option<PathBuf>,
+        /// Estimate one scale of each coil's current per session (channels.tsv `session`; default one
+        /// session) jointly with every sensor: coil-current drift and DAC errors that no coil model knows.
+        #[arg(long)]
+        coil_scales: bool,
+        /// With --coil-scales: Gaussian prior on log s, as a fraction or in % (e.g. 1%), or `none`.
+        #[arg(long, default_value = "1%", value_name = "SD", value_parser = scales::parse_scale_prior, requires = "coil_scales")]
+        scale_prior: scales::ScalePrior,
+        /// With --coil-scales: hold the designed excitations at their currents instead of giving those of
+        /// each session one common scale.
+        #[arg(long, requires = "coil_scales")]
+        hold_designed: bool,
+        /// With --coil-scales: write the estimated scales (scales.tsv).
+        #[arg(long, requires = "coil_scales")]
+        scales_output: Option<PathBuf>,
         /// Output (calibration.tsv).
         #[arg(short, long)]
         output: PathBuf,
@@ -776,6 +791,10 @@ fn main() -> ExitCode {
             max_excluded,
             max_model_nrmse,
             positions,
+            coil_scales,
+            scale_prior,
+            hold_designed,
+            scales_output,
             output,
         } => commands::calibrate(commands::CalibrateArgs {
             model: &model,
@@ -788,6 +807,11 @@ fn main() -> ExitCode {
             max_excluded,
             max_model_nrmse,
             positions: positions.as_deref(),
+            coil_scales: coil_scales.then_some(scales::ScaleOptions {
+                prior: scale_prior.0,
+                hold_designed,
+                output: scales_output.as_deref(),
+            }),
             output: &output,
         }),
         Command::SelfCalibrate(args) => selfcal::run(&args),

@@ -2,7 +2,7 @@
 //! scales recovered from a simulated lab, positions better than without them, scales 1 on exact
 //! data, the gauge of a session without designed excitations, and the unidentifiable cases refused.
 
-use coilcal::calibrate::scales::{calibrate_with_scales, ScaleParams};
+use coilcal::calibrate::scales::{calibrate_with_scales, ScaleParams, DESIGNED};
 use coilcal::calibrate::{calibrate, CalibrateParams, Channel, ChannelResult, Excitation, Status};
 use coilcal::model::Model;
 use coilcal::sim::lab::{
@@ -75,57 +75,76 @@ fn truth_of(scales: &[Vec<f64>; 2], session: &str, coil: &str) -> f64 {
     scales[s][c]
 }
 
+/// The geometric mean of session `session`'s true scales.
+fn geometric_mean(scales: &[Vec<f64>; 2], session: &str) -> f64 {
+    let s = &scales[usize::from(session == "b")];
+    (s.iter().map(|x| x.ln()).sum::<f64>() / s.len() as f64).exp()
+}
+
 #[test]
 fn recovers_two_per_cent_coil_scales_and_improves_positions() {
     let truth_scales = [random_scales(0.02, 41), random_scales(0.02, 42)];
     let (model, exc, truth, chans, sessions) = lab(30, 2e-12, true, &truth_scales);
     let plain = calibrate(&model, &exc, &chans, &CalibrateParams::default());
-    let params = ScaleParams {
-        prior: None,
-        ..Default::default()
-    };
-    let est = calibrate_with_scales(&model, &exc, &chans, &sessions, &params).unwrap();
-    assert!(est.report.converged);
-    assert_eq!(est.scales.len(), 24);
-    // Designed excitations fix the common factor of both sessions: no gauge constraint.
-    assert!(est.report.sessions.iter().all(|s| !s.gauge_fixed));
-    let mut z2 = 0.0;
-    for s in &est.scales {
-        let t = truth_of(&truth_scales, &s.session, &s.coil);
-        let z = (s.scale - t) / s.sd;
-        assert!(
-            z.abs() < 4.5,
-            "{} {}: {} vs {t} (sd {})",
-            s.session,
-            s.coil,
-            s.scale,
-            s.sd
+    for hold in [false, true] {
+        let params = ScaleParams {
+            prior: None,
+            hold_designed: hold,
+            ..Default::default()
+        };
+        let est = calibrate_with_scales(&model, &exc, &chans, &sessions, &params).unwrap();
+        assert!(est.report.converged);
+        // Held designed excitations fix each session's common factor; otherwise they get one
+        // scale per session and the gauge is the geometric mean of the single-coil scales.
+        assert_eq!(est.scales.len(), if hold { 24 } else { 26 });
+        assert!(est.report.sessions.iter().all(|s| s.gauge_fixed != hold));
+        let mut z2 = 0.0;
+        for s in &est.scales {
+            let g = if hold {
+                1.0
+            } else {
+                geometric_mean(&truth_scales, &s.session)
+            };
+            let t = if s.coil == DESIGNED {
+                1.0 / g
+            } else {
+                truth_of(&truth_scales, &s.session, &s.coil) / g
+            };
+            let z = (s.scale - t) / s.sd;
+            assert!(
+                z.abs() < 4.5,
+                "hold {hold}: {} {}: {} vs {t} (sd {})",
+                s.session,
+                s.coil,
+                s.scale,
+                s.sd
+            );
+            assert!(s.sd < 0.002, "sd {} of {}", s.sd, s.coil);
+            z2 += z * z;
+        }
+        // The uncertainties are honest: RMS z about 1.
+        let rms_z = (z2 / est.scales.len() as f64).sqrt();
+        let (before, n0) = position_rms(&plain, &truth);
+        let (after, n1) = position_rms(&est.results, &truth);
+        eprintln!(
+            "hold {hold}: RMS z of the scales {rms_z:.2}; positions {before:e} m -> {after:e} m ({n0} -> {n1} ok)"
         );
-        assert!(s.sd < 0.002, "sd {} of {}", s.sd, s.coil);
-        z2 += z * z;
+        assert!((0.4..2.0).contains(&rms_z), "RMS z {rms_z}");
+        assert!(n1 >= n0, "{n1} ok against {n0}");
+        assert!(
+            after < 0.2 * before,
+            "RMS {after:e} m with scales, {before:e} m without"
+        );
+        // The joint covariance includes the scales' share: positions within their sd.
+        let z2: f64 = est
+            .results
+            .iter()
+            .zip(&truth)
+            .map(|(r, t)| (r.position - t.position).norm_squared() / (3.0 * r.sd_pos * r.sd_pos))
+            .sum::<f64>()
+            / truth.len() as f64;
+        assert!(z2.sqrt() < 2.5, "RMS position z {}", z2.sqrt());
     }
-    // The uncertainties are honest: RMS z about 1.
-    let rms_z = (z2 / est.scales.len() as f64).sqrt();
-    assert!((0.4..2.0).contains(&rms_z), "RMS z {rms_z}");
-    let (before, n0) = position_rms(&plain, &truth);
-    let (after, n1) = position_rms(&est.results, &truth);
-    eprintln!(
-        "RMS z of the scales {rms_z:.2}; positions {before:e} m -> {after:e} m ({n0} -> {n1} ok)"
-    );
-    assert!(n1 >= n0, "{n1} ok against {n0}");
-    assert!(
-        after < 0.2 * before,
-        "RMS {after:e} m with scales, {before:e} m without"
-    );
-    // The joint covariance includes the scales' share: positions within their sd.
-    let z2: f64 = est
-        .results
-        .iter()
-        .zip(&truth)
-        .map(|(r, t)| (r.position - t.position).norm_squared() / (3.0 * r.sd_pos * r.sd_pos))
-        .sum::<f64>()
-        / truth.len() as f64;
-    assert!(z2.sqrt() < 2.5, "RMS position z {}", z2.sqrt());
 }
 
 #[test]
@@ -163,7 +182,11 @@ fn without_designed_excitations_each_session_geometric_mean_is_one() {
     let est = calibrate_with_scales(&model, &exc, &chans, &sessions, &params).unwrap();
     assert!(est.report.sessions.iter().all(|s| s.gauge_fixed));
     for session in ["a", "b"] {
-        let of: Vec<_> = est.scales.iter().filter(|s| s.session == session).collect();
+        let of: Vec<_> = est
+            .scales
+            .iter()
+            .filter(|s| s.session == session && s.coil != DESIGNED)
+            .collect();
         let log_mean: f64 = of.iter().map(|s| s.scale.ln()).sum::<f64>() / of.len() as f64;
         assert!(log_mean.abs() < 1e-12, "{session}: {log_mean:e}");
         let t: Vec<f64> = of
@@ -196,7 +219,7 @@ fn a_session_with_one_sensor_is_refused() {
     sessions[1] = "b".into();
     match calibrate_with_scales(&model, &exc, &chans, &sessions, &ScaleParams::default()) {
         Err(Error::NotEnoughData(m)) => {
-            assert!(m.contains("session `b` has 1 sensor"), "{m}")
+            assert!(m.contains("session `b` has 1 sensor(s)"), "{m}")
         }
         other => panic!(
             "expected a refusal, got {:?}",

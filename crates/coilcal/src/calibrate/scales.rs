@@ -35,7 +35,8 @@
 //! scale at most) and couplings W_g = J_θᵀ J_g. Each Levenberg–Marquardt step eliminates the groups
 //! (Schur complement S = V − Σ_g W_g U_g⁻¹ W_gᵀ), solves for δθ and back-substitutes
 //! δp_g = −U_g⁻¹(b_g + W_gᵀ δθ). The start is the ordinary calibration ([`super::calibrate`], scales
-//! 1); only channels whose start is `ok` take part in the scales' estimate.
+//! 1); channels whose start is `ok`, or `poor-fit` by the misfit test alone (relative residual
+//! within the calibration's limit: the scales may be what it misses), take part in the estimate.
 //!
 //! ## The gauge
 //!
@@ -74,6 +75,9 @@ use crate::{Error, Vec3};
 pub struct ScaleParams {
     /// Relative size σ_p of the Gaussian prior on log s (e.g. 0.01 for 1 %); `None`: no prior.
     pub prior: Option<f64>,
+    /// Hold the designed excitations at their given currents instead of giving those of each
+    /// session's channels one common scale (module doc, "The designed excitations").
+    pub hold_designed: bool,
     /// Most LM iterations per pass.
     pub max_iterations: usize,
     /// Relative decrease of the cost below which a pass has converged.
@@ -89,6 +93,7 @@ impl Default for ScaleParams {
     fn default() -> Self {
         ScaleParams {
             prior: Some(0.01),
+            hold_designed: false,
             max_iterations: 200,
             tolerance: 1e-12,
             rank_tolerance: 1e-10,
@@ -102,7 +107,8 @@ impl Default for ScaleParams {
 pub struct CoilScale {
     /// The session, as in channels.tsv.
     pub session: String,
-    /// The single-coil excitation (the coil's name).
+    /// The single-coil excitation (the coil's name), or [`DESIGNED`] for the common scale of the
+    /// session's designed excitations.
     pub coil: String,
     /// s: the coil's field in that session over its model's.
     pub scale: f64,
@@ -111,6 +117,25 @@ pub struct CoilScale {
     /// Channels of the session that took part in the estimate.
     pub channels: usize,
 }
+
+impl CoilScale {
+    /// The columns of scales.tsv (docs/FORMATS.md).
+    pub const HEADER: [&'static str; 5] = ["session", "coil", "scale", "sd", "channels"];
+
+    /// Its row of scales.tsv, as [`CoilScale::HEADER`].
+    pub fn row(&self) -> Vec<String> {
+        vec![
+            self.session.clone(),
+            self.coil.clone(),
+            crate::io::fmt_num(self.scale),
+            crate::io::fmt_num(self.sd),
+            self.channels.to_string(),
+        ]
+    }
+}
+
+/// [`CoilScale::coil`] of the common scale of a session's designed excitations.
+pub const DESIGNED: &str = "(designed)";
 
 /// A session of the estimate.
 #[derive(Clone, Debug, PartialEq)]
@@ -121,8 +146,8 @@ pub struct SessionReport {
     pub channels: usize,
     /// Sensor groups that took part.
     pub sensors: usize,
-    /// Whether its common factor was fixed by the constraint (geometric mean of its scales 1) rather
-    /// than by designed excitations.
+    /// Whether its common factor was fixed by the constraint (geometric mean of its single-coil
+    /// scales 1) rather than by designed excitations held at their currents.
     pub gauge_fixed: bool,
 }
 
@@ -327,20 +352,24 @@ fn moved(model: &dyn CoilField, groups: &[Group], dp: &[DVector<f64>]) -> Vec<(V
         .collect()
 }
 
-/// Z: per gauge-fixed session an orthonormal basis of the complement of its ones vector, per other
-/// session the identity (module doc, "The gauge").
-fn gauge_basis(ns: usize, session_of_scale: &[usize], gauge_fixed: &[bool]) -> DMatrix<f64> {
-    let mut cols: Vec<DVector<f64>> = Vec::new();
-    for (s, &fixed) in gauge_fixed.iter().enumerate() {
-        let idx: Vec<usize> = (0..ns).filter(|&k| session_of_scale[k] == s).collect();
-        if !fixed {
-            cols.extend(idx.iter().map(|&k| {
-                let mut c = DVector::zeros(ns);
-                c[k] = 1.0;
-                c
-            }));
-            continue;
-        }
+/// Z (module doc, "The gauge"): for the scales with `constraint[k] = Some(s)` an orthonormal basis
+/// of the complement of the ones vector of each set s, and a unit vector for each free scale (`None`).
+fn gauge_basis(constraint: &[Option<usize>]) -> DMatrix<f64> {
+    let ns = constraint.len();
+    let unit = |k: usize| {
+        let mut c = DVector::zeros(ns);
+        c[k] = 1.0;
+        c
+    };
+    let mut cols: Vec<DVector<f64>> = (0..ns)
+        .filter(|&k| constraint[k].is_none())
+        .map(unit)
+        .collect();
+    let mut sets: Vec<usize> = constraint.iter().flatten().copied().collect();
+    sets.sort_unstable();
+    sets.dedup();
+    for s in sets {
+        let idx: Vec<usize> = (0..ns).filter(|&k| constraint[k] == Some(s)).collect();
         // The projector I − 11ᵀ/n on the session's indices: eigenvalue 1 on the wanted complement.
         let n = idx.len();
         let proj = DMatrix::from_fn(n, n, |i, j| f64::from(u8::from(i == j)) - 1.0 / n as f64);
@@ -437,6 +466,23 @@ fn minimize(
     Ok((iterations, converged, nm))
 }
 
+/// Whether a channel's start calibration lets it take part in the scales' estimate: `ok`, or
+/// `poor-fit` by the misfit test alone (its residual above what the noise and the models' errors
+/// predict, as the scales themselves can make it) with a relative residual within
+/// [`CalibrateParams::max_rel_residual`] and finite numbers; not a grossly broken channel.
+fn takes_part(r: &ChannelResult, cp: &CalibrateParams) -> bool {
+    let finite = r
+        .position
+        .iter()
+        .chain(r.gain_vector.iter())
+        .all(|v| v.is_finite());
+    match r.status {
+        Status::Ok => true,
+        Status::PoorFit => finite && r.rel_residual <= cp.max_rel_residual,
+        _ => false,
+    }
+}
+
 /// Calibrates every channel with one scale per (single-coil excitation, session) estimated jointly
 /// over the array (module doc). `sessions[i]` is the session of channel i's single-coil responses.
 ///
@@ -475,7 +521,7 @@ pub fn calibrate_with_scales(
     let mut group_of: HashMap<&str, usize> = HashMap::new();
     let mut members: Vec<Vec<usize>> = Vec::new();
     for (i, r) in start.iter().enumerate() {
-        if r.status != Status::Ok {
+        if !takes_part(r, cp) {
             continue;
         }
         let key = if cp.joint {
@@ -494,8 +540,9 @@ pub fn calibrate_with_scales(
     let mut session_index: HashMap<&str, usize> = HashMap::new();
     let mut names: Vec<String> = Vec::new();
     let mut reports: Vec<SessionReport> = Vec::new();
-    let mut scale_index: HashMap<(usize, usize), usize> = HashMap::new();
-    let mut scale_key: Vec<(usize, usize)> = Vec::new();
+    // (session, Some(single-coil excitation)) or (session, None): its designed excitations' scale.
+    let mut scale_index: HashMap<(usize, Option<usize>), usize> = HashMap::new();
+    let mut scale_key: Vec<(usize, Option<usize>)> = Vec::new();
     for m in &members {
         let mut seen = Vec::new();
         for &i in m {
@@ -517,26 +564,31 @@ pub fn calibrate_with_scales(
                 reports[s].sensors += 1;
             }
             for r in channels[i].responses.iter().filter(|r| r.value.is_finite()) {
-                if excitations[r.excitation].is_single_coil() {
-                    scale_index.entry((s, r.excitation)).or_insert_with(|| {
-                        scale_key.push((s, r.excitation));
-                        scale_key.len() - 1
-                    });
-                } else {
+                let key = if excitations[r.excitation].is_single_coil() {
+                    (s, Some(r.excitation))
+                } else if params.hold_designed {
                     reports[s].gauge_fixed = false;
-                }
+                    continue;
+                } else {
+                    (s, None)
+                };
+                scale_index.entry(key).or_insert_with(|| {
+                    scale_key.push(key);
+                    scale_key.len() - 1
+                });
             }
         }
     }
-    if scale_key.is_empty() {
+    if scale_key.iter().all(|k| k.1.is_none()) {
         return Err(Error::NotEnoughData(
-            "no channel with an ok start calibration has a single-coil response: there is no coil scale to estimate"
+            "no channel whose start calibration is ok (or poor-fit by the misfit test alone) has a single-coil \
+             response: there is no coil scale to estimate"
                 .into(),
         ));
     }
     if let Some(s) = reports.iter().find(|s| s.sensors < 2) {
         return Err(Error::NotEnoughData(format!(
-            "session `{}` has {} sensor(s) with an ok start calibration ({} channels): its coil scales cannot be \
+            "session `{}` has {} sensor(s) with a usable start calibration ({} channels): its coil scales cannot be \
              told from the sensors' own gains and positions; the scales need at least 2 sensors per session (many \
              more for a useful estimate). Merge it with another session in channels.tsv's `session` column, or \
              calibrate without --coil-scales",
@@ -545,9 +597,11 @@ pub fn calibrate_with_scales(
     }
     // A session whose scales were all given no response cannot be: every session met above has one.
     let ns = scale_key.len();
-    let session_of_scale: Vec<usize> = scale_key.iter().map(|&(s, _)| s).collect();
-    let gauge: Vec<bool> = reports.iter().map(|r| r.gauge_fixed).collect();
-    let z = gauge_basis(ns, &session_of_scale, &gauge);
+    let constraint: Vec<Option<usize>> = scale_key
+        .iter()
+        .map(|&(s, e)| (e.is_some() && reports[s].gauge_fixed).then_some(s))
+        .collect();
+    let z = gauge_basis(&constraint);
 
     // The groups' data with their single-coil rows split by session.
     let mut groups: Vec<Group> = members
@@ -557,13 +611,14 @@ pub fn calibrate_with_scales(
             let base = GroupData::new(excitations, &chans);
             let mut row_of: HashMap<(usize, Option<usize>), usize> = HashMap::new();
             let mut rows = Vec::new();
-            let observations = base
+            let observations: Vec<Observation> = base
                 .observations
                 .iter()
                 .map(|o| {
                     let e = base.row_excitation[o.excitation];
                     let s = session_index[sessions[m[o.channel]].as_str()];
-                    let k = scale_index.get(&(s, e)).copied();
+                    let single = excitations[e].is_single_coil();
+                    let k = scale_index.get(&(s, single.then_some(e))).copied();
                     let row = *row_of.entry((e, k)).or_insert_with(|| {
                         rows.push((e, k));
                         rows.len() - 1
@@ -668,7 +723,7 @@ pub fn calibrate_with_scales(
             let v = theta[k].exp();
             CoilScale {
                 session: names[s].clone(),
-                coil: excitations[e].name.clone(),
+                coil: e.map_or(DESIGNED.to_string(), |e| excitations[e].name.clone()),
                 scale: v,
                 sd: v * cov_theta[(k, k)].max(0.0).sqrt(),
                 channels: reports[s].channels,
@@ -680,17 +735,22 @@ pub fn calibrate_with_scales(
     // estimate (every channel with a finite start takes part, its session's scales applied).
     let mut exc: Vec<Excitation> = excitations.to_vec();
     let mut scaled_index = HashMap::new();
-    for (k, &(s, e)) in scale_key.iter().enumerate() {
-        let v = theta[k].exp();
-        let src = &excitations[e];
-        scaled_index.insert((s, e), exc.len());
-        exc.push(Excitation {
-            name: format!("{}@{}", src.name, names[s]),
-            beta: src.beta.iter().map(|b| b * v).collect(),
-            // The currents stay 1 A: the excitation stays a single coil (weighted by its kind), and
-            // the model error of s · coil is that of the coil within the scale's per cent.
-            currents: src.currents.clone(),
-        });
+    for (s, name) in names.iter().enumerate() {
+        for (e, src) in excitations.iter().enumerate() {
+            let key = (s, src.is_single_coil().then_some(e));
+            let Some(&k) = scale_index.get(&key) else {
+                continue;
+            };
+            let v = theta[k].exp();
+            scaled_index.insert((s, e), exc.len());
+            exc.push(Excitation {
+                name: format!("{}@{name}", src.name),
+                beta: src.beta.iter().map(|b| b * v).collect(),
+                // The currents stay as given: a single coil stays one (weighted by its kind), and
+                // the model error of s · coil is that of the coil within the scale's per cent.
+                currents: src.currents.clone(),
+            });
+        }
     }
     let mut estimate: HashMap<usize, (Vec3, Vec3)> = HashMap::new();
     for g in &groups {
@@ -731,7 +791,9 @@ pub fn calibrate_with_scales(
     cpn.prefer_nominal = true;
     let again = calibrate(model, &exc, &chans, &cpn);
     let mut results = start;
-    for (&i, r) in redo.iter().zip(again) {
+    for (&i, mut r) in redo.iter().zip(again) {
+        // Started from the joint estimate, which started where the ordinary calibration did.
+        r.start = results[i].start;
         results[i] = r;
     }
     // The scales' share of each group's covariance.
@@ -915,8 +977,7 @@ mod tests {
     /// Z spans exactly the directions that keep each gauge-fixed session's Σθ, orthonormally.
     #[test]
     fn gauge_basis_is_the_orthonormal_complement_of_the_session_sums() {
-        let of = [0, 0, 1, 1, 1, 2, 2];
-        let z = gauge_basis(7, &of, &[true, false, true]);
+        let z = gauge_basis(&[Some(0), Some(0), None, None, None, Some(2), Some(2)]);
         assert_eq!(z.ncols(), 1 + 3 + 1);
         let ztz = z.transpose() * &z;
         assert!((ztz - DMatrix::identity(5, 5)).amax() < 1e-12);

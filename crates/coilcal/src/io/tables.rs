@@ -76,6 +76,10 @@ pub struct ChannelInfo {
     pub nominal_axis: Option<Vec3>,
     /// `status` is `bad`: exclude the channel.
     pub bad: bool,
+    /// The measurement session of the channel's single-coil responses (`session`; `None` when
+    /// absent or `n/a`): channels of one session share each coil's current
+    /// ([`crate::calibrate::scales`]).
+    pub session: Option<String>,
 }
 
 /// One row of `calibration.tsv`. NaN fields are written as `n/a` and read back as NaN.
@@ -745,7 +749,7 @@ impl Outputs {
 
 /// Reads `channels.tsv`: `channel` required; `sensor` optional (absent or `n/a` → `None`); nominal geometry
 /// `x y z nx ny nz` all six or none (`n/a` in all of a triple → `None` for that row); `status` optional,
-/// one of `ok`, `good`, `bad`, `n/a` (case-insensitive).
+/// one of `ok`, `good`, `bad`, `n/a` (case-insensitive); `session` optional (absent or `n/a` → `None`).
 pub fn read_channels(path: &Path) -> Result<Vec<ChannelInfo>, FileError> {
     parse_channels(path, &read_text(path)?)
 }
@@ -756,6 +760,7 @@ pub fn parse_channels(path: &Path, text: &str) -> Result<Vec<ChannelInfo>, FileE
     let cc = t.require("channel")?;
     let names = t.unique_names(cc, "channel")?;
     let sensor = t.column("sensor");
+    let session = t.column("session");
     let status = t.column("status");
     let present: Vec<&str> = GEOMETRY
         .iter()
@@ -787,6 +792,10 @@ pub fn parse_channels(path: &Path, text: &str) -> Result<Vec<ChannelInfo>, FileE
     let mut out = Vec::with_capacity(names.len());
     for (row, channel) in names.into_iter().enumerate() {
         let sensor = sensor
+            .map(|c| t.text(row, c))
+            .filter(|s| !s.is_empty() && !is_na(s))
+            .map(str::to_string);
+        let session = session
             .map(|c| t.text(row, c))
             .filter(|s| !s.is_empty() && !is_na(s))
             .map(str::to_string);
@@ -834,13 +843,14 @@ pub fn parse_channels(path: &Path, text: &str) -> Result<Vec<ChannelInfo>, FileE
             nominal_position,
             nominal_axis,
             bad,
+            session,
         });
     }
     Ok(out)
 }
 
 /// Writes `channels.tsv`: `channel`, `sensor` if any channel has one, the nominal geometry if any channel
-/// has some, and `status` (`ok` or `bad`).
+/// has some, `status` (`ok` or `bad`), and `session` if any channel has one.
 pub fn write_channels(path: &Path, c: &[ChannelInfo]) -> Result<(), FileError> {
     Outputs::atomically(|tx| tx.stage_channels(path, c))
 }
@@ -860,6 +870,10 @@ impl Outputs {
             header.extend(strings(&GEOMETRY));
         }
         header.push("status".into());
+        let with_session = c.iter().any(|ch| ch.session.is_some());
+        if with_session {
+            header.push("session".into());
+        }
         let triple = |v: &Option<Vec3>, row: &mut Vec<String>| -> Result<(), FileError> {
             match v {
                 Some(v) if v.iter().all(|x| x.is_finite()) => {
@@ -886,6 +900,9 @@ impl Outputs {
                 triple(&ch.nominal_axis, &mut row)?;
             }
             row.push(if ch.bad { "bad" } else { "ok" }.into());
+            if with_session {
+                row.push(ch.session.clone().unwrap_or_else(|| "n/a".into()));
+            }
             rows.push(row);
         }
         self.stage_table(path, &header, &rows)
@@ -1544,6 +1561,7 @@ mod tests {
                 nominal_position: Some(Vec3::new(v[0], v[1], v[2])),
                 nominal_axis: Some(Vec3::new(1.0, 2.0, 3.0).normalize()),
                 bad: false,
+                session: Some("fluxgate-1".into()),
             },
             ChannelInfo {
                 channel: "S2-bx".into(),
@@ -1551,6 +1569,7 @@ mod tests {
                 nominal_position: None,
                 nominal_axis: Some(Vec3::new(0.0, 0.0, -1.0)),
                 bad: true,
+                session: None,
             },
         ];
         write_channels(&p, &c).unwrap();
@@ -1561,6 +1580,7 @@ mod tests {
             nominal_position: None,
             nominal_axis: None,
             bad: false,
+            session: None,
         }];
         write_channels(&p, &minimal).unwrap();
         assert_eq!(fs::read_to_string(&p).unwrap(), "channel\tstatus\nA\tok\n");

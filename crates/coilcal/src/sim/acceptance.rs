@@ -7,10 +7,13 @@
 //!   calibrate them, and take the RMS distance of the estimated channel positions from the true
 //!   ones, as estimated and after the best rigid (Umeyama) alignment — the relative geometry, the
 //!   paper's fluxgate measure.
+//! - [`lab_errors_with_scales`]: the same with the coil currents' session scales estimated jointly
+//!   over each set of channels ([`crate::calibrate::scales`]).
 //! - [`reading_errors`]: the RMS distance and angle of a mapping's readings from their true
 //!   positions and axes after the best similarity transform (the gauge a refinement cannot see).
 
 use crate::align::umeyama;
+use crate::calibrate::scales::{calibrate_with_scales, CoilScale, ScaleParams};
 use crate::calibrate::{self, CalibrateParams, Status};
 use crate::currents::{self, CurrentsParams};
 use crate::io::{ChannelInfo, Excitations, Mapping, Responses};
@@ -77,8 +80,51 @@ pub fn position_errors(
         &a.channels,
         &CalibrateParams::default(),
     );
+    measure(&results, truth)
+}
+
+/// As [`position_errors`], with the coil currents' session scales estimated jointly over the
+/// channels ([`calibrate_with_scales`]); `sessions[i]` is the session of `truth[i]`'s single-coil
+/// responses. Also returns the estimated scales.
+///
+/// # Errors
+/// As [`position_errors`] and [`calibrate_with_scales`].
+pub fn position_errors_with_scales(
+    model: &Model,
+    responses: &Responses,
+    excitations: &Excitations,
+    info: &[ChannelInfo],
+    truth: &[TrueChannel],
+    sessions: &[String],
+    params: &ScaleParams,
+) -> Result<(PositionErrors, Vec<CoilScale>), Error> {
+    let a = calibrate::assemble(model, responses, Some(excitations), Some(info))?;
+    let session_of: std::collections::HashMap<&str, &str> = truth
+        .iter()
+        .zip(sessions)
+        .map(|(t, s)| (t.name.as_str(), s.as_str()))
+        .collect();
+    let sessions: Vec<String> = a
+        .channels
+        .iter()
+        .map(|c| {
+            session_of
+                .get(c.name.as_str())
+                .map(|s| s.to_string())
+                .ok_or_else(|| Error::Inconsistent(format!("no session for channel `{}`", c.name)))
+        })
+        .collect::<Result<_, _>>()?;
+    let cal = calibrate_with_scales(model, &a.excitations, &a.channels, &sessions, params)?;
+    Ok((measure(&cal.results, truth)?, cal.scales))
+}
+
+/// [`PositionErrors`] of calibration `results` against `truth`.
+fn measure(
+    results: &[calibrate::ChannelResult],
+    truth: &[TrueChannel],
+) -> Result<PositionErrors, Error> {
     let (mut est, mut tru, mut not_ok) = (Vec::new(), Vec::new(), Vec::new());
-    for r in &results {
+    for r in results {
         if r.status != Status::Ok {
             not_ok.push(r.channel.clone());
         }
@@ -127,6 +173,41 @@ pub fn lab_errors(lab: &PaperLab, model: &Model) -> Result<LabErrors, Error> {
         )?,
         opm: position_errors(model, &opm, &exc, &lab.opm_cad, &lab.opm)?,
     })
+}
+
+/// [`lab_errors`] with the coil currents' session scales estimated ([`position_errors_with_scales`];
+/// the lab's sessions, [`PaperLab::fluxgate_sessions`], [`PaperLab::opm_sessions`]); also the scales
+/// of the fluxgate validation and of the OPMs.
+///
+/// # Errors
+/// As [`lab_errors`] and [`calibrate_with_scales`].
+pub fn lab_errors_with_scales(
+    lab: &PaperLab,
+    model: &Model,
+    params: &ScaleParams,
+) -> Result<(LabErrors, Vec<CoilScale>, Vec<CoilScale>), Error> {
+    let exc = design_excitations(model, lab)?;
+    let fg = lab.fluxgate_responses(Some(&exc))?;
+    let opm = lab.opm_responses(Some(&exc))?;
+    let (fluxgate, fs) = position_errors_with_scales(
+        model,
+        &fg,
+        &exc,
+        &sensor_infos(&lab.fluxgate),
+        &lab.fluxgate,
+        &lab.fluxgate_sessions(),
+        params,
+    )?;
+    let (opm, os) = position_errors_with_scales(
+        model,
+        &opm,
+        &exc,
+        &lab.opm_cad,
+        &lab.opm,
+        &lab.opm_sessions(),
+        params,
+    )?;
+    Ok((LabErrors { fluxgate, opm }, fs, os))
 }
 
 /// RMS distance (m) and angle (rad) of a mapping's readings from their true positions and axes,

@@ -309,6 +309,7 @@ pub fn channel_infos(
                 nominal_position: Some(c.position + dp),
                 nominal_axis: Some((c.axis + da.cross(&c.axis)).normalize()),
                 bad: false,
+                session: None,
             }
         })
         .collect()
@@ -401,6 +402,7 @@ pub fn sensor_infos(channels: &[TrueChannel]) -> Vec<ChannelInfo> {
             nominal_position: None,
             nominal_axis: None,
             bad: false,
+            session: None,
         })
         .collect()
 }

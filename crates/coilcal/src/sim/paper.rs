@@ -1637,7 +1637,7 @@ impl PaperLab {
             fg.drive_peak,
             fg.noise,
             STREAM_VALIDATION_NOISE,
-            |_, group| 1 + group as u64,
+            |k, group| self.fluxgate_session(k, group),
             |k, _| self.fluxgate[k].axis,
         )
     }
@@ -1654,9 +1654,37 @@ impl PaperLab {
             o.drive_peak,
             o.noise,
             STREAM_OPM_NOISE,
-            |k, group| 3 + 2 * u64::from(self.opm[k].name.ends_with("-by")) + group as u64,
+            |k, group| self.opm_session(k, group),
             |k, session| self.opm_axis(k, session),
         )
+    }
+
+    /// The measurement session (module docs, "Session drift") of fluxgate-validation channel `k`'s
+    /// single-coil (`group` 0) or designed-excitation (1) responses.
+    pub fn fluxgate_session(&self, _k: usize, group: usize) -> u64 {
+        1 + group as u64
+    }
+
+    /// The measurement session of OPM channel `k`'s single-coil (`group` 0) or designed-excitation
+    /// (1) responses: B_x and B_y channels in sessions of their own.
+    pub fn opm_session(&self, k: usize, group: usize) -> u64 {
+        3 + 2 * u64::from(self.opm[k].name.ends_with("-by")) + group as u64
+    }
+
+    /// channels.tsv's `session` of each fluxgate-validation channel: the session of its single-coil
+    /// responses, `session<k>` ([`PaperLab::fluxgate_session`]).
+    pub fn fluxgate_sessions(&self) -> Vec<String> {
+        (0..self.fluxgate.len())
+            .map(|k| format!("session{}", self.fluxgate_session(k, 0)))
+            .collect()
+    }
+
+    /// channels.tsv's `session` of each OPM channel ([`PaperLab::opm_session`]), as
+    /// [`PaperLab::fluxgate_sessions`].
+    pub fn opm_sessions(&self) -> Vec<String> {
+        (0..self.opm.len())
+            .map(|k| format!("session{}", self.opm_session(k, 0)))
+            .collect()
     }
 
     /// The effective sensitive axis of OPM channel `k` in `session`, with the cross-axis projection
@@ -1742,12 +1770,19 @@ impl PaperLab {
             &dir.join("responses.tsv"),
             &self.opm_responses(excitations)?,
         )?;
-        tx.stage_channels(&dir.join("channels.tsv"), &self.opm_cad)?;
+        let mut opm_info = self.opm_cad.clone();
+        for (c, s) in opm_info.iter_mut().zip(self.opm_sessions()) {
+            c.session = Some(s);
+        }
+        tx.stage_channels(&dir.join("channels.tsv"), &opm_info)?;
         tx.stage_responses(
             &dir.join("fluxgate_responses.tsv"),
             &self.fluxgate_responses(excitations)?,
         )?;
-        let fg_info = super::lab::sensor_infos(&self.fluxgate);
+        let mut fg_info = super::lab::sensor_infos(&self.fluxgate);
+        for (c, s) in fg_info.iter_mut().zip(self.fluxgate_sessions()) {
+            c.session = Some(s);
+        }
         tx.stage_channels(&dir.join("fluxgate_channels.tsv"), &fg_info)?;
         if let Some(exc) = excitations {
             tx.stage_excitations(&dir.join("excitations.tsv"), exc)?;
@@ -1879,6 +1914,7 @@ fn opm_channels(
                     nominal_position: Some(slot.centre + local),
                     nominal_axis: Some(axis),
                     bad: false,
+                    session: None,
                 });
             }
         }

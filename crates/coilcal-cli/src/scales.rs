@@ -1,0 +1,121 @@
+//! `coilcal calibrate --coil-scales`: the calibration with the coil currents' session scales
+//! estimated jointly over the array (`coilcal::calibrate::scales`), its summary and scales.tsv.
+
+use anyhow::Result;
+
+use coilcal::calibrate::scales::{self, CoilScale, ScaleParams};
+use coilcal::calibrate::{Assembled, CalibrateParams};
+use coilcal::field::CoilField;
+use coilcal::io::ChannelInfo;
+
+/// The options of `--coil-scales`.
+pub struct ScaleOptions<'a> {
+    /// `--scale-prior` (relative sd of log s), `None` for none.
+    pub prior: Option<f64>,
+    /// `--hold-designed`.
+    pub hold_designed: bool,
+    /// `--scales-output`.
+    pub output: Option<&'a std::path::Path>,
+}
+
+/// `--scale-prior`: the relative sd of the prior on log s, or none.
+#[derive(Clone, Copy, Debug)]
+pub struct ScalePrior(pub Option<f64>);
+
+/// `--scale-prior`: a relative size as a fraction or in % (`1%`, `0.01`), or `none`.
+pub fn parse_scale_prior(s: &str) -> Result<ScalePrior, String> {
+    let t = s.trim();
+    if t.eq_ignore_ascii_case("none") {
+        return Ok(ScalePrior(None));
+    }
+    match t.strip_suffix('%') {
+        Some(p) => p.trim().parse::<f64>().ok().map(|x| x / 100.0),
+        None => t.parse::<f64>().ok(),
+    }
+    .filter(|x| x.is_finite() && *x > 0.0)
+    .map(|x| ScalePrior(Some(x)))
+    .ok_or_else(|| {
+        format!("`{s}` is not a relative size > 0 (e.g. 1% or 0.01), nor `none` for no prior")
+    })
+}
+
+/// The session of each assembled channel from channels.tsv (`session`; one session, `all`, for
+/// channels without one).
+pub fn sessions(assembled: &Assembled, info: Option<&[ChannelInfo]>) -> Vec<String> {
+    let of: std::collections::HashMap<&str, &str> = info
+        .unwrap_or_default()
+        .iter()
+        .filter_map(|c| c.session.as_deref().map(|s| (c.channel.as_str(), s)))
+        .collect();
+    assembled
+        .channels
+        .iter()
+        .map(|c| of.get(c.name.as_str()).unwrap_or(&"all").to_string())
+        .collect()
+}
+
+/// Runs the joint estimate and prints what it found; returns the channels' results and the scales.
+pub fn run(
+    model: &dyn CoilField,
+    assembled: &Assembled,
+    sessions: &[String],
+    calibrate: CalibrateParams,
+    options: &ScaleOptions,
+) -> Result<(Vec<coilcal::calibrate::ChannelResult>, Vec<CoilScale>)> {
+    let params = ScaleParams {
+        prior: options.prior,
+        hold_designed: options.hold_designed,
+        calibrate,
+        ..Default::default()
+    };
+    let cal = scales::calibrate_with_scales(
+        model,
+        &assembled.excitations,
+        &assembled.channels,
+        sessions,
+        &params,
+    )
+    .map_err(|e| anyhow::Error::new(e).context("--coil-scales"))?;
+    let r = &cal.report;
+    crate::out!(
+        "coil scales: {} over {} session(s), {} LM iterations{}, weighted cost {:.4e} -> {:.4e}, condition {:.1e}, prior {}",
+        cal.scales.len(),
+        r.sessions.len(),
+        r.iterations,
+        if r.converged { "" } else { " (not converged)" },
+        r.cost_start,
+        r.cost_end,
+        r.condition,
+        options
+            .prior
+            .map_or("none".to_string(), |p| format!("{} %", coilcal::io::fmt_num(p * 100.0)))
+    );
+    for s in &r.sessions {
+        let of: Vec<&CoilScale> = cal
+            .scales
+            .iter()
+            .filter(|c| c.session == s.session)
+            .collect();
+        let dev: Vec<f64> = of.iter().map(|c| (c.scale - 1.0).abs()).collect();
+        let (worst, k) = dev
+            .iter()
+            .enumerate()
+            .fold((0.0, 0), |a, (i, &d)| if d > a.0 { (d, i) } else { a });
+        crate::out!(
+            "  session {}: {} channels of {} sensors, {} scales, largest |s - 1| {:.3} % ({}, sd {:.3} %); {}",
+            s.session,
+            s.channels,
+            s.sensors,
+            of.len(),
+            worst * 100.0,
+            of.get(k).map_or("", |c| c.coil.as_str()),
+            of.get(k).map_or(f64::NAN, |c| c.sd * 100.0),
+            if s.gauge_fixed {
+                "gains refer to the session's mean coil current (geometric mean of its scales 1)"
+            } else {
+                "gains refer to the designed excitations' currents"
+            }
+        );
+    }
+    Ok((cal.results, cal.scales))
+}

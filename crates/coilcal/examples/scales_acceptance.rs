@@ -1,0 +1,164 @@
+//! The coil currents' session scales (`calibrate --coil-scales`) on the paper's simulated lab, with
+//! and without placement refinement: fluxgate-validation and OPM RMS position errors (after rigid
+//! alignment to the truth) at several sizes of the mapping's placement errors, as ratios to the plain
+//! calibration (no refinement, no scales).
+//! `LAB=paper|realistic|clean cargo run --release -p coilcal --example scales_acceptance [SEEDS]`;
+//! `clean` is the paper lab without drift, DAC or probe errors (the placements the mapping's only
+//! error; refinement = poses), the others refine poses and the fluxgate's own geometry. `PRIOR`
+//! sets the scale prior (relative, default 0.01; 0 for none); `OFF`, a list of `drift`, `dac`,
+//! `probe`, turns those error sources of the lab off; `HOLD` set holds the designed excitations at
+//! their currents (`ScaleParams::hold_designed`).
+
+use coilcal::calibrate::scales::ScaleParams;
+use coilcal::model::refine::{self, RefineParams, SensorPrior};
+use coilcal::model::{self, FitParams};
+use coilcal::sim::acceptance::{lab_errors, lab_errors_with_scales};
+use coilcal::sim::paper::{PaperConfig, PaperLab};
+
+fn main() {
+    let seeds: u64 = std::env::args()
+        .nth(1)
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(5);
+    let which = std::env::var("LAB").unwrap_or_else(|_| "paper".into());
+    let prior: f64 = std::env::var("PRIOR")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(0.01);
+    let params = ScaleParams {
+        prior: (prior > 0.0).then_some(prior),
+        hold_designed: std::env::var("HOLD").is_ok(),
+        ..Default::default()
+    };
+    let variants = ["plain", "scales", "refined", "refined+scales"];
+    println!(
+        "lab `{which}`, {seeds} seeds, scale prior {prior}: RMS position errors (mm, rigidly aligned) of the plain \
+         calibration, and ratios to it (fluxgate / OPM), of: {}",
+        variants[1..].join(", ")
+    );
+    println!("| placement error | plain (mm) | scales | refined | refined + scales |");
+    println!("|---|---|---|---|---|");
+    for size in [0.0, 0.5, 1.0, 2.0] {
+        // [variant][fluxgate, OPM] sums of squares; not-ok OPM channels per variant.
+        let mut sums = [[0.0; 2]; 4];
+        let mut not_ok = [[0usize; 2]; 4];
+        let mut scale_z = (0.0, 0usize, 0.0);
+        for seed in 0..seeds {
+            let mut config = if which == "realistic" {
+                PaperConfig::paper_realistic()
+            } else {
+                PaperConfig::default()
+            };
+            config.seed = 2022 + seed;
+            config.fluxgate.placement_position_error = size * 1e-3;
+            config.fluxgate.placement_angle_error_deg = size;
+            let clean = which == "clean";
+            let knobs = std::env::var("OFF").unwrap_or_default();
+            if knobs.contains("drift") {
+                config.drive.drift_common = 0.0;
+                config.drive.drift_per_coil = 0.0;
+                config.drive.drift_since_mapping = 0.0;
+            }
+            if knobs.contains("dac") {
+                config.drive.dac_bits = 0;
+            }
+            if knobs.contains("probe") {
+                config.fluxgate.element_position_error = 0.0;
+                config.fluxgate.orthogonality_deg = 0.0;
+                config.fluxgate.gain_error = 0.0;
+            }
+            if clean {
+                config.drive.drift_common = 0.0;
+                config.drive.drift_per_coil = 0.0;
+                config.drive.dac_bits = 0;
+                config.fluxgate.element_position_error = 0.0;
+                config.fluxgate.orthogonality_deg = 0.0;
+                config.fluxgate.gain_error = 0.0;
+            }
+            let lab = PaperLab::new(&config).unwrap();
+            let (plain, _) = model::fit(
+                &lab.mapping,
+                &FitParams {
+                    lmax: 5,
+                    origin: None,
+                },
+            )
+            .unwrap();
+            let refine_params = RefineParams {
+                folds: 0,
+                sensor: (!clean).then(SensorPrior::default),
+                ..Default::default()
+            };
+            let (refined, _, _, _) = refine::refine(&lab.mapping, &refine_params).unwrap();
+            for (m, base) in [(&plain, 0), (&refined, 2)] {
+                let e = lab_errors(&lab, m).unwrap();
+                let (s, fs, os) = lab_errors_with_scales(&lab, m, &params).unwrap();
+                for (v, e) in [(base, &e), (base + 1, &s)] {
+                    sums[v][0] += e.fluxgate.aligned.powi(2);
+                    sums[v][1] += e.opm.aligned.powi(2);
+                    not_ok[v][0] += e.fluxgate.not_ok.len();
+                    not_ok[v][1] += e.opm.not_ok.len();
+                }
+                // The estimated scales against the lab's drift of their session (with the plain model).
+                if base == 0 {
+                    for scales in [&fs, &os] {
+                        for sc in scales {
+                            let session: u64 =
+                                sc.session.trim_start_matches("session").parse().unwrap();
+                            let Some(c) = lab.coils.names.iter().position(|n| *n == sc.coil) else {
+                                continue;
+                            };
+                            // The designed excitations (next session) fix the common factor: the
+                            // truth is the single-coil drift over the designed session's mean drift.
+                            let designed = lab.session_drift(session + 1);
+                            let mean = designed.iter().map(|d| d.ln()).sum::<f64>()
+                                / designed.len() as f64;
+                            let truth = lab.session_drift(session)[c] / mean.exp();
+                            scale_z.0 += ((sc.scale - truth) / sc.sd).powi(2);
+                            scale_z.2 += (sc.scale - truth).powi(2);
+                            scale_z.1 += 1;
+                        }
+                    }
+                    if std::env::var("DEBUG").is_ok() {
+                        for sc in fs.iter().chain(os.iter()) {
+                            eprintln!(
+                                "    {} {} {:.5} ± {:.5}",
+                                sc.session, sc.coil, sc.scale, sc.sd
+                            );
+                        }
+                    }
+                    eprintln!(
+                        "  {size} mm/deg seed {}: fluxgate scales {}, OPM scales {} (first: {} {:.4} ± {:.4})",
+                        config.seed,
+                        fs.len(),
+                        os.len(),
+                        os.first().map_or("", |s| s.coil.as_str()),
+                        os.first().map_or(f64::NAN, |s| s.scale),
+                        os.first().map_or(f64::NAN, |s| s.sd)
+                    );
+                }
+            }
+        }
+        let r = |v: usize, i: usize| (sums[v][i] / seeds as f64).sqrt() * 1e3;
+        let cells: Vec<String> = (1..4)
+            .map(|v| format!("{:.2} / {:.2}", r(v, 0) / r(0, 0), r(v, 1) / r(0, 1)))
+            .collect();
+        println!(
+            "| {size} mm/deg | {:.3} / {:.3} | {} |",
+            r(0, 0),
+            r(0, 1),
+            cells.join(" | ")
+        );
+        eprintln!(
+            "  not-ok channels (fluxgate / OPM, summed over seeds): {}; scales against the true drift (plain model): RMS z \
+             {:.2}, RMS error {:.3} % over {}",
+            (0..4)
+                .map(|v| format!("{} {}/{}", variants[v], not_ok[v][0], not_ok[v][1]))
+                .collect::<Vec<_>>()
+                .join(", "),
+            (scale_z.0 / scale_z.1.max(1) as f64).sqrt(),
+            100.0 * (scale_z.2 / scale_z.1.max(1) as f64).sqrt(),
+            scale_z.1
+        );
+    }
+}
