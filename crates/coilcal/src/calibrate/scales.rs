@@ -21,8 +21,9 @@
 //!
 //! Σ_{c,e} ρ_ce² + Σ_k (w_p θ_k)²,   ρ_ce = w_ce (y_ce − s_k(c,e) **g**_c · B_e(r_c)),
 //!
-//! where designed excitations (superpositions from `coilcal currents`) keep their given currents
-//! (s = 1: they are recorded in sessions of their own, whose drift their channels' gains absorb).
+//! where s_k(c,e) is the scale of the single-coil excitation e in channel c's session, or, for a
+//! designed excitation (a superposition from `coilcal currents`), one common scale of all the
+//! designed excitations of that session's channels (see below).
 //! The derivatives are those of [`super::fit::GroupProblem`] with the single-coil rows of the table scaled by
 //! s_k, and ∂ρ_ce/∂θ_k = −w_ce ŷ_ce (ŷ the scaled prediction). The Gaussian prior on log s has
 //! w_p = σ̂ / σ_p, σ_p the prior's relative size ([`ScaleParams::prior`]) and σ̂ the residual scale of
@@ -38,14 +39,24 @@
 //! 1); channels whose start is `ok`, or `poor-fit` by the misfit test alone (relative residual
 //! within the calibration's limit: the scales may be what it misses), take part in the estimate.
 //!
+//! ## The designed excitations
+//!
+//! Designed excitations are recorded in a session of their own (the paper's lab: single coils, then
+//! the designed fields), whose coil currents differ from the single-coil session's by a common drift
+//! (and a per-coil part an order smaller). By default the designed excitations of a session's channels
+//! share one scale s_D: their field is s_D Σ_c i_c B_c, the currents as given times one factor, which
+//! the comparison with the single-coil responses determines. With [`ScaleParams::hold_designed`] they
+//! keep their given currents exactly (s_D = 1). Per-coil errors of the designed currents (a DAC's
+//! quantization of small currents) are not a scale and are not modelled.
+//!
 //! ## The gauge
 //!
-//! A factor common to every scale of a session, with every gain of that session's channels divided by
-//! it, leaves the single-coil responses unchanged. Where the session's channels also have
-//! designed-excitation responses (whose currents are held), those fix it and the gains refer to the
-//! designed excitations' currents. Where they have none, the common factor is fixed by the constraint
-//! Σ_{k ∈ session} θ_k = 0 (the geometric mean of the session's scales is 1): the gains then refer to
-//! the mean coil current of the session. Each step is taken in the constraint's null space, δθ = Z δφ
+//! A factor common to every scale of a session (its single-coil and designed scales), with every gain
+//! of that session's channels divided by it, leaves the responses unchanged. It is fixed by the
+//! constraint Σ θ_k = 0 over the session's single-coil scales (their geometric mean is 1): the gains
+//! then refer to the mean coil current of the session's single-coil drives. With held designed
+//! excitations, where the session's channels have designed responses those fix it instead (no
+//! constraint), and the gains refer to the designed excitations' currents. Each step is taken in the constraint's null space, δθ = Z δφ
 //! (Z orthonormal, ZᵀZ = I), and S is reduced to ZᵀSZ.
 //!
 //! ## Uncertainty
