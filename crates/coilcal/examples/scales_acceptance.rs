@@ -5,8 +5,8 @@
 //! `LAB=paper|realistic|clean cargo run --release -p coilcal --example scales_acceptance [SEEDS]`;
 //! `clean` is the paper lab without drift, DAC or probe errors (the placements the mapping's only
 //! error; refinement = poses), the others refine poses and the fluxgate's own geometry. `PRIOR`
-//! sets the scale prior (relative, default 0.01; 0 for none); `OFF`, a list of `drift`, `dac`,
-//! `probe`, turns those error sources of the lab off; `HOLD` set holds the designed excitations at
+//! sets the scale prior (relative, default 0.01; 0 for none); `OFF`, a list of `drift`, `percoil`
+//! (the per-coil part of the drift), `dac`, `probe`, turns those error sources of the lab off; `HOLD` set holds the designed excitations at
 //! their currents (`ScaleParams::hold_designed`).
 
 use coilcal::calibrate::scales::ScaleParams;
@@ -59,6 +59,9 @@ fn main() {
                 config.drive.drift_per_coil = 0.0;
                 config.drive.drift_since_mapping = 0.0;
             }
+            if knobs.contains("percoil") {
+                config.drive.drift_per_coil = 0.0;
+            }
             if knobs.contains("dac") {
                 config.drive.dac_bits = 0;
             }
@@ -108,12 +111,18 @@ fn main() {
                             let Some(c) = lab.coils.names.iter().position(|n| *n == sc.coil) else {
                                 continue;
                             };
-                            // The designed excitations (next session) fix the common factor: the
-                            // truth is the single-coil drift over the designed session's mean drift.
-                            let designed = lab.session_drift(session + 1);
-                            let mean = designed.iter().map(|d| d.ln()).sum::<f64>()
-                                / designed.len() as f64;
-                            let truth = lab.session_drift(session)[c] / mean.exp();
+                            // The gauge: the session's single-coil scales have geometric mean 1;
+                            // designed excitations are recorded in the next session. (The DAC's
+                            // errors are not in this truth.)
+                            let single = lab.session_drift(session);
+                            let g = (single.iter().map(|d| d.ln()).sum::<f64>()
+                                / single.len() as f64)
+                                .exp();
+                            let truth = if sc.designed {
+                                lab.session_drift(session + 1)[c] / g
+                            } else {
+                                single[c] / g
+                            };
                             scale_z.0 += ((sc.scale - truth) / sc.sd).powi(2);
                             scale_z.2 += (sc.scale - truth).powi(2);
                             scale_z.1 += 1;

@@ -2,7 +2,7 @@
 //! scales recovered from a simulated lab, positions better than without them, scales 1 on exact
 //! data, the gauge of a session without designed excitations, and the unidentifiable cases refused.
 
-use coilcal::calibrate::scales::{calibrate_with_scales, ScaleParams, DESIGNED};
+use coilcal::calibrate::scales::{calibrate_with_scales, ScaleParams};
 use coilcal::calibrate::{calibrate, CalibrateParams, Channel, ChannelResult, Excitation, Status};
 use coilcal::model::Model;
 use coilcal::sim::lab::{
@@ -94,9 +94,10 @@ fn recovers_two_per_cent_coil_scales_and_improves_positions() {
         };
         let est = calibrate_with_scales(&model, &exc, &chans, &sessions, &params).unwrap();
         assert!(est.report.converged);
-        // Held designed excitations fix each session's common factor; otherwise they get one
-        // scale per session and the gauge is the geometric mean of the single-coil scales.
-        assert_eq!(est.scales.len(), if hold { 24 } else { 26 });
+        // Held designed excitations fix each session's common factor; otherwise each coil's current
+        // in them gets a scale per session and the gauge is the geometric mean of the single-coil
+        // scales.
+        assert_eq!(est.scales.len(), if hold { 24 } else { 48 });
         assert!(est.report.sessions.iter().all(|s| s.gauge_fixed != hold));
         let mut z2 = 0.0;
         for s in &est.scales {
@@ -105,7 +106,7 @@ fn recovers_two_per_cent_coil_scales_and_improves_positions() {
             } else {
                 geometric_mean(&truth_scales, &s.session)
             };
-            let t = if s.coil == DESIGNED {
+            let t = if s.designed {
                 1.0 / g
             } else {
                 truth_of(&truth_scales, &s.session, &s.coil) / g
@@ -185,7 +186,7 @@ fn without_designed_excitations_each_session_geometric_mean_is_one() {
         let of: Vec<_> = est
             .scales
             .iter()
-            .filter(|s| s.session == session && s.coil != DESIGNED)
+            .filter(|s| s.session == session && !s.designed)
             .collect();
         let log_mean: f64 = of.iter().map(|s| s.scale.ln()).sum::<f64>() / of.len() as f64;
         assert!(log_mean.abs() < 1e-12, "{session}: {log_mean:e}");

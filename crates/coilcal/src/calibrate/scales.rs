@@ -118,9 +118,11 @@ impl Default for ScaleParams {
 pub struct CoilScale {
     /// The session, as in channels.tsv.
     pub session: String,
-    /// The single-coil excitation (the coil's name), or [`DESIGNED`] for the common scale of the
-    /// session's designed excitations.
+    /// The coil.
     pub coil: String,
+    /// Whether this is the scale of the coil's current in the session's designed excitations
+    /// (rather than in its single-coil excitation).
+    pub designed: bool,
     /// s: the coil's field in that session over its model's.
     pub scale: f64,
     /// One-sigma uncertainty of s.
@@ -131,22 +133,21 @@ pub struct CoilScale {
 
 impl CoilScale {
     /// The columns of scales.tsv (docs/FORMATS.md).
-    pub const HEADER: [&'static str; 5] = ["session", "coil", "scale", "sd", "channels"];
+    pub const HEADER: [&'static str; 6] =
+        ["session", "coil", "excitations", "scale", "sd", "channels"];
 
     /// Its row of scales.tsv, as [`CoilScale::HEADER`].
     pub fn row(&self) -> Vec<String> {
         vec![
             self.session.clone(),
             self.coil.clone(),
+            if self.designed { "designed" } else { "single" }.to_string(),
             crate::io::fmt_num(self.scale),
             crate::io::fmt_num(self.sd),
             self.channels.to_string(),
         ]
     }
 }
-
-/// [`CoilScale::coil`] of the common scale of a session's designed excitations.
-pub const DESIGNED: &str = "(designed)";
 
 /// A session of the estimate.
 #[derive(Clone, Debug, PartialEq)]
@@ -192,40 +193,201 @@ pub struct ScaleCalibration {
     pub report: ScaleReport,
 }
 
-/// A sensor group in the joint fit: the rows of its table are (excitation, scale) pairs.
+/// What scales a row of a group's table carries.
+#[derive(Clone, Debug)]
+enum Kind {
+    /// None: the excitation as given.
+    Plain,
+    /// A single coil's: the scale's index.
+    Single(usize),
+    /// A designed excitation's: its per-coil parts, as rows of the table after the observed ones.
+    Designed(Vec<usize>),
+}
+
+/// A scale: of a single-coil excitation (its index) or of a coil's current in the designed
+/// excitations (the coil's index), in a session.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+enum Key {
+    Single(usize, usize),
+    Designed(usize, usize),
+}
+
+impl Key {
+    fn session(&self) -> usize {
+        match self {
+            Key::Single(s, _) | Key::Designed(s, _) => *s,
+        }
+    }
+}
+
+/// A sensor group in the joint fit. Its table holds a row per (excitation, session) it observed,
+/// then, for the designed ones, one row per driven coil (i_ec times the coil's terms), so that each
+/// part's prediction **g** · i_ec s_c B_c(r), the derivative by θ_c, comes from the same
+/// [`super::fit::GroupProblem`].
 struct Group {
     /// Indices into the channel list.
     members: Vec<usize>,
     data: GroupData,
-    /// Per row of `data.table`: the excitation and its scale, if it has one.
-    rows: Vec<(usize, Option<usize>)>,
+    /// Per observed row: the excitation and its scales.
+    rows: Vec<(usize, Kind)>,
+    /// Per part row (after the observed rows): its terms at scale 1 and its scale.
+    parts: Vec<(Vec<f64>, usize)>,
     position: Vec3,
     gains: Vec<Vec3>,
 }
 
 impl Group {
-    /// Sets the table's rows to the excitations' terms times their scales exp θ.
-    fn refresh(&mut self, excitations: &[Excitation], theta: &DVector<f64>) {
-        self.data.table.clear();
-        for &(e, k) in &self.rows {
-            let s = k.map_or(1.0, |k| theta[k].exp());
-            self.data
-                .table
-                .extend(excitations[e].beta.iter().map(|b| b * s));
+    /// The group of the channels `chans` (`sessions[c]` the session of `chans[c]`), its rows keyed
+    /// by `index`, at the start `position`, `gains`.
+    fn new(
+        model: &dyn CoilField,
+        excitations: &[Excitation],
+        chans: &[&Channel],
+        sessions: &[usize],
+        index: &HashMap<Key, usize>,
+        position: Vec3,
+        gains: Vec<Vec3>,
+    ) -> Group {
+        let base = GroupData::new(excitations, chans);
+        let mut row_of: HashMap<(usize, usize), usize> = HashMap::new();
+        let mut rows: Vec<(usize, Kind)> = Vec::new();
+        let mut designed: Vec<Vec<(usize, f64, usize)>> = Vec::new();
+        let observations: Vec<Observation> = base
+            .observations
+            .iter()
+            .map(|o| {
+                let e = base.row_excitation[o.excitation];
+                let s = sessions[o.channel];
+                let row = *row_of.entry((e, s)).or_insert_with(|| {
+                    let kind = if excitations[e].is_single_coil() {
+                        index
+                            .get(&Key::Single(s, e))
+                            .map_or(Kind::Plain, |&k| Kind::Single(k))
+                    } else {
+                        let parts: Vec<(usize, f64, usize)> = excitations[e]
+                            .currents
+                            .iter()
+                            .enumerate()
+                            .filter(|(_, i)| **i != 0.0)
+                            .filter_map(|(c, &i)| {
+                                index.get(&Key::Designed(s, c)).map(|&k| (c, i, k))
+                            })
+                            .collect();
+                        if parts.is_empty() {
+                            Kind::Plain
+                        } else {
+                            designed.push(parts);
+                            Kind::Designed(vec![designed.len() - 1])
+                        }
+                    };
+                    rows.push((e, kind));
+                    rows.len() - 1
+                });
+                Observation {
+                    excitation: row,
+                    ..*o
+                }
+            })
+            .collect();
+        // The part rows after the observed ones.
+        let n = rows.len();
+        let mut parts = Vec::new();
+        for (_, kind) in rows.iter_mut() {
+            if let Kind::Designed(d) = kind {
+                let list = &designed[d[0]];
+                let mut idx = Vec::with_capacity(list.len());
+                for &(c, i, k) in list {
+                    let mut unit = vec![0.0; excitations[0].currents.len()];
+                    unit[c] = i;
+                    idx.push(n + parts.len());
+                    parts.push((model.terms_for(&unit), k));
+                }
+                *d = idx;
+            }
+        }
+        let mut row_excitation: Vec<usize> = rows.iter().map(|r| r.0).collect();
+        row_excitation.extend(std::iter::repeat_n(usize::MAX, parts.len()));
+        Group {
+            members: Vec::new(),
+            data: GroupData {
+                table: Vec::new(),
+                observations,
+                row_excitation,
+                known_noise: base.known_noise,
+            },
+            rows,
+            parts,
+            position,
+            gains,
         }
     }
 
-    /// The scale of observation `o`, if it has one.
-    fn scale_of(&self, o: &Observation) -> Option<usize> {
-        self.rows[o.excitation].1
+    /// Sets the table's rows to the excitations' terms with their scales exp θ.
+    fn refresh(&mut self, excitations: &[Excitation], theta: &DVector<f64>) {
+        let table = &mut self.data.table;
+        table.clear();
+        let n = self.rows.len();
+        for (e, kind) in &self.rows {
+            match kind {
+                Kind::Plain => table.extend_from_slice(&excitations[*e].beta),
+                Kind::Single(k) => {
+                    let s = theta[*k].exp();
+                    table.extend(excitations[*e].beta.iter().map(|b| b * s));
+                }
+                Kind::Designed(idx) => {
+                    let mut sum = vec![0.0; excitations[*e].beta.len()];
+                    for &h in idx {
+                        let (t, k) = &self.parts[h - n];
+                        let s = theta[*k].exp();
+                        for (a, b) in sum.iter_mut().zip(t) {
+                            *a += b * s;
+                        }
+                    }
+                    table.extend(sum);
+                }
+            }
+        }
+        for (t, k) in &self.parts {
+            let s = theta[*k].exp();
+            table.extend(t.iter().map(|b| b * s));
+        }
+    }
+
+    /// The scales of observation `o`, each with the table row whose prediction is its part.
+    fn scales_of(&self, o: &Observation) -> Vec<(usize, usize)> {
+        match &self.rows[o.excitation].1 {
+            Kind::Plain => Vec::new(),
+            Kind::Single(k) => vec![(*k, o.excitation)],
+            Kind::Designed(idx) => idx
+                .iter()
+                .map(|&h| (self.parts[h - self.rows.len()].1, h))
+                .collect(),
+        }
+    }
+
+    /// A copy at another state.
+    fn moved_to(&self, position: Vec3, gains: Vec<Vec3>) -> Group {
+        Group {
+            members: self.members.clone(),
+            data: GroupData {
+                table: self.data.table.clone(),
+                observations: self.data.observations.clone(),
+                row_excitation: self.data.row_excitation.clone(),
+                known_noise: self.data.known_noise,
+            },
+            rows: self.rows.clone(),
+            parts: self.parts.clone(),
+            position,
+            gains,
+        }
     }
 }
 
 /// The cost and normal equations at one point.
 struct Normal {
     cost: f64,
-    /// Diagonal of V.
-    v: DVector<f64>,
+    /// The scales' block V.
+    v: DMatrix<f64>,
     b: DVector<f64>,
     /// Per group: U_g, b_g, W_g (scales × group parameters).
     groups: Vec<(DMatrix<f64>, DVector<f64>, DMatrix<f64>)>,
@@ -240,7 +402,7 @@ fn normal(
     wp: f64,
 ) -> Option<Normal> {
     let ns = theta.len();
-    let mut v = DVector::zeros(ns);
+    let mut v = DMatrix::zeros(ns, ns);
     let mut b = DVector::zeros(ns);
     let mut cost = 0.0;
     let mut out = Vec::with_capacity(groups.len());
@@ -252,12 +414,25 @@ fn normal(
         cost += rho.norm_squared();
         let mut w = DMatrix::zeros(ns, jac.ncols());
         for (i, o) in g.data.observations.iter().enumerate() {
-            if let Some(k) = g.scale_of(o) {
-                let jt = -o.weight * p.predict(o);
-                v[k] += jt * jt;
-                b[k] += jt * rho[i];
+            // ∂ρ/∂θ_k = −w ŷ_k, ŷ_k the part of the prediction that scale k multiplies.
+            let parts: Vec<(usize, f64)> = g
+                .scales_of(o)
+                .into_iter()
+                .map(|(k, row)| {
+                    let part = Observation {
+                        excitation: row,
+                        ..*o
+                    };
+                    (k, -o.weight * p.predict(&part))
+                })
+                .collect();
+            for &(k, jk) in &parts {
+                b[k] += jk * rho[i];
                 for a in 0..jac.ncols() {
-                    w[(k, a)] += jt * jac[(i, a)];
+                    w[(k, a)] += jk * jac[(i, a)];
+                }
+                for &(l, jl) in &parts {
+                    v[(k, l)] += jk * jl;
                 }
             }
         }
@@ -266,7 +441,7 @@ fn normal(
     let w2 = wp * wp;
     for k in 0..ns {
         cost += w2 * theta[k] * theta[k];
-        v[k] += w2;
+        v[(k, k)] += w2;
         b[k] += w2 * theta[k];
     }
     cost.is_finite().then_some(Normal {
@@ -289,7 +464,11 @@ fn reduce(
     DVector<f64>,
     Vec<(DMatrix<f64>, DVector<f64>)>,
 )> {
-    let mut s = DMatrix::from_diagonal(&nm.v.map(|d| d + lambda * d.max(1e-300)));
+    let mut s = nm.v.clone();
+    for i in 0..s.nrows() {
+        let d = s[(i, i)];
+        s[(i, i)] = d + lambda * d.max(1e-300);
+    }
     let mut rhs = -nm.b.clone();
     let mut solved = Vec::with_capacity(nm.groups.len());
     for (u, bg, w) in &nm.groups {
@@ -428,18 +607,7 @@ fn minimize(
                 let mut trial: Vec<Group> = groups
                     .iter()
                     .zip(states)
-                    .map(|(g, (p, gs))| Group {
-                        members: g.members.clone(),
-                        data: GroupData {
-                            table: g.data.table.clone(),
-                            observations: g.data.observations.clone(),
-                            row_excitation: g.data.row_excitation.clone(),
-                            known_noise: g.data.known_noise,
-                        },
-                        rows: g.rows.clone(),
-                        position: p,
-                        gains: gs,
-                    })
+                    .map(|(g, (p, gs))| g.moved_to(p, gs))
                     .collect();
                 if let Some(tn) = normal(model, excitations, &nt, &mut trial, wp) {
                     if tn.cost < nm.cost {
@@ -551,9 +719,8 @@ pub fn calibrate_with_scales(
     let mut session_index: HashMap<&str, usize> = HashMap::new();
     let mut names: Vec<String> = Vec::new();
     let mut reports: Vec<SessionReport> = Vec::new();
-    // (session, Some(single-coil excitation)) or (session, None): its designed excitations' scale.
-    let mut scale_index: HashMap<(usize, Option<usize>), usize> = HashMap::new();
-    let mut scale_key: Vec<(usize, Option<usize>)> = Vec::new();
+    let mut scale_index: HashMap<Key, usize> = HashMap::new();
+    let mut scale_key: Vec<Key> = Vec::new();
     for m in &members {
         let mut seen = Vec::new();
         for &i in m {
@@ -575,22 +742,28 @@ pub fn calibrate_with_scales(
                 reports[s].sensors += 1;
             }
             for r in channels[i].responses.iter().filter(|r| r.value.is_finite()) {
-                let key = if excitations[r.excitation].is_single_coil() {
-                    (s, Some(r.excitation))
+                let x = &excitations[r.excitation];
+                let keys: Vec<Key> = if x.is_single_coil() {
+                    vec![Key::Single(s, r.excitation)]
                 } else if params.hold_designed {
                     reports[s].gauge_fixed = false;
                     continue;
                 } else {
-                    (s, None)
+                    (0..x.currents.len())
+                        .filter(|&c| x.currents[c] != 0.0)
+                        .map(|c| Key::Designed(s, c))
+                        .collect()
                 };
-                scale_index.entry(key).or_insert_with(|| {
-                    scale_key.push(key);
-                    scale_key.len() - 1
-                });
+                for key in keys {
+                    scale_index.entry(key).or_insert_with(|| {
+                        scale_key.push(key);
+                        scale_key.len() - 1
+                    });
+                }
             }
         }
     }
-    if scale_key.iter().all(|k| k.1.is_none()) {
+    if !scale_key.iter().any(|k| matches!(k, Key::Single(..))) {
         return Err(Error::NotEnoughData(
             "no channel whose start calibration is ok (or poor-fit by the misfit test alone) has a single-coil \
              response: there is no coil scale to estimate"
@@ -610,49 +783,33 @@ pub fn calibrate_with_scales(
     let ns = scale_key.len();
     let constraint: Vec<Option<usize>> = scale_key
         .iter()
-        .map(|&(s, e)| (e.is_some() && reports[s].gauge_fixed).then_some(s))
+        .map(|k| match *k {
+            Key::Single(s, _) if reports[s].gauge_fixed => Some(s),
+            _ => None,
+        })
         .collect();
     let z = gauge_basis(&constraint);
 
-    // The groups' data with their single-coil rows split by session.
+    // The groups' data with their rows split by session.
     let mut groups: Vec<Group> = members
         .iter()
         .map(|m| {
             let chans: Vec<&Channel> = m.iter().map(|&i| &channels[i]).collect();
-            let base = GroupData::new(excitations, &chans);
-            let mut row_of: HashMap<(usize, Option<usize>), usize> = HashMap::new();
-            let mut rows = Vec::new();
-            let observations: Vec<Observation> = base
-                .observations
+            let ss: Vec<usize> = m
                 .iter()
-                .map(|o| {
-                    let e = base.row_excitation[o.excitation];
-                    let s = session_index[sessions[m[o.channel]].as_str()];
-                    let single = excitations[e].is_single_coil();
-                    let k = scale_index.get(&(s, single.then_some(e))).copied();
-                    let row = *row_of.entry((e, k)).or_insert_with(|| {
-                        rows.push((e, k));
-                        rows.len() - 1
-                    });
-                    Observation {
-                        excitation: row,
-                        ..*o
-                    }
-                })
+                .map(|&i| session_index[sessions[i].as_str()])
                 .collect();
-            let position = start[m[0]].position;
-            Group {
-                members: m.clone(),
-                data: GroupData {
-                    table: Vec::new(),
-                    observations,
-                    row_excitation: rows.iter().map(|r| r.0).collect(),
-                    known_noise: base.known_noise,
-                },
-                rows,
-                position,
-                gains: m.iter().map(|&i| start[i].gain_vector).collect(),
-            }
+            let mut g = Group::new(
+                model,
+                excitations,
+                &chans,
+                &ss,
+                &scale_index,
+                start[m[0]].position,
+                m.iter().map(|&i| start[i].gain_vector).collect(),
+            );
+            g.members = m.clone();
+            g
         })
         .collect();
     let known_noise = groups.iter().all(|g| g.data.known_noise);
@@ -708,7 +865,8 @@ pub fn calibrate_with_scales(
         let dir = &z * DVector::from_fn(d.len(), |i, _| q[(i, imin)] * d[i]);
         let big = dir.amax();
         let mut weak: Vec<&str> = Vec::new();
-        for (k, &(s, _)) in scale_key.iter().enumerate() {
+        for (k, key) in scale_key.iter().enumerate() {
+            let s = key.session();
             if dir[k].abs() > 0.1 * big && !weak.contains(&names[s].as_str()) {
                 weak.push(&names[s]);
             }
@@ -730,11 +888,17 @@ pub fn calibrate_with_scales(
     let scales: Vec<CoilScale> = scale_key
         .iter()
         .enumerate()
-        .map(|(k, &(s, e))| {
+        .map(|(k, key)| {
             let v = theta[k].exp();
+            let (coil, designed) = match *key {
+                Key::Single(_, e) => (excitations[e].name.clone(), false),
+                Key::Designed(_, c) => (model.coils()[c].clone(), true),
+            };
+            let s = key.session();
             CoilScale {
                 session: names[s].clone(),
-                coil: e.map_or(DESIGNED.to_string(), |e| excitations[e].name.clone()),
+                coil,
+                designed,
                 scale: v,
                 sd: v * cov_theta[(k, k)].max(0.0).sqrt(),
                 channels: reports[s].channels,
@@ -748,19 +912,36 @@ pub fn calibrate_with_scales(
     let mut scaled_index = HashMap::new();
     for (s, name) in names.iter().enumerate() {
         for (e, src) in excitations.iter().enumerate() {
-            let key = (s, src.is_single_coil().then_some(e));
-            let Some(&k) = scale_index.get(&key) else {
-                continue;
+            let scaled = if src.is_single_coil() {
+                let Some(&k) = scale_index.get(&Key::Single(s, e)) else {
+                    continue;
+                };
+                let v = theta[k].exp();
+                Excitation {
+                    name: format!("{}@{name}", src.name),
+                    beta: src.beta.iter().map(|b| b * v).collect(),
+                    // The currents stay 1 A: a single coil stays one (weighted by its kind), and
+                    // the model error of s · coil is that of the coil within the scale's per cent.
+                    currents: src.currents.clone(),
+                }
+            } else {
+                let currents: Vec<f64> = src
+                    .currents
+                    .iter()
+                    .enumerate()
+                    .map(|(c, &i)| {
+                        scale_index
+                            .get(&Key::Designed(s, c))
+                            .map_or(i, |&k| i * theta[k].exp())
+                    })
+                    .collect();
+                if currents == src.currents {
+                    continue;
+                }
+                Excitation::from_currents(model, &format!("{}@{name}", src.name), &currents)
             };
-            let v = theta[k].exp();
             scaled_index.insert((s, e), exc.len());
-            exc.push(Excitation {
-                name: format!("{}@{name}", src.name),
-                beta: src.beta.iter().map(|b| b * v).collect(),
-                // The currents stay as given: a single coil stays one (weighted by its kind), and
-                // the model error of s · coil is that of the coil within the scale's per cent.
-                currents: src.currents.clone(),
-            });
+            exc.push(scaled);
         }
     }
     let mut estimate: HashMap<usize, (Vec3, Vec3)> = HashMap::new();
@@ -868,57 +1049,42 @@ mod tests {
         let exc = protocol_excitations(&model, 1e-6).unwrap();
         let truth = random_channels(6, 2, &model.origin, 0.07, 2.0, 62);
         let chans = model_channels(&model, &exc, &truth, 1e-9, 63);
-        // Two sessions: sensors 1, 2 in 0 and sensor 3 in 1; scales for the 5 single coils each.
+        // Two sessions: sensors 1, 2 in 0 and sensor 3 in 1 (whose designed excitations are held).
         let session = [0usize, 0, 0, 0, 1, 1];
-        let single: Vec<usize> = (0..exc.len())
-            .filter(|&e| exc[e].is_single_coil())
-            .collect();
-        let ns = 2 * single.len();
+        // Scales: session 0's single coils and designed currents, session 1's single coils.
+        let mut index = HashMap::new();
+        for (e, x) in exc.iter().enumerate().filter(|(_, x)| x.is_single_coil()) {
+            for sess in 0..2 {
+                let n = index.len();
+                index.insert(Key::Single(sess, e), n);
+            }
+            let c = x.single_coil().unwrap();
+            let n = index.len();
+            index.insert(Key::Designed(0, c), n);
+        }
+        let ns = index.len();
         let mk = || -> Vec<Group> {
             (0..3)
                 .map(|s| {
                     let m = vec![2 * s, 2 * s + 1];
                     let cs: Vec<&Channel> = m.iter().map(|&i| &chans[i]).collect();
-                    let base = GroupData::new(&exc, &cs);
-                    let mut rows = Vec::new();
-                    let mut row_of = HashMap::new();
-                    let observations = base
-                        .observations
-                        .iter()
-                        .map(|o| {
-                            let e = base.row_excitation[o.excitation];
-                            let k = single
-                                .iter()
-                                .position(|&x| x == e)
-                                .map(|j| j + single.len() * session[m[o.channel]]);
-                            let row = *row_of.entry((e, k)).or_insert_with(|| {
-                                rows.push((e, k));
-                                rows.len() - 1
-                            });
-                            Observation {
-                                excitation: row,
-                                ..*o
-                            }
-                        })
-                        .collect();
-                    Group {
-                        data: GroupData {
-                            table: Vec::new(),
-                            observations,
-                            row_excitation: rows.iter().map(|r| r.0).collect(),
-                            known_noise: base.known_noise,
-                        },
-                        rows,
+                    let ss: Vec<usize> = m.iter().map(|&i| session[i]).collect();
+                    let mut g = Group::new(
+                        &model,
+                        &exc,
+                        &cs,
+                        &ss,
+                        &index,
                         // Off the truth, so that the residuals are not small.
-                        position: truth[m[0]].position + Vec3::new(0.002, -0.001, 0.003),
-                        gains: m
-                            .iter()
+                        truth[m[0]].position + Vec3::new(0.002, -0.001, 0.003),
+                        m.iter()
                             .map(|&i| {
                                 (truth[i].axis + Vec3::new(0.03, -0.02, 0.01)) * truth[i].gain
                             })
                             .collect(),
-                        members: m,
-                    }
+                    );
+                    g.members = m;
+                    g
                 })
                 .collect()
         };
@@ -964,13 +1130,18 @@ mod tests {
                 nm.b[k],
                 jtr[k]
             );
-            assert!(close(nm.v[k], jtj[(k, k)], sj), "V[{k}]");
             for l in 0..ns {
-                if l != k {
-                    assert!(close(0.0, jtj[(k, l)], sj), "V is diagonal: [{k},{l}]");
-                }
+                assert!(close(nm.v[(k, l)], jtj[(k, l)], sj), "V[{k},{l}]");
             }
         }
+        // The designed parts couple the designed scales: V is not diagonal.
+        let k = index[&Key::Designed(0, 0)];
+        let l = index[&Key::Designed(0, 1)];
+        assert!(
+            nm.v[(k, l)].abs() > 1e-6 * sj,
+            "V[{k},{l}] = {}",
+            nm.v[(k, l)]
+        );
         for (g, (u, bg, w)) in nm.groups.iter().enumerate() {
             let off = ns + 9 * g;
             for a in 0..9 {
