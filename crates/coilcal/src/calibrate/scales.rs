@@ -19,21 +19,23 @@
 //! One unknown θ_k = log s_k per (single-coil excitation, session) k, estimated with every sensor
 //! group's position and gains (as in [`super::fit`]) by minimising
 //!
-//! Σ_{c,e} ρ_ce² + Σ_k (w_p θ_k)²,   ρ_ce = w_ce (y_ce − s_k(c,e) **g**_c · B_e(r_c)),
+//! Σ_{c,e} ρ_ce² + Σ_k (w_p θ_k)²,   ρ_ce = w_ce (y_ce − s_k(c,e) **g**_c · B_e(r_c))
 //!
-//! where s_k(c,e) is the scale of the single-coil excitation e in channel c's session, or, for a
-//! designed excitation (a superposition from `coilcal currents`), one common scale of all the
-//! designed excitations of that session's channels (see below).
-//! The derivatives are those of [`super::fit::GroupProblem`] with the single-coil rows of the table scaled by
-//! s_k, and ∂ρ_ce/∂θ_k = −w_ce ŷ_ce (ŷ the scaled prediction). The Gaussian prior on log s has
+//! for a single-coil excitation e, with s_k(c,e) its scale in channel c's session; for a designed
+//! excitation (a superposition from `coilcal currents`) the field is Σ_j s_{j,σ}^D i_ej B_j(r), each
+//! coil's current in the session's designed excitations scaled by its own s_{j,σ}^D (see below).
+//! The derivatives are those of [`super::fit::GroupProblem`] with the rows of the table scaled, and
+//! ∂ρ_ce/∂θ_k = −w_ce ŷ_ce,k, ŷ_ce,k the part of the prediction that s_k multiplies: all of it for a
+//! single coil, **g**_c · s_j^D i_ej B_j(r_c) for coil j of a designed excitation (the group's table
+//! carries these parts as extra rows, predicted and not observed). The Gaussian prior on log s has
 //! w_p = σ̂ / σ_p, σ_p the prior's relative size ([`ScaleParams::prior`]) and σ̂ the residual scale of
 //! the weighted residuals (√(ρᵀρ/(n − p)), at least 1 for known standard errors; taken from the
 //! fit without the prior's help first, then the fit is repeated), so that the prior term is θ²/σ_p²
 //! in the units of the data's χ².
 //!
 //! The normal equations have the structure of a bundle adjustment: per sensor group g a small block
-//! U_g = J_gᵀJ_g (3 + 3 channels), a diagonal block V of the scales (each response depends on one
-//! scale at most) and couplings W_g = J_θᵀ J_g. Each Levenberg–Marquardt step eliminates the groups
+//! U_g = J_gᵀJ_g (3 + 3 channels), a sparse block V of the scales (each response depends on one
+//! scale, or those of one session's designed coil currents) and couplings W_g = J_θᵀ J_g. Each Levenberg–Marquardt step eliminates the groups
 //! (Schur complement S = V − Σ_g W_g U_g⁻¹ W_gᵀ), solves for δθ and back-substitutes
 //! δp_g = −U_g⁻¹(b_g + W_gᵀ δθ). The start is the ordinary calibration ([`super::calibrate`], scales
 //! 1); channels whose start is `ok`, or `poor-fit` by the misfit test alone (relative residual
@@ -44,10 +46,13 @@
 //! Designed excitations are recorded in a session of their own (the paper's lab: single coils, then
 //! the designed fields), whose coil currents differ from the single-coil session's by a common drift
 //! (and a per-coil part an order smaller). By default the designed excitations of a session's channels
-//! share one scale s_D: their field is s_D Σ_c i_c B_c, the currents as given times one factor, which
-//! the comparison with the single-coil responses determines. With [`ScaleParams::hold_designed`] they
-//! keep their given currents exactly (s_D = 1). Per-coil errors of the designed currents (a DAC's
-//! quantization of small currents) are not a scale and are not modelled.
+//! give each coil's current in them a scale s_j^D per session, shared by all of the session's designed
+//! excitations: their field is Σ_j s_j^D i_ej B_j(r), which the comparison with the single-coil
+//! responses determines (a designed gradient field is a near-cancelling sum of coil fields, so a
+//! 0.05 % drift of one coil's current changes it by much more, and the positions with it). With
+//! [`ScaleParams::hold_designed`] they keep their given currents exactly (s^D = 1). Errors of the
+//! designed currents that differ between excitations (a DAC's quantization of small currents) are not
+//! scales of a coil and are not modelled.
 //!
 //! ## The gauge
 //!
@@ -86,8 +91,8 @@ use crate::{Error, Vec3};
 pub struct ScaleParams {
     /// Relative size σ_p of the Gaussian prior on log s (e.g. 0.01 for 1 %); `None`: no prior.
     pub prior: Option<f64>,
-    /// Hold the designed excitations at their given currents instead of giving those of each
-    /// session's channels one common scale (module doc, "The designed excitations").
+    /// Hold the designed excitations at their currents instead of giving each coil's current in
+    /// them a scale per session (module doc, "The designed excitations").
     pub hold_designed: bool,
     /// Most LM iterations per pass.
     pub max_iterations: usize,
