@@ -1195,7 +1195,7 @@ pub struct PaperLab {
     pub fluxgate_nominal: Vec<TrueChannel>,
     /// The 48 OPM channels (truth).
     pub opm: Vec<TrueChannel>,
-    /// The OPM CAD geometry (channels.tsv rows).
+    /// The OPM CAD geometry and sessions (channels.tsv rows).
     pub opm_cad: Vec<ChannelInfo>,
     /// The phantom dipoles (truth).
     pub phantom: Vec<PhantomSource>,
@@ -1396,6 +1396,10 @@ impl PaperLab {
             drive_fields,
         };
         lab.mapping = lab.make_mapping(nominal_readings)?;
+        let sessions = lab.opm_sessions();
+        for (c, s) in lab.opm_cad.iter_mut().zip(sessions) {
+            c.session = Some(s);
+        }
         Ok(lab)
     }
 
@@ -1770,11 +1774,7 @@ impl PaperLab {
             &dir.join("responses.tsv"),
             &self.opm_responses(excitations)?,
         )?;
-        let mut opm_info = self.opm_cad.clone();
-        for (c, s) in opm_info.iter_mut().zip(self.opm_sessions()) {
-            c.session = Some(s);
-        }
-        tx.stage_channels(&dir.join("channels.tsv"), &opm_info)?;
+        tx.stage_channels(&dir.join("channels.tsv"), &self.opm_cad)?;
         tx.stage_responses(
             &dir.join("fluxgate_responses.tsv"),
             &self.fluxgate_responses(excitations)?,
