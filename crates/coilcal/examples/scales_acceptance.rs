@@ -42,6 +42,7 @@ fn main() {
         // [variant][fluxgate, OPM] sums of squares; not-ok OPM channels per variant.
         let mut sums = [[0.0; 2]; 4];
         let mut not_ok = [[0usize; 2]; 4];
+        let mut lost = [0usize; 4];
         let mut scale_z = (0.0, 0usize, 0.0);
         for seed in 0..seeds {
             let mut config = if which == "realistic" {
@@ -101,6 +102,8 @@ fn main() {
                     sums[v][1] += e.opm.aligned.powi(2);
                     not_ok[v][0] += e.fluxgate.not_ok.len();
                     not_ok[v][1] += e.opm.not_ok.len();
+                    // Channels without a position (neither ok nor poor-fit with one).
+                    lost[v] += 18 - e.fluxgate.channels + 48 - e.opm.channels;
                 }
                 // The estimated scales against the lab's drift of their session (with the plain model).
                 if base == 0 {
@@ -162,7 +165,10 @@ fn main() {
             "  not-ok channels (fluxgate / OPM, summed over seeds): {}; scales against the true drift (plain model): RMS z \
              {:.2}, RMS error {:.3} % over {}",
             (0..4)
-                .map(|v| format!("{} {}/{}", variants[v], not_ok[v][0], not_ok[v][1]))
+                .map(|v| format!(
+                    "{} {}/{} (no position: {})",
+                    variants[v], not_ok[v][0], not_ok[v][1], lost[v]
+                ))
                 .collect::<Vec<_>>()
                 .join(", "),
             (scale_z.0 / scale_z.1.max(1) as f64).sqrt(),

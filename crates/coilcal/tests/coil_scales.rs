@@ -99,7 +99,7 @@ fn recovers_two_per_cent_coil_scales_and_improves_positions() {
         // scales.
         assert_eq!(est.scales.len(), if hold { 24 } else { 48 });
         assert!(est.report.sessions.iter().all(|s| s.gauge_fixed != hold));
-        let mut z2 = 0.0;
+        let (mut z2, mut zmax) = (0.0, 0.0f64);
         for s in &est.scales {
             let g = if hold {
                 1.0
@@ -122,13 +122,14 @@ fn recovers_two_per_cent_coil_scales_and_improves_positions() {
             );
             assert!(s.sd < 0.002, "sd {} of {}", s.sd, s.coil);
             z2 += z * z;
+            zmax = zmax.max(z.abs());
         }
         // The uncertainties are honest: RMS z about 1.
         let rms_z = (z2 / est.scales.len() as f64).sqrt();
         let (before, n0) = position_rms(&plain, &truth);
         let (after, n1) = position_rms(&est.results, &truth);
         eprintln!(
-            "hold {hold}: RMS z of the scales {rms_z:.2}; positions {before:e} m -> {after:e} m ({n0} -> {n1} ok)"
+            "hold {hold}: RMS z of the scales {rms_z:.2} (largest {zmax:.2}); positions {before:e} m -> {after:e} m ({n0} -> {n1} ok)"
         );
         assert!((0.4..2.0).contains(&rms_z), "RMS z {rms_z}");
         assert!(n1 >= n0, "{n1} ok against {n0}");
