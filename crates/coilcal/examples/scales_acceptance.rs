@@ -6,8 +6,10 @@
 //! `clean` is the paper lab without drift, DAC or probe errors (the placements the mapping's only
 //! error; refinement = poses), the others refine poses and the fluxgate's own geometry. `PRIOR`
 //! sets the scale prior (relative, default 0.01; 0 for none); `OFF`, a list of `drift`, `percoil`
-//! (the per-coil part of the drift), `dac`, `probe`, turns those error sources of the lab off; `HOLD` set holds the designed excitations at
-//! their currents (`ScaleParams::hold_designed`).
+//! (the per-coil part of the drift), `dac`, `probe`, turns those error sources of the lab off;
+//! `HOLD` set holds the designed excitations at their currents (`ScaleParams::hold_designed`).
+//! Also printed (stderr): channels not `ok` per variant, and the single-coil and designed scales
+//! against the lab's true drift of their sessions (the DAC's share is not in that truth).
 
 use coilcal::calibrate::scales::ScaleParams;
 use coilcal::model::refine::{self, RefineParams, SensorPrior};

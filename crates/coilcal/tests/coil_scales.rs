@@ -238,3 +238,45 @@ fn a_session_with_one_sensor_is_refused() {
         Err(Error::InvalidOption(_))
     ));
 }
+
+/// Issue 11's acceptance on the fluxgate validation of the paper lab (seed 2022, 1 mm / 1° of
+/// placement error): the coil scales take the session drift out, so that with placement (and
+/// fluxgate) refinement the rigidly aligned RMS position error is at most half the plain one; the
+/// scales alone already lower it. Every channel keeps a position and is `ok`.
+#[test]
+fn paper_lab_fluxgate_errors_halve_with_scales_and_refinement() {
+    use coilcal::model::refine::{self, RefineParams, SensorPrior};
+    use coilcal::model::{self as coil_model, FitParams};
+    use coilcal::sim::acceptance::{lab_errors, lab_errors_with_scales};
+    use coilcal::sim::paper::{PaperConfig, PaperLab};
+    let mut c = PaperConfig::default();
+    c.fluxgate.placement_position_error = 1e-3;
+    c.fluxgate.placement_angle_error_deg = 1.0;
+    let lab = PaperLab::new(&c).unwrap();
+    let fit = FitParams {
+        lmax: 5,
+        origin: None,
+    };
+    let (plain, _) = coil_model::fit(&lab.mapping, &fit).unwrap();
+    let rp = RefineParams {
+        folds: 0,
+        sensor: Some(SensorPrior::default()),
+        ..Default::default()
+    };
+    let (refined, _, _, _) = refine::refine(&lab.mapping, &rp).unwrap();
+    let params = ScaleParams::default();
+    let base = lab_errors(&lab, &plain).unwrap().fluxgate.aligned;
+    let (scaled, fs, _) = lab_errors_with_scales(&lab, &plain, &params).unwrap();
+    let (both, _, _) = lab_errors_with_scales(&lab, &refined, &params).unwrap();
+    eprintln!(
+        "fluxgate RMS {base:e} m; scales {:.2}x; refined + scales {:.2}x",
+        scaled.fluxgate.aligned / base,
+        both.fluxgate.aligned / base
+    );
+    assert!(scaled.fluxgate.aligned < 0.8 * base);
+    assert!(both.fluxgate.aligned < 0.5 * base);
+    assert!(both.fluxgate.not_ok.is_empty() && both.fluxgate.channels == 18);
+    // One session of single coils (17 working coils), and the coils' currents in the designed ones.
+    assert_eq!(fs.iter().filter(|s| !s.designed).count(), 17);
+    assert!(fs.iter().all(|s| s.session == "session1"));
+}
