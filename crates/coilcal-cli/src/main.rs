@@ -158,10 +158,10 @@ enum Command {
         /// With --coil-scales: Gaussian prior on log s, as a fraction or in % (e.g. 1%), or `none`.
         #[arg(long, default_value = "1%", value_name = "SD", value_parser = scales::parse_scale_prior, requires = "coil_scales")]
         scale_prior: scales::ScalePrior,
-        /// With --coil-scales: hold the designed excitations at their currents instead of giving those of
-        /// each session one common scale.
-        #[arg(long, requires = "coil_scales")]
-        hold_designed: bool,
+        /// With --coil-scales: the scales of the designed excitations' currents: one per coil in each
+        /// designed excitation, one per coil shared by a session's designed excitations, or none.
+        #[arg(long, value_enum, default_value_t = scales::DesignedArg::PerExcitation, requires = "coil_scales")]
+        designed_scales: scales::DesignedArg,
         /// With --coil-scales: write the estimated scales (scales.tsv).
         #[arg(long, requires = "coil_scales")]
         scales_output: Option<PathBuf>,
@@ -793,7 +793,7 @@ fn main() -> ExitCode {
             positions,
             coil_scales,
             scale_prior,
-            hold_designed,
+            designed_scales,
             scales_output,
             output,
         } => commands::calibrate(commands::CalibrateArgs {
@@ -809,7 +809,7 @@ fn main() -> ExitCode {
             positions: positions.as_deref(),
             coil_scales: coil_scales.then_some(scales::ScaleOptions {
                 prior: scale_prior.0,
-                hold_designed,
+                designed: designed_scales.into(),
                 output: scales_output.as_deref(),
             }),
             output: &output,

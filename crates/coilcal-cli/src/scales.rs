@@ -12,10 +12,31 @@ use coilcal::io::ChannelInfo;
 pub struct ScaleOptions<'a> {
     /// `--scale-prior` (relative sd of log s), `None` for none.
     pub prior: Option<f64>,
-    /// `--hold-designed`.
-    pub hold_designed: bool,
+    /// `--designed-scales`.
+    pub designed: scales::DesignedScales,
     /// `--scales-output`.
     pub output: Option<&'a std::path::Path>,
+}
+
+/// `--designed-scales`.
+#[derive(Clone, Copy, Debug, clap::ValueEnum)]
+pub enum DesignedArg {
+    /// One scale per coil in each designed excitation and session (drift and DAC errors).
+    PerExcitation,
+    /// One scale per coil and session, shared by the session's designed excitations (drift).
+    PerCoil,
+    /// None: the designed currents as given.
+    Held,
+}
+
+impl From<DesignedArg> for scales::DesignedScales {
+    fn from(a: DesignedArg) -> Self {
+        match a {
+            DesignedArg::PerExcitation => scales::DesignedScales::PerExcitation,
+            DesignedArg::PerCoil => scales::DesignedScales::PerCoil,
+            DesignedArg::Held => scales::DesignedScales::Held,
+        }
+    }
 }
 
 /// `--scale-prior`: the relative sd of the prior on log s, or none.
@@ -64,7 +85,7 @@ pub fn run(
 ) -> Result<(Vec<coilcal::calibrate::ChannelResult>, Vec<CoilScale>)> {
     let params = ScaleParams {
         prior: options.prior,
-        hold_designed: options.hold_designed,
+        designed: options.designed,
         calibrate,
         ..Default::default()
     };

@@ -54,7 +54,7 @@ fn coil_scales_write_one_scale_per_coil_and_session() {
     assert!(run.stdout.contains("session session3"), "{}", run.context());
     let text = std::fs::read_to_string(dir.path().join("scales.tsv")).unwrap();
     let lines: Vec<&str> = text.lines().collect();
-    assert_eq!(lines[0], "session\tcoil\texcitations\tscale\tsd\tchannels");
+    assert_eq!(lines[0], "session\tcoil\texcitation\tscale\tsd\tchannels");
     // The OPM B_x and B_y sessions, each coil's single-coil drive (no designed excitations given).
     let model = coilcal::io::read_model(&dir.path().join("ds/model.json")).unwrap();
     assert_eq!(lines.len(), 1 + 2 * model.coils.len());
@@ -62,7 +62,8 @@ fn coil_scales_write_one_scale_per_coil_and_session() {
     for line in &lines[1..] {
         let c: Vec<&str> = line.split('\t').collect();
         assert_eq!(c.len(), 6, "{line}");
-        assert_eq!(c[2], "single");
+        // A single-coil drive: the excitation is the coil.
+        assert_eq!(c[2], c[1]);
         let (s, sd): (f64, f64) = (c[3].parse().unwrap(), c[4].parse().unwrap());
         // The lab's drift and DAC errors are a few per cent at most.
         assert!((s - 1.0).abs() < 0.05 && sd > 0.0 && sd < 0.01, "{line}");

@@ -7,11 +7,11 @@
 //! error; refinement = poses), the others refine poses and the fluxgate's own geometry. `PRIOR`
 //! sets the scale prior (relative, default 0.01; 0 for none); `OFF`, a list of `drift`, `percoil`
 //! (the per-coil part of the drift), `dac`, `probe`, turns those error sources of the lab off;
-//! `HOLD` set holds the designed excitations at their currents (`ScaleParams::hold_designed`).
+//! `DESIGNED=per-excitation|per-coil|held` the designed currents' scales (`ScaleParams::designed`).
 //! Also printed (stderr): channels not `ok` per variant, and the single-coil and designed scales
 //! against the lab's true drift of their sessions (the DAC's share is not in that truth).
 
-use coilcal::calibrate::scales::ScaleParams;
+use coilcal::calibrate::scales::{DesignedScales, ScaleParams};
 use coilcal::model::refine::{self, RefineParams, SensorPrior};
 use coilcal::model::{self, FitParams};
 use coilcal::sim::acceptance::{lab_errors, lab_errors_with_scales};
@@ -29,7 +29,11 @@ fn main() {
         .unwrap_or(0.01);
     let params = ScaleParams {
         prior: (prior > 0.0).then_some(prior),
-        hold_designed: std::env::var("HOLD").is_ok(),
+        designed: match std::env::var("DESIGNED").as_deref() {
+            Ok("held") => DesignedScales::Held,
+            Ok("per-coil") => DesignedScales::PerCoil,
+            _ => DesignedScales::PerExcitation,
+        },
         ..Default::default()
     };
     let variants = ["plain", "scales", "refined", "refined+scales"];

@@ -2,7 +2,7 @@
 //! scales recovered from a simulated lab, positions better than without them, scales 1 on exact
 //! data, the gauge of a session without designed excitations, and the unidentifiable cases refused.
 
-use coilcal::calibrate::scales::{calibrate_with_scales, ScaleParams};
+use coilcal::calibrate::scales::{calibrate_with_scales, DesignedScales, ScaleParams};
 use coilcal::calibrate::{calibrate, CalibrateParams, Channel, ChannelResult, Excitation, Status};
 use coilcal::model::Model;
 use coilcal::sim::lab::{
@@ -86,10 +86,20 @@ fn recovers_two_per_cent_coil_scales_and_improves_positions() {
     let truth_scales = [random_scales(0.02, 41), random_scales(0.02, 42)];
     let (model, exc, truth, chans, sessions) = lab(30, 2e-12, true, &truth_scales);
     let plain = calibrate(&model, &exc, &chans, &CalibrateParams::default());
-    for hold in [false, true] {
+    let driven: usize = exc
+        .iter()
+        .filter(|e| !e.is_single_coil())
+        .map(|e| e.currents.iter().filter(|i| **i != 0.0).count())
+        .sum();
+    for (mode, count) in [
+        (DesignedScales::Held, 24),
+        (DesignedScales::PerCoil, 48),
+        (DesignedScales::PerExcitation, 24 + 2 * driven),
+    ] {
+        let hold = mode == DesignedScales::Held;
         let params = ScaleParams {
             prior: None,
-            hold_designed: hold,
+            designed: mode,
             ..Default::default()
         };
         let est = calibrate_with_scales(&model, &exc, &chans, &sessions, &params).unwrap();
@@ -97,7 +107,7 @@ fn recovers_two_per_cent_coil_scales_and_improves_positions() {
         // Held designed excitations fix each session's common factor; otherwise each coil's current
         // in them gets a scale per session and the gauge is the geometric mean of the single-coil
         // scales.
-        assert_eq!(est.scales.len(), if hold { 24 } else { 48 });
+        assert_eq!(est.scales.len(), count, "{mode:?}");
         assert!(est.report.sessions.iter().all(|s| s.gauge_fixed != hold));
         let (mut z2, mut zmax) = (0.0, 0.0f64);
         for s in &est.scales {
@@ -114,13 +124,16 @@ fn recovers_two_per_cent_coil_scales_and_improves_positions() {
             let z = (s.scale - t) / s.sd;
             assert!(
                 z.abs() < 4.5,
-                "hold {hold}: {} {}: {} vs {t} (sd {})",
+                "{mode:?}: {} {}: {} vs {t} (sd {})",
                 s.session,
                 s.coil,
                 s.scale,
                 s.sd
             );
-            assert!(s.sd < 0.002, "sd {} of {}", s.sd, s.coil);
+            // A small current in one designed excitation is determined only loosely.
+            if !(s.designed && mode == DesignedScales::PerExcitation) {
+                assert!(s.sd < 0.002, "sd {} of {}", s.sd, s.coil);
+            }
             z2 += z * z;
             zmax = zmax.max(z.abs());
         }
@@ -129,7 +142,7 @@ fn recovers_two_per_cent_coil_scales_and_improves_positions() {
         let (before, n0) = position_rms(&plain, &truth);
         let (after, n1) = position_rms(&est.results, &truth);
         eprintln!(
-            "hold {hold}: RMS z of the scales {rms_z:.2} (largest {zmax:.2}); positions {before:e} m -> {after:e} m ({n0} -> {n1} ok)"
+            "{mode:?}: RMS z of the scales {rms_z:.2} (largest {zmax:.2}); positions {before:e} m -> {after:e} m ({n0} -> {n1} ok)"
         );
         assert!((0.4..2.0).contains(&rms_z), "RMS z {rms_z}");
         assert!(n1 >= n0, "{n1} ok against {n0}");
@@ -242,7 +255,7 @@ fn a_session_with_one_sensor_is_refused() {
 /// Issue 11's acceptance on the fluxgate validation of the paper lab (seed 2022, 1 mm / 1° of
 /// placement error): the coil scales take the session drift out, so that with placement (and
 /// fluxgate) refinement the rigidly aligned RMS position error is at most half the plain one; the
-/// scales alone already lower it. Every channel keeps a position and is `ok`.
+/// scales alone already lower it, and the OPMs' errors fall too. Every fluxgate channel is `ok`.
 #[test]
 fn paper_lab_fluxgate_errors_halve_with_scales_and_refinement() {
     use coilcal::model::refine::{self, RefineParams, SensorPrior};
@@ -265,7 +278,8 @@ fn paper_lab_fluxgate_errors_halve_with_scales_and_refinement() {
     };
     let (refined, _, _, _) = refine::refine(&lab.mapping, &rp).unwrap();
     let params = ScaleParams::default();
-    let base = lab_errors(&lab, &plain).unwrap().fluxgate.aligned;
+    let plain_errors = lab_errors(&lab, &plain).unwrap();
+    let base = plain_errors.fluxgate.aligned;
     let (scaled, fs, _) = lab_errors_with_scales(&lab, &plain, &params).unwrap();
     let (both, _, _) = lab_errors_with_scales(&lab, &refined, &params).unwrap();
     eprintln!(
@@ -273,7 +287,14 @@ fn paper_lab_fluxgate_errors_halve_with_scales_and_refinement() {
         scaled.fluxgate.aligned / base,
         both.fluxgate.aligned / base
     );
+    eprintln!(
+        "OPM RMS {:e} m; refined + scales {:.2}x",
+        plain_errors.opm.aligned,
+        both.opm.aligned / plain_errors.opm.aligned
+    );
     assert!(scaled.fluxgate.aligned < 0.8 * base);
+    // The OPMs gain too (0.45x over 5 seeds, 0.56x on this one).
+    assert!(both.opm.aligned < 0.7 * plain_errors.opm.aligned);
     assert!(both.fluxgate.aligned < 0.5 * base);
     assert!(both.fluxgate.not_ok.is_empty() && both.fluxgate.channels == 18);
     // One session of single coils (17 working coils), and the coils' currents in the designed ones.

@@ -46,13 +46,14 @@
 //! Designed excitations are recorded in a session of their own (the paper's lab: single coils, then
 //! the designed fields), whose coil currents differ from the single-coil session's by a common drift
 //! (and a per-coil part an order smaller). By default the designed excitations of a session's channels
-//! give each coil's current in them a scale s_j^D per session, shared by all of the session's designed
-//! excitations: their field is Σ_j s_j^D i_ej B_j(r), which the comparison with the single-coil
-//! responses determines (a designed gradient field is a near-cancelling sum of coil fields, so a
-//! 0.05 % drift of one coil's current changes it by much more, and the positions with it). With
-//! [`ScaleParams::hold_designed`] they keep their given currents exactly (s^D = 1). Errors of the
-//! designed currents that differ between excitations (a DAC's quantization of small currents) are not
-//! scales of a coil and are not modelled.
+//! give each coil's current in each of them a scale s_ej^D ([`DesignedScales::PerExcitation`]): their
+//! field is Σ_j s_ej^D i_ej B_j(r), which the comparison with the single-coil responses determines. A
+//! designed gradient field is a near-cancelling sum of coil fields, so a 0.05 % drift of one coil's
+//! current, or a DAC's quantization of a small one (different in each excitation), changes it by much
+//! more, and the positions with it. [`DesignedScales::PerCoil`] shares s_j^D between the session's
+//! designed excitations (drift only); [`DesignedScales::Held`] keeps the given currents (s^D = 1). Per
+//! excitation, the designed responses then add little of their own to the positions beyond the
+//! single-coil ones; they no longer bias them.
 //!
 //! ## The gauge
 //!
@@ -91,9 +92,8 @@ use crate::{Error, Vec3};
 pub struct ScaleParams {
     /// Relative size σ_p of the Gaussian prior on log s (e.g. 0.01 for 1 %); `None`: no prior.
     pub prior: Option<f64>,
-    /// Hold the designed excitations at their currents instead of giving each coil's current in
-    /// them a scale per session (module doc, "The designed excitations").
-    pub hold_designed: bool,
+    /// What scales the designed excitations' currents get (module doc, "The designed excitations").
+    pub designed: DesignedScales,
     /// Most LM iterations per pass.
     pub max_iterations: usize,
     /// Relative decrease of the cost below which a pass has converged.
@@ -109,13 +109,24 @@ impl Default for ScaleParams {
     fn default() -> Self {
         ScaleParams {
             prior: Some(0.01),
-            hold_designed: false,
+            designed: DesignedScales::PerExcitation,
             max_iterations: 200,
             tolerance: 1e-12,
             rank_tolerance: 1e-10,
             calibrate: CalibrateParams::default(),
         }
     }
+}
+
+/// What scales the currents of the designed excitations get.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum DesignedScales {
+    /// None: the currents as given (excitations.tsv).
+    Held,
+    /// One per coil and session, shared by the session's designed excitations.
+    PerCoil,
+    /// One per coil, designed excitation and session.
+    PerExcitation,
 }
 
 /// The estimated scale of one coil's current in one session.
@@ -128,6 +139,10 @@ pub struct CoilScale {
     /// Whether this is the scale of the coil's current in the session's designed excitations
     /// (rather than in its single-coil excitation).
     pub designed: bool,
+    /// The excitation: the coil's name for its single-coil drive, `designed` for the coil's current
+    /// in all of the session's designed excitations ([`DesignedScales::PerCoil`]), or the designed
+    /// excitation's name ([`DesignedScales::PerExcitation`]).
+    pub excitation: String,
     /// s: the coil's field in that session over its model's.
     pub scale: f64,
     /// One-sigma uncertainty of s.
@@ -139,14 +154,14 @@ pub struct CoilScale {
 impl CoilScale {
     /// The columns of scales.tsv (docs/FORMATS.md).
     pub const HEADER: [&'static str; 6] =
-        ["session", "coil", "excitations", "scale", "sd", "channels"];
+        ["session", "coil", "excitation", "scale", "sd", "channels"];
 
     /// Its row of scales.tsv, as [`CoilScale::HEADER`].
     pub fn row(&self) -> Vec<String> {
         vec![
             self.session.clone(),
             self.coil.clone(),
-            if self.designed { "designed" } else { "single" }.to_string(),
+            self.excitation.clone(),
             crate::io::fmt_num(self.scale),
             crate::io::fmt_num(self.sd),
             self.channels.to_string(),
@@ -209,18 +224,30 @@ enum Kind {
     Designed(Vec<usize>),
 }
 
-/// A scale: of a single-coil excitation (its index) or of a coil's current in the designed
-/// excitations (the coil's index), in a session.
+/// A scale in a session: of a single-coil excitation (its index), or of a coil's current (the coil's
+/// index) in a designed excitation (its index, or [`ALL`] for all of the session's).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 enum Key {
     Single(usize, usize),
-    Designed(usize, usize),
+    Designed(usize, usize, usize),
 }
+
+/// [`Key::Designed`]'s excitation for a scale shared by all of a session's designed excitations.
+const ALL: usize = usize::MAX;
 
 impl Key {
     fn session(&self) -> usize {
         match self {
-            Key::Single(s, _) | Key::Designed(s, _) => *s,
+            Key::Single(s, _) | Key::Designed(s, _, _) => *s,
+        }
+    }
+
+    /// The key of coil `c`'s current in designed excitation `e` of session `s`, if it has a scale.
+    fn designed(mode: DesignedScales, s: usize, e: usize, c: usize) -> Option<Key> {
+        match mode {
+            DesignedScales::Held => None,
+            DesignedScales::PerCoil => Some(Key::Designed(s, ALL, c)),
+            DesignedScales::PerExcitation => Some(Key::Designed(s, e, c)),
         }
     }
 }
@@ -244,12 +271,14 @@ struct Group {
 impl Group {
     /// The group of the channels `chans` (`sessions[c]` the session of `chans[c]`), its rows keyed
     /// by `index`, at the start `position`, `gains`.
+    #[allow(clippy::too_many_arguments)]
     fn new(
         model: &dyn CoilField,
         excitations: &[Excitation],
         chans: &[&Channel],
         sessions: &[usize],
         index: &HashMap<Key, usize>,
+        mode: DesignedScales,
         position: Vec3,
         gains: Vec<Vec3>,
     ) -> Group {
@@ -275,7 +304,9 @@ impl Group {
                             .enumerate()
                             .filter(|(_, i)| **i != 0.0)
                             .filter_map(|(c, &i)| {
-                                index.get(&Key::Designed(s, c)).map(|&k| (c, i, k))
+                                Key::designed(mode, s, e, c)
+                                    .and_then(|key| index.get(&key))
+                                    .map(|&k| (c, i, k))
                             })
                             .collect();
                         if parts.is_empty() {
@@ -750,13 +781,13 @@ pub fn calibrate_with_scales(
                 let x = &excitations[r.excitation];
                 let keys: Vec<Key> = if x.is_single_coil() {
                     vec![Key::Single(s, r.excitation)]
-                } else if params.hold_designed {
+                } else if params.designed == DesignedScales::Held {
                     reports[s].gauge_fixed = false;
                     continue;
                 } else {
                     (0..x.currents.len())
                         .filter(|&c| x.currents[c] != 0.0)
-                        .map(|c| Key::Designed(s, c))
+                        .filter_map(|c| Key::designed(params.designed, s, r.excitation, c))
                         .collect()
                 };
                 for key in keys {
@@ -810,6 +841,7 @@ pub fn calibrate_with_scales(
                 &chans,
                 &ss,
                 &scale_index,
+                params.designed,
                 start[m[0]].position,
                 m.iter().map(|&i| start[i].gain_vector).collect(),
             );
@@ -895,15 +927,28 @@ pub fn calibrate_with_scales(
         .enumerate()
         .map(|(k, key)| {
             let v = theta[k].exp();
-            let (coil, designed) = match *key {
-                Key::Single(_, e) => (excitations[e].name.clone(), false),
-                Key::Designed(_, c) => (model.coils()[c].clone(), true),
+            let (coil, designed, excitation) = match *key {
+                Key::Single(_, e) => (
+                    excitations[e].name.clone(),
+                    false,
+                    excitations[e].name.clone(),
+                ),
+                Key::Designed(_, e, c) => (
+                    model.coils()[c].clone(),
+                    true,
+                    if e == ALL {
+                        "designed".to_string()
+                    } else {
+                        excitations[e].name.clone()
+                    },
+                ),
             };
             let s = key.session();
             CoilScale {
                 session: names[s].clone(),
                 coil,
                 designed,
+                excitation,
                 scale: v,
                 sd: v * cov_theta[(k, k)].max(0.0).sqrt(),
                 channels: reports[s].channels,
@@ -935,8 +980,8 @@ pub fn calibrate_with_scales(
                     .iter()
                     .enumerate()
                     .map(|(c, &i)| {
-                        scale_index
-                            .get(&Key::Designed(s, c))
+                        Key::designed(params.designed, s, e, c)
+                            .and_then(|key| scale_index.get(&key))
                             .map_or(i, |&k| i * theta[k].exp())
                     })
                     .collect();
@@ -1065,7 +1110,7 @@ mod tests {
             }
             let c = x.single_coil().unwrap();
             let n = index.len();
-            index.insert(Key::Designed(0, c), n);
+            index.insert(Key::Designed(0, ALL, c), n);
         }
         let ns = index.len();
         let mk = || -> Vec<Group> {
@@ -1080,6 +1125,7 @@ mod tests {
                         &cs,
                         &ss,
                         &index,
+                        DesignedScales::PerCoil,
                         // Off the truth, so that the residuals are not small.
                         truth[m[0]].position + Vec3::new(0.002, -0.001, 0.003),
                         m.iter()
@@ -1140,8 +1186,8 @@ mod tests {
             }
         }
         // The designed parts couple the designed scales: V is not diagonal.
-        let k = index[&Key::Designed(0, 0)];
-        let l = index[&Key::Designed(0, 1)];
+        let k = index[&Key::Designed(0, ALL, 0)];
+        let l = index[&Key::Designed(0, ALL, 1)];
         assert!(
             nm.v[(k, l)].abs() > 1e-6 * sj,
             "V[{k},{l}] = {}",
