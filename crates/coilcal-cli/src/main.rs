@@ -17,6 +17,7 @@ mod geometry;
 mod html;
 mod refine;
 mod report;
+mod scales;
 mod selfcal;
 mod track;
 
@@ -151,6 +152,20 @@ enum Command {
         /// Also write the result as positions.tsv for MNE-Python (name Px Py Pz Ox Oy Oz).
         #[arg(long)]
         positions: Option<PathBuf>,
+        /// Estimate one scale of each coil's current per session (channels.tsv `session`; default one
+        /// session) jointly with every sensor: coil-current drift and DAC errors that no coil model knows.
+        #[arg(long)]
+        coil_scales: bool,
+        /// With --coil-scales: Gaussian prior on log s, as a fraction or in % (e.g. 1%), or `none`.
+        #[arg(long, default_value = "1%", value_name = "SD", value_parser = scales::parse_scale_prior, requires = "coil_scales")]
+        scale_prior: scales::ScalePrior,
+        /// With --coil-scales: the scales of the designed excitations' currents: one per coil in each
+        /// designed excitation, one per coil shared by a session's designed excitations, or none.
+        #[arg(long, value_enum, default_value_t = scales::DesignedArg::PerExcitation, requires = "coil_scales")]
+        designed_scales: scales::DesignedArg,
+        /// With --coil-scales: write the estimated scales (scales.tsv).
+        #[arg(long, requires = "coil_scales")]
+        scales_output: Option<PathBuf>,
         /// Output (calibration.tsv).
         #[arg(short, long)]
         output: PathBuf,
@@ -781,6 +796,10 @@ fn main() -> ExitCode {
             max_excluded,
             max_model_nrmse,
             positions,
+            coil_scales,
+            scale_prior,
+            designed_scales,
+            scales_output,
             output,
         } => commands::calibrate(commands::CalibrateArgs {
             model: &model,
@@ -793,6 +812,11 @@ fn main() -> ExitCode {
             max_excluded,
             max_model_nrmse,
             positions: positions.as_deref(),
+            coil_scales: coil_scales.then_some(scales::ScaleOptions {
+                prior: scale_prior.0,
+                designed: designed_scales.into(),
+                output: scales_output.as_deref(),
+            }),
             output: &output,
         }),
         Command::SelfCalibrate(args) => selfcal::run(&args),
