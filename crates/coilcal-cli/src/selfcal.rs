@@ -44,7 +44,14 @@ pub struct SelfCalibrateArgs {
     /// currents may have drifted apart: fit a scale per coil for the second.
     #[arg(long)]
     pub separate_runs: bool,
-    /// With --separate-runs (or sessions): one drift scale per recording common to all coils instead
+    /// Take the sessions from --channels' `session` column (channels recorded together): each
+    /// session beyond the first gets its own scale per coil (or one, with --common-drift), so coil-current
+    /// drift between sessions does not show as misfit. 51 more unknowns for 3 sessions of 17 coils:
+    /// with few references (4-8 on the paper's lab) per-coil drift costs accuracy; --common-drift costs
+    /// less.
+    #[arg(long, requires = "channels")]
+    pub sessions: bool,
+    /// With --separate-runs or --sessions: one drift scale per recording common to all coils instead
     /// of one per coil (fewer unknowns; for few references).
     #[arg(long)]
     pub common_drift: bool,
@@ -106,6 +113,21 @@ fn read_references(path: &Path) -> Result<HashMap<String, Reference>> {
         );
     }
     Ok(out)
+}
+
+/// Session names as indices 0.. in the order they first appear.
+fn session_indices(names: &[String]) -> Vec<usize> {
+    let mut seen: Vec<&String> = Vec::new();
+    names
+        .iter()
+        .map(|n| match seen.iter().position(|s| *s == n) {
+            Some(i) => i,
+            None => {
+                seen.push(n);
+                seen.len() - 1
+            }
+        })
+        .collect()
 }
 
 /// `coilcal self-calibrate`.
@@ -205,11 +227,23 @@ pub fn run(args: &SelfCalibrateArgs) -> Result<()> {
             joint: !args.separate,
             ..Default::default()
         },
+        sessions: if args.sessions {
+            session_indices(&crate::scales::sessions(&assembled, channels.as_deref()))
+        } else {
+            Vec::new()
+        },
         separate_runs: args.separate_runs,
         common_drift: args.common_drift,
         tail_degrees: args.tail_degrees,
         ..Default::default()
     };
+    if args.sessions && params.sessions.iter().all(|&s| s == 0) {
+        eprintln!(
+            "warning: --sessions: every channel of {} is in one session (no `session` column, or one value): \
+             no drift between sessions is fitted",
+            args.channels.as_deref().map_or("--channels".into(), |p| p.display().to_string())
+        );
+    }
     let start = match &prior {
         Some(m) => SelfStart::Prior(m),
         None => SelfStart::Nominal,

@@ -40,32 +40,53 @@ fn self_calibrates_the_paper_array_from_the_mapping_model() {
     let dir = tempfile::tempdir().unwrap();
     let d = dir.path();
     setup(d, &["S1A", "S4D", "S6B", "S3C"]);
-    let run = common::coilcal(
-        d,
-        [
-            "self-calibrate",
-            "--responses",
-            "ds/responses.tsv",
-            "--references",
-            "refs.tsv",
-            "--channels",
-            "ds/channels.tsv",
-            "--model",
-            "model.json",
-            "--lmax",
-            "4",
-            "-o",
-            "cal.tsv",
-            "--model-output",
-            "sc_model.json",
-        ],
-    );
+    let run = self_calibrate(d, &["--model-output", "sc_model.json"]);
     run.assert_ok();
     assert!(
         run.stdout.contains("the references fix these 8"),
         "{}",
         run.text()
     );
+    // The lab's drift between sessions and its other error sources leave ~0.6 mm (the start, from
+    // the mapping model, 0.5 mm); a failed fit would be centimetres off.
+    let rms = rms_position_error(d);
+    assert!(rms < 1.5e-3, "RMS position error {rms} m");
+    // The references are written as given.
+    let cal = io::read_calibration(&d.join("cal.tsv")).unwrap();
+    let truth = io::read_calibration(&d.join("ds/truth.tsv")).unwrap();
+    let s1a = cal.iter().find(|c| c.channel == "S1A-bx").unwrap();
+    let t1a = truth.iter().find(|c| c.channel == "S1A-bx").unwrap();
+    assert_eq!(s1a.position, t1a.position);
+    assert_eq!(s1a.sd_pos, 0.0);
+    // The model reads back as a model.json of 17 coils at lmax 4.
+    let m = io::read_model(&d.join("sc_model.json")).unwrap();
+    assert_eq!((m.lmax, m.coils.len()), (4, 17));
+}
+
+/// `self-calibrate` of the dataset of [`setup`] from the mapping model at lmax 4 into `cal.tsv`,
+/// with `extra` options.
+fn self_calibrate(d: &Path, extra: &[&str]) -> common::Run {
+    let mut args = vec![
+        "self-calibrate",
+        "--responses",
+        "ds/responses.tsv",
+        "--references",
+        "refs.tsv",
+        "--channels",
+        "ds/channels.tsv",
+        "--model",
+        "model.json",
+        "--lmax",
+        "4",
+        "-o",
+        "cal.tsv",
+    ];
+    args.extend_from_slice(extra);
+    common::coilcal(d, args)
+}
+
+/// RMS position error of `cal.tsv` against the truth (m), every channel `ok`.
+fn rms_position_error(d: &Path) -> f64 {
     let cal = io::read_calibration(&d.join("cal.tsv")).unwrap();
     let truth = io::read_calibration(&d.join("ds/truth.tsv")).unwrap();
     assert_eq!(cal.len(), 48);
@@ -75,18 +96,37 @@ fn self_calibrates_the_paper_array_from_the_mapping_model() {
         assert_eq!(c.status, "ok", "{}", c.channel);
         sum += (c.position - t.position).norm_squared();
     }
-    // The lab's drift between sessions and its other error sources leave ~0.6 mm (the start, from
-    // the mapping model, 0.5 mm); a failed fit would be centimetres off.
-    let rms = (sum / 48.0).sqrt();
+    (sum / 48.0).sqrt()
+}
+
+#[test]
+fn sessions_from_the_channels_table_get_their_own_coil_currents() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    setup(d, &["S1A", "S4D", "S6B", "S3C"]);
+    // simulate writes the B_x (session3) and B_y (session5) sessions into channels.tsv.
+    let run = self_calibrate(d, &["--sessions", "--common-drift"]);
+    run.assert_ok();
+    assert!(run.stdout.contains("2 recordings"), "{}", run.text());
+    let rms = rms_position_error(d);
     assert!(rms < 1.5e-3, "RMS position error {rms} m");
-    // The references are written as given.
-    let s1a = cal.iter().find(|c| c.channel == "S1A-bx").unwrap();
-    let t1a = truth.iter().find(|c| c.channel == "S1A-bx").unwrap();
-    assert_eq!(s1a.position, t1a.position);
-    assert_eq!(s1a.sd_pos, 0.0);
-    // The model reads back as a model.json of 17 coils at lmax 4.
-    let m = io::read_model(&d.join("sc_model.json")).unwrap();
-    assert_eq!((m.lmax, m.coils.len()), (4, 17));
+    // --sessions needs the table that holds them.
+    let run = common::coilcal(
+        d,
+        [
+            "self-calibrate",
+            "--responses",
+            "ds/responses.tsv",
+            "--references",
+            "refs.tsv",
+            "--sessions",
+            "-o",
+            "cal2.tsv",
+        ],
+    );
+    assert_eq!(run.code, Some(2), "{}", run.text());
+    assert!(run.stderr.contains("--channels"), "{}", run.text());
+    assert!(!d.join("cal2.tsv").exists());
 }
 
 #[test]
