@@ -846,8 +846,7 @@ fn tau_exp_sum(
     (re * c - im * s, re * s + im * c)
 }
 
-/// G = XᵀX in closed form for the wave, amplitude-slope and offset columns; the drift row and column
-/// are left at 0 (they are summed while streaming).
+/// G = XᵀX in closed form (module doc): the wave, amplitude-slope, offset and drift columns.
 fn gram(plan: &Plan) -> DMatrix<f64> {
     let p = plan.terms();
     let mut g = DMatrix::<f64>::zeros(p, p);
@@ -902,6 +901,22 @@ fn gram(plan: &Plan) -> DMatrix<f64> {
         }
     }
     g[(off, off)] = plan.n as f64;
+    if plan.slope {
+        // The drift column τ: Σ τ x_j is the τ-weighted sum of column j, one power of τ above its
+        // own (the waves' q = 1, the amplitude slopes' q = 2); Σ τ = 0 over the window (τ is odd
+        // about its centre) and Σ τ² = Σ_k (k − (N−1)/2)²/H² = N(N² − 1)/(12H²).
+        let drift = off + 1;
+        for &(u, m, c0) in &families {
+            let wu = &w[u];
+            let (c, s) = tau_exp_sum(plan, wu.omega, wu.psi, &wu.on, m + 1, &mut powers);
+            for (j, x) in [(c0, s), (c0 + 1, c)] {
+                g[(drift, j)] = x;
+                g[(j, drift)] = x;
+            }
+        }
+        let (nf, half) = (plan.n as f64, ((plan.n as f64 - 1.0) / 2.0).max(1.0));
+        g[(drift, drift)] = nf * (nf * nf - 1.0) / (12.0 * half * half);
+    }
     g
 }
 
@@ -986,18 +1001,26 @@ fn rotate_into(theta0: f64, omega: f64, sin: &mut [f64], cos: &mut [f64]) {
 /// latency of the additions (a single vector accumulator waits on itself every step).
 const LANES: usize = 16;
 
-/// Σ(y − y0)², in [`LANES`] lanes (so that it vectorizes and is not latency-bound).
-fn shifted_squares(y: &[f64], y0: f64) -> f64 {
+/// Writes y − y0 into `out` and returns Σ(y − y0)², in [`LANES`] lanes (one pass that vectorizes
+/// and is not latency-bound).
+fn shift_into(y: &[f64], y0: f64, out: &mut [f64]) -> f64 {
     let mut acc = [0.0f64; LANES];
     let mut yc = y.chunks_exact(LANES);
-    for v in &mut yc {
+    let mut oc = out.chunks_exact_mut(LANES);
+    for (v, o) in (&mut yc).zip(&mut oc) {
         let v: &[f64; LANES] = v.try_into().expect("a chunk of LANES");
         for l in 0..LANES {
             let d = v[l] - y0;
+            o[l] = d;
             acc[l] += d * d;
         }
     }
-    let tail: f64 = yc.remainder().iter().map(|v| (v - y0) * (v - y0)).sum();
+    let mut tail = 0.0;
+    for (v, o) in yc.remainder().iter().zip(oc.into_remainder()) {
+        let d = v - y0;
+        *o = d;
+        tail += d * d;
+    }
     reduce(&acc) + tail
 }
 
@@ -1014,68 +1037,30 @@ fn reduce(acc: &[f64; LANES]) -> f64 {
     h[0]
 }
 
-/// Lanes of [`sum_and_dot`]: two sums of this many lanes fill eight 128-bit registers (the
-/// portable build's SSE2) without spilling.
-const DOT_LANES: usize = 8;
-
-/// (Σ a_k, Σ a_k b_k) in one pass, in [`DOT_LANES`] lanes each; `b` empty for the first only.
-fn sum_and_dot(a: &[f64], b: &[f64]) -> (f64, f64) {
-    const L: usize = DOT_LANES;
-    let fold = |acc: &[f64; L]| {
-        ((acc[0] + acc[4]) + (acc[2] + acc[6])) + ((acc[1] + acc[5]) + (acc[3] + acc[7]))
-    };
-    let mut sa = [0.0f64; L];
-    let mut sb = [0.0f64; L];
-    let mut ac = a.chunks_exact(L);
-    if b.is_empty() {
-        for x in &mut ac {
-            let x: &[f64; L] = x.try_into().expect("a chunk of L");
-            for l in 0..L {
-                sa[l] += x[l];
-            }
-        }
-        return (fold(&sa) + ac.remainder().iter().sum::<f64>(), 0.0);
-    }
-    let mut bc = b.chunks_exact(L);
-    for (x, y) in (&mut ac).zip(&mut bc) {
-        let x: &[f64; L] = x.try_into().expect("a chunk of L");
-        let y: &[f64; L] = y.try_into().expect("a chunk of L");
-        for l in 0..L {
-            sa[l] += x[l];
-            sb[l] += x[l] * y[l];
-        }
-    }
-    let (ta, tb) = ac
-        .remainder()
-        .iter()
-        .zip(bc.remainder())
-        .fold((0.0, 0.0), |(s, d), (x, y)| (s + x, d + x * y));
-    (fold(&sa) + ta, fold(&sb) + tb)
-}
-
-/// Partial sums over some blocks: Z = Y X (channels × p), Σ(y − y₀)² per channel, and per column
-/// Σ x_j (to shift Z to Y − y₀) and Σ τ x_j (the drift row of G).
+/// Partial sums over some blocks: Z = (Y − y₀) X (channels × p) and Σ(y − y₀)² per channel.
 struct Sums {
     z: Array2<f64>,
     ss: Vec<f64>,
-    colsum: Vec<f64>,
-    tau: Vec<f64>,
 }
 
+/// One thread's buffers: the block's design X (rows × p, column-major) and its shifted samples
+/// (channels × rows, row-major).
 struct Scratch {
     x: Vec<f64>,
+    y: Vec<f64>,
 }
 
 thread_local! {
-    /// Each thread's block design, kept between windows (allocating and faulting it in per task
-    /// costs a noticeable part of the fit).
+    /// Each thread's buffers, kept between windows (allocating and faulting them in per task costs
+    /// a noticeable part of the fit).
     static SCRATCH: std::cell::RefCell<Scratch> = const {
-        std::cell::RefCell::new(Scratch { x: Vec::new() })
+        std::cell::RefCell::new(Scratch { x: Vec::new(), y: Vec::new() })
     };
 }
 
-/// The sums over samples `k0..k1` of the window, block by block. The product reads the samples where
-/// they are; the shift by y₀ is applied afterwards through Σ x_j.
+/// The sums over samples `k0..k1` of the window, block by block (module doc): each block's samples
+/// are shifted by y₀ into a buffer in the pass that sums their squares, and one product with the
+/// block's design gives z of the shifted data.
 fn stream_sums(
     plan: &Plan,
     data: &ArrayView2<f64>,
@@ -1086,40 +1071,29 @@ fn stream_sums(
 ) -> Sums {
     let nch = data.nrows();
     let p = plan.terms();
-    let mut sums = Sums {
-        z: Array2::zeros((nch, p)),
-        ss: vec![0.0; nch],
-        colsum: vec![0.0; p],
-        tau: vec![0.0; p],
-    };
+    let mut z = Array2::zeros((nch, p));
+    let mut ss = vec![0.0; nch];
     let mut k = k0;
     while k < k1 {
         let rows = BLOCK.min(k1 - k);
-        let x = &mut scratch.x;
+        let Scratch { x, y } = scratch;
         x.resize(rows * p, 0.0);
+        y.resize(nch * rows, 0.0);
         fill_design(plan, k, rows, x);
-        let y = data.slice(s![.., k..k + rows]);
-        for ((ss, row), &y0) in sums.ss.iter_mut().zip(y.rows()).zip(y0) {
-            *ss += match row.as_slice() {
-                Some(v) => shifted_squares(v, y0),
-                None => shifted_squares(&row.to_vec(), y0),
+        let block = data.slice(s![.., k..k + rows]);
+        for (c, (row, &y0)) in block.rows().into_iter().zip(y0).enumerate() {
+            let out = &mut y[c * rows..(c + 1) * rows];
+            ss[c] += match row.as_slice() {
+                Some(v) => shift_into(v, y0, out),
+                None => shift_into(&row.to_vec(), y0, out),
             };
         }
+        let yv = ArrayView2::from_shape((nch, rows), &y[..nch * rows]).expect("block shape");
         let xv = ArrayView2::from_shape((rows, p).f(), &x[..rows * p]).expect("block design shape");
-        ndarray::linalg::general_mat_mul(1.0, &y, &xv, 1.0, &mut sums.z);
-        let drift: &[f64] = if plan.slope {
-            &x[(p - 1) * rows..p * rows]
-        } else {
-            &[]
-        };
-        for j in 0..p {
-            let (sum, dot) = sum_and_dot(&x[j * rows..(j + 1) * rows], drift);
-            sums.colsum[j] += sum;
-            sums.tau[j] += dot;
-        }
+        ndarray::linalg::general_mat_mul(1.0, &yv, &xv, 1.0, &mut z);
         k += rows;
     }
-    sums
+    Sums { z, ss }
 }
 
 /// The fitted coefficients of one window: `beta[(channel, term)]`, the residual sums of squares, the
@@ -1163,14 +1137,13 @@ fn non_finite(plan: &Plan, data: &ArrayView2<f64>, c: usize, names: Option<&[Str
     }
 }
 
-/// The streamed sums of a window (module doc): z of the shifted data, ‖y − y₀‖² and the drift's
-/// Σ τ x_j, checked finite.
+/// The streamed sums of a window (module doc): z of the shifted data and ‖y − y₀‖², checked finite.
 fn streamed(
     plan: &Plan,
     data: &ArrayView2<f64>,
     y0: &[f64],
     names: Option<&[String]>,
-) -> Result<(Array2<f64>, Vec<f64>, Vec<f64>)> {
+) -> Result<(Array2<f64>, Vec<f64>)> {
     let nch = data.nrows();
     let p = plan.terms();
     let n = plan.n;
@@ -1194,30 +1167,16 @@ fn streamed(
         .collect();
     let mut z = Array2::<f64>::zeros((nch, p));
     let mut ss = vec![0.0; nch];
-    let mut colsum = vec![0.0; p];
-    let mut tau = vec![0.0; p];
     for part in &parts {
         z += &part.z;
         for (a, b) in ss.iter_mut().zip(&part.ss) {
             *a += b;
         }
-        for (a, b) in colsum.iter_mut().zip(&part.colsum) {
-            *a += b;
-        }
-        for (a, b) in tau.iter_mut().zip(&part.tau) {
-            *a += b;
-        }
-    }
-    // z of the shifted data y − y₀.
-    for (mut row, &y0) in z.rows_mut().into_iter().zip(y0) {
-        for (v, c) in row.iter_mut().zip(&colsum) {
-            *v -= y0 * c;
-        }
     }
     if let Some(c) = ss.iter().position(|s| !s.is_finite()) {
         return Err(non_finite(plan, data, c, names));
     }
-    Ok((z, ss, tau))
+    Ok((z, ss))
 }
 
 /// The fit by the normal equations (module doc); `None` when the design is too ill-conditioned for
@@ -1228,17 +1187,16 @@ fn solve_normal(
     y0: &[f64],
     names: Option<&[String]>,
 ) -> Result<Option<Solved>> {
-    let p = plan.terms();
-    let (z, ss, tau) = streamed(plan, data, y0, names)?;
-    let mut g = gram(plan);
-    if plan.slope {
-        let d = p - 1;
-        for (j, t) in tau.iter().enumerate() {
-            g[(d, j)] = *t;
-            g[(j, d)] = *t;
-        }
-    }
-    let Some((cov, condition)) = invert(plan, &g)? else {
+    // G depends on the terms only: it is formed and inverted while the samples stream.
+    let (sums, inverse) = rayon::join(
+        || streamed(plan, data, y0, names),
+        || {
+            let g = gram(plan);
+            invert(plan, &g).map(|inv| inv.map(|inv| (inv, g)))
+        },
+    );
+    let (z, ss) = sums?;
+    let Some(((cov, condition), g)) = inverse? else {
         return Ok(None);
     };
     Ok(Some(solved_from(&z, &ss, cov, g, condition)))
@@ -1274,23 +1232,6 @@ fn invert(plan: &Plan, g: &DMatrix<f64>) -> Result<Option<(DMatrix<f64>, f64)>> 
     let gn_inv = chol.inverse();
     let cov = DMatrix::from_fn(p, p, |i, j| gn_inv[(i, j)] * d[i] * d[j]);
     Ok(Some((cov, condition)))
-}
-
-/// G = XᵀX of a window, the drift row summed from the design itself (no data needed).
-fn full_gram(plan: &Plan) -> DMatrix<f64> {
-    let mut g = gram(plan);
-    if plan.slope {
-        let (n, p) = (plan.n, plan.terms());
-        let mut x = vec![0.0; n * p];
-        fill_design(plan, 0, n, &mut x);
-        let drift = &x[(p - 1) * n..];
-        for j in 0..p {
-            let t = sum_and_dot(&x[j * n..(j + 1) * n], drift).1;
-            g[(p - 1, j)] = t;
-            g[(j, p - 1)] = t;
-        }
-    }
-    g
 }
 
 /// β = z (XᵀX)⁻¹ and RSS = ‖y − y₀‖² − βᵀz per channel, from the streamed sums and the inverse.
@@ -1587,7 +1528,7 @@ impl Reference {
         for w in &mut at0.waves {
             *w = wave(w.freq, w.phase, 0..plan.n, 0, plan.fs);
         }
-        let g = full_gram(&at0);
+        let g = gram(&at0);
         let inverse = invert(&at0, &g)?.filter(|(_, k)| *k <= REUSE_MAX_CONDITION);
         Ok(Self {
             n: plan.n,
@@ -1682,7 +1623,7 @@ impl SlidingWindows {
         if plan.waves.iter().all(|w| w.on == (0..plan.n)) {
             let r = self.reference(&plan)?;
             if let Some((cov, condition)) = &r.inverse {
-                let (z, ss, _) = streamed(&plan, &data, &y0, None)?;
+                let (z, ss) = streamed(&plan, &data, &y0, None)?;
                 let solved = solved_from(
                     &z,
                     &ss,
@@ -1914,9 +1855,9 @@ mod tests {
         let x = DMatrix::from_column_slice(n, p, &x);
         let explicit = x.transpose() * &x;
         let g = gram(&plan);
-        // Every entry but the drift row/column (streamed), against the explicit XᵀX.
-        for i in 0..p - 1 {
-            for j in 0..p - 1 {
+        // Every entry, the drift row/column included, against the explicit XᵀX.
+        for i in 0..p {
+            for j in 0..p {
                 assert!(
                     (g[(i, j)] - explicit[(i, j)]).abs() < 1e-9 * n as f64,
                     "G[{i},{j}] = {} vs {}",
@@ -2015,8 +1956,8 @@ mod tests {
             }
             let explicit = x.transpose() * &x;
             let g = gram(&plan);
-            for i in 0..p - 1 {
-                for j in 0..p - 1 {
+            for i in 0..p {
+                for j in 0..p {
                     assert!(
                         (g[(i, j)] - explicit[(i, j)]).abs() < 1e-10 * n as f64,
                         "n {n}: G[{i},{j}] = {} vs {}",
