@@ -963,9 +963,15 @@ fn fill_design(plan: &Plan, k0: usize, rows: usize, x: &mut [f64]) {
     }
 }
 
-/// sin and cos of θ₀ + kΩ, k = 0.., by rotation in four interleaved lanes (seeded exactly at θ₀).
+/// Interleaved lanes of [`rotate_into`]: independent recurrences, enough to hide the latency of
+/// each step's multiply and add (four 128-bit vectors each of sin and cos: with the step's
+/// constants they fit the portable build's sixteen SSE2 registers).
+const ROTATION_LANES: usize = 8;
+
+/// sin and cos of θ₀ + kΩ, k = 0.., by rotation in [`ROTATION_LANES`] interleaved lanes (seeded
+/// exactly at θ₀, the lanes by successive rotations of Ω, then each stepped by L·Ω).
 fn rotate_into(theta0: f64, omega: f64, sin: &mut [f64], cos: &mut [f64]) {
-    const L: usize = 4;
+    const L: usize = ROTATION_LANES;
     let (s1, c1) = omega.sin_cos();
     let (s4, c4) = (L as f64 * omega).sin_cos();
     let mut ls = [0.0; L];
@@ -1212,12 +1218,9 @@ fn invert(plan: &Plan, g: &DMatrix<f64>) -> Result<Option<(DMatrix<f64>, f64)>> 
     }
     let d: Vec<f64> = scale.iter().map(|v| 1.0 / v.sqrt()).collect();
     let gn = DMatrix::from_fn(p, p, |i, j| g[(i, j)] * d[i] * d[j]);
-    let eigenvalues = gn.symmetric_eigenvalues();
-    let (lmin, lmax) = eigenvalues
-        .iter()
-        .fold((f64::INFINITY, 0.0f64), |(lo, hi), &l| {
-            (lo.min(l), hi.max(l))
-        });
+    let tri = nalgebra::linalg::SymmetricTridiagonal::new(gn.clone());
+    let (lmin, lmax) =
+        extreme_eigenvalues(tri.diagonal().as_slice(), tri.off_diagonal().as_slice());
     let condition = if lmin > 0.0 {
         (lmax / lmin).sqrt()
     } else {
@@ -1232,6 +1235,56 @@ fn invert(plan: &Plan, g: &DMatrix<f64>) -> Result<Option<(DMatrix<f64>, f64)>> 
     let gn_inv = chol.inverse();
     let cov = DMatrix::from_fn(p, p, |i, j| gn_inv[(i, j)] * d[i] * d[j]);
     Ok(Some((cov, condition)))
+}
+
+/// The smallest and the largest eigenvalue of the symmetric tridiagonal matrix with diagonal `a` and
+/// off-diagonal `b`, by bisection on Sturm counts (the number of eigenvalues below x is the number
+/// of negative pivots of T − xI = LDLᵀ) inside the Gershgorin interval, to the last bit of their
+/// interval: as accurate as a full QL iteration (an absolute error of a few ε‖T‖), at O(p) per step.
+/// NaN when an entry is not finite.
+fn extreme_eigenvalues(a: &[f64], b: &[f64]) -> (f64, f64) {
+    let n = a.len();
+    if n == 0 || a.iter().chain(b).any(|v| !v.is_finite()) {
+        return (f64::NAN, f64::NAN);
+    }
+    let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
+    for i in 0..n {
+        let r = if i > 0 { b[i - 1].abs() } else { 0.0 } + b.get(i).map_or(0.0, |v| v.abs());
+        lo = lo.min(a[i] - r);
+        hi = hi.max(a[i] + r);
+    }
+    let norm = lo.abs().max(hi.abs());
+    // A pivot of exactly 0 is replaced by a tiny one of the same sign convention (LAPACK's dstebz).
+    let tiny = f64::MIN_POSITIVE / f64::EPSILON;
+    let below = |x: f64| {
+        let mut count = 0;
+        let mut q = 1.0;
+        for i in 0..n {
+            let e2 = if i > 0 { b[i - 1] * b[i - 1] } else { 0.0 };
+            q = a[i] - x - e2 / q;
+            if q.abs() < tiny {
+                q = -tiny;
+            }
+            count += usize::from(q < 0.0);
+        }
+        count
+    };
+    // The k-th smallest eigenvalue: the x where the count passes from below k to k or more.
+    let bisect = |k: usize| {
+        let (mut l, mut h) = (lo, hi);
+        loop {
+            let m = 0.5 * (l + h);
+            if m <= l || m >= h || h - l <= 2.0 * f64::EPSILON * (m.abs() + f64::EPSILON * norm) {
+                return m;
+            }
+            if below(m) >= k {
+                h = m;
+            } else {
+                l = m;
+            }
+        }
+    };
+    (bisect(1), bisect(n))
 }
 
 /// β = z (XᵀX)⁻¹ and RSS = ‖y − y₀‖² − βᵀz per channel, from the streamed sums and the inverse.
@@ -2182,6 +2235,36 @@ mod tests {
             let x = a.amplitudes[c][0];
             assert!((x.in_phase - (c as f64 - 3.0) / 0.01).abs() < 5.0 * x.sd_in_phase + 1e-9);
         }
+    }
+
+    #[test]
+    fn extreme_eigenvalues_match_the_full_eigendecomposition() {
+        let mut rng = ChaCha8Rng::seed_from_u64(11);
+        for (p, spread) in [(1usize, 1.0f64), (2, 1.0), (7, 1e-3), (40, 1.0), (76, 1e-6)] {
+            // A symmetric positive definite matrix with eigenvalues from `spread` to ~1.
+            let q = DMatrix::from_fn(p, p, |_, _| rng.random_range(-1.0..1.0))
+                .qr()
+                .q();
+            let lambda: Vec<f64> = (0..p)
+                .map(|i| spread.powf(i as f64 / (p.max(2) - 1) as f64))
+                .collect();
+            let m =
+                &q * DMatrix::from_diagonal(&nalgebra::DVector::from_vec(lambda)) * q.transpose();
+            let m = (&m + m.transpose()) * 0.5;
+            let want = m.symmetric_eigenvalues();
+            let tri = nalgebra::linalg::SymmetricTridiagonal::new(m);
+            let (lo, hi) =
+                extreme_eigenvalues(tri.diagonal().as_slice(), tri.off_diagonal().as_slice());
+            let (wlo, whi) = (want.min(), want.max());
+            assert!((lo - wlo).abs() <= 1e-13 * whi, "p {p}: λmin {lo} vs {wlo}");
+            assert!((hi - whi).abs() <= 1e-13 * whi, "p {p}: λmax {hi} vs {whi}");
+        }
+        // A diagonal matrix, a zero eigenvalue, and a non-finite entry.
+        let (lo, hi) = extreme_eigenvalues(&[3.0, -1.0, 2.0], &[0.0, 0.0]);
+        assert!((lo + 1.0).abs() < 1e-15 && (hi - 3.0).abs() < 1e-15);
+        let (lo, hi) = extreme_eigenvalues(&[1.0, 1.0], &[1.0]);
+        assert!(lo.abs() < 1e-15 && (hi - 2.0).abs() < 1e-15);
+        assert!(extreme_eigenvalues(&[1.0, f64::NAN], &[0.0]).0.is_nan());
     }
 
     #[test]
