@@ -176,7 +176,7 @@ use crate::{Error, Result};
 pub const BLOCK: usize = 1024;
 
 /// Blocks per unit of parallel work; units are summed in order, so results do not depend on threads.
-const BLOCKS_PER_TASK: usize = 1;
+const BLOCKS_PER_TASK: usize = 5;
 
 /// Above this condition number of the column-scaled design, a window is fitted by QR of the design
 /// itself rather than by the normal equations (module doc).
@@ -1049,57 +1049,191 @@ struct Sums {
     ss: Vec<f64>,
 }
 
-/// One thread's buffers: the block's design X (rows × p, column-major) and its shifted samples
-/// (channels × rows, row-major).
+/// One thread's buffer of shifted samples: one row of [`BLOCK`] (or fewer) samples per channel
+/// and block of its task, zero-padded (row-major).
 struct Scratch {
-    x: Vec<f64>,
     y: Vec<f64>,
 }
 
 thread_local! {
-    /// Each thread's buffers, kept between windows (allocating and faulting them in per task costs
-    /// a noticeable part of the fit).
+    /// Each thread's buffer, kept between windows (allocating and faulting it in per task costs a
+    /// noticeable part of the fit).
     static SCRATCH: std::cell::RefCell<Scratch> = const {
-        std::cell::RefCell::new(Scratch { x: Vec::new(), y: Vec::new() })
+        std::cell::RefCell::new(Scratch { y: Vec::new() })
     };
 }
 
-/// The sums over samples `k0..k1` of the window, block by block (module doc): each block's samples
-/// are shifted by y₀ into a buffer in the pass that sums their squares, and one product with the
-/// block's design gives z of the shifted data.
+/// The window's blocks (module doc): its samples cut at every wave's switch-on and switch-off, each
+/// piece into blocks of at most [`BLOCK`] samples of nearly equal length, so that every wave is on
+/// throughout a block or off throughout it.
+fn blocks(plan: &Plan) -> Vec<Range<usize>> {
+    let mut edges: Vec<usize> = [0, plan.n]
+        .into_iter()
+        .chain(plan.waves.iter().flat_map(|w| [w.on.start, w.on.end]))
+        .filter(|&k| k <= plan.n)
+        .collect();
+    edges.sort_unstable();
+    edges.dedup();
+    let mut out = Vec::new();
+    for piece in edges.windows(2) {
+        let (a, len) = (piece[0], piece[1] - piece[0]);
+        let count = len.div_ceil(BLOCK);
+        let size = len.div_ceil(count);
+        out.extend((0..count).map(|i| a + i * size..(a + (i + 1) * size).min(piece[1])));
+    }
+    out
+}
+
+/// The design of one block of `len` samples at phase 0 (module doc): `plan`'s terms with every wave
+/// on throughout, θ_u(i) = Ω_u i and τ across the block.
+fn block_plan(plan: &Plan, len: usize) -> Plan {
+    Plan {
+        first: 0,
+        n: len,
+        fs: plan.fs,
+        waves: plan
+            .waves
+            .iter()
+            .map(|w| Wave {
+                freq: w.freq,
+                phase: 0.0,
+                omega: w.omega,
+                psi: 0.0,
+                on: 0..len,
+            })
+            .collect(),
+        drives: plan.drives,
+        ramps: plan.ramps.clone(),
+        slope: plan.slope,
+        line_harmonics: Vec::new(),
+        skipped_harmonics: Vec::new(),
+        line_collisions: Vec::new(),
+        label: plan.label.clone(),
+    }
+}
+
+/// The sums over `blocks` of the window (module doc): each block's samples are shifted by y₀ into a
+/// row of the buffer in the pass that sums their squares, one product W = Y X₀ with the phase-0
+/// block design `x0` (`len0` × p, column-major) serves every channel and block, and each block's
+/// row of W is turned into its part of z by the rotations to the block's phases and τ's affine map.
 fn stream_sums(
     plan: &Plan,
     data: &ArrayView2<f64>,
     y0: &[f64],
-    k0: usize,
-    k1: usize,
+    blocks: &[Range<usize>],
+    x0: &[f64],
+    len0: usize,
     scratch: &mut Scratch,
 ) -> Sums {
-    let nch = data.nrows();
-    let p = plan.terms();
-    let mut z = Array2::zeros((nch, p));
+    let (nch, nb, p) = (data.nrows(), blocks.len(), plan.terms());
+    let y = &mut scratch.y;
+    y.resize(nch * nb * len0, 0.0);
     let mut ss = vec![0.0; nch];
-    let mut k = k0;
-    while k < k1 {
-        let rows = BLOCK.min(k1 - k);
-        let Scratch { x, y } = scratch;
-        x.resize(rows * p, 0.0);
-        y.resize(nch * rows, 0.0);
-        fill_design(plan, k, rows, x);
-        let block = data.slice(s![.., k..k + rows]);
-        for (c, (row, &y0)) in block.rows().into_iter().zip(y0).enumerate() {
-            let out = &mut y[c * rows..(c + 1) * rows];
-            ss[c] += match row.as_slice() {
-                Some(v) => shift_into(v, y0, out),
-                None => shift_into(&row.to_vec(), y0, out),
+    for (c, (row, (&y0, ss))) in data
+        .rows()
+        .into_iter()
+        .zip(y0.iter().zip(&mut ss))
+        .enumerate()
+    {
+        for (b, r) in blocks.iter().enumerate() {
+            let out = &mut y[(c * nb + b) * len0..(c * nb + b + 1) * len0];
+            let (head, pad) = out.split_at_mut(r.len());
+            let v = row.slice(s![r.clone()]);
+            *ss += match v.as_slice() {
+                Some(v) => shift_into(v, y0, head),
+                None => shift_into(&v.to_vec(), y0, head),
             };
+            pad.fill(0.0);
         }
-        let yv = ArrayView2::from_shape((nch, rows), &y[..nch * rows]).expect("block shape");
-        let xv = ArrayView2::from_shape((rows, p).f(), &x[..rows * p]).expect("block design shape");
-        ndarray::linalg::general_mat_mul(1.0, &yv, &xv, 1.0, &mut z);
-        k += rows;
+    }
+    let yv = ArrayView2::from_shape((nch * nb, len0), &y[..]).expect("block buffer shape");
+    let xv = ArrayView2::from_shape((len0, p).f(), x0).expect("block design shape");
+    let mut w = Array2::<f64>::zeros((nch * nb, p));
+    ndarray::linalg::general_mat_mul(1.0, &yv, &xv, 0.0, &mut w);
+    // τ(k_b + i) = a_b + g τ₀(i), τ₀ the block design's: a_b is τ at the block's centre, g the
+    // ratio of the half-lengths.
+    let (mid, mid0) = ((plan.n as f64 - 1.0) / 2.0, (len0 as f64 - 1.0) / 2.0);
+    let half = mid.max(1.0);
+    let g = mid0.max(1.0) / half;
+    let off = plan.offset();
+    let mut z = Array2::<f64>::zeros((nch, p));
+    for (b, r) in blocks.iter().enumerate() {
+        let a = (r.start as f64 + mid0 - mid) / half;
+        // (sin, cos) of each wave's phase at the block's first sample; None where it is off.
+        let phases: Vec<Option<(f64, f64)>> = plan
+            .waves
+            .iter()
+            .map(|wv| {
+                (wv.on.start <= r.start && r.end <= wv.on.end)
+                    .then(|| plan.theta(wv, r.start).sin_cos())
+            })
+            .collect();
+        for c in 0..nch {
+            let wr = w.row(c * nb + b);
+            let mut zr = z.row_mut(c);
+            // sin(θ_b + Ωi) = sin θ_b cos Ωi + cos θ_b sin Ωi, cos(θ_b + Ωi) = cos θ_b cos Ωi − sin θ_b sin Ωi.
+            let turn = |j: usize, (sn, cs): (f64, f64)| {
+                (sn * wr[j + 1] + cs * wr[j], cs * wr[j + 1] - sn * wr[j])
+            };
+            for (u, ph) in phases.iter().enumerate() {
+                if let Some(ph) = *ph {
+                    let (zs, zc) = turn(2 * u, ph);
+                    zr[2 * u] += zs;
+                    zr[2 * u + 1] += zc;
+                }
+            }
+            for (k, &u) in plan.ramps.iter().enumerate() {
+                if let Some(ph) = phases[u] {
+                    let (ws, wc) = turn(2 * u, ph);
+                    let j = plan.ramp_column(k);
+                    let (rs, rc) = turn(j, ph);
+                    zr[j] += a * ws + g * rs;
+                    zr[j + 1] += a * wc + g * rc;
+                }
+            }
+            zr[off] += wr[off];
+            if plan.slope {
+                zr[off + 1] += a * wr[off] + g * wr[off + 1];
+            }
+        }
     }
     Sums { z, ss }
+}
+
+/// The streamed sums of a window (module doc): z of the shifted data and ‖y − y₀‖², checked finite.
+fn streamed(
+    plan: &Plan,
+    data: &ArrayView2<f64>,
+    y0: &[f64],
+    names: Option<&[String]>,
+) -> Result<(Array2<f64>, Vec<f64>)> {
+    let nch = data.nrows();
+    let p = plan.terms();
+    let blocks = blocks(plan);
+    let len0 = blocks.iter().map(|r| r.len()).max().unwrap_or(0);
+    let mut x0 = vec![0.0; len0 * p];
+    fill_design(&block_plan(plan, len0), 0, len0, &mut x0);
+    let parts: Vec<Sums> = blocks
+        .par_chunks(BLOCKS_PER_TASK)
+        .map(|task| {
+            SCRATCH.with(|s| {
+                let mut scratch = s.borrow_mut();
+                stream_sums(plan, data, y0, task, &x0, len0, &mut scratch)
+            })
+        })
+        .collect();
+    let mut z = Array2::<f64>::zeros((nch, p));
+    let mut ss = vec![0.0; nch];
+    for part in &parts {
+        z += &part.z;
+        for (a, b) in ss.iter_mut().zip(&part.ss) {
+            *a += b;
+        }
+    }
+    if let Some(c) = ss.iter().position(|s| !s.is_finite()) {
+        return Err(non_finite(plan, data, c, names));
+    }
+    Ok((z, ss))
 }
 
 /// The fitted coefficients of one window: `beta[(channel, term)]`, the residual sums of squares, the
@@ -1141,48 +1275,6 @@ fn non_finite(plan: &Plan, data: &ArrayView2<f64>, c: usize, names: Option<&[Str
             plan.label
         )),
     }
-}
-
-/// The streamed sums of a window (module doc): z of the shifted data and ‖y − y₀‖², checked finite.
-fn streamed(
-    plan: &Plan,
-    data: &ArrayView2<f64>,
-    y0: &[f64],
-    names: Option<&[String]>,
-) -> Result<(Array2<f64>, Vec<f64>)> {
-    let nch = data.nrows();
-    let p = plan.terms();
-    let n = plan.n;
-    let task = BLOCK * BLOCKS_PER_TASK;
-    let tasks = n.div_ceil(task);
-    let parts: Vec<Sums> = (0..tasks)
-        .into_par_iter()
-        .map(|t| {
-            SCRATCH.with(|s| {
-                let mut scratch = s.borrow_mut();
-                stream_sums(
-                    plan,
-                    data,
-                    y0,
-                    t * task,
-                    ((t + 1) * task).min(n),
-                    &mut scratch,
-                )
-            })
-        })
-        .collect();
-    let mut z = Array2::<f64>::zeros((nch, p));
-    let mut ss = vec![0.0; nch];
-    for part in &parts {
-        z += &part.z;
-        for (a, b) in ss.iter_mut().zip(&part.ss) {
-            *a += b;
-        }
-    }
-    if let Some(c) = ss.iter().position(|s| !s.is_finite()) {
-        return Err(non_finite(plan, data, c, names));
-    }
-    Ok((z, ss))
 }
 
 /// The fit by the normal equations (module doc); `None` when the design is too ill-conditioned for
