@@ -713,26 +713,6 @@ fn plan_window(
 
 // ------------------------------------------------------------------------------- the normal equations
 
-/// Σ_{k∈r} (cos(Ωk + ψ), sin(Ωk + ψ)) in closed form (module doc).
-fn exp_sum(omega: f64, psi: f64, r: &Range<usize>) -> (f64, f64) {
-    let n = r.len();
-    if n == 0 {
-        return (0.0, 0.0);
-    }
-    // e^{iΩk} is unchanged by Ω → Ω − 2πm at integer k: reduce to (−π, π].
-    let w = omega - TAU * (omega / TAU).round();
-    let nf = n as f64;
-    let x = nf * w;
-    let dirichlet = if x.abs() < 1e-4 {
-        nf * (1.0 - (nf * nf - 1.0) * w * w / 24.0)
-    } else {
-        (0.5 * x).sin() / (0.5 * w).sin()
-    };
-    let centre = r.start as f64 + 0.5 * (nf - 1.0);
-    let (s, c) = (w * centre + psi).sin_cos();
-    (dirichlet * c, dirichlet * s)
-}
-
 /// The centred Dirichlet kernel D(w) = Σ_j cos(wj) over the n points j = −(n−1)/2, …, (n−1)/2, and
 /// its first two derivatives in w: D′ = −Σ j sin(wj), D″ = −Σ j² cos(wj) (module doc, "A moving
 /// array"). `w` is reduced to (−π, π].
@@ -811,22 +791,22 @@ impl PowerSums {
     }
 }
 
-/// Σ_{k∈r} τ_k^q e^{i(Ωk+ψ)} for q = 1, 2 (re, im), with τ the window's drift variable (k relative to
-/// the window; module doc, "A moving array"): about the centre c of r, k = c + j and
-/// τ = (j + δ)/H with δ = c − (N−1)/2 and H the window's half-length, so
-/// Σ τ e^{iΩk} = e^{iΩc} (F₁ + δF₀)/H and Σ τ² e^{iΩk} = e^{iΩc} (F₂ + 2δF₁ + δ²F₀)/H², with
-/// F₀ = D, F₁ = Σ j e^{iΩj} = −iD′, F₂ = Σ j² e^{iΩj} = −D″.
-fn tau_exp_sum(
+/// Σ_{k∈r} τ_k^q e^{i(Ωk+ψ)} for q = 0, 1, 2, each as (re, im), with τ the window's drift variable
+/// (k relative to the window; module doc): about the centre c of r, k = c + j and τ = (j + δ)/H
+/// with δ = c − (N−1)/2 and H the window's half-length, so Σ e^{i(Ωk+ψ)} = e^{i(Ωc+ψ)} F₀,
+/// Σ τ e^{i(Ωk+ψ)} = e^{i(Ωc+ψ)} (F₁ + δF₀)/H and Σ τ² e^{i(Ωk+ψ)} = e^{i(Ωc+ψ)} (F₂ + 2δF₁ + δ²F₀)/H²,
+/// with F₀ = D (the Dirichlet kernel sin(nΩ/2)/sin(Ω/2)), F₁ = Σ j e^{iΩj} = −iD′ and
+/// F₂ = Σ j² e^{iΩj} = −D″. Ω is reduced to (−π, π] (e^{iΩk} does not change at integer k).
+fn moments(
     plan: &Plan,
     omega: f64,
     psi: f64,
     r: &Range<usize>,
-    q: usize,
     powers: &mut PowerSums,
-) -> (f64, f64) {
+) -> [(f64, f64); 3] {
     let n = r.len();
     if n == 0 {
-        return (0.0, 0.0);
+        return [(0.0, 0.0); 3];
     }
     let w = omega - TAU * (omega / TAU).round();
     let [d0, d1, d2] = dirichlet_derivatives(n, w, powers);
@@ -835,85 +815,82 @@ fn tau_exp_sum(
     let centre = r.start as f64 + 0.5 * (n as f64 - 1.0);
     let delta = centre - mid;
     // Σ (j + δ)^q e^{iwj} as (re, im): F₀ = (d0, 0), F₁ = (0, −d1), F₂ = (−d2, 0).
-    let (re, im) = match q {
-        1 => (delta * d0 / half, -d1 / half),
-        _ => (
+    let f = [
+        (d0, 0.0),
+        (delta * d0 / half, -d1 / half),
+        (
             (-d2 + delta * delta * d0) / (half * half),
             -2.0 * delta * d1 / (half * half),
         ),
-    };
+    ];
     let (s, c) = (w * centre + psi).sin_cos();
-    (re * c - im * s, re * s + im * c)
+    f.map(|(re, im)| (re * c - im * s, re * s + im * c))
 }
 
-/// G = XᵀX in closed form (module doc): the wave, amplitude-slope, offset and drift columns.
+/// G = XᵀX in closed form (module doc): the wave, amplitude-slope, offset and drift columns. The
+/// sums over two waves' common samples at the difference and at the sum of their frequencies are
+/// formed once per pair of waves, for every power of τ their columns need.
 fn gram(plan: &Plan) -> DMatrix<f64> {
     let p = plan.terms();
     let mut g = DMatrix::<f64>::zeros(p, p);
     let w = &plan.waves;
     let mut powers = PowerSums::default();
-    // Column families: (wave, power of τ, first column): the waves, then their amplitude slopes.
-    let families: Vec<(usize, usize, usize)> = (0..w.len())
-        .map(|u| (u, 0, 2 * u))
-        .chain(
-            plan.ramps
-                .iter()
-                .enumerate()
-                .map(|(r, &u)| (u, 1, plan.ramp_column(r))),
-        )
+    // Each wave's column pairs: (power of τ, first column): its own, then its amplitude slope's.
+    let pairs: Vec<Vec<(usize, usize)>> = (0..w.len())
+        .map(|u| {
+            let ramp = plan.ramps.iter().position(|&v| v == u);
+            std::iter::once((0, 2 * u))
+                .chain(ramp.map(|r| (1, plan.ramp_column(r))))
+                .collect()
+        })
         .collect();
-    for (i, &(u, mu, cu0)) in families.iter().enumerate() {
-        for &(v, mv, cv0) in &families[i..] {
+    for u in 0..w.len() {
+        for v in u..w.len() {
             let r = overlap(&w[u].on, &w[v].on);
             if r.is_empty() {
                 continue;
             }
-            let (dm, dpsi_m) = (w[u].omega - w[v].omega, w[u].psi - w[v].psi);
-            let (sm_, spsi_p) = (w[u].omega + w[v].omega, w[u].psi + w[v].psi);
-            let ((cm, sm), (cp, sp)) = match mu + mv {
-                0 => (exp_sum(dm, dpsi_m, &r), exp_sum(sm_, spsi_p, &r)),
-                q => (
-                    tau_exp_sum(plan, dm, dpsi_m, &r, q, &mut powers),
-                    tau_exp_sum(plan, sm_, spsi_p, &r, q, &mut powers),
-                ),
-            };
-            let (su, cu, sv, cv) = (cu0, cu0 + 1, cv0, cv0 + 1);
-            let ss = 0.5 * (cm - cp);
-            let sc = 0.5 * (sp + sm); // Σ sin θ_u cos θ_v
-            let cs = 0.5 * (sp - sm); // Σ cos θ_u sin θ_v
-            let cc = 0.5 * (cm + cp);
-            for (i, j, x) in [(su, sv, ss), (su, cv, sc), (cu, sv, cs), (cu, cv, cc)] {
-                g[(i, j)] = x;
-                g[(j, i)] = x;
+            let minus = moments(plan, w[u].omega - w[v].omega, w[u].psi - w[v].psi, &r, &mut powers);
+            let plus = moments(plan, w[u].omega + w[v].omega, w[u].psi + w[v].psi, &r, &mut powers);
+            for &(mu, cu0) in &pairs[u] {
+                for &(mv, cv0) in &pairs[v] {
+                    if u == v && mu > mv {
+                        continue; // the transpose of (mv, mu)
+                    }
+                    let ((cm, sm), (cp, sp)) = (minus[mu + mv], plus[mu + mv]);
+                    let (su, cu, sv, cv) = (cu0, cu0 + 1, cv0, cv0 + 1);
+                    let ss = 0.5 * (cm - cp);
+                    let sc = 0.5 * (sp + sm); // Σ sin θ_u cos θ_v
+                    let cs = 0.5 * (sp - sm); // Σ cos θ_u sin θ_v
+                    let cc = 0.5 * (cm + cp);
+                    for (i, j, x) in [(su, sv, ss), (su, cv, sc), (cu, sv, cs), (cu, cv, cc)] {
+                        g[(i, j)] = x;
+                        g[(j, i)] = x;
+                    }
+                }
             }
         }
     }
+    // The offset (Σ x_j) and the drift (Σ τ x_j: one power of τ above the column's own).
     let off = plan.offset();
-    for &(u, m, c0) in &families {
-        let wu = &w[u];
-        let (c, s) = match m {
-            0 => exp_sum(wu.omega, wu.psi, &wu.on),
-            q => tau_exp_sum(plan, wu.omega, wu.psi, &wu.on, q, &mut powers),
-        };
-        for (j, x) in [(c0, s), (c0 + 1, c)] {
-            g[(off, j)] = x;
-            g[(j, off)] = x;
+    let drift = plan.slope.then_some(off + 1);
+    for (u, wu) in w.iter().enumerate() {
+        let m = moments(plan, wu.omega, wu.psi, &wu.on, &mut powers);
+        for &(q, c0) in &pairs[u] {
+            for (row, q) in [(Some(off), q), (drift, q + 1)] {
+                let Some(row) = row else { continue };
+                let (c, s) = m[q];
+                for (j, x) in [(c0, s), (c0 + 1, c)] {
+                    g[(row, j)] = x;
+                    g[(j, row)] = x;
+                }
+            }
         }
     }
     g[(off, off)] = plan.n as f64;
-    if plan.slope {
-        // The drift column τ: Σ τ x_j is the τ-weighted sum of column j, one power of τ above its
-        // own (the waves' q = 1, the amplitude slopes' q = 2); Σ τ = 0 over the window (τ is odd
-        // about its centre) and Σ τ² = Σ_k (k − (N−1)/2)²/H² = N(N² − 1)/(12H²).
-        let drift = off + 1;
-        for &(u, m, c0) in &families {
-            let wu = &w[u];
-            let (c, s) = tau_exp_sum(plan, wu.omega, wu.psi, &wu.on, m + 1, &mut powers);
-            for (j, x) in [(c0, s), (c0 + 1, c)] {
-                g[(drift, j)] = x;
-                g[(j, drift)] = x;
-            }
-        }
+    if let Some(drift) = drift {
+        // Σ τ = 0 over the window (τ is odd about its centre); Σ τ² = Σ_k (k − (N−1)/2)²/H² =
+        // N(N² − 1)/(12H²).
         let (nf, half) = (plan.n as f64, ((plan.n as f64 - 1.0) / 2.0).max(1.0));
         g[(drift, drift)] = nf * (nf * nf - 1.0) / (12.0 * half * half);
     }
