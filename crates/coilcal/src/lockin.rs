@@ -176,7 +176,7 @@ use crate::{Error, Result};
 pub const BLOCK: usize = 1024;
 
 /// Blocks per unit of parallel work; units are summed in order, so results do not depend on threads.
-const BLOCKS_PER_TASK: usize = 5;
+const BLOCKS_PER_TASK: usize = 2;
 
 /// Above this condition number of the column-scaled design, a window is fitted by QR of the design
 /// itself rather than by the normal equations (module doc).
