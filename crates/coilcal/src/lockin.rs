@@ -1351,35 +1351,49 @@ fn extreme_eigenvalues(a: &[f64], b: &[f64]) -> (f64, f64) {
     let norm = lo.abs().max(hi.abs());
     // A pivot of exactly 0 is replaced by a tiny one of the same sign convention (LAPACK's dstebz).
     let tiny = f64::MIN_POSITIVE / f64::EPSILON;
-    let below = |x: f64| {
-        let mut count = 0;
-        let mut q = 1.0;
+    // The number of eigenvalues below each of two points: two independent chains of divisions in
+    // one loop, so that one's latency hides the other's.
+    let below = |x: [f64; 2]| {
+        let mut count = [0usize; 2];
+        let mut q = [1.0f64; 2];
         for i in 0..n {
             let e2 = if i > 0 { b[i - 1] * b[i - 1] } else { 0.0 };
-            q = a[i] - x - e2 / q;
-            if q.abs() < tiny {
-                q = -tiny;
+            for l in 0..2 {
+                q[l] = a[i] - x[l] - e2 / q[l];
+                if q[l].abs() < tiny {
+                    q[l] = -tiny;
+                }
+                count[l] += usize::from(q[l] < 0.0);
             }
-            count += usize::from(q < 0.0);
         }
         count
     };
-    // The k-th smallest eigenvalue: the x where the count passes from below k to k or more.
-    let bisect = |k: usize| {
-        let (mut l, mut h) = (lo, hi);
-        loop {
-            let m = 0.5 * (l + h);
-            if m <= l || m >= h || h - l <= 2.0 * f64::EPSILON * (m.abs() + f64::EPSILON * norm) {
-                return m;
-            }
-            if below(m) >= k {
-                h = m;
-            } else {
-                l = m;
+    // The smallest eigenvalue is where the count passes from 0 to 1, the largest from n − 1 to n:
+    // both intervals are halved together until each is down to its last bits.
+    let (mut l, mut h) = ([lo; 2], [hi; 2]);
+    let mut done = [false; 2];
+    loop {
+        let m = [0.5 * (l[0] + h[0]), 0.5 * (l[1] + h[1])];
+        for k in 0..2 {
+            done[k] = done[k]
+                || m[k] <= l[k]
+                || m[k] >= h[k]
+                || h[k] - l[k] <= 2.0 * f64::EPSILON * (m[k].abs() + f64::EPSILON * norm);
+        }
+        if done[0] && done[1] {
+            return (m[0], m[1]);
+        }
+        let count = below(m);
+        for (k, want) in [(0, 1), (1, n)] {
+            if !done[k] {
+                if count[k] >= want {
+                    h[k] = m[k];
+                } else {
+                    l[k] = m[k];
+                }
             }
         }
-    };
-    (bisect(1), bisect(n))
+    }
 }
 
 /// β = z (XᵀX)⁻¹ and RSS = ‖y − y₀‖² − βᵀz per channel, from the streamed sums and the inverse.
