@@ -738,6 +738,10 @@ fn plan_window(
 /// the power sums of the points (exact to rounding, 13 terms for |x| ≤ 1).
 fn dirichlet_derivatives(n: usize, w: f64, powers: &mut PowerSums) -> [f64; 3] {
     let nf = n as f64;
+    if w == 0.0 {
+        // Σ_j 1, −Σ_j j sin 0 and −Σ_j j² = −n(n² − 1)/12 (a column against itself, the offset).
+        return [nf, 0.0, -nf * (nf * nf - 1.0) / 12.0];
+    }
     let a = 0.5 * w;
     let x = nf * a;
     if x.abs() > 1.0 {
