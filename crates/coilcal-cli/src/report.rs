@@ -1,4 +1,4 @@
-//! Plain-text output for the terminal: the [`out!`] macro and right-aligned tables.
+//! Plain-text output for the terminal: the `out!` macro and right-aligned tables.
 
 /// `println!` that never panics: when stdout is closed (`coilcal demo | head`), output is dropped and
 /// the command goes on to write its files.

@@ -96,7 +96,7 @@
 //! about 2 in RMS ([`crate::model::ModelError`]), and a lab's coil currents drift from the mapping's
 //! by parts per thousand, which no model holds. In a lab whose responses are a thousand times the
 //! window noise that is what χ² sees. So in each window the law is scaled by the array itself:
-//! k = the median over the window's tested sensors of χ²/E[χ²], at least 1 and at most
+//! k = the median over the window's tested sensors of χ²/E(χ²), at least 1 and at most
 //! [`TrackParams::max_misfit`] (calibrate's bound on the misfit), and each group is tested against
 //! k·(mean, sd). A sensor that stands out from the array (one that slipped, or whose channel broke)
 //! is flagged; one whose residual is what the others' is, is not; and when the whole array is

@@ -29,7 +29,7 @@
 //!   L[(c, e), (k, j)] = w_ce u_ek (Vᵀ **g**_c)_j, u_e = Uᵀ i_e (C = U Uᵀ, i_e the excitation's coil
 //!   currents) and Γ = V Vᵀ the spatial factor τ I₃ + W G Wᵀ at r, so that
 //!   Cov(δy_ae, δy_be') = (i_eᵀ C i_e') **g**_aᵀ Γ **g**_b;
-//! - k = max(1, ρᵀρ / E[ρᵀρ]), E[ρᵀρ] = tr((I − H) Ω (I − H)): the chi-square test of the fit against
+//! - k = max(1, ρᵀρ / E(ρᵀρ)), E(ρᵀρ) = tr((I − H) Ω (I − H)): the chi-square test of the fit against
 //!   its prediction, inflating when it fails (no test when n = p).
 //!
 //! Per channel, Σρ² over its prediction is its misfit ([`Uncertainty::misfit`]), and
@@ -280,8 +280,8 @@ impl GroupProblem<'_> {
     /// The statistic is the residual of one Gauss–Newton step from here, χ² = ‖P ρ‖², P = I − H and H
     /// the hat matrix of the Jacobian J: the minimum's Σρ² to first order, so the test also holds at
     /// an estimate near the minimum that is not the minimum itself (a first-order one). Under the
-    /// noise and the model error, P ρ has the covariance M = P (I + Ω_m) P, so E[χ²] = tr M =
-    /// (n − p) + tr(P Ω_m) and Var[χ²] = 2 tr M² = 2 ((n − p) + 2 tr(P Ω_m) + tr(P Ω_m P Ω_m)) (P is
+    /// noise and the model error, P ρ has the covariance M = P (I + Ω_m) P, so E(χ²) = tr M =
+    /// (n − p) + tr(P Ω_m) and Var(χ²) = 2 tr M² = 2 ((n − p) + 2 tr(P Ω_m) + tr(P Ω_m P Ω_m)) (P is
     /// idempotent). `None` when the Jacobian is singular or not finite.
     pub fn residual_test(
         &self,
@@ -327,9 +327,9 @@ pub struct ResidualTest {
     pub chi2: f64,
     /// Degrees of freedom of the noise alone, n − p.
     pub dof: usize,
-    /// E[χ²] under the noise and the models' error.
+    /// E(χ²) under the noise and the models' error.
     pub mean: f64,
-    /// Var[χ²] under the noise and the models' error.
+    /// Var(χ²) under the noise and the models' error.
     pub variance: f64,
 }
 
@@ -414,7 +414,7 @@ pub fn standard_deviations(cov: &DMatrix<f64>, c: usize, gain: &Vec3) -> (f64, f
     (sd_pos, sd_angle, sd_gain)
 }
 
-/// C = U Uᵀ for the coils' error covariance C ([`psd_factor`]), to give each excitation its
+/// C = U Uᵀ for the coils' error covariance C (`psd_factor`), to give each excitation its
 /// u_e = Uᵀ i_e once.
 pub struct ModelErrorFactor {
     u: DMatrix<f64>,

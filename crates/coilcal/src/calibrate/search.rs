@@ -9,7 +9,7 @@
 //! A_c = Σ_e w_ce² B_e B_eᵀ,   b_c = Σ_e w_ce² y_ce B_e,   **g**_c = A_c⁻¹ b_c,
 //! S(r) = Σ_c (Σ_e w_ce² y_ce² − b_cᵀ **g**_c),
 //!
-//! with the fit's weights ([`super::GroupData`]). The starts are the `starts` lattice points of lowest
+//! with the fit's weights (`GroupData`). The starts are the `starts` lattice points of lowest
 //! S(r) at least 2h apart, best first; the fit runs from each and keeps the lowest minimum
 //! ([`super::calibrate`]). The term fields at the lattice points are computed once for all groups.
 

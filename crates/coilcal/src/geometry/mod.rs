@@ -17,7 +17,7 @@
 //! A built coil differs from its drawing by a rigid motion and a winding error. With the coil's anchor
 //! a (the mean of its elements' centres), a pose (t, ω, s) maps every point p of the drawing to
 //! a + t + R(ω)(p − a), every direction d to R(ω) d, and every current (turns, moment) by the factor s,
-//! R(ω) = exp([ω]_×) the rotation by |ω| about ω/|ω|. The field of the posed coil is
+//! R(ω) = exp(\[ω\]_×) the rotation by |ω| about ω/|ω|. The field of the posed coil is
 //!
 //! B'(r) = s R B(Rᵀ(r − a − t) + a),
 //!
@@ -27,7 +27,7 @@
 //! ∂B'/∂t = −J,   ∂B'/∂φ_k = e_k × B − J (e_k × (r − a')),   ∂B'/∂s = B/s,
 //!
 //! where φ is a small rotation applied after R(ω) about a'. Since δ(R v) = (J_l(ω) δω) × R v with the
-//! left Jacobian of SO(3), J_l(ω) = I + (1 − cos θ)/θ² [ω]_× + (θ − sin θ)/θ³ [ω]_×², θ = |ω|, the
+//! left Jacobian of SO(3), J_l(ω) = I + (1 − cos θ)/θ² \[ω\]_× + (θ − sin θ)/θ³ \[ω\]_×², θ = |ω|, the
 //! derivative with respect to ω is ∂B'/∂φ · J_l(ω). A coil whose elements are all loops and dipoles on
 //! one axis ([`Coil::axis`]) does not change under rotation about that axis; its pose uses the two
 //! rotations about axes perpendicular to it.

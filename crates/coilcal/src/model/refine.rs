@@ -8,7 +8,7 @@
 //! about a millimetre and a degree in a hand-placed lab, and a fit at the nominal poses absorbs that
 //! error into the coil models. Placement p, with nominal reading positions x⁰_k and axes n⁰_k (k ∈ p)
 //! and centre c_p = mean_k x⁰_k, is given a correction (t_p, ω_p), a translation and a rotation vector
-//! (R_p = exp[ω_p]×, rotating about c_p):
+//! (R_p = exp(\[ω_p\]×), rotating about c_p):
 //!
 //! x_k = c_p + t_p + R_p (x⁰_k − c_p),   n_k = R_p n⁰_k.
 //!
@@ -28,7 +28,7 @@
 //! The residual is R(θ) = (I − P(θ)) W M with P = U Uᵀ the projector on the range of S (U from its
 //! SVD). Kaufman's approximation of its Jacobian is ∂R/∂θ_i ≈ −(I − P) D_i, D_i = (∂S/∂θ_i) B̂ W, where
 //! ∂S/∂θ_i is nonzero only in the rows of θ_i's placement: with the corrections applied as left
-//! increments (t ← t + δt, R ← exp[δω]× R), d_k = R_p (x⁰_k − c_p) and J_j = ∇w_j (symmetric),
+//! increments (t ← t + δt, R ← exp(\[δω\]×) R), d_k = R_p (x⁰_k − c_p) and J_j = ∇w_j (symmetric),
 //!
 //! ∂(n_k·w_j)/∂δt = J_j n_k,   ∂(n_k·w_j)/∂δω = n_k × w_j + d_k × (J_j n_k).
 //!

@@ -26,7 +26,7 @@
 //!
 //! q_m^m = (2m−1)!!,  q_{m+1}^m = (2m+1) z q_m^m,  (l−m) q_l^m = (2l−1) z q_{l−1}^m − (l+m−1) r² q_{l−2}^m.
 //!
-//! Every step is a polynomial product, so running it on Taylor jets ([`jet`]) gives the exact field
+//! Every step is a polynomial product, so running it on Taylor jets (`jet`) gives the exact field
 //! (gradient) and Jacobian (Hessian of the potential; symmetric and traceless) everywhere, including the
 //! origin and the z-axis, where spherical-coordinate codes divide by zero.
 //!
