@@ -81,6 +81,7 @@ use std::collections::HashMap;
 use levenberg_marquardt::LeastSquaresProblem;
 use nalgebra::{DMatrix, DVector};
 
+use super::damped;
 use super::fit::{self, Observation};
 use super::{calibrate, CalibrateParams, Channel, ChannelResult, Excitation, GroupData};
 use super::{Nominal, Status};
@@ -629,56 +630,35 @@ fn minimize(
     params: &ScaleParams,
 ) -> Result<(usize, bool, Normal), Error> {
     let numerical = |what: &str| Error::Numerical(format!("coil scales: {what}"));
-    let mut nm = normal(model, excitations, theta, groups, wp)
+    let nm = normal(model, excitations, theta, groups, wp)
         .ok_or_else(|| numerical("non-finite residuals at the start"))?;
-    let mut lambda = 1e-3;
-    let (mut iterations, mut converged) = (0, false);
-    while iterations < params.max_iterations {
-        iterations += 1;
-        let mut accepted = None;
-        while lambda < 1e12 {
-            if let Some((dt, dp)) = step(&nm, z, lambda) {
-                let nt = &*theta + dt;
-                let states = moved(model, groups, &dp);
-                let mut trial: Vec<Group> = groups
-                    .iter()
-                    .zip(states)
+    let mut state = (theta.clone(), std::mem::take(groups), nm);
+    let out = damped::minimize(
+        &mut state,
+        params.max_iterations,
+        params.tolerance,
+        |s| s.2.cost,
+        |t: &(DVector<f64>, Vec<Group>, Normal)| t.2.cost,
+        |s, lambda| {
+            let (dt, dp) = step(&s.2, z, lambda)?;
+            let nt = &s.0 + dt;
+            let mut trial: Vec<Group> =
+                s.1.iter()
+                    .zip(moved(model, &s.1, &dp))
                     .map(|(g, (p, gs))| g.moved_to(p, gs))
                     .collect();
-                if let Some(tn) = normal(model, excitations, &nt, &mut trial, wp) {
-                    if tn.cost < nm.cost {
-                        accepted = Some((nt, trial, tn));
-                        break;
-                    }
-                }
-            }
-            lambda *= 4.0;
-        }
-        match accepted {
-            Some((nt, trial, tn)) => {
-                let decrease = nm.cost - tn.cost;
-                *theta = nt;
-                *groups = trial;
-                let done = decrease <= params.tolerance * nm.cost;
-                nm = tn;
-                lambda = (lambda / 3.0).max(1e-12);
-                if done {
-                    converged = true;
-                    break;
-                }
-            }
-            None => {
-                // No step lowers the cost: at the minimum within rounding.
-                converged = true;
-                break;
-            }
-        }
-    }
+            let tn = normal(model, excitations, &nt, &mut trial, wp)?;
+            Some((nt, trial, tn))
+        },
+        |s, t| *s = t,
+    );
+    let nm;
+    (*theta, *groups, nm) = state;
     // Leave the groups' tables at the final scales.
     for g in groups.iter_mut() {
         g.refresh(excitations, theta);
     }
-    Ok((iterations, converged, nm))
+    Ok((out.iterations, out.converged, nm))
 }
 
 /// Whether a channel's start calibration lets it take part in the scales' estimate: `ok`, or

@@ -94,6 +94,7 @@ use std::collections::HashMap;
 use levenberg_marquardt::LeastSquaresProblem;
 use nalgebra::{DMatrix, DVector};
 
+use super::damped;
 use super::fit::{self, GroupProblem};
 use super::{calibrate, CalibrateParams, Channel, ChannelResult, Excitation, GroupData};
 use super::{Nominal, Start, Status};
@@ -1339,63 +1340,42 @@ pub fn self_calibrate(
     }
 
     // The joint fit.
-    let mut nm = normal(&frame, &beta, &drift, &mut groups, &mut fixed)
+    let nm = normal(&frame, &beta, &drift, &mut groups, &mut fixed)
         .ok_or_else(|| numerical("non-finite residuals at the start"))?;
     let cost_start = nm.cost;
-    let mut lambda = 1e-3;
-    let (mut iterations, mut converged) = (0, false);
-    let mut last_decrease = f64::NAN;
-    while iterations < params.max_iterations {
-        iterations += 1;
-        let mut accepted = None;
-        while lambda < 1e12 {
-            if let Some((dx, dp)) = step(&nm, lambda, false) {
-                let (nb, ndrift, states) = apply(&frame, &beta, &drift, &groups, &dx, &dp);
-                let mut trial: Vec<Group> = Vec::new();
-                for (g, (p, gs)) in groups.iter().zip(&states) {
-                    trial.push(Group {
-                        members: g.members.clone(),
-                        data: GroupData {
-                            table: g.data.table.clone(),
-                            observations: g.data.observations.clone(),
-                            row_excitation: g.data.row_excitation.clone(),
-                            known_noise: g.data.known_noise,
-                        },
-                        position: *p,
-                        gains: gs.clone(),
-                    });
-                }
-                if let Some(tn) = normal(&frame, &nb, &ndrift, &mut trial, &mut fixed) {
-                    if tn.cost < nm.cost {
-                        accepted = Some((nb, ndrift, trial, tn));
-                        break;
-                    }
-                }
-            }
-            lambda *= 4.0;
-        }
-        match accepted {
-            Some((nb, ndrift, trial, tn)) => {
-                let decrease = nm.cost - tn.cost;
-                last_decrease = decrease / nm.cost;
-                beta = nb;
-                drift = ndrift;
-                groups = trial;
-                let done = decrease <= params.tolerance * nm.cost;
-                nm = tn;
-                lambda = (lambda / 3.0).max(1e-12);
-                if done {
-                    converged = true;
-                    break;
-                }
-            }
-            None => {
-                // No step lowers the cost: at the minimum within rounding.
-                converged = true;
-                break;
-            }
-        }
-    }
+    let mut state = (beta, drift, groups, nm);
+    let out = damped::minimize(
+        &mut state,
+        params.max_iterations,
+        params.tolerance,
+        |s| s.3.cost,
+        |t: &(DMatrix<f64>, DMatrix<f64>, Vec<Group>, Normal)| t.3.cost,
+        |s, lambda| {
+            let (beta, drift, groups, nm) = s;
+            let (dx, dp) = step(nm, lambda, false)?;
+            let (nb, ndrift, states) = apply(&frame, beta, drift, groups, &dx, &dp);
+            let mut trial: Vec<Group> = groups
+                .iter()
+                .zip(states)
+                .map(|(g, (position, gains))| Group {
+                    members: g.members.clone(),
+                    data: GroupData {
+                        table: g.data.table.clone(),
+                        observations: g.data.observations.clone(),
+                        row_excitation: g.data.row_excitation.clone(),
+                        known_noise: g.data.known_noise,
+                    },
+                    position,
+                    gains,
+                })
+                .collect();
+            let tn = normal(&frame, &nb, &ndrift, &mut trial, &mut fixed)?;
+            Some((nb, ndrift, trial, tn))
+        },
+        |s, t| *s = t,
+    );
+    let (beta, drift, mut groups, nm) = state;
+    let (iterations, converged, last_decrease) = (out.iterations, out.converged, out.last_decrease);
 
     // Uncertainty: Schur complement at λ = 0.
     let n_obs = observations;
