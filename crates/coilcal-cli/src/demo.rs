@@ -101,16 +101,7 @@ fn records(results: &[ChannelResult]) -> Vec<Record> {
 }
 
 fn truth_records(truth: &[TrueChannel]) -> Vec<Record> {
-    truth
-        .iter()
-        .map(|t| Record {
-            name: t.name.clone(),
-            position: t.position,
-            axis: Some(t.axis),
-            gain: Some(t.gain),
-            status: None,
-        })
-        .collect()
+    truth.iter().map(Record::from).collect()
 }
 
 /// Calibration inputs for `responses`, restricted to the excitations `keep` accepts.

@@ -42,6 +42,19 @@ pub struct Record {
     pub status: Option<String>,
 }
 
+impl From<&crate::sim::lab::TrueChannel> for Record {
+    /// A simulated channel's truth (no status: it counts as ok).
+    fn from(t: &crate::sim::lab::TrueChannel) -> Self {
+        Record {
+            name: t.name.clone(),
+            position: t.position,
+            axis: Some(t.axis),
+            gain: Some(t.gain),
+            status: None,
+        }
+    }
+}
+
 impl Record {
     /// Whether the record's status is `ok` or absent.
     pub fn is_ok(&self) -> bool {

@@ -8,16 +8,7 @@ use coilcal::sim::lab::TrueChannel;
 use coilcal::sim::paper::{PaperConfig, PaperLab};
 
 fn records(channels: &[TrueChannel]) -> Vec<Record> {
-    channels
-        .iter()
-        .map(|t| Record {
-            name: t.name.clone(),
-            position: t.position,
-            axis: Some(t.axis),
-            gain: Some(t.gain),
-            status: None,
-        })
-        .collect()
+    channels.iter().map(Record::from).collect()
 }
 
 fn placement(name: &str) -> String {
