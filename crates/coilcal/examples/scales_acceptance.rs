@@ -6,7 +6,12 @@
 //! `clean` is the paper lab without drift, DAC or probe errors (the placements the mapping's only
 //! error; refinement = poses), the others refine poses and the fluxgate's own geometry. `PRIOR`
 //! sets the scale prior (relative, default 0.01; 0 for none); `OFF`, a list of `drift`, `percoil`
-//! (the per-coil part of the drift), `dac`, `probe`, turns those error sources of the lab off;
+//! (the per-coil part of the drift), `dac`, `probe`, `cross` (the OPMs' cross-axis projection:
+//! no residual field), `centre` (no magnetic-centre shift or scatter), `seat` (no seating error),
+//! `change` (no fixed change since the mapping), turns those error sources of the lab off (to find
+//! which one limits a result); `SIZES`, a comma-separated list of placement errors (mm and deg;
+//! default 0,0.5,1,2), runs only those; `RESIDUAL` sets the OPMs' residual field (nT RMS, the size
+//! of the cross-axis error);
 //! `DESIGNED=per-excitation|per-coil|held` the designed currents' scales (`ScaleParams::designed`).
 //! Also printed (stderr): channels not `ok` per variant, and the single-coil and designed scales
 //! against the lab's true drift of their sessions (the DAC's share is not in that truth).
@@ -44,7 +49,11 @@ fn main() {
     );
     println!("| placement error | plain (mm) | scales | refined | refined + scales |");
     println!("|---|---|---|---|---|");
-    for size in [0.0, 0.5, 1.0, 2.0] {
+    let sizes: Vec<f64> = std::env::var("SIZES")
+        .ok()
+        .map(|s| s.split(',').filter_map(|v| v.trim().parse().ok()).collect())
+        .unwrap_or_else(|| vec![0.0, 0.5, 1.0, 2.0]);
+    for size in sizes {
         // [variant][fluxgate, OPM] sums of squares; not-ok OPM channels per variant.
         let mut sums = [[0.0; 2]; 4];
         let mut not_ok = [[0usize; 2]; 4];
@@ -76,6 +85,26 @@ fn main() {
                 config.fluxgate.element_position_error = 0.0;
                 config.fluxgate.orthogonality_deg = 0.0;
                 config.fluxgate.gain_error = 0.0;
+            }
+            if let Some(nt) = std::env::var("RESIDUAL")
+                .ok()
+                .and_then(|s| s.parse::<f64>().ok())
+            {
+                config.opm.residual_field = nt * 1e-9;
+            }
+            if knobs.contains("cross") {
+                config.opm.residual_field = 0.0;
+            }
+            if knobs.contains("centre") {
+                config.opm.centre_shift = 0.0;
+                config.opm.centre_scatter = 0.0;
+            }
+            if knobs.contains("seat") {
+                config.opm.seat_position_error = 0.0;
+                config.opm.seat_angle_error_deg = 0.0;
+            }
+            if knobs.contains("change") {
+                config.drive.change_since_mapping = 0.0;
             }
             if clean {
                 config.drive.drift_common = 0.0;
