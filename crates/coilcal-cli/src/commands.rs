@@ -427,6 +427,7 @@ pub struct CalibrateArgs<'a> {
     pub channels: Option<&'a Path>,
     pub joint: bool,
     pub first_order_only: bool,
+    pub final_fit: calibrate::FinalFit,
     pub keep_all_excitations: bool,
     pub max_excluded: usize,
     pub max_model_nrmse: f64,
@@ -554,6 +555,7 @@ pub fn calibrate(args: CalibrateArgs) -> Result<()> {
             Stage::Full
         },
         joint: args.joint,
+        final_fit: args.final_fit,
         ..Default::default()
     };
     let started = std::time::Instant::now();

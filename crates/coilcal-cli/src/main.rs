@@ -138,6 +138,12 @@ enum Command {
         /// How far to go.
         #[arg(long, value_enum, default_value_t = StageArg::Full)]
         stage: StageArg,
+        /// Which responses the full fit uses: every response (default), or the single coils only (the
+        /// paper's step 4; the designed excitations then give only the start). `single-coils` keeps the
+        /// designed sessions' own errors (DAC of small currents, an OPM's cross-axis tilt that differs
+        /// between sessions) out of the final estimate.
+        #[arg(long, value_enum, default_value_t = FinalFitArg::All)]
+        final_fit: FinalFitArg,
         /// Refuse coil models whose error is above this nRMSE (fraction): the cross-validated error
         /// (placements held out) where model.json has one, else the in-sample fit error.
         #[arg(long, default_value_t = 0.05, value_parser = non_negative)]
@@ -578,6 +584,14 @@ enum StageArg {
     Full,
 }
 
+#[derive(Clone, Copy, Debug, ValueEnum)]
+enum FinalFitArg {
+    /// The single-coil responses only (the paper's step 4); every response where those are too few.
+    SingleCoils,
+    /// Every response: single coils and designed excitations.
+    All,
+}
+
 fn parse_vec3(s: &str) -> Result<[f64; 3], String> {
     let parts: Vec<&str> = s.split(',').map(str::trim).collect();
     let bad =
@@ -792,6 +806,7 @@ fn main() -> ExitCode {
             channels,
             separate,
             stage,
+            final_fit,
             keep_all_excitations,
             max_excluded,
             max_model_nrmse,
@@ -808,6 +823,10 @@ fn main() -> ExitCode {
             channels: channels.as_deref(),
             joint: !separate,
             first_order_only: matches!(stage, StageArg::FirstOrder),
+            final_fit: match final_fit {
+                FinalFitArg::SingleCoils => coilcal::calibrate::FinalFit::SingleCoils,
+                FinalFitArg::All => coilcal::calibrate::FinalFit::AllResponses,
+            },
             keep_all_excitations,
             max_excluded,
             max_model_nrmse,

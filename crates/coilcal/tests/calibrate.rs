@@ -70,6 +70,58 @@ fn exact_models_without_noise_recover_parameters_to_round_off() {
     }
 }
 
+/// `FinalFit::SingleCoils` keeps the designed excitations' own errors out of the final estimate:
+/// with every designed response 2 % off (a designed session's current error) it still recovers the
+/// exact parameters, where the fit over every response does not; a channel with too few single-coil
+/// responses (here: none) falls back to every response.
+#[test]
+fn the_single_coil_final_fit_ignores_designed_errors_and_falls_back_without_single_coils() {
+    let model = synthetic_model(1);
+    let exc = excitations(&model);
+    let truth = lab::random_channels(12, 1, &model.origin, 0.07, 1e5, 2);
+    let mut channels = channels_from(&model, &exc, &truth, 0.0, 3);
+    let last = channels.len() - 1;
+    for c in &mut channels[..last] {
+        for r in &mut c.responses {
+            if !exc[r.excitation].is_single_coil() {
+                r.value *= 1.02;
+            }
+        }
+    }
+    // The last channel has its (exact) designed-excitation responses only.
+    channels[last]
+        .responses
+        .retain(|r| !exc[r.excitation].is_single_coil());
+    let single = CalibrateParams {
+        final_fit: calibrate::FinalFit::SingleCoils,
+        ..Default::default()
+    };
+    let results = calibrate::calibrate(&model, &exc, &channels, &single);
+    for (pos, angle, gain) in errors(&results, &truth) {
+        assert!(pos < 1e-7, "position error {pos} m");
+        assert!(
+            angle.to_degrees() < 1e-4,
+            "angle error {}°",
+            angle.to_degrees()
+        );
+        assert!(gain < 1e-7, "gain error {gain}");
+    }
+    let all = CalibrateParams {
+        final_fit: calibrate::FinalFit::AllResponses,
+        ..Default::default()
+    };
+    let results = calibrate::calibrate(&model, &exc, &channels[..last], &all);
+    let worst = results
+        .iter()
+        .zip(&truth)
+        .map(|(r, t)| (r.position - t.position).norm())
+        .fold(0.0, f64::max);
+    assert!(
+        worst > 1e-5,
+        "every response: worst position error {worst} m"
+    );
+}
+
 fn rms(v: impl Iterator<Item = f64>) -> f64 {
     let v: Vec<f64> = v.collect();
     (v.iter().map(|x| x * x).sum::<f64>() / v.len() as f64).sqrt()

@@ -140,11 +140,27 @@ pub enum Stage {
     Full,
 }
 
+/// Which responses the full fit (step 3) uses.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum FinalFit {
+    /// Every response the channels have: single coils and designed excitations.
+    AllResponses,
+    /// The paper's step 4 (Sec. 2.3): the single-coil responses only, from the start that the
+    /// designed excitations give (Eqs. 5–6); a group whose single-coil responses are fewer than its
+    /// parameters (or than 3 for one of its channels) uses all. The designed excitations come from
+    /// other sessions than the single coils, with their own errors (DAC quantization of small
+    /// designed currents, a sensor's cross-axis tilt that differs between sessions), which the
+    /// single-coil fit then does not inherit.
+    SingleCoils,
+}
+
 /// Options of [`calibrate`].
 #[derive(Clone, Debug)]
 pub struct CalibrateParams {
     /// How far to go.
     pub stage: Stage,
+    /// Which responses the full fit uses.
+    pub final_fit: FinalFit,
     /// Fit channels of one sensor with a shared position.
     pub joint: bool,
     /// First-order classification thresholds.
@@ -175,6 +191,7 @@ impl Default for CalibrateParams {
     fn default() -> Self {
         CalibrateParams {
             stage: Stage::Full,
+            final_fit: FinalFit::AllResponses,
             joint: true,
             first_order: FirstOrderParams::default(),
             lm: LmParams::default(),
@@ -363,6 +380,26 @@ pub fn calibrate(
 
 /// Calibrates one group of channels sharing a position.
 #[allow(clippy::too_many_arguments)]
+/// The group's channels with their single-coil responses only ([`FinalFit::SingleCoils`]), or
+/// `None` when those cannot determine the group's parameters (3 for the position, 3 per channel).
+fn single_coil_channels(excitations: &[Excitation], channels: &[&Channel]) -> Option<Vec<Channel>> {
+    let out: Vec<Channel> = channels
+        .iter()
+        .map(|c| Channel {
+            responses: c
+                .responses
+                .iter()
+                .filter(|r| r.value.is_finite() && excitations[r.excitation].is_single_coil())
+                .cloned()
+                .collect(),
+            ..(*c).clone()
+        })
+        .collect();
+    let total: usize = out.iter().map(|c| c.responses.len()).sum();
+    let enough = out.iter().all(|c| c.responses.len() >= 3) && total > 3 + 3 * out.len();
+    enough.then_some(out)
+}
+
 fn calibrate_group(
     model: &dyn CoilField,
     low: Option<&LowOrder>,
@@ -438,7 +475,14 @@ fn calibrate_group(
         _ => None,
     };
     let active_channels: Vec<&Channel> = active.iter().map(|&i| channels[i]).collect();
-    let data = GroupData::new(excitations, &active_channels);
+    let single_only: Option<Vec<Channel>> = (params.final_fit == FinalFit::SingleCoils
+        && params.stage == Stage::Full)
+        .then(|| single_coil_channels(excitations, &active_channels))
+        .flatten();
+    let data = match &single_only {
+        Some(chans) => GroupData::new(excitations, &chans.iter().collect::<Vec<_>>()),
+        None => GroupData::new(excitations, &active_channels),
+    };
     // Further starts for the fit to try (a coarse search gives several).
     let mut more_starts: Vec<(Vec3, Vec<Vec3>)> = Vec::new();
     let (position, gains, start) = match first {

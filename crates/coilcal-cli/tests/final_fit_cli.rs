@@ -1,0 +1,68 @@
+//! `coilcal calibrate --final-fit single-coils` (the paper's step 4) against `all` on the simulated
+//! `paper-realistic` lab, whose designed-excitation sessions carry their own errors (the OPMs'
+//! cross-axis tilt, redrawn per session, and the DAC of their small designed currents): the
+//! single-coil final fit keeps them out and lands nearer the simulator's truth.
+
+use std::path::Path;
+
+use coilcal::io;
+
+mod common;
+use common::coilcal;
+
+/// Mean distance (m) of the finite positions of `cal` from the truth, and how many are `ok`.
+fn mean_error(dir: &Path, cal: &str) -> (f64, usize) {
+    let cal = io::read_calibration(&dir.join(cal)).unwrap();
+    let truth = io::read_calibration(&dir.join("ds/dataset/truth.tsv")).unwrap();
+    let mut sum = 0.0;
+    let mut n = 0;
+    for (c, t) in cal.iter().zip(&truth) {
+        assert_eq!(c.channel, t.channel);
+        if c.position.iter().all(|v| v.is_finite()) {
+            sum += (c.position - t.position).norm();
+            n += 1;
+        }
+    }
+    assert_eq!(n, truth.len(), "every channel has a position");
+    (
+        sum / n as f64,
+        cal.iter().filter(|c| c.status == "ok").count(),
+    )
+}
+
+#[test]
+fn the_single_coil_final_fit_keeps_the_designed_sessions_errors_out() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    // The demo's dataset: its responses.tsv holds the designed excitations (excitations.tsv,
+    // designed from its model.json) beside the single coils.
+    coilcal(d, ["demo", "--preset", "paper-realistic", "-o", "ds"]).assert_ok();
+    for (fit, out) in [("all", "all.tsv"), ("single-coils", "single.tsv")] {
+        coilcal(
+            d,
+            [
+                "calibrate",
+                "--model",
+                "ds/model.json",
+                "--responses",
+                "ds/dataset/responses.tsv",
+                "--excitations",
+                "ds/dataset/excitations.tsv",
+                "--channels",
+                "ds/dataset/channels.tsv",
+                "--final-fit",
+                fit,
+                "-o",
+                out,
+            ],
+        )
+        .assert_ok();
+    }
+    let (all, all_ok) = mean_error(d, "all.tsv");
+    let (single, single_ok) = mean_error(d, "single.tsv");
+    eprintln!("mean OPM error: all {all:.2e} m ({all_ok} ok), single coils {single:.2e} m ({single_ok} ok)");
+    // Seed 2022: 1.6 mm with every response, 0.3 mm with the single coils.
+    assert!(single < 0.5 * all, "single {single} m, all {all} m");
+    assert!(single < 1e-3, "single {single} m");
+    assert!(single_ok >= all_ok, "ok: single {single_ok}, all {all_ok}");
+}
