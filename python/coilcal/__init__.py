@@ -162,6 +162,9 @@ class Channels:
         Nominal unit axes, NaN where not given.
     bad : list of bool
         ``status bad``: excluded from the calibration.
+    sessions : list of (str | None) | None
+        The measurement session of each channel (``session``: channels recorded together), or
+        None when the table has none.
     """
 
     channels: list
@@ -169,6 +172,7 @@ class Channels:
     positions: np.ndarray
     orientations: np.ndarray
     bad: list
+    sessions: list = None
 
 
 def read_mapping(fname):
@@ -320,7 +324,7 @@ def write_channels(fname, channels):
         list(channels.channels), [None if s is None else str(s) for s in channels.sensors],
         _f2(channels.positions, "positions", 3), _f2(channels.orientations, "orientations", 3),
         [bool(b) for b in channels.bad],
-    ))
+    ), None if channels.sessions is None else [None if s is None else str(s) for s in channels.sessions])
 
 
 # --------------------------------------------------------------------------------------------------

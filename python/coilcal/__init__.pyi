@@ -44,6 +44,7 @@ class Channels:
     positions: F64
     orientations: F64
     bad: list[bool]
+    sessions: Optional[list[Optional[str]]] = ...
 
 class Model:
     coils: list[str]

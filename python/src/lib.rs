@@ -375,6 +375,10 @@ fn read_channels<'py>(py: Python<'py>, path: PathBuf) -> PyResult<Bound<'py, PyD
     d.set_item("orientations", array_n3(py, &axes))?;
     d.set_item("bad", c.iter().map(|c| c.bad).collect::<Vec<_>>())?;
     d.set_item(
+        "sessions",
+        c.iter().map(|c| c.session.clone()).collect::<Vec<_>>(),
+    )?;
+    d.set_item(
         "sensors",
         c.iter().map(|c| c.sensor.clone()).collect::<Vec<_>>(),
     )?;
@@ -531,8 +535,25 @@ fn write_mapping(
 }
 
 #[pyfunction]
-fn write_channels(path: PathBuf, info: ChannelInfoArgs<'_>) -> PyResult<()> {
-    let rows = channel_infos(info)?;
+#[pyo3(signature = (path, info, sessions=None))]
+fn write_channels(
+    path: PathBuf,
+    info: ChannelInfoArgs<'_>,
+    sessions: Option<Vec<Option<String>>>,
+) -> PyResult<()> {
+    let mut rows = channel_infos(info)?;
+    if let Some(sessions) = sessions {
+        if sessions.len() != rows.len() {
+            return Err(PyValueError::new_err(format!(
+                "channels: one session (or None) per channel ({}), got {}",
+                rows.len(),
+                sessions.len()
+            )));
+        }
+        for (row, session) in rows.iter_mut().zip(sessions) {
+            row.session = session;
+        }
+    }
     io::write_channels(&path, &rows).map_err(file_err)
 }
 
