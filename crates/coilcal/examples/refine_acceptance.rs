@@ -7,7 +7,7 @@
 
 use coilcal::model::refine::{self, RefineParams, SensorPrior};
 use coilcal::model::{self, FitParams};
-use coilcal::sim::acceptance::{lab_errors, reading_errors};
+use coilcal::sim::acceptance::{self, lab_errors, reading_errors};
 use coilcal::sim::paper::{PaperConfig, PaperLab};
 
 fn main() {
@@ -34,18 +34,14 @@ fn main() {
             config.fluxgate.placement_position_error = size * 1e-3;
             config.fluxgate.placement_angle_error_deg = size;
             if mode.contains("nodrift") {
-                config.drive.drift_common = 0.0;
-                config.drive.drift_per_coil = 0.0;
-                config.drive.drift_since_mapping = 0.0;
+                acceptance::without_drift(&mut config);
                 config.drive.change_since_mapping = 0.0;
             }
             if mode.contains("nodac") {
-                config.drive.dac_bits = 0;
+                acceptance::without_dac(&mut config);
             }
             if mode.contains("noprobe") {
-                config.fluxgate.element_position_error = 0.0;
-                config.fluxgate.orthogonality_deg = 0.0;
-                config.fluxgate.gain_error = 0.0;
+                acceptance::with_exact_probe(&mut config);
             }
             let lab = PaperLab::new(&config).unwrap();
             let (plain, _) = model::fit(

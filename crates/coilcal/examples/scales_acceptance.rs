@@ -19,7 +19,7 @@
 use coilcal::calibrate::scales::{DesignedScales, ScaleParams};
 use coilcal::model::refine::{self, RefineParams, SensorPrior};
 use coilcal::model::{self, FitParams};
-use coilcal::sim::acceptance::{lab_errors, lab_errors_with_scales};
+use coilcal::sim::acceptance::{self, lab_errors, lab_errors_with_scales};
 use coilcal::sim::paper::{PaperConfig, PaperLab};
 
 fn main() {
@@ -71,20 +71,16 @@ fn main() {
             let clean = which == "clean";
             let knobs = std::env::var("OFF").unwrap_or_default();
             if knobs.contains("drift") {
-                config.drive.drift_common = 0.0;
-                config.drive.drift_per_coil = 0.0;
-                config.drive.drift_since_mapping = 0.0;
+                acceptance::without_drift(&mut config);
             }
             if knobs.contains("percoil") {
                 config.drive.drift_per_coil = 0.0;
             }
             if knobs.contains("dac") {
-                config.drive.dac_bits = 0;
+                acceptance::without_dac(&mut config);
             }
             if knobs.contains("probe") {
-                config.fluxgate.element_position_error = 0.0;
-                config.fluxgate.orthogonality_deg = 0.0;
-                config.fluxgate.gain_error = 0.0;
+                acceptance::with_exact_probe(&mut config);
             }
             if let Some(nt) = std::env::var("RESIDUAL")
                 .ok()
@@ -107,12 +103,7 @@ fn main() {
                 config.drive.change_since_mapping = 0.0;
             }
             if clean {
-                config.drive.drift_common = 0.0;
-                config.drive.drift_per_coil = 0.0;
-                config.drive.dac_bits = 0;
-                config.fluxgate.element_position_error = 0.0;
-                config.fluxgate.orthogonality_deg = 0.0;
-                config.fluxgate.gain_error = 0.0;
+                acceptance::clean(&mut config);
             }
             let lab = PaperLab::new(&config).unwrap();
             let (plain, _) = model::fit(

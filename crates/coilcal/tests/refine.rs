@@ -18,12 +18,7 @@ fn lab(size: f64, clean: bool) -> PaperLab {
     c.fluxgate.placement_position_error = size * 1e-3;
     c.fluxgate.placement_angle_error_deg = size;
     if clean {
-        c.drive.drift_common = 0.0;
-        c.drive.drift_per_coil = 0.0;
-        c.drive.dac_bits = 0;
-        c.fluxgate.element_position_error = 0.0;
-        c.fluxgate.orthogonality_deg = 0.0;
-        c.fluxgate.gain_error = 0.0;
+        coilcal::sim::acceptance::clean(&mut c);
     }
     PaperLab::new(&c).unwrap()
 }

@@ -19,7 +19,7 @@ use crate::currents::{self, CurrentsParams};
 use crate::io::{ChannelInfo, Excitations, Mapping, Responses};
 use crate::model::Model;
 use crate::sim::lab::{sensor_infos, TrueChannel};
-use crate::sim::paper::PaperLab;
+use crate::sim::paper::{PaperConfig, PaperLab};
 use crate::{Error, Vec3};
 
 /// RMS position errors of one set of calibrated channels against their truth.
@@ -42,6 +42,34 @@ pub struct LabErrors {
     pub fluxgate: PositionErrors,
     /// The 48 OPM channels.
     pub opm: PositionErrors,
+}
+
+/// Switches the coil currents' drift off: the session steps (common and per coil) and the random
+/// drift since the mapping (not the fixed `change_since_mapping`).
+pub fn without_drift(c: &mut PaperConfig) {
+    c.drive.drift_common = 0.0;
+    c.drive.drift_per_coil = 0.0;
+    c.drive.drift_since_mapping = 0.0;
+}
+
+/// An ideal coil DAC: the designed currents exactly.
+pub fn without_dac(c: &mut PaperConfig) {
+    c.drive.dac_bits = 0;
+}
+
+/// An exact reference fluxgate: its elements where and as oriented as nominal, at the nominal gain.
+pub fn with_exact_probe(c: &mut PaperConfig) {
+    c.fluxgate.element_position_error = 0.0;
+    c.fluxgate.orthogonality_deg = 0.0;
+    c.fluxgate.gain_error = 0.0;
+}
+
+/// The clean lab of the acceptance: no drift, an ideal DAC and an exact fluxgate, so that the
+/// placements are the mapping's only error.
+pub fn clean(c: &mut PaperConfig) {
+    without_drift(c);
+    without_dac(c);
+    with_exact_probe(c);
 }
 
 /// The l = 1, 2 excitations of `model` at the fluxgate's peak field over the mapped points.
