@@ -428,6 +428,7 @@ pub struct CalibrateArgs<'a> {
     pub joint: bool,
     pub first_order_only: bool,
     pub final_fit: calibrate::FinalFit,
+    pub designed_tilt: calibrate::DesignedTilt,
     pub keep_all_excitations: bool,
     pub max_excluded: usize,
     pub max_model_nrmse: f64,
@@ -465,6 +466,46 @@ fn check_vsh_model(model_file: &io::ModelFile, path: &Path, max_model_nrmse: f64
         .into());
     }
     Ok(())
+}
+
+/// The log lines of `--designed-tilt`: how many channels read their designed responses along a
+/// fitted tilt, its median size, and why the others did not (one line per distinct reason; the
+/// F-test's p-value left out of the reason so that `auto`'s rejections share one line).
+fn tilt_summary(results: &[calibrate::ChannelResult]) {
+    use calibrate::TiltOutcome;
+    let mut angles: Vec<f64> = Vec::new();
+    let mut reasons: Vec<(String, usize)> = Vec::new();
+    for r in results {
+        match &r.tilt {
+            TiltOutcome::NotAsked => {}
+            TiltOutcome::Fitted { tilt, .. } => angles.push(tilt.norm() / r.gain()),
+            TiltOutcome::NotFitted { reason, .. } => {
+                let key = reason
+                    .split(" (F-test")
+                    .next()
+                    .unwrap_or(reason)
+                    .to_string();
+                match reasons.iter_mut().find(|(k, _)| *k == key) {
+                    Some((_, n)) => *n += 1,
+                    None => reasons.push((key, 1)),
+                }
+            }
+        }
+    }
+    if angles.is_empty() && reasons.is_empty() {
+        return;
+    }
+    angles.sort_by(f64::total_cmp);
+    if !angles.is_empty() {
+        crate::out!(
+            "  {} channels read their designed excitations along a fitted tilt (median {:.2} deg from the single-coil axis)",
+            angles.len(),
+            angles[angles.len() / 2].atan().to_degrees()
+        );
+    }
+    for (why, n) in reasons {
+        crate::out!("  {n} channels without a tilt: {why}");
+    }
 }
 
 pub fn calibrate(args: CalibrateArgs) -> Result<()> {
@@ -556,6 +597,7 @@ pub fn calibrate(args: CalibrateArgs) -> Result<()> {
         },
         joint: args.joint,
         final_fit: args.final_fit,
+        designed_tilt: args.designed_tilt,
         ..Default::default()
     };
     let started = std::time::Instant::now();
@@ -682,6 +724,7 @@ pub fn calibrate(args: CalibrateArgs) -> Result<()> {
             crate::out!("  {n} started from the {what}");
         }
     }
+    tilt_summary(&results);
     let good: Vec<&calibrate::ChannelResult> =
         results.iter().filter(|r| r.status == Status::Ok).collect();
     if !good.is_empty() && !args.first_order_only {

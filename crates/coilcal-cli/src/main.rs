@@ -144,6 +144,13 @@ enum Command {
         /// between sessions) out of the final estimate.
         #[arg(long, value_enum, default_value_t = FinalFitArg::All)]
         final_fit: FinalFitArg,
+        /// Read each channel's designed-excitation responses along its gain plus a fitted tilt (2
+        /// parameters per channel): the designed excitations' session may tilt a sensor's effective
+        /// axis (an OPM's cross-axis projection in the residual field). `auto`: only where an F-test
+        /// says the tilt reduces the residual significantly. The gains and axes reported are the
+        /// single-coil session's.
+        #[arg(long, value_enum, default_value_t = DesignedTiltArg::Off)]
+        designed_tilt: DesignedTiltArg,
         /// Refuse coil models whose error is above this nRMSE (fraction): the cross-validated error
         /// (placements held out) where model.json has one, else the in-sample fit error.
         #[arg(long, default_value_t = 0.05, value_parser = non_negative)]
@@ -585,6 +592,16 @@ enum StageArg {
 }
 
 #[derive(Clone, Copy, Debug, ValueEnum)]
+enum DesignedTiltArg {
+    /// No tilt.
+    Off,
+    /// A tilt for every sensor whose designed responses determine it.
+    On,
+    /// A tilt where the F-test of its residual reduction takes it (p < 1e-3).
+    Auto,
+}
+
+#[derive(Clone, Copy, Debug, ValueEnum)]
 enum FinalFitArg {
     /// The single-coil responses only (the paper's step 4); every response where those are too few.
     SingleCoils,
@@ -807,6 +824,7 @@ fn main() -> ExitCode {
             separate,
             stage,
             final_fit,
+            designed_tilt,
             keep_all_excitations,
             max_excluded,
             max_model_nrmse,
@@ -826,6 +844,11 @@ fn main() -> ExitCode {
             final_fit: match final_fit {
                 FinalFitArg::SingleCoils => coilcal::calibrate::FinalFit::SingleCoils,
                 FinalFitArg::All => coilcal::calibrate::FinalFit::AllResponses,
+            },
+            designed_tilt: match designed_tilt {
+                DesignedTiltArg::Off => coilcal::calibrate::DesignedTilt::Off,
+                DesignedTiltArg::On => coilcal::calibrate::DesignedTilt::On,
+                DesignedTiltArg::Auto => coilcal::calibrate::DesignedTilt::Auto,
             },
             keep_all_excitations,
             max_excluded,

@@ -18,6 +18,23 @@
 //! the model's centre and scale, [`CoilField::centre`] and [`CoilField::scale`]: a VSH model's origin
 //! and reference radius; s_c the size of the start gain), so that every parameter is O(1).
 //!
+//! ## The designed excitations' tilt ([`GroupProblem::with_tilt`])
+//!
+//! A sensor's designed-excitation responses may come from another session than its single-coil
+//! ones, in which its effective axis differs: an OPM's cross-axis projection error in the shield's
+//! residual field reads a + ε b (ε = B₀/Γ · cos φ, redrawn per session), a vector of magnitude
+//! √(1 + ε²) — a linear tilt, not a rotation. With the tilt, the rows of the designed excitations
+//! ([`TiltSpec::rows`]) read along **g**_c + **t**_c,
+//!
+//! ρ_ce = w_ce (y_ce − (**g**_c + **t**_c) · B_e(r)),   **t**_c = s_c (u_c1 **b**_c1 + u_c2 **b**_c2),
+//!
+//! **b**_c1, **b**_c2 fixed unit tangents ⊥ the start axis ([`TiltSpec::new`]), and the single-coil
+//! rows along **g**_c; the position is common. The parameters are [p_r, p_1 … p_C, u_1 … u_C] (the
+//! 2C tilt parameters last, so that a covariance's position and gain blocks stay where they are), with
+//! ∂ρ_ce/∂u_ck = −w_ce s_c **b**_ck · B_e(r) on the tilted rows, and ∂ρ_ce/∂r = −w_ce J_eᵀ(**g**_c + **t**_c)
+//! there. The reported gain **g**_c is the single-coil session's. Without a tilt the problem is the
+//! one above, unchanged.
+//!
 //! ## Uncertainty ([`GroupProblem::uncertainty`])
 //!
 //! With J the Jacobian of ρ at the estimate, A = (JᵀJ)⁻¹Jᵀ and H = JA, the covariance of the
@@ -26,7 +43,8 @@
 //! - noise: I for known σ; σ̂² I with σ̂² = Σρ²/(n − p) otherwise (residual-scaled);
 //! - model error (when the model has [`ModelError`]: a VSH model fitted by this version; a geometric
 //!   model has none, and its uncertainty is the noise term with the inflation k below): Ω_m = L Lᵀ with
-//!   L[(c, e), (k, j)] = w_ce u_ek (Vᵀ **g**_c)_j, u_e = Uᵀ i_e (C = U Uᵀ, i_e the excitation's coil
+//!   L[(c, e), (k, j)] = w_ce u_ek (Vᵀ **g**_ce)_j (**g**_ce the vector gain row e reads with: **g**_c, or
+//!   **g**_c + **t**_c on a tilted row), u_e = Uᵀ i_e (C = U Uᵀ, i_e the excitation's coil
 //!   currents) and Γ = V Vᵀ the spatial factor τ I₃ + W G Wᵀ at r, so that
 //!   Cov(δy_ae, δy_be') = (i_eᵀ C i_e') **g**_aᵀ Γ **g**_b;
 //! - k = max(1, ρᵀρ / E(ρᵀρ)), E(ρᵀρ) = tr((I − H) Ω (I − H)): the chi-square test of the fit against
@@ -60,6 +78,39 @@ pub struct Observation {
     pub weight: f64,
 }
 
+/// Which rows of a group's table read along a tilted gain, and each channel's tilt directions
+/// ([`GroupProblem::with_tilt`], module doc).
+#[derive(Clone, Debug, PartialEq)]
+pub struct TiltSpec {
+    /// Per row of the group's excitation table: whether it reads along **g**_c + **t**_c.
+    pub rows: Vec<bool>,
+    /// Per channel: the unit tangents **b**_c1, **b**_c2 that span its tilt.
+    pub basis: Vec<[Vec3; 2]>,
+}
+
+impl TiltSpec {
+    /// The tilt of `rows` with each channel's tangents ⊥ its start gain (`gains`, one per channel).
+    pub fn new(rows: Vec<bool>, gains: &[Vec3]) -> Self {
+        TiltSpec {
+            rows,
+            basis: gains.iter().map(tangents).collect(),
+        }
+    }
+}
+
+/// Two unit vectors orthogonal to each other and to `v` (any non-zero vector): the first is the
+/// normalised cross product of v with the coordinate axis least aligned with it.
+pub fn tangents(v: &Vec3) -> [Vec3; 2] {
+    let n = v.normalize();
+    let k = (0..3)
+        .min_by(|&a, &b| n[a].abs().total_cmp(&n[b].abs()))
+        .expect("three axes");
+    let mut e = Vec3::zeros();
+    e[k] = 1.0;
+    let b1 = n.cross(&e).normalize();
+    [b1, n.cross(&b1)]
+}
+
 /// A group's fitting problem.
 pub struct GroupProblem<'a> {
     model: &'a dyn CoilField,
@@ -78,6 +129,8 @@ pub struct GroupProblem<'a> {
     jacobians: Vec<Mat3>,
     w: Vec<Vec3>,
     j: Vec<Mat3>,
+    /// The designed excitations' tilt, if fitted (module doc).
+    tilt: Option<&'a TiltSpec>,
 }
 
 impl<'a> GroupProblem<'a> {
@@ -90,6 +143,41 @@ impl<'a> GroupProblem<'a> {
         position: Vec3,
         gains: &[Vec3],
     ) -> Self {
+        Self::build(model, table, observations, position, gains, None)
+    }
+
+    /// As [`GroupProblem::new`], with the rows `tilt.rows` read along **g**_c + **t**_c (module doc),
+    /// starting from the tilts `tilts` (V/T, one per channel; their parts outside the span of
+    /// `tilt.basis` are dropped).
+    pub fn with_tilt(
+        model: &'a dyn CoilField,
+        table: &'a [f64],
+        observations: &'a [Observation],
+        position: Vec3,
+        gains: &[Vec3],
+        tilt: &'a TiltSpec,
+        tilts: &[Vec3],
+    ) -> Self {
+        let mut problem = Self::build(model, table, observations, position, gains, Some(tilt));
+        let mut p = problem.p.clone();
+        let off = 3 + 3 * gains.len();
+        for (c, (t, b)) in tilts.iter().zip(&tilt.basis).enumerate() {
+            for k in 0..2 {
+                p[off + 2 * c + k] = t.dot(&b[k]) / problem.gain_scale[c];
+            }
+        }
+        problem.set_params(&p);
+        problem
+    }
+
+    fn build(
+        model: &'a dyn CoilField,
+        table: &'a [f64],
+        observations: &'a [Observation],
+        position: Vec3,
+        gains: &[Vec3],
+        tilt: Option<&'a TiltSpec>,
+    ) -> Self {
         let (origin, radius) = (model.centre(), model.scale());
         let k = model.terms();
         let n_exc = table.len() / k;
@@ -98,7 +186,8 @@ impl<'a> GroupProblem<'a> {
             .iter()
             .map(|g| g.norm().max(f64::MIN_POSITIVE))
             .collect();
-        let mut p = DVector::zeros(3 + 3 * gains.len());
+        let tilted = if tilt.is_some() { 2 * gains.len() } else { 0 };
+        let mut p = DVector::zeros(3 + 3 * gains.len() + tilted);
         let rel = (position - origin) / radius;
         p.fixed_rows_mut::<3>(0).copy_from(&rel);
         for (c, g) in gains.iter().enumerate() {
@@ -119,6 +208,7 @@ impl<'a> GroupProblem<'a> {
             jacobians: vec![Mat3::zeros(); n_exc],
             w: vec![Vec3::zeros(); k],
             j: vec![Mat3::zeros(); k],
+            tilt,
         };
         problem.set_params(&p);
         problem
@@ -134,9 +224,36 @@ impl<'a> GroupProblem<'a> {
         self.p.fixed_rows::<3>(3 + 3 * c) * self.gain_scale[c]
     }
 
+    /// The tilt **t**_c of channel `c`'s designed rows (V/T; zero without a tilt).
+    pub fn tilt(&self, c: usize) -> Vec3 {
+        match self.tilt {
+            Some(spec) => {
+                let off = 3 + 3 * self.gain_scale.len() + 2 * c;
+                let b = &spec.basis[c];
+                (b[0] * self.p[off] + b[1] * self.p[off + 1]) * self.gain_scale[c]
+            }
+            None => Vec3::zeros(),
+        }
+    }
+
+    /// The designed excitations' tilt this problem fits, if any.
+    pub fn tilt_spec(&self) -> Option<&'a TiltSpec> {
+        self.tilt
+    }
+
+    /// The vector gain with which channel `c` reads row `row` of the table: **g**_c, or
+    /// **g**_c + **t**_c on a tilted row.
+    pub fn reading_gain(&self, c: usize, row: usize) -> Vec3 {
+        match self.tilt {
+            Some(spec) if spec.rows[row] => self.gain(c) + self.tilt(c),
+            _ => self.gain(c),
+        }
+    }
+
     /// Model prediction for observation `o` at the current parameters.
     pub fn predict(&self, o: &Observation) -> f64 {
-        self.gain(o.channel).dot(&self.fields[o.excitation])
+        self.reading_gain(o.channel, o.excitation)
+            .dot(&self.fields[o.excitation])
     }
 
     /// The rank of the fit's Jacobian at the current parameters (singular values above
@@ -159,6 +276,12 @@ impl<'a> GroupProblem<'a> {
         let mut d = vec![self.radius; 3];
         for s in &self.gain_scale {
             d.extend([*s; 3]);
+        }
+        if self.tilt.is_some() {
+            // The tilt's components along b_c1, b_c2 (V/T).
+            for s in &self.gain_scale {
+                d.extend([*s; 2]);
+            }
         }
         d
     }
@@ -243,12 +366,18 @@ impl GroupProblem<'_> {
                 .copied(),
         );
         let nc = u.first().map_or(0, |x| x.len());
-        let vg: Vec<Vec3> = (0..channels)
-            .map(|c| v.transpose() * self.gain(c))
+        // Per channel, Vᵀ of the vector gain of its plain rows and of its tilted rows.
+        let vg: Vec<[Vec3; 2]> = (0..channels)
+            .map(|c| {
+                let g = self.gain(c);
+                [v.transpose() * g, v.transpose() * (g + self.tilt(c))]
+            })
             .collect();
+        let tilted = |row: usize| self.tilt.is_some_and(|s| s.rows[row]);
         DMatrix::from_fn(self.observations.len(), 3 * nc, |i, j| {
             let o = &self.observations[i];
-            o.weight * u[o.excitation][j / 3] * vg[o.channel][j % 3]
+            let vg = &vg[o.channel][usize::from(tilted(o.excitation))];
+            o.weight * u[o.excitation][j / 3] * vg[j % 3]
         })
     }
 
@@ -261,8 +390,15 @@ impl GroupProblem<'_> {
         channels: usize,
     ) -> DMatrix<f64> {
         let gamma = err.spatial_factor(&self.w);
-        let g: Vec<Vec3> = (0..channels).map(|c| self.gain(c)).collect();
-        let gg = DMatrix::from_fn(channels, channels, |a, b| g[a].dot(&(gamma * g[b])));
+        // The vector gains of the channels' plain rows, then of their tilted rows.
+        let g: Vec<Vec3> = (0..channels)
+            .map(|c| self.gain(c))
+            .chain((0..channels).map(|c| self.gain(c) + self.tilt(c)))
+            .collect();
+        let gg = DMatrix::from_fn(2 * channels, 2 * channels, |a, b| g[a].dot(&(gamma * g[b])));
+        let at = |o: &Observation| {
+            o.channel + channels * usize::from(self.tilt.is_some_and(|s| s.rows[o.excitation]))
+        };
         let ne = u.len();
         let uu = DMatrix::from_fn(ne, ne, |a, b| {
             u[a].iter().zip(u[b]).map(|(x, y)| x * y).sum::<f64>()
@@ -270,7 +406,7 @@ impl GroupProblem<'_> {
         let obs = self.observations;
         DMatrix::from_fn(obs.len(), obs.len(), |i, j| {
             let (a, b) = (&obs[i], &obs[j]);
-            a.weight * b.weight * uu[(a.excitation, b.excitation)] * gg[(a.channel, b.channel)]
+            a.weight * b.weight * uu[(a.excitation, b.excitation)] * gg[(at(a), at(b))]
         })
     }
 
@@ -485,13 +621,19 @@ impl LeastSquaresProblem<f64, Dyn, Dyn> for GroupProblem<'_> {
 
     fn jacobian(&self) -> Option<DMatrix<f64>> {
         let mut jac = DMatrix::zeros(self.observations.len(), self.p.len());
+        let off = 3 + 3 * self.gain_scale.len();
         for (i, o) in self.observations.iter().enumerate() {
-            let g = self.gain(o.channel);
+            let g = self.reading_gain(o.channel, o.excitation);
             let dr = self.jacobians[o.excitation].transpose() * g * (-o.weight * self.radius);
             let dg = self.fields[o.excitation] * (-o.weight * self.gain_scale[o.channel]);
             for a in 0..3 {
                 jac[(i, a)] = dr[a];
                 jac[(i, 3 + 3 * o.channel + a)] = dg[a];
+            }
+            if let Some(spec) = self.tilt.filter(|s| s.rows[o.excitation]) {
+                for (k, b) in spec.basis[o.channel].iter().enumerate() {
+                    jac[(i, off + 2 * o.channel + k)] = b.dot(&dg);
+                }
             }
         }
         Some(jac)

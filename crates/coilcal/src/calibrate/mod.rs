@@ -15,6 +15,20 @@
 //! 3. unless only the first order is wanted, Levenberg–Marquardt on Eq. 2 with the full models over every
 //!    excitation the channels have ([`fit`]), and the covariance of the result.
 //!
+//! With [`CalibrateParams::designed_tilt`], step 3 reads each channel's designed-excitation responses
+//! along a tilted gain **g**_c + **t**_c ([`fit`]'s module doc, [`DesignedTilt`]): the designed
+//! excitations are recorded in another session than the single coils, in which an OPM's effective
+//! axis differs (its cross-axis projection error in the shield's residual field). A group whose
+//! designed responses cannot determine the tilt (the fit's Jacobian with it loses rank) keeps the
+//! plain fit, said in [`ChannelResult::tilt`]. With [`DesignedTilt::Auto`] the tilt is kept only
+//! where it reduces the residual significantly: the F-test
+//!
+//! F = ((RSS₀ − RSS₁) / 2C) / (RSS₁ / (n − p₁)),
+//!
+//! RSS₀, RSS₁ the weighted residual sums of squares without and with the tilt (2C more parameters,
+//! p₁ in all, n observations), against Fisher's F(2C, n − p₁), the tilt taken when its upper tail
+//! is below [`CalibrateParams::tilt_test_p`].
+//!
 //! A group that fails gets a status and the others go on. Groups are independent and run in parallel.
 //! [`calibrate_robust`] adds the detection and exclusion of broken excitations ([`robust`]).
 
@@ -39,7 +53,7 @@ use crate::field::CoilField;
 use crate::model::ModelError;
 use crate::Vec3;
 use first_order::LowOrder;
-use fit::{GroupProblem, Observation};
+use fit::{GroupProblem, Observation, TiltSpec};
 use levenberg_marquardt::LeastSquaresProblem;
 
 /// One excitation: a name and the terms of its field (Σ_c i_c t_c, [`crate::field`]).
@@ -154,6 +168,43 @@ pub enum FinalFit {
     SingleCoils,
 }
 
+/// Whether the full fit reads the designed excitations' responses along a tilted gain
+/// ([`fit`]'s module doc, "The designed excitations' tilt").
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum DesignedTilt {
+    /// No tilt: every response reads along **g**_c.
+    Off,
+    /// A tilt for every group whose designed responses determine it.
+    On,
+    /// A tilt where the F-test of its residual reduction says the sessions' axes differ (module
+    /// doc; [`CalibrateParams::tilt_test_p`]).
+    Auto,
+}
+
+/// What became of a channel's designed-excitation tilt ([`DesignedTilt`]).
+#[derive(Clone, Debug, PartialEq)]
+pub enum TiltOutcome {
+    /// None asked for, or no full fit.
+    NotAsked,
+    /// Fitted: the designed excitations' responses read along **g** + `tilt` (V/T), `tilt` in the
+    /// span of `basis`; `p_value` the F-test's (module doc).
+    Fitted {
+        /// **t** (V/T).
+        tilt: Vec3,
+        /// The unit tangents that span it.
+        basis: [Vec3; 2],
+        /// The F-test's upper tail.
+        p_value: f64,
+    },
+    /// Asked for but not fitted, and why (`p_value` NaN where the test was not made).
+    NotFitted {
+        /// Why.
+        reason: String,
+        /// The F-test's upper tail.
+        p_value: f64,
+    },
+}
+
 /// Options of [`calibrate`].
 #[derive(Clone, Debug)]
 pub struct CalibrateParams {
@@ -185,6 +236,10 @@ pub struct CalibrateParams {
     /// The coarse search ([`search`]): grid spacing as a fraction of the model's scale, and how
     /// many of the best grid points the fit starts from.
     pub search: search::SearchParams,
+    /// Whether the designed excitations' responses read along a tilted gain (module doc).
+    pub designed_tilt: DesignedTilt,
+    /// [`DesignedTilt::Auto`]: the F-test's upper tail below which the tilt is taken.
+    pub tilt_test_p: f64,
 }
 
 impl Default for CalibrateParams {
@@ -201,6 +256,8 @@ impl Default for CalibrateParams {
             max_rel_residual: 0.2,
             max_rel_residual_first_order: 0.5,
             search: search::SearchParams::default(),
+            designed_tilt: DesignedTilt::Off,
+            tilt_test_p: 1e-3,
         }
     }
 }
@@ -287,6 +344,8 @@ pub struct ChannelResult {
     pub message: Option<String>,
     /// What the fit started from.
     pub start: Start,
+    /// What became of its designed excitations' tilt ([`CalibrateParams::designed_tilt`]).
+    pub tilt: TiltOutcome,
 }
 
 impl ChannelResult {
@@ -305,6 +364,7 @@ impl ChannelResult {
             status,
             message: Some(message),
             start: Start::None,
+            tilt: TiltOutcome::NotAsked,
         }
     }
 
@@ -565,6 +625,9 @@ fn calibrate_group(
     // 3. The fit (or just evaluate the start).
     let known_noise = data.known_noise;
     let observations = &data.observations;
+    // The designed excitations' tilt, where asked for (set after the plain fit).
+    let mut tilt = TiltOutcome::NotAsked;
+    let mut tilt_spec: Option<TiltSpec> = None;
     let problem = data.problem(model, position, &gains);
     let (problem, converged, unc) = match params.stage {
         Stage::FirstOrder => (problem, true, None),
@@ -576,6 +639,60 @@ fn calibrate_group(
                 let (q, c, _) = fit::minimize(data.problem(model, *position, gains), &params.lm);
                 if c && cost(&q) < cost(&p) {
                     (p, converged) = (q, c);
+                }
+            }
+            // The tilted fit, from the plain one's minimum, its tangents ⊥ the plain fit's gains: its
+            // rows and directions, or why not.
+            let n_ch = active.len();
+            let g: Vec<Vec3> = (0..n_ch).map(|c| p.gain(c)).collect();
+            let spec = (params.designed_tilt != DesignedTilt::Off)
+                .then(|| data.tilt_spec(model, excitations, p.position(), &g))
+                .and_then(|s| {
+                    s.map_err(|reason| {
+                        tilt = TiltOutcome::NotFitted {
+                            reason,
+                            p_value: f64::NAN,
+                        }
+                    })
+                    .ok()
+                });
+            if let Some(spec) = spec {
+                let spec = &*tilt_spec.insert(spec);
+                let start = GroupProblem::with_tilt(
+                    model,
+                    &data.table,
+                    &data.observations,
+                    p.position(),
+                    &g,
+                    spec,
+                    &vec![Vec3::zeros(); n_ch],
+                );
+                let (q, cq, _) = fit::minimize(start, &params.lm);
+                let p_value = tilt_test(cost(&p), cost(&q), observations.len(), n_ch);
+                let (take, reason) = if !cq || !cost(&q).is_finite() {
+                    (false, "the fit with the tilt did not converge".to_string())
+                } else if params.designed_tilt == DesignedTilt::Auto
+                    && (p_value.is_nan() || p_value >= params.tilt_test_p)
+                {
+                    (
+                        false,
+                        format!(
+                            "the tilt does not reduce the residual significantly (F-test p = {p_value:.2e},                              at most {:.0e} taken)",
+                            params.tilt_test_p
+                        ),
+                    )
+                } else {
+                    (true, String::new())
+                };
+                if take {
+                    tilt = TiltOutcome::Fitted {
+                        tilt: Vec3::zeros(),
+                        basis: [Vec3::zeros(); 2],
+                        p_value,
+                    };
+                    (p, converged) = (q, cq);
+                } else {
+                    tilt = TiltOutcome::NotFitted { reason, p_value };
                 }
             }
             // The table's rows in order, with their excitations' shares of the model error.
@@ -685,12 +802,37 @@ fn calibrate_group(
             status,
             message,
             start,
+            tilt: match (&tilt, problem.tilt_spec()) {
+                (TiltOutcome::Fitted { p_value, .. }, Some(spec)) => TiltOutcome::Fitted {
+                    tilt: problem.tilt(c),
+                    basis: spec.basis[c],
+                    p_value: *p_value,
+                },
+                (other, _) => other.clone(),
+            },
         });
     }
     results
         .into_iter()
         .map(|r| r.expect("every channel has a status"))
         .collect()
+}
+
+/// The upper tail of the F-test of a tilt's residual reduction (module doc): `rss0`, `rss1` without
+/// and with it, `n` observations of `channels` channels; NaN where there is no degree of freedom
+/// left or the reduction is not finite.
+fn tilt_test(rss0: f64, rss1: f64, n: usize, channels: usize) -> f64 {
+    use statrs::distribution::{ContinuousCDF, FisherSnedecor};
+    let p1 = 3 + 5 * channels;
+    if n <= p1 || !(rss0.is_finite() && rss1.is_finite() && rss1 > 0.0) {
+        return f64::NAN;
+    }
+    let (d1, d2) = ((2 * channels) as f64, (n - p1) as f64);
+    let f = ((rss0 - rss1).max(0.0) / d1) / (rss1 / d2);
+    match FisherSnedecor::new(d1, d2) {
+        Ok(law) => law.sf(f),
+        Err(_) => f64::NAN,
+    }
 }
 
 /// Why a channel's responses cannot be calibrated, if they cannot: too few, all zero (dead), all the
@@ -812,6 +954,81 @@ impl GroupData {
             row_excitation,
             known_noise,
         }
+    }
+
+    /// The designed excitations' tilt of the group at the start `position`, `gains` ([`TiltSpec`]:
+    /// its designed rows, tangents ⊥ the start gains), or why it cannot be fitted: no designed or no
+    /// single-coil response among the fit's, or a Jacobian with the tilt that loses rank at the
+    /// start (designed fields that do not span the directions ⊥ an axis).
+    pub fn tilt_spec(
+        &self,
+        model: &dyn CoilField,
+        excitations: &[Excitation],
+        position: Vec3,
+        gains: &[Vec3],
+    ) -> Result<TiltSpec, String> {
+        let rows: Vec<bool> = self
+            .row_excitation
+            .iter()
+            .map(|&e| !excitations[e].is_single_coil())
+            .collect();
+        let designed = self
+            .observations
+            .iter()
+            .filter(|o| rows[o.excitation])
+            .count();
+        if designed == 0 {
+            return Err("the fit has no designed-excitation response to tilt".into());
+        }
+        if designed == self.observations.len() {
+            return Err(
+                "the fit has no single-coil response: a tilt of every response is the gain's own"
+                    .into(),
+            );
+        }
+        let spec = TiltSpec::new(rows, gains);
+        let zeros = vec![Vec3::zeros(); gains.len()];
+        let (rank, p) = GroupProblem::with_tilt(
+            model,
+            &self.table,
+            &self.observations,
+            position,
+            gains,
+            &spec,
+            &zeros,
+        )
+        .rank();
+        if rank < p {
+            return Err(format!(
+                "the designed responses cannot determine the tilt: the fit's Jacobian with it has rank {rank} of {p}"
+            ));
+        }
+        Ok(spec)
+    }
+
+    /// The designed excitations' tilt of calibrated `results` (one per channel of the group), if
+    /// every one of them has one ([`TiltOutcome::Fitted`]): the spec and the tilts, to rebuild the
+    /// group's problem at its estimate ([`GroupProblem::with_tilt`]).
+    pub fn fitted_tilt(
+        &self,
+        excitations: &[Excitation],
+        results: &[&ChannelResult],
+    ) -> Option<(TiltSpec, Vec<Vec3>)> {
+        let (basis, tilts): (Vec<[Vec3; 2]>, Vec<Vec3>) = results
+            .iter()
+            .map(|r| match r.tilt {
+                TiltOutcome::Fitted { tilt, basis, .. } => Some((basis, tilt)),
+                _ => None,
+            })
+            .collect::<Option<Vec<_>>>()?
+            .into_iter()
+            .unzip();
+        let rows = self
+            .row_excitation
+            .iter()
+            .map(|&e| !excitations[e].is_single_coil())
+            .collect();
+        Some((TiltSpec { rows, basis }, tilts))
     }
 
     /// The group's problem at the estimate `position` (m), `gains` (V/T, one per channel).

@@ -69,6 +69,7 @@ use std::collections::{HashMap, HashSet};
 use levenberg_marquardt::LeastSquaresProblem;
 use nalgebra::{DMatrix, DVector};
 
+use super::fit::GroupProblem;
 use super::{calibrate, CalibrateParams, Channel, ChannelResult, Excitation, GroupData, Status};
 use crate::field::CoilField;
 
@@ -284,7 +285,23 @@ pub fn excitation_scores(
         let chans: Vec<&Channel> = members.iter().map(|&i| &sampled[i]).collect();
         let data = GroupData::new(excitations, &chans);
         let gains: Vec<_> = members.iter().map(|&i| results[i].gain_vector).collect();
-        let problem = data.problem(model, results[members[0]].position, &gains);
+        let tilt = data.fitted_tilt(
+            excitations,
+            &members.iter().map(|&i| &results[i]).collect::<Vec<_>>(),
+        );
+        let position = results[members[0]].position;
+        let problem = match &tilt {
+            Some((spec, tilts)) => GroupProblem::with_tilt(
+                model,
+                &data.table,
+                &data.observations,
+                position,
+                &gains,
+                spec,
+                tilts,
+            ),
+            None => data.problem(model, position, &gains),
+        };
         let (Some(jac), Some(rho)) = (problem.jacobian(), problem.residuals()) else {
             continue;
         };

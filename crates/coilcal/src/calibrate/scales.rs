@@ -34,7 +34,9 @@
 //! in the units of the data's χ².
 //!
 //! The normal equations have the structure of a bundle adjustment: per sensor group g a small block
-//! U_g = J_gᵀJ_g (3 + 3 channels), a sparse block V of the scales (each response depends on one
+//! U_g = J_gᵀJ_g (3 + 3 channels, + 2 per channel with a designed-excitation tilt,
+//! [`super::DesignedTilt`], whose designed rows and their per-coil parts then read along the tilted
+//! gain), a sparse block V of the scales (each response depends on one
 //! scale, or those of one session's designed coil currents) and couplings W_g = J_θᵀ J_g. Each Levenberg–Marquardt step eliminates the groups
 //! (Schur complement S = V − Σ_g W_g U_g⁻¹ W_gᵀ), solves for δθ and back-substitutes
 //! δp_g = −U_g⁻¹(b_g + W_gᵀ δθ). The start is the ordinary calibration ([`super::calibrate`], scales
@@ -267,6 +269,9 @@ struct Group {
     parts: Vec<(Vec<f64>, usize)>,
     position: Vec3,
     gains: Vec<Vec3>,
+    /// The designed excitations' tilt, where the start calibration fitted one, and the tilts (V/T).
+    tilt: Option<fit::TiltSpec>,
+    tilts: Vec<Vec3>,
 }
 
 impl Group {
@@ -356,7 +361,50 @@ impl Group {
             parts,
             position,
             gains,
+            tilt: None,
+            tilts: Vec::new(),
         }
+    }
+
+    /// The group's problem at its state.
+    fn problem<'a>(&'a self, model: &'a dyn CoilField) -> fit::GroupProblem<'a> {
+        let d = &self.data;
+        match &self.tilt {
+            Some(spec) => fit::GroupProblem::with_tilt(
+                model,
+                &d.table,
+                &d.observations,
+                self.position,
+                &self.gains,
+                spec,
+                &self.tilts,
+            ),
+            None => d.problem(model, self.position, &self.gains),
+        }
+    }
+
+    /// Reads the designed rows (and their per-coil parts) along the tilted gains of the start
+    /// calibration `start` (one per member), where every member has one.
+    fn take_tilt(&mut self, excitations: &[Excitation], start: &[&ChannelResult]) {
+        let fitted: Option<Vec<([Vec3; 2], Vec3)>> = start
+            .iter()
+            .map(|r| match r.tilt {
+                super::TiltOutcome::Fitted { tilt, basis, .. } => Some((basis, tilt)),
+                _ => None,
+            })
+            .collect();
+        let Some(fitted) = fitted else {
+            return;
+        };
+        let mut rows: Vec<bool> = self
+            .rows
+            .iter()
+            .map(|(e, _)| !excitations[*e].is_single_coil())
+            .collect();
+        rows.extend(std::iter::repeat_n(true, self.parts.len()));
+        let (basis, tilts) = fitted.into_iter().unzip();
+        self.tilt = Some(fit::TiltSpec { rows, basis });
+        self.tilts = tilts;
     }
 
     /// Sets the table's rows to the excitations' terms with their scales exp θ.
@@ -403,7 +451,7 @@ impl Group {
     }
 
     /// A copy at another state.
-    fn moved_to(&self, position: Vec3, gains: Vec<Vec3>) -> Group {
+    fn moved_to(&self, (position, gains, tilts): (Vec3, Vec<Vec3>, Vec<Vec3>)) -> Group {
         Group {
             members: self.members.clone(),
             data: GroupData {
@@ -416,6 +464,8 @@ impl Group {
             parts: self.parts.clone(),
             position,
             gains,
+            tilt: self.tilt.clone(),
+            tilts,
         }
     }
 }
@@ -445,7 +495,7 @@ fn normal(
     let mut out = Vec::with_capacity(groups.len());
     for g in groups.iter_mut() {
         g.refresh(excitations, theta);
-        let p = g.data.problem(model, g.position, &g.gains);
+        let p = g.problem(model);
         let rho = p.residuals()?;
         let jac = p.jacobian()?;
         cost += rho.norm_squared();
@@ -563,18 +613,26 @@ fn step(nm: &Normal, z: &DMatrix<f64>, lambda: f64) -> Option<(DVector<f64>, Vec
 }
 
 /// The groups moved by `dp` (in [`GroupProblem`]'s scaled parameters).
-fn moved(model: &dyn CoilField, groups: &[Group], dp: &[DVector<f64>]) -> Vec<(Vec3, Vec<Vec3>)> {
+#[allow(clippy::type_complexity)]
+fn moved(
+    model: &dyn CoilField,
+    groups: &[Group],
+    dp: &[DVector<f64>],
+) -> Vec<(Vec3, Vec<Vec3>, Vec<Vec3>)> {
     groups
         .iter()
         .zip(dp)
         .map(|(g, d)| {
-            let mut p = g.data.problem(model, g.position, &g.gains);
+            let mut p = g.problem(model);
             let q = p.params() + d;
             p.set_params(&q);
-            (
-                p.position(),
-                (0..g.gains.len()).map(|c| p.gain(c)).collect(),
-            )
+            let n = g.gains.len();
+            let tilts = if g.tilt.is_some() {
+                (0..n).map(|c| p.tilt(c)).collect()
+            } else {
+                Vec::new()
+            };
+            (p.position(), (0..n).map(|c| p.gain(c)).collect(), tilts)
         })
         .collect()
 }
@@ -645,7 +703,7 @@ fn minimize(
             let mut trial: Vec<Group> =
                 s.1.iter()
                     .zip(moved(model, &s.1, &dp))
-                    .map(|(g, (p, gs))| g.moved_to(p, gs))
+                    .map(|(g, state)| g.moved_to(state))
                     .collect();
             let tn = normal(model, excitations, &nt, &mut trial, wp)?;
             Some((nt, trial, tn))
@@ -826,12 +884,20 @@ pub fn calibrate_with_scales(
                 m.iter().map(|&i| start[i].gain_vector).collect(),
             );
             g.members = m.clone();
+            g.take_tilt(
+                excitations,
+                &m.iter().map(|&i| &start[i]).collect::<Vec<_>>(),
+            );
             g
         })
         .collect();
     let known_noise = groups.iter().all(|g| g.data.known_noise);
     let n_obs: usize = groups.iter().map(|g| g.data.observations.len()).sum();
-    let n_par: usize = groups.iter().map(|g| 3 + 3 * g.gains.len()).sum::<usize>() + z.ncols();
+    let n_par: usize = groups
+        .iter()
+        .map(|g| 3 + 3 * g.gains.len() + 2 * g.tilts.len())
+        .sum::<usize>()
+        + z.ncols();
     let dof = n_obs.saturating_sub(n_par).max(1);
     let sigma_of = |rss: f64| {
         let s = (rss / dof as f64).sqrt();
@@ -1020,7 +1086,7 @@ pub fn calibrate_with_scales(
     }
     // The scales' share of each group's covariance.
     for (g, (uinv_wt, _)) in groups.iter().zip(&solved) {
-        let p = g.data.problem(model, g.position, &g.gains);
+        let p = g.problem(model);
         let units = p.units();
         let c = uinv_wt * &cov_theta * uinv_wt.transpose();
         let c = DMatrix::from_fn(c.nrows(), c.ncols(), |a, b| c[(a, b)] * units[a] * units[b]);
@@ -1142,7 +1208,7 @@ mod tests {
                     g.refresh(&exc, &theta);
                 }
                 let states = moved(&model, &gs, &dp);
-                for (g, (p, gains)) in gs.iter_mut().zip(states) {
+                for (g, (p, gains, _)) in gs.iter_mut().zip(states) {
                     g.position = p;
                     g.gains = gains;
                 }

@@ -1561,6 +1561,7 @@ pub fn self_calibrate(
                 status,
                 message,
                 start: start_kind,
+                tilt: super::TiltOutcome::NotAsked,
             });
         }
     }
@@ -1602,6 +1603,7 @@ pub fn self_calibrate(
             status: Status::Ok,
             message: Some("reference: held at its given geometry and gain".into()),
             start: Start::Nominal,
+            tilt: super::TiltOutcome::NotAsked,
         });
     }
     let coil_nrmse = num
