@@ -13,13 +13,18 @@
 //! default 0,0.5,1,2), runs only those; `RESIDUAL` sets the OPMs' residual field (nT RMS, the size
 //! of the cross-axis error);
 //! `DESIGNED=per-excitation|per-coil|held` the designed currents' scales (`ScaleParams::designed`).
-//! Also printed (stderr): channels not `ok` per variant, and the single-coil and designed scales
+//! `TILT=on|auto` reads the designed excitations along a fitted tilt (`CalibrateParams::designed_tilt`)
+//! and `FINAL=single-coils` fits the single coils only (`CalibrateParams::final_fit`), in every variant;
+//! the ratios are then to the plain calibration with the same options, and the default plain
+//! calibration's error is printed beside it (its first column).
+//! Also printed (stderr): channels not `ok` per variant, the channels read with a tilt, and the single-coil and designed scales
 //! against the lab's true drift of their sessions (the DAC's share is not in that truth).
 
 use coilcal::calibrate::scales::{DesignedScales, ScaleParams};
+use coilcal::calibrate::{CalibrateParams, DesignedTilt, FinalFit};
 use coilcal::model::refine::{self, RefineParams, SensorPrior};
 use coilcal::model::{self, FitParams};
-use coilcal::sim::acceptance::{self, lab_errors, lab_errors_with_scales};
+use coilcal::sim::acceptance::{self, lab_errors, lab_errors_with, lab_errors_with_scales};
 use coilcal::sim::paper::{PaperConfig, PaperLab};
 
 fn main() {
@@ -32,7 +37,21 @@ fn main() {
         .ok()
         .and_then(|s| s.parse().ok())
         .unwrap_or(0.01);
+    let cp = CalibrateParams {
+        designed_tilt: match std::env::var("TILT").as_deref() {
+            Ok("on") => DesignedTilt::On,
+            Ok("auto") => DesignedTilt::Auto,
+            _ => DesignedTilt::Off,
+        },
+        final_fit: match std::env::var("FINAL").as_deref() {
+            Ok("single-coils") => FinalFit::SingleCoils,
+            _ => FinalFit::AllResponses,
+        },
+        ..Default::default()
+    };
+    let options = cp.designed_tilt != DesignedTilt::Off || cp.final_fit != FinalFit::AllResponses;
     let params = ScaleParams {
+        calibrate: cp.clone(),
         prior: (prior > 0.0).then_some(prior),
         designed: match std::env::var("DESIGNED").as_deref() {
             Ok("held") => DesignedScales::Held,
@@ -43,12 +62,17 @@ fn main() {
     };
     let variants = ["plain", "scales", "refined", "refined+scales"];
     println!(
-        "lab `{which}`, {seeds} seeds, scale prior {prior}: RMS position errors (mm, rigidly aligned) of the plain \
-         calibration, and ratios to it (fluxgate / OPM), of: {}",
+        "lab `{which}`, {seeds} seeds, scale prior {prior}, tilt {:?}, final fit {:?}: RMS position errors (mm, \
+         rigidly aligned) of the plain calibration (default options, then these), and ratios to the latter \
+         (fluxgate / OPM), of: {}",
+        cp.designed_tilt,
+        cp.final_fit,
         variants[1..].join(", ")
     );
-    println!("| placement error | plain (mm) | scales | refined | refined + scales |");
-    println!("|---|---|---|---|---|");
+    println!(
+        "| placement error | default plain (mm) | plain (mm) | scales | refined | refined + scales |"
+    );
+    println!("|---|---|---|---|---|---|");
     let sizes: Vec<f64> = std::env::var("SIZES")
         .ok()
         .map(|s| s.split(',').filter_map(|v| v.trim().parse().ok()).collect())
@@ -56,6 +80,8 @@ fn main() {
     for size in sizes {
         // [variant][fluxgate, OPM] sums of squares; not-ok OPM channels per variant.
         let mut sums = [[0.0; 2]; 4];
+        let mut default_sums = [0.0; 2];
+        let mut tilted = [[0usize; 2]; 4];
         let mut not_ok = [[0usize; 2]; 4];
         let mut lost = [0usize; 4];
         let mut scale_z = (0.0, 0usize, 0.0);
@@ -120,14 +146,21 @@ fn main() {
                 ..Default::default()
             };
             let (refined, _, _, _) = refine::refine(&lab.mapping, &refine_params).unwrap();
+            if options {
+                let d = lab_errors(&lab, &plain).unwrap();
+                default_sums[0] += d.fluxgate.aligned.powi(2);
+                default_sums[1] += d.opm.aligned.powi(2);
+            }
             for (m, base) in [(&plain, 0), (&refined, 2)] {
-                let e = lab_errors(&lab, m).unwrap();
+                let e = lab_errors_with(&lab, m, &cp).unwrap();
                 let (s, fs, os) = lab_errors_with_scales(&lab, m, &params).unwrap();
                 for (v, e) in [(base, &e), (base + 1, &s)] {
                     sums[v][0] += e.fluxgate.aligned.powi(2);
                     sums[v][1] += e.opm.aligned.powi(2);
                     not_ok[v][0] += e.fluxgate.not_ok.len();
                     not_ok[v][1] += e.opm.not_ok.len();
+                    tilted[v][0] += e.fluxgate.tilted;
+                    tilted[v][1] += e.opm.tilted;
                     // Channels without a position (neither ok nor poor-fit with one).
                     lost[v] += 18 - e.fluxgate.channels + 48 - e.opm.channels;
                 }
@@ -181,11 +214,29 @@ fn main() {
         let cells: Vec<String> = (1..4)
             .map(|v| format!("{:.2} / {:.2}", r(v, 0) / r(0, 0), r(v, 1) / r(0, 1)))
             .collect();
+        let d = |i: usize| {
+            if options {
+                (default_sums[i] / seeds as f64).sqrt() * 1e3
+            } else {
+                r(0, i)
+            }
+        };
         println!(
-            "| {size} mm/deg | {:.3} / {:.3} | {} |",
+            "| {size} mm/deg | {:.3} / {:.3} | {:.3} / {:.3} | {} |",
+            d(0),
+            d(1),
             r(0, 0),
             r(0, 1),
             cells.join(" | ")
+        );
+        eprintln!(
+            "  channels read with a tilt (fluxgate of {} / OPM of {}): {}",
+            18 * seeds,
+            48 * seeds,
+            (0..4)
+                .map(|v| format!("{} {}/{}", variants[v], tilted[v][0], tilted[v][1]))
+                .collect::<Vec<_>>()
+                .join(", ")
         );
         eprintln!(
             "  not-ok channels (fluxgate / OPM, summed over seeds): {}; scales against the true drift (plain model): RMS z \

@@ -33,6 +33,9 @@ pub struct PositionErrors {
     pub channels: usize,
     /// The channels whose status is not `ok` (counted above when they have a position).
     pub not_ok: Vec<String>,
+    /// The channels whose designed excitations were read along a fitted tilt
+    /// ([`CalibrateParams::designed_tilt`]).
+    pub tilted: usize,
 }
 
 /// [`PositionErrors`] of the fluxgate-validation and the OPM channels.
@@ -101,13 +104,30 @@ pub fn position_errors(
     info: &[ChannelInfo],
     truth: &[TrueChannel],
 ) -> Result<PositionErrors, Error> {
-    let a = calibrate::assemble(model, responses, Some(excitations), Some(info))?;
-    let results = calibrate::calibrate(
+    position_errors_with(
         model,
-        &a.excitations,
-        &a.channels,
+        responses,
+        excitations,
+        info,
+        truth,
         &CalibrateParams::default(),
-    );
+    )
+}
+
+/// [`position_errors`] with the calibration's options `params`.
+///
+/// # Errors
+/// As [`position_errors`].
+pub fn position_errors_with(
+    model: &Model,
+    responses: &Responses,
+    excitations: &Excitations,
+    info: &[ChannelInfo],
+    truth: &[TrueChannel],
+    params: &CalibrateParams,
+) -> Result<PositionErrors, Error> {
+    let a = calibrate::assemble(model, responses, Some(excitations), Some(info))?;
+    let results = calibrate::calibrate(model, &a.excitations, &a.channels, params);
     measure(&results, truth)
 }
 
@@ -180,6 +200,10 @@ fn measure(
         aligned,
         channels: est.len(),
         not_ok,
+        tilted: results
+            .iter()
+            .filter(|r| matches!(r.tilt, calibrate::TiltOutcome::Fitted { .. }))
+            .count(),
     })
 }
 
@@ -188,18 +212,31 @@ fn measure(
 /// # Errors
 /// Those of [`design_excitations`], the lab's responses and [`position_errors`].
 pub fn lab_errors(lab: &PaperLab, model: &Model) -> Result<LabErrors, Error> {
+    lab_errors_with(lab, model, &CalibrateParams::default())
+}
+
+/// [`lab_errors`] with the calibration's options `params` (e.g. a designed-excitation tilt).
+///
+/// # Errors
+/// As [`lab_errors`].
+pub fn lab_errors_with(
+    lab: &PaperLab,
+    model: &Model,
+    params: &CalibrateParams,
+) -> Result<LabErrors, Error> {
     let exc = design_excitations(model, lab)?;
     let fg = lab.fluxgate_responses(Some(&exc))?;
     let opm = lab.opm_responses(Some(&exc))?;
     Ok(LabErrors {
-        fluxgate: position_errors(
+        fluxgate: position_errors_with(
             model,
             &fg,
             &exc,
             &sensor_infos(&lab.fluxgate),
             &lab.fluxgate,
+            params,
         )?,
-        opm: position_errors(model, &opm, &exc, &lab.opm_cad, &lab.opm)?,
+        opm: position_errors_with(model, &opm, &exc, &lab.opm_cad, &lab.opm, params)?,
     })
 }
 
