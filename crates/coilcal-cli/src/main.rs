@@ -597,6 +597,8 @@ enum DesignedTiltArg {
     Off,
     /// A tilt for every sensor whose designed responses determine it.
     On,
+    /// As `on`, with a change of the designed responses' gain too (3 parameters per channel).
+    WithGain,
     /// A tilt where the F-test of its residual reduction takes it (p < 1e-3).
     Auto,
 }
@@ -848,6 +850,7 @@ fn main() -> ExitCode {
             designed_tilt: match designed_tilt {
                 DesignedTiltArg::Off => coilcal::calibrate::DesignedTilt::Off,
                 DesignedTiltArg::On => coilcal::calibrate::DesignedTilt::On,
+                DesignedTiltArg::WithGain => coilcal::calibrate::DesignedTilt::WithGain,
                 DesignedTiltArg::Auto => coilcal::calibrate::DesignedTilt::Auto,
             },
             keep_all_excitations,

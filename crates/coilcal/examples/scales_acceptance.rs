@@ -13,7 +13,7 @@
 //! default 0,0.5,1,2), runs only those; `RESIDUAL` sets the OPMs' residual field (nT RMS, the size
 //! of the cross-axis error);
 //! `DESIGNED=per-excitation|per-coil|held` the designed currents' scales (`ScaleParams::designed`).
-//! `TILT=on|auto` reads the designed excitations along a fitted tilt (`CalibrateParams::designed_tilt`)
+//! `TILT=on|with-gain|auto` reads the designed excitations along a fitted tilt (`CalibrateParams::designed_tilt`)
 //! and `FINAL=single-coils` fits the single coils only (`CalibrateParams::final_fit`), in every variant;
 //! the ratios are then to the plain calibration with the same options, and the default plain
 //! calibration's error is printed beside it (its first column).
@@ -40,6 +40,7 @@ fn main() {
     let cp = CalibrateParams {
         designed_tilt: match std::env::var("TILT").as_deref() {
             Ok("on") => DesignedTilt::On,
+            Ok("with-gain") => DesignedTilt::WithGain,
             Ok("auto") => DesignedTilt::Auto,
             _ => DesignedTilt::Off,
         },

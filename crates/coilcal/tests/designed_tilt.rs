@@ -41,6 +41,18 @@ fn channels(
     tilt_deg: f64,
     seed: u64,
 ) -> Vec<Channel> {
+    channels_with_gain(model, exc, truth, tilt_deg, 0.0, seed)
+}
+
+/// As [`channels`], with the designed responses' gain also changed by the relative `gain_change`.
+fn channels_with_gain(
+    model: &Model,
+    exc: &[Excitation],
+    truth: &[TrueChannel],
+    tilt_deg: f64,
+    gain_change: f64,
+    seed: u64,
+) -> Vec<Channel> {
     let mut rng = lab::rng(seed);
     let eps = tilt_deg.to_radians().tan();
     truth
@@ -48,7 +60,8 @@ fn channels(
         .map(|t| {
             let [b1, b2] = fit::tangents(&t.axis);
             let phi: f64 = rng.random_range(0.0..std::f64::consts::TAU);
-            let designed_axis = t.axis + (b1 * phi.cos() + b2 * phi.sin()) * eps;
+            let designed_axis =
+                (t.axis + (b1 * phi.cos() + b2 * phi.sin()) * eps) * (1.0 + gain_change);
             Channel {
                 name: t.name.clone(),
                 sensor: t.sensor.clone(),
@@ -106,7 +119,6 @@ fn rms(v: impl Iterator<Item = f64>) -> f64 {
 
 #[test]
 fn tilted_jacobian_matches_finite_differences() {
-    use levenberg_marquardt::{differentiate_numerically, LeastSquaresProblem};
     let (model, exc, _) = setup(40, 1);
     let table: Vec<f64> = exc.iter().flat_map(|e| e.beta.iter().copied()).collect();
     let obs: Vec<fit::Observation> = (0..exc.len())
@@ -121,23 +133,48 @@ fn tilted_jacobian_matches_finite_differences() {
         .collect();
     let gains = [Vec3::new(3e4, -5e4, 8e4), Vec3::new(-1e5, 2e4, 1e4)];
     let rows: Vec<bool> = exc.iter().map(|e| !e.is_single_coil()).collect();
-    let spec = fit::TiltSpec::new(rows, &gains);
-    // Tilts of a few degrees, in the tangents' span.
-    let tilts: Vec<Vec3> = gains
-        .iter()
-        .zip(&spec.basis)
-        .map(|(g, b)| (b[0] * 0.05 - b[1] * 0.08) * g.norm())
-        .collect();
+    for gain in [false, true] {
+        let spec = fit::TiltSpec {
+            gain,
+            ..fit::TiltSpec::new(rows.clone(), &gains)
+        };
+        // Tilts of a few degrees, in the tangents' span (and a 3 % gain change).
+        let tilts: Vec<Vec3> = gains
+            .iter()
+            .zip(&spec.basis)
+            .map(|(g, b)| {
+                let along = if gain {
+                    g.normalize() * 0.03
+                } else {
+                    Vec3::zeros()
+                };
+                (b[0] * 0.05 - b[1] * 0.08 + along) * g.norm()
+            })
+            .collect();
+        check_tilted_jacobian(&model, &table, &obs, &gains, &spec, &tilts);
+    }
+}
+
+fn check_tilted_jacobian(
+    model: &Model,
+    table: &[f64],
+    obs: &[fit::Observation],
+    gains: &[Vec3],
+    spec: &fit::TiltSpec,
+    tilts: &[Vec3],
+) {
+    use levenberg_marquardt::{differentiate_numerically, LeastSquaresProblem};
+    let k = spec.per_channel();
     let mut problem = fit::GroupProblem::with_tilt(
-        &model,
-        &table,
-        &obs,
+        model,
+        table,
+        obs,
         Vec3::new(0.03, -0.05, 0.06),
-        &gains,
-        &spec,
-        &tilts,
+        gains,
+        spec,
+        tilts,
     );
-    assert_eq!(problem.params().len(), 3 + 3 * 2 + 2 * 2);
+    assert_eq!(problem.params().len(), 3 + 3 * 2 + k * 2);
     for (c, t) in tilts.iter().enumerate() {
         assert!((problem.tilt(c) - t).norm() < 1e-9 * t.norm());
     }
@@ -150,19 +187,19 @@ fn tilted_jacobian_matches_finite_differences() {
         (&analytic - &numeric).abs().max() / scale
     );
     // The tilt columns are not zero: the designed rows depend on them.
-    assert!(analytic.columns(9, 4).abs().max() > 1e-3 * scale);
+    assert!(analytic.columns(9, 2 * k).abs().max() > 1e-3 * scale);
     // With zero tilts the problem predicts what the plain one does.
     let zero = vec![Vec3::zeros(); 2];
     let tilted = fit::GroupProblem::with_tilt(
-        &model,
-        &table,
-        &obs,
+        model,
+        table,
+        obs,
         Vec3::new(0.03, -0.05, 0.06),
-        &gains,
-        &spec,
+        gains,
+        spec,
         &zero,
     );
-    let plain = fit::GroupProblem::new(&model, &table, &obs, Vec3::new(0.03, -0.05, 0.06), &gains);
+    let plain = fit::GroupProblem::new(model, table, obs, Vec3::new(0.03, -0.05, 0.06), gains);
     assert_eq!(tilted.residuals(), plain.residuals());
 }
 
@@ -402,4 +439,54 @@ fn coil_scales_with_the_tilt_recover_the_scales_and_the_positions() {
     for r in &with.results {
         assert!(matches!(r.tilt, TiltOutcome::Fitted { .. }), "{:?}", r.tilt);
     }
+    // With the gain part: the joint estimate takes the tilt without it (a designed gain per
+    // channel would share a factor with the designed currents' scales), the final fit with it.
+    let gain = run(DesignedTilt::WithGain);
+    let pg = rms(errors(&gain.results, &truth).into_iter().map(|e| e.0));
+    assert!(pg < 2.0 * pw, "{pg} vs {pw}");
+    for r in &gain.results {
+        assert!(
+            matches!(r.tilt, TiltOutcome::Fitted { gain: true, .. }),
+            "{:?}",
+            r.tilt
+        );
+    }
+}
+
+#[test]
+fn a_designed_gain_change_needs_the_gain_part_of_the_tilt() {
+    // 5° and a 2 % gain change in the designed session (the cross-axis reading a + ε₄b against
+    // a + ε₃b has such a part along the single-coil axis).
+    let (model, exc, truth) = setup(110, 10);
+    let chans = channels_with_gain(&model, &exc, &truth, 5.0, 0.02, 111);
+    let with = calibrate::calibrate(&model, &exc, &chans, &params(DesignedTilt::WithGain));
+    let tilt_only = calibrate::calibrate(&model, &exc, &chans, &params(DesignedTilt::On));
+    for (r, t) in with.iter().zip(&truth) {
+        let TiltOutcome::Fitted { tilt, gain, .. } = r.tilt else {
+            panic!("{:?}", r.tilt);
+        };
+        assert!(gain);
+        // The designed reading vector g + t is the designed axis times the gain.
+        let along = tilt.dot(&r.axis()) / r.gain();
+        assert!((along - 0.02).abs() < 2e-3, "gain part {along}");
+        assert!(
+            (r.position - t.position).norm() < 4.0 * 3f64.sqrt() * r.sd_pos,
+            "{} vs sd {}",
+            (r.position - t.position).norm(),
+            r.sd_pos
+        );
+    }
+    let pw = rms(errors(&with, &truth).into_iter().map(|e| e.0));
+    let po = rms(errors(&tilt_only, &truth).into_iter().map(|e| e.0));
+    eprintln!("position RMS with the gain part {pw}, tilt only {po}");
+    assert!(po > 5.0 * pw, "{pw} vs {po}");
+    // With the gain part and no change in the data, the positions cost little.
+    let plain_data = channels(&model, &exc, &truth, 5.0, 112);
+    let a = calibrate::calibrate(&model, &exc, &plain_data, &params(DesignedTilt::WithGain));
+    let b = calibrate::calibrate(&model, &exc, &plain_data, &params(DesignedTilt::On));
+    let (pa, pb) = (
+        rms(errors(&a, &truth).into_iter().map(|e| e.0)),
+        rms(errors(&b, &truth).into_iter().map(|e| e.0)),
+    );
+    assert!(pa <= 1.3 * pb, "{pa} vs {pb}");
 }

@@ -32,8 +32,12 @@
 //! rows along **g**_c; the position is common. The parameters are [p_r, p_1 … p_C, u_1 … u_C] (the
 //! 2C tilt parameters last, so that a covariance's position and gain blocks stay where they are), with
 //! ∂ρ_ce/∂u_ck = −w_ce s_c **b**_ck · B_e(r) on the tilted rows, and ∂ρ_ce/∂r = −w_ce J_eᵀ(**g**_c + **t**_c)
-//! there. The reported gain **g**_c is the single-coil session's. Without a tilt the problem is the
-//! one above, unchanged.
+//! there. The reported gain **g**_c is the single-coil session's. With [`TiltSpec::gain`] the tilt has
+//! a third part s_c u_c3 **n**_c along the start axis **n**_c = **b**_c1 × **b**_c2: the designed rows'
+//! reading vector is then free (3 parameters), for a sensor whose gain also differs between the
+//! sessions — and, for the cross-axis reading, because the single-coil session's axis a + ε₃b is not
+//! ⊥ the tilt (ε₄ − ε₃)b: its part along ĝ, (ε₄ − ε₃)ε₃/√(1 + ε₃²), is a gain change of about 2 %
+//! at 6.6° RMS. Without a tilt the problem is the one above, unchanged.
 //!
 //! ## Uncertainty ([`GroupProblem::uncertainty`])
 //!
@@ -86,6 +90,9 @@ pub struct TiltSpec {
     pub rows: Vec<bool>,
     /// Per channel: the unit tangents **b**_c1, **b**_c2 that span its tilt.
     pub basis: Vec<[Vec3; 2]>,
+    /// Whether the tilt also has a part along **n**_c = **b**_c1 × **b**_c2 (the start axis): a
+    /// change of the designed rows' gain, a third parameter per channel.
+    pub gain: bool,
 }
 
 impl TiltSpec {
@@ -94,7 +101,23 @@ impl TiltSpec {
         TiltSpec {
             rows,
             basis: gains.iter().map(tangents).collect(),
+            gain: false,
         }
+    }
+
+    /// Parameters per channel: 2, or 3 with [`TiltSpec::gain`].
+    pub fn per_channel(&self) -> usize {
+        2 + usize::from(self.gain)
+    }
+
+    /// The unit directions of channel `c`'s tilt: **b**_c1, **b**_c2 (and **n**_c with a gain part).
+    pub fn directions(&self, c: usize) -> Vec<Vec3> {
+        let [b1, b2] = self.basis[c];
+        let mut d = vec![b1, b2];
+        if self.gain {
+            d.push(b1.cross(&b2));
+        }
+        d
     }
 }
 
@@ -161,9 +184,10 @@ impl<'a> GroupProblem<'a> {
         let mut problem = Self::build(model, table, observations, position, gains, Some(tilt));
         let mut p = problem.p.clone();
         let off = 3 + 3 * gains.len();
-        for (c, (t, b)) in tilts.iter().zip(&tilt.basis).enumerate() {
-            for k in 0..2 {
-                p[off + 2 * c + k] = t.dot(&b[k]) / problem.gain_scale[c];
+        let k = tilt.per_channel();
+        for (c, t) in tilts.iter().enumerate() {
+            for (j, b) in tilt.directions(c).iter().enumerate() {
+                p[off + k * c + j] = t.dot(b) / problem.gain_scale[c];
             }
         }
         problem.set_params(&p);
@@ -186,7 +210,7 @@ impl<'a> GroupProblem<'a> {
             .iter()
             .map(|g| g.norm().max(f64::MIN_POSITIVE))
             .collect();
-        let tilted = if tilt.is_some() { 2 * gains.len() } else { 0 };
+        let tilted = tilt.map_or(0, |t| t.per_channel() * gains.len());
         let mut p = DVector::zeros(3 + 3 * gains.len() + tilted);
         let rel = (position - origin) / radius;
         p.fixed_rows_mut::<3>(0).copy_from(&rel);
@@ -228,9 +252,14 @@ impl<'a> GroupProblem<'a> {
     pub fn tilt(&self, c: usize) -> Vec3 {
         match self.tilt {
             Some(spec) => {
-                let off = 3 + 3 * self.gain_scale.len() + 2 * c;
-                let b = &spec.basis[c];
-                (b[0] * self.p[off] + b[1] * self.p[off + 1]) * self.gain_scale[c]
+                let off = 3 + 3 * self.gain_scale.len() + spec.per_channel() * c;
+                let t: Vec3 = spec
+                    .directions(c)
+                    .iter()
+                    .enumerate()
+                    .map(|(j, b)| b * self.p[off + j])
+                    .sum();
+                t * self.gain_scale[c]
             }
             None => Vec3::zeros(),
         }
@@ -277,10 +306,10 @@ impl<'a> GroupProblem<'a> {
         for s in &self.gain_scale {
             d.extend([*s; 3]);
         }
-        if self.tilt.is_some() {
-            // The tilt's components along b_c1, b_c2 (V/T).
+        if let Some(spec) = self.tilt {
+            // The tilt's components along b_c1, b_c2 (and n_c) (V/T).
             for s in &self.gain_scale {
-                d.extend([*s; 2]);
+                d.extend(std::iter::repeat_n(*s, spec.per_channel()));
             }
         }
         d
@@ -631,8 +660,9 @@ impl LeastSquaresProblem<f64, Dyn, Dyn> for GroupProblem<'_> {
                 jac[(i, 3 + 3 * o.channel + a)] = dg[a];
             }
             if let Some(spec) = self.tilt.filter(|s| s.rows[o.excitation]) {
-                for (k, b) in spec.basis[o.channel].iter().enumerate() {
-                    jac[(i, off + 2 * o.channel + k)] = b.dot(&dg);
+                let k = spec.per_channel();
+                for (j, b) in spec.directions(o.channel).iter().enumerate() {
+                    jac[(i, off + k * o.channel + j)] = b.dot(&dg);
                 }
             }
         }

@@ -176,6 +176,9 @@ pub enum DesignedTilt {
     Off,
     /// A tilt for every group whose designed responses determine it.
     On,
+    /// As `On`, with a change of the designed rows' gain too (a third parameter per channel,
+    /// [`fit::TiltSpec::gain`]): the designed rows' reading vector is free.
+    WithGain,
     /// A tilt where the F-test of its residual reduction says the sessions' axes differ (module
     /// doc; [`CalibrateParams::tilt_test_p`]).
     Auto,
@@ -193,6 +196,8 @@ pub enum TiltOutcome {
         tilt: Vec3,
         /// The unit tangents that span it.
         basis: [Vec3; 2],
+        /// Whether it has a part along the axis b₁ × b₂ too ([`fit::TiltSpec::gain`]).
+        gain: bool,
         /// The F-test's upper tail.
         p_value: f64,
     },
@@ -646,7 +651,13 @@ fn calibrate_group(
             let n_ch = active.len();
             let g: Vec<Vec3> = (0..n_ch).map(|c| p.gain(c)).collect();
             let spec = (params.designed_tilt != DesignedTilt::Off)
-                .then(|| data.tilt_spec(model, excitations, p.position(), &g))
+                .then(|| {
+                    data.tilt_spec(model, excitations, p.position(), &g)
+                        .map(|mut s| {
+                            s.gain = params.designed_tilt == DesignedTilt::WithGain;
+                            s
+                        })
+                })
                 .and_then(|s| {
                     s.map_err(|reason| {
                         tilt = TiltOutcome::NotFitted {
@@ -668,7 +679,13 @@ fn calibrate_group(
                     &vec![Vec3::zeros(); n_ch],
                 );
                 let (q, cq, _) = fit::minimize(start, &params.lm);
-                let p_value = tilt_test(cost(&p), cost(&q), observations.len(), n_ch);
+                let p_value = tilt_test(
+                    cost(&p),
+                    cost(&q),
+                    observations.len(),
+                    n_ch,
+                    spec.per_channel(),
+                );
                 let (take, reason) = if !cq || !cost(&q).is_finite() {
                     (false, "the fit with the tilt did not converge".to_string())
                 } else if params.designed_tilt == DesignedTilt::Auto
@@ -688,6 +705,7 @@ fn calibrate_group(
                     tilt = TiltOutcome::Fitted {
                         tilt: Vec3::zeros(),
                         basis: [Vec3::zeros(); 2],
+                        gain: false,
                         p_value,
                     };
                     (p, converged) = (q, cq);
@@ -806,6 +824,7 @@ fn calibrate_group(
                 (TiltOutcome::Fitted { p_value, .. }, Some(spec)) => TiltOutcome::Fitted {
                     tilt: problem.tilt(c),
                     basis: spec.basis[c],
+                    gain: spec.gain,
                     p_value: *p_value,
                 },
                 (other, _) => other.clone(),
@@ -821,13 +840,13 @@ fn calibrate_group(
 /// The upper tail of the F-test of a tilt's residual reduction (module doc): `rss0`, `rss1` without
 /// and with it, `n` observations of `channels` channels; NaN where there is no degree of freedom
 /// left or the reduction is not finite.
-fn tilt_test(rss0: f64, rss1: f64, n: usize, channels: usize) -> f64 {
+fn tilt_test(rss0: f64, rss1: f64, n: usize, channels: usize, per_channel: usize) -> f64 {
     use statrs::distribution::{ContinuousCDF, FisherSnedecor};
-    let p1 = 3 + 5 * channels;
+    let p1 = 3 + (3 + per_channel) * channels;
     if n <= p1 || !(rss0.is_finite() && rss1.is_finite() && rss1 > 0.0) {
         return f64::NAN;
     }
-    let (d1, d2) = ((2 * channels) as f64, (n - p1) as f64);
+    let (d1, d2) = ((per_channel * channels) as f64, (n - p1) as f64);
     let f = ((rss0 - rss1).max(0.0) / d1) / (rss1 / d2);
     match FisherSnedecor::new(d1, d2) {
         Ok(law) => law.sf(f),
@@ -1014,21 +1033,24 @@ impl GroupData {
         excitations: &[Excitation],
         results: &[&ChannelResult],
     ) -> Option<(TiltSpec, Vec<Vec3>)> {
-        let (basis, tilts): (Vec<[Vec3; 2]>, Vec<Vec3>) = results
+        let fitted: Vec<([Vec3; 2], Vec3, bool)> = results
             .iter()
             .map(|r| match r.tilt {
-                TiltOutcome::Fitted { tilt, basis, .. } => Some((basis, tilt)),
+                TiltOutcome::Fitted {
+                    tilt, basis, gain, ..
+                } => Some((basis, tilt, gain)),
                 _ => None,
             })
-            .collect::<Option<Vec<_>>>()?
-            .into_iter()
-            .unzip();
+            .collect::<Option<Vec<_>>>()?;
+        let gain = fitted.iter().any(|f| f.2);
+        let (basis, tilts): (Vec<[Vec3; 2]>, Vec<Vec3>) =
+            fitted.into_iter().map(|(b, t, _)| (b, t)).unzip();
         let rows = self
             .row_excitation
             .iter()
             .map(|&e| !excitations[e].is_single_coil())
             .collect();
-        Some((TiltSpec { rows, basis }, tilts))
+        Some((TiltSpec { rows, basis, gain }, tilts))
     }
 
     /// The group's problem at the estimate `position` (m), `gains` (V/T, one per channel).

@@ -403,7 +403,13 @@ impl Group {
             .collect();
         rows.extend(std::iter::repeat_n(true, self.parts.len()));
         let (basis, tilts) = fitted.into_iter().unzip();
-        self.tilt = Some(fit::TiltSpec { rows, basis });
+        // Without the designed rows' gain part (a designed gain per channel and the designed
+        // currents' scales share a factor: a gauge); the final calibration fits it.
+        self.tilt = Some(fit::TiltSpec {
+            rows,
+            basis,
+            gain: false,
+        });
         self.tilts = tilts;
     }
 
