@@ -429,6 +429,7 @@ pub struct CalibrateArgs<'a> {
     pub first_order_only: bool,
     pub final_fit: calibrate::FinalFit,
     pub designed_tilt: calibrate::DesignedTilt,
+    pub tilt_gain: bool,
     pub keep_all_excitations: bool,
     pub max_excluded: usize,
     pub max_model_nrmse: f64,
@@ -598,6 +599,7 @@ pub fn calibrate(args: CalibrateArgs) -> Result<()> {
         joint: args.joint,
         final_fit: args.final_fit,
         designed_tilt: args.designed_tilt,
+        tilt_gain: args.tilt_gain,
         ..Default::default()
     };
     let started = std::time::Instant::now();

@@ -151,6 +151,10 @@ enum Command {
         /// single-coil session's.
         #[arg(long, value_enum, default_value_t = DesignedTiltArg::Off)]
         designed_tilt: DesignedTiltArg,
+        /// With --designed-tilt on|auto: a change of the designed responses' gain too (3 parameters
+        /// per channel: their reading vector is free).
+        #[arg(long)]
+        tilt_gain: bool,
         /// Refuse coil models whose error is above this nRMSE (fraction): the cross-validated error
         /// (placements held out) where model.json has one, else the in-sample fit error.
         #[arg(long, default_value_t = 0.05, value_parser = non_negative)]
@@ -597,8 +601,6 @@ enum DesignedTiltArg {
     Off,
     /// A tilt for every sensor whose designed responses determine it.
     On,
-    /// As `on`, with a change of the designed responses' gain too (3 parameters per channel).
-    WithGain,
     /// A tilt where the F-test of its residual reduction takes it (p < 1e-3).
     Auto,
 }
@@ -827,6 +829,7 @@ fn main() -> ExitCode {
             stage,
             final_fit,
             designed_tilt,
+            tilt_gain,
             keep_all_excitations,
             max_excluded,
             max_model_nrmse,
@@ -850,9 +853,9 @@ fn main() -> ExitCode {
             designed_tilt: match designed_tilt {
                 DesignedTiltArg::Off => coilcal::calibrate::DesignedTilt::Off,
                 DesignedTiltArg::On => coilcal::calibrate::DesignedTilt::On,
-                DesignedTiltArg::WithGain => coilcal::calibrate::DesignedTilt::WithGain,
                 DesignedTiltArg::Auto => coilcal::calibrate::DesignedTilt::Auto,
             },
+            tilt_gain,
             keep_all_excitations,
             max_excluded,
             max_model_nrmse,

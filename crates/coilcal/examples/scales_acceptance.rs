@@ -13,7 +13,7 @@
 //! default 0,0.5,1,2), runs only those; `RESIDUAL` sets the OPMs' residual field (nT RMS, the size
 //! of the cross-axis error);
 //! `DESIGNED=per-excitation|per-coil|held` the designed currents' scales (`ScaleParams::designed`).
-//! `TILT=on|with-gain|auto` reads the designed excitations along a fitted tilt (`CalibrateParams::designed_tilt`)
+//! `TILT=on|auto` (with `TILT_GAIN=1` its gain part, `CalibrateParams::tilt_gain`) reads the designed excitations along a fitted tilt (`CalibrateParams::designed_tilt`)
 //! and `FINAL=single-coils` fits the single coils only (`CalibrateParams::final_fit`), in every variant;
 //! the ratios are then to the plain calibration with the same options, and the default plain
 //! calibration's error is printed beside it (its first column).
@@ -40,7 +40,6 @@ fn main() {
     let cp = CalibrateParams {
         designed_tilt: match std::env::var("TILT").as_deref() {
             Ok("on") => DesignedTilt::On,
-            Ok("with-gain") => DesignedTilt::WithGain,
             Ok("auto") => DesignedTilt::Auto,
             _ => DesignedTilt::Off,
         },
@@ -48,6 +47,7 @@ fn main() {
             Ok("single-coils") => FinalFit::SingleCoils,
             _ => FinalFit::AllResponses,
         },
+        tilt_gain: std::env::var("TILT_GAIN").is_ok_and(|v| v == "1"),
         ..Default::default()
     };
     let options = cp.designed_tilt != DesignedTilt::Off || cp.final_fit != FinalFit::AllResponses;
@@ -63,10 +63,11 @@ fn main() {
     };
     let variants = ["plain", "scales", "refined", "refined+scales"];
     println!(
-        "lab `{which}`, {seeds} seeds, scale prior {prior}, tilt {:?}, final fit {:?}: RMS position errors (mm, \
+        "lab `{which}`, {seeds} seeds, scale prior {prior}, tilt {:?} (gain part {}), final fit {:?}: RMS position errors (mm, \
          rigidly aligned) of the plain calibration (default options, then these), and ratios to the latter \
          (fluxgate / OPM), of: {}",
         cp.designed_tilt,
+        cp.tilt_gain,
         cp.final_fit,
         variants[1..].join(", ")
     );

@@ -97,6 +97,14 @@ fn params(tilt: DesignedTilt) -> CalibrateParams {
     }
 }
 
+/// [`params`] with the tilt's gain part.
+fn with_gain(tilt: DesignedTilt) -> CalibrateParams {
+    CalibrateParams {
+        tilt_gain: true,
+        ..params(tilt)
+    }
+}
+
 /// Per channel: position error (m), axis error (rad), relative gain error.
 fn errors(results: &[ChannelResult], truth: &[TrueChannel]) -> Vec<(f64, f64, f64)> {
     results
@@ -408,7 +416,7 @@ fn coil_scales_with_the_tilt_recover_the_scales_and_the_positions() {
         }
     }
     let sessions = vec!["one".to_string(); chans.len()];
-    let run = |tilt| {
+    let run_with = |calibrate: CalibrateParams| {
         calibrate_with_scales(
             &model,
             &exc,
@@ -417,12 +425,14 @@ fn coil_scales_with_the_tilt_recover_the_scales_and_the_positions() {
             &ScaleParams {
                 prior: None,
                 designed: DesignedScales::PerCoil,
-                calibrate: params(tilt),
+                calibrate,
                 ..Default::default()
             },
         )
         .expect("the scales are determined with the tilt too")
     };
+    let run = |tilt| run_with(params(tilt));
+    let run_gain = |tilt| run_with(with_gain(tilt));
     let with = run(DesignedTilt::On);
     let without = run(DesignedTilt::Off);
     let mut z2 = Vec::new();
@@ -441,7 +451,7 @@ fn coil_scales_with_the_tilt_recover_the_scales_and_the_positions() {
     }
     // With the gain part: the joint estimate takes the tilt without it (a designed gain per
     // channel would share a factor with the designed currents' scales), the final fit with it.
-    let gain = run(DesignedTilt::WithGain);
+    let gain = run_gain(DesignedTilt::On);
     let pg = rms(errors(&gain.results, &truth).into_iter().map(|e| e.0));
     assert!(pg < 2.0 * pw, "{pg} vs {pw}");
     for r in &gain.results {
@@ -459,7 +469,7 @@ fn a_designed_gain_change_needs_the_gain_part_of_the_tilt() {
     // a + ε₃b has such a part along the single-coil axis).
     let (model, exc, truth) = setup(110, 10);
     let chans = channels_with_gain(&model, &exc, &truth, 5.0, 0.02, 111);
-    let with = calibrate::calibrate(&model, &exc, &chans, &params(DesignedTilt::WithGain));
+    let with = calibrate::calibrate(&model, &exc, &chans, &with_gain(DesignedTilt::On));
     let tilt_only = calibrate::calibrate(&model, &exc, &chans, &params(DesignedTilt::On));
     for (r, t) in with.iter().zip(&truth) {
         let TiltOutcome::Fitted { tilt, gain, .. } = r.tilt else {
@@ -482,7 +492,7 @@ fn a_designed_gain_change_needs_the_gain_part_of_the_tilt() {
     assert!(po > 5.0 * pw, "{pw} vs {po}");
     // With the gain part and no change in the data, the positions cost little.
     let plain_data = channels(&model, &exc, &truth, 5.0, 112);
-    let a = calibrate::calibrate(&model, &exc, &plain_data, &params(DesignedTilt::WithGain));
+    let a = calibrate::calibrate(&model, &exc, &plain_data, &with_gain(DesignedTilt::On));
     let b = calibrate::calibrate(&model, &exc, &plain_data, &params(DesignedTilt::On));
     let (pa, pb) = (
         rms(errors(&a, &truth).into_iter().map(|e| e.0)),

@@ -176,9 +176,6 @@ pub enum DesignedTilt {
     Off,
     /// A tilt for every group whose designed responses determine it.
     On,
-    /// As `On`, with a change of the designed rows' gain too (a third parameter per channel,
-    /// [`fit::TiltSpec::gain`]): the designed rows' reading vector is free.
-    WithGain,
     /// A tilt where the F-test of its residual reduction says the sessions' axes differ (module
     /// doc; [`CalibrateParams::tilt_test_p`]).
     Auto,
@@ -245,6 +242,9 @@ pub struct CalibrateParams {
     pub designed_tilt: DesignedTilt,
     /// [`DesignedTilt::Auto`]: the F-test's upper tail below which the tilt is taken.
     pub tilt_test_p: f64,
+    /// With a tilt: a change of the designed rows' gain too (a third parameter per channel,
+    /// [`fit::TiltSpec::gain`]), so that the designed rows' reading vector is free.
+    pub tilt_gain: bool,
 }
 
 impl Default for CalibrateParams {
@@ -263,6 +263,7 @@ impl Default for CalibrateParams {
             search: search::SearchParams::default(),
             designed_tilt: DesignedTilt::Off,
             tilt_test_p: 1e-3,
+            tilt_gain: false,
         }
     }
 }
@@ -654,7 +655,7 @@ fn calibrate_group(
                 .then(|| {
                     data.tilt_spec(model, excitations, p.position(), &g)
                         .map(|mut s| {
-                            s.gain = params.designed_tilt == DesignedTilt::WithGain;
+                            s.gain = params.tilt_gain;
                             s
                         })
                 })
