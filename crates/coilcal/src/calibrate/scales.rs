@@ -383,6 +383,18 @@ impl Group {
         }
     }
 
+    /// Per row of the table: whether it reads along a tilted gain (a designed excitation's
+    /// observed row and its per-coil parts).
+    fn tilt_rows(&self, excitations: &[Excitation]) -> Vec<bool> {
+        let mut rows: Vec<bool> = self
+            .rows
+            .iter()
+            .map(|(e, _)| !excitations[*e].is_single_coil())
+            .collect();
+        rows.extend(std::iter::repeat_n(true, self.parts.len()));
+        rows
+    }
+
     /// Reads the designed rows (and their per-coil parts) along the tilted gains of the start
     /// calibration `start` (one per member), where every member has one.
     fn take_tilt(&mut self, excitations: &[Excitation], start: &[&ChannelResult]) {
@@ -396,12 +408,7 @@ impl Group {
         let Some(fitted) = fitted else {
             return;
         };
-        let mut rows: Vec<bool> = self
-            .rows
-            .iter()
-            .map(|(e, _)| !excitations[*e].is_single_coil())
-            .collect();
-        rows.extend(std::iter::repeat_n(true, self.parts.len()));
+        let rows = self.tilt_rows(excitations);
         let (basis, tilts) = fitted.into_iter().unzip();
         // Without the designed rows' gain part (a designed gain per channel and the designed
         // currents' scales share a factor: a gauge); the final calibration fits it.
@@ -1119,6 +1126,10 @@ pub fn calibrate_with_scales(
         },
     })
 }
+
+#[cfg(test)]
+#[path = "scales_tilt_tests.rs"]
+mod tilt_tests;
 
 #[cfg(test)]
 mod tests {
