@@ -695,7 +695,7 @@ fn calibrate_group(
                     (
                         false,
                         format!(
-                            "the tilt does not reduce the residual significantly (F-test p = {p_value:.2e},                              at most {:.0e} taken)",
+                            "the tilt does not reduce the residual significantly (F-test p = {p_value:.2e}, at most {:.0e} taken)",
                             params.tilt_test_p
                         ),
                     )
