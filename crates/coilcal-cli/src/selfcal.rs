@@ -59,6 +59,12 @@ pub struct SelfCalibrateArgs {
     /// alone). Needs standard errors (responses_sd.tsv).
     #[arg(long, default_value_t = 3)]
     pub tail_degrees: usize,
+    /// The sd of every nonzero coil current of every designed excitation of --excitations, in its
+    /// units, with a unit (A, mA, uA): the drive's resolution, e.g. a DAC's quantization (a sine of
+    /// many steps q at N samples per period: about q·√(2/(3N)); larger for currents of a few steps),
+    /// counted in the sd as an error common to all channels of an excitation. Needs responses_sd.tsv.
+    #[arg(long, value_parser = parse_current, requires = "excitations")]
+    pub current_sd: Option<f64>,
     /// Output (calibration.tsv).
     #[arg(short, long)]
     pub output: PathBuf,
@@ -115,6 +121,23 @@ fn read_references(path: &Path) -> Result<HashMap<String, Reference>> {
     Ok(out)
 }
 
+/// `--current-sd`: a current with its unit (A, mA, uA or µA), ≥ 0.
+pub fn parse_current(s: &str) -> Result<f64, String> {
+    let t = s.trim();
+    // Longest unit first, so that `mA` is not read as `A`.
+    [("mA", 1e-3), ("uA", 1e-6), ("µA", 1e-6), ("A", 1.0)]
+        .iter()
+        .find_map(|(u, f)| {
+            t.strip_suffix(u)
+                .and_then(|n| n.trim().parse::<f64>().ok())
+                .map(|x| x * f)
+        })
+        .filter(|x| x.is_finite() && *x >= 0.0)
+        .ok_or_else(|| {
+            format!("`{s}` is not a current with its unit, e.g. 30uA or 0.03mA (A, mA, uA or µA), at least 0")
+        })
+}
+
 /// Session names as indices 0.. in the order they first appear.
 fn session_indices(names: &[String]) -> Vec<usize> {
     let mut seen: Vec<&String> = Vec::new();
@@ -145,6 +168,16 @@ pub fn run(args: &SelfCalibrateArgs) -> Result<()> {
         check_folder(o)?;
     }
     let responses = io::read_responses(&args.responses)?;
+    if args.current_sd.is_some() && responses.sd.is_none() {
+        return Err(UsageError(format!(
+            "--current-sd: {} has no standard errors beside it ({}): the current errors are counted against \
+             the noise the standard errors give; write responses_sd.tsv (coilcal lockin does) or leave out \
+             --current-sd",
+            args.responses.display(),
+            sd_path.display()
+        ))
+        .into());
+    }
     let excitations = args
         .excitations
         .as_deref()
@@ -235,6 +268,9 @@ pub fn run(args: &SelfCalibrateArgs) -> Result<()> {
         separate_runs: args.separate_runs,
         common_drift: args.common_drift,
         tail_degrees: args.tail_degrees,
+        current_sd: args.current_sd.map_or_else(Vec::new, |sd| {
+            selfcal::designed_current_sd(&assembled.excitations, sd)
+        }),
         ..Default::default()
     };
     if args.sessions && params.sessions.iter().all(|&s| s == 0) {
@@ -302,7 +338,17 @@ pub fn run(args: &SelfCalibrateArgs) -> Result<()> {
             med(&|r| r.sd_angle).to_degrees(),
             med(&|r| r.sd_gain) * 100.0
         );
-        if rep.known_noise && rep.model_error_share > 0.0 {
+        if rep.current_error_share > 0.0 {
+            crate::out!(
+                "  the designed excitations' current errors (sd {} A each) explain {:.0} % of the residual, \
+                 counted in the sd as common to all channels of an excitation",
+                fmt_num(args.current_sd.unwrap_or(f64::NAN)),
+                rep.current_error_share * 100.0
+            );
+        }
+        let tail_counted =
+            rep.model_error_share > 0.0 || (rep.current_error_share > 0.0 && args.tail_degrees > 0);
+        if rep.known_noise && tail_counted {
             crate::out!(
                 "  the sd count the noise (x {:.2}), the coefficients' uncertainty and the fields above lmax {} \
                  ({:.0} % of the residual, from the fitted spectrum's decay)",
@@ -328,8 +374,8 @@ pub fn run(args: &SelfCalibrateArgs) -> Result<()> {
             eprintln!(
                 "warning: the residual is {:.1} times the noise beyond what the fields above lmax explain: an \
                  error the model does not have (current drift between recordings: --separate-runs; the \
-                 resolution of the coil currents) is spread over every sd as if it were noise, and those sd \
-                 are then likely too large",
+                 resolution of the coil currents: --current-sd) is spread over every sd as if it were noise, \
+                 and those sd are then likely too large",
                 rep.noise_scale
             );
         }

@@ -15,13 +15,16 @@
 //! single-coil and a designed-excitation run, are modelled by default); `SC_COMMON=1` one drift per
 //! run common to all coils instead of one per coil; `SC_TAIL=n` degrees beyond lmax counted in the
 //! sd (3; 0: none); `SC_DAC_BITS=0`, `SC_SIM_DRIFT=0` the lab without its DAC quantization or
-//! current drift; `SC_ITER` the most LM iterations (1000). `SC_DRIFT=0 SC_TAIL=0` is the self-calibration without either uncertainty model.
+//! current drift; `SC_ITER` the most LM iterations (1000); `SC_CURRENT_SD` the sd of the designed
+//! excitations' currents that the paper lab's sd count (A; `x0.5` the lab's DAC error times 0.5;
+//! default the DAC's error, 0: none). `SC_DRIFT=0 SC_TAIL=0` is the self-calibration without either uncertainty model.
 
 use coilcal::calibrate::selfcal::{self, Reference, SelfCalParams, SelfStart};
 use coilcal::calibrate::{self, CalibrateParams, ChannelResult, Status};
 use coilcal::currents::{self, CurrentsParams};
 use coilcal::io::{Excitations, Responses};
 use coilcal::model::{self, FitParams, Model};
+use coilcal::sim::acceptance;
 use coilcal::sim::lab::{self, sensor_infos, TrueChannel};
 use coilcal::sim::paper::{PaperConfig, PaperLab};
 use coilcal::Vec3;
@@ -183,6 +186,37 @@ fn main() {
     )
     .unwrap();
     let exc = design(&mapped, &lab);
+    // The designed currents' error the sd count on the paper lab (SC_CURRENT_SD=0: none; a number:
+    // that sd, A; a factor `x0.5`: the DAC's error size times it; `oracle`: each current's own
+    // error, a diagnostic): by default the size of the lab's own DAC error at the OPM drive
+    // (sim::acceptance::dac_current_sd), the same for every designed current.
+    let peak = lab.config.opm.drive_peak;
+    let dac_sd = acceptance::dac_current_sd(&lab, &exc, peak).unwrap();
+    let oracle = std::env::var("SC_CURRENT_SD").is_ok_and(|v| v == "oracle");
+    let current_sd = match std::env::var("SC_CURRENT_SD") {
+        Ok(v) if v == "oracle" => dac_sd,
+        Ok(v) => match v.strip_prefix('x') {
+            Some(f) => dac_sd * f.parse::<f64>().expect("SC_CURRENT_SD=xFACTOR"),
+            None => v
+                .parse()
+                .expect("SC_CURRENT_SD: a number, xFACTOR or oracle"),
+        },
+        Err(_) => dac_sd,
+    };
+    let errors = acceptance::dac_current_errors(&lab, &exc, peak).unwrap();
+    // Per excitation of `a` (assembled), per coil of the model: the sd the self-calibration counts.
+    let sd_table = |a: &[calibrate::Excitation]| -> Vec<Vec<f64>> {
+        if !oracle {
+            return selfcal::designed_current_sd(a, current_sd);
+        }
+        a.iter()
+            .map(|e| match exc.names.iter().position(|n| *n == e.name) {
+                Some(k) => errors[k].iter().map(|x| x.abs()).collect(),
+                None => vec![0.0; e.currents.len()],
+            })
+            .collect()
+    };
+    println!("designed currents' sd counted on the paper lab: {current_sd:.3e} A (the DAC's error: {dac_sd:.3e} A)");
     println!("seed {seed}; RMS errors against the truth of the non-reference channels");
     println!(
         "array, refs, lmax             | method       n |  position   angle     gain   | RMS z: pos angle gain | within 1/2 sd: pos angle gain"
@@ -282,6 +316,11 @@ fn main() {
                         .ok()
                         .and_then(|s| s.parse().ok())
                         .unwrap_or(3),
+                    current_sd: if name.starts_with("paper") {
+                        sd_table(&a.excitations)
+                    } else {
+                        Vec::new()
+                    },
                     ..Default::default()
                 },
             );
@@ -297,14 +336,18 @@ fn main() {
             match out {
                 Ok(out) => {
                     println!(
-                        "{:<30}| {}   ({} iterations, {:.2} s, cond {:.1e}, coil nRMSE {:.2e})",
+                        "{:<30}| {}   ({} iterations, {:.2} s, cond {:.1e}, coil nRMSE {:.2e}; residual: \
+                         currents {:.0} %, truncation {:.0} %, noise x {:.2})",
                         "",
                         row("self-cal", &score(&out.results, truth, &which)),
                         out.report.iterations,
                         started.elapsed().as_secs_f64(),
                         out.report.condition,
                         out.report.coil_nrmse.iter().sum::<f64>()
-                            / out.report.coil_nrmse.len() as f64
+                            / out.report.coil_nrmse.len() as f64,
+                        out.report.current_error_share * 100.0,
+                        out.report.model_error_share * 100.0,
+                        out.report.noise_scale
                     );
                 }
                 Err(e) => println!("{:<30}| self-cal refused: {e}", ""),

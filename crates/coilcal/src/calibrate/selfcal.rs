@@ -88,6 +88,29 @@
 //! at most the residual beyond the noise), and σ₀² = max(1, (ρᵀρ − τ² R)/(n − p)) carries what else
 //! the residual holds. This needs known standard errors (σ₀ = 1 is their scale); without them σ² =
 //! ρᵀρ/(n − p) alone, and with known standard errors and L = 0, max(1, ρᵀρ/(n − p)).
+//!
+//! **The excitations' currents.** A designed excitation's coil currents are set by the drive to a
+//! resolution (a DAC's quantization: on the simulated paper lab 0.5–2 µA in currents of 0.1–7 mA,
+//! 10⁻⁴ to 10⁻² of a designed current, against a noise of 2·10⁻⁵ of the response), so the currents
+//! that flowed were i_Ej + δi_Ej, δi_Ej independent, zero-mean, of a known sd σ_Ej
+//! ([`SelfCalParams::current_sd`]), the same in every run of excitation E (a drive sets the same
+//! pattern at the same level to the same currents). A current error is common to all channels of
+//! the excitation: Cov(δy_cE, δy_c′E) = Σ_j σ_Ej² (**g**_c · B_j(r_c)) (**g**_c′ · B_j(r_c′)). In the
+//! weighted residuals it is F_i ξ, F_i = J_i diag(σ) (J_i the Jacobian columns of the currents as
+//! if they were parameters: ∂ρ_cE/∂i_Ej = −w (1 + d_rj) a_c · x_j), and it enters the sandwich as the
+//! truncation does, with its size known rather than fitted:
+//!
+//! Σ = σ₀² H⁻¹ + τ² Z_t Z_tᵀ + Z_i Z_iᵀ,  Z_i = H⁻¹ Jᵀ F_i,
+//!
+//! Jᵀ F_i from the per-excitation sums of the normal equations (M_e x_j for the coefficients, Q_eᵀ
+//! x_j for a group), and R_i = tr((I − P) F_i F_iᵀ) its expected residual. The residual budget
+//! takes R_i first: τ² = min(1, (ρᵀρ − (n − p) − R_i) / R_t) (at least 0), σ₀² = max(1, (ρᵀρ − τ² R_t
+//! − R_i)/(n − p)), so that a residual the current errors explain no longer inflates σ₀² or τ² (and
+//! with them every sd, by the far larger share of an omitted field that the estimates absorb). A
+//! single-coil excitation's current error is a per-coil scale: the coefficients (first run) or
+//! the drifts (later runs) take it, and it needs no term. The term changes the sd only, not the
+//! estimate; the currents as free unknowns instead (N more per designed excitation) would take as
+//! many of each excitation's responses.
 
 use std::collections::HashMap;
 
@@ -154,6 +177,27 @@ pub struct SelfCalParams {
     /// Degrees beyond lmax whose omitted fields the uncertainty counts (module doc; 0: none, the
     /// residual-scaled σ² alone). Used with known standard errors only.
     pub tail_degrees: usize,
+    /// Per input excitation, per coil, the sd of its current, in the units of the excitations'
+    /// currents (A): the coil drive's resolution (a DAC's quantization), which the uncertainty
+    /// counts as a known error common to all channels of an excitation (module doc,
+    /// "Uncertainty"; [`designed_current_sd`] gives one sd to every designed current). Empty, or
+    /// 0 where the current is exact. Used with known standard errors only.
+    pub current_sd: Vec<Vec<f64>>,
+}
+
+/// [`SelfCalParams::current_sd`] with `sd` for every nonzero coil current of every designed (not
+/// single-coil) excitation of `excitations`: a drive whose currents are set to a resolution.
+pub fn designed_current_sd(excitations: &[Excitation], sd: f64) -> Vec<Vec<f64>> {
+    excitations
+        .iter()
+        .map(|e| {
+            let designed = !e.is_single_coil();
+            e.currents
+                .iter()
+                .map(|&i| if designed && i != 0.0 { sd } else { 0.0 })
+                .collect()
+        })
+        .collect()
 }
 
 impl Default for SelfCalParams {
@@ -170,6 +214,7 @@ impl Default for SelfCalParams {
             separate_runs: false,
             common_drift: false,
             tail_degrees: 3,
+            current_sd: Vec::new(),
         }
     }
 }
@@ -216,6 +261,9 @@ pub struct SelfCalReport {
     /// Share of the residual ρᵀρ that the uncertainty attributes to the fields omitted beyond lmax
     /// (τ² R / ρᵀρ, module doc; 0 when not modelled).
     pub model_error_share: f64,
+    /// Share of the residual that the designed excitations' current errors explain (R_i / ρᵀρ,
+    /// module doc; 0 when not modelled).
+    pub current_error_share: f64,
     /// σ₀: the factor on the responses' standard errors that the rest of the residual needs (1 when
     /// the noise explains it; NaN without standard errors).
     pub noise_scale: f64,
@@ -410,7 +458,14 @@ struct Normal {
     b: DVector<f64>,
     /// Per group: U_g, b_g, W_g.
     groups: Vec<(DMatrix<f64>, DVector<f64>, DMatrix<f64>)>,
+    /// Per fit excitation, M_e = Σ w² a aᵀ over every channel's responses to it.
+    sums: Vec<DMatrix<f64>>,
+    /// Per group, per fit excitation it responded to, Q_e = Σ (−w a) (its Jacobian row).
+    q: Vec<HashMap<usize, DMatrix<f64>>>,
 }
+
+/// A group's Q_e = Σ (−w a) J_row per fit excitation ([`add_coefficient_terms`]).
+type Couplings = HashMap<usize, DMatrix<f64>>;
 
 /// The fixed parts of the problem: excitation currents, basis, origin, radius, and the run of each
 /// excitation (the fit's excitations are the pairs of an input excitation and a run it was recorded
@@ -528,16 +583,29 @@ fn describe_run(key: &RunKey, separate: bool) -> String {
     }
 }
 
+/// The fit's excitations and the runs they were recorded in ([`runs`]).
+struct Runs {
+    /// The runs, in order.
+    keys: Vec<RunKey>,
+    /// Per fit excitation, its run.
+    run: Vec<usize>,
+    /// Per fit excitation, the input excitation it is a run of.
+    source: Vec<usize>,
+    /// The fit's excitations.
+    excitations: Vec<Excitation>,
+    /// The channels, their responses renumbered to the fit's excitations.
+    channels: Vec<Channel>,
+}
+
 /// The runs of the responses, each excitation's run, and the fit's excitations (one per pair of
 /// an input excitation and a run it was recorded in, in input order) with the channels' responses
 /// renumbered to them.
-#[allow(clippy::type_complexity)]
 fn runs(
     excitations: &[Excitation],
     channels: &[Channel],
     sessions: &[usize],
     separate: bool,
-) -> Result<(Vec<RunKey>, Vec<usize>, Vec<Excitation>, Vec<Channel>), Error> {
+) -> Result<Runs, Error> {
     if !sessions.is_empty() && sessions.len() != channels.len() {
         return Err(Error::Inconsistent(format!(
             "{} session entries for {} channels",
@@ -589,7 +657,13 @@ fn runs(
     if keys.is_empty() {
         keys.push((0, 0));
     }
-    Ok((keys, run, fit_exc, chans))
+    Ok(Runs {
+        keys,
+        run,
+        source: pairs.iter().map(|(e, _)| *e).collect(),
+        excitations: fit_exc,
+        channels: chans,
+    })
 }
 
 /// Rebuilds the term rows of a group's table for the excitations `exc`.
@@ -601,7 +675,8 @@ fn refresh_table(data: &mut GroupData, exc: &[Excitation]) {
 }
 
 /// Adds a group's observations to the per-excitation sums M_e = Σ w² a aᵀ and m_e = Σ w ρ a (over
-/// every channel), and, for a free group with Jacobian `jg`, returns W_g = J_Bᵀ J_g.
+/// every channel), and, for a free group with Jacobian `jg`, returns W_g = J_Bᵀ J_g and its
+/// per-excitation parts Q_e.
 #[allow(clippy::too_many_arguments)]
 fn add_coefficient_terms(
     frame: &Frame,
@@ -612,10 +687,10 @@ fn add_coefficient_terms(
     leads: &[DVector<f64>],
     sums: &mut [(DMatrix<f64>, DVector<f64>)],
     jg: Option<&DMatrix<f64>>,
-) -> Option<DMatrix<f64>> {
+) -> Option<(DMatrix<f64>, Couplings)> {
     let k = frame.k();
     // Q_e = Σ (−w a) J_row per excitation of the group.
-    let mut q: HashMap<usize, DMatrix<f64>> = HashMap::new();
+    let mut q: Couplings = HashMap::new();
     for (i, o) in data.observations.iter().enumerate() {
         let e = data.row_excitation[o.excitation];
         let a = &leads[o.channel];
@@ -631,23 +706,23 @@ fn add_coefficient_terms(
     let j = jg?;
     let n = frame.coils.len();
     let mut w_g = DMatrix::zeros(frame.n_global_full(), j.ncols());
-    for (e, q) in q {
+    for (&e, q) in &q {
         let eff = frame.effective(e, drift);
         let r = frame.run[e];
         for (jc, (&ij, &ie)) in frame.currents[e].iter().zip(&eff).enumerate() {
             if ij != 0.0 {
                 let mut blk = w_g.view_mut((jc * k, 0), (k, q.ncols()));
-                blk += &q * ie;
+                blk += q * ie;
                 if r > 0 {
                     // ∂ρ/∂d_rj = −w i_ej a·x_j: row x_jᵀ Q_e i_ej.
-                    let row = x.column(jc).transpose() * &q * ij;
+                    let row = x.column(jc).transpose() * q * ij;
                     let mut dst = w_g.row_mut(k * n + (r - 1) * n + jc);
                     dst += row;
                 }
             }
         }
     }
-    Some(w_g)
+    Some((w_g, q))
 }
 
 /// The cost and normal equations at the current state.
@@ -678,6 +753,7 @@ fn normal(
         add_coefficient_terms(frame, &x, drift, &f.data, &rho, &leads, &mut sums, None);
     }
     let mut out = Vec::with_capacity(groups.len());
+    let mut couplings = Vec::with_capacity(groups.len());
     for g in groups.iter_mut() {
         refresh_table(&mut g.data, &exc);
         let p = g.data.problem(&model, g.position, &g.gains);
@@ -689,7 +765,7 @@ fn normal(
             .iter()
             .map(|gc| frame.lead(&model, &g.position, gc))
             .collect();
-        let w_g = add_coefficient_terms(
+        let (w_g, q) = add_coefficient_terms(
             frame,
             &x,
             drift,
@@ -703,6 +779,7 @@ fn normal(
         let u = jac.transpose() * &jac;
         let bg = jac.transpose() * &rho;
         out.push((u, bg, w_g));
+        couplings.push(q);
     }
     // V = Σ_e (ĩ_e ĩ_eᵀ) ⊗ M_e and b = J_Bᵀ ρ = −Σ_e ĩ_e ⊗ m_e (∂ρ/∂x_kj = −w ĩ_ej a_k, ĩ the
     // currents as they flowed); for the drifts of run r > 0, ∂ρ/∂d_rj = −w i_ej a·x_j.
@@ -757,6 +834,8 @@ fn normal(
         v,
         b,
         groups: out,
+        sums: sums.into_iter().map(|(m, _)| m).collect(),
+        q: couplings,
     })
 }
 
@@ -890,8 +969,22 @@ fn truncation_term(
         .iter()
         .map(|(_, _, w)| DMatrix::from_fn(w.ncols(), m, |a, c| w[(tail[c].0, a)] * tail[c].1))
         .collect();
+    Some(sandwich(&g_b, &g_g, norm_f2, group_parts, s_inv))
+}
+
+/// Z = H⁻¹ G by the Schur complement (module doc, "Uncertainty") for an error term F of the
+/// weighted residuals given by G = Jᵀ F (`g_b` its global rows, `g_g` each group's) and ‖F‖²:
+/// returns tr((I − P) F Fᵀ) = ‖F‖² − tr(Gᵀ Z), the residual F leaves, and Z's group blocks (`None`
+/// for a singular group).
+fn sandwich(
+    g_b: &DMatrix<f64>,
+    g_g: &[DMatrix<f64>],
+    norm_f2: f64,
+    group_parts: &[Option<(DMatrix<f64>, DMatrix<f64>)>],
+    s_inv: &DMatrix<f64>,
+) -> (f64, Vec<Option<DMatrix<f64>>>) {
     let mut rhs = g_b.clone();
-    for (part, gg) in group_parts.iter().zip(&g_g) {
+    for (part, gg) in group_parts.iter().zip(g_g) {
         if let Some((_, uinv_wt)) = part {
             rhs -= uinv_wt.transpose() * gg;
         }
@@ -900,7 +993,7 @@ fn truncation_term(
     let mut explained = g_b.dot(&z_b);
     let z_g = group_parts
         .iter()
-        .zip(&g_g)
+        .zip(g_g)
         .map(|(part, gg)| {
             part.as_ref().map(|(uinv, uinv_wt)| {
                 let z = uinv * gg - uinv_wt * &z_b;
@@ -909,7 +1002,87 @@ fn truncation_term(
             })
         })
         .collect();
-    Some(((norm_f2 - explained).max(0.0), z_g))
+    ((norm_f2 - explained).max(0.0), z_g)
+}
+
+/// The excitations' current errors (module doc, "Uncertainty"): every nonzero coil current i_Ej
+/// of input excitation E off by an independent δi_Ej of sd σ_Ej = `sd[E][j]`, the same in every run
+/// of E. F's column (E, j) is σ ∂ρ/∂i_Ej = −σ w (1 + d_rj) a·x_j on E's responses, so G = Jᵀ
+/// F takes the per-excitation sums of the normal equations at the solution: for the coefficients
+/// of coil j′, ĩ_ej′ (1 + d_rj) σ M_e x_j; for the drift of coil j′ in run r, i_ej′ (1 + d_rj) σ
+/// x_j′ᵀ M_e x_j; for a group, (1 + d_rj) σ Q_eᵀ x_j; ‖F‖² = Σ_e Σ_j σ² (1 + d_rj)² x_jᵀ M_e x_j.
+/// Returns G's global rows (per-coil layout reduced to the fit's), its group rows and ‖F‖²,
+/// `None` when no current has an error.
+#[allow(clippy::too_many_arguments)]
+fn current_term(
+    frame: &Frame,
+    beta: &DMatrix<f64>,
+    drift: &DMatrix<f64>,
+    nm: &Normal,
+    source: &[usize],
+    sd: &[Vec<f64>],
+) -> Option<(DMatrix<f64>, Vec<DMatrix<f64>>, f64)> {
+    let (k, n) = (frame.k(), frame.coils.len());
+    let kn = k * n;
+    let scale = frame.coefficient_scale();
+    let x = DMatrix::from_fn(k, n, |kk, j| beta[(kk, j)] * scale[kk]);
+    // Columns: (input excitation, coil) of every designed nonzero current that some response saw.
+    let sd_of = |src: usize, j: usize| sd.get(src).and_then(|r| r.get(j)).copied().unwrap_or(0.0);
+    let mut cols: Vec<(usize, usize)> = Vec::new();
+    for (e, &src) in source.iter().enumerate() {
+        for (j, &i) in frame.currents[e].iter().enumerate() {
+            if i != 0.0 && sd_of(src, j) > 0.0 && !cols.contains(&(src, j)) {
+                cols.push((src, j));
+            }
+        }
+    }
+    if cols.is_empty() {
+        return None;
+    }
+    cols.sort_unstable();
+    let col = |src: usize, j: usize| cols.binary_search(&(src, j)).ok();
+    let m = cols.len();
+    let mut g_b = DMatrix::zeros(frame.n_global_full(), m);
+    let mut g_g: Vec<DMatrix<f64>> = nm
+        .groups
+        .iter()
+        .map(|(u, _, _)| DMatrix::zeros(u.nrows(), m))
+        .collect();
+    let mut norm_f2 = 0.0;
+    for (e, &src) in source.iter().enumerate() {
+        let r = frame.run[e];
+        let eff = frame.effective(e, drift);
+        let m_e = &nm.sums[e];
+        for (j, &ij) in frame.currents[e].iter().enumerate() {
+            let Some(c) = col(src, j).filter(|_| ij != 0.0) else {
+                continue;
+            };
+            // σ (1 + d_rj): the derivative of the drifted current by the current as given.
+            let f = sd_of(src, j) * eff[j] / ij;
+            let mx = m_e * x.column(j);
+            norm_f2 += f * f * x.column(j).dot(&mx);
+            for (jc, (&ic, &ec)) in frame.currents[e].iter().zip(&eff).enumerate() {
+                if ic == 0.0 {
+                    continue;
+                }
+                g_b.column_mut(c).rows_mut(jc * k, k).axpy(ec * f, &mx, 1.0);
+                if r > 0 {
+                    g_b[(kn + (r - 1) * n + jc, c)] += ic * f * x.column(jc).dot(&mx);
+                }
+            }
+            for (gg, q) in g_g.iter_mut().zip(&nm.q) {
+                if let Some(q_e) = q.get(&e) {
+                    gg.column_mut(c)
+                        .axpy(f, &(q_e.transpose() * x.column(j)), 1.0);
+                }
+            }
+        }
+    }
+    let g_b = match frame.reduction() {
+        Some(t) => t.transpose() * g_b,
+        None => g_b,
+    };
+    Some((g_b, g_g, norm_f2))
 }
 
 /// Prior sd of the omitted coefficients (at unit radius; rows lmax + 1 ..= `lmax_ext` by
@@ -1041,7 +1214,13 @@ pub fn self_calibrate(
     let k = vsh::n_coeffs(params.lmax);
     // Runs and the fit's excitations (pairs of an input excitation and its run), the channels'
     // responses renumbered to them.
-    let (run_keys, run, fit_excitations, fit_channels) = runs(
+    let Runs {
+        keys: run_keys,
+        run,
+        source,
+        excitations: fit_excitations,
+        channels: fit_channels,
+    } = runs(
         excitations,
         channels,
         &params.sessions,
@@ -1460,13 +1639,23 @@ pub fn self_calibrate(
     } else {
         None
     };
+    // The designed excitations' current errors, of known size: their expected residual R_i comes
+    // first out of the residual's excess over the noise, then the truncation's, then σ₀².
+    let current = if known_noise {
+        current_term(&frame, &beta, &drift, &nm, &source, &params.current_sd)
+            .map(|(g_b, g_g, f2)| sandwich(&g_b, &g_g, f2, &group_parts, &s_inv))
+    } else {
+        None
+    };
+    let current_resid = current.as_ref().map_or(0.0, |(r, _)| *r);
     let (sigma2, tau2, model_share) = match &tail {
         Some((resid, _)) if *resid > 0.0 => {
-            let excess = (rss - dof as f64).max(0.0);
+            let excess = (rss - dof as f64 - current_resid).max(0.0);
             let tau2 = (excess / resid).min(1.0);
-            let white = ((rss - tau2 * resid) / dof as f64).max(1.0);
+            let white = ((rss - tau2 * resid - current_resid) / dof as f64).max(1.0);
             (white, tau2, tau2 * resid / rss)
         }
+        _ if current.is_some() => (((rss - current_resid) / dof as f64).max(1.0), 0.0, 0.0),
         _ => (sigma2, 0.0, 0.0),
     };
 
@@ -1481,6 +1670,9 @@ pub fn self_calibrate(
             let mut c = uinv + uinv_wt * &s_inv * uinv_wt.transpose();
             if let Some(Some(z)) = tail.as_ref().map(|(_, z)| &z[gi]) {
                 c += z * z.transpose() * (tau2 / sigma2);
+            }
+            if let Some(Some(z)) = current.as_ref().map(|(_, z)| &z[gi]) {
+                c += z * z.transpose() / sigma2;
             }
             // Scaled → physical: position by R (the model's scale), gains by their size.
             let mut units = vec![radius; 3];
@@ -1639,6 +1831,7 @@ pub fn self_calibrate(
                 .map(|r| drift.row(r).iter().copied().collect())
                 .collect(),
             model_error_share: model_share,
+            current_error_share: current_resid / rss,
             noise_scale: if known_noise { sigma2.sqrt() } else { f64::NAN },
             known_noise,
         },
@@ -1715,7 +1908,13 @@ mod tests {
                 sd: Some(1e-3),
             });
         }
-        let (keys, run, exc, chans) = runs(&exc, &chans, &[0, 1, 0, 1, 0, 1], true).unwrap();
+        let Runs {
+            keys,
+            run,
+            source,
+            excitations: exc,
+            channels: chans,
+        } = runs(&exc, &chans, &[0, 1, 0, 1, 0, 1], true).unwrap();
         assert_eq!(keys.len(), 4);
         let frame = Frame {
             coils: &truth_model.coils,
@@ -1833,6 +2032,87 @@ mod tests {
                 }
             }
             off += pg[g];
+        }
+
+        // The current-error term: G = Jᵀ F and ‖F‖² against F = σ ∂ρ/∂i by central differences of
+        // the residuals in each input excitation's coil current (moved in every run of it).
+        let n_in = 7;
+        let sd: Vec<Vec<f64>> = (0..n_in)
+            .map(|e| {
+                (0..6)
+                    .map(|j| match e {
+                        6 => 1e-2 * (1.0 + j as f64),
+                        2 if j == 2 => 3e-2,
+                        _ => 0.0,
+                    })
+                    .collect()
+            })
+            .collect();
+        let (g_b, g_g, f2) =
+            current_term(&frame, &beta, &drift, &nm, &source, &sd).expect("currents with an sd");
+        let mut f_cols = Vec::new();
+        for (e_in, row) in sd.iter().enumerate() {
+            for (j, &s) in row.iter().enumerate() {
+                if s == 0.0
+                    || !source
+                        .iter()
+                        .enumerate()
+                        .any(|(e, &src)| src == e_in && frame.currents[e][j] != 0.0)
+                {
+                    continue;
+                }
+                let h = 1e-6;
+                let eval = |d: f64| {
+                    let mut currents = frame.currents.clone();
+                    for (e, &src) in source.iter().enumerate() {
+                        if src == e_in {
+                            currents[e][j] += d;
+                        }
+                    }
+                    let moved = Frame {
+                        coils: frame.coils,
+                        currents,
+                        names: frame.names.clone(),
+                        origin: frame.origin,
+                        radius: frame.radius,
+                        lmax: frame.lmax,
+                        run: frame.run.clone(),
+                        runs: frame.runs,
+                        common: frame.common,
+                    };
+                    residual_vector(&moved, &beta, &drift, &mut mk_groups(), &mut mk_fixed())
+                };
+                f_cols.push((eval(h) - eval(-h)) * (s / (2.0 * h)));
+            }
+        }
+        let f = DMatrix::from_columns(&f_cols);
+        assert_eq!(f.ncols(), g_b.ncols());
+        let g = jac.transpose() * &f;
+        let gscale = g.amax();
+        assert!(
+            (f2 - f.norm_squared()).abs() <= 1e-6 * f2,
+            "‖F‖² {f2} vs {}",
+            f.norm_squared()
+        );
+        for c in 0..f.ncols() {
+            for i in 0..kn {
+                assert!(
+                    close(g_b[(i, c)], g[(i, c)], gscale),
+                    "G_B[{i},{c}]: {} vs {}",
+                    g_b[(i, c)],
+                    g[(i, c)]
+                );
+            }
+            let mut off = kn;
+            for (gi, gg) in g_g.iter().enumerate() {
+                for a in 0..pg[gi] {
+                    assert!(
+                        close(gg[(a, c)], g[(off + a, c)], gscale),
+                        "G_g[{gi}][{a},{c}]"
+                    );
+                }
+                off += pg[gi];
+            }
         }
     }
 

@@ -57,6 +57,68 @@ pub fn without_dac(c: &mut PaperConfig) {
     c.drive.dac_bits = 0;
 }
 
+/// The drive DAC's error on the currents of `excitations` driven at `peak` (T): per excitation,
+/// per coil of `excitations`, the realised current less the designed one, in the units of
+/// `excitations` (A per the tabulated current, as the responses are reported; module doc of
+/// [`crate::sim::paper`], "DAC quantization"). All 0 for an ideal DAC.
+///
+/// # Errors
+/// Those of the lab's drive (a coil it does not drive, a current beyond the DAC's range).
+pub fn dac_current_errors(
+    lab: &PaperLab,
+    excitations: &Excitations,
+    peak: f64,
+) -> Result<Vec<Vec<f64>>, Error> {
+    let patterns = lab.excitation_patterns(excitations)?;
+    let index: Vec<usize> = excitations
+        .coils
+        .iter()
+        .map(|c| {
+            lab.coils
+                .names
+                .iter()
+                .position(|n| n == c)
+                .expect("checked by excitation_patterns")
+        })
+        .collect();
+    patterns
+        .iter()
+        .map(|p| {
+            let (_, realised) = lab.drive(p, peak)?;
+            Ok(index
+                .iter()
+                .map(|&c| {
+                    if lab.config.drive.dac_bits == 0 {
+                        0.0
+                    } else {
+                        realised[c] - p.currents[c]
+                    }
+                })
+                .collect())
+        })
+        .collect()
+}
+
+/// The size of the DAC's error as a lab knows it of its DAC: the RMS of [`dac_current_errors`]
+/// over every nonzero current of `excitations` (0 for an ideal DAC). The sd for
+/// [`crate::calibrate::selfcal::designed_current_sd`].
+///
+/// # Errors
+/// As [`dac_current_errors`].
+pub fn dac_current_sd(lab: &PaperLab, excitations: &Excitations, peak: f64) -> Result<f64, Error> {
+    let errors = dac_current_errors(lab, excitations, peak)?;
+    let (mut sum, mut n) = (0.0, 0usize);
+    for (row, err) in excitations.currents.iter().zip(&errors) {
+        for (i, e) in row.iter().zip(err) {
+            if *i != 0.0 {
+                sum += e * e;
+                n += 1;
+            }
+        }
+    }
+    Ok((sum / n.max(1) as f64).sqrt())
+}
+
 /// An exact reference fluxgate: its elements where and as oriented as nominal, at the nominal gain.
 pub fn with_exact_probe(c: &mut PaperConfig) {
     c.fluxgate.element_position_error = 0.0;
