@@ -112,7 +112,7 @@
 //! estimate; the currents as free unknowns instead (N more per designed excitation) would take as
 //! many of each excitation's responses.
 
-use std::collections::HashMap;
+use std::collections::{BTreeMap, HashMap};
 
 use levenberg_marquardt::LeastSquaresProblem;
 use nalgebra::{DMatrix, DVector};
@@ -461,11 +461,12 @@ struct Normal {
     /// Per fit excitation, M_e = Σ w² a aᵀ over every channel's responses to it.
     sums: Vec<DMatrix<f64>>,
     /// Per group, per fit excitation it responded to, Q_e = Σ (−w a) (its Jacobian row).
-    q: Vec<HashMap<usize, DMatrix<f64>>>,
+    q: Vec<Couplings>,
 }
 
-/// A group's Q_e = Σ (−w a) J_row per fit excitation ([`add_coefficient_terms`]).
-type Couplings = HashMap<usize, DMatrix<f64>>;
+/// A group's Q_e = Σ (−w a) J_row per fit excitation ([`add_coefficient_terms`]), in excitation
+/// order (the sums are then formed in one order, and a fit repeats to the bit).
+type Couplings = BTreeMap<usize, DMatrix<f64>>;
 
 /// The fixed parts of the problem: excitation currents, basis, origin, radius, and the run of each
 /// excitation (the fit's excitations are the pairs of an input excitation and a run it was recorded
@@ -690,7 +691,7 @@ fn add_coefficient_terms(
 ) -> Option<(DMatrix<f64>, Couplings)> {
     let k = frame.k();
     // Q_e = Σ (−w a) J_row per excitation of the group.
-    let mut q: Couplings = HashMap::new();
+    let mut q: Couplings = BTreeMap::new();
     for (i, o) in data.observations.iter().enumerate() {
         let e = data.row_excitation[o.excitation];
         let a = &leads[o.channel];
