@@ -1,0 +1,167 @@
+//! `coilcal self-calibrate --current-sd`: the designed excitations' coil-current errors (the drive
+//! DAC's) counted in the sd, on the simulated paper lab with designed excitations; the estimates
+//! unchanged, the options' misuse refused with nothing written.
+
+use std::path::Path;
+
+use coilcal::io;
+use coilcal::sim::acceptance::dac_current_sd;
+use coilcal::sim::paper::{PaperConfig, PaperLab};
+
+mod common;
+
+/// `simulate` with the l = 1, 2 designs of a mapping model (lmax 5) at the fluxgate's drive level
+/// into `ds2`, and a references table of four cells' truth rows.
+fn setup(d: &Path) {
+    common::coilcal(d, ["simulate", "-o", "ds"]).assert_ok();
+    common::coilcal(
+        d,
+        [
+            "fit-model",
+            "ds/mapping.tsv",
+            "--lmax",
+            "5",
+            "-o",
+            "model.json",
+        ],
+    )
+    .assert_ok();
+    common::coilcal(
+        d,
+        [
+            "currents",
+            "model.json",
+            "--peak",
+            "12.5e-9",
+            "--mapping",
+            "ds/mapping.tsv",
+            "-o",
+            "exc.tsv",
+        ],
+    )
+    .assert_ok();
+    common::coilcal(d, ["simulate", "--excitations", "exc.tsv", "-o", "ds2"]).assert_ok();
+    let truth = std::fs::read_to_string(d.join("ds2/truth.tsv")).unwrap();
+    let mut lines = truth.lines();
+    let mut out = vec![lines.next().unwrap().to_string()];
+    out.extend(
+        lines
+            .filter(|l| {
+                ["S1A-", "S4D-", "S6B-", "S3C-"]
+                    .iter()
+                    .any(|s| l.starts_with(s))
+            })
+            .map(str::to_string),
+    );
+    std::fs::write(d.join("refs.tsv"), out.join("\n") + "\n").unwrap();
+}
+
+fn self_calibrate(d: &Path, responses: &str, output: &str, extra: &[&str]) -> common::Run {
+    let mut args = vec![
+        "self-calibrate",
+        "--responses",
+        responses,
+        "--references",
+        "refs.tsv",
+        "--channels",
+        "ds2/channels.tsv",
+        "--excitations",
+        "ds2/excitations.tsv",
+        "--model",
+        "model.json",
+        "--lmax",
+        "4",
+        "--sessions",
+        "--separate-runs",
+        "-o",
+        output,
+    ];
+    args.extend_from_slice(extra);
+    common::coilcal(d, args)
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(f64::total_cmp);
+    v[v.len() / 2]
+}
+
+#[test]
+fn current_sd_counts_the_dac_error_and_leaves_the_estimates() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    setup(d);
+    // The size of the simulated lab's DAC error at the OPM drive, in excitations.tsv's units, as a
+    // lab would know it of its drive.
+    let config = PaperConfig::from_toml_file(&d.join("ds2/config.toml")).unwrap();
+    let lab = PaperLab::new(&config).unwrap();
+    let exc = io::read_excitations(&d.join("ds2/excitations.tsv")).unwrap();
+    let sd = dac_current_sd(&lab, &exc, config.opm.drive_peak).unwrap();
+    assert!((1e-5..1e-4).contains(&sd), "{sd:e} A");
+    let sd_arg = format!("{:.4}uA", sd * 1e6);
+
+    self_calibrate(d, "ds2/responses.tsv", "plain.tsv", &[]).assert_ok();
+    let run = self_calibrate(
+        d,
+        "ds2/responses.tsv",
+        "dac.tsv",
+        &["--current-sd", &sd_arg],
+    );
+    run.assert_ok();
+    assert!(
+        run.stdout
+            .contains("the designed excitations' current errors"),
+        "{}",
+        run.text()
+    );
+    let plain = io::read_calibration(&d.join("plain.tsv")).unwrap();
+    let dac = io::read_calibration(&d.join("dac.tsv")).unwrap();
+    let truth = io::read_calibration(&d.join("ds2/truth.tsv")).unwrap();
+    let fitted = |c: &&io::CalibrationRow| c.sd_pos > 0.0;
+    // The same estimates; the sd no longer carry the current errors' residual as if it were the
+    // truncated fields' (seed 2022: median position sd 0.45 mm without, 0.11 mm with; RMS position
+    // error 2.4 mm).
+    for (p, q) in plain.iter().zip(&dac) {
+        assert_eq!(p.position, q.position, "{}", p.channel);
+        assert_eq!(p.gain, q.gain, "{}", p.channel);
+    }
+    let med = |rows: &[io::CalibrationRow]| {
+        median(rows.iter().filter(fitted).map(|c| c.sd_pos).collect())
+    };
+    assert!(
+        med(&dac) < 0.5 * med(&plain),
+        "{} vs {}",
+        med(&dac),
+        med(&plain)
+    );
+    // Both sets of sd cover the errors within a factor of 3 at this one seed (RMS z per axis: 0.39
+    // without, 2.3 with; over seeds, tests/selfcal_dac.rs).
+    let z = |rows: &[io::CalibrationRow]| {
+        let v: Vec<f64> = rows
+            .iter()
+            .filter(fitted)
+            .map(|c| {
+                let t = truth.iter().find(|t| t.channel == c.channel).unwrap();
+                (c.position - t.position).norm_squared() / (3.0 * c.sd_pos * c.sd_pos)
+            })
+            .collect();
+        (v.iter().sum::<f64>() / v.len() as f64).sqrt()
+    };
+    assert!(
+        z(&plain) < 0.8 && (1.0..3.0).contains(&z(&dac)),
+        "{} {}",
+        z(&plain),
+        z(&dac)
+    );
+
+    // Without standard errors: refused, naming the missing file; nothing written.
+    std::fs::copy(d.join("ds2/responses.tsv"), d.join("bare.tsv")).unwrap();
+    let run = self_calibrate(d, "bare.tsv", "bare_cal.tsv", &["--current-sd", &sd_arg]);
+    assert_ne!(run.code, Some(0), "{}", run.text());
+    assert!(run.stderr.contains("bare_sd.tsv"), "{}", run.text());
+    assert!(!d.join("bare_cal.tsv").exists());
+    // A current without its unit.
+    let run = self_calibrate(d, "ds2/responses.tsv", "x.tsv", &["--current-sd", "30"]);
+    assert_ne!(run.code, Some(0), "{}", run.text());
+    assert!(run.stderr.contains("30uA"), "{}", run.text());
+    assert!(!d.join("x.tsv").exists());
+}
