@@ -2,7 +2,8 @@
 //! channels (24 cells, 8 of their channels as references), 17 coils at lmax 4, the single-coil and
 //! 8 designed (l ≤ 2) responses, started from the fluxgate mapping's model (lmax 5). Three cases:
 //! the plain joint fit (one recording, residual-scaled sd), with the truncation term in the sd (the
-//! default), and with the B_x / B_y sessions' drift (4 runs, a scale per coil) as well.
+//! default), with the designed currents' DAC error too (`current_sd` at the lab's DAC error), and
+//! with the B_x / B_y sessions' drift (4 runs, a scale per coil) as well.
 
 use std::hint::black_box;
 use std::time::Duration;
@@ -11,6 +12,7 @@ use coilcal::calibrate::selfcal::{self, Reference, SelfCalParams, SelfStart};
 use coilcal::calibrate::{self};
 use coilcal::currents::{self, CurrentsParams};
 use coilcal::model::{self, FitParams};
+use coilcal::sim::acceptance::dac_current_sd;
 use coilcal::sim::lab::{self, sensor_infos};
 use coilcal::sim::paper::{PaperConfig, PaperLab};
 use criterion::{criterion_group, criterion_main, Criterion};
@@ -66,6 +68,11 @@ fn bench_selfcal(c: &mut Criterion) {
         tail_degrees: 3,
         ..plain.clone()
     };
+    let sd = dac_current_sd(&lab, &exc, lab.config.opm.drive_peak).expect("the DAC's error");
+    let current = SelfCalParams {
+        current_sd: selfcal::designed_current_sd(&a.excitations, sd),
+        ..tail.clone()
+    };
     let drift = SelfCalParams {
         sessions,
         separate_runs: true,
@@ -77,6 +84,7 @@ fn bench_selfcal(c: &mut Criterion) {
     for (name, params) in [
         ("plain", &plain),
         ("truncation_term", &tail),
+        ("truncation_and_current_terms", &current),
         ("drift_and_truncation_term", &drift),
     ] {
         group.bench_function(name, |b| {

@@ -17,7 +17,8 @@
 //! sd (3; 0: none); `SC_DAC_BITS=0`, `SC_SIM_DRIFT=0` the lab without its DAC quantization or
 //! current drift; `SC_ITER` the most LM iterations (1000); `SC_CURRENT_SD` the sd of the designed
 //! excitations' currents that the paper lab's sd count (A; `x0.5` the lab's DAC error times 0.5;
-//! default the DAC's error, 0: none). `SC_DRIFT=0 SC_TAIL=0` is the self-calibration without either uncertainty model.
+//! default the DAC's error, 0: none); `SC_SINGLE=1` the paper lab's single-coil responses only
+//! (no designed excitations); `SC_PRESET=paper-realistic` that preset's lab. `SC_DRIFT=0 SC_TAIL=0` is the self-calibration without either uncertainty model.
 
 use coilcal::calibrate::selfcal::{self, Reference, SelfCalParams, SelfStart};
 use coilcal::calibrate::{self, CalibrateParams, ChannelResult, Status};
@@ -162,7 +163,11 @@ fn main() {
     };
     let mut config = PaperConfig {
         seed,
-        ..Default::default()
+        ..if std::env::var("SC_PRESET").is_ok_and(|v| v == "paper-realistic") {
+            PaperConfig::paper_realistic()
+        } else {
+            PaperConfig::default()
+        }
     };
     // Diagnostics: the lab without its DAC quantization (SC_DAC_BITS=0) or its drift
     // (SC_SIM_DRIFT=0), to see which error source the residual comes from.
@@ -224,11 +229,12 @@ fn main() {
     println!(
         "  (honest: RMS z near 1; within 1/2 sd 68/95 % for position per axis and gain, 63/98 % for the angle)"
     );
+    let single = std::env::var("SC_SINGLE").is_ok_and(|v| v == "1");
     let arrays: Vec<(String, Vec<TrueChannel>, Responses)> = {
         let mut v = vec![(
             "paper 48".to_string(),
             lab.opm.clone(),
-            lab.opm_responses(Some(&exc)).unwrap(),
+            lab.opm_responses((!single).then_some(&exc)).unwrap(),
         )];
         for cells in [50, 100, 150] {
             let truth = helmet(&lab, cells, seed + cells as u64);
