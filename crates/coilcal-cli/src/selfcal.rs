@@ -425,3 +425,26 @@ pub fn run(args: &SelfCalibrateArgs) -> Result<()> {
     }
     Ok(())
 }
+
+#[cfg(test)]
+mod tests {
+    use super::parse_current;
+
+    #[test]
+    fn current_sd_takes_a_unit() {
+        for (text, amps) in [
+            ("0.5A", 0.5),
+            ("30uA", 30e-6),
+            ("30 µA", 30e-6),
+            ("2.5e-2mA", 2.5e-5),
+            ("0A", 0.0),
+        ] {
+            let v = parse_current(text).unwrap();
+            assert!((v - amps).abs() <= 1e-12 * amps, "{text}: {v}");
+        }
+        for bad in ["30", "-1mA", "30 mV", "nanA", "infA", ""] {
+            let e = parse_current(bad).unwrap_err();
+            assert!(e.contains("30uA"), "{bad}: {e}");
+        }
+    }
+}
