@@ -90,8 +90,8 @@
 //! ρᵀρ/(n − p) alone, and with known standard errors and L = 0, max(1, ρᵀρ/(n − p)).
 //!
 //! **The excitations' currents.** A designed excitation's coil currents are set by the drive to a
-//! resolution (a DAC's quantization: on the simulated paper lab 0.5–2 µA in currents of 0.1–7 mA,
-//! 10⁻⁴ to 10⁻² of a designed current, against a noise of 2·10⁻⁵ of the response), so the currents
+//! resolution (a DAC's quantization: on the simulated paper lab 0.5–2 µA RMS per excitation in
+//! currents of up to 7 mA, where the noise is 2·10⁻⁵ of the response), so the currents
 //! that flowed were i_Ej + δi_Ej, δi_Ej independent, zero-mean, of a known sd σ_Ej
 //! ([`SelfCalParams::current_sd`]), the same in every run of excitation E (a drive sets the same
 //! pattern at the same level to the same currents). A current error is common to all channels of
