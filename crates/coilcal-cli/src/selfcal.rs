@@ -340,15 +340,19 @@ pub fn run(args: &SelfCalibrateArgs) -> Result<()> {
         );
         if rep.current_error_share > 0.0 {
             crate::out!(
-                "  the designed excitations' current errors (sd {} A each) explain {:.0} % of the residual, \
-                 counted in the sd as common to all channels of an excitation",
+                "  the designed excitations' current errors (sd {} A each{}) explain {:.0} % of the residual, \
+                 counted in the sd as common to all channels of an excitation (the fields above lmax are then \
+                 not counted: the residual cannot tell them apart)",
                 fmt_num(args.current_sd.unwrap_or(f64::NAN)),
+                if rep.current_error_scale > 1.0 {
+                    format!(", times {:.2} as the residual needs", rep.current_error_scale)
+                } else {
+                    String::new()
+                },
                 rep.current_error_share * 100.0
             );
         }
-        let tail_counted =
-            rep.model_error_share > 0.0 || (rep.current_error_share > 0.0 && args.tail_degrees > 0);
-        if rep.known_noise && tail_counted {
+        if rep.known_noise && rep.model_error_share > 0.0 {
             crate::out!(
                 "  the sd count the noise (x {:.2}), the coefficients' uncertainty and the fields above lmax {} \
                  ({:.0} % of the residual, from the fitted spectrum's decay)",
@@ -356,7 +360,7 @@ pub fn run(args: &SelfCalibrateArgs) -> Result<()> {
                 args.lmax,
                 rep.model_error_share * 100.0
             );
-        } else {
+        } else if rep.current_error_share == 0.0 {
             eprintln!(
                 "warning: these sd count the noise (scaled by the residual) and the coefficients' uncertainty, \
                  not the coil fields above lmax {}{}: where those matter the sd are too small (3 to 11 times on \

@@ -3,7 +3,9 @@
 //! excitations' coil currents are quantized, an error common to every channel of an excitation
 //! that neither the noise nor the truncation term models. Counted as a known term
 //! (`SelfCalParams::current_sd`, at the size of the lab's DAC error) the RMS z-scores against the
-//! truth are near 1; without it the residual it leaves inflates every sd.
+//! truth are 1-2 (a quantization is not the term's independent Gaussian errors); without it the
+//! residual it leaves inflates every sd. With Gaussian current errors of known sd, the term's own
+//! model, they are near 1.
 
 use coilcal::calibrate::selfcal::{self, Reference, SelfCalParams, SelfCalibration, SelfStart};
 use coilcal::calibrate::{self, ChannelResult, Status};
@@ -116,10 +118,11 @@ fn paper_lab(
     (with, without, truth, fitted, sd)
 }
 
-/// Over 8 seeds (one realisation of the DAC's errors each, so one seed alone scatters widely:
-/// RMS z 0.2-3.1), the RMS z of position, angle and gain are within 0.6-1.7 with the current term
-/// and below 0.8 without it; the estimates are the same, and the current errors explain most of
-/// the residual.
+/// Over 8 seeds (one realisation of the DAC's errors each, so one seed alone scatters: RMS z
+/// 0.9-3.1 per seed), the RMS z of position, angle and gain are 1.62, 1.65, 1.83 with the current
+/// term (the sd 1.6-1.8 times too small; asserted within 0.6-2) and 0.34, 0.30, 0.36 without it
+/// (too large; asserted below 0.8); the estimates are the same, and the current errors explain
+/// most of the residual.
 #[test]
 fn the_designed_currents_dac_error_is_counted_in_the_sd() {
     let (mut with, mut without) = ([(0.0, 0); 3], [(0.0, 0); 3]);
@@ -148,7 +151,7 @@ fn the_designed_currents_dac_error_is_counted_in_the_sd() {
     let (zw, zo) = (rms(&with), rms(&without));
     eprintln!("RMS z position, angle, gain: with the current term {zw:.2?}, without {zo:.2?}");
     for z in zw {
-        assert!((0.6..=1.7).contains(&z), "with the current term: {zw:?}");
+        assert!((0.6..=2.0).contains(&z), "with the current term: {zw:?}");
     }
     for z in zo {
         assert!(
@@ -156,4 +159,97 @@ fn the_designed_currents_dac_error_is_counted_in_the_sd() {
             "without the current term the sd should be too large: {zo:?}"
         );
     }
+}
+
+/// The term's own model exactly: coil fields of degree ≤ 3 fitted at lmax 3 (no truncation), 12
+/// single coils and 6 designed patterns whose currents were off by independent Gaussian errors of
+/// a known sd (the same for every channel of a pattern), far above the noise. Over 3 seeds the RMS
+/// z-scores are near 1 with the term (1.05, 1.16, 1.14; per seed 0.9-1.3, the residual 0.74-1.39
+/// times its expectation); without it the residual is taken as omitted fields and the sd are
+/// hundreds of times too large. A table of the wrong shape, or a negative sd, is refused.
+#[test]
+fn gaussian_current_errors_of_known_sd_give_honest_sd() {
+    use coilcal::calibrate::{Channel, Excitation};
+    use coilcal::sim::lab::{model_channels, random_channels, rng, synthetic_model};
+    use coilcal::Error;
+    use rand::Rng;
+    let (mut with, mut without) = ([(0.0, 0); 3], [(0.0, 0); 3]);
+    let sd = 2e-3;
+    let noise = 1e-12;
+    for seed in 0..3u64 {
+        let model = synthetic_model(12, 3, 400 + seed).unwrap();
+        let mut exc = Excitation::single_coils(&model);
+        let mut r = rng(500 + seed);
+        let mut normal = || -> f64 { r.sample(rand_distr::StandardNormal) };
+        let mut flowed = exc.clone();
+        for p in 0..6 {
+            let given: Vec<f64> = (0..12).map(|_| 0.5 * normal()).collect();
+            let actual: Vec<f64> = given.iter().map(|i| i + sd * normal()).collect();
+            let name = format!("pattern{p}");
+            exc.push(Excitation::from_currents(&model, &name, &given));
+            flowed.push(Excitation::from_currents(&model, &name, &actual));
+        }
+        let truth = random_channels(80, 2, &model.origin, 0.08, 2.7e9, 600 + seed);
+        let mut chans: Vec<Channel> = model_channels(&model, &flowed, &truth, noise, 700 + seed);
+        for (c, t) in chans.iter_mut().zip(&truth) {
+            for x in c.responses.iter_mut() {
+                x.sd = Some(noise * t.gain);
+            }
+        }
+        let ref_idx = [0, 1, 2, 3, 4, 5, 6, 7];
+        let refs: Vec<Option<Reference>> = truth
+            .iter()
+            .enumerate()
+            .map(|(i, t)| {
+                ref_idx.contains(&i).then_some(Reference {
+                    position: t.position,
+                    axis: t.axis,
+                    gain: t.gain,
+                })
+            })
+            .collect();
+        let fitted: Vec<usize> = (8..truth.len()).collect();
+        let run = |current_sd: Vec<Vec<f64>>| {
+            selfcal::self_calibrate(
+                &model.coils,
+                &exc,
+                &chans,
+                &refs,
+                SelfStart::Prior(&model),
+                &SelfCalParams {
+                    lmax: 3,
+                    current_sd,
+                    ..Default::default()
+                },
+            )
+        };
+        let w = run(selfcal::designed_current_sd(&exc, sd)).unwrap();
+        let o = run(Vec::new()).unwrap();
+        assert!(w.report.converged, "seed {seed}");
+        // The current errors are nearly all of the residual (the noise is 1/1000 of them).
+        assert!(
+            w.report.current_error_share > 0.5,
+            "seed {seed}: {:?}",
+            w.report
+        );
+        z_sums(&w.results, &truth, &fitted, &mut with);
+        z_sums(&o.results, &truth, &fitted, &mut without);
+        if seed == 0 {
+            let e = run(vec![vec![sd; 12]; 3]).unwrap_err();
+            assert!(matches!(e, Error::Inconsistent(_)), "{e}");
+            let mut neg = selfcal::designed_current_sd(&exc, sd);
+            neg[14][0] = -1.0;
+            let e = run(neg).unwrap_err();
+            assert!(matches!(e, Error::InvalidOption(_)), "{e}");
+        }
+    }
+    let (zw, zo) = (rms(&with), rms(&without));
+    eprintln!("RMS z position, angle, gain: with the current term {zw:.2?}, without {zo:.2?}");
+    for z in zw {
+        assert!((0.7..1.4).contains(&z), "with the current term: {zw:?}");
+    }
+    assert!(
+        zo.iter().all(|z| *z < 0.1),
+        "without the term the sd should be far too large: {zo:?} against {zw:?}"
+    );
 }

@@ -100,13 +100,19 @@
 //! if they were parameters: ∂ρ_cE/∂i_Ej = −w (1 + d_rj) a_c · x_j), and it enters the sandwich as the
 //! truncation does, with its size known rather than fitted:
 //!
-//! Σ = σ₀² H⁻¹ + τ² Z_t Z_tᵀ + Z_i Z_iᵀ,  Z_i = H⁻¹ Jᵀ F_i,
+//! Σ = σ₀² H⁻¹ + κ² Z_i Z_iᵀ,  Z_i = H⁻¹ Jᵀ F_i,
 //!
 //! Jᵀ F_i from the per-excitation sums of the normal equations (M_e x_j for the coefficients, Q_eᵀ
-//! x_j for a group), and R_i = tr((I − P) F_i F_iᵀ) its expected residual. The residual budget
-//! takes R_i first: τ² = min(1, (ρᵀρ − (n − p) − R_i) / R_t) (at least 0), σ₀² = max(1, (ρᵀρ − τ² R_t
-//! − R_i)/(n − p)), so that a residual the current errors explain no longer inflates σ₀² or τ² (and
-//! with them every sd, by the far larger share of an omitted field that the estimates absorb). A
+//! x_j for a group), and R_i = tr((I − P) F_i F_iᵀ) its expected residual. The residual beyond the
+//! noise is then the current errors': κ² = max(1, (ρᵀρ − (n − p)) / R_i) (at least the declared
+//! size; more if the residual needs it), σ₀² = max(1, (ρᵀρ − κ² R_i)/(n − p)), and the truncation
+//! term is not fitted beside it (τ² = 0). The residual cannot tell the two apart, and an omitted
+//! field is mostly absorbed by the estimates (its residual is small for its effect), so a share of
+//! a current error's residual taken as truncation inflates every sd many times over: with
+//! Gaussian current errors of known sd and no truncation (`tests/selfcal_dac.rs`), an excess of
+//! 39 % over R_i, a chance fluctuation of one realisation, taken as τ² made the sd ~100 times too
+//! large, and κ² makes them honest (RMS z 0.9–1.3). Where the truncation matters as much as the
+//! currents, the sd are then too small by what it adds. A
 //! single-coil excitation's current error is a per-coil scale: the coefficients (first run) or
 //! the drifts (later runs) take it, and it needs no term. The term changes the sd only, not the
 //! estimate; the currents as free unknowns instead (N more per designed excitation) would take as
@@ -264,6 +270,9 @@ pub struct SelfCalReport {
     /// Share of the residual that the designed excitations' current errors explain (R_i / ρᵀρ,
     /// module doc; 0 when not modelled).
     pub current_error_share: f64,
+    /// κ: the factor on the declared current sd that the residual needs (at least 1; 0 when not
+    /// modelled).
+    pub current_error_scale: f64,
     /// σ₀: the factor on the responses' standard errors that the rest of the residual needs (1 when
     /// the noise explains it; NaN without standard errors).
     pub noise_scale: f64,
@@ -1182,7 +1191,8 @@ fn apply(
 /// - [`Error::Unidentifiable`] when the references leave a gauge mode free (named), or the channels
 ///   cannot determine the coefficients (the reduced normal matrix is singular);
 /// - [`Error::NotEnoughData`] when the unknowns outnumber the independent responses;
-/// - [`Error::Inconsistent`] for mismatched inputs;
+/// - [`Error::Inconsistent`] for mismatched inputs (also a [`SelfCalParams::current_sd`] not of one
+///   row per excitation and one sd per coil), [`Error::InvalidOption`] for a negative sd;
 /// - [`Error::Numerical`] if the fit fails.
 pub fn self_calibrate(
     coils: &[String],
@@ -1210,6 +1220,22 @@ pub fn self_calibrate(
         return Err(Error::Inconsistent(
             "an excitation's currents do not match the coils".into(),
         ));
+    }
+    let sd = &params.current_sd;
+    if !sd.is_empty()
+        && (sd.len() != excitations.len() || sd.iter().any(|r| r.len() != coils.len()))
+    {
+        return Err(Error::Inconsistent(format!(
+            "current_sd has {} rows for {} excitations (each one sd per coil of {})",
+            sd.len(),
+            excitations.len(),
+            coils.len()
+        )));
+    }
+    if let Some(bad) = sd.iter().flatten().find(|s| !(s.is_finite() && **s >= 0.0)) {
+        return Err(Error::InvalidOption(format!(
+            "a current's sd is {bad}: it must be finite and at least 0"
+        )));
     }
     let n_coils = coils.len();
     let k = vsh::n_coeffs(params.lmax);
@@ -1648,16 +1674,22 @@ pub fn self_calibrate(
     } else {
         None
     };
+    // With current errors of a declared size, the residual beyond the noise is theirs, at least at
+    // that size (κ² ≥ 1); the truncation is not fitted beside them (module doc).
     let current_resid = current.as_ref().map_or(0.0, |(r, _)| *r);
-    let (sigma2, tau2, model_share) = match &tail {
-        Some((resid, _)) if *resid > 0.0 => {
-            let excess = (rss - dof as f64 - current_resid).max(0.0);
-            let tau2 = (excess / resid).min(1.0);
-            let white = ((rss - tau2 * resid - current_resid) / dof as f64).max(1.0);
-            (white, tau2, tau2 * resid / rss)
+    let (sigma2, tau2, kappa2, model_share) = match &tail {
+        _ if current_resid > 0.0 => {
+            let kappa2 = ((rss - dof as f64) / current_resid).max(1.0);
+            let white = ((rss - kappa2 * current_resid) / dof as f64).max(1.0);
+            (white, 0.0, kappa2, 0.0)
         }
-        _ if current.is_some() => (((rss - current_resid) / dof as f64).max(1.0), 0.0, 0.0),
-        _ => (sigma2, 0.0, 0.0),
+        Some((resid, _)) if *resid > 0.0 => {
+            let excess = (rss - dof as f64).max(0.0);
+            let tau2 = (excess / resid).min(1.0);
+            let white = ((rss - tau2 * resid) / dof as f64).max(1.0);
+            (white, tau2, 0.0, tau2 * resid / rss)
+        }
+        _ => (sigma2, 0.0, 0.0, 0.0),
     };
 
     // Results.
@@ -1673,7 +1705,7 @@ pub fn self_calibrate(
                 c += z * z.transpose() * (tau2 / sigma2);
             }
             if let Some(Some(z)) = current.as_ref().map(|(_, z)| &z[gi]) {
-                c += z * z.transpose() / sigma2;
+                c += z * z.transpose() * (kappa2 / sigma2);
             }
             // Scaled → physical: position by R (the model's scale), gains by their size.
             let mut units = vec![radius; 3];
@@ -1832,7 +1864,8 @@ pub fn self_calibrate(
                 .map(|r| drift.row(r).iter().copied().collect())
                 .collect(),
             model_error_share: model_share,
-            current_error_share: current_resid / rss,
+            current_error_share: kappa2 * current_resid / rss,
+            current_error_scale: kappa2.sqrt(),
             noise_scale: if known_noise { sigma2.sqrt() } else { f64::NAN },
             known_noise,
         },
