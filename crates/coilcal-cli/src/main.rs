@@ -169,6 +169,11 @@ enum Command {
         /// designed excitation, one per coil shared by a session's designed excitations, or none.
         #[arg(long, value_enum, default_value_t = scales::DesignedArg::PerExcitation, requires = "coil_scales")]
         designed_scales: scales::DesignedArg,
+        /// With --coil-scales: the standard deviation (A, in excitations.tsv's units) of a designed
+        /// excitation's realised coil current, e.g. the DAC's LSB/√12 referred to those currents (0: an exact
+        /// DAC); holds the large currents' own scales near their coil's. Default: not known.
+        #[arg(long, value_name = "A", value_parser = scales::parse_current_sd, requires = "coil_scales")]
+        current_sd: Option<f64>,
         /// With --coil-scales: write the estimated scales (scales.tsv).
         #[arg(long, requires = "coil_scales")]
         scales_output: Option<PathBuf>,
@@ -814,6 +819,7 @@ fn main() -> ExitCode {
             coil_scales,
             scale_prior,
             designed_scales,
+            current_sd,
             scales_output,
             output,
         } => commands::calibrate(commands::CalibrateArgs {
@@ -834,6 +840,7 @@ fn main() -> ExitCode {
             coil_scales: coil_scales.then_some(scales::ScaleOptions {
                 prior: scale_prior.0,
                 designed: designed_scales.into(),
+                current_sd,
                 output: scales_output.as_deref(),
             }),
             output: &output,

@@ -14,6 +14,8 @@ pub struct ScaleOptions<'a> {
     pub prior: Option<f64>,
     /// `--designed-scales`.
     pub designed: scales::DesignedScales,
+    /// `--current-sd` (A), `None` for not known.
+    pub current_sd: Option<f64>,
     /// `--scales-output`.
     pub output: Option<&'a std::path::Path>,
 }
@@ -60,6 +62,17 @@ pub fn parse_scale_prior(s: &str) -> Result<ScalePrior, String> {
     })
 }
 
+/// `--current-sd`: a current's standard deviation in A, ≥ 0.
+pub fn parse_current_sd(s: &str) -> Result<f64, String> {
+    s.trim()
+        .parse::<f64>()
+        .ok()
+        .filter(|x| x.is_finite() && *x >= 0.0)
+        .ok_or_else(|| {
+            format!("`{s}` is not a current in A ≥ 0 (e.g. 4.4e-6 for a 16-bit DAC over ±0.5 A)")
+        })
+}
+
 /// The session of each assembled channel from channels.tsv (`session`; one session, `all`, for
 /// channels without one).
 pub fn sessions(assembled: &Assembled, info: Option<&[ChannelInfo]>) -> Vec<String> {
@@ -86,6 +99,15 @@ pub fn run(
     let params = ScaleParams {
         prior: options.prior,
         designed: options.designed,
+        // The one size for every designed excitation; the single coils' drives are not quantized
+        // noticeably (their currents are the largest).
+        current_sd: options.current_sd.map_or_else(Vec::new, |sd| {
+            assembled
+                .excitations
+                .iter()
+                .map(|x| if x.is_single_coil() { f64::NAN } else { sd })
+                .collect()
+        }),
         calibrate,
         ..Default::default()
     };

@@ -115,21 +115,6 @@ fn read_references(path: &Path) -> Result<HashMap<String, Reference>> {
     Ok(out)
 }
 
-/// Session names as indices 0.. in the order they first appear.
-fn session_indices(names: &[String]) -> Vec<usize> {
-    let mut seen: Vec<&String> = Vec::new();
-    names
-        .iter()
-        .map(|n| match seen.iter().position(|s| *s == n) {
-            Some(i) => i,
-            None => {
-                seen.push(n);
-                seen.len() - 1
-            }
-        })
-        .collect()
-}
-
 /// `coilcal self-calibrate`.
 pub fn run(args: &SelfCalibrateArgs) -> Result<()> {
     let mut inputs: Vec<&Path> = vec![&args.responses, &args.references];
@@ -228,7 +213,11 @@ pub fn run(args: &SelfCalibrateArgs) -> Result<()> {
             ..Default::default()
         },
         sessions: if args.sessions {
-            session_indices(&crate::scales::sessions(&assembled, channels.as_deref()))
+            coilcal::calibrate::session_indices(&crate::scales::sessions(
+                &assembled,
+                channels.as_deref(),
+            ))
+            .0
         } else {
             Vec::new()
         },

@@ -12,7 +12,10 @@
 //! which one limits a result); `SIZES`, a comma-separated list of placement errors (mm and deg;
 //! default 0,0.5,1,2), runs only those; `RESIDUAL` sets the OPMs' residual field (nT RMS, the size
 //! of the cross-axis error);
-//! `DESIGNED=per-excitation|per-coil|held` the designed currents' scales (`ScaleParams::designed`).
+//! `DESIGNED=per-excitation|per-coil|held` the designed currents' scales (`ScaleParams::designed`);
+//! `DAC=0` does not tell the estimate the lab's DAC step (`PaperLab::dac_current_sd`, as
+//! `ScaleParams::current_sd`; told by default), `COIL_PRIOR` the per-coil part of the designed
+//! currents' prior (relative; default `ScaleParams::coil_prior`'s).
 //! Also printed (stderr): channels not `ok` per variant, and the single-coil and designed scales
 //! against the lab's true drift of their sessions (the DAC's share is not in that truth).
 
@@ -32,8 +35,14 @@ fn main() {
         .ok()
         .and_then(|s| s.parse().ok())
         .unwrap_or(0.01);
+    // The estimate is told the lab's DAC (`ScaleParams::current_sd`) unless DAC=0; COIL_PRIOR sets
+    // the per-coil part of the designed currents' prior (`ScaleParams::coil_prior`).
+    let dac = std::env::var("DAC").map_or(true, |v| v != "0");
     let params = ScaleParams {
         prior: (prior > 0.0).then_some(prior),
+        coil_prior: std::env::var("COIL_PRIOR")
+            .ok()
+            .and_then(|s| s.parse().ok()),
         designed: match std::env::var("DESIGNED").as_deref() {
             Ok("held") => DesignedScales::Held,
             Ok("per-coil") => DesignedScales::PerCoil,
@@ -58,7 +67,8 @@ fn main() {
         let mut sums = [[0.0; 2]; 4];
         let mut not_ok = [[0usize; 2]; 4];
         let mut lost = [0usize; 4];
-        let mut scale_z = (0.0, 0usize, 0.0);
+        // [single-coil, designed]: Σz², count, Σ error².
+        let mut scale_z = [(0.0, 0usize, 0.0); 2];
         for seed in 0..seeds {
             let mut config = if which == "realistic" {
                 PaperConfig::paper_realistic()
@@ -122,7 +132,7 @@ fn main() {
             let (refined, _, _, _) = refine::refine(&lab.mapping, &refine_params).unwrap();
             for (m, base) in [(&plain, 0), (&refined, 2)] {
                 let e = lab_errors(&lab, m).unwrap();
-                let (s, fs, os) = lab_errors_with_scales(&lab, m, &params).unwrap();
+                let (s, fs, os) = lab_errors_with_scales(&lab, m, &params, dac).unwrap();
                 for (v, e) in [(base, &e), (base + 1, &s)] {
                     sums[v][0] += e.fluxgate.aligned.powi(2);
                     sums[v][1] += e.opm.aligned.powi(2);
@@ -152,9 +162,10 @@ fn main() {
                             } else {
                                 single[c] / g
                             };
-                            scale_z.0 += ((sc.scale - truth) / sc.sd).powi(2);
-                            scale_z.2 += (sc.scale - truth).powi(2);
-                            scale_z.1 += 1;
+                            let z = &mut scale_z[usize::from(sc.designed)];
+                            z.0 += ((sc.scale - truth) / sc.sd).powi(2);
+                            z.2 += (sc.scale - truth).powi(2);
+                            z.1 += 1;
                         }
                     }
                     if std::env::var("DEBUG").is_ok() {
@@ -188,8 +199,8 @@ fn main() {
             cells.join(" | ")
         );
         eprintln!(
-            "  not-ok channels (fluxgate / OPM, summed over seeds): {}; scales against the true drift (plain model): RMS z \
-             {:.2}, RMS error {:.3} % over {}",
+            "  not-ok channels (fluxgate / OPM, summed over seeds): {}; scales against the true drift (plain model), \
+             single-coil / designed: RMS z {:.2} / {:.2}, RMS error {:.3} / {:.3} % over {} / {}",
             (0..4)
                 .map(|v| format!(
                     "{} {}/{} (no position: {})",
@@ -197,9 +208,12 @@ fn main() {
                 ))
                 .collect::<Vec<_>>()
                 .join(", "),
-            (scale_z.0 / scale_z.1.max(1) as f64).sqrt(),
-            100.0 * (scale_z.2 / scale_z.1.max(1) as f64).sqrt(),
-            scale_z.1
+            (scale_z[0].0 / scale_z[0].1.max(1) as f64).sqrt(),
+            (scale_z[1].0 / scale_z[1].1.max(1) as f64).sqrt(),
+            100.0 * (scale_z[0].2 / scale_z[0].1.max(1) as f64).sqrt(),
+            100.0 * (scale_z[1].2 / scale_z[1].1.max(1) as f64).sqrt(),
+            scale_z[0].1,
+            scale_z[1].1
         );
     }
 }

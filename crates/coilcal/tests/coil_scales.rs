@@ -280,8 +280,8 @@ fn paper_lab_fluxgate_errors_halve_with_scales_and_refinement() {
     let params = ScaleParams::default();
     let plain_errors = lab_errors(&lab, &plain).unwrap();
     let base = plain_errors.fluxgate.aligned;
-    let (scaled, fs, _) = lab_errors_with_scales(&lab, &plain, &params).unwrap();
-    let (both, _, _) = lab_errors_with_scales(&lab, &refined, &params).unwrap();
+    let (scaled, fs, _) = lab_errors_with_scales(&lab, &plain, &params, false).unwrap();
+    let (both, _, _) = lab_errors_with_scales(&lab, &refined, &params, false).unwrap();
     eprintln!(
         "fluxgate RMS {base:e} m; scales {:.2}x; refined + scales {:.2}x",
         scaled.fluxgate.aligned / base,

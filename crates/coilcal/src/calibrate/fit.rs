@@ -390,7 +390,7 @@ impl Uncertainty {
 
 /// U with M = U Uᵀ for a symmetric positive semi-definite M, by its eigen-decomposition: U = Q Λ^½,
 /// eigenvalues that rounding left negative taken as zero.
-fn psd_factor(m: DMatrix<f64>) -> DMatrix<f64> {
+pub(crate) fn psd_factor(m: DMatrix<f64>) -> DMatrix<f64> {
     let eig = m.symmetric_eigen();
     let n = eig.eigenvalues.len();
     DMatrix::from_fn(n, n, |i, j| {

@@ -173,6 +173,26 @@ pub fn assemble(
     })
 }
 
+/// The measurement sessions of a list of channels (channels.tsv's `session` names, one per
+/// channel) as indices 0.. in the order the names first appear, and the names in that order:
+/// `names[i]` is session `sessions[i]`'s. The one mapping from session names to indices, for
+/// `calibrate --coil-scales` ([`super::scales`]) and `self-calibrate --sessions`
+/// ([`super::selfcal::SelfCalParams::sessions`]).
+pub fn session_indices<S: AsRef<str>>(names: &[S]) -> (Vec<usize>, Vec<String>) {
+    let mut index: HashMap<&str, usize> = HashMap::new();
+    let mut distinct = Vec::new();
+    let sessions = names
+        .iter()
+        .map(|n| {
+            *index.entry(n.as_ref()).or_insert_with(|| {
+                distinct.push(n.as_ref().to_string());
+                distinct.len() - 1
+            })
+        })
+        .collect();
+    (sessions, distinct)
+}
+
 /// At most the first ten of `names`, then how many more: a warning about 10^5 channels stays one line.
 fn name_list(names: &[&str]) -> String {
     const SHOWN: usize = 10;
@@ -184,5 +204,19 @@ fn name_list(names: &[&str]) -> String {
         )
     } else {
         names.join(", ")
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::session_indices;
+
+    #[test]
+    fn sessions_are_numbered_in_order_of_first_appearance() {
+        let (idx, names) = session_indices(&["b", "a", "b", "c", "a"]);
+        assert_eq!(idx, vec![0, 1, 0, 2, 1]);
+        assert_eq!(names, vec!["b", "a", "c"]);
+        let (idx, names) = session_indices::<String>(&[]);
+        assert!(idx.is_empty() && names.is_empty());
     }
 }

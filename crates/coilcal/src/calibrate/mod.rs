@@ -30,7 +30,7 @@ pub mod shared;
 
 pub use first_order::FirstOrderParams;
 pub use fit::LmParams;
-pub use inputs::{assemble, Assembled};
+pub use inputs::{assemble, session_indices, Assembled};
 pub use robust::{calibrate_robust, Calibration, RobustParams};
 
 use rayon::prelude::*;

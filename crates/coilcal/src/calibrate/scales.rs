@@ -55,6 +55,29 @@
 //! excitation, the designed responses then add little of their own to the positions beyond the
 //! single-coil ones; they no longer bias them.
 //!
+//! ## The prior
+//!
+//! With [`ScaleParams::prior`] the cost has the term σ̂² θᵀΛθ, Λ = P⁻¹ the inverse of the prior's
+//! covariance P of θ = log s. A single-coil scale is a coil's drift since the mapping: independent,
+//! sd σ_p. A designed scale of coil j in excitation e of session σ is the sum of three parts,
+//!
+//! θ_{σej} = c_σ + d_{σj} + δ_{σej},   sd σ_p, σ_c, σ_ej,
+//!
+//! the session's common drift c_σ, coil j's own drift d_σj ([`ScaleParams::coil_prior`], by default
+//! σ_p / 10: a coil's own resistance change beside the others' in the same room) and the error of
+//! realising that current in that excitation, σ_ej = σ_I,e / |i_ej| ([`ScaleParams::current_sd`]:
+//! for a DAC of step LSB, σ_I = LSB/√12 referred to the excitation's currents, between 1 ppm and
+//! 100 %), so that P_{(ej),(e'j')} = σ_p² + σ_c² [j = j'] + σ_ej² [e = e', j = j'] within a session.
+//! A DAC's error is absolute, so a large current's own scale is held near its coil's and a small
+//! one's is free: the designed excitations keep what their large currents tell about the positions,
+//! and a small current's quantization (the OPMs' drives, 10–150 LSB) does not bias them. With an
+//! exact DAC (σ_I = 0) the scales are those of [`DesignedScales::PerCoil`] with c and d apart; with σ_I
+//! unknown, σ_ej = σ_p. [`DesignedScales::PerCoil`] has the first two parts (one d per coil and
+//! session). Why: on the simulated lab with exact placements and no drift or DAC error (coil-model
+//! truncation and noise alone), free per-excitation scales absorb the designed fields' model error
+//! and cost the fluxgate validation 1.14× of its 0.07 mm RMS position error (1.07× per coil at
+//! σ_c = 1 %, 1.02× held); the estimated scales' errors exceed their noise-only sd 2.7-fold there.
+//!
 //! ## The gauge
 //!
 //! A factor common to every scale of a session (its single-coil and designed scales), with every gain
@@ -67,8 +90,24 @@
 //!
 //! ## Uncertainty
 //!
-//! The scales' covariance is Σ_θ = σ̂² Z (ZᵀSZ)⁻¹ Zᵀ at the minimum (S at λ = 0), reported as
-//! sd(s_k) = s_k √Σ_θ,kk. Too few channels in a session, or channels that do not see the fields in
+//! At the minimum (S at λ = 0, prior included) let B = Z (ZᵀSZ)⁻¹ Zᵀ. A perturbation δρ of the
+//! weighted residuals moves the scales by δθ = −B Rᵀ δρ, R the rows r_i = ∂ρ_i/∂θ − (∂ρ_i/∂p_g) U_g⁻¹W_gᵀ
+//! of the groups eliminated (RᵀR = S − σ̂²Λ). Without a model error (a geometric model, or a VSH
+//! model without [`crate::model::ModelError`]) Σ_θ = σ̂² B. With one, the sandwich of
+//! [`super::fit`]'s "Uncertainty" over the whole array:
+//!
+//! Σ_θ = B [k (ν RᵀR + Rᵀ Ω_m R) + σ̂_p⁴ Λ] B,
+//!
+//! ν = 1 for known standard errors (else σ̂², residual-scaled), σ̂_p the σ̂ that weighted the prior,
+//! Ω_m the coil models' error covariance of the residuals: Cov(δy_ae, δy_be') = (i_eᵀ C i_e')
+//! **g**_aᵀ (W(r_a) G W(r_b)ᵀ + τ [a, b one sensor] I₃) **g**_b, the coefficients' error
+//! (C ⊗ G, W the basis fields at each sensor) shared by all sensors, which a common scale cannot
+//! average away, and the point share τ within each; k = max(1, ρᵀρ / E), E = (n − p) +
+//! Σ_g ‖(I − H_g) L_g‖² (Ω_gg = L_g L_gᵀ), the chi-square inflation for known standard errors. On the
+//! simulated lab with exact placements and no drift or DAC error the single-coil and designed
+//! scales' RMS z against the truth go from 1.42 / 2.74 (σ̂² B) to 0.77 / 0.74.
+//!
+//! Reported as sd(s_k) = s_k √Σ_θ,kk. Too few channels in a session, or channels that do not see the fields in
 //! enough different ways, make ZᵀSZ singular: refused ([`Error::Unidentifiable`], naming the
 //! session), never an arbitrary answer. The channels' results are then those of the ordinary
 //! calibration with the estimated scales applied to their single-coil excitations (so the status rules
@@ -91,8 +130,19 @@ use crate::{Error, Vec3};
 /// Options of [`calibrate_with_scales`].
 #[derive(Clone, Debug)]
 pub struct ScaleParams {
-    /// Relative size σ_p of the Gaussian prior on log s (e.g. 0.01 for 1 %); `None`: no prior.
+    /// Relative size σ_p of the Gaussian prior on log s (e.g. 0.01 for 1 %): of each single-coil
+    /// scale, and of the factor common to a session's designed currents (module doc, "The prior");
+    /// `None`: no prior at all.
     pub prior: Option<f64>,
+    /// Relative size σ_c of the per-coil part of the designed currents' scales (a coil's own drift
+    /// beside its session's common one); `None`: σ_p / 10.
+    pub coil_prior: Option<f64>,
+    /// Per excitation (index into the excitations), the standard deviation σ_I of a designed
+    /// excitation's realised coil current about its given one, in the units of its currents
+    /// (excitations.tsv's; for a DAC, LSB/√12 referred to them): the prior of a coil's current
+    /// in that excitation has the relative size σ_I / |i_ej| about its per-coil scale. Missing or
+    /// non-finite: not known, σ_p. Only with [`DesignedScales::PerExcitation`].
+    pub current_sd: Vec<f64>,
     /// What scales the designed excitations' currents get (module doc, "The designed excitations").
     pub designed: DesignedScales,
     /// Most LM iterations per pass.
@@ -110,6 +160,8 @@ impl Default for ScaleParams {
     fn default() -> Self {
         ScaleParams {
             prior: Some(0.01),
+            coil_prior: None,
+            current_sd: Vec::new(),
             designed: DesignedScales::PerExcitation,
             max_iterations: 200,
             tolerance: 1e-12,
@@ -430,13 +482,14 @@ struct Normal {
     groups: Vec<(DMatrix<f64>, DVector<f64>, DMatrix<f64>)>,
 }
 
-/// The cost and normal equations of the joint problem (module doc), with prior weight `wp`.
+/// The cost and normal equations of the joint problem (module doc), with the prior's weighted
+/// precision `prior` (σ̂²Λ, module doc "The prior"; zero for none).
 fn normal(
     model: &dyn CoilField,
     excitations: &[Excitation],
     theta: &DVector<f64>,
     groups: &mut [Group],
-    wp: f64,
+    prior: &DMatrix<f64>,
 ) -> Option<Normal> {
     let ns = theta.len();
     let mut v = DMatrix::zeros(ns, ns);
@@ -475,12 +528,10 @@ fn normal(
         }
         out.push((jac.transpose() * &jac, jac.transpose() * &rho, w));
     }
-    let w2 = wp * wp;
-    for k in 0..ns {
-        cost += w2 * theta[k] * theta[k];
-        v[(k, k)] += w2;
-        b[k] += w2 * theta[k];
-    }
+    let pt = prior * theta;
+    cost += theta.dot(&pt);
+    v += prior;
+    b += pt;
     cost.is_finite().then_some(Normal {
         cost,
         v,
@@ -617,6 +668,96 @@ fn gauge_basis(constraint: &[Option<usize>]) -> DMatrix<f64> {
     DMatrix::from_columns(&cols)
 }
 
+/// The coil models' error share of the scales' covariance (module doc, "Uncertainty"), at the
+/// minimum (`nm`, and `solved` of [`reduce`] at λ = 0): Rᵀ Ω_m R over all groups, R the rows
+/// r_i = ∂ρ_i/∂θ − (∂ρ_i/∂p_g) U_g⁻¹ W_gᵀ, with the models' error correlated across groups through
+/// their coefficients' (C ⊗ W(r) G W(r')ᵀ) and within each group through the point share (τ I₃);
+/// and Σ_g ‖(I − H_g) L_g‖², the share of the residual the model error leaves (fit.rs's E(ρᵀρ)
+/// term per group). `None` without a model error (a geometric model, or a VSH model fitted
+/// without one) or when a group's Jacobian is singular.
+fn model_error_share(
+    model: &dyn CoilField,
+    excitations: &[Excitation],
+    groups: &[Group],
+    nm: &Normal,
+    solved: &[(DMatrix<f64>, DVector<f64>)],
+    ns: usize,
+) -> Option<(DMatrix<f64>, f64)> {
+    let err = model.vsh()?.error.as_ref()?;
+    let factor = fit::ModelErrorFactor::new(err);
+    let u_exc: Vec<Vec<f64>> = excitations
+        .iter()
+        .map(|e| factor.project(&e.currents))
+        .collect();
+    let nk = u_exc.first().map_or(0, |u| u.len());
+    let kk = model.terms();
+    // G = V_G V_Gᵀ, the coefficients' share.
+    let vg = fit::psd_factor(err.gram_inverse.clone());
+    let ng = vg.ncols();
+    let tau = err.point_share.max(0.0).sqrt();
+    let mut global = DMatrix::<f64>::zeros(ns, nk * ng);
+    let mut share = DMatrix::<f64>::zeros(ns, ns);
+    let mut expected = 0.0;
+    let mut w = vec![Vec3::zeros(); kk];
+    let mut jw = vec![crate::Mat3::zeros(); kk];
+    for (g, ((u, _, _), (uinv_wt, _))) in groups.iter().zip(nm.groups.iter().zip(solved)) {
+        let p = g.data.problem(model, g.position, &g.gains);
+        let jac = p.jacobian()?;
+        model.term_fields_and_jacobians(&g.position, &mut w, &mut jw);
+        let nc = g.gains.len();
+        // Per channel, V_Gᵀ Wᵀ g_c (the coefficients' part) and Vᵀ g_c with Γ = V Vᵀ at r.
+        let a: Vec<DVector<f64>> = g
+            .gains
+            .iter()
+            .map(|gc| vg.transpose() * DVector::from_fn(kk, |k, _| w[k].dot(gc)))
+            .collect();
+        let gamma = err.spatial_factor(&w);
+        let v = fit::psd_factor(DMatrix::from_iterator(3, 3, gamma.iter().copied()));
+        let obs = &g.data.observations;
+        // T_c = Σ_{i of channel c} w_i r_i u_{e_i}ᵀ, and the local L_g.
+        let mut t = vec![DMatrix::<f64>::zeros(ns, nk); nc];
+        let mut l_loc = DMatrix::<f64>::zeros(obs.len(), 3 * nk);
+        for (i, o) in obs.iter().enumerate() {
+            let mut r = -(jac.row(i) * uinv_wt).transpose();
+            for (k, row) in g.scales_of(o) {
+                let part = Observation {
+                    excitation: row,
+                    ..*o
+                };
+                r[k] -= o.weight * p.predict(&part);
+            }
+            let ue = DVector::from_column_slice(&u_exc[g.data.row_excitation[o.excitation]]);
+            t[o.channel].ger(o.weight, &r, &ue, 1.0);
+            let vgc = v.transpose() * DVector::from_column_slice(g.gains[o.channel].as_slice());
+            for k in 0..nk {
+                for m in 0..3 {
+                    l_loc[(i, 3 * k + m)] = o.weight * ue[k] * vgc[m];
+                }
+            }
+        }
+        let mut point = DMatrix::<f64>::zeros(ns, 3 * nk);
+        for (c, tc) in t.iter().enumerate() {
+            for k in 0..nk {
+                let col = tc.column(k);
+                for m in 0..3 {
+                    point
+                        .column_mut(3 * k + m)
+                        .axpy(tau * g.gains[c][m], &col, 1.0);
+                }
+                for m in 0..ng {
+                    global.column_mut(ng * k + m).axpy(a[c][m], &col, 1.0);
+                }
+            }
+        }
+        share += &point * point.transpose();
+        let chol = u.clone().cholesky()?;
+        let left = &l_loc - &jac * chol.solve(&(jac.transpose() * &l_loc));
+        expected += left.norm_squared();
+    }
+    share += &global * global.transpose();
+    Some((share, expected))
+}
+
 /// Runs LM on the joint problem from the current state; returns (iterations, converged, normal
 /// equations at the end).
 #[allow(clippy::too_many_arguments)]
@@ -626,11 +767,11 @@ fn minimize(
     theta: &mut DVector<f64>,
     groups: &mut Vec<Group>,
     z: &DMatrix<f64>,
-    wp: f64,
+    prior: &DMatrix<f64>,
     params: &ScaleParams,
 ) -> Result<(usize, bool, Normal), Error> {
     let numerical = |what: &str| Error::Numerical(format!("coil scales: {what}"));
-    let nm = normal(model, excitations, theta, groups, wp)
+    let nm = normal(model, excitations, theta, groups, prior)
         .ok_or_else(|| numerical("non-finite residuals at the start"))?;
     let mut state = (theta.clone(), std::mem::take(groups), nm);
     let out = damped::minimize(
@@ -647,7 +788,7 @@ fn minimize(
                     .zip(moved(model, &s.1, &dp))
                     .map(|(g, (p, gs))| g.moved_to(p, gs))
                     .collect();
-            let tn = normal(model, excitations, &nt, &mut trial, wp)?;
+            let tn = normal(model, excitations, &nt, &mut trial, prior)?;
             Some((nt, trial, tn))
         },
         |s, t| *s = t,
@@ -659,6 +800,76 @@ fn minimize(
         g.refresh(excitations, theta);
     }
     Ok((out.iterations, out.converged, nm))
+}
+
+/// Smallest relative size of a designed current's own prior (an exact DAC): 1 ppm, far below any
+/// current's realisation, and keeping the prior's covariance invertible.
+const MIN_CURRENT_PRIOR: f64 = 1e-6;
+
+/// Largest: a current below its DAC's step may not be realised at all (s = 0), which no log-normal
+/// prior describes; e^±1 is loose enough for any current the data can tell.
+const MAX_CURRENT_PRIOR: f64 = 1.0;
+
+/// The per-coil part of the designed currents' prior by default, relative to σ_p: a coil's own
+/// drift (its copper's resistance against the others' in the same room) an order below the common
+/// one.
+const COIL_PRIOR_SHARE: f64 = 0.1;
+
+/// Λ, the inverse of the prior's covariance P of θ (module doc, "The prior"), in the scales'
+/// order `keys`; zero without a prior.
+fn prior_precision(
+    keys: &[Key],
+    excitations: &[Excitation],
+    params: &ScaleParams,
+) -> Result<DMatrix<f64>, Error> {
+    let ns = keys.len();
+    let Some(sp) = params.prior else {
+        return Ok(DMatrix::zeros(ns, ns));
+    };
+    let sc = params.coil_prior.unwrap_or(COIL_PRIOR_SHARE * sp);
+    // The relative size of coil c's own part in designed excitation e.
+    let own = |e: usize, c: usize| -> f64 {
+        if e == ALL {
+            return 0.0;
+        }
+        match params.current_sd.get(e) {
+            Some(&sd) if sd.is_finite() => {
+                (sd / excitations[e].currents[c].abs()).clamp(MIN_CURRENT_PRIOR, MAX_CURRENT_PRIOR)
+            }
+            _ => sp,
+        }
+    };
+    let mut cov = DMatrix::zeros(ns, ns);
+    for (a, ka) in keys.iter().enumerate() {
+        for (b, kb) in keys.iter().enumerate().skip(a) {
+            let v = match (*ka, *kb) {
+                (Key::Single(..), _) | (_, Key::Single(..)) => {
+                    if a == b {
+                        sp * sp
+                    } else {
+                        0.0
+                    }
+                }
+                (Key::Designed(s, e, c), Key::Designed(t, f, d)) if s == t => {
+                    let mut v = sp * sp;
+                    if c == d {
+                        v += sc * sc;
+                        if e == f {
+                            v += own(e, c).powi(2);
+                        }
+                    }
+                    v
+                }
+                _ => 0.0,
+            };
+            cov[(a, b)] = v;
+            cov[(b, a)] = v;
+        }
+    }
+    let chol = cov.cholesky().ok_or_else(|| {
+        Error::Numerical("coil scales: the prior's covariance is not positive definite".into())
+    })?;
+    Ok(chol.inverse())
 }
 
 /// Whether a channel's start calibration lets it take part in the scales' estimate: `ok`, or
@@ -702,7 +913,13 @@ pub fn calibrate_with_scales(
             channels.len()
         )));
     }
-    if let Some(p) = params.prior {
+    if let Some(x) = params.current_sd.iter().find(|x| **x < 0.0) {
+        return Err(Error::InvalidOption(format!(
+            "a designed current's standard deviation {x} is negative (give its size, or NaN for unknown)"
+        )));
+    }
+    for p in params.prior.iter().chain(&params.coil_prior) {
+        let p = *p;
         if !(p.is_finite() && p > 0.0) {
             return Err(Error::InvalidOption(format!(
                 "the scale prior {p} is not a positive relative size (e.g. 0.01 for 1 %)"
@@ -732,26 +949,34 @@ pub fn calibrate_with_scales(
     }
 
     // Sessions in order of first appearance among the channels that take part, and their scales.
-    let mut session_index: HashMap<&str, usize> = HashMap::new();
-    let mut names: Vec<String> = Vec::new();
-    let mut reports: Vec<SessionReport> = Vec::new();
+    let taking_part: Vec<usize> = members.iter().flatten().copied().collect();
+    let (part_session, names) = super::session_indices(
+        &taking_part
+            .iter()
+            .map(|&i| sessions[i].as_str())
+            .collect::<Vec<_>>(),
+    );
+    let session_index: HashMap<&str, usize> = names
+        .iter()
+        .enumerate()
+        .map(|(s, n)| (n.as_str(), s))
+        .collect();
+    let session_of: HashMap<usize, usize> = taking_part.iter().copied().zip(part_session).collect();
+    let mut reports: Vec<SessionReport> = names
+        .iter()
+        .map(|n| SessionReport {
+            session: n.clone(),
+            channels: 0,
+            sensors: 0,
+            gauge_fixed: true,
+        })
+        .collect();
     let mut scale_index: HashMap<Key, usize> = HashMap::new();
     let mut scale_key: Vec<Key> = Vec::new();
     for m in &members {
         let mut seen = Vec::new();
         for &i in m {
-            let s = *session_index
-                .entry(sessions[i].as_str())
-                .or_insert_with(|| {
-                    names.push(sessions[i].clone());
-                    reports.push(SessionReport {
-                        session: sessions[i].clone(),
-                        channels: 0,
-                        sensors: 0,
-                        gauge_fixed: true,
-                    });
-                    names.len() - 1
-                });
+            let s = session_of[&i];
             reports[s].channels += 1;
             if !seen.contains(&s) {
                 seen.push(s);
@@ -844,26 +1069,42 @@ pub fn calibrate_with_scales(
 
     // Pass 1 without the prior's weight known: σ̂ from the start; pass 2 with σ̂ of pass 1's end.
     let mut theta = DVector::zeros(ns);
-    let nm0 = normal(model, excitations, &theta, &mut groups, 0.0)
-        .ok_or_else(|| Error::Numerical("coil scales: non-finite residuals at the start".into()))?;
+    let precision = prior_precision(&scale_key, excitations, params)?;
+    let nm0 = normal(
+        model,
+        excitations,
+        &theta,
+        &mut groups,
+        &DMatrix::zeros(ns, ns),
+    )
+    .ok_or_else(|| Error::Numerical("coil scales: non-finite residuals at the start".into()))?;
     let mut sigma = sigma_of(nm0.cost);
     let passes = if params.prior.is_some() { 2 } else { 1 };
     let mut iterations = 0;
     let mut last = None;
     let mut cost_start = f64::NAN;
     for pass in 0..passes {
-        let wp = params.prior.map_or(0.0, |p| sigma / p);
-        let (it, conv, nm) = minimize(model, excitations, &mut theta, &mut groups, &z, wp, params)?;
+        let prior = &precision * (sigma * sigma);
+        let (it, conv, nm) = minimize(
+            model,
+            excitations,
+            &mut theta,
+            &mut groups,
+            &z,
+            &prior,
+            params,
+        )?;
         if pass == 0 {
             cost_start = nm0.cost;
         }
         iterations += it;
         // σ̂ of the data alone.
-        let prior_cost = wp * wp * theta.norm_squared();
+        let prior_cost = theta.dot(&(&prior * &theta));
+        let pass_sigma = sigma;
         sigma = sigma_of(nm.cost - prior_cost);
-        last = Some((conv, nm, wp));
+        last = Some((conv, nm, prior, pass_sigma));
     }
-    let (converged, nm, _wp) = last.expect("at least one pass");
+    let (converged, nm, prior, pass_sigma) = last.expect("at least one pass");
 
     // Uncertainty of the scales at λ = 0.
     let (s, _, solved) = reduce(&nm, 0.0)
@@ -901,7 +1142,22 @@ pub fn calibrate_with_scales(
         let e = &q * lam * q.transpose();
         DMatrix::from_fn(e.nrows(), e.ncols(), |i, j| e[(i, j)] * d[i] * d[j])
     };
-    let cov_theta = &z * inv * z.transpose() * (sigma * sigma);
+    // B = Z (ZᵀSZ)⁻¹ Zᵀ; with the coil models' error, the sandwich (module doc, "Uncertainty").
+    let bz = &z * inv * z.transpose();
+    let cov_theta = match model_error_share(model, excitations, &groups, &nm, &solved, ns) {
+        Some((share, expected)) => {
+            let rss = nm.cost - theta.dot(&(&prior * &theta));
+            let nu = if known_noise { 1.0 } else { rss / dof as f64 };
+            let k = if known_noise {
+                (rss / (dof as f64 + expected)).max(1.0)
+            } else {
+                1.0
+            };
+            let mid = ((&s - &prior) * nu + share) * k + &prior * (pass_sigma * pass_sigma);
+            &bz * mid * &bz
+        }
+        None => bz * (sigma * sigma),
+    };
     let scales: Vec<CoilScale> = scale_key
         .iter()
         .enumerate()
@@ -1052,6 +1308,7 @@ pub fn calibrate_with_scales(
 mod tests {
     use super::*;
     use crate::sim::lab::{model_channels, protocol_excitations, random_channels, synthetic_model};
+    use rand::Rng;
 
     /// All weighted residuals, with the prior's rows last.
     fn residuals(
@@ -1059,7 +1316,7 @@ mod tests {
         exc: &[Excitation],
         theta: &DVector<f64>,
         groups: &mut [Group],
-        wp: f64,
+        prior: &DMatrix<f64>,
     ) -> DVector<f64> {
         let mut out = Vec::new();
         for g in groups.iter_mut() {
@@ -1067,7 +1324,9 @@ mod tests {
             let p = g.data.problem(model, g.position, &g.gains);
             out.extend(p.residuals().unwrap().iter());
         }
-        out.extend(theta.iter().map(|t| wp * t));
+        // θᵀ prior θ = ‖Lᵀθ‖², prior = L Lᵀ.
+        let l = prior.clone().cholesky().unwrap().unpack();
+        out.extend((l.transpose() * theta).iter());
         DVector::from_vec(out)
     }
 
@@ -1120,10 +1379,25 @@ mod tests {
                 .collect()
         };
         let theta = DVector::from_fn(ns, |k, _| 0.01 * ((k as f64) * 1.7).sin());
-        let wp = 3.0;
+        // The structured prior (single-coil scales apart, the designed ones correlated), weighted.
+        let mut keys = vec![Key::Single(0, 0); ns];
+        for (k, &i) in &index {
+            keys[i] = *k;
+        }
+        let pp = ScaleParams {
+            coil_prior: Some(0.003),
+            ..Default::default()
+        };
+        let prior = prior_precision(&keys, &exc, &pp).unwrap() * 9e-4;
+        assert!(
+            prior[(
+                index[&Key::Designed(0, ALL, 0)],
+                index[&Key::Designed(0, ALL, 1)]
+            )] != 0.0
+        );
         let mut groups = mk();
-        let nm = normal(&model, &exc, &theta, &mut groups, wp).unwrap();
-        let rho = residuals(&model, &exc, &theta, &mut mk(), wp);
+        let nm = normal(&model, &exc, &theta, &mut groups, &prior).unwrap();
+        let rho = residuals(&model, &exc, &theta, &mut mk(), &prior);
         assert!((rho.norm_squared() - nm.cost).abs() <= 1e-12 * nm.cost);
         let np = ns + 9 * 3;
         let h = 1e-6;
@@ -1146,7 +1420,7 @@ mod tests {
                     g.position = p;
                     g.gains = gains;
                 }
-                residuals(&model, &exc, &t, &mut gs, wp)
+                residuals(&model, &exc, &t, &mut gs, &prior)
             };
             jac.set_column(col, &((eval(1.0) - eval(-1.0)) / (2.0 * h)));
         }
@@ -1185,6 +1459,149 @@ mod tests {
                 }
             }
         }
+    }
+
+    /// The models' error share of the scales' covariance against Rᵀ Ω R formed densely: R = (I − H)J_θ
+    /// with the groups' hat matrices H_g, Ω_ij = w_i w_j (u_i · u_j) g_iᵀ (W(r_a) G W(r_b)ᵀ + τ δ_ab I) g_j
+    /// from the model error's definition (C ⊗ the coefficients' covariance G, and the point share τ
+    /// within a group), and the expected residual share Σ_g tr(P_g Ω_gg P_g).
+    #[test]
+    fn model_error_share_is_the_dense_sandwich() {
+        // 8 coils: a two-channel sensor's 9 parameters need more than 4 coil fields.
+        let mut model = synthetic_model(8, 2, 71).unwrap();
+        let exc = protocol_excitations(&model, 1e-6).unwrap();
+        let truth = random_channels(6, 2, &model.origin, 0.07, 2.0, 72);
+        let chans = model_channels(&model, &exc, &truth, 1e-9, 73);
+        let nc = model.coils.len();
+        let kk = model.terms();
+        let mut r = crate::sim::lab::rng(74);
+        let mut psd = |n: usize, size: f64| {
+            let a = DMatrix::from_fn(n, n, |_, _| r.random_range(-1.0..1.0));
+            (&a * a.transpose() + DMatrix::identity(n, n) * 0.1) * size
+        };
+        model.error = Some(crate::model::ModelError {
+            covariance: psd(nc, 1e-18),
+            gram_inverse: psd(kk, 1e6),
+            cv_nrmse: Vec::new(),
+            point_share: 0.1,
+        });
+        let mut index = HashMap::new();
+        for (e, x) in exc.iter().enumerate() {
+            if x.is_single_coil() {
+                let n = index.len();
+                index.insert(Key::Single(0, e), n);
+            } else {
+                for (c, &i) in x.currents.iter().enumerate() {
+                    if i != 0.0 {
+                        let n = index.len();
+                        index.insert(Key::Designed(0, e, c), n);
+                    }
+                }
+            }
+        }
+        let ns = index.len();
+        let mut groups: Vec<Group> = (0..3)
+            .map(|s| {
+                let m = vec![2 * s, 2 * s + 1];
+                let cs: Vec<&Channel> = m.iter().map(|&i| &chans[i]).collect();
+                let mut g = Group::new(
+                    &model,
+                    &exc,
+                    &cs,
+                    &[0, 0],
+                    &index,
+                    DesignedScales::PerExcitation,
+                    truth[m[0]].position + Vec3::new(0.001, -0.002, 0.001),
+                    m.iter().map(|&i| truth[i].axis * truth[i].gain).collect(),
+                );
+                g.members = m;
+                g
+            })
+            .collect();
+        let theta = DVector::from_fn(ns, |k, _| 0.005 * ((k as f64) * 0.9).cos());
+        let nm = normal(&model, &exc, &theta, &mut groups, &DMatrix::zeros(ns, ns)).unwrap();
+        let (_, _, solved) = reduce(&nm, 0.0).unwrap();
+        let (share, expected) = model_error_share(&model, &exc, &groups, &nm, &solved, ns).unwrap();
+
+        // Dense: per observation its group, channel gain, weight, u and row of R.
+        let err = model.error.as_ref().unwrap();
+        let factor = fit::ModelErrorFactor::new(err);
+        let mut rows: Vec<(usize, Vec3, f64, DVector<f64>, DVector<f64>)> = Vec::new();
+        let mut w_at = Vec::new();
+        let mut trace = 0.0;
+        for (gi, g) in groups.iter().enumerate() {
+            let p = g.data.problem(&model, g.position, &g.gains);
+            let jac = p.jacobian().unwrap();
+            let n = g.data.observations.len();
+            let mut jt = DMatrix::zeros(n, ns);
+            for (i, o) in g.data.observations.iter().enumerate() {
+                for (k, row) in g.scales_of(o) {
+                    let part = Observation {
+                        excitation: row,
+                        ..*o
+                    };
+                    jt[(i, k)] -= o.weight * p.predict(&part);
+                }
+            }
+            let hat = &jac * (jac.transpose() * &jac).try_inverse().unwrap() * jac.transpose();
+            let proj = DMatrix::identity(n, n) - hat;
+            let rg = &proj * &jt;
+            let mut w = vec![Vec3::zeros(); kk];
+            let mut j = vec![crate::Mat3::zeros(); kk];
+            model.term_fields_and_jacobians(&g.position, &mut w, &mut j);
+            let gamma = err.spatial_factor(&w);
+            // Ω_gg and tr(P Ω_gg P).
+            let mut omega = DMatrix::zeros(n, n);
+            let obs = &g.data.observations;
+            let u = |o: &Observation| {
+                DVector::from_vec(
+                    factor.project(&exc[g.data.row_excitation[o.excitation]].currents),
+                )
+            };
+            for (a, oa) in obs.iter().enumerate() {
+                for (b, ob) in obs.iter().enumerate() {
+                    omega[(a, b)] = oa.weight
+                        * ob.weight
+                        * u(oa).dot(&u(ob))
+                        * g.gains[oa.channel].dot(&(gamma * g.gains[ob.channel]));
+                }
+            }
+            trace += (&proj * omega * &proj).trace();
+            for (i, o) in obs.iter().enumerate() {
+                rows.push((
+                    gi,
+                    g.gains[o.channel],
+                    o.weight,
+                    u(o),
+                    rg.row(i).transpose(),
+                ));
+            }
+            w_at.push(w);
+        }
+        let mut dense = DMatrix::zeros(ns, ns);
+        for (ga, gva, wa, ua, ra) in &rows {
+            for (gb, gvb, wb, ub, rb) in &rows {
+                let wa_g = DVector::from_fn(kk, |k, _| w_at[*ga][k].dot(gva));
+                let wb_g = DVector::from_fn(kk, |k, _| w_at[*gb][k].dot(gvb));
+                let mut spatial = wa_g.dot(&(&err.gram_inverse * wb_g));
+                if ga == gb {
+                    spatial += err.point_share * gva.dot(gvb);
+                }
+                let om = wa * wb * ua.dot(ub) * spatial;
+                dense += ra * rb.transpose() * om;
+            }
+        }
+        let scale = dense.amax();
+        assert!(scale > 0.0);
+        assert!(
+            (&share - &dense).amax() <= 1e-9 * scale,
+            "share differs from the dense sandwich by {:e} of {scale:e}",
+            (&share - &dense).amax()
+        );
+        assert!(
+            (expected - trace).abs() <= 1e-9 * trace,
+            "{expected} vs {trace}"
+        );
     }
 
     /// Z spans exactly the directions that keep each gauge-fixed session's Σθ, orthonormally.

@@ -113,10 +113,13 @@ pub fn position_errors(
 
 /// As [`position_errors`], with the coil currents' session scales estimated jointly over the
 /// channels ([`calibrate_with_scales`]); `sessions[i]` is the session of `truth[i]`'s single-coil
-/// responses. Also returns the estimated scales.
+/// responses. `current_sd`, by excitation name, replaces [`ScaleParams::current_sd`] (the sizes of
+/// the designed currents' realisation errors, as [`PaperLab::dac_current_sd`] gives them). Also
+/// returns the estimated scales.
 ///
 /// # Errors
 /// As [`position_errors`] and [`calibrate_with_scales`].
+#[allow(clippy::too_many_arguments)]
 pub fn position_errors_with_scales(
     model: &Model,
     responses: &Responses,
@@ -125,8 +128,22 @@ pub fn position_errors_with_scales(
     truth: &[TrueChannel],
     sessions: &[String],
     params: &ScaleParams,
+    current_sd: Option<&[(String, f64)]>,
 ) -> Result<(PositionErrors, Vec<CoilScale>), Error> {
     let a = calibrate::assemble(model, responses, Some(excitations), Some(info))?;
+    let mut params = params.clone();
+    if let Some(by_name) = current_sd {
+        params.current_sd = a
+            .excitations
+            .iter()
+            .map(|x| {
+                by_name
+                    .iter()
+                    .find(|(n, _)| *n == x.name)
+                    .map_or(f64::NAN, |(_, sd)| *sd)
+            })
+            .collect();
+    }
     let session_of: std::collections::HashMap<&str, &str> = truth
         .iter()
         .zip(sessions)
@@ -142,7 +159,7 @@ pub fn position_errors_with_scales(
                 .ok_or_else(|| Error::Inconsistent(format!("no session for channel `{}`", c.name)))
         })
         .collect::<Result<_, _>>()?;
-    let cal = calibrate_with_scales(model, &a.excitations, &a.channels, &sessions, params)?;
+    let cal = calibrate_with_scales(model, &a.excitations, &a.channels, &sessions, &params)?;
     Ok((measure(&cal.results, truth)?, cal.scales))
 }
 
@@ -205,7 +222,9 @@ pub fn lab_errors(lab: &PaperLab, model: &Model) -> Result<LabErrors, Error> {
 
 /// [`lab_errors`] with the coil currents' session scales estimated ([`position_errors_with_scales`];
 /// the lab's sessions, [`PaperLab::fluxgate_sessions`], [`PaperLab::opm_sessions`]); also the scales
-/// of the fluxgate validation and of the OPMs.
+/// of the fluxgate validation and of the OPMs. With `dac`, the estimate is told what the lab knows
+/// of its DAC ([`PaperLab::dac_current_sd`] at each set's drive level, as
+/// [`ScaleParams::current_sd`]); otherwise `params` as given.
 ///
 /// # Errors
 /// As [`lab_errors`] and [`calibrate_with_scales`].
@@ -213,10 +232,14 @@ pub fn lab_errors_with_scales(
     lab: &PaperLab,
     model: &Model,
     params: &ScaleParams,
+    dac: bool,
 ) -> Result<(LabErrors, Vec<CoilScale>, Vec<CoilScale>), Error> {
     let exc = design_excitations(model, lab)?;
     let fg = lab.fluxgate_responses(Some(&exc))?;
     let opm = lab.opm_responses(Some(&exc))?;
+    let with_dac = |peak: f64| -> Result<Option<Vec<(String, f64)>>, Error> {
+        dac.then(|| lab.dac_current_sd(&exc, peak)).transpose()
+    };
     let (fluxgate, fs) = position_errors_with_scales(
         model,
         &fg,
@@ -225,6 +248,7 @@ pub fn lab_errors_with_scales(
         &lab.fluxgate,
         &lab.fluxgate_sessions(),
         params,
+        with_dac(lab.config.fluxgate.drive_peak)?.as_deref(),
     )?;
     let (opm, os) = position_errors_with_scales(
         model,
@@ -234,6 +258,7 @@ pub fn lab_errors_with_scales(
         &lab.opm,
         &lab.opm_sessions(),
         params,
+        with_dac(lab.config.opm.drive_peak)?.as_deref(),
     )?;
     Ok((LabErrors { fluxgate, opm }, fs, os))
 }

@@ -1554,6 +1554,36 @@ impl PaperLab {
         Ok((s, realised))
     }
 
+    /// What the lab knows of its DAC for `excitations` driven at `peak` (T): per excitation (by
+    /// name), the standard deviation of a realised coil current about its designed one, in the units
+    /// of the excitation's currents (excitations.tsv's): LSB/√12 over the drive scale s (the pattern
+    /// is driven as s·i), 0 for an ideal DAC. LSB/√12 is the rounding error of one sample; the
+    /// fundamental of N rounded samples has less (≈ √(2/N) of it) when the current spans many LSB,
+    /// and up to the whole current when it is below one LSB, so this is a conservative size for
+    /// all but sub-LSB currents ([`crate::calibrate::scales::ScaleParams::current_sd`]).
+    ///
+    /// # Errors
+    /// As [`PaperLab::fluxgate_responses`].
+    pub fn dac_current_sd(
+        &self,
+        excitations: &Excitations,
+        peak: f64,
+    ) -> Result<Vec<(String, f64)>, Error> {
+        let d = &self.config.drive;
+        let lsb = if d.dac_bits == 0 {
+            0.0
+        } else {
+            2.0 * d.dac_range / 2f64.powi(d.dac_bits as i32)
+        };
+        self.excitation_patterns(excitations)?
+            .iter()
+            .map(|p| {
+                let (s, _) = self.drive(p, peak)?;
+                Ok((p.name.clone(), lsb / 12f64.sqrt() / s))
+            })
+            .collect()
+    }
+
     /// The fundamental amplitude of a sine of `amplitude` (A) synthesised by the DAC (module docs).
     pub fn dac(&self, amplitude: f64) -> Result<f64, String> {
         let d = &self.config.drive;
