@@ -143,4 +143,22 @@ fn coil_scales_refusals_write_nothing() {
     run.check(2);
     assert!(run.stderr.contains("relative size"), "{}", run.context());
     assert!(!dir.path().join("calibration.tsv").exists());
+    // A designed current's realisation error that is no size.
+    let run = coilcal(
+        dir.path(),
+        [
+            "calibrate",
+            "--model",
+            "ds/model.json",
+            "--responses",
+            "ds/responses.tsv",
+            "--coil-scales",
+            "--current-sd=-1e-6",
+            "-o",
+            "calibration.tsv",
+        ],
+    );
+    run.check(2);
+    assert!(run.stderr.contains("is not a current"), "{}", run.context());
+    assert!(!dir.path().join("calibration.tsv").exists());
 }

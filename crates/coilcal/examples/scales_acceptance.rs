@@ -130,9 +130,26 @@ fn main() {
                 ..Default::default()
             };
             let (refined, _, _, _) = refine::refine(&lab.mapping, &refine_params).unwrap();
+            let mut this_seed = Vec::new();
             for (m, base) in [(&plain, 0), (&refined, 2)] {
                 let e = lab_errors(&lab, m).unwrap();
                 let (s, fs, os) = lab_errors_with_scales(&lab, m, &params, dac).unwrap();
+                this_seed.push((e.fluxgate.aligned, e.opm.aligned));
+                this_seed.push((s.fluxgate.aligned, s.opm.aligned));
+                if base == 2 {
+                    let (f0, o0) = this_seed[0];
+                    eprintln!(
+                        "  {size} mm/deg seed {}: plain {:.4} / {:.4} mm, ratios {}",
+                        config.seed,
+                        f0 * 1e3,
+                        o0 * 1e3,
+                        this_seed[1..]
+                            .iter()
+                            .map(|(f, o)| format!("{:.3} / {:.3}", f / f0, o / o0))
+                            .collect::<Vec<_>>()
+                            .join(", ")
+                    );
+                }
                 for (v, e) in [(base, &e), (base + 1, &s)] {
                     sums[v][0] += e.fluxgate.aligned.powi(2);
                     sums[v][1] += e.opm.aligned.powi(2);

@@ -280,8 +280,9 @@ fn paper_lab_fluxgate_errors_halve_with_scales_and_refinement() {
     let params = ScaleParams::default();
     let plain_errors = lab_errors(&lab, &plain).unwrap();
     let base = plain_errors.fluxgate.aligned;
-    let (scaled, fs, _) = lab_errors_with_scales(&lab, &plain, &params, false).unwrap();
-    let (both, _, _) = lab_errors_with_scales(&lab, &refined, &params, false).unwrap();
+    // The lab knows its DAC (`PaperLab::dac_current_sd`).
+    let (scaled, fs, _) = lab_errors_with_scales(&lab, &plain, &params, true).unwrap();
+    let (both, _, _) = lab_errors_with_scales(&lab, &refined, &params, true).unwrap();
     eprintln!(
         "fluxgate RMS {base:e} m; scales {:.2}x; refined + scales {:.2}x",
         scaled.fluxgate.aligned / base,
@@ -300,4 +301,58 @@ fn paper_lab_fluxgate_errors_halve_with_scales_and_refinement() {
     // One session of single coils (17 working coils), and the coils' currents in the designed ones.
     assert_eq!(fs.iter().filter(|s| !s.designed).count(), 17);
     assert!(fs.iter().all(|s| s.session == "session1"));
+}
+
+/// Issue 11's "no worse when the placements are exact", on the clean lab (no drift, an exact DAC and
+/// fluxgate: the coil models' truncation and the noise are its only errors), seeds 2022-2024. Told
+/// that its DAC is exact, the estimate holds each designed current's scale at its coil's (module
+/// doc, "The prior"), and refined + scales keeps the fluxgate's RMS error over the seeds within 1.05x
+/// of the plain one (1.00x); with free per-excitation scales (the DAC not known) they absorb the
+/// designed fields' model error: 1.18x on these seeds, 1.13x over 5. The single-coil scales (truly 1)
+/// lie within their sd, the models' error included (RMS z 0.77 over 5 seeds; 1.42 without it).
+#[test]
+fn clean_lab_exact_placements_no_worse_with_scales() {
+    use coilcal::model::refine::{self, RefineParams};
+    use coilcal::model::{self as coil_model, FitParams};
+    use coilcal::sim::acceptance::{self, lab_errors, lab_errors_with_scales};
+    use coilcal::sim::paper::{PaperConfig, PaperLab};
+    let params = ScaleParams::default();
+    let (mut plain_ss, mut both_ss, mut zz, mut nz) = (0.0, 0.0, 0.0, 0usize);
+    for seed in 2022..2025 {
+        let mut c = PaperConfig {
+            seed,
+            ..Default::default()
+        };
+        c.fluxgate.placement_position_error = 0.0;
+        c.fluxgate.placement_angle_error_deg = 0.0;
+        acceptance::clean(&mut c);
+        let lab = PaperLab::new(&c).unwrap();
+        let fit = FitParams {
+            lmax: 5,
+            origin: None,
+        };
+        let (plain, _) = coil_model::fit(&lab.mapping, &fit).unwrap();
+        let rp = RefineParams {
+            folds: 0,
+            ..Default::default()
+        };
+        let (refined, _, _, _) = refine::refine(&lab.mapping, &rp).unwrap();
+        let base = lab_errors(&lab, &plain).unwrap().fluxgate.aligned;
+        let (both, fs, _) = lab_errors_with_scales(&lab, &refined, &params, true).unwrap();
+        eprintln!(
+            "seed {seed}: fluxgate RMS {base:e} m, refined + scales {:.3}x",
+            both.fluxgate.aligned / base
+        );
+        plain_ss += base * base;
+        both_ss += both.fluxgate.aligned.powi(2);
+        for s in fs.iter().filter(|s| !s.designed) {
+            zz += ((s.scale - 1.0) / s.sd).powi(2);
+            nz += 1;
+        }
+    }
+    let ratio = (both_ss / plain_ss).sqrt();
+    let rms_z = (zz / nz as f64).sqrt();
+    eprintln!("refined + scales over the seeds {ratio:.3}x; single-coil scales RMS z {rms_z:.2} over {nz}");
+    assert!(ratio < 1.05, "{ratio}");
+    assert!((0.4..1.3).contains(&rms_z), "RMS z {rms_z}");
 }

@@ -71,9 +71,12 @@
 //! A DAC's error is absolute, so a large current's own scale is held near its coil's and a small
 //! one's is free: the designed excitations keep what their large currents tell about the positions,
 //! and a small current's quantization (the OPMs' drives, 10–150 LSB) does not bias them. With an
-//! exact DAC (σ_I = 0) the scales are those of [`DesignedScales::PerCoil`] with c and d apart; with σ_I
-//! unknown, σ_ej = σ_p. [`DesignedScales::PerCoil`] has the first two parts (one d per coil and
-//! session). Why: on the simulated lab with exact placements and no drift or DAC error (coil-model
+//! exact DAC (σ_I = 0) the scales are those of [`DesignedScales::PerCoil`] with c and d apart.
+//! [`DesignedScales::PerCoil`] has the first two parts (one d per coil and session) when
+//! [`ScaleParams::current_sd`] is given. Where σ_I is not known, each designed scale has a prior
+//! of its own, sd σ_p, as a single coil's (the estimate before this prior: the common part then
+//! weighs with 1/√n, which on the simulated paper lab happened to suit the OPMs' scales without
+//! refinement, 0.40× against 0.68× with c free). Why: on the simulated lab with exact placements and no drift or DAC error (coil-model
 //! truncation and noise alone), free per-excitation scales absorb the designed fields' model error
 //! and cost the fluxgate validation 1.14× of its 0.07 mm RMS position error (1.07× per coil at
 //! σ_c = 1 %, 1.02× held); the estimated scales' errors exceed their noise-only sd 2.7-fold there.
@@ -744,8 +747,8 @@ fn model_error_share(
                         .column_mut(3 * k + m)
                         .axpy(tau * g.gains[c][m], &col, 1.0);
                 }
-                for m in 0..ng {
-                    global.column_mut(ng * k + m).axpy(a[c][m], &col, 1.0);
+                for (m, &am) in a[c].iter().enumerate() {
+                    global.column_mut(ng * k + m).axpy(am, &col, 1.0);
                 }
             }
         }
@@ -827,39 +830,38 @@ fn prior_precision(
         return Ok(DMatrix::zeros(ns, ns));
     };
     let sc = params.coil_prior.unwrap_or(COIL_PRIOR_SHARE * sp);
-    // The relative size of coil c's own part in designed excitation e.
-    let own = |e: usize, c: usize| -> f64 {
+    // The relative size of coil c's own part in designed excitation e (0 for a scale shared by the
+    // session's designed excitations), if the designed currents' realisation is known.
+    let own = |e: usize, c: usize| -> Option<f64> {
         if e == ALL {
-            return 0.0;
+            return (!params.current_sd.is_empty()).then_some(0.0);
         }
         match params.current_sd.get(e) {
-            Some(&sd) if sd.is_finite() => {
-                (sd / excitations[e].currents[c].abs()).clamp(MIN_CURRENT_PRIOR, MAX_CURRENT_PRIOR)
-            }
-            _ => sp,
+            Some(&sd) if sd.is_finite() => Some(
+                (sd / excitations[e].currents[c].abs()).clamp(MIN_CURRENT_PRIOR, MAX_CURRENT_PRIOR),
+            ),
+            _ => None,
         }
     };
     let mut cov = DMatrix::zeros(ns, ns);
     for (a, ka) in keys.iter().enumerate() {
         for (b, kb) in keys.iter().enumerate().skip(a) {
             let v = match (*ka, *kb) {
-                (Key::Single(..), _) | (_, Key::Single(..)) => {
-                    if a == b {
-                        sp * sp
-                    } else {
-                        0.0
-                    }
-                }
-                (Key::Designed(s, e, c), Key::Designed(t, f, d)) if s == t => {
+                // Structured: both of one session, their realisation known.
+                (Key::Designed(s, e, c), Key::Designed(t, f, d))
+                    if s == t && own(e, c).is_some() && own(f, d).is_some() =>
+                {
                     let mut v = sp * sp;
                     if c == d {
                         v += sc * sc;
                         if e == f {
-                            v += own(e, c).powi(2);
+                            v += own(e, c).unwrap_or(0.0).powi(2);
                         }
                     }
                     v
                 }
+                // Otherwise each scale on its own.
+                _ if a == b => sp * sp,
                 _ => 0.0,
             };
             cov[(a, b)] = v;
@@ -1386,6 +1388,7 @@ mod tests {
         }
         let pp = ScaleParams {
             coil_prior: Some(0.003),
+            current_sd: vec![1e-7; exc.len()],
             ..Default::default()
         };
         let prior = prior_precision(&keys, &exc, &pp).unwrap() * 9e-4;
@@ -1523,10 +1526,11 @@ mod tests {
         let (_, _, solved) = reduce(&nm, 0.0).unwrap();
         let (share, expected) = model_error_share(&model, &exc, &groups, &nm, &solved, ns).unwrap();
 
-        // Dense: per observation its group, channel gain, weight, u and row of R.
         let err = model.error.as_ref().unwrap();
         let factor = fit::ModelErrorFactor::new(err);
-        let mut rows: Vec<(usize, Vec3, f64, DVector<f64>, DVector<f64>)> = Vec::new();
+        // Per observation: its group, its channel's gain, weight, u and row of R.
+        type Row = (usize, Vec3, f64, DVector<f64>, DVector<f64>);
+        let mut rows: Vec<Row> = Vec::new();
         let mut w_at = Vec::new();
         let mut trace = 0.0;
         for (gi, g) in groups.iter().enumerate() {
