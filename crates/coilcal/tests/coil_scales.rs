@@ -162,6 +162,72 @@ fn recovers_two_per_cent_coil_scales_and_improves_positions() {
     }
 }
 
+/// The structured prior (`calibrate::scales` module doc, "The prior"): told that the designed
+/// currents are realised exactly (`current_sd` 0), the per-excitation scales of a coil in a session
+/// coincide (to the 1 ppm floor) and equal the per-coil estimate under the same prior; not told,
+/// each has its own 1 % prior and they spread.
+#[test]
+fn exact_current_realisation_makes_per_excitation_scales_per_coil() {
+    let truth_scales = [random_scales(0.02, 43), random_scales(0.02, 44)];
+    // Noise well above the prior's 1 ppm floor for the scales (sd ~1e-4).
+    let (model, exc, _, chans, sessions) = lab(30, 1e-10, true, &truth_scales);
+    let run = |designed: DesignedScales, current_sd: Vec<f64>| {
+        // A loose prior, so that its weight (σ̂² / σ_p², σ̂ residual-scaled here) hardly matters:
+        // σ̂ counts the tied per-excitation scales among the parameters (11 % larger).
+        let params = ScaleParams {
+            prior: Some(0.1),
+            designed,
+            current_sd,
+            ..Default::default()
+        };
+        calibrate_with_scales(&model, &exc, &chans, &sessions, &params).unwrap()
+    };
+    let exact = vec![0.0; exc.len()];
+    let per_exc = run(DesignedScales::PerExcitation, exact.clone());
+    let per_coil = run(DesignedScales::PerCoil, exact);
+    let free = run(DesignedScales::PerExcitation, Vec::new());
+    // The largest relative spread of a coil's designed scales within a session.
+    let spread = |est: &coilcal::calibrate::scales::ScaleCalibration| {
+        let mut worst = 0.0f64;
+        for s in est.scales.iter().filter(|s| s.designed) {
+            for t in est
+                .scales
+                .iter()
+                .filter(|t| t.designed && t.session == s.session && t.coil == s.coil)
+            {
+                worst = worst.max((s.scale / t.scale).ln().abs());
+            }
+        }
+        worst
+    };
+    let (tied, loose) = (spread(&per_exc), spread(&free));
+    eprintln!("spread of a coil's designed scales: exact DAC {tied:e}, not known {loose:e}");
+    assert!(tied < 2e-5, "{tied}");
+    assert!(loose > 100.0 * tied, "{loose} vs {tied}");
+    for s in per_exc.scales.iter() {
+        let t = per_coil
+            .scales
+            .iter()
+            .find(|t| {
+                t.session == s.session
+                    && t.coil == s.coil
+                    && t.designed == s.designed
+                    && (s.designed || t.excitation == s.excitation)
+            })
+            .unwrap();
+        assert!(
+            (s.scale - t.scale).abs() < 0.1 * t.sd,
+            "{} {} {}: {} per excitation, {} ± {} per coil",
+            s.session,
+            s.coil,
+            s.excitation,
+            s.scale,
+            t.scale,
+            t.sd
+        );
+    }
+}
+
 #[test]
 fn exact_data_give_scales_one_within_their_sd() {
     let ones = [vec![1.0; 12], vec![1.0; 12]];
