@@ -76,10 +76,16 @@
 //! [`ScaleParams::current_sd`] is given. Where σ_I is not known, each designed scale has a prior
 //! of its own, sd σ_p, as a single coil's (the estimate before this prior: the common part then
 //! weighs with 1/√n, which on the simulated paper lab happened to suit the OPMs' scales without
-//! refinement, 0.40× against 0.68× with c free). Why: on the simulated lab with exact placements and no drift or DAC error (coil-model
-//! truncation and noise alone), free per-excitation scales absorb the designed fields' model error
-//! and cost the fluxgate validation 1.14× of its 0.07 mm RMS position error (1.07× per coil at
-//! σ_c = 1 %, 1.02× held); the estimated scales' errors exceed their noise-only sd 2.7-fold there.
+//! refinement, 0.40× against 0.68× with c free).
+//!
+//! Why (`examples/scales_acceptance.rs`, 5 seeds): on the simulated lab with exact placements and no
+//! drift or DAC error (coil-model truncation and noise its only errors), free per-excitation scales
+//! absorb the designed fields' model error and, with placement refinement, cost the fluxgate
+//! validation 1.14× of its 0.07 mm RMS position error (per coil at σ_c = 1 %: 1.07×; σ_c = 0.1 %:
+//! 1.04×; held: 1.02×; the scales' errors were 2.7× their noise-only sd). Told its exact DAC the
+//! estimate costs 1.04×; on the paper preset refined + scales goes from 0.31 / 0.33× (fluxgate /
+//! OPM, 0 mm/°) and 0.36 / 0.45× (1 mm/°) to 0.30 / 0.32× and 0.34 / 0.45×, on `paper-realistic`
+//! from 0.31 / 0.99× and 0.34 / 0.98× to 0.31 / 1.01× and 0.34 / 1.00×.
 //!
 //! ## The gauge
 //!
