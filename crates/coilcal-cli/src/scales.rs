@@ -14,6 +14,8 @@ pub struct ScaleOptions<'a> {
     pub prior: Option<f64>,
     /// `--designed-scales`.
     pub designed: scales::DesignedScales,
+    /// `--current-sd` (A), `None` for not known.
+    pub current_sd: Option<f64>,
     /// `--scales-output`.
     pub output: Option<&'a std::path::Path>,
 }
@@ -60,6 +62,24 @@ pub fn parse_scale_prior(s: &str) -> Result<ScalePrior, String> {
     })
 }
 
+/// `--current-sd` of `calibrate --coil-scales` and `self-calibrate`: a current with its unit (A, mA,
+/// uA or µA), ≥ 0, returned in A.
+pub fn parse_current_sd(s: &str) -> Result<f64, String> {
+    let t = s.trim();
+    // Longest unit first, so that `mA` is not read as `A`.
+    [("mA", 1e-3), ("uA", 1e-6), ("µA", 1e-6), ("A", 1.0)]
+        .iter()
+        .find_map(|(u, f)| {
+            t.strip_suffix(u)
+                .and_then(|n| n.trim().parse::<f64>().ok())
+                .map(|x| x * f)
+        })
+        .filter(|x| x.is_finite() && *x >= 0.0)
+        .ok_or_else(|| {
+            format!("`{s}` is not a current with its unit, e.g. 30uA or 0.03mA (A, mA, uA or µA), at least 0")
+        })
+}
+
 /// The session of each assembled channel from channels.tsv (`session`; one session, `all`, for
 /// channels without one).
 pub fn sessions(assembled: &Assembled, info: Option<&[ChannelInfo]>) -> Vec<String> {
@@ -86,6 +106,15 @@ pub fn run(
     let params = ScaleParams {
         prior: options.prior,
         designed: options.designed,
+        // The one size for every designed excitation; the single coils' drives are not quantized
+        // noticeably (their currents are the largest).
+        current_sd: options.current_sd.map_or_else(Vec::new, |sd| {
+            assembled
+                .excitations
+                .iter()
+                .map(|x| if x.is_single_coil() { f64::NAN } else { sd })
+                .collect()
+        }),
         calibrate,
         ..Default::default()
     };
@@ -139,4 +168,27 @@ pub fn run(
         );
     }
     Ok((cal.results, cal.scales))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::parse_current_sd as parse_current;
+
+    #[test]
+    fn current_sd_takes_a_unit() {
+        for (text, amps) in [
+            ("0.5A", 0.5),
+            ("30uA", 30e-6),
+            ("30 µA", 30e-6),
+            ("2.5e-2mA", 2.5e-5),
+            ("0A", 0.0),
+        ] {
+            let v = parse_current(text).unwrap();
+            assert!((v - amps).abs() <= 1e-12 * amps, "{text}: {v}");
+        }
+        for bad in ["30", "-1mA", "30 mV", "nanA", "infA", ""] {
+            let e = parse_current(bad).unwrap_err();
+            assert!(e.contains("30uA"), "{bad}: {e}");
+        }
+    }
 }

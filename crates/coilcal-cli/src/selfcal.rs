@@ -63,7 +63,7 @@ pub struct SelfCalibrateArgs {
     /// units, with a unit (A, mA, uA): the drive's resolution, e.g. a DAC's quantization (a sine of
     /// many steps q at N samples per period: about q·√(2/(3N)); larger for currents of a few steps),
     /// counted in the sd as an error common to all channels of an excitation. Needs responses_sd.tsv.
-    #[arg(long, value_parser = parse_current, requires = "excitations")]
+    #[arg(long, value_parser = crate::scales::parse_current_sd, requires = "excitations")]
     pub current_sd: Option<f64>,
     /// Output (calibration.tsv).
     #[arg(short, long)]
@@ -119,38 +119,6 @@ fn read_references(path: &Path) -> Result<HashMap<String, Reference>> {
         );
     }
     Ok(out)
-}
-
-/// `--current-sd`: a current with its unit (A, mA, uA or µA), ≥ 0.
-pub fn parse_current(s: &str) -> Result<f64, String> {
-    let t = s.trim();
-    // Longest unit first, so that `mA` is not read as `A`.
-    [("mA", 1e-3), ("uA", 1e-6), ("µA", 1e-6), ("A", 1.0)]
-        .iter()
-        .find_map(|(u, f)| {
-            t.strip_suffix(u)
-                .and_then(|n| n.trim().parse::<f64>().ok())
-                .map(|x| x * f)
-        })
-        .filter(|x| x.is_finite() && *x >= 0.0)
-        .ok_or_else(|| {
-            format!("`{s}` is not a current with its unit, e.g. 30uA or 0.03mA (A, mA, uA or µA), at least 0")
-        })
-}
-
-/// Session names as indices 0.. in the order they first appear.
-fn session_indices(names: &[String]) -> Vec<usize> {
-    let mut seen: Vec<&String> = Vec::new();
-    names
-        .iter()
-        .map(|n| match seen.iter().position(|s| *s == n) {
-            Some(i) => i,
-            None => {
-                seen.push(n);
-                seen.len() - 1
-            }
-        })
-        .collect()
 }
 
 /// `coilcal self-calibrate`.
@@ -261,7 +229,11 @@ pub fn run(args: &SelfCalibrateArgs) -> Result<()> {
             ..Default::default()
         },
         sessions: if args.sessions {
-            session_indices(&crate::scales::sessions(&assembled, channels.as_deref()))
+            coilcal::calibrate::session_indices(&crate::scales::sessions(
+                &assembled,
+                channels.as_deref(),
+            ))
+            .0
         } else {
             Vec::new()
         },
@@ -428,27 +400,4 @@ pub fn run(args: &SelfCalibrateArgs) -> Result<()> {
         crate::out!("wrote {}", o.display());
     }
     Ok(())
-}
-
-#[cfg(test)]
-mod tests {
-    use super::parse_current;
-
-    #[test]
-    fn current_sd_takes_a_unit() {
-        for (text, amps) in [
-            ("0.5A", 0.5),
-            ("30uA", 30e-6),
-            ("30 µA", 30e-6),
-            ("2.5e-2mA", 2.5e-5),
-            ("0A", 0.0),
-        ] {
-            let v = parse_current(text).unwrap();
-            assert!((v - amps).abs() <= 1e-12 * amps, "{text}: {v}");
-        }
-        for bad in ["30", "-1mA", "30 mV", "nanA", "infA", ""] {
-            let e = parse_current(bad).unwrap_err();
-            assert!(e.contains("30uA"), "{bad}: {e}");
-        }
-    }
 }

@@ -5,7 +5,7 @@
 use std::path::Path;
 
 use coilcal::io;
-use coilcal::sim::acceptance::dac_current_sd;
+use coilcal::sim::acceptance::dac_error_rms;
 use coilcal::sim::paper::{PaperConfig, PaperLab};
 
 mod common;
@@ -95,7 +95,7 @@ fn current_sd_counts_the_dac_error_and_leaves_the_estimates() {
     let config = PaperConfig::from_toml_file(&d.join("ds2/config.toml")).unwrap();
     let lab = PaperLab::new(&config).unwrap();
     let exc = io::read_excitations(&d.join("ds2/excitations.tsv")).unwrap();
-    let sd = dac_current_sd(&lab, &exc, config.opm.drive_peak).unwrap();
+    let sd = dac_error_rms(&lab, &exc, config.opm.drive_peak).unwrap();
     assert!((1e-5..1e-4).contains(&sd), "{sd:e} A");
     let sd_arg = format!("{:.4}uA", sd * 1e6);
 

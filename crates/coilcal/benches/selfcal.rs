@@ -12,7 +12,7 @@ use coilcal::calibrate::selfcal::{self, Reference, SelfCalParams, SelfStart};
 use coilcal::calibrate::{self};
 use coilcal::currents::{self, CurrentsParams};
 use coilcal::model::{self, FitParams};
-use coilcal::sim::acceptance::dac_current_sd;
+use coilcal::sim::acceptance::dac_error_rms;
 use coilcal::sim::lab::{self, sensor_infos};
 use coilcal::sim::paper::{PaperConfig, PaperLab};
 use criterion::{criterion_group, criterion_main, Criterion};
@@ -68,7 +68,7 @@ fn bench_selfcal(c: &mut Criterion) {
         tail_degrees: 3,
         ..plain.clone()
     };
-    let sd = dac_current_sd(&lab, &exc, lab.config.opm.drive_peak).expect("the DAC's error");
+    let sd = dac_error_rms(&lab, &exc, lab.config.opm.drive_peak).expect("the DAC's error");
     let current = SelfCalParams {
         current_sd: selfcal::designed_current_sd(&a.excitations, sd),
         ..tail.clone()

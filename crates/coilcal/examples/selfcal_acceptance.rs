@@ -194,9 +194,9 @@ fn main() {
     // The designed currents' error the sd count on the paper lab (SC_CURRENT_SD=0: none; a number:
     // that sd, A; a factor `x0.5`: the DAC's error size times it; `oracle`: each current's own
     // error, a diagnostic): by default the size of the lab's own DAC error at the OPM drive
-    // (sim::acceptance::dac_current_sd), the same for every designed current.
+    // (sim::acceptance::dac_error_rms), the same for every designed current.
     let peak = lab.config.opm.drive_peak;
-    let dac_sd = acceptance::dac_current_sd(&lab, &exc, peak).unwrap();
+    let dac_sd = acceptance::dac_error_rms(&lab, &exc, peak).unwrap();
     let oracle = std::env::var("SC_CURRENT_SD").is_ok_and(|v| v == "oracle");
     let current_sd = match std::env::var("SC_CURRENT_SD") {
         Ok(v) if v == "oracle" => dac_sd,

@@ -162,6 +162,72 @@ fn recovers_two_per_cent_coil_scales_and_improves_positions() {
     }
 }
 
+/// The structured prior (`calibrate::scales` module doc, "The prior"): told that the designed
+/// currents are realised exactly (`current_sd` 0), the per-excitation scales of a coil in a session
+/// coincide (to the 1 ppm floor) and equal the per-coil estimate under the same prior; not told,
+/// each has its own 1 % prior and they spread.
+#[test]
+fn exact_current_realisation_makes_per_excitation_scales_per_coil() {
+    let truth_scales = [random_scales(0.02, 43), random_scales(0.02, 44)];
+    // Noise well above the prior's 1 ppm floor for the scales (sd ~1e-4).
+    let (model, exc, _, chans, sessions) = lab(30, 1e-10, true, &truth_scales);
+    let run = |designed: DesignedScales, current_sd: Vec<f64>| {
+        // A loose prior, so that its weight (σ̂² / σ_p², σ̂ residual-scaled here) hardly matters:
+        // σ̂ counts the tied per-excitation scales among the parameters (11 % larger).
+        let params = ScaleParams {
+            prior: Some(0.1),
+            designed,
+            current_sd,
+            ..Default::default()
+        };
+        calibrate_with_scales(&model, &exc, &chans, &sessions, &params).unwrap()
+    };
+    let exact = vec![0.0; exc.len()];
+    let per_exc = run(DesignedScales::PerExcitation, exact.clone());
+    let per_coil = run(DesignedScales::PerCoil, exact);
+    let free = run(DesignedScales::PerExcitation, Vec::new());
+    // The largest relative spread of a coil's designed scales within a session.
+    let spread = |est: &coilcal::calibrate::scales::ScaleCalibration| {
+        let mut worst = 0.0f64;
+        for s in est.scales.iter().filter(|s| s.designed) {
+            for t in est
+                .scales
+                .iter()
+                .filter(|t| t.designed && t.session == s.session && t.coil == s.coil)
+            {
+                worst = worst.max((s.scale / t.scale).ln().abs());
+            }
+        }
+        worst
+    };
+    let (tied, loose) = (spread(&per_exc), spread(&free));
+    eprintln!("spread of a coil's designed scales: exact DAC {tied:e}, not known {loose:e}");
+    assert!(tied < 2e-5, "{tied}");
+    assert!(loose > 100.0 * tied, "{loose} vs {tied}");
+    for s in per_exc.scales.iter() {
+        let t = per_coil
+            .scales
+            .iter()
+            .find(|t| {
+                t.session == s.session
+                    && t.coil == s.coil
+                    && t.designed == s.designed
+                    && (s.designed || t.excitation == s.excitation)
+            })
+            .unwrap();
+        assert!(
+            (s.scale - t.scale).abs() < 0.1 * t.sd,
+            "{} {} {}: {} per excitation, {} ± {} per coil",
+            s.session,
+            s.coil,
+            s.excitation,
+            s.scale,
+            t.scale,
+            t.sd
+        );
+    }
+}
+
 #[test]
 fn exact_data_give_scales_one_within_their_sd() {
     let ones = [vec![1.0; 12], vec![1.0; 12]];
@@ -280,8 +346,9 @@ fn paper_lab_fluxgate_errors_halve_with_scales_and_refinement() {
     let params = ScaleParams::default();
     let plain_errors = lab_errors(&lab, &plain).unwrap();
     let base = plain_errors.fluxgate.aligned;
-    let (scaled, fs, _) = lab_errors_with_scales(&lab, &plain, &params).unwrap();
-    let (both, _, _) = lab_errors_with_scales(&lab, &refined, &params).unwrap();
+    // The lab knows its DAC (`PaperLab::dac_current_sd`).
+    let (scaled, fs, _) = lab_errors_with_scales(&lab, &plain, &params, true).unwrap();
+    let (both, _, _) = lab_errors_with_scales(&lab, &refined, &params, true).unwrap();
     eprintln!(
         "fluxgate RMS {base:e} m; scales {:.2}x; refined + scales {:.2}x",
         scaled.fluxgate.aligned / base,
@@ -300,4 +367,58 @@ fn paper_lab_fluxgate_errors_halve_with_scales_and_refinement() {
     // One session of single coils (17 working coils), and the coils' currents in the designed ones.
     assert_eq!(fs.iter().filter(|s| !s.designed).count(), 17);
     assert!(fs.iter().all(|s| s.session == "session1"));
+}
+
+/// Issue 11's "no worse when the placements are exact", on the clean lab (no drift, an exact DAC and
+/// fluxgate: the coil models' truncation and the noise are its only errors), seeds 2022-2024. Told
+/// that its DAC is exact, the estimate holds each designed current's scale at its coil's (module
+/// doc, "The prior"), and refined + scales keeps the fluxgate's RMS error over the seeds within 1.05x
+/// of the plain one (1.00x); with free per-excitation scales (the DAC not known) they absorb the
+/// designed fields' model error: 1.18x on these seeds, 1.13x over 5. The single-coil scales (truly 1)
+/// lie within their sd, the models' error included (RMS z 0.77 over 5 seeds; 1.42 without it).
+#[test]
+fn clean_lab_exact_placements_no_worse_with_scales() {
+    use coilcal::model::refine::{self, RefineParams};
+    use coilcal::model::{self as coil_model, FitParams};
+    use coilcal::sim::acceptance::{self, lab_errors, lab_errors_with_scales};
+    use coilcal::sim::paper::{PaperConfig, PaperLab};
+    let params = ScaleParams::default();
+    let (mut plain_ss, mut both_ss, mut zz, mut nz) = (0.0, 0.0, 0.0, 0usize);
+    for seed in 2022..2025 {
+        let mut c = PaperConfig {
+            seed,
+            ..Default::default()
+        };
+        c.fluxgate.placement_position_error = 0.0;
+        c.fluxgate.placement_angle_error_deg = 0.0;
+        acceptance::clean(&mut c);
+        let lab = PaperLab::new(&c).unwrap();
+        let fit = FitParams {
+            lmax: 5,
+            origin: None,
+        };
+        let (plain, _) = coil_model::fit(&lab.mapping, &fit).unwrap();
+        let rp = RefineParams {
+            folds: 0,
+            ..Default::default()
+        };
+        let (refined, _, _, _) = refine::refine(&lab.mapping, &rp).unwrap();
+        let base = lab_errors(&lab, &plain).unwrap().fluxgate.aligned;
+        let (both, fs, _) = lab_errors_with_scales(&lab, &refined, &params, true).unwrap();
+        eprintln!(
+            "seed {seed}: fluxgate RMS {base:e} m, refined + scales {:.3}x",
+            both.fluxgate.aligned / base
+        );
+        plain_ss += base * base;
+        both_ss += both.fluxgate.aligned.powi(2);
+        for s in fs.iter().filter(|s| !s.designed) {
+            zz += ((s.scale - 1.0) / s.sd).powi(2);
+            nz += 1;
+        }
+    }
+    let ratio = (both_ss / plain_ss).sqrt();
+    let rms_z = (zz / nz as f64).sqrt();
+    eprintln!("refined + scales over the seeds {ratio:.3}x; single-coil scales RMS z {rms_z:.2} over {nz}");
+    assert!(ratio < 1.05, "{ratio}");
+    assert!((0.4..1.3).contains(&rms_z), "RMS z {rms_z}");
 }

@@ -10,7 +10,7 @@
 use coilcal::calibrate::selfcal::{self, Reference, SelfCalParams, SelfCalibration, SelfStart};
 use coilcal::calibrate::{self, ChannelResult, Status};
 use coilcal::model::{self, FitParams};
-use coilcal::sim::acceptance::{dac_current_sd, design_excitations};
+use coilcal::sim::acceptance::{dac_error_rms, design_excitations};
 use coilcal::sim::lab::{self, sensor_infos, TrueChannel};
 use coilcal::sim::paper::{PaperConfig, PaperLab};
 
@@ -95,7 +95,7 @@ fn paper_lab(
         .iter()
         .map(|t| usize::from(t.name.ends_with("-by")))
         .collect();
-    let sd = dac_current_sd(&lab, &exc, lab.config.opm.drive_peak).unwrap();
+    let sd = dac_error_rms(&lab, &exc, lab.config.opm.drive_peak).unwrap();
     let run = |current_sd: Vec<Vec<f64>>| {
         selfcal::self_calibrate(
             &mapped.coils,

@@ -89,7 +89,8 @@ fn tilted_normal_equations_match_finite_differences() {
     let theta = DVector::from_fn(ns, |k, _| 0.01 * ((k as f64) * 1.3).cos());
     let wp = 2.0;
     let mut groups = mk();
-    let nm = normal(&model, &exc, &theta, &mut groups, wp).unwrap();
+    let prior = DMatrix::identity(theta.len(), theta.len()) * (wp * wp);
+    let nm = normal(&model, &exc, &theta, &mut groups, &prior).unwrap();
     let rho = residuals(&model, &exc, &theta, &mut mk(), wp);
     assert!((rho.norm_squared() - nm.cost).abs() <= 1e-12 * nm.cost);
     let np = ns + sizes.iter().sum::<usize>();
@@ -144,7 +145,8 @@ fn tilted_normal_equations_match_finite_differences() {
         g.tilt = None;
         g.tilts.clear();
     }
-    let nm0 = normal(&model, &exc, &theta, &mut plain, wp).unwrap();
+    let prior = DMatrix::identity(theta.len(), theta.len()) * (wp * wp);
+    let nm0 = normal(&model, &exc, &theta, &mut plain, &prior).unwrap();
     assert!((&nm0.v - &nm.v).amax() > 1e-6 * sj);
     // The reduced scale block in the gauge's null space stays regular with the tilts.
     let constraint: Vec<Option<usize>> = {
