@@ -687,6 +687,9 @@ def calibrate(
     keep_all_excitations=False,
     max_excluded=3,
     max_model_nrmse=0.05,
+    final_fit="all",
+    designed_tilt="off",
+    tilt_gain=False,
     verbose=None,
 ):
     """Estimate gain, position and orientation of every channel, as ``coilcal calibrate``.
@@ -731,6 +734,15 @@ def calibrate(
         Most excitations left out as broken.
     max_model_nrmse : float | None
         Refuse models worse than this (cross-validated where the model has it); None skips.
+    final_fit : "all" | "single-coils"
+        The responses of the final fit, as ``--final-fit``: every response, or the single-coil
+        ones only (the paper's step 4; the designed excitations give the start).
+    designed_tilt : "off" | "on" | "auto"
+        As ``--designed-tilt``: read each channel's designed-excitation responses (another session)
+        along its gain plus a fitted tilt, for an OPM whose effective axis differs between sessions
+        (cross-axis projection error); ``"auto"`` only where an F-test says the sessions differ.
+    tilt_gain : bool
+        As ``--tilt-gain``: the tilt also changes the gain along the axis (3 parameters, not 2).
     verbose : bool | str | int | None
         Control verbosity of the logging output. If None, use the ``coilcal`` logger's level.
 
@@ -793,6 +805,7 @@ def calibrate(
             out = _coilcal.calibrate(
                 model._m, names, columns, values, sd, exc, info, bool(joint), stage == "first-order",
                 bool(keep_all_excitations), int(max_excluded), max_model_nrmse,
+                str(final_fit), str(designed_tilt), bool(tilt_gain),
             )
         for w in out.pop("warnings"):
             logger.warning(f"warning: {w}")

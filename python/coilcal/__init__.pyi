@@ -122,7 +122,7 @@ def calibrate(
     joint: bool = ..., responses_sd: Optional[ArrayLike] = ..., *, channels: Optional[Sequence[str]] = ...,
     excitation_names: Optional[Sequence[str]] = ..., bad: Optional[Sequence[bool]] = ..., stage: str = ...,
     keep_all_excitations: bool = ..., max_excluded: int = ..., max_model_nrmse: Optional[float] = ...,
-    verbose: _Verbose = ...,
+    final_fit: str = ..., designed_tilt: str = ..., tilt_gain: bool = ..., verbose: _Verbose = ...,
 ) -> Calibration: ...
 def lockin(
     data: ArrayLike, sfreq: float, schedule: Sequence[dict], channels: Optional[Sequence[str]] = ..., *,

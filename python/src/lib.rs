@@ -608,7 +608,8 @@ type ChannelInfoArgs<'py> = (
 /// Calibrates; the same steps as `coilcal calibrate` after it has read its files.
 #[pyfunction]
 #[pyo3(name = "calibrate", signature = (model, channels, excitation_names, values, sd=None, excitations=None, info=None,
-    joint=true, first_order_only=false, keep_all_excitations=false, max_excluded=3, max_model_nrmse=Some(0.05)))]
+    joint=true, first_order_only=false, keep_all_excitations=false, max_excluded=3, max_model_nrmse=Some(0.05),
+    final_fit="all", designed_tilt="off", tilt_gain=false))]
 #[allow(clippy::too_many_arguments)]
 fn calibrate_py<'py>(
     py: Python<'py>,
@@ -624,7 +625,30 @@ fn calibrate_py<'py>(
     keep_all_excitations: bool,
     max_excluded: usize,
     max_model_nrmse: Option<f64>,
+    final_fit: &str,
+    designed_tilt: &str,
+    tilt_gain: bool,
 ) -> PyResult<Bound<'py, PyDict>> {
+    // As `coilcal calibrate --final-fit` and `--designed-tilt`.
+    let final_fit = match final_fit {
+        "all" => calibrate::FinalFit::AllResponses,
+        "single-coils" => calibrate::FinalFit::SingleCoils,
+        other => {
+            return Err(PyValueError::new_err(format!(
+                "final_fit must be \"all\" or \"single-coils\", got {other:?}"
+            )))
+        }
+    };
+    let designed_tilt = match designed_tilt {
+        "off" => calibrate::DesignedTilt::Off,
+        "on" => calibrate::DesignedTilt::On,
+        "auto" => calibrate::DesignedTilt::Auto,
+        other => {
+            return Err(PyValueError::new_err(format!(
+                "designed_tilt must be \"off\", \"on\" or \"auto\", got {other:?}"
+            )))
+        }
+    };
     if let Some(max) = max_model_nrmse {
         let errors = model::judged_errors(&model.file);
         let poor = model::poor_models(&model.file.coils, &errors, max);
@@ -694,6 +718,9 @@ fn calibrate_py<'py>(
             Stage::Full
         },
         joint,
+        final_fit,
+        designed_tilt,
+        tilt_gain,
         ..Default::default()
     };
     let robust = RobustParams {

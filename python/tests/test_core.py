@@ -36,6 +36,28 @@ def test_calibrate_equals_cli_bit_for_bit(dataset, cli_run, tmp_path):
     assert back.channels == cal.channels and back.sensors == cal.sensors
 
 
+def test_calibrate_options_equal_the_cli_bit_for_bit(dataset, cli_run, cli, tmp_path):
+    # --designed-tilt / --tilt-gain / --final-fit through the bindings give the CLI's file.
+    for args, kwargs in [
+        (["--designed-tilt", "auto", "--tilt-gain"], dict(designed_tilt="auto", tilt_gain=True)),
+        (["--final-fit", "single-coils"], dict(final_fit="single-coils")),
+    ]:
+        cli(
+            "calibrate", "--model", cli_run / "model.json", "--responses", dataset / "responses.tsv",
+            "--channels", dataset / "channels.tsv", "-o", tmp_path / "cli.tsv", *args,
+        )
+        model = coilcal.read_model(cli_run / "model.json")
+        responses = coilcal.read_responses(dataset / "responses.tsv")
+        cal = coilcal.calibrate(
+            model, responses, sensors=coilcal.read_channels(dataset / "channels.tsv"), **kwargs
+        )
+        coilcal.write_calibration(tmp_path / "py.tsv", cal)
+        assert (tmp_path / "py.tsv").read_bytes() == (tmp_path / "cli.tsv").read_bytes(), args
+    for bad in (dict(designed_tilt="yes"), dict(final_fit="single")):
+        with pytest.raises(ValueError, match="must be"):
+            coilcal.calibrate(model, responses, sensors=coilcal.read_channels(dataset / "channels.tsv"), **bad)
+
+
 def test_calibration_recovers_the_simulated_truth(dataset, cli_run):
     model = coilcal.read_model(cli_run / "model.json")
     cal = coilcal.calibrate(
