@@ -500,3 +500,53 @@ fn a_designed_gain_change_needs_the_gain_part_of_the_tilt() {
     );
     assert!(pa <= 1.3 * pb, "{pa} vs {pb}");
 }
+
+#[test]
+fn coil_scales_with_the_tilt_and_a_model_error_give_finite_sd() {
+    // The scales' joint covariance propagates the coil models' error through every group's rows,
+    // read with the gain each row reads with (g, or g + t on a tilted row): a tilted group has
+    // more parameters than a plain one, which that sandwich once did not expect (it panicked).
+    let (mut model, exc, truth) = setup(120, 8);
+    let chans = channels(&model, &exc, &truth, 5.0, 121);
+    let (nc, kk) = (model.coils.len(), model.terms());
+    let mut rng = lab::rng(122);
+    let mut psd = |n: usize, size: f64| {
+        let a = nalgebra::DMatrix::from_fn(n, n, |_, _| rng.random_range(-1.0..1.0));
+        (&a * a.transpose() + nalgebra::DMatrix::identity(n, n) * 0.1) * size
+    };
+    model.error = Some(coilcal::model::ModelError {
+        covariance: psd(nc, 1e-22),
+        gram_inverse: psd(kk, 1.0),
+        cv_nrmse: Vec::new(),
+        point_share: 0.1,
+    });
+    let sessions = vec!["one".to_string(); chans.len()];
+    for calibrate in [params(DesignedTilt::On), with_gain(DesignedTilt::On)] {
+        let run = calibrate_with_scales(
+            &model,
+            &exc,
+            &chans,
+            &sessions,
+            &ScaleParams {
+                designed: DesignedScales::PerCoil,
+                calibrate,
+                ..Default::default()
+            },
+        )
+        .expect("the scales are determined");
+        for sc in &run.scales {
+            assert!(sc.sd.is_finite() && sc.sd > 0.0, "{sc:?}");
+        }
+        for r in &run.results {
+            assert!(matches!(r.tilt, TiltOutcome::Fitted { .. }), "{:?}", r.tilt);
+            assert!(
+                r.sd_pos.is_finite() && r.sd_pos > 0.0,
+                "{}: {}",
+                r.channel,
+                r.sd_pos
+            );
+        }
+        let p = rms(errors(&run.results, &truth).into_iter().map(|e| e.0));
+        assert!(p < 1e-3, "position RMS {p} m");
+    }
+}

@@ -781,21 +781,27 @@ fn model_error_share(
     let mut w = vec![Vec3::zeros(); kk];
     let mut jw = vec![crate::Mat3::zeros(); kk];
     for (g, ((u, _, _), (uinv_wt, _))) in groups.iter().zip(nm.groups.iter().zip(solved)) {
-        let p = g.data.problem(model, g.position, &g.gains);
+        let p = g.problem(model);
         let jac = p.jacobian()?;
         model.term_fields_and_jacobians(&g.position, &mut w, &mut jw);
         let nc = g.gains.len();
-        // Per channel, V_Gᵀ Wᵀ g_c (the coefficients' part) and Vᵀ g_c with Γ = V Vᵀ at r.
-        let a: Vec<DVector<f64>> = g
-            .gains
+        // The vector gains the rows read with ("readers"): channel c's g_c (reader c) and, on the
+        // rows of a designed tilt, g_c + t_c (reader nc + c).
+        let readers: Vec<Vec3> = (0..nc)
+            .map(|c| p.gain(c))
+            .chain((0..nc).map(|c| p.gain(c) + p.tilt(c)))
+            .collect();
+        let tilted = |row: usize| p.tilt_spec().is_some_and(|s| s.rows[row]);
+        // Per reader, V_Gᵀ Wᵀ g (the coefficients' part) and Vᵀ g with Γ = V Vᵀ at r.
+        let a: Vec<DVector<f64>> = readers
             .iter()
             .map(|gc| vg.transpose() * DVector::from_fn(kk, |k, _| w[k].dot(gc)))
             .collect();
         let gamma = err.spatial_factor(&w);
         let v = fit::psd_factor(DMatrix::from_iterator(3, 3, gamma.iter().copied()));
         let obs = &g.data.observations;
-        // T_c = Σ_{i of channel c} w_i r_i u_{e_i}ᵀ, and the local L_g.
-        let mut t = vec![DMatrix::<f64>::zeros(ns, nk); nc];
+        // T_q = Σ_{i read by q} w_i r_i u_{e_i}ᵀ, and the local L_g.
+        let mut t = vec![DMatrix::<f64>::zeros(ns, nk); 2 * nc];
         let mut l_loc = DMatrix::<f64>::zeros(obs.len(), 3 * nk);
         for (i, o) in obs.iter().enumerate() {
             let mut r = -(jac.row(i) * uinv_wt).transpose();
@@ -806,9 +812,14 @@ fn model_error_share(
                 };
                 r[k] -= o.weight * p.predict(&part);
             }
+            let q = if tilted(o.excitation) {
+                nc + o.channel
+            } else {
+                o.channel
+            };
             let ue = DVector::from_column_slice(&u_exc[g.data.row_excitation[o.excitation]]);
-            t[o.channel].ger(o.weight, &r, &ue, 1.0);
-            let vgc = v.transpose() * DVector::from_column_slice(g.gains[o.channel].as_slice());
+            t[q].ger(o.weight, &r, &ue, 1.0);
+            let vgc = v.transpose() * DVector::from_column_slice(readers[q].as_slice());
             for k in 0..nk {
                 for m in 0..3 {
                     l_loc[(i, 3 * k + m)] = o.weight * ue[k] * vgc[m];
@@ -816,15 +827,15 @@ fn model_error_share(
             }
         }
         let mut point = DMatrix::<f64>::zeros(ns, 3 * nk);
-        for (c, tc) in t.iter().enumerate() {
+        for (q, tq) in t.iter().enumerate() {
             for k in 0..nk {
-                let col = tc.column(k);
+                let col = tq.column(k);
                 for m in 0..3 {
                     point
                         .column_mut(3 * k + m)
-                        .axpy(tau * g.gains[c][m], &col, 1.0);
+                        .axpy(tau * readers[q][m], &col, 1.0);
                 }
-                for (m, &am) in a[c].iter().enumerate() {
+                for (m, &am) in a[q].iter().enumerate() {
                     global.column_mut(ng * k + m).axpy(am, &col, 1.0);
                 }
             }
