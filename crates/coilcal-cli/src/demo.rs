@@ -358,6 +358,35 @@ pub fn run(args: DemoArgs) -> Result<ReportTable> {
     );
     stage_calibration(&mut tx, &out.join("calibration.tsv"), &joint.results)?;
     stage_calibration(&mut tx, &out.join("calibration_separate.tsv"), &sep.results)?;
+    // Beyond the paper: the designed excitations read along a tilt where the F-test finds one
+    // (`--designed-tilt auto --tilt-gain`: the OPMs' cross-axis error differs between the
+    // single-coil and the designed sessions); shown beside the default fit, not used below.
+    let tilted = calibrate::calibrate_robust(
+        &model,
+        &assembled.excitations,
+        &assembled.channels,
+        &CalibrateParams {
+            designed_tilt: calibrate::DesignedTilt::Auto,
+            tilt_gain: true,
+            ..Default::default()
+        },
+        &robust,
+    );
+    let tilted_truth = compare::compare(
+        &records(&tilted.results),
+        &truth_records(&lab.opm),
+        Alignment::None,
+    )?;
+    let tilted_ok = tilted
+        .results
+        .iter()
+        .filter(|r| r.status == Status::Ok)
+        .count();
+    let tilted_n = tilted
+        .results
+        .iter()
+        .filter(|r| matches!(r.tilt, calibrate::TiltOutcome::Fitted { .. }))
+        .count();
     let cad: Vec<Record> = lab
         .opm_cad
         .iter()
@@ -718,6 +747,17 @@ pub fn run(args: DemoArgs) -> Result<ReportTable> {
                 f3(vs_cad.position().mean * 1e3),
             ],
             versus.row_joint(),
+            vec![
+                "OPM vs truth mean distance, joint, --designed-tilt auto --tilt-gain (mm; tilted, ok)"
+                    .into(),
+                "n/a".into(),
+                format!(
+                    "{:.3} ({} tilted, {} ok)",
+                    tilted_truth.position().mean * 1e3,
+                    tilted_n,
+                    tilted_ok
+                ),
+            ],
             versus.row_separate(),
             versus.row_difference(),
             versus.row_check(),
