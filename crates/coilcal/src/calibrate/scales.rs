@@ -830,10 +830,8 @@ fn model_error_share(
         for (q, tq) in t.iter().enumerate() {
             for k in 0..nk {
                 let col = tq.column(k);
-                for m in 0..3 {
-                    point
-                        .column_mut(3 * k + m)
-                        .axpy(tau * readers[q][m], &col, 1.0);
+                for (m, &gm) in readers[q].iter().enumerate() {
+                    point.column_mut(3 * k + m).axpy(tau * gm, &col, 1.0);
                 }
                 for (m, &am) in a[q].iter().enumerate() {
                     global.column_mut(ng * k + m).axpy(am, &col, 1.0);
