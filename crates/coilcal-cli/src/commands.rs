@@ -479,7 +479,12 @@ fn tilt_summary(results: &[calibrate::ChannelResult]) {
     for r in results {
         match &r.tilt {
             TiltOutcome::NotAsked => {}
-            TiltOutcome::Fitted { tilt, .. } => angles.push(tilt.norm() / r.gain()),
+            // The angle between g and g + t (t's part along g, with --tilt-gain, is a gain change).
+            TiltOutcome::Fitted { tilt, .. } => {
+                let n = r.gain_vector.normalize();
+                let along = n.dot(tilt);
+                angles.push((tilt - n * along).norm().atan2(r.gain() + along));
+            }
             TiltOutcome::NotFitted { reason, .. } => {
                 let key = reason
                     .split(" (F-test")
@@ -501,7 +506,7 @@ fn tilt_summary(results: &[calibrate::ChannelResult]) {
         crate::out!(
             "  {} channels read their designed excitations along a fitted tilt (median {:.2} deg from the single-coil axis)",
             angles.len(),
-            angles[angles.len() / 2].atan().to_degrees()
+            angles[angles.len() / 2].to_degrees()
         );
     }
     for (why, n) in reasons {

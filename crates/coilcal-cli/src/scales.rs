@@ -1,7 +1,7 @@
 //! `coilcal calibrate --coil-scales`: the calibration with the coil currents' session scales
 //! estimated jointly over the array (`coilcal::calibrate::scales`), its summary and scales.tsv.
 
-use anyhow::Result;
+use anyhow::{bail, Result};
 
 use coilcal::calibrate::scales::{self, CoilScale, ScaleParams};
 use coilcal::calibrate::{Assembled, CalibrateParams};
@@ -103,6 +103,22 @@ pub fn run(
     calibrate: CalibrateParams,
     options: &ScaleOptions,
 ) -> Result<(Vec<coilcal::calibrate::ChannelResult>, Vec<CoilScale>)> {
+    // --current-sd shapes the prior of the designed currents' scales: without a prior or without
+    // designed scales it would be silently ignored.
+    if options.current_sd.is_some() {
+        if options.prior.is_none() {
+            bail!(
+                "--current-sd sizes the prior of the designed currents' scales, and --scale-prior none turns the \
+                 prior off: give a --scale-prior (e.g. 1%) or leave out --current-sd"
+            );
+        }
+        if matches!(options.designed, scales::DesignedScales::Held) {
+            bail!(
+                "--current-sd sizes the prior of the designed currents' scales, and --designed-scales held \
+                 estimates none: use per-excitation or per-coil, or leave out --current-sd"
+            );
+        }
+    }
     let params = ScaleParams {
         prior: options.prior,
         designed: options.designed,

@@ -161,4 +161,33 @@ fn coil_scales_refusals_write_nothing() {
     run.check(2);
     assert!(run.stderr.contains("is not a current"), "{}", run.context());
     assert!(!dir.path().join("calibration.tsv").exists());
+    // A realisation error for a prior that is off, or for designed scales that are not estimated:
+    // refused rather than ignored.
+    for (extra, says) in [
+        ("--scale-prior=none", "--scale-prior none"),
+        ("--designed-scales=held", "--designed-scales held"),
+    ] {
+        let run = coilcal(
+            dir.path(),
+            [
+                "calibrate",
+                "--model",
+                "ds/model.json",
+                "--responses",
+                "ds/responses.tsv",
+                "--coil-scales",
+                "--current-sd=9uA",
+                extra,
+                "-o",
+                "calibration.tsv",
+            ],
+        );
+        assert!(
+            !run.stderr.contains("panicked") && run.code != Some(0),
+            "{}",
+            run.context()
+        );
+        assert!(run.stderr.contains(says), "{}", run.context());
+        assert!(!dir.path().join("calibration.tsv").exists());
+    }
 }

@@ -550,3 +550,34 @@ fn coil_scales_with_the_tilt_and_a_model_error_give_finite_sd() {
         assert!(p < 1e-3, "position RMS {p} m");
     }
 }
+
+#[test]
+fn the_gain_part_falls_back_where_two_designed_fields_cannot_determine_it() {
+    // Two designed responses per channel: two numbers cannot hold a tilt with its gain part (3
+    // parameters per channel), so the rank check made with the gain part falls back to the plain
+    // fit; it once checked the 2-parameter tilt only and then fitted 3.
+    let (model, exc, truth) = setup(130, 4);
+    let mut chans = channels(&model, &exc, &truth, 5.0, 131);
+    for c in &mut chans {
+        let mut designed = 0;
+        c.responses.retain(|r| {
+            let d = !exc[r.excitation].is_single_coil();
+            designed += usize::from(d);
+            !d || designed <= 2
+        });
+    }
+    let plain = calibrate::calibrate(&model, &exc, &chans, &params(DesignedTilt::Off));
+    for auto in [DesignedTilt::On, DesignedTilt::Auto] {
+        let res = calibrate::calibrate(&model, &exc, &chans, &with_gain(auto));
+        for (r, p) in res.iter().zip(&plain) {
+            assert!(
+                matches!(&r.tilt, TiltOutcome::NotFitted { reason, .. } if reason.contains("rank")),
+                "{}: {:?}",
+                r.channel,
+                r.tilt
+            );
+            assert_eq!(r.position, p.position);
+            assert!(r.sd_pos.is_finite());
+        }
+    }
+}

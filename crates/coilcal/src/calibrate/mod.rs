@@ -23,11 +23,12 @@
 //! plain fit, said in [`ChannelResult::tilt`]. With [`DesignedTilt::Auto`] the tilt is kept only
 //! where it reduces the residual significantly: the F-test
 //!
-//! F = ((RSS₀ − RSS₁) / 2C) / (RSS₁ / (n − p₁)),
+//! F = ((RSS₀ − RSS₁) / kC) / (RSS₁ / (n − p₁)),
 //!
-//! RSS₀, RSS₁ the weighted residual sums of squares without and with the tilt (2C more parameters,
-//! p₁ in all, n observations), against Fisher's F(2C, n − p₁), the tilt taken when its upper tail
-//! is below [`CalibrateParams::tilt_test_p`].
+//! RSS₀, RSS₁ the weighted residual sums of squares without and with the tilt (kC more parameters:
+//! k = 2 per channel, 3 with [`CalibrateParams::tilt_gain`]; p₁ in all, n observations), against
+//! Fisher's F(kC, n − p₁), the tilt taken when its upper tail is below
+//! [`CalibrateParams::tilt_test_p`].
 //!
 //! A group that fails gets a status and the others go on. Groups are independent and run in parallel.
 //! [`calibrate_robust`] adds the detection and exclusion of broken excitations ([`robust`]).
@@ -652,13 +653,7 @@ fn calibrate_group(
             let n_ch = active.len();
             let g: Vec<Vec3> = (0..n_ch).map(|c| p.gain(c)).collect();
             let spec = (params.designed_tilt != DesignedTilt::Off)
-                .then(|| {
-                    data.tilt_spec(model, excitations, p.position(), &g)
-                        .map(|mut s| {
-                            s.gain = params.tilt_gain;
-                            s
-                        })
-                })
+                .then(|| data.tilt_spec(model, excitations, p.position(), &g, params.tilt_gain))
                 .and_then(|s| {
                     s.map_err(|reason| {
                         tilt = TiltOutcome::NotFitted {
@@ -977,15 +972,17 @@ impl GroupData {
     }
 
     /// The designed excitations' tilt of the group at the start `position`, `gains` ([`TiltSpec`]:
-    /// its designed rows, tangents ⊥ the start gains), or why it cannot be fitted: no designed or no
-    /// single-coil response among the fit's, or a Jacobian with the tilt that loses rank at the
-    /// start (designed fields that do not span the directions ⊥ an axis).
+    /// its designed rows, tangents ⊥ the start gains, and with `gain` the part along the axis too),
+    /// or why it cannot be fitted: no designed or no single-coil response among the fit's, or a
+    /// Jacobian with the tilt (as it will be fitted, gain part included) that loses rank at the start
+    /// (designed fields that do not span the directions ⊥ an axis, or with `gain` all three).
     pub fn tilt_spec(
         &self,
         model: &dyn CoilField,
         excitations: &[Excitation],
         position: Vec3,
         gains: &[Vec3],
+        gain: bool,
     ) -> Result<TiltSpec, String> {
         let rows: Vec<bool> = self
             .row_excitation
@@ -1006,7 +1003,8 @@ impl GroupData {
                     .into(),
             );
         }
-        let spec = TiltSpec::new(rows, gains);
+        let mut spec = TiltSpec::new(rows, gains);
+        spec.gain = gain;
         let zeros = vec![Vec3::zeros(); gains.len()];
         let (rank, p) = GroupProblem::with_tilt(
             model,

@@ -237,7 +237,14 @@ pub fn refit_score(
             .filter(|x| x.excitation == e && x.value.is_finite())
         {
             let b = model.excitation_field(&excitations[e].beta, &r.position);
-            err.push((x.value - r.gain_vector.dot(&b)).abs());
+            // A designed excitation is read along the tilted gain where the refit has one.
+            let reading = match &r.tilt {
+                super::TiltOutcome::Fitted { tilt, .. } if !excitations[e].is_single_coil() => {
+                    r.gain_vector + tilt
+                }
+                _ => r.gain_vector,
+            };
+            err.push((x.value - reading.dot(&b)).abs());
             size.push(x.value.abs());
         }
     }

@@ -152,7 +152,9 @@ pub struct ScaleParams {
     /// excitation's realised coil current about its given one, in the units of its currents
     /// (excitations.tsv's; for a DAC, LSB/√12 referred to them): the prior of a coil's current
     /// in that excitation has the relative size σ_I / |i_ej| about its per-coil scale. Missing or
-    /// non-finite: not known, σ_p. Only with [`DesignedScales::PerExcitation`].
+    /// non-finite: not known, σ_p. With [`DesignedScales::PerCoil`] a non-empty list ties each
+    /// coil's shared designed scale to its coil's own drift (no part of its own); ignored with
+    /// [`DesignedScales::Held`] and without a prior (the CLI refuses those combinations).
     pub current_sd: Vec<f64>,
     /// What scales the designed excitations' currents get (module doc, "The designed excitations").
     pub designed: DesignedScales,
