@@ -945,7 +945,7 @@ impl Ctx<'_> {
         let test = self.error.and_then(|error| {
             let obs = observations(y, sd);
             GroupProblem::new(self.model, self.table, &obs, est.position, &est.gains)
-                .residual_test(Some(error), nch)
+                .residual_test(Some(error))
         });
         Some(Measurement {
             z,
@@ -976,7 +976,7 @@ impl Ctx<'_> {
             converged,
             test: self
                 .error
-                .and_then(|error| problem.residual_test(Some(error), y.len())),
+                .and_then(|error| problem.residual_test(Some(error))),
         })
     }
 }

@@ -279,6 +279,23 @@ impl<'a> GroupProblem<'a> {
         }
     }
 
+    /// The vector gains the rows read with ("readers"), channels × 2: channel c's untilted rows read
+    /// with **g**_c (reader c), its tilted rows with **g**_c + **t**_c (reader C + c; **g**_c again
+    /// without a tilt). [`GroupProblem::reader`] names each observation's.
+    pub(crate) fn readers(&self) -> Vec<Vec3> {
+        let channels = self.gain_scale.len();
+        (0..channels)
+            .map(|c| self.gain(c))
+            .chain((0..channels).map(|c| self.gain(c) + self.tilt(c)))
+            .collect()
+    }
+
+    /// The index into [`GroupProblem::readers`] of the gain observation `o` reads with.
+    pub(crate) fn reader(&self, o: &Observation) -> usize {
+        let tilted = self.tilt.is_some_and(|s| s.rows[o.excitation]);
+        o.channel + self.gain_scale.len() * usize::from(tilted)
+    }
+
     /// Model prediction for observation `o` at the current parameters.
     pub fn predict(&self, o: &Observation) -> f64 {
         self.reading_gain(o.channel, o.excitation)
@@ -334,7 +351,7 @@ impl<'a> GroupProblem<'a> {
         // A = (JᵀJ)⁻¹Jᵀ maps residual perturbations to parameter changes; 1 − h_ii = diag(I − JA).
         let a = &inv * jac.transpose();
         let leverage: Vec<f64> = (0..n).map(|i| (jac.row(i) * a.column(i))[(0, 0)]).collect();
-        let l = model_error.map(|(err, u)| self.model_error_rows(err, u, channels));
+        let l = model_error.map(|(err, u)| self.model_error_rows(err, u));
         // Residuals the model error leaves: (I − H) L = L − J (A L).
         let (al, ql) = match &l {
             Some(l) => {
@@ -386,7 +403,7 @@ impl<'a> GroupProblem<'a> {
 impl GroupProblem<'_> {
     /// L with Ω_m = L Lᵀ the model error's covariance of the weighted residuals (module doc):
     /// L[i, (c, k)] = w_i u_{e_i, c} (Vᵀ g_{ch_i})_k, with Γ = V Vᵀ the spatial factor at r.
-    fn model_error_rows(&self, err: &ModelError, u: &[&[f64]], channels: usize) -> DMatrix<f64> {
+    fn model_error_rows(&self, err: &ModelError, u: &[&[f64]]) -> DMatrix<f64> {
         // Γ = V Vᵀ (rounding can leave Γ semi-definite).
         let gamma = err.spatial_factor(&self.w);
         let v = Mat3::from_iterator(
@@ -395,39 +412,21 @@ impl GroupProblem<'_> {
                 .copied(),
         );
         let nc = u.first().map_or(0, |x| x.len());
-        // Per channel, Vᵀ of the vector gain of its plain rows and of its tilted rows.
-        let vg: Vec<[Vec3; 2]> = (0..channels)
-            .map(|c| {
-                let g = self.gain(c);
-                [v.transpose() * g, v.transpose() * (g + self.tilt(c))]
-            })
-            .collect();
-        let tilted = |row: usize| self.tilt.is_some_and(|s| s.rows[row]);
+        // Vᵀ of each reader's vector gain (the channels' untilted and tilted rows).
+        let vg: Vec<Vec3> = self.readers().iter().map(|g| v.transpose() * g).collect();
         DMatrix::from_fn(self.observations.len(), 3 * nc, |i, j| {
             let o = &self.observations[i];
-            let vg = &vg[o.channel][usize::from(tilted(o.excitation))];
-            o.weight * u[o.excitation][j / 3] * vg[j % 3]
+            o.weight * u[o.excitation][j / 3] * vg[self.reader(o)][j % 3]
         })
     }
 
     /// Ω_m = L Lᵀ ([`GroupProblem::model_error_rows`]) formed directly, n × n:
     /// Ω_m[i, j] = w_i w_j (u_{e_i} · u_{e_j}) (**g**_{c_i}ᵀ Γ **g**_{c_j}).
-    fn model_error_covariance(
-        &self,
-        err: &ModelError,
-        u: &[&[f64]],
-        channels: usize,
-    ) -> DMatrix<f64> {
+    fn model_error_covariance(&self, err: &ModelError, u: &[&[f64]]) -> DMatrix<f64> {
         let gamma = err.spatial_factor(&self.w);
-        // The vector gains of the channels' plain rows, then of their tilted rows.
-        let g: Vec<Vec3> = (0..channels)
-            .map(|c| self.gain(c))
-            .chain((0..channels).map(|c| self.gain(c) + self.tilt(c)))
-            .collect();
-        let gg = DMatrix::from_fn(2 * channels, 2 * channels, |a, b| g[a].dot(&(gamma * g[b])));
-        let at = |o: &Observation| {
-            o.channel + channels * usize::from(self.tilt.is_some_and(|s| s.rows[o.excitation]))
-        };
+        // The readers' vector gains (the channels' untilted and tilted rows).
+        let g = self.readers();
+        let gg = DMatrix::from_fn(g.len(), g.len(), |a, b| g[a].dot(&(gamma * g[b])));
         let ne = u.len();
         let uu = DMatrix::from_fn(ne, ne, |a, b| {
             u[a].iter().zip(u[b]).map(|(x, y)| x * y).sum::<f64>()
@@ -435,7 +434,10 @@ impl GroupProblem<'_> {
         let obs = self.observations;
         DMatrix::from_fn(obs.len(), obs.len(), |i, j| {
             let (a, b) = (&obs[i], &obs[j]);
-            a.weight * b.weight * uu[(a.excitation, b.excitation)] * gg[(at(a), at(b))]
+            a.weight
+                * b.weight
+                * uu[(a.excitation, b.excitation)]
+                * gg[(self.reader(a), self.reader(b))]
         })
     }
 
@@ -451,7 +453,6 @@ impl GroupProblem<'_> {
     pub fn residual_test(
         &self,
         model_error: Option<(&ModelError, &[&[f64]])>,
-        channels: usize,
     ) -> Option<ResidualTest> {
         let jac = self.jacobian()?;
         let rho = self.residuals()?;
@@ -463,7 +464,7 @@ impl GroupProblem<'_> {
         let dof = n.saturating_sub(p);
         let (tr, tr2) = match model_error {
             Some((err, u)) => {
-                let omega = self.model_error_covariance(err, u, channels);
+                let omega = self.model_error_covariance(err, u);
                 let po = &omega - &jac * (&a * &omega);
                 let tr2: f64 = (0..n)
                     .map(|i| (0..n).map(|j| po[(i, j)] * po[(j, i)]).sum::<f64>())
@@ -765,13 +766,13 @@ mod tests {
             })
             .collect();
         let u: Vec<&[f64]> = u.iter().map(|r| r.as_slice()).collect();
-        let t = problem.residual_test(Some((&err, &u)), 2).unwrap();
+        let t = problem.residual_test(Some((&err, &u))).unwrap();
         // The factor form.
         let jac = problem.jacobian().unwrap();
         let n = obs.len();
         let h = &jac * (jac.transpose() * &jac).try_inverse().unwrap() * jac.transpose();
         let pm = DMatrix::<f64>::identity(n, n) - h;
-        let l = problem.model_error_rows(&err, &u, 2);
+        let l = problem.model_error_rows(&err, &u);
         let m = &pm * (DMatrix::<f64>::identity(n, n) + &l * l.transpose()) * &pm;
         let (tr, tr2) = (m.trace(), (&m * &m).trace());
         assert_eq!(t.dof, n - 9);

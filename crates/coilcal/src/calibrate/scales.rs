@@ -786,14 +786,8 @@ fn model_error_share(
         let p = g.problem(model);
         let jac = p.jacobian()?;
         model.term_fields_and_jacobians(&g.position, &mut w, &mut jw);
-        let nc = g.gains.len();
-        // The vector gains the rows read with ("readers"): channel c's g_c (reader c) and, on the
-        // rows of a designed tilt, g_c + t_c (reader nc + c).
-        let readers: Vec<Vec3> = (0..nc)
-            .map(|c| p.gain(c))
-            .chain((0..nc).map(|c| p.gain(c) + p.tilt(c)))
-            .collect();
-        let tilted = |row: usize| p.tilt_spec().is_some_and(|s| s.rows[row]);
+        // The vector gains the rows read with (g_c, or g_c + t_c on the rows of a designed tilt).
+        let readers = p.readers();
         // Per reader, V_Gᵀ Wᵀ g (the coefficients' part) and Vᵀ g with Γ = V Vᵀ at r.
         let a: Vec<DVector<f64>> = readers
             .iter()
@@ -803,7 +797,7 @@ fn model_error_share(
         let v = fit::psd_factor(DMatrix::from_iterator(3, 3, gamma.iter().copied()));
         let obs = &g.data.observations;
         // T_q = Σ_{i read by q} w_i r_i u_{e_i}ᵀ, and the local L_g.
-        let mut t = vec![DMatrix::<f64>::zeros(ns, nk); 2 * nc];
+        let mut t = vec![DMatrix::<f64>::zeros(ns, nk); readers.len()];
         let mut l_loc = DMatrix::<f64>::zeros(obs.len(), 3 * nk);
         for (i, o) in obs.iter().enumerate() {
             let mut r = -(jac.row(i) * uinv_wt).transpose();
@@ -814,11 +808,7 @@ fn model_error_share(
                 };
                 r[k] -= o.weight * p.predict(&part);
             }
-            let q = if tilted(o.excitation) {
-                nc + o.channel
-            } else {
-                o.channel
-            };
+            let q = p.reader(o);
             let ue = DVector::from_column_slice(&u_exc[g.data.row_excitation[o.excitation]]);
             t[q].ger(o.weight, &r, &ue, 1.0);
             let vgc = v.transpose() * DVector::from_column_slice(readers[q].as_slice());
