@@ -1402,8 +1402,9 @@ mod tests {
     use crate::sim::lab::{model_channels, protocol_excitations, random_channels, synthetic_model};
     use rand::Rng;
 
-    /// All weighted residuals, with the prior's rows last.
-    fn residuals(
+    /// All weighted residuals (each group's own problem, with its designed tilt if it has one),
+    /// with the prior's rows last (also the tilt tests').
+    pub(super) fn residuals(
         model: &dyn CoilField,
         exc: &[Excitation],
         theta: &DVector<f64>,
@@ -1413,8 +1414,7 @@ mod tests {
         let mut out = Vec::new();
         for g in groups.iter_mut() {
             g.refresh(exc, theta);
-            let p = g.data.problem(model, g.position, &g.gains);
-            out.extend(p.residuals().unwrap().iter());
+            out.extend(g.problem(model).residuals().unwrap().iter());
         }
         // θᵀ prior θ = ‖Lᵀθ‖², prior = L Lᵀ.
         let l = prior.clone().cholesky().unwrap().unpack();

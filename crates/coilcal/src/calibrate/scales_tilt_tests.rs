@@ -2,25 +2,9 @@
 //! V, b, U_g, b_g and W_g against JᵀJ and Jᵀρ by central differences, with the designed rows and
 //! their per-coil parts read along the tilted gains; and the reduced scale block stays regular.
 
+use super::tests::residuals;
 use super::*;
 use crate::sim::lab::{model_channels, protocol_excitations, random_channels, synthetic_model};
-
-/// All weighted residuals, with the prior's rows last.
-fn residuals(
-    model: &dyn CoilField,
-    exc: &[Excitation],
-    theta: &DVector<f64>,
-    groups: &mut [Group],
-    wp: f64,
-) -> DVector<f64> {
-    let mut out = Vec::new();
-    for g in groups.iter_mut() {
-        g.refresh(exc, theta);
-        out.extend(g.problem(model).residuals().unwrap().iter());
-    }
-    out.extend(theta.iter().map(|t| wp * t));
-    DVector::from_vec(out)
-}
 
 #[test]
 fn tilted_normal_equations_match_finite_differences() {
@@ -91,7 +75,7 @@ fn tilted_normal_equations_match_finite_differences() {
     let mut groups = mk();
     let prior = DMatrix::identity(theta.len(), theta.len()) * (wp * wp);
     let nm = normal(&model, &exc, &theta, &mut groups, &prior).unwrap();
-    let rho = residuals(&model, &exc, &theta, &mut mk(), wp);
+    let rho = residuals(&model, &exc, &theta, &mut mk(), &prior);
     assert!((rho.norm_squared() - nm.cost).abs() <= 1e-12 * nm.cost);
     let np = ns + sizes.iter().sum::<usize>();
     let h = 1e-6;
@@ -112,7 +96,7 @@ fn tilted_normal_equations_match_finite_differences() {
             }
             let states = moved(&model, &gs, &dp);
             let mut gs: Vec<Group> = gs.iter().zip(states).map(|(g, s)| g.moved_to(s)).collect();
-            residuals(&model, &exc, &t, &mut gs, wp)
+            residuals(&model, &exc, &t, &mut gs, &prior)
         };
         jac.set_column(col, &((eval(1.0) - eval(-1.0)) / (2.0 * h)));
     }
