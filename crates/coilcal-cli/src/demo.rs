@@ -6,7 +6,7 @@ use std::path::Path;
 
 use anyhow::{Context, Result};
 use coilcal::calibrate::{
-    self, CalibrateParams, Channel, ChannelResult, Excitation, Nominal, Stage, Status,
+    self, CalibrateParams, Channel, ChannelResult, Excitation, Nominal, Status,
 };
 use coilcal::compare::{self, Alignment, Comparison, Record};
 use coilcal::currents::{self, CurrentsParams};
@@ -18,6 +18,7 @@ use coilcal::sim::paper::{PaperConfig, PaperLab, Preset};
 use coilcal::vsh;
 use indicatif::{ProgressBar, ProgressStyle};
 
+use crate::demo_pipeline as pipeline;
 use crate::figures::{self, Channel3d, Dipole3d, StageErrors};
 use crate::html::{self, ReportTable};
 use crate::report::table;
@@ -275,21 +276,10 @@ pub fn run(args: DemoArgs) -> Result<ReportTable> {
     let fluxgate_recordings = lab.fluxgate_recordings(Some(&exc_fg))?;
     let fg_resp = lock_in(&fluxgate_recordings, line)?;
     let fg_truth = truth_records(&lab.fluxgate);
-    let separate = CalibrateParams {
-        joint: false,
-        ..Default::default()
-    };
+    // The paper's pipeline stage by stage (`demo_pipeline`), each channel on its own.
     let (e, ch) = channels_for(&model, &fg_resp, &exc_fg, is_designed, None)?;
-    let first = calibrate::calibrate(
-        &model,
-        &e,
-        &ch,
-        &CalibrateParams {
-            stage: Stage::FirstOrder,
-            ..separate.clone()
-        },
-    );
-    let tuned = calibrate::calibrate(&model, &e, &ch, &separate);
+    let first = calibrate::calibrate(&model, &e, &ch, &pipeline::first_order(false));
+    let tuned = calibrate::calibrate(&model, &e, &ch, &pipeline::fine_tune(false));
     let (e, ch) = channels_for(&model, &fg_resp, &exc_fg, |n| !is_designed(n), Some(&tuned))?;
     let last = calibrate::calibrate(
         &model,
@@ -297,7 +287,7 @@ pub fn run(args: DemoArgs) -> Result<ReportTable> {
         &ch,
         &CalibrateParams {
             prefer_nominal: true,
-            ..separate.clone()
+            ..pipeline::paper(false)
         },
     );
     let stages = [
@@ -342,22 +332,28 @@ pub fn run(args: DemoArgs) -> Result<ReportTable> {
     let opm_resp = lock_in(&opm_recordings, line)?;
     let assembled = calibrate::assemble(&model, &opm_resp, Some(&exc_opm), Some(&lab.opm_cad))?;
     let robust = calibrate::RobustParams::default();
-    let joint = calibrate::calibrate_robust(
-        &model,
-        &assembled.excitations,
-        &assembled.channels,
-        &CalibrateParams::default(),
-        &robust,
-    );
-    let sep = calibrate::calibrate_robust(
-        &model,
-        &assembled.excitations,
-        &assembled.channels,
-        &separate,
-        &robust,
-    );
+    // The paper's pipeline (`demo_pipeline`: single coils last, no tilt), joint and separate: the
+    // rows with a paper value, the figures, the phantom and the tracking use these.
+    let opm_fit = |params: &CalibrateParams| {
+        calibrate::calibrate_robust(
+            &model,
+            &assembled.excitations,
+            &assembled.channels,
+            params,
+            &robust,
+        )
+    };
+    let joint = opm_fit(&pipeline::paper(true));
+    let sep = opm_fit(&pipeline::paper(false));
+    // coilcal's default fit (`coilcal calibrate` without options), beside them on "n/a" rows.
+    let default_fit = opm_fit(&CalibrateParams::default());
     stage_calibration(&mut tx, &out.join("calibration.tsv"), &joint.results)?;
     stage_calibration(&mut tx, &out.join("calibration_separate.tsv"), &sep.results)?;
+    stage_calibration(
+        &mut tx,
+        &out.join("calibration_default.tsv"),
+        &default_fit.results,
+    )?;
     // Beyond the paper: the designed excitations read along a tilt where the F-test finds one
     // (`--designed-tilt auto --tilt-gain`: the OPMs' cross-axis error differs between the
     // single-coil and the designed sessions); shown beside the default fit, not used below.
@@ -401,6 +397,17 @@ pub fn run(args: DemoArgs) -> Result<ReportTable> {
         })
         .collect();
     let vs_cad = compare::compare(&records(&joint.results), &cad, Alignment::Rigid)?;
+    let default_cad = compare::compare(&records(&default_fit.results), &cad, Alignment::Rigid)?;
+    let default_truth = compare::compare(
+        &records(&default_fit.results),
+        &truth_records(&lab.opm),
+        Alignment::None,
+    )?;
+    let default_ok = default_fit
+        .results
+        .iter()
+        .filter(|r| r.status == Status::Ok)
+        .count();
     let opm_truth = truth_records(&lab.opm);
     // Joint against separate on the channels both estimate (each fit's `ok` channels differ: the
     // separate fit flags its worst ones `poor-fit`), and the check of the shared positions.
@@ -417,19 +424,23 @@ pub fn run(args: DemoArgs) -> Result<ReportTable> {
         .iter()
         .map(|row| row.iter().map(|v| v.unwrap_or(f64::NAN)).collect())
         .collect();
-    let geometry_cal: Vec<Option<SensorChannel>> = ph_channels
-        .iter()
-        .map(|n| {
-            joint
-                .results
-                .iter()
-                // Every channel with an estimate, `poor-fit` too (`usable`): the paper localized
-                // with all its calibrated channels, and on paper-realistic the DAC and cross-axis
-                // errors, which the misfit test does not budget for, flag most channels `poor-fit`.
-                .find(|r| &r.channel == n && usable(r))
-                .map(|r| SensorChannel::new(r.position, r.axis(), r.gain()))
-        })
-        .collect();
+    let geometry_of = |results: &[ChannelResult]| -> Vec<Option<SensorChannel>> {
+        ph_channels
+            .iter()
+            .map(|n| {
+                results
+                    .iter()
+                    // Every channel with an estimate, `poor-fit` too (`usable`): the paper localized
+                    // with all its calibrated channels, and on paper-realistic the DAC and
+                    // cross-axis errors, which the misfit test does not budget for, flag many
+                    // channels `poor-fit` in the default fit.
+                    .find(|r| &r.channel == n && usable(r))
+                    .map(|r| SensorChannel::new(r.position, r.axis(), r.gain()))
+            })
+            .collect()
+    };
+    let geometry_cal = geometry_of(&joint.results);
+    let geometry_default = geometry_of(&default_fit.results);
     let geometry_cad: Vec<Option<SensorChannel>> = ph_channels
         .iter()
         .map(|n| {
@@ -510,6 +521,7 @@ pub fn run(args: DemoArgs) -> Result<ReportTable> {
     let dip_sep = localize(&geometry_sep)?;
     let dip_cal = localize(&geometry_cal)?;
     let dip_cad = localize(&geometry_cad)?;
+    let dip_default = localize(&geometry_default)?;
     tx.stage_dipoles(&out.join("dipoles.tsv"), &dip_cal)?;
     tx.stage_dipoles(&out.join("dipoles_cad.tsv"), &dip_cad)?;
     tx.stage_dipoles(&out.join("dipoles_separate.tsv"), &dip_sep)?;
@@ -541,6 +553,7 @@ pub fn run(args: DemoArgs) -> Result<ReportTable> {
     let ph_cad = compare::compare(&dip_records(&dip_cad), &ph_truth, Alignment::Rigid)?;
     let ph_cal_raw = compare::compare(&dip_records(&dip_cal), &ph_truth, Alignment::None)?;
     let ph_sep = compare::compare(&dip_records(&dip_sep), &ph_truth, Alignment::Rigid)?;
+    let ph_default = compare::compare(&dip_records(&dip_default), &ph_truth, Alignment::Rigid)?;
 
     // 6. The dataset itself, for the individual commands.
     step("writing the dataset");
@@ -618,7 +631,7 @@ pub fn run(args: DemoArgs) -> Result<ReportTable> {
             .map(|(n, c)| stage_errors(n, c))
             .collect::<Vec<_>>(),
     )?;
-    figs.push((f4[1].clone(), format!("Fluxgate validation: gain, orientation and position errors of the {} channels against the truth after each stage (paper Fig. 4).", lab.fluxgate.len())));
+    figs.push((f4[1].clone(), format!("Fluxgate validation: gain, orientation and position errors of the {} channels against the truth after each stage of the paper's pipeline (Eqs. 5-6, fine-tuning on the designed fields, single coils last; paper Fig. 4).", lab.fluxgate.len())));
     let ch3 = |results: &[ChannelResult]| -> Vec<Channel3d> {
         results
             .iter()
@@ -653,7 +666,7 @@ pub fn run(args: DemoArgs) -> Result<ReportTable> {
                 .collect(),
         },
     )?;
-    figs.push((f5[1].clone(), "OPM geometry: calibrated (joint and separate fits, aligned rigidly to the CAD) against the CAD model, and the distances between the joint positions and the CAD (paper Fig. 5).".to_string()));
+    figs.push((f5[1].clone(), "OPM geometry: calibrated by the paper's pipeline (single coils last; joint and separate fits, aligned rigidly to the CAD) against the CAD model, and the distances between the joint positions and the CAD (paper Fig. 5).".to_string()));
     let d3 = |rows: &[io::DipoleRow]| -> Vec<Dipole3d> {
         rows.iter()
             .map(|d| Dipole3d {
@@ -678,27 +691,34 @@ pub fn run(args: DemoArgs) -> Result<ReportTable> {
             cad: d3(&dip_cad),
         },
     )?;
-    figs.push((f6[1].clone(), "Phantom: the nine dipoles localized with the calibrated and with the CAD geometry, against their true positions (paper Fig. 6).".to_string()));
+    figs.push((f6[1].clone(), "Phantom: the nine dipoles localized with the calibrated geometry (the paper's pipeline, joint) and with the CAD geometry, against their true positions (paper Fig. 6).".to_string()));
     let (f7, caption, _, _) =
         crate::demo_track::tracking(&mut tx, out, &lab, &model, &joint.results)?;
-    figs.push((f7, caption));
+    figs.push((
+        f7,
+        format!("{caption} The calibration is the paper's pipeline's (joint, single coils last)."),
+    ));
     if args.self_calibrate {
         step("self-calibrating the OPM array");
-        figs.push(crate::demo_selfcal::figure(
+        let (f8, caption) = crate::demo_selfcal::figure(
             &mut tx,
             out,
             &lab.opm,
             &model,
             &assembled,
             &joint.results,
-        )?);
+        )?;
+        figs.push((
+            f8,
+            format!("{caption} The mapping-based calibration is the paper's pipeline's (joint, single coils last)."),
+        ));
     }
 
     // 8. The summary table, printed and in the report.
     step("writing the report");
     let final_fg = &stage_cmp[2].1;
     let summary = ReportTable {
-        title: "The paper's results beside the simulation".into(),
+        title: "The paper's results beside the simulation (rows with a paper value: the paper's pipeline, single coils last)".into(),
         header: ["quantity", "paper", "simulated"]
             .map(String::from)
             .to_vec(),
@@ -742,11 +762,25 @@ pub fn run(args: DemoArgs) -> Result<ReportTable> {
                 ),
             ],
             vec![
-                "OPM vs CAD mean distance (mm)".into(),
+                "OPM vs CAD mean distance (mm), the paper's pipeline (joint; single coils last)".into(),
                 "2.8".into(),
                 f3(vs_cad.position().mean * 1e3),
             ],
             versus.row_joint(),
+            vec![
+                "OPM vs CAD mean distance (mm), coilcal's default fit (joint)".into(),
+                "n/a".into(),
+                f3(default_cad.position().mean * 1e3),
+            ],
+            vec![
+                "OPM vs truth mean distance, coilcal's default fit (joint; mm; ok)".into(),
+                "n/a".into(),
+                format!(
+                    "{:.3} ({} ok)",
+                    default_truth.position().mean * 1e3,
+                    default_ok
+                ),
+            ],
             vec![
                 "OPM vs truth mean distance, joint, --designed-tilt auto --tilt-gain (mm; tilted, ok)"
                     .into(),
@@ -767,14 +801,19 @@ pub fn run(args: DemoArgs) -> Result<ReportTable> {
                 f3(cad_truth.position().mean * 1e3),
             ],
             vec![
-                "phantom mean error, calibrated geometry (mm)".into(),
+                "phantom mean error, calibrated geometry (mm), the paper's pipeline (joint)".into(),
                 "3.3".into(),
                 f3(ph_cal.position().mean * 1e3),
             ],
             vec![
-                "phantom mean error, separate fits' geometry (mm)".into(),
+                "phantom mean error, separate fits' geometry (mm), the paper's pipeline".into(),
                 "4.0".into(),
                 f3(ph_sep.position().mean * 1e3),
+            ],
+            vec![
+                "phantom mean error, coilcal's default fit's geometry (joint; mm)".into(),
+                "n/a".into(),
+                f3(ph_default.position().mean * 1e3),
             ],
             vec![
                 "phantom mean error, CAD geometry (mm)".into(),

@@ -7,6 +7,7 @@ mod commands;
 mod demo;
 mod demo_compare;
 mod demo_joint;
+mod demo_pipeline;
 mod demo_seeds;
 mod demo_selfcal;
 mod demo_track;

@@ -1,0 +1,71 @@
+//! The calibration pipelines of the demo, each with its parameters spelled out, so that the rows
+//! that carry a paper value do not move when coilcal's defaults do.
+//!
+//! **The paper's pipeline** (Iivanainen et al. 2022, Sec. 2.3 and 3.2). Sec. 3.2 applies one
+//! methodology to both sensors: "We use the methodology summarized in Sec. 2.3 to estimate the
+//! parameters of the fluxgate magnetometer channels and the OPM sensors". Its steps: the start by
+//! Eqs. 5–6 from the responses to the first-order VSH fields; a "fine-tuning" of Eq. 2 on those
+//! responses with the full VSH models; and "Last, the final sensor parameters are obtained by
+//! optimizing Eq. 2 with the sensor responses to the 17 individual coil fields and full VSH models
+//! of the coil fields". So the final estimate sees the single coils only (`FinalFit::SingleCoils`),
+//! and nothing in the paper reads the designed sessions along another axis (`DesignedTilt::Off`).
+//! The OPMs are fitted both ways the paper does (Sec. 3.4): jointly (a cell's B_x and B_y
+//! channels share one position) and separately; the phantom is localized with the joint
+//! parameters (Sec. 4.3), and with the separate ones for the Discussion's 3.3 against 4.0 mm.
+//! The fluxgate's three stages are run one by one ([`fine_tune`], then [`paper`] from its result)
+//! for the paper's Fig. 4; the OPMs' calibration runs [`paper`] in one call, whose final fit starts
+//! from Eqs. 5–6 directly: the fine-tuning only moves the start of the same single-coil
+//! minimization.
+//!
+//! **coilcal's default fit** (`CalibrateParams::default()`, what `coilcal calibrate` does without
+//! options) is shown beside it on rows whose paper value is "n/a".
+
+use coilcal::calibrate::{CalibrateParams, DesignedTilt, FinalFit, Stage};
+
+/// The paper's final fit: Eq. 2 on the single-coil responses, from the start of Eqs. 5–6, no tilt.
+pub fn paper(joint: bool) -> CalibrateParams {
+    CalibrateParams {
+        stage: Stage::Full,
+        final_fit: FinalFit::SingleCoils,
+        joint,
+        prefer_nominal: false,
+        designed_tilt: DesignedTilt::Off,
+        tilt_gain: false,
+        ..CalibrateParams::default()
+    }
+}
+
+/// The paper's fine-tuning: Eq. 2 on the responses given (the designed first-order fields only,
+/// chosen by the caller) with the full models, from the start of Eqs. 5–6, no tilt.
+pub fn fine_tune(joint: bool) -> CalibrateParams {
+    CalibrateParams {
+        final_fit: FinalFit::AllResponses,
+        ..paper(joint)
+    }
+}
+
+/// The paper's start alone (Eqs. 5–6).
+pub fn first_order(joint: bool) -> CalibrateParams {
+    CalibrateParams {
+        stage: Stage::FirstOrder,
+        ..fine_tune(joint)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_paper_pipeline_spells_out_what_the_paper_did() {
+        for joint in [true, false] {
+            let p = paper(joint);
+            assert_eq!(p.final_fit, FinalFit::SingleCoils);
+            assert_eq!(p.designed_tilt, DesignedTilt::Off);
+            assert!(!p.tilt_gain && !p.prefer_nominal);
+            assert_eq!((p.stage, p.joint), (Stage::Full, joint));
+            assert_eq!(fine_tune(joint).final_fit, FinalFit::AllResponses);
+            assert_eq!(first_order(joint).stage, Stage::FirstOrder);
+        }
+    }
+}
