@@ -15,7 +15,9 @@
 //! The fluxgate's three stages are run one by one ([`fine_tune`], then [`paper`] from its result)
 //! for the paper's Fig. 4; the OPMs' calibration runs [`paper`] in one call, whose final fit starts
 //! from Eqs. 5–6 directly: the fine-tuning only moves the start of the same single-coil
-//! minimization.
+//! minimization. (Measured on `paper-realistic`, seeds 2022–2026: the three stages and the one call
+//! end within 2 nm of each other on every joint channel, and on every separate channel but two of
+//! seed 2023, which fail in one of the two and not in the other.)
 //!
 //! **coilcal's default fit** (`CalibrateParams::default()`, what `coilcal calibrate` does without
 //! options) is shown beside it on rows whose paper value is "n/a".
