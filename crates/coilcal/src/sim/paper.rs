@@ -567,33 +567,52 @@ impl PaperConfig {
         // Sensor-holder seating and the cell's place inside the sensor housing: the OPMs sit in
         // printed slots (paper Sec. 2.3), and the Sandia sensors are hand-assembled, the cell on its
         // heater inside the housing; both move all four channels of a sensor together. The
-        // calibrated positions scatter about the CAD by 0.9-5.4 mm, mean 2.8 mm (paper Fig. 5C);
-        // 3 mm RMS (3-D, ~1.7 mm per axis: ~1 mm of slot play and ~1.4 mm of cell placement) with
-        // 1.5° reproduces it with the other sources (inferred from that result; 1.5 mm gives 2.3).
-        c.opm.seat_position_error = 3e-3;
+        // calibrated positions scatter about the CAD by 0.9-5.4 mm, mean 2.8 mm (paper Fig. 5C).
+        // On the paper's own pipeline (single coils last: the demo's paper rows) the calibrated
+        // OPMs sit ~2.4 mm from the truth (the DAC, below; the CAD 3.7 mm), and the OPM-CAD distance is mostly
+        // the CAD's own error: 3.5 mm RMS (3-D, ~2 mm per axis: ~1 mm of slot play and ~1.7 mm of
+        // cell placement) with 1.5° reproduces it with the other sources (inferred from that result
+        // over seeds 2022-2031, whose mean is 2.83 mm; the six sensors' draws scatter, so seeds
+        // 2022-2026 alone give 2.20 and 2027-2031 3.45. 3 mm gives 2.49 over the ten seeds, 4 mm
+        // 3.17 and 4.5 mm 3.52; 3° instead of 1.5° changes it by < 0.05 mm). Through coilcal's
+        // every-response fit, which the paper rows came from before, 3 mm had been enough.
+        c.opm.seat_position_error = 3.5e-3;
         c.opm.seat_angle_error_deg = 1.5;
-        // Coil-current DAC: the paper suspects its bit resolution limited the OPM excitations
-        // (Discussion); a 16-bit DAC over ±1 A (a wider driver range than the default) gives an LSB of
-        // 31 µA against OPM currents of 0.2-2 mA (assumed; ±2 A makes the calibration worse than
-        // the CAD, see above).
+        // Coil-current DAC: the paper suspects its bit resolution limited the OPM excitations and
+        // the localization "compared to the fluxgate" (Discussion). 16 bits over ±3 A (a wider
+        // driver range than the default; equally ~14.4 effective bits over ±1 A, a 16-bit DAC with
+        // its driver's noise) give an LSB of 92 µA against OPM single-coil currents of ~1.8 mA and
+        // designed ones of 0.2-2 mA. On the paper's pipeline it is what sets the separate fits
+        // apart from the joint ones: the largest distance between a channel's joint and separate
+        // positions (paper 4.2 mm) is, over seeds 2022-2031, 1.0, 1.9, 3.4 and 3.8 mm at ±1, ±2,
+        // ±3 and ±4 A (assumed size, chosen by that row: ±4 A puts the calibrated OPMs 3.8 mm from
+        // the truth, as far as the CAD, against 2.4 mm at ±3 A and 0.8 mm at ±1 A). The phantom's
+        // joint-over-separate advantage is small and not monotonic in it (separate minus joint
+        // -0.03, 0.16, 0.39 and 0.08 mm at ±1-±4 A; at ±3 A the joint fit is the better on each of
+        // the ten seeds).
         c.drive.dac_bits = 16;
-        c.drive.dac_range = 1.0;
+        c.drive.dac_range = 3.0;
         // The phantom's nine 5-mm coils are hand-wound and glued into a 3D-printed phantom (paper
         // Sec. 2.5, Fig. 6A); the paper compares the fits with the phantom's CAD (3.3 mm, range
         // 1.1-5.7). A coil's magnetic centre is off its CAD place by its winding's eccentricity, its
         // depth in the printed hole and the glue (~1.7 mm per axis), its axis by a few degrees
-        // (3 mm RMS 3-D inferred from that result: 2 mm gives 2.4 mm joint; 5° assumed).
+        // (3 mm RMS 3-D inferred from that result, seeds 2022-2031 on the paper's pipeline: 3.29 mm
+        // joint, 3.68 separate; 2.5 mm gives 3.07 / 3.48, 3.5 mm 3.54 / 3.90; 5° assumed).
         c.phantom.position_error = 3e-3;
         c.phantom.moment_error_deg = 5.0;
         // Cross-axis projection error (paper, Methods and Discussion, citing Borna et al. 2021):
         // SERF operation tolerates residual fields up to ±5 nT (Borna et al. 2021), and the paper
         // blames the effect for the phase offsets that made it discard phantom channels and for the
-        // joint/separate difference (4.2 mm at most); after each session's field zeroing 2 nT RMS
-        // along the pump axis is left (inferred, within that ±5 nT: 1 nT gives OPM–CAD 2.2 mm and
-        // phantom 2.2 / 2.4 mm joint / separate), against a resonance half-width of 15 nT (assumed, typical of Rb SERF
-        // cells), with the cross term lagging by 30° at 20 Hz (assumed; the paper discards channels
-        // whose phase offset lowers their correlation with the drive below 0.9).
-        c.opm.residual_field = 2e-9;
+        // joint/separate difference (4.2 mm at most). Within one session it tilts each channel's
+        // axis, which the paper's single-coil final fit takes up as the channel's own axis; the
+        // phantom session then reads along another tilt, which costs the phantom fits. After each
+        // session's field zeroing 3 nT RMS along the pump axis is left (inferred, within that
+        // ±5 nT, from the phantom errors on the paper's pipeline over seeds 2022-2031: 2 nT gives
+        // 2.74 / 3.15 mm joint / separate, 2.5 nT 3.00 / 3.38, 3 nT 3.29 / 3.68, 3.5 nT 3.64 /
+        // 4.04), against a resonance half-width of 15 nT (assumed, typical of Rb SERF cells), with
+        // the cross term lagging by 30° at 20 Hz (assumed; the paper discards channels whose phase
+        // offset lowers their correlation with the drive below 0.9).
+        c.opm.residual_field = 3e-9;
         c.opm.linewidth = 15e-9;
         c.opm.cross_axis_phase_deg = 30.0;
         // The coil fields were mapped in 2019 and the validation and OPM calibration made in 2021
