@@ -1128,9 +1128,10 @@ fn demo_compare_presets_puts_both_labs_and_refinement_side_by_side() {
 
 /// `demo --seeds` tabulates the demos' own numbers, and on them the acceptance of issue 11: on
 /// `paper-realistic` the mean over seeds 2022-2026 of each of the paper's results (fluxgate position,
-/// orientation and gain by the paper's definition, OPM-CAD, phantom joint and separate) is within
-/// ±30 % of the published value, and the joint geometry localizes the phantom better than the
-/// separate one.
+/// orientation and gain by the paper's definition, OPM-CAD, the largest joint-separate distance,
+/// phantom joint and separate), each computed by the paper's own pipeline (single coils last), is
+/// within ±30 % of the published value, and the joint geometry localizes the phantom better than
+/// the separate one on every seed.
 #[test]
 fn demo_seeds_tabulates_the_paper_rows_and_paper_realistic_lands_within_30_percent() {
     let dir = tempdir();
@@ -1191,12 +1192,29 @@ fn demo_seeds_tabulates_the_paper_rows_and_paper_realistic_lands_within_30_perce
         "fluxgate RMS orientation error, relative",
         "fluxgate RMS gain error against the nominal",
         "OPM vs CAD mean distance",
+        "largest distance between a channel's joint and separate",
     ] {
         lands(label);
+    }
+    // The OPM rows say which pipeline they come from (`demo_pipeline_cli` checks that they do).
+    for r in &rows[3..] {
+        if !r[0].contains("joint and separate positions") {
+            assert!(r[0].contains("the paper's pipeline"), "{r:?}");
+        }
     }
     let joint = lands("phantom mean error, calibrated geometry");
     let separate = lands("phantom mean error, separate");
     assert!(joint < separate, "joint {joint} separate {separate}");
+    let per_seed = |label: &str| -> Vec<f64> {
+        let r = rows.iter().find(|r| r[0].contains(label)).unwrap();
+        r[2..7].iter().map(|x| x.parse().unwrap()).collect()
+    };
+    for (j, s) in per_seed("phantom mean error, calibrated geometry")
+        .iter()
+        .zip(per_seed("phantom mean error, separate"))
+    {
+        assert!(*j < s, "joint {j} separate {s}\n{text}");
+    }
     // The same seed's demo alone prints the same numbers.
     let single = coilcal(
         dir.path(),

@@ -521,23 +521,29 @@ impl PaperConfig {
     /// no size is published, so the value is the one that reproduces the paper's own result, checked
     /// to stay plausible for the hardware).
     ///
-    /// Over seeds 2022–2026 (`coilcal demo --preset paper-realistic --seeds 2022-2026`) the demo's
-    /// means are: fluxgate 1.00 mm / 0.20° / 0.81 % by the paper's definition (each placement's
-    /// channels against the probe's known geometry, gains against the nominal one; paper 1.0 mm /
-    /// 0.2° / 0.8 %), OPM–CAD 2.71 mm (2.8 mm), phantom 2.81 mm joint and 3.12 mm separate against
-    /// its CAD (3.3 and 4.0 mm): every one within ±30 % of the paper, the joint fit the better on
-    /// average (on four seeds of five), and the coil-model nRMSE 1.3–1.9 % (paper: 1.0 % for its
-    /// example coil, < 2 % for all). The calibrated OPM positions are nearer the truth than the CAD
-    /// (2.1 against 2.8 mm), as the paper's Discussion expects. The largest distance between a
-    /// channel's joint and separate positions does not land (7.9 mm against 4.2): the separate fits
-    /// scatter more than the paper's.
+    /// The inferred sizes are inferred on the paper's own pipeline (Sec. 2.3: the final fit on the
+    /// single-coil responses, no tilt; the demo's rows with a paper value), not on coilcal's default
+    /// fit. Over seeds 2022–2026 (`coilcal demo --preset paper-realistic --seeds 2022-2026`) the
+    /// demo's means are: fluxgate 1.00 mm / 0.20° / 0.81 % by the paper's definition (each
+    /// placement's channels against the probe's known geometry, gains against the nominal one;
+    /// paper 1.0 mm / 0.2° / 0.8 %), OPM–CAD 2.20 mm (2.8 mm), the largest distance between a
+    /// channel's joint and separate positions 3.32 mm (4.2 mm), phantom 2.98 mm joint and 3.40 mm
+    /// separate against its CAD (3.3 and 4.0 mm): every one within ±30 % of the paper, the joint
+    /// fit the better on every seed, and the coil-model nRMSE 1.3–1.9 % (paper: 1.0 % for its
+    /// example coil, < 2 % for all). Over seeds 2022–2031 (the seeds the sizes were inferred on;
+    /// the six sensors' seating draws make OPM–CAD scatter, 1.7–4.4 mm per seed): fluxgate 1.00 mm /
+    /// 0.21° / 0.64 %, OPM–CAD 2.83 mm, joint–separate 3.37 mm, phantom 3.29 and 3.68 mm, the joint
+    /// fit the better on each of the ten. The calibrated OPM positions are nearer the truth than the
+    /// CAD (2.4 against 3.1 mm over 2022–2026), as the paper's Discussion expects.
     ///
-    /// The split between calibration errors (the DAC, the cross-axis projection) and CAD errors
-    /// (seating, magnetic centres) is chosen so that the calibration beats the CAD: with a ±2 A DAC
-    /// (the rest as here) the figures land too (OPM–CAD 3.2, phantom 2.9 / 3.6 mm) but the
-    /// calibration is then farther from the truth than the CAD (3.5 against 2.8 mm); with a 1 nT
-    /// residual field the joint–separate distance is the paper's (4.3 mm) but the phantom errors
-    /// fall short (2.2 / 2.4 mm).
+    /// What sets the figures: the CAD's errors (seating, magnetic centres) give OPM–CAD; the DAC's
+    /// resolution sets the separate fits apart from the joint ones (each coil's realised OPM current
+    /// is off its designed one by a fixed 0–3 %, an error of that coil's model that pulls a B_x
+    /// and a B_y channel at one place in different directions, and the joint fit averages); and
+    /// the cross-axis projection error, which the single-coil fit takes up as each channel's axis,
+    /// costs the phantom session, which reads along other tilts.
+    /// coilcal's default fit (every response) is worse on this lab (OPM–CAD 3.55 mm, 4.2 mm from
+    /// the truth over 2022–2026): the designed sessions' cross-axis tilts and DAC errors enter it.
     pub fn paper_realistic() -> Self {
         let mut c = Self::default();
         // Fluxgate mapping and validation placements: the probe sits in the 3D-printed holder's slots
@@ -581,11 +587,12 @@ impl PaperConfig {
         // Coil-current DAC: the paper suspects its bit resolution limited the OPM excitations and
         // the localization "compared to the fluxgate" (Discussion). 16 bits over ±3 A (a wider
         // driver range than the default; equally ~14.4 effective bits over ±1 A, a 16-bit DAC with
-        // its driver's noise) give an LSB of 92 µA against OPM single-coil currents of ~1.8 mA and
-        // designed ones of 0.2-2 mA. On the paper's pipeline it is what sets the separate fits
-        // apart from the joint ones: the largest distance between a channel's joint and separate
-        // positions (paper 4.2 mm) is, over seeds 2022-2031, 1.0, 1.9, 3.4 and 3.8 mm at ±1, ±2,
-        // ±3 and ±4 A (assumed size, chosen by that row: ±4 A puts the calibrated OPMs 3.8 mm from
+        // its driver's noise) give an LSB of 92 µA against OPM currents of 0.2-2 mA, whose realised
+        // amplitudes are then off by a fixed 0-3 % (the same in every session). On the paper's
+        // pipeline it is what sets the separate fits apart from the joint ones (a coil's current
+        // error pulls a B_x and a B_y channel at one place differently): the largest distance
+        // between a channel's joint and separate positions (paper 4.2 mm) is, over seeds
+        // 2022-2031, 1.0, 1.9, 3.4 and 3.8 mm at ±1, ±2, ±3 and ±4 A (assumed size, chosen by that row: ±4 A puts the calibrated OPMs 3.8 mm from
         // the truth, as far as the CAD, against 2.4 mm at ±3 A and 0.8 mm at ±1 A). The phantom's
         // joint-over-separate advantage is small and not monotonic in it (separate minus joint
         // -0.03, 0.16, 0.39 and 0.08 mm at ±1-±4 A; at ±3 A the joint fit is the better on each of
