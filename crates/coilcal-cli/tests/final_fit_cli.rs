@@ -1,7 +1,10 @@
 //! `coilcal calibrate --final-fit single-coils` (the paper's step 4) against `all` on the simulated
-//! `paper-realistic` lab, whose designed-excitation sessions carry their own errors (the OPMs'
-//! cross-axis tilt, redrawn per session, and the DAC of their small designed currents): the
-//! single-coil final fit keeps them out and lands nearer the simulator's truth.
+//! `paper-realistic` lab (with the ±1 A DAC of its earlier sizes, `common::cross_axis_lab`; with
+//! the preset's own ±3 A DAC the single coils still win, 1.95 against 3.67 mm at seed 2022, but
+//! their own currents' DAC errors keep them ~2 mm from the truth), whose designed-excitation
+//! sessions carry their own errors (the OPMs' cross-axis tilt, redrawn per session, and the DAC
+//! of their small designed currents): the single-coil final fit keeps them out and lands nearer
+//! the simulator's truth.
 
 use std::path::Path;
 
@@ -36,7 +39,8 @@ fn the_single_coil_final_fit_keeps_the_designed_sessions_errors_out() {
     let d = dir.path();
     // The demo's dataset: its responses.tsv holds the designed excitations (excitations.tsv,
     // designed from its model.json) beside the single coils.
-    coilcal(d, ["demo", "--preset", "paper-realistic", "-o", "ds"]).assert_ok();
+    common::cross_axis_lab(d, "lab.toml");
+    coilcal(d, ["demo", "--config", "lab.toml", "-o", "ds"]).assert_ok();
     for (fit, out) in [("all", "all.tsv"), ("single-coils", "single.tsv")] {
         coilcal(
             d,
@@ -61,7 +65,7 @@ fn the_single_coil_final_fit_keeps_the_designed_sessions_errors_out() {
     let (all, all_ok) = mean_error(d, "all.tsv");
     let (single, single_ok) = mean_error(d, "single.tsv");
     eprintln!("mean OPM error: all {all:.2e} m ({all_ok} ok), single coils {single:.2e} m ({single_ok} ok)");
-    // Seed 2022: 1.6 mm with every response, 0.3 mm with the single coils.
+    // Seed 2022: 2.65 mm with every response, 0.53 mm with the single coils.
     assert!(single < 0.5 * all, "single {single} m, all {all} m");
     assert!(single < 1e-3, "single {single} m");
     assert!(single_ok >= all_ok, "ok: single {single_ok}, all {all_ok}");

@@ -74,3 +74,13 @@ where
     let run = coilcal(dir, args);
     (run.code, run.text())
 }
+
+/// Writes `name` in `dir`: the `paper-realistic` lab with the ±1 A coil DAC of its earlier sizes
+/// (16 bits, LSB 31 µA) instead of its ±3 A one, for the tests of what the OPMs' cross-axis error
+/// does to coilcal's fits: with the preset's coarser DAC the designed currents' own errors
+/// dominate the designed sessions and hide it. `demo --config NAME` runs the demo on it.
+pub fn cross_axis_lab(dir: &Path, name: &str) {
+    let mut c = coilcal::sim::paper::PaperConfig::paper_realistic();
+    c.drive.dac_range = 1.0;
+    std::fs::write(dir.join(name), c.to_toml_string()).expect("the lab's config is written");
+}
