@@ -575,9 +575,9 @@ impl PaperConfig {
         // heater inside the housing; both move all four channels of a sensor together. The
         // calibrated positions scatter about the CAD by 0.9-5.4 mm, mean 2.8 mm (paper Fig. 5C).
         // On the paper's own pipeline (single coils last: the demo's paper rows) the calibrated
-        // OPMs sit ~2.4 mm from the truth (the DAC, below; the CAD 3.7 mm), and the OPM-CAD distance is mostly
-        // the CAD's own error: 3.5 mm RMS (3-D, ~2 mm per axis: ~1 mm of slot play and ~1.7 mm of
-        // cell placement) with 1.5° reproduces it with the other sources (inferred from that result
+        // OPMs sit ~2.4 mm from the truth (the DAC, below; the CAD 3.7 mm), and the OPM-CAD
+        // distance is mostly the CAD's own error: 3.5 mm RMS (3-D, ~2 mm per axis: ~1 mm of slot
+        // play and ~1.7 mm of cell placement) with 1.5° reproduces it with the other sources (inferred from that result
         // over seeds 2022-2031, whose mean is 2.83 mm; the six sensors' draws scatter, so seeds
         // 2022-2026 alone give 2.20 and 2027-2031 3.45. 3 mm gives 2.49 over the ten seeds, 4 mm
         // 3.17 and 4.5 mm 3.52; 3° instead of 1.5° changes it by < 0.05 mm). Through coilcal's
