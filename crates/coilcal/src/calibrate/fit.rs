@@ -243,6 +243,11 @@ impl<'a> GroupProblem<'a> {
         self.origin + self.p.fixed_rows::<3>(0) * self.radius
     }
 
+    /// The number of channels of the group.
+    pub fn channels(&self) -> usize {
+        self.gain_scale.len()
+    }
+
     /// Current vector gain of channel `c` (V/T).
     pub fn gain(&self, c: usize) -> Vec3 {
         self.p.fixed_rows::<3>(3 + 3 * c) * self.gain_scale[c]

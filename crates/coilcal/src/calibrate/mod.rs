@@ -167,6 +167,45 @@ pub enum FinalFit {
     /// designed currents, a sensor's cross-axis tilt that differs between sessions), which the
     /// single-coil fit then does not inherit.
     SingleCoils,
+    /// Per group, every response where the single-coil and the designed sessions agree, the
+    /// single-coil responses only where they do not (module doc, "The choice of the final fit"):
+    /// the designed responses' reading vector fitted free of the single coils' (a tilt with its gain
+    /// part, [`fit::TiltSpec::gain`]) and the F-test of its residual reduction against
+    /// [`CalibrateParams::tilt_test_p`]. Said per channel in [`ChannelResult::final_fit`].
+    Auto,
+}
+
+/// Which responses a channel's full fit used ([`CalibrateParams::final_fit`]), and why.
+#[derive(Clone, Debug, PartialEq)]
+pub enum FinalFitChoice {
+    /// No full fit (the first-order estimate only, or a channel that failed before it).
+    NotAsked,
+    /// Every response the channel has.
+    AllResponses {
+        /// Why ([`FinalFit::Auto`]: the sessions agree, or cannot be compared).
+        reason: String,
+        /// [`FinalFit::Auto`]'s F-test upper tail (NaN where it was not made).
+        p_value: f64,
+    },
+    /// The single-coil responses only.
+    SingleCoils {
+        /// Why (asked for, or [`FinalFit::Auto`]'s test).
+        reason: String,
+        /// [`FinalFit::Auto`]'s F-test upper tail (NaN where it was not made).
+        p_value: f64,
+    },
+}
+
+impl FinalFitChoice {
+    /// The word of calibration.tsv's `final_fit` column and the log: `all`, `single-coils`, or `-`
+    /// where no full fit was made.
+    pub fn as_str(&self) -> &'static str {
+        match self {
+            FinalFitChoice::NotAsked => "-",
+            FinalFitChoice::AllResponses { .. } => "all",
+            FinalFitChoice::SingleCoils { .. } => "single-coils",
+        }
+    }
 }
 
 /// Whether the full fit reads the designed excitations' responses along a tilted gain
@@ -241,7 +280,8 @@ pub struct CalibrateParams {
     pub search: search::SearchParams,
     /// Whether the designed excitations' responses read along a tilted gain (module doc).
     pub designed_tilt: DesignedTilt,
-    /// [`DesignedTilt::Auto`]: the F-test's upper tail below which the tilt is taken.
+    /// [`DesignedTilt::Auto`]: the F-test's upper tail below which the tilt is taken; and
+    /// [`FinalFit::Auto`]: below which the sessions disagree and the single coils are fitted alone.
     pub tilt_test_p: f64,
     /// With a tilt: a change of the designed rows' gain too (a third parameter per channel,
     /// [`fit::TiltSpec::gain`]), so that the designed rows' reading vector is free.
@@ -353,6 +393,8 @@ pub struct ChannelResult {
     pub start: Start,
     /// What became of its designed excitations' tilt ([`CalibrateParams::designed_tilt`]).
     pub tilt: TiltOutcome,
+    /// Which responses its full fit used, and why ([`CalibrateParams::final_fit`]).
+    pub final_fit: FinalFitChoice,
 }
 
 impl ChannelResult {
@@ -372,6 +414,7 @@ impl ChannelResult {
             message: Some(message),
             start: Start::None,
             tilt: TiltOutcome::NotAsked,
+            final_fit: FinalFitChoice::NotAsked,
         }
     }
 
@@ -550,6 +593,29 @@ fn calibrate_group(
         Some(chans) => GroupData::new(excitations, &chans.iter().collect::<Vec<_>>()),
         None => GroupData::new(excitations, &active_channels),
     };
+    // What the full fit uses ([`FinalFit::Auto`] may switch to the single coils after the test).
+    let mut final_fit = match (params.stage, params.final_fit, single_only.is_some()) {
+        (Stage::FirstOrder, ..) => FinalFitChoice::NotAsked,
+        (_, FinalFit::SingleCoils, true) => FinalFitChoice::SingleCoils {
+            reason: "asked for".into(),
+            p_value: f64::NAN,
+        },
+        (_, FinalFit::SingleCoils, false) => FinalFitChoice::AllResponses {
+            reason: "the single-coil responses alone cannot determine the group's parameters".into(),
+            p_value: f64::NAN,
+        },
+        (_, FinalFit::AllResponses, _) => FinalFitChoice::AllResponses {
+            reason: "asked for".into(),
+            p_value: f64::NAN,
+        },
+        (_, FinalFit::Auto, _) => FinalFitChoice::AllResponses {
+            reason: "the sessions were not compared".into(),
+            p_value: f64::NAN,
+        },
+    };
+    // The single coils' data where [`FinalFit::Auto`] chooses them; `used` is the data of the fit.
+    let single_data: GroupData;
+    let mut used = &data;
     // Further starts for the fit to try (a coarse search gives several).
     let mut more_starts: Vec<(Vec3, Vec<Vec3>)> = Vec::new();
     let (position, gains, start) = match first {
@@ -631,7 +697,6 @@ fn calibrate_group(
 
     // 3. The fit (or just evaluate the start).
     let known_noise = data.known_noise;
-    let observations = &data.observations;
     // The designed excitations' tilt, where asked for (set after the plain fit).
     let mut tilt = TiltOutcome::NotAsked;
     let mut tilt_spec: Option<TiltSpec> = None;
@@ -648,12 +713,61 @@ fn calibrate_group(
                     (p, converged) = (q, c);
                 }
             }
+            // [`FinalFit::Auto`]: do the sessions agree? If not, the single coils alone.
+            if params.final_fit == FinalFit::Auto && converged {
+                let (p_value, reason) = sessions_test(model, excitations, &data, &p, &params.lm);
+                let disagree = p_value < params.tilt_test_p;
+                final_fit = FinalFitChoice::AllResponses { reason, p_value };
+                if disagree {
+                    match single_coil_channels(excitations, &active_channels) {
+                        None => {
+                            final_fit = FinalFitChoice::AllResponses {
+                                reason: format!(
+                                    "the sessions disagree (F-test p = {p_value:.2e}) but the single-coil \
+                                     responses alone cannot determine the group's parameters"
+                                ),
+                                p_value,
+                            }
+                        }
+                        Some(chans) => {
+                            single_data =
+                                GroupData::new(excitations, &chans.iter().collect::<Vec<_>>());
+                            let g: Vec<Vec3> = (0..active.len()).map(|c| p.gain(c)).collect();
+                            let (q, cq, _) = fit::minimize(
+                                single_data.problem(model, p.position(), &g),
+                                &params.lm,
+                            );
+                            if cq && cost(&q).is_finite() {
+                                (p, converged) = (q, cq);
+                                used = &single_data;
+                                final_fit = FinalFitChoice::SingleCoils {
+                                    reason: format!(
+                                        "the single-coil and designed sessions disagree: a free reading vector of \
+                                         the designed responses reduces the residual significantly (F-test p = \
+                                         {p_value:.2e}, below {:.0e})",
+                                        params.tilt_test_p
+                                    ),
+                                    p_value,
+                                };
+                            } else {
+                                final_fit = FinalFitChoice::AllResponses {
+                                    reason: format!(
+                                        "the sessions disagree (F-test p = {p_value:.2e}) but the fit of the \
+                                         single coils alone did not converge"
+                                    ),
+                                    p_value,
+                                };
+                            }
+                        }
+                    }
+                }
+            }
             // The tilted fit, from the plain one's minimum, its tangents ⊥ the plain fit's gains: its
             // rows and directions, or why not.
             let n_ch = active.len();
             let g: Vec<Vec3> = (0..n_ch).map(|c| p.gain(c)).collect();
             let spec = (params.designed_tilt != DesignedTilt::Off)
-                .then(|| data.tilt_spec(model, excitations, p.position(), &g, params.tilt_gain))
+                .then(|| used.tilt_spec(model, excitations, p.position(), &g, params.tilt_gain))
                 .and_then(|s| {
                     s.map_err(|reason| {
                         tilt = TiltOutcome::NotFitted {
@@ -667,8 +781,8 @@ fn calibrate_group(
                 let spec = &*tilt_spec.insert(spec);
                 let start = GroupProblem::with_tilt(
                     model,
-                    &data.table,
-                    &data.observations,
+                    &used.table,
+                    &used.observations,
                     p.position(),
                     &g,
                     spec,
@@ -678,7 +792,7 @@ fn calibrate_group(
                 let p_value = tilt_test(
                     cost(&p),
                     cost(&q),
-                    observations.len(),
+                    used.observations.len(),
                     n_ch,
                     spec.per_channel(),
                 );
@@ -711,7 +825,7 @@ fn calibrate_group(
             }
             // The table's rows in order, with their excitations' shares of the model error.
             let u_rows: Option<Vec<&[f64]>> = error_terms.map(|(_, u)| {
-                data.row_excitation
+                used.row_excitation
                     .iter()
                     .map(|&e| u[e].as_slice())
                     .collect()
@@ -729,7 +843,7 @@ fn calibrate_group(
     for (c, &i) in active.iter().enumerate() {
         let g = problem.gain(c);
         let (mut num, mut den) = (0.0, 0.0);
-        for o in observations.iter().filter(|o| o.channel == c) {
+        for o in used.observations.iter().filter(|o| o.channel == c) {
             num += (o.y - problem.predict(o)).powi(2);
             den += o.y * o.y;
         }
@@ -825,12 +939,66 @@ fn calibrate_group(
                 },
                 (other, _) => other.clone(),
             },
+            final_fit: final_fit.clone(),
         });
     }
     results
         .into_iter()
         .map(|r| r.expect("every channel has a status"))
         .collect()
+}
+
+/// [`FinalFit::Auto`]'s test of whether a group's single-coil and designed sessions agree (module
+/// doc, "The choice of the final fit"), at the plain fit `plain` of every response in `data`: the
+/// upper tail of the F-test of the residual reduction by a free reading vector of the designed rows
+/// (a tilt with its gain part, [`TiltSpec::gain`]), and what it says; NaN where it cannot be made
+/// (no designed or no single-coil response, a reading vector the designed fields cannot determine,
+/// a fit that does not converge).
+fn sessions_test(
+    model: &dyn CoilField,
+    excitations: &[Excitation],
+    data: &GroupData,
+    plain: &GroupProblem,
+    lm: &LmParams,
+) -> (f64, String) {
+    let n_ch = plain.channels();
+    let g: Vec<Vec3> = (0..n_ch).map(|c| plain.gain(c)).collect();
+    let spec = match data.tilt_spec(model, excitations, plain.position(), &g, true) {
+        Ok(spec) => spec,
+        Err(why) => return (f64::NAN, format!("the sessions cannot be compared: {why}")),
+    };
+    let start = GroupProblem::with_tilt(
+        model,
+        &data.table,
+        &data.observations,
+        plain.position(),
+        &g,
+        &spec,
+        &vec![Vec3::zeros(); n_ch],
+    );
+    let (free, converged, _) = fit::minimize(start, lm);
+    let cost = |p: &GroupProblem| p.residuals().map_or(f64::INFINITY, |r| r.norm_squared());
+    if !converged || !cost(&free).is_finite() {
+        return (
+            f64::NAN,
+            "the sessions cannot be compared: the fit with the designed responses' own reading vector did not \
+             converge"
+                .into(),
+        );
+    }
+    let p_value = tilt_test(
+        cost(plain),
+        cost(&free),
+        data.observations.len(),
+        n_ch,
+        spec.per_channel(),
+    );
+    let reason = if p_value.is_nan() {
+        "the sessions cannot be compared: no degree of freedom left for the F-test".to_string()
+    } else {
+        format!("the single-coil and designed sessions agree (F-test p = {p_value:.2e})")
+    };
+    (p_value, reason)
 }
 
 /// The upper tail of the F-test of a tilt's residual reduction (module doc): `rss0`, `rss1` without

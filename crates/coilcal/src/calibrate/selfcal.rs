@@ -1787,6 +1787,7 @@ pub fn self_calibrate(
                 message,
                 start: start_kind,
                 tilt: super::TiltOutcome::NotAsked,
+                final_fit: super::FinalFitChoice::NotAsked,
             });
         }
     }
@@ -1829,6 +1830,7 @@ pub fn self_calibrate(
             message: Some("reference: held at its given geometry and gain".into()),
             start: Start::Nominal,
             tilt: super::TiltOutcome::NotAsked,
+                final_fit: super::FinalFitChoice::NotAsked,
         });
     }
     let coil_nrmse = num
