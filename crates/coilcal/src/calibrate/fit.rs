@@ -427,7 +427,7 @@ impl GroupProblem<'_> {
 
     /// Ω_m = L Lᵀ ([`GroupProblem::model_error_rows`]) formed directly, n × n:
     /// Ω_m[i, j] = w_i w_j (u_{e_i} · u_{e_j}) (**g**_{c_i}ᵀ Γ **g**_{c_j}).
-    fn model_error_covariance(&self, err: &ModelError, u: &[&[f64]]) -> DMatrix<f64> {
+    pub(crate) fn model_error_covariance(&self, err: &ModelError, u: &[&[f64]]) -> DMatrix<f64> {
         let gamma = err.spatial_factor(&self.w);
         // The readers' vector gains (the channels' untilted and tilted rows).
         let g = self.readers();

@@ -33,6 +33,7 @@
 //! A group that fails gets a status and the others go on. Groups are independent and run in parallel.
 //! [`calibrate_robust`] adds the detection and exclusion of broken excitations ([`robust`]).
 
+mod choice;
 mod damped;
 pub mod first_order;
 pub mod fit;
@@ -713,54 +714,70 @@ fn calibrate_group(
                     (p, converged) = (q, c);
                 }
             }
-            // [`FinalFit::Auto`]: do the sessions agree? If not, the single coils alone.
+            // [`FinalFit::Auto`]: do the designed responses agree with what the single coils
+            // predict ([`choice`])? If not, the single coils alone.
             if params.final_fit == FinalFit::Auto && converged {
-                let (p_value, reason) = sessions_test(model, excitations, &data, &p, &params.lm);
-                let disagree = p_value < params.tilt_test_p;
-                final_fit = FinalFitChoice::AllResponses { reason, p_value };
-                if disagree {
-                    match single_coil_channels(excitations, &active_channels) {
-                        None => {
-                            final_fit = FinalFitChoice::AllResponses {
+                final_fit = match single_coil_channels(excitations, &active_channels) {
+                    None => FinalFitChoice::AllResponses {
+                        reason: "the sessions cannot be compared: the single-coil responses alone cannot \
+                                 determine the group's parameters"
+                            .into(),
+                        p_value: f64::NAN,
+                    },
+                    Some(chans) => {
+                        single_data = GroupData::new(excitations, &chans.iter().collect::<Vec<_>>());
+                        let g: Vec<Vec3> = (0..active.len()).map(|c| p.gain(c)).collect();
+                        let (q, cq, _) = fit::minimize(
+                            single_data.problem(model, p.position(), &g),
+                            &params.lm,
+                        );
+                        let (p_value, stat) = if cq && cost(&q).is_finite() {
+                            choice::designed_against_single(
+                                model,
+                                excitations,
+                                &data,
+                                &q,
+                                single_data.observations.len(),
+                                error_terms,
+                            )
+                        } else {
+                            (f64::NAN, f64::NAN)
+                        };
+                        if p_value < params.tilt_test_p {
+                            (p, converged) = (q, cq);
+                            used = &single_data;
+                            FinalFitChoice::SingleCoils {
                                 reason: format!(
-                                    "the sessions disagree (F-test p = {p_value:.2e}) but the single-coil \
-                                     responses alone cannot determine the group's parameters"
+                                    "the sessions disagree: the designed responses are not what the single coils \
+                                     predict (chi2/n = {stat:.2}, p = {p_value:.2e}, below {:.0e})",
+                                    params.tilt_test_p
+                                ),
+                                p_value,
+                            }
+                        } else if p_value.is_nan() {
+                            FinalFitChoice::AllResponses {
+                                reason: if cq {
+                                    "the sessions cannot be compared: the designed responses' prediction \
+                                     covariance is singular"
+                                        .into()
+                                } else {
+                                    "the sessions cannot be compared: the fit of the single coils alone did \
+                                     not converge"
+                                        .into()
+                                },
+                                p_value,
+                            }
+                        } else {
+                            FinalFitChoice::AllResponses {
+                                reason: format!(
+                                    "the sessions agree: the designed responses are what the single coils \
+                                     predict (chi2/n = {stat:.2}, p = {p_value:.2e})"
                                 ),
                                 p_value,
                             }
                         }
-                        Some(chans) => {
-                            single_data =
-                                GroupData::new(excitations, &chans.iter().collect::<Vec<_>>());
-                            let g: Vec<Vec3> = (0..active.len()).map(|c| p.gain(c)).collect();
-                            let (q, cq, _) = fit::minimize(
-                                single_data.problem(model, p.position(), &g),
-                                &params.lm,
-                            );
-                            if cq && cost(&q).is_finite() {
-                                (p, converged) = (q, cq);
-                                used = &single_data;
-                                final_fit = FinalFitChoice::SingleCoils {
-                                    reason: format!(
-                                        "the single-coil and designed sessions disagree: a free reading vector of \
-                                         the designed responses reduces the residual significantly (F-test p = \
-                                         {p_value:.2e}, below {:.0e})",
-                                        params.tilt_test_p
-                                    ),
-                                    p_value,
-                                };
-                            } else {
-                                final_fit = FinalFitChoice::AllResponses {
-                                    reason: format!(
-                                        "the sessions disagree (F-test p = {p_value:.2e}) but the fit of the \
-                                         single coils alone did not converge"
-                                    ),
-                                    p_value,
-                                };
-                            }
-                        }
                     }
-                }
+                };
             }
             // The tilted fit, from the plain one's minimum, its tangents ⊥ the plain fit's gains: its
             // rows and directions, or why not.
@@ -946,59 +963,6 @@ fn calibrate_group(
         .into_iter()
         .map(|r| r.expect("every channel has a status"))
         .collect()
-}
-
-/// [`FinalFit::Auto`]'s test of whether a group's single-coil and designed sessions agree (module
-/// doc, "The choice of the final fit"), at the plain fit `plain` of every response in `data`: the
-/// upper tail of the F-test of the residual reduction by a free reading vector of the designed rows
-/// (a tilt with its gain part, [`TiltSpec::gain`]), and what it says; NaN where it cannot be made
-/// (no designed or no single-coil response, a reading vector the designed fields cannot determine,
-/// a fit that does not converge).
-fn sessions_test(
-    model: &dyn CoilField,
-    excitations: &[Excitation],
-    data: &GroupData,
-    plain: &GroupProblem,
-    lm: &LmParams,
-) -> (f64, String) {
-    let n_ch = plain.channels();
-    let g: Vec<Vec3> = (0..n_ch).map(|c| plain.gain(c)).collect();
-    let spec = match data.tilt_spec(model, excitations, plain.position(), &g, true) {
-        Ok(spec) => spec,
-        Err(why) => return (f64::NAN, format!("the sessions cannot be compared: {why}")),
-    };
-    let start = GroupProblem::with_tilt(
-        model,
-        &data.table,
-        &data.observations,
-        plain.position(),
-        &g,
-        &spec,
-        &vec![Vec3::zeros(); n_ch],
-    );
-    let (free, converged, _) = fit::minimize(start, lm);
-    let cost = |p: &GroupProblem| p.residuals().map_or(f64::INFINITY, |r| r.norm_squared());
-    if !converged || !cost(&free).is_finite() {
-        return (
-            f64::NAN,
-            "the sessions cannot be compared: the fit with the designed responses' own reading vector did not \
-             converge"
-                .into(),
-        );
-    }
-    let p_value = tilt_test(
-        cost(plain),
-        cost(&free),
-        data.observations.len(),
-        n_ch,
-        spec.per_channel(),
-    );
-    let reason = if p_value.is_nan() {
-        "the sessions cannot be compared: no degree of freedom left for the F-test".to_string()
-    } else {
-        format!("the single-coil and designed sessions agree (F-test p = {p_value:.2e})")
-    };
-    (p_value, reason)
 }
 
 /// The upper tail of the F-test of a tilt's residual reduction (module doc): `rss0`, `rss1` without

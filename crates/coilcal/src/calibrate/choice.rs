@@ -1,0 +1,125 @@
+//! The choice of a group's final fit ([`super::FinalFit::Auto`]): every response where the
+//! single-coil and the designed-excitation sessions agree, the single coils alone where they do not.
+//!
+//! ## Why
+//!
+//! A sensor's designed-excitation responses are recorded in another session than its single-coil
+//! ones, with errors of their own that no coil model knows: an OPM's cross-axis projection in the
+//! shield's residual field, redrawn per session (its effective axis differs between the sessions),
+//! the drift of the coil currents between the sessions, the DAC's quantization of a designed
+//! pattern's small currents. Fitting every response then pulls the position toward a compromise
+//! between the sessions; the single coils alone (the paper's step 4) do not inherit those errors,
+//! but where the sessions agree they throw information away. The test below tells the two apart per
+//! group, from the group's own data.
+//!
+//! ## The test: the designed responses against the single coils' prediction
+//!
+//! Let θ_S be the fit of the group's single-coil rows S alone, and ρ the weighted residuals of every
+//! row (single-coil and designed, D) at θ_S ([`super::fit`]'s module doc). To first order about the
+//! truth, with e the rows' weighted errors (noise and the coil models' error), the single-coil fit
+//! moves by A_S e_S, A_S = (J_SᵀJ_S)⁻¹J_Sᵀ, so the designed rows' prediction residual is
+//!
+//! r_D = ρ_D(θ_S) = e_D − J_D A_S e_S = M e,   M = [−J_D A_S, I_D],
+//!
+//! with covariance C = M Ω Mᵀ, Ω = ν I + Ω_m the errors' covariance over all rows: ν = 1 for known
+//! standard errors (else σ̂² = ρ_Sᵀρ_S / (n_S − p), the single-coil fit's residual scale) and Ω_m
+//! the coil models' error ([`super::fit`]'s "Uncertainty"; a designed excitation's model error is
+//! its coils', so it is correlated with the single-coil rows', which this carries). If the sessions
+//! agree,
+//!
+//! χ² = r_Dᵀ C⁻¹ r_D
+//!
+//! follows χ²(n_D) (known noise; the p-value its upper tail), or with σ̂² estimated, χ²/n_D follows
+//! F(n_D, n_S − p) (Chow's predictive test). Where the upper tail is below
+//! [`super::CalibrateParams::tilt_test_p`] the designed responses are not what the single coils
+//! predict, and the group is fitted on its single coils alone. The test needs single-coil rows that
+//! determine the group by themselves (3 per channel, more than the parameters); otherwise every
+//! response is fitted, said in [`super::FinalFitChoice`].
+
+use nalgebra::DMatrix;
+
+use super::fit::GroupProblem;
+use super::{Excitation, GroupData};
+use crate::field::CoilField;
+use crate::model::ModelError;
+use levenberg_marquardt::LeastSquaresProblem;
+
+/// The upper tail of the test (module doc) of `all`'s designed rows against the single-coil fit
+/// `single` (at its minimum, over `single_rows` of the same channels), and the χ²/n_D; NaN where
+/// it cannot be made (a singular prediction covariance, no degree of freedom, non-finite values).
+/// `u` is each excitation's share of the model error (as in [`super::calibrate`]).
+pub(crate) fn designed_against_single(
+    model: &dyn CoilField,
+    excitations: &[Excitation],
+    all: &GroupData,
+    single: &GroupProblem,
+    single_rows: usize,
+    error_terms: Option<(&ModelError, &[Vec<f64>])>,
+) -> (f64, f64) {
+    use statrs::distribution::{ChiSquared, ContinuousCDF, FisherSnedecor};
+    let nan = (f64::NAN, f64::NAN);
+    let gains: Vec<_> = (0..single.channels()).map(|c| single.gain(c)).collect();
+    let problem = all.problem(model, single.position(), &gains);
+    let (Some(jac), Some(rho)) = (problem.jacobian(), problem.residuals()) else {
+        return nan;
+    };
+    let n = rho.len();
+    let p = jac.ncols();
+    let designed: Vec<bool> = all
+        .observations
+        .iter()
+        .map(|o| !excitations[all.row_excitation[o.excitation]].is_single_coil())
+        .collect();
+    let s_idx: Vec<usize> = (0..n).filter(|&i| !designed[i]).collect();
+    let d_idx: Vec<usize> = (0..n).filter(|&i| designed[i]).collect();
+    let (ns, nd) = (s_idx.len(), d_idx.len());
+    if nd == 0 || ns <= p || ns != single_rows {
+        return nan;
+    }
+    let js = jac.select_rows(&s_idx);
+    let jd = jac.select_rows(&d_idx);
+    let Some(inv) = (js.transpose() * &js).try_inverse() else {
+        return nan;
+    };
+    // M = [−J_D A_S, I_D] in the rows' own order.
+    let jda = -(&jd * (&inv * js.transpose()));
+    let mut m = DMatrix::zeros(nd, n);
+    for (k, &i) in s_idx.iter().enumerate() {
+        m.column_mut(i).copy_from(&jda.column(k));
+    }
+    for (k, &i) in d_idx.iter().enumerate() {
+        m[(k, i)] = 1.0;
+    }
+    let rho_s: f64 = s_idx.iter().map(|&i| rho[i] * rho[i]).sum();
+    let known_noise = all.known_noise;
+    let nu = if known_noise {
+        1.0
+    } else {
+        rho_s / (ns - p) as f64
+    };
+    let mut omega = DMatrix::identity(n, n) * nu;
+    if let Some((err, u)) = error_terms {
+        let u_rows: Vec<&[f64]> = all
+            .row_excitation
+            .iter()
+            .map(|&e| u[e].as_slice())
+            .collect();
+        omega += problem.model_error_covariance(err, &u_rows);
+    }
+    let c = &m * omega * m.transpose();
+    let r = DMatrix::from_fn(nd, 1, |k, _| rho[d_idx[k]]);
+    let Some(chol) = c.cholesky() else {
+        return nan;
+    };
+    let chi2 = (r.transpose() * chol.solve(&r))[(0, 0)];
+    if !chi2.is_finite() {
+        return nan;
+    }
+    let stat = chi2 / nd as f64;
+    let p_value = if known_noise {
+        ChiSquared::new(nd as f64).map_or(f64::NAN, |law| law.sf(chi2))
+    } else {
+        FisherSnedecor::new(nd as f64, (ns - p) as f64).map_or(f64::NAN, |law| law.sf(stat))
+    };
+    (p_value, stat)
+}
