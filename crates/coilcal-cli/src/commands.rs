@@ -514,7 +514,39 @@ fn tilt_summary(results: &[calibrate::ChannelResult]) {
     }
 }
 
+/// The log lines of `--final-fit auto`: how many channels were fitted on their single coils alone
+/// and on every response, one line per distinct reason (its numbers left out, so that the groups
+/// of one kind share a line).
+fn final_fit_summary(results: &[calibrate::ChannelResult]) {
+    use calibrate::FinalFitChoice;
+    let mut reasons: Vec<(&str, String, usize)> = Vec::new();
+    for r in results {
+        let (kind, reason) = match &r.final_fit {
+            FinalFitChoice::NotAsked => continue,
+            FinalFitChoice::AllResponses { reason, .. } => ("every response", reason),
+            FinalFitChoice::SingleCoils { reason, .. } => ("the single coils alone", reason),
+        };
+        if reason == "asked for" {
+            continue;
+        }
+        let key = reason.split(" (").next().unwrap_or(reason).to_string();
+        match reasons.iter_mut().find(|(k, w, _)| *k == kind && *w == key) {
+            Some((_, _, n)) => *n += 1,
+            None => reasons.push((kind, key, 1)),
+        }
+    }
+    for (kind, why, n) in reasons {
+        crate::out!("  {n} channels fitted on {kind}: {why}");
+    }
+}
+
 pub fn calibrate(args: CalibrateArgs) -> Result<()> {
+    if args.tilt_gain && args.designed_tilt == calibrate::DesignedTilt::Off {
+        anyhow::bail!(
+            "--tilt-gain is the gain part of the designed excitations' tilt and does nothing without it: give \
+             --designed-tilt on or --designed-tilt auto with it, or leave --tilt-gain out"
+        );
+    }
     let mut inputs = vec![args.model, args.responses];
     inputs.extend(args.excitations);
     inputs.extend(args.channels);
@@ -732,6 +764,7 @@ pub fn calibrate(args: CalibrateArgs) -> Result<()> {
         }
     }
     tilt_summary(&results);
+    final_fit_summary(&results);
     let good: Vec<&calibrate::ChannelResult> =
         results.iter().filter(|r| r.status == Status::Ok).collect();
     if !good.is_empty() && !args.first_order_only {

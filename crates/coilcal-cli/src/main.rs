@@ -617,6 +617,9 @@ enum FinalFitArg {
     SingleCoils,
     /// Every response: single coils and designed excitations.
     All,
+    /// Per sensor: every response where the designed responses are what the single coils predict
+    /// (noise and the coil models' error), the single coils alone where they are not.
+    Auto,
 }
 
 fn parse_vec3(s: &str) -> Result<[f64; 3], String> {
@@ -856,6 +859,7 @@ fn main() -> ExitCode {
             final_fit: match final_fit {
                 FinalFitArg::SingleCoils => coilcal::calibrate::FinalFit::SingleCoils,
                 FinalFitArg::All => coilcal::calibrate::FinalFit::AllResponses,
+                FinalFitArg::Auto => coilcal::calibrate::FinalFit::Auto,
             },
             designed_tilt: match designed_tilt {
                 DesignedTiltArg::Off => coilcal::calibrate::DesignedTilt::Off,

@@ -21,20 +21,24 @@
 //!
 //! r_D = ρ_D(θ_S) = e_D − J_D A_S e_S = M e,   M = [−J_D A_S, I_D],
 //!
-//! with covariance C = M Ω Mᵀ, Ω = ν I + Ω_m the errors' covariance over all rows: ν = 1 for known
-//! standard errors (else σ̂² = ρ_Sᵀρ_S / (n_S − p), the single-coil fit's residual scale) and Ω_m
-//! the coil models' error ([`super::fit`]'s "Uncertainty"; a designed excitation's model error is
-//! its coils', so it is correlated with the single-coil rows', which this carries). If the sessions
-//! agree,
+//! with covariance C = M Ω Mᵀ, Ω = I + Ω_m the errors' covariance over all rows (weights 1/σ of the
+//! known standard errors) and Ω_m the coil models' error ([`super::fit`]'s "Uncertainty"; a
+//! designed excitation's model error is its coils', so it is correlated with the single-coil rows',
+//! which this carries). If the sessions agree,
 //!
 //! χ² = r_Dᵀ C⁻¹ r_D
 //!
-//! follows χ²(n_D) (known noise; the p-value its upper tail), or with σ̂² estimated, χ²/n_D follows
-//! F(n_D, n_S − p) (Chow's predictive test). Where the upper tail is below
-//! [`super::CalibrateParams::tilt_test_p`] the designed responses are not what the single coils
-//! predict, and the group is fitted on its single coils alone. The test needs single-coil rows that
-//! determine the group by themselves (3 per channel, more than the parameters); otherwise every
-//! response is fitted, said in [`super::FinalFitChoice`].
+//! follows χ²(n_D), and the p-value is its upper tail (Chow's predictive test with the noise known).
+//! Where it is below [`super::CalibrateParams::tilt_test_p`] the designed responses are not what the
+//! single coils predict, and the group is fitted on its single coils alone.
+//!
+//! The test needs the responses' standard errors (`responses_sd.tsv`): without them the noise of
+//! each kind of response is only known relative to its own size (the weights of [`super::fit`]),
+//! and the designed responses' noise cannot be told from the single coils' residual (on simulated
+//! channels whose two kinds differ in relative noise by 1.6×, an F-test with σ̂² from the single
+//! coils switched 8 of 10 groups whose sessions agree). It also needs single-coil rows that determine
+//! the group by themselves (3 per channel, more than the parameters). Otherwise every response is
+//! fitted, and [`super::FinalFitChoice`] says why.
 
 use nalgebra::DMatrix;
 
@@ -45,9 +49,10 @@ use crate::model::ModelError;
 use levenberg_marquardt::LeastSquaresProblem;
 
 /// The upper tail of the test (module doc) of `all`'s designed rows against the single-coil fit
-/// `single` (at its minimum, over `single_rows` of the same channels), and the χ²/n_D; NaN where
-/// it cannot be made (a singular prediction covariance, no degree of freedom, non-finite values).
-/// `u` is each excitation's share of the model error (as in [`super::calibrate`]).
+/// `single` (at its minimum, over `single_rows` of the same channels), and χ²/n_D; or why it
+/// cannot be made (no designed row, no degree of freedom, a singular prediction covariance).
+/// `error_terms`: the coils' model error and each excitation's share of it (as in
+/// [`super::calibrate`]).
 pub(crate) fn designed_against_single(
     model: &dyn CoilField,
     excitations: &[Excitation],
@@ -55,13 +60,20 @@ pub(crate) fn designed_against_single(
     single: &GroupProblem,
     single_rows: usize,
     error_terms: Option<(&ModelError, &[Vec<f64>])>,
-) -> (f64, f64) {
-    use statrs::distribution::{ChiSquared, ContinuousCDF, FisherSnedecor};
-    let nan = (f64::NAN, f64::NAN);
+) -> Result<(f64, f64), String> {
+    use statrs::distribution::{ChiSquared, ContinuousCDF};
+    let singular = || "the designed responses' prediction covariance is singular".to_string();
+    if !all.known_noise {
+        return Err(
+            "the responses have no standard errors (responses_sd.tsv), without which the designed responses' \
+             noise is not known beside the single coils'"
+                .into(),
+        );
+    }
     let gains: Vec<_> = (0..single.channels()).map(|c| single.gain(c)).collect();
     let problem = all.problem(model, single.position(), &gains);
     let (Some(jac), Some(rho)) = (problem.jacobian(), problem.residuals()) else {
-        return nan;
+        return Err("the residuals at the single coils' fit are not finite".into());
     };
     let n = rho.len();
     let p = jac.ncols();
@@ -73,13 +85,16 @@ pub(crate) fn designed_against_single(
     let s_idx: Vec<usize> = (0..n).filter(|&i| !designed[i]).collect();
     let d_idx: Vec<usize> = (0..n).filter(|&i| designed[i]).collect();
     let (ns, nd) = (s_idx.len(), d_idx.len());
-    if nd == 0 || ns <= p || ns != single_rows {
-        return nan;
+    if nd == 0 {
+        return Err("no designed response to compare".into());
+    }
+    if ns <= p || ns != single_rows {
+        return Err("no degree of freedom left in the single coils' fit".into());
     }
     let js = jac.select_rows(&s_idx);
     let jd = jac.select_rows(&d_idx);
     let Some(inv) = (js.transpose() * &js).try_inverse() else {
-        return nan;
+        return Err(singular());
     };
     // M = [−J_D A_S, I_D] in the rows' own order.
     let jda = -(&jd * (&inv * js.transpose()));
@@ -90,14 +105,7 @@ pub(crate) fn designed_against_single(
     for (k, &i) in d_idx.iter().enumerate() {
         m[(k, i)] = 1.0;
     }
-    let rho_s: f64 = s_idx.iter().map(|&i| rho[i] * rho[i]).sum();
-    let known_noise = all.known_noise;
-    let nu = if known_noise {
-        1.0
-    } else {
-        rho_s / (ns - p) as f64
-    };
-    let mut omega = DMatrix::identity(n, n) * nu;
+    let mut omega = DMatrix::identity(n, n);
     if let Some((err, u)) = error_terms {
         let u_rows: Vec<&[f64]> = all
             .row_excitation
@@ -109,17 +117,16 @@ pub(crate) fn designed_against_single(
     let c = &m * omega * m.transpose();
     let r = DMatrix::from_fn(nd, 1, |k, _| rho[d_idx[k]]);
     let Some(chol) = c.cholesky() else {
-        return nan;
+        return Err(singular());
     };
     let chi2 = (r.transpose() * chol.solve(&r))[(0, 0)];
     if !chi2.is_finite() {
-        return nan;
+        return Err(singular());
     }
     let stat = chi2 / nd as f64;
-    let p_value = if known_noise {
-        ChiSquared::new(nd as f64).map_or(f64::NAN, |law| law.sf(chi2))
-    } else {
-        FisherSnedecor::new(nd as f64, (ns - p) as f64).map_or(f64::NAN, |law| law.sf(stat))
-    };
-    (p_value, stat)
+    let p_value = ChiSquared::new(nd as f64).map_or(f64::NAN, |law| law.sf(chi2));
+    if p_value.is_nan() {
+        return Err(singular());
+    }
+    Ok((p_value, stat))
 }

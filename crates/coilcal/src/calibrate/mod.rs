@@ -602,7 +602,8 @@ fn calibrate_group(
             p_value: f64::NAN,
         },
         (_, FinalFit::SingleCoils, false) => FinalFitChoice::AllResponses {
-            reason: "the single-coil responses alone cannot determine the group's parameters".into(),
+            reason: "the single-coil responses alone cannot determine the group's parameters"
+                .into(),
             p_value: f64::NAN,
         },
         (_, FinalFit::AllResponses, _) => FinalFitChoice::AllResponses {
@@ -731,7 +732,7 @@ fn calibrate_group(
                             single_data.problem(model, p.position(), &g),
                             &params.lm,
                         );
-                        let (p_value, stat) = if cq && cost(&q).is_finite() {
+                        let test = if cq && cost(&q).is_finite() {
                             choice::designed_against_single(
                                 model,
                                 excitations,
@@ -741,40 +742,32 @@ fn calibrate_group(
                                 error_terms,
                             )
                         } else {
-                            (f64::NAN, f64::NAN)
+                            Err("the fit of the single coils alone did not converge".into())
                         };
-                        if p_value < params.tilt_test_p {
-                            (p, converged) = (q, cq);
-                            used = &single_data;
-                            FinalFitChoice::SingleCoils {
-                                reason: format!(
-                                    "the sessions disagree: the designed responses are not what the single coils \
-                                     predict (chi2/n = {stat:.2}, p = {p_value:.2e}, below {:.0e})",
-                                    params.tilt_test_p
-                                ),
-                                p_value,
+                        match test {
+                            Err(why) => FinalFitChoice::AllResponses {
+                                reason: format!("the sessions cannot be compared: {why}"),
+                                p_value: f64::NAN,
+                            },
+                            Ok((p_value, stat)) if p_value < params.tilt_test_p => {
+                                (p, converged) = (q, cq);
+                                used = &single_data;
+                                FinalFitChoice::SingleCoils {
+                                    reason: format!(
+                                        "the sessions disagree: the designed responses are not what the single \
+                                         coils predict (chi2/n = {stat:.2}, p = {p_value:.2e}, below {:.0e})",
+                                        params.tilt_test_p
+                                    ),
+                                    p_value,
+                                }
                             }
-                        } else if p_value.is_nan() {
-                            FinalFitChoice::AllResponses {
-                                reason: if cq {
-                                    "the sessions cannot be compared: the designed responses' prediction \
-                                     covariance is singular"
-                                        .into()
-                                } else {
-                                    "the sessions cannot be compared: the fit of the single coils alone did \
-                                     not converge"
-                                        .into()
-                                },
-                                p_value,
-                            }
-                        } else {
-                            FinalFitChoice::AllResponses {
+                            Ok((p_value, stat)) => FinalFitChoice::AllResponses {
                                 reason: format!(
                                     "the sessions agree: the designed responses are what the single coils \
                                      predict (chi2/n = {stat:.2}, p = {p_value:.2e})"
                                 ),
                                 p_value,
-                            }
+                            },
                         }
                     }
                 };

@@ -1830,7 +1830,7 @@ pub fn self_calibrate(
             message: Some("reference: held at its given geometry and gain".into()),
             start: Start::Nominal,
             tilt: super::TiltOutcome::NotAsked,
-                final_fit: super::FinalFitChoice::NotAsked,
+            final_fit: super::FinalFitChoice::NotAsked,
         });
     }
     let coil_nrmse = num

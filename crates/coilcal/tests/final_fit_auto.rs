@@ -1,0 +1,311 @@
+//! The per-group choice of the final fit (`FinalFit::Auto`, `calibrate --final-fit auto`;
+//! calibrate/choice.rs): every response where the designed responses are what the single coils
+//! predict, the single coils alone where they are not. Checked against simulated channels with a
+//! known truth: with a designed session whose axis is tilted (an OPM's cross-axis reading) or whose
+//! designed currents are off by a per-excitation factor (drift, a DAC), `auto` fits the single coils
+//! and recovers the positions within their sd, where every response is biased; with the sessions in
+//! agreement it keeps every response in nearly every group, no worse than fitting them all; without
+//! the responses' standard errors it cannot compare the sessions and keeps every response; and what
+//! it chose and why is said.
+
+use coilcal::calibrate::{
+    self, CalibrateParams, Channel, ChannelResult, Excitation, FinalFit, FinalFitChoice, Stage,
+    Status,
+};
+use coilcal::field::CoilField;
+use coilcal::model::Model;
+use coilcal::sim::lab::{self, TrueChannel};
+use rand::Rng;
+
+/// Field noise (T) of the designed responses (fields up to 12.5 nT) and of the single-coil ones
+/// (T per A): about 1e-4 of their size, so that both kinds weigh in.
+const NOISE: f64 = 2e-12;
+const NOISE_SINGLE: f64 = 1e-10;
+
+fn setup(seed: u64, sensors: usize) -> (Model, Vec<Excitation>, Vec<TrueChannel>) {
+    let model = lab::synthetic_model(17, 5, seed).expect("valid synthetic model");
+    let exc = lab::protocol_excitations(&model, 12.5e-9).expect("designable excitations");
+    let truth = lab::random_channels(2 * sensors, 2, &model.origin, 0.07, 2.0, seed + 1);
+    (model, exc, truth)
+}
+
+/// How the designed session differs from the single-coil one.
+#[derive(Clone, Copy)]
+struct Sessions {
+    /// The designed responses read along the axis tilted by this much (deg) toward a random
+    /// direction ⊥ it, per channel (a + ε b: the cross-axis reading).
+    tilt_deg: f64,
+    /// Each designed excitation's field is off by a random relative factor of this sd (its coil
+    /// currents' drift or quantization, the same in every channel).
+    current_error: f64,
+    /// Whether the responses carry their standard errors (else the noise is estimated).
+    known_noise: bool,
+}
+
+const AGREE: Sessions = Sessions {
+    tilt_deg: 0.0,
+    current_error: 0.0,
+    known_noise: true,
+};
+
+/// Responses of `truth` from the model's exact fields with white field noise.
+fn channels(
+    model: &Model,
+    exc: &[Excitation],
+    truth: &[TrueChannel],
+    s: Sessions,
+    seed: u64,
+) -> Vec<Channel> {
+    let mut rng = lab::rng(seed);
+    let eps = s.tilt_deg.to_radians().tan();
+    let factor: Vec<f64> = exc
+        .iter()
+        .map(|x| {
+            let n: f64 = rng.sample(rand_distr::StandardNormal);
+            if x.is_single_coil() {
+                1.0
+            } else {
+                1.0 + s.current_error * n
+            }
+        })
+        .collect();
+    truth
+        .iter()
+        .map(|t| {
+            let [b1, b2] = calibrate::fit::tangents(&t.axis);
+            let phi: f64 = rng.random_range(0.0..std::f64::consts::TAU);
+            let designed_axis = t.axis + (b1 * phi.cos() + b2 * phi.sin()) * eps;
+            Channel {
+                name: t.name.clone(),
+                sensor: t.sensor.clone(),
+                responses: exc
+                    .iter()
+                    .enumerate()
+                    .map(|(e, x)| {
+                        let (axis, noise) = if x.is_single_coil() {
+                            (t.axis, NOISE_SINGLE)
+                        } else {
+                            (designed_axis, NOISE)
+                        };
+                        let y = t.gain
+                            * factor[e]
+                            * model.excitation_field(&x.beta, &t.position).dot(&axis);
+                        let n: f64 = rng.sample(rand_distr::StandardNormal);
+                        calibrate::Response {
+                            excitation: e,
+                            value: y + n * noise * t.gain,
+                            sd: s.known_noise.then_some(noise * t.gain),
+                        }
+                    })
+                    .collect(),
+                nominal: None,
+                excluded: false,
+            }
+        })
+        .collect()
+}
+
+fn params(final_fit: FinalFit) -> CalibrateParams {
+    CalibrateParams {
+        final_fit,
+        ..Default::default()
+    }
+}
+
+/// Per sensor (the channels of a sensor share a position): the position error (m) and its z.
+fn position_errors(results: &[ChannelResult], truth: &[TrueChannel]) -> Vec<(f64, f64)> {
+    results
+        .iter()
+        .zip(truth)
+        .step_by(2)
+        .map(|(r, t)| {
+            let e = (r.position - t.position).norm();
+            (e, e / (3f64.sqrt() * r.sd_pos))
+        })
+        .collect()
+}
+
+fn rms(v: impl Iterator<Item = f64>) -> f64 {
+    let (s, n) = v.fold((0.0, 0usize), |(s, n), x| (s + x * x, n + 1));
+    (s / n.max(1) as f64).sqrt()
+}
+
+/// With the designed session off (`s`), `auto` fits the single coils in every group, recovers the
+/// positions within their sd (RMS z in [0.5, 2], none beyond 4), and is far closer to the truth
+/// than every response is; returns (auto, all) RMS position errors.
+fn picks_the_single_coils(s: Sessions, seed: u64) -> (f64, f64) {
+    let (mut z, mut e_auto, mut e_all) = (Vec::new(), Vec::new(), Vec::new());
+    for k in 0..2 {
+        let (model, exc, truth) = setup(seed + 10 * k, 10);
+        let chans = channels(&model, &exc, &truth, s, seed + 10 * k + 1);
+        let auto = calibrate::calibrate(&model, &exc, &chans, &params(FinalFit::Auto));
+        let all = calibrate::calibrate(&model, &exc, &chans, &params(FinalFit::AllResponses));
+        let single = calibrate::calibrate(&model, &exc, &chans, &params(FinalFit::SingleCoils));
+        for ((a, o), r) in auto.iter().zip(&single).zip(&all) {
+            assert_eq!(a.status, Status::Ok, "{:?}", a.message);
+            let FinalFitChoice::SingleCoils { reason, p_value } = &a.final_fit else {
+                panic!("auto kept every response: {:?}", a.final_fit);
+            };
+            assert!(*p_value < 1e-3 && reason.contains("disagree"), "{reason}");
+            assert!(matches!(r.final_fit, FinalFitChoice::AllResponses { .. }));
+            // The single coils' fit, from another start: the same minimum.
+            assert!((a.position - o.position).norm() < 1e-3 * a.sd_pos.max(1e-9) + 1e-9);
+        }
+        for (e, zz) in position_errors(&auto, &truth) {
+            e_auto.push(e);
+            z.push(zz);
+        }
+        e_all.extend(position_errors(&all, &truth).into_iter().map(|e| e.0));
+    }
+    let z_rms = rms(z.iter().copied());
+    let z_max = z.iter().copied().fold(0.0, f64::max);
+    assert!(
+        (0.5..=2.0).contains(&z_rms) && z_max < 4.0,
+        "position z: RMS {z_rms}, largest {z_max}"
+    );
+    let (a, o) = (rms(e_auto.into_iter()), rms(e_all.into_iter()));
+    eprintln!("RMS position error: auto {a:.3e} m, every response {o:.3e} m");
+    assert!(o > 5.0 * a, "auto {a} vs every response {o}");
+    (a, o)
+}
+
+#[test]
+fn a_tilted_designed_session_is_fitted_on_the_single_coils_and_recovers_the_truth() {
+    picks_the_single_coils(
+        Sessions {
+            tilt_deg: 5.0,
+            ..AGREE
+        },
+        100,
+    );
+}
+
+#[test]
+fn designed_currents_off_by_a_per_cent_are_fitted_on_the_single_coils() {
+    // The case a free reading vector of the designed rows cannot see: their fields, not their axis.
+    picks_the_single_coils(
+        Sessions {
+            current_error: 0.01,
+            ..AGREE
+        },
+        200,
+    );
+}
+
+#[test]
+fn without_standard_errors_auto_cannot_compare_the_sessions_and_keeps_every_response() {
+    // The designed responses' noise is then known only relative to their own size, not beside the
+    // single coils': the test is not made, and auto says so (calibrate/choice.rs).
+    let (model, exc, truth) = setup(300, 5);
+    let s = Sessions {
+        tilt_deg: 5.0,
+        known_noise: false,
+        ..AGREE
+    };
+    let chans = channels(&model, &exc, &truth, s, 301);
+    let auto = calibrate::calibrate(&model, &exc, &chans, &params(FinalFit::Auto));
+    let all = calibrate::calibrate(&model, &exc, &chans, &params(FinalFit::AllResponses));
+    for (a, o) in auto.iter().zip(&all) {
+        let FinalFitChoice::AllResponses { reason, p_value } = &a.final_fit else {
+            panic!("{:?}", a.final_fit);
+        };
+        assert!(
+            p_value.is_nan() && reason.contains("standard errors"),
+            "{reason}"
+        );
+        assert_eq!(a.position, o.position);
+    }
+}
+
+#[test]
+fn where_the_sessions_agree_auto_keeps_every_response_and_costs_nothing() {
+    let (mut e_auto, mut e_all) = (Vec::new(), Vec::new());
+    let (mut switched, mut groups) = (0, 0);
+    for seed in [400u64, 410, 420] {
+        let (model, exc, truth) = setup(seed, 10);
+        let chans = channels(&model, &exc, &truth, AGREE, seed + 1);
+        let auto = calibrate::calibrate(&model, &exc, &chans, &params(FinalFit::Auto));
+        let all = calibrate::calibrate(&model, &exc, &chans, &params(FinalFit::AllResponses));
+        for (a, o) in auto.iter().zip(&all).step_by(2) {
+            groups += 1;
+            match &a.final_fit {
+                FinalFitChoice::AllResponses { reason, p_value } => {
+                    assert!(*p_value >= 1e-3 && reason.contains("agree"), "{reason}");
+                    // What auto keeps is the fit of every response.
+                    assert_eq!(a.position, o.position);
+                }
+                FinalFitChoice::SingleCoils { .. } => switched += 1,
+                FinalFitChoice::NotAsked => panic!("auto did not choose"),
+            }
+        }
+        e_auto.extend(position_errors(&auto, &truth).into_iter().map(|e| e.0));
+        e_all.extend(position_errors(&all, &truth).into_iter().map(|e| e.0));
+    }
+    // At p < 1e-3, about one group in a thousand leaves sessions that agree.
+    assert!(
+        switched <= 1,
+        "auto fitted the single coils alone in {switched} of {groups}"
+    );
+    let (a, o) = (rms(e_auto.into_iter()), rms(e_all.into_iter()));
+    assert!(a <= 1.05 * o, "auto {a} vs every response {o}");
+}
+
+#[test]
+fn the_choice_is_said_and_falls_back_where_the_sessions_cannot_be_compared() {
+    let (model, exc, truth) = setup(500, 3);
+    let s = Sessions {
+        tilt_deg: 5.0,
+        ..AGREE
+    };
+    let mut chans = channels(&model, &exc, &truth, s, 501);
+    // Sensor 1 has no designed responses; sensor 2 too few single coils to be fitted on them alone.
+    for c in &mut chans[0..2] {
+        c.responses.retain(|r| exc[r.excitation].is_single_coil());
+    }
+    for c in &mut chans[2..4] {
+        let mut singles = 0;
+        c.responses.retain(|r| {
+            let single = exc[r.excitation].is_single_coil();
+            singles += usize::from(single);
+            !single || singles <= 2
+        });
+    }
+    let auto = calibrate::calibrate(&model, &exc, &chans, &params(FinalFit::Auto));
+    for r in &auto[0..4] {
+        assert_eq!(r.status, Status::Ok, "{:?}", r.message);
+        let FinalFitChoice::AllResponses { reason, p_value } = &r.final_fit else {
+            panic!("{:?}", r.final_fit);
+        };
+        assert!(
+            p_value.is_nan() && reason.contains("cannot be compared"),
+            "{reason}"
+        );
+    }
+    assert!(matches!(
+        auto[4].final_fit,
+        FinalFitChoice::SingleCoils { .. }
+    ));
+    assert_eq!(auto[4].final_fit.as_str(), "single-coils");
+    // No full fit, no choice; the explicit options say so.
+    let first = calibrate::calibrate(
+        &model,
+        &exc,
+        &chans,
+        &CalibrateParams {
+            stage: Stage::FirstOrder,
+            ..params(FinalFit::Auto)
+        },
+    );
+    assert!(first
+        .iter()
+        .all(|r| r.final_fit == FinalFitChoice::NotAsked));
+    let single = calibrate::calibrate(&model, &exc, &chans, &params(FinalFit::SingleCoils));
+    assert!(matches!(
+        single[4].final_fit,
+        FinalFitChoice::SingleCoils { .. }
+    ));
+    assert!(matches!(
+        single[2].final_fit,
+        FinalFitChoice::AllResponses { .. }
+    ));
+}
