@@ -97,6 +97,9 @@ fn measure(results: &[ChannelResult], truth: &[TrueChannel], s: &mut Sums) {
     }
 }
 
+/// Each channel's session and each excitation's DAC sd (by name): the coil scales' inputs.
+type Sessions<'a> = (&'a [String], &'a [(String, f64)]);
+
 #[allow(clippy::too_many_arguments)]
 fn run(
     model: &Model,
@@ -104,7 +107,7 @@ fn run(
     exc: &Excitations,
     info: &[ChannelInfo],
     truth: &[TrueChannel],
-    sessions: Option<(&[String], &[(String, f64)])>,
+    sessions: Option<Sessions>,
     cp: &CalibrateParams,
     s: &mut Sums,
 ) {
