@@ -9,8 +9,7 @@
 //! `cargo run --release -p coilcal --example final_fit_choice [SEEDS]`; `LABS` a comma-separated list
 //! of `clean`, `paper`, `realistic` (default all three), `SIZES` the mapping's placement errors (mm
 //! and deg; default 0,1), `VARIANTS` a comma-separated subset of `all`, `auto`, `auto+gain`,
-//! `single`, `pick` (default all), `SCALES=0` skips the refined + scales rows, `STATUS=1` prints
-//! why each channel is not `ok` (stderr).
+//! `single`, `pick` (default all), `SCALES=0` skips the refined + scales rows.
 //! `pick` is [`FinalFit::Auto`].
 
 use coilcal::calibrate::scales::{calibrate_with_scales, ScaleParams};
@@ -76,9 +75,6 @@ fn measure(results: &[ChannelResult], truth: &[TrueChannel], s: &mut Sums) {
             s.switched += 1;
         }
         if r.status != Status::Ok {
-            if std::env::var("STATUS").is_ok() {
-                eprintln!("    {} {}: {:?}", r.channel, r.status.as_str(), r.message);
-            }
             continue;
         }
         s.ok += 1;

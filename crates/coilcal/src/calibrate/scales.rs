@@ -1008,23 +1008,6 @@ pub fn calibrate_with_scales(
     }
     let cp = &params.calibrate;
     let start = calibrate(model, excitations, channels, cp);
-    // Under [`super::FinalFit::Auto`], a group whose sessions disagree (fitted on its single coils
-    // alone, [`super::choice`]) takes part with its single-coil responses only.
-    let single_only: HashMap<usize, Channel> = start
-        .iter()
-        .enumerate()
-        .filter(|(_, r)| {
-            cp.final_fit == super::FinalFit::Auto
-                && matches!(r.final_fit, super::FinalFitChoice::SingleCoils { .. })
-        })
-        .map(|(i, _)| {
-            let mut c = channels[i].clone();
-            c.responses
-                .retain(|r| excitations[r.excitation].is_single_coil());
-            (i, c)
-        })
-        .collect();
-    let joint = |i: usize| single_only.get(&i).unwrap_or(&channels[i]);
 
     // Sensor groups of the channels whose start is ok.
     let mut group_of: HashMap<&str, usize> = HashMap::new();
@@ -1079,7 +1062,7 @@ pub fn calibrate_with_scales(
                 seen.push(s);
                 reports[s].sensors += 1;
             }
-            for r in joint(i).responses.iter().filter(|r| r.value.is_finite()) {
+            for r in channels[i].responses.iter().filter(|r| r.value.is_finite()) {
                 let x = &excitations[r.excitation];
                 let keys: Vec<Key> = if x.is_single_coil() {
                     vec![Key::Single(s, r.excitation)]
@@ -1132,7 +1115,7 @@ pub fn calibrate_with_scales(
     let mut groups: Vec<Group> = members
         .iter()
         .map(|m| {
-            let chans: Vec<&Channel> = m.iter().map(|&i| joint(i)).collect();
+            let chans: Vec<&Channel> = m.iter().map(|&i| &channels[i]).collect();
             let ss: Vec<usize> = m
                 .iter()
                 .map(|&i| session_index[sessions[i].as_str()])
