@@ -687,7 +687,7 @@ def calibrate(
     keep_all_excitations=False,
     max_excluded=3,
     max_model_nrmse=0.05,
-    final_fit="all",
+    final_fit="auto",
     designed_tilt="off",
     tilt_gain=False,
     verbose=None,
@@ -734,9 +734,11 @@ def calibrate(
         Most excitations left out as broken.
     max_model_nrmse : float | None
         Refuse models worse than this (cross-validated where the model has it); None skips.
-    final_fit : "all" | "single-coils"
-        The responses of the final fit, as ``--final-fit``: every response, or the single-coil
-        ones only (the paper's step 4; the designed excitations give the start).
+    final_fit : "auto" | "all" | "single-coils"
+        The responses of the final fit, as ``--final-fit``: per sensor every response where the
+        designed responses are what the single coils predict and the single coils alone where
+        not (``"auto"``; needs ``responses_sd``, else every response), every response, or the
+        single-coil ones only (the paper's step 4; the designed excitations give the start).
     designed_tilt : "off" | "on" | "auto"
         As ``--designed-tilt``: read each channel's designed-excitation responses (another session)
         along its gain plus a fitted tilt, for an OPM whose effective axis differs between sessions

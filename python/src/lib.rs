@@ -609,7 +609,7 @@ type ChannelInfoArgs<'py> = (
 #[pyfunction]
 #[pyo3(name = "calibrate", signature = (model, channels, excitation_names, values, sd=None, excitations=None, info=None,
     joint=true, first_order_only=false, keep_all_excitations=false, max_excluded=3, max_model_nrmse=Some(0.05),
-    final_fit="all", designed_tilt="off", tilt_gain=false))]
+    final_fit="auto", designed_tilt="off", tilt_gain=false))]
 #[allow(clippy::too_many_arguments)]
 fn calibrate_py<'py>(
     py: Python<'py>,
@@ -633,9 +633,10 @@ fn calibrate_py<'py>(
     let final_fit = match final_fit {
         "all" => calibrate::FinalFit::AllResponses,
         "single-coils" => calibrate::FinalFit::SingleCoils,
+        "auto" => calibrate::FinalFit::Auto,
         other => {
             return Err(PyValueError::new_err(format!(
-                "final_fit must be \"all\" or \"single-coils\", got {other:?}"
+                "final_fit must be \"auto\", \"all\" or \"single-coils\", got {other:?}"
             )))
         }
     };
@@ -649,6 +650,12 @@ fn calibrate_py<'py>(
             )))
         }
     };
+    if tilt_gain && designed_tilt == calibrate::DesignedTilt::Off {
+        return Err(PyValueError::new_err(
+            "tilt_gain is the gain part of the designed excitations' tilt and does nothing without it: give \
+             designed_tilt=\"on\" or \"auto\" with it, or leave tilt_gain out",
+        ));
+    }
     if let Some(max) = max_model_nrmse {
         let errors = model::judged_errors(&model.file);
         let poor = model::poor_models(&model.file.coils, &errors, max);

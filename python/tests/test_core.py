@@ -41,6 +41,8 @@ def test_calibrate_options_equal_the_cli_bit_for_bit(dataset, cli_run, cli, tmp_
     for args, kwargs in [
         (["--designed-tilt", "auto", "--tilt-gain"], dict(designed_tilt="auto", tilt_gain=True)),
         (["--final-fit", "single-coils"], dict(final_fit="single-coils")),
+        (["--final-fit", "all"], dict(final_fit="all")),
+        (["--final-fit", "auto"], dict(final_fit="auto")),
     ]:
         cli(
             "calibrate", "--model", cli_run / "model.json", "--responses", dataset / "responses.tsv",
@@ -56,6 +58,8 @@ def test_calibrate_options_equal_the_cli_bit_for_bit(dataset, cli_run, cli, tmp_
     for bad in (dict(designed_tilt="yes"), dict(final_fit="single")):
         with pytest.raises(ValueError, match="must be"):
             coilcal.calibrate(model, responses, sensors=coilcal.read_channels(dataset / "channels.tsv"), **bad)
+    with pytest.raises(ValueError, match="tilt_gain is the gain part"):
+        coilcal.calibrate(model, responses, sensors=coilcal.read_channels(dataset / "channels.tsv"), tilt_gain=True)
 
 
 def test_calibration_recovers_the_simulated_truth(dataset, cli_run):

@@ -138,11 +138,14 @@ enum Command {
         /// How far to go.
         #[arg(long, value_enum, default_value_t = StageArg::Full)]
         stage: StageArg,
-        /// Which responses the full fit uses: every response (default), or the single coils only (the
-        /// paper's step 4; the designed excitations then give only the start). `single-coils` keeps the
-        /// designed sessions' own errors (DAC of small currents, an OPM's cross-axis tilt that differs
-        /// between sessions) out of the final estimate.
-        #[arg(long, value_enum, default_value_t = FinalFitArg::All)]
+        /// Which responses the full fit uses: per sensor, every response where the designed responses
+        /// are what the single coils predict and the single coils alone where they are not (`auto`,
+        /// the default; the test needs the responses' sd, else every response); every response
+        /// (`all`); or the single coils only (`single-coils`, the paper's step 4; the designed
+        /// excitations then give only the start). The single coils keep the designed sessions' own
+        /// errors (DAC of small currents, drift, an OPM's cross-axis tilt that differs between
+        /// sessions) out of the final estimate.
+        #[arg(long, value_enum, default_value_t = FinalFitArg::Auto)]
         final_fit: FinalFitArg,
         /// Read each channel's designed-excitation responses along its gain plus a fitted tilt (2
         /// parameters per channel): the designed excitations' session may tilt a sensor's effective

@@ -90,9 +90,12 @@ fn channels_with_gain(
         .collect()
 }
 
+/// The tilt's options, with the final fit of every response (the tilt reads the designed rows of
+/// that fit; `FinalFit::Auto`, the default, would fit these tilted sessions on their single coils).
 fn params(tilt: DesignedTilt) -> CalibrateParams {
     CalibrateParams {
         designed_tilt: tilt,
+        final_fit: FinalFit::AllResponses,
         ..Default::default()
     }
 }
@@ -390,6 +393,32 @@ fn the_robust_calibration_keeps_the_designed_excitations_with_the_tilt() {
         assert_eq!(a.position, b.position);
         assert!(matches!(a.tilt, TiltOutcome::Fitted { .. }));
     }
+}
+
+#[test]
+fn the_broken_excitation_refit_predicts_a_designed_excitation_along_the_tilted_gain() {
+    // robust::refit_score leaves excitation e out, refits, and predicts e's responses: a designed
+    // one along g + t where the refit has a tilt. Read along g, a 5° tilt would leave ~tan 5° ≈ 9 %
+    // of the response unexplained and could make a healthy designed excitation look broken.
+    let (model, exc, truth) = setup(95, 8);
+    let chans = channels(&model, &exc, &truth, 5.0, 96);
+    let e = exc
+        .iter()
+        .position(|x| !x.is_single_coil())
+        .expect("a designed excitation");
+    let (_, tilted) = coilcal::calibrate::robust::refit_score(
+        &model,
+        &exc,
+        &chans,
+        &params(DesignedTilt::On),
+        e,
+    );
+    let (_, plain) =
+        coilcal::calibrate::robust::refit_score(&model, &exc, &chans, &params(DesignedTilt::Off), e);
+    eprintln!("relative prediction error of `{}`: tilted {tilted:.2e}, plain {plain:.2e}", exc[e].name);
+    // The noise is 1e-4 of the responses; the tilt 9 %.
+    assert!(tilted < 2e-3, "{tilted}");
+    assert!(plain > 10.0 * tilted, "plain {plain} vs tilted {tilted}");
 }
 
 #[test]

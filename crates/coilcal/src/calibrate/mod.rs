@@ -293,7 +293,7 @@ impl Default for CalibrateParams {
     fn default() -> Self {
         CalibrateParams {
             stage: Stage::Full,
-            final_fit: FinalFit::AllResponses,
+            final_fit: FinalFit::Auto,
             joint: true,
             first_order: FirstOrderParams::default(),
             lm: LmParams::default(),
