@@ -45,6 +45,10 @@ fn the_designed_tilt_brings_the_opms_nearer_the_truth_and_says_so() {
                 "ds/dataset/channels.tsv",
                 "--designed-tilt",
                 tilt,
+                // The tilt reads the designed rows of every response's fit (the default `auto`
+                // fits these OPMs, whose sessions disagree, on their single coils).
+                "--final-fit",
+                "all",
                 "-o",
                 out,
             ],

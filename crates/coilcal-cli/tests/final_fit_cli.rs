@@ -1,7 +1,9 @@
 //! `coilcal calibrate --final-fit single-coils` (the paper's step 4) against `all` on the simulated
 //! `paper-realistic` lab, whose designed-excitation sessions carry their own errors (the OPMs'
 //! cross-axis tilt, redrawn per session, and the DAC of their small designed currents): the
-//! single-coil final fit keeps them out and lands nearer the simulator's truth.
+//! single-coil final fit keeps them out and lands nearer the simulator's truth, and `auto` (the
+//! default) sees that the sessions disagree and does the same. `--tilt-gain` without a tilt is
+//! refused.
 
 use std::path::Path;
 
@@ -37,8 +39,13 @@ fn the_single_coil_final_fit_keeps_the_designed_sessions_errors_out() {
     // The demo's dataset: its responses.tsv holds the designed excitations (excitations.tsv,
     // designed from its model.json) beside the single coils.
     coilcal(d, ["demo", "--preset", "paper-realistic", "-o", "ds"]).assert_ok();
-    for (fit, out) in [("all", "all.tsv"), ("single-coils", "single.tsv")] {
-        coilcal(
+    let mut auto_log = String::new();
+    for (fit, out) in [
+        ("all", "all.tsv"),
+        ("single-coils", "single.tsv"),
+        ("auto", "auto.tsv"),
+    ] {
+        let run = coilcal(
             d,
             [
                 "calibrate",
@@ -55,8 +62,11 @@ fn the_single_coil_final_fit_keeps_the_designed_sessions_errors_out() {
                 "-o",
                 out,
             ],
-        )
-        .assert_ok();
+        );
+        run.assert_ok();
+        if fit == "auto" {
+            auto_log = run.stdout.clone();
+        }
     }
     let (all, all_ok) = mean_error(d, "all.tsv");
     let (single, single_ok) = mean_error(d, "single.tsv");
@@ -65,4 +75,43 @@ fn the_single_coil_final_fit_keeps_the_designed_sessions_errors_out() {
     assert!(single < 0.5 * all, "single {single} m, all {all} m");
     assert!(single < 1e-3, "single {single} m");
     assert!(single_ok >= all_ok, "ok: single {single_ok}, all {all_ok}");
+    // `auto` (the default) sees that the sessions disagree, and fits these OPMs on their single
+    // coils: as near the truth, and it says so.
+    let (auto, auto_ok) = mean_error(d, "auto.tsv");
+    eprintln!("auto {auto:.2e} m ({auto_ok} ok)\n{auto_log}");
+    assert!(auto < 1.1 * single, "auto {auto} m, single {single} m");
+    assert!(auto_ok >= all_ok, "ok: auto {auto_ok}, all {all_ok}");
+    assert!(
+        auto_log.contains("channels fitted on the single coils alone: the sessions disagree"),
+        "{auto_log}"
+    );
+}
+
+#[test]
+fn tilt_gain_without_a_tilt_is_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    coilcal(d, ["demo", "--preset", "paper", "-o", "ds"]).assert_ok();
+    let run = coilcal(
+        d,
+        [
+            "calibrate",
+            "--model",
+            "ds/model.json",
+            "--responses",
+            "ds/dataset/responses.tsv",
+            "--excitations",
+            "ds/dataset/excitations.tsv",
+            "--tilt-gain",
+            "-o",
+            "cal.tsv",
+        ],
+    );
+    run.check(2);
+    assert!(
+        run.stderr.contains("--tilt-gain") && run.stderr.contains("--designed-tilt on"),
+        "{}",
+        run.context()
+    );
+    assert!(!d.join("cal.tsv").exists());
 }

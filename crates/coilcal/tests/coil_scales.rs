@@ -326,7 +326,7 @@ fn a_session_with_one_sensor_is_refused() {
 fn paper_lab_fluxgate_errors_halve_with_scales_and_refinement() {
     use coilcal::model::refine::{self, RefineParams, SensorPrior};
     use coilcal::model::{self as coil_model, FitParams};
-    use coilcal::sim::acceptance::{lab_errors, lab_errors_with_scales};
+    use coilcal::sim::acceptance::{lab_errors_with, lab_errors_with_scales};
     use coilcal::sim::paper::{PaperConfig, PaperLab};
     let mut c = PaperConfig::default();
     c.fluxgate.placement_position_error = 1e-3;
@@ -343,8 +343,18 @@ fn paper_lab_fluxgate_errors_halve_with_scales_and_refinement() {
         ..Default::default()
     };
     let (refined, _, _, _) = refine::refine(&lab.mapping, &rp).unwrap();
-    let params = ScaleParams::default();
-    let plain_errors = lab_errors(&lab, &plain).unwrap();
+    // Every response's fit, for the scales' effect on one fixed fit (under the default
+    // `FinalFit::Auto` the plain fit is already 0.25 mm instead of 0.36 on this lab: the designed
+    // sessions' drift that the scales take out is what it leaves out).
+    let all = CalibrateParams {
+        final_fit: coilcal::calibrate::FinalFit::AllResponses,
+        ..Default::default()
+    };
+    let params = ScaleParams {
+        calibrate: all.clone(),
+        ..Default::default()
+    };
+    let plain_errors = lab_errors_with(&lab, &plain, &all).unwrap();
     let base = plain_errors.fluxgate.aligned;
     // The lab knows its DAC (`PaperLab::dac_current_sd`).
     let (scaled, fs, _) = lab_errors_with_scales(&lab, &plain, &params, true).unwrap();

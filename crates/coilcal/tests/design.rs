@@ -308,11 +308,15 @@ fn validation_errors(lab: &PaperLab, m: &coilcal::io::Mapping, origin: Vec3) -> 
         Some(&lab::sensor_infos(&lab.fluxgate)),
     )
     .unwrap();
+    // Every response's fit (the mapping design's acceptance was measured with it).
     let res = calibrate::calibrate(
         &model,
         &a.excitations,
         &a.channels,
-        &CalibrateParams::default(),
+        &CalibrateParams {
+            final_fit: calibrate::FinalFit::AllResponses,
+            ..Default::default()
+        },
     );
     let mut e = [0.0; 3];
     for (r, t) in res.iter().zip(&lab.fluxgate) {

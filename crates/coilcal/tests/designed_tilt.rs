@@ -406,16 +406,19 @@ fn the_broken_excitation_refit_predicts_a_designed_excitation_along_the_tilted_g
         .iter()
         .position(|x| !x.is_single_coil())
         .expect("a designed excitation");
-    let (_, tilted) = coilcal::calibrate::robust::refit_score(
+    let (_, tilted) =
+        coilcal::calibrate::robust::refit_score(&model, &exc, &chans, &params(DesignedTilt::On), e);
+    let (_, plain) = coilcal::calibrate::robust::refit_score(
         &model,
         &exc,
         &chans,
-        &params(DesignedTilt::On),
+        &params(DesignedTilt::Off),
         e,
     );
-    let (_, plain) =
-        coilcal::calibrate::robust::refit_score(&model, &exc, &chans, &params(DesignedTilt::Off), e);
-    eprintln!("relative prediction error of `{}`: tilted {tilted:.2e}, plain {plain:.2e}", exc[e].name);
+    eprintln!(
+        "relative prediction error of `{}`: tilted {tilted:.2e}, plain {plain:.2e}",
+        exc[e].name
+    );
     // The noise is 1e-4 of the responses; the tilt 9 %.
     assert!(tilted < 2e-3, "{tilted}");
     assert!(plain > 10.0 * tilted, "plain {plain} vs tilted {tilted}");

@@ -30,9 +30,16 @@ fn params() -> RefineParams {
     }
 }
 
-/// (fluxgate, OPM) relative RMS position errors with `model`; every channel calibrates `ok`.
+/// (fluxgate, OPM) relative RMS position errors with `model`; every channel calibrates `ok`. The
+/// final fit is every response's (the acceptance's, measured before `FinalFit::Auto` became the
+/// default: the refinement's effect on one fixed fit; `examples/final_fit_choice.rs` measures the
+/// default's).
 fn errors(lab: &PaperLab, model: &Model) -> (f64, f64) {
-    let e = acceptance::lab_errors(lab, model).unwrap();
+    let all = coilcal::calibrate::CalibrateParams {
+        final_fit: coilcal::calibrate::FinalFit::AllResponses,
+        ..Default::default()
+    };
+    let e = acceptance::lab_errors_with(lab, model, &all).unwrap();
     for set in [&e.fluxgate, &e.opm] {
         assert!(set.not_ok.is_empty(), "not ok: {:?}", set.not_ok);
     }

@@ -29,11 +29,16 @@ fn run(
     info: &[ChannelInfo],
 ) -> Vec<ChannelResult> {
     let a = calibrate::assemble(model, responses, Some(exc), Some(info)).unwrap();
+    // Every response's fit, whose sd these tests check (under the default `FinalFit::Auto` the
+    // OPMs fitted on their single coils have conservative angle sd: actual / reported 0.38).
     calibrate::calibrate(
         model,
         &a.excitations,
         &a.channels,
-        &CalibrateParams::default(),
+        &CalibrateParams {
+            final_fit: calibrate::FinalFit::AllResponses,
+            ..Default::default()
+        },
     )
 }
 

@@ -30,6 +30,13 @@
 //! Fisher's F(kC, n − p₁), the tilt taken when its upper tail is below
 //! [`CalibrateParams::tilt_test_p`].
 //!
+//! With [`FinalFit::Auto`] (the default), step 3 first fits the group's single-coil responses alone
+//! and tests whether its designed responses are what that fit predicts, given the noise and the coil
+//! models' error ([`choice`]'s module doc: a chi-square test of the prediction residual). Where they
+//! are, the group fits every response; where they are not (the sessions disagree: drift, DAC, an
+//! OPM's session-dependent cross-axis tilt), it keeps the single-coil fit. The choice and its reason
+//! are in [`ChannelResult::final_fit`].
+//!
 //! A group that fails gets a status and the others go on. Groups are independent and run in parallel.
 //! [`calibrate_robust`] adds the detection and exclusion of broken excitations ([`robust`]).
 
@@ -198,8 +205,8 @@ pub enum FinalFitChoice {
 }
 
 impl FinalFitChoice {
-    /// The word of calibration.tsv's `final_fit` column and the log: `all`, `single-coils`, or `-`
-    /// where no full fit was made.
+    /// Its word, as `--final-fit` spells it: `all`, `single-coils`, or `-` where no full fit was
+    /// made.
     pub fn as_str(&self) -> &'static str {
         match self {
             FinalFitChoice::NotAsked => "-",
