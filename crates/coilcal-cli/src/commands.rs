@@ -434,6 +434,8 @@ pub struct CalibrateArgs<'a> {
     pub max_excluded: usize,
     pub max_model_nrmse: f64,
     pub positions: Option<&'a Path>,
+    /// `--fit-output`: fit.tsv, how each channel's final fit was made.
+    pub fit_output: Option<&'a Path>,
     /// `--coil-scales` and its options.
     pub coil_scales: Option<crate::scales::ScaleOptions<'a>>,
     pub output: &'a Path,
@@ -554,6 +556,7 @@ pub fn calibrate(args: CalibrateArgs) -> Result<()> {
     inputs.push(&sd_path);
     let mut outputs = vec![args.output];
     outputs.extend(args.positions);
+    outputs.extend(args.fit_output);
     outputs.extend(args.coil_scales.as_ref().and_then(|s| s.output));
     check_outputs(&outputs, &inputs)?;
     for o in &outputs {
@@ -809,6 +812,14 @@ pub fn calibrate(args: CalibrateArgs) -> Result<()> {
     tx.stage_calibration(args.output, &rows)?;
     if let Some(p) = args.positions {
         tx.stage_positions(p, &rows, None, io::export::LengthUnit::Metre)?;
+    }
+    if let Some(p) = args.fit_output {
+        let header: Vec<String> = calibrate::ChannelResult::FIT_HEADER
+            .iter()
+            .map(|h| h.to_string())
+            .collect();
+        let rows: Vec<Vec<String>> = results.iter().map(|r| r.fit_row()).collect();
+        tx.stage_table(p, &header, &rows)?;
     }
     if let (Some(p), Some(scales)) = (
         args.coil_scales.as_ref().and_then(|s| s.output),

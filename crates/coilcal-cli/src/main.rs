@@ -172,6 +172,10 @@ enum Command {
         /// Also write the result as positions.tsv for MNE-Python (name Px Py Pz Ox Oy Oz).
         #[arg(long)]
         positions: Option<PathBuf>,
+        /// Also write how each channel's final fit was made (fit.tsv, docs/FORMATS.md): the responses
+        /// it used (--final-fit) and its designed excitations' tilt (--designed-tilt), with why.
+        #[arg(long, value_name = "FIT_TSV")]
+        fit_output: Option<PathBuf>,
         /// Estimate one scale of each coil's current per session (channels.tsv `session`; default one
         /// session) jointly with every sensor: coil-current drift and DAC errors that no coil model knows.
         #[arg(long)]
@@ -846,6 +850,7 @@ fn main() -> ExitCode {
             max_excluded,
             max_model_nrmse,
             positions,
+            fit_output,
             coil_scales,
             scale_prior,
             designed_scales,
@@ -874,6 +879,7 @@ fn main() -> ExitCode {
             max_excluded,
             max_model_nrmse,
             positions: positions.as_deref(),
+            fit_output: fit_output.as_deref(),
             coil_scales: coil_scales.then_some(scales::ScaleOptions {
                 prior: scale_prior.0,
                 designed: designed_scales.into(),

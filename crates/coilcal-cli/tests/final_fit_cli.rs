@@ -45,10 +45,13 @@ fn the_single_coil_final_fit_keeps_the_designed_sessions_errors_out() {
         ("single-coils", "single.tsv"),
         ("auto", "auto.tsv"),
     ] {
+        let report = format!("fit_{out}");
         let run = coilcal(
             d,
             [
                 "calibrate",
+                "--fit-output",
+                report.as_str(),
                 "--model",
                 "ds/model.json",
                 "--responses",
@@ -85,6 +88,30 @@ fn the_single_coil_final_fit_keeps_the_designed_sessions_errors_out() {
         auto_log.contains("channels fitted on the single coils alone: the sessions disagree"),
         "{auto_log}"
     );
+    // fit.tsv says the same per channel, and each explicit option as asked.
+    let choices = |name: &str| {
+        let t = io::Table::read(&d.join(name)).unwrap();
+        let (fit, p) = (
+            t.column("final_fit").unwrap(),
+            t.column("final_fit_p").unwrap(),
+        );
+        (0..t.rows.len())
+            .map(|r| (t.text(r, fit).to_string(), t.text(r, p).to_string()))
+            .collect::<Vec<_>>()
+    };
+    let auto_choices = choices("fit_auto.tsv");
+    assert_eq!(auto_choices.len(), 48);
+    let single_coils = auto_choices
+        .iter()
+        .filter(|(f, p)| f == "single-coils" && p.parse::<f64>().is_ok_and(|p| p < 1e-3))
+        .count();
+    assert!(single_coils >= 40, "{auto_choices:?}");
+    assert!(choices("fit_all.tsv")
+        .iter()
+        .all(|(f, p)| f == "all" && p == "n/a"));
+    assert!(choices("fit_single.tsv")
+        .iter()
+        .all(|(f, _)| f == "single-coils"));
 }
 
 #[test]

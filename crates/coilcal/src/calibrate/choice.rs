@@ -130,3 +130,84 @@ pub(crate) fn designed_against_single(
     }
     Ok((p_value, stat))
 }
+
+impl super::ChannelResult {
+    /// The columns of fit.tsv (`calibrate --fit-output`, docs/FORMATS.md): how the channel's final
+    /// fit was made.
+    pub const FIT_HEADER: [&'static str; 11] = [
+        "channel",
+        "final_fit",
+        "final_fit_p",
+        "tilt",
+        "tilt_x",
+        "tilt_y",
+        "tilt_z",
+        "tilt_angle",
+        "tilt_gain",
+        "tilt_p",
+        "reason",
+    ];
+
+    /// Its row of fit.tsv, as [`super::ChannelResult::FIT_HEADER`]: the final fit's responses
+    /// (`all`, `single-coils`, `-`) and the test's p-value; the designed excitations' tilt (`fitted`,
+    /// `not-fitted`, `-`), **t** (V/T), the angle between **g** and **g** + **t** (rad) and its
+    /// relative change of gain along **g** (with `--tilt-gain`; else 0), the tilt's F-test p-value;
+    /// and the reasons (final fit; tilt), `n/a` for numbers not made.
+    pub fn fit_row(&self) -> Vec<String> {
+        use super::{FinalFitChoice, TiltOutcome};
+        let num = crate::io::fmt_num;
+        let (fit_p, fit_reason) = match &self.final_fit {
+            FinalFitChoice::NotAsked => (f64::NAN, String::new()),
+            FinalFitChoice::AllResponses { reason, p_value }
+            | FinalFitChoice::SingleCoils { reason, p_value } => (*p_value, reason.clone()),
+        };
+        let (kind, t, angle, gain, tilt_p, tilt_reason) = match &self.tilt {
+            TiltOutcome::NotAsked => ("-", None, f64::NAN, f64::NAN, f64::NAN, String::new()),
+            TiltOutcome::Fitted { tilt, p_value, .. } => {
+                let g = self.gain();
+                let n = self.gain_vector / g;
+                let along = n.dot(tilt);
+                let angle = (tilt - n * along).norm().atan2(g + along);
+                (
+                    "fitted",
+                    Some(*tilt),
+                    angle,
+                    along / g,
+                    *p_value,
+                    String::new(),
+                )
+            }
+            TiltOutcome::NotFitted { reason, p_value } => (
+                "not-fitted",
+                None,
+                f64::NAN,
+                f64::NAN,
+                *p_value,
+                reason.clone(),
+            ),
+        };
+        let reason = [fit_reason, tilt_reason]
+            .into_iter()
+            .filter(|r| !r.is_empty())
+            .collect::<Vec<_>>()
+            .join("; ");
+        let t = t.map_or([f64::NAN; 3], |t| [t.x, t.y, t.z]);
+        vec![
+            self.channel.clone(),
+            self.final_fit.as_str().to_string(),
+            num(fit_p),
+            kind.to_string(),
+            num(t[0]),
+            num(t[1]),
+            num(t[2]),
+            num(angle),
+            num(gain),
+            num(tilt_p),
+            if reason.is_empty() {
+                "n/a".to_string()
+            } else {
+                reason
+            },
+        ]
+    }
+}
