@@ -309,3 +309,52 @@ fn the_choice_is_said_and_falls_back_where_the_sessions_cannot_be_compared() {
         FinalFitChoice::AllResponses { .. }
     ));
 }
+
+#[test]
+fn fit_rows_say_the_choice_and_the_tilt() {
+    // fit.tsv's rows (`calibrate --fit-output`): the final fit's responses and the test's p, and the
+    // designed excitations' tilt, here 5° fitted as such.
+    let (model, exc, truth) = setup(600, 3);
+    let s = Sessions {
+        tilt_deg: 5.0,
+        ..AGREE
+    };
+    let chans = channels(&model, &exc, &truth, s, 601);
+    let tilted = calibrate::calibrate(
+        &model,
+        &exc,
+        &chans,
+        &CalibrateParams {
+            designed_tilt: calibrate::DesignedTilt::On,
+            ..params(FinalFit::AllResponses)
+        },
+    );
+    let auto = calibrate::calibrate(&model, &exc, &chans, &params(FinalFit::Auto));
+    let col = |name: &str| {
+        ChannelResult::FIT_HEADER
+            .iter()
+            .position(|h| *h == name)
+            .expect("a column")
+    };
+    for r in &tilted {
+        let row = r.fit_row();
+        assert_eq!(row.len(), ChannelResult::FIT_HEADER.len());
+        assert_eq!(row[col("channel")], r.channel);
+        assert_eq!(row[col("final_fit")], "all");
+        assert_eq!(row[col("tilt")], "fitted");
+        let angle: f64 = row[col("tilt_angle")].parse().unwrap();
+        assert!((angle.to_degrees() - 5.0).abs() < 0.05, "{row:?}");
+        // Without --tilt-gain, t ⊥ the plain fit's g: along the tilted fit's g, a trace.
+        let gain: f64 = row[col("tilt_gain")].parse().unwrap();
+        assert!(gain.abs() < 1e-2, "{row:?}");
+        assert_eq!(row[col("reason")], "asked for");
+    }
+    for r in &auto {
+        let row = r.fit_row();
+        assert_eq!(row[col("final_fit")], "single-coils");
+        assert!(row[col("final_fit_p")].parse::<f64>().unwrap() < 1e-3);
+        assert_eq!(row[col("tilt")], "-");
+        assert_eq!(row[col("tilt_x")], "n/a");
+        assert!(row[col("reason")].contains("disagree"), "{row:?}");
+    }
+}
