@@ -544,10 +544,12 @@ fn final_fit_summary(results: &[calibrate::ChannelResult]) {
 
 pub fn calibrate(args: CalibrateArgs) -> Result<()> {
     if args.tilt_gain && args.designed_tilt == calibrate::DesignedTilt::Off {
-        anyhow::bail!(
+        return Err(UsageError(
             "--tilt-gain is the gain part of the designed excitations' tilt and does nothing without it: give \
              --designed-tilt on or --designed-tilt auto with it, or leave --tilt-gain out"
-        );
+                .into(),
+        )
+        .into());
     }
     let mut inputs = vec![args.model, args.responses];
     inputs.extend(args.excitations);
