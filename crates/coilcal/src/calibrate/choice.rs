@@ -39,6 +39,29 @@
 //! coils switched 8 of 10 groups whose sessions agree). It also needs single-coil rows that determine
 //! the group by themselves (3 per channel, more than the parameters). Otherwise every response is
 //! fitted, and [`super::FinalFitChoice`] says why.
+//!
+//! ## Measured (`examples/final_fit_choice.rs`, 5 seeds)
+//!
+//! RMS position error after rigid alignment, fluxgate / OPM (mm), with the plain coil models:
+//!
+//! | lab, placement error | every response | single coils | this choice | channels on single coils |
+//! |---|---|---|---|---|
+//! | clean, 0 | 0.070 / 0.040 | 0.104 / 0.014 | 0.070 / 0.040 | 0 of 90 / 0 of 240 |
+//! | paper, 0 | 0.359 / 0.247 | 0.247 / 0.127 | 0.253 / 0.127 | 73 / 240 |
+//! | paper, 1 mm / ° | 0.397 / 0.254 | 0.326 / 0.210 | 0.333 / 0.210 | 65 / 240 |
+//! | paper-realistic, 0 | 0.756 / 1.242 | 0.633 / 0.396 | 0.638 / 0.396 | 68 / 240 |
+//! | paper-realistic, 1 mm / ° | 0.781 / 1.368 | 0.681 / 0.421 | 0.683 / 0.421 | 65 / 240 |
+//!
+//! With refined placements and the coil scales (`--coil-scales`, whose joint estimate then finds
+//! the sessions in agreement for most sensors): clean 0.073 / 0.039 against 0.073 / 0.044; paper
+//! 0.107 / 0.079 (0) and 0.137 / 0.113 (1 mm / °), as every response's; paper-realistic 0.236 /
+//! 0.238 against 0.236 / 0.603, 120 of 240 OPM channels `ok` against 10 (the others `poor-fit`: the
+//! single coils' residual of the B_y channels is ~12× its prediction there), their RMS z 0.36. The
+//! RMS z of the `ok` positions is within 0.1 of every response's on the clean and paper labs,
+//! except paper refined + scales (2.1 against 1.8 as estimated; 0.73 against 0.67 after the rigid
+//! alignment). The F-test of a free reading vector of the designed rows (the tilt with its gain
+//! part), tried first, switched too few sensors on the paper lab (its sessions differ by drift and
+//! the DAC, not by an axis): OPMs 0.251 mm against 0.127.
 
 use nalgebra::DMatrix;
 
