@@ -40,7 +40,7 @@
 //! A group that fails gets a status and the others go on. Groups are independent and run in parallel.
 //! [`calibrate_robust`] adds the detection and exclusion of broken excitations ([`robust`]).
 
-mod choice;
+pub mod choice;
 mod damped;
 pub mod first_order;
 pub mod fit;
