@@ -434,6 +434,8 @@ pub struct CalibrateArgs<'a> {
     pub max_excluded: usize,
     pub max_model_nrmse: f64,
     pub positions: Option<&'a Path>,
+    /// `--fit-output`: fit.tsv, how each channel's final fit was made.
+    pub fit_output: Option<&'a Path>,
     /// `--coil-scales` and its options.
     pub coil_scales: Option<crate::scales::ScaleOptions<'a>>,
     pub output: &'a Path,
@@ -514,7 +516,41 @@ fn tilt_summary(results: &[calibrate::ChannelResult]) {
     }
 }
 
+/// The log lines of `--final-fit auto`: how many channels were fitted on their single coils alone
+/// and on every response, one line per distinct reason (its numbers left out, so that the groups
+/// of one kind share a line).
+fn final_fit_summary(results: &[calibrate::ChannelResult]) {
+    use calibrate::FinalFitChoice;
+    let mut reasons: Vec<(&str, String, usize)> = Vec::new();
+    for r in results {
+        let (kind, reason) = match &r.final_fit {
+            FinalFitChoice::NotAsked => continue,
+            FinalFitChoice::AllResponses { reason, .. } => ("every response", reason),
+            FinalFitChoice::SingleCoils { reason, .. } => ("the single coils alone", reason),
+        };
+        if reason == "asked for" {
+            continue;
+        }
+        let key = reason.split(" (").next().unwrap_or(reason).to_string();
+        match reasons.iter_mut().find(|(k, w, _)| *k == kind && *w == key) {
+            Some((_, _, n)) => *n += 1,
+            None => reasons.push((kind, key, 1)),
+        }
+    }
+    for (kind, why, n) in reasons {
+        crate::out!("  {n} channels fitted on {kind}: {why}");
+    }
+}
+
 pub fn calibrate(args: CalibrateArgs) -> Result<()> {
+    if args.tilt_gain && args.designed_tilt == calibrate::DesignedTilt::Off {
+        return Err(UsageError(
+            "--tilt-gain is the gain part of the designed excitations' tilt and does nothing without it: give \
+             --designed-tilt on or --designed-tilt auto with it, or leave --tilt-gain out"
+                .into(),
+        )
+        .into());
+    }
     let mut inputs = vec![args.model, args.responses];
     inputs.extend(args.excitations);
     inputs.extend(args.channels);
@@ -522,6 +558,7 @@ pub fn calibrate(args: CalibrateArgs) -> Result<()> {
     inputs.push(&sd_path);
     let mut outputs = vec![args.output];
     outputs.extend(args.positions);
+    outputs.extend(args.fit_output);
     outputs.extend(args.coil_scales.as_ref().and_then(|s| s.output));
     check_outputs(&outputs, &inputs)?;
     for o in &outputs {
@@ -732,6 +769,7 @@ pub fn calibrate(args: CalibrateArgs) -> Result<()> {
         }
     }
     tilt_summary(&results);
+    final_fit_summary(&results);
     let good: Vec<&calibrate::ChannelResult> =
         results.iter().filter(|r| r.status == Status::Ok).collect();
     if !good.is_empty() && !args.first_order_only {
@@ -776,6 +814,14 @@ pub fn calibrate(args: CalibrateArgs) -> Result<()> {
     tx.stage_calibration(args.output, &rows)?;
     if let Some(p) = args.positions {
         tx.stage_positions(p, &rows, None, io::export::LengthUnit::Metre)?;
+    }
+    if let Some(p) = args.fit_output {
+        let header: Vec<String> = calibrate::ChannelResult::FIT_HEADER
+            .iter()
+            .map(|h| h.to_string())
+            .collect();
+        let rows: Vec<Vec<String>> = results.iter().map(|r| r.fit_row()).collect();
+        tx.stage_table(p, &header, &rows)?;
     }
     if let (Some(p), Some(scales)) = (
         args.coil_scales.as_ref().and_then(|s| s.output),

@@ -139,11 +139,14 @@ enum Command {
         /// How far to go.
         #[arg(long, value_enum, default_value_t = StageArg::Full)]
         stage: StageArg,
-        /// Which responses the full fit uses: every response (default), or the single coils only (the
-        /// paper's step 4; the designed excitations then give only the start). `single-coils` keeps the
-        /// designed sessions' own errors (DAC of small currents, an OPM's cross-axis tilt that differs
-        /// between sessions) out of the final estimate.
-        #[arg(long, value_enum, default_value_t = FinalFitArg::All)]
+        /// Which responses the full fit uses: per sensor, every response where the designed responses
+        /// are what the single coils predict and the single coils alone where they are not (`auto`,
+        /// the default; the test needs the responses' sd, else every response); every response
+        /// (`all`); or the single coils only (`single-coils`, the paper's step 4; the designed
+        /// excitations then give only the start). The single coils keep the designed sessions' own
+        /// errors (DAC of small currents, drift, an OPM's cross-axis tilt that differs between
+        /// sessions) out of the final estimate.
+        #[arg(long, value_enum, default_value_t = FinalFitArg::Auto)]
         final_fit: FinalFitArg,
         /// Read each channel's designed-excitation responses along its gain plus a fitted tilt (2
         /// parameters per channel): the designed excitations' session may tilt a sensor's effective
@@ -170,6 +173,10 @@ enum Command {
         /// Also write the result as positions.tsv for MNE-Python (name Px Py Pz Ox Oy Oz).
         #[arg(long)]
         positions: Option<PathBuf>,
+        /// Also write how each channel's final fit was made (fit.tsv, docs/FORMATS.md): the responses
+        /// it used (--final-fit) and its designed excitations' tilt (--designed-tilt), with why.
+        #[arg(long, value_name = "FIT_TSV")]
+        fit_output: Option<PathBuf>,
         /// Estimate one scale of each coil's current per session (channels.tsv `session`; default one
         /// session) jointly with every sensor: coil-current drift and DAC errors that no coil model knows.
         #[arg(long)]
@@ -618,6 +625,9 @@ enum FinalFitArg {
     SingleCoils,
     /// Every response: single coils and designed excitations.
     All,
+    /// Per sensor: every response where the designed responses are what the single coils predict
+    /// (noise and the coil models' error), the single coils alone where they are not.
+    Auto,
 }
 
 fn parse_vec3(s: &str) -> Result<[f64; 3], String> {
@@ -841,6 +851,7 @@ fn main() -> ExitCode {
             max_excluded,
             max_model_nrmse,
             positions,
+            fit_output,
             coil_scales,
             scale_prior,
             designed_scales,
@@ -857,6 +868,7 @@ fn main() -> ExitCode {
             final_fit: match final_fit {
                 FinalFitArg::SingleCoils => coilcal::calibrate::FinalFit::SingleCoils,
                 FinalFitArg::All => coilcal::calibrate::FinalFit::AllResponses,
+                FinalFitArg::Auto => coilcal::calibrate::FinalFit::Auto,
             },
             designed_tilt: match designed_tilt {
                 DesignedTiltArg::Off => coilcal::calibrate::DesignedTilt::Off,
@@ -868,6 +880,7 @@ fn main() -> ExitCode {
             max_excluded,
             max_model_nrmse,
             positions: positions.as_deref(),
+            fit_output: fit_output.as_deref(),
             coil_scales: coil_scales.then_some(scales::ScaleOptions {
                 prior: scale_prior.0,
                 designed: designed_scales.into(),

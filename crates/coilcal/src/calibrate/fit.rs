@@ -243,6 +243,11 @@ impl<'a> GroupProblem<'a> {
         self.origin + self.p.fixed_rows::<3>(0) * self.radius
     }
 
+    /// The number of channels of the group.
+    pub fn channels(&self) -> usize {
+        self.gain_scale.len()
+    }
+
     /// Current vector gain of channel `c` (V/T).
     pub fn gain(&self, c: usize) -> Vec3 {
         self.p.fixed_rows::<3>(3 + 3 * c) * self.gain_scale[c]
@@ -422,7 +427,7 @@ impl GroupProblem<'_> {
 
     /// Ω_m = L Lᵀ ([`GroupProblem::model_error_rows`]) formed directly, n × n:
     /// Ω_m[i, j] = w_i w_j (u_{e_i} · u_{e_j}) (**g**_{c_i}ᵀ Γ **g**_{c_j}).
-    fn model_error_covariance(&self, err: &ModelError, u: &[&[f64]]) -> DMatrix<f64> {
+    pub(crate) fn model_error_covariance(&self, err: &ModelError, u: &[&[f64]]) -> DMatrix<f64> {
         let gamma = err.spatial_factor(&self.w);
         // The readers' vector gains (the channels' untilted and tilted rows).
         let g = self.readers();
