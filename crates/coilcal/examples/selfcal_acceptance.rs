@@ -148,6 +148,87 @@ fn row(label: &str, e: &Score) -> String {
     )
 }
 
+/// Diagnostic (`SC_INJECT`): adds designed-current errors to the paper responses, linearly
+/// through the true coil fields: `gauss:SD` independent Gaussian errors of sd SD (A) per nonzero
+/// designed current; `dac` the errors of the lab's 16-bit DAC (to run on a lab without it,
+/// `SC_DAC_BITS=0`); `flip` those errors with random signs; `perm` those errors permuted at random
+/// over the currents.
+fn inject(lab: &PaperLab, exc: &Excitations, resp: &mut Responses, how: &str, seed: u64) {
+    let mut rng = lab::rng(seed + 99);
+    let dac_errors = || {
+        let mut c = lab.config.clone();
+        c.drive.dac_bits = 16;
+        let on = PaperLab::new(&c).unwrap();
+        acceptance::dac_current_errors(&on, exc, lab.config.opm.drive_peak).unwrap()
+    };
+    let errors: Vec<Vec<f64>> = if let Some(sd) = how.strip_prefix("gauss:") {
+        let sd: f64 = sd.parse().unwrap();
+        exc.currents
+            .iter()
+            .map(|row| {
+                row.iter()
+                    .map(|&i| {
+                        if i == 0.0 {
+                            0.0
+                        } else {
+                            sd * rng.sample::<f64, _>(rand_distr::StandardNormal)
+                        }
+                    })
+                    .collect()
+            })
+            .collect()
+    } else {
+        let mut e = dac_errors();
+        match how {
+            "dac" => {}
+            "flip" => {
+                for x in e.iter_mut().flatten() {
+                    if rng.random_bool(0.5) {
+                        *x = -*x;
+                    }
+                }
+            }
+            "perm" => {
+                let mut all: Vec<f64> = e.iter().flatten().copied().filter(|x| *x != 0.0).collect();
+                for i in (1..all.len()).rev() {
+                    let j = rng.random_range(0..=i);
+                    all.swap(i, j);
+                }
+                let mut it = all.into_iter();
+                for (row, cur) in e.iter_mut().zip(&exc.currents) {
+                    for (x, i) in row.iter_mut().zip(cur) {
+                        if *i != 0.0 {
+                            *x = it.next().unwrap_or(0.0);
+                        }
+                    }
+                }
+            }
+            _ => panic!("SC_INJECT: gauss:SD, dac, flip or perm"),
+        }
+        e
+    };
+    let delta = Excitations {
+        names: exc.names.clone(),
+        coils: exc.coils.clone(),
+        currents: errors,
+    };
+    let d = lab::responses(&lab.coils, Some(&delta), &lab.opm, 0.0, 0.0, seed);
+    for (ci, name) in d.excitations.iter().enumerate() {
+        let Some(ri) = resp.excitations.iter().position(|n| n == name) else {
+            continue;
+        };
+        if !exc.names.contains(name) {
+            continue;
+        }
+        for (k, ch) in resp.channels.iter().enumerate() {
+            let dk = d.channels.iter().position(|n| n == ch).unwrap();
+            if let (Some(y), Some(dy)) = (resp.values[k][ri].as_mut(), d.values[dk][ci]) {
+                *y += dy;
+            }
+        }
+    }
+}
+
 fn main() {
     let seed: u64 = std::env::args()
         .nth(1)
@@ -176,6 +257,12 @@ fn main() {
         .and_then(|s| s.parse().ok())
     {
         config.drive.dac_bits = b;
+    }
+    if let Some(f) = std::env::var("SC_NOISE")
+        .ok()
+        .and_then(|s| s.parse::<f64>().ok())
+    {
+        config.opm.noise *= f;
     }
     if std::env::var("SC_SIM_DRIFT").is_ok_and(|v| v == "0") {
         config.drive.drift_common = 0.0;
@@ -231,11 +318,11 @@ fn main() {
     );
     let single = std::env::var("SC_SINGLE").is_ok_and(|v| v == "1");
     let arrays: Vec<(String, Vec<TrueChannel>, Responses)> = {
-        let mut v = vec![(
-            "paper 48".to_string(),
-            lab.opm.clone(),
-            lab.opm_responses((!single).then_some(&exc)).unwrap(),
-        )];
+        let mut paper = lab.opm_responses((!single).then_some(&exc)).unwrap();
+        if let Ok(how) = std::env::var("SC_INJECT") {
+            inject(&lab, &exc, &mut paper, &how, seed);
+        }
+        let mut v = vec![("paper 48".to_string(), lab.opm.clone(), paper)];
         for cells in [50, 100, 150] {
             let truth = helmet(&lab, cells, seed + cells as u64);
             // The OPM's relative noise: 10.6 fT in a 0.5 nT drive (single coils, V/A at ~2 mA), and

@@ -120,6 +120,8 @@
 
 use std::collections::{BTreeMap, HashMap};
 
+mod components;
+
 use levenberg_marquardt::LeastSquaresProblem;
 use nalgebra::{DMatrix, DVector};
 
@@ -469,6 +471,8 @@ struct Normal {
     groups: Vec<(DMatrix<f64>, DVector<f64>, DMatrix<f64>)>,
     /// Per fit excitation, M_e = Σ w² a aᵀ over every channel's responses to it.
     sums: Vec<DMatrix<f64>>,
+    /// Per fit excitation, m_e = Σ w ρ a over every channel's responses to it.
+    grads: Vec<DVector<f64>>,
     /// Per group, per fit excitation it responded to, Q_e = Σ (−w a) (its Jacobian row).
     q: Vec<Couplings>,
 }
@@ -844,6 +848,7 @@ fn normal(
         v,
         b,
         groups: out,
+        grads: sums.iter().map(|(_, mv)| mv.clone()).collect(),
         sums: sums.into_iter().map(|(m, _)| m).collect(),
         q: couplings,
     })
@@ -920,8 +925,9 @@ fn step(
 /// lmax + 1 ..= lmax + `degrees`, with prior sd σ_t per omitted coefficient from the fitted spectrum,
 /// G = Jᵀ J_t diag(σ) and Z = H⁻¹ G by the Schur complement. Returns tr((I − P) F Fᵀ) = ‖F‖² −
 /// tr(Gᵀ Z) (the residual the omitted fields leave, at unit amplitude) and Z's group blocks (`None`
-/// for a singular group), in the solver's scaled parameters.
-#[allow(clippy::too_many_arguments, clippy::type_complexity)]
+/// for a singular group), in the solver's scaled parameters; given the current errors' columns,
+/// with the cross Gram F_tᵀ F_i.
+#[allow(clippy::too_many_arguments)]
 fn truncation_term(
     frame: &Frame,
     beta: &DMatrix<f64>,
@@ -931,7 +937,8 @@ fn truncation_term(
     group_parts: &[Option<(DMatrix<f64>, DMatrix<f64>)>],
     s_inv: &DMatrix<f64>,
     degrees: usize,
-) -> Option<(f64, Vec<Option<DMatrix<f64>>>)> {
+    currents: Option<&CurrentCols>,
+) -> Option<TailTerm> {
     let lmax_ext = (frame.lmax + degrees).min(vsh::MAX_LMAX);
     if lmax_ext == frame.lmax {
         return None;
@@ -963,38 +970,112 @@ fn truncation_term(
         })
         .collect();
     let sigma = tail_sd(frame, beta, lmax_ext);
-    let tail: Vec<(usize, f64)> = (0..n)
+    // (extended index, prior sd, coil, coefficient) of every omitted coefficient with a prior.
+    let tail: Vec<(usize, f64, usize, usize)> = (0..n)
         .flat_map(|j| (k..kx).map(move |kk| (j * kx + kk, kk, j)))
-        .map(|(t, kk, j)| (t, sigma[(kk - k, j)]))
-        .filter(|(_, s)| *s > 0.0)
+        .map(|(t, kk, j)| (t, sigma[(kk - k, j)], j, kk))
+        .filter(|(_, s, _, _)| *s > 0.0)
         .collect();
     if tail.is_empty() {
         return None;
     }
     let m = tail.len();
-    let norm_f2: f64 = tail.iter().map(|&(t, s)| nx.v[(t, t)] * s * s).sum();
+    let norm_f2: f64 = tail.iter().map(|&(t, s, _, _)| nx.v[(t, t)] * s * s).sum();
     let g_b = DMatrix::from_fn(ng, m, |i, c| nx.v[(map[i], tail[c].0)] * tail[c].1);
     let g_g: Vec<DMatrix<f64>> = nx
         .groups
         .iter()
         .map(|(_, _, w)| DMatrix::from_fn(w.ncols(), m, |a, c| w[(tail[c].0, a)] * tail[c].1))
         .collect();
-    Some(sandwich(&g_b, &g_g, norm_f2, group_parts, s_inv))
+    // F_tᵀ F_i: on excitation e, column t = (coil j_t, coefficient κ) is −w ĩ_ej_t a_κ σ_t and
+    // current column (E, j) is −w f a·x_j, so their product is σ_t ĩ_ej_t f (M̃_e x_j)_κ, M̃_e the
+    // extended per-excitation sum.
+    let cross = currents.map(|cur| {
+        let mut out = DMatrix::zeros(m, cur.gram.nrows());
+        for (e, entries) in cur.entries.iter().enumerate() {
+            if entries.is_empty() {
+                continue;
+            }
+            let eff = frame.effective(e, drift);
+            let mt = &nx.sums[e];
+            for &(c, j, f) in entries {
+                let v = mt.columns(0, k) * cur.x.column(j);
+                for (row, &(_, st, jt, kk)) in tail.iter().enumerate() {
+                    if eff[jt] != 0.0 {
+                        out[(row, c)] += st * eff[jt] * f * v[kk];
+                    }
+                }
+            }
+        }
+        out
+    });
+    Some(TailTerm {
+        term: sandwich(g_b, g_g, norm_f2, group_parts, s_inv),
+        cross,
+    })
+}
+
+/// The truncation's error term ([`truncation_term`]).
+pub(super) struct TailTerm {
+    /// Its [`Term`].
+    pub term: Term,
+    /// F_tᵀ F_i, when the current errors are counted too.
+    pub cross: Option<DMatrix<f64>>,
+}
+
+/// The current errors' columns of F_i ([`current_term`]).
+pub(super) struct CurrentCols {
+    /// Per fit excitation, its columns: (column, coil j, f = σ (1 + d_rj)).
+    entries: Vec<Vec<(usize, usize, f64)>>,
+    /// The coefficients at unit radius (K × N).
+    x: DMatrix<f64>,
+    /// F_iᵀ F_i.
+    pub gram: DMatrix<f64>,
+    /// F_iᵀ ρ.
+    pub proj: DVector<f64>,
+}
+
+/// An error term F of the weighted residuals (module doc, "Uncertainty") seen through the fit:
+/// G = Jᵀ F, Z = H⁻¹ G and the residual it leaves.
+pub(super) struct Term {
+    /// tr((I − P) F Fᵀ) = ‖F‖² − tr(Gᵀ Z).
+    pub resid: f64,
+    /// G's global rows (the fit's layout) and each group's.
+    pub g_b: DMatrix<f64>,
+    /// See `g_b`.
+    pub g_g: Vec<DMatrix<f64>>,
+    /// Z's global rows.
+    pub z_b: DMatrix<f64>,
+    /// Z's group blocks (`None` for a singular group).
+    pub z_g: Vec<Option<DMatrix<f64>>>,
+}
+
+impl Term {
+    /// G₁ᵀ H⁻¹ G₂ = G₁ᵀ Z₂ for this term as 1 and `other` as 2 (singular groups left out, as in
+    /// the covariance).
+    pub fn gram_through_fit(&self, other: &Term) -> DMatrix<f64> {
+        let mut out = self.g_b.transpose() * &other.z_b;
+        for (g, z) in self.g_g.iter().zip(&other.z_g) {
+            if let Some(z) = z {
+                out += g.transpose() * z;
+            }
+        }
+        out
+    }
 }
 
 /// Z = H⁻¹ G by the Schur complement (module doc, "Uncertainty") for an error term F of the
 /// weighted residuals given by G = Jᵀ F (`g_b` its global rows, `g_g` each group's) and ‖F‖²:
-/// returns tr((I − P) F Fᵀ) = ‖F‖² − tr(Gᵀ Z), the residual F leaves, and Z's group blocks (`None`
-/// for a singular group).
+/// the [`Term`], with tr((I − P) F Fᵀ) = ‖F‖² − tr(Gᵀ Z), the residual F leaves.
 fn sandwich(
-    g_b: &DMatrix<f64>,
-    g_g: &[DMatrix<f64>],
+    g_b: DMatrix<f64>,
+    g_g: Vec<DMatrix<f64>>,
     norm_f2: f64,
     group_parts: &[Option<(DMatrix<f64>, DMatrix<f64>)>],
     s_inv: &DMatrix<f64>,
-) -> (f64, Vec<Option<DMatrix<f64>>>) {
+) -> Term {
     let mut rhs = g_b.clone();
-    for (part, gg) in group_parts.iter().zip(g_g) {
+    for (part, gg) in group_parts.iter().zip(&g_g) {
         if let Some((_, uinv_wt)) = part {
             rhs -= uinv_wt.transpose() * gg;
         }
@@ -1003,7 +1084,7 @@ fn sandwich(
     let mut explained = g_b.dot(&z_b);
     let z_g = group_parts
         .iter()
-        .zip(g_g)
+        .zip(&g_g)
         .map(|(part, gg)| {
             part.as_ref().map(|(uinv, uinv_wt)| {
                 let z = uinv * gg - uinv_wt * &z_b;
@@ -1012,7 +1093,13 @@ fn sandwich(
             })
         })
         .collect();
-    ((norm_f2 - explained).max(0.0), z_g)
+    Term {
+        resid: (norm_f2 - explained).max(0.0),
+        g_b,
+        g_g,
+        z_b,
+        z_g,
+    }
 }
 
 /// The excitations' current errors (module doc, "Uncertainty"): every nonzero coil current i_Ej
@@ -1021,9 +1108,10 @@ fn sandwich(
 /// F takes the per-excitation sums of the normal equations at the solution: for the coefficients
 /// of coil j′, ĩ_ej′ (1 + d_rj) σ M_e x_j; for the drift of coil j′ in run r, i_ej′ (1 + d_rj) σ
 /// x_j′ᵀ M_e x_j; for a group, (1 + d_rj) σ Q_eᵀ x_j; ‖F‖² = Σ_e Σ_j σ² (1 + d_rj)² x_jᵀ M_e x_j.
-/// Returns G's global rows (per-coil layout reduced to the fit's), its group rows and ‖F‖²,
-/// `None` when no current has an error.
-#[allow(clippy::too_many_arguments)]
+/// Returns the columns (with F_iᵀ F_i = Σ_e f f′ x_jᵀ M_e x_j′ over pairs of columns on e, and
+/// F_iᵀ ρ = −Σ_e f x_jᵀ m_e), G's global rows (per-coil layout reduced to the fit's), its group
+/// rows and ‖F‖², `None` when no current has an error.
+#[allow(clippy::type_complexity)]
 fn current_term(
     frame: &Frame,
     beta: &DMatrix<f64>,
@@ -1031,7 +1119,7 @@ fn current_term(
     nm: &Normal,
     source: &[usize],
     sd: &[Vec<f64>],
-) -> Option<(DMatrix<f64>, Vec<DMatrix<f64>>, f64)> {
+) -> Option<(CurrentCols, DMatrix<f64>, Vec<DMatrix<f64>>, f64)> {
     let (k, n) = (frame.k(), frame.coils.len());
     let kn = k * n;
     let scale = frame.coefficient_scale();
@@ -1059,6 +1147,9 @@ fn current_term(
         .map(|(u, _, _)| DMatrix::zeros(u.nrows(), m))
         .collect();
     let mut norm_f2 = 0.0;
+    let mut entries = vec![Vec::new(); source.len()];
+    let mut gram = DMatrix::zeros(m, m);
+    let mut proj = DVector::zeros(m);
     for (e, &src) in source.iter().enumerate() {
         let r = frame.run[e];
         let eff = frame.effective(e, drift);
@@ -1069,8 +1160,10 @@ fn current_term(
             };
             // σ (1 + d_rj): the derivative of the drifted current by the current as given.
             let f = sd_of(src, j) * eff[j] / ij;
+            entries[e].push((c, j, f));
             let mx = m_e * x.column(j);
             norm_f2 += f * f * x.column(j).dot(&mx);
+            proj[c] -= f * x.column(j).dot(&nm.grads[e]);
             for (jc, (&ic, &ec)) in frame.currents[e].iter().zip(&eff).enumerate() {
                 if ic == 0.0 {
                     continue;
@@ -1088,11 +1181,30 @@ fn current_term(
             }
         }
     }
+    for (e, row) in entries.iter().enumerate() {
+        let m_e = &nm.sums[e];
+        for &(c1, j1, f1) in row {
+            let mx = m_e * x.column(j1);
+            for &(c2, j2, f2) in row {
+                gram[(c2, c1)] += f1 * f2 * x.column(j2).dot(&mx);
+            }
+        }
+    }
     let g_b = match frame.reduction() {
         Some(t) => t.transpose() * g_b,
         None => g_b,
     };
-    Some((g_b, g_g, norm_f2))
+    Some((
+        CurrentCols {
+            entries,
+            x,
+            gram,
+            proj,
+        },
+        g_b,
+        g_g,
+        norm_f2,
+    ))
 }
 
 /// Prior sd of the omitted coefficients (at unit radius; rows lmax + 1 ..= `lmax_ext` by
@@ -1650,8 +1762,19 @@ pub fn self_calibrate(
     };
     let s_inv = DMatrix::from_fn(s.nrows(), s.ncols(), |i, j| inv_eq[(i, j)] * d[i] * d[j]);
 
-    // The truncation's share: τ² fitted so that the expected residual, dof σ₀² + τ² tr((I − P) F Fᵀ),
-    // is the residual found (σ₀² = 1 for known standard errors).
+    // The designed excitations' current errors, of known size, and the fields omitted beyond
+    // lmax, of a known shape: their variance components and σ₀² from the residual
+    // ([`components`]: fitted together when both are counted).
+    let current = if known_noise {
+        current_term(&frame, &beta, &drift, &nm, &source, &params.current_sd).map(
+            |(cols, g_b, g_g, f2)| {
+                let term = sandwich(g_b, g_g, f2, &group_parts, &s_inv);
+                (cols, term)
+            },
+        )
+    } else {
+        None
+    };
     let tail = if known_noise && params.tail_degrees > 0 {
         truncation_term(
             &frame,
@@ -1662,35 +1785,25 @@ pub fn self_calibrate(
             &group_parts,
             &s_inv,
             params.tail_degrees,
+            current.as_ref().map(|(cols, _)| cols),
         )
     } else {
         None
     };
-    // The designed excitations' current errors, of known size: their expected residual R_i comes
-    // first out of the residual's excess over the noise, then the truncation's, then σ₀².
-    let current = if known_noise {
-        current_term(&frame, &beta, &drift, &nm, &source, &params.current_sd)
-            .map(|(g_b, g_g, f2)| sandwich(&g_b, &g_g, f2, &group_parts, &s_inv))
+    let (sigma2, tau2, kappa2) = if known_noise {
+        let c = components::estimate(
+            rss,
+            dof,
+            tail.as_ref(),
+            current.as_ref().map(|(cols, term)| (cols, term)),
+        );
+        (c.sigma2, c.tau2, c.kappa2)
     } else {
-        None
+        (sigma2, 0.0, 0.0)
     };
-    // With current errors of a declared size, the residual beyond the noise is theirs, at least at
-    // that size (κ² ≥ 1); the truncation is not fitted beside them (module doc).
-    let current_resid = current.as_ref().map_or(0.0, |(r, _)| *r);
-    let (sigma2, tau2, kappa2, model_share) = match &tail {
-        _ if current_resid > 0.0 => {
-            let kappa2 = ((rss - dof as f64) / current_resid).max(1.0);
-            let white = ((rss - kappa2 * current_resid) / dof as f64).max(1.0);
-            (white, 0.0, kappa2, 0.0)
-        }
-        Some((resid, _)) if *resid > 0.0 => {
-            let excess = (rss - dof as f64).max(0.0);
-            let tau2 = (excess / resid).min(1.0);
-            let white = ((rss - tau2 * resid) / dof as f64).max(1.0);
-            (white, tau2, 0.0, tau2 * resid / rss)
-        }
-        _ => (sigma2, 0.0, 0.0, 0.0),
-    };
+    let tail_resid = tail.as_ref().map_or(0.0, |t| t.term.resid);
+    let current_resid = current.as_ref().map_or(0.0, |(_, t)| t.resid);
+    let model_share = tau2 * tail_resid / rss;
 
     // Results.
     let model = frame.model(&beta);
@@ -1701,10 +1814,10 @@ pub fn self_calibrate(
         let prob = g.data.problem(&model, g.position, &g.gains);
         let cov = group_parts[gi].as_ref().map(|(uinv, uinv_wt)| {
             let mut c = uinv + uinv_wt * &s_inv * uinv_wt.transpose();
-            if let Some(Some(z)) = tail.as_ref().map(|(_, z)| &z[gi]) {
+            if let Some(Some(z)) = tail.as_ref().map(|t| &t.term.z_g[gi]) {
                 c += z * z.transpose() * (tau2 / sigma2);
             }
-            if let Some(Some(z)) = current.as_ref().map(|(_, z)| &z[gi]) {
+            if let Some(Some(z)) = current.as_ref().map(|(_, t)| &t.z_g[gi]) {
                 c += z * z.transpose() * (kappa2 / sigma2);
             }
             // Scaled → physical: position by R (the model's scale), gains by their size.
@@ -2084,7 +2197,7 @@ mod tests {
                     .collect()
             })
             .collect();
-        let (g_b, g_g, f2) =
+        let (cols, g_b, g_g, f2) =
             current_term(&frame, &beta, &drift, &nm, &source, &sd).expect("currents with an sd");
         let mut f_cols = Vec::new();
         for (e_in, row) in sd.iter().enumerate() {
@@ -2123,6 +2236,24 @@ mod tests {
         }
         let f = DMatrix::from_columns(&f_cols);
         assert_eq!(f.ncols(), g_b.ncols());
+        // F_iᵀ F_i and F_iᵀ ρ, the variance components' pieces.
+        let (ff, fr) = (f.transpose() * &f, f.transpose() * &rho);
+        for a in 0..f.ncols() {
+            assert!(
+                (cols.proj[a] - fr[a]).abs() <= 1e-6 * fr.amax(),
+                "Fᵀρ[{a}]: {} vs {}",
+                cols.proj[a],
+                fr[a]
+            );
+            for b in 0..f.ncols() {
+                assert!(
+                    (cols.gram[(a, b)] - ff[(a, b)]).abs() <= 1e-6 * ff.amax(),
+                    "FᵀF[{a},{b}]: {} vs {}",
+                    cols.gram[(a, b)],
+                    ff[(a, b)]
+                );
+            }
+        }
         let g = jac.transpose() * &f;
         let gscale = g.amax();
         assert!(
