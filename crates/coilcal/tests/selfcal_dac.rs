@@ -2,10 +2,10 @@
 //! (`calibrate::selfcal`, module doc "Uncertainty", the excitations' currents): the designed
 //! excitations' coil currents are quantized, an error common to every channel of an excitation
 //! that neither the noise nor the truncation term models. Counted as a known term
-//! (`SelfCalParams::current_sd`, at the size of the lab's DAC error) the RMS z-scores against the
-//! truth are 1-2 (a quantization is not the term's independent Gaussian errors); without it the
-//! residual it leaves inflates every sd. With Gaussian current errors of known sd, the term's own
-//! model, they are near 1.
+//! (`SelfCalParams::current_sd`, at the size of the lab's DAC error), fitted together with the
+//! truncation term, the RMS z-scores against the truth are 1.1-1.4 with 8 and 16 references;
+//! without it the residual it leaves inflates every sd. With Gaussian current errors of known sd,
+//! the term's own model, they are near 1.
 
 use coilcal::calibrate::selfcal::{self, Reference, SelfCalParams, SelfCalibration, SelfStart};
 use coilcal::calibrate::{self, ChannelResult, Status};
@@ -47,19 +47,16 @@ fn rms(acc: &[(f64, usize); 3]) -> [f64; 3] {
 }
 
 /// The paper lab of `seed`: its 48 OPM channels' responses to the single coils and to the l = 1, 2
-/// designs of its mapped model (lmax 5), self-calibrated at lmax 4 from that model with 16
-/// reference channels (8 cells spread over the array), the B_x and B_y sessions each in a
-/// single-coil and a designed run with per-coil drift; with the designed currents' sd at the size
-/// of the lab's DAC error, and without. Returns both, the truth, the fitted channels and the sd.
+/// designs of its mapped model (lmax 5), self-calibrated at lmax 4 from that model with 2 × `cells`
+/// reference channels (`cells` cells spread over the array), the B_x and B_y sessions each in a
+/// single-coil and a designed run with per-coil drift, with each of `variants` (tail degrees,
+/// whether the designed currents' sd is counted at the size of the lab's DAC error). Returns the
+/// fits, the truth, the fitted channels and the sd.
 fn paper_lab(
     seed: u64,
-) -> (
-    SelfCalibration,
-    SelfCalibration,
-    Vec<TrueChannel>,
-    Vec<usize>,
-    f64,
-) {
+    cells: usize,
+    variants: &[(usize, bool)],
+) -> (Vec<SelfCalibration>, Vec<TrueChannel>, Vec<usize>, f64) {
     let lab = PaperLab::new(&PaperConfig {
         seed,
         ..Default::default()
@@ -77,8 +74,8 @@ fn paper_lab(
     let truth = lab.opm.clone();
     let resp = lab.opm_responses(Some(&exc)).unwrap();
     let a = calibrate::assemble(&mapped, &resp, Some(&exc), Some(&sensor_infos(&truth))).unwrap();
-    let cells = lab::spread_indices(truth.len() / 2, 8);
-    let is_ref = |i: usize| cells.contains(&(i / 2));
+    let ref_cells = lab::spread_indices(truth.len() / 2, cells);
+    let is_ref = |i: usize| ref_cells.contains(&(i / 2));
     let refs: Vec<Option<Reference>> = truth
         .iter()
         .enumerate()
@@ -96,48 +93,62 @@ fn paper_lab(
         .map(|t| usize::from(t.name.ends_with("-by")))
         .collect();
     let sd = dac_error_rms(&lab, &exc, lab.config.opm.drive_peak).unwrap();
-    let run = |current_sd: Vec<Vec<f64>>| {
-        selfcal::self_calibrate(
-            &mapped.coils,
-            &a.excitations,
-            &a.channels,
-            &refs,
-            SelfStart::Prior(&mapped),
-            &SelfCalParams {
-                lmax: 4,
-                sessions: sessions.clone(),
-                separate_runs: true,
-                current_sd,
-                ..Default::default()
-            },
-        )
-        .unwrap()
-    };
-    let with = run(selfcal::designed_current_sd(&a.excitations, sd));
-    let without = run(Vec::new());
-    (with, without, truth, fitted, sd)
+    let fits = variants
+        .iter()
+        .map(|&(tail_degrees, counted)| {
+            selfcal::self_calibrate(
+                &mapped.coils,
+                &a.excitations,
+                &a.channels,
+                &refs,
+                SelfStart::Prior(&mapped),
+                &SelfCalParams {
+                    lmax: 4,
+                    sessions: sessions.clone(),
+                    separate_runs: true,
+                    tail_degrees,
+                    current_sd: if counted {
+                        selfcal::designed_current_sd(&a.excitations, sd)
+                    } else {
+                        Vec::new()
+                    },
+                    ..Default::default()
+                },
+            )
+            .unwrap()
+        })
+        .collect();
+    (fits, truth, fitted, sd)
 }
 
 /// Over 8 seeds (one realisation of the DAC's errors each, so one seed alone scatters: RMS z
-/// 0.9-3.1 per seed), the RMS z of position, angle and gain are 1.62, 1.65, 1.83 with the current
-/// term (the sd 1.6-1.8 times too small; asserted within 0.6-2) and 0.34, 0.30, 0.36 without it
-/// (too large; asserted below 0.8); the estimates are the same, and the current errors explain
-/// most of the residual.
+/// 0.5-2.5 per seed), with 16 references: with the current term and the truncation's fitted
+/// together the RMS z of position, angle and gain are 1.14, 1.09, 1.20 (asserted within 0.7-1.5);
+/// the current term alone, the truncation dropped (no tail degrees: the rule before the joint
+/// estimate), gives 1.62, 1.65, 1.83, which the same bound refuses; without the current term the
+/// residual it leaves is taken as truncation and the sd are too large (0.34, 0.30, 0.36; asserted
+/// below 0.8). The estimates are the same, and the current errors explain most of the residual.
+/// With 8 references the joint sd give 1.21, 1.40, 1.25 (asserted within 0.7-1.5 too).
 #[test]
 fn the_designed_currents_dac_error_is_counted_in_the_sd() {
-    let (mut with, mut without) = ([(0.0, 0); 3], [(0.0, 0); 3]);
+    let mut acc = [[(0.0, 0); 3]; 4];
     for seed in 2022..2030 {
-        let (w, o, truth, fitted, sd) = paper_lab(seed);
+        let (fits, truth, fitted, sd) = paper_lab(seed, 8, &[(3, true), (0, true), (3, false)]);
         // The DAC's error: 0.5-2 µA in currents of 0.1-7 mA driven at 1/25 of excitations.tsv's.
         assert!((1e-5..1e-4).contains(&sd), "seed {seed}: sd {sd:e} A");
-        assert!(w.report.converged && o.report.converged, "seed {seed}");
-        for (a, b) in w.results.iter().zip(&o.results) {
-            assert_eq!(
-                a.position, b.position,
-                "{}: the term moved the estimate",
-                a.channel
-            );
-            assert_eq!(a.gain_vector, b.gain_vector, "{}", a.channel);
+        let (w, o) = (&fits[0], &fits[2]);
+        for f in &fits {
+            assert!(f.report.converged, "seed {seed}");
+        }
+        for f in &fits[1..] {
+            for (a, b) in w.results.iter().zip(&f.results) {
+                assert_eq!(
+                    a.position, b.position,
+                    "{}: the sd's terms moved the estimate",
+                    a.channel
+                );
+                assert_eq!(a.gain_vector, b.gain_vector, "{}", a.channel);
+            }
         }
         assert_eq!(o.report.current_error_share, 0.0);
         assert!(
@@ -145,18 +156,31 @@ fn the_designed_currents_dac_error_is_counted_in_the_sd() {
             "seed {seed}: {:?}",
             w.report
         );
-        z_sums(&w.results, &truth, &fitted, &mut with);
-        z_sums(&o.results, &truth, &fitted, &mut without);
+        for (f, a) in fits.iter().zip(acc.iter_mut()) {
+            z_sums(&f.results, &truth, &fitted, a);
+        }
+        let (eight, truth, fitted, _) = paper_lab(seed, 4, &[(3, true)]);
+        z_sums(&eight[0].results, &truth, &fitted, &mut acc[3]);
     }
-    let (zw, zo) = (rms(&with), rms(&without));
-    eprintln!("RMS z position, angle, gain: with the current term {zw:.2?}, without {zo:.2?}");
-    for z in zw {
-        assert!((0.6..=2.0).contains(&z), "with the current term: {zw:?}");
+    let [joint, alone, without, eight] = acc.map(|a| rms(&a));
+    eprintln!(
+        "RMS z position, angle, gain, 16 references: joint {joint:.2?}, the current term alone \
+         {alone:.2?}, without it {without:.2?}; 8 references, joint {eight:.2?}"
+    );
+    for z in joint.iter().chain(&eight) {
+        assert!(
+            (0.7..=1.5).contains(z),
+            "joint: 16 references {joint:?}, 8 references {eight:?}"
+        );
     }
-    for z in zo {
+    assert!(
+        alone.iter().any(|z| !(0.7..=1.5).contains(z)),
+        "the current term alone should miss the bound: {alone:?}"
+    );
+    for z in without {
         assert!(
             z < 0.8,
-            "without the current term the sd should be too large: {zo:?}"
+            "without the current term the sd should be too large: {without:?}"
         );
     }
 }
@@ -164,7 +188,7 @@ fn the_designed_currents_dac_error_is_counted_in_the_sd() {
 /// The term's own model exactly: coil fields of degree ≤ 3 fitted at lmax 3 (no truncation), 12
 /// single coils and 6 designed patterns whose currents were off by independent Gaussian errors of
 /// a known sd (the same for every channel of a pattern), far above the noise. Over 3 seeds the RMS
-/// z-scores are near 1 with the term (1.05, 1.16, 1.14; per seed 0.9-1.3, the residual 0.74-1.39
+/// z-scores are near 1 with the term (1.03, 1.12, 1.10; per seed 0.9-1.3, the residual 0.74-1.39
 /// times its expectation); without it the residual is taken as omitted fields and the sd are
 /// hundreds of times too large. A table of the wrong shape, or a negative sd, is refused.
 #[test]
