@@ -313,8 +313,8 @@ pub fn run(args: &SelfCalibrateArgs) -> Result<()> {
         if rep.current_error_share > 0.0 {
             crate::out!(
                 "  the designed excitations' current errors (sd {} A each{}) explain {:.0} % of the residual, \
-                 counted in the sd as common to all channels of an excitation (the fields above lmax are then \
-                 not counted: the residual cannot tell them apart)",
+                 counted in the sd as common to all channels of an excitation (fitted together with the fields \
+                 above lmax, from the residual's part in the current errors' directions)",
                 fmt_num(args.current_sd.unwrap_or(f64::NAN)),
                 if rep.current_error_scale > 1.0 {
                     format!(", times {:.2} as the residual needs", rep.current_error_scale)

@@ -98,25 +98,37 @@
 //! the excitation: Cov(δy_cE, δy_c′E) = Σ_j σ_Ej² (**g**_c · B_j(r_c)) (**g**_c′ · B_j(r_c′)). In the
 //! weighted residuals it is F_i ξ, F_i = J_i diag(σ) (J_i the Jacobian columns of the currents as
 //! if they were parameters: ∂ρ_cE/∂i_Ej = −w (1 + d_rj) a_c · x_j), and it enters the sandwich as the
-//! truncation does, with its size known rather than fitted:
+//! truncation does, with its size known rather than fitted: Z_i = H⁻¹ Jᵀ F_i, Jᵀ F_i from the per-excitation sums of the normal equations (M_e x_j for the coefficients, Q_eᵀ
+//! x_j for a group), and R_i = tr((I − P) F_i F_iᵀ) its expected residual. With both terms,
 //!
-//! Σ = σ₀² H⁻¹ + κ² Z_i Z_iᵀ,  Z_i = H⁻¹ Jᵀ F_i,
+//! Σ = σ₀² H⁻¹ + τ² Z Zᵀ + κ² Z_i Z_iᵀ,
 //!
-//! Jᵀ F_i from the per-excitation sums of the normal equations (M_e x_j for the coefficients, Q_eᵀ
-//! x_j for a group), and R_i = tr((I − P) F_i F_iᵀ) its expected residual. The residual beyond the
-//! noise is then the current errors': κ² = max(1, (ρᵀρ − (n − p)) / R_i) (at least the declared
-//! size; more if the residual needs it), σ₀² = max(1, (ρᵀρ − κ² R_i)/(n − p)), and the truncation
-//! term is not fitted beside it (τ² = 0). The residual cannot tell the two apart, and an omitted
-//! field is mostly absorbed by the estimates (its residual is small for its effect), so a share of
-//! a current error's residual taken as truncation inflates every sd many times over: with
-//! Gaussian current errors of known sd and no truncation (`tests/selfcal_dac.rs`), an excess of
-//! 39 % over R_i, a chance fluctuation of one realisation, taken as τ² made the sd ~100 times too
-//! large, and κ² makes them honest (RMS z 0.9–1.3). Where the truncation matters as much as the
-//! currents, the sd are then too small by what it adds. A
-//! single-coil excitation's current error is a per-coil scale: the coefficients (first run) or
-//! the drifts (later runs) take it, and it needs no term. The term changes the sd only, not the
-//! estimate; the currents as free unknowns instead (N more per designed excitation) would take as
-//! many of each excitation's responses.
+//! and the three components are fitted together (`selfcal/components.rs`): the residual is split by the
+//! projection onto the span of (I − P) F_i (one direction per designed excitation and coil), so
+//! that its part outside that span, which no current error reaches, gives τ² (the noise at its
+//! known scale, at most the extrapolated spectrum), the part inside gives κ² (at least 1, the
+//! declared size) given τ², and σ₀² ≥ 1 keeps the rest. Neither term takes the other's share: the
+//! residual alone cannot tell them apart, and an omitted field is mostly absorbed by the
+//! estimates (its residual is small for its effect), so a current error's residual taken as
+//! truncation inflates every sd many times over (with Gaussian current errors of known sd and no
+//! truncation, `tests/selfcal_dac.rs`, an excess of 39 % over R_i, a chance fluctuation of one
+//! realisation, taken as τ² made the sd ~100 times too large), while leaving the truncation out
+//! beside the currents (the earlier rule: κ² = max(1, excess/R_i), τ² = 0; still the rule with
+//! [`SelfCalParams::tail_degrees`] 0) makes the sd too small where it matters. On the paper lab
+//! (48 OPM channels, its 16-bit DAC, seeds 2022–2029, position / angle / gain) the RMS z are 1.21 /
+//! 1.40 / 1.25 with 8 references and 1.14 / 1.09 / 1.20 with 16, against 1.35 / 1.57 / 1.47 and
+//! 1.62 / 1.65 / 1.83 by the earlier rule, and near 1 (0.98–1.12, 0.93–1.06) with Gaussian current
+//! errors of the same size (the DAC's errors are deterministic: a remaining 10–40 %). With 4
+//! references (errors of 5 mm, beyond the linearisation) they are 1.62 / 1.86 / 1.62. The
+//! truncation term alone (no DAC) is itself too small there (RMS z 1.3–2.0): the true fields'
+//! spectrum is extrapolated well (degree 5 at 0.8–1.4 % of degree 4, the extrapolation 1.0–1.4 %),
+//! but a real tail is absorbed by the estimates more than independent coefficients of that
+//! spectrum would be (with the true coefficients' magnitudes as the prior, the fitted τ² is 0.4–0.6
+//! and the RMS z still 1.1–1.7), which no scale fitted to the residual can see. A single-coil
+//! excitation's current error is a per-coil scale: the coefficients (first run) or the drifts
+//! (later runs) take it, and it needs no term. The terms change the sd only, not the estimate; the
+//! currents as free unknowns instead (N more per designed excitation) would take as many of each
+//! excitation's responses.
 
 use std::collections::{BTreeMap, HashMap};
 
@@ -1764,7 +1776,7 @@ pub fn self_calibrate(
 
     // The designed excitations' current errors, of known size, and the fields omitted beyond
     // lmax, of a known shape: their variance components and σ₀² from the residual
-    // ([`components`]: fitted together when both are counted).
+    // (components.rs: fitted together when both are counted).
     let current = if known_noise {
         current_term(&frame, &beta, &drift, &nm, &source, &params.current_sd).map(
             |(cols, g_b, g_g, f2)| {
