@@ -18,7 +18,9 @@
 //! current drift; `SC_ITER` the most LM iterations (1000); `SC_CURRENT_SD` the sd of the designed
 //! excitations' currents that the paper lab's sd count (A; `x0.5` the lab's DAC error times 0.5;
 //! default the DAC's error, 0: none); `SC_SINGLE=1` the paper lab's single-coil responses only
-//! (no designed excitations); `SC_PRESET=paper-realistic` that preset's lab. `SC_DRIFT=0 SC_TAIL=0` is the self-calibration without either uncertainty model.
+//! (no designed excitations); `SC_PRESET=paper-realistic` that preset's lab; `SC_REF_EFFECTIVE=1` the paper lab's references at their
+//! single-coil session's effective axis and gain (with the OPMs' cross-axis error); `SC_NOISE=F` the OPM
+//! noise times F; `SC_INJECT` designed-current errors added through the true fields (see `inject`). `SC_DRIFT=0 SC_TAIL=0` is the self-calibration without either uncertainty model.
 
 use coilcal::calibrate::selfcal::{self, Reference, SelfCalParams, SelfStart};
 use coilcal::calibrate::{self, CalibrateParams, ChannelResult, Status};
@@ -378,14 +380,25 @@ fn main() {
             let cells = lab::spread_indices(truth.len() / 2, refs_cells);
             let is_ref = |i: usize| cells.contains(&(i / 2));
             let which: Vec<usize> = (0..truth.len()).filter(|&i| !is_ref(i)).collect();
+            // SC_REF_EFFECTIVE=1: the paper lab's references at the effective axis and gain of
+            // their single-coil session (with the OPMs' cross-axis projection error,
+            // PaperLab::opm_axis) rather than the true ones, a diagnostic of paper-realistic.
+            let effective = std::env::var("SC_REF_EFFECTIVE").is_ok_and(|v| v == "1")
+                && name.starts_with("paper");
             let refs: Vec<Option<Reference>> = truth
                 .iter()
                 .enumerate()
                 .map(|(i, t)| {
+                    let (axis, gain) = if effective {
+                        let a = lab.opm_axis(i, lab.opm_session(i, 0));
+                        (a.normalize(), t.gain * a.norm())
+                    } else {
+                        (t.axis, t.gain)
+                    };
                     is_ref(i).then_some(Reference {
                         position: t.position,
-                        axis: t.axis,
-                        gain: t.gain,
+                        axis,
+                        gain,
                     })
                 })
                 .collect();
