@@ -117,3 +117,84 @@ fn joint(rss: f64, dof: usize, t: &TailTerm, cols: &CurrentCols, ti: &Term) -> C
         kappa2,
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::{Rng, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
+
+    /// A dense error term F through a dense fit J: G = JᵀF, Z = (JᵀJ)⁻¹G, tr((I − P) F Fᵀ).
+    fn term(j: &DMatrix<f64>, h_inv: &DMatrix<f64>, f: &DMatrix<f64>) -> Term {
+        let g_b = j.transpose() * f;
+        let z_b = h_inv * &g_b;
+        Term {
+            resid: f.norm_squared() - g_b.dot(&z_b),
+            g_b,
+            g_g: Vec::new(),
+            z_b,
+            z_g: Vec::new(),
+        }
+    }
+
+    /// Residuals ρ = (I − P)(ε + τ F_t ξ_t + κ F_i ξ_i) of a known structure, drawn 400 times: the
+    /// joint estimate recovers τ² = 0.3 and κ² = 4 on average (0.297 and 4.06; asserted within
+    /// 6 %), where the truncation's residual is 2/3 of the current errors'; the rule that gives the
+    /// currents the whole excess (κ² = excess/R_i, τ² = 0) makes κ² 6.7.
+    #[test]
+    fn the_split_recovers_both_components() {
+        let (n, p, mt, mi) = (600, 40, 80, 24);
+        let mut rng = ChaCha8Rng::seed_from_u64(7);
+        let mut normal = || -> f64 { rng.sample(rand_distr::StandardNormal) };
+        let j = DMatrix::from_fn(n, p, |_, _| normal());
+        // The truncation smooth over all rows, each current error on a block of 25 rows (its
+        // excitation's channels).
+        let ft = DMatrix::from_fn(n, mt, |r, c| {
+            0.25 * normal() + 0.1 * ((r * (c + 1)) as f64 * 0.01).sin()
+        });
+        let fi = DMatrix::from_fn(n, mi, |r, c| if r / 25 == c { 0.8 * normal() } else { 0.0 });
+        let h_inv = (j.transpose() * &j).try_inverse().unwrap();
+        let (tt, ti) = (term(&j, &h_inv, &ft), term(&j, &h_inv, &fi));
+        let tail = TailTerm {
+            term: tt,
+            cross: Some(ft.transpose() * &fi),
+        };
+        let proj_out = DMatrix::<f64>::identity(n, n) - &j * &h_inv * j.transpose();
+        let (tau2, kappa2): (f64, f64) = (0.3, 4.0);
+        let (mut sum, mut sum_old) = ([0.0; 2], 0.0);
+        let trials = 400;
+        for _ in 0..trials {
+            let e = DVector::from_fn(n, |_, _| normal());
+            let xt = DVector::from_fn(mt, |_, _| normal());
+            let xi = DVector::from_fn(mi, |_, _| normal());
+            let rho = &proj_out * (e + &ft * xt * tau2.sqrt() + &fi * xi * kappa2.sqrt());
+            let cols = CurrentCols {
+                entries: Vec::new(),
+                x: DMatrix::zeros(0, 0),
+                gram: fi.transpose() * &fi,
+                proj: fi.transpose() * &rho,
+            };
+            let rss = rho.norm_squared();
+            let c = estimate(rss, n - p, Some(&tail), Some((&cols, &ti)));
+            sum[0] += c.tau2;
+            sum[1] += c.kappa2;
+            sum_old += (rss - (n - p) as f64) / ti.resid;
+        }
+        let (t, k, old) = (
+            sum[0] / trials as f64,
+            sum[1] / trials as f64,
+            sum_old / trials as f64,
+        );
+        eprintln!(
+            "mean tau2 {t:.3} (true {tau2}), kappa2 {k:.3} (true {kappa2}); kappa2 taking the whole excess {old:.3}; \
+             R_t {:.1}, R_i {:.1}",
+            tail.term.resid, ti.resid
+        );
+        assert!((t / tau2 - 1.0).abs() < 0.06, "tau2 {t}");
+        assert!((k / kappa2 - 1.0).abs() < 0.06, "kappa2 {k}");
+        assert!(
+            old > 1.1 * kappa2,
+            "the old rule should overstate kappa2: {old}"
+        );
+    }
+}
