@@ -1043,7 +1043,7 @@ pub(super) struct CurrentCols {
     x: DMatrix<f64>,
     /// F_iᵀ F_i.
     pub gram: DMatrix<f64>,
-    /// F_iᵀ ρ.
+    /// F_iᵀ ρ (less Z_iᵀ Jᵀ ρ once the term is through the fit: Ũ_iᵀ ρ).
     pub proj: DVector<f64>,
 }
 
@@ -1779,8 +1779,16 @@ pub fn self_calibrate(
     // (components.rs: fitted together when both are counted).
     let current = if known_noise {
         current_term(&frame, &beta, &drift, &nm, &source, &params.current_sd).map(
-            |(cols, g_b, g_g, f2)| {
+            |(mut cols, g_b, g_g, f2)| {
                 let term = sandwich(g_b, g_g, f2, &group_parts, &s_inv);
+                // Ũ_iᵀ ρ = F_iᵀ ρ − Z_iᵀ Jᵀ ρ: exact where the fit stopped short of Jᵀρ = 0
+                // (the components weigh it by C⁺, whose small eigenvalues would magnify the rest).
+                cols.proj -= term.z_b.transpose() * &nm.b;
+                for (z, (_, bg, _)) in term.z_g.iter().zip(&nm.groups) {
+                    if let Some(z) = z {
+                        cols.proj -= z.transpose() * bg;
+                    }
+                }
                 (cols, term)
             },
         )

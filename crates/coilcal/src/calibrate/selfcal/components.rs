@@ -6,8 +6,8 @@
 //! projection onto the Jacobian's columns (Jᵀρ = 0 there). The current errors live in a small
 //! subspace: their residual is (I − P) F_i ξ_i, in the span of Ũ_i = (I − P) F_i (one column per
 //! designed excitation and coil, against hundreds of residual degrees of freedom). Split the
-//! residual by the projection Π_i onto that span, ‖Π_i ρ‖² = bᵀ C⁺ b with b = F_iᵀ ρ (= Ũ_iᵀ ρ, as
-//! Jᵀρ = 0) and C = Ũ_iᵀ Ũ_i = F_iᵀ F_i − G_iᵀ H⁻¹ G_i. The rest, ρ_⊥ = (I − Π_i) ρ, holds no
+//! residual by the projection Π_i onto that span, ‖Π_i ρ‖² = bᵀ C⁺ b with b = Ũ_iᵀ ρ = F_iᵀ ρ −
+//! Z_iᵀ Jᵀ ρ (= F_iᵀ ρ at the minimum, Jᵀρ = 0) and C = Ũ_iᵀ Ũ_i = F_iᵀ F_i − G_iᵀ H⁻¹ G_i. The rest, ρ_⊥ = (I − Π_i) ρ, holds no
 //! current error at all:
 //!
 //! E‖ρ_⊥‖² = σ₀² (n − p − m_i) + τ² (R_t − R_ti),  E‖Π_i ρ‖² = σ₀² m_i + τ² R_ti + κ² R_i,
