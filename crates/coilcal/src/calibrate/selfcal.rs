@@ -2301,6 +2301,81 @@ mod tests {
                 off += pg[gi];
             }
         }
+
+        // The cross Gram F_tᵀ F_i of the joint variance components, against F_t = σ_t ∂ρ/∂x_t by
+        // central differences in the omitted coefficients (at unit radius) of the extended frame.
+        let degrees = 2;
+        let ext = Frame {
+            coils: frame.coils,
+            currents: frame.currents.clone(),
+            names: frame.names.clone(),
+            origin: frame.origin,
+            radius: frame.radius,
+            lmax: frame.lmax + degrees,
+            run: frame.run.clone(),
+            runs: frame.runs,
+            common: frame.common,
+        };
+        let (k, kx) = (frame.k(), ext.k());
+        let sigma = tail_sd(&frame, &beta, ext.lmax);
+        let mut beta_ext = DMatrix::zeros(kx, 6);
+        beta_ext.view_mut((0, 0), (k, 6)).copy_from(&beta);
+        let scale_ext = ext.coefficient_scale();
+        let mut ft_cols = Vec::new();
+        for j in 0..6 {
+            for kk in k..kx {
+                let st = sigma[(kk - k, j)];
+                if st <= 0.0 {
+                    continue;
+                }
+                let h = 1e-3 / scale_ext[kk];
+                let eval = |d: f64| {
+                    let mut b = beta_ext.clone();
+                    b[(kk, j)] += d;
+                    residual_vector(&ext, &b, &drift, &mut mk_groups(), &mut mk_fixed())
+                };
+                ft_cols.push((eval(h) - eval(-h)) * (st / (2.0 * h * scale_ext[kk])));
+            }
+        }
+        let ft = DMatrix::from_columns(&ft_cols);
+        let cross_fd = ft.transpose() * &f;
+        // The fit's pieces that the cross Gram does not use: any invertible stand-ins.
+        let parts: Vec<Option<(DMatrix<f64>, DMatrix<f64>)>> = nm
+            .groups
+            .iter()
+            .map(|(u, _, w)| {
+                let uinv = u.clone().try_inverse().unwrap();
+                let uinv_wt = &uinv * w.transpose();
+                Some((uinv, uinv_wt))
+            })
+            .collect();
+        let s_inv = DMatrix::identity(nm.v.nrows(), nm.v.nrows());
+        let tail = truncation_term(
+            &frame,
+            &beta,
+            &drift,
+            &mut mk_groups(),
+            &mut mk_fixed(),
+            &parts,
+            &s_inv,
+            degrees,
+            Some(&cols),
+        )
+        .expect("a tail");
+        let cross = tail.cross.expect("the cross Gram");
+        assert_eq!(cross.shape(), cross_fd.shape());
+        let cscale = cross_fd.amax();
+        assert!(cscale > 0.0);
+        for a in 0..cross.nrows() {
+            for b in 0..cross.ncols() {
+                assert!(
+                    (cross[(a, b)] - cross_fd[(a, b)]).abs() <= 1e-5 * cscale,
+                    "F_tᵀF_i[{a},{b}]: {} vs {}",
+                    cross[(a, b)],
+                    cross_fd[(a, b)]
+                );
+            }
+        }
     }
 
     /// Without references the joint normal matrix has exactly 8 null directions (3 translations, 3
