@@ -354,14 +354,17 @@ pub fn run(args: DemoArgs) -> Result<ReportTable> {
         &out.join("calibration_default.tsv"),
         &default_fit.results,
     )?;
-    // Beyond the paper: the designed excitations read along a tilt where the F-test finds one
-    // (`--designed-tilt auto --tilt-gain`: the OPMs' cross-axis error differs between the
-    // single-coil and the designed sessions); shown beside the default fit, not used below.
+    // Beyond the paper: every response fitted, the designed excitations read along a tilt where
+    // the F-test finds one (`--final-fit all --designed-tilt auto --tilt-gain`: the OPMs'
+    // cross-axis error differs between the single-coil and the designed sessions); shown beside
+    // the default fit, not used below. (The default `--final-fit auto` fits a sensor whose
+    // sessions disagree on its single coils, which leave nothing to tilt.)
     let tilted = calibrate::calibrate_robust(
         &model,
         &assembled.excitations,
         &assembled.channels,
         &CalibrateParams {
+            final_fit: calibrate::FinalFit::AllResponses,
             designed_tilt: calibrate::DesignedTilt::Auto,
             tilt_gain: true,
             ..Default::default()
@@ -782,7 +785,7 @@ pub fn run(args: DemoArgs) -> Result<ReportTable> {
                 ),
             ],
             vec![
-                "OPM vs truth mean distance, joint, --designed-tilt auto --tilt-gain (mm; tilted, ok)"
+                "OPM vs truth mean distance, joint, --final-fit all --designed-tilt auto --tilt-gain (mm; tilted, ok)"
                     .into(),
                 "n/a".into(),
                 format!(

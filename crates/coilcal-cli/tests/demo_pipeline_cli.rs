@@ -1,8 +1,10 @@
 //! The demo's rows that carry a paper value come from the paper's own pipeline (single coils last,
 //! no tilt: `demo_pipeline`), not from coilcal's default fit: on the dataset the demo writes, the
 //! OPM recordings locked in again and calibrated by `coilcal calibrate --final-fit single-coils
-//! --designed-tilt off` give the demo's calibration.tsv and its OPM-CAD row, while `--final-fit all`
-//! (the default) gives calibration_default.tsv and a figure far from that row.
+//! --designed-tilt off` give the demo's calibration.tsv and its OPM-CAD row, and the default fit
+//! gives calibration_default.tsv and its row. On this lab the default (`--final-fit auto`) finds
+//! that every OPM's sessions disagree and fits them on their single coils too, so the test's power
+//! comes from `--final-fit all`, which lands far from the paper's row.
 
 use std::path::Path;
 
@@ -128,6 +130,7 @@ fn the_demos_paper_rows_are_the_single_coil_calibration_of_its_dataset() {
         "single.tsv",
     );
     calibrate(&[], "default.tsv");
+    calibrate(&["--final-fit", "all"], "all.tsv");
 
     // The recordings are stored as float32, so the re-run differs from the demo's own lock-in by
     // rounding only: micrometres, against the two fits' millimetres.
@@ -136,10 +139,10 @@ fn the_demos_paper_rows_are_the_single_coil_calibration_of_its_dataset() {
         &d.join("default.tsv"),
         &d.join("ds/calibration_default.tsv"),
     );
-    let apart = largest_difference(&d.join("single.tsv"), &d.join("ds/calibration_default.tsv"));
+    let apart = largest_difference(&d.join("single.tsv"), &d.join("all.tsv"));
     eprintln!(
         "largest position difference: single coils vs the demo's calibration.tsv {same:.2e} m, \
-         default vs calibration_default.tsv {default_same:.2e} m, single coils vs default {apart:.2e} m"
+         default vs calibration_default.tsv {default_same:.2e} m, single coils vs every response {apart:.2e} m"
     );
     assert!(same < 5e-6, "{same}");
     assert!(default_same < 5e-6, "{default_same}");
@@ -148,6 +151,7 @@ fn the_demos_paper_rows_are_the_single_coil_calibration_of_its_dataset() {
     let channels = d.join("ds/dataset/channels.tsv");
     let single = opm_cad_mm(&d.join("single.tsv"), &channels);
     let default = opm_cad_mm(&d.join("default.tsv"), &channels);
+    let all = opm_cad_mm(&d.join("all.tsv"), &channels);
     let row = printed(
         &demo.stdout,
         "OPM vs CAD mean distance (mm), the paper's pipeline",
@@ -163,5 +167,5 @@ fn the_demos_paper_rows_are_the_single_coil_calibration_of_its_dataset() {
         (default - default_row).abs() < 2e-3,
         "{default} against {default_row}"
     );
-    assert!((default - row).abs() > 0.1, "{default} against {row}");
+    assert!((all - row).abs() > 0.1, "every response {all} against {row}");
 }

@@ -18,7 +18,8 @@
 //! currents' prior (relative; default `ScaleParams::coil_prior`'s).
 //! `TILT=on|auto` (with `TILT_GAIN=1` its gain part, `CalibrateParams::tilt_gain`) reads the
 //! designed excitations along a fitted tilt (`CalibrateParams::designed_tilt`) and
-//! `FINAL=single-coils` fits the single coils only (`CalibrateParams::final_fit`), in every variant;
+//! `FINAL=all|single-coils` fits every response or the single coils only (`CalibrateParams::final_fit`;
+//! default `auto`, the per-sensor choice of `calibrate::choice`), in every variant;
 //! the ratios are then to the plain calibration with the same options, and the default plain
 //! calibration's error is printed beside it (its first column).
 //! Also printed (stderr): channels not `ok` per variant, the channels read with a tilt, and the
@@ -50,12 +51,15 @@ fn main() {
         },
         final_fit: match std::env::var("FINAL").as_deref() {
             Ok("single-coils") => FinalFit::SingleCoils,
-            _ => FinalFit::AllResponses,
+            Ok("all") => FinalFit::AllResponses,
+            _ => FinalFit::Auto,
         },
         tilt_gain: std::env::var("TILT_GAIN").is_ok_and(|v| v == "1"),
         ..Default::default()
     };
-    let options = cp.designed_tilt != DesignedTilt::Off || cp.final_fit != FinalFit::AllResponses;
+    let options = cp.designed_tilt != DesignedTilt::Off
+        || cp.final_fit != CalibrateParams::default().final_fit
+        || cp.tilt_gain;
     // The estimate is told the lab's DAC (`ScaleParams::current_sd`) unless DAC=0; COIL_PRIOR sets
     // the per-coil part of the designed currents' prior (`ScaleParams::coil_prior`).
     let dac = std::env::var("DAC").map_or(true, |v| v != "0");

@@ -542,8 +542,10 @@ impl PaperConfig {
     /// and a B_y channel at one place in different directions, and the joint fit averages); and
     /// the cross-axis projection error, which the single-coil fit takes up as each channel's axis,
     /// costs the phantom session, which reads along other tilts.
-    /// coilcal's default fit (every response) is worse on this lab (OPM–CAD 3.55 mm, 4.2 mm from
-    /// the truth over 2022–2026): the designed sessions' cross-axis tilts and DAC errors enter it.
+    /// coilcal's every-response fit (`FinalFit::AllResponses`) is worse on this lab (OPM–CAD
+    /// 3.55 mm, 4.2 mm from the truth over 2022–2026): the designed sessions' cross-axis tilts and
+    /// DAC errors enter it. Its default, `FinalFit::Auto`, sees that every OPM's designed sessions
+    /// disagree with its single coils and fits them as the paper's pipeline does.
     pub fn paper_realistic() -> Self {
         let mut c = Self::default();
         // Fluxgate mapping and validation placements: the probe sits in the 3D-printed holder's slots
