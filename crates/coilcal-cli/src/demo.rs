@@ -776,21 +776,23 @@ pub fn run(args: DemoArgs) -> Result<ReportTable> {
                 f3(default_cad.position().mean * 1e3),
             ],
             vec![
-                "OPM vs truth mean distance, coilcal's default fit (joint; mm; ok)".into(),
+                "OPM vs truth mean distance, coilcal's default fit (joint; mm; channels, ok)".into(),
                 "n/a".into(),
                 format!(
-                    "{:.3} ({} ok)",
+                    "{:.3} ({}, {} ok)",
                     default_truth.position().mean * 1e3,
+                    default_truth.position().count,
                     default_ok
                 ),
             ],
             vec![
-                "OPM vs truth mean distance, joint, --final-fit all --designed-tilt auto --tilt-gain (mm; tilted, ok)"
+                "OPM vs truth mean distance, joint, --final-fit all --designed-tilt auto --tilt-gain (mm; channels, tilted, ok)"
                     .into(),
                 "n/a".into(),
                 format!(
-                    "{:.3} ({} tilted, {} ok)",
+                    "{:.3} ({}, {} tilted, {} ok)",
                     tilted_truth.position().mean * 1e3,
+                    tilted_truth.position().count,
                     tilted_n,
                     tilted_ok
                 ),

@@ -141,7 +141,8 @@ enum Command {
         stage: StageArg,
         /// Which responses the full fit uses: per sensor, every response where the designed responses
         /// are what the single coils predict and the single coils alone where they are not (`auto`,
-        /// the default; the test needs the responses' sd, else every response); every response
+        /// the default; the test needs the responses' sd and the models' error estimate, else every
+        /// response; every response too with --designed-tilt on|auto); every response
         /// (`all`); or the single coils only (`single-coils`, the paper's step 4; the designed
         /// excitations then give only the start). The single coils keep the designed sessions' own
         /// errors (DAC of small currents, drift, an OPM's cross-axis tilt that differs between
@@ -152,7 +153,8 @@ enum Command {
         /// parameters per channel): the designed excitations' session may tilt a sensor's effective
         /// axis (an OPM's cross-axis projection in the residual field). `auto`: only where an F-test
         /// says the tilt reduces the residual significantly. The gains and axes reported are the
-        /// single-coil session's.
+        /// single-coil session's. With the default --final-fit auto, every response is fitted (the
+        /// tilt needs the designed ones).
         #[arg(long, value_enum, default_value_t = DesignedTiltArg::Off)]
         designed_tilt: DesignedTiltArg,
         /// With --designed-tilt on|auto: a change of the designed responses' gain too (3 parameters

@@ -167,5 +167,8 @@ fn the_demos_paper_rows_are_the_single_coil_calibration_of_its_dataset() {
         (default - default_row).abs() < 2e-3,
         "{default} against {default_row}"
     );
-    assert!((all - row).abs() > 0.1, "every response {all} against {row}");
+    assert!(
+        (all - row).abs() > 0.1,
+        "every response {all} against {row}"
+    );
 }

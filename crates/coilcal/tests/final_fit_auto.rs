@@ -5,16 +5,18 @@
 //! designed currents are off by a per-excitation factor (drift, a DAC), `auto` fits the single coils
 //! and recovers the positions within their sd, where every response is biased; with the sessions in
 //! agreement it keeps every response in nearly every group, no worse than fitting them all; without
-//! the responses' standard errors it cannot compare the sessions and keeps every response; and what
-//! it chose and why is said.
+//! the responses' standard errors, or without the coil models' error estimate, it cannot compare the
+//! sessions and keeps every response; asked for a tilt of the designed responses, it fits them all
+//! and the tilt; and what it chose and why is said.
 
 use coilcal::calibrate::{
     self, CalibrateParams, Channel, ChannelResult, Excitation, FinalFit, FinalFitChoice, Stage,
     Status,
 };
 use coilcal::field::CoilField;
-use coilcal::model::Model;
+use coilcal::model::{Model, ModelError};
 use coilcal::sim::lab::{self, TrueChannel};
+use nalgebra::DMatrix;
 use rand::Rng;
 
 /// Field noise (T) of the designed responses (fields up to 12.5 nT) and of the single-coil ones
@@ -22,8 +24,17 @@ use rand::Rng;
 const NOISE: f64 = 2e-12;
 const NOISE_SINGLE: f64 = 1e-10;
 
+/// A synthetic model (the lab's truth) with its error estimate: exact, so zero. Without an estimate
+/// `auto` cannot compare the sessions (`a_model_without_an_error_estimate_...`).
 fn setup(seed: u64, sensors: usize) -> (Model, Vec<Excitation>, Vec<TrueChannel>) {
-    let model = lab::synthetic_model(17, 5, seed).expect("valid synthetic model");
+    let mut model = lab::synthetic_model(17, 5, seed).expect("valid synthetic model");
+    let (k, coils) = model.coefficients.shape();
+    model.error = Some(ModelError {
+        covariance: DMatrix::zeros(coils, coils),
+        gram_inverse: DMatrix::zeros(k, k),
+        cv_nrmse: vec![0.0; coils],
+        point_share: 0.0,
+    });
     let exc = lab::protocol_excitations(&model, 12.5e-9).expect("designable excitations");
     let truth = lab::random_channels(2 * sensors, 2, &model.origin, 0.07, 2.0, seed + 1);
     (model, exc, truth)
@@ -218,6 +229,70 @@ fn without_standard_errors_auto_cannot_compare_the_sessions_and_keeps_every_resp
 }
 
 #[test]
+fn a_model_without_an_error_estimate_keeps_every_response() {
+    // χ² on the noise alone would take every model error for a disagreement (a selfcal model.json,
+    // a geometric model): the test is not made, and auto says so.
+    let (mut model, exc, truth) = setup(310, 5);
+    model.error = None;
+    let s = Sessions {
+        tilt_deg: 5.0,
+        ..AGREE
+    };
+    let chans = channels(&model, &exc, &truth, s, 311);
+    let auto = calibrate::calibrate(&model, &exc, &chans, &params(FinalFit::Auto));
+    let all = calibrate::calibrate(&model, &exc, &chans, &params(FinalFit::AllResponses));
+    for (a, o) in auto.iter().zip(&all) {
+        let FinalFitChoice::AllResponses { reason, p_value } = &a.final_fit else {
+            panic!("{:?}", a.final_fit);
+        };
+        assert!(
+            p_value.is_nan() && reason.contains("no error estimate"),
+            "{reason}"
+        );
+        assert_eq!(a.position, o.position);
+    }
+}
+
+#[test]
+fn a_tilt_asked_for_is_fitted_with_every_response() {
+    // `--designed-tilt on` with the default `--final-fit auto`: the tilt needs the designed rows, so
+    // auto keeps them (it would otherwise find the tilted session wanting and drop what is to be
+    // tilted), and the tilt recovers the truth.
+    let (model, exc, truth) = setup(320, 5);
+    let s = Sessions {
+        tilt_deg: 5.0,
+        ..AGREE
+    };
+    let chans = channels(&model, &exc, &truth, s, 321);
+    let tilted = calibrate::calibrate(
+        &model,
+        &exc,
+        &chans,
+        &CalibrateParams {
+            designed_tilt: calibrate::DesignedTilt::On,
+            ..params(FinalFit::Auto)
+        },
+    );
+    for r in &tilted {
+        assert_eq!(r.status, Status::Ok, "{:?}", r.message);
+        let FinalFitChoice::AllResponses { reason, .. } = &r.final_fit else {
+            panic!("{:?}", r.final_fit);
+        };
+        assert!(reason.contains("tilt"), "{reason}");
+        assert!(
+            matches!(r.tilt, calibrate::TiltOutcome::Fitted { .. }),
+            "{:?}",
+            r.tilt
+        );
+    }
+    let z: Vec<f64> = position_errors(&tilted, &truth)
+        .into_iter()
+        .map(|e| e.1)
+        .collect();
+    assert!(z.iter().all(|&z| z < 4.0), "position z {z:?}");
+}
+
+#[test]
 fn where_the_sessions_agree_auto_keeps_every_response_and_costs_nothing() {
     let (mut e_auto, mut e_all) = (Vec::new(), Vec::new());
     let (mut switched, mut groups) = (0, 0);
@@ -271,8 +346,11 @@ fn the_choice_is_said_and_falls_back_where_the_sessions_cannot_be_compared() {
         });
     }
     let auto = calibrate::calibrate(&model, &exc, &chans, &params(FinalFit::Auto));
-    for r in &auto[0..4] {
-        assert_eq!(r.status, Status::Ok, "{:?}", r.message);
+    for (i, r) in auto[0..4].iter().enumerate() {
+        // Sensor 2 keeps its tilted designed session, which the exact model's zero error cannot
+        // explain: its fit is biased, and its status says so.
+        let expected = if i < 2 { Status::Ok } else { Status::PoorFit };
+        assert_eq!(r.status, expected, "{:?}", r.message);
         let FinalFitChoice::AllResponses { reason, p_value } = &r.final_fit else {
             panic!("{:?}", r.final_fit);
         };

@@ -36,9 +36,13 @@
 //! each kind of response is only known relative to its own size (the weights of [`super::fit`]),
 //! and the designed responses' noise cannot be told from the single coils' residual (on simulated
 //! channels whose two kinds differ in relative noise by 1.6×, an F-test with σ̂² from the single
-//! coils switched 8 of 10 groups whose sessions agree). It also needs single-coil rows that determine
-//! the group by themselves (3 per channel, more than the parameters). Otherwise every response is
-//! fitted, and [`super::FinalFitChoice`] says why.
+//! coils switched 8 of 10 groups whose sessions agree), and the coil models' error estimate (without
+//! it, χ² on the noise alone takes every model error for a disagreement: a selfcal model.json, a
+//! geometric model). It also needs single-coil rows that determine the group by themselves (3 per
+//! channel, more than the parameters). Otherwise every response is fitted, and
+//! [`super::FinalFitChoice`] says why. So is it where a tilt of the designed responses is asked for
+//! ([`super::CalibrateParams::designed_tilt`]: the tilt needs them), and where the fit of every
+//! response does not converge but the single coils' does, the group keeps the single coils' fit.
 //!
 //! ## Measured (`examples/final_fit_choice.rs`, 5 seeds)
 //!
@@ -93,6 +97,14 @@ pub(crate) fn designed_against_single(
                 .into(),
         );
     }
+    let Some((err, u)) = error_terms else {
+        // Noise alone would take every coil model's error for a disagreement of the sessions.
+        return Err(
+            "the coil models have no error estimate (a model.json without the \"error\" of `coilcal fit-model`), \
+             without which the designed responses' prediction error is not known"
+                .into(),
+        );
+    };
     let gains: Vec<_> = (0..single.channels()).map(|c| single.gain(c)).collect();
     let problem = all.problem(model, single.position(), &gains);
     let (Some(jac), Some(rho)) = (problem.jacobian(), problem.residuals()) else {
@@ -128,15 +140,12 @@ pub(crate) fn designed_against_single(
     for (k, &i) in d_idx.iter().enumerate() {
         m[(k, i)] = 1.0;
     }
-    let mut omega = DMatrix::identity(n, n);
-    if let Some((err, u)) = error_terms {
-        let u_rows: Vec<&[f64]> = all
-            .row_excitation
-            .iter()
-            .map(|&e| u[e].as_slice())
-            .collect();
-        omega += problem.model_error_covariance(err, &u_rows);
-    }
+    let u_rows: Vec<&[f64]> = all
+        .row_excitation
+        .iter()
+        .map(|&e| u[e].as_slice())
+        .collect();
+    let omega = DMatrix::identity(n, n) + problem.model_error_covariance(err, &u_rows);
     let c = &m * omega * m.transpose();
     let r = DMatrix::from_fn(nd, 1, |k, _| rho[d_idx[k]]);
     let Some(chol) = c.cholesky() else {

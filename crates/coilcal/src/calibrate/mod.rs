@@ -12,8 +12,9 @@
 //!    gradient parts that Eqs. 5–6 need (a geometric model, [`crate::field`]), a coarse search over the
 //!    model's region ([`search`]), or else the group cannot start (`no-start`). Without Eqs. 5–6 the
 //!    identifiability is that of the fit's Jacobian at the start (its rank);
-//! 3. unless only the first order is wanted, Levenberg–Marquardt on Eq. 2 with the full models over every
-//!    excitation the channels have ([`fit`]), and the covariance of the result.
+//! 3. unless only the first order is wanted, Levenberg–Marquardt on Eq. 2 with the full models over the
+//!    excitations the channels have ([`fit`]; every one, or the single coils only, per
+//!    [`CalibrateParams::final_fit`], below), and the covariance of the result.
 //!
 //! With [`CalibrateParams::designed_tilt`], step 3 reads each channel's designed-excitation responses
 //! along a tilted gain **g**_c + **t**_c ([`fit`]'s module doc, [`DesignedTilt`]): the designed
@@ -176,10 +177,12 @@ pub enum FinalFit {
     /// single-coil fit then does not inherit.
     SingleCoils,
     /// Per group, every response where the single-coil and the designed sessions agree, the
-    /// single-coil responses only where they do not (module doc, "The choice of the final fit"):
-    /// the designed responses' reading vector fitted free of the single coils' (a tilt with its gain
-    /// part, [`fit::TiltSpec::gain`]) and the F-test of its residual reduction against
-    /// [`CalibrateParams::tilt_test_p`]. Said per channel in [`ChannelResult::final_fit`].
+    /// single-coil responses only where they do not ([`choice`]'s module doc): the chi-square test
+    /// of the designed responses against the single-coil fit's prediction, given the noise and the
+    /// coil models' error, against [`CalibrateParams::tilt_test_p`]. Every response where the test
+    /// cannot be made (no standard errors, no model error estimate, too few single coils) or a tilt
+    /// is asked for ([`CalibrateParams::designed_tilt`]); the single coils where only their fit
+    /// converges. Said per channel in [`ChannelResult::final_fit`].
     Auto,
 }
 
@@ -192,14 +195,14 @@ pub enum FinalFitChoice {
     AllResponses {
         /// Why ([`FinalFit::Auto`]: the sessions agree, or cannot be compared).
         reason: String,
-        /// [`FinalFit::Auto`]'s F-test upper tail (NaN where it was not made).
+        /// [`FinalFit::Auto`]'s chi-square test upper tail (NaN where it was not made).
         p_value: f64,
     },
     /// The single-coil responses only.
     SingleCoils {
         /// Why (asked for, or [`FinalFit::Auto`]'s test).
         reason: String,
-        /// [`FinalFit::Auto`]'s F-test upper tail (NaN where it was not made).
+        /// [`FinalFit::Auto`]'s chi-square test upper tail (NaN where it was not made).
         p_value: f64,
     },
 }
@@ -286,10 +289,12 @@ pub struct CalibrateParams {
     /// The coarse search ([`search`]): grid spacing as a fraction of the model's scale, and how
     /// many of the best grid points the fit starts from.
     pub search: search::SearchParams,
-    /// Whether the designed excitations' responses read along a tilted gain (module doc).
+    /// Whether the designed excitations' responses read along a tilted gain (module doc). Asked
+    /// for (not [`DesignedTilt::Off`]), it makes [`FinalFit::Auto`] fit every response.
     pub designed_tilt: DesignedTilt,
     /// [`DesignedTilt::Auto`]: the F-test's upper tail below which the tilt is taken; and
-    /// [`FinalFit::Auto`]: below which the sessions disagree and the single coils are fitted alone.
+    /// [`FinalFit::Auto`]: the chi-square test's, below which the sessions disagree and the single
+    /// coils are fitted alone.
     pub tilt_test_p: f64,
     /// With a tilt: a change of the designed rows' gain too (a third parameter per channel,
     /// [`fit::TiltSpec::gain`]), so that the designed rows' reading vector is free.
@@ -496,11 +501,12 @@ pub fn calibrate(
     flat.into_iter().map(|(_, r)| r).collect()
 }
 
-/// Calibrates one group of channels sharing a position.
-#[allow(clippy::too_many_arguments)]
 /// The group's channels with their single-coil responses only ([`FinalFit::SingleCoils`]), or
 /// `None` when those cannot determine the group's parameters (3 for the position, 3 per channel).
-fn single_coil_channels(excitations: &[Excitation], channels: &[&Channel]) -> Option<Vec<Channel>> {
+pub(super) fn single_coil_channels(
+    excitations: &[Excitation],
+    channels: &[&Channel],
+) -> Option<Vec<Channel>> {
     let out: Vec<Channel> = channels
         .iter()
         .map(|c| Channel {
@@ -518,6 +524,8 @@ fn single_coil_channels(excitations: &[Excitation], channels: &[&Channel]) -> Op
     enough.then_some(out)
 }
 
+/// Calibrates one group of channels sharing a position.
+#[allow(clippy::too_many_arguments)]
 fn calibrate_group(
     model: &dyn CoilField,
     low: Option<&LowOrder>,
@@ -724,7 +732,16 @@ fn calibrate_group(
             }
             // [`FinalFit::Auto`]: do the designed responses agree with what the single coils
             // predict ([`choice`])? If not, the single coils alone.
-            if params.final_fit == FinalFit::Auto && converged {
+            if params.final_fit == FinalFit::Auto && params.designed_tilt != DesignedTilt::Off {
+                // The tilt reads the designed responses along their own session's axis, which is
+                // what the test would find wanting; asked for, it gets every response to read.
+                final_fit = FinalFitChoice::AllResponses {
+                    reason: "a tilt of the designed responses was asked for (--designed-tilt), which needs \
+                             them in the fit: the sessions were not compared"
+                        .into(),
+                    p_value: f64::NAN,
+                };
+            } else if params.final_fit == FinalFit::Auto {
                 final_fit = match single_coil_channels(excitations, &active_channels) {
                     None => FinalFitChoice::AllResponses {
                         reason: "the sessions cannot be compared: the single-coil responses alone cannot \
@@ -734,12 +751,16 @@ fn calibrate_group(
                     },
                     Some(chans) => {
                         single_data = GroupData::new(excitations, &chans.iter().collect::<Vec<_>>());
-                        let g: Vec<Vec3> = (0..active.len()).map(|c| p.gain(c)).collect();
-                        let (q, cq, _) = fit::minimize(
-                            single_data.problem(model, p.position(), &g),
-                            &params.lm,
-                        );
-                        let test = if cq && cost(&q).is_finite() {
+                        // From the fit of every response where it converged, else from the start.
+                        let (from, g): (Vec3, Vec<Vec3>) = if converged {
+                            (p.position(), (0..active.len()).map(|c| p.gain(c)).collect())
+                        } else {
+                            (position, gains.clone())
+                        };
+                        let (q, cq, _) =
+                            fit::minimize(single_data.problem(model, from, &g), &params.lm);
+                        let cq = cq && cost(&q).is_finite();
+                        let test = if cq {
                             choice::designed_against_single(
                                 model,
                                 excitations,
@@ -751,23 +772,33 @@ fn calibrate_group(
                         } else {
                             Err("the fit of the single coils alone did not converge".into())
                         };
+                        let all_converged = converged;
+                        let single = |reason: String, p_value: f64| {
+                            (p, converged) = (q, true);
+                            used = &single_data;
+                            FinalFitChoice::SingleCoils { reason, p_value }
+                        };
                         match test {
+                            Ok((p_value, stat)) if p_value < params.tilt_test_p => single(
+                                format!(
+                                    "the sessions disagree: the designed responses are not what the single \
+                                     coils predict (chi2/n = {stat:.2}, p = {p_value:.2e}, below {:.0e})",
+                                    params.tilt_test_p
+                                ),
+                                p_value,
+                            ),
+                            test if !all_converged && cq => {
+                                let p_value = test.as_ref().map_or(f64::NAN, |t| t.0);
+                                single(
+                                    "the fit of every response did not converge; the single coils' fit did"
+                                        .into(),
+                                    p_value,
+                                )
+                            }
                             Err(why) => FinalFitChoice::AllResponses {
                                 reason: format!("the sessions cannot be compared: {why}"),
                                 p_value: f64::NAN,
                             },
-                            Ok((p_value, stat)) if p_value < params.tilt_test_p => {
-                                (p, converged) = (q, cq);
-                                used = &single_data;
-                                FinalFitChoice::SingleCoils {
-                                    reason: format!(
-                                        "the sessions disagree: the designed responses are not what the single \
-                                         coils predict (chi2/n = {stat:.2}, p = {p_value:.2e}, below {:.0e})",
-                                        params.tilt_test_p
-                                    ),
-                                    p_value,
-                                }
-                            }
                             Ok((p_value, stat)) => FinalFitChoice::AllResponses {
                                 reason: format!(
                                     "the sessions agree: the designed responses are what the single coils \

@@ -290,7 +290,21 @@ pub fn excitation_scores(
     }
     for members in &groups {
         let chans: Vec<&Channel> = members.iter().map(|&i| &sampled[i]).collect();
-        let data = GroupData::new(excitations, &chans);
+        // The rows the group's fit used: its single coils only where its final fit was theirs
+        // (the deletion below needs the minimum of the fitted rows, Jᵀρ = 0).
+        let single_only = members.iter().all(|&i| {
+            matches!(
+                results[i].final_fit,
+                super::FinalFitChoice::SingleCoils { .. }
+            )
+        });
+        let single = single_only
+            .then(|| super::single_coil_channels(excitations, &chans))
+            .flatten();
+        let data = match &single {
+            Some(s) => GroupData::new(excitations, &s.iter().collect::<Vec<_>>()),
+            None => GroupData::new(excitations, &chans),
+        };
         let gains: Vec<_> = members.iter().map(|&i| results[i].gain_vector).collect();
         let tilt = data.fitted_tilt(
             excitations,
