@@ -543,12 +543,18 @@ class Calibration:
         ``ok``, or what went wrong (``poor-fit``, ``unidentifiable``, ``bad-input``, ...).
     messages : list of (str | None)
         Why, for the channels that are not ``ok`` (None when read from a file).
+    fit : dict | None
+        How each channel's final fit was made, as ``calibrate --fit-output``'s fit.tsv
+        (docs/FORMATS.md): ``final_fit`` (``all``, ``single-coils`` or ``-``), ``final_fit_p``,
+        ``tilt`` (``fitted``, ``not-fitted`` or ``-``), ``tilt_x``/``tilt_y``/``tilt_z`` (V/T),
+        ``tilt_angle`` (rad), ``tilt_gain``, ``tilt_p`` (arrays, NaN where not made) and ``reason``.
+        None when read from a file.
     """
 
     _columns = ("gains", "sd_pos", "sd_angle", "sd_gain", "rel_residual")
 
     def __init__(self, channels, sensors, positions, orientations, gains, sd_pos, sd_angle, sd_gain,
-                 rel_residual, status, messages=None):
+                 rel_residual, status, messages=None, fit=None):
         self.channels = list(channels)
         self.sensors = list(sensors)
         self.positions = _f2(positions, "positions", 3)
@@ -557,6 +563,7 @@ class Calibration:
             setattr(self, name, np.ascontiguousarray(v, dtype=np.float64))
         self.status = np.asarray(status, dtype=str)
         self.messages = list(messages) if messages is not None else [None] * len(self.channels)
+        self.fit = None if fit is None else dict(fit)
         n = len(self.channels)
         for name in ("sensors", "positions", "orientations", *self._columns, "status", "messages"):
             if len(getattr(self, name)) != n:

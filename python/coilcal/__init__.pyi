@@ -71,10 +71,12 @@ class Calibration:
     rel_residual: F64
     status: NDArray[np.str_]
     messages: list[Optional[str]]
+    fit: Optional[dict[str, Any]]
     def __init__(
         self, channels: Sequence[str], sensors: Sequence[str], positions: ArrayLike, orientations: ArrayLike,
         gains: ArrayLike, sd_pos: ArrayLike, sd_angle: ArrayLike, sd_gain: ArrayLike, rel_residual: ArrayLike,
         status: Sequence[str], messages: Optional[Sequence[Optional[str]]] = ...,
+        fit: Optional[dict[str, Any]] = ...,
     ) -> None: ...
     @property
     def ok(self) -> NDArray[np.bool_]: ...

@@ -757,6 +757,25 @@ fn calibrate_py<'py>(
             .map(|r| r.message.clone())
             .collect::<Vec<_>>(),
     )?;
+    // How each channel's final fit was made: fit.tsv's columns (`calibrate --fit-output`), its
+    // numbers as floats (NaN for `n/a`).
+    let fit_rows: Vec<Vec<String>> = cal.results.iter().map(|r| r.fit_row()).collect();
+    let fit = PyDict::new(py);
+    for (k, name) in calibrate::ChannelResult::FIT_HEADER.iter().enumerate() {
+        let col: Vec<&str> = fit_rows.iter().map(|r| r[k].as_str()).collect();
+        match *name {
+            "channel" => {}
+            "final_fit" | "tilt" | "reason" => fit.set_item(*name, col)?,
+            _ => fit.set_item(
+                *name,
+                array1(
+                    py,
+                    col.iter().map(|v| v.parse().unwrap_or(f64::NAN)).collect(),
+                ),
+            )?,
+        }
+    }
+    d.set_item("fit", fit)?;
     d.set_item("warnings", assembled.warnings)?;
     let excluded = PyList::empty(py);
     for x in &cal.excluded {

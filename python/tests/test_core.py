@@ -46,7 +46,8 @@ def test_calibrate_options_equal_the_cli_bit_for_bit(dataset, cli_run, cli, tmp_
     ]:
         cli(
             "calibrate", "--model", cli_run / "model.json", "--responses", dataset / "responses.tsv",
-            "--channels", dataset / "channels.tsv", "-o", tmp_path / "cli.tsv", *args,
+            "--channels", dataset / "channels.tsv", "-o", tmp_path / "cli.tsv",
+            "--fit-output", tmp_path / "fit.tsv", *args,
         )
         model = coilcal.read_model(cli_run / "model.json")
         responses = coilcal.read_responses(dataset / "responses.tsv")
@@ -55,6 +56,17 @@ def test_calibrate_options_equal_the_cli_bit_for_bit(dataset, cli_run, cli, tmp_
         )
         coilcal.write_calibration(tmp_path / "py.tsv", cal)
         assert (tmp_path / "py.tsv").read_bytes() == (tmp_path / "cli.tsv").read_bytes(), args
+        # How each fit was made: fit.tsv's columns, its numbers as floats (NaN for n/a).
+        header, *rows = [line.split("\t") for line in (tmp_path / "fit.tsv").read_text().splitlines()]
+        assert [r[0] for r in rows] == cal.channels
+        for k, name in enumerate(header[1:], start=1):
+            column = [r[k] for r in rows]
+            if name in ("final_fit", "tilt", "reason"):
+                assert cal.fit[name] == column, name
+            else:
+                expected = [np.nan if v == "n/a" else float(v) for v in column]
+                np.testing.assert_array_equal(cal.fit[name], expected, err_msg=name)
+        assert set(cal.fit["final_fit"]) <= {"all", "single-coils", "-"}
     for bad in (dict(designed_tilt="yes"), dict(final_fit="single")):
         with pytest.raises(ValueError, match="must be"):
             coilcal.calibrate(model, responses, sensors=coilcal.read_channels(dataset / "channels.tsv"), **bad)
