@@ -59,6 +59,12 @@ const AGREE: Sessions = Sessions {
     known_noise: true,
 };
 
+/// A designed session read along axes tilted by 5° (the sessions disagree).
+const TILTED: Sessions = Sessions {
+    tilt_deg: 5.0,
+    ..AGREE
+};
+
 /// Responses of `truth` from the model's exact fields with white field noise.
 fn channels(
     model: &Model,
@@ -203,54 +209,43 @@ fn designed_currents_off_by_a_per_cent_are_fitted_on_the_single_coils() {
     );
 }
 
+/// With a 5° tilted designed session that `auto` cannot judge (`why`, a word of its reason): every
+/// response kept, as `FinalFit::AllResponses` fits them, and no p-value.
+fn keeps_every_response_because(model: &Model, s: Sessions, seed: u64, why: &str) {
+    let (_, exc, truth) = setup(seed, 5);
+    let chans = channels(model, &exc, &truth, s, seed + 1);
+    let auto = calibrate::calibrate(model, &exc, &chans, &params(FinalFit::Auto));
+    let all = calibrate::calibrate(model, &exc, &chans, &params(FinalFit::AllResponses));
+    for (a, o) in auto.iter().zip(&all) {
+        let FinalFitChoice::AllResponses { reason, p_value } = &a.final_fit else {
+            panic!("{:?}", a.final_fit);
+        };
+        assert!(p_value.is_nan() && reason.contains(why), "{reason}");
+        assert_eq!(a.position, o.position);
+    }
+}
+
 #[test]
 fn without_standard_errors_auto_cannot_compare_the_sessions_and_keeps_every_response() {
     // The designed responses' noise is then known only relative to their own size, not beside the
     // single coils': the test is not made, and auto says so (calibrate/choice.rs).
-    let (model, exc, truth) = setup(300, 5);
+    let (model, ..) = setup(300, 5);
     let s = Sessions {
         tilt_deg: 5.0,
         known_noise: false,
         ..AGREE
     };
-    let chans = channels(&model, &exc, &truth, s, 301);
-    let auto = calibrate::calibrate(&model, &exc, &chans, &params(FinalFit::Auto));
-    let all = calibrate::calibrate(&model, &exc, &chans, &params(FinalFit::AllResponses));
-    for (a, o) in auto.iter().zip(&all) {
-        let FinalFitChoice::AllResponses { reason, p_value } = &a.final_fit else {
-            panic!("{:?}", a.final_fit);
-        };
-        assert!(
-            p_value.is_nan() && reason.contains("standard errors"),
-            "{reason}"
-        );
-        assert_eq!(a.position, o.position);
-    }
+    keeps_every_response_because(&model, s, 300, "standard errors");
 }
 
 #[test]
 fn a_model_without_an_error_estimate_keeps_every_response() {
     // χ² on the noise alone would take every model error for a disagreement (a selfcal model.json,
     // a geometric model): the test is not made, and auto says so.
-    let (mut model, exc, truth) = setup(310, 5);
+    let (mut model, ..) = setup(310, 5);
     model.error = None;
-    let s = Sessions {
-        tilt_deg: 5.0,
-        ..AGREE
-    };
-    let chans = channels(&model, &exc, &truth, s, 311);
-    let auto = calibrate::calibrate(&model, &exc, &chans, &params(FinalFit::Auto));
-    let all = calibrate::calibrate(&model, &exc, &chans, &params(FinalFit::AllResponses));
-    for (a, o) in auto.iter().zip(&all) {
-        let FinalFitChoice::AllResponses { reason, p_value } = &a.final_fit else {
-            panic!("{:?}", a.final_fit);
-        };
-        assert!(
-            p_value.is_nan() && reason.contains("no error estimate"),
-            "{reason}"
-        );
-        assert_eq!(a.position, o.position);
-    }
+    let s = TILTED;
+    keeps_every_response_because(&model, s, 310, "no error estimate");
 }
 
 #[test]
@@ -259,10 +254,7 @@ fn a_tilt_asked_for_is_fitted_with_every_response() {
     // auto keeps them (it would otherwise find the tilted session wanting and drop what is to be
     // tilted), and the tilt recovers the truth.
     let (model, exc, truth) = setup(320, 5);
-    let s = Sessions {
-        tilt_deg: 5.0,
-        ..AGREE
-    };
+    let s = TILTED;
     let chans = channels(&model, &exc, &truth, s, 321);
     let tilted = calibrate::calibrate(
         &model,
@@ -328,10 +320,7 @@ fn where_the_sessions_agree_auto_keeps_every_response_and_costs_nothing() {
 #[test]
 fn the_choice_is_said_and_falls_back_where_the_sessions_cannot_be_compared() {
     let (model, exc, truth) = setup(500, 3);
-    let s = Sessions {
-        tilt_deg: 5.0,
-        ..AGREE
-    };
+    let s = TILTED;
     let mut chans = channels(&model, &exc, &truth, s, 501);
     // Sensor 1 has no designed responses; sensor 2 too few single coils to be fitted on them alone.
     for c in &mut chans[0..2] {
@@ -393,10 +382,7 @@ fn fit_rows_say_the_choice_and_the_tilt() {
     // fit.tsv's rows (`calibrate --fit-output`): the final fit's responses and the test's p, and the
     // designed excitations' tilt, here 5° fitted as such.
     let (model, exc, truth) = setup(600, 3);
-    let s = Sessions {
-        tilt_deg: 5.0,
-        ..AGREE
-    };
+    let s = TILTED;
     let chans = channels(&model, &exc, &truth, s, 601);
     let tilted = calibrate::calibrate(
         &model,
