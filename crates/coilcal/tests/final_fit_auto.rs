@@ -164,6 +164,10 @@ fn picks_the_single_coils(s: Sessions, seed: u64) -> (f64, f64) {
                 panic!("auto kept every response: {:?}", a.final_fit);
             };
             assert!(*p_value < 1e-3 && reason.contains("disagree"), "{reason}");
+            // The single coils themselves are explained (the disagreement is the designed
+            // session's): their own residual near its prediction.
+            let own = single_coils_own_residual(reason);
+            assert!((0.3..2.5).contains(&own), "{reason}");
             assert!(matches!(r.final_fit, FinalFitChoice::AllResponses { .. }));
             // The single coils' fit, from another start: the same minimum.
             assert!((a.position - o.position).norm() < 1e-3 * a.sd_pos.max(1e-9) + 1e-9);
@@ -288,6 +292,7 @@ fn a_tilt_asked_for_is_fitted_with_every_response() {
 fn where_the_sessions_agree_auto_keeps_every_response_and_costs_nothing() {
     let (mut e_auto, mut e_all) = (Vec::new(), Vec::new());
     let (mut switched, mut groups) = (0, 0);
+    let mut own = Vec::new();
     for seed in [400u64, 410, 420] {
         let (model, exc, truth) = setup(seed, 10);
         let chans = channels(&model, &exc, &truth, AGREE, seed + 1);
@@ -298,6 +303,7 @@ fn where_the_sessions_agree_auto_keeps_every_response_and_costs_nothing() {
             match &a.final_fit {
                 FinalFitChoice::AllResponses { reason, p_value } => {
                     assert!(*p_value >= 1e-3 && reason.contains("agree"), "{reason}");
+                    own.push(single_coils_own_residual(reason));
                     // What auto keeps is the fit of every response.
                     assert_eq!(a.position, o.position);
                 }
@@ -315,6 +321,23 @@ fn where_the_sessions_agree_auto_keeps_every_response_and_costs_nothing() {
     );
     let (a, o) = (rms(e_auto.into_iter()), rms(e_all.into_iter()));
     assert!(a <= 1.05 * o, "auto {a} vs every response {o}");
+    // The single coils' own residual over its prediction, said in the reason: 1 on average where
+    // the noise explains it (~25 degrees of freedom per group: the mean of 30 within ±0.2).
+    let mean = own.iter().sum::<f64>() / own.len() as f64;
+    eprintln!(
+        "single coils own residual: mean {mean:.3} over {}",
+        own.len()
+    );
+    assert!((0.8..1.2).contains(&mean), "{own:?}");
+}
+
+/// The single coils' own residual over its prediction, as `auto`'s reason says it.
+fn single_coils_own_residual(reason: &str) -> f64 {
+    let tail = reason
+        .split("single coils' own residual ")
+        .nth(1)
+        .unwrap_or_else(|| panic!("no own residual in {reason:?}"));
+    tail.split_whitespace().next().unwrap().parse().unwrap()
 }
 
 #[test]

@@ -32,6 +32,13 @@
 //! Where it is below [`super::CalibrateParams::tilt_test_p`] the designed responses are not what the
 //! single coils predict, and the group is fitted on its single coils alone.
 //!
+//! The reason also gives the single coils' own residual over its expectation,
+//! ρ_Sᵀρ_S / tr((I − P_S) Ω_SS) (P_S the projection onto J_S's columns): near 1 where the noise and the
+//! model error explain them (0.97 over 30 simulated groups whose sessions agree). Well above 1, the
+//! errors are under-estimated for the single coils too, and the designed rows' χ² is inflated with
+//! them, so a disagreement then may be the models' rather than the sessions'. (Dividing χ²/n_D by it,
+//! an F form, would guard against that; it has not been measured on the labs below.)
+//!
 //! The test needs the responses' standard errors (`responses_sd.tsv`): without them the noise of
 //! each kind of response is only known relative to its own size (the weights of [`super::fit`]),
 //! and the designed responses' noise cannot be told from the single coils' residual (on simulated
@@ -76,8 +83,11 @@ use crate::model::ModelError;
 use levenberg_marquardt::LeastSquaresProblem;
 
 /// The upper tail of the test (module doc) of `all`'s designed rows against the single-coil fit
-/// `single` (at its minimum, over `single_rows` of the same channels), and χ²/n_D; or why it
-/// cannot be made (no designed row, no degree of freedom, a singular prediction covariance).
+/// `single` (at its minimum, over `single_rows` of the same channels), χ²/n_D, and the single-coil
+/// rows' own residual over its expectation, ρ_Sᵀρ_S / tr((I − P_S) Ω_SS) (P_S the projection onto
+/// J_S's columns; 1 where the noise and the model error explain them, above where they do not, and
+/// then the designed rows' χ² is inflated too); or why it cannot be made (no designed row, no
+/// degree of freedom, a singular prediction covariance).
 /// `error_terms`: the coils' model error and each excitation's share of it (as in
 /// [`super::calibrate`]).
 pub(crate) fn designed_against_single(
@@ -87,7 +97,7 @@ pub(crate) fn designed_against_single(
     single: &GroupProblem,
     single_rows: usize,
     error_terms: Option<(&ModelError, &[Vec<f64>])>,
-) -> Result<(f64, f64), String> {
+) -> Result<(f64, f64, f64), String> {
     use statrs::distribution::{ChiSquared, ContinuousCDF};
     let singular = || "the designed responses' prediction covariance is singular".to_string();
     if !all.known_noise {
@@ -146,6 +156,12 @@ pub(crate) fn designed_against_single(
         .map(|&e| u[e].as_slice())
         .collect();
     let omega = DMatrix::identity(n, n) + problem.model_error_covariance(err, &u_rows);
+    // The single coils' own misfit: E[ρ_Sᵀρ_S] = tr((I − P_S) Ω_SS).
+    let omega_ss = omega.select_rows(&s_idx).select_columns(&s_idx);
+    let p_s = &js * (&inv * js.transpose());
+    let expected_s = (omega_ss.trace() - (&p_s * &omega_ss).trace()).max(f64::MIN_POSITIVE);
+    let rho_s: f64 = s_idx.iter().map(|&i| rho[i] * rho[i]).sum();
+    let single_misfit = rho_s / expected_s;
     let c = &m * omega * m.transpose();
     let r = DMatrix::from_fn(nd, 1, |k, _| rho[d_idx[k]]);
     let Some(chol) = c.cholesky() else {
@@ -160,7 +176,7 @@ pub(crate) fn designed_against_single(
     if p_value.is_nan() {
         return Err(singular());
     }
-    Ok((p_value, stat))
+    Ok((p_value, stat, single_misfit))
 }
 
 impl super::ChannelResult {

@@ -779,10 +779,11 @@ fn calibrate_group(
                             FinalFitChoice::SingleCoils { reason, p_value }
                         };
                         match test {
-                            Ok((p_value, stat)) if p_value < params.tilt_test_p => single(
+                            Ok((p_value, stat, own)) if p_value < params.tilt_test_p => single(
                                 format!(
                                     "the sessions disagree: the designed responses are not what the single \
-                                     coils predict (chi2/n = {stat:.2}, p = {p_value:.2e}, below {:.0e})",
+                                     coils predict (chi2/n = {stat:.2}, p = {p_value:.2e}, below {:.0e}; the \
+                                     single coils' own residual {own:.2} x its prediction)",
                                     params.tilt_test_p
                                 ),
                                 p_value,
@@ -799,10 +800,11 @@ fn calibrate_group(
                                 reason: format!("the sessions cannot be compared: {why}"),
                                 p_value: f64::NAN,
                             },
-                            Ok((p_value, stat)) => FinalFitChoice::AllResponses {
+                            Ok((p_value, stat, own)) => FinalFitChoice::AllResponses {
                                 reason: format!(
                                     "the sessions agree: the designed responses are what the single coils \
-                                     predict (chi2/n = {stat:.2}, p = {p_value:.2e})"
+                                     predict (chi2/n = {stat:.2}, p = {p_value:.2e}; the single coils' own \
+                                     residual {own:.2} x its prediction)"
                                 ),
                                 p_value,
                             },
