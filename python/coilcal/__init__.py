@@ -744,8 +744,10 @@ def calibrate(
     final_fit : "auto" | "all" | "single-coils"
         The responses of the final fit, as ``--final-fit``: per sensor every response where the
         designed responses are what the single coils predict and the single coils alone where
-        not (``"auto"``; needs ``responses_sd``, else every response), every response, or the
-        single-coil ones only (the paper's step 4; the designed excitations give the start).
+        not (``"auto"``; needs ``responses_sd`` and the model's error estimate, which
+        :func:`fit_model` makes, else every response, as with a ``designed_tilt``), every response,
+        or the single-coil ones only (the paper's step 4; the designed excitations give the start).
+        How each channel's fit was made is in the result's ``fit``.
     designed_tilt : "off" | "on" | "auto"
         As ``--designed-tilt``: read each channel's designed-excitation responses (another session)
         along its gain plus a fitted tilt, for an OPM whose effective axis differs between sessions
