@@ -916,6 +916,19 @@ pub fn run(args: DemoArgs) -> Result<ReportTable> {
                 joint.excluded.iter().map(|x| &x.name).collect::<Vec<_>>()
             );
         }
+        if !joint.inconsistent.is_empty() {
+            // As `coilcal calibrate` warns: a designed excitation whose responses are not what its
+            // single coils predict (the drives' drift, or a DAC step against small OPM currents).
+            crate::out!(
+                "OPM designed excitations left out, not what their single coils predict (response ratio): {}",
+                joint
+                    .inconsistent
+                    .iter()
+                    .map(|x| format!("{} {:.3}", x.name, x.ratio))
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            );
+        }
     }
     let intro = format!(
         "coilcal ran the experiment of Iivanainen et al. (Sensors 2022) on a simulated lab: {} working coils in a cylindrical \
