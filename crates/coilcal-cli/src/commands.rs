@@ -1206,16 +1206,8 @@ fn read_records(path: &Path) -> Result<Vec<Record>> {
             .collect())
     } else {
         Ok(io::read_channels(path)?
-            .into_iter()
-            .filter_map(|c| {
-                Some(Record {
-                    name: c.channel,
-                    position: c.nominal_position?,
-                    axis: c.nominal_axis,
-                    gain: None,
-                    status: None,
-                })
-            })
+            .iter()
+            .filter_map(Record::nominal)
             .collect())
     }
 }

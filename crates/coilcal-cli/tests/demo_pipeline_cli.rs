@@ -40,15 +40,7 @@ fn opm_cad_mm(cal: &Path, channels: &Path) -> f64 {
     let cad: Vec<Record> = io::read_channels(channels)
         .unwrap()
         .iter()
-        .filter_map(|c| {
-            Some(Record {
-                name: c.channel.clone(),
-                position: c.nominal_position?,
-                axis: c.nominal_axis,
-                gain: None,
-                status: None,
-            })
-        })
+        .filter_map(Record::nominal)
         .collect();
     let c = compare::compare(&usable(&cal), &cad, Alignment::Rigid).unwrap();
     c.position().mean * 1e3

@@ -56,6 +56,18 @@ impl From<&crate::sim::lab::TrueChannel> for Record {
 }
 
 impl Record {
+    /// A channel's nominal geometry from channels.tsv (`x y z nx ny nz`: the CAD), or `None` where
+    /// it has no nominal position (no gain, no status: it counts as ok).
+    pub fn nominal(c: &crate::io::ChannelInfo) -> Option<Record> {
+        Some(Record {
+            name: c.channel.clone(),
+            position: c.nominal_position?,
+            axis: c.nominal_axis,
+            gain: None,
+            status: None,
+        })
+    }
+
     /// Whether the record's status is `ok` or absent.
     pub fn is_ok(&self) -> bool {
         self.status.as_deref().is_none_or(|s| s == "ok")
