@@ -359,59 +359,28 @@ pub fn run(args: DemoArgs) -> Result<ReportTable> {
     // cross-axis error differs between the single-coil and the designed sessions); shown beside
     // the default fit, not used below. (The default `--final-fit auto` fits a sensor whose
     // sessions disagree on its single coils, which leave nothing to tilt.)
-    let tilted = calibrate::calibrate_robust(
-        &model,
-        &assembled.excitations,
-        &assembled.channels,
-        &CalibrateParams {
-            final_fit: calibrate::FinalFit::AllResponses,
-            designed_tilt: calibrate::DesignedTilt::Auto,
-            tilt_gain: true,
-            ..Default::default()
-        },
-        &robust,
-    );
-    let tilted_truth = compare::compare(
-        &records(&tilted.results),
-        &truth_records(&lab.opm),
-        Alignment::None,
-    )?;
-    let tilted_ok = tilted
-        .results
-        .iter()
-        .filter(|r| r.status == Status::Ok)
-        .count();
+    let tilted = opm_fit(&CalibrateParams {
+        final_fit: calibrate::FinalFit::AllResponses,
+        designed_tilt: calibrate::DesignedTilt::Auto,
+        tilt_gain: true,
+        ..Default::default()
+    });
+    let opm_truth = truth_records(&lab.opm);
+    let ok_count =
+        |results: &[ChannelResult]| results.iter().filter(|r| r.status == Status::Ok).count();
+    let tilted_truth = compare::compare(&records(&tilted.results), &opm_truth, Alignment::None)?;
+    let tilted_ok = ok_count(&tilted.results);
     let tilted_n = tilted
         .results
         .iter()
         .filter(|r| matches!(r.tilt, calibrate::TiltOutcome::Fitted { .. }))
         .count();
-    let cad: Vec<Record> = lab
-        .opm_cad
-        .iter()
-        .filter_map(|c| {
-            Some(Record {
-                name: c.channel.clone(),
-                position: c.nominal_position?,
-                axis: c.nominal_axis,
-                gain: None,
-                status: None,
-            })
-        })
-        .collect();
+    let cad: Vec<Record> = lab.opm_cad.iter().filter_map(Record::nominal).collect();
     let vs_cad = compare::compare(&records(&joint.results), &cad, Alignment::Rigid)?;
     let default_cad = compare::compare(&records(&default_fit.results), &cad, Alignment::Rigid)?;
-    let default_truth = compare::compare(
-        &records(&default_fit.results),
-        &truth_records(&lab.opm),
-        Alignment::None,
-    )?;
-    let default_ok = default_fit
-        .results
-        .iter()
-        .filter(|r| r.status == Status::Ok)
-        .count();
-    let opm_truth = truth_records(&lab.opm);
+    let default_truth =
+        compare::compare(&records(&default_fit.results), &opm_truth, Alignment::None)?;
+    let default_ok = ok_count(&default_fit.results);
     // Joint against separate on the channels both estimate (each fit's `ok` channels differ: the
     // separate fit flags its worst ones `poor-fit`), and the check of the shared positions.
     let versus = crate::demo_joint::JointSeparate::new(&joint.results, &sep.results, &lab.opm);
