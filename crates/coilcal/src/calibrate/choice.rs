@@ -141,8 +141,9 @@ pub(crate) fn designed_against_single(
     let Some(inv) = (js.transpose() * &js).try_inverse() else {
         return Err(singular());
     };
-    // M = [−J_D A_S, I_D] in the rows' own order.
-    let jda = -(&jd * (&inv * js.transpose()));
+    // M = [−J_D A_S, I_D] in the rows' own order; A_S = (J_SᵀJ_S)⁻¹J_Sᵀ.
+    let a_s = &inv * js.transpose();
+    let jda = -(&jd * &a_s);
     let mut m = DMatrix::zeros(nd, n);
     for (k, &i) in s_idx.iter().enumerate() {
         m.column_mut(i).copy_from(&jda.column(k));
@@ -158,7 +159,7 @@ pub(crate) fn designed_against_single(
     let omega = DMatrix::identity(n, n) + problem.model_error_covariance(err, &u_rows);
     // The single coils' own misfit: E[ρ_Sᵀρ_S] = tr((I − P_S) Ω_SS).
     let omega_ss = omega.select_rows(&s_idx).select_columns(&s_idx);
-    let p_s = &js * (&inv * js.transpose());
+    let p_s = &js * &a_s;
     let expected_s = (omega_ss.trace() - (&p_s * &omega_ss).trace()).max(f64::MIN_POSITIVE);
     let rho_s: f64 = s_idx.iter().map(|&i| rho[i] * rho[i]).sum();
     let single_misfit = rho_s / expected_s;
