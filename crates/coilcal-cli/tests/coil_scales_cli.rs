@@ -74,6 +74,20 @@ fn coil_scales_write_one_scale_per_coil_and_session() {
     assert!(dir.path().join("calibration.tsv").exists());
 }
 
+/// `coilcal calibrate` on the dataset's model and responses with `extra`, into calibration.tsv.
+fn calibrate(dir: &Path, extra: &[&str]) -> common::Run {
+    let mut args = vec![
+        "calibrate",
+        "--model",
+        "ds/model.json",
+        "--responses",
+        "ds/responses.tsv",
+    ];
+    args.extend_from_slice(extra);
+    args.extend_from_slice(&["-o", "calibration.tsv"]);
+    coilcal(dir, args)
+}
+
 #[test]
 fn coil_scales_refusals_write_nothing() {
     let dir = tempfile::tempdir().unwrap();
@@ -83,21 +97,14 @@ fn coil_scales_refusals_write_nothing() {
     let mut lines: Vec<String> = text.lines().map(String::from).collect();
     lines[1] = lines[1].replace("\tsession3", "\tlonely");
     std::fs::write(dir.path().join("lonely.tsv"), lines.join("\n") + "\n").unwrap();
-    let run = coilcal(
+    let run = calibrate(
         dir.path(),
-        [
-            "calibrate",
-            "--model",
-            "ds/model.json",
-            "--responses",
-            "ds/responses.tsv",
+        &[
             "--channels",
             "lonely.tsv",
             "--coil-scales",
             "--scales-output",
             "scales.tsv",
-            "-o",
-            "calibration.tsv",
         ],
     );
     run.check(2);
@@ -109,79 +116,26 @@ fn coil_scales_refusals_write_nothing() {
     assert!(!dir.path().join("calibration.tsv").exists());
     assert!(!dir.path().join("scales.tsv").exists());
     // The scale options need --coil-scales.
-    let run = coilcal(
-        dir.path(),
-        [
-            "calibrate",
-            "--model",
-            "ds/model.json",
-            "--responses",
-            "ds/responses.tsv",
-            "--scales-output",
-            "scales.tsv",
-            "-o",
-            "calibration.tsv",
-        ],
-    );
+    let run = calibrate(dir.path(), &["--scales-output", "scales.tsv"]);
     run.check(2);
     assert!(run.stderr.contains("--coil-scales"), "{}", run.context());
-    // A prior that is no size.
-    let run = coilcal(
-        dir.path(),
-        [
-            "calibrate",
-            "--model",
-            "ds/model.json",
-            "--responses",
-            "ds/responses.tsv",
-            "--coil-scales",
-            "--scale-prior=-1%",
-            "-o",
-            "calibration.tsv",
-        ],
-    );
-    run.check(2);
-    assert!(run.stderr.contains("relative size"), "{}", run.context());
-    assert!(!dir.path().join("calibration.tsv").exists());
-    // A designed current's realisation error that is no size.
-    let run = coilcal(
-        dir.path(),
-        [
-            "calibrate",
-            "--model",
-            "ds/model.json",
-            "--responses",
-            "ds/responses.tsv",
-            "--coil-scales",
-            "--current-sd=-1uA",
-            "-o",
-            "calibration.tsv",
-        ],
-    );
-    run.check(2);
-    assert!(run.stderr.contains("is not a current"), "{}", run.context());
-    assert!(!dir.path().join("calibration.tsv").exists());
+    // A prior that is no size; a designed current's realisation error that is no size.
+    for (extra, says) in [
+        ("--scale-prior=-1%", "relative size"),
+        ("--current-sd=-1uA", "is not a current"),
+    ] {
+        let run = calibrate(dir.path(), &["--coil-scales", extra]);
+        run.check(2);
+        assert!(run.stderr.contains(says), "{}", run.context());
+        assert!(!dir.path().join("calibration.tsv").exists());
+    }
     // A realisation error for a prior that is off, or for designed scales that are not estimated:
     // refused rather than ignored.
     for (extra, says) in [
         ("--scale-prior=none", "--scale-prior none"),
         ("--designed-scales=held", "--designed-scales held"),
     ] {
-        let run = coilcal(
-            dir.path(),
-            [
-                "calibrate",
-                "--model",
-                "ds/model.json",
-                "--responses",
-                "ds/responses.tsv",
-                "--coil-scales",
-                "--current-sd=9uA",
-                extra,
-                "-o",
-                "calibration.tsv",
-            ],
-        );
+        let run = calibrate(dir.path(), &["--coil-scales", "--current-sd=9uA", extra]);
         assert!(
             !run.stderr.contains("panicked") && run.code != Some(0),
             "{}",

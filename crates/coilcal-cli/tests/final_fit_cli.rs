@@ -119,19 +119,17 @@ fn the_single_coil_final_fit_keeps_the_designed_sessions_errors_out() {
 
 #[test]
 fn tilt_gain_without_a_tilt_is_refused() {
+    // A usage error, before any file is read (these do not exist: no dataset is needed to see it).
     let dir = tempfile::tempdir().unwrap();
     let d = dir.path();
-    coilcal(d, ["demo", "--preset", "paper", "-o", "ds"]).assert_ok();
     let run = coilcal(
         d,
         [
             "calibrate",
             "--model",
-            "ds/model.json",
+            "model.json",
             "--responses",
-            "ds/dataset/responses.tsv",
-            "--excitations",
-            "ds/dataset/excitations.tsv",
+            "responses.tsv",
             "--tilt-gain",
             "-o",
             "cal.tsv",

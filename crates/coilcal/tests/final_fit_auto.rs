@@ -248,8 +248,29 @@ fn a_model_without_an_error_estimate_keeps_every_response() {
     // a geometric model): the test is not made, and auto says so.
     let (mut model, ..) = setup(310, 5);
     model.error = None;
-    let s = TILTED;
-    keeps_every_response_because(&model, s, 310, "no error estimate");
+    keeps_every_response_because(&model, TILTED, 310, "no error estimate");
+}
+
+/// A 5° tilted designed session (`sensors` sensors from `seed`) calibrated with
+/// `--designed-tilt on` and `final_fit`, and with the default options: (truth, tilted, default).
+fn with_the_tilt(
+    seed: u64,
+    sensors: usize,
+    final_fit: FinalFit,
+) -> (Vec<TrueChannel>, Vec<ChannelResult>, Vec<ChannelResult>) {
+    let (model, exc, truth) = setup(seed, sensors);
+    let chans = channels(&model, &exc, &truth, TILTED, seed + 1);
+    let tilted = calibrate::calibrate(
+        &model,
+        &exc,
+        &chans,
+        &CalibrateParams {
+            designed_tilt: calibrate::DesignedTilt::On,
+            ..params(final_fit)
+        },
+    );
+    let auto = calibrate::calibrate(&model, &exc, &chans, &params(FinalFit::Auto));
+    (truth, tilted, auto)
 }
 
 #[test]
@@ -257,18 +278,7 @@ fn a_tilt_asked_for_is_fitted_with_every_response() {
     // `--designed-tilt on` with the default `--final-fit auto`: the tilt needs the designed rows, so
     // auto keeps them (it would otherwise find the tilted session wanting and drop what is to be
     // tilted), and the tilt recovers the truth.
-    let (model, exc, truth) = setup(320, 5);
-    let s = TILTED;
-    let chans = channels(&model, &exc, &truth, s, 321);
-    let tilted = calibrate::calibrate(
-        &model,
-        &exc,
-        &chans,
-        &CalibrateParams {
-            designed_tilt: calibrate::DesignedTilt::On,
-            ..params(FinalFit::Auto)
-        },
-    );
+    let (truth, tilted, _) = with_the_tilt(320, 5, FinalFit::Auto);
     for r in &tilted {
         assert_eq!(r.status, Status::Ok, "{:?}", r.message);
         let FinalFitChoice::AllResponses { reason, .. } = &r.final_fit else {
@@ -343,8 +353,7 @@ fn single_coils_own_residual(reason: &str) -> f64 {
 #[test]
 fn the_choice_is_said_and_falls_back_where_the_sessions_cannot_be_compared() {
     let (model, exc, truth) = setup(500, 3);
-    let s = TILTED;
-    let mut chans = channels(&model, &exc, &truth, s, 501);
+    let mut chans = channels(&model, &exc, &truth, TILTED, 501);
     // Sensor 1 has no designed responses; sensor 2 too few single coils to be fitted on them alone.
     for c in &mut chans[0..2] {
         c.responses.retain(|r| exc[r.excitation].is_single_coil());
@@ -404,19 +413,7 @@ fn the_choice_is_said_and_falls_back_where_the_sessions_cannot_be_compared() {
 fn fit_rows_say_the_choice_and_the_tilt() {
     // fit.tsv's rows (`calibrate --fit-output`): the final fit's responses and the test's p, and the
     // designed excitations' tilt, here 5° fitted as such.
-    let (model, exc, truth) = setup(600, 3);
-    let s = TILTED;
-    let chans = channels(&model, &exc, &truth, s, 601);
-    let tilted = calibrate::calibrate(
-        &model,
-        &exc,
-        &chans,
-        &CalibrateParams {
-            designed_tilt: calibrate::DesignedTilt::On,
-            ..params(FinalFit::AllResponses)
-        },
-    );
-    let auto = calibrate::calibrate(&model, &exc, &chans, &params(FinalFit::Auto));
+    let (_, tilted, auto) = with_the_tilt(600, 3, FinalFit::AllResponses);
     let col = |name: &str| {
         ChannelResult::FIT_HEADER
             .iter()
