@@ -93,8 +93,23 @@ pub fn figure(
                 [f64::NAN; 3]
             }
         };
+        let check = match out.as_ref().map(|o| &o.report) {
+            Ok(r) => match r.references_consistent {
+                None => "; references not checked (two reference cells fix the gauge; a third is needed)".to_string(),
+                Some(agree) => format!(
+                    "; reference check: {} (largest {:.1} sd of {} freed)",
+                    if agree { "they agree" } else { "they DISAGREE, no channel ok" },
+                    r.reference_checks
+                        .iter()
+                        .filter_map(|c| c.outcome.as_ref().ok().map(|f| f.z))
+                        .fold(f64::NEG_INFINITY, f64::max),
+                    r.reference_checks.iter().filter(|c| c.outcome.is_ok()).count()
+                ),
+            },
+            Err(_) => String::new(),
+        };
         crate::out!(
-            "  self-calibration, {n_ref} reference channels: {:.2} mm / {:.2} deg / {:.2} % RMS (mapping-based {:.2} / {:.2} / {:.2})",
+            "  self-calibration, {n_ref} reference channels: {:.2} mm / {:.2} deg / {:.2} % RMS (mapping-based {:.2} / {:.2} / {:.2}){check}",
             s[0], s[1], s[2], m[0], m[1], m[2]
         );
         fig.references.push(n_ref as f64);

@@ -65,12 +65,36 @@ pub struct SelfCalibrateArgs {
     /// counted in the sd as an error common to all channels of an excitation. Needs responses_sd.tsv.
     #[arg(long, value_parser = crate::scales::parse_current_sd, requires = "excitations")]
     pub current_sd: Option<f64>,
+    /// The reference check: each reference sensor is freed in turn and refitted; one that lands farther
+    /// from its given geometry than this many sd (the normal deviate of the χ² of its position and gains
+    /// against the refit's covariance) says that the references disagree with the data (or that the sd
+    /// are too small), and no free channel is then `ok`. `off`: not checked (saves one refit per
+    /// reference sensor). Needs three reference sensors or more.
+    #[arg(long, default_value = "7", value_parser = parse_reference_check, value_name = "SD|off")]
+    pub reference_check: ReferenceCheckArg,
     /// Output (calibration.tsv).
     #[arg(short, long)]
     pub output: PathBuf,
     /// Also write the estimated coil models (model.json).
     #[arg(long)]
     pub model_output: Option<PathBuf>,
+}
+
+/// `--reference-check`: a limit in sd, or off.
+#[derive(Clone, Copy, Debug)]
+pub struct ReferenceCheckArg(pub Option<f64>);
+
+/// `--reference-check`: a number of sd > 0, or `off`.
+fn parse_reference_check(s: &str) -> Result<ReferenceCheckArg, String> {
+    let t = s.trim();
+    if t.eq_ignore_ascii_case("off") {
+        return Ok(ReferenceCheckArg(None));
+    }
+    t.parse::<f64>()
+        .ok()
+        .filter(|x| x.is_finite() && *x > 0.0)
+        .map(|x| ReferenceCheckArg(Some(x)))
+        .ok_or_else(|| format!("`{s}` is not a number of sd > 0 (e.g. 5), nor `off`"))
 }
 
 /// The reference rows of `path`, by channel.
@@ -119,6 +143,49 @@ fn read_references(path: &Path) -> Result<HashMap<String, Reference>> {
         );
     }
     Ok(out)
+}
+
+/// What the reference check found (`--reference-check`).
+fn report_reference_check(rep: &selfcal::SelfCalReport, limit: Option<f64>) {
+    let (Some(limit), Some(first)) = (limit, rep.reference_checks.first()) else {
+        return;
+    };
+    let freed = || {
+        rep.reference_checks
+            .iter()
+            .filter_map(|c| c.outcome.as_ref().ok().map(|f| (c, f)))
+    };
+    match rep.references_consistent {
+        None => eprintln!(
+            "warning: the references could not be checked against each other ({} reference sensors; {}): \
+             nothing here tells a reference whose given geometry the responses contradict; give three reference \
+             sensors or more",
+            rep.reference_checks.len(),
+            first.describe()
+        ),
+        Some(true) => {
+            let worst = freed()
+                .max_by(|a, b| a.1.z.total_cmp(&b.1.z))
+                .map(|(c, _)| c.describe())
+                .unwrap_or_default();
+            crate::out!(
+                "  reference check: each of {} reference sensors, freed and refitted, lands within {} sd of its given \
+                 geometry (largest: {worst})",
+                freed().count(),
+                fmt_num(limit)
+            );
+        }
+        Some(false) => {
+            eprintln!(
+                "warning: reference check failed: a reference sensor, freed and refitted, lands more than {} sd from \
+                 its given geometry, so no free channel is `ok`:",
+                fmt_num(limit)
+            );
+            for c in &rep.reference_checks {
+                eprintln!("  {}", c.describe());
+            }
+        }
+    }
 }
 
 /// `coilcal self-calibrate`.
@@ -243,6 +310,7 @@ pub fn run(args: &SelfCalibrateArgs) -> Result<()> {
         current_sd: args.current_sd.map_or_else(Vec::new, |sd| {
             selfcal::designed_current_sd(&assembled.excitations, sd)
         }),
+        reference_check: args.reference_check.0,
         ..Default::default()
     };
     if args.sessions && params.sessions.iter().all(|&s| s == 0) {
@@ -369,13 +437,31 @@ pub fn run(args: &SelfCalibrateArgs) -> Result<()> {
             );
         }
     }
+    report_reference_check(rep, args.reference_check.0);
+    // Channels that share a status and its reason are said once.
+    let mut said: Vec<(Status, &str, Vec<&str>)> = Vec::new();
     for r in results.iter().filter(|r| r.status != Status::Ok) {
-        eprintln!(
-            "{}: {}: {}",
-            r.status.as_str(),
-            r.channel,
-            r.message.as_deref().unwrap_or_default()
-        );
+        let why = r.message.as_deref().unwrap_or_default();
+        match said
+            .iter_mut()
+            .find(|(s, m, _)| *s == r.status && *m == why)
+        {
+            Some((_, _, names)) => names.push(&r.channel),
+            None => said.push((r.status, why, vec![&r.channel])),
+        }
+    }
+    for (status, why, names) in &said {
+        let who = if names.len() == 1 {
+            names[0].to_string()
+        } else {
+            format!(
+                "{} channels ({}{})",
+                names.len(),
+                names.iter().take(6).copied().collect::<Vec<_>>().join(", "),
+                if names.len() > 6 { ", ..." } else { "" }
+            )
+        };
+        eprintln!("{}: {who}: {why}", status.as_str());
     }
     let rows: Vec<CalibrationRow> = results.iter().map(calibration_row).collect();
     let mut tx = io::Outputs::new();

@@ -1,6 +1,6 @@
 //! `coilcal self-calibrate` end to end on the simulated paper lab: the files it writes, their
-//! accuracy against the truth, and a reference set that cannot fix the gauge refused with nothing
-//! written.
+//! accuracy against the truth, a reference set that cannot fix the gauge refused with nothing
+//! written, and a reference given off its true place found out.
 
 use std::path::Path;
 
@@ -44,6 +44,14 @@ fn self_calibrates_the_paper_array_from_the_mapping_model() {
     run.assert_ok();
     assert!(
         run.stdout.contains("the references fix these 8"),
+        "{}",
+        run.text()
+    );
+    // The four reference sensors agree with each other and the data.
+    assert!(
+        run.stdout.contains(
+            "reference check: each of 4 reference sensors, freed and refitted, lands within 7 sd"
+        ),
         "{}",
         run.text()
     );
@@ -196,4 +204,51 @@ fn one_reference_sensor_is_refused_naming_the_free_dilation() {
     );
     assert_eq!(run.code, Some(2), "{}", run.text());
     assert!(run.stderr.contains("also an input"), "{}", run.text());
+}
+
+/// One reference sensor's rows in refs.tsv 3 mm off its true place: the reference check names it,
+/// and no other channel is `ok` (each would be, unchecked); `--reference-check off` skips it.
+#[test]
+fn a_reference_given_off_its_place_fails_the_reference_check() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    setup(d, &["S1A", "S4D", "S6B", "S3C"]);
+    let text = std::fs::read_to_string(d.join("refs.tsv")).unwrap();
+    let mut lines: Vec<String> = text.lines().map(str::to_string).collect();
+    let x = lines[0].split('\t').position(|c| c == "x").unwrap();
+    for l in lines.iter_mut().skip(1).filter(|l| l.starts_with("S6B-")) {
+        let mut cells: Vec<String> = l.split('\t').map(str::to_string).collect();
+        cells[x] = (cells[x].parse::<f64>().unwrap() + 3e-3).to_string();
+        *l = cells.join("\t");
+    }
+    std::fs::write(d.join("refs.tsv"), lines.join("\n") + "\n").unwrap();
+    let run = self_calibrate(d, &[]);
+    run.assert_ok();
+    assert!(
+        run.stderr.contains("warning: reference check failed")
+            && run.stderr.contains("freed, reference S6B fits"),
+        "{}",
+        run.text()
+    );
+    let cal = io::read_calibration(&d.join("cal.tsv")).unwrap();
+    let is_ref = |c: &str| {
+        ["S1A-", "S4D-", "S6B-", "S3C-"]
+            .iter()
+            .any(|s| c.starts_with(s))
+    };
+    for c in cal.iter().filter(|c| !is_ref(&c.channel)) {
+        assert_eq!(c.status, "poor-fit", "{}", c.channel);
+    }
+    // The 40 are said once, with the reason.
+    assert!(
+        run.stderr.contains("poor-fit: 40 channels (")
+            && run.stderr.contains("the references disagree with the data"),
+        "{}",
+        run.text()
+    );
+    let run = self_calibrate(d, &["--reference-check", "off"]);
+    run.assert_ok();
+    assert!(!run.text().contains("reference check"), "{}", run.text());
+    let cal = io::read_calibration(&d.join("cal.tsv")).unwrap();
+    assert!(cal.iter().all(|c| c.status == "ok"));
 }

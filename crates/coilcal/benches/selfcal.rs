@@ -59,10 +59,17 @@ fn bench_selfcal(c: &mut Criterion) {
         .iter()
         .map(|t| usize::from(t.name.ends_with("-by")))
         .collect();
+    // The fit alone; `reference_check` costs one refit per reference sensor on top.
     let plain = SelfCalParams {
         lmax: 4,
         tail_degrees: 0,
+        reference_check: None,
         ..Default::default()
+    };
+    let checked = SelfCalParams {
+        tail_degrees: 3,
+        reference_check: Some(7.0),
+        ..plain.clone()
     };
     let tail = SelfCalParams {
         tail_degrees: 3,
@@ -86,6 +93,7 @@ fn bench_selfcal(c: &mut Criterion) {
         ("truncation_term", &tail),
         ("truncation_and_current_terms", &current),
         ("drift_and_truncation_term", &drift),
+        ("truncation_term_and_reference_check", &checked),
     ] {
         group.bench_function(name, |b| {
             b.iter(|| {

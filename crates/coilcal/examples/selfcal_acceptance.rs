@@ -455,6 +455,36 @@ fn main() {
                         out.report.model_error_share * 100.0,
                         out.report.noise_scale
                     );
+                    let r = &out.report;
+                    let ok = which
+                        .iter()
+                        .filter(|&&i| out.results[i].status == Status::Ok)
+                        .count();
+                    println!(
+                        "{:<30}|   references {}; {ok} of {} free channels ok; cost {:.4e}, n {} p {}",
+                        "",
+                        match r.references_consistent {
+                            None => "not judged".to_string(),
+                            Some(c) => format!(
+                                "{} (largest z {:.1} over {} freed)",
+                                if c { "agree" } else { "DISAGREE" },
+                                r.reference_checks
+                                    .iter()
+                                    .filter_map(|c| c.outcome.as_ref().ok().map(|f| f.z))
+                                    .fold(0.0, f64::max),
+                                r.reference_checks.iter().filter(|c| c.outcome.is_ok()).count()
+                            ),
+                        },
+                        which.len(),
+                        r.cost_end,
+                        r.observations,
+                        r.unknowns
+                    );
+                    if std::env::var("SC_CHECKS").is_ok_and(|v| v == "1") {
+                        for c in &r.reference_checks {
+                            println!("{:<30}|     {}", "", c.describe());
+                        }
+                    }
                 }
                 Err(e) => println!("{:<30}| self-cal refused: {e}", ""),
             }

@@ -392,3 +392,95 @@ fn refuses_a_session_nothing_ties_to_the_others() {
         "{m}"
     );
 }
+
+/// The reference check (`selfcal::references`): with three reference sensors given at their true
+/// geometry the references agree and every free channel is `ok`; with one of them given 2 mm off,
+/// freeing it puts it back near its true place, the references are found to disagree, that sensor
+/// is named, and no free channel stays `ok`, where without the check every one would be `ok` with
+/// errors many times its sd. With two reference sensors neither can be freed (the dilation about
+/// the other), and the references are not judged.
+#[test]
+fn the_reference_check_names_the_reference_that_disagrees() {
+    let (model, exc, truth, chans) = lab(3, 12, 40, 1e-10);
+    let run = |refs: &[Option<Reference>], check: Option<f64>| {
+        selfcal::self_calibrate(
+            &model.coils,
+            &exc,
+            &chans,
+            refs,
+            SelfStart::Nominal,
+            &SelfCalParams {
+                lmax: 3,
+                reference_check: check,
+                ..Default::default()
+            },
+        )
+        .unwrap()
+    };
+    let free_statuses = |out: &selfcal::SelfCalibration, refs: &[Option<Reference>]| {
+        out.results
+            .iter()
+            .zip(refs)
+            .filter(|(_, r)| r.is_none())
+            .map(|(c, _)| c.status)
+            .collect::<Vec<_>>()
+    };
+    let refs = refs_of(&truth, &[0, 1, 2, 3, 4, 5]);
+    let good = run(&refs, Some(5.0));
+    assert_eq!(good.report.references_consistent, Some(true));
+    assert_eq!(good.report.reference_checks.len(), 3);
+    for c in &good.report.reference_checks {
+        let f = c.outcome.as_ref().unwrap();
+        assert!(f.converged && f.z < 5.0, "{}", c.describe());
+    }
+    assert!(free_statuses(&good, &refs).iter().all(|s| *s == Status::Ok));
+
+    let mut bad = refs.clone();
+    for r in bad[4..6].iter_mut().flatten() {
+        r.position += coilcal::Vec3::new(2e-3, 0.0, 0.0);
+    }
+    let out = run(&bad, Some(5.0));
+    assert_eq!(out.report.references_consistent, Some(false));
+    let worst = out
+        .report
+        .reference_checks
+        .iter()
+        .max_by(|a, b| {
+            let z = |c: &selfcal::references::ReferenceCheck| c.outcome.as_ref().unwrap().z;
+            z(a).total_cmp(&z(b))
+        })
+        .unwrap();
+    assert_eq!(worst.sensor, chans[4].sensor, "{}", worst.describe());
+    let f = worst.outcome.as_ref().unwrap();
+    assert!(
+        (1.8e-3..2.2e-3).contains(&f.distance) && f.z > 20.0,
+        "{}",
+        worst.describe()
+    );
+    for (r, given) in out.results.iter().zip(&bad) {
+        if given.is_none() {
+            assert_eq!(r.status, Status::PoorFit, "{}", r.channel);
+            let m = r.message.as_deref().unwrap();
+            assert!(
+                m.contains("the references disagree with") && m.contains(&chans[4].sensor),
+                "{m}"
+            );
+        }
+    }
+    // Unchecked, the bent solution would pass for a good one.
+    let quiet = run(&bad, None);
+    assert_eq!(quiet.report.references_consistent, None);
+    assert!(quiet.report.reference_checks.is_empty());
+    assert!(free_statuses(&quiet, &bad).iter().all(|s| *s == Status::Ok));
+    let e = errors(&quiet.results, &truth, &bad);
+    assert!(e[3] > 5.0, "position RMS z {} of the unchecked fit", e[3]);
+
+    let two = refs_of(&truth, &[0, 1, 2, 3]);
+    let out = run(&two, Some(5.0));
+    assert_eq!(out.report.references_consistent, None);
+    for c in &out.report.reference_checks {
+        let why = c.outcome.as_ref().unwrap_err();
+        assert!(why.contains("dilation about"), "{why}");
+    }
+    assert!(free_statuses(&out, &two).iter().all(|s| *s == Status::Ok));
+}

@@ -133,6 +133,7 @@
 use std::collections::{BTreeMap, HashMap};
 
 mod components;
+pub mod references;
 
 use levenberg_marquardt::LeastSquaresProblem;
 use nalgebra::{DMatrix, DVector};
@@ -164,6 +165,11 @@ pub enum SelfStart<'a> {
     Prior(&'a Model),
     /// The channels' nominal geometry (channels.tsv), coefficients fitted to it.
     Nominal,
+    /// A self-calibration of the same coils, excitations, channels and runs (e.g. with other
+    /// references): its coefficients, drifts and every channel's estimate (a former reference's
+    /// estimate is its given geometry). Its origin is kept unless [`SelfCalParams::origin`] says
+    /// otherwise.
+    Solution(&'a SelfCalibration),
 }
 
 /// Options of [`self_calibrate`].
@@ -203,6 +209,11 @@ pub struct SelfCalParams {
     /// "Uncertainty"; [`designed_current_sd`] gives one sd to every designed current). Empty, or
     /// 0 where the current is exact. Used with known standard errors only.
     pub current_sd: Vec<Vec<f64>>,
+    /// The reference check ([`references`]): each reference sensor is freed in turn and refitted
+    /// from the solution; when one lands farther from its given geometry than this many sd (7, as
+    /// the normal deviate of its χ²), the references disagree with the data (or the sd are too
+    /// small) and no free channel is `ok`. `None`: not checked.
+    pub reference_check: Option<f64>,
 }
 
 /// [`SelfCalParams::current_sd`] with `sd` for every nonzero coil current of every designed (not
@@ -235,6 +246,7 @@ impl Default for SelfCalParams {
             common_drift: false,
             tail_degrees: 3,
             current_sd: Vec::new(),
+            reference_check: Some(7.0),
         }
     }
 }
@@ -292,6 +304,12 @@ pub struct SelfCalReport {
     pub noise_scale: f64,
     /// Whether the responses came with standard errors.
     pub known_noise: bool,
+    /// The reference check ([`references`]): one entry per reference sensor, empty when not
+    /// asked for.
+    pub reference_checks: Vec<references::ReferenceCheck>,
+    /// Whether the references agree with the data: `None` when not checked, or no reference
+    /// could be freed (two reference sensors each fix the gauge: a third is needed).
+    pub references_consistent: Option<bool>,
 }
 
 /// The result of [`self_calibrate`].
@@ -304,6 +322,18 @@ pub struct SelfCalibration {
     pub results: Vec<ChannelResult>,
     /// What was done.
     pub report: SelfCalReport,
+    /// Per fitted sensor group, the covariance of its parameters.
+    pub covariances: Vec<SensorCovariance>,
+}
+
+/// The covariance of one fitted sensor group's parameters [r, **g**_1, …] (position in m, vector
+/// gains in V/T; the same Σ as the group's sd in [`SelfCalibration::results`]).
+#[derive(Clone, Debug)]
+pub struct SensorCovariance {
+    /// The group's channels, as indices of the input channels, in the order of their gains.
+    pub channels: Vec<usize>,
+    /// (3 + 3 · channels)².
+    pub matrix: DMatrix<f64>,
 }
 
 /// A model of `coils` with no field (lmax 1, zero coefficients, origin 0): what
@@ -1326,6 +1356,30 @@ pub fn self_calibrate(
     start: SelfStart,
     params: &SelfCalParams,
 ) -> Result<SelfCalibration, Error> {
+    let mut out = fit_jointly(coils, excitations, channels, references, start, params)?;
+    if let Some(limit) = params.reference_check {
+        references::check(
+            coils,
+            excitations,
+            channels,
+            references,
+            params,
+            limit,
+            &mut out,
+        );
+    }
+    Ok(out)
+}
+
+/// [`self_calibrate`] without the reference check.
+fn fit_jointly(
+    coils: &[String],
+    excitations: &[Excitation],
+    channels: &[Channel],
+    references: &[Option<Reference>],
+    start: SelfStart,
+    params: &SelfCalParams,
+) -> Result<SelfCalibration, Error> {
     if references.len() != channels.len() {
         return Err(Error::Inconsistent(format!(
             "{} reference entries for {} channels",
@@ -1404,9 +1458,10 @@ pub fn self_calibrate(
     let ref_list: Vec<Reference> = refs.iter().map(|&i| references[i].expect("ref")).collect();
 
     // The start: positions and gains of the free channels, the coefficients, the origin.
-    let prior = match start {
-        SelfStart::Prior(m) => Some(m),
-        SelfStart::Nominal => None,
+    let (prior, previous) = match start {
+        SelfStart::Prior(m) => (Some(m), None),
+        SelfStart::Nominal => (None, None),
+        SelfStart::Solution(s) => (None, Some(s)),
     };
     let mut starts: Vec<Option<(Vec3, Vec3)>> = vec![None; channels.len()];
     let mut start_kind = Start::Nominal;
@@ -1437,6 +1492,33 @@ pub fn self_calibrate(
             }
         }
         start_kind = Start::FirstOrder;
+    } else if let Some(prev) = previous {
+        if prev.model.coils != coils || prev.results.len() != channels.len() {
+            return Err(Error::Inconsistent(format!(
+                "the previous self-calibration has {} coils and {} channels, these inputs {} and {}",
+                prev.model.coils.len(),
+                prev.results.len(),
+                coils.len(),
+                channels.len()
+            )));
+        }
+        for &i in &free {
+            let r = &prev.results[i];
+            if r.position
+                .iter()
+                .chain(r.gain_vector.iter())
+                .all(|v| v.is_finite())
+            {
+                starts[i] = Some((r.position, r.gain_vector));
+                start_kind = r.start;
+            } else {
+                results[i] = Some(ChannelResult::failed(
+                    &channels[i],
+                    Status::NoStart,
+                    "the previous self-calibration has no estimate of this channel".into(),
+                ));
+            }
+        }
     } else {
         let g0 = if ref_list.is_empty() {
             1.0
@@ -1465,9 +1547,11 @@ pub fn self_calibrate(
             "no channel could take part in the self-calibration".into(),
         ));
     }
+    // The coefficients to start from, about their own origin.
+    let start_model = prior.or(previous.map(|s| &s.model));
     let origin = params
         .origin
-        .or(prior.map(|m| m.origin))
+        .or(start_model.map(|m| m.origin))
         .unwrap_or_else(|| crate::model::mean(&positions));
     let radius = positions
         .iter()
@@ -1582,8 +1666,18 @@ pub fn self_calibrate(
         common: params.common_drift,
     };
     let mut drift = DMatrix::zeros(runs_n, n_coils);
+    if let Some(prev) = previous {
+        let d = &prev.report.drift;
+        if d.len() != runs_n || d.iter().any(|r| r.len() != n_coils) {
+            return Err(Error::Inconsistent(format!(
+                "the previous self-calibration has {} runs, these inputs {runs_n}",
+                d.len()
+            )));
+        }
+        drift = DMatrix::from_fn(runs_n, n_coils, |r, j| d[r][j]);
+    }
     let mut beta = DMatrix::zeros(k, n_coils);
-    if let Some(prior) = prior {
+    if let Some(prior) = start_model {
         let rows = prior.coefficients.nrows().min(k);
         // The prior about its own origin; about another origin it is only a start through the
         // first coefficient solve below.
@@ -1621,7 +1715,7 @@ pub fn self_calibrate(
 
     // Without a prior at the origin: coefficients linear, then each channel alone, twice.
     let numerical = |what: &str| Error::Numerical(format!("self-calibration: {what}"));
-    let prior_usable = prior.is_some_and(|m| (m.origin - origin).norm() == 0.0);
+    let prior_usable = start_model.is_some_and(|m| (m.origin - origin).norm() == 0.0);
     let rounds = if prior_usable { 0 } else { 2 };
     for round in 0..=rounds {
         let nm = normal(&frame, &beta, &drift, &mut groups, &mut fixed)
@@ -1829,6 +1923,7 @@ pub fn self_calibrate(
     let model = frame.model(&beta);
     let exc = frame.excitations(&model, &drift);
     let converged_all = converged;
+    let mut covariances = Vec::new();
     for (gi, g) in groups.iter_mut().enumerate() {
         refresh_table(&mut g.data, &exc);
         let prob = g.data.problem(&model, g.position, &g.gains);
@@ -1849,6 +1944,12 @@ pub fn self_calibrate(
                 c[(i, j)] * units[i] * units[j] * sigma2
             })
         });
+        if let Some(matrix) = &cov {
+            covariances.push(SensorCovariance {
+                channels: g.members.clone(),
+                matrix: matrix.clone(),
+            });
+        }
         for (c, &i) in g.members.iter().enumerate() {
             let gv = prob.gain(c);
             let (mut num, mut den) = (0.0, 0.0);
@@ -2005,7 +2106,10 @@ pub fn self_calibrate(
             current_error_scale: kappa2.sqrt(),
             noise_scale: if known_noise { sigma2.sqrt() } else { f64::NAN },
             known_noise,
+            reference_checks: Vec::new(),
+            references_consistent: None,
         },
+        covariances,
     })
 }
 
