@@ -96,15 +96,13 @@ pub fn figure(
         let check = match out.as_ref().map(|o| &o.report) {
             Ok(r) => match r.references_consistent {
                 None => "; references not checked (two reference cells fix the gauge; a third is needed)".to_string(),
-                Some(agree) => format!(
-                    "; reference check: {} (largest {:.1} sd of {} freed)",
-                    if agree { "they agree" } else { "they DISAGREE, no channel ok" },
-                    r.reference_checks
-                        .iter()
-                        .filter_map(|c| c.outcome.as_ref().ok().map(|f| f.z))
-                        .fold(f64::NEG_INFINITY, f64::max),
-                    r.reference_checks.iter().filter(|c| c.outcome.is_ok()).count()
-                ),
+                Some(agree) => {
+                    let (z, freed) = r.largest_reference_deviate().unwrap_or((f64::NAN, 0));
+                    format!(
+                        "; reference check: {} (largest {z:.1} sd of {freed} freed)",
+                        if agree { "they agree" } else { "they DISAGREE, no channel ok" },
+                    )
+                }
             },
             Err(_) => String::new(),
         };

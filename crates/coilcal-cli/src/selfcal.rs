@@ -365,9 +365,10 @@ pub fn run(args: &SelfCalibrateArgs) -> Result<()> {
         rep.condition
     );
     let results = &out.results;
+    // Every fitted channel (a failed reference check leaves them `poor-fit`, with sd).
     let good: Vec<&calibrate::ChannelResult> = results
         .iter()
-        .filter(|r| r.status == Status::Ok && r.sd_pos > 0.0)
+        .filter(|r| matches!(r.status, Status::Ok | Status::PoorFit) && r.sd_pos > 0.0)
         .collect();
     if !good.is_empty() {
         let med =

@@ -73,6 +73,10 @@ fn self_calibrate(d: &Path, responses: &str, output: &str, extra: &[&str]) -> co
         "4",
         "--sessions",
         "--separate-runs",
+        // The sd are compared here, not the references (the check's own tests are in
+        // selfcal_cli.rs); it would double the test's time.
+        "--reference-check",
+        "off",
         "-o",
         output,
     ];

@@ -19,7 +19,9 @@
 //! excitations' currents that the paper lab's sd count (A; `x0.5` the lab's DAC error times 0.5;
 //! default the DAC's error, 0: none); `SC_SINGLE=1` the paper lab's single-coil responses only
 //! (no designed excitations); `SC_PRESET=paper-realistic` that preset's lab; `SC_REF_EFFECTIVE=1` the paper lab's references at their
-//! single-coil session's effective axis and gain (with the OPMs' cross-axis error); `SC_NOISE=F` the OPM
+//! single-coil session's effective axis and gain (with the OPMs' cross-axis error); `SC_CHECKS=1` every
+//! reference sensor's line of the reference check (`selfcal::references`; its outcome is printed
+//! always); `SC_NOISE=F` the OPM
 //! noise times F; `SC_INJECT` designed-current errors added through the true fields (see `inject`). `SC_DRIFT=0 SC_TAIL=0` is the self-calibration without either uncertainty model.
 
 use coilcal::calibrate::selfcal::{self, Reference, SelfCalParams, SelfStart};
@@ -461,24 +463,16 @@ fn main() {
                         .filter(|&&i| out.results[i].status == Status::Ok)
                         .count();
                     println!(
-                        "{:<30}|   references {}; {ok} of {} free channels ok; cost {:.4e}, n {} p {}",
+                        "{:<30}|   references {}; {ok} of {} free channels ok",
                         "",
-                        match r.references_consistent {
-                            None => "not judged".to_string(),
-                            Some(c) => format!(
-                                "{} (largest z {:.1} over {} freed)",
+                        match (r.references_consistent, r.largest_reference_deviate()) {
+                            (Some(c), Some((z, freed))) => format!(
+                                "{} (largest z {z:.1} over {freed} freed)",
                                 if c { "agree" } else { "DISAGREE" },
-                                r.reference_checks
-                                    .iter()
-                                    .filter_map(|c| c.outcome.as_ref().ok().map(|f| f.z))
-                                    .fold(0.0, f64::max),
-                                r.reference_checks.iter().filter(|c| c.outcome.is_ok()).count()
                             ),
+                            _ => "not judged".to_string(),
                         },
-                        which.len(),
-                        r.cost_end,
-                        r.observations,
-                        r.unknowns
+                        which.len()
                     );
                     if std::env::var("SC_CHECKS").is_ok_and(|v| v == "1") {
                         for c in &r.reference_checks {

@@ -170,16 +170,26 @@ fn starts_from_a_poor_prior_model() {
     assert!(e[0] < 1e-4 && e[1] < 1e-3 && e[2] < 1e-3, "{e:?}");
 }
 
+/// The self-calibration of `lab`'s channels from their nominal geometry.
+fn from_nominal(
+    model: &Model,
+    exc: &[Excitation],
+    chans: &[Channel],
+    refs: &[Option<Reference>],
+    params: &SelfCalParams,
+) -> Result<selfcal::SelfCalibration, Error> {
+    selfcal::self_calibrate(&model.coils, exc, chans, refs, SelfStart::Nominal, params)
+}
+
 #[test]
 fn refuses_what_the_references_cannot_fix() {
     let (model, exc, truth, chans) = lab(3, 12, 40, 1e-10);
     let run = |refs: &[Option<Reference>], lmax: usize| {
-        selfcal::self_calibrate(
-            &model.coils,
+        from_nominal(
+            &model,
             &exc,
             &chans,
             refs,
-            SelfStart::Nominal,
             &SelfCalParams {
                 lmax,
                 ..Default::default()
@@ -403,12 +413,11 @@ fn refuses_a_session_nothing_ties_to_the_others() {
 fn the_reference_check_names_the_reference_that_disagrees() {
     let (model, exc, truth, chans) = lab(3, 12, 40, 1e-10);
     let run = |refs: &[Option<Reference>], check: Option<f64>| {
-        selfcal::self_calibrate(
-            &model.coils,
+        from_nominal(
+            &model,
             &exc,
             &chans,
             refs,
-            SelfStart::Nominal,
             &SelfCalParams {
                 lmax: 3,
                 reference_check: check,

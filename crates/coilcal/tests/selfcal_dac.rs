@@ -112,6 +112,8 @@ fn paper_lab(
                     } else {
                         Vec::new()
                     },
+                    // The sd's honesty over seeds is measured here, not the references'.
+                    reference_check: None,
                     ..Default::default()
                 },
             )
@@ -243,6 +245,7 @@ fn gaussian_current_errors_of_known_sd_give_honest_sd() {
                 &SelfCalParams {
                     lmax: 3,
                     current_sd,
+                    reference_check: None,
                     ..Default::default()
                 },
             )

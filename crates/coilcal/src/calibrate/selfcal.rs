@@ -312,6 +312,19 @@ pub struct SelfCalReport {
     pub references_consistent: Option<bool>,
 }
 
+impl SelfCalReport {
+    /// The reference check's largest deviate and the number of reference sensors it freed (their
+    /// refits made), `None` when none was.
+    pub fn largest_reference_deviate(&self) -> Option<(f64, usize)> {
+        let z: Vec<f64> = self
+            .reference_checks
+            .iter()
+            .filter_map(|c| c.outcome.as_ref().ok().map(|f| f.z))
+            .collect();
+        (!z.is_empty()).then(|| (z.iter().copied().fold(f64::NEG_INFINITY, f64::max), z.len()))
+    }
+}
+
 /// The result of [`self_calibrate`].
 #[derive(Clone, Debug)]
 pub struct SelfCalibration {

@@ -306,7 +306,9 @@ fn compare(
 
 /// The one-sided standard normal deviate whose tail is that of χ² with `k` degrees of freedom at
 /// `chi2` (Wilson–Hilferty: (χ²/k)^(1/3) is nearly normal with mean 1 − 2/(9k) and variance
-/// 2/(9k); within 0.1 of the exact deviate from k = 6 up, and finite where the tail underflows).
+/// 2/(9k)). Finite where the tail underflows; within 0.03 of the exact deviate up to 3 sd, and
+/// below it further out (for k = 9 by 0.11 at 5 sd and 0.28 at 7): a limit in these units is
+/// conservative.
 pub fn normal_equivalent(chi2: f64, k: usize) -> f64 {
     let v = 2.0 / (9.0 * k as f64);
     ((chi2 / k as f64).cbrt() - (1.0 - v)) / v.sqrt()
@@ -317,17 +319,21 @@ mod tests {
     use super::normal_equivalent;
     use statrs::distribution::{ChiSquared, ContinuousCDF, Normal};
 
-    /// Against the exact deviate Φ⁻¹(1 − sf) for the degrees of freedom of a one- and a
-    /// two-channel sensor, from the median to far in the tail.
+    /// Against the exact deviate Φ⁻¹(1 − sf) for the degrees of freedom of one, two and three
+    /// channels: close to 3 sd, below it (conservative) but within 0.4 out to 7.
     #[test]
     fn normal_equivalent_matches_the_exact_chi2_tail() {
         let n = Normal::standard();
-        for k in [6usize, 9] {
+        for k in [6usize, 9, 12] {
             let law = ChiSquared::new(k as f64).unwrap();
             for z in [0.0, 1.0, 2.0, 3.0, 5.0, 7.0] {
                 let chi2 = law.inverse_cdf(n.cdf(z));
                 let w = normal_equivalent(chi2, k);
-                assert!((w - z).abs() < 0.1, "k {k}, z {z}: {w}");
+                if z <= 3.0 {
+                    assert!((w - z).abs() < 0.03, "k {k}, z {z}: {w}");
+                } else {
+                    assert!(w <= z && w > z - 0.4, "k {k}, z {z}: {w}");
+                }
             }
         }
     }
