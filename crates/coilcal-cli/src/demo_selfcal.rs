@@ -96,13 +96,14 @@ pub fn figure(
         let check = match out.as_ref().map(|o| &o.report) {
             Ok(r) => match r.references_consistent {
                 None => "; references not checked (two reference cells fix the gauge; a third is needed)".to_string(),
-                Some(agree) => {
-                    let (z, freed) = r.largest_reference_deviate().unwrap_or((f64::NAN, 0));
-                    format!(
-                        "; reference check: {} (largest {z:.1} sd of {freed} freed)",
+                Some(agree) => match r.largest_reference_deviate() {
+                    Some((worst, freed)) => format!(
+                        "; reference check of {freed}: {} (largest: {})",
                         if agree { "they agree" } else { "they DISAGREE, no channel ok" },
-                    )
-                }
+                        worst.describe()
+                    ),
+                    None => String::new(),
+                },
             },
             Err(_) => String::new(),
         };

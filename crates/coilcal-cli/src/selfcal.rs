@@ -150,11 +150,6 @@ fn report_reference_check(rep: &selfcal::SelfCalReport, limit: Option<f64>) {
     let (Some(limit), Some(first)) = (limit, rep.reference_checks.first()) else {
         return;
     };
-    let freed = || {
-        rep.reference_checks
-            .iter()
-            .filter_map(|c| c.outcome.as_ref().ok().map(|f| (c, f)))
-    };
     match rep.references_consistent {
         None => eprintln!(
             "warning: the references could not be checked against each other ({} reference sensors; {}): \
@@ -164,15 +159,15 @@ fn report_reference_check(rep: &selfcal::SelfCalReport, limit: Option<f64>) {
             first.describe()
         ),
         Some(true) => {
-            let worst = freed()
-                .max_by(|a, b| a.1.z.total_cmp(&b.1.z))
-                .map(|(c, _)| c.describe())
-                .unwrap_or_default();
+            let (worst, freed) = rep
+                .largest_reference_deviate()
+                .expect("judged, so one was freed");
             crate::out!(
-                "  reference check: each of {} reference sensors, freed and refitted, lands within {} sd of its given \
-                 geometry (largest: {worst})",
-                freed().count(),
-                fmt_num(limit)
+                "  reference check: each of {freed} reference sensors, freed and refitted, lands within {} sd of its \
+                 given geometry (largest: {}; a negative deviate: χ² below its degrees of freedom, sd larger \
+                 than the errors)",
+                fmt_num(limit),
+                worst.describe()
             );
         }
         Some(false) => {

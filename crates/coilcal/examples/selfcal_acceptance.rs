@@ -466,9 +466,10 @@ fn main() {
                         "{:<30}|   references {}; {ok} of {} free channels ok",
                         "",
                         match (r.references_consistent, r.largest_reference_deviate()) {
-                            (Some(c), Some((z, freed))) => format!(
-                                "{} (largest z {z:.1} over {freed} freed)",
+                            (Some(c), Some((worst, freed))) => format!(
+                                "{} (largest z {:.1} over {freed} freed)",
                                 if c { "agree" } else { "DISAGREE" },
+                                worst.outcome.as_ref().map_or(f64::NAN, |f| f.z)
                             ),
                             _ => "not judged".to_string(),
                         },

@@ -313,15 +313,19 @@ pub struct SelfCalReport {
 }
 
 impl SelfCalReport {
-    /// The reference check's largest deviate and the number of reference sensors it freed (their
-    /// refits made), `None` when none was.
-    pub fn largest_reference_deviate(&self) -> Option<(f64, usize)> {
-        let z: Vec<f64> = self
+    /// The reference check's reference sensor of the largest deviate, and how many it freed (their
+    /// refits made); `None` when none was.
+    pub fn largest_reference_deviate(&self) -> Option<(&references::ReferenceCheck, usize)> {
+        let freed: Vec<(&references::ReferenceCheck, f64)> = self
             .reference_checks
             .iter()
-            .filter_map(|c| c.outcome.as_ref().ok().map(|f| f.z))
+            .filter_map(|c| c.outcome.as_ref().ok().map(|f| (c, f.z)))
             .collect();
-        (!z.is_empty()).then(|| (z.iter().copied().fold(f64::NEG_INFINITY, f64::max), z.len()))
+        let n = freed.len();
+        freed
+            .into_iter()
+            .max_by(|a, b| a.1.total_cmp(&b.1))
+            .map(|(c, _)| (c, n))
     }
 }
 

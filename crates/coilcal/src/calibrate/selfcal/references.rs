@@ -42,6 +42,10 @@
 //! disagrees most: either a reference is wrong, or the estimates are less certain than their sd say
 //! (the fourth row: too few references for the sd's linearisation); either way not `ok`.
 //!
+//! It is a test against the sd, so as strong as they are honest: where they are far too large (the
+//! demo's `paper` lab without `--current-sd`, whose designed-current errors the truncation term takes
+//! for omitted fields, χ² 0.0–0.1 of 9) it can pass what it would otherwise flag.
+//!
 //! It needs three reference sensors at least: with two, freeing either leaves one position and the
 //! dilation about it free. A refit that cannot be made (a gauge mode left free, too few data) is
 //! reported with its reason; when no reference could be freed, the references are not judged. The
