@@ -95,7 +95,10 @@ pub fn figure(
         };
         let check = match out.as_ref().map(|o| &o.report) {
             Ok(r) => match r.references_consistent {
-                None => "; references not checked (two reference cells fix the gauge; a third is needed)".to_string(),
+                None if r.reference_checks.len() < 3 => {
+                    "; references not checked (two reference cells fix the gauge; a third is needed)".to_string()
+                }
+                None => "; references not checked (no refit of a freed reference could be judged)".to_string(),
                 Some(agree) => match r.largest_reference_deviate() {
                     Some((worst, freed)) => format!(
                         "; reference check of {freed}: {} (largest: {})",

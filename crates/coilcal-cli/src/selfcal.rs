@@ -151,13 +151,23 @@ fn report_reference_check(rep: &selfcal::SelfCalReport, limit: Option<f64>) {
         return;
     };
     match rep.references_consistent {
-        None => eprintln!(
+        None if rep.reference_checks.len() < 3 => eprintln!(
             "warning: the references could not be checked against each other ({} reference sensors; {}): \
              nothing here tells a reference whose given geometry the responses contradict; give three reference \
              sensors or more",
             rep.reference_checks.len(),
             first.describe()
         ),
+        None => {
+            eprintln!(
+                "warning: the references could not be checked against each other: no refit of a freed reference \
+                 sensor could be judged, so nothing here tells a reference whose given geometry the responses \
+                 contradict:"
+            );
+            for c in &rep.reference_checks {
+                eprintln!("  {}", c.describe());
+            }
+        }
         Some(true) => {
             let (worst, freed) = rep
                 .largest_reference_deviate()

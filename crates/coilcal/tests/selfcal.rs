@@ -484,9 +484,35 @@ fn the_reference_check_names_the_reference_that_disagrees() {
     let e = errors(&quiet.results, &truth, &bad);
     assert!(e[3] > 5.0, "position RMS z {} of the unchecked fit", e[3]);
 
+    // A sensor only partly a reference (channel 6 of sensor 4; channel 7 free): its reference
+    // channel is judged through its group's covariance.
+    let partial = refs_of(&truth, &[0, 1, 2, 3, 4, 5, 6]);
+    let out = run(&partial, Some(5.0));
+    assert_eq!(out.report.references_consistent, Some(true));
+    let c = &out.report.reference_checks[3];
+    assert_eq!(c.channels, vec![chans[6].name.clone()]);
+    let f = c.outcome.as_ref().unwrap();
+    assert!(f.dof == 6 && f.z < 5.0, "{}", c.describe());
+    // The limit must be a number of sd above 0.
+    for bad in [0.0, -1.0, f64::NAN] {
+        let r = from_nominal(
+            &model,
+            &exc,
+            &chans,
+            &refs,
+            &SelfCalParams {
+                lmax: 3,
+                reference_check: Some(bad),
+                ..Default::default()
+            },
+        );
+        assert!(matches!(r, Err(Error::InvalidOption(_))), "{bad}");
+    }
+
     let two = refs_of(&truth, &[0, 1, 2, 3]);
     let out = run(&two, Some(5.0));
     assert_eq!(out.report.references_consistent, None);
+    assert_eq!(out.report.reference_checks.len(), 2);
     for c in &out.report.reference_checks {
         let why = c.outcome.as_ref().unwrap_err();
         assert!(why.contains("dilation about"), "{why}");

@@ -307,19 +307,26 @@ pub struct SelfCalReport {
     /// The reference check ([`references`]): one entry per reference sensor, empty when not
     /// asked for.
     pub reference_checks: Vec<references::ReferenceCheck>,
-    /// Whether the references agree with the data: `None` when not checked, or no reference
-    /// could be freed (two reference sensors each fix the gauge: a third is needed).
+    /// Whether the references agree with the data: `None` when not checked, or no refit could be
+    /// judged (none could be made, e.g. two reference sensors each fix the gauge and a third is
+    /// needed; or none converged within the limit).
     pub references_consistent: Option<bool>,
 }
 
 impl SelfCalReport {
-    /// The reference check's reference sensor of the largest deviate, and how many it freed (their
-    /// refits made); `None` when none was.
+    /// The reference check's reference sensor of the largest deviate, and how many refits it
+    /// judged ([`references::Freed::judged`]); `None` when none was.
     pub fn largest_reference_deviate(&self) -> Option<(&references::ReferenceCheck, usize)> {
         let freed: Vec<(&references::ReferenceCheck, f64)> = self
             .reference_checks
             .iter()
-            .filter_map(|c| c.outcome.as_ref().ok().map(|f| (c, f.z)))
+            .filter_map(|c| {
+                c.outcome
+                    .as_ref()
+                    .ok()
+                    .filter(|f| f.judged)
+                    .map(|f| (c, f.z))
+            })
             .collect();
         let n = freed.len();
         freed
@@ -341,6 +348,9 @@ pub struct SelfCalibration {
     pub report: SelfCalReport,
     /// Per fitted sensor group, the covariance of its parameters.
     pub covariances: Vec<SensorCovariance>,
+    /// Per input channel, whether it took part in the joint fit (fitted, or held as a reference);
+    /// not: excluded, unusable, or its start failed.
+    pub took_part: Vec<bool>,
 }
 
 /// The covariance of one fitted sensor group's parameters [r, **g**_1, …] (position in m, vector
@@ -1373,6 +1383,14 @@ pub fn self_calibrate(
     start: SelfStart,
     params: &SelfCalParams,
 ) -> Result<SelfCalibration, Error> {
+    if let Some(l) = params
+        .reference_check
+        .filter(|l| !(l.is_finite() && *l > 0.0))
+    {
+        return Err(Error::InvalidOption(format!(
+            "the reference check's limit is {l}: it must be a number of sd above 0"
+        )));
+    }
     let mut out = fit_jointly(coils, excitations, channels, references, start, params)?;
     if let Some(limit) = params.reference_check {
         references::check(
@@ -1519,21 +1537,24 @@ fn fit_jointly(
                 channels.len()
             )));
         }
+        if prev.took_part.len() != channels.len() {
+            return Err(Error::Inconsistent(
+                "the previous self-calibration does not say which channels took part".into(),
+            ));
+        }
         for &i in &free {
             let r = &prev.results[i];
-            if r.position
+            let finite = r
+                .position
                 .iter()
                 .chain(r.gain_vector.iter())
-                .all(|v| v.is_finite())
-            {
+                .all(|v| v.is_finite());
+            if prev.took_part[i] && finite {
                 starts[i] = Some((r.position, r.gain_vector));
                 start_kind = r.start;
             } else {
-                results[i] = Some(ChannelResult::failed(
-                    &channels[i],
-                    Status::NoStart,
-                    "the previous self-calibration has no estimate of this channel".into(),
-                ));
+                // Left out of that fit (its start failed), so out of this one: as it was.
+                results[i] = Some(r.clone());
             }
         }
     } else {
@@ -2084,6 +2105,14 @@ fn fit_jointly(
             final_fit: super::FinalFitChoice::NotAsked,
         });
     }
+    let mut took_part = vec![false; channels.len()];
+    for i in groups
+        .iter()
+        .flat_map(|g| g.members.iter().copied())
+        .chain(fixed.iter().map(|f| f.index))
+    {
+        took_part[i] = true;
+    }
     let coil_nrmse = num
         .iter()
         .zip(&den)
@@ -2127,6 +2156,7 @@ fn fit_jointly(
             references_consistent: None,
         },
         covariances,
+        took_part,
     })
 }
 

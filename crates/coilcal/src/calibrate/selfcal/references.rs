@@ -63,7 +63,7 @@ use crate::Vec3;
 /// A reference sensor freed and refitted.
 #[derive(Clone, Debug)]
 pub struct Freed {
-    /// The largest distance of a channel's fitted position from its given one (m).
+    /// The distance of the fitted position from the freed channels' mean given position (m).
     pub distance: f64,
     /// The largest angle between a channel's fitted and given axes (rad).
     pub angle: f64,
@@ -81,6 +81,8 @@ pub struct Freed {
     pub converged: bool,
     /// The refit's LM iterations.
     pub iterations: usize,
+    /// Whether it counts: converged, or not converged but beyond the limit already.
+    pub judged: bool,
 }
 
 /// Most LM iterations of a refit: 12–77 suffice on healthy paper labs. The refit of a reference
@@ -176,6 +178,7 @@ pub(super) fn check(
             .and_then(|refit| {
                 compare(&refit, references, members).map(|f| Freed {
                     iterations: refit.report.iterations,
+                    judged: f.converged || f.z > limit,
                     ..f
                 })
             });
@@ -186,11 +189,10 @@ pub(super) fn check(
             }
         })
         .collect();
-    // Judged: converged refits, and unconverged ones that are beyond the limit already.
     let worst = checks
         .iter()
         .filter_map(|c| c.outcome.as_ref().ok().map(|f| (c, f)))
-        .filter(|(_, f)| f.converged || f.z > limit)
+        .filter(|(_, f)| f.judged)
         .max_by(|a, b| a.1.z.total_cmp(&b.1.z));
     out.report.references_consistent = worst.map(|(_, f)| f.z <= limit);
     if let Some((c, _)) = worst.filter(|(_, f)| f.z > limit) {
@@ -237,6 +239,7 @@ fn compare(
         z: 0.0,
         converged: true,
         iterations: 0,
+        judged: false,
     };
     for &i in members {
         let r = &refit.results[i];
@@ -260,30 +263,34 @@ fn compare(
             return Err("its refit diverged (non-finite parameters)".into());
         }
     }
+    // The group holding the freed channels (with free channels of the same sensor, if only some of
+    // its channels were references): its position and the freed channels' gains.
     let cov = refit
         .covariances
         .iter()
-        .find(|c| {
-            c.channels.len() == members.len() && members.iter().all(|i| c.channels.contains(i))
-        })
+        .find(|c| members.iter().all(|i| c.channels.contains(i)))
         .ok_or("its refit gives it no covariance")?;
-    // d = estimate − given, in the order of the covariance: the position (the group's one, against
-    // the mean given position of its channels), then each channel's vector gain.
+    let mut rows: Vec<usize> = vec![0, 1, 2];
+    for &i in members {
+        let k = cov
+            .channels
+            .iter()
+            .position(|&c| c == i)
+            .expect("contained");
+        rows.extend(3 + 3 * k..6 + 3 * k);
+    }
+    // d = estimate − given: the group's position against the mean given position of the freed
+    // channels, then each freed channel's vector gain.
     let given = |i: usize| references[i].expect("a reference");
-    let centre = cov
-        .channels
-        .iter()
-        .map(|&i| given(i).position)
-        .sum::<Vec3>()
-        / cov.channels.len() as f64;
-    let mut d = DVector::zeros(3 + 3 * cov.channels.len());
-    d.rows_mut(0, 3)
-        .copy_from(&(refit.results[cov.channels[0]].position - centre));
-    for (k, &i) in cov.channels.iter().enumerate() {
+    let centre = members.iter().map(|&i| given(i).position).sum::<Vec3>() / members.len() as f64;
+    let mut d = DVector::zeros(rows.len());
+    let position = refit.results[members[0]].position;
+    d.rows_mut(0, 3).copy_from(&(position - centre));
+    f.distance = (position - centre).norm();
+    for (k, &i) in members.iter().enumerate() {
         let (r, g) = (&refit.results[i], given(i));
         d.rows_mut(3 + 3 * k, 3)
             .copy_from(&(r.gain_vector - g.axis.normalize() * g.gain));
-        f.distance = f.distance.max((r.position - g.position).norm());
         f.angle = f.angle.max(r.axis().angle(&g.axis));
         let gain = r.gain() / g.gain - 1.0;
         if gain.abs() > f.gain.abs() {
@@ -291,18 +298,22 @@ fn compare(
         }
     }
     // χ² = dᵀ Σ⁺ d, scaled so that the pseudo-inverse is well conditioned (metres against V/T).
-    let scale: Vec<f64> = (0..d.len()).map(|j| cov.matrix[(j, j)].sqrt()).collect();
+    let scale: Vec<f64> = rows.iter().map(|&a| cov.matrix[(a, a)].sqrt()).collect();
     if scale.iter().any(|s| !(s.is_finite() && *s > 0.0)) {
         return Err("its refit gives it no sd".into());
     }
-    let corr = DMatrix::from_fn(d.len(), d.len(), |a, b| {
-        cov.matrix[(a, b)] / (scale[a] * scale[b])
+    let corr = DMatrix::from_fn(rows.len(), rows.len(), |a, b| {
+        cov.matrix[(rows[a], rows[b])] / (scale[a] * scale[b])
     });
-    let dn = DVector::from_fn(d.len(), |a, _| d[a] / scale[a]);
+    let dn = DVector::from_fn(rows.len(), |a, _| d[a] / scale[a]);
     let pinv = corr
         .pseudo_inverse(1e-12)
         .map_err(|e| format!("its covariance cannot be inverted: {e}"))?;
-    f.chi2 = (dn.transpose() * pinv * &dn)[(0, 0)].max(0.0);
+    let chi2 = (dn.transpose() * pinv * &dn)[(0, 0)];
+    if !chi2.is_finite() {
+        return Err("its chi2 is not finite".into());
+    }
+    f.chi2 = chi2.max(0.0);
     f.dof = d.len();
     f.z = normal_equivalent(f.chi2, f.dof);
     Ok(f)
