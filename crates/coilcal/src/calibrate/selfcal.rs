@@ -1373,8 +1373,12 @@ fn apply(
 ///   cannot determine the coefficients (the reduced normal matrix is singular);
 /// - [`Error::NotEnoughData`] when the unknowns outnumber the independent responses;
 /// - [`Error::Inconsistent`] for mismatched inputs (also a [`SelfCalParams::current_sd`] not of one
-///   row per excitation and one sd per coil), [`Error::InvalidOption`] for a negative sd;
+///   row per excitation and one sd per coil), [`Error::InvalidOption`] for a negative sd or a
+///   [`SelfCalParams::reference_check`] limit that is not above 0;
 /// - [`Error::Numerical`] if the fit fails.
+///
+/// The reference check's refits that cannot be made are not errors: they are reported in
+/// [`SelfCalReport::reference_checks`].
 pub fn self_calibrate(
     coils: &[String],
     excitations: &[Excitation],
