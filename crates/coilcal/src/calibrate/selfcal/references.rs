@@ -20,6 +20,9 @@
 //!
 //! χ² = (θ̂ − θ)ᵀ Σ⁻¹ (θ̂ − θ),  k = 3 + 3 · channels degrees of freedom,
 //!
+//! (a sensor only some of whose channels are references: those join its free channels' group, and
+//! θ is the group's position and their gains, k = 3 + 3 · freed channels),
+//!
 //! told as the one-sided normal deviate of its tail ([`normal_equivalent`]). The full quadratic
 //! form matters: the refit places a freed sensor poorly in some directions and well in others, so
 //! per-quantity ratios |r̂ − r|/sd_pos miss a shift along a well-determined one (a reference given
