@@ -519,3 +519,48 @@ fn the_reference_check_names_the_reference_that_disagrees() {
     }
     assert!(free_statuses(&out, &two).iter().all(|s| *s == Status::Ok));
 }
+
+/// A restart from a solution (`SelfStart::Solution`, what the reference check refits from) is the
+/// same problem: a sensor whose start failed (30 cm out, beyond the model's volume) stays out of it,
+/// and the restart reproduces the solution.
+#[test]
+fn a_restart_from_a_solution_keeps_out_what_the_fit_left_out() {
+    let model = synthetic_model(12, 3, 11).unwrap();
+    let exc = Excitation::single_coils(&model);
+    let mut truth = random_channels(80, 2, &model.origin, 0.08, 2.7e9, 12);
+    for t in truth[78..].iter_mut() {
+        t.position = model.origin + coilcal::Vec3::new(0.3, 0.0, 0.0);
+    }
+    let chans = model_channels(&model, &exc, &truth, 1e-10, 13);
+    let refs = refs_of(&truth, &[0, 1, 2, 3, 4, 5]);
+    let params = SelfCalParams {
+        lmax: 3,
+        ..Default::default()
+    };
+    let run = |start: SelfStart, check: Option<f64>| {
+        selfcal::self_calibrate(
+            &model.coils,
+            &exc,
+            &chans,
+            &refs,
+            start,
+            &SelfCalParams {
+                reference_check: check,
+                ..params.clone()
+            },
+        )
+        .unwrap()
+    };
+    let out = run(SelfStart::Prior(&model), Some(7.0));
+    assert_eq!(out.results[78].status, Status::OutsideModel);
+    assert!(!out.took_part[78] && !out.took_part[79] && out.took_part[10]);
+    assert_eq!(out.report.references_consistent, Some(true));
+    let again = run(SelfStart::Solution(&out), None);
+    assert_eq!(again.report.fitted, out.report.fitted);
+    assert_eq!(again.results[78].status, Status::OutsideModel);
+    for (a, b) in again.results.iter().zip(&out.results) {
+        if b.status == Status::Ok {
+            assert!((a.position - b.position).norm() < 1e-9, "{}", a.channel);
+        }
+    }
+}
