@@ -52,9 +52,10 @@
 //! It needs three reference sensors at least: with two, freeing either leaves one position and the
 //! dilation about it free. A refit that cannot be made (a gauge mode left free, too few data) is
 //! reported with its reason; when no reference could be freed, the references are not judged. The
-//! cost is one refit per reference sensor, from the solution, each about as long as the fit (12–77
-//! LM iterations on healthy paper labs, and its uncertainty): `coilcal self-calibrate` on the
-//! `paper` dataset with 4 reference sensors takes 3.7 s instead of 0.64 s (`--reference-check off`).
+//! cost is one refit per reference sensor, from the solution, each one to three times as long as
+//! the fit (12–77 LM iterations on healthy paper labs, and its uncertainty): `coilcal
+//! self-calibrate` on the `paper` dataset with 4 reference sensors takes 3.7 s instead of 0.64 s
+//! (`--reference-check off`), the bench `selfcal_paper_lab_8_refs` 3.70 s instead of 0.352 s.
 //! A refit that has not converged within [`REFIT_ITERATIONS`] counts only as disagreement.
 
 use nalgebra::{DMatrix, DVector};
