@@ -76,7 +76,7 @@ pub struct Freed {
     /// χ² = dᵀ Σ⁻¹ d of the sensor's parameters [r, **g**_1, …] against their given values, Σ the
     /// refit's covariance of them.
     pub chi2: f64,
-    /// Its degrees of freedom, 3 + 3 · channels.
+    /// Its degrees of freedom: 3 + 3 · channels, less any direction the covariance does not hold.
     pub dof: usize,
     /// χ² as a one-sided normal deviate ([`normal_equivalent`]): "sd" in the limit.
     pub z: f64,
@@ -310,15 +310,19 @@ fn compare(
         cov.matrix[(rows[a], rows[b])] / (scale[a] * scale[b])
     });
     let dn = DVector::from_fn(rows.len(), |a, _| d[a] / scale[a]);
-    let pinv = corr
+    // Directions the covariance does not hold (a singular value below 1e-12 of the unit diagonal)
+    // are dropped, and with them their degrees of freedom.
+    let svd = corr.svd(true, true);
+    let rank = svd.singular_values.iter().filter(|&&v| v > 1e-12).count();
+    let pinv = svd
         .pseudo_inverse(1e-12)
         .map_err(|e| format!("its covariance cannot be inverted: {e}"))?;
     let chi2 = (dn.transpose() * pinv * &dn)[(0, 0)];
-    if !chi2.is_finite() {
+    if !chi2.is_finite() || rank == 0 {
         return Err("its chi2 is not finite".into());
     }
     f.chi2 = chi2.max(0.0);
-    f.dof = d.len();
+    f.dof = rank;
     f.z = normal_equivalent(f.chi2, f.dof);
     Ok(f)
 }
