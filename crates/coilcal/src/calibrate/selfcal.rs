@@ -1410,6 +1410,15 @@ pub fn self_calibrate(
     Ok(out)
 }
 
+/// What groups channel `c` with others: its sensor in a joint fit, else its own name.
+fn group_key(c: &Channel, joint: bool) -> &str {
+    if joint {
+        &c.sensor
+    } else {
+        &c.name
+    }
+}
+
 /// [`self_calibrate`] without the reference check.
 fn fit_jointly(
     coils: &[String],
@@ -1618,11 +1627,7 @@ fn fit_jointly(
     let mut group_of: HashMap<&str, usize> = HashMap::new();
     let mut members: Vec<Vec<usize>> = Vec::new();
     for &i in &free {
-        let key = if params.calibrate.joint {
-            channels[i].sensor.as_str()
-        } else {
-            channels[i].name.as_str()
-        };
+        let key = group_key(&channels[i], params.calibrate.joint);
         let g = *group_of.entry(key).or_insert_with(|| {
             members.push(Vec::new());
             members.len() - 1

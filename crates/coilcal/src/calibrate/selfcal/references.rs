@@ -60,7 +60,7 @@
 
 use nalgebra::{DMatrix, DVector};
 
-use super::{fit_jointly, Reference, SelfCalParams, SelfCalibration, SelfStart};
+use super::{fit_jointly, group_key, Reference, SelfCalParams, SelfCalibration, SelfStart};
 use crate::calibrate::{Channel, Excitation, Status};
 use crate::Vec3;
 
@@ -147,14 +147,10 @@ pub(super) fn check(
         if references[i].is_none() || out.results[i].status != Status::Ok {
             continue;
         }
-        let key = if params.calibrate.joint {
-            &c.sensor
-        } else {
-            &c.name
-        };
+        let key = group_key(c, params.calibrate.joint);
         match sensors.iter_mut().find(|(s, _)| s == key) {
             Some((_, m)) => m.push(i),
-            None => sensors.push((key.clone(), vec![i])),
+            None => sensors.push((key.to_string(), vec![i])),
         }
     }
     let inner = SelfCalParams {
@@ -193,20 +189,19 @@ pub(super) fn check(
             }
         })
         .collect();
-    let worst = checks
-        .iter()
-        .filter_map(|c| c.outcome.as_ref().ok().map(|f| (c, f)))
-        .filter(|(_, f)| f.judged)
-        .max_by(|a, b| a.1.z.total_cmp(&b.1.z));
-    out.report.references_consistent = worst.map(|(_, f)| f.z <= limit);
-    if let Some((c, _)) = worst.filter(|(_, f)| f.z > limit) {
+    out.report.reference_checks = checks;
+    let worst = out.report.largest_reference_deviate().map(|(c, _)| {
+        let z = c.outcome.as_ref().map_or(f64::NAN, |f| f.z);
+        (c.describe(), z)
+    });
+    out.report.references_consistent = worst.as_ref().map(|(_, z)| *z <= limit);
+    if let Some((worst, _)) = worst.filter(|(_, z)| *z > limit) {
         let why = format!(
-            "reference check failed: {} (at most {limit} sd accepted): either the references disagree with \
+            "reference check failed: {worst} (at most {limit} sd accepted): either the references disagree with \
              the data (a given position, axis or gain that the responses contradict, e.g. an OPM's axis given \
              as its true one where it reads along its session's effective axis) and the array and the coil \
              fields bend to meet them, or the estimates are less certain than their sd say (too few \
-             references: add some); check the references, or leave the disagreeing ones out",
-            c.describe()
+             references: add some); check the references, or leave the disagreeing ones out"
         );
         for (i, r) in out.results.iter_mut().enumerate() {
             if references[i].is_none() && r.status == Status::Ok {
@@ -215,7 +210,7 @@ pub(super) fn check(
             }
         }
     }
-    for (c, (_, members)) in checks.iter().zip(&sensors) {
+    for (c, (_, members)) in out.report.reference_checks.iter().zip(&sensors) {
         for &i in members {
             let r = &mut out.results[i];
             r.message = Some(format!(
@@ -225,7 +220,6 @@ pub(super) fn check(
             ));
         }
     }
-    out.report.reference_checks = checks;
 }
 
 /// The freed `members`' estimates in `refit` against their given geometry (module doc).
