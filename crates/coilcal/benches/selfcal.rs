@@ -66,14 +66,13 @@ fn bench_selfcal(c: &mut Criterion) {
         reference_check: None,
         ..Default::default()
     };
-    let checked = SelfCalParams {
-        tail_degrees: 3,
-        reference_check: Some(7.0),
-        ..plain.clone()
-    };
     let tail = SelfCalParams {
         tail_degrees: 3,
         ..plain.clone()
+    };
+    let checked = SelfCalParams {
+        reference_check: Some(7.0),
+        ..tail.clone()
     };
     let sd = dac_error_rms(&lab, &exc, lab.config.opm.drive_peak).expect("the DAC's error");
     let current = SelfCalParams {
