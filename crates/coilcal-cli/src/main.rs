@@ -190,12 +190,19 @@ enum Command {
         /// designed excitation, one per coil shared by a session's designed excitations, or none.
         #[arg(long, value_enum, default_value_t = scales::DesignedArg::PerExcitation, requires = "coil_scales")]
         designed_scales: scales::DesignedArg,
-        /// With --coil-scales: the standard deviation of a designed excitation's realised coil current,
-        /// in excitations.tsv's units, with a unit (A, mA, uA: e.g. 9uA), e.g. the DAC's LSB/√12 referred
-        /// to those currents (0A: an exact DAC); holds the large currents' own scales near their coil's.
+        /// With --coil-scales: the standard deviation of a realised coil current about its set value,
+        /// with a unit (A, mA, uA: e.g. 9uA), e.g. the DAC's LSB/√12 (0A: an exact DAC); holds the
+        /// large currents' own scales near their coil's and frees the small ones. Without --drives it
+        /// sizes the designed excitations' currents only, taken as driven as excitations.tsv gives them.
         /// Default: not known.
         #[arg(long, value_name = "SD", value_parser = scales::parse_current_sd, requires = "coil_scales")]
         current_sd: Option<f64>,
+        /// With --current-sd: the recordings the responses came from (their JSON sidecars, or the .npy
+        /// files beside them; `coilcal lockin`'s inputs): each excitation's drive amplitude refers
+        /// --current-sd to its currents, so that every excitation, each single coil too, gets its own
+        /// realisation error (SD / amplitude).
+        #[arg(long, value_name = "RECORDING", num_args = 1.., requires = "current_sd")]
+        drives: Vec<PathBuf>,
         /// With --coil-scales: write the estimated scales (scales.tsv).
         #[arg(long, requires = "coil_scales")]
         scales_output: Option<PathBuf>,
@@ -858,6 +865,7 @@ fn main() -> ExitCode {
             scale_prior,
             designed_scales,
             current_sd,
+            drives,
             scales_output,
             output,
         } => commands::calibrate(commands::CalibrateArgs {
@@ -887,6 +895,7 @@ fn main() -> ExitCode {
                 prior: scale_prior.0,
                 designed: designed_scales.into(),
                 current_sd,
+                drives: &drives,
                 output: scales_output.as_deref(),
             }),
             output: &output,

@@ -16,6 +16,8 @@ pub struct ScaleOptions<'a> {
     pub designed: scales::DesignedScales,
     /// `--current-sd` (A), `None` for not known.
     pub current_sd: Option<f64>,
+    /// `--drives`: the recordings whose drive amplitudes refer `current_sd` to each excitation.
+    pub drives: &'a [std::path::PathBuf],
     /// `--scales-output`.
     pub output: Option<&'a std::path::Path>,
 }
@@ -103,34 +105,31 @@ pub fn run(
     calibrate: CalibrateParams,
     options: &ScaleOptions,
 ) -> Result<(Vec<coilcal::calibrate::ChannelResult>, Vec<CoilScale>)> {
-    // --current-sd shapes the prior of the designed currents' scales: without a prior or without
-    // designed scales it would be silently ignored.
+    // --current-sd shapes the prior of the scales: without a prior, or without --drives and
+    // designed scales, it would be silently ignored.
     if options.current_sd.is_some() {
         if options.prior.is_none() {
             bail!(
-                "--current-sd sizes the prior of the designed currents' scales, and --scale-prior none turns the \
+                "--current-sd sizes the prior of the coil scales, and --scale-prior none turns the \
                  prior off: give a --scale-prior (e.g. 1%) or leave out --current-sd"
             );
         }
-        if matches!(options.designed, scales::DesignedScales::Held) {
+        if matches!(options.designed, scales::DesignedScales::Held) && options.drives.is_empty() {
             bail!(
-                "--current-sd sizes the prior of the designed currents' scales, and --designed-scales held \
-                 estimates none: use per-excitation or per-coil, or leave out --current-sd"
+                "--current-sd without --drives sizes the prior of the designed currents' scales, and \
+                 --designed-scales held estimates none: use per-excitation or per-coil, give the \
+                 recordings' --drives (then the single coils' drives get it), or leave out --current-sd"
             );
         }
     }
+    let current_sd = match options.current_sd {
+        None => Vec::new(),
+        Some(sd) => realisation_sd(assembled, sd, options.drives)?,
+    };
     let params = ScaleParams {
         prior: options.prior,
         designed: options.designed,
-        // The one size for every designed excitation; the single coils' drives are not quantized
-        // noticeably (their currents are the largest).
-        current_sd: options.current_sd.map_or_else(Vec::new, |sd| {
-            assembled
-                .excitations
-                .iter()
-                .map(|x| if x.is_single_coil() { f64::NAN } else { sd })
-                .collect()
-        }),
+        current_sd,
         calibrate,
         ..Default::default()
     };
@@ -184,6 +183,72 @@ pub fn run(
         );
     }
     Ok((cal.results, cal.scales))
+}
+
+/// [`ScaleParams::current_sd`] from `--current-sd` `sd` (A) and the `--drives` recordings: each
+/// excitation's realisation error in its own currents' units, sd / A_e with A_e its drive amplitude
+/// (the responses are per unit of it; of several recordings of one excitation, the smallest
+/// amplitude: the largest error). Without recordings the designed excitations are taken as driven at
+/// excitations.tsv's currents (A_e = 1) and the single coils' realisation is not known (their
+/// amplitude is in no file). An excitation no recording drives is not known either (said on stderr).
+fn realisation_sd(
+    assembled: &Assembled,
+    sd: f64,
+    drives: &[std::path::PathBuf],
+) -> Result<Vec<f64>> {
+    if drives.is_empty() {
+        return Ok(assembled
+            .excitations
+            .iter()
+            .map(|x| if x.is_single_coil() { f64::NAN } else { sd })
+            .collect());
+    }
+    // Excitation name -> (smallest |amplitude| (A), its recording, the largest).
+    let mut amplitude: std::collections::HashMap<String, (f64, &std::path::Path, f64)> =
+        std::collections::HashMap::new();
+    for path in drives {
+        for d in coilcal::io::raw::read_drives(path)? {
+            let a = d.amplitude.abs();
+            let e = amplitude.entry(d.name).or_insert((a, path, a));
+            if a < e.0 {
+                (e.0, e.1) = (a, path);
+            }
+            e.2 = e.2.max(a);
+        }
+    }
+    let mut missing = Vec::new();
+    let mut unequal = Vec::new();
+    let out = assembled
+        .excitations
+        .iter()
+        .map(|x| match amplitude.get(&x.name) {
+            Some(&(a, path, largest)) => {
+                if largest > a * (1.0 + 1e-9) {
+                    unequal.push(format!("{} ({:e} A in {})", x.name, a, path.display()));
+                }
+                sd / a
+            }
+            None => {
+                missing.push(x.name.as_str());
+                f64::NAN
+            }
+        })
+        .collect();
+    if !missing.is_empty() {
+        eprintln!(
+            "warning: --drives: no recording drives {} ({} excitation(s)): their currents' realisation \
+             error is not known (the scale prior alone)",
+            missing.join(", "),
+            missing.len()
+        );
+    }
+    if !unequal.is_empty() {
+        eprintln!(
+            "--drives: driven at several amplitudes, sized at the smallest: {}",
+            unequal.join(", ")
+        );
+    }
+    Ok(out)
 }
 
 #[cfg(test)]

@@ -145,3 +145,168 @@ fn coil_scales_refusals_write_nothing() {
         assert!(!dir.path().join("calibration.tsv").exists());
     }
 }
+
+/// RMS distance (m) of `cal`'s `ok` channels from `truth` after the best rigid alignment, and how
+/// many are `ok`.
+fn aligned_rms(cal: &Path, truth: &Path) -> (f64, usize) {
+    let est = coilcal::io::read_calibration(cal).unwrap();
+    let tru = coilcal::io::read_calibration(truth).unwrap();
+    let (mut a, mut b) = (Vec::new(), Vec::new());
+    for r in est.iter().filter(|r| r.status == "ok") {
+        let t = tru.iter().find(|t| t.channel == r.channel).unwrap();
+        a.push(r.position);
+        b.push(t.position);
+    }
+    (coilcal::align::umeyama(&a, &b, false).unwrap().rms, a.len())
+}
+
+/// `--drives`: the recordings' drive amplitudes refer `--current-sd` to each excitation, the single
+/// coils too. On the `paper-realistic` lab, whose ±3 A DAC (LSB 92 µA; LSB/√12 = 26.4 µA) realises
+/// the OPMs' single-coil drives of 0.2–2 mA up to ~10 % off and its gradient fields' small currents
+/// worse, the scales take what each drive's size allows: the OPMs' positions (after rigid alignment
+/// to the truth) go from 0.73 mm with 35 of 48 channels `ok` to 0.33 mm with all 48 (seed 2022).
+#[test]
+fn drive_amplitudes_size_each_drives_realisation_error() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    coilcal(
+        d,
+        ["simulate", "--preset", "paper-realistic", "--output", "ds"],
+    )
+    .assert_ok();
+    coilcal(
+        d,
+        [
+            "fit-model",
+            "ds/mapping.tsv",
+            "--lmax",
+            "5",
+            "-o",
+            "model.json",
+        ],
+    )
+    .assert_ok();
+    coilcal(
+        d,
+        [
+            "currents",
+            "model.json",
+            "--peak",
+            "12.5e-9",
+            "--mapping",
+            "ds/mapping.tsv",
+            "-o",
+            "exc.tsv",
+        ],
+    )
+    .assert_ok();
+    coilcal(
+        d,
+        [
+            "simulate",
+            "--preset",
+            "paper-realistic",
+            "--excitations",
+            "exc.tsv",
+            "--output",
+            "dx",
+        ],
+    )
+    .assert_ok();
+    let run = |extra: &[&str], out: &str| {
+        let mut args = vec![
+            "calibrate",
+            "--model",
+            "model.json",
+            "--responses",
+            "dx/responses.tsv",
+            "--excitations",
+            "exc.tsv",
+            "--channels",
+            "dx/channels.tsv",
+            "--coil-scales",
+        ];
+        args.extend_from_slice(extra);
+        args.extend_from_slice(&["-o", out]);
+        coilcal(d, args)
+    };
+    run(&[], "without.tsv").assert_ok();
+    let with = run(
+        &[
+            "--current-sd",
+            "26.4uA",
+            "--drives",
+            "dx/recordings/opm_bx_coils.json",
+            "dx/recordings/opm_by_coils.npy",
+            "dx/recordings/opm_bx_excitations.json",
+            "dx/recordings/opm_by_excitations.json",
+        ],
+        "with.tsv",
+    );
+    with.assert_ok();
+    assert!(
+        !with.stderr.contains("no recording drives"),
+        "{}",
+        with.context()
+    );
+    let truth = d.join("dx/truth.tsv");
+    let (before, n0) = aligned_rms(&d.join("without.tsv"), &truth);
+    let (after, n1) = aligned_rms(&d.join("with.tsv"), &truth);
+    eprintln!("OPM positions {before:e} m ({n0} ok) -> {after:e} m ({n1} ok)");
+    assert_eq!(n1, 48);
+    assert!(
+        n1 >= n0 && after < 0.6 * before,
+        "{after:e} m against {before:e} m"
+    );
+
+    // The designed excitations' recordings left out: their currents are sized by the scale prior
+    // alone, which the log says.
+    let part = run(
+        &[
+            "--current-sd",
+            "26.4uA",
+            "--drives",
+            "dx/recordings/opm_bx_coils.json",
+            "dx/recordings/opm_by_coils.json",
+        ],
+        "part.tsv",
+    );
+    part.assert_ok();
+    assert!(
+        part.stderr.contains("no recording drives vsh_l1_m-1"),
+        "{}",
+        part.context()
+    );
+
+    // Refusals, with nothing written: --drives without --current-sd; a recording that is not there;
+    // a drive of amplitude 0 (named by its JSON path).
+    let json = std::fs::read_to_string(d.join("dx/recordings/opm_bx_coils.json")).unwrap();
+    let zero = with_first_amplitude_zero(&json);
+    std::fs::write(d.join("zero.json"), zero).unwrap();
+    for (extra, says) in [
+        (
+            vec!["--drives", "dx/recordings/opm_bx_coils.json"],
+            "--current-sd",
+        ),
+        (
+            vec!["--current-sd", "26.4uA", "--drives", "nowhere.json"],
+            "nowhere.json",
+        ),
+        (
+            vec!["--current-sd", "26.4uA", "--drives", "zero.json"],
+            "excitations[0].amplitude",
+        ),
+    ] {
+        let r = run(&extra, "refused.tsv");
+        r.check(2);
+        assert!(r.stderr.contains(says), "{}", r.context());
+        assert!(!d.join("refused.tsv").exists());
+    }
+}
+
+/// `json` with its first drive's amplitude set to 0.
+fn with_first_amplitude_zero(json: &str) -> String {
+    let mut v: serde_json::Value = serde_json::from_str(json).unwrap();
+    v["excitations"][0]["amplitude"] = serde_json::json!(0.0);
+    v.to_string()
+}

@@ -176,6 +176,12 @@ fn main() {
                 this_seed.push((e.fluxgate.aligned, e.opm.aligned));
                 this_seed.push((s.fluxgate.aligned, s.opm.aligned));
                 if base == 2 {
+                    eprintln!(
+                        "  {size} mm/deg seed {}: refined + scales claims sd {:.4} / {:.4} mm (RMS, 3-D)",
+                        config.seed,
+                        s.fluxgate.sd * 1e3,
+                        s.opm.sd * 1e3
+                    );
                     let (f0, o0) = this_seed[0];
                     eprintln!(
                         "  {size} mm/deg seed {}: plain {:.4} / {:.4} mm, ratios {}",

@@ -162,6 +162,53 @@ fn recovers_two_per_cent_coil_scales_and_improves_positions() {
     }
 }
 
+/// A single coil's drive realised 8 % off (a DAC's step against a small drive): with a prior sized
+/// for drift (1 %) and nothing else its scale is held back (here by 0.05 %, tens of its sd: the
+/// data are precise) and the positions bend (30x the error they have otherwise); told the drive's
+/// realisation error (`current_sd` of the single-coil excitation, relative), the scale is free to
+/// take it and is found within its sd.
+#[test]
+fn a_single_coil_drive_known_to_be_coarse_gets_a_free_scale() {
+    let mut truth_scales = [random_scales(0.005, 43), random_scales(0.005, 44)];
+    truth_scales[1][4] *= 1.08;
+    let (model, exc, truth, chans, sessions) = lab(30, 2e-12, false, &truth_scales);
+    let coarse = exc.iter().position(|e| e.single_coil() == Some(4)).unwrap();
+    let told = |sd: f64| -> Vec<f64> {
+        (0..exc.len())
+            .map(|e| if e == coarse { sd } else { 0.001 })
+            .collect()
+    };
+    let mut runs = Vec::new();
+    for (what, current_sd) in [("not told", Vec::new()), ("told", told(0.08))] {
+        let params = ScaleParams {
+            current_sd,
+            ..Default::default()
+        };
+        let est = calibrate_with_scales(&model, &exc, &chans, &sessions, &params).unwrap();
+        let s = est
+            .scales
+            .iter()
+            .find(|s| s.session == "b" && s.coil == model.coils[4])
+            .unwrap();
+        let t = truth_of(&truth_scales, "b", &s.coil) / geometric_mean(&truth_scales, "b");
+        let (rms, ok) = position_rms(&est.results, &truth);
+        eprintln!(
+            "{what}: {} in session b {:.4} ± {:.4} (truth {t:.4}); positions {rms:e} m, {ok} ok",
+            s.coil, s.scale, s.sd
+        );
+        runs.push(((s.scale - t) / s.sd, rms));
+    }
+    let (z_held, rms_held) = runs[0];
+    let (z_free, rms_free) = runs[1];
+    // Held back: many sd from the truth; free: within its sd, and the positions 3x better (30x).
+    assert!(z_held.abs() > 5.0, "z {z_held}");
+    assert!(z_free.abs() < 3.0, "z {z_free}");
+    assert!(
+        rms_free < rms_held / 3.0,
+        "{rms_free:e} m against {rms_held:e} m"
+    );
+}
+
 /// The structured prior (`calibrate::scales` module doc, "The prior"): told that the designed
 /// currents are realised exactly (`current_sd` 0), the per-excitation scales of a coil in a session
 /// coincide (to the 1 ppm floor) and equal the per-coil estimate under the same prior; not told,

@@ -60,8 +60,13 @@
 //! ## The prior
 //!
 //! With [`ScaleParams::prior`] the cost has the term σ̂² θᵀΛθ, Λ = P⁻¹ the inverse of the prior's
-//! covariance P of θ = log s. A single-coil scale is a coil's drift since the mapping: independent,
-//! sd σ_p. A designed scale of coil j in excitation e of session σ is the sum of three parts,
+//! covariance P of θ = log s. A single-coil scale is a coil's drift since the mapping and the error
+//! of realising its drive: independent, variance σ_p² + σ_I,e², σ_I,e the drive's relative
+//! realisation error ([`ScaleParams::current_sd`] of the single-coil excitation, whose current is
+//! 1: for a DAC of step LSB driving amplitude A, LSB/(√12 A); 0 where not known). A DAC's error is
+//! absolute, so a small drive's scale is freer than a large one's: the paper-realistic lab's ±3 A
+//! DAC (92 µA steps) realises the OPMs' single-coil drives of 0.2–2 mA with fixed errors of up to
+//! 3 %, which a prior sized for drift alone (1 %) holds back. A designed scale of coil j in excitation e of session σ is the sum of three parts,
 //!
 //! θ_{σej} = c_σ + d_{σj} + δ_{σej},   sd σ_p, σ_c, σ_ej,
 //!
@@ -148,13 +153,16 @@ pub struct ScaleParams {
     /// Relative size σ_c of the per-coil part of the designed currents' scales (a coil's own drift
     /// beside its session's common one); `None`: σ_p / 10.
     pub coil_prior: Option<f64>,
-    /// Per excitation (index into the excitations), the standard deviation σ_I of a designed
-    /// excitation's realised coil current about its given one, in the units of its currents
-    /// (excitations.tsv's; for a DAC, LSB/√12 referred to them): the prior of a coil's current
-    /// in that excitation has the relative size σ_I / |i_ej| about its per-coil scale. Missing or
-    /// non-finite: not known, σ_p. With [`DesignedScales::PerCoil`] a non-empty list ties each
-    /// coil's shared designed scale to its coil's own drift (no part of its own); ignored with
-    /// [`DesignedScales::Held`] and without a prior (the CLI refuses those combinations).
+    /// Per excitation (index into the excitations), the standard deviation σ_I of a realised coil
+    /// current about its given one, in the units of the excitation's currents (excitations.tsv's;
+    /// for a DAC, LSB/√12 referred to them, i.e. divided by the drive's amplitude): the prior of a
+    /// coil's current in a designed excitation has the relative size σ_I / |i_ej| about its
+    /// per-coil scale, a single coil's (current 1) the variance σ_p² + σ_I² (module doc, "The
+    /// prior"). Missing or non-finite: not known (a designed current's prior is then σ_p, a single
+    /// coil's σ_p). With [`DesignedScales::PerCoil`] a non-empty list ties each coil's shared
+    /// designed scale to its coil's own drift (no part of its own); the designed currents' sizes
+    /// are ignored with [`DesignedScales::Held`], all of them without a prior (the CLI refuses
+    /// those combinations).
     pub current_sd: Vec<f64>,
     /// What scales the designed excitations' currents get (module doc, "The designed excitations").
     pub designed: DesignedScales,
@@ -937,6 +945,18 @@ fn prior_precision(
                         }
                     }
                     v
+                }
+                // A single coil's drift since the mapping, and its drive's realisation where known
+                // (its current is 1: σ_I is relative).
+                (Key::Single(_, e), _) if a == b => {
+                    sp * sp
+                        + params
+                            .current_sd
+                            .get(e)
+                            .filter(|x| x.is_finite())
+                            .map_or(0.0, |&sd| {
+                                sd.clamp(MIN_CURRENT_PRIOR, MAX_CURRENT_PRIOR).powi(2)
+                            })
                 }
                 // Otherwise each scale on its own.
                 _ if a == b => sp * sp,

@@ -97,30 +97,61 @@ pub fn sidecar_json(npy: &Path) -> PathBuf {
 /// Reads `NAME.npy` and its sidecar `NAME.json` (see [`parse_recording`] for the checks).
 pub fn read_recording(npy: &Path) -> Result<Recording, FileError> {
     let bytes = std::fs::read(npy).map_err(|e| FileError::from_io(npy, "read", &e))?;
+    let text = read_sidecar_text(npy)?;
+    parse_recording(&bytes, &text, npy)
+}
+
+/// The drives of a recording read from its sidecar alone (`NAME.json`, or the sidecar of a
+/// `NAME.npy`), without its samples: what was driven, at which amplitude (`calibrate --drives`).
+/// The sidecar's checks are [`parse_recording`]'s but those that need the samples (each window
+/// inside the recording, below Nyquist); an amplitude must be non-zero.
+pub fn read_drives(path: &Path) -> Result<Vec<Drive>, FileError> {
+    let npy = if path.extension().is_some_and(|e| e == "json") {
+        path.with_extension("npy")
+    } else {
+        path.to_path_buf()
+    };
+    let json = sidecar_json(&npy);
+    let side = parse_sidecar(&read_sidecar_text(&npy)?, &json)?;
+    for (i, d) in side.excitations.iter().enumerate() {
+        if d.amplitude == 0.0 {
+            return Err(FileError::new(
+                &json,
+                format!(
+                    "drive `{}` has amplitude 0 A; the response is divided by it",
+                    d.name
+                ),
+            )
+            .at_json(format!("excitations[{i}].amplitude"))
+            .with_hint("give the peak drive current in A"));
+        }
+    }
+    Ok(side.excitations)
+}
+
+/// The text of `npy`'s sidecar `NAME.json`.
+fn read_sidecar_text(npy: &Path) -> Result<String, FileError> {
     let json = sidecar_json(npy);
-    let text = match std::fs::read(&json) {
+    match std::fs::read(&json) {
         Ok(b) => String::from_utf8(b).map_err(|e| {
             FileError::new(&json, "not UTF-8 text")
                 .at_byte(e.utf8_error().valid_up_to() as u64)
                 .with_hint("save the sidecar as UTF-8 JSON")
-        })?,
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
-            return Err(FileError::new(
-                &json,
-                format!(
-                    "the sidecar of `{}` is missing: no such file",
-                    npy.display()
-                ),
-            )
-            .with_hint(
-                "write the JSON sidecar beside the .npy, with the same name: \
+        }),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Err(FileError::new(
+            &json,
+            format!(
+                "the sidecar of `{}` is missing: no such file",
+                npy.display()
+            ),
+        )
+        .with_hint(
+            "write the JSON sidecar beside the .npy, with the same name: \
                  {\"sampling_frequency\": ..., \"channels\": [...], \"excitations\": [...]} \
                  (FORMATS.md, \"Raw recordings\")",
-            ))
-        }
-        Err(e) => return Err(FileError::from_io(&json, "read", &e)),
-    };
-    parse_recording(&bytes, &text, npy)
+        )),
+        Err(e) => Err(FileError::from_io(&json, "read", &e)),
+    }
 }
 
 /// Parses a recording from the bytes of `NAME.npy` and the text of `NAME.json`; `npy_path` (and the

@@ -29,6 +29,9 @@ pub struct PositionErrors {
     pub rms: f64,
     /// After the best rigid alignment to the truth (m).
     pub aligned: f64,
+    /// What the calibration claims of the same channels: the RMS of their reported 3-D position sd,
+    /// √3 · [`calibrate::ChannelResult::sd_pos`] (m; to set beside `rms`).
+    pub sd: f64,
     /// Channels with a position estimate (status `ok`, or `poor-fit` with a finite position).
     pub channels: usize,
     /// The channels whose status is not `ok` (counted above when they have a position).
@@ -253,6 +256,7 @@ fn measure(
     truth: &[TrueChannel],
 ) -> Result<PositionErrors, Error> {
     let (mut est, mut tru, mut not_ok) = (Vec::new(), Vec::new(), Vec::new());
+    let mut var = 0.0;
     for r in results {
         if r.status != Status::Ok {
             not_ok.push(r.channel.clone());
@@ -267,6 +271,7 @@ fn measure(
         })?;
         est.push(r.position);
         tru.push(t.position);
+        var += 3.0 * r.sd_pos.powi(2);
     }
     let rms = (est
         .iter()
@@ -279,6 +284,7 @@ fn measure(
     Ok(PositionErrors {
         rms,
         aligned,
+        sd: (var / est.len().max(1) as f64).sqrt(),
         channels: est.len(),
         not_ok,
         tilted: results

@@ -1582,10 +1582,11 @@ impl PaperLab {
         Ok((s, realised))
     }
 
-    /// What the lab knows of its DAC for `excitations` driven at `peak` (T): per excitation (by
-    /// name), the standard deviation of a realised coil current about its designed one, in the units
-    /// of the excitation's currents (excitations.tsv's): LSB/√12 over the drive scale s (the pattern
-    /// is driven as s·i), 0 for an ideal DAC. LSB/√12 is the rounding error of one sample; the
+    /// What the lab knows of its DAC for `excitations` and the single coils driven at `peak` (T): per
+    /// excitation (by name; a single coil by its coil's), the standard deviation of a realised coil
+    /// current about its designed one, in the units of the excitation's currents (excitations.tsv's;
+    /// a single coil's relative to its drive amplitude): LSB/√12 over the drive scale s (the pattern
+    /// is driven as s·i; a single coil's s is its amplitude), 0 for an ideal DAC. LSB/√12 is the rounding error of one sample; the
     /// fundamental of N rounded samples has less (≈ √(2/N) of it) when the current spans many LSB,
     /// and up to the whole current when it is below one LSB, so this is a conservative size for
     /// all but sub-LSB currents ([`crate::calibrate::scales::ScaleParams::current_sd`]).
@@ -1605,6 +1606,7 @@ impl PaperLab {
         };
         self.excitation_patterns(excitations)?
             .iter()
+            .chain(&self.single_patterns())
             .map(|p| {
                 let (s, _) = self.drive(p, peak)?;
                 Ok((p.name.clone(), lsb / 12f64.sqrt() / s))
