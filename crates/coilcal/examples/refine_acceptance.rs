@@ -93,7 +93,13 @@ fn main() {
             }
             for (k, (m, corrected)) in models.iter().enumerate() {
                 let e = lab_errors(&lab, m).unwrap();
-                let (readings, _) = reading_errors(corrected, &lab.mapping_truth).unwrap();
+                let (readings, angle) = reading_errors(corrected, &lab.mapping_truth).unwrap();
+                eprintln!(
+                    "  {size} mm/deg, seed {}, model {k}: readings {:.3} mm / {:.3} deg RMS from the truth",
+                    config.seed,
+                    readings * 1e3,
+                    angle.to_degrees()
+                );
                 for (s, x) in sums[k]
                     .iter_mut()
                     .zip([e.fluxgate.aligned, e.opm.aligned, readings])
