@@ -94,11 +94,17 @@ fn main() {
             for (k, (m, corrected)) in models.iter().enumerate() {
                 let e = lab_errors(&lab, m).unwrap();
                 let (readings, angle) = reading_errors(corrected, &lab.mapping_truth).unwrap();
+                let tru: Vec<_> = lab.mapping_truth.iter().map(|t| t.position).collect();
+                let rigid = coilcal::align::umeyama(&corrected.positions, &tru, false).unwrap();
+                let similar = coilcal::align::umeyama(&corrected.positions, &tru, true).unwrap();
                 eprintln!(
-                    "  {size} mm/deg, seed {}, model {k}: readings {:.3} mm / {:.3} deg RMS from the truth",
+                    "  {size} mm/deg, seed {}, model {k}: readings {:.3} mm / {:.3} deg RMS from the truth \
+                     after a similarity (scale {:+.4} %), {:.3} mm after a rigid alignment",
                     config.seed,
                     readings * 1e3,
-                    angle.to_degrees()
+                    angle.to_degrees(),
+                    (similar.scale - 1.0) * 100.0,
+                    rigid.rms * 1e3
                 );
                 for (s, x) in sums[k]
                     .iter_mut()

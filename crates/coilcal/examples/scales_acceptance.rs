@@ -22,9 +22,13 @@
 //! default `auto`, the per-sensor choice of `calibrate::choice`), in every variant;
 //! the ratios are then to the plain calibration with the same options, and the default plain
 //! calibration's error is printed beside it (its first column).
-//! Also printed (stderr): channels not `ok` per variant, the channels read with a tilt, and the
+//! `LMAX` sets the models' degree (default 5), `SENSOR_POSITION` the refinement's prior on the
+//! fluxgate elements' offsets (mm; default `SensorPrior`'s).
+//! Also printed (stderr): channels not `ok` per variant, the channels read with a tilt, the
 //! single-coil and designed scales
-//! against the lab's true drift of their sessions (the DAC's share is not in that truth).
+//! against the lab's true drift of their sessions (the DAC's share is not in that truth), and per
+//! seed what refined + scales claims (RMS sd), how much its arrays are dilated and their error after
+//! a similarity alignment (`DILATION=1`: the dilation of every variant).
 
 use coilcal::calibrate::scales::{DesignedScales, ScaleParams};
 use coilcal::calibrate::{CalibrateParams, DesignedTilt, FinalFit};
@@ -150,17 +154,21 @@ fn main() {
                 acceptance::clean(&mut config);
             }
             let lab = PaperLab::new(&config).unwrap();
-            let (plain, _) = model::fit(
-                &lab.mapping,
-                &FitParams {
-                    lmax: 5,
-                    origin: None,
-                },
-            )
-            .unwrap();
+            let lmax: usize = std::env::var("LMAX")
+                .ok()
+                .and_then(|s| s.parse().ok())
+                .unwrap_or(5);
+            let (plain, _) = model::fit(&lab.mapping, &FitParams { lmax, origin: None }).unwrap();
             let refine_params = RefineParams {
+                lmax,
                 folds: 0,
-                sensor: (!clean).then(SensorPrior::default),
+                sensor: (!clean).then(|| SensorPrior {
+                    position: std::env::var("SENSOR_POSITION")
+                        .ok()
+                        .and_then(|s| s.parse::<f64>().ok())
+                        .map_or(SensorPrior::default().position, |mm| mm * 1e-3),
+                    ..SensorPrior::default()
+                }),
                 ..Default::default()
             };
             let (refined, _, _, _) = refine::refine(&lab.mapping, &refine_params).unwrap();
@@ -173,14 +181,29 @@ fn main() {
             for (m, base) in [(&plain, 0), (&refined, 2)] {
                 let e = lab_errors_with(&lab, m, &cp).unwrap();
                 let (s, fs, os) = lab_errors_with_scales(&lab, m, &params, dac).unwrap();
+                if std::env::var("DILATION").is_ok() {
+                    eprintln!(
+                        "  {size} mm/deg seed {} model {base}: dilated {:+.3} / {:+.3} % (scales {:+.3} / {:+.3} %)",
+                        config.seed,
+                        e.fluxgate.dilation * 100.0,
+                        e.opm.dilation * 100.0,
+                        s.fluxgate.dilation * 100.0,
+                        s.opm.dilation * 100.0
+                    );
+                }
                 this_seed.push((e.fluxgate.aligned, e.opm.aligned));
                 this_seed.push((s.fluxgate.aligned, s.opm.aligned));
                 if base == 2 {
                     eprintln!(
-                        "  {size} mm/deg seed {}: refined + scales claims sd {:.4} / {:.4} mm (RMS, 3-D)",
+                        "  {size} mm/deg seed {}: refined + scales claims sd {:.4} / {:.4} mm (RMS, 3-D); \
+                         dilated {:+.3} / {:+.3} %, {:.4} / {:.4} mm after a similarity alignment",
                         config.seed,
                         s.fluxgate.sd * 1e3,
-                        s.opm.sd * 1e3
+                        s.opm.sd * 1e3,
+                        s.fluxgate.dilation * 100.0,
+                        s.opm.dilation * 100.0,
+                        s.fluxgate.similar * 1e3,
+                        s.opm.similar * 1e3
                     );
                     let (f0, o0) = this_seed[0];
                     eprintln!(

@@ -29,6 +29,11 @@ pub struct PositionErrors {
     pub rms: f64,
     /// After the best rigid alignment to the truth (m).
     pub aligned: f64,
+    /// The scale of the best similarity alignment to the truth, less 1: how much the estimate is
+    /// dilated (a dilation of the coil models' frame, which the responses cannot see, shows here).
+    pub dilation: f64,
+    /// After the best similarity alignment (m).
+    pub similar: f64,
     /// What the calibration claims of the same channels: the RMS of their reported 3-D position sd,
     /// √3 · [`calibrate::ChannelResult::sd_pos`] (m; to set beside `rms`).
     pub sd: f64,
@@ -281,9 +286,12 @@ fn measure(
         / est.len().max(1) as f64)
         .sqrt();
     let aligned = umeyama(&est, &tru, false)?.rms;
+    let similarity = umeyama(&est, &tru, true)?;
     Ok(PositionErrors {
         rms,
         aligned,
+        dilation: similarity.scale - 1.0,
+        similar: similarity.rms,
         sd: (var / est.len().max(1) as f64).sqrt(),
         channels: est.len(),
         not_ok,
