@@ -38,6 +38,14 @@ fn refine_placements_writes_the_corrections_and_records_them_in_the_model() {
     assert!((r.prior_position - 5e-4).abs() < 1e-12);
     assert!((r.prior_angle - 0.5f64.to_radians()).abs() < 1e-12);
     assert!(r.cv_nrmse_before.is_some() && r.cv_nrmse_after.is_some());
+    // The frame's scale, which the readings cannot tell: its sd for the 0.5 mm prior, said and kept
+    // (the paper lab's 108 placements: 0.1 % for 0.5 mm per axis, `RefineReport::scale_sd`).
+    assert!(
+        out.contains("scale: the readings cannot tell a dilation"),
+        "{out}"
+    );
+    let sd = r.scale_sd.expect("fit.refinement.scale_sd is written");
+    assert!((5e-4..2e-3).contains(&sd), "scale sd {sd}");
     let text = std::fs::read_to_string(dir.path().join("placements.tsv")).unwrap();
     let lines: Vec<&str> = text.lines().collect();
     assert_eq!(lines.len(), r.placements + 1);

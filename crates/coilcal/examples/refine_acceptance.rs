@@ -60,9 +60,21 @@ fn main() {
                 sensor: Some(SensorPrior::default()),
                 ..poses.clone()
             };
+            eprintln!(
+                "  {size} mm/deg, seed {}: the true placements dilated {:+.3} % against the nominal jig",
+                config.seed,
+                acceptance::placement_dilation(&lab.mapping, &lab.mapping_truth).unwrap() * 100.0
+            );
             let mut models = vec![(plain, lab.mapping.clone())];
             for p in [&poses, &sensor] {
                 let (m, _, corrected, report) = refine::refine(&lab.mapping, p).unwrap();
+                eprintln!(
+                    "  {size} mm/deg, seed {}, sensor {}: the frame's scale sd {:.3} % (RefineReport::scale_sd, \
+                     for the priors' sizes)",
+                    config.seed,
+                    p.sensor.is_some(),
+                    report.scale_sd * 100.0,
+                );
                 eprintln!(
                     "  {size} mm/deg, seed {}, sensor {}: corrections {:.2} mm / {:.2} deg RMS, {} iterations, \
                      prior-dominated {} poses / {} sensor{}",

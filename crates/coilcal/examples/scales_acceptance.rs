@@ -101,6 +101,8 @@ fn main() {
     for size in sizes {
         // [variant][fluxgate, OPM] sums of squares; not-ok OPM channels per variant.
         let mut sums = [[0.0; 2]; 4];
+        // The same after a similarity alignment (the frame's dilation taken out).
+        let mut similar = [[0.0; 2]; 4];
         let mut default_sums = [0.0; 2];
         let mut tilted = [[0usize; 2]; 4];
         let mut not_ok = [[0usize; 2]; 4];
@@ -221,6 +223,8 @@ fn main() {
                 for (v, e) in [(base, &e), (base + 1, &s)] {
                     sums[v][0] += e.fluxgate.aligned.powi(2);
                     sums[v][1] += e.opm.aligned.powi(2);
+                    similar[v][0] += e.fluxgate.similar.powi(2);
+                    similar[v][1] += e.opm.similar.powi(2);
                     not_ok[v][0] += e.fluxgate.not_ok.len();
                     not_ok[v][1] += e.opm.not_ok.len();
                     tilted[v][0] += e.fluxgate.tilted;
@@ -300,6 +304,21 @@ fn main() {
             48 * seeds,
             (0..4)
                 .map(|v| format!("{} {}/{}", variants[v], tilted[v][0], tilted[v][1]))
+                .collect::<Vec<_>>()
+                .join(", ")
+        );
+        let q = |v: usize, i: usize| (similar[v][i] / seeds as f64).sqrt() * 1e3;
+        eprintln!(
+            "  after a similarity alignment instead: plain {:.3} / {:.3} mm, ratios {}",
+            q(0, 0),
+            q(0, 1),
+            (1..4)
+                .map(|v| format!(
+                    "{} {:.2} / {:.2}",
+                    variants[v],
+                    q(v, 0) / q(0, 0),
+                    q(v, 1) / q(0, 1)
+                ))
                 .collect::<Vec<_>>()
                 .join(", ")
         );

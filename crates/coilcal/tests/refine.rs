@@ -333,3 +333,52 @@ fn cross_validation_passes_a_good_fit_and_flags_an_over_fitted_one() {
         .iter()
         .any(|w| w.contains("over-fits the mapping")));
 }
+
+/// The frame's scale, which no reading can tell (`model::refine` module doc, "The gauge"):
+/// [`refine::RefineReport::scale_sd`], with priors of the lab's true sizes (placement translations
+/// 1 mm RMS 3-D, the fluxgate's elements 0.5 mm), is the sd of the true placements' net dilation
+/// against the nominal jig over independent labs; and the refined frame is dilated by that (its
+/// readings' similarity scale against the truth follows the labs' own dilation).
+#[test]
+fn the_frames_scale_sd_is_the_spread_of_the_placements_dilation() {
+    let base = PaperConfig::default();
+    let fg = &base.fluxgate;
+    let rp = RefineParams {
+        prior_position: fg.placement_position_error / 3f64.sqrt(),
+        sensor: Some(SensorPrior {
+            position: fg.element_position_error / 3f64.sqrt(),
+            ..SensorPrior::default()
+        }),
+        ..params()
+    };
+    let first = PaperLab::new(&base).unwrap();
+    let (_, _, corrected, report) = refine::refine(&first.mapping, &rp).unwrap();
+    let sd = report.scale_sd;
+    // The refined readings' dilation is the lab's own (within a tenth of a per cent).
+    let own = acceptance::placement_dilation(&first.mapping, &first.mapping_truth).unwrap();
+    let tru: Vec<Vec3> = first.mapping_truth.iter().map(|t| t.position).collect();
+    let refined = coilcal::align::umeyama(&corrected.positions, &tru, true)
+        .unwrap()
+        .scale
+        - 1.0;
+    eprintln!(
+        "scale sd {:.4} %; seed 2022 dilated {:+.4} %, its refined frame {:+.4} %",
+        sd * 100.0,
+        own * 100.0,
+        refined * 100.0
+    );
+    assert!((refined - own).abs() < 1e-3, "{refined} against {own}");
+    // Over independent labs (their placements and probes redrawn), RMS z about 1.
+    let n = 40;
+    let z2: f64 = (0..n)
+        .map(|k| {
+            let mut c = base.clone();
+            c.seed = 7000 + k;
+            let lab = PaperLab::new(&c).unwrap();
+            (acceptance::placement_dilation(&lab.mapping, &lab.mapping_truth).unwrap() / sd).powi(2)
+        })
+        .sum();
+    let rms_z = (z2 / n as f64).sqrt();
+    eprintln!("RMS z of {n} labs' dilation {rms_z:.2}");
+    assert!((0.7..1.35).contains(&rms_z), "RMS z {rms_z}");
+}

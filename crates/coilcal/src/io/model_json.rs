@@ -75,6 +75,11 @@ pub struct ModelRefinementInfo {
     pub rms_translation: f64,
     /// See `rms_translation`.
     pub rms_rotation: f64,
+    /// Relative sd of the frame's scale, which the readings cannot tell (the placements' net
+    /// dilation against the nominal jig, for translation errors of the prior's size); `null` when
+    /// not recorded (models written before it was).
+    #[serde(default)]
+    pub scale_sd: Option<f64>,
     /// Per coil, the nRMSE of the fit at the nominal poses (`fit.nrmse` is the one after).
     pub nrmse_before: Vec<f64>,
     /// Pooled held-out nRMSE (placements held out, predicted at their nominal poses) without and
@@ -493,6 +498,7 @@ fn refinement_from_value(v: &J) -> Result<ModelRefinementInfo, JsonErr> {
         reference,
         rms_translation: number("rms_translation")?,
         rms_rotation: number("rms_rotation")?,
+        scale_sd: maybe("scale_sd")?,
         nrmse_before: as_array(get(o, at, "nrmse_before")?, &path("nrmse_before"))?
             .iter()
             .enumerate()

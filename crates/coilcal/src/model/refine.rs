@@ -53,6 +53,12 @@
 //! does not fight the rigid gauge). The
 //! constraints are imposed on each step by Lagrange multipliers (first order in ω).
 //!
+//! The jig's scale is then the frame's, and the true placements' own net dilation against it,
+//! which no reading can tell, is an error of every position found with the model: a dilation of
+//! the calibrated array, which a rigid alignment leaves. [`RefineReport::scale_sd`] gives its sd for
+//! the priors' sizes (0.20 % on the simulated paper lab at 1 mm of placement error: 0.1 mm at 5 cm
+//! from the centre; there it is most of the OPMs' error left after refinement and coil scales).
+//!
 //! ## The reference magnetometer's elements (`--refine-sensor`)
 //!
 //! A triaxial fluxgate's three elements sit a few cm apart, each with its own small offset from its
@@ -267,6 +273,17 @@ pub struct RefineReport {
     pub rms_translation: f64,
     /// RMS rotation correction (rad, angle).
     pub rms_rotation: f64,
+    /// Relative sd of the refined frame's scale (module doc, "The gauge"): no reading can tell a
+    /// dilation of every placement, so the frame keeps the nominal jig's scale, and translation
+    /// errors of the prior's size σ (per axis) leave the true placements dilated against it by ε,
+    /// ε = Σ_p a_p·t_p / Σ_p |a_p|² (a_p = c_p − c̄), sd(ε)² = σ² / Σ_p |a_p|²; with
+    /// `--refine-sensor` a common offset δ̄ of the probe's E elements (sd σ_e/√E per axis, σ_e their
+    /// prior) moves placement p by F_p δ̄ and adds (σ_e/√E)² |Σ_p F_pᵀ a_p|² / (Σ_p |a_p|²)². A
+    /// position found with the model is uncertain by sd(ε) times its distance from c̄ along that
+    /// line, the same dilation for every sensor (a rigid alignment does not take it out). On the
+    /// simulated paper lab, with the priors at the lab's sizes, 0.20 %: the RMS z of 40 labs' own
+    /// dilation is 1.08 (`tests/refine.rs`).
+    pub scale_sd: f64,
     /// The gauge: the reference placement held, or `None` for mean correction zero.
     pub reference: Option<String>,
     /// Warnings for the user (prior-dominated directions, no convergence, over-fitting).
@@ -303,6 +320,7 @@ impl RefineReport {
             reference: self.reference.clone(),
             rms_translation: self.rms_translation,
             rms_rotation: self.rms_rotation,
+            scale_sd: Some(self.scale_sd),
             nrmse_before: self.nrmse_before.clone(),
             cv_nrmse_before: self.cv_nrmse_before,
             cv_nrmse_after: self.cv_nrmse_after,
@@ -1429,6 +1447,24 @@ fn refine_poses(
     };
     let rms_translation = rms(&|c| c.translation.norm());
     let rms_rotation = rms(&|c| c.rotation.norm());
+    let centroid = problem.groups.iter().map(|g| g.centre).sum::<Vec3>() / np as f64;
+    let spread: f64 = problem
+        .groups
+        .iter()
+        .map(|g| (g.centre - centroid).norm_squared())
+        .sum();
+    // With the probe's elements refined, a common offset δ̄ of them (sd σ_e/√3 per axis, the mean
+    // of the elements' priors) moves placement p by F_p δ̄: its dilation δ̄·v / Σ|a_p|², v = Σ_p F_pᵀ a_p.
+    let common: f64 = problem.sensor.as_ref().map_or(0.0, |(g, prior)| {
+        let v: Vec3 = g
+            .frames
+            .iter()
+            .zip(&problem.groups)
+            .map(|(f, grp)| f.transpose() * (grp.centre - centroid))
+            .sum();
+        prior[0] / (g.elements() as f64).sqrt() * v.norm() / spread
+    });
+    let scale_sd = ((params.prior_position.powi(2) / spread) + common.powi(2)).sqrt();
     let mut warnings = Vec::new();
     if prior_dominated > 0 {
         warnings.push(format!(
@@ -1465,6 +1501,7 @@ fn refine_poses(
         prior_dominated,
         rms_translation,
         rms_rotation,
+        scale_sd,
         reference: params.reference.clone(),
         warnings,
         data: m * nc,
