@@ -452,6 +452,23 @@ fn check_vsh_model(model_file: &io::ModelFile, path: &Path, max_model_nrmse: f64
             path.display()
         );
     }
+    // The frame's scale, which the mapping cannot tell: the positions share its dilation, which
+    // their sd do not include.
+    if let Some(sd) = model_file
+        .fit
+        .refinement
+        .as_ref()
+        .and_then(|r| r.scale_sd)
+        .filter(|x| x.is_finite())
+    {
+        crate::out!(
+            "the model's frame has the mapping jig's scale, uncertain by {:.3} % (fit.refinement.scale_sd): \
+             every position below shares one dilation of that size about the mapped placements' centre \
+             ({:.3} mm at 10 cm from it), which the position sd do not include",
+            sd * 100.0,
+            sd * 0.1 * 1e3
+        );
+    }
     // The cross-validated error where the model has one (the in-sample nRMSE of an over-fitted model
     // is small), else the in-sample one.
     let errors = model::judged_errors(model_file);
