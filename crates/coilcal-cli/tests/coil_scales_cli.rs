@@ -169,50 +169,7 @@ fn aligned_rms(cal: &Path, truth: &Path) -> (f64, usize) {
 fn drive_amplitudes_size_each_drives_realisation_error() {
     let dir = tempfile::tempdir().unwrap();
     let d = dir.path();
-    coilcal(
-        d,
-        ["simulate", "--preset", "paper-realistic", "--output", "ds"],
-    )
-    .assert_ok();
-    coilcal(
-        d,
-        [
-            "fit-model",
-            "ds/mapping.tsv",
-            "--lmax",
-            "5",
-            "-o",
-            "model.json",
-        ],
-    )
-    .assert_ok();
-    coilcal(
-        d,
-        [
-            "currents",
-            "model.json",
-            "--peak",
-            "12.5e-9",
-            "--mapping",
-            "ds/mapping.tsv",
-            "-o",
-            "exc.tsv",
-        ],
-    )
-    .assert_ok();
-    coilcal(
-        d,
-        [
-            "simulate",
-            "--preset",
-            "paper-realistic",
-            "--excitations",
-            "exc.tsv",
-            "--output",
-            "dx",
-        ],
-    )
-    .assert_ok();
+    common::designed_dataset(d, Some("paper-realistic"), "dx");
     let run = |extra: &[&str], out: &str| {
         let mut args = vec![
             "calibrate",

@@ -13,34 +13,7 @@ mod common;
 /// `simulate` with the l = 1, 2 designs of a mapping model (lmax 5) at the fluxgate's drive level
 /// into `ds2`, and a references table of four cells' truth rows.
 fn setup(d: &Path) {
-    common::coilcal(d, ["simulate", "-o", "ds"]).assert_ok();
-    common::coilcal(
-        d,
-        [
-            "fit-model",
-            "ds/mapping.tsv",
-            "--lmax",
-            "5",
-            "-o",
-            "model.json",
-        ],
-    )
-    .assert_ok();
-    common::coilcal(
-        d,
-        [
-            "currents",
-            "model.json",
-            "--peak",
-            "12.5e-9",
-            "--mapping",
-            "ds/mapping.tsv",
-            "-o",
-            "exc.tsv",
-        ],
-    )
-    .assert_ok();
-    common::coilcal(d, ["simulate", "--excitations", "exc.tsv", "-o", "ds2"]).assert_ok();
+    common::designed_dataset(d, None, "ds2");
     let truth = std::fs::read_to_string(d.join("ds2/truth.tsv")).unwrap();
     let mut lines = truth.lines();
     let mut out = vec![lines.next().unwrap().to_string()];

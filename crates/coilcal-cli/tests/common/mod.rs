@@ -84,3 +84,45 @@ pub fn cross_axis_lab(dir: &Path, name: &str) {
     c.drive.dac_range = 1.0;
     std::fs::write(dir.join(name), c.to_toml_string()).expect("the lab's config is written");
 }
+
+/// `simulate` (the `preset`, or the default lab) into `dir/ds`, its mapping's model (lmax 5) in
+/// `model.json`, that model's l = 1, 2 designs at the fluxgate's drive level in `exc.tsv`, and the
+/// same lab simulated with them into `dir/out`.
+pub fn designed_dataset(dir: &Path, preset: Option<&str>, out: &str) {
+    let with_preset = |rest: &[&str]| -> Vec<String> {
+        let mut args = vec!["simulate".to_string()];
+        if let Some(p) = preset {
+            args.extend(["--preset".to_string(), p.to_string()]);
+        }
+        args.extend(rest.iter().map(|s| s.to_string()));
+        args
+    };
+    coilcal(dir, with_preset(&["-o", "ds"])).assert_ok();
+    coilcal(
+        dir,
+        [
+            "fit-model",
+            "ds/mapping.tsv",
+            "--lmax",
+            "5",
+            "-o",
+            "model.json",
+        ],
+    )
+    .assert_ok();
+    coilcal(
+        dir,
+        [
+            "currents",
+            "model.json",
+            "--peak",
+            "12.5e-9",
+            "--mapping",
+            "ds/mapping.tsv",
+            "-o",
+            "exc.tsv",
+        ],
+    )
+    .assert_ok();
+    coilcal(dir, with_preset(&["--excitations", "exc.tsv", "-o", out])).assert_ok();
+}
