@@ -739,7 +739,7 @@ fn calibrate_py<'py>(
         check_consistency: !keep_all_excitations,
         ..Default::default()
     };
-    let cal = py.detach(|| {
+    let mut cal = py.detach(|| {
         calibrate::calibrate_robust(
             m,
             &assembled.excitations,
@@ -748,6 +748,10 @@ fn calibrate_py<'py>(
             &robust,
         )
     });
+    // As `coilcal calibrate`: the position sd include the frame's scale a refined model records.
+    if let Some((sd, centre)) = model::frame_scale(&model.file) {
+        calibrate::add_frame_scale(&mut cal.results, sd, &centre);
+    }
     let rows: Vec<CalibrationRow> = cal.results.iter().map(CalibrationRow::from).collect();
     let d = rows_dict(py, &rows)?;
     d.set_item(

@@ -452,19 +452,13 @@ fn check_vsh_model(model_file: &io::ModelFile, path: &Path, max_model_nrmse: f64
             path.display()
         );
     }
-    // The frame's scale, which the mapping cannot tell: the positions share its dilation, which
-    // their sd do not include.
-    if let Some(sd) = model_file
-        .fit
-        .refinement
-        .as_ref()
-        .and_then(|r| r.scale_sd)
-        .filter(|x| x.is_finite())
-    {
+    // The frame's scale, which the mapping cannot tell: the positions share its dilation (their sd
+    // include it, `calibrate::add_frame_scale`).
+    if let Some((sd, _)) = coilcal::model::frame_scale(model_file) {
         crate::out!(
             "the model's frame has the mapping jig's scale, uncertain by {:.3} % (fit.refinement.scale_sd): \
              every position below shares one dilation of that size about the mapped placements' centre \
-             ({:.3} mm at 10 cm from it), which the position sd do not include",
+             ({:.3} mm at 10 cm from it), which the position sd include",
             sd * 100.0,
             sd * 0.1 * 1e3
         );
@@ -693,6 +687,13 @@ pub fn calibrate(args: CalibrateArgs) -> Result<()> {
             &robust,
         ),
     };
+    let mut calibration = calibration;
+    if let Some((sd, centre)) = match &loaded {
+        crate::geometry::LoadedModel::Vsh(b) => coilcal::model::frame_scale(&b.1),
+        _ => None,
+    } {
+        calibrate::add_frame_scale(&mut calibration.results, sd, &centre);
+    }
     let elapsed = started.elapsed();
     let through = args
         .excitations

@@ -154,3 +154,111 @@ fn refine_sensor_writes_the_element_corrections() {
     assert!(!dir.path().join("other.json").exists());
     assert!(!dir.path().join("s.tsv").exists());
 }
+
+/// RMS over `cal`'s `ok` channels of |r̂ − r| / (√3 sd_pos) against `truth`, after the best rigid
+/// alignment (the frame's own rigid offset, which no calibration can know, left out).
+fn aligned_position_z(cal: &Path, truth: &Path) -> f64 {
+    let est = coilcal::io::read_calibration(cal).unwrap();
+    let tru = coilcal::io::read_calibration(truth).unwrap();
+    let ok: Vec<_> = est.iter().filter(|r| r.status == "ok").collect();
+    let a: Vec<_> = ok.iter().map(|r| r.position).collect();
+    let b: Vec<_> = ok
+        .iter()
+        .map(|r| {
+            tru.iter()
+                .find(|t| t.channel == r.channel)
+                .unwrap()
+                .position
+        })
+        .collect();
+    let fit = coilcal::align::umeyama(&a, &b, false).unwrap();
+    let z2: f64 = ok
+        .iter()
+        .zip(a.iter().zip(&b))
+        .map(|(r, (p, q))| ((fit.apply(p) - q).norm() / (3f64.sqrt() * r.sd_pos)).powi(2))
+        .sum();
+    (z2 / ok.len() as f64).sqrt()
+}
+
+/// The frame's scale in the calibration's sd: with placement refinement (priors of the simulated
+/// lab's sizes) and coil scales, the OPMs' positions are off mostly by the dilation the jig leaves
+/// (0.20 % sd); `calibrate` adds it to their sd (`fit.refinement.scale_sd`), and the positions are
+/// then within their sd. A model without the record (`scale_sd` null) gives sd far too small.
+#[test]
+fn the_frames_scale_is_in_the_position_sd() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let ok = |args: &[&str]| {
+        let (code, out) = coilcal(d, args);
+        assert_eq!(code, Some(0), "{out}");
+        out
+    };
+    ok(&["simulate", "-o", "ds"]);
+    let out = ok(&[
+        "fit-model",
+        "ds/mapping.tsv",
+        "--lmax",
+        "5",
+        "--refine-placements",
+        "--refine-sensor",
+        "--pose-prior",
+        "0.58mm,0.58deg",
+        "--sensor-prior",
+        "0.29mm,0.25deg,0.1%",
+        "-o",
+        "refined.json",
+    ]);
+    assert!(out.contains("uncertain by 0.20"), "{out}");
+    let text = std::fs::read_to_string(d.join("refined.json")).unwrap();
+    let mut v: serde_json::Value = serde_json::from_str(&text).unwrap();
+    v["fit"]["refinement"]["scale_sd"] = serde_json::Value::Null;
+    std::fs::write(d.join("unrecorded.json"), v.to_string()).unwrap();
+    let mut z = Vec::new();
+    for model in ["refined.json", "unrecorded.json"] {
+        let out = ok(&[
+            "calibrate",
+            "--model",
+            model,
+            "--responses",
+            "ds/responses.tsv",
+            "--channels",
+            "ds/channels.tsv",
+            "--coil-scales",
+            "-o",
+            "cal.tsv",
+        ]);
+        assert_eq!(
+            out.contains("which the position sd include"),
+            model == "refined.json",
+            "{out}"
+        );
+        z.push(aligned_position_z(
+            &d.join("cal.tsv"),
+            &d.join("ds/truth.tsv"),
+        ));
+    }
+    eprintln!(
+        "RMS position z after a rigid alignment: {:.2} with the frame's scale, {:.2} without",
+        z[0], z[1]
+    );
+    assert!(z[0] < 1.5 && z[1] > 2.5, "{z:?}");
+    // A centre that is no point is refused at its JSON path, nothing written.
+    v["fit"]["refinement"]["scale_sd"] = serde_json::json!(0.002);
+    v["fit"]["refinement"]["scale_centre"] = serde_json::json!([0.01, 0.02]);
+    std::fs::write(d.join("bad.json"), v.to_string()).unwrap();
+    let (code, out) = coilcal(
+        d,
+        [
+            "calibrate",
+            "--model",
+            "bad.json",
+            "--responses",
+            "ds/responses.tsv",
+            "-o",
+            "bad.tsv",
+        ],
+    );
+    assert_eq!(code, Some(2), "{out}");
+    assert!(out.contains("fit.refinement.scale_centre"), "{out}");
+    assert!(!d.join("bad.tsv").exists());
+}

@@ -410,6 +410,21 @@ pub struct ChannelResult {
     pub final_fit: FinalFitChoice,
 }
 
+/// Adds the coil models' frame-scale uncertainty to every result's position sd: the frame a mapping
+/// gives has its jig's scale, uncertain by `scale_sd` (relative; a dilation that no reading can tell,
+/// [`crate::model::refine::RefineReport::scale_sd`]), so a position r is off by ε (r − c̄) with
+/// sd(ε) = `scale_sd` about `centre` c̄, the same ε for every channel (a rigid alignment does not
+/// remove it). Its covariance sd² (r − c̄)(r − c̄)ᵀ adds sd² |r − c̄|² / 3 to `sd_pos`² (the RMS over
+/// axes); axes and gains are unchanged (a dilation leaves the homogeneous field, which sets them).
+pub fn add_frame_scale(results: &mut [ChannelResult], scale_sd: f64, centre: &Vec3) {
+    for r in results {
+        let d = (r.position - centre).norm();
+        if d.is_finite() && r.sd_pos.is_finite() {
+            r.sd_pos = (r.sd_pos.powi(2) + (scale_sd * d).powi(2) / 3.0).sqrt();
+        }
+    }
+}
+
 impl ChannelResult {
     fn failed(channel: &Channel, status: Status, message: String) -> Self {
         let nan = Vec3::repeat(f64::NAN);

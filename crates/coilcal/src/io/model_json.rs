@@ -80,6 +80,10 @@ pub struct ModelRefinementInfo {
     /// not recorded (models written before it was).
     #[serde(default)]
     pub scale_sd: Option<f64>,
+    /// The centre of that dilation (m): the placements' mean nominal centre; `null` when not
+    /// recorded.
+    #[serde(default)]
+    pub scale_centre: Option<[f64; 3]>,
     /// Per coil, the nRMSE of the fit at the nominal poses (`fit.nrmse` is the one after).
     pub nrmse_before: Vec<f64>,
     /// Pooled held-out nRMSE (placements held out, predicted at their nominal poses) without and
@@ -499,6 +503,24 @@ fn refinement_from_value(v: &J) -> Result<ModelRefinementInfo, JsonErr> {
         rms_translation: number("rms_translation")?,
         rms_rotation: number("rms_rotation")?,
         scale_sd: maybe("scale_sd")?,
+        scale_centre: match find(o, at, "scale_centre")? {
+            None | Some(J::Null) => None,
+            Some(x) => {
+                let a = as_array(x, &path("scale_centre"))?;
+                if a.len() != 3 {
+                    return Err(err(
+                        path("scale_centre"),
+                        format!("{} numbers; expected 3 (x, y, z in m)", a.len()),
+                    ));
+                }
+                let v = a
+                    .iter()
+                    .enumerate()
+                    .map(|(i, x)| as_f64(x, &format!("{at}.scale_centre[{i}]")))
+                    .collect::<Result<Vec<_>, _>>()?;
+                Some([v[0], v[1], v[2]])
+            }
+        },
         nrmse_before: as_array(get(o, at, "nrmse_before")?, &path("nrmse_before"))?
             .iter()
             .enumerate()

@@ -539,6 +539,16 @@ pub fn poor_models(coils: &[String], errors: &[f64], max: f64) -> Vec<String> {
         .collect()
 }
 
+/// The frame's scale uncertainty a refined model records (`fit.refinement.scale_sd` and its centre,
+/// [`refine::RefineReport::scale_sd`]): `None` for a model without it (unrefined, or written before
+/// it was recorded).
+pub fn frame_scale(file: &ModelFile) -> Option<(f64, Vec3)> {
+    let r = file.fit.refinement.as_ref()?;
+    let sd = r.scale_sd.filter(|x| x.is_finite() && *x >= 0.0)?;
+    let c = r.scale_centre.filter(|c| c.iter().all(|x| x.is_finite()))?;
+    Some((sd, Vec3::new(c[0], c[1], c[2])))
+}
+
 /// The error by which `calibrate` judges each coil's model: the larger of the cross-validated and the
 /// in-sample nRMSE where the file has an error estimate (NaN where cross-validation could not be done),
 /// else the in-sample nRMSE.

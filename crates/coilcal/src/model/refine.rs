@@ -284,6 +284,8 @@ pub struct RefineReport {
     /// simulated paper lab, with the priors at the lab's sizes, 0.20 %: the RMS z of 40 labs' own
     /// dilation is 1.08 (`tests/refine.rs`).
     pub scale_sd: f64,
+    /// The centre c̄ of that dilation: the mean of the placements' nominal centres (m).
+    pub scale_centre: Vec3,
     /// The gauge: the reference placement held, or `None` for mean correction zero.
     pub reference: Option<String>,
     /// Warnings for the user (prior-dominated directions, no convergence, over-fitting).
@@ -321,6 +323,11 @@ impl RefineReport {
             rms_translation: self.rms_translation,
             rms_rotation: self.rms_rotation,
             scale_sd: Some(self.scale_sd),
+            scale_centre: Some([
+                self.scale_centre.x,
+                self.scale_centre.y,
+                self.scale_centre.z,
+            ]),
             nrmse_before: self.nrmse_before.clone(),
             cv_nrmse_before: self.cv_nrmse_before,
             cv_nrmse_after: self.cv_nrmse_after,
@@ -1502,6 +1509,7 @@ fn refine_poses(
         rms_translation,
         rms_rotation,
         scale_sd,
+        scale_centre: centroid,
         reference: params.reference.clone(),
         warnings,
         data: m * nc,
