@@ -204,7 +204,9 @@ pub fn run(args: DemoArgs) -> Result<ReportTable> {
         },
     )?;
     // With --refine-placements every later step uses the models fitted at the refined poses.
-    let (model, fit, refinement) = if args.refine_placements {
+    // The refined frame's scale (`RefineReport::scale_sd`), added to the written calibrations'
+    // position sd as `coilcal calibrate` adds it.
+    let (model, fit, refinement, frame) = if args.refine_placements {
         let params = model::refine::RefineParams {
             sensor: args.refine_sensor.then(model::refine::SensorPrior::default),
             ..Default::default()
@@ -242,9 +244,10 @@ pub fn run(args: DemoArgs) -> Result<ReportTable> {
         let mut file = refined.to_file(&refined_fit);
         file.fit.refinement = Some(report.to_info(&params));
         tx.stage_model(&out.join("model_refined.json"), &file)?;
-        (refined, refined_fit, Some(table))
+        let frame = (report.scale_sd, report.scale_centre);
+        (refined, refined_fit, Some(table), Some(frame))
     } else {
-        (model, fit, None)
+        (model, fit, None, None)
     };
     tx.stage_model(&out.join("model.json"), &model.to_file(&fit))?;
 
@@ -302,7 +305,7 @@ pub fn run(args: DemoArgs) -> Result<ReportTable> {
             compare::compare(&records(results), &fg_truth, Alignment::None)?,
         ));
     }
-    stage_calibration(&mut tx, &out.join("fluxgate_calibration.tsv"), &last)?;
+    stage_calibration(&mut tx, &out.join("fluxgate_calibration.tsv"), &last, frame)?;
     // Against the geometry a lab knows (the holder's nominal placements, the probe's specified
     // element spacing and axes), aligned rigidly as one set.
     let fg_nominal = compare::compare(
@@ -347,12 +350,18 @@ pub fn run(args: DemoArgs) -> Result<ReportTable> {
     let sep = opm_fit(&pipeline::paper(false));
     // coilcal's default fit (`coilcal calibrate` without options), beside them on "n/a" rows.
     let default_fit = opm_fit(&CalibrateParams::default());
-    stage_calibration(&mut tx, &out.join("calibration.tsv"), &joint.results)?;
-    stage_calibration(&mut tx, &out.join("calibration_separate.tsv"), &sep.results)?;
+    stage_calibration(&mut tx, &out.join("calibration.tsv"), &joint.results, frame)?;
+    stage_calibration(
+        &mut tx,
+        &out.join("calibration_separate.tsv"),
+        &sep.results,
+        frame,
+    )?;
     stage_calibration(
         &mut tx,
         &out.join("calibration_default.tsv"),
         &default_fit.results,
+        frame,
     )?;
     // Beyond the paper: every response fitted, the designed excitations read along a tilt where
     // the F-test finds one (`--final-fit all --designed-tilt auto --tilt-gain`: the OPMs'
@@ -955,7 +964,18 @@ fn lock_in(
     Ok(coilcal::lockin::merge(&parts)?)
 }
 
-fn stage_calibration(tx: &mut io::Outputs, path: &Path, results: &[ChannelResult]) -> Result<()> {
+/// Stages `results` as calibration.tsv at `path`, with the refined frame's scale (sd, centre) in
+/// their position sd where given (`calibrate::add_frame_scale`).
+fn stage_calibration(
+    tx: &mut io::Outputs,
+    path: &Path,
+    results: &[ChannelResult],
+    frame: Option<(f64, coilcal::Vec3)>,
+) -> Result<()> {
+    let mut results = results.to_vec();
+    if let Some((sd, centre)) = frame {
+        calibrate::add_frame_scale(&mut results, sd, &centre);
+    }
     let rows: Vec<io::CalibrationRow> = results
         .iter()
         .map(crate::commands::calibration_row)
