@@ -1833,6 +1833,64 @@ fn an_output_through_a_symlink_keeps_the_link_and_replaces_its_target() {
     assert!(temporaries_under(d).is_empty());
 }
 
+/// An input that is a device (`/dev/zero`, directly or behind a link with a table's name) would be
+/// read without end: refused at once, naming it, nothing written; an input that is a pipe is read.
+#[cfg(unix)]
+#[test]
+fn an_input_that_is_a_device_is_refused_and_a_pipe_is_read() {
+    let dir = workspace();
+    let d = dir.path();
+    // The link outside the folder whose files `refused` compares (it would read the device too).
+    let elsewhere = tempfile::tempdir().unwrap();
+    let zero = elsewhere.path().join("zero.tsv");
+    std::os::unix::fs::symlink("/dev/zero", &zero).unwrap();
+    let zero = zero.to_str().unwrap();
+    refused(
+        d,
+        &[
+            "calibrate",
+            "--model",
+            "model.json",
+            "--responses",
+            zero,
+            "-o",
+            "cal.tsv",
+        ],
+        zero,
+        &["a device, not a file"],
+    );
+    refused(
+        d,
+        &[
+            "calibrate",
+            "--model",
+            "/dev/zero",
+            "--responses",
+            "responses.tsv",
+            "-o",
+            "cal.tsv",
+        ],
+        "/dev/zero",
+        &["a device, not a file"],
+    );
+    let fifo = d.join("pipe.tsv");
+    let made = Command::new("mkfifo")
+        .arg(&fifo)
+        .status()
+        .expect("mkfifo runs");
+    assert!(made.success());
+    let writer = {
+        let (fifo, text) = (
+            fifo.clone(),
+            std::fs::read(d.join("responses.tsv")).unwrap(),
+        );
+        std::thread::spawn(move || std::fs::write(fifo, text).unwrap())
+    };
+    calibrate(d, "pipe.tsv", Some("channels.tsv"), "cal.tsv", &[]).assert_ok();
+    writer.join().unwrap();
+    assert!(d.join("cal.tsv").exists());
+}
+
 #[cfg(unix)]
 #[test]
 fn an_output_that_is_a_fifo_is_written_through_and_stays_a_fifo() {

@@ -96,7 +96,7 @@ pub fn sidecar_json(npy: &Path) -> PathBuf {
 
 /// Reads `NAME.npy` and its sidecar `NAME.json` (see [`parse_recording`] for the checks).
 pub fn read_recording(npy: &Path) -> Result<Recording, FileError> {
-    let bytes = std::fs::read(npy).map_err(|e| FileError::from_io(npy, "read", &e))?;
+    let bytes = super::tsv::read_input(npy).map_err(|e| FileError::from_io(npy, "read", &e))?;
     let text = read_sidecar_text(npy)?;
     parse_recording(&bytes, &text, npy)
 }
@@ -132,7 +132,7 @@ pub fn read_drives(path: &Path) -> Result<Vec<Drive>, FileError> {
 /// The text of `npy`'s sidecar `NAME.json`.
 fn read_sidecar_text(npy: &Path) -> Result<String, FileError> {
     let json = sidecar_json(npy);
-    match std::fs::read(&json) {
+    match super::tsv::read_input(&json) {
         Ok(b) => String::from_utf8(b).map_err(|e| {
             FileError::new(&json, "not UTF-8 text")
                 .at_byte(e.utf8_error().valid_up_to() as u64)
@@ -351,7 +351,8 @@ impl GrowingReader {
             }
             _ => {
                 // A long header or a C-order file: only a complete one can be read, whole.
-                let all = std::fs::read(npy).map_err(|e| FileError::from_io(npy, "read", &e))?;
+                let all =
+                    super::tsv::read_input(npy).map_err(|e| FileError::from_io(npy, "read", &e))?;
                 bytes_read += all.len() as u64;
                 let h = parse_npy_as(&all, npy, true)?;
                 let g = parse_recording_growing(&all, &json, npy)?;

@@ -35,7 +35,7 @@ pub struct Table {
 
 /// Reads a file as UTF-8 text (BOM removed), with errors that name the file.
 pub(crate) fn read_text(path: &Path) -> Result<String, FileError> {
-    let bytes = match std::fs::read(path) {
+    let bytes = match read_input(path) {
         Ok(b) => b,
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
             return Err(FileError::from_io(path, "read", &e).with_message("file not found"))
@@ -43,6 +43,24 @@ pub(crate) fn read_text(path: &Path) -> Result<String, FileError> {
         Err(e) => return Err(FileError::from_io(path, "read", &e)),
     };
     decode_text(path, bytes)
+}
+
+/// The bytes of an input file; a character or block device (e.g. `/dev/zero`, also behind a
+/// symbolic link), which would be read without end, is refused as not a file (a pipe or FIFO,
+/// which ends, is read).
+pub(crate) fn read_input(path: &Path) -> std::io::Result<Vec<u8>> {
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::FileTypeExt;
+        let kind = std::fs::metadata(path)?.file_type();
+        if kind.is_char_device() || kind.is_block_device() {
+            return Err(std::io::Error::new(
+                std::io::ErrorKind::InvalidInput,
+                "a device, not a file: give the file itself",
+            ));
+        }
+    }
+    std::fs::read(path)
 }
 
 /// Decodes a file's bytes as UTF-8 text (BOM removed), exactly as the readers do; `path` is only used in
