@@ -1,6 +1,6 @@
 //! One function per subcommand: read the inputs, call the library, print the report, write the output.
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result};
 use std::f64::consts::PI;
@@ -567,6 +567,11 @@ pub fn calibrate(args: CalibrateArgs) -> Result<()> {
     inputs.extend(args.channels);
     let sd_path = io::sidecar_path(args.responses, "sd");
     inputs.push(&sd_path);
+    // The --drives recordings: what is given and the sidecar read.
+    let drives = args.coil_scales.as_ref().map_or(&[][..], |s| s.drives);
+    let sidecars: Vec<PathBuf> = drives.iter().map(|p| p.with_extension("json")).collect();
+    inputs.extend(drives.iter().map(PathBuf::as_path));
+    inputs.extend(sidecars.iter().map(PathBuf::as_path));
     let mut outputs = vec![args.output];
     outputs.extend(args.positions);
     outputs.extend(args.fit_output);

@@ -206,7 +206,7 @@ pub fn run(args: DemoArgs) -> Result<ReportTable> {
     // With --refine-placements every later step uses the models fitted at the refined poses.
     // The refined frame's scale (`RefineReport::scale_sd`), added to the written calibrations'
     // position sd as `coilcal calibrate` adds it.
-    let (model, fit, refinement, frame) = if args.refine_placements {
+    let (model, fit, refinement, frame, record) = if args.refine_placements {
         let params = model::refine::RefineParams {
             sensor: args.refine_sensor.then(model::refine::SensorPrior::default),
             ..Default::default()
@@ -241,15 +241,19 @@ pub fn run(args: DemoArgs) -> Result<ReportTable> {
         };
         let (header, rows) = model::refine::correction_table(&report.corrections);
         tx.stage_table(&out.join("placements.tsv"), &header, &rows)?;
+        let record = report.to_info(&params);
         let mut file = refined.to_file(&refined_fit);
-        file.fit.refinement = Some(report.to_info(&params));
+        file.fit.refinement = Some(record.clone());
         tx.stage_model(&out.join("model_refined.json"), &file)?;
         let frame = (report.scale_sd, report.scale_centre);
-        (refined, refined_fit, Some(table), Some(frame))
+        (refined, refined_fit, Some(table), Some(frame), Some(record))
     } else {
-        (model, fit, None, None)
+        (model, fit, None, None, None)
     };
-    tx.stage_model(&out.join("model.json"), &model.to_file(&fit))?;
+    // model.json is the model every later step uses (the refined one, with its record).
+    let mut file = model.to_file(&fit);
+    file.fit.refinement = record;
+    tx.stage_model(&out.join("model.json"), &file)?;
 
     // 2. Excitations (Eq. 7): 12.5 nT for the fluxgate, the same patterns scaled to 0.5 nT for the OPMs.
     step("designing excitations");

@@ -164,7 +164,8 @@ pub fn run(
             .fold(0.0, f64::max)
             .to_degrees()
     );
-    crate::out!(
+    if refined.scale_sd.is_finite() {
+        crate::out!(
         "scale: the readings cannot tell a dilation of every placement, so the frame keeps the jig's nominal \
          scale; placement errors of the pose prior's size{} leave it uncertain by {:.3} % (sd): {:.3} mm at 10 cm \
          from the mapped placements' centre, the same dilation for every sensor calibrated with this model",
@@ -176,6 +177,7 @@ pub fn run(
         refined.scale_sd * 100.0,
         refined.scale_sd * 0.1 * 1e3
     );
+    }
     if let Some(sensor) = &refined.sensor {
         let rows: Vec<Vec<String>> = sensor
             .elements

@@ -187,8 +187,8 @@ pub fn run(
 
 /// [`ScaleParams::current_sd`] from `--current-sd` `sd` (A) and the `--drives` recordings: each
 /// excitation's realisation error in its own currents' units, sd / A_e with A_e its drive amplitude
-/// (the responses are per unit of it; of several recordings of one excitation, the smallest
-/// amplitude: the largest error). Without recordings the designed excitations are taken as driven at
+/// (the responses are per unit of it) in the recordings that hold a channel being calibrated (of
+/// several, the smallest amplitude: the largest error). Without recordings the designed excitations are taken as driven at
 /// excitations.tsv's currents (A_e = 1) and the single coils' realisation is not known (their
 /// amplitude is in no file). An excitation no recording drives is not known either (said on stderr).
 fn realisation_sd(
@@ -203,11 +203,21 @@ fn realisation_sd(
             .map(|x| if x.is_single_coil() { f64::NAN } else { sd })
             .collect());
     }
-    // Excitation name -> (smallest |amplitude| (A), its recording, the largest).
+    // Excitation name -> (smallest |amplitude| (A), its recording, the largest), over the
+    // recordings that hold a channel being calibrated (a dataset's other recordings, e.g. the
+    // fluxgate's, drive the same coils at other amplitudes).
+    let calibrated: std::collections::HashSet<&str> =
+        assembled.channels.iter().map(|c| c.name.as_str()).collect();
     let mut amplitude: std::collections::HashMap<String, (f64, &std::path::Path, f64)> =
         std::collections::HashMap::new();
+    let mut unused = Vec::new();
     for path in drives {
-        for d in coilcal::io::raw::read_drives(path)? {
+        let (channels, driven) = coilcal::io::raw::read_drives(path)?;
+        if !channels.iter().any(|c| calibrated.contains(c.as_str())) {
+            unused.push(path.display().to_string());
+            continue;
+        }
+        for d in driven {
             let a = d.amplitude.abs();
             let e = amplitude.entry(d.name).or_insert((a, path, a));
             if a < e.0 {
@@ -234,6 +244,13 @@ fn realisation_sd(
             }
         })
         .collect();
+    if !unused.is_empty() {
+        eprintln!(
+            "note: --drives: {} record(s) none of the channels calibrated here, not used: {}",
+            unused.len(),
+            unused.join(", ")
+        );
+    }
     if !missing.is_empty() {
         eprintln!(
             "warning: --drives: no recording drives {} ({} excitation(s)): their currents' realisation \
@@ -244,7 +261,7 @@ fn realisation_sd(
     }
     if !unequal.is_empty() {
         eprintln!(
-            "--drives: driven at several amplitudes, sized at the smallest: {}",
+            "note: --drives: driven at several amplitudes, sized at the smallest: {}",
             unequal.join(", ")
         );
     }

@@ -197,12 +197,22 @@ fn drive_amplitudes_size_each_drives_realisation_error() {
             "dx/recordings/opm_by_coils.npy",
             "dx/recordings/opm_bx_excitations.json",
             "dx/recordings/opm_by_excitations.json",
+            "dx/recordings/fluxgate_coils.json",
         ],
         "with.tsv",
     );
     with.assert_ok();
     assert!(
         !with.stderr.contains("no recording drives"),
+        "{}",
+        with.context()
+    );
+    // The fluxgate's recording drives the same coils 25 times harder, for channels not calibrated
+    // here: not used (it would size the OPMs' drives by the fluxgate's).
+    assert!(
+        with.stderr.contains(
+            "none of the channels calibrated here, not used: dx/recordings/fluxgate_coils.json"
+        ),
         "{}",
         with.context()
     );
@@ -259,6 +269,20 @@ fn drive_amplitudes_size_each_drives_realisation_error() {
         assert!(r.stderr.contains(says), "{}", r.context());
         assert!(!d.join("refused.tsv").exists());
     }
+    // An output over a recording's sidecar: refused, the sidecar as it was.
+    let sidecar = d.join("dx/recordings/opm_bx_coils.json");
+    let before = std::fs::read(&sidecar).unwrap();
+    let r = run(
+        &[
+            "--current-sd",
+            "26.4uA",
+            "--drives",
+            "dx/recordings/opm_bx_coils.npy",
+        ],
+        "dx/recordings/opm_bx_coils.json",
+    );
+    r.check(2);
+    assert_eq!(std::fs::read(&sidecar).unwrap(), before, "{}", r.context());
 }
 
 /// `json` with its first drive's amplitude set to 0.

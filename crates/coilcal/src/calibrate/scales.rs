@@ -66,7 +66,7 @@
 //! 1: for a DAC of step LSB driving amplitude A, LSB/(√12 A); 0 where not known). A DAC's error is
 //! absolute, so a small drive's scale is freer than a large one's: the paper-realistic lab's ±3 A
 //! DAC (92 µA steps) realises the OPMs' single-coil drives of 0.2–2 mA with fixed errors of up to
-//! 3 %, which a prior sized for drift alone (1 %) holds back. A designed scale of coil j in excitation e of session σ is the sum of three parts,
+//! 9 %, which a prior sized for drift alone (1 %) holds back. A designed scale of coil j in excitation e of session σ is the sum of three parts,
 //!
 //! θ_{σej} = c_σ + d_{σj} + δ_{σej},   sd σ_p, σ_c, σ_ej,
 //!
@@ -920,7 +920,12 @@ fn prior_precision(
     // session's designed excitations), if the designed currents' realisation is known.
     let own = |e: usize, c: usize| -> Option<f64> {
         if e == ALL {
-            return (!params.current_sd.is_empty()).then_some(0.0);
+            // Known if any designed excitation's realisation is (the single coils' say nothing of
+            // the designed currents).
+            let known = params.current_sd.iter().enumerate().any(|(f, x)| {
+                x.is_finite() && excitations.get(f).is_some_and(|x| !x.is_single_coil())
+            });
+            return known.then_some(0.0);
         }
         match params.current_sd.get(e) {
             Some(&sd) if sd.is_finite() => Some(

@@ -52,6 +52,7 @@ pub use tables::{
     write_excitations, write_mapping, write_responses, CalibrationRow, ChannelInfo, Excitations,
     Mapping, Responses,
 };
+pub(crate) use tsv::read_text;
 pub use tsv::{decode_text, fmt_num, write_table, Row, Table};
 
 /// The error for JSON that does not parse, at serde's line and column: "truncated" when the text ends

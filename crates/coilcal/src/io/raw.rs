@@ -101,11 +101,11 @@ pub fn read_recording(npy: &Path) -> Result<Recording, FileError> {
     parse_recording(&bytes, &text, npy)
 }
 
-/// The drives of a recording read from its sidecar alone (`NAME.json`, or the sidecar of a
-/// `NAME.npy`), without its samples: what was driven, at which amplitude (`calibrate --drives`).
-/// The sidecar's checks are [`parse_recording`]'s but those that need the samples (each window
-/// inside the recording, below Nyquist); an amplitude must be non-zero.
-pub fn read_drives(path: &Path) -> Result<Vec<Drive>, FileError> {
+/// The channels and drives of a recording read from its sidecar alone (`NAME.json`, or the sidecar
+/// of a `NAME.npy`), without its samples: who recorded what was driven, at which amplitude
+/// (`calibrate --drives`). The sidecar's checks are [`parse_recording`]'s but the one that needs
+/// the samples' count (each window inside the recording).
+pub fn read_drives(path: &Path) -> Result<(Vec<String>, Vec<Drive>), FileError> {
     let npy = if path.extension().is_some_and(|e| e == "json") {
         path.with_extension("npy")
     } else {
@@ -113,20 +113,14 @@ pub fn read_drives(path: &Path) -> Result<Vec<Drive>, FileError> {
     };
     let json = sidecar_json(&npy);
     let side = parse_sidecar(&read_sidecar_text(&npy)?, &json)?;
-    for (i, d) in side.excitations.iter().enumerate() {
-        if d.amplitude == 0.0 {
-            return Err(FileError::new(
-                &json,
-                format!(
-                    "drive `{}` has amplitude 0 A; the response is divided by it",
-                    d.name
-                ),
-            )
-            .at_json(format!("excitations[{i}].amplitude"))
-            .with_hint("give the peak drive current in A"));
-        }
-    }
-    Ok(side.excitations)
+    // Without the samples, no window can end after the recording.
+    check_drives(
+        &side.excitations,
+        side.sampling_frequency,
+        usize::MAX,
+        &json,
+    )?;
+    Ok((side.channels, side.excitations))
 }
 
 /// The text of `npy`'s sidecar `NAME.json`.
@@ -335,8 +329,9 @@ impl GrowingReader {
     pub fn open(npy: &Path) -> Result<Self, FileError> {
         use std::io::Read;
         let json_path = sidecar_json(npy);
-        let json = std::fs::read_to_string(&json_path)
-            .map_err(|e| FileError::from_io(&json_path, "read", &e))?;
+        let json = super::tsv::read_input(&json_path)
+            .map_err(|e| FileError::from_io(&json_path, "read", &e))
+            .and_then(|b| super::tsv::decode_text(&json_path, b))?;
         let mut file = std::fs::File::open(npy).map_err(|e| FileError::from_io(npy, "read", &e))?;
         let mut prefix = Vec::new();
         (&mut file)

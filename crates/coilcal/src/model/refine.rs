@@ -1460,8 +1460,8 @@ fn refine_poses(
         .iter()
         .map(|g| (g.centre - centroid).norm_squared())
         .sum();
-    // With the probe's elements refined, a common offset δ̄ of them (sd σ_e/√3 per axis, the mean
-    // of the elements' priors) moves placement p by F_p δ̄: its dilation δ̄·v / Σ|a_p|², v = Σ_p F_pᵀ a_p.
+    // With the probe's elements refined, a common offset δ̄ of them (sd σ_e/√E per axis, the mean
+    // of the E elements' priors) moves placement p by F_p δ̄: its dilation δ̄·v / Σ|a_p|², v = Σ_p F_pᵀ a_p.
     let common: f64 = problem.sensor.as_ref().map_or(0.0, |(g, prior)| {
         let v: Vec3 = g
             .frames
@@ -1471,7 +1471,12 @@ fn refine_poses(
             .sum();
         prior[0] / (g.elements() as f64).sqrt() * v.norm() / spread
     });
-    let scale_sd = ((params.prior_position.powi(2) / spread) + common.powi(2)).sqrt();
+    // Placements all at one centre have no scale to keep (NaN: not recorded, not counted).
+    let scale_sd = if spread > 0.0 {
+        ((params.prior_position.powi(2) / spread) + common.powi(2)).sqrt()
+    } else {
+        f64::NAN
+    };
     let mut warnings = Vec::new();
     if prior_dominated > 0 {
         warnings.push(format!(

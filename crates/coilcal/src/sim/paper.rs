@@ -641,8 +641,7 @@ impl PaperConfig {
     /// errors naming the file, line and column. The values are then checked ([`PaperConfig::validate`]);
     /// a value out of range is reported at its line and column, with the key and the allowed range.
     pub fn from_toml_file(path: &Path) -> Result<Self, FileError> {
-        let text =
-            std::fs::read_to_string(path).map_err(|e| FileError::from_io(path, "read", &e))?;
+        let text = crate::io::read_text(path)?;
         let config = Self::from_toml_str(path, &text)?;
         config.check().map_err(|(key, why)| {
             let mut err = FileError::new(path, format!("`{key}`: {why}"));
