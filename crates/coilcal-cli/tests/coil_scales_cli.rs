@@ -10,18 +10,7 @@ use common::coilcal;
 /// Simulates the paper lab into `dir/ds` and fits its coil models.
 fn dataset(dir: &Path) {
     coilcal(dir, ["simulate", "--output", "ds"]).assert_ok();
-    coilcal(
-        dir,
-        [
-            "fit-model",
-            "ds/mapping.tsv",
-            "--lmax",
-            "5",
-            "-o",
-            "ds/model.json",
-        ],
-    )
-    .assert_ok();
+    common::fit_model(dir, "ds/mapping.tsv", "ds/model.json");
 }
 
 #[test]

@@ -12,18 +12,7 @@ mod common;
 /// `sensors`.
 fn setup(dir: &Path, sensors: &[&str]) {
     common::coilcal(dir, ["simulate", "-o", "ds"]).assert_ok();
-    common::coilcal(
-        dir,
-        [
-            "fit-model",
-            "ds/mapping.tsv",
-            "--lmax",
-            "5",
-            "-o",
-            "model.json",
-        ],
-    )
-    .assert_ok();
+    common::fit_model(dir, "ds/mapping.tsv", "model.json");
     let truth = std::fs::read_to_string(dir.join("ds/truth.tsv")).unwrap();
     let mut lines = truth.lines();
     let mut out = vec![lines.next().unwrap().to_string()];

@@ -98,18 +98,7 @@ pub fn designed_dataset(dir: &Path, preset: Option<&str>, out: &str) {
         args
     };
     coilcal(dir, with_preset(&["-o", "ds"])).assert_ok();
-    coilcal(
-        dir,
-        [
-            "fit-model",
-            "ds/mapping.tsv",
-            "--lmax",
-            "5",
-            "-o",
-            "model.json",
-        ],
-    )
-    .assert_ok();
+    fit_model(dir, "ds/mapping.tsv", "model.json");
     coilcal(
         dir,
         [
@@ -125,4 +114,9 @@ pub fn designed_dataset(dir: &Path, preset: Option<&str>, out: &str) {
     )
     .assert_ok();
     coilcal(dir, with_preset(&["--excitations", "exc.tsv", "-o", out])).assert_ok();
+}
+
+/// `fit-model MAPPING --lmax 5 -o OUT` in `dir`, which must succeed.
+pub fn fit_model(dir: &Path, mapping: &str, out: &str) {
+    coilcal(dir, ["fit-model", mapping, "--lmax", "5", "-o", out]).assert_ok();
 }
