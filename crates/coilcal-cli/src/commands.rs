@@ -569,7 +569,7 @@ pub fn calibrate(args: CalibrateArgs) -> Result<()> {
     inputs.push(&sd_path);
     // The --drives recordings: what is given and the sidecar read.
     let drives = args.coil_scales.as_ref().map_or(&[][..], |s| s.drives);
-    let sidecars: Vec<PathBuf> = drives.iter().map(|p| p.with_extension("json")).collect();
+    let sidecars: Vec<PathBuf> = drives.iter().map(|p| io::raw::sidecar_json(p)).collect();
     inputs.extend(drives.iter().map(PathBuf::as_path));
     inputs.extend(sidecars.iter().map(PathBuf::as_path));
     let mut outputs = vec![args.output];
@@ -671,7 +671,7 @@ pub fn calibrate(args: CalibrateArgs) -> Result<()> {
         ..Default::default()
     };
     let mut coil_scales = None;
-    let calibration = match (&args.coil_scales, &sessions) {
+    let mut calibration = match (&args.coil_scales, &sessions) {
         (Some(options), Some(sessions)) => {
             // The joint estimate calibrates with every excitation as given (no search for broken ones).
             let (results, scales) =
@@ -692,7 +692,6 @@ pub fn calibrate(args: CalibrateArgs) -> Result<()> {
             &robust,
         ),
     };
-    let mut calibration = calibration;
     if let Some((sd, centre)) = match &loaded {
         crate::geometry::LoadedModel::Vsh(b) => coilcal::model::frame_scale(&b.1),
         _ => None,

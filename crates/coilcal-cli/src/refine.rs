@@ -166,17 +166,18 @@ pub fn run(
     );
     if refined.scale_sd.is_finite() {
         crate::out!(
-        "scale: the readings cannot tell a dilation of every placement, so the frame keeps the jig's nominal \
-         scale; placement errors of the pose prior's size{} leave it uncertain by {:.3} % (sd): {:.3} mm at 10 cm \
-         from the mapped placements' centre, the same dilation for every sensor calibrated with this model",
-        if refined.sensor.is_some() {
-            " and a common offset of the probe's elements of the sensor prior's"
-        } else {
-            ""
-        },
-        refined.scale_sd * 100.0,
-        refined.scale_sd * 0.1 * 1e3
-    );
+            "scale: the readings cannot tell a dilation of every placement, so the frame keeps the jig's \
+             nominal scale; placement errors of the pose prior's size{} leave it uncertain by {:.3} % (sd): \
+             {:.3} mm at 10 cm from the mapped placements' centre, the same dilation for every sensor \
+             calibrated with this model",
+            if refined.sensor.is_some() {
+                " and a common offset of the probe's elements of the sensor prior's"
+            } else {
+                ""
+            },
+            refined.scale_sd * 100.0,
+            refined.scale_sd * 0.1 * 1e3
+        );
     }
     if let Some(sensor) = &refined.sensor {
         let rows: Vec<Vec<String>> = sensor

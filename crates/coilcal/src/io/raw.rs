@@ -328,10 +328,7 @@ impl GrowingReader {
     /// the caller may retry), and the file's I/O errors.
     pub fn open(npy: &Path) -> Result<Self, FileError> {
         use std::io::Read;
-        let json_path = sidecar_json(npy);
-        let json = super::tsv::read_input(&json_path)
-            .map_err(|e| FileError::from_io(&json_path, "read", &e))
-            .and_then(|b| super::tsv::decode_text(&json_path, b))?;
+        let json = read_sidecar_text(npy)?;
         let mut file = std::fs::File::open(npy).map_err(|e| FileError::from_io(npy, "read", &e))?;
         let mut prefix = Vec::new();
         (&mut file)

@@ -576,14 +576,24 @@ pub fn corrected_mapping_with_sensor(
 
 /// One placement: its name, centre (mean nominal position) and readings.
 #[derive(Clone, Debug)]
-struct Group {
-    name: String,
-    centre: Vec3,
-    readings: Vec<usize>,
+pub(crate) struct Group {
+    pub(crate) name: String,
+    pub(crate) centre: Vec3,
+    pub(crate) readings: Vec<usize>,
+}
+
+/// The placements' centroid c̄ and each placement's arm a_p = c_p − c̄ from it (the gauge's no net
+/// dilation, and the frame's scale, [`RefineReport::scale_sd`], are about c̄).
+pub(crate) fn arms(groups: &[Group]) -> (Vec3, Vec<Vec3>) {
+    let centroid = groups.iter().map(|g| g.centre).sum::<Vec3>() / groups.len() as f64;
+    (
+        centroid,
+        groups.iter().map(|g| g.centre - centroid).collect(),
+    )
 }
 
 /// The placements of a mapping, in order of first appearance.
-fn placements(mapping: &Mapping) -> Result<Vec<Group>, Error> {
+pub(crate) fn placements(mapping: &Mapping) -> Result<Vec<Group>, Error> {
     let names = mapping.placements.as_ref().ok_or_else(|| {
         Error::InvalidOption(
             "placement refinement needs the mapping's `placement` column (which readings came from \
@@ -1037,8 +1047,7 @@ impl<'a> Problem<'a> {
         }
         // No net dilation, with arms from the placements' centroid so that it does not fight the
         // rigid gauge (Σ_p arm_p = 0: a common translation leaves it unchanged).
-        let centroid = self.groups.iter().map(|g| g.centre).sum::<Vec3>() / np as f64;
-        let arms: Vec<Vec3> = self.groups.iter().map(|g| g.centre - centroid).collect();
+        let (_, arms) = arms(&self.groups);
         let scale = arms
             .iter()
             .map(|a| a.norm_squared())
@@ -1454,20 +1463,16 @@ fn refine_poses(
     };
     let rms_translation = rms(&|c| c.translation.norm());
     let rms_rotation = rms(&|c| c.rotation.norm());
-    let centroid = problem.groups.iter().map(|g| g.centre).sum::<Vec3>() / np as f64;
-    let spread: f64 = problem
-        .groups
-        .iter()
-        .map(|g| (g.centre - centroid).norm_squared())
-        .sum();
+    let (centroid, arm) = arms(&problem.groups);
+    let spread: f64 = arm.iter().map(|a| a.norm_squared()).sum();
     // With the probe's elements refined, a common offset δ̄ of them (sd σ_e/√E per axis, the mean
     // of the E elements' priors) moves placement p by F_p δ̄: its dilation δ̄·v / Σ|a_p|², v = Σ_p F_pᵀ a_p.
     let common: f64 = problem.sensor.as_ref().map_or(0.0, |(g, prior)| {
         let v: Vec3 = g
             .frames
             .iter()
-            .zip(&problem.groups)
-            .map(|(f, grp)| f.transpose() * (grp.centre - centroid))
+            .zip(&arm)
+            .map(|(f, a)| f.transpose() * a)
             .sum();
         prior[0] / (g.elements() as f64).sqrt() * v.norm() / spread
     });

@@ -382,43 +382,26 @@ pub fn lab_errors_with_scales(
 /// see ([`crate::model::refine::RefineReport::scale_sd`] is its sd): ε = Σ_p a_p·t_p / Σ_p |a_p|²,
 /// t_p the shift of placement p's readings' centroid from the nominal one (its translation error,
 /// and the probe's common element offset as oriented there), a_p the nominal centroid's arm from
-/// the placements' mean. `mapping` holds the nominal readings, `truth` the true ones, in order.
+/// the placements' mean (the refinement's own placements and arms). `mapping` holds the nominal
+/// readings, `truth` the true ones, in order.
 ///
 /// # Errors
-/// [`Error::Inconsistent`] without placements or with readings that do not match.
+/// [`Error::InvalidOption`] without placements; [`Error::Inconsistent`] with readings that do not
+/// match.
 pub fn placement_dilation(mapping: &Mapping, truth: &[TrueChannel]) -> Result<f64, Error> {
-    let names = mapping.placements.as_ref().ok_or_else(|| {
-        Error::Inconsistent("placement_dilation: the mapping has no placements".into())
-    })?;
-    if truth.len() != names.len() || mapping.positions.len() != names.len() {
+    if truth.len() != mapping.positions.len() {
         return Err(Error::Inconsistent(format!(
             "placement_dilation: {} readings, {} true ones",
             mapping.positions.len(),
             truth.len()
         )));
     }
-    // Per placement (in order of first appearance): Σ nominal, Σ true, count.
-    let mut groups: Vec<(&str, Vec3, Vec3, usize)> = Vec::new();
-    for (k, n) in names.iter().enumerate() {
-        let g = match groups.iter().position(|g| g.0 == n.as_str()) {
-            Some(g) => g,
-            None => {
-                groups.push((n.as_str(), Vec3::zeros(), Vec3::zeros(), 0));
-                groups.len() - 1
-            }
-        };
-        groups[g].1 += mapping.positions[k];
-        groups[g].2 += truth[k].position;
-        groups[g].3 += 1;
-    }
-    let centres: Vec<(Vec3, Vec3)> = groups
-        .iter()
-        .map(|g| (g.1 / g.3 as f64, g.2 / g.3 as f64))
-        .collect();
-    let mean = centres.iter().map(|c| c.0).sum::<Vec3>() / centres.len() as f64;
-    let (num, den) = centres.iter().fold((0.0, 0.0), |(n, d), (nominal, true_)| {
-        let a = nominal - mean;
-        (n + a.dot(&(true_ - nominal)), d + a.norm_squared())
+    let groups = crate::model::refine::placements(mapping)?;
+    let (_, arms) = crate::model::refine::arms(&groups);
+    let (num, den) = groups.iter().zip(&arms).fold((0.0, 0.0), |(n, d), (g, a)| {
+        let true_centre =
+            g.readings.iter().map(|&k| truth[k].position).sum::<Vec3>() / g.readings.len() as f64;
+        (n + a.dot(&(true_centre - g.centre)), d + a.norm_squared())
     });
     Ok(num / den)
 }
