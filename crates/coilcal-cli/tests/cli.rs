@@ -10,7 +10,7 @@ use coilcal::io::{self, CalibrationRow};
 use coilcal::sim::lab::{self, CoilSet};
 use coilcal::Vec3;
 
-mod common;
+use crate::common;
 use common::{coilcal, Run};
 
 // ------------------------------------------------------------------------------------------- helpers

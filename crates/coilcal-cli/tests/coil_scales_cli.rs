@@ -4,7 +4,7 @@
 
 use std::path::Path;
 
-mod common;
+use crate::common;
 use common::coilcal;
 
 /// Simulates the paper lab into `dir/ds` and fits its coil models.

@@ -12,7 +12,7 @@ use coilcal::compare::{self, Alignment, Record};
 use coilcal::io::{self, CalibrationRow};
 use coilcal::sim::paper::PaperConfig;
 
-mod common;
+use crate::common;
 use common::coilcal;
 
 /// The demo's `usable` channels (`ok`, or `poor-fit` with finite numbers) as records.

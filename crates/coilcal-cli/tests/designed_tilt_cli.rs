@@ -10,7 +10,7 @@ use std::path::Path;
 
 use coilcal::io;
 
-mod common;
+use crate::common;
 use common::coilcal;
 
 /// Mean distance (m) of the positions of `cal` from the truth.

@@ -6,7 +6,7 @@ use std::path::Path;
 use coilcal::io::{self, CalibrationRow};
 use coilcal::Vec3;
 
-mod common;
+use crate::common;
 
 /// The exit code (-1 if killed by a signal), stdout and stderr of `coilcal ARGS` in `dir`.
 fn run(dir: &Path, args: &[&str]) -> (i32, String, String) {

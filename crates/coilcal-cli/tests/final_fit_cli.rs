@@ -11,7 +11,7 @@ use std::path::Path;
 
 use coilcal::io;
 
-mod common;
+use crate::common;
 use common::coilcal;
 
 /// Mean distance (m) of the finite positions of `cal` from the truth, and how many are `ok`.

@@ -3,7 +3,7 @@
 
 use std::path::Path;
 
-mod common;
+use crate::common;
 
 /// Whether `coilcal ARGS` in `dir` succeeded, its stdout and stderr.
 fn coilcal(dir: &Path, args: &[&str]) -> (bool, String, String) {

@@ -6,7 +6,7 @@ use std::path::Path;
 
 use coilcal::io;
 
-mod common;
+use crate::common;
 use common::{coilcal, Run};
 
 /// A simulated paper lab in `dir/lab`.

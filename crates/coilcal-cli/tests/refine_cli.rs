@@ -5,7 +5,7 @@
 use std::ffi::OsStr;
 use std::path::{Path, PathBuf};
 
-mod common;
+use crate::common;
 use common::coilcal_text as coilcal;
 
 fn mapping() -> PathBuf {

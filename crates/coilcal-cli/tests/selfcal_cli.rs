@@ -6,7 +6,7 @@ use std::path::Path;
 
 use coilcal::io;
 
-mod common;
+use crate::common;
 
 /// The simulated dataset and a mapping-based model in `dir`; a references table of the truth rows of
 /// `sensors`.

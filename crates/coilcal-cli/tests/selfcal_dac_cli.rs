@@ -8,7 +8,7 @@ use coilcal::io;
 use coilcal::sim::acceptance::dac_error_rms;
 use coilcal::sim::paper::{PaperConfig, PaperLab};
 
-mod common;
+use crate::common;
 
 /// `simulate` with the l = 1, 2 designs of a mapping model (lmax 5) at the fluxgate's drive level
 /// into `ds2`, and a references table of four cells' truth rows.

@@ -9,7 +9,7 @@ use coilcal::model::{self, FitParams};
 use coilcal::sim::paper::{truth_rows, PaperConfig, PaperLab};
 use coilcal::sim::recording::Trajectory;
 
-mod common;
+use crate::common;
 use common::coilcal;
 
 /// The lab, its fitted model, a 6 s moving recording and its trajectory, written to `dir`:

@@ -1,8 +1,5 @@
 //! Helpers shared by the end-to-end tests of the `coilcal` binary: running the real executable in a
 //! folder (no shell involved) and checking its exit code with its output as the failure message.
-//!
-//! Each test file is its own crate and uses only some of these, hence `allow(dead_code)`.
-#![allow(dead_code)]
 
 use std::ffi::OsStr;
 use std::path::Path;
