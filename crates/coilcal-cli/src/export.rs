@@ -18,9 +18,10 @@ pub struct ExportArgs<'a> {
     pub fine_cal: Option<&'a Path>,
     pub nominal_gain: Option<f64>,
     pub info: Option<&'a Path>,
+    pub allow_large_factors: bool,
 }
 
-/// `nas=SRC,lpa=SRC,rpa=SRC`.
+/// `nas=SRC,lpa=SRC,rpa=SRC`, each once.
 fn parse_fiducials(text: &str) -> Result<[String; 3]> {
     let mut out: [Option<String>; 3] = [None, None, None];
     for part in text.split(',') {
@@ -40,6 +41,14 @@ fn parse_fiducials(text: &str) -> Result<[String; 3]> {
                 .into())
             }
         };
+        if let Some(first) = &out[i] {
+            return Err(UsageError(format!(
+                "--fiducials gives {} twice (`{first}` and `{}`), in `{text}`: give each of nas, lpa and rpa once",
+                ["nas", "lpa", "rpa"][i],
+                v.trim()
+            ))
+            .into());
+        }
         out[i] = Some(v.trim().to_string());
     }
     match out {
@@ -165,6 +174,9 @@ pub fn export(args: ExportArgs) -> Result<()> {
         )
         .into());
     }
+    if args.allow_large_factors && args.fine_cal.is_none() {
+        return Err(UsageError("--allow-large-factors is for --fine-cal".into()).into());
+    }
     if args.info.is_some() && args.fine_cal.is_none() {
         return Err(UsageError("--info is the recording for --fine-cal".into()).into());
     }
@@ -209,12 +221,26 @@ pub fn export(args: ExportArgs) -> Result<()> {
         }
         match &r.channels {
             Some(p) => {
-                if !r.marked_bad.is_empty() {
+                eprintln!(
+                    "{} channels set to status good and {} to status bad in {}{}",
+                    r.marked_good.len(),
+                    r.marked_bad.len(),
+                    p.display(),
+                    if r.marked_bad.is_empty() {
+                        String::new()
+                    } else {
+                        format!(": bad {}", list(&r.marked_bad))
+                    }
+                );
+                if !r.changed.is_empty() {
                     eprintln!(
-                        "{} channels set to status bad in {}: {}",
-                        r.marked_bad.len(),
-                        p.display(),
-                        list(&r.marked_bad)
+                        "{} statuses changed: {}",
+                        r.changed.len(),
+                        r.changed
+                            .iter()
+                            .map(|(n, a, b)| format!("{n} {a} -> {b}"))
+                            .collect::<Vec<_>>()
+                            .join(", ")
                     );
                 }
                 lines.push(format!("wrote {}", p.display()));
@@ -236,7 +262,31 @@ pub fn export(args: ExportArgs) -> Result<()> {
         }
     }
     if let (Some(out), Some(gain)) = (args.fine_cal, args.nominal_gain) {
-        let r = export::fine_calibration(&rows, gain, recording.as_deref())?;
+        let options = export::FineCalOptions {
+            allow_large_factors: args.allow_large_factors,
+        };
+        let r =
+            export::fine_calibration(&rows, gain, recording.as_deref(), options).map_err(|e| {
+                let hint = matches!(e, export::FineCalError::LargeFactors { .. });
+                let mut e = coilcal::Error::from(e);
+                if let (true, coilcal::Error::Inconsistent(m)) = (hint, &mut e) {
+                    m.push_str("\n  hint: if these factors are right, give --allow-large-factors");
+                }
+                e
+            })?;
+        if !r.large.is_empty() {
+            eprintln!(
+                "warning: {} factors outside {} to {} written as --allow-large-factors asks: {}",
+                r.large.len(),
+                export::PLAUSIBLE_FACTORS.0,
+                export::PLAUSIBLE_FACTORS.1,
+                r.large
+                    .iter()
+                    .map(|c| format!("{} ({:.6})", c.channel, c.factor))
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            );
+        }
         warn_renamed(&r.renamed);
         if !r.unmatched.is_empty() {
             eprintln!(

@@ -520,6 +520,10 @@ enum Command {
         /// from the _positions.tsv beside it). A FIF file: from Python only.
         #[arg(long, value_name = "CHANNELS.tsv")]
         info: Option<PathBuf>,
+        /// Write --fine-cal factors outside 0.5 to 2 (nominal / calibrated gain), which are refused
+        /// otherwise: such a factor is most often a nominal gain in the wrong unit.
+        #[arg(long)]
+        allow_large_factors: bool,
     },
 }
 
@@ -1120,6 +1124,7 @@ fn main() -> ExitCode {
             fine_cal,
             nominal_gain,
             info,
+            allow_large_factors,
         } => export::export(export::ExportArgs {
             calibration: &calibration,
             fil: fil.as_deref(),
@@ -1132,6 +1137,7 @@ fn main() -> ExitCode {
             fine_cal: fine_cal.as_deref(),
             nominal_gain,
             info: info.as_deref(),
+            allow_large_factors,
         }),
     };
     match result {

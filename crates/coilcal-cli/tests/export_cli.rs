@@ -228,3 +228,269 @@ fn fine_calibration_from_a_fil_channels_table_takes_cad_from_its_positions_in_mm
         "{err}"
     );
 }
+
+/// The fine-calibration file's factor of each line.
+fn factors(dat: &str) -> Vec<f64> {
+    dat.lines()
+        .map(|l| l.rsplit(' ').next().unwrap().parse().unwrap())
+        .collect()
+}
+
+fn fine_cal(d: &Path, calibration: &str, gain: &str, extra: &[&str]) -> (i32, String, String) {
+    let mut args = vec![
+        "export",
+        calibration,
+        "--fine-cal",
+        "sss_cal.dat",
+        "--nominal-gain",
+        gain,
+    ];
+    args.extend(extra);
+    run(d, &args)
+}
+
+#[test]
+fn fine_cal_refuses_factors_of_a_nominal_gain_in_v_per_nt() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    calibration(d);
+    // 1 and 2.7 (V/nT given as V/T) made every factor 0.000000: maxwell_filter zeroed every channel.
+    for gain in ["1", "2.7"] {
+        let (code, _, err) = fine_cal(d, "calibration.tsv", gain, &[]);
+        assert_eq!(code, 2, "{err}");
+        assert!(
+            err.contains("7 fine-calibration factors")
+                && err.contains("S1-bx (gain 2.000e9 V/T, factor ")
+                && err.contains("1e-9 times")
+                && err.contains("V/nT")
+                && err.contains("--allow-large-factors"),
+            "{err}"
+        );
+        assert!(!d.join("sss_cal.dat").exists());
+        // Allowing large factors does not write factors that six decimals turn into zero.
+        let (code, _, err) = fine_cal(d, "calibration.tsv", gain, &["--allow-large-factors"]);
+        assert_eq!(code, 2, "{err}");
+        assert!(
+            err.contains("six decimals")
+                && err.contains("written 0.000000)")
+                && err.contains("V/nT"),
+            "{err}"
+        );
+        assert!(!d.join("sss_cal.dat").exists());
+    }
+}
+
+#[test]
+fn fine_cal_refuses_factors_outside_half_to_two_unless_allowed() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    calibration(d);
+    // 4.2e9 V/T against gains 2.00e9..2.03e9: factors 2.07..2.1, just outside.
+    let (code, _, err) = fine_cal(d, "calibration.tsv", "4.2e9", &[]);
+    assert_eq!(code, 2, "{err}");
+    assert!(
+        err.contains("S1-bx (gain 2.000e9 V/T, factor 2.1)"),
+        "{err}"
+    );
+    assert!(err.contains("nominal gain is the gain (V/T)"), "{err}");
+    assert!(!d.join("sss_cal.dat").exists());
+    // Allowed, every factor is nominal / gain.
+    let (code, _, err) = fine_cal(d, "calibration.tsv", "4.2e9", &["--allow-large-factors"]);
+    assert_eq!(code, 0, "{err}");
+    assert!(err.contains("warning: 7 factors outside 0.5 to 2"), "{err}");
+    let dat = std::fs::read_to_string(d.join("sss_cal.dat")).unwrap();
+    let rows = io::read_calibration(&d.join("calibration.tsv")).unwrap();
+    let want: Vec<f64> = rows
+        .iter()
+        .filter(|r| r.status == "ok")
+        .map(|r| 4.2e9 / r.gain)
+        .collect();
+    let got = factors(&dat);
+    assert_eq!(got.len(), want.len());
+    for (g, w) in got.iter().zip(&want) {
+        assert!((g - w).abs() <= 5e-7, "{g} {w}");
+    }
+    // Within the range nothing needs allowing.
+    let (code, _, err) = fine_cal(d, "calibration.tsv", "1.5e9", &[]);
+    assert_eq!(code, 0, "{err}");
+    assert!(!err.contains("warning"), "{err}");
+    // --allow-large-factors is for --fine-cal only.
+    let (code, _, err) = run(
+        d,
+        &[
+            "export",
+            "calibration.tsv",
+            "--fil",
+            "rec",
+            "--allow-large-factors",
+        ],
+    );
+    assert_eq!(code, 2, "{err}");
+}
+
+#[test]
+fn fine_cal_refuses_gains_that_are_not_positive_and_finite() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    calibration(d);
+    let rows = io::read_calibration(&d.join("calibration.tsv")).unwrap();
+    // A gain of 0 wrote `inf`, a negative one a negative factor, `n/a` NaN, all with exit 0.
+    for (gain, shown) in [
+        (0.0, "gain 0 V/T"),
+        (-2.2e9, "gain -2.200e9 V/T"),
+        (f64::NAN, "gain NaN V/T"),
+    ] {
+        let mut rows = rows.clone();
+        rows[2].gain = gain;
+        io::write_calibration(&d.join("damaged.tsv"), &rows).unwrap();
+        for extra in [&[][..], &["--allow-large-factors"][..]] {
+            let (code, _, err) = fine_cal(d, "damaged.tsv", "2e9", extra);
+            assert_eq!(code, 2, "{gain}: {err}");
+            assert!(
+                err.contains(&format!("S2-bx ({shown}")) && err.contains("not a positive finite"),
+                "{err}"
+            );
+            assert!(!d.join("sss_cal.dat").exists());
+        }
+    }
+}
+
+#[test]
+fn fine_cal_refuses_names_that_are_one_without_whitespace() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    calibration(d);
+    let mut rows = io::read_calibration(&d.join("calibration.tsv")).unwrap();
+    rows[0].channel = "S1A bx".into();
+    rows[2].channel = "S1Ab x".into();
+    io::write_calibration(&d.join("spaced.tsv"), &rows).unwrap();
+    let (code, _, err) = fine_cal(d, "spaced.tsv", "2e9", &[]);
+    assert_eq!(code, 2, "{err}");
+    assert!(
+        err.contains("`S1A bx` and `S1Ab x` both become `S1Abx`"),
+        "{err}"
+    );
+    assert!(!d.join("sss_cal.dat").exists());
+    // One of them alone is written without its whitespace.
+    rows.remove(2);
+    io::write_calibration(&d.join("spaced.tsv"), &rows).unwrap();
+    let (code, _, err) = fine_cal(d, "spaced.tsv", "2e9", &[]);
+    assert_eq!(code, 0, "{err}");
+    let dat = std::fs::read_to_string(d.join("sss_cal.dat")).unwrap();
+    assert!(dat.starts_with("S1Abx "), "{dat}");
+}
+
+#[test]
+fn fil_export_sets_good_again_the_channels_an_earlier_export_marked_bad() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    calibration(d);
+    // An earlier export (of a failed calibration) left every channel bad; the trigger is bad too,
+    // for a reason of the lab's.
+    let mut text = String::from("name\ttype\tunits\tstatus\tstatus_description\n");
+    for s in 1..=3 {
+        for a in ["X", "Y"] {
+            text.push_str(&format!(
+                "S{s}-{a}\tMEGMAG\tfT\tbad\tcoilcal calibration: poor-fit\n"
+            ));
+        }
+    }
+    text.push_str("S9-X\tMEGMAG\tfT\tgood\tn/a\nTRIG1\tTRIG\tV\tbad\tno cable\n");
+    std::fs::write(d.join("rec_channels.tsv"), &text).unwrap();
+    let (code, _, err) = run(d, &["export", "calibration.tsv", "--fil", "rec"]);
+    assert_eq!(code, 0, "{err}");
+    let channels = std::fs::read_to_string(d.join("rec_channels.tsv")).unwrap();
+    let status: Vec<(&str, &str, &str)> = channels
+        .lines()
+        .skip(1)
+        .map(|l| {
+            let c: Vec<&str> = l.split('\t').collect();
+            (c[0], c[3], c[4])
+        })
+        .collect();
+    let want = [
+        ("S1-X", "good", "n/a"),
+        ("S1-Y", "good", "n/a"),
+        ("S2-X", "good", "n/a"),
+        ("S2-Y", "bad", "coilcal calibration: bad-input"),
+        ("S3-X", "good", "n/a"),
+        ("S3-Y", "good", "n/a"),
+        ("S9-X", "bad", "coilcal calibration: not calibrated"),
+        ("TRIG1", "bad", "no cable"),
+    ];
+    assert_eq!(status, want);
+    assert!(
+        err.contains("5 channels set to status good and 2 to status bad"),
+        "{err}"
+    );
+    assert!(
+        err.contains("6 statuses changed: S1-X bad -> good,") && err.contains("S9-X good -> bad"),
+        "{err}"
+    );
+    // Exporting again changes nothing.
+    let (code, _, err) = run(d, &["export", "calibration.tsv", "--fil", "rec"]);
+    assert_eq!(code, 0, "{err}");
+    assert_eq!(
+        std::fs::read_to_string(d.join("rec_channels.tsv")).unwrap(),
+        channels
+    );
+    assert!(!err.contains("statuses changed"), "{err}");
+}
+
+#[test]
+fn fiducials_that_define_no_head_frame_or_repeat_a_key_are_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    calibration(d);
+    let mut text = String::from("source\tx\ty\tz\tmx\tmy\tmz\tgof\n");
+    for (n, p) in [
+        ("nas", "0.01\t-0.09\t0.05"),
+        ("lpa", "-0.06\t-0.02\t0.05"),
+        ("rpa", "0.08\t-0.02\t0.05"),
+        // On the line through lpa and rpa, 0.2 mm off it.
+        ("mid", "0.01\t-0.0198\t0.05"),
+    ] {
+        text.push_str(&format!("{n}\t{p}\t0\t0\t1e-9\t1\n"));
+    }
+    std::fs::write(d.join("dipoles.tsv"), text).unwrap();
+    let export = |fiducials: &str| {
+        run(
+            d,
+            &[
+                "export",
+                "calibration.tsv",
+                "--fil",
+                "rec",
+                "--dipoles",
+                "dipoles.tsv",
+                "--fiducials",
+                fiducials,
+            ],
+        )
+    };
+    for (fiducials, why) in [
+        (
+            "nas=nas,lpa=lpa,rpa=lpa",
+            "lpa and rpa are one point (0 mm apart)",
+        ),
+        (
+            "nas=mid,lpa=lpa,rpa=rpa",
+            "on one line (the nasion is 0.2 mm from",
+        ),
+        (
+            "nas=nas,lpa=lpa,rpa=rpa,rpa=mid",
+            "--fiducials gives rpa twice (`rpa` and `mid`)",
+        ),
+        ("nasion=nas,lpa=lpa,nas=rpa,rpa=rpa", "gives nas twice"),
+    ] {
+        let (code, _, err) = export(fiducials);
+        assert_eq!(code, 2, "{fiducials}: {err}");
+        assert!(err.contains(why), "{fiducials}: {err}");
+        for f in ["rec_positions.tsv", "rec_coordsystem.json"] {
+            assert!(!d.join(f).exists(), "{fiducials}: {f}");
+        }
+    }
+    let (code, _, err) = export("nas=nas,lpa=lpa,rpa=rpa");
+    assert_eq!(code, 0, "{err}");
+    assert!(d.join("rec_coordsystem.json").exists());
+}

@@ -294,6 +294,10 @@ pub struct FilReport {
     pub renamed: Vec<(String, String)>,
     /// (recording's name, why) of the channels set `bad` in channels.tsv.
     pub marked_bad: Vec<(String, String)>,
+    /// The recording's names of the channels set `good` in channels.tsv (calibrated `ok`).
+    pub marked_good: Vec<String>,
+    /// (recording's name, status before, status now) of the channels whose status this changed.
+    pub changed: Vec<(String, String, String)>,
     /// Our channels that the recording does not have (left out).
     pub unmatched: Vec<String>,
 }
@@ -309,7 +313,44 @@ pub struct Fiducials {
     pub rpa: Vec3,
 }
 
+/// The least distance (m) between two fiducials, and of the nasion from the line through the ears,
+/// for them to define a head frame. MNE's head frame has its x axis from lpa to rpa and its y axis
+/// from that line to the nasion: points closer than this leave an axis to the localization error
+/// (0.1 mm of error turns it by several degrees) or undefined.
+pub const FIDUCIAL_MIN_DISTANCE: f64 = 1e-3;
+
 impl Fiducials {
+    /// Why these fiducials define no head frame, if they do not: a coordinate that is not finite,
+    /// two points closer than [`FIDUCIAL_MIN_DISTANCE`], or the nasion that close to the line through
+    /// lpa and rpa (the three on one line).
+    pub fn degenerate(&self) -> Option<String> {
+        let named = [("nas", self.nas), ("lpa", self.lpa), ("rpa", self.rpa)];
+        if let Some((n, _)) = named.iter().find(|(_, p)| !p.iter().all(|v| v.is_finite())) {
+            return Some(format!("{n} is not a finite point"));
+        }
+        let mm = |d: f64| format!("{} mm", sig4(d * 1e3));
+        for (a, b) in [(0, 1), (0, 2), (1, 2)] {
+            let d = (named[a].1 - named[b].1).norm();
+            if d < FIDUCIAL_MIN_DISTANCE {
+                return Some(format!(
+                    "{} and {} are one point ({} apart)",
+                    named[a].0,
+                    named[b].0,
+                    mm(d)
+                ));
+            }
+        }
+        let ears = self.rpa - self.lpa;
+        let off_line = (self.nas - self.lpa).cross(&ears).norm() / ears.norm();
+        if off_line < FIDUCIAL_MIN_DISTANCE {
+            return Some(format!(
+                "nas, lpa and rpa are on one line (the nasion is {} from the line through the ears)",
+                mm(off_line)
+            ));
+        }
+        None
+    }
+
     /// The fiducials named `nas`, `lpa`, `rpa` among localized dipoles (rows whose status is not `ok`
     /// are refused).
     pub fn from_dipoles(
@@ -341,11 +382,23 @@ impl Fiducials {
             }
             Ok(r.position)
         };
-        Ok(Fiducials {
+        let f = Fiducials {
             nas: get(nas)?,
             lpa: get(lpa)?,
             rpa: get(rpa)?,
-        })
+        };
+        match f.degenerate() {
+            None => Ok(f),
+            Some(why) => Err(FileError::new(
+                path,
+                format!(
+                    "the fiducials nas = `{nas}`, lpa = `{lpa}`, rpa = `{rpa}` define no head frame: {why} \
+                     (at least {} mm needed)",
+                    FIDUCIAL_MIN_DISTANCE * 1e3
+                ),
+            )
+            .with_hint("choose the sources at the nasion and the two pre-auricular points")),
+        }
     }
 }
 
@@ -407,21 +460,251 @@ pub struct FineCalReport {
     pub renamed: Vec<(String, String)>,
     /// Our channels that the recording does not have (left out).
     pub unmatched: Vec<String>,
+    /// Factors outside [`PLAUSIBLE_FACTORS`] written because the options allowed them.
+    pub large: Vec<LargeFactor>,
+}
+
+/// The fine-calibration factors (nominal gain / calibrated gain) taken as plausible. A calibration
+/// moves an OPM's gain by some per cent, rarely by tens of per cent; a factor outside this range is
+/// far more likely a nominal gain in the wrong unit (V/nT for V/T) or a damaged calibration, and
+/// `maxwell_filter` would scale that channel's data by it.
+pub const PLAUSIBLE_FACTORS: (f64, f64) = (0.5, 2.0);
+
+/// Options of [`fine_calibration`].
+#[derive(Clone, Copy, Debug, Default)]
+pub struct FineCalOptions {
+    /// Write factors outside [`PLAUSIBLE_FACTORS`] instead of refusing them
+    /// ([`FineCalError::LargeFactors`]). Factors that the file's six decimals cannot carry to 0.1 %,
+    /// and gains that are not positive and finite, are refused all the same.
+    pub allow_large_factors: bool,
+}
+
+/// A calibrated channel whose fine-calibration factor lies outside [`PLAUSIBLE_FACTORS`].
+#[derive(Clone, Debug, PartialEq)]
+pub struct LargeFactor {
+    /// The name written (the recording's, when matched to one).
+    pub channel: String,
+    /// Its calibrated gain (V/T).
+    pub gain: f64,
+    /// nominal gain / gain.
+    pub factor: f64,
+}
+
+/// Why [`fine_calibration`] refused.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum FineCalError {
+    /// Factors outside [`PLAUSIBLE_FACTORS`]; [`FineCalOptions::allow_large_factors`] writes them.
+    /// The message names the channels and what to check, not how to allow them (each front-end says
+    /// that in its own terms).
+    #[error("{}", large_factors_message(*nominal_gain, channels))]
+    LargeFactors {
+        /// The nominal gain given (V/T).
+        nominal_gain: f64,
+        /// The channels outside the range, in the file's order.
+        channels: Vec<LargeFactor>,
+    },
+    /// Any other refusal (a gain that is not positive and finite, names that MNE would take for one,
+    /// a channel with no geometry to write, a bad nominal gain).
+    #[error(transparent)]
+    Other(#[from] crate::Error),
+}
+
+impl From<FineCalError> for crate::Error {
+    fn from(e: FineCalError) -> Self {
+        match e {
+            FineCalError::Other(e) => e,
+            e => crate::Error::Inconsistent(e.to_string()),
+        }
+    }
+}
+
+/// Four significant digits, in exponent form outside 1e-3..1e4.
+fn sig4(x: f64) -> String {
+    if x != 0.0 && !(1e-3..1e4).contains(&x.abs()) {
+        format!("{x:.3e}")
+    } else {
+        format!("{}", (x * 1e4).round() / 1e4)
+    }
+}
+
+/// Lists at most six items, then how many more.
+fn some_of(items: &[String]) -> String {
+    const SHOWN: usize = 6;
+    let mut s = items[..items.len().min(SHOWN)].join(", ");
+    if items.len() > SHOWN {
+        let _ = write!(s, " and {} more", items.len() - SHOWN);
+    }
+    s
+}
+
+fn large_factors_message(nominal_gain: f64, channels: &[LargeFactor]) -> String {
+    let listed: Vec<String> = channels
+        .iter()
+        .map(|c| {
+            format!(
+                "{} (gain {} V/T, factor {})",
+                c.channel,
+                sig4(c.gain),
+                sig4(c.factor)
+            )
+        })
+        .collect();
+    format!(
+        "{} fine-calibration factors (nominal gain {} V/T / calibrated gain) are outside the plausible {} to {}, \
+         and maxwell_filter would scale these channels' data by them: {}; {}",
+        channels.len(),
+        sig4(nominal_gain),
+        PLAUSIBLE_FACTORS.0,
+        PLAUSIBLE_FACTORS.1,
+        some_of(&listed),
+        factor_advice(channels.iter().map(|c| c.factor)),
+    )
+}
+
+/// What to check about implausible factors: a unit slip when their median is near a power of 1000.
+fn factor_advice(factors: impl Iterator<Item = f64>) -> String {
+    let mut logs: Vec<f64> = factors.map(f64::log10).collect();
+    logs.sort_by(f64::total_cmp);
+    let median = logs[logs.len() / 2];
+    let decade = (median / 3.0).round() * 3.0;
+    if decade != 0.0 && (median - decade).abs() < 0.5 {
+        format!(
+            "the nominal gain is about 1e{decade} times the calibrated gains: a unit slip? both are in V/T \
+             (2.7 V/nT is 2.7e9 V/T)"
+        )
+    } else {
+        "check that the nominal gain is the gain (V/T) with which the recording's data were scaled to tesla, \
+         and the calibration of these channels"
+            .to_string()
+    }
+}
+
+/// A channel's name as MNE matches it in a fine-calibration file: without whitespace.
+fn fine_cal_name(name: &str) -> String {
+    name.split_whitespace().collect()
+}
+
+/// Refuses entries whose names MNE would take for one channel (the same once whitespace is removed)
+/// or that have no name left.
+fn check_fine_cal_names(entries: &[FineCalEntry]) -> Result<(), crate::Error> {
+    let mut seen: HashMap<String, &str> = HashMap::new();
+    let mut clashes = Vec::new();
+    for e in entries {
+        let n = fine_cal_name(&e.name);
+        if n.is_empty() {
+            return Err(crate::Error::Inconsistent(format!(
+                "the channel name `{}` is only whitespace, and a fine-calibration file's names are written without it",
+                e.name
+            )));
+        }
+        if let Some(first) = seen.get(&n) {
+            clashes.push(format!("`{first}` and `{}` both become `{n}`", e.name));
+        } else {
+            seen.insert(n, &e.name);
+        }
+    }
+    if clashes.is_empty() {
+        return Ok(());
+    }
+    Err(crate::Error::Inconsistent(format!(
+        "{} channel names are one name in a fine-calibration file, which holds names without whitespace \
+         (and MNE matches them so): {}; maxwell_filter would give both lines to one channel: rename them apart",
+        clashes.len(),
+        some_of(&clashes)
+    )))
+}
+
+/// The factor as the file's six decimals write it is within 0.1 % of the factor.
+fn carried_by_six_decimals(factor: f64) -> bool {
+    let written: f64 = format!("{factor:.6}").parse().unwrap_or(f64::NAN);
+    (written - factor).abs() <= 1e-3 * factor.abs()
+}
+
+/// Refuses calibrated gains that are not positive and finite, factors outside [`PLAUSIBLE_FACTORS`]
+/// unless allowed, and factors that the file cannot carry; gives the large factors allowed. `calibrated`
+/// holds (entry, row).
+fn check_factors(
+    rows: &[CalibrationRow],
+    entries: &[FineCalEntry],
+    calibrated: &[(usize, usize)],
+    nominal_gain: f64,
+    options: FineCalOptions,
+) -> Result<Vec<LargeFactor>, FineCalError> {
+    let describe = |&(e, i): &(usize, usize)| {
+        format!(
+            "{} (gain {} V/T, factor {}",
+            entries[e].name,
+            sig4(rows[i].gain),
+            sig4(entries[e].factor)
+        )
+    };
+    let bad_gain: Vec<String> = calibrated
+        .iter()
+        .filter(|(_, i)| !(rows[*i].gain.is_finite() && rows[*i].gain > 0.0))
+        .map(|c| describe(c) + ")")
+        .collect();
+    if !bad_gain.is_empty() {
+        return Err(crate::Error::Inconsistent(format!(
+            "{} channels of status `ok` have a calibrated gain that is not a positive finite number of V/T: {}; \
+             the calibration is damaged (a gain is the norm of the channel's gain vector)",
+            bad_gain.len(),
+            some_of(&bad_gain)
+        ))
+        .into());
+    }
+    let (lo, hi) = PLAUSIBLE_FACTORS;
+    let large: Vec<LargeFactor> = calibrated
+        .iter()
+        .filter(|(e, _)| !(lo..=hi).contains(&entries[*e].factor))
+        .map(|&(e, i)| LargeFactor {
+            channel: entries[e].name.clone(),
+            gain: rows[i].gain,
+            factor: entries[e].factor,
+        })
+        .collect();
+    if !large.is_empty() && !options.allow_large_factors {
+        return Err(FineCalError::LargeFactors {
+            nominal_gain,
+            channels: large,
+        });
+    }
+    let uncarried: Vec<String> = calibrated
+        .iter()
+        .filter(|(e, _)| !carried_by_six_decimals(entries[*e].factor))
+        .map(|c| format!("{}, written {:.6})", describe(c), entries[c.0].factor))
+        .collect();
+    if !uncarried.is_empty() {
+        return Err(crate::Error::Inconsistent(format!(
+            "{} fine-calibration factors cannot be written to 0.1 % with the file's six decimals: {}; {}",
+            uncarried.len(),
+            some_of(&uncarried),
+            factor_advice(large.iter().map(|c| c.factor))
+        ))
+        .into());
+    }
+    Ok(large)
 }
 
 /// The fine-calibration lines of `rows`: calibrated position and frame ([`frames`]), factor
 /// `nominal_gain / gain`. With `recording`, one line per recording channel in its order, the CAD `loc`
 /// and factor 1 for those without an `ok` calibration (an error if one has no CAD geometry); without
 /// it, one line per `ok` channel.
+///
+/// Refused: an `ok` channel written whose gain is not positive and finite; two names that are one
+/// without whitespace (as the file holds them and MNE matches them); a factor that six decimals cannot
+/// carry to 0.1 %; a factor outside [`PLAUSIBLE_FACTORS`] unless `options` allow it.
 pub fn fine_calibration(
     rows: &[CalibrationRow],
     nominal_gain: f64,
     recording: Option<&[RecordingChannel]>,
-) -> Result<FineCalReport, crate::Error> {
+    options: FineCalOptions,
+) -> Result<FineCalReport, FineCalError> {
     if !(nominal_gain.is_finite() && nominal_gain > 0.0) {
         return Err(crate::Error::InvalidOption(format!(
             "the nominal gain must be a positive number of V/T, got {nominal_gain}"
-        )));
+        ))
+        .into());
     }
     let sensors: Vec<&str> = rows.iter().map(|r| r.sensor.as_str()).collect();
     let ok: Vec<bool> = rows.iter().map(|r| r.status == "ok").collect();
@@ -438,9 +721,12 @@ pub fn fine_calibration(
         factor: nominal_gain / rows[i].gain,
     };
     let mut report = FineCalReport::default();
+    // (entry, row) of the lines written from a calibration.
+    let mut calibrated = Vec::new();
     match recording {
         None => {
             for (i, r) in rows.iter().enumerate().filter(|(i, _)| ok[*i]) {
+                calibrated.push((report.entries.len(), i));
                 report.entries.push(entry(i, &r.channel));
             }
         }
@@ -465,7 +751,10 @@ pub fn fine_calibration(
             let mut missing = Vec::new();
             for (j, c) in rec.iter().enumerate() {
                 match of_theirs[j] {
-                    Some(i) if ok[i] => report.entries.push(entry(i, &c.name)),
+                    Some(i) if ok[i] => {
+                        calibrated.push((report.entries.len(), i));
+                        report.entries.push(entry(i, &c.name));
+                    }
                     other => {
                         let why = match other {
                             Some(i) => format!("calibration status `{}`", rows[i].status),
@@ -491,10 +780,13 @@ pub fn fine_calibration(
                      maxwell_filter needs every MEG channel in the file: give a channels table with their x y z nx ny nz",
                     missing.len(),
                     missing.join(", ")
-                )));
+                ))
+                .into());
             }
         }
     }
+    check_fine_cal_names(&report.entries)?;
+    report.large = check_factors(rows, &report.entries, &calibrated, nominal_gain, options)?;
     Ok(report)
 }
 
@@ -503,8 +795,7 @@ pub fn fine_calibration(
 pub fn fine_calibration_text(entries: &[FineCalEntry]) -> String {
     let mut s = String::new();
     for e in entries {
-        let name: String = e.name.split_whitespace().collect();
-        s.push_str(&name);
+        s.push_str(&fine_cal_name(&e.name));
         for v in e.loc.iter().chain(std::iter::once(&e.factor)) {
             // `{:.6}` rounds the exact binary value, as Python's `f"{v:0.6f}"`.
             let _ = write!(s, " {v:.6}");
@@ -576,9 +867,9 @@ impl Outputs {
     }
 
     /// Stages the FIL files of recording `ROOT` (`ROOT_meg.bin`): `ROOT_positions.tsv` with the `ok`
-    /// channels; when `ROOT_channels.tsv` exists, it again with `status` `bad` (and `status_description`
-    /// when it has that column) for its channels whose calibration failed or that have none, every other
-    /// cell kept, and our channel names matched to its names ([`match_channels`]; ours that it lacks
+    /// channels; when `ROOT_channels.tsv` exists, it again with the `status` (and `status_description`
+    /// when it has that column) of every channel calibrated and every MEG channel rewritten: `good` for
+    /// an `ok` calibration, `bad` for one that failed or none, every other cell kept, and our channel names matched to its names ([`match_channels`]; ours that it lacks
     /// are left out, since MNE's reader stops at a name it does not know); with `fiducials`,
     /// `ROOT_coordsystem.json`.
     pub fn stage_fil(
@@ -636,18 +927,33 @@ impl Outputs {
                 }
                 let is_meg =
                     type_col.is_none_or(|c| matches!(table.text(j, c), "MEGMAG" | "MEGREFMAG"));
-                let why = match of_theirs[j] {
-                    Some(i) if rows[i].status == "ok" => None,
-                    Some(i) => Some(format!("coilcal calibration: {}", rows[i].status)),
-                    None if is_meg => Some("coilcal calibration: not calibrated".to_string()),
+                // The status of every calibrated or MEG channel is this export's, both ways: a
+                // channel marked bad by an earlier export is good again once its calibration is.
+                let status = match of_theirs[j] {
+                    Some(i) if rows[i].status == "ok" => Some(None),
+                    Some(i) => Some(Some(format!("coilcal calibration: {}", rows[i].status))),
+                    None if is_meg => Some(Some("coilcal calibration: not calibrated".to_string())),
                     None => None,
                 };
-                if let Some(why) = why {
-                    line[status_col] = "bad".into();
-                    if let Some(d) = desc_col {
-                        line[d] = why.clone();
-                    }
-                    report.marked_bad.push((theirs[j].clone(), why));
+                let Some(why) = status else {
+                    lines.push(line);
+                    continue;
+                };
+                let before = std::mem::replace(
+                    &mut line[status_col],
+                    if why.is_some() { "bad" } else { "good" }.into(),
+                );
+                if let Some(d) = desc_col {
+                    line[d] = why.clone().unwrap_or_else(|| "n/a".into());
+                }
+                if status_col < table.columns.len() && before != line[status_col] {
+                    report
+                        .changed
+                        .push((theirs[j].clone(), before, line[status_col].clone()));
+                }
+                match why {
+                    Some(why) => report.marked_bad.push((theirs[j].clone(), why)),
+                    None => report.marked_good.push(theirs[j].clone()),
                 }
                 lines.push(line);
             }
@@ -683,13 +989,23 @@ impl Outputs {
     }
 
     /// Stages a FIL/BIDS `_coordsystem.json` with the fiducials as `HeadCoilCoordinates` (`nas`, `lpa`,
-    /// `rpa`, in `unit`), from which `read_raw_fil` sets `dev_head_t`.
+    /// `rpa`, in `unit`), from which `read_raw_fil` sets `dev_head_t`; fiducials that define no head
+    /// frame ([`Fiducials::degenerate`]) are refused.
     pub fn stage_coordsystem(
         &mut self,
         path: &Path,
         f: &Fiducials,
         unit: LengthUnit,
     ) -> Result<(), FileError> {
+        if let Some(why) = f.degenerate() {
+            return Err(FileError::new(
+                path,
+                format!(
+                    "cannot write: the fiducials define no head frame: {why} (at least {} mm needed)",
+                    FIDUCIAL_MIN_DISTANCE * 1e3
+                ),
+            ));
+        }
         let s = unit.per_metre();
         // MNE takes the fiducials' unit from |nas − rpa| the same way as the positions'.
         check_mne_unit(path, "fiducials", (f.nas - f.rpa).norm() * s, unit)?;
