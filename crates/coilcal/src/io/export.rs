@@ -1119,4 +1119,231 @@ mod tests {
             "MEG0113 0.100000 -0.000000 0.000000 1.000000 0.000000 0.000000 0.000000 1.000000 0.000000 0.000000 0.000000 1.000000 1.012346\n"
         );
     }
+
+    /// Two sensors of two channels, gains 2.0e9 to 2.3e9 V/T; `B-y` failed.
+    fn rows() -> Vec<CalibrationRow> {
+        let mut rows = Vec::new();
+        for (k, name) in ["A-x", "A-y", "B-x", "B-y"].iter().enumerate() {
+            let failed = *name == "B-y";
+            rows.push(CalibrationRow {
+                channel: name.to_string(),
+                sensor: name[..1].to_string(),
+                position: Vec3::new(0.01 * k as f64, 0.0, 0.05),
+                axis: if k % 2 == 0 { Vec3::x() } else { Vec3::y() },
+                gain: if failed {
+                    f64::NAN
+                } else {
+                    2.0e9 + 1e8 * k as f64
+                },
+                sd_pos: 1e-4,
+                sd_angle: 1e-3,
+                sd_gain: 1e-3,
+                rel_residual: 1e-3,
+                status: if failed { "poor-fit" } else { "ok" }.into(),
+            });
+        }
+        rows
+    }
+
+    fn allow(allow_large_factors: bool) -> FineCalOptions {
+        FineCalOptions {
+            allow_large_factors,
+        }
+    }
+
+    #[test]
+    fn fine_calibration_factors_are_nominal_over_calibrated_gain() {
+        let rows = rows();
+        let r = fine_calibration(&rows, 2.7e9, None, allow(false)).unwrap();
+        assert_eq!(r.entries.len(), 3);
+        for (e, row) in r
+            .entries
+            .iter()
+            .zip(rows.iter().filter(|r| r.status == "ok"))
+        {
+            assert_eq!(e.factor, 2.7e9 / row.gain);
+        }
+        assert!(r.large.is_empty());
+    }
+
+    #[test]
+    fn factors_of_a_nominal_gain_in_v_per_nt_are_refused_even_when_large_ones_are_allowed() {
+        let rows = rows();
+        let e = fine_calibration(&rows, 2.7, None, allow(false)).unwrap_err();
+        let FineCalError::LargeFactors {
+            nominal_gain,
+            channels,
+        } = &e
+        else {
+            panic!("{e}")
+        };
+        assert_eq!(*nominal_gain, 2.7);
+        let names: Vec<&str> = channels.iter().map(|c| c.channel.as_str()).collect();
+        assert_eq!(names, ["A-x", "A-y", "B-x"]);
+        assert_eq!(channels[1].gain, 2.1e9);
+        assert_eq!(channels[1].factor, 2.7 / 2.1e9);
+        let m = e.to_string();
+        assert!(m.contains("A-x (gain 2.000e9 V/T, factor 1.350e-9)"), "{m}");
+        assert!(m.contains("1e-9 times") && m.contains("V/nT"), "{m}");
+        // The library says what to check, not which option of which front-end allows it.
+        assert!(!m.contains("--") && !m.contains("allow"), "{m}");
+        // Six decimals would write 0.000000: refused all the same.
+        let e = fine_calibration(&rows, 2.7, None, allow(true)).unwrap_err();
+        assert!(matches!(
+            e,
+            FineCalError::Other(crate::Error::Inconsistent(_))
+        ));
+        assert!(e.to_string().contains("written 0.000000"), "{e}");
+    }
+
+    #[test]
+    fn large_factors_are_written_when_allowed_and_reported() {
+        let rows = rows();
+        let e = fine_calibration(&rows, 4.5e9, None, allow(false)).unwrap_err();
+        let FineCalError::LargeFactors { channels, .. } = &e else {
+            panic!("{e}")
+        };
+        // 4.5e9 / 2.2e9 = 2.05 is outside, nothing inside is listed.
+        assert_eq!(channels.len(), 3);
+        let r = fine_calibration(&rows, 4.5e9, None, allow(true)).unwrap();
+        assert_eq!(r.large.len(), 3);
+        assert_eq!(r.entries[2].factor, 4.5e9 / 2.2e9);
+        // The range's ends are inside: 1.1e9 / 2.2e9 = 0.5, 4e9 / 2e9 = 2.
+        assert!(fine_calibration(&rows, 1.1e9, None, allow(false)).is_ok());
+        assert!(fine_calibration(&rows, 4.0e9, None, allow(false)).is_ok());
+        assert!(fine_calibration(&rows, 1.0e9, None, allow(false)).is_err());
+        assert!(fine_calibration(&rows, 4.1e9, None, allow(false)).is_err());
+    }
+
+    #[test]
+    fn gains_that_are_not_positive_and_finite_are_always_refused() {
+        for gain in [0.0, -2.0e9, f64::INFINITY, f64::NAN] {
+            let mut rows = rows();
+            rows[2].gain = gain;
+            for a in [false, true] {
+                let e = fine_calibration(&rows, 2.0e9, None, allow(a)).unwrap_err();
+                let m = e.to_string();
+                assert!(
+                    matches!(e, FineCalError::Other(crate::Error::Inconsistent(_)))
+                        && m.contains("B-x (gain ")
+                        && m.contains("not a positive finite"),
+                    "{gain}: {m}"
+                );
+            }
+        }
+        // A failed channel's gain is not used (factor 1 from its CAD values) and not checked.
+        let rec: Vec<RecordingChannel> = rows()
+            .iter()
+            .map(|r| RecordingChannel {
+                name: r.channel.clone(),
+                loc: Some(loc(&Vec3::zeros(), &[Vec3::x(), Vec3::y(), Vec3::z()])),
+            })
+            .collect();
+        let mut rows = rows();
+        rows[3].gain = -1.0;
+        let r = fine_calibration(&rows, 2.0e9, Some(&rec), allow(false)).unwrap();
+        assert_eq!(r.entries[3].factor, 1.0);
+    }
+
+    #[test]
+    fn names_that_are_one_without_whitespace_are_refused_naming_both() {
+        let mut rows = rows();
+        rows[0].channel = "S1A bx".into();
+        rows[2].channel = "S1Ab x".into();
+        let e = fine_calibration(&rows, 2.0e9, None, allow(true)).unwrap_err();
+        assert!(
+            e.to_string()
+                .contains("`S1A bx` and `S1Ab x` both become `S1Abx`"),
+            "{e}"
+        );
+        // The recording's names are the ones written, and checked.
+        let rec: Vec<RecordingChannel> = ["A-x", "A -y", "B-x", "A- y"]
+            .iter()
+            .map(|n| RecordingChannel {
+                name: n.to_string(),
+                loc: Some([0.0; 12]),
+            })
+            .collect();
+        let e = fine_calibration(&self::rows(), 2.0e9, Some(&rec), allow(false)).unwrap_err();
+        assert!(
+            e.to_string()
+                .contains("`A -y` and `A- y` both become `A-y`"),
+            "{e}"
+        );
+    }
+
+    #[test]
+    fn degenerate_fiducials() {
+        let f = |nas: [f64; 3], lpa: [f64; 3], rpa: [f64; 3]| Fiducials {
+            nas: Vec3::from(nas),
+            lpa: Vec3::from(lpa),
+            rpa: Vec3::from(rpa),
+        };
+        let good = f([0.0, 0.1, 0.0], [-0.07, 0.0, 0.0], [0.07, 0.0, 0.0]);
+        assert_eq!(good.degenerate(), None);
+        let same = f([0.0, 0.1, 0.0], [-0.07, 0.0, 0.0], [-0.07, 0.0005, 0.0]);
+        assert_eq!(
+            same.degenerate().as_deref(),
+            Some("lpa and rpa are one point (0.5 mm apart)")
+        );
+        let nas_at_ear = f([0.07, 0.0, 0.0], [-0.07, 0.0, 0.0], [0.07, 0.0, 0.0]);
+        assert!(nas_at_ear
+            .degenerate()
+            .unwrap()
+            .starts_with("nas and rpa are one point"));
+        let line = f([0.2, 0.0009, 0.0], [-0.07, 0.0, 0.0], [0.07, 0.0, 0.0]);
+        assert!(line
+            .degenerate()
+            .unwrap()
+            .contains("on one line (the nasion is 0.9 mm"));
+        let nan = f([f64::NAN, 0.1, 0.0], [-0.07, 0.0, 0.0], [0.07, 0.0, 0.0]);
+        assert_eq!(
+            nan.degenerate().as_deref(),
+            Some("nas is not a finite point")
+        );
+        // Staging refuses them, whoever built them, and writes nothing.
+        let dir = tempfile::tempdir().unwrap();
+        let rows = rows();
+        let root = dir.path().join("rec");
+        let e =
+            Outputs::atomically(|tx| tx.stage_fil(&root, &rows, LengthUnit::Metre, Some(&line)))
+                .unwrap_err();
+        assert!(e.to_string().contains("define no head frame"), "{e}");
+        assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 0);
+    }
+
+    #[test]
+    fn fil_statuses_are_rewritten_both_ways() {
+        let dir = tempfile::tempdir().unwrap();
+        let root = dir.path().join("rec");
+        let channels = fil_paths(&root).1;
+        let text = "name\ttype\tstatus\nA-x\tMEGMAG\tbad\nA-y\tMEGMAG\tgood\nB-y\tMEGMAG\tgood\n\
+                    C-x\tMEGMAG\tgood\nT\tTRIG\tbad\n";
+        std::fs::write(&channels, text).unwrap();
+        let mut rows = rows();
+        rows.remove(2);
+        let r =
+            Outputs::atomically(|tx| tx.stage_fil(&root, &rows, LengthUnit::Metre, None)).unwrap();
+        assert_eq!(r.marked_good, ["A-x", "A-y"]);
+        let bad: Vec<&str> = r.marked_bad.iter().map(|(n, _)| n.as_str()).collect();
+        assert_eq!(bad, ["B-y", "C-x"]);
+        let changed: Vec<(&str, &str, &str)> = r
+            .changed
+            .iter()
+            .map(|(n, a, b)| (n.as_str(), a.as_str(), b.as_str()))
+            .collect();
+        assert_eq!(
+            changed,
+            [
+                ("A-x", "bad", "good"),
+                ("B-y", "good", "bad"),
+                ("C-x", "good", "bad")
+            ]
+        );
+        assert_eq!(
+            std::fs::read_to_string(&channels).unwrap(),
+            "name\ttype\tstatus\nA-x\tMEGMAG\tgood\nA-y\tMEGMAG\tgood\nB-y\tMEGMAG\tbad\n\
+             C-x\tMEGMAG\tbad\nT\tTRIG\tbad\n"
+        );
+    }
 }
