@@ -855,8 +855,9 @@ def export_fil(root, calibration, *, units="m", fiducials=None, verbose=None):
     """Write the FIL-OPMEG files that :func:`mne.io.read_raw_fil` reads beside ``<root>_meg.bin``.
 
     Writes ``<root>_positions.tsv`` (the ``ok`` channels); when ``<root>_channels.tsv`` exists, rewrites
-    it (atomically, every other cell kept) with ``status`` ``bad`` for the channels whose calibration
-    failed or that have none, so that ``read_raw_fil`` marks them bad, and our names matched to its
+    it (atomically, every other cell kept) with the ``status`` of every calibrated or MEG channel:
+    ``good`` for an ``ok`` calibration, ``bad`` for the channels whose calibration failed or that have
+    none (so that ``read_raw_fil`` marks them bad), and our names matched to its
     names (exactly, else by the OPM suffix conventions ``-bx``/``-X``/``[X]``); with ``fiducials``,
     ``<root>_coordsystem.json``, from which ``read_raw_fil`` sets ``dev_head_t``. All files or none
     are written. Gains are not carried by these files: use :func:`coilcal.mne.apply_calibration` or
@@ -873,7 +874,8 @@ def export_fil(root, calibration, *, units="m", fiducials=None, verbose=None):
         positions; a unit it would misread is refused.
     fiducials : array-like, shape (3, 3) | dict | None
         Nasion, LPA and RPA (m, in the calibration's frame), e.g. from :func:`localize` of the HPI
-        coils; a dict with keys ``nas``, ``lpa``, ``rpa`` also works.
+        coils; a dict with keys ``nas``, ``lpa``, ``rpa`` also works. Fiducials that define no head
+        frame (two within 1 mm, or the three on one line) are refused.
     verbose : bool | str | int | None
         Control verbosity of the logging output.
 
@@ -881,7 +883,8 @@ def export_fil(root, calibration, *, units="m", fiducials=None, verbose=None):
     -------
     report : dict
         ``positions``, ``channels``, ``coordsystem`` (paths written or None), ``written`` (channels),
-        ``marked_bad`` (name, why), ``renamed`` (ours, theirs), ``unmatched`` (ours left out).
+        ``marked_bad`` (name, why), ``marked_good`` (names), ``changed`` (name, status before, status
+        now), ``renamed`` (ours, theirs), ``unmatched`` (ours left out).
     """
     if isinstance(fiducials, dict):
         fiducials = [fiducials[k] for k in ("nas", "lpa", "rpa")]
@@ -891,6 +894,10 @@ def export_fil(root, calibration, *, units="m", fiducials=None, verbose=None):
         _log_matching(r)
         for name, why in r["marked_bad"]:
             logger.info(f"    {name}: status bad ({why})")
+        for name, before, now in r["changed"]:
+            logger.info(f"    {name}: status {before} -> {now}")
+        if r["channels"] is not None:
+            logger.info(f"    {len(r['marked_good'])} channels set to status good, {len(r['marked_bad'])} to bad")
         logger.info(f"    wrote {r['written']} channels to {r['positions']}")
     return r
 
@@ -908,7 +915,7 @@ def _log_matching(r):
         )
 
 
-def write_fine_calibration(fname, calibration, nominal_gain, info=None, *, verbose=None):
+def write_fine_calibration(fname, calibration, nominal_gain, info=None, *, allow_large_factors=False, verbose=None):
     """Write an MNE/MaxFilter fine-calibration file (``.dat``).
 
     One line per channel: name, position (m), ex, ey, ez (ez the calibrated sensitive axis, the
@@ -929,6 +936,11 @@ def write_fine_calibration(fname, calibration, nominal_gain, info=None, *, verbo
         The recording: then every MEG channel of it is written (``maxwell_filter`` needs them all),
         in its order, with its own ``loc`` and factor 1 where there is no ``ok`` calibration (logged).
         Without it, only the ``ok`` channels.
+    allow_large_factors : bool
+        Write factors outside 0.5 to 2, which are refused otherwise (``ValueError`` naming the
+        channels): such a factor is most often a nominal gain in the wrong unit (2.7 V/nT is 2.7e9
+        V/T). A gain that is not positive and finite, a factor that six decimals cannot carry, and
+        two names that are one without whitespace are always refused. Nothing is written on refusal.
     verbose : bool | str | int | None
         Control verbosity of the logging output.
 
@@ -936,7 +948,7 @@ def write_fine_calibration(fname, calibration, nominal_gain, info=None, *, verbo
     -------
     report : dict
         ``written``, ``cad`` (name, why: written with the recording's values), ``renamed``,
-        ``unmatched``.
+        ``unmatched``, ``large`` (name, factor: outside 0.5 to 2, written as allowed).
     """
     rec = None
     if info is not None:
@@ -947,8 +959,15 @@ def write_fine_calibration(fname, calibration, nominal_gain, info=None, *, verbo
         locs = np.array([info["chs"][p]["loc"][:12] for p in picks], float).reshape(len(picks), 12)
         rec = (names, locs)
     with use_log_level(verbose):
-        r = _coilcal.write_fine_calibration(_path(fname), calibration, float(nominal_gain), rec)
+        r = _coilcal.write_fine_calibration(
+            _path(fname), calibration, float(nominal_gain), rec, bool(allow_large_factors)
+        )
         _log_matching(r)
+        if r["large"]:
+            logger.warning(
+                f"warning: {len(r['large'])} factors outside 0.5 to 2 written as allow_large_factors=True asks: "
+                + ", ".join(f"{n} ({f:.6f})" for n, f in r["large"])
+            )
         if r["cad"]:
             logger.warning(
                 f"warning: {len(r['cad'])} channels written with the recording's own geometry and factor 1: "

@@ -145,5 +145,6 @@ def export_fil(
     verbose: _Verbose = ...,
 ) -> dict[str, Any]: ...
 def write_fine_calibration(
-    fname: _Path, calibration: Calibration, nominal_gain: float, info: Any = ..., *, verbose: _Verbose = ...,
+    fname: _Path, calibration: Calibration, nominal_gain: float, info: Any = ..., *,
+    allow_large_factors: bool = ..., verbose: _Verbose = ...,
 ) -> dict[str, Any]: ...

@@ -62,7 +62,8 @@ def match_channels(ours: list[str], theirs: list[str]) -> list[Optional[tuple[in
 def frames(sensors: list[str], axes: F64) -> F64: ...
 def export_fil(root: _Path, calibration: Any, units: str = "m", fiducials: Optional[F64] = None) -> dict[str, Any]: ...
 def write_fine_calibration(
-    path: _Path, calibration: Any, nominal_gain: float, recording: Optional[tuple[list[str], F64]] = None
+    path: _Path, calibration: Any, nominal_gain: float, recording: Optional[tuple[list[str], F64]] = None,
+    allow_large_factors: bool = False,
 ) -> dict[str, Any]: ...
 def lockin(
     data: F64, sfreq: float, channels: list[str], schedule: list[tuple[str, float, float, float, float, float]],

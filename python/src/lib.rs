@@ -881,17 +881,20 @@ fn export_fil<'py>(
     d.set_item("coordsystem", r.coordsystem)?;
     d.set_item("written", r.written)?;
     d.set_item("marked_bad", r.marked_bad)?;
+    d.set_item("marked_good", r.marked_good)?;
+    d.set_item("changed", r.changed)?;
     Ok(d)
 }
 
 #[pyfunction]
-#[pyo3(signature = (path, calibration, nominal_gain, recording=None))]
+#[pyo3(signature = (path, calibration, nominal_gain, recording=None, allow_large_factors=false))]
 fn write_fine_calibration<'py>(
     py: Python<'py>,
     path: PathBuf,
     calibration: &Bound<'py, PyAny>,
     nominal_gain: f64,
     recording: Option<(Vec<String>, PyReadonlyArray2<'py, f64>)>,
+    allow_large_factors: bool,
 ) -> PyResult<Bound<'py, PyDict>> {
     let rows = rows_of(calibration)?;
     let rec: Option<Vec<RecordingChannel>> = match recording {
@@ -921,10 +924,28 @@ fn write_fine_calibration<'py>(
             )
         }
     };
-    let r = export::fine_calibration(&rows, nominal_gain, rec.as_deref()).map_err(lib_err)?;
+    let options = export::FineCalOptions {
+        allow_large_factors,
+    };
+    let r = export::fine_calibration(&rows, nominal_gain, rec.as_deref(), options).map_err(|e| {
+        if matches!(e, export::FineCalError::LargeFactors { .. }) {
+            PyValueError::new_err(format!(
+                "{e}\n  hint: if these factors are right, pass allow_large_factors=True"
+            ))
+        } else {
+            lib_err(e.into())
+        }
+    })?;
     io::Outputs::atomically(|tx| tx.stage_fine_calibration(&path, &r.entries)).map_err(file_err)?;
     let d = report_dict(py, &r.renamed, &r.unmatched)?;
     d.set_item("cad", r.cad)?;
+    d.set_item(
+        "large",
+        r.large
+            .iter()
+            .map(|c| (c.channel.clone(), c.factor))
+            .collect::<Vec<_>>(),
+    )?;
     d.set_item("written", r.entries.len())?;
     Ok(d)
 }
