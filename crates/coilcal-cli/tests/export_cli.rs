@@ -236,6 +236,7 @@ fn factors(dat: &str) -> Vec<f64> {
         .collect()
 }
 
+/// `coilcal export CALIBRATION --fine-cal sss_cal.dat --nominal-gain GAIN EXTRA...` in `d`.
 fn fine_cal(d: &Path, calibration: &str, gain: &str, extra: &[&str]) -> (i32, String, String) {
     let mut args = vec![
         "export",
@@ -249,51 +250,59 @@ fn fine_cal(d: &Path, calibration: &str, gain: &str, extra: &[&str]) -> (i32, St
     run(d, &args)
 }
 
+/// A temporary folder holding [`calibration`]'s calibration.tsv.
+fn calibrated() -> tempfile::TempDir {
+    let dir = tempfile::tempdir().unwrap();
+    calibration(dir.path());
+    dir
+}
+
+/// Asserts that `run` was refused as bad input (exit 2) with a message holding each of `needles`,
+/// and that none of `outputs` (in `d`) was written.
+fn assert_refused(d: &Path, run: (i32, String, String), needles: &[&str], outputs: &[&str]) {
+    let (code, _, err) = run;
+    assert_eq!(code, 2, "{err}");
+    for n in needles {
+        assert!(err.contains(n), "`{n}` not in: {err}");
+    }
+    for o in outputs {
+        assert!(!d.join(o).exists(), "{o} written: {err}");
+    }
+}
+
 #[test]
 fn fine_cal_refuses_factors_of_a_nominal_gain_in_v_per_nt() {
-    let dir = tempfile::tempdir().unwrap();
+    let dir = calibrated();
     let d = dir.path();
-    calibration(d);
     // 1 and 2.7 (V/nT given as V/T) made every factor 0.000000: maxwell_filter zeroed every channel.
     for gain in ["1", "2.7"] {
-        let (code, _, err) = fine_cal(d, "calibration.tsv", gain, &[]);
-        assert_eq!(code, 2, "{err}");
-        assert!(
-            err.contains("7 fine-calibration factors")
-                && err.contains("S1-bx (gain 2.000e9 V/T, factor ")
-                && err.contains("1e-9 times")
-                && err.contains("V/nT")
-                && err.contains("--allow-large-factors"),
-            "{err}"
-        );
-        assert!(!d.join("sss_cal.dat").exists());
+        let r = fine_cal(d, "calibration.tsv", gain, &[]);
+        let needles = [
+            "7 fine-calibration factors",
+            "S1-bx (gain 2.000e9 V/T, factor ",
+            "1e-9 times",
+            "V/nT",
+            "--allow-large-factors",
+        ];
+        assert_refused(d, r, &needles, &["sss_cal.dat"]);
         // Allowing large factors does not write factors that six decimals turn into zero.
-        let (code, _, err) = fine_cal(d, "calibration.tsv", gain, &["--allow-large-factors"]);
-        assert_eq!(code, 2, "{err}");
-        assert!(
-            err.contains("six decimals")
-                && err.contains("written 0.000000)")
-                && err.contains("V/nT"),
-            "{err}"
-        );
-        assert!(!d.join("sss_cal.dat").exists());
+        let r = fine_cal(d, "calibration.tsv", gain, &["--allow-large-factors"]);
+        let needles = ["six decimals", "written 0.000000)", "V/nT"];
+        assert_refused(d, r, &needles, &["sss_cal.dat"]);
     }
 }
 
 #[test]
 fn fine_cal_refuses_factors_outside_half_to_two_unless_allowed() {
-    let dir = tempfile::tempdir().unwrap();
+    let dir = calibrated();
     let d = dir.path();
-    calibration(d);
     // 4.2e9 V/T against gains 2.00e9..2.03e9: factors 2.07..2.1, just outside.
-    let (code, _, err) = fine_cal(d, "calibration.tsv", "4.2e9", &[]);
-    assert_eq!(code, 2, "{err}");
-    assert!(
-        err.contains("S1-bx (gain 2.000e9 V/T, factor 2.1)"),
-        "{err}"
-    );
-    assert!(err.contains("nominal gain is the gain (V/T)"), "{err}");
-    assert!(!d.join("sss_cal.dat").exists());
+    let r = fine_cal(d, "calibration.tsv", "4.2e9", &[]);
+    let needles = [
+        "S1-bx (gain 2.000e9 V/T, factor 2.1)",
+        "nominal gain is the gain (V/T)",
+    ];
+    assert_refused(d, r, &needles, &["sss_cal.dat"]);
     // Allowed, every factor is nominal / gain.
     let (code, _, err) = fine_cal(d, "calibration.tsv", "4.2e9", &["--allow-large-factors"]);
     assert_eq!(code, 0, "{err}");
@@ -315,24 +324,25 @@ fn fine_cal_refuses_factors_outside_half_to_two_unless_allowed() {
     assert_eq!(code, 0, "{err}");
     assert!(!err.contains("warning"), "{err}");
     // --allow-large-factors is for --fine-cal only.
-    let (code, _, err) = run(
+    let args = [
+        "export",
+        "calibration.tsv",
+        "--fil",
+        "rec",
+        "--allow-large-factors",
+    ];
+    assert_refused(
         d,
-        &[
-            "export",
-            "calibration.tsv",
-            "--fil",
-            "rec",
-            "--allow-large-factors",
-        ],
+        run(d, &args),
+        &["for --fine-cal"],
+        &["rec_positions.tsv"],
     );
-    assert_eq!(code, 2, "{err}");
 }
 
 #[test]
 fn fine_cal_refuses_gains_that_are_not_positive_and_finite() {
-    let dir = tempfile::tempdir().unwrap();
+    let dir = calibrated();
     let d = dir.path();
-    calibration(d);
     let rows = io::read_calibration(&d.join("calibration.tsv")).unwrap();
     // A gain of 0 wrote `inf`, a negative one a negative factor, `n/a` NaN, all with exit 0.
     for (gain, shown) in [
@@ -343,34 +353,25 @@ fn fine_cal_refuses_gains_that_are_not_positive_and_finite() {
         let mut rows = rows.clone();
         rows[2].gain = gain;
         io::write_calibration(&d.join("damaged.tsv"), &rows).unwrap();
+        let named = format!("S2-bx ({shown}");
         for extra in [&[][..], &["--allow-large-factors"][..]] {
-            let (code, _, err) = fine_cal(d, "damaged.tsv", "2e9", extra);
-            assert_eq!(code, 2, "{gain}: {err}");
-            assert!(
-                err.contains(&format!("S2-bx ({shown}")) && err.contains("not a positive finite"),
-                "{err}"
-            );
-            assert!(!d.join("sss_cal.dat").exists());
+            let r = fine_cal(d, "damaged.tsv", "2e9", extra);
+            assert_refused(d, r, &[&named, "not a positive finite"], &["sss_cal.dat"]);
         }
     }
 }
 
 #[test]
 fn fine_cal_refuses_names_that_are_one_without_whitespace() {
-    let dir = tempfile::tempdir().unwrap();
+    let dir = calibrated();
     let d = dir.path();
-    calibration(d);
     let mut rows = io::read_calibration(&d.join("calibration.tsv")).unwrap();
     rows[0].channel = "S1A bx".into();
     rows[2].channel = "S1Ab x".into();
     io::write_calibration(&d.join("spaced.tsv"), &rows).unwrap();
-    let (code, _, err) = fine_cal(d, "spaced.tsv", "2e9", &[]);
-    assert_eq!(code, 2, "{err}");
-    assert!(
-        err.contains("`S1A bx` and `S1Ab x` both become `S1Abx`"),
-        "{err}"
-    );
-    assert!(!d.join("sss_cal.dat").exists());
+    let r = fine_cal(d, "spaced.tsv", "2e9", &[]);
+    let needles = ["`S1A bx` and `S1Ab x` both become `S1Abx`"];
+    assert_refused(d, r, &needles, &["sss_cal.dat"]);
     // One of them alone is written without its whitespace.
     rows.remove(2);
     io::write_calibration(&d.join("spaced.tsv"), &rows).unwrap();
@@ -379,12 +380,10 @@ fn fine_cal_refuses_names_that_are_one_without_whitespace() {
     let dat = std::fs::read_to_string(d.join("sss_cal.dat")).unwrap();
     assert!(dat.starts_with("S1Abx "), "{dat}");
 }
-
 #[test]
 fn fil_export_sets_good_again_the_channels_an_earlier_export_marked_bad() {
-    let dir = tempfile::tempdir().unwrap();
+    let dir = calibrated();
     let d = dir.path();
-    calibration(d);
     // An earlier export (of a failed calibration) left every channel bad; the trigger is bad too,
     // for a reason of the lab's.
     let mut text = String::from("name\ttype\tunits\tstatus\tstatus_description\n");
@@ -439,9 +438,8 @@ fn fil_export_sets_good_again_the_channels_an_earlier_export_marked_bad() {
 
 #[test]
 fn fiducials_that_define_no_head_frame_or_repeat_a_key_are_refused() {
-    let dir = tempfile::tempdir().unwrap();
+    let dir = calibrated();
     let d = dir.path();
-    calibration(d);
     let mut text = String::from("source\tx\ty\tz\tmx\tmy\tmz\tgof\n");
     for (n, p) in [
         ("nas", "0.01\t-0.09\t0.05"),
@@ -483,12 +481,8 @@ fn fiducials_that_define_no_head_frame_or_repeat_a_key_are_refused() {
         ),
         ("nasion=nas,lpa=lpa,nas=rpa,rpa=rpa", "gives nas twice"),
     ] {
-        let (code, _, err) = export(fiducials);
-        assert_eq!(code, 2, "{fiducials}: {err}");
-        assert!(err.contains(why), "{fiducials}: {err}");
-        for f in ["rec_positions.tsv", "rec_coordsystem.json"] {
-            assert!(!d.join(f).exists(), "{fiducials}: {f}");
-        }
+        let outputs = ["rec_positions.tsv", "rec_coordsystem.json"];
+        assert_refused(d, export(fiducials), &[why], &outputs);
     }
     let (code, _, err) = export("nas=nas,lpa=lpa,rpa=rpa");
     assert_eq!(code, 0, "{err}");
