@@ -4,11 +4,15 @@
 //!
 //! What each carries (docs/FORMATS.md says the same):
 //!
-//! - **FIL files**: position and sensitive axis of every `ok` channel, and `bad` for the others; the
-//!   reader builds the in-plane axes itself and takes `cal` from the `units` column, so gains are lost.
+//! - **FIL files**: position and sensitive axis of every `ok` channel, status `good` for them and `bad`
+//!   for the others (both rewritten on every export); the reader builds the in-plane axes itself and
+//!   takes `cal` from the `units` column, so gains are lost. Fiducials that define no head frame are
+//!   refused ([`Fiducials::degenerate`]).
 //! - **fine calibration**: per channel the position, a right-handed frame (ex, ey, ez) with ez the
 //!   sensitive axis, and one factor, nominal gain / calibrated gain (what multiplies data scaled with
 //!   the nominal gain to give tesla); `maxwell_filter` applies orientation and factor, never positions.
+//!   Refused ([`fine_calibration`]): factors outside [`PLAUSIBLE_FACTORS`] unless allowed, gains that
+//!   are not positive and finite, and two names that are one without whitespace.
 //!
 //! The in-plane axes of a channel ([`frames`]) come from the sensor's other channel where there is one,
 //! as MNE's OPM readers lay them out: with ez = n the channel's axis and m the next calibrated
