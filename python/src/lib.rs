@@ -927,15 +927,16 @@ fn write_fine_calibration<'py>(
     let options = export::FineCalOptions {
         allow_large_factors,
     };
-    let r = export::fine_calibration(&rows, nominal_gain, rec.as_deref(), options).map_err(|e| {
-        if matches!(e, export::FineCalError::LargeFactors { .. }) {
-            PyValueError::new_err(format!(
-                "{e}\n  hint: if these factors are right, pass allow_large_factors=True"
-            ))
-        } else {
-            lib_err(e.into())
-        }
-    })?;
+    let r =
+        export::fine_calibration(&rows, nominal_gain, rec.as_deref(), options).map_err(|e| {
+            if matches!(e, export::FineCalError::LargeFactors { .. }) {
+                PyValueError::new_err(format!(
+                    "{e}\n  hint: if these factors are right, pass allow_large_factors=True"
+                ))
+            } else {
+                lib_err(e.into())
+            }
+        })?;
     io::Outputs::atomically(|tx| tx.stage_fine_calibration(&path, &r.entries)).map_err(file_err)?;
     let d = report_dict(py, &r.renamed, &r.unmatched)?;
     d.set_item("cad", r.cad)?;

@@ -56,7 +56,7 @@ def test_fine_calibration_refuses_gains_that_are_not_positive(tmp_path, gain):
     cal = calibration(tmp_path, gains=[2.0e9, gain, 2.2e9, np.nan])
     out = tmp_path / "sss_cal.dat"
     for allow in (False, True):
-        with pytest.raises(ValueError, match=r"S1-by \(gain .*not a positive finite"):
+        with pytest.raises(ValueError, match=r"not a positive finite number of V/T: S1-by \(gain "):
             coilcal.write_fine_calibration(out, cal, 2e9, allow_large_factors=allow)
     assert not out.exists()
 
