@@ -4,11 +4,15 @@
 //!
 //! What each carries (docs/FORMATS.md says the same):
 //!
-//! - **FIL files**: position and sensitive axis of every `ok` channel, and `bad` for the others; the
-//!   reader builds the in-plane axes itself and takes `cal` from the `units` column, so gains are lost.
+//! - **FIL files**: position and sensitive axis of every `ok` channel, status `good` for them and `bad`
+//!   for the others (both rewritten on every export); the reader builds the in-plane axes itself and
+//!   takes `cal` from the `units` column, so gains are lost. Fiducials that define no head frame are
+//!   refused ([`Fiducials::degenerate`]).
 //! - **fine calibration**: per channel the position, a right-handed frame (ex, ey, ez) with ez the
 //!   sensitive axis, and one factor, nominal gain / calibrated gain (what multiplies data scaled with
 //!   the nominal gain to give tesla); `maxwell_filter` applies orientation and factor, never positions.
+//!   Refused ([`fine_calibration`]): factors outside [`PLAUSIBLE_FACTORS`] unless allowed, gains that
+//!   are not positive and finite, and two names that are one without whitespace.
 //!
 //! The in-plane axes of a channel ([`frames`]) come from the sensor's other channel where there is one,
 //! as MNE's OPM readers lay them out: with ez = n the channel's axis and m the next calibrated
@@ -294,6 +298,10 @@ pub struct FilReport {
     pub renamed: Vec<(String, String)>,
     /// (recording's name, why) of the channels set `bad` in channels.tsv.
     pub marked_bad: Vec<(String, String)>,
+    /// The recording's names of the channels set `good` in channels.tsv (calibrated `ok`).
+    pub marked_good: Vec<String>,
+    /// (recording's name, status before, status now) of the channels whose status this changed.
+    pub changed: Vec<(String, String, String)>,
     /// Our channels that the recording does not have (left out).
     pub unmatched: Vec<String>,
 }
@@ -309,7 +317,44 @@ pub struct Fiducials {
     pub rpa: Vec3,
 }
 
+/// The least distance (m) between two fiducials, and of the nasion from the line through the ears,
+/// for them to define a head frame. MNE's head frame has its x axis from lpa to rpa and its y axis
+/// from that line to the nasion: points closer than this leave an axis to the localization error
+/// (0.1 mm of error turns it by several degrees) or undefined.
+pub const FIDUCIAL_MIN_DISTANCE: f64 = 1e-3;
+
 impl Fiducials {
+    /// Why these fiducials define no head frame, if they do not: a coordinate that is not finite,
+    /// two points closer than [`FIDUCIAL_MIN_DISTANCE`], or the nasion that close to the line through
+    /// lpa and rpa (the three on one line).
+    pub fn degenerate(&self) -> Option<String> {
+        let named = [("nas", self.nas), ("lpa", self.lpa), ("rpa", self.rpa)];
+        if let Some((n, _)) = named.iter().find(|(_, p)| !p.iter().all(|v| v.is_finite())) {
+            return Some(format!("{n} is not a finite point"));
+        }
+        let mm = |d: f64| format!("{} mm", sig4(d * 1e3));
+        for (a, b) in [(0, 1), (0, 2), (1, 2)] {
+            let d = (named[a].1 - named[b].1).norm();
+            if d < FIDUCIAL_MIN_DISTANCE {
+                return Some(format!(
+                    "{} and {} are one point ({} apart)",
+                    named[a].0,
+                    named[b].0,
+                    mm(d)
+                ));
+            }
+        }
+        let ears = self.rpa - self.lpa;
+        let off_line = (self.nas - self.lpa).cross(&ears).norm() / ears.norm();
+        if off_line < FIDUCIAL_MIN_DISTANCE {
+            return Some(format!(
+                "nas, lpa and rpa are on one line (the nasion is {} from the line through the ears)",
+                mm(off_line)
+            ));
+        }
+        None
+    }
+
     /// The fiducials named `nas`, `lpa`, `rpa` among localized dipoles (rows whose status is not `ok`
     /// are refused).
     pub fn from_dipoles(
@@ -341,11 +386,23 @@ impl Fiducials {
             }
             Ok(r.position)
         };
-        Ok(Fiducials {
+        let f = Fiducials {
             nas: get(nas)?,
             lpa: get(lpa)?,
             rpa: get(rpa)?,
-        })
+        };
+        match f.degenerate() {
+            None => Ok(f),
+            Some(why) => Err(FileError::new(
+                path,
+                format!(
+                    "the fiducials nas = `{nas}`, lpa = `{lpa}`, rpa = `{rpa}` define no head frame: {why} \
+                     (at least {} mm needed)",
+                    FIDUCIAL_MIN_DISTANCE * 1e3
+                ),
+            )
+            .with_hint("choose the sources at the nasion and the two pre-auricular points")),
+        }
     }
 }
 
@@ -407,21 +464,251 @@ pub struct FineCalReport {
     pub renamed: Vec<(String, String)>,
     /// Our channels that the recording does not have (left out).
     pub unmatched: Vec<String>,
+    /// Factors outside [`PLAUSIBLE_FACTORS`] written because the options allowed them.
+    pub large: Vec<LargeFactor>,
+}
+
+/// The fine-calibration factors (nominal gain / calibrated gain) taken as plausible. A calibration
+/// moves an OPM's gain by some per cent, rarely by tens of per cent; a factor outside this range is
+/// far more likely a nominal gain in the wrong unit (V/nT for V/T) or a damaged calibration, and
+/// `maxwell_filter` would scale that channel's data by it.
+pub const PLAUSIBLE_FACTORS: (f64, f64) = (0.5, 2.0);
+
+/// Options of [`fine_calibration`].
+#[derive(Clone, Copy, Debug, Default)]
+pub struct FineCalOptions {
+    /// Write factors outside [`PLAUSIBLE_FACTORS`] instead of refusing them
+    /// ([`FineCalError::LargeFactors`]). Factors that the file's six decimals cannot carry to 0.1 %,
+    /// and gains that are not positive and finite, are refused all the same.
+    pub allow_large_factors: bool,
+}
+
+/// A calibrated channel whose fine-calibration factor lies outside [`PLAUSIBLE_FACTORS`].
+#[derive(Clone, Debug, PartialEq)]
+pub struct LargeFactor {
+    /// The name written (the recording's, when matched to one).
+    pub channel: String,
+    /// Its calibrated gain (V/T).
+    pub gain: f64,
+    /// nominal gain / gain.
+    pub factor: f64,
+}
+
+/// Why [`fine_calibration`] refused.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum FineCalError {
+    /// Factors outside [`PLAUSIBLE_FACTORS`]; [`FineCalOptions::allow_large_factors`] writes them.
+    /// The message names the channels and what to check, not how to allow them (each front-end says
+    /// that in its own terms).
+    #[error("{}", large_factors_message(*nominal_gain, channels))]
+    LargeFactors {
+        /// The nominal gain given (V/T).
+        nominal_gain: f64,
+        /// The channels outside the range, in the file's order.
+        channels: Vec<LargeFactor>,
+    },
+    /// Any other refusal (a gain that is not positive and finite, names that MNE would take for one,
+    /// a channel with no geometry to write, a bad nominal gain).
+    #[error(transparent)]
+    Other(#[from] crate::Error),
+}
+
+impl From<FineCalError> for crate::Error {
+    fn from(e: FineCalError) -> Self {
+        match e {
+            FineCalError::Other(e) => e,
+            e => crate::Error::Inconsistent(e.to_string()),
+        }
+    }
+}
+
+/// Four significant digits, in exponent form outside 1e-3..1e4.
+fn sig4(x: f64) -> String {
+    if x != 0.0 && !(1e-3..1e4).contains(&x.abs()) {
+        format!("{x:.3e}")
+    } else {
+        format!("{}", (x * 1e4).round() / 1e4)
+    }
+}
+
+/// Lists at most six items, then how many more.
+fn some_of(items: &[String]) -> String {
+    const SHOWN: usize = 6;
+    let mut s = items[..items.len().min(SHOWN)].join(", ");
+    if items.len() > SHOWN {
+        let _ = write!(s, " and {} more", items.len() - SHOWN);
+    }
+    s
+}
+
+fn large_factors_message(nominal_gain: f64, channels: &[LargeFactor]) -> String {
+    let listed: Vec<String> = channels
+        .iter()
+        .map(|c| {
+            format!(
+                "{} (gain {} V/T, factor {})",
+                c.channel,
+                sig4(c.gain),
+                sig4(c.factor)
+            )
+        })
+        .collect();
+    format!(
+        "{} fine-calibration factors (nominal gain {} V/T / calibrated gain) are outside the plausible {} to {}, \
+         and maxwell_filter would scale these channels' data by them: {}; {}",
+        channels.len(),
+        sig4(nominal_gain),
+        PLAUSIBLE_FACTORS.0,
+        PLAUSIBLE_FACTORS.1,
+        some_of(&listed),
+        factor_advice(channels.iter().map(|c| c.factor)),
+    )
+}
+
+/// What to check about implausible factors: a unit slip when their median is near a power of 1000.
+fn factor_advice(factors: impl Iterator<Item = f64>) -> String {
+    let mut logs: Vec<f64> = factors.map(f64::log10).collect();
+    logs.sort_by(f64::total_cmp);
+    let median = logs[logs.len() / 2];
+    let decade = (median / 3.0).round() * 3.0;
+    if decade != 0.0 && (median - decade).abs() < 0.5 {
+        format!(
+            "the nominal gain is about 1e{decade} times the calibrated gains: a unit slip? both are in V/T \
+             (2.7 V/nT is 2.7e9 V/T)"
+        )
+    } else {
+        "check that the nominal gain is the gain (V/T) with which the recording's data were scaled to tesla, \
+         and the calibration of these channels"
+            .to_string()
+    }
+}
+
+/// A channel's name as MNE matches it in a fine-calibration file: without whitespace.
+fn fine_cal_name(name: &str) -> String {
+    name.split_whitespace().collect()
+}
+
+/// Refuses entries whose names MNE would take for one channel (the same once whitespace is removed)
+/// or that have no name left.
+fn check_fine_cal_names(entries: &[FineCalEntry]) -> Result<(), crate::Error> {
+    let mut seen: HashMap<String, &str> = HashMap::new();
+    let mut clashes = Vec::new();
+    for e in entries {
+        let n = fine_cal_name(&e.name);
+        if n.is_empty() {
+            return Err(crate::Error::Inconsistent(format!(
+                "the channel name `{}` is only whitespace, and a fine-calibration file's names are written without it",
+                e.name
+            )));
+        }
+        if let Some(first) = seen.get(&n) {
+            clashes.push(format!("`{first}` and `{}` both become `{n}`", e.name));
+        } else {
+            seen.insert(n, &e.name);
+        }
+    }
+    if clashes.is_empty() {
+        return Ok(());
+    }
+    Err(crate::Error::Inconsistent(format!(
+        "{} channel names are one name in a fine-calibration file, which holds names without whitespace \
+         (and MNE matches them so): {}; maxwell_filter would give both lines to one channel: rename them apart",
+        clashes.len(),
+        some_of(&clashes)
+    )))
+}
+
+/// The factor as the file's six decimals write it is within 0.1 % of the factor.
+fn carried_by_six_decimals(factor: f64) -> bool {
+    let written: f64 = format!("{factor:.6}").parse().unwrap_or(f64::NAN);
+    (written - factor).abs() <= 1e-3 * factor.abs()
+}
+
+/// Refuses calibrated gains that are not positive and finite, factors outside [`PLAUSIBLE_FACTORS`]
+/// unless allowed, and factors that the file cannot carry; gives the large factors allowed. `calibrated`
+/// holds (entry, row).
+fn check_factors(
+    rows: &[CalibrationRow],
+    entries: &[FineCalEntry],
+    calibrated: &[(usize, usize)],
+    nominal_gain: f64,
+    options: FineCalOptions,
+) -> Result<Vec<LargeFactor>, FineCalError> {
+    let describe = |&(e, i): &(usize, usize)| {
+        format!(
+            "{} (gain {} V/T, factor {}",
+            entries[e].name,
+            sig4(rows[i].gain),
+            sig4(entries[e].factor)
+        )
+    };
+    let bad_gain: Vec<String> = calibrated
+        .iter()
+        .filter(|(_, i)| !(rows[*i].gain.is_finite() && rows[*i].gain > 0.0))
+        .map(|c| describe(c) + ")")
+        .collect();
+    if !bad_gain.is_empty() {
+        return Err(crate::Error::Inconsistent(format!(
+            "{} channels of status `ok` have a calibrated gain that is not a positive finite number of V/T: {}; \
+             the calibration is damaged (a gain is the norm of the channel's gain vector)",
+            bad_gain.len(),
+            some_of(&bad_gain)
+        ))
+        .into());
+    }
+    let (lo, hi) = PLAUSIBLE_FACTORS;
+    let large: Vec<LargeFactor> = calibrated
+        .iter()
+        .filter(|(e, _)| !(lo..=hi).contains(&entries[*e].factor))
+        .map(|&(e, i)| LargeFactor {
+            channel: entries[e].name.clone(),
+            gain: rows[i].gain,
+            factor: entries[e].factor,
+        })
+        .collect();
+    if !large.is_empty() && !options.allow_large_factors {
+        return Err(FineCalError::LargeFactors {
+            nominal_gain,
+            channels: large,
+        });
+    }
+    let uncarried: Vec<String> = calibrated
+        .iter()
+        .filter(|(e, _)| !carried_by_six_decimals(entries[*e].factor))
+        .map(|c| format!("{}, written {:.6})", describe(c), entries[c.0].factor))
+        .collect();
+    if !uncarried.is_empty() {
+        return Err(crate::Error::Inconsistent(format!(
+            "{} fine-calibration factors cannot be written to 0.1 % with the file's six decimals: {}; {}",
+            uncarried.len(),
+            some_of(&uncarried),
+            factor_advice(large.iter().map(|c| c.factor))
+        ))
+        .into());
+    }
+    Ok(large)
 }
 
 /// The fine-calibration lines of `rows`: calibrated position and frame ([`frames`]), factor
 /// `nominal_gain / gain`. With `recording`, one line per recording channel in its order, the CAD `loc`
 /// and factor 1 for those without an `ok` calibration (an error if one has no CAD geometry); without
 /// it, one line per `ok` channel.
+///
+/// Refused: an `ok` channel written whose gain is not positive and finite; two names that are one
+/// without whitespace (as the file holds them and MNE matches them); a factor that six decimals cannot
+/// carry to 0.1 %; a factor outside [`PLAUSIBLE_FACTORS`] unless `options` allow it.
 pub fn fine_calibration(
     rows: &[CalibrationRow],
     nominal_gain: f64,
     recording: Option<&[RecordingChannel]>,
-) -> Result<FineCalReport, crate::Error> {
+    options: FineCalOptions,
+) -> Result<FineCalReport, FineCalError> {
     if !(nominal_gain.is_finite() && nominal_gain > 0.0) {
         return Err(crate::Error::InvalidOption(format!(
             "the nominal gain must be a positive number of V/T, got {nominal_gain}"
-        )));
+        ))
+        .into());
     }
     let sensors: Vec<&str> = rows.iter().map(|r| r.sensor.as_str()).collect();
     let ok: Vec<bool> = rows.iter().map(|r| r.status == "ok").collect();
@@ -438,9 +725,12 @@ pub fn fine_calibration(
         factor: nominal_gain / rows[i].gain,
     };
     let mut report = FineCalReport::default();
+    // (entry, row) of the lines written from a calibration.
+    let mut calibrated = Vec::new();
     match recording {
         None => {
             for (i, r) in rows.iter().enumerate().filter(|(i, _)| ok[*i]) {
+                calibrated.push((report.entries.len(), i));
                 report.entries.push(entry(i, &r.channel));
             }
         }
@@ -465,7 +755,10 @@ pub fn fine_calibration(
             let mut missing = Vec::new();
             for (j, c) in rec.iter().enumerate() {
                 match of_theirs[j] {
-                    Some(i) if ok[i] => report.entries.push(entry(i, &c.name)),
+                    Some(i) if ok[i] => {
+                        calibrated.push((report.entries.len(), i));
+                        report.entries.push(entry(i, &c.name));
+                    }
                     other => {
                         let why = match other {
                             Some(i) => format!("calibration status `{}`", rows[i].status),
@@ -491,10 +784,13 @@ pub fn fine_calibration(
                      maxwell_filter needs every MEG channel in the file: give a channels table with their x y z nx ny nz",
                     missing.len(),
                     missing.join(", ")
-                )));
+                ))
+                .into());
             }
         }
     }
+    check_fine_cal_names(&report.entries)?;
+    report.large = check_factors(rows, &report.entries, &calibrated, nominal_gain, options)?;
     Ok(report)
 }
 
@@ -503,8 +799,7 @@ pub fn fine_calibration(
 pub fn fine_calibration_text(entries: &[FineCalEntry]) -> String {
     let mut s = String::new();
     for e in entries {
-        let name: String = e.name.split_whitespace().collect();
-        s.push_str(&name);
+        s.push_str(&fine_cal_name(&e.name));
         for v in e.loc.iter().chain(std::iter::once(&e.factor)) {
             // `{:.6}` rounds the exact binary value, as Python's `f"{v:0.6f}"`.
             let _ = write!(s, " {v:.6}");
@@ -576,9 +871,9 @@ impl Outputs {
     }
 
     /// Stages the FIL files of recording `ROOT` (`ROOT_meg.bin`): `ROOT_positions.tsv` with the `ok`
-    /// channels; when `ROOT_channels.tsv` exists, it again with `status` `bad` (and `status_description`
-    /// when it has that column) for its channels whose calibration failed or that have none, every other
-    /// cell kept, and our channel names matched to its names ([`match_channels`]; ours that it lacks
+    /// channels; when `ROOT_channels.tsv` exists, it again with the `status` (and `status_description`
+    /// when it has that column) of every channel calibrated and every MEG channel rewritten: `good` for
+    /// an `ok` calibration, `bad` for one that failed or none, every other cell kept, and our channel names matched to its names ([`match_channels`]; ours that it lacks
     /// are left out, since MNE's reader stops at a name it does not know); with `fiducials`,
     /// `ROOT_coordsystem.json`.
     pub fn stage_fil(
@@ -636,18 +931,33 @@ impl Outputs {
                 }
                 let is_meg =
                     type_col.is_none_or(|c| matches!(table.text(j, c), "MEGMAG" | "MEGREFMAG"));
-                let why = match of_theirs[j] {
-                    Some(i) if rows[i].status == "ok" => None,
-                    Some(i) => Some(format!("coilcal calibration: {}", rows[i].status)),
-                    None if is_meg => Some("coilcal calibration: not calibrated".to_string()),
+                // The status of every calibrated or MEG channel is this export's, both ways: a
+                // channel marked bad by an earlier export is good again once its calibration is.
+                let status = match of_theirs[j] {
+                    Some(i) if rows[i].status == "ok" => Some(None),
+                    Some(i) => Some(Some(format!("coilcal calibration: {}", rows[i].status))),
+                    None if is_meg => Some(Some("coilcal calibration: not calibrated".to_string())),
                     None => None,
                 };
-                if let Some(why) = why {
-                    line[status_col] = "bad".into();
-                    if let Some(d) = desc_col {
-                        line[d] = why.clone();
-                    }
-                    report.marked_bad.push((theirs[j].clone(), why));
+                let Some(why) = status else {
+                    lines.push(line);
+                    continue;
+                };
+                let before = std::mem::replace(
+                    &mut line[status_col],
+                    if why.is_some() { "bad" } else { "good" }.into(),
+                );
+                if let Some(d) = desc_col {
+                    line[d] = why.clone().unwrap_or_else(|| "n/a".into());
+                }
+                if status_col < table.columns.len() && before != line[status_col] {
+                    report
+                        .changed
+                        .push((theirs[j].clone(), before, line[status_col].clone()));
+                }
+                match why {
+                    Some(why) => report.marked_bad.push((theirs[j].clone(), why)),
+                    None => report.marked_good.push(theirs[j].clone()),
                 }
                 lines.push(line);
             }
@@ -683,13 +993,23 @@ impl Outputs {
     }
 
     /// Stages a FIL/BIDS `_coordsystem.json` with the fiducials as `HeadCoilCoordinates` (`nas`, `lpa`,
-    /// `rpa`, in `unit`), from which `read_raw_fil` sets `dev_head_t`.
+    /// `rpa`, in `unit`), from which `read_raw_fil` sets `dev_head_t`; fiducials that define no head
+    /// frame ([`Fiducials::degenerate`]) are refused.
     pub fn stage_coordsystem(
         &mut self,
         path: &Path,
         f: &Fiducials,
         unit: LengthUnit,
     ) -> Result<(), FileError> {
+        if let Some(why) = f.degenerate() {
+            return Err(FileError::new(
+                path,
+                format!(
+                    "cannot write: the fiducials define no head frame: {why} (at least {} mm needed)",
+                    FIDUCIAL_MIN_DISTANCE * 1e3
+                ),
+            ));
+        }
         let s = unit.per_metre();
         // MNE takes the fiducials' unit from |nas − rpa| the same way as the positions'.
         check_mne_unit(path, "fiducials", (f.nas - f.rpa).norm() * s, unit)?;
@@ -801,6 +1121,233 @@ mod tests {
         assert_eq!(
             fine_calibration_text(&[e]),
             "MEG0113 0.100000 -0.000000 0.000000 1.000000 0.000000 0.000000 0.000000 1.000000 0.000000 0.000000 0.000000 1.000000 1.012346\n"
+        );
+    }
+
+    /// Two sensors of two channels, gains 2.0e9 to 2.3e9 V/T; `B-y` failed.
+    fn rows() -> Vec<CalibrationRow> {
+        let mut rows = Vec::new();
+        for (k, name) in ["A-x", "A-y", "B-x", "B-y"].iter().enumerate() {
+            let failed = *name == "B-y";
+            rows.push(CalibrationRow {
+                channel: name.to_string(),
+                sensor: name[..1].to_string(),
+                position: Vec3::new(0.01 * k as f64, 0.0, 0.05),
+                axis: if k % 2 == 0 { Vec3::x() } else { Vec3::y() },
+                gain: if failed {
+                    f64::NAN
+                } else {
+                    2.0e9 + 1e8 * k as f64
+                },
+                sd_pos: 1e-4,
+                sd_angle: 1e-3,
+                sd_gain: 1e-3,
+                rel_residual: 1e-3,
+                status: if failed { "poor-fit" } else { "ok" }.into(),
+            });
+        }
+        rows
+    }
+
+    fn allow(allow_large_factors: bool) -> FineCalOptions {
+        FineCalOptions {
+            allow_large_factors,
+        }
+    }
+
+    #[test]
+    fn fine_calibration_factors_are_nominal_over_calibrated_gain() {
+        let rows = rows();
+        let r = fine_calibration(&rows, 2.7e9, None, allow(false)).unwrap();
+        assert_eq!(r.entries.len(), 3);
+        for (e, row) in r
+            .entries
+            .iter()
+            .zip(rows.iter().filter(|r| r.status == "ok"))
+        {
+            assert_eq!(e.factor, 2.7e9 / row.gain);
+        }
+        assert!(r.large.is_empty());
+    }
+
+    #[test]
+    fn factors_of_a_nominal_gain_in_v_per_nt_are_refused_even_when_large_ones_are_allowed() {
+        let rows = rows();
+        let e = fine_calibration(&rows, 2.7, None, allow(false)).unwrap_err();
+        let FineCalError::LargeFactors {
+            nominal_gain,
+            channels,
+        } = &e
+        else {
+            panic!("{e}")
+        };
+        assert_eq!(*nominal_gain, 2.7);
+        let names: Vec<&str> = channels.iter().map(|c| c.channel.as_str()).collect();
+        assert_eq!(names, ["A-x", "A-y", "B-x"]);
+        assert_eq!(channels[1].gain, 2.1e9);
+        assert_eq!(channels[1].factor, 2.7 / 2.1e9);
+        let m = e.to_string();
+        assert!(m.contains("A-x (gain 2.000e9 V/T, factor 1.350e-9)"), "{m}");
+        assert!(m.contains("1e-9 times") && m.contains("V/nT"), "{m}");
+        // The library says what to check, not which option of which front-end allows it.
+        assert!(!m.contains("--") && !m.contains("allow"), "{m}");
+        // Six decimals would write 0.000000: refused all the same.
+        let e = fine_calibration(&rows, 2.7, None, allow(true)).unwrap_err();
+        assert!(matches!(
+            e,
+            FineCalError::Other(crate::Error::Inconsistent(_))
+        ));
+        assert!(e.to_string().contains("written 0.000000"), "{e}");
+    }
+
+    #[test]
+    fn large_factors_are_written_when_allowed_and_reported() {
+        let rows = rows();
+        let e = fine_calibration(&rows, 4.5e9, None, allow(false)).unwrap_err();
+        let FineCalError::LargeFactors { channels, .. } = &e else {
+            panic!("{e}")
+        };
+        // 4.5e9 / 2.2e9 = 2.05 is outside, nothing inside is listed.
+        assert_eq!(channels.len(), 3);
+        let r = fine_calibration(&rows, 4.5e9, None, allow(true)).unwrap();
+        assert_eq!(r.large.len(), 3);
+        assert_eq!(r.entries[2].factor, 4.5e9 / 2.2e9);
+        // The range's ends are inside: 1.1e9 / 2.2e9 = 0.5, 4e9 / 2e9 = 2.
+        assert!(fine_calibration(&rows, 1.1e9, None, allow(false)).is_ok());
+        assert!(fine_calibration(&rows, 4.0e9, None, allow(false)).is_ok());
+        assert!(fine_calibration(&rows, 1.0e9, None, allow(false)).is_err());
+        assert!(fine_calibration(&rows, 4.1e9, None, allow(false)).is_err());
+    }
+
+    #[test]
+    fn gains_that_are_not_positive_and_finite_are_always_refused() {
+        for gain in [0.0, -2.0e9, f64::INFINITY, f64::NAN] {
+            let mut rows = rows();
+            rows[2].gain = gain;
+            for a in [false, true] {
+                let e = fine_calibration(&rows, 2.0e9, None, allow(a)).unwrap_err();
+                let m = e.to_string();
+                assert!(
+                    matches!(e, FineCalError::Other(crate::Error::Inconsistent(_)))
+                        && m.contains("B-x (gain ")
+                        && m.contains("not a positive finite"),
+                    "{gain}: {m}"
+                );
+            }
+        }
+        // A failed channel's gain is not used (factor 1 from its CAD values) and not checked.
+        let rec: Vec<RecordingChannel> = rows()
+            .iter()
+            .map(|r| RecordingChannel {
+                name: r.channel.clone(),
+                loc: Some(loc(&Vec3::zeros(), &[Vec3::x(), Vec3::y(), Vec3::z()])),
+            })
+            .collect();
+        let mut rows = rows();
+        rows[3].gain = -1.0;
+        let r = fine_calibration(&rows, 2.0e9, Some(&rec), allow(false)).unwrap();
+        assert_eq!(r.entries[3].factor, 1.0);
+    }
+
+    #[test]
+    fn names_that_are_one_without_whitespace_are_refused_naming_both() {
+        let mut rows = rows();
+        rows[0].channel = "S1A bx".into();
+        rows[2].channel = "S1Ab x".into();
+        let e = fine_calibration(&rows, 2.0e9, None, allow(true)).unwrap_err();
+        assert!(
+            e.to_string()
+                .contains("`S1A bx` and `S1Ab x` both become `S1Abx`"),
+            "{e}"
+        );
+        // The recording's names are the ones written, and checked.
+        let rec: Vec<RecordingChannel> = ["A-x", "A -y", "B-x", "A- y"]
+            .iter()
+            .map(|n| RecordingChannel {
+                name: n.to_string(),
+                loc: Some([0.0; 12]),
+            })
+            .collect();
+        let e = fine_calibration(&self::rows(), 2.0e9, Some(&rec), allow(false)).unwrap_err();
+        assert!(
+            e.to_string()
+                .contains("`A -y` and `A- y` both become `A-y`"),
+            "{e}"
+        );
+    }
+
+    #[test]
+    fn degenerate_fiducials() {
+        let f = |nas: [f64; 3], lpa: [f64; 3], rpa: [f64; 3]| Fiducials {
+            nas: Vec3::from(nas),
+            lpa: Vec3::from(lpa),
+            rpa: Vec3::from(rpa),
+        };
+        let good = f([0.0, 0.1, 0.0], [-0.07, 0.0, 0.0], [0.07, 0.0, 0.0]);
+        assert_eq!(good.degenerate(), None);
+        let same = f([0.0, 0.1, 0.0], [-0.07, 0.0, 0.0], [-0.07, 0.0005, 0.0]);
+        assert_eq!(
+            same.degenerate().as_deref(),
+            Some("lpa and rpa are one point (0.5 mm apart)")
+        );
+        let nas_at_ear = f([0.07, 0.0, 0.0], [-0.07, 0.0, 0.0], [0.07, 0.0, 0.0]);
+        assert!(nas_at_ear
+            .degenerate()
+            .unwrap()
+            .starts_with("nas and rpa are one point"));
+        let line = f([0.2, 0.0009, 0.0], [-0.07, 0.0, 0.0], [0.07, 0.0, 0.0]);
+        assert!(line
+            .degenerate()
+            .unwrap()
+            .contains("on one line (the nasion is 0.9 mm"));
+        let nan = f([f64::NAN, 0.1, 0.0], [-0.07, 0.0, 0.0], [0.07, 0.0, 0.0]);
+        assert_eq!(
+            nan.degenerate().as_deref(),
+            Some("nas is not a finite point")
+        );
+        // Staging refuses them, whoever built them, and writes nothing.
+        let dir = tempfile::tempdir().unwrap();
+        let rows = rows();
+        let root = dir.path().join("rec");
+        let e =
+            Outputs::atomically(|tx| tx.stage_fil(&root, &rows, LengthUnit::Metre, Some(&line)))
+                .unwrap_err();
+        assert!(e.to_string().contains("define no head frame"), "{e}");
+        assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 0);
+    }
+
+    #[test]
+    fn fil_statuses_are_rewritten_both_ways() {
+        let dir = tempfile::tempdir().unwrap();
+        let root = dir.path().join("rec");
+        let channels = fil_paths(&root).1;
+        let text = "name\ttype\tstatus\nA-x\tMEGMAG\tbad\nA-y\tMEGMAG\tgood\nB-y\tMEGMAG\tgood\n\
+                    C-x\tMEGMAG\tgood\nT\tTRIG\tbad\n";
+        std::fs::write(&channels, text).unwrap();
+        let mut rows = rows();
+        rows.remove(2);
+        let r =
+            Outputs::atomically(|tx| tx.stage_fil(&root, &rows, LengthUnit::Metre, None)).unwrap();
+        assert_eq!(r.marked_good, ["A-x", "A-y"]);
+        let bad: Vec<&str> = r.marked_bad.iter().map(|(n, _)| n.as_str()).collect();
+        assert_eq!(bad, ["B-y", "C-x"]);
+        let changed: Vec<(&str, &str, &str)> = r
+            .changed
+            .iter()
+            .map(|(n, a, b)| (n.as_str(), a.as_str(), b.as_str()))
+            .collect();
+        assert_eq!(
+            changed,
+            [
+                ("A-x", "bad", "good"),
+                ("B-y", "good", "bad"),
+                ("C-x", "good", "bad")
+            ]
+        );
+        assert_eq!(
+            std::fs::read_to_string(&channels).unwrap(),
+            "name\ttype\tstatus\nA-x\tMEGMAG\tgood\nA-y\tMEGMAG\tgood\nB-y\tMEGMAG\tbad\n\
+             C-x\tMEGMAG\tbad\nT\tTRIG\tbad\n"
         );
     }
 }
