@@ -75,7 +75,7 @@ pub fn fit_geometry(
     crate::out!("read {} from {}", file.model.describe(), geometry.display());
     let map = io::read_mapping(mapping)?;
     if crate::commands::unit_check() {
-        io::units::check_positions(mapping, "mapping positions", &map.positions)?;
+        io::units::check_mapping(mapping, &map)?;
     }
     let params = RefineParams {
         max_condition,
@@ -95,13 +95,14 @@ pub fn fit_geometry(
         "sd_tilt_deg",
         "nrmse_before",
         "nrmse_after",
+        "model_error_%",
     ]
     .map(String::from)
     .to_vec();
     let rows: Vec<Vec<String>> = reports
         .iter()
         .map(|r| {
-            let refined = r.status == RefineStatus::Refined;
+            let refined = matches!(r.status, RefineStatus::Refined | RefineStatus::PoorFit);
             let num = |x: f64, d: usize| {
                 if refined {
                     format!("{x:.d$}")
@@ -120,32 +121,44 @@ pub fn fit_geometry(
                 num(r.sd[1].to_degrees(), 4),
                 format!("{:.2e}", r.nrmse_before),
                 format!("{:.2e}", r.nrmse_after),
+                format!("{:.3}", r.model_error * 100.0),
             ]
         })
         .collect();
     table(&header, &rows);
     for r in reports.iter().filter(|r| r.status != RefineStatus::Refined) {
         eprintln!(
-            "{}: {}: {} (kept as given)",
+            "{}: {}: {} ({})",
             r.status.as_str(),
             r.coil,
-            r.message.as_deref().unwrap_or_default()
+            r.message.as_deref().unwrap_or_default(),
+            if r.status == RefineStatus::PoorFit {
+                format!(
+                    "its refined pose is written with a model error of {:.2} %, which calibrate carries",
+                    100.0 * r.model_error
+                )
+            } else {
+                "kept as given".into()
+            }
         );
     }
-    let done = reports
-        .iter()
-        .filter(|r| r.status == RefineStatus::Refined)
-        .count();
-    if done == 0 {
+    let count = |s: RefineStatus| reports.iter().filter(|r| r.status == s).count();
+    let (done, poor) = (count(RefineStatus::Refined), count(RefineStatus::PoorFit));
+    if done + poor == 0 {
         return Err(anyhow::anyhow!(
             "no coil could be refined (see the reasons above); nothing was written"
         ));
     }
     crate::out!(
-        "refined {done} of {} coils (centre, normal{}) from {} readings",
+        "refined {done} of {} coils (centre, normal{}) from {} readings{}",
         reports.len(),
         if fixed_moment { "" } else { ", turns x area" },
-        map.positions.len()
+        map.positions.len(),
+        if poor > 0 {
+            format!("; {poor} poor-fit (named above)")
+        } else {
+            String::new()
+        }
     );
     let out = GeometryFile {
         model: refined,

@@ -481,20 +481,13 @@ pub fn calibrate(
     }
     // Eqs. 5-6 and the model error need a VSH model.
     let low = model.vsh().map(|m| LowOrder::new(m.reference_radius));
-    // The search grid, once for all groups, where some group may need it.
-    let grid = (model.vsh().is_none() && channels.iter().any(|c| c.nominal.is_none()))
-        .then(|| search::Grid::new(model, &params.search));
-    // Each excitation's share of the coils' model errors, u_e = Uᵀ i_e, once for all groups.
-    let model_error = model.vsh().and_then(|m| m.error.as_ref());
-    let error_terms: Option<(&ModelError, Vec<Vec<f64>>)> = model_error.map(|err| {
-        let factor = fit::ModelErrorFactor::new(err);
-        let u = excitations
-            .iter()
-            .map(|e| factor.project(&e.currents))
-            .collect();
-        (err, u)
-    });
-    let error_terms = error_terms.as_ref().map(|(e, u)| (*e, u.as_slice()));
+    // The search grid, once for all groups, where some group may need it (a start without Eqs. 5-6,
+    // the global start).
+    let grid = model
+        .vsh()
+        .is_none()
+        .then(|| search::LazyGrid::new(model, &params.search));
+    let error_terms = ErrorTerms::new(model, excitations);
     let results: Vec<Vec<(usize, ChannelResult)>> = groups
         .par_iter()
         .map(|members| {
@@ -504,7 +497,7 @@ pub fn calibrate(
                 low.as_ref(),
                 grid.as_ref(),
                 excitations,
-                error_terms,
+                error_terms.as_ref(),
                 &chans,
                 params,
             );
@@ -539,14 +532,80 @@ pub(super) fn single_coil_channels(
     enough.then_some(out)
 }
 
+/// The coil models' own error as the fits carry it ([`fit`]'s module doc, "Uncertainty"): its
+/// covariance structure and each excitation's share u_e of it.
+///
+/// - A VSH model's [`ModelError`]: u_e = Uᵀ i_e (C = U Uᵀ), the same at every position.
+/// - A model that states its coils' relative errors ε_c ([`CoilField::coil_errors`], a geometric
+///   model): E[δB_c δB_cᵀ] = ε_c² |B_c(r)|² I₃/3, independent between coils, i.e. the structure
+///   C (τ I₃ + W G Wᵀ) with C = I, G = 0, τ = 1/3 and the shares u_ec(r) = i_ec ε_c |B_c(r)|, which
+///   depend on the position r the group is fitted at ([`ErrorTerms::at`]).
+pub struct ErrorTerms<'a> {
+    error: std::borrow::Cow<'a, ModelError>,
+    /// VSH: u_e per excitation; relative: ε_c per coil in `relative`.
+    shares: Vec<Vec<f64>>,
+    relative: Option<&'a [f64]>,
+}
+
+impl<'a> ErrorTerms<'a> {
+    /// The model's error terms for `excitations`, or `None` when the model states none (a VSH model
+    /// without [`ModelError`], a geometric model whose coils are all exact).
+    pub fn new(model: &'a dyn CoilField, excitations: &[Excitation]) -> Option<Self> {
+        if let Some(err) = model.vsh().and_then(|m| m.error.as_ref()) {
+            let factor = fit::ModelErrorFactor::new(err);
+            let shares = excitations
+                .iter()
+                .map(|e| factor.project(&e.currents))
+                .collect();
+            return Some(ErrorTerms {
+                error: std::borrow::Cow::Borrowed(err),
+                shares,
+                relative: None,
+            });
+        }
+        let eps = model.coil_errors().filter(|e| e.iter().any(|&x| x > 0.0))?;
+        let (n, k) = (eps.len(), model.terms());
+        Some(ErrorTerms {
+            error: std::borrow::Cow::Owned(ModelError {
+                covariance: nalgebra::DMatrix::identity(n, n),
+                gram_inverse: nalgebra::DMatrix::zeros(k, k),
+                cv_nrmse: eps.to_vec(),
+                point_share: 1.0 / 3.0,
+            }),
+            shares: excitations.iter().map(|e| e.currents.clone()).collect(),
+            relative: Some(eps),
+        })
+    }
+
+    /// The error and the excitations' shares u_e for a group at `r` (m).
+    pub fn at(
+        &self,
+        model: &dyn CoilField,
+        r: &Vec3,
+    ) -> (&ModelError, std::borrow::Cow<'_, [Vec<f64>]>) {
+        let Some(eps) = self.relative else {
+            return (&self.error, std::borrow::Cow::Borrowed(&self.shares));
+        };
+        let size: Vec<f64> = (0..eps.len())
+            .map(|c| eps[c] * model.coil_field_and_jacobian(c, r).0.norm())
+            .collect();
+        let shares = self
+            .shares
+            .iter()
+            .map(|i| i.iter().zip(&size).map(|(i, s)| i * s).collect())
+            .collect();
+        (&self.error, std::borrow::Cow::Owned(shares))
+    }
+}
+
 /// Calibrates one group of channels sharing a position.
 #[allow(clippy::too_many_arguments)]
 fn calibrate_group(
     model: &dyn CoilField,
     low: Option<&LowOrder>,
-    grid: Option<&search::Grid>,
+    grid: Option<&search::LazyGrid>,
     excitations: &[Excitation],
-    error_terms: Option<(&ModelError, &[Vec<f64>])>,
+    error_terms: Option<&ErrorTerms>,
     channels: &[&Channel],
     params: &CalibrateParams,
 ) -> Vec<ChannelResult> {
@@ -674,7 +733,7 @@ fn calibrate_group(
                 }
                 None if grid.is_some() => {
                     let mut starts = search::starts(
-                        grid.expect("checked"),
+                        grid.expect("checked").get(),
                         &data,
                         active.len(),
                         params.search.starts,
@@ -739,6 +798,16 @@ fn calibrate_group(
             let (mut p, mut converged, _) = fit::minimize(problem, &params.lm);
             // Of several starts, the fit that ends lowest.
             let cost = |p: &GroupProblem| p.residuals().map_or(f64::INFINITY, |r| r.norm_squared());
+            if start == Start::Nominal && more_starts.is_empty() {
+                if let Some(grid) = grid {
+                    let at = error_terms.map(|t| t.at(model, &p.position()));
+                    if !passes_residual_test(&p, &data, converged, known_noise, at.as_ref(), params)
+                    {
+                        more_starts =
+                            search::starts(grid.get(), &data, active.len(), params.search.starts);
+                    }
+                }
+            }
             for (position, gains) in &more_starts {
                 let (q, c, _) = fit::minimize(data.problem(model, *position, gains), &params.lm);
                 if c && cost(&q) < cost(&p) {
@@ -775,6 +844,7 @@ fn calibrate_group(
                         let (q, cq, _) =
                             fit::minimize(single_data.problem(model, from, &g), &params.lm);
                         let cq = cq && cost(&q).is_finite();
+                        let at = error_terms.map(|t| t.at(model, &q.position()));
                         let test = if cq {
                             choice::designed_against_single(
                                 model,
@@ -782,7 +852,7 @@ fn calibrate_group(
                                 &data,
                                 &q,
                                 single_data.observations.len(),
-                                error_terms,
+                                at.as_ref().map(|(e, u)| (*e, u.as_ref())),
                             )
                         } else {
                             Err("the fit of the single coils alone did not converge".into())
@@ -889,15 +959,9 @@ fn calibrate_group(
                 }
             }
             // The table's rows in order, with their excitations' shares of the model error.
-            let u_rows: Option<Vec<&[f64]>> = error_terms.map(|(_, u)| {
-                used.row_excitation
-                    .iter()
-                    .map(|&e| u[e].as_slice())
-                    .collect()
-            });
-            let term = error_terms
-                .zip(u_rows.as_deref())
-                .map(|((err, _), u)| (err, u));
+            let at = error_terms.map(|t| t.at(model, &p.position()));
+            let u_rows = at.as_ref().map(|(err, u)| (*err, table_shares(used, u)));
+            let term = u_rows.as_ref().map(|(err, u)| (*err, u.as_slice()));
             let unc = p.uncertainty(known_noise, term, active.len());
             (p, converged, unc)
         }
@@ -921,7 +985,10 @@ fn calibrate_group(
         // The residual against its prediction is a test only where the prediction stands on its own:
         // known noise and a model with an error estimate. Without known noise the noise level is fitted
         // to the same residual, so only the relative residual can judge the fit.
-        let judged_by_misfit = known_noise && error_terms.is_some() && params.stage == Stage::Full;
+        // A model that states its coils' errors (a geometric one) claims to be exact to within them:
+        // it is judged against them and the noise even where they are all zero.
+        let states_errors = error_terms.is_some() || model.coil_errors().is_some();
+        let judged_by_misfit = known_noise && states_errors && params.stage == Stage::Full;
         let misfit = unc
             .as_ref()
             .filter(|_| judged_by_misfit)
@@ -1011,6 +1078,36 @@ fn calibrate_group(
         .into_iter()
         .map(|r| r.expect("every channel has a status"))
         .collect()
+}
+
+/// Per row of `data`'s excitation table, its excitation's share of the model error (from `shares`,
+/// one per excitation).
+fn table_shares<'s>(data: &GroupData, shares: &'s [Vec<f64>]) -> Vec<&'s [f64]> {
+    data.row_excitation
+        .iter()
+        .map(|&e| shares[e].as_slice())
+        .collect()
+}
+
+/// Whether the fit `p` of `data` stands: converged, and, with known noise, its residual's chi-square test
+/// against the noise and the model error `error` (per excitation, [`ErrorTerms::at`]) has an upper
+/// tail of at least [`search::SearchParams::restart_p`] ([`search`]'s "The global start"). Without
+/// known noise there is no test, and the fit does not stand on its own.
+fn passes_residual_test(
+    p: &GroupProblem,
+    data: &GroupData,
+    converged: bool,
+    known_noise: bool,
+    error: Option<&(&ModelError, std::borrow::Cow<[Vec<f64>]>)>,
+    params: &CalibrateParams,
+) -> bool {
+    if !(converged && known_noise) {
+        return false;
+    }
+    let rows = error.map(|(err, u)| (*err, table_shares(data, u)));
+    let term = rows.as_ref().map(|(err, u)| (*err, u.as_slice()));
+    p.residual_test(term)
+        .is_some_and(|t| t.p_value() >= params.search.restart_p)
 }
 
 /// The upper tail of the F-test of a tilt's residual reduction (module doc): `rss0`, `rss1` without

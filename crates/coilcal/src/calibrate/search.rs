@@ -11,7 +11,18 @@
 //!
 //! with the fit's weights (`GroupData`). The starts are the `starts` lattice points of lowest
 //! S(r) at least 2h apart, best first; the fit runs from each and keeps the lowest minimum
-//! ([`super::calibrate`]). The term fields at the lattice points are computed once for all groups.
+//! ([`super::calibrate`]). The term fields at the lattice points are computed once for all groups,
+//! when a group first needs them ([`LazyGrid`]).
+//!
+//! ## The global start
+//!
+//! The fit of a geometric model from a nominal geometry far from the truth can end in a distant
+//! local minimum: near small coils the field changes direction within a few centimetres, so the
+//! residual has several valleys. Where the fit from the nominal geometry fails the chi-square test
+//! of its residual against the noise and the model's error ([`super::fit::ResidualTest`], upper tail
+//! below [`SearchParams::restart_p`]), or where the noise is not known and no test can be made, the
+//! fit also runs from the search's starts over the whole region and keeps the lowest minimum. A fit
+//! that passes costs nothing more.
 
 use crate::field::CoilField;
 use crate::{Mat3, Vec3};
@@ -25,6 +36,9 @@ pub struct SearchParams {
     pub step: f64,
     /// How many of the best lattice points (at least two spacings apart) the fit starts from.
     pub starts: usize,
+    /// The global start (module doc): a fit from the nominal geometry whose residual test's upper
+    /// tail is below this also runs from the search's starts.
+    pub restart_p: f64,
 }
 
 impl Default for SearchParams {
@@ -32,7 +46,32 @@ impl Default for SearchParams {
         SearchParams {
             step: 0.1,
             starts: 3,
+            restart_p: 1e-3,
         }
+    }
+}
+
+/// The [`Grid`] of a model, built when a group first asks for it and shared by every group.
+pub struct LazyGrid<'a> {
+    model: &'a dyn CoilField,
+    params: SearchParams,
+    grid: std::sync::OnceLock<Grid>,
+}
+
+impl<'a> LazyGrid<'a> {
+    /// The grid of `model` with `params`, not built yet.
+    pub fn new(model: &'a dyn CoilField, params: &SearchParams) -> Self {
+        LazyGrid {
+            model,
+            params: params.clone(),
+            grid: std::sync::OnceLock::new(),
+        }
+    }
+
+    /// The grid, built on the first call.
+    pub fn get(&self) -> &Grid {
+        self.grid
+            .get_or_init(|| Grid::new(self.model, &self.params))
     }
 }
 

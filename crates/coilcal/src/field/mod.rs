@@ -79,6 +79,14 @@ pub trait CoilField: Send + Sync {
         None
     }
 
+    /// Per coil, the relative RMS error of a model that states its coils' errors by their size
+    /// alone (a geometric model, [`crate::geometry`]'s "The model's own error"; 0 for an exact coil).
+    /// Such a model claims to be exact to within them: its fits are tested against the noise and
+    /// these errors alone.
+    fn coil_errors(&self) -> Option<&[f64]> {
+        None
+    }
+
     /// B (T) and J (T/m) at `r` of the excitation with terms `terms` ([`CoilField::terms_for`]).
     fn excitation_field_and_jacobian(&self, terms: &[f64], r: &Vec3) -> (Vec3, Mat3) {
         let k = self.terms();

@@ -46,6 +46,21 @@
 //!
 //! The effective moment of a coil is m = Σ turns·π a² n (loops) + Σ turns·½ Σ_i v_i × v_{i+1}
 //! (closed polylines) + Σ m (dipoles) per ampere ([`Coil::moment`]).
+//!
+//! ## The model's own error ([`GeometricModel::model_errors`])
+//!
+//! No drawing is the coil: a winding, a lead, a wall not modelled, a finite coil drawn as a point
+//! dipole. Coil c's model error at r, δB_c(r) = B_c(r) − B̂_c(r), is taken as a zero-mean random
+//! vector, independent between coils, of relative RMS size ε_c:
+//!
+//! E[δB_c(r) δB_c'(r)ᵀ] = δ_cc' ε_c² |B̂_c(r)|² I₃ / 3,
+//!
+//! so that ε_c is the nRMSE a mapping of coil c along random axes would show (E(n·δB)² = ε_c²|B̂|²/3
+//! against E(n·B̂)² = |B̂|²/3). It is the geometric counterpart of a VSH model's
+//! [`crate::model::ModelError`], and the calibration carries it the same way
+//! ([`crate::calibrate::ErrorTerms`]): in the test of each fit's residual and in its covariance.
+//! ε_c = 0 (the default) states that the drawing is exact; `geometry.json` may state ε per coil or for
+//! every coil, and `fit-geometry` records the one its residuals show ([`refine`]).
 
 pub mod refine;
 
@@ -546,6 +561,8 @@ pub struct GeometricModel {
     /// The region given in the file, if any.
     pub region: Option<Region>,
     default_region: Region,
+    /// Per coil, the relative RMS model error ε_c (module doc).
+    model_errors: Vec<f64>,
 }
 
 impl GeometricModel {
@@ -635,11 +652,44 @@ impl GeometricModel {
             radius: if extent > 0.0 { extent } else { 1.0 },
         };
         Ok(GeometricModel {
+            model_errors: vec![0.0; coils.len()],
             coils,
             names,
             region,
             default_region,
         })
+    }
+
+    /// Per coil, the relative RMS error ε_c of its field model (module doc; 0: exact).
+    pub fn model_errors(&self) -> &[f64] {
+        &self.model_errors
+    }
+
+    /// The model with the coils' relative model errors `errors` (one per coil, module doc).
+    ///
+    /// # Errors
+    /// [`Error::InvalidOption`] for a count that is not the coils', or an ε that is negative, not
+    /// finite, or 1 or more (a model whose error is its field's size says nothing).
+    pub fn with_model_errors(mut self, errors: Vec<f64>) -> Result<Self, Error> {
+        if errors.len() != self.coils.len() {
+            return Err(Error::InvalidOption(format!(
+                "{} model errors for {} coils",
+                errors.len(),
+                self.coils.len()
+            )));
+        }
+        if let Some((c, e)) = errors
+            .iter()
+            .enumerate()
+            .find(|(_, e)| !(0.0..1.0).contains(*e))
+        {
+            return Err(Error::InvalidOption(format!(
+                "coil {}: model error {e} must be a relative RMS error in [0, 1) (e.g. 0.01 for 1 %)",
+                self.names[c]
+            )));
+        }
+        self.model_errors = errors;
+        Ok(self)
     }
 
     /// The region in use: the given one, else the ball around the coils.
@@ -650,6 +700,20 @@ impl GeometricModel {
     /// The index of the coil named `name`.
     pub fn coil_index(&self, name: &str) -> Option<usize> {
         self.names.iter().position(|n| n == name)
+    }
+}
+
+/// The model errors in a phrase: none, one for every coil, or their range.
+fn describe_errors(errors: &[f64]) -> String {
+    let (lo, hi) = errors
+        .iter()
+        .fold((f64::INFINITY, 0.0f64), |(a, b), e| (a.min(*e), b.max(*e)));
+    if hi == 0.0 {
+        ", taken as exact (no model error)".into()
+    } else if lo == hi {
+        format!(", model error {:.3} %", 100.0 * hi)
+    } else {
+        format!(", model error {:.3}-{:.3} %", 100.0 * lo, 100.0 * hi)
     }
 }
 
@@ -690,6 +754,10 @@ impl CoilField for GeometricModel {
         self.region().radius
     }
 
+    fn coil_errors(&self) -> Option<&[f64]> {
+        Some(&self.model_errors)
+    }
+
     fn describe(&self) -> String {
         let n: usize = self.coils.iter().map(|c| c.elements.len()).sum();
         let r = self.region();
@@ -703,6 +771,6 @@ impl CoilField for GeometricModel {
             if self.region.is_some() { "" } else { " (around the coils; no region in the file)" }
         ) + &self.shield().map_or(String::new(), |s| {
             format!(", with images in {} shield walls (kappa {})", s.planes.len(), s.kappa)
-        })
+        }) + &describe_errors(&self.model_errors)
     }
 }

@@ -21,6 +21,20 @@
 //! fewer than three readings per parameter, the coil is left as given (`not-determined`) and the
 //! parameter that dominates the least-determined direction is named. The standard deviations of the
 //! corrections are those of the noise alone, σ̂² (JᵀJ)⁻¹ with σ̂² = Σρ²/(n − p).
+//!
+//! ## What the model cannot explain
+//!
+//! The coils are mapped by one reference sensor, so their residuals after the fit share its noise:
+//! with s_c = nRMSE_after · ‖m_c‖_RMS coil c's RMS residual (T/A) and s̃ the median of s_c over the
+//! refined coils, a coil with s_c > [`RefineParams::max_residual_ratio`] · s̃ has an error the pose
+//! cannot absorb (an unmodelled winding or lead, a wrong element): it is `poor-fit`, its refined pose
+//! kept, with the ratio in its message. (Needs at least three refined coils.)
+//!
+//! Each coil's model error ε_c ([`super::GeometricModel::model_errors`]) is read off its residual as
+//! a VSH model's is off its mapping ([`crate::model::ModelError`]): of a refined coil's residual, the
+//! share τ = [`crate::model::POINT_ERROR_SHARE`] (in mean square) is taken as the model's own error at
+//! a point, the rest as the mapping's noise, ε_c = √τ · nRMSE_after; a `poor-fit` coil's residual is
+//! all model error, ε_c = nRMSE_after. A coil not refined keeps the error it was given.
 
 use levenberg_marquardt::LeastSquaresProblem;
 use nalgebra::storage::Owned;
@@ -42,6 +56,9 @@ pub struct RefineParams {
     pub max_condition: f64,
     /// Fit the effective moment (turns × area) as well as the pose.
     pub fit_moment: bool,
+    /// A refined coil whose RMS residual exceeds this many times the median over the refined coils is
+    /// `poor-fit` (module doc).
+    pub max_residual_ratio: f64,
     /// LM options.
     pub lm: LmParams,
 }
@@ -51,6 +68,7 @@ impl Default for RefineParams {
         RefineParams {
             max_condition: 1e6,
             fit_moment: true,
+            max_residual_ratio: 3.0,
             lm: LmParams::default(),
         }
     }
@@ -67,6 +85,9 @@ pub enum RefineStatus {
     NotConverged,
     /// The mapping has no (finite) readings of this coil; kept as given.
     NoData,
+    /// Refined, but its residual stays far above the other coils' (module doc): the drawing misses
+    /// something the pose cannot absorb.
+    PoorFit,
 }
 
 impl RefineStatus {
@@ -77,6 +98,7 @@ impl RefineStatus {
             RefineStatus::NotDetermined => "not-determined",
             RefineStatus::NotConverged => "not-converged",
             RefineStatus::NoData => "no-data",
+            RefineStatus::PoorFit => "poor-fit",
         }
     }
 }
@@ -102,6 +124,10 @@ pub struct CoilRefinement {
     pub nrmse_before: f64,
     /// nRMSE after the refinement (= before when not refined).
     pub nrmse_after: f64,
+    /// RMS of the coil's mapping column (T/A).
+    pub rms: f64,
+    /// The coil's relative model error ε_c as refined (module doc).
+    pub model_error: f64,
     /// One-sigma uncertainty of the shift (m, RMS over axes), tilt (rad, RMS over the fitted axes)
     /// and relative moment; NaN when not refined.
     pub sd: [f64; 3],
@@ -261,11 +287,46 @@ pub fn refine(
     let out: Vec<(Coil, CoilRefinement)> = model
         .coils
         .par_iter()
-        .map(|coil| refine_coil(coil, mapping, params))
+        .zip(model.model_errors())
+        .map(|(coil, &given)| {
+            let (c, mut report) = refine_coil(coil, mapping, params);
+            report.model_error = given;
+            (c, report)
+        })
         .collect();
-    let (coils, reports): (Vec<Coil>, Vec<CoilRefinement>) = out.into_iter().unzip();
-    let refined = GeometricModel::new(coils, model.region)?;
+    let (coils, mut reports): (Vec<Coil>, Vec<CoilRefinement>) = out.into_iter().unzip();
+    flag_poor_fits(&mut reports, params.max_residual_ratio);
+    let errors = reports.iter().map(|r| r.model_error).collect();
+    let refined = GeometricModel::new(coils, model.region)?.with_model_errors(errors)?;
     Ok((refined, reports))
+}
+
+/// Marks `poor-fit` the refined coils whose RMS residual exceeds `max_ratio` times the median over
+/// the refined coils, and sets every refined coil's model error from its residual (module doc).
+fn flag_poor_fits(reports: &mut [CoilRefinement], max_ratio: f64) {
+    let refined = |r: &CoilRefinement| r.status == RefineStatus::Refined;
+    let mut s: Vec<f64> = reports
+        .iter()
+        .filter(|r| refined(r))
+        .map(|r| r.nrmse_after * r.rms)
+        .collect();
+    s.sort_by(f64::total_cmp);
+    let median = (s.len() >= 3).then(|| s[s.len() / 2]);
+    let tau = crate::model::POINT_ERROR_SHARE;
+    for r in reports.iter_mut().filter(|r| refined(r)) {
+        let ratio = median.map_or(f64::NAN, |m| r.nrmse_after * r.rms / m);
+        if ratio > max_ratio {
+            r.status = RefineStatus::PoorFit;
+            r.message = Some(format!(
+                "its residual after the fit (nRMSE {:.2e}) is {ratio:.1} x the median coil's: the drawing misses \
+                 something its pose cannot absorb (an extra winding or lead, a wrong element); check the coil",
+                r.nrmse_after
+            ));
+            r.model_error = r.nrmse_after.min(0.99);
+        } else {
+            r.model_error = (tau.sqrt() * r.nrmse_after).min(0.99);
+        }
+    }
 }
 
 fn refine_coil(coil: &Coil, mapping: &Mapping, params: &RefineParams) -> (Coil, CoilRefinement) {
@@ -291,6 +352,8 @@ fn refine_coil(coil: &Coil, mapping: &Mapping, params: &RefineParams) -> (Coil, 
         moment_change: 0.0,
         nrmse_before: f64::NAN,
         nrmse_after: f64::NAN,
+        rms: f64::NAN,
+        model_error: 0.0,
         sd: [f64::NAN; 3],
         condition: f64::NAN,
         readings: readings.len(),
@@ -307,6 +370,7 @@ fn refine_coil(coil: &Coil, mapping: &Mapping, params: &RefineParams) -> (Coil, 
     let n = problem.readings.len();
     let np = problem.p.len();
     report.nrmse_before = problem.nrmse();
+    report.rms = problem.norm;
     report.nrmse_after = report.nrmse_before;
     let keep = |mut report: CoilRefinement, status, msg: String| {
         report.status = status;

@@ -126,6 +126,28 @@ fn turns(o: &Obj, parent: &str) -> Result<f64, JsonErr> {
     }
 }
 
+/// The optional `model_error` of `o` (at `parent`): a relative RMS error in [0, 1).
+fn model_error(o: &Obj, parent: &str) -> Result<Option<f64>, JsonErr> {
+    let Some(v) = find(o, parent, "model_error")? else {
+        return Ok(None);
+    };
+    let at = if parent.is_empty() {
+        "model_error".to_string()
+    } else {
+        format!("{parent}.model_error")
+    };
+    let x = as_f64(v, &at)?;
+    if (0.0..1.0).contains(&x) {
+        Ok(Some(x))
+    } else {
+        Err(with_hint(
+            at,
+            format!("a model error must be in [0, 1), found {x}"),
+            "the coil field's relative RMS error: 0.01 for 1 %",
+        ))
+    }
+}
+
 fn element(v: &J, at: &str) -> Result<Element, JsonErr> {
     let o = as_object(v, at)?;
     let kind = as_str(get(o, at, "type")?, &format!("{at}.type"))?;
@@ -224,6 +246,8 @@ fn from_value(v: &J) -> Result<GeometryFile, JsonErr> {
             })
         }
     };
+    let default_error = model_error(o, "")?.unwrap_or(0.0);
+    let mut errors = Vec::new();
     let list = as_array(get(o, "", "coils")?, "coils")?;
     if list.is_empty() {
         return Err(err("coils", "no coils; a geometry needs at least one"));
@@ -257,6 +281,7 @@ fn from_value(v: &J) -> Result<GeometryFile, JsonErr> {
             .enumerate()
             .map(|(k, e)| element(e, &format!("{at}.elements[{k}]")))
             .collect::<Result<Vec<_>, _>>()?;
+        errors.push(model_error(co, &at)?.unwrap_or(default_error));
         coils.push(Coil::new(name, elements).map_err(|e| err(at.clone(), e.to_string()))?);
     }
     let mut fit = Vec::new();
@@ -315,6 +340,7 @@ fn from_value(v: &J) -> Result<GeometryFile, JsonErr> {
     };
     let model = GeometricModel::new(coils, region)
         .and_then(|m| m.with_shield(shield))
+        .and_then(|m| m.with_model_errors(errors))
         .map_err(|e| err("coils", e.to_string()))?;
     Ok(GeometryFile { model, fit })
 }
@@ -363,8 +389,17 @@ fn render(w: &mut dyn Write, g: &GeometryFile) -> std::io::Result<()> {
         )?;
     }
     writeln!(w, "  \"coils\": [")?;
-    for (i, c) in g.model.coils.iter().enumerate() {
-        writeln!(w, "    {{\"name\": {}, \"elements\": [", json(&c.name)?)?;
+    for (i, (c, e)) in g.model.coils.iter().zip(g.model.model_errors()).enumerate() {
+        let error = if *e > 0.0 {
+            format!("\"model_error\": {}, ", json(e)?)
+        } else {
+            String::new()
+        };
+        writeln!(
+            w,
+            "    {{\"name\": {}, {error}\"elements\": [",
+            json(&c.name)?
+        )?;
         for (k, e) in c.elements.iter().enumerate() {
             let text = match e {
                 Element::Loop {
