@@ -629,3 +629,373 @@ fn shield_images_satisfy_the_wall_condition_and_their_pose_jacobians() {
         }
     }
 }
+
+// ---- Issue 21: a geometric model's calibration is judged as a VSH one is ----
+
+use coilcal::calibrate::{Channel, ChannelResult, Nominal, Response};
+use coilcal::geometry::{Plane, Region, Shield};
+use rand::Rng;
+use rand_distr::StandardNormal;
+
+/// How large a channel's noise is: a share of its largest response, or of its RMS response.
+#[derive(Clone, Copy)]
+enum Noise {
+    OfLargest(f64),
+    OfRms(f64),
+}
+
+/// The channels of `truth` reading the coils of `model` (1 A each, V/A), with white noise of sd
+/// `noise`, that sd known (responses_sd.tsv), and each channel's nominal geometry `nominal[i]`.
+fn noisy_channels(
+    model: &dyn CoilField,
+    truth: &[lab::TrueChannel],
+    nominal: &[Nominal],
+    noise: Noise,
+    seed: u64,
+) -> (Vec<Excitation>, Vec<Channel>) {
+    let exc = Excitation::single_coils(model);
+    let mut rng = lab::rng(seed);
+    let channels = truth
+        .iter()
+        .zip(nominal)
+        .map(|(t, n)| {
+            let y: Vec<f64> = exc
+                .iter()
+                .map(|e| t.gain * model.excitation_field(&e.beta, &t.position).dot(&t.axis))
+                .collect();
+            let sd = match noise {
+                Noise::OfLargest(k) => k * y.iter().fold(0.0f64, |a, v| a.max(v.abs())),
+                Noise::OfRms(k) => {
+                    k * (y.iter().map(|v| v * v).sum::<f64>() / y.len() as f64).sqrt()
+                }
+            };
+            Channel {
+                name: t.name.clone(),
+                sensor: t.sensor.clone(),
+                responses: y
+                    .iter()
+                    .enumerate()
+                    .map(|(e, v)| Response {
+                        excitation: e,
+                        value: v + sd * rng.sample::<f64, _>(StandardNormal),
+                        sd: Some(sd),
+                    })
+                    .collect(),
+                nominal: Some(*n),
+                excluded: false,
+            }
+        })
+        .collect();
+    (exc, channels)
+}
+
+/// A result against its truth: position error (m), axis error (rad), relative gain error, and the
+/// position error over its reported sd per axis, |Δr| / (√3 sd_pos).
+fn errors(r: &ChannelResult, t: &lab::TrueChannel) -> (f64, f64, f64, f64) {
+    let dp = (r.position - t.position).norm();
+    (
+        dp,
+        r.axis().dot(&t.axis).clamp(-1.0, 1.0).acos(),
+        (r.gain() - t.gain) / t.gain,
+        dp / (3f64.sqrt() * r.sd_pos),
+    )
+}
+
+/// The halo lab's nominal geometry per channel (channels.tsv).
+fn halo_nominal(lab: &HaloLab) -> Vec<Nominal> {
+    lab.channel_infos
+        .iter()
+        .map(|i| Nominal {
+            position: i.nominal_position.unwrap(),
+            axis: i.nominal_axis.unwrap(),
+        })
+        .collect()
+}
+
+/// The ok results' largest error / sd and how many are ok, printed with `label`.
+fn ok_summary(label: &str, res: &[ChannelResult], truth: &[lab::TrueChannel]) -> (usize, f64) {
+    let (mut n, mut worst, mut far) = (0, 0.0f64, 0.0f64);
+    for (r, t) in res.iter().zip(truth) {
+        if r.status == Status::Ok {
+            let (dp, _, _, z) = errors(r, t);
+            if std::env::var("SHOW").is_ok() {
+                println!(
+                    "  {} {:.3} mm z {z:.2} misfit {:.2} rel {:.2e} {:?}",
+                    r.channel,
+                    dp * 1e3,
+                    r.misfit,
+                    r.rel_residual,
+                    r.message
+                );
+            }
+            n += 1;
+            worst = worst.max(z);
+            far = far.max(dp);
+        }
+    }
+    // What `rel_residual <= 0.2` alone (the rule before issue 21) would have passed.
+    let (mut old, mut old_worst) = (0, 0.0f64);
+    for (r, t) in res.iter().zip(truth) {
+        if r.rel_residual <= 0.2 && r.position.iter().all(|x| x.is_finite()) {
+            old += 1;
+            old_worst = old_worst.max(errors(r, t).0);
+        }
+    }
+    println!(
+        "{label}: {n} of {} ok, worst ok error {:.3} mm, {worst:.2} sd (rel_residual <= 0.2: {old}, worst {:.1} mm)",
+        res.len(),
+        far * 1e3,
+        old_worst * 1e3
+    );
+    (n, worst)
+}
+
+/// Issue 21: with the shield wall that the geometry puts 13.5 cm from the centre along x in truth
+/// along z, and the noise at 0.6 % of each channel's RMS response (known), no channel is `ok` with an error far beyond its sd (before:
+/// 17 `ok` channels up to 30 mm, 137° and 167 % off, 23 sd).
+#[test]
+fn a_wrong_shield_plane_is_not_ok() {
+    let lab = HaloLab::new(HaloConfig {
+        sensors: 10,
+        ..Default::default()
+    })
+    .unwrap();
+    let shield = |normal: Vec3| {
+        Some(Shield {
+            kappa: 1.0,
+            planes: vec![Plane {
+                point: normal * 0.135,
+                normal,
+            }],
+        })
+    };
+    let truth = lab.truth.clone().with_shield(shield(Vec3::z())).unwrap();
+    let wrong = lab.truth.clone().with_shield(shield(Vec3::x())).unwrap();
+    let (exc, channels) = noisy_channels(
+        &truth,
+        &lab.channels,
+        &halo_nominal(&lab),
+        Noise::OfRms(0.006),
+        7,
+    );
+    let res = calibrate::calibrate(&wrong, &exc, &channels, &CalibrateParams::default());
+    let (_, worst) = ok_summary("wrong shield plane", &res, &lab.channels);
+    assert!(worst < 4.0, "an ok channel {worst:.1} sd off");
+    let right = calibrate::calibrate(&truth, &exc, &channels, &CalibrateParams::default());
+    let (n, worst) = ok_summary("right shield plane", &right, &lab.channels);
+    assert!(n == right.len() && worst < 4.0);
+}
+
+/// Issue 21: the halo demo's calibration with the drawn geometry (1 mm / 1° / 1 % build errors,
+/// which it does not state) has no `ok` channel far beyond its sd (before: `ok` channels 7 sd off).
+#[test]
+fn the_drawn_halo_geometry_gives_no_ok_channel_far_off() {
+    let lab = HaloLab::new(HaloConfig::default()).unwrap();
+    let assembled =
+        calibrate::assemble(&lab.design, &lab.responses, None, Some(&lab.channel_infos)).unwrap();
+    let res = calibrate::calibrate(
+        &lab.design,
+        &assembled.excitations,
+        &assembled.channels,
+        &CalibrateParams::default(),
+    );
+    let (_, worst) = ok_summary("drawn halo geometry", &res, &lab.channels);
+    assert!(worst < 4.0, "an ok channel {worst:.1} sd off");
+}
+
+/// The NIH MEG Core's dipole jig: 37 coils on a hemisphere of radius 66 mm in rings of 1, 6, 12 and
+/// 18 (polar angles 0, 25°, 50°, 75°), tangential moments (alternately along the ring and the
+/// meridian) of 2.06·10⁻⁴ A·m² per A; as point dipoles, or with `loop_radius` as the finite loops
+/// of that moment, the coil's axis along it. The region is the ball of 110 mm about the centre.
+fn jig(loop_radius: Option<f64>) -> GeometricModel {
+    let moment = 2.06e-4;
+    let mut coils = Vec::new();
+    for (ring, (count, polar)) in [(1, 0.0f64), (6, 25.0), (12, 50.0), (18, 75.0)]
+        .iter()
+        .enumerate()
+    {
+        for k in 0..*count {
+            let (t, p) = (
+                polar.to_radians(),
+                std::f64::consts::TAU * k as f64 / *count as f64,
+            );
+            let dir = Vec3::new(t.sin() * p.cos(), t.sin() * p.sin(), t.cos());
+            let along = if (ring + k) % 2 == 0 {
+                Vec3::new(-p.sin(), p.cos(), 0.0)
+            } else {
+                Vec3::new(t.cos() * p.cos(), t.cos() * p.sin(), -t.sin())
+            };
+            let position = dir * 0.066;
+            let element = match loop_radius {
+                None => Element::Dipole {
+                    position,
+                    moment: along * moment,
+                },
+                Some(a) => Element::Loop {
+                    centre: position,
+                    normal: along,
+                    radius: a,
+                    turns: moment / (std::f64::consts::PI * a * a),
+                },
+            };
+            let name = format!("c{:02}", coils.len() + 1);
+            coils.push(Coil::new(&name, vec![element]).unwrap());
+        }
+    }
+    let region = Region {
+        centre: Vec3::zeros(),
+        radius: 0.11,
+    };
+    GeometricModel::new(coils, Some(region)).unwrap()
+}
+
+/// A unit vector perpendicular to the unit `n`, at random.
+fn random_perpendicular(n: &Vec3, rng: &mut impl Rng) -> Vec3 {
+    let v = Vec3::new(
+        rng.sample(StandardNormal),
+        rng.sample(StandardNormal),
+        rng.sample(StandardNormal),
+    );
+    (v - n * n.dot(&v)).normalize()
+}
+
+/// The jig's 16 single-axis (radial) OPMs 21–30 mm above the coils (87–96 mm from the centre), each
+/// 2–5 mm and 2–5° off its layout position, and a nominal geometry `offset` (m) and `tilt` (rad) off
+/// the truth in random directions: the start of the fits.
+fn jig_sensors(offset: f64, tilt: f64, seed: u64) -> (Vec<lab::TrueChannel>, Vec<Nominal>) {
+    let mut rng = lab::rng(seed);
+    let mut truth = Vec::new();
+    let mut nominal = Vec::new();
+    let golden = std::f64::consts::PI * (3.0 - 5f64.sqrt());
+    for s in 0..16 {
+        let z = 1.0 - 0.85 * (s as f64 + 0.5) / 16.0;
+        let (rho, phi) = ((1.0 - z * z).sqrt(), golden * s as f64);
+        let dir = Vec3::new(rho * phi.cos(), rho * phi.sin(), z);
+        let radius = rng.random_range(0.087..0.096);
+        let shift = random_perpendicular(&dir, &mut rng) * rng.random_range(2e-3..5e-3);
+        let turn = random_perpendicular(&dir, &mut rng) * rng.random_range(2f64..5.0).to_radians();
+        let axis = nalgebra::Rotation3::new(turn) * dir;
+        let t = lab::TrueChannel {
+            name: format!("s{:02}", s + 1),
+            sensor: format!("s{:02}", s + 1),
+            position: dir * radius + shift,
+            axis,
+            gain: 2.7e9,
+        };
+        let off = random_perpendicular(&Vec3::new(0.3, -0.5, 0.8).normalize(), &mut rng);
+        let rot = random_perpendicular(&axis, &mut rng) * tilt;
+        nominal.push(Nominal {
+            position: t.position + off * offset,
+            axis: nalgebra::Rotation3::new(rot) * axis,
+        });
+        truth.push(t);
+    }
+    (truth, nominal)
+}
+
+/// Issue 21: the dipole jig, fitted with its exact model from nominal geometries 30 mm / 45° and
+/// 40 mm / 60° off, noise 0.1 % of each sensor's largest response: every fit that is `ok` is at
+/// the truth to within a few sd (before: 5 and 10 of 160 fits `ok` 31–54 mm away, relative
+/// residuals 2–11 % against 0.4 % at the truth); and the global start finds the truth for nearly all.
+#[test]
+fn far_starts_on_the_dipole_jig_converge_to_the_truth_or_are_flagged() {
+    let model = jig(None);
+    for (offset, tilt) in [(0.03, 45f64), (0.04, 60.0)] {
+        let (mut ok, mut far_ok, mut z2) = (0, 0, 0.0);
+        for seed in 0..10 {
+            let (truth, nominal) = jig_sensors(offset, tilt.to_radians(), 100 + seed);
+            let (exc, channels) =
+                noisy_channels(&model, &truth, &nominal, Noise::OfLargest(1e-3), 200 + seed);
+            let res = calibrate::calibrate(&model, &exc, &channels, &CalibrateParams::default());
+            for (r, t) in res.iter().zip(&truth) {
+                if std::env::var("SHOW").is_ok() && errors(r, t).0 > 5e-3 {
+                    println!(
+                        "  far: {} {:.1} mm rel {:.3} {:?}",
+                        r.channel,
+                        errors(r, t).0 * 1e3,
+                        r.rel_residual,
+                        r.status
+                    );
+                }
+                if r.status == Status::Ok {
+                    let (dp, _, _, z) = errors(r, t);
+                    ok += 1;
+                    z2 += z * z;
+                    if z > 5.0 {
+                        far_ok += 1;
+                        println!(
+                            "  {} {:.1} mm, {z:.1} sd, rel {:.2e}",
+                            r.channel,
+                            dp * 1e3,
+                            r.rel_residual
+                        );
+                    }
+                }
+            }
+        }
+        let z = (z2 / ok.max(1) as f64).sqrt();
+        println!(
+            "jig from {:.0} mm / {tilt:.0} deg: {ok} of 160 ok, {far_ok} of them > 5 sd off, RMS z {z:.2}",
+            offset * 1e3
+        );
+        assert_eq!(far_ok, 0);
+        assert!(ok >= 150, "{ok} of 160 ok");
+    }
+}
+
+/// The RMS relative error of `model`'s coil fields against `truth`'s at the sensors `at`: the
+/// relative model error ε a user states for it (geometry.json `model_error`).
+fn relative_error(model: &GeometricModel, truth: &GeometricModel, at: &[lab::TrueChannel]) -> f64 {
+    let (mut num, mut den) = (0.0, 0.0);
+    for t in at {
+        for c in 0..model.coils.len() {
+            let (a, _) = model.coil_field_and_jacobian(c, &t.position);
+            let (b, _) = truth.coil_field_and_jacobian(c, &t.position);
+            num += (a - b).norm_squared();
+            den += b.norm_squared();
+        }
+    }
+    (num / den).sqrt()
+}
+
+/// Issue 21: the jig's finite coils (loops of 5 mm radius) modelled as point dipoles. With the
+/// dipoles' relative error stated (geometry.json `model_error`) they are `ok` and their sd honest: position
+/// error / sd within 0.7–1.4 in RMS (before: 1.40, every channel `ok`).
+#[test]
+fn a_stated_model_error_gives_honest_sd_for_finite_coils_drawn_as_dipoles() {
+    let truth = jig(Some(0.005));
+    let drawn = jig(None);
+    let (sensors, _) = jig_sensors(0.0, 0.0, 1);
+    let eps = relative_error(&drawn, &truth, &sensors);
+    let stated = drawn
+        .clone()
+        .with_model_errors(vec![eps; drawn.coils.len()])
+        .unwrap();
+    let (mut z2, mut ok, mut flagged, mut z2_exact, mut ok_exact) = (0.0, 0, 0, 0.0, 0);
+    for seed in 0..10 {
+        let (t, nominal) = jig_sensors(0.005, 5f64.to_radians(), 300 + seed);
+        let (exc, channels) =
+            noisy_channels(&truth, &t, &nominal, Noise::OfLargest(1e-3), 400 + seed);
+        let exact = calibrate::calibrate(&drawn, &exc, &channels, &CalibrateParams::default());
+        flagged += exact.iter().filter(|r| r.status == Status::PoorFit).count();
+        for (r, t) in exact.iter().zip(&t).filter(|(r, _)| r.status == Status::Ok) {
+            ok_exact += 1;
+            z2_exact += errors(r, t).3.powi(2);
+        }
+        let res = calibrate::calibrate(&stated, &exc, &channels, &CalibrateParams::default());
+        for (r, t) in res.iter().zip(&t) {
+            if r.status == Status::Ok {
+                ok += 1;
+                z2 += errors(r, t).3.powi(2);
+            }
+        }
+    }
+    let z = (z2 / ok.max(1) as f64).sqrt();
+    let z_exact = (z2_exact / ok_exact.max(1) as f64).sqrt();
+    println!(
+        "point dipoles for 5 mm loops: stated model error {:.2} %, {ok} of 160 ok, RMS z {z:.2}; \
+         without it {flagged} of 160 poor-fit, {ok_exact} ok with RMS z {z_exact:.2}",
+        eps * 100.0
+    );
+    assert!(ok >= 150 && (0.7..=1.4).contains(&z), "{ok} ok, z {z:.2}");
+}

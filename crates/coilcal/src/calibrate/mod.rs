@@ -279,6 +279,15 @@ pub struct CalibrateParams {
     /// With known noise and a model with an error estimate, a channel whose residual exceeds this many
     /// times (in sum of squares) what its noise and the coil models' errors predict is `poor-fit`.
     pub max_misfit: f64,
+    /// With known noise and a model that states its coils' errors (a geometric model,
+    /// [`CoilField::coil_errors`]), a group whose residual's chi-square test against the noise and
+    /// those errors ([`fit::ResidualTest`], the law scaled by [`CalibrateParams::misfit_allowance`])
+    /// has an upper tail below this is `poor-fit`; and a fit from the nominal geometry that fails it
+    /// also runs from the coarse search's starts ([`search`]'s "The global start").
+    pub residual_test_p: f64,
+    /// The factor (in variance) within which a stated model error is taken as known: the test's
+    /// predicted law is scaled by it.
+    pub misfit_allowance: f64,
     /// Otherwise (noise unknown, or a model without an error estimate), a channel whose relative
     /// residual ‖y − ŷ‖/‖y‖ after the full fit exceeds this is `poor-fit`: the fit explains less than
     /// 1 − x² of its data's power.
@@ -312,6 +321,8 @@ impl Default for CalibrateParams {
             max_radius: 1.25,
             prefer_nominal: false,
             max_misfit: 100.0,
+            residual_test_p: 1e-3,
+            misfit_allowance: 4.0,
             max_rel_residual: 0.2,
             max_rel_residual_first_order: 0.5,
             search: search::SearchParams::default(),
@@ -792,20 +803,23 @@ fn calibrate_group(
     let mut tilt = TiltOutcome::NotAsked;
     let mut tilt_spec: Option<TiltSpec> = None;
     let problem = data.problem(model, position, &gains);
+    // A model that states its coils' errors: the upper tail of the group's residual test (NaN where
+    // it is not made).
+    let mut group_p = f64::NAN;
     let (problem, converged, unc) = match params.stage {
         Stage::FirstOrder => (problem, true, None),
         Stage::Full => {
             let (mut p, mut converged, _) = fit::minimize(problem, &params.lm);
             // Of several starts, the fit that ends lowest.
             let cost = |p: &GroupProblem| p.residuals().map_or(f64::INFINITY, |r| r.norm_squared());
-            if start == Start::Nominal && more_starts.is_empty() {
-                if let Some(grid) = grid {
-                    let at = error_terms.map(|t| t.at(model, &p.position()));
-                    if !passes_residual_test(&p, &data, converged, known_noise, at.as_ref(), params)
-                    {
-                        more_starts =
-                            search::starts(grid.get(), &data, active.len(), params.search.starts);
-                    }
+            // The global start ([`search`]): where the fit from the nominal geometry fails its test,
+            // or no test can be made, the search's starts too.
+            if let (Start::Nominal, Some(grid)) = (start, grid) {
+                let at = error_terms.map(|t| t.at(model, &p.position()));
+                let pv = residual_p_value(&p, &data, at.as_ref(), params);
+                if !(converged && known_noise && pv >= params.residual_test_p) {
+                    more_starts =
+                        search::starts(grid.get(), &data, active.len(), params.search.starts);
                 }
             }
             for (position, gains) in &more_starts {
@@ -963,6 +977,9 @@ fn calibrate_group(
             let u_rows = at.as_ref().map(|(err, u)| (*err, table_shares(used, u)));
             let term = u_rows.as_ref().map(|(err, u)| (*err, u.as_slice()));
             let unc = p.uncertainty(known_noise, term, active.len());
+            if known_noise && model.coil_errors().is_some() {
+                group_p = residual_p_value(&p, used, at.as_ref(), params);
+            }
             (p, converged, unc)
         }
     };
@@ -1036,6 +1053,20 @@ fn calibrate_group(
                     max_rel
                 )),
             )
+        } else if group_p < params.residual_test_p {
+            (
+                Status::PoorFit,
+                Some(format!(
+                    "the sensor's residual fails the chi-square test against the noise and the {}'s stated \
+                     error (p = {group_p:.1e} below {:.0e}, with {}x allowance; the residual is {:.1} times in RMS \
+                     what they predict, relative residual {rel_residual:.2e}): the model does not hold here \
+                     (state its error as model_error, or refine it from a mapping); the numbers are not to be trusted",
+                    model.kind().as_str(),
+                    params.residual_test_p,
+                    params.misfit_allowance,
+                    misfit.sqrt()
+                )),
+            )
         } else if misfit > params.max_misfit {
             (
                 Status::PoorFit,
@@ -1089,25 +1120,20 @@ fn table_shares<'s>(data: &GroupData, shares: &'s [Vec<f64>]) -> Vec<&'s [f64]> 
         .collect()
 }
 
-/// Whether the fit `p` of `data` stands: converged, and, with known noise, its residual's chi-square test
-/// against the noise and the model error `error` (per excitation, [`ErrorTerms::at`]) has an upper
-/// tail of at least [`search::SearchParams::restart_p`] ([`search`]'s "The global start"). Without
-/// known noise there is no test, and the fit does not stand on its own.
-fn passes_residual_test(
+/// The upper tail of the chi-square test of the fit `p` of `data` (weights 1/σ of known standard
+/// errors) against the noise and the model error `error` (per excitation, [`ErrorTerms::at`]), the
+/// predicted law scaled by [`CalibrateParams::misfit_allowance`] ([`fit::ResidualTest`]); NaN where
+/// it cannot be made.
+fn residual_p_value(
     p: &GroupProblem,
     data: &GroupData,
-    converged: bool,
-    known_noise: bool,
     error: Option<&(&ModelError, std::borrow::Cow<[Vec<f64>]>)>,
     params: &CalibrateParams,
-) -> bool {
-    if !(converged && known_noise) {
-        return false;
-    }
+) -> f64 {
     let rows = error.map(|(err, u)| (*err, table_shares(data, u)));
     let term = rows.as_ref().map(|(err, u)| (*err, u.as_slice()));
     p.residual_test(term)
-        .is_some_and(|t| t.p_value() >= params.search.restart_p)
+        .map_or(f64::NAN, |t| t.p_value_scaled(params.misfit_allowance))
 }
 
 /// The upper tail of the F-test of a tilt's residual reduction (module doc): `rss0`, `rss1` without

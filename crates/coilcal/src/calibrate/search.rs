@@ -19,10 +19,10 @@
 //! The fit of a geometric model from a nominal geometry far from the truth can end in a distant
 //! local minimum: near small coils the field changes direction within a few centimetres, so the
 //! residual has several valleys. Where the fit from the nominal geometry fails the chi-square test
-//! of its residual against the noise and the model's error ([`super::fit::ResidualTest`], upper tail
-//! below [`SearchParams::restart_p`]), or where the noise is not known and no test can be made, the
-//! fit also runs from the search's starts over the whole region and keeps the lowest minimum. A fit
-//! that passes costs nothing more.
+//! of its residual against the noise and the model's error (the test that also decides its status,
+//! [`super::CalibrateParams::residual_test_p`]), or where the noise is not known and no test can be
+//! made, the fit also runs from the search's starts over the whole region and keeps the lowest
+//! minimum. A fit that passes costs nothing more.
 
 use crate::field::CoilField;
 use crate::{Mat3, Vec3};
@@ -36,9 +36,6 @@ pub struct SearchParams {
     pub step: f64,
     /// How many of the best lattice points (at least two spacings apart) the fit starts from.
     pub starts: usize,
-    /// The global start (module doc): a fit from the nominal geometry whose residual test's upper
-    /// tail is below this also runs from the search's starts.
-    pub restart_p: f64,
 }
 
 impl Default for SearchParams {
@@ -46,7 +43,6 @@ impl Default for SearchParams {
         SearchParams {
             step: 0.1,
             starts: 3,
-            restart_p: 1e-3,
         }
     }
 }
