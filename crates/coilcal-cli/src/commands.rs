@@ -585,9 +585,11 @@ pub fn calibrate(args: CalibrateArgs) -> Result<()> {
         check_vsh_model(&b.1, args.model, args.max_model_nrmse)?;
     } else {
         crate::out!(
-            "  a geometric model has no first-order closed form (Eqs. 5-6) and no model-error estimate: each sensor \
-             starts from its nominal geometry in channels.tsv, or from a coarse search over the model's region, and \
-             its uncertainty is the noise's alone (known sd or residual-scaled), inflated where the residual exceeds it"
+            "  a geometric model has no first-order closed form (Eqs. 5-6): each sensor starts from its nominal \
+             geometry in channels.tsv, or from a coarse search over the model's region (also where the fit from the \
+             nominal geometry fails its residual test); with responses_sd.tsv each sensor's residual is tested \
+             against the noise and the coils' stated model errors (geometry.json model_error, 0 if not stated), \
+             which its uncertainty carries"
         );
     }
     let model = loaded.field();

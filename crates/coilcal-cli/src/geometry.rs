@@ -258,8 +258,12 @@ pub fn demo_halo(seed: Option<u64>, output: &Path) -> Result<()> {
             angle_deg: Vec::new(),
             position_mm: Vec::new(),
         };
+        // Every estimate counts, ok or not: the drawn geometry's are poor-fit (it claims to be exact,
+        // and the responses show its build errors), and the table shows what they would give.
+        let estimated = |r: &calibrate::ChannelResult| r.position.iter().all(|x| x.is_finite());
+        let ok = res.iter().filter(|r| r.status == Status::Ok).count();
         for (r, t) in res.iter().zip(&lab.channels) {
-            if r.status == Status::Ok {
+            if estimated(r) {
                 let (dp, da, dg) = (
                     (r.position - t.position).norm(),
                     r.axis().dot(&t.axis).clamp(-1.0, 1.0).acos(),
@@ -282,7 +286,7 @@ pub fn demo_halo(seed: Option<u64>, output: &Path) -> Result<()> {
         // The phantom dipoles localized with this calibration's geometry.
         let sensors: Vec<coilcal::dipole::SensorChannel> = res
             .iter()
-            .filter(|r| r.status == Status::Ok)
+            .filter(|r| estimated(r))
             .map(|r| coilcal::dipole::SensorChannel {
                 position: r.position,
                 axis: r.axis(),
@@ -292,7 +296,7 @@ pub fn demo_halo(seed: Option<u64>, output: &Path) -> Result<()> {
         let index: Vec<usize> = res
             .iter()
             .enumerate()
-            .filter(|(_, r)| r.status == Status::Ok)
+            .filter(|(_, r)| estimated(r))
             .map(|(i, _)| i)
             .collect();
         let mut dsum = 0.0;
@@ -310,7 +314,7 @@ pub fn demo_halo(seed: Option<u64>, output: &Path) -> Result<()> {
         located.push(found);
         rows.push(vec![
             label.to_string(),
-            format!("{n}/{}", res.len()),
+            format!("{ok}/{}", res.len()),
             format!("{:.1}", (p / nn).sqrt() * 1e6),
             format!("{:.4}", (a / nn).sqrt().to_degrees()),
             format!("{:.3}", (g / nn).sqrt() * 100.0),
@@ -345,7 +349,10 @@ pub fn demo_halo(seed: Option<u64>, output: &Path) -> Result<()> {
             cad: drawn,
         },
     )?;
-    crate::out!("halo chain: calibration and phantom errors against the truth, per geometry used:");
+    crate::out!(
+        "halo chain: calibration and phantom errors against the truth, per geometry used (over every \
+         estimate; `ok` counts those that pass the residual test):"
+    );
     table(&header, &rows);
     let lines: Vec<Vec<String>> = rows.clone();
     tx.stage_table(&output.join("halo_summary.tsv"), &header, &lines)?;

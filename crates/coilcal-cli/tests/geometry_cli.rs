@@ -44,7 +44,7 @@ fn halo_dataset_fit_geometry_then_calibrate() {
     assert!(out.contains("read geometric model of 24 coils"), "{out}");
     assert!(out.contains("refined 24 of 24 coils"), "{out}");
     let text = std::fs::read_to_string(d.join("refined.json")).unwrap();
-    assert!(text.contains("\"status\": \"refined\""));
+    assert!(text.contains("\"status\": \"refined\"") && text.contains("\"model_error\": "));
     let mut errors = Vec::new();
     for (model, name) in [
         ("halo/geometry.json", "drawn.tsv"),
@@ -64,20 +64,25 @@ fn halo_dataset_fit_geometry_then_calibrate() {
                 name,
             ],
         );
+        // The drawn geometry claims to be exact (no model_error): the responses show its build
+        // errors, every sensor fails its residual test, and calibrate writes nothing.
+        if name == "drawn.tsv" {
+            assert!(!ok && out.contains("calibrated 0 of 48"), "{out}{err}");
+            assert!(
+                err.contains("poor-fit") && err.contains("chi-square"),
+                "{err}"
+            );
+            continue;
+        }
         assert!(ok, "{out}{err}");
         assert!(
             out.contains("geometric model") && out.contains("started from the nominal geometry"),
             "{out}"
         );
-        assert!(out.contains("calibrated 48 of 48"), "{out}");
+        assert!(out.contains("calibrated 48 of 48"), "{out}{err}");
         errors.push(rms_error(&d.join(name), &d.join("halo/truth.tsv")));
     }
-    assert!(
-        errors[1] * 5.0 < errors[0],
-        "drawn {:e}, refined {:e}",
-        errors[0],
-        errors[1]
-    );
+    assert!(errors[0] < 50e-6, "refined {:e}", errors[0]);
     // design predicts with the geometric model (the Cramér–Rao bound); --grid needs a VSH model.
     let (ok, out, err) = coilcal(
         d,
@@ -207,4 +212,45 @@ fn halo_demo_writes_its_table_and_figures() {
     };
     let (drawn, refined, exact) = (rms("drawn"), rms("refined"), rms("true"));
     assert!(refined <= 2.0 * exact && drawn >= 5.0 * refined, "{table}");
+}
+
+/// Issue 21: fit-geometry checks the mapping's units as fit-model does: positions in millimetres or
+/// fields in nT/A are refused with fit-model's hint, and nothing is written (before: `refined` with
+/// nRMSE 1.00, shifts over 100 mm, NaN sd, exit 0).
+#[test]
+fn fit_geometry_refuses_a_mapping_in_the_wrong_unit() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let (ok, out, err) = coilcal(d, &["simulate", "--preset", "halo", "-o", "halo"]);
+    assert!(ok, "{out}{err}");
+    let mapping = coilcal::io::read_mapping(&d.join("halo/mapping.tsv")).unwrap();
+    for (name, scale_positions, scale_fields, want) in [
+        ("mm.tsv", 1e3, 1.0, "millimetres"),
+        ("nt.tsv", 1.0, 1e9, "nT/A"),
+    ] {
+        let mut m = mapping.clone();
+        m.positions.iter_mut().for_each(|p| *p *= scale_positions);
+        m.values
+            .iter_mut()
+            .flatten()
+            .for_each(|v| *v *= scale_fields);
+        coilcal::io::write_mapping(&d.join(name), &m).unwrap();
+        let args = [
+            "fit-geometry",
+            "halo/geometry.json",
+            "--mapping",
+            name,
+            "-o",
+            "out.json",
+        ];
+        let (ok, _, err) = coilcal(d, &args);
+        assert!(
+            !ok && err.contains(want) && err.contains("--no-unit-check"),
+            "{err}"
+        );
+        assert!(!d.join("out.json").exists());
+        let (_, _, fit_model) = coilcal(d, &["fit-model", name, "-o", "model.json"]);
+        let hint = |e: &str| e.lines().find(|l| l.contains("hint")).map(str::to_owned);
+        assert_eq!(hint(&err), hint(&fit_model), "{err}\n{fit_model}");
+    }
 }

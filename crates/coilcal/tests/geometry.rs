@@ -999,3 +999,94 @@ fn a_stated_model_error_gives_honest_sd_for_finite_coils_drawn_as_dipoles() {
     );
     assert!(ok >= 150 && (0.7..=1.4).contains(&z), "{ok} ok, z {z:.2}");
 }
+
+/// Issue 21, no crying wolf: the halo chain (fit-geometry, then calibrate with the refined geometry
+/// and the model errors it records) over seeds: nearly every channel `ok`, position error / sd
+/// within 0.7–1.4 in RMS.
+#[test]
+fn the_refined_halo_geometry_stays_ok_with_honest_sd() {
+    use coilcal::geometry::refine::{self, RefineParams};
+    let (mut ok, mut n, mut z2) = (0, 0, 0.0);
+    for seed in [12, 13, 14] {
+        let lab = HaloLab::new(HaloConfig {
+            seed,
+            ..Default::default()
+        })
+        .unwrap();
+        let (refined, _) =
+            refine::refine(&lab.design, &lab.mapping, &RefineParams::default()).unwrap();
+        assert!(refined.model_errors().iter().all(|&e| e > 0.0));
+        let assembled =
+            calibrate::assemble(&refined, &lab.responses, None, Some(&lab.channel_infos)).unwrap();
+        let res = calibrate::calibrate(
+            &refined,
+            &assembled.excitations,
+            &assembled.channels,
+            &CalibrateParams::default(),
+        );
+        for (r, t) in res.iter().zip(&lab.channels) {
+            n += 1;
+            if r.status == Status::Ok {
+                ok += 1;
+                z2 += errors(r, t).3.powi(2);
+            }
+        }
+    }
+    let z = (z2 / ok.max(1) as f64).sqrt();
+    println!("refined halo, 3 seeds: {ok} of {n} ok, RMS z {z:.2}");
+    assert!(ok as f64 >= 0.95 * n as f64 && (0.7..=1.4).contains(&z));
+}
+
+/// Issue 21: fit-geometry names a coil whose residual stays far above the others' (one coil built
+/// with an extra loop): `poor-fit`, its residual's ratio in the message, its model error its whole
+/// residual; the others refined (before: "refined 24 of 24").
+#[test]
+fn fit_geometry_flags_a_coil_with_an_extra_loop() {
+    use coilcal::geometry::refine::{self, RefineParams, RefineStatus};
+    let lab = HaloLab::new(HaloConfig::default()).unwrap();
+    let mut coils = lab.truth.coils.clone();
+    let Element::Loop {
+        centre,
+        normal,
+        radius,
+        ..
+    } = coils[4].elements[0]
+    else {
+        panic!("a loop")
+    };
+    let mut elements = coils[4].elements.clone();
+    // An extra loop of 5 turns 3 cm beside the winding, in its plane (a lead's loop).
+    let aside = normal.cross(&Vec3::new(0.3, 0.4, 0.5)).normalize();
+    elements.push(Element::Loop {
+        centre: centre + aside * 0.03,
+        normal,
+        radius: radius * 0.5,
+        turns: 5.0,
+    });
+    coils[4] = Coil::new(&coils[4].name, elements).unwrap();
+    let built = GeometricModel::new(coils, lab.truth.region).unwrap();
+    let set = coilcal::sim::halo::coil_set(&built);
+    let mapping = lab::triaxial_mapping(&set, 200, &Vec3::zeros(), 0.085, 5e-10, 16);
+    let (refined, reports) =
+        refine::refine(&lab.design, &mapping, &RefineParams::default()).unwrap();
+    for (c, r) in reports.iter().enumerate() {
+        let want = if c == 4 {
+            RefineStatus::PoorFit
+        } else {
+            RefineStatus::Refined
+        };
+        assert_eq!(
+            r.status, want,
+            "{}: {:?} {:.2e}",
+            r.coil, r.message, r.nrmse_after
+        );
+    }
+    let r = &reports[4];
+    println!("extra loop: {}: {}", r.coil, r.message.as_deref().unwrap());
+    assert!(r
+        .message
+        .as_deref()
+        .unwrap()
+        .contains("x the median coil's"));
+    assert_eq!(refined.model_errors()[4], r.nrmse_after);
+}
