@@ -380,7 +380,8 @@ fn calibrate_with_the_exact_geometry_reaches_the_cramer_rao_bound() {
     assert!((0.9..=1.1).contains(&rep), "reported sd_pos / CRB {rep:.3}");
 }
 
-/// RMS over sensors of the position error of the `ok` channels, and how many are not ok.
+/// RMS over sensors of the position error of every estimate (ok or not: the drawn geometry's are
+/// poor-fit), and how many are not ok.
 fn rms_position_error(model: &dyn CoilField, lab: &HaloLab) -> (f64, usize) {
     let assembled =
         calibrate::assemble(model, &lab.responses, None, Some(&lab.channel_infos)).unwrap();
@@ -394,7 +395,6 @@ fn rms_position_error(model: &dyn CoilField, lab: &HaloLab) -> (f64, usize) {
     for (r, t) in res.iter().zip(&lab.channels) {
         if r.status != Status::Ok {
             bad += 1;
-            continue;
         }
         assert_eq!(r.start, Start::Nominal);
         sum += (r.position - t.position).norm_squared();
@@ -751,8 +751,9 @@ fn ok_summary(label: &str, res: &[ChannelResult], truth: &[lab::TrueChannel]) ->
 }
 
 /// Issue 21: with the shield wall that the geometry puts 13.5 cm from the centre along x in truth
-/// along z, and the noise at 0.6 % of each channel's RMS response (known), no channel is `ok` with an error far beyond its sd (before:
-/// 17 `ok` channels up to 30 mm, 137° and 167 % off, 23 sd).
+/// along z, and the noise at 0.6 % of each channel's RMS response (known), no channel is `ok` with
+/// an error far beyond its sd (before, by `rel_residual <= 0.2`: all 30 `ok`, up to 3.7 mm off),
+/// and with the right wall every channel is.
 #[test]
 fn a_wrong_shield_plane_is_not_ok() {
     let lab = HaloLab::new(HaloConfig {

@@ -531,6 +531,7 @@ mod tests {
                     normal: Vec3::new(0.0, 0.0, 1.0),
                 }],
             }))
+            .and_then(|m| m.with_model_errors(vec![0.0, 0.025]))
             .unwrap(),
             fit: vec![CoilFitInfo {
                 coil: "a".into(),
@@ -553,6 +554,7 @@ mod tests {
         assert_eq!(g.model.region, back.model.region);
         assert_eq!(g.model.shield(), back.model.shield());
         assert!(back.model.shield().is_some());
+        assert_eq!(back.model.model_errors(), &[0.0, 0.025]);
         assert_eq!(back.fit[0].status, "refined");
         assert!(back.fit[0].nrmse_after.is_nan());
         assert_eq!(geometry_text(&back), text);
@@ -590,6 +592,11 @@ mod tests {
                 "coils[1].elements[0].closed",
             ),
             ("coilcal-geometry/1", "coilcal-model/1", "VSH model.json"),
+            (
+                "\"model_error\": 0.025",
+                "\"model_error\": 2.5",
+                "coils[1].model_error",
+            ),
         ];
         for (from, to, want) in cases {
             assert!(good.contains(from), "{from}");
