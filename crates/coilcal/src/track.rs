@@ -190,6 +190,20 @@ pub struct TrackParams {
     /// ρ: a channel whose window noise level exceeds ρ times its baseline makes its group
     /// `poor-fit` (module doc, "Unsteady windows"); infinity turns the check off.
     pub max_noise_ratio: f64,
+    /// T: a coil whose median misfit over the sensors exceeds T times the coils' median is faulty
+    /// in that window, and every sensor `poor-fit` (module doc, "Faults of the coils").
+    pub max_coil_misfit: f64,
+    /// A coil is faulty only where its responses are also more than this share off what the other
+    /// coils predict (|s − 1|, module doc): coil currents drift from the mapping's by parts per
+    /// thousand, which a significance test alone would flag in a lab whose responses are far above
+    /// the noise.
+    pub coil_scale_tolerance: f64,
+    /// κ: a channel whose tracked gain is more than κ times, or less than 1/κ times, its
+    /// calibrated one is `poor-fit` (module doc, "Faults of the channels").
+    pub max_gain_change: f64,
+    /// The largest angle (rad) a channel's tracked axis may turn from its calibrated one before it
+    /// is `poor-fit`: far more than a head turns in a helmet, and less than a flipped polarity.
+    pub max_axis_turn: f64,
 }
 
 /// Unsteady windows in a row after which a channel's new noise level becomes its baseline.
@@ -198,7 +212,7 @@ pub const UNSTEADY_RESET: usize = 30;
 impl Default for TrackParams {
     fn default() -> Self {
         TrackParams {
-            update: Update::FirstOrder,
+            update: Update::Lm,
             prior: Prior::None,
             process_noise: 1e-3,
             axis_noise: 1e-2,
@@ -212,6 +226,10 @@ impl Default for TrackParams {
             max_misfit: 100.0,
             max_rel_residual: 0.2,
             max_noise_ratio: 2.0,
+            max_coil_misfit: 10.0,
+            coil_scale_tolerance: 0.01,
+            max_gain_change: 2.0,
+            max_axis_turn: 45f64.to_radians(),
         }
     }
 }
@@ -262,6 +280,52 @@ pub struct ChannelStep {
     pub noise_ratio: f64,
     /// Outcome.
     pub status: Status,
+    /// Why the status is not `ok`, where a check of this module decided it.
+    pub flag: Option<Flag>,
+}
+
+/// Which check made a channel's window not `ok` (the `reason` column of track.tsv).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Flag {
+    /// The group's residual test failed (module doc, "The residual test").
+    Residual,
+    /// A channel of the group was not steady in the window (module doc, "Unsteady windows").
+    Unsteady,
+    /// Coil `k` (the model's order) is faulty in the window (module doc, "Faults of the coils").
+    Coil(usize),
+    /// The channel's tracked gain is far from its calibrated one.
+    Gain,
+    /// The channel's tracked axis turned too far from its calibrated one.
+    Axis,
+    /// The channel's samples sit at their extremes: it saturated ([`Session`]).
+    Saturated,
+}
+
+impl Flag {
+    /// The word written in track.tsv's `reason` column; `coils` the model's coil names.
+    pub fn describe(&self, coils: &[String]) -> String {
+        match self {
+            Flag::Residual => "residual".into(),
+            Flag::Unsteady => "unsteady".into(),
+            Flag::Coil(k) => format!("coil:{}", coils.get(*k).map_or("?", String::as_str)),
+            Flag::Gain => "gain".into(),
+            Flag::Axis => "axis".into(),
+            Flag::Saturated => "saturated".into(),
+        }
+    }
+}
+
+/// A coil found faulty in one window (module doc, "Faults of the coils").
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct CoilFault {
+    /// The coil (the model's order).
+    pub coil: usize,
+    /// Its median misfit over the sensors, over the coils' median (above
+    /// [`TrackParams::max_coil_misfit`]).
+    pub misfit: f64,
+    /// The median over the sensors of its responses over what the other coils predict (1 for a
+    /// coil that runs as the recording states, 0 for a dead one).
+    pub scale: f64,
 }
 
 /// The result of one window.
@@ -272,6 +336,8 @@ pub struct Step {
     /// The scale k of the models' error allowance in this window's residual tests (module doc; 1
     /// when there is no test).
     pub allowance_scale: f64,
+    /// The coils found faulty in this window.
+    pub coil_faults: Vec<CoilFault>,
     /// One per channel, in the tracker's order.
     pub channels: Vec<ChannelStep>,
 }
@@ -551,35 +617,38 @@ impl<'m> Tracker<'m> {
             .map(|g| ctx.update_group(g, dt, amp))
             .collect();
         // The allowance's scale from the array: the median misfit of the tested groups.
-        let mut misfits: Vec<f64> = results
-            .iter()
-            .filter_map(|(_, t)| t.map(|t| t.misfit()))
-            .filter(|m| m.is_finite())
-            .collect();
-        misfits.sort_by(f64::total_cmp);
-        let scale = match misfits.len() {
-            0 => 1.0,
-            n if n % 2 == 1 => misfits[n / 2],
-            n => 0.5 * (misfits[n / 2 - 1] + misfits[n / 2]),
-        }
-        .clamp(1.0, self.params.max_misfit.max(1.0));
+        let scale = median(results.iter().filter_map(|r| r.test.map(|t| t.misfit())))
+            .unwrap_or(1.0)
+            .clamp(1.0, self.params.max_misfit.max(1.0));
+        let coil_faults = self.coil_faults(&results);
         let ratios = self.noise_ratios(amp);
         let mut channels = vec![None; self.channels.len()];
-        for (g, (steps, test)) in self.groups.iter_mut().zip(results) {
-            let p = test.map_or(f64::NAN, |t| t.p_value_scaled(scale));
-            let unsteady = steps
+        for (g, r) in self.groups.iter_mut().zip(results) {
+            let p = r.test.map_or(f64::NAN, |t| t.p_value_scaled(scale));
+            let unsteady = r
+                .steps
                 .iter()
                 .any(|(i, _)| ratios[*i] > self.params.max_noise_ratio);
-            for (i, mut s) in steps {
-                if test.is_some() {
-                    s.p_value = p;
-                    if s.status == Status::Ok && (p.is_nan() || p < self.params.false_alarm) {
-                        s.status = Status::PoorFit;
-                    }
-                }
+            for (i, mut s) in r.steps {
                 s.noise_ratio = ratios[i];
-                if s.status == Status::Ok && unsteady {
+                if r.test.is_some() {
+                    s.p_value = p;
+                }
+                // The cause where it is known: a faulty coil before the residual it leaves.
+                let flag = if s.status != Status::Ok {
+                    None
+                } else if let Some(f) = coil_faults.first() {
+                    Some(Flag::Coil(f.coil))
+                } else if r.test.is_some() && (p.is_nan() || p < self.params.false_alarm) {
+                    Some(Flag::Residual)
+                } else if unsteady {
+                    Some(Flag::Unsteady)
+                } else {
+                    channel_flag(&self.params, &self.channels[i], &s.gain_vector)
+                };
+                if flag.is_some() {
                     s.status = Status::PoorFit;
+                    s.flag = flag;
                 }
                 g.ok &= s.status == Status::Ok;
                 channels[i] = Some(s);
@@ -588,16 +657,81 @@ impl<'m> Tracker<'m> {
         Ok(Step {
             time,
             allowance_scale: scale,
+            coil_faults,
             channels: channels
                 .into_iter()
                 .map(|c| c.expect("every channel belongs to a group"))
                 .collect(),
         })
     }
+
+    /// The coils whose window residuals stand out from the other coils' on the array's sensors
+    /// (module doc, "Faults of the coils"), most misfitting first.
+    fn coil_faults(&self, results: &[GroupUpdate]) -> Vec<CoilFault> {
+        let deletions: Vec<&Vec<fit::Deletion>> = results
+            .iter()
+            .filter_map(|r| r.deletions.as_ref())
+            .collect();
+        let per_coil: Vec<(f64, f64)> = (0..self.model.coils.len())
+            .map(|e| {
+                let misfit = median(deletions.iter().map(|d| d[e].chi2 / d[e].mean));
+                let scale = median(deletions.iter().map(|d| d[e].scale));
+                (misfit.unwrap_or(f64::NAN), scale.unwrap_or(f64::NAN))
+            })
+            .collect();
+        let typical = median(per_coil.iter().map(|c| c.0)).unwrap_or(1.0).max(1.0);
+        let mut faults: Vec<CoilFault> = per_coil
+            .iter()
+            .enumerate()
+            .map(|(coil, &(m, scale))| CoilFault {
+                coil,
+                misfit: m / typical,
+                scale,
+            })
+            .filter(|f| {
+                f.misfit > self.params.max_coil_misfit
+                    && !((f.scale - 1.0).abs() <= self.params.coil_scale_tolerance)
+            })
+            .collect();
+        faults.sort_by(|a, b| b.misfit.total_cmp(&a.misfit));
+        faults
+    }
 }
 
-/// A group's channel steps and its residual test.
-type GroupUpdate = (Vec<(usize, ChannelStep)>, Option<fit::ResidualTest>);
+/// The median of the finite values, `None` when there are none.
+fn median(values: impl Iterator<Item = f64>) -> Option<f64> {
+    let mut v: Vec<f64> = values.filter(|x| x.is_finite()).collect();
+    v.sort_by(f64::total_cmp);
+    let n = v.len();
+    match n {
+        0 => None,
+        _ if n % 2 == 1 => Some(v[n / 2]),
+        _ => Some(0.5 * (v[n / 2 - 1] + v[n / 2])),
+    }
+}
+
+/// Whether a channel's tracked vector gain `gain` departs from its calibration `start` (module
+/// doc, "Faults of the channels"): its size by more than [`TrackParams::max_gain_change`], its axis
+/// by more than [`TrackParams::max_axis_turn`].
+fn channel_flag(params: &TrackParams, start: &StartChannel, gain: &Vec3) -> Option<Flag> {
+    let g0 = &start.gain_vector;
+    let ratio = gain.norm() / g0.norm();
+    let k = params.max_gain_change;
+    if !(ratio >= 1.0 / k && ratio <= k) {
+        Some(Flag::Gain)
+    } else if gain.angle(g0) > params.max_axis_turn {
+        Some(Flag::Axis)
+    } else {
+        None
+    }
+}
+
+/// A group's channel steps, its residual test and its coils left out in turn.
+struct GroupUpdate {
+    steps: Vec<(usize, ChannelStep)>,
+    test: Option<fit::ResidualTest>,
+    deletions: Option<Vec<fit::Deletion>>,
+}
 
 struct Ctx<'a> {
     model: &'a Model,
@@ -615,6 +749,8 @@ struct Measurement {
     converged: bool,
     /// The chi-square test of the window's residual at z.
     test: Option<fit::ResidualTest>,
+    /// Each coil left out in turn, at z.
+    deletions: Option<Vec<fit::Deletion>>,
 }
 
 /// The window's observations of a group: one per active channel and coil, weights 1/σ.
@@ -708,7 +844,11 @@ impl Ctx<'_> {
             Err(Status::BadInput)
         } else {
             match self.params.update {
-                Update::FirstOrder => self.first_order(&r0, &y, &sd).ok_or(Status::Unidentifiable),
+                // The first-order step, or LM where it cannot solve or lands away from the minimum.
+                Update::FirstOrder => self
+                    .first_order(&r0, &y, &sd)
+                    .or_else(|| self.lm(&r0, &start, &y, &sd))
+                    .ok_or(Status::Unidentifiable),
                 Update::Lm => self.lm(&r0, &start, &y, &sd).ok_or(Status::NotConverged),
             }
         };
@@ -729,15 +869,26 @@ impl Ctx<'_> {
                             p_value: f64::NAN,
                             noise_ratio: f64::NAN,
                             status,
+                            flag: None,
                         },
                     )
                 })
                 .collect::<Vec<_>>()
         };
         let m = match measured {
-            Ok(m) if m.z.iter().all(|v| v.is_finite()) => m,
-            Ok(_) => return (failed(g, Status::NotConverged), None),
-            Err(status) => return (failed(g, status), None),
+            Ok(m) if m.z.iter().all(|v| v.is_finite()) => Ok(m),
+            Ok(_) => Err(Status::NotConverged),
+            Err(status) => Err(status),
+        };
+        let m = match m {
+            Ok(m) => m,
+            Err(status) => {
+                return GroupUpdate {
+                    steps: failed(g, status),
+                    test: None,
+                    deletions: None,
+                }
+            }
         };
         // Measurement matrix: z = [r, g_active…] picks from x = [r, (v), g_1…].
         let n = g.x.len();
@@ -851,13 +1002,18 @@ impl Ctx<'_> {
                         p_value: f64::NAN,
                         noise_ratio: f64::NAN,
                         status,
+                        flag: None,
                     },
                 )
             })
             .collect();
         // Only sensors whose every channel is ok enter the rigid fit.
         g.ok = out.iter().all(|(_, s)| s.status == Status::Ok);
-        (out, test)
+        GroupUpdate {
+            steps: out,
+            deletions: test.and(m.deletions),
+            test,
+        }
     }
 
     /// Eqs. 5–6 about r0 and the propagated covariance (module doc).
@@ -940,18 +1096,21 @@ impl Ctx<'_> {
         for (c, gc) in est.gains.iter().enumerate() {
             z.fixed_rows_mut::<3>(3 + 3 * c).copy_from(gc);
         }
-        // The residual test at the estimate, with the full models (only where it can judge: a
-        // model with an error estimate).
-        let test = self.error.and_then(|error| {
-            let obs = observations(y, sd);
-            GroupProblem::new(self.model, self.table, &obs, est.position, &est.gains)
-                .residual_test(Some(error))
-        });
+        // The estimate is the window's only where one Gauss–Newton step from it stays within its
+        // noise: away from the minimum (a step beyond the expansion's reach) the caller runs LM.
+        let obs = observations(y, sd);
+        let problem = GroupProblem::new(self.model, self.table, &obs, est.position, &est.gains);
+        let step = problem.position_step()?;
+        if !(step.norm_squared() <= cov.view((0, 0), (3, 3)).trace()) {
+            return None;
+        }
+        let (test, deletions) = self.checks(&problem);
         Some(Measurement {
             z,
             r: cov,
             converged: true,
             test,
+            deletions,
         })
     }
 
@@ -970,14 +1129,27 @@ impl Ctx<'_> {
         // The noise's covariance alone, (JᵀJ)⁻¹ with known noise: the chi-square inflation that
         // `calibrate` applies when the residual exceeds the noise would count the models' error,
         // which is the same in every window (a bias of the trace, not a scatter).
+        let (test, deletions) = self.checks(&problem);
         Some(Measurement {
             z,
             r: unc.covariance / unc.inflation,
             converged,
-            test: self
-                .error
-                .and_then(|error| problem.residual_test(Some(error))),
+            test,
+            deletions,
         })
+    }
+
+    /// The residual test at a window's estimate (only where it can judge: a model with an error
+    /// estimate) and each coil left out in turn.
+    fn checks(
+        &self,
+        problem: &GroupProblem,
+    ) -> (Option<fit::ResidualTest>, Option<Vec<fit::Deletion>>) {
+        let test = self
+            .error
+            .and_then(|error| problem.residual_test(Some(error)));
+        let deletions = problem.excitation_deletions(self.model.coils.len(), self.error);
+        (test, deletions)
     }
 }
 

@@ -446,6 +446,21 @@ impl GroupProblem<'_> {
         })
     }
 
+    /// J, ρ, A = (JᵀJ)⁻¹Jᵀ and P ρ = ρ − J A ρ at the current parameters, and P Ω_m (Ω_m the
+    /// models' error covariance of ρ, when given); `None` when the Jacobian is singular or not finite.
+    fn projection(&self, model_error: Option<(&ModelError, &[&[f64]])>) -> Option<Projection> {
+        let jac = self.jacobian()?;
+        let rho = self.residuals()?;
+        // Hx = J (A x) with A = (JᵀJ)⁻¹Jᵀ (p × n).
+        let a = (jac.transpose() * &jac).try_inverse()? * jac.transpose();
+        let r = &rho - &jac * (&a * &rho);
+        let po = model_error.map(|(err, u)| {
+            let omega = self.model_error_covariance(err, u);
+            &omega - &jac * (&a * &omega)
+        });
+        Some(Projection { jac, rho, a, r, po })
+    }
+
     /// The chi-square test of the group's residual against known standard errors (weights 1/σ) and
     /// the coil models' error allowance ([`ResidualTest`]), at the current parameters.
     ///
@@ -459,18 +474,12 @@ impl GroupProblem<'_> {
         &self,
         model_error: Option<(&ModelError, &[&[f64]])>,
     ) -> Option<ResidualTest> {
-        let jac = self.jacobian()?;
-        let rho = self.residuals()?;
+        let pr = self.projection(model_error)?;
         let (n, p) = (self.observations.len(), self.p.len());
-        // Hx = J (A x) with A = (JᵀJ)⁻¹Jᵀ (p × n).
-        let a = (jac.transpose() * &jac).try_inverse()? * jac.transpose();
-        let r = &rho - &jac * (&a * &rho);
-        let chi2 = r.norm_squared();
+        let chi2 = pr.r.norm_squared();
         let dof = n.saturating_sub(p);
-        let (tr, tr2) = match model_error {
-            Some((err, u)) => {
-                let omega = self.model_error_covariance(err, u);
-                let po = &omega - &jac * (&a * &omega);
+        let (tr, tr2) = match &pr.po {
+            Some(po) => {
                 let tr2: f64 = (0..n)
                     .map(|i| (0..n).map(|j| po[(i, j)] * po[(j, i)]).sum::<f64>())
                     .sum();
@@ -487,6 +496,110 @@ impl GroupProblem<'_> {
             variance: 2.0 * square,
         })
     }
+
+    /// The position change (m) of one Gauss–Newton step from the current parameters, A ρ's position
+    /// part: about zero at the minimum, so it tells how far a start (a first-order estimate) is
+    /// from it. `None` as [`GroupProblem::residual_test`].
+    pub fn position_step(&self) -> Option<Vec3> {
+        let pr = self.projection(None)?;
+        let step = &pr.a * &pr.rho;
+        // ρ = w (y − ŷ) and J = ∂ρ/∂p, so the step towards the minimum is −A ρ; its size is what
+        // matters here.
+        Some(Vec3::new(step[0], step[1], step[2]) * -self.radius)
+    }
+
+    /// Each excitation left out in turn ([`Deletion`]), for the excitations `0..excitations` of the
+    /// table, at the current parameters, with the models' error allowance as in
+    /// [`GroupProblem::residual_test`].
+    ///
+    /// With B the rows of excitation e, the residual of B when the other rows alone determine the
+    /// parameters is, to first order, r₍B₎ = P_BB⁻¹ (P ρ)_B (the block form of the deleted
+    /// residual), and the drop of χ² that leaving B out gives is d = (P ρ)_Bᵀ P_BB⁻¹ (P ρ)_B, with
+    /// E(d) = tr(P_BB⁻¹ M_BB) = |B| + tr(P_BB⁻¹ (P Ω_m P)_BB) under the noise and the models' error
+    /// (M = P (I + Ω_m) P). The excitation's scale is s = (ŷ₍B₎ · w y_B) / |ŷ₍B₎|², ŷ₍B₎ = w y_B − r₍B₎
+    /// the responses the other rows predict (weighted): 1 for a coil that runs as stated, 0 for a
+    /// dead one. `None` as [`GroupProblem::residual_test`]; an excitation without rows, or whose
+    /// rows the others cannot predict (P_BB singular), gets NaN.
+    pub fn excitation_deletions(
+        &self,
+        excitations: usize,
+        model_error: Option<(&ModelError, &[&[f64]])>,
+    ) -> Option<Vec<Deletion>> {
+        let pr = self.projection(model_error)?;
+        let pop = pr.po.as_ref().map(|po| po - po * pr.jac.clone() * &pr.a);
+        let n = self.observations.len();
+        let hat = &pr.jac * &pr.a;
+        Some(
+            (0..excitations)
+                .map(|e| {
+                    let rows: Vec<usize> = (0..n)
+                        .filter(|&i| self.observations[i].excitation == e)
+                        .collect();
+                    deletion(&rows, &hat, &pr.r, pop.as_ref(), |i| {
+                        let o = &self.observations[i];
+                        o.weight * o.y
+                    })
+                })
+                .collect(),
+        )
+    }
+}
+
+/// [`GroupProblem::excitation_deletions`] for the rows `rows`: `hat` = H, `r` = P ρ, `pop` =
+/// P Ω_m P, `wy(i)` row i's weighted response.
+fn deletion(
+    rows: &[usize],
+    hat: &DMatrix<f64>,
+    r: &DVector<f64>,
+    pop: Option<&DMatrix<f64>>,
+    wy: impl Fn(usize) -> f64,
+) -> Deletion {
+    let nan = Deletion {
+        chi2: f64::NAN,
+        mean: f64::NAN,
+        scale: f64::NAN,
+    };
+    let m = rows.len();
+    let pbb = DMatrix::from_fn(m, m, |a, b| {
+        f64::from(u8::from(a == b)) - hat[(rows[a], rows[b])]
+    });
+    let (Some(inv), false) = (pbb.try_inverse(), m == 0) else {
+        return nan;
+    };
+    let rb = DVector::from_fn(m, |a, _| r[rows[a]]);
+    let deleted = &inv * &rb;
+    let extra = pop.map_or(0.0, |pop| {
+        let block = DMatrix::from_fn(m, m, |a, b| pop[(rows[a], rows[b])]);
+        (&inv * block).trace()
+    });
+    let wyb = DVector::from_fn(m, |a, _| wy(rows[a]));
+    let predicted = &wyb - &deleted;
+    Deletion {
+        chi2: rb.dot(&deleted),
+        mean: m as f64 + extra,
+        scale: predicted.dot(&wyb) / predicted.norm_squared(),
+    }
+}
+
+/// J, ρ, A, P ρ and P Ω_m of a group at its parameters ([`GroupProblem::residual_test`]).
+struct Projection {
+    jac: DMatrix<f64>,
+    rho: DVector<f64>,
+    a: DMatrix<f64>,
+    r: DVector<f64>,
+    po: Option<DMatrix<f64>>,
+}
+
+/// One excitation of a group left out ([`GroupProblem::excitation_deletions`]).
+#[derive(Clone, Copy, Debug)]
+pub struct Deletion {
+    /// d: how much the group's χ² drops when the excitation is left out.
+    pub chi2: f64,
+    /// E(d) under the noise and the models' error.
+    pub mean: f64,
+    /// The excitation's responses over what the other excitations predict (1 when it runs as
+    /// stated).
+    pub scale: f64,
 }
 
 /// The chi-square test of a group's residual ([`GroupProblem::residual_test`]): χ² against a scaled

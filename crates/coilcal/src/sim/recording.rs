@@ -975,10 +975,25 @@ impl PaperLab {
     /// # Errors
     /// As [`PaperLab::multiplexed_recording`].
     pub fn motion_recording(&self) -> Result<(Synthesized, Trajectory), Error> {
+        self.faulty_motion_recording(&[])
+    }
+
+    /// [`Self::motion_recording`] with `faults` ([`Fault`]; none gives the same recording), so that
+    /// what a tracker makes of a fault can be compared with the truth: the trajectory, the channels
+    /// and the drives that really ran.
+    ///
+    /// # Errors
+    /// As [`PaperLab::multiplexed_recording`]; [`Error::InvalidOption`] for a fault naming a drive or
+    /// channel the recording does not have.
+    pub fn faulty_motion_recording(
+        &self,
+        faults: &[Fault],
+    ) -> Result<(Synthesized, Trajectory), Error> {
         let rc = &self.config.recording;
         let fs = rc.sampling_frequency;
-        let drives = self.multiplexed_drives(rc.motion_duration, 8)?;
-        let n = samples_for(&drives, fs);
+        let stated = self.multiplexed_drives(rc.motion_duration, 8)?;
+        let n = samples_for(&stated, fs);
+        let (drives, stated) = Fault::drives(faults, stated, self.opm.len())?;
         let noise = rc.noise(self.config.opm.noise);
         let trajectory = Trajectory::from_config(self);
         let pose = |t: f64| trajectory.pose(t);
@@ -993,7 +1008,154 @@ impl PaperLab {
             self.config.seed,
             recording_stream(7),
         )?;
+        let mut s = s;
+        // The split runs of a current fault are one drive each, as the sidecar states them.
+        for r in &mut s.responses {
+            r.truncate(stated.len());
+        }
+        s.recording.excitations = stated;
+        for f in faults {
+            f.distort(&mut s.recording);
+        }
         Ok((s, trajectory))
+    }
+}
+
+// ------------------------------------------------------------------------------------------ faults
+
+/// A fault of the lab's hardware or of a sidecar, for [`PaperLab::faulty_motion_recording`]. Drives
+/// and channels are indices into the recording's drives and channels.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Fault {
+    /// From `from` s on, drive `drive`'s current is `factor` times what the sidecar states (0: the
+    /// coil dies, 0.5: its current halves).
+    Current {
+        /// Drive index.
+        drive: usize,
+        /// Current over the stated one.
+        factor: f64,
+        /// Onset (s).
+        from: f64,
+    },
+    /// The sidecar states drive `drive`'s amplitude `factor` times what ran.
+    StatedAmplitude {
+        /// Drive index.
+        drive: usize,
+        /// Stated over real amplitude.
+        factor: f64,
+    },
+    /// The sidecar states drive `drive`'s frequency `offset` Hz off what ran.
+    StatedFrequency {
+        /// Drive index.
+        drive: usize,
+        /// Stated minus real frequency (Hz).
+        offset: f64,
+    },
+    /// Drive `drive` stops at `at` s, and the sidecar says so.
+    Stops {
+        /// Drive index.
+        drive: usize,
+        /// Its stop (s).
+        at: f64,
+    },
+    /// Channel `channel` saturates: its output is clipped at ±`level` times its peak |y|.
+    Saturation {
+        /// Channel index.
+        channel: usize,
+        /// Clipping level over the peak output.
+        level: f64,
+    },
+    /// From `from` s on, channel `channel`'s output is `factor` times what it was (1e-9: its gain
+    /// collapses; −1: its polarity flips).
+    Gain {
+        /// Channel index.
+        channel: usize,
+        /// Output over the true one.
+        factor: f64,
+        /// Onset (s).
+        from: f64,
+    },
+}
+
+impl Fault {
+    /// The drives that run and the sidecar's drives, from the `stated` ones.
+    fn drives(
+        faults: &[Fault],
+        stated: Vec<DriveSpec>,
+        channels: usize,
+    ) -> Result<(Vec<DriveSpec>, Vec<Drive>), Error> {
+        let mut run = stated.clone();
+        let mut sidecar: Vec<Drive> = stated.iter().map(|d| d.drive.clone()).collect();
+        let missing = |what: &str, k: usize| {
+            Error::InvalidOption(format!(
+                "a fault names {what} {k}, which the recording lacks"
+            ))
+        };
+        for f in faults {
+            let (drive, channel) = match *f {
+                Fault::Current { drive, .. }
+                | Fault::StatedAmplitude { drive, .. }
+                | Fault::StatedFrequency { drive, .. }
+                | Fault::Stops { drive, .. } => (Some(drive), None),
+                Fault::Saturation { channel, .. } | Fault::Gain { channel, .. } => {
+                    (None, Some(channel))
+                }
+            };
+            if let Some(d) = drive.filter(|&d| d >= stated.len()) {
+                return Err(missing("drive", d));
+            }
+            if let Some(c) = channel.filter(|&c| c >= channels) {
+                return Err(missing("channel", c));
+            }
+            match *f {
+                Fault::Current {
+                    drive,
+                    factor,
+                    from,
+                } => {
+                    // The drive's run splits at the onset: as stated before, scaled after.
+                    let mut after = run[drive].clone();
+                    run[drive].drive.stop = from;
+                    after.drive.start = from;
+                    after.drive.amplitude *= factor;
+                    if factor != 0.0 {
+                        run.push(after);
+                    }
+                }
+                Fault::StatedAmplitude { drive, factor } => sidecar[drive].amplitude *= factor,
+                Fault::StatedFrequency { drive, offset } => sidecar[drive].frequency += offset,
+                Fault::Stops { drive, at } => {
+                    run[drive].drive.stop = at;
+                    sidecar[drive].stop = at;
+                }
+                Fault::Saturation { .. } | Fault::Gain { .. } => {}
+            }
+        }
+        Ok((run, sidecar))
+    }
+
+    /// Applies a channel fault to the samples.
+    fn distort(&self, rec: &mut Recording) {
+        match *self {
+            Fault::Saturation { channel, level } => {
+                let mut row = rec.data.row_mut(channel);
+                let peak = row.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+                row.mapv_inplace(|v| v.clamp(-level * peak, level * peak));
+            }
+            Fault::Gain {
+                channel,
+                factor,
+                from,
+            } => {
+                let first =
+                    ((from * rec.sampling_frequency).ceil().max(0.0) as usize).min(rec.n_samples());
+                rec.data
+                    .row_mut(channel)
+                    .slice_mut(ndarray::s![first..])
+                    .mapv_inplace(|v| v * factor);
+            }
+            _ => {}
+        }
     }
 }
 

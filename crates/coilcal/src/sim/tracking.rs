@@ -13,7 +13,7 @@ use rand::Rng;
 use crate::model::{self, FitParams, Model, ModelError};
 use crate::sim::lab::TrueChannel;
 use crate::sim::paper::{PaperConfig, PaperLab};
-use crate::sim::recording::{Synthesized, Trajectory};
+use crate::sim::recording::{Fault, Synthesized, Trajectory};
 use crate::track::{Amplitudes, StartChannel};
 use crate::Error;
 
@@ -99,6 +99,19 @@ impl MovingLab {
     /// # Errors
     /// As [`PaperLab::new`], [`model::fit`] and [`PaperLab::motion_recording`].
     pub fn new(seed: u64, spacing: f64, duration: f64) -> Result<Self, Error> {
+        Self::with_faults(seed, spacing, duration, &[])
+    }
+
+    /// [`MovingLab::new`] with `faults` in its recording ([`PaperLab::faulty_motion_recording`]).
+    ///
+    /// # Errors
+    /// As [`MovingLab::new`], and as [`PaperLab::faulty_motion_recording`].
+    pub fn with_faults(
+        seed: u64,
+        spacing: f64,
+        duration: f64,
+        faults: &[Fault],
+    ) -> Result<Self, Error> {
         let mut config = PaperConfig {
             seed,
             ..Default::default()
@@ -113,7 +126,7 @@ impl MovingLab {
                 origin: None,
             },
         )?;
-        let recording = lab.motion_recording()?;
+        let recording = lab.faulty_motion_recording(faults)?;
         Ok(MovingLab {
             lab,
             model,
