@@ -378,7 +378,7 @@ enum Command {
         #[arg(long, default_value_t = 0.1, value_parser = positive)]
         step: f64,
         /// The update step.
-        #[arg(long, value_enum, default_value_t = UpdateArg::FirstOrder)]
+        #[arg(long, value_enum, default_value_t = UpdateArg::Lm)]
         update: UpdateArg,
         /// Motion prior (Kalman filter per sensor).
         #[arg(long, value_enum, default_value_t = PriorArg::None)]
@@ -594,7 +594,8 @@ impl From<AmplitudeSlopeArg> for coilcal::lockin::AmplitudeSlope {
 
 #[derive(Clone, Copy, Debug, ValueEnum)]
 enum UpdateArg {
-    /// Eqs. 5-6 with the models re-expanded about the previous position.
+    /// Eqs. 5-6 with the models re-expanded about the previous position (LM where its estimate is
+    /// not the window's minimum).
     FirstOrder,
     /// A few Levenberg-Marquardt iterations of Eq. 2 with the full models.
     Lm,

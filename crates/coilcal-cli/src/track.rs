@@ -14,7 +14,7 @@ use coilcal::track::{
 use crate::commands::{check_folder, commit, load_model, UsageError};
 
 /// Columns of track.tsv (FORMATS.md).
-pub const TRACK_HEADER: [&str; 15] = [
+pub const TRACK_HEADER: [&str; 16] = [
     "time",
     "channel",
     "sensor",
@@ -30,6 +30,7 @@ pub const TRACK_HEADER: [&str; 15] = [
     "misfit",
     "noise_ratio",
     "status",
+    "reason",
 ];
 
 /// Columns of the head-movement trace (`--rigid`, FORMATS.md).
@@ -72,8 +73,8 @@ pub struct TrackArgs<'a> {
     pub output: &'a Path,
 }
 
-/// Rows of track.tsv for one step.
-pub fn track_rows(step: &Step, tracker: &Tracker) -> Vec<Vec<String>> {
+/// Rows of track.tsv for one step; `coils` the model's coil names (for the `reason` column).
+pub fn track_rows(step: &Step, tracker: &Tracker, coils: &[String]) -> Vec<Vec<String>> {
     step.channels
         .iter()
         .zip(tracker.channels())
@@ -85,6 +86,10 @@ pub fn track_rows(step: &Step, tracker: &Tracker) -> Vec<Vec<String>> {
             row.extend(n.iter().map(|v| fmt_num(*v)));
             row.extend([g, c.sd_pos, c.rel_residual, c.misfit, c.noise_ratio].map(fmt_num));
             row.push(c.status.as_str().to_string());
+            row.push(
+                c.flag
+                    .map_or_else(|| "-".to_string(), |f| f.describe(coils)),
+            );
             row
         })
         .collect()
@@ -147,19 +152,57 @@ fn start_channels(
     Ok(out)
 }
 
-/// What the tracking produced.
+/// What the tracking produced: the tables being written (streamed into the transaction's staged
+/// temporaries, so that a long recording's rows are not held in memory) and the counts.
 struct Trace {
-    rows: Vec<Vec<String>>,
-    head: Vec<Vec<String>>,
+    rows: io::TableWriter,
+    head: Option<io::TableWriter>,
+    coils: Vec<String>,
+    /// The first write error; the rows after it are dropped.
+    error: Option<coilcal::io::FileError>,
     windows: usize,
     ok: usize,
     total: usize,
     peak: Option<(f64, f64)>,
+    /// Warnings printed so far.
+    warned: usize,
 }
 
 impl Trace {
-    fn add(&mut self, step: &Step, tracker: &Tracker, rigid: bool, print: bool) {
-        self.rows.extend(track_rows(step, tracker));
+    fn new(tx: &mut io::Outputs, args: &TrackArgs, coils: &[String]) -> Result<Self> {
+        let rows = tx.open_table(args.output, &TRACK_HEADER.map(String::from))?;
+        let head = args
+            .rigid
+            .map(|p| tx.open_table(p, &HEAD_HEADER.map(String::from)))
+            .transpose()?;
+        Ok(Trace {
+            rows,
+            head,
+            coils: coils.to_vec(),
+            error: None,
+            windows: 0,
+            ok: 0,
+            total: 0,
+            peak: None,
+            warned: 0,
+        })
+    }
+
+    fn write(&mut self, head: bool, row: &[String]) {
+        let table = if head {
+            self.head.as_mut()
+        } else {
+            Some(&mut self.rows)
+        };
+        if let (None, Some(t)) = (&self.error, table) {
+            self.error = t.row(row).err();
+        }
+    }
+
+    fn add(&mut self, step: &Step, tracker: &Tracker, print: bool) {
+        for row in track_rows(step, tracker, &self.coils) {
+            self.write(false, &row);
+        }
         self.windows += 1;
         let ok = step
             .channels
@@ -168,6 +211,7 @@ impl Trace {
             .count();
         self.ok += ok;
         self.total += step.channels.len();
+        let rigid = self.head.is_some();
         let head = rigid.then(|| head_row(step.time, tracker)).flatten();
         let mut line = format!("t = {:8.3} s  ok {ok}/{}", step.time, step.channels.len());
         match head {
@@ -180,14 +224,14 @@ impl Trace {
                     "  head {t:.3} mm {r:.3} deg (rms {:.3} mm)",
                     h.rms * 1e3
                 ));
-                self.head.push(row);
+                self.write(true, &row);
             }
             None if rigid => {
                 line.push_str("  head n/a (fewer than 3 sensors)");
                 let mut row = vec![fmt_num(step.time)];
                 row.extend((0..12).map(|_| "n/a".to_string()));
                 row.push("0".into());
-                self.head.push(row);
+                self.write(true, &row);
             }
             None => {}
         }
@@ -195,6 +239,57 @@ impl Trace {
             crate::out!("{line}");
         }
     }
+
+    /// Prints the session's warnings not printed yet.
+    fn warn(&mut self, session: &Session) {
+        for w in &session.warnings()[self.warned..] {
+            eprintln!("warning: {w}");
+        }
+        self.warned = session.warnings().len();
+    }
+
+    /// Stages the tables into `tx`.
+    fn close(self, tx: &mut io::Outputs) -> Result<()> {
+        if let Some(e) = self.error {
+            return Err(e.into());
+        }
+        tx.close_table(self.rows)?;
+        if let Some(h) = self.head {
+            tx.close_table(h)?;
+        }
+        Ok(())
+    }
+}
+
+/// Refuses a session whose drives leave part of the recording untracked (a drive that stops
+/// early): the track would end there without a word.
+fn refuse_shortened(session: &Session, recording: &Path) -> Result<()> {
+    match session
+        .warnings()
+        .iter()
+        .find(|w| matches!(w, track::Warning::Shortened { .. }))
+    {
+        Some(w) => Err(anyhow::anyhow!(
+            "tracking {}: {w}; give every drive the whole recording (fix the sidecar `{}` if the \
+             drives ran throughout), or cut the recording to the time all drives are on",
+            recording.display(),
+            io::raw::sidecar_json(recording).display()
+        )),
+        None => Ok(()),
+    }
+}
+
+/// Refuses a tracking in which no channel was `ok` in any window.
+fn refuse_empty(trace: &Trace, recording: &Path) -> Result<()> {
+    if trace.ok == 0 {
+        return Err(anyhow::anyhow!(
+            "tracking {}: no channel was ok in any of the {} windows (see the warnings above and the \
+             statuses in a run with fewer windows); nothing written",
+            recording.display(),
+            trace.windows
+        ));
+    }
+    Ok(())
 }
 
 pub fn track(args: TrackArgs) -> Result<()> {
@@ -235,17 +330,9 @@ pub fn track(args: TrackArgs) -> Result<()> {
             ..Default::default()
         },
     };
-    let mut trace = Trace {
-        rows: Vec::new(),
-        head: Vec::new(),
-        windows: 0,
-        ok: 0,
-        total: 0,
-        peak: None,
-    };
-    let rigid = args.rigid.is_some();
+    let mut tx = io::Outputs::new();
     let context = || format!("tracking {}", args.recording.display());
-    let duration = if !args.follow {
+    let (duration, trace) = if !args.follow {
         let rec = io::read_recording(args.recording)?;
         let driven = track::driven_model(&model, &rec.excitations).with_context(context)?;
         let start = start_channels(args.calibration, &calibration, &rec.channels)?;
@@ -259,12 +346,15 @@ pub fn track(args: TrackArgs) -> Result<()> {
             params,
         )
         .with_context(context)?;
+        refuse_shortened(&session, args.recording)?;
+        let mut trace = Trace::new(&mut tx, &args, &driven.coils)?;
         session
-            .advance(rec.data.view(), 0, |s, t| trace.add(s, t, rigid, false))
+            .advance(rec.data.view(), 0, |s, t| trace.add(s, t, false))
             .with_context(context)?;
-        rec.duration()
+        trace.warn(&session);
+        (rec.duration(), trace)
     } else {
-        follow(&args, &model, &calibration, windowing, params, &mut trace)?
+        follow(&args, &model, &calibration, windowing, params, &mut tx)?
     };
     if trace.windows == 0 {
         return Err(UsageError(format!(
@@ -274,21 +364,19 @@ pub fn track(args: TrackArgs) -> Result<()> {
         ))
         .into());
     }
-    let mut tx = io::Outputs::new();
-    tx.stage_table(args.output, &TRACK_HEADER.map(String::from), &trace.rows)?;
-    if let Some(path) = args.rigid {
-        tx.stage_table(path, &HEAD_HEADER.map(String::from), &trace.head)?;
-    }
+    refuse_empty(&trace, args.recording)?;
+    let (windows, ok, total, peak) = (trace.windows, trace.ok, trace.total, trace.peak);
+    trace.close(&mut tx)?;
     commit(tx, &inputs)?;
     crate::out!(
         "{} windows of {} s every {} s over {:.1} s; {:.1} % of channel updates ok",
-        trace.windows,
+        windows,
         fmt_num(args.window),
         fmt_num(args.step),
         duration,
-        100.0 * trace.ok as f64 / trace.total.max(1) as f64
+        100.0 * ok as f64 / total.max(1) as f64
     );
-    if let Some((t, r)) = trace.peak {
+    if let Some((t, r)) = peak {
         crate::out!("head movement: up to {t:.2} mm and {r:.2} deg from the calibration");
     }
     crate::out!(
@@ -304,17 +392,16 @@ pub fn track(args: TrackArgs) -> Result<()> {
 /// `--follow`: reads the recording as it grows (FORMATS.md, "A recording being written"), tracking
 /// and printing each window as its samples arrive, until the declared samples are in or nothing new
 /// arrived for `--idle` s. Each poll reads only the samples appended since the last one
-/// ([`io::raw::GrowingReader`]), and only the samples the next windows need are kept. Returns the
-/// duration read.
+/// ([`io::raw::GrowingReader`]), and only the samples the next windows need are kept; warnings are
+/// printed as they are found. Returns the duration read and the trace, its tables open in `tx`.
 fn follow(
     args: &TrackArgs,
     model: &coilcal::model::Model,
     calibration: &[io::CalibrationRow],
     windowing: Windowing,
     params: TrackParams,
-    trace: &mut Trace,
-) -> Result<f64> {
-    let rigid = args.rigid.is_some();
+    tx: &mut io::Outputs,
+) -> Result<(f64, Trace)> {
     let timed_out = |since: Instant| since.elapsed().as_secs_f64() > args.idle;
     // 1. Wait for a readable header and sidecar: a file not yet there or half written is retried,
     // and reported if it stays so for --idle s.
@@ -346,6 +433,8 @@ fn follow(
         windowing,
         params,
     )?;
+    refuse_shortened(&session, args.recording)?;
+    let mut trace = Trace::new(tx, args, &driven.coils)?;
     // 2. Track every window as its samples arrive; `buffer` holds samples `offset..` of the
     // recording, from the first one the next window needs.
     let mut buffer = ndarray::Array2::<f64>::zeros((rec.channels.len(), 0));
@@ -358,8 +447,9 @@ fn follow(
             buffer = ndarray::concatenate(ndarray::Axis(1), &[buffer.view(), new.view()])
                 .context("appending the new samples")?;
             session
-                .advance(buffer.view(), offset, |st, t| trace.add(st, t, rigid, true))
+                .advance(buffer.view(), offset, |st, t| trace.add(st, t, true))
                 .with_context(|| format!("tracking {}", args.recording.display()))?;
+            trace.warn(&session);
             let keep = session.next_sample().clamp(offset, offset + buffer.ncols());
             buffer = buffer.slice(ndarray::s![.., keep - offset..]).to_owned();
             offset = keep;
@@ -372,7 +462,7 @@ fn follow(
                 n,
                 args.recording.display()
             );
-            return Ok(n as f64 / fs);
+            return Ok((n as f64 / fs, trace));
         }
         if timed_out(last_growth) {
             eprintln!(
@@ -380,7 +470,7 @@ fn follow(
                 args.recording.display(),
                 fmt_num(args.idle),
             );
-            return Ok(n as f64 / fs);
+            return Ok((n as f64 / fs, trace));
         }
         std::thread::sleep(POLL);
     }

@@ -206,6 +206,11 @@ pub struct TrackParams {
     pub max_axis_turn: f64,
 }
 
+/// The largest Gauss–Newton step from a first-order estimate, in units of its position's total sd
+/// √tr R_r, that keeps it (module doc): Eqs. 5–6 weigh the responses otherwise than the window's
+/// least squares, so their estimate lies about one sd from its minimum.
+pub const FIRST_ORDER_MAX_STEP: f64 = 3.0;
+
 /// Unsteady windows in a row after which a channel's new noise level becomes its baseline.
 pub const UNSTEADY_RESET: usize = 30;
 
@@ -516,7 +521,7 @@ impl<'m> Tracker<'m> {
                 })
                 .collect()
         });
-        Ok(Tracker {
+        let tracker = Tracker {
             model,
             low: LowOrder::new(model.reference_radius),
             params,
@@ -526,7 +531,41 @@ impl<'m> Tracker<'m> {
             table,
             last_time: None,
             noise: vec![(None, 0); start.len()],
-        })
+        };
+        if !tracker.groups.iter().any(|g| tracker.identifiable(g)) {
+            return Err(Error::Unidentifiable(format!(
+                "the {} coil(s) of the model ({}) cannot determine any sensor's position and gains at \
+                 its calibrated place: a sensor of C channels has 3 + 3C unknowns, which coils whose \
+                 fields and gradients span them at the sensor determine (at least 8 coils for the \
+                 first-order update); drive more coils at once, each at its own frequency",
+                model.coils.len(),
+                model.coils.join(", ")
+            )));
+        }
+        Ok(tracker)
+    }
+
+    /// Whether the coils determine a group's parameters at its start: the rank of Eq. 2's Jacobian.
+    fn identifiable(&self, g: &Group) -> bool {
+        let ne = self.model.coils.len();
+        let obs: Vec<Observation> = (0..g.members.len())
+            .flat_map(|channel| {
+                (0..ne).map(move |excitation| Observation {
+                    channel,
+                    excitation,
+                    y: 0.0,
+                    weight: 1.0,
+                })
+            })
+            .collect();
+        let gains: Vec<Vec3> = g
+            .members
+            .iter()
+            .map(|&i| self.channels[i].gain_vector)
+            .collect();
+        let problem = GroupProblem::new(self.model, &self.table, &obs, g.initial, &gains);
+        let (rank, p) = problem.rank();
+        rank == p
     }
 
     /// The channels, in the order of [`Amplitudes`] rows and [`Step::channels`].
@@ -1101,7 +1140,8 @@ impl Ctx<'_> {
         let obs = observations(y, sd);
         let problem = GroupProblem::new(self.model, self.table, &obs, est.position, &est.gains);
         let step = problem.position_step()?;
-        if !(step.norm_squared() <= cov.view((0, 0), (3, 3)).trace()) {
+        let limit = FIRST_ORDER_MAX_STEP * FIRST_ORDER_MAX_STEP;
+        if !(step.norm_squared() <= limit * cov.view((0, 0), (3, 3)).trace()) {
             return None;
         }
         let (test, deletions) = self.checks(&problem);
@@ -1209,6 +1249,133 @@ pub struct Session<'m> {
     end: usize,
     /// The lock-in of the windows, which all have one length and the same drives.
     windows: lockin::SlidingWindows,
+    /// What the tracking found so far (module doc, "Warnings").
+    warnings: Vec<Warning>,
+}
+
+/// Share of a window's samples at its extreme value that marks a channel as saturated (a
+/// continuous signal reaches its maximum once).
+pub const SATURATED_SHARE: f64 = 0.01;
+
+/// Something a [`Session`] found that the user must know: the statuses say which rows it spoils,
+/// this says why (module doc, "Warnings").
+#[derive(Clone, Debug, PartialEq)]
+pub enum Warning {
+    /// Not every drive is on for the whole time the drives are on: only `from`..`to` s, the time
+    /// every drive is on, is tracked.
+    Shortened {
+        /// The drive that starts last or stops first.
+        drive: String,
+        /// The time tracked (s).
+        from: f64,
+        /// Its end (s).
+        to: f64,
+        /// The time some drive is on (s).
+        span: (f64, f64),
+    },
+    /// A coil was found faulty ([`CoilFault`]) in `windows` windows between `first` and `last`.
+    Coil {
+        /// Coil (drive) name.
+        coil: String,
+        /// Its drive frequency (Hz).
+        frequency: f64,
+        /// Centre of the first and the last window it was faulty in (s).
+        first: f64,
+        /// See `first`.
+        last: f64,
+        /// Windows it was faulty in.
+        windows: usize,
+        /// Smallest and largest [`CoilFault::scale`].
+        scale: (f64, f64),
+    },
+    /// A channel was flagged for a fault of its own ([`Flag::Gain`], [`Flag::Axis`],
+    /// [`Flag::Saturated`]).
+    Channel {
+        /// Channel name.
+        channel: String,
+        /// The check.
+        flag: Flag,
+        /// Centre of the first and the last window it was flagged in (s).
+        first: f64,
+        /// See `first`.
+        last: f64,
+        /// Windows it was flagged in.
+        windows: usize,
+    },
+}
+
+impl std::fmt::Display for Warning {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        use crate::io::fmt_num as n;
+        match self {
+            Warning::Shortened {
+                drive,
+                from,
+                to,
+                span,
+            } => write!(
+                f,
+                "drive `{drive}` is on only from {} s to {} s of the drives' {} s to {} s: only that \
+                 time can be tracked",
+                n(*from),
+                n(*to),
+                n(span.0),
+                n(span.1)
+            ),
+            Warning::Coil {
+                coil,
+                frequency,
+                first,
+                last,
+                windows,
+                scale,
+            } => write!(
+                f,
+                "coil `{coil}` ({} Hz) is faulty from {} s to {} s ({windows} windows): its responses \
+                 are {:.3} to {:.3} times what the other coils predict at the sensors (a dead or \
+                 failing coil, or a wrong amplitude, frequency or phase in the recording's drives); \
+                 every sensor is poor-fit there",
+                n(*frequency),
+                n(*first),
+                n(*last),
+                scale.0,
+                scale.1
+            ),
+            Warning::Channel {
+                channel,
+                flag,
+                first,
+                last,
+                windows,
+            } => {
+                let what = match flag {
+                    Flag::Gain => "its gain is far from its calibrated one (a collapsed or wrong gain)",
+                    Flag::Axis => "its axis turned far from its calibrated one (a flipped polarity?)",
+                    Flag::Saturated => "its samples sit at their extremes (it saturates)",
+                    _ => "it fails a check",
+                };
+                write!(
+                    f,
+                    "channel `{channel}`: {what} from {} s to {} s ({windows} windows); it is not ok there",
+                    n(*first),
+                    n(*last)
+                )
+            }
+        }
+    }
+}
+
+/// Whether a window's samples of one channel sit at their extreme value for at least
+/// [`SATURATED_SHARE`] of the window (and 3 samples).
+fn saturated(row: ndarray::ArrayView1<f64>) -> bool {
+    let (lo, hi) = row
+        .iter()
+        .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), &v| {
+            (a.min(v), b.max(v))
+        });
+    let need = ((row.len() as f64 * SATURATED_SHARE).ceil() as usize).max(3);
+    let at = |x: f64| row.iter().filter(|&&v| v == x).count();
+    at(hi) >= need || at(lo) >= need
 }
 
 /// The model restricted to the coils named by `drives`, in the drives' order, and the drives: every
@@ -1254,6 +1421,35 @@ pub fn driven_model(model: &Model, drives: &[Drive]) -> Result<Model> {
         point_share: err.point_share,
     });
     Ok(driven)
+}
+
+/// [`Warning::Shortened`] when the drive that starts last or stops first leaves more than one
+/// drive cycle of the time some drive is on untracked.
+fn shortened(drives: &[Drive]) -> Option<Warning> {
+    let fold = |f: fn(f64, f64) -> f64, init: f64, key: fn(&Drive) -> f64| {
+        drives.iter().map(key).fold(init, f)
+    };
+    let span = (
+        fold(f64::min, f64::INFINITY, |d| d.start),
+        fold(f64::max, f64::NEG_INFINITY, |d| d.stop),
+    );
+    let (from, to) = (
+        fold(f64::max, f64::NEG_INFINITY, |d| d.start),
+        fold(f64::min, f64::INFINITY, |d| d.stop),
+    );
+    let cycle = 1.0 / fold(f64::min, f64::INFINITY, |d| d.frequency);
+    if span.1 - span.0 - (to - from) <= cycle {
+        return None;
+    }
+    let drive = drives
+        .iter()
+        .find(|d| d.stop == to && to < span.1 || d.start == from && from > span.0)?;
+    Some(Warning::Shortened {
+        drive: drive.name.clone(),
+        from,
+        to,
+        span,
+    })
 }
 
 impl<'m> Session<'m> {
@@ -1332,7 +1528,9 @@ impl<'m> Session<'m> {
             )));
         }
         let tracker = Tracker::new(model, start, params)?;
+        let warnings = shortened(drives).into_iter().collect();
         Ok(Session {
+            warnings,
             tracker,
             rows,
             drives: drives.to_vec(),
@@ -1348,6 +1546,76 @@ impl<'m> Session<'m> {
     /// The tracker.
     pub fn tracker(&self) -> &Tracker<'m> {
         &self.tracker
+    }
+
+    /// What the tracking found so far (module doc, "Warnings"): a shortened track from the start,
+    /// then each faulty coil and channel with the time it was found in.
+    pub fn warnings(&self) -> &[Warning] {
+        &self.warnings
+    }
+
+    /// Adds a step's faulty coils and channels to the warnings.
+    fn note(&mut self, step: &Step) {
+        let t = step.time;
+        for f in &step.coil_faults {
+            let coil = &self.drives[f.coil];
+            let found = self.warnings.iter_mut().find_map(|w| match w {
+                Warning::Coil {
+                    coil: c,
+                    last,
+                    windows,
+                    scale,
+                    ..
+                } if *c == coil.name => Some((last, windows, scale)),
+                _ => None,
+            });
+            match found {
+                Some((last, windows, scale)) => {
+                    *last = t;
+                    *windows += 1;
+                    *scale = (scale.0.min(f.scale), scale.1.max(f.scale));
+                }
+                None => self.warnings.push(Warning::Coil {
+                    coil: coil.name.clone(),
+                    frequency: coil.frequency,
+                    first: t,
+                    last: t,
+                    windows: 1,
+                    scale: (f.scale, f.scale),
+                }),
+            }
+        }
+        for (c, s) in self.tracker.channels.iter().zip(&step.channels) {
+            let Some(flag) = s
+                .flag
+                .filter(|f| matches!(f, Flag::Gain | Flag::Axis | Flag::Saturated))
+            else {
+                continue;
+            };
+            let found = self.warnings.iter_mut().find_map(|w| match w {
+                Warning::Channel {
+                    channel,
+                    flag: g,
+                    last,
+                    windows,
+                    ..
+                } if *channel == c.name && *g == flag => Some((last, windows)),
+                _ => None,
+            });
+            match found {
+                Some((last, windows)) => {
+                    *last = t;
+                    *windows += 1;
+                }
+                None => self.warnings.push(Warning::Channel {
+                    channel: c.name.clone(),
+                    flag,
+                    first: t,
+                    last: t,
+                    windows: 1,
+                }),
+            }
+        }
     }
 
     /// Samples in one window.
@@ -1417,8 +1685,20 @@ impl<'m> Session<'m> {
                         sd[(i, e)] = d.sd_in_phase;
                     }
                 }
+                // A saturated channel's responses are not its responses.
+                let a = first - offset;
+                let clipped: Vec<usize> = (0..n)
+                    .filter(|&i| saturated(data.slice(ndarray::s![self.rows[i], a..a + len])))
+                    .collect();
+                for &i in &clipped {
+                    values.row_mut(i).fill(f64::NAN);
+                }
                 let time = (first as f64 + (len as f64 - 1.0) / 2.0) / fs;
-                let step = self.tracker.update(time, &Amplitudes { values, sd })?;
+                let mut step = self.tracker.update(time, &Amplitudes { values, sd })?;
+                for &i in &clipped {
+                    step.channels[i].flag = Some(Flag::Saturated);
+                }
+                self.note(&step);
                 on_step(&step, &self.tracker);
                 done += 1;
                 self.next = first + self.step;

@@ -6,11 +6,11 @@
 use coilcal::calibrate::Status;
 use coilcal::sim::recording::Fault;
 use coilcal::sim::tracking::MovingLab;
-use coilcal::track::{self, Session, Step, TrackParams, Update, Windowing};
+use coilcal::track::{self, Flag, Session, Step, TrackParams, Update, Windowing};
 
 /// Seconds of the recordings, and when their faults start.
-const DURATION: f64 = 12.0;
-const ONSET: f64 = 6.0;
+const DURATION: f64 = 8.0;
+const ONSET: f64 = 4.0;
 
 fn run(m: &MovingLab, params: TrackParams, window: f64, step: f64) -> Vec<Step> {
     let r = &m.recording.0.recording;
@@ -95,6 +95,290 @@ fn summary(m: &MovingLab, steps: &[Step], from: f64) -> String {
         ok.get(ok.len() / 2).copied().unwrap_or(f64::NAN) * 1e3,
         ok.last().copied().unwrap_or(f64::NAN) * 1e3
     )
+}
+
+/// The recording's drive and channel that the faults below hit.
+const DRIVE: usize = 3;
+const CHANNEL: usize = 4;
+
+/// Tracks a short recording of lab 2022 with `faults` (LM, the default, and first-order), and
+/// returns per update the steps and the session's warnings.
+fn tracked(faults: &[Fault]) -> (MovingLab, Vec<(Vec<Step>, Vec<track::Warning>)>) {
+    let m = MovingLab::with_faults(2022, 2.0, DURATION, faults).unwrap();
+    let out = [Update::Lm, Update::FirstOrder]
+        .into_iter()
+        .map(|update| {
+            run_with_warnings(
+                &m,
+                TrackParams {
+                    update,
+                    ..Default::default()
+                },
+            )
+        })
+        .collect();
+    (m, out)
+}
+
+fn run_with_warnings(m: &MovingLab, params: TrackParams) -> (Vec<Step>, Vec<track::Warning>) {
+    let r = &m.recording.0.recording;
+    let driven = track::driven_model(&m.model, &r.excitations).unwrap();
+    let start = m.start();
+    let mut session = Session::new(
+        &driven,
+        &start,
+        &r.channels,
+        &r.excitations,
+        r.sampling_frequency,
+        Windowing {
+            window: 1.0,
+            step: 0.25,
+            lockin: Default::default(),
+        },
+        params,
+    )
+    .unwrap();
+    let mut steps = Vec::new();
+    session
+        .advance(r.data.view(), 0, |s, _| steps.push(s.clone()))
+        .unwrap();
+    (steps, session.warnings().to_vec())
+}
+
+/// The worst error (m) of an `ok` row in windows wholly after `from` s, and their count.
+fn worst_ok(m: &MovingLab, steps: &[Step], from: f64) -> (f64, usize) {
+    let e = errors(m, steps, from + 0.5);
+    let ok: Vec<f64> = e.iter().filter(|x| x.0).map(|x| x.1).collect();
+    (ok.iter().cloned().fold(0.0, f64::max), ok.len())
+}
+
+/// A coil that dies, or whose current halves, mid-recording: named in a warning from the window
+/// that holds the onset on (where a neighbour in frequency may be named too), and every sensor
+/// poor-fit after it (the first-order update left them
+/// `ok` 60-90 mm off, the allowance scaled by the array taking a fault common to all sensors for
+/// the models' error).
+#[test]
+fn a_coil_that_dies_or_halves_is_named_and_no_sensor_is_ok_after_it() {
+    for factor in [0.0, 0.5] {
+        let (m, runs) = tracked(&[Fault::Current {
+            drive: DRIVE,
+            factor,
+            from: ONSET,
+        }]);
+        let coil = &m.recording.0.recording.excitations[DRIVE].name;
+        for (steps, warnings) in &runs {
+            let (worst, ok) = worst_ok(&m, steps, ONSET);
+            eprintln!("current x{factor}: {ok} ok rows after the onset (worst {worst:.4} m); {warnings:?}");
+            assert_eq!(ok, 0, "current x{factor}: {ok} ok rows, worst {worst} m");
+            let named = warnings.iter().find_map(|w| match w {
+                track::Warning::Coil {
+                    coil: c,
+                    first,
+                    scale,
+                    ..
+                } if c == coil => Some((*first, *scale)),
+                _ => None,
+            });
+            let (first, scale) = named.unwrap_or_else(|| panic!("{coil} not named: {warnings:?}"));
+            assert!(
+                (ONSET - 0.5..=ONSET + 0.5).contains(&first),
+                "found at {first} s"
+            );
+            assert!(scale.0 < factor + 0.05, "scale {scale:?}");
+            // A window that holds the onset sees the step leak into the neighbouring drive
+            // frequencies; a neighbour may be named there, never after.
+            for w in warnings {
+                if let track::Warning::Coil { coil: c, last, .. } = w {
+                    assert!(c == coil || *last < ONSET + 0.5, "{w}");
+                }
+            }
+        }
+    }
+}
+
+/// A sidecar stating a drive's amplitude 2× what ran, or its frequency 0.3 Hz off: the coil is named
+/// and no `ok` row is more than 2 mm off (the models' own error is below 1 mm here); they were `ok`
+/// up to 100 mm off.
+#[test]
+fn a_wrong_amplitude_or_frequency_in_the_sidecar_names_the_coil() {
+    for fault in [
+        Fault::StatedAmplitude {
+            drive: DRIVE,
+            factor: 2.0,
+        },
+        Fault::StatedFrequency {
+            drive: DRIVE,
+            offset: 0.3,
+        },
+    ] {
+        let (m, runs) = tracked(&[fault]);
+        let coil = &m.recording.0.recording.excitations[DRIVE].name;
+        for (steps, warnings) in &runs {
+            let (worst, ok) = worst_ok(&m, steps, 0.0);
+            eprintln!("{fault:?}: {ok} ok rows, worst {worst:.4} m; {warnings:?}");
+            assert!(worst < 2e-3, "{fault:?}: an ok row {worst} m off");
+            assert!(
+                warnings
+                    .iter()
+                    .any(|w| matches!(w, track::Warning::Coil { coil: c, .. } if c == coil)),
+                "{fault:?}: {warnings:?}"
+            );
+        }
+    }
+}
+
+/// A channel that saturates at 30 % of its peak, whose gain collapses 10⁹× or whose polarity flips:
+/// that channel is not `ok` (with the reason) from the onset on, and named in a warning; the others
+/// stay `ok`.
+#[test]
+fn a_saturating_collapsing_or_flipped_channel_is_flagged() {
+    for (fault, flag, from) in [
+        (
+            Fault::Saturation {
+                channel: CHANNEL,
+                level: 0.3,
+            },
+            Flag::Saturated,
+            0.0,
+        ),
+        (
+            Fault::Gain {
+                channel: CHANNEL,
+                factor: 1e-9,
+                from: ONSET,
+            },
+            Flag::Gain,
+            ONSET,
+        ),
+        (
+            Fault::Gain {
+                channel: CHANNEL,
+                factor: -1.0,
+                from: ONSET,
+            },
+            Flag::Axis,
+            ONSET,
+        ),
+    ] {
+        let (m, runs) = tracked(&[fault]);
+        let name = &m.lab.opm[CHANNEL].name;
+        for (steps, warnings) in &runs {
+            let after = steps.iter().filter(|s| s.time >= from + 0.5);
+            let mut others_ok = (0, 0);
+            for s in after {
+                let c = &s.channels[CHANNEL];
+                assert!(
+                    c.status != Status::Ok && c.flag == Some(flag),
+                    "{fault:?} at {}: {c:?}",
+                    s.time
+                );
+                for (i, c) in s
+                    .channels
+                    .iter()
+                    .enumerate()
+                    .filter(|(i, _)| *i / 2 != CHANNEL / 2)
+                {
+                    others_ok.0 += usize::from(c.status == Status::Ok);
+                    others_ok.1 += 1;
+                    let _ = i;
+                }
+            }
+            assert!(
+                others_ok.0 * 100 >= others_ok.1 * 99,
+                "{fault:?}: others ok {others_ok:?}"
+            );
+            assert!(
+                warnings.iter().any(|w| matches!(w, track::Warning::Channel { channel, flag: f, .. } if channel == name && *f == flag)),
+                "{fault:?}: {warnings:?}"
+            );
+        }
+    }
+}
+
+/// No crying wolf: a clean recording of three labs is `ok` in every row with either update, with no
+/// warning, and within the models' error of the truth (below 1 mm; the first-order update lost the
+/// central sensor on lab 2022 and left `ok` rows 3-20 mm off).
+#[test]
+fn a_clean_recording_stays_ok_and_close_to_the_truth() {
+    for seed in [2022, 21, 5] {
+        let m = MovingLab::new(seed, 2.0, DURATION).unwrap();
+        for update in [Update::Lm, Update::FirstOrder] {
+            let (steps, warnings) = run_with_warnings(
+                &m,
+                TrackParams {
+                    update,
+                    ..Default::default()
+                },
+            );
+            let e = errors(&m, &steps, 0.0);
+            let ok = e.iter().filter(|x| x.0).count();
+            let worst = e.iter().map(|x| x.1).fold(0.0, f64::max);
+            eprintln!(
+                "lab {seed} {update:?}: ok {ok}/{}, worst {worst:.5} m",
+                e.len()
+            );
+            assert!(warnings.is_empty(), "lab {seed} {update:?}: {warnings:?}");
+            assert_eq!(ok, e.len(), "lab {seed} {update:?}");
+            assert!(worst < 1e-3, "lab {seed} {update:?}: {worst} m");
+        }
+    }
+}
+
+/// A recording that drives one coil cannot determine any sensor: an error, not a file of
+/// `unidentifiable` rows; a drive that stops early is a warning of the session (the track would end
+/// there).
+#[test]
+fn one_drive_is_refused_and_an_early_stop_is_reported() {
+    let m = MovingLab::with_faults(
+        2022,
+        2.0,
+        4.0,
+        &[Fault::Stops {
+            drive: DRIVE,
+            at: 2.5,
+        }],
+    )
+    .unwrap();
+    let r = &m.recording.0.recording;
+    let windowing = || Windowing {
+        window: 1.0,
+        step: 0.25,
+        lockin: Default::default(),
+    };
+    let one = &r.excitations[..1];
+    let driven = track::driven_model(&m.model, one).unwrap();
+    let start = m.start();
+    let refused = Session::new(
+        &driven,
+        &start,
+        &r.channels,
+        one,
+        r.sampling_frequency,
+        windowing(),
+        TrackParams::default(),
+    );
+    assert!(
+        matches!(&refused, Err(coilcal::Error::Unidentifiable(msg)) if msg.contains("cannot determine")),
+        "{:?}",
+        refused.err()
+    );
+    let driven = track::driven_model(&m.model, &r.excitations).unwrap();
+    let session = Session::new(
+        &driven,
+        &start,
+        &r.channels,
+        &r.excitations,
+        r.sampling_frequency,
+        windowing(),
+        TrackParams::default(),
+    )
+    .unwrap();
+    let coil = &r.excitations[DRIVE].name;
+    assert!(
+        matches!(session.warnings(), [track::Warning::Shortened { drive, to, .. }] if drive == coil && *to == 2.5),
+        "{:?}",
+        session.warnings()
+    );
 }
 
 fn env(name: &str, default: f64) -> f64 {

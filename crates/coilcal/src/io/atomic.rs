@@ -250,6 +250,61 @@ pub struct Outputs {
     staged: Vec<(PathBuf, Destination, Staged)>,
     /// Folders this transaction created, outermost first: removed again (if empty) on roll-back.
     created: Vec<PathBuf>,
+    /// Outputs opened ([`Outputs::open`]) and not yet closed.
+    opened: Vec<(PathBuf, Destination)>,
+}
+
+/// An output being written piece by piece ([`Outputs::open`]): into its staged temporary (for a
+/// FIFO or device, into memory until the commit writes it through). Dropped without
+/// [`Outputs::close`], its temporary is removed.
+#[derive(Debug)]
+pub struct Staging {
+    path: PathBuf,
+    dest: Destination,
+    sink: Sink,
+}
+
+#[derive(Debug)]
+enum Sink {
+    File {
+        tmp: PathBuf,
+        w: BufWriter<File>,
+    },
+    Memory(Vec<u8>),
+    /// Closed: its temporary belongs to the transaction.
+    Done,
+}
+
+impl Write for Staging {
+    fn write(&mut self, buf: &[u8]) -> io::Result<usize> {
+        match &mut self.sink {
+            Sink::File { w, .. } => w.write(buf),
+            Sink::Memory(v) => v.write(buf),
+            Sink::Done => Err(io::Error::other("the output is closed")),
+        }
+    }
+
+    fn flush(&mut self) -> io::Result<()> {
+        match &mut self.sink {
+            Sink::File { w, .. } => w.flush(),
+            _ => Ok(()),
+        }
+    }
+}
+
+impl Staging {
+    /// The output path, as given.
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+}
+
+impl Drop for Staging {
+    fn drop(&mut self) {
+        if let Sink::File { tmp, .. } = &self.sink {
+            discard_temporary(tmp);
+        }
+    }
 }
 
 impl Outputs {
@@ -298,10 +353,13 @@ impl Outputs {
 
     /// Refuses a destination already in the transaction (two outputs of one command naming one file).
     fn check_new(&self, path: &Path, dest: &Destination) -> Result<(), FileError> {
-        if let Some((other, _, _)) = self
+        if let Some(other) = self
             .staged
             .iter()
-            .find(|(p, d, _)| d == dest || same_file(p, path))
+            .map(|(p, d, _)| (p, d))
+            .chain(self.opened.iter().map(|(p, d)| (p, d)))
+            .find(|(p, d)| *d == dest || same_file(p, path))
+            .map(|(p, _)| p)
         {
             return Err(FileError::new(
                 path,
@@ -321,17 +379,22 @@ impl Outputs {
         path: &Path,
         f: impl FnOnce(&mut dyn Write) -> io::Result<()>,
     ) -> Result<(), FileError> {
+        let mut staging = self.open(path)?;
+        if let Err(e) = f(&mut staging) {
+            self.opened.retain(|(p, _)| p != path);
+            return Err(FileError::from_io(path, "write", &e));
+        }
+        self.close(staging)
+    }
+
+    /// Opens `path` to be written piece by piece (a long output that should not be held in memory):
+    /// the bytes go to its staged temporary as they are written, and [`close`](Self::close) makes
+    /// it part of the transaction. Nothing is visible at `path` until [`commit`](Self::commit).
+    pub fn open(&mut self, path: &Path) -> Result<Staging, FileError> {
         let dest = resolve(path)?;
         self.check_new(path, &dest)?;
-        let staged = match &dest {
-            Destination::Special(p) => {
-                let mut bytes = Vec::new();
-                f(&mut bytes).map_err(|e| FileError::from_io(path, "write", &e))?;
-                Staged::Stream {
-                    bytes,
-                    dest: p.clone(),
-                }
-            }
+        let sink = match &dest {
+            Destination::Special(_) => Sink::Memory(Vec::new()),
             Destination::Regular(p) => {
                 let name = p
                     .file_name()
@@ -339,28 +402,51 @@ impl Outputs {
                     .unwrap_or_default();
                 let (tmp, file) = create_temporary(&folder_of(p), &name)
                     .map_err(|e| FileError::from_io(path, "write", &e))?;
+                // A replaced file keeps its permissions.
+                if let Ok(m) = fs::metadata(p) {
+                    let _ = fs::set_permissions(&tmp, m.permissions());
+                }
+                Sink::File {
+                    tmp,
+                    w: BufWriter::new(file),
+                }
+            }
+        };
+        self.opened.push((path.to_path_buf(), dest.clone()));
+        Ok(Staging {
+            path: path.to_path_buf(),
+            dest,
+            sink,
+        })
+    }
+
+    /// Finishes an output [`open`](Self::open)ed in this transaction: flushed and fsynced, it is
+    /// staged; on an error its temporary is removed.
+    pub fn close(&mut self, mut staging: Staging) -> Result<(), FileError> {
+        let path = staging.path.clone();
+        self.opened.retain(|(p, _)| *p != path);
+        let staged = match std::mem::replace(&mut staging.sink, Sink::Done) {
+            Sink::Memory(bytes) => Staged::Stream {
+                bytes,
+                dest: staging.dest.path().to_path_buf(),
+            },
+            Sink::File { tmp, w } => {
                 let written = (|| -> io::Result<()> {
-                    // A replaced file keeps its permissions.
-                    if let Ok(m) = fs::metadata(p) {
-                        let _ = fs::set_permissions(&tmp, m.permissions());
-                    }
-                    let mut w = BufWriter::new(file);
-                    f(&mut w)?;
-                    w.flush()?;
                     let file = w.into_inner().map_err(|e| e.into_error())?;
                     file.sync_all()
                 })();
                 if let Err(e) = written {
                     discard_temporary(&tmp);
-                    return Err(FileError::from_io(path, "write", &e));
+                    return Err(FileError::from_io(&path, "write", &e));
                 }
                 Staged::File {
                     tmp,
-                    dest: p.clone(),
+                    dest: staging.dest.path().to_path_buf(),
                 }
             }
+            Sink::Done => return Err(FileError::new(&path, "cannot write: already closed")),
         };
-        self.staged.push((path.to_path_buf(), dest, staged));
+        self.staged.push((path, staging.dest.clone(), staged));
         Ok(())
     }
 
@@ -402,6 +488,12 @@ impl Outputs {
             }
         }
         let mut folders: Vec<PathBuf> = Vec::new();
+        // Two commits into one folder rename one after the other, so that each leaves all its
+        // outputs (not one run's track.tsv beside another's head.tsv).
+        let _locks = FolderLocks::new(self.staged.iter().filter_map(|(_, _, s)| match s {
+            Staged::File { dest, .. } => Some(folder_of(dest)),
+            _ => None,
+        }));
         {
             let mut l = live();
             if l.closed {
@@ -458,6 +550,38 @@ impl Outputs {
         }
         Ok(())
     }
+}
+
+/// Exclusive advisory locks (`flock`) on folders, taken in path order (so that two commits over the
+/// same folders cannot deadlock) and released when dropped. Only where a commit renames more than one
+/// file: a single rename is atomic by itself. Best effort: a folder that cannot be locked is renamed
+/// into unlocked.
+struct FolderLocks(#[allow(dead_code)] Vec<File>);
+
+impl FolderLocks {
+    fn new(folders: impl Iterator<Item = PathBuf>) -> Self {
+        let mut folders: Vec<PathBuf> = folders.collect();
+        if folders.len() < 2 {
+            return FolderLocks(Vec::new());
+        }
+        folders.sort();
+        folders.dedup();
+        FolderLocks(folders.iter().filter_map(|d| lock_folder(d)).collect())
+    }
+}
+
+#[cfg(unix)]
+fn lock_folder(dir: &Path) -> Option<File> {
+    use std::os::unix::io::AsRawFd;
+    let f = File::open(dir).ok()?;
+    // SAFETY: flock on a descriptor this function owns; the lock ends when the file is closed.
+    let r = unsafe { libc::flock(f.as_raw_fd(), libc::LOCK_EX) };
+    (r == 0).then_some(f)
+}
+
+#[cfg(not(unix))]
+fn lock_folder(_dir: &Path) -> Option<File> {
+    None
 }
 
 impl Drop for Outputs {

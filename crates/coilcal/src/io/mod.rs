@@ -31,6 +31,7 @@ use std::path::{Path, PathBuf};
 
 pub use atomic::{
     file_id, live_temporaries, remove_temporaries, same_file, write_atomic, FileId, Outputs,
+    Staging,
 };
 pub use dipoles::{parse_dipoles, read_dipoles, write_dipoles, DipoleRow};
 pub use geometry_json::{
@@ -53,7 +54,7 @@ pub use tables::{
     Mapping, Responses,
 };
 pub(crate) use tsv::read_text;
-pub use tsv::{decode_text, fmt_num, write_table, Row, Table};
+pub use tsv::{decode_text, fmt_num, write_table, Row, Table, TableWriter};
 
 /// The error for JSON that does not parse, at serde's line and column: "truncated" when the text ends
 /// early (with `truncated_hint`), else "not valid JSON" (with a hint about commas and brackets).

@@ -4,7 +4,9 @@
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
-use super::{FileError, Outputs};
+use std::io::Write;
+
+use super::{FileError, Outputs, Staging};
 
 /// One data row of a [`Table`].
 #[derive(Debug, Clone, PartialEq)]
@@ -536,6 +538,84 @@ pub fn write_table(path: &Path, header: &[String], rows: &[Vec<String>]) -> Resu
     Outputs::atomically(|tx| tx.stage_table(path, header, rows))
 }
 
+/// Why `header` cannot head a table that reads back (empty or repeated names), in the words of
+/// [`write_table`].
+fn check_header(header: &[String]) -> Result<(), String> {
+    if header.is_empty() {
+        return Err("the table has no columns".into());
+    }
+    let mut seen = std::collections::HashSet::new();
+    for h in header {
+        if h.trim().is_empty() {
+            return Err("a column name is empty".into());
+        }
+        if !seen.insert(h.as_str()) {
+            return Err(format!("the column name `{h}` appears twice"));
+        }
+    }
+    Ok(())
+}
+
+/// Why line `i` (0: the header) would not read back as `row` under `header` (see [`write_table`]).
+fn check_row(header: &[String], i: usize, row: &[String]) -> Result<(), String> {
+    let what = if i == 0 {
+        "the header".to_string()
+    } else {
+        format!("row {i}")
+    };
+    if row.len() != header.len() {
+        return Err(format!(
+            "{what} has {} cells but the header has {}",
+            row.len(),
+            header.len()
+        ));
+    }
+    for (j, c) in row.iter().enumerate() {
+        if c.contains(['\t', '\n', '\r']) {
+            return Err(format!(
+                "{what}, column `{}`: `{}` contains a tab or line break",
+                header[j],
+                c.escape_debug()
+            ));
+        }
+        if c.trim() != c {
+            return Err(format!(
+                "{what}, column `{}`: `{c}` has leading or trailing spaces, which would be lost",
+                header[j]
+            ));
+        }
+    }
+    if is_skipped(&row.join("\t")) {
+        return Err(format!(
+            "{what} would read back as a comment or blank line (first cell `{}`)",
+            row[0]
+        ));
+    }
+    Ok(())
+}
+
+/// A table written row by row into a staged output ([`Outputs::open_table`]), so that a long one
+/// is never held in memory.
+#[derive(Debug)]
+pub struct TableWriter {
+    staging: Staging,
+    header: Vec<String>,
+    rows: usize,
+}
+
+impl TableWriter {
+    /// Writes one row (checked as [`write_table`] checks them).
+    pub fn row(&mut self, row: &[String]) -> Result<(), FileError> {
+        let path = self.staging.path().to_path_buf();
+        check_row(&self.header, self.rows + 1, row)
+            .map_err(|m| FileError::new(&path, format!("cannot write: {m}")))?;
+        writeln!(self.staging, "{}", row.join("\t"))
+            .map_err(|e| FileError::from_io(&path, "write", &e))?;
+        self.rows += 1;
+        Ok(())
+    }
+}
+
 impl Outputs {
     /// Stages a table (see [`write_table`]) in this transaction.
     pub fn stage_table(
@@ -545,55 +625,12 @@ impl Outputs {
         rows: &[Vec<String>],
     ) -> Result<(), FileError> {
         let refuse = |m: String| FileError::new(path, format!("cannot write: {m}"));
-        if header.is_empty() {
-            return Err(refuse("the table has no columns".into()));
-        }
-        let mut seen = std::collections::HashSet::new();
-        for h in header {
-            if h.trim().is_empty() {
-                return Err(refuse("a column name is empty".into()));
-            }
-            if !seen.insert(h.as_str()) {
-                return Err(refuse(format!("the column name `{h}` appears twice")));
-            }
-        }
+        check_header(header).map_err(refuse)?;
         for (i, row) in std::iter::once(header)
             .chain(rows.iter().map(|r| r.as_slice()))
             .enumerate()
         {
-            let what = if i == 0 {
-                "the header".to_string()
-            } else {
-                format!("row {i}")
-            };
-            if row.len() != header.len() {
-                return Err(refuse(format!(
-                    "{what} has {} cells but the header has {}",
-                    row.len(),
-                    header.len()
-                )));
-            }
-            for (j, c) in row.iter().enumerate() {
-                if c.contains(['\t', '\n', '\r']) {
-                    return Err(refuse(format!(
-                        "{what}, column `{}`: `{}` contains a tab or line break",
-                        header[j],
-                        c.escape_debug()
-                    )));
-                }
-                if c.trim() != c {
-                    return Err(refuse(format!(
-                    "{what}, column `{}`: `{c}` has leading or trailing spaces, which would be lost",
-                    header[j]
-                )));
-                }
-            }
-            if is_skipped(&row.join("\t")) {
-                return Err(refuse(format!(
-                    "{what} would read back as a comment or blank line (first cell `{}`)",
-                    row[0]
-                )));
-            }
+            check_row(header, i, row).map_err(refuse)?;
         }
         self.stage(path, |w| {
             writeln!(w, "{}", header.join("\t"))?;
@@ -602,6 +639,27 @@ impl Outputs {
             }
             Ok(())
         })
+    }
+
+    /// Opens a table with `header` to be written row by row ([`TableWriter::row`]), then
+    /// [`close_table`](Self::close_table)d into this transaction.
+    pub fn open_table(&mut self, path: &Path, header: &[String]) -> Result<TableWriter, FileError> {
+        let refuse = |m: String| FileError::new(path, format!("cannot write: {m}"));
+        check_header(header).map_err(refuse)?;
+        check_row(header, 0, header).map_err(refuse)?;
+        let mut staging = self.open(path)?;
+        writeln!(staging, "{}", header.join("\t"))
+            .map_err(|e| FileError::from_io(path, "write", &e))?;
+        Ok(TableWriter {
+            staging,
+            header: header.to_vec(),
+            rows: 0,
+        })
+    }
+
+    /// Stages a table written with [`open_table`](Self::open_table).
+    pub fn close_table(&mut self, table: TableWriter) -> Result<(), FileError> {
+        self.close(table.staging)
     }
 }
 
