@@ -7,7 +7,7 @@ use std::path::Path;
 use coilcal::io::{self, Table};
 use coilcal::model::{self, FitParams};
 use coilcal::sim::paper::{truth_rows, PaperConfig, PaperLab};
-use coilcal::sim::recording::Trajectory;
+use coilcal::sim::recording::{Fault, Trajectory};
 
 mod common;
 use common::coilcal;
@@ -77,7 +77,8 @@ fn track_follows_a_moving_recording_offline_and_while_it_is_written() {
             "rel_residual",
             "misfit",
             "noise_ratio",
-            "status"
+            "status",
+            "reason"
         ]
     );
     // Windows of 1 s every 0.25 s over 6 s: 21; 48 channels each.
@@ -237,4 +238,73 @@ fn track_refuses_sequential_recordings_unknown_channels_and_short_windows() {
         run.stderr
     );
     assert!(!d.join("out.tsv").exists());
+}
+
+/// A coil that dies mid-recording: exit 0, the coil named on stderr, every row after it not `ok`
+/// with the coil as its reason; a drive that stops early and a recording of one drive: exit 1
+/// with the reason, nothing written.
+#[test]
+fn track_names_a_dead_coil_and_refuses_a_short_or_one_drive_recording() {
+    let tmp = tempfile::tempdir().unwrap();
+    let d = tmp.path();
+    let (lab, _, rec) = setup(d);
+    let coil = rec.excitations[3].name.clone();
+    let write = |name: &str, faults: &[Fault]| {
+        let (s, _) = lab.faulty_motion_recording(faults).unwrap();
+        io::raw::write_recording(&d.join(name), &s.recording).unwrap();
+        s.recording
+    };
+    write(
+        "dead.npy",
+        &[Fault::Current {
+            drive: 3,
+            factor: 0.0,
+            from: 3.0,
+        }],
+    );
+    let mut args: Vec<&str> = ARGS.to_vec();
+    args[1] = "dead.npy";
+    let run = coilcal(d, args.iter().copied().chain(["dead.tsv"]));
+    run.assert_code(0);
+    assert!(
+        run.stderr.contains(&format!("coil `{coil}`")) && run.stderr.contains("faulty from"),
+        "{}",
+        run.stderr
+    );
+    let t = Table::read(&d.join("dead.tsv")).unwrap();
+    let (time, status, reason) = (
+        t.require("time").unwrap(),
+        t.require("status").unwrap(),
+        t.require("reason").unwrap(),
+    );
+    let after: Vec<usize> = (0..t.rows.len())
+        .filter(|&r| t.number(r, time).unwrap() > 3.5)
+        .collect();
+    assert!(!after.is_empty());
+    for r in after {
+        assert_eq!(t.text(r, status), "poor-fit");
+        assert_eq!(t.text(r, reason), format!("coil:{coil}"));
+    }
+
+    // A drive that stops at 4 s of 6.
+    write("short.npy", &[Fault::Stops { drive: 3, at: 4.0 }]);
+    args[1] = "short.npy";
+    let run = coilcal(d, args.iter().copied().chain(["short.tsv"]));
+    run.assert_code(1);
+    assert!(
+        run.stderr.contains(&format!("drive `{coil}`")) && run.stderr.contains("short.json"),
+        "{}",
+        run.stderr
+    );
+    assert!(!d.join("short.tsv").exists());
+
+    // One drive.
+    let mut one = rec.clone();
+    one.excitations.truncate(1);
+    io::raw::write_recording(&d.join("one.npy"), &one).unwrap();
+    args[1] = "one.npy";
+    let run = coilcal(d, args.iter().copied().chain(["one.tsv"]));
+    run.assert_code(1);
+    assert!(run.stderr.contains("cannot determine"), "{}", run.stderr);
+    assert!(!d.join("one.tsv").exists());
 }

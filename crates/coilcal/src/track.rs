@@ -25,7 +25,10 @@
 //!   r − r⁻ = N⁻¹ Σ_ck d_ck a_ck (A_k − H_kᵀ M) y_c with a_ck = G_k **g**_c the gradient rows,
 //!   d_ck = 1/|a_ck|² the row scaling of Eq. 6's solve and N = Σ d_ck a_ck a_ckᵀ; so
 //!   R = Σ_c J_c diag(σ_c²) J_cᵀ with J_c the rows above (the change of a_ck with **g**_c moves r by
-//!   O(σ_g/g · |r − r⁻|) and is left out).
+//!   O(σ_g/g · |r − r⁻|) and is left out). The estimate is kept only where one Gauss–Newton step of
+//!   Eq. 2 from it ([`fit::GroupProblem::position_step`]) moves the position by at most
+//!   [`FIRST_ORDER_MAX_STEP`] times √tr R_r: further, it is not the window's minimum (a step beyond
+//!   the expansion's reach, which ran sensors off by centimetres), and LM from θ⁻ replaces it.
 //! - **Levenberg–Marquardt** ([`Update::Lm`]): a few iterations of the group's full problem Eq. 2
 //!   ([`fit::GroupProblem`]) over this window's responses, weights 1/σ_ce, from θ⁻, and its covariance
 //!   (JᵀJ)⁻¹ with known noise ([`fit::GroupProblem::uncertainty`], without its chi-square inflation).
@@ -68,13 +71,15 @@
 //!
 //! [`Status::BadInput`] when its responses in the window are missing or not finite (then the group is
 //! updated from its other channels and this channel's gain is predicted only), [`Status::Unidentifiable`]
-//! when the first-order step cannot solve (the coils do not span the l ≤ 2 components at the
-//! sensor), [`Status::NotConverged`] when LM does not converge or gives no finite covariance,
+//! when neither the first-order step nor its LM fallback can solve (the coils do not span the l ≤ 2
+//! components at the sensor), [`Status::NotConverged`] when LM does not converge or gives no finite covariance,
 //! [`Status::OutsideModel`] beyond [`TrackParams::max_radius`] reference radii, [`Status::PoorFit`] when
 //! the group's window residual fails the chi-square test below (or, where it cannot be tested, when
 //! the relative residual ‖y − ŷ‖/‖y‖ at the written estimate exceeds
-//! [`TrackParams::max_rel_residual`]). A group that cannot be updated keeps its prediction for the
-//! next window and writes NaN for this one.
+//! [`TrackParams::max_rel_residual`]), a channel of it is unsteady, a coil is faulty, or the
+//! channel's gain or axis left its calibration (the sections below; [`ChannelStep::flag`] says
+//! which). A group that cannot be updated keeps its prediction for the next window and writes NaN
+//! for this one.
 //!
 //! ## The residual test
 //!
@@ -121,6 +126,44 @@
 //! [`UNSTEADY_RESET`] unsteady windows in a row the new level is taken as the baseline (the noise
 //! has changed for good, not for the windows holding one event). This assumes windows of one
 //! length, as [`Session`] makes them; set ρ to infinity for anything else.
+//!
+//! # Faults of the coils
+//!
+//! The allowance scaled by the array is blind to a fault that every sensor shares: a coil that
+//! dies, whose current halves, or whose amplitude or frequency the recording states wrongly raises
+//! every sensor's misfit alike, so k rises with it (sensors were left `ok` 60–90 mm off). A coil,
+//! though, is one column of every sensor's responses. So each window leaves every coil e out of
+//! each tested group in turn ([`fit::GroupProblem::excitation_deletions`]): the drop d_ge of the
+//! group's χ² over its expectation under the noise and the models' error, and the coil's scale
+//! s_ge, its responses over what the other coils predict. Per coil, Q_e = median_g d_ge/E(d_ge)
+//! and s_e = median_g s_ge; coil e is faulty in the window when Q_e exceeds
+//! [`TrackParams::max_coil_misfit`] times max(1, median_e Q_e) (it stands out from the other coils
+//! on most sensors, not on one) *and* |s_e − 1| exceeds [`TrackParams::coil_scale_tolerance`]
+//! (1 %: the currents of a lab's coils drift from the mapping's by parts per thousand, which the
+//! significance alone would flag where responses are far above the noise; a coil 2 % off moves
+//! the sensors by about 0.7 mm, 5 % by 1.5–2 mm). Every sensor is then `poor-fit`
+//! ([`Flag::Coil`]) and the step lists the coil ([`Step::coil_faults`]). A window that holds the
+//! onset of a fault sees the step leak into the neighbouring drive frequencies, so a neighbour
+//! may be named there too.
+//!
+//! # Faults of the channels
+//!
+//! A channel's gain and axis change slowly: the head turns the axis by degrees, drifts change the
+//! gain by per cent. A channel whose written vector gain is more than
+//! [`TrackParams::max_gain_change`] times (or less than its inverse) its calibrated size, or
+//! whose axis turned by more than [`TrackParams::max_axis_turn`] from its calibrated one (a
+//! polarity flip turns it by 180°), is `poor-fit` ([`Flag::Gain`], [`Flag::Axis`]); its group's
+//! position stands, since a gain is free in each window. A [`Session`] also looks at the samples:
+//! a channel whose window holds its extreme value in at least [`SATURATED_SHARE`] of its samples
+//! (a clipped signal; a continuous one reaches its maximum once) has its responses left out
+//! (`bad-input`, [`Flag::Saturated`]).
+//!
+//! # Warnings
+//!
+//! [`Session::warnings`] says what the statuses cannot: a drive that starts late or stops early,
+//! so that only the time every drive is on is tracked ([`Warning::Shortened`]), and each faulty
+//! coil and channel with the span of windows it was faulty in. Their text names no option of any
+//! front end.
 
 use nalgebra::{DMatrix, DVector, UnitQuaternion};
 use ndarray::ArrayView2;
@@ -729,7 +772,8 @@ impl<'m> Tracker<'m> {
             })
             .filter(|f| {
                 f.misfit > self.params.max_coil_misfit
-                    && !((f.scale - 1.0).abs() <= self.params.coil_scale_tolerance)
+                    && (f.scale.is_nan()
+                        || (f.scale - 1.0).abs() > self.params.coil_scale_tolerance)
             })
             .collect();
         faults.sort_by(|a, b| b.misfit.total_cmp(&a.misfit));
@@ -1141,7 +1185,8 @@ impl Ctx<'_> {
         let problem = GroupProblem::new(self.model, self.table, &obs, est.position, &est.gains);
         let step = problem.position_step()?;
         let limit = FIRST_ORDER_MAX_STEP * FIRST_ORDER_MAX_STEP;
-        if !(step.norm_squared() <= limit * cov.view((0, 0), (3, 3)).trace()) {
+        let settled = step.norm_squared() <= limit * cov.view((0, 0), (3, 3)).trace();
+        if !settled {
             return None;
         }
         let (test, deletions) = self.checks(&problem);

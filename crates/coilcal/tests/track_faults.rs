@@ -12,31 +12,6 @@ use coilcal::track::{self, Flag, Session, Step, TrackParams, Update, Windowing};
 const DURATION: f64 = 8.0;
 const ONSET: f64 = 4.0;
 
-fn run(m: &MovingLab, params: TrackParams, window: f64, step: f64) -> Vec<Step> {
-    let r = &m.recording.0.recording;
-    let driven = track::driven_model(&m.model, &r.excitations).unwrap();
-    let start = m.start();
-    let mut session = Session::new(
-        &driven,
-        &start,
-        &r.channels,
-        &r.excitations,
-        r.sampling_frequency,
-        Windowing {
-            window,
-            step,
-            lockin: Default::default(),
-        },
-        params,
-    )
-    .unwrap();
-    let mut steps = Vec::new();
-    session
-        .advance(r.data.view(), 0, |s, _| steps.push(s.clone()))
-        .unwrap();
-    steps
-}
-
 /// Per channel-window after `from` s: (ok, error against the truth in m).
 fn errors(m: &MovingLab, steps: &[Step], from: f64) -> Vec<(bool, f64)> {
     let traj = &m.recording.1;
@@ -103,24 +78,33 @@ const CHANNEL: usize = 4;
 
 /// Tracks a short recording of lab 2022 with `faults` (LM, the default, and first-order), and
 /// returns per update the steps and the session's warnings.
-fn tracked(faults: &[Fault]) -> (MovingLab, Vec<(Vec<Step>, Vec<track::Warning>)>) {
+/// One tracking: its steps and the session's warnings.
+type Run = (Vec<Step>, Vec<track::Warning>);
+
+fn tracked(faults: &[Fault]) -> (MovingLab, Vec<Run>) {
     let m = MovingLab::with_faults(2022, 2.0, DURATION, faults).unwrap();
     let out = [Update::Lm, Update::FirstOrder]
         .into_iter()
-        .map(|update| {
-            run_with_warnings(
-                &m,
-                TrackParams {
-                    update,
-                    ..Default::default()
-                },
-            )
-        })
+        .map(|update| run_update(&m, update))
         .collect();
     (m, out)
 }
 
-fn run_with_warnings(m: &MovingLab, params: TrackParams) -> (Vec<Step>, Vec<track::Warning>) {
+/// [`run`] with `update` and the other defaults, 1 s windows every 0.25 s.
+fn run_update(m: &MovingLab, update: Update) -> Run {
+    run(
+        m,
+        TrackParams {
+            update,
+            ..Default::default()
+        },
+        1.0,
+        0.25,
+    )
+}
+
+/// Tracks `m`'s recording in windows of `window` s every `step` s.
+fn run(m: &MovingLab, params: TrackParams, window: f64, step: f64) -> Run {
     let r = &m.recording.0.recording;
     let driven = track::driven_model(&m.model, &r.excitations).unwrap();
     let start = m.start();
@@ -131,8 +115,8 @@ fn run_with_warnings(m: &MovingLab, params: TrackParams) -> (Vec<Step>, Vec<trac
         &r.excitations,
         r.sampling_frequency,
         Windowing {
-            window: 1.0,
-            step: 0.25,
+            window,
+            step,
             lockin: Default::default(),
         },
         params,
@@ -272,7 +256,8 @@ fn a_saturating_collapsing_or_flipped_channel_is_flagged() {
                     "{fault:?} at {}: {c:?}",
                     s.time
                 );
-                for (i, c) in s
+                // The other sensors' channels (two per sensor).
+                for (_, c) in s
                     .channels
                     .iter()
                     .enumerate()
@@ -280,7 +265,6 @@ fn a_saturating_collapsing_or_flipped_channel_is_flagged() {
                 {
                     others_ok.0 += usize::from(c.status == Status::Ok);
                     others_ok.1 += 1;
-                    let _ = i;
                 }
             }
             assert!(
@@ -303,13 +287,7 @@ fn a_clean_recording_stays_ok_and_close_to_the_truth() {
     for seed in [2022, 21, 5] {
         let m = MovingLab::new(seed, 2.0, DURATION).unwrap();
         for update in [Update::Lm, Update::FirstOrder] {
-            let (steps, warnings) = run_with_warnings(
-                &m,
-                TrackParams {
-                    update,
-                    ..Default::default()
-                },
-            );
+            let (steps, warnings) = run_update(&m, update);
             let e = errors(&m, &steps, 0.0);
             let ok = e.iter().filter(|x| x.0).count();
             let worst = e.iter().map(|x| x.1).fold(0.0, f64::max);
@@ -474,7 +452,7 @@ fn measure_faults() {
         }
         let m = MovingLab::with_faults(seed, 2.0, dur, &faults).unwrap();
         for update in [Update::FirstOrder, Update::Lm] {
-            let steps = run(
+            let (steps, _) = run(
                 &m,
                 TrackParams {
                     update,
