@@ -25,7 +25,10 @@
 //!   r − r⁻ = N⁻¹ Σ_ck d_ck a_ck (A_k − H_kᵀ M) y_c with a_ck = G_k **g**_c the gradient rows,
 //!   d_ck = 1/|a_ck|² the row scaling of Eq. 6's solve and N = Σ d_ck a_ck a_ckᵀ; so
 //!   R = Σ_c J_c diag(σ_c²) J_cᵀ with J_c the rows above (the change of a_ck with **g**_c moves r by
-//!   O(σ_g/g · |r − r⁻|) and is left out).
+//!   O(σ_g/g · |r − r⁻|) and is left out). The estimate is kept only where one Gauss–Newton step of
+//!   Eq. 2 from it ([`fit::GroupProblem::position_step`]) moves the position by at most
+//!   [`FIRST_ORDER_MAX_STEP`] times √tr R_r: further, it is not the window's minimum (a step beyond
+//!   the expansion's reach, which ran sensors off by centimetres), and LM from θ⁻ replaces it.
 //! - **Levenberg–Marquardt** ([`Update::Lm`]): a few iterations of the group's full problem Eq. 2
 //!   ([`fit::GroupProblem`]) over this window's responses, weights 1/σ_ce, from θ⁻, and its covariance
 //!   (JᵀJ)⁻¹ with known noise ([`fit::GroupProblem::uncertainty`], without its chi-square inflation).
@@ -68,13 +71,15 @@
 //!
 //! [`Status::BadInput`] when its responses in the window are missing or not finite (then the group is
 //! updated from its other channels and this channel's gain is predicted only), [`Status::Unidentifiable`]
-//! when the first-order step cannot solve (the coils do not span the l ≤ 2 components at the
-//! sensor), [`Status::NotConverged`] when LM does not converge or gives no finite covariance,
+//! when neither the first-order step nor its LM fallback can solve (the coils do not span the l ≤ 2
+//! components at the sensor), [`Status::NotConverged`] when LM does not converge or gives no finite covariance,
 //! [`Status::OutsideModel`] beyond [`TrackParams::max_radius`] reference radii, [`Status::PoorFit`] when
 //! the group's window residual fails the chi-square test below (or, where it cannot be tested, when
 //! the relative residual ‖y − ŷ‖/‖y‖ at the written estimate exceeds
-//! [`TrackParams::max_rel_residual`]). A group that cannot be updated keeps its prediction for the
-//! next window and writes NaN for this one.
+//! [`TrackParams::max_rel_residual`]), a channel of it is unsteady, a coil is faulty, or the
+//! channel's gain or axis left its calibration (the sections below; [`ChannelStep::flag`] says
+//! which). A group that cannot be updated keeps its prediction for the next window and writes NaN
+//! for this one.
 //!
 //! ## The residual test
 //!
@@ -121,6 +126,44 @@
 //! [`UNSTEADY_RESET`] unsteady windows in a row the new level is taken as the baseline (the noise
 //! has changed for good, not for the windows holding one event). This assumes windows of one
 //! length, as [`Session`] makes them; set ρ to infinity for anything else.
+//!
+//! # Faults of the coils
+//!
+//! The allowance scaled by the array is blind to a fault that every sensor shares: a coil that
+//! dies, whose current halves, or whose amplitude or frequency the recording states wrongly raises
+//! every sensor's misfit alike, so k rises with it (sensors were left `ok` 60–90 mm off). A coil,
+//! though, is one column of every sensor's responses. So each window leaves every coil e out of
+//! each tested group in turn ([`fit::GroupProblem::excitation_deletions`]): the drop d_ge of the
+//! group's χ² over its expectation under the noise and the models' error, and the coil's scale
+//! s_ge, its responses over what the other coils predict. Per coil, Q_e = median_g d_ge/E(d_ge)
+//! and s_e = median_g s_ge; coil e is faulty in the window when Q_e exceeds
+//! [`TrackParams::max_coil_misfit`] times max(1, median_e Q_e) (it stands out from the other coils
+//! on most sensors, not on one) *and* |s_e − 1| exceeds [`TrackParams::coil_scale_tolerance`]
+//! (1 %: the currents of a lab's coils drift from the mapping's by parts per thousand, which the
+//! significance alone would flag where responses are far above the noise; a coil 2 % off moves
+//! the sensors by about 0.7 mm, 5 % by 1.5–2 mm). Every sensor is then `poor-fit`
+//! ([`Flag::Coil`]) and the step lists the coil ([`Step::coil_faults`]). A window that holds the
+//! onset of a fault sees the step leak into the neighbouring drive frequencies, so a neighbour
+//! may be named there too.
+//!
+//! # Faults of the channels
+//!
+//! A channel's gain and axis change slowly: the head turns the axis by degrees, drifts change the
+//! gain by per cent. A channel whose written vector gain is more than
+//! [`TrackParams::max_gain_change`] times (or less than its inverse) its calibrated size, or
+//! whose axis turned by more than [`TrackParams::max_axis_turn`] from its calibrated one (a
+//! polarity flip turns it by 180°), is `poor-fit` ([`Flag::Gain`], [`Flag::Axis`]); its group's
+//! position stands, since a gain is free in each window. A [`Session`] also looks at the samples:
+//! a channel whose window holds its extreme value in at least [`SATURATED_SHARE`] of its samples
+//! (a clipped signal; a continuous one reaches its maximum once) has its responses left out
+//! (`bad-input`, [`Flag::Saturated`]).
+//!
+//! # Warnings
+//!
+//! [`Session::warnings`] says what the statuses cannot: a drive that starts late or stops early,
+//! so that only the time every drive is on is tracked ([`Warning::Shortened`]), and each faulty
+//! coil and channel with the span of windows it was faulty in. Their text names no option of any
+//! front end.
 
 use nalgebra::{DMatrix, DVector, UnitQuaternion};
 use ndarray::ArrayView2;
@@ -190,7 +233,26 @@ pub struct TrackParams {
     /// ρ: a channel whose window noise level exceeds ρ times its baseline makes its group
     /// `poor-fit` (module doc, "Unsteady windows"); infinity turns the check off.
     pub max_noise_ratio: f64,
+    /// T: a coil whose median misfit over the sensors exceeds T times the coils' median is faulty
+    /// in that window, and every sensor `poor-fit` (module doc, "Faults of the coils").
+    pub max_coil_misfit: f64,
+    /// A coil is faulty only where its responses are also more than this share off what the other
+    /// coils predict (|s − 1|, module doc): coil currents drift from the mapping's by parts per
+    /// thousand, which a significance test alone would flag in a lab whose responses are far above
+    /// the noise.
+    pub coil_scale_tolerance: f64,
+    /// κ: a channel whose tracked gain is more than κ times, or less than 1/κ times, its
+    /// calibrated one is `poor-fit` (module doc, "Faults of the channels").
+    pub max_gain_change: f64,
+    /// The largest angle (rad) a channel's tracked axis may turn from its calibrated one before it
+    /// is `poor-fit`: far more than a head turns in a helmet, and less than a flipped polarity.
+    pub max_axis_turn: f64,
 }
+
+/// The largest Gauss–Newton step from a first-order estimate, in units of its position's total sd
+/// √tr R_r, that keeps it (module doc): Eqs. 5–6 weigh the responses otherwise than the window's
+/// least squares, so their estimate lies about one sd from its minimum.
+pub const FIRST_ORDER_MAX_STEP: f64 = 3.0;
 
 /// Unsteady windows in a row after which a channel's new noise level becomes its baseline.
 pub const UNSTEADY_RESET: usize = 30;
@@ -198,7 +260,7 @@ pub const UNSTEADY_RESET: usize = 30;
 impl Default for TrackParams {
     fn default() -> Self {
         TrackParams {
-            update: Update::FirstOrder,
+            update: Update::Lm,
             prior: Prior::None,
             process_noise: 1e-3,
             axis_noise: 1e-2,
@@ -212,6 +274,10 @@ impl Default for TrackParams {
             max_misfit: 100.0,
             max_rel_residual: 0.2,
             max_noise_ratio: 2.0,
+            max_coil_misfit: 10.0,
+            coil_scale_tolerance: 0.01,
+            max_gain_change: 2.0,
+            max_axis_turn: 45f64.to_radians(),
         }
     }
 }
@@ -262,6 +328,52 @@ pub struct ChannelStep {
     pub noise_ratio: f64,
     /// Outcome.
     pub status: Status,
+    /// Why the status is not `ok`, where a check of this module decided it.
+    pub flag: Option<Flag>,
+}
+
+/// Which check made a channel's window not `ok` (the `reason` column of track.tsv).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Flag {
+    /// The group's residual test failed (module doc, "The residual test").
+    Residual,
+    /// A channel of the group was not steady in the window (module doc, "Unsteady windows").
+    Unsteady,
+    /// Coil `k` (the model's order) is faulty in the window (module doc, "Faults of the coils").
+    Coil(usize),
+    /// The channel's tracked gain is far from its calibrated one.
+    Gain,
+    /// The channel's tracked axis turned too far from its calibrated one.
+    Axis,
+    /// The channel's samples sit at their extremes: it saturated ([`Session`]).
+    Saturated,
+}
+
+impl Flag {
+    /// The word written in track.tsv's `reason` column; `coils` the model's coil names.
+    pub fn describe(&self, coils: &[String]) -> String {
+        match self {
+            Flag::Residual => "residual".into(),
+            Flag::Unsteady => "unsteady".into(),
+            Flag::Coil(k) => format!("coil:{}", coils.get(*k).map_or("?", String::as_str)),
+            Flag::Gain => "gain".into(),
+            Flag::Axis => "axis".into(),
+            Flag::Saturated => "saturated".into(),
+        }
+    }
+}
+
+/// A coil found faulty in one window (module doc, "Faults of the coils").
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct CoilFault {
+    /// The coil (the model's order).
+    pub coil: usize,
+    /// Its median misfit over the sensors, over the coils' median (above
+    /// [`TrackParams::max_coil_misfit`]).
+    pub misfit: f64,
+    /// The median over the sensors of its responses over what the other coils predict (1 for a
+    /// coil that runs as the recording states, 0 for a dead one).
+    pub scale: f64,
 }
 
 /// The result of one window.
@@ -272,6 +384,8 @@ pub struct Step {
     /// The scale k of the models' error allowance in this window's residual tests (module doc; 1
     /// when there is no test).
     pub allowance_scale: f64,
+    /// The coils found faulty in this window.
+    pub coil_faults: Vec<CoilFault>,
     /// One per channel, in the tracker's order.
     pub channels: Vec<ChannelStep>,
 }
@@ -450,7 +564,7 @@ impl<'m> Tracker<'m> {
                 })
                 .collect()
         });
-        Ok(Tracker {
+        let tracker = Tracker {
             model,
             low: LowOrder::new(model.reference_radius),
             params,
@@ -460,7 +574,41 @@ impl<'m> Tracker<'m> {
             table,
             last_time: None,
             noise: vec![(None, 0); start.len()],
-        })
+        };
+        if !tracker.groups.iter().any(|g| tracker.identifiable(g)) {
+            return Err(Error::Unidentifiable(format!(
+                "the {} coil(s) of the model ({}) cannot determine any sensor's position and gains at \
+                 its calibrated place: a sensor of C channels has 3 + 3C unknowns, which coils whose \
+                 fields and gradients span them at the sensor determine (at least 8 coils for the \
+                 first-order update); drive more coils at once, each at its own frequency",
+                model.coils.len(),
+                model.coils.join(", ")
+            )));
+        }
+        Ok(tracker)
+    }
+
+    /// Whether the coils determine a group's parameters at its start: the rank of Eq. 2's Jacobian.
+    fn identifiable(&self, g: &Group) -> bool {
+        let ne = self.model.coils.len();
+        let obs: Vec<Observation> = (0..g.members.len())
+            .flat_map(|channel| {
+                (0..ne).map(move |excitation| Observation {
+                    channel,
+                    excitation,
+                    y: 0.0,
+                    weight: 1.0,
+                })
+            })
+            .collect();
+        let gains: Vec<Vec3> = g
+            .members
+            .iter()
+            .map(|&i| self.channels[i].gain_vector)
+            .collect();
+        let problem = GroupProblem::new(self.model, &self.table, &obs, g.initial, &gains);
+        let (rank, p) = problem.rank();
+        rank == p
     }
 
     /// The channels, in the order of [`Amplitudes`] rows and [`Step::channels`].
@@ -551,35 +699,38 @@ impl<'m> Tracker<'m> {
             .map(|g| ctx.update_group(g, dt, amp))
             .collect();
         // The allowance's scale from the array: the median misfit of the tested groups.
-        let mut misfits: Vec<f64> = results
-            .iter()
-            .filter_map(|(_, t)| t.map(|t| t.misfit()))
-            .filter(|m| m.is_finite())
-            .collect();
-        misfits.sort_by(f64::total_cmp);
-        let scale = match misfits.len() {
-            0 => 1.0,
-            n if n % 2 == 1 => misfits[n / 2],
-            n => 0.5 * (misfits[n / 2 - 1] + misfits[n / 2]),
-        }
-        .clamp(1.0, self.params.max_misfit.max(1.0));
+        let scale = median(results.iter().filter_map(|r| r.test.map(|t| t.misfit())))
+            .unwrap_or(1.0)
+            .clamp(1.0, self.params.max_misfit.max(1.0));
+        let coil_faults = self.coil_faults(&results);
         let ratios = self.noise_ratios(amp);
         let mut channels = vec![None; self.channels.len()];
-        for (g, (steps, test)) in self.groups.iter_mut().zip(results) {
-            let p = test.map_or(f64::NAN, |t| t.p_value_scaled(scale));
-            let unsteady = steps
+        for (g, r) in self.groups.iter_mut().zip(results) {
+            let p = r.test.map_or(f64::NAN, |t| t.p_value_scaled(scale));
+            let unsteady = r
+                .steps
                 .iter()
                 .any(|(i, _)| ratios[*i] > self.params.max_noise_ratio);
-            for (i, mut s) in steps {
-                if test.is_some() {
-                    s.p_value = p;
-                    if s.status == Status::Ok && (p.is_nan() || p < self.params.false_alarm) {
-                        s.status = Status::PoorFit;
-                    }
-                }
+            for (i, mut s) in r.steps {
                 s.noise_ratio = ratios[i];
-                if s.status == Status::Ok && unsteady {
+                if r.test.is_some() {
+                    s.p_value = p;
+                }
+                // The cause where it is known: a faulty coil before the residual it leaves.
+                let flag = if s.status != Status::Ok {
+                    None
+                } else if let Some(f) = coil_faults.first() {
+                    Some(Flag::Coil(f.coil))
+                } else if r.test.is_some() && (p.is_nan() || p < self.params.false_alarm) {
+                    Some(Flag::Residual)
+                } else if unsteady {
+                    Some(Flag::Unsteady)
+                } else {
+                    channel_flag(&self.params, &self.channels[i], &s.gain_vector)
+                };
+                if flag.is_some() {
                     s.status = Status::PoorFit;
+                    s.flag = flag;
                 }
                 g.ok &= s.status == Status::Ok;
                 channels[i] = Some(s);
@@ -588,16 +739,82 @@ impl<'m> Tracker<'m> {
         Ok(Step {
             time,
             allowance_scale: scale,
+            coil_faults,
             channels: channels
                 .into_iter()
                 .map(|c| c.expect("every channel belongs to a group"))
                 .collect(),
         })
     }
+
+    /// The coils whose window residuals stand out from the other coils' on the array's sensors
+    /// (module doc, "Faults of the coils"), most misfitting first.
+    fn coil_faults(&self, results: &[GroupUpdate]) -> Vec<CoilFault> {
+        let deletions: Vec<&Vec<fit::Deletion>> = results
+            .iter()
+            .filter_map(|r| r.deletions.as_ref())
+            .collect();
+        let per_coil: Vec<(f64, f64)> = (0..self.model.coils.len())
+            .map(|e| {
+                let misfit = median(deletions.iter().map(|d| d[e].chi2 / d[e].mean));
+                let scale = median(deletions.iter().map(|d| d[e].scale));
+                (misfit.unwrap_or(f64::NAN), scale.unwrap_or(f64::NAN))
+            })
+            .collect();
+        let typical = median(per_coil.iter().map(|c| c.0)).unwrap_or(1.0).max(1.0);
+        let mut faults: Vec<CoilFault> = per_coil
+            .iter()
+            .enumerate()
+            .map(|(coil, &(m, scale))| CoilFault {
+                coil,
+                misfit: m / typical,
+                scale,
+            })
+            .filter(|f| {
+                f.misfit > self.params.max_coil_misfit
+                    && (f.scale.is_nan()
+                        || (f.scale - 1.0).abs() > self.params.coil_scale_tolerance)
+            })
+            .collect();
+        faults.sort_by(|a, b| b.misfit.total_cmp(&a.misfit));
+        faults
+    }
 }
 
-/// A group's channel steps and its residual test.
-type GroupUpdate = (Vec<(usize, ChannelStep)>, Option<fit::ResidualTest>);
+/// The median of the finite values, `None` when there are none.
+fn median(values: impl Iterator<Item = f64>) -> Option<f64> {
+    let mut v: Vec<f64> = values.filter(|x| x.is_finite()).collect();
+    v.sort_by(f64::total_cmp);
+    let n = v.len();
+    match n {
+        0 => None,
+        _ if n % 2 == 1 => Some(v[n / 2]),
+        _ => Some(0.5 * (v[n / 2 - 1] + v[n / 2])),
+    }
+}
+
+/// Whether a channel's tracked vector gain `gain` departs from its calibration `start` (module
+/// doc, "Faults of the channels"): its size by more than [`TrackParams::max_gain_change`], its axis
+/// by more than [`TrackParams::max_axis_turn`].
+fn channel_flag(params: &TrackParams, start: &StartChannel, gain: &Vec3) -> Option<Flag> {
+    let g0 = &start.gain_vector;
+    let ratio = gain.norm() / g0.norm();
+    let k = params.max_gain_change;
+    if !(ratio >= 1.0 / k && ratio <= k) {
+        Some(Flag::Gain)
+    } else if gain.angle(g0) > params.max_axis_turn {
+        Some(Flag::Axis)
+    } else {
+        None
+    }
+}
+
+/// A group's channel steps, its residual test and its coils left out in turn.
+struct GroupUpdate {
+    steps: Vec<(usize, ChannelStep)>,
+    test: Option<fit::ResidualTest>,
+    deletions: Option<Vec<fit::Deletion>>,
+}
 
 struct Ctx<'a> {
     model: &'a Model,
@@ -615,6 +832,8 @@ struct Measurement {
     converged: bool,
     /// The chi-square test of the window's residual at z.
     test: Option<fit::ResidualTest>,
+    /// Each coil left out in turn, at z.
+    deletions: Option<Vec<fit::Deletion>>,
 }
 
 /// The window's observations of a group: one per active channel and coil, weights 1/σ.
@@ -708,7 +927,11 @@ impl Ctx<'_> {
             Err(Status::BadInput)
         } else {
             match self.params.update {
-                Update::FirstOrder => self.first_order(&r0, &y, &sd).ok_or(Status::Unidentifiable),
+                // The first-order step, or LM where it cannot solve or lands away from the minimum.
+                Update::FirstOrder => self
+                    .first_order(&r0, &y, &sd)
+                    .or_else(|| self.lm(&r0, &start, &y, &sd))
+                    .ok_or(Status::Unidentifiable),
                 Update::Lm => self.lm(&r0, &start, &y, &sd).ok_or(Status::NotConverged),
             }
         };
@@ -729,15 +952,26 @@ impl Ctx<'_> {
                             p_value: f64::NAN,
                             noise_ratio: f64::NAN,
                             status,
+                            flag: None,
                         },
                     )
                 })
                 .collect::<Vec<_>>()
         };
         let m = match measured {
-            Ok(m) if m.z.iter().all(|v| v.is_finite()) => m,
-            Ok(_) => return (failed(g, Status::NotConverged), None),
-            Err(status) => return (failed(g, status), None),
+            Ok(m) if m.z.iter().all(|v| v.is_finite()) => Ok(m),
+            Ok(_) => Err(Status::NotConverged),
+            Err(status) => Err(status),
+        };
+        let m = match m {
+            Ok(m) => m,
+            Err(status) => {
+                return GroupUpdate {
+                    steps: failed(g, status),
+                    test: None,
+                    deletions: None,
+                }
+            }
         };
         // Measurement matrix: z = [r, g_active…] picks from x = [r, (v), g_1…].
         let n = g.x.len();
@@ -851,13 +1085,18 @@ impl Ctx<'_> {
                         p_value: f64::NAN,
                         noise_ratio: f64::NAN,
                         status,
+                        flag: None,
                     },
                 )
             })
             .collect();
         // Only sensors whose every channel is ok enter the rigid fit.
         g.ok = out.iter().all(|(_, s)| s.status == Status::Ok);
-        (out, test)
+        GroupUpdate {
+            steps: out,
+            deletions: test.and(m.deletions),
+            test,
+        }
     }
 
     /// Eqs. 5–6 about r0 and the propagated covariance (module doc).
@@ -940,18 +1179,23 @@ impl Ctx<'_> {
         for (c, gc) in est.gains.iter().enumerate() {
             z.fixed_rows_mut::<3>(3 + 3 * c).copy_from(gc);
         }
-        // The residual test at the estimate, with the full models (only where it can judge: a
-        // model with an error estimate).
-        let test = self.error.and_then(|error| {
-            let obs = observations(y, sd);
-            GroupProblem::new(self.model, self.table, &obs, est.position, &est.gains)
-                .residual_test(Some(error))
-        });
+        // The estimate is the window's only where one Gauss–Newton step from it stays within its
+        // noise: away from the minimum (a step beyond the expansion's reach) the caller runs LM.
+        let obs = observations(y, sd);
+        let problem = GroupProblem::new(self.model, self.table, &obs, est.position, &est.gains);
+        let step = problem.position_step()?;
+        let limit = FIRST_ORDER_MAX_STEP * FIRST_ORDER_MAX_STEP;
+        let settled = step.norm_squared() <= limit * cov.view((0, 0), (3, 3)).trace();
+        if !settled {
+            return None;
+        }
+        let (test, deletions) = self.checks(&problem);
         Some(Measurement {
             z,
             r: cov,
             converged: true,
             test,
+            deletions,
         })
     }
 
@@ -970,14 +1214,27 @@ impl Ctx<'_> {
         // The noise's covariance alone, (JᵀJ)⁻¹ with known noise: the chi-square inflation that
         // `calibrate` applies when the residual exceeds the noise would count the models' error,
         // which is the same in every window (a bias of the trace, not a scatter).
+        let (test, deletions) = self.checks(&problem);
         Some(Measurement {
             z,
             r: unc.covariance / unc.inflation,
             converged,
-            test: self
-                .error
-                .and_then(|error| problem.residual_test(Some(error))),
+            test,
+            deletions,
         })
+    }
+
+    /// The residual test at a window's estimate (only where it can judge: a model with an error
+    /// estimate) and each coil left out in turn.
+    fn checks(
+        &self,
+        problem: &GroupProblem,
+    ) -> (Option<fit::ResidualTest>, Option<Vec<fit::Deletion>>) {
+        let test = self
+            .error
+            .and_then(|error| problem.residual_test(Some(error)));
+        let deletions = problem.excitation_deletions(self.model.coils.len(), self.error);
+        (test, deletions)
     }
 }
 
@@ -1037,6 +1294,133 @@ pub struct Session<'m> {
     end: usize,
     /// The lock-in of the windows, which all have one length and the same drives.
     windows: lockin::SlidingWindows,
+    /// What the tracking found so far (module doc, "Warnings").
+    warnings: Vec<Warning>,
+}
+
+/// Share of a window's samples at its extreme value that marks a channel as saturated (a
+/// continuous signal reaches its maximum once).
+pub const SATURATED_SHARE: f64 = 0.01;
+
+/// Something a [`Session`] found that the user must know: the statuses say which rows it spoils,
+/// this says why (module doc, "Warnings").
+#[derive(Clone, Debug, PartialEq)]
+pub enum Warning {
+    /// Not every drive is on for the whole time the drives are on: only `from`..`to` s, the time
+    /// every drive is on, is tracked.
+    Shortened {
+        /// The drive that starts last or stops first.
+        drive: String,
+        /// The time tracked (s).
+        from: f64,
+        /// Its end (s).
+        to: f64,
+        /// The time some drive is on (s).
+        span: (f64, f64),
+    },
+    /// A coil was found faulty ([`CoilFault`]) in `windows` windows between `first` and `last`.
+    Coil {
+        /// Coil (drive) name.
+        coil: String,
+        /// Its drive frequency (Hz).
+        frequency: f64,
+        /// Centre of the first and the last window it was faulty in (s).
+        first: f64,
+        /// See `first`.
+        last: f64,
+        /// Windows it was faulty in.
+        windows: usize,
+        /// Smallest and largest [`CoilFault::scale`].
+        scale: (f64, f64),
+    },
+    /// A channel was flagged for a fault of its own ([`Flag::Gain`], [`Flag::Axis`],
+    /// [`Flag::Saturated`]).
+    Channel {
+        /// Channel name.
+        channel: String,
+        /// The check.
+        flag: Flag,
+        /// Centre of the first and the last window it was flagged in (s).
+        first: f64,
+        /// See `first`.
+        last: f64,
+        /// Windows it was flagged in.
+        windows: usize,
+    },
+}
+
+impl std::fmt::Display for Warning {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        use crate::io::fmt_num as n;
+        match self {
+            Warning::Shortened {
+                drive,
+                from,
+                to,
+                span,
+            } => write!(
+                f,
+                "drive `{drive}` is on only from {} s to {} s of the drives' {} s to {} s: only that \
+                 time can be tracked",
+                n(*from),
+                n(*to),
+                n(span.0),
+                n(span.1)
+            ),
+            Warning::Coil {
+                coil,
+                frequency,
+                first,
+                last,
+                windows,
+                scale,
+            } => write!(
+                f,
+                "coil `{coil}` ({} Hz) is faulty from {} s to {} s ({windows} windows): its responses \
+                 are {:.3} to {:.3} times what the other coils predict at the sensors (a dead or \
+                 failing coil, or a wrong amplitude, frequency or phase in the recording's drives); \
+                 every sensor is poor-fit there",
+                n(*frequency),
+                n(*first),
+                n(*last),
+                scale.0,
+                scale.1
+            ),
+            Warning::Channel {
+                channel,
+                flag,
+                first,
+                last,
+                windows,
+            } => {
+                let what = match flag {
+                    Flag::Gain => "its gain is far from its calibrated one (a collapsed or wrong gain)",
+                    Flag::Axis => "its axis turned far from its calibrated one (a flipped polarity?)",
+                    Flag::Saturated => "its samples sit at their extremes (it saturates)",
+                    _ => "it fails a check",
+                };
+                write!(
+                    f,
+                    "channel `{channel}`: {what} from {} s to {} s ({windows} windows); it is not ok there",
+                    n(*first),
+                    n(*last)
+                )
+            }
+        }
+    }
+}
+
+/// Whether a window's samples of one channel sit at their extreme value for at least
+/// [`SATURATED_SHARE`] of the window (and 3 samples).
+fn saturated(row: ndarray::ArrayView1<f64>) -> bool {
+    let (lo, hi) = row
+        .iter()
+        .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), &v| {
+            (a.min(v), b.max(v))
+        });
+    let need = ((row.len() as f64 * SATURATED_SHARE).ceil() as usize).max(3);
+    let at = |x: f64| row.iter().filter(|&&v| v == x).count();
+    at(hi) >= need || at(lo) >= need
 }
 
 /// The model restricted to the coils named by `drives`, in the drives' order, and the drives: every
@@ -1082,6 +1466,35 @@ pub fn driven_model(model: &Model, drives: &[Drive]) -> Result<Model> {
         point_share: err.point_share,
     });
     Ok(driven)
+}
+
+/// [`Warning::Shortened`] when the drive that starts last or stops first leaves more than one
+/// drive cycle of the time some drive is on untracked.
+fn shortened(drives: &[Drive]) -> Option<Warning> {
+    let fold = |f: fn(f64, f64) -> f64, init: f64, key: fn(&Drive) -> f64| {
+        drives.iter().map(key).fold(init, f)
+    };
+    let span = (
+        fold(f64::min, f64::INFINITY, |d| d.start),
+        fold(f64::max, f64::NEG_INFINITY, |d| d.stop),
+    );
+    let (from, to) = (
+        fold(f64::max, f64::NEG_INFINITY, |d| d.start),
+        fold(f64::min, f64::INFINITY, |d| d.stop),
+    );
+    let cycle = 1.0 / fold(f64::min, f64::INFINITY, |d| d.frequency);
+    if span.1 - span.0 - (to - from) <= cycle {
+        return None;
+    }
+    let drive = drives
+        .iter()
+        .find(|d| d.stop == to && to < span.1 || d.start == from && from > span.0)?;
+    Some(Warning::Shortened {
+        drive: drive.name.clone(),
+        from,
+        to,
+        span,
+    })
 }
 
 impl<'m> Session<'m> {
@@ -1160,7 +1573,9 @@ impl<'m> Session<'m> {
             )));
         }
         let tracker = Tracker::new(model, start, params)?;
+        let warnings = shortened(drives).into_iter().collect();
         Ok(Session {
+            warnings,
             tracker,
             rows,
             drives: drives.to_vec(),
@@ -1176,6 +1591,76 @@ impl<'m> Session<'m> {
     /// The tracker.
     pub fn tracker(&self) -> &Tracker<'m> {
         &self.tracker
+    }
+
+    /// What the tracking found so far (module doc, "Warnings"): a shortened track from the start,
+    /// then each faulty coil and channel with the time it was found in.
+    pub fn warnings(&self) -> &[Warning] {
+        &self.warnings
+    }
+
+    /// Adds a step's faulty coils and channels to the warnings.
+    fn note(&mut self, step: &Step) {
+        let t = step.time;
+        for f in &step.coil_faults {
+            let coil = &self.drives[f.coil];
+            let found = self.warnings.iter_mut().find_map(|w| match w {
+                Warning::Coil {
+                    coil: c,
+                    last,
+                    windows,
+                    scale,
+                    ..
+                } if *c == coil.name => Some((last, windows, scale)),
+                _ => None,
+            });
+            match found {
+                Some((last, windows, scale)) => {
+                    *last = t;
+                    *windows += 1;
+                    *scale = (scale.0.min(f.scale), scale.1.max(f.scale));
+                }
+                None => self.warnings.push(Warning::Coil {
+                    coil: coil.name.clone(),
+                    frequency: coil.frequency,
+                    first: t,
+                    last: t,
+                    windows: 1,
+                    scale: (f.scale, f.scale),
+                }),
+            }
+        }
+        for (c, s) in self.tracker.channels.iter().zip(&step.channels) {
+            let Some(flag) = s
+                .flag
+                .filter(|f| matches!(f, Flag::Gain | Flag::Axis | Flag::Saturated))
+            else {
+                continue;
+            };
+            let found = self.warnings.iter_mut().find_map(|w| match w {
+                Warning::Channel {
+                    channel,
+                    flag: g,
+                    last,
+                    windows,
+                    ..
+                } if *channel == c.name && *g == flag => Some((last, windows)),
+                _ => None,
+            });
+            match found {
+                Some((last, windows)) => {
+                    *last = t;
+                    *windows += 1;
+                }
+                None => self.warnings.push(Warning::Channel {
+                    channel: c.name.clone(),
+                    flag,
+                    first: t,
+                    last: t,
+                    windows: 1,
+                }),
+            }
+        }
     }
 
     /// Samples in one window.
@@ -1245,8 +1730,20 @@ impl<'m> Session<'m> {
                         sd[(i, e)] = d.sd_in_phase;
                     }
                 }
+                // A saturated channel's responses are not its responses.
+                let a = first - offset;
+                let clipped: Vec<usize> = (0..n)
+                    .filter(|&i| saturated(data.slice(ndarray::s![self.rows[i], a..a + len])))
+                    .collect();
+                for &i in &clipped {
+                    values.row_mut(i).fill(f64::NAN);
+                }
                 let time = (first as f64 + (len as f64 - 1.0) / 2.0) / fs;
-                let step = self.tracker.update(time, &Amplitudes { values, sd })?;
+                let mut step = self.tracker.update(time, &Amplitudes { values, sd })?;
+                for &i in &clipped {
+                    step.channels[i].flag = Some(Flag::Saturated);
+                }
+                self.note(&step);
                 on_step(&step, &self.tracker);
                 done += 1;
                 self.next = first + self.step;
