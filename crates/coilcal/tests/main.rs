@@ -24,6 +24,7 @@ mod relative_compare;
 mod selfcal;
 mod selfcal_dac;
 mod track;
+mod track_faults;
 mod track_recording;
 mod track_residual;
 mod uncertainty;
