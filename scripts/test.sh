@@ -20,7 +20,8 @@ if cargo nextest --version >/dev/null 2>&1; then
 else
     cargo test --workspace --lib --bins --tests --examples
 fi
-cargo test --doc -p coilcal
+# The same selection as the build (a `-p` would resolve other features and compile the library again).
+cargo test --workspace --doc
 
 VENV=${COILCAL_PYENV:-$ROOT/target/pyenv}
 if [ ! -x "$VENV/bin/python" ]; then

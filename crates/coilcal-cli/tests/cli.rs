@@ -1073,6 +1073,7 @@ fn lockin_refuses_bad_recordings_naming_the_file_and_the_fault() {
 }
 
 #[test]
+#[ignore = "acceptance run (minutes in a debug build): scripts/test-slow.sh, which CI runs"]
 fn demo_compare_presets_puts_both_labs_and_refinement_side_by_side() {
     let dir = tempdir();
     let run = coilcal(dir.path(), ["demo", "--compare-presets", "-o", "out"]);
@@ -1133,6 +1134,7 @@ fn demo_compare_presets_puts_both_labs_and_refinement_side_by_side() {
 /// within ±30 % of the published value, and the joint geometry localizes the phantom better than
 /// the separate one on every seed.
 #[test]
+#[ignore = "acceptance run (minutes in a debug build): scripts/test-slow.sh, which CI runs"]
 fn demo_seeds_tabulates_the_paper_rows_and_paper_realistic_lands_within_30_percent() {
     let dir = tempdir();
     let run = coilcal(

@@ -434,6 +434,7 @@ fn paper_lab_fluxgate_errors_halve_with_scales_and_refinement() {
 /// designed fields' model error: 1.18x on these seeds, 1.13x over 5. The single-coil scales (truly 1)
 /// lie within their sd, the models' error included (RMS z 0.77 over 5 seeds; 1.42 without it).
 #[test]
+#[ignore = "acceptance run (minutes in a debug build): scripts/test-slow.sh, which CI runs"]
 fn clean_lab_exact_placements_no_worse_with_scales() {
     use coilcal::model::refine::{self, RefineParams};
     use coilcal::model::{self as coil_model, FitParams};

@@ -132,6 +132,7 @@ fn paper_lab(
 /// below 0.8). The estimates are the same, and the current errors explain most of the residual.
 /// With 8 references the joint sd give 1.21, 1.40, 1.25 (asserted within 0.7-1.5 too).
 #[test]
+#[ignore = "acceptance run (minutes in a debug build): scripts/test-slow.sh, which CI runs"]
 fn the_designed_currents_dac_error_is_counted_in_the_sd() {
     let mut acc = [[(0.0, 0); 3]; 4];
     for seed in 2022..2030 {
