@@ -64,12 +64,17 @@ pub fn parse_scale_prior(s: &str) -> Result<ScalePrior, String> {
     })
 }
 
+/// The largest `--current-sd` (A): the error of a coil current no lab's drive reaches (coil sets are
+/// driven with micro- to a few amperes); a larger one is a unit slip, and its square would swamp
+/// every other term of the sd.
+pub const MAX_CURRENT_SD: f64 = 10.0;
+
 /// `--current-sd` of `calibrate --coil-scales` and `self-calibrate`: a current with its unit (A, mA,
-/// uA or µA), ≥ 0, returned in A.
+/// uA or µA), from 0 (an exact drive) to [`MAX_CURRENT_SD`], returned in A.
 pub fn parse_current_sd(s: &str) -> Result<f64, String> {
     let t = s.trim();
     // Longest unit first, so that `mA` is not read as `A`.
-    [("mA", 1e-3), ("uA", 1e-6), ("µA", 1e-6), ("A", 1.0)]
+    let amps = [("mA", 1e-3), ("uA", 1e-6), ("µA", 1e-6), ("A", 1.0)]
         .iter()
         .find_map(|(u, f)| {
             t.strip_suffix(u)
@@ -79,7 +84,14 @@ pub fn parse_current_sd(s: &str) -> Result<f64, String> {
         .filter(|x| x.is_finite() && *x >= 0.0)
         .ok_or_else(|| {
             format!("`{s}` is not a current with its unit, e.g. 30uA or 0.03mA (A, mA, uA or µA), at least 0")
-        })
+        })?;
+    if amps > MAX_CURRENT_SD {
+        return Err(format!(
+            "`{s}` is {amps:.3e} A, beyond any lab's coil currents: a current's sd is at most {MAX_CURRENT_SD} A \
+             (a DAC's resolution is micro- to milliamperes; check the unit, e.g. 30uA)"
+        ));
+    }
+    Ok(amps)
 }
 
 /// The session of each assembled channel from channels.tsv (`session`; one session, `all`, for
@@ -284,7 +296,7 @@ mod tests {
             let v = parse_current(text).unwrap();
             assert!((v - amps).abs() <= 1e-12 * amps, "{text}: {v}");
         }
-        for bad in ["30", "-1mA", "30 mV", "nanA", "infA", ""] {
+        for bad in ["30", "-1mA", "30 mV", "nanA", "infA", "", "1e300A", "11A"] {
             let e = parse_current(bad).unwrap_err();
             assert!(e.contains("30uA"), "{bad}: {e}");
         }

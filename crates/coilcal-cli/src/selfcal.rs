@@ -142,7 +142,95 @@ fn read_references(path: &Path) -> Result<HashMap<String, Reference>> {
             path.display()
         );
     }
+    if crate::commands::unit_check() {
+        let points: Vec<coilcal::Vec3> = out.values().map(|r| r.position).collect();
+        io::units::check_positions(path, "reference positions", &points)?;
+    }
     Ok(out)
+}
+
+/// Refuses references none of which is a channel of the responses (naming them), and warns of those
+/// that are not.
+fn check_reference_names(
+    path: &Path,
+    references: &HashMap<String, Reference>,
+    responses: &io::Responses,
+) -> Result<()> {
+    let mut unknown: Vec<&str> = references
+        .keys()
+        .filter(|k| !responses.channels.contains(k))
+        .map(String::as_str)
+        .collect();
+    if unknown.is_empty() {
+        return Ok(());
+    }
+    unknown.sort_unstable();
+    let listed = format!(
+        "{}{}",
+        unknown
+            .iter()
+            .take(6)
+            .copied()
+            .collect::<Vec<_>>()
+            .join(", "),
+        if unknown.len() > 6 { ", ..." } else { "" }
+    );
+    if unknown.len() == references.len() {
+        return Err(UsageError(format!(
+            "{}: none of its {} reference channels ({listed}) is a channel of the responses (e.g. {}): the \
+             reference rows' `channel` must name the responses' channels exactly (case-sensitive)",
+            path.display(),
+            unknown.len(),
+            responses.channels.iter().take(3).cloned().collect::<Vec<_>>().join(", ")
+        ))
+        .into());
+    }
+    eprintln!(
+        "warning: {}: {} reference channels have no responses and are not used: {listed}",
+        path.display(),
+        unknown.len(),
+    );
+    Ok(())
+}
+
+/// Refuses reference channels whose axis is far from their own nominal axis (channels.tsv) and close
+/// to that of another channel of their sensor: the axes of a sensor's reference rows swapped, which
+/// would otherwise show only as a fit that cannot determine the coil fields.
+fn check_reference_axes(
+    path: &Path,
+    references: &HashMap<String, Reference>,
+    channels: &[calibrate::Channel],
+) -> Result<()> {
+    let near = 30f64.to_radians().cos();
+    let far = 60f64.to_radians().cos();
+    let mut swapped: Vec<String> = Vec::new();
+    for c in channels {
+        let (Some(r), Some(own)) = (references.get(&c.name), c.nominal) else {
+            continue;
+        };
+        if r.axis.dot(&own.axis) > far {
+            continue;
+        }
+        let sibling = channels.iter().find(|o| {
+            o.name != c.name
+                && o.sensor == c.sensor
+                && o.nominal.is_some_and(|n| r.axis.dot(&n.axis) > near)
+        });
+        if let Some(o) = sibling {
+            swapped.push(format!("{} reads along {}'s nominal axis", c.name, o.name));
+        }
+    }
+    if swapped.is_empty() {
+        return Ok(());
+    }
+    Err(UsageError(format!(
+        "{}: the axes of reference channels look swapped ({}): each is more than 60° from its own nominal axis \
+         (channels.tsv) and within 30° of another channel's of its sensor; give every reference row its own \
+         channel's axis",
+        path.display(),
+        swapped.join("; ")
+    ))
+    .into())
 }
 
 /// What the reference check found (`--reference-check`).
@@ -272,23 +360,8 @@ pub fn run(args: &SelfCalibrateArgs) -> Result<()> {
     for w in &assembled.warnings {
         eprintln!("warning: {w}");
     }
-    let unknown: Vec<&String> = references
-        .keys()
-        .filter(|k| !responses.channels.contains(k))
-        .collect();
-    if !unknown.is_empty() {
-        eprintln!(
-            "warning: {}: {} reference channels have no responses and are not used: {}",
-            args.references.display(),
-            unknown.len(),
-            unknown
-                .iter()
-                .take(6)
-                .map(|s| s.as_str())
-                .collect::<Vec<_>>()
-                .join(", ")
-        );
-    }
+    check_reference_names(&args.references, &references, &responses)?;
+    check_reference_axes(&args.references, &references, &assembled.channels)?;
     let refs: Vec<Option<Reference>> = assembled
         .channels
         .iter()
@@ -468,6 +541,20 @@ pub fn run(args: &SelfCalibrateArgs) -> Result<()> {
             )
         };
         eprintln!("{}: {who}: {why}", status.as_str());
+    }
+    // A run that calibrates none of its free channels has failed, whatever it writes of the references.
+    let calibrated = results
+        .iter()
+        .zip(&refs)
+        .filter(|(r, reference)| {
+            reference.is_none() && matches!(r.status, Status::Ok | Status::PoorFit)
+        })
+        .count();
+    if calibrated == 0 {
+        anyhow::bail!(
+            "no free channel could be calibrated (see the reasons above): only the references have a geometry; \
+             nothing was written"
+        );
     }
     let rows: Vec<CalibrationRow> = results.iter().map(calibration_row).collect();
     let mut tx = io::Outputs::new();

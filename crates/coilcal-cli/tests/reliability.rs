@@ -2673,3 +2673,93 @@ fn a_designed_excitation_with_a_wrong_drive_amplitude_is_named_with_its_ratio_an
         run.context()
     );
 }
+
+// ------------------------------------------------------------------- issue 21: the rest, item 4
+
+/// `refs.tsv` in `dir`: the truth rows of the quick-start sensors `s0001` to `s0004`, each cell
+/// changed by `edit(row, header)`.
+fn write_references(dir: &Path, name: &str, edit: impl Fn(&mut Vec<String>, &[String])) {
+    let lines = Lines::read(&dir.join("truth.tsv"));
+    let header = lines.0[0].clone();
+    let mut out = vec![header.join("\t")];
+    for row in lines.0.iter().skip(1) {
+        if ["s0001", "s0002", "s0003", "s0004"].contains(&row[1].as_str()) {
+            let mut row = row.clone();
+            edit(&mut row, &header);
+            out.push(row.join("\t"));
+        }
+    }
+    std::fs::write(dir.join(name), out.join("\n") + "\n").unwrap();
+}
+
+fn self_calibrate_args<'a>(references: &'a str, extra: &[&'a str]) -> Vec<&'a str> {
+    let mut args = vec![
+        "self-calibrate",
+        "--responses",
+        "responses.tsv",
+        "--references",
+        references,
+        "--channels",
+        "channels.tsv",
+        "--excitations",
+        "excitations.tsv",
+        "--model",
+        "model.json",
+        "-o",
+        "cal.tsv",
+    ];
+    args.extend_from_slice(extra);
+    args
+}
+
+/// Issue 21: references in millimetres were written `ok` at −30.3 m with every other channel
+/// not-converged and exit 0; references that match no channel gave exit 1 without naming them;
+/// swapped reference axes said "channels do not sample the fields". Each is now refused up front.
+#[test]
+fn self_calibrate_references_are_unit_checked_named_and_their_axes_checked() {
+    let ws = workspace();
+    let d = ws.path();
+    write_references(d, "mm.tsv", |row, h| {
+        for c in ["x", "y", "z"] {
+            let i = h.iter().position(|x| x == c).unwrap();
+            row[i] = (row[i].parse::<f64>().unwrap() * 1e3).to_string();
+        }
+    });
+    refused(
+        d,
+        &self_calibrate_args("mm.tsv", &[]),
+        "mm.tsv",
+        &[
+            "reference positions",
+            "millimetres",
+            "divide the positions by 1000",
+        ],
+    );
+    write_references(d, "renamed.tsv", |row, _| row[0] = row[0].to_uppercase());
+    refused(
+        d,
+        &self_calibrate_args("renamed.tsv", &[]),
+        "renamed.tsv",
+        &["none of its", "CH0001", "ch0001"],
+    );
+    // The two channels of s0001 with each other's axis.
+    let lines = Lines::read(&d.join("truth.tsv"));
+    let (a, b) = (lines.0[1].clone(), lines.0[2].clone());
+    write_references(d, "swapped.tsv", |row, h| {
+        let other = match row[0].as_str() {
+            "ch0001" => &b,
+            "ch0002" => &a,
+            _ => return,
+        };
+        for c in ["nx", "ny", "nz"] {
+            let i = h.iter().position(|x| x == c).unwrap();
+            row[i] = other[i].clone();
+        }
+    });
+    refused(
+        d,
+        &self_calibrate_args("swapped.tsv", &[]),
+        "swapped.tsv",
+        &["look swapped", "ch0001 reads along ch0002's nominal axis"],
+    );
+}
