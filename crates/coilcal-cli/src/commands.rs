@@ -113,10 +113,32 @@ pub(crate) fn load_model(path: &Path) -> Result<Model> {
     Model::from_file(&file).with_context(|| format!("in {}", path.display()))
 }
 
+/// The most rows `basis` writes (points × basis functions).
+const MAX_BASIS_ROWS: usize = 1_000_000;
+
 pub fn basis(points: &Path, lmax: usize, output: &Path) -> Result<()> {
     check_output(output, &[points])?;
     let basis = Basis::new(lmax)?;
     let pts = io::read_points(points)?;
+    // Each row is held as text until the table is written (about 500 bytes).
+    let count = pts.len() * basis.len();
+    if count > MAX_BASIS_ROWS {
+        let fits = (1..=lmax)
+            .take_while(|&l| vsh::n_coeffs(l) * pts.len() <= MAX_BASIS_ROWS)
+            .last();
+        return Err(UsageError(format!(
+            "--lmax {lmax} at the {} points of {} makes {count} rows (about {:.1} GB while they are written), more \
+             than {MAX_BASIS_ROWS}: {}",
+            pts.len(),
+            points.display(),
+            count as f64 * 500.0 / 1e9,
+            match fits {
+                Some(l) => format!("give --lmax {l} or less, or fewer points"),
+                None => "give fewer points".to_string(),
+            }
+        ))
+        .into());
+    }
     let header: Vec<String> = ["x", "y", "z", "l", "m", "Bx", "By", "Bz"]
         .iter()
         .map(|s| s.to_string())

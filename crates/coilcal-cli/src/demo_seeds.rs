@@ -41,6 +41,15 @@ pub fn parse_seeds(text: &str) -> Result<Vec<u64>> {
     if seeds.is_empty() || seeds.len() > MAX_SEEDS {
         return Err(bad().into());
     }
+    // Each seed is a folder and a column of seeds.tsv: a repeat would run its demo again into the
+    // same folder and then fail on the table, after every demo has run.
+    if let Some(i) = (1..seeds.len()).find(|&i| seeds[..i].contains(&seeds[i])) {
+        return Err(UsageError(format!(
+            "--seeds {text:?}: seed {} is given twice; give each seed once",
+            seeds[i]
+        ))
+        .into());
+    }
     Ok(seeds)
 }
 
@@ -164,7 +173,7 @@ mod tests {
         );
         assert_eq!(parse_seeds("7, 3,9").unwrap(), [7, 3, 9]);
         assert_eq!(parse_seeds("5").unwrap(), [5]);
-        for bad in ["", "3-1", "a-b", "1,,2", "0-100", "1-"] {
+        for bad in ["", "3-1", "a-b", "1,,2", "0-100", "1-", "1,1", "4,2,4"] {
             assert!(parse_seeds(bad).is_err(), "{bad}");
         }
     }

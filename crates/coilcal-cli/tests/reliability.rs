@@ -2763,3 +2763,163 @@ fn self_calibrate_references_are_unit_checked_named_and_their_axes_checked() {
         &["look swapped", "ch0001 reads along ch0002's nominal axis"],
     );
 }
+
+/// Issue 21: `--current-sd 1e300A` was accepted; `--tail-degrees 100` aborted with a backtrace at
+/// 3.8 GB; `design --grid 0.001` (inside its range) aborted on allocation after 79 s. Each is refused before any work, saying what to give instead.
+#[test]
+fn runaway_sizes_are_refused_before_allocation_with_the_number() {
+    let ws = workspace();
+    let d = ws.path();
+    write_references(d, "refs.tsv", |_, _| {});
+    refused(
+        d,
+        &self_calibrate_args("refs.tsv", &["--current-sd", "1e300A"]),
+        "--current-sd",
+        &["beyond any lab's", "at most 10 A"],
+    );
+    refused(
+        d,
+        &self_calibrate_args("refs.tsv", &["--tail-degrees", "100"]),
+        "tail degrees",
+        &["GiB", "count at most"],
+    );
+    let started = std::time::Instant::now();
+    refused(
+        d,
+        &[
+            "design",
+            "--model",
+            "model.json",
+            "--grid",
+            "0.001",
+            "--noise",
+            "1e-13",
+            "--peak",
+            "1e-8",
+            "-o",
+            "d.tsv",
+        ],
+        "grid",
+        &[
+            "triaxial sensors",
+            "more than the 50000",
+            "use a spacing of at least",
+        ],
+    );
+    assert!(started.elapsed().as_secs() < 20, "{:?}", started.elapsed());
+    // basis at lmax 60 on 1000 points held 3.7 million rows of text (1.95 GB).
+    let points: Vec<String> = (0..1000)
+        .map(|i| format!("{}\t0.01\t0.02", i as f64 * 1e-4))
+        .collect();
+    std::fs::write(d.join("p.tsv"), format!("x\ty\tz\n{}\n", points.join("\n"))).unwrap();
+    refused(
+        d,
+        &["basis", "--points", "p.tsv", "--lmax", "60", "-o", "b.tsv"],
+        "--lmax 60",
+        &["3720000 rows", "give --lmax 30 or less"],
+    );
+    // A simulated recording of 10^7 s, or at 10 MHz, aborted on allocation.
+    for (name, config) in [
+        ("window.toml", "[phantom]\nwindow = 1e7\n"),
+        ("fs.toml", "[recording]\nsampling_frequency = 1e7\n"),
+    ] {
+        std::fs::write(d.join(name), config).unwrap();
+        let run = coilcal(d, ["simulate", "--config", name, "--motion", "-o", "sim"]);
+        run.assert_code(2)
+            .assert_stderr_has(&["GB, more than the 1.6 GB", "recording.sampling_frequency"]);
+    }
+    // Each seed is a folder and a column: a repeat ran every demo before failing on the table.
+    let started = std::time::Instant::now();
+    refused(
+        d,
+        &["demo", "--seeds", "1,1", "-o", "demo"],
+        "--seeds",
+        &["seed 1 is given twice"],
+    );
+    assert!(started.elapsed().as_secs() < 10, "{:?}", started.elapsed());
+}
+
+/// Issue 21: a JSON nested 100,000 deep overflowed the stack in calibrate, currents, fit-geometry
+/// and design (serde_json skips a value without a depth limit, and the exact-number reader
+/// recursed); a geometry.json of a 10^6-vertex polyline ran past 2 minutes. Both are refused when
+/// read, with the place.
+#[test]
+fn deep_json_and_huge_geometries_are_refused_when_read() {
+    let ws = workspace();
+    let d = ws.path();
+    let depth = 100_000;
+    let deep = format!(
+        "{{\"format\": \"coilcal-model/1\", \"x\": {}{}}}",
+        "[".repeat(depth),
+        "]".repeat(depth)
+    );
+    std::fs::write(d.join("deep.json"), deep).unwrap();
+    let cases: &[&[&str]] = &[
+        &["currents", "deep.json", "--peak", "1e-9", "-o", "e.tsv"],
+        &[
+            "calibrate",
+            "--model",
+            "deep.json",
+            "--responses",
+            "responses.tsv",
+            "-o",
+            "cal.tsv",
+        ],
+        &[
+            "fit-geometry",
+            "deep.json",
+            "--mapping",
+            "mapping.tsv",
+            "-o",
+            "g.json",
+        ],
+        &[
+            "design",
+            "--model",
+            "deep.json",
+            "--grid",
+            "0.01",
+            "--noise",
+            "1e-13",
+            "--peak",
+            "1e-8",
+            "-o",
+            "d.tsv",
+        ],
+    ];
+    for args in cases {
+        refused(
+            d,
+            args,
+            "deep.json",
+            &["more than 64 deep", "deep.json:1:99"],
+        );
+    }
+    let points: Vec<String> = (0..200_001)
+        .map(|i| {
+            let t = i as f64 * 1e-3;
+            format!("[{}, {}, 0.1]", 0.1 * t.cos(), 0.1 * t.sin())
+        })
+        .collect();
+    let geometry = format!(
+        "{{\"format\": \"coilcal-geometry/1\", \"coils\": [{{\"name\": \"c1\", \"elements\": [{{\"type\": \
+         \"polyline\", \"closed\": true, \"points\": [{}]}}]}}]}}",
+        points.join(", ")
+    );
+    std::fs::write(d.join("huge.json"), geometry).unwrap();
+    let started = std::time::Instant::now();
+    refused(
+        d,
+        &[
+            "fit-geometry",
+            "huge.json",
+            "--mapping",
+            "mapping.tsv",
+            "-o",
+            "g.json",
+        ],
+        "coils[0]",
+        &["200001", "more than the 100000", "`loop` elements"],
+    );
+    assert!(started.elapsed().as_secs() < 30, "{:?}", started.elapsed());
+}

@@ -1363,6 +1363,47 @@ fn apply(
     (nb, nd, states)
 }
 
+/// The most memory one normal matrix of the coil coefficients may take (bytes): 512 MiB, so that a
+/// degree or tail beyond what any array determines is refused before it is allocated, not by the
+/// allocator.
+pub const MAX_NORMAL_BYTES: f64 = 512.0 * 1024.0 * 1024.0;
+
+/// Bytes of the dense normal matrix of `n_coils` coils' coefficients up to degree `lmax` (the fit's,
+/// or the tail term's at `lmax + tail` capped at [`vsh::MAX_LMAX`]).
+fn normal_bytes(lmax: usize, n_coils: usize) -> f64 {
+    let unknowns = (vsh::n_coeffs(lmax) * n_coils) as f64;
+    8.0 * unknowns * unknowns
+}
+
+/// Refuses a fit (`tail` 0) or a tail term whose normal matrix would exceed [`MAX_NORMAL_BYTES`],
+/// naming its size and the most degrees that fit.
+fn check_normal_size(lmax: usize, tail: usize, n_coils: usize) -> Result<(), Error> {
+    let top = (lmax + tail).min(vsh::MAX_LMAX);
+    let bytes = normal_bytes(top, n_coils);
+    if bytes <= MAX_NORMAL_BYTES {
+        return Ok(());
+    }
+    let fits = (1..=vsh::MAX_LMAX)
+        .take_while(|&l| normal_bytes(l, n_coils) <= MAX_NORMAL_BYTES)
+        .last()
+        .unwrap_or(0);
+    let gib = bytes / (1024.0 * 1024.0 * 1024.0);
+    let limit = MAX_NORMAL_BYTES / (1024.0 * 1024.0 * 1024.0);
+    Err(Error::InvalidOption(if tail == 0 {
+        format!(
+            "lmax {lmax} for {n_coils} coils gives {} coefficients, whose normal matrix would take {gib:.1} GiB \
+             (at most {limit} GiB): use lmax {fits} or less",
+            vsh::n_coeffs(lmax) * n_coils
+        )
+    } else {
+        format!(
+            "{tail} tail degrees above lmax {lmax} (to degree {top}) for {n_coils} coils: the model error's normal \
+             matrix would take {gib:.1} GiB (at most {limit} GiB); count at most {} tail degrees",
+            fits.saturating_sub(lmax)
+        )
+    }))
+}
+
 /// Estimates the coils' fields and the free channels' geometry and gains together (module doc).
 ///
 /// `excitations`: every excitation the responses use, with its coil currents (its `beta` is not used);
@@ -1441,6 +1482,10 @@ fn fit_jointly(
             params.lmax,
             vsh::MAX_LMAX
         )));
+    }
+    check_normal_size(params.lmax, 0, coils.len())?;
+    if params.tail_degrees > 0 {
+        check_normal_size(params.lmax, params.tail_degrees, coils.len())?;
     }
     if excitations.iter().any(|e| e.currents.len() != coils.len()) {
         return Err(Error::Inconsistent(

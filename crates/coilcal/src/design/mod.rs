@@ -381,19 +381,45 @@ pub fn peak_drives(
     Ok((out, currents))
 }
 
+/// The most sensors [`grid_channels`] makes (each with three channels).
+pub const MAX_GRID_SENSORS: usize = 50_000;
+
+/// At least what one grid sensor costs a design (bytes): 2 million of them had taken 5.2 GB when the
+/// allocator gave up.
+const GRID_SENSOR_BYTES: f64 = 2.5e3;
+
 /// Triaxial sensors (three channels along x, y, z, gain 1 V/T) on a cubic grid of spacing `step` (m)
 /// through the origin, inside the ball of the model's reference radius: sensors `g0001`…, channels
-/// `g0001-x`….
+/// `g0001-x`…. At most [`MAX_GRID_SENSORS`], counted before any is made.
 pub fn grid_channels(model: &Model, step: f64) -> Result<Vec<DesignChannel>, Error> {
     let r = model.reference_radius;
     if !(step > 0.0 && step.is_finite()) || r / step > 100.0 {
         return Err(Error::InvalidOption(format!(
-            "--grid must be a spacing in m between {:.3e} and the mapped radius {r:.3e}, got {step}",
+            "the grid spacing must be in m between {:.3e} and the mapped radius {r:.3e}, got {step}",
             r / 100.0
         )));
     }
     let n = (r / step).floor() as i64;
-    let mut out = Vec::new();
+    // Count before allocating: each sensor costs its three channels here and its predicted
+    // covariance in the design.
+    let inside = |i: i64, j: i64, k: i64| {
+        Vec3::new(i as f64, j as f64, k as f64).norm() * step <= r * (1.0 + 1e-12)
+    };
+    let sensors: usize = (-n..=n)
+        .flat_map(|i| (-n..=n).map(move |j| (i, j)))
+        .map(|(i, j)| (-n..=n).filter(|&k| inside(i, j, k)).count())
+        .sum();
+    if sensors > MAX_GRID_SENSORS {
+        // The ball holds about (4π/3)(r/step)³ points.
+        let coarsest = r * (4.0 * std::f64::consts::PI / 3.0 / MAX_GRID_SENSORS as f64).cbrt();
+        return Err(Error::InvalidOption(format!(
+            "a grid of spacing {step:.3e} m over the mapped radius {r:.3e} m has {sensors} triaxial sensors, more \
+             than the {MAX_GRID_SENSORS} a design evaluates in reasonable time and memory (about {:.1} GB here); \
+             use a spacing of at least {coarsest:.3e} m",
+            sensors as f64 * GRID_SENSOR_BYTES / 1e9
+        )));
+    }
+    let mut out = Vec::with_capacity(3 * sensors);
     let mut s = 0;
     for i in -n..=n {
         for j in -n..=n {

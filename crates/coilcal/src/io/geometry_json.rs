@@ -219,6 +219,51 @@ fn element(v: &J, at: &str) -> Result<Element, JsonErr> {
     }
 }
 
+/// The most field sources a geometry may hold: loops, dipoles and polyline vertices together. Every
+/// field evaluation visits each of them, and a fit evaluates the field at every reading many times:
+/// a million-vertex polyline ran for minutes.
+pub const MAX_GEOMETRY_SOURCES: usize = 100_000;
+
+/// Refuses a geometry whose coils hold more than [`MAX_GEOMETRY_SOURCES`] sources, naming the
+/// largest coil, before any is built. Malformed entries are left to the full reading.
+fn check_size(list: &[J]) -> Result<(), JsonErr> {
+    let sources = |c: &J| -> usize {
+        let J::Obj(co) = c else { return 0 };
+        let Some((_, J::Arr(els))) = co.iter().find(|(k, _)| k == "elements") else {
+            return 0;
+        };
+        els.iter()
+            .map(|e| match e {
+                J::Obj(eo) => match eo.iter().find(|(k, _)| k == "points") {
+                    Some((_, J::Arr(p))) => p.len(),
+                    _ => 1,
+                },
+                _ => 1,
+            })
+            .sum()
+    };
+    let counts: Vec<usize> = list.iter().map(sources).collect();
+    let total: usize = counts.iter().sum();
+    if total <= MAX_GEOMETRY_SOURCES {
+        return Ok(());
+    }
+    let (worst, most) = counts
+        .iter()
+        .copied()
+        .enumerate()
+        .max_by_key(|&(_, n)| n)
+        .unwrap_or((0, 0));
+    Err(with_hint(
+        format!("coils[{worst}]"),
+        format!(
+            "the coils hold {total} loops, dipoles and polyline vertices (this one {most}), more than the \
+             {MAX_GEOMETRY_SOURCES} whose fields can be evaluated in reasonable time"
+        ),
+        "draw circular turns as `loop` elements (one each, exact) and polylines with fewer vertices (a few \
+         hundred per turn follow a smooth wire to better than 1e-4)",
+    ))
+}
+
 fn from_value(v: &J) -> Result<GeometryFile, JsonErr> {
     let o = as_object(v, "")?;
     let format = as_str(get(o, "", "format")?, "format")?;
@@ -252,6 +297,7 @@ fn from_value(v: &J) -> Result<GeometryFile, JsonErr> {
     if list.is_empty() {
         return Err(err("coils", "no coils; a geometry needs at least one"));
     }
+    check_size(list)?;
     let mut coils: Vec<Coil> = Vec::with_capacity(list.len());
     for (i, c) in list.iter().enumerate() {
         let at = format!("coils[{i}]");

@@ -127,8 +127,8 @@ pub(super) enum J {
     Obj(Vec<(String, J)>),
 }
 
-/// A parser for JSON text that `serde_json` has already accepted (so nesting depth is bounded by its
-/// recursion limit); returns `None` on anything unexpected rather than panicking.
+/// A parser for JSON text that `serde_json` has already accepted and [`check_depth`] bounded in depth;
+/// returns `None` on anything unexpected rather than panicking.
 pub(super) struct Parser<'a> {
     pub(super) text: &'a str,
     pub(super) i: usize,
@@ -828,6 +828,51 @@ pub fn parse_model(path: &Path, text: &str) -> Result<ModelFile, FileError> {
     from_value(&v).map_err(|e| to_file_error(path, e))
 }
 
+/// The deepest nesting of arrays and objects a coilcal JSON file may have: its own files nest 4
+/// deep. serde_json skips a value without a depth limit, and [`Parser`] recurses, so a file nested
+/// 100,000 deep would overflow the stack.
+pub const MAX_JSON_DEPTH: usize = 64;
+
+/// Refuses JSON text (already valid) nested deeper than [`MAX_JSON_DEPTH`], at the line and column of
+/// the bracket that goes too deep.
+fn check_depth(path: &Path, text: &str) -> Result<(), FileError> {
+    let (mut depth, mut line, mut column) = (0usize, 1usize, 0usize);
+    let (mut in_string, mut escaped) = (false, false);
+    for b in text.bytes() {
+        if b == b'\n' {
+            (line, column) = (line + 1, 0);
+        } else if b & 0xC0 != 0x80 {
+            column += 1;
+        }
+        if in_string {
+            match (escaped, b) {
+                (true, _) => escaped = false,
+                (false, b'\\') => escaped = true,
+                (false, b'"') => in_string = false,
+                _ => {}
+            }
+            continue;
+        }
+        match b {
+            b'"' => in_string = true,
+            b'[' | b'{' => {
+                depth += 1;
+                if depth > MAX_JSON_DEPTH {
+                    return Err(FileError::new(
+                        path,
+                        format!("the JSON nests arrays and objects more than {MAX_JSON_DEPTH} deep"),
+                    )
+                    .at_cell(line, column, None)
+                    .with_hint("coilcal's files nest a few levels deep; this is not a coil model or geometry (check how it was written)"));
+                }
+            }
+            b']' | b'}' => depth = depth.saturating_sub(1),
+            _ => {}
+        }
+    }
+    Ok(())
+}
+
 /// JSON text as a [`J`] value: an error for empty text (`empty`, `empty_hint`), for malformed JSON at
 /// serde's line and column (`truncated_hint` when it ends early).
 pub(super) fn parse_value(
@@ -843,6 +888,7 @@ pub(super) fn parse_value(
     if let Err(e) = serde_json::from_str::<serde::de::IgnoredAny>(text) {
         return Err(super::json_syntax_error(path, &e, truncated_hint));
     }
+    check_depth(path, text)?;
     let mut parser = Parser { text, i: 0 };
     parser.value().ok_or_else(|| {
         FileError::new(

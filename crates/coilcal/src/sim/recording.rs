@@ -77,6 +77,10 @@ pub const MAX_MAINS_HARMONICS: usize = 100;
 /// Longest recording a configuration may ask for (s).
 pub const MAX_DURATION: f64 = 3600.0;
 
+/// The most samples (channels × samples) one simulated recording may hold: 2·10⁸, 1.6 GB of f64,
+/// twice that while it is made. An hour of 48 channels at 1 kHz is 1.7·10⁸.
+pub const MAX_RECORDING_VALUES: f64 = 2e8;
+
 /// Random streams of the recordings: `STREAM_RECORDING + (recording << 16) + channel`.
 const STREAM_RECORDING: u64 = 0x5245_4300_0000;
 const STREAM_MOTION: u64 = 0x5245_4400_0000;
@@ -561,6 +565,19 @@ pub fn synthesize(
     seed: u64,
     stream_id: u64,
 ) -> Result<Synthesized, Error> {
+    let values = channels.len() as f64 * samples as f64;
+    if values > MAX_RECORDING_VALUES {
+        return Err(Error::InvalidOption(format!(
+            "a recording of {} channels × {samples} samples ({} s at {} Hz) would take {:.1} GB, more than the \
+             {:.1} GB a simulated recording may: shorten it (phantom.window, drive.window, \
+             recording.multiplex_duration, recording.motion_duration) or lower recording.sampling_frequency",
+            channels.len(),
+            fmt_num(samples as f64 / fs),
+            fmt_num(fs),
+            values * 8.0 / 1e9,
+            MAX_RECORDING_VALUES * 8.0 / 1e9
+        )));
+    }
     let ncoils = lab.coils.names.len();
     for d in drives {
         if let Source::Currents(i) = &d.source {
