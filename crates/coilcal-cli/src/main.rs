@@ -372,10 +372,10 @@ enum Command {
         #[arg(long)]
         calibration: PathBuf,
         /// Window length (s): at least one cycle of the slowest drive and 1/(frequency spacing).
-        #[arg(long, default_value_t = 1.0, value_parser = positive)]
+        #[arg(long, default_value_t = 1.0, value_parser = duration)]
         window: f64,
         /// Step between windows (s).
-        #[arg(long, default_value_t = 0.1, value_parser = positive)]
+        #[arg(long, default_value_t = 0.1, value_parser = duration)]
         step: f64,
         /// The update step.
         #[arg(long, value_enum, default_value_t = UpdateArg::FirstOrder)]
@@ -677,6 +677,19 @@ fn number_in(s: &str, ok: impl Fn(f64) -> bool, range: &str) -> Result<f64, Stri
 
 fn positive(s: &str) -> Result<f64, String> {
     number_in(s, |x| x > 0.0, "a finite number > 0 (SI units, e.g. 1e-9)")
+}
+
+/// The longest window or step a recording can have (s): a day.
+const MAX_SECONDS: f64 = 86_400.0;
+
+/// A time in s, > 0 and at most [`MAX_SECONDS`] (a larger one is a unit slip, and would be counted
+/// in samples beyond any recording).
+fn duration(s: &str) -> Result<f64, String> {
+    number_in(
+        s,
+        |x| x > 0.0 && x <= MAX_SECONDS,
+        "a duration in seconds > 0 and at most 86400 (a day)",
+    )
 }
 
 fn non_negative(s: &str) -> Result<f64, String> {

@@ -2765,7 +2765,9 @@ fn self_calibrate_references_are_unit_checked_named_and_their_axes_checked() {
 }
 
 /// Issue 21: `--current-sd 1e300A` was accepted; `--tail-degrees 100` aborted with a backtrace at
-/// 3.8 GB; `design --grid 0.001` (inside its range) aborted on allocation after 79 s. Each is refused before any work, saying what to give instead.
+/// 3.8 GB; `design --grid 0.001` (inside its range) aborted on allocation after 79 s;
+/// `design-mapping --radius -1` said "spacing must be between -2.000e-2 m and the radius -1.000e0 m".
+/// Each is refused before any work, saying what to give instead.
 #[test]
 fn runaway_sizes_are_refused_before_allocation_with_the_number() {
     let ws = workspace();
@@ -2807,6 +2809,21 @@ fn runaway_sizes_are_refused_before_allocation_with_the_number() {
         ],
     );
     assert!(started.elapsed().as_secs() < 20, "{:?}", started.elapsed());
+    refused(
+        d,
+        &[
+            "design-mapping",
+            "--grid",
+            "0.01",
+            "--radius=-1",
+            "--count",
+            "10",
+            "-o",
+            "dm.tsv",
+        ],
+        "radius",
+        &["must be a positive length", "got -1"],
+    );
     // basis at lmax 60 on 1000 points held 3.7 million rows of text (1.95 GB).
     let points: Vec<String> = (0..1000)
         .map(|i| format!("{}\t0.01\t0.02", i as f64 * 1e-4))
@@ -2828,6 +2845,24 @@ fn runaway_sizes_are_refused_before_allocation_with_the_number() {
         run.assert_code(2)
             .assert_stderr_has(&["GB, more than the 1.6 GB", "recording.sampling_frequency"]);
     }
+    // track --step 1e300 reported 18446744073709551615 samples.
+    refused(
+        d,
+        &[
+            "track",
+            "x.npy",
+            "--model",
+            "model.json",
+            "--calibration",
+            "truth.tsv",
+            "--step",
+            "1e300",
+            "-o",
+            "t.tsv",
+        ],
+        "--step",
+        &["at most 86400"],
+    );
     // Each seed is a folder and a column: a repeat ran every demo before failing on the table.
     let started = std::time::Instant::now();
     refused(

@@ -87,7 +87,12 @@ pub fn triaxial_placements(points: &[Vec3]) -> Vec<Placement> {
 
 /// Candidate points on a cubic grid of spacing `step` (m) inside the ball of `radius` about `centre`.
 pub fn grid_points(centre: &Vec3, radius: f64, step: f64) -> Result<Vec<Vec3>, Error> {
-    if !(step > 0.0 && step.is_finite() && radius > 0.0) || radius / step > 50.0 {
+    if !(radius.is_finite() && radius > 0.0) {
+        return Err(Error::InvalidOption(format!(
+            "the radius of the grid's ball must be a positive length (m), got {radius}"
+        )));
+    }
+    if !(step > 0.0 && step.is_finite()) || radius / step > 50.0 {
         return Err(Error::InvalidOption(format!(
             "the grid spacing must be between {:.3e} m and the radius {radius:.3e} m, got {step}",
             radius / 50.0
