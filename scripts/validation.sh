@@ -14,7 +14,7 @@
 #     finalfit  example final_fit_choice: --final-fit all / single-coils / auto, 5 seeds
 #     joint     example joint_separate: joint against separate OPM fits, one error source at a time
 #     selfcal   example selfcal_acceptance on the paper lab's array (SC_ARRAYS=paper), seed 2022
-#     bench     cargo bench -p coilcal --bench core, then the medians of every criterion run found
+#     bench     cargo bench -p coilcal-bench --bench core, then the medians of every criterion run found
 #   Sections not asked for are kept as they are in the existing docs/VALIDATION.md.
 # Environment: VALIDATION_WORK (scratch folder, default target/validation), SELFCAL_ARRAYS (the
 # self-calibration arrays, default `paper`; `paper,100,200,300` adds the helmets, much slower).
@@ -180,11 +180,11 @@ section_selfcal() {
 }
 
 section_bench() {
-    echo "Criterion medians of \`cargo bench -p coilcal --bench core\`, and of any other bench of"
-    echo "\`cargo bench -p coilcal\` whose results are in \`target/criterion\` (the date each was measured beside it)."
+    echo "Criterion medians of \`cargo bench -p coilcal-bench --bench core\`, and of any other bench of"
+    echo "\`cargo bench -p coilcal-bench\` whose results are in \`target/criterion\` (the date each was measured beside it)."
     echo
-    run bench cargo bench --quiet -p coilcal --bench core
-    [ "$(cat "$WORK/bench.rc")" -ne 0 ] && show bench '`cargo bench -p coilcal --bench core` failed:'
+    run bench cargo bench --quiet -p coilcal-bench --bench core
+    [ "$(cat "$WORK/bench.rc")" -ne 0 ] && show bench '`cargo bench -p coilcal-bench --bench core` failed:'
     echo "| benchmark | median | measured |"
     echo "|---|---|---|"
     find target/criterion -path '*/new/estimates.json' 2>/dev/null | sort | while read -r f; do
