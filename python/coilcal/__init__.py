@@ -454,6 +454,7 @@ def fit_model(
     *,
     coils=None,
     max_model_nrmse=0.05,
+    check_units=True,
     verbose=None,
 ):
     """Fit VSH models of the coils to a mapping (Eq. 4 of the paper), as ``coilcal fit-model``.
@@ -479,6 +480,10 @@ def fit_model(
     max_model_nrmse : float | None
         Refuse (``ValueError``) models whose cross-validated nRMSE exceeds this, as the command line's
         ``--max-model-nrmse``; None skips the check.
+    check_units : bool
+        Refuse (``ValueError``) positions that do not look like metres (spanning more than 3 m) and
+        fields that do not look like T/A (above 0.1 T/A), as the command line does; False skips the
+        check.
     verbose : bool | str | int | None
         Control verbosity of the logging output. If None, use the ``coilcal`` logger's level.
 
@@ -508,6 +513,7 @@ def fit_model(
                 None if origin is None else [float(x) for x in origin],
                 None if placements is None else [str(p) for p in placements],
                 max_model_nrmse,
+                bool(check_units),
             )
         model = Model(inner)
         logger.info(f"    {model!r}")

@@ -17,18 +17,61 @@ use pyo3::exceptions::{PyRuntimeError, PyValueError};
 use pyo3::prelude::*;
 use pyo3::types::{PyDict, PyList};
 
-use coilcal::calibrate::{self, CalibrateParams, RobustParams, Stage};
+use coilcal::calibrate::{self, Stage};
 use coilcal::io::export::{self as export, Fiducials, LengthUnit, MatchKind, RecordingChannel};
 use coilcal::io::{
     self, CalibrationRow, ChannelInfo, Excitations, FileError, ModelFile, Responses,
 };
-use coilcal::model::{self, FitParams};
-use coilcal::{Error, Vec3};
+use coilcal::jobs::{self, CoilModel, Words};
+use coilcal::model;
+use coilcal::{Error, Refused, Vec3};
 
 mod more;
 
 pub(crate) fn file_err(e: FileError) -> PyErr {
     PyValueError::new_err(e.to_string())
+}
+
+/// An option word, as the library spells it; the error names the keyword.
+pub(crate) fn word<T: Words>(keyword: &str, given: &str) -> PyResult<T> {
+    T::from_word(given).map_err(|e| {
+        let words: Vec<String> = e.words.iter().map(|w| format!("{w:?}")).collect();
+        PyValueError::new_err(format!(
+            "{keyword} must be one of {}, got {given:?}",
+            words.join(", ")
+        ))
+    })
+}
+
+/// A job's error, its refusals in this package's words (keywords, not flags).
+pub(crate) fn job_err(e: Error) -> PyErr {
+    match &e {
+        Error::Refused(Refused::TiltGainWithoutTilt) => PyValueError::new_err(
+            "tilt_gain is the gain part of the designed excitations' tilt and does nothing without it: give \
+             designed_tilt=\"on\" or \"auto\" with it, or leave tilt_gain out",
+        ),
+        Error::Refused(Refused::PoorModels { coils, max }) => PyValueError::new_err(format!(
+            "the models of {} fit their mapping (cross-validated where the model says) worse than max_model_nrmse {} %: {}; \
+             a poor model gives a wrong calibration that looks right. Refit with another lmax, check the mapping of \
+             those coils, or raise max_model_nrmse (None skips the check)",
+            coils.len(),
+            io::fmt_num(max * 100.0),
+            coils.join(", ")
+        )),
+        Error::Refused(Refused::PoorHeldOut { coils, of, max, lmax }) => PyValueError::new_err(format!(
+            "the models of {} of {of} coils predict held-out placements worse than max_model_nrmse {} % \
+             (the mapping cannot support lmax {lmax}): {}; map more placements, lower lmax, or raise \
+             max_model_nrmse (None skips the check)",
+            coils.len(),
+            max * 100.0,
+            coils.join(", ")
+        )),
+        Error::Refused(Refused::CannotHoldOut { lmax, .. }) => PyValueError::new_err(format!(
+            "the models' cross-validated nRMSE is unknown: the mapping cannot support lmax {lmax} with a tenth \
+             of its placements held out; map more placements or lower lmax (max_model_nrmse=None skips the check)"
+        )),
+        _ => lib_err(e),
+    }
 }
 
 pub(crate) fn lib_err(e: Error) -> PyErr {
@@ -205,7 +248,7 @@ impl PyModel {
 }
 
 #[pyfunction]
-#[pyo3(signature = (positions, directions, values, coils, lmax, origin=None, placements=None, max_model_nrmse=None))]
+#[pyo3(signature = (positions, directions, values, coils, lmax, origin=None, placements=None, max_model_nrmse=None, check_units=true))]
 #[allow(clippy::too_many_arguments)]
 fn fit_model(
     py: Python<'_>,
@@ -217,6 +260,7 @@ fn fit_model(
     origin: Option<[f64; 3]>,
     placements: Option<Vec<String>>,
     max_model_nrmse: Option<f64>,
+    check_units: bool,
 ) -> PyResult<PyModel> {
     let positions = vec3s(&positions.as_array(), "positions")?;
     let axes = unit_axes(vec3s(&directions.as_array(), "directions")?, "directions")?;
@@ -247,30 +291,26 @@ fn fit_model(
         coils,
         values: matrix(&v),
     };
-    let origin = origin.map(|o| Vec3::new(o[0], o[1], o[2]));
-    let (m, report) = py
-        .detach(|| model::fit(&mapping, &FitParams { lmax, origin }))
+    let input = jobs::fit_model::Input {
+        mapping: &mapping,
+        source: Path::new("the mapping"),
+    };
+    let options = jobs::fit_model::Options {
+        lmax: jobs::fit_model::Lmax::Fixed(lmax),
+        origin: origin.map(|o| Vec3::new(o[0], o[1], o[2])),
+        check_units,
+        ..Default::default()
+    };
+    let fitted = py
+        .detach(|| jobs::fit_model::fit(&input, &options))
         .map_err(lib_err)?;
     if let Some(max) = max_model_nrmse {
-        let errors = report
-            .cv_nrmse
-            .clone()
-            .unwrap_or_else(|| vec![f64::NAN; m.coils.len()]);
-        let poor = model::poor_models(&m.coils, &errors, max);
-        if !poor.is_empty() {
-            return Err(PyValueError::new_err(format!(
-                "the models of {} of {} coils predict held-out placements worse than max_model_nrmse {} % \
-                 (NaN: the mapping cannot support lmax {lmax} with placements held out): {}; map more placements, \
-                 lower lmax, or raise max_model_nrmse (None skips the check)",
-                poor.len(),
-                m.coils.len(),
-                max * 100.0,
-                poor.join(", ")
-            )));
-        }
+        jobs::fit_model::judge(&fitted, max).map_err(job_err)?;
     }
-    let file = m.to_file(&report);
-    Ok(PyModel { model: m, file })
+    Ok(PyModel {
+        model: fitted.model,
+        file: fitted.file,
+    })
 }
 
 #[pyfunction]
@@ -629,47 +669,8 @@ fn calibrate_py<'py>(
     designed_tilt: &str,
     tilt_gain: bool,
 ) -> PyResult<Bound<'py, PyDict>> {
-    // As `coilcal calibrate --final-fit` and `--designed-tilt`.
-    let final_fit = match final_fit {
-        "all" => calibrate::FinalFit::AllResponses,
-        "single-coils" => calibrate::FinalFit::SingleCoils,
-        "auto" => calibrate::FinalFit::Auto,
-        other => {
-            return Err(PyValueError::new_err(format!(
-                "final_fit must be \"auto\", \"all\" or \"single-coils\", got {other:?}"
-            )))
-        }
-    };
-    let designed_tilt = match designed_tilt {
-        "off" => calibrate::DesignedTilt::Off,
-        "on" => calibrate::DesignedTilt::On,
-        "auto" => calibrate::DesignedTilt::Auto,
-        other => {
-            return Err(PyValueError::new_err(format!(
-                "designed_tilt must be \"off\", \"on\" or \"auto\", got {other:?}"
-            )))
-        }
-    };
-    if tilt_gain && designed_tilt == calibrate::DesignedTilt::Off {
-        return Err(PyValueError::new_err(
-            "tilt_gain is the gain part of the designed excitations' tilt and does nothing without it: give \
-             designed_tilt=\"on\" or \"auto\" with it, or leave tilt_gain out",
-        ));
-    }
-    if let Some(max) = max_model_nrmse {
-        let errors = model::judged_errors(&model.file);
-        let poor = model::poor_models(&model.file.coils, &errors, max);
-        if !poor.is_empty() {
-            return Err(PyValueError::new_err(format!(
-                "the models of {} fit their mapping (cross-validated where the model says) worse than max_model_nrmse {} %: {}; \
-                 a poor model gives a wrong calibration that looks right. Refit with another lmax, check the mapping of \
-                 those coils, or raise max_model_nrmse (None skips the check)",
-                poor.len(),
-                io::fmt_num(max * 100.0),
-                poor.join(", ")
-            )));
-        }
-    }
+    let final_fit = word::<calibrate::FinalFit>("final_fit", final_fit)?;
+    let designed_tilt = word::<calibrate::DesignedTilt>("designed_tilt", designed_tilt)?;
     let v = values.as_array();
     if v.nrows() != channels.len() || v.ncols() != excitation_names.len() {
         return Err(PyValueError::new_err(format!(
@@ -715,10 +716,14 @@ fn calibrate_py<'py>(
         currents: matrix(&currents.as_array()),
     });
     let info: Option<Vec<ChannelInfo>> = info.map(channel_infos).transpose()?;
-    let m = &model.model;
-    let assembled = calibrate::assemble(m, &responses, excitations.as_ref(), info.as_deref())
-        .map_err(lib_err)?;
-    let params = CalibrateParams {
+    let coil_model = CoilModel::from_vsh(model.model.clone(), model.file.clone());
+    let input = jobs::calibrate::Input {
+        model: &coil_model,
+        responses: &responses,
+        excitations: excitations.as_ref(),
+        channels: info.as_deref(),
+    };
+    let options = jobs::calibrate::Options {
         stage: if first_order_only {
             Stage::FirstOrder
         } else {
@@ -728,30 +733,14 @@ fn calibrate_py<'py>(
         final_fit,
         designed_tilt,
         tilt_gain,
-        ..Default::default()
+        keep_all_excitations,
+        max_excluded,
+        max_model_nrmse,
+        coil_scales: None,
     };
-    let robust = RobustParams {
-        max_excluded: if keep_all_excitations {
-            0
-        } else {
-            max_excluded
-        },
-        check_consistency: !keep_all_excitations,
-        ..Default::default()
-    };
-    let mut cal = py.detach(|| {
-        calibrate::calibrate_robust(
-            m,
-            &assembled.excitations,
-            &assembled.channels,
-            &params,
-            &robust,
-        )
-    });
-    // As `coilcal calibrate`: the position sd include the frame's scale a refined model records.
-    if let Some((sd, centre)) = model::frame_scale(&model.file) {
-        calibrate::add_frame_scale(&mut cal.results, sd, &centre);
-    }
+    let cal = py
+        .detach(|| jobs::calibrate::run(&input, &options))
+        .map_err(job_err)?;
     let rows: Vec<CalibrationRow> = cal.results.iter().map(CalibrationRow::from).collect();
     let d = rows_dict(py, &rows)?;
     d.set_item(
@@ -780,7 +769,15 @@ fn calibrate_py<'py>(
         }
     }
     d.set_item("fit", fit)?;
-    d.set_item("warnings", assembled.warnings)?;
+    let warnings: Vec<String> = cal
+        .warnings
+        .iter()
+        .filter_map(|w| match w {
+            jobs::calibrate::Warning::Inputs(text) => Some(text.clone()),
+            _ => None,
+        })
+        .collect();
+    d.set_item("warnings", warnings)?;
     let excluded = PyList::empty(py);
     for x in &cal.excluded {
         excluded.append((x.name.clone(), x.score))?;
@@ -791,12 +788,13 @@ fn calibrate_py<'py>(
         inconsistent.append((x.name.clone(), x.ratio, x.tolerance))?;
     }
     d.set_item("inconsistent", inconsistent)?;
-    d.set_item(
-        "limit_reached",
-        cal.limit_reached
-            .as_ref()
-            .map(|x| (x.name.clone(), x.score)),
-    )?;
+    let limit_reached = cal.warnings.iter().find_map(|w| match w {
+        jobs::calibrate::Warning::LimitReached { excitation, .. } => {
+            Some((excitation.name.clone(), excitation.score))
+        }
+        _ => None,
+    });
+    d.set_item("limit_reached", limit_reached)?;
     Ok(d)
 }
 

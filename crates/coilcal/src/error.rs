@@ -29,6 +29,89 @@ pub enum Error {
     /// An option value outside its allowed range.
     #[error("invalid option: {0}")]
     InvalidOption(String),
+
+    /// A job refused its inputs or options before computing anything ([`Refused`]).
+    #[error(transparent)]
+    Refused(#[from] Refused),
+}
+
+/// Why a job ([`crate::jobs`]) refused to run: typed, so that each front-end can say it in its own
+/// words (its flags, its keywords); the `Display` names no front-end's spelling.
+#[derive(Clone, Debug, PartialEq, thiserror::Error)]
+#[non_exhaustive]
+pub enum Refused {
+    /// The gain part of the designed excitations' tilt was asked for without the tilt.
+    #[error(
+        "the tilt's gain part is the gain part of the designed excitations' tilt and does nothing \
+         without it: ask for the designed tilt (on or auto) with it, or leave the gain part out"
+    )]
+    TiltGainWithoutTilt,
+
+    /// Coil models that fit their mapping worse than the limit: a poor model gives a wrong
+    /// calibration that looks right.
+    #[error(
+        "the models of {} fit their mapping (cross-validated where the model says) worse than the limit \
+         of {} % nRMSE: {}; a poor model gives a wrong calibration that looks right. Refit with another \
+         lmax, check the mapping of those coils, or raise the limit if you accept it",
+        coils.len(), crate::io::fmt_num(max * 100.0), coils.join(", ")
+    )]
+    PoorModels {
+        /// The coils, each with its error in % ("c3 (7.12 %)").
+        coils: Vec<String>,
+        /// The limit (fraction).
+        max: f64,
+    },
+
+    /// A mapping that cannot support the degree: with a tenth of its placements held out, the rest
+    /// cannot determine the coefficients, so the model's error away from the mapped points is
+    /// unknown.
+    #[error(
+        "the mapping cannot support lmax {lmax}: with a tenth of its placements held out, the rest cannot \
+         determine the {coefficients} coefficients per coil, so the model's error away from the mapped points \
+         is unknown (its in-sample nRMSE says nothing); map more placements or lower lmax (or choose it by \
+         cross-validation)"
+    )]
+    CannotHoldOut {
+        /// The degree.
+        lmax: usize,
+        /// Coefficients per coil at that degree.
+        coefficients: usize,
+    },
+
+    /// Coil models that predict held-out placements worse than the limit.
+    #[error(
+        "the models of {} of {of} coils predict held-out placements worse than the limit of {} % nRMSE: {}; \
+         the mapping cannot support lmax {lmax} (too few placements, or placements that miss part of the \
+         volume). Map more placements, lower lmax (or choose it by cross-validation), or raise the limit if \
+         you accept it",
+        coils.len(), max * 100.0, coils.join(", ")
+    )]
+    PoorHeldOut {
+        /// The coils, each with its error in %.
+        coils: Vec<String>,
+        /// How many coils the model has.
+        of: usize,
+        /// The limit (fraction).
+        max: f64,
+        /// The degree.
+        lmax: usize,
+    },
+
+    /// A current sd for the coil scales with no prior on the scales, which it would size.
+    #[error(
+        "the current sd sizes the prior of the coil scales, and there is no prior: give a scale prior \
+         (e.g. 1 %) or leave out the current sd"
+    )]
+    CurrentSdWithoutPrior,
+
+    /// A current sd for the designed currents' scales when none are estimated and no drives are
+    /// given.
+    #[error(
+        "a current sd without the recordings' drives sizes the prior of the designed currents' scales, \
+         and held designed scales estimate none: estimate them per excitation or per coil, give the \
+         recordings' drives (then the single coils' drives get it), or leave out the current sd"
+    )]
+    CurrentSdWithHeldScales,
 }
 
 /// Shorthand for results of this crate.

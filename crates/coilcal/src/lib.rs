@@ -36,6 +36,8 @@
 //! - [`track`]: real-time tracking of a moving array from multiplexed drives (first-order or LM
 //!   updates, Kalman motion priors, rigid head movement).
 //! - [`io`]: the file formats of `FORMATS.md`.
+//! - [`jobs`]: one call per user job (calibrate, ...), with typed options, outcomes and warnings:
+//!   what the command-line tool and the Python package call.
 
 pub mod align;
 pub mod calibrate;
@@ -47,13 +49,14 @@ pub mod error;
 pub mod field;
 pub mod geometry;
 pub mod io;
+pub mod jobs;
 pub mod lockin;
 pub mod model;
 pub mod sim;
 pub mod track;
 pub mod vsh;
 
-pub use error::{Error, Result};
+pub use error::{Error, Refused, Result};
 
 /// A 3-vector in the mapping frame (m, T, or V/T, as the context says).
 pub type Vec3 = nalgebra::Vector3<f64>;

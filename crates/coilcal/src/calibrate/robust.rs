@@ -141,6 +141,9 @@ pub struct Calibration {
     /// When [`RobustParams::max_excluded`] excitations were excluded and the best remaining candidate
     /// still scores above [`RobustParams::min_relative`]: that candidate, kept in the calibration.
     pub limit_reached: Option<Excluded>,
+    /// The channels (indices into `results`) made `poor-fit` because they depend on the
+    /// excitation kept at the limit ([`Calibration::limit_reached`]).
+    pub dependent: Vec<usize>,
 }
 
 fn median(v: &mut [f64]) -> f64 {
@@ -593,8 +596,9 @@ pub fn calibrate_robust(
         }
     }
     let mut results = calibrate(model, excitations, &current, params);
+    let mut dependent = Vec::new();
     if let Some((e, x)) = &limit_reached {
-        mark_dependent(
+        dependent = mark_dependent(
             model,
             excitations,
             &current,
@@ -610,12 +614,14 @@ pub fn calibrate_robust(
         excluded: excluded.into_iter().map(|(_, x)| x).collect(),
         inconsistent: inconsistent.into_iter().map(|(_, x)| x).collect(),
         limit_reached: limit_reached.map(|(_, x)| x),
+        dependent,
     }
 }
 
 /// When the exclusion limit kept the broken-looking excitation `e` in: every `ok` channel whose
 /// estimate moves without `e` by more than 3 standard deviations of the estimate without it (position,
-/// angle or gain) depends on it and is `poor-fit`; the channels `e` does not move stay `ok`.
+/// angle or gain) depends on it and is `poor-fit`; the channels `e` does not move stay `ok`. Returns
+/// the channels it marked.
 #[allow(clippy::too_many_arguments)]
 fn mark_dependent(
     model: &dyn CoilField,
@@ -626,13 +632,14 @@ fn mark_dependent(
     e: usize,
     x: &Excluded,
     results: &mut [ChannelResult],
-) {
+) -> Vec<usize> {
+    let mut marked = Vec::new();
     let mut without = current.to_vec();
     for c in &mut without {
         c.responses.retain(|r| r.excitation != e);
     }
     let other = calibrate(model, excitations, &without, params);
-    for (r, o) in results.iter_mut().zip(&other) {
+    for (i, (r, o)) in results.iter_mut().zip(&other).enumerate() {
         if r.status != Status::Ok {
             continue;
         }
@@ -651,11 +658,13 @@ fn mark_dependent(
         r.message = Some(format!(
             "depends on excitation {}, which looks broken (the others predict its responses with a {:.0} % error) \
              but was kept: the limit of {} excluded excitations was reached; without it the position moves by \
-             {:.2} mm. Raise --max-excluded, or check that coil's connector and drive",
+             {:.2} mm. Raise that limit, or check that coil's connector and drive",
             x.name,
             100.0 * x.score,
             robust.max_excluded,
             moved * 1e3
         ));
+        marked.push(i);
     }
+    marked
 }

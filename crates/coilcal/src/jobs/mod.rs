@@ -1,0 +1,22 @@
+//! One library call per user job.
+//!
+//! Each submodule runs one job from typed inputs and typed options to a typed outcome, with the
+//! checks the job needs and its structured warnings: the command-line tool and the Python package
+//! parse their arguments, call it, and print or return what it gives. Warnings are enums with
+//! `Display`; a front-end that wants to add its own hint (a flag to pass, a keyword to set) matches
+//! on the variant, never on the text. No text here names a command-line flag or a Python keyword.
+//!
+//! - [`calibrate`]: gain, position and orientation of every channel from its coil responses, with
+//!   the search for broken excitations or the coils' current scales.
+//! - [`fit_model`]: VSH models of the coils from a mapping, with the placements' poses refined or not.
+//!
+//! Option values that front-ends spell as words (`--final-fit auto`, `final_fit="auto"`) implement
+//! [`std::str::FromStr`] and [`std::fmt::Display`] with one spelling, given by [`Words`].
+
+pub mod calibrate;
+mod coil_model;
+pub mod fit_model;
+mod words;
+
+pub use coil_model::CoilModel;
+pub use words::{UnknownWord, Words};
