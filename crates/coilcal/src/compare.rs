@@ -75,9 +75,10 @@ impl Record {
 }
 
 /// How to align the estimate to the reference before comparing.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
 pub enum Alignment {
     /// Compare in the given frames.
+    #[default]
     None,
     /// Rotation and translation.
     Rigid,

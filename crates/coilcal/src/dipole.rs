@@ -282,23 +282,6 @@ pub struct DipoleFit {
     pub rivals: Vec<Candidate>,
 }
 
-impl DipoleFit {
-    /// The `status` word of dipoles.tsv (docs/FORMATS.md): `no-dof` (as many channels as
-    /// parameters), `region-boundary` (on the boundary of the search region), `side-rule` (a rival
-    /// candidate fits as well and the side rule chose), else `ok`.
-    pub fn status(&self) -> &'static str {
-        if self.dof == 0 {
-            "no-dof"
-        } else if self.at_region_boundary {
-            "region-boundary"
-        } else if !self.rivals.is_empty() {
-            "side-rule"
-        } else {
-            "ok"
-        }
-    }
-}
-
 /// The outputs ŷ_i = **g**_i · B_dip(r_i) (V) of `channels` for a dipole of `moment` (A m²) at
 /// `position` (m); a channel at the dipole or with a zero axis gives a non-finite value.
 pub fn forward(channels: &[SensorChannel], position: &Vec3, moment: &Vec3) -> Vec<f64> {

@@ -112,6 +112,161 @@ pub enum Refused {
          recordings' drives (then the single coils' drives get it), or leave out the current sd"
     )]
     CurrentSdWithHeldScales,
+
+    /// A goodness-of-fit limit for the dipole fits outside 0 to 1.
+    #[error("the goodness-of-fit limit must be between 0 and 1, got {given}")]
+    MinGofRange {
+        /// The limit given.
+        given: f64,
+    },
+
+    /// A gain for every channel that is not a positive number (V/T).
+    #[error("the gain must be a positive gain in V/T, got {given}")]
+    GainNotPositive {
+        /// The gain given.
+        given: f64,
+    },
+
+    /// An outlier-rejection factor K that is not a finite number above 1 (at or below 1 every
+    /// channel at the RMS residual would go).
+    #[error(
+        "the outlier-rejection factor K must be a finite number above 1 (a channel is rejected when its \
+         residual exceeds K times the RMS residual; 3 to 5 is usual), got {given}"
+    )]
+    RejectionFactor {
+        /// The factor given.
+        given: f64,
+    },
+
+    /// A side rule's direction that is zero or not finite.
+    #[error(
+        "the side rule's direction {},{},{} must be finite and not zero",
+        direction.x, direction.y, direction.z
+    )]
+    SideDirection {
+        /// The direction given.
+        direction: crate::Vec3,
+    },
+
+    /// A search region given by other than six bounds.
+    #[error("the search region takes six bounds xmin,ymin,zmin,xmax,ymax,zmax (m), got {count}")]
+    RegionBounds {
+        /// How many were given.
+        count: usize,
+    },
+
+    /// A search region with a bound that is not a finite number.
+    #[error(
+        "the search region's bounds {} must be finite numbers (m)",
+        bounds.iter().map(|v| v.to_string()).collect::<Vec<_>>().join(",")
+    )]
+    RegionNotFinite {
+        /// The bounds given, xmin,ymin,zmin,xmax,ymax,zmax.
+        bounds: Vec<f64>,
+    },
+
+    /// A search region whose minimum on an axis is not below its maximum.
+    #[error(
+        "the search region's {} minimum {min} m is not below its maximum {max} m (the order is \
+         xmin,ymin,zmin,xmax,ymax,zmax)",
+        ["x", "y", "z"][*axis]
+    )]
+    RegionOrder {
+        /// The axis (0, 1, 2 for x, y, z).
+        axis: usize,
+        /// Its minimum (m).
+        min: f64,
+        /// Its maximum (m).
+        max: f64,
+    },
+
+    /// A table of nominal geometry (no gain column) without a gain for its channels.
+    #[error(
+        "{table} has no gain column (a channel table with the nominal geometry): give the nominal gain \
+         (V/T) of its channels"
+    )]
+    NominalWithoutGain {
+        /// The table (a path, for messages).
+        table: String,
+    },
+
+    /// Fewer channels shared by the phantom data and the sensors (after the exclusions) than a
+    /// dipole's 6 parameters.
+    #[error(
+        "the phantom data and the sensors share {usable} channels (after the exclusions); a dipole has 6 \
+         parameters, so at least 6 channels are needed, and more than 6 for the goodness of fit to mean \
+         anything"
+    )]
+    TooFewChannels {
+        /// The channels shared.
+        usable: usize,
+    },
+
+    /// A peak field for the designed excitations that is not a positive number (T).
+    #[error("the peak field must be a positive field in T, got {given}")]
+    PeakNotPositive {
+        /// The peak given.
+        given: f64,
+    },
+
+    /// A current limit for the designed excitations that is not a positive number (A).
+    #[error("the current limit must be a positive current in A, got {given}")]
+    MaxCurrentNotPositive {
+        /// The limit given.
+        given: f64,
+    },
+
+    /// Designs that need more current than the limit in some coil.
+    #[error(
+        "{} of {of} designs need more than the current limit of {limit} A: {}; lower the peak field to at \
+         most {:.4e} T, or raise the limit if the drivers allow it",
+        over.len(),
+        over.iter().map(|(n, i)| format!("{n} ({i:.4} A)")).collect::<Vec<_>>().join(", "),
+        peak_within_limit
+    )]
+    OverCurrent {
+        /// The designs over the limit, each with its largest current (A).
+        over: Vec<(String, f64)>,
+        /// How many designs there are.
+        of: usize,
+        /// The limit (A).
+        limit: f64,
+        /// The largest peak field at which every design keeps within the limit (T).
+        peak_within_limit: f64,
+    },
+
+    /// A drive within the frequency resolution of its window of the mains frequency or a fitted
+    /// harmonic, the collision not accepted: the mains pickup there cannot be told from the drive
+    /// and would be added to its response.
+    #[error(
+        "excitation `{excitation}` is driven at {} Hz, within the frequency resolution 1/T = {} Hz of its \
+         window of the mains {} ({} Hz): the mains pickup cannot be told from the drive there and would be \
+         added to the response; drive the coils at a frequency away from the line frequency and its \
+         harmonics (the paper used 20 Hz), or accept the bias explicitly",
+        crate::io::fmt_num(*frequency),
+        crate::io::fmt_num(*resolution),
+        if *harmonic == 1 { "line frequency".to_string() } else { format!("harmonic {harmonic}") },
+        crate::io::fmt_num(*mains)
+    )]
+    LineCollision {
+        /// The excitation.
+        excitation: String,
+        /// Its drive frequency (Hz).
+        frequency: f64,
+        /// The frequency resolution 1/T of its window (Hz).
+        resolution: f64,
+        /// The mains harmonic it collides with (1: the line frequency).
+        harmonic: usize,
+        /// That harmonic's frequency (Hz).
+        mains: f64,
+    },
+
+    /// A correlation limit for the lock-in responses outside -1 to 1.
+    #[error("the correlation limit must be between -1 and 1, got {}", crate::io::fmt_num(*given))]
+    MinCorrelationRange {
+        /// The limit given.
+        given: f64,
+    },
 }
 
 /// Shorthand for results of this crate.

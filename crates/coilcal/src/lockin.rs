@@ -181,7 +181,7 @@ use rayon::prelude::*;
 
 use crate::io::raw::{window_of, Drive, Recording};
 use crate::io::{fmt_num, Responses};
-use crate::{Error, Result};
+use crate::{Error, Refused, Result};
 
 /// The most samples per block of the streamed fit (module doc): the rows of the phase-0 block design
 /// X₀ (76 terms: 0.6 MB), which stays in the core's cache while a task's blocks stream past it.
@@ -629,18 +629,14 @@ fn plan_window(
                 }
                 if (d.frequency - f).abs() < resolution {
                     if !opts.allow_line_collision {
-                        return Err(Error::Inconsistent(format!(
-                            "excitation `{}` is driven at {} Hz, within the frequency resolution 1/T = {} Hz \
-                             of its window of the mains {} ({} Hz): the mains pickup cannot be told from the \
-                             drive there and would be added to the response; drive the coils at a frequency \
-                             away from the line frequency and its harmonics (the paper used 20 Hz), or accept \
-                             the bias explicitly (--allow-line-collision)",
-                            d.name,
-                            fmt_num(d.frequency),
-                            fmt_num(resolution),
-                            if h == 1 { "line frequency".to_string() } else { format!("harmonic {h}") },
-                            fmt_num(f)
-                        )));
+                        return Err(Refused::LineCollision {
+                            excitation: d.name.clone(),
+                            frequency: d.frequency,
+                            resolution,
+                            harmonic: h,
+                            mains: f,
+                        }
+                        .into());
                     }
                     line_collisions[k].push(f);
                 }

@@ -10,7 +10,7 @@ use coilcal::io::raw::{
     NpyOrder, Recording,
 };
 use coilcal::lockin::{lockin, AmplitudeSlope, LockinOptions};
-use coilcal::Error;
+use coilcal::{Error, Refused};
 use ndarray::Array2;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -312,9 +312,11 @@ fn a_drive_at_the_mains_frequency_or_a_fitted_harmonic_is_refused_unless_allowed
         let ds = vec![drive("atmains", 0.0, 2.0, f, 0.01, 0.0)];
         let rec = simulate(&ds, &truth, 2.0, 0.01, 5);
         match lockin(&rec, &LockinOptions::default()) {
-            Err(Error::Inconsistent(m)) => {
+            Err(Error::Refused(r @ Refused::LineCollision { .. })) => {
+                let m = r.to_string();
                 assert!(m.contains("`atmains`") && m.contains(what), "{m}");
-                assert!(m.contains("--allow-line-collision"), "{m}");
+                // The library names no front-end's spelling of the option.
+                assert!(!m.contains("--") && !m.contains("allow_"), "{m}");
             }
             other => panic!("{other:?}"),
         }

@@ -9,13 +9,21 @@
 //! - [`calibrate`]: gain, position and orientation of every channel from its coil responses, with
 //!   the search for broken excitations or the coils' current scales.
 //! - [`fit_model`]: VSH models of the coils from a mapping, with the placements' poses refined or not.
+//! - [`currents`]: coil currents that make homogeneous and gradient fields (Eq. 7).
+//! - [`lockin`]: each channel's response to each excitation from a raw recording.
+//! - [`localize`]: a magnetic dipole fitted to each phantom source with the array's geometry.
+//! - [`compare`]: position, orientation and gain errors of an estimate against a reference.
 //!
 //! Option values that front-ends spell as words (`--final-fit auto`, `final_fit="auto"`) implement
 //! [`std::str::FromStr`] and [`std::fmt::Display`] with one spelling, given by [`Words`].
 
 pub mod calibrate;
 mod coil_model;
+pub mod compare;
+pub mod currents;
 pub mod fit_model;
+pub mod localize;
+pub mod lockin;
 mod words;
 
 pub use coil_model::CoilModel;

@@ -2,6 +2,8 @@
 
 use crate::calibrate::scales::DesignedScales;
 use crate::calibrate::{DesignedTilt, FinalFit, Stage};
+use crate::compare::Alignment;
+use crate::lockin::AmplitudeSlope;
 
 /// An option value spelled as a word: the words, each with its value and a one-line description.
 pub trait Words: Sized + Copy + PartialEq + 'static {
@@ -61,7 +63,14 @@ macro_rules! spelled {
     )*};
 }
 
-spelled!(Stage, FinalFit, DesignedTilt, DesignedScales);
+spelled!(
+    Stage,
+    FinalFit,
+    DesignedTilt,
+    DesignedScales,
+    Alignment,
+    AmplitudeSlope
+);
 
 impl Words for Stage {
     const WHAT: &'static str = "stage";
@@ -135,6 +144,40 @@ impl Words for DesignedScales {
     ];
 }
 
+impl Words for Alignment {
+    const WHAT: &'static str = "alignment";
+    const WORDS: &'static [(&'static str, Self, &'static str)] = &[
+        ("none", Alignment::None, "Compare as given."),
+        (
+            "rigid",
+            Alignment::Rigid,
+            "Rotation and translation (Umeyama).",
+        ),
+        (
+            "similarity",
+            Alignment::Similarity,
+            "Rotation, translation and scale.",
+        ),
+    ];
+}
+
+impl Words for AmplitudeSlope {
+    const WHAT: &'static str = "amplitude slope";
+    const WORDS: &'static [(&'static str, Self, &'static str)] = &[
+        (
+            "auto",
+            AmplitudeSlope::Auto,
+            "Only in windows where two or more drives are on together (multiplexed).",
+        ),
+        ("on", AmplitudeSlope::On, "In every window."),
+        (
+            "off",
+            AmplitudeSlope::Off,
+            "Never: amplitudes constant over each window.",
+        ),
+    ];
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -156,5 +199,7 @@ mod tests {
         round_trip::<FinalFit>();
         round_trip::<DesignedTilt>();
         round_trip::<DesignedScales>();
+        round_trip::<Alignment>();
+        round_trip::<AmplitudeSlope>();
     }
 }

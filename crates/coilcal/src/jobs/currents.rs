@@ -1,0 +1,155 @@
+//! The excitation-design job: coil currents that make chosen homogeneous and gradient fields
+//! (Eq. 7), each scaled to a peak field over the mapped volume.
+//!
+//! The steps:
+//! 1. the peak field and the current limit are checked ([`check_options`]);
+//! 2. the wanted components are read against the model's degree ([`currents::parse_components`]);
+//! 3. the points where the peak is taken are the mapping's reading positions (unit-checked), given
+//!    points, or 2000 points on the sphere bounding the mapped points ([`PeakPoints`]);
+//! 4. each component's currents are designed and scaled ([`currents::design`]);
+//! 5. designs that need more current than the limit in some coil are refused
+//!    ([`Refused::OverCurrent`], with the largest peak that keeps within it).
+
+use std::path::Path;
+
+use crate::currents::{self, CurrentsParams, CurrentsReport};
+use crate::io::{self, Excitations};
+use crate::model::Model;
+use crate::{Refused, Result, Vec3};
+
+/// Where the peak field is taken.
+#[derive(Clone, Copy, Debug)]
+pub enum PeakPoints<'a> {
+    /// 2000 points on the sphere bounding the mapped points (the model's reference sphere).
+    Sphere,
+    /// The reading positions of this mapping.tsv.
+    Mapping(&'a Path),
+    /// These points (m).
+    Points(&'a [Vec3]),
+}
+
+/// What is designed.
+pub struct Input<'a> {
+    /// The coil models.
+    pub model: &'a Model,
+    /// Where the peak field is taken.
+    pub points: PeakPoints<'a>,
+}
+
+/// How the currents are designed. The defaults: the 3 homogeneous and 5 gradient fields, 0.5 nT,
+/// no current limit, a mapping's units checked.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Options {
+    /// The wanted components: degrees `l1,l2` or pairs `1:-1,2:0`.
+    pub components: String,
+    /// The largest field magnitude of each excitation over the points (T).
+    pub peak: f64,
+    /// Designs that need more than this current in any coil (A) are refused; `None`: no limit.
+    pub max_current: Option<f64>,
+    /// Whether a mapping's positions must look like metres.
+    pub check_units: bool,
+}
+
+impl Default for Options {
+    fn default() -> Self {
+        Options {
+            components: "l1,l2".into(),
+            peak: 0.5e-9,
+            max_current: None,
+            check_units: true,
+        }
+    }
+}
+
+/// What the design gives.
+#[derive(Clone, Debug)]
+pub struct Outcome {
+    /// The designs and the coil set's condition.
+    pub report: CurrentsReport,
+    /// The designs as excitations.tsv's record.
+    pub excitations: Excitations,
+}
+
+/// Step 1.
+pub fn check_options(options: &Options) -> Result<()> {
+    if !(options.peak > 0.0 && options.peak.is_finite()) {
+        return Err(Refused::PeakNotPositive {
+            given: options.peak,
+        }
+        .into());
+    }
+    if let Some(limit) = options.max_current {
+        if limit.is_nan() || limit <= 0.0 {
+            return Err(Refused::MaxCurrentNotPositive { given: limit }.into());
+        }
+    }
+    Ok(())
+}
+
+/// Step 3: the points where the peak field is taken.
+///
+/// # Errors
+/// A mapping that cannot be read, or (with `check_units`) whose positions do not look like metres.
+pub fn peak_points(model: &Model, points: PeakPoints, check_units: bool) -> Result<Vec<Vec3>> {
+    Ok(match points {
+        PeakPoints::Sphere => currents::sphere_points(&model.origin, model.reference_radius, 2000),
+        PeakPoints::Mapping(path) => {
+            let positions = io::read_mapping(path)?.positions;
+            if check_units {
+                io::units::check_positions(path, "reading positions", &positions)?;
+            }
+            positions
+        }
+        PeakPoints::Points(p) => p.to_vec(),
+    })
+}
+
+/// Designs the excitations (the module doc's steps).
+///
+/// # Errors
+/// A refused option or design ([`Refused`]), components that are not understood or above the
+/// model's degree, points that cannot be read, a component the coils cannot make.
+pub fn run(input: &Input, options: &Options) -> Result<Outcome> {
+    check_options(options)?;
+    let model = input.model;
+    let components = currents::parse_components(&options.components, model.lmax())?;
+    let points = peak_points(model, input.points, options.check_units)?;
+    let report = currents::design(
+        model,
+        &points,
+        &CurrentsParams {
+            components,
+            peak: options.peak,
+            max_current: None,
+        },
+    )?;
+    if let Some(limit) = options.max_current {
+        check_limit(&report, options.peak, limit)?;
+    }
+    let excitations = report.excitations(&model.coils, 1.0);
+    Ok(Outcome {
+        report,
+        excitations,
+    })
+}
+
+/// Step 5.
+fn check_limit(report: &CurrentsReport, peak: f64, limit: f64) -> Result<()> {
+    let over: Vec<(String, f64)> = report
+        .designs
+        .iter()
+        .filter(|d| d.max_current > limit)
+        .map(|d| (d.name.clone(), d.max_current))
+        .collect();
+    if over.is_empty() {
+        return Ok(());
+    }
+    let worst = over.iter().map(|(_, i)| *i).fold(0.0, f64::max);
+    Err(Refused::OverCurrent {
+        over,
+        of: report.designs.len(),
+        limit,
+        peak_within_limit: peak * limit / worst,
+    }
+    .into())
+}
