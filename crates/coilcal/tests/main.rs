@@ -13,6 +13,7 @@ mod fuzz_regressions;
 mod gain_drift;
 mod geometry;
 mod growing;
+mod job_calibrate;
 mod joint_shared;
 mod lockin;
 mod model;
