@@ -992,4 +992,5 @@ from ._more import (  # noqa: E402
     read_dipoles,
     read_recording,
 )
+from ._track import track  # noqa: E402
 from . import mne  # noqa: E402,F401

@@ -112,8 +112,15 @@ def read_recording(fname: _Path) -> dict[str, Any]: ...
 def fit_model(
     positions: Union[ArrayLike, Mapping], directions: Optional[ArrayLike] = ..., values: Optional[ArrayLike] = ...,
     lmax: int = ..., origin: Optional[ArrayLike] = ..., placements: Optional[Sequence[str]] = ..., *,
-    coils: Optional[Sequence[str]] = ..., max_model_nrmse: Optional[float] = ..., verbose: _Verbose = ...,
+    coils: Optional[Sequence[str]] = ..., max_model_nrmse: Optional[float] = ..., check_units: bool = ...,
+    verbose: _Verbose = ...,
 ) -> Model: ...
+def track(
+    model: Model, calibration: Calibration, recording: dict, *, window: float = ..., step: float = ...,
+    update: str = ..., prior: str = ..., process_noise: float = ..., axis_noise: float = ...,
+    false_alarm: float = ..., line_frequency: Optional[float] = ..., harmonics: int = ..., rigid: bool = ...,
+    verbose: _Verbose = ...,
+) -> dict: ...
 def design_currents(
     model: Model, components: Optional[str] = ..., peak: float = ..., *, points: Optional[ArrayLike] = ...,
     max_current: Optional[float] = ..., verbose: _Verbose = ...,

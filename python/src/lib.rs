@@ -27,6 +27,7 @@ use coilcal::model;
 use coilcal::{Error, Refused, Vec3};
 
 mod more;
+mod track;
 
 pub(crate) fn file_err(e: FileError) -> PyErr {
     PyValueError::new_err(e.to_string())
@@ -973,6 +974,7 @@ fn _coilcal(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(export_fil, m)?)?;
     m.add_function(wrap_pyfunction!(write_fine_calibration, m)?)?;
     more::register(m)?;
+    m.add_function(wrap_pyfunction!(track::track_py, m)?)?;
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
     Ok(())
 }

@@ -706,6 +706,7 @@ pub fn calibrate(args: CalibrateArgs) -> Result<()> {
                 excluded: Vec::new(),
                 inconsistent: Vec::new(),
                 limit_reached: None,
+                dependent: Vec::new(),
             }
         }
         _ => calibrate::calibrate_robust(

@@ -97,6 +97,54 @@ pub enum Refused {
         lmax: usize,
     },
 
+    /// A channel of a recording to track that the calibration does not have.
+    #[error(
+        "channel `{channel}` of the recording is not in the calibration; calibrate every channel of the \
+         array first, or remove the channel from the recording"
+    )]
+    Uncalibrated {
+        /// The channel.
+        channel: String,
+    },
+
+    /// No channel of a recording to track is `ok` in the calibration.
+    #[error("no channel of the recording is `ok` in the calibration: nothing to track")]
+    NothingToTrack,
+
+    /// A drive that leaves part of the recording untracked: the track would end without a word.
+    #[error(
+        "{}; give every drive the whole recording (fix the recording's sidecar if the drives ran \
+         throughout), or cut the recording to the time all drives are on",
+        crate::track::Warning::Shortened { drive: drive.clone(), from: *from, to: *to, span: *span }
+    )]
+    Shortened {
+        /// The drive that starts last or stops first.
+        drive: String,
+        /// The time all drives are on (s).
+        from: f64,
+        /// See `from`.
+        to: f64,
+        /// The time some drive is on (s).
+        span: (f64, f64),
+    },
+
+    /// A recording shorter than one window.
+    #[error("the recording holds no complete window of {} s: nothing tracked", crate::io::fmt_num(*window))]
+    NoCompleteWindow {
+        /// The window (s).
+        window: f64,
+    },
+
+    /// A tracking in which no channel was `ok` in any window.
+    #[error(
+        "no channel was ok in any of the {windows} windows (see the warnings and the statuses in a run \
+         with fewer windows)"
+    )]
+    NothingTracked {
+        /// The windows tracked.
+        windows: usize,
+    },
+
     /// A current sd for the coil scales with no prior on the scales, which it would size.
     #[error(
         "the current sd sizes the prior of the coil scales, and there is no prior: give a scale prior \

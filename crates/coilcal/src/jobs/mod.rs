@@ -9,6 +9,7 @@
 //! - [`calibrate`]: gain, position and orientation of every channel from its coil responses, with
 //!   the search for broken excitations or the coils' current scales.
 //! - [`fit_model`]: VSH models of the coils from a mapping, with the placements' poses refined or not.
+//! - [`track`]: every channel's position and gain window by window from a multiplexed recording.
 //!
 //! Option values that front-ends spell as words (`--final-fit auto`, `final_fit="auto"`) implement
 //! [`std::str::FromStr`] and [`std::fmt::Display`] with one spelling, given by [`Words`].
@@ -16,6 +17,7 @@
 pub mod calibrate;
 mod coil_model;
 pub mod fit_model;
+pub mod track;
 mod words;
 
 pub use coil_model::CoilModel;

@@ -2,6 +2,7 @@
 
 use crate::calibrate::scales::DesignedScales;
 use crate::calibrate::{DesignedTilt, FinalFit, Stage};
+use crate::track::{Prior, Update};
 
 /// An option value spelled as a word: the words, each with its value and a one-line description.
 pub trait Words: Sized + Copy + PartialEq + 'static {
@@ -61,7 +62,41 @@ macro_rules! spelled {
     )*};
 }
 
-spelled!(Stage, FinalFit, DesignedTilt, DesignedScales);
+spelled!(Stage, FinalFit, DesignedTilt, DesignedScales, Update, Prior);
+
+impl Words for Update {
+    const WHAT: &'static str = "update";
+    const WORDS: &'static [(&'static str, Self, &'static str)] = &[
+        (
+            "first-order",
+            Update::FirstOrder,
+            "Eqs. 5-6 with the models re-expanded about the previous position (LM where its estimate is \
+             not the window's minimum).",
+        ),
+        (
+            "lm",
+            Update::Lm,
+            "A few Levenberg-Marquardt iterations of Eq. 2 with the full models.",
+        ),
+    ];
+}
+
+impl Words for Prior {
+    const WHAT: &'static str = "motion prior";
+    const WORDS: &'static [(&'static str, Self, &'static str)] = &[
+        ("none", Prior::None, "Each window on its own."),
+        (
+            "position",
+            Prior::Position,
+            "Constant position (random walk).",
+        ),
+        (
+            "velocity",
+            Prior::Velocity,
+            "Constant velocity (white acceleration).",
+        ),
+    ];
+}
 
 impl Words for Stage {
     const WHAT: &'static str = "stage";
@@ -156,5 +191,7 @@ mod tests {
         round_trip::<FinalFit>();
         round_trip::<DesignedTilt>();
         round_trip::<DesignedScales>();
+        round_trip::<Update>();
+        round_trip::<Prior>();
     }
 }
