@@ -13,6 +13,7 @@
 //! - [`lockin`]: each channel's response to each excitation from a raw recording.
 //! - [`localize`]: a magnetic dipole fitted to each phantom source with the array's geometry.
 //! - [`compare`]: position, orientation and gain errors of an estimate against a reference.
+//! - [`track`]: every channel's position and gain window by window from a multiplexed recording.
 //!
 //! Option values that front-ends spell as words (`--final-fit auto`, `final_fit="auto"`) implement
 //! [`std::str::FromStr`] and [`std::fmt::Display`] with one spelling, given by [`Words`].
@@ -24,6 +25,7 @@ pub mod currents;
 pub mod fit_model;
 pub mod localize;
 pub mod lockin;
+pub mod track;
 mod words;
 
 pub use coil_model::CoilModel;

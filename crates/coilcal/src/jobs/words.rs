@@ -4,6 +4,7 @@ use crate::calibrate::scales::DesignedScales;
 use crate::calibrate::{DesignedTilt, FinalFit, Stage};
 use crate::compare::Alignment;
 use crate::lockin::AmplitudeSlope;
+use crate::track::{Prior, Update};
 
 /// An option value spelled as a word: the words, each with its value and a one-line description.
 pub trait Words: Sized + Copy + PartialEq + 'static {
@@ -69,8 +70,44 @@ spelled!(
     DesignedTilt,
     DesignedScales,
     Alignment,
-    AmplitudeSlope
+    AmplitudeSlope,
+    Update,
+    Prior
 );
+
+impl Words for Update {
+    const WHAT: &'static str = "update";
+    const WORDS: &'static [(&'static str, Self, &'static str)] = &[
+        (
+            "first-order",
+            Update::FirstOrder,
+            "Eqs. 5-6 with the models re-expanded about the previous position (LM where its estimate is \
+             not the window's minimum).",
+        ),
+        (
+            "lm",
+            Update::Lm,
+            "A few Levenberg-Marquardt iterations of Eq. 2 with the full models.",
+        ),
+    ];
+}
+
+impl Words for Prior {
+    const WHAT: &'static str = "motion prior";
+    const WORDS: &'static [(&'static str, Self, &'static str)] = &[
+        ("none", Prior::None, "Each window on its own."),
+        (
+            "position",
+            Prior::Position,
+            "Constant position (random walk).",
+        ),
+        (
+            "velocity",
+            Prior::Velocity,
+            "Constant velocity (white acceleration).",
+        ),
+    ];
+}
 
 impl Words for Stage {
     const WHAT: &'static str = "stage";
@@ -201,5 +238,7 @@ mod tests {
         round_trip::<DesignedScales>();
         round_trip::<Alignment>();
         round_trip::<AmplitudeSlope>();
+        round_trip::<Update>();
+        round_trip::<Prior>();
     }
 }
