@@ -68,7 +68,7 @@ def write_fine_calibration(
 def lockin(
     data: F64, sfreq: float, channels: list[str], schedule: list[tuple[str, float, float, float, float, float]],
     line_frequency: Optional[float] = 50.0, harmonics: int = 3, slope: bool = True,
-    allow_line_collision: bool = False, min_correlation: Optional[float] = None,
+    allow_line_collision: bool = False, min_correlation: Optional[float] = None, amplitude_slope: str = "auto",
 ) -> dict[str, Any]: ...
 def read_recording(path: _Path) -> dict[str, Any]: ...
 def design_currents(
@@ -76,9 +76,9 @@ def design_currents(
     max_current: Optional[float] = None,
 ) -> dict[str, Any]: ...
 def localize(
-    positions: F64, orientations: F64, gains: list[float], data: F64, region: Optional[Sequence[float]] = None,
-    side: str = "head", min_gof: float = 0.0, exclude: Optional[list[bool]] = None,
-    reject_outliers: Optional[float] = None,
+    names: list[str], positions: F64, orientations: F64, gains: list[float], data: F64, sources: list[str],
+    region: Optional[Sequence[float]] = None, side: str = "head", min_gof: float = 0.0,
+    gain: Optional[float] = None, reject_outliers: Optional[float] = None,
 ) -> dict[str, Any]: ...
 def read_dipoles(path: _Path) -> dict[str, Any]: ...
 def compare(estimated: tuple, reference: tuple, align: str = "none") -> dict[str, Any]: ...

@@ -46,6 +46,7 @@ def lockin(
     slope=True,
     allow_line_collision=False,
     min_correlation=None,
+    amplitude_slope="auto",
     verbose=None,
 ):
     """Response amplitudes from a raw recording by least-squares lock-in detection, as ``coilcal lockin``.
@@ -75,7 +76,12 @@ def lockin(
     allow_line_collision : bool
         Accept drives at the mains frequency or a fitted harmonic (their responses include the pickup).
     min_correlation : float | None
-        Set to NaN the responses whose correlation with the drive is below this (the paper used 0.9).
+        Set to NaN the responses whose correlation with the drive is below this (the paper used 0.9);
+        from -1 to 1.
+    amplitude_slope : "auto" | "on" | "off"
+        When each drive's amplitude slope is fitted, so that a response that changes across the
+        window (a moving array) does not leak into the other drives (the response is then the one
+        at the window's centre): ``"auto"`` in windows where several drives are on together only.
     verbose : bool | str | int | None
         Control verbosity of the logging output.
 
@@ -102,7 +108,9 @@ def lockin(
         with _step(f"Lock-in of {data.shape[0]} channels, {len(sched)} excitations"):
             r = _coilcal.lockin(data, float(sfreq), [str(c) for c in channels], sched,
                                 line_frequency, int(harmonics), bool(slope), bool(allow_line_collision),
-                                min_correlation)
+                                min_correlation, str(amplitude_slope))
+        for w in r["warnings"]:
+            logger.warning(f"warning: {w}")
         if r["low_correlation"]:
             logger.warning(f"warning: {len(r['low_correlation'])} responses below min_correlation set to NaN")
     out = Responses(channels=r["channels"], excitations=r["excitations"], values=r["values"], sd=r["sd"])
@@ -228,7 +236,7 @@ def localize(calibration, data, sources=None, *, gain=None, region=None, side="h
         Which of two mirror-image candidates to report: ``"head"``, ``"away"``, ``"best-fit"``, or a
         direction ``"x,y,z"``.
     min_gof : float
-        Report a source as not localized below this goodness of fit.
+        Report a source as not localized below this goodness of fit (0 to 1).
     exclude : list of str | None
         Channels to leave out.
     reject_outliers : float | None
@@ -243,6 +251,11 @@ def localize(calibration, data, sources=None, *, gain=None, region=None, side="h
     -------
     dipoles : Dipoles
         One per source.
+
+    Raises
+    ------
+    ValueError
+        For an option out of range, or fewer than 6 usable channels (a dipole has 6 parameters).
     """
     from . import Calibration, Channels
 
@@ -268,16 +281,17 @@ def localize(calibration, data, sources=None, *, gain=None, region=None, side="h
     keep = np.array([u and n not in excluded for n, u in zip(names, usable)], bool)
     if sources is None:
         sources = [f"dip{k + 1}" for k in range(data.shape[1])]
+    kept = [n for n, k in zip(names, keep) if k]
     with use_log_level(verbose):
         with _step(f"Localizing {data.shape[1]} sources with {int(keep.sum())} channels"):
             r = _coilcal.localize(
-                np.ascontiguousarray(pos[keep]), np.ascontiguousarray(ori[keep]),
+                kept, np.ascontiguousarray(pos[keep]), np.ascontiguousarray(ori[keep]),
                 [float(g) for g in gains[keep]], np.ascontiguousarray(data[keep]),
-                None if region is None else [float(x) for x in region], side, float(min_gof), None,
+                [str(s) for s in sources],
+                None if region is None else [float(x) for x in region], side, float(min_gof),
+                None if gain is None else float(gain),
                 None if reject_outliers is None else float(reject_outliers),
             )
-        kept = [n for n, k in zip(names, keep) if k]
-        r["rejected"] = [[kept[i] for i in idx] for idx in r["rejected"]]
         for s, st, msg, rej in zip(sources, r["status"], r["messages"], r["rejected"]):
             if rej:
                 logger.info(f"{s}: rejected outlier channels {', '.join(rej)}")

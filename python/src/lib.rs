@@ -1,13 +1,14 @@
 //! `coilcal._coilcal`: the thin PyO3 layer under the `coilcal` Python package.
 //!
 //! Every function here converts NumPy arrays and Python lists to the library's types, calls the same
-//! library code as the `coilcal` command line (readers and writers of `coilcal::io`, `model::fit`,
-//! `calibrate::calibrate_robust`, `lockin`, `dipole::localize`, `compare`, `io::export`) with the GIL
-//! released for the long parts, and converts back. Docstrings, defaults and the `Calibration` class
+//! library code as the `coilcal` command line (the jobs of `coilcal::jobs`: fit-model, calibrate,
+//! currents, lock-in, localize, compare, track; the readers and writers of `coilcal::io` and
+//! `io::export`) with the GIL released for the long parts, and converts back. Docstrings, defaults and the `Calibration` class
 //! live in the Python package (`coilcal/__init__.py`); this module is not meant to be used directly.
 //!
-//! Errors: a [`FileError`] or inconsistent inputs raise `ValueError` with the CLI's message (file,
-//! line, column, hint); a numerical failure raises `RuntimeError`.
+//! Errors: a [`FileError`] or inconsistent inputs raise `ValueError` with the library's message (file,
+//! line, column, hint); a job's refusal raises `ValueError` in this package's words, naming its
+//! keywords ([`job_err`]); a numerical failure raises `RuntimeError`.
 
 use std::path::{Path, PathBuf};
 
@@ -71,8 +72,74 @@ pub(crate) fn job_err(e: Error) -> PyErr {
             "the models' cross-validated nRMSE is unknown: the mapping cannot support lmax {lmax} with a tenth \
              of its placements held out; map more placements or lower lmax (max_model_nrmse=None skips the check)"
         )),
+        Error::Refused(r) => match refused_words(r) {
+            Some(text) => PyValueError::new_err(text),
+            None => lib_err(e),
+        },
         _ => lib_err(e),
     }
+}
+
+/// The refusals of localize, design_currents and lockin in this package's words; `None`: the
+/// library's own text names no option.
+fn refused_words(r: &Refused) -> Option<String> {
+    Some(match r {
+        Refused::MinGofRange { given } => format!("min_gof must be between 0 and 1, got {given}"),
+        Refused::GainNotPositive { given } => {
+            format!("gain must be a positive gain in V/T, got {given}")
+        }
+        Refused::RejectionFactor { given } => format!(
+            "reject_outliers must be a finite number above 1 (a channel is rejected when its residual \
+             exceeds reject_outliers times the RMS residual; 3 to 5 is usual), got {given}"
+        ),
+        Refused::SideDirection { direction: d } => format!(
+            "side: the direction \"{},{},{}\" must be finite and not zero",
+            d.x, d.y, d.z
+        ),
+        Refused::RegionBounds { count } => format!(
+            "region takes six numbers xmin, ymin, zmin, xmax, ymax, zmax (m), got {count}"
+        ),
+        Refused::RegionNotFinite { bounds } => {
+            format!("region {bounds:?}: every bound must be a finite number (m)")
+        }
+        Refused::RegionOrder { axis, min, max } => format!(
+            "region: the {} minimum {min} m is not below its maximum {max} m (the order is xmin, ymin, \
+             zmin, xmax, ymax, zmax)",
+            ["x", "y", "z"][*axis]
+        ),
+        Refused::TooFewChannels { usable } => format!(
+            "the data and the sensors share {usable} usable channels (after exclude); a dipole has 6 \
+             parameters, so at least 6 channels are needed, and more than 6 for the goodness of fit to \
+             mean anything"
+        ),
+        Refused::PeakNotPositive { given } => {
+            format!("peak must be a positive field in T, got {given}")
+        }
+        Refused::MaxCurrentNotPositive { given } => {
+            format!("max_current must be a positive current in A, got {given}")
+        }
+        Refused::OverCurrent {
+            over,
+            of,
+            limit,
+            peak_within_limit,
+        } => format!(
+            "{} of {of} designs need more than max_current={limit} A: {}; lower peak to at most {:.4e} \
+             T, or raise max_current if the drivers allow it",
+            over.len(),
+            over.iter()
+                .map(|(n, i)| format!("{n} ({i:.4} A)"))
+                .collect::<Vec<_>>()
+                .join(", "),
+            peak_within_limit
+        ),
+        Refused::MinCorrelationRange { given } => format!(
+            "min_correlation must be between -1 and 1, got {}",
+            io::fmt_num(*given)
+        ),
+        Refused::LineCollision { .. } => format!("{r} (allow_line_collision=True)"),
+        _ => return None,
+    })
 }
 
 pub(crate) fn lib_err(e: Error) -> PyErr {

@@ -1,4 +1,5 @@
-//! Bindings of lock-in detection, excitation design, dipole localization and comparison.
+//! Bindings of lock-in detection, excitation design, dipole localization and comparison: each
+//! converts its arguments, calls its job (`coilcal::jobs`) with the GIL released, and converts back.
 
 use numpy::ndarray::Array2;
 use numpy::{IntoPyArray, PyReadonlyArray2};
@@ -7,13 +8,12 @@ use pyo3::prelude::*;
 use pyo3::types::PyDict;
 
 use coilcal::compare::{self, Alignment, Record};
-use coilcal::currents::{self, CurrentsParams};
-use coilcal::dipole::{self, DipoleParams, SearchRegion, SensorChannel, Side};
-use coilcal::io::{self, Drive, Recording};
-use coilcal::lockin::{self, LockinOptions};
-use coilcal::Vec3;
+use coilcal::dipole::{SensorChannel, Side};
+use coilcal::io::{self, Drive, Recording, Responses};
+use coilcal::jobs::{self, localize::SideText};
+use coilcal::lockin::{self, AmplitudeSlope};
 
-use crate::{array1, array_n3, file_err, lib_err, vec3s, PyModel};
+use crate::{array1, array_n3, file_err, job_err, vec3s, word, PyModel};
 
 fn none_to_nan<'py>(
     py: Python<'py>,
@@ -27,7 +27,7 @@ fn none_to_nan<'py>(
 type DriveTuple = (String, f64, f64, f64, f64, f64);
 
 #[pyfunction]
-#[pyo3(name = "lockin", signature = (data, sfreq, channels, schedule, line_frequency=Some(50.0), harmonics=3, slope=true, allow_line_collision=false, min_correlation=None))]
+#[pyo3(name = "lockin", signature = (data, sfreq, channels, schedule, line_frequency=Some(50.0), harmonics=3, slope=true, allow_line_collision=false, min_correlation=None, amplitude_slope="auto"))]
 #[allow(clippy::too_many_arguments)]
 fn lockin_py<'py>(
     py: Python<'py>,
@@ -40,7 +40,9 @@ fn lockin_py<'py>(
     slope: bool,
     allow_line_collision: bool,
     min_correlation: Option<f64>,
+    amplitude_slope: &str,
 ) -> PyResult<Bound<'py, PyDict>> {
+    let amplitude_slope = word::<AmplitudeSlope>("amplitude_slope", amplitude_slope)?;
     let rec = Recording {
         sampling_frequency: sfreq,
         channels,
@@ -68,28 +70,35 @@ fn lockin_py<'py>(
             rec.channels.get(c).map_or("?", |s| s.as_str())
         )));
     }
-    let opts = LockinOptions {
+    let options = jobs::lockin::Options {
         line_frequency,
         harmonics,
         slope,
+        amplitude_slope,
         allow_line_collision,
-        ..Default::default()
+        min_correlation,
     };
-    let mut r = py.detach(|| lockin::lockin(&rec, &opts)).map_err(lib_err)?;
-    let mut low = Vec::new();
-    if let Some(min) = min_correlation {
-        for (c, e) in r.low_correlation(min) {
-            r.responses.values[c][e] = None;
-            if let Some(sd) = r.responses.sd.as_mut() {
-                sd[c][e] = None;
-            }
-            r.quadrature.values[c][e] = None;
-            low.push((
+    let input = jobs::lockin::Input { recording: &rec };
+    let out = py
+        .detach(|| jobs::lockin::run(&input, &options))
+        .map_err(job_err)?;
+    let r = &out.result;
+    let low: Vec<(String, String)> = out
+        .low_correlation
+        .iter()
+        .map(|&(c, e)| {
+            (
                 r.responses.channels[c].clone(),
                 r.responses.excitations[e].clone(),
-            ));
-        }
-    }
+            )
+        })
+        .collect();
+    let warnings: Vec<String> = out
+        .warnings
+        .iter()
+        .filter(|w| !matches!(w, jobs::lockin::Warning::LowCorrelation { .. }))
+        .map(|w| w.to_string())
+        .collect();
     let n = r.responses.excitations.len();
     let d = PyDict::new(py);
     d.set_item("values", none_to_nan(py, &r.responses.values, n))?;
@@ -103,6 +112,7 @@ fn lockin_py<'py>(
     d.set_item("phase_lag", corr(&|x| x.phase_lag))?;
     d.set_item("residual_rms", corr(&|x| x.residual_rms))?;
     d.set_item("low_correlation", low)?;
+    d.set_item("warnings", warnings)?;
     d.set_item("channels", r.responses.channels.clone())?;
     d.set_item("excitations", r.responses.excitations.clone())?;
     Ok(d)
@@ -134,26 +144,24 @@ fn design_currents<'py>(
     points: Option<PyReadonlyArray2<'py, f64>>,
     max_current: Option<f64>,
 ) -> PyResult<Bound<'py, PyDict>> {
-    let m = &model.model;
-    let components = currents::parse_components(components, m.lmax()).map_err(lib_err)?;
-    let pts = match points {
-        Some(p) => vec3s(&p.as_array(), "points")?,
-        None => currents::sphere_points(&m.origin, m.reference_radius, 2000),
+    let pts = points.map(|p| vec3s(&p.as_array(), "points")).transpose()?;
+    let input = jobs::currents::Input {
+        model: &model.model,
+        points: match &pts {
+            Some(p) => jobs::currents::PeakPoints::Points(p),
+            None => jobs::currents::PeakPoints::Sphere,
+        },
     };
-    let report = py
-        .detach(|| {
-            currents::design(
-                m,
-                &pts,
-                &CurrentsParams {
-                    components,
-                    peak,
-                    max_current,
-                },
-            )
-        })
-        .map_err(lib_err)?;
-    let exc = report.excitations(&m.coils, 1.0);
+    let options = jobs::currents::Options {
+        components: components.to_string(),
+        peak,
+        max_current,
+        ..Default::default()
+    };
+    let out = py
+        .detach(|| jobs::currents::run(&input, &options))
+        .map_err(job_err)?;
+    let (exc, report) = (out.excitations, out.report);
     let d = PyDict::new(py);
     let nc = exc.coils.len();
     d.set_item(
@@ -175,120 +183,121 @@ fn design_currents<'py>(
 }
 
 fn parse_side(side: &str) -> PyResult<Side> {
-    Ok(match side {
-        "head" => Side::Head,
-        "away" => Side::Away,
-        "best-fit" => Side::BestFit,
-        s => {
-            let v: Vec<f64> = s
-                .split(',')
-                .map(|x| x.trim().parse::<f64>())
-                .collect::<Result<_, _>>()
-                .map_err(|_| {
-                    PyValueError::new_err(format!(
-                        "side must be \"head\", \"away\", \"best-fit\" or a direction \"x,y,z\", got {s:?}"
-                    ))
-                })?;
-            if v.len() != 3 {
-                return Err(PyValueError::new_err("side direction must have 3 numbers"));
+    jobs::localize::parse_side(side).map_err(|e| {
+        PyValueError::new_err(match e {
+            SideText::NotUnderstood(_) => format!(
+                "side must be \"head\", \"away\", \"best-fit\" or a direction \"x,y,z\", got {side:?}"
+            ),
+            SideText::NotThree(_) => "side direction must have 3 numbers".to_string(),
+            SideText::NoDirection(_) => {
+                format!("side direction {side:?} must be finite and not zero")
             }
-            Side::Toward(Vec3::new(v[0], v[1], v[2]))
-        }
+        })
     })
 }
 
-/// Dipole fits of each column of `data` (channels × sources); the same library call and status
-/// words as `coilcal localize`, with its outlier rejection when `reject_outliers` is given (the
-/// indices of the rejected channels per source are returned as `rejected`).
+/// Dipole fits of each column of `data` (channels × sources), by the localization job: the same
+/// job, and so the same fits and status words, as `coilcal localize`, with its outlier rejection
+/// when `reject_outliers` is given (the names of the rejected channels per source are returned as
+/// `rejected`).
 #[pyfunction]
-#[pyo3(signature = (positions, orientations, gains, data, region=None, side="head", min_gof=0.0, exclude=None, reject_outliers=None))]
+#[pyo3(signature = (names, positions, orientations, gains, data, sources, region=None, side="head", min_gof=0.0, gain=None, reject_outliers=None))]
 #[allow(clippy::too_many_arguments)]
 fn localize<'py>(
     py: Python<'py>,
+    names: Vec<String>,
     positions: PyReadonlyArray2<'py, f64>,
     orientations: PyReadonlyArray2<'py, f64>,
     gains: Vec<f64>,
     data: PyReadonlyArray2<'py, f64>,
-    region: Option<[f64; 6]>,
+    sources: Vec<String>,
+    region: Option<Vec<f64>>,
     side: &str,
     min_gof: f64,
-    exclude: Option<Vec<bool>>,
+    gain: Option<f64>,
     reject_outliers: Option<f64>,
 ) -> PyResult<Bound<'py, PyDict>> {
-    if let Some(k) = reject_outliers {
-        dipole::check_rejection_factor(k)
-            .map_err(|e| PyValueError::new_err(format!("reject_outliers: {e}")))?;
-    }
     let pos = vec3s(&positions.as_array(), "positions")?;
     let axes = vec3s(&orientations.as_array(), "orientations")?;
     let data = data.as_array();
-    if axes.len() != pos.len() || gains.len() != pos.len() || data.nrows() != pos.len() {
+    let n = names.len();
+    if pos.len() != n || axes.len() != n || gains.len() != n || data.nrows() != n {
         return Err(PyValueError::new_err(format!(
-            "positions ({}), orientations ({}), gains ({}) and data rows ({}) must have one entry per channel",
+            "names ({n}), positions ({}), orientations ({}), gains ({}) and data rows ({}) must have one entry per channel",
             pos.len(),
             axes.len(),
             gains.len(),
             data.nrows()
         )));
     }
-    let channels: Vec<SensorChannel> = (0..pos.len())
-        .map(|i| SensorChannel::new(pos[i], axes[i], gains[i]))
+    if sources.len() != data.ncols() {
+        return Err(PyValueError::new_err(format!(
+            "sources has {} names for {} columns of data",
+            sources.len(),
+            data.ncols()
+        )));
+    }
+    let sensors: Vec<jobs::localize::Sensor> = (0..n)
+        .map(|i| jobs::localize::Sensor {
+            name: names[i].clone(),
+            channel: SensorChannel::new(pos[i], axes[i], gains[i]),
+        })
         .collect();
-    let params = DipoleParams {
-        region: match region {
-            None => SearchRegion::SensorBox { margin: 0.05 },
-            Some(r) => SearchRegion::Box {
-                min: Vec3::new(r[0], r[1], r[2]),
-                max: Vec3::new(r[3], r[4], r[5]),
-            },
-        },
-        side: parse_side(side)?,
+    let phantom = Responses {
+        channels: names,
+        excitations: sources,
+        values: data
+            .rows()
+            .into_iter()
+            .map(|r| r.iter().map(|&x| (!x.is_nan()).then_some(x)).collect())
+            .collect(),
+        sd: None,
+    };
+    let options = jobs::localize::Options {
+        gain,
         min_gof,
-        mask: exclude.map(|e| e.iter().map(|x| !x).collect()),
+        region,
+        side: parse_side(side)?,
+        reject_outliers,
         ..Default::default()
     };
-    let columns: Vec<Vec<f64>> = data.columns().into_iter().map(|c| c.to_vec()).collect();
-    let fits = py.detach(|| {
-        columns
-            .iter()
-            .map(|col| match reject_outliers {
-                None => dipole::localize(&channels, col, &params).map(|f| (f, Vec::new())),
-                Some(k) => dipole::localize_rejecting(&channels, col, &params, k),
-            })
-            .collect::<Vec<_>>()
-    });
-    let n = fits.len();
-    let mut p = vec![Vec3::repeat(f64::NAN); n];
-    let mut mo = vec![Vec3::repeat(f64::NAN); n];
-    let (mut gof, mut sd) = (vec![f64::NAN; n], vec![f64::NAN; n]);
-    let mut status = Vec::with_capacity(n);
-    let mut messages = Vec::with_capacity(n);
-    let mut rejected = Vec::with_capacity(n);
-    for (k, f) in fits.into_iter().enumerate() {
-        match f {
-            Ok((fit, dropped)) => {
-                rejected.push(dropped);
-                p[k] = fit.position;
-                mo[k] = fit.moment;
-                gof[k] = fit.gof;
-                sd[k] = fit.sd_position.unwrap_or(f64::NAN);
-                status.push(fit.status().to_string());
-                messages.push(None);
-            }
-            Err(e) => {
-                rejected.push(Vec::new());
-                status.push("not-localized".to_string());
-                messages.push(Some(e.to_string()));
-            }
-        }
-    }
+    let input = jobs::localize::Input {
+        sensors: &sensors,
+        phantom: &phantom,
+    };
+    let out = py
+        .detach(|| jobs::localize::run(&input, &options))
+        .map_err(job_err)?;
+    let rows = out.rows();
     let d = PyDict::new(py);
+    let rejected: Vec<Vec<String>> = out
+        .sources
+        .iter()
+        .map(|s| s.result.as_ref().map_or(Vec::new(), |l| l.rejected.clone()))
+        .collect();
+    let messages: Vec<Option<String>> = out
+        .sources
+        .iter()
+        .map(|s| s.result.as_ref().err().map(|e| e.to_string()))
+        .collect();
     d.set_item("rejected", rejected)?;
-    d.set_item("positions", array_n3(py, &p))?;
-    d.set_item("moments", array_n3(py, &mo))?;
-    d.set_item("gof", array1(py, gof))?;
-    d.set_item("sd_pos", array1(py, sd))?;
-    d.set_item("status", status)?;
+    d.set_item(
+        "positions",
+        array_n3(py, &rows.iter().map(|r| r.position).collect::<Vec<_>>()),
+    )?;
+    d.set_item(
+        "moments",
+        array_n3(py, &rows.iter().map(|r| r.moment).collect::<Vec<_>>()),
+    )?;
+    d.set_item("gof", array1(py, rows.iter().map(|r| r.gof).collect()))?;
+    d.set_item(
+        "sd_pos",
+        array1(py, rows.iter().map(|r| r.sd_pos).collect()),
+    )?;
+    d.set_item(
+        "status",
+        rows.iter().map(|r| r.status.clone()).collect::<Vec<_>>(),
+    )?;
     d.set_item("messages", messages)?;
     Ok(d)
 }
@@ -367,19 +376,17 @@ fn compare_py<'py>(
     reference: Side5<'py>,
     align: &str,
 ) -> PyResult<Bound<'py, PyDict>> {
-    let alignment = match align {
-        "none" => Alignment::None,
-        "rigid" => Alignment::Rigid,
-        "similarity" => Alignment::Similarity,
-        a => {
-            return Err(PyValueError::new_err(format!(
-                "align must be \"none\", \"rigid\" or \"similarity\", got {a:?}"
-            )))
-        }
-    };
+    let alignment = word::<Alignment>("align", align)?;
     let est = records(estimated, "estimated")?;
     let refr = records(reference, "reference")?;
-    let c = compare::compare(&est, &refr, alignment).map_err(lib_err)?;
+    let input = jobs::compare::Input {
+        estimated: &est,
+        reference: &refr,
+    };
+    let options = jobs::compare::Options { alignment };
+    let c = jobs::compare::run(&input, &options)
+        .map_err(job_err)?
+        .comparison;
     let d = PyDict::new(py);
     d.set_item(
         "names",

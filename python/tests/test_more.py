@@ -116,8 +116,31 @@ def test_lockin_equals_cli_and_recovers_the_responses(tmp_path, cli):
 
 def test_lockin_refuses_a_drive_at_the_mains_frequency():
     data = np.zeros((1, 2000))
-    with pytest.raises(ValueError, match="mains|line"):
+    with pytest.raises(ValueError, match="mains|line") as e:
         coilcal.lockin(data, 1000.0, [dict(name="c", start=0, stop=2, frequency=50.0, amplitude=1.0)])
+    # The message names this package's keyword, not the command line's flag.
+    assert "allow_line_collision=True" in str(e.value) and "--" not in str(e.value)
+
+
+def test_refusals_name_python_keywords(cli_run, dataset):
+    model = coilcal.read_model(cli_run / "model.json")
+    with pytest.raises(ValueError, match="max_current") as e:
+        coilcal.design_currents(model, peak=0.5e-9, max_current=1e-9)
+    assert "--" not in str(e.value)
+    with pytest.raises(ValueError, match="^peak must be a positive"):
+        coilcal.design_currents(model, peak=-1.0)
+    cal = coilcal.read_calibration(cli_run / "calibration.tsv")
+    data = coilcal.read_responses(dataset / "phantom.tsv").values
+    with pytest.raises(ValueError, match="^min_gof must be between 0 and 1"):
+        coilcal.localize(cal, data, min_gof=2.0)
+    with pytest.raises(ValueError, match="region takes six numbers"):
+        coilcal.localize(cal, data, region=[0.0] * 5)
+    # As on the command line: fewer channels than a dipole's 6 parameters is refused.
+    with pytest.raises(ValueError, match="share 5 usable channels"):
+        coilcal.localize(cal, data, exclude=[c for c in np.asarray(cal.channels)[np.asarray(cal.ok)][5:]])
+    with pytest.raises(ValueError, match="^min_correlation must be between -1 and 1"):
+        coilcal.lockin(np.ones((1, 2000)), 1000.0, [dict(name="c", start=0, stop=2, frequency=20.0, amplitude=1.0)],
+                       min_correlation=2.0)
 
 
 def test_the_example_runs_on_the_demo_dataset(dataset, tmp_path):
