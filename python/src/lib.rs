@@ -137,7 +137,6 @@ fn refused_words(r: &Refused) -> Option<String> {
             "min_correlation must be between -1 and 1, got {}",
             io::fmt_num(*given)
         ),
-        Refused::LineCollision { .. } => format!("{r} (allow_line_collision=True)"),
         _ => return None,
     })
 }

@@ -81,7 +81,13 @@ fn lockin_py<'py>(
     let input = jobs::lockin::Input { recording: &rec };
     let out = py
         .detach(|| jobs::lockin::run(&input, &options))
-        .map_err(job_err)?;
+        .map_err(|e| match e {
+            // Only this function has the keyword that accepts the collision.
+            coilcal::Error::Refused(r @ coilcal::Refused::LineCollision { .. }) => {
+                PyValueError::new_err(format!("{r} (allow_line_collision=True)"))
+            }
+            e => job_err(e),
+        })?;
     let r = &out.result;
     let low: Vec<(String, String)> = out
         .low_correlation
