@@ -5,12 +5,6 @@
 
 mod commands;
 mod demo;
-mod demo_compare;
-mod demo_joint;
-mod demo_pipeline;
-mod demo_seeds;
-mod demo_selfcal;
-mod demo_track;
 mod design;
 mod export;
 mod figures;
@@ -1069,7 +1063,7 @@ fn main() -> ExitCode {
             refine_sensor,
             self_calibrate,
         } => match (preset.paper(), config, refine_placements || self_calibrate) {
-            _ if compare_presets => demo_compare::compare_presets(&output, seed),
+            _ if compare_presets => demo::presets::compare_presets(&output, seed),
             (None, _, _) if seeds.is_some() => Err(commands::UsageError(
                 "--seeds runs the paper's demo; --preset halo takes no --seeds".into(),
             )
@@ -1086,8 +1080,8 @@ fn main() -> ExitCode {
                     self_calibrate,
                 };
                 match seeds {
-                    Some(s) => demo_seeds::parse_seeds(&s)
-                        .and_then(|list| demo_seeds::run_seeds(&args, &list)),
+                    Some(s) => demo::seeds::parse_seeds(&s)
+                        .and_then(|list| demo::seeds::run_seeds(&args, &list)),
                     None => demo::demo(args),
                 }
             }

@@ -40,7 +40,7 @@ pub fn tracking(
     let rec = &s.recording;
     let start: Vec<StartChannel> = calibration
         .iter()
-        .filter(|c| crate::demo::usable(c))
+        .filter(|c| super::usable(c))
         .map(|c| StartChannel {
             name: c.channel.clone(),
             sensor: c.sensor.clone(),

@@ -7,8 +7,8 @@
 use anyhow::{bail, Result};
 use coilcal::io;
 
+use super::{self as demo, DemoArgs};
 use crate::commands::UsageError;
-use crate::demo::{self, DemoArgs};
 use crate::html::{self, ReportTable};
 use crate::report::table;
 

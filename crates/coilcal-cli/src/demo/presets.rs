@@ -10,7 +10,7 @@ use anyhow::{bail, Result};
 use coilcal::io;
 use coilcal::sim::paper::Preset;
 
-use crate::demo::{self, DemoArgs};
+use super::{self as demo, DemoArgs};
 use crate::html::{self, ReportTable};
 use crate::report::table;
 

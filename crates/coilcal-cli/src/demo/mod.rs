@@ -18,7 +18,13 @@ use coilcal::sim::paper::{PaperConfig, PaperLab, Preset};
 use coilcal::vsh;
 use indicatif::{ProgressBar, ProgressStyle};
 
-use crate::demo_pipeline as pipeline;
+mod joint;
+mod pipeline;
+pub mod presets;
+pub mod seeds;
+mod selfcal;
+mod track;
+
 use crate::figures::{self, Channel3d, Dipole3d, StageErrors};
 use crate::html::{self, ReportTable};
 use crate::report::table;
@@ -283,7 +289,7 @@ pub fn run(args: DemoArgs) -> Result<ReportTable> {
     let fluxgate_recordings = lab.fluxgate_recordings(Some(&exc_fg))?;
     let fg_resp = lock_in(&fluxgate_recordings, line)?;
     let fg_truth = truth_records(&lab.fluxgate);
-    // The paper's pipeline stage by stage (`demo_pipeline`), each channel on its own.
+    // The paper's pipeline stage by stage (`pipeline`), each channel on its own.
     let (e, ch) = channels_for(&model, &fg_resp, &exc_fg, is_designed, None)?;
     let first = calibrate::calibrate(&model, &e, &ch, &pipeline::first_order(false));
     let tuned = calibrate::calibrate(&model, &e, &ch, &pipeline::fine_tune(false));
@@ -339,7 +345,7 @@ pub fn run(args: DemoArgs) -> Result<ReportTable> {
     let opm_resp = lock_in(&opm_recordings, line)?;
     let assembled = calibrate::assemble(&model, &opm_resp, Some(&exc_opm), Some(&lab.opm_cad))?;
     let robust = calibrate::RobustParams::default();
-    // The paper's pipeline (`demo_pipeline`: single coils last, no tilt), joint and separate: the
+    // The paper's pipeline (`pipeline`: single coils last, no tilt), joint and separate: the
     // rows with a paper value, the figures, the phantom and the tracking use these.
     let opm_fit = |params: &CalibrateParams| {
         calibrate::calibrate_robust(
@@ -396,7 +402,7 @@ pub fn run(args: DemoArgs) -> Result<ReportTable> {
     let default_ok = ok_count(&default_fit.results);
     // Joint against separate on the channels both estimate (each fit's `ok` channels differ: the
     // separate fit flags its worst ones `poor-fit`), and the check of the shared positions.
-    let versus = crate::demo_joint::JointSeparate::new(&joint.results, &sep.results, &lab.opm);
+    let versus = joint::JointSeparate::new(&joint.results, &sep.results, &lab.opm);
     let cad_truth = compare::compare(&cad, &opm_truth, Alignment::None)?;
 
     // 5. Phantom localization with the CAD and the calibrated geometry (paper Fig. 6).
@@ -677,22 +683,15 @@ pub fn run(args: DemoArgs) -> Result<ReportTable> {
         },
     )?;
     figs.push((f6[1].clone(), "Phantom: the nine dipoles localized with the calibrated geometry (the paper's pipeline, joint) and with the CAD geometry, against their true positions (paper Fig. 6).".to_string()));
-    let (f7, caption, _, _) =
-        crate::demo_track::tracking(&mut tx, out, &lab, &model, &joint.results)?;
+    let (f7, caption, _, _) = track::tracking(&mut tx, out, &lab, &model, &joint.results)?;
     figs.push((
         f7,
         format!("{caption} The calibration is the paper's pipeline's (joint, single coils last)."),
     ));
     if args.self_calibrate {
         step("self-calibrating the OPM array");
-        let (f8, caption) = crate::demo_selfcal::figure(
-            &mut tx,
-            out,
-            &lab.opm,
-            &model,
-            &assembled,
-            &joint.results,
-        )?;
+        let (f8, caption) =
+            selfcal::figure(&mut tx, out, &lab.opm, &model, &assembled, &joint.results)?;
         figs.push((
             f8,
             format!("{caption} The mapping-based calibration is the paper's pipeline's (joint, single coils last)."),
