@@ -7,7 +7,8 @@ use anyhow::Result;
 use plotters::prelude::*;
 use plotters::style::text_anchor::{HPos, Pos, VPos};
 
-use super::{font, mm, projection_chart, render, titled, Area, Ctx, Figure, GREY_C, W};
+use super::panels::{mm, projection_chart};
+use super::{font, render, titled, Area, Ctx, Figure, GREY_C, W};
 
 /// Data of the design figure.
 pub struct DesignMap {
