@@ -10,108 +10,16 @@ use coilcal::compare::{Alignment, Record};
 use coilcal::currents::{self, CurrentsParams};
 use coilcal::dipole::{self, DipoleParams, SensorChannel};
 use coilcal::io::{self, fmt_num, CalibrationRow};
-use coilcal::model::{self, poor_models, FitParams, Model};
+use coilcal::model::{self, poor_models, FitParams};
 use coilcal::vsh::{self, Basis};
 use coilcal::Vec3;
 use rayon::prelude::*;
 
+use crate::common::{
+    calibration_row, check_dataset_folder, check_folder, check_output, check_outputs, commit,
+    header_cell_error, load_model, median_of, peak_points, unit_check, UsageError,
+};
 use crate::report::{percent, sci, table};
-
-/// Whether to check that positions are metres and fields T/A (`--no-unit-check` turns it off).
-pub static UNIT_CHECK: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(true);
-
-pub(crate) fn unit_check() -> bool {
-    UNIT_CHECK.load(std::sync::atomic::Ordering::Relaxed)
-}
-
-/// A misuse of the command line that clap cannot see (exit code 2).
-#[derive(Debug, thiserror::Error)]
-#[error("{0}")]
-pub struct UsageError(pub String);
-
-/// Refuses an output whose folder does not exist, before any work is done, so that no output of a
-/// command is written when another of its outputs cannot be.
-pub(crate) fn check_folder(output: &Path) -> Result<()> {
-    let folder = match output.parent() {
-        Some(f) if !f.as_os_str().is_empty() => f,
-        _ => return Ok(()),
-    };
-    if !folder.is_dir() {
-        return Err(UsageError(format!(
-            "cannot write {}: the folder {} does not exist; create it first or choose another output path",
-            output.display(),
-            folder.display()
-        ))
-        .into());
-    }
-    Ok(())
-}
-
-/// An error at the header cell of column `name` of the table `path` (without a position if the table
-/// cannot be read again).
-pub(crate) fn header_cell_error(
-    path: &Path,
-    name: &str,
-    message: String,
-    hint: String,
-) -> io::FileError {
-    let err = io::FileError::new(path, message).with_hint(hint);
-    match io::Table::read_maybe_empty(path) {
-        Ok(t) => match t.column(name) {
-            Some(col) => err.at_cell(t.header_line, col + 1, Some(name)),
-            None => err,
-        },
-        Err(_) => err,
-    }
-}
-
-/// Refuses an output path that is one of the inputs.
-pub(crate) fn check_output(output: &Path, inputs: &[&Path]) -> Result<()> {
-    check_outputs(&[output], inputs)
-}
-
-/// Refuses outputs that are inputs, and two outputs that are one file. Files are compared by identity
-/// (device and inode), so a symbolic or hard link, `./x` and `x` are all seen to be the same file.
-pub(crate) fn check_outputs(outputs: &[&Path], inputs: &[&Path]) -> Result<()> {
-    for (k, output) in outputs.iter().enumerate() {
-        if let Some(input) = inputs.iter().find(|i| io::same_file(output, i)) {
-            let also = if output == input {
-                String::new()
-            } else {
-                format!(" (the same file as {})", input.display())
-            };
-            return Err(UsageError(format!(
-                "the output {} is also an input{also}; coilcal never overwrites its inputs: choose another output path",
-                output.display()
-            ))
-            .into());
-        }
-        if let Some(other) = outputs[..k].iter().find(|o| io::same_file(output, o)) {
-            return Err(UsageError(format!(
-                "the outputs {} and {} are the same file: give them different names",
-                other.display(),
-                output.display()
-            ))
-            .into());
-        }
-    }
-    Ok(())
-}
-
-/// Commits the outputs staged in `tx`, after checking that none of the files it writes or removes
-/// (sidecars included) is one of the `inputs`; otherwise nothing is written.
-pub(crate) fn commit(tx: io::Outputs, inputs: &[&Path]) -> Result<()> {
-    let staged: Vec<&Path> = tx.paths().collect();
-    check_outputs(&staged, inputs)?;
-    tx.commit()?;
-    Ok(())
-}
-
-pub(crate) fn load_model(path: &Path) -> Result<Model> {
-    crate::geometry::require_vsh(path)?;
-    let file = io::read_model(path)?;
-    Model::from_file(&file).with_context(|| format!("in {}", path.display()))
-}
 
 /// The most rows `basis` writes (points × basis functions).
 const MAX_BASIS_ROWS: usize = 1_000_000;
@@ -353,30 +261,6 @@ pub fn fit_model(
     Ok(())
 }
 
-/// Where a drive's peak field is taken: the reading positions of `mapping` when given, else 2000
-/// points on the sphere bounding the mapped points; and how to say so.
-/// The reading positions of the mapping `p` (unit-checked), for the single-coil peak.
-pub(crate) fn peak_points_of_mapping(p: &Path) -> Result<(Vec<Vec3>, &'static str)> {
-    let positions = io::read_mapping(p)?.positions;
-    if unit_check() {
-        io::units::check_positions(p, "reading positions", &positions)?;
-    }
-    Ok((positions, "the mapped points"))
-}
-
-pub(crate) fn peak_points(
-    model: &Model,
-    mapping: Option<&Path>,
-) -> Result<(Vec<Vec3>, &'static str)> {
-    Ok(match mapping {
-        Some(p) => peak_points_of_mapping(p)?,
-        None => (
-            currents::sphere_points(&model.origin, model.reference_radius, 2000),
-            "the sphere bounding the mapped points",
-        ),
-    })
-}
-
 pub fn currents(
     model_path: &Path,
     peak: f64,
@@ -435,11 +319,6 @@ pub fn currents(
     commit(tx, &inputs)?;
     crate::out!("wrote {}", output.display());
     Ok(())
-}
-
-/// The calibration.tsv row of a channel's result.
-pub fn calibration_row(r: &calibrate::ChannelResult) -> CalibrationRow {
-    CalibrationRow::from(r)
 }
 
 pub struct CalibrateArgs<'a> {
@@ -602,8 +481,8 @@ pub fn calibrate(args: CalibrateArgs) -> Result<()> {
     for o in &outputs {
         check_folder(o)?;
     }
-    let loaded = crate::geometry::load_any_model(args.model)?;
-    if let crate::geometry::LoadedModel::Vsh(b) = &loaded {
+    let loaded = crate::common::load_any_model(args.model)?;
+    if let crate::common::LoadedModel::Vsh(b) = &loaded {
         check_vsh_model(&b.1, args.model, args.max_model_nrmse)?;
     } else {
         crate::out!(
@@ -717,7 +596,7 @@ pub fn calibrate(args: CalibrateArgs) -> Result<()> {
         ),
     };
     if let Some((sd, centre)) = match &loaded {
-        crate::geometry::LoadedModel::Vsh(b) => coilcal::model::frame_scale(&b.1),
+        crate::common::LoadedModel::Vsh(b) => coilcal::model::frame_scale(&b.1),
         _ => None,
     } {
         calibrate::add_frame_scale(&mut calibration.results, sd, &centre);
@@ -1445,27 +1324,6 @@ pub fn simulate(
     Ok(())
 }
 
-/// Refuses, before any work, an output folder that is an input or a file. That no file of the dataset is an
-/// input (e.g. a `--config` inside the folder it would overwrite) is checked on every staged file at commit.
-pub fn check_dataset_folder(folder: &Path, inputs: &[&Path]) -> Result<()> {
-    if let Some(input) = inputs.iter().find(|i| io::same_file(folder, i)) {
-        return Err(UsageError(format!(
-            "the output folder {} is the input {}: choose another output folder",
-            folder.display(),
-            input.display()
-        ))
-        .into());
-    }
-    if folder.exists() && !folder.is_dir() {
-        return Err(UsageError(format!(
-            "the output {} is a file, not a folder: choose a folder to write into",
-            folder.display()
-        ))
-        .into());
-    }
-    Ok(())
-}
-
 pub struct LockinArgs<'a> {
     pub recording: &'a Path,
     pub line_frequency: &'a str,
@@ -1586,18 +1444,4 @@ pub fn lockin(args: LockinArgs) -> Result<()> {
         args.output.display()
     );
     Ok(())
-}
-
-/// The median of `f` over `results`, leaving out non-finite values (NaN when none is left).
-pub fn median_of(
-    results: &[&calibrate::ChannelResult],
-    f: &dyn Fn(&calibrate::ChannelResult) -> f64,
-) -> f64 {
-    let mut v: Vec<f64> = results
-        .iter()
-        .map(|r| f(r))
-        .filter(|x| x.is_finite())
-        .collect();
-    v.sort_by(f64::total_cmp);
-    v.get(v.len() / 2).copied().unwrap_or(f64::NAN)
 }

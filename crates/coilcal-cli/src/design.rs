@@ -11,7 +11,7 @@ use coilcal::field::CoilField;
 use coilcal::io::{self, fmt_num};
 use coilcal::Vec3;
 
-use crate::commands::{
+use crate::common::{
     check_folder, check_output, header_cell_error, load_model, unit_check, UsageError,
 };
 use crate::figures;
@@ -174,7 +174,7 @@ pub fn design(args: DesignArgs) -> Result<()> {
         )
         .into());
     }
-    let loaded = crate::geometry::load_any_model(args.model)?;
+    let loaded = crate::common::load_any_model(args.model)?;
     let vsh = loaded.field().vsh();
     let model = loaded.field();
     if vsh.is_none() && (args.grid.is_some() || args.suggest || args.candidates.is_some()) {
@@ -201,8 +201,8 @@ pub fn design(args: DesignArgs) -> Result<()> {
     // bounding its mapping, for a geometric model the channels' positions (near small coils the field
     // varies too fast for any other choice to mean much).
     let (points, where_) = match (vsh, args.mapping) {
-        (Some(m), _) => crate::commands::peak_points(m, args.mapping)?,
-        (None, Some(_)) => crate::commands::peak_points_of_mapping(args.mapping.expect("matched"))?,
+        (Some(m), _) => crate::common::peak_points(m, args.mapping)?,
+        (None, Some(_)) => crate::common::peak_points_of_mapping(args.mapping.expect("matched"))?,
         (None, None) => (
             channels.iter().map(|c| c.position).collect(),
             "the channels' positions",
@@ -359,7 +359,7 @@ pub fn design(args: DesignArgs) -> Result<()> {
     let mut tx = io::Outputs::new();
     tx.stage_table(args.output, &header, &rows)?;
     let files = figures::design_map(&mut tx, &dir, &format!("{stem}_sd_pos"), &map)?;
-    crate::commands::commit(tx, &inputs)?;
+    crate::common::commit(tx, &inputs)?;
     crate::out!("wrote {}", args.output.display());
     for f in files {
         crate::out!("wrote {}", f.display());

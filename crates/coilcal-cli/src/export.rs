@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 use anyhow::Result;
 use coilcal::io::{self, export};
 
-use crate::commands::{check_folder, commit, UsageError};
+use crate::common::{check_folder, commit, UsageError};
 
 pub struct ExportArgs<'a> {
     pub calibration: &'a Path,

@@ -1,65 +1,18 @@
-//! Geometric coil models in the CLI: reading either kind of `--model`, `fit-geometry`, the halo
-//! preset of `simulate` and its `demo` chain.
+//! Geometric coil models in the CLI: `fit-geometry`, the halo preset of `simulate` and its `demo`
+//! chain.
 
 use std::path::Path;
 
 use anyhow::{Context, Result};
 
 use coilcal::calibrate::{self, CalibrateParams, Status};
-use coilcal::field::{CoilField, ModelKind};
+use coilcal::field::CoilField;
 use coilcal::geometry::refine::{self, RefineParams, RefineStatus};
 use coilcal::io::{self, CoilFitInfo, GeometryFile};
-use coilcal::model::Model;
 use coilcal::sim::halo::{HaloConfig, HaloLab};
 
-use crate::commands::{check_dataset_folder, check_output, commit, UsageError};
+use crate::common::{check_dataset_folder, check_output, commit};
 use crate::report::table;
-
-/// A `--model` file of either kind.
-pub enum LoadedModel {
-    /// model.json, with its file record (fit statistics).
-    Vsh(Box<(Model, io::ModelFile)>),
-    /// geometry.json.
-    Geometry(Box<GeometryFile>),
-}
-
-impl LoadedModel {
-    /// The model as the fits use it.
-    pub fn field(&self) -> &dyn CoilField {
-        match self {
-            LoadedModel::Vsh(b) => &b.0,
-            LoadedModel::Geometry(g) => &g.model,
-        }
-    }
-}
-
-/// Reads `path` as model.json or geometry.json by its `format` string, and says which it read.
-pub fn load_any_model(path: &Path) -> Result<LoadedModel> {
-    let loaded = match io::sniff_model_kind(path)? {
-        ModelKind::Vsh => {
-            let file = io::read_model(path)?;
-            let model =
-                Model::from_file(&file).with_context(|| format!("in {}", path.display()))?;
-            LoadedModel::Vsh(Box::new((model, file)))
-        }
-        ModelKind::Geometry => LoadedModel::Geometry(Box::new(io::read_geometry(path)?)),
-    };
-    crate::out!("read {} from {}", loaded.field().describe(), path.display());
-    Ok(loaded)
-}
-
-/// Refuses a geometric model for a command that needs VSH coefficients, naming what to do instead.
-pub fn require_vsh(path: &Path) -> Result<()> {
-    if io::sniff_model_kind(path)? == ModelKind::Geometry {
-        return Err(UsageError(format!(
-            "{} is a geometric model (geometry.json); `coilcal currents` (Eq. 7) and `design --candidates` work on VSH coefficients (model.json): \
-             fit one with `coilcal fit-model` from a mapping of the coils, or use `calibrate` or `design --channels`, which take either kind",
-            path.display()
-        ))
-        .into());
-    }
-    Ok(())
-}
 
 /// `coilcal fit-geometry`.
 pub fn fit_geometry(
@@ -74,7 +27,7 @@ pub fn fit_geometry(
     let file = io::read_geometry(geometry)?;
     crate::out!("read {} from {}", file.model.describe(), geometry.display());
     let map = io::read_mapping(mapping)?;
-    if crate::commands::unit_check() {
+    if crate::common::unit_check() {
         io::units::check_mapping(mapping, &map)?;
     }
     let params = RefineParams {
@@ -281,7 +234,7 @@ pub fn demo_halo(seed: Option<u64>, output: &Path) -> Result<()> {
         stages.push(errors);
         let nn = n.max(1) as f64;
         let calib: Vec<io::CalibrationRow> =
-            res.iter().map(crate::commands::calibration_row).collect();
+            res.iter().map(crate::common::calibration_row).collect();
         tx.stage_calibration(&output.join(format!("calibration_{label}.tsv")), &calib)?;
         // The phantom dipoles localized with this calibration's geometry.
         let sensors: Vec<coilcal::dipole::SensorChannel> = res

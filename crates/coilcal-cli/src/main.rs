@@ -4,6 +4,7 @@
 //! (0 success, 1 a computation that failed, 2 bad input or options).
 
 mod commands;
+mod common;
 mod demo;
 mod design;
 mod export;
@@ -752,7 +753,7 @@ fn exit_code(err: &anyhow::Error) -> u8 {
             };
         }
         if cause.downcast_ref::<coilcal::io::FileError>().is_some()
-            || cause.downcast_ref::<commands::UsageError>().is_some()
+            || cause.downcast_ref::<common::UsageError>().is_some()
         {
             return 2;
         }
@@ -788,7 +789,7 @@ fn demo_exit_code(err: &anyhow::Error) -> u8 {
             cause.downcast_ref::<coilcal::Error>(),
             Some(coilcal::Error::File(_))
         ) || cause.downcast_ref::<coilcal::io::FileError>().is_some()
-            || cause.downcast_ref::<commands::UsageError>().is_some()
+            || cause.downcast_ref::<common::UsageError>().is_some()
     });
     if bad_input {
         2
@@ -801,7 +802,7 @@ fn main() -> ExitCode {
     let cli = Cli::parse();
     handle_signals();
     let is_demo = matches!(cli.command, Command::Demo { .. });
-    commands::UNIT_CHECK.store(!cli.no_unit_check, std::sync::atomic::Ordering::Relaxed);
+    common::UNIT_CHECK.store(!cli.no_unit_check, std::sync::atomic::Ordering::Relaxed);
     let result = match cli.command {
         Command::Basis {
             points,
@@ -1064,7 +1065,7 @@ fn main() -> ExitCode {
             self_calibrate,
         } => match (preset.paper(), config, refine_placements || self_calibrate) {
             _ if compare_presets => demo::presets::compare_presets(&output, seed),
-            (None, _, _) if seeds.is_some() => Err(commands::UsageError(
+            (None, _, _) if seeds.is_some() => Err(common::UsageError(
                 "--seeds runs the paper's demo; --preset halo takes no --seeds".into(),
             )
             .into()),
@@ -1086,7 +1087,7 @@ fn main() -> ExitCode {
                 }
             }
             (None, None, false) => geometry::demo_halo(seed, &output),
-            (None, _, _) => Err(commands::UsageError(
+            (None, _, _) => Err(common::UsageError(
                 "--preset halo takes no --config, --refine-placements or --self-calibrate (its coils are modelled by geometry, \
                  not by a mapping's VSH fit)"
                     .into(),
@@ -1110,7 +1111,7 @@ fn main() -> ExitCode {
                 &output,
             ),
             (None, None, None, false) => geometry::simulate_halo(seed, &output),
-            (None, _, _, _) => Err(commands::UsageError(
+            (None, _, _, _) => Err(common::UsageError(
                 "--preset halo takes no --config, --excitations or --motion (its coils are driven one at a time)"
                     .into(),
             )

@@ -12,7 +12,7 @@ use coilcal::calibrate::{self, CalibrateParams, Status};
 use coilcal::io::{self, fmt_num, CalibrationRow};
 use coilcal::model::FitReport;
 
-use crate::commands::{calibration_row, check_folder, check_outputs, commit, UsageError};
+use crate::common::{calibration_row, check_folder, check_outputs, commit, UsageError};
 
 /// The options of `self-calibrate`.
 #[derive(Args, Debug)]
@@ -142,7 +142,7 @@ fn read_references(path: &Path) -> Result<HashMap<String, Reference>> {
             path.display()
         );
     }
-    if crate::commands::unit_check() {
+    if crate::common::unit_check() {
         let points: Vec<coilcal::Vec3> = out.values().map(|r| r.position).collect();
         io::units::check_positions(path, "reference positions", &points)?;
     }
@@ -320,7 +320,7 @@ pub fn run(args: &SelfCalibrateArgs) -> Result<()> {
     let prior = args
         .model
         .as_deref()
-        .map(crate::commands::load_model)
+        .map(crate::common::load_model)
         .transpose()?;
     // The coils: the prior's, else every response column that is not a designed excitation, then
     // the coils the excitations name.
@@ -449,8 +449,7 @@ pub fn run(args: &SelfCalibrateArgs) -> Result<()> {
         .filter(|r| matches!(r.status, Status::Ok | Status::PoorFit) && r.sd_pos > 0.0)
         .collect();
     if !good.is_empty() {
-        let med =
-            |f: &dyn Fn(&calibrate::ChannelResult) -> f64| crate::commands::median_of(&good, f);
+        let med = |f: &dyn Fn(&calibrate::ChannelResult) -> f64| crate::common::median_of(&good, f);
         crate::out!(
             "  median one-sigma uncertainty of the fitted channels: position {:.3} mm, axis {:.4} deg, gain {:.4} %",
             med(&|r| r.sd_pos) * 1e3,

@@ -11,7 +11,7 @@ use coilcal::track::{
     self, Prior, Session, StartChannel, Step, TrackParams, Tracker, Update, Windowing,
 };
 
-use crate::commands::{check_folder, commit, load_model, UsageError};
+use crate::common::{check_folder, commit, load_model, UsageError};
 
 /// Columns of track.tsv (FORMATS.md).
 pub const TRACK_HEADER: [&str; 16] = [
@@ -301,7 +301,7 @@ pub fn track(args: TrackArgs) -> Result<()> {
         args.calibration,
     ];
     let outputs: Vec<&Path> = std::iter::once(args.output).chain(args.rigid).collect();
-    crate::commands::check_outputs(&outputs, &inputs)?;
+    crate::common::check_outputs(&outputs, &inputs)?;
     for o in &outputs {
         check_folder(o)?;
     }

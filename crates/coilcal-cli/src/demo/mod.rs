@@ -63,7 +63,7 @@ pub fn load_preset_config(
     let mut c = match config {
         Some(p) => {
             if preset != Preset::Paper {
-                return Err(crate::commands::UsageError(format!(
+                return Err(crate::common::UsageError(format!(
                     "--config {} and --preset {preset:?} together: the keys a configuration file leaves out \
                      take the `paper` preset's values; start from the config.toml of a dataset simulated with \
                      that preset instead (it lists every key)",
@@ -179,7 +179,7 @@ pub fn run(args: DemoArgs) -> Result<ReportTable> {
     let started = std::time::Instant::now();
     let out = args.output;
     let inputs: Vec<&Path> = args.config.into_iter().collect();
-    crate::commands::check_dataset_folder(out, &inputs)?;
+    crate::common::check_dataset_folder(out, &inputs)?;
     let config = load_preset_config(args.preset, args.config, args.seed)?;
     // Every file of the demo is staged here and committed at the end: all of them or none.
     let mut tx = io::Outputs::new();
@@ -935,7 +935,7 @@ pub fn run(args: DemoArgs) -> Result<ReportTable> {
             .collect::<Vec<_>>(),
         &figs,
     )?;
-    crate::commands::commit(tx, &inputs)?;
+    crate::common::commit(tx, &inputs)?;
     if !args.quiet {
         crate::out!(
             "\nwrote {} with the figures (PNG and SVG) and the dataset in {} ({:.1} s)",
@@ -979,10 +979,8 @@ fn stage_calibration(
     if let Some((sd, centre)) = frame {
         calibrate::add_frame_scale(&mut results, sd, &centre);
     }
-    let rows: Vec<io::CalibrationRow> = results
-        .iter()
-        .map(crate::commands::calibration_row)
-        .collect();
+    let rows: Vec<io::CalibrationRow> =
+        results.iter().map(crate::common::calibration_row).collect();
     tx.stage_calibration(path, &rows)?;
     Ok(())
 }

@@ -24,7 +24,7 @@ const RUNS: [(&str, Preset, bool); 4] = [
 
 /// Runs the four demos into `output`'s subfolders and writes the comparison.
 pub fn compare_presets(output: &Path, seed: Option<u64>) -> Result<()> {
-    crate::commands::check_dataset_folder(output, &[])?;
+    crate::common::check_dataset_folder(output, &[])?;
     let mut summaries = Vec::new();
     for (i, (folder, preset, refine)) in RUNS.iter().enumerate() {
         crate::out!(
@@ -66,7 +66,7 @@ pub fn compare_presets(output: &Path, seed: Option<u64>) -> Result<()> {
         &[merged],
         &[],
     )?;
-    crate::commands::commit(tx, &[])?;
+    crate::common::commit(tx, &[])?;
     crate::out!("\nwrote {}", page.display());
     Ok(())
 }
