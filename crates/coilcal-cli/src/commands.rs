@@ -90,7 +90,7 @@ pub fn fit_model(
     origin: Option<[f64; 3]>,
     max_model_nrmse: f64,
     output: &Path,
-    refine: Option<&crate::refine::RefineArgs>,
+    refine: Option<&crate::cmd::refine::RefineArgs>,
 ) -> Result<()> {
     let mut outputs = vec![output];
     outputs.extend(refine.and_then(|r| r.table.as_deref()));
@@ -162,7 +162,7 @@ pub fn fit_model(
         }
         Some(args) => {
             let (model, report, refined) =
-                crate::refine::run(mapping_path, &mapping, lmax, origin, folds, args)?;
+                crate::cmd::refine::run(mapping_path, &mapping, lmax, origin, folds, args)?;
             (model, report, Some(refined))
         }
     };
@@ -338,7 +338,7 @@ pub struct CalibrateArgs<'a> {
     /// `--fit-output`: fit.tsv, how each channel's final fit was made.
     pub fit_output: Option<&'a Path>,
     /// `--coil-scales` and its options.
-    pub coil_scales: Option<crate::scales::ScaleOptions<'a>>,
+    pub coil_scales: Option<crate::cmd::scales::ScaleOptions<'a>>,
     pub output: &'a Path,
 }
 
@@ -548,7 +548,7 @@ pub fn calibrate(args: CalibrateArgs) -> Result<()> {
     let sessions = args
         .coil_scales
         .as_ref()
-        .map(|_| crate::scales::sessions(&assembled, channels.as_deref()));
+        .map(|_| crate::cmd::scales::sessions(&assembled, channels.as_deref()));
     // The tables are no longer needed: free them before the calibration's own allocations.
     drop((responses, channels, excitations));
     let params = CalibrateParams {
@@ -578,7 +578,7 @@ pub fn calibrate(args: CalibrateArgs) -> Result<()> {
         (Some(options), Some(sessions)) => {
             // The joint estimate calibrates with every excitation as given (no search for broken ones).
             let (results, scales) =
-                crate::scales::run(model, &assembled, sessions, params.clone(), options)?;
+                crate::cmd::scales::run(model, &assembled, sessions, params.clone(), options)?;
             coil_scales = Some(scales);
             calibrate::Calibration {
                 results,

@@ -3,19 +3,13 @@
 //! Glue only: parse arguments, call the library, print reports, map errors to exit codes
 //! (0 success, 1 a computation that failed, 2 bad input or options).
 
+mod cmd;
 mod commands;
 mod common;
 mod demo;
-mod design;
-mod export;
 mod figures;
-mod geometry;
 mod html;
-mod refine;
 mod report;
-mod scales;
-mod selfcal;
-mod track;
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -72,7 +66,7 @@ enum Command {
         #[arg(long)]
         refine_placements: bool,
         /// Prior sd of a placement's correction, per axis: `POSITION,ANGLE` with units, e.g. `1mm,1deg`.
-        #[arg(long, default_value = "1mm,1deg", value_parser = refine::parse_pose_prior, requires = "refine_placements")]
+        #[arg(long, default_value = "1mm,1deg", value_parser = cmd::refine::parse_pose_prior, requires = "refine_placements")]
         pose_prior: (f64, f64),
         /// Hold this placement at its nominal pose (the gauge); default: mean correction zero.
         #[arg(long, requires = "refine_placements")]
@@ -85,7 +79,7 @@ enum Command {
         #[arg(long, requires = "refine_placements")]
         refine_sensor: bool,
         /// Prior sd of an element's correction: `POSITION,ANGLE,GAIN`, e.g. `1mm,1deg,1%`.
-        #[arg(long, default_value = "1mm,1deg,1%", value_parser = refine::parse_sensor_prior, requires = "refine_sensor")]
+        #[arg(long, default_value = "1mm,1deg,1%", value_parser = cmd::refine::parse_sensor_prior, requires = "refine_sensor")]
         sensor_prior: coilcal::model::refine::SensorPrior,
         /// Write the element corrections, one row per element (sensor.tsv, FORMATS.md).
         #[arg(long, requires = "refine_sensor")]
@@ -179,18 +173,18 @@ enum Command {
         #[arg(long)]
         coil_scales: bool,
         /// With --coil-scales: Gaussian prior on log s, as a fraction or in % (e.g. 1%), or `none`.
-        #[arg(long, default_value = "1%", value_name = "SD", value_parser = scales::parse_scale_prior, requires = "coil_scales")]
-        scale_prior: scales::ScalePrior,
+        #[arg(long, default_value = "1%", value_name = "SD", value_parser = cmd::scales::parse_scale_prior, requires = "coil_scales")]
+        scale_prior: cmd::scales::ScalePrior,
         /// With --coil-scales: the scales of the designed excitations' currents: one per coil in each
         /// designed excitation, one per coil shared by a session's designed excitations, or none.
-        #[arg(long, value_enum, default_value_t = scales::DesignedArg::PerExcitation, requires = "coil_scales")]
-        designed_scales: scales::DesignedArg,
+        #[arg(long, value_enum, default_value_t = cmd::scales::DesignedArg::PerExcitation, requires = "coil_scales")]
+        designed_scales: cmd::scales::DesignedArg,
         /// With --coil-scales: the standard deviation of a realised coil current about its set value,
         /// with a unit (A, mA, uA: e.g. 9uA), e.g. the DAC's LSB/√12 (0A: an exact DAC); holds the
         /// large currents' own scales near their coil's and frees the small ones. Without --drives it
         /// sizes the designed excitations' currents only, taken as driven as excitations.tsv gives them.
         /// Default: not known.
-        #[arg(long, value_name = "SD", value_parser = scales::parse_current_sd, requires = "coil_scales")]
+        #[arg(long, value_name = "SD", value_parser = cmd::scales::parse_current_sd, requires = "coil_scales")]
         current_sd: Option<f64>,
         /// With --current-sd: the recordings the responses came from (their JSON sidecars, or the .npy
         /// files beside them; `coilcal lockin`'s inputs): each excitation's drive amplitude refers
@@ -207,7 +201,7 @@ enum Command {
     },
     /// Estimate the coils' fields and every channel's gain, position and orientation together from the
     /// responses of all channels to all coils, with a few reference channels of known geometry.
-    SelfCalibrate(selfcal::SelfCalibrateArgs),
+    SelfCalibrate(cmd::self_calibrate::SelfCalibrateArgs),
     /// Predicted accuracy (Cramér–Rao) of every channel before measuring, for a coil model, a drive
     /// and a noise level; identifiability; `--suggest` ranks components or coils to add.
     Design {
@@ -825,7 +819,7 @@ fn main() -> ExitCode {
             sensor_output,
             output,
         } => {
-            let refine = refine_placements.then_some(refine::RefineArgs {
+            let refine = refine_placements.then_some(cmd::refine::RefineArgs {
                 prior_position: pose_prior.0,
                 prior_angle: pose_prior.1,
                 reference: reference_placement,
@@ -904,7 +898,7 @@ fn main() -> ExitCode {
             max_model_nrmse,
             positions: positions.as_deref(),
             fit_output: fit_output.as_deref(),
-            coil_scales: coil_scales.then_some(scales::ScaleOptions {
+            coil_scales: coil_scales.then_some(cmd::scales::ScaleOptions {
                 prior: scale_prior.0,
                 designed: designed_scales.into(),
                 current_sd,
@@ -913,7 +907,7 @@ fn main() -> ExitCode {
             }),
             output: &output,
         }),
-        Command::SelfCalibrate(args) => selfcal::run(&args),
+        Command::SelfCalibrate(args) => cmd::self_calibrate::run(&args),
         Command::Design {
             model,
             channels,
@@ -925,7 +919,7 @@ fn main() -> ExitCode {
             suggest,
             candidates,
             output,
-        } => design::design(design::DesignArgs {
+        } => cmd::design::design(cmd::design::DesignArgs {
             model: &model,
             channels: channels.as_deref(),
             grid,
@@ -947,7 +941,7 @@ fn main() -> ExitCode {
             criterion,
             origin,
             output,
-        } => design::design_mapping(design::DesignMappingArgs {
+        } => cmd::design::design_mapping(cmd::design::DesignMappingArgs {
             candidates: candidates.as_deref(),
             grid,
             radius,
@@ -1028,7 +1022,7 @@ fn main() -> ExitCode {
             follow,
             idle,
             output,
-        } => track::track(track::TrackArgs {
+        } => cmd::track::track(cmd::track::TrackArgs {
             recording: &recording,
             model: &model,
             calibration: &calibration,
@@ -1086,7 +1080,7 @@ fn main() -> ExitCode {
                     None => demo::demo(args),
                 }
             }
-            (None, None, false) => geometry::demo_halo(seed, &output),
+            (None, None, false) => cmd::fit_geometry::demo_halo(seed, &output),
             (None, _, _) => Err(common::UsageError(
                 "--preset halo takes no --config, --refine-placements or --self-calibrate (its coils are modelled by geometry, \
                  not by a mapping's VSH fit)"
@@ -1110,7 +1104,7 @@ fn main() -> ExitCode {
                 motion,
                 &output,
             ),
-            (None, None, None, false) => geometry::simulate_halo(seed, &output),
+            (None, None, None, false) => cmd::fit_geometry::simulate_halo(seed, &output),
             (None, _, _, _) => Err(common::UsageError(
                 "--preset halo takes no --config, --excitations or --motion (its coils are driven one at a time)"
                     .into(),
@@ -1123,7 +1117,7 @@ fn main() -> ExitCode {
             max_condition,
             fixed_moment,
             output,
-        } => geometry::fit_geometry(&g, &mapping, max_condition, fixed_moment, &output),
+        } => cmd::fit_geometry::fit_geometry(&g, &mapping, max_condition, fixed_moment, &output),
         Command::Export {
             calibration,
             fil,
@@ -1134,7 +1128,7 @@ fn main() -> ExitCode {
             nominal_gain,
             info,
             allow_large_factors,
-        } => export::export(export::ExportArgs {
+        } => cmd::export::export(cmd::export::ExportArgs {
             calibration: &calibration,
             fil: fil.as_deref(),
             units: match units {

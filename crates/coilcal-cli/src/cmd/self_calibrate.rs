@@ -63,7 +63,7 @@ pub struct SelfCalibrateArgs {
     /// units, with a unit (A, mA, uA): the drive's resolution, e.g. a DAC's quantization (a sine of
     /// many steps q at N samples per period: about q·√(2/(3N)); larger for currents of a few steps),
     /// counted in the sd as an error common to all channels of an excitation. Needs responses_sd.tsv.
-    #[arg(long, value_parser = crate::scales::parse_current_sd, requires = "excitations")]
+    #[arg(long, value_parser = crate::cmd::scales::parse_current_sd, requires = "excitations")]
     pub current_sd: Option<f64>,
     /// The reference check: each reference sensor is freed in turn and refitted; one that lands farther
     /// from its given geometry than this many sd (the normal deviate of the χ² of its position and gains
@@ -374,7 +374,7 @@ pub fn run(args: &SelfCalibrateArgs) -> Result<()> {
             ..Default::default()
         },
         sessions: if args.sessions {
-            coilcal::calibrate::session_indices(&crate::scales::sessions(
+            coilcal::calibrate::session_indices(&crate::cmd::scales::sessions(
                 &assembled,
                 channels.as_deref(),
             ))
