@@ -1,11 +1,10 @@
-//! `coilcal design` and `coilcal design-mapping`: predicted accuracy of a coil set and a drive before
-//! measuring, and the choice of mapping placements (library: `coilcal::design`).
+//! `coilcal design`: predicted accuracy of a coil set and a drive before measuring (library:
+//! `coilcal::design`).
 
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result};
 use coilcal::calibrate::Excitation;
-use coilcal::design::mapping::{self, Criterion, MappingParams, Placement};
 use coilcal::design::{self, DesignChannel, DesignStatus, Prediction};
 use coilcal::field::CoilField;
 use coilcal::io::{self, fmt_num};
@@ -16,6 +15,57 @@ use crate::common::{
 };
 use crate::figures;
 use crate::report::{sci, table};
+
+/// The options of `design`.
+#[derive(clap::Args, Debug)]
+pub struct Args {
+    /// The coil models (model.json).
+    #[arg(long)]
+    model: PathBuf,
+    /// The geometry: channels.tsv or calibration.tsv (channel, sensor, x y z nx ny nz, gain optional).
+    #[arg(long)]
+    channels: Option<PathBuf>,
+    /// Instead of --channels: triaxial sensors on a cubic grid of this spacing (m) over the mapped ball.
+    #[arg(long)]
+    grid: Option<f64>,
+    /// Designed excitations, used at their currents as given (excitations.tsv).
+    #[arg(long)]
+    excitations: Option<PathBuf>,
+    /// Evaluate the single-coil peak over this mapping's points instead of the reference sphere.
+    #[arg(long)]
+    mapping: Option<PathBuf>,
+    /// White field noise on every response (T, one-sigma).
+    #[arg(long)]
+    noise: f64,
+    /// Every single coil is driven so that its largest field over the mapped volume is this (T).
+    #[arg(long)]
+    peak: f64,
+    /// Rank the pure VSH components (l, m) that would most reduce the worst predicted sd_pos.
+    #[arg(long)]
+    suggest: bool,
+    /// Rank the coils of this model (same origin) instead of the VSH components (implies --suggest).
+    #[arg(long)]
+    candidates: Option<PathBuf>,
+    /// Output (design.tsv); the figure NAME_sd_pos.png/.svg is written beside it.
+    #[arg(short, long)]
+    output: PathBuf,
+}
+
+/// `coilcal design`.
+pub fn run(args: Args) -> Result<()> {
+    design(DesignArgs {
+        model: &args.model,
+        channels: args.channels.as_deref(),
+        grid: args.grid,
+        excitations: args.excitations.as_deref(),
+        mapping: args.mapping.as_deref(),
+        noise: args.noise,
+        peak: args.peak,
+        suggest: args.suggest,
+        candidates: args.candidates.as_deref(),
+        output: &args.output,
+    })
+}
 
 /// Options of `coilcal design`.
 pub struct DesignArgs<'a> {
@@ -152,7 +202,7 @@ fn median(v: impl Iterator<Item = f64>) -> f64 {
 }
 
 /// A number for design.tsv: `n/a` for an infinite bound.
-fn cell(x: f64) -> String {
+pub(super) fn cell(x: f64) -> String {
     if x.is_finite() {
         fmt_num(x)
     } else {
@@ -160,7 +210,7 @@ fn cell(x: f64) -> String {
     }
 }
 
-pub fn design(args: DesignArgs) -> Result<()> {
+fn design(args: DesignArgs) -> Result<()> {
     let mut inputs = vec![args.model];
     inputs.extend(args.channels);
     inputs.extend(args.excitations);
@@ -410,166 +460,4 @@ fn summarize(pred: &[Prediction]) {
         };
         eprintln!("unidentifiable: {list}: {msg}");
     }
-}
-
-/// Options of `coilcal design-mapping`.
-pub struct DesignMappingArgs<'a> {
-    pub candidates: Option<&'a Path>,
-    pub grid: Option<f64>,
-    pub radius: Option<f64>,
-    pub centre: Option<[f64; 3]>,
-    pub lmax: usize,
-    pub count: usize,
-    pub a_optimal: bool,
-    pub origin: Option<[f64; 3]>,
-    pub output: &'a Path,
-}
-
-/// Candidate placements from a table: with `nx ny nz`, each row a reading (rows sharing `placement`
-/// are one placement, as in mapping.tsv); without, each row `x y z` a triaxial placement.
-fn read_candidates(path: &Path) -> Result<Vec<Placement>> {
-    let t = io::Table::read(path)?;
-    let c = t.require_all(&["x", "y", "z"])?;
-    let axes = ["nx", "ny", "nz"].map(|n| t.column(n));
-    let placement = t.column("placement");
-    let mut points = Vec::new();
-    let mut readings = Vec::new();
-    for row in 0..t.rows.len() {
-        let p = Vec3::new(
-            t.number(row, c[0])?,
-            t.number(row, c[1])?,
-            t.number(row, c[2])?,
-        );
-        points.push(p);
-        if let [Some(a), Some(b), Some(d)] = axes {
-            let n = Vec3::new(t.number(row, a)?, t.number(row, b)?, t.number(row, d)?);
-            if n.norm() < 1e-6 {
-                return Err(t.cell_error(row, a, "the axis nx ny nz is zero").into());
-            }
-            let name = placement
-                .map(|k| t.text(row, k).to_string())
-                .unwrap_or_else(|| format!("r{:04}", row + 1));
-            readings.push((name, p, n.normalize()));
-        }
-    }
-    if unit_check() {
-        io::units::check_positions(path, "candidate positions", &points)?;
-    }
-    if axes.iter().all(|a| a.is_none()) {
-        return Ok(mapping::triaxial_placements(&points));
-    }
-    if axes.iter().any(|a| a.is_none()) {
-        return Err(io::FileError::new(path, "has some but not all of the columns nx ny nz")
-            .at_line(t.header_line)
-            .with_hint("give all three axis columns (one reading per row), or none (a triaxial reading at each point)")
-            .into());
-    }
-    let mut out: Vec<Placement> = Vec::new();
-    for (name, p, n) in readings {
-        match out.iter_mut().find(|q| q.name == name) {
-            Some(q) => q.readings.push((p, n)),
-            None => out.push(Placement {
-                name,
-                readings: vec![(p, n)],
-            }),
-        }
-    }
-    Ok(out)
-}
-
-pub fn design_mapping(args: DesignMappingArgs) -> Result<()> {
-    let inputs: Vec<&Path> = args.candidates.into_iter().collect();
-    check_output(args.output, &inputs)?;
-    check_folder(args.output)?;
-    let placements = match (args.candidates, args.grid) {
-        (Some(p), None) => read_candidates(p)?,
-        (None, Some(step)) => {
-            let radius = args.radius.ok_or_else(|| {
-                UsageError("--grid needs --radius R (m), the radius of the volume to map".into())
-            })?;
-            let centre = args.centre.map_or(Vec3::zeros(), Vec3::from);
-            mapping::triaxial_placements(&mapping::grid_points(&centre, radius, step)?)
-        }
-        _ => {
-            return Err(UsageError(
-                "give exactly one of --candidates (a points table or mapping.tsv) and --grid STEP (m) with --radius"
-                    .into(),
-            )
-            .into())
-        }
-    };
-    let params = MappingParams {
-        lmax: args.lmax,
-        origin: args.origin.map(Vec3::from),
-        count: args.count,
-        criterion: if args.a_optimal {
-            Criterion::A
-        } else {
-            Criterion::D
-        },
-    };
-    let d = mapping::choose(&placements, &params)?;
-    let (dr, ar) = (
-        *d.d_ratio.last().expect("count >= 1"),
-        *d.a_ratio.last().expect("count >= 1"),
-    );
-    crate::out!(
-        "chose {} of {} candidate placements ({}-optimal, lmax {}: {} coefficients per coil; origin ({:.4}, {:.4}, {:.4}) m, radius {:.4} m)",
-        d.chosen.len(),
-        placements.len(),
-        if args.a_optimal { "A" } else { "D" },
-        args.lmax,
-        d.coefficients,
-        d.origin.x,
-        d.origin.y,
-        d.origin.z,
-        d.radius
-    );
-    match d.d_ratio.iter().position(|r| *r > 0.0) {
-        Some(k) => crate::out!(
-            "  against all candidates: (det M / det M_all)^(1/n) = {dr:.4}, tr M^-1 / tr M_all^-1 = {ar:.4} \
-             (coefficient variance {ar:.2}x that of mapping every candidate); all coefficients determined from placement {}",
-            k + 1
-        ),
-        None => crate::out!(
-            "  the {} chosen placements cannot determine all {} coefficients: choose more (--count) or lower --lmax",
-            d.chosen.len(),
-            d.coefficients
-        ),
-    }
-    let header: Vec<String> = [
-        "order",
-        "placement",
-        "x",
-        "y",
-        "z",
-        "readings",
-        "d_ratio",
-        "a_ratio",
-    ]
-    .iter()
-    .map(|s| s.to_string())
-    .collect();
-    let rows: Vec<Vec<String>> = d
-        .chosen
-        .iter()
-        .enumerate()
-        .map(|(k, &i)| {
-            let p = &placements[i];
-            let c = p.centre();
-            vec![
-                (k + 1).to_string(),
-                p.name.clone(),
-                fmt_num(c.x),
-                fmt_num(c.y),
-                fmt_num(c.z),
-                p.readings.len().to_string(),
-                fmt_num(d.d_ratio[k]),
-                cell(d.a_ratio[k]),
-            ]
-        })
-        .collect();
-    io::write_table(args.output, &header, &rows)?;
-    crate::out!("wrote {}", args.output.display());
-    Ok(())
 }

@@ -5,9 +5,74 @@
 use std::path::{Path, PathBuf};
 
 use anyhow::Result;
+use clap::ValueEnum;
 use coilcal::io::{self, export};
 
+use super::options::positive;
 use crate::common::{check_folder, commit, UsageError};
+
+/// The options of `export`.
+#[derive(clap::Args, Debug)]
+pub struct Args {
+    /// The calibration (calibration.tsv).
+    calibration: PathBuf,
+    /// FIL recording ROOT (ROOT_meg.bin): writes ROOT_positions.tsv and rewrites the status of
+    /// ROOT_channels.tsv when it exists.
+    #[arg(long, value_name = "ROOT")]
+    fil: Option<PathBuf>,
+    /// Length unit of the FIL files (FIL's own use mm).
+    #[arg(long, value_enum, default_value_t = UnitsArg::M)]
+    units: UnitsArg,
+    /// Localized fiducials or HPI coils (dipoles.tsv from `coilcal localize`), for --fiducials.
+    #[arg(long)]
+    dipoles: Option<PathBuf>,
+    /// Which sources of --dipoles are the fiducials: nas=SRC,lpa=SRC,rpa=SRC; writes
+    /// ROOT_coordsystem.json, from which read_raw_fil sets dev_head_t.
+    #[arg(long, value_name = "nas=SRC,lpa=SRC,rpa=SRC")]
+    fiducials: Option<String>,
+    /// Write a fine-calibration file (mne.preprocessing.read_fine_calibration): axes and
+    /// nominal / calibrated gain, never positions.
+    #[arg(long, value_name = "OUT.dat")]
+    fine_cal: Option<PathBuf>,
+    /// The gain (V/T) with which the recording's data were scaled to tesla (for --fine-cal).
+    #[arg(long, value_parser = positive)]
+    nominal_gain: Option<f64>,
+    /// The recording's channels, so that --fine-cal lists every MEG channel (nominal geometry,
+    /// factor 1, where not calibrated): a coilcal channels.tsv or a FIL _channels.tsv (geometry
+    /// from the _positions.tsv beside it). A FIF file: from Python only.
+    #[arg(long, value_name = "CHANNELS.tsv")]
+    info: Option<PathBuf>,
+    /// Write --fine-cal factors outside 0.5 to 2 (nominal / calibrated gain), which are refused
+    /// otherwise: such a factor is most often a nominal gain in the wrong unit.
+    #[arg(long)]
+    allow_large_factors: bool,
+}
+
+#[derive(Clone, Copy, Debug, ValueEnum)]
+enum UnitsArg {
+    /// Metres.
+    M,
+    /// Millimetres.
+    Mm,
+}
+
+/// `coilcal export`.
+pub fn run(args: Args) -> Result<()> {
+    export(ExportArgs {
+        calibration: &args.calibration,
+        fil: args.fil.as_deref(),
+        units: match args.units {
+            UnitsArg::M => export::LengthUnit::Metre,
+            UnitsArg::Mm => export::LengthUnit::Millimetre,
+        },
+        dipoles: args.dipoles.as_deref(),
+        fiducials: args.fiducials.as_deref(),
+        fine_cal: args.fine_cal.as_deref(),
+        nominal_gain: args.nominal_gain,
+        info: args.info.as_deref(),
+        allow_large_factors: args.allow_large_factors,
+    })
+}
 
 pub struct ExportArgs<'a> {
     pub calibration: &'a Path,
@@ -146,7 +211,7 @@ fn list(pairs: &[(String, String)]) -> String {
         .join(", ")
 }
 
-pub fn export(args: ExportArgs) -> Result<()> {
+fn export(args: ExportArgs) -> Result<()> {
     if args.fil.is_none() && args.fine_cal.is_none() {
         return Err(UsageError(
             "nothing to export: give --fil ROOT (FIL-OPMEG files for mne.io.read_raw_fil) and/or --fine-cal OUT.dat \

@@ -1,18 +1,47 @@
-//! Geometric coil models in the CLI: `fit-geometry`, the halo preset of `simulate` and its `demo`
-//! chain.
+//! `coilcal fit-geometry`: a geometric coil model (geometry.json) refined from a mapping
+//! (`coilcal::geometry::refine`).
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result};
 
-use coilcal::calibrate::{self, CalibrateParams, Status};
 use coilcal::field::CoilField;
 use coilcal::geometry::refine::{self, RefineParams, RefineStatus};
 use coilcal::io::{self, CoilFitInfo, GeometryFile};
-use coilcal::sim::halo::{HaloConfig, HaloLab};
 
-use crate::common::{check_dataset_folder, check_output, commit};
+use super::options::positive;
+use crate::common::{check_output, commit};
 use crate::report::table;
+
+/// The options of `fit-geometry`.
+#[derive(clap::Args, Debug)]
+pub struct Args {
+    /// The coils as drawn (geometry.json).
+    geometry: PathBuf,
+    /// Reference-magnetometer readings of the coils inside the array (mapping.tsv).
+    #[arg(long)]
+    mapping: PathBuf,
+    /// Leave a coil as given when the mapping determines its pose worse than this condition number.
+    #[arg(long, default_value_t = 1e6, value_parser = positive)]
+    max_condition: f64,
+    /// Keep each coil's turns x area; fit only its centre and normal.
+    #[arg(long)]
+    fixed_moment: bool,
+    /// Output (geometry.json).
+    #[arg(short, long)]
+    output: PathBuf,
+}
+
+/// `coilcal fit-geometry`.
+pub fn run(args: Args) -> Result<()> {
+    fit_geometry(
+        &args.geometry,
+        &args.mapping,
+        args.max_condition,
+        args.fixed_moment,
+        &args.output,
+    )
+}
 
 /// `coilcal fit-geometry`.
 pub fn fit_geometry(
@@ -129,191 +158,5 @@ pub fn fit_geometry(
     tx.stage_geometry(output, &out)?;
     commit(tx, &inputs)?;
     crate::out!("wrote {}", output.display());
-    Ok(())
-}
-
-fn halo_config(seed: Option<u64>) -> HaloConfig {
-    let mut c = HaloConfig::default();
-    if let Some(s) = seed {
-        c.seed = s;
-    }
-    c
-}
-
-/// `coilcal simulate --preset halo`.
-pub fn simulate_halo(seed: Option<u64>, output: &Path) -> Result<()> {
-    check_dataset_folder(output, &[])?;
-    let lab = HaloLab::new(halo_config(seed))?;
-    let mut tx = io::Outputs::new();
-    tx.create_folder(output)?;
-    lab.stage_dataset(&mut tx, output)?;
-    commit(tx, &[])?;
-    crate::out!(
-        "simulated a head-mounted coil array (seed {}): {} loops of {} mm radius and {} turns on a {} mm helmet, \
-         built with {} mm / {} deg / {} % errors; {} OPM channels {}-{} mm inside; {} fluxgate mapping readings",
-        lab.config.seed,
-        lab.config.coils,
-        lab.config.loop_radius * 1e3,
-        lab.config.turns,
-        lab.config.helmet_radius * 1e3,
-        lab.config.position_error * 1e3,
-        lab.config.angle_error.to_degrees(),
-        lab.config.moment_error * 100.0,
-        lab.channels.len(),
-        lab.config.sensor_depth.0 * 1e3,
-        lab.config.sensor_depth.1 * 1e3,
-        lab.mapping.positions.len()
-    );
-    crate::out!("wrote the dataset to {}", output.display());
-    Ok(())
-}
-
-/// `coilcal demo --preset halo`: simulate, fit-geometry, calibrate with the drawn, refined and true
-/// geometry, localize the phantom with each calibration; a table (halo_summary.tsv) of the errors.
-pub fn demo_halo(seed: Option<u64>, output: &Path) -> Result<()> {
-    simulate_halo(seed, output)?;
-    let data = output.join("geometry.json");
-    let refined = output.join("geometry_refined.json");
-    fit_geometry(&data, &output.join("mapping.tsv"), 1e6, false, &refined)?;
-    let lab = HaloLab::new(halo_config(seed))?;
-    let models = [
-        ("drawn", io::read_geometry(&data)?.model),
-        ("refined", io::read_geometry(&refined)?.model),
-        ("true", lab.truth.clone()),
-    ];
-    let (_, _, phantom) = lab.phantom_values();
-    let header: Vec<String> = [
-        "geometry",
-        "ok",
-        "rms_pos_um",
-        "rms_angle_deg",
-        "rms_gain_%",
-        "phantom_rms_pos_mm",
-    ]
-    .map(String::from)
-    .to_vec();
-    let mut rows = Vec::new();
-    let mut tx = io::Outputs::new();
-    let mut stages = Vec::new();
-    let mut located: Vec<Vec<crate::figures::Dipole3d>> = Vec::new();
-    for (label, model) in &models {
-        let assembled = calibrate::assemble(model, &lab.responses, None, Some(&lab.channel_infos))?;
-        let res = calibrate::calibrate(
-            model,
-            &assembled.excitations,
-            &assembled.channels,
-            &CalibrateParams::default(),
-        );
-        let (mut p, mut a, mut g, mut n) = (0.0, 0.0, 0.0, 0usize);
-        let mut errors = crate::figures::StageErrors {
-            stage: format!("{label} geometry"),
-            gain_pct: Vec::new(),
-            angle_deg: Vec::new(),
-            position_mm: Vec::new(),
-        };
-        // Every estimate counts, ok or not: the drawn geometry's are poor-fit (it claims to be exact,
-        // and the responses show its build errors), and the table shows what they would give.
-        let estimated = |r: &calibrate::ChannelResult| r.position.iter().all(|x| x.is_finite());
-        let ok = res.iter().filter(|r| r.status == Status::Ok).count();
-        for (r, t) in res.iter().zip(&lab.channels) {
-            if estimated(r) {
-                let (dp, da, dg) = (
-                    (r.position - t.position).norm(),
-                    r.axis().dot(&t.axis).clamp(-1.0, 1.0).acos(),
-                    (r.gain() - t.gain) / t.gain,
-                );
-                p += dp * dp;
-                a += da * da;
-                g += dg * dg;
-                n += 1;
-                errors.position_mm.push(dp * 1e3);
-                errors.angle_deg.push(da.to_degrees());
-                errors.gain_pct.push(dg * 100.0);
-            }
-        }
-        stages.push(errors);
-        let nn = n.max(1) as f64;
-        let calib: Vec<io::CalibrationRow> =
-            res.iter().map(crate::common::calibration_row).collect();
-        tx.stage_calibration(&output.join(format!("calibration_{label}.tsv")), &calib)?;
-        // The phantom dipoles localized with this calibration's geometry.
-        let sensors: Vec<coilcal::dipole::SensorChannel> = res
-            .iter()
-            .filter(|r| estimated(r))
-            .map(|r| coilcal::dipole::SensorChannel {
-                position: r.position,
-                axis: r.axis(),
-                gain: r.gain(),
-            })
-            .collect();
-        let index: Vec<usize> = res
-            .iter()
-            .enumerate()
-            .filter(|(_, r)| estimated(r))
-            .map(|(i, _)| i)
-            .collect();
-        let mut dsum = 0.0;
-        let mut found = Vec::new();
-        for (s, (_, pos, _)) in lab.phantom.iter().enumerate() {
-            let y: Vec<f64> = index.iter().map(|&i| phantom[i][s]).collect();
-            let fit =
-                coilcal::dipole::localize(&sensors, &y, &coilcal::dipole::DipoleParams::default())?;
-            dsum += (fit.position - pos).norm_squared();
-            found.push(crate::figures::Dipole3d {
-                position: fit.position.into(),
-                moment: fit.moment.into(),
-            });
-        }
-        located.push(found);
-        rows.push(vec![
-            label.to_string(),
-            format!("{ok}/{}", res.len()),
-            format!("{:.1}", (p / nn).sqrt() * 1e6),
-            format!("{:.4}", (a / nn).sqrt().to_degrees()),
-            format!("{:.3}", (g / nn).sqrt() * 100.0),
-            format!("{:.3}", (dsum / lab.phantom.len() as f64).sqrt() * 1e3),
-        ]);
-    }
-    crate::figures::error_histograms(
-        &mut tx,
-        output,
-        "halo_calibration_errors",
-        "OPM calibration errors with the drawn, refined (fit-geometry) and true coil geometry",
-        &stages,
-    )?;
-    let truth = lab
-        .phantom
-        .iter()
-        .map(|(_, p, m)| crate::figures::Dipole3d {
-            position: (*p).into(),
-            moment: (*m).into(),
-        })
-        .collect();
-    let mut located = located.into_iter();
-    let drawn = located.next().unwrap_or_default();
-    let refined = located.next().unwrap_or_default();
-    crate::figures::phantom_as(
-        &mut tx,
-        output,
-        "halo_phantom",
-        &crate::figures::Fig6 {
-            truth,
-            calibrated: refined,
-            cad: drawn,
-        },
-    )?;
-    crate::out!(
-        "halo chain: calibration and phantom errors against the truth, per geometry used (over every \
-         estimate; `ok` counts those that pass the residual test):"
-    );
-    table(&header, &rows);
-    let lines: Vec<Vec<String>> = rows.clone();
-    tx.stage_table(&output.join("halo_summary.tsv"), &header, &lines)?;
-    commit(tx, &[])?;
-    crate::out!(
-        "wrote calibration_{{drawn,refined,true}}.tsv, halo_summary.tsv and the figures halo_calibration_errors and \
-         halo_phantom (.png, .svg; in the phantom figure \"calibrated\" is the refined geometry, \"CAD\" the drawn one) to {}",
-        output.display()
-    );
     Ok(())
 }

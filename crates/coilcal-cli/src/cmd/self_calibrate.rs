@@ -6,17 +6,17 @@ use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result};
-use clap::Args;
 use coilcal::calibrate::selfcal::{self, Reference, SelfCalParams, SelfStart};
 use coilcal::calibrate::{self, CalibrateParams, Status};
 use coilcal::io::{self, fmt_num, CalibrationRow};
 use coilcal::model::FitReport;
 
+use super::scales;
 use crate::common::{calibration_row, check_folder, check_outputs, commit, UsageError};
 
 /// The options of `self-calibrate`.
-#[derive(Args, Debug)]
-pub struct SelfCalibrateArgs {
+#[derive(clap::Args, Debug)]
+pub struct Args {
     /// Channel responses to every coil (responses.tsv; responses_sd.tsv beside it is used when present).
     #[arg(long)]
     pub responses: PathBuf,
@@ -63,7 +63,7 @@ pub struct SelfCalibrateArgs {
     /// units, with a unit (A, mA, uA): the drive's resolution, e.g. a DAC's quantization (a sine of
     /// many steps q at N samples per period: about q·√(2/(3N)); larger for currents of a few steps),
     /// counted in the sd as an error common to all channels of an excitation. Needs responses_sd.tsv.
-    #[arg(long, value_parser = crate::cmd::scales::parse_current_sd, requires = "excitations")]
+    #[arg(long, value_parser = scales::parse_current_sd, requires = "excitations")]
     pub current_sd: Option<f64>,
     /// The reference check: each reference sensor is freed in turn and refitted; one that lands farther
     /// from its given geometry than this many sd (the normal deviate of the χ² of its position and gains
@@ -282,7 +282,7 @@ fn report_reference_check(rep: &selfcal::SelfCalReport, limit: Option<f64>) {
 }
 
 /// `coilcal self-calibrate`.
-pub fn run(args: &SelfCalibrateArgs) -> Result<()> {
+pub fn run(args: Args) -> Result<()> {
     let mut inputs: Vec<&Path> = vec![&args.responses, &args.references];
     inputs.extend(args.channels.as_deref());
     inputs.extend(args.excitations.as_deref());
@@ -374,11 +374,8 @@ pub fn run(args: &SelfCalibrateArgs) -> Result<()> {
             ..Default::default()
         },
         sessions: if args.sessions {
-            coilcal::calibrate::session_indices(&crate::cmd::scales::sessions(
-                &assembled,
-                channels.as_deref(),
-            ))
-            .0
+            coilcal::calibrate::session_indices(&scales::sessions(&assembled, channels.as_deref()))
+                .0
         } else {
             Vec::new()
         },

@@ -1,17 +1,142 @@
 //! `coilcal track`: sliding-window tracking of a moving array from a multiplexed recording
 //! (`coilcal::track`), offline or while the recording is being written (`--follow`).
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result};
+use clap::ValueEnum;
 
 use coilcal::io::{self, fmt_num};
 use coilcal::track::{
     self, Prior, Session, StartChannel, Step, TrackParams, Tracker, Update, Windowing,
 };
 
+use super::options::{non_negative, number_in, positive};
 use crate::common::{check_folder, commit, load_model, UsageError};
+
+/// The options of `track`.
+#[derive(clap::Args, Debug)]
+pub struct Args {
+    /// The recording: NAME.npy (channels x samples), with NAME.json beside it.
+    recording: PathBuf,
+    /// The coil models (model.json); the recording's drives are named after its coils.
+    #[arg(long)]
+    model: PathBuf,
+    /// The array's calibration (calibration.tsv): the start of the tracking.
+    #[arg(long)]
+    calibration: PathBuf,
+    /// Window length (s): at least one cycle of the slowest drive and 1/(frequency spacing).
+    #[arg(long, default_value_t = 1.0, value_parser = duration)]
+    window: f64,
+    /// Step between windows (s).
+    #[arg(long, default_value_t = 0.1, value_parser = duration)]
+    step: f64,
+    /// The update step.
+    #[arg(long, value_enum, default_value_t = UpdateArg::Lm)]
+    update: UpdateArg,
+    /// Motion prior (Kalman filter per sensor).
+    #[arg(long, value_enum, default_value_t = PriorArg::None)]
+    prior: PriorArg,
+    /// Process noise of the prior: m/sqrt(s) (position: random walk) or m/s^1.5 (velocity:
+    /// white acceleration).
+    #[arg(long, default_value_t = 1e-3, value_parser = non_negative)]
+    process_noise: f64,
+    /// Random walk of every sensor axis and gain (rad/sqrt(s), relative to the gain).
+    #[arg(long, default_value_t = 1e-2, value_parser = non_negative)]
+    axis_noise: f64,
+    /// False-alarm probability of the per-window residual test: a sensor whose residual is less
+    /// likely than this under the lock-in noise and the models' error is `poor-fit`.
+    #[arg(long, default_value_t = 1e-3, value_parser = probability)]
+    false_alarm: f64,
+    /// Also write the rigid head-movement trace of the whole array (head.tsv).
+    #[arg(long)]
+    rigid: Option<PathBuf>,
+    /// Mains frequency to fit and remove (Hz), or `none`.
+    #[arg(long, default_value = "50")]
+    line_frequency: String,
+    /// Mains harmonics to fit (0 to 1000).
+    #[arg(long, default_value_t = 3, value_parser = clap::builder::RangedU64ValueParser::<usize>::new().range(0..=coilcal::lockin::MAX_HARMONICS as u64))]
+    harmonics: usize,
+    /// Read the recording while it is being written (FORMATS.md), printing each update.
+    #[arg(long)]
+    follow: bool,
+    /// With --follow: stop after this many seconds without new samples.
+    #[arg(long, default_value_t = 10.0, value_parser = positive)]
+    idle: f64,
+    /// Output (track.tsv).
+    #[arg(short, long)]
+    output: PathBuf,
+}
+
+#[derive(Clone, Copy, Debug, ValueEnum)]
+enum UpdateArg {
+    /// Eqs. 5-6 with the models re-expanded about the previous position (LM where its estimate is
+    /// not the window's minimum).
+    FirstOrder,
+    /// A few Levenberg-Marquardt iterations of Eq. 2 with the full models.
+    Lm,
+}
+
+#[derive(Clone, Copy, Debug, ValueEnum)]
+enum PriorArg {
+    /// Each window on its own.
+    None,
+    /// Constant position (random walk).
+    Position,
+    /// Constant velocity (white acceleration).
+    Velocity,
+}
+
+/// The longest window or step a recording can have (s): a day.
+const MAX_SECONDS: f64 = 86_400.0;
+
+/// A time in s, > 0 and at most [`MAX_SECONDS`] (a larger one is a unit slip, and would be counted
+/// in samples beyond any recording).
+fn duration(s: &str) -> Result<f64, String> {
+    number_in(
+        s,
+        |x| x > 0.0 && x <= MAX_SECONDS,
+        "a duration in seconds > 0 and at most 86400 (a day)",
+    )
+}
+
+fn probability(s: &str) -> Result<f64, String> {
+    number_in(
+        s,
+        |x| x > 0.0 && x < 1.0,
+        "a probability between 0 and 1 (exclusive)",
+    )
+}
+
+/// `coilcal track`.
+pub fn run(args: Args) -> Result<()> {
+    track(TrackArgs {
+        recording: &args.recording,
+        model: &args.model,
+        calibration: &args.calibration,
+        window: args.window,
+        step: args.step,
+        update: match args.update {
+            UpdateArg::FirstOrder => Update::FirstOrder,
+            UpdateArg::Lm => Update::Lm,
+        },
+        prior: match args.prior {
+            PriorArg::None => Prior::None,
+            PriorArg::Position => Prior::Position,
+            PriorArg::Velocity => Prior::Velocity,
+        },
+        process_noise: args.process_noise,
+        axis_noise: args.axis_noise,
+        false_alarm: args.false_alarm,
+        rigid: args.rigid.as_deref(),
+        line_frequency: &args.line_frequency,
+        harmonics: args.harmonics,
+        follow: args.follow,
+        idle: args.idle,
+        output: &args.output,
+    })
+}
 
 /// Columns of track.tsv (FORMATS.md).
 pub const TRACK_HEADER: [&str; 16] = [
@@ -292,7 +417,7 @@ fn refuse_empty(trace: &Trace, recording: &Path) -> Result<()> {
     Ok(())
 }
 
-pub fn track(args: TrackArgs) -> Result<()> {
+fn track(args: TrackArgs) -> Result<()> {
     let sidecar = io::raw::sidecar_json(args.recording);
     let inputs = [
         args.recording,

@@ -2,7 +2,7 @@
 //! report. Glue over the library: every number comes from `coilcal::…`, nothing is computed here
 //! that the commands would not compute.
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result};
 use coilcal::calibrate::{
@@ -14,20 +14,96 @@ use coilcal::dipole::{self, DipoleParams, SensorChannel};
 use coilcal::io::{self, Excitations};
 use coilcal::model::{self, FitParams, Model};
 use coilcal::sim::lab::TrueChannel;
-use coilcal::sim::paper::{PaperConfig, PaperLab, Preset};
+use coilcal::sim::paper::{PaperLab, Preset};
 use coilcal::vsh;
 use indicatif::{ProgressBar, ProgressStyle};
 
+mod halo;
 mod joint;
 mod pipeline;
-pub mod presets;
-pub mod seeds;
+mod presets;
+mod seeds;
 mod selfcal;
 mod track;
 
+use crate::cmd::options::PresetArg;
+use crate::common::UsageError;
 use crate::figures::{self, Channel3d, Dipole3d, StageErrors};
 use crate::html::{self, ReportTable};
 use crate::report::table;
+
+/// The options of `demo`.
+#[derive(clap::Args, Debug)]
+pub struct Args {
+    /// Output folder.
+    #[arg(short, long, default_value = "coilcal-demo")]
+    output: PathBuf,
+    /// Lab configuration (TOML; see `coilcal simulate` and the dataset's config.toml).
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Random seed (overrides the configuration's).
+    #[arg(long)]
+    seed: Option<u64>,
+    /// The lab: the paper's chain (as published, or with the error sources the paper names at
+    /// realistic sizes), or the head-mounted coil array's (geometry, fit-geometry, calibrate, phantom).
+    #[arg(long, value_enum, default_value_t = PresetArg::Paper)]
+    preset: PresetArg,
+    /// Fit the coil models with placement refinement (as `fit-model --refine-placements`).
+    #[arg(long)]
+    refine_placements: bool,
+    /// Run the demo on the `paper` and `paper-realistic` labs, refinement off and on, into four
+    /// subfolders, and print and write (compare.html) their results side by side.
+    #[arg(long, conflicts_with_all = ["config", "preset", "refine_placements", "self_calibrate"])]
+    compare_presets: bool,
+    /// Run the demo once per seed (`A-B` or a list) into `seed-S/` subfolders, and print and
+    /// write (seeds.html, seeds.tsv) the paper's rows per seed with their means.
+    #[arg(long, conflicts_with_all = ["seed", "compare_presets"])]
+    seeds: Option<String>,
+    /// With --refine-placements, also refine the fluxgate's own elements (`--refine-sensor`).
+    #[arg(long, requires = "refine_placements")]
+    refine_sensor: bool,
+    /// Also self-calibrate the OPM array (as `self-calibrate`) with 4, 8 and 16 reference channels and
+    /// draw fig8_selfcal.
+    #[arg(long)]
+    self_calibrate: bool,
+}
+
+/// `coilcal demo`: the paper's demo (once, per preset with --compare-presets, or per seed with
+/// --seeds), or the head-mounted array's (`--preset halo`).
+pub fn run(args: Args) -> Result<()> {
+    let paper_lab = args.preset.paper();
+    let refit = args.refine_placements || args.self_calibrate;
+    match (paper_lab, &args.config, refit) {
+        _ if args.compare_presets => presets::compare_presets(&args.output, args.seed),
+        (None, _, _) if args.seeds.is_some() => Err(UsageError(
+            "--seeds runs the paper's demo; --preset halo takes no --seeds".into(),
+        )
+        .into()),
+        (Some(preset), config, _) => {
+            let demo = DemoArgs {
+                output: &args.output,
+                config: config.as_deref(),
+                seed: args.seed,
+                preset,
+                refine_placements: args.refine_placements,
+                quiet: false,
+                refine_sensor: args.refine_sensor,
+                self_calibrate: args.self_calibrate,
+            };
+            match &args.seeds {
+                Some(s) => seeds::parse_seeds(s).and_then(|list| seeds::run_seeds(&demo, &list)),
+                None => paper(demo).map(|_| ()),
+            }
+        }
+        (None, None, false) => halo::demo_halo(args.seed, &args.output),
+        (None, _, _) => Err(UsageError(
+            "--preset halo takes no --config, --refine-placements or --self-calibrate (its coils are modelled by geometry, \
+             not by a mapping's VSH fit)"
+                .into(),
+        )
+        .into()),
+    }
+}
 
 /// The length (m) at which the fluxgate validation's relative comparison weighs the channels' axes
 /// against their positions (`compare::compare_per_body`): at 1 m a 0.1° axis error costs as much as
@@ -51,34 +127,6 @@ pub struct DemoArgs<'a> {
     pub refine_sensor: bool,
     /// Also self-calibrate the OPM array and draw `fig8_selfcal` (`demo --self-calibrate`).
     pub self_calibrate: bool,
-}
-
-/// The lab's configuration from `--config` (TOML; keys it leaves out take the paper preset's
-/// values) or from `preset`, with `--seed` applied.
-pub fn load_preset_config(
-    preset: Preset,
-    config: Option<&Path>,
-    seed: Option<u64>,
-) -> Result<PaperConfig> {
-    let mut c = match config {
-        Some(p) => {
-            if preset != Preset::Paper {
-                return Err(crate::common::UsageError(format!(
-                    "--config {} and --preset {preset:?} together: the keys a configuration file leaves out \
-                     take the `paper` preset's values; start from the config.toml of a dataset simulated with \
-                     that preset instead (it lists every key)",
-                    p.display()
-                ))
-                .into());
-            }
-            PaperConfig::from_toml_file(p)?
-        }
-        None => PaperConfig::preset(preset),
-    };
-    if let Some(s) = seed {
-        c.seed = s;
-    }
-    Ok(c)
 }
 
 /// A channel whose estimate the demo uses: `ok`, or `poor-fit` with a finite estimate. On the
@@ -170,17 +218,13 @@ fn to3(v: &coilcal::Vec3) -> [f64; 3] {
     [v.x, v.y, v.z]
 }
 
-pub fn demo(args: DemoArgs) -> Result<()> {
-    run(args).map(|_| ())
-}
-
-/// The demo; returns its summary table ("The paper's results beside the simulation").
-pub fn run(args: DemoArgs) -> Result<ReportTable> {
+/// The paper's demo; returns its summary table ("The paper's results beside the simulation").
+pub fn paper(args: DemoArgs) -> Result<ReportTable> {
     let started = std::time::Instant::now();
     let out = args.output;
     let inputs: Vec<&Path> = args.config.into_iter().collect();
     crate::common::check_dataset_folder(out, &inputs)?;
-    let config = load_preset_config(args.preset, args.config, args.seed)?;
+    let config = crate::cmd::simulate::load_preset_config(args.preset, args.config, args.seed)?;
     // Every file of the demo is staged here and committed at the end: all of them or none.
     let mut tx = io::Outputs::new();
     tx.create_folder(out)?;

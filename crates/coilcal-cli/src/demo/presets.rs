@@ -39,7 +39,7 @@ pub fn compare_presets(output: &Path, seed: Option<u64>) -> Result<()> {
             if *refine { "--refine-placements " } else { "" },
             output.join(folder).display()
         );
-        summaries.push(demo::run(DemoArgs {
+        summaries.push(demo::paper(DemoArgs {
             output: &output.join(folder),
             config: None,
             seed,

@@ -70,7 +70,7 @@ pub fn run_seeds(base: &DemoArgs, seeds: &[u64]) -> Result<()> {
             seeds.len(),
             folder.display()
         );
-        summaries.push(demo::run(DemoArgs {
+        summaries.push(demo::paper(DemoArgs {
             output: &folder,
             seed: Some(seed),
             quiet: true,

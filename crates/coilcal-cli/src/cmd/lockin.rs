@@ -1,0 +1,209 @@
+//! `coilcal lockin`: response amplitudes from a raw recording by lock-in detection.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result};
+use clap::ValueEnum;
+use coilcal::io::{self, fmt_num};
+
+use super::options::number_in;
+use crate::common::{check_folder, check_outputs, commit, UsageError};
+use crate::report::{sci, table};
+
+/// The options of `lockin`.
+#[derive(clap::Args, Debug)]
+pub struct Args {
+    /// The recording: NAME.npy (channels x samples), with NAME.json beside it.
+    recording: PathBuf,
+    /// Mains frequency to fit and remove (Hz), or `none`.
+    #[arg(long, default_value = "50")]
+    line_frequency: String,
+    /// Mains harmonics to fit (1 = the fundamental only; 0 to 1000).
+    #[arg(long, default_value_t = 3, value_parser = clap::builder::RangedU64ValueParser::<usize>::new().range(0..=coilcal::lockin::MAX_HARMONICS as u64))]
+    harmonics: usize,
+    /// Accept drives at the line frequency or a fitted harmonic: their responses then include the
+    /// mains pickup (by default such a recording is refused).
+    #[arg(long)]
+    allow_line_collision: bool,
+    /// Do not fit a linear drift.
+    #[arg(long)]
+    no_slope: bool,
+    /// Fit each drive's amplitude slope (t·sin, t·cos about the window's centre), so that a
+    /// response that changes across the window (a moving array) does not leak into the other
+    /// drives; the response is then the one at the window's centre. `auto`: in windows where
+    /// several drives are on together (multiplexed) only.
+    #[arg(long, value_enum, default_value_t = AmplitudeSlopeArg::Auto)]
+    amplitude_slope: AmplitudeSlopeArg,
+    /// Set to n/a the responses whose correlation with the drive reference is below this (the
+    /// paper used 0.9).
+    #[arg(long, value_parser = correlation)]
+    min_correlation: Option<f64>,
+    /// Output (responses.tsv; responses_sd.tsv and responses_quadrature.tsv beside it).
+    #[arg(short, long)]
+    output: PathBuf,
+}
+
+/// `--amplitude-slope` (lockin; `coilcal::lockin::AmplitudeSlope`).
+#[derive(Clone, Copy, Debug, ValueEnum)]
+pub(crate) enum AmplitudeSlopeArg {
+    /// Only in windows where two or more drives are on together (multiplexed).
+    Auto,
+    /// In every window.
+    On,
+    /// Never: amplitudes constant over each window.
+    Off,
+}
+
+impl From<AmplitudeSlopeArg> for coilcal::lockin::AmplitudeSlope {
+    fn from(a: AmplitudeSlopeArg) -> Self {
+        match a {
+            AmplitudeSlopeArg::Auto => Self::Auto,
+            AmplitudeSlopeArg::On => Self::On,
+            AmplitudeSlopeArg::Off => Self::Off,
+        }
+    }
+}
+
+fn correlation(s: &str) -> Result<f64, String> {
+    number_in(
+        s,
+        |x| (-1.0..=1.0).contains(&x),
+        "a correlation from -1 to 1",
+    )
+}
+
+/// `coilcal lockin`.
+pub fn run(args: Args) -> Result<()> {
+    lockin(LockinArgs {
+        recording: &args.recording,
+        line_frequency: &args.line_frequency,
+        harmonics: args.harmonics,
+        allow_line_collision: args.allow_line_collision,
+        no_slope: args.no_slope,
+        amplitude_slope: args.amplitude_slope.into(),
+        min_correlation: args.min_correlation,
+        output: &args.output,
+    })
+}
+
+pub struct LockinArgs<'a> {
+    pub recording: &'a Path,
+    pub line_frequency: &'a str,
+    pub harmonics: usize,
+    pub no_slope: bool,
+    pub amplitude_slope: coilcal::lockin::AmplitudeSlope,
+    pub min_correlation: Option<f64>,
+    pub allow_line_collision: bool,
+    pub output: &'a Path,
+}
+
+fn lockin(args: LockinArgs) -> Result<()> {
+    let sidecar = io::raw::sidecar_json(args.recording);
+    let inputs = [args.recording, sidecar.as_path()];
+    // Every file lockin writes: NAME, NAME_sd, NAME_quadrature (and the NAME_quadrature_sd it removes).
+    let sd = io::sidecar_path(args.output, "sd");
+    let quadrature = io::sidecar_path(args.output, "quadrature");
+    let quadrature_sd = io::sidecar_path(&quadrature, "sd");
+    check_outputs(&[args.output, &sd, &quadrature, &quadrature_sd], &inputs)?;
+    check_folder(args.output)?;
+    let line_frequency = match args.line_frequency {
+        "none" => None,
+        text => Some(text.parse::<f64>().ok().filter(|f| f.is_finite() && *f > 0.0).ok_or_else(|| {
+            UsageError(format!("--line-frequency must be a frequency in Hz (50, 60) or `none`, got `{text}`"))
+        })?),
+    };
+    if let Some(c) = args.min_correlation {
+        if !(-1.0..=1.0).contains(&c) {
+            return Err(UsageError(format!(
+                "--min-correlation must be between -1 and 1, got {}",
+                fmt_num(c)
+            ))
+            .into());
+        }
+    }
+    let rec = io::read_recording(args.recording)?;
+    let options = coilcal::lockin::LockinOptions {
+        line_frequency,
+        harmonics: args.harmonics,
+        slope: !args.no_slope,
+        allow_line_collision: args.allow_line_collision,
+        amplitude_slope: args.amplitude_slope,
+    };
+    let mut result = coilcal::lockin::lockin(&rec, &options)
+        .with_context(|| format!("lock-in detection of {}", args.recording.display()))?;
+    for w in result
+        .windows
+        .iter()
+        .filter(|w| !w.line_collisions.is_empty())
+    {
+        let at: Vec<String> = w.line_collisions.iter().map(|f| fmt_num(*f)).collect();
+        eprintln!(
+            "warning: excitation {} is driven at the mains frequency {} Hz (accepted with --allow-line-collision): \
+             its responses include the mains pickup there",
+            w.excitation,
+            at.join(", ")
+        );
+    }
+    crate::out!(
+        "{} channels, {} excitations, {:.1} s at {} Hz:",
+        rec.channels.len(),
+        rec.excitations.len(),
+        rec.duration(),
+        rec.sampling_frequency
+    );
+    let rows: Vec<Vec<String>> = result
+        .windows
+        .iter()
+        .map(|w| {
+            vec![
+                w.excitation.clone(),
+                format!("{}", w.samples.len()),
+                w.terms.to_string(),
+                if w.concurrent.is_empty() {
+                    "-".into()
+                } else {
+                    w.concurrent.join(",")
+                },
+                sci(w.condition),
+                format!("{:.2}", w.phase_lag.to_degrees()),
+            ]
+        })
+        .collect();
+    table(
+        &[
+            "excitation",
+            "samples",
+            "terms",
+            "concurrent drives",
+            "condition",
+            "phase lag (deg)",
+        ]
+        .map(String::from),
+        &rows,
+    );
+    if let Some(min) = args.min_correlation {
+        let low = result.low_correlation(min);
+        for &(c, e) in &low {
+            eprintln!(
+                "warning: {} / {}: correlation {:.3} with the drive reference is below --min-correlation {min}; response set to n/a",
+                rec.channels[c],
+                rec.excitations[e].name,
+                result.diagnostics[c][e].reference_correlation
+            );
+            result.responses.values[c][e] = None;
+            if let Some(sd) = result.responses.sd.as_mut() {
+                sd[c][e] = None;
+            }
+            result.quadrature.values[c][e] = None;
+        }
+    }
+    let mut tx = io::Outputs::new();
+    tx.stage_responses(args.output, &result.responses)?;
+    tx.stage_responses(&quadrature, &result.quadrature)?;
+    commit(tx, &inputs)?;
+    crate::out!(
+        "wrote {} (+ _sd and _quadrature: one-sigma errors and out-of-phase amplitudes)",
+        args.output.display()
+    );
+    Ok(())
+}

@@ -1,0 +1,70 @@
+//! Value parsers and option words that several subcommands share. Each parser's message names the
+//! range it wants; clap adds the option's name.
+
+use clap::ValueEnum;
+
+#[derive(Clone, Copy, Debug, ValueEnum)]
+pub enum PresetArg {
+    /// The experiment of Iivanainen et al. 2022.
+    Paper,
+    /// The same lab with the error sources the paper names at the sizes it gives or implies.
+    PaperRealistic,
+    /// A head-mounted array of 24 small loops around an OPM array 3-5 cm away (HALO-like).
+    Halo,
+}
+
+impl PresetArg {
+    /// The paper lab's preset, or `None` for the head-mounted array (a lab of its own).
+    pub fn paper(self) -> Option<coilcal::sim::paper::Preset> {
+        use coilcal::sim::paper::Preset;
+        match self {
+            PresetArg::Paper => Some(Preset::Paper),
+            PresetArg::PaperRealistic => Some(Preset::PaperRealistic),
+            PresetArg::Halo => None,
+        }
+    }
+}
+
+pub fn parse_vec3(s: &str) -> Result<[f64; 3], String> {
+    let parts: Vec<&str> = s.split(',').map(str::trim).collect();
+    let bad =
+        || format!("`{s}` is not three comma-separated numbers in metres, e.g. 0.01,-0.02,0.03");
+    if parts.len() != 3 {
+        return Err(bad());
+    }
+    let mut v = [0.0; 3];
+    for (slot, p) in v.iter_mut().zip(parts) {
+        *slot = p
+            .parse::<f64>()
+            .ok()
+            .filter(|x| x.is_finite())
+            .ok_or_else(bad)?;
+    }
+    Ok(v)
+}
+
+/// `--lmax`-like options: a degree from 1 to [`coilcal::vsh::MAX_LMAX`].
+pub fn degree_parser() -> clap::builder::RangedU64ValueParser<usize> {
+    clap::builder::RangedU64ValueParser::<usize>::new().range(1..=coilcal::vsh::MAX_LMAX as u64)
+}
+
+/// A finite number in `range`, or a message that names the range (clap adds the option's name).
+pub fn number_in(s: &str, ok: impl Fn(f64) -> bool, range: &str) -> Result<f64, String> {
+    match s.trim().parse::<f64>() {
+        Ok(x) if x.is_finite() && ok(x) => Ok(x),
+        Ok(_) => Err(format!("expected {range}")),
+        Err(_) => Err(format!("not a number; expected {range}")),
+    }
+}
+
+pub fn positive(s: &str) -> Result<f64, String> {
+    number_in(s, |x| x > 0.0, "a finite number > 0 (SI units, e.g. 1e-9)")
+}
+
+pub fn non_negative(s: &str) -> Result<f64, String> {
+    number_in(
+        s,
+        |x| x >= 0.0,
+        "a finite number ≥ 0 (a fraction: 0.05 is 5 %)",
+    )
+}

@@ -1,0 +1,164 @@
+//! `coilcal demo --preset halo`: the head-mounted coil array's chain on its simulated lab (simulate,
+//! fit-geometry, calibrate with the drawn, refined and true geometry, localize the phantom).
+
+use std::path::Path;
+
+use anyhow::Result;
+use coilcal::calibrate::{self, CalibrateParams, Status};
+use coilcal::io;
+use coilcal::sim::halo::HaloLab;
+
+use crate::cmd::fit_geometry::fit_geometry;
+use crate::cmd::simulate::{halo_config, simulate_halo};
+use crate::common::{calibration_row, commit};
+use crate::figures::{self, Dipole3d, Fig6, StageErrors};
+use crate::report::table;
+
+/// `coilcal demo --preset halo`: simulate, fit-geometry, calibrate with the drawn, refined and true
+/// geometry, localize the phantom with each calibration; a table (halo_summary.tsv) of the errors.
+pub fn demo_halo(seed: Option<u64>, output: &Path) -> Result<()> {
+    simulate_halo(seed, output)?;
+    let data = output.join("geometry.json");
+    let refined = output.join("geometry_refined.json");
+    fit_geometry(&data, &output.join("mapping.tsv"), 1e6, false, &refined)?;
+    let lab = HaloLab::new(halo_config(seed))?;
+    let models = [
+        ("drawn", io::read_geometry(&data)?.model),
+        ("refined", io::read_geometry(&refined)?.model),
+        ("true", lab.truth.clone()),
+    ];
+    let (_, _, phantom) = lab.phantom_values();
+    let header: Vec<String> = [
+        "geometry",
+        "ok",
+        "rms_pos_um",
+        "rms_angle_deg",
+        "rms_gain_%",
+        "phantom_rms_pos_mm",
+    ]
+    .map(String::from)
+    .to_vec();
+    let mut rows = Vec::new();
+    let mut tx = io::Outputs::new();
+    let mut stages = Vec::new();
+    let mut located: Vec<Vec<Dipole3d>> = Vec::new();
+    for (label, model) in &models {
+        let assembled = calibrate::assemble(model, &lab.responses, None, Some(&lab.channel_infos))?;
+        let res = calibrate::calibrate(
+            model,
+            &assembled.excitations,
+            &assembled.channels,
+            &CalibrateParams::default(),
+        );
+        let (mut p, mut a, mut g, mut n) = (0.0, 0.0, 0.0, 0usize);
+        let mut errors = StageErrors {
+            stage: format!("{label} geometry"),
+            gain_pct: Vec::new(),
+            angle_deg: Vec::new(),
+            position_mm: Vec::new(),
+        };
+        // Every estimate counts, ok or not: the drawn geometry's are poor-fit (it claims to be exact,
+        // and the responses show its build errors), and the table shows what they would give.
+        let estimated = |r: &calibrate::ChannelResult| r.position.iter().all(|x| x.is_finite());
+        let ok = res.iter().filter(|r| r.status == Status::Ok).count();
+        for (r, t) in res.iter().zip(&lab.channels) {
+            if estimated(r) {
+                let (dp, da, dg) = (
+                    (r.position - t.position).norm(),
+                    r.axis().dot(&t.axis).clamp(-1.0, 1.0).acos(),
+                    (r.gain() - t.gain) / t.gain,
+                );
+                p += dp * dp;
+                a += da * da;
+                g += dg * dg;
+                n += 1;
+                errors.position_mm.push(dp * 1e3);
+                errors.angle_deg.push(da.to_degrees());
+                errors.gain_pct.push(dg * 100.0);
+            }
+        }
+        stages.push(errors);
+        let nn = n.max(1) as f64;
+        let calib: Vec<io::CalibrationRow> = res.iter().map(calibration_row).collect();
+        tx.stage_calibration(&output.join(format!("calibration_{label}.tsv")), &calib)?;
+        // The phantom dipoles localized with this calibration's geometry.
+        let sensors: Vec<coilcal::dipole::SensorChannel> = res
+            .iter()
+            .filter(|r| estimated(r))
+            .map(|r| coilcal::dipole::SensorChannel {
+                position: r.position,
+                axis: r.axis(),
+                gain: r.gain(),
+            })
+            .collect();
+        let index: Vec<usize> = res
+            .iter()
+            .enumerate()
+            .filter(|(_, r)| estimated(r))
+            .map(|(i, _)| i)
+            .collect();
+        let mut dsum = 0.0;
+        let mut found = Vec::new();
+        for (s, (_, pos, _)) in lab.phantom.iter().enumerate() {
+            let y: Vec<f64> = index.iter().map(|&i| phantom[i][s]).collect();
+            let fit =
+                coilcal::dipole::localize(&sensors, &y, &coilcal::dipole::DipoleParams::default())?;
+            dsum += (fit.position - pos).norm_squared();
+            found.push(Dipole3d {
+                position: fit.position.into(),
+                moment: fit.moment.into(),
+            });
+        }
+        located.push(found);
+        rows.push(vec![
+            label.to_string(),
+            format!("{ok}/{}", res.len()),
+            format!("{:.1}", (p / nn).sqrt() * 1e6),
+            format!("{:.4}", (a / nn).sqrt().to_degrees()),
+            format!("{:.3}", (g / nn).sqrt() * 100.0),
+            format!("{:.3}", (dsum / lab.phantom.len() as f64).sqrt() * 1e3),
+        ]);
+    }
+    figures::error_histograms(
+        &mut tx,
+        output,
+        "halo_calibration_errors",
+        "OPM calibration errors with the drawn, refined (fit-geometry) and true coil geometry",
+        &stages,
+    )?;
+    let truth = lab
+        .phantom
+        .iter()
+        .map(|(_, p, m)| Dipole3d {
+            position: (*p).into(),
+            moment: (*m).into(),
+        })
+        .collect();
+    let mut located = located.into_iter();
+    let drawn = located.next().unwrap_or_default();
+    let refined = located.next().unwrap_or_default();
+    figures::phantom_as(
+        &mut tx,
+        output,
+        "halo_phantom",
+        &Fig6 {
+            truth,
+            calibrated: refined,
+            cad: drawn,
+        },
+    )?;
+    crate::out!(
+        "halo chain: calibration and phantom errors against the truth, per geometry used (over every \
+         estimate; `ok` counts those that pass the residual test):"
+    );
+    table(&header, &rows);
+    let lines: Vec<Vec<String>> = rows.clone();
+    tx.stage_table(&output.join("halo_summary.tsv"), &header, &lines)?;
+    commit(tx, &[])?;
+    crate::out!(
+        "wrote calibration_{{drawn,refined,true}}.tsv, halo_summary.tsv and the figures halo_calibration_errors and \
+         halo_phantom (.png, .svg; in the phantom figure \"calibrated\" is the refined geometry, \"CAD\" the drawn one) to {}",
+        output.display()
+    );
+    Ok(())
+}
