@@ -5,6 +5,7 @@ use std::path::{Path, PathBuf};
 use anyhow::{Context, Result};
 use clap::ValueEnum;
 use coilcal::calibrate::{self, CalibrateParams, Stage, Start, Status};
+use coilcal::field::CoilField;
 use coilcal::io::{self, fmt_num, CalibrationRow};
 use coilcal::model::{self, poor_models};
 use coilcal::Vec3;
@@ -334,6 +335,58 @@ fn calibrate(args: CalibrateArgs) -> Result<()> {
     for o in &outputs {
         check_folder(o)?;
     }
+    let loaded = load_checked_model(&args)?;
+    let model = loaded.field();
+    let (assembled, sessions) = read_inputs(&args, model)?;
+    let params = CalibrateParams {
+        stage: if args.first_order_only {
+            Stage::FirstOrder
+        } else {
+            Stage::Full
+        },
+        joint: args.joint,
+        final_fit: args.final_fit,
+        designed_tilt: args.designed_tilt,
+        tilt_gain: args.tilt_gain,
+        ..Default::default()
+    };
+    let started = std::time::Instant::now();
+    let robust = calibrate::RobustParams {
+        max_excluded: if args.keep_all_excitations {
+            0
+        } else {
+            args.max_excluded
+        },
+        check_consistency: !args.keep_all_excitations,
+        ..Default::default()
+    };
+    let (mut calibration, coil_scales) =
+        run_calibration(&args, model, &assembled, sessions, &params, &robust)?;
+    if let Some((sd, centre)) = match &loaded {
+        LoadedModel::Vsh(b) => coilcal::model::frame_scale(&b.1),
+        _ => None,
+    } {
+        calibrate::add_frame_scale(&mut calibration.results, sd, &centre);
+    }
+    let elapsed = started.elapsed();
+    warn_left_out(&args, &calibration, robust.max_excluded);
+    let results = calibration.results;
+    let ok = summary(&args, model, &results, elapsed);
+    if ok == 0 && !results.is_empty() {
+        return Err(anyhow::anyhow!(
+            "no channel could be calibrated (see the reasons above); nothing was written"
+        ));
+    }
+    write_outputs(&args, &results, coil_scales.as_deref(), &inputs)?;
+    for o in &outputs {
+        crate::out!("wrote {}", o.display());
+    }
+    Ok(())
+}
+
+/// The `--model` (model.json or geometry.json), a VSH model checked (`check_vsh_model`), a geometric
+/// one said how it starts.
+fn load_checked_model(args: &CalibrateArgs) -> Result<LoadedModel> {
     let loaded = load_any_model(args.model)?;
     if let LoadedModel::Vsh(b) = &loaded {
         check_vsh_model(&b.1, args.model, args.max_model_nrmse)?;
@@ -346,7 +399,16 @@ fn calibrate(args: CalibrateArgs) -> Result<()> {
              which its uncertainty carries"
         );
     }
-    let model = loaded.field();
+    Ok(loaded)
+}
+
+/// The responses, excitations and channels read, their names checked against the model, and
+/// assembled into the calibration's inputs; with `--coil-scales`, each channel's session. The tables
+/// themselves are freed on return, before the calibration's own allocations.
+fn read_inputs(
+    args: &CalibrateArgs,
+    model: &dyn CoilField,
+) -> Result<(calibrate::Assembled, Option<Vec<String>>)> {
     let responses = io::read_responses(args.responses)?;
     let excitations = args.excitations.map(io::read_excitations).transpose()?;
     // Names that must match across files, reported at their header cell.
@@ -402,59 +464,51 @@ fn calibrate(args: CalibrateArgs) -> Result<()> {
         .coil_scales
         .as_ref()
         .map(|_| scales::sessions(&assembled, channels.as_deref()));
-    // The tables are no longer needed: free them before the calibration's own allocations.
-    drop((responses, channels, excitations));
-    let params = CalibrateParams {
-        stage: if args.first_order_only {
-            Stage::FirstOrder
-        } else {
-            Stage::Full
-        },
-        joint: args.joint,
-        final_fit: args.final_fit,
-        designed_tilt: args.designed_tilt,
-        tilt_gain: args.tilt_gain,
-        ..Default::default()
-    };
-    let started = std::time::Instant::now();
-    let robust = calibrate::RobustParams {
-        max_excluded: if args.keep_all_excitations {
-            0
-        } else {
-            args.max_excluded
-        },
-        check_consistency: !args.keep_all_excitations,
-        ..Default::default()
-    };
-    let mut coil_scales = None;
-    let mut calibration = match (&args.coil_scales, &sessions) {
+    Ok((assembled, sessions))
+}
+
+/// The calibration: with `--coil-scales` the joint estimate of the coil scales (every excitation as
+/// given), else the robust one (broken and inconsistent excitations left out); and the scales.
+fn run_calibration(
+    args: &CalibrateArgs,
+    model: &dyn CoilField,
+    assembled: &calibrate::Assembled,
+    sessions: Option<Vec<String>>,
+    params: &CalibrateParams,
+    robust: &calibrate::RobustParams,
+) -> Result<(
+    calibrate::Calibration,
+    Option<Vec<calibrate::scales::CoilScale>>,
+)> {
+    Ok(match (&args.coil_scales, &sessions) {
         (Some(options), Some(sessions)) => {
             // The joint estimate calibrates with every excitation as given (no search for broken ones).
             let (results, scales) =
-                scales::run(model, &assembled, sessions, params.clone(), options)?;
-            coil_scales = Some(scales);
-            calibrate::Calibration {
+                scales::run(model, assembled, sessions, params.clone(), options)?;
+            let calibration = calibrate::Calibration {
                 results,
                 excluded: Vec::new(),
                 inconsistent: Vec::new(),
                 limit_reached: None,
-            }
+            };
+            (calibration, Some(scales))
         }
-        _ => calibrate::calibrate_robust(
-            model,
-            &assembled.excitations,
-            &assembled.channels,
-            &params,
-            &robust,
-        ),
-    };
-    if let Some((sd, centre)) = match &loaded {
-        LoadedModel::Vsh(b) => coilcal::model::frame_scale(&b.1),
-        _ => None,
-    } {
-        calibrate::add_frame_scale(&mut calibration.results, sd, &centre);
-    }
-    let elapsed = started.elapsed();
+        _ => {
+            let calibration = calibrate::calibrate_robust(
+                model,
+                &assembled.excitations,
+                &assembled.channels,
+                params,
+                robust,
+            );
+            (calibration, None)
+        }
+    })
+}
+
+/// The warnings of the excitations left out (inconsistent with the single coils, or broken) and of
+/// a broken one kept at the `--max-excluded` limit.
+fn warn_left_out(args: &CalibrateArgs, calibration: &calibrate::Calibration, max_excluded: usize) {
     let through = args
         .excitations
         .map_or("the excitations".to_string(), |p| p.display().to_string());
@@ -503,11 +557,20 @@ fn calibrate(args: CalibrateArgs) -> Result<()> {
              are poor-fit. Check the coils' connectors and drives, or raise --max-excluded",
             x.name,
             100.0 * x.score,
-            robust.max_excluded
+            max_excluded
         );
     }
-    let results = calibration.results;
-    let rows: Vec<CalibrationRow> = results.iter().map(calibration_row).collect();
+}
+
+/// The log of the calibration: how many channels, from which starts, the tilts and final-fit choices,
+/// the median uncertainty, and the failures one line per distinct reason. Returns the number of `ok`
+/// channels.
+fn summary(
+    args: &CalibrateArgs,
+    model: &dyn CoilField,
+    results: &[calibrate::ChannelResult],
+    elapsed: std::time::Duration,
+) -> usize {
     let ok = results.iter().filter(|r| r.status == Status::Ok).count();
     crate::out!(
         "calibrated {ok} of {} channels ({}, {}) in {:.1} ms",
@@ -546,8 +609,8 @@ fn calibrate(args: CalibrateArgs) -> Result<()> {
             crate::out!("  {n} started from the {what}");
         }
     }
-    tilt_summary(&results);
-    final_fit_summary(&results);
+    tilt_summary(results);
+    final_fit_summary(results);
     let good: Vec<&calibrate::ChannelResult> =
         results.iter().filter(|r| r.status == Status::Ok).collect();
     if !good.is_empty() && !args.first_order_only {
@@ -560,7 +623,12 @@ fn calibrate(args: CalibrateArgs) -> Result<()> {
             med(&|r| r.rel_residual)
         );
     }
-    // Failures, one line per distinct reason.
+    failure_summary(results);
+    ok
+}
+
+/// The failed channels, one line per distinct reason (on stderr).
+fn failure_summary(results: &[calibrate::ChannelResult]) {
     // Indexed by (status, message), not searched: 10^5 failures with distinct messages stay linear.
     let mut reasons: Vec<(Status, &str, Vec<&str>)> = Vec::new();
     let mut reason_index = std::collections::HashMap::new();
@@ -582,12 +650,17 @@ fn calibrate(args: CalibrateArgs) -> Result<()> {
         };
         eprintln!("{}: {list}: {msg}", status.as_str());
     }
-    if ok == 0 && !results.is_empty() {
-        return Err(anyhow::anyhow!(
-            "no channel could be calibrated (see the reasons above); nothing was written"
-        ));
-    }
-    // calibration.tsv and positions.tsv together or neither.
+}
+
+/// Stages and commits calibration.tsv with the optional positions.tsv, fit.tsv and scales.tsv:
+/// all of them or none.
+fn write_outputs(
+    args: &CalibrateArgs,
+    results: &[calibrate::ChannelResult],
+    coil_scales: Option<&[calibrate::scales::CoilScale]>,
+    inputs: &[&Path],
+) -> Result<()> {
+    let rows: Vec<CalibrationRow> = results.iter().map(calibration_row).collect();
     let mut tx = io::Outputs::new();
     tx.stage_calibration(args.output, &rows)?;
     if let Some(p) = args.positions {
@@ -603,7 +676,7 @@ fn calibrate(args: CalibrateArgs) -> Result<()> {
     }
     if let (Some(p), Some(scales)) = (
         args.coil_scales.as_ref().and_then(|s| s.output),
-        &coil_scales,
+        coil_scales,
     ) {
         let header: Vec<String> = calibrate::scales::CoilScale::HEADER
             .iter()
@@ -612,9 +685,5 @@ fn calibrate(args: CalibrateArgs) -> Result<()> {
         let rows: Vec<Vec<String>> = scales.iter().map(|s| s.row()).collect();
         tx.stage_table(p, &header, &rows)?;
     }
-    commit(tx, &inputs)?;
-    for o in &outputs {
-        crate::out!("wrote {}", o.display());
-    }
-    Ok(())
+    commit(tx, inputs)
 }

@@ -8,6 +8,7 @@ use coilcal::calibrate::Excitation;
 use coilcal::design::{self, DesignChannel, DesignStatus, Prediction};
 use coilcal::field::CoilField;
 use coilcal::io::{self, fmt_num};
+use coilcal::model::Model;
 use coilcal::Vec3;
 
 use crate::common::{
@@ -235,18 +236,7 @@ fn design(args: DesignArgs) -> Result<()> {
         ))
         .into());
     }
-    let channels = match (args.channels, args.grid) {
-        (Some(p), _) => {
-            let c = read_geometry(p)?;
-            if unit_check() {
-                let pos: Vec<Vec3> = c.iter().map(|c| c.position).collect();
-                io::units::check_positions(p, "channel positions", &pos)?;
-            }
-            c
-        }
-        (None, Some(step)) => design::grid_channels(vsh.expect("checked above"), step)?,
-        (None, None) => unreachable!("checked above"),
-    };
+    let channels = design_channels(&args, vsh)?;
     // Where each single coil's peak field is taken: the mapped points, else for a VSH model the sphere
     // bounding its mapping, for a geometric model the channels' positions (near small coils the field
     // varies too fast for any other choice to mean much).
@@ -263,23 +253,7 @@ fn design(args: DesignArgs) -> Result<()> {
     if let Some(p) = args.excitations {
         excitations.extend(read_excitations(model, p)?);
     }
-    let candidates = match (args.candidates, args.suggest) {
-        (Some(p), _) => Some(
-            design::coil_candidates(
-                vsh.expect("checked above"),
-                &load_model(p)?,
-                &points,
-                args.peak,
-            )
-            .with_context(|| format!("candidate coils of {}", p.display()))?,
-        ),
-        (None, true) => Some(design::component_candidates(
-            vsh.expect("checked above"),
-            &points,
-            args.peak,
-        )),
-        (None, false) => None,
-    };
+    let candidates = suggestion_candidates(&args, vsh, &points)?;
     let pred = design::predict(model, &excitations, &channels, args.noise)?;
     crate::out!(
         "{} single coils at {}..{} A (each peaking at {} T over {where_}) and {} excitations as given; \
@@ -292,9 +266,62 @@ fn design(args: DesignArgs) -> Result<()> {
         sci(args.noise)
     );
     summarize(&pred);
+    let (header, rows) = design_table(&channels, &pred);
+    if let Some(cands) = &candidates {
+        report_suggestions(&args, vsh, &excitations, &channels, cands, &pred)?;
+    }
+    write_outputs(&args, model, &channels, &pred, &header, &rows, &inputs)
+}
+
+/// The channels to predict for: `--channels` (unit-checked) or a `--grid` over the mapped ball.
+fn design_channels(args: &DesignArgs, vsh: Option<&Model>) -> Result<Vec<DesignChannel>> {
+    Ok(match (args.channels, args.grid) {
+        (Some(p), _) => {
+            let c = read_geometry(p)?;
+            if unit_check() {
+                let pos: Vec<Vec3> = c.iter().map(|c| c.position).collect();
+                io::units::check_positions(p, "channel positions", &pos)?;
+            }
+            c
+        }
+        (None, Some(step)) => design::grid_channels(vsh.expect("checked above"), step)?,
+        (None, None) => unreachable!("checked above"),
+    })
+}
+
+/// The candidates `--suggest` ranks: the coils of `--candidates`, else the pure VSH components.
+fn suggestion_candidates(
+    args: &DesignArgs,
+    vsh: Option<&Model>,
+    points: &[Vec3],
+) -> Result<Option<Vec<design::Candidate>>> {
+    Ok(match (args.candidates, args.suggest) {
+        (Some(p), _) => Some(
+            design::coil_candidates(
+                vsh.expect("checked above"),
+                &load_model(p)?,
+                points,
+                args.peak,
+            )
+            .with_context(|| format!("candidate coils of {}", p.display()))?,
+        ),
+        (None, true) => Some(design::component_candidates(
+            vsh.expect("checked above"),
+            points,
+            args.peak,
+        )),
+        (None, false) => None,
+    })
+}
+
+/// design.tsv: its header and one row per channel.
+fn design_table(
+    channels: &[DesignChannel],
+    pred: &[Prediction],
+) -> (Vec<String>, Vec<Vec<String>>) {
     let rows: Vec<Vec<String>> = channels
         .iter()
-        .zip(&pred)
+        .zip(pred)
         .map(|(c, p)| {
             let mut row = vec![c.name.clone(), c.sensor.clone()];
             row.extend(c.position.iter().chain(c.axis.iter()).map(|v| fmt_num(*v)));
@@ -334,47 +361,71 @@ fn design(args: DesignArgs) -> Result<()> {
     .iter()
     .map(|s| s.to_string())
     .collect();
-    if let Some(cands) = &candidates {
-        let s = design::suggest(
-            vsh.expect("checked above"),
-            &excitations,
-            &channels,
-            args.noise,
-            cands,
-        )?;
-        let base = design::worst(&pred);
-        crate::out!(
-            "adding one candidate ({}) at {} T: best first; now worst sd_pos {:.4} mm, sd_angle {:.4} deg, sd_gain {:.4} %",
-            if args.candidates.is_some() { "coils of the candidate set" } else { "pure VSH components" },
-            sci(args.peak),
-            base.0 * 1e3,
-            base.1.to_degrees(),
-            base.2 * 100.0
-        );
-        let lines: Vec<Vec<String>> = s
-            .iter()
-            .take(10)
-            .map(|x| {
-                vec![
-                    x.name.clone(),
-                    format!("{:.4}", x.worst.0 * 1e3),
-                    format!("{:.4}", x.worst.1.to_degrees()),
-                    format!("{:.4}", x.worst.2 * 100.0),
-                    x.unidentifiable.to_string(),
-                ]
-            })
-            .collect();
-        table(
-            &[
-                "candidate".into(),
-                "worst sd_pos mm".into(),
-                "worst sd_angle deg".into(),
-                "worst sd_gain %".into(),
-                "unidentifiable".into(),
-            ],
-            &lines,
-        );
-    }
+    (header, rows)
+}
+
+/// The `--suggest` ranking: the ten candidates that most reduce the worst predicted sd, each
+/// added alone.
+fn report_suggestions(
+    args: &DesignArgs,
+    vsh: Option<&Model>,
+    excitations: &[Excitation],
+    channels: &[DesignChannel],
+    cands: &[design::Candidate],
+    pred: &[Prediction],
+) -> Result<()> {
+    let s = design::suggest(
+        vsh.expect("checked above"),
+        excitations,
+        channels,
+        args.noise,
+        cands,
+    )?;
+    let base = design::worst(pred);
+    crate::out!(
+        "adding one candidate ({}) at {} T: best first; now worst sd_pos {:.4} mm, sd_angle {:.4} deg, sd_gain {:.4} %",
+        if args.candidates.is_some() { "coils of the candidate set" } else { "pure VSH components" },
+        sci(args.peak),
+        base.0 * 1e3,
+        base.1.to_degrees(),
+        base.2 * 100.0
+    );
+    let lines: Vec<Vec<String>> = s
+        .iter()
+        .take(10)
+        .map(|x| {
+            vec![
+                x.name.clone(),
+                format!("{:.4}", x.worst.0 * 1e3),
+                format!("{:.4}", x.worst.1.to_degrees()),
+                format!("{:.4}", x.worst.2 * 100.0),
+                x.unidentifiable.to_string(),
+            ]
+        })
+        .collect();
+    table(
+        &[
+            "candidate".into(),
+            "worst sd_pos mm".into(),
+            "worst sd_angle deg".into(),
+            "worst sd_gain %".into(),
+            "unidentifiable".into(),
+        ],
+        &lines,
+    );
+    Ok(())
+}
+
+/// Draws the figure NAME_sd_pos beside design.tsv and writes both, together or not at all.
+fn write_outputs(
+    args: &DesignArgs,
+    model: &dyn CoilField,
+    channels: &[DesignChannel],
+    pred: &[Prediction],
+    header: &[String],
+    rows: &[Vec<String>],
+    inputs: &[&Path],
+) -> Result<()> {
     // The figure first, so that a figure that cannot be drawn leaves no design.tsv behind.
     let stem = args
         .output
@@ -386,7 +437,7 @@ fn design(args: DesignArgs) -> Result<()> {
     };
     let mut sensors: Vec<([f64; 3], f64)> = Vec::new();
     let mut seen = std::collections::HashSet::new();
-    for (c, p) in channels.iter().zip(&pred) {
+    for (c, p) in channels.iter().zip(pred) {
         if seen.insert(c.sensor.as_str()) {
             sensors.push(([c.position.x, c.position.y, c.position.z], p.sd_pos));
         }
@@ -407,9 +458,9 @@ fn design(args: DesignArgs) -> Result<()> {
     };
     // The table and its figure are written together or not at all.
     let mut tx = io::Outputs::new();
-    tx.stage_table(args.output, &header, &rows)?;
+    tx.stage_table(args.output, header, rows)?;
     let files = figures::design_map(&mut tx, &dir, &format!("{stem}_sd_pos"), &map)?;
-    crate::common::commit(tx, &inputs)?;
+    crate::common::commit(tx, inputs)?;
     crate::out!("wrote {}", args.output.display());
     for f in files {
         crate::out!("wrote {}", f.display());

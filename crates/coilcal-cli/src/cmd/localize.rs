@@ -173,6 +173,77 @@ fn side_text(side: dipole::Side) -> String {
 fn localize(args: LocalizeArgs) -> Result<()> {
     check_output(args.output, &[args.sensors, args.phantom])?;
     check_folder(args.output)?;
+    let region = search_region(&args)?;
+    let sensors = read_sensors(args.sensors, args.gain)?;
+    if unit_check() {
+        let points: Vec<Vec3> = sensors.iter().map(|(_, s)| s.position).collect();
+        io::units::check_positions(args.sensors, "sensor positions", &points)?;
+    }
+    let phantom = io::read_responses(args.phantom)?;
+    let matched = match_channels(&args, &sensors, &phantom)?;
+    let fits = fit_sources(&args, region, &sensors, &phantom, &matched);
+    let mut rows = Vec::new();
+    let mut table_rows = Vec::new();
+    let mut failed = 0;
+    let mut bad_input = 0;
+    for (source, result) in &fits {
+        match result {
+            Ok((fit, rejected)) => {
+                let status = fit_status(source, fit, rejected, args.side);
+                table_rows.push(table_row(source, fit, status));
+                rows.push(io::DipoleRow {
+                    source: source.clone(),
+                    position: fit.position,
+                    moment: fit.moment,
+                    gof: fit.gof,
+                    sd_pos: fit.sd_position.unwrap_or(f64::NAN),
+                    status: status.into(),
+                });
+            }
+            Err(e) => {
+                failed += 1;
+                if matches!(
+                    e,
+                    coilcal::Error::NotEnoughData(_)
+                        | coilcal::Error::InvalidOption(_)
+                        | coilcal::Error::Inconsistent(_)
+                ) {
+                    bad_input += 1;
+                }
+                rows.push(not_localized(source, e));
+            }
+        }
+    }
+    crate::out!(
+        "localized {} of {} sources with {} sensors:",
+        fits.len() - failed,
+        fits.len(),
+        matched.channels.len()
+    );
+    table(
+        &[
+            "source", "x mm", "y mm", "z mm", "|m| A m2", "gof", "sd mm", "channels", "status",
+        ]
+        .map(String::from),
+        &table_rows,
+    );
+    if failed == fits.len() {
+        let msg = "no source could be localized (see the reasons above); nothing was written";
+        if bad_input == failed {
+            return Err(UsageError(msg.into()).into());
+        }
+        return Err(anyhow::anyhow!(msg));
+    }
+    let mut tx = io::Outputs::new();
+    tx.stage_dipoles(args.output, &rows)?;
+    commit(tx, &[args.sensors, args.phantom])?;
+    crate::out!("wrote {}", args.output.display());
+    Ok(())
+}
+
+/// The search region of `--region` (default: the sensors' bounding box grown by 5 cm), after the
+/// checks of the options that clap cannot make.
+fn search_region(args: &LocalizeArgs) -> Result<dipole::SearchRegion> {
     if !(0.0..=1.0).contains(&args.min_gof) {
         return Err(UsageError(format!(
             "--min-gof must be between 0 and 1, got {}",
@@ -200,7 +271,7 @@ fn localize(args: LocalizeArgs) -> Result<()> {
             .into());
         }
     }
-    let region = match args.region {
+    Ok(match args.region {
         None => dipole::SearchRegion::SensorBox { margin: 0.05 },
         Some(b) if b.len() != 6 => {
             return Err(UsageError(format!(
@@ -233,13 +304,26 @@ fn localize(args: LocalizeArgs) -> Result<()> {
             }
             dipole::SearchRegion::Box { min, max }
         }
-    };
-    let sensors = read_sensors(args.sensors, args.gain)?;
-    if unit_check() {
-        let points: Vec<Vec3> = sensors.iter().map(|(_, s)| s.position).collect();
-        io::units::check_positions(args.sensors, "sensor positions", &points)?;
-    }
-    let phantom = io::read_responses(args.phantom)?;
+    })
+}
+
+/// The sensors matched to the phantom's rows, and the channels the fits use.
+struct Matched {
+    /// Every sensor channel, in the order of the sensor table.
+    channels: Vec<SensorChannel>,
+    /// The phantom row of each channel, if it has one.
+    row_of: Vec<Option<usize>>,
+    /// Whether each channel is used (not `--exclude`d).
+    mask: Vec<bool>,
+}
+
+/// Matches the sensors to the phantom's channels (warning of the names either side lacks), and
+/// refuses fewer than 6 channels in common.
+fn match_channels(
+    args: &LocalizeArgs,
+    sensors: &[(String, SensorChannel)],
+    phantom: &io::Responses,
+) -> Result<Matched> {
     let names: Vec<&str> = sensors.iter().map(|(n, _)| n.as_str()).collect();
     for (name, found) in args
         .exclude
@@ -280,7 +364,27 @@ fn localize(args: LocalizeArgs) -> Result<()> {
         ))
         .into());
     }
-    let fits: Vec<(String, SourceFit)> = phantom
+    Ok(Matched {
+        channels,
+        row_of,
+        mask,
+    })
+}
+
+/// Every source of the phantom fitted, in parallel.
+fn fit_sources(
+    args: &LocalizeArgs,
+    region: dipole::SearchRegion,
+    sensors: &[(String, SensorChannel)],
+    phantom: &io::Responses,
+    matched: &Matched,
+) -> Vec<(String, SourceFit)> {
+    let Matched {
+        channels,
+        row_of,
+        mask,
+    } = matched;
+    phantom
         .excitations
         .par_iter()
         .enumerate()
@@ -297,9 +401,9 @@ fn localize(args: LocalizeArgs) -> Result<()> {
                 ..Default::default()
             };
             let result = match args.reject_outliers {
-                None => dipole::localize(&channels, &data, &params).map(|f| (f, Vec::new())),
+                None => dipole::localize(channels, &data, &params).map(|f| (f, Vec::new())),
                 Some(k) => {
-                    dipole::localize_rejecting(&channels, &data, &params, k).map(|(f, rejected)| {
+                    dipole::localize_rejecting(channels, &data, &params, k).map(|(f, rejected)| {
                         let names = rejected.iter().map(|&i| sensors[i].0.clone()).collect();
                         (f, names)
                     })
@@ -307,127 +411,91 @@ fn localize(args: LocalizeArgs) -> Result<()> {
             };
             (source.clone(), result)
         })
-        .collect();
-    let mut rows = Vec::new();
-    let mut table_rows = Vec::new();
-    let mut failed = 0;
-    let mut bad_input = 0;
+        .collect()
+}
+
+/// The status of a fitted source (`ok`, or why its fit is not to be trusted), said on stderr with
+/// the outlier channels it rejected.
+fn fit_status(
+    source: &str,
+    fit: &dipole::DipoleFit,
+    rejected: &[String],
+    side: dipole::Side,
+) -> &'static str {
     let mm = |p: &Vec3| format!("({:.2}, {:.2}, {:.2}) mm", p.x * 1e3, p.y * 1e3, p.z * 1e3);
-    for (source, result) in &fits {
-        match result {
-            Ok((fit, rejected)) => {
-                if !rejected.is_empty() {
-                    eprintln!(
-                        "{source}: rejected outlier channels {}",
-                        rejected.join(", ")
-                    );
-                }
-                let status = if fit.dof == 0 {
-                    eprintln!(
-                        "warning: {source}: fitted with 6 channels for 6 parameters; any data fit \
-                         exactly, so its gof {:.4} means nothing (status no-dof)",
-                        fit.gof
-                    );
-                    "no-dof"
-                } else if fit.at_region_boundary {
-                    eprintln!(
-                        "warning: {source}: the fit at {} is on the boundary of the search \
-                         region; it would fit better outside (status region-boundary): widen \
-                         --region if the source can be there",
-                        mm(&fit.position)
-                    );
-                    "region-boundary"
-                } else if !fit.rivals.is_empty() {
-                    let others: Vec<String> = fit
-                        .rivals
-                        .iter()
-                        .map(|r| format!("{} (gof {:.4})", mm(&r.position), r.gof))
-                        .collect();
-                    eprintln!(
-                        "warning: {source}: the data fit equally well at {} (gof {:.4}) and at {} \
-                         — mirror images through the array; --side {} chose {} (status \
-                         side-rule)",
-                        mm(&fit.position),
-                        fit.gof,
-                        others.join(" and "),
-                        side_text(args.side),
-                        mm(&fit.position)
-                    );
-                    "side-rule"
-                } else {
-                    "ok"
-                };
-                table_rows.push(vec![
-                    source.clone(),
-                    format!("{:.2}", fit.position.x * 1e3),
-                    format!("{:.2}", fit.position.y * 1e3),
-                    format!("{:.2}", fit.position.z * 1e3),
-                    sci(fit.moment.norm()),
-                    format!("{:.4}", fit.gof),
-                    fit.sd_position
-                        .map_or("n/a".into(), |s| format!("{:.3}", s * 1e3)),
-                    fit.used.iter().filter(|u| **u).count().to_string(),
-                    status.to_string(),
-                ]);
-                rows.push(io::DipoleRow {
-                    source: source.clone(),
-                    position: fit.position,
-                    moment: fit.moment,
-                    gof: fit.gof,
-                    sd_pos: fit.sd_position.unwrap_or(f64::NAN),
-                    status: status.into(),
-                });
-            }
-            Err(e) => {
-                failed += 1;
-                if matches!(
-                    e,
-                    coilcal::Error::NotEnoughData(_)
-                        | coilcal::Error::InvalidOption(_)
-                        | coilcal::Error::Inconsistent(_)
-                ) {
-                    bad_input += 1;
-                }
-                let hint = if matches!(e, coilcal::Error::Unidentifiable(_)) {
-                    " (pass --side X,Y,Z, the direction from the array toward the sources)"
-                } else {
-                    ""
-                };
-                eprintln!("{source}: not localized: {e}{hint}");
-                rows.push(io::DipoleRow {
-                    source: source.clone(),
-                    position: Vec3::repeat(f64::NAN),
-                    moment: Vec3::repeat(f64::NAN),
-                    gof: f64::NAN,
-                    sd_pos: f64::NAN,
-                    status: "not-localized".into(),
-                });
-            }
-        }
+    if !rejected.is_empty() {
+        eprintln!(
+            "{source}: rejected outlier channels {}",
+            rejected.join(", ")
+        );
     }
-    crate::out!(
-        "localized {} of {} sources with {} sensors:",
-        fits.len() - failed,
-        fits.len(),
-        channels.len()
-    );
-    table(
-        &[
-            "source", "x mm", "y mm", "z mm", "|m| A m2", "gof", "sd mm", "channels", "status",
-        ]
-        .map(String::from),
-        &table_rows,
-    );
-    if failed == fits.len() {
-        let msg = "no source could be localized (see the reasons above); nothing was written";
-        if bad_input == failed {
-            return Err(UsageError(msg.into()).into());
-        }
-        return Err(anyhow::anyhow!(msg));
+    if fit.dof == 0 {
+        eprintln!(
+            "warning: {source}: fitted with 6 channels for 6 parameters; any data fit \
+             exactly, so its gof {:.4} means nothing (status no-dof)",
+            fit.gof
+        );
+        "no-dof"
+    } else if fit.at_region_boundary {
+        eprintln!(
+            "warning: {source}: the fit at {} is on the boundary of the search \
+             region; it would fit better outside (status region-boundary): widen \
+             --region if the source can be there",
+            mm(&fit.position)
+        );
+        "region-boundary"
+    } else if !fit.rivals.is_empty() {
+        let others: Vec<String> = fit
+            .rivals
+            .iter()
+            .map(|r| format!("{} (gof {:.4})", mm(&r.position), r.gof))
+            .collect();
+        eprintln!(
+            "warning: {source}: the data fit equally well at {} (gof {:.4}) and at {} \
+             — mirror images through the array; --side {} chose {} (status \
+             side-rule)",
+            mm(&fit.position),
+            fit.gof,
+            others.join(" and "),
+            side_text(side),
+            mm(&fit.position)
+        );
+        "side-rule"
+    } else {
+        "ok"
     }
-    let mut tx = io::Outputs::new();
-    tx.stage_dipoles(args.output, &rows)?;
-    commit(tx, &[args.sensors, args.phantom])?;
-    crate::out!("wrote {}", args.output.display());
-    Ok(())
+}
+
+/// The printed table's row of a fitted source.
+fn table_row(source: &str, fit: &dipole::DipoleFit, status: &str) -> Vec<String> {
+    vec![
+        source.to_string(),
+        format!("{:.2}", fit.position.x * 1e3),
+        format!("{:.2}", fit.position.y * 1e3),
+        format!("{:.2}", fit.position.z * 1e3),
+        sci(fit.moment.norm()),
+        format!("{:.4}", fit.gof),
+        fit.sd_position
+            .map_or("n/a".into(), |s| format!("{:.3}", s * 1e3)),
+        fit.used.iter().filter(|u| **u).count().to_string(),
+        status.to_string(),
+    ]
+}
+
+/// The dipoles.tsv row of a source that could not be localized, said on stderr.
+fn not_localized(source: &str, e: &coilcal::Error) -> io::DipoleRow {
+    let hint = if matches!(e, coilcal::Error::Unidentifiable(_)) {
+        " (pass --side X,Y,Z, the direction from the array toward the sources)"
+    } else {
+        ""
+    };
+    eprintln!("{source}: not localized: {e}{hint}");
+    io::DipoleRow {
+        source: source.to_string(),
+        position: Vec3::repeat(f64::NAN),
+        moment: Vec3::repeat(f64::NAN),
+        gof: f64::NAN,
+        sd_pos: f64::NAN,
+        status: "not-localized".into(),
+    }
 }

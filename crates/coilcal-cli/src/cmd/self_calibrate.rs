@@ -9,7 +9,7 @@ use anyhow::{Context, Result};
 use coilcal::calibrate::selfcal::{self, Reference, SelfCalParams, SelfStart};
 use coilcal::calibrate::{self, CalibrateParams, Status};
 use coilcal::io::{self, fmt_num, CalibrationRow};
-use coilcal::model::FitReport;
+use coilcal::model::{FitReport, Model};
 
 use super::scales;
 use crate::common::{calibration_row, check_folder, check_outputs, commit, UsageError};
@@ -281,7 +281,6 @@ fn report_reference_check(rep: &selfcal::SelfCalReport, limit: Option<f64>) {
     }
 }
 
-/// `coilcal self-calibrate`.
 pub fn run(args: Args) -> Result<()> {
     let mut inputs: Vec<&Path> = vec![&args.responses, &args.references];
     inputs.extend(args.channels.as_deref());
@@ -295,6 +294,91 @@ pub fn run(args: Args) -> Result<()> {
     for o in &outputs {
         check_folder(o)?;
     }
+    let Inputs {
+        responses,
+        excitations,
+        channels,
+        references,
+        prior,
+    } = read_inputs(&args, &sd_path)?;
+    let template = coil_template(&args, prior.as_ref(), &responses, excitations.as_ref())?;
+    let assembled = calibrate::assemble(
+        &template,
+        &responses,
+        excitations.as_ref(),
+        channels.as_deref(),
+    )
+    .with_context(|| args.responses.display().to_string())?;
+    for w in &assembled.warnings {
+        eprintln!("warning: {w}");
+    }
+    check_reference_names(&args.references, &references, &responses)?;
+    check_reference_axes(&args.references, &references, &assembled.channels)?;
+    let refs: Vec<Option<Reference>> = assembled
+        .channels
+        .iter()
+        .map(|c| references.get(&c.name).copied())
+        .collect();
+    let params = selfcal_params(&args, &assembled, channels.as_deref());
+    if args.sessions && params.sessions.iter().all(|&s| s == 0) {
+        eprintln!(
+            "warning: --sessions: every channel of {} is in one session (no `session` column, or one value): \
+             no drift between sessions is fitted",
+            args.channels.as_deref().map_or("--channels".into(), |p| p.display().to_string())
+        );
+    }
+    let start = match &prior {
+        Some(m) => SelfStart::Prior(m),
+        None => SelfStart::Nominal,
+    };
+    let started = std::time::Instant::now();
+    let out = selfcal::self_calibrate(
+        &template.coils,
+        &assembled.excitations,
+        &assembled.channels,
+        &refs,
+        start,
+        &params,
+    )?;
+    let rep = &out.report;
+    report_fit(&args, rep, started.elapsed());
+    let results = &out.results;
+    report_uncertainty(&args, rep, results);
+    report_reference_check(rep, args.reference_check.0);
+    say_statuses(results);
+    // A run that calibrates none of its free channels has failed, whatever it writes of the references.
+    let calibrated = results
+        .iter()
+        .zip(&refs)
+        .filter(|(r, reference)| {
+            reference.is_none() && matches!(r.status, Status::Ok | Status::PoorFit)
+        })
+        .count();
+    if calibrated == 0 {
+        anyhow::bail!(
+            "no free channel could be calibrated (see the reasons above): only the references have a geometry; \
+             nothing was written"
+        );
+    }
+    write_outputs(&args, &out, &inputs)?;
+    for o in &outputs {
+        crate::out!("wrote {}", o.display());
+    }
+    Ok(())
+}
+
+/// What `self-calibrate` reads.
+struct Inputs {
+    responses: io::Responses,
+    excitations: Option<io::Excitations>,
+    channels: Option<Vec<io::ChannelInfo>>,
+    references: HashMap<String, Reference>,
+    prior: Option<Model>,
+}
+
+/// Reads the responses (refusing --current-sd without their standard errors at `sd_path`), the
+/// excitations, channels, references and prior model.
+fn read_inputs(args: &Args, sd_path: &Path) -> Result<Inputs> {
     let responses = io::read_responses(&args.responses)?;
     if args.current_sd.is_some() && responses.sd.is_none() {
         return Err(UsageError(format!(
@@ -322,9 +406,24 @@ pub fn run(args: Args) -> Result<()> {
         .as_deref()
         .map(crate::common::load_model)
         .transpose()?;
-    // The coils: the prior's, else every response column that is not a designed excitation, then
-    // the coils the excitations name.
-    let template = match &prior {
+    Ok(Inputs {
+        responses,
+        excitations,
+        channels,
+        references,
+        prior,
+    })
+}
+
+/// The coils: the prior's, else every response column that is not a designed excitation, then
+/// the coils the excitations name.
+fn coil_template(
+    args: &Args,
+    prior: Option<&Model>,
+    responses: &io::Responses,
+    excitations: Option<&io::Excitations>,
+) -> Result<Model> {
+    Ok(match prior {
         Some(m) => m.clone(),
         None => {
             let designed: Vec<&String> = excitations.iter().flat_map(|e| &e.names).collect();
@@ -349,33 +448,23 @@ pub fn run(args: Args) -> Result<()> {
             }
             selfcal::coil_template(coils)?
         }
-    };
-    let assembled = calibrate::assemble(
-        &template,
-        &responses,
-        excitations.as_ref(),
-        channels.as_deref(),
-    )
-    .with_context(|| args.responses.display().to_string())?;
-    for w in &assembled.warnings {
-        eprintln!("warning: {w}");
-    }
-    check_reference_names(&args.references, &references, &responses)?;
-    check_reference_axes(&args.references, &references, &assembled.channels)?;
-    let refs: Vec<Option<Reference>> = assembled
-        .channels
-        .iter()
-        .map(|c| references.get(&c.name).copied())
-        .collect();
-    let params = SelfCalParams {
+    })
+}
+
+/// The self-calibration's parameters from the options; `--sessions` from the channels' `session`.
+fn selfcal_params(
+    args: &Args,
+    assembled: &calibrate::Assembled,
+    channels: Option<&[io::ChannelInfo]>,
+) -> SelfCalParams {
+    SelfCalParams {
         lmax: args.lmax,
         calibrate: CalibrateParams {
             joint: !args.separate,
             ..Default::default()
         },
         sessions: if args.sessions {
-            coilcal::calibrate::session_indices(&scales::sessions(&assembled, channels.as_deref()))
-                .0
+            coilcal::calibrate::session_indices(&scales::sessions(assembled, channels)).0
         } else {
             Vec::new()
         },
@@ -387,34 +476,17 @@ pub fn run(args: Args) -> Result<()> {
         }),
         reference_check: args.reference_check.0,
         ..Default::default()
-    };
-    if args.sessions && params.sessions.iter().all(|&s| s == 0) {
-        eprintln!(
-            "warning: --sessions: every channel of {} is in one session (no `session` column, or one value): \
-             no drift between sessions is fitted",
-            args.channels.as_deref().map_or("--channels".into(), |p| p.display().to_string())
-        );
     }
-    let start = match &prior {
-        Some(m) => SelfStart::Prior(m),
-        None => SelfStart::Nominal,
-    };
-    let started = std::time::Instant::now();
-    let out = selfcal::self_calibrate(
-        &template.coils,
-        &assembled.excitations,
-        &assembled.channels,
-        &refs,
-        start,
-        &params,
-    )?;
-    let rep = &out.report;
+}
+
+/// The log of the fit: its size, how well the references fix the gauge, the residual.
+fn report_fit(args: &Args, rep: &selfcal::SelfCalReport, elapsed: std::time::Duration) {
     crate::out!(
         "self-calibrated {} channels with {} references in {:.2} s ({} LM iterations{}): {} unknowns (coil \
          coefficients at lmax {}, positions, gains) from {} independent responses",
         rep.fitted,
         rep.references,
-        started.elapsed().as_secs_f64(),
+        elapsed.as_secs_f64(),
         rep.iterations,
         if rep.converged {
             ""
@@ -439,7 +511,15 @@ pub fn run(args: Args) -> Result<()> {
         rep.coil_nrmse.iter().copied().fold(0.0, f64::max),
         rep.condition
     );
-    let results = &out.results;
+}
+
+/// The median uncertainty of the fitted channels and what their sd count (noise, current errors,
+/// fields above lmax), with the warnings of what they leave out.
+fn report_uncertainty(
+    args: &Args,
+    rep: &selfcal::SelfCalReport,
+    results: &[calibrate::ChannelResult],
+) {
     // Every fitted channel (a failed reference check leaves them `poor-fit`, with sd).
     let good: Vec<&calibrate::ChannelResult> = results
         .iter()
@@ -512,8 +592,10 @@ pub fn run(args: Args) -> Result<()> {
             );
         }
     }
-    report_reference_check(rep, args.reference_check.0);
-    // Channels that share a status and its reason are said once.
+}
+
+/// The channels not `ok`, one line per status and reason (on stderr).
+fn say_statuses(results: &[calibrate::ChannelResult]) {
     let mut said: Vec<(Status, &str, Vec<&str>)> = Vec::new();
     for r in results.iter().filter(|r| r.status != Status::Ok) {
         let why = r.message.as_deref().unwrap_or_default();
@@ -538,20 +620,12 @@ pub fn run(args: Args) -> Result<()> {
         };
         eprintln!("{}: {who}: {why}", status.as_str());
     }
-    // A run that calibrates none of its free channels has failed, whatever it writes of the references.
-    let calibrated = results
-        .iter()
-        .zip(&refs)
-        .filter(|(r, reference)| {
-            reference.is_none() && matches!(r.status, Status::Ok | Status::PoorFit)
-        })
-        .count();
-    if calibrated == 0 {
-        anyhow::bail!(
-            "no free channel could be calibrated (see the reasons above): only the references have a geometry; \
-             nothing was written"
-        );
-    }
+}
+
+/// Stages and commits calibration.tsv and, with `--model-output`, the estimated coil models.
+fn write_outputs(args: &Args, out: &selfcal::SelfCalibration, inputs: &[&Path]) -> Result<()> {
+    let rep = &out.report;
+    let results = &out.results;
     let rows: Vec<CalibrationRow> = results.iter().map(calibration_row).collect();
     let mut tx = io::Outputs::new();
     tx.stage_calibration(&args.output, &rows)?;
@@ -570,9 +644,5 @@ pub fn run(args: Args) -> Result<()> {
         };
         tx.stage_model(path, &out.model.to_file(&report))?;
     }
-    commit(tx, &inputs)?;
-    for o in &outputs {
-        crate::out!("wrote {}", o.display());
-    }
-    Ok(())
+    commit(tx, inputs)
 }
