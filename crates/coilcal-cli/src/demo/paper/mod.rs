@@ -1,0 +1,782 @@
+//! The paper's demo (`coilcal demo`, `--preset paper` or `paper-realistic`): the experiment of
+//! Iivanainen et al. (Sensors 2022) end to end on the simulated lab, with its figures and a report,
+//! one function per step: 1. the coil models, 2. the excitations, 3. the fluxgate validation, 4. the
+//! OPM calibration, 5. the phantom localization, 6. the dataset, 7. the figures, 8. the summary and
+//! the report. Glue over the library: every number comes from `coilcal::…`, nothing is computed here
+//! that the commands would not compute.
+
+use std::path::Path;
+
+use anyhow::{Context, Result};
+use coilcal::calibrate::{
+    self, Assembled, CalibrateParams, Calibration, Channel, ChannelResult, Excitation, Nominal,
+    Status,
+};
+use coilcal::compare::{self, Alignment, Comparison, Record};
+use coilcal::currents::{self, CurrentsParams, CurrentsReport};
+use coilcal::dipole::{self, DipoleParams, SensorChannel};
+use coilcal::io::{self, Excitations, ModelRefinementInfo};
+use coilcal::model::{self, FitParams, FitReport, Model};
+use coilcal::sim::lab::TrueChannel;
+use coilcal::sim::paper::{PaperConfig, PaperLab};
+use coilcal::sim::recording::Synthesized;
+use coilcal::Vec3;
+use indicatif::{ProgressBar, ProgressStyle};
+
+use super::joint::JointSeparate;
+use super::{pipeline, usable, DemoArgs};
+use crate::cmd::simulate::load_preset_config;
+use crate::common::{calibration_row, check_dataset_folder, commit};
+use crate::html::ReportTable;
+
+mod report;
+
+use report::{summary_table, Tables};
+
+/// What every step uses: the options, the lab's configuration, the lab, and the outputs staged so
+/// far (every file of the demo is staged in `tx` and committed at the end: all of them or none).
+struct Demo<'a> {
+    args: DemoArgs<'a>,
+    config: PaperConfig,
+    lab: PaperLab,
+    tx: io::Outputs,
+}
+
+/// Step 1: the coil models every later step uses (refined with --refine-placements), their fit,
+/// the refinement's table, and the refined frame's scale (sd, centre).
+struct Models {
+    model: Model,
+    fit: FitReport,
+    refinement: Option<ReportTable>,
+    frame: Option<(f64, Vec3)>,
+}
+
+/// Step 2: the designed excitations, for the fluxgate and (scaled) for the OPMs.
+struct Drives {
+    design: CurrentsReport,
+    exc_fg: Excitations,
+    exc_opm: Excitations,
+    peak_fg: f64,
+}
+
+/// Step 3: the fluxgate's recordings and its errors per stage, against the nominal geometry and
+/// relative to the probe's known geometry.
+struct Fluxgate {
+    fluxgate_recordings: Vec<(String, Synthesized)>,
+    stage_cmp: Vec<(&'static str, Comparison)>,
+    fg_nominal: Comparison,
+    fg_relative: Comparison,
+}
+
+/// Step 4: the OPM array's recordings and calibrations (the paper's pipeline joint and separate,
+/// coilcal's default fit, the tilted fit) and their comparisons.
+struct Opm {
+    opm_recordings: Vec<(String, Synthesized)>,
+    assembled: Assembled,
+    joint: Calibration,
+    sep: Calibration,
+    tilted_truth: Comparison,
+    tilted_ok: usize,
+    tilted_n: usize,
+    vs_cad: Comparison,
+    default_cad: Comparison,
+    default_truth: Comparison,
+    default_ok: usize,
+    versus: JointSeparate,
+    cad_truth: Comparison,
+    default_fit: Calibration,
+}
+
+/// Step 5: the phantom's recordings, its dipoles localized with the calibrated and the CAD
+/// geometry, and the errors of each geometry's dipoles.
+struct Phantom {
+    phantom_recordings: Vec<(String, Synthesized)>,
+    dip_cal: Vec<io::DipoleRow>,
+    dip_cad: Vec<io::DipoleRow>,
+    ph_cal: Comparison,
+    ph_cad: Comparison,
+    ph_cal_raw: Comparison,
+    ph_sep: Comparison,
+    ph_default: Comparison,
+}
+
+/// The progress bar (hidden with `quiet`), one tick per step.
+struct Progress(ProgressBar);
+
+impl Progress {
+    fn new(quiet: bool) -> Self {
+        let bar = if quiet {
+            ProgressBar::hidden()
+        } else {
+            ProgressBar::new(8)
+        };
+        bar.set_style(
+            ProgressStyle::with_template(
+                "{spinner} [{elapsed_precise}] {bar:30} {pos}/{len} {msg}",
+            )
+            .unwrap_or_else(|_| ProgressStyle::default_bar()),
+        );
+        Progress(bar)
+    }
+
+    fn step(&self, msg: &str) {
+        self.0.set_message(msg.to_string());
+        self.0.inc(1);
+    }
+}
+
+/// The paper's demo; returns its summary table ("The paper's results beside the simulation").
+pub fn paper(args: DemoArgs) -> Result<ReportTable> {
+    let started = std::time::Instant::now();
+    let out = args.output;
+    let inputs: Vec<&Path> = args.config.into_iter().collect();
+    check_dataset_folder(out, &inputs)?;
+    let config = load_preset_config(args.preset, args.config, args.seed)?;
+    // Every file of the demo is staged here and committed at the end: all of them or none.
+    let mut tx = io::Outputs::new();
+    tx.create_folder(out)?;
+    let progress = Progress::new(args.quiet);
+
+    // 1. The lab and its mapping; the coil models (Eq. 4).
+    progress.step("simulating the lab");
+    let lab = PaperLab::new(&config)?;
+    let mut demo = Demo {
+        args,
+        config,
+        lab,
+        tx,
+    };
+    progress.step("fitting coil models");
+    let models = demo.coil_models()?;
+
+    // 2. Excitations (Eq. 7): 12.5 nT for the fluxgate, the same patterns scaled to 0.5 nT for the OPMs.
+    progress.step("designing excitations");
+    let drives = demo.drives(&models.model)?;
+
+    // 3. Fluxgate validation in three stages (paper Fig. 4).
+    progress.step("calibrating the fluxgate in three stages");
+    let fluxgate = demo.fluxgate(&models, &drives)?;
+
+    // 4. OPM calibration, joint and separate, against the CAD (rigid alignment, paper Sec. 3.4).
+    progress.step("calibrating the OPM array");
+    let opm = demo.opm(&models, &drives)?;
+
+    // 5. Phantom localization with the CAD and the calibrated geometry (paper Fig. 6).
+    progress.step("localizing the phantom dipoles");
+    let phantom = demo.phantom(&opm)?;
+
+    // 6. The dataset itself, for the individual commands.
+    progress.step("writing the dataset");
+    demo.stage_dataset(&drives, &fluxgate, &opm, &phantom)?;
+
+    // 7. Figures.
+    progress.step("drawing figures");
+    let mut figs = demo.model_figures(&models, &drives)?;
+    figs.extend(demo.calibration_figures(&fluxgate, &opm, &phantom)?);
+    figs.extend(demo.tracking_figures(&models, &opm, &progress)?);
+
+    // 8. The summary table, printed and in the report.
+    progress.step("writing the report");
+    let summary = summary_table(&fluxgate, &opm, &phantom);
+    let tables = Tables::new(&models, &drives, &fluxgate);
+    progress.0.finish_and_clear();
+    let returned = summary.clone();
+    if !args.quiet {
+        demo.print(&models, &tables, &summary, &fluxgate, &opm, &phantom);
+    }
+    let report = demo.write_report(models, tables, summary, figs)?;
+    commit(demo.tx, &inputs)?;
+    if !args.quiet {
+        crate::out!(
+            "\nwrote {} with the figures (PNG and SVG) and the dataset in {} ({:.1} s)",
+            report.display(),
+            out.join("dataset").display(),
+            started.elapsed().as_secs_f64()
+        );
+    }
+    Ok(returned)
+}
+
+impl Demo<'_> {
+    /// Step 1: the coil models fitted to the lab's mapping (lmax 5), refined with
+    /// --refine-placements, and model.json.
+    fn coil_models(&mut self) -> Result<Models> {
+        let out = self.args.output;
+        let (model, fit) = model::fit(
+            &self.lab.mapping,
+            &FitParams {
+                lmax: 5,
+                origin: None,
+            },
+        )?;
+        let (model, fit, refinement, frame, record) = self.refine_models(model, fit)?;
+        // model.json is the model every later step uses (the refined one, with its record).
+        let mut file = model.to_file(&fit);
+        file.fit.refinement = record;
+        self.tx.stage_model(&out.join("model.json"), &file)?;
+        Ok(Models {
+            model,
+            fit,
+            refinement,
+            frame,
+        })
+    }
+
+    /// With --refine-placements (and --refine-sensor), the models refined with the placements' poses
+    /// (sensor.tsv, placements.tsv, model_refined.json staged), the refinement's table, the refined
+    /// frame's scale and the refinement's record; else the models as fitted.
+    #[allow(clippy::type_complexity)]
+    fn refine_models(
+        &mut self,
+        model: Model,
+        fit: FitReport,
+    ) -> Result<(
+        Model,
+        FitReport,
+        Option<ReportTable>,
+        Option<(f64, Vec3)>,
+        Option<ModelRefinementInfo>,
+    )> {
+        let (args, lab, tx) = (self.args, &self.lab, &mut self.tx);
+        let out = args.output;
+        // With --refine-placements every later step uses the models fitted at the refined poses.
+        // The refined frame's scale (`RefineReport::scale_sd`), added to the written calibrations'
+        // position sd as `coilcal calibrate` adds it.
+        Ok(if args.refine_placements {
+            let params = model::refine::RefineParams {
+                sensor: args.refine_sensor.then(model::refine::SensorPrior::default),
+                ..Default::default()
+            };
+            let (refined, refined_fit, _, report) = model::refine::refine(&lab.mapping, &params)?;
+            if let Some(sensor) = &report.sensor {
+                let (header, rows) = model::refine::sensor_table(sensor);
+                tx.stage_table(&out.join("sensor.tsv"), &header, &rows)?;
+            }
+            let pooled = |v: &[f64]| (v.iter().map(|x| x * x).sum::<f64>() / v.len() as f64).sqrt();
+            let pct = |x: Option<f64>| x.map_or("n/a".to_string(), |v| format!("{:.3}", v * 100.0));
+            let table = ReportTable {
+                title: format!(
+                    "Placement refinement ({} placements, prior 1 mm / 1 deg; corrections RMS {:.3} mm, {:.3} deg)",
+                    report.corrections.len(),
+                    report.rms_translation * 1e3,
+                    report.rms_rotation.to_degrees()
+                ),
+                header: ["", "before", "after"].map(String::from).to_vec(),
+                rows: vec![
+                    vec![
+                        "mapping nRMSE % (RMS over coils)".into(),
+                        format!("{:.3}", pooled(&report.nrmse_before) * 100.0),
+                        format!("{:.3}", pooled(&report.nrmse_after) * 100.0),
+                    ],
+                    vec![
+                        "CV nRMSE % (placements held out)".into(),
+                        pct(report.cv_nrmse_before),
+                        pct(report.cv_nrmse_after),
+                    ],
+                ],
+            };
+            let (header, rows) = model::refine::correction_table(&report.corrections);
+            tx.stage_table(&out.join("placements.tsv"), &header, &rows)?;
+            let record = report.to_info(&params);
+            let mut file = refined.to_file(&refined_fit);
+            file.fit.refinement = Some(record.clone());
+            tx.stage_model(&out.join("model_refined.json"), &file)?;
+            let frame = (report.scale_sd, report.scale_centre);
+            (refined, refined_fit, Some(table), Some(frame), Some(record))
+        } else {
+            (model, fit, None, None, None)
+        })
+    }
+
+    /// Step 2: the excitations of Eq. 7 for the fluxgate (its drive peak) and the same patterns
+    /// scaled to the OPMs' peak (excitations_fluxgate.tsv, excitations.tsv).
+    fn drives(&mut self, model: &Model) -> Result<Drives> {
+        let (config, lab, tx) = (&self.config, &self.lab, &mut self.tx);
+        let out = self.args.output;
+        let points = lab.mapping.positions.clone();
+        let components = currents::parse_components("l1,l2", model.lmax())?;
+        let peak_fg = config.fluxgate.drive_peak;
+        let design = currents::design(
+            model,
+            &points,
+            &CurrentsParams {
+                components,
+                peak: peak_fg,
+                max_current: None,
+            },
+        )?;
+        let exc_fg = design.excitations(&model.coils, 1.0);
+        let exc_opm = design.excitations(&model.coils, config.opm.drive_peak / peak_fg);
+        tx.stage_excitations(&out.join("excitations_fluxgate.tsv"), &exc_fg)?;
+        tx.stage_excitations(&out.join("excitations.tsv"), &exc_opm)?;
+        Ok(Drives {
+            design,
+            exc_fg,
+            exc_opm,
+            peak_fg,
+        })
+    }
+
+    /// Step 3: the fluxgate calibrated from its raw recordings by the paper's pipeline, stage by
+    /// stage, against the truth, the nominal geometry and the probe's known geometry.
+    fn fluxgate(&mut self, models: &Models, drives: &Drives) -> Result<Fluxgate> {
+        let (config, lab, tx) = (&self.config, &self.lab, &mut self.tx);
+        let out = self.args.output;
+        let Models { model, frame, .. } = models;
+        let frame = *frame;
+        let exc_fg = &drives.exc_fg;
+        let is_designed = |name: &str| name.starts_with("vsh_");
+        // From the fluxgate's raw recordings (single coils, then the excitations), locked in as the
+        // OPMs' below.
+        let line = config.recording.line_frequency;
+        let fluxgate_recordings = lab.fluxgate_recordings(Some(exc_fg))?;
+        let fg_resp = lock_in(&fluxgate_recordings, line)?;
+        let fg_truth = truth_records(&lab.fluxgate);
+        // The paper's pipeline stage by stage (`pipeline`), each channel on its own.
+        let (e, ch) = channels_for(model, &fg_resp, exc_fg, is_designed, None)?;
+        let first = calibrate::calibrate(model, &e, &ch, &pipeline::first_order(false));
+        let tuned = calibrate::calibrate(model, &e, &ch, &pipeline::fine_tune(false));
+        let (e, ch) = channels_for(model, &fg_resp, exc_fg, |n| !is_designed(n), Some(&tuned))?;
+        let last = calibrate::calibrate(
+            model,
+            &e,
+            &ch,
+            &CalibrateParams {
+                prefer_nominal: true,
+                ..pipeline::paper(false)
+            },
+        );
+        let stages = [
+            ("first-order (Eqs. 5-6)", &first),
+            ("fine-tuned on superpositions", &tuned),
+            ("final, single coils", &last),
+        ];
+        let mut stage_cmp = Vec::new();
+        for (name, results) in stages {
+            stage_cmp.push((
+                name,
+                compare::compare(&records(results), &fg_truth, Alignment::None)?,
+            ));
+        }
+        stage_calibration(tx, &out.join("fluxgate_calibration.tsv"), &last, frame)?;
+        // Against the geometry a lab knows (the holder's nominal placements, the probe's specified
+        // element spacing and axes), aligned rigidly as one set.
+        let fg_nominal = compare::compare(
+            &records(&last),
+            &truth_records(&lab.fluxgate_nominal),
+            Alignment::Rigid,
+        )?;
+        // What the paper computed (Sec. 3.3: "the known gains and relative positions/orientations of the
+        // fluxgate channels"): each placement's three channels aligned on their own to the probe's known
+        // geometry (elements `spacing` apart on its axis, orthogonal axes), gains against the nominal
+        // one. No truth: the placement's own pose error drops out, and what is left is the error of the
+        // channels' relative geometry. The axes are weighed at RELATIVE_AXIS_LENGTH, so that the rotation
+        // is the axes' (positions 2 cm apart, each ~0.5 mm off, would tilt it by ~1°).
+        let placement_of = |name: &str| name.rsplit_once('-').map_or(name, |(p, _)| p).to_string();
+        let (fg_relative, _) = compare::compare_per_body(
+            &records(&last),
+            &truth_records(&lab.fluxgate_nominal),
+            placement_of,
+            RELATIVE_AXIS_LENGTH,
+        )?;
+        Ok(Fluxgate {
+            fluxgate_recordings,
+            stage_cmp,
+            fg_nominal,
+            fg_relative,
+        })
+    }
+
+    /// Step 4: the OPM array calibrated from its raw recordings: the paper's pipeline joint and
+    /// separate (calibration.tsv, calibration_separate.tsv), coilcal's default fit
+    /// (calibration_default.tsv) and a fit with designed tilts, against the truth and the CAD.
+    fn opm(&mut self, models: &Models, drives: &Drives) -> Result<Opm> {
+        let (lab, tx) = (&self.lab, &mut self.tx);
+        let out = self.args.output;
+        let line = self.config.recording.line_frequency;
+        let Models { model, frame, .. } = models;
+        let frame = *frame;
+        let exc_opm = &drives.exc_opm;
+        // From raw recordings, as in the lab: the B_x and B_y sessions, single coils and excitations,
+        // each locked in and merged into one table.
+        let opm_recordings = lab.opm_recordings(Some(exc_opm))?;
+        let opm_resp = lock_in(&opm_recordings, line)?;
+        let assembled = calibrate::assemble(model, &opm_resp, Some(exc_opm), Some(&lab.opm_cad))?;
+        let robust = calibrate::RobustParams::default();
+        // The paper's pipeline (`pipeline`: single coils last, no tilt), joint and separate: the
+        // rows with a paper value, the figures, the phantom and the tracking use these.
+        let opm_fit = |params: &CalibrateParams| {
+            calibrate::calibrate_robust(
+                model,
+                &assembled.excitations,
+                &assembled.channels,
+                params,
+                &robust,
+            )
+        };
+        let joint = opm_fit(&pipeline::paper(true));
+        let sep = opm_fit(&pipeline::paper(false));
+        // coilcal's default fit (`coilcal calibrate` without options), beside them on "n/a" rows.
+        let default_fit = opm_fit(&CalibrateParams::default());
+        stage_calibration(tx, &out.join("calibration.tsv"), &joint.results, frame)?;
+        stage_calibration(
+            tx,
+            &out.join("calibration_separate.tsv"),
+            &sep.results,
+            frame,
+        )?;
+        stage_calibration(
+            tx,
+            &out.join("calibration_default.tsv"),
+            &default_fit.results,
+            frame,
+        )?;
+        // Beyond the paper: every response fitted, the designed excitations read along a tilt where
+        // the F-test finds one (`--final-fit all --designed-tilt auto --tilt-gain`: the OPMs'
+        // cross-axis error differs between the single-coil and the designed sessions); shown beside
+        // the default fit, not used below. (The default `--final-fit auto` fits a sensor whose
+        // sessions disagree on its single coils, which leave nothing to tilt.)
+        let tilted = opm_fit(&CalibrateParams {
+            final_fit: calibrate::FinalFit::AllResponses,
+            designed_tilt: calibrate::DesignedTilt::Auto,
+            tilt_gain: true,
+            ..Default::default()
+        });
+        let opm_truth = truth_records(&lab.opm);
+        let ok_count =
+            |results: &[ChannelResult]| results.iter().filter(|r| r.status == Status::Ok).count();
+        let tilted_truth =
+            compare::compare(&records(&tilted.results), &opm_truth, Alignment::None)?;
+        let tilted_ok = ok_count(&tilted.results);
+        let tilted_n = tilted
+            .results
+            .iter()
+            .filter(|r| matches!(r.tilt, calibrate::TiltOutcome::Fitted { .. }))
+            .count();
+        let cad: Vec<Record> = lab.opm_cad.iter().filter_map(Record::nominal).collect();
+        let vs_cad = compare::compare(&records(&joint.results), &cad, Alignment::Rigid)?;
+        let default_cad = compare::compare(&records(&default_fit.results), &cad, Alignment::Rigid)?;
+        let default_truth =
+            compare::compare(&records(&default_fit.results), &opm_truth, Alignment::None)?;
+        let default_ok = ok_count(&default_fit.results);
+        // Joint against separate on the channels both estimate (each fit's `ok` channels differ: the
+        // separate fit flags its worst ones `poor-fit`), and the check of the shared positions.
+        let versus = JointSeparate::new(&joint.results, &sep.results, &lab.opm);
+        let cad_truth = compare::compare(&cad, &opm_truth, Alignment::None)?;
+        Ok(Opm {
+            opm_recordings,
+            assembled,
+            joint,
+            sep,
+            tilted_truth,
+            tilted_ok,
+            tilted_n,
+            vs_cad,
+            default_cad,
+            default_truth,
+            default_ok,
+            versus,
+            cad_truth,
+            default_fit,
+        })
+    }
+
+    /// Step 5: the phantom's dipoles localized with the calibrated (joint, separate, default) and
+    /// the CAD geometry (dipoles.tsv, dipoles_cad.tsv, dipoles_separate.tsv), against the phantom's CAD.
+    fn phantom(&mut self, opm: &Opm) -> Result<Phantom> {
+        let line = self.config.recording.line_frequency;
+        let Opm {
+            joint,
+            sep,
+            default_fit,
+            versus,
+            ..
+        } = opm;
+        let phantom_recordings = self.lab.phantom_recordings()?;
+        let ph = lock_in(&phantom_recordings, line)?;
+        let (ph_channels, sources) = (ph.channels.clone(), ph.excitations.clone());
+        let data: Vec<Vec<f64>> = ph
+            .values
+            .iter()
+            .map(|row| row.iter().map(|v| v.unwrap_or(f64::NAN)).collect())
+            .collect();
+        let geometry = |results: &[ChannelResult]| phantom_geometry(&ph_channels, results);
+        let geometry_cal = geometry(&joint.results);
+        let geometry_default = geometry(&default_fit.results);
+        let geometry_cad = self.cad_geometry(&ph_channels);
+        let region = self.phantom_region();
+        let localize = |geometry: &[Option<SensorChannel>]| {
+            localize_sources(geometry, &sources, &data, region)
+        };
+        let (lab, tx) = (&self.lab, &mut self.tx);
+        let out = self.args.output;
+        // The separate fit's geometry on the same channels (paper, Discussion: 3.3 mm joint, 4.0 separate).
+        let geometry_sep = versus.separate_geometry(&ph_channels, &geometry_cal, &sep.results);
+        let dip_sep = localize(&geometry_sep)?;
+        let dip_cal = localize(&geometry_cal)?;
+        let dip_cad = localize(&geometry_cad)?;
+        let dip_default = localize(&geometry_default)?;
+        tx.stage_dipoles(&out.join("dipoles.tsv"), &dip_cal)?;
+        tx.stage_dipoles(&out.join("dipoles_cad.tsv"), &dip_cad)?;
+        tx.stage_dipoles(&out.join("dipoles_separate.tsv"), &dip_sep)?;
+        let dip_records = |rows: &[io::DipoleRow]| -> Vec<Record> {
+            rows.iter()
+                .map(|d| Record {
+                    name: d.source.clone(),
+                    position: d.position,
+                    axis: Some(d.moment.normalize()),
+                    gain: Some(d.moment.norm()),
+                    status: None,
+                })
+                .collect()
+        };
+        // The paper compares the dipole fits with the phantom's CAD (equal to the truth unless the
+        // preset gives the hand-wound coils their own errors).
+        let ph_truth: Vec<Record> = lab
+            .phantom_cad
+            .iter()
+            .map(|p| Record {
+                name: p.name.clone(),
+                position: p.position,
+                axis: Some(p.moment.normalize()),
+                gain: Some(p.moment.norm()),
+                status: None,
+            })
+            .collect();
+        let ph_cal = compare::compare(&dip_records(&dip_cal), &ph_truth, Alignment::Rigid)?;
+        let ph_cad = compare::compare(&dip_records(&dip_cad), &ph_truth, Alignment::Rigid)?;
+        let ph_cal_raw = compare::compare(&dip_records(&dip_cal), &ph_truth, Alignment::None)?;
+        let ph_sep = compare::compare(&dip_records(&dip_sep), &ph_truth, Alignment::Rigid)?;
+        let ph_default = compare::compare(&dip_records(&dip_default), &ph_truth, Alignment::Rigid)?;
+        Ok(Phantom {
+            phantom_recordings,
+            dip_cal,
+            dip_cad,
+            ph_cal,
+            ph_cad,
+            ph_cal_raw,
+            ph_sep,
+            ph_default,
+        })
+    }
+
+    /// The CAD geometry of the phantom's channels, at the OPMs' nominal gain.
+    fn cad_geometry(&self, ph_channels: &[String]) -> Vec<Option<SensorChannel>> {
+        let (config, lab) = (&self.config, &self.lab);
+        ph_channels
+            .iter()
+            .map(|n| {
+                lab.opm_cad.iter().find(|c| &c.channel == n).and_then(|c| {
+                    Some(SensorChannel::new(
+                        c.nominal_position?,
+                        c.nominal_axis?,
+                        config.opm.gain,
+                    ))
+                })
+            })
+            .collect()
+    }
+
+    /// The region searched for the phantom's dipoles. The phantom sits under the array (−y), on its
+    /// concave (head) side. A planar array of tangential channels fits a mirror dipole on the other
+    /// side nearly as well; when the data cannot tell the two apart, the side rule (the default,
+    /// `Side::Head`) picks the head side. The search is over the phantom's side only, as the paper's
+    /// FieldTrip fit searched a grid in the phantom's volume: the CAD cells' bounding box grown by
+    /// 5 cm, cut at the lowest cell. Over the whole box a mirror dipole above the array can win
+    /// outright (gof 0.975 against the true side's ~0.97 on paper-realistic seed 2024, separate
+    /// geometry), with no rival left for the side rule.
+    fn phantom_region(&self) -> dipole::SearchRegion {
+        let lab = &self.lab;
+        let cells: Vec<coilcal::Vec3> = lab
+            .opm_cad
+            .iter()
+            .filter_map(|c| c.nominal_position)
+            .collect();
+        let corner = |pick: fn(f64, f64) -> f64, start: f64| {
+            cells.iter().fold(coilcal::Vec3::repeat(start), |a, p| {
+                coilcal::Vec3::new(pick(a.x, p.x), pick(a.y, p.y), pick(a.z, p.z))
+            })
+        };
+        let (low, high) = (
+            corner(f64::min, f64::INFINITY),
+            corner(f64::max, f64::NEG_INFINITY),
+        );
+        let margin = coilcal::Vec3::repeat(0.05);
+        dipole::SearchRegion::Box {
+            min: low - margin,
+            max: coilcal::Vec3::new(high.x + margin.x, low.y, high.z + margin.z),
+        }
+    }
+
+    /// Step 6: the dataset (`dataset/`, with its recordings), for the individual commands.
+    fn stage_dataset(
+        &mut self,
+        drives: &Drives,
+        fluxgate: &Fluxgate,
+        opm: &Opm,
+        phantom: &Phantom,
+    ) -> Result<()> {
+        let (lab, tx) = (&self.lab, &mut self.tx);
+        let out = self.args.output;
+        let exc_opm = &drives.exc_opm;
+        let fluxgate_recordings = &fluxgate.fluxgate_recordings;
+        let opm_recordings = &opm.opm_recordings;
+        let phantom_recordings = &phantom.phantom_recordings;
+        let dataset = out.join("dataset");
+        tx.create_folder(&dataset)?;
+        lab.stage_dataset(tx, &dataset, Some(exc_opm))?;
+        let recordings = dataset.join("recordings");
+        tx.create_folder(&recordings)?;
+        coilcal::sim::recording::stage_synthesized(tx, &recordings, fluxgate_recordings)?;
+        coilcal::sim::recording::stage_synthesized(tx, &recordings, opm_recordings)?;
+        coilcal::sim::recording::stage_synthesized(tx, &recordings, phantom_recordings)?;
+        Ok(())
+    }
+}
+
+/// The calibrated geometry of the phantom's channels: every channel of `results` with an estimate.
+fn phantom_geometry(
+    ph_channels: &[String],
+    results: &[ChannelResult],
+) -> Vec<Option<SensorChannel>> {
+    ph_channels
+        .iter()
+        .map(|n| {
+            results
+                .iter()
+                // Every channel with an estimate, `poor-fit` too (`usable`): the paper localized
+                // with all its calibrated channels, and on paper-realistic the DAC and
+                // cross-axis errors, which the misfit test does not budget for, flag many
+                // channels `poor-fit` in the default fit.
+                .find(|r| &r.channel == n && usable(r))
+                .map(|r| SensorChannel::new(r.position, r.axis(), r.gain()))
+        })
+        .collect()
+}
+
+/// The dipoles of `sources` localized with `geometry` (`None`: a channel left out) in `region`.
+fn localize_sources(
+    geometry: &[Option<SensorChannel>],
+    sources: &[String],
+    data: &[Vec<f64>],
+    region: dipole::SearchRegion,
+) -> Result<Vec<io::DipoleRow>> {
+    let mask: Vec<bool> = geometry.iter().map(Option::is_some).collect();
+    let channels: Vec<SensorChannel> = geometry
+        .iter()
+        .map(|g| {
+            g.unwrap_or_else(|| SensorChannel::new(coilcal::Vec3::zeros(), coilcal::Vec3::x(), 1.0))
+        })
+        .collect();
+    let params = DipoleParams {
+        mask: Some(mask),
+        region,
+        ..Default::default()
+    };
+    sources
+        .iter()
+        .enumerate()
+        .map(|(s, name)| {
+            let y: Vec<f64> = data.iter().map(|row| row[s]).collect();
+            let fit = dipole::localize(&channels, &y, &params)?;
+            Ok(io::DipoleRow {
+                source: name.clone(),
+                position: fit.position,
+                moment: fit.moment,
+                gof: fit.gof,
+                sd_pos: fit.sd_position.unwrap_or(f64::NAN),
+                status: if fit.rivals.is_empty() {
+                    "ok"
+                } else {
+                    "side-rule"
+                }
+                .into(),
+            })
+        })
+        .collect()
+}
+
+/// The length (m) at which the fluxgate validation's relative comparison weighs the channels' axes
+/// against their positions (`compare::compare_per_body`): at 1 m a 0.1° axis error costs as much as
+/// 1.7 mm of position, so the axes (known to ~0.1°) fix each placement's rotation and the positions
+/// (known to ~1 mm on a 2-cm lever) its translation.
+const RELATIVE_AXIS_LENGTH: f64 = 1.0;
+
+fn records(results: &[ChannelResult]) -> Vec<Record> {
+    results
+        .iter()
+        .filter(|r| usable(r))
+        .map(|r| Record {
+            name: r.channel.clone(),
+            position: r.position,
+            axis: Some(r.axis()),
+            gain: Some(r.gain()),
+            status: None,
+        })
+        .collect()
+}
+
+fn truth_records(truth: &[TrueChannel]) -> Vec<Record> {
+    truth.iter().map(Record::from).collect()
+}
+
+/// Calibration inputs for `responses`, restricted to the excitations `keep` accepts.
+fn channels_for(
+    model: &Model,
+    responses: &io::Responses,
+    excitations: &Excitations,
+    keep: impl Fn(&str) -> bool,
+    start: Option<&[ChannelResult]>,
+) -> Result<(Vec<Excitation>, Vec<Channel>)> {
+    let assembled = calibrate::assemble(model, responses, Some(excitations), None)?;
+    let mut channels = assembled.channels;
+    for (i, c) in channels.iter_mut().enumerate() {
+        c.responses
+            .retain(|r| keep(&assembled.excitations[r.excitation].name));
+        if let Some(s) = start {
+            let s = &s[i];
+            c.nominal = (s.status == Status::Ok).then(|| Nominal {
+                position: s.position,
+                axis: s.axis(),
+            });
+        }
+    }
+    Ok((assembled.excitations, channels))
+}
+
+/// Lock-in of every recording (mains at `line` Hz), merged into one responses table.
+fn lock_in(
+    recordings: &[(String, coilcal::sim::recording::Synthesized)],
+    line: f64,
+) -> Result<io::Responses> {
+    let opts = coilcal::lockin::LockinOptions {
+        line_frequency: Some(line),
+        ..Default::default()
+    };
+    let parts = recordings
+        .iter()
+        .map(|(name, s)| {
+            Ok(coilcal::lockin::lockin(&s.recording, &opts)
+                .with_context(|| format!("lock-in of the recording {name}"))?
+                .responses)
+        })
+        .collect::<Result<Vec<_>>>()?;
+    Ok(coilcal::lockin::merge(&parts)?)
+}
+
+/// Stages `results` as calibration.tsv at `path`, with the refined frame's scale (sd, centre) in
+/// their position sd where given (`calibrate::add_frame_scale`).
+fn stage_calibration(
+    tx: &mut io::Outputs,
+    path: &Path,
+    results: &[ChannelResult],
+    frame: Option<(f64, coilcal::Vec3)>,
+) -> Result<()> {
+    let mut results = results.to_vec();
+    if let Some((sd, centre)) = frame {
+        calibrate::add_frame_scale(&mut results, sd, &centre);
+    }
+    let rows: Vec<io::CalibrationRow> = results.iter().map(calibration_row).collect();
+    tx.stage_calibration(path, &rows)?;
+    Ok(())
+}
