@@ -10,6 +10,7 @@ mod designed_tilt_cli;
 mod export_cli;
 mod final_fit_cli;
 mod geometry_cli;
+mod layers;
 mod localize_compare;
 mod refine_cli;
 mod reliability;
