@@ -1,7 +1,10 @@
 //! `coilcal`: calibrate and localize magnetometers with electromagnetic coils.
 //!
-//! Glue only: parse arguments, call the library, print reports, map errors to exit codes
-//! (0 success, 1 a computation that failed, 2 bad input or options).
+//! Glue only: `main` parses the arguments, hands each subcommand to its module and maps errors to
+//! exit codes (0 success, 1 a computation that failed, 2 bad input or options). The modules, bottom
+//! to top: the shared helpers (`common`, `report`, `figures`, `html`), the subcommands (`cmd`), the
+//! demo (`demo`, which runs the subcommands' pieces); none imports a module above it
+//! (tests/layers.rs).
 
 mod cmd;
 mod common;

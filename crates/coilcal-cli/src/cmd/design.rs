@@ -12,7 +12,8 @@ use coilcal::model::Model;
 use coilcal::Vec3;
 
 use crate::common::{
-    check_folder, check_output, header_cell_error, load_model, unit_check, UsageError,
+    check_folder, check_output, commit, header_cell_error, load_any_model, load_model, peak_points,
+    peak_points_of_mapping, unit_check, UsageError,
 };
 use crate::figures;
 use crate::report::{sci, table};
@@ -225,7 +226,7 @@ fn design(args: DesignArgs) -> Result<()> {
         )
         .into());
     }
-    let loaded = crate::common::load_any_model(args.model)?;
+    let loaded = load_any_model(args.model)?;
     let vsh = loaded.field().vsh();
     let model = loaded.field();
     if vsh.is_none() && (args.grid.is_some() || args.suggest || args.candidates.is_some()) {
@@ -241,8 +242,8 @@ fn design(args: DesignArgs) -> Result<()> {
     // bounding its mapping, for a geometric model the channels' positions (near small coils the field
     // varies too fast for any other choice to mean much).
     let (points, where_) = match (vsh, args.mapping) {
-        (Some(m), _) => crate::common::peak_points(m, args.mapping)?,
-        (None, Some(_)) => crate::common::peak_points_of_mapping(args.mapping.expect("matched"))?,
+        (Some(m), _) => peak_points(m, args.mapping)?,
+        (None, Some(_)) => peak_points_of_mapping(args.mapping.expect("matched"))?,
         (None, None) => (
             channels.iter().map(|c| c.position).collect(),
             "the channels' positions",
@@ -460,7 +461,7 @@ fn write_outputs(
     let mut tx = io::Outputs::new();
     tx.stage_table(args.output, header, rows)?;
     let files = figures::design_map(&mut tx, &dir, &format!("{stem}_sd_pos"), &map)?;
-    crate::common::commit(tx, inputs)?;
+    commit(tx, inputs)?;
     crate::out!("wrote {}", args.output.display());
     for f in files {
         crate::out!("wrote {}", f.display());

@@ -10,7 +10,7 @@ use coilcal::geometry::refine::{self, RefineParams, RefineStatus};
 use coilcal::io::{self, CoilFitInfo, GeometryFile};
 
 use super::options::positive;
-use crate::common::{check_output, commit};
+use crate::common::{check_output, commit, unit_check};
 use crate::report::table;
 
 /// The options of `fit-geometry`.
@@ -56,7 +56,7 @@ pub fn fit_geometry(
     let file = io::read_geometry(geometry)?;
     crate::out!("read {} from {}", file.model.describe(), geometry.display());
     let map = io::read_mapping(mapping)?;
-    if crate::common::unit_check() {
+    if unit_check() {
         io::units::check_mapping(mapping, &map)?;
     }
     let params = RefineParams {

@@ -1,6 +1,8 @@
-//! The subcommands, one module each: read the inputs, call the library, print the report, write the
-//! outputs. `scales` holds the coil-scale options of `calibrate` and `self-calibrate`, `refine` the
-//! placement refinement of `fit-model`.
+//! The subcommands, one module each: its options (`Args`, the clap flags and their `--help` text)
+//! and its `run`, which reads the inputs, calls the library, prints the report and writes the
+//! outputs (`demo`, above these, is in `crate::demo`). Beside them: `options`, the value parsers and
+//! option words several subcommands share; `scales`, the coil-scale options of `calibrate` and
+//! `self-calibrate`; `refine`, the placement refinement of `fit-model`.
 
 pub mod basis;
 pub mod calibrate;

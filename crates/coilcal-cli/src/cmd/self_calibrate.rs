@@ -12,7 +12,10 @@ use coilcal::io::{self, fmt_num, CalibrationRow};
 use coilcal::model::{FitReport, Model};
 
 use super::scales;
-use crate::common::{calibration_row, check_folder, check_outputs, commit, UsageError};
+use crate::common::{
+    calibration_row, check_folder, check_outputs, commit, load_model, median_of, unit_check,
+    UsageError,
+};
 
 /// The options of `self-calibrate`.
 #[derive(clap::Args, Debug)]
@@ -142,7 +145,7 @@ fn read_references(path: &Path) -> Result<HashMap<String, Reference>> {
             path.display()
         );
     }
-    if crate::common::unit_check() {
+    if unit_check() {
         let points: Vec<coilcal::Vec3> = out.values().map(|r| r.position).collect();
         io::units::check_positions(path, "reference positions", &points)?;
     }
@@ -401,11 +404,7 @@ fn read_inputs(args: &Args, sd_path: &Path) -> Result<Inputs> {
         .map(io::read_channels)
         .transpose()?;
     let references = read_references(&args.references)?;
-    let prior = args
-        .model
-        .as_deref()
-        .map(crate::common::load_model)
-        .transpose()?;
+    let prior = args.model.as_deref().map(load_model).transpose()?;
     Ok(Inputs {
         responses,
         excitations,
@@ -526,7 +525,7 @@ fn report_uncertainty(
         .filter(|r| matches!(r.status, Status::Ok | Status::PoorFit) && r.sd_pos > 0.0)
         .collect();
     if !good.is_empty() {
-        let med = |f: &dyn Fn(&calibrate::ChannelResult) -> f64| crate::common::median_of(&good, f);
+        let med = |f: &dyn Fn(&calibrate::ChannelResult) -> f64| median_of(&good, f);
         crate::out!(
             "  median one-sigma uncertainty of the fitted channels: position {:.3} mm, axis {:.4} deg, gain {:.4} %",
             med(&|r| r.sd_pos) * 1e3,

@@ -112,7 +112,7 @@ pub fn load_preset_config(
     let mut c = match config {
         Some(p) => {
             if preset != Preset::Paper {
-                return Err(crate::common::UsageError(format!(
+                return Err(UsageError(format!(
                     "--config {} and --preset {preset:?} together: the keys a configuration file leaves out \
                      take the `paper` preset's values; start from the config.toml of a dataset simulated with \
                      that preset instead (it lists every key)",

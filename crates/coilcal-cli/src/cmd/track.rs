@@ -13,7 +13,7 @@ use coilcal::track::{
 };
 
 use super::options::{non_negative, number_in, positive};
-use crate::common::{check_folder, commit, load_model, UsageError};
+use crate::common::{check_folder, check_outputs, commit, load_model, UsageError};
 
 /// The options of `track`.
 #[derive(clap::Args, Debug)]
@@ -426,7 +426,7 @@ fn track(args: TrackArgs) -> Result<()> {
         args.calibration,
     ];
     let outputs: Vec<&Path> = std::iter::once(args.output).chain(args.rigid).collect();
-    crate::common::check_outputs(&outputs, &inputs)?;
+    check_outputs(&outputs, &inputs)?;
     for o in &outputs {
         check_folder(o)?;
     }

@@ -11,6 +11,7 @@ use coilcal::io;
 use coilcal::sim::paper::Preset;
 
 use super::{self as demo, DemoArgs};
+use crate::common::{check_dataset_folder, commit};
 use crate::html::{self, ReportTable};
 use crate::report::table;
 
@@ -24,7 +25,7 @@ const RUNS: [(&str, Preset, bool); 4] = [
 
 /// Runs the four demos into `output`'s subfolders and writes the comparison.
 pub fn compare_presets(output: &Path, seed: Option<u64>) -> Result<()> {
-    crate::common::check_dataset_folder(output, &[])?;
+    check_dataset_folder(output, &[])?;
     let mut summaries = Vec::new();
     for (i, (folder, preset, refine)) in RUNS.iter().enumerate() {
         crate::out!(
@@ -66,7 +67,7 @@ pub fn compare_presets(output: &Path, seed: Option<u64>) -> Result<()> {
         &[merged],
         &[],
     )?;
-    crate::common::commit(tx, &[])?;
+    commit(tx, &[])?;
     crate::out!("\nwrote {}", page.display());
     Ok(())
 }

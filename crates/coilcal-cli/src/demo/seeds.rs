@@ -8,7 +8,7 @@ use anyhow::{bail, Result};
 use coilcal::io;
 
 use super::{self as demo, DemoArgs};
-use crate::common::UsageError;
+use crate::common::{check_dataset_folder, commit, UsageError};
 use crate::html::{self, ReportTable};
 use crate::report::table;
 
@@ -60,7 +60,7 @@ fn leading_number(cell: &str) -> Option<f64> {
 
 /// Runs the demo of `base` once per seed into `output/seed-S/` and writes the table.
 pub fn run_seeds(base: &DemoArgs, seeds: &[u64]) -> Result<()> {
-    crate::common::check_dataset_folder(base.output, &[])?;
+    check_dataset_folder(base.output, &[])?;
     let mut summaries = Vec::new();
     for (i, &seed) in seeds.iter().enumerate() {
         let folder = base.output.join(format!("seed-{seed}"));
@@ -93,7 +93,7 @@ pub fn run_seeds(base: &DemoArgs, seeds: &[u64]) -> Result<()> {
         &[merged],
         &[],
     )?;
-    crate::common::commit(tx, &[])?;
+    commit(tx, &[])?;
     crate::out!("\nwrote {}", page.display());
     Ok(())
 }
