@@ -6,9 +6,9 @@ use std::path::Path;
 
 use anyhow::{Context, Result};
 use coilcal::calibrate;
-use coilcal::currents;
 use coilcal::field::{CoilField, ModelKind};
 use coilcal::io::{self, CalibrationRow, GeometryFile};
+use coilcal::jobs::currents;
 use coilcal::model::Model;
 use coilcal::Vec3;
 
@@ -177,26 +177,29 @@ pub fn require_vsh(path: &Path) -> Result<()> {
 
 /// The reading positions of the mapping `p` (unit-checked), for the single-coil peak.
 pub(crate) fn peak_points_of_mapping(p: &Path) -> Result<(Vec<Vec3>, &'static str)> {
-    let positions = io::read_mapping(p)?.positions;
-    if unit_check() {
-        io::units::check_positions(p, "reading positions", &positions)?;
-    }
+    let positions = currents::mapping_points(p, unit_check())?;
     Ok((positions, "the mapped points"))
 }
 
 /// Where a drive's peak field is taken: the reading positions of `mapping` when given, else 2000
-/// points on the sphere bounding the mapped points; and how to say so.
+/// points on the sphere bounding the mapped points ([`currents::PeakPoints`]); and how to say so.
 pub(crate) fn peak_points(
     model: &Model,
     mapping: Option<&Path>,
 ) -> Result<(Vec<Vec3>, &'static str)> {
-    Ok(match mapping {
-        Some(p) => peak_points_of_mapping(p)?,
+    let (points, where_) = peak_points_of(mapping);
+    Ok((currents::peak_points(model, points, unit_check())?, where_))
+}
+
+/// The peak points of [`peak_points`], and how to say where they are.
+pub(crate) fn peak_points_of(mapping: Option<&Path>) -> (currents::PeakPoints<'_>, &'static str) {
+    match mapping {
+        Some(p) => (currents::PeakPoints::Mapping(p), "the mapped points"),
         None => (
-            currents::sphere_points(&model.origin, model.reference_radius, 2000),
+            currents::PeakPoints::Sphere,
             "the sphere bounding the mapped points",
         ),
-    })
+    }
 }
 
 /// The calibration.tsv row of a channel's result.

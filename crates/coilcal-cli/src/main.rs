@@ -77,7 +77,13 @@ fn exit_code(err: &anyhow::Error) -> u8 {
     for cause in err.chain() {
         if let Some(e) = cause.downcast_ref::<E>() {
             return match e {
-                E::File(_) | E::Inconsistent(_) | E::InvalidOption(_) | E::NotEnoughData(_) => 2,
+                // A job's refusal is of its inputs or options, before it computes (the line
+                // collision of a drive at the mains among them, which was `Inconsistent`).
+                E::File(_)
+                | E::Inconsistent(_)
+                | E::InvalidOption(_)
+                | E::NotEnoughData(_)
+                | E::Refused(_) => 2,
                 _ => 1,
             };
         }

@@ -18,7 +18,7 @@ use nalgebra::{DMatrix, DVector};
 
 use crate::model::{energy_per_degree, Model};
 use crate::vsh;
-use crate::{Error, Vec3};
+use crate::{Error, Refused, Vec3};
 
 /// One designed excitation.
 #[derive(Clone, Debug)]
@@ -144,16 +144,19 @@ pub fn sphere_points(centre: &Vec3, radius: f64, n: usize) -> Vec<Vec3> {
 
 /// Designs one excitation per component (Eq. 7); `points` are where the peak field is evaluated
 /// (the mapping's positions, or [`sphere_points`] on the reference sphere).
+///
+/// # Errors
+/// [`Refused::PeakNotPositive`], [`Refused::MaxCurrentNotPositive`]; [`Refused::OverCurrent`] for
+/// designs that need more than [`CurrentsParams::max_current`] in some coil (with the largest peak
+/// that keeps within it); [`Error::InvalidOption`] for no points or a component above the model's
+/// degree; [`Error::Unidentifiable`] for a component the coils cannot make.
 pub fn design(
     model: &Model,
     points: &[Vec3],
     params: &CurrentsParams,
 ) -> Result<CurrentsReport, Error> {
     if !(params.peak > 0.0 && params.peak.is_finite()) {
-        return Err(Error::InvalidOption(format!(
-            "--peak must be a positive field in T, got {}",
-            params.peak
-        )));
+        return Err(Refused::PeakNotPositive { given: params.peak }.into());
     }
     if points.is_empty() {
         return Err(Error::InvalidOption(
@@ -162,9 +165,7 @@ pub fn design(
     }
     if let Some(limit) = params.max_current {
         if limit.is_nan() || limit <= 0.0 {
-            return Err(Error::InvalidOption(format!(
-                "--max-current must be a positive current in A, got {limit}"
-            )));
+            return Err(Refused::MaxCurrentNotPositive { given: limit }.into());
         }
     }
     let lmax = model.lmax();
@@ -221,21 +222,20 @@ pub fn design(
         });
     }
     if let Some(limit) = params.max_current {
-        let over: Vec<&Design> = designs.iter().filter(|d| d.max_current > limit).collect();
+        let over: Vec<(String, f64)> = designs
+            .iter()
+            .filter(|d| d.max_current > limit)
+            .map(|d| (d.name.clone(), d.max_current))
+            .collect();
         if !over.is_empty() {
-            let worst = over.iter().map(|d| d.max_current).fold(0.0, f64::max);
-            let list: Vec<String> = over
-                .iter()
-                .map(|d| format!("{} ({:.4} A)", d.name, d.max_current))
-                .collect();
-            return Err(Error::InvalidOption(format!(
-                "{} of {} designs need more than --max-current {limit} A: {}; \
-                 lower --peak to at most {:.4e} T, or raise the limit if the drivers allow it",
-                over.len(),
-                designs.len(),
-                list.join(", "),
-                params.peak * limit / worst
-            )));
+            let worst = over.iter().map(|(_, i)| *i).fold(0.0, f64::max);
+            return Err(Refused::OverCurrent {
+                over,
+                of: designs.len(),
+                limit,
+                peak_within_limit: params.peak * limit / worst,
+            }
+            .into());
         }
     }
     Ok(CurrentsReport { condition, designs })

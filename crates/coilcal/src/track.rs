@@ -1708,11 +1708,16 @@ impl<'m> Session<'m> {
                 .map(|&first| {
                     let a = first - offset;
                     let view = data.slice(ndarray::s![.., a..a + len]);
+                    let at = || crate::io::fmt_num(first as f64 / fs);
                     self.windows.fit(view, first).map_err(|e| match e {
-                        Error::Inconsistent(m) => Error::Inconsistent(format!(
-                            "window at {} s: {m}",
-                            crate::io::fmt_num(first as f64 / fs)
-                        )),
+                        Error::Inconsistent(m) => {
+                            Error::Inconsistent(format!("window at {} s: {m}", at()))
+                        }
+                        // Tracking has no option that accepts a drive at the mains: said, as the
+                        // other conflicts of a window's drives, with the window it is in.
+                        Error::Refused(r @ crate::Refused::LineCollision { .. }) => {
+                            Error::Inconsistent(format!("window at {} s: {r}", at()))
+                        }
                         e => e,
                     })
                 })

@@ -242,11 +242,21 @@ fn max_current_limit_rejects_with_the_peak_that_would_fit() {
         },
     )
     .unwrap_err();
-    let msg = err.to_string();
-    assert!(
-        msg.contains("--max-current") && msg.contains("lower --peak") && msg.contains("vsh_l1_m1"),
-        "{msg}"
-    );
+    match err {
+        coilcal::Error::Refused(coilcal::Refused::OverCurrent {
+            over,
+            of,
+            limit,
+            peak_within_limit,
+        }) => {
+            assert_eq!((of, limit), (2, 1e-9));
+            assert!(over.iter().any(|(name, _)| name == "vsh_l1_m1"), "{over:?}");
+            // At the peak it names, the largest design current is the limit.
+            let worst = over.iter().map(|(_, i)| *i).fold(0.0, f64::max);
+            assert!((worst * peak_within_limit / 1e-6 - limit).abs() < 1e-12 * limit);
+        }
+        other => panic!("{other:?}"),
+    }
 }
 
 #[test]

@@ -5,8 +5,9 @@ use std::path::{Path, PathBuf};
 
 use anyhow::Result;
 use clap::ValueEnum;
-use coilcal::compare::{Alignment, Record};
+use coilcal::compare::Alignment;
 use coilcal::io::{self, fmt_num};
+use coilcal::jobs::compare::{self as job, Warning};
 
 use crate::common::{check_output, commit};
 use crate::report::table;
@@ -51,39 +52,6 @@ pub fn run(args: Args) -> Result<()> {
     )
 }
 
-/// Records of a calibration or dipole table, recognised by its `channel` or `source` column.
-fn read_records(path: &Path) -> Result<Vec<Record>> {
-    let table = io::Table::read(path)?;
-    if table.column("source").is_some() {
-        Ok(io::read_dipoles(path)?
-            .into_iter()
-            .map(|d| Record {
-                name: d.source,
-                position: d.position,
-                axis: (d.moment.norm() > 0.0).then(|| d.moment.normalize()),
-                gain: Some(d.moment.norm()),
-                status: Some(d.status),
-            })
-            .collect())
-    } else if table.column("gain").is_some() {
-        Ok(io::read_calibration(path)?
-            .into_iter()
-            .map(|r| Record {
-                name: r.channel,
-                position: r.position,
-                axis: Some(r.axis),
-                gain: Some(r.gain),
-                status: Some(r.status),
-            })
-            .collect())
-    } else {
-        Ok(io::read_channels(path)?
-            .iter()
-            .filter_map(Record::nominal)
-            .collect())
-    }
-}
-
 fn compare(
     estimated: &Path,
     reference: &Path,
@@ -93,54 +61,52 @@ fn compare(
     if let Some(o) = output {
         check_output(o, &[estimated, reference])?;
     }
-    let est = read_records(estimated)?;
-    let reference_records = read_records(reference)?;
-    let c = coilcal::compare::compare(&est, &reference_records, alignment)?;
-    if !c.unmatched.0.is_empty() {
-        eprintln!(
-            "warning: not in {}: {}",
-            reference.display(),
-            c.unmatched.0.join(", ")
-        );
-    }
-    if !c.unmatched.1.is_empty() {
-        eprintln!(
-            "warning: not in {}: {}",
-            estimated.display(),
-            c.unmatched.1.join(", ")
-        );
-    }
-    let (no_est, no_ref) = &c.no_position;
-    for (list, file) in [(no_est, estimated), (no_ref, reference)] {
-        if !list.is_empty() {
-            eprintln!(
+    let est = job::read_records(estimated)?;
+    let reference_records = job::read_records(reference)?;
+    let input = job::Input {
+        estimated: &est,
+        reference: &reference_records,
+    };
+    let outcome = job::run(&input, &job::Options { alignment })?;
+    let file = |side: &job::Side| match side {
+        job::Side::Estimate => estimated.display(),
+        job::Side::Reference => reference.display(),
+    };
+    for w in &outcome.warnings {
+        match w {
+            Warning::Unmatched {
+                missing_from,
+                names,
+            } => eprintln!(
+                "warning: not in {}: {}",
+                file(missing_from),
+                names.join(", ")
+            ),
+            Warning::NoPosition { side, names } => eprintln!(
                 "warning: {} rows without a position (n/a) in {} are not compared: {}",
-                list.len(),
-                file.display(),
-                list.join(", ")
-            );
+                names.len(),
+                file(side),
+                names.join(", ")
+            ),
+            Warning::NotOk(rows) => {
+                let named: Vec<String> = rows.iter().map(|(n, s)| format!("{n} ({s})")).collect();
+                eprintln!(
+                    "warning: {} rows of {} whose status is not ok are left out of the alignment and the \
+                     summary: {}",
+                    rows.len(),
+                    estimated.display(),
+                    named.join(", ")
+                );
+            }
         }
     }
-    if !c.excluded.is_empty() {
-        let named: Vec<String> = c
-            .excluded
-            .iter()
-            .map(|(n, s)| format!("{n} ({s})"))
-            .collect();
-        eprintln!(
-            "warning: {} rows of {} whose status is not ok are left out of the alignment and the \
-             summary: {}",
-            c.excluded.len(),
-            estimated.display(),
-            named.join(", ")
-        );
-    }
+    let c = &outcome.comparison;
     if alignment != Alignment::None {
         crate::out!(
             "aligned {} to {} ({}): rotation {:.3} deg, translation {:.2} mm, scale {:.5}, residual RMS {:.3} mm",
             estimated.display(),
             reference.display(),
-            if alignment == Alignment::Rigid { "rigid" } else { "similarity" },
+            alignment,
             c.transform.angle().to_degrees(),
             c.transform.translation.norm() * 1e3,
             c.transform.scale,
@@ -165,12 +131,13 @@ fn compare(
         .collect();
     let header = ["name", "position mm", "angle deg", "gain %", "status"].map(String::from);
     table(&header, &rows);
+    let summary = outcome.summary();
     let stats = [
-        ("position mm", c.position(), 1e3),
-        ("angle deg", c.angle(), 180.0 / PI),
-        ("gain %", c.gain(), 100.0),
+        ("position mm", summary.position, 1e3),
+        ("angle deg", summary.angle, 180.0 / PI),
+        ("gain %", summary.gain, 100.0),
     ];
-    let summary: Vec<Vec<String>> = stats
+    let summary_rows: Vec<Vec<String>> = stats
         .iter()
         .filter(|(_, s, _)| s.count > 0)
         .map(|(n, s, f)| {
@@ -185,20 +152,20 @@ fn compare(
         .collect();
     crate::out!(
         "summary over the {} rows with status ok{}:",
-        c.errors.len() - c.excluded.len(),
-        if c.excluded.is_empty() && no_est.is_empty() && no_ref.is_empty() {
+        outcome.ok(),
+        if c.excluded.is_empty() && outcome.without_position() == 0 {
             String::new()
         } else {
             format!(
                 " ({} not ok and {} without a position left out)",
                 c.excluded.len(),
-                no_est.len() + no_ref.len()
+                outcome.without_position()
             )
         }
     );
     table(
         &["error", "mean", "RMS", "max", "n"].map(String::from),
-        &summary,
+        &summary_rows,
     );
     if let Some(o) = output {
         let header: Vec<String> = ["name", "position", "angle", "gain"]

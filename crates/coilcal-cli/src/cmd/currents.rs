@@ -1,14 +1,15 @@
 //! `coilcal currents`: excitation currents for homogeneous and gradient fields (Eq. 7).
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
 use anyhow::Result;
-use coilcal::currents::{self, CurrentsParams};
 use coilcal::io;
+use coilcal::jobs::currents as job;
 use coilcal::vsh;
+use coilcal::{Error, Refused};
 
 use super::options::positive;
-use crate::common::{check_output, commit, load_model, peak_points};
+use crate::common::{check_output, commit, load_model, peak_points_of, unit_check, UsageError};
 use crate::report::{percent, sci, table};
 
 /// The options of `currents`.
@@ -35,46 +36,30 @@ pub struct Args {
 
 /// `coilcal currents`.
 pub fn run(args: Args) -> Result<()> {
-    currents(
-        &args.model,
-        args.peak,
-        &args.components,
-        args.max_current,
-        args.mapping.as_deref(),
-        &args.output,
-    )
-}
-
-fn currents(
-    model_path: &Path,
-    peak: f64,
-    components: &str,
-    max_current: Option<f64>,
-    mapping: Option<&Path>,
-    output: &Path,
-) -> Result<()> {
-    let mut inputs = vec![model_path];
-    inputs.extend(mapping);
-    check_output(output, &inputs)?;
-    let model = load_model(model_path)?;
-    let components = currents::parse_components(components, model.lmax())?;
-    let (points, where_) = peak_points(&model, mapping)?;
-    let report = currents::design(
-        &model,
-        &points,
-        &CurrentsParams {
-            components,
-            peak,
-            max_current,
-        },
-    )?;
+    let mut inputs = vec![args.model.as_path()];
+    inputs.extend(args.mapping.as_deref());
+    check_output(&args.output, &inputs)?;
+    let model = load_model(&args.model)?;
+    let (points, where_) = peak_points_of(args.mapping.as_deref());
+    let options = job::Options {
+        components: args.components.clone(),
+        peak: args.peak,
+        max_current: args.max_current,
+        check_units: unit_check(),
+    };
+    let input = job::Input {
+        model: &model,
+        points,
+    };
+    let outcome = job::run(&input, &options).map_err(refusal)?;
+    let report = &outcome.report;
     crate::out!(
         "condition number of the (energy-scaled) coil coefficient matrix B: {:.3e}",
         report.condition
     );
     crate::out!(
         "each excitation scaled to a peak of {} T over {where_}:",
-        sci(peak)
+        sci(args.peak)
     );
     let rows: Vec<Vec<String>> = report
         .designs
@@ -97,10 +82,39 @@ fn currents(
         ],
         &rows,
     );
-    let exc = report.excitations(&model.coils, 1.0);
     let mut tx = io::Outputs::new();
-    tx.stage_excitations(output, &exc)?;
+    tx.stage_excitations(&args.output, &outcome.excitations)?;
     commit(tx, &inputs)?;
-    crate::out!("wrote {}", output.display());
+    crate::out!("wrote {}", args.output.display());
     Ok(())
+}
+
+/// The job's refusals in the command line's words (exit code 2); other errors as they are.
+fn refusal(e: Error) -> anyhow::Error {
+    let text = match &e {
+        Error::Refused(Refused::OverCurrent {
+            over,
+            of,
+            limit,
+            peak_within_limit,
+        }) => format!(
+            "invalid option: {} of {of} designs need more than --max-current {limit} A: {}; \
+             lower --peak to at most {:.4e} T, or raise the limit if the drivers allow it",
+            over.len(),
+            over.iter()
+                .map(|(name, i)| format!("{name} ({i:.4} A)"))
+                .collect::<Vec<_>>()
+                .join(", "),
+            peak_within_limit
+        ),
+        // clap's value parser refuses these first; said as the library once did.
+        Error::Refused(Refused::PeakNotPositive { given }) => {
+            format!("invalid option: --peak must be a positive field in T, got {given}")
+        }
+        Error::Refused(Refused::MaxCurrentNotPositive { given }) => {
+            format!("invalid option: --max-current must be a positive current in A, got {given}")
+        }
+        _ => return e.into(),
+    };
+    UsageError(text).into()
 }

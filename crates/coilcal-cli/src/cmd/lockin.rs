@@ -1,10 +1,12 @@
 //! `coilcal lockin`: response amplitudes from a raw recording by lock-in detection.
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
 use anyhow::{Context, Result};
 use clap::ValueEnum;
 use coilcal::io::{self, fmt_num};
+use coilcal::jobs::lockin::{self as job, Warning};
+use coilcal::{Error, Refused};
 
 use super::options::number_in;
 use crate::common::{check_folder, check_outputs, commit, UsageError};
@@ -74,76 +76,39 @@ fn correlation(s: &str) -> Result<f64, String> {
 
 /// `coilcal lockin`.
 pub fn run(args: Args) -> Result<()> {
-    lockin(LockinArgs {
-        recording: &args.recording,
-        line_frequency: &args.line_frequency,
-        harmonics: args.harmonics,
-        allow_line_collision: args.allow_line_collision,
-        no_slope: args.no_slope,
-        amplitude_slope: args.amplitude_slope.into(),
-        min_correlation: args.min_correlation,
-        output: &args.output,
-    })
-}
-
-pub struct LockinArgs<'a> {
-    pub recording: &'a Path,
-    pub line_frequency: &'a str,
-    pub harmonics: usize,
-    pub no_slope: bool,
-    pub amplitude_slope: coilcal::lockin::AmplitudeSlope,
-    pub min_correlation: Option<f64>,
-    pub allow_line_collision: bool,
-    pub output: &'a Path,
-}
-
-fn lockin(args: LockinArgs) -> Result<()> {
-    let sidecar = io::raw::sidecar_json(args.recording);
-    let inputs = [args.recording, sidecar.as_path()];
+    let sidecar = io::raw::sidecar_json(&args.recording);
+    let inputs = [args.recording.as_path(), sidecar.as_path()];
     // Every file lockin writes: NAME, NAME_sd, NAME_quadrature (and the NAME_quadrature_sd it removes).
-    let sd = io::sidecar_path(args.output, "sd");
-    let quadrature = io::sidecar_path(args.output, "quadrature");
+    let sd = io::sidecar_path(&args.output, "sd");
+    let quadrature = io::sidecar_path(&args.output, "quadrature");
     let quadrature_sd = io::sidecar_path(&quadrature, "sd");
-    check_outputs(&[args.output, &sd, &quadrature, &quadrature_sd], &inputs)?;
-    check_folder(args.output)?;
-    let line_frequency = match args.line_frequency {
+    check_outputs(&[&args.output, &sd, &quadrature, &quadrature_sd], &inputs)?;
+    check_folder(&args.output)?;
+    let line_frequency = match args.line_frequency.as_str() {
         "none" => None,
         text => Some(text.parse::<f64>().ok().filter(|f| f.is_finite() && *f > 0.0).ok_or_else(|| {
             UsageError(format!("--line-frequency must be a frequency in Hz (50, 60) or `none`, got `{text}`"))
         })?),
     };
-    if let Some(c) = args.min_correlation {
-        if !(-1.0..=1.0).contains(&c) {
-            return Err(UsageError(format!(
-                "--min-correlation must be between -1 and 1, got {}",
-                fmt_num(c)
-            ))
-            .into());
-        }
-    }
-    let rec = io::read_recording(args.recording)?;
-    let options = coilcal::lockin::LockinOptions {
+    let options = job::Options {
         line_frequency,
         harmonics: args.harmonics,
         slope: !args.no_slope,
+        amplitude_slope: args.amplitude_slope.into(),
         allow_line_collision: args.allow_line_collision,
-        amplitude_slope: args.amplitude_slope,
+        min_correlation: args.min_correlation,
     };
-    let mut result = coilcal::lockin::lockin(&rec, &options)
+    job::check_options(&options).map_err(refusal)?;
+    let rec = io::read_recording(&args.recording)?;
+    let outcome = job::run(&job::Input { recording: &rec }, &options)
+        .map_err(refusal)
         .with_context(|| format!("lock-in detection of {}", args.recording.display()))?;
-    for w in result
-        .windows
+    let result = &outcome.result;
+    let (low, other): (Vec<&Warning>, Vec<&Warning>) = outcome
+        .warnings
         .iter()
-        .filter(|w| !w.line_collisions.is_empty())
-    {
-        let at: Vec<String> = w.line_collisions.iter().map(|f| fmt_num(*f)).collect();
-        eprintln!(
-            "warning: excitation {} is driven at the mains frequency {} Hz (accepted with --allow-line-collision): \
-             its responses include the mains pickup there",
-            w.excitation,
-            at.join(", ")
-        );
-    }
+        .partition(|w| matches!(w, Warning::LowCorrelation { .. }));
+    other.into_iter().for_each(say);
     crate::out!(
         "{} channels, {} excitations, {:.1} s at {} Hz:",
         rec.channels.len(),
@@ -181,24 +146,9 @@ fn lockin(args: LockinArgs) -> Result<()> {
         .map(String::from),
         &rows,
     );
-    if let Some(min) = args.min_correlation {
-        let low = result.low_correlation(min);
-        for &(c, e) in &low {
-            eprintln!(
-                "warning: {} / {}: correlation {:.3} with the drive reference is below --min-correlation {min}; response set to n/a",
-                rec.channels[c],
-                rec.excitations[e].name,
-                result.diagnostics[c][e].reference_correlation
-            );
-            result.responses.values[c][e] = None;
-            if let Some(sd) = result.responses.sd.as_mut() {
-                sd[c][e] = None;
-            }
-            result.quadrature.values[c][e] = None;
-        }
-    }
+    low.into_iter().for_each(say);
     let mut tx = io::Outputs::new();
-    tx.stage_responses(args.output, &result.responses)?;
+    tx.stage_responses(&args.output, &result.responses)?;
     tx.stage_responses(&quadrature, &result.quadrature)?;
     commit(tx, &inputs)?;
     crate::out!(
@@ -206,4 +156,42 @@ fn lockin(args: LockinArgs) -> Result<()> {
         args.output.display()
     );
     Ok(())
+}
+
+/// A warning of the job on stderr, in the command line's words.
+fn say(w: &Warning) {
+    match w {
+        Warning::LineCollision { excitation, at } => {
+            let at: Vec<String> = at.iter().map(|f| fmt_num(*f)).collect();
+            eprintln!(
+                "warning: excitation {excitation} is driven at the mains frequency {} Hz (accepted with --allow-line-collision): \
+                 its responses include the mains pickup there",
+                at.join(", ")
+            );
+        }
+        Warning::LowCorrelation {
+            channel,
+            excitation,
+            correlation,
+            min,
+        } => eprintln!(
+            "warning: {channel} / {excitation}: correlation {correlation:.3} with the drive reference is below --min-correlation {min}; response set to n/a"
+        ),
+        Warning::PastEnd { .. } => eprintln!("warning: {w}"),
+    }
+}
+
+/// The job's refusals in the command line's words (exit code 2); other errors as they are.
+fn refusal(e: Error) -> anyhow::Error {
+    match &e {
+        Error::Refused(Refused::MinCorrelationRange { given }) => UsageError(format!(
+            "--min-correlation must be between -1 and 1, got {}",
+            fmt_num(*given)
+        ))
+        .into(),
+        Error::Refused(r @ Refused::LineCollision { .. }) => {
+            UsageError(format!("{r} (--allow-line-collision)")).into()
+        }
+        _ => e.into(),
+    }
 }

@@ -2,20 +2,21 @@
 //! (Eq. 7), each scaled to a peak field over the mapped volume.
 //!
 //! The steps:
-//! 1. the peak field and the current limit are checked ([`check_options`]);
-//! 2. the wanted components are read against the model's degree ([`currents::parse_components`]);
-//! 3. the points where the peak is taken are the mapping's reading positions (unit-checked), given
+//! 1. the wanted components are read against the model's degree ([`currents::parse_components`]);
+//! 2. the points where the peak is taken are the mapping's reading positions (unit-checked), given
 //!    points, or 2000 points on the sphere bounding the mapped points ([`PeakPoints`]);
-//! 4. each component's currents are designed and scaled ([`currents::design`]);
-//! 5. designs that need more current than the limit in some coil are refused
-//!    ([`Refused::OverCurrent`], with the largest peak that keeps within it).
+//! 3. each component's currents are designed and scaled ([`currents::design`]), the peak field and
+//!    the current limit checked first ([`crate::Refused::PeakNotPositive`],
+//!    [`crate::Refused::MaxCurrentNotPositive`]);
+//! 4. designs that need more current than the limit in some coil are refused
+//!    ([`crate::Refused::OverCurrent`], with the largest peak that keeps within it).
 
 use std::path::Path;
 
 use crate::currents::{self, CurrentsParams, CurrentsReport};
 use crate::io::{self, Excitations};
 use crate::model::Model;
-use crate::{Refused, Result, Vec3};
+use crate::{Result, Vec3};
 
 /// Where the peak field is taken.
 #[derive(Clone, Copy, Debug)]
@@ -70,47 +71,36 @@ pub struct Outcome {
     pub excitations: Excitations,
 }
 
-/// Step 1.
-pub fn check_options(options: &Options) -> Result<()> {
-    if !(options.peak > 0.0 && options.peak.is_finite()) {
-        return Err(Refused::PeakNotPositive {
-            given: options.peak,
-        }
-        .into());
-    }
-    if let Some(limit) = options.max_current {
-        if limit.is_nan() || limit <= 0.0 {
-            return Err(Refused::MaxCurrentNotPositive { given: limit }.into());
-        }
-    }
-    Ok(())
-}
-
-/// Step 3: the points where the peak field is taken.
+/// Step 2: the points where the peak field is taken.
 ///
 /// # Errors
 /// A mapping that cannot be read, or (with `check_units`) whose positions do not look like metres.
 pub fn peak_points(model: &Model, points: PeakPoints, check_units: bool) -> Result<Vec<Vec3>> {
     Ok(match points {
         PeakPoints::Sphere => currents::sphere_points(&model.origin, model.reference_radius, 2000),
-        PeakPoints::Mapping(path) => {
-            let positions = io::read_mapping(path)?.positions;
-            if check_units {
-                io::units::check_positions(path, "reading positions", &positions)?;
-            }
-            positions
-        }
+        PeakPoints::Mapping(path) => mapping_points(path, check_units)?,
         PeakPoints::Points(p) => p.to_vec(),
     })
+}
+
+/// The reading positions of a mapping.tsv, with `check_units` checked to look like metres.
+///
+/// # Errors
+/// A mapping that cannot be read, or whose positions do not look like metres.
+pub fn mapping_points(path: &Path, check_units: bool) -> Result<Vec<Vec3>> {
+    let positions = io::read_mapping(path)?.positions;
+    if check_units {
+        io::units::check_positions(path, "reading positions", &positions)?;
+    }
+    Ok(positions)
 }
 
 /// Designs the excitations (the module doc's steps).
 ///
 /// # Errors
-/// A refused option or design ([`Refused`]), components that are not understood or above the
-/// model's degree, points that cannot be read, a component the coils cannot make.
+/// A refused option or design ([`crate::Refused`]), components that are not understood or above
+/// the model's degree, points that cannot be read, a component the coils cannot make.
 pub fn run(input: &Input, options: &Options) -> Result<Outcome> {
-    check_options(options)?;
     let model = input.model;
     let components = currents::parse_components(&options.components, model.lmax())?;
     let points = peak_points(model, input.points, options.check_units)?;
@@ -120,36 +110,12 @@ pub fn run(input: &Input, options: &Options) -> Result<Outcome> {
         &CurrentsParams {
             components,
             peak: options.peak,
-            max_current: None,
+            max_current: options.max_current,
         },
     )?;
-    if let Some(limit) = options.max_current {
-        check_limit(&report, options.peak, limit)?;
-    }
     let excitations = report.excitations(&model.coils, 1.0);
     Ok(Outcome {
         report,
         excitations,
     })
-}
-
-/// Step 5.
-fn check_limit(report: &CurrentsReport, peak: f64, limit: f64) -> Result<()> {
-    let over: Vec<(String, f64)> = report
-        .designs
-        .iter()
-        .filter(|d| d.max_current > limit)
-        .map(|d| (d.name.clone(), d.max_current))
-        .collect();
-    if over.is_empty() {
-        return Ok(());
-    }
-    let worst = over.iter().map(|(_, i)| *i).fold(0.0, f64::max);
-    Err(Refused::OverCurrent {
-        over,
-        of: report.designs.len(),
-        limit,
-        peak_within_limit: peak * limit / worst,
-    }
-    .into())
 }

@@ -269,6 +269,11 @@ impl SourceResult {
             .map_or(Status::NotLocalized, |l| l.status)
     }
 
+    /// The warning of the source's status, if it has one (`side`: the side rule that chose).
+    pub fn warning(&self, side: Side) -> Option<Warning> {
+        source_warning(self, side)
+    }
+
     /// The row of dipoles.tsv (NaN where not localized).
     pub fn row(&self) -> DipoleRow {
         match &self.result {
