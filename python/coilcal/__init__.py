@@ -992,5 +992,6 @@ from ._more import (  # noqa: E402
     read_dipoles,
     read_recording,
 )
+from ._selfcal import self_calibrate  # noqa: E402
 from ._track import track  # noqa: E402
 from . import mne  # noqa: E402,F401

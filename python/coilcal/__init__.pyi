@@ -115,6 +115,13 @@ def fit_model(
     coils: Optional[Sequence[str]] = ..., max_model_nrmse: Optional[float] = ..., check_units: bool = ...,
     verbose: _Verbose = ...,
 ) -> Model: ...
+def self_calibrate(
+    responses: Responses, references: Calibration, *, channels: Optional[Channels] = ...,
+    excitations: Union[Excitations, dict, None] = ..., model: Optional[Model] = ..., lmax: int = ...,
+    joint: bool = ..., separate_runs: bool = ..., sessions: bool = ..., common_drift: bool = ...,
+    tail_degrees: int = ..., current_sd: Optional[float] = ..., reference_check: Optional[float] = ...,
+    check_units: bool = ..., verbose: _Verbose = ...,
+) -> tuple[Calibration, Model, dict]: ...
 def track(
     model: Model, calibration: Calibration, recording: dict, *, window: float = ..., step: float = ...,
     update: str = ..., prior: str = ..., process_noise: float = ..., axis_noise: float = ...,

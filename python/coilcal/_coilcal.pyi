@@ -88,3 +88,9 @@ def track(
     prior: str, process_noise: float, axis_noise: float, false_alarm: float, line_frequency: Optional[float],
     harmonics: int, rigid: bool,
 ) -> dict: ...
+def self_calibrate(
+    channels: list[str], excitation_names: list[str], values: F64, sd: Optional[F64], references: Any,
+    excitations: Optional[tuple[list[str], list[str], F64]], info: Any, model: Optional[Model], lmax: int,
+    joint: bool, separate_runs: bool, sessions: bool, common_drift: bool, tail_degrees: int,
+    current_sd: Optional[float], reference_check: Optional[float], check_units: bool,
+) -> dict: ...

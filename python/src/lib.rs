@@ -27,6 +27,7 @@ use coilcal::model;
 use coilcal::{Error, Refused, Vec3};
 
 mod more;
+mod selfcal;
 mod track;
 
 pub(crate) fn file_err(e: FileError) -> PyErr {
@@ -430,7 +431,10 @@ fn read_channels<'py>(py: Python<'py>, path: PathBuf) -> PyResult<Bound<'py, PyD
     Ok(d)
 }
 
-fn rows_dict<'py>(py: Python<'py>, rows: &[CalibrationRow]) -> PyResult<Bound<'py, PyDict>> {
+pub(crate) fn rows_dict<'py>(
+    py: Python<'py>,
+    rows: &[CalibrationRow],
+) -> PyResult<Bound<'py, PyDict>> {
     let d = PyDict::new(py);
     let col = |f: &dyn Fn(&CalibrationRow) -> f64| array1(py, rows.iter().map(f).collect());
     d.set_item(
@@ -605,7 +609,7 @@ fn read_points<'py>(py: Python<'py>, path: PathBuf) -> PyResult<Bound<'py, PyArr
 }
 
 /// The channels.tsv rows of [`ChannelInfoArgs`] (NaN geometry: not given).
-fn channel_infos(info: ChannelInfoArgs<'_>) -> PyResult<Vec<ChannelInfo>> {
+pub(crate) fn channel_infos(info: ChannelInfoArgs<'_>) -> PyResult<Vec<ChannelInfo>> {
     let (names, sensors, pos, axes, bad) = info;
     let pos = vec3s(&pos.as_array(), "nominal positions")?;
     let axes: Vec<Vec3> = vec3s(&axes.as_array(), "nominal orientations")?
@@ -638,7 +642,7 @@ fn channel_infos(info: ChannelInfoArgs<'_>) -> PyResult<Vec<ChannelInfo>> {
 }
 
 /// (channel, sensor, nominal positions, nominal axes, bad) per channel: a channels.tsv as arrays.
-type ChannelInfoArgs<'py> = (
+pub(crate) type ChannelInfoArgs<'py> = (
     Vec<String>,
     Vec<Option<String>>,
     PyReadonlyArray2<'py, f64>,
@@ -646,32 +650,14 @@ type ChannelInfoArgs<'py> = (
     Vec<bool>,
 );
 
-/// Calibrates; the same steps as `coilcal calibrate` after it has read its files.
-#[pyfunction]
-#[pyo3(name = "calibrate", signature = (model, channels, excitation_names, values, sd=None, excitations=None, info=None,
-    joint=true, first_order_only=false, keep_all_excitations=false, max_excluded=3, max_model_nrmse=Some(0.05),
-    final_fit="auto", designed_tilt="off", tilt_gain=false))]
-#[allow(clippy::too_many_arguments)]
-fn calibrate_py<'py>(
-    py: Python<'py>,
-    model: &PyModel,
+/// The responses table of the arrays a front-end passes: `values` channels × excitations (NaN
+/// where missing), `sd` their standard errors (NaN where unknown).
+pub(crate) fn responses_of(
     channels: Vec<String>,
     excitation_names: Vec<String>,
-    values: PyReadonlyArray2<'py, f64>,
-    sd: Option<PyReadonlyArray2<'py, f64>>,
-    excitations: Option<(Vec<String>, Vec<String>, PyReadonlyArray2<'py, f64>)>,
-    info: Option<ChannelInfoArgs<'py>>,
-    joint: bool,
-    first_order_only: bool,
-    keep_all_excitations: bool,
-    max_excluded: usize,
-    max_model_nrmse: Option<f64>,
-    final_fit: &str,
-    designed_tilt: &str,
-    tilt_gain: bool,
-) -> PyResult<Bound<'py, PyDict>> {
-    let final_fit = word::<calibrate::FinalFit>("final_fit", final_fit)?;
-    let designed_tilt = word::<calibrate::DesignedTilt>("designed_tilt", designed_tilt)?;
+    values: PyReadonlyArray2<'_, f64>,
+    sd: Option<PyReadonlyArray2<'_, f64>>,
+) -> PyResult<Responses> {
     let v = values.as_array();
     if v.nrows() != channels.len() || v.ncols() != excitation_names.len() {
         return Err(PyValueError::new_err(format!(
@@ -705,17 +691,54 @@ fn calibrate_py<'py>(
             "responses must be finite (NaN marks a missing response)",
         ));
     }
-    let responses = Responses {
+    Ok(Responses {
         channels,
         excitations: excitation_names,
         values: option_matrix(&v),
         sd,
-    };
-    let excitations = excitations.map(|(names, coils, currents)| Excitations {
+    })
+}
+
+/// (names, coils, currents) as excitations.tsv holds them.
+pub(crate) type ExcitationArgs<'py> = (Vec<String>, Vec<String>, PyReadonlyArray2<'py, f64>);
+
+/// The excitations table of its arrays.
+pub(crate) fn excitations_of((names, coils, currents): ExcitationArgs<'_>) -> Excitations {
+    Excitations {
         names,
         coils,
         currents: matrix(&currents.as_array()),
-    });
+    }
+}
+
+/// Calibrates; the same steps as `coilcal calibrate` after it has read its files.
+#[pyfunction]
+#[pyo3(name = "calibrate", signature = (model, channels, excitation_names, values, sd=None, excitations=None, info=None,
+    joint=true, first_order_only=false, keep_all_excitations=false, max_excluded=3, max_model_nrmse=Some(0.05),
+    final_fit="auto", designed_tilt="off", tilt_gain=false))]
+#[allow(clippy::too_many_arguments)]
+fn calibrate_py<'py>(
+    py: Python<'py>,
+    model: &PyModel,
+    channels: Vec<String>,
+    excitation_names: Vec<String>,
+    values: PyReadonlyArray2<'py, f64>,
+    sd: Option<PyReadonlyArray2<'py, f64>>,
+    excitations: Option<ExcitationArgs<'py>>,
+    info: Option<ChannelInfoArgs<'py>>,
+    joint: bool,
+    first_order_only: bool,
+    keep_all_excitations: bool,
+    max_excluded: usize,
+    max_model_nrmse: Option<f64>,
+    final_fit: &str,
+    designed_tilt: &str,
+    tilt_gain: bool,
+) -> PyResult<Bound<'py, PyDict>> {
+    let final_fit = word::<calibrate::FinalFit>("final_fit", final_fit)?;
+    let designed_tilt = word::<calibrate::DesignedTilt>("designed_tilt", designed_tilt)?;
+    let responses = responses_of(channels, excitation_names, values, sd)?;
+    let excitations = excitations.map(excitations_of);
     let info: Option<Vec<ChannelInfo>> = info.map(channel_infos).transpose()?;
     let coil_model = CoilModel::from_vsh(model.model.clone(), model.file.clone());
     let input = jobs::calibrate::Input {
@@ -975,6 +998,7 @@ fn _coilcal(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(write_fine_calibration, m)?)?;
     more::register(m)?;
     m.add_function(wrap_pyfunction!(track::track_py, m)?)?;
+    m.add_function(wrap_pyfunction!(selfcal::self_calibrate_py, m)?)?;
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
     Ok(())
 }

@@ -145,6 +145,70 @@ pub enum Refused {
         windows: usize,
     },
 
+    /// A current sd for a self-calibration whose responses have no standard errors to count it
+    /// against.
+    #[error(
+        "the current errors are counted against the noise the responses' standard errors give, and the \
+         responses have none: give their standard errors (the lock-in writes them) or leave out the current sd"
+    )]
+    CurrentSdWithoutNoise,
+
+    /// A reference row without a usable geometry or gain.
+    #[error(
+        "reference `{channel}` (data row {row}) needs a finite position, a unit axis and a positive gain; it \
+         has ({}, {}, {}), axis length {axis_length:.3}, gain {}: a reference's geometry and gain must be known",
+        crate::io::fmt_num(position[0]), crate::io::fmt_num(position[1]), crate::io::fmt_num(position[2]),
+        crate::io::fmt_num(*gain)
+    )]
+    BadReference {
+        /// The channel.
+        channel: String,
+        /// Its data row (1-based).
+        row: usize,
+        /// Its position (m).
+        position: [f64; 3],
+        /// The length of its axis.
+        axis_length: f64,
+        /// Its gain (V/T).
+        gain: f64,
+    },
+
+    /// References none of which is a channel of the responses.
+    #[error(
+        "none of the {} reference channels ({}) is a channel of the responses (e.g. {}): the reference rows' \
+         `channel` must name the responses' channels exactly (case-sensitive)",
+        references.len(),
+        references.iter().take(6).cloned().collect::<Vec<_>>().join(", ") + if references.len() > 6 { ", ..." } else { "" },
+        examples.join(", ")
+    )]
+    NoReferenceMatches {
+        /// The references' channels, sorted.
+        references: Vec<String>,
+        /// The first channels of the responses.
+        examples: Vec<String>,
+    },
+
+    /// Reference axes that look swapped between the channels of a sensor.
+    #[error(
+        "the axes of reference channels look swapped ({}): each is more than 60° from its own nominal axis \
+         and within 30° of another channel's of its sensor; give every reference row its own channel's axis",
+        .0.join("; ")
+    )]
+    SwappedReferenceAxes(Vec<String>),
+
+    /// A self-calibration without a prior model and without a single-coil column.
+    #[error(
+        "no single-coil column: without a prior model the coils are the response columns that are not \
+         designed excitations"
+    )]
+    NoSingleCoil,
+
+    /// A self-calibration that calibrated none of its free channels.
+    #[error(
+        "no free channel could be calibrated (see the channels' reasons): only the references have a geometry"
+    )]
+    NoFreeChannel,
+
     /// A current sd for the coil scales with no prior on the scales, which it would size.
     #[error(
         "the current sd sizes the prior of the coil scales, and there is no prior: give a scale prior \

@@ -9,6 +9,7 @@
 //! - [`calibrate`]: gain, position and orientation of every channel from its coil responses, with
 //!   the search for broken excitations or the coils' current scales.
 //! - [`fit_model`]: VSH models of the coils from a mapping, with the placements' poses refined or not.
+//! - [`self_calibrate`]: the coils' fields and every channel's geometry together, with a few references.
 //! - [`track`]: every channel's position and gain window by window from a multiplexed recording.
 //!
 //! Option values that front-ends spell as words (`--final-fit auto`, `final_fit="auto"`) implement
@@ -17,6 +18,7 @@
 pub mod calibrate;
 mod coil_model;
 pub mod fit_model;
+pub mod self_calibrate;
 pub mod track;
 mod words;
 

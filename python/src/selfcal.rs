@@ -1,0 +1,113 @@
+//! The binding of the self-calibration job (`coilcal::jobs::self_calibrate`).
+
+use std::path::Path;
+
+use numpy::PyReadonlyArray2;
+use pyo3::exceptions::PyValueError;
+use pyo3::prelude::*;
+use pyo3::types::PyDict;
+
+use coilcal::io::ChannelInfo;
+use coilcal::jobs::self_calibrate::{self, Input, Options};
+use coilcal::{Error, Refused};
+
+use crate::{
+    channel_infos, excitations_of, lib_err, responses_of, rows_dict, rows_of, ChannelInfoArgs,
+    ExcitationArgs, PyModel,
+};
+
+/// The job's refusals in this package's words.
+fn selfcal_err(e: Error) -> PyErr {
+    match &e {
+        Error::Refused(Refused::CurrentSdWithoutNoise) => PyValueError::new_err(
+            "current_sd: the responses have no standard errors (responses_sd): the current errors are \
+             counted against the noise they give; give responses_sd or leave out current_sd",
+        ),
+        Error::Refused(Refused::NoSingleCoil) => PyValueError::new_err(
+            "no single-coil column: without a model the coils are the response columns that are not \
+             excitations",
+        ),
+        _ => lib_err(e),
+    }
+}
+
+#[pyfunction]
+#[pyo3(name = "self_calibrate", signature = (channels, excitation_names, values, sd, references, excitations, info, model, lmax, joint, separate_runs, sessions, common_drift, tail_degrees, current_sd, reference_check, check_units))]
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn self_calibrate_py<'py>(
+    py: Python<'py>,
+    channels: Vec<String>,
+    excitation_names: Vec<String>,
+    values: PyReadonlyArray2<'py, f64>,
+    sd: Option<PyReadonlyArray2<'py, f64>>,
+    references: &Bound<'py, PyAny>,
+    excitations: Option<ExcitationArgs<'py>>,
+    info: Option<ChannelInfoArgs<'py>>,
+    model: Option<PyRef<'py, PyModel>>,
+    lmax: usize,
+    joint: bool,
+    separate_runs: bool,
+    sessions: bool,
+    common_drift: bool,
+    tail_degrees: usize,
+    current_sd: Option<f64>,
+    reference_check: Option<f64>,
+    check_units: bool,
+) -> PyResult<Bound<'py, PyDict>> {
+    let responses = responses_of(channels, excitation_names, values, sd)?;
+    let references = rows_of(references)?;
+    let excitations = excitations.map(excitations_of);
+    let info: Option<Vec<ChannelInfo>> = info.map(channel_infos).transpose()?;
+    let prior = model.as_ref().map(|m| m.model.clone());
+    let input = Input {
+        responses: &responses,
+        references: &references,
+        references_source: Path::new("references"),
+        channels: info.as_deref(),
+        excitations: excitations.as_ref(),
+        prior: prior.as_ref(),
+    };
+    let options = Options {
+        lmax,
+        joint,
+        separate_runs,
+        sessions,
+        common_drift,
+        tail_degrees,
+        current_sd,
+        reference_check,
+        check_units,
+    };
+    let out = py
+        .detach(|| self_calibrate::run(&input, &options))
+        .map_err(selfcal_err)?;
+    let d = rows_dict(py, &out.rows())?;
+    d.set_item(
+        "messages",
+        out.results
+            .iter()
+            .map(|r| r.message.clone())
+            .collect::<Vec<_>>(),
+    )?;
+    d.set_item(
+        "warnings",
+        out.warnings
+            .iter()
+            .map(|w| w.to_string())
+            .collect::<Vec<_>>(),
+    )?;
+    let file = out.model_file();
+    let model = coilcal::model::Model::from_file(&file).map_err(lib_err)?;
+    d.set_item("model", PyModel { model, file })?;
+    let rep = &out.report;
+    let report = PyDict::new(py);
+    report.set_item("iterations", rep.iterations)?;
+    report.set_item("converged", rep.converged)?;
+    report.set_item("references", rep.references)?;
+    report.set_item("fitted", rep.fitted)?;
+    report.set_item("unknowns", rep.unknowns)?;
+    report.set_item("residual_sd", rep.residual_sd)?;
+    report.set_item("references_consistent", rep.references_consistent)?;
+    d.set_item("report", report)?;
+    Ok(d)
+}
