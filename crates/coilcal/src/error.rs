@@ -209,6 +209,27 @@ pub enum Refused {
     )]
     NoFreeChannel,
 
+    /// A geometric model none of whose coils could be refined from the mapping.
+    #[error("no coil could be refined (see the coils' reasons)")]
+    NothingRefined,
+
+    /// A geometric model given where VSH coefficients are needed (a grid over the mapped ball, the
+    /// ranking of candidates, the design of currents).
+    #[error(
+        "a geometric model has no VSH coefficients, which this needs: fit a VSH model from a mapping of \
+         the coils, or give the channels' geometry"
+    )]
+    NeedsVsh,
+
+    /// Excitations that name a coil the model does not have.
+    #[error("`{coil}` names a coil that the model does not have; the model's coils are {}", coils.join(", "))]
+    UnknownCoil {
+        /// The coil named.
+        coil: String,
+        /// The model's coils.
+        coils: Vec<String>,
+    },
+
     /// A current sd for the coil scales with no prior on the scales, which it would size.
     #[error(
         "the current sd sizes the prior of the coil scales, and there is no prior: give a scale prior \

@@ -8,6 +8,8 @@
 //!
 //! - [`calibrate`]: gain, position and orientation of every channel from its coil responses, with
 //!   the search for broken excitations or the coils' current scales.
+//! - [`design`]: the accuracy (Cramér–Rao) every channel would reach, before measuring.
+//! - [`fit_geometry`]: a drawn geometric coil model refined from a mapping.
 //! - [`fit_model`]: VSH models of the coils from a mapping, with the placements' poses refined or not.
 //! - [`self_calibrate`]: the coils' fields and every channel's geometry together, with a few references.
 //! - [`track`]: every channel's position and gain window by window from a multiplexed recording.
@@ -17,6 +19,8 @@
 
 pub mod calibrate;
 mod coil_model;
+pub mod design;
+pub mod fit_geometry;
 pub mod fit_model;
 pub mod self_calibrate;
 pub mod track;
