@@ -9,6 +9,7 @@
 //! - [`calibrate`]: gain, position and orientation of every channel from its coil responses, with
 //!   the search for broken excitations or the coils' current scales.
 //! - [`design`]: the accuracy (Cramér–Rao) every channel would reach, before measuring.
+//! - [`design_mapping`]: which placements of the reference magnetometer to map.
 //! - [`fit_geometry`]: a drawn geometric coil model refined from a mapping.
 //! - [`fit_model`]: VSH models of the coils from a mapping, with the placements' poses refined or not.
 //! - [`self_calibrate`]: the coils' fields and every channel's geometry together, with a few references.
@@ -20,6 +21,7 @@
 pub mod calibrate;
 mod coil_model;
 pub mod design;
+pub mod design_mapping;
 pub mod fit_geometry;
 pub mod fit_model;
 pub mod self_calibrate;

@@ -2,6 +2,7 @@
 
 use crate::calibrate::scales::DesignedScales;
 use crate::calibrate::{DesignedTilt, FinalFit, Stage};
+use crate::design::mapping::Criterion;
 use crate::track::{Prior, Update};
 
 /// An option value spelled as a word: the words, each with its value and a one-line description.
@@ -62,7 +63,27 @@ macro_rules! spelled {
     )*};
 }
 
-spelled!(Stage, FinalFit, DesignedTilt, DesignedScales, Update, Prior);
+spelled!(
+    Stage,
+    FinalFit,
+    DesignedTilt,
+    DesignedScales,
+    Update,
+    Prior,
+    Criterion
+);
+
+impl Words for Criterion {
+    const WHAT: &'static str = "criterion";
+    const WORDS: &'static [(&'static str, Self, &'static str)] = &[
+        (
+            "a",
+            Criterion::A,
+            "Minimise tr M⁻¹ (the model's field variance over the mapped ball).",
+        ),
+        ("d", Criterion::D, "Maximise det M."),
+    ];
+}
 
 impl Words for Update {
     const WHAT: &'static str = "update";
@@ -193,5 +214,6 @@ mod tests {
         round_trip::<DesignedScales>();
         round_trip::<Update>();
         round_trip::<Prior>();
+        round_trip::<Criterion>();
     }
 }
