@@ -6,17 +6,20 @@ use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result};
-use clap::Args;
 use coilcal::calibrate::selfcal::{self, Reference, SelfCalParams, SelfStart};
 use coilcal::calibrate::{self, CalibrateParams, Status};
 use coilcal::io::{self, fmt_num, CalibrationRow};
-use coilcal::model::FitReport;
+use coilcal::model::{FitReport, Model};
 
-use crate::commands::{calibration_row, check_folder, check_outputs, commit, UsageError};
+use super::scales;
+use crate::common::{
+    calibration_row, check_folder, check_outputs, commit, load_model, median_of, unit_check,
+    UsageError,
+};
 
 /// The options of `self-calibrate`.
-#[derive(Args, Debug)]
-pub struct SelfCalibrateArgs {
+#[derive(clap::Args, Debug)]
+pub struct Args {
     /// Channel responses to every coil (responses.tsv; responses_sd.tsv beside it is used when present).
     #[arg(long)]
     pub responses: PathBuf,
@@ -63,7 +66,7 @@ pub struct SelfCalibrateArgs {
     /// units, with a unit (A, mA, uA): the drive's resolution, e.g. a DAC's quantization (a sine of
     /// many steps q at N samples per period: about q·√(2/(3N)); larger for currents of a few steps),
     /// counted in the sd as an error common to all channels of an excitation. Needs responses_sd.tsv.
-    #[arg(long, value_parser = crate::scales::parse_current_sd, requires = "excitations")]
+    #[arg(long, value_parser = scales::parse_current_sd, requires = "excitations")]
     pub current_sd: Option<f64>,
     /// The reference check: each reference sensor is freed in turn and refitted; one that lands farther
     /// from its given geometry than this many sd (the normal deviate of the χ² of its position and gains
@@ -142,7 +145,7 @@ fn read_references(path: &Path) -> Result<HashMap<String, Reference>> {
             path.display()
         );
     }
-    if crate::commands::unit_check() {
+    if unit_check() {
         let points: Vec<coilcal::Vec3> = out.values().map(|r| r.position).collect();
         io::units::check_positions(path, "reference positions", &points)?;
     }
@@ -281,8 +284,7 @@ fn report_reference_check(rep: &selfcal::SelfCalReport, limit: Option<f64>) {
     }
 }
 
-/// `coilcal self-calibrate`.
-pub fn run(args: &SelfCalibrateArgs) -> Result<()> {
+pub fn run(args: Args) -> Result<()> {
     let mut inputs: Vec<&Path> = vec![&args.responses, &args.references];
     inputs.extend(args.channels.as_deref());
     inputs.extend(args.excitations.as_deref());
@@ -295,6 +297,91 @@ pub fn run(args: &SelfCalibrateArgs) -> Result<()> {
     for o in &outputs {
         check_folder(o)?;
     }
+    let Inputs {
+        responses,
+        excitations,
+        channels,
+        references,
+        prior,
+    } = read_inputs(&args, &sd_path)?;
+    let template = coil_template(&args, prior.as_ref(), &responses, excitations.as_ref())?;
+    let assembled = calibrate::assemble(
+        &template,
+        &responses,
+        excitations.as_ref(),
+        channels.as_deref(),
+    )
+    .with_context(|| args.responses.display().to_string())?;
+    for w in &assembled.warnings {
+        eprintln!("warning: {w}");
+    }
+    check_reference_names(&args.references, &references, &responses)?;
+    check_reference_axes(&args.references, &references, &assembled.channels)?;
+    let refs: Vec<Option<Reference>> = assembled
+        .channels
+        .iter()
+        .map(|c| references.get(&c.name).copied())
+        .collect();
+    let params = selfcal_params(&args, &assembled, channels.as_deref());
+    if args.sessions && params.sessions.iter().all(|&s| s == 0) {
+        eprintln!(
+            "warning: --sessions: every channel of {} is in one session (no `session` column, or one value): \
+             no drift between sessions is fitted",
+            args.channels.as_deref().map_or("--channels".into(), |p| p.display().to_string())
+        );
+    }
+    let start = match &prior {
+        Some(m) => SelfStart::Prior(m),
+        None => SelfStart::Nominal,
+    };
+    let started = std::time::Instant::now();
+    let out = selfcal::self_calibrate(
+        &template.coils,
+        &assembled.excitations,
+        &assembled.channels,
+        &refs,
+        start,
+        &params,
+    )?;
+    let rep = &out.report;
+    report_fit(&args, rep, started.elapsed());
+    let results = &out.results;
+    report_uncertainty(&args, rep, results);
+    report_reference_check(rep, args.reference_check.0);
+    say_statuses(results);
+    // A run that calibrates none of its free channels has failed, whatever it writes of the references.
+    let calibrated = results
+        .iter()
+        .zip(&refs)
+        .filter(|(r, reference)| {
+            reference.is_none() && matches!(r.status, Status::Ok | Status::PoorFit)
+        })
+        .count();
+    if calibrated == 0 {
+        anyhow::bail!(
+            "no free channel could be calibrated (see the reasons above): only the references have a geometry; \
+             nothing was written"
+        );
+    }
+    write_outputs(&args, &out, &inputs)?;
+    for o in &outputs {
+        crate::out!("wrote {}", o.display());
+    }
+    Ok(())
+}
+
+/// What `self-calibrate` reads.
+struct Inputs {
+    responses: io::Responses,
+    excitations: Option<io::Excitations>,
+    channels: Option<Vec<io::ChannelInfo>>,
+    references: HashMap<String, Reference>,
+    prior: Option<Model>,
+}
+
+/// Reads the responses (refusing --current-sd without their standard errors at `sd_path`), the
+/// excitations, channels, references and prior model.
+fn read_inputs(args: &Args, sd_path: &Path) -> Result<Inputs> {
     let responses = io::read_responses(&args.responses)?;
     if args.current_sd.is_some() && responses.sd.is_none() {
         return Err(UsageError(format!(
@@ -317,14 +404,25 @@ pub fn run(args: &SelfCalibrateArgs) -> Result<()> {
         .map(io::read_channels)
         .transpose()?;
     let references = read_references(&args.references)?;
-    let prior = args
-        .model
-        .as_deref()
-        .map(crate::commands::load_model)
-        .transpose()?;
-    // The coils: the prior's, else every response column that is not a designed excitation, then
-    // the coils the excitations name.
-    let template = match &prior {
+    let prior = args.model.as_deref().map(load_model).transpose()?;
+    Ok(Inputs {
+        responses,
+        excitations,
+        channels,
+        references,
+        prior,
+    })
+}
+
+/// The coils: the prior's, else every response column that is not a designed excitation, then
+/// the coils the excitations name.
+fn coil_template(
+    args: &Args,
+    prior: Option<&Model>,
+    responses: &io::Responses,
+    excitations: Option<&io::Excitations>,
+) -> Result<Model> {
+    Ok(match prior {
         Some(m) => m.clone(),
         None => {
             let designed: Vec<&String> = excitations.iter().flat_map(|e| &e.names).collect();
@@ -349,36 +447,23 @@ pub fn run(args: &SelfCalibrateArgs) -> Result<()> {
             }
             selfcal::coil_template(coils)?
         }
-    };
-    let assembled = calibrate::assemble(
-        &template,
-        &responses,
-        excitations.as_ref(),
-        channels.as_deref(),
-    )
-    .with_context(|| args.responses.display().to_string())?;
-    for w in &assembled.warnings {
-        eprintln!("warning: {w}");
-    }
-    check_reference_names(&args.references, &references, &responses)?;
-    check_reference_axes(&args.references, &references, &assembled.channels)?;
-    let refs: Vec<Option<Reference>> = assembled
-        .channels
-        .iter()
-        .map(|c| references.get(&c.name).copied())
-        .collect();
-    let params = SelfCalParams {
+    })
+}
+
+/// The self-calibration's parameters from the options; `--sessions` from the channels' `session`.
+fn selfcal_params(
+    args: &Args,
+    assembled: &calibrate::Assembled,
+    channels: Option<&[io::ChannelInfo]>,
+) -> SelfCalParams {
+    SelfCalParams {
         lmax: args.lmax,
         calibrate: CalibrateParams {
             joint: !args.separate,
             ..Default::default()
         },
         sessions: if args.sessions {
-            coilcal::calibrate::session_indices(&crate::scales::sessions(
-                &assembled,
-                channels.as_deref(),
-            ))
-            .0
+            coilcal::calibrate::session_indices(&scales::sessions(assembled, channels)).0
         } else {
             Vec::new()
         },
@@ -390,34 +475,17 @@ pub fn run(args: &SelfCalibrateArgs) -> Result<()> {
         }),
         reference_check: args.reference_check.0,
         ..Default::default()
-    };
-    if args.sessions && params.sessions.iter().all(|&s| s == 0) {
-        eprintln!(
-            "warning: --sessions: every channel of {} is in one session (no `session` column, or one value): \
-             no drift between sessions is fitted",
-            args.channels.as_deref().map_or("--channels".into(), |p| p.display().to_string())
-        );
     }
-    let start = match &prior {
-        Some(m) => SelfStart::Prior(m),
-        None => SelfStart::Nominal,
-    };
-    let started = std::time::Instant::now();
-    let out = selfcal::self_calibrate(
-        &template.coils,
-        &assembled.excitations,
-        &assembled.channels,
-        &refs,
-        start,
-        &params,
-    )?;
-    let rep = &out.report;
+}
+
+/// The log of the fit: its size, how well the references fix the gauge, the residual.
+fn report_fit(args: &Args, rep: &selfcal::SelfCalReport, elapsed: std::time::Duration) {
     crate::out!(
         "self-calibrated {} channels with {} references in {:.2} s ({} LM iterations{}): {} unknowns (coil \
          coefficients at lmax {}, positions, gains) from {} independent responses",
         rep.fitted,
         rep.references,
-        started.elapsed().as_secs_f64(),
+        elapsed.as_secs_f64(),
         rep.iterations,
         if rep.converged {
             ""
@@ -442,15 +510,22 @@ pub fn run(args: &SelfCalibrateArgs) -> Result<()> {
         rep.coil_nrmse.iter().copied().fold(0.0, f64::max),
         rep.condition
     );
-    let results = &out.results;
+}
+
+/// The median uncertainty of the fitted channels and what their sd count (noise, current errors,
+/// fields above lmax), with the warnings of what they leave out.
+fn report_uncertainty(
+    args: &Args,
+    rep: &selfcal::SelfCalReport,
+    results: &[calibrate::ChannelResult],
+) {
     // Every fitted channel (a failed reference check leaves them `poor-fit`, with sd).
     let good: Vec<&calibrate::ChannelResult> = results
         .iter()
         .filter(|r| matches!(r.status, Status::Ok | Status::PoorFit) && r.sd_pos > 0.0)
         .collect();
     if !good.is_empty() {
-        let med =
-            |f: &dyn Fn(&calibrate::ChannelResult) -> f64| crate::commands::median_of(&good, f);
+        let med = |f: &dyn Fn(&calibrate::ChannelResult) -> f64| median_of(&good, f);
         crate::out!(
             "  median one-sigma uncertainty of the fitted channels: position {:.3} mm, axis {:.4} deg, gain {:.4} %",
             med(&|r| r.sd_pos) * 1e3,
@@ -516,8 +591,10 @@ pub fn run(args: &SelfCalibrateArgs) -> Result<()> {
             );
         }
     }
-    report_reference_check(rep, args.reference_check.0);
-    // Channels that share a status and its reason are said once.
+}
+
+/// The channels not `ok`, one line per status and reason (on stderr).
+fn say_statuses(results: &[calibrate::ChannelResult]) {
     let mut said: Vec<(Status, &str, Vec<&str>)> = Vec::new();
     for r in results.iter().filter(|r| r.status != Status::Ok) {
         let why = r.message.as_deref().unwrap_or_default();
@@ -542,20 +619,12 @@ pub fn run(args: &SelfCalibrateArgs) -> Result<()> {
         };
         eprintln!("{}: {who}: {why}", status.as_str());
     }
-    // A run that calibrates none of its free channels has failed, whatever it writes of the references.
-    let calibrated = results
-        .iter()
-        .zip(&refs)
-        .filter(|(r, reference)| {
-            reference.is_none() && matches!(r.status, Status::Ok | Status::PoorFit)
-        })
-        .count();
-    if calibrated == 0 {
-        anyhow::bail!(
-            "no free channel could be calibrated (see the reasons above): only the references have a geometry; \
-             nothing was written"
-        );
-    }
+}
+
+/// Stages and commits calibration.tsv and, with `--model-output`, the estimated coil models.
+fn write_outputs(args: &Args, out: &selfcal::SelfCalibration, inputs: &[&Path]) -> Result<()> {
+    let rep = &out.report;
+    let results = &out.results;
     let rows: Vec<CalibrationRow> = results.iter().map(calibration_row).collect();
     let mut tx = io::Outputs::new();
     tx.stage_calibration(&args.output, &rows)?;
@@ -574,9 +643,5 @@ pub fn run(args: &SelfCalibrateArgs) -> Result<()> {
         };
         tx.stage_model(path, &out.model.to_file(&report))?;
     }
-    commit(tx, &inputs)?;
-    for o in &outputs {
-        crate::out!("wrote {}", o.display());
-    }
-    Ok(())
+    commit(tx, inputs)
 }
