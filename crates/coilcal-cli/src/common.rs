@@ -7,8 +7,9 @@ use std::path::Path;
 use anyhow::{Context, Result};
 use coilcal::calibrate;
 use coilcal::currents;
-use coilcal::field::{CoilField, ModelKind};
-use coilcal::io::{self, CalibrationRow, GeometryFile};
+use coilcal::field::ModelKind;
+use coilcal::io::{self, CalibrationRow};
+use coilcal::jobs::CoilModel;
 use coilcal::model::Model;
 use coilcal::Vec3;
 
@@ -129,35 +130,12 @@ pub(crate) fn load_model(path: &Path) -> Result<Model> {
     Model::from_file(&file).with_context(|| format!("in {}", path.display()))
 }
 
-/// A `--model` file of either kind.
-pub enum LoadedModel {
-    /// model.json, with its file record (fit statistics).
-    Vsh(Box<(Model, io::ModelFile)>),
-    /// geometry.json.
-    Geometry(Box<GeometryFile>),
-}
-
-impl LoadedModel {
-    /// The model as the fits use it.
-    pub fn field(&self) -> &dyn CoilField {
-        match self {
-            LoadedModel::Vsh(b) => &b.0,
-            LoadedModel::Geometry(g) => &g.model,
-        }
-    }
-}
-
 /// Reads `path` as model.json or geometry.json by its `format` string, and says which it read.
-pub fn load_any_model(path: &Path) -> Result<LoadedModel> {
-    let loaded = match io::sniff_model_kind(path)? {
-        ModelKind::Vsh => {
-            let file = io::read_model(path)?;
-            let model =
-                Model::from_file(&file).with_context(|| format!("in {}", path.display()))?;
-            LoadedModel::Vsh(Box::new((model, file)))
-        }
-        ModelKind::Geometry => LoadedModel::Geometry(Box::new(io::read_geometry(path)?)),
-    };
+pub fn load_any_model(path: &Path) -> Result<CoilModel> {
+    let loaded = CoilModel::read(path).map_err(|e| match e {
+        coilcal::Error::File(f) => anyhow::Error::from(f),
+        other => anyhow::Error::from(other).context(format!("in {}", path.display())),
+    })?;
     crate::out!("read {} from {}", loaded.field().describe(), path.display());
     Ok(loaded)
 }

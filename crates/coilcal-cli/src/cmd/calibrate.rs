@@ -4,17 +4,18 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result};
 use clap::ValueEnum;
-use coilcal::calibrate::{self, CalibrateParams, Stage, Start, Status};
+use coilcal::calibrate::{self, Stage, Start, Status};
 use coilcal::field::CoilField;
 use coilcal::io::{self, fmt_num, CalibrationRow};
-use coilcal::model::{self, poor_models};
-use coilcal::Vec3;
+use coilcal::jobs::calibrate as job;
+use coilcal::jobs::CoilModel;
+use coilcal::{Refused, Vec3};
 
 use super::options::non_negative;
 use super::scales;
 use crate::common::{
     calibration_row, check_folder, check_outputs, commit, header_cell_error, load_any_model,
-    median_of, unit_check, LoadedModel, UsageError,
+    median_of, unit_check, UsageError,
 };
 
 /// The options of `calibrate`.
@@ -196,10 +197,12 @@ pub struct CalibrateArgs<'a> {
     pub output: &'a Path,
 }
 
-/// The checks of a VSH model before calibrating: a warning without an error estimate, a refusal of
-/// coils whose models fit worse than `max_model_nrmse`.
-fn check_vsh_model(model_file: &io::ModelFile, path: &Path, max_model_nrmse: f64) -> Result<()> {
-    if model_file.fit.error.is_none() {
+/// The checks of a VSH model before calibrating (`jobs::calibrate::check_model`): a warning without
+/// an error estimate, the frame's scale, a refusal of coils whose models fit worse than
+/// `--max-model-nrmse`.
+fn check_vsh_model(model: &CoilModel, path: &Path, options: &job::Options) -> Result<()> {
+    let checked = job::check_model(model, options);
+    if checked.warnings.contains(&job::Warning::NoModelError) {
         eprintln!(
             "warning: {} has no error estimate (fit.error; it was written by an older coilcal or by hand): \
              the uncertainties count the noise alone and the coil models' errors not at all, and the model is \
@@ -209,7 +212,7 @@ fn check_vsh_model(model_file: &io::ModelFile, path: &Path, max_model_nrmse: f64
     }
     // The frame's scale, which the mapping cannot tell: the positions share its dilation (their sd
     // include it, `calibrate::add_frame_scale`).
-    if let Some((sd, _)) = coilcal::model::frame_scale(model_file) {
+    if let Some((sd, _)) = model.vsh_file().and_then(coilcal::model::frame_scale) {
         crate::out!(
             "the model's frame has the mapping jig's scale, uncertain by {:.3} % (fit.refinement.scale_sd): \
              every position below shares one dilation of that size about the mapped placements' centre \
@@ -218,23 +221,42 @@ fn check_vsh_model(model_file: &io::ModelFile, path: &Path, max_model_nrmse: f64
             sd * 0.1 * 1e3
         );
     }
-    // The cross-validated error where the model has one (the in-sample nRMSE of an over-fitted model
-    // is small), else the in-sample one.
-    let errors = model::judged_errors(model_file);
-    let poor = poor_models(&model_file.coils, &errors, max_model_nrmse);
-    if !poor.is_empty() {
+    if !checked.poor.is_empty() {
+        let max = options.max_model_nrmse.unwrap_or(f64::NAN);
         return Err(UsageError(format!(
             "{}: the models of {} fit their mapping (cross-validated where the model says) worse than --max-model-nrmse {} %: {}; a poor model gives a \
              wrong calibration that looks right. Refit with another --lmax (try --lmax auto), check the mapping \
              of those coils, or raise --max-model-nrmse if you accept it",
             path.display(),
-            poor.len(),
-            fmt_num(max_model_nrmse * 100.0),
-            poor.join(", ")
+            checked.poor.len(),
+            fmt_num(max * 100.0),
+            checked.poor.join(", ")
         ))
         .into());
     }
     Ok(())
+}
+
+/// The job's refusals of contradictory options, in the words of this command's flags.
+fn refusal(e: coilcal::Error) -> anyhow::Error {
+    match e {
+        coilcal::Error::Refused(Refused::TiltGainWithoutTilt) => UsageError(
+            "--tilt-gain is the gain part of the designed excitations' tilt and does nothing without it: give \
+             --designed-tilt on or --designed-tilt auto with it, or leave --tilt-gain out"
+                .into(),
+        )
+        .into(),
+        coilcal::Error::Refused(Refused::CurrentSdWithoutPrior) => anyhow::anyhow!(
+            "--current-sd sizes the prior of the coil scales, and --scale-prior none turns the \
+             prior off: give a --scale-prior (e.g. 1%) or leave out --current-sd"
+        ),
+        coilcal::Error::Refused(Refused::CurrentSdWithHeldScales) => anyhow::anyhow!(
+            "--current-sd without --drives sizes the prior of the designed currents' scales, and \
+             --designed-scales held estimates none: use per-excitation or per-coil, give the \
+             recordings' --drives (then the single coils' drives get it), or leave out --current-sd"
+        ),
+        other => other.into(),
+    }
 }
 
 /// The log lines of `--designed-tilt`: how many channels read their designed responses along a
@@ -309,14 +331,8 @@ fn final_fit_summary(results: &[calibrate::ChannelResult]) {
 }
 
 fn calibrate(args: CalibrateArgs) -> Result<()> {
-    if args.tilt_gain && args.designed_tilt == calibrate::DesignedTilt::Off {
-        return Err(UsageError(
-            "--tilt-gain is the gain part of the designed excitations' tilt and does nothing without it: give \
-             --designed-tilt on or --designed-tilt auto with it, or leave --tilt-gain out"
-                .into(),
-        )
-        .into());
-    }
+    let mut options = job_options(&args);
+    job::check_options(&options).map_err(refusal)?;
     let mut inputs = vec![args.model, args.responses];
     inputs.extend(args.excitations);
     inputs.extend(args.channels);
@@ -335,10 +351,51 @@ fn calibrate(args: CalibrateArgs) -> Result<()> {
     for o in &outputs {
         check_folder(o)?;
     }
-    let loaded = load_checked_model(&args)?;
-    let model = loaded.field();
-    let (assembled, sessions) = read_inputs(&args, model)?;
-    let params = CalibrateParams {
+    if let (Some(scales), Some(cli)) = (&mut options.coil_scales, &args.coil_scales) {
+        scales.drives = cli
+            .drives
+            .iter()
+            .map(|p| job::RecordedDrives::read(p))
+            .collect::<coilcal::Result<_>>()?;
+        job::check_options(&options).map_err(refusal)?;
+    }
+    let loaded = load_checked_model(&args, &options)?;
+    let prepared = read_inputs(&args, &loaded, &options)?;
+    let started = std::time::Instant::now();
+    let outcome = job::calibrate(&loaded, &prepared, &options).map_err(|e| {
+        let e = anyhow::Error::new(e);
+        if options.coil_scales.is_some() {
+            e.context("--coil-scales")
+        } else {
+            e
+        }
+    })?;
+    let elapsed = started.elapsed();
+    drop(prepared);
+    if let (Some((scales, report)), Some(o)) = (&outcome.coil_scales, &options.coil_scales) {
+        warn_drives(&outcome.warnings);
+        scales::report(scales, report, o.prior);
+    }
+    warn_left_out(&args, &outcome.warnings);
+    let results = outcome.results;
+    let ok = summary(&args, loaded.field(), &results, elapsed);
+    if ok == 0 && !results.is_empty() {
+        return Err(anyhow::anyhow!(
+            "no channel could be calibrated (see the reasons above); nothing was written"
+        ));
+    }
+    let coil_scales = outcome.coil_scales.map(|(s, _)| s);
+    write_outputs(&args, &results, coil_scales.as_deref(), &inputs)?;
+    for o in &outputs {
+        crate::out!("wrote {}", o.display());
+    }
+    Ok(())
+}
+
+/// The job's options from the command's (the drive recordings are read later, after the output
+/// checks).
+fn job_options(args: &CalibrateArgs) -> job::Options {
+    job::Options {
         stage: if args.first_order_only {
             Stage::FirstOrder
         } else {
@@ -348,48 +405,24 @@ fn calibrate(args: CalibrateArgs) -> Result<()> {
         final_fit: args.final_fit,
         designed_tilt: args.designed_tilt,
         tilt_gain: args.tilt_gain,
-        ..Default::default()
-    };
-    let started = std::time::Instant::now();
-    let robust = calibrate::RobustParams {
-        max_excluded: if args.keep_all_excitations {
-            0
-        } else {
-            args.max_excluded
-        },
-        check_consistency: !args.keep_all_excitations,
-        ..Default::default()
-    };
-    let (mut calibration, coil_scales) =
-        run_calibration(&args, model, &assembled, sessions, &params, &robust)?;
-    if let Some((sd, centre)) = match &loaded {
-        LoadedModel::Vsh(b) => coilcal::model::frame_scale(&b.1),
-        _ => None,
-    } {
-        calibrate::add_frame_scale(&mut calibration.results, sd, &centre);
+        keep_all_excitations: args.keep_all_excitations,
+        max_excluded: args.max_excluded,
+        max_model_nrmse: Some(args.max_model_nrmse),
+        coil_scales: args.coil_scales.as_ref().map(|s| job::ScaleOptions {
+            prior: s.prior,
+            designed: s.designed,
+            current_sd: s.current_sd,
+            drives: Vec::new(),
+        }),
     }
-    let elapsed = started.elapsed();
-    warn_left_out(&args, &calibration, robust.max_excluded);
-    let results = calibration.results;
-    let ok = summary(&args, model, &results, elapsed);
-    if ok == 0 && !results.is_empty() {
-        return Err(anyhow::anyhow!(
-            "no channel could be calibrated (see the reasons above); nothing was written"
-        ));
-    }
-    write_outputs(&args, &results, coil_scales.as_deref(), &inputs)?;
-    for o in &outputs {
-        crate::out!("wrote {}", o.display());
-    }
-    Ok(())
 }
 
 /// The `--model` (model.json or geometry.json), a VSH model checked (`check_vsh_model`), a geometric
 /// one said how it starts.
-fn load_checked_model(args: &CalibrateArgs) -> Result<LoadedModel> {
+fn load_checked_model(args: &CalibrateArgs, options: &job::Options) -> Result<CoilModel> {
     let loaded = load_any_model(args.model)?;
-    if let LoadedModel::Vsh(b) = &loaded {
-        check_vsh_model(&b.1, args.model, args.max_model_nrmse)?;
+    if loaded.vsh_file().is_some() {
+        check_vsh_model(&loaded, args.model, options)?;
     } else {
         crate::out!(
             "  a geometric model has no first-order closed form (Eqs. 5-6): each sensor starts from its nominal \
@@ -402,13 +435,15 @@ fn load_checked_model(args: &CalibrateArgs) -> Result<LoadedModel> {
     Ok(loaded)
 }
 
-/// The responses, excitations and channels read, their names checked against the model, and
-/// assembled into the calibration's inputs; with `--coil-scales`, each channel's session. The tables
+/// The responses, excitations and channels read, their names checked against the model at their
+/// header cells, and prepared for the calibration (`jobs::calibrate::prepare`). The tables
 /// themselves are freed on return, before the calibration's own allocations.
 fn read_inputs(
     args: &CalibrateArgs,
-    model: &dyn CoilField,
-) -> Result<(calibrate::Assembled, Option<Vec<String>>)> {
+    loaded: &CoilModel,
+    options: &job::Options,
+) -> Result<job::Prepared> {
+    let model = loaded.field();
     let responses = io::read_responses(args.responses)?;
     let excitations = args.excitations.map(io::read_excitations).transpose()?;
     // Names that must match across files, reported at their header cell.
@@ -447,119 +482,88 @@ fn read_inputs(
         let nominal: Vec<Vec3> = chs.iter().filter_map(|c| c.nominal_position).collect();
         io::units::check_positions(path, "nominal channel positions", &nominal)?;
     }
-    let assembled =
-        calibrate::assemble(model, &responses, excitations.as_ref(), channels.as_deref())
-            .with_context(|| {
-                format!(
-                    "{} (with {})",
-                    args.responses.display(),
-                    args.excitations
-                        .map_or("no --excitations".to_string(), |e| e.display().to_string())
-                )
-            })?;
-    for w in &assembled.warnings {
+    let input = job::Input {
+        model: loaded,
+        responses: &responses,
+        excitations: excitations.as_ref(),
+        channels: channels.as_deref(),
+    };
+    let prepared = job::prepare(&input, options).with_context(|| {
+        format!(
+            "{} (with {})",
+            args.responses.display(),
+            args.excitations
+                .map_or("no --excitations".to_string(), |e| e.display().to_string())
+        )
+    })?;
+    for w in &prepared.warnings {
         eprintln!("warning: {w}");
     }
-    let sessions = args
-        .coil_scales
-        .as_ref()
-        .map(|_| scales::sessions(&assembled, channels.as_deref()));
-    Ok((assembled, sessions))
+    Ok(prepared)
 }
 
-/// The calibration: with `--coil-scales` the joint estimate of the coil scales (every excitation as
-/// given), else the robust one (broken and inconsistent excitations left out); and the scales.
-fn run_calibration(
-    args: &CalibrateArgs,
-    model: &dyn CoilField,
-    assembled: &calibrate::Assembled,
-    sessions: Option<Vec<String>>,
-    params: &CalibrateParams,
-    robust: &calibrate::RobustParams,
-) -> Result<(
-    calibrate::Calibration,
-    Option<Vec<calibrate::scales::CoilScale>>,
-)> {
-    Ok(match (&args.coil_scales, &sessions) {
-        (Some(options), Some(sessions)) => {
-            // The joint estimate calibrates with every excitation as given (no search for broken ones).
-            let (results, scales) =
-                scales::run(model, assembled, sessions, params.clone(), options)?;
-            let calibration = calibrate::Calibration {
-                results,
-                excluded: Vec::new(),
-                inconsistent: Vec::new(),
-                limit_reached: None,
-                dependent: Vec::new(),
-            };
-            (calibration, Some(scales))
+/// The notes of `--drives` (recordings not used, excitations no recording drives, several
+/// amplitudes).
+fn warn_drives(warnings: &[job::Warning]) {
+    for w in warnings {
+        match w {
+            job::Warning::DrivesUnused(sources) => eprintln!(
+                "note: --drives: {} record(s) none of the channels calibrated here, not used: {}",
+                sources.len(),
+                sources.join(", ")
+            ),
+            job::Warning::DrivesMissing(names) => eprintln!(
+                "warning: --drives: no recording drives {} ({} excitation(s)): their currents' realisation \
+                 error is not known (the scale prior alone)",
+                names.join(", "),
+                names.len()
+            ),
+            job::Warning::DrivesUnequal(names) => eprintln!(
+                "note: --drives: driven at several amplitudes, sized at the smallest: {}",
+                names.join(", ")
+            ),
+            _ => {}
         }
-        _ => {
-            let calibration = calibrate::calibrate_robust(
-                model,
-                &assembled.excitations,
-                &assembled.channels,
-                params,
-                robust,
-            );
-            (calibration, None)
-        }
-    })
+    }
 }
 
 /// The warnings of the excitations left out (inconsistent with the single coils, or broken) and of
 /// a broken one kept at the `--max-excluded` limit.
-fn warn_left_out(args: &CalibrateArgs, calibration: &calibrate::Calibration, max_excluded: usize) {
+fn warn_left_out(args: &CalibrateArgs, warnings: &[job::Warning]) {
     let through = args
         .excitations
         .map_or("the excitations".to_string(), |p| p.display().to_string());
-    for x in &calibration.inconsistent {
-        eprintln!(
-            "warning: excitation {} reads {:.3} x what the single-coil responses predict through {through} \
-             (median over {} channels; within {:.1} % expected from noise and drift): a wrong drive amplitude or \
-             wrong currents in {through}; left out (--keep-all-excitations keeps it)",
-            x.name,
-            x.ratio,
-            x.channels,
-            100.0 * x.tolerance
-        );
-    }
-    for x in &calibration.excluded {
-        // The score is the relative prediction error R_e (robust.rs): shown in %, with a precision
-        // that suits its size, never rounded to "0 times".
-        let pct = 100.0 * x.score;
-        let shown = if pct >= 10.0 {
-            format!("{pct:.0} %")
-        } else if pct >= 0.1 {
-            format!("{pct:.2} %")
-        } else {
-            format!("{pct:.1e} %")
-        };
-        eprintln!(
-            "warning: excitation {} looks broken and was left out: the other excitations predict its responses \
-             with a median error of {shown} of their size (a healthy one: a few %); check that coil's connector and \
-             drive (--keep-all-excitations keeps it)",
-            x.name
-        );
-    }
-    if let Some(x) = &calibration.limit_reached {
-        let spoiled = calibration
-            .results
-            .iter()
-            .filter(|r| {
-                r.message
-                    .as_deref()
-                    .is_some_and(|m| m.contains("was kept: the limit"))
-            })
-            .count();
-        eprintln!(
-            "warning: excitation {} also looks broken (the others predict its responses with a median error of {:.0} %) \
-             but was kept: the limit of --max-excluded {} excitations was reached; {spoiled} channels that depend on it \
-             are poor-fit. Check the coils' connectors and drives, or raise --max-excluded",
-            x.name,
-            100.0 * x.score,
-            max_excluded
-        );
+    for w in warnings {
+        match w {
+            job::Warning::Inconsistent(x) => eprintln!(
+                "warning: excitation {} reads {:.3} x what the single-coil responses predict through {through} \
+                 (median over {} channels; within {:.1} % expected from noise and drift): a wrong drive amplitude or \
+                 wrong currents in {through}; left out (--keep-all-excitations keeps it)",
+                x.name,
+                x.ratio,
+                x.channels,
+                100.0 * x.tolerance
+            ),
+            job::Warning::Broken(x) => eprintln!(
+                "warning: excitation {} looks broken and was left out: the other excitations predict its responses \
+                 with a median error of {} of their size (a healthy one: a few %); check that coil's connector and \
+                 drive (--keep-all-excitations keeps it)",
+                x.name,
+                job::score_text(x.score)
+            ),
+            job::Warning::LimitReached {
+                excitation: x,
+                max_excluded,
+                dependent,
+            } => eprintln!(
+                "warning: excitation {} also looks broken (the others predict its responses with a median error of {:.0} %) \
+                 but was kept: the limit of --max-excluded {max_excluded} excitations was reached; {dependent} channels that depend on it \
+                 are poor-fit. Check the coils' connectors and drives, or raise --max-excluded",
+                x.name,
+                100.0 * x.score,
+            ),
+            _ => {}
+        }
     }
 }
 

@@ -1,12 +1,7 @@
-//! `coilcal calibrate --coil-scales`: the calibration with the coil currents' session scales
-//! estimated jointly over the array (`coilcal::calibrate::scales`), its summary and scales.tsv.
+//! `coilcal calibrate --coil-scales`: its options, and the summary of the coil currents' session
+//! scales estimated jointly over the array (`coilcal::calibrate::scales`).
 
-use anyhow::{bail, Result};
-
-use coilcal::calibrate::scales::{self, CoilScale, ScaleParams};
-use coilcal::calibrate::{Assembled, CalibrateParams};
-use coilcal::field::CoilField;
-use coilcal::io::ChannelInfo;
+use coilcal::calibrate::scales::{self, CoilScale, ScaleReport};
 
 /// The options of `--coil-scales`.
 pub struct ScaleOptions<'a> {
@@ -94,85 +89,22 @@ pub fn parse_current_sd(s: &str) -> Result<f64, String> {
     Ok(amps)
 }
 
-/// The session of each assembled channel from channels.tsv (`session`; one session, `all`, for
-/// channels without one).
-pub fn sessions(assembled: &Assembled, info: Option<&[ChannelInfo]>) -> Vec<String> {
-    let of: std::collections::HashMap<&str, &str> = info
-        .unwrap_or_default()
-        .iter()
-        .filter_map(|c| c.session.as_deref().map(|s| (c.channel.as_str(), s)))
-        .collect();
-    assembled
-        .channels
-        .iter()
-        .map(|c| of.get(c.name.as_str()).unwrap_or(&"all").to_string())
-        .collect()
-}
-
-/// Runs the joint estimate and prints what it found; returns the channels' results and the scales.
-pub fn run(
-    model: &dyn CoilField,
-    assembled: &Assembled,
-    sessions: &[String],
-    calibrate: CalibrateParams,
-    options: &ScaleOptions,
-) -> Result<(Vec<coilcal::calibrate::ChannelResult>, Vec<CoilScale>)> {
-    // --current-sd shapes the prior of the scales: without a prior, or without --drives and
-    // designed scales, it would be silently ignored.
-    if options.current_sd.is_some() {
-        if options.prior.is_none() {
-            bail!(
-                "--current-sd sizes the prior of the coil scales, and --scale-prior none turns the \
-                 prior off: give a --scale-prior (e.g. 1%) or leave out --current-sd"
-            );
-        }
-        if matches!(options.designed, scales::DesignedScales::Held) && options.drives.is_empty() {
-            bail!(
-                "--current-sd without --drives sizes the prior of the designed currents' scales, and \
-                 --designed-scales held estimates none: use per-excitation or per-coil, give the \
-                 recordings' --drives (then the single coils' drives get it), or leave out --current-sd"
-            );
-        }
-    }
-    let current_sd = match options.current_sd {
-        None => Vec::new(),
-        Some(sd) => realisation_sd(assembled, sd, options.drives)?,
-    };
-    let params = ScaleParams {
-        prior: options.prior,
-        designed: options.designed,
-        current_sd,
-        calibrate,
-        ..Default::default()
-    };
-    let cal = scales::calibrate_with_scales(
-        model,
-        &assembled.excitations,
-        &assembled.channels,
-        sessions,
-        &params,
-    )
-    .map_err(|e| anyhow::Error::new(e).context("--coil-scales"))?;
-    let r = &cal.report;
+/// Prints what the joint estimate of the coil scales found: its cost, and per session the largest
+/// departure from 1 and what the gains refer to.
+pub fn report(scales: &[CoilScale], r: &ScaleReport, prior: Option<f64>) {
     crate::out!(
         "coil scales: {} over {} session(s), {} LM iterations{}, weighted cost {:.4e} -> {:.4e}, condition {:.1e}, prior {}",
-        cal.scales.len(),
+        scales.len(),
         r.sessions.len(),
         r.iterations,
         if r.converged { "" } else { " (not converged)" },
         r.cost_start,
         r.cost_end,
         r.condition,
-        options
-            .prior
-            .map_or("none".to_string(), |p| format!("{} %", coilcal::io::fmt_num(p * 100.0)))
+        prior.map_or("none".to_string(), |p| format!("{} %", coilcal::io::fmt_num(p * 100.0)))
     );
     for s in &r.sessions {
-        let of: Vec<&CoilScale> = cal
-            .scales
-            .iter()
-            .filter(|c| c.session == s.session)
-            .collect();
+        let of: Vec<&CoilScale> = scales.iter().filter(|c| c.session == s.session).collect();
         let dev: Vec<f64> = of.iter().map(|c| (c.scale - 1.0).abs()).collect();
         let (worst, k) = dev
             .iter()
@@ -194,90 +126,6 @@ pub fn run(
             }
         );
     }
-    Ok((cal.results, cal.scales))
-}
-
-/// [`ScaleParams::current_sd`] from `--current-sd` `sd` (A) and the `--drives` recordings: each
-/// excitation's realisation error in its own currents' units, sd / A_e with A_e its drive amplitude
-/// (the responses are per unit of it) in the recordings that hold a channel being calibrated (of
-/// several, the smallest amplitude: the largest error). Without recordings the designed excitations are taken as driven at
-/// excitations.tsv's currents (A_e = 1) and the single coils' realisation is not known (their
-/// amplitude is in no file). An excitation no recording drives is not known either (said on stderr).
-fn realisation_sd(
-    assembled: &Assembled,
-    sd: f64,
-    drives: &[std::path::PathBuf],
-) -> Result<Vec<f64>> {
-    if drives.is_empty() {
-        return Ok(assembled
-            .excitations
-            .iter()
-            .map(|x| if x.is_single_coil() { f64::NAN } else { sd })
-            .collect());
-    }
-    // Excitation name -> (smallest |amplitude| (A), its recording, the largest), over the
-    // recordings that hold a channel being calibrated (a dataset's other recordings, e.g. the
-    // fluxgate's, drive the same coils at other amplitudes).
-    let calibrated: std::collections::HashSet<&str> =
-        assembled.channels.iter().map(|c| c.name.as_str()).collect();
-    let mut amplitude: std::collections::HashMap<String, (f64, &std::path::Path, f64)> =
-        std::collections::HashMap::new();
-    let mut unused = Vec::new();
-    for path in drives {
-        let (channels, driven) = coilcal::io::raw::read_drives(path)?;
-        if !channels.iter().any(|c| calibrated.contains(c.as_str())) {
-            unused.push(path.display().to_string());
-            continue;
-        }
-        for d in driven {
-            let a = d.amplitude.abs();
-            let e = amplitude.entry(d.name).or_insert((a, path, a));
-            if a < e.0 {
-                (e.0, e.1) = (a, path);
-            }
-            e.2 = e.2.max(a);
-        }
-    }
-    let mut missing = Vec::new();
-    let mut unequal = Vec::new();
-    let out = assembled
-        .excitations
-        .iter()
-        .map(|x| match amplitude.get(&x.name) {
-            Some(&(a, path, largest)) => {
-                if largest > a * (1.0 + 1e-9) {
-                    unequal.push(format!("{} ({:e} A in {})", x.name, a, path.display()));
-                }
-                sd / a
-            }
-            None => {
-                missing.push(x.name.as_str());
-                f64::NAN
-            }
-        })
-        .collect();
-    if !unused.is_empty() {
-        eprintln!(
-            "note: --drives: {} record(s) none of the channels calibrated here, not used: {}",
-            unused.len(),
-            unused.join(", ")
-        );
-    }
-    if !missing.is_empty() {
-        eprintln!(
-            "warning: --drives: no recording drives {} ({} excitation(s)): their currents' realisation \
-             error is not known (the scale prior alone)",
-            missing.join(", "),
-            missing.len()
-        );
-    }
-    if !unequal.is_empty() {
-        eprintln!(
-            "note: --drives: driven at several amplitudes, sized at the smallest: {}",
-            unequal.join(", ")
-        );
-    }
-    Ok(out)
 }
 
 #[cfg(test)]

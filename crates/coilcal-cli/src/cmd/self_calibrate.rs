@@ -463,7 +463,10 @@ fn selfcal_params(
             ..Default::default()
         },
         sessions: if args.sessions {
-            coilcal::calibrate::session_indices(&scales::sessions(assembled, channels)).0
+            coilcal::calibrate::session_indices(&coilcal::jobs::calibrate::sessions(
+                assembled, channels,
+            ))
+            .0
         } else {
             Vec::new()
         },

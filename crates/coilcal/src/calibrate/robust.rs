@@ -108,7 +108,7 @@ impl Default for RobustParams {
 }
 
 /// An excitation found broken and left out.
-#[derive(Clone, Debug)]
+#[derive(Clone, Debug, PartialEq)]
 pub struct Excluded {
     /// Its name.
     pub name: String,
@@ -117,7 +117,7 @@ pub struct Excluded {
 }
 
 /// A designed excitation whose responses disagree with its single coils' ([`consistency`]).
-#[derive(Clone, Debug)]
+#[derive(Clone, Debug, PartialEq)]
 pub struct Inconsistent {
     /// Its name.
     pub name: String,

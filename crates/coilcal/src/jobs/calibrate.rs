@@ -136,7 +136,7 @@ impl RecordedDrives {
 }
 
 /// Something worth telling that did not stop the calibration.
-#[derive(Clone, Debug)]
+#[derive(Clone, Debug, PartialEq)]
 pub enum Warning {
     /// The VSH model has no error estimate: the uncertainties count the noise alone, and the model
     /// is judged by its in-sample fit.
@@ -275,37 +275,104 @@ impl Outcome {
 /// Calibrates every channel of `input` (the module doc's steps).
 pub fn run(input: &Input, options: &Options) -> Result<Outcome> {
     check_options(options)?;
-    let mut warnings = Vec::new();
-    if let Some(file) = input.model.vsh_file() {
+    let checked = check_model(input.model, options);
+    if !checked.poor.is_empty() {
+        return Err(Refused::PoorModels {
+            coils: checked.poor,
+            max: options.max_model_nrmse.unwrap_or(f64::NAN),
+        }
+        .into());
+    }
+    let prepared = prepare(input, options)?;
+    let mut outcome = calibrate(input.model, &prepared, options)?;
+    let mut warnings = checked.warnings;
+    warnings.extend(prepared.warnings);
+    warnings.append(&mut outcome.warnings);
+    outcome.warnings = warnings;
+    Ok(outcome)
+}
+
+/// What [`check_model`] found.
+pub struct ModelCheck {
+    /// The model's warnings ([`Warning::NoModelError`]).
+    pub warnings: Vec<Warning>,
+    /// The coils whose models fit worse than [`Options::max_model_nrmse`], each with its error in
+    /// % (empty: none, or not a VSH model, or no limit).
+    pub poor: Vec<String>,
+}
+
+/// Step 1's check of a VSH model: a warning without an error estimate, and the coils whose models
+/// fit their mapping (cross-validated where the model says) worse than the limit.
+pub fn check_model(model: &CoilModel, options: &Options) -> ModelCheck {
+    let mut out = ModelCheck {
+        warnings: Vec::new(),
+        poor: Vec::new(),
+    };
+    if let Some(file) = model.vsh_file() {
         if file.fit.error.is_none() {
-            warnings.push(Warning::NoModelError);
+            out.warnings.push(Warning::NoModelError);
         }
         if let Some(max) = options.max_model_nrmse {
-            let poor = model::poor_models(&file.coils, &model::judged_errors(file), max);
-            if !poor.is_empty() {
-                return Err(Refused::PoorModels { coils: poor, max }.into());
-            }
+            out.poor = model::poor_models(&file.coils, &model::judged_errors(file), max);
         }
     }
-    let field = input.model.field();
-    let assembled = calibrate::assemble(field, input.responses, input.excitations, input.channels)?;
-    warnings.extend(assembled.warnings.iter().cloned().map(Warning::Inputs));
-    let params = calibrate_params(options);
-    let mut outcome = match &options.coil_scales {
-        Some(scale_options) => {
-            let sessions = sessions(&assembled, input.channels);
-            with_scales(
-                field,
-                &assembled,
-                &sessions,
-                params,
-                scale_options,
-                &mut warnings,
-            )?
-        }
-        None => robust(field, &assembled, &params, options, &mut warnings),
+    out
+}
+
+/// Step 2's result: the fits' inputs.
+pub struct Prepared {
+    /// The excitations and channels as the fits take them.
+    pub assembled: Assembled,
+    /// Each channel's session, with [`Options::coil_scales`].
+    pub sessions: Vec<String>,
+    /// The notes of the assembly ([`Warning::Inputs`]).
+    pub warnings: Vec<Warning>,
+}
+
+/// Step 2: the inputs assembled, names checked ([`calibrate::assemble`]); the tables are not needed
+/// after it.
+pub fn prepare(input: &Input, options: &Options) -> Result<Prepared> {
+    let assembled = calibrate::assemble(
+        input.model.field(),
+        input.responses,
+        input.excitations,
+        input.channels,
+    )?;
+    let warnings = assembled
+        .warnings
+        .iter()
+        .cloned()
+        .map(Warning::Inputs)
+        .collect();
+    let sessions = if options.coil_scales.is_some() {
+        sessions(&assembled, input.channels)
+    } else {
+        Vec::new()
     };
-    outcome.frame_scale = input.model.vsh_file().and_then(model::frame_scale);
+    Ok(Prepared {
+        assembled,
+        sessions,
+        warnings,
+    })
+}
+
+/// Steps 3 and 4: the calibration of the prepared inputs, and the frame's scale in the position sd.
+pub fn calibrate(model: &CoilModel, prepared: &Prepared, options: &Options) -> Result<Outcome> {
+    let field = model.field();
+    let params = calibrate_params(options);
+    let mut warnings = Vec::new();
+    let mut outcome = match &options.coil_scales {
+        Some(scale_options) => with_scales(
+            field,
+            &prepared.assembled,
+            &prepared.sessions,
+            params,
+            scale_options,
+            &mut warnings,
+        )?,
+        None => robust(field, &prepared.assembled, &params, options, &mut warnings),
+    };
+    outcome.frame_scale = model.vsh_file().and_then(model::frame_scale);
     if let Some((sd, centre)) = &outcome.frame_scale {
         calibrate::add_frame_scale(&mut outcome.results, *sd, centre);
     }
@@ -314,7 +381,7 @@ pub fn run(input: &Input, options: &Options) -> Result<Outcome> {
 }
 
 /// Options that contradict each other.
-fn check_options(options: &Options) -> Result<()> {
+pub fn check_options(options: &Options) -> Result<()> {
     if options.tilt_gain && options.designed_tilt == DesignedTilt::Off {
         return Err(Refused::TiltGainWithoutTilt.into());
     }
