@@ -3,11 +3,11 @@
 
 use std::path::{Path, PathBuf};
 
-use anyhow::Result;
+use anyhow::{Context, Result};
 use coilcal::io;
-use coilcal::model::{self, poor_models, FitParams};
+use coilcal::jobs::fit_model::{self as job, Lmax};
 use coilcal::vsh;
-use coilcal::Vec3;
+use coilcal::{Refused, Vec3};
 
 use super::options::{degree_parser, non_negative, parse_vec3};
 use super::refine;
@@ -115,61 +115,35 @@ fn fit_model(
         ),
     };
     let mapping = io::read_mapping(mapping_path)?;
-    if unit_check() {
-        io::units::check_mapping(mapping_path, &mapping)?;
+    let input = job::Input {
+        mapping: &mapping,
+        source: mapping_path,
+    };
+    let options = job::Options {
+        lmax: match fixed {
+            Some(l) => Lmax::Fixed(l),
+            None => Lmax::Auto(max_lmax),
+        },
+        folds,
+        origin: origin.map(|o| Vec3::new(o[0], o[1], o[2])),
+        max_model_nrmse,
+        refine: refine.map(refine::options),
+        check_units: unit_check(),
+    };
+    let (lmax, cv) = job::choose_lmax(&input, &options)?;
+    if let Some(cv) = &cv {
+        cross_validation_table(cv);
     }
-    let origin = origin.map(|o| Vec3::new(o[0], o[1], o[2]));
-    let lmax = if let Some(l) = fixed {
-        l
-    } else {
-        let cv = model::cross_validate(&mapping, max_lmax, folds, origin)?;
-        crate::out!(
-            "cross-validation: {} folds over {}",
-            cv.folds,
-            if cv.by_placement {
-                "placements"
-            } else {
-                "readings (no placement column)"
-            }
-        );
-        let rows: Vec<Vec<String>> = cv
-            .points
-            .iter()
-            .map(|p| {
-                vec![
-                    p.lmax.to_string(),
-                    percent(p.fit_nrmse),
-                    percent(p.cv_nrmse),
-                    if p.lmax == cv.best {
-                        "<- chosen".into()
-                    } else {
-                        String::new()
-                    },
-                ]
-            })
-            .collect();
-        table(
-            &[
-                "lmax".into(),
-                "fit nRMSE %".into(),
-                "CV nRMSE %".into(),
-                String::new(),
-            ],
-            &rows,
-        );
-        cv.best
+    let fitted = job::fit_at(&input, &options, lmax, cv);
+    let outcome = match refine {
+        None => fitted?,
+        Some(_) => fitted
+            .with_context(|| format!("{}: refining the placements", mapping_path.display()))?,
     };
-    let (model, report, refined) = match refine {
-        None => {
-            let (model, report) = model::fit(&mapping, &FitParams { lmax, origin })?;
-            (model, report, None)
-        }
-        Some(args) => {
-            let (model, report, refined) =
-                refine::run(mapping_path, &mapping, lmax, origin, folds, args)?;
-            (model, report, Some(refined))
-        }
-    };
+    if let (Some(refined), Some(args)) = (&outcome.refinement, refine) {
+        refine::report(refined, args);
+    }
+    let (model, report) = (&outcome.model, &outcome.report);
     crate::out!(
         "fitted {} coils with lmax {} ({} coefficients each) to {} readings; origin ({:.4}, {:.4}, {:.4}) m, reference radius {:.4} m",
         model.coils.len(),
@@ -212,48 +186,20 @@ fn fit_model(
     table(&header, &rows);
     // A model is only as good as its error away from the mapped points: judge it by the
     // cross-validated error, which an over-fitted model (too few placements for lmax) cannot hide.
-    match &cv {
-        None => {
-            return Err(UsageError(format!(
-                "{}: the mapping cannot support lmax {lmax}: with a tenth of its placements held out, the \
-                 rest cannot determine the {} coefficients per coil, so the model's error away from the mapped \
-                 points is unknown (its in-sample nRMSE says nothing); map more placements or lower --lmax \
-                 (--lmax auto chooses by cross-validation)",
-                mapping_path.display(),
-                vsh::n_coeffs(lmax)
-            ))
-            .into())
-        }
-        Some(cv) => {
-            let poor = poor_models(&model.coils, cv, max_model_nrmse);
-            if !poor.is_empty() {
-                return Err(UsageError(format!(
-                    "{}: the models of {} of {} coils predict held-out placements worse than --max-model-nrmse \
-                     {} %: {}; the mapping cannot support lmax {lmax} (too few placements, or placements that \
-                     miss part of the volume). Map more placements, lower --lmax (--lmax auto chooses by \
-                     cross-validation), or raise --max-model-nrmse if you accept it; nothing was written",
-                    mapping_path.display(),
-                    poor.len(),
-                    model.coils.len(),
-                    max_model_nrmse * 100.0,
-                    poor.join(", ")
-                ))
-                .into());
-            }
-        }
-    }
+    job::judge(&outcome, max_model_nrmse).map_err(|e| refusal(e, mapping_path, max_model_nrmse))?;
     let mut tx = io::Outputs::new();
-    let mut file = model.to_file(&report);
-    if let (Some(args), Some(refined)) = (refine, &refined) {
-        file.fit.refinement = Some(refined.info.clone());
+    if let (Some(args), Some(refined)) = (refine, &outcome.refinement) {
         if let Some(table_path) = &args.table {
-            tx.stage_table(table_path, &refined.header, &refined.rows)?;
+            let (header, rows) = coilcal::model::refine::correction_table(&refined.corrections);
+            tx.stage_table(table_path, &header, &rows)?;
         }
-        if let (Some(path), Some((header, rows))) = (&args.sensor_table, &refined.sensor) {
-            tx.stage_table(path, header, rows)?;
+        if let (Some(path), Some(sensor)) = (&args.sensor_table, &refined.sensor) {
+            let (header, rows) = coilcal::model::refine::sensor_table(sensor);
+            tx.stage_table(path, &header, &rows)?;
         }
     }
-    tx.stage_model(output, &file)?;
+    let file = &outcome.file;
+    tx.stage_model(output, file)?;
     commit(tx, &[mapping_path])?;
     crate::out!("wrote {}", output.display());
     if let Some(path) = refine.and_then(|r| r.table.as_deref()) {
@@ -263,4 +209,70 @@ fn fit_model(
         crate::out!("wrote {}", path.display());
     }
     Ok(())
+}
+
+/// The cross-validation's table: per degree the fit and held-out errors, the chosen one marked.
+fn cross_validation_table(cv: &coilcal::model::CvReport) {
+    crate::out!(
+        "cross-validation: {} folds over {}",
+        cv.folds,
+        if cv.by_placement {
+            "placements"
+        } else {
+            "readings (no placement column)"
+        }
+    );
+    let rows: Vec<Vec<String>> = cv
+        .points
+        .iter()
+        .map(|p| {
+            vec![
+                p.lmax.to_string(),
+                percent(p.fit_nrmse),
+                percent(p.cv_nrmse),
+                if p.lmax == cv.best {
+                    "<- chosen".into()
+                } else {
+                    String::new()
+                },
+            ]
+        })
+        .collect();
+    table(
+        &[
+            "lmax".into(),
+            "fit nRMSE %".into(),
+            "CV nRMSE %".into(),
+            String::new(),
+        ],
+        &rows,
+    );
+}
+
+/// The job's judgement in the words of this command's flags.
+fn refusal(e: coilcal::Error, mapping_path: &Path, max_model_nrmse: f64) -> anyhow::Error {
+    match e {
+        coilcal::Error::Refused(Refused::CannotHoldOut { lmax, coefficients }) => UsageError(format!(
+            "{}: the mapping cannot support lmax {lmax}: with a tenth of its placements held out, the \
+             rest cannot determine the {coefficients} coefficients per coil, so the model's error away from the mapped \
+             points is unknown (its in-sample nRMSE says nothing); map more placements or lower --lmax \
+             (--lmax auto chooses by cross-validation)",
+            mapping_path.display(),
+        ))
+        .into(),
+        coilcal::Error::Refused(Refused::PoorHeldOut {
+            coils, of, lmax, ..
+        }) => UsageError(format!(
+            "{}: the models of {} of {of} coils predict held-out placements worse than --max-model-nrmse \
+             {} %: {}; the mapping cannot support lmax {lmax} (too few placements, or placements that \
+             miss part of the volume). Map more placements, lower --lmax (--lmax auto chooses by \
+             cross-validation), or raise --max-model-nrmse if you accept it; nothing was written",
+            mapping_path.display(),
+            coils.len(),
+            max_model_nrmse * 100.0,
+            coils.join(", ")
+        ))
+        .into(),
+        other => other.into(),
+    }
 }

@@ -1,13 +1,11 @@
 //! `coilcal fit-model --refine-placements`: the options, and the report of
 //! [`coilcal::model::refine`] printed for the user.
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
-use anyhow::{Context, Result};
-use coilcal::io::{Mapping, ModelRefinementInfo};
-use coilcal::model::refine::{self, RefineParams};
-use coilcal::model::{FitReport, Model};
-use coilcal::Vec3;
+use anyhow::Result;
+use coilcal::jobs::fit_model::RefineOptions;
+use coilcal::model::refine::{self, RefineReport};
 
 use crate::report::table;
 
@@ -25,18 +23,6 @@ pub struct RefineArgs {
     pub sensor: Option<refine::SensorPrior>,
     /// Where to write the element corrections (`--sensor-output`), if anywhere.
     pub sensor_table: Option<PathBuf>,
-}
-
-/// What the refinement gives `fit-model` to write.
-pub struct Refined {
-    /// `model.json`'s `fit.refinement`.
-    pub info: ModelRefinementInfo,
-    /// The corrections table.
-    pub header: Vec<String>,
-    /// See `header`.
-    pub rows: Vec<Vec<String>>,
-    /// The element corrections table (header, rows), with `--refine-sensor`.
-    pub sensor: Option<(Vec<String>, Vec<Vec<String>>)>,
 }
 
 /// `--sensor-prior POSITION,ANGLE,GAIN`: as `--pose-prior`, then the gain sd as a fraction or in %.
@@ -97,27 +83,19 @@ pub fn parse_pose_prior(s: &str) -> Result<(f64, f64), String> {
     }
 }
 
-/// Refines the placements, prints what it found, and returns the model at the corrected poses.
-pub fn run(
-    mapping_path: &Path,
-    mapping: &Mapping,
-    lmax: usize,
-    origin: Option<Vec3>,
-    folds: usize,
-    args: &RefineArgs,
-) -> Result<(Model, FitReport, Refined)> {
-    let params = RefineParams {
-        lmax,
-        origin,
+/// The job's refinement options from the command's.
+pub fn options(args: &RefineArgs) -> RefineOptions {
+    RefineOptions {
         prior_position: args.prior_position,
         prior_angle: args.prior_angle,
         reference: args.reference.clone(),
-        folds,
         sensor: args.sensor,
-        ..Default::default()
-    };
-    let (model, report, _, refined) = refine::refine(mapping, &params)
-        .with_context(|| format!("{}: refining the placements", mapping_path.display()))?;
+    }
+}
+
+/// Prints what the placement refinement found: the fit before and after, the corrections, the
+/// frame's scale and the reference magnetometer's elements; its warnings on stderr.
+pub fn report(refined: &RefineReport, args: &RefineArgs) {
     let pooled = |v: &[f64]| (v.iter().map(|x| x * x).sum::<f64>() / v.len() as f64).sqrt();
     crate::out!(
         "placement refinement: {} placements, prior {:.3} mm / {:.3} deg per axis, gauge {}; {} iterations{}",
@@ -219,17 +197,6 @@ pub fn run(
     for w in &refined.warnings {
         eprintln!("warning: {w}");
     }
-    let (header, rows) = refine::correction_table(&refined.corrections);
-    Ok((
-        model,
-        report,
-        Refined {
-            info: refined.to_info(&params),
-            header,
-            rows,
-            sensor: refined.sensor.as_ref().map(refine::sensor_table),
-        },
-    ))
 }
 
 #[cfg(test)]

@@ -114,10 +114,16 @@ pub fn run(input: &Input, options: &Options) -> Result<Outcome> {
 
 /// Steps 1–3 (for a front-end that reports the fit before [`judge`] refuses it).
 pub fn fit(input: &Input, options: &Options) -> Result<Outcome> {
+    let (lmax, cross_validation) = choose_lmax(input, options)?;
+    fit_at(input, options, lmax, cross_validation)
+}
+
+/// Steps 1 and 2: the units checked, and the degree (with the cross-validation that chose it).
+pub fn choose_lmax(input: &Input, options: &Options) -> Result<(usize, Option<CvReport>)> {
     if options.check_units {
         crate::io::units::check_mapping(input.source, input.mapping)?;
     }
-    let (lmax, cross_validation) = match options.lmax {
+    Ok(match options.lmax {
         Lmax::Fixed(l) => {
             if !(1..=vsh::MAX_LMAX).contains(&l) {
                 return Err(crate::Error::InvalidOption(format!(
@@ -131,8 +137,17 @@ pub fn fit(input: &Input, options: &Options) -> Result<Outcome> {
             let cv = model::cross_validate(input.mapping, max, options.folds, options.origin)?;
             (cv.best, Some(cv))
         }
-    };
-    let (model, report, refinement, refine_params) = match &options.refine {
+    })
+}
+
+/// Step 3 at degree `lmax`: the least-squares fit, or the fit with the placements refined.
+pub fn fit_at(
+    input: &Input,
+    options: &Options,
+    lmax: usize,
+    cross_validation: Option<CvReport>,
+) -> Result<Outcome> {
+    let fitted = match &options.refine {
         None => {
             let (model, report) = model::fit(
                 input.mapping,
@@ -141,7 +156,8 @@ pub fn fit(input: &Input, options: &Options) -> Result<Outcome> {
                     origin: options.origin,
                 },
             )?;
-            (model, report, None, None)
+            let file = model.to_file(&report);
+            (model, report, None, file)
         }
         Some(r) => {
             let params = RefineParams {
@@ -155,24 +171,20 @@ pub fn fit(input: &Input, options: &Options) -> Result<Outcome> {
                 ..Default::default()
             };
             let (model, report, _, refined) = refine::refine(input.mapping, &params)?;
-            (model, report, Some(refined), Some(params))
+            let mut file = model.to_file(&report);
+            file.fit.refinement = Some(refined.to_info(&params));
+            (model, report, Some(refined), file)
         }
     };
-    let outcome = |model: Model, report: FitReport, refinement: Option<RefineReport>| {
-        let mut file = model.to_file(&report);
-        if let (Some(r), Some(p)) = (&refinement, &refine_params) {
-            file.fit.refinement = Some(r.to_info(p));
-        }
-        Outcome {
-            model,
-            report,
-            lmax,
-            cross_validation,
-            refinement,
-            file,
-        }
-    };
-    Ok(outcome(model, report, refinement))
+    let (model, report, refinement, file) = fitted;
+    Ok(Outcome {
+        model,
+        report,
+        lmax,
+        cross_validation,
+        refinement,
+        file,
+    })
 }
 
 /// Step 4: the refusal of a model whose held-out error is unknown or above `max`.
