@@ -8,9 +8,9 @@ use anyhow::{Context, Result};
 use clap::ValueEnum;
 
 use coilcal::io::{self, fmt_num};
-use coilcal::track::{
-    self, Prior, Session, StartChannel, Step, TrackParams, Tracker, Update, Windowing,
-};
+use coilcal::jobs::track as job;
+use coilcal::track::{self, Prior, Session, Step, Tracker, Update};
+use coilcal::Refused;
 
 use super::options::{non_negative, number_in, positive};
 use crate::common::{check_folder, check_outputs, commit, load_model, UsageError};
@@ -220,75 +220,58 @@ pub fn track_rows(step: &Step, tracker: &Tracker, coils: &[String]) -> Vec<Vec<S
         .collect()
 }
 
-/// The head-movement row of one step, or `None` when fewer than three non-collinear sensors were
-/// updated.
-pub fn head_row(time: f64, tracker: &Tracker) -> Option<(Vec<String>, track::HeadPosition)> {
-    let (initial, current) = tracker.sensor_positions();
-    let h = track::head_position(&initial, &current).ok()?;
+/// The head-movement row of one step: its movement, or `n/a` when fewer than three non-collinear
+/// sensors were updated.
+pub fn head_row(time: f64, head: Option<&track::HeadPosition>) -> Vec<String> {
     let mut row = vec![fmt_num(time)];
-    row.extend(h.translation.iter().map(|v| fmt_num(v * 1e3)));
-    row.extend(h.rotation.iter().map(|v| fmt_num(v.to_degrees())));
-    row.push(fmt_num(h.translation.norm() * 1e3));
-    row.push(fmt_num(h.rotation.norm().to_degrees()));
-    row.extend(h.quaternion.iter().map(|v| fmt_num(*v)));
-    row.push(fmt_num(h.rms * 1e3));
-    row.push(h.sensors.to_string());
-    Some((row, h))
-}
-
-/// The calibrated channels of the recording, in recording order; a recording channel missing from
-/// the calibration is an error, one whose calibration failed is left out with a warning.
-fn start_channels(
-    calibration_path: &Path,
-    rows: &[io::CalibrationRow],
-    channels: &[String],
-) -> Result<Vec<StartChannel>> {
-    let mut out = Vec::new();
-    for name in channels {
-        let row = rows.iter().find(|r| r.channel == *name).ok_or_else(|| {
-            UsageError(format!(
-                "channel `{name}` of the recording is not in {}; calibrate every channel of the array \
-                 first (coilcal calibrate), or remove the channel from the recording",
-                calibration_path.display()
-            ))
-        })?;
-        if row.status != "ok" {
-            eprintln!(
-                "warning: channel {name} is `{}` in {}: not tracked",
-                row.status,
-                calibration_path.display()
-            );
-            continue;
+    match head {
+        Some(h) => {
+            row.extend(h.translation.iter().map(|v| fmt_num(v * 1e3)));
+            row.extend(h.rotation.iter().map(|v| fmt_num(v.to_degrees())));
+            row.push(fmt_num(h.translation.norm() * 1e3));
+            row.push(fmt_num(h.rotation.norm().to_degrees()));
+            row.extend(h.quaternion.iter().map(|v| fmt_num(*v)));
+            row.push(fmt_num(h.rms * 1e3));
+            row.push(h.sensors.to_string());
         }
-        out.push(StartChannel {
-            name: name.clone(),
-            sensor: row.sensor.clone(),
-            position: row.position,
-            gain_vector: row.axis * row.gain,
-        });
+        None => {
+            row.extend((0..12).map(|_| "n/a".to_string()));
+            row.push("0".into());
+        }
     }
-    if out.is_empty() {
-        return Err(UsageError(format!(
-            "no channel of the recording is `ok` in {}: nothing to track",
-            calibration_path.display()
-        ))
-        .into());
-    }
-    Ok(out)
+    row
 }
 
-/// What the tracking produced: the tables being written (streamed into the transaction's staged
-/// temporaries, so that a long recording's rows are not held in memory) and the counts.
+/// The job's options from the command's.
+fn job_options(args: &TrackArgs) -> Result<job::Options> {
+    let line_frequency = match args.line_frequency {
+        "none" => None,
+        text => Some(text.parse::<f64>().ok().filter(|f| f.is_finite() && *f > 0.0).ok_or_else(|| {
+            UsageError(format!("--line-frequency must be a frequency in Hz (50, 60) or `none`, got `{text}`"))
+        })?),
+    };
+    Ok(job::Options {
+        window: args.window,
+        step: args.step,
+        update: args.update,
+        prior: args.prior,
+        process_noise: args.process_noise,
+        axis_noise: args.axis_noise,
+        false_alarm: args.false_alarm,
+        line_frequency,
+        harmonics: args.harmonics,
+        rigid: args.rigid.is_some(),
+    })
+}
+
+/// The tables being written (streamed into the transaction's staged temporaries, so that a long
+/// recording's rows are not held in memory).
 struct Trace {
     rows: io::TableWriter,
     head: Option<io::TableWriter>,
     coils: Vec<String>,
     /// The first write error; the rows after it are dropped.
     error: Option<coilcal::io::FileError>,
-    windows: usize,
-    ok: usize,
-    total: usize,
-    peak: Option<(f64, f64)>,
     /// Warnings printed so far.
     warned: usize,
 }
@@ -305,10 +288,6 @@ impl Trace {
             head,
             coils: coils.to_vec(),
             error: None,
-            windows: 0,
-            ok: 0,
-            total: 0,
-            peak: None,
             warned: 0,
         })
     }
@@ -324,41 +303,34 @@ impl Trace {
         }
     }
 
-    fn add(&mut self, step: &Step, tracker: &Tracker, print: bool) {
+    /// Writes a step's rows (and with `--rigid` its head row), and with `print` its line.
+    fn add(
+        &mut self,
+        step: &Step,
+        tracker: &Tracker,
+        head: Option<&track::HeadPosition>,
+        print: bool,
+    ) {
         for row in track_rows(step, tracker, &self.coils) {
             self.write(false, &row);
         }
-        self.windows += 1;
         let ok = step
             .channels
             .iter()
             .filter(|c| c.status == coilcal::calibrate::Status::Ok)
             .count();
-        self.ok += ok;
-        self.total += step.channels.len();
-        let rigid = self.head.is_some();
-        let head = rigid.then(|| head_row(step.time, tracker)).flatten();
         let mut line = format!("t = {:8.3} s  ok {ok}/{}", step.time, step.channels.len());
-        match head {
-            Some((row, h)) => {
-                let (t, r) = (h.translation.norm() * 1e3, h.rotation.norm().to_degrees());
-                let p = self.peak.get_or_insert((0.0, 0.0));
-                p.0 = p.0.max(t);
-                p.1 = p.1.max(r);
-                line.push_str(&format!(
-                    "  head {t:.3} mm {r:.3} deg (rms {:.3} mm)",
+        if self.head.is_some() {
+            match head {
+                Some(h) => line.push_str(&format!(
+                    "  head {:.3} mm {:.3} deg (rms {:.3} mm)",
+                    h.translation.norm() * 1e3,
+                    h.rotation.norm().to_degrees(),
                     h.rms * 1e3
-                ));
-                self.write(true, &row);
+                )),
+                None => line.push_str("  head n/a (fewer than 3 sensors)"),
             }
-            None if rigid => {
-                line.push_str("  head n/a (fewer than 3 sensors)");
-                let mut row = vec![fmt_num(step.time)];
-                row.extend((0..12).map(|_| "n/a".to_string()));
-                row.push("0".into());
-                self.write(true, &row);
-            }
-            None => {}
+            self.write(true, &head_row(step.time, head));
         }
         if print {
             crate::out!("{line}");
@@ -386,35 +358,76 @@ impl Trace {
     }
 }
 
-/// Refuses a session whose drives leave part of the recording untracked (a drive that stops
-/// early): the track would end there without a word.
-fn refuse_shortened(session: &Session, recording: &Path) -> Result<()> {
-    match session
-        .warnings()
-        .iter()
-        .find(|w| matches!(w, track::Warning::Shortened { .. }))
-    {
-        Some(w) => Err(anyhow::anyhow!(
-            "tracking {}: {w}; give every drive the whole recording (fix the sidecar `{}` if the \
-             drives ran throughout), or cut the recording to the time all drives are on",
-            recording.display(),
-            io::raw::sidecar_json(recording).display()
-        )),
-        None => Ok(()),
+/// The job's steps 1 and 2 for a recording with `channels`, `drives` and `fs`: the calibrated
+/// channels (a channel the calibration lacks, or none `ok`: refused in the words of this command)
+/// and the refusal of drives that leave part of the recording untracked. Errors other than these
+/// get `context` (offline: "tracking RECORDING").
+fn prepare(
+    args: &TrackArgs,
+    model: &coilcal::model::Model,
+    calibration: &[io::CalibrationRow],
+    (channels, drives, fs): (&[String], &[io::raw::Drive], f64),
+    context: Option<String>,
+) -> Result<job::Prepared> {
+    let prepared = job::prepare(model, calibration, channels, drives, fs)
+        .map_err(|e| refusal(e, args, context.clone()))?;
+    for w in &prepared.warnings {
+        if let job::Warning::NotTracked { channel, status } = w {
+            eprintln!(
+                "warning: channel {channel} is `{status}` in {}: not tracked",
+                args.calibration.display()
+            );
+        }
     }
+    Ok(prepared)
 }
 
-/// Refuses a tracking in which no channel was `ok` in any window.
-fn refuse_empty(trace: &Trace, recording: &Path) -> Result<()> {
-    if trace.ok == 0 {
-        return Err(anyhow::anyhow!(
-            "tracking {}: no channel was ok in any of the {} windows (see the warnings above and the \
+/// The job's refusals in the words of this command; other errors with `context`.
+fn refusal(e: coilcal::Error, args: &TrackArgs, context: Option<String>) -> anyhow::Error {
+    let calibration = args.calibration.display();
+    match e {
+        coilcal::Error::Refused(Refused::Uncalibrated { channel }) => UsageError(format!(
+            "channel `{channel}` of the recording is not in {calibration}; calibrate every channel of the array \
+             first (coilcal calibrate), or remove the channel from the recording"
+        ))
+        .into(),
+        coilcal::Error::Refused(Refused::NothingToTrack) => UsageError(format!(
+            "no channel of the recording is `ok` in {calibration}: nothing to track"
+        ))
+        .into(),
+        coilcal::Error::Refused(Refused::Shortened {
+            drive,
+            from,
+            to,
+            span,
+        }) => anyhow::anyhow!(
+            "tracking {}: {}; give every drive the whole recording (fix the sidecar `{}` if the \
+             drives ran throughout), or cut the recording to the time all drives are on",
+            args.recording.display(),
+            track::Warning::Shortened {
+                drive,
+                from,
+                to,
+                span
+            },
+            io::raw::sidecar_json(args.recording).display()
+        ),
+        coilcal::Error::Refused(Refused::NoCompleteWindow { .. }) => UsageError(format!(
+            "{} holds no complete window of {} s: nothing tracked",
+            args.recording.display(),
+            fmt_num(args.window)
+        ))
+        .into(),
+        coilcal::Error::Refused(Refused::NothingTracked { windows }) => anyhow::anyhow!(
+            "tracking {}: no channel was ok in any of the {windows} windows (see the warnings above and the \
              statuses in a run with fewer windows); nothing written",
-            recording.display(),
-            trace.windows
-        ));
+            args.recording.display(),
+        ),
+        other => match context {
+            Some(c) => anyhow::Error::from(other).context(c),
+            None => other.into(),
+        },
     }
-    Ok(())
 }
 
 fn track(args: TrackArgs) -> Result<()> {
@@ -430,79 +443,57 @@ fn track(args: TrackArgs) -> Result<()> {
     for o in &outputs {
         check_folder(o)?;
     }
-    let line_frequency = match args.line_frequency {
-        "none" => None,
-        text => Some(text.parse::<f64>().ok().filter(|f| f.is_finite() && *f > 0.0).ok_or_else(|| {
-            UsageError(format!("--line-frequency must be a frequency in Hz (50, 60) or `none`, got `{text}`"))
-        })?),
-    };
+    let options = job_options(&args)?;
     let model = load_model(args.model)?;
     let calibration = io::read_calibration(args.calibration)?;
-    let params = TrackParams {
-        update: args.update,
-        prior: args.prior,
-        process_noise: args.process_noise,
-        axis_noise: args.axis_noise,
-        false_alarm: args.false_alarm,
-        ..Default::default()
-    };
-    let windowing = Windowing {
-        window: args.window,
-        step: args.step,
-        lockin: coilcal::lockin::LockinOptions {
-            line_frequency,
-            harmonics: args.harmonics,
-            ..Default::default()
-        },
-    };
     let mut tx = io::Outputs::new();
     let context = || format!("tracking {}", args.recording.display());
-    let (duration, trace) = if !args.follow {
+    let (duration, trace, tally) = if !args.follow {
         let rec = io::read_recording(args.recording)?;
-        let driven = track::driven_model(&model, &rec.excitations).with_context(context)?;
-        let start = start_channels(args.calibration, &calibration, &rec.channels)?;
-        let mut session = Session::new(
-            &driven,
-            &start,
-            &rec.channels,
-            &rec.excitations,
+        let channels = (
+            &rec.channels[..],
+            &rec.excitations[..],
             rec.sampling_frequency,
-            windowing,
-            params,
+        );
+        let prepared = prepare(&args, &model, &calibration, channels, Some(context()))?;
+        let mut session = prepared
+            .session(&options)
+            .map_err(|e| refusal(e, &args, Some(context())))?;
+        let mut trace = Trace::new(&mut tx, &args, &prepared.model.coils)?;
+        let mut tally = job::Tally::default();
+        job::advance(
+            &mut session,
+            rec.data.view(),
+            0,
+            &mut tally,
+            &options,
+            &mut |s, t, h| trace.add(s, t, h, false),
         )
         .with_context(context)?;
-        refuse_shortened(&session, args.recording)?;
-        let mut trace = Trace::new(&mut tx, &args, &driven.coils)?;
-        session
-            .advance(rec.data.view(), 0, |s, t| trace.add(s, t, false))
-            .with_context(context)?;
         trace.warn(&session);
-        (rec.duration(), trace)
+        (rec.duration(), trace, tally)
     } else {
-        follow(&args, &model, &calibration, windowing, params, &mut tx)?
+        follow(&args, &model, &calibration, &options, &mut tx)?
     };
-    if trace.windows == 0 {
-        return Err(UsageError(format!(
-            "{} holds no complete window of {} s: nothing tracked",
-            args.recording.display(),
-            fmt_num(args.window)
-        ))
-        .into());
-    }
-    refuse_empty(&trace, args.recording)?;
-    let (windows, ok, total, peak) = (trace.windows, trace.ok, trace.total, trace.peak);
+    let tally = tally
+        .finish(args.window)
+        .map_err(|e| refusal(e, &args, None))?;
     trace.close(&mut tx)?;
     commit(tx, &inputs)?;
     crate::out!(
         "{} windows of {} s every {} s over {:.1} s; {:.1} % of channel updates ok",
-        windows,
+        tally.windows,
         fmt_num(args.window),
         fmt_num(args.step),
         duration,
-        100.0 * ok as f64 / total.max(1) as f64
+        100.0 * tally.ok as f64 / tally.total.max(1) as f64
     );
-    if let Some((t, r)) = peak {
-        crate::out!("head movement: up to {t:.2} mm and {r:.2} deg from the calibration");
+    if let Some((t, r)) = tally.peak {
+        crate::out!(
+            "head movement: up to {:.2} mm and {:.2} deg from the calibration",
+            t * 1e3,
+            r.to_degrees()
+        );
     }
     crate::out!(
         "wrote {}{}",
@@ -518,15 +509,15 @@ fn track(args: TrackArgs) -> Result<()> {
 /// and printing each window as its samples arrive, until the declared samples are in or nothing new
 /// arrived for `--idle` s. Each poll reads only the samples appended since the last one
 /// ([`io::raw::GrowingReader`]), and only the samples the next windows need are kept; warnings are
-/// printed as they are found. Returns the duration read and the trace, its tables open in `tx`.
+/// printed as they are found. Returns the duration read, the trace (its tables open in `tx`) and the
+/// counts.
 fn follow(
     args: &TrackArgs,
     model: &coilcal::model::Model,
     calibration: &[io::CalibrationRow],
-    windowing: Windowing,
-    params: TrackParams,
+    options: &job::Options,
     tx: &mut io::Outputs,
-) -> Result<(f64, Trace)> {
+) -> Result<(f64, Trace, job::Tally)> {
     let timed_out = |since: Instant| since.elapsed().as_secs_f64() > args.idle;
     // 1. Wait for a readable header and sidecar: a file not yet there or half written is retried,
     // and reported if it stays so for --idle s.
@@ -547,19 +538,13 @@ fn follow(
     let rec = reader.header().clone();
     let fs = rec.sampling_frequency;
     let declared = reader.declared_samples();
-    let driven = track::driven_model(model, &rec.excitations)?;
-    let start = start_channels(args.calibration, calibration, &rec.channels)?;
-    let mut session = Session::new(
-        &driven,
-        &start,
-        &rec.channels,
-        &rec.excitations,
-        fs,
-        windowing,
-        params,
-    )?;
-    refuse_shortened(&session, args.recording)?;
-    let mut trace = Trace::new(tx, args, &driven.coils)?;
+    let channels = (&rec.channels[..], &rec.excitations[..], fs);
+    let prepared = prepare(args, model, calibration, channels, None)?;
+    let mut session = prepared
+        .session(options)
+        .map_err(|e| refusal(e, args, None))?;
+    let mut trace = Trace::new(tx, args, &prepared.model.coils)?;
+    let mut tally = job::Tally::default();
     // 2. Track every window as its samples arrive; `buffer` holds samples `offset..` of the
     // recording, from the first one the next window needs.
     let mut buffer = ndarray::Array2::<f64>::zeros((rec.channels.len(), 0));
@@ -571,9 +556,15 @@ fn follow(
             last_growth = Instant::now();
             buffer = ndarray::concatenate(ndarray::Axis(1), &[buffer.view(), new.view()])
                 .context("appending the new samples")?;
-            session
-                .advance(buffer.view(), offset, |st, t| trace.add(st, t, true))
-                .with_context(|| format!("tracking {}", args.recording.display()))?;
+            job::advance(
+                &mut session,
+                buffer.view(),
+                offset,
+                &mut tally,
+                options,
+                &mut |st, t, h| trace.add(st, t, h, true),
+            )
+            .with_context(|| format!("tracking {}", args.recording.display()))?;
             trace.warn(&session);
             let keep = session.next_sample().clamp(offset, offset + buffer.ncols());
             buffer = buffer.slice(ndarray::s![.., keep - offset..]).to_owned();
@@ -587,7 +578,7 @@ fn follow(
                 n,
                 args.recording.display()
             );
-            return Ok((n as f64 / fs, trace));
+            return Ok((n as f64 / fs, trace, tally));
         }
         if timed_out(last_growth) {
             eprintln!(
@@ -595,7 +586,7 @@ fn follow(
                 args.recording.display(),
                 fmt_num(args.idle),
             );
-            return Ok((n as f64 / fs, trace));
+            return Ok((n as f64 / fs, trace, tally));
         }
         std::thread::sleep(POLL);
     }
