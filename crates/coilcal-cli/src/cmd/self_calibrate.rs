@@ -2,14 +2,14 @@
 //! responses of all channels to all coils, with a few reference channels of known geometry
 //! ([`coilcal::calibrate::selfcal`]).
 
-use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
-use anyhow::{Context, Result};
-use coilcal::calibrate::selfcal::{self, Reference, SelfCalParams, SelfStart};
-use coilcal::calibrate::{self, CalibrateParams, Status};
+use anyhow::Result;
+use coilcal::calibrate::selfcal;
+use coilcal::calibrate::{self, Status};
 use coilcal::io::{self, fmt_num, CalibrationRow};
-use coilcal::model::{FitReport, Model};
+use coilcal::jobs::self_calibrate as job;
+use coilcal::Refused;
 
 use super::scales;
 use crate::common::{
@@ -100,142 +100,6 @@ fn parse_reference_check(s: &str) -> Result<ReferenceCheckArg, String> {
         .ok_or_else(|| format!("`{s}` is not a number of sd > 0 (e.g. 5), nor `off`"))
 }
 
-/// The reference rows of `path`, by channel.
-fn read_references(path: &Path) -> Result<HashMap<String, Reference>> {
-    let rows = io::read_calibration(path)?;
-    let mut out = HashMap::new();
-    let mut skipped = 0;
-    for (i, r) in rows.iter().enumerate() {
-        if r.status != "ok" {
-            skipped += 1;
-            continue;
-        }
-        let finite = r
-            .position
-            .iter()
-            .chain(r.axis.iter())
-            .all(|v| v.is_finite());
-        let len = r.axis.norm();
-        if !(finite && r.gain.is_finite() && r.gain > 0.0) || (len - 1.0).abs() > 0.1 {
-            return Err(UsageError(format!(
-                "{}: reference `{}` (data row {}) needs a finite position, a unit axis and a positive gain; it has \
-                 ({}, {}, {}), axis length {len:.3}, gain {}: a reference's geometry and gain must be known",
-                path.display(),
-                r.channel,
-                i + 1,
-                fmt_num(r.position.x),
-                fmt_num(r.position.y),
-                fmt_num(r.position.z),
-                fmt_num(r.gain)
-            ))
-            .into());
-        }
-        out.insert(
-            r.channel.clone(),
-            Reference {
-                position: r.position,
-                axis: r.axis.normalize(),
-                gain: r.gain,
-            },
-        );
-    }
-    if skipped > 0 {
-        eprintln!(
-            "warning: {}: {skipped} rows whose status is not `ok` are not used as references",
-            path.display()
-        );
-    }
-    if unit_check() {
-        let points: Vec<coilcal::Vec3> = out.values().map(|r| r.position).collect();
-        io::units::check_positions(path, "reference positions", &points)?;
-    }
-    Ok(out)
-}
-
-/// Refuses references none of which is a channel of the responses (naming them), and warns of those
-/// that are not.
-fn check_reference_names(
-    path: &Path,
-    references: &HashMap<String, Reference>,
-    responses: &io::Responses,
-) -> Result<()> {
-    let mut unknown: Vec<&str> = references
-        .keys()
-        .filter(|k| !responses.channels.contains(k))
-        .map(String::as_str)
-        .collect();
-    if unknown.is_empty() {
-        return Ok(());
-    }
-    unknown.sort_unstable();
-    let listed = format!(
-        "{}{}",
-        unknown
-            .iter()
-            .take(6)
-            .copied()
-            .collect::<Vec<_>>()
-            .join(", "),
-        if unknown.len() > 6 { ", ..." } else { "" }
-    );
-    if unknown.len() == references.len() {
-        return Err(UsageError(format!(
-            "{}: none of its {} reference channels ({listed}) is a channel of the responses (e.g. {}): the \
-             reference rows' `channel` must name the responses' channels exactly (case-sensitive)",
-            path.display(),
-            unknown.len(),
-            responses.channels.iter().take(3).cloned().collect::<Vec<_>>().join(", ")
-        ))
-        .into());
-    }
-    eprintln!(
-        "warning: {}: {} reference channels have no responses and are not used: {listed}",
-        path.display(),
-        unknown.len(),
-    );
-    Ok(())
-}
-
-/// Refuses reference channels whose axis is far from their own nominal axis (channels.tsv) and close
-/// to that of another channel of their sensor: the axes of a sensor's reference rows swapped, which
-/// would otherwise show only as a fit that cannot determine the coil fields.
-fn check_reference_axes(
-    path: &Path,
-    references: &HashMap<String, Reference>,
-    channels: &[calibrate::Channel],
-) -> Result<()> {
-    let near = 30f64.to_radians().cos();
-    let far = 60f64.to_radians().cos();
-    let mut swapped: Vec<String> = Vec::new();
-    for c in channels {
-        let (Some(r), Some(own)) = (references.get(&c.name), c.nominal) else {
-            continue;
-        };
-        if r.axis.dot(&own.axis) > far {
-            continue;
-        }
-        let sibling = channels.iter().find(|o| {
-            o.name != c.name
-                && o.sensor == c.sensor
-                && o.nominal.is_some_and(|n| r.axis.dot(&n.axis) > near)
-        });
-        if let Some(o) = sibling {
-            swapped.push(format!("{} reads along {}'s nominal axis", c.name, o.name));
-        }
-    }
-    if swapped.is_empty() {
-        return Ok(());
-    }
-    Err(UsageError(format!(
-        "{}: the axes of reference channels look swapped ({}): each is more than 60° from its own nominal axis \
-         (channels.tsv) and within 30° of another channel's of its sensor; give every reference row its own \
-         channel's axis",
-        path.display(),
-        swapped.join("; ")
-    ))
-    .into())
-}
-
 /// What the reference check found (`--reference-check`).
 fn report_reference_check(rep: &selfcal::SelfCalReport, limit: Option<f64>) {
     let (Some(limit), Some(first)) = (limit, rep.reference_checks.first()) else {
@@ -297,102 +161,7 @@ pub fn run(args: Args) -> Result<()> {
     for o in &outputs {
         check_folder(o)?;
     }
-    let Inputs {
-        responses,
-        excitations,
-        channels,
-        references,
-        prior,
-    } = read_inputs(&args, &sd_path)?;
-    let template = coil_template(&args, prior.as_ref(), &responses, excitations.as_ref())?;
-    let assembled = calibrate::assemble(
-        &template,
-        &responses,
-        excitations.as_ref(),
-        channels.as_deref(),
-    )
-    .with_context(|| args.responses.display().to_string())?;
-    for w in &assembled.warnings {
-        eprintln!("warning: {w}");
-    }
-    check_reference_names(&args.references, &references, &responses)?;
-    check_reference_axes(&args.references, &references, &assembled.channels)?;
-    let refs: Vec<Option<Reference>> = assembled
-        .channels
-        .iter()
-        .map(|c| references.get(&c.name).copied())
-        .collect();
-    let params = selfcal_params(&args, &assembled, channels.as_deref());
-    if args.sessions && params.sessions.iter().all(|&s| s == 0) {
-        eprintln!(
-            "warning: --sessions: every channel of {} is in one session (no `session` column, or one value): \
-             no drift between sessions is fitted",
-            args.channels.as_deref().map_or("--channels".into(), |p| p.display().to_string())
-        );
-    }
-    let start = match &prior {
-        Some(m) => SelfStart::Prior(m),
-        None => SelfStart::Nominal,
-    };
-    let started = std::time::Instant::now();
-    let out = selfcal::self_calibrate(
-        &template.coils,
-        &assembled.excitations,
-        &assembled.channels,
-        &refs,
-        start,
-        &params,
-    )?;
-    let rep = &out.report;
-    report_fit(&args, rep, started.elapsed());
-    let results = &out.results;
-    report_uncertainty(&args, rep, results);
-    report_reference_check(rep, args.reference_check.0);
-    say_statuses(results);
-    // A run that calibrates none of its free channels has failed, whatever it writes of the references.
-    let calibrated = results
-        .iter()
-        .zip(&refs)
-        .filter(|(r, reference)| {
-            reference.is_none() && matches!(r.status, Status::Ok | Status::PoorFit)
-        })
-        .count();
-    if calibrated == 0 {
-        anyhow::bail!(
-            "no free channel could be calibrated (see the reasons above): only the references have a geometry; \
-             nothing was written"
-        );
-    }
-    write_outputs(&args, &out, &inputs)?;
-    for o in &outputs {
-        crate::out!("wrote {}", o.display());
-    }
-    Ok(())
-}
-
-/// What `self-calibrate` reads.
-struct Inputs {
-    responses: io::Responses,
-    excitations: Option<io::Excitations>,
-    channels: Option<Vec<io::ChannelInfo>>,
-    references: HashMap<String, Reference>,
-    prior: Option<Model>,
-}
-
-/// Reads the responses (refusing --current-sd without their standard errors at `sd_path`), the
-/// excitations, channels, references and prior model.
-fn read_inputs(args: &Args, sd_path: &Path) -> Result<Inputs> {
     let responses = io::read_responses(&args.responses)?;
-    if args.current_sd.is_some() && responses.sd.is_none() {
-        return Err(UsageError(format!(
-            "--current-sd: {} has no standard errors beside it ({}): the current errors are counted against \
-             the noise the standard errors give; write responses_sd.tsv (coilcal lockin does) or leave out \
-             --current-sd",
-            args.responses.display(),
-            sd_path.display()
-        ))
-        .into());
-    }
     let excitations = args
         .excitations
         .as_deref()
@@ -403,82 +172,133 @@ fn read_inputs(args: &Args, sd_path: &Path) -> Result<Inputs> {
         .as_deref()
         .map(io::read_channels)
         .transpose()?;
-    let references = read_references(&args.references)?;
+    let references = io::read_calibration(&args.references)?;
     let prior = args.model.as_deref().map(load_model).transpose()?;
-    Ok(Inputs {
-        responses,
-        excitations,
-        channels,
-        references,
-        prior,
-    })
-}
-
-/// The coils: the prior's, else every response column that is not a designed excitation, then
-/// the coils the excitations name.
-fn coil_template(
-    args: &Args,
-    prior: Option<&Model>,
-    responses: &io::Responses,
-    excitations: Option<&io::Excitations>,
-) -> Result<Model> {
-    Ok(match prior {
-        Some(m) => m.clone(),
-        None => {
-            let designed: Vec<&String> = excitations.iter().flat_map(|e| &e.names).collect();
-            let mut coils: Vec<String> = responses
-                .excitations
-                .iter()
-                .filter(|n| !designed.contains(n))
-                .cloned()
-                .collect();
-            for c in excitations.iter().flat_map(|e| &e.coils) {
-                if !coils.contains(c) {
-                    coils.push(c.clone());
-                }
-            }
-            if coils.is_empty() {
-                return Err(UsageError(format!(
-                    "{}: no single-coil column: without --model the coils are the response columns that are not \
-                     excitations of --excitations",
-                    args.responses.display()
-                ))
-                .into());
-            }
-            selfcal::coil_template(coils)?
-        }
-    })
-}
-
-/// The self-calibration's parameters from the options; `--sessions` from the channels' `session`.
-fn selfcal_params(
-    args: &Args,
-    assembled: &calibrate::Assembled,
-    channels: Option<&[io::ChannelInfo]>,
-) -> SelfCalParams {
-    SelfCalParams {
+    let input = job::Input {
+        responses: &responses,
+        references: &references,
+        references_source: &args.references,
+        channels: channels.as_deref(),
+        excitations: excitations.as_ref(),
+        prior: prior.as_ref(),
+    };
+    let options = job::Options {
         lmax: args.lmax,
-        calibrate: CalibrateParams {
-            joint: !args.separate,
-            ..Default::default()
-        },
-        sessions: if args.sessions {
-            coilcal::calibrate::session_indices(&coilcal::jobs::calibrate::sessions(
-                assembled, channels,
-            ))
-            .0
-        } else {
-            Vec::new()
-        },
+        joint: !args.separate,
         separate_runs: args.separate_runs,
+        sessions: args.sessions,
         common_drift: args.common_drift,
         tail_degrees: args.tail_degrees,
-        current_sd: args.current_sd.map_or_else(Vec::new, |sd| {
-            selfcal::designed_current_sd(&assembled.excitations, sd)
-        }),
+        current_sd: args.current_sd,
         reference_check: args.reference_check.0,
-        ..Default::default()
+        check_units: unit_check(),
+    };
+    let prepared = job::prepare(&input, &options).map_err(|e| refusal(e, &args, &sd_path))?;
+    let started = std::time::Instant::now();
+    let out = job::fit(&input, &prepared, &options)?;
+    warn(&args, &out.warnings);
+    let rep = &out.report;
+    report_fit(&args, rep, started.elapsed());
+    let results = &out.results;
+    report_uncertainty(&args, rep, results);
+    report_reference_check(rep, args.reference_check.0);
+    say_statuses(results);
+    // A run that calibrates none of its free channels has failed, whatever it writes of the references.
+    out.check().map_err(|e| refusal(e, &args, &sd_path))?;
+    write_outputs(&args, &out, &inputs)?;
+    for o in &outputs {
+        crate::out!("wrote {}", o.display());
     }
+    Ok(())
+}
+
+/// The job's warnings in the words of this command.
+fn warn(args: &Args, warnings: &[job::Warning]) {
+    let references = args.references.display();
+    for w in warnings {
+        match w {
+            job::Warning::ReferencesNotOk(n) => eprintln!(
+                "warning: {references}: {n} rows whose status is not `ok` are not used as references"
+            ),
+            job::Warning::ReferencesWithoutResponses(names) => eprintln!(
+                "warning: {references}: {} reference channels have no responses and are not used: {}{}",
+                names.len(),
+                names.iter().take(6).cloned().collect::<Vec<_>>().join(", "),
+                if names.len() > 6 { ", ..." } else { "" }
+            ),
+            job::Warning::Inputs(text) => eprintln!("warning: {text}"),
+            job::Warning::OneSession => eprintln!(
+                "warning: --sessions: every channel of {} is in one session (no `session` column, or one value): \
+                 no drift between sessions is fitted",
+                args.channels
+                    .as_deref()
+                    .map_or("--channels".into(), |p| p.display().to_string())
+            ),
+        }
+    }
+}
+
+/// The job's refusals in the words of this command; an assembly error named by its responses file.
+fn refusal(e: coilcal::Error, args: &Args, sd_path: &Path) -> anyhow::Error {
+    let references = args.references.display();
+    let refused = match e {
+        coilcal::Error::Refused(r) => r,
+        coilcal::Error::File(f) => return f.into(),
+        other => return anyhow::Error::from(other).context(args.responses.display().to_string()),
+    };
+    let text = match refused {
+        Refused::CurrentSdWithoutNoise => format!(
+            "--current-sd: {} has no standard errors beside it ({}): the current errors are counted against \
+             the noise the standard errors give; write responses_sd.tsv (coilcal lockin does) or leave out \
+             --current-sd",
+            args.responses.display(),
+            sd_path.display()
+        ),
+        Refused::BadReference {
+            channel,
+            row,
+            position,
+            axis_length,
+            gain,
+        } => format!(
+            "{references}: reference `{channel}` (data row {row}) needs a finite position, a unit axis and a positive gain; it has \
+             ({}, {}, {}), axis length {axis_length:.3}, gain {}: a reference's geometry and gain must be known",
+            fmt_num(position[0]),
+            fmt_num(position[1]),
+            fmt_num(position[2]),
+            fmt_num(gain)
+        ),
+        Refused::NoSingleCoil => format!(
+            "{}: no single-coil column: without --model the coils are the response columns that are not \
+             excitations of --excitations",
+            args.responses.display()
+        ),
+        Refused::NoReferenceMatches {
+            references: names,
+            examples,
+        } => format!(
+            "{references}: none of its {} reference channels ({}{}) is a channel of the responses (e.g. {}): the \
+             reference rows' `channel` must name the responses' channels exactly (case-sensitive)",
+            names.len(),
+            names.iter().take(6).cloned().collect::<Vec<_>>().join(", "),
+            if names.len() > 6 { ", ..." } else { "" },
+            examples.join(", ")
+        ),
+        Refused::SwappedReferenceAxes(pairs) => format!(
+            "{references}: the axes of reference channels look swapped ({}): each is more than 60° from its own nominal axis \
+             (channels.tsv) and within 30° of another channel's of its sensor; give every reference row its own \
+             channel's axis",
+            pairs.join("; ")
+        ),
+        Refused::NoFreeChannel => {
+            return anyhow::anyhow!(
+                "no free channel could be calibrated (see the reasons above): only the references have a geometry; \
+                 nothing was written"
+            )
+        }
+        other => return coilcal::Error::Refused(other).into(),
+    };
+    UsageError(text).into()
 }
 
 /// The log of the fit: its size, how well the references fix the gauge, the residual.
@@ -625,26 +445,12 @@ fn say_statuses(results: &[calibrate::ChannelResult]) {
 }
 
 /// Stages and commits calibration.tsv and, with `--model-output`, the estimated coil models.
-fn write_outputs(args: &Args, out: &selfcal::SelfCalibration, inputs: &[&Path]) -> Result<()> {
-    let rep = &out.report;
-    let results = &out.results;
-    let rows: Vec<CalibrationRow> = results.iter().map(calibration_row).collect();
+fn write_outputs(args: &Args, out: &job::Outcome, inputs: &[&Path]) -> Result<()> {
+    let rows: Vec<CalibrationRow> = out.results.iter().map(calibration_row).collect();
     let mut tx = io::Outputs::new();
     tx.stage_calibration(&args.output, &rows)?;
     if let Some(path) = &args.model_output {
-        let report = FitReport {
-            nrmse: rep.coil_nrmse.clone(),
-            energy_share: (0..out.model.coils.len())
-                .map(|c| {
-                    let beta: Vec<f64> = out.model.coefficients.column(c).iter().copied().collect();
-                    out.model.energy_share(&beta)
-                })
-                .collect(),
-            condition: rep.condition,
-            points: rep.points,
-            cv_nrmse: None,
-        };
-        tx.stage_model(path, &out.model.to_file(&report))?;
+        tx.stage_model(path, &out.model_file())?;
     }
     commit(tx, inputs)
 }

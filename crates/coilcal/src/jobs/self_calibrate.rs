@@ -167,6 +167,26 @@ impl Outcome {
 
 /// Self-calibrates the array (the module doc's steps).
 pub fn run(input: &Input, options: &Options) -> Result<Outcome> {
+    let prepared = prepare(input, options)?;
+    let outcome = fit(input, &prepared, options)?;
+    outcome.check()?;
+    Ok(outcome)
+}
+
+/// Steps 1 and 2's result: what the joint fit takes.
+pub struct Prepared {
+    /// The coils (the prior model, or a template of the coils without coefficients).
+    pub template: Model,
+    /// The excitations and channels as the fits take them.
+    pub assembled: calibrate::Assembled,
+    /// Each channel's reference, if it is one.
+    pub references: Vec<Option<Reference>>,
+    /// What is worth telling so far.
+    pub warnings: Vec<Warning>,
+}
+
+/// Steps 1 and 2: the references and the coils, the inputs assembled.
+pub fn prepare(input: &Input, options: &Options) -> Result<Prepared> {
     if options.current_sd.is_some() && input.responses.sd.is_none() {
         return Err(Refused::CurrentSdWithoutNoise.into());
     }
@@ -190,8 +210,20 @@ pub fn run(input: &Input, options: &Options) -> Result<Outcome> {
         .iter()
         .map(|c| references.get(&c.name).copied())
         .collect();
+    Ok(Prepared {
+        template,
+        assembled,
+        references: refs,
+        warnings,
+    })
+}
+
+/// Step 3: the joint fit (the outcome's warnings are the prepared ones and the fit's).
+pub fn fit(input: &Input, prepared: &Prepared, options: &Options) -> Result<Outcome> {
+    let mut warnings = prepared.warnings.clone();
+    let assembled = &prepared.assembled;
     let sessions = if options.sessions {
-        let names = super::calibrate::sessions(&assembled, input.channels);
+        let names = super::calibrate::sessions(assembled, input.channels);
         calibrate::session_indices(&names).0
     } else {
         Vec::new()
@@ -220,32 +252,39 @@ pub fn run(input: &Input, options: &Options) -> Result<Outcome> {
         None => SelfStart::Nominal,
     };
     let out = selfcal::self_calibrate(
-        &template.coils,
+        &prepared.template.coils,
         &assembled.excitations,
         &assembled.channels,
-        &refs,
+        &prepared.references,
         start,
         &params,
     )?;
-    let is_reference: Vec<bool> = refs.iter().map(Option::is_some).collect();
-    let outcome = Outcome {
+    Ok(Outcome {
         results: out.results,
         model: out.model,
         report: out.report,
-        is_reference,
+        is_reference: prepared.references.iter().map(Option::is_some).collect(),
         warnings,
-    };
-    // Every fitted free channel counts (a failed reference check leaves them `poor-fit`, with sd).
-    let calibrated = outcome
-        .results
-        .iter()
-        .zip(&outcome.is_reference)
-        .filter(|(r, reference)| !**reference && matches!(r.status, Status::Ok | Status::PoorFit))
-        .count();
-    if calibrated == 0 {
-        return Err(Refused::NoFreeChannel.into());
+    })
+}
+
+impl Outcome {
+    /// Step 4: the refusal of a run that calibrated none of its free channels (a failed reference
+    /// check leaves them `poor-fit`, with sd: they count).
+    pub fn check(&self) -> Result<()> {
+        let calibrated = self
+            .results
+            .iter()
+            .zip(&self.is_reference)
+            .filter(|(r, reference)| {
+                !**reference && matches!(r.status, Status::Ok | Status::PoorFit)
+            })
+            .count();
+        if calibrated == 0 {
+            return Err(Refused::NoFreeChannel.into());
+        }
+        Ok(())
     }
-    Ok(outcome)
 }
 
 /// Step 1: the usable reference rows, by channel.
