@@ -39,6 +39,8 @@
 //! - [`jobs`]: one call per user job (calibrate, ...), with typed options, outcomes and warnings:
 //!   what the command-line tool and the Python package call.
 
+#![warn(missing_docs)]
+
 pub mod align;
 pub mod calibrate;
 pub mod compare;

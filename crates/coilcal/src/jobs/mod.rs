@@ -15,6 +15,36 @@
 //! - [`self_calibrate`]: the coils' fields and every channel's geometry together, with a few references.
 //! - [`track`]: every channel's position and gain window by window from a multiplexed recording.
 //!
+//! # Examples
+//!
+//! The paper's chain on its simulated lab: VSH models of the coils from the fluxgate mapping, then
+//! the OPM array calibrated from its single-coil responses, starting from the CAD geometry.
+//!
+//! ```
+//! use std::path::Path;
+//! use coilcal::jobs::{calibrate, fit_model, CoilModel};
+//! use coilcal::sim::paper::{PaperConfig, PaperLab};
+//!
+//! let lab = PaperLab::new(&PaperConfig::default())?;
+//! let input = fit_model::Input { mapping: &lab.mapping, source: Path::new("mapping.tsv") };
+//! let fitted = fit_model::run(&input, &fit_model::Options::default())?;
+//! let model = CoilModel::from_vsh(fitted.model, fitted.file);
+//!
+//! let responses = lab.opm_responses(None)?;
+//! let input = calibrate::Input {
+//!     model: &model,
+//!     responses: &responses,
+//!     excitations: None,
+//!     channels: Some(&lab.opm_cad),
+//! };
+//! let outcome = calibrate::run(&input, &calibrate::Options::default())?;
+//! assert_eq!(outcome.ok(), 48);
+//! for w in &outcome.warnings {
+//!     eprintln!("warning: {w}");
+//! }
+//! # Ok::<(), coilcal::Error>(())
+//! ```
+//!
 //! Option values that front-ends spell as words (`--final-fit auto`, `final_fit="auto"`) implement
 //! [`std::str::FromStr`] and [`std::fmt::Display`] with one spelling, given by [`Words`].
 
