@@ -3,6 +3,7 @@
 use crate::calibrate::scales::DesignedScales;
 use crate::calibrate::{DesignedTilt, FinalFit, Stage};
 use crate::compare::Alignment;
+use crate::design::mapping::Criterion;
 use crate::lockin::AmplitudeSlope;
 use crate::track::{Prior, Update};
 
@@ -72,8 +73,21 @@ spelled!(
     Alignment,
     AmplitudeSlope,
     Update,
-    Prior
+    Prior,
+    Criterion
 );
+
+impl Words for Criterion {
+    const WHAT: &'static str = "criterion";
+    const WORDS: &'static [(&'static str, Self, &'static str)] = &[
+        (
+            "a",
+            Criterion::A,
+            "Minimise tr M⁻¹ (the model's field variance over the mapped ball).",
+        ),
+        ("d", Criterion::D, "Maximise det M."),
+    ];
+}
 
 impl Words for Update {
     const WHAT: &'static str = "update";
@@ -240,5 +254,6 @@ mod tests {
         round_trip::<AmplitudeSlope>();
         round_trip::<Update>();
         round_trip::<Prior>();
+        round_trip::<Criterion>();
     }
 }
