@@ -757,20 +757,26 @@ fn refresh_table(data: &mut GroupData, exc: &[Excitation]) {
     }
 }
 
+/// Where the normal equations are formed: the frame, the coefficients at unit radius x_kj = β_kj
+/// R^(l−1) and the drifts d_rj.
+struct Point<'a> {
+    frame: &'a Frame<'a>,
+    x: &'a DMatrix<f64>,
+    drift: &'a DMatrix<f64>,
+}
+
 /// Adds a group's observations to the per-excitation sums M_e = Σ w² a aᵀ and m_e = Σ w ρ a (over
 /// every channel), and, for a free group with Jacobian `jg`, returns W_g = J_Bᵀ J_g and its
-/// per-excitation parts Q_e.
-#[allow(clippy::too_many_arguments)]
+/// per-excitation parts Q_e, at `at`.
 fn add_coefficient_terms(
-    frame: &Frame,
-    x: &DMatrix<f64>,
-    drift: &DMatrix<f64>,
+    at: &Point,
     data: &GroupData,
     rho: &DVector<f64>,
     leads: &[DVector<f64>],
     sums: &mut [(DMatrix<f64>, DVector<f64>)],
     jg: Option<&DMatrix<f64>>,
 ) -> Option<(DMatrix<f64>, Couplings)> {
+    let (frame, x, drift) = (at.frame, at.x, at.drift);
     let k = frame.k();
     // Q_e = Σ (−w a) J_row per excitation of the group.
     let mut q: Couplings = BTreeMap::new();
@@ -820,11 +826,14 @@ fn normal(
     let exc = frame.excitations(&model, drift);
     let k = frame.k();
     let n = frame.coils.len();
-    let kn = k * n;
-    let ng = frame.n_global_full();
     // The coefficients at unit radius, x_kj = β_kj R^(l−1): the leads' units.
     let scale = frame.coefficient_scale();
     let x = DMatrix::from_fn(k, n, |kk, j| beta[(kk, j)] * scale[kk]);
+    let at = Point {
+        frame,
+        x: &x,
+        drift,
+    };
     let mut sums = vec![(DMatrix::zeros(k, k), DVector::zeros(k)); exc.len()];
     let mut cost = 0.0;
     for f in fixed.iter_mut() {
@@ -833,7 +842,7 @@ fn normal(
         let rho = p.residuals()?;
         cost += rho.norm_squared();
         let leads = [frame.lead(&model, &f.position, &f.gain)];
-        add_coefficient_terms(frame, &x, drift, &f.data, &rho, &leads, &mut sums, None);
+        add_coefficient_terms(&at, &f.data, &rho, &leads, &mut sums, None);
     }
     let mut out = Vec::with_capacity(groups.len());
     let mut couplings = Vec::with_capacity(groups.len());
@@ -848,24 +857,45 @@ fn normal(
             .iter()
             .map(|gc| frame.lead(&model, &g.position, gc))
             .collect();
-        let (w_g, q) = add_coefficient_terms(
-            frame,
-            &x,
-            drift,
-            &g.data,
-            &rho,
-            &leads,
-            &mut sums,
-            Some(&jac),
-        )
-        .expect("a Jacobian was given");
+        let (w_g, q) = add_coefficient_terms(&at, &g.data, &rho, &leads, &mut sums, Some(&jac))
+            .expect("a Jacobian was given");
         let u = jac.transpose() * &jac;
         let bg = jac.transpose() * &rho;
         out.push((u, bg, w_g));
         couplings.push(q);
     }
-    // V = Σ_e (ĩ_e ĩ_eᵀ) ⊗ M_e and b = J_Bᵀ ρ = −Σ_e ĩ_e ⊗ m_e (∂ρ/∂x_kj = −w ĩ_ej a_k, ĩ the
-    // currents as they flowed); for the drifts of run r > 0, ∂ρ/∂d_rj = −w i_ej a·x_j.
+    let (mut v, mut b) = coefficient_block(&at, &sums);
+    if let Some(t) = frame.reduction() {
+        let tt = t.transpose();
+        v = &tt * v * &t;
+        b = &tt * b;
+        for (_, _, w) in out.iter_mut() {
+            *w = &tt * &*w;
+        }
+    }
+    Some(Normal {
+        cost,
+        v,
+        b,
+        groups: out,
+        grads: sums.iter().map(|(_, mv)| mv.clone()).collect(),
+        sums: sums.into_iter().map(|(m, _)| m).collect(),
+        q: couplings,
+    })
+}
+
+/// The coefficients' and drifts' block of the normal equations (per-coil layout) from the
+/// per-excitation sums `sums` (M_e, m_e): V = Σ_e (ĩ_e ĩ_eᵀ) ⊗ M_e and b = J_Bᵀ ρ = −Σ_e ĩ_e ⊗ m_e
+/// (∂ρ/∂x_kj = −w ĩ_ej a_k, ĩ the currents as they flowed); for the drifts of run r > 0,
+/// ∂ρ/∂d_rj = −w i_ej a·x_j.
+fn coefficient_block(
+    at: &Point,
+    sums: &[(DMatrix<f64>, DVector<f64>)],
+) -> (DMatrix<f64>, DVector<f64>) {
+    let (frame, x, drift) = (at.frame, at.x, at.drift);
+    let (k, n) = (frame.k(), frame.coils.len());
+    let kn = k * n;
+    let ng = frame.n_global_full();
     let mut v = DMatrix::zeros(ng, ng);
     let mut b = DVector::zeros(ng);
     for (e, (m, mv)) in sums.iter().enumerate() {
@@ -904,23 +934,7 @@ fn normal(
             }
         }
     }
-    if let Some(t) = frame.reduction() {
-        let tt = t.transpose();
-        v = &tt * v * &t;
-        b = &tt * b;
-        for (_, _, w) in out.iter_mut() {
-            *w = &tt * &*w;
-        }
-    }
-    Some(Normal {
-        cost,
-        v,
-        b,
-        groups: out,
-        grads: sums.iter().map(|(_, mv)| mv.clone()).collect(),
-        sums: sums.into_iter().map(|(m, _)| m).collect(),
-        q: couplings,
-    })
+    (v, b)
 }
 
 /// Solves a symmetric positive-definite system after Jacobi equilibration; `None` if not definite.
@@ -995,19 +1009,16 @@ fn step(
 /// G = Jᵀ J_t diag(σ) and Z = H⁻¹ G by the Schur complement. Returns tr((I − P) F Fᵀ) = ‖F‖² −
 /// tr(Gᵀ Z) (the residual the omitted fields leave, at unit amplitude) and Z's group blocks (`None`
 /// for a singular group), in the solver's scaled parameters; given the current errors' columns,
-/// with the cross Gram F_tᵀ F_i.
-#[allow(clippy::too_many_arguments)]
+/// with the cross Gram F_tᵀ F_i. Leaves the tables of `state`'s groups and references at the
+/// extended frame's excitations.
 fn truncation_term(
     frame: &Frame,
-    beta: &DMatrix<f64>,
-    drift: &DMatrix<f64>,
-    groups: &mut [Group],
-    fixed: &mut [Fixed],
-    group_parts: &[Option<(DMatrix<f64>, DMatrix<f64>)>],
-    s_inv: &DMatrix<f64>,
+    state: &mut State,
+    schur: &Schur,
     degrees: usize,
     currents: Option<&CurrentCols>,
 ) -> Option<TailTerm> {
+    let (beta, drift) = (&state.beta, &state.drift);
     let lmax_ext = (frame.lmax + degrees).min(vsh::MAX_LMAX);
     if lmax_ext == frame.lmax {
         return None;
@@ -1026,7 +1037,7 @@ fn truncation_term(
     let (k, kx, n) = (frame.k(), ext.k(), frame.coils.len());
     let mut beta_ext = DMatrix::zeros(kx, n);
     beta_ext.view_mut((0, 0), (k, n)).copy_from(beta);
-    let nx = normal(&ext, &beta_ext, drift, groups, fixed)?;
+    let nx = normal(&ext, &beta_ext, drift, &mut state.groups, &mut state.fixed)?;
     // Fit index → extended index; the omitted coefficients with their prior sd.
     let ng = frame.n_global();
     let map: Vec<usize> = (0..ng)
@@ -1079,7 +1090,7 @@ fn truncation_term(
         out
     });
     Some(TailTerm {
-        term: sandwich(g_b, g_g, norm_f2, group_parts, s_inv),
+        term: sandwich(g_b, g_g, norm_f2, &schur.group_parts, &schur.s_inv),
         cross,
     })
 }
@@ -1460,7 +1471,9 @@ fn group_key(c: &Channel, joint: bool) -> &str {
     }
 }
 
-/// [`self_calibrate`] without the reference check.
+/// [`self_calibrate`] without the reference check: the inputs' checks, the runs, who takes part
+/// and where they start, what the references and the data determine, the start's refinement, the
+/// joint fit, its uncertainty and the results (module doc), a step each.
 fn fit_jointly(
     coils: &[String],
     excitations: &[Excitation],
@@ -1469,6 +1482,105 @@ fn fit_jointly(
     start: SelfStart,
     params: &SelfCalParams,
 ) -> Result<SelfCalibration, Error> {
+    check_inputs(coils, excitations, channels, references, params)?;
+    // Runs and the fit's excitations (pairs of an input excitation and its run), the channels'
+    // responses renumbered to them.
+    let runs = runs(
+        excitations,
+        channels,
+        &params.sessions,
+        params.separate_runs,
+    )?;
+    let (excitations, channels) = (&runs.excitations[..], &runs.channels[..]);
+    let mut roster = Roster::new(channels, references);
+    let starts = roster.start(coils, excitations, channels, start, params)?;
+    let (prior, previous) = match start {
+        SelfStart::Prior(m) => (Some(m), None),
+        SelfStart::Nominal => (None, None),
+        SelfStart::Solution(s) => (None, Some(s)),
+    };
+    // The coefficients to start from, about their own origin.
+    let start_model = prior.or(previous.map(|s| &s.model));
+    let (origin, radius) = origin_and_radius(&roster, &starts, start_model, params)?;
+    let gauge_sv = check_gauge(&roster.ref_list, &origin, radius, params.gauge_tolerance)?;
+    let members = sensor_groups(channels, &roster.free, params.calibrate.joint);
+    check_runs_tied(
+        channels,
+        &runs,
+        &roster.refs,
+        &members,
+        params.separate_runs,
+    )?;
+    let counts = count_unknowns(
+        channels,
+        &roster,
+        &members,
+        runs.keys.len(),
+        coils.len(),
+        params,
+    )?;
+    let frame = Frame {
+        coils,
+        currents: excitations.iter().map(|e| e.currents.clone()).collect(),
+        names: excitations.iter().map(|e| e.name.clone()).collect(),
+        origin,
+        radius,
+        lmax: params.lmax,
+        run: runs.run.clone(),
+        runs: runs.keys.len(),
+        common: params.common_drift,
+    };
+    let (beta, drift) = start_coefficients(&frame, previous, start_model)?;
+    let exc0 = frame.excitations(&frame.model(&beta), &drift);
+    let mut state = State {
+        groups: start_groups(&exc0, channels, &members, &starts),
+        fixed: held_references(&exc0, channels, &roster),
+        beta,
+        drift,
+    };
+    // Without a prior at the origin: coefficients linear, then each channel alone, twice.
+    let prior_usable = start_model.is_some_and(|m| (m.origin - origin).norm() == 0.0);
+    refine_start(&frame, &mut state, channels, params, prior_usable)?;
+    let mut fitted = joint_fit(&frame, state, params)?;
+    let schur = schur_inverse(&fitted.nm, params)?;
+    let known_noise = fitted.state.groups.iter().all(|g| g.data.known_noise)
+        && fitted.state.fixed.iter().all(|f| f.data.known_noise);
+    let dof = counts.observations.saturating_sub(counts.unknowns).max(1);
+    let components = variance_components(
+        &frame,
+        &mut fitted,
+        &schur,
+        &runs.source,
+        params,
+        known_noise,
+        dof,
+    );
+    let joint = Joint {
+        frame: &frame,
+        channels,
+        params,
+        run_keys: &runs.keys,
+        gauge_sv,
+        start_kind: starts.kind,
+        condition: schur.condition,
+        counts,
+        known_noise,
+        dof,
+    };
+    Ok(joint.finish(fitted, &schur, &components, roster))
+}
+
+/// The inputs' checks before anything is fitted: one reference entry per channel, lmax in range
+/// and a normal matrix (also the tail term's) within [`MAX_NORMAL_BYTES`], every excitation's
+/// currents one per coil, and [`SelfCalParams::current_sd`] of one row per excitation and one
+/// finite sd ≥ 0 per coil.
+fn check_inputs(
+    coils: &[String],
+    excitations: &[Excitation],
+    channels: &[Channel],
+    references: &[Option<Reference>],
+    params: &SelfCalParams,
+) -> Result<(), Error> {
     if references.len() != channels.len() {
         return Err(Error::Inconsistent(format!(
             "{} reference entries for {} channels",
@@ -1508,57 +1620,102 @@ fn fit_jointly(
             "a current's sd is {bad}: it must be finite and at least 0"
         )));
     }
-    let n_coils = coils.len();
-    let k = vsh::n_coeffs(params.lmax);
-    // Runs and the fit's excitations (pairs of an input excitation and its run), the channels'
-    // responses renumbered to them.
-    let Runs {
-        keys: run_keys,
-        run,
-        source,
-        excitations: fit_excitations,
-        channels: fit_channels,
-    } = runs(
-        excitations,
-        channels,
-        &params.sessions,
-        params.separate_runs,
-    )?;
-    let (excitations, channels) = (&fit_excitations[..], &fit_channels[..]);
-    let mut results: Vec<Option<ChannelResult>> = vec![None; channels.len()];
-    fn usable(c: &Channel) -> Vec<&super::Response> {
-        c.responses.iter().filter(|r| r.value.is_finite()).collect()
-    }
-    // Channels that can take part.
-    let mut refs = Vec::new();
-    let mut free = Vec::new();
-    for (i, c) in channels.iter().enumerate() {
-        let resp = usable(c);
-        if c.excluded {
-            results[i] = Some(ChannelResult::failed(
-                c,
-                Status::Excluded,
-                "marked bad in channels.tsv".into(),
-            ));
-        } else if let Some(why) = super::channel_fault(&resp) {
-            results[i] = Some(ChannelResult::failed(c, Status::BadInput, why));
-        } else if references[i].is_some() {
-            refs.push(i);
-        } else {
-            free.push(i);
+    Ok(())
+}
+
+/// A channel's finite responses.
+fn usable(c: &Channel) -> Vec<&super::Response> {
+    c.responses.iter().filter(|r| r.value.is_finite()).collect()
+}
+
+/// Who takes part in the joint fit: the reference channels and the free ones, and the result of
+/// every channel settled before the fit (excluded, unusable, or its start failed).
+struct Roster {
+    /// Per channel, its result where it is settled before the fit.
+    results: Vec<Option<ChannelResult>>,
+    /// The reference channels (indices), in input order.
+    refs: Vec<usize>,
+    /// Their known geometry and gain, in the order of `refs`.
+    ref_list: Vec<Reference>,
+    /// The free channels (indices), in input order.
+    free: Vec<usize>,
+}
+
+/// Where the free channels start: per channel, its position and vector gain (`None` for a
+/// reference or a channel that does not take part), and what they came from.
+struct Starts {
+    at: Vec<Option<(Vec3, Vec3)>>,
+    kind: Start,
+}
+
+impl Roster {
+    /// The channels that can take part: not excluded, with usable responses
+    /// ([`super::channel_fault`]); references where `references` gives their geometry.
+    fn new(channels: &[Channel], references: &[Option<Reference>]) -> Self {
+        let mut results: Vec<Option<ChannelResult>> = vec![None; channels.len()];
+        let mut refs = Vec::new();
+        let mut free = Vec::new();
+        for (i, c) in channels.iter().enumerate() {
+            let resp = usable(c);
+            if c.excluded {
+                results[i] = Some(ChannelResult::failed(
+                    c,
+                    Status::Excluded,
+                    "marked bad in channels.tsv".into(),
+                ));
+            } else if let Some(why) = super::channel_fault(&resp) {
+                results[i] = Some(ChannelResult::failed(c, Status::BadInput, why));
+            } else if references[i].is_some() {
+                refs.push(i);
+            } else {
+                free.push(i);
+            }
+        }
+        let ref_list: Vec<Reference> = refs.iter().map(|&i| references[i].expect("ref")).collect();
+        Roster {
+            results,
+            refs,
+            ref_list,
+            free,
         }
     }
-    let ref_list: Vec<Reference> = refs.iter().map(|&i| references[i].expect("ref")).collect();
 
-    // The start: positions and gains of the free channels, the coefficients, the origin.
-    let (prior, previous) = match start {
-        SelfStart::Prior(m) => (Some(m), None),
-        SelfStart::Nominal => (None, None),
-        SelfStart::Solution(s) => (None, Some(s)),
-    };
-    let mut starts: Vec<Option<(Vec3, Vec3)>> = vec![None; channels.len()];
-    let mut start_kind = Start::Nominal;
-    if let Some(prior) = prior {
+    /// The start of the free channels (module doc, "The fit"): each calibrated with a prior model,
+    /// a previous solution's estimate, or the nominal geometry; a free channel without a start is
+    /// settled (its failed start) and leaves the fit.
+    fn start(
+        &mut self,
+        coils: &[String],
+        excitations: &[Excitation],
+        channels: &[Channel],
+        start: SelfStart,
+        params: &SelfCalParams,
+    ) -> Result<Starts, Error> {
+        let starts = match start {
+            SelfStart::Prior(prior) => Starts {
+                at: self.start_from_prior(prior, coils, excitations, channels, params)?,
+                kind: Start::FirstOrder,
+            },
+            SelfStart::Solution(prev) => self.start_from_solution(prev, coils, channels)?,
+            SelfStart::Nominal => Starts {
+                at: self.start_from_nominal(channels),
+                kind: Start::Nominal,
+            },
+        };
+        self.free.retain(|&i| starts.at[i].is_some());
+        Ok(starts)
+    }
+
+    /// Each free channel calibrated with the prior model ([`calibrate`]); one whose calibration is
+    /// neither `ok` nor `poor-fit` keeps it as its result, with why.
+    fn start_from_prior(
+        &mut self,
+        prior: &Model,
+        coils: &[String],
+        excitations: &[Excitation],
+        channels: &[Channel],
+        params: &SelfCalParams,
+    ) -> Result<Vec<Option<(Vec3, Vec3)>>, Error> {
         if prior.coils != coils {
             return Err(Error::Inconsistent(format!(
                 "the prior model's coils ({}) are not the excitations' ({})",
@@ -1566,13 +1723,14 @@ fn fit_jointly(
                 coils.join(", ")
             )));
         }
+        let mut starts = vec![None; channels.len()];
         let exc: Vec<Excitation> = excitations
             .iter()
             .map(|e| Excitation::from_currents(prior, &e.name, &e.currents))
             .collect();
-        let chans: Vec<Channel> = free.iter().map(|&i| channels[i].clone()).collect();
+        let chans: Vec<Channel> = self.free.iter().map(|&i| channels[i].clone()).collect();
         let res = calibrate(prior, &exc, &chans, &params.calibrate);
-        for (&i, r) in free.iter().zip(res) {
+        for (&i, r) in self.free.iter().zip(res) {
             if matches!(r.status, Status::Ok | Status::PoorFit) {
                 starts[i] = Some((r.position, r.gain_vector));
             } else {
@@ -1581,11 +1739,20 @@ fn fit_jointly(
                     "the start (calibration with the prior model) failed: {}",
                     r.message.clone().unwrap_or_default()
                 ));
-                results[i] = Some(r);
+                self.results[i] = Some(r);
             }
         }
-        start_kind = Start::FirstOrder;
-    } else if let Some(prev) = previous {
+        Ok(starts)
+    }
+
+    /// Each free channel at its estimate in a previous self-calibration of the same inputs; one
+    /// left out of that fit keeps its result there.
+    fn start_from_solution(
+        &mut self,
+        prev: &SelfCalibration,
+        coils: &[String],
+        channels: &[Channel],
+    ) -> Result<Starts, Error> {
         if prev.model.coils != coils || prev.results.len() != channels.len() {
             return Err(Error::Inconsistent(format!(
                 "the previous self-calibration has {} coils and {} channels, these inputs {} and {}",
@@ -1600,7 +1767,11 @@ fn fit_jointly(
                 "the previous self-calibration does not say which channels took part".into(),
             ));
         }
-        for &i in &free {
+        let mut starts = Starts {
+            at: vec![None; channels.len()],
+            kind: Start::Nominal,
+        };
+        for &i in &self.free {
             let r = &prev.results[i];
             let finite = r
                 .position
@@ -1608,24 +1779,30 @@ fn fit_jointly(
                 .chain(r.gain_vector.iter())
                 .all(|v| v.is_finite());
             if prev.took_part[i] && finite {
-                starts[i] = Some((r.position, r.gain_vector));
-                start_kind = r.start;
+                starts.at[i] = Some((r.position, r.gain_vector));
+                starts.kind = r.start;
             } else {
                 // Left out of that fit (its start failed), so out of this one: as it was.
-                results[i] = Some(r.clone());
+                self.results[i] = Some(r.clone());
             }
         }
-    } else {
-        let g0 = if ref_list.is_empty() {
+        Ok(starts)
+    }
+
+    /// Each free channel at its nominal geometry, its gain the references' mean (1 without
+    /// references); one without a nominal geometry is `no-start`.
+    fn start_from_nominal(&mut self, channels: &[Channel]) -> Vec<Option<(Vec3, Vec3)>> {
+        let mut starts = vec![None; channels.len()];
+        let g0 = if self.ref_list.is_empty() {
             1.0
         } else {
-            ref_list.iter().map(|r| r.gain).sum::<f64>() / ref_list.len() as f64
+            self.ref_list.iter().map(|r| r.gain).sum::<f64>() / self.ref_list.len() as f64
         };
-        for &i in &free {
+        for &i in &self.free {
             match channels[i].nominal {
                 Some(Nominal { position, axis }) => starts[i] = Some((position, axis * g0)),
                 None => {
-                    results[i] = Some(ChannelResult::failed(
+                    self.results[i] = Some(ChannelResult::failed(
                         &channels[i],
                         Status::NoStart,
                         "no nominal geometry in channels.tsv and no prior model to start from"
@@ -1634,17 +1811,30 @@ fn fit_jointly(
                 }
             }
         }
+        starts
     }
-    free.retain(|&i| starts[i].is_some());
-    let mut positions: Vec<Vec3> = free.iter().map(|&i| starts[i].expect("kept").0).collect();
-    positions.extend(ref_list.iter().map(|r| r.position));
+}
+
+/// The expansion origin o and reference radius R: [`SelfCalParams::origin`], else the start
+/// model's origin, else the mean of the start positions (free channels' and references'); R the
+/// largest distance of one of them from o, at least 1 mm. An error where no channel takes part.
+fn origin_and_radius(
+    roster: &Roster,
+    starts: &Starts,
+    start_model: Option<&Model>,
+    params: &SelfCalParams,
+) -> Result<(Vec3, f64), Error> {
+    let mut positions: Vec<Vec3> = roster
+        .free
+        .iter()
+        .map(|&i| starts.at[i].expect("kept").0)
+        .collect();
+    positions.extend(roster.ref_list.iter().map(|r| r.position));
     if positions.is_empty() {
         return Err(Error::NotEnoughData(
             "no channel could take part in the self-calibration".into(),
         ));
     }
-    // The coefficients to start from, about their own origin.
-    let start_model = prior.or(previous.map(|s| &s.model));
     let origin = params
         .origin
         .or(start_model.map(|m| m.origin))
@@ -1654,9 +1844,18 @@ fn fit_jointly(
         .map(|p| (p - origin).norm())
         .fold(0.0, f64::max)
         .max(1e-3);
+    Ok((origin, radius))
+}
 
-    // What the references fix.
-    let (modes, gauge_sv) = gauge_modes(&ref_list, &origin, radius, params.gauge_tolerance);
+/// What the references fix ([`gauge_modes`], module doc): the singular values of their gauge
+/// matrix, or an error naming the gauge modes they leave free.
+fn check_gauge(
+    ref_list: &[Reference],
+    origin: &Vec3,
+    radius: f64,
+    tolerance: f64,
+) -> Result<Vec<f64>, Error> {
+    let (modes, gauge_sv) = gauge_modes(ref_list, origin, radius, tolerance);
     if !modes.is_empty() {
         return Err(Error::Unidentifiable(format!(
             "the {} reference channels do not fix the gauge of the self-calibration: the responses cannot tell \
@@ -1667,22 +1866,36 @@ fn fit_jointly(
             modes.join("; or ")
         )));
     }
+    Ok(gauge_sv)
+}
 
-    // Groups of free channels by sensor.
+/// The free channels `free` grouped by sensor ([`group_key`]), groups in order of first
+/// appearance.
+fn sensor_groups(channels: &[Channel], free: &[usize], joint: bool) -> Vec<Vec<usize>> {
     let mut group_of: HashMap<&str, usize> = HashMap::new();
     let mut members: Vec<Vec<usize>> = Vec::new();
-    for &i in &free {
-        let key = group_key(&channels[i], params.calibrate.joint);
+    for &i in free {
+        let key = group_key(&channels[i], joint);
         let g = *group_of.entry(key).or_insert_with(|| {
             members.push(Vec::new());
             members.len() - 1
         });
         members[g].push(i);
     }
+    members
+}
 
-    // Every run beyond the first needs what fixes its common scale (module doc).
-    let runs_n = run_keys.len();
-    for (r, key) in run_keys.iter().enumerate().skip(1) {
+/// Every run beyond the first needs what fixes its common scale (module doc, "Session drift"): a
+/// reference channel with a response in it, or a sensor with responses in it and in another run.
+fn check_runs_tied(
+    channels: &[Channel],
+    runs: &Runs,
+    refs: &[usize],
+    members: &[Vec<usize>],
+    separate: bool,
+) -> Result<(), Error> {
+    let run = &runs.run;
+    for (r, key) in runs.keys.iter().enumerate().skip(1) {
         let in_run = |i: usize| {
             channels[i]
                 .responses
@@ -1704,22 +1917,45 @@ fn fit_jointly(
                 "{} has no reference channel and no sensor also recorded in another run: the drift of its \
                  coil currents cannot be told from its channels' gains; give it a reference channel, or do \
                  not model drift (one session)",
-                describe_run(key, params.separate_runs)
+                describe_run(key, separate)
             )));
         }
     }
+    Ok(())
+}
 
-    // Unknowns against data.
-    let drifts = (runs_n - 1) * if params.common_drift { 1 } else { n_coils };
+/// The fit's size (module doc, "What the data determine").
+struct Counts {
+    /// K N coefficients, the drifts, 3 per free sensor position and 3 per free channel gain.
+    unknowns: usize,
+    /// Independent responses: per channel taking part, at most one per coil.
+    data: usize,
+    /// Responses used.
+    observations: usize,
+}
+
+/// The unknowns against the data ([`Counts`]): an error where the unknowns are not fewer, with
+/// the largest lmax that the channels could carry.
+fn count_unknowns(
+    channels: &[Channel],
+    roster: &Roster,
+    members: &[Vec<usize>],
+    runs: usize,
+    n_coils: usize,
+    params: &SelfCalParams,
+) -> Result<Counts, Error> {
+    let k = vsh::n_coeffs(params.lmax);
+    let (free, refs) = (&roster.free, &roster.refs);
+    let drifts = (runs - 1) * if params.common_drift { 1 } else { n_coils };
     let unknowns = k * n_coils + drifts + 3 * members.len() + 3 * free.len();
     let data: usize = free
         .iter()
-        .chain(&refs)
+        .chain(refs)
         .map(|&i| usable(&channels[i]).len().min(n_coils))
         .sum();
     let observations: usize = free
         .iter()
-        .chain(&refs)
+        .chain(refs)
         .map(|&i| usable(&channels[i]).len())
         .sum();
     if unknowns >= data {
@@ -1745,18 +1981,23 @@ fn fit_jointly(
             }
         )));
     }
+    Ok(Counts {
+        unknowns,
+        data,
+        observations,
+    })
+}
 
-    let frame = Frame {
-        coils,
-        currents: excitations.iter().map(|e| e.currents.clone()).collect(),
-        names: excitations.iter().map(|e| e.name.clone()).collect(),
-        origin,
-        radius,
-        lmax: params.lmax,
-        run: run.clone(),
-        runs: runs_n,
-        common: params.common_drift,
-    };
+/// The coefficients β (K × N) and drifts d (runs × N) to start from: the previous solution's
+/// drifts (zero otherwise), and the start model's coefficients (truncated or padded to lmax) where
+/// it is about the frame's origin (zero otherwise: the first coefficient solve of
+/// [`refine_start`] starts them).
+fn start_coefficients(
+    frame: &Frame,
+    previous: Option<&SelfCalibration>,
+    start_model: Option<&Model>,
+) -> Result<(DMatrix<f64>, DMatrix<f64>), Error> {
+    let (runs_n, n_coils, k) = (frame.runs, frame.coils.len(), frame.k());
     let mut drift = DMatrix::zeros(runs_n, n_coils);
     if let Some(prev) = previous {
         let d = &prev.report.drift;
@@ -1773,90 +2014,169 @@ fn fit_jointly(
         let rows = prior.coefficients.nrows().min(k);
         // The prior about its own origin; about another origin it is only a start through the
         // first coefficient solve below.
-        if (prior.origin - origin).norm() == 0.0 {
+        if (prior.origin - frame.origin).norm() == 0.0 {
             beta.view_mut((0, 0), (rows, n_coils))
                 .copy_from(&prior.coefficients.rows(0, rows));
         }
     }
-    let exc0 = frame.excitations(&frame.model(&beta), &drift);
-    let chan_refs: Vec<&Channel> = channels.iter().collect();
-    let mut groups: Vec<Group> = members
+    Ok((beta, drift))
+}
+
+/// The free sensor groups at their start: the mean start position of their channels and each
+/// channel's start gain, their data on the excitations `exc`.
+fn start_groups(
+    exc: &[Excitation],
+    channels: &[Channel],
+    members: &[Vec<usize>],
+    starts: &Starts,
+) -> Vec<Group> {
+    members
         .iter()
         .map(|m| {
-            let chans: Vec<&Channel> = m.iter().map(|&i| chan_refs[i]).collect();
-            let position =
-                m.iter().map(|&i| starts[i].expect("kept").0).sum::<Vec3>() / m.len() as f64;
+            let chans: Vec<&Channel> = m.iter().map(|&i| &channels[i]).collect();
+            let position = m
+                .iter()
+                .map(|&i| starts.at[i].expect("kept").0)
+                .sum::<Vec3>()
+                / m.len() as f64;
             Group {
                 members: m.clone(),
-                data: GroupData::new(&exc0, &chans),
+                data: GroupData::new(exc, &chans),
                 position,
-                gains: m.iter().map(|&i| starts[i].expect("kept").1).collect(),
+                gains: m.iter().map(|&i| starts.at[i].expect("kept").1).collect(),
             }
         })
-        .collect();
-    let mut fixed: Vec<Fixed> = refs
+        .collect()
+}
+
+/// The reference channels, held at their given position and vector gain **g** = g n, their data
+/// on the excitations `exc`.
+fn held_references(exc: &[Excitation], channels: &[Channel], roster: &Roster) -> Vec<Fixed> {
+    roster
+        .refs
         .iter()
-        .zip(&ref_list)
+        .zip(&roster.ref_list)
         .map(|(&i, r)| Fixed {
             index: i,
-            data: GroupData::new(&exc0, &[chan_refs[i]]),
+            data: GroupData::new(exc, &[&channels[i]]),
             position: r.position,
             gain: r.axis.normalize() * r.gain,
         })
-        .collect();
+        .collect()
+}
 
-    // Without a prior at the origin: coefficients linear, then each channel alone, twice.
-    let numerical = |what: &str| Error::Numerical(format!("self-calibration: {what}"));
-    let prior_usable = start_model.is_some_and(|m| (m.origin - origin).norm() == 0.0);
+/// The joint fit's unknowns as they stand (coefficients β, drifts d, the free groups) and the
+/// references it holds.
+struct State {
+    beta: DMatrix<f64>,
+    drift: DMatrix<f64>,
+    groups: Vec<Group>,
+    fixed: Vec<Fixed>,
+}
+
+/// An error of the self-calibration's numerics.
+fn numerical(what: &str) -> Error {
+    Error::Numerical(format!("self-calibration: {what}"))
+}
+
+/// The start's refinement (module doc, "The fit"): the coefficients solved linearly at the start
+/// geometry (δx from the normal equations with the groups fixed); without a usable prior (one about
+/// the frame's origin), then each sensor group calibrated alone with those coefficients from where
+/// it is ([`calibrate`] from the nominal geometry), twice, and the coefficients solved again.
+fn refine_start(
+    frame: &Frame,
+    state: &mut State,
+    channels: &[Channel],
+    params: &SelfCalParams,
+    prior_usable: bool,
+) -> Result<(), Error> {
     let rounds = if prior_usable { 0 } else { 2 };
     for round in 0..=rounds {
-        let nm = normal(&frame, &beta, &drift, &mut groups, &mut fixed)
-            .ok_or_else(|| numerical("non-finite residuals at the start"))?;
+        let nm = normal(
+            frame,
+            &state.beta,
+            &state.drift,
+            &mut state.groups,
+            &mut state.fixed,
+        )
+        .ok_or_else(|| numerical("non-finite residuals at the start"))?;
         let (dx, _) = step(&nm, 0.0, true).ok_or_else(|| {
             numerical("the coefficients cannot be solved at the start geometry (too few channels?)")
         })?;
-        (beta, drift, _) = apply(&frame, &beta, &drift, &[], &dx, &[]);
+        (state.beta, state.drift, _) = apply(frame, &state.beta, &state.drift, &[], &dx, &[]);
         if round == rounds {
             break;
         }
-        let model = frame.model(&beta);
-        let exc = frame.excitations(&model, &drift);
-        let mut cp = params.calibrate.clone();
-        cp.prefer_nominal = true;
-        let chans: Vec<Channel> = groups
-            .iter()
-            .flat_map(|g| {
-                g.members.iter().zip(&g.gains).map(|(&i, gv)| {
-                    let mut c = channels[i].clone();
-                    c.nominal = Some(Nominal {
-                        position: g.position,
-                        axis: gv.normalize(),
-                    });
-                    c
-                })
+        recalibrate_groups(frame, state, channels, params);
+    }
+    Ok(())
+}
+
+/// Each free group calibrated alone ([`calibrate`], from its current geometry as the nominal one)
+/// with the current coefficients and drifts; a group whose results are all finite moves to them.
+fn recalibrate_groups(
+    frame: &Frame,
+    state: &mut State,
+    channels: &[Channel],
+    params: &SelfCalParams,
+) {
+    let model = frame.model(&state.beta);
+    let exc = frame.excitations(&model, &state.drift);
+    let mut cp = params.calibrate.clone();
+    cp.prefer_nominal = true;
+    let chans: Vec<Channel> = state
+        .groups
+        .iter()
+        .flat_map(|g| {
+            g.members.iter().zip(&g.gains).map(|(&i, gv)| {
+                let mut c = channels[i].clone();
+                c.nominal = Some(Nominal {
+                    position: g.position,
+                    axis: gv.normalize(),
+                });
+                c
             })
+        })
+        .collect();
+    let res = calibrate(&model, &exc, &chans, &cp);
+    let mut it = res.into_iter();
+    for g in state.groups.iter_mut() {
+        let rs: Vec<ChannelResult> = (0..g.members.len())
+            .map(|_| it.next().expect("one per channel"))
             .collect();
-        let res = calibrate(&model, &exc, &chans, &cp);
-        let mut it = res.into_iter();
-        for g in groups.iter_mut() {
-            let rs: Vec<ChannelResult> = (0..g.members.len())
-                .map(|_| it.next().expect("one per channel"))
-                .collect();
-            let good = rs.iter().all(|r| {
-                r.position
-                    .iter()
-                    .chain(r.gain_vector.iter())
-                    .all(|v| v.is_finite())
-            });
-            if good {
-                g.position = rs[0].position;
-                g.gains = rs.iter().map(|r| r.gain_vector).collect();
-            }
+        let good = rs.iter().all(|r| {
+            r.position
+                .iter()
+                .chain(r.gain_vector.iter())
+                .all(|v| v.is_finite())
+        });
+        if good {
+            g.position = rs[0].position;
+            g.gains = rs.iter().map(|r| r.gain_vector).collect();
         }
     }
+}
 
-    // The joint fit.
-    let nm = normal(&frame, &beta, &drift, &mut groups, &mut fixed)
+/// The joint fit's end: the state, its normal equations, and how the fit went.
+struct Fitted {
+    state: State,
+    nm: Normal,
+    /// ρᵀρ at the start.
+    cost_start: f64,
+    /// How the iteration ended.
+    out: damped::Outcome,
+}
+
+/// The joint fit (module doc, "The fit"): Levenberg–Marquardt over the coefficients, drifts and
+/// free groups from `state`, each step by the Schur complement ([`step`]).
+fn joint_fit(frame: &Frame, state: State, params: &SelfCalParams) -> Result<Fitted, Error> {
+    let State {
+        beta,
+        drift,
+        mut groups,
+        mut fixed,
+    } = state;
+    let nm = normal(frame, &beta, &drift, &mut groups, &mut fixed)
         .ok_or_else(|| numerical("non-finite residuals at the start"))?;
     let cost_start = nm.cost;
     let mut state = (beta, drift, groups, nm);
@@ -1869,7 +2189,7 @@ fn fit_jointly(
         |s, lambda| {
             let (beta, drift, groups, nm) = s;
             let (dx, dp) = step(nm, lambda, false)?;
-            let (nb, ndrift, states) = apply(&frame, beta, drift, groups, &dx, &dp);
+            let (nb, ndrift, states) = apply(frame, beta, drift, groups, &dx, &dp);
             let mut trial: Vec<Group> = groups
                 .iter()
                 .zip(states)
@@ -1885,40 +2205,51 @@ fn fit_jointly(
                     gains,
                 })
                 .collect();
-            let tn = normal(&frame, &nb, &ndrift, &mut trial, &mut fixed)?;
+            let tn = normal(frame, &nb, &ndrift, &mut trial, &mut fixed)?;
             Some((nb, ndrift, trial, tn))
         },
         |s, t| *s = t,
     );
-    let (beta, drift, mut groups, nm) = state;
-    let (iterations, converged, last_decrease) = (out.iterations, out.converged, out.last_decrease);
+    let (beta, drift, groups, nm) = state;
+    Ok(Fitted {
+        state: State {
+            beta,
+            drift,
+            groups,
+            fixed,
+        },
+        nm,
+        cost_start,
+        out,
+    })
+}
 
-    // Uncertainty: Schur complement at λ = 0.
-    let n_obs = observations;
-    let p = unknowns;
-    let rss = nm.cost;
-    let known_noise =
-        groups.iter().all(|g| g.data.known_noise) && fixed.iter().all(|f| f.data.known_noise);
-    let dof = n_obs.saturating_sub(p).max(1);
-    let sigma2 = if known_noise {
-        (rss / dof as f64).max(1.0)
-    } else {
-        rss / dof as f64
-    };
+/// The Schur complement at the minimum (λ = 0; module doc, "Uncertainty").
+struct Schur {
+    /// Per group, U_g⁻¹ and U_g⁻¹ W_gᵀ; `None` for a singular block.
+    group_parts: Vec<Option<(DMatrix<f64>, DMatrix<f64>)>>,
+    /// S⁻¹, S = V − Σ_g W_g U_g⁻¹ W_gᵀ.
+    s_inv: DMatrix<f64>,
+    /// The condition number of the equilibrated S.
+    condition: f64,
+}
+
+/// [`Schur`] of the normal equations `nm`: S = V − Σ_g W_g U_g⁻¹ W_gᵀ over the groups whose U_g is
+/// invertible, S⁻¹ = D Q Λ⁻¹ Qᵀ D from the eigen-decomposition Q Λ Qᵀ of the equilibrated D S D
+/// (D = diag(S)^(−1/2)); an error where the channels cannot determine the coefficients (a
+/// coefficient no channel sees, or an eigenvalue at most [`SelfCalParams::rank_tolerance`] of the
+/// largest).
+fn schur_inverse(nm: &Normal, params: &SelfCalParams) -> Result<Schur, Error> {
     let mut s = nm.v.clone();
-    let mut group_parts = Vec::with_capacity(groups.len());
-    let mut singular_groups = vec![false; groups.len()];
-    for (gi, (u, _, w)) in nm.groups.iter().enumerate() {
+    let mut group_parts = Vec::with_capacity(nm.groups.len());
+    for (u, _, w) in nm.groups.iter() {
         match u.clone().try_inverse() {
             Some(uinv) => {
                 let uinv_wt = &uinv * w.transpose();
                 s -= w * &uinv_wt;
                 group_parts.push(Some((uinv, uinv_wt)));
             }
-            None => {
-                singular_groups[gi] = true;
-                group_parts.push(None);
-            }
+            None => group_parts.push(None),
         }
     }
     let d: Vec<f64> = (0..s.nrows())
@@ -1959,42 +2290,64 @@ fn fit_jointly(
         q * lam * q.transpose()
     };
     let s_inv = DMatrix::from_fn(s.nrows(), s.ncols(), |i, j| inv_eq[(i, j)] * d[i] * d[j]);
+    Ok(Schur {
+        group_parts,
+        s_inv,
+        condition,
+    })
+}
 
-    // The designed excitations' current errors, of known size, and the fields omitted beyond
-    // lmax, of a known shape: their variance components and σ₀² from the residual
-    // (components.rs: fitted together when both are counted).
-    let current = if known_noise {
-        current_term(&frame, &beta, &drift, &nm, &source, &params.current_sd).map(
-            |(mut cols, g_b, g_g, f2)| {
-                let term = sandwich(g_b, g_g, f2, &group_parts, &s_inv);
-                // Ũ_iᵀ ρ = F_iᵀ ρ − Z_iᵀ Jᵀ ρ: exact where the fit stopped short of Jᵀρ = 0
-                // (the components weigh it by C⁺, whose small eigenvalues would magnify the rest).
-                cols.proj -= term.z_b.transpose() * &nm.b;
-                for (z, (_, bg, _)) in term.z_g.iter().zip(&nm.groups) {
-                    if let Some(z) = z {
-                        cols.proj -= z.transpose() * bg;
-                    }
-                }
-                (cols, term)
-            },
-        )
+/// The uncertainty's variance components (module doc, "Uncertainty"): Σ = σ₀² H⁻¹ + τ² Z Zᵀ +
+/// κ² Z_i Z_iᵀ.
+struct Components {
+    sigma2: f64,
+    tau2: f64,
+    kappa2: f64,
+    /// The truncation's term, where counted.
+    tail: Option<TailTerm>,
+    /// The designed excitations' current errors' columns and term, where counted.
+    current: Option<(CurrentCols, Term)>,
+    /// R = tr((I − P) F Fᵀ) of the truncation (0 where not counted).
+    tail_resid: f64,
+    /// R_i of the current errors (0 where not counted).
+    current_resid: f64,
+}
+
+/// The designed excitations' current errors, of known size, and the fields omitted beyond lmax,
+/// of a known shape: their variance components and σ₀² from the residual ρᵀρ with `dof` degrees of
+/// freedom (components.rs: fitted together when both are counted). Without known noise σ² =
+/// ρᵀρ/dof alone; with it and neither term, max(1, ρᵀρ/dof).
+fn variance_components(
+    frame: &Frame,
+    fitted: &mut Fitted,
+    schur: &Schur,
+    source: &[usize],
+    params: &SelfCalParams,
+    known_noise: bool,
+    dof: usize,
+) -> Components {
+    let rss = fitted.nm.cost;
+    let sigma2 = if known_noise {
+        (rss / dof as f64).max(1.0)
     } else {
-        None
+        rss / dof as f64
     };
-    let tail = if known_noise && params.tail_degrees > 0 {
-        truncation_term(
-            &frame,
-            &beta,
-            &drift,
-            &mut groups,
-            &mut fixed,
-            &group_parts,
-            &s_inv,
-            params.tail_degrees,
-            current.as_ref().map(|(cols, _)| cols),
-        )
+    let (current, tail) = if known_noise {
+        let current = current_error_term(frame, fitted, schur, source, &params.current_sd);
+        let tail = (params.tail_degrees > 0)
+            .then(|| {
+                truncation_term(
+                    frame,
+                    &mut fitted.state,
+                    schur,
+                    params.tail_degrees,
+                    current.as_ref().map(|(cols, _)| cols),
+                )
+            })
+            .flatten();
+        (current, tail)
     } else {
-        None
+        (None, None)
     };
     let (sigma2, tau2, kappa2) = if known_noise {
         let c = components::estimate(
@@ -2007,210 +2360,351 @@ fn fit_jointly(
     } else {
         (sigma2, 0.0, 0.0)
     };
-    let tail_resid = tail.as_ref().map_or(0.0, |t| t.term.resid);
-    let current_resid = current.as_ref().map_or(0.0, |(_, t)| t.resid);
-    let model_share = tau2 * tail_resid / rss;
+    Components {
+        sigma2,
+        tau2,
+        kappa2,
+        tail_resid: tail.as_ref().map_or(0.0, |t| t.term.resid),
+        current_resid: current.as_ref().map_or(0.0, |(_, t)| t.resid),
+        tail,
+        current,
+    }
+}
 
-    // Results.
-    let model = frame.model(&beta);
-    let exc = frame.excitations(&model, &drift);
-    let converged_all = converged;
-    let mut covariances = Vec::new();
-    for (gi, g) in groups.iter_mut().enumerate() {
-        refresh_table(&mut g.data, &exc);
-        let prob = g.data.problem(&model, g.position, &g.gains);
-        let cov = group_parts[gi].as_ref().map(|(uinv, uinv_wt)| {
-            let mut c = uinv + uinv_wt * &s_inv * uinv_wt.transpose();
-            if let Some(Some(z)) = tail.as_ref().map(|t| &t.term.z_g[gi]) {
-                c += z * z.transpose() * (tau2 / sigma2);
+/// The current errors' term ([`current_term`]) through the fit ([`sandwich`]), with Ũ_iᵀ ρ =
+/// F_iᵀ ρ − Z_iᵀ Jᵀ ρ; `None` where no current has an error.
+fn current_error_term(
+    frame: &Frame,
+    fitted: &Fitted,
+    schur: &Schur,
+    source: &[usize],
+    sd: &[Vec<f64>],
+) -> Option<(CurrentCols, Term)> {
+    let (beta, drift, nm) = (&fitted.state.beta, &fitted.state.drift, &fitted.nm);
+    current_term(frame, beta, drift, nm, source, sd).map(|(mut cols, g_b, g_g, f2)| {
+        let term = sandwich(g_b, g_g, f2, &schur.group_parts, &schur.s_inv);
+        // Ũ_iᵀ ρ = F_iᵀ ρ − Z_iᵀ Jᵀ ρ: exact where the fit stopped short of Jᵀρ = 0
+        // (the components weigh it by C⁺, whose small eigenvalues would magnify the rest).
+        cols.proj -= term.z_b.transpose() * &nm.b;
+        for (z, (_, bg, _)) in term.z_g.iter().zip(&nm.groups) {
+            if let Some(z) = z {
+                cols.proj -= z.transpose() * bg;
             }
-            if let Some(Some(z)) = current.as_ref().map(|(_, t)| &t.z_g[gi]) {
-                c += z * z.transpose() * (kappa2 / sigma2);
-            }
-            // Scaled → physical: position by R (the model's scale), gains by their size.
-            let mut units = vec![radius; 3];
-            for gv in &g.gains {
-                units.extend([gv.norm(); 3]);
-            }
-            DMatrix::from_fn(c.nrows(), c.ncols(), |i, j| {
-                c[(i, j)] * units[i] * units[j] * sigma2
-            })
-        });
-        if let Some(matrix) = &cov {
-            covariances.push(SensorCovariance {
-                channels: g.members.clone(),
-                matrix: matrix.clone(),
-            });
         }
-        for (c, &i) in g.members.iter().enumerate() {
-            let gv = prob.gain(c);
-            let (mut num, mut den) = (0.0, 0.0);
-            for o in g.data.observations.iter().filter(|o| o.channel == c) {
-                num += (o.y - prob.predict(o)).powi(2);
-                den += o.y * o.y;
-            }
-            let rel = (num / den).sqrt();
-            let (sd_pos, sd_angle, sd_gain) =
-                cov.as_ref().map_or((f64::NAN, f64::NAN, f64::NAN), |cv| {
-                    fit::standard_deviations(cv, c, &gv)
+        (cols, term)
+    })
+}
+
+/// What the results of the fitted and the held channels read.
+struct Joint<'a> {
+    frame: &'a Frame<'a>,
+    channels: &'a [Channel],
+    params: &'a SelfCalParams,
+    /// The runs, in order.
+    run_keys: &'a [RunKey],
+    /// The references' gauge matrix's singular values, largest first.
+    gauge_sv: Vec<f64>,
+    /// What the free channels started from.
+    start_kind: Start,
+    /// The condition number of the equilibrated S ([`Schur::condition`]).
+    condition: f64,
+    counts: Counts,
+    /// Whether every response has a known standard error.
+    known_noise: bool,
+    /// The residual's degrees of freedom, max(1, n − p).
+    dof: usize,
+}
+
+impl Joint<'_> {
+    /// The self-calibration from the fit's end: every channel's result ([`Joint::free_results`],
+    /// [`Joint::held_results`], and those of `roster` settled before the fit), which channels
+    /// took part, and the report.
+    fn finish(
+        self,
+        mut fitted: Fitted,
+        schur: &Schur,
+        components: &Components,
+        mut roster: Roster,
+    ) -> SelfCalibration {
+        let (frame, channels, params) = (self.frame, self.channels, self.params);
+        let covariances = self.free_results(&mut fitted, schur, components, &mut roster.results);
+        let (coil_nrmse, points) = self.held_results(&mut fitted.state, &mut roster.results);
+        let mut took_part = vec![false; channels.len()];
+        for i in fitted
+            .state
+            .groups
+            .iter()
+            .flat_map(|g| g.members.iter().copied())
+            .chain(fitted.state.fixed.iter().map(|f| f.index))
+        {
+            took_part[i] = true;
+        }
+        let (counts, dof, known_noise) = (&self.counts, self.dof, self.known_noise);
+        let rss = fitted.nm.cost;
+        let model = frame.model(&fitted.state.beta);
+        SelfCalibration {
+            model,
+            results: roster
+                .results
+                .into_iter()
+                .map(|r| r.expect("every channel has a result"))
+                .collect(),
+            report: SelfCalReport {
+                unknowns: counts.unknowns,
+                data: counts.data,
+                observations: counts.observations,
+                references: roster.refs.len(),
+                fitted: roster.free.len(),
+                gauge_singular_values: self.gauge_sv,
+                iterations: fitted.out.iterations,
+                converged: fitted.out.converged,
+                cost_start: fitted.cost_start,
+                cost_end: rss,
+                residual_sd: (rss / dof as f64).sqrt(),
+                condition: schur.condition,
+                coil_nrmse,
+                points,
+                reference_radius: frame.radius,
+                runs: self
+                    .run_keys
+                    .iter()
+                    .map(|k| describe_run(k, params.separate_runs))
+                    .collect(),
+                drift: (0..self.run_keys.len())
+                    .map(|r| fitted.state.drift.row(r).iter().copied().collect())
+                    .collect(),
+                model_error_share: components.tau2 * components.tail_resid / rss,
+                current_error_share: components.kappa2 * components.current_resid / rss,
+                current_error_scale: components.kappa2.sqrt(),
+                noise_scale: if known_noise {
+                    components.sigma2.sqrt()
+                } else {
+                    f64::NAN
+                },
+                known_noise,
+                reference_checks: Vec::new(),
+                references_consistent: None,
+            },
+            covariances,
+            took_part,
+        }
+    }
+
+    /// Each free group's covariance and its channels' results (into `results`): the covariance
+    /// Σ_gg = σ₀² (U_g⁻¹ + U_g⁻¹ W_gᵀ S⁻¹ W_g U_g⁻¹) + τ² Z_g Z_gᵀ + κ² Z_i,g Z_i,gᵀ in physical
+    /// units (position by R, gains by their size), the sd from it, the relative residual
+    /// ‖y − ŷ‖/‖y‖ and the status ([`Joint::status`]). Returns the covariances of the groups that
+    /// have one.
+    fn free_results(
+        &self,
+        fitted: &mut Fitted,
+        schur: &Schur,
+        comps: &Components,
+        results: &mut [Option<ChannelResult>],
+    ) -> Vec<SensorCovariance> {
+        let frame = self.frame;
+        let model = frame.model(&fitted.state.beta);
+        let exc = frame.excitations(&model, &fitted.state.drift);
+        let mut covariances = Vec::new();
+        for (gi, g) in fitted.state.groups.iter_mut().enumerate() {
+            refresh_table(&mut g.data, &exc);
+            let prob = g.data.problem(&model, g.position, &g.gains);
+            let cov = group_covariance(frame, g, gi, schur, comps);
+            if let Some(matrix) = &cov {
+                covariances.push(SensorCovariance {
+                    channels: g.members.clone(),
+                    matrix: matrix.clone(),
                 });
-            let outside = (g.position - origin).norm() > params.calibrate.max_radius * radius;
-            let finite = g.position.iter().chain(gv.iter()).all(|v| v.is_finite());
-            let (status, message) = if !finite || !converged_all {
-                (
-                    Status::NotConverged,
-                    Some(if finite {
-                        format!(
-                            "the joint fit did not converge in {iterations} iterations (the cost still falls by \
-                             {last_decrease:.1e} of itself per iteration): the data fix the array weakly (smallest \
-                             singular value of the references' gauge matrix {:.2}, condition of the coefficients \
-                             {condition:.1e}); add references at more places, lower lmax, or allow more iterations",
-                            gauge_sv.last().copied().unwrap_or(f64::NAN)
-                        )
-                    } else {
-                        "the joint fit did not converge (non-finite parameters)".to_string()
-                    }),
-                )
-            } else if singular_groups[gi] {
-                (
-                    Status::Unidentifiable,
-                    Some(
-                        "the responses cannot determine this sensor's parameters (singular block)"
-                            .to_string(),
-                    ),
-                )
-            } else if outside {
-                (
-                    Status::OutsideModel,
-                    Some(format!(
-                        "fitted position is {:.1} mm from the origin, beyond {:.2} x the array's radius",
-                        (g.position - origin).norm() * 1e3,
-                        params.calibrate.max_radius
-                    )),
-                )
-            } else if rel.is_nan() || rel > params.calibrate.max_rel_residual {
-                (
-                    Status::PoorFit,
-                    Some(format!(
-                        "the joint fit leaves a relative residual of {rel:.3} (at most {} accepted)",
-                        params.calibrate.max_rel_residual
-                    )),
-                )
-            } else {
-                (Status::Ok, None)
-            };
-            results[i] = Some(ChannelResult {
-                channel: channels[i].name.clone(),
-                sensor: channels[i].sensor.clone(),
-                position: g.position,
-                gain_vector: gv,
-                sd_pos,
-                sd_angle,
-                sd_gain,
-                rel_residual: rel,
+            }
+            for (c, &i) in g.members.iter().enumerate() {
+                let gv = prob.gain(c);
+                let (mut num, mut den) = (0.0, 0.0);
+                for o in g.data.observations.iter().filter(|o| o.channel == c) {
+                    num += (o.y - prob.predict(o)).powi(2);
+                    den += o.y * o.y;
+                }
+                let rel = (num / den).sqrt();
+                let (sd_pos, sd_angle, sd_gain) =
+                    cov.as_ref().map_or((f64::NAN, f64::NAN, f64::NAN), |cv| {
+                        fit::standard_deviations(cv, c, &gv)
+                    });
+                let singular = schur.group_parts[gi].is_none();
+                let (status, message) = self.status(&fitted.out, g.position, &gv, singular, rel);
+                let channel = &self.channels[i];
+                results[i] = Some(ChannelResult {
+                    channel: channel.name.clone(),
+                    sensor: channel.sensor.clone(),
+                    position: g.position,
+                    gain_vector: gv,
+                    sd_pos,
+                    sd_angle,
+                    sd_gain,
+                    rel_residual: rel,
+                    misfit: f64::NAN,
+                    status,
+                    message,
+                    start: self.start_kind,
+                    tilt: super::TiltOutcome::NotAsked,
+                    final_fit: super::FinalFitChoice::NotAsked,
+                });
+            }
+        }
+        covariances
+    }
+
+    /// A free channel's status, and why where it is not `ok`, in this order: `not-converged` (the
+    /// joint fit, or non-finite numbers), `unidentifiable` (its group's block `singular`),
+    /// `outside-model` (further than [`CalibrateParams::max_radius`] reference radii from the
+    /// origin), `poor-fit` (a relative residual `rel` above [`CalibrateParams::max_rel_residual`]).
+    fn status(
+        &self,
+        out: &damped::Outcome,
+        position: Vec3,
+        gain: &Vec3,
+        singular: bool,
+        rel: f64,
+    ) -> (Status, Option<String>) {
+        let (params, origin) = (self.params, self.frame.origin);
+        let radius = self.frame.radius;
+        let outside = (position - origin).norm() > params.calibrate.max_radius * radius;
+        let finite = position.iter().chain(gain.iter()).all(|v| v.is_finite());
+        if !finite || !out.converged {
+            (
+                Status::NotConverged,
+                Some(if finite {
+                    let (iterations, last_decrease) = (out.iterations, out.last_decrease);
+                    let condition = self.condition;
+                    format!(
+                        "the joint fit did not converge in {iterations} iterations (the cost still falls by \
+                         {last_decrease:.1e} of itself per iteration): the data fix the array weakly (smallest \
+                         singular value of the references' gauge matrix {:.2}, condition of the coefficients \
+                         {condition:.1e}); add references at more places, lower lmax, or allow more iterations",
+                        self.gauge_sv.last().copied().unwrap_or(f64::NAN)
+                    )
+                } else {
+                    "the joint fit did not converge (non-finite parameters)".to_string()
+                }),
+            )
+        } else if singular {
+            (
+                Status::Unidentifiable,
+                Some(
+                    "the responses cannot determine this sensor's parameters (singular block)"
+                        .to_string(),
+                ),
+            )
+        } else if outside {
+            (
+                Status::OutsideModel,
+                Some(format!(
+                    "fitted position is {:.1} mm from the origin, beyond {:.2} x the array's radius",
+                    (position - origin).norm() * 1e3,
+                    params.calibrate.max_radius
+                )),
+            )
+        } else if rel.is_nan() || rel > params.calibrate.max_rel_residual {
+            (
+                Status::PoorFit,
+                Some(format!(
+                    "the joint fit leaves a relative residual of {rel:.3} (at most {} accepted)",
+                    params.calibrate.max_rel_residual
+                )),
+            )
+        } else {
+            (Status::Ok, None)
+        }
+    }
+
+    /// The references' results into `results` (held at their given geometry, zero sd, their
+    /// relative residual), and the per-coil nRMSE ‖y − ŷ‖/‖y‖ over the single-coil responses of
+    /// the free and the reference channels, with the number of those responses.
+    fn held_results(
+        &self,
+        state: &mut State,
+        results: &mut [Option<ChannelResult>],
+    ) -> (Vec<f64>, usize) {
+        let frame = self.frame;
+        let n_coils = frame.coils.len();
+        let model = frame.model(&state.beta);
+        let exc = frame.excitations(&model, &state.drift);
+        let (mut num, mut den) = (vec![0.0; n_coils], vec![0.0; n_coils]);
+        let mut points = 0;
+        let mut tally = |data: &GroupData, prob: &GroupProblem| {
+            for o in &data.observations {
+                if let Some(c) = exc[data.row_excitation[o.excitation]].single_coil() {
+                    num[c] += (o.y - prob.predict(o)).powi(2);
+                    den[c] += o.y * o.y;
+                    points += 1;
+                }
+            }
+        };
+        for g in &state.groups {
+            tally(&g.data, &g.data.problem(&model, g.position, &g.gains));
+        }
+        for f in state.fixed.iter_mut() {
+            refresh_table(&mut f.data, &exc);
+            let prob = f.data.problem(&model, f.position, &[f.gain]);
+            tally(&f.data, &prob);
+            let (mut a, mut b) = (0.0, 0.0);
+            for o in &f.data.observations {
+                a += (o.y - prob.predict(o)).powi(2);
+                b += o.y * o.y;
+            }
+            let c = &self.channels[f.index];
+            results[f.index] = Some(ChannelResult {
+                channel: c.name.clone(),
+                sensor: c.sensor.clone(),
+                position: f.position,
+                gain_vector: f.gain,
+                sd_pos: 0.0,
+                sd_angle: 0.0,
+                sd_gain: 0.0,
+                rel_residual: (a / b).sqrt(),
                 misfit: f64::NAN,
-                status,
-                message,
-                start: start_kind,
+                status: Status::Ok,
+                message: Some("reference: held at its given geometry and gain".into()),
+                start: Start::Nominal,
                 tilt: super::TiltOutcome::NotAsked,
                 final_fit: super::FinalFitChoice::NotAsked,
             });
         }
+        let coil_nrmse = num
+            .iter()
+            .zip(&den)
+            .map(|(n, d)| if *d > 0.0 { (n / d).sqrt() } else { f64::NAN })
+            .collect();
+        (coil_nrmse, points)
     }
-    // Per-coil nRMSE over single-coil responses; references' results.
-    let (mut num, mut den) = (vec![0.0; n_coils], vec![0.0; n_coils]);
-    let mut points = 0;
-    let mut tally = |data: &GroupData, prob: &GroupProblem| {
-        for o in &data.observations {
-            if let Some(c) = exc[data.row_excitation[o.excitation]].single_coil() {
-                num[c] += (o.y - prob.predict(o)).powi(2);
-                den[c] += o.y * o.y;
-                points += 1;
-            }
+}
+
+/// Free group `gi`'s covariance (`None` for a singular block): σ₀² (U_g⁻¹ + U_g⁻¹ W_gᵀ S⁻¹ W_g
+/// U_g⁻¹ + (τ²/σ₀²) Z_g Z_gᵀ + (κ²/σ₀²) Z_i,g Z_i,gᵀ), from the solver's scaled parameters to
+/// physical ones (position by R, the model's scale; each gain by its size).
+fn group_covariance(
+    frame: &Frame,
+    g: &Group,
+    gi: usize,
+    schur: &Schur,
+    comps: &Components,
+) -> Option<DMatrix<f64>> {
+    let (sigma2, tau2, kappa2) = (comps.sigma2, comps.tau2, comps.kappa2);
+    let radius = frame.radius;
+    schur.group_parts[gi].as_ref().map(|(uinv, uinv_wt)| {
+        let mut c = uinv + uinv_wt * &schur.s_inv * uinv_wt.transpose();
+        if let Some(Some(z)) = comps.tail.as_ref().map(|t| &t.term.z_g[gi]) {
+            c += z * z.transpose() * (tau2 / sigma2);
         }
-    };
-    for g in &groups {
-        tally(&g.data, &g.data.problem(&model, g.position, &g.gains));
-    }
-    for f in fixed.iter_mut() {
-        refresh_table(&mut f.data, &exc);
-        let prob = f.data.problem(&model, f.position, &[f.gain]);
-        tally(&f.data, &prob);
-        let (mut a, mut b) = (0.0, 0.0);
-        for o in &f.data.observations {
-            a += (o.y - prob.predict(o)).powi(2);
-            b += o.y * o.y;
+        if let Some(Some(z)) = comps.current.as_ref().map(|(_, t)| &t.z_g[gi]) {
+            c += z * z.transpose() * (kappa2 / sigma2);
         }
-        let c = &channels[f.index];
-        results[f.index] = Some(ChannelResult {
-            channel: c.name.clone(),
-            sensor: c.sensor.clone(),
-            position: f.position,
-            gain_vector: f.gain,
-            sd_pos: 0.0,
-            sd_angle: 0.0,
-            sd_gain: 0.0,
-            rel_residual: (a / b).sqrt(),
-            misfit: f64::NAN,
-            status: Status::Ok,
-            message: Some("reference: held at its given geometry and gain".into()),
-            start: Start::Nominal,
-            tilt: super::TiltOutcome::NotAsked,
-            final_fit: super::FinalFitChoice::NotAsked,
-        });
-    }
-    let mut took_part = vec![false; channels.len()];
-    for i in groups
-        .iter()
-        .flat_map(|g| g.members.iter().copied())
-        .chain(fixed.iter().map(|f| f.index))
-    {
-        took_part[i] = true;
-    }
-    let coil_nrmse = num
-        .iter()
-        .zip(&den)
-        .map(|(n, d)| if *d > 0.0 { (n / d).sqrt() } else { f64::NAN })
-        .collect();
-    Ok(SelfCalibration {
-        model,
-        results: results
-            .into_iter()
-            .map(|r| r.expect("every channel has a result"))
-            .collect(),
-        report: SelfCalReport {
-            unknowns,
-            data,
-            observations: n_obs,
-            references: refs.len(),
-            fitted: free.len(),
-            gauge_singular_values: gauge_sv,
-            iterations,
-            converged,
-            cost_start,
-            cost_end: rss,
-            residual_sd: (rss / dof as f64).sqrt(),
-            condition,
-            coil_nrmse,
-            points,
-            reference_radius: radius,
-            runs: run_keys
-                .iter()
-                .map(|k| describe_run(k, params.separate_runs))
-                .collect(),
-            drift: (0..runs_n)
-                .map(|r| drift.row(r).iter().copied().collect())
-                .collect(),
-            model_error_share: model_share,
-            current_error_share: kappa2 * current_resid / rss,
-            current_error_scale: kappa2.sqrt(),
-            noise_scale: if known_noise { sigma2.sqrt() } else { f64::NAN },
-            known_noise,
-            reference_checks: Vec::new(),
-            references_consistent: None,
-        },
-        covariances,
-        took_part,
+        // Scaled → physical: position by R (the model's scale), gains by their size.
+        let mut units = vec![radius; 3];
+        for gv in &g.gains {
+            units.extend([gv.norm(); 3]);
+        }
+        DMatrix::from_fn(c.nrows(), c.ncols(), |i, j| {
+            c[(i, j)] * units[i] * units[j] * sigma2
+        })
     })
 }
 
@@ -2556,19 +3050,19 @@ mod tests {
                 Some((uinv, uinv_wt))
             })
             .collect();
-        let s_inv = DMatrix::identity(nm.v.nrows(), nm.v.nrows());
-        let tail = truncation_term(
-            &frame,
-            &beta,
-            &drift,
-            &mut mk_groups(),
-            &mut mk_fixed(),
-            &parts,
-            &s_inv,
-            degrees,
-            Some(&cols),
-        )
-        .expect("a tail");
+        let schur = Schur {
+            group_parts: parts,
+            s_inv: DMatrix::identity(nm.v.nrows(), nm.v.nrows()),
+            condition: f64::NAN,
+        };
+        let mut state = State {
+            beta: beta.clone(),
+            drift: drift.clone(),
+            groups: mk_groups(),
+            fixed: mk_fixed(),
+        };
+        let tail =
+            truncation_term(&frame, &mut state, &schur, degrees, Some(&cols)).expect("a tail");
         let cross = tail.cross.expect("the cross Gram");
         assert_eq!(cross.shape(), cross_fd.shape());
         let cscale = cross_fd.amax();
