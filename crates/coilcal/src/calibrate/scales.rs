@@ -345,20 +345,27 @@ struct Group {
     tilts: Vec<Vec3>,
 }
 
+/// The scales a group's rows take: the index of each scale's key, and what scales the designed
+/// excitations' currents get.
+#[derive(Clone, Copy)]
+struct RowScales<'a> {
+    index: &'a HashMap<Key, usize>,
+    designed: DesignedScales,
+}
+
 impl Group {
     /// The group of the channels `chans` (`sessions[c]` the session of `chans[c]`), its rows keyed
-    /// by `index`, at the start `position`, `gains`.
-    #[allow(clippy::too_many_arguments)]
+    /// by `scales`, at the start `position`, `gains`.
     fn new(
         model: &dyn CoilField,
         excitations: &[Excitation],
         chans: &[&Channel],
         sessions: &[usize],
-        index: &HashMap<Key, usize>,
-        mode: DesignedScales,
+        scales: RowScales,
         position: Vec3,
         gains: Vec<Vec3>,
     ) -> Group {
+        let (index, mode) = (scales.index, scales.designed);
         let base = GroupData::new(excitations, chans);
         let mut row_of: HashMap<(usize, usize), usize> = HashMap::new();
         let mut rows: Vec<(usize, Kind)> = Vec::new();
@@ -695,7 +702,7 @@ fn step(nm: &Normal, z: &DMatrix<f64>, lambda: f64) -> Option<(DVector<f64>, Vec
     Some((dtheta, dp))
 }
 
-/// The groups moved by `dp` (in [`GroupProblem`]'s scaled parameters).
+/// The groups moved by `dp` (in [`fit::GroupProblem`]'s scaled parameters).
 #[allow(clippy::type_complexity)]
 fn moved(
     model: &dyn CoilField,
@@ -849,7 +856,6 @@ fn model_error_share(
 
 /// Runs LM on the joint problem from the current state; returns (iterations, converged, normal
 /// equations at the end).
-#[allow(clippy::too_many_arguments)]
 fn minimize(
     model: &dyn CoilField,
     excitations: &[Excitation],
@@ -1011,387 +1017,593 @@ pub fn calibrate_with_scales(
     sessions: &[String],
     params: &ScaleParams,
 ) -> Result<ScaleCalibration, Error> {
-    if sessions.len() != channels.len() {
-        return Err(Error::Inconsistent(format!(
-            "{} sessions for {} channels",
-            sessions.len(),
-            channels.len()
-        )));
-    }
-    if let Some(x) = params.current_sd.iter().find(|x| **x < 0.0) {
-        return Err(Error::InvalidOption(format!(
-            "a designed current's standard deviation {x} is negative (give its size, or NaN for unknown)"
-        )));
-    }
-    for p in params.prior.iter().chain(&params.coil_prior) {
-        let p = *p;
-        if !(p.is_finite() && p > 0.0) {
-            return Err(Error::InvalidOption(format!(
-                "the scale prior {p} is not a positive relative size (e.g. 0.01 for 1 %)"
+    let inputs = Inputs {
+        model,
+        excitations,
+        channels,
+        sessions,
+        params,
+    };
+    inputs.check()?;
+    let start = calibrate(model, excitations, channels, &params.calibrate);
+    let members = inputs.sensor_groups(&start);
+    let set = inputs.scale_set(&members)?;
+    let z = gauge_basis(&set.constraint());
+    let mut groups = inputs.groups(&set, &members, &start);
+    let fit = inputs.fit(&set, &z, &mut groups)?;
+    let (cov_theta, solved, condition) = inputs.covariance(&set, &z, &groups, &fit)?;
+    let scales = set.coil_scales(model, excitations, &fit.theta, &cov_theta);
+    let mut results = inputs.recalibrate(&set, &groups, &fit.theta, start);
+    add_scale_share(model, &groups, &solved, &cov_theta, &mut results);
+    Ok(ScaleCalibration {
+        results,
+        scales,
+        report: ScaleReport {
+            sessions: set.reports,
+            iterations: fit.iterations,
+            converged: fit.converged,
+            cost_start: fit.cost_start,
+            cost_end: fit.nm.cost,
+            residual_sd: fit.sigma,
+            condition,
+        },
+    })
+}
+
+/// What the steps of [`calibrate_with_scales`] read: its inputs.
+struct Inputs<'a> {
+    model: &'a dyn CoilField,
+    excitations: &'a [Excitation],
+    channels: &'a [Channel],
+    sessions: &'a [String],
+    params: &'a ScaleParams,
+}
+
+/// The sessions of the channels that take part, and the scales to estimate ([`Inputs::scale_set`]).
+struct ScaleSet {
+    /// The sessions' names, in order of first appearance among the channels that take part.
+    names: Vec<String>,
+    /// Each session's index in `names`.
+    session_index: HashMap<String, usize>,
+    /// Per session, what took part in it.
+    reports: Vec<SessionReport>,
+    /// The scales θ_k, in order.
+    keys: Vec<Key>,
+    /// Each scale's index in `keys`.
+    index: HashMap<Key, usize>,
+}
+
+/// The joint fit's end ([`Inputs::fit`]).
+struct ScaleFit {
+    /// θ = log s.
+    theta: DVector<f64>,
+    /// LM iterations over both passes.
+    iterations: usize,
+    /// Whether the last pass converged.
+    converged: bool,
+    /// The normal equations at the end (the prior included).
+    nm: Normal,
+    /// The last pass's prior precision σ̂_p² Λ, and the σ̂_p it was weighted with.
+    prior: DMatrix<f64>,
+    pass_sigma: f64,
+    /// σ̂ of the data alone at the end.
+    sigma: f64,
+    /// The cost at the start (all scales 1, without the prior).
+    cost_start: f64,
+    /// Whether every response has a known standard error.
+    known_noise: bool,
+    /// The residual's degrees of freedom, max(1, n − p).
+    dof: usize,
+}
+
+impl Inputs<'_> {
+    /// The options' and sessions' checks: one session per channel, no negative current sd, priors
+    /// positive and finite.
+    fn check(&self) -> Result<(), Error> {
+        let (channels, sessions, params) = (self.channels, self.sessions, self.params);
+        if sessions.len() != channels.len() {
+            return Err(Error::Inconsistent(format!(
+                "{} sessions for {} channels",
+                sessions.len(),
+                channels.len()
             )));
         }
-    }
-    let cp = &params.calibrate;
-    let start = calibrate(model, excitations, channels, cp);
-
-    // Sensor groups of the channels whose start is ok.
-    let mut group_of: HashMap<&str, usize> = HashMap::new();
-    let mut members: Vec<Vec<usize>> = Vec::new();
-    for (i, r) in start.iter().enumerate() {
-        if !takes_part(r, cp) {
-            continue;
+        if let Some(x) = params.current_sd.iter().find(|x| **x < 0.0) {
+            return Err(Error::InvalidOption(format!(
+                "a designed current's standard deviation {x} is negative (give its size, or NaN for unknown)"
+            )));
         }
-        let key = if cp.joint {
-            channels[i].sensor.as_str()
-        } else {
-            channels[i].name.as_str()
-        };
-        let g = *group_of.entry(key).or_insert_with(|| {
-            members.push(Vec::new());
-            members.len() - 1
-        });
-        members[g].push(i);
+        for p in params.prior.iter().chain(&params.coil_prior) {
+            let p = *p;
+            if !(p.is_finite() && p > 0.0) {
+                return Err(Error::InvalidOption(format!(
+                    "the scale prior {p} is not a positive relative size (e.g. 0.01 for 1 %)"
+                )));
+            }
+        }
+        Ok(())
     }
 
-    // Sessions in order of first appearance among the channels that take part, and their scales.
-    let taking_part: Vec<usize> = members.iter().flatten().copied().collect();
-    let (part_session, names) = super::session_indices(
-        &taking_part
-            .iter()
-            .map(|&i| sessions[i].as_str())
-            .collect::<Vec<_>>(),
-    );
-    let session_index: HashMap<&str, usize> = names
-        .iter()
-        .enumerate()
-        .map(|(s, n)| (n.as_str(), s))
-        .collect();
-    let session_of: HashMap<usize, usize> = taking_part.iter().copied().zip(part_session).collect();
-    let mut reports: Vec<SessionReport> = names
-        .iter()
-        .map(|n| SessionReport {
-            session: n.clone(),
-            channels: 0,
-            sensors: 0,
-            gauge_fixed: true,
-        })
-        .collect();
-    let mut scale_index: HashMap<Key, usize> = HashMap::new();
-    let mut scale_key: Vec<Key> = Vec::new();
-    for m in &members {
-        let mut seen = Vec::new();
-        for &i in m {
-            let s = session_of[&i];
-            reports[s].channels += 1;
-            if !seen.contains(&s) {
-                seen.push(s);
-                reports[s].sensors += 1;
+    /// The sensor groups (by sensor, or each channel alone without a joint fit) of the channels
+    /// whose start calibration lets them take part ([`takes_part`]), in order of first appearance.
+    fn sensor_groups(&self, start: &[ChannelResult]) -> Vec<Vec<usize>> {
+        let (channels, cp) = (self.channels, &self.params.calibrate);
+        let mut group_of: HashMap<&str, usize> = HashMap::new();
+        let mut members: Vec<Vec<usize>> = Vec::new();
+        for (i, r) in start.iter().enumerate() {
+            if !takes_part(r, cp) {
+                continue;
             }
-            for r in channels[i].responses.iter().filter(|r| r.value.is_finite()) {
-                let x = &excitations[r.excitation];
-                let keys: Vec<Key> = if x.is_single_coil() {
-                    vec![Key::Single(s, r.excitation)]
-                } else if params.designed == DesignedScales::Held {
-                    reports[s].gauge_fixed = false;
-                    continue;
-                } else {
-                    (0..x.currents.len())
-                        .filter(|&c| x.currents[c] != 0.0)
-                        .filter_map(|c| Key::designed(params.designed, s, r.excitation, c))
-                        .collect()
-                };
-                for key in keys {
-                    scale_index.entry(key).or_insert_with(|| {
-                        scale_key.push(key);
-                        scale_key.len() - 1
-                    });
+            let key = if cp.joint {
+                channels[i].sensor.as_str()
+            } else {
+                channels[i].name.as_str()
+            };
+            let g = *group_of.entry(key).or_insert_with(|| {
+                members.push(Vec::new());
+                members.len() - 1
+            });
+            members[g].push(i);
+        }
+        members
+    }
+
+    /// The sessions in order of first appearance among the channels that take part, what took
+    /// part in each, and their scales ([`Key`]: a single coil's for each single-coil response, a
+    /// designed current's per [`ScaleParams::designed`]); an error where no scale is a single
+    /// coil's or a session has fewer than 2 sensors.
+    fn scale_set(&self, members: &[Vec<usize>]) -> Result<ScaleSet, Error> {
+        let (excitations, channels, params) = (self.excitations, self.channels, self.params);
+        let taking_part: Vec<usize> = members.iter().flatten().copied().collect();
+        let (part_session, names) = super::session_indices(
+            &taking_part
+                .iter()
+                .map(|&i| self.sessions[i].as_str())
+                .collect::<Vec<_>>(),
+        );
+        let session_index: HashMap<String, usize> = names
+            .iter()
+            .enumerate()
+            .map(|(s, n)| (n.clone(), s))
+            .collect();
+        let session_of: HashMap<usize, usize> =
+            taking_part.iter().copied().zip(part_session).collect();
+        let mut reports: Vec<SessionReport> = names
+            .iter()
+            .map(|n| SessionReport {
+                session: n.clone(),
+                channels: 0,
+                sensors: 0,
+                gauge_fixed: true,
+            })
+            .collect();
+        let mut scale_index: HashMap<Key, usize> = HashMap::new();
+        let mut scale_key: Vec<Key> = Vec::new();
+        for m in members {
+            let mut seen = Vec::new();
+            for &i in m {
+                let s = session_of[&i];
+                reports[s].channels += 1;
+                if !seen.contains(&s) {
+                    seen.push(s);
+                    reports[s].sensors += 1;
+                }
+                for r in channels[i].responses.iter().filter(|r| r.value.is_finite()) {
+                    let x = &excitations[r.excitation];
+                    let keys: Vec<Key> = if x.is_single_coil() {
+                        vec![Key::Single(s, r.excitation)]
+                    } else if params.designed == DesignedScales::Held {
+                        reports[s].gauge_fixed = false;
+                        continue;
+                    } else {
+                        (0..x.currents.len())
+                            .filter(|&c| x.currents[c] != 0.0)
+                            .filter_map(|c| Key::designed(params.designed, s, r.excitation, c))
+                            .collect()
+                    };
+                    for key in keys {
+                        scale_index.entry(key).or_insert_with(|| {
+                            scale_key.push(key);
+                            scale_key.len() - 1
+                        });
+                    }
                 }
             }
         }
-    }
-    if !scale_key.iter().any(|k| matches!(k, Key::Single(..))) {
-        return Err(Error::NotEnoughData(
-            "no channel whose start calibration is ok (or poor-fit by the misfit test alone) has a single-coil \
-             response: there is no coil scale to estimate"
-                .into(),
-        ));
-    }
-    if let Some(s) = reports.iter().find(|s| s.sensors < 2) {
-        return Err(Error::NotEnoughData(format!(
-            "session `{}` has {} sensor(s) with a usable start calibration ({} channels): its coil scales cannot be \
-             told from the sensors' own gains and positions; the scales need at least 2 sensors per session (many \
-             more for a useful estimate). Merge it with another session in channels.tsv's `session` column, or \
-             calibrate without --coil-scales",
-            s.session, s.sensors, s.channels
-        )));
-    }
-    // A session whose scales were all given no response cannot be: every session met above has one.
-    let ns = scale_key.len();
-    let constraint: Vec<Option<usize>> = scale_key
-        .iter()
-        .map(|k| match *k {
-            Key::Single(s, _) if reports[s].gauge_fixed => Some(s),
-            _ => None,
-        })
-        .collect();
-    let z = gauge_basis(&constraint);
-
-    // The groups' data with their rows split by session.
-    let mut groups: Vec<Group> = members
-        .iter()
-        .map(|m| {
-            let chans: Vec<&Channel> = m.iter().map(|&i| &channels[i]).collect();
-            let ss: Vec<usize> = m
-                .iter()
-                .map(|&i| session_index[sessions[i].as_str()])
-                .collect();
-            let mut g = Group::new(
-                model,
-                excitations,
-                &chans,
-                &ss,
-                &scale_index,
-                params.designed,
-                start[m[0]].position,
-                m.iter().map(|&i| start[i].gain_vector).collect(),
-            );
-            g.members = m.clone();
-            g.take_tilt(
-                excitations,
-                &m.iter().map(|&i| &start[i]).collect::<Vec<_>>(),
-            );
-            g
-        })
-        .collect();
-    let known_noise = groups.iter().all(|g| g.data.known_noise);
-    let n_obs: usize = groups.iter().map(|g| g.data.observations.len()).sum();
-    let n_par: usize = groups
-        .iter()
-        .map(|g| 3 + 3 * g.gains.len() + 2 * g.tilts.len())
-        .sum::<usize>()
-        + z.ncols();
-    let dof = n_obs.saturating_sub(n_par).max(1);
-    let sigma_of = |rss: f64| {
-        let s = (rss / dof as f64).sqrt();
-        if known_noise {
-            s.max(1.0)
-        } else {
-            s
+        if !scale_key.iter().any(|k| matches!(k, Key::Single(..))) {
+            return Err(Error::NotEnoughData(
+                "no channel whose start calibration is ok (or poor-fit by the misfit test alone) has a single-coil \
+                 response: there is no coil scale to estimate"
+                    .into(),
+            ));
         }
-    };
+        if let Some(s) = reports.iter().find(|s| s.sensors < 2) {
+            return Err(Error::NotEnoughData(format!(
+                "session `{}` has {} sensor(s) with a usable start calibration ({} channels): its coil scales cannot be \
+                 told from the sensors' own gains and positions; the scales need at least 2 sensors per session (many \
+                 more for a useful estimate). Merge it with another session in channels.tsv's `session` column, or \
+                 calibrate without --coil-scales",
+                s.session, s.sensors, s.channels
+            )));
+        }
+        // A session whose scales were all given no response cannot be: every session met above has one.
+        Ok(ScaleSet {
+            names,
+            session_index,
+            reports,
+            keys: scale_key,
+            index: scale_index,
+        })
+    }
 
-    // Pass 1 without the prior's weight known: σ̂ from the start; pass 2 with σ̂ of pass 1's end.
-    let mut theta = DVector::zeros(ns);
-    let precision = prior_precision(&scale_key, excitations, params)?;
-    let nm0 = normal(
-        model,
-        excitations,
-        &theta,
-        &mut groups,
-        &DMatrix::zeros(ns, ns),
-    )
-    .ok_or_else(|| Error::Numerical("coil scales: non-finite residuals at the start".into()))?;
-    let mut sigma = sigma_of(nm0.cost);
-    let passes = if params.prior.is_some() { 2 } else { 1 };
-    let mut iterations = 0;
-    let mut last = None;
-    let mut cost_start = f64::NAN;
-    for pass in 0..passes {
-        let prior = &precision * (sigma * sigma);
-        let (it, conv, nm) = minimize(
-            model,
-            excitations,
-            &mut theta,
-            &mut groups,
-            &z,
-            &prior,
-            params,
+    /// The sensor groups' data with their rows split by session ([`Group::new`]), at their start
+    /// calibration, with its designed tilt where it fitted one.
+    fn groups(
+        &self,
+        set: &ScaleSet,
+        members: &[Vec<usize>],
+        start: &[ChannelResult],
+    ) -> Vec<Group> {
+        let (model, excitations) = (self.model, self.excitations);
+        members
+            .iter()
+            .map(|m| {
+                let chans: Vec<&Channel> = m.iter().map(|&i| &self.channels[i]).collect();
+                let ss: Vec<usize> = m
+                    .iter()
+                    .map(|&i| set.session_index[self.sessions[i].as_str()])
+                    .collect();
+                let mut g = Group::new(
+                    model,
+                    excitations,
+                    &chans,
+                    &ss,
+                    RowScales {
+                        index: &set.index,
+                        designed: self.params.designed,
+                    },
+                    start[m[0]].position,
+                    m.iter().map(|&i| start[i].gain_vector).collect(),
+                );
+                g.members = m.clone();
+                g.take_tilt(
+                    excitations,
+                    &m.iter().map(|&i| &start[i]).collect::<Vec<_>>(),
+                );
+                g
+            })
+            .collect()
+    }
+
+    /// The joint fit (module doc, "The estimate"): pass 1 with the prior weighted by σ̂ from the
+    /// start (all scales 1), pass 2 (with a prior) by σ̂ of pass 1's end, σ̂ = √(ρᵀρ/(n − p)) of
+    /// the data alone (at least 1 for known standard errors).
+    fn fit(
+        &self,
+        set: &ScaleSet,
+        z: &DMatrix<f64>,
+        groups: &mut Vec<Group>,
+    ) -> Result<ScaleFit, Error> {
+        let (model, excitations, params) = (self.model, self.excitations, self.params);
+        let ns = set.keys.len();
+        let known_noise = groups.iter().all(|g| g.data.known_noise);
+        let n_obs: usize = groups.iter().map(|g| g.data.observations.len()).sum();
+        let n_par: usize = groups
+            .iter()
+            .map(|g| 3 + 3 * g.gains.len() + 2 * g.tilts.len())
+            .sum::<usize>()
+            + z.ncols();
+        let dof = n_obs.saturating_sub(n_par).max(1);
+        let sigma_of = |rss: f64| {
+            let s = (rss / dof as f64).sqrt();
+            if known_noise {
+                s.max(1.0)
+            } else {
+                s
+            }
+        };
+
+        // Pass 1 without the prior's weight known: σ̂ from the start; pass 2 with σ̂ of pass 1's end.
+        let mut theta = DVector::zeros(ns);
+        let precision = prior_precision(&set.keys, excitations, params)?;
+        let nm0 = normal(model, excitations, &theta, groups, &DMatrix::zeros(ns, ns)).ok_or_else(
+            || Error::Numerical("coil scales: non-finite residuals at the start".into()),
         )?;
-        if pass == 0 {
-            cost_start = nm0.cost;
+        let mut sigma = sigma_of(nm0.cost);
+        let passes = if params.prior.is_some() { 2 } else { 1 };
+        let mut iterations = 0;
+        let mut last = None;
+        let mut cost_start = f64::NAN;
+        for pass in 0..passes {
+            let prior = &precision * (sigma * sigma);
+            let (it, conv, nm) =
+                minimize(model, excitations, &mut theta, groups, z, &prior, params)?;
+            if pass == 0 {
+                cost_start = nm0.cost;
+            }
+            iterations += it;
+            // σ̂ of the data alone.
+            let prior_cost = theta.dot(&(&prior * &theta));
+            let pass_sigma = sigma;
+            sigma = sigma_of(nm.cost - prior_cost);
+            last = Some((conv, nm, prior, pass_sigma));
         }
-        iterations += it;
-        // σ̂ of the data alone.
-        let prior_cost = theta.dot(&(&prior * &theta));
-        let pass_sigma = sigma;
-        sigma = sigma_of(nm.cost - prior_cost);
-        last = Some((conv, nm, prior, pass_sigma));
+        let (converged, nm, prior, pass_sigma) = last.expect("at least one pass");
+        Ok(ScaleFit {
+            theta,
+            iterations,
+            converged,
+            nm,
+            prior,
+            pass_sigma,
+            sigma,
+            cost_start,
+            known_noise,
+            dof,
+        })
     }
-    let (converged, nm, prior, pass_sigma) = last.expect("at least one pass");
 
-    // Uncertainty of the scales at λ = 0.
-    let (s, _, solved) = reduce(&nm, 0.0)
-        .ok_or_else(|| Error::Numerical("coil scales: a sensor's block is singular".into()))?;
-    let szz = z.transpose() * &s * &z;
-    let (d, ev, q) = equilibrated(&szz);
-    let top = ev.max();
-    let (imin, emin) =
-        ev.iter().copied().enumerate().fold(
-            (0, f64::INFINITY),
-            |a, (i, x)| if x < a.1 { (i, x) } else { a },
-        );
-    let condition = top / emin.max(f64::MIN_POSITIVE);
-    if top.is_nan() || top <= 0.0 || emin <= params.rank_tolerance * top {
-        // The sessions in the weakest direction.
-        let dir = &z * DVector::from_fn(d.len(), |i, _| q[(i, imin)] * d[i]);
-        let big = dir.amax();
-        let mut weak: Vec<&str> = Vec::new();
-        for (k, key) in scale_key.iter().enumerate() {
-            let s = key.session();
-            if dir[k].abs() > 0.1 * big && !weak.contains(&names[s].as_str()) {
-                weak.push(&names[s]);
+    /// The scales' covariance at the minimum (module doc, "Uncertainty"): B = Z (ZᵀSZ)⁻¹ Zᵀ (S at
+    /// λ = 0, prior included); Σ_θ = σ̂² B without a model error, else the sandwich B [k (ν RᵀR +
+    /// Rᵀ Ω_m R) + σ̂_p⁴ Λ] B ([`model_error_share`]). Also U_g⁻¹W_gᵀ, U_g⁻¹b_g per group
+    /// ([`reduce`]) and the condition of the equilibrated ZᵀSZ; an error, naming the sessions of
+    /// its weakest direction, where ZᵀSZ is singular.
+    #[allow(clippy::type_complexity)]
+    fn covariance(
+        &self,
+        set: &ScaleSet,
+        z: &DMatrix<f64>,
+        groups: &[Group],
+        fit: &ScaleFit,
+    ) -> Result<(DMatrix<f64>, Vec<(DMatrix<f64>, DVector<f64>)>, f64), Error> {
+        let (nm, theta, prior) = (&fit.nm, &fit.theta, &fit.prior);
+        let ns = set.keys.len();
+        // Uncertainty of the scales at λ = 0.
+        let (s, _, solved) = reduce(nm, 0.0)
+            .ok_or_else(|| Error::Numerical("coil scales: a sensor's block is singular".into()))?;
+        let szz = z.transpose() * &s * z;
+        let (d, ev, q) = equilibrated(&szz);
+        let top = ev.max();
+        let (imin, emin) = ev
+            .iter()
+            .copied()
+            .enumerate()
+            .fold(
+                (0, f64::INFINITY),
+                |a, (i, x)| if x < a.1 { (i, x) } else { a },
+            );
+        let condition = top / emin.max(f64::MIN_POSITIVE);
+        if top.is_nan() || top <= 0.0 || emin <= self.params.rank_tolerance * top {
+            // The sessions in the weakest direction.
+            let dir = z * DVector::from_fn(d.len(), |i, _| q[(i, imin)] * d[i]);
+            return Err(set.weak_sessions(&dir, condition));
+        }
+        let inv = {
+            let lam = DMatrix::from_diagonal(&ev.map(|x| 1.0 / x));
+            let e = &q * lam * q.transpose();
+            DMatrix::from_fn(e.nrows(), e.ncols(), |i, j| e[(i, j)] * d[i] * d[j])
+        };
+        // B = Z (ZᵀSZ)⁻¹ Zᵀ; with the coil models' error, the sandwich (module doc, "Uncertainty").
+        let bz = z * inv * z.transpose();
+        let (model, excitations) = (self.model, self.excitations);
+        let cov_theta = match model_error_share(model, excitations, groups, nm, &solved, ns) {
+            Some((share, expected)) => {
+                let (known_noise, dof) = (fit.known_noise, fit.dof);
+                let rss = nm.cost - theta.dot(&(prior * theta));
+                let nu = if known_noise { 1.0 } else { rss / dof as f64 };
+                let k = if known_noise {
+                    (rss / (dof as f64 + expected)).max(1.0)
+                } else {
+                    1.0
+                };
+                let mid =
+                    ((&s - prior) * nu + share) * k + prior * (fit.pass_sigma * fit.pass_sigma);
+                &bz * mid * &bz
+            }
+            None => bz * (fit.sigma * fit.sigma),
+        };
+        Ok((cov_theta, solved, condition))
+    }
+
+    /// The excitations with the estimated scales applied, appended to the given ones: per session,
+    /// each single-coil excitation with a scale s (its terms times s, its currents 1 A) and each
+    /// designed excitation whose currents have scales (i_ej s_ej), named `NAME@SESSION`; with the
+    /// index of each (session, excitation)'s scaled one.
+    fn scaled_excitations(
+        &self,
+        set: &ScaleSet,
+        theta: &DVector<f64>,
+    ) -> (Vec<Excitation>, HashMap<(usize, usize), usize>) {
+        let (model, excitations, params) = (self.model, self.excitations, self.params);
+        let scale_index = &set.index;
+        let mut exc: Vec<Excitation> = excitations.to_vec();
+        let mut scaled_index = HashMap::new();
+        for (s, name) in set.names.iter().enumerate() {
+            for (e, src) in excitations.iter().enumerate() {
+                let scaled = if src.is_single_coil() {
+                    let Some(&k) = scale_index.get(&Key::Single(s, e)) else {
+                        continue;
+                    };
+                    let v = theta[k].exp();
+                    Excitation {
+                        name: format!("{}@{name}", src.name),
+                        beta: src.beta.iter().map(|b| b * v).collect(),
+                        // The currents stay 1 A: a single coil stays one (weighted by its kind), and
+                        // the model error of s · coil is that of the coil within the scale's per cent.
+                        currents: src.currents.clone(),
+                    }
+                } else {
+                    let currents: Vec<f64> = src
+                        .currents
+                        .iter()
+                        .enumerate()
+                        .map(|(c, &i)| {
+                            Key::designed(params.designed, s, e, c)
+                                .and_then(|key| scale_index.get(&key))
+                                .map_or(i, |&k| i * theta[k].exp())
+                        })
+                        .collect();
+                    if currents == src.currents {
+                        continue;
+                    }
+                    Excitation::from_currents(model, &format!("{}@{name}", src.name), &currents)
+                };
+                scaled_index.insert((s, e), exc.len());
+                exc.push(scaled);
             }
         }
-        return Err(Error::Unidentifiable(format!(
+        (exc, scaled_index)
+    }
+
+    /// The channels' results: the ordinary calibration with the scaled excitations
+    /// ([`Inputs::scaled_excitations`]), every channel with a finite `ok` or `poor-fit` start
+    /// from the joint estimate (its session's scales applied; the others keep their start).
+    fn recalibrate(
+        &self,
+        set: &ScaleSet,
+        groups: &[Group],
+        theta: &DVector<f64>,
+        start: Vec<ChannelResult>,
+    ) -> Vec<ChannelResult> {
+        let (exc, scaled_index) = self.scaled_excitations(set, theta);
+        let mut estimate: HashMap<usize, (Vec3, Vec3)> = HashMap::new();
+        for g in groups {
+            for (&i, gv) in g.members.iter().zip(&g.gains) {
+                estimate.insert(i, (g.position, *gv));
+            }
+        }
+        let mut redo = Vec::new();
+        let mut chans = Vec::new();
+        for (i, r) in start.iter().enumerate() {
+            let finite = r
+                .position
+                .iter()
+                .chain(r.gain_vector.iter())
+                .all(|v| v.is_finite());
+            if !(finite && matches!(r.status, Status::Ok | Status::PoorFit)) {
+                continue;
+            }
+            let s = set.session_index.get(self.sessions[i].as_str()).copied();
+            let mut c = self.channels[i].clone();
+            for resp in c.responses.iter_mut() {
+                if let Some(&j) = s.and_then(|s| scaled_index.get(&(s, resp.excitation))) {
+                    resp.excitation = j;
+                }
+            }
+            let (p, g) = estimate
+                .get(&i)
+                .copied()
+                .unwrap_or((r.position, r.gain_vector));
+            c.nominal = Some(Nominal {
+                position: p,
+                axis: g.normalize(),
+            });
+            redo.push(i);
+            chans.push(c);
+        }
+        let mut cpn = self.params.calibrate.clone();
+        cpn.prefer_nominal = true;
+        let again = calibrate(self.model, &exc, &chans, &cpn);
+        let mut results = start;
+        for (&i, mut r) in redo.iter().zip(again) {
+            // Started from the joint estimate, which started where the ordinary calibration did.
+            r.start = results[i].start;
+            results[i] = r;
+        }
+        results
+    }
+}
+
+impl ScaleSet {
+    /// Per scale, its set of the gauge's constraint (module doc, "The gauge"): a single coil's
+    /// scale in a session whose gauge the constraint fixes, that session; else `None`.
+    fn constraint(&self) -> Vec<Option<usize>> {
+        self.keys
+            .iter()
+            .map(|k| match *k {
+                Key::Single(s, _) if self.reports[s].gauge_fixed => Some(s),
+                _ => None,
+            })
+            .collect()
+    }
+
+    /// The estimated scales s = exp θ with sd(s) = s √Σ_θ,kk.
+    fn coil_scales(
+        &self,
+        model: &dyn CoilField,
+        excitations: &[Excitation],
+        theta: &DVector<f64>,
+        cov_theta: &DMatrix<f64>,
+    ) -> Vec<CoilScale> {
+        self.keys
+            .iter()
+            .enumerate()
+            .map(|(k, key)| {
+                let v = theta[k].exp();
+                let (coil, designed, excitation) = match *key {
+                    Key::Single(_, e) => (
+                        excitations[e].name.clone(),
+                        false,
+                        excitations[e].name.clone(),
+                    ),
+                    Key::Designed(_, e, c) => (
+                        model.coils()[c].clone(),
+                        true,
+                        if e == ALL {
+                            "designed".to_string()
+                        } else {
+                            excitations[e].name.clone()
+                        },
+                    ),
+                };
+                let s = key.session();
+                CoilScale {
+                    session: self.names[s].clone(),
+                    coil,
+                    designed,
+                    excitation,
+                    scale: v,
+                    sd: v * cov_theta[(k, k)].max(0.0).sqrt(),
+                    channels: self.reports[s].channels,
+                }
+            })
+            .collect()
+    }
+
+    /// The refusal of scales the channels cannot determine: the sessions of the scales with more
+    /// than a tenth of the largest component of the weakest direction `dir`.
+    fn weak_sessions(&self, dir: &DVector<f64>, condition: f64) -> Error {
+        let big = dir.amax();
+        let mut weak: Vec<&str> = Vec::new();
+        for (k, key) in self.keys.iter().enumerate() {
+            let s = key.session();
+            if dir[k].abs() > 0.1 * big && !weak.contains(&self.names[s].as_str()) {
+                weak.push(&self.names[s]);
+            }
+        }
+        Error::Unidentifiable(format!(
             "the channels cannot determine the coil scales of session(s) {} (condition of the reduced scale \
              block {condition:.1e}): their sensors do not see the coils' fields in enough different ways to tell a \
              coil's current from their gains and positions; add sensors to the session, give --scale-prior, or \
              calibrate without --coil-scales",
             weak.join(", ")
-        )));
+        ))
     }
-    let inv = {
-        let lam = DMatrix::from_diagonal(&ev.map(|x| 1.0 / x));
-        let e = &q * lam * q.transpose();
-        DMatrix::from_fn(e.nrows(), e.ncols(), |i, j| e[(i, j)] * d[i] * d[j])
-    };
-    // B = Z (ZᵀSZ)⁻¹ Zᵀ; with the coil models' error, the sandwich (module doc, "Uncertainty").
-    let bz = &z * inv * z.transpose();
-    let cov_theta = match model_error_share(model, excitations, &groups, &nm, &solved, ns) {
-        Some((share, expected)) => {
-            let rss = nm.cost - theta.dot(&(&prior * &theta));
-            let nu = if known_noise { 1.0 } else { rss / dof as f64 };
-            let k = if known_noise {
-                (rss / (dof as f64 + expected)).max(1.0)
-            } else {
-                1.0
-            };
-            let mid = ((&s - &prior) * nu + share) * k + &prior * (pass_sigma * pass_sigma);
-            &bz * mid * &bz
-        }
-        None => bz * (sigma * sigma),
-    };
-    let scales: Vec<CoilScale> = scale_key
-        .iter()
-        .enumerate()
-        .map(|(k, key)| {
-            let v = theta[k].exp();
-            let (coil, designed, excitation) = match *key {
-                Key::Single(_, e) => (
-                    excitations[e].name.clone(),
-                    false,
-                    excitations[e].name.clone(),
-                ),
-                Key::Designed(_, e, c) => (
-                    model.coils()[c].clone(),
-                    true,
-                    if e == ALL {
-                        "designed".to_string()
-                    } else {
-                        excitations[e].name.clone()
-                    },
-                ),
-            };
-            let s = key.session();
-            CoilScale {
-                session: names[s].clone(),
-                coil,
-                designed,
-                excitation,
-                scale: v,
-                sd: v * cov_theta[(k, k)].max(0.0).sqrt(),
-                channels: reports[s].channels,
-            }
-        })
-        .collect();
+}
 
-    // The channels: the ordinary calibration with the scaled single-coil excitations, from the joint
-    // estimate (every channel with a finite start takes part, its session's scales applied).
-    let mut exc: Vec<Excitation> = excitations.to_vec();
-    let mut scaled_index = HashMap::new();
-    for (s, name) in names.iter().enumerate() {
-        for (e, src) in excitations.iter().enumerate() {
-            let scaled = if src.is_single_coil() {
-                let Some(&k) = scale_index.get(&Key::Single(s, e)) else {
-                    continue;
-                };
-                let v = theta[k].exp();
-                Excitation {
-                    name: format!("{}@{name}", src.name),
-                    beta: src.beta.iter().map(|b| b * v).collect(),
-                    // The currents stay 1 A: a single coil stays one (weighted by its kind), and
-                    // the model error of s · coil is that of the coil within the scale's per cent.
-                    currents: src.currents.clone(),
-                }
-            } else {
-                let currents: Vec<f64> = src
-                    .currents
-                    .iter()
-                    .enumerate()
-                    .map(|(c, &i)| {
-                        Key::designed(params.designed, s, e, c)
-                            .and_then(|key| scale_index.get(&key))
-                            .map_or(i, |&k| i * theta[k].exp())
-                    })
-                    .collect();
-                if currents == src.currents {
-                    continue;
-                }
-                Excitation::from_currents(model, &format!("{}@{name}", src.name), &currents)
-            };
-            scaled_index.insert((s, e), exc.len());
-            exc.push(scaled);
-        }
-    }
-    let mut estimate: HashMap<usize, (Vec3, Vec3)> = HashMap::new();
-    for g in &groups {
-        for (&i, gv) in g.members.iter().zip(&g.gains) {
-            estimate.insert(i, (g.position, *gv));
-        }
-    }
-    let mut redo = Vec::new();
-    let mut chans = Vec::new();
-    for (i, r) in start.iter().enumerate() {
-        let finite = r
-            .position
-            .iter()
-            .chain(r.gain_vector.iter())
-            .all(|v| v.is_finite());
-        if !(finite && matches!(r.status, Status::Ok | Status::PoorFit)) {
-            continue;
-        }
-        let s = session_index.get(sessions[i].as_str()).copied();
-        let mut c = channels[i].clone();
-        for resp in c.responses.iter_mut() {
-            if let Some(&j) = s.and_then(|s| scaled_index.get(&(s, resp.excitation))) {
-                resp.excitation = j;
-            }
-        }
-        let (p, g) = estimate
-            .get(&i)
-            .copied()
-            .unwrap_or((r.position, r.gain_vector));
-        c.nominal = Some(Nominal {
-            position: p,
-            axis: g.normalize(),
-        });
-        redo.push(i);
-        chans.push(c);
-    }
-    let mut cpn = cp.clone();
-    cpn.prefer_nominal = true;
-    let again = calibrate(model, &exc, &chans, &cpn);
-    let mut results = start;
-    for (&i, mut r) in redo.iter().zip(again) {
-        // Started from the joint estimate, which started where the ordinary calibration did.
-        r.start = results[i].start;
-        results[i] = r;
-    }
-    // The scales' share of each group's covariance.
-    for (g, (uinv_wt, _)) in groups.iter().zip(&solved) {
+/// The scales' share of each group's covariance (module doc, "Uncertainty"): U_g⁻¹ W_gᵀ Σ_θ W_g
+/// U_g⁻¹ in physical units, its sd added in quadrature to each member's.
+fn add_scale_share(
+    model: &dyn CoilField,
+    groups: &[Group],
+    solved: &[(DMatrix<f64>, DVector<f64>)],
+    cov_theta: &DMatrix<f64>,
+    results: &mut [ChannelResult],
+) {
+    for (g, (uinv_wt, _)) in groups.iter().zip(solved) {
         let p = g.problem(model);
         let units = p.units();
-        let c = uinv_wt * &cov_theta * uinv_wt.transpose();
+        let c = uinv_wt * cov_theta * uinv_wt.transpose();
         let c = DMatrix::from_fn(c.nrows(), c.ncols(), |a, b| c[(a, b)] * units[a] * units[b]);
         for (ci, &i) in g.members.iter().enumerate() {
             let r = &mut results[i];
@@ -1402,19 +1614,6 @@ pub fn calibrate_with_scales(
             add(&mut r.sd_gain, dg);
         }
     }
-    Ok(ScaleCalibration {
-        results,
-        scales,
-        report: ScaleReport {
-            sessions: reports,
-            iterations,
-            converged,
-            cost_start,
-            cost_end: nm.cost,
-            residual_sd: sigma,
-            condition,
-        },
-    })
 }
 
 #[cfg(test)]
@@ -1480,8 +1679,10 @@ mod tests {
                         &exc,
                         &cs,
                         &ss,
-                        &index,
-                        DesignedScales::PerCoil,
+                        RowScales {
+                            index: &index,
+                            designed: DesignedScales::PerCoil,
+                        },
                         // Off the truth, so that the residuals are not small.
                         truth[m[0]].position + Vec3::new(0.002, -0.001, 0.003),
                         m.iter()
@@ -1627,8 +1828,10 @@ mod tests {
                     &exc,
                     &cs,
                     &[0, 0],
-                    &index,
-                    DesignedScales::PerExcitation,
+                    RowScales {
+                        index: &index,
+                        designed: DesignedScales::PerExcitation,
+                    },
                     truth[m[0]].position + Vec3::new(0.001, -0.002, 0.001),
                     m.iter().map(|&i| truth[i].axis * truth[i].gain).collect(),
                 );

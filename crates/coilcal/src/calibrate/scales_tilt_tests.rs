@@ -37,8 +37,10 @@ fn tilted_normal_equations_match_finite_differences() {
                     &exc,
                     &cs,
                     &[0, 0],
-                    &index,
-                    DesignedScales::PerCoil,
+                    RowScales {
+                        index: &index,
+                        designed: DesignedScales::PerCoil,
+                    },
                     truth[m[0]].position + Vec3::new(0.002, -0.001, 0.003),
                     gains.clone(),
                 );
