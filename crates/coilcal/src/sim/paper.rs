@@ -685,9 +685,21 @@ impl PaperConfig {
             .map_err(|(key, why)| Error::InvalidOption(format!("`{key}`: {why}")))
     }
 
-    /// [`PaperConfig::validate`]'s checks; the error is (the offending key, what is wrong).
+    /// [`PaperConfig::validate`]'s checks, in order; the error is (the offending key, what is
+    /// wrong).
     fn check(&self) -> Result<(), (String, String)> {
-        let bad = |key: &str, why: String| Err((key.to_string(), why));
+        self.check_signs()?;
+        self.check_ranges()?;
+        self.check_coils()?;
+        self.check_counts()?;
+        self.check_choices()?;
+        self.check_drive()?;
+        self.recording.check(&self.drive)
+    }
+
+    /// The sizes that must be finite and positive, and the errors and spreads that must be
+    /// finite and ≥ 0.
+    fn check_signs(&self) -> Result<(), (String, String)> {
         let positive = [
             ("shield.radius", self.shield.radius),
             ("shield.length", self.shield.length),
@@ -761,6 +773,12 @@ impl PaperConfig {
                 return bad(key, format!("must be finite and ≥ 0, got {}", fmt_num(v)));
             }
         }
+        Ok(())
+    }
+
+    /// The values with a range of their own: a finite cross-axis phase, a change since the
+    /// mapping within ±0.5, a shield permeability ≥ 1, relative spreads below 1.
+    fn check_ranges(&self) -> Result<(), (String, String)> {
         if !self.opm.cross_axis_phase_deg.is_finite() {
             return bad(
                 "opm.cross_axis_phase_deg",
@@ -803,6 +821,12 @@ impl PaperConfig {
                 );
             }
         }
+        Ok(())
+    }
+
+    /// The coils' geometry: inside the shield (radius and |z|), saddle edges increasing, one
+    /// azimuth per saddle row, saddles of a row not overlapping.
+    fn check_coils(&self) -> Result<(), (String, String)> {
         let c = &self.coils;
         let margin = 4.0 * c.winding_error + 1e-3;
         if c.form_radius + margin >= self.shield.radius {
@@ -851,7 +875,12 @@ impl PaperConfig {
                 "saddles of a row would overlap (must be below 90)".into(),
             );
         }
-        // Counts that size allocations and loops: bounded far above any useful value.
+        Ok(())
+    }
+
+    /// The counts that size allocations and loops, bounded far above any useful value.
+    fn check_counts(&self) -> Result<(), (String, String)> {
+        let c = &self.coils;
         let counts = [
             ("coils.arc_segments", c.arc_segments, 1, MAX_SEGMENTS),
             ("coils.loop_sides", c.loop_sides, 3, MAX_SEGMENTS),
@@ -886,6 +915,14 @@ impl PaperConfig {
                 return bad(key, format!("must be from {lo} to {hi}, got {n}"));
             }
         }
+        Ok(())
+    }
+
+    /// The names and slots chosen: broken coils that exist (not all of them), empty slots in
+    /// 1..=9 without repeats (not all), validation placements in a slot with finite depth and
+    /// roll, 9 phantom azimuths.
+    fn check_choices(&self) -> Result<(), (String, String)> {
+        let c = &self.coils;
         let names = coil_names(c);
         for b in &c.broken {
             if !names.contains(b) {
@@ -928,6 +965,12 @@ impl PaperConfig {
                 format!("needs 9 values, got {}", self.phantom.azimuth_deg.len()),
             );
         }
+        Ok(())
+    }
+
+    /// The drive's DAC: at most 52 bits, an integer number (8 to
+    /// [`MAX_DAC_SAMPLES_PER_PERIOD`]) of samples per drive period.
+    fn check_drive(&self) -> Result<(), (String, String)> {
         if self.drive.dac_bits > 52 {
             return bad("drive.dac_bits", "at most 52".into());
         }
@@ -951,8 +994,13 @@ impl PaperConfig {
                 ),
             );
         }
-        self.recording.check(&self.drive)
+        Ok(())
     }
+}
+
+/// A failed check of `key`: (the key, what is wrong).
+fn bad(key: &str, why: String) -> Result<(), (String, String)> {
+    Err((key.to_string(), why))
 }
 
 /// Most segments of a saddle arc or sides of a circular coil's polygon.
@@ -1247,6 +1295,186 @@ impl Pose {
     }
 }
 
+/// The working coils (the broken ones left out), each at 1 A: with the shield's images, and the
+/// same windings in free space.
+fn coil_sets(config: &PaperConfig) -> (CoilSet, CoilSet) {
+    let all_names = coil_names(&config.coils);
+    let wind = windings(&config.coils, &mut stream(config.seed, STREAM_COILS));
+    let mut names = Vec::new();
+    let mut shielded = Vec::new();
+    let mut free = Vec::new();
+    for (name, w) in all_names.iter().zip(wind) {
+        if config.coils.broken.contains(name) {
+            continue;
+        }
+        names.push(name.clone());
+        free.push(Superposition::new().with(Polyline::new(w.clone(), true, 1.0)));
+        shielded.push(with_images(w, &config.shield));
+    }
+    let coils = CoilSet {
+        names: names.clone(),
+        coils: shielded,
+    };
+    (coils, CoilSet { names, coils: free })
+}
+
+impl Probe {
+    /// The instrument as built: element k at (k − 1)·spacing along z, off by its position error;
+    /// its axis e_k tilted by up to half the orthogonality error; its gain off by up to the gain
+    /// error.
+    fn built(fg: &FluxgateConfig, rng: &mut ChaCha8Rng) -> Probe {
+        let mut p = Probe {
+            offsets: [Vec3::zeros(); 3],
+            axes: [Vec3::x(), Vec3::y(), Vec3::z()],
+            gains: [fg.gain; 3],
+        };
+        for k in 0..3 {
+            p.offsets[k] = Vec3::z() * (fg.spacing * (k as f64 - 1.0))
+                + normal3(rng, fg.element_position_error / 3f64.sqrt());
+            p.axes[k] = tilt_uniform(rng, &p.axes[k], 0.5 * fg.orthogonality_deg.to_radians());
+            p.gains[k] = fg.gain * (1.0 + fg.gain_error * rng.random_range(-1.0..=1.0));
+        }
+        p
+    }
+
+    /// The probe's three channels `NAME-x`, `NAME-y`, `NAME-z` at `pose`, their gains times
+    /// `gain_scale`.
+    fn placed(&self, pose: &Pose, name: &str, gain_scale: f64) -> Vec<TrueChannel> {
+        (0..3)
+            .map(|k| TrueChannel {
+                name: format!("{name}-{}", ["x", "y", "z"][k]),
+                sensor: format!("{name}-{}", ["x", "y", "z"][k]),
+                position: pose.rotation * self.offsets[k] + pose.translation,
+                axis: pose.rotation * self.axes[k],
+                gain: self.gains[k] * gain_scale,
+            })
+            .collect()
+    }
+}
+
+/// The probe's nominal elements: offsets (k − 1)·spacing along z, axes e_k.
+fn nominal_elements(fg: &FluxgateConfig) -> ([Vec3; 3], [Vec3; 3]) {
+    (
+        [-1.0, 0.0, 1.0].map(|k| Vec3::z() * (fg.spacing * k)),
+        [Vec3::x(), Vec3::y(), Vec3::z()],
+    )
+}
+
+/// The mapping's placements of the probe, per slot, depth and offset (rolled by 2π o / offsets +
+/// 30° per depth, off the slot's axis by the offset radius): each element's nominal (position,
+/// axis, placement name), and the true channels of each placement disturbed by the placement
+/// errors (gains relative to the nominal one).
+#[allow(clippy::type_complexity)]
+fn mapping_poses(
+    fg: &FluxgateConfig,
+    slots: &[Slot],
+    probe: &Probe,
+    rng: &mut ChaCha8Rng,
+) -> (Vec<(Vec3, Vec3, String)>, Vec<TrueChannel>) {
+    let (nominal_offsets, nominal_axes) = nominal_elements(fg);
+    let angle_rms = fg.placement_angle_error_deg.to_radians();
+    let mut nominal_readings: Vec<(Vec3, Vec3, String)> = Vec::new();
+    let mut mapping_truth = Vec::new();
+    let mut p = 0;
+    for slot in slots {
+        for (d, &depth) in fg.mapping_depths.iter().enumerate() {
+            for o in 0..fg.mapping_offsets {
+                p += 1;
+                let roll = 2.0 * PI * o as f64 / fg.mapping_offsets as f64
+                    + (30.0f64).to_radians() * d as f64;
+                let lateral =
+                    (slot.e1 * roll.cos() + slot.e2 * roll.sin()) * fg.mapping_offset_radius;
+                let nominal = Pose::nominal(slot, depth, lateral, roll);
+                let truth = nominal.disturbed(rng, fg.placement_position_error, angle_rms);
+                let name = format!("p{p:03}");
+                for k in 0..3 {
+                    nominal_readings.push((
+                        nominal.rotation * nominal_offsets[k] + nominal.translation,
+                        nominal.rotation * nominal_axes[k],
+                        name.clone(),
+                    ));
+                }
+                mapping_truth.extend(probe.placed(&truth, &name, 1.0 / fg.gain));
+            }
+        }
+    }
+    (nominal_readings, mapping_truth)
+}
+
+/// The validation placements `FG1`, `FG2`, …: the probe's true channels (disturbed by the
+/// placement errors) and where the holder and the probe's specification put them (nominal pose,
+/// elements and gain).
+fn validation_placements(
+    fg: &FluxgateConfig,
+    slots: &[Slot],
+    probe: &Probe,
+    rng: &mut ChaCha8Rng,
+) -> (Vec<TrueChannel>, Vec<TrueChannel>) {
+    let (nominal_offsets, nominal_axes) = nominal_elements(fg);
+    let angle_rms = fg.placement_angle_error_deg.to_radians();
+    let mut fluxgate = Vec::new();
+    let mut fluxgate_nominal = Vec::new();
+    for (i, v) in fg.validation.iter().enumerate() {
+        let nominal = Pose::nominal(
+            &slots[v.slot - 1],
+            v.depth,
+            Vec3::zeros(),
+            v.roll_deg.to_radians(),
+        );
+        let truth = nominal.disturbed(rng, fg.placement_position_error, angle_rms);
+        fluxgate.extend(probe.placed(&truth, &format!("FG{}", i + 1), 1.0));
+        fluxgate_nominal.extend((0..3).map(|k| TrueChannel {
+            name: format!("FG{}-{}", i + 1, ["x", "y", "z"][k]),
+            sensor: format!("FG{}-{}", i + 1, ["x", "y", "z"][k]),
+            position: nominal.rotation * nominal_offsets[k] + nominal.translation,
+            axis: nominal.rotation * nominal_axes[k],
+            gain: fg.gain,
+        }));
+    }
+    (fluxgate, fluxgate_nominal)
+}
+
+/// The phantom's dipoles where the drawing puts them: a 3 × 3 grid of pitch `phantom.pitch`,
+/// `phantom.depth` below the array's centre, each moment at its azimuth and the common elevation.
+fn phantom_cad(config: &PaperConfig) -> Vec<PhantomSource> {
+    let ph = &config.phantom;
+    let centre = Vec3::from(config.array.centre) - Vec3::y() * ph.depth;
+    let el = ph.elevation_deg.to_radians();
+    (0..9)
+        .map(|s| {
+            let (i, j) = ((s % 3) as f64 - 1.0, (s / 3) as f64 - 1.0);
+            let az = ph.azimuth_deg[s].to_radians();
+            let dir =
+                (Vec3::x() * az.cos() + Vec3::z() * az.sin()) * el.cos() + Vec3::y() * el.sin();
+            PhantomSource {
+                name: format!("dip{}", s + 1),
+                position: centre + (Vec3::x() * i + Vec3::z() * j) * ph.pitch,
+                moment: dir * ph.moment,
+            }
+        })
+        .collect()
+}
+
+/// Hand-wound coils glued into a printed phantom: each of `cad` off its place and tilted.
+fn phantom_as_built(
+    ph: &PhantomConfig,
+    cad: &[PhantomSource],
+    rng: &mut ChaCha8Rng,
+) -> Vec<PhantomSource> {
+    cad.iter()
+        .map(|c| {
+            let shift = normal3(rng, ph.position_error / 3f64.sqrt());
+            let axis = c.moment.normalize();
+            let tilted = tilt_gaussian(rng, &axis, ph.moment_error_deg.to_radians());
+            PhantomSource {
+                name: c.name.clone(),
+                position: c.position + shift,
+                moment: tilted * c.moment.norm(),
+            }
+        })
+        .collect()
+}
+
 // --------------------------------------------------------------------------------------------- lab
 
 /// The simulated lab of the paper (module docs).
@@ -1288,168 +1516,49 @@ pub(crate) struct Pattern {
     pub(crate) currents: Vec<f64>,
 }
 
+/// How an instrument's responses are drawn ([`PaperLab::fluxgate_responses`],
+/// [`PaperLab::opm_responses`]): the drives' peak field at it (T), its noise density (T/√Hz), and
+/// the random stream of its noise.
+#[derive(Clone, Copy)]
+struct Readout {
+    peak: f64,
+    noise_density: f64,
+    noise_stream: u64,
+}
+
 impl PaperLab {
-    /// Builds the lab, deterministic from `config.seed`.
+    /// Builds the lab, deterministic from `config.seed`: the coils (with the shield's images, and
+    /// in free space), the holder's slots, the fluxgate probe as built, its mapping and validation
+    /// placements, the OPMs, the phantom, and the mapping's readings.
     ///
     /// # Errors
     /// [`Error::InvalidOption`] if the configuration fails [`PaperConfig::validate`].
     pub fn new(config: &PaperConfig) -> Result<Self, Error> {
         config.validate()?;
         let seed = config.seed;
-        // Coils.
-        let all_names = coil_names(&config.coils);
-        let wind = windings(&config.coils, &mut stream(seed, STREAM_COILS));
-        let mut names = Vec::new();
-        let mut shielded = Vec::new();
-        let mut free = Vec::new();
-        for (name, w) in all_names.iter().zip(wind) {
-            if config.coils.broken.contains(name) {
-                continue;
-            }
-            names.push(name.clone());
-            free.push(Superposition::new().with(Polyline::new(w.clone(), true, 1.0)));
-            shielded.push(with_images(w, &config.shield));
-        }
-        let coils = CoilSet {
-            names: names.clone(),
-            coils: shielded,
-        };
-        let free_space_coils = CoilSet { names, coils: free };
+        let (coils, free_space_coils) = coil_sets(config);
         let slots = slots(&config.array);
         let fg = &config.fluxgate;
-
-        // The fluxgate instrument.
-        let probe = {
-            let mut rng = stream(seed, STREAM_FLUXGATE);
-            let mut p = Probe {
-                offsets: [Vec3::zeros(); 3],
-                axes: [Vec3::x(), Vec3::y(), Vec3::z()],
-                gains: [fg.gain; 3],
-            };
-            for k in 0..3 {
-                p.offsets[k] = Vec3::z() * (fg.spacing * (k as f64 - 1.0))
-                    + normal3(&mut rng, fg.element_position_error / 3f64.sqrt());
-                p.axes[k] = tilt_uniform(
-                    &mut rng,
-                    &p.axes[k],
-                    0.5 * fg.orthogonality_deg.to_radians(),
-                );
-                p.gains[k] = fg.gain * (1.0 + fg.gain_error * rng.random_range(-1.0..=1.0));
-            }
-            p
-        };
-        let nominal_offsets = [-1.0, 0.0, 1.0].map(|k| Vec3::z() * (fg.spacing * k));
-        let nominal_axes = [Vec3::x(), Vec3::y(), Vec3::z()];
-        let angle_rms = fg.placement_angle_error_deg.to_radians();
-        let placed = |pose: &Pose, name: &str, gain_scale: f64| -> Vec<TrueChannel> {
-            (0..3)
-                .map(|k| TrueChannel {
-                    name: format!("{name}-{}", ["x", "y", "z"][k]),
-                    sensor: format!("{name}-{}", ["x", "y", "z"][k]),
-                    position: pose.rotation * probe.offsets[k] + pose.translation,
-                    axis: pose.rotation * probe.axes[k],
-                    gain: probe.gains[k] * gain_scale,
-                })
-                .collect()
-        };
-
-        // The mapping poses.
-        let mut nominal_readings: Vec<(Vec3, Vec3, String)> = Vec::new();
-        let mut mapping_truth = Vec::new();
-        {
-            let mut rng = stream(seed, STREAM_MAPPING_POSE);
-            let mut p = 0;
-            for slot in &slots {
-                for (d, &depth) in fg.mapping_depths.iter().enumerate() {
-                    for o in 0..fg.mapping_offsets {
-                        p += 1;
-                        let roll = 2.0 * PI * o as f64 / fg.mapping_offsets as f64
-                            + (30.0f64).to_radians() * d as f64;
-                        let lateral = (slot.e1 * roll.cos() + slot.e2 * roll.sin())
-                            * fg.mapping_offset_radius;
-                        let nominal = Pose::nominal(slot, depth, lateral, roll);
-                        let truth =
-                            nominal.disturbed(&mut rng, fg.placement_position_error, angle_rms);
-                        let name = format!("p{p:03}");
-                        for k in 0..3 {
-                            nominal_readings.push((
-                                nominal.rotation * nominal_offsets[k] + nominal.translation,
-                                nominal.rotation * nominal_axes[k],
-                                name.clone(),
-                            ));
-                        }
-                        mapping_truth.extend(placed(&truth, &name, 1.0 / fg.gain));
-                    }
-                }
-            }
-        }
+        let probe = Probe::built(fg, &mut stream(seed, STREAM_FLUXGATE));
+        let (nominal_readings, mapping_truth) =
+            mapping_poses(fg, &slots, &probe, &mut stream(seed, STREAM_MAPPING_POSE));
         let drive_points: Vec<Vec3> = nominal_readings.iter().map(|r| r.0).collect();
         let drive_fields: Vec<Vec<Vec3>> = (0..coils.names.len())
             .map(|c| drive_points.iter().map(|p| coils.field(c, p)).collect())
             .collect();
-
-        // The validation placements.
-        let mut fluxgate = Vec::new();
-        let mut fluxgate_nominal = Vec::new();
-        {
-            let mut rng = stream(seed, STREAM_VALIDATION_POSE);
-            for (i, v) in fg.validation.iter().enumerate() {
-                let nominal = Pose::nominal(
-                    &slots[v.slot - 1],
-                    v.depth,
-                    Vec3::zeros(),
-                    v.roll_deg.to_radians(),
-                );
-                let truth = nominal.disturbed(&mut rng, fg.placement_position_error, angle_rms);
-                fluxgate.extend(placed(&truth, &format!("FG{}", i + 1), 1.0));
-                fluxgate_nominal.extend((0..3).map(|k| TrueChannel {
-                    name: format!("FG{}-{}", i + 1, ["x", "y", "z"][k]),
-                    sensor: format!("FG{}-{}", i + 1, ["x", "y", "z"][k]),
-                    position: nominal.rotation * nominal_offsets[k] + nominal.translation,
-                    axis: nominal.rotation * nominal_axes[k],
-                    gain: fg.gain,
-                }));
-            }
-        }
-
-        // The OPMs.
+        let (fluxgate, fluxgate_nominal) = validation_placements(
+            fg,
+            &slots,
+            &probe,
+            &mut stream(seed, STREAM_VALIDATION_POSE),
+        );
         let (opm, opm_cad) = opm_channels(&config.opm, &slots, &mut stream(seed, STREAM_OPM));
-
-        // The phantom.
-        let ph = &config.phantom;
-        let centre = Vec3::from(config.array.centre) - Vec3::y() * ph.depth;
-        let el = ph.elevation_deg.to_radians();
-        let phantom_cad: Vec<PhantomSource> = (0..9)
-            .map(|s| {
-                let (i, j) = ((s % 3) as f64 - 1.0, (s / 3) as f64 - 1.0);
-                let az = ph.azimuth_deg[s].to_radians();
-                let dir =
-                    (Vec3::x() * az.cos() + Vec3::z() * az.sin()) * el.cos() + Vec3::y() * el.sin();
-                PhantomSource {
-                    name: format!("dip{}", s + 1),
-                    position: centre + (Vec3::x() * i + Vec3::z() * j) * ph.pitch,
-                    moment: dir * ph.moment,
-                }
-            })
-            .collect();
-        // Hand-wound coils glued into a printed phantom: each off its CAD place and tilted.
-        let phantom = {
-            let mut rng = stream(seed, STREAM_PHANTOM);
-            phantom_cad
-                .iter()
-                .map(|c| {
-                    let shift = normal3(&mut rng, ph.position_error / 3f64.sqrt());
-                    let axis = c.moment.normalize();
-                    let tilted = tilt_gaussian(&mut rng, &axis, ph.moment_error_deg.to_radians());
-                    PhantomSource {
-                        name: c.name.clone(),
-                        position: c.position + shift,
-                        moment: tilted * c.moment.norm(),
-                    }
-                })
-                .collect()
-        };
-
+        let phantom_cad = phantom_cad(config);
+        let phantom = phantom_as_built(
+            &config.phantom,
+            &phantom_cad,
+            &mut stream(seed, STREAM_PHANTOM),
+        );
         let mut lab = PaperLab {
             config: config.clone(),
             coils,
@@ -1680,17 +1789,19 @@ impl PaperLab {
     /// `session(channel, group)` numbers the measurement session of a channel's single-coil
     /// (group 0) and excitation (group 1) responses; `axis(channel, session)` is the channel's
     /// effective sensitive axis in that session.
-    #[allow(clippy::too_many_arguments)]
     fn responses(
         &self,
         channels: &[TrueChannel],
         excitations: Option<&Excitations>,
-        peak: f64,
-        noise_density: f64,
-        noise_stream: u64,
+        readout: Readout,
         session: impl Fn(usize, usize) -> u64,
         axis: impl Fn(usize, u64) -> Vec3,
     ) -> Result<Responses, Error> {
+        let Readout {
+            peak,
+            noise_density,
+            noise_stream,
+        } = readout;
         let fields = self.fields_at(channels);
         let window = self.config.drive.window.sqrt();
         let mut groups = vec![(self.single_patterns(), noise_stream)];
@@ -1751,9 +1862,11 @@ impl PaperLab {
         self.responses(
             &self.fluxgate,
             excitations,
-            fg.drive_peak,
-            fg.noise,
-            STREAM_VALIDATION_NOISE,
+            Readout {
+                peak: fg.drive_peak,
+                noise_density: fg.noise,
+                noise_stream: STREAM_VALIDATION_NOISE,
+            },
             |k, group| self.fluxgate_session(k, group),
             |k, _| self.fluxgate[k].axis,
         )
@@ -1768,9 +1881,11 @@ impl PaperLab {
         self.responses(
             &self.opm,
             excitations,
-            o.drive_peak,
-            o.noise,
-            STREAM_OPM_NOISE,
+            Readout {
+                peak: o.drive_peak,
+                noise_density: o.noise,
+                noise_stream: STREAM_OPM_NOISE,
+            },
             |k, group| self.opm_session(k, group),
             |k, session| self.opm_axis(k, session),
         )
