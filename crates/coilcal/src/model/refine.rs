@@ -1302,7 +1302,10 @@ fn refit_held_out(
     (err, data)
 }
 
-/// Estimates the corrections (no final model fit, no cross-validation).
+/// Estimates the corrections (no final model fit, no cross-validation): Φ minimised from the
+/// nominal poses ([`Problem::minimize`]), then the report: per placement its correction with its
+/// posterior sd ([`Problem::corrections`]), the probe's elements ([`sensor_report`]), the frame's
+/// scale sd ([`Problem::scale_sd`]) and the warnings.
 fn refine_poses(
     mapping: &Mapping,
     params: &RefineParams,
@@ -1313,11 +1316,7 @@ fn refine_poses(
     let (np, nc) = (groups.len(), mapping.coils.len());
     let m = mapping.positions.len();
     let nb = problem.basis.len();
-    let n = problem.parameters();
-    let ns = n - 6 * np;
-    let dof = (m * nc)
-        .saturating_sub(nc * nb + 6 * (np - 1) + ns.saturating_sub(7))
-        .max(1) as f64;
+    let ns = problem.parameters() - 6 * np;
     let sensor0 = problem
         .sensor
         .as_ref()
@@ -1329,21 +1328,96 @@ fn refine_poses(
         .map(|g| group_residual(&initial, mapping, g, &problem.weight))
         .collect();
     let gauge = problem.gauge();
-    let mut state = initial;
-    let mut mu = 1e-3;
-    let mut iterations = 0;
-    let mut converged = false;
-    let mut information = DMatrix::<f64>::zeros(n, n);
-    while iterations < params.max_iterations {
-        iterations += 1;
-        let s2 = (state.rss / dof).max(f64::MIN_POSITIVE);
-        // Gauss–Newton matrix and gradient (module docs).
+    let fit = problem.minimize(initial, &gauge, params)?;
+    // Report.
+    let state = &fit.state;
+    let nrmse_after = per_coil_nrmse(state, mapping, &problem.weight);
+    let (corrections, prior_dominated) =
+        problem.corrections(state, &fit.information, &residual_before);
+    let sensor = match (&problem.sensor, &state.sensor) {
+        (Some((probe, prior)), Some(s)) => Some(sensor_report(
+            probe,
+            prior,
+            s,
+            &fit.information,
+            &gauge
+                .view((7, 6 * np), (gauge.nrows() - 7, ns))
+                .into_owned(),
+        )?),
+        _ => None,
+    };
+    let rms = |f: &dyn Fn(&PoseCorrection) -> f64| {
+        (corrections.iter().map(|c| f(c).powi(2)).sum::<f64>() / np as f64).sqrt()
+    };
+    let rms_translation = rms(&|c| c.translation.norm());
+    let rms_rotation = rms(&|c| c.rotation.norm());
+    let (scale_sd, centroid) = problem.scale_sd(params);
+    let warnings = problem.warnings(prior_dominated, sensor.as_ref(), &fit);
+    Ok(RefineReport {
+        corrections,
+        sensor,
+        nrmse_before,
+        nrmse_after,
+        cv_nrmse_before: None,
+        cv_nrmse_after: None,
+        iterations: fit.iterations,
+        converged: fit.converged,
+        prior_dominated,
+        rms_translation,
+        rms_rotation,
+        scale_sd,
+        scale_centre: centroid,
+        reference: params.reference.clone(),
+        warnings,
+        data: m * nc,
+        unknowns: nc * nb + 6 * (np - 1) + ns.saturating_sub(7),
+        over_fitted: false,
+    })
+}
+
+/// The end of [`Problem::minimize`].
+struct Refined {
+    state: State,
+    iterations: usize,
+    converged: bool,
+    /// JᵀJ/s² at the last iteration's start (scaled parameters).
+    information: DMatrix<f64>,
+}
+
+/// The damped step's normal equations at a state (module docs, "Variable projection"), in the
+/// parameters scaled by their prior sd: A = JᵀJ/s² + I (the prior's precision), b = Jᵀr/s² − θ',
+/// θ' the scaled parameters, s² the residual variance they were formed with.
+struct StepEquations {
+    a: DMatrix<f64>,
+    b: DVector<f64>,
+    theta: DVector<f64>,
+    s2: f64,
+}
+
+impl Problem<'_> {
+    /// The residual's degrees of freedom: N − K·C − 6(P − 1), less 6E − 7 with the probe's
+    /// elements (module docs), at least 1.
+    fn dof(&self) -> f64 {
+        let (np, nc) = (self.groups.len(), self.mapping.coils.len());
+        let m = self.mapping.positions.len();
+        let nb = self.basis.len();
+        let ns = self.parameters() - 6 * np;
+        (m * nc)
+            .saturating_sub(nc * nb + 6 * (np - 1) + ns.saturating_sub(7))
+            .max(1) as f64
+    }
+
+    /// The Gauss–Newton matrix JᵀJ = ⟨D_i, D_j⟩ − ⟨UᵀD_i, UᵀD_j⟩ and the vector Σ ⟨D_i, R⟩ of the
+    /// gradient (module docs, "Variable projection") at `state`, from each placement's derivatives.
+    fn gauss_newton(&self, state: &State) -> (DMatrix<f64>, DVector<f64>) {
+        let n = self.parameters();
+        let nc = self.mapping.coils.len();
         let rank = state.u.ncols();
         let mut f = DMatrix::<f64>::zeros(n, rank * nc);
         let mut grad = DVector::<f64>::zeros(n);
         let mut h = DMatrix::<f64>::zeros(n, n);
-        for (g, group) in groups.iter().enumerate() {
-            for (&k, (index, d)) in group.readings.iter().zip(problem.derivatives(&state, g)) {
+        for (g, group) in self.groups.iter().enumerate() {
+            for (&k, (index, d)) in group.readings.iter().zip(self.derivatives(state, g)) {
                 for (i, &gi) in index.iter().enumerate() {
                     for c in 0..nc {
                         let v = d[i][c];
@@ -1359,31 +1433,90 @@ fn refine_poses(
             }
         }
         h -= &f * f.transpose();
-        information = &h / s2;
-        // Normal equations with the prior (scaled parameters: precision I).
-        let theta = problem.scaled(&state.poses, state.sensor.as_ref());
-        let mut a = information.clone();
-        let b = &grad / s2 - &theta;
-        for i in 0..n {
-            a[(i, i)] += 1.0;
+        (h, grad)
+    }
+
+    /// Levenberg–Marquardt on Φ from `initial` (module docs), each step under the gauge: at most
+    /// [`RefineParams::max_iterations`], converged when a step is below a thousandth of the prior
+    /// sd, Φ falls by at most 1e-10 of itself, or no damping lowers Φ.
+    fn minimize(
+        &self,
+        initial: State,
+        gauge: &DMatrix<f64>,
+        params: &RefineParams,
+    ) -> Result<Refined, Error> {
+        let n = self.parameters();
+        let dof = self.dof();
+        let mut state = initial;
+        let mut mu = 1e-3;
+        let mut iterations = 0;
+        let mut converged = false;
+        let mut information = DMatrix::<f64>::zeros(n, n);
+        while iterations < params.max_iterations {
+            iterations += 1;
+            let s2 = (state.rss / dof).max(f64::MIN_POSITIVE);
+            // Gauss–Newton matrix and gradient (module docs).
+            let (h, grad) = self.gauss_newton(&state);
+            information = &h / s2;
+            // Normal equations with the prior (scaled parameters: precision I).
+            let theta = self.scaled(&state.poses, state.sensor.as_ref());
+            let mut a = information.clone();
+            let b = &grad / s2 - &theta;
+            for i in 0..n {
+                a[(i, i)] += 1.0;
+            }
+            let eq = StepEquations { a, b, theta, s2 };
+            match self.damped_step(&state, &eq, gauge, &mut mu)? {
+                Some((trial, done)) => {
+                    state = trial;
+                    converged = done;
+                }
+                // No step lowers Φ: at a minimum to working precision.
+                None => converged = true,
+            }
+            if converged {
+                break;
+            }
         }
-        let mut accepted = false;
+        Ok(Refined {
+            state,
+            iterations,
+            converged,
+            information,
+        })
+    }
+
+    /// The first of at most 12 steps (A + μ diag(A)) δ = b under the gauge ([`solve_step`]), μ
+    /// four times larger each try, whose state lowers Φ = RSS/s² + |θ'|²; with it whether the
+    /// iteration has converged (a step below 1e-3 in scaled units, or Φ falling by at most 1e-10
+    /// of itself), μ then divided by 3 (at least 1e-9). `None` when no try lowers Φ.
+    fn damped_step(
+        &self,
+        state: &State,
+        eq: &StepEquations,
+        gauge: &DMatrix<f64>,
+        mu: &mut f64,
+    ) -> Result<Option<(State, bool)>, Error> {
+        let n = self.parameters();
+        let np = self.groups.len();
+        let ns = n - 6 * np;
+        let (a, b, theta, s2) = (&eq.a, &eq.b, &eq.theta, eq.s2);
         for _ in 0..12 {
             let mut lhs = a.clone();
             for i in 0..n {
-                lhs[(i, i)] += mu * a[(i, i)];
+                lhs[(i, i)] += *mu * a[(i, i)];
             }
-            let step = solve_step(&lhs, &b, &theta, &gauge)?;
+            let step = solve_step(&lhs, b, theta, gauge)?;
             let poses: Vec<Pose> = state
                 .poses
                 .iter()
                 .enumerate()
                 .map(|(g, p)| {
-                    let s = |i: usize| step[6 * g + i] * problem.prior[i];
+                    let s = |i: usize| step[6 * g + i] * self.prior[i];
                     p.incremented(&Vec3::new(s(0), s(1), s(2)), &Vec3::new(s(3), s(4), s(5)))
                 })
                 .collect();
-            let sensor = match (&problem.sensor, &state.sensor) {
+            let sensor = match (&self.sensor, &state.sensor) {
                 (Some((_, prior)), Some(s)) => {
                     let scaled: Vec<f64> =
                         (0..ns).map(|i| step[6 * np + i] * prior[i % 6]).collect();
@@ -1391,141 +1524,127 @@ fn refine_poses(
                 }
                 _ => None,
             };
-            let trial = problem.state(poses, sensor)?;
+            let trial = self.state(poses, sensor)?;
             let phi_old = state.rss / s2 + state.prior_term;
             let phi_new = trial.rss / s2 + trial.prior_term;
             if phi_new.is_finite() && phi_new <= phi_old {
                 let small = step.amax() < 1e-3;
                 let flat = phi_old - phi_new <= 1e-10 * phi_old;
-                state = trial;
-                mu = (mu / 3.0).max(1e-9);
-                accepted = true;
-                converged = small || flat;
-                break;
+                *mu = (*mu / 3.0).max(1e-9);
+                return Ok(Some((trial, small || flat)));
             }
-            mu *= 4.0;
+            *mu *= 4.0;
         }
-        if !accepted {
-            // No step lowers Φ: at a minimum to working precision.
-            converged = true;
-        }
-        if converged {
-            break;
-        }
+        Ok(None)
     }
-    // Report.
-    let nrmse_after = per_coil_nrmse(&state, mapping, &problem.weight);
-    let mut prior_dominated = 0;
-    let mut corrections = Vec::with_capacity(np);
-    for (g, group) in groups.iter().enumerate() {
-        let held = problem.reference == Some(g);
-        let (sd_t, sd_w) = if held {
-            (0.0, 0.0)
-        } else {
-            let block = information.fixed_view::<6, 6>(6 * g, 6 * g).into_owned();
-            let eig = block.symmetric_eigen();
-            prior_dominated += eig.eigenvalues.iter().filter(|&&e| e < 1.0).count();
-            let post = (block + nalgebra::Matrix6::identity())
-                .try_inverse()
-                .unwrap_or_else(nalgebra::Matrix6::identity);
-            let sd = |range: std::ops::Range<usize>, s: f64| {
-                (range.map(|i| post[(i, i)]).sum::<f64>() / 3.0).sqrt() * s
+
+    /// Each placement's correction at `state`, with its posterior sd (module docs,
+    /// "Identifiability": the square roots of the diagonal of (B + I)⁻¹, B its 6 × 6 block of the
+    /// `information`, in prior sd; 0 for a held reference placement) and its residual before
+    /// (`residual_before`) and after; and the number of pose directions whose data information
+    /// (an eigenvalue of B) is below the prior's.
+    fn corrections(
+        &self,
+        state: &State,
+        information: &DMatrix<f64>,
+        residual_before: &[f64],
+    ) -> (Vec<PoseCorrection>, usize) {
+        let mut prior_dominated = 0;
+        let mut corrections = Vec::with_capacity(self.groups.len());
+        for (g, group) in self.groups.iter().enumerate() {
+            let held = self.reference == Some(g);
+            let (sd_t, sd_w) = if held {
+                (0.0, 0.0)
+            } else {
+                let block = information.fixed_view::<6, 6>(6 * g, 6 * g).into_owned();
+                let eig = block.symmetric_eigen();
+                prior_dominated += eig.eigenvalues.iter().filter(|&&e| e < 1.0).count();
+                let post = (block + nalgebra::Matrix6::identity())
+                    .try_inverse()
+                    .unwrap_or_else(nalgebra::Matrix6::identity);
+                let sd = |range: std::ops::Range<usize>, s: f64| {
+                    (range.map(|i| post[(i, i)]).sum::<f64>() / 3.0).sqrt() * s
+                };
+                (sd(0..3, self.prior[0]), sd(3..6, self.prior[3]))
             };
-            (sd(0..3, problem.prior[0]), sd(3..6, problem.prior[3]))
-        };
-        let pose = &state.poses[g];
-        corrections.push(PoseCorrection {
-            placement: group.name.clone(),
-            readings: group.readings.len(),
-            centre: group.centre,
-            translation: pose.t,
-            rotation: pose.r.scaled_axis(),
-            sd_translation: sd_t,
-            sd_rotation: sd_w,
-            residual_before: residual_before[g],
-            residual_after: group_residual(&state, mapping, group, &problem.weight),
+            let pose = &state.poses[g];
+            corrections.push(PoseCorrection {
+                placement: group.name.clone(),
+                readings: group.readings.len(),
+                centre: group.centre,
+                translation: pose.t,
+                rotation: pose.r.scaled_axis(),
+                sd_translation: sd_t,
+                sd_rotation: sd_w,
+                residual_before: residual_before[g],
+                residual_after: group_residual(state, self.mapping, group, &self.weight),
+            });
+        }
+        (corrections, prior_dominated)
+    }
+
+    /// [`RefineReport::scale_sd`] and the centre c̄ of its dilation: sd(ε)² = σ²/Σ_p |a_p|² (a_p =
+    /// c_p − c̄, σ the position prior), plus with the probe's elements refined (σ_e/√E)² |Σ_p F_pᵀ
+    /// a_p|² / (Σ_p |a_p|²)²; NaN for placements all at one centre.
+    fn scale_sd(&self, params: &RefineParams) -> (f64, Vec3) {
+        let (centroid, arm) = arms(&self.groups);
+        let spread: f64 = arm.iter().map(|a| a.norm_squared()).sum();
+        // With the probe's elements refined, a common offset δ̄ of them (sd σ_e/√E per axis, the mean
+        // of the E elements' priors) moves placement p by F_p δ̄: its dilation δ̄·v / Σ|a_p|², v = Σ_p F_pᵀ a_p.
+        let common: f64 = self.sensor.as_ref().map_or(0.0, |(g, prior)| {
+            let v: Vec3 = g
+                .frames
+                .iter()
+                .zip(&arm)
+                .map(|(f, a)| f.transpose() * a)
+                .sum();
+            prior[0] / (g.elements() as f64).sqrt() * v.norm() / spread
         });
+        // Placements all at one centre have no scale to keep (NaN: not recorded, not counted).
+        let scale_sd = if spread > 0.0 {
+            ((params.prior_position.powi(2) / spread) + common.powi(2)).sqrt()
+        } else {
+            f64::NAN
+        };
+        (scale_sd, centroid)
     }
-    let sensor = match (&problem.sensor, &state.sensor) {
-        (Some((probe, prior)), Some(s)) => Some(sensor_report(
-            probe,
-            prior,
-            s,
-            &information,
-            &gauge
-                .view((7, 6 * np), (gauge.nrows() - 7, ns))
-                .into_owned(),
-        )?),
-        _ => None,
-    };
-    let rms = |f: &dyn Fn(&PoseCorrection) -> f64| {
-        (corrections.iter().map(|c| f(c).powi(2)).sum::<f64>() / np as f64).sqrt()
-    };
-    let rms_translation = rms(&|c| c.translation.norm());
-    let rms_rotation = rms(&|c| c.rotation.norm());
-    let (centroid, arm) = arms(&problem.groups);
-    let spread: f64 = arm.iter().map(|a| a.norm_squared()).sum();
-    // With the probe's elements refined, a common offset δ̄ of them (sd σ_e/√E per axis, the mean
-    // of the E elements' priors) moves placement p by F_p δ̄: its dilation δ̄·v / Σ|a_p|², v = Σ_p F_pᵀ a_p.
-    let common: f64 = problem.sensor.as_ref().map_or(0.0, |(g, prior)| {
-        let v: Vec3 = g
-            .frames
-            .iter()
-            .zip(&arm)
-            .map(|(f, a)| f.transpose() * a)
-            .sum();
-        prior[0] / (g.elements() as f64).sqrt() * v.norm() / spread
-    });
-    // Placements all at one centre have no scale to keep (NaN: not recorded, not counted).
-    let scale_sd = if spread > 0.0 {
-        ((params.prior_position.powi(2) / spread) + common.powi(2)).sqrt()
-    } else {
-        f64::NAN
-    };
-    let mut warnings = Vec::new();
-    if prior_dominated > 0 {
-        warnings.push(format!(
-            "{prior_dominated} of {} pose directions are determined more by the prior (--pose-prior) than by \
-             the readings: those corrections are not identifiable from this mapping (too few readings or \
-             coils per placement, or readings that do not see the motion)",
-            6 * (np - usize::from(problem.reference.is_some()))
-        ));
-    }
-    if let Some(s) = &sensor {
-        if s.prior_dominated > 0 {
+
+    /// The warnings of the refinement: pose directions or probe element directions that rest on
+    /// their prior, and no convergence.
+    fn warnings(
+        &self,
+        prior_dominated: usize,
+        sensor: Option<&SensorReport>,
+        fit: &Refined,
+    ) -> Vec<String> {
+        let np = self.groups.len();
+        let iterations = fit.iterations;
+        let mut warnings = Vec::new();
+        if prior_dominated > 0 {
             warnings.push(format!(
-                "{} of the probe's {} identifiable element directions are determined more by the prior \
-                 (--sensor-prior) than by the readings (after the poses are profiled out)",
-                s.prior_dominated, s.identifiable
+                "{prior_dominated} of {} pose directions are determined more by the prior (--pose-prior) than by \
+                 the readings: those corrections are not identifiable from this mapping (too few readings or \
+                 coils per placement, or readings that do not see the motion)",
+                6 * (np - usize::from(self.reference.is_some()))
             ));
         }
+        if let Some(s) = sensor {
+            if s.prior_dominated > 0 {
+                warnings.push(format!(
+                    "{} of the probe's {} identifiable element directions are determined more by the prior \
+                     (--sensor-prior) than by the readings (after the poses are profiled out)",
+                    s.prior_dominated, s.identifiable
+                ));
+            }
+        }
+        if !fit.converged {
+            warnings.push(format!(
+                "the placement refinement did not converge in {iterations} iterations; the corrections are \
+                 the last accepted step's"
+            ));
+        }
+        warnings
     }
-    if !converged {
-        warnings.push(format!(
-            "the placement refinement did not converge in {iterations} iterations; the corrections are \
-             the last accepted step's"
-        ));
-    }
-    Ok(RefineReport {
-        corrections,
-        sensor,
-        nrmse_before,
-        nrmse_after,
-        cv_nrmse_before: None,
-        cv_nrmse_after: None,
-        iterations,
-        converged,
-        prior_dominated,
-        rms_translation,
-        rms_rotation,
-        scale_sd,
-        scale_centre: centroid,
-        reference: params.reference.clone(),
-        warnings,
-        data: m * nc,
-        unknowns: nc * nb + 6 * (np - 1) + ns.saturating_sub(7),
-        over_fitted: false,
-    })
 }
 
 /// The sensor part of the report: the corrections and their marginal posterior sds, from the
