@@ -617,12 +617,24 @@ pub(super) fn with_hint(at: impl Into<String>, msg: impl Into<String>, hint: &st
     (at.into(), msg.into(), Some(hint.into()))
 }
 
-/// The checks shared by reading and writing. Every number is bounded, so that no later computation
-/// (field evaluation, excitation design, the calibration's fits) meets an overflow or a degenerate
-/// model that it would report as an unrelated failure, or spin on.
+/// The checks shared by reading and writing, in order: the tags, the origin, lmax and the
+/// reference radius, the coils, the coefficients and each coil's size, the fit's record. Every
+/// number is bounded, so that no later computation (field evaluation, excitation design, the
+/// calibration's fits) meets an overflow or a degenerate model that it would report as an
+/// unrelated failure, or spin on.
 fn validate(m: &ModelFile) -> Result<(), JsonErr> {
     check_tag_value("format", &m.format, MODEL_FORMAT)?;
     check_tag_value("basis", &m.basis, MODEL_BASIS)?;
+    check_origin(m)?;
+    check_lmax_and_radius(m)?;
+    check_coils(m)?;
+    check_coefficients(m)?;
+    check_coil_sizes(m)?;
+    check_fit_record(m)
+}
+
+/// The expansion origin: finite, each coordinate within ±[`MAX_ORIGIN`] m.
+fn check_origin(m: &ModelFile) -> Result<(), JsonErr> {
     for (i, x) in m.origin.iter().enumerate() {
         if !x.is_finite() {
             return Err(err(format!("origin[{i}]"), "expected a finite number"));
@@ -639,6 +651,12 @@ fn validate(m: &ModelFile) -> Result<(), JsonErr> {
             ));
         }
     }
+    Ok(())
+}
+
+/// lmax from 1 to [`crate::vsh::MAX_LMAX`], and a given reference radius within
+/// [`REFERENCE_RADIUS_RANGE`].
+fn check_lmax_and_radius(m: &ModelFile) -> Result<(), JsonErr> {
     if m.lmax < 1 || m.lmax > crate::vsh::MAX_LMAX {
         return Err(with_hint(
             "lmax",
@@ -666,6 +684,11 @@ fn validate(m: &ModelFile) -> Result<(), JsonErr> {
             ));
         }
     }
+    Ok(())
+}
+
+/// At least one coil, each named, no name twice.
+fn check_coils(m: &ModelFile) -> Result<(), JsonErr> {
     let nc = m.coils.len();
     if nc == 0 {
         return Err(err("coils", "no coils; expected at least one coil name"));
@@ -682,6 +705,13 @@ fn validate(m: &ModelFile) -> Result<(), JsonErr> {
             ));
         }
     }
+    Ok(())
+}
+
+/// lmax·(lmax + 2) coefficient rows of one finite number per coil, each |β_lm|·R^(l−1) at most
+/// [`MAX_SCALED_COEFFICIENT`] (R the reference radius, 0.1 m where not given).
+fn check_coefficients(m: &ModelFile) -> Result<(), JsonErr> {
+    let (nc, radius) = (m.coils.len(), m.fit.reference_radius);
     let k = m.lmax.saturating_mul(m.lmax.saturating_add(2));
     if m.coefficients.len() != k {
         let (at, msg, _) = err(
@@ -736,6 +766,13 @@ fn validate(m: &ModelFile) -> Result<(), JsonErr> {
             ));
         }
     }
+    Ok(())
+}
+
+/// Every coil's largest |β_lm|·R^(l−1) at least [`MIN_SCALED_COEFFICIENT`]: a field that can be
+/// measured.
+fn check_coil_sizes(m: &ModelFile) -> Result<(), JsonErr> {
+    let (nc, radius) = (m.coils.len(), m.fit.reference_radius);
     let scaled_max = |c: usize| {
         m.coefficients
             .iter()
@@ -766,6 +803,14 @@ fn validate(m: &ModelFile) -> Result<(), JsonErr> {
              check the coil's mapping and fit the model again, or remove the coil from the model",
         ));
     }
+    Ok(())
+}
+
+/// The fit's record: one nRMSE ≥ 0 (or null) per coil, a condition number ≥ 1, and the model
+/// error's shapes ([`validate_error`]).
+fn check_fit_record(m: &ModelFile) -> Result<(), JsonErr> {
+    let nc = m.coils.len();
+    let k = m.lmax.saturating_mul(m.lmax.saturating_add(2));
     if m.fit.nrmse.len() != nc {
         return Err(err(
             "fit.nrmse",

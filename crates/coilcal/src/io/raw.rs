@@ -683,8 +683,25 @@ fn parse_npy<'a>(b: &'a [u8], path: &Path) -> Result<Npy<'a>, FileError> {
 
 /// As [`parse_npy`]; with `growing`, a file whose payload is shorter than the header's shape is a
 /// recording being written: it must be in Fortran order (sample after sample), and only its complete
-/// samples are kept (`cols` is their number, possibly 0).
+/// samples are kept (`cols` is their number, possibly 0). The checks in order: the magic bytes
+/// ([`check_magic`]), the header's version and length ([`header_span`]), its text and keys
+/// ([`header_fields`]), the dtype and shape ([`header_layout`]), the payload's length
+/// ([`npy_payload`]).
 fn parse_npy_as<'a>(b: &'a [u8], path: &Path, growing: bool) -> Result<Npy<'a>, FileError> {
+    check_magic(b, path)?;
+    let (hstart, hend) = header_span(b, path)?;
+    let header = std::str::from_utf8(&b[hstart..hend]).map_err(|e| {
+        FileError::new(path, "the .npy header is not text")
+            .at_byte((hstart + e.valid_up_to()) as u64)
+            .with_hint("the file is corrupt; save it again with `numpy.save`")
+    })?;
+    let (descr, fortran, shape) = header_fields(header, path, hstart)?;
+    let layout = header_layout(&descr, fortran, shape, path, hstart)?;
+    npy_payload(b, path, (hstart, hend), &layout, growing)
+}
+
+/// The .npy magic bytes `\x93NUMPY` at the start, else an error saying what the file looks like.
+fn check_magic(b: &[u8], path: &Path) -> Result<(), FileError> {
     let err = |m: String| FileError::new(path, m);
     if b.len() < MAGIC.len() || &b[..MAGIC.len()] != MAGIC {
         let mut e = if b.is_empty() {
@@ -707,6 +724,14 @@ fn parse_npy_as<'a>(b: &'a [u8], path: &Path, growing: bool) -> Result<Npy<'a>, 
         };
         return Err(e);
     }
+    Ok(())
+}
+
+/// Where the header's text lies, `(start, end)` bytes: its length is a little-endian u16 after
+/// the version bytes for format 1.0, a u32 for 2.0 and 3.0; an error for another version or a
+/// file that ends inside the header.
+fn header_span(b: &[u8], path: &Path) -> Result<(usize, usize), FileError> {
+    let err = |m: String| FileError::new(path, m);
     let truncated_header = || {
         err(format!(
             "the file is truncated: it ends inside the .npy header ({} bytes)",
@@ -751,18 +776,24 @@ fn parse_npy_as<'a>(b: &'a [u8], path: &Path, growing: bool) -> Result<Npy<'a>, 
             .with_hint("the file was probably cut short when written or copied; save it again"))
         }
     };
-    let header = std::str::from_utf8(&b[hstart..hend]).map_err(|e| {
-        err("the .npy header is not text".into())
-            .at_byte((hstart + e.valid_up_to()) as u64)
-            .with_hint("the file is corrupt; save it again with `numpy.save`")
-    })?;
-    let bad_header = |m: String| {
-        err(format!("malformed .npy header: {m}"))
-            .at_byte(hstart as u64)
-            .with_hint(
-                "the file is corrupt or not written by NumPy; save it again with `numpy.save`",
-            )
-    };
+    Ok((hstart, hend))
+}
+
+/// A malformed .npy header (at byte `hstart`).
+fn bad_header(path: &Path, hstart: usize, m: String) -> FileError {
+    FileError::new(path, format!("malformed .npy header: {m}"))
+        .at_byte(hstart as u64)
+        .with_hint("the file is corrupt or not written by NumPy; save it again with `numpy.save`")
+}
+
+/// The header dict's `descr` (dtype), `fortran_order` and `shape`; an error for a structured dtype,
+/// a value of the wrong kind or a missing key (other keys are ignored).
+fn header_fields(
+    header: &str,
+    path: &Path,
+    hstart: usize,
+) -> Result<(String, bool, Vec<u64>), FileError> {
+    let bad_header = |m: String| bad_header(path, hstart, m);
     let dict = parse_header_dict(header).map_err(bad_header)?;
     let mut descr = None;
     let mut fortran = None;
@@ -771,7 +802,7 @@ fn parse_npy_as<'a>(b: &'a [u8], path: &Path, growing: bool) -> Result<Npy<'a>, 
         match (k.as_str(), v) {
             ("descr", HVal::Str(s)) => descr = Some(s),
             ("descr", HVal::Other(s)) => {
-                return Err(err(format!(
+                return Err(FileError::new(path, format!(
                     "the array has a structured or compound dtype `{s}`; expected float32 or float64"
                 ))
                 .at_byte(hstart as u64)
@@ -791,8 +822,29 @@ fn parse_npy_as<'a>(b: &'a [u8], path: &Path, growing: bool) -> Result<Npy<'a>, 
     let descr = descr.ok_or_else(|| bad_header("no `descr` (dtype)".into()))?;
     let fortran = fortran.ok_or_else(|| bad_header("no `fortran_order`".into()))?;
     let shape = shape.ok_or_else(|| bad_header("no `shape`".into()))?;
+    Ok((descr, fortran, shape))
+}
 
-    let (big_endian, itemsize) = match dtype_of(&descr) {
+/// The array's layout as its header gives it ([`header_layout`]).
+struct NpyLayout {
+    big_endian: bool,
+    itemsize: u64,
+    fortran: bool,
+    /// (channels, samples), both at least 1.
+    shape: Vec<u64>,
+}
+
+/// The layout of a float32 or float64 array of 2 dimensions, neither empty; an error naming the
+/// dtype or shape otherwise.
+fn header_layout(
+    descr: &str,
+    fortran: bool,
+    shape: Vec<u64>,
+    path: &Path,
+    hstart: usize,
+) -> Result<NpyLayout, FileError> {
+    let err = |m: String| FileError::new(path, m);
+    let (big_endian, itemsize) = match dtype_of(descr) {
         Ok(x) => x,
         Err((name, hint)) => {
             return Err(err(format!(
@@ -816,8 +868,7 @@ fn parse_npy_as<'a>(b: &'a [u8], path: &Path, growing: bool) -> Result<Npy<'a>, 
         .at_byte(hstart as u64)
         .with_hint(hint));
     }
-    let (r64, c64) = (shape[0], shape[1]);
-    if r64 == 0 || c64 == 0 {
+    if shape[0] == 0 || shape[1] == 0 {
         return Err(err(format!(
             "the array is empty (shape {}); expected (channels, samples), both at least 1",
             shape_text(&shape)
@@ -825,6 +876,31 @@ fn parse_npy_as<'a>(b: &'a [u8], path: &Path, growing: bool) -> Result<Npy<'a>, 
         .at_byte(hstart as u64)
         .with_hint("check that the recording was saved after acquisition"));
     }
+    Ok(NpyLayout {
+        big_endian,
+        itemsize,
+        fortran,
+        shape,
+    })
+}
+
+/// The array's payload after the header (`hstart..hend`): exactly rows × cols × itemsize bytes;
+/// with `growing` a shorter one in Fortran order holds the complete samples so far.
+fn npy_payload<'a>(
+    b: &'a [u8],
+    path: &Path,
+    (hstart, hend): (usize, usize),
+    layout: &NpyLayout,
+    growing: bool,
+) -> Result<Npy<'a>, FileError> {
+    let err = |m: String| FileError::new(path, m);
+    let NpyLayout {
+        big_endian,
+        itemsize,
+        fortran,
+        ref shape,
+    } = *layout;
+    let (r64, c64) = (shape[0], shape[1]);
     let nbytes = r64
         .checked_mul(c64)
         .and_then(|n| n.checked_mul(itemsize))
@@ -835,7 +911,7 @@ fn parse_npy_as<'a>(b: &'a [u8], path: &Path, growing: bool) -> Result<Npy<'a>, 
         None => {
             return Err(err(format!(
                 "the header's shape {} is too large to be real",
-                shape_text(&shape)
+                shape_text(shape)
             ))
             .at_byte(hstart as u64)
             .with_hint("the file is corrupt; save it again with `numpy.save`"))
@@ -846,7 +922,7 @@ fn parse_npy_as<'a>(b: &'a [u8], path: &Path, growing: bool) -> Result<Npy<'a>, 
             return Err(err(format!(
                 "the recording is being written in C order (shape {}): its channels are stored one \
                  after another, so a partly written file holds no complete sample",
-                shape_text(&shape)
+                shape_text(shape)
             ))
             .at_byte(hstart as u64)
             .with_hint(
@@ -872,7 +948,7 @@ fn parse_npy_as<'a>(b: &'a [u8], path: &Path, growing: bool) -> Result<Npy<'a>, 
         return Err(err(format!(
             "the file is truncated: the header says shape {} of {} bytes per sample, {nbytes} bytes of \
              data, but the file has only {available} bytes after the header",
-            shape_text(&shape),
+            shape_text(shape),
             itemsize
         ))
         .at_byte(b.len() as u64)
@@ -882,7 +958,7 @@ fn parse_npy_as<'a>(b: &'a [u8], path: &Path, growing: bool) -> Result<Npy<'a>, 
         return Err(err(format!(
             "the file has {} bytes after the end of the array data (shape {}); expected none",
             available - nbytes,
-            shape_text(&shape)
+            shape_text(shape)
         ))
         .at_byte(hend as u64 + nbytes)
         .with_hint("the file may be corrupt or hold several appended arrays; save one array with `numpy.save`"));
@@ -1156,6 +1232,9 @@ fn kind_of(v: &Value) -> &'static str {
     }
 }
 
+/// The JSON sidecar of a recording (FORMATS.md, "Raw recordings"): its sampling frequency (> 0,
+/// Hz), channel names ([`check_names`]) and excitations ([`sidecar_drive`]), each error at its
+/// JSON path.
 fn parse_sidecar(text: &str, path: &Path) -> Result<Sidecar, FileError> {
     let text = text.strip_prefix('\u{feff}').unwrap_or(text);
     if text.trim().is_empty() {
@@ -1181,40 +1260,9 @@ fn parse_sidecar(text: &str, path: &Path) -> Result<Sidecar, FileError> {
             "write {\"sampling_frequency\": ..., \"channels\": [...], \"excitations\": [...]}",
         )
     })?;
-    let get =
-        |o: &serde_json::Map<String, Value>, key: &str, at: &str| -> Result<Value, FileError> {
-            o.get(key).cloned().ok_or_else(|| {
-                let place = if at.is_empty() {
-                    key.to_string()
-                } else {
-                    format!("{at}.{key}")
-                };
-                FileError::new(path, format!("the key `{key}` is missing"))
-                    .at_json(place)
-                    .with_hint("see FORMATS.md, \"Raw recordings\", for the keys a sidecar needs")
-            })
-        };
-    let number = |v: &Value, at: &str| -> Result<f64, FileError> {
-        match v {
-            Value::Number(n) => n.as_f64().filter(|x| x.is_finite()).ok_or_else(|| {
-                FileError::new(path, format!("the number {n} is out of range")).at_json(at)
-            }),
-            Value::String(s) => Err(FileError::new(
-                path,
-                format!("found the string \"{s}\"; expected a number"),
-            )
-            .at_json(at)
-            .with_hint("remove the quotes")),
-            other => Err(FileError::new(
-                path,
-                format!("found {}; expected a number", kind_of(other)),
-            )
-            .at_json(at)),
-        }
-    };
 
     let fs_at = "sampling_frequency";
-    let fs = number(&get(obj, fs_at, "")?, fs_at)?;
+    let fs = json_number(&json_key(obj, fs_at, "", path)?, fs_at, path)?;
     if fs <= 0.0 {
         return Err(FileError::new(
             path,
@@ -1223,8 +1271,77 @@ fn parse_sidecar(text: &str, path: &Path) -> Result<Sidecar, FileError> {
         .at_json(fs_at)
         .with_hint("give the sampling rate of the recording in Hz, e.g. 1000.0"));
     }
+    let channels = sidecar_channels(obj, path)?;
+    let ex_v = json_key(obj, "excitations", "", path)?;
+    let ex_list = ex_v.as_array().ok_or_else(|| {
+        FileError::new(
+            path,
+            format!("found {}; expected a list of excitations", kind_of(&ex_v)),
+        )
+        .at_json("excitations")
+    })?;
+    if ex_list.is_empty() {
+        return Err(FileError::new(path, "the list of excitations is empty; there is nothing to lock in to")
+            .at_json("excitations")
+            .with_hint("add one entry per coil drive: {\"name\", \"start\", \"stop\", \"frequency\", \"amplitude\", \"phase\"}"));
+    }
+    let excitations = ex_list
+        .iter()
+        .enumerate()
+        .map(|(i, v)| sidecar_drive(v, &format!("excitations[{i}]"), path))
+        .collect::<Result<Vec<_>, _>>()?;
+    Ok(Sidecar {
+        sampling_frequency: fs,
+        channels,
+        excitations,
+    })
+}
 
-    let ch_v = get(obj, "channels", "")?;
+/// The value of `key` in the object `o` (at the JSON path `at`, empty for the top level), or an
+/// error naming the missing key.
+fn json_key(
+    o: &serde_json::Map<String, Value>,
+    key: &str,
+    at: &str,
+    path: &Path,
+) -> Result<Value, FileError> {
+    o.get(key).cloned().ok_or_else(|| {
+        let place = if at.is_empty() {
+            key.to_string()
+        } else {
+            format!("{at}.{key}")
+        };
+        FileError::new(path, format!("the key `{key}` is missing"))
+            .at_json(place)
+            .with_hint("see FORMATS.md, \"Raw recordings\", for the keys a sidecar needs")
+    })
+}
+
+/// A finite number (at the JSON path `at`), or an error saying what was found instead.
+fn json_number(v: &Value, at: &str, path: &Path) -> Result<f64, FileError> {
+    match v {
+        Value::Number(n) => n.as_f64().filter(|x| x.is_finite()).ok_or_else(|| {
+            FileError::new(path, format!("the number {n} is out of range")).at_json(at)
+        }),
+        Value::String(s) => Err(FileError::new(
+            path,
+            format!("found the string \"{s}\"; expected a number"),
+        )
+        .at_json(at)
+        .with_hint("remove the quotes")),
+        other => Err(
+            FileError::new(path, format!("found {}; expected a number", kind_of(other)))
+                .at_json(at),
+        ),
+    }
+}
+
+/// The sidecar's `channels`: a list of names ([`check_names`]).
+fn sidecar_channels(
+    obj: &serde_json::Map<String, Value>,
+    path: &Path,
+) -> Result<Vec<String>, FileError> {
+    let ch_v = json_key(obj, "channels", "", path)?;
     let ch_list = ch_v.as_array().ok_or_else(|| {
         FileError::new(
             path,
@@ -1254,62 +1371,45 @@ fn parse_sidecar(text: &str, path: &Path) -> Result<Sidecar, FileError> {
         "channel",
         path,
     )?;
+    Ok(channels)
+}
 
-    let ex_v = get(obj, "excitations", "")?;
-    let ex_list = ex_v.as_array().ok_or_else(|| {
+/// One excitation of the sidecar (at the JSON path `at`): an object with its name and the
+/// numbers `start`, `stop`, `frequency`, `amplitude` and `phase`.
+fn sidecar_drive(v: &Value, at: &str, path: &Path) -> Result<Drive, FileError> {
+    let o = v.as_object().ok_or_else(|| {
         FileError::new(
             path,
-            format!("found {}; expected a list of excitations", kind_of(&ex_v)),
+            format!(
+                "found {}; expected an object {{\"name\": ..., ...}}",
+                kind_of(v)
+            ),
         )
-        .at_json("excitations")
+        .at_json(at)
     })?;
-    if ex_list.is_empty() {
-        return Err(FileError::new(path, "the list of excitations is empty; there is nothing to lock in to")
-            .at_json("excitations")
-            .with_hint("add one entry per coil drive: {\"name\", \"start\", \"stop\", \"frequency\", \"amplitude\", \"phase\"}"));
-    }
-    let mut excitations = Vec::with_capacity(ex_list.len());
-    for (i, v) in ex_list.iter().enumerate() {
-        let at = format!("excitations[{i}]");
-        let o = v.as_object().ok_or_else(|| {
-            FileError::new(
+    let name = match json_key(o, "name", at, path)? {
+        Value::String(s) => s,
+        other => {
+            return Err(FileError::new(
                 path,
                 format!(
-                    "found {}; expected an object {{\"name\": ..., ...}}",
-                    kind_of(v)
+                    "found {}; expected the excitation's name (a string)",
+                    kind_of(&other)
                 ),
             )
-            .at_json(&at)
-        })?;
-        let name = match get(o, "name", &at)? {
-            Value::String(s) => s,
-            other => {
-                return Err(FileError::new(
-                    path,
-                    format!(
-                        "found {}; expected the excitation's name (a string)",
-                        kind_of(&other)
-                    ),
-                )
-                .at_json(format!("{at}.name")))
-            }
-        };
-        let num = |key: &str| -> Result<f64, FileError> {
-            number(&get(o, key, &at)?, &format!("{at}.{key}"))
-        };
-        excitations.push(Drive {
-            name,
-            start: num("start")?,
-            stop: num("stop")?,
-            frequency: num("frequency")?,
-            amplitude: num("amplitude")?,
-            phase: num("phase")?,
-        });
-    }
-    Ok(Sidecar {
-        sampling_frequency: fs,
-        channels,
-        excitations,
+            .at_json(format!("{at}.name")))
+        }
+    };
+    let num = |key: &str| -> Result<f64, FileError> {
+        json_number(&json_key(o, key, at, path)?, &format!("{at}.{key}"), path)
+    };
+    Ok(Drive {
+        name,
+        start: num("start")?,
+        stop: num("stop")?,
+        frequency: num("frequency")?,
+        amplitude: num("amplitude")?,
+        phase: num("phase")?,
     })
 }
 
