@@ -816,6 +816,41 @@ struct GroupUpdate {
     deletions: Option<Vec<fit::Deletion>>,
 }
 
+/// A window's responses of a group's channels with a full set of them ([`Ctx::window`]).
+struct GroupWindow {
+    /// Their indices in the group.
+    active: Vec<usize>,
+    /// Per such channel, its response to each coil (V/A) and its sd.
+    y: Vec<Vec<f64>>,
+    sd: Vec<Vec<f64>>,
+}
+
+/// Every channel of a group that could not be measured in the window, with `status`; the group is
+/// not `ok`.
+fn failed(g: &mut Group, status: Status) -> Vec<(usize, ChannelStep)> {
+    g.ok = false;
+    let nan = Vec3::repeat(f64::NAN);
+    g.members
+        .iter()
+        .map(|&i| {
+            (
+                i,
+                ChannelStep {
+                    position: nan,
+                    gain_vector: nan,
+                    sd_pos: f64::NAN,
+                    rel_residual: f64::NAN,
+                    misfit: f64::NAN,
+                    p_value: f64::NAN,
+                    noise_ratio: f64::NAN,
+                    status,
+                    flag: None,
+                },
+            )
+        })
+        .collect()
+}
+
 struct Ctx<'a> {
     model: &'a Model,
     low: &'a LowOrder,
@@ -897,73 +932,14 @@ impl Ctx<'_> {
     }
 
     /// Updates a group; its statuses but the residual test's, and the test (which
-    /// [`Tracker::update`] decides with the array's allowance scale).
+    /// [`Tracker::update`] decides with the array's allowance scale): the motion prior's
+    /// prediction, the window's measurement of its channels with a full set of responses
+    /// ([`Ctx::measure`]), the filter's update ([`Ctx::filter`]) and each channel's step
+    /// ([`Ctx::steps`]).
     fn update_group(&self, g: &mut Group, dt: f64, amp: &Amplitudes) -> GroupUpdate {
-        let off = self.offset();
         self.predict(g, dt);
-        let nc = self.model.coils.len();
-        // Channels with a full set of usable responses.
-        let active: Vec<usize> = (0..g.members.len())
-            .filter(|&c| {
-                let i = g.members[c];
-                (0..nc).all(|e| {
-                    let (y, s) = (amp.values[(i, e)], amp.sd[(i, e)]);
-                    y.is_finite() && s.is_finite() && s > 0.0
-                })
-            })
-            .collect();
-        let r0 = Vec3::new(g.x[0], g.x[1], g.x[2]);
-        let gain = |x: &DVector<f64>, c: usize| -> Vec3 { x.fixed_rows::<3>(off + 3 * c).into() };
-        let y: Vec<Vec<f64>> = active
-            .iter()
-            .map(|&c| (0..nc).map(|e| amp.values[(g.members[c], e)]).collect())
-            .collect();
-        let sd: Vec<Vec<f64>> = active
-            .iter()
-            .map(|&c| (0..nc).map(|e| amp.sd[(g.members[c], e)]).collect())
-            .collect();
-        let start: Vec<Vec3> = active.iter().map(|&c| gain(&g.x, c)).collect();
-        let measured = if active.is_empty() {
-            Err(Status::BadInput)
-        } else {
-            match self.params.update {
-                // The first-order step, or LM where it cannot solve or lands away from the minimum.
-                Update::FirstOrder => self
-                    .first_order(&r0, &y, &sd)
-                    .or_else(|| self.lm(&r0, &start, &y, &sd))
-                    .ok_or(Status::Unidentifiable),
-                Update::Lm => self.lm(&r0, &start, &y, &sd).ok_or(Status::NotConverged),
-            }
-        };
-        let failed = |g: &mut Group, status: Status| {
-            g.ok = false;
-            let nan = Vec3::repeat(f64::NAN);
-            g.members
-                .iter()
-                .map(|&i| {
-                    (
-                        i,
-                        ChannelStep {
-                            position: nan,
-                            gain_vector: nan,
-                            sd_pos: f64::NAN,
-                            rel_residual: f64::NAN,
-                            misfit: f64::NAN,
-                            p_value: f64::NAN,
-                            noise_ratio: f64::NAN,
-                            status,
-                            flag: None,
-                        },
-                    )
-                })
-                .collect::<Vec<_>>()
-        };
-        let m = match measured {
-            Ok(m) if m.z.iter().all(|v| v.is_finite()) => Ok(m),
-            Ok(_) => Err(Status::NotConverged),
-            Err(status) => Err(status),
-        };
-        let m = match m {
+        let window = self.window(g, amp);
+        let m = match self.measure(g, &window) {
             Ok(m) => m,
             Err(status) => {
                 return GroupUpdate {
@@ -973,6 +949,75 @@ impl Ctx<'_> {
                 }
             }
         };
+        self.filter(g, &window, &m);
+        self.steps(g, &window, m)
+    }
+
+    /// The window's responses of a group's channels that have a full set of usable ones (finite,
+    /// with a finite positive sd): their indices in the group, values and sd.
+    fn window(&self, g: &Group, amp: &Amplitudes) -> GroupWindow {
+        let nc = self.model.coils.len();
+        let active: Vec<usize> = (0..g.members.len())
+            .filter(|&c| {
+                let i = g.members[c];
+                (0..nc).all(|e| {
+                    let (y, s) = (amp.values[(i, e)], amp.sd[(i, e)]);
+                    y.is_finite() && s.is_finite() && s > 0.0
+                })
+            })
+            .collect();
+        let y: Vec<Vec<f64>> = active
+            .iter()
+            .map(|&c| (0..nc).map(|e| amp.values[(g.members[c], e)]).collect())
+            .collect();
+        let sd: Vec<Vec<f64>> = active
+            .iter()
+            .map(|&c| (0..nc).map(|e| amp.sd[(g.members[c], e)]).collect())
+            .collect();
+        GroupWindow { active, y, sd }
+    }
+
+    /// The vector gain **g**_c of channel `c` in the state `x`.
+    fn gain(&self, x: &DVector<f64>, c: usize) -> Vec3 {
+        x.fixed_rows::<3>(self.offset() + 3 * c).into()
+    }
+
+    /// The window's measurement θ̂ of the group from its predicted state ([`Update`]): the
+    /// first-order step, or LM where it cannot solve or lands away from the minimum; or LM alone.
+    /// The status of every channel where there is none (no channel with a full set of responses:
+    /// `bad-input`) or it is not finite.
+    fn measure(&self, g: &Group, window: &GroupWindow) -> Result<Measurement, Status> {
+        let r0 = Vec3::new(g.x[0], g.x[1], g.x[2]);
+        let (y, sd) = (&window.y, &window.sd);
+        let start: Vec<Vec3> = window.active.iter().map(|&c| self.gain(&g.x, c)).collect();
+        let measured = if window.active.is_empty() {
+            Err(Status::BadInput)
+        } else {
+            match self.params.update {
+                // The first-order step, or LM where it cannot solve or lands away from the minimum.
+                Update::FirstOrder => self
+                    .first_order(&r0, y, sd)
+                    .or_else(|| self.lm(&r0, &start, y, sd))
+                    .ok_or(Status::Unidentifiable),
+                Update::Lm => self.lm(&r0, &start, y, sd).ok_or(Status::NotConverged),
+            }
+        };
+        match measured {
+            Ok(m) if m.z.iter().all(|v| v.is_finite()) => Ok(m),
+            Ok(_) => Err(Status::NotConverged),
+            Err(status) => Err(status),
+        }
+    }
+
+    /// The group's state and covariance after the window's measurement `m` (module doc, "The
+    /// motion prior"): the Kalman update x = x⁻ + K (z − H x⁻), P = (I − K H) P⁻ with the motion
+    /// prior and a previous covariance; otherwise (no prior, the first window, or a singular
+    /// innovation S) the window's estimate, channels left out keeping their predicted variance
+    /// (or (0.1 |g_c|)² at the first window), the velocity's variance its previous one or
+    /// [`INITIAL_VELOCITY_SD`]².
+    fn filter(&self, g: &mut Group, window: &GroupWindow, m: &Measurement) {
+        let off = self.offset();
+        let active = &window.active;
         // Measurement matrix: z = [r, g_active…] picks from x = [r, (v), g_1…].
         let n = g.x.len();
         let mut h = DMatrix::<f64>::zeros(m.z.len(), n);
@@ -1012,7 +1057,7 @@ impl Ctx<'_> {
                 for c in (0..g.members.len()).filter(|c| !active.contains(c)) {
                     let s = off + 3 * c;
                     for a in 0..3 {
-                        p[(s + a, s + a)] = (gain(&g.x, c).norm() * 0.1).powi(2);
+                        p[(s + a, s + a)] = (self.gain(&g.x, c).norm() * 0.1).powi(2);
                     }
                 }
             }
@@ -1031,8 +1076,16 @@ impl Ctx<'_> {
         g.x = x;
         g.p = Some(p);
         g.ok = true;
+    }
 
-        // The written estimate: residuals and statuses.
+    /// The written estimate of each channel of the updated group: its position, gain and position
+    /// sd, its relative residual ‖y − ŷ‖/‖y‖ over the window, the group's misfit, and its status
+    /// (`bad-input` without a full set of responses, `not-converged`, `outside-model`, `poor-fit`
+    /// for a NaN residual or, without the residual test, one above
+    /// [`TrackParams::max_rel_residual`]; with the test, `ok` until [`Tracker::update`] decides).
+    /// The group is `ok` for the rigid fit where every channel is.
+    fn steps(&self, g: &mut Group, window: &GroupWindow, m: Measurement) -> GroupUpdate {
+        let (active, y) = (&window.active, &window.y);
         let pos = Vec3::new(g.x[0], g.x[1], g.x[2]);
         let (fields, _) = coil_fields(self.model, &pos);
         let p = g.p.as_ref().expect("just set");
@@ -1048,7 +1101,7 @@ impl Ctx<'_> {
         let out: Vec<(usize, ChannelStep)> = (0..g.members.len())
             .map(|c| {
                 let i = g.members[c];
-                let gv = gain(&g.x, c);
+                let gv = self.gain(&g.x, c);
                 let status_rel = active.iter().position(|&a| a == c).map(|k| {
                     let (mut num, mut den) = (0.0, 0.0);
                     for (e, b) in fields.iter().enumerate() {
