@@ -537,7 +537,10 @@ fn wave(freq: f64, phase: f64, on: Range<usize>, first: usize, fs: f64) -> Wave 
 }
 
 /// The terms fitted in the window `first..first + n` for `drives`; `primary[d]` marks the drives whose
-/// own window this is (they must hold a cycle and stay off the mains).
+/// own window this is (they must hold a cycle and stay off the mains). In order: the drives' waves
+/// ([`PlanWindow::waves`]), their separation ([`PlanWindow::check_separated`]), the mains
+/// ([`PlanWindow::line_collisions`], [`PlanWindow::line_harmonics`]), the amplitude slopes
+/// ([`PlanWindow::ramps`]), and more samples than terms.
 fn plan_window(
     first: usize,
     n: usize,
@@ -546,161 +549,20 @@ fn plan_window(
     primary: &[bool],
     opts: &LockinOptions,
 ) -> Result<Plan> {
-    let win = first..first + n;
-    let resolution = fs / n.max(1) as f64; // 1/T
-    let names: Vec<&str> = drives
-        .iter()
-        .zip(primary)
-        .filter(|(_, p)| **p)
-        .map(|(d, _)| d.name.as_str())
-        .collect();
-    let label = match names.len() {
-        0 => format!(
-            "the window of samples {}..{} ({}..{} s)",
-            win.start,
-            win.end,
-            fmt_num(win.start as f64 / fs),
-            fmt_num(win.end as f64 / fs)
-        ),
-        1 => format!("excitation `{}`", names[0]),
-        _ => format!("excitations `{}`", names.join("`, `")),
+    let w = PlanWindow {
+        first,
+        n,
+        fs,
+        drives,
+        primary,
+        resolution: fs / n.max(1) as f64, // 1/T
+        label: window_label(first, n, fs, drives, primary),
     };
-    let mut waves = Vec::with_capacity(drives.len());
-    for (d, &own) in drives.iter().zip(primary) {
-        check_drive(d, fs)?;
-        let on = overlap(&win, &window_of(d, fs, win.end));
-        if on.is_empty() {
-            return Err(Error::Inconsistent(format!(
-                "excitation `{}` ({}..{} s) is not on in {label}",
-                d.name,
-                fmt_num(d.start),
-                fmt_num(d.stop)
-            )));
-        }
-        if own && d.frequency < resolution {
-            return Err(Error::NotEnoughData(format!(
-                "excitation `{}`: its window of {} s holds less than one cycle of {} Hz, so the drive \
-                 cannot be told from the offset and drift; lengthen the window",
-                d.name,
-                fmt_num(n as f64 / fs),
-                fmt_num(d.frequency)
-            )));
-        }
-        waves.push(wave(
-            d.frequency,
-            d.phase,
-            on.start - first..on.end - first,
-            first,
-            fs,
-        ));
-    }
-    for (i, d) in drives.iter().enumerate() {
-        for (j, o) in drives.iter().enumerate().skip(i + 1) {
-            if overlap(&waves[i].on, &waves[j].on).is_empty()
-                || (o.frequency - d.frequency).abs() >= resolution
-            {
-                continue;
-            }
-            let (d, o) = if primary[j] && !primary[i] {
-                (o, d)
-            } else {
-                (d, o)
-            };
-            return Err(Error::Inconsistent(format!(
-                "excitations `{}` ({} Hz) and `{}` ({} Hz) are on at the same time at frequencies closer \
-                 than the resolution 1/T = {resolution:.3} Hz of {label}'s window, so they cannot be told \
-                 apart; drive them at different frequencies or at different times",
-                d.name,
-                fmt_num(d.frequency),
-                o.name,
-                fmt_num(o.frequency),
-            )));
-        }
-    }
-    // A drive at the line frequency or a fitted harmonic: the pickup there would be taken for the
-    // drive's response (the fundamental is always checked: the mains is there whether fitted or not).
-    let mut line_collisions = vec![Vec::new(); drives.len()];
-    if let Some(fl) = opts.line_frequency {
-        for (k, d) in drives.iter().enumerate().filter(|(k, _)| primary[*k]) {
-            for h in 1..=opts.harmonics.max(1) {
-                let f = fl * h as f64;
-                if f >= fs / 2.0 {
-                    break;
-                }
-                if (d.frequency - f).abs() < resolution {
-                    if !opts.allow_line_collision {
-                        return Err(Error::Inconsistent(format!(
-                            "excitation `{}` is driven at {} Hz, within the frequency resolution 1/T = {} Hz \
-                             of its window of the mains {} ({} Hz): the mains pickup cannot be told from the \
-                             drive there and would be added to the response; drive the coils at a frequency \
-                             away from the line frequency and its harmonics (the paper used 20 Hz), or accept \
-                             the bias explicitly (--allow-line-collision)",
-                            d.name,
-                            fmt_num(d.frequency),
-                            fmt_num(resolution),
-                            if h == 1 { "line frequency".to_string() } else { format!("harmonic {h}") },
-                            fmt_num(f)
-                        )));
-                    }
-                    line_collisions[k].push(f);
-                }
-            }
-        }
-    }
-    let mut line_harmonics = Vec::new();
-    let mut skipped_harmonics = Vec::new();
-    if let Some(fl) = opts.line_frequency {
-        for h in 1..=opts.harmonics {
-            let f = fl * h as f64;
-            if f >= fs / 2.0 - resolution
-                || drives.iter().any(|d| (d.frequency - f).abs() < resolution)
-            {
-                skipped_harmonics.push(f);
-            } else {
-                line_harmonics.push(f);
-                waves.push(wave(f, 0.0, 0..n, first, fs));
-            }
-        }
-    }
-    // Amplitude slopes for the drives on throughout the window (module doc, "A moving array").
-    let full: Vec<usize> = (0..drives.len())
-        .filter(|&u| waves[u].on == (0..n))
-        .collect();
-    // Slopes of drives closer than 2/T are nearly collinear with the neighbours' waves (17 drives
-    // 1/T apart: singular; 1.5/T: condition 4e5; 2/T: 2.3), so they need a window of 2/Δf.
-    let closest = full
-        .iter()
-        .flat_map(|&u| full.iter().filter(move |&&v| v > u).map(move |&v| (u, v)))
-        .min_by(|a, b| {
-            let d = |(u, v): (usize, usize)| (drives[u].frequency - drives[v].frequency).abs();
-            d(*a).total_cmp(&d(*b))
-        });
-    let resolved = match closest {
-        Some((u, v)) => {
-            (drives[u].frequency - drives[v].frequency).abs()
-                >= RAMP_RESOLUTION * resolution * (1.0 - 1e-9)
-        }
-        None => true,
-    };
-    let ramps = match opts.amplitude_slope {
-        AmplitudeSlope::Off => Vec::new(),
-        AmplitudeSlope::Auto if full.len() < 2 || !resolved => Vec::new(),
-        AmplitudeSlope::Auto => full,
-        AmplitudeSlope::On => {
-            if let (false, Some((u, v))) = (resolved, closest) {
-                return Err(Error::Inconsistent(format!(
-                    "{label}: amplitude slopes need the drives on throughout the window at least                      {RAMP_RESOLUTION}/T = {} Hz apart, but `{}` ({} Hz) and `{}` ({} Hz) are closer;                      lengthen the window to {} s or more, or fit constant amplitudes (amplitude                      slope `auto` or `off`)",
-                    fmt_num(RAMP_RESOLUTION * resolution),
-                    drives[u].name,
-                    fmt_num(drives[u].frequency),
-                    drives[v].name,
-                    fmt_num(drives[v].frequency),
-                    fmt_num(RAMP_RESOLUTION / (drives[u].frequency - drives[v].frequency).abs())
-                )));
-            }
-            full
-        }
-    };
+    let mut waves = w.waves()?;
+    w.check_separated(&waves)?;
+    let line_collisions = w.line_collisions(opts)?;
+    let (line_harmonics, skipped_harmonics) = w.line_harmonics(opts, &mut waves);
+    let ramps = w.ramps(opts, &waves)?;
     let plan = Plan {
         first,
         n,
@@ -712,7 +574,7 @@ fn plan_window(
         line_harmonics,
         skipped_harmonics,
         line_collisions,
-        label,
+        label: w.label,
     };
     let p = plan.terms();
     if n <= p {
@@ -723,6 +585,222 @@ fn plan_window(
         )));
     }
     Ok(plan)
+}
+
+/// How errors name the window `first..first + n`: by its primary drives' excitations, else by its
+/// samples and times.
+fn window_label(first: usize, n: usize, fs: f64, drives: &[Drive], primary: &[bool]) -> String {
+    let win = first..first + n;
+    let names: Vec<&str> = drives
+        .iter()
+        .zip(primary)
+        .filter(|(_, p)| **p)
+        .map(|(d, _)| d.name.as_str())
+        .collect();
+    match names.len() {
+        0 => format!(
+            "the window of samples {}..{} ({}..{} s)",
+            win.start,
+            win.end,
+            fmt_num(win.start as f64 / fs),
+            fmt_num(win.end as f64 / fs)
+        ),
+        1 => format!("excitation `{}`", names[0]),
+        _ => format!("excitations `{}`", names.join("`, `")),
+    }
+}
+
+/// What the steps of [`plan_window`] share: the window, its drives and which are its own, its
+/// frequency resolution 1/T = f_s/n, and its name in errors.
+struct PlanWindow<'a> {
+    first: usize,
+    n: usize,
+    fs: f64,
+    drives: &'a [Drive],
+    primary: &'a [bool],
+    resolution: f64,
+    label: String,
+}
+
+impl PlanWindow<'_> {
+    /// Each drive's wave over the part of the window it is on ([`check_drive`] first); an error
+    /// for a drive not on in the window, or a primary one holding less than one cycle.
+    fn waves(&self) -> Result<Vec<Wave>> {
+        let (first, n, fs) = (self.first, self.n, self.fs);
+        let (label, resolution) = (&self.label, self.resolution);
+        let win = first..first + n;
+        let mut waves = Vec::with_capacity(self.drives.len());
+        for (d, &own) in self.drives.iter().zip(self.primary) {
+            check_drive(d, fs)?;
+            let on = overlap(&win, &window_of(d, fs, win.end));
+            if on.is_empty() {
+                return Err(Error::Inconsistent(format!(
+                    "excitation `{}` ({}..{} s) is not on in {label}",
+                    d.name,
+                    fmt_num(d.start),
+                    fmt_num(d.stop)
+                )));
+            }
+            if own && d.frequency < resolution {
+                return Err(Error::NotEnoughData(format!(
+                    "excitation `{}`: its window of {} s holds less than one cycle of {} Hz, so the drive \
+                     cannot be told from the offset and drift; lengthen the window",
+                    d.name,
+                    fmt_num(n as f64 / fs),
+                    fmt_num(d.frequency)
+                )));
+            }
+            waves.push(wave(
+                d.frequency,
+                d.phase,
+                on.start - first..on.end - first,
+                first,
+                fs,
+            ));
+        }
+        Ok(waves)
+    }
+
+    /// No two drives on at the same time at frequencies closer than the resolution 1/T (the
+    /// error names the primary one first).
+    fn check_separated(&self, waves: &[Wave]) -> Result<()> {
+        let (drives, primary) = (self.drives, self.primary);
+        let (label, resolution) = (&self.label, self.resolution);
+        for (i, d) in drives.iter().enumerate() {
+            for (j, o) in drives.iter().enumerate().skip(i + 1) {
+                if overlap(&waves[i].on, &waves[j].on).is_empty()
+                    || (o.frequency - d.frequency).abs() >= resolution
+                {
+                    continue;
+                }
+                let (d, o) = if primary[j] && !primary[i] {
+                    (o, d)
+                } else {
+                    (d, o)
+                };
+                return Err(Error::Inconsistent(format!(
+                    "excitations `{}` ({} Hz) and `{}` ({} Hz) are on at the same time at frequencies closer \
+                     than the resolution 1/T = {resolution:.3} Hz of {label}'s window, so they cannot be told \
+                     apart; drive them at different frequencies or at different times",
+                    d.name,
+                    fmt_num(d.frequency),
+                    o.name,
+                    fmt_num(o.frequency),
+                )));
+            }
+        }
+        Ok(())
+    }
+
+    /// Per drive, the mains frequencies (the line frequency and the fitted harmonics below f_s/2)
+    /// within the resolution of a primary drive: the pickup there would be taken for the drive's
+    /// response. An error unless [`LockinOptions::allow_line_collision`].
+    fn line_collisions(&self, opts: &LockinOptions) -> Result<Vec<Vec<f64>>> {
+        let (fs, drives, primary) = (self.fs, self.drives, self.primary);
+        let resolution = self.resolution;
+        // A drive at the line frequency or a fitted harmonic: the pickup there would be taken for the
+        // drive's response (the fundamental is always checked: the mains is there whether fitted or not).
+        let mut line_collisions = vec![Vec::new(); drives.len()];
+        if let Some(fl) = opts.line_frequency {
+            for (k, d) in drives.iter().enumerate().filter(|(k, _)| primary[*k]) {
+                for h in 1..=opts.harmonics.max(1) {
+                    let f = fl * h as f64;
+                    if f >= fs / 2.0 {
+                        break;
+                    }
+                    if (d.frequency - f).abs() < resolution {
+                        if !opts.allow_line_collision {
+                            return Err(Error::Inconsistent(format!(
+                                "excitation `{}` is driven at {} Hz, within the frequency resolution 1/T = {} Hz \
+                                 of its window of the mains {} ({} Hz): the mains pickup cannot be told from the \
+                                 drive there and would be added to the response; drive the coils at a frequency \
+                                 away from the line frequency and its harmonics (the paper used 20 Hz), or accept \
+                                 the bias explicitly (--allow-line-collision)",
+                                d.name,
+                                fmt_num(d.frequency),
+                                fmt_num(resolution),
+                                if h == 1 { "line frequency".to_string() } else { format!("harmonic {h}") },
+                                fmt_num(f)
+                            )));
+                        }
+                        line_collisions[k].push(f);
+                    }
+                }
+            }
+        }
+        Ok(line_collisions)
+    }
+
+    /// The mains harmonics fitted (a wave each, added to `waves`) and those skipped: within the
+    /// resolution of f_s/2 or of a drive.
+    fn line_harmonics(&self, opts: &LockinOptions, waves: &mut Vec<Wave>) -> (Vec<f64>, Vec<f64>) {
+        let (first, n, fs, drives) = (self.first, self.n, self.fs, self.drives);
+        let resolution = self.resolution;
+        let mut line_harmonics = Vec::new();
+        let mut skipped_harmonics = Vec::new();
+        if let Some(fl) = opts.line_frequency {
+            for h in 1..=opts.harmonics {
+                let f = fl * h as f64;
+                if f >= fs / 2.0 - resolution
+                    || drives.iter().any(|d| (d.frequency - f).abs() < resolution)
+                {
+                    skipped_harmonics.push(f);
+                } else {
+                    line_harmonics.push(f);
+                    waves.push(wave(f, 0.0, 0..n, first, fs));
+                }
+            }
+        }
+        (line_harmonics, skipped_harmonics)
+    }
+
+    /// The drives whose amplitude slopes are fitted (module doc, "A moving array"): those on
+    /// throughout the window, per [`LockinOptions::amplitude_slope`], where every two of them are
+    /// at least [`RAMP_RESOLUTION`]/T apart (closer, their slopes are nearly collinear with the
+    /// neighbours' waves); asked for ([`AmplitudeSlope::On`]) where they are not, an error.
+    fn ramps(&self, opts: &LockinOptions, waves: &[Wave]) -> Result<Vec<usize>> {
+        let (n, drives) = (self.n, self.drives);
+        let (label, resolution) = (&self.label, self.resolution);
+        // Amplitude slopes for the drives on throughout the window (module doc, "A moving array").
+        let full: Vec<usize> = (0..drives.len())
+            .filter(|&u| waves[u].on == (0..n))
+            .collect();
+        // Slopes of drives closer than 2/T are nearly collinear with the neighbours' waves (17 drives
+        // 1/T apart: singular; 1.5/T: condition 4e5; 2/T: 2.3), so they need a window of 2/Δf.
+        let closest = full
+            .iter()
+            .flat_map(|&u| full.iter().filter(move |&&v| v > u).map(move |&v| (u, v)))
+            .min_by(|a, b| {
+                let d = |(u, v): (usize, usize)| (drives[u].frequency - drives[v].frequency).abs();
+                d(*a).total_cmp(&d(*b))
+            });
+        let resolved = match closest {
+            Some((u, v)) => {
+                (drives[u].frequency - drives[v].frequency).abs()
+                    >= RAMP_RESOLUTION * resolution * (1.0 - 1e-9)
+            }
+            None => true,
+        };
+        Ok(match opts.amplitude_slope {
+            AmplitudeSlope::Off => Vec::new(),
+            AmplitudeSlope::Auto if full.len() < 2 || !resolved => Vec::new(),
+            AmplitudeSlope::Auto => full,
+            AmplitudeSlope::On => {
+                if let (false, Some((u, v))) = (resolved, closest) {
+                    return Err(Error::Inconsistent(format!(
+                        "{label}: amplitude slopes need the drives on throughout the window at least                      {RAMP_RESOLUTION}/T = {} Hz apart, but `{}` ({} Hz) and `{}` ({} Hz) are closer;                      lengthen the window to {} s or more, or fit constant amplitudes (amplitude                      slope `auto` or `off`)",
+                        fmt_num(RAMP_RESOLUTION * resolution),
+                        drives[u].name,
+                        fmt_num(drives[u].frequency),
+                        drives[v].name,
+                        fmt_num(drives[v].frequency),
+                        fmt_num(RAMP_RESOLUTION / (drives[u].frequency - drives[v].frequency).abs())
+                    )));
+                }
+                full
+            }
+        })
+    }
 }
 
 // ------------------------------------------------------------------------------- the normal equations
