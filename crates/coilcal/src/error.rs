@@ -221,6 +221,33 @@ pub enum Refused {
     )]
     NeedsVsh,
 
+    /// A drive's peak field that is not a positive number of tesla.
+    #[error("the peak field must be a positive field in T, got {0}")]
+    BadPeak(f64),
+
+    /// A noise level that is not a positive number of tesla.
+    #[error("the noise must be a positive field noise in T, got {0}")]
+    BadNoise(f64),
+
+    /// Candidate coil models expanded about another origin, or to a higher degree, than the model
+    /// they would be added to.
+    #[error(
+        "the candidate coil models must be expanded about the model's origin ({:.4}, {:.4}, {:.4}) m with lmax \
+         at most {lmax}; they have origin ({:.4}, {:.4}, {:.4}) m and lmax {candidate_lmax}: refit them about \
+         that origin with at most that degree",
+        origin[0], origin[1], origin[2], candidate_origin[0], candidate_origin[1], candidate_origin[2]
+    )]
+    CandidateFrame {
+        /// The model's origin (m).
+        origin: [f64; 3],
+        /// The model's degree.
+        lmax: usize,
+        /// The candidates' origin (m).
+        candidate_origin: [f64; 3],
+        /// The candidates' degree.
+        candidate_lmax: usize,
+    },
+
     /// Excitations that name a coil the model does not have.
     #[error("`{coil}` names a coil that the model does not have; the model's coils are {}", coils.join(", "))]
     UnknownCoil {

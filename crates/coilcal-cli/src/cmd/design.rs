@@ -1,18 +1,17 @@
 //! `coilcal design`: predicted accuracy of a coil set and a drive before measuring (library:
-//! `coilcal::design`).
+//! `coilcal::jobs::design`).
 
 use std::path::{Path, PathBuf};
 
-use anyhow::{Context, Result};
-use coilcal::calibrate::Excitation;
+use anyhow::Result;
 use coilcal::design::{self, DesignChannel, DesignStatus, Prediction};
 use coilcal::field::CoilField;
 use coilcal::io::{self, fmt_num};
-use coilcal::model::Model;
-use coilcal::Vec3;
+use coilcal::jobs::design as job;
+use coilcal::{Refused, Vec3};
 
 use crate::common::{
-    check_folder, check_output, commit, header_cell_error, load_any_model, load_model, peak_points,
+    check_folder, check_output, commit, header_cell_error, load_any_model, load_model,
     peak_points_of_mapping, unit_check, UsageError,
 };
 use crate::figures;
@@ -161,41 +160,6 @@ fn read_geometry(path: &Path) -> Result<Vec<DesignChannel>> {
     Ok(out)
 }
 
-/// The designed excitations of `path` at their currents as given.
-fn read_excitations(model: &dyn CoilField, path: &Path) -> Result<Vec<Excitation>> {
-    let exc = io::read_excitations(path)?;
-    let mut index = Vec::new();
-    for coil in &exc.coils {
-        match model.coils().iter().position(|c| c == coil) {
-            Some(i) => index.push(i),
-            None => {
-                return Err(header_cell_error(
-                    path,
-                    coil,
-                    format!("`{coil}` names a coil that the model does not have"),
-                    format!(
-                        "the model's coils are {}; rename the column, or fit a model whose mapping has this coil",
-                        model.coils().join(", ")
-                    ),
-                )
-                .into())
-            }
-        }
-    }
-    Ok(exc
-        .names
-        .iter()
-        .zip(&exc.currents)
-        .map(|(name, row)| {
-            let mut currents = vec![0.0; model.coils().len()];
-            for (j, &i) in index.iter().enumerate() {
-                currents[i] += row[j];
-            }
-            Excitation::from_currents(model, name, &currents)
-        })
-        .collect())
-}
-
 /// Median of the finite values.
 fn median(v: impl Iterator<Item = f64>) -> f64 {
     let mut v: Vec<f64> = v.filter(|x| x.is_finite()).collect();
@@ -227,92 +191,114 @@ fn design(args: DesignArgs) -> Result<()> {
         .into());
     }
     let loaded = load_any_model(args.model)?;
-    let vsh = loaded.field().vsh();
     let model = loaded.field();
-    if vsh.is_none() && (args.grid.is_some() || args.suggest || args.candidates.is_some()) {
-        return Err(UsageError(format!(
+    let ranked = args.suggest || args.candidates.is_some();
+    job::check(model, args.grid.is_some(), ranked).map_err(|e| refusal(e, &args))?;
+    let channels = match (args.channels, args.grid) {
+        (Some(p), _) => job::Channels::Given(read_channels(p)?),
+        (None, Some(step)) => job::Channels::Grid(step),
+        (None, None) => unreachable!("checked above"),
+    };
+    // Where each single coil's peak field is taken: the mapped points, else (the job's choice) for a
+    // VSH model the sphere bounding its mapping, for a geometric model the channels' positions (near
+    // small coils the field varies too fast for any other choice to mean much).
+    let mapped = args.mapping.map(peak_points_of_mapping).transpose()?;
+    let excitations = args.excitations.map(io::read_excitations).transpose()?;
+    let candidate_model = args.candidates.map(load_model).transpose()?;
+    let input = job::Input {
+        model,
+        channels,
+        excitations: excitations.as_ref(),
+        peak_points: mapped.as_ref().map(|(p, _)| p.as_slice()),
+        candidates: match (&candidate_model, args.suggest) {
+            (Some(m), _) => job::Candidates::Coils(m),
+            (None, true) => job::Candidates::Components,
+            (None, false) => job::Candidates::None,
+        },
+    };
+    let options = job::Options {
+        peak: args.peak,
+        noise: args.noise,
+    };
+    let outcome = job::run(&input, &options).map_err(|e| refusal(e, &args))?;
+    let where_ = match (&mapped, outcome.peak_points) {
+        (Some((_, w)), _) => *w,
+        (None, job::PeakPoints::Channels) => "the channels' positions",
+        (None, _) => "the sphere bounding the mapped points",
+    };
+    let currents = &outcome.currents;
+    crate::out!(
+        "{} single coils at {}..{} A (each peaking at {} T over {where_}) and {} excitations as given; \
+         white noise {} T on every response",
+        currents.len(),
+        sci(currents.iter().copied().fold(f64::INFINITY, f64::min)),
+        sci(currents.iter().copied().fold(0.0, f64::max)),
+        sci(args.peak),
+        outcome.designed,
+        sci(args.noise)
+    );
+    let (channels, pred) = (&outcome.channels, &outcome.predictions);
+    summarize(pred);
+    let (header, rows) = design_table(channels, pred);
+    if let Some(s) = &outcome.suggestions {
+        report_suggestions(&args, s, pred);
+    }
+    write_outputs(&args, model, channels, pred, &header, &rows, &inputs)
+}
+
+/// The job's refusals in the words of this command: its flags and its files.
+fn refusal(e: coilcal::Error, args: &DesignArgs) -> anyhow::Error {
+    use coilcal::Error as E;
+    match e {
+        E::Refused(Refused::NeedsVsh) => UsageError(format!(
             "{} is a geometric model: --grid, --suggest and --candidates work on VSH models (model.json); give \
              --channels (the sensors' geometry) and, optionally, --mapping (where the single-coil peak is taken)",
             args.model.display()
         ))
-        .into());
-    }
-    let channels = design_channels(&args, vsh)?;
-    // Where each single coil's peak field is taken: the mapped points, else for a VSH model the sphere
-    // bounding its mapping, for a geometric model the channels' positions (near small coils the field
-    // varies too fast for any other choice to mean much).
-    let (points, where_) = match (vsh, args.mapping) {
-        (Some(m), _) => peak_points(m, args.mapping)?,
-        (None, Some(_)) => peak_points_of_mapping(args.mapping.expect("matched"))?,
-        (None, None) => (
-            channels.iter().map(|c| c.position).collect(),
-            "the channels' positions",
-        ),
-    };
-    let (mut excitations, currents) = design::peak_drives(model, &points, args.peak)?;
-    let n_single = excitations.len();
-    if let Some(p) = args.excitations {
-        excitations.extend(read_excitations(model, p)?);
-    }
-    let candidates = suggestion_candidates(&args, vsh, &points)?;
-    let pred = design::predict(model, &excitations, &channels, args.noise)?;
-    crate::out!(
-        "{} single coils at {}..{} A (each peaking at {} T over {where_}) and {} excitations as given; \
-         white noise {} T on every response",
-        n_single,
-        sci(currents.iter().copied().fold(f64::INFINITY, f64::min)),
-        sci(currents.iter().copied().fold(0.0, f64::max)),
-        sci(args.peak),
-        excitations.len() - n_single,
-        sci(args.noise)
-    );
-    summarize(&pred);
-    let (header, rows) = design_table(&channels, &pred);
-    if let Some(cands) = &candidates {
-        report_suggestions(&args, vsh, &excitations, &channels, cands, &pred)?;
-    }
-    write_outputs(&args, model, &channels, &pred, &header, &rows, &inputs)
-}
-
-/// The channels to predict for: `--channels` (unit-checked) or a `--grid` over the mapped ball.
-fn design_channels(args: &DesignArgs, vsh: Option<&Model>) -> Result<Vec<DesignChannel>> {
-    Ok(match (args.channels, args.grid) {
-        (Some(p), _) => {
-            let c = read_geometry(p)?;
-            if unit_check() {
-                let pos: Vec<Vec3> = c.iter().map(|c| c.position).collect();
-                io::units::check_positions(p, "channel positions", &pos)?;
-            }
-            c
+        .into(),
+        E::Refused(Refused::UnknownCoil { coil, coils }) => header_cell_error(
+            args.excitations.expect("only designed excitations name coils"),
+            &coil,
+            format!("`{coil}` names a coil that the model does not have"),
+            format!(
+                "the model's coils are {}; rename the column, or fit a model whose mapping has this coil",
+                coils.join(", ")
+            ),
+        )
+        .into(),
+        E::Refused(Refused::BadPeak(peak)) => {
+            E::InvalidOption(format!("--peak must be a positive field in T, got {peak}")).into()
         }
-        (None, Some(step)) => design::grid_channels(vsh.expect("checked above"), step)?,
-        (None, None) => unreachable!("checked above"),
-    })
+        E::Refused(Refused::BadNoise(noise)) => E::InvalidOption(format!(
+            "--noise must be a positive field noise in T, got {noise}"
+        ))
+        .into(),
+        E::Refused(Refused::CandidateFrame {
+            origin: o,
+            lmax,
+            candidate_origin: c,
+            candidate_lmax,
+        }) => anyhow::Error::from(E::Inconsistent(format!(
+            "the candidate coil models must be expanded about the model's origin ({:.4}, {:.4}, {:.4}) m with lmax at most {lmax}; \
+             they have origin ({:.4}, {:.4}, {:.4}) m and lmax {candidate_lmax}: refit them with --origin and --lmax",
+            o[0], o[1], o[2], c[0], c[1], c[2]
+        )))
+        .context(format!(
+            "candidate coils of {}",
+            args.candidates.expect("only candidate coils have a frame").display()
+        )),
+        other => other.into(),
+    }
 }
 
-/// The candidates `--suggest` ranks: the coils of `--candidates`, else the pure VSH components.
-fn suggestion_candidates(
-    args: &DesignArgs,
-    vsh: Option<&Model>,
-    points: &[Vec3],
-) -> Result<Option<Vec<design::Candidate>>> {
-    Ok(match (args.candidates, args.suggest) {
-        (Some(p), _) => Some(
-            design::coil_candidates(
-                vsh.expect("checked above"),
-                &load_model(p)?,
-                points,
-                args.peak,
-            )
-            .with_context(|| format!("candidate coils of {}", p.display()))?,
-        ),
-        (None, true) => Some(design::component_candidates(
-            vsh.expect("checked above"),
-            points,
-            args.peak,
-        )),
-        (None, false) => None,
-    })
+/// `--channels`, unit-checked.
+fn read_channels(p: &Path) -> Result<Vec<DesignChannel>> {
+    let c = read_geometry(p)?;
+    if unit_check() {
+        let pos: Vec<Vec3> = c.iter().map(|c| c.position).collect();
+        io::units::check_positions(p, "channel positions", &pos)?;
+    }
+    Ok(c)
 }
 
 /// design.tsv: its header and one row per channel.
@@ -367,21 +353,7 @@ fn design_table(
 
 /// The `--suggest` ranking: the ten candidates that most reduce the worst predicted sd, each
 /// added alone.
-fn report_suggestions(
-    args: &DesignArgs,
-    vsh: Option<&Model>,
-    excitations: &[Excitation],
-    channels: &[DesignChannel],
-    cands: &[design::Candidate],
-    pred: &[Prediction],
-) -> Result<()> {
-    let s = design::suggest(
-        vsh.expect("checked above"),
-        excitations,
-        channels,
-        args.noise,
-        cands,
-    )?;
+fn report_suggestions(args: &DesignArgs, s: &[design::Suggestion], pred: &[Prediction]) {
     let base = design::worst(pred);
     crate::out!(
         "adding one candidate ({}) at {} T: best first; now worst sd_pos {:.4} mm, sd_angle {:.4} deg, sd_gain {:.4} %",
@@ -414,7 +386,6 @@ fn report_suggestions(
         ],
         &lines,
     );
-    Ok(())
 }
 
 /// Draws the figure NAME_sd_pos beside design.tsv and writes both, together or not at all.

@@ -477,12 +477,13 @@ pub fn coil_candidates(
     peak: f64,
 ) -> Result<Vec<Candidate>, Error> {
     if (candidates.origin - model.origin).norm() > 1e-9 || candidates.lmax() > model.lmax() {
-        return Err(Error::Inconsistent(format!(
-            "the candidate coil models must be expanded about the model's origin ({:.4}, {:.4}, {:.4}) m with lmax at most {}; \
-             they have origin ({:.4}, {:.4}, {:.4}) m and lmax {}: refit them with --origin and --lmax",
-            model.origin.x, model.origin.y, model.origin.z, model.lmax(),
-            candidates.origin.x, candidates.origin.y, candidates.origin.z, candidates.lmax()
-        )));
+        return Err(crate::Refused::CandidateFrame {
+            origin: model.origin.into(),
+            lmax: model.lmax(),
+            candidate_origin: candidates.origin.into(),
+            candidate_lmax: candidates.lmax(),
+        }
+        .into());
     }
     Ok(candidates
         .coils

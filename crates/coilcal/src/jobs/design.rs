@@ -86,15 +86,25 @@ pub struct Outcome {
     pub suggestions: Option<Vec<Suggestion>>,
 }
 
+/// The checks [`run`] makes first, for a front-end that wants them before it reads the rest of its
+/// inputs: a geometric model where VSH coefficients are needed (`grid`: channels on a grid over the
+/// mapped ball; `ranked`: candidates to rank) is refused.
+pub fn check(model: &dyn CoilField, grid: bool, ranked: bool) -> Result<()> {
+    if model.vsh().is_none() && (grid || ranked) {
+        return Err(Refused::NeedsVsh.into());
+    }
+    Ok(())
+}
+
 /// Predicts every channel's accuracy (the module doc's steps).
 pub fn run(input: &Input, options: &Options) -> Result<Outcome> {
     let model = input.model;
     let vsh = model.vsh();
-    let needs_vsh = matches!(input.channels, Channels::Grid(_))
-        || !matches!(input.candidates, Candidates::None);
-    if vsh.is_none() && needs_vsh {
-        return Err(Refused::NeedsVsh.into());
-    }
+    check(
+        model,
+        matches!(input.channels, Channels::Grid(_)),
+        !matches!(input.candidates, Candidates::None),
+    )?;
     let channels = match &input.channels {
         Channels::Given(c) => c.clone(),
         Channels::Grid(step) => design::grid_channels(vsh.expect("checked above"), *step)?,
@@ -110,6 +120,9 @@ pub fn run(input: &Input, options: &Options) -> Result<Outcome> {
             PeakPoints::Channels,
         ),
     };
+    if !(options.peak > 0.0 && options.peak.is_finite()) {
+        return Err(Refused::BadPeak(options.peak).into());
+    }
     let (mut excitations, currents) = design::peak_drives(model, &points, options.peak)?;
     let single = excitations.len();
     if let Some(exc) = input.excitations {
@@ -129,6 +142,9 @@ pub fn run(input: &Input, options: &Options) -> Result<Outcome> {
             options.peak,
         )?),
     };
+    if !(options.noise > 0.0 && options.noise.is_finite()) {
+        return Err(Refused::BadNoise(options.noise).into());
+    }
     let predictions = design::predict(model, &excitations, &channels, options.noise)?;
     let suggestions = candidates
         .map(|c| {

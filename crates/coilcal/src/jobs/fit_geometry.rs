@@ -62,6 +62,14 @@ impl Outcome {
         (count(RefineStatus::Refined), count(RefineStatus::PoorFit))
     }
 
+    /// Step 3: a refinement that refined no coil is refused.
+    pub fn check(&self) -> Result<()> {
+        if self.counts() == (0, 0) {
+            return Err(Refused::NothingRefined.into());
+        }
+        Ok(())
+    }
+
     /// geometry.json's record: the refined coils and each one's refinement.
     pub fn file(&self) -> GeometryFile {
         GeometryFile {
@@ -80,8 +88,16 @@ impl Outcome {
     }
 }
 
-/// Refines the coils (the module doc's steps).
+/// Refines the coils (the module doc's steps): [`refine`], then [`Outcome::check`].
 pub fn run(input: &Input, options: &Options) -> Result<Outcome> {
+    let outcome = refine(input, options)?;
+    outcome.check()?;
+    Ok(outcome)
+}
+
+/// Steps 1 and 2: the unit check and the refinement of every coil, with no judgement of the
+/// result, for a front-end that reports the coils before [`Outcome::check`] refuses.
+pub fn refine(input: &Input, options: &Options) -> Result<Outcome> {
     if options.check_units {
         crate::io::units::check_mapping(input.source, input.mapping)?;
     }
@@ -91,9 +107,5 @@ pub fn run(input: &Input, options: &Options) -> Result<Outcome> {
         ..Default::default()
     };
     let (model, reports) = refine::refine(input.geometry, input.mapping, &params)?;
-    let outcome = Outcome { model, reports };
-    if outcome.counts() == (0, 0) {
-        return Err(Refused::NothingRefined.into());
-    }
-    Ok(outcome)
+    Ok(Outcome { model, reports })
 }
