@@ -11,7 +11,7 @@ use coilcal::jobs::calibrate as job;
 use coilcal::jobs::CoilModel;
 use coilcal::{Refused, Vec3};
 
-use super::options::non_negative;
+use super::options::{library_word, non_negative};
 use super::scales;
 use crate::common::{
     calibration_row, check_folder, check_outputs, commit, header_cell_error, load_any_model,
@@ -112,7 +112,7 @@ pub struct Args {
 }
 
 #[derive(Clone, Copy, Debug, ValueEnum)]
-enum StageArg {
+pub(crate) enum StageArg {
     /// The closed-form first-order estimate only (Eqs. 5-6).
     FirstOrder,
     /// The full nonlinear fit (Eq. 2).
@@ -120,7 +120,7 @@ enum StageArg {
 }
 
 #[derive(Clone, Copy, Debug, ValueEnum)]
-enum DesignedTiltArg {
+pub(crate) enum DesignedTiltArg {
     /// No tilt.
     Off,
     /// A tilt for every sensor whose designed responses determine it.
@@ -130,7 +130,7 @@ enum DesignedTiltArg {
 }
 
 #[derive(Clone, Copy, Debug, ValueEnum)]
-enum FinalFitArg {
+pub(crate) enum FinalFitArg {
     /// The single-coil responses only (the paper's step 4); every response where those are too few.
     SingleCoils,
     /// Every response: single coils and designed excitations.
@@ -148,17 +148,9 @@ pub fn run(args: Args) -> Result<()> {
         excitations: args.excitations.as_deref(),
         channels: args.channels.as_deref(),
         joint: !args.separate,
-        first_order_only: matches!(args.stage, StageArg::FirstOrder),
-        final_fit: match args.final_fit {
-            FinalFitArg::SingleCoils => calibrate::FinalFit::SingleCoils,
-            FinalFitArg::All => calibrate::FinalFit::AllResponses,
-            FinalFitArg::Auto => calibrate::FinalFit::Auto,
-        },
-        designed_tilt: match args.designed_tilt {
-            DesignedTiltArg::Off => calibrate::DesignedTilt::Off,
-            DesignedTiltArg::On => calibrate::DesignedTilt::On,
-            DesignedTiltArg::Auto => calibrate::DesignedTilt::Auto,
-        },
+        first_order_only: library_word::<_, Stage>(args.stage) == Stage::FirstOrder,
+        final_fit: library_word(args.final_fit),
+        designed_tilt: library_word(args.designed_tilt),
         tilt_gain: args.tilt_gain,
         keep_all_excitations: args.keep_all_excitations,
         max_excluded: args.max_excluded,

@@ -1,5 +1,5 @@
 //! `coilcal design-mapping`: the mapping placements that determine the coil models best (greedy D- or
-//! A-optimal; library: `coilcal::design::mapping`).
+//! A-optimal; library: `coilcal::jobs::design_mapping`).
 
 use std::path::{Path, PathBuf};
 
@@ -7,10 +7,11 @@ use anyhow::Result;
 use clap::ValueEnum;
 use coilcal::design::mapping::{self, Criterion, MappingParams, Placement};
 use coilcal::io::{self, fmt_num};
+use coilcal::jobs::design_mapping as job;
 use coilcal::Vec3;
 
 use super::design::cell;
-use super::options::parse_vec3;
+use super::options::{library_word, parse_vec3};
 use crate::common::{check_folder, check_output, unit_check, UsageError};
 
 /// The options of `design-mapping`.
@@ -48,11 +49,17 @@ pub struct Args {
 }
 
 #[derive(Clone, Copy, Debug, ValueEnum)]
-enum CriterionArg {
+pub(crate) enum CriterionArg {
     /// Minimise tr M⁻¹ (the model's field variance over the mapped ball).
     A,
     /// Maximise det M.
     D,
+}
+
+impl From<CriterionArg> for Criterion {
+    fn from(a: CriterionArg) -> Self {
+        library_word(a)
+    }
 }
 
 /// `coilcal design-mapping`.
@@ -64,7 +71,7 @@ pub fn run(args: Args) -> Result<()> {
         centre: args.centre,
         lmax: args.lmax,
         count: args.count,
-        a_optimal: matches!(args.criterion, CriterionArg::A),
+        criterion: args.criterion.into(),
         origin: args.origin,
         output: &args.output,
     })
@@ -78,7 +85,7 @@ pub struct DesignMappingArgs<'a> {
     pub centre: Option<[f64; 3]>,
     pub lmax: usize,
     pub count: usize,
-    pub a_optimal: bool,
+    pub criterion: Criterion,
     pub origin: Option<[f64; 3]>,
     pub output: &'a Path,
 }
@@ -139,14 +146,17 @@ fn design_mapping(args: DesignMappingArgs) -> Result<()> {
     let inputs: Vec<&Path> = args.candidates.into_iter().collect();
     check_output(args.output, &inputs)?;
     check_folder(args.output)?;
-    let placements = match (args.candidates, args.grid) {
-        (Some(p), None) => read_candidates(p)?,
+    let candidates = match (args.candidates, args.grid) {
+        (Some(p), None) => job::Candidates::Given(read_candidates(p)?),
         (None, Some(step)) => {
             let radius = args.radius.ok_or_else(|| {
                 UsageError("--grid needs --radius R (m), the radius of the volume to map".into())
             })?;
-            let centre = args.centre.map_or(Vec3::zeros(), Vec3::from);
-            mapping::triaxial_placements(&mapping::grid_points(&centre, radius, step)?)
+            job::Candidates::Grid {
+                centre: args.centre.map_or(Vec3::zeros(), Vec3::from),
+                radius,
+                step,
+            }
         }
         _ => {
             return Err(UsageError(
@@ -160,13 +170,12 @@ fn design_mapping(args: DesignMappingArgs) -> Result<()> {
         lmax: args.lmax,
         origin: args.origin.map(Vec3::from),
         count: args.count,
-        criterion: if args.a_optimal {
-            Criterion::A
-        } else {
-            Criterion::D
-        },
+        criterion: args.criterion,
     };
-    let d = mapping::choose(&placements, &params)?;
+    let job::Outcome {
+        placements,
+        design: d,
+    } = job::run(candidates, &params)?;
     let (dr, ar) = (
         *d.d_ratio.last().expect("count >= 1"),
         *d.a_ratio.last().expect("count >= 1"),
@@ -175,7 +184,10 @@ fn design_mapping(args: DesignMappingArgs) -> Result<()> {
         "chose {} of {} candidate placements ({}-optimal, lmax {}: {} coefficients per coil; origin ({:.4}, {:.4}, {:.4}) m, radius {:.4} m)",
         d.chosen.len(),
         placements.len(),
-        if args.a_optimal { "A" } else { "D" },
+        match args.criterion {
+            Criterion::A => "A",
+            Criterion::D => "D",
+        },
         args.lmax,
         d.coefficients,
         d.origin.x,

@@ -1,13 +1,15 @@
 //! `coilcal fit-geometry`: a geometric coil model (geometry.json) refined from a mapping
-//! (`coilcal::geometry::refine`).
+//! (`coilcal::jobs::fit_geometry`).
 
 use std::path::{Path, PathBuf};
 
-use anyhow::{Context, Result};
+use anyhow::Result;
 
 use coilcal::field::CoilField;
-use coilcal::geometry::refine::{self, RefineParams, RefineStatus};
-use coilcal::io::{self, CoilFitInfo, GeometryFile};
+use coilcal::geometry::refine::RefineStatus;
+use coilcal::io;
+use coilcal::jobs::fit_geometry as job;
+use coilcal::Refused;
 
 use super::options::positive;
 use crate::common::{check_output, commit, unit_check};
@@ -56,16 +58,23 @@ pub fn fit_geometry(
     let file = io::read_geometry(geometry)?;
     crate::out!("read {} from {}", file.model.describe(), geometry.display());
     let map = io::read_mapping(mapping)?;
-    if unit_check() {
-        io::units::check_mapping(mapping, &map)?;
-    }
-    let params = RefineParams {
-        max_condition,
-        fit_moment: !fixed_moment,
-        ..Default::default()
+    let input = job::Input {
+        geometry: &file.model,
+        mapping: &map,
+        source: mapping,
     };
-    let (refined, reports) = refine::refine(&file.model, &map, &params)
-        .with_context(|| format!("{} with {}", geometry.display(), mapping.display()))?;
+    let options = job::Options {
+        max_condition,
+        fixed_moment,
+        check_units: unit_check(),
+    };
+    // The unit check's errors name the mapping already; the refinement's get both files.
+    let outcome = job::refine(&input, &options).map_err(|e| match e {
+        coilcal::Error::File(f) => anyhow::Error::from(f),
+        other => anyhow::Error::from(other)
+            .context(format!("{} with {}", geometry.display(), mapping.display())),
+    })?;
+    let reports = &outcome.reports;
     let header: Vec<String> = [
         "coil",
         "status",
@@ -124,12 +133,14 @@ pub fn fit_geometry(
             }
         );
     }
-    let count = |s: RefineStatus| reports.iter().filter(|r| r.status == s).count();
-    let (done, poor) = (count(RefineStatus::Refined), count(RefineStatus::PoorFit));
-    if done + poor == 0 {
-        return Err(anyhow::anyhow!(
-            "no coil could be refined (see the reasons above); nothing was written"
-        ));
+    let (done, poor) = outcome.counts();
+    if let Err(e) = outcome.check() {
+        return Err(match e {
+            coilcal::Error::Refused(Refused::NothingRefined) => anyhow::anyhow!(
+                "no coil could be refined (see the reasons above); nothing was written"
+            ),
+            other => other.into(),
+        });
     }
     crate::out!(
         "refined {done} of {} coils (centre, normal{}) from {} readings{}",
@@ -142,18 +153,7 @@ pub fn fit_geometry(
             String::new()
         }
     );
-    let out = GeometryFile {
-        model: refined,
-        fit: reports
-            .iter()
-            .map(|r| CoilFitInfo {
-                coil: r.coil.clone(),
-                status: r.status.as_str().into(),
-                nrmse_before: r.nrmse_before,
-                nrmse_after: r.nrmse_after,
-            })
-            .collect(),
-    };
+    let out = outcome.file();
     let mut tx = io::Outputs::new();
     tx.stage_geometry(output, &out)?;
     commit(tx, &inputs)?;

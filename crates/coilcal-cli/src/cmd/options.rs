@@ -2,6 +2,17 @@
 //! range it wants; clap adds the option's name.
 
 use clap::ValueEnum;
+use coilcal::jobs::Words;
+
+/// The library's value of a clap value: through the word clap spells it with, so that the
+/// command line and the library share one spelling (the unit test below checks that every clap
+/// value of every such enum is a library word, and every library word a clap value).
+pub fn library_word<A: ValueEnum, T: Words>(a: A) -> T {
+    let value = a
+        .to_possible_value()
+        .expect("no clap value of an option word is skipped");
+    T::from_word(value.get_name()).unwrap_or_else(|e| panic!("{e}"))
+}
 
 #[derive(Clone, Copy, Debug, ValueEnum)]
 pub enum PresetArg {
@@ -67,4 +78,51 @@ pub fn non_negative(s: &str) -> Result<f64, String> {
         |x| x >= 0.0,
         "a finite number ≥ 0 (a fraction: 0.05 is 5 %)",
     )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::cmd::{calibrate, design_mapping, scales, track};
+
+    /// Every clap value parses with the library's `FromStr`, and every library word is a clap
+    /// value: one spelling.
+    fn same_words<A: ValueEnum, T>()
+    where
+        T: Words + std::str::FromStr + std::fmt::Debug,
+        <T as std::str::FromStr>::Err: std::fmt::Debug,
+    {
+        let clap: Vec<String> = A::value_variants()
+            .iter()
+            .map(|v| v.to_possible_value().unwrap().get_name().to_string())
+            .collect();
+        for word in &clap {
+            let parsed: T = word.parse().unwrap_or_else(|e| panic!("`{word}`: {e:?}"));
+            assert_eq!(parsed.word(), word);
+        }
+        let library: Vec<String> = T::WORDS.iter().map(|(w, _, _)| w.to_string()).collect();
+        let mut a = clap.clone();
+        let mut b = library.clone();
+        a.sort();
+        b.sort();
+        assert_eq!(a, b, "{}: clap {clap:?}, library {library:?}", T::WHAT);
+        for v in A::value_variants() {
+            let _: T = library_word(v.clone());
+        }
+    }
+
+    #[test]
+    fn every_option_word_is_spelled_as_the_library_spells_it() {
+        use coilcal::calibrate::scales::DesignedScales;
+        use coilcal::calibrate::{DesignedTilt, FinalFit, Stage};
+        use coilcal::design::mapping::Criterion;
+        use coilcal::track::{Prior, Update};
+        same_words::<calibrate::StageArg, Stage>();
+        same_words::<calibrate::FinalFitArg, FinalFit>();
+        same_words::<calibrate::DesignedTiltArg, DesignedTilt>();
+        same_words::<scales::DesignedArg, DesignedScales>();
+        same_words::<track::UpdateArg, Update>();
+        same_words::<track::PriorArg, Prior>();
+        same_words::<design_mapping::CriterionArg, Criterion>();
+    }
 }

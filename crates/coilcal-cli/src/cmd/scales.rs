@@ -30,11 +30,7 @@ pub enum DesignedArg {
 
 impl From<DesignedArg> for scales::DesignedScales {
     fn from(a: DesignedArg) -> Self {
-        match a {
-            DesignedArg::PerExcitation => scales::DesignedScales::PerExcitation,
-            DesignedArg::PerCoil => scales::DesignedScales::PerCoil,
-            DesignedArg::Held => scales::DesignedScales::Held,
-        }
+        super::options::library_word(a)
     }
 }
 

@@ -70,7 +70,7 @@ pub struct Args {
 }
 
 #[derive(Clone, Copy, Debug, ValueEnum)]
-enum UpdateArg {
+pub(crate) enum UpdateArg {
     /// Eqs. 5-6 with the models re-expanded about the previous position (LM where its estimate is
     /// not the window's minimum).
     FirstOrder,
@@ -79,7 +79,7 @@ enum UpdateArg {
 }
 
 #[derive(Clone, Copy, Debug, ValueEnum)]
-enum PriorArg {
+pub(crate) enum PriorArg {
     /// Each window on its own.
     None,
     /// Constant position (random walk).
@@ -117,15 +117,8 @@ pub fn run(args: Args) -> Result<()> {
         calibration: &args.calibration,
         window: args.window,
         step: args.step,
-        update: match args.update {
-            UpdateArg::FirstOrder => Update::FirstOrder,
-            UpdateArg::Lm => Update::Lm,
-        },
-        prior: match args.prior {
-            PriorArg::None => Prior::None,
-            PriorArg::Position => Prior::Position,
-            PriorArg::Velocity => Prior::Velocity,
-        },
+        update: super::options::library_word(args.update),
+        prior: super::options::library_word(args.prior),
         process_noise: args.process_noise,
         axis_noise: args.axis_noise,
         false_alarm: args.false_alarm,
