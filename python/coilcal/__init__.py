@@ -39,8 +39,11 @@ __all__ = [
     "Responses",
     "calibrate",
     "compare",
+    "design",
     "design_currents",
+    "design_mapping",
     "export_fil",
+    "fit_geometry",
     "fit_model",
     "localize",
     "lockin",
@@ -992,6 +995,7 @@ from ._more import (  # noqa: E402
     read_dipoles,
     read_recording,
 )
+from ._design import design, design_mapping, fit_geometry  # noqa: E402
 from ._selfcal import self_calibrate  # noqa: E402
 from ._track import track  # noqa: E402
 from . import mne  # noqa: E402,F401

@@ -128,6 +128,20 @@ def track(
     false_alarm: float = ..., line_frequency: Optional[float] = ..., harmonics: int = ..., rigid: bool = ...,
     verbose: _Verbose = ...,
 ) -> dict: ...
+def design(
+    model: Union[Model, _Path], channels: Union[Channels, Calibration, None] = ..., *, grid: Optional[float] = ...,
+    excitations: Union[Excitations, dict, None] = ..., mapping: Union[Mapping, ArrayLike, None] = ...,
+    noise: float, peak: float, suggest: bool = ..., candidates: Optional[Model] = ..., verbose: _Verbose = ...,
+) -> dict[str, Any]: ...
+def design_mapping(
+    candidates: Union[Mapping, ArrayLike, None] = ..., *, grid: Optional[float] = ..., radius: Optional[float] = ...,
+    centre: Optional[ArrayLike] = ..., lmax: int = ..., count: int, criterion: str = ...,
+    origin: Optional[ArrayLike] = ..., verbose: _Verbose = ...,
+) -> dict[str, Any]: ...
+def fit_geometry(
+    geometry_path: _Path, mapping: Union[Mapping, _Path], *, max_condition: float = ..., fixed_moment: bool = ...,
+    check_units: bool = ..., verbose: _Verbose = ...,
+) -> dict[str, Any]: ...
 def design_currents(
     model: Model, components: Optional[str] = ..., peak: float = ..., *, points: Optional[ArrayLike] = ...,
     max_current: Optional[float] = ..., verbose: _Verbose = ...,

@@ -94,3 +94,16 @@ def self_calibrate(
     joint: bool, separate_runs: bool, sessions: bool, common_drift: bool, tail_degrees: int,
     current_sd: Optional[float], reference_check: Optional[float], check_units: bool,
 ) -> dict: ...
+def design(
+    model: Model | _Path, channels: Optional[tuple[list[str], list[str], F64, F64, list[float]]],
+    grid: Optional[float], excitations: Optional[tuple[list[str], list[str], F64]], peak_points: Optional[F64],
+    noise: float, peak: float, suggest: bool, candidates: Optional[Model],
+) -> dict[str, Any]: ...
+def design_mapping(
+    candidates: Optional[tuple[list[str], F64, F64, NDArray[np.int64]]], points: Optional[F64],
+    grid: Optional[float], radius: Optional[float], centre: Optional[Sequence[float]], lmax: int, count: int,
+    criterion: str, origin: Optional[Sequence[float]],
+) -> dict[str, Any]: ...
+def fit_geometry(
+    geometry: _Path, mapping: _Path | dict[str, Any], max_condition: float, fixed_moment: bool, check_units: bool,
+) -> dict[str, Any]: ...

@@ -26,6 +26,7 @@ use coilcal::jobs::{self, CoilModel, Words};
 use coilcal::model;
 use coilcal::{Error, Refused, Vec3};
 
+mod design;
 mod more;
 mod selfcal;
 mod track;
@@ -72,6 +73,20 @@ pub(crate) fn job_err(e: Error) -> PyErr {
             "the models' cross-validated nRMSE is unknown: the mapping cannot support lmax {lmax} with a tenth \
              of its placements held out; map more placements or lower lmax (max_model_nrmse=None skips the check)"
         )),
+        Error::Refused(Refused::NeedsVsh) => PyValueError::new_err(
+            "a geometric model has no VSH coefficients: grid, suggest and candidates need a VSH model (read_model, \
+             fit_model); give channels (the sensors' geometry) with a geometric model",
+        ),
+        Error::Refused(Refused::UnknownCoil { coil, coils }) => PyValueError::new_err(format!(
+            "the excitations name coil `{coil}`, which the model does not have; the model's coils are {}",
+            coils.join(", ")
+        )),
+        Error::Refused(Refused::BadPeak(peak)) => {
+            PyValueError::new_err(format!("peak must be a positive field in T, got {peak}"))
+        }
+        Error::Refused(Refused::BadNoise(noise)) => {
+            PyValueError::new_err(format!("noise must be a positive field noise in T, got {noise}"))
+        }
         _ => lib_err(e),
     }
 }
@@ -97,7 +112,7 @@ pub(crate) fn vec3s(a: &ArrayView2<f64>, what: &str) -> PyResult<Vec<Vec3>> {
 }
 
 /// Unit axes as the readers make them ([`io::renormalised`]); a length off by more than 10 % is refused.
-fn unit_axes(v: Vec<Vec3>, what: &str) -> PyResult<Vec<Vec3>> {
+pub(crate) fn unit_axes(v: Vec<Vec3>, what: &str) -> PyResult<Vec<Vec3>> {
     v.into_iter()
         .enumerate()
         .map(|(i, a)| {
@@ -999,6 +1014,9 @@ fn _coilcal(m: &Bound<'_, PyModule>) -> PyResult<()> {
     more::register(m)?;
     m.add_function(wrap_pyfunction!(track::track_py, m)?)?;
     m.add_function(wrap_pyfunction!(selfcal::self_calibrate_py, m)?)?;
+    m.add_function(wrap_pyfunction!(design::design_py, m)?)?;
+    m.add_function(wrap_pyfunction!(design::design_mapping_py, m)?)?;
+    m.add_function(wrap_pyfunction!(design::fit_geometry_py, m)?)?;
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
     Ok(())
 }

@@ -71,8 +71,11 @@ pub fn fit_geometry(
     // The unit check's errors name the mapping already; the refinement's get both files.
     let outcome = job::refine(&input, &options).map_err(|e| match e {
         coilcal::Error::File(f) => anyhow::Error::from(f),
-        other => anyhow::Error::from(other)
-            .context(format!("{} with {}", geometry.display(), mapping.display())),
+        other => anyhow::Error::from(other).context(format!(
+            "{} with {}",
+            geometry.display(),
+            mapping.display()
+        )),
     })?;
     let reports = &outcome.reports;
     let header: Vec<String> = [
