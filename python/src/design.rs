@@ -87,7 +87,7 @@ fn design_channels(c: ChannelArgs<'_>) -> PyResult<Vec<DesignChannel>> {
                     "channel {name}: the orientation is zero; give the channel's sensitive axis as a unit vector"
                 )));
             }
-            if !(gain > 0.0) {
+            if !(gain.is_finite() && gain > 0.0) {
                 return Err(PyValueError::new_err(format!(
                     "channel {name}: gain {gain} is not positive; give the gain in V/T"
                 )));
