@@ -161,15 +161,6 @@ pub(crate) fn peak_points_of_mapping(p: &Path) -> Result<(Vec<Vec3>, &'static st
 
 /// Where a drive's peak field is taken: the reading positions of `mapping` when given, else 2000
 /// points on the sphere bounding the mapped points ([`currents::PeakPoints`]); and how to say so.
-pub(crate) fn peak_points(
-    model: &Model,
-    mapping: Option<&Path>,
-) -> Result<(Vec<Vec3>, &'static str)> {
-    let (points, where_) = peak_points_of(mapping);
-    Ok((currents::peak_points(model, points, unit_check())?, where_))
-}
-
-/// The peak points of [`peak_points`], and how to say where they are.
 pub(crate) fn peak_points_of(mapping: Option<&Path>) -> (currents::PeakPoints<'_>, &'static str) {
     match mapping {
         Some(p) => (currents::PeakPoints::Mapping(p), "the mapped points"),
