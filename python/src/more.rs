@@ -24,25 +24,16 @@ fn none_to_nan<'py>(
 }
 
 /// (name, start, stop, frequency, amplitude, phase) per drive.
-type DriveTuple = (String, f64, f64, f64, f64, f64);
+pub(crate) type DriveTuple = (String, f64, f64, f64, f64, f64);
 
-#[pyfunction]
-#[pyo3(name = "lockin", signature = (data, sfreq, channels, schedule, line_frequency=Some(50.0), harmonics=3, slope=true, allow_line_collision=false, min_correlation=None, amplitude_slope="auto"))]
-#[allow(clippy::too_many_arguments)]
-fn lockin_py<'py>(
-    py: Python<'py>,
-    data: PyReadonlyArray2<'py, f64>,
+/// The recording of the arrays a front-end passes: `data` channels × samples (V), every sample
+/// finite.
+pub(crate) fn recording_of(
+    data: PyReadonlyArray2<'_, f64>,
     sfreq: f64,
     channels: Vec<String>,
     schedule: Vec<DriveTuple>,
-    line_frequency: Option<f64>,
-    harmonics: usize,
-    slope: bool,
-    allow_line_collision: bool,
-    min_correlation: Option<f64>,
-    amplitude_slope: &str,
-) -> PyResult<Bound<'py, PyDict>> {
-    let amplitude_slope = word::<AmplitudeSlope>("amplitude_slope", amplitude_slope)?;
+) -> PyResult<Recording> {
     let rec = Recording {
         sampling_frequency: sfreq,
         channels,
@@ -70,6 +61,27 @@ fn lockin_py<'py>(
             rec.channels.get(c).map_or("?", |s| s.as_str())
         )));
     }
+    Ok(rec)
+}
+
+#[pyfunction]
+#[pyo3(name = "lockin", signature = (data, sfreq, channels, schedule, line_frequency=Some(50.0), harmonics=3, slope=true, allow_line_collision=false, min_correlation=None, amplitude_slope="auto"))]
+#[allow(clippy::too_many_arguments)]
+fn lockin_py<'py>(
+    py: Python<'py>,
+    data: PyReadonlyArray2<'py, f64>,
+    sfreq: f64,
+    channels: Vec<String>,
+    schedule: Vec<DriveTuple>,
+    line_frequency: Option<f64>,
+    harmonics: usize,
+    slope: bool,
+    allow_line_collision: bool,
+    min_correlation: Option<f64>,
+    amplitude_slope: &str,
+) -> PyResult<Bound<'py, PyDict>> {
+    let amplitude_slope = word::<AmplitudeSlope>("amplitude_slope", amplitude_slope)?;
+    let rec = recording_of(data, sfreq, channels, schedule)?;
     let options = jobs::lockin::Options {
         line_frequency,
         harmonics,

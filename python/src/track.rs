@@ -6,14 +6,11 @@ use numpy::{IntoPyArray, PyReadonlyArray2};
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
 
-use coilcal::io::{Drive, Recording};
 use coilcal::jobs::track::{self, Options};
 use coilcal::track::{Prior, Update};
 
+use crate::more::{recording_of, DriveTuple};
 use crate::{job_err, rows_of, word, PyModel};
-
-/// (name, start, stop, frequency, amplitude, phase) per drive.
-type DriveTuple = (String, f64, f64, f64, f64, f64);
 
 /// Every window's estimate, channels in the tracked order.
 #[derive(Default)]
@@ -114,22 +111,7 @@ pub(crate) fn track_py<'py>(
         rigid,
     };
     let rows = rows_of(calibration)?;
-    let recording = Recording {
-        sampling_frequency: sfreq,
-        channels,
-        excitations: schedule
-            .into_iter()
-            .map(|(name, start, stop, frequency, amplitude, phase)| Drive {
-                name,
-                start,
-                stop,
-                frequency,
-                amplitude,
-                phase,
-            })
-            .collect(),
-        data: data.as_array().to_owned(),
-    };
+    let recording = recording_of(data, sfreq, channels, schedule)?;
     let mut trace = Trace::default();
     let mut tracked: Vec<String> = Vec::new();
     let outcome = py
