@@ -88,7 +88,7 @@ impl Outcome {
     }
 }
 
-/// Refines the coils (the module doc's steps): [`refine`], then [`Outcome::check`].
+/// Refines the coils (the module doc's steps): [`refine()`], then [`Outcome::check`].
 pub fn run(input: &Input, options: &Options) -> Result<Outcome> {
     let outcome = refine(input, options)?;
     outcome.check()?;
