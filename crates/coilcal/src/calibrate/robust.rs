@@ -264,7 +264,10 @@ struct ChannelSums {
 }
 
 /// The linearized (F_e, R_e) of every excitation from one fit of `sampled` (see the module doc;
-/// NaN where no fitted sampled channel has e).
+/// NaN where no fitted sampled channel has e): each group's fit with each excitation deleted
+/// ([`Deletions::add_group`]), F_e the median relative residual of the fitted channels (those of
+/// groups without e at their own), R_e the median |prediction error| of e's responses over their
+/// median size.
 pub fn excitation_scores(
     model: &dyn CoilField,
     excitations: &[Excitation],
@@ -273,41 +276,14 @@ pub fn excitation_scores(
 ) -> Vec<(f64, f64)> {
     let n_exc = excitations.len();
     let results = calibrate(model, excitations, sampled, params);
-    // Per excitation: the relative residuals of the channels of the groups that have it (after its
-    // deletion), and its prediction errors and response sizes.
-    let mut fit_changed: Vec<Vec<(usize, f64)>> = vec![Vec::new(); n_exc];
-    let mut err: Vec<Vec<f64>> = vec![Vec::new(); n_exc];
-    let mut size: Vec<Vec<f64>> = vec![Vec::new(); n_exc];
-    // The groups' fitted channels, as indices into `sampled`.
-    let mut groups: Vec<Vec<usize>> = Vec::new();
-    let mut index: HashMap<&str, usize> = HashMap::new();
-    for (i, c) in sampled.iter().enumerate() {
-        if !fitted(&results[i]) {
-            continue;
-        }
-        let g = *index.entry(group_key(c, params.joint)).or_insert_with(|| {
-            groups.push(Vec::new());
-            groups.len() - 1
-        });
-        groups[g].push(i);
-    }
+    let groups = fitted_groups(sampled, &results, params.joint);
+    let mut deletions = Deletions {
+        fit_changed: vec![Vec::new(); n_exc],
+        err: vec![Vec::new(); n_exc],
+        size: vec![Vec::new(); n_exc],
+    };
     for members in &groups {
-        let chans: Vec<&Channel> = members.iter().map(|&i| &sampled[i]).collect();
-        // The rows the group's fit used: its single coils only where its final fit was theirs
-        // (the deletion below needs the minimum of the fitted rows, Jᵀρ = 0).
-        let single_only = members.iter().all(|&i| {
-            matches!(
-                results[i].final_fit,
-                super::FinalFitChoice::SingleCoils { .. }
-            )
-        });
-        let single = single_only
-            .then(|| super::single_coil_channels(excitations, &chans))
-            .flatten();
-        let data = match &single {
-            Some(s) => GroupData::new(excitations, &s.iter().collect::<Vec<_>>()),
-            None => GroupData::new(excitations, &chans),
-        };
+        let data = fitted_rows(excitations, sampled, &results, members);
         let gains: Vec<_> = members.iter().map(|&i| results[i].gain_vector).collect();
         let tilt = data.fitted_tilt(
             excitations,
@@ -326,11 +302,98 @@ pub fn excitation_scores(
             ),
             None => data.problem(model, position, &gains),
         };
-        let (Some(jac), Some(rho)) = (problem.jacobian(), problem.residuals()) else {
+        deletions.add_group(&problem, &data, members);
+    }
+    let baseline: Vec<(usize, f64)> = groups
+        .iter()
+        .flatten()
+        .map(|&i| (i, results[i].rel_residual))
+        .collect();
+    let Deletions {
+        fit_changed,
+        mut err,
+        mut size,
+    } = deletions;
+    (0..n_exc)
+        .map(|e| {
+            if err[e].is_empty() {
+                return (f64::NAN, f64::NAN);
+            }
+            let changed: HashMap<usize, f64> = fit_changed[e].iter().copied().collect();
+            let mut fit: Vec<f64> = baseline
+                .iter()
+                .map(|&(i, r)| changed.get(&i).copied().unwrap_or(r))
+                .collect();
+            (median(&mut fit), median(&mut err[e]) / median(&mut size[e]))
+        })
+        .collect()
+}
+
+/// The groups of the fitted channels of `sampled` (indices into it), in order of first
+/// appearance.
+fn fitted_groups(sampled: &[Channel], results: &[ChannelResult], joint: bool) -> Vec<Vec<usize>> {
+    let mut groups: Vec<Vec<usize>> = Vec::new();
+    let mut index: HashMap<&str, usize> = HashMap::new();
+    for (i, c) in sampled.iter().enumerate() {
+        if !fitted(&results[i]) {
             continue;
+        }
+        let g = *index.entry(group_key(c, joint)).or_insert_with(|| {
+            groups.push(Vec::new());
+            groups.len() - 1
+        });
+        groups[g].push(i);
+    }
+    groups
+}
+
+/// The rows a group's fit used: its single coils only where its final fit was theirs (the
+/// deletion needs the minimum of the fitted rows, Jᵀρ = 0), else every response.
+fn fitted_rows(
+    excitations: &[Excitation],
+    sampled: &[Channel],
+    results: &[ChannelResult],
+    members: &[usize],
+) -> GroupData {
+    let chans: Vec<&Channel> = members.iter().map(|&i| &sampled[i]).collect();
+    let single_only = members.iter().all(|&i| {
+        matches!(
+            results[i].final_fit,
+            super::FinalFitChoice::SingleCoils { .. }
+        )
+    });
+    let single = single_only
+        .then(|| super::single_coil_channels(excitations, &chans))
+        .flatten();
+    match &single {
+        Some(s) => GroupData::new(excitations, &s.iter().collect::<Vec<_>>()),
+        None => GroupData::new(excitations, &chans),
+    }
+}
+
+/// Per excitation, what deleting it from the groups' fits gives ([`Deletions::add_group`]).
+struct Deletions {
+    /// The relative residuals of the channels of the groups that have it, after its deletion
+    /// (channel index into the sample, residual).
+    fit_changed: Vec<Vec<(usize, f64)>>,
+    /// Its responses' prediction errors |δy| and sizes |y|.
+    err: Vec<Vec<f64>>,
+    size: Vec<Vec<f64>>,
+}
+
+impl Deletions {
+    /// The deletions of each excitation (row) of a group's fit `problem` of `data` (its members'
+    /// indices `members`), linearized (module doc): with A = (JᵀJ)⁻¹ J_sᵀ over the row's
+    /// observations s, z = (I − J_s A)⁻¹ ρ_s their leave-out residuals (prediction errors z/w) and
+    /// δ = A z the parameter step, each channel's residual after it Σ(ρ/w)² + 2δᵀΣJᵀρ/w² +
+    /// δᵀ(ΣJᵀJ/w²)δ less the row's own part. A row that alone fixes a parameter (leverage 1) is
+    /// left out; so is a group whose Jacobian is singular.
+    fn add_group(&mut self, problem: &GroupProblem, data: &GroupData, members: &[usize]) {
+        let (Some(jac), Some(rho)) = (problem.jacobian(), problem.residuals()) else {
+            return;
         };
         let Some(inv) = (jac.transpose() * &jac).try_inverse() else {
-            continue;
+            return;
         };
         let p = jac.ncols();
         let obs = &data.observations;
@@ -368,8 +431,8 @@ pub fn excitation_scores(
             for (k, &i) in set.iter().enumerate() {
                 let o = &obs[i];
                 let dy = z[k] / o.weight;
-                err[e].push(dy.abs());
-                size[e].push(o.y.abs());
+                self.err[e].push(dy.abs());
+                self.size[e].push(o.y.abs());
                 removed[o.channel].0 += dy * dy;
                 removed[o.channel].1 += o.y * o.y;
             }
@@ -377,28 +440,10 @@ pub fn excitation_scores(
                 let ss = s.rr + 2.0 * delta.dot(&s.jr) + (delta.transpose() * &s.jj * &delta)[0]
                     - removed[c].0;
                 let rel = (ss.max(0.0) / (s.yy - removed[c].1)).sqrt();
-                fit_changed[e].push((members[c], rel));
+                self.fit_changed[e].push((members[c], rel));
             }
         }
     }
-    let baseline: Vec<(usize, f64)> = groups
-        .iter()
-        .flatten()
-        .map(|&i| (i, results[i].rel_residual))
-        .collect();
-    (0..n_exc)
-        .map(|e| {
-            if err[e].is_empty() {
-                return (f64::NAN, f64::NAN);
-            }
-            let changed: HashMap<usize, f64> = fit_changed[e].iter().copied().collect();
-            let mut fit: Vec<f64> = baseline
-                .iter()
-                .map(|&(i, r)| changed.get(&i).copied().unwrap_or(r))
-                .collect();
-            (median(&mut fit), median(&mut err[e]) / median(&mut size[e]))
-        })
-        .collect()
 }
 
 /// The designed excitations whose responses disagree with their single coils' (module doc). Only
@@ -597,15 +642,14 @@ pub fn calibrate_robust(
     }
     let mut results = calibrate(model, excitations, &current, params);
     let mut dependent = Vec::new();
-    if let Some((e, x)) = &limit_reached {
+    if let Some(kept) = &limit_reached {
         dependent = mark_dependent(
             model,
             excitations,
             &current,
             params,
             robust,
-            *e,
-            x,
+            kept,
             &mut results,
         );
     }
@@ -618,21 +662,20 @@ pub fn calibrate_robust(
     }
 }
 
-/// When the exclusion limit kept the broken-looking excitation `e` in: every `ok` channel whose
-/// estimate moves without `e` by more than 3 standard deviations of the estimate without it (position,
-/// angle or gain) depends on it and is `poor-fit`; the channels `e` does not move stay `ok`. Returns
-/// the channels it marked.
-#[allow(clippy::too_many_arguments)]
+/// When the exclusion limit kept the broken-looking excitation `e` in (`kept`: e and its score):
+/// every `ok` channel whose estimate moves without `e` by more than 3 standard deviations of the
+/// estimate without it (position, angle or gain) depends on it and is `poor-fit`; the channels `e`
+/// does not move stay `ok`. Returns the channels it marked.
 fn mark_dependent(
     model: &dyn CoilField,
     excitations: &[Excitation],
     current: &[Channel],
     params: &CalibrateParams,
     robust: &RobustParams,
-    e: usize,
-    x: &Excluded,
+    kept: &(usize, Excluded),
     results: &mut [ChannelResult],
 ) -> Vec<usize> {
+    let (e, x) = (kept.0, &kept.1);
     let mut marked = Vec::new();
     let mut without = current.to_vec();
     for c in &mut without {

@@ -1031,10 +1031,10 @@ pub fn calibrate_with_scales(
     let z = gauge_basis(&set.constraint());
     let mut groups = inputs.groups(&set, &members, &start);
     let fit = inputs.fit(&set, &z, &mut groups)?;
-    let (cov_theta, solved, condition) = inputs.covariance(&set, &z, &groups, &fit)?;
-    let scales = set.coil_scales(model, excitations, &fit.theta, &cov_theta);
+    let cov = inputs.covariance(&set, &z, &groups, &fit)?;
+    let scales = set.coil_scales(model, excitations, &fit.theta, &cov.cov_theta);
     let mut results = inputs.recalibrate(&set, &groups, &fit.theta, start);
-    add_scale_share(model, &groups, &solved, &cov_theta, &mut results);
+    add_scale_share(model, &groups, &cov.solved, &cov.cov_theta, &mut results);
     Ok(ScaleCalibration {
         results,
         scales,
@@ -1045,7 +1045,7 @@ pub fn calibrate_with_scales(
             cost_start: fit.cost_start,
             cost_end: fit.nm.cost,
             residual_sd: fit.sigma,
-            condition,
+            condition: cov.condition,
         },
     })
 }
@@ -1071,6 +1071,16 @@ struct ScaleSet {
     keys: Vec<Key>,
     /// Each scale's index in `keys`.
     index: HashMap<Key, usize>,
+}
+
+/// The scales' covariance at the minimum ([`Inputs::covariance`]).
+struct ScaleCovariance {
+    /// Σ_θ.
+    cov_theta: DMatrix<f64>,
+    /// Per group, U_g⁻¹W_gᵀ and U_g⁻¹b_g at λ = 0 ([`reduce`]).
+    solved: Vec<(DMatrix<f64>, DVector<f64>)>,
+    /// The condition number of the equilibrated ZᵀSZ.
+    condition: f64,
 }
 
 /// The joint fit's end ([`Inputs::fit`]).
@@ -1348,14 +1358,13 @@ impl Inputs<'_> {
     /// Rᵀ Ω_m R) + σ̂_p⁴ Λ] B ([`model_error_share`]). Also U_g⁻¹W_gᵀ, U_g⁻¹b_g per group
     /// ([`reduce`]) and the condition of the equilibrated ZᵀSZ; an error, naming the sessions of
     /// its weakest direction, where ZᵀSZ is singular.
-    #[allow(clippy::type_complexity)]
     fn covariance(
         &self,
         set: &ScaleSet,
         z: &DMatrix<f64>,
         groups: &[Group],
         fit: &ScaleFit,
-    ) -> Result<(DMatrix<f64>, Vec<(DMatrix<f64>, DVector<f64>)>, f64), Error> {
+    ) -> Result<ScaleCovariance, Error> {
         let (nm, theta, prior) = (&fit.nm, &fit.theta, &fit.prior);
         let ns = set.keys.len();
         // Uncertainty of the scales at λ = 0.
@@ -1402,7 +1411,11 @@ impl Inputs<'_> {
             }
             None => bz * (fit.sigma * fit.sigma),
         };
-        Ok((cov_theta, solved, condition))
+        Ok(ScaleCovariance {
+            cov_theta,
+            solved,
+            condition,
+        })
     }
 
     /// The excitations with the estimated scales applied, appended to the given ones: per session,
