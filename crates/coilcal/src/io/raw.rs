@@ -518,73 +518,8 @@ impl Outputs {
             )
             .with_hint("name the array NAME.npy"));
         }
-        let refuse = |e: FileError| FileError {
-            message: format!("cannot write: {}", e.message),
-            ..e
-        };
-        let fs = rec.sampling_frequency;
-        if !(fs.is_finite() && fs > 0.0) {
-            return Err(refuse(
-                FileError::new(
-                    &json_path,
-                    format!("the sampling frequency {fs} is not > 0"),
-                )
-                .at_json("sampling_frequency"),
-            ));
-        }
-        check_names(
-            &rec.channels.iter().map(String::as_str).collect::<Vec<_>>(),
-            "channels",
-            "channel",
-            &json_path,
-        )
-        .map_err(refuse)?;
-        if rec.channels.len() != rec.data.nrows() {
-            return Err(refuse(
-                FileError::new(
-                    &json_path,
-                    format!(
-                        "{} channel name(s) for {} data row(s)",
-                        rec.channels.len(),
-                        rec.data.nrows()
-                    ),
-                )
-                .at_json("channels"),
-            ));
-        }
-        if rec.data.ncols() == 0 {
-            return Err(refuse(FileError::new(npy, "the recording has no samples")));
-        }
-        check_drives(&rec.excitations, fs, rec.data.ncols(), &json_path).map_err(refuse)?;
-        if let Some((r, c)) = first_non_finite(&rec.data) {
-            return Err(refuse(FileError::new(
-                npy,
-                format!(
-                    "channel `{}` has the non-finite value {} at sample {c}",
-                    rec.channels[r],
-                    rec.data[(r, c)]
-                ),
-            )));
-        }
-
-        let excitations: Vec<Value> = rec
-            .excitations
-            .iter()
-            .map(|d| {
-                serde_json::json!({
-                    "name": d.name, "start": d.start, "stop": d.stop, "frequency": d.frequency,
-                    "amplitude": d.amplitude, "phase": d.phase,
-                })
-            })
-            .collect();
-        let side = serde_json::json!({
-            "sampling_frequency": fs,
-            "channels": rec.channels,
-            "excitations": excitations,
-        });
-        let text = serde_json::to_string_pretty(&side)
-            .map_err(|e| FileError::new(&json_path, format!("cannot write: {e}")))?
-            + "\n";
+        check_writable(npy, &json_path, rec)?;
+        let text = sidecar_text(rec, &json_path)?;
 
         let to_io = |e: ndarray_npy::WriteNpyError| std::io::Error::other(e.to_string());
         self.stage(npy, |w| match (dtype, order) {
@@ -603,6 +538,81 @@ impl Outputs {
         })?;
         self.stage(&json_path, |w| w.write_all(text.as_bytes()))
     }
+}
+
+/// Refuses (as `cannot write: …`) a recording that would not read back ([`parse_recording`]'s
+/// checks): a sampling frequency not > 0, bad channel names or not one per data row, no samples,
+/// bad drives ([`check_drives`]), a non-finite sample.
+fn check_writable(npy: &Path, json_path: &Path, rec: &Recording) -> Result<(), FileError> {
+    let refuse = |e: FileError| FileError {
+        message: format!("cannot write: {}", e.message),
+        ..e
+    };
+    let fs = rec.sampling_frequency;
+    if !(fs.is_finite() && fs > 0.0) {
+        return Err(refuse(
+            FileError::new(json_path, format!("the sampling frequency {fs} is not > 0"))
+                .at_json("sampling_frequency"),
+        ));
+    }
+    check_names(
+        &rec.channels.iter().map(String::as_str).collect::<Vec<_>>(),
+        "channels",
+        "channel",
+        json_path,
+    )
+    .map_err(refuse)?;
+    if rec.channels.len() != rec.data.nrows() {
+        return Err(refuse(
+            FileError::new(
+                json_path,
+                format!(
+                    "{} channel name(s) for {} data row(s)",
+                    rec.channels.len(),
+                    rec.data.nrows()
+                ),
+            )
+            .at_json("channels"),
+        ));
+    }
+    if rec.data.ncols() == 0 {
+        return Err(refuse(FileError::new(npy, "the recording has no samples")));
+    }
+    check_drives(&rec.excitations, fs, rec.data.ncols(), json_path).map_err(refuse)?;
+    if let Some((r, c)) = first_non_finite(&rec.data) {
+        return Err(refuse(FileError::new(
+            npy,
+            format!(
+                "channel `{}` has the non-finite value {} at sample {c}",
+                rec.channels[r],
+                rec.data[(r, c)]
+            ),
+        )));
+    }
+    Ok(())
+}
+
+/// The sidecar's JSON text of `rec` (pretty, with a final newline).
+fn sidecar_text(rec: &Recording, json_path: &Path) -> Result<String, FileError> {
+    let fs = rec.sampling_frequency;
+    let excitations: Vec<Value> = rec
+        .excitations
+        .iter()
+        .map(|d| {
+            serde_json::json!({
+                "name": d.name, "start": d.start, "stop": d.stop, "frequency": d.frequency,
+                "amplitude": d.amplitude, "phase": d.phase,
+            })
+        })
+        .collect();
+    let side = serde_json::json!({
+        "sampling_frequency": fs,
+        "channels": rec.channels,
+        "excitations": excitations,
+    });
+    Ok(serde_json::to_string_pretty(&side)
+        .map_err(|e| FileError::new(json_path, format!("cannot write: {e}")))?
+        + "\n")
 }
 
 /// A copy of `a` in column-major (Fortran) memory order, same shape.
@@ -1048,39 +1058,19 @@ impl HVal {
 }
 
 /// Parses the header's Python dict literal, e.g. `{'descr': '<f8', 'fortran_order': False, 'shape': (3, 4), }`.
-/// No recursion: nested values other than a tuple of integers are skipped as text.
+/// No recursion: nested values other than a tuple of integers are skipped as text
+/// ([`header_value`]).
 fn parse_header_dict(h: &str) -> Result<Vec<(String, HVal)>, String> {
     let s = h.as_bytes();
     let mut i = 0;
-    let ws = |i: &mut usize| {
-        while *i < s.len() && s[*i].is_ascii_whitespace() {
-            *i += 1;
-        }
-    };
-    let string = |i: &mut usize| -> Result<String, String> {
-        let q = s[*i];
-        let start = *i + 1;
-        let mut j = start;
-        while j < s.len() && s[j] != q {
-            if s[j] == b'\\' {
-                j += 1;
-            }
-            j += 1;
-        }
-        if j >= s.len() {
-            return Err("an unterminated string".into());
-        }
-        *i = j + 1;
-        Ok(String::from_utf8_lossy(&s[start..j]).into_owned())
-    };
-    ws(&mut i);
+    skip_ws(s, &mut i);
     if s.get(i) != Some(&b'{') {
         return Err("it is not a dictionary `{...}`".into());
     }
     i += 1;
     let mut out = Vec::new();
     loop {
-        ws(&mut i);
+        skip_ws(s, &mut i);
         match s.get(i) {
             Some(b'}') => break,
             Some(b'\'' | b'"') => {}
@@ -1091,81 +1081,16 @@ fn parse_header_dict(h: &str) -> Result<Vec<(String, HVal)>, String> {
             }
             None => return Err("it ends before the closing `}`".into()),
         }
-        let key = string(&mut i)?;
-        ws(&mut i);
+        let key = quoted(s, &mut i)?;
+        skip_ws(s, &mut i);
         if s.get(i) != Some(&b':') {
             return Err(format!("no `:` after the key '{key}'"));
         }
         i += 1;
-        ws(&mut i);
-        let val = match s.get(i) {
-            Some(b'\'' | b'"') => HVal::Str(string(&mut i)?),
-            Some(b'T') if s[i..].starts_with(b"True") => {
-                i += 4;
-                HVal::Bool(true)
-            }
-            Some(b'F') if s[i..].starts_with(b"False") => {
-                i += 5;
-                HVal::Bool(false)
-            }
-            Some(b'(') => {
-                let start = i;
-                i += 1;
-                let mut dims = Vec::new();
-                let mut ok = true;
-                loop {
-                    ws(&mut i);
-                    match s.get(i) {
-                        Some(b')') => {
-                            i += 1;
-                            break;
-                        }
-                        Some(c) if c.is_ascii_digit() => {
-                            let mut n: u64 = 0;
-                            while let Some(c) = s.get(i).filter(|c| c.is_ascii_digit()) {
-                                n = match n
-                                    .checked_mul(10)
-                                    .and_then(|n| n.checked_add((c - b'0') as u64))
-                                {
-                                    Some(n) => n,
-                                    None => {
-                                        return Err("a dimension in `shape` is too large".into())
-                                    }
-                                };
-                                i += 1;
-                            }
-                            if matches!(s.get(i), Some(b'L' | b'l')) {
-                                i += 1;
-                            }
-                            dims.push(n);
-                            ws(&mut i);
-                            if s.get(i) == Some(&b',') {
-                                i += 1;
-                            }
-                        }
-                        Some(_) => {
-                            ok = false;
-                            i = skip_balanced(s, start)?;
-                            break;
-                        }
-                        None => return Err("it ends inside a tuple".into()),
-                    }
-                }
-                if ok {
-                    HVal::Tuple(dims)
-                } else {
-                    HVal::Other(String::from_utf8_lossy(&s[start..i]).into_owned())
-                }
-            }
-            Some(_) => {
-                let start = i;
-                i = skip_balanced(s, start)?;
-                HVal::Other(String::from_utf8_lossy(&s[start..i]).trim().to_string())
-            }
-            None => return Err("it ends after a key".into()),
-        };
+        skip_ws(s, &mut i);
+        let val = header_value(s, &mut i)?;
         out.push((key, val));
-        ws(&mut i);
+        skip_ws(s, &mut i);
         match s.get(i) {
             Some(b',') => i += 1,
             Some(b'}') => break,
@@ -1178,6 +1103,105 @@ fn parse_header_dict(h: &str) -> Result<Vec<(String, HVal)>, String> {
         }
     }
     Ok(out)
+}
+
+/// Moves `i` past whitespace.
+fn skip_ws(s: &[u8], i: &mut usize) {
+    while *i < s.len() && s[*i].is_ascii_whitespace() {
+        *i += 1;
+    }
+}
+
+/// The quoted string at `i` (its quote `'` or `"`, backslash escapes skipped), `i` moved past its
+/// closing quote.
+fn quoted(s: &[u8], i: &mut usize) -> Result<String, String> {
+    let q = s[*i];
+    let start = *i + 1;
+    let mut j = start;
+    while j < s.len() && s[j] != q {
+        if s[j] == b'\\' {
+            j += 1;
+        }
+        j += 1;
+    }
+    if j >= s.len() {
+        return Err("an unterminated string".into());
+    }
+    *i = j + 1;
+    Ok(String::from_utf8_lossy(&s[start..j]).into_owned())
+}
+
+/// The value at `i`, `i` moved past it: a string, `True`, `False`, a tuple ([`header_tuple`]), or
+/// any other value as its text ([`skip_balanced`]).
+fn header_value(s: &[u8], i: &mut usize) -> Result<HVal, String> {
+    Ok(match s.get(*i) {
+        Some(b'\'' | b'"') => HVal::Str(quoted(s, i)?),
+        Some(b'T') if s[*i..].starts_with(b"True") => {
+            *i += 4;
+            HVal::Bool(true)
+        }
+        Some(b'F') if s[*i..].starts_with(b"False") => {
+            *i += 5;
+            HVal::Bool(false)
+        }
+        Some(b'(') => header_tuple(s, i)?,
+        Some(_) => {
+            let start = *i;
+            *i = skip_balanced(s, start)?;
+            HVal::Other(String::from_utf8_lossy(&s[start..*i]).trim().to_string())
+        }
+        None => return Err("it ends after a key".into()),
+    })
+}
+
+/// The tuple at `i` (at its `(`), `i` moved past it: of integers (an optional `L` suffix each, a
+/// trailing comma allowed) as [`HVal::Tuple`], else its text as [`HVal::Other`].
+fn header_tuple(s: &[u8], i: &mut usize) -> Result<HVal, String> {
+    let start = *i;
+    *i += 1;
+    let mut dims = Vec::new();
+    let mut ok = true;
+    loop {
+        skip_ws(s, i);
+        match s.get(*i) {
+            Some(b')') => {
+                *i += 1;
+                break;
+            }
+            Some(c) if c.is_ascii_digit() => {
+                let mut n: u64 = 0;
+                while let Some(c) = s.get(*i).filter(|c| c.is_ascii_digit()) {
+                    n = match n
+                        .checked_mul(10)
+                        .and_then(|n| n.checked_add((c - b'0') as u64))
+                    {
+                        Some(n) => n,
+                        None => return Err("a dimension in `shape` is too large".into()),
+                    };
+                    *i += 1;
+                }
+                if matches!(s.get(*i), Some(b'L' | b'l')) {
+                    *i += 1;
+                }
+                dims.push(n);
+                skip_ws(s, i);
+                if s.get(*i) == Some(&b',') {
+                    *i += 1;
+                }
+            }
+            Some(_) => {
+                ok = false;
+                *i = skip_balanced(s, start)?;
+                break;
+            }
+            None => return Err("it ends inside a tuple".into()),
+        }
+    }
+    Ok(if ok {
+        HVal::Tuple(dims)
+    } else {
+        HVal::Other(String::from_utf8_lossy(&s[start..*i]).into_owned())
+    })
 }
 
 /// From `start`, skips one value: up to the `,` or `}` that ends it at bracket depth 0 (quotes respected).
