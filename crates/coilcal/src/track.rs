@@ -460,6 +460,118 @@ fn coil_fields(model: &Model, r: &Vec3) -> (Vec<Vec3>, Vec<Mat3>) {
         .unzip()
 }
 
+/// The options and start that [`Tracker::new`] refuses: a process or axis noise not finite and
+/// ≥ 0, an allowance scale below 1, a false-alarm probability outside (0, 1), a model of lmax 1,
+/// no channels.
+fn check_track_params(model: &Model, start: &[StartChannel], params: &TrackParams) -> Result<()> {
+    for (what, v) in [
+        ("process noise", params.process_noise),
+        ("axis noise", params.axis_noise),
+    ] {
+        if !(v.is_finite() && v >= 0.0) {
+            return Err(Error::InvalidOption(format!(
+                "{what} {v}; expected a finite value >= 0"
+            )));
+        }
+    }
+    if params.max_misfit.is_nan() || params.max_misfit < 1.0 {
+        return Err(Error::InvalidOption(format!(
+            "largest allowance scale {}; expected a value >= 1, such as 100",
+            params.max_misfit
+        )));
+    }
+    if !(params.false_alarm > 0.0 && params.false_alarm < 1.0) {
+        return Err(Error::InvalidOption(format!(
+            "false-alarm probability {}; expected a value in (0, 1), such as 0.001",
+            params.false_alarm
+        )));
+    }
+    if model.lmax() < 2 {
+        return Err(Error::Inconsistent(
+            "the coil models have lmax 1 (homogeneous fields only): tracking a position needs lmax >= 2"
+                .into(),
+        ));
+    }
+    if start.is_empty() {
+        return Err(Error::NotEnoughData("no channels to track".into()));
+    }
+    Ok(())
+}
+
+/// The sensor groups of `start` in order of first appearance, each at the mean start position of
+/// its channels with their start gains (and, with the velocity prior, zero velocity); an error
+/// for a channel named twice or without a finite start.
+fn start_groups(start: &[StartChannel], prior: Prior) -> Result<Vec<Group>> {
+    let mut seen = std::collections::HashSet::new();
+    let mut groups: Vec<Group> = Vec::new();
+    let offset = if prior == Prior::Velocity { 6 } else { 3 };
+    for (i, c) in start.iter().enumerate() {
+        if !seen.insert(c.name.as_str()) {
+            return Err(Error::Inconsistent(format!(
+                "channel `{}` appears twice in the start geometry",
+                c.name
+            )));
+        }
+        if !c
+            .position
+            .iter()
+            .chain(c.gain_vector.iter())
+            .all(|v| v.is_finite())
+            || c.gain_vector.norm() == 0.0
+        {
+            return Err(Error::Inconsistent(format!(
+                "channel `{}` has no finite start position and gain; track only calibrated channels",
+                c.name
+            )));
+        }
+        match groups.iter_mut().find(|g| g.sensor == c.sensor) {
+            Some(g) => g.members.push(i),
+            None => groups.push(Group {
+                members: vec![i],
+                sensor: c.sensor.clone(),
+                x: DVector::zeros(0),
+                p: None,
+                initial: c.position,
+                ok: true,
+            }),
+        }
+    }
+    for g in &mut groups {
+        let mut x = DVector::zeros(offset + 3 * g.members.len());
+        let pos: Vec3 =
+            g.members.iter().map(|&i| start[i].position).sum::<Vec3>() / g.members.len() as f64;
+        g.initial = pos;
+        x.fixed_rows_mut::<3>(0).copy_from(&pos);
+        for (c, &i) in g.members.iter().enumerate() {
+            x.fixed_rows_mut::<3>(offset + 3 * c)
+                .copy_from(&start[i].gain_vector);
+        }
+        g.x = x;
+    }
+    Ok(groups)
+}
+
+/// The coil coefficients as the rows of an excitation table (coils × K, row-major), and with the
+/// model's error estimate each coil's share u_e = Uᵀ i_e of it at 1 A ([`fit::ModelErrorFactor`]).
+fn coefficient_rows(model: &Model) -> (Vec<f64>, Option<Vec<Vec<f64>>>) {
+    let (k, e) = model.coefficients.shape();
+    let table = (0..e)
+        .flat_map(|e| (0..k).map(move |k| (e, k)))
+        .map(|(e, k)| model.coefficients[(k, e)])
+        .collect();
+    let error_rows = model.error.as_ref().map(|err| {
+        let factor = fit::ModelErrorFactor::new(err);
+        (0..e)
+            .map(|c| {
+                let mut i = vec![0.0; e];
+                i[c] = 1.0;
+                factor.project(&i)
+            })
+            .collect()
+    });
+    (table, error_rows)
+}
+
 impl<'m> Tracker<'m> {
     /// A tracker starting from `start` (grouped by sensor, in order of first appearance).
     ///
@@ -468,102 +580,9 @@ impl<'m> Tracker<'m> {
     /// a start that is not finite, duplicate channel names, or a model with lmax < 2 (position is not
     /// identifiable from homogeneous fields).
     pub fn new(model: &'m Model, start: &[StartChannel], params: TrackParams) -> Result<Self> {
-        for (what, v) in [
-            ("process noise", params.process_noise),
-            ("axis noise", params.axis_noise),
-        ] {
-            if !(v.is_finite() && v >= 0.0) {
-                return Err(Error::InvalidOption(format!(
-                    "{what} {v}; expected a finite value >= 0"
-                )));
-            }
-        }
-        if params.max_misfit.is_nan() || params.max_misfit < 1.0 {
-            return Err(Error::InvalidOption(format!(
-                "largest allowance scale {}; expected a value >= 1, such as 100",
-                params.max_misfit
-            )));
-        }
-        if !(params.false_alarm > 0.0 && params.false_alarm < 1.0) {
-            return Err(Error::InvalidOption(format!(
-                "false-alarm probability {}; expected a value in (0, 1), such as 0.001",
-                params.false_alarm
-            )));
-        }
-        if model.lmax() < 2 {
-            return Err(Error::Inconsistent(
-                "the coil models have lmax 1 (homogeneous fields only): tracking a position needs lmax >= 2"
-                    .into(),
-            ));
-        }
-        if start.is_empty() {
-            return Err(Error::NotEnoughData("no channels to track".into()));
-        }
-        let mut seen = std::collections::HashSet::new();
-        let mut groups: Vec<Group> = Vec::new();
-        let offset = if params.prior == Prior::Velocity {
-            6
-        } else {
-            3
-        };
-        for (i, c) in start.iter().enumerate() {
-            if !seen.insert(c.name.as_str()) {
-                return Err(Error::Inconsistent(format!(
-                    "channel `{}` appears twice in the start geometry",
-                    c.name
-                )));
-            }
-            if !c
-                .position
-                .iter()
-                .chain(c.gain_vector.iter())
-                .all(|v| v.is_finite())
-                || c.gain_vector.norm() == 0.0
-            {
-                return Err(Error::Inconsistent(format!(
-                    "channel `{}` has no finite start position and gain; track only calibrated channels",
-                    c.name
-                )));
-            }
-            match groups.iter_mut().find(|g| g.sensor == c.sensor) {
-                Some(g) => g.members.push(i),
-                None => groups.push(Group {
-                    members: vec![i],
-                    sensor: c.sensor.clone(),
-                    x: DVector::zeros(0),
-                    p: None,
-                    initial: c.position,
-                    ok: true,
-                }),
-            }
-        }
-        for g in &mut groups {
-            let mut x = DVector::zeros(offset + 3 * g.members.len());
-            let pos: Vec3 =
-                g.members.iter().map(|&i| start[i].position).sum::<Vec3>() / g.members.len() as f64;
-            g.initial = pos;
-            x.fixed_rows_mut::<3>(0).copy_from(&pos);
-            for (c, &i) in g.members.iter().enumerate() {
-                x.fixed_rows_mut::<3>(offset + 3 * c)
-                    .copy_from(&start[i].gain_vector);
-            }
-            g.x = x;
-        }
-        let (k, e) = model.coefficients.shape();
-        let table = (0..e)
-            .flat_map(|e| (0..k).map(move |k| (e, k)))
-            .map(|(e, k)| model.coefficients[(k, e)])
-            .collect();
-        let error_rows = model.error.as_ref().map(|err| {
-            let factor = fit::ModelErrorFactor::new(err);
-            (0..e)
-                .map(|c| {
-                    let mut i = vec![0.0; e];
-                    i[c] = 1.0;
-                    factor.project(&i)
-                })
-                .collect()
-        });
+        check_track_params(model, start, &params)?;
+        let groups = start_groups(start, params.prior)?;
+        let (table, error_rows) = coefficient_rows(model);
         let tracker = Tracker {
             model,
             low: LowOrder::new(model.reference_radius),
