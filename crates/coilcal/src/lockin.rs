@@ -1880,7 +1880,9 @@ impl SlidingWindows {
 
 /// Lock-in amplitudes of every channel for every excitation of a recording (see the module doc).
 ///
-/// Only the samples inside some drive's window are read.
+/// Only the samples inside some drive's window are read. The excitations with one window are
+/// fitted together ([`fit_shared_window`]), the windows in parallel; the tables collect each
+/// excitation's amplitudes from its window's fit ([`LockinTables::add`]).
 ///
 /// Errors: [`Error::Inconsistent`] for a recording whose fields do not fit together (as
 /// `io::parse_recording` would reject), for a non-finite sample in a window, or for two drives on at
@@ -1889,9 +1891,6 @@ impl SlidingWindows {
 /// for a singular design.
 pub fn lockin(rec: &Recording, opts: &LockinOptions) -> Result<LockinResult> {
     check(rec, opts)?;
-    let fs = rec.sampling_frequency;
-    let nch = rec.channels.len();
-    let nex = rec.excitations.len();
     let own: Vec<Range<usize>> = rec.excitations.iter().map(|d| rec.window(d)).collect();
     // Excitations with the same window are one fit (a multiplexed recording: all of them).
     let mut groups: Vec<(Range<usize>, Vec<usize>)> = Vec::new();
@@ -1903,94 +1902,137 @@ pub fn lockin(rec: &Recording, opts: &LockinOptions) -> Result<LockinResult> {
     }
     let fits: Vec<Result<(Vec<usize>, WindowFit)>> = groups
         .par_iter()
-        .map(|(win, members)| {
-            let fitted: Vec<usize> = (0..nex)
-                .filter(|&o| !overlap(win, &own[o]).is_empty() || members.contains(&o))
-                .collect();
-            let drives: Vec<Drive> = fitted.iter().map(|&o| rec.excitations[o].clone()).collect();
-            let primary: Vec<bool> = fitted.iter().map(|o| members.contains(o)).collect();
-            let plan = plan_window(win.start, win.len(), fs, &drives, &primary, opts)?;
-            let data = rec.data.slice(s![.., win.clone()]);
-            let fit = fit_planned(&plan, &data, &drives, Some(&rec.channels))?;
-            Ok((fitted, fit))
-        })
+        .map(|(win, members)| fit_shared_window(rec, &own, win, members, opts))
         .collect();
-    let mut values = vec![vec![None; nex]; nch];
-    let mut sds = vec![vec![None; nex]; nch];
-    let mut quad = vec![vec![None; nex]; nch];
-    let mut diagnostics = vec![
-        vec![
-            Diagnostic {
-                in_phase: f64::NAN,
-                quadrature: f64::NAN,
-                quadrature_ratio: f64::NAN,
-                phase_lag: f64::NAN,
-                residual_rms: f64::NAN,
-                correlation: f64::NAN,
-                reference_correlation: f64::NAN,
-            };
-            nex
-        ];
-        nch
-    ];
-    let mut windows: Vec<Option<WindowInfo>> = vec![None; nex];
+    let mut tables = LockinTables::new(rec.channels.len(), rec.excitations.len());
     for ((_, members), fit) in groups.iter().zip(fits) {
         let (fitted, fit) = fit?;
         for &e in members {
-            let k = fitted.iter().position(|&o| o == e).expect("member fitted");
-            let amp = rec.excitations[e].amplitude;
-            for c in 0..nch {
-                let x = fit.amplitudes[c][k];
-                values[c][e] = Some(x.in_phase);
-                quad[c][e] = Some(x.quadrature);
-                sds[c][e] =
-                    (x.sd_in_phase > 0.0 && x.sd_in_phase.is_finite()).then_some(x.sd_in_phase);
-                let (a, b) = (x.in_phase * amp, x.quadrature * amp);
-                diagnostics[c][e] = Diagnostic {
-                    in_phase: a,
-                    quadrature: b,
-                    quadrature_ratio: b / a,
-                    phase_lag: (-b).atan2(a),
-                    residual_rms: fit.residual_rms[c],
-                    correlation: x.correlation,
-                    reference_correlation: x.reference_correlation,
-                };
-            }
-            windows[e] = Some(WindowInfo {
-                excitation: rec.excitations[e].name.clone(),
-                samples: fit.samples.clone(),
-                terms: fit.terms,
-                line_harmonics: fit.line_harmonics.clone(),
-                skipped_harmonics: fit.skipped_harmonics.clone(),
-                line_collisions: fit.line_collisions[k].clone(),
-                concurrent: fitted
-                    .iter()
-                    .filter(|&&o| o != e)
-                    .map(|&o| rec.excitations[o].name.clone())
-                    .collect(),
-                condition: fit.condition,
-                amplitude_slope: fit.amplitude_slope[k],
-                phase_lag: fit.phase_lag[k],
-            });
+            tables.add(rec, e, &fitted, &fit);
         }
     }
-    let names: Vec<String> = rec.excitations.iter().map(|d| d.name.clone()).collect();
-    Ok(LockinResult {
-        responses: Responses {
-            channels: rec.channels.clone(),
-            excitations: names.clone(),
-            values,
-            sd: Some(sds),
-        },
-        quadrature: Responses {
-            channels: rec.channels.clone(),
-            excitations: names,
-            values: quad,
-            sd: None,
-        },
-        diagnostics,
-        windows: windows.into_iter().flatten().collect(),
-    })
+    Ok(tables.result(rec))
+}
+
+/// The fit of the window `win` shared by the excitations `members`: with every excitation on in
+/// it (the members primary), the fitted excitations' indices and the fit.
+fn fit_shared_window(
+    rec: &Recording,
+    own: &[Range<usize>],
+    win: &Range<usize>,
+    members: &[usize],
+    opts: &LockinOptions,
+) -> Result<(Vec<usize>, WindowFit)> {
+    let fs = rec.sampling_frequency;
+    let fitted: Vec<usize> = (0..rec.excitations.len())
+        .filter(|&o| !overlap(win, &own[o]).is_empty() || members.contains(&o))
+        .collect();
+    let drives: Vec<Drive> = fitted.iter().map(|&o| rec.excitations[o].clone()).collect();
+    let primary: Vec<bool> = fitted.iter().map(|o| members.contains(o)).collect();
+    let plan = plan_window(win.start, win.len(), fs, &drives, &primary, opts)?;
+    let data = rec.data.slice(s![.., win.clone()]);
+    let fit = fit_planned(&plan, &data, &drives, Some(&rec.channels))?;
+    Ok((fitted, fit))
+}
+
+/// The tables of a [`LockinResult`] as they fill: `[channel][excitation]` in-phase and
+/// quadrature amplitudes, sd and diagnostics, and each excitation's window.
+struct LockinTables {
+    values: Vec<Vec<Option<f64>>>,
+    sds: Vec<Vec<Option<f64>>>,
+    quad: Vec<Vec<Option<f64>>>,
+    diagnostics: Vec<Vec<Diagnostic>>,
+    windows: Vec<Option<WindowInfo>>,
+}
+
+impl LockinTables {
+    /// Empty tables (diagnostics NaN) of `nch` channels and `nex` excitations.
+    fn new(nch: usize, nex: usize) -> Self {
+        LockinTables {
+            values: vec![vec![None; nex]; nch],
+            sds: vec![vec![None; nex]; nch],
+            quad: vec![vec![None; nex]; nch],
+            diagnostics: vec![
+                vec![
+                    Diagnostic {
+                        in_phase: f64::NAN,
+                        quadrature: f64::NAN,
+                        quadrature_ratio: f64::NAN,
+                        phase_lag: f64::NAN,
+                        residual_rms: f64::NAN,
+                        correlation: f64::NAN,
+                        reference_correlation: f64::NAN,
+                    };
+                    nex
+                ];
+                nch
+            ],
+            windows: vec![None; nex],
+        }
+    }
+
+    /// Excitation `e`'s column from its window's fit `fit` of the excitations `fitted`: the
+    /// amplitudes a/A_e, b/A_e (a zero or non-finite sd left out), the diagnostics of a, b (phase
+    /// lag atan2(−b, a)), and the window.
+    fn add(&mut self, rec: &Recording, e: usize, fitted: &[usize], fit: &WindowFit) {
+        let k = fitted.iter().position(|&o| o == e).expect("member fitted");
+        let amp = rec.excitations[e].amplitude;
+        for c in 0..rec.channels.len() {
+            let x = fit.amplitudes[c][k];
+            self.values[c][e] = Some(x.in_phase);
+            self.quad[c][e] = Some(x.quadrature);
+            self.sds[c][e] =
+                (x.sd_in_phase > 0.0 && x.sd_in_phase.is_finite()).then_some(x.sd_in_phase);
+            let (a, b) = (x.in_phase * amp, x.quadrature * amp);
+            self.diagnostics[c][e] = Diagnostic {
+                in_phase: a,
+                quadrature: b,
+                quadrature_ratio: b / a,
+                phase_lag: (-b).atan2(a),
+                residual_rms: fit.residual_rms[c],
+                correlation: x.correlation,
+                reference_correlation: x.reference_correlation,
+            };
+        }
+        self.windows[e] = Some(WindowInfo {
+            excitation: rec.excitations[e].name.clone(),
+            samples: fit.samples.clone(),
+            terms: fit.terms,
+            line_harmonics: fit.line_harmonics.clone(),
+            skipped_harmonics: fit.skipped_harmonics.clone(),
+            line_collisions: fit.line_collisions[k].clone(),
+            concurrent: fitted
+                .iter()
+                .filter(|&&o| o != e)
+                .map(|&o| rec.excitations[o].name.clone())
+                .collect(),
+            condition: fit.condition,
+            amplitude_slope: fit.amplitude_slope[k],
+            phase_lag: fit.phase_lag[k],
+        });
+    }
+
+    /// The result: the responses (with their sd), the quadrature amplitudes, the diagnostics and
+    /// the windows of `rec`'s channels and excitations.
+    fn result(self, rec: &Recording) -> LockinResult {
+        let names: Vec<String> = rec.excitations.iter().map(|d| d.name.clone()).collect();
+        LockinResult {
+            responses: Responses {
+                channels: rec.channels.clone(),
+                excitations: names.clone(),
+                values: self.values,
+                sd: Some(self.sds),
+            },
+            quadrature: Responses {
+                channels: rec.channels.clone(),
+                excitations: names,
+                values: self.quad,
+                sd: None,
+            },
+            diagnostics: self.diagnostics,
+            windows: self.windows.into_iter().flatten().collect(),
+        }
+    }
 }
 
 /// Responses of several recordings as one table (e.g. the B_x and B_y sessions of an OPM array, single
