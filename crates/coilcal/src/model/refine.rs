@@ -981,16 +981,7 @@ impl<'a> Problem<'a> {
                 "all mapping readings are at the origin".into(),
             ));
         }
-        let weight = (0..nc)
-            .map(|c| {
-                let ms = mapping.values.iter().map(|v| v[c] * v[c]).sum::<f64>() / m as f64;
-                if ms > 0.0 {
-                    1.0 / ms.sqrt()
-                } else {
-                    1.0
-                }
-            })
-            .collect();
+        let weight = coil_weights(mapping);
         let (st, sw) = (params.prior_position, params.prior_angle);
         Ok(Problem {
             mapping,
@@ -1785,16 +1776,7 @@ fn cross_validate_refinement(
     let m = mapping.positions.len();
     let nc = mapping.coils.len();
     let lmax = params.lmax;
-    let weight: Vec<f64> = (0..nc)
-        .map(|c| {
-            let ms = mapping.values.iter().map(|v| v[c] * v[c]).sum::<f64>() / m as f64;
-            if ms > 0.0 {
-                1.0 / ms.sqrt()
-            } else {
-                1.0
-            }
-        })
-        .collect();
+    let weight = coil_weights(mapping);
     let (st, sw) = (params.prior_position, params.prior_angle);
     let prior = [st, st, st, sw, sw, sw];
     // The weighted residual variance per datum of a fit, from its per-coil nRMSE (the weighted
@@ -1842,33 +1824,7 @@ fn cross_validate_refinement(
             // The fold's sensor corrections, in the fold's probe frame (its first placement's).
             let readings = match &report.sensor {
                 None => nominal,
-                Some(sensor) => {
-                    let rows: Vec<usize> = first_train
-                        .readings
-                        .iter()
-                        .chain(&g.readings)
-                        .copied()
-                        .collect();
-                    let pair = mapping.readings(&rows);
-                    let zero = |name: &String, readings: usize| PoseCorrection {
-                        placement: name.clone(),
-                        readings,
-                        centre: Vec3::zeros(),
-                        translation: Vec3::zeros(),
-                        rotation: Vec3::zeros(),
-                        sd_translation: 0.0,
-                        sd_rotation: 0.0,
-                        residual_before: 0.0,
-                        residual_after: 0.0,
-                    };
-                    let zeros = [
-                        zero(&first_train.name, first_train.readings.len()),
-                        zero(&g.name, g.readings.len()),
-                    ];
-                    let fixed = corrected_mapping_with_sensor(&pair, &zeros, Some(sensor))?;
-                    let n0 = first_train.readings.len();
-                    fixed.readings(&(n0..rows.len()).collect::<Vec<_>>())
-                }
+                Some(sensor) => held_with_sensor(mapping, first_train, g, sensor)?,
             };
             let (ea, _) = refit_held_out(&refined, &readings, &prior, s2_refined, &weight);
             before += eb;
@@ -1877,6 +1833,58 @@ fn cross_validate_refinement(
         }
     }
     Ok(((before / data).sqrt(), (after / data).sqrt()))
+}
+
+/// 1 / rms of each coil's readings (1 for a coil whose readings are all 0): every coil driven to the
+/// same peak field, so that the reading noise relative to a coil's field is alike.
+fn coil_weights(mapping: &Mapping) -> Vec<f64> {
+    let m = mapping.positions.len();
+    (0..mapping.coils.len())
+        .map(|c| {
+            let ms = mapping.values.iter().map(|v| v[c] * v[c]).sum::<f64>() / m as f64;
+            if ms > 0.0 {
+                1.0 / ms.sqrt()
+            } else {
+                1.0
+            }
+        })
+        .collect()
+}
+
+/// The held-out placement `g`'s readings corrected by a fold's probe element corrections
+/// `sensor`, in the fold's probe frame (that of its first placement `first_train`), its pose not
+/// corrected (it is refitted).
+fn held_with_sensor(
+    mapping: &Mapping,
+    first_train: &Group,
+    g: &Group,
+    sensor: &SensorReport,
+) -> Result<Mapping, Error> {
+    let rows: Vec<usize> = first_train
+        .readings
+        .iter()
+        .chain(&g.readings)
+        .copied()
+        .collect();
+    let pair = mapping.readings(&rows);
+    let zero = |name: &String, readings: usize| PoseCorrection {
+        placement: name.clone(),
+        readings,
+        centre: Vec3::zeros(),
+        translation: Vec3::zeros(),
+        rotation: Vec3::zeros(),
+        sd_translation: 0.0,
+        sd_rotation: 0.0,
+        residual_before: 0.0,
+        residual_after: 0.0,
+    };
+    let zeros = [
+        zero(&first_train.name, first_train.readings.len()),
+        zero(&g.name, g.readings.len()),
+    ];
+    let fixed = corrected_mapping_with_sensor(&pair, &zeros, Some(sensor))?;
+    let n0 = first_train.readings.len();
+    Ok(fixed.readings(&(n0..rows.len()).collect::<Vec<_>>()))
 }
 
 #[cfg(test)]
