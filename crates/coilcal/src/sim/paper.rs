@@ -1364,7 +1364,6 @@ fn nominal_elements(fg: &FluxgateConfig) -> ([Vec3; 3], [Vec3; 3]) {
 /// 30° per depth, off the slot's axis by the offset radius): each element's nominal (position,
 /// axis, placement name), and the true channels of each placement disturbed by the placement
 /// errors (gains relative to the nominal one).
-#[allow(clippy::type_complexity)]
 fn mapping_poses(
     fg: &FluxgateConfig,
     slots: &[Slot],
