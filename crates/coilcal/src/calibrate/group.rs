@@ -921,3 +921,130 @@ fn nominal_gain(
     let g = if den > 0.0 { num / den } else { 1.0 };
     nominal.axis * g
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::model::Model;
+    use crate::sim::lab::TrueChannel;
+    use crate::sim::lab::{model_channels, protocol_excitations, random_channels, synthetic_model};
+
+    /// An exact synthetic model with the paper's protocol, and two sensors of two channels whose
+    /// responses are the model's own (no noise).
+    fn lab() -> (Model, Vec<Excitation>, Vec<TrueChannel>, Vec<Channel>) {
+        let model = synthetic_model(8, 3, 7).unwrap();
+        let exc = protocol_excitations(&model, 1e-9).unwrap();
+        let truth = random_channels(4, 2, &model.origin, 0.05, 2.0, 8);
+        let chans = model_channels(&model, &exc, &truth, 0.0, 9);
+        (model, exc, truth, chans)
+    }
+
+    #[test]
+    fn the_screen_settles_excluded_and_unusable_channels_and_keeps_the_rest() {
+        let (_, _, _, mut chans) = lab();
+        chans[0].excluded = true;
+        chans[1].responses.truncate(5);
+        let refs: Vec<&Channel> = chans.iter().collect();
+        let (results, active) = screen(&refs);
+        assert_eq!(active, vec![2, 3]);
+        assert_eq!(
+            results[0].as_ref().map(|r| r.status),
+            Some(Status::Excluded)
+        );
+        assert_eq!(
+            results[1].as_ref().map(|r| r.status),
+            Some(Status::BadInput)
+        );
+        assert!(results[2].is_none() && results[3].is_none());
+    }
+
+    #[test]
+    fn a_failure_is_every_channel_s_result() {
+        let (model, exc, _, chans) = lab();
+        let params = CalibrateParams::default();
+        let setup = Setup::new(&model, &exc, &params);
+        let group = Group {
+            setup: &setup,
+            channels: vec![&chans[0], &chans[1]],
+        };
+        let out = group.fail(&Failure::new(Status::NoStart, "no start"));
+        assert_eq!(out.len(), 2);
+        for (r, c) in out.iter().zip(&chans) {
+            assert_eq!(
+                (r.status, r.channel.as_str()),
+                (Status::NoStart, c.name.as_str())
+            );
+            assert_eq!(r.message.as_deref(), Some("no start"));
+            assert!(r.position.iter().all(|v| v.is_nan()));
+        }
+    }
+
+    /// The steps one by one on an exact model: identifiable, every response as asked, the
+    /// first-order start, and a plain fit that lands on the truth.
+    #[test]
+    fn the_steps_from_the_first_order_start_recover_an_exact_model_s_geometry() {
+        let (model, exc, truth, chans) = lab();
+        let params = CalibrateParams::default();
+        let setup = Setup::new(&model, &exc, &params);
+        let group = Group {
+            setup: &setup,
+            channels: vec![&chans[0], &chans[1]],
+        };
+        assert_eq!(chans[0].sensor, chans[1].sensor);
+        group.identifiability().unwrap();
+        let (data, choice) = group.data();
+        assert_eq!(choice.as_str(), "all");
+        assert_eq!(data.observations.len(), 2 * exc.len());
+        let start = group.start(&data).unwrap();
+        assert_eq!(start.start, Start::FirstOrder);
+        assert!(start.more.is_empty());
+        group.rank_at_start(&data, &start).unwrap();
+        let fit = group.plain_fit(&data, &start);
+        assert!(fit.converged);
+        let moved = (fit.problem.position() - truth[0].position).norm();
+        assert!(moved < 1e-7, "{moved:e} m from the truth");
+        for (c, t) in truth.iter().enumerate().take(2) {
+            let g = t.axis * t.gain;
+            let off = (fit.problem.gain(c) - g).norm() / g.norm();
+            assert!(off < 1e-7, "gain {c} off by {off:e}");
+        }
+        // Without standard errors no residual test is made.
+        let (unc, group_p) = group.uncertainty(&fit, data.known_noise);
+        assert!(unc.is_some() && group_p.is_nan());
+    }
+
+    #[test]
+    fn single_coils_asked_for_are_the_fit_s_only_rows() {
+        let (model, exc, _, chans) = lab();
+        let params = CalibrateParams {
+            final_fit: FinalFit::SingleCoils,
+            ..CalibrateParams::default()
+        };
+        let setup = Setup::new(&model, &exc, &params);
+        let group = Group {
+            setup: &setup,
+            channels: vec![&chans[0], &chans[1]],
+        };
+        let (data, choice) = group.data();
+        assert_eq!(choice.as_str(), "single-coils");
+        assert_eq!(data.observations.len(), 2 * model.coils.len());
+        assert!(data.row_excitation.iter().all(|&e| exc[e].is_single_coil()));
+    }
+
+    #[test]
+    fn the_tilt_f_test_needs_a_degree_of_freedom_and_falls_with_the_reduction() {
+        // 3 + (3 + 2) parameters for one channel with a 2-parameter tilt.
+        assert!(tilt_test(2.0, 1.0, 8, 1, 2).is_nan());
+        assert!(tilt_test(2.0, f64::NAN, 20, 1, 2).is_nan());
+        assert!(tilt_test(2.0, 0.0, 20, 1, 2).is_nan());
+        assert!((tilt_test(1.0, 1.0, 20, 1, 2) - 1.0).abs() < 1e-12);
+        let (small, large) = (
+            tilt_test(1.1, 1.0, 20, 1, 2),
+            tilt_test(10.0, 1.0, 20, 1, 2),
+        );
+        assert!(
+            large < small && small < 1.0 && large > 0.0,
+            "{small} {large}"
+        );
+    }
+}
