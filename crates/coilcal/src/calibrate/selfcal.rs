@@ -2756,64 +2756,111 @@ mod tests {
         normal_equations_match_finite_differences_with(true);
     }
 
+    /// The normal equations, then the current-error term, then the cross Gram of the joint
+    /// variance components, each against central differences (the later checks use the earlier
+    /// ones' Jacobian and current columns).
     fn normal_equations_match_finite_differences_with(common: bool) {
-        let truth_model = synthetic_model(6, 2, 7).unwrap();
-        let exc = Excitation::single_coils(&truth_model);
-        let truth = random_channels(6, 2, &truth_model.origin, 0.08, 2.0, 3);
-        let chans = crate::sim::lab::model_channels(&truth_model, &exc, &truth, 1e-3, 5);
-        // Two sessions, each group and the references in both, the runs of single coils and of
-        // designed excitations separate: 4 runs, 3 of them with drift parameters.
-        let mut exc = exc;
-        exc.push(Excitation::from_currents(
-            &truth_model,
-            "pattern",
-            &[0.5, -1.0, 0.2, 0.0, 0.7, 0.3],
-        ));
-        let mut chans = chans;
-        for c in chans.iter_mut() {
-            let y = c.responses.iter().map(|r| r.value).sum::<f64>() * 0.4;
-            c.responses.push(crate::calibrate::Response {
-                excitation: 6,
-                value: y,
-                sd: Some(1e-3),
-            });
-        }
-        let Runs {
-            keys,
-            run,
-            source,
-            excitations: exc,
-            channels: chans,
-        } = runs(&exc, &chans, &[0, 1, 0, 1, 0, 1], true).unwrap();
-        assert_eq!(keys.len(), 4);
-        let frame = Frame {
-            coils: &truth_model.coils,
-            currents: exc.iter().map(|e| e.currents.clone()).collect(),
-            names: exc.iter().map(|e| e.name.clone()).collect(),
-            origin: truth_model.origin,
-            radius: 0.1,
-            lmax: 2,
-            run,
-            runs: 4,
-            common,
-        };
-        // Off the truth, so that the residuals are not small.
-        let mut beta = truth_model.coefficients.clone();
-        beta[(0, 0)] *= 1.1;
-        let drift = DMatrix::from_fn(4, 6, |r, j| {
-            if r == 0 {
-                0.0
-            } else {
-                0.01 * (r as f64) - 0.003 * j as f64
+        let fx = Fixture::new(common);
+        let (nm, jac, rho) = check_normal_equations(&fx);
+        let (cols, f) = check_current_term(&fx, &nm, &jac, &rho);
+        check_cross_gram(&fx, &nm, &cols, &f);
+    }
+
+    /// The finite-difference tests' problem: two sessions, each group and the references in
+    /// both, the runs of single coils and of designed excitations separate (4 runs, 3 of them
+    /// with drift parameters), the coefficients and drifts off the truth.
+    struct Fixture {
+        truth_model: Model,
+        truth: Vec<crate::sim::lab::TrueChannel>,
+        exc: Vec<Excitation>,
+        chans: Vec<Channel>,
+        run: Vec<usize>,
+        source: Vec<usize>,
+        common: bool,
+        beta: DMatrix<f64>,
+        drift: DMatrix<f64>,
+    }
+
+    impl Fixture {
+        fn new(common: bool) -> Fixture {
+            let truth_model = synthetic_model(6, 2, 7).unwrap();
+            let exc = Excitation::single_coils(&truth_model);
+            let truth = random_channels(6, 2, &truth_model.origin, 0.08, 2.0, 3);
+            let chans = crate::sim::lab::model_channels(&truth_model, &exc, &truth, 1e-3, 5);
+            let mut exc = exc;
+            exc.push(Excitation::from_currents(
+                &truth_model,
+                "pattern",
+                &[0.5, -1.0, 0.2, 0.0, 0.7, 0.3],
+            ));
+            let mut chans = chans;
+            for c in chans.iter_mut() {
+                let y = c.responses.iter().map(|r| r.value).sum::<f64>() * 0.4;
+                c.responses.push(crate::calibrate::Response {
+                    excitation: 6,
+                    value: y,
+                    sd: Some(1e-3),
+                });
             }
-        });
-        let mk_groups = || -> Vec<Group> {
+            let Runs {
+                keys,
+                run,
+                source,
+                excitations: exc,
+                channels: chans,
+            } = runs(&exc, &chans, &[0, 1, 0, 1, 0, 1], true).unwrap();
+            assert_eq!(keys.len(), 4);
+            // Off the truth, so that the residuals are not small.
+            let mut beta = truth_model.coefficients.clone();
+            beta[(0, 0)] *= 1.1;
+            let drift = DMatrix::from_fn(4, 6, |r, j| {
+                if r == 0 {
+                    0.0
+                } else {
+                    0.01 * (r as f64) - 0.003 * j as f64
+                }
+            });
+            Fixture {
+                truth_model,
+                truth,
+                exc,
+                chans,
+                run,
+                source,
+                common,
+                beta,
+                drift,
+            }
+        }
+
+        /// The frame with these currents (the fixture's by default) and lmax.
+        fn frame_with(&self, currents: Vec<Vec<f64>>, lmax: usize) -> Frame<'_> {
+            Frame {
+                coils: &self.truth_model.coils,
+                currents,
+                names: self.exc.iter().map(|e| e.name.clone()).collect(),
+                origin: self.truth_model.origin,
+                radius: 0.1,
+                lmax,
+                run: self.run.clone(),
+                runs: 4,
+                common: self.common,
+            }
+        }
+
+        fn frame(&self) -> Frame<'_> {
+            self.frame_with(self.exc.iter().map(|e| e.currents.clone()).collect(), 2)
+        }
+
+        /// The two free groups (channels 2, 3 and 4, 5), off the truth.
+        fn groups(&self) -> Vec<Group> {
+            let (chans, truth) = (&self.chans, &self.truth);
             (0..2)
                 .map(|s| {
                     let m: Vec<usize> = vec![2 * s + 2, 2 * s + 3];
                     let cs: Vec<&Channel> = m.iter().map(|&i| &chans[i]).collect();
                     Group {
-                        data: GroupData::new(&exc, &cs),
+                        data: GroupData::new(&self.exc, &cs),
                         position: truth[m[0]].position + Vec3::new(0.003, -0.002, 0.001),
                         gains: m
                             .iter()
@@ -2825,23 +2872,41 @@ mod tests {
                     }
                 })
                 .collect()
-        };
-        let mk_fixed = || -> Vec<Fixed> {
+        }
+
+        /// The two references (channels 0 and 1), at the truth.
+        fn fixed(&self) -> Vec<Fixed> {
             (0..2)
                 .map(|i| Fixed {
                     index: i,
-                    data: GroupData::new(&exc, &[&chans[i]]),
-                    position: truth[i].position,
-                    gain: truth[i].axis * truth[i].gain,
+                    data: GroupData::new(&self.exc, &[&self.chans[i]]),
+                    position: self.truth[i].position,
+                    gain: self.truth[i].axis * self.truth[i].gain,
                 })
                 .collect()
-        };
-        let (mut groups, mut fixed) = (mk_groups(), mk_fixed());
-        let nm = normal(&frame, &beta, &drift, &mut groups, &mut fixed).unwrap();
-        let rho = residual_vector(&frame, &beta, &drift, &mut groups, &mut fixed);
+        }
+
+        /// Parameters: the frame's global ones, and each group's.
+        fn layout(&self, frame: &Frame) -> (usize, Vec<usize>) {
+            let pg = self
+                .groups()
+                .iter()
+                .map(|g| 3 + 3 * g.gains.len())
+                .collect();
+            (frame.n_global(), pg)
+        }
+    }
+
+    /// The normal equations (V, W_g, U_g, b) against JᵀJ and Jᵀρ with J by central differences of
+    /// the residuals; returns them with J and ρ.
+    fn check_normal_equations(fx: &Fixture) -> (Normal, DMatrix<f64>, DVector<f64>) {
+        let frame = fx.frame();
+        let (beta, drift) = (&fx.beta, &fx.drift);
+        let (mut groups, mut fixed) = (fx.groups(), fx.fixed());
+        let nm = normal(&frame, beta, drift, &mut groups, &mut fixed).unwrap();
+        let rho = residual_vector(&frame, beta, drift, &mut groups, &mut fixed);
         assert!((rho.norm_squared() - nm.cost).abs() <= 1e-12 * nm.cost);
-        let kn = frame.n_global();
-        let pg: Vec<usize> = groups.iter().map(|g| 3 + 3 * g.gains.len()).collect();
+        let (kn, pg) = fx.layout(&frame);
         let np = kn + pg.iter().sum::<usize>();
         let mut jac = DMatrix::zeros(rho.len(), np);
         let h = 1e-6;
@@ -2859,14 +2924,14 @@ mod tests {
                         v
                     })
                     .collect();
-                let base = mk_groups();
-                let (nb, nd, states) = apply(&frame, &beta, &drift, &base, &dx, &dp);
-                let mut gs = mk_groups();
+                let base = fx.groups();
+                let (nb, nd, states) = apply(&frame, beta, drift, &base, &dx, &dp);
+                let mut gs = fx.groups();
                 for (g, (p, gains)) in gs.iter_mut().zip(states) {
                     g.position = p;
                     g.gains = gains;
                 }
-                residual_vector(&frame, &nb, &nd, &mut gs, &mut mk_fixed())
+                residual_vector(&frame, &nb, &nd, &mut gs, &mut fx.fixed())
             };
             let plus = eval(&d);
             let minus = eval(&(-d));
@@ -2903,9 +2968,22 @@ mod tests {
             }
             off += pg[g];
         }
+        (nm, jac, rho)
+    }
 
-        // The current-error term: G = Jᵀ F and ‖F‖² against F = σ ∂ρ/∂i by central differences of
-        // the residuals in each input excitation's coil current (moved in every run of it).
+    /// The current-error term: G = Jᵀ F and ‖F‖² against F = σ ∂ρ/∂i by central differences of
+    /// the residuals in each input excitation's coil current (moved in every run of it), and
+    /// F_iᵀ F_i, F_iᵀ ρ; returns the term's columns and F.
+    fn check_current_term(
+        fx: &Fixture,
+        nm: &Normal,
+        jac: &DMatrix<f64>,
+        rho: &DVector<f64>,
+    ) -> (CurrentCols, DMatrix<f64>) {
+        let frame = fx.frame();
+        let (beta, drift, source) = (&fx.beta, &fx.drift, &fx.source);
+        let (kn, pg) = fx.layout(&frame);
+        let close = |a: f64, b: f64, scale: f64| (a - b).abs() <= 1e-5 * scale;
         let n_in = 7;
         let sd: Vec<Vec<f64>> = (0..n_in)
             .map(|e| {
@@ -2919,7 +2997,7 @@ mod tests {
             })
             .collect();
         let (cols, g_b, g_g, f2) =
-            current_term(&frame, &beta, &drift, &nm, &source, &sd).expect("currents with an sd");
+            current_term(&frame, beta, drift, nm, source, &sd).expect("currents with an sd");
         let mut f_cols = Vec::new();
         for (e_in, row) in sd.iter().enumerate() {
             for (j, &s) in row.iter().enumerate() {
@@ -2939,18 +3017,8 @@ mod tests {
                             currents[e][j] += d;
                         }
                     }
-                    let moved = Frame {
-                        coils: frame.coils,
-                        currents,
-                        names: frame.names.clone(),
-                        origin: frame.origin,
-                        radius: frame.radius,
-                        lmax: frame.lmax,
-                        run: frame.run.clone(),
-                        runs: frame.runs,
-                        common: frame.common,
-                    };
-                    residual_vector(&moved, &beta, &drift, &mut mk_groups(), &mut mk_fixed())
+                    let moved = fx.frame_with(currents, frame.lmax);
+                    residual_vector(&moved, beta, drift, &mut fx.groups(), &mut fx.fixed())
                 };
                 f_cols.push((eval(h) - eval(-h)) * (s / (2.0 * h)));
             }
@@ -2958,7 +3026,7 @@ mod tests {
         let f = DMatrix::from_columns(&f_cols);
         assert_eq!(f.ncols(), g_b.ncols());
         // F_iᵀ F_i and F_iᵀ ρ, the variance components' pieces.
-        let (ff, fr) = (f.transpose() * &f, f.transpose() * &rho);
+        let (ff, fr) = (f.transpose() * &f, f.transpose() * rho);
         for a in 0..f.ncols() {
             assert!(
                 (cols.proj[a] - fr[a]).abs() <= 1e-6 * fr.amax(),
@@ -3002,25 +3070,20 @@ mod tests {
                 off += pg[gi];
             }
         }
+        (cols, f)
+    }
 
-        // The cross Gram F_tᵀ F_i of the joint variance components, against F_t = σ_t ∂ρ/∂x_t by
-        // central differences in the omitted coefficients (at unit radius) of the extended frame.
+    /// The cross Gram F_tᵀ F_i of the joint variance components, against F_t = σ_t ∂ρ/∂x_t by
+    /// central differences in the omitted coefficients (at unit radius) of the extended frame.
+    fn check_cross_gram(fx: &Fixture, nm: &Normal, cols: &CurrentCols, f: &DMatrix<f64>) {
+        let frame = fx.frame();
+        let (beta, drift) = (&fx.beta, &fx.drift);
         let degrees = 2;
-        let ext = Frame {
-            coils: frame.coils,
-            currents: frame.currents.clone(),
-            names: frame.names.clone(),
-            origin: frame.origin,
-            radius: frame.radius,
-            lmax: frame.lmax + degrees,
-            run: frame.run.clone(),
-            runs: frame.runs,
-            common: frame.common,
-        };
+        let ext = fx.frame_with(frame.currents.clone(), frame.lmax + degrees);
         let (k, kx) = (frame.k(), ext.k());
-        let sigma = tail_sd(&frame, &beta, ext.lmax);
+        let sigma = tail_sd(&frame, beta, ext.lmax);
         let mut beta_ext = DMatrix::zeros(kx, 6);
-        beta_ext.view_mut((0, 0), (k, 6)).copy_from(&beta);
+        beta_ext.view_mut((0, 0), (k, 6)).copy_from(beta);
         let scale_ext = ext.coefficient_scale();
         let mut ft_cols = Vec::new();
         for j in 0..6 {
@@ -3033,13 +3096,13 @@ mod tests {
                 let eval = |d: f64| {
                     let mut b = beta_ext.clone();
                     b[(kk, j)] += d;
-                    residual_vector(&ext, &b, &drift, &mut mk_groups(), &mut mk_fixed())
+                    residual_vector(&ext, &b, drift, &mut fx.groups(), &mut fx.fixed())
                 };
                 ft_cols.push((eval(h) - eval(-h)) * (st / (2.0 * h * scale_ext[kk])));
             }
         }
         let ft = DMatrix::from_columns(&ft_cols);
-        let cross_fd = ft.transpose() * &f;
+        let cross_fd = ft.transpose() * f;
         // The fit's pieces that the cross Gram does not use: any invertible stand-ins.
         let parts: Vec<Option<(DMatrix<f64>, DMatrix<f64>)>> = nm
             .groups
@@ -3058,11 +3121,11 @@ mod tests {
         let mut state = State {
             beta: beta.clone(),
             drift: drift.clone(),
-            groups: mk_groups(),
-            fixed: mk_fixed(),
+            groups: fx.groups(),
+            fixed: fx.fixed(),
         };
         let tail =
-            truncation_term(&frame, &mut state, &schur, degrees, Some(&cols)).expect("a tail");
+            truncation_term(&frame, &mut state, &schur, degrees, Some(cols)).expect("a tail");
         let cross = tail.cross.expect("the cross Gram");
         assert_eq!(cross.shape(), cross_fd.shape());
         let cscale = cross_fd.amax();
