@@ -1019,6 +1019,32 @@ fn lockin_refuses_bad_recordings_naming_the_file_and_the_fault() {
     )
     .unwrap();
     coilcal(d, ["lockin", "good.npy", "-o", "good.tsv"]).assert_ok();
+    let run = coilcal(
+        d,
+        [
+            "lockin",
+            "good.npy",
+            "-o",
+            "mains.tsv",
+            "--line-frequency",
+            "0",
+        ],
+    );
+    run.assert_code(2);
+    assert!(
+        run.stderr.contains("--line-frequency") && run.stderr.contains("`0`"),
+        "{}",
+        run.stderr
+    );
+    let none = [
+        "lockin",
+        "good.npy",
+        "-o",
+        "no-mains.tsv",
+        "--line-frequency",
+        "none",
+    ];
+    coilcal(d, none).assert_ok();
     let good = std::fs::read(d.join("good.npy")).unwrap();
     let sidecar = std::fs::read_to_string(d.join("good.json")).unwrap();
     let cases: Vec<(&str, Vec<u8>, String, &str)> = vec![

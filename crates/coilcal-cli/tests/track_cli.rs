@@ -238,6 +238,17 @@ fn track_refuses_sequential_recordings_unknown_channels_and_short_windows() {
         run.stderr
     );
     assert!(!d.join("out.tsv").exists());
+    // A mains frequency that is not one.
+    for bad in ["0", "-50", "inf", "fifty"] {
+        let flag = format!("--line-frequency={bad}");
+        let run = coilcal(d, ARGS.iter().copied().chain(["out.tsv", flag.as_str()]));
+        run.assert_code(2);
+        assert!(
+            run.stderr.contains("--line-frequency") && run.stderr.contains(&format!("`{bad}`")),
+            "{}",
+            run.stderr
+        );
+    }
 }
 
 /// A coil that dies mid-recording: exit 0, the coil named on stderr, every row after it not `ok`

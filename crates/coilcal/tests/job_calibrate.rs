@@ -5,6 +5,7 @@
 use std::path::Path;
 
 use coilcal::calibrate::{DesignedTilt, Status};
+use coilcal::io::Responses;
 use coilcal::jobs::calibrate::{self as job, ScaleOptions, Warning};
 use coilcal::jobs::fit_model::{self, Lmax};
 use coilcal::jobs::CoilModel;
@@ -19,6 +20,36 @@ fn lab() -> PaperLab {
     .expect("the default configuration is valid")
 }
 
+/// The lab, its model and its OPMs' single-coil responses: what each calibration here starts from.
+struct Fixture {
+    lab: PaperLab,
+    model: CoilModel,
+    responses: Responses,
+}
+
+impl Fixture {
+    fn new() -> Self {
+        let lab = lab();
+        let model = model(&lab);
+        let responses = lab.opm_responses(None).expect("single-coil responses");
+        Fixture {
+            lab,
+            model,
+            responses,
+        }
+    }
+
+    /// The calibration job's input, with the OPMs' CAD table as the channels.
+    fn input(&self) -> job::Input<'_> {
+        job::Input {
+            model: &self.model,
+            responses: &self.responses,
+            excitations: None,
+            channels: Some(&self.lab.opm_cad),
+        }
+    }
+}
+
 fn model(lab: &PaperLab) -> CoilModel {
     let input = fit_model::Input {
         mapping: &lab.mapping,
@@ -30,16 +61,9 @@ fn model(lab: &PaperLab) -> CoilModel {
 
 #[test]
 fn the_jobs_calibrate_the_paper_labs_opms_near_the_truth() {
-    let lab = lab();
-    let model = model(&lab);
-    let responses = lab.opm_responses(None).expect("single-coil responses");
-    let input = job::Input {
-        model: &model,
-        responses: &responses,
-        excitations: None,
-        channels: Some(&lab.opm_cad),
-    };
-    let out = job::run(&input, &job::Options::default()).expect("a calibration");
+    let f = Fixture::new();
+    let lab = &f.lab;
+    let out = job::run(&f.input(), &job::Options::default()).expect("a calibration");
     assert_eq!(out.ok(), lab.opm.len(), "{:?}", out.warnings);
     assert!(out.excluded.is_empty() && out.inconsistent.is_empty());
     let mut worst: f64 = 0.0;
@@ -53,22 +77,15 @@ fn the_jobs_calibrate_the_paper_labs_opms_near_the_truth() {
 
 #[test]
 fn a_broken_coil_is_left_out_and_named() {
-    let lab = lab();
-    let model = model(&lab);
-    let mut responses = lab.opm_responses(None).expect("single-coil responses");
+    let mut f = Fixture::new();
     let broken = 4;
-    let name = responses.excitations[broken].clone();
-    for row in &mut responses.values {
+    let name = f.responses.excitations[broken].clone();
+    for row in &mut f.responses.values {
         if let Some(v) = &mut row[broken] {
             *v *= 0.3;
         }
     }
-    let input = job::Input {
-        model: &model,
-        responses: &responses,
-        excitations: None,
-        channels: Some(&lab.opm_cad),
-    };
+    let input = f.input();
     let out = job::run(&input, &job::Options::default()).expect("a calibration");
     let named: Vec<&str> = out
         .warnings
@@ -97,15 +114,8 @@ fn a_broken_coil_is_left_out_and_named() {
 
 #[test]
 fn contradictory_options_and_poor_models_are_refused_by_kind() {
-    let lab = lab();
-    let model = model(&lab);
-    let responses = lab.opm_responses(None).expect("single-coil responses");
-    let input = job::Input {
-        model: &model,
-        responses: &responses,
-        excitations: None,
-        channels: Some(&lab.opm_cad),
-    };
+    let f = Fixture::new();
+    let input = f.input();
     let refused = |options: job::Options| match job::run(&input, &options) {
         Err(Error::Refused(r)) => r,
         Err(e) => panic!("refused as {e}"),

@@ -8,7 +8,7 @@ use coilcal::io::{self, fmt_num};
 use coilcal::jobs::lockin::{self as job, Warning};
 use coilcal::{Error, Refused};
 
-use super::options::number_in;
+use super::options::{line_frequency, number_in};
 use crate::common::{check_folder, check_outputs, commit, UsageError};
 use crate::report::{sci, table};
 
@@ -84,12 +84,7 @@ pub fn run(args: Args) -> Result<()> {
     let quadrature_sd = io::sidecar_path(&quadrature, "sd");
     check_outputs(&[&args.output, &sd, &quadrature, &quadrature_sd], &inputs)?;
     check_folder(&args.output)?;
-    let line_frequency = match args.line_frequency.as_str() {
-        "none" => None,
-        text => Some(text.parse::<f64>().ok().filter(|f| f.is_finite() && *f > 0.0).ok_or_else(|| {
-            UsageError(format!("--line-frequency must be a frequency in Hz (50, 60) or `none`, got `{text}`"))
-        })?),
-    };
+    let line_frequency = line_frequency(&args.line_frequency)?;
     let options = job::Options {
         line_frequency,
         harmonics: args.harmonics,

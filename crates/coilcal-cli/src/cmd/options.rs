@@ -4,6 +4,8 @@
 use clap::ValueEnum;
 use coilcal::jobs::Words;
 
+use crate::common::UsageError;
+
 /// The library's value of a clap value: through the word clap spells it with, so that the
 /// command line and the library share one spelling (the unit test below checks that every clap
 /// value of every such enum is a library word, and every library word a clap value).
@@ -33,6 +35,23 @@ impl PresetArg {
             PresetArg::PaperRealistic => Some(Preset::PaperRealistic),
             PresetArg::Halo => None,
         }
+    }
+}
+
+/// `--line-frequency`: the mains frequency in Hz, or `none` for no mains fit.
+pub fn line_frequency(text: &str) -> Result<Option<f64>, UsageError> {
+    match text {
+        "none" => Ok(None),
+        text => text
+            .parse::<f64>()
+            .ok()
+            .filter(|f| f.is_finite() && *f > 0.0)
+            .map(Some)
+            .ok_or_else(|| {
+                UsageError(format!(
+                    "--line-frequency must be a frequency in Hz (50, 60) or `none`, got `{text}`"
+                ))
+            }),
     }
 }
 

@@ -12,7 +12,7 @@ use coilcal::jobs::track as job;
 use coilcal::track::{self, Prior, Session, Step, Tracker, Update};
 use coilcal::Refused;
 
-use super::options::{non_negative, number_in, positive};
+use super::options::{line_frequency, non_negative, number_in, positive};
 use crate::common::{check_folder, check_outputs, commit, load_model, UsageError};
 
 /// The options of `track`.
@@ -237,12 +237,7 @@ pub fn head_row(time: f64, head: Option<&track::HeadPosition>) -> Vec<String> {
 
 /// The job's options from the command's.
 fn job_options(args: &TrackArgs) -> Result<job::Options> {
-    let line_frequency = match args.line_frequency {
-        "none" => None,
-        text => Some(text.parse::<f64>().ok().filter(|f| f.is_finite() && *f > 0.0).ok_or_else(|| {
-            UsageError(format!("--line-frequency must be a frequency in Hz (50, 60) or `none`, got `{text}`"))
-        })?),
-    };
+    let line_frequency = line_frequency(args.line_frequency)?;
     Ok(job::Options {
         window: args.window,
         step: args.step,
