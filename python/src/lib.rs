@@ -33,7 +33,10 @@ mod selfcal;
 mod track;
 
 pub(crate) fn file_err(e: FileError) -> PyErr {
-    PyValueError::new_err(e.to_string())
+    PyValueError::new_err(e.render(|check| match check {
+        io::Check::Units => "pass check_units=False".to_string(),
+        _ => format!("turn {check} off"),
+    }))
 }
 
 /// An option word, as the library spells it; the error names the keyword.
@@ -157,6 +160,7 @@ fn refused_words(r: &Refused) -> Option<String> {
 pub(crate) fn lib_err(e: Error) -> PyErr {
     match e {
         Error::Numerical(_) => PyRuntimeError::new_err(e.to_string()),
+        Error::File(f) => file_err(f),
         _ => PyValueError::new_err(e.to_string()),
     }
 }

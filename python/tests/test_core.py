@@ -130,6 +130,31 @@ def test_bad_input_raises_value_error_with_the_cli_message(dataset, tmp_path, cl
     assert r.returncode == 2 and msg in r.stderr
 
 
+def test_a_mapping_in_millimetres_is_refused_in_python_words(dataset, tmp_path, cli):
+    mapping = coilcal.read_mapping(dataset / "mapping.tsv")
+    with pytest.raises(ValueError) as e:
+        coilcal.fit_model(mapping.positions * 1e3, mapping.directions, mapping.values, 5,
+                          placements=mapping.placements, coils=mapping.coils)
+    msg = str(e.value)
+    assert "millimetres" in msg and "1000" in msg and "check_units=False" in msg and "--" not in msg, msg
+    model = coilcal.fit_model(mapping.positions * 1e3, mapping.directions, mapping.values, 5,
+                              placements=mapping.placements, coils=mapping.coils, check_units=False)
+    assert model.reference_radius > 1.0
+    # The command line says the same in its own words.
+    lines = (dataset / "mapping.tsv").read_text().splitlines()
+    header = lines[0].split("\t")
+    mm = [lines[0]]
+    for line in lines[1:]:
+        cells = line.split("\t")
+        for c in ("x", "y", "z"):
+            i = header.index(c)
+            cells[i] = repr(float(cells[i]) * 1e3)
+        mm.append("\t".join(cells))
+    (tmp_path / "mm.tsv").write_text("\n".join(mm) + "\n")
+    r = cli("fit-model", tmp_path / "mm.tsv", "--lmax", "5", "-o", tmp_path / "m.json", check=False)
+    assert r.returncode == 2 and "millimetres" in r.stderr and "pass --no-unit-check" in r.stderr, r.stderr
+
+
 def test_failed_channel_has_a_status_and_the_others_go_on(dataset, cli_run):
     model = coilcal.read_model(cli_run / "model.json")
     r = coilcal.read_responses(dataset / "responses.tsv")

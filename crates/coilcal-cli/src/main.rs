@@ -90,6 +90,24 @@ fn exit_code(err: &anyhow::Error) -> u8 {
     1
 }
 
+/// An error as the command line says it: a check the user may turn off is named by its flag.
+fn said(cause: &(dyn std::error::Error + 'static)) -> String {
+    let file =
+        cause
+            .downcast_ref::<coilcal::io::FileError>()
+            .or_else(|| match cause.downcast_ref() {
+                Some(coilcal::Error::File(e)) => Some(e),
+                _ => None,
+            });
+    match file {
+        Some(e) => e.render(|check| match check {
+            coilcal::io::Check::Units => "pass --no-unit-check".to_string(),
+            _ => format!("turn {check} off"),
+        }),
+        None => cause.to_string(),
+    }
+}
+
 /// On SIGINT or SIGTERM: remove the temporaries of the outputs being written (nothing is left half
 /// written, no `.NAME.tmp-PID-N` file stays behind), then exit with 128 + the signal (130, 143).
 fn handle_signals() {
@@ -152,9 +170,9 @@ fn main() -> ExitCode {
     match result {
         Ok(()) => ExitCode::SUCCESS,
         Err(err) => {
-            eprintln!("error: {err}");
+            eprintln!("error: {}", said(err.as_ref()));
             for cause in err.chain().skip(1) {
-                eprintln!("  caused by: {cause}");
+                eprintln!("  caused by: {}", said(cause));
             }
             ExitCode::from(if is_demo {
                 demo_exit_code(&err)

@@ -117,7 +117,7 @@ fn refusals_name_the_problem_and_write_nothing() {
     );
     assert_eq!(code, 2, "{err}");
     assert!(
-        err.contains("rec_positions.tsv") && err.contains("--units m"),
+        err.contains("rec_positions.tsv") && err.contains("write them in metres"),
         "{err}"
     );
     assert!(!d.join("rec_positions.tsv").exists() && !d.join("f.dat").exists());

@@ -9,6 +9,7 @@ mod design;
 mod designed_tilt;
 mod dipole;
 mod final_fit_auto;
+mod flagless;
 mod fuzz_regressions;
 mod gain_drift;
 mod geometry;

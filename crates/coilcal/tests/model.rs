@@ -137,7 +137,7 @@ fn too_many_coefficients_for_the_readings_is_an_error_that_says_what_to_do() {
         },
     ) {
         Err(Error::NotEnoughData(msg)) => assert!(
-            msg.contains("--lmax") && msg.contains("15 readings"),
+            msg.contains("lower lmax") && msg.contains("15 readings") && !msg.contains("--"),
             "{msg}"
         ),
         other => panic!("expected NotEnoughData, got {other:?}"),

@@ -211,7 +211,7 @@ fn refuses_what_the_references_cannot_fix() {
     // Too many coefficients for the channels: 12 coils x 48 at lmax 7 = 756, + 360, > 80 x 12.
     let m = msg(run(&refs_of(&truth, &[0, 1, 2, 3]), 7));
     assert!(
-        m.contains("not enough data") && m.contains("lower --lmax to"),
+        m.contains("not enough data") && m.contains("lower lmax to") && !m.contains("--"),
         "{m}"
     );
 }

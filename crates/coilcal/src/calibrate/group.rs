@@ -211,7 +211,7 @@ impl<'a> Group<'a> {
             (FinalFit::Auto, _) => (
                 plain,
                 FinalFitChoice::AllResponses {
-                    reason: "a tilt of the designed responses was asked for (--designed-tilt), which needs \
+                    reason: "a tilt of the designed responses was asked for, which needs \
                              them in the fit: the sessions were not compared"
                         .into(),
                     p_value: f64::NAN,

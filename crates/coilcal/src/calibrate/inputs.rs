@@ -144,7 +144,7 @@ fn response_columns(
             "responses name excitations that are neither coils of the model nor rows of the excitations file: {}; known: {}{}",
             unknown.join(", "),
             names.iter().map(|s| s.as_str()).collect::<Vec<_>>().join(", "),
-            if !with_file { " (pass --excitations excitations.tsv for designed excitations)" } else { "" }
+            if !with_file { " (give the excitations file, excitations.tsv, for designed excitations)" } else { "" }
         )));
     }
     Ok((list, column_to_excitation))

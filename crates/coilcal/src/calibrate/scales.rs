@@ -1232,7 +1232,7 @@ impl Inputs<'_> {
                 "session `{}` has {} sensor(s) with a usable start calibration ({} channels): its coil scales cannot be \
                  told from the sensors' own gains and positions; the scales need at least 2 sensors per session (many \
                  more for a useful estimate). Merge it with another session in channels.tsv's `session` column, or \
-                 calibrate without --coil-scales",
+                 calibrate without coil scales",
                 s.session, s.sensors, s.channels
             )));
         }
@@ -1597,8 +1597,8 @@ impl ScaleSet {
         Error::Unidentifiable(format!(
             "the channels cannot determine the coil scales of session(s) {} (condition of the reduced scale \
              block {condition:.1e}): their sensors do not see the coils' fields in enough different ways to tell a \
-             coil's current from their gains and positions; add sensors to the session, give --scale-prior, or \
-             calibrate without --coil-scales",
+             coil's current from their gains and positions; add sensors to the session, give a prior on the scales, or \
+             calibrate without coil scales",
             weak.join(", ")
         ))
     }

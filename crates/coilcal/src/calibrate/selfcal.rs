@@ -1976,7 +1976,7 @@ fn count_unknowns(
             },
             free.len() + refs.len(),
             match fits {
-                Some(l) => format!("lower --lmax to {l} or less, or add channels"),
+                Some(l) => format!("lower lmax to {l} or less, or add channels"),
                 None => "add channels or references: no lmax fits".to_string(),
             }
         )));
@@ -2272,7 +2272,7 @@ fn schur_inverse(nm: &Normal, params: &SelfCalParams) -> Result<Schur, Error> {
     if unseen > 0 || emin <= params.rank_tolerance * emax {
         return Err(Error::Unidentifiable(format!(
             "the channels cannot determine the coils' coefficients at lmax {} (condition of the reduced normal \
-             matrix {:.1e}{}): the channels do not sample the fields in enough independent places; lower --lmax \
+             matrix {:.1e}{}): the channels do not sample the fields in enough independent places; lower lmax \
              or add channels spread over the volume",
             params.lmax,
             condition,

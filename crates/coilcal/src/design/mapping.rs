@@ -222,7 +222,7 @@ fn prepare(placements: &[Placement], lmax: usize, origin: Option<Vec3>) -> Resul
     let (logdet_all, trace_all) = logdet_trace(&all).ok_or_else(|| {
         Error::NotEnoughData(format!(
             "even all {} candidate placements cannot determine the {n} coefficients of lmax {lmax}: \
-             add candidates that cover the volume, or lower --lmax",
+             add candidates that cover the volume, or lower lmax",
             placements.len(),
         ))
     })?;

@@ -227,7 +227,7 @@ fn check(
 ) -> Result<(), Error> {
     if !(noise > 0.0 && noise.is_finite()) {
         return Err(Error::InvalidOption(format!(
-            "--noise must be a positive field noise in T, got {noise}"
+            "the noise must be a positive field noise in T, got {noise}"
         )));
     }
     if excitations.is_empty() {
@@ -359,7 +359,7 @@ pub fn peak_drives(
 ) -> Result<(Vec<Excitation>, Vec<f64>), Error> {
     if !(peak > 0.0 && peak.is_finite()) {
         return Err(Error::InvalidOption(format!(
-            "--peak must be a positive field in T, got {peak}"
+            "the peak must be a positive field in T, got {peak}"
         )));
     }
     let mut out = Vec::new();

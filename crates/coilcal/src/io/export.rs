@@ -264,8 +264,8 @@ fn check_mne_unit(
         return Ok(());
     }
     let other = match unit {
-        LengthUnit::Metre => "--units mm",
-        LengthUnit::Millimetre => "--units m",
+        LengthUnit::Metre => "in millimetres",
+        LengthUnit::Millimetre => "in metres",
     };
     Err(FileError::new(
         path,
@@ -280,7 +280,7 @@ fn check_mne_unit(
             scale
         ),
     )
-    .with_hint(format!("write them with {other}")))
+    .with_hint(format!("write them {other}")))
 }
 
 /// What [`Outputs::stage_fil`] wrote and matched.
@@ -382,7 +382,7 @@ impl Fiducials {
                         r.status
                     ),
                 )
-                .with_hint("localize it again (see `coilcal localize --help`) or choose another"));
+                .with_hint("localize it again or choose another source"));
             }
             Ok(r.position)
         };

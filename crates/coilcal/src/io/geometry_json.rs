@@ -269,7 +269,7 @@ fn from_value(v: &J) -> Result<GeometryFile, JsonErr> {
     let format = as_str(get(o, "", "format")?, "format")?;
     if format != GEOMETRY_FORMAT {
         let hint = if format.starts_with("coilcal-model/") {
-            "this is a VSH model.json; commands that take --model read it directly"
+            "this is a VSH model.json; read it as a coil model, not a geometry"
         } else if format.starts_with("coilcal-geometry/") {
             "a different version of the geometry format; use the coilcal version that wrote it"
         } else {

@@ -117,6 +117,25 @@ pub struct FileError {
     pub message: String,
     /// What to do about it.
     pub hint: Option<String>,
+    /// The check that refused the file, when the user may turn it off: each front-end says how in
+    /// its own words ([`FileError::render`]).
+    pub check: Option<Check>,
+}
+
+/// A check of a file that the user may turn off, for a file that is right and only looks wrong.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[non_exhaustive]
+pub enum Check {
+    /// The plausibility of units ([`units`]): positions in metres, coil fields in T/A.
+    Units,
+}
+
+impl fmt::Display for Check {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            Check::Units => f.write_str("the unit check"),
+        }
+    }
 }
 
 impl FileError {
@@ -127,6 +146,7 @@ impl FileError {
             location: None,
             message: message.into(),
             hint: None,
+            check: None,
         }
     }
 
@@ -165,6 +185,51 @@ impl FileError {
         self
     }
 
+    /// Marks the error as made by `check`, which the user may turn off.
+    pub fn by_check(mut self, check: Check) -> Self {
+        self.check = Some(check);
+        self
+    }
+
+    /// The error as [`Display`](fmt::Display) writes it, with `off` saying how to turn the check
+    /// that made it off (e.g. a front-end's flag): `off(Check::Units)` = "pass --no-unit-check".
+    /// The hint gains "; or OFF if the file is right".
+    pub fn render(&self, off: impl Fn(Check) -> String) -> String {
+        let mut s = self.place();
+        s.push_str(": ");
+        s.push_str(&self.message);
+        match (&self.hint, self.check) {
+            (Some(hint), Some(check)) => s.push_str(&format!(
+                "\n  hint: {hint}; or {} if the file is right",
+                off(check)
+            )),
+            (Some(hint), None) => s.push_str(&format!("\n  hint: {hint}")),
+            (None, Some(check)) => {
+                s.push_str(&format!("\n  hint: {} if the file is right", off(check)))
+            }
+            (None, None) => {}
+        }
+        s
+    }
+
+    /// The file and where in it: `mapping.tsv:12:4 (column `nx`)`.
+    fn place(&self) -> String {
+        let mut s = self.path.display().to_string();
+        match &self.location {
+            None => {}
+            Some(Location::Cell { line, column, name }) => {
+                s.push_str(&format!(":{line}:{column}"));
+                if let Some(name) = name {
+                    s.push_str(&format!(" (column `{name}`)"));
+                }
+            }
+            Some(Location::Line(line)) => s.push_str(&format!(":{line}")),
+            Some(Location::Json(p)) => s.push_str(&format!(", at `{p}`")),
+            Some(Location::Byte(b)) => s.push_str(&format!(", at byte {b}")),
+        }
+        s
+    }
+
     /// An operating-system error while reading or writing `path` (`doing` is e.g. "read" or "write").
     pub fn from_io(path: &Path, doing: &str, e: &std::io::Error) -> Self {
         use std::io::ErrorKind;
@@ -197,24 +262,7 @@ fn not_found_hint(path: &Path) -> String {
 
 impl fmt::Display for FileError {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        write!(f, "{}", self.path.display())?;
-        match &self.location {
-            None => {}
-            Some(Location::Cell { line, column, name }) => {
-                write!(f, ":{line}:{column}")?;
-                if let Some(name) = name {
-                    write!(f, " (column `{name}`)")?;
-                }
-            }
-            Some(Location::Line(line)) => write!(f, ":{line}")?,
-            Some(Location::Json(p)) => write!(f, ", at `{p}`")?,
-            Some(Location::Byte(b)) => write!(f, ", at byte {b}")?,
-        }
-        write!(f, ": {}", self.message)?;
-        if let Some(hint) = &self.hint {
-            write!(f, "\n  hint: {hint}")?;
-        }
-        Ok(())
+        f.write_str(&self.render(|check| format!("turn {check} off")))
     }
 }
 

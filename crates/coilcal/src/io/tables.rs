@@ -544,8 +544,8 @@ fn parse_response_values(path: &Path, text: &str) -> Result<(ResponseTable, Grid
         } else {
             (
                 "every response is `n/a`",
-                "there is nothing to calibrate; if `coilcal lockin --min-correlation` wrote this \
-                 file, every response fell below the threshold: check the recording or lower it",
+                "there is nothing to calibrate; if the lock-in wrote this file with a minimum correlation, \
+                 every response fell below it: check the recording or lower the minimum",
             )
         };
         return Err(FileError::new(

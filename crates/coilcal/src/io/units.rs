@@ -7,15 +7,13 @@
 //! - coil fields above 0.1 T/A are not tesla per ampere (a 1 A coil makes micro- to millitesla): up to
 //!   1e2 look like µT/A, above like nT/A.
 //!
-//! Each failure names the file, the likely unit, the conversion, and the flag that skips the check.
+//! Each failure names the file, the likely unit and the conversion, and is marked as made by
+//! [`Check::Units`], which a front-end lets the user turn off in its own words.
 
 use std::path::Path;
 
-use super::{FileError, Mapping};
+use super::{Check, FileError, Mapping};
 use crate::Vec3;
-
-/// The command-line flag that skips these checks, quoted in the hints.
-pub const OVERRIDE_FLAG: &str = "--no-unit-check";
 
 /// Largest distance between any two points (m); 0 for fewer than two.
 fn spread(points: &[Vec3]) -> f64 {
@@ -48,7 +46,8 @@ pub fn check_positions(path: &Path, what: &str, points: &[Vec3]) -> Result<(), F
         path,
         format!("the {what} span {size:.4} (largest distance between them, or from the origin); coilcal files are in metres, and this looks like {unit}"),
     )
-    .with_hint(format!("divide the positions by {factor} to convert them to metres, or pass {OVERRIDE_FLAG} if they really are metres")))
+    .with_hint(format!("divide the positions by {factor} to convert them to metres"))
+    .by_check(Check::Units))
 }
 
 /// Checks that a mapping's positions are metres and its fields tesla per ampere.
@@ -69,7 +68,8 @@ pub fn check_mapping(path: &Path, mapping: &Mapping) -> Result<(), FileError> {
             path,
             format!("the coil fields reach {largest:.4e}; coilcal mappings are in tesla per ampere (a 1 A coil makes µT to mT), and these look like {unit}"),
         )
-        .with_hint(format!("multiply the coil columns by {factor}, or pass {OVERRIDE_FLAG} if they really are T/A")));
+        .with_hint(format!("multiply the coil columns by {factor}"))
+        .by_check(Check::Units));
     }
     Ok(())
 }
@@ -99,7 +99,9 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(
-            mm.contains("millimetres") && mm.contains("1000") && mm.contains(OVERRIDE_FLAG),
+            mm.contains("millimetres")
+                && mm.contains("1000")
+                && mm.contains("turn the unit check off"),
             "{mm}"
         );
         let cm = check_mapping(p, &mapping(100.0, 2e-6))

@@ -434,7 +434,7 @@ fn fit_core(
     if basis.len() > m {
         return Err(Error::NotEnoughData(format!(
             "lmax {} needs {} coefficients per coil but the mapping has only {m} readings; \
-             use a lower --lmax (at most {}) or map more points",
+             use a lower lmax (at most {}) or map more points",
             params.lmax,
             basis.len(),
             (1..=params.lmax)
@@ -465,7 +465,7 @@ fn fit_core(
     if !condition.is_finite() || condition > 1e12 {
         return Err(Error::NotEnoughData(format!(
             "the mapping cannot determine {} VSH coefficients (condition number {condition:.3e}): \
-             the readings do not cover enough directions and positions; lower --lmax or map more points",
+             the readings do not cover enough directions and positions; lower lmax or map more points",
             basis.len()
         )));
     }
@@ -610,7 +610,7 @@ fn folds_of(mapping: &Mapping, folds: usize) -> Result<(Vec<Vec<usize>>, bool), 
     };
     if folds < 2 {
         return Err(Error::InvalidOption(format!(
-            "cross-validation needs at least 2 folds, got {folds} (--folds)"
+            "cross-validation needs at least 2 folds, got {folds}"
         )));
     }
     let folds = folds.min(groups.len());

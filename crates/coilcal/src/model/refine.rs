@@ -472,13 +472,13 @@ pub fn refine(
         if after > before {
             report.warnings.push(format!(
                 "the refined models predict held-out placements (their poses refitted) worse than the \
-                 unrefined ones ({:.3} % against {:.3} %): the refinement over-fits (tighten --pose-prior or map \
+                 unrefined ones ({:.3} % against {:.3} %): the refinement over-fits (tighten the pose prior or map \
                  more placements){}",
                 after * 100.0,
                 before * 100.0,
                 if params.reference.is_some() {
                     ", or the held reference placement's own pose error moves the frame off the nominal \
-                     one (the mean gauge, without --reference-placement, does not)"
+                     one (the mean gauge, without a reference placement, does not)"
                 } else {
                     ""
                 }
@@ -490,7 +490,7 @@ pub fn refine(
             report.warnings.push(format!(
                 "the refined models predict held-out placements (their poses refitted) {ratio:.1} times worse \
                  than an honest fit of this size would (held-out {:.3} % against in-sample {:.3} %): the model \
-                 over-fits the mapping; lower --lmax or map more placements",
+                 over-fits the mapping; lower lmax or map more placements",
                 after * 100.0,
                 pooled(&report.nrmse_after) * 100.0
             ));
@@ -597,7 +597,7 @@ pub(crate) fn placements(mapping: &Mapping) -> Result<Vec<Group>, Error> {
     let names = mapping.placements.as_ref().ok_or_else(|| {
         Error::InvalidOption(
             "placement refinement needs the mapping's `placement` column (which readings came from \
-             one pose of the reference magnetometer); add it or fit without --refine-placements"
+             one pose of the reference magnetometer); add it or fit without placement refinement"
                 .into(),
         )
     })?;
@@ -681,15 +681,15 @@ fn probe_geometry(mapping: &Mapping, groups: &[Group]) -> Result<ProbeGeometry, 
     let ne = first.readings.len();
     if ne < 2 {
         return Err(Error::InvalidOption(format!(
-            "--refine-sensor needs placements of two or more readings (the elements of one probe), but \
+            "refining the probe's elements needs placements of two or more readings (the elements of one probe), but \
              placement `{}` has {ne}",
             first.name
         )));
     }
     if let Some(g) = groups.iter().find(|g| g.readings.len() != ne) {
         return Err(Error::InvalidOption(format!(
-            "--refine-sensor needs every placement to hold the same probe elements, but placement `{}` \
-             has {} readings and `{}` has {ne}; refine the placements alone (without --refine-sensor)",
+            "refining the probe's elements needs every placement to hold the same probe elements, but placement `{}` \
+             has {} readings and `{}` has {ne}; refine the placements alone",
             g.name,
             g.readings.len(),
             first.name
@@ -738,7 +738,7 @@ fn probe_geometry(mapping: &Mapping, groups: &[Group]) -> Result<ProbeGeometry, 
             let dn = (f * axes[e] - mapping.axes[k]).norm();
             if dx > 1e-6 + 1e-4 * offsets[e].norm() || dn > 1e-4 {
                 return Err(Error::InvalidOption(format!(
-                    "--refine-sensor needs one rigid probe read in the same order in every placement, but \
+                    "refining the probe's elements needs one rigid probe read in the same order in every placement, but \
                      reading {} of placement `{}` (mapping reading {}) is {:.3} mm / {:.3} deg off where \
                      the probe of placement `{}` puts it; give the readings of every placement in the same \
                      element order, or refine the placements alone",
@@ -924,7 +924,7 @@ impl<'a> Problem<'a> {
         for (name, v) in priors {
             if !(v.is_finite() && v > 0.0) {
                 return Err(Error::InvalidOption(format!(
-                    "the {name} sd must be finite and positive (--pose-prior, --sensor-prior), got {v}"
+                    "the {name} sd must be finite and positive, got {v}"
                 )));
             }
         }
@@ -951,8 +951,8 @@ impl<'a> Problem<'a> {
             return Err(Error::NotEnoughData(format!(
                 "refining {p} placements at lmax {} needs more than {unknowns} data ({k} coefficients for \
                  each of {nc} coils and 6 pose parameters per placement, less the 6 of the gauge{}), but \
-                 the mapping has {m} readings × {nc} coils = {}; lower --lmax, map more placements, or fit \
-                 without --refine-placements",
+                 the mapping has {m} readings × {nc} coils = {}; lower lmax, map more placements, or fit \
+                 without placement refinement",
                 params.lmax,
                 if sensor_unknowns > 0 {
                     format!(", and {sensor_unknowns} of the probe's elements")
@@ -966,7 +966,7 @@ impl<'a> Problem<'a> {
             None => None,
             Some(name) => Some(groups.iter().position(|g| &g.name == name).ok_or_else(|| {
                 Error::InvalidOption(format!(
-                    "--reference-placement `{name}` is not a placement of the mapping (e.g. `{}`)",
+                    "the reference placement `{name}` is not a placement of the mapping (e.g. `{}`)",
                     groups[0].name
                 ))
             })?),
@@ -1613,7 +1613,7 @@ impl Problem<'_> {
         let mut warnings = Vec::new();
         if prior_dominated > 0 {
             warnings.push(format!(
-                "{prior_dominated} of {} pose directions are determined more by the prior (--pose-prior) than by \
+                "{prior_dominated} of {} pose directions are determined more by the pose prior than by \
                  the readings: those corrections are not identifiable from this mapping (too few readings or \
                  coils per placement, or readings that do not see the motion)",
                 6 * (np - usize::from(self.reference.is_some()))
@@ -1622,8 +1622,8 @@ impl Problem<'_> {
         if let Some(s) = sensor {
             if s.prior_dominated > 0 {
                 warnings.push(format!(
-                    "{} of the probe's {} identifiable element directions are determined more by the prior \
-                     (--sensor-prior) than by the readings (after the poses are profiled out)",
+                    "{} of the probe's {} identifiable element directions are determined more by the sensor \
+                     prior than by the readings (after the poses are profiled out)",
                     s.prior_dominated, s.identifiable
                 ));
             }
