@@ -5,7 +5,8 @@
 
 use std::path::Path;
 
-use coilcal::io::{decode_text, fmt_num, Table};
+use coilcal::io::{decode_text, Table};
+use coilcal::num::fmt_num;
 use libfuzzer_sys::fuzz_target;
 
 fuzz_target!(|data: &[u8]| {

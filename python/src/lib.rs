@@ -19,10 +19,9 @@ use pyo3::prelude::*;
 use pyo3::types::{PyDict, PyList};
 
 use coilcal::calibrate::{self, Stage};
+use coilcal::error::FileError;
 use coilcal::io::export::{self as export, Fiducials, LengthUnit, MatchKind, RecordingChannel};
-use coilcal::io::{
-    self, CalibrationRow, ChannelInfo, Excitations, FileError, ModelFile, Responses,
-};
+use coilcal::io::{self, CalibrationRow, ChannelInfo, Excitations, ModelFile, Responses};
 use coilcal::jobs::{self, CoilModel, Words};
 use coilcal::model;
 use coilcal::{Error, Refused, Vec3};
@@ -59,7 +58,7 @@ pub(crate) fn job_err(e: Error) -> PyErr {
              a poor model gives a wrong calibration that looks right. Refit with another lmax, check the mapping of \
              those coils, or raise max_model_nrmse (None skips the check)",
             coils.len(),
-            io::fmt_num(max * 100.0),
+            coilcal::num::fmt_num(max * 100.0),
             coils.join(", ")
         )),
         Error::Refused(Refused::PoorHeldOut { coils, of, max, lmax }) => PyValueError::new_err(format!(
@@ -148,7 +147,7 @@ fn refused_words(r: &Refused) -> Option<String> {
         ),
         Refused::MinCorrelationRange { given } => format!(
             "min_correlation must be between -1 and 1, got {}",
-            io::fmt_num(*given)
+            coilcal::num::fmt_num(*given)
         ),
         _ => return None,
     })

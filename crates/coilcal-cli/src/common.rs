@@ -113,8 +113,8 @@ pub(crate) fn header_cell_error(
     name: &str,
     message: String,
     hint: String,
-) -> io::FileError {
-    let err = io::FileError::new(path, message).with_hint(hint);
+) -> coilcal::error::FileError {
+    let err = coilcal::error::FileError::new(path, message).with_hint(hint);
     match io::Table::read_maybe_empty(path) {
         Ok(t) => match t.column(name) {
             Some(col) => err.at_cell(t.header_line, col + 1, Some(name)),

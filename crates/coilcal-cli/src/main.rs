@@ -81,7 +81,7 @@ fn exit_code(err: &anyhow::Error) -> u8 {
                 _ => 1,
             };
         }
-        if cause.downcast_ref::<coilcal::io::FileError>().is_some()
+        if cause.downcast_ref::<coilcal::error::FileError>().is_some()
             || cause.downcast_ref::<common::UsageError>().is_some()
         {
             return 2;
@@ -117,7 +117,7 @@ fn demo_exit_code(err: &anyhow::Error) -> u8 {
         matches!(
             cause.downcast_ref::<coilcal::Error>(),
             Some(coilcal::Error::File(_))
-        ) || cause.downcast_ref::<coilcal::io::FileError>().is_some()
+        ) || cause.downcast_ref::<coilcal::error::FileError>().is_some()
             || cause.downcast_ref::<common::UsageError>().is_some()
     });
     if bad_input {

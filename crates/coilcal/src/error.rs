@@ -1,6 +1,8 @@
 //! The library's error type. Every variant says what went wrong and, where it can, what to do next.
 
-use crate::io::FileError;
+mod file;
+
+pub use file::{FileError, Location};
 
 /// Why a coilcal operation failed.
 #[derive(Debug, thiserror::Error)]
@@ -53,7 +55,7 @@ pub enum Refused {
         "the models of {} fit their mapping (cross-validated where the model says) worse than the limit \
          of {} % nRMSE: {}; a poor model gives a wrong calibration that looks right. Refit with another \
          lmax, check the mapping of those coils, or raise the limit if you accept it",
-        coils.len(), crate::io::fmt_num(max * 100.0), coils.join(", ")
+        coils.len(), crate::num::fmt_num(max * 100.0), coils.join(", ")
     )]
     PoorModels {
         /// The coils, each with its error in % ("c3 (7.12 %)").
@@ -115,7 +117,7 @@ pub enum Refused {
     #[error(
         "{}; give every drive the whole recording (fix the recording's sidecar if the drives ran \
          throughout), or cut the recording to the time all drives are on",
-        crate::track::Warning::Shortened { drive: drive.clone(), from: *from, to: *to, span: *span }
+        shortened(drive, *from, *to, *span)
     )]
     Shortened {
         /// The drive that starts last or stops first.
@@ -129,7 +131,7 @@ pub enum Refused {
     },
 
     /// A recording shorter than one window.
-    #[error("the recording holds no complete window of {} s: nothing tracked", crate::io::fmt_num(*window))]
+    #[error("the recording holds no complete window of {} s: nothing tracked", crate::num::fmt_num(*window))]
     NoCompleteWindow {
         /// The window (s).
         window: f64,
@@ -157,8 +159,8 @@ pub enum Refused {
     #[error(
         "reference `{channel}` (data row {row}) needs a finite position, a unit axis and a positive gain; it \
          has ({}, {}, {}), axis length {axis_length:.3}, gain {}: a reference's geometry and gain must be known",
-        crate::io::fmt_num(position[0]), crate::io::fmt_num(position[1]), crate::io::fmt_num(position[2]),
-        crate::io::fmt_num(*gain)
+        crate::num::fmt_num(position[0]), crate::num::fmt_num(position[1]), crate::num::fmt_num(position[2]),
+        crate::num::fmt_num(*gain)
     )]
     BadReference {
         /// The channel.
@@ -403,10 +405,10 @@ pub enum Refused {
          window of the mains {} ({} Hz): the mains pickup cannot be told from the drive there and would be \
          added to the response; drive the coils at a frequency away from the line frequency and its \
          harmonics (the paper used 20 Hz), or accept the bias explicitly",
-        crate::io::fmt_num(*frequency),
-        crate::io::fmt_num(*resolution),
+        crate::num::fmt_num(*frequency),
+        crate::num::fmt_num(*resolution),
         if *harmonic == 1 { "line frequency".to_string() } else { format!("harmonic {harmonic}") },
-        crate::io::fmt_num(*mains)
+        crate::num::fmt_num(*mains)
     )]
     LineCollision {
         /// The excitation.
@@ -422,11 +424,25 @@ pub enum Refused {
     },
 
     /// A correlation limit for the lock-in responses outside -1 to 1.
-    #[error("the correlation limit must be between -1 and 1, got {}", crate::io::fmt_num(*given))]
+    #[error("the correlation limit must be between -1 and 1, got {}", crate::num::fmt_num(*given))]
     MinCorrelationRange {
         /// The limit given.
         given: f64,
     },
+}
+
+/// What a drive that is not on for the whole time the drives are on leaves to track: the words of
+/// [`Refused::Shortened`] and of the tracking's warning of the same name.
+pub(crate) fn shortened(drive: &str, from: f64, to: f64, span: (f64, f64)) -> String {
+    use crate::num::fmt_num as n;
+    format!(
+        "drive `{drive}` is on only from {} s to {} s of the drives' {} s to {} s: only that \
+         time can be tracked",
+        n(from),
+        n(to),
+        n(span.0),
+        n(span.1)
+    )
 }
 
 /// Shorthand for results of this crate.

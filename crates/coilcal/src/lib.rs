@@ -54,6 +54,7 @@ pub mod io;
 pub mod jobs;
 pub mod lockin;
 pub mod model;
+pub mod num;
 pub mod sim;
 pub mod track;
 pub mod vsh;

@@ -180,7 +180,8 @@ use ndarray::{s, Array2, ArrayView2, ShapeBuilder};
 use rayon::prelude::*;
 
 use crate::io::raw::{window_of, Drive, Recording};
-use crate::io::{fmt_num, Responses};
+use crate::io::Responses;
+use crate::num::fmt_num;
 use crate::{Error, Refused, Result};
 
 /// The most samples per block of the streamed fit (module doc): the rows of the phase-0 block design

@@ -1423,22 +1423,14 @@ pub enum Warning {
 
 impl std::fmt::Display for Warning {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        use crate::io::fmt_num as n;
+        use crate::num::fmt_num as n;
         match self {
             Warning::Shortened {
                 drive,
                 from,
                 to,
                 span,
-            } => write!(
-                f,
-                "drive `{drive}` is on only from {} s to {} s of the drives' {} s to {} s: only that \
-                 time can be tracked",
-                n(*from),
-                n(*to),
-                n(span.0),
-                n(span.1)
-            ),
+            } => f.write_str(&crate::error::shortened(drive, *from, *to, *span)),
             Warning::Coil {
                 coil,
                 frequency,
@@ -1614,9 +1606,9 @@ impl<'m> Session<'m> {
                 return Err(Error::InvalidOption(format!(
                     "a window of {} s holds less than one cycle of the slowest drive ({} Hz), so its \
                      amplitude cannot be told from the offset and drift; use a window of at least {} s",
-                    crate::io::fmt_num(w),
-                    crate::io::fmt_num(slow),
-                    crate::io::fmt_num(1.0 / slow)
+                    crate::num::fmt_num(w),
+                    crate::num::fmt_num(slow),
+                    crate::num::fmt_num(1.0 / slow)
                 )));
             }
         }
@@ -1636,7 +1628,7 @@ impl<'m> Session<'m> {
                  be told apart in one window; track needs multiplexed drives: every coil driven at once at \
                  its own frequency{}",
                 if end <= begin { "never" } else { "not" },
-                crate::io::fmt_num(w),
+                crate::num::fmt_num(w),
                 if sequential {
                     " (this recording drives them one after another: use `coilcal lockin` and `calibrate`)"
                 } else {
@@ -1780,7 +1772,7 @@ impl<'m> Session<'m> {
                 .map(|&first| {
                     let a = first - offset;
                     let view = data.slice(ndarray::s![.., a..a + len]);
-                    let at = || crate::io::fmt_num(first as f64 / fs);
+                    let at = || crate::num::fmt_num(first as f64 / fs);
                     self.windows.fit(view, first).map_err(|e| match e {
                         Error::Inconsistent(m) => {
                             Error::Inconsistent(format!("window at {} s: {m}", at()))

@@ -7,7 +7,8 @@ use std::path::Path;
 use coilcal::calibrate::{self, CalibrateParams, ChannelResult, Status};
 use coilcal::currents::{self, CurrentsParams};
 use coilcal::dipole::{self, DipoleParams, SearchRegion, SensorChannel};
-use coilcal::io::{self, ChannelInfo, Excitations, Location, Responses};
+use coilcal::error::Location;
+use coilcal::io::{self, ChannelInfo, Excitations, Responses};
 use coilcal::model::{self, FitParams, Model};
 use coilcal::sim::biot_savart::FieldSource;
 use coilcal::sim::lab::TrueChannel;
@@ -223,7 +224,7 @@ fn config_round_trips_through_toml() {
     assert_eq!(partial.opm.gain, default.opm.gain);
 }
 
-fn cell(e: &io::FileError) -> (usize, usize) {
+fn cell(e: &coilcal::error::FileError) -> (usize, usize) {
     match &e.location {
         Some(Location::Cell { line, column, .. }) => (*line, *column),
         other => panic!("expected a line and column, got {other:?} in `{e}`"),

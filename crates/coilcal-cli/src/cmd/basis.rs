@@ -3,7 +3,8 @@
 use std::path::{Path, PathBuf};
 
 use anyhow::Result;
-use coilcal::io::{self, fmt_num};
+use coilcal::io;
+use coilcal::num::fmt_num;
 use coilcal::vsh::{self, Basis};
 use coilcal::Vec3;
 

@@ -6,8 +6,9 @@ use std::path::{Path, PathBuf};
 use anyhow::Result;
 use clap::ValueEnum;
 use coilcal::compare::Alignment;
-use coilcal::io::{self, fmt_num};
+use coilcal::io;
 use coilcal::jobs::compare::{self as job, Warning};
+use coilcal::num::fmt_num;
 
 use crate::common::{check_output, commit};
 use crate::report::table;

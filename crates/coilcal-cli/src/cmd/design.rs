@@ -6,8 +6,9 @@ use std::path::{Path, PathBuf};
 use anyhow::Result;
 use coilcal::design::{self, DesignChannel, DesignStatus, Prediction};
 use coilcal::field::CoilField;
-use coilcal::io::{self, fmt_num};
+use coilcal::io;
 use coilcal::jobs::design as job;
+use coilcal::num::fmt_num;
 use coilcal::{Refused, Vec3};
 
 use crate::common::{
@@ -102,7 +103,7 @@ fn read_geometry(path: &Path) -> Result<Vec<DesignChannel>> {
                 continue;
             }
         }
-        let v = |k: usize| -> Result<Vec3, io::FileError> {
+        let v = |k: usize| -> Result<Vec3, coilcal::error::FileError> {
             Ok(Vec3::new(
                 t.number(row, c[k])?,
                 t.number(row, c[k + 1])?,

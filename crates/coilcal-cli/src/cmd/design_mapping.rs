@@ -6,8 +6,9 @@ use std::path::{Path, PathBuf};
 use anyhow::Result;
 use clap::ValueEnum;
 use coilcal::design::mapping::{self, Criterion, MappingParams, Placement};
-use coilcal::io::{self, fmt_num};
+use coilcal::io;
 use coilcal::jobs::design_mapping as job;
+use coilcal::num::fmt_num;
 use coilcal::Vec3;
 
 use super::design::cell;
@@ -124,7 +125,7 @@ fn read_candidates(path: &Path) -> Result<Vec<Placement>> {
         return Ok(mapping::triaxial_placements(&points));
     }
     if axes.iter().any(|a| a.is_none()) {
-        return Err(io::FileError::new(path, "has some but not all of the columns nx ny nz")
+        return Err(coilcal::error::FileError::new(path, "has some but not all of the columns nx ny nz")
             .at_line(t.header_line)
             .with_hint("give all three axis columns (one reading per row), or none (a triaxial reading at each point)")
             .into());

@@ -4,8 +4,9 @@ use std::path::PathBuf;
 
 use anyhow::{Context, Result};
 use clap::ValueEnum;
-use coilcal::io::{self, fmt_num};
+use coilcal::io;
 use coilcal::jobs::lockin::{self as job, Warning};
+use coilcal::num::fmt_num;
 use coilcal::{Error, Refused};
 
 use super::options::number_in;

@@ -97,7 +97,7 @@ pub fn report(scales: &[CoilScale], r: &ScaleReport, prior: Option<f64>) {
         r.cost_start,
         r.cost_end,
         r.condition,
-        prior.map_or("none".to_string(), |p| format!("{} %", coilcal::io::fmt_num(p * 100.0)))
+        prior.map_or("none".to_string(), |p| format!("{} %", coilcal::num::fmt_num(p * 100.0)))
     );
     for s in &r.sessions {
         let of: Vec<&CoilScale> = scales.iter().filter(|c| c.session == s.session).collect();

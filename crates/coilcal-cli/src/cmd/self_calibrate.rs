@@ -7,8 +7,9 @@ use std::path::{Path, PathBuf};
 use anyhow::Result;
 use coilcal::calibrate::selfcal;
 use coilcal::calibrate::{self, Status};
-use coilcal::io::{self, fmt_num, CalibrationRow};
+use coilcal::io::{self, CalibrationRow};
 use coilcal::jobs::self_calibrate as job;
+use coilcal::num::fmt_num;
 use coilcal::Refused;
 
 use super::scales;

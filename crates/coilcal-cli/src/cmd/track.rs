@@ -7,8 +7,9 @@ use std::time::{Duration, Instant};
 use anyhow::{Context, Result};
 use clap::ValueEnum;
 
-use coilcal::io::{self, fmt_num};
+use coilcal::io;
 use coilcal::jobs::track as job;
+use coilcal::num::fmt_num;
 use coilcal::track::{self, Prior, Session, Step, Tracker, Update};
 use coilcal::Refused;
 
@@ -264,7 +265,7 @@ struct Trace {
     head: Option<io::TableWriter>,
     coils: Vec<String>,
     /// The first write error; the rows after it are dropped.
-    error: Option<coilcal::io::FileError>,
+    error: Option<coilcal::error::FileError>,
     /// Warnings printed so far.
     warned: usize,
 }

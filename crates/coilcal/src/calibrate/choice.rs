@@ -204,7 +204,7 @@ impl super::ChannelResult {
     /// and the reasons (final fit; tilt), `n/a` for numbers not made.
     pub fn fit_row(&self) -> Vec<String> {
         use super::{FinalFitChoice, TiltOutcome};
-        let num = crate::io::fmt_num;
+        let num = crate::num::fmt_num;
         let (fit_p, fit_reason) = match &self.final_fit {
             FinalFitChoice::NotAsked => (f64::NAN, String::new()),
             FinalFitChoice::AllResponses { reason, p_value }

@@ -236,8 +236,8 @@ impl CoilScale {
             self.session.clone(),
             self.coil.clone(),
             self.excitation.clone(),
-            crate::io::fmt_num(self.scale),
-            crate::io::fmt_num(self.sd),
+            crate::num::fmt_num(self.scale),
+            crate::num::fmt_num(self.sd),
             self.channels.to_string(),
         ]
     }

@@ -4,9 +4,10 @@
 
 use std::path::Path;
 
-use super::tsv::{fmt_num, read_text, Table};
+use super::tsv::{read_text, Table};
 use super::FileError;
 use super::Outputs;
+use crate::num::fmt_num;
 use crate::Vec3;
 
 /// One localized (or true) source.

@@ -27,8 +27,9 @@ use std::collections::HashMap;
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
-use super::{fmt_num, CalibrationRow, DipoleRow, FileError, Outputs, Table};
+use super::{CalibrationRow, DipoleRow, FileError, Outputs, Table};
 use crate::calibrate::ChannelResult;
+use crate::num::fmt_num;
 use crate::Vec3;
 
 impl From<&ChannelResult> for CalibrationRow {

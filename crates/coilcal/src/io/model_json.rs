@@ -11,8 +11,9 @@ use std::path::Path;
 
 use serde::{Deserialize, Serialize};
 
-use super::tsv::{fmt_num, read_text};
+use super::tsv::read_text;
 use super::{FileError, Outputs};
+use crate::num::fmt_num;
 
 /// The `format` string of the model files this version reads and writes.
 pub const MODEL_FORMAT: &str = "coilcal-model/1";
@@ -1038,8 +1039,8 @@ fn render(w: &mut dyn Write, m: &ModelFile) -> std::io::Result<()> {
 
 #[cfg(test)]
 mod tests {
-    use super::super::Location;
     use super::*;
+    use crate::error::Location;
     use std::fs;
     use std::path::PathBuf;
 

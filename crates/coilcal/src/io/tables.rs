@@ -5,7 +5,8 @@ use std::collections::{HashMap, HashSet};
 use std::path::{Path, PathBuf};
 
 use super::tsv::{is_na, read_text};
-use super::{fmt_num, FileError, Outputs, Table};
+use super::{FileError, Outputs, Table};
+use crate::num::fmt_num;
 use crate::Vec3;
 
 /// `mapping.tsv`: readings of a reference magnetometer, one per row.
@@ -1051,8 +1052,8 @@ pub fn parse_points(path: &Path, text: &str) -> Result<Vec<Vec3>, FileError> {
 
 #[cfg(test)]
 mod tests {
-    use super::super::Location;
     use super::*;
+    use crate::error::Location;
     use std::fs;
 
     fn write(dir: &tempfile::TempDir, name: &str, content: &str) -> PathBuf {

@@ -516,19 +516,6 @@ fn check_separator(path: &Path, line: usize, header: &str) -> Result<(), FileErr
     }))
 }
 
-/// Formats a number so that it reads back bit for bit: `n/a` for NaN; Rust's shortest round-trip
-/// `{}` for 0 and 1e-3 ≤ |x| < 1e6; otherwise the shortest round-trip scientific `{:e}` (e.g. `1e-9`).
-/// Infinities are written `inf`/`-inf`, which the readers reject.
-pub fn fmt_num(x: f64) -> String {
-    if x.is_nan() {
-        "n/a".to_string()
-    } else if x == 0.0 || (1e-3..1e6).contains(&x.abs()) {
-        format!("{x}")
-    } else {
-        format!("{x:e}")
-    }
-}
-
 /// Writes a table atomically: the header, then one line per row, tab-separated, `\n` line ends.
 ///
 /// Errors, instead of writing a file that would not read back, when a row's length differs from the
@@ -666,6 +653,7 @@ impl Outputs {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::num::fmt_num;
     use proptest::prelude::*;
 
     fn write(dir: &tempfile::TempDir, name: &str, content: &[u8]) -> PathBuf {
@@ -676,7 +664,7 @@ mod tests {
 
     fn cell(e: &FileError) -> (usize, usize, Option<String>) {
         match &e.location {
-            Some(super::super::Location::Cell { line, column, name }) => {
+            Some(crate::error::Location::Cell { line, column, name }) => {
                 (*line, *column, name.clone())
             }
             other => panic!("expected a cell location, got {other:?} in {e}"),
@@ -685,36 +673,12 @@ mod tests {
 
     fn line(e: &FileError) -> usize {
         match &e.location {
-            Some(super::super::Location::Line(l)) => *l,
+            Some(crate::error::Location::Line(l)) => *l,
             other => panic!("expected a line location, got {other:?} in {e}"),
         }
     }
 
-    #[test]
-    fn fmt_num_examples() {
-        assert_eq!(fmt_num(f64::NAN), "n/a");
-        assert_eq!(fmt_num(0.0), "0");
-        assert_eq!(fmt_num(-0.0), "-0");
-        assert_eq!(fmt_num(1e-9), "1e-9");
-        assert_eq!(fmt_num(0.001), "0.001");
-        assert_eq!(fmt_num(0.02), "0.02");
-        assert_eq!(fmt_num(-1.5), "-1.5");
-        assert_eq!(fmt_num(999999.5), "999999.5");
-        assert_eq!(fmt_num(1e6), "1e6");
-        assert_eq!(fmt_num(1.25e-4), "1.25e-4");
-        assert_eq!(fmt_num(f64::INFINITY), "inf");
-    }
-
     proptest! {
-        #[test]
-        fn fmt_num_round_trips_bitwise(bits in any::<u64>()) {
-            let x = f64::from_bits(bits);
-            prop_assume!(x.is_finite());
-            let s = fmt_num(x);
-            let y: f64 = s.parse().unwrap();
-            prop_assert_eq!(x.to_bits(), y.to_bits(), "{} -> {}", x, s);
-        }
-
         #[test]
         fn fmt_num_round_trips_through_table(xs in proptest::collection::vec(any::<f64>(), 1..20)) {
             let dir = tempfile::tempdir().unwrap();

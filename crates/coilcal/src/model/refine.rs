@@ -123,7 +123,8 @@
 use nalgebra::{DMatrix, DVector, Rotation3};
 
 use super::{fit, fit_core, folds_of, mean, scaled_system, FitParams, FitReport, Model};
-use crate::io::{fmt_num, Mapping, ModelRefinementInfo};
+use crate::io::{Mapping, ModelRefinementInfo};
+use crate::num::fmt_num;
 use crate::vsh::Basis;
 use crate::{Error, Mat3, Vec3};
 

@@ -143,9 +143,9 @@ use serde::{Deserialize, Serialize};
 
 use super::biot_savart::{Dipole, FieldSource, Polyline, Superposition};
 use super::lab::{CoilSet, TrueChannel};
-use crate::io::{
-    fmt_num, CalibrationRow, ChannelInfo, Excitations, FileError, Mapping, Outputs, Responses,
-};
+use crate::error::FileError;
+use crate::io::{CalibrationRow, ChannelInfo, Excitations, Mapping, Outputs, Responses};
+use crate::num::fmt_num;
 use crate::{Error, Mat3, Vec3};
 
 // ------------------------------------------------------------------------------------------ config

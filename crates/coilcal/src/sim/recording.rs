@@ -64,8 +64,10 @@ use serde::{Deserialize, Serialize};
 use super::biot_savart::{Dipole, FieldSource};
 use super::lab::TrueChannel;
 use super::paper::{stream, DriveConfig, PaperLab};
+use crate::error::FileError;
 use crate::io::raw::{window_of, Drive, NpyDtype, NpyOrder, Recording};
-use crate::io::{fmt_num, Excitations, FileError, Outputs};
+use crate::io::{Excitations, Outputs};
+use crate::num::fmt_num;
 use crate::{Error, Vec3};
 
 /// Interval of the knots at which a moving array's couplings are evaluated (s).
