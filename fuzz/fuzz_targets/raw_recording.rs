@@ -10,8 +10,9 @@
 use std::path::Path;
 
 use coilcal::io::parse_recording;
-use coilcal::io::raw::{sidecar_json, Recording};
+use coilcal::io::raw::sidecar_json;
 use coilcal::lockin::{lockin, LockinOptions};
+use coilcal::types::Recording;
 use libfuzzer_sys::fuzz_target;
 
 /// Splits a fuzz input into (.npy bytes, JSON text), as described in the module doc.

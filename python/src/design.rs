@@ -13,8 +13,9 @@ use pyo3::types::PyDict;
 use coilcal::design::mapping::{self, Criterion, MappingParams, Placement};
 use coilcal::design::DesignChannel;
 use coilcal::field::CoilField;
-use coilcal::io::{self, Mapping};
+use coilcal::io;
 use coilcal::jobs::{design, design_mapping, fit_geometry, CoilModel};
+use coilcal::types::Mapping;
 use coilcal::Vec3;
 
 use crate::{array1, array_n3, excitations_of, job_err, vec3s, word, ExcitationArgs, PyModel};

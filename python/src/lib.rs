@@ -21,9 +21,10 @@ use pyo3::types::{PyDict, PyList};
 use coilcal::calibrate::{self, Stage};
 use coilcal::error::FileError;
 use coilcal::io::export::{self as export, Fiducials, LengthUnit, MatchKind, RecordingChannel};
-use coilcal::io::{self, CalibrationRow, ChannelInfo, Excitations, ModelFile, Responses};
+use coilcal::io::{self, ModelFile};
 use coilcal::jobs::{self, CoilModel, Words};
 use coilcal::model;
+use coilcal::types::{CalibrationRow, ChannelInfo, Excitations, Responses};
 use coilcal::{Error, Refused, Vec3};
 
 mod design;
@@ -363,7 +364,7 @@ fn fit_model(
             )));
         }
     }
-    let mapping = io::Mapping {
+    let mapping = coilcal::types::Mapping {
         positions,
         axes,
         placements,
@@ -646,7 +647,7 @@ fn write_mapping(
             "positions, directions and values need one row per reading, values one column per coil",
         ));
     }
-    let m = io::Mapping {
+    let m = coilcal::types::Mapping {
         positions,
         axes,
         placements,

@@ -9,9 +9,10 @@ use pyo3::types::PyDict;
 
 use coilcal::compare::{self, Alignment, Record};
 use coilcal::dipole::{SensorChannel, Side};
-use coilcal::io::{self, Drive, Recording, Responses};
+use coilcal::io;
 use coilcal::jobs::{self, localize::SideText};
 use coilcal::lockin::{self, AmplitudeSlope};
+use coilcal::types::{Drive, Recording, Responses};
 
 use crate::{array1, array_n3, file_err, job_err, vec3s, word, PyModel};
 

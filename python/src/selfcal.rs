@@ -7,8 +7,8 @@ use pyo3::exceptions::PyValueError;
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
 
-use coilcal::io::ChannelInfo;
 use coilcal::jobs::self_calibrate::{self, Input, Options};
+use coilcal::types::ChannelInfo;
 use coilcal::{Error, Refused};
 
 use crate::{

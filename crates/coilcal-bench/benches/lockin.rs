@@ -22,9 +22,9 @@
 use std::hint::black_box;
 use std::time::Duration;
 
-use coilcal::io::raw::Recording;
 use coilcal::lockin::{self, AmplitudeSlope, LockinOptions};
 use coilcal::sim::paper::{PaperConfig, PaperLab};
+use coilcal::types::Recording;
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
 use ndarray::{concatenate, Axis};
 

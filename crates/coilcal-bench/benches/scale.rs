@@ -18,9 +18,10 @@ use std::time::Duration;
 
 use coilcal::calibrate::{self, CalibrateParams, RobustParams, Stage};
 use coilcal::currents::{self, CurrentsParams};
-use coilcal::io::{self, Excitations, Responses};
+use coilcal::io;
 use coilcal::model::Model;
 use coilcal::sim::lab;
+use coilcal::types::{Excitations, Responses};
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
 
 const SIZES: [usize; 2] = [10_000, 100_000];

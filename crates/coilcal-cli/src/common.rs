@@ -7,10 +7,11 @@ use std::path::Path;
 use anyhow::{Context, Result};
 use coilcal::calibrate;
 use coilcal::field::ModelKind;
-use coilcal::io::{self, CalibrationRow};
+use coilcal::io;
 use coilcal::jobs::currents;
 use coilcal::jobs::CoilModel;
 use coilcal::model::Model;
+use coilcal::types::CalibrationRow;
 use coilcal::Vec3;
 
 /// Whether to check that positions are metres and fields T/A (`--no-unit-check` turns it off).

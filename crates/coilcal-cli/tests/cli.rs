@@ -6,8 +6,9 @@ use std::collections::{BTreeSet, HashMap};
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
-use coilcal::io::{self, CalibrationRow};
+use coilcal::io;
 use coilcal::sim::lab::{self, CoilSet};
+use coilcal::types::CalibrationRow;
 use coilcal::Vec3;
 
 use crate::common;
@@ -898,7 +899,7 @@ fn outputs_are_byte_identical_whatever_the_thread_count() {
 
 #[test]
 fn lockin_recovers_the_responses_of_a_raw_recording() {
-    use coilcal::io::{Drive, Recording};
+    use coilcal::types::{Drive, Recording};
     use rand::Rng;
     let fs = 1000.0;
     let drives: Vec<Drive> = (0..3)
@@ -992,7 +993,8 @@ fn lockin_recovers_the_responses_of_a_raw_recording() {
 
 #[test]
 fn lockin_refuses_bad_recordings_naming_the_file_and_the_fault() {
-    use coilcal::io::{Drive, NpyDtype, NpyOrder, Recording};
+    use coilcal::io::{NpyDtype, NpyOrder};
+    use coilcal::types::{Drive, Recording};
     let dir = tempdir();
     let d = dir.path();
     let rec = Recording {

@@ -9,8 +9,9 @@
 use std::path::Path;
 
 use coilcal::compare::{self, Alignment, Record};
-use coilcal::io::{self, CalibrationRow};
+use coilcal::io;
 use coilcal::sim::paper::PaperConfig;
+use coilcal::types::CalibrationRow;
 
 use crate::common;
 use common::coilcal;
@@ -83,7 +84,7 @@ fn the_demos_paper_rows_are_the_single_coil_calibration_of_its_dataset() {
         line_frequency: Some(config.recording.line_frequency),
         ..Default::default()
     };
-    let parts: Vec<io::Responses> = [
+    let parts: Vec<coilcal::types::Responses> = [
         "opm_bx_coils",
         "opm_bx_excitations",
         "opm_by_coils",

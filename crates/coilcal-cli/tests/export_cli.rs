@@ -3,7 +3,8 @@
 
 use std::path::Path;
 
-use coilcal::io::{self, CalibrationRow};
+use coilcal::io;
+use coilcal::types::CalibrationRow;
 use coilcal::Vec3;
 
 use crate::common;

@@ -15,8 +15,9 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::sync::OnceLock;
 
-use coilcal::io::{self, CalibrationRow};
+use coilcal::io;
 use coilcal::sim::lab::{self, CoilSet};
+use coilcal::types::CalibrationRow;
 use coilcal::Vec3;
 
 // ------------------------------------------------------------------------------------------- helpers
@@ -1958,7 +1959,7 @@ fn writing_to_dev_full_reports_the_error_and_replaces_nothing() {
 
 #[test]
 fn lockin_never_writes_its_sidecars_over_the_recordings_own_files() {
-    use coilcal::io::{Drive, Recording};
+    use coilcal::types::{Drive, Recording};
     let fs = 1000.0;
     let n = 2000;
     let data = ndarray::Array2::from_shape_fn((1, n), |(_, k)| {

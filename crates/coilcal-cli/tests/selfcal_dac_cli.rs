@@ -93,7 +93,7 @@ fn current_sd_counts_the_dac_error_and_leaves_the_estimates() {
     let plain = io::read_calibration(&d.join("plain.tsv")).unwrap();
     let dac = io::read_calibration(&d.join("dac.tsv")).unwrap();
     let truth = io::read_calibration(&d.join("ds2/truth.tsv")).unwrap();
-    let fitted = |c: &&io::CalibrationRow| c.sd_pos > 0.0;
+    let fitted = |c: &&coilcal::types::CalibrationRow| c.sd_pos > 0.0;
     // The same estimates; the sd no longer carry the current errors' residual as if it were the
     // truncated fields' (seed 2022: median position sd 0.45 mm without, 0.11 mm with; RMS position
     // error 2.4 mm).
@@ -101,7 +101,7 @@ fn current_sd_counts_the_dac_error_and_leaves_the_estimates() {
         assert_eq!(p.position, q.position, "{}", p.channel);
         assert_eq!(p.gain, q.gain, "{}", p.channel);
     }
-    let med = |rows: &[io::CalibrationRow]| {
+    let med = |rows: &[coilcal::types::CalibrationRow]| {
         median(rows.iter().filter(fitted).map(|c| c.sd_pos).collect())
     };
     assert!(
@@ -112,7 +112,7 @@ fn current_sd_counts_the_dac_error_and_leaves_the_estimates() {
     );
     // Both sets of sd cover the errors within a factor of 3 at this one seed (RMS z per axis: 0.39
     // without, 2.3 with; over seeds, tests/selfcal_dac.rs).
-    let z = |rows: &[io::CalibrationRow]| {
+    let z = |rows: &[coilcal::types::CalibrationRow]| {
         let v: Vec<f64> = rows
             .iter()
             .filter(fitted)

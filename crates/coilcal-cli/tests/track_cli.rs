@@ -14,7 +14,7 @@ use common::coilcal;
 
 /// The lab, its fitted model, a 6 s moving recording and its trajectory, written to `dir`:
 /// `model.json`, `calibration.tsv` (the truth at t = 0), `motion.npy` + `.json`.
-fn setup(dir: &Path) -> (PaperLab, Trajectory, coilcal::io::raw::Recording) {
+fn setup(dir: &Path) -> (PaperLab, Trajectory, coilcal::types::Recording) {
     let mut config = PaperConfig {
         seed: 31,
         ..Default::default()

@@ -16,12 +16,12 @@ use coilcal::calibrate::scales::{calibrate_with_scales, ScaleParams};
 use coilcal::calibrate::{
     self, CalibrateParams, ChannelResult, DesignedTilt, FinalFit, FinalFitChoice, Status,
 };
-use coilcal::io::{ChannelInfo, Excitations, Responses};
 use coilcal::model::refine::{self, RefineParams, SensorPrior};
 use coilcal::model::{self, FitParams, Model};
 use coilcal::sim::acceptance::{self, design_excitations};
 use coilcal::sim::lab::{sensor_infos, TrueChannel};
 use coilcal::sim::paper::{PaperConfig, PaperLab};
+use coilcal::types::{ChannelInfo, Excitations, Responses};
 
 /// Sums over seeds of one set of channels (fluxgate or OPM) under one option.
 #[derive(Default, Clone, Copy)]

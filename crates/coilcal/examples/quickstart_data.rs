@@ -10,9 +10,10 @@
 use std::path::PathBuf;
 
 use coilcal::currents::{self, CurrentsParams};
-use coilcal::io::{self, CalibrationRow};
+use coilcal::io;
 use coilcal::model::{self, FitParams};
 use coilcal::sim::lab::{self, CoilSet};
+use coilcal::types::CalibrationRow;
 use coilcal::Vec3;
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {

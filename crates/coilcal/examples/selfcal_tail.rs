@@ -2,10 +2,10 @@
 //! per degree, against the geometric extrapolation of degrees 2..=lmax that the truncation term
 //! of `calibrate::selfcal` assumes. `cargo run --release -p coilcal --example selfcal_tail [SEED]`.
 
-use coilcal::io::Mapping;
 use coilcal::model::{self, FitParams};
 use coilcal::sim::lab;
 use coilcal::sim::paper::{PaperConfig, PaperLab};
+use coilcal::types::Mapping;
 use coilcal::vsh;
 use coilcal::Vec3;
 use rand::Rng;

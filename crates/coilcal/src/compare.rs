@@ -58,7 +58,7 @@ impl From<&crate::sim::lab::TrueChannel> for Record {
 impl Record {
     /// A channel's nominal geometry from channels.tsv (`x y z nx ny nz`: the CAD), or `None` where
     /// it has no nominal position (no gain, no status: it counts as ok).
-    pub fn nominal(c: &crate::io::ChannelInfo) -> Option<Record> {
+    pub fn nominal(c: &crate::types::ChannelInfo) -> Option<Record> {
         Some(Record {
             name: c.channel.clone(),
             position: c.nominal_position?,

@@ -51,8 +51,8 @@ pub struct CurrentsReport {
 impl CurrentsReport {
     /// The designs as the `excitations.tsv` record for the model's `coils`, every current multiplied
     /// by `scale` (the field is linear in the currents: 0.04 turns a 12.5 nT design into 0.5 nT).
-    pub fn excitations(&self, coils: &[String], scale: f64) -> crate::io::Excitations {
-        crate::io::Excitations {
+    pub fn excitations(&self, coils: &[String], scale: f64) -> crate::types::Excitations {
+        crate::types::Excitations {
             names: self.designs.iter().map(|d| d.name.clone()).collect(),
             coils: coils.to_vec(),
             currents: self

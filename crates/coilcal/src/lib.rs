@@ -57,6 +57,7 @@ pub mod model;
 pub mod num;
 pub mod sim;
 pub mod track;
+pub mod types;
 pub mod vsh;
 
 pub use error::{Error, Refused, Result};

@@ -179,9 +179,9 @@ use nalgebra::DMatrix;
 use ndarray::{s, Array2, ArrayView2, ShapeBuilder};
 use rayon::prelude::*;
 
-use crate::io::raw::{window_of, Drive, Recording};
-use crate::io::Responses;
 use crate::num::fmt_num;
+use crate::types::Responses;
+use crate::types::{window_of, Drive, Recording};
 use crate::{Error, Refused, Result};
 
 /// The most samples per block of the streamed fit (module doc): the rows of the phase-0 block design

@@ -173,9 +173,9 @@ use crate::align::{self, Similarity};
 use crate::calibrate::first_order::{self, FirstOrderParams, LowOrder, Virtual};
 use crate::calibrate::fit::{self, GroupProblem, LmParams, Observation};
 use crate::calibrate::Status;
-use crate::io::raw::Drive;
 use crate::lockin::{self, LockinOptions};
 use crate::model::Model;
+use crate::types::Drive;
 use crate::{Error, Mat3, Result, Vec3};
 
 /// Standard deviation (m/s) of the velocity when a [`Prior::Velocity`] filter starts: head movements

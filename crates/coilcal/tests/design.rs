@@ -280,7 +280,11 @@ fn greedy_placements_beat_random_ones() {
 
 /// RMS fluxgate-validation errors (position m, angle rad, relative gain) squared and summed over the
 /// channels, and their count, of the paper pipeline with the coil models fitted to `m`.
-fn validation_errors(lab: &PaperLab, m: &coilcal::io::Mapping, origin: Vec3) -> ([f64; 3], usize) {
+fn validation_errors(
+    lab: &PaperLab,
+    m: &coilcal::types::Mapping,
+    origin: Vec3,
+) -> ([f64; 3], usize) {
     let (model, _) = model::fit(
         m,
         &FitParams {

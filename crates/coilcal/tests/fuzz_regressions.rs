@@ -7,12 +7,12 @@ use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
-use coilcal::io::raw::Recording;
 use coilcal::io::{
     decode_text, model_text, parse_calibration, parse_channels, parse_dipoles, parse_excitations,
     parse_mapping, parse_model, parse_points, parse_recording, parse_responses, units, Table,
 };
 use coilcal::lockin::{lockin, LockinOptions, LockinResult};
+use coilcal::types::Recording;
 
 /// Splits a `raw_recording` fuzz input into (.npy bytes, JSON text), as `fuzz_targets/raw_recording.rs`
 /// does: a 2-byte little-endian length `n`, `n` bytes of JSON (decoded lossily), then the `.npy` bytes.

@@ -5,9 +5,8 @@
 
 use std::io::Write;
 
-use coilcal::io::raw::{
-    parse_recording, write_recording_as, Drive, GrowingReader, NpyDtype, NpyOrder, Recording,
-};
+use coilcal::io::raw::{parse_recording, write_recording_as, GrowingReader, NpyDtype, NpyOrder};
+use coilcal::types::{Drive, Recording};
 use ndarray::Array2;
 use rand::Rng;
 

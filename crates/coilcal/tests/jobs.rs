@@ -6,10 +6,10 @@ use std::f64::consts::TAU;
 
 use coilcal::compare::{Alignment, Record};
 use coilcal::dipole::{SensorChannel, Side};
-use coilcal::io::{Drive, Recording, Responses};
 use coilcal::jobs::localize::{self, Sensor, Status};
 use coilcal::jobs::{compare, currents, lockin};
 use coilcal::sim::paper::{PaperConfig, PaperLab};
+use coilcal::types::{Drive, Recording, Responses};
 use coilcal::{Error, Refused, Vec3};
 use ndarray::Array2;
 use rand::SeedableRng;

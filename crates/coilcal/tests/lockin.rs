@@ -6,10 +6,10 @@ use std::f64::consts::{FRAC_PI_2, PI, TAU};
 use std::path::{Path, PathBuf};
 
 use coilcal::io::raw::{
-    parse_recording, read_recording, write_recording, write_recording_as, Drive, NpyDtype,
-    NpyOrder, Recording,
+    parse_recording, read_recording, write_recording, write_recording_as, NpyDtype, NpyOrder,
 };
 use coilcal::lockin::{lockin, AmplitudeSlope, LockinOptions};
+use coilcal::types::{Drive, Recording};
 use coilcal::{Error, Refused};
 use ndarray::Array2;
 use rand::{Rng, SeedableRng};
@@ -109,11 +109,11 @@ fn truth3() -> Truth {
     }
 }
 
-fn value(r: &coilcal::io::Responses, c: usize, e: usize) -> f64 {
+fn value(r: &coilcal::types::Responses, c: usize, e: usize) -> f64 {
     r.values[c][e].unwrap()
 }
 
-fn sd(r: &coilcal::io::Responses, c: usize, e: usize) -> f64 {
+fn sd(r: &coilcal::types::Responses, c: usize, e: usize) -> f64 {
     r.sd.as_ref().unwrap()[c][e].unwrap()
 }
 
@@ -186,7 +186,7 @@ fn nuisance_terms_matter() {
         },
     )
     .unwrap();
-    let worst = |r: &coilcal::io::Responses| {
+    let worst = |r: &coilcal::types::Responses| {
         (0..3)
             .flat_map(|c| (0..6).map(move |e| (c, e)))
             .map(|(c, e)| ((value(r, c, e) - truth.gains[c][e]) / sd(&full.responses, c, e)).abs())

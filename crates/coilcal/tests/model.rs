@@ -1,9 +1,9 @@
 //! Coil-model fits (Eq. 4) and excitation design (Eq. 7) against known truth.
 
 use coilcal::currents::{self, CurrentsParams};
-use coilcal::io::Mapping;
 use coilcal::model::{self, FitParams, Model};
 use coilcal::sim::lab::{self, CoilSet};
+use coilcal::types::Mapping;
 use coilcal::vsh;
 use coilcal::{Error, Vec3};
 use nalgebra::DMatrix;

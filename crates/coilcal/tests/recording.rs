@@ -3,10 +3,10 @@
 //! multiplexed, with 1/f noise, mains, offsets and drift), the noise has the density it claims, and a
 //! moving array's recording follows its trajectory.
 
-use coilcal::io::raw::Drive;
 use coilcal::lockin::{fit_window, lockin, AmplitudeSlope, LockinOptions};
 use coilcal::sim::paper::{PaperConfig, PaperLab};
 use coilcal::sim::recording::{responses_at, synthesize, RigidPose, Source, Synthesized};
+use coilcal::types::Drive;
 
 fn lab(seed: u64) -> PaperLab {
     PaperLab::new(&PaperConfig {

@@ -2,12 +2,12 @@
 //! known: it moves the mapping's readings to their true poses, the models it fits calibrate the
 //! fluxgate and the OPMs better, and it does no harm when the placements are exact.
 
-use coilcal::io::Mapping;
 use coilcal::model::refine::{self, RefineParams, SensorPrior};
 use coilcal::model::{self, FitParams, Model};
 use coilcal::sim::acceptance;
 use coilcal::sim::lab::TrueChannel;
 use coilcal::sim::paper::{PaperConfig, PaperLab};
+use coilcal::types::Mapping;
 use coilcal::{Error, Vec3};
 
 /// The paper lab with placement errors of `size` mm and degrees (RMS); `clean`: no other error of

@@ -3,10 +3,10 @@
 
 use coilcal::calibrate::{self, CalibrateParams, ChannelResult, Status};
 use coilcal::currents::{self, CurrentsParams};
-use coilcal::io::{ChannelInfo, Excitations, Responses};
 use coilcal::model::{self, FitParams, Model};
 use coilcal::sim::lab::TrueChannel;
 use coilcal::sim::paper::{PaperConfig, PaperLab};
+use coilcal::types::{ChannelInfo, Excitations, Responses};
 
 fn design(model: &Model, positions: &[coilcal::Vec3], peak: f64) -> Excitations {
     let report = currents::design(

@@ -6,10 +6,11 @@ use anyhow::{Context, Result};
 use clap::ValueEnum;
 use coilcal::calibrate::{self, Stage, Start, Status};
 use coilcal::field::CoilField;
-use coilcal::io::{self, CalibrationRow};
+use coilcal::io;
 use coilcal::jobs::calibrate as job;
 use coilcal::jobs::CoilModel;
 use coilcal::num::fmt_num;
+use coilcal::types::CalibrationRow;
 use coilcal::{Refused, Vec3};
 
 use super::options::{library_word, non_negative};

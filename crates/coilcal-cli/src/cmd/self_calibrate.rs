@@ -7,9 +7,10 @@ use std::path::{Path, PathBuf};
 use anyhow::Result;
 use coilcal::calibrate::selfcal;
 use coilcal::calibrate::{self, Status};
-use coilcal::io::{self, CalibrationRow};
+use coilcal::io;
 use coilcal::jobs::self_calibrate as job;
 use coilcal::num::fmt_num;
+use coilcal::types::CalibrationRow;
 use coilcal::Refused;
 
 use super::scales;

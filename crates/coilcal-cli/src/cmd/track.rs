@@ -359,8 +359,8 @@ impl Trace {
 fn prepare(
     args: &TrackArgs,
     model: &coilcal::model::Model,
-    calibration: &[io::CalibrationRow],
-    (channels, drives, fs): (&[String], &[io::raw::Drive], f64),
+    calibration: &[coilcal::types::CalibrationRow],
+    (channels, drives, fs): (&[String], &[coilcal::types::Drive], f64),
     context: Option<String>,
 ) -> Result<job::Prepared> {
     let prepared = job::prepare(model, calibration, channels, drives, fs)
@@ -508,7 +508,7 @@ fn track(args: TrackArgs) -> Result<()> {
 fn follow(
     args: &TrackArgs,
     model: &coilcal::model::Model,
-    calibration: &[io::CalibrationRow],
+    calibration: &[coilcal::types::CalibrationRow],
     options: &job::Options,
     tx: &mut io::Outputs,
 ) -> Result<(f64, Trace, job::Tally)> {

@@ -79,7 +79,7 @@ pub fn demo_halo(seed: Option<u64>, output: &Path) -> Result<()> {
         }
         stages.push(errors);
         let nn = n.max(1) as f64;
-        let calib: Vec<io::CalibrationRow> = res.iter().map(calibration_row).collect();
+        let calib: Vec<coilcal::types::CalibrationRow> = res.iter().map(calibration_row).collect();
         tx.stage_calibration(&output.join(format!("calibration_{label}.tsv")), &calib)?;
         // The phantom dipoles localized with this calibration's geometry.
         let sensors: Vec<coilcal::dipole::SensorChannel> = res

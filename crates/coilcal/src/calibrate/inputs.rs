@@ -5,7 +5,7 @@ use std::collections::{HashMap, HashSet};
 
 use super::{Channel, Excitation, Nominal, Response};
 use crate::field::CoilField;
-use crate::io::{ChannelInfo, Excitations, Responses};
+use crate::types::{ChannelInfo, Excitations, Responses};
 use crate::Error;
 
 /// The calibration's inputs and the warnings met while assembling them.

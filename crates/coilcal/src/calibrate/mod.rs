@@ -62,6 +62,7 @@ use rayon::prelude::*;
 
 use crate::field::CoilField;
 use crate::model::ModelError;
+use crate::types::CalibrationRow;
 use crate::Vec3;
 use fit::{GroupProblem, Observation, TiltSpec};
 
@@ -418,6 +419,24 @@ pub struct ChannelResult {
     pub tilt: TiltOutcome,
     /// Which responses its full fit used, and why ([`CalibrateParams::final_fit`]).
     pub final_fit: FinalFitChoice,
+}
+
+impl From<&ChannelResult> for CalibrationRow {
+    /// The calibration.tsv row of a channel's result.
+    fn from(r: &ChannelResult) -> Self {
+        CalibrationRow {
+            channel: r.channel.clone(),
+            sensor: r.sensor.clone(),
+            position: r.position,
+            axis: r.axis(),
+            gain: r.gain(),
+            sd_pos: r.sd_pos,
+            sd_angle: r.sd_angle,
+            sd_gain: r.sd_gain,
+            rel_residual: r.rel_residual,
+            status: r.status.as_str().to_string(),
+        }
+    }
 }
 
 /// Adds the coil models' frame-scale uncertainty to every result's position sd: the frame a mapping

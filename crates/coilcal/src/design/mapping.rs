@@ -29,7 +29,7 @@
 
 use nalgebra::DMatrix;
 
-use crate::io::Mapping;
+use crate::types::Mapping;
 use crate::vsh::Basis;
 use crate::{Error, Vec3};
 

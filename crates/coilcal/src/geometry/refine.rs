@@ -43,7 +43,7 @@ use nalgebra::{DMatrix, DVector, Dyn};
 use super::{Coil, GeometricModel, Pose};
 use crate::calibrate::fit::{self, LmParams};
 use crate::field::CoilField;
-use crate::io::Mapping;
+use crate::types::Mapping;
 use crate::{Error, Vec3};
 
 /// Length unit of the translation parameters (m).

@@ -8,24 +8,8 @@ use super::tsv::{read_text, Table};
 use super::FileError;
 use super::Outputs;
 use crate::num::fmt_num;
+use crate::types::DipoleRow;
 use crate::Vec3;
-
-/// One localized (or true) source.
-#[derive(Clone, Debug, PartialEq)]
-pub struct DipoleRow {
-    /// Source name, as in phantom.tsv.
-    pub source: String,
-    /// Position (m).
-    pub position: Vec3,
-    /// Moment (A m²).
-    pub moment: Vec3,
-    /// Goodness of fit, 1 − ‖y − ŷ‖²/‖y‖².
-    pub gof: f64,
-    /// One-sigma position uncertainty (m), NaN if unknown.
-    pub sd_pos: f64,
-    /// `ok`, or why the position is not to be trusted (docs/FORMATS.md).
-    pub status: String,
-}
 
 /// Writes dipoles.tsv (NaN as n/a).
 pub fn write_dipoles(path: &Path, rows: &[DipoleRow]) -> Result<(), FileError> {

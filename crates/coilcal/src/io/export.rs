@@ -27,28 +27,10 @@ use std::collections::HashMap;
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
-use super::{CalibrationRow, DipoleRow, FileError, Outputs, Table};
-use crate::calibrate::ChannelResult;
+use super::{FileError, Outputs, Table};
 use crate::num::fmt_num;
+use crate::types::{CalibrationRow, DipoleRow};
 use crate::Vec3;
-
-impl From<&ChannelResult> for CalibrationRow {
-    /// The calibration.tsv row of a channel's result.
-    fn from(r: &ChannelResult) -> Self {
-        CalibrationRow {
-            channel: r.channel.clone(),
-            sensor: r.sensor.clone(),
-            position: r.position,
-            axis: r.axis(),
-            gain: r.gain(),
-            sd_pos: r.sd_pos,
-            sd_angle: r.sd_angle,
-            sd_gain: r.sd_gain,
-            rel_residual: r.rel_residual,
-            status: r.status.as_str().to_string(),
-        }
-    }
-}
 
 /// The length unit of exported positions.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]

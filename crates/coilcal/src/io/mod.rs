@@ -34,7 +34,7 @@ pub use atomic::{
     file_id, live_temporaries, remove_temporaries, same_file, write_atomic, FileId, Outputs,
     Staging,
 };
-pub use dipoles::{parse_dipoles, read_dipoles, write_dipoles, DipoleRow};
+pub use dipoles::{parse_dipoles, read_dipoles, write_dipoles};
 pub use geometry_json::{
     geometry_text, parse_geometry, read_geometry, sniff_model_kind, write_geometry, CoilFitInfo,
     GeometryFile, GEOMETRY_FORMAT,
@@ -44,15 +44,13 @@ pub use model_json::{
     ModelRefinementInfo, MODEL_BASIS, MODEL_FORMAT,
 };
 pub use raw::{
-    parse_recording, read_recording, write_recording, write_recording_as, Drive, NpyDtype,
-    NpyOrder, Recording,
+    parse_recording, read_recording, write_recording, write_recording_as, NpyDtype, NpyOrder,
 };
 pub use tables::{
     parse_calibration, parse_channels, parse_excitations, parse_mapping, parse_points,
     parse_responses, read_calibration, read_channels, read_excitations, read_mapping, read_points,
     read_responses, renormalised, sidecar_path, write_calibration, write_channels,
-    write_excitations, write_mapping, write_responses, CalibrationRow, ChannelInfo, Excitations,
-    Mapping, Responses,
+    write_excitations, write_mapping, write_responses,
 };
 pub(crate) use tsv::read_text;
 pub use tsv::{decode_text, write_table, Row, Table, TableWriter};

@@ -12,82 +12,13 @@
 //! lasts `samples / sampling_frequency` seconds, and a drive's window holds the samples with
 //! `start ≤ t < stop` ([`Recording::window`]).
 
-use std::ops::Range;
 use std::path::{Path, PathBuf};
 
 use ndarray::Array2;
 use serde_json::Value;
 
 use super::{FileError, Outputs};
-
-/// One coil drive: the current `amplitude · sin(2π·frequency·t + phase)` (A) between `start` and `stop` (s).
-#[derive(Debug, Clone, PartialEq)]
-pub struct Drive {
-    /// The excitation's name (a name from `excitations.tsv` or a coil name); a column of `responses.tsv`.
-    pub name: String,
-    /// Start of the drive (s, from the first sample), ≥ 0.
-    pub start: f64,
-    /// End of the drive (s, from the first sample), > `start`, at most the recording's duration.
-    pub stop: f64,
-    /// Drive frequency (Hz), > 0 and below the Nyquist frequency.
-    pub frequency: f64,
-    /// Peak current (A), non-zero; the response is the in-phase output amplitude divided by it.
-    pub amplitude: f64,
-    /// Phase of the drive current (rad) at t = 0.
-    pub phase: f64,
-}
-
-/// A raw recording: `NAME.npy` with its `NAME.json` sidecar.
-#[derive(Debug, Clone, PartialEq)]
-pub struct Recording {
-    /// Sampling frequency (Hz), > 0.
-    pub sampling_frequency: f64,
-    /// Channel names, one per row of `data`, unique.
-    pub channels: Vec<String>,
-    /// The coil drives, in file order; names unique.
-    pub excitations: Vec<Drive>,
-    /// The samples (V), channels × samples, standard (row-major) layout when read from a file.
-    pub data: Array2<f64>,
-}
-
-impl Recording {
-    /// Number of samples per channel.
-    pub fn n_samples(&self) -> usize {
-        self.data.ncols()
-    }
-
-    /// Duration (s): samples / sampling frequency.
-    pub fn duration(&self) -> f64 {
-        self.n_samples() as f64 / self.sampling_frequency
-    }
-
-    /// Time of sample `i` (s).
-    pub fn time(&self, i: usize) -> f64 {
-        i as f64 / self.sampling_frequency
-    }
-
-    /// The samples of a drive's window: indices `i` with `start ≤ i / fs < stop`, clipped to the recording
-    /// (a tolerance of 10⁻⁶ sample absorbs rounding in `start · fs`).
-    pub fn window(&self, d: &Drive) -> Range<usize> {
-        window_of(d, self.sampling_frequency, self.n_samples())
-    }
-}
-
-pub(crate) fn window_of(d: &Drive, fs: f64, n: usize) -> Range<usize> {
-    let idx = |t: f64| -> usize {
-        let x = (t * fs - 1e-6).ceil();
-        if x.is_nan() || x <= 0.0 {
-            0
-        } else if x >= n as f64 {
-            n
-        } else {
-            x as usize
-        }
-    };
-    let a = idx(d.start);
-    let b = idx(d.stop).max(a);
-    a..b
-}
+use crate::types::{window_of, Drive, Recording};
 
 /// The sidecar of `NAME.npy`: `NAME.json` in the same folder.
 pub fn sidecar_json(npy: &Path) -> PathBuf {

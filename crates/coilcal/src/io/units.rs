@@ -11,7 +11,8 @@
 
 use std::path::Path;
 
-use super::{FileError, Mapping};
+use super::FileError;
+use crate::types::Mapping;
 use crate::Vec3;
 
 /// The command-line flag that skips these checks, quoted in the hints.

@@ -25,8 +25,8 @@ use crate::calibrate::{
     self, Assembled, CalibrateParams, ChannelResult, DesignedTilt, FinalFit, RobustParams, Stage,
     Status,
 };
-use crate::io::raw::Drive;
-use crate::io::{CalibrationRow, ChannelInfo, Excitations, Responses};
+use crate::types::Drive;
+use crate::types::{CalibrationRow, ChannelInfo, Excitations, Responses};
 use crate::{model, Refused, Result};
 
 /// What is calibrated.

@@ -14,8 +14,9 @@
 use std::path::Path;
 
 use crate::currents::{self, CurrentsParams, CurrentsReport};
-use crate::io::{self, Excitations};
+use crate::io;
 use crate::model::Model;
+use crate::types::Excitations;
 use crate::{Result, Vec3};
 
 /// Where the peak field is taken.

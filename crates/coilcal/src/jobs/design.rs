@@ -13,8 +13,8 @@
 use crate::calibrate::Excitation;
 use crate::design::{self, Candidate, DesignChannel, Prediction, Suggestion};
 use crate::field::CoilField;
-use crate::io::Excitations;
 use crate::model::Model;
+use crate::types::Excitations;
 use crate::{Refused, Result, Vec3};
 
 /// Where the channels are.

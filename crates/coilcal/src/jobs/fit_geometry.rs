@@ -12,7 +12,8 @@ use std::path::Path;
 
 use crate::geometry::refine::{self, CoilRefinement, RefineParams, RefineStatus};
 use crate::geometry::GeometricModel;
-use crate::io::{CoilFitInfo, GeometryFile, Mapping};
+use crate::io::{CoilFitInfo, GeometryFile};
+use crate::types::Mapping;
 use crate::{Refused, Result};
 
 /// What is refined.

@@ -29,7 +29,8 @@ use std::path::Path;
 use rayon::prelude::*;
 
 use crate::dipole::{self, Candidate, DipoleFit, DipoleParams, SearchRegion, SensorChannel, Side};
-use crate::io::{self, DipoleRow, Responses};
+use crate::io;
+use crate::types::{DipoleRow, Responses};
 use crate::{Error, Refused, Result, Vec3};
 
 /// A sensor channel with its name.

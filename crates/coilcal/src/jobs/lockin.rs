@@ -15,9 +15,9 @@
 
 use std::fmt;
 
-use crate::io::Recording;
 use crate::lockin::{self, AmplitudeSlope, LockinOptions, LockinResult};
 use crate::num::fmt_num;
+use crate::types::Recording;
 use crate::{Refused, Result};
 
 /// What is detected.

@@ -19,13 +19,13 @@
 use ndarray::ArrayView2;
 
 use crate::calibrate::Status;
-use crate::io::raw::{Drive, Recording};
-use crate::io::CalibrationRow;
 use crate::lockin::LockinOptions;
 use crate::model::Model;
 use crate::track::{
     self, HeadPosition, Prior, Session, StartChannel, Step, TrackParams, Tracker, Update, Windowing,
 };
+use crate::types::CalibrationRow;
+use crate::types::{Drive, Recording};
 use crate::{Refused, Result};
 
 /// How the array is tracked. The defaults: 1 s windows every 0.1 s, LM updates, no motion prior,

@@ -16,10 +16,10 @@ use crate::align::umeyama;
 use crate::calibrate::scales::{calibrate_with_scales, CoilScale, ScaleParams};
 use crate::calibrate::{self, CalibrateParams, Status};
 use crate::currents::{self, CurrentsParams};
-use crate::io::{ChannelInfo, Excitations, Mapping, Responses};
 use crate::model::Model;
 use crate::sim::lab::{sensor_infos, TrueChannel};
 use crate::sim::paper::{PaperConfig, PaperLab};
+use crate::types::{ChannelInfo, Excitations, Mapping, Responses};
 use crate::{Error, Vec3};
 
 /// RMS position errors of one set of calibrated channels against their truth.

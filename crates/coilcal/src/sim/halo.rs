@@ -25,7 +25,8 @@ use std::path::Path;
 use super::biot_savart::{Dipole, FieldSource, Superposition};
 use super::lab::{self, CoilSet, TrueChannel};
 use crate::geometry::{Coil, Element, GeometricModel, Pose, Region};
-use crate::io::{ChannelInfo, GeometryFile, Mapping, Outputs, Responses};
+use crate::io::{GeometryFile, Outputs};
+use crate::types::{ChannelInfo, Mapping, Responses};
 use crate::{Error, Vec3};
 
 /// The parameters of the simulated helmet (module doc).

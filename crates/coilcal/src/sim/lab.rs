@@ -12,8 +12,8 @@ use rand_distr::{Distribution, Normal};
 use super::biot_savart::{CircularLoop, FieldSource, Polyline, Superposition};
 use crate::calibrate::Excitation;
 use crate::currents::{self, CurrentsParams};
-use crate::io::{ChannelInfo, Excitations, Mapping, Responses};
 use crate::model::Model;
+use crate::types::{ChannelInfo, Excitations, Mapping, Responses};
 use crate::vsh;
 use crate::{Error, Mat3, Vec3};
 

@@ -144,8 +144,9 @@ use serde::{Deserialize, Serialize};
 use super::biot_savart::{Dipole, FieldSource, Polyline, Superposition};
 use super::lab::{CoilSet, TrueChannel};
 use crate::error::FileError;
-use crate::io::{CalibrationRow, ChannelInfo, Excitations, Mapping, Outputs, Responses};
+use crate::io::Outputs;
 use crate::num::fmt_num;
+use crate::types::{CalibrationRow, ChannelInfo, Excitations, Mapping, Responses};
 use crate::{Error, Mat3, Vec3};
 
 // ------------------------------------------------------------------------------------------ config

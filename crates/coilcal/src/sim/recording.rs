@@ -65,9 +65,11 @@ use super::biot_savart::{Dipole, FieldSource};
 use super::lab::TrueChannel;
 use super::paper::{stream, DriveConfig, PaperLab};
 use crate::error::FileError;
-use crate::io::raw::{window_of, Drive, NpyDtype, NpyOrder, Recording};
-use crate::io::{Excitations, Outputs};
+use crate::io::raw::{NpyDtype, NpyOrder};
+use crate::io::Outputs;
 use crate::num::fmt_num;
+use crate::types::Excitations;
+use crate::types::{window_of, Drive, Recording};
 use crate::{Error, Vec3};
 
 /// Interval of the knots at which a moving array's couplings are evaluated (s).

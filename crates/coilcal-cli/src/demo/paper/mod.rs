@@ -15,11 +15,12 @@ use coilcal::calibrate::{
 use coilcal::compare::{self, Alignment, Comparison, Record};
 use coilcal::currents::{self, CurrentsParams, CurrentsReport};
 use coilcal::dipole::{self, DipoleParams, SensorChannel};
-use coilcal::io::{self, Excitations, ModelRefinementInfo};
+use coilcal::io::{self, ModelRefinementInfo};
 use coilcal::model::{self, FitParams, FitReport, Model};
 use coilcal::sim::lab::TrueChannel;
 use coilcal::sim::paper::{PaperConfig, PaperLab};
 use coilcal::sim::recording::Synthesized;
+use coilcal::types::Excitations;
 use coilcal::Vec3;
 use indicatif::{ProgressBar, ProgressStyle};
 
@@ -91,8 +92,8 @@ struct Opm {
 /// geometry, and the errors of each geometry's dipoles.
 struct Phantom {
     phantom_recordings: Vec<(String, Synthesized)>,
-    dip_cal: Vec<io::DipoleRow>,
-    dip_cad: Vec<io::DipoleRow>,
+    dip_cal: Vec<coilcal::types::DipoleRow>,
+    dip_cad: Vec<coilcal::types::DipoleRow>,
     ph_cal: Comparison,
     ph_cad: Comparison,
     ph_cal_raw: Comparison,
@@ -519,7 +520,7 @@ impl Demo<'_> {
         tx.stage_dipoles(&out.join("dipoles.tsv"), &dip_cal)?;
         tx.stage_dipoles(&out.join("dipoles_cad.tsv"), &dip_cad)?;
         tx.stage_dipoles(&out.join("dipoles_separate.tsv"), &dip_sep)?;
-        let dip_records = |rows: &[io::DipoleRow]| -> Vec<Record> {
+        let dip_records = |rows: &[coilcal::types::DipoleRow]| -> Vec<Record> {
             rows.iter()
                 .map(|d| Record {
                     name: d.source.clone(),
@@ -660,7 +661,7 @@ fn localize_sources(
     sources: &[String],
     data: &[Vec<f64>],
     region: dipole::SearchRegion,
-) -> Result<Vec<io::DipoleRow>> {
+) -> Result<Vec<coilcal::types::DipoleRow>> {
     let mask: Vec<bool> = geometry.iter().map(Option::is_some).collect();
     let channels: Vec<SensorChannel> = geometry
         .iter()
@@ -679,7 +680,7 @@ fn localize_sources(
         .map(|(s, name)| {
             let y: Vec<f64> = data.iter().map(|row| row[s]).collect();
             let fit = dipole::localize(&channels, &y, &params)?;
-            Ok(io::DipoleRow {
+            Ok(coilcal::types::DipoleRow {
                 source: name.clone(),
                 position: fit.position,
                 moment: fit.moment,
@@ -723,7 +724,7 @@ fn truth_records(truth: &[TrueChannel]) -> Vec<Record> {
 /// Calibration inputs for `responses`, restricted to the excitations `keep` accepts.
 fn channels_for(
     model: &Model,
-    responses: &io::Responses,
+    responses: &coilcal::types::Responses,
     excitations: &Excitations,
     keep: impl Fn(&str) -> bool,
     start: Option<&[ChannelResult]>,
@@ -748,7 +749,7 @@ fn channels_for(
 fn lock_in(
     recordings: &[(String, coilcal::sim::recording::Synthesized)],
     line: f64,
-) -> Result<io::Responses> {
+) -> Result<coilcal::types::Responses> {
     let opts = coilcal::lockin::LockinOptions {
         line_frequency: Some(line),
         ..Default::default()
@@ -776,7 +777,7 @@ fn stage_calibration(
     if let Some((sd, centre)) = frame {
         calibrate::add_frame_scale(&mut results, sd, &centre);
     }
-    let rows: Vec<io::CalibrationRow> = results.iter().map(calibration_row).collect();
+    let rows: Vec<coilcal::types::CalibrationRow> = results.iter().map(calibration_row).collect();
     tx.stage_calibration(path, &rows)?;
     Ok(())
 }

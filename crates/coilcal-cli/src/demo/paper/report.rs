@@ -5,7 +5,6 @@ use std::path::PathBuf;
 use anyhow::{Context, Result};
 use coilcal::calibrate::ChannelResult;
 use coilcal::compare::Comparison;
-use coilcal::io;
 use coilcal::vsh;
 
 use super::{Demo, Drives, Fluxgate, Models, Opm, Phantom, Progress};
@@ -147,7 +146,7 @@ impl Demo<'_> {
             },
         )?;
         figs.push((f5[1].clone(), "OPM geometry: calibrated by the paper's pipeline (single coils last; joint and separate fits, aligned rigidly to the CAD) against the CAD model, and the distances between the joint positions and the CAD (paper Fig. 5).".to_string()));
-        let d3 = |rows: &[io::DipoleRow]| -> Vec<Dipole3d> {
+        let d3 = |rows: &[coilcal::types::DipoleRow]| -> Vec<Dipole3d> {
             rows.iter()
                 .map(|d| Dipole3d {
                     position: to3(&d.position),

@@ -1,0 +1,194 @@
+//! The domain types: the records that the file formats of `FORMATS.md` hold ([`crate::io`] reads
+//! and writes them) and that the methods take and give: a mapping, excitations, responses,
+//! channels, calibration and dipole rows, raw recordings and their drives.
+
+use std::ops::Range;
+
+use ndarray::Array2;
+
+use crate::Vec3;
+
+/// `mapping.tsv`: readings of a reference magnetometer, one per row.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Mapping {
+    /// Position of each reading (m).
+    pub positions: Vec<Vec3>,
+    /// Sensitive axis of each reading, renormalised to unit length.
+    pub axes: Vec<Vec3>,
+    /// The `placement` column, if present.
+    pub placements: Option<Vec<String>>,
+    /// Coil names: all other columns, in file order.
+    pub coils: Vec<String>,
+    /// `values[reading][coil]`: field along the axis per ampere in the coil (T/A).
+    pub values: Vec<Vec<f64>>,
+}
+
+impl Mapping {
+    /// The readings `rows` (indices, in the order given) as a mapping of their own.
+    pub fn readings(&self, rows: &[usize]) -> Mapping {
+        Mapping {
+            positions: rows.iter().map(|&k| self.positions[k]).collect(),
+            axes: rows.iter().map(|&k| self.axes[k]).collect(),
+            placements: self
+                .placements
+                .as_ref()
+                .map(|p| rows.iter().map(|&k| p[k].clone()).collect()),
+            coils: self.coils.clone(),
+            values: rows.iter().map(|&k| self.values[k].clone()).collect(),
+        }
+    }
+}
+
+/// `excitations.tsv`: named current patterns.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Excitations {
+    /// Excitation names (unique).
+    pub names: Vec<String>,
+    /// Coil names: all columns other than `excitation`, in file order.
+    pub coils: Vec<String>,
+    /// `currents[excitation][coil]` (A).
+    pub currents: Vec<Vec<f64>>,
+}
+
+/// `responses.tsv` and, optionally, its `_sd` sidecar.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Responses {
+    /// Channel names (unique).
+    pub channels: Vec<String>,
+    /// Excitation names: all columns other than `channel`, in file order.
+    pub excitations: Vec<String>,
+    /// `values[channel][excitation]` (V, or V/A for a coil name); `None` is `n/a`.
+    pub values: Vec<Vec<Option<f64>>>,
+    /// One-sigma standard errors in the same layout, from `NAME_sd.tsv`; each > 0 or `None`.
+    pub sd: Option<Vec<Vec<Option<f64>>>>,
+}
+
+/// One row of `channels.tsv`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ChannelInfo {
+    /// Channel name, as in `responses.tsv`.
+    pub channel: String,
+    /// Channels sharing a sensor share one position in a joint fit.
+    pub sensor: Option<String>,
+    /// Nominal (CAD) position (m).
+    pub nominal_position: Option<Vec3>,
+    /// Nominal sensitive axis, renormalised to unit length.
+    pub nominal_axis: Option<Vec3>,
+    /// `status` is `bad`: exclude the channel.
+    pub bad: bool,
+    /// The measurement session of the channel's single-coil responses (`session`; `None` when
+    /// absent or `n/a`): channels of one session share each coil's current
+    /// ([`crate::calibrate::scales`]).
+    pub session: Option<String>,
+}
+
+/// One row of `calibration.tsv`. NaN fields are written as `n/a` and read back as NaN.
+#[derive(Debug, Clone, PartialEq)]
+pub struct CalibrationRow {
+    /// Channel name.
+    pub channel: String,
+    /// Sensor name (the channel name if the file has none).
+    pub sensor: String,
+    /// Estimated position (m).
+    pub position: Vec3,
+    /// Estimated sensitive axis (unit vector).
+    pub axis: Vec3,
+    /// Estimated gain (V/T).
+    pub gain: f64,
+    /// One-sigma position uncertainty (m, RMS over axes).
+    pub sd_pos: f64,
+    /// One-sigma axis uncertainty (rad).
+    pub sd_angle: f64,
+    /// One-sigma relative gain uncertainty.
+    pub sd_gain: f64,
+    /// ‖y − ŷ‖ / ‖y‖ of the final fit.
+    pub rel_residual: f64,
+    /// `ok`, or a word saying what went wrong.
+    pub status: String,
+}
+
+/// One localized (or true) source.
+#[derive(Clone, Debug, PartialEq)]
+pub struct DipoleRow {
+    /// Source name, as in phantom.tsv.
+    pub source: String,
+    /// Position (m).
+    pub position: Vec3,
+    /// Moment (A m²).
+    pub moment: Vec3,
+    /// Goodness of fit, 1 − ‖y − ŷ‖²/‖y‖².
+    pub gof: f64,
+    /// One-sigma position uncertainty (m), NaN if unknown.
+    pub sd_pos: f64,
+    /// `ok`, or why the position is not to be trusted (docs/FORMATS.md).
+    pub status: String,
+}
+
+/// One coil drive: the current `amplitude · sin(2π·frequency·t + phase)` (A) between `start` and `stop` (s).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Drive {
+    /// The excitation's name (a name from `excitations.tsv` or a coil name); a column of `responses.tsv`.
+    pub name: String,
+    /// Start of the drive (s, from the first sample), ≥ 0.
+    pub start: f64,
+    /// End of the drive (s, from the first sample), > `start`, at most the recording's duration.
+    pub stop: f64,
+    /// Drive frequency (Hz), > 0 and below the Nyquist frequency.
+    pub frequency: f64,
+    /// Peak current (A), non-zero; the response is the in-phase output amplitude divided by it.
+    pub amplitude: f64,
+    /// Phase of the drive current (rad) at t = 0.
+    pub phase: f64,
+}
+
+/// A raw recording: `NAME.npy` with its `NAME.json` sidecar.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Recording {
+    /// Sampling frequency (Hz), > 0.
+    pub sampling_frequency: f64,
+    /// Channel names, one per row of `data`, unique.
+    pub channels: Vec<String>,
+    /// The coil drives, in file order; names unique.
+    pub excitations: Vec<Drive>,
+    /// The samples (V), channels × samples, standard (row-major) layout when read from a file.
+    pub data: Array2<f64>,
+}
+
+impl Recording {
+    /// Number of samples per channel.
+    pub fn n_samples(&self) -> usize {
+        self.data.ncols()
+    }
+
+    /// Duration (s): samples / sampling frequency.
+    pub fn duration(&self) -> f64 {
+        self.n_samples() as f64 / self.sampling_frequency
+    }
+
+    /// Time of sample `i` (s).
+    pub fn time(&self, i: usize) -> f64 {
+        i as f64 / self.sampling_frequency
+    }
+
+    /// The samples of a drive's window: indices `i` with `start ≤ i / fs < stop`, clipped to the recording
+    /// (a tolerance of 10⁻⁶ sample absorbs rounding in `start · fs`).
+    pub fn window(&self, d: &Drive) -> Range<usize> {
+        window_of(d, self.sampling_frequency, self.n_samples())
+    }
+}
+
+pub(crate) fn window_of(d: &Drive, fs: f64, n: usize) -> Range<usize> {
+    let idx = |t: f64| -> usize {
+        let x = (t * fs - 1e-6).ceil();
+        if x.is_nan() || x <= 0.0 {
+            0
+        } else if x >= n as f64 {
+            n
+        } else {
+            x as usize
+        }
+    };
+    let a = idx(d.start);
+    let b = idx(d.stop).max(a);
+    a..b
+}
