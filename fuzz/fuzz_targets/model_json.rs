@@ -4,7 +4,8 @@
 
 use std::path::Path;
 
-use coilcal::io::{model_text, parse_model, ModelFile};
+use coilcal::io::{model_text, parse_model};
+use coilcal::types::ModelFile;
 use libfuzzer_sys::fuzz_target;
 
 fn bits(m: &ModelFile) -> Vec<u64> {

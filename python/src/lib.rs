@@ -20,10 +20,11 @@ use pyo3::types::{PyDict, PyList};
 
 use coilcal::calibrate::{self, Stage};
 use coilcal::error::FileError;
+use coilcal::io;
 use coilcal::io::export::{self as export, Fiducials, LengthUnit, MatchKind, RecordingChannel};
-use coilcal::io::{self, ModelFile};
 use coilcal::jobs::{self, CoilModel, Words};
 use coilcal::model;
+use coilcal::types::ModelFile;
 use coilcal::types::{CalibrationRow, ChannelInfo, Excitations, Responses};
 use coilcal::{Error, Refused, Vec3};
 

@@ -1,10 +1,12 @@
 //! The domain types: the records that the file formats of `FORMATS.md` hold ([`crate::io`] reads
 //! and writes them) and that the methods take and give: a mapping, excitations, responses,
-//! channels, calibration and dipole rows, raw recordings and their drives.
+//! channels, calibration and dipole rows, raw recordings and their drives, and the record of a
+//! `model.json`.
 
 use std::ops::Range;
 
 use ndarray::Array2;
+use serde::{Deserialize, Serialize};
 
 use crate::Vec3;
 
@@ -191,4 +193,98 @@ pub(crate) fn window_of(d: &Drive, fs: f64, n: usize) -> Range<usize> {
     let a = idx(d.start);
     let b = idx(d.stop).max(a);
     a..b
+}
+
+/// The `format` string of the model files this version reads and writes.
+pub const MODEL_FORMAT: &str = "coilcal-model/1";
+/// The `basis` string: regular VSH, bfieldtools "energy" normalisation, R = 1 m.
+pub const MODEL_BASIS: &str = "vsh-regular-bfieldtools-energy";
+
+/// `model.json`, exactly the `FORMATS.md` layout.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ModelFile {
+    /// [`MODEL_FORMAT`].
+    pub format: String,
+    /// [`MODEL_BASIS`].
+    pub basis: String,
+    /// Expansion origin in the mapping frame (m).
+    pub origin: [f64; 3],
+    /// Highest degree l.
+    pub lmax: usize,
+    /// Coil names, in coil order.
+    pub coils: Vec<String>,
+    /// `coefficients[k][coil]`, k = l² − 1 + (m + l), per ampere; `lmax·(lmax+2)` rows.
+    pub coefficients: Vec<Vec<f64>>,
+    /// Fit statistics.
+    pub fit: ModelFitInfo,
+}
+
+/// The `fit` object of `model.json`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ModelFitInfo {
+    /// Normalised RMS error of each coil's fit (one per coil; NaN is written as `null`).
+    pub nrmse: Vec<f64>,
+    /// Number of mapping readings used.
+    pub points: usize,
+    /// Radius (m) of the region the mapping covered, if recorded.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub reference_radius: Option<f64>,
+    /// Condition number of the least-squares problem, if recorded.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub condition: Option<f64>,
+    /// The models' error estimate (`crate::model::ModelError`), if recorded.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub error: Option<ModelErrorInfo>,
+    /// The placement refinement the model was fitted after (`crate::model::refine`), if any.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub refinement: Option<ModelRefinementInfo>,
+}
+
+/// The `fit.refinement` object of `model.json`: a record of the placement refinement (the model's
+/// coefficients already are those at the corrected poses; nothing here is needed to use it).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ModelRefinementInfo {
+    /// Number of placements refined.
+    pub placements: usize,
+    /// Prior sd of a correction's translation (m, per axis) and rotation (rad, per axis).
+    pub prior_position: f64,
+    /// See `prior_position`.
+    pub prior_angle: f64,
+    /// The placement held at its nominal pose, or `null` for the mean-zero gauge.
+    pub reference: Option<String>,
+    /// RMS translation (m, 3-D length) and rotation (rad) of the corrections.
+    pub rms_translation: f64,
+    /// See `rms_translation`.
+    pub rms_rotation: f64,
+    /// Relative sd of the frame's scale, which the readings cannot tell (the placements' net
+    /// dilation against the nominal jig, for translation errors of the prior's size); `null` when
+    /// not recorded (models written before it was).
+    #[serde(default)]
+    pub scale_sd: Option<f64>,
+    /// The centre of that dilation (m): the placements' mean nominal centre; `null` when not
+    /// recorded.
+    #[serde(default)]
+    pub scale_centre: Option<[f64; 3]>,
+    /// Per coil, the nRMSE of the fit at the nominal poses (`fit.nrmse` is the one after).
+    pub nrmse_before: Vec<f64>,
+    /// Pooled held-out nRMSE (placements held out, predicted at their nominal poses) without and
+    /// with refinement; `null` when not computed.
+    pub cv_nrmse_before: Option<f64>,
+    /// See `cv_nrmse_before`.
+    pub cv_nrmse_after: Option<f64>,
+    /// Pose directions whose data information is below the prior's.
+    pub prior_dominated: usize,
+}
+
+/// The `fit.error` object of `model.json`: what the mapping says about the models' own errors.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ModelErrorInfo {
+    /// C, coils × coils: covariance of the coils' model errors per field component ((T/A)²).
+    pub covariance: Vec<Vec<f64>>,
+    /// G = (SᵀS)⁻¹, K × K, in coefficient units.
+    pub gram_inverse: Vec<Vec<f64>>,
+    /// Per coil, the nRMSE of readings held out by placement (`null` where unknown).
+    pub cv_nrmse: Vec<f64>,
+    /// τ: the share of a held-out reading's error that is the model's error at a point.
+    pub point_share: f64,
 }

@@ -82,7 +82,7 @@ pub fn sniff_model_kind(path: &Path) -> Result<crate::field::ModelKind, FileErro
         Some(f) if f.starts_with("coilcal-geometry/") => Ok(crate::field::ModelKind::Geometry),
         Some(f) => Err(FileError::new(
             path,
-            format!("unknown format `{f}`; expected `{}` (model.json) or `{GEOMETRY_FORMAT}` (geometry.json)", super::MODEL_FORMAT),
+            format!("unknown format `{f}`; expected `{}` (model.json) or `{GEOMETRY_FORMAT}` (geometry.json)", crate::types::MODEL_FORMAT),
         )
         .at_json("format")),
         None => Err(FileError::new(

@@ -39,10 +39,7 @@ pub use geometry_json::{
     geometry_text, parse_geometry, read_geometry, sniff_model_kind, write_geometry, CoilFitInfo,
     GeometryFile, GEOMETRY_FORMAT,
 };
-pub use model_json::{
-    model_text, parse_model, read_model, write_model, ModelErrorInfo, ModelFile, ModelFitInfo,
-    ModelRefinementInfo, MODEL_BASIS, MODEL_FORMAT,
-};
+pub use model_json::{model_text, parse_model, read_model, write_model};
 pub use raw::{
     parse_recording, read_recording, write_recording, write_recording_as, NpyDtype, NpyOrder,
 };

@@ -4,8 +4,9 @@ use std::path::Path;
 
 use crate::field::{CoilField, ModelKind};
 use crate::geometry::GeometricModel;
-use crate::io::{self, GeometryFile, ModelFile};
+use crate::io::{self, GeometryFile};
 use crate::model::Model;
+use crate::types::ModelFile;
 
 /// The coils' fields: a VSH model fitted to a mapping (model.json) or a geometric one
 /// (geometry.json), each with its file record.

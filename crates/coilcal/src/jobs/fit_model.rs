@@ -12,10 +12,10 @@
 
 use std::path::Path;
 
-use crate::io::ModelFile;
 use crate::model::refine::{self, RefineParams, RefineReport, SensorPrior};
 use crate::model::{self, CvReport, FitParams, FitReport, Model};
 use crate::types::Mapping;
+use crate::types::ModelFile;
 use crate::{vsh, Refused, Result, Vec3};
 
 /// What is fitted.

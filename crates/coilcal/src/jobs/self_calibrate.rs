@@ -18,8 +18,8 @@ use std::path::Path;
 
 use crate::calibrate::selfcal::{self, Reference, SelfCalParams, SelfCalReport, SelfStart};
 use crate::calibrate::{self, CalibrateParams, Channel, ChannelResult, Status};
-use crate::io::ModelFile;
 use crate::model::{FitReport, Model};
+use crate::types::ModelFile;
 use crate::types::{CalibrationRow, ChannelInfo, Excitations, Responses};
 use crate::{Refused, Result};
 

@@ -31,8 +31,8 @@ use nalgebra::{DMatrix, DVector};
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
 
-use crate::io::{ModelErrorInfo, ModelFile, ModelFitInfo, MODEL_BASIS, MODEL_FORMAT};
 use crate::types::Mapping;
+use crate::types::{ModelErrorInfo, ModelFile, ModelFitInfo, MODEL_BASIS, MODEL_FORMAT};
 use crate::vsh::{self, Basis};
 use crate::{Error, Mat3, Vec3};
 

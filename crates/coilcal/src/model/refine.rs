@@ -123,9 +123,9 @@
 use nalgebra::{DMatrix, DVector, Rotation3};
 
 use super::{fit, fit_core, folds_of, mean, scaled_system, FitParams, FitReport, Model};
-use crate::io::ModelRefinementInfo;
 use crate::num::fmt_num;
 use crate::types::Mapping;
+use crate::types::ModelRefinementInfo;
 use crate::vsh::Basis;
 use crate::{Error, Mat3, Vec3};
 

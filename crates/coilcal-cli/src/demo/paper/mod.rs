@@ -15,12 +15,13 @@ use coilcal::calibrate::{
 use coilcal::compare::{self, Alignment, Comparison, Record};
 use coilcal::currents::{self, CurrentsParams, CurrentsReport};
 use coilcal::dipole::{self, DipoleParams, SensorChannel};
-use coilcal::io::{self, ModelRefinementInfo};
+use coilcal::io;
 use coilcal::model::{self, FitParams, FitReport, Model};
 use coilcal::sim::lab::TrueChannel;
 use coilcal::sim::paper::{PaperConfig, PaperLab};
 use coilcal::sim::recording::Synthesized;
 use coilcal::types::Excitations;
+use coilcal::types::ModelRefinementInfo;
 use coilcal::Vec3;
 use indicatif::{ProgressBar, ProgressStyle};
 
