@@ -1,7 +1,18 @@
-//! The damped Gauss–Newton (Levenberg–Marquardt) iteration of the joint fits that are solved by a
-//! Schur complement of their own ([`super::scales`], [`super::selfcal`]): there the normal equations
-//! are formed and reduced block by block, so the dense solvers of the `levenberg-marquardt` crate do
-//! not apply, but the damping strategy is the usual one and is written once, here.
+//! The damped least-squares (Levenberg–Marquardt) solvers of the crate, in one place.
+//!
+//! ## The dense solver ([`solver`], [`LmParams`], [`converged`])
+//!
+//! The fits that hand a problem and its Jacobian to the MINPACK-style solver of the
+//! `levenberg-marquardt` crate (a calibration group's fit, [`crate::calibrate::fit`]; the refinement
+//! of a geometric model, [`crate::geometry::refine`]; the tracking's updates, [`crate::track`]) build
+//! it here, with one relative tolerance and patience, and judge its termination the same way.
+//!
+//! ## The Schur-complement iteration (`minimize`)
+//!
+//! The damped Gauss–Newton iteration of the joint fits that are solved by a Schur complement of
+//! their own ([`crate::calibrate::scales`], [`crate::calibrate::selfcal`]): there the normal
+//! equations are formed and reduced block by block, so the dense solvers of the `levenberg-marquardt`
+//! crate do not apply, but the damping strategy is the usual one and is written once, here.
 //!
 //! From the current state x with cost F(x) (half the weighted sum of squares, or any cost the step
 //! decreases), each iteration tries the step of (JᵀJ + λ D) δ = −Jᵀρ (D the diagonal of JᵀJ; formed by
@@ -9,6 +20,43 @@
 //! (at least 10⁻¹²). It stops converged when the accepted decrease F(x) − F(x') is at most
 //! `tolerance` · F(x), or when no λ below 10¹² lowers the cost (the minimum within rounding), and
 //! unconverged after `max_iterations`.
+
+use levenberg_marquardt::{LevenbergMarquardt, TerminationReason};
+
+/// Options of the LM solver.
+#[derive(Clone, Debug)]
+pub struct LmParams {
+    /// Relative tolerance on the objective and on the parameters.
+    pub tolerance: f64,
+    /// Most residual evaluations per parameter (MINPACK's patience).
+    pub patience: usize,
+}
+
+impl Default for LmParams {
+    fn default() -> Self {
+        LmParams {
+            tolerance: 1e-10,
+            patience: 100,
+        }
+    }
+}
+
+/// The LM solver with one relative `tolerance` on the objective, the parameters and the gradient, and
+/// `patience` evaluations per parameter; shared by every fit of the crate.
+pub fn solver(tolerance: f64, patience: usize) -> LevenbergMarquardt<f64> {
+    LevenbergMarquardt::new()
+        .with_ftol(tolerance)
+        .with_xtol(tolerance)
+        .with_gtol(tolerance)
+        .with_patience(patience)
+}
+
+/// Whether a termination counts as converged: the solver's own criteria, or no further improvement
+/// possible at machine precision (the tolerances are tighter than the data can support).
+pub fn converged(termination: &TerminationReason) -> bool {
+    termination.was_successful()
+        || matches!(termination, TerminationReason::NoImprovementPossible(_))
+}
 
 /// How the iteration ended.
 #[derive(Clone, Copy, Debug)]

@@ -45,6 +45,7 @@ pub mod align;
 pub mod calibrate;
 pub mod compare;
 pub mod currents;
+pub mod damped;
 pub mod design;
 pub mod dipole;
 pub mod error;

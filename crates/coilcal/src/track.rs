@@ -171,8 +171,9 @@ use rayon::prelude::*;
 
 use crate::align::{self, Similarity};
 use crate::calibrate::first_order::{self, FirstOrderParams, LowOrder, Virtual};
-use crate::calibrate::fit::{self, GroupProblem, LmParams, Observation};
+use crate::calibrate::fit::{self, GroupProblem, Observation};
 use crate::calibrate::Status;
+use crate::damped::LmParams;
 use crate::lockin::{self, LockinOptions};
 use crate::model::Model;
 use crate::types::Drive;

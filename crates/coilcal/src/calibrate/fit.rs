@@ -57,10 +57,11 @@
 //! Per channel, Σρ² over its prediction is its misfit ([`Uncertainty::misfit`]), and
 //! [`standard_deviations`] turns Σ into the `sd_pos`, `sd_angle`, `sd_gain` of calibration.tsv.
 
-use levenberg_marquardt::{LeastSquaresProblem, LevenbergMarquardt, TerminationReason};
+use levenberg_marquardt::LeastSquaresProblem;
 use nalgebra::storage::Owned;
 use nalgebra::{DMatrix, DVector, Dyn};
 
+use crate::damped::{converged, solver, LmParams};
 use crate::field::CoilField;
 use crate::model::ModelError;
 use crate::vsh::HESSIAN_PAIRS;
@@ -787,41 +788,6 @@ impl LeastSquaresProblem<f64, Dyn, Dyn> for GroupProblem<'_> {
         }
         Some(jac)
     }
-}
-
-/// Options of the LM solver.
-#[derive(Clone, Debug)]
-pub struct LmParams {
-    /// Relative tolerance on the objective and on the parameters.
-    pub tolerance: f64,
-    /// Most residual evaluations per parameter (MINPACK's patience).
-    pub patience: usize,
-}
-
-impl Default for LmParams {
-    fn default() -> Self {
-        LmParams {
-            tolerance: 1e-10,
-            patience: 100,
-        }
-    }
-}
-
-/// The LM solver with one relative `tolerance` on the objective, the parameters and the gradient, and
-/// `patience` evaluations per parameter; shared by every fit of the crate.
-pub fn solver(tolerance: f64, patience: usize) -> LevenbergMarquardt<f64> {
-    LevenbergMarquardt::new()
-        .with_ftol(tolerance)
-        .with_xtol(tolerance)
-        .with_gtol(tolerance)
-        .with_patience(patience)
-}
-
-/// Whether a termination counts as converged: the solver's own criteria, or no further improvement
-/// possible at machine precision (the tolerances are tighter than the data can support).
-pub fn converged(termination: &TerminationReason) -> bool {
-    termination.was_successful()
-        || matches!(termination, TerminationReason::NoImprovementPossible(_))
 }
 
 /// Runs LM on `problem`; returns it at the minimum and whether the solver reports convergence.

@@ -42,7 +42,6 @@
 //! [`calibrate_robust`] adds the detection and exclusion of broken excitations ([`robust`]).
 
 pub mod choice;
-mod damped;
 pub mod first_order;
 pub mod fit;
 mod group;
@@ -54,12 +53,12 @@ pub mod selfcal;
 pub mod shared;
 
 pub use first_order::FirstOrderParams;
-pub use fit::LmParams;
 pub use inputs::{assemble, session_indices, Assembled};
 pub use robust::{calibrate_robust, Calibration, RobustParams};
 
 use rayon::prelude::*;
 
+use crate::damped::LmParams;
 use crate::field::CoilField;
 use crate::model::ModelError;
 use crate::types::CalibrationRow;

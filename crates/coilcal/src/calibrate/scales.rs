@@ -136,10 +136,10 @@ use std::collections::HashMap;
 use levenberg_marquardt::LeastSquaresProblem;
 use nalgebra::{DMatrix, DVector};
 
-use super::damped;
 use super::fit::{self, Observation};
 use super::{calibrate, CalibrateParams, Channel, ChannelResult, Excitation, GroupData};
 use super::{Nominal, Status};
+use crate::damped;
 use crate::field::CoilField;
 use crate::{Error, Vec3};
 

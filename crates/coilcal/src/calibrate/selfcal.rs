@@ -138,10 +138,10 @@ pub mod references;
 use levenberg_marquardt::LeastSquaresProblem;
 use nalgebra::{DMatrix, DVector};
 
-use super::damped;
 use super::fit::{self, GroupProblem};
 use super::{calibrate, CalibrateParams, Channel, ChannelResult, Excitation, GroupData};
 use super::{Nominal, Start, Status};
+use crate::damped;
 use crate::model::Model;
 use crate::vsh;
 use crate::{Error, Vec3};

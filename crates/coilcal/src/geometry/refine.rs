@@ -41,7 +41,7 @@ use nalgebra::storage::Owned;
 use nalgebra::{DMatrix, DVector, Dyn};
 
 use super::{Coil, GeometricModel, Pose};
-use crate::calibrate::fit::{self, LmParams};
+use crate::damped::{self, LmParams};
 use crate::field::CoilField;
 use crate::types::Mapping;
 use crate::{Error, Vec3};
@@ -427,8 +427,8 @@ fn refine_coil(coil: &Coil, mapping: &Mapping, params: &RefineParams) -> (Coil, 
             ),
         );
     }
-    let (solver, rep) = fit::solver(params.lm.tolerance, params.lm.patience).minimize(problem);
-    if !fit::converged(&rep.termination) {
+    let (solver, rep) = damped::solver(params.lm.tolerance, params.lm.patience).minimize(problem);
+    if !damped::converged(&rep.termination) {
         return keep(
             report,
             RefineStatus::NotConverged,
