@@ -201,7 +201,7 @@ fn bench_dipole(c: &mut Criterion) {
 /// is a linear slope.
 fn bench_dipole_scale(c: &mut Criterion) {
     use coilcal::dipole::{self, DipoleParams, SensorChannel};
-    use coilcal::sim::biot_savart::{Dipole, FieldSource};
+    use coilcal::field::biot_savart::{Dipole, FieldSource};
     let cap = |n: usize| -> Vec<SensorChannel> {
         let sites = n / 2;
         let golden = std::f64::consts::PI * (3.0 - 5f64.sqrt());
@@ -243,7 +243,7 @@ fn bench_dipole_scale(c: &mut Criterion) {
             })
         });
         group.bench_function(format!("match_names_{n}_channels"), |b| {
-            b.iter(|| dipole::match_names(black_box(&names), black_box(&shuffled)))
+            b.iter(|| coilcal::io::export::match_names(black_box(&names), black_box(&shuffled)))
         });
     }
     group.finish();

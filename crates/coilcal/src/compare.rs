@@ -42,19 +42,6 @@ pub struct Record {
     pub status: Option<String>,
 }
 
-impl From<&crate::sim::lab::TrueChannel> for Record {
-    /// A simulated channel's truth (no status: it counts as ok).
-    fn from(t: &crate::sim::lab::TrueChannel) -> Self {
-        Record {
-            name: t.name.clone(),
-            position: t.position,
-            axis: Some(t.axis),
-            gain: Some(t.gain),
-            status: None,
-        }
-    }
-}
-
 impl Record {
     /// A channel's nominal geometry from channels.tsv (`x y z nx ny nz`: the CAD), or `None` where
     /// it has no nominal position (no gain, no status: it counts as ok).

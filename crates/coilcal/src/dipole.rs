@@ -106,7 +106,7 @@ use levenberg_marquardt::LeastSquaresProblem;
 use nalgebra::storage::Owned;
 use nalgebra::{Dyn, Matrix6, OMatrix, Vector6, U6};
 
-use crate::sim::biot_savart::{Dipole, FieldSource};
+use crate::field::biot_savart::{Dipole, FieldSource};
 use crate::{Error, Mat3, Vec3, MU0};
 use rayon::prelude::*;
 
@@ -1617,19 +1617,4 @@ fn levenberg_marquardt(
             }
         }
     }
-}
-
-/// For each of `wanted`, the index of the same name in `names` (the first, if it repeats), by
-/// hashing: linear in the number of names, as matching phantom rows to sensors must be at 10⁵
-/// channels.
-pub fn match_names<S: AsRef<str>, T: AsRef<str>>(wanted: &[S], names: &[T]) -> Vec<Option<usize>> {
-    let mut index: std::collections::HashMap<&str, usize> =
-        std::collections::HashMap::with_capacity(names.len());
-    for (i, n) in names.iter().enumerate() {
-        index.entry(n.as_ref()).or_insert(i);
-    }
-    wanted
-        .iter()
-        .map(|w| index.get(w.as_ref()).copied())
-        .collect()
 }

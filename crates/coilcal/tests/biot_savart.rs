@@ -1,7 +1,7 @@
-//! Integration tests of `coilcal::sim::biot_savart`: conformance with magpylib, closed forms, limits,
+//! Integration tests of `coilcal::field::biot_savart`: conformance with magpylib, closed forms, limits,
 //! Jacobians against finite differences, and the behaviour on the axis and at singular points.
 
-use coilcal::sim::biot_savart::{
+use coilcal::field::biot_savart::{
     CircularLoop, Dipole, FieldSource, Polyline, Segment, Superposition, MU0_CODATA,
 };
 use coilcal::{Mat3, Vec3, MU0};

@@ -8,7 +8,7 @@ use coilcal::dipole::{
     array_centre_of_curvature, forward, grid_search, localize, localize_rejecting, DipoleParams,
     DipoleProblem, SearchRegion, SensorChannel, Side,
 };
-use coilcal::sim::biot_savart::{Dipole, FieldSource};
+use coilcal::field::biot_savart::{Dipole, FieldSource};
 use coilcal::{Error, Vec3};
 use levenberg_marquardt::{differentiate_numerically, LeastSquaresProblem};
 use rand::{Rng, SeedableRng};

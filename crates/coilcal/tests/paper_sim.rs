@@ -8,9 +8,9 @@ use coilcal::calibrate::{self, CalibrateParams, ChannelResult, Status};
 use coilcal::currents::{self, CurrentsParams};
 use coilcal::dipole::{self, DipoleParams, SearchRegion, SensorChannel};
 use coilcal::error::Location;
+use coilcal::field::biot_savart::FieldSource;
 use coilcal::io;
 use coilcal::model::{self, FitParams, Model};
-use coilcal::sim::biot_savart::FieldSource;
 use coilcal::sim::lab::TrueChannel;
 use coilcal::sim::paper::{PaperConfig, PaperLab, ValidationPlacement};
 use coilcal::types::{ChannelInfo, Excitations, Responses};
@@ -425,7 +425,7 @@ fn shielded_coil_fields_are_curl_and_divergence_free_inside() {
         worst.0, worst.1
     );
     // The check sees a curl where there is one: an open segment (current not conserved).
-    let seg = coilcal::sim::biot_savart::Segment::new(
+    let seg = coilcal::field::biot_savart::Segment::new(
         Vec3::new(0.35, 0.0, -0.1),
         Vec3::new(0.35, 0.0, 0.1),
         1.0,

@@ -96,7 +96,7 @@ fn hand_wound_phantom_coils_sit_off_their_cad_by_the_configured_errors() {
 
 #[test]
 fn cross_axis_projection_tilts_each_sessions_axis_by_the_residual_field_over_the_linewidth() {
-    use coilcal::sim::biot_savart::{Dipole, FieldSource};
+    use coilcal::field::biot_savart::{Dipole, FieldSource};
     let mut c = PaperConfig::default();
     c.opm.residual_field = 1e-9;
     c.opm.linewidth = 10e-9;

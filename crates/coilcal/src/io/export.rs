@@ -100,13 +100,28 @@ pub fn channel_key(name: &str) -> Option<(String, char)> {
     Some((stem.to_string(), axis))
 }
 
+/// For each of `wanted`, the index of the same name in `names` (the first, if it repeats), by
+/// hashing: linear in the number of names, as matching phantom rows to sensors must be at 10⁵
+/// channels.
+pub fn match_names<S: AsRef<str>, T: AsRef<str>>(wanted: &[S], names: &[T]) -> Vec<Option<usize>> {
+    let mut index: std::collections::HashMap<&str, usize> =
+        std::collections::HashMap::with_capacity(names.len());
+    for (i, n) in names.iter().enumerate() {
+        index.entry(n.as_ref()).or_insert(i);
+    }
+    wanted
+        .iter()
+        .map(|w| index.get(w.as_ref()).copied())
+        .collect()
+}
+
 /// For each of `ours`, the index in `theirs` of the same channel and how it was matched: the same
 /// name, else the same [`channel_key`] when exactly one of each side has it. Linear in the names.
 pub fn match_channels<S: AsRef<str>, T: AsRef<str>>(
     ours: &[S],
     theirs: &[T],
 ) -> Vec<Option<(usize, MatchKind)>> {
-    let exact = crate::dipole::match_names(ours, theirs);
+    let exact = match_names(ours, theirs);
     let mut taken = vec![false; theirs.len()];
     for j in exact.iter().flatten() {
         taken[*j] = true;

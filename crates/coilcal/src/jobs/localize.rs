@@ -459,14 +459,14 @@ pub fn prepare(input: &Input, options: &Options, region: SearchRegion) -> Prepar
     let mut warnings: Vec<Warning> = options
         .exclude
         .iter()
-        .zip(dipole::match_names(&options.exclude, &names))
+        .zip(crate::io::export::match_names(&options.exclude, &names))
         .filter(|(_, found)| found.is_none())
         .map(|(name, _)| Warning::ExcludedUnknown(name.clone()))
         .collect();
     let phantom = &input.phantom.channels;
     let unknown: Vec<String> = phantom
         .iter()
-        .zip(dipole::match_names(phantom, &names))
+        .zip(crate::io::export::match_names(phantom, &names))
         .filter(|(_, f)| f.is_none())
         .map(|(c, _)| c.clone())
         .collect();
@@ -484,8 +484,8 @@ pub fn prepare(input: &Input, options: &Options, region: SearchRegion) -> Prepar
             None => s.channel,
         })
         .collect();
-    let row_of = dipole::match_names(&names, phantom);
-    let mask: Vec<bool> = dipole::match_names(&names, &options.exclude)
+    let row_of = crate::io::export::match_names(&names, phantom);
+    let mask: Vec<bool> = crate::io::export::match_names(&names, &options.exclude)
         .iter()
         .map(Option::is_none)
         .collect();

@@ -22,8 +22,8 @@ use rand_distr::{Distribution, Normal, Uniform};
 
 use std::path::Path;
 
-use super::biot_savart::{Dipole, FieldSource, Superposition};
 use super::lab::{self, CoilSet, TrueChannel};
+use crate::field::biot_savart::{Dipole, FieldSource, Superposition};
 use crate::geometry::{Coil, Element, GeometricModel, Pose, Region};
 use crate::io::{GeometryFile, Outputs};
 use crate::types::{ChannelInfo, Mapping, Responses};

@@ -9,9 +9,9 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};
 
-use super::biot_savart::{CircularLoop, FieldSource, Polyline, Superposition};
 use crate::calibrate::Excitation;
 use crate::currents::{self, CurrentsParams};
+use crate::field::biot_savart::{CircularLoop, FieldSource, Polyline, Superposition};
 use crate::model::Model;
 use crate::types::{ChannelInfo, Excitations, Mapping, Responses};
 use crate::vsh;
@@ -106,6 +106,19 @@ pub struct TrueChannel {
     pub axis: Vec3,
     /// Gain (V/T).
     pub gain: f64,
+}
+
+impl From<&TrueChannel> for crate::compare::Record {
+    /// A simulated channel's truth (no status: it counts as ok).
+    fn from(t: &TrueChannel) -> Self {
+        crate::compare::Record {
+            name: t.name.clone(),
+            position: t.position,
+            axis: Some(t.axis),
+            gain: Some(t.gain),
+            status: None,
+        }
+    }
 }
 
 /// A seeded random generator for the simulations.

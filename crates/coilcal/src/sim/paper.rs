@@ -141,9 +141,9 @@ use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
 use serde::{Deserialize, Serialize};
 
-use super::biot_savart::{Dipole, FieldSource, Polyline, Superposition};
 use super::lab::{CoilSet, TrueChannel};
 use crate::error::FileError;
+use crate::field::biot_savart::{Dipole, FieldSource, Polyline, Superposition};
 use crate::io::Outputs;
 use crate::num::fmt_num;
 use crate::types::{CalibrationRow, ChannelInfo, Excitations, Mapping, Responses};

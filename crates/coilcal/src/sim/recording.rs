@@ -61,10 +61,10 @@ use rand_distr::StandardNormal;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use super::biot_savart::{Dipole, FieldSource};
 use super::lab::TrueChannel;
 use super::paper::{stream, DriveConfig, PaperLab};
 use crate::error::FileError;
+use crate::field::biot_savart::{Dipole, FieldSource};
 use crate::io::raw::{NpyDtype, NpyOrder};
 use crate::io::Outputs;
 use crate::num::fmt_num;
