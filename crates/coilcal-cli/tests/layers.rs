@@ -411,7 +411,6 @@ fn cli_modules_import_each_other_in_no_cycle() {
 }
 
 #[test]
-#[ignore = "library layers: cycles remain, see issue"]
 fn library_modules_import_each_other_in_no_cycle() {
     assert_acyclic(&crate_src("coilcal"), "lib.rs");
 }

@@ -806,7 +806,7 @@ pub fn minimize<'a>(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::sim::lab;
+    use crate::calibrate::fixtures as lab;
 
     /// The residual test's moments from Ω_m formed directly equal those from L (Ω_m = L Lᵀ) through
     /// the eigenvalues of M = P (I + L Lᵀ) P: tr M and tr M².
@@ -819,7 +819,7 @@ mod tests {
             .flat_map(|c| (0..k).map(move |j| (c, j)))
             .map(|(c, j)| model.coefficients[(j, c)])
             .collect();
-        let y = crate::sim::tracking::model_responses(&model, &truth);
+        let y = lab::model_responses(&model, &truth);
         let obs: Vec<Observation> = (0..2)
             .flat_map(|c| {
                 let y = &y;

@@ -925,9 +925,11 @@ fn nominal_gain(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::calibrate::fixtures::TrueChannel;
+    use crate::calibrate::fixtures::{
+        model_channels, protocol_excitations, random_channels, synthetic_model,
+    };
     use crate::model::Model;
-    use crate::sim::lab::TrueChannel;
-    use crate::sim::lab::{model_channels, protocol_excitations, random_channels, synthetic_model};
 
     /// An exact synthetic model with the paper's protocol, and two sensors of two channels whose
     /// responses are the model's own (no noise).

@@ -44,6 +44,8 @@
 pub mod choice;
 pub mod first_order;
 pub mod fit;
+#[cfg(test)]
+mod fixtures;
 mod group;
 mod inputs;
 pub mod robust;

@@ -1636,7 +1636,9 @@ mod tilt_tests;
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::sim::lab::{model_channels, protocol_excitations, random_channels, synthetic_model};
+    use crate::calibrate::fixtures::{
+        model_channels, protocol_excitations, random_channels, synthetic_model,
+    };
     use rand::Rng;
 
     /// All weighted residuals (each group's own problem, with its designed tilt if it has one),
@@ -1806,7 +1808,7 @@ mod tests {
         let chans = model_channels(&model, &exc, &truth, 1e-9, 73);
         let nc = model.coils.len();
         let kk = model.terms();
-        let mut r = crate::sim::lab::rng(74);
+        let mut r = crate::calibrate::fixtures::rng(74);
         let mut psd = |n: usize, size: f64| {
             let a = DMatrix::from_fn(n, n, |_, _| r.random_range(-1.0..1.0));
             (&a * a.transpose() + DMatrix::identity(n, n) * 0.1) * size

@@ -4,7 +4,9 @@
 
 use super::tests::residuals;
 use super::*;
-use crate::sim::lab::{model_channels, protocol_excitations, random_channels, synthetic_model};
+use crate::calibrate::fixtures::{
+    model_channels, protocol_excitations, random_channels, synthetic_model,
+};
 
 #[test]
 fn tilted_normal_equations_match_finite_differences() {

@@ -2711,7 +2711,7 @@ fn group_covariance(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::sim::lab::{random_channels, synthetic_model};
+    use crate::calibrate::fixtures::{random_channels, synthetic_model};
 
     /// The weighted residuals of the whole problem: references first, then the groups.
     fn residual_vector(
@@ -2771,7 +2771,7 @@ mod tests {
     /// with drift parameters), the coefficients and drifts off the truth.
     struct Fixture {
         truth_model: Model,
-        truth: Vec<crate::sim::lab::TrueChannel>,
+        truth: Vec<crate::calibrate::fixtures::TrueChannel>,
         exc: Vec<Excitation>,
         chans: Vec<Channel>,
         run: Vec<usize>,
@@ -2786,7 +2786,8 @@ mod tests {
             let truth_model = synthetic_model(6, 2, 7).unwrap();
             let exc = Excitation::single_coils(&truth_model);
             let truth = random_channels(6, 2, &truth_model.origin, 0.08, 2.0, 3);
-            let chans = crate::sim::lab::model_channels(&truth_model, &exc, &truth, 1e-3, 5);
+            let chans =
+                crate::calibrate::fixtures::model_channels(&truth_model, &exc, &truth, 1e-3, 5);
             let mut exc = exc;
             exc.push(Excitation::from_currents(
                 &truth_model,
@@ -3149,7 +3150,7 @@ mod tests {
         let model = synthetic_model(6, 2, 21).unwrap();
         let exc = Excitation::single_coils(&model);
         let truth = random_channels(40, 2, &model.origin, 0.08, 2.0, 22);
-        let chans = crate::sim::lab::model_channels(&model, &exc, &truth, 0.0, 23);
+        let chans = crate::calibrate::fixtures::model_channels(&model, &exc, &truth, 0.0, 23);
         let frame = Frame {
             coils: &model.coils,
             currents: exc.iter().map(|e| e.currents.clone()).collect(),
