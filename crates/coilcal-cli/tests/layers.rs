@@ -1,7 +1,9 @@
 //! The module graph of a crate's sources has no cycle: a top-level module (a file or folder directly
 //! under `src/`) may use the modules below it, never one that uses it back. In the CLI the shared
 //! helpers (`common`, `report`, `html`, `figures`) are at the bottom, the subcommands (`cmd`) above
-//! them and the demo (`demo`) above those.
+//! them and the demo (`demo`) above those. In the library the leaves (`num`, `vsh`, `align`, `types`,
+//! `error`, `damped`) are at the bottom, the models (`model`, `field`, `geometry`) above them, `io`
+//! above the models, the estimators beside it, and `jobs` on top; no library module uses `sim`.
 //!
 //! The graph is read from the text: every `crate::X` path (and `crate::{X, ..}` group), and every
 //! `super::` chain that climbs to the crate root, in the files of each top-level module, with
@@ -412,7 +414,23 @@ fn cli_modules_import_each_other_in_no_cycle() {
 
 #[test]
 fn library_modules_import_each_other_in_no_cycle() {
-    assert_acyclic(&crate_src("coilcal"), "lib.rs");
+    let graph = assert_acyclic(&crate_src("coilcal"), "lib.rs");
+    // The scan sees the imports (a graph without edges would pass whatever the sources said).
+    assert!(
+        graph["io"].contains_key("types") && graph["calibrate"].contains_key("model"),
+        "the scan missed io's use of the types or calibrate's of the models: {graph:?}"
+    );
+    // The simulator uses the estimators, so nothing of the library may use it back; the unit tests
+    // make their fixtures without it.
+    let users: Vec<&String> = graph
+        .iter()
+        .filter(|(_, uses)| uses.contains_key("sim"))
+        .map(|(m, _)| m)
+        .collect();
+    assert!(
+        users.is_empty(),
+        "library modules import sim, which is above them all: {users:?} ({graph:?})"
+    );
 }
 
 #[test]
