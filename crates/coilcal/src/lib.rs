@@ -35,7 +35,12 @@
 //! - [`lockin`]: response amplitudes from raw recordings by least-squares lock-in detection.
 //! - [`track`]: real-time tracking of a moving array from multiplexed drives (first-order or LM
 //!   updates, Kalman motion priors, rigid head movement).
-//! - [`io`]: the file formats of `FORMATS.md`.
+//! - [`types`]: the domain types that the files hold (mapping, excitations, responses, channels,
+//!   calibration and dipole rows, recordings, the record of `model.json`).
+//! - [`io`]: the file formats of `FORMATS.md`, on those types and the coil models.
+//! - [`damped`]: the damped least-squares (Levenberg–Marquardt) solvers that the fits share.
+//! - [`num`]: numbers as coilcal writes them, reading back bit for bit.
+//! - [`error`]: the error type, and [`error::FileError`] for a place in a file.
 //! - [`jobs`]: one call per user job (calibrate, ...), with typed options, outcomes and warnings:
 //!   what the command-line tool and the Python package call.
 

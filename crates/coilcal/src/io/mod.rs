@@ -1,4 +1,5 @@
-//! The file formats of `FORMATS.md`: tab-separated tables and `model.json`.
+//! The file formats of `FORMATS.md`: tab-separated tables and `model.json`, read into and written
+//! from the records of [`crate::types`] and the coil models.
 //!
 //! Conventions, the same for every table:
 //!
@@ -9,9 +10,10 @@
 //!   accepted only where a value may be missing. `NaN`, `inf` and friends are always rejected.
 //! - Column names are case-sensitive, order does not matter (except coil columns, whose order is the coil
 //!   order), and unknown extra columns are ignored.
-//! - Numbers are written with [`fmt_num`](crate::num::fmt_num), which reads back bit for bit; every file is written with
-//!   an [`Outputs`] transaction ([`write_atomic`] for one file), so a failed write never leaves a partial
-//!   file behind, and a command with several outputs writes all of them or none.
+//! - Numbers are written with [`fmt_num`](crate::num::fmt_num), which reads back bit for bit; every
+//!   file is written with an [`Outputs`] transaction ([`write_atomic`] for one file), so a failed
+//!   write never leaves a partial file behind, and a command with several outputs writes all of them
+//!   or none.
 //!
 //! Every failure is a [`FileError`] that names the file, the place in it (line and column, or a JSON path),
 //! what was found, what was expected, and usually what to do about it.
