@@ -19,12 +19,13 @@ use pyo3::prelude::*;
 use pyo3::types::{PyDict, PyList};
 
 use coilcal::calibrate::{self, Stage};
+use coilcal::error::FileError;
+use coilcal::io;
 use coilcal::io::export::{self as export, Fiducials, LengthUnit, MatchKind, RecordingChannel};
-use coilcal::io::{
-    self, CalibrationRow, ChannelInfo, Excitations, FileError, ModelFile, Responses,
-};
 use coilcal::jobs::{self, CoilModel, Words};
 use coilcal::model;
+use coilcal::types::ModelFile;
+use coilcal::types::{CalibrationRow, ChannelInfo, Excitations, Responses};
 use coilcal::{Error, Refused, Vec3};
 
 mod design;
@@ -34,7 +35,7 @@ mod track;
 
 pub(crate) fn file_err(e: FileError) -> PyErr {
     PyValueError::new_err(e.render(|check| match check {
-        io::Check::Units => "pass check_units=False".to_string(),
+        coilcal::error::Check::Units => "pass check_units=False".to_string(),
         _ => format!("turn {check} off"),
     }))
 }
@@ -62,7 +63,7 @@ pub(crate) fn job_err(e: Error) -> PyErr {
              a poor model gives a wrong calibration that looks right. Refit with another lmax, check the mapping of \
              those coils, or raise max_model_nrmse (None skips the check)",
             coils.len(),
-            io::fmt_num(max * 100.0),
+            coilcal::num::fmt_num(max * 100.0),
             coils.join(", ")
         )),
         Error::Refused(Refused::PoorHeldOut { coils, of, max, lmax }) => PyValueError::new_err(format!(
@@ -151,7 +152,7 @@ fn refused_words(r: &Refused) -> Option<String> {
         ),
         Refused::MinCorrelationRange { given } => format!(
             "min_correlation must be between -1 and 1, got {}",
-            io::fmt_num(*given)
+            coilcal::num::fmt_num(*given)
         ),
         _ => return None,
     })
@@ -368,7 +369,7 @@ fn fit_model(
             )));
         }
     }
-    let mapping = io::Mapping {
+    let mapping = coilcal::types::Mapping {
         positions,
         axes,
         placements,
@@ -651,7 +652,7 @@ fn write_mapping(
             "positions, directions and values need one row per reading, values one column per coil",
         ));
     }
-    let m = io::Mapping {
+    let m = coilcal::types::Mapping {
         positions,
         axes,
         placements,

@@ -7,10 +7,11 @@ use std::path::Path;
 use anyhow::{Context, Result};
 use coilcal::calibrate;
 use coilcal::field::ModelKind;
-use coilcal::io::{self, CalibrationRow};
+use coilcal::io;
 use coilcal::jobs::currents;
 use coilcal::jobs::CoilModel;
 use coilcal::model::Model;
+use coilcal::types::CalibrationRow;
 use coilcal::Vec3;
 
 /// Whether to check that positions are metres and fields T/A (`--no-unit-check` turns it off).
@@ -113,8 +114,8 @@ pub(crate) fn header_cell_error(
     name: &str,
     message: String,
     hint: String,
-) -> io::FileError {
-    let err = io::FileError::new(path, message).with_hint(hint);
+) -> coilcal::error::FileError {
+    let err = coilcal::error::FileError::new(path, message).with_hint(hint);
     match io::Table::read_maybe_empty(path) {
         Ok(t) => match t.column(name) {
             Some(col) => err.at_cell(t.header_line, col + 1, Some(name)),

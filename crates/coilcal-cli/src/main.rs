@@ -81,7 +81,7 @@ fn exit_code(err: &anyhow::Error) -> u8 {
                 _ => 1,
             };
         }
-        if cause.downcast_ref::<coilcal::io::FileError>().is_some()
+        if cause.downcast_ref::<coilcal::error::FileError>().is_some()
             || cause.downcast_ref::<common::UsageError>().is_some()
         {
             return 2;
@@ -92,16 +92,15 @@ fn exit_code(err: &anyhow::Error) -> u8 {
 
 /// An error as the command line says it: a check the user may turn off is named by its flag.
 fn said(cause: &(dyn std::error::Error + 'static)) -> String {
-    let file =
-        cause
-            .downcast_ref::<coilcal::io::FileError>()
-            .or_else(|| match cause.downcast_ref() {
-                Some(coilcal::Error::File(e)) => Some(e),
-                _ => None,
-            });
+    let file = cause
+        .downcast_ref::<coilcal::error::FileError>()
+        .or_else(|| match cause.downcast_ref() {
+            Some(coilcal::Error::File(e)) => Some(e),
+            _ => None,
+        });
     match file {
         Some(e) => e.render(|check| match check {
-            coilcal::io::Check::Units => "pass --no-unit-check".to_string(),
+            coilcal::error::Check::Units => "pass --no-unit-check".to_string(),
             _ => format!("turn {check} off"),
         }),
         None => cause.to_string(),
@@ -135,7 +134,7 @@ fn demo_exit_code(err: &anyhow::Error) -> u8 {
         matches!(
             cause.downcast_ref::<coilcal::Error>(),
             Some(coilcal::Error::File(_))
-        ) || cause.downcast_ref::<coilcal::io::FileError>().is_some()
+        ) || cause.downcast_ref::<coilcal::error::FileError>().is_some()
             || cause.downcast_ref::<common::UsageError>().is_some()
     });
     if bad_input {

@@ -5,11 +5,11 @@
 use std::path::Path;
 
 use coilcal::calibrate::{DesignedTilt, Status};
-use coilcal::io::Responses;
 use coilcal::jobs::calibrate::{self as job, ScaleOptions, Warning};
 use coilcal::jobs::fit_model::{self, Lmax};
 use coilcal::jobs::CoilModel;
 use coilcal::sim::paper::{PaperConfig, PaperLab};
+use coilcal::types::Responses;
 use coilcal::{Error, Refused};
 
 fn lab() -> PaperLab {

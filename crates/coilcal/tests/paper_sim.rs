@@ -7,11 +7,13 @@ use std::path::Path;
 use coilcal::calibrate::{self, CalibrateParams, ChannelResult, Status};
 use coilcal::currents::{self, CurrentsParams};
 use coilcal::dipole::{self, DipoleParams, SearchRegion, SensorChannel};
-use coilcal::io::{self, ChannelInfo, Excitations, Location, Responses};
+use coilcal::error::Location;
+use coilcal::field::biot_savart::FieldSource;
+use coilcal::io;
 use coilcal::model::{self, FitParams, Model};
-use coilcal::sim::biot_savart::FieldSource;
 use coilcal::sim::lab::TrueChannel;
 use coilcal::sim::paper::{PaperConfig, PaperLab, ValidationPlacement};
+use coilcal::types::{ChannelInfo, Excitations, Responses};
 use coilcal::{Mat3, Vec3};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -223,7 +225,7 @@ fn config_round_trips_through_toml() {
     assert_eq!(partial.opm.gain, default.opm.gain);
 }
 
-fn cell(e: &io::FileError) -> (usize, usize) {
+fn cell(e: &coilcal::error::FileError) -> (usize, usize) {
     match &e.location {
         Some(Location::Cell { line, column, .. }) => (*line, *column),
         other => panic!("expected a line and column, got {other:?} in `{e}`"),
@@ -423,7 +425,7 @@ fn shielded_coil_fields_are_curl_and_divergence_free_inside() {
         worst.0, worst.1
     );
     // The check sees a curl where there is one: an open segment (current not conserved).
-    let seg = coilcal::sim::biot_savart::Segment::new(
+    let seg = coilcal::field::biot_savart::Segment::new(
         Vec3::new(0.35, 0.0, -0.1),
         Vec3::new(0.35, 0.0, 0.1),
         1.0,

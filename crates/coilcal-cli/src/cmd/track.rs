@@ -7,8 +7,9 @@ use std::time::{Duration, Instant};
 use anyhow::{Context, Result};
 use clap::ValueEnum;
 
-use coilcal::io::{self, fmt_num};
+use coilcal::io;
 use coilcal::jobs::track as job;
+use coilcal::num::fmt_num;
 use coilcal::track::{self, Prior, Session, Step, Tracker, Update};
 use coilcal::Refused;
 
@@ -259,7 +260,7 @@ struct Trace {
     head: Option<io::TableWriter>,
     coils: Vec<String>,
     /// The first write error; the rows after it are dropped.
-    error: Option<coilcal::io::FileError>,
+    error: Option<coilcal::error::FileError>,
     /// Warnings printed so far.
     warned: usize,
 }
@@ -353,8 +354,8 @@ impl Trace {
 fn prepare(
     args: &TrackArgs,
     model: &coilcal::model::Model,
-    calibration: &[io::CalibrationRow],
-    (channels, drives, fs): (&[String], &[io::raw::Drive], f64),
+    calibration: &[coilcal::types::CalibrationRow],
+    (channels, drives, fs): (&[String], &[coilcal::types::Drive], f64),
     context: Option<String>,
 ) -> Result<job::Prepared> {
     let prepared = job::prepare(model, calibration, channels, drives, fs)
@@ -502,7 +503,7 @@ fn track(args: TrackArgs) -> Result<()> {
 fn follow(
     args: &TrackArgs,
     model: &coilcal::model::Model,
-    calibration: &[io::CalibrationRow],
+    calibration: &[coilcal::types::CalibrationRow],
     options: &job::Options,
     tx: &mut io::Outputs,
 ) -> Result<(f64, Trace, job::Tally)> {

@@ -42,9 +42,10 @@
 //! [`calibrate_robust`] adds the detection and exclusion of broken excitations ([`robust`]).
 
 pub mod choice;
-mod damped;
 pub mod first_order;
 pub mod fit;
+#[cfg(test)]
+mod fixtures;
 mod group;
 mod inputs;
 pub mod robust;
@@ -54,14 +55,15 @@ pub mod selfcal;
 pub mod shared;
 
 pub use first_order::FirstOrderParams;
-pub use fit::LmParams;
 pub use inputs::{assemble, session_indices, Assembled};
 pub use robust::{calibrate_robust, Calibration, RobustParams};
 
 use rayon::prelude::*;
 
+use crate::damped::LmParams;
 use crate::field::CoilField;
 use crate::model::ModelError;
+use crate::types::CalibrationRow;
 use crate::Vec3;
 use fit::{GroupProblem, Observation, TiltSpec};
 
@@ -418,6 +420,24 @@ pub struct ChannelResult {
     pub tilt: TiltOutcome,
     /// Which responses its full fit used, and why ([`CalibrateParams::final_fit`]).
     pub final_fit: FinalFitChoice,
+}
+
+impl From<&ChannelResult> for CalibrationRow {
+    /// The calibration.tsv row of a channel's result.
+    fn from(r: &ChannelResult) -> Self {
+        CalibrationRow {
+            channel: r.channel.clone(),
+            sensor: r.sensor.clone(),
+            position: r.position,
+            axis: r.axis(),
+            gain: r.gain(),
+            sd_pos: r.sd_pos,
+            sd_angle: r.sd_angle,
+            sd_gain: r.sd_gain,
+            rel_residual: r.rel_residual,
+            status: r.status.as_str().to_string(),
+        }
+    }
 }
 
 /// Adds the coil models' frame-scale uncertainty to every result's position sd: the frame a mapping

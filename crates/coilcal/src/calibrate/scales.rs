@@ -136,10 +136,10 @@ use std::collections::HashMap;
 use levenberg_marquardt::LeastSquaresProblem;
 use nalgebra::{DMatrix, DVector};
 
-use super::damped;
 use super::fit::{self, Observation};
 use super::{calibrate, CalibrateParams, Channel, ChannelResult, Excitation, GroupData};
 use super::{Nominal, Status};
+use crate::damped;
 use crate::field::CoilField;
 use crate::{Error, Vec3};
 
@@ -236,8 +236,8 @@ impl CoilScale {
             self.session.clone(),
             self.coil.clone(),
             self.excitation.clone(),
-            crate::io::fmt_num(self.scale),
-            crate::io::fmt_num(self.sd),
+            crate::num::fmt_num(self.scale),
+            crate::num::fmt_num(self.sd),
             self.channels.to_string(),
         ]
     }
@@ -1636,7 +1636,9 @@ mod tilt_tests;
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::sim::lab::{model_channels, protocol_excitations, random_channels, synthetic_model};
+    use crate::calibrate::fixtures::{
+        model_channels, protocol_excitations, random_channels, synthetic_model,
+    };
     use rand::Rng;
 
     /// All weighted residuals (each group's own problem, with its designed tilt if it has one),
@@ -1806,7 +1808,7 @@ mod tests {
         let chans = model_channels(&model, &exc, &truth, 1e-9, 73);
         let nc = model.coils.len();
         let kk = model.terms();
-        let mut r = crate::sim::lab::rng(74);
+        let mut r = crate::calibrate::fixtures::rng(74);
         let mut psd = |n: usize, size: f64| {
             let a = DMatrix::from_fn(n, n, |_, _| r.random_range(-1.0..1.0));
             (&a * a.transpose() + DMatrix::identity(n, n) * 0.1) * size

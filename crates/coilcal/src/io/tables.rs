@@ -5,107 +5,10 @@ use std::collections::{HashMap, HashSet};
 use std::path::{Path, PathBuf};
 
 use super::tsv::{is_na, read_text};
-use super::{fmt_num, FileError, Outputs, Table};
+use super::{FileError, Outputs, Table};
+use crate::num::fmt_num;
+use crate::types::{CalibrationRow, ChannelInfo, Excitations, Mapping, Responses};
 use crate::Vec3;
-
-/// `mapping.tsv`: readings of a reference magnetometer, one per row.
-#[derive(Debug, Clone, PartialEq)]
-pub struct Mapping {
-    /// Position of each reading (m).
-    pub positions: Vec<Vec3>,
-    /// Sensitive axis of each reading, renormalised to unit length.
-    pub axes: Vec<Vec3>,
-    /// The `placement` column, if present.
-    pub placements: Option<Vec<String>>,
-    /// Coil names: all other columns, in file order.
-    pub coils: Vec<String>,
-    /// `values[reading][coil]`: field along the axis per ampere in the coil (T/A).
-    pub values: Vec<Vec<f64>>,
-}
-
-impl Mapping {
-    /// The readings `rows` (indices, in the order given) as a mapping of their own.
-    pub fn readings(&self, rows: &[usize]) -> Mapping {
-        Mapping {
-            positions: rows.iter().map(|&k| self.positions[k]).collect(),
-            axes: rows.iter().map(|&k| self.axes[k]).collect(),
-            placements: self
-                .placements
-                .as_ref()
-                .map(|p| rows.iter().map(|&k| p[k].clone()).collect()),
-            coils: self.coils.clone(),
-            values: rows.iter().map(|&k| self.values[k].clone()).collect(),
-        }
-    }
-}
-
-/// `excitations.tsv`: named current patterns.
-#[derive(Debug, Clone, PartialEq)]
-pub struct Excitations {
-    /// Excitation names (unique).
-    pub names: Vec<String>,
-    /// Coil names: all columns other than `excitation`, in file order.
-    pub coils: Vec<String>,
-    /// `currents[excitation][coil]` (A).
-    pub currents: Vec<Vec<f64>>,
-}
-
-/// `responses.tsv` and, optionally, its `_sd` sidecar.
-#[derive(Debug, Clone, PartialEq)]
-pub struct Responses {
-    /// Channel names (unique).
-    pub channels: Vec<String>,
-    /// Excitation names: all columns other than `channel`, in file order.
-    pub excitations: Vec<String>,
-    /// `values[channel][excitation]` (V, or V/A for a coil name); `None` is `n/a`.
-    pub values: Vec<Vec<Option<f64>>>,
-    /// One-sigma standard errors in the same layout, from `NAME_sd.tsv`; each > 0 or `None`.
-    pub sd: Option<Vec<Vec<Option<f64>>>>,
-}
-
-/// One row of `channels.tsv`.
-#[derive(Debug, Clone, PartialEq)]
-pub struct ChannelInfo {
-    /// Channel name, as in `responses.tsv`.
-    pub channel: String,
-    /// Channels sharing a sensor share one position in a joint fit.
-    pub sensor: Option<String>,
-    /// Nominal (CAD) position (m).
-    pub nominal_position: Option<Vec3>,
-    /// Nominal sensitive axis, renormalised to unit length.
-    pub nominal_axis: Option<Vec3>,
-    /// `status` is `bad`: exclude the channel.
-    pub bad: bool,
-    /// The measurement session of the channel's single-coil responses (`session`; `None` when
-    /// absent or `n/a`): channels of one session share each coil's current
-    /// ([`crate::calibrate::scales`]).
-    pub session: Option<String>,
-}
-
-/// One row of `calibration.tsv`. NaN fields are written as `n/a` and read back as NaN.
-#[derive(Debug, Clone, PartialEq)]
-pub struct CalibrationRow {
-    /// Channel name.
-    pub channel: String,
-    /// Sensor name (the channel name if the file has none).
-    pub sensor: String,
-    /// Estimated position (m).
-    pub position: Vec3,
-    /// Estimated sensitive axis (unit vector).
-    pub axis: Vec3,
-    /// Estimated gain (V/T).
-    pub gain: f64,
-    /// One-sigma position uncertainty (m, RMS over axes).
-    pub sd_pos: f64,
-    /// One-sigma axis uncertainty (rad).
-    pub sd_angle: f64,
-    /// One-sigma relative gain uncertainty.
-    pub sd_gain: f64,
-    /// ‖y − ŷ‖ / ‖y‖ of the final fit.
-    pub rel_residual: f64,
-    /// `ok`, or a word saying what went wrong.
-    pub status: String,
-}
 
 const GEOMETRY: [&str; 6] = ["x", "y", "z", "nx", "ny", "nz"];
 
@@ -1051,8 +954,8 @@ pub fn parse_points(path: &Path, text: &str) -> Result<Vec<Vec3>, FileError> {
 
 #[cfg(test)]
 mod tests {
-    use super::super::Location;
     use super::*;
+    use crate::error::Location;
     use std::fs;
 
     fn write(dir: &tempfile::TempDir, name: &str, content: &str) -> PathBuf {

@@ -12,7 +12,9 @@
 
 use std::path::Path;
 
-use super::{Check, FileError, Mapping};
+use super::FileError;
+use crate::error::Check;
+use crate::types::Mapping;
 use crate::Vec3;
 
 /// Largest distance between any two points (m); 0 for fewer than two.

@@ -22,10 +22,11 @@ use rand_distr::{Distribution, Normal, Uniform};
 
 use std::path::Path;
 
-use super::biot_savart::{Dipole, FieldSource, Superposition};
 use super::lab::{self, CoilSet, TrueChannel};
+use crate::field::biot_savart::{Dipole, FieldSource, Superposition};
 use crate::geometry::{Coil, Element, GeometricModel, Pose, Region};
-use crate::io::{ChannelInfo, GeometryFile, Mapping, Outputs, Responses};
+use crate::io::{GeometryFile, Outputs};
+use crate::types::{ChannelInfo, Mapping, Responses};
 use crate::{Error, Vec3};
 
 /// The parameters of the simulated helmet (module doc).

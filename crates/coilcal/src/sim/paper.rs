@@ -141,11 +141,12 @@ use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
 use serde::{Deserialize, Serialize};
 
-use super::biot_savart::{Dipole, FieldSource, Polyline, Superposition};
 use super::lab::{CoilSet, TrueChannel};
-use crate::io::{
-    fmt_num, CalibrationRow, ChannelInfo, Excitations, FileError, Mapping, Outputs, Responses,
-};
+use crate::error::FileError;
+use crate::field::biot_savart::{Dipole, FieldSource, Polyline, Superposition};
+use crate::io::Outputs;
+use crate::num::fmt_num;
+use crate::types::{CalibrationRow, ChannelInfo, Excitations, Mapping, Responses};
 use crate::{Error, Mat3, Vec3};
 
 // ------------------------------------------------------------------------------------------ config

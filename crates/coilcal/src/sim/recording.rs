@@ -61,11 +61,15 @@ use rand_distr::StandardNormal;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use super::biot_savart::{Dipole, FieldSource};
 use super::lab::TrueChannel;
 use super::paper::{stream, DriveConfig, PaperLab};
-use crate::io::raw::{window_of, Drive, NpyDtype, NpyOrder, Recording};
-use crate::io::{fmt_num, Excitations, FileError, Outputs};
+use crate::error::FileError;
+use crate::field::biot_savart::{Dipole, FieldSource};
+use crate::io::raw::{NpyDtype, NpyOrder};
+use crate::io::Outputs;
+use crate::num::fmt_num;
+use crate::types::Excitations;
+use crate::types::{window_of, Drive, Recording};
 use crate::{Error, Vec3};
 
 /// Interval of the knots at which a moving array's couplings are evaluated (s).
