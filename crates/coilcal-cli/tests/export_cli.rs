@@ -83,6 +83,80 @@ fn fil_export_marks_failed_and_uncalibrated_channels_bad_and_keeps_other_cells()
 }
 
 #[test]
+fn fil_export_writes_failed_channels_with_their_nominal_geometry_from_channels() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    calibration(d);
+    let mut text = String::from("name\ttype\tunits\tstatus\n");
+    for s in 1..=4 {
+        for a in ["X", "Y"] {
+            text.push_str(&format!("S{s}-{a}\tMEGMAG\tfT\tgood\n"));
+        }
+    }
+    std::fs::write(d.join("rec_channels.tsv"), &text).unwrap();
+    // Without --channels the failed S2-by has no line, and a note says what to give.
+    let (code, _, err) = run(d, &["export", "calibration.tsv", "--fil", "rec"]);
+    assert_eq!(code, 0, "{err}");
+    assert!(err.contains("give --channels channels.tsv"), "{err}");
+    let without = std::fs::read_to_string(d.join("rec_positions.tsv")).unwrap();
+    assert!(!without.contains("S2-Y"), "{without}");
+    let mut cad = String::from("channel\tsensor\tx\ty\tz\tnx\tny\tnz\n");
+    for s in 1..=4 {
+        for a in ["x", "y"] {
+            cad.push_str(&format!("S{s}-b{a}\tS{s}\t0.1\t0.2\t0.05\t0\t0\t1\n"));
+        }
+    }
+    std::fs::write(d.join("channels.tsv"), &cad).unwrap();
+    let (code, _, err) = run(
+        d,
+        &[
+            "export",
+            "calibration.tsv",
+            "--fil",
+            "rec",
+            "--channels",
+            "channels.tsv",
+        ],
+    );
+    assert_eq!(code, 0, "{err}");
+    assert!(
+        err.contains("1 failed channels written to") && err.contains("S2-Y"),
+        "{err}"
+    );
+    let positions = std::fs::read_to_string(d.join("rec_positions.tsv")).unwrap();
+    // The ok channels' lines as before, S2-Y in its place with the nominal geometry; still bad.
+    let want: Vec<String> = without
+        .lines()
+        .map(String::from)
+        .flat_map(|l| {
+            let extra = l
+                .starts_with("S2-X")
+                .then(|| "S2-Y\t0.1\t0.2\t0.05\t0\t0\t1".to_string());
+            std::iter::once(l).chain(extra)
+        })
+        .collect();
+    assert_eq!(positions.lines().collect::<Vec<_>>(), want);
+    let channels = std::fs::read_to_string(d.join("rec_channels.tsv")).unwrap();
+    assert!(channels.contains("S2-Y\tMEGMAG\tfT\tbad"), "{channels}");
+    // --channels is for --fil.
+    let (code, _, err) = run(
+        d,
+        &[
+            "export",
+            "calibration.tsv",
+            "--fine-cal",
+            "x.dat",
+            "--nominal-gain",
+            "2e9",
+            "--channels",
+            "channels.tsv",
+        ],
+    );
+    assert_eq!(code, 2, "{err}");
+    assert!(err.contains("--channels"), "{err}");
+}
+
+#[test]
 fn refusals_name_the_problem_and_write_nothing() {
     let dir = tempfile::tempdir().unwrap();
     let d = dir.path();

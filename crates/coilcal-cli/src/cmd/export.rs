@@ -20,6 +20,11 @@ pub struct Args {
     /// ROOT_channels.tsv when it exists.
     #[arg(long, value_name = "ROOT")]
     fil: Option<PathBuf>,
+    /// The channels table (channels.tsv) whose nominal (CAD) position and axis --fil writes for the
+    /// channels whose calibration failed (marked bad in ROOT_channels.tsv), so that MNE gives them a
+    /// finite location (maxwell_filter, interpolate_bads and forward models need one).
+    #[arg(long, value_name = "CHANNELS.tsv")]
+    channels: Option<PathBuf>,
     /// Length unit of the FIL files (FIL's own use mm).
     #[arg(long, value_enum, default_value_t = UnitsArg::M)]
     units: UnitsArg,
@@ -61,6 +66,7 @@ pub fn run(args: Args) -> Result<()> {
     export(ExportArgs {
         calibration: &args.calibration,
         fil: args.fil.as_deref(),
+        channels: args.channels.as_deref(),
         units: match args.units {
             UnitsArg::M => export::LengthUnit::Metre,
             UnitsArg::Mm => export::LengthUnit::Millimetre,
@@ -77,6 +83,7 @@ pub fn run(args: Args) -> Result<()> {
 pub struct ExportArgs<'a> {
     pub calibration: &'a Path,
     pub fil: Option<&'a Path>,
+    pub channels: Option<&'a Path>,
     pub units: export::LengthUnit,
     pub dipoles: Option<&'a Path>,
     pub fiducials: Option<&'a str>,
@@ -242,11 +249,18 @@ fn export(args: ExportArgs) -> Result<()> {
     if args.allow_large_factors && args.fine_cal.is_none() {
         return Err(UsageError("--allow-large-factors is for --fine-cal".into()).into());
     }
+    if args.channels.is_some() && args.fil.is_none() {
+        return Err(UsageError(
+            "--channels gives the nominal geometry of failed channels for --fil ROOT".into(),
+        )
+        .into());
+    }
     if args.info.is_some() && args.fine_cal.is_none() {
         return Err(UsageError("--info is the recording for --fine-cal".into()).into());
     }
     let mut inputs: Vec<&Path> = vec![args.calibration];
     inputs.extend(args.dipoles);
+    inputs.extend(args.channels);
     // `--info ROOT_channels.tsv` with `--fil ROOT` is read first and rewritten on purpose.
     let fil_channels = args.fil.map(|r| export::fil_paths(r).1);
     inputs.extend(
@@ -268,12 +282,19 @@ fn export(args: ExportArgs) -> Result<()> {
         _ => None,
     };
     let recording = args.info.map(recording_channels).transpose()?;
+    let nominal = args.channels.map(io::read_channels).transpose()?;
     let mut tx = io::Outputs::new();
     let mut lines = Vec::new();
     if let Some(root) = args.fil {
         let (positions, _, _) = export::fil_paths(root);
         check_folder(&positions)?;
-        let r = tx.stage_fil(root, &rows, args.units, fiducials.as_ref())?;
+        let r = tx.stage_fil_with_nominal(
+            root,
+            &rows,
+            args.units,
+            fiducials.as_ref(),
+            nominal.as_deref().unwrap_or_default(),
+        )?;
         warn_renamed(&r.renamed);
         if !r.unmatched.is_empty() {
             eprintln!(
@@ -297,6 +318,24 @@ fn export(args: ExportArgs) -> Result<()> {
                         format!(": bad {}", list(&r.marked_bad))
                     }
                 );
+                if !r.nominal.is_empty() {
+                    eprintln!(
+                        "{} failed channels written to {} with their nominal geometry (bad in {}): {}",
+                        r.nominal.len(),
+                        r.positions.display(),
+                        p.display(),
+                        r.nominal.join(", ")
+                    );
+                }
+                let left_out = r.marked_bad.len() - r.nominal.len();
+                if left_out > 0 && nominal.is_none() {
+                    eprintln!(
+                        "note: {left_out} bad channels have no position in {}, so mne.io.read_raw_fil gives them NaN \
+                         locations (maxwell_filter, interpolate_bads and forward models need finite ones): give \
+                         --channels channels.tsv to write their nominal geometry",
+                        r.positions.display()
+                    );
+                }
                 if !r.changed.is_empty() {
                     eprintln!(
                         "{} statuses changed: {}",

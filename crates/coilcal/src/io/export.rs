@@ -27,7 +27,7 @@ use std::collections::HashMap;
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
-use super::{fmt_num, CalibrationRow, DipoleRow, FileError, Outputs, Table};
+use super::{fmt_num, CalibrationRow, ChannelInfo, DipoleRow, FileError, Outputs, Table};
 use crate::calibrate::ChannelResult;
 use crate::Vec3;
 
@@ -304,6 +304,9 @@ pub struct FilReport {
     pub changed: Vec<(String, String, String)>,
     /// Our channels that the recording does not have (left out).
     pub unmatched: Vec<String>,
+    /// The recording's names of the failed channels written with their nominal (CAD) geometry
+    /// ([`Outputs::stage_fil_with_nominal`]).
+    pub nominal: Vec<String>,
 }
 
 /// Nasion, left and right pre-auricular points (m, in the calibration's frame).
@@ -850,19 +853,36 @@ impl Outputs {
         names: Option<&[String]>,
         unit: LengthUnit,
     ) -> Result<usize, FileError> {
+        let lines: Vec<(String, Vec3, Vec3)> = rows
+            .iter()
+            .enumerate()
+            .filter(|(_, r)| r.status == "ok")
+            .map(|(i, r)| {
+                let name = names.map_or(r.channel.clone(), |n| n[i].clone());
+                (name, r.position, r.axis)
+            })
+            .collect();
+        self.stage_position_lines(path, &lines, unit)
+    }
+
+    /// Stages `positions.tsv` of (name, position in m, axis) lines, positions in `unit`.
+    fn stage_position_lines(
+        &mut self,
+        path: &Path,
+        lines: &[(String, Vec3, Vec3)],
+        unit: LengthUnit,
+    ) -> Result<usize, FileError> {
         let header: Vec<String> = ["name", "Px", "Py", "Pz", "Ox", "Oy", "Oz"]
             .iter()
             .map(|s| s.to_string())
             .collect();
         let s = unit.per_metre();
-        let lines: Vec<Vec<String>> = rows
+        let lines: Vec<Vec<String>> = lines
             .iter()
-            .enumerate()
-            .filter(|(_, r)| r.status == "ok")
-            .map(|(i, r)| {
-                let mut line = vec![names.map_or(r.channel.clone(), |n| n[i].clone())];
-                line.extend(r.position.iter().map(|v| fmt_num(v * s)));
-                line.extend(r.axis.iter().map(|v| fmt_num(*v)));
+            .map(|(name, position, axis)| {
+                let mut line = vec![name.clone()];
+                line.extend(position.iter().map(|v| fmt_num(v * s)));
+                line.extend(axis.iter().map(|v| fmt_num(*v)));
                 line
             })
             .collect();
@@ -882,6 +902,23 @@ impl Outputs {
         rows: &[CalibrationRow],
         unit: LengthUnit,
         fiducials: Option<&Fiducials>,
+    ) -> Result<FilReport, FileError> {
+        self.stage_fil_with_nominal(root, rows, unit, fiducials, &[])
+    }
+
+    /// [`Outputs::stage_fil`], and the channels whose calibration is not `ok` written to
+    /// `ROOT_positions.tsv` too, with their nominal (CAD) position and axis from `nominal` (a
+    /// channels table, matched by our channel name), so that MNE gives them a finite location
+    /// (`maxwell_filter`, `interpolate_bads` and forward models need one even for a bad channel).
+    /// Only when `ROOT_channels.tsv` exists, which marks them `bad`; a failed channel without both a
+    /// nominal position and axis in `nominal` is left out as before.
+    pub fn stage_fil_with_nominal(
+        &mut self,
+        root: &Path,
+        rows: &[CalibrationRow],
+        unit: LengthUnit,
+        fiducials: Option<&Fiducials>,
+        nominal: &[ChannelInfo],
     ) -> Result<FilReport, FileError> {
         let (positions, channels, coordsystem) = fil_paths(root);
         let mut report = FilReport {
@@ -964,27 +1001,30 @@ impl Outputs {
             self.stage_table(&channels, &header, &lines)?;
             report.channels = Some(channels);
         }
-        let kept: Vec<CalibrationRow> = rows
-            .iter()
-            .zip(&keep)
-            .filter(|(_, &k)| k)
-            .map(|(r, _)| r.clone())
-            .collect();
-        let kept_names: Vec<String> = names
-            .iter()
-            .zip(&keep)
-            .filter(|(_, &k)| k)
-            .map(|(n, _)| n.clone())
-            .collect();
-        let points: Vec<Vec3> = kept
-            .iter()
-            .filter(|r| r.status == "ok")
-            .map(|r| r.position * unit.per_metre())
-            .collect();
+        // Failed channels get their nominal geometry only where channels.tsv marks them bad.
+        let nominal_of = |r: &CalibrationRow| -> Option<(Vec3, Vec3)> {
+            if report.channels.is_none() {
+                return None;
+            }
+            let c = nominal.iter().find(|c| c.channel == r.channel)?;
+            Some((c.nominal_position?, c.nominal_axis?))
+        };
+        let mut lines: Vec<(String, Vec3, Vec3)> = Vec::new();
+        let mut with_nominal = Vec::new();
+        for (i, r) in rows.iter().enumerate().filter(|(i, _)| keep[*i]) {
+            if r.status == "ok" {
+                lines.push((names[i].clone(), r.position, r.axis));
+            } else if let Some((p, a)) = nominal_of(r) {
+                lines.push((names[i].clone(), p, a));
+                with_nominal.push(names[i].clone());
+            }
+        }
+        report.nominal = with_nominal;
+        let points: Vec<Vec3> = lines.iter().map(|l| l.1 * unit.per_metre()).collect();
         if points.len() >= 2 {
             check_mne_unit(&positions, "sensor positions", spread(&points), unit)?;
         }
-        report.written = self.stage_positions(&positions, &kept, Some(&kept_names), unit)?;
+        report.written = self.stage_position_lines(&positions, &lines, unit)?;
         if let Some(f) = fiducials {
             self.stage_coordsystem(&coordsystem, f, unit)?;
             report.coordsystem = Some(coordsystem);
@@ -1349,5 +1389,56 @@ mod tests {
             "name\ttype\tstatus\nA-x\tMEGMAG\tgood\nA-y\tMEGMAG\tgood\nB-y\tMEGMAG\tbad\n\
              C-x\tMEGMAG\tbad\nT\tTRIG\tbad\n"
         );
+    }
+    #[test]
+    fn fil_failed_channels_get_their_nominal_geometry_where_marked_bad() {
+        let dir = tempfile::tempdir().unwrap();
+        let root = dir.path().join("rec");
+        let rows = rows();
+        let nominal: Vec<ChannelInfo> = rows
+            .iter()
+            .enumerate()
+            .map(|(k, r)| ChannelInfo {
+                channel: r.channel.clone(),
+                sensor: Some(r.sensor.clone()),
+                nominal_position: Some(Vec3::new(0.03, 0.001 * k as f64, 0.05)),
+                nominal_axis: Some(Vec3::z()),
+                bad: false,
+                session: None,
+            })
+            .collect();
+        let positions = fil_paths(&root).0;
+        let stage = |nominal: &[ChannelInfo]| {
+            Outputs::atomically(|tx| {
+                tx.stage_fil_with_nominal(&root, &rows, LengthUnit::Metre, None, nominal)
+            })
+            .unwrap()
+        };
+        // No channels.tsv to mark the failed channel bad: it is left out, as without a table.
+        let r = stage(&nominal);
+        assert!(r.nominal.is_empty());
+        let without = std::fs::read_to_string(&positions).unwrap();
+        stage(&[]);
+        assert_eq!(std::fs::read_to_string(&positions).unwrap(), without);
+        assert!(!without.contains("B-y"));
+        // With it, the failed channel is written with its nominal geometry (not its own estimate).
+        let text = "name\ttype\tstatus\nA-x\tMEGMAG\tgood\nA-y\tMEGMAG\tgood\nB-x\tMEGMAG\tgood\n\
+                    B-y\tMEGMAG\tgood\n";
+        std::fs::write(fil_paths(&root).1, text).unwrap();
+        let r = stage(&nominal);
+        assert_eq!(r.nominal, ["B-y"]);
+        assert_eq!(r.written, 4);
+        let written = std::fs::read_to_string(&positions).unwrap();
+        assert!(written.starts_with(&without), "{written}");
+        assert_eq!(
+            written.lines().last(),
+            Some("B-y\t0.03\t0.003\t0.05\t0\t0\t1")
+        );
+        let bad: Vec<&str> = r.marked_bad.iter().map(|(n, _)| n.as_str()).collect();
+        assert_eq!(bad, ["B-y"]);
+        // Rows with no nominal geometry are left out.
+        let r = stage(&nominal[..3]);
+        assert!(r.nominal.is_empty());
+        assert_eq!(std::fs::read_to_string(&positions).unwrap(), without);
     }
 }
