@@ -34,18 +34,25 @@ for name, est in (("CAD", channels), ("calibrated", cal)):
           f"axis RMS {np.degrees(c['angle_stats'][1]):.2f} deg")
 
 # 2. An Info of the recording (here a blank OPM Info with FIL-style names: S1A-X for our S1A-bx) with
-#    the calibration applied: positions, axes, gains (nominal 2.7 V/nT), failed channels bad.
+#    the calibration's geometry applied: positions, axes, OPM coil type, failed channels bad (with their
+#    CAD position). An Info has no data: for a Raw, coilcal.mne.apply_calibration_to_raw(raw, cal,
+#    nominal_gain=2.7e9, channels=channels) also puts the gains on the data.
 names = [n.replace("-b", "-").upper() for n in cal.channels]
 
 
 def blank_info():
+    # create_info knows no OPM type: its "mag" is a Vectorview SQUID magnetometer (coil type 3024). Give
+    # the channels the coil type of MNE's own OPM readers (QuSpin Gen2, as read_raw_fil), as a reader of
+    # the recording would; apply_calibration sets it too.
     info = mne.create_info(names, 1000.0, "mag")
     with info._unlock():
         info["dev_head_t"] = mne.transforms.Transform("meg", "head")  # the device frame as head frame
+        for ch in info["chs"]:
+            ch["coil_type"] = mne.io.constants.FIFF.FIFFV_COIL_QUSPIN_ZFOPM_MAG2
     return info
 
 
-info = coilcal.mne.apply_calibration(blank_info(), cal, nominal_gain=2.7e9)
+info = coilcal.mne.apply_calibration(blank_info(), cal, channels=channels)
 
 # 3. Forward fields of the phantom dipoles with the calibrated and the CAD geometry, against the truth.
 dips = coilcal.read_dipoles(data / "phantom_truth.tsv")

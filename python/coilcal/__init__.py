@@ -672,6 +672,17 @@ def write_positions(fname, calibration, units="m"):
     return _coilcal.write_positions(_path(fname), calibration, units)
 
 
+def _channels_args(channels):
+    """A Channels table as the extension takes it."""
+    return (
+        list(channels.channels),
+        [None if s is None else str(s) for s in channels.sensors],
+        _f2(channels.positions, "positions", 3),
+        _f2(channels.orientations, "orientations", 3),
+        [bool(b) for b in channels.bad],
+    )
+
+
 def _excitations_arg(excitations, model):
     if excitations is None:
         return None
@@ -803,13 +814,7 @@ def calibrate(
     if isinstance(sensors, Channels):
         if nominal is not None or bad is not None:
             raise ValueError("nominal and bad come from the Channels table; do not give them too")
-        info = (
-            list(sensors.channels),
-            list(sensors.sensors),
-            _f2(sensors.positions, "positions", 3),
-            _f2(sensors.orientations, "orientations", 3),
-            [bool(b) for b in sensors.bad],
-        )
+        info = _channels_args(sensors)
     elif sensors is not None or nominal is not None or bad is not None:
         n = len(names)
         s = [None] * n if sensors is None else [None if x is None else str(x) for x in sensors]
@@ -860,7 +865,7 @@ def calibrate(
 # Export
 
 
-def export_fil(root, calibration, *, units="m", fiducials=None, verbose=None):
+def export_fil(root, calibration, *, units="m", fiducials=None, channels=None, verbose=None):
     """Write the FIL-OPMEG files that :func:`mne.io.read_raw_fil` reads beside ``<root>_meg.bin``.
 
     Writes ``<root>_positions.tsv`` (the ``ok`` channels); when ``<root>_channels.tsv`` exists, rewrites
@@ -869,7 +874,11 @@ def export_fil(root, calibration, *, units="m", fiducials=None, verbose=None):
     none (so that ``read_raw_fil`` marks them bad), and our names matched to its
     names (exactly, else by the OPM suffix conventions ``-bx``/``-X``/``[X]``); with ``fiducials``,
     ``<root>_coordsystem.json``, from which ``read_raw_fil`` sets ``dev_head_t``. All files or none
-    are written. Gains are not carried by these files: use :func:`coilcal.mne.apply_calibration` or
+    are written. With ``channels`` (the channels table), the channels whose calibration failed are
+    written to ``<root>_positions.tsv`` too, with their nominal (CAD) position and axis, so that MNE
+    gives them a finite location (``maxwell_filter``, ``interpolate_bads`` and forward models need one
+    even for a bad channel); only when ``<root>_channels.tsv`` exists to mark them bad. Gains are not
+    carried by these files: use :func:`coilcal.mne.apply_calibration_to_raw` or
     :func:`write_fine_calibration` for them.
 
     Parameters
@@ -885,6 +894,8 @@ def export_fil(root, calibration, *, units="m", fiducials=None, verbose=None):
         Nasion, LPA and RPA (m, in the calibration's frame), e.g. from :func:`localize` of the HPI
         coils; a dict with keys ``nas``, ``lpa``, ``rpa`` also works. Fiducials that define no head
         frame (two within 1 mm, or the three on one line) are refused.
+    channels : Channels | None
+        The nominal (CAD) geometry written for the failed channels (matched by our channel names).
     verbose : bool | str | int | None
         Control verbosity of the logging output.
 
@@ -892,6 +903,7 @@ def export_fil(root, calibration, *, units="m", fiducials=None, verbose=None):
     -------
     report : dict
         ``positions``, ``channels``, ``coordsystem`` (paths written or None), ``written`` (channels),
+        ``nominal`` (failed channels written with their nominal geometry),
         ``marked_bad`` (name, why), ``marked_good`` (names), ``changed`` (name, status before, status
         now), ``renamed`` (ours, theirs), ``unmatched`` (ours left out).
     """
@@ -899,8 +911,20 @@ def export_fil(root, calibration, *, units="m", fiducials=None, verbose=None):
         fiducials = [fiducials[k] for k in ("nas", "lpa", "rpa")]
     fid = None if fiducials is None else _f2(fiducials, "fiducials", 3)
     with use_log_level(verbose):
-        r = _coilcal.export_fil(_path(root), calibration, units, fid)
+        nominal = None
+        if channels is not None:
+            if not isinstance(channels, Channels):
+                raise TypeError("channels must be a coilcal.Channels (read_channels) with the nominal geometry")
+            nominal = _channels_args(channels)
+        r = _coilcal.export_fil(_path(root), calibration, units, fid, nominal)
         _log_matching(r)
+        if r["nominal"]:
+            logger.info(f"    failed channels written with their nominal geometry: {', '.join(r['nominal'])}")
+        elif r["marked_bad"] and channels is None:
+            logger.info(
+                "    bad channels have no position in the positions file (MNE gives them NaN locations): pass "
+                "channels=coilcal.read_channels(...) to write their nominal geometry"
+            )
         for name, why in r["marked_bad"]:
             logger.info(f"    {name}: status bad ({why})")
         for name, before, now in r["changed"]:
@@ -968,9 +992,19 @@ def write_fine_calibration(fname, calibration, nominal_gain, info=None, *, allow
         locs = np.array([info["chs"][p]["loc"][:12] for p in picks], float).reshape(len(picks), 12)
         rec = (names, locs)
     with use_log_level(verbose):
-        r = _coilcal.write_fine_calibration(
-            _path(fname), calibration, float(nominal_gain), rec, bool(allow_large_factors)
-        )
+        try:
+            r = _coilcal.write_fine_calibration(
+                _path(fname), calibration, float(nominal_gain), rec, bool(allow_large_factors)
+            )
+        except ValueError as e:
+            if "no nominal geometry" not in str(e):
+                raise
+            text = str(e).split(": give a channels table")[0]
+            raise ValueError(
+                f"{text}: give them a position in the info first, e.g. with "
+                "coilcal.mne.apply_calibration_to_raw(raw, calibration, nominal_gain, "
+                "channels=coilcal.read_channels('channels.tsv'))"
+            ) from None
         _log_matching(r)
         if r["large"]:
             logger.warning(

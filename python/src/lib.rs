@@ -947,15 +947,17 @@ fn report_dict<'py>(
 }
 
 #[pyfunction]
-#[pyo3(signature = (root, calibration, units="m", fiducials=None))]
+#[pyo3(signature = (root, calibration, units="m", fiducials=None, nominal=None))]
 fn export_fil<'py>(
     py: Python<'py>,
     root: PathBuf,
     calibration: &Bound<'py, PyAny>,
     units: &str,
     fiducials: Option<PyReadonlyArray2<'py, f64>>,
+    nominal: Option<ChannelInfoArgs<'py>>,
 ) -> PyResult<Bound<'py, PyDict>> {
     let rows = rows_of(calibration)?;
+    let nominal = nominal.map(channel_infos).transpose()?.unwrap_or_default();
     let unit = length_unit(units)?;
     let fid = match fiducials {
         None => None,
@@ -973,8 +975,10 @@ fn export_fil<'py>(
             })
         }
     };
-    let r = io::Outputs::atomically(|tx| tx.stage_fil(&root, &rows, unit, fid.as_ref()))
-        .map_err(file_err)?;
+    let r = io::Outputs::atomically(|tx| {
+        tx.stage_fil_with_nominal(&root, &rows, unit, fid.as_ref(), &nominal)
+    })
+    .map_err(file_err)?;
     let d = report_dict(py, &r.renamed, &r.unmatched)?;
     d.set_item("positions", r.positions)?;
     d.set_item("channels", r.channels)?;
@@ -983,6 +987,7 @@ fn export_fil<'py>(
     d.set_item("marked_bad", r.marked_bad)?;
     d.set_item("marked_good", r.marked_good)?;
     d.set_item("changed", r.changed)?;
+    d.set_item("nominal", r.nominal)?;
     Ok(d)
 }
 
