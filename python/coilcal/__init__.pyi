@@ -171,7 +171,7 @@ def compare(
 ) -> dict[str, Any]: ...
 def export_fil(
     root: _Path, calibration: Calibration, *, units: str = ..., fiducials: Union[ArrayLike, dict, None] = ...,
-    verbose: _Verbose = ...,
+    channels: Optional[Channels] = ..., verbose: _Verbose = ...,
 ) -> dict[str, Any]: ...
 def write_fine_calibration(
     fname: _Path, calibration: Calibration, nominal_gain: float, info: Any = ..., *,
