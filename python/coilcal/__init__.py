@@ -18,25 +18,28 @@ do); a failed computation raises :class:`RuntimeError`; a channel that cannot be
 raise: its ``status`` says why.
 """
 
-from dataclasses import dataclass
-import os
-from typing import Optional
+from dataclasses import dataclass as _dataclass
+import os as _os
+from typing import Optional as _Optional
 
-import numpy as np
+import numpy as _np
 
 from . import _coilcal
-from ._logging import logger, name_list, set_log_level, step as _step, use_log_level
+from ._logging import logger as _logger, name_list as _name_list, set_log_level, step as _step, use_log_level as _use_log_level
 
 __version__ = _coilcal.__version__
 
 __all__ = [
     "Calibration",
+    "CalibrationChannel",
     "Channels",
+    "Comparison",
     "Dipoles",
     "Excitations",
     "Mapping",
     "Model",
     "Responses",
+    "Stats",
     "calibrate",
     "compare",
     "design",
@@ -53,26 +56,29 @@ __all__ = [
     "read_excitations",
     "read_mapping",
     "read_model",
+    "read_points",
     "read_recording",
     "read_responses",
+    "self_calibrate",
     "set_log_level",
-    "read_points",
+    "track",
     "write_calibration",
     "write_channels",
-    "write_mapping",
     "write_excitations",
     "write_fine_calibration",
+    "write_mapping",
     "write_positions",
     "write_responses",
+    "mne",
 ]
 
 
 def _path(p):
-    return os.fspath(p)
+    return _os.fspath(p)
 
 
 def _f2(a, name, cols=None):
-    a = np.ascontiguousarray(a, dtype=np.float64)
+    a = _np.ascontiguousarray(a, dtype=_np.float64)
     if a.ndim != 2 or (cols is not None and a.shape[1] != cols):
         want = f"(n, {cols})" if cols else "2-D"
         raise ValueError(f"{name} must be a {want} array, got shape {a.shape}")
@@ -83,7 +89,7 @@ def _f2(a, name, cols=None):
 # Tables
 
 
-@dataclass
+@_dataclass
 class Mapping:
     """A coil mapping (``mapping.tsv``): readings of a reference magnetometer.
 
@@ -101,14 +107,14 @@ class Mapping:
         Readings taken together by one rigid reference sensor share a value.
     """
 
-    positions: np.ndarray
-    directions: np.ndarray
-    values: np.ndarray
+    positions: _np.ndarray
+    directions: _np.ndarray
+    values: _np.ndarray
     coils: list
-    placements: Optional[list] = None
+    placements: _Optional[list] = None
 
 
-@dataclass
+@_dataclass
 class Responses:
     """Channel responses (``responses.tsv``, with ``responses_sd.tsv`` when present).
 
@@ -126,11 +132,11 @@ class Responses:
 
     channels: list
     excitations: list
-    values: np.ndarray
-    sd: Optional[np.ndarray] = None
+    values: _np.ndarray
+    sd: _Optional[_np.ndarray] = None
 
 
-@dataclass
+@_dataclass
 class Excitations:
     """Named coil current patterns (``excitations.tsv``).
 
@@ -146,10 +152,10 @@ class Excitations:
 
     names: list
     coils: list
-    currents: np.ndarray
+    currents: _np.ndarray
 
 
-@dataclass
+@_dataclass
 class Channels:
     """Channel metadata (``channels.tsv``): sensors, nominal (CAD) geometry and exclusions.
 
@@ -172,8 +178,8 @@ class Channels:
 
     channels: list
     sensors: list
-    positions: np.ndarray
-    orientations: np.ndarray
+    positions: _np.ndarray
+    orientations: _np.ndarray
     bad: list
     sessions: list = None
 
@@ -390,10 +396,10 @@ class Model:
         f = self._m.field(_f2(points, "points", 3))
         if currents is None:
             return f
-        currents = np.asarray(currents, float)
+        currents = _np.asarray(currents, float)
         if currents.shape != (len(self.coils),):
             raise ValueError(f"currents must have shape ({len(self.coils)},), got {currents.shape}")
-        return np.einsum("pck,c->pk", f, currents)
+        return _np.einsum("pck,c->pk", f, currents)
 
     def basis(self, points):
         """The VSH basis fields at points.
@@ -424,11 +430,19 @@ class Model:
         """The ``model.json`` text."""
         return self._m.to_json()
 
+    def __reduce__(self):
+        # Pickles (and deep-copies) as its model.json text, which carries every field.
+        return (_model_from_json, (self.to_json(),))
+
     def __repr__(self):
         return (
             f"<Model | {len(self.coils)} coils, lmax {self.lmax}, "
-            f"median nRMSE {np.nanmedian(self.nrmse) * 100:.2f} %>"
+            f"median nRMSE {_np.nanmedian(self.nrmse) * 100:.2f} %>"
         )
+
+
+def _model_from_json(text):
+    return Model(_coilcal.model_from_json(text))
 
 
 def read_model(fname):
@@ -505,7 +519,7 @@ def fit_model(
     values = _f2(values, "values")
     if coils is None:
         coils = [f"coil{c + 1:02d}" for c in range(values.shape[1])]
-    with use_log_level(verbose):
+    with _use_log_level(verbose):
         with _step(f"Fitting VSH models of {len(coils)} coils, lmax {lmax}, to {len(values)} readings"):
             inner = _coilcal.fit_model(
                 _f2(positions, "positions", 3),
@@ -519,12 +533,49 @@ def fit_model(
                 bool(check_units),
             )
         model = Model(inner)
-        logger.info(f"    {model!r}")
+        _logger.info(f"    {model!r}")
     return model
 
 
 # --------------------------------------------------------------------------------------------------
 # Calibration
+
+
+@_dataclass
+class CalibrationChannel:
+    """One channel of a :class:`Calibration` (``cal["S1A-bx"]``, ``cal[3]``, ``for ch in cal``).
+
+    Attributes
+    ----------
+    channel, sensor : str
+        Names.
+    position : ndarray, shape (3,)
+        Position (m).
+    orientation : ndarray, shape (3,)
+        Unit sensitive axis.
+    gain : float
+        Gain (V/T).
+    sd_pos, sd_angle, sd_gain : float
+        One-sigma uncertainties: position (m, RMS per axis), axis (rad), relative gain.
+    rel_residual : float
+        ``|y - y_hat| / |y|`` of the final fit.
+    status : str
+        ``ok`` or what went wrong.
+    message : str | None
+        Why, when not ``ok``.
+    """
+
+    channel: str
+    sensor: str
+    position: _np.ndarray
+    orientation: _np.ndarray
+    gain: float
+    sd_pos: float
+    sd_angle: float
+    sd_gain: float
+    rel_residual: float
+    status: str
+    message: _Optional[str] = None
 
 
 class Calibration:
@@ -548,7 +599,7 @@ class Calibration:
         One-sigma uncertainties: position (m, RMS per axis), axis (rad), relative gain.
     rel_residual : ndarray, shape (n_channels,)
         ``|y - y_hat| / |y|`` of the final fit.
-    status : ndarray of str, shape (n_channels,)
+    status : list of str
         ``ok``, or what went wrong (``poor-fit``, ``unidentifiable``, ``bad-input``, ...).
     messages : list of (str | None)
         Why, for the channels that are not ``ok`` (None when read from a file).
@@ -558,6 +609,12 @@ class Calibration:
         ``tilt`` (``fitted``, ``not-fitted`` or ``-``), ``tilt_x``/``tilt_y``/``tilt_z`` (V/T),
         ``tilt_angle`` (rad), ``tilt_gain``, ``tilt_p`` (arrays, NaN where not made) and ``reason``.
         None when read from a file.
+
+    Per-channel fields are NumPy arrays for numbers and lists for strings (``channels``, ``sensors``,
+    ``status``, ``messages``). A calibration is indexed like a table of channels: ``cal["S1A-bx"]`` and
+    ``cal[3]`` give one :class:`CalibrationChannel`; a boolean mask (``cal[cal.ok]``), a slice, or a
+    list of names or indices gives a :class:`Calibration` of those channels; iterating gives the
+    :class:`CalibrationChannel` of each channel in order. Calibrations pickle and deep-copy.
     """
 
     _columns = ("gains", "sd_pos", "sd_angle", "sd_gain", "rel_residual")
@@ -569,8 +626,8 @@ class Calibration:
         self.positions = _f2(positions, "positions", 3)
         self.orientations = _f2(orientations, "orientations", 3)
         for name, v in zip(self._columns, (gains, sd_pos, sd_angle, sd_gain, rel_residual)):
-            setattr(self, name, np.ascontiguousarray(v, dtype=np.float64))
-        self.status = np.asarray(status, dtype=str)
+            setattr(self, name, _np.ascontiguousarray(v, dtype=_np.float64))
+        self.status = [str(x) for x in status]
         self.messages = list(messages) if messages is not None else [None] * len(self.channels)
         self.fit = None if fit is None else dict(fit)
         n = len(self.channels)
@@ -581,10 +638,66 @@ class Calibration:
     @property
     def ok(self):
         """Boolean mask of the channels whose status is ``ok``."""
-        return self.status == "ok"
+        return _np.array([x == "ok" for x in self.status], dtype=bool)
 
     def __len__(self):
         return len(self.channels)
+
+    def _row(self, i):
+        return CalibrationChannel(
+            self.channels[i], self.sensors[i], self.positions[i].copy(), self.orientations[i].copy(),
+            float(self.gains[i]), float(self.sd_pos[i]), float(self.sd_angle[i]), float(self.sd_gain[i]),
+            float(self.rel_residual[i]), self.status[i], self.messages[i],
+        )
+
+    def _indices(self, key):
+        n = len(self)
+        if isinstance(key, slice):
+            return list(range(n))[key]
+        a = _np.asarray(key)
+        if a.dtype == bool:
+            if a.shape != (n,):
+                raise IndexError(f"a boolean mask of a calibration needs shape ({n},), got {a.shape}")
+            return list(_np.flatnonzero(a))
+        out = []
+        for k in a.ravel().tolist():
+            out.append(self._index(k))
+        return out
+
+    def _index(self, key):
+        if isinstance(key, str):
+            try:
+                return self.channels.index(key)
+            except ValueError:
+                raise KeyError(f"no channel {key!r} in the calibration") from None
+        if isinstance(key, (int, _np.integer)) and not isinstance(key, bool):
+            k = int(key)
+            if not -len(self) <= k < len(self):
+                raise IndexError(f"channel index {k} out of range for {len(self)} channels")
+            return k % len(self)
+        raise TypeError(
+            "index a Calibration by channel name, integer, slice, boolean mask or list of names/indices, "
+            f"got {type(key).__name__}"
+        )
+
+    def __getitem__(self, key):
+        if isinstance(key, (str, int, _np.integer)) and not isinstance(key, bool):
+            return self._row(self._index(key))
+        idx = self._indices(key)
+        fit = None
+        if self.fit is not None:
+            fit = {k: (v[idx] if isinstance(v, _np.ndarray) else [v[i] for i in idx]) for k, v in self.fit.items()}
+        return Calibration(
+            [self.channels[i] for i in idx], [self.sensors[i] for i in idx], self.positions[idx],
+            self.orientations[idx], *(getattr(self, c)[idx] for c in self._columns),
+            [self.status[i] for i in idx], [self.messages[i] for i in idx], fit,
+        )
+
+    def __iter__(self):
+        return (self._row(i) for i in range(len(self)))
+
+    def __contains__(self, name):
+        return name in self.channels
 
     def __repr__(self):
         return f"<Calibration | {int(self.ok.sum())} of {len(self)} channels ok>"
@@ -615,7 +728,7 @@ class Calibration:
                 "sd_gain": self.sd_gain,
                 "rel_residual": self.rel_residual,
                 "status": self.status,
-                "message": self.messages,
+                "message": pd.Series(self.messages, dtype=object),
             }
         )
 
@@ -688,7 +801,7 @@ def _excitations_arg(excitations, model):
         return None
     if isinstance(excitations, dict):
         names = list(excitations)
-        currents = np.array([np.asarray(excitations[n], float) for n in names])
+        currents = _np.array([_np.asarray(excitations[n], float) for n in names])
         return names, list(model.coils), _f2(currents, "excitation currents", len(model.coils))
     if isinstance(excitations, Excitations):
         return list(excitations.names), list(excitations.coils), _f2(excitations.currents, "currents")
@@ -818,14 +931,14 @@ def calibrate(
     elif sensors is not None or nominal is not None or bad is not None:
         n = len(names)
         s = [None] * n if sensors is None else [None if x is None else str(x) for x in sensors]
-        nan = np.full((n, 3), np.nan)
+        nan = _np.full((n, 3), _np.nan)
         pos, axes = (nan, nan) if nominal is None else (_f2(nominal[0], "nominal positions", 3),
                                                         _f2(nominal[1], "nominal axes", 3))
         b = [False] * n if bad is None else [bool(x) for x in bad]
         if not (len(s) == len(pos) == len(axes) == len(b) == n):
             raise ValueError(f"sensors, nominal and bad need one entry per channel ({n})")
         info = (names, s, pos, axes, b)
-    with use_log_level(verbose):
+    with _use_log_level(verbose):
         with _step(f"Calibrating {len(names)} channels from {len(columns)} excitations"):
             out = _coilcal.calibrate(
                 model._m, names, columns, values, sd, exc, info, bool(joint), stage == "first-order",
@@ -833,31 +946,31 @@ def calibrate(
                 str(final_fit), str(designed_tilt), bool(tilt_gain),
             )
         for w in out.pop("warnings"):
-            logger.warning(f"warning: {w}")
+            _logger.warning(f"warning: {w}")
         for name, score in out.pop("excluded"):
-            logger.warning(
+            _logger.warning(
                 f"warning: excitation {name} looks broken and was left out (the others predict its "
                 f"responses with a median error of {score * 100:.2g} %)"
             )
         for name, ratio, tol in out.pop("inconsistent"):
-            logger.warning(
+            _logger.warning(
                 f"warning: excitation {name} reads {ratio:.3f} x what the single-coil responses predict "
                 f"(within {tol * 100:.1f} % expected): left out"
             )
         limit = out.pop("limit_reached")
         if limit is not None:
-            logger.warning(
+            _logger.warning(
                 f"warning: excitation {limit[0]} also looks broken but was kept: max_excluded reached"
             )
         cal = Calibration(**out)
-        logger.info(f"    calibrated {int(cal.ok.sum())} of {len(cal)} channels")
+        _logger.info(f"    calibrated {int(cal.ok.sum())} of {len(cal)} channels")
         reasons = {}
         for ch, st, msg in zip(cal.channels, cal.status, cal.messages):
             if st != "ok":
                 reasons.setdefault((st, msg), []).append(ch)
         for (st, msg), chans in reasons.items():
             shown = ", ".join(chans[:6]) + (f" and {len(chans) - 6} more" if len(chans) > 6 else "")
-            logger.warning(f"{st}: {shown}: {msg}")
+            _logger.warning(f"{st}: {shown}: {msg}")
     return cal
 
 
@@ -910,7 +1023,7 @@ def export_fil(root, calibration, *, units="m", fiducials=None, channels=None, v
     if isinstance(fiducials, dict):
         fiducials = [fiducials[k] for k in ("nas", "lpa", "rpa")]
     fid = None if fiducials is None else _f2(fiducials, "fiducials", 3)
-    with use_log_level(verbose):
+    with _use_log_level(verbose):
         nominal = None
         if channels is not None:
             if not isinstance(channels, Channels):
@@ -919,30 +1032,30 @@ def export_fil(root, calibration, *, units="m", fiducials=None, channels=None, v
         r = _coilcal.export_fil(_path(root), calibration, units, fid, nominal)
         _log_matching(r)
         if r["nominal"]:
-            logger.info(f"    failed channels written with their nominal geometry: {', '.join(r['nominal'])}")
+            _logger.info(f"    failed channels written with their nominal geometry: {', '.join(r['nominal'])}")
         elif r["marked_bad"] and channels is None:
-            logger.info(
+            _logger.info(
                 "    bad channels have no position in the positions file (MNE gives them NaN locations): pass "
                 "channels=coilcal.read_channels(...) to write their nominal geometry"
             )
         for name, why in r["marked_bad"]:
-            logger.info(f"    {name}: status bad ({why})")
+            _logger.info(f"    {name}: status bad ({why})")
         for name, before, now in r["changed"]:
-            logger.info(f"    {name}: status {before} -> {now}")
+            _logger.info(f"    {name}: status {before} -> {now}")
         if r["channels"] is not None:
-            logger.info(f"    {len(r['marked_good'])} channels set to status good, {len(r['marked_bad'])} to bad")
-        logger.info(f"    wrote {r['written']} channels to {r['positions']}")
+            _logger.info(f"    {len(r['marked_good'])} channels set to status good, {len(r['marked_bad'])} to bad")
+        _logger.info(f"    wrote {r['written']} channels to {r['positions']}")
     return r
 
 
 def _log_matching(r):
     if r["renamed"]:
-        logger.warning(
+        _logger.warning(
             f"warning: {len(r['renamed'])} channels matched by the OPM suffix conventions: "
-            + name_list(f"{a} -> {b}" for a, b in r["renamed"])
+            + _name_list(f"{a} -> {b}" for a, b in r["renamed"])
         )
     if r["unmatched"]:
-        logger.warning(
+        _logger.warning(
             f"warning: {len(r['unmatched'])} calibrated channels are not in the recording and were left "
             "out: " + ", ".join(r["unmatched"])
         )
@@ -989,9 +1102,9 @@ def write_fine_calibration(fname, calibration, nominal_gain, info=None, *, allow
 
         picks = mne.pick_types(info, meg=True, ref_meg=True, exclude=())
         names = [info["ch_names"][p] for p in picks]
-        locs = np.array([info["chs"][p]["loc"][:12] for p in picks], float).reshape(len(picks), 12)
+        locs = _np.array([info["chs"][p]["loc"][:12] for p in picks], float).reshape(len(picks), 12)
         rec = (names, locs)
-    with use_log_level(verbose):
+    with _use_log_level(verbose):
         try:
             r = _coilcal.write_fine_calibration(
                 _path(fname), calibration, float(nominal_gain), rec, bool(allow_large_factors)
@@ -1007,21 +1120,23 @@ def write_fine_calibration(fname, calibration, nominal_gain, info=None, *, allow
             ) from None
         _log_matching(r)
         if r["large"]:
-            logger.warning(
+            _logger.warning(
                 f"warning: {len(r['large'])} factors outside 0.5 to 2 written as allow_large_factors=True asks: "
                 + ", ".join(f"{n} ({f:.6f})" for n, f in r["large"])
             )
         if r["cad"]:
-            logger.warning(
+            _logger.warning(
                 f"warning: {len(r['cad'])} channels written with the recording's own geometry and factor 1: "
                 + ", ".join(f"{n} ({why})" for n, why in r["cad"])
             )
-        logger.info(f"    wrote {r['written']} channels to {fname}")
+        _logger.info(f"    wrote {r['written']} channels to {fname}")
     return r
 
 
 from ._more import (  # noqa: E402
+    Comparison,
     Dipoles,
+    Stats,
     compare,
     design_currents,
     localize,
@@ -1033,3 +1148,7 @@ from ._design import design, design_mapping, fit_geometry  # noqa: E402
 from ._selfcal import self_calibrate  # noqa: E402
 from ._track import track  # noqa: E402
 from . import mne  # noqa: E402,F401
+
+
+def __dir__():
+    return sorted(__all__ + ["__version__"])

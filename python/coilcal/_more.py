@@ -1,6 +1,8 @@
 """Lock-in detection, excitation design, dipole localization and comparison."""
 
 import os
+from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 
@@ -297,7 +299,7 @@ def localize(calibration, data, sources=None, *, gain=None, region=None, side="h
                 logger.info(f"{s}: rejected outlier channels {', '.join(rej)}")
             if st != "ok":
                 logger.warning(f"{s}: status {st}" + (f": {msg}" if msg else ""))
-    return Dipoles(sources=sources, **r)
+    return Dipoles(**r)
 
 
 def _side(x, what):
@@ -313,6 +315,65 @@ def _side(x, what):
             axes = x.moments / m[:, None]
         return (list(x.sources), x.positions, axes, [float(v) for v in m], list(x.status))
     raise TypeError(f"{what} must be a Calibration, Channels or Dipoles")
+
+
+class Stats(NamedTuple):
+    """Summary of one error over the ``ok`` records of a :class:`Comparison`."""
+
+    mean: float
+    rms: float
+    max: float
+    count: int
+
+
+@dataclass
+class Comparison:
+    """What :func:`compare` found, per matched record and summarised.
+
+    Also readable as a mapping (``c["position_stats"]``), as before it was a class.
+
+    Attributes
+    ----------
+    names : list of str
+        The matched records.
+    position : ndarray, shape (n,)
+        Position error (m), NaN where unknown.
+    angle : ndarray, shape (n,)
+        Axis error (rad).
+    gain : ndarray, shape (n,)
+        Relative gain error (estimated / reference - 1).
+    status : list of str
+        The estimate's status of each record.
+    position_stats, angle_stats, gain_stats : Stats
+        (mean, rms, max, count) over the ``ok`` records (m, rad, relative).
+    rotation : ndarray, shape (3, 3)
+        The alignment's rotation (identity without ``align``).
+    translation : ndarray, shape (3,)
+        Its translation (m).
+    scale : float
+        Its scale.
+    unmatched, excluded : list of str
+        Records with no counterpart, and those left out (status not ``ok``, or no position).
+    """
+
+    names: list
+    position: np.ndarray
+    angle: np.ndarray
+    gain: np.ndarray
+    status: list
+    position_stats: Stats
+    angle_stats: Stats
+    gain_stats: Stats
+    rotation: np.ndarray
+    translation: np.ndarray
+    scale: float
+    unmatched: list = field(default_factory=list)
+    excluded: list = field(default_factory=list)
+
+    def __getitem__(self, key):
+        if key not in self.__dataclass_fields__:
+            raise KeyError(key)
+        return getattr(self, key)
 
 
 def compare(estimated, reference, align="none"):
@@ -332,14 +393,19 @@ def compare(estimated, reference, align="none"):
 
     Returns
     -------
-    comparison : dict
+    comparison : Comparison
         Per matched record ``names``, ``position`` (m), ``angle`` (rad), ``gain`` (relative) errors and
-        ``status``; ``position_stats``, ``angle_stats``, ``gain_stats`` as (mean, rms, max, count) of
-        the ``ok`` records; the alignment ``rotation``, ``translation``, ``scale``; ``unmatched`` and
-        ``excluded`` names.
+        ``status``; ``position_stats``, ``angle_stats``, ``gain_stats`` as :class:`Stats` (mean, rms,
+        max, count) of the ``ok`` records; the alignment ``rotation``, ``translation``, ``scale``;
+        ``unmatched`` and ``excluded`` names.
     """
     def arr(side):
         n, p, o, g, s = side
         return (n, np.ascontiguousarray(p, float), None if o is None else np.ascontiguousarray(o, float), g, s)
 
-    return _coilcal.compare(arr(_side(estimated, "estimated")), arr(_side(reference, "reference")), align)
+    r = _coilcal.compare(arr(_side(estimated, "estimated")), arr(_side(reference, "reference")), align)
+    for k in ("position_stats", "angle_stats", "gain_stats"):
+        mean, rms, mx, count = r[k]
+        r[k] = Stats(mean, rms, mx, int(count))
+    r["status"] = list(r["status"])
+    return Comparison(**r)

@@ -543,6 +543,20 @@ pub(crate) fn rows_dict<'py>(
     Ok(d)
 }
 
+/// [`rows_dict`] with a `Calibration`'s `messages` (one per row, None for `ok`) and the job's
+/// `warnings`: what `calibrate` and `self_calibrate` give back.
+pub(crate) fn calibration_dict<'py>(
+    py: Python<'py>,
+    rows: &[CalibrationRow],
+    messages: Vec<Option<String>>,
+    warnings: Vec<String>,
+) -> PyResult<Bound<'py, PyDict>> {
+    let d = rows_dict(py, rows)?;
+    d.set_item("messages", messages)?;
+    d.set_item("warnings", warnings)?;
+    Ok(d)
+}
+
 /// The calibration rows of a Python `Calibration` (any object with its attributes).
 pub(crate) fn rows_of(cal: &Bound<'_, PyAny>) -> PyResult<Vec<CalibrationRow>> {
     let strings = |name: &str| -> PyResult<Vec<String>> { cal.getattr(name)?.extract() };
@@ -844,14 +858,16 @@ fn calibrate_py<'py>(
         .detach(|| jobs::calibrate::run(&input, &options))
         .map_err(job_err)?;
     let rows: Vec<CalibrationRow> = cal.results.iter().map(CalibrationRow::from).collect();
-    let d = rows_dict(py, &rows)?;
-    d.set_item(
-        "messages",
-        cal.results
-            .iter()
-            .map(|r| r.message.clone())
-            .collect::<Vec<_>>(),
-    )?;
+    let warnings: Vec<String> = cal
+        .warnings
+        .iter()
+        .filter_map(|w| match w {
+            jobs::calibrate::Warning::Inputs(text) => Some(text.clone()),
+            _ => None,
+        })
+        .collect();
+    let messages = cal.results.iter().map(|r| r.message.clone()).collect();
+    let d = calibration_dict(py, &rows, messages, warnings)?;
     // How each channel's final fit was made: fit.tsv's columns (`calibrate --fit-output`), its
     // numbers as floats (NaN for `n/a`).
     let fit_rows: Vec<Vec<String>> = cal.results.iter().map(|r| r.fit_row()).collect();
@@ -871,15 +887,6 @@ fn calibrate_py<'py>(
         }
     }
     d.set_item("fit", fit)?;
-    let warnings: Vec<String> = cal
-        .warnings
-        .iter()
-        .filter_map(|w| match w {
-            jobs::calibrate::Warning::Inputs(text) => Some(text.clone()),
-            _ => None,
-        })
-        .collect();
-    d.set_item("warnings", warnings)?;
     let excluded = PyList::empty(py);
     for x in &cal.excluded {
         excluded.append((x.name.clone(), x.score))?;

@@ -287,7 +287,7 @@ fn localize<'py>(
         .detach(|| jobs::localize::run(&input, &options))
         .map_err(job_err)?;
     let rows = out.rows();
-    let d = PyDict::new(py);
+    let d = dipole_dict(py, rows)?;
     let rejected: Vec<Vec<String>> = out
         .sources
         .iter()
@@ -299,23 +299,6 @@ fn localize<'py>(
         .map(|s| s.result.as_ref().err().map(|e| e.to_string()))
         .collect();
     d.set_item("rejected", rejected)?;
-    d.set_item(
-        "positions",
-        array_n3(py, &rows.iter().map(|r| r.position).collect::<Vec<_>>()),
-    )?;
-    d.set_item(
-        "moments",
-        array_n3(py, &rows.iter().map(|r| r.moment).collect::<Vec<_>>()),
-    )?;
-    d.set_item("gof", array1(py, rows.iter().map(|r| r.gof).collect()))?;
-    d.set_item(
-        "sd_pos",
-        array1(py, rows.iter().map(|r| r.sd_pos).collect()),
-    )?;
-    d.set_item(
-        "status",
-        rows.iter().map(|r| r.status.clone()).collect::<Vec<_>>(),
-    )?;
     d.set_item("messages", messages)?;
     Ok(d)
 }
@@ -323,6 +306,12 @@ fn localize<'py>(
 #[pyfunction]
 fn read_dipoles<'py>(py: Python<'py>, path: std::path::PathBuf) -> PyResult<Bound<'py, PyDict>> {
     let rows = io::read_dipoles(&path).map_err(file_err)?;
+    dipole_dict(py, rows)
+}
+
+/// A dipole table as the Python `Dipoles` takes it: `sources`, `positions`, `moments`, `gof`,
+/// `sd_pos`, `status`.
+fn dipole_dict(py: Python<'_>, rows: Vec<io::DipoleRow>) -> PyResult<Bound<'_, PyDict>> {
     let d = PyDict::new(py);
     d.set_item(
         "positions",

@@ -12,8 +12,8 @@ use coilcal::jobs::self_calibrate::{self, Input, Options};
 use coilcal::{Error, Refused};
 
 use crate::{
-    channel_infos, excitations_of, lib_err, responses_of, rows_dict, rows_of, ChannelInfoArgs,
-    ExcitationArgs, PyModel,
+    calibration_dict, channel_infos, excitations_of, lib_err, responses_of, rows_of,
+    ChannelInfoArgs, ExcitationArgs, PyModel,
 };
 
 /// The job's refusals in this package's words.
@@ -81,20 +81,11 @@ pub(crate) fn self_calibrate_py<'py>(
     let out = py
         .detach(|| self_calibrate::run(&input, &options))
         .map_err(selfcal_err)?;
-    let d = rows_dict(py, &out.rows())?;
-    d.set_item(
-        "messages",
-        out.results
-            .iter()
-            .map(|r| r.message.clone())
-            .collect::<Vec<_>>(),
-    )?;
-    d.set_item(
-        "warnings",
-        out.warnings
-            .iter()
-            .map(|w| w.to_string())
-            .collect::<Vec<_>>(),
+    let d = calibration_dict(
+        py,
+        &out.rows(),
+        out.results.iter().map(|r| r.message.clone()).collect(),
+        out.warnings.iter().map(|w| w.to_string()).collect(),
     )?;
     let file = out.model_file();
     let model = coilcal::model::Model::from_file(&file).map_err(lib_err)?;
