@@ -2,7 +2,7 @@
 
 from dataclasses import dataclass
 from os import PathLike
-from typing import Any, Callable, Optional, Sequence, Union
+from typing import Any, Callable, Iterator, NamedTuple, Optional, Sequence, Union, overload
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -11,6 +11,7 @@ from . import mne as mne
 from ._logging import set_log_level as set_log_level
 
 __version__: str
+__all__: list[str]
 
 _Path = Union[str, PathLike[str]]
 _Verbose = Union[bool, str, int, None]
@@ -58,6 +59,21 @@ class Model:
     def basis(self, points: ArrayLike) -> F64: ...
     def save(self, fname: _Path) -> None: ...
     def to_json(self) -> str: ...
+    def __reduce__(self) -> tuple[Callable[[str], Model], tuple[str]]: ...
+
+@dataclass
+class CalibrationChannel:
+    channel: str
+    sensor: str
+    position: F64
+    orientation: F64
+    gain: float
+    sd_pos: float
+    sd_angle: float
+    sd_gain: float
+    rel_residual: float
+    status: str
+    message: Optional[str] = ...
 
 class Calibration:
     channels: list[str]
@@ -69,7 +85,7 @@ class Calibration:
     sd_angle: F64
     sd_gain: F64
     rel_residual: F64
-    status: NDArray[np.str_]
+    status: list[str]
     messages: list[Optional[str]]
     fit: Optional[dict[str, Any]]
     def __init__(
@@ -81,7 +97,36 @@ class Calibration:
     @property
     def ok(self) -> NDArray[np.bool_]: ...
     def __len__(self) -> int: ...
+    @overload
+    def __getitem__(self, key: Union[str, int]) -> CalibrationChannel: ...
+    @overload
+    def __getitem__(self, key: Union[slice, ArrayLike, Sequence[str]]) -> Calibration: ...
+    def __iter__(self) -> Iterator[CalibrationChannel]: ...
+    def __contains__(self, name: object) -> bool: ...
     def to_dataframe(self) -> Any: ...
+
+class Stats(NamedTuple):
+    mean: float
+    rms: float
+    max: float
+    count: int
+
+@dataclass
+class Comparison:
+    names: list[str]
+    position: F64
+    angle: F64
+    gain: F64
+    status: list[str]
+    position_stats: Stats
+    angle_stats: Stats
+    gain_stats: Stats
+    rotation: F64
+    translation: F64
+    scale: float
+    unmatched: list[str] = ...
+    excluded: list[str] = ...
+    def __getitem__(self, key: str) -> Any: ...
 
 class Dipoles:
     sources: list[str]
@@ -168,7 +213,7 @@ def localize(
 def compare(
     estimated: Union[Calibration, Channels, Dipoles], reference: Union[Calibration, Channels, Dipoles],
     align: str = ...,
-) -> dict[str, Any]: ...
+) -> Comparison: ...
 def export_fil(
     root: _Path, calibration: Calibration, *, units: str = ..., fiducials: Union[ArrayLike, dict, None] = ...,
     channels: Optional[Channels] = ..., verbose: _Verbose = ...,
