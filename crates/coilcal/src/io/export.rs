@@ -1003,9 +1003,7 @@ impl Outputs {
         }
         // Failed channels get their nominal geometry only where channels.tsv marks them bad.
         let nominal_of = |r: &CalibrationRow| -> Option<(Vec3, Vec3)> {
-            if report.channels.is_none() {
-                return None;
-            }
+            report.channels.as_ref()?;
             let c = nominal.iter().find(|c| c.channel == r.channel)?;
             Some((c.nominal_position?, c.nominal_axis?))
         };
