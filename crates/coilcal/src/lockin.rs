@@ -1882,8 +1882,8 @@ impl SlidingWindows {
 /// Lock-in amplitudes of every channel for every excitation of a recording (see the module doc).
 ///
 /// Only the samples inside some drive's window are read. The excitations with one window are
-/// fitted together ([`fit_shared_window`]), the windows in parallel; the tables collect each
-/// excitation's amplitudes from its window's fit ([`LockinTables::add`]).
+/// fitted together (`fit_shared_window`), the windows in parallel; the tables collect each
+/// excitation's amplitudes from its window's fit (`LockinTables::add`).
 ///
 /// Errors: [`Error::Inconsistent`] for a recording whose fields do not fit together (as
 /// `io::parse_recording` would reject), for a non-finite sample in a window, or for two drives on at

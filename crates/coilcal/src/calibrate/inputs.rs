@@ -21,9 +21,9 @@ pub struct Assembled {
 
 /// Builds the inputs. Each coil of the model is an implicit excitation (1 A in it, responses in V/A);
 /// `excitations` adds named current patterns; `channels` adds sensors, nominal geometry and exclusions.
-/// In order: the known excitations ([`known_excitations`]), the responses' columns among them
-/// ([`response_columns`]), the warnings about channels.tsv ([`channel_warnings`]), and each
-/// channel of the responses ([`assemble_channel`]).
+/// In order: the known excitations (`known_excitations`), the responses' columns among them
+/// (`response_columns`), the warnings about channels.tsv (`channel_warnings`), and each
+/// channel of the responses (`assemble_channel`).
 pub fn assemble(
     model: &dyn CoilField,
     responses: &Responses,

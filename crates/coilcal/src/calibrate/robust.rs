@@ -265,7 +265,7 @@ struct ChannelSums {
 
 /// The linearized (F_e, R_e) of every excitation from one fit of `sampled` (see the module doc;
 /// NaN where no fitted sampled channel has e): each group's fit with each excitation deleted
-/// ([`Deletions::add_group`]), F_e the median relative residual of the fitted channels (those of
+/// (`Deletions::add_group`), F_e the median relative residual of the fitted channels (those of
 /// groups without e at their own), R_e the median |prediction error| of e's responses over their
 /// median size.
 pub fn excitation_scores(
@@ -371,7 +371,7 @@ fn fitted_rows(
     }
 }
 
-/// Per excitation, what deleting it from the groups' fits gives ([`Deletions::add_group`]).
+/// Per excitation, what deleting it from the groups' fits gives (`Deletions::add_group`).
 struct Deletions {
     /// The relative residuals of the channels of the groups that have it, after its deletion
     /// (channel index into the sample, residual).
