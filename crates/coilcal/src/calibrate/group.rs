@@ -9,7 +9,7 @@
 use levenberg_marquardt::LeastSquaresProblem;
 
 use super::first_order::{self, LowOrder};
-use super::fit::{self, GroupProblem, TiltSpec, Uncertainty};
+use super::fit::{self, GroupProblem, Observation, TiltSpec, Uncertainty};
 use super::{channel_fault, choice, search, single_coil_channels};
 use super::{
     CalibrateParams, Channel, ChannelResult, DesignedTilt, ErrorTerms, Excitation, FinalFit,
@@ -154,6 +154,22 @@ struct Estimate<'d> {
     start: Start,
     tilt: TiltOutcome,
     final_fit: FinalFitChoice,
+    /// Whether the group's channels share a position ([`Group::shared_position`]; `None` where
+    /// it is not tested).
+    shared: Option<SharedPosition>,
+}
+
+/// The test of a group's shared position ([`Group::shared_position`]): how much its residual
+/// falls when its channels are fitted one by one, against what the noise and the models' error
+/// predict.
+#[derive(Clone, Copy, Debug)]
+struct SharedPosition {
+    /// The drop of the weighted residual sum of squares, RSS_joint − RSS_separate.
+    drop: f64,
+    /// The drop over its expectation (about 1 where the channels share a position).
+    ratio: f64,
+    /// The upper tail of the drop's law, scaled by [`CalibrateParams::misfit_allowance`].
+    p_value: f64,
 }
 
 /// A channel's residual as the judgement weighs it ([`Group::status`]).
@@ -196,6 +212,7 @@ impl<'a> Group<'a> {
                 start: start.start,
                 tilt: TiltOutcome::NotAsked,
                 final_fit,
+                shared: None,
             }));
         }
         let plain = self.plain_fit(&data, &start);
@@ -219,6 +236,8 @@ impl<'a> Group<'a> {
             ),
             _ => (plain, final_fit),
         };
+        // Before the tilt: whether the channels share a position is a question of the plain fit.
+        let shared = self.shared_position(&fit);
         let spec: TiltSpec;
         let (fit, tilt) = match self.tilt_spec(&fit) {
             None => (fit, TiltOutcome::NotAsked),
@@ -243,6 +262,7 @@ impl<'a> Group<'a> {
             start: start.start,
             tilt,
             final_fit,
+            shared,
         }))
     }
 
@@ -691,6 +711,94 @@ impl<'a> Group<'a> {
         (unc, group_p)
     }
 
+    /// Whether the group's channels share a position, from `fit` (a plain fit of every channel at
+    /// one position; `None` where the test cannot be made: one channel, a fit that did not
+    /// converge, a tilted one, separate fits without a degree of freedom or that the data cannot
+    /// determine). Each channel is fitted on its own from the joint estimate, over the same
+    /// responses, and the drop of the weighted residual sum of squares, D = RSS_joint −
+    /// RSS_separate, is tested as the group's residual is ([`fit::ResidualTest`], the law scaled by
+    /// [`CalibrateParams::misfit_allowance`]): to first order at the joint estimate
+    /// D = ρᵀ Q ρ with Q = H_s − H_j, the difference of the two fits' hat matrices (the joint fit is
+    /// the separate one with every position equal, so Q is a projection of rank 3(C − 1)), whence
+    /// E(D) = tr(Q Ω) and Var(D) = 2 tr(Q Ω Q Ω) with Ω = σ² I + Ω_m the covariance of ρ: σ² = 1 with
+    /// known noise, else the separate fits' RSS_separate / (n − 6C) (the residual-scaled noise of the
+    /// uncertainty, [`GroupProblem::uncertainty`]), and Ω_m the coil models' error
+    /// ([`ErrorTerms::at`]). Channels of two sensors given one name fail it: no position explains
+    /// both.
+    fn shared_position(&self, fit: &Fitted) -> Option<SharedPosition> {
+        let Setup {
+            model,
+            params,
+            error_terms,
+            ..
+        } = self.setup;
+        let (data, joint) = (fit.data, &fit.problem);
+        let obs = &data.observations;
+        let nc = self.channels.len();
+        let (n, ps) = (obs.len(), 6 * nc);
+        if nc < 2 || !fit.converged || n <= ps || joint.tilt_spec().is_some() {
+            return None;
+        }
+        let position = joint.position();
+        // Each channel on its own, from the joint estimate (LM never ends above its start).
+        let mut rss_separate = 0.0;
+        for c in 0..nc {
+            let own: Vec<Observation> = obs
+                .iter()
+                .filter(|o| o.channel == c)
+                .map(|o| Observation { channel: 0, ..*o })
+                .collect();
+            let start = GroupProblem::new(*model, &data.table, &own, position, &[joint.gain(c)]);
+            let at_start = cost(&start);
+            let (q, _, _) = fit::minimize(start, &params.lm);
+            rss_separate += cost(&q).min(at_start);
+        }
+        let rss_joint = cost(joint);
+        if !(rss_joint.is_finite() && rss_separate.is_finite()) {
+            return None;
+        }
+        // The separate fits' Jacobian at the joint estimate: channel c's rows read its own
+        // position (the joint one's position columns) and its own gain.
+        let jj = joint.jacobian()?;
+        let js = nalgebra::DMatrix::from_fn(n, ps, |i, k| {
+            let c = obs[i].channel;
+            match (k / 6 == c, k % 6) {
+                (false, _) => 0.0,
+                (true, a) if a < 3 => jj[(i, a)],
+                (true, a) => jj[(i, 3 + 3 * c + a - 3)],
+            }
+        });
+        let hs = hat(&js)?;
+        let q = &hs - hat(&jj)?;
+        let noise = if data.known_noise {
+            1.0
+        } else {
+            rss_separate / (n - ps) as f64
+        };
+        let mut omega = nalgebra::DMatrix::identity(n, n) * noise;
+        if let Some(terms) = error_terms {
+            let (err, u) = terms.at(*model, &position);
+            omega += joint.model_error_covariance(err, &table_shares(data, &u));
+        }
+        let qo = &q * &omega;
+        // As the uncertainty's inflation: never less than the separate fits' own misfit supports
+        // (errors that neither noise nor the models' error accounts for, which the separate fits
+        // leave as the joint one does).
+        let expected_separate = (&omega - &hs * &omega).trace();
+        let inflation = (rss_separate / expected_separate).max(1.0);
+        let test = fit::ResidualTest {
+            chi2: (rss_joint - rss_separate).max(0.0),
+            dof: 3 * (nc - 1),
+            mean: qo.trace(),
+            variance: 2.0 * (&qo * &qo).trace(),
+        };
+        Some(SharedPosition {
+            drop: test.chi2,
+            ratio: test.misfit() / inflation,
+            p_value: test.p_value_scaled(params.misfit_allowance * inflation),
+        })
+    }
+
     /// The judgement: each channel's result from the estimate ([`Group::judge_channel`]).
     fn judge(&self, est: &Estimate) -> Vec<ChannelResult> {
         (0..self.channels.len())
@@ -797,6 +905,8 @@ impl<'a> Group<'a> {
             )
         } else if outside {
             (Status::OutsideModel, Some(self.outside_message(&position)))
+        } else if let Some(s) = est.shared.filter(|s| s.p_value < params.residual_test_p) {
+            (Status::PoorFit, Some(self.shared_message(&s)))
         } else if rel_residual > max_rel || rel_residual.is_nan() {
             (
                 Status::PoorFit,
@@ -839,6 +949,25 @@ impl<'a> Group<'a> {
         } else {
             (Status::Ok, None)
         }
+    }
+
+    /// Why the group is `poor-fit` by its shared-position test ([`Group::shared_position`]).
+    fn shared_message(&self, s: &SharedPosition) -> String {
+        let params = self.setup.params;
+        format!(
+            "the {} channels of sensor {} do not share a position: fitted one by one they explain their \
+             responses far better than at one position (the residual falls by {:.3e}, {:.0} times what the \
+             noise and the coil models' errors predict; p = {:.1e} below {:.0e}, with {}x allowance): check the \
+             sensor column of channels.tsv (two sensors given one name?), or fit the channels separately; \
+             the numbers are not to be trusted",
+            self.channels.len(),
+            self.channels[0].sensor,
+            s.drop,
+            s.ratio,
+            s.p_value,
+            params.residual_test_p,
+            params.misfit_allowance
+        )
     }
 
     /// Why a fitted `position` (m) is `outside-model`.
@@ -884,6 +1013,18 @@ fn residual_p_value(
     let term = rows.as_ref().map(|(err, u)| (*err, u.as_slice()));
     p.residual_test(term)
         .map_or(f64::NAN, |t| t.p_value_scaled(params.misfit_allowance))
+}
+
+/// The hat matrix H = J (JᵀJ)⁻¹ Jᵀ of a Jacobian `j` of full column rank (its singular values
+/// above [`fit::RANK_TOL`] of the largest), `None` otherwise.
+fn hat(j: &nalgebra::DMatrix<f64>) -> Option<nalgebra::DMatrix<f64>> {
+    let sv = j.singular_values();
+    let largest = sv.max();
+    if !(largest > 0.0) || sv.iter().any(|&s| s <= fit::RANK_TOL * largest) {
+        return None;
+    }
+    let inv = (j.transpose() * j).try_inverse()?;
+    Some(j * inv * j.transpose())
 }
 
 /// The upper tail of the F-test of a tilt's residual reduction (module doc): `rss0`, `rss1` without

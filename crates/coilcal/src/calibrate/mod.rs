@@ -307,7 +307,17 @@ pub struct CalibrateParams {
     /// With a tilt: a change of the designed rows' gain too (a third parameter per channel,
     /// [`fit::TiltSpec::gain`]), so that the designed rows' reading vector is free.
     pub tilt_gain: bool,
+    /// An `ok` channel whose `sd_pos` is more than this many times the median of the `ok`
+    /// channels' of the array (at least [`MIN_ARRAY_FOR_SD_CHECK`] of them) is `poor-fit`
+    /// ([`calibrate`]): an estimate far less certain than the rest of the array's (a sensor much
+    /// noisier than the others), which `ok`'s consumers (positions.tsv, exports) would take
+    /// without its sd.
+    pub max_sd_ratio: f64,
 }
+
+/// The fewest `ok` channels with a finite `sd_pos` for the array's comparison of
+/// [`CalibrateParams::max_sd_ratio`].
+pub const MIN_ARRAY_FOR_SD_CHECK: usize = 4;
 
 impl Default for CalibrateParams {
     fn default() -> Self {
@@ -328,6 +338,7 @@ impl Default for CalibrateParams {
             designed_tilt: DesignedTilt::Off,
             tilt_test_p: 1e-3,
             tilt_gain: false,
+            max_sd_ratio: 10.0,
         }
     }
 }
@@ -500,7 +511,75 @@ pub fn calibrate(
         .collect();
     let mut flat: Vec<(usize, ChannelResult)> = results.into_iter().flatten().collect();
     flat.sort_by_key(|(i, _)| *i);
-    flat.into_iter().map(|(_, r)| r).collect()
+    let mut out: Vec<ChannelResult> = flat.into_iter().map(|(_, r)| r).collect();
+    flag_uncertain(&mut out, channels, params);
+    out
+}
+
+/// Marks `poor-fit` every `ok` result whose `sd_pos` is more than
+/// [`CalibrateParams::max_sd_ratio`] times the median of the `ok` results' (where at least
+/// [`MIN_ARRAY_FOR_SD_CHECK`] have a finite one), naming the ratio and, with known noise, how much
+/// noisier than the array's its responses are. Its residual passes its test (the noise it states
+/// explains it) and its sd is honest, but an `ok` goes where the sd does not follow
+/// (positions.tsv, the exports), and such an estimate is not one to use there.
+fn flag_uncertain(results: &mut [ChannelResult], channels: &[Channel], params: &CalibrateParams) {
+    let median = |mut v: Vec<f64>| -> f64 {
+        v.sort_by(f64::total_cmp);
+        let m = v.len() / 2;
+        if v.len() % 2 == 1 {
+            v[m]
+        } else {
+            0.5 * (v[m - 1] + v[m])
+        }
+    };
+    let ok = |r: &ChannelResult| r.status == Status::Ok && r.sd_pos.is_finite();
+    let sds: Vec<f64> = results.iter().filter(|r| ok(r)).map(|r| r.sd_pos).collect();
+    if sds.len() < MIN_ARRAY_FOR_SD_CHECK {
+        return;
+    }
+    let typical = median(sds);
+    if !(typical > 0.0) {
+        return;
+    }
+    // Each channel's stated noise relative to its responses, √(Σσ² / Σy²), where it states one.
+    let relative_noise = |c: &Channel| -> Option<f64> {
+        let (mut var, mut pow) = (0.0, 0.0);
+        for r in c.responses.iter().filter(|r| r.value.is_finite()) {
+            var += r.sd?.powi(2);
+            pow += r.value * r.value;
+        }
+        (pow > 0.0).then(|| (var / pow).sqrt())
+    };
+    let noises: Vec<f64> = results
+        .iter()
+        .zip(channels)
+        .filter(|(r, _)| ok(r))
+        .filter_map(|(_, c)| relative_noise(c))
+        .collect();
+    let typical_noise = (!noises.is_empty()).then(|| median(noises));
+    for (r, c) in results.iter_mut().zip(channels) {
+        let ratio = r.sd_pos / typical;
+        if !(ok(r) && ratio > params.max_sd_ratio) {
+            continue;
+        }
+        let noise = match (relative_noise(c), typical_noise) {
+            (Some(own), Some(t)) if t > 0.0 => format!(
+                "its responses' stated noise is {:.1} % of their size, {:.0} times the array's median; ",
+                100.0 * own,
+                own / t
+            ),
+            _ => String::new(),
+        };
+        r.status = Status::PoorFit;
+        r.message = Some(format!(
+            "its position is far less certain than the rest of the array's: sd_pos {:.2} mm, {ratio:.0} times the \
+             median of the ok channels ({:.3} mm; at most {} times accepted); {noise}the numbers are honest to \
+             within their sd but too uncertain to use as calibrated: check the sensor and its noise, or record it again",
+            r.sd_pos * 1e3,
+            typical * 1e3,
+            params.max_sd_ratio
+        ));
+    }
 }
 
 /// The group's channels with their single-coil responses only ([`FinalFit::SingleCoils`]), or
