@@ -29,5 +29,6 @@ mod track;
 mod track_faults;
 mod track_recording;
 mod track_residual;
+mod trust_calibrate;
 mod uncertainty;
 mod vsh;
