@@ -2958,3 +2958,61 @@ fn deep_json_and_huge_geometries_are_refused_when_read() {
     );
     assert!(started.elapsed().as_secs() < 30, "{:?}", started.elapsed());
 }
+
+/// `channels.tsv` in `dir` with every channel for which `bad(channel)` holds marked `status bad`.
+fn mark_bad(dir: &Path, name: &str, bad: impl Fn(&str) -> bool) {
+    let mut lines = Lines::read(&dir.join("channels.tsv"));
+    let status = lines.col("status");
+    for row in lines.0.iter_mut().skip(1) {
+        if bad(&row[0]) {
+            row[status] = "bad".into();
+        }
+    }
+    let text: Vec<String> = lines.0.iter().map(|r| r.join("\t")).collect();
+    std::fs::write(dir.join(name), text.join("\n") + "\n").unwrap();
+}
+
+/// Issue 21: a job that calibrates nothing must not exit 0. The cheapest real inputs that reach
+/// it: self-calibrate whose every free channel is marked bad (at an lmax the references alone can
+/// carry, so that the run is not refused as too few data first), and calibrate whose every channel
+/// is. Both exit 1, say why, and write nothing.
+#[test]
+fn a_job_that_calibrates_nothing_exits_1_and_writes_nothing() {
+    let ws = workspace();
+    let d = ws.path();
+    write_references(d, "refs.tsv", |_, _| {});
+    let refs = Lines::read(&d.join("refs.tsv"));
+    let reference: Vec<String> = refs.0.iter().skip(1).map(|r| r[0].clone()).collect();
+    mark_bad(d, "free_bad.tsv", |c| !reference.iter().any(|r| r == c));
+    let mut args = self_calibrate_args("refs.tsv", &["--lmax", "1"]);
+    let at = args.iter().position(|a| *a == "channels.tsv").unwrap();
+    args[at] = "free_bad.tsv";
+    let before = snapshot(d);
+    let run = coilcal(d, &args);
+    run.assert_code(1)
+        .assert_stderr_has(&["no free channel could be calibrated", "nothing was written"]);
+    assert_unchanged(d, &before, &run.context());
+
+    mark_bad(d, "all_bad.tsv", |_| true);
+    let run = coilcal(
+        d,
+        [
+            "calibrate",
+            "--model",
+            "model.json",
+            "--responses",
+            "responses.tsv",
+            "--excitations",
+            "excitations.tsv",
+            "--channels",
+            "all_bad.tsv",
+            "-o",
+            "cal.tsv",
+            "--positions",
+            "positions.tsv",
+        ],
+    );
+    run.assert_code(1)
+        .assert_stderr_has(&["no channel could be calibrated", "nothing was written"]);
+    assert!(!d.join("cal.tsv").exists() && !d.join("positions.tsv").exists());
+}

@@ -142,3 +142,47 @@ fn current_sd_counts_the_dac_error_and_leaves_the_estimates() {
     assert!(run.stderr.contains("30uA"), "{}", run.text());
     assert!(!d.join("x.tsv").exists());
 }
+
+/// Issue 21: `--current-sd 0A` ("an exact driver", docs/GUIDE.md) failed as "not identifiable".
+/// It is the run without the option: the same estimates and sd, near the truth (seed 2022: RMS
+/// position error 2.4 mm) and covered by their sd.
+#[test]
+fn current_sd_0a_is_an_exact_dac_and_recovers_the_truth() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    setup(d);
+    self_calibrate(d, "ds2/responses.tsv", "plain.tsv", &[]).assert_ok();
+    self_calibrate(d, "ds2/responses.tsv", "exact.tsv", &["--current-sd", "0A"]).assert_ok();
+    let plain = io::read_calibration(&d.join("plain.tsv")).unwrap();
+    let exact = io::read_calibration(&d.join("exact.tsv")).unwrap();
+    let truth = io::read_calibration(&d.join("ds2/truth.tsv")).unwrap();
+    assert_eq!(plain.len(), exact.len());
+    let (mut sq, mut z2, mut n) = (0.0, 0.0, 0);
+    for (p, q) in plain.iter().zip(&exact) {
+        assert_eq!(p.channel, q.channel);
+        assert_eq!(q.status, "ok", "{}", q.channel);
+        assert_eq!((p.position, p.gain), (q.position, q.gain), "{}", p.channel);
+        assert!(
+            (p.sd_pos - q.sd_pos).abs() <= 1e-9 * p.sd_pos.max(1e-12),
+            "{}: sd_pos {} vs {}",
+            p.channel,
+            p.sd_pos,
+            q.sd_pos
+        );
+        if q.sd_pos > 0.0 {
+            let t = truth.iter().find(|t| t.channel == q.channel).unwrap();
+            let e2 = (q.position - t.position).norm_squared();
+            sq += e2;
+            z2 += e2 / (3.0 * q.sd_pos * q.sd_pos);
+            n += 1;
+        }
+    }
+    let rms = (sq / n as f64).sqrt();
+    let z = (z2 / n as f64).sqrt();
+    assert!(
+        n > 0 && rms < 4e-3,
+        "RMS position error {:.2} mm",
+        rms * 1e3
+    );
+    assert!(z < 1.0, "RMS error over sd {z:.2}");
+}
