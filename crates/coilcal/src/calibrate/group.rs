@@ -1,7 +1,8 @@
 //! One group's calibration ([`super`]'s module doc), step by step: [`screen`] the channels, then
 //! for those that take part the identifiability ([`Group::identifiability`]), the start
 //! ([`Group::start`]; without Eqs. 5–6 the rank at it, [`Group::rank_at_start`]), the plain fit
-//! ([`Group::plain_fit`]), the final fit's choice ([`Group::choose_final_fit`]), the designed
+//! ([`Group::plain_fit`]), the final fit's choice ([`Group::choose_final_fit`]), the test of the
+//! shared position against the channels fitted one by one ([`Group::shared_position`]), the designed
 //! excitations' tilt ([`Group::fit_tilt`]), the uncertainty ([`Group::uncertainty`]) and the
 //! judgement of each channel ([`Group::judge`]). A step that fails the group returns a
 //! [`Failure`], which every channel of the group takes.

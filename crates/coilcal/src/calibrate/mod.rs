@@ -38,6 +38,12 @@
 //! OPM's session-dependent cross-axis tilt), it keeps the single-coil fit. The choice and its reason
 //! are in [`ChannelResult::final_fit`].
 //!
+//! After the full fit, a group of several channels is also fitted channel by channel over the same
+//! responses: where that lowers the residual far beyond what the noise and the models' error predict
+//! (`group`'s `shared_position`), its channels do not share a position (two sensors given one name)
+//! and are `poor-fit`. Over the array, an `ok` channel whose `sd_pos` is more than
+//! [`CalibrateParams::max_sd_ratio`] times the `ok` channels' median is `poor-fit` too.
+//!
 //! A group that fails gets a status and the others go on. Groups are independent and run in parallel.
 //! [`calibrate_robust`] adds the detection and exclusion of broken excitations ([`robust`]).
 
