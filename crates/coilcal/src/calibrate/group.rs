@@ -1021,7 +1021,7 @@ fn residual_p_value(
 fn hat(j: &nalgebra::DMatrix<f64>) -> Option<nalgebra::DMatrix<f64>> {
     let sv = j.singular_values();
     let largest = sv.max();
-    if !(largest > 0.0) || sv.iter().any(|&s| s <= fit::RANK_TOL * largest) {
+    if largest.is_nan() || largest <= 0.0 || sv.iter().any(|&s| s <= fit::RANK_TOL * largest) {
         return None;
     }
     let inv = (j.transpose() * j).try_inverse()?;

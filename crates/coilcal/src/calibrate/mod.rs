@@ -544,7 +544,7 @@ fn flag_uncertain(results: &mut [ChannelResult], channels: &[Channel], params: &
         return;
     }
     let typical = median(sds);
-    if !(typical > 0.0) {
+    if typical.is_nan() || typical <= 0.0 {
         return;
     }
     // Each channel's stated noise relative to its responses, √(Σσ² / Σy²), where it states one.
