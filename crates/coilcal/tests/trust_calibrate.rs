@@ -6,12 +6,12 @@
 use std::path::Path;
 
 use coilcal::calibrate::Status;
-use coilcal::types::{ChannelInfo, Excitations, Responses};
 use coilcal::jobs::calibrate::{self as job, Outcome};
 use coilcal::jobs::fit_model;
 use coilcal::jobs::CoilModel;
 use coilcal::sim::acceptance::design_excitations;
 use coilcal::sim::paper::{PaperConfig, PaperLab};
+use coilcal::types::{ChannelInfo, Excitations, Responses};
 use rand_distr::{Distribution, StandardNormal};
 
 /// The paper lab of seed 3, its lmax-5 model, the designed l ≤ 2 excitations and the OPMs'

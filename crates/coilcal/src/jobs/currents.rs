@@ -98,6 +98,21 @@ pub fn mapping_points(path: &Path, check_units: bool) -> Result<Vec<Vec3>> {
 
 /// Designs the excitations (the module doc's steps).
 ///
+/// # Examples
+/// The three homogeneous and five gradient fields of a 12-coil model, each peaking at 1 nT on the
+/// model's reference sphere:
+/// ```
+/// use coilcal::jobs::currents::{run, Input, Options, PeakPoints};
+///
+/// let model = coilcal::sim::lab::synthetic_model(12, 2, 5)?;
+/// let input = Input { model: &model, points: PeakPoints::Sphere };
+/// let out = run(&input, &Options { peak: 1e-9, ..Default::default() })?;
+/// assert_eq!(out.excitations.names.len(), 8);
+/// assert_eq!(out.excitations.names[0], "vsh_l1_m-1");
+/// assert!(out.report.designs.iter().all(|d| d.purity > 0.999));
+/// # Ok::<(), coilcal::Error>(())
+/// ```
+///
 /// # Errors
 /// A refused option or design ([`crate::Refused`]), components that are not understood or above
 /// the model's degree, points that cannot be read, a component the coils cannot make.

@@ -90,6 +90,21 @@ impl Outcome {
 }
 
 /// Refines the coils (the module doc's steps): [`refine()`], then [`Outcome::check`].
+///
+/// # Examples
+/// A head-mounted array's 24 coils as drawn, refined from a fluxgate mapping of them as built:
+/// ```
+/// use std::path::Path;
+/// use coilcal::jobs::fit_geometry::{run, Input, Options};
+/// use coilcal::sim::halo::{HaloConfig, HaloLab};
+///
+/// let lab = HaloLab::new(HaloConfig::default())?;
+/// let input = Input { geometry: &lab.design, mapping: &lab.mapping, source: Path::new("mapping.tsv") };
+/// let out = run(&input, &Options::default())?;
+/// let (refined, poor) = out.counts();
+/// assert_eq!((refined, poor), (lab.design.coils.len(), 0));
+/// # Ok::<(), coilcal::Error>(())
+/// ```
 pub fn run(input: &Input, options: &Options) -> Result<Outcome> {
     let outcome = refine(input, options)?;
     outcome.check()?;

@@ -107,6 +107,21 @@ pub struct Outcome {
 }
 
 /// Fits the models and judges them (the module doc's steps).
+///
+/// # Examples
+/// The paper lab's fluxgate mapping, with the degree chosen by cross-validation up to 6:
+/// ```
+/// use std::path::Path;
+/// use coilcal::jobs::fit_model::{run, Input, Lmax, Options};
+/// use coilcal::sim::paper::{PaperConfig, PaperLab};
+///
+/// let lab = PaperLab::new(&PaperConfig::default())?;
+/// let input = Input { mapping: &lab.mapping, source: Path::new("mapping.tsv") };
+/// let fitted = run(&input, &Options { lmax: Lmax::Auto(6), ..Default::default() })?;
+/// assert!((2..=6).contains(&fitted.lmax));
+/// assert_eq!(fitted.model.coils.len(), 17);
+/// # Ok::<(), coilcal::Error>(())
+/// ```
 pub fn run(input: &Input, options: &Options) -> Result<Outcome> {
     let outcome = fit(input, options)?;
     judge(&outcome, options.max_model_nrmse)?;

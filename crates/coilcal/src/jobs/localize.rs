@@ -593,6 +593,32 @@ fn source_warning(source: &SourceResult, side: Side) -> Option<Warning> {
 
 /// Localizes every source of `input` (the module doc's steps).
 ///
+/// # Examples
+/// The paper lab's phantom dipoles, seen by its OPM array at the channels' true geometry:
+/// ```
+/// use coilcal::dipole::SensorChannel;
+/// use coilcal::jobs::localize::{run, Input, Options, Sensor, Status};
+/// use coilcal::sim::paper::{PaperConfig, PaperLab};
+/// use coilcal::types::Responses;
+///
+/// let lab = PaperLab::new(&PaperConfig::default())?;
+/// let sensors: Vec<Sensor> = lab
+///     .opm
+///     .iter()
+///     .map(|c| Sensor { name: c.name.clone(), channel: SensorChannel::new(c.position, c.axis, c.gain) })
+///     .collect();
+/// let (channels, sources, values) = lab.phantom();
+/// let values = values.into_iter().map(|row| row.into_iter().map(Some).collect()).collect();
+/// let phantom = Responses { channels, excitations: sources, values, sd: None };
+/// let out = run(&Input { sensors: &sensors, phantom: &phantom }, &Options::default())?;
+/// for (source, truth) in out.sources.iter().zip(&lab.phantom) {
+///     let fit = source.result.as_ref().expect("localized");
+///     assert_eq!(fit.status, Status::Ok);
+///     assert!((fit.fit.position - truth.position).norm() < 1e-4); // m
+/// }
+/// # Ok::<(), coilcal::Error>(())
+/// ```
+///
 /// # Errors
 /// A refused option ([`check_options`]) or too few shared channels ([`Prepared::check`]).
 pub fn run(input: &Input, options: &Options) -> Result<Outcome> {

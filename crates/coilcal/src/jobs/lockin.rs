@@ -163,6 +163,22 @@ pub fn check_options(options: &Options) -> Result<()> {
 
 /// Detects every channel's response to every excitation (the module doc's steps).
 ///
+/// # Examples
+/// The paper lab's 48 OPM channels while every coil is driven at its own frequency:
+/// ```
+/// use coilcal::jobs::lockin::{run, Input, Options};
+/// use coilcal::sim::paper::{PaperConfig, PaperLab};
+///
+/// let lab = PaperLab::new(&PaperConfig::default())?;
+/// let sim = lab.multiplexed_recording()?;
+/// let out = run(&Input { recording: &sim.recording }, &Options::default())?;
+/// let responses = &out.result.responses;
+/// assert_eq!(responses.channels.len(), 48);
+/// assert_eq!(responses.excitations.len(), sim.recording.excitations.len());
+/// assert!(responses.sd.is_some());
+/// # Ok::<(), coilcal::Error>(())
+/// ```
+///
 /// # Errors
 /// A refused option or line collision ([`Refused`]); the lock-in's own ([`lockin::lockin`]).
 pub fn run(input: &Input, options: &Options) -> Result<Outcome> {
