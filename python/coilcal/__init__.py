@@ -39,6 +39,7 @@ __all__ = [
     "Mapping",
     "Model",
     "Responses",
+    "Simulated",
     "Stats",
     "calibrate",
     "compare",
@@ -61,6 +62,7 @@ __all__ = [
     "read_responses",
     "self_calibrate",
     "set_log_level",
+    "simulate",
     "track",
     "write_calibration",
     "write_channels",
@@ -1146,6 +1148,7 @@ from ._more import (  # noqa: E402
 )
 from ._design import design, design_mapping, fit_geometry  # noqa: E402
 from ._selfcal import self_calibrate  # noqa: E402
+from ._simulate import Simulated, simulate  # noqa: E402
 from ._track import track  # noqa: E402
 from . import mne  # noqa: E402,F401
 

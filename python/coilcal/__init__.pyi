@@ -2,6 +2,7 @@
 
 from dataclasses import dataclass
 from os import PathLike
+from pathlib import Path
 from typing import Any, Callable, Iterator, NamedTuple, Optional, Sequence, Union, overload
 
 import numpy as np
@@ -222,3 +223,12 @@ def write_fine_calibration(
     fname: _Path, calibration: Calibration, nominal_gain: float, info: Any = ..., *,
     allow_large_factors: bool = ..., verbose: _Verbose = ...,
 ) -> dict[str, Any]: ...
+@dataclass(frozen=True)
+class Simulated:
+    folder: Path
+    paths: tuple[Path, ...]
+    seed: int
+def simulate(
+    output: _Path, *, preset: str = ..., seed: Optional[int] = ..., config: Optional[_Path] = ...,
+    excitations: Optional[_Path] = ..., motion: bool = ..., verbose: _Verbose = ...,
+) -> Simulated: ...

@@ -28,6 +28,7 @@ use coilcal::types::ModelFile;
 use coilcal::types::{CalibrationRow, ChannelInfo, Excitations, Responses};
 use coilcal::{Error, Refused, Vec3};
 
+mod cli;
 mod design;
 mod more;
 mod selfcal;
@@ -1092,6 +1093,7 @@ fn _coilcal(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(export_fil, m)?)?;
     m.add_function(wrap_pyfunction!(write_fine_calibration, m)?)?;
     more::register(m)?;
+    cli::register(m)?;
     m.add_function(wrap_pyfunction!(track::track_py, m)?)?;
     m.add_function(wrap_pyfunction!(selfcal::self_calibrate_py, m)?)?;
     m.add_function(wrap_pyfunction!(design::design_py, m)?)?;

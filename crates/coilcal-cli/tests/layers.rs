@@ -17,8 +17,9 @@ use std::path::{Path, PathBuf};
 /// An edge of the graph and where it was first seen (file and line).
 type Graph = BTreeMap<String, BTreeMap<String, (PathBuf, usize)>>;
 
-/// The top-level modules of `src` and the crate-root file (`main.rs`, `lib.rs`), which is not one.
-fn top_level_modules(src: &Path, root: &str) -> BTreeMap<String, Vec<PathBuf>> {
+/// The top-level modules of `src`, without the crate-root files (`roots`: `lib.rs`, and `main.rs` of
+/// a binary beside it), which are not modules.
+fn top_level_modules(src: &Path, roots: &[&str]) -> BTreeMap<String, Vec<PathBuf>> {
     let mut modules: BTreeMap<String, Vec<PathBuf>> = BTreeMap::new();
     for entry in std::fs::read_dir(src).expect("src/ is readable") {
         let path = entry.expect("src/ entry").path();
@@ -30,7 +31,10 @@ fn top_level_modules(src: &Path, root: &str) -> BTreeMap<String, Vec<PathBuf>> {
         if path.is_dir() {
             modules.entry(name).or_default().extend(rust_files(&path));
         } else if path.extension().is_some_and(|e| e == "rs")
-            && path.file_name().is_some_and(|f| f != root)
+            && path
+                .file_name()
+                .and_then(|f| f.to_str())
+                .is_some_and(|f| !roots.contains(&f))
         {
             modules.entry(name).or_default().push(path);
         }
@@ -299,9 +303,9 @@ fn root_references(code: &str, file_depth: usize) -> Vec<(String, usize)> {
     out
 }
 
-/// The graph of the top-level modules of `src` (crate root `root`), with where each edge is seen.
-fn module_graph(src: &Path, root: &str) -> Graph {
-    let modules = top_level_modules(src, root);
+/// The graph of the top-level modules of `src` (crate roots `roots`), with where each edge is seen.
+fn module_graph(src: &Path, roots: &[&str]) -> Graph {
+    let modules = top_level_modules(src, roots);
     let mut graph: Graph = modules
         .keys()
         .map(|m| (m.clone(), BTreeMap::new()))
@@ -371,8 +375,8 @@ fn find_cycle(graph: &Graph) -> Option<Vec<String>> {
 }
 
 /// Fails naming the cycle, with the file and line of each of its imports, if `src` has one.
-fn assert_acyclic(src: &Path, root: &str) -> Graph {
-    let graph = module_graph(src, root);
+fn assert_acyclic(src: &Path, roots: &[&str]) -> Graph {
+    let graph = module_graph(src, roots);
     if let Some(cycle) = find_cycle(&graph) {
         let edges: Vec<String> = cycle
             .windows(2)
@@ -404,7 +408,12 @@ fn crate_src(name: &str) -> PathBuf {
 
 #[test]
 fn cli_modules_import_each_other_in_no_cycle() {
-    let graph = assert_acyclic(&crate_src("coilcal-cli"), "main.rs");
+    // The library (lib.rs) holds the command line; main.rs only calls it.
+    let graph = assert_acyclic(&crate_src("coilcal-cli"), &["lib.rs", "main.rs"]);
+    assert!(
+        !graph.contains_key("main") && !graph.contains_key("lib"),
+        "a crate root counted as a module: {graph:?}"
+    );
     // The scan sees the imports (a graph without edges would pass whatever the sources said).
     assert!(
         graph["demo"].contains_key("cmd") && graph["cmd"].contains_key("common"),
@@ -414,7 +423,7 @@ fn cli_modules_import_each_other_in_no_cycle() {
 
 #[test]
 fn library_modules_import_each_other_in_no_cycle() {
-    let graph = assert_acyclic(&crate_src("coilcal"), "lib.rs");
+    let graph = assert_acyclic(&crate_src("coilcal"), &["lib.rs"]);
     // The scan sees the imports (a graph without edges would pass whatever the sources said).
     assert!(
         graph["io"].contains_key("types") && graph["calibrate"].contains_key("model"),
@@ -451,7 +460,7 @@ fn the_layer_check_finds_a_cycle_and_names_it() {
     )
     .unwrap();
     std::fs::write(src.join("c.rs"), "pub fn z() { crate::out!(); }\n").unwrap();
-    let graph = module_graph(src, "main.rs");
+    let graph = module_graph(src, &["main.rs"]);
     let edges = |m: &str| graph[m].keys().cloned().collect::<Vec<_>>();
     assert_eq!(
         edges("a"),
@@ -466,9 +475,9 @@ fn the_layer_check_finds_a_cycle_and_names_it() {
     assert!(edges("c").is_empty(), "a macro at the root is not a module");
     assert_eq!(find_cycle(&graph), None);
     std::fs::write(src.join("c.rs"), "use crate::a as _;\n").unwrap();
-    let cycle = find_cycle(&module_graph(src, "main.rs")).expect("a -> b -> c -> a");
+    let cycle = find_cycle(&module_graph(src, &["main.rs"])).expect("a -> b -> c -> a");
     assert_eq!(cycle, ["a", "b", "c", "a"]);
-    let err = std::panic::catch_unwind(|| assert_acyclic(src, "main.rs")).unwrap_err();
+    let err = std::panic::catch_unwind(|| assert_acyclic(src, &["main.rs"])).unwrap_err();
     let message = err.downcast_ref::<String>().unwrap();
     assert!(message.contains("a -> b -> c -> a"), "{message}");
     assert!(message.contains("c.rs:1"), "{message}");

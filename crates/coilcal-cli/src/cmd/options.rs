@@ -27,6 +27,20 @@ pub enum PresetArg {
 }
 
 impl PresetArg {
+    /// The preset named `word` as `--preset` spells it (`paper`, `paper-realistic`, `halo`).
+    pub fn from_word(word: &str) -> Option<Self> {
+        <Self as ValueEnum>::from_str(word, false).ok()
+    }
+
+    /// The words [`from_word`](Self::from_word) takes.
+    pub fn words() -> Vec<String> {
+        Self::value_variants()
+            .iter()
+            .filter_map(ValueEnum::to_possible_value)
+            .map(|v| v.get_name().to_string())
+            .collect()
+    }
+
     /// The paper lab's preset, or `None` for the head-mounted array (a lab of its own).
     pub fn paper(self) -> Option<coilcal::sim::paper::Preset> {
         use coilcal::sim::paper::Preset;

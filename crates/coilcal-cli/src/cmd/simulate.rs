@@ -37,16 +37,56 @@ pub struct Args {
 
 /// `coilcal simulate`: the paper's lab, or the head-mounted array's (`--preset halo`).
 pub fn run(args: Args) -> Result<()> {
-    match (args.preset.paper(), &args.config, &args.excitations, args.motion) {
-        (Some(preset), config, excitations, motion) => simulate(
-            preset,
-            config.as_deref(),
-            args.seed,
-            excitations.as_deref(),
-            motion,
-            &args.output,
-        ),
-        (None, None, None, false) => simulate_halo(args.seed, &args.output),
+    let done = simulate(
+        args.preset,
+        args.config.as_deref(),
+        args.seed,
+        args.excitations.as_deref(),
+        args.motion,
+        &args.output,
+    )?;
+    done.print_report();
+    Ok(())
+}
+
+/// What [`simulate`] wrote, and its report.
+#[derive(Debug, Clone)]
+pub struct Simulated {
+    /// The dataset folder.
+    pub folder: PathBuf,
+    /// Every file written, as staged (the folder joined with each file's name), in the order staged.
+    pub paths: Vec<PathBuf>,
+    /// The lab's random seed.
+    pub seed: u64,
+    /// The lines `coilcal simulate` prints.
+    pub report: Vec<String>,
+}
+
+impl Simulated {
+    /// Prints the report as `coilcal simulate` does.
+    pub fn print_report(&self) {
+        for line in &self.report {
+            crate::out!("{line}");
+        }
+    }
+}
+
+/// The `simulate` subcommand without its report: simulates the lab of `preset` (with the TOML
+/// `config`, the `seed`, the responses to `excitations` and the `motion` recording, as their options
+/// say) and writes the dataset folder `output`, the whole of it or nothing.
+pub fn simulate(
+    preset: PresetArg,
+    config: Option<&Path>,
+    seed: Option<u64>,
+    excitations: Option<&Path>,
+    motion: bool,
+    output: &Path,
+) -> Result<Simulated> {
+    match (preset.paper(), config, excitations, motion) {
+        (Some(preset), config, excitations, motion) => {
+            simulate_paper(preset, config, seed, excitations, motion, output)
+        }
+        (None, None, None, false) => stage_halo(seed, output),
         (None, _, _, _) => Err(UsageError(
             "--preset halo takes no --config, --excitations or --motion (its coils are driven one at a time)"
                 .into(),
@@ -55,14 +95,20 @@ pub fn run(args: Args) -> Result<()> {
     }
 }
 
-fn simulate(
+/// The paths staged in `tx` (the files a commit writes and any stale ones it removes: the callers keep
+/// those that exist after the commit).
+fn written(tx: &io::Outputs) -> Vec<PathBuf> {
+    tx.paths().map(Path::to_path_buf).collect()
+}
+
+fn simulate_paper(
     preset: coilcal::sim::paper::Preset,
     config: Option<&Path>,
     seed: Option<u64>,
     excitations: Option<&Path>,
     motion: bool,
     output: &Path,
-) -> Result<()> {
+) -> Result<Simulated> {
     let inputs: Vec<&Path> = config.into_iter().chain(excitations).collect();
     check_dataset_folder(output, &inputs)?;
     let config = load_preset_config(preset, config, seed)?;
@@ -74,32 +120,41 @@ fn simulate(
     lab.stage_dataset(&mut tx, output, exc.as_ref())?;
     let recordings = output.join("recordings");
     tx.create_folder(&recordings)?;
-    let written = coilcal::sim::recording::stage_recordings(
+    let written_recordings = coilcal::sim::recording::stage_recordings(
         &mut tx,
         &recordings,
         &lab,
         exc.as_ref(),
         motion,
     )?;
+    let mut paths = written(&tx);
     commit(tx, &inputs)?;
-    crate::out!(
-        "simulated the paper's lab (seed {}): {} coils, {} mapping readings, {} OPM and {} fluxgate channels, {} phantom dipoles",
-        config.seed,
-        lab.coils.names.len(),
-        lab.mapping.positions.len(),
-        lab.opm.len(),
-        lab.fluxgate.len(),
-        lab.phantom.len()
-    );
-    crate::out!(
-        "raw recordings (NAME.npy + NAME.json, {} Hz) in {}: {}{}",
-        config.recording.sampling_frequency,
-        recordings.display(),
-        written.join(", "),
-        if motion { " (+ trajectory.tsv)" } else { "" }
-    );
-    crate::out!("wrote the dataset to {}", output.display());
-    Ok(())
+    paths.retain(|p| p.exists());
+    let report = vec![
+        format!(
+            "simulated the paper's lab (seed {}): {} coils, {} mapping readings, {} OPM and {} fluxgate channels, {} phantom dipoles",
+            config.seed,
+            lab.coils.names.len(),
+            lab.mapping.positions.len(),
+            lab.opm.len(),
+            lab.fluxgate.len(),
+            lab.phantom.len()
+        ),
+        format!(
+            "raw recordings (NAME.npy + NAME.json, {} Hz) in {}: {}{}",
+            config.recording.sampling_frequency,
+            recordings.display(),
+            written_recordings.join(", "),
+            if motion { " (+ trajectory.tsv)" } else { "" }
+        ),
+        format!("wrote the dataset to {}", output.display()),
+    ];
+    Ok(Simulated {
+        folder: output.to_path_buf(),
+        paths,
+        seed: config.seed,
+        report,
+    })
 }
 
 /// The lab's configuration from `--config` (TOML; keys it leaves out take the paper preset's
@@ -140,28 +195,42 @@ pub fn halo_config(seed: Option<u64>) -> HaloConfig {
 
 /// `coilcal simulate --preset halo`.
 pub fn simulate_halo(seed: Option<u64>, output: &Path) -> Result<()> {
+    stage_halo(seed, output)?.print_report();
+    Ok(())
+}
+
+fn stage_halo(seed: Option<u64>, output: &Path) -> Result<Simulated> {
     check_dataset_folder(output, &[])?;
     let lab = HaloLab::new(halo_config(seed))?;
     let mut tx = io::Outputs::new();
     tx.create_folder(output)?;
     lab.stage_dataset(&mut tx, output)?;
+    let mut paths = written(&tx);
     commit(tx, &[])?;
-    crate::out!(
-        "simulated a head-mounted coil array (seed {}): {} loops of {} mm radius and {} turns on a {} mm helmet, \
-         built with {} mm / {} deg / {} % errors; {} OPM channels {}-{} mm inside; {} fluxgate mapping readings",
-        lab.config.seed,
-        lab.config.coils,
-        lab.config.loop_radius * 1e3,
-        lab.config.turns,
-        lab.config.helmet_radius * 1e3,
-        lab.config.position_error * 1e3,
-        lab.config.angle_error.to_degrees(),
-        lab.config.moment_error * 100.0,
-        lab.channels.len(),
-        lab.config.sensor_depth.0 * 1e3,
-        lab.config.sensor_depth.1 * 1e3,
-        lab.mapping.positions.len()
-    );
-    crate::out!("wrote the dataset to {}", output.display());
-    Ok(())
+    paths.retain(|p| p.exists());
+    let report = vec![
+        format!(
+            "simulated a head-mounted coil array (seed {}): {} loops of {} mm radius and {} turns on a {} mm helmet, \
+             built with {} mm / {} deg / {} % errors; {} OPM channels {}-{} mm inside; {} fluxgate mapping readings",
+            lab.config.seed,
+            lab.config.coils,
+            lab.config.loop_radius * 1e3,
+            lab.config.turns,
+            lab.config.helmet_radius * 1e3,
+            lab.config.position_error * 1e3,
+            lab.config.angle_error.to_degrees(),
+            lab.config.moment_error * 100.0,
+            lab.channels.len(),
+            lab.config.sensor_depth.0 * 1e3,
+            lab.config.sensor_depth.1 * 1e3,
+            lab.mapping.positions.len()
+        ),
+        format!("wrote the dataset to {}", output.display()),
+    ];
+    Ok(Simulated {
+        folder: output.to_path_buf(),
+        paths,
+        seed: lab.config.seed,
+        report,
+    })
 }
