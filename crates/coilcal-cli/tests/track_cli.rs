@@ -60,27 +60,7 @@ fn track_follows_a_moving_recording_offline_and_while_it_is_written() {
     assert!(run.stdout.contains("head movement"), "{}", run.stdout);
     let t = Table::read(&d.join("track.tsv")).unwrap();
     let header: Vec<&str> = t.columns.iter().map(String::as_str).collect();
-    assert_eq!(
-        header,
-        [
-            "time",
-            "channel",
-            "sensor",
-            "x",
-            "y",
-            "z",
-            "nx",
-            "ny",
-            "nz",
-            "gain",
-            "sd_pos",
-            "rel_residual",
-            "misfit",
-            "noise_ratio",
-            "status",
-            "reason"
-        ]
-    );
+    assert_eq!(header, coilcal::schema::TRACK_COLUMNS);
     // Windows of 1 s every 0.25 s over 6 s: 21; 48 channels each.
     assert_eq!(t.rows.len(), 21 * 48);
     // Sensor S1A follows the trajectory within the models' millimetre (the static error there).
@@ -104,8 +84,7 @@ fn track_follows_a_moving_recording_offline_and_while_it_is_written() {
     assert!(worst < 2e-3, "S1A off by {worst} m");
     let h = Table::read(&d.join("head.tsv")).unwrap();
     assert_eq!(h.rows.len(), 21);
-    assert_eq!(h.columns[0], "time");
-    assert_eq!(h.columns[8], "rotation_deg");
+    assert_eq!(h.columns, coilcal::schema::HEAD_COLUMNS);
 
     // --follow on the same samples written bit by bit in Fortran order, the header declaring the final
     // shape, each write ending inside a sample: the same track.tsv.

@@ -38,6 +38,8 @@
 //! - [`types`]: the domain types that the files hold (mapping, excitations, responses, channels,
 //!   calibration and dipole rows, recordings, the record of `model.json`).
 //! - [`io`]: the file formats of `FORMATS.md`, on those types and the coil models.
+//! - [`schema`]: the columns of every fixed-layout table written, once, for the writers, the readers
+//!   and the tests.
 //! - [`damped`]: the damped least-squares (Levenberg–Marquardt) solvers that the fits share.
 //! - [`num`]: numbers as coilcal writes them, reading back bit for bit.
 //! - [`error`]: the error type, and [`error::FileError`] for a place in a file.
@@ -61,6 +63,7 @@ pub mod jobs;
 pub mod lockin;
 pub mod model;
 pub mod num;
+pub mod schema;
 pub mod sim;
 pub mod track;
 pub mod types;

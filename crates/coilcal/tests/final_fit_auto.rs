@@ -415,14 +415,14 @@ fn fit_rows_say_the_choice_and_the_tilt() {
     // designed excitations' tilt, here 5° fitted as such.
     let (_, tilted, auto) = with_the_tilt(600, 3, FinalFit::AllResponses);
     let col = |name: &str| {
-        ChannelResult::FIT_HEADER
+        coilcal::schema::FIT_COLUMNS
             .iter()
             .position(|h| *h == name)
             .expect("a column")
     };
     for r in &tilted {
         let row = r.fit_row();
-        assert_eq!(row.len(), ChannelResult::FIT_HEADER.len());
+        assert_eq!(row.len(), coilcal::schema::FIT_COLUMNS.len());
         assert_eq!(row[col("channel")], r.channel);
         assert_eq!(row[col("final_fit")], "all");
         assert_eq!(row[col("tilt")], "fitted");

@@ -24,6 +24,7 @@ mod presets;
 mod recording;
 mod refine;
 mod relative_compare;
+mod schema;
 mod selfcal;
 mod selfcal_dac;
 mod track;

@@ -56,10 +56,7 @@ fn basis(points: &Path, lmax: usize, output: &Path) -> Result<()> {
         ))
         .into());
     }
-    let header: Vec<String> = ["x", "y", "z", "l", "m", "Bx", "By", "Bz"]
-        .iter()
-        .map(|s| s.to_string())
-        .collect();
+    let header = coilcal::schema::header(&coilcal::schema::BASIS_COLUMNS);
     let mut rows = Vec::with_capacity(pts.len() * basis.len());
     let mut w = vec![Vec3::zeros(); basis.len()];
     for p in &pts {

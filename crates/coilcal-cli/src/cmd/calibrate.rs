@@ -10,6 +10,7 @@ use coilcal::io;
 use coilcal::jobs::calibrate as job;
 use coilcal::jobs::CoilModel;
 use coilcal::num::fmt_num;
+use coilcal::schema;
 use coilcal::types::CalibrationRow;
 use coilcal::{Refused, Vec3};
 
@@ -666,10 +667,7 @@ fn write_outputs(
         tx.stage_positions(p, &rows, None, io::export::LengthUnit::Metre)?;
     }
     if let Some(p) = args.fit_output {
-        let header: Vec<String> = calibrate::ChannelResult::FIT_HEADER
-            .iter()
-            .map(|h| h.to_string())
-            .collect();
+        let header = schema::header(&schema::FIT_COLUMNS);
         let rows: Vec<Vec<String>> = results.iter().map(|r| r.fit_row()).collect();
         tx.stage_table(p, &header, &rows)?;
     }
@@ -677,10 +675,7 @@ fn write_outputs(
         args.coil_scales.as_ref().and_then(|s| s.output),
         coil_scales,
     ) {
-        let header: Vec<String> = calibrate::scales::CoilScale::HEADER
-            .iter()
-            .map(|h| h.to_string())
-            .collect();
+        let header = schema::header(&schema::SCALES_COLUMNS);
         let rows: Vec<Vec<String>> = scales.iter().map(|s| s.row()).collect();
         tx.stage_table(p, &header, &rows)?;
     }

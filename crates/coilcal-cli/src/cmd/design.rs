@@ -327,28 +327,7 @@ fn design_table(
             row
         })
         .collect();
-    let header: Vec<String> = [
-        "channel",
-        "sensor",
-        "x",
-        "y",
-        "z",
-        "nx",
-        "ny",
-        "nz",
-        "gain",
-        "sd_pos",
-        "sd_angle",
-        "sd_gain",
-        "rank",
-        "params",
-        "condition",
-        "status",
-        "note",
-    ]
-    .iter()
-    .map(|s| s.to_string())
-    .collect();
+    let header = coilcal::schema::header(&coilcal::schema::DESIGN_COLUMNS);
     (header, rows)
 }
 

@@ -208,19 +208,7 @@ fn design_mapping(args: DesignMappingArgs) -> Result<()> {
             d.coefficients
         ),
     }
-    let header: Vec<String> = [
-        "order",
-        "placement",
-        "x",
-        "y",
-        "z",
-        "readings",
-        "d_ratio",
-        "a_ratio",
-    ]
-    .iter()
-    .map(|s| s.to_string())
-    .collect();
+    let header = coilcal::schema::header(&coilcal::schema::DESIGN_MAPPING_COLUMNS);
     let rows: Vec<Vec<String>> = d
         .chosen
         .iter()

@@ -10,6 +10,7 @@ use clap::ValueEnum;
 use coilcal::io;
 use coilcal::jobs::track as job;
 use coilcal::num::fmt_num;
+use coilcal::schema;
 use coilcal::track::{self, Prior, Session, Step, Tracker, Update};
 use coilcal::Refused;
 
@@ -132,44 +133,6 @@ pub fn run(args: Args) -> Result<()> {
     })
 }
 
-/// Columns of track.tsv (FORMATS.md).
-pub const TRACK_HEADER: [&str; 16] = [
-    "time",
-    "channel",
-    "sensor",
-    "x",
-    "y",
-    "z",
-    "nx",
-    "ny",
-    "nz",
-    "gain",
-    "sd_pos",
-    "rel_residual",
-    "misfit",
-    "noise_ratio",
-    "status",
-    "reason",
-];
-
-/// Columns of the head-movement trace (`--rigid`, FORMATS.md).
-pub const HEAD_HEADER: [&str; 14] = [
-    "time",
-    "dx_mm",
-    "dy_mm",
-    "dz_mm",
-    "rx_deg",
-    "ry_deg",
-    "rz_deg",
-    "translation_mm",
-    "rotation_deg",
-    "q1",
-    "q2",
-    "q3",
-    "rms_mm",
-    "sensors",
-];
-
 /// How long `--follow` waits between reads of the growing file.
 const POLL: Duration = Duration::from_millis(100);
 
@@ -267,10 +230,10 @@ struct Trace {
 
 impl Trace {
     fn new(tx: &mut io::Outputs, args: &TrackArgs, coils: &[String]) -> Result<Self> {
-        let rows = tx.open_table(args.output, &TRACK_HEADER.map(String::from))?;
+        let rows = tx.open_table(args.output, &schema::header(&schema::TRACK_COLUMNS))?;
         let head = args
             .rigid
-            .map(|p| tx.open_table(p, &HEAD_HEADER.map(String::from)))
+            .map(|p| tx.open_table(p, &schema::header(&schema::HEAD_COLUMNS)))
             .transpose()?;
         Ok(Trace {
             rows,

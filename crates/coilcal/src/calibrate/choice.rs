@@ -182,20 +182,8 @@ pub(crate) fn designed_against_single(
 
 impl super::ChannelResult {
     /// The columns of fit.tsv (`calibrate --fit-output`, docs/FORMATS.md): how the channel's final
-    /// fit was made.
-    pub const FIT_HEADER: [&'static str; 11] = [
-        "channel",
-        "final_fit",
-        "final_fit_p",
-        "tilt",
-        "tilt_x",
-        "tilt_y",
-        "tilt_z",
-        "tilt_angle",
-        "tilt_gain",
-        "tilt_p",
-        "reason",
-    ];
+    /// fit was made; [`crate::schema::FIT_COLUMNS`], where every table's columns are defined.
+    pub const FIT_HEADER: [&'static str; 11] = crate::schema::FIT_COLUMNS;
 
     /// Its row of fit.tsv, as [`super::ChannelResult::FIT_HEADER`]: the final fit's responses
     /// (`all`, `single-coils`, `-`) and the test's p-value; the designed excitations' tilt (`fitted`,

@@ -226,9 +226,9 @@ pub struct CoilScale {
 }
 
 impl CoilScale {
-    /// The columns of scales.tsv (docs/FORMATS.md).
-    pub const HEADER: [&'static str; 6] =
-        ["session", "coil", "excitation", "scale", "sd", "channels"];
+    /// The columns of scales.tsv (docs/FORMATS.md); [`crate::schema::SCALES_COLUMNS`], where every
+    /// table's columns are defined.
+    pub const HEADER: [&'static str; 6] = crate::schema::SCALES_COLUMNS;
 
     /// Its row of scales.tsv, as [`CoilScale::HEADER`].
     pub fn row(&self) -> Vec<String> {

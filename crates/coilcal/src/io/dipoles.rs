@@ -19,12 +19,7 @@ pub fn write_dipoles(path: &Path, rows: &[DipoleRow]) -> Result<(), FileError> {
 impl Outputs {
     /// Stages dipoles.tsv (see [`write_dipoles`]) in this transaction.
     pub fn stage_dipoles(&mut self, path: &Path, rows: &[DipoleRow]) -> Result<(), FileError> {
-        let header: Vec<String> = [
-            "source", "x", "y", "z", "mx", "my", "mz", "gof", "sd_pos", "status",
-        ]
-        .iter()
-        .map(|s| s.to_string())
-        .collect();
+        let header = crate::schema::header(&crate::schema::DIPOLES_COLUMNS);
         let lines: Vec<Vec<String>> = rows
             .iter()
             .map(|r| {

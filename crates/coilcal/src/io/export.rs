@@ -870,10 +870,7 @@ impl Outputs {
         lines: &[(String, Vec3, Vec3)],
         unit: LengthUnit,
     ) -> Result<usize, FileError> {
-        let header: Vec<String> = ["name", "Px", "Py", "Pz", "Ox", "Oy", "Oz"]
-            .iter()
-            .map(|s| s.to_string())
-            .collect();
+        let header = crate::schema::header(&crate::schema::POSITIONS_COLUMNS);
         let s = unit.per_metre();
         let lines: Vec<Vec<String>> = lines
             .iter()

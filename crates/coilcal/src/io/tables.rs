@@ -7,14 +7,9 @@ use std::path::{Path, PathBuf};
 use super::tsv::{is_na, read_text};
 use super::{FileError, Outputs, Table};
 use crate::num::fmt_num;
+use crate::schema::{self, CALIBRATION_COLUMNS, GEOMETRY_COLUMNS};
 use crate::types::{CalibrationRow, ChannelInfo, Excitations, Mapping, Responses};
 use crate::Vec3;
-
-const GEOMETRY: [&str; 6] = ["x", "y", "z", "nx", "ny", "nz"];
-
-fn strings(v: &[&str]) -> Vec<String> {
-    v.iter().map(|s| s.to_string()).collect()
-}
 
 fn inconsistent(path: &Path, what: impl std::fmt::Display) -> FileError {
     FileError::new(path, format!("cannot write: {what}"))
@@ -102,7 +97,7 @@ pub fn read_mapping(path: &Path) -> Result<Mapping, FileError> {
 /// Parses the text of `mapping.tsv` (see [`read_mapping`]); `path` is only used in errors.
 pub fn parse_mapping(path: &Path, text: &str) -> Result<Mapping, FileError> {
     let t = Table::parse_nonempty(path, text)?;
-    let geo = t.require_all(&GEOMETRY)?;
+    let geo = t.require_all(&GEOMETRY_COLUMNS)?;
     let placement = t.column("placement");
     let coil_cols: Vec<usize> = (0..t.columns.len())
         .filter(|c| !geo.contains(c) && Some(*c) != placement)
@@ -206,7 +201,7 @@ impl Outputs {
                 ));
             }
         }
-        let mut header = strings(&GEOMETRY);
+        let mut header = schema::header(&GEOMETRY_COLUMNS);
         if m.placements.is_some() {
             header.push("placement".into());
         }
@@ -665,17 +660,17 @@ pub fn parse_channels(path: &Path, text: &str) -> Result<Vec<ChannelInfo>, FileE
     let sensor = t.column("sensor");
     let session = t.column("session");
     let status = t.column("status");
-    let present: Vec<&str> = GEOMETRY
+    let present: Vec<&str> = GEOMETRY_COLUMNS
         .iter()
         .copied()
         .filter(|g| t.column(g).is_some())
         .collect();
     let geo = if present.is_empty() {
         None
-    } else if present.len() == GEOMETRY.len() {
-        Some(t.require_all(&GEOMETRY)?)
+    } else if present.len() == GEOMETRY_COLUMNS.len() {
+        Some(t.require_all(&GEOMETRY_COLUMNS)?)
     } else {
-        let missing: Vec<String> = GEOMETRY
+        let missing: Vec<String> = GEOMETRY_COLUMNS
             .iter()
             .filter(|g| t.column(g).is_none())
             .map(|g| format!("`{g}`"))
@@ -770,7 +765,7 @@ impl Outputs {
             header.push("sensor".into());
         }
         if with_geo {
-            header.extend(strings(&GEOMETRY));
+            header.extend(schema::header(&GEOMETRY_COLUMNS));
         }
         header.push("status".into());
         let with_session = c.iter().any(|ch| ch.session.is_some());
@@ -814,23 +809,6 @@ impl Outputs {
 
 // ------------------------------------------------------------------------------------------ calibration
 
-const CALIBRATION: [&str; 14] = [
-    "channel",
-    "sensor",
-    "x",
-    "y",
-    "z",
-    "nx",
-    "ny",
-    "nz",
-    "gain",
-    "sd_pos",
-    "sd_angle",
-    "sd_gain",
-    "rel_residual",
-    "status",
-];
-
 /// Writes `calibration.tsv`, one row per channel. Non-finite numbers (NaN, and infinite uncertainties of
 /// unidentifiable parameters) are written as `n/a`.
 pub fn write_calibration(path: &Path, rows: &[CalibrationRow]) -> Result<(), FileError> {
@@ -844,7 +822,7 @@ impl Outputs {
         path: &Path,
         rows: &[CalibrationRow],
     ) -> Result<(), FileError> {
-        let header = strings(&CALIBRATION);
+        let header = schema::header(&CALIBRATION_COLUMNS);
         let num = |x: f64| {
             if x.is_finite() {
                 fmt_num(x)

@@ -340,27 +340,7 @@ impl RefineReport {
 
 /// The header and rows of the corrections table (`placements.tsv`, FORMATS.md; SI units).
 pub fn correction_table(corrections: &[PoseCorrection]) -> (Vec<String>, Vec<Vec<String>>) {
-    let header = [
-        "placement",
-        "readings",
-        "cx",
-        "cy",
-        "cz",
-        "tx",
-        "ty",
-        "tz",
-        "wx",
-        "wy",
-        "wz",
-        "translation",
-        "angle",
-        "sd_translation",
-        "sd_angle",
-        "residual_before",
-        "residual_after",
-    ]
-    .map(String::from)
-    .to_vec();
+    let header = crate::schema::header(&crate::schema::PLACEMENTS_COLUMNS);
     let rows = corrections
         .iter()
         .map(|c| {
@@ -391,28 +371,7 @@ pub fn correction_table(corrections: &[PoseCorrection]) -> (Vec<String>, Vec<Vec
 
 /// The header and rows of the sensor table (`sensor.tsv`, FORMATS.md; SI units, probe frame).
 pub fn sensor_table(sensor: &SensorReport) -> (Vec<String>, Vec<Vec<String>>) {
-    let header = [
-        "element",
-        "ox",
-        "oy",
-        "oz",
-        "dx",
-        "dy",
-        "dz",
-        "ax",
-        "ay",
-        "az",
-        "nx",
-        "ny",
-        "nz",
-        "tilt",
-        "gain",
-        "sd_offset",
-        "sd_tilt",
-        "sd_gain",
-    ]
-    .map(String::from)
-    .to_vec();
+    let header = crate::schema::header(&crate::schema::SENSOR_COLUMNS);
     let rows = sensor
         .elements
         .iter()

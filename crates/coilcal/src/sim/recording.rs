@@ -1198,8 +1198,9 @@ pub fn trajectory_rows(trajectory: &Trajectory, duration: f64, rate: f64) -> Vec
         .collect()
 }
 
-/// The header of `trajectory.tsv`.
-pub const TRAJECTORY_HEADER: [&str; 7] = ["time", "tx", "ty", "tz", "rx", "ry", "rz"];
+/// The header of `trajectory.tsv`: [`crate::schema::TRAJECTORY_COLUMNS`], where every table's
+/// columns are defined.
+pub const TRAJECTORY_HEADER: [&str; 7] = crate::schema::TRAJECTORY_COLUMNS;
 
 /// Rate of the rows of `trajectory.tsv` (Hz).
 pub const TRAJECTORY_RATE: f64 = 100.0;
