@@ -2,7 +2,7 @@
 //! under `src/`) may use the modules below it, never one that uses it back. In the CLI the shared
 //! helpers (`common`, `report`, `html`, `figures`) are at the bottom, the subcommands (`cmd`) above
 //! them and the demo (`demo`) above those. In the library the leaves (`num`, `vsh`, `align`, `types`,
-//! `error`, `damped`) are at the bottom, the models (`model`, `field`, `geometry`) above them, `io`
+//! `error`, `damped`, `schema`) are at the bottom, the models (`model`, `field`, `geometry`) above them, `io`
 //! above the models, the estimators beside it, and `jobs` on top; no library module uses `sim`.
 //!
 //! The graph is read from the text: every `crate::X` path (and `crate::{X, ..}` group), and every
