@@ -26,6 +26,7 @@ mod refine;
 mod relative_compare;
 mod selfcal;
 mod selfcal_dac;
+mod sensor_dynamics;
 mod track;
 mod track_faults;
 mod track_recording;

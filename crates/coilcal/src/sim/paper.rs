@@ -142,6 +142,7 @@ use rand_distr::StandardNormal;
 use serde::{Deserialize, Serialize};
 
 use super::lab::{CoilSet, TrueChannel};
+use super::recording::SensorResponse;
 use crate::error::FileError;
 use crate::field::biot_savart::{Dipole, FieldSource, Polyline, Superposition};
 use crate::io::Outputs;
@@ -263,6 +264,20 @@ pub struct OpmConfig {
     /// Phase of the cross-axis term against the direct response at the drive frequency (degrees);
     /// the lock-in's in-phase output keeps cos of it.
     pub cross_axis_phase_deg: f64,
+    /// Nominal 3 dB bandwidth of the OPMs' first-order response (Hz); 0 (the default) for instant
+    /// sensors. A zero-field OPM is a low-pass sensor: a channel with cut-off f_c reads a drive at f
+    /// through H(f) = 1/(1 + i f/f_c), attenuated by |H| and lagging by atan(f/f_c) (10–33° at
+    /// 23–89 Hz for 135 Hz). QuSpin specifies its QZFM Gen-2 and Gen-3 with a 3 dB bandwidth of
+    /// about 135 Hz (product specifications, quspin.com; FieldLine's HEDscan sensors are of the same
+    /// order); `paper-realistic` uses that value ([`super::recording::SensorResponse`]).
+    pub bandwidth: f64,
+    /// Per-channel cut-offs are bandwidth·(1 + u), u uniform in ±bandwidth_spread (each cell's
+    /// linewidth and its electronics' filter differ; assumed ±30 %, 95–175 Hz about 135 Hz).
+    pub bandwidth_spread: f64,
+    /// Fixed latency of the acquisition chain (s), common to every channel: a further phase of
+    /// −2πfτ at drive frequency f. 0 by default (assumed: a digital filter's group delay is of the
+    /// order of a millisecond, a lab that knows it can set it).
+    pub latency: f64,
 }
 
 /// One validation placement of the fluxgate.
@@ -430,6 +445,9 @@ impl Default for OpmConfig {
             residual_field: 0.0,
             linewidth: 15e-9,
             cross_axis_phase_deg: 0.0,
+            bandwidth: 0.0,
+            bandwidth_spread: 0.3,
+            latency: 0.0,
         }
     }
 }
@@ -625,6 +643,10 @@ impl PaperConfig {
         c.opm.residual_field = 3e-9;
         c.opm.linewidth = 15e-9;
         c.opm.cross_axis_phase_deg = 30.0;
+        // The OPMs are first-order low-pass sensors of ~135 Hz bandwidth (QuSpin QZFM Gen-2/Gen-3
+        // specifications, `OpmConfig::bandwidth`), each channel's cut-off within ±30 % of it:
+        // at the paper's 20 Hz a channel lags by 6–12° and reads 1–2 % low.
+        c.opm.bandwidth = 135.0;
         // The coil fields were mapped in 2019 and the validation and OPM calibration made in 2021
         // (paper, Discussion), the shield opened and degaussed in between. The fluxgate's gains then
         // came out 0.8 % off on average (0.1-1.1 %, paper Sec. 4.2) against its specified 0.1 %: a
@@ -744,6 +766,9 @@ impl PaperConfig {
             ("opm.centre_scatter", self.opm.centre_scatter),
             ("opm.noise", self.opm.noise),
             ("opm.residual_field", self.opm.residual_field),
+            ("opm.bandwidth", self.opm.bandwidth),
+            ("opm.bandwidth_spread", self.opm.bandwidth_spread),
+            ("opm.latency", self.opm.latency),
             ("phantom.position_error", self.phantom.position_error),
             ("phantom.moment_error_deg", self.phantom.moment_error_deg),
             ("fluxgate.gain_error", self.fluxgate.gain_error),
@@ -813,6 +838,7 @@ impl PaperConfig {
         }
         for (key, v) in [
             ("opm.gain_spread", self.opm.gain_spread),
+            ("opm.bandwidth_spread", self.opm.bandwidth_spread),
             ("fluxgate.gain_error", self.fluxgate.gain_error),
         ] {
             if v >= 1.0 {
@@ -1075,6 +1101,9 @@ const STREAM_PHANTOM: u64 = 10;
 const STREAM_DRIFT: u64 = 100;
 /// Residual fields of the OPM cells in a session: stream STREAM_RESIDUAL + session.
 const STREAM_RESIDUAL: u64 = 200;
+/// The OPM channels' cut-off frequencies (a stream of its own, so that switching the dynamics on
+/// changes no other draw).
+const STREAM_DYNAMICS: u64 = 300;
 /// The session of the phantom measurement (after the OPM calibration's four).
 pub(crate) const PHANTOM_SESSION: u64 = 7;
 /// Added to a noise stream for the excitations (the single coils use the stream itself).
@@ -1501,6 +1530,9 @@ pub struct PaperLab {
     pub opm: Vec<TrueChannel>,
     /// The OPM CAD geometry and sessions (channels.tsv rows).
     pub opm_cad: Vec<ChannelInfo>,
+    /// Each OPM channel's frequency response, in the order of `opm` (all instant when
+    /// `opm.bandwidth` is 0): what every raw recording of the channel is read through.
+    pub opm_response: Vec<SensorResponse>,
     /// The phantom dipoles (truth).
     pub phantom: Vec<PhantomSource>,
     /// The phantom's CAD: the dipoles where the drawing puts them (equal to `phantom` when
@@ -1553,6 +1585,8 @@ impl PaperLab {
             &mut stream(seed, STREAM_VALIDATION_POSE),
         );
         let (opm, opm_cad) = opm_channels(&config.opm, &slots, &mut stream(seed, STREAM_OPM));
+        let opm_response =
+            opm_responses(&config.opm, opm.len(), &mut stream(seed, STREAM_DYNAMICS));
         let phantom_cad = phantom_cad(config);
         let phantom = phantom_as_built(
             &config.phantom,
@@ -1576,6 +1610,7 @@ impl PaperLab {
             fluxgate_nominal,
             opm,
             opm_cad,
+            opm_response,
             phantom,
             phantom_cad,
             drive_fields,
@@ -1919,6 +1954,16 @@ impl PaperLab {
             .collect()
     }
 
+    /// The frequency response of the channel called `name`: an OPM's from
+    /// [`PaperLab::opm_response`], instant for any other channel (the fluxgate's).
+    pub fn sensor_response(&self, name: &str) -> SensorResponse {
+        self.opm
+            .iter()
+            .position(|c| c.name == name)
+            .and_then(|k| self.opm_response.get(k).copied())
+            .unwrap_or(SensorResponse::INSTANT)
+    }
+
     /// The effective sensitive axis of OPM channel `k` in `session`, with the cross-axis projection
     /// error (module docs): a + ε cos φ b, ε = B₀/linewidth, B₀ the cell's residual field along its
     /// pump axis in that session, b the axis of the cell's other channel.
@@ -2104,6 +2149,29 @@ pub fn truth_rows(channels: &[TrueChannel]) -> Vec<CalibrationRow> {
 }
 
 /// The OPM channels (truth) and their CAD rows (module docs).
+/// The frequency response of each of `count` OPM channels: instant when `o.bandwidth` is 0, else
+/// a first-order cut-off bandwidth·(1 + u), u uniform in ±bandwidth_spread, and the common latency.
+fn opm_responses(o: &OpmConfig, count: usize, rng: &mut ChaCha8Rng) -> Vec<SensorResponse> {
+    (0..count)
+        .map(|_| {
+            let cutoff = if o.bandwidth > 0.0 {
+                let u = if o.bandwidth_spread > 0.0 {
+                    rng.random_range(-o.bandwidth_spread..=o.bandwidth_spread)
+                } else {
+                    0.0
+                };
+                o.bandwidth * (1.0 + u)
+            } else {
+                f64::INFINITY
+            };
+            SensorResponse {
+                cutoff,
+                latency: o.latency,
+            }
+        })
+        .collect()
+}
+
 fn opm_channels(
     o: &OpmConfig,
     slots: &[Slot],

@@ -30,6 +30,15 @@
 //!
 //! Quantisation harmonics of the DAC are not synthesized (only the fundamental each drive realises).
 //!
+//! # Sensor dynamics
+//!
+//! Each channel reads the drives through its frequency response H(f) ([`SensorResponse`]: first
+//! order, H = e^{−2πifτ}/(1 + i f/f_c), f_c the channel's cut-off and τ the acquisition chain's
+//! latency): drive e enters as A_e κ_e |H(f_e)| sin(2πf_e t + φ_e + arg H(f_e)). The lab's OPMs get
+//! their cut-offs from [`super::paper::OpmConfig::bandwidth`] (0, instant, by default; the
+//! fluxgate is always instant). Noise and interference are added after the sensor (they are the
+//! output's). A moving array's κ_e(t) changes slowly against 1/f_c, so H acts on the carrier only.
+//!
 //! # Motion
 //!
 //! [`synthesize`] takes a rigid pose of the array as a function of time, r ↦ R(t) r + t(t) in the
@@ -493,8 +502,42 @@ pub struct DriveSpec {
 pub struct Synthesized {
     /// The recording (V).
     pub recording: Recording,
-    /// `responses[channel][drive]`: κ_e at t = 0 (module doc), what a noiseless lock-in reports.
+    /// `responses[channel][drive]`: κ_e at t = 0 (module doc), the DC-equivalent response: what a
+    /// noiseless lock-in reports of an instant sensor. A channel with a frequency response H reads
+    /// |H(f_e)|·κ_e at the phase arg H(f_e) ([`Synthesized::sensors`]).
     pub responses: Vec<Vec<f64>>,
+    /// Each channel's frequency response (instant for the fluxgate and for OPMs without
+    /// `opm.bandwidth`).
+    pub sensors: Vec<SensorResponse>,
+}
+
+/// A channel's frequency response (module doc, "Sensor dynamics"): a first-order low pass of cut-off
+/// `cutoff` and a fixed `latency`, H(f) = e^{−2πifτ} / (1 + i f/f_c).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct SensorResponse {
+    /// 3 dB cut-off (Hz); infinite for an instant sensor.
+    pub cutoff: f64,
+    /// Latency of the acquisition chain (s).
+    pub latency: f64,
+}
+
+impl SensorResponse {
+    /// A sensor that responds instantly: H = 1.
+    pub const INSTANT: SensorResponse = SensorResponse {
+        cutoff: f64::INFINITY,
+        latency: 0.0,
+    };
+
+    /// Whether H = 1 at every frequency.
+    pub fn is_instant(&self) -> bool {
+        self.cutoff == f64::INFINITY && self.latency == 0.0
+    }
+
+    /// (|H(f)|, arg H(f)) at `f` (Hz): 1/√(1 + (f/f_c)²) and −atan(f/f_c) − 2πfτ (rad).
+    pub fn at(&self, f: f64) -> (f64, f64) {
+        let x = f / self.cutoff;
+        (1.0 / x.hypot(1.0), -x.atan() - TAU * f * self.latency)
+    }
 }
 
 /// The coupling κ (V per unit drive amplitude) of every drive for a channel at its (moved) place.
@@ -622,6 +665,10 @@ pub fn synthesize(
         .par_iter()
         .map(|ch| couplings(lab, ch, drives))
         .collect();
+    let sensors: Vec<SensorResponse> = channels
+        .iter()
+        .map(|ch| lab.sensor_response(&ch.name))
+        .collect();
     // Knots of a moving array's couplings: knots[k][channel][drive] at t = (k − 1)·KNOT_INTERVAL.
     let knots: Option<Vec<Vec<Vec<f64>>>> = motion.map(|pose| {
         let duration = samples as f64 / fs;
@@ -646,7 +693,25 @@ pub fn synthesize(
             for v in &mut y {
                 *v *= gain;
             }
-            for (e, (win, wave)) in waves.iter().enumerate() {
+            for (e, (win, shared)) in waves.iter().enumerate() {
+                // A lagging sensor reads each drive through its H(f): |H| sin(2πft + φ + arg H).
+                let lagged: Vec<f64>;
+                let wave = if sensors[c].is_instant() {
+                    shared
+                } else {
+                    let d = &drives[e].drive;
+                    let (gain, lag) = sensors[c].at(d.frequency);
+                    lagged = win
+                        .clone()
+                        .map(|i| {
+                            d.amplitude
+                                * gain
+                                * (TAU * (d.frequency * (i as f64 / fs)).fract() + d.phase + lag)
+                                    .sin()
+                        })
+                        .collect();
+                    &lagged
+                };
                 match &knots {
                     None => {
                         let k = responses[c][e];
@@ -680,6 +745,7 @@ pub fn synthesize(
             data,
         },
         responses,
+        sensors,
     })
 }
 

@@ -1,0 +1,136 @@
+//! Sensors with a frequency response (`coilcal::sim::recording::SensorResponse`, `opm.bandwidth`):
+//! the simulated OPMs read each drive through a first-order low pass, so the lock-in's quadrature
+//! over in-phase ratio is tan(arg H(f)) and the amplitude |H(f)| times the instant one; the
+//! defaults keep instant sensors.
+
+use coilcal::lockin::{lockin, LockinOptions};
+use coilcal::sim::paper::{PaperConfig, PaperLab};
+use coilcal::sim::recording::{SensorResponse, Synthesized};
+
+/// A lab whose OPMs have cut-offs 80–200 Hz (140 Hz ± 43 %) and multiplexed drives from 21 Hz
+/// in 5 Hz steps (up to ~105 Hz, the mains skipped).
+pub fn lagging_lab(seed: u64) -> PaperLab {
+    let mut c = PaperConfig {
+        seed,
+        ..Default::default()
+    };
+    c.opm.bandwidth = 140.0;
+    c.opm.bandwidth_spread = 60.0 / 140.0;
+    c.recording.multiplex_first = 21.0;
+    c.recording.multiplex_spacing = 5.0;
+    PaperLab::new(&c).unwrap()
+}
+
+#[test]
+fn the_defaults_keep_instant_sensors_and_a_bandwidth_draws_cut_offs_around_it() {
+    let lab = PaperLab::new(&PaperConfig::default()).unwrap();
+    assert!(lab.opm_response.iter().all(SensorResponse::is_instant));
+    let lag = lagging_lab(2022);
+    assert_eq!(lag.opm_response.len(), lag.opm.len());
+    for r in &lag.opm_response {
+        assert!((80.0..=200.0).contains(&r.cutoff), "{}", r.cutoff);
+        assert_eq!(r.latency, 0.0);
+    }
+    // Only the sensors change: every other draw of the lab is the same.
+    for (a, b) in lab.opm.iter().zip(&lag.opm) {
+        assert_eq!((a.position, a.axis, a.gain), (b.position, b.axis, b.gain));
+    }
+    // The paper-realistic preset has QuSpin's 135 Hz.
+    let real = PaperLab::new(&PaperConfig::paper_realistic()).unwrap();
+    assert!(real
+        .opm_response
+        .iter()
+        .all(|r| (94.0..=176.0).contains(&r.cutoff)));
+    // The fluxgate stays instant.
+    assert!(real.sensor_response(&real.fluxgate[0].name).is_instant());
+    let h = SensorResponse {
+        cutoff: 100.0,
+        latency: 1e-3,
+    };
+    let (g, p) = h.at(100.0);
+    assert!((g - 0.5f64.sqrt()).abs() < 1e-15);
+    assert!((p - (-std::f64::consts::FRAC_PI_4 - std::f64::consts::TAU * 0.1)).abs() < 1e-15);
+}
+
+/// Per channel and drive of `s`: (true phase arg H, measured atan2(Q, I), its sd, |H|·κ, I, Q, sd of I).
+fn phases(s: &Synthesized) -> Vec<(f64, f64, f64, f64, f64, f64, f64)> {
+    let out = lockin(&s.recording, &LockinOptions::default()).unwrap();
+    let mut v = Vec::new();
+    for (c, row) in s.responses.iter().enumerate() {
+        for (e, kappa) in row.iter().enumerate() {
+            let f = s.recording.excitations[e].frequency;
+            let (gain, arg) = s.sensors[c].at(f);
+            let i = out.responses.values[c][e].unwrap();
+            let q = out.quadrature.values[c][e].unwrap();
+            let sd = out.responses.sd.as_ref().unwrap()[c][e].unwrap();
+            v.push((arg, q.atan2(i), sd / i.hypot(q), gain * kappa, i, q, sd));
+        }
+    }
+    v
+}
+
+#[test]
+fn a_lagging_sensor_reads_the_drive_through_its_first_order_response() {
+    let lab = lagging_lab(2023);
+    let mux = lab.multiplexed_recording().unwrap();
+    let f: Vec<f64> = mux
+        .recording
+        .excitations
+        .iter()
+        .map(|d| d.frequency)
+        .collect();
+    assert!(f[0] == 21.0 && *f.last().unwrap() > 95.0, "{f:?}");
+    let (mut strong, mut worst_phase, mut worst_amp) = (0, 0.0f64, 0.0f64);
+    for (arg, measured, sd, truth, i, q, sd_i) in phases(&mux) {
+        // Noise-level responses have no phase to speak of.
+        if truth.abs() < 100.0 * sd_i {
+            continue;
+        }
+        strong += 1;
+        // The measured angle (folded onto the response's sign) against arg H, in sd.
+        let folded = if truth < 0.0 {
+            (-q).atan2(-i)
+        } else {
+            measured
+        };
+        worst_phase = worst_phase.max(((folded - arg) / sd).abs());
+        // Q/I = tan(arg H).
+        assert!(
+            (q / i - arg.tan()).abs() < 6.0 * sd * (1.0 + arg.tan().powi(2)),
+            "{q}/{i} against tan {arg}"
+        );
+        // The amplitude is |H|·κ.
+        worst_amp = worst_amp.max(((i.hypot(q) - truth.abs()) / sd_i).abs());
+    }
+    assert!(strong > 200, "{strong} strong responses");
+    assert!(worst_phase < 5.0, "worst phase {worst_phase} sd");
+    assert!(worst_amp < 5.0, "worst amplitude {worst_amp} sd");
+}
+
+#[test]
+fn every_recording_of_the_lab_reads_through_the_sensors() {
+    let lab = lagging_lab(2024);
+    let seq = lab.opm_recordings(None).unwrap();
+    for (name, s) in &seq {
+        assert!(s.sensors.iter().all(|r| !r.is_instant()), "{name}");
+    }
+    for (name, s) in lab.phantom_recordings().unwrap() {
+        assert!(s.sensors.iter().all(|r| !r.is_instant()), "{name}");
+    }
+    for (name, s) in lab.fluxgate_recordings(None).unwrap() {
+        assert!(s.sensors.iter().all(SensorResponse::is_instant), "{name}");
+    }
+    // At the drive frequency (20 Hz) every strong response lags by atan(20/f_c).
+    let (_, bx) = &seq[0];
+    let mut n = 0;
+    for (arg, measured, sd, truth, _, _, sd_i) in phases(bx) {
+        if truth > 100.0 * sd_i {
+            n += 1;
+            assert!(
+                ((measured - arg) / sd).abs() < 5.0,
+                "{measured} against {arg}"
+            );
+        }
+    }
+    assert!(n > 50, "{n}");
+}
