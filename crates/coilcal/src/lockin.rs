@@ -150,9 +150,26 @@
 //!
 //! ## What is reported
 //!
-//! - **Response** (`responses.tsv`): a / A_e, the signed in-phase output amplitude divided by the drive
-//!   amplitude (V/A when A_e is a current), exactly as FORMATS.md says. Because the reference carries the
-//!   drive's phase φ_e, a sensor that reads +g·I(t) gives +g whatever φ_e (0 or π alike).
+//! - **Response** (`responses.tsv`): the signed output amplitude divided by the drive amplitude (V/A
+//!   when A_e is a current) on the channel's own phase at f_e (below): (a cos ψ + b sin ψ) / A_e,
+//!   which is a / A_e itself when ψ is not significant. Because the reference carries the drive's
+//!   phase φ_e, a sensor that reads +g·I(t) gives +g whatever φ_e (0 or π alike). The in-phase
+//!   amplitudes a / A_e stay in [`LockinResult::in_phase`].
+//! - **The channel's phase** ([`LockinResult::phases`], `NAME_phase.tsv`): a sensor with a frequency
+//!   response H reads g A |H| sin(θ + ψ), ψ = arg H(f) (a first-order OPM of cut-off f_c: ψ =
+//!   −atan(f/f_c), |H| = cos ψ), so every excitation at f gives (a, b)/A = r (cos ψ, sin ψ) with r =
+//!   |H|·g·(n·B) signed: the pairs lie on one line through the origin. ψ is, per channel and drive
+//!   frequency, the direction of that line: the major axis of the weighted scatter Σ w (a, b)ᵀ(a, b)
+//!   (w = 1/σ_a², the pairs of the strong drives dominate), ψ = ½ atan2(2S_ab, S_aa − S_bb) in
+//!   (−π/2, π/2], with sd 1/√(λ₁ − λ₂) ≈ 1/√(Σ w r²) from the scatter's two eigenvalues (their
+//!   difference is the signal: noise adds to both alike, so pure noise has no significant phase). Each response is then its projection a cos ψ + b sin ψ,
+//!   whose sign is the projection's (a response opposite to the line reads negative), with sd
+//!   √(σ_a² cos²ψ + σ_b² sin²ψ); the in-phase part alone would be r cos ψ, biased by cos ψ (and
+//!   the response |H| r would read |H|² r: cos²ψ). Where |ψ| ≤ [`PHASE_SIGNIFICANCE`] sd (an
+//!   instant sensor, or a channel with no signal at f) the in-phase amplitudes are kept exactly.
+//!   χ² of the pairs across the line (`chi2`, n − 1 degrees of freedom) tests that every coil sees
+//!   the channel at the same phase. With one excitation per frequency (multiplexed drives) the
+//!   projection is sign(a)·√(a² + b²) for a significant phase.
 //! - **Quadrature** (`NAME_quadrature.tsv`): b / A_e. A sensor lagging the drive by δ reads
 //!   g A sin(θ − δ) = g A (cos δ sin θ − sin δ cos θ), so a = gA cos δ, b = −gA sin δ, and the lag is
 //!   δ = atan2(−b, a) ([`Diagnostic::phase_lag`]).
@@ -319,13 +336,58 @@ pub struct LockinResult {
     /// Quadrature amplitudes b/A_e in the same layout, `sd` unset; write to `NAME_quadrature.tsv`
     /// (`io::sidecar_path(path, "quadrature")`) with `io::write_responses`.
     pub quadrature: Responses,
+    /// The in-phase amplitudes a/A_e with their sd, what `responses` held before the responses were
+    /// read on the channel's phase (module doc, "The channel's phase"): biased by cos ψ for a
+    /// channel whose output is ψ off the drive.
+    pub in_phase: Responses,
+    /// Per channel and drive frequency, the channel's phase (module doc, "The channel's phase"),
+    /// channels in order, frequencies in order of first appearance.
+    pub phases: Vec<ChannelPhase>,
     /// `diagnostics[channel][excitation]`.
     pub diagnostics: Vec<Vec<Diagnostic>>,
     /// One per excitation, in the recording's order.
     pub windows: Vec<WindowInfo>,
 }
 
+/// The header of `NAME_phase.tsv` ([`LockinResult::phase_rows`]).
+pub const PHASE_HEADER: [&str; 7] = [
+    "channel",
+    "frequency",
+    "phase_deg",
+    "phase_sd_deg",
+    "excitations",
+    "projected",
+    "chi2",
+];
+
 impl LockinResult {
+    /// The rows of `NAME_phase.tsv` (FORMATS.md): per channel and drive frequency the channel's
+    /// phase and its sd (degrees; `n/a` for an infinite sd), the number of excitations, whether the
+    /// responses were read on it (`yes`/`no`) and χ² across it.
+    pub fn phase_rows(&self) -> Vec<Vec<String>> {
+        let num = |x: f64| {
+            if x.is_finite() {
+                fmt_num(x)
+            } else {
+                "n/a".to_string()
+            }
+        };
+        self.phases
+            .iter()
+            .map(|p| {
+                vec![
+                    self.responses.channels[p.channel].clone(),
+                    fmt_num(p.frequency),
+                    num(p.phase.to_degrees()),
+                    num(p.sd.to_degrees()),
+                    p.excitations.len().to_string(),
+                    if p.projected { "yes" } else { "no" }.to_string(),
+                    num(p.chi2),
+                ]
+            })
+            .collect()
+    }
+
     /// `(channel, excitation)` index pairs whose [`Diagnostic::correlation`] is below `min` (the paper
     /// used 0.9).
     pub fn low_correlation(&self, min: f64) -> Vec<(usize, usize)> {
@@ -340,6 +402,34 @@ impl LockinResult {
         out
     }
 }
+
+/// A channel's phase at one drive frequency of a recording (module doc, "The channel's phase").
+#[derive(Debug, Clone, PartialEq)]
+pub struct ChannelPhase {
+    /// Channel index in the recording.
+    pub channel: usize,
+    /// The drive frequency (Hz).
+    pub frequency: f64,
+    /// The excitations at this frequency (indices in the recording).
+    pub excitations: Vec<usize>,
+    /// ψ, the angle of the output against the drive reference (rad, in (−π/2, π/2]; negative for a
+    /// lag): the weighted common angle of the excitations' (I, Q) pairs.
+    pub phase: f64,
+    /// Standard error of ψ (rad; infinite with no signal, 0 for noise-free data).
+    pub sd: f64,
+    /// Whether the responses were read on ψ: false when |ψ| ≤ [`PHASE_SIGNIFICANCE`]·sd, where
+    /// the in-phase amplitudes are kept as they are.
+    pub projected: bool,
+    /// χ² of the pairs' components across ψ, Σ_e (−I_e sin ψ + Q_e cos ψ)²/σ_e², with
+    /// `excitations.len() − 1` degrees of freedom: large when the coils at this frequency see the
+    /// channel at different phases (the paper's cross-axis case).
+    pub chi2: f64,
+}
+
+/// A channel's phase is used (its responses read on it) only when it is this many standard errors
+/// from 0 (module doc, "The channel's phase"): an instant sensor keeps its in-phase amplitudes
+/// exactly, at a cost of at most ~PHASE_SIGNIFICANCE²·sd²/2 (relative) for a phase just below it.
+pub const PHASE_SIGNIFICANCE: f64 = 4.0;
 
 /// One channel's fit of one drive in a window ([`fit_window`]).
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -1942,6 +2032,7 @@ struct LockinTables {
     values: Vec<Vec<Option<f64>>>,
     sds: Vec<Vec<Option<f64>>>,
     quad: Vec<Vec<Option<f64>>>,
+    quad_sds: Vec<Vec<Option<f64>>>,
     diagnostics: Vec<Vec<Diagnostic>>,
     windows: Vec<Option<WindowInfo>>,
 }
@@ -1953,6 +2044,7 @@ impl LockinTables {
             values: vec![vec![None; nex]; nch],
             sds: vec![vec![None; nex]; nch],
             quad: vec![vec![None; nex]; nch],
+            quad_sds: vec![vec![None; nex]; nch],
             diagnostics: vec![
                 vec![
                     Diagnostic {
@@ -1984,6 +2076,8 @@ impl LockinTables {
             self.quad[c][e] = Some(x.quadrature);
             self.sds[c][e] =
                 (x.sd_in_phase > 0.0 && x.sd_in_phase.is_finite()).then_some(x.sd_in_phase);
+            self.quad_sds[c][e] =
+                (x.sd_quadrature > 0.0 && x.sd_quadrature.is_finite()).then_some(x.sd_quadrature);
             let (a, b) = (x.in_phase * amp, x.quadrature * amp);
             self.diagnostics[c][e] = Diagnostic {
                 in_phase: a,
@@ -2017,13 +2111,21 @@ impl LockinTables {
     /// the windows of `rec`'s channels and excitations.
     fn result(self, rec: &Recording) -> LockinResult {
         let names: Vec<String> = rec.excitations.iter().map(|d| d.name.clone()).collect();
+        let (projected, projected_sd, phases) = self.project(rec);
         LockinResult {
             responses: Responses {
+                channels: rec.channels.clone(),
+                excitations: names.clone(),
+                values: projected,
+                sd: Some(projected_sd),
+            },
+            in_phase: Responses {
                 channels: rec.channels.clone(),
                 excitations: names.clone(),
                 values: self.values,
                 sd: Some(self.sds),
             },
+            phases,
             quadrature: Responses {
                 channels: rec.channels.clone(),
                 excitations: names,
@@ -2033,6 +2135,95 @@ impl LockinTables {
             diagnostics: self.diagnostics,
             windows: self.windows.into_iter().flatten().collect(),
         }
+    }
+}
+
+/// Table of `[channel][excitation]` values or standard errors.
+type Table = Vec<Vec<Option<f64>>>;
+
+impl LockinTables {
+    /// The responses read on each channel's phase at each drive frequency, their sd, and the
+    /// phases (module doc, "The channel's phase").
+    fn project(&self, rec: &Recording) -> (Table, Table, Vec<ChannelPhase>) {
+        let mut groups: Vec<(f64, Vec<usize>)> = Vec::new();
+        for (e, d) in rec.excitations.iter().enumerate() {
+            match groups.iter_mut().find(|(f, _)| *f == d.frequency) {
+                Some((_, members)) => members.push(e),
+                None => groups.push((d.frequency, vec![e])),
+            }
+        }
+        let (mut values, mut sds) = (self.values.clone(), self.sds.clone());
+        let mut phases = Vec::new();
+        for c in 0..rec.channels.len() {
+            for (frequency, members) in &groups {
+                let pairs: Vec<(usize, f64, f64, Option<f64>, Option<f64>)> = members
+                    .iter()
+                    .filter_map(|&e| {
+                        let (i, q) = (self.values[c][e]?, self.quad[c][e]?);
+                        Some((e, i, q, self.sds[c][e], self.quad_sds[c][e]))
+                    })
+                    .collect();
+                if pairs.is_empty() {
+                    continue;
+                }
+                // Weights 1/σ², or 1 each for noise-free data.
+                let exact = pairs.iter().any(|p| p.3.is_none());
+                let weight = |sd: Option<f64>| {
+                    if exact {
+                        1.0
+                    } else {
+                        sd.map_or(1.0, |s| s.powi(-2))
+                    }
+                };
+                let (mut sxx, mut syy, mut sxy) = (0.0, 0.0, 0.0);
+                for &(_, i, q, sd, _) in &pairs {
+                    let w = weight(sd);
+                    sxx += w * i * i;
+                    syy += w * q * q;
+                    sxy += w * i * q;
+                }
+                // The major axis of the weighted scatter of (I, Q): the common angle, in (−π/2, π/2].
+                let phase = 0.5 * (2.0 * sxy).atan2(sxx - syy);
+                let (cs, sn) = (phase.cos(), phase.sin());
+                // The scatter along and across the line: in units of the noise, each pair adds 1 to
+                // both on average, so the signal is their difference, Σ w r².
+                let along: f64 = sxx * cs * cs + 2.0 * sxy * cs * sn + syy * sn * sn;
+                let across: f64 = sxx * sn * sn - 2.0 * sxy * cs * sn + syy * cs * cs;
+                let sd = if exact {
+                    0.0
+                } else {
+                    (along - across).max(0.0).sqrt().recip()
+                };
+                let chi2 = if exact {
+                    0.0
+                } else {
+                    pairs
+                        .iter()
+                        .map(|&(_, i, q, sd, _)| weight(sd) * (q * cs - i * sn).powi(2))
+                        .sum()
+                };
+                let projected = phase != 0.0 && phase.abs() > PHASE_SIGNIFICANCE * sd;
+                if projected {
+                    for &(e, i, q, sd_i, sd_q) in &pairs {
+                        values[c][e] = Some(i * cs + q * sn);
+                        sds[c][e] = match (sd_i, sd_q) {
+                            (Some(a), Some(b)) => Some((a * cs).hypot(b * sn)),
+                            (a, _) => a,
+                        };
+                    }
+                }
+                phases.push(ChannelPhase {
+                    channel: c,
+                    frequency: *frequency,
+                    excitations: pairs.iter().map(|p| p.0).collect(),
+                    phase,
+                    sd,
+                    projected,
+                    chi2,
+                });
+            }
+        }
+        (values, sds, phases)
     }
 }
 

@@ -278,8 +278,8 @@ fn quadrature_measures_phase_lag() {
     let out = lockin(&rec, &LockinOptions::default()).unwrap();
     for (c, &lag) in lags.iter().enumerate() {
         for e in 0..2 {
-            let s = sd(&out.responses, c, e);
-            let (i, q) = (value(&out.responses, c, e), value(&out.quadrature, c, e));
+            let s = sd(&out.in_phase, c, e);
+            let (i, q) = (value(&out.in_phase, c, e), value(&out.quadrature, c, e));
             assert!(
                 (i - 80.0 * lag.cos()).abs() < 4.0 * s,
                 "c{c} e{e}: in-phase {i}"
@@ -348,7 +348,7 @@ fn a_drive_at_the_mains_frequency_or_a_fitted_harmonic_is_refused_unless_allowed
     assert_eq!(out.windows[0].skipped_harmonics, vec![50.0]);
     assert_eq!(out.windows[0].line_collisions, vec![50.0]);
     assert_eq!(out.windows[0].line_harmonics, vec![100.0, 150.0]);
-    let err = (value(&out.responses, 0, 0) - 10.0).hypot(value(&out.quadrature, 0, 0));
+    let err = (value(&out.in_phase, 0, 0) - 10.0).hypot(value(&out.quadrature, 0, 0));
     assert!((err - 20.0).abs() < 1.0, "{err}");
     let sixty = LockinOptions {
         line_frequency: Some(60.0),

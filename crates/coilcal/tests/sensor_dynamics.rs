@@ -60,9 +60,9 @@ fn phases(s: &Synthesized) -> Vec<(f64, f64, f64, f64, f64, f64, f64)> {
         for (e, kappa) in row.iter().enumerate() {
             let f = s.recording.excitations[e].frequency;
             let (gain, arg) = s.sensors[c].at(f);
-            let i = out.responses.values[c][e].unwrap();
+            let i = out.in_phase.values[c][e].unwrap();
             let q = out.quadrature.values[c][e].unwrap();
-            let sd = out.responses.sd.as_ref().unwrap()[c][e].unwrap();
+            let sd = out.in_phase.sd.as_ref().unwrap()[c][e].unwrap();
             v.push((arg, q.atan2(i), sd / i.hypot(q), gain * kappa, i, q, sd));
         }
     }
@@ -133,4 +133,103 @@ fn every_recording_of_the_lab_reads_through_the_sensors() {
         }
     }
     assert!(n > 50, "{n}");
+}
+
+/// The held-out case of issue 24: each coil alone at one of 20, 35, 47, 70, 95 Hz, cut-offs
+/// 80–200 Hz. Per frequency: (mean relative bias of the in-phase part against κ, mean of
+/// cos²ψ − 1, RMS of the projected responses' error over their sd, RMS relative error of the
+/// projection against |H|·κ, RMS relative sd).
+fn held_out(seed: u64) -> Vec<(f64, f64, f64, f64, f64, f64)> {
+    use coilcal::sim::recording::synthesize;
+    let lab = lagging_lab(seed);
+    let freqs = [20.0, 35.0, 47.0, 70.0, 95.0];
+    let mut drives = lab.sequential_drives(None, 3).unwrap();
+    for (k, d) in drives.iter_mut().enumerate() {
+        d.drive.frequency = freqs[k % freqs.len()];
+    }
+    let rc = &lab.config.recording;
+    let fs = rc.sampling_frequency;
+    let n = (drives.last().unwrap().drive.stop * fs).round() as usize;
+    let noise = rc.noise(lab.config.opm.noise);
+    let s = synthesize(&lab, &lab.opm, &drives, n, fs, &noise, None, seed, 77).unwrap();
+    let out = lockin(&s.recording, &LockinOptions::default()).unwrap();
+    let mut rows = Vec::new();
+    for &f in &freqs {
+        let (mut bias, mut cos2, mut z2, mut rel2, mut sd2, mut count) =
+            (0.0, 0.0, 0.0, 0.0, 0.0, 0.0);
+        for (c, row) in s.responses.iter().enumerate() {
+            let (gain, arg) = s.sensors[c].at(f);
+            for (e, kappa) in row.iter().enumerate() {
+                let sd = out.responses.sd.as_ref().unwrap()[c][e].unwrap();
+                let truth = gain * kappa;
+                if drives[e].drive.frequency != f || truth.abs() < 50.0 * sd {
+                    continue;
+                }
+                let est = out.responses.values[c][e].unwrap();
+                let i = out.in_phase.values[c][e].unwrap();
+                bias += i / kappa - 1.0;
+                cos2 += arg.cos().powi(2) - 1.0;
+                z2 += ((est - truth) / sd).powi(2);
+                rel2 += ((est - truth) / truth).powi(2);
+                sd2 += (sd / truth).powi(2);
+                count += 1.0;
+            }
+        }
+        rows.push((
+            f,
+            bias / count,
+            cos2 / count,
+            (z2 / count).sqrt(),
+            (rel2 / count).sqrt(),
+            (sd2 / count).sqrt(),
+        ));
+    }
+    rows
+}
+
+#[test]
+fn responses_read_on_the_channel_phase_are_the_lagging_sensors_truth() {
+    for seed in [2022, 2023] {
+        for (f, bias, cos2, z, rel, sd) in held_out(seed) {
+            eprintln!(
+                "seed {seed}, {f} Hz: in-phase {:+.2} % (cos²ψ − 1 {:+.2} %), projected RMS error \
+                 {z:.3} sd ({:.4} %, sd {:.4} %)",
+                100.0 * bias,
+                100.0 * cos2,
+                100.0 * rel,
+                100.0 * sd
+            );
+            // The in-phase part is the projection times cos ψ: |H|·κ·cos ψ = κ·cos²ψ, κ the DC
+            // response.
+            assert!(
+                (bias - cos2).abs() < 0.1 * cos2.abs() + 1e-4,
+                "{f}: {bias} against {cos2}"
+            );
+            assert!(z < 1.1, "{f} Hz: projected RMS error {z} sd");
+        }
+    }
+}
+
+#[test]
+fn instant_sensors_keep_their_in_phase_responses_exactly() {
+    let lab = PaperLab::new(&PaperConfig::default()).unwrap();
+    for (name, s) in lab.opm_recordings(None).unwrap() {
+        let out = lockin(&s.recording, &LockinOptions::default()).unwrap();
+        assert_eq!(out.responses, out.in_phase, "{name}");
+        assert!(out.phases.iter().all(|p| !p.projected), "{name}");
+        // What reading them on their (insignificant) phase would have changed, in sd.
+        let mut worst = 0.0f64;
+        for p in &out.phases {
+            for &e in &p.excitations {
+                let i = out.in_phase.values[p.channel][e].unwrap();
+                let q = out.quadrature.values[p.channel][e].unwrap();
+                let sd = out.in_phase.sd.as_ref().unwrap()[p.channel][e].unwrap();
+                worst = worst.max(((i * p.phase.cos() + q * p.phase.sin() - i) / sd).abs());
+            }
+        }
+        eprintln!(
+            "{name}: projecting on the phase anyway would move a response by ≤ {worst:.2e} sd"
+        );
+        assert!(worst < 0.1, "{worst}");
+    }
 }

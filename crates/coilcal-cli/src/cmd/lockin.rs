@@ -41,7 +41,7 @@ pub struct Args {
     /// paper used 0.9).
     #[arg(long, value_parser = correlation)]
     min_correlation: Option<f64>,
-    /// Output (responses.tsv; responses_sd.tsv and responses_quadrature.tsv beside it).
+    /// Output (responses.tsv; responses_sd.tsv, responses_quadrature.tsv and responses_phase.tsv beside it).
     #[arg(short, long)]
     output: PathBuf,
 }
@@ -79,11 +79,16 @@ fn correlation(s: &str) -> Result<f64, String> {
 pub fn run(args: Args) -> Result<()> {
     let sidecar = io::raw::sidecar_json(&args.recording);
     let inputs = [args.recording.as_path(), sidecar.as_path()];
-    // Every file lockin writes: NAME, NAME_sd, NAME_quadrature (and the NAME_quadrature_sd it removes).
+    // Every file lockin writes: NAME, NAME_sd, NAME_quadrature, NAME_phase (and the NAME_quadrature_sd
+    // it removes).
     let sd = io::sidecar_path(&args.output, "sd");
     let quadrature = io::sidecar_path(&args.output, "quadrature");
     let quadrature_sd = io::sidecar_path(&quadrature, "sd");
-    check_outputs(&[&args.output, &sd, &quadrature, &quadrature_sd], &inputs)?;
+    let phase = io::sidecar_path(&args.output, "phase");
+    check_outputs(
+        &[&args.output, &sd, &quadrature, &quadrature_sd, &phase],
+        &inputs,
+    )?;
     check_folder(&args.output)?;
     let line_frequency = line_frequency(&args.line_frequency)?;
     let options = job::Options {
@@ -146,9 +151,12 @@ pub fn run(args: Args) -> Result<()> {
     let mut tx = io::Outputs::new();
     tx.stage_responses(&args.output, &result.responses)?;
     tx.stage_responses(&quadrature, &result.quadrature)?;
+    let header: Vec<String> = coilcal::lockin::PHASE_HEADER.map(String::from).to_vec();
+    tx.stage_table(&phase, &header, &result.phase_rows())?;
     commit(tx, &inputs)?;
     crate::out!(
-        "wrote {} (+ _sd and _quadrature: one-sigma errors and out-of-phase amplitudes)",
+        "wrote {} (+ _sd, _quadrature and _phase: one-sigma errors, out-of-phase amplitudes and each \
+         channel's phase per drive frequency)",
         args.output.display()
     );
     Ok(())

@@ -195,6 +195,10 @@ pub fn run(input: &Input, options: &Options) -> Result<Outcome> {
                 sd[c][e] = None;
             }
             result.quadrature.values[c][e] = None;
+            result.in_phase.values[c][e] = None;
+            if let Some(sd) = result.in_phase.sd.as_mut() {
+                sd[c][e] = None;
+            }
         }
     }
     Ok(Outcome {
