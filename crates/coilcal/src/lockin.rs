@@ -2141,6 +2141,9 @@ impl LockinTables {
 /// Table of `[channel][excitation]` values or standard errors.
 type Table = Vec<Vec<Option<f64>>>;
 
+/// An excitation's in-phase and quadrature amplitudes and their sd: (e, a, b, σ_a, σ_b).
+type Pair = (usize, f64, f64, Option<f64>, Option<f64>);
+
 impl LockinTables {
     /// The responses read on each channel's phase at each drive frequency, their sd, and the
     /// phases (module doc, "The channel's phase").
@@ -2156,7 +2159,8 @@ impl LockinTables {
         let mut phases = Vec::new();
         for c in 0..rec.channels.len() {
             for (frequency, members) in &groups {
-                let pairs: Vec<(usize, f64, f64, Option<f64>, Option<f64>)> = members
+                // (excitation, a, b, σ_a, σ_b)
+                let pairs: Vec<Pair> = members
                     .iter()
                     .filter_map(|&e| {
                         let (i, q) = (self.values[c][e]?, self.quad[c][e]?);
