@@ -27,6 +27,7 @@ mod relative_compare;
 mod schema;
 mod selfcal;
 mod selfcal_dac;
+mod sensor_dynamics;
 mod track;
 mod track_faults;
 mod track_recording;
