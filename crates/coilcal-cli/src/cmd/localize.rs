@@ -155,29 +155,14 @@ fn report(outcome: &job::Outcome, sensors: &[Sensor], side: Side) -> Result<()> 
     Ok(())
 }
 
-/// A warning of the job on stderr, in the command line's words.
+/// A warning of the job on stderr: in the command line's words where it names an option, else as
+/// the library says it.
 fn say(w: &Warning) {
     let mm = |p: &Vec3| format!("({:.2}, {:.2}, {:.2}) mm", p.x * 1e3, p.y * 1e3, p.z * 1e3);
     match w {
-        Warning::NotOk(channels) => eprintln!(
-            "warning: {} channels without status ok are left out: {}",
-            channels.len(),
-            channels.join(", ")
-        ),
-        Warning::NoNominalGeometry { channel, table } => {
-            eprintln!("warning: channel {channel} has no nominal geometry in {table}; left out")
-        }
         Warning::ExcludedUnknown(name) => {
             eprintln!("warning: --exclude names {name}, which is not among the sensors")
         }
-        Warning::NoSensor(channels) => eprintln!(
-            "warning: phantom channels without sensor geometry are left out: {}",
-            channels.join(", ")
-        ),
-        Warning::NoDof { source, gof } => eprintln!(
-            "warning: {source}: fitted with 6 channels for 6 parameters; any data fit \
-             exactly, so its gof {gof:.4} means nothing (status no-dof)"
-        ),
         Warning::RegionBoundary { source, position } => eprintln!(
             "warning: {source}: the fit at {} is on the boundary of the search \
              region; it would fit better outside (status region-boundary): widen \
@@ -198,6 +183,9 @@ fn say(w: &Warning) {
             rivals_text(rivals),
             mm(position)
         ),
+        // The channels left out (not ok, no nominal geometry, no sensor) and a fit with no
+        // degree of freedom name no option.
+        other => eprintln!("warning: {other}"),
     }
 }
 

@@ -219,16 +219,11 @@ fn warn(args: &Args, warnings: &[job::Warning]) {
     let references = args.references.display();
     for w in warnings {
         match w {
-            job::Warning::ReferencesNotOk(n) => eprintln!(
-                "warning: {references}: {n} rows whose status is not `ok` are not used as references"
-            ),
-            job::Warning::ReferencesWithoutResponses(names) => eprintln!(
-                "warning: {references}: {} reference channels have no responses and are not used: {}{}",
-                names.len(),
-                names.iter().take(6).cloned().collect::<Vec<_>>().join(", "),
-                if names.len() > 6 { ", ..." } else { "" }
-            ),
-            job::Warning::Inputs(text) => eprintln!("warning: {text}"),
+            // The library's words, named by the references file.
+            job::Warning::ReferencesNotOk(_) | job::Warning::ReferencesWithoutResponses(_) => {
+                eprintln!("warning: {references}: {w}")
+            }
+            job::Warning::Inputs(_) => eprintln!("warning: {w}"),
             job::Warning::OneSession => eprintln!(
                 "warning: --sessions: every channel of {} is in one session (no `session` column, or one value): \
                  no drift between sessions is fitted",
