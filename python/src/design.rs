@@ -426,24 +426,11 @@ fn mapping_of(d: &Bound<'_, PyDict>) -> PyResult<Mapping> {
     let values: PyReadonlyArray2<f64> = get("values")?.extract()?;
     let coils: Vec<String> = get("coils")?.extract()?;
     let placements: Option<Vec<String>> = get("placements")?.extract()?;
-    let positions = vec3s(&positions.as_array(), "positions")?;
-    let axes = vec3s(&directions.as_array(), "directions")?;
-    let v = values.as_array();
-    if v.nrows() != positions.len() || axes.len() != positions.len() || v.ncols() != coils.len() {
-        return Err(PyValueError::new_err(format!(
-            "positions ({}), directions ({}) and values ({} x {}) must have one row per reading, and values one column per coil ({} coils)",
-            positions.len(),
-            axes.len(),
-            v.nrows(),
-            v.ncols(),
-            coils.len()
-        )));
-    }
-    Ok(Mapping {
-        positions,
-        axes: crate::unit_axes(axes, "directions")?,
-        placements,
+    crate::mapping_from(
+        &positions.as_array(),
+        &directions.as_array(),
+        &values.as_array(),
         coils,
-        values: v.rows().into_iter().map(|r| r.to_vec()).collect(),
-    })
+        placements,
+    )
 }

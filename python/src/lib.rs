@@ -333,24 +333,18 @@ impl PyModel {
     }
 }
 
-#[pyfunction]
-#[pyo3(signature = (positions, directions, values, coils, lmax, origin=None, placements=None, max_model_nrmse=None, check_units=true))]
-#[allow(clippy::too_many_arguments)]
-fn fit_model(
-    py: Python<'_>,
-    positions: PyReadonlyArray2<'_, f64>,
-    directions: PyReadonlyArray2<'_, f64>,
-    values: PyReadonlyArray2<'_, f64>,
+/// A mapping from its arrays (one row per reading; values one column per coil), its shapes checked
+/// and its directions made unit.
+pub(crate) fn mapping_from(
+    positions: &ArrayView2<f64>,
+    directions: &ArrayView2<f64>,
+    values: &ArrayView2<f64>,
     coils: Vec<String>,
-    lmax: usize,
-    origin: Option<[f64; 3]>,
     placements: Option<Vec<String>>,
-    max_model_nrmse: Option<f64>,
-    check_units: bool,
-) -> PyResult<PyModel> {
-    let positions = vec3s(&positions.as_array(), "positions")?;
-    let axes = unit_axes(vec3s(&directions.as_array(), "directions")?, "directions")?;
-    let v = values.as_array();
+) -> PyResult<coilcal::types::Mapping> {
+    let positions = vec3s(positions, "positions")?;
+    let axes = unit_axes(vec3s(directions, "directions")?, "directions")?;
+    let v = values;
     if v.nrows() != positions.len() || axes.len() != positions.len() || v.ncols() != coils.len() {
         return Err(PyValueError::new_err(format!(
             "positions ({}), directions ({}) and values ({} x {}) must have one row per reading, and values one column per coil ({} coils)",
@@ -370,13 +364,37 @@ fn fit_model(
             )));
         }
     }
-    let mapping = coilcal::types::Mapping {
+    Ok(coilcal::types::Mapping {
         positions,
         axes,
         placements,
         coils,
-        values: matrix(&v),
-    };
+        values: matrix(v),
+    })
+}
+
+#[pyfunction]
+#[pyo3(signature = (positions, directions, values, coils, lmax, origin=None, placements=None, max_model_nrmse=None, check_units=true))]
+#[allow(clippy::too_many_arguments)]
+fn fit_model(
+    py: Python<'_>,
+    positions: PyReadonlyArray2<'_, f64>,
+    directions: PyReadonlyArray2<'_, f64>,
+    values: PyReadonlyArray2<'_, f64>,
+    coils: Vec<String>,
+    lmax: usize,
+    origin: Option<[f64; 3]>,
+    placements: Option<Vec<String>>,
+    max_model_nrmse: Option<f64>,
+    check_units: bool,
+) -> PyResult<PyModel> {
+    let mapping = mapping_from(
+        &positions.as_array(),
+        &directions.as_array(),
+        &values.as_array(),
+        coils,
+        placements,
+    )?;
     let input = jobs::fit_model::Input {
         mapping: &mapping,
         source: Path::new("the mapping"),
