@@ -215,7 +215,7 @@ assemble() {
         echo "\`bash scripts/validation.sh\`, or some of them with \`bash scripts/validation.sh SECTION...\`."
         echo "Sections: ${ORDER[*]} (\`bash scripts/validation.sh --help\` says what each runs; \`bench\` only"
         echo "when asked). Every number below is the verbatim output of one of the project's own commands, run on"
-        echo "the simulated labs of \`coilcal::sim\`, whose truth is known. Each section names the commit it was"
+        echo "the simulated labs of \`coilcal_sim\`, whose truth is known. Each section names the commit it was"
         echo "measured at, when it finished and how long it took."
         echo
         echo "Last generated at commit ${COMMIT}, $(NOW), on $(nproc) cores (${cpu:-unknown CPU})."

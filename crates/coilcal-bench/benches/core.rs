@@ -10,9 +10,9 @@ use std::time::Duration;
 
 use coilcal::calibrate::{self, CalibrateParams, Channel, Excitation, Stage, Status};
 use coilcal::model::Model;
-use coilcal::sim::lab::{self, TrueChannel};
 use coilcal::vsh::Basis;
 use coilcal::{Mat3, Vec3};
+use coilcal_sim::lab::{self, TrueChannel};
 use criterion::{criterion_group, criterion_main, Criterion, Throughput};
 use rand::Rng;
 
@@ -165,7 +165,7 @@ fn bench_calibrate(c: &mut Criterion) {
 /// array as `coilcal demo` does.
 fn bench_dipole(c: &mut Criterion) {
     use coilcal::dipole::{self, DipoleParams, SearchRegion, SensorChannel};
-    use coilcal::sim::paper::{PaperConfig, PaperLab};
+    use coilcal_sim::paper::{PaperConfig, PaperLab};
     let lab = PaperLab::new(&PaperConfig::default()).expect("the paper lab builds");
     let (_, _, data) = lab.phantom();
     let channels: Vec<SensorChannel> = lab

@@ -7,8 +7,8 @@ use std::time::Duration;
 
 use coilcal::design::mapping::{self, Criterion as Optimality, MappingParams};
 use coilcal::design::{self, DesignChannel};
-use coilcal::sim::lab;
-use coilcal::sim::paper::{PaperConfig, PaperLab};
+use coilcal_sim::lab;
+use coilcal_sim::paper::{PaperConfig, PaperLab};
 use criterion::{criterion_group, criterion_main, Criterion, Throughput};
 
 fn bench_predict(c: &mut Criterion) {

@@ -9,9 +9,9 @@ use std::time::Duration;
 use coilcal::calibrate::{self, CalibrateParams};
 use coilcal::field::CoilField;
 use coilcal::geometry::refine::{self, RefineParams};
-use coilcal::sim::halo::{HaloConfig, HaloLab};
-use coilcal::sim::lab;
 use coilcal::Vec3;
+use coilcal_sim::halo::{HaloConfig, HaloLab};
+use coilcal_sim::lab;
 use criterion::{criterion_group, criterion_main, Criterion};
 
 fn bench_geometry(c: &mut Criterion) {

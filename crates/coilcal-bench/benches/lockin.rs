@@ -23,8 +23,8 @@ use std::hint::black_box;
 use std::time::Duration;
 
 use coilcal::lockin::{self, AmplitudeSlope, LockinOptions};
-use coilcal::sim::paper::{PaperConfig, PaperLab};
 use coilcal::types::Recording;
+use coilcal_sim::paper::{PaperConfig, PaperLab};
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
 use ndarray::{concatenate, Axis};
 

@@ -8,7 +8,7 @@ use std::hint::black_box;
 use std::time::Duration;
 
 use coilcal::model::refine::{self, RefineParams, SensorPrior};
-use coilcal::sim::paper::{PaperConfig, PaperLab};
+use coilcal_sim::paper::{PaperConfig, PaperLab};
 use criterion::{criterion_group, criterion_main, Criterion};
 
 fn bench_refine(c: &mut Criterion) {

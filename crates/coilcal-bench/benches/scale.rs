@@ -20,8 +20,8 @@ use coilcal::calibrate::{self, CalibrateParams, RobustParams, Stage};
 use coilcal::currents::{self, CurrentsParams};
 use coilcal::io;
 use coilcal::model::Model;
-use coilcal::sim::lab;
 use coilcal::types::{Excitations, Responses};
+use coilcal_sim::lab;
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
 
 const SIZES: [usize; 2] = [10_000, 100_000];

@@ -12,9 +12,9 @@ use coilcal::calibrate::selfcal::{self, Reference, SelfCalParams, SelfStart};
 use coilcal::calibrate::{self};
 use coilcal::currents::{self, CurrentsParams};
 use coilcal::model::{self, FitParams};
-use coilcal::sim::acceptance::dac_error_rms;
-use coilcal::sim::lab::{self, sensor_infos};
-use coilcal::sim::paper::{PaperConfig, PaperLab};
+use coilcal_sim::acceptance::dac_error_rms;
+use coilcal_sim::lab::{self, sensor_infos};
+use coilcal_sim::paper::{PaperConfig, PaperLab};
 use criterion::{criterion_group, criterion_main, Criterion};
 
 fn bench_selfcal(c: &mut Criterion) {

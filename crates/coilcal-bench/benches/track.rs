@@ -10,9 +10,9 @@
 use std::hint::black_box;
 use std::time::Duration;
 
-use coilcal::sim::lab;
-use coilcal::sim::tracking::{self, MovingLab};
 use coilcal::track::{TrackParams, Tracker, Update};
+use coilcal_sim::lab;
+use coilcal_sim::tracking::{self, MovingLab};
 use criterion::{criterion_group, criterion_main, Criterion};
 
 fn bench_update(c: &mut Criterion) {

@@ -7,9 +7,9 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 
 use coilcal::io;
-use coilcal::sim::lab::{self, CoilSet};
 use coilcal::types::CalibrationRow;
 use coilcal::Vec3;
+use coilcal_sim::lab::{self, CoilSet};
 
 use crate::common;
 use common::{coilcal, Run};

@@ -10,8 +10,8 @@ use std::path::Path;
 
 use coilcal::compare::{self, Alignment, Record};
 use coilcal::io;
-use coilcal::sim::paper::PaperConfig;
 use coilcal::types::CalibrationRow;
+use coilcal_sim::paper::PaperConfig;
 
 use crate::common;
 use common::coilcal;

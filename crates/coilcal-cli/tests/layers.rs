@@ -3,7 +3,8 @@
 //! helpers (`common`, `report`, `html`, `figures`) are at the bottom, the subcommands (`cmd`) above
 //! them and the demo (`demo`) above those. In the library the leaves (`num`, `vsh`, `align`, `types`,
 //! `error`, `damped`, `schema`) are at the bottom, the models (`model`, `field`, `geometry`) above them, `io`
-//! above the models, the estimators beside it, and `jobs` on top; no library module uses `sim`.
+//! above the models, the estimators beside it, and `jobs` on top. The simulator is a crate above the
+//! library (coilcal-sim), which the library does not depend on.
 //!
 //! The graph is read from the text: every `crate::X` path (and `crate::{X, ..}` group), and every
 //! `super::` chain that climbs to the crate root, in the files of each top-level module, with
@@ -429,16 +430,61 @@ fn library_modules_import_each_other_in_no_cycle() {
         graph["io"].contains_key("types") && graph["calibrate"].contains_key("model"),
         "the scan missed io's use of the types or calibrate's of the models: {graph:?}"
     );
-    // The simulator uses the estimators, so nothing of the library may use it back; the unit tests
-    // make their fixtures without it.
-    let users: Vec<&String> = graph
-        .iter()
-        .filter(|(_, uses)| uses.contains_key("sim"))
-        .map(|(m, _)| m)
-        .collect();
+    // The simulator (the crate coilcal-sim) uses the estimators, so the library may not use it back:
+    // it has no `sim` module, its manifest no dependency on coilcal-sim (a dev-dependency serves the
+    // integration tests, doctests and examples), and no code under src/ names `coilcal_sim` (the unit
+    // tests make their fixtures without it; doctests, in comments, may).
     assert!(
-        users.is_empty(),
-        "library modules import sim, which is above them all: {users:?} ({graph:?})"
+        !graph.contains_key("sim"),
+        "the library has a `sim` module again; the simulator is the crate coilcal-sim ({graph:?})"
+    );
+    let manifest = crate_src("coilcal").with_file_name("Cargo.toml");
+    let manifest: toml::Table = std::fs::read_to_string(&manifest)
+        .expect("the library's Cargo.toml is readable")
+        .parse()
+        .expect("the library's Cargo.toml is TOML");
+    let mut sections = vec![("dependencies".to_string(), manifest.get("dependencies"))];
+    sections.push((
+        "build-dependencies".into(),
+        manifest.get("build-dependencies"),
+    ));
+    for (target, t) in manifest
+        .get("target")
+        .and_then(toml::Value::as_table)
+        .into_iter()
+        .flatten()
+    {
+        for kind in ["dependencies", "build-dependencies"] {
+            sections.push((format!("target.{target}.{kind}"), t.get(kind)));
+        }
+    }
+    let dependencies = manifest.get("dependencies").and_then(toml::Value::as_table);
+    assert!(
+        dependencies.is_some_and(|d| d.contains_key("nalgebra")),
+        "the scan missed the library's [dependencies]: {manifest:?}"
+    );
+    for (section, table) in sections {
+        let depends = table
+            .and_then(toml::Value::as_table)
+            .is_some_and(|t| t.contains_key("coilcal-sim"));
+        assert!(
+            !depends,
+            "the library's [{section}] has coilcal-sim, which depends on the library (only a dev-dependency may)"
+        );
+    }
+    let mut naming = Vec::new();
+    for file in rust_files(&crate_src("coilcal")) {
+        let text = std::fs::read_to_string(&file).expect("source is readable");
+        if let Some((_, line)) = tokens(&code_only(&text))
+            .into_iter()
+            .find(|(t, _)| *t == Token::Ident("coilcal_sim".into()))
+        {
+            naming.push(format!("{}:{line}", file.display()));
+        }
+    }
+    assert!(
+        naming.is_empty(),
+        "library code names coilcal_sim, which is above it: {naming:?}"
     );
 }
 

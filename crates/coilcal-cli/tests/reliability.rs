@@ -16,9 +16,9 @@ use std::process::Command;
 use std::sync::OnceLock;
 
 use coilcal::io;
-use coilcal::sim::lab::{self, CoilSet};
 use coilcal::types::CalibrationRow;
 use coilcal::Vec3;
+use coilcal_sim::lab::{self, CoilSet};
 
 // ------------------------------------------------------------------------------------------- helpers
 

@@ -5,8 +5,8 @@
 use std::path::Path;
 
 use coilcal::io;
-use coilcal::sim::acceptance::dac_error_rms;
-use coilcal::sim::paper::{PaperConfig, PaperLab};
+use coilcal_sim::acceptance::dac_error_rms;
+use coilcal_sim::paper::{PaperConfig, PaperLab};
 
 use crate::common;
 

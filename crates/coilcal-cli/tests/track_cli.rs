@@ -6,8 +6,8 @@ use std::path::Path;
 
 use coilcal::io::{self, Table};
 use coilcal::model::{self, FitParams};
-use coilcal::sim::paper::{truth_rows, PaperConfig, PaperLab};
-use coilcal::sim::recording::{Fault, Trajectory};
+use coilcal_sim::paper::{truth_rows, PaperConfig, PaperLab};
+use coilcal_sim::recording::{Fault, Trajectory};
 
 use crate::common;
 use common::coilcal;

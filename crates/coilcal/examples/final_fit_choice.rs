@@ -18,10 +18,10 @@ use coilcal::calibrate::{
 };
 use coilcal::model::refine::{self, RefineParams, SensorPrior};
 use coilcal::model::{self, FitParams, Model};
-use coilcal::sim::acceptance::{self, design_excitations};
-use coilcal::sim::lab::{sensor_infos, TrueChannel};
-use coilcal::sim::paper::{PaperConfig, PaperLab};
 use coilcal::types::{ChannelInfo, Excitations, Responses};
+use coilcal_sim::acceptance::{self, design_excitations};
+use coilcal_sim::lab::{sensor_infos, TrueChannel};
+use coilcal_sim::paper::{PaperConfig, PaperLab};
 
 /// Sums over seeds of one set of channels (fluxgate or OPM) under one option.
 #[derive(Default, Clone, Copy)]

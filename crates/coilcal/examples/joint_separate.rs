@@ -12,7 +12,7 @@
 use coilcal::calibrate::{self, shared, CalibrateParams, ChannelResult, Status};
 use coilcal::currents::{self, CurrentsParams};
 use coilcal::model::{self, FitParams};
-use coilcal::sim::paper::{PaperConfig, PaperLab};
+use coilcal_sim::paper::{PaperConfig, PaperLab};
 
 const SOURCES: [&str; 7] = [
     "drift",

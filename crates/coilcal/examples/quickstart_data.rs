@@ -1,5 +1,5 @@
 //! Generates the quick-start dataset of the README (`examples/quickstart/`): a simulated lab with the
-//! 12-coil demo set of `coilcal::sim::lab`, mapped by a triaxial fluxgate at 60 placements, and 8
+//! 12-coil demo set of `coilcal_sim::lab`, mapped by a triaxial fluxgate at 60 placements, and 8
 //! two-channel OPM-like sensors whose true geometry is written to `truth.tsv`.
 //!
 //! The responses to the designed excitations use the currents that `coilcal currents model.json
@@ -12,9 +12,9 @@ use std::path::PathBuf;
 use coilcal::currents::{self, CurrentsParams};
 use coilcal::io;
 use coilcal::model::{self, FitParams};
-use coilcal::sim::lab::{self, CoilSet};
 use coilcal::types::CalibrationRow;
 use coilcal::Vec3;
+use coilcal_sim::lab::{self, CoilSet};
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     let dir = PathBuf::from(

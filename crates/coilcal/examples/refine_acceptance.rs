@@ -7,8 +7,8 @@
 
 use coilcal::model::refine::{self, RefineParams, SensorPrior};
 use coilcal::model::{self, FitParams};
-use coilcal::sim::acceptance::{self, lab_errors, reading_errors};
-use coilcal::sim::paper::{PaperConfig, PaperLab};
+use coilcal_sim::acceptance::{self, lab_errors, reading_errors};
+use coilcal_sim::paper::{PaperConfig, PaperLab};
 
 fn main() {
     let seeds: u64 = std::env::args()

@@ -1,5 +1,5 @@
 //! Writes a large calibration dataset for scale tests of `coilcal calibrate`: the 12-coil demo set of
-//! `coilcal::sim::lab` mapped by a triaxial fluxgate, its lmax-5 model, the 8 designed l ≤ 2
+//! `coilcal_sim::lab` mapped by a triaxial fluxgate, its lmax-5 model, the 8 designed l ≤ 2
 //! excitations, and N two-channel sensors (responses.tsv + responses_sd.tsv, channels.tsv).
 //!
 //! Run: `cargo run --release -p coilcal --example scale_data -- OUT_DIR N_CHANNELS`
@@ -9,8 +9,8 @@ use std::path::PathBuf;
 use coilcal::currents::{self, CurrentsParams};
 use coilcal::io;
 use coilcal::model::{self, FitParams};
-use coilcal::sim::lab::{self, CoilSet};
 use coilcal::Vec3;
+use coilcal_sim::lab::{self, CoilSet};
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     let mut args = std::env::args().skip(1);

@@ -34,8 +34,8 @@ use coilcal::calibrate::scales::{DesignedScales, ScaleParams};
 use coilcal::calibrate::{CalibrateParams, DesignedTilt, FinalFit};
 use coilcal::model::refine::{self, RefineParams, SensorPrior};
 use coilcal::model::{self, FitParams};
-use coilcal::sim::acceptance::{self, lab_errors, lab_errors_with, lab_errors_with_scales};
-use coilcal::sim::paper::{PaperConfig, PaperLab};
+use coilcal_sim::acceptance::{self, lab_errors, lab_errors_with, lab_errors_with_scales};
+use coilcal_sim::paper::{PaperConfig, PaperLab};
 
 fn main() {
     let seeds: u64 = std::env::args()

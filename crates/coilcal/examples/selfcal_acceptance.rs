@@ -28,11 +28,11 @@ use coilcal::calibrate::selfcal::{self, Reference, SelfCalParams, SelfStart};
 use coilcal::calibrate::{self, CalibrateParams, ChannelResult, Status};
 use coilcal::currents::{self, CurrentsParams};
 use coilcal::model::{self, FitParams, Model};
-use coilcal::sim::acceptance;
-use coilcal::sim::lab::{self, sensor_infos, TrueChannel};
-use coilcal::sim::paper::{PaperConfig, PaperLab};
 use coilcal::types::{Excitations, Responses};
 use coilcal::Vec3;
+use coilcal_sim::acceptance;
+use coilcal_sim::lab::{self, sensor_infos, TrueChannel};
+use coilcal_sim::paper::{PaperConfig, PaperLab};
 use rand::Rng;
 
 fn design(model: &Model, lab: &PaperLab) -> Excitations {

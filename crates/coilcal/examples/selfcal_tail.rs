@@ -3,11 +3,11 @@
 //! of `calibrate::selfcal` assumes. `cargo run --release -p coilcal --example selfcal_tail [SEED]`.
 
 use coilcal::model::{self, FitParams};
-use coilcal::sim::lab;
-use coilcal::sim::paper::{PaperConfig, PaperLab};
 use coilcal::types::Mapping;
 use coilcal::vsh;
 use coilcal::Vec3;
+use coilcal_sim::lab;
+use coilcal_sim::paper::{PaperConfig, PaperLab};
 use rand::Rng;
 
 fn main() {

@@ -31,7 +31,6 @@
 //! - [`align`]: Umeyama rigid and similarity alignment of estimated to known geometry.
 //! - [`dipole`]: magnetic-dipole localization (phantom validation).
 //! - [`compare`]: position, orientation and gain errors against a reference, after alignment.
-//! - [`sim`]: simulated labs for synthetic experiments.
 //! - [`lockin`]: response amplitudes from raw recordings by least-squares lock-in detection.
 //! - [`track`]: real-time tracking of a moving array from multiplexed drives (first-order or LM
 //!   updates, Kalman motion priors, rigid head movement).
@@ -64,7 +63,6 @@ pub mod lockin;
 pub mod model;
 pub mod num;
 pub mod schema;
-pub mod sim;
 pub mod track;
 pub mod types;
 pub mod vsh;

@@ -179,7 +179,10 @@ impl Recording {
     }
 }
 
-pub(crate) fn window_of(d: &Drive, fs: f64, n: usize) -> Range<usize> {
+/// The samples of `d`'s window in a recording of `n` samples at `fs` Hz: indices `i` with
+/// `start ≤ i / fs < stop`, clipped to `0..n` ([`Recording::window`] of a recording at hand; a
+/// simulator uses this one before the recording exists).
+pub fn window_of(d: &Drive, fs: f64, n: usize) -> Range<usize> {
     let idx = |t: f64| -> usize {
         let x = (t * fs - 1e-6).ceil();
         if x.is_nan() || x <= 0.0 {

@@ -4,8 +4,8 @@
 
 use coilcal::calibrate::{self, fit, CalibrateParams, Channel, Excitation, Response, Stage};
 use coilcal::model::{self, FitParams, Model};
-use coilcal::sim::lab::{self, CoilSet, TrueChannel};
 use coilcal::Vec3;
+use coilcal_sim::lab::{self, CoilSet, TrueChannel};
 use rand::Rng;
 
 /// The shared synthetic model: 17 coils, lmax 5.

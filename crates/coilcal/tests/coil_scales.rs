@@ -5,10 +5,10 @@
 use coilcal::calibrate::scales::{calibrate_with_scales, DesignedScales, ScaleParams};
 use coilcal::calibrate::{calibrate, CalibrateParams, Channel, ChannelResult, Excitation, Status};
 use coilcal::model::Model;
-use coilcal::sim::lab::{
+use coilcal::Error;
+use coilcal_sim::lab::{
     model_channels, protocol_excitations, random_channels, rng, synthetic_model, TrueChannel,
 };
-use coilcal::Error;
 use rand::Rng;
 
 /// A lab whose coil fields are exactly the model's: `sensors` two-channel sensors in a ball of 8 cm,
@@ -373,8 +373,8 @@ fn a_session_with_one_sensor_is_refused() {
 fn paper_lab_fluxgate_errors_halve_with_scales_and_refinement() {
     use coilcal::model::refine::{self, RefineParams, SensorPrior};
     use coilcal::model::{self as coil_model, FitParams};
-    use coilcal::sim::acceptance::{lab_errors_with, lab_errors_with_scales};
-    use coilcal::sim::paper::{PaperConfig, PaperLab};
+    use coilcal_sim::acceptance::{lab_errors_with, lab_errors_with_scales};
+    use coilcal_sim::paper::{PaperConfig, PaperLab};
     let mut c = PaperConfig::default();
     c.fluxgate.placement_position_error = 1e-3;
     c.fluxgate.placement_angle_error_deg = 1.0;
@@ -438,8 +438,8 @@ fn paper_lab_fluxgate_errors_halve_with_scales_and_refinement() {
 fn clean_lab_exact_placements_no_worse_with_scales() {
     use coilcal::model::refine::{self, RefineParams};
     use coilcal::model::{self as coil_model, FitParams};
-    use coilcal::sim::acceptance::{self, lab_errors, lab_errors_with_scales};
-    use coilcal::sim::paper::{PaperConfig, PaperLab};
+    use coilcal_sim::acceptance::{self, lab_errors, lab_errors_with_scales};
+    use coilcal_sim::paper::{PaperConfig, PaperLab};
     let params = ScaleParams::default();
     let (mut plain_ss, mut both_ss, mut zz, mut nz) = (0.0, 0.0, 0.0, 0usize);
     for seed in 2022..2025 {

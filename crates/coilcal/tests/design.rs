@@ -6,10 +6,10 @@ use coilcal::currents::{self, CurrentsParams};
 use coilcal::design::mapping::{self, Criterion, MappingParams};
 use coilcal::design::{self, DesignChannel, DesignStatus};
 use coilcal::model::{self, FitParams, Model};
-use coilcal::sim::lab::{self, CoilSet, TrueChannel};
-use coilcal::sim::paper::{PaperConfig, PaperLab};
 use coilcal::vsh;
 use coilcal::Vec3;
+use coilcal_sim::lab::{self, CoilSet, TrueChannel};
+use coilcal_sim::paper::{PaperConfig, PaperLab};
 use rand::seq::SliceRandom;
 
 fn design_channels(truth: &[TrueChannel]) -> Vec<DesignChannel> {

@@ -14,8 +14,8 @@ use coilcal::calibrate::{
 };
 use coilcal::field::CoilField;
 use coilcal::model::Model;
-use coilcal::sim::lab::{self, TrueChannel};
 use coilcal::Vec3;
+use coilcal_sim::lab::{self, TrueChannel};
 use rand::Rng;
 
 /// Field noise (T) of the designed responses, whose fields peak at 12.5 nT, and of the single-coil

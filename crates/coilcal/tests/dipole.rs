@@ -355,11 +355,11 @@ fn timing_per_dipole() {
 fn paper_phantom(
     seed: u64,
 ) -> (
-    coilcal::sim::paper::PaperLab,
+    coilcal_sim::paper::PaperLab,
     Vec<SensorChannel>,
     Vec<Vec<f64>>,
 ) {
-    let lab = coilcal::sim::paper::PaperLab::new(&coilcal::sim::paper::PaperConfig {
+    let lab = coilcal_sim::paper::PaperLab::new(&coilcal_sim::paper::PaperConfig {
         seed,
         ..Default::default()
     })

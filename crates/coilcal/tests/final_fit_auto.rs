@@ -15,7 +15,7 @@ use coilcal::calibrate::{
 };
 use coilcal::field::CoilField;
 use coilcal::model::{Model, ModelError};
-use coilcal::sim::lab::{self, TrueChannel};
+use coilcal_sim::lab::{self, TrueChannel};
 use nalgebra::DMatrix;
 use rand::Rng;
 

@@ -8,8 +8,8 @@
 
 use coilcal::calibrate::{self, CalibrateParams, Status};
 use coilcal::model::{self, FitParams};
-use coilcal::sim::acceptance::design_excitations;
-use coilcal::sim::paper::{PaperConfig, PaperLab};
+use coilcal_sim::acceptance::design_excitations;
+use coilcal_sim::paper::{PaperConfig, PaperLab};
 
 /// Per OPM channel (name, calibrated gain / true gain − 1).
 fn gain_errors(config: &PaperConfig) -> (PaperLab, Vec<(String, f64)>) {

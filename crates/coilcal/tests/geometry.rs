@@ -11,9 +11,9 @@ use coilcal::field::{CoilField, ModelKind};
 use coilcal::geometry::{Coil, Element, GeometricModel, Pose};
 use coilcal::io;
 use coilcal::model::{self, FitParams};
-use coilcal::sim::halo::{HaloConfig, HaloLab};
-use coilcal::sim::lab::{self, CoilSet};
 use coilcal::{Vec3, MU0};
+use coilcal_sim::halo::{HaloConfig, HaloLab};
+use coilcal_sim::lab::{self, CoilSet};
 
 /// A conformance table of `../shared/conformance/`, copied with its provenance header into `tests/data/`
 /// so that the tests run from a clone of this repository alone.
@@ -493,7 +493,7 @@ fn fit_geometry_refuses_undetermined_coils() {
     .unwrap();
     let mut one_point = lab.mapping.readings(&(0..30).collect::<Vec<_>>());
     let r0 = one_point.positions[0];
-    let set = coilcal::sim::halo::coil_set(&lab.truth);
+    let set = coilcal_sim::halo::coil_set(&lab.truth);
     for k in 0..30 {
         one_point.positions[k] = r0;
         for c in 0..4 {
@@ -1066,7 +1066,7 @@ fn fit_geometry_flags_a_coil_with_an_extra_loop() {
     });
     coils[4] = Coil::new(&coils[4].name, elements).unwrap();
     let built = GeometricModel::new(coils, lab.truth.region).unwrap();
-    let set = coilcal::sim::halo::coil_set(&built);
+    let set = coilcal_sim::halo::coil_set(&built);
     let mapping = lab::triaxial_mapping(&set, 200, &Vec3::zeros(), 0.085, 5e-10, 16);
     let (refined, reports) =
         refine::refine(&lab.design, &mapping, &RefineParams::default()).unwrap();

@@ -11,7 +11,7 @@ use ndarray::Array2;
 use rand::Rng;
 
 fn recording(channels: usize, samples: usize, seed: u64) -> Recording {
-    let mut rng = coilcal::sim::lab::rng(seed);
+    let mut rng = coilcal_sim::lab::rng(seed);
     let fs = 1000.0;
     Recording {
         sampling_frequency: fs,
@@ -61,7 +61,7 @@ fn a_long_growing_file_is_read_in_pieces_each_byte_once() {
     assert_eq!(reader.header().channels, rec.channels);
     let mut pieces = vec![reader.read_new().unwrap()];
     assert_eq!(pieces[0].ncols(), 1);
-    let mut rng = coilcal::sim::lab::rng(2);
+    let mut rng = coilcal_sim::lab::rng(2);
     let mut polls = 0;
     while written < bytes.len() {
         let n = rng

@@ -8,9 +8,9 @@ use coilcal::calibrate::{DesignedTilt, Status};
 use coilcal::jobs::calibrate::{self as job, ScaleOptions, Warning};
 use coilcal::jobs::fit_model::{self, Lmax};
 use coilcal::jobs::CoilModel;
-use coilcal::sim::paper::{PaperConfig, PaperLab};
 use coilcal::types::Responses;
 use coilcal::{Error, Refused};
+use coilcal_sim::paper::{PaperConfig, PaperLab};
 
 fn lab() -> PaperLab {
     PaperLab::new(&PaperConfig {

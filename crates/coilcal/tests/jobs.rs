@@ -8,9 +8,9 @@ use coilcal::compare::{Alignment, Record};
 use coilcal::dipole::{SensorChannel, Side};
 use coilcal::jobs::localize::{self, Sensor, Status};
 use coilcal::jobs::{compare, currents, lockin};
-use coilcal::sim::paper::{PaperConfig, PaperLab};
 use coilcal::types::{Drive, Recording, Responses};
 use coilcal::{Error, Refused, Vec3};
+use coilcal_sim::paper::{PaperConfig, PaperLab};
 use ndarray::Array2;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -273,7 +273,7 @@ fn side_rule_words_round_trip_and_bad_ones_say_why() {
 fn read_sensors_leaves_out_failed_rows_and_needs_a_gain_for_nominal_geometry() {
     let lab = PaperLab::new(&PaperConfig::default()).unwrap();
     let dir = tempfile::tempdir().unwrap();
-    let mut rows = coilcal::sim::paper::truth_rows(&lab.opm);
+    let mut rows = coilcal_sim::paper::truth_rows(&lab.opm);
     rows[3].status = "poor-fit".into();
     let cal = dir.path().join("calibration.tsv");
     coilcal::io::write_calibration(&cal, &rows).unwrap();
@@ -384,7 +384,7 @@ fn compare_warns_of_unmatched_unpositioned_and_failed_rows() {
 
 #[test]
 fn currents_make_each_field_at_the_peak_and_refuse_what_the_limit_forbids() {
-    let model = coilcal::sim::lab::synthetic_model(12, 2, 5).unwrap();
+    let model = coilcal_sim::lab::synthetic_model(12, 2, 5).unwrap();
     let input = currents::Input {
         model: &model,
         points: currents::PeakPoints::Sphere,

@@ -9,7 +9,7 @@
 use coilcal::calibrate::{self, shared, CalibrateParams, ChannelResult};
 use coilcal::currents::{self, CurrentsParams};
 use coilcal::model::{self, FitParams};
-use coilcal::sim::paper::{PaperConfig, PaperLab};
+use coilcal_sim::paper::{PaperConfig, PaperLab};
 
 /// Joint and separate results of the lab's OPMs (synthetic responses to the single coils and the
 /// l1, l2 excitations).

@@ -2,10 +2,10 @@
 
 use coilcal::currents::{self, CurrentsParams};
 use coilcal::model::{self, FitParams, Model};
-use coilcal::sim::lab::{self, CoilSet};
 use coilcal::types::Mapping;
 use coilcal::vsh;
 use coilcal::{Error, Vec3};
+use coilcal_sim::lab::{self, CoilSet};
 use nalgebra::DMatrix;
 use rand::Rng;
 

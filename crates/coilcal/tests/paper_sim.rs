@@ -11,10 +11,10 @@ use coilcal::error::Location;
 use coilcal::field::biot_savart::FieldSource;
 use coilcal::io;
 use coilcal::model::{self, FitParams, Model};
-use coilcal::sim::lab::TrueChannel;
-use coilcal::sim::paper::{PaperConfig, PaperLab, ValidationPlacement};
 use coilcal::types::{ChannelInfo, Excitations, Responses};
 use coilcal::{Mat3, Vec3};
+use coilcal_sim::lab::TrueChannel;
+use coilcal_sim::paper::{PaperConfig, PaperLab, ValidationPlacement};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
@@ -128,7 +128,7 @@ fn pipeline(lab: &PaperLab) -> Summary {
         &model,
         &fg,
         &exc,
-        &coilcal::sim::lab::sensor_infos(&lab.fluxgate),
+        &coilcal_sim::lab::sensor_infos(&lab.fluxgate),
     );
     let fluxgate = rms3(&errors(&res, &lab.fluxgate));
     let opm = lab.opm_responses(Some(&exc)).unwrap();
@@ -649,7 +649,7 @@ fn session_drift_and_dac_quantization_do_not_trip_the_designed_excitation_check(
         let sets = [
             (
                 lab.fluxgate_responses(Some(&exc)).unwrap(),
-                coilcal::sim::lab::sensor_infos(&lab.fluxgate),
+                coilcal_sim::lab::sensor_infos(&lab.fluxgate),
             ),
             (lab.opm_responses(Some(&exc)).unwrap(), lab.opm_cad.clone()),
         ];

@@ -4,7 +4,7 @@
 
 use std::path::Path;
 
-use coilcal::sim::paper::{PaperConfig, PaperLab, Preset};
+use coilcal_sim::paper::{PaperConfig, PaperLab, Preset};
 
 fn rms(v: impl Iterator<Item = f64>) -> f64 {
     let (s, n) = v.fold((0.0, 0usize), |(s, n), x| (s + x * x, n + 1));

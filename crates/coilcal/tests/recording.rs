@@ -1,12 +1,12 @@
-//! Raw recordings of the simulated lab (`coilcal::sim::recording`): lock-in of the synthesized
+//! Raw recordings of the simulated lab (`coilcal_sim::recording`): lock-in of the synthesized
 //! recordings recovers the noiseless responses within the reported standard errors (sequential and
 //! multiplexed, with 1/f noise, mains, offsets and drift), the noise has the density it claims, and a
 //! moving array's recording follows its trajectory.
 
 use coilcal::lockin::{fit_window, lockin, AmplitudeSlope, LockinOptions};
-use coilcal::sim::paper::{PaperConfig, PaperLab};
-use coilcal::sim::recording::{responses_at, synthesize, RigidPose, Source, Synthesized};
 use coilcal::types::Drive;
+use coilcal_sim::paper::{PaperConfig, PaperLab};
+use coilcal_sim::recording::{responses_at, synthesize, RigidPose, Source, Synthesized};
 
 fn lab(seed: u64) -> PaperLab {
     PaperLab::new(&PaperConfig {
@@ -318,8 +318,8 @@ fn recordings_carry_the_cross_axis_projection_error_of_their_session() {
 /// gain, from `seed`), so that many noise draws share one synthesis.
 struct Moving {
     lab: PaperLab,
-    drives: Vec<coilcal::sim::recording::DriveSpec>,
-    trajectory: coilcal::sim::recording::Trajectory,
+    drives: Vec<coilcal_sim::recording::DriveSpec>,
+    trajectory: coilcal_sim::recording::Trajectory,
     clean: ndarray::Array2<f64>,
 }
 
@@ -328,8 +328,8 @@ fn moving(seed: u64, duration: f64) -> Moving {
     let rc = &lab.config.recording;
     let fs = rc.sampling_frequency;
     let drives = lab.multiplexed_drives(duration, 8).unwrap();
-    let trajectory = coilcal::sim::recording::Trajectory::from_config(&lab);
-    let quiet = coilcal::sim::recording::Noise {
+    let trajectory = coilcal_sim::recording::Trajectory::from_config(&lab);
+    let quiet = coilcal_sim::recording::Noise {
         density: 0.0,
         flicker_corner: 0.0,
         line_frequency: rc.line_frequency,

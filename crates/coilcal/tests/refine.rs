@@ -4,11 +4,11 @@
 
 use coilcal::model::refine::{self, RefineParams, SensorPrior};
 use coilcal::model::{self, FitParams, Model};
-use coilcal::sim::acceptance;
-use coilcal::sim::lab::TrueChannel;
-use coilcal::sim::paper::{PaperConfig, PaperLab};
 use coilcal::types::Mapping;
 use coilcal::{Error, Vec3};
+use coilcal_sim::acceptance;
+use coilcal_sim::lab::TrueChannel;
+use coilcal_sim::paper::{PaperConfig, PaperLab};
 
 /// The paper lab with placement errors of `size` mm and degrees (RMS); `clean`: no other error of
 /// the mapping or the drives (no drift, ideal DAC, an exact fluxgate), so that the placements are
@@ -18,7 +18,7 @@ fn lab(size: f64, clean: bool) -> PaperLab {
     c.fluxgate.placement_position_error = size * 1e-3;
     c.fluxgate.placement_angle_error_deg = size;
     if clean {
-        coilcal::sim::acceptance::clean(&mut c);
+        coilcal_sim::acceptance::clean(&mut c);
     }
     PaperLab::new(&c).unwrap()
 }

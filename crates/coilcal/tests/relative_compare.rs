@@ -4,8 +4,8 @@
 //! the probe.
 
 use coilcal::compare::{compare, compare_per_body, Alignment, Record};
-use coilcal::sim::lab::TrueChannel;
-use coilcal::sim::paper::{PaperConfig, PaperLab};
+use coilcal_sim::lab::TrueChannel;
+use coilcal_sim::paper::{PaperConfig, PaperLab};
 
 fn records(channels: &[TrueChannel]) -> Vec<Record> {
     channels.iter().map(Record::from).collect()

@@ -4,10 +4,10 @@
 use coilcal::calibrate::selfcal::{self, Reference, SelfCalParams, SelfStart};
 use coilcal::calibrate::{Channel, Excitation, Nominal, Status};
 use coilcal::model::Model;
-use coilcal::sim::lab::{
+use coilcal::Error;
+use coilcal_sim::lab::{
     channel_infos, model_channels, random_channels, synthetic_model, TrueChannel,
 };
-use coilcal::Error;
 
 /// A lab whose coil fields are exactly degree ≤ `lmax` VSH: `sensors` two-channel sensors in a
 /// ball of 8 cm, their responses to every coil with field noise `noise` (T).
@@ -132,7 +132,7 @@ fn starts_from_a_poor_prior_model() {
     let (model, exc, truth, chans) = lab(3, 12, 40, 1e-10);
     // A prior 3 % off in every coefficient (a poor mapping).
     let mut prior = model.clone();
-    let mut rng = coilcal::sim::lab::rng(5);
+    let mut rng = coilcal_sim::lab::rng(5);
     use rand::Rng;
     prior
         .coefficients
@@ -308,7 +308,7 @@ fn session_drift_is_estimated_per_coil_and_keeps_the_sd_honest() {
     let model = synthetic_model(12, 3, 31).unwrap();
     let exc = Excitation::single_coils(&model);
     let truth = random_channels(80, 2, &model.origin, 0.08, 2.7e9, 32);
-    let mut rng = coilcal::sim::lab::rng(33);
+    let mut rng = coilcal_sim::lab::rng(33);
     use rand::Rng;
     let d: Vec<f64> = (0..12)
         .map(|_| 0.005 + 0.001 * rng.random_range(-1.0..1.0))

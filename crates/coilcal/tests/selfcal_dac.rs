@@ -10,9 +10,9 @@
 use coilcal::calibrate::selfcal::{self, Reference, SelfCalParams, SelfCalibration, SelfStart};
 use coilcal::calibrate::{self, ChannelResult, Status};
 use coilcal::model::{self, FitParams};
-use coilcal::sim::acceptance::{dac_error_rms, design_excitations};
-use coilcal::sim::lab::{self, sensor_infos, TrueChannel};
-use coilcal::sim::paper::{PaperConfig, PaperLab};
+use coilcal_sim::acceptance::{dac_error_rms, design_excitations};
+use coilcal_sim::lab::{self, sensor_infos, TrueChannel};
+use coilcal_sim::paper::{PaperConfig, PaperLab};
 
 /// Sums of squared z-scores (position per axis component, angle, gain) and their counts over the
 /// fitted channels with an estimate.
@@ -197,8 +197,8 @@ fn the_designed_currents_dac_error_is_counted_in_the_sd() {
 #[test]
 fn gaussian_current_errors_of_known_sd_give_honest_sd() {
     use coilcal::calibrate::{Channel, Excitation};
-    use coilcal::sim::lab::{model_channels, random_channels, rng, synthetic_model};
     use coilcal::Error;
+    use coilcal_sim::lab::{model_channels, random_channels, rng, synthetic_model};
     use rand::Rng;
     let (mut with, mut without) = ([(0.0, 0); 3], [(0.0, 0); 3]);
     let sd = 2e-3;

@@ -1,11 +1,11 @@
-//! Sensors with a frequency response (`coilcal::sim::recording::SensorResponse`, `opm.bandwidth`):
+//! Sensors with a frequency response (`coilcal_sim::recording::SensorResponse`, `opm.bandwidth`):
 //! the simulated OPMs read each drive through a first-order low pass, so the lock-in's quadrature
 //! over in-phase ratio is tan(arg H(f)) and the amplitude |H(f)| times the instant one; the
 //! defaults keep instant sensors.
 
 use coilcal::lockin::{lockin, LockinOptions};
-use coilcal::sim::paper::{PaperConfig, PaperLab};
-use coilcal::sim::recording::{SensorResponse, Synthesized};
+use coilcal_sim::paper::{PaperConfig, PaperLab};
+use coilcal_sim::recording::{SensorResponse, Synthesized};
 
 /// A lab whose OPMs have cut-offs 80–200 Hz (140 Hz ± 43 %) and multiplexed drives from 21 Hz
 /// in 5 Hz steps (up to ~105 Hz, the mains skipped).
@@ -137,7 +137,7 @@ fn every_recording_of_the_lab_reads_through_the_sensors() {
 /// cos²ψ − 1, RMS of the projected responses' error over their sd, RMS relative error of the
 /// projection against |H|·κ, RMS relative sd).
 fn held_out(seed: u64) -> Vec<(f64, f64, f64, f64, f64, f64)> {
-    use coilcal::sim::recording::synthesize;
+    use coilcal_sim::recording::synthesize;
     let lab = lagging_lab(seed);
     let freqs = [20.0, 35.0, 47.0, 70.0, 95.0];
     let mut drives = lab.sequential_drives(None, 3).unwrap();

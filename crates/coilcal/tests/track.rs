@@ -7,10 +7,10 @@
 
 use coilcal::calibrate::Status;
 use coilcal::model::Model;
-use coilcal::sim::lab::{self, TrueChannel};
-use coilcal::sim::tracking;
 use coilcal::track::{self, Amplitudes, Prior, StartChannel, TrackParams, Tracker, Update};
 use coilcal::{Mat3, Vec3};
+use coilcal_sim::lab::{self, TrueChannel};
+use coilcal_sim::tracking;
 use nalgebra::{DMatrix, Rotation3, Unit};
 use rand::Rng;
 

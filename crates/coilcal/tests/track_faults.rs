@@ -4,9 +4,9 @@
 //! whose polarity flips. None may leave `ok` rows far from the truth.
 
 use coilcal::calibrate::Status;
-use coilcal::sim::recording::Fault;
-use coilcal::sim::tracking::MovingLab;
 use coilcal::track::{self, Flag, Session, Step, TrackParams, Update, Windowing};
+use coilcal_sim::recording::Fault;
+use coilcal_sim::tracking::MovingLab;
 
 /// Seconds of the recordings, and when their faults start.
 const DURATION: f64 = 8.0;

@@ -15,10 +15,10 @@
 use coilcal::calibrate::Status;
 use coilcal::lockin::fit_window;
 use coilcal::model::Model;
-use coilcal::sim::paper::PaperLab;
-use coilcal::sim::recording::{responses_at, synthesize, Noise, Synthesized, Trajectory};
-use coilcal::sim::tracking::{start_channels, MovingLab};
 use coilcal::track::{self, Amplitudes, Prior, Session, TrackParams, Tracker, Update, Windowing};
+use coilcal_sim::paper::PaperLab;
+use coilcal_sim::recording::{responses_at, synthesize, Noise, Synthesized, Trajectory};
+use coilcal_sim::tracking::{start_channels, MovingLab};
 use nalgebra::DMatrix;
 
 struct Errors {

@@ -10,12 +10,12 @@
 
 use coilcal::calibrate::Status;
 use coilcal::model::Model;
-use coilcal::sim::lab::{self, TrueChannel};
-use coilcal::sim::paper::{PaperConfig, PaperLab};
-use coilcal::sim::recording::{synthesize, Source};
-use coilcal::sim::tracking::{model_amplitudes, model_responses, pointwise_error, start_channels};
 use coilcal::track::{self, Amplitudes, Session, Step, TrackParams, Tracker, Update, Windowing};
 use coilcal::Vec3;
+use coilcal_sim::lab::{self, TrueChannel};
+use coilcal_sim::paper::{PaperConfig, PaperLab};
+use coilcal_sim::recording::{synthesize, Source};
+use coilcal_sim::tracking::{model_amplitudes, model_responses, pointwise_error, start_channels};
 use rand::Rng;
 
 struct Tally {

@@ -9,9 +9,9 @@ use coilcal::calibrate::Status;
 use coilcal::jobs::calibrate::{self as job, Outcome};
 use coilcal::jobs::fit_model;
 use coilcal::jobs::CoilModel;
-use coilcal::sim::acceptance::design_excitations;
-use coilcal::sim::paper::{PaperConfig, PaperLab};
 use coilcal::types::{ChannelInfo, Excitations, Responses};
+use coilcal_sim::acceptance::design_excitations;
+use coilcal_sim::paper::{PaperConfig, PaperLab};
 use rand_distr::{Distribution, StandardNormal};
 
 /// The paper lab of seed 3, its lmax-5 model, the designed l ≤ 2 excitations and the OPMs'
@@ -135,7 +135,7 @@ fn the_shared_position_test_leaves_the_true_cells_ok() {
 /// channel's responses of the same kind (single coils in V/A, designed excitations in V), and
 /// states it in the standard errors: the noise is honest, only far larger than the others'.
 fn noisy(resp: &mut Responses, exc: &Excitations, sensor: &str, level: f64, seed: u64) {
-    let mut rng = coilcal::sim::lab::rng(seed);
+    let mut rng = coilcal_sim::lab::rng(seed);
     let designed: Vec<bool> = resp
         .excitations
         .iter()

@@ -4,9 +4,9 @@
 use coilcal::calibrate::{self, CalibrateParams, ChannelResult, Status};
 use coilcal::currents::{self, CurrentsParams};
 use coilcal::model::{self, FitParams, Model};
-use coilcal::sim::lab::TrueChannel;
-use coilcal::sim::paper::{PaperConfig, PaperLab};
 use coilcal::types::{ChannelInfo, Excitations, Responses};
+use coilcal_sim::lab::TrueChannel;
+use coilcal_sim::paper::{PaperConfig, PaperLab};
 
 fn design(model: &Model, positions: &[coilcal::Vec3], peak: f64) -> Excitations {
     let report = currents::design(
@@ -122,7 +122,7 @@ fn paper_labs(seeds: std::ops::RangeInclusive<u64>) -> [(&'static str, Tally); 4
         t[1].1
             .add(&run(&model, &strip_sd(opm), &exc, &lab.opm_cad), &lab.opm);
         let fg = lab.fluxgate_responses(Some(&exc)).unwrap();
-        let info = coilcal::sim::lab::sensor_infos(&lab.fluxgate);
+        let info = coilcal_sim::lab::sensor_infos(&lab.fluxgate);
         t[2].1.add(&run(&model, &fg, &exc, &info), &lab.fluxgate);
         t[3].1
             .add(&run(&model, &strip_sd(fg), &exc, &info), &lab.fluxgate);
@@ -133,8 +133,8 @@ fn paper_labs(seeds: std::ops::RangeInclusive<u64>) -> [(&'static str, Tally); 4
 /// A compact Biot–Savart coil set (12 loops) mapped at 60 placements without placement errors: the
 /// models' truncation at lmax 5 dominates, or the responses' noise when `noise` scales it up.
 fn coil_labs(seeds: std::ops::RangeInclusive<u64>, noise: f64) -> [(&'static str, Tally); 2] {
-    use coilcal::sim::lab::{self, CoilSet};
     use coilcal::Vec3;
+    use coilcal_sim::lab::{self, CoilSet};
     let coils = CoilSet::demo();
     let mut t = [
         ("coil lab, known noise", Tally::default()),

@@ -42,8 +42,8 @@ impl PresetArg {
     }
 
     /// The paper lab's preset, or `None` for the head-mounted array (a lab of its own).
-    pub fn paper(self) -> Option<coilcal::sim::paper::Preset> {
-        use coilcal::sim::paper::Preset;
+    pub fn paper(self) -> Option<coilcal_sim::paper::Preset> {
+        use coilcal_sim::paper::Preset;
         match self {
             PresetArg::Paper => Some(Preset::Paper),
             PresetArg::PaperRealistic => Some(Preset::PaperRealistic),

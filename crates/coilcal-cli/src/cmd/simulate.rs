@@ -5,8 +5,8 @@ use std::path::{Path, PathBuf};
 
 use anyhow::Result;
 use coilcal::io;
-use coilcal::sim::halo::{HaloConfig, HaloLab};
-use coilcal::sim::paper::{PaperConfig, Preset};
+use coilcal_sim::halo::{HaloConfig, HaloLab};
+use coilcal_sim::paper::{PaperConfig, Preset};
 
 use super::options::PresetArg;
 use crate::common::{check_dataset_folder, commit, UsageError};
@@ -102,7 +102,7 @@ fn written(tx: &io::Outputs) -> Vec<PathBuf> {
 }
 
 fn simulate_paper(
-    preset: coilcal::sim::paper::Preset,
+    preset: coilcal_sim::paper::Preset,
     config: Option<&Path>,
     seed: Option<u64>,
     excitations: Option<&Path>,
@@ -113,20 +113,15 @@ fn simulate_paper(
     check_dataset_folder(output, &inputs)?;
     let config = load_preset_config(preset, config, seed)?;
     let exc = excitations.map(io::read_excitations).transpose()?;
-    let lab = coilcal::sim::paper::PaperLab::new(&config)?;
+    let lab = coilcal_sim::paper::PaperLab::new(&config)?;
     // The whole dataset or nothing: a failure part-way leaves an old dataset as it was.
     let mut tx = io::Outputs::new();
     tx.create_folder(output)?;
     lab.stage_dataset(&mut tx, output, exc.as_ref())?;
     let recordings = output.join("recordings");
     tx.create_folder(&recordings)?;
-    let written_recordings = coilcal::sim::recording::stage_recordings(
-        &mut tx,
-        &recordings,
-        &lab,
-        exc.as_ref(),
-        motion,
-    )?;
+    let written_recordings =
+        coilcal_sim::recording::stage_recordings(&mut tx, &recordings, &lab, exc.as_ref(), motion)?;
     let mut paths = written(&tx);
     commit(tx, &inputs)?;
     paths.retain(|p| p.exists());

@@ -6,7 +6,7 @@ use std::path::Path;
 use anyhow::Result;
 use coilcal::calibrate::{self, CalibrateParams, Status};
 use coilcal::io;
-use coilcal::sim::halo::HaloLab;
+use coilcal_sim::halo::HaloLab;
 
 use crate::cmd::fit_geometry::fit_geometry;
 use crate::cmd::simulate::{halo_config, simulate_halo};

@@ -5,7 +5,7 @@
 use coilcal::calibrate::shared::{self, SensorSpread};
 use coilcal::calibrate::{ChannelResult, Status};
 use coilcal::dipole::SensorChannel;
-use coilcal::sim::lab::TrueChannel;
+use coilcal_sim::lab::TrueChannel;
 
 pub struct JointSeparate {
     /// Mean distance from the truth (m) of the joint and the separate positions, common channels.

@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 
 use anyhow::Result;
 use coilcal::calibrate::{ChannelResult, Status};
-use coilcal::sim::paper::Preset;
+use coilcal_sim::paper::Preset;
 
 mod halo;
 mod joint;

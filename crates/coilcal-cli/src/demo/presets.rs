@@ -8,7 +8,7 @@ use std::path::Path;
 
 use anyhow::{bail, Result};
 use coilcal::io;
-use coilcal::sim::paper::Preset;
+use coilcal_sim::paper::Preset;
 
 use super::{self as demo, DemoArgs};
 use crate::common::{check_dataset_folder, commit};

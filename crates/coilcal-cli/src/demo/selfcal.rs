@@ -10,7 +10,7 @@ use coilcal::calibrate::selfcal::{self, Reference, SelfCalParams, SelfStart};
 use coilcal::calibrate::{Assembled, ChannelResult, Status};
 use coilcal::io;
 use coilcal::model::Model;
-use coilcal::sim::lab::TrueChannel;
+use coilcal_sim::lab::TrueChannel;
 
 use crate::figures::{self, Drawn, SelfCalFig};
 
@@ -56,7 +56,7 @@ pub fn figure(
     for cells in [2usize, 4, 8] {
         let n_ref = 2 * cells;
         // Reference cells spread over the array (two channels per cell, in truth order).
-        let spread = coilcal::sim::lab::spread_indices(truth.len() / 2, cells);
+        let spread = coilcal_sim::lab::spread_indices(truth.len() / 2, cells);
         let is_ref = |k: usize| spread.contains(&(k / 2));
         let refs: Vec<Option<Reference>> = assembled
             .channels

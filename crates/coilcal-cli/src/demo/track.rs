@@ -9,8 +9,8 @@ use anyhow::Result;
 use coilcal::calibrate::ChannelResult;
 use coilcal::io;
 use coilcal::model::Model;
-use coilcal::sim::paper::PaperLab;
 use coilcal::track::{self, Session, StartChannel, TrackParams, Update, Windowing};
+use coilcal_sim::paper::PaperLab;
 
 use crate::figures::{self, Drawn, TrackFig};
 

@@ -77,7 +77,7 @@ where
 /// does to coilcal's fits: with the preset's coarser DAC the designed currents' own errors
 /// dominate the designed sessions and hide it. `demo --config NAME` runs the demo on it.
 pub fn cross_axis_lab(dir: &Path, name: &str) {
-    let mut c = coilcal::sim::paper::PaperConfig::paper_realistic();
+    let mut c = coilcal_sim::paper::PaperConfig::paper_realistic();
     c.drive.dac_range = 1.0;
     std::fs::write(dir.join(name), c.to_toml_string()).expect("the lab's config is written");
 }

@@ -1,6 +1,6 @@
 //! Fixtures of the unit tests: a synthetic coil model, channels of known geometry and their exact
-//! responses, made as [`crate::sim::lab`] makes them (the same generators, so the same numbers for
-//! the same seeds) but without the simulator, which sits above the estimators.
+//! responses, made as `coilcal_sim::lab` makes them (the same generators, so the same numbers for
+//! the same seeds) but without the simulator, a crate above the library.
 
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;

@@ -51,8 +51,7 @@ pub use tables::{
     read_responses, renormalised, sidecar_path, write_calibration, write_channels,
     write_excitations, write_mapping, write_responses,
 };
-pub(crate) use tsv::read_text;
-pub use tsv::{decode_text, write_table, Row, Table, TableWriter};
+pub use tsv::{decode_text, read_text, write_table, Row, Table, TableWriter};
 
 /// The error for JSON that does not parse, at serde's line and column: "truncated" when the text ends
 /// early (with `truncated_hint`), else "not valid JSON" (with a hint about commas and brackets).

@@ -36,7 +36,7 @@ pub struct Table {
 }
 
 /// Reads a file as UTF-8 text (BOM removed), with errors that name the file.
-pub(crate) fn read_text(path: &Path) -> Result<String, FileError> {
+pub fn read_text(path: &Path) -> Result<String, FileError> {
     let bytes = match read_input(path) {
         Ok(b) => b,
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => {

@@ -104,7 +104,7 @@ pub fn mapping_points(path: &Path, check_units: bool) -> Result<Vec<Vec3>> {
 /// ```
 /// use coilcal::jobs::currents::{run, Input, Options, PeakPoints};
 ///
-/// let model = coilcal::sim::lab::synthetic_model(12, 2, 5)?;
+/// let model = coilcal_sim::lab::synthetic_model(12, 2, 5)?;
 /// let input = Input { model: &model, points: PeakPoints::Sphere };
 /// let out = run(&input, &Options { peak: 1e-9, ..Default::default() })?;
 /// assert_eq!(out.excitations.names.len(), 8);

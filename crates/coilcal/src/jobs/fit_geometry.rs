@@ -96,7 +96,7 @@ impl Outcome {
 /// ```
 /// use std::path::Path;
 /// use coilcal::jobs::fit_geometry::{run, Input, Options};
-/// use coilcal::sim::halo::{HaloConfig, HaloLab};
+/// use coilcal_sim::halo::{HaloConfig, HaloLab};
 ///
 /// let lab = HaloLab::new(HaloConfig::default())?;
 /// let input = Input { geometry: &lab.design, mapping: &lab.mapping, source: Path::new("mapping.tsv") };

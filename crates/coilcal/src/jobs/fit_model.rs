@@ -113,7 +113,7 @@ pub struct Outcome {
 /// ```
 /// use std::path::Path;
 /// use coilcal::jobs::fit_model::{run, Input, Lmax, Options};
-/// use coilcal::sim::paper::{PaperConfig, PaperLab};
+/// use coilcal_sim::paper::{PaperConfig, PaperLab};
 ///
 /// let lab = PaperLab::new(&PaperConfig::default())?;
 /// let input = Input { mapping: &lab.mapping, source: Path::new("mapping.tsv") };

@@ -598,7 +598,7 @@ fn source_warning(source: &SourceResult, side: Side) -> Option<Warning> {
 /// ```
 /// use coilcal::dipole::SensorChannel;
 /// use coilcal::jobs::localize::{run, Input, Options, Sensor, Status};
-/// use coilcal::sim::paper::{PaperConfig, PaperLab};
+/// use coilcal_sim::paper::{PaperConfig, PaperLab};
 /// use coilcal::types::Responses;
 ///
 /// let lab = PaperLab::new(&PaperConfig::default())?;

@@ -167,7 +167,7 @@ pub fn check_options(options: &Options) -> Result<()> {
 /// The paper lab's 48 OPM channels while every coil is driven at its own frequency:
 /// ```
 /// use coilcal::jobs::lockin::{run, Input, Options};
-/// use coilcal::sim::paper::{PaperConfig, PaperLab};
+/// use coilcal_sim::paper::{PaperConfig, PaperLab};
 ///
 /// let lab = PaperLab::new(&PaperConfig::default())?;
 /// let sim = lab.multiplexed_recording()?;

@@ -27,7 +27,7 @@
 //! ```
 //! use std::path::Path;
 //! use coilcal::jobs::{calibrate, fit_model, CoilModel};
-//! use coilcal::sim::paper::{PaperConfig, PaperLab};
+//! use coilcal_sim::paper::{PaperConfig, PaperLab};
 //!
 //! let lab = PaperLab::new(&PaperConfig::default())?;
 //! let input = fit_model::Input { mapping: &lab.mapping, source: Path::new("mapping.tsv") };

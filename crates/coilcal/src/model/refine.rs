@@ -586,6 +586,33 @@ pub(crate) fn placements(mapping: &Mapping) -> Result<Vec<Group>, Error> {
     Ok(groups)
 }
 
+/// The net dilation ε of other positions of a mapping's readings (`positions`, in order: the true
+/// ones of a simulated lab, say) against the mapping's nominal ones, the one a refinement cannot see
+/// ([`RefineReport::scale_sd`] is its sd): ε = Σ_p a_p·t_p / Σ_p |a_p|², t_p the shift of placement
+/// p's readings' centroid from the nominal one, a_p the nominal centroid's arm from the placements'
+/// mean (the refinement's own placements and arms).
+///
+/// # Errors
+/// [`Error::InvalidOption`] without placements; [`Error::Inconsistent`] when `positions` is not one
+/// per reading.
+pub fn placement_dilation(mapping: &Mapping, positions: &[Vec3]) -> Result<f64, Error> {
+    if positions.len() != mapping.positions.len() {
+        return Err(Error::Inconsistent(format!(
+            "placement_dilation: {} readings, {} other positions",
+            mapping.positions.len(),
+            positions.len()
+        )));
+    }
+    let groups = placements(mapping)?;
+    let (_, arms) = arms(&groups);
+    let (num, den) = groups.iter().zip(&arms).fold((0.0, 0.0), |(n, d), (g, a)| {
+        let other =
+            g.readings.iter().map(|&k| positions[k]).sum::<Vec3>() / g.readings.len() as f64;
+        (n + a.dot(&(other - g.centre)), d + a.norm_squared())
+    });
+    Ok(num / den)
+}
+
 /// A rigid correction: translation and rotation about a placement's centre.
 #[derive(Clone, Copy, Debug)]
 struct Pose {

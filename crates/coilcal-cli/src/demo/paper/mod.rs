@@ -17,12 +17,12 @@ use coilcal::currents::{self, CurrentsParams, CurrentsReport};
 use coilcal::dipole::{self, DipoleParams, SensorChannel};
 use coilcal::io;
 use coilcal::model::{self, FitParams, FitReport, Model};
-use coilcal::sim::lab::TrueChannel;
-use coilcal::sim::paper::{PaperConfig, PaperLab};
-use coilcal::sim::recording::Synthesized;
 use coilcal::types::Excitations;
 use coilcal::types::ModelRefinementInfo;
 use coilcal::Vec3;
+use coilcal_sim::lab::TrueChannel;
+use coilcal_sim::paper::{PaperConfig, PaperLab};
+use coilcal_sim::recording::Synthesized;
 use indicatif::{ProgressBar, ProgressStyle};
 
 use super::joint::JointSeparate;
@@ -629,9 +629,9 @@ impl Demo<'_> {
         lab.stage_dataset(tx, &dataset, Some(exc_opm))?;
         let recordings = dataset.join("recordings");
         tx.create_folder(&recordings)?;
-        coilcal::sim::recording::stage_synthesized(tx, &recordings, fluxgate_recordings)?;
-        coilcal::sim::recording::stage_synthesized(tx, &recordings, opm_recordings)?;
-        coilcal::sim::recording::stage_synthesized(tx, &recordings, phantom_recordings)?;
+        coilcal_sim::recording::stage_synthesized(tx, &recordings, fluxgate_recordings)?;
+        coilcal_sim::recording::stage_synthesized(tx, &recordings, opm_recordings)?;
+        coilcal_sim::recording::stage_synthesized(tx, &recordings, phantom_recordings)?;
         Ok(())
     }
 }
@@ -748,7 +748,7 @@ fn channels_for(
 
 /// Lock-in of every recording (mains at `line` Hz), merged into one responses table.
 fn lock_in(
-    recordings: &[(String, coilcal::sim::recording::Synthesized)],
+    recordings: &[(String, coilcal_sim::recording::Synthesized)],
     line: f64,
 ) -> Result<coilcal::types::Responses> {
     let opts = coilcal::lockin::LockinOptions {

@@ -143,12 +143,12 @@ use serde::{Deserialize, Serialize};
 
 use super::lab::{CoilSet, TrueChannel};
 use super::recording::SensorResponse;
-use crate::error::FileError;
-use crate::field::biot_savart::{Dipole, FieldSource, Polyline, Superposition};
-use crate::io::Outputs;
-use crate::num::fmt_num;
-use crate::types::{CalibrationRow, ChannelInfo, Excitations, Mapping, Responses};
-use crate::{Error, Mat3, Vec3};
+use coilcal::error::FileError;
+use coilcal::field::biot_savart::{Dipole, FieldSource, Polyline, Superposition};
+use coilcal::io::Outputs;
+use coilcal::num::fmt_num;
+use coilcal::types::{CalibrationRow, ChannelInfo, Excitations, Mapping, Responses};
+use coilcal::{Error, Mat3, Vec3};
 
 // ------------------------------------------------------------------------------------------ config
 
@@ -661,7 +661,7 @@ impl PaperConfig {
     /// errors naming the file, line and column. The values are then checked ([`PaperConfig::validate`]);
     /// a value out of range is reported at its line and column, with the key and the allowed range.
     pub fn from_toml_file(path: &Path) -> Result<Self, FileError> {
-        let text = crate::io::read_text(path)?;
+        let text = coilcal::io::read_text(path)?;
         let config = Self::from_toml_str(path, &text)?;
         config.check().map_err(|(key, why)| {
             let mut err = FileError::new(path, format!("`{key}`: {why}"));
@@ -1729,7 +1729,7 @@ impl PaperLab {
     /// is driven as s·i; a single coil's s is its amplitude), 0 for an ideal DAC. LSB/√12 is the rounding error of one sample; the
     /// fundamental of N rounded samples has less (≈ √(2/N) of it) when the current spans many LSB,
     /// and up to the whole current when it is below one LSB, so this is a conservative size for
-    /// all but sub-LSB currents ([`crate::calibrate::scales::ScaleParams::current_sd`]).
+    /// all but sub-LSB currents ([`coilcal::calibrate::scales::ScaleParams::current_sd`]).
     ///
     /// # Errors
     /// As [`PaperLab::fluxgate_responses`].

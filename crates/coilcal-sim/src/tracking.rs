@@ -1,4 +1,4 @@
-//! Set-ups for tracking experiments ([`crate::track`]), shared by the tests and the benchmarks: the
+//! Set-ups for tracking experiments ([`coilcal::track`]), shared by the tests and the benchmarks: the
 //! tracker's start from a known array, one window's amplitudes straight from a coil model, and the
 //! paper lab's moving-array recording with its fitted models.
 //!
@@ -10,12 +10,12 @@
 use nalgebra::DMatrix;
 use rand::Rng;
 
-use crate::model::{self, FitParams, Model, ModelError};
-use crate::sim::lab::TrueChannel;
-use crate::sim::paper::{PaperConfig, PaperLab};
-use crate::sim::recording::{Fault, Synthesized, Trajectory};
-use crate::track::{Amplitudes, StartChannel};
-use crate::Error;
+use crate::lab::TrueChannel;
+use crate::paper::{PaperConfig, PaperLab};
+use crate::recording::{Fault, Synthesized, Trajectory};
+use coilcal::model::{self, FitParams, Model, ModelError};
+use coilcal::track::{Amplitudes, StartChannel};
+use coilcal::Error;
 
 /// The tracker's start at the channels' true geometry (position, axis × gain).
 pub fn start_channels(channels: &[TrueChannel]) -> Vec<StartChannel> {

@@ -9,13 +9,13 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};
 
-use crate::calibrate::Excitation;
-use crate::currents::{self, CurrentsParams};
-use crate::field::biot_savart::{CircularLoop, FieldSource, Polyline, Superposition};
-use crate::model::Model;
-use crate::types::{ChannelInfo, Excitations, Mapping, Responses};
-use crate::vsh;
-use crate::{Error, Mat3, Vec3};
+use coilcal::calibrate::Excitation;
+use coilcal::currents::{self, CurrentsParams};
+use coilcal::field::biot_savart::{CircularLoop, FieldSource, Polyline, Superposition};
+use coilcal::model::Model;
+use coilcal::types::{ChannelInfo, Excitations, Mapping, Responses};
+use coilcal::vsh;
+use coilcal::{Error, Mat3, Vec3};
 
 /// Named coils, each a set of sources carrying 1 A.
 pub struct CoilSet {
@@ -108,10 +108,10 @@ pub struct TrueChannel {
     pub gain: f64,
 }
 
-impl From<&TrueChannel> for crate::compare::Record {
+impl From<&TrueChannel> for coilcal::compare::Record {
     /// A simulated channel's truth (no status: it counts as ok).
     fn from(t: &TrueChannel) -> Self {
-        crate::compare::Record {
+        coilcal::compare::Record {
             name: t.name.clone(),
             position: t.position,
             axis: Some(t.axis),
@@ -373,17 +373,17 @@ pub fn protocol_excitations(model: &Model, peak: f64) -> Result<Vec<Excitation>,
 /// with white field noise of `noise` T on every response (sd = gain · noise). For tests and
 /// benchmarks where the model must be exact.
 pub fn model_channels(
-    model: &dyn crate::field::CoilField,
+    model: &dyn coilcal::field::CoilField,
     excitations: &[Excitation],
     truth: &[TrueChannel],
     noise: f64,
     seed: u64,
-) -> Vec<crate::calibrate::Channel> {
+) -> Vec<coilcal::calibrate::Channel> {
     use rand::Rng;
     let mut rng = rng(seed);
     truth
         .iter()
-        .map(|t| crate::calibrate::Channel {
+        .map(|t| coilcal::calibrate::Channel {
             name: t.name.clone(),
             sensor: t.sensor.clone(),
             responses: excitations
@@ -392,7 +392,7 @@ pub fn model_channels(
                 .map(|(e, x)| {
                     let y = t.gain * model.excitation_field(&x.beta, &t.position).dot(&t.axis);
                     let n: f64 = rng.sample(rand_distr::StandardNormal);
-                    crate::calibrate::Response {
+                    coilcal::calibrate::Response {
                         excitation: e,
                         value: y + n * noise * t.gain,
                         sd: None,

@@ -72,14 +72,14 @@ use serde::{Deserialize, Serialize};
 
 use super::lab::TrueChannel;
 use super::paper::{stream, DriveConfig, PaperLab};
-use crate::error::FileError;
-use crate::field::biot_savart::{Dipole, FieldSource};
-use crate::io::raw::{NpyDtype, NpyOrder};
-use crate::io::Outputs;
-use crate::num::fmt_num;
-use crate::types::Excitations;
-use crate::types::{window_of, Drive, Recording};
-use crate::{Error, Vec3};
+use coilcal::error::FileError;
+use coilcal::field::biot_savart::{Dipole, FieldSource};
+use coilcal::io::raw::{NpyDtype, NpyOrder};
+use coilcal::io::Outputs;
+use coilcal::num::fmt_num;
+use coilcal::types::Excitations;
+use coilcal::types::{window_of, Drive, Recording};
+use coilcal::{Error, Vec3};
 
 /// Interval of the knots at which a moving array's couplings are evaluated (s).
 pub const KNOT_INTERVAL: f64 = 0.05;
@@ -1264,9 +1264,9 @@ pub fn trajectory_rows(trajectory: &Trajectory, duration: f64, rate: f64) -> Vec
         .collect()
 }
 
-/// The header of `trajectory.tsv`: [`crate::schema::TRAJECTORY_COLUMNS`], where every table's
+/// The header of `trajectory.tsv`: [`coilcal::schema::TRAJECTORY_COLUMNS`], where every table's
 /// columns are defined.
-pub const TRAJECTORY_HEADER: [&str; 7] = crate::schema::TRAJECTORY_COLUMNS;
+pub const TRAJECTORY_HEADER: [&str; 7] = coilcal::schema::TRAJECTORY_COLUMNS;
 
 /// Rate of the rows of `trajectory.tsv` (Hz).
 pub const TRAJECTORY_RATE: f64 = 100.0;

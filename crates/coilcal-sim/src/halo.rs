@@ -23,11 +23,11 @@ use rand_distr::{Distribution, Normal, Uniform};
 use std::path::Path;
 
 use super::lab::{self, CoilSet, TrueChannel};
-use crate::field::biot_savart::{Dipole, FieldSource, Superposition};
-use crate::geometry::{Coil, Element, GeometricModel, Pose, Region};
-use crate::io::{GeometryFile, Outputs};
-use crate::types::{ChannelInfo, Mapping, Responses};
-use crate::{Error, Vec3};
+use coilcal::field::biot_savart::{Dipole, FieldSource, Superposition};
+use coilcal::geometry::{Coil, Element, GeometricModel, Pose, Region};
+use coilcal::io::{GeometryFile, Outputs};
+use coilcal::types::{ChannelInfo, Mapping, Responses};
+use coilcal::{Error, Vec3};
 
 /// The parameters of the simulated helmet (module doc).
 #[derive(Clone, Debug)]

@@ -1,6 +1,7 @@
 //! The errors of a coil model on the paper's simulated lab, measured against the lab's truth: what
-//! the placement-refinement acceptance (issue 11; `tests/refine.rs`, `examples/refine_acceptance.rs`,
-//! `benches/refine.rs`) compares with and without refinement.
+//! the placement-refinement acceptance (issue 11; the library's `tests/refine.rs` and
+//! `examples/refine_acceptance.rs`, coilcal-bench's `benches/refine.rs`) compares with and without
+//! refinement.
 //!
 //! - [`lab_errors`]: with `model`, design the l = 1, 2 excitations at the fluxgate's drive level
 //!   over the mapped points, simulate the 18 fluxgate-validation and 48 OPM channels' responses,
@@ -8,19 +9,19 @@
 //!   ones, as estimated and after the best rigid (Umeyama) alignment — the relative geometry, the
 //!   paper's fluxgate measure.
 //! - [`lab_errors_with_scales`]: the same with the coil currents' session scales estimated jointly
-//!   over each set of channels ([`crate::calibrate::scales`]).
+//!   over each set of channels ([`coilcal::calibrate::scales`]).
 //! - [`reading_errors`]: the RMS distance and angle of a mapping's readings from their true
 //!   positions and axes after the best similarity transform (the gauge a refinement cannot see).
 
-use crate::align::umeyama;
-use crate::calibrate::scales::{calibrate_with_scales, CoilScale, ScaleParams};
-use crate::calibrate::{self, CalibrateParams, Status};
-use crate::currents::{self, CurrentsParams};
-use crate::model::Model;
-use crate::sim::lab::{sensor_infos, TrueChannel};
-use crate::sim::paper::{PaperConfig, PaperLab};
-use crate::types::{ChannelInfo, Excitations, Mapping, Responses};
-use crate::{Error, Vec3};
+use crate::lab::{sensor_infos, TrueChannel};
+use crate::paper::{PaperConfig, PaperLab};
+use coilcal::align::umeyama;
+use coilcal::calibrate::scales::{calibrate_with_scales, CoilScale, ScaleParams};
+use coilcal::calibrate::{self, CalibrateParams, Status};
+use coilcal::currents::{self, CurrentsParams};
+use coilcal::model::Model;
+use coilcal::types::{ChannelInfo, Excitations, Mapping, Responses};
+use coilcal::{Error, Vec3};
 
 /// RMS position errors of one set of calibrated channels against their truth.
 #[derive(Clone, Debug, PartialEq)]
@@ -71,7 +72,7 @@ pub fn without_dac(c: &mut PaperConfig) {
 /// The drive DAC's error on the currents of `excitations` driven at `peak` (T): per excitation,
 /// per coil of `excitations`, the realised current less the designed one, in the units of
 /// `excitations` (A per the tabulated current, as the responses are reported; module doc of
-/// [`crate::sim::paper`], "DAC quantization"). All 0 for an ideal DAC.
+/// [`crate::paper`], "DAC quantization"). All 0 for an ideal DAC.
 ///
 /// # Errors
 /// Those of the lab's drive (a coil it does not drive, a current beyond the DAC's range).
@@ -112,7 +113,7 @@ pub fn dac_current_errors(
 
 /// The RMS of the DAC's realised errors [`dac_current_errors`] over every nonzero current of
 /// `excitations` (0 for an ideal DAC): the size of the error as a lab that has measured its DAC knows
-/// it, the sd the self-calibration tests give [`crate::calibrate::selfcal::designed_current_sd`].
+/// it, the sd the self-calibration tests give [`coilcal::calibrate::selfcal::designed_current_sd`].
 /// (From the DAC's specification alone, LSB/√12 per excitation: [`PaperLab::dac_current_sd`], what
 /// the coil-scale tests give `ScaleParams::current_sd`.)
 ///
@@ -379,11 +380,11 @@ pub fn lab_errors_with_scales(
 }
 
 /// The net dilation ε of the true placements against the nominal jig, the one a refinement cannot
-/// see ([`crate::model::refine::RefineReport::scale_sd`] is its sd): ε = Σ_p a_p·t_p / Σ_p |a_p|²,
+/// see ([`coilcal::model::refine::RefineReport::scale_sd`] is its sd): ε = Σ_p a_p·t_p / Σ_p |a_p|²,
 /// t_p the shift of placement p's readings' centroid from the nominal one (its translation error,
 /// and the probe's common element offset as oriented there), a_p the nominal centroid's arm from
-/// the placements' mean (the refinement's own placements and arms). `mapping` holds the nominal
-/// readings, `truth` the true ones, in order.
+/// the placements' mean ([`coilcal::model::refine::placement_dilation`] with the true positions).
+/// `mapping` holds the nominal readings, `truth` the true ones, in order.
 ///
 /// # Errors
 /// [`Error::InvalidOption`] without placements; [`Error::Inconsistent`] with readings that do not
@@ -396,14 +397,8 @@ pub fn placement_dilation(mapping: &Mapping, truth: &[TrueChannel]) -> Result<f6
             truth.len()
         )));
     }
-    let groups = crate::model::refine::placements(mapping)?;
-    let (_, arms) = crate::model::refine::arms(&groups);
-    let (num, den) = groups.iter().zip(&arms).fold((0.0, 0.0), |(n, d), (g, a)| {
-        let true_centre =
-            g.readings.iter().map(|&k| truth[k].position).sum::<Vec3>() / g.readings.len() as f64;
-        (n + a.dot(&(true_centre - g.centre)), d + a.norm_squared())
-    });
-    Ok(num / den)
+    let truth: Vec<Vec3> = truth.iter().map(|t| t.position).collect();
+    coilcal::model::refine::placement_dilation(mapping, &truth)
 }
 
 /// RMS distance (m) and angle (rad) of a mapping's readings from their true positions and axes,
