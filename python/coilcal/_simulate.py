@@ -71,6 +71,8 @@ def simulate(output, *, preset="paper", seed=None, config=None, excitations=None
         seed = seed.__index__()
         if not 0 <= seed < 2**64:
             raise ValueError(f"seed must be from 0 to 2**64 - 1, got {seed}")
+    # Refused here in the caller's own spelling and before the step is logged; the job refuses the
+    # same combinations (for a direct call of the extension).
     if word == "halo" and (config is not None or excitations is not None or motion):
         raise ValueError(
             "preset='halo' takes no config, excitations or motion (its coils are driven one at a time)"

@@ -1,5 +1,6 @@
 //! The command line inside the extension (the `coilcal_cli` library, the same code as the `coilcal`
-//! binary): the package's `coilcal` command (`cli_main`) and `simulate`.
+//! binary): the package's `coilcal` command (`cli_main`); and `simulate`, the simulator's job that
+//! `coilcal simulate` calls.
 
 use std::ffi::OsString;
 use std::path::PathBuf;
@@ -8,7 +9,7 @@ use pyo3::exceptions::{PyRuntimeError, PyValueError};
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
 
-use coilcal_cli::PresetArg;
+use coilcal_sim::simulate::{self as job, Preset, Refused};
 
 /// Runs the command line on `argv` (the program name first, as `sys.argv`) and returns its exit code
 /// (0 success, 1 a computation that failed, 2 bad input or options). On SIGINT or SIGTERM the
@@ -46,8 +47,30 @@ fn cli_err(e: anyhow::Error) -> PyErr {
     }
 }
 
-/// `coilcal simulate`: the dataset folder `output` of the lab `preset` (a `--preset` word); returns
-/// `folder`, `paths` (every file written), `seed` and `report` (the lines the command line prints).
+/// A refusal of the simulate job in this package's words (keywords, not flags): `ValueError`; the
+/// lab's errors as the command line's code says them.
+fn simulate_err(e: job::Error) -> PyErr {
+    match e {
+        job::Error::Lab(e) => cli_err(e.into()),
+        job::Error::Refused(r) => PyValueError::new_err(match r {
+            Refused::HaloTakesNoPaperOptions => {
+                "preset='halo' takes no config, excitations or motion (its coils are driven one at a time)"
+                    .to_string()
+            }
+            Refused::ConfigWithPreset { config, preset } => format!(
+                "config='{}' and preset='{preset}' together: the keys a configuration file leaves out take \
+                 the 'paper' preset's values; start from the config.toml of a dataset simulated with that \
+                 preset instead (it lists every key)",
+                config.display()
+            ),
+            other => other.to_string(),
+        }),
+    }
+}
+
+/// `coilcal simulate` (the simulator's job, the code the command line calls): the dataset folder
+/// `output` of the lab `preset` (`paper`, `paper-realistic`, `halo`); returns `folder`, `paths`
+/// (every file written), `seed` and `report` (the lines the command line prints).
 #[pyfunction]
 #[pyo3(signature = (output, preset, seed=None, config=None, excitations=None, motion=false))]
 fn simulate<'py>(
@@ -59,33 +82,21 @@ fn simulate<'py>(
     excitations: Option<PathBuf>,
     motion: bool,
 ) -> PyResult<Bound<'py, PyDict>> {
-    let preset_arg = PresetArg::from_word(preset).ok_or_else(|| {
-        let words: Vec<String> = PresetArg::words()
-            .iter()
-            .map(|w| format!("{w:?}"))
-            .collect();
-        PyValueError::new_err(format!(
-            "preset must be one of {}, got {preset:?}",
-            words.join(", ")
-        ))
-    })?;
+    let options = job::Options {
+        preset: crate::word::<Preset>("preset", preset)?,
+        config: config.as_deref(),
+        seed,
+        excitations: excitations.as_deref(),
+        motion,
+    };
     let done = py
-        .detach(|| {
-            coilcal_cli::simulate(
-                preset_arg,
-                config.as_deref(),
-                seed,
-                excitations.as_deref(),
-                motion,
-                &output,
-            )
-        })
-        .map_err(cli_err)?;
+        .detach(|| job::run(&output, &options))
+        .map_err(simulate_err)?;
     let d = PyDict::new(py);
     d.set_item("folder", &done.folder)?;
     d.set_item("paths", &done.paths)?;
     d.set_item("seed", done.seed)?;
-    d.set_item("report", &done.report)?;
+    d.set_item("report", done.report())?;
     Ok(d)
 }
 

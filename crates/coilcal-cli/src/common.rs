@@ -77,24 +77,12 @@ pub(crate) fn check_outputs(outputs: &[&Path], inputs: &[&Path]) -> Result<()> {
     Ok(())
 }
 
-/// Refuses, before any work, an output folder that is an input or a file. That no file of the dataset is an
-/// input (e.g. a `--config` inside the folder it would overwrite) is checked on every staged file at commit.
+/// Refuses, before any work, an output folder that is an input or a file (the simulator's check,
+/// [`coilcal_sim::simulate::check_folder`], as a usage error). That no file of the dataset is an
+/// input (e.g. a `--config` inside the folder it would overwrite) is checked on every staged file at
+/// commit.
 pub fn check_dataset_folder(folder: &Path, inputs: &[&Path]) -> Result<()> {
-    if let Some(input) = inputs.iter().find(|i| io::same_file(folder, i)) {
-        return Err(UsageError(format!(
-            "the output folder {} is the input {}: choose another output folder",
-            folder.display(),
-            input.display()
-        ))
-        .into());
-    }
-    if folder.exists() && !folder.is_dir() {
-        return Err(UsageError(format!(
-            "the output {} is a file, not a folder: choose a folder to write into",
-            folder.display()
-        ))
-        .into());
-    }
+    coilcal_sim::simulate::check_folder(folder, inputs).map_err(|r| UsageError(r.to_string()))?;
     Ok(())
 }
 

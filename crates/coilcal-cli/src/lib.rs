@@ -3,11 +3,9 @@
 //! The command line as a library, so that the binary (`src/main.rs`) and the Python package's
 //! `coilcal` command run the same code. Glue only: [`run`] parses the arguments, hands each
 //! subcommand to its module and maps errors to exit codes (0 success, 1 a computation that failed,
-//! 2 bad input or options; 130 and 143 after SIGINT and SIGTERM). [`simulate`] is the `simulate`
-//! subcommand without its report, for the Python package. The modules, bottom
-//! to top: the shared helpers (`common`, `report`, `figures`, `html`), the subcommands (`cmd`), the
-//! demo (`demo`, which runs the subcommands' pieces); none imports a module above it
-//! (tests/layers.rs).
+//! 2 bad input or options; 130 and 143 after SIGINT and SIGTERM). The modules, bottom to top: the
+//! shared helpers (`common`, `report`, `figures`, `html`), the subcommands (`cmd`), the demo
+//! (`demo`, which runs the subcommands' pieces); none imports a module above it (tests/layers.rs).
 
 mod cmd;
 mod common;
@@ -19,9 +17,6 @@ mod report;
 use std::ffi::OsString;
 
 use clap::{Parser, Subcommand};
-
-pub use cmd::options::PresetArg;
-pub use cmd::simulate::{simulate, Simulated};
 
 /// Calibrate and localize magnetic-field sensors with electromagnetic coils (Iivanainen et al., Sensors 2022).
 #[derive(Parser, Debug)]

@@ -15,6 +15,8 @@
 //! - [`recording`]: raw recordings of the paper's lab (FORMATS.md "Raw recordings").
 //! - [`acceptance`]: the errors of a coil model on the paper's lab, against the lab's truth.
 //! - [`tracking`]: set-ups for tracking experiments.
+//! - [`simulate`]: the `simulate` job, one call from typed options to the dataset folder written:
+//!   what the command-line tool and the Python package call.
 
 #![warn(missing_docs)]
 
@@ -23,4 +25,5 @@ pub mod halo;
 pub mod lab;
 pub mod paper;
 pub mod recording;
+pub mod simulate;
 pub mod tracking;

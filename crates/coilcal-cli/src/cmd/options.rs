@@ -27,28 +27,14 @@ pub enum PresetArg {
 }
 
 impl PresetArg {
-    /// The preset named `word` as `--preset` spells it (`paper`, `paper-realistic`, `halo`).
-    pub fn from_word(word: &str) -> Option<Self> {
-        <Self as ValueEnum>::from_str(word, false).ok()
-    }
-
-    /// The words [`from_word`](Self::from_word) takes.
-    pub fn words() -> Vec<String> {
-        Self::value_variants()
-            .iter()
-            .filter_map(ValueEnum::to_possible_value)
-            .map(|v| v.get_name().to_string())
-            .collect()
+    /// The simulator's preset.
+    pub fn preset(self) -> coilcal_sim::simulate::Preset {
+        library_word(self)
     }
 
     /// The paper lab's preset, or `None` for the head-mounted array (a lab of its own).
     pub fn paper(self) -> Option<coilcal_sim::paper::Preset> {
-        use coilcal_sim::paper::Preset;
-        match self {
-            PresetArg::Paper => Some(Preset::Paper),
-            PresetArg::PaperRealistic => Some(Preset::PaperRealistic),
-            PresetArg::Halo => None,
-        }
+        self.preset().paper()
     }
 }
 
@@ -157,5 +143,6 @@ mod tests {
         same_words::<track::UpdateArg, Update>();
         same_words::<track::PriorArg, Prior>();
         same_words::<design_mapping::CriterionArg, Criterion>();
+        same_words::<PresetArg, coilcal_sim::simulate::Preset>();
     }
 }

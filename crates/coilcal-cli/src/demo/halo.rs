@@ -7,9 +7,10 @@ use anyhow::Result;
 use coilcal::calibrate::{self, CalibrateParams, Status};
 use coilcal::io;
 use coilcal_sim::halo::HaloLab;
+use coilcal_sim::simulate::{self, halo_config, Options, Preset};
 
 use crate::cmd::fit_geometry::fit_geometry;
-use crate::cmd::simulate::{halo_config, simulate_halo};
+use crate::cmd::simulate::{error, print_report};
 use crate::common::{calibration_row, commit};
 use crate::figures::{self, Dipole3d, Fig6, StageErrors};
 use crate::report::table;
@@ -17,7 +18,12 @@ use crate::report::table;
 /// `coilcal demo --preset halo`: simulate, fit-geometry, calibrate with the drawn, refined and true
 /// geometry, localize the phantom with each calibration; a table (halo_summary.tsv) of the errors.
 pub fn demo_halo(seed: Option<u64>, output: &Path) -> Result<()> {
-    simulate_halo(seed, output)?;
+    let options = Options {
+        preset: Preset::Halo,
+        seed,
+        ..Options::default()
+    };
+    print_report(&simulate::run(output, &options).map_err(error)?);
     let data = output.join("geometry.json");
     let refined = output.join("geometry_refined.json");
     fit_geometry(&data, &output.join("mapping.tsv"), 1e6, false, &refined)?;

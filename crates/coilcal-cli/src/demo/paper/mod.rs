@@ -27,7 +27,6 @@ use indicatif::{ProgressBar, ProgressStyle};
 
 use super::joint::JointSeparate;
 use super::{pipeline, usable, DemoArgs};
-use crate::cmd::simulate::load_preset_config;
 use crate::common::{calibration_row, check_dataset_folder, commit};
 use crate::html::ReportTable;
 
@@ -133,7 +132,8 @@ pub fn paper(args: DemoArgs) -> Result<ReportTable> {
     let out = args.output;
     let inputs: Vec<&Path> = args.config.into_iter().collect();
     check_dataset_folder(out, &inputs)?;
-    let config = load_preset_config(args.preset, args.config, args.seed)?;
+    let config = coilcal_sim::simulate::paper_config(args.preset, args.config, args.seed)
+        .map_err(crate::cmd::simulate::error)?;
     // Every file of the demo is staged here and committed at the end: all of them or none.
     let mut tx = io::Outputs::new();
     tx.create_folder(out)?;
