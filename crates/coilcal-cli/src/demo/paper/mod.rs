@@ -17,17 +17,16 @@ use coilcal::currents::{self, CurrentsParams, CurrentsReport};
 use coilcal::dipole::{self, DipoleParams, SensorChannel};
 use coilcal::io;
 use coilcal::model::{self, FitParams, FitReport, Model};
-use coilcal::sim::lab::TrueChannel;
-use coilcal::sim::paper::{PaperConfig, PaperLab};
-use coilcal::sim::recording::Synthesized;
 use coilcal::types::Excitations;
 use coilcal::types::ModelRefinementInfo;
 use coilcal::Vec3;
+use coilcal_sim::lab::TrueChannel;
+use coilcal_sim::paper::{PaperConfig, PaperLab};
+use coilcal_sim::recording::Synthesized;
 use indicatif::{ProgressBar, ProgressStyle};
 
 use super::joint::JointSeparate;
 use super::{pipeline, usable, DemoArgs};
-use crate::cmd::simulate::load_preset_config;
 use crate::common::{calibration_row, check_dataset_folder, commit};
 use crate::html::ReportTable;
 
@@ -133,7 +132,8 @@ pub fn paper(args: DemoArgs) -> Result<ReportTable> {
     let out = args.output;
     let inputs: Vec<&Path> = args.config.into_iter().collect();
     check_dataset_folder(out, &inputs)?;
-    let config = load_preset_config(args.preset, args.config, args.seed)?;
+    let config = coilcal_sim::simulate::paper_config(args.preset, args.config, args.seed)
+        .map_err(crate::cmd::simulate::error)?;
     // Every file of the demo is staged here and committed at the end: all of them or none.
     let mut tx = io::Outputs::new();
     tx.create_folder(out)?;
@@ -629,9 +629,9 @@ impl Demo<'_> {
         lab.stage_dataset(tx, &dataset, Some(exc_opm))?;
         let recordings = dataset.join("recordings");
         tx.create_folder(&recordings)?;
-        coilcal::sim::recording::stage_synthesized(tx, &recordings, fluxgate_recordings)?;
-        coilcal::sim::recording::stage_synthesized(tx, &recordings, opm_recordings)?;
-        coilcal::sim::recording::stage_synthesized(tx, &recordings, phantom_recordings)?;
+        coilcal_sim::recording::stage_synthesized(tx, &recordings, fluxgate_recordings)?;
+        coilcal_sim::recording::stage_synthesized(tx, &recordings, opm_recordings)?;
+        coilcal_sim::recording::stage_synthesized(tx, &recordings, phantom_recordings)?;
         Ok(())
     }
 }
@@ -748,7 +748,7 @@ fn channels_for(
 
 /// Lock-in of every recording (mains at `line` Hz), merged into one responses table.
 fn lock_in(
-    recordings: &[(String, coilcal::sim::recording::Synthesized)],
+    recordings: &[(String, coilcal_sim::recording::Synthesized)],
     line: f64,
 ) -> Result<coilcal::types::Responses> {
     let opts = coilcal::lockin::LockinOptions {
