@@ -265,6 +265,14 @@ pub struct ModelRefinementInfo {
     /// recorded.
     #[serde(default)]
     pub scale_centre: Option<[f64; 3]>,
+    /// The sd per axis of the frame's rigid pose, which the readings cannot tell: its translation
+    /// (m) and rotation (rad) about `frame_centre`; `null` when not recorded (models written before
+    /// it was).
+    #[serde(default)]
+    pub frame_sd: Option<[f64; 2]>,
+    /// The centre of the frame's rotation (m); `null` when not recorded.
+    #[serde(default)]
+    pub frame_centre: Option<[f64; 3]>,
     /// Per coil, the nRMSE of the fit at the nominal poses (`fit.nrmse` is the one after).
     pub nrmse_before: Vec<f64>,
     /// Pooled held-out nRMSE (placements held out, predicted at their nominal poses) without and

@@ -14,6 +14,7 @@ mod fuzz_regressions;
 mod gain_drift;
 mod geometry;
 mod growing;
+mod independent_labs;
 mod job_calibrate;
 mod jobs;
 mod joint_shared;

@@ -472,6 +472,26 @@ pub fn add_frame_scale(results: &mut [ChannelResult], scale_sd: f64, centre: &Ve
     }
 }
 
+/// Adds the coil models' frame-pose uncertainty to every result's sd: a refined model's frame is off
+/// the true one by a rigid motion that no reading can tell (the placements' mean pose error,
+/// [`crate::model::refine::RefineReport::frame_sd`]), a translation T and a rotation Ω about
+/// `centre` c̄ with sd `sd` = [σ_T, σ_Ω] per axis, the same for every channel. A position r is off by
+/// T + Ω × (r − c̄), which adds σ_T² + (2/3) σ_Ω² |r − c̄|² to `sd_pos`² (the mean over axes), and an
+/// axis turned by Ω, which adds 2 σ_Ω² to `sd_angle`² (the two components of Ω ⊥ the axis); gains are
+/// unchanged.
+pub fn add_frame_pose(results: &mut [ChannelResult], sd: [f64; 2], centre: &Vec3) {
+    let [t, w] = sd;
+    for r in results {
+        let d = (r.position - centre).norm();
+        if d.is_finite() && r.sd_pos.is_finite() {
+            r.sd_pos = (r.sd_pos.powi(2) + t * t + 2.0 / 3.0 * (w * d).powi(2)).sqrt();
+        }
+        if r.sd_angle.is_finite() {
+            r.sd_angle = (r.sd_angle.powi(2) + 2.0 * w * w).sqrt();
+        }
+    }
+}
+
 impl ChannelResult {
     fn failed(channel: &Channel, status: Status, message: String) -> Self {
         let nan = Vec3::repeat(f64::NAN);

@@ -413,24 +413,9 @@ fn refinement_from_value(v: &J) -> Result<ModelRefinementInfo, JsonErr> {
         rms_translation: number("rms_translation")?,
         rms_rotation: number("rms_rotation")?,
         scale_sd: maybe("scale_sd")?,
-        scale_centre: match find(o, at, "scale_centre")? {
-            None | Some(J::Null) => None,
-            Some(x) => {
-                let a = as_array(x, &path("scale_centre"))?;
-                if a.len() != 3 {
-                    return Err(err(
-                        path("scale_centre"),
-                        format!("{} numbers; expected 3 (x, y, z in m)", a.len()),
-                    ));
-                }
-                let v = a
-                    .iter()
-                    .enumerate()
-                    .map(|(i, x)| as_f64(x, &format!("{at}.scale_centre[{i}]")))
-                    .collect::<Result<Vec<_>, _>>()?;
-                Some([v[0], v[1], v[2]])
-            }
-        },
+        scale_centre: fixed_array(o, at, "scale_centre", "x, y, z in m")?,
+        frame_sd: fixed_array(o, at, "frame_sd", "translation in m, rotation in rad")?,
+        frame_centre: fixed_array(o, at, "frame_centre", "x, y, z in m")?,
         nrmse_before: as_array(get(o, at, "nrmse_before")?, &path("nrmse_before"))?
             .iter()
             .enumerate()
@@ -440,6 +425,32 @@ fn refinement_from_value(v: &J) -> Result<ModelRefinementInfo, JsonErr> {
         cv_nrmse_after: maybe("cv_nrmse_after")?,
         prior_dominated: as_usize(get(o, at, "prior_dominated")?, &path("prior_dominated"))?,
     })
+}
+
+/// An optional array of exactly N numbers at `at.key` (`what` names them for the error).
+fn fixed_array<const N: usize>(
+    o: &Obj,
+    at: &str,
+    key: &str,
+    what: &str,
+) -> Result<Option<[f64; N]>, JsonErr> {
+    match find(o, at, key)? {
+        None | Some(J::Null) => Ok(None),
+        Some(x) => {
+            let a = as_array(x, &format!("{at}.{key}"))?;
+            if a.len() != N {
+                return Err(err(
+                    format!("{at}.{key}"),
+                    format!("{} numbers; expected {N} ({what})", a.len()),
+                ));
+            }
+            let mut v = [0.0; N];
+            for (i, x) in a.iter().enumerate() {
+                v[i] = as_f64(x, &format!("{at}.{key}[{i}]"))?;
+            }
+            Ok(Some(v))
+        }
+    }
 }
 
 /// The shape and numbers of `fit.error`: C coils × coils and G K × K, both finite and symmetric

@@ -9,8 +9,8 @@
 //! 3. the channels are calibrated with the search for broken excitations
 //!    ([`calibrate::calibrate_robust`]), or with each coil's current scale per session estimated
 //!    jointly over the array ([`calibrate::scales`], [`Options::coil_scales`]);
-//! 4. the position sd take the frame's scale that a placement-refined model records
-//!    ([`calibrate::add_frame_scale`]).
+//! 4. the sd take the frame's scale and pose that a placement-refined model records
+//!    ([`calibrate::add_frame_scale`], [`calibrate::add_frame_pose`]).
 //!
 //! A channel that cannot be calibrated is reported in its [`ChannelResult::status`]; it does not
 //! stop the others. The job fails only when its inputs or options are refused.
@@ -253,6 +253,9 @@ pub struct Outcome {
     /// The frame's scale sd and centre a placement-refined model records, which the position sd
     /// include.
     pub frame_scale: Option<(f64, crate::Vec3)>,
+    /// The frame's pose sd (translation m, rotation rad, per axis) and centre a placement-refined
+    /// model records, which the position and angle sd include.
+    pub frame_pose: Option<([f64; 2], crate::Vec3)>,
     /// What is worth telling, in the order it was met.
     pub warnings: Vec<Warning>,
 }
@@ -376,6 +379,10 @@ pub fn calibrate(model: &CoilModel, prepared: &Prepared, options: &Options) -> R
     if let Some((sd, centre)) = &outcome.frame_scale {
         calibrate::add_frame_scale(&mut outcome.results, *sd, centre);
     }
+    outcome.frame_pose = model.vsh_file().and_then(model::frame_pose);
+    if let Some((sd, centre)) = &outcome.frame_pose {
+        calibrate::add_frame_pose(&mut outcome.results, *sd, centre);
+    }
     outcome.warnings = warnings;
     Ok(outcome)
 }
@@ -449,6 +456,7 @@ fn robust(
         inconsistent: cal.inconsistent,
         coil_scales: None,
         frame_scale: None,
+        frame_pose: None,
         warnings: Vec::new(),
     }
 }
@@ -486,6 +494,7 @@ fn with_scales(
         inconsistent: Vec::new(),
         coil_scales: Some((cal.scales, cal.report)),
         frame_scale: None,
+        frame_pose: None,
         warnings: Vec::new(),
     })
 }

@@ -550,6 +550,30 @@ pub fn frame_scale(file: &ModelFile) -> Option<(f64, Vec3)> {
     Some((sd, Vec3::new(c[0], c[1], c[2])))
 }
 
+/// The frame's rigid pose uncertainty a refined model records (`fit.refinement.frame_sd`, per axis
+/// translation (m) and rotation (rad), and `frame_centre`; [`refine::RefineReport::frame_sd`]).
+/// For a refined model written before it was recorded, the priors' sizes stand in for the pose
+/// errors: σ/√P about `scale_centre` under the mean gauge (σ the prior, P the placements), σ with a
+/// reference placement (about `scale_centre` too: its centre was not recorded). `None` for an
+/// unrefined model.
+pub fn frame_pose(file: &ModelFile) -> Option<([f64; 2], Vec3)> {
+    let r = file.fit.refinement.as_ref()?;
+    let finite = |v: &[f64]| v.iter().all(|x| x.is_finite() && *x >= 0.0);
+    if let (Some(sd), Some(c)) = (r.frame_sd, r.frame_centre) {
+        if finite(&sd) && c.iter().all(|x| x.is_finite()) {
+            return Some((sd, Vec3::new(c[0], c[1], c[2])));
+        }
+    }
+    let c = r.scale_centre.filter(|c| c.iter().all(|x| x.is_finite()))?;
+    let root = if r.reference.is_some() {
+        1.0
+    } else {
+        (r.placements.max(1) as f64).sqrt()
+    };
+    let sd = [r.prior_position / root, r.prior_angle / root];
+    finite(&sd).then(|| (sd, Vec3::new(c[0], c[1], c[2])))
+}
+
 /// The error by which `calibrate` judges each coil's model: the larger of the cross-validated and the
 /// in-sample nRMSE where the file has an error estimate (NaN where cross-validation could not be done),
 /// else the in-sample nRMSE.

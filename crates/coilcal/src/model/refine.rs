@@ -53,6 +53,19 @@
 //! does not fight the rigid gauge). The
 //! constraints are imposed on each step by Lagrange multipliers (first order in ω).
 //!
+//! ## The frame's pose
+//!
+//! The rigid gauge leaves the frame's own pose unknown: under the mean gauge the true placements'
+//! mean correction (T, Ω), their mean translation and rotation about c̄, is set to zero, so every
+//! position found with the model is off by T + Ω × (r − c̄) and every axis turned by Ω, the same
+//! for every sensor; with a reference placement held, by that placement's own pose error about its
+//! centre. The placements' pose errors per axis are estimated from the refinement itself, σ̂_t² =
+//! mean_p (|t̂_p|²/3 + sd(t_p)²) (the spread of the corrections plus their posterior variance:
+//! Var t = Var E[t | data] + E Var[t | data]) and σ̂_ω² likewise, so that T and Ω have sd σ̂/√P
+//! per axis under the mean gauge (σ̂ with a reference placement; [`RefineReport::frame_sd`]). A
+//! calibration with the model adds σ_T² + (2/3) σ_Ω² |r − c̄|² to `sd_pos`² and 2 σ_Ω² to
+//! `sd_angle`² ([`crate::calibrate::add_frame_pose`]).
+//!
 //! The jig's scale is then the frame's, and the true placements' own net dilation against it,
 //! which no reading can tell, is an error of every position found with the model: a dilation of
 //! the calibrated array, which a rigid alignment leaves. [`RefineReport::scale_sd`] gives its sd for
@@ -288,6 +301,12 @@ pub struct RefineReport {
     pub scale_sd: f64,
     /// The centre c̄ of that dilation: the mean of the placements' nominal centres (m).
     pub scale_centre: Vec3,
+    /// The frame's rigid pose, which no reading can tell (module doc, "The frame's pose"): sd per
+    /// axis of its translation (m) and of its rotation (rad) about [`RefineReport::frame_centre`].
+    pub frame_sd: [f64; 2],
+    /// The centre of the frame's rotation (m): c̄ for the mean gauge, the reference placement's centre
+    /// when one is held.
+    pub frame_centre: Vec3,
     /// The gauge: the reference placement held, or `None` for mean correction zero.
     pub reference: Option<String>,
     /// Warnings for the user (prior-dominated directions, no convergence, over-fitting).
@@ -329,6 +348,12 @@ impl RefineReport {
                 self.scale_centre.x,
                 self.scale_centre.y,
                 self.scale_centre.z,
+            ]),
+            frame_sd: Some(self.frame_sd),
+            frame_centre: Some([
+                self.frame_centre.x,
+                self.frame_centre.y,
+                self.frame_centre.z,
             ]),
             nrmse_before: self.nrmse_before.clone(),
             cv_nrmse_before: self.cv_nrmse_before,
@@ -1304,6 +1329,8 @@ fn refine_poses(
     let rms_translation = rms(&|c| c.translation.norm());
     let rms_rotation = rms(&|c| c.rotation.norm());
     let (scale_sd, centroid) = problem.scale_sd(params);
+    let (frame_sd, frame_centre) =
+        frame_pose_sd(&corrections, params.reference.as_deref(), centroid);
     let warnings = problem.warnings(prior_dominated, sensor.as_ref(), &fit);
     Ok(RefineReport {
         corrections,
@@ -1319,12 +1346,40 @@ fn refine_poses(
         rms_rotation,
         scale_sd,
         scale_centre: centroid,
+        frame_sd,
+        frame_centre,
         reference: params.reference.clone(),
         warnings,
         data: m * nc,
         unknowns: nc * nb + 6 * (np - 1) + ns.saturating_sub(7),
         over_fitted: false,
     })
+}
+
+/// [`RefineReport::frame_sd`] and its centre (module doc, "The frame's pose"): the placements' pose
+/// error per axis estimated as σ̂² = mean_p (|t̂_p|²/3 + sd_p²) over the placements not held (t̂_p
+/// the correction, sd_p its posterior sd; the same for rotations), then σ̂/√P about c̄ for the mean
+/// gauge, σ̂ about the reference placement's centre when one is held.
+fn frame_pose_sd(
+    corrections: &[PoseCorrection],
+    reference: Option<&str>,
+    centroid: Vec3,
+) -> ([f64; 2], Vec3) {
+    let free: Vec<&PoseCorrection> = corrections
+        .iter()
+        .filter(|c| Some(c.placement.as_str()) != reference)
+        .collect();
+    let n = free.len().max(1) as f64;
+    let var = |f: &dyn Fn(&PoseCorrection) -> f64| free.iter().map(|c| f(c)).sum::<f64>() / n;
+    let t = var(&|c| c.translation.norm_squared() / 3.0 + c.sd_translation.powi(2)).sqrt();
+    let w = var(&|c| c.rotation.norm_squared() / 3.0 + c.sd_rotation.powi(2)).sqrt();
+    match reference.and_then(|r| corrections.iter().find(|c| c.placement == r)) {
+        Some(held) => ([t, w], held.centre),
+        None => {
+            let root = (corrections.len().max(1) as f64).sqrt();
+            ([t / root, w / root], centroid)
+        }
+    }
 }
 
 /// The end of [`Problem::minimize`].

@@ -45,13 +45,17 @@ struct Demo<'a> {
 }
 
 /// Step 1: the coil models every later step uses (refined with --refine-placements), their fit,
-/// the refinement's table, and the refined frame's scale (sd, centre).
+/// the refinement's table, and the refined frame's scale and pose (sd, centre; [`Frame`]).
 struct Models {
     model: Model,
     fit: FitReport,
     refinement: Option<ReportTable>,
-    frame: Option<(f64, Vec3)>,
+    frame: Option<Frame>,
 }
+
+/// A refined frame's scale (sd, centre) and pose (translation and rotation sd, centre), which no
+/// reading can tell: added to the written calibrations' sd as `coilcal calibrate` adds them.
+type Frame = ((f64, Vec3), ([f64; 2], Vec3));
 
 /// Step 2: the designed excitations, for the fluxgate and (scaled) for the OPMs.
 struct Drives {
@@ -236,7 +240,7 @@ impl Demo<'_> {
         Model,
         FitReport,
         Option<ReportTable>,
-        Option<(f64, Vec3)>,
+        Option<Frame>,
         Option<ModelRefinementInfo>,
     )> {
         let (args, lab, tx) = (self.args, &self.lab, &mut self.tx);
@@ -283,7 +287,10 @@ impl Demo<'_> {
             let mut file = refined.to_file(&refined_fit);
             file.fit.refinement = Some(record.clone());
             tx.stage_model(&out.join("model_refined.json"), &file)?;
-            let frame = (report.scale_sd, report.scale_centre);
+            let frame = (
+                (report.scale_sd, report.scale_centre),
+                (report.frame_sd, report.frame_centre),
+            );
             (refined, refined_fit, Some(table), Some(frame), Some(record))
         } else {
             (model, fit, None, None, None)
@@ -766,17 +773,18 @@ fn lock_in(
     Ok(coilcal::lockin::merge(&parts)?)
 }
 
-/// Stages `results` as calibration.tsv at `path`, with the refined frame's scale (sd, centre) in
-/// their position sd where given (`calibrate::add_frame_scale`).
+/// Stages `results` as calibration.tsv at `path`, with the refined frame's scale and pose in their
+/// sd where given (`calibrate::add_frame_scale`, `calibrate::add_frame_pose`).
 fn stage_calibration(
     tx: &mut io::Outputs,
     path: &Path,
     results: &[ChannelResult],
-    frame: Option<(f64, coilcal::Vec3)>,
+    frame: Option<Frame>,
 ) -> Result<()> {
     let mut results = results.to_vec();
-    if let Some((sd, centre)) = frame {
+    if let Some(((sd, centre), (pose_sd, pose_centre))) = frame {
         calibrate::add_frame_scale(&mut results, sd, &centre);
+        calibrate::add_frame_pose(&mut results, pose_sd, &pose_centre);
     }
     let rows: Vec<coilcal::types::CalibrationRow> = results.iter().map(calibration_row).collect();
     tx.stage_calibration(path, &rows)?;
