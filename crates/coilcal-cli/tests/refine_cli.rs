@@ -212,6 +212,14 @@ fn the_frames_scale_is_in_the_position_sd() {
     let text = std::fs::read_to_string(d.join("refined.json")).unwrap();
     let mut v: serde_json::Value = serde_json::from_str(&text).unwrap();
     v["fit"]["refinement"]["scale_sd"] = serde_json::Value::Null;
+    // The frame's pose (a rigid motion, which the alignment takes out) held at zero in both, so that
+    // the scale alone differs.
+    v["fit"]["refinement"]["frame_sd"] = serde_json::json!([0.0, 0.0]);
+    let mut refined = v.clone();
+    refined["fit"]["refinement"]["scale_sd"] = serde_json::from_str::<serde_json::Value>(&text)
+        .unwrap()["fit"]["refinement"]["scale_sd"]
+        .clone();
+    std::fs::write(d.join("refined.json"), refined.to_string()).unwrap();
     std::fs::write(d.join("unrecorded.json"), v.to_string()).unwrap();
     let mut z = Vec::new();
     for model in ["refined.json", "unrecorded.json"] {
