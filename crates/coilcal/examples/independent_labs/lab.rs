@@ -13,7 +13,7 @@ use coilcal::currents::{self, CurrentsParams};
 use coilcal::field::biot_savart::{CircularLoop, Polyline, Superposition};
 use coilcal::model::refine::{self, RefineParams};
 use coilcal::model::{self, FitParams, Model};
-use coilcal::sim::lab::{self, CoilSet, TrueChannel};
+use coilcal_sim::lab::{self, CoilSet, TrueChannel};
 use coilcal::types::{Excitations, Mapping, Responses};
 use coilcal::{Mat3, Vec3};
 use rand::Rng;
