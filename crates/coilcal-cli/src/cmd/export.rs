@@ -1,12 +1,13 @@
-//! `coilcal export`: a calibration into the files MNE-Python reads (the writers are in
-//! `coilcal::io::export`): FIL-OPMEG `ROOT_positions.tsv`, the `status` of `ROOT_channels.tsv` and
-//! `ROOT_coordsystem.json`, and a fine-calibration `.dat`.
+//! `coilcal export`: a calibration into the files MNE-Python reads (the job is
+//! `coilcal::jobs::export`, the writers `coilcal::io::export`): FIL-OPMEG `ROOT_positions.tsv`, the
+//! `status` of `ROOT_channels.tsv` and `ROOT_coordsystem.json`, and a fine-calibration `.dat`.
 
 use std::path::{Path, PathBuf};
 
 use anyhow::Result;
 use clap::ValueEnum;
 use coilcal::io::{self, export};
+use coilcal::jobs::export as job;
 
 use super::options::positive;
 use crate::common::{check_folder, commit, UsageError};
@@ -133,81 +134,53 @@ fn parse_fiducials(text: &str) -> Result<[String; 3]> {
 }
 
 /// The recording's channels for the fine-calibration file, from `--info`: a coilcal channels.tsv
-/// (every row; CAD geometry from its x y z nx ny nz) or a FIL `_channels.tsv` (its MEGMAG and
-/// MEGREFMAG rows; CAD geometry from the `_positions.tsv` beside it, when there is one).
+/// or a FIL `_channels.tsv` ([`export::recording_channels`]).
 fn recording_channels(path: &Path) -> Result<Vec<export::RecordingChannel>> {
     let table = io::Table::read(path)?;
-    if table.column("channel").is_some() {
-        let rows = io::read_channels(path)?;
-        let sensors: Vec<String> = rows
-            .iter()
-            .map(|c| c.sensor.clone().unwrap_or_else(|| c.channel.clone()))
-            .collect();
-        let s: Vec<&str> = sensors.iter().map(String::as_str).collect();
-        let axes: Vec<coilcal::Vec3> = rows
-            .iter()
-            .map(|c| c.nominal_axis.unwrap_or(coilcal::Vec3::repeat(f64::NAN)))
-            .collect();
-        let frames = export::frames(&s, &axes);
-        return Ok(rows
-            .iter()
-            .zip(frames)
-            .map(|(c, f)| export::RecordingChannel {
-                name: c.channel.clone(),
-                loc: c
-                    .nominal_position
-                    .filter(|_| c.nominal_axis.is_some())
-                    .map(|p| export::loc(&p, &f)),
-            })
-            .collect());
+    if table.column("channel").is_none() {
+        table.require("name").map_err(|e| {
+            e.with_hint("--info takes a coilcal channels.tsv (column `channel`) or a FIL `_channels.tsv` (columns `name`, `type`); a FIF file only from Python (coilcal.write_fine_calibration(..., info=raw.info))")
+        })?;
     }
-    let name = table.require("name").map_err(|e| {
-        e.with_hint("--info takes a coilcal channels.tsv (column `channel`) or a FIL `_channels.tsv` (columns `name`, `type`); a FIF file only from Python (coilcal.write_fine_calibration(..., info=raw.info))")
-    })?;
-    let names = table.unique_names(name, "channel name")?;
-    let kind = table.require("type")?;
-    let meg: Vec<String> = names
-        .into_iter()
-        .enumerate()
-        .filter(|(j, _)| matches!(table.text(*j, kind), "MEGMAG" | "MEGREFMAG"))
-        .map(|(_, n)| n)
-        .collect();
-    let text = path.to_string_lossy();
-    let positions = text
-        .strip_suffix("_channels.tsv")
-        .map(|root| PathBuf::from(format!("{root}_positions.tsv")));
-    let cad = match positions.as_deref().filter(|p| p.is_file()) {
-        Some(p) => export::read_fil_positions(p)?,
-        None => Vec::new(),
-    };
-    let sensors: Vec<&str> = cad.iter().map(|(n, _, _)| n.as_str()).collect();
-    let axes: Vec<coilcal::Vec3> = cad.iter().map(|(_, _, a)| *a).collect();
-    let frames = export::frames(&sensors, &axes);
-    Ok(meg
-        .into_iter()
-        .map(|n| {
-            let loc = cad
-                .iter()
-                .position(|(c, _, _)| *c == n)
-                .map(|k| export::loc(&cad[k].1, &frames[k]));
-            export::RecordingChannel { name: n, loc }
-        })
-        .collect())
+    Ok(export::recording_channels(path, &table)?)
 }
 
-/// Warns (stderr) of the calibrated names matched to the recording's by the OPM suffix
-/// conventions, as `calibrated -> recording`; silent when there are none.
-fn warn_renamed(renamed: &[(String, String)]) {
-    if !renamed.is_empty() {
-        eprintln!(
-            "warning: names matched by the OPM suffix conventions: {}",
-            renamed
-                .iter()
-                .map(|(a, b)| format!("{a} -> {b}"))
-                .collect::<Vec<_>>()
-                .join(", ")
-        );
+/// A warning of the export job, as this command says it: `warning: `, or `note: ` with the flag that
+/// would change it.
+fn say(w: &job::Warning) {
+    use job::Warning as W;
+    match w {
+        W::BadWithoutPosition { .. } => eprintln!(
+            "note: {w}: give --channels channels.tsv to write their nominal geometry"
+        ),
+        W::LargeFactorsWritten(factors) => eprintln!(
+            "warning: {} factors outside {} to {} written as --allow-large-factors asks: {}",
+            factors.len(),
+            job::PLAUSIBLE_FACTORS.0,
+            job::PLAUSIBLE_FACTORS.1,
+            job::Warning::factors_text(factors)
+        ),
+        W::CalibratedOnly { .. } => eprintln!(
+            "note: {w}: give --info (a channels table) or use coilcal.write_fine_calibration(..., info=raw.info)"
+        ),
+        _ => eprintln!("warning: {w}"),
     }
+}
+
+/// A refusal of the fine-calibration job, with the flag or file that would answer it.
+fn fine_cal_refusal(e: job::FineCalError) -> coilcal::Error {
+    let hint = match &e {
+        job::FineCalError::LargeFactors { .. } => {
+            "\n  hint: if these factors are right, give --allow-large-factors"
+        }
+        job::FineCalError::NoGeometry { .. } => ": give a channels table with their x y z nx ny nz",
+        _ => "",
+    };
+    let mut e = coilcal::Error::from(e);
+    if let coilcal::Error::Inconsistent(m) = &mut e {
+        m.push_str(hint);
+    }
+    e
 }
 
 fn list(pairs: &[(String, String)]) -> String {
@@ -288,72 +261,50 @@ fn export(args: ExportArgs) -> Result<()> {
     if let Some(root) = args.fil {
         let (positions, _, _) = export::fil_paths(root);
         check_folder(&positions)?;
-        let r = tx.stage_fil_with_nominal(
+        let input = job::FilInput {
             root,
-            &rows,
-            args.units,
-            fiducials.as_ref(),
-            nominal.as_deref().unwrap_or_default(),
-        )?;
-        warn_renamed(&r.renamed);
-        if !r.unmatched.is_empty() {
+            calibration: &rows,
+            fiducials: fiducials.as_ref(),
+            nominal: nominal.as_deref(),
+        };
+        let outcome = job::fil(&mut tx, &input, &job::FilOptions { unit: args.units })?;
+        let r = &outcome.report;
+        let later = |w: &&job::Warning| matches!(w, job::Warning::BadWithoutPosition { .. });
+        outcome.warnings.iter().filter(|w| !later(w)).for_each(say);
+        if let Some(p) = &r.channels {
             eprintln!(
-                "warning: {} calibrated channels are not in {} and were left out (MNE's reader stops at a name it does \
-                 not know): {}",
-                r.unmatched.len(),
-                r.channels.as_ref().map_or("the recording".into(), |p| p.display().to_string()),
-                r.unmatched.join(", ")
+                "{} channels set to status good and {} to status bad in {}{}",
+                r.marked_good.len(),
+                r.marked_bad.len(),
+                p.display(),
+                if r.marked_bad.is_empty() {
+                    String::new()
+                } else {
+                    format!(": bad {}", list(&r.marked_bad))
+                }
             );
-        }
-        match &r.channels {
-            Some(p) => {
+            if !r.nominal.is_empty() {
                 eprintln!(
-                    "{} channels set to status good and {} to status bad in {}{}",
-                    r.marked_good.len(),
-                    r.marked_bad.len(),
+                    "{} failed channels written to {} with their nominal geometry (bad in {}): {}",
+                    r.nominal.len(),
+                    r.positions.display(),
                     p.display(),
-                    if r.marked_bad.is_empty() {
-                        String::new()
-                    } else {
-                        format!(": bad {}", list(&r.marked_bad))
-                    }
+                    r.nominal.join(", ")
                 );
-                if !r.nominal.is_empty() {
-                    eprintln!(
-                        "{} failed channels written to {} with their nominal geometry (bad in {}): {}",
-                        r.nominal.len(),
-                        r.positions.display(),
-                        p.display(),
-                        r.nominal.join(", ")
-                    );
-                }
-                let left_out = r.marked_bad.len() - r.nominal.len();
-                if left_out > 0 && nominal.is_none() {
-                    eprintln!(
-                        "note: {left_out} bad channels have no position in {}, so mne.io.read_raw_fil gives them NaN \
-                         locations (maxwell_filter, interpolate_bads and forward models need finite ones): give \
-                         --channels channels.tsv to write their nominal geometry",
-                        r.positions.display()
-                    );
-                }
-                if !r.changed.is_empty() {
-                    eprintln!(
-                        "{} statuses changed: {}",
-                        r.changed.len(),
-                        r.changed
-                            .iter()
-                            .map(|(n, a, b)| format!("{n} {a} -> {b}"))
-                            .collect::<Vec<_>>()
-                            .join(", ")
-                    );
-                }
-                lines.push(format!("wrote {}", p.display()));
             }
-            None => eprintln!(
-                "warning: no {} beside the recording, so the channels that failed calibration cannot be marked bad there; \
-                 mne.io.read_raw_fil will give them NaN positions without marking them bad",
-                export::fil_paths(root).1.display()
-            ),
+            outcome.warnings.iter().filter(later).for_each(say);
+            if !r.changed.is_empty() {
+                eprintln!(
+                    "{} statuses changed: {}",
+                    r.changed.len(),
+                    r.changed
+                        .iter()
+                        .map(|(n, a, b)| format!("{n} {a} -> {b}"))
+                        .collect::<Vec<_>>()
+                        .join(", ")
+                );
+            }
+            lines.push(format!("wrote {}", p.display()));
         }
         lines.push(format!(
             "wrote {} ({} channels, {})",
@@ -366,39 +317,18 @@ fn export(args: ExportArgs) -> Result<()> {
         }
     }
     if let (Some(out), Some(gain)) = (args.fine_cal, args.nominal_gain) {
-        let options = export::FineCalOptions {
+        let input = job::FineCalInput {
+            calibration: &rows,
+            nominal_gain: gain,
+            recording: recording.as_deref(),
+        };
+        let options = job::FineCalOptions {
             allow_large_factors: args.allow_large_factors,
         };
-        let r =
-            export::fine_calibration(&rows, gain, recording.as_deref(), options).map_err(|e| {
-                let hint = matches!(e, export::FineCalError::LargeFactors { .. });
-                let mut e = coilcal::Error::from(e);
-                if let (true, coilcal::Error::Inconsistent(m)) = (hint, &mut e) {
-                    m.push_str("\n  hint: if these factors are right, give --allow-large-factors");
-                }
-                e
-            })?;
-        if !r.large.is_empty() {
-            eprintln!(
-                "warning: {} factors outside {} to {} written as --allow-large-factors asks: {}",
-                r.large.len(),
-                export::PLAUSIBLE_FACTORS.0,
-                export::PLAUSIBLE_FACTORS.1,
-                r.large
-                    .iter()
-                    .map(|c| format!("{} ({:.6})", c.channel, c.factor))
-                    .collect::<Vec<_>>()
-                    .join(", ")
-            );
-        }
-        warn_renamed(&r.renamed);
-        if !r.unmatched.is_empty() {
-            eprintln!(
-                "warning: {} calibrated channels are not in the recording and were left out: {}",
-                r.unmatched.len(),
-                r.unmatched.join(", ")
-            );
-        }
+        let outcome = job::fine_calibration(&input, &options).map_err(fine_cal_refusal)?;
+        let r = &outcome.report;
+        let last = |w: &&job::Warning| matches!(w, job::Warning::CalibratedOnly { .. });
+        outcome.warnings.iter().filter(|w| !last(w)).for_each(say);
         if !r.cad.is_empty() {
             eprintln!(
                 "{} channels written with their nominal geometry and factor 1: {}",
@@ -406,14 +336,8 @@ fn export(args: ExportArgs) -> Result<()> {
                 list(&r.cad)
             );
         }
-        if recording.is_none() {
-            eprintln!(
-                "note: only the {} calibrated channels were written; maxwell_filter(calibration=) needs every MEG \
-                 channel of the recording: give --info (a channels table) or use coilcal.write_fine_calibration(..., info=raw.info)",
-                r.entries.len()
-            );
-        }
-        tx.stage_fine_calibration(out, &r.entries)?;
+        outcome.warnings.iter().filter(last).for_each(say);
+        outcome.stage(&mut tx, out)?;
         lines.push(format!(
             "wrote {} ({} channels)",
             out.display(),

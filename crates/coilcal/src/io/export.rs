@@ -509,8 +509,20 @@ pub enum FineCalError {
         /// The channels outside the range, in the file's order.
         channels: Vec<LargeFactor>,
     },
+    /// Recording channels with no `ok` calibration and no geometry of their own to write in its
+    /// place. The message says what the file needs, not where a front-end takes the geometry from.
+    #[error(
+        "{} channels of the recording have no calibration and no nominal geometry to write in their place: {}; \
+         maxwell_filter needs every MEG channel in the file",
+        channels.len(),
+        channels.iter().map(|(n, why)| format!("{n} ({why})")).collect::<Vec<_>>().join(", ")
+    )]
+    NoGeometry {
+        /// (the recording's name, why it has no calibration), in the recording's order.
+        channels: Vec<(String, String)>,
+    },
     /// Any other refusal (a gain that is not positive and finite, names that MNE would take for one,
-    /// a channel with no geometry to write, a bad nominal gain).
+    /// a bad nominal gain).
     #[error(transparent)]
     Other(#[from] crate::Error),
 }
@@ -774,19 +786,13 @@ pub fn fine_calibration(
                                 });
                                 report.cad.push((c.name.clone(), why));
                             }
-                            None => missing.push(format!("{} ({why})", c.name)),
+                            None => missing.push((c.name.clone(), why)),
                         }
                     }
                 }
             }
             if !missing.is_empty() {
-                return Err(crate::Error::Inconsistent(format!(
-                    "{} channels of the recording have no calibration and no nominal geometry to write in their place: {}; \
-                     maxwell_filter needs every MEG channel in the file: give a channels table with their x y z nx ny nz",
-                    missing.len(),
-                    missing.join(", ")
-                ))
-                .into());
+                return Err(FineCalError::NoGeometry { channels: missing });
             }
         }
     }
@@ -839,6 +845,68 @@ pub fn read_fil_positions(path: &Path) -> Result<Vec<(String, Vec3, Vec3)>, File
         *p /= scale;
     }
     Ok(out)
+}
+
+/// The recording's channels for a fine-calibration file from a channels table `table` read from
+/// `path`: a coilcal channels.tsv (recognised by its column `channel`: every row, the CAD geometry
+/// from its x y z nx ny nz) or a FIL `_channels.tsv` (its `MEGMAG` and `MEGREFMAG` rows, the CAD
+/// geometry from the `_positions.tsv` beside it when there is one). A table with neither `channel`
+/// nor `name` is refused as missing `name`.
+pub fn recording_channels(path: &Path, table: &Table) -> Result<Vec<RecordingChannel>, FileError> {
+    if table.column("channel").is_some() {
+        let rows = super::read_channels(path)?;
+        let sensors: Vec<String> = rows
+            .iter()
+            .map(|c| c.sensor.clone().unwrap_or_else(|| c.channel.clone()))
+            .collect();
+        let s: Vec<&str> = sensors.iter().map(String::as_str).collect();
+        let axes: Vec<Vec3> = rows
+            .iter()
+            .map(|c| c.nominal_axis.unwrap_or(Vec3::repeat(f64::NAN)))
+            .collect();
+        let frames = frames(&s, &axes);
+        return Ok(rows
+            .iter()
+            .zip(frames)
+            .map(|(c, f)| RecordingChannel {
+                name: c.channel.clone(),
+                loc: c
+                    .nominal_position
+                    .filter(|_| c.nominal_axis.is_some())
+                    .map(|p| loc(&p, &f)),
+            })
+            .collect());
+    }
+    let name = table.require("name")?;
+    let names = table.unique_names(name, "channel name")?;
+    let kind = table.require("type")?;
+    let meg: Vec<String> = names
+        .into_iter()
+        .enumerate()
+        .filter(|(j, _)| matches!(table.text(*j, kind), "MEGMAG" | "MEGREFMAG"))
+        .map(|(_, n)| n)
+        .collect();
+    let text = path.to_string_lossy();
+    let positions = text
+        .strip_suffix("_channels.tsv")
+        .map(|root| PathBuf::from(format!("{root}_positions.tsv")));
+    let cad = match positions.as_deref().filter(|p| p.is_file()) {
+        Some(p) => read_fil_positions(p)?,
+        None => Vec::new(),
+    };
+    let sensors: Vec<&str> = cad.iter().map(|(n, _, _)| n.as_str()).collect();
+    let axes: Vec<Vec3> = cad.iter().map(|(_, _, a)| *a).collect();
+    let frames = frames(&sensors, &axes);
+    Ok(meg
+        .into_iter()
+        .map(|n| {
+            let loc = cad
+                .iter()
+                .position(|(c, _, _)| *c == n)
+                .map(|k| loc(&cad[k].1, &frames[k]));
+            RecordingChannel { name: n, loc }
+        })
+        .collect())
 }
 
 impl Outputs {

@@ -12,6 +12,7 @@
 //! - [`currents`]: coil currents that make homogeneous and gradient fields (Eq. 7).
 //! - [`design`]: the accuracy (Cramér–Rao) every channel would reach, before measuring.
 //! - [`design_mapping`]: which placements of the reference magnetometer to map.
+//! - [`export`]: a calibration into the files MNE-Python reads (FIL-OPMEG files, fine calibration).
 //! - [`fit_geometry`]: a drawn geometric coil model refined from a mapping.
 //! - [`fit_model`]: VSH models of the coils from a mapping, with the placements' poses refined or not.
 //! - [`localize`]: a magnetic dipole fitted to each phantom source with the array's geometry.
@@ -58,6 +59,7 @@ pub mod compare;
 pub mod currents;
 pub mod design;
 pub mod design_mapping;
+pub mod export;
 pub mod fit_geometry;
 pub mod fit_model;
 pub mod localize;
