@@ -143,6 +143,20 @@ pub enum Warning {
 }
 
 impl Warning {
+    /// The warning's kind as one word, for counting and for a front-end that returns warnings as
+    /// data: `renamed`, `not-in-recording`, `no-channels-table`, `bad-without-position`,
+    /// `large-factors-written`, `calibrated-only`.
+    pub fn kind(&self) -> &'static str {
+        match self {
+            Warning::Renamed(_) => "renamed",
+            Warning::NotInRecording { .. } => "not-in-recording",
+            Warning::NoChannelsTable { .. } => "no-channels-table",
+            Warning::BadWithoutPosition { .. } => "bad-without-position",
+            Warning::LargeFactorsWritten(_) => "large-factors-written",
+            Warning::CalibratedOnly { .. } => "calibrated-only",
+        }
+    }
+
     /// The list of [`Warning::LargeFactorsWritten`]: "name (factor), ...".
     pub fn factors_text(factors: &[LargeFactor]) -> String {
         factors
