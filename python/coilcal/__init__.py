@@ -365,12 +365,27 @@ class Model:
         In-sample normalised RMS error of each coil's fit.
     cv_nrmse : ndarray | None
         Cross-validated nRMSE (placements held out), when known.
+    refinement : dict | None
+        With :func:`fit_model`'s ``refine_placements``, what ``coilcal fit-model
+        --refine-placements`` reports and writes: ``placements`` (the columns of its
+        ``--placements-output`` placements.tsv, docs/FORMATS.md: ``placement``, ``readings``, centre
+        ``cx cy cz`` (m), translation ``tx ty tz`` (m), rotation ``rx ry rz`` (rad), ... one entry per
+        placement), ``sensor`` (the columns of ``--sensor-output``'s sensor.tsv with
+        ``refine_sensor``, else None), ``nrmse_before``/``nrmse_after`` (per coil),
+        ``cv_nrmse_before``/``cv_nrmse_after``, ``iterations``, ``converged``, ``prior_dominated``,
+        ``rms_translation`` (m), ``rms_rotation`` (rad), ``scale_sd`` (relative sd of the frame's
+        scale), ``reference`` and ``warnings``. None otherwise (and for a model read from a file,
+        whose ``fit.refinement`` in model.json keeps only the summary).
     """
 
-    def __init__(self, _inner):
+    refinement = None
+
+    def __init__(self, _inner, refinement=None):
         if not isinstance(_inner, _coilcal.Model):
             raise TypeError("make a Model with coilcal.fit_model or coilcal.read_model")
         self._m = _inner
+        if refinement is not None:
+            self.refinement = refinement
 
     coils = property(lambda self: self._m.coils)
     lmax = property(lambda self: self._m.lmax)
@@ -434,7 +449,7 @@ class Model:
 
     def __reduce__(self):
         # Pickles (and deep-copies) as its model.json text, which carries every field.
-        return (_model_from_json, (self.to_json(),))
+        return (_model_from_json, (self.to_json(), self.refinement))
 
     def __repr__(self):
         return (
@@ -443,8 +458,8 @@ class Model:
         )
 
 
-def _model_from_json(text):
-    return Model(_coilcal.model_from_json(text))
+def _model_from_json(text, refinement=None):
+    return Model(_coilcal.model_from_json(text), refinement)
 
 
 def read_model(fname):
@@ -474,6 +489,11 @@ def fit_model(
     coils=None,
     max_model_nrmse=0.05,
     check_units=True,
+    refine_placements=False,
+    pose_prior=(1e-3, _np.deg2rad(1.0)),
+    reference_placement=None,
+    refine_sensor=False,
+    sensor_prior=(1e-3, _np.deg2rad(1.0), 0.01),
     verbose=None,
 ):
     """Fit VSH models of the coils to a mapping (Eq. 4 of the paper), as ``coilcal fit-model``.
@@ -503,13 +523,30 @@ def fit_model(
         Refuse (``ValueError``) positions that do not look like metres (spanning more than 3 m) and
         fields that do not look like T/A (above 0.1 T/A), as the command line does; False skips the
         check.
+    refine_placements : bool
+        As ``--refine-placements``: estimate each placement's pose error (3 translations, 3
+        rotations) jointly with the coefficients; needs ``placements``. What it found is the
+        model's ``refinement``.
+    pose_prior : tuple of (float, float)
+        As ``--pose-prior``: prior sd of a placement's correction per axis, (translation in m,
+        rotation in rad); the default is 1 mm, 1 deg.
+    reference_placement : str | None
+        As ``--reference-placement``: hold this placement at its nominal pose (the gauge); None:
+        the mean correction is zero.
+    refine_sensor : bool
+        As ``--refine-sensor``: also estimate the reference magnetometer's own element offsets, axis
+        tilts and relative gains (the same probe, readings in the same order, in every placement).
+    sensor_prior : tuple of (float, float, float)
+        As ``--sensor-prior``: prior sd of an element's correction, (position in m, angle in rad,
+        relative gain as a fraction); the default is 1 mm, 1 deg, 1 %.
     verbose : bool | str | int | None
         Control verbosity of the logging output. If None, use the ``coilcal`` logger's level.
 
     Returns
     -------
     model : Model
-        The fitted models, with their fit statistics and error estimate.
+        The fitted models, with their fit statistics and error estimate (and the placement
+        refinement in ``refinement``).
     """
     if isinstance(positions, Mapping):
         m = positions
@@ -521,6 +558,20 @@ def fit_model(
     values = _f2(values, "values")
     if coils is None:
         coils = [f"coil{c + 1:02d}" for c in range(values.shape[1])]
+    refine = None
+    if refine_placements:
+        if placements is None:
+            raise ValueError("refine_placements needs placements (the mapping's placement of each reading)")
+        prior = _positive_tuple(pose_prior, "pose_prior", 2, "(translation m, rotation rad)")
+        sensor = None
+        if refine_sensor:
+            sensor = _positive_tuple(sensor_prior, "sensor_prior", 3, "(position m, angle rad, relative gain)")
+        reference = None if reference_placement is None else str(reference_placement)
+        if reference is not None and reference not in {str(p) for p in placements}:
+            raise ValueError(f"reference_placement {reference!r} is not one of the mapping's placements")
+        refine = (prior[0], prior[1], reference, sensor)
+    elif refine_sensor or reference_placement is not None:
+        raise ValueError("refine_sensor and reference_placement are options of refine_placements=True")
     with _use_log_level(verbose):
         with _step(f"Fitting VSH models of {len(coils)} coils, lmax {lmax}, to {len(values)} readings"):
             inner = _coilcal.fit_model(
@@ -533,10 +584,32 @@ def fit_model(
                 None if placements is None else [str(p) for p in placements],
                 max_model_nrmse,
                 bool(check_units),
+                refine,
             )
-        model = Model(inner)
+        inner, refinement = inner
+        model = Model(inner, refinement)
         _logger.info(f"    {model!r}")
+        if refinement is not None:
+            t = refinement["placements"]
+            _logger.info(
+                f"    placement refinement: {len(t['placement'])} placements, {refinement['iterations']} "
+                f"iterations{'' if refinement['converged'] else ' (not converged)'}; corrections RMS "
+                f"{refinement['rms_translation'] * 1e3:.3f} mm, {_np.rad2deg(refinement['rms_rotation']):.3f} deg"
+            )
+            for w in refinement["warnings"]:
+                _logger.warning(f"warning: {w}")
     return model
+
+
+def _positive_tuple(value, name, n, what):
+    """``value`` as a tuple of ``n`` positive finite floats, else a ValueError naming ``name``."""
+    try:
+        t = tuple(float(x) for x in value)
+    except (TypeError, ValueError):
+        raise TypeError(f"{name} must be {n} numbers {what}, got {value!r}") from None
+    if len(t) != n or not all(_np.isfinite(x) and x > 0 for x in t):
+        raise ValueError(f"{name} must be {n} positive finite numbers {what}, got {value!r}")
+    return t
 
 
 # --------------------------------------------------------------------------------------------------
@@ -611,6 +684,15 @@ class Calibration:
         ``tilt`` (``fitted``, ``not-fitted`` or ``-``), ``tilt_x``/``tilt_y``/``tilt_z`` (V/T),
         ``tilt_angle`` (rad), ``tilt_gain``, ``tilt_p`` (arrays, NaN where not made) and ``reason``.
         None when read from a file.
+    coil_scales : dict | None
+        With :func:`calibrate`'s ``coil_scales``, the estimated session scales of the coil
+        currents, the columns of ``calibrate --scales-output``'s scales.tsv (docs/FORMATS.md):
+        ``session``, ``coil``, ``excitation`` (lists), ``scale`` and ``sd`` (arrays: the coil's
+        field in that session over its model's, and its one-sigma uncertainty), ``channels``.
+        None otherwise.
+    coil_scales_report : dict | None
+        What that estimate did: ``iterations``, ``converged``, ``cost_start``, ``cost_end``,
+        ``residual_sd``, ``condition`` and ``sessions`` (session, channels, sensors, gauge fixed).
 
     Per-channel fields are NumPy arrays for numbers and lists for strings (``channels``, ``sensors``,
     ``status``, ``messages``). A calibration is indexed like a table of channels: ``cal["S1A-bx"]`` and
@@ -622,7 +704,7 @@ class Calibration:
     _columns = ("gains", "sd_pos", "sd_angle", "sd_gain", "rel_residual")
 
     def __init__(self, channels, sensors, positions, orientations, gains, sd_pos, sd_angle, sd_gain,
-                 rel_residual, status, messages=None, fit=None):
+                 rel_residual, status, messages=None, fit=None, coil_scales=None, coil_scales_report=None):
         self.channels = list(channels)
         self.sensors = list(sensors)
         self.positions = _f2(positions, "positions", 3)
@@ -632,6 +714,8 @@ class Calibration:
         self.status = [str(x) for x in status]
         self.messages = list(messages) if messages is not None else [None] * len(self.channels)
         self.fit = None if fit is None else dict(fit)
+        self.coil_scales = None if coil_scales is None else dict(coil_scales)
+        self.coil_scales_report = None if coil_scales_report is None else dict(coil_scales_report)
         n = len(self.channels)
         for name in ("sensors", "positions", "orientations", *self._columns, "status", "messages"):
             if len(getattr(self, name)) != n:
@@ -798,6 +882,28 @@ def _channels_args(channels):
     )
 
 
+def _scale_args(coil_scales, scale_prior, designed_scales, current_sd, drives):
+    """The ``coil_scales`` options as the extension takes them (None without ``coil_scales``)."""
+    if not coil_scales:
+        if scale_prior != 0.01 or designed_scales != "per-excitation" or current_sd is not None or drives:
+            raise ValueError(
+                "scale_prior, designed_scales, current_sd and drives are options of coil_scales=True"
+            )
+        return None
+    if scale_prior is not None:
+        scale_prior = float(scale_prior)
+        if not (_np.isfinite(scale_prior) and scale_prior > 0):
+            raise ValueError(f"scale_prior must be a relative sd > 0 (0.01 is 1 %) or None, got {scale_prior!r}")
+    if current_sd is not None:
+        current_sd = float(current_sd)
+        if not (_np.isfinite(current_sd) and 0 <= current_sd <= 10):
+            raise ValueError(f"current_sd must be a current sd in A from 0 to 10 (e.g. 30e-6), got {current_sd!r}")
+    drives = [] if drives is None else [_path(p) for p in drives]
+    if drives and current_sd is None:
+        raise ValueError("drives refer current_sd to each excitation: give current_sd (A) with them")
+    return (scale_prior, str(designed_scales), current_sd, drives)
+
+
 def _excitations_arg(excitations, model):
     if excitations is None:
         return None
@@ -832,6 +938,11 @@ def calibrate(
     final_fit="auto",
     designed_tilt="off",
     tilt_gain=False,
+    coil_scales=False,
+    scale_prior=0.01,
+    designed_scales="per-excitation",
+    current_sd=None,
+    drives=None,
     verbose=None,
 ):
     """Estimate gain, position and orientation of every channel, as ``coilcal calibrate``.
@@ -889,6 +1000,22 @@ def calibrate(
         (cross-axis projection error); ``"auto"`` only where an F-test says the sessions differ.
     tilt_gain : bool
         As ``--tilt-gain``: the tilt also changes the gain along the axis (3 parameters, not 2).
+    coil_scales : bool
+        As ``--coil-scales``: estimate one scale of each coil's current per session (the
+        ``sessions`` of a :class:`Channels` table; one session without it) jointly over the array;
+        the result's ``coil_scales`` holds them (the CLI's scales.tsv).
+    scale_prior : float | None
+        As ``--scale-prior``: relative sd of the Gaussian prior on log s (0.01 is 1 %); None: no
+        prior.
+    designed_scales : "per-excitation" | "per-coil" | "held"
+        As ``--designed-scales``: the scales of the designed excitations' currents, one per coil in
+        each designed excitation and session, one per coil and session, or none.
+    current_sd : float | None
+        As ``--current-sd``: the sd (A) of a realised coil current about its set value (e.g. a DAC's
+        LSB / sqrt(12)), at least 0 and at most 10 A; None: not known.
+    drives : list of path-like | None
+        As ``--drives``: the recordings (``.npy`` or their ``.json`` sidecar) the responses came
+        from, whose drive amplitudes refer ``current_sd`` to each excitation; needs ``current_sd``.
     verbose : bool | str | int | None
         Control verbosity of the logging output. If None, use the ``coilcal`` logger's level.
 
@@ -925,8 +1052,12 @@ def calibrate(
                 f"{len(model.coils)} coils)"
             )
     sd = None if responses_sd is None else _f2(responses_sd, "responses_sd")
+    scales = _scale_args(coil_scales, scale_prior, designed_scales, current_sd, drives)
     info = None
+    sessions = None
     if isinstance(sensors, Channels):
+        if sensors.sessions is not None:
+            sessions = [None if x is None else str(x) for x in sensors.sessions]
         if nominal is not None or bad is not None:
             raise ValueError("nominal and bad come from the Channels table; do not give them too")
         info = _channels_args(sensors)
@@ -945,10 +1076,18 @@ def calibrate(
             out = _coilcal.calibrate(
                 model._m, names, columns, values, sd, exc, info, bool(joint), stage == "first-order",
                 bool(keep_all_excitations), int(max_excluded), max_model_nrmse,
-                str(final_fit), str(designed_tilt), bool(tilt_gain),
+                str(final_fit), str(designed_tilt), bool(tilt_gain), scales, sessions,
             )
-        for w in out.pop("warnings"):
+        for w in out.pop("warnings") + out.pop("drive_warnings"):
             _logger.warning(f"warning: {w}")
+        scale_table = out.pop("coil_scales")
+        if scale_table is not None:
+            out["coil_scales"], out["coil_scales_report"] = scale_table
+            dev = _np.abs(out["coil_scales"]["scale"] - 1)
+            _logger.info(
+                f"    coil scales: {len(dev)} over {len(out['coil_scales_report']['sessions'])} session(s), "
+                f"largest |s - 1| {dev.max(initial=0) * 100:.3f} %"
+            )
         for name, score in out.pop("excluded"):
             _logger.warning(
                 f"warning: excitation {name} looks broken and was left out (the others predict its "
@@ -1020,7 +1159,9 @@ def export_fil(root, calibration, *, units="m", fiducials=None, channels=None, v
         ``positions``, ``channels``, ``coordsystem`` (paths written or None), ``written`` (channels),
         ``nominal`` (failed channels written with their nominal geometry),
         ``marked_bad`` (name, why), ``marked_good`` (names), ``changed`` (name, status before, status
-        now), ``renamed`` (ours, theirs), ``unmatched`` (ours left out).
+        now), ``renamed`` (ours, theirs), ``unmatched`` (ours left out), ``warnings`` (kind, message)
+        of the export job (``coilcal::jobs::export``, the same as ``coilcal export --fil``), kinds
+        ``"renamed"``, ``"not-in-recording"``, ``"no-channels-table"``, ``"bad-without-position"``.
     """
     if isinstance(fiducials, dict):
         fiducials = [fiducials[k] for k in ("nas", "lpa", "rpa")]
@@ -1032,14 +1173,9 @@ def export_fil(root, calibration, *, units="m", fiducials=None, channels=None, v
                 raise TypeError("channels must be a coilcal.Channels (read_channels) with the nominal geometry")
             nominal = _channels_args(channels)
         r = _coilcal.export_fil(_path(root), calibration, units, fid, nominal)
-        _log_matching(r)
+        _log_warnings(r, notes=("bad-without-position",))
         if r["nominal"]:
             _logger.info(f"    failed channels written with their nominal geometry: {', '.join(r['nominal'])}")
-        elif r["marked_bad"] and channels is None:
-            _logger.info(
-                "    bad channels have no position in the positions file (MNE gives them NaN locations): pass "
-                "channels=coilcal.read_channels(...) to write their nominal geometry"
-            )
         for name, why in r["marked_bad"]:
             _logger.info(f"    {name}: status bad ({why})")
         for name, before, now in r["changed"]:
@@ -1050,17 +1186,13 @@ def export_fil(root, calibration, *, units="m", fiducials=None, channels=None, v
     return r
 
 
-def _log_matching(r):
-    if r["renamed"]:
-        _logger.warning(
-            f"warning: {len(r['renamed'])} channels matched by the OPM suffix conventions: "
-            + _name_list(f"{a} -> {b}" for a, b in r["renamed"])
-        )
-    if r["unmatched"]:
-        _logger.warning(
-            f"warning: {len(r['unmatched'])} calibrated channels are not in the recording and were left "
-            "out: " + ", ".join(r["unmatched"])
-        )
+def _log_warnings(r, notes=()):
+    """Log the export job's warnings (kind, message): as warnings, those of ``notes`` as info."""
+    for kind, text in r["warnings"]:
+        if kind in notes:
+            _logger.info(f"    {text}")
+        else:
+            _logger.warning(f"warning: {text}")
 
 
 def write_fine_calibration(fname, calibration, nominal_gain, info=None, *, allow_large_factors=False, verbose=None):
@@ -1096,7 +1228,9 @@ def write_fine_calibration(fname, calibration, nominal_gain, info=None, *, allow
     -------
     report : dict
         ``written``, ``cad`` (name, why: written with the recording's values), ``renamed``,
-        ``unmatched``, ``large`` (name, factor: outside 0.5 to 2, written as allowed).
+        ``unmatched``, ``large`` (name, factor: outside 0.5 to 2, written as allowed), ``warnings``
+        (kind, message) of the export job (the same as ``coilcal export --fine-cal``), kinds
+        ``"large-factors-written"``, ``"renamed"``, ``"not-in-recording"``, ``"calibrated-only"``.
     """
     rec = None
     if info is not None:
@@ -1107,25 +1241,10 @@ def write_fine_calibration(fname, calibration, nominal_gain, info=None, *, allow
         locs = _np.array([info["chs"][p]["loc"][:12] for p in picks], float).reshape(len(picks), 12)
         rec = (names, locs)
     with _use_log_level(verbose):
-        try:
-            r = _coilcal.write_fine_calibration(
-                _path(fname), calibration, float(nominal_gain), rec, bool(allow_large_factors)
-            )
-        except ValueError as e:
-            if "no nominal geometry" not in str(e):
-                raise
-            text = str(e).split(": give a channels table")[0]
-            raise ValueError(
-                f"{text}: give them a position in the info first, e.g. with "
-                "coilcal.mne.apply_calibration_to_raw(raw, calibration, nominal_gain, "
-                "channels=coilcal.read_channels('channels.tsv'))"
-            ) from None
-        _log_matching(r)
-        if r["large"]:
-            _logger.warning(
-                f"warning: {len(r['large'])} factors outside 0.5 to 2 written as allow_large_factors=True asks: "
-                + ", ".join(f"{n} ({f:.6f})" for n, f in r["large"])
-            )
+        r = _coilcal.write_fine_calibration(
+            _path(fname), calibration, float(nominal_gain), rec, bool(allow_large_factors)
+        )
+        _log_warnings(r, notes=("calibrated-only",))
         if r["cad"]:
             _logger.warning(
                 f"warning: {len(r['cad'])} channels written with the recording's own geometry and factor 1: "

@@ -56,11 +56,13 @@ class Model:
     coefficients: F64
     nrmse: F64
     cv_nrmse: Optional[F64]
+    refinement: Optional[dict[str, Any]]
+    def __init__(self, _inner: Any, refinement: Optional[dict[str, Any]] = ...) -> None: ...
     def field(self, points: ArrayLike, currents: Optional[ArrayLike] = ...) -> F64: ...
     def basis(self, points: ArrayLike) -> F64: ...
     def save(self, fname: _Path) -> None: ...
     def to_json(self) -> str: ...
-    def __reduce__(self) -> tuple[Callable[[str], Model], tuple[str]]: ...
+    def __reduce__(self) -> tuple[Callable[..., Model], tuple[str, Optional[dict[str, Any]]]]: ...
 
 @dataclass
 class CalibrationChannel:
@@ -89,11 +91,14 @@ class Calibration:
     status: list[str]
     messages: list[Optional[str]]
     fit: Optional[dict[str, Any]]
+    coil_scales: Optional[dict[str, Any]]
+    coil_scales_report: Optional[dict[str, Any]]
     def __init__(
         self, channels: Sequence[str], sensors: Sequence[str], positions: ArrayLike, orientations: ArrayLike,
         gains: ArrayLike, sd_pos: ArrayLike, sd_angle: ArrayLike, sd_gain: ArrayLike, rel_residual: ArrayLike,
         status: Sequence[str], messages: Optional[Sequence[Optional[str]]] = ...,
-        fit: Optional[dict[str, Any]] = ...,
+        fit: Optional[dict[str, Any]] = ..., coil_scales: Optional[dict[str, Any]] = ...,
+        coil_scales_report: Optional[dict[str, Any]] = ...,
     ) -> None: ...
     @property
     def ok(self) -> NDArray[np.bool_]: ...
@@ -159,6 +164,8 @@ def fit_model(
     positions: Union[ArrayLike, Mapping], directions: Optional[ArrayLike] = ..., values: Optional[ArrayLike] = ...,
     lmax: int = ..., origin: Optional[ArrayLike] = ..., placements: Optional[Sequence[str]] = ..., *,
     coils: Optional[Sequence[str]] = ..., max_model_nrmse: Optional[float] = ..., check_units: bool = ...,
+    refine_placements: bool = ..., pose_prior: tuple[float, float] = ..., reference_placement: Optional[str] = ...,
+    refine_sensor: bool = ..., sensor_prior: tuple[float, float, float] = ...,
     verbose: _Verbose = ...,
 ) -> Model: ...
 def self_calibrate(
@@ -198,7 +205,9 @@ def calibrate(
     joint: bool = ..., responses_sd: Optional[ArrayLike] = ..., *, channels: Optional[Sequence[str]] = ...,
     excitation_names: Optional[Sequence[str]] = ..., bad: Optional[Sequence[bool]] = ..., stage: str = ...,
     keep_all_excitations: bool = ..., max_excluded: int = ..., max_model_nrmse: Optional[float] = ...,
-    final_fit: str = ..., designed_tilt: str = ..., tilt_gain: bool = ..., verbose: _Verbose = ...,
+    final_fit: str = ..., designed_tilt: str = ..., tilt_gain: bool = ..., coil_scales: bool = ...,
+    scale_prior: Optional[float] = ..., designed_scales: str = ..., current_sd: Optional[float] = ...,
+    drives: Optional[Sequence[_Path]] = ..., verbose: _Verbose = ...,
 ) -> Calibration: ...
 def lockin(
     data: ArrayLike, sfreq: float, schedule: Sequence[dict], channels: Optional[Sequence[str]] = ..., *,

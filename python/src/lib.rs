@@ -90,6 +90,15 @@ pub(crate) fn job_err(e: Error) -> PyErr {
         Error::Refused(Refused::NoiseNotPositive { given }) => PyValueError::new_err(format!(
             "noise must be a positive field noise in T, got {given}"
         )),
+        Error::Refused(Refused::CurrentSdWithoutPrior) => PyValueError::new_err(
+            "current_sd sizes the prior of the coil scales, and scale_prior=None turns the prior off: give a \
+             scale_prior (e.g. 0.01) or leave current_sd out",
+        ),
+        Error::Refused(Refused::CurrentSdWithHeldScales) => PyValueError::new_err(
+            "current_sd without drives sizes the prior of the designed currents' scales, and \
+             designed_scales=\"held\" estimates none: use \"per-excitation\" or \"per-coil\", give the \
+             recordings' drives (then the single coils' drives get it), or leave current_sd out",
+        ),
         Error::Refused(r) => match refused_words(r) {
             Some(text) => PyValueError::new_err(text),
             None => lib_err(e),
@@ -374,10 +383,10 @@ pub(crate) fn mapping_from(
 }
 
 #[pyfunction]
-#[pyo3(signature = (positions, directions, values, coils, lmax, origin=None, placements=None, max_model_nrmse=None, check_units=true))]
+#[pyo3(signature = (positions, directions, values, coils, lmax, origin=None, placements=None, max_model_nrmse=None, check_units=true, refine=None))]
 #[allow(clippy::too_many_arguments)]
-fn fit_model(
-    py: Python<'_>,
+fn fit_model<'py>(
+    py: Python<'py>,
     positions: PyReadonlyArray2<'_, f64>,
     directions: PyReadonlyArray2<'_, f64>,
     values: PyReadonlyArray2<'_, f64>,
@@ -387,7 +396,8 @@ fn fit_model(
     placements: Option<Vec<String>>,
     max_model_nrmse: Option<f64>,
     check_units: bool,
-) -> PyResult<PyModel> {
+    refine: Option<RefineArgs>,
+) -> PyResult<(PyModel, Option<Bound<'py, PyDict>>)> {
     let mapping = mapping_from(
         &positions.as_array(),
         &directions.as_array(),
@@ -403,6 +413,18 @@ fn fit_model(
         lmax: jobs::fit_model::Lmax::Fixed(lmax),
         origin: origin.map(|o| Vec3::new(o[0], o[1], o[2])),
         check_units,
+        refine: refine.map(|(prior_position, prior_angle, reference, sensor)| {
+            jobs::fit_model::RefineOptions {
+                prior_position,
+                prior_angle,
+                reference,
+                sensor: sensor.map(|(position, angle, gain)| model::refine::SensorPrior {
+                    position,
+                    angle,
+                    gain,
+                }),
+            }
+        }),
         ..Default::default()
     };
     let fitted = py
@@ -411,10 +433,83 @@ fn fit_model(
     if let Some(max) = max_model_nrmse {
         jobs::fit_model::judge(&fitted, max).map_err(job_err)?;
     }
-    Ok(PyModel {
-        model: fitted.model,
-        file: fitted.file,
-    })
+    let refinement = fitted
+        .refinement
+        .as_ref()
+        .map(|r| refinement_dict(py, r))
+        .transpose()?;
+    Ok((
+        PyModel {
+            model: fitted.model,
+            file: fitted.file,
+        },
+        refinement,
+    ))
+}
+
+/// The placement refinement's options: prior sd of a placement's translation (m) and rotation
+/// (rad) per axis, the reference placement, and the reference magnetometer's element prior
+/// (position m, angle rad, relative gain).
+type RefineArgs = (f64, f64, Option<String>, Option<(f64, f64, f64)>);
+
+/// A table (header, rows of text as its file holds them) as a dict of columns: the `text` columns
+/// as lists of str, the `counts` as lists of int, the others as float arrays (`n/a`: NaN).
+pub(crate) fn table_dict<'py>(
+    py: Python<'py>,
+    header: &[String],
+    rows: &[Vec<String>],
+    text: &[&str],
+    counts: &[&str],
+) -> PyResult<Bound<'py, PyDict>> {
+    let d = PyDict::new(py);
+    for (k, name) in header.iter().enumerate() {
+        let col: Vec<&str> = rows.iter().map(|r| r[k].as_str()).collect();
+        if text.contains(&name.as_str()) {
+            d.set_item(name, col)?;
+        } else if counts.contains(&name.as_str()) {
+            let n: Vec<usize> = col.iter().map(|v| v.parse().unwrap_or(0)).collect();
+            d.set_item(name, n)?;
+        } else {
+            let v: Vec<f64> = col.iter().map(|v| v.parse().unwrap_or(f64::NAN)).collect();
+            d.set_item(name, array1(py, v))?;
+        }
+    }
+    Ok(d)
+}
+
+/// What `fit-model --refine-placements` reports and writes: placements.tsv's and sensor.tsv's
+/// columns, the fit before and after, the frame's scale sd and the warnings.
+fn refinement_dict<'py>(
+    py: Python<'py>,
+    r: &model::refine::RefineReport,
+) -> PyResult<Bound<'py, PyDict>> {
+    let d = PyDict::new(py);
+    let (header, rows) = model::refine::correction_table(&r.corrections);
+    d.set_item(
+        "placements",
+        table_dict(py, &header, &rows, &["placement"], &["readings"])?,
+    )?;
+    let sensor = match &r.sensor {
+        Some(s) => {
+            let (header, rows) = model::refine::sensor_table(s);
+            Some(table_dict(py, &header, &rows, &[], &["element"])?)
+        }
+        None => None,
+    };
+    d.set_item("sensor", sensor)?;
+    d.set_item("nrmse_before", array1(py, r.nrmse_before.clone()))?;
+    d.set_item("nrmse_after", array1(py, r.nrmse_after.clone()))?;
+    d.set_item("cv_nrmse_before", r.cv_nrmse_before)?;
+    d.set_item("cv_nrmse_after", r.cv_nrmse_after)?;
+    d.set_item("iterations", r.iterations)?;
+    d.set_item("converged", r.converged)?;
+    d.set_item("prior_dominated", r.prior_dominated)?;
+    d.set_item("rms_translation", r.rms_translation)?;
+    d.set_item("rms_rotation", r.rms_rotation)?;
+    d.set_item("scale_sd", r.scale_sd)?;
+    d.set_item("reference", r.reference.clone())?;
+    d.set_item("warnings", r.warnings.clone())?;
+    Ok(d)
 }
 
 #[pyfunction]
@@ -831,7 +926,7 @@ pub(crate) fn excitations_of((names, coils, currents): ExcitationArgs<'_>) -> Ex
 #[pyfunction]
 #[pyo3(name = "calibrate", signature = (model, channels, excitation_names, values, sd=None, excitations=None, info=None,
     joint=true, first_order_only=false, keep_all_excitations=false, max_excluded=3, max_model_nrmse=Some(0.05),
-    final_fit="auto", designed_tilt="off", tilt_gain=false))]
+    final_fit="auto", designed_tilt="off", tilt_gain=false, coil_scales=None, sessions=None))]
 #[allow(clippy::too_many_arguments)]
 fn calibrate_py<'py>(
     py: Python<'py>,
@@ -850,12 +945,40 @@ fn calibrate_py<'py>(
     final_fit: &str,
     designed_tilt: &str,
     tilt_gain: bool,
+    coil_scales: Option<ScaleArgs>,
+    sessions: Option<Vec<Option<String>>>,
 ) -> PyResult<Bound<'py, PyDict>> {
     let final_fit = word::<calibrate::FinalFit>("final_fit", final_fit)?;
+    let coil_scales = coil_scales
+        .map(|(prior, designed, current_sd, drives)| -> PyResult<_> {
+            Ok(jobs::calibrate::ScaleOptions {
+                prior,
+                designed: word("designed_scales", &designed)?,
+                current_sd,
+                drives: drives
+                    .iter()
+                    .map(|p| jobs::calibrate::RecordedDrives::read(p))
+                    .collect::<coilcal::Result<_>>()
+                    .map_err(lib_err)?,
+            })
+        })
+        .transpose()?;
     let designed_tilt = word::<calibrate::DesignedTilt>("designed_tilt", designed_tilt)?;
     let responses = responses_of(channels, excitation_names, values, sd)?;
     let excitations = excitations.map(excitations_of);
-    let info: Option<Vec<ChannelInfo>> = info.map(channel_infos).transpose()?;
+    let mut info: Option<Vec<ChannelInfo>> = info.map(channel_infos).transpose()?;
+    if let (Some(info), Some(sessions)) = (&mut info, sessions) {
+        if sessions.len() != info.len() {
+            return Err(PyValueError::new_err(format!(
+                "channels: one session per channel ({}), got {}",
+                info.len(),
+                sessions.len()
+            )));
+        }
+        for (c, s) in info.iter_mut().zip(sessions) {
+            c.session = s;
+        }
+    }
     let coil_model = CoilModel::from_vsh(model.model.clone(), model.file.clone());
     let input = jobs::calibrate::Input {
         model: &coil_model,
@@ -876,7 +999,7 @@ fn calibrate_py<'py>(
         keep_all_excitations,
         max_excluded,
         max_model_nrmse,
-        coil_scales: None,
+        coil_scales,
     };
     let cal = py
         .detach(|| jobs::calibrate::run(&input, &options))
@@ -928,8 +1051,55 @@ fn calibrate_py<'py>(
         _ => None,
     });
     d.set_item("limit_reached", limit_reached)?;
+    // `--coil-scales`: scales.tsv's columns and what the estimate did; the drives' notes.
+    let scales = match &cal.coil_scales {
+        Some((scales, report)) => {
+            let header = calibrate::scales::CoilScale::HEADER.map(String::from);
+            let rows: Vec<Vec<String>> = scales.iter().map(|s| s.row()).collect();
+            let t = table_dict(
+                py,
+                &header,
+                &rows,
+                &["session", "coil", "excitation"],
+                &["channels"],
+            )?;
+            let r = PyDict::new(py);
+            r.set_item("iterations", report.iterations)?;
+            r.set_item("converged", report.converged)?;
+            r.set_item("cost_start", report.cost_start)?;
+            r.set_item("cost_end", report.cost_end)?;
+            r.set_item("residual_sd", report.residual_sd)?;
+            r.set_item("condition", report.condition)?;
+            let sessions = PyList::empty(py);
+            for s in &report.sessions {
+                sessions.append((s.session.clone(), s.channels, s.sensors, s.gauge_fixed))?;
+            }
+            r.set_item("sessions", sessions)?;
+            Some((t, r))
+        }
+        None => None,
+    };
+    d.set_item("coil_scales", scales)?;
+    let drives: Vec<String> = cal
+        .warnings
+        .iter()
+        .filter(|w| {
+            matches!(
+                w,
+                jobs::calibrate::Warning::DrivesUnused(_)
+                    | jobs::calibrate::Warning::DrivesMissing(_)
+                    | jobs::calibrate::Warning::DrivesUnequal(_)
+            )
+        })
+        .map(|w| w.to_string())
+        .collect();
+    d.set_item("drive_warnings", drives)?;
     Ok(d)
 }
+
+/// `coil_scales`: the prior's relative sd (None: no prior), the designed excitations' scales (a
+/// word), the current sd (A; None: not known), the recordings whose drives size it.
+type ScaleArgs = (Option<f64>, String, Option<f64>, Vec<PathBuf>);
 
 /// For each of ours: (index into theirs, "exact" | "suffix") or None.
 #[pyfunction]
@@ -977,6 +1147,31 @@ fn report_dict<'py>(
     Ok(d)
 }
 
+/// The export job's warnings as (kind, message) pairs, each message in this package's words.
+fn export_warnings(warnings: &[jobs::export::Warning]) -> Vec<(&'static str, String)> {
+    use jobs::export::Warning as W;
+    warnings
+        .iter()
+        .map(|w| {
+            let text = match w {
+                W::BadWithoutPosition { .. } => format!(
+                    "{w}: pass channels=coilcal.read_channels(...) to write their nominal geometry"
+                ),
+                W::LargeFactorsWritten(factors) => format!(
+                    "{} factors outside {} to {} written as allow_large_factors=True asks: {}",
+                    factors.len(),
+                    jobs::export::PLAUSIBLE_FACTORS.0,
+                    jobs::export::PLAUSIBLE_FACTORS.1,
+                    W::factors_text(factors)
+                ),
+                W::CalibratedOnly { .. } => format!("{w}: pass info=raw.info"),
+                _ => w.to_string(),
+            };
+            (w.kind(), text)
+        })
+        .collect()
+}
+
 #[pyfunction]
 #[pyo3(signature = (root, calibration, units="m", fiducials=None, nominal=None))]
 fn export_fil<'py>(
@@ -988,7 +1183,7 @@ fn export_fil<'py>(
     nominal: Option<ChannelInfoArgs<'py>>,
 ) -> PyResult<Bound<'py, PyDict>> {
     let rows = rows_of(calibration)?;
-    let nominal = nominal.map(channel_infos).transpose()?.unwrap_or_default();
+    let nominal = nominal.map(channel_infos).transpose()?;
     let unit = length_unit(units)?;
     let fid = match fiducials {
         None => None,
@@ -1006,10 +1201,17 @@ fn export_fil<'py>(
             })
         }
     };
-    let r = io::Outputs::atomically(|tx| {
-        tx.stage_fil_with_nominal(&root, &rows, unit, fid.as_ref(), &nominal)
-    })
-    .map_err(file_err)?;
+    let input = jobs::export::FilInput {
+        root: &root,
+        calibration: &rows,
+        fiducials: fid.as_ref(),
+        nominal: nominal.as_deref(),
+    };
+    let mut tx = io::Outputs::new();
+    let outcome =
+        jobs::export::fil(&mut tx, &input, &jobs::export::FilOptions { unit }).map_err(lib_err)?;
+    tx.commit().map_err(file_err)?;
+    let r = outcome.report;
     let d = report_dict(py, &r.renamed, &r.unmatched)?;
     d.set_item("positions", r.positions)?;
     d.set_item("channels", r.channels)?;
@@ -1019,6 +1221,7 @@ fn export_fil<'py>(
     d.set_item("marked_good", r.marked_good)?;
     d.set_item("changed", r.changed)?;
     d.set_item("nominal", r.nominal)?;
+    d.set_item("warnings", export_warnings(&outcome.warnings))?;
     Ok(d)
 }
 
@@ -1060,22 +1263,31 @@ fn write_fine_calibration<'py>(
             )
         }
     };
-    let options = export::FineCalOptions {
+    let input = jobs::export::FineCalInput {
+        calibration: &rows,
+        nominal_gain,
+        recording: rec.as_deref(),
+    };
+    let options = jobs::export::FineCalOptions {
         allow_large_factors,
     };
-    let r =
-        export::fine_calibration(&rows, nominal_gain, rec.as_deref(), options).map_err(|e| {
-            if matches!(e, export::FineCalError::LargeFactors { .. }) {
-                PyValueError::new_err(format!(
-                    "{e}\n  hint: if these factors are right, pass allow_large_factors=True"
-                ))
-            } else {
-                lib_err(e.into())
-            }
-        })?;
-    io::Outputs::atomically(|tx| tx.stage_fine_calibration(&path, &r.entries)).map_err(file_err)?;
+    let outcome = jobs::export::fine_calibration(&input, &options).map_err(|e| match e {
+        export::FineCalError::LargeFactors { .. } => PyValueError::new_err(format!(
+            "{e}\n  hint: if these factors are right, pass allow_large_factors=True"
+        )),
+        export::FineCalError::NoGeometry { .. } => PyValueError::new_err(format!(
+            "{e}: give them a position in the info first, e.g. with \
+             coilcal.mne.apply_calibration_to_raw(raw, calibration, nominal_gain, \
+             channels=coilcal.read_channels('channels.tsv'))"
+        )),
+        e => lib_err(e.into()),
+    })?;
+    let mut tx = io::Outputs::new();
+    outcome.stage(&mut tx, &path).map_err(lib_err)?;
+    tx.commit().map_err(file_err)?;
+    let r = &outcome.report;
     let d = report_dict(py, &r.renamed, &r.unmatched)?;
-    d.set_item("cad", r.cad)?;
+    d.set_item("cad", r.cad.clone())?;
     d.set_item(
         "large",
         r.large
@@ -1084,6 +1296,7 @@ fn write_fine_calibration<'py>(
             .collect::<Vec<_>>(),
     )?;
     d.set_item("written", r.entries.len())?;
+    d.set_item("warnings", export_warnings(&outcome.warnings))?;
     Ok(d)
 }
 
