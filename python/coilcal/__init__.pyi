@@ -204,7 +204,8 @@ def lockin(
     data: ArrayLike, sfreq: float, schedule: Sequence[dict], channels: Optional[Sequence[str]] = ..., *,
     line_frequency: Optional[float] = ..., harmonics: int = ..., slope: bool = ...,
     allow_line_collision: bool = ..., min_correlation: Optional[float] = ..., amplitude_slope: str = ...,
-    verbose: _Verbose = ...,
+    max_phase_spread: float = ..., frequency_response: bool = ..., latency: float = ...,
+    reference_frequency: float = ..., verbose: _Verbose = ...,
 ) -> Responses: ...
 def localize(
     calibration: Union[Calibration, Channels], data: ArrayLike, sources: Optional[Sequence[str]] = ..., *,

@@ -72,6 +72,8 @@ def lockin(
     data: F64, sfreq: float, channels: list[str], schedule: list[tuple[str, float, float, float, float, float]],
     line_frequency: Optional[float] = 50.0, harmonics: int = 3, slope: bool = True,
     allow_line_collision: bool = False, min_correlation: Optional[float] = None, amplitude_slope: str = "auto",
+    max_phase_spread: float = 2.0, frequency_response: bool = True, latency: float = 0.0,
+    reference_frequency: float = 0.0,
 ) -> dict[str, Any]: ...
 def read_recording(path: _Path) -> dict[str, Any]: ...
 def design_currents(

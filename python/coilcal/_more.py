@@ -49,13 +49,19 @@ def lockin(
     allow_line_collision=False,
     min_correlation=None,
     amplitude_slope="auto",
+    max_phase_spread=2.0,
+    frequency_response=True,
+    latency=0.0,
+    reference_frequency=0.0,
     verbose=None,
 ):
     """Response amplitudes from a raw recording by least-squares lock-in detection, as ``coilcal lockin``.
 
     Over each drive's window, fits sin and cos at the drive frequency (and any drive on at the same
-    time), an offset, a linear drift and mains harmonics, and returns the in-phase amplitude divided by
-    the drive amplitude.
+    time), an offset, a linear drift and mains harmonics. Each response is the amplitude read on the
+    channel's own phase at the drive frequency (common to the coils driven there), divided by the
+    drive amplitude, and, for a channel that lags its drives, divided by its fitted first-order
+    response |H(f)| (read at ``reference_frequency``, DC by default).
 
     Parameters
     ----------
@@ -84,6 +90,18 @@ def lockin(
         When each drive's amplitude slope is fitted, so that a response that changes across the
         window (a moving array) does not leak into the other drives (the response is then the one
         at the window's centre): ``"auto"`` in windows where several drives are on together only.
+    max_phase_spread : float
+        A channel whose coils at one drive frequency see it at phases more than this far apart (RMS,
+        degrees) and significantly so has its responses there set to NaN (a cross-axis projection
+        error).
+    frequency_response : bool
+        Fit each channel's first-order response (cut-off) to its phases and divide |H(f)| out; False
+        keeps the responses at each drive's own frequency.
+    latency : float
+        The acquisition chain's latency (s), common to every channel, with which the phases are read;
+        from 0 to 1.
+    reference_frequency : float
+        The frequency (Hz) at which the responses are given; 0 is DC.
     verbose : bool | str | int | None
         Control verbosity of the logging output.
 
@@ -91,8 +109,11 @@ def lockin(
     -------
     responses : Responses
         Amplitudes (V/A for single coils) with their standard errors in ``sd``; the fit's
-        ``quadrature``, ``correlation``, ``phase_lag`` and ``residual_rms`` (channels x excitations)
-        are attributes of it too.
+        ``in_phase``, ``quadrature``, ``correlation``, ``phase_lag`` and ``residual_rms`` (channels x
+        excitations) are attributes of it too, and so are ``phases`` (per channel and drive
+        frequency, the columns of ``NAME_phase.tsv``), ``frequency_response`` (per channel, the
+        columns of ``NAME_frequency_response.tsv``, cut-off in Hz, NaN for an instant sensor) and
+        ``inconsistent_phase`` ((channel, frequency) pairs set to NaN).
     """
     from . import Responses
 
@@ -110,13 +131,15 @@ def lockin(
         with _step(f"Lock-in of {data.shape[0]} channels, {len(sched)} excitations"):
             r = _coilcal.lockin(data, float(sfreq), [str(c) for c in channels], sched,
                                 line_frequency, int(harmonics), bool(slope), bool(allow_line_collision),
-                                min_correlation, str(amplitude_slope))
+                                min_correlation, str(amplitude_slope), float(max_phase_spread),
+                                bool(frequency_response), float(latency), float(reference_frequency))
         for w in r["warnings"]:
             logger.warning(f"warning: {w}")
         if r["low_correlation"]:
             logger.warning(f"warning: {len(r['low_correlation'])} responses below min_correlation set to NaN")
     out = Responses(channels=r["channels"], excitations=r["excitations"], values=r["values"], sd=r["sd"])
-    for k in ("quadrature", "correlation", "phase_lag", "residual_rms"):
+    for k in ("in_phase", "quadrature", "correlation", "phase_lag", "residual_rms", "phases",
+              "frequency_response", "inconsistent_phase"):
         setattr(out, k, r[k])
     return out
 

@@ -65,8 +65,65 @@ pub(crate) fn recording_of(
     Ok(rec)
 }
 
+/// Per channel and drive frequency, the channel's phase (`NAME_phase.tsv`'s columns, the phase
+/// and its sd in degrees).
+fn phase_dict<'py>(py: Python<'py>, r: &lockin::LockinResult) -> PyResult<Bound<'py, PyDict>> {
+    let p = &r.phases;
+    let d = PyDict::new(py);
+    let col =
+        |f: &dyn Fn(&lockin::ChannelPhase) -> f64| numpy::PyArray1::from_iter(py, p.iter().map(f));
+    d.set_item(
+        "channel",
+        p.iter()
+            .map(|x| r.responses.channels[x.channel].clone())
+            .collect::<Vec<_>>(),
+    )?;
+    d.set_item("frequency", col(&|x| x.frequency))?;
+    d.set_item("phase_deg", col(&|x| x.phase.to_degrees()))?;
+    d.set_item("phase_sd_deg", col(&|x| x.sd.to_degrees()))?;
+    d.set_item("excitations", col(&|x| x.excitations.len() as f64))?;
+    d.set_item(
+        "projected",
+        p.iter().map(|x| x.projected).collect::<Vec<_>>(),
+    )?;
+    d.set_item("chi2", col(&|x| x.chi2))?;
+    Ok(d)
+}
+
+/// Per channel, its first-order response (`NAME_frequency_response.tsv`'s columns; NaN where the
+/// table says `n/a`).
+fn response_dict<'py>(
+    py: Python<'py>,
+    fitted: &[lockin::FrequencyResponse],
+) -> PyResult<Bound<'py, PyDict>> {
+    let d = PyDict::new(py);
+    let col = |f: &dyn Fn(&lockin::FrequencyResponse) -> f64| {
+        numpy::PyArray1::from_iter(
+            py,
+            fitted.iter().map(|x| {
+                let v = f(x);
+                if v.is_finite() {
+                    v
+                } else {
+                    f64::NAN
+                }
+            }),
+        )
+    };
+    d.set_item("cutoff", col(&|x| x.cutoff))?;
+    d.set_item("cutoff_sd", col(&|x| x.cutoff_sd))?;
+    d.set_item("latency", col(&|x| x.latency))?;
+    d.set_item("frequencies", col(&|x| x.frequencies.len() as f64))?;
+    d.set_item("chi2", col(&|x| x.chi2))?;
+    d.set_item(
+        "corrected",
+        fitted.iter().map(|x| x.corrected).collect::<Vec<_>>(),
+    )?;
+    Ok(d)
+}
+
 #[pyfunction]
-#[pyo3(name = "lockin", signature = (data, sfreq, channels, schedule, line_frequency=Some(50.0), harmonics=3, slope=true, allow_line_collision=false, min_correlation=None, amplitude_slope="auto"))]
+#[pyo3(name = "lockin", signature = (data, sfreq, channels, schedule, line_frequency=Some(50.0), harmonics=3, slope=true, allow_line_collision=false, min_correlation=None, amplitude_slope="auto", max_phase_spread=2.0, frequency_response=true, latency=0.0, reference_frequency=0.0))]
 #[allow(clippy::too_many_arguments)]
 fn lockin_py<'py>(
     py: Python<'py>,
@@ -80,6 +137,10 @@ fn lockin_py<'py>(
     allow_line_collision: bool,
     min_correlation: Option<f64>,
     amplitude_slope: &str,
+    max_phase_spread: f64,
+    frequency_response: bool,
+    latency: f64,
+    reference_frequency: f64,
 ) -> PyResult<Bound<'py, PyDict>> {
     let amplitude_slope = word::<AmplitudeSlope>("amplitude_slope", amplitude_slope)?;
     let rec = recording_of(data, sfreq, channels, schedule)?;
@@ -90,6 +151,10 @@ fn lockin_py<'py>(
         amplitude_slope,
         allow_line_collision,
         min_correlation,
+        max_phase_spread: max_phase_spread.to_radians(),
+        frequency_response,
+        latency,
+        reference_frequency,
     };
     let input = jobs::lockin::Input { recording: &rec };
     let out = py
@@ -98,6 +163,33 @@ fn lockin_py<'py>(
             // Only this function has the keyword that accepts the collision.
             coilcal::Error::Refused(r @ coilcal::Refused::LineCollision { .. }) => {
                 PyValueError::new_err(format!("{r} (allow_line_collision=True)"))
+            }
+            coilcal::Error::Refused(coilcal::Refused::ResponseOptionRange {
+                option,
+                range,
+                given,
+            }) => {
+                let keyword = if option.starts_with("latency") {
+                    "latency"
+                } else if option.starts_with("reference") {
+                    "reference_frequency"
+                } else {
+                    "max_phase_spread"
+                };
+                let given = if keyword == "max_phase_spread" {
+                    given.to_degrees()
+                } else {
+                    given
+                };
+                let range = if keyword == "max_phase_spread" {
+                    "above 0 and at most 90 (degrees)"
+                } else {
+                    range
+                };
+                PyValueError::new_err(format!(
+                    "{keyword} must be {range}, got {}",
+                    coilcal::num::fmt_num(given)
+                ))
             }
             e => job_err(e),
         })?;
@@ -131,6 +223,19 @@ fn lockin_py<'py>(
     d.set_item("phase_lag", corr(&|x| x.phase_lag))?;
     d.set_item("residual_rms", corr(&|x| x.residual_rms))?;
     d.set_item("low_correlation", low)?;
+    d.set_item("in_phase", none_to_nan(py, &r.in_phase.values, n))?;
+    d.set_item("phases", phase_dict(py, r)?)?;
+    d.set_item(
+        "frequency_response",
+        response_dict(py, &out.frequency_response)?,
+    )?;
+    d.set_item(
+        "inconsistent_phase",
+        out.inconsistent_phase
+            .iter()
+            .map(|&(c, f)| (r.responses.channels[c].clone(), f))
+            .collect::<Vec<_>>(),
+    )?;
     d.set_item("warnings", warnings)?;
     d.set_item("channels", r.responses.channels.clone())?;
     d.set_item("excitations", r.responses.excitations.clone())?;

@@ -12,6 +12,7 @@ mod final_fit_cli;
 mod geometry_cli;
 mod layers;
 mod localize_compare;
+mod lockin_response_cli;
 mod refine_cli;
 mod reliability;
 mod selfcal_cli;

@@ -429,6 +429,17 @@ pub enum Refused {
         /// The limit given.
         given: f64,
     },
+
+    /// An option of the lock-in's frequency response out of its range.
+    #[error("the {option} must be {range}, got {}", crate::num::fmt_num(*given))]
+    ResponseOptionRange {
+        /// The option, in words ("latency of the acquisition chain (s)").
+        option: &'static str,
+        /// What it may be ("from 0 to 1 s").
+        range: &'static str,
+        /// The value given.
+        given: f64,
+    },
 }
 
 /// What a drive that is not on for the whole time the drives are on leaves to track: the words of

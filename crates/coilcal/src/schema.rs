@@ -191,3 +191,27 @@ pub const BASIS_COLUMNS: [&str; 8] = ["x", "y", "z", "l", "m", "Bx", "By", "Bz"]
 pub fn header(columns: &[&str]) -> Vec<String> {
     columns.iter().map(|c| c.to_string()).collect()
 }
+
+/// `NAME_phase.tsv`, each channel's phase per drive frequency, from `lockin` (FORMATS.md,
+/// "`NAME_phase.tsv`").
+pub const PHASE_COLUMNS: [&str; 7] = [
+    "channel",
+    "frequency",
+    "phase_deg",
+    "phase_sd_deg",
+    "excitations",
+    "projected",
+    "chi2",
+];
+
+/// `NAME_frequency_response.tsv`, each channel's first-order response, from `lockin` (FORMATS.md,
+/// "`NAME_frequency_response.tsv`").
+pub const FREQUENCY_RESPONSE_COLUMNS: [&str; 7] = [
+    "channel",
+    "cutoff",
+    "cutoff_sd",
+    "latency",
+    "frequencies",
+    "chi2",
+    "corrected",
+];

@@ -230,3 +230,260 @@ fn instant_sensors_keep_their_in_phase_responses_exactly() {
         assert!(worst < 0.1, "{worst}");
     }
 }
+
+/// The lock-in job on one recording of `lab`'s OPMs with each coil alone at one of 20, 35, 47, 70
+/// and 95 Hz (session 3's drives): the job's outcome, the truth κ (DC) per channel and excitation,
+/// and the channels' true responses.
+fn many_frequencies(
+    lab: &PaperLab,
+    options: &coilcal::jobs::lockin::Options,
+) -> (coilcal::jobs::lockin::Outcome, Synthesized) {
+    use coilcal::sim::recording::synthesize;
+    let freqs = [20.0, 35.0, 47.0, 70.0, 95.0];
+    let mut drives = lab.sequential_drives(None, 3).unwrap();
+    for (k, d) in drives.iter_mut().enumerate() {
+        d.drive.frequency = freqs[k % freqs.len()];
+    }
+    let rc = &lab.config.recording;
+    let fs = rc.sampling_frequency;
+    let n = (drives.last().unwrap().drive.stop * fs).round() as usize;
+    let noise = rc.noise(lab.config.opm.noise);
+    let s = synthesize(lab, &lab.opm, &drives, n, fs, &noise, None, 11, 77).unwrap();
+    let input = coilcal::jobs::lockin::Input {
+        recording: &s.recording,
+    };
+    (coilcal::jobs::lockin::run(&input, options).unwrap(), s)
+}
+
+/// RMS over the strong responses of (response − κ)/sd, κ the DC truth.
+fn dc_error_in_sd(out: &coilcal::jobs::lockin::Outcome, s: &Synthesized) -> (f64, usize) {
+    let r = &out.result.responses;
+    let (mut z2, mut n) = (0.0, 0);
+    for (c, row) in s.responses.iter().enumerate() {
+        for (e, kappa) in row.iter().enumerate() {
+            let sd = r.sd.as_ref().unwrap()[c][e].unwrap();
+            if kappa.abs() < 50.0 * sd {
+                continue;
+            }
+            z2 += ((r.values[c][e].unwrap() - kappa) / sd).powi(2);
+            n += 1;
+        }
+    }
+    ((z2 / n as f64).sqrt(), n)
+}
+
+#[test]
+fn the_lockin_job_reads_lagging_sensors_at_dc_within_the_noise() {
+    let options = coilcal::jobs::lockin::Options::default();
+    for seed in [2022, 2023] {
+        let lab = lagging_lab(seed);
+        let (out, s) = many_frequencies(&lab, &options);
+        assert!(out.warnings.is_empty(), "{:?}", out.warnings);
+        let (z, n) = dc_error_in_sd(&out, &s);
+        eprintln!("seed {seed}: DC responses' RMS error {z:.3} sd over {n}");
+        assert!(n > 300, "{n}");
+        assert!(z < 1.1, "RMS error {z} sd");
+        // Every channel lags, and its cut-off is fitted.
+        for r in &out.frequency_response {
+            let truth = s.sensors[r.channel].cutoff;
+            assert!(r.corrected, "{}", r.channel);
+            assert!(
+                ((r.cutoff - truth) / r.cutoff_sd).abs() < 5.0,
+                "channel {}: cut-off {} ± {} against {truth}",
+                r.channel,
+                r.cutoff,
+                r.cutoff_sd
+            );
+        }
+        // Without the correction the responses are those at each drive's frequency: many sd off.
+        let raw = coilcal::jobs::lockin::Options {
+            frequency_response: false,
+            ..Default::default()
+        };
+        let (out, s) = many_frequencies(&lab, &raw);
+        assert!(out.frequency_response.is_empty());
+        assert!(dc_error_in_sd(&out, &s).0 > 20.0);
+    }
+}
+
+#[test]
+fn the_cut_off_of_every_channel_is_within_five_percent_on_multiplexed_drives() {
+    let lab = lagging_lab(2025);
+    let mux = lab.multiplexed_recording().unwrap();
+    let f: Vec<f64> = mux
+        .recording
+        .excitations
+        .iter()
+        .map(|d| d.frequency)
+        .collect();
+    let span = f.iter().cloned().fold(0.0, f64::max) / f.iter().cloned().fold(f64::MAX, f64::min);
+    assert!(span >= 3.0, "{span}");
+    let input = coilcal::jobs::lockin::Input {
+        recording: &mux.recording,
+    };
+    let out = coilcal::jobs::lockin::run(&input, &Default::default()).unwrap();
+    let mut worst = 0.0f64;
+    let mut z2 = 0.0;
+    for r in &out.frequency_response {
+        let truth = mux.sensors[r.channel].cutoff;
+        worst = worst.max((r.cutoff / truth - 1.0).abs());
+        z2 += ((r.cutoff - truth) / r.cutoff_sd).powi(2);
+    }
+    let z = (z2 / out.frequency_response.len() as f64).sqrt();
+    eprintln!("worst cut-off error {:.2} %, RMS {z:.2} sd", 100.0 * worst);
+    assert!(worst < 0.05, "worst cut-off error {worst}");
+    assert!((0.6..1.5).contains(&z), "cut-off error / sd {z}");
+}
+
+#[test]
+fn instant_sensors_keep_every_response_through_the_job() {
+    let lab = PaperLab::new(&PaperConfig::default()).unwrap();
+    for (name, s) in lab.opm_recordings(None).unwrap() {
+        let input = coilcal::jobs::lockin::Input {
+            recording: &s.recording,
+        };
+        let out = coilcal::jobs::lockin::run(&input, &Default::default()).unwrap();
+        assert_eq!(out.result.responses, out.result.in_phase, "{name}");
+        assert!(out.frequency_response.iter().all(|r| !r.corrected));
+        assert!(out.warnings.is_empty(), "{name}: {:?}", out.warnings);
+    }
+}
+
+#[test]
+fn a_channel_that_reads_one_coil_at_another_phase_is_flagged_and_the_rest_are_not() {
+    // Every coil at the paper's 20 Hz on lagging sensors: one phase per channel.
+    let lab = lagging_lab(2026);
+    let (_, mut s) = lab.opm_recordings(None).unwrap().remove(0);
+    let input = coilcal::jobs::lockin::Input {
+        recording: &s.recording,
+    };
+    let clean = coilcal::jobs::lockin::run(&input, &Default::default()).unwrap();
+    assert!(clean.inconsistent_phase.is_empty());
+    assert!(
+        clean
+            .warnings
+            .iter()
+            .all(|w| matches!(w, coilcal::jobs::lockin::Warning::OneFrequency { .. })),
+        "{:?}",
+        clean.warnings
+    );
+    // Channel 5 reads coil 2 with a term in quadrature, 30 % of its response (a cross-axis term
+    // through another response).
+    let (c, e) = (5, 2);
+    let d = s.recording.excitations[e].clone();
+    let fs = s.recording.sampling_frequency;
+    let size = 0.3 * s.responses[c][e] * d.amplitude;
+    for k in (d.start * fs).ceil() as usize..(d.stop * fs).floor() as usize {
+        let t = k as f64 / fs;
+        s.recording.data[(c, k)] +=
+            size * (std::f64::consts::TAU * d.frequency * t + d.phase).cos();
+    }
+    let input = coilcal::jobs::lockin::Input {
+        recording: &s.recording,
+    };
+    let out = coilcal::jobs::lockin::run(&input, &Default::default()).unwrap();
+    assert_eq!(out.inconsistent_phase, vec![(c, d.frequency)]);
+    assert!(out.result.responses.values[c].iter().all(Option::is_none));
+    let said = out
+        .warnings
+        .iter()
+        .map(|w| w.to_string())
+        .collect::<Vec<_>>()
+        .join("\n");
+    assert!(said.contains(&s.recording.channels[c]), "{said}");
+    assert!(said.contains("n/a"), "{said}");
+    // The other channels keep their responses.
+    for (k, row) in out.result.responses.values.iter().enumerate() {
+        if k != c {
+            assert!(row.iter().all(Option::is_some), "channel {k}");
+        }
+    }
+}
+
+/// Calibrates `lab`'s OPMs from the job's responses of [`many_frequencies`]: per channel (gain
+/// error relative, sd_gain relative, position error (m), angle error (rad)).
+fn calibrate_many_frequencies(lab: &PaperLab) -> Vec<(f64, f64, f64, f64)> {
+    use coilcal::jobs::{calibrate, fit_model, CoilModel};
+    let input = fit_model::Input {
+        mapping: &lab.mapping,
+        source: std::path::Path::new("mapping.tsv"),
+    };
+    let fitted = fit_model::run(&input, &fit_model::Options::default()).unwrap();
+    let model = CoilModel::from_vsh(fitted.model, fitted.file);
+    let (out, s) = many_frequencies(lab, &Default::default());
+    let input = calibrate::Input {
+        model: &model,
+        responses: &out.result.responses,
+        excitations: None,
+        channels: Some(&lab.opm_cad),
+    };
+    let cal = calibrate::run(&input, &calibrate::Options::default()).unwrap();
+    assert_eq!(cal.ok(), lab.opm.len(), "{:?}", cal.warnings);
+    cal.results
+        .iter()
+        .map(|r| {
+            let t = lab.opm.iter().find(|t| t.name == r.channel).unwrap();
+            let c = s
+                .recording
+                .channels
+                .iter()
+                .position(|n| n == &r.channel)
+                .unwrap();
+            assert!(s.sensors[c].is_instant() == lab.config.opm.bandwidth.eq(&0.0));
+            let gain = r.gain_vector.norm();
+            let axis = r.gain_vector / gain;
+            (
+                gain / t.gain - 1.0,
+                r.sd_gain,
+                (r.position - t.position).norm(),
+                axis.dot(&t.axis).clamp(-1.0, 1.0).acos(),
+            )
+        })
+        .collect()
+}
+
+#[test]
+fn lagging_sensors_calibrate_as_well_as_instant_ones() {
+    let rms = |v: &[(f64, f64, f64, f64)], f: &dyn Fn(&(f64, f64, f64, f64)) -> f64| {
+        (v.iter().map(|x| f(x).powi(2)).sum::<f64>() / v.len() as f64).sqrt()
+    };
+    for seed in [2022, 2027] {
+        let lagging = calibrate_many_frequencies(&lagging_lab(seed));
+        let instant = calibrate_many_frequencies(
+            &PaperLab::new(&PaperConfig {
+                seed,
+                ..Default::default()
+            })
+            .unwrap(),
+        );
+        let (gain, sd_gain) = (rms(&lagging, &|x| x.0), rms(&lagging, &|x| x.1));
+        // The gains' difference from the instant sensors' (the model's own error is common to both).
+        let diff: Vec<f64> = lagging
+            .iter()
+            .zip(&instant)
+            .map(|(a, b)| (1.0 + a.0) / (1.0 + b.0) - 1.0)
+            .collect();
+        let diff = (diff.iter().map(|d| d * d).sum::<f64>() / diff.len() as f64).sqrt();
+        let (pos, pos0) = (rms(&lagging, &|x| x.2), rms(&instant, &|x| x.2));
+        let (ang, ang0) = (rms(&lagging, &|x| x.3), rms(&instant, &|x| x.3));
+        eprintln!(
+            "seed {seed}: gain RMS {:.3} % (sd {:.3} %; instant {:.3} %; lagging against instant \
+             {:.3} %), position {:.3} mm (instant {:.3}), angle {:.3}° (instant {:.3})",
+            100.0 * gain,
+            100.0 * sd_gain,
+            100.0 * rms(&instant, &|x| x.0),
+            100.0 * diff,
+            1e3 * pos,
+            1e3 * pos0,
+            ang.to_degrees(),
+            ang0.to_degrees()
+        );
+        assert!(
+            diff < 0.002f64.max(1.2 * sd_gain),
+            "gain RMS {diff} from the instant"
+        );
+        assert!(gain < 1.1 * rms(&instant, &|x| x.0), "gain RMS {gain}");
+        assert!(pos < 1.1 * pos0, "{pos} against {pos0}");
+        assert!(ang < 1.1 * ang0, "{ang} against {ang0}");
+    }
+}

@@ -41,7 +41,23 @@ pub struct Args {
     /// paper used 0.9).
     #[arg(long, value_parser = correlation)]
     min_correlation: Option<f64>,
-    /// Output (responses.tsv; responses_sd.tsv, responses_quadrature.tsv and responses_phase.tsv beside it).
+    /// Set a channel's responses at a drive frequency to n/a when its coils there see it at phases
+    /// more than this far apart (RMS, degrees) and significantly so: a cross-axis projection error.
+    #[arg(long, value_name = "DEG", default_value_t = 2.0, value_parser = spread)]
+    max_phase_spread: f64,
+    /// Keep the responses at each drive's own frequency: do not fit each channel's first-order
+    /// response to its phases nor divide |H(f)| out.
+    #[arg(long)]
+    no_frequency_response: bool,
+    /// The acquisition chain's latency (s), common to every channel, with which the phases are read
+    /// (it cannot be told from the sensors' own lag).
+    #[arg(long, value_name = "S", default_value_t = 0.0, value_parser = latency)]
+    latency: f64,
+    /// The frequency (Hz) at which the responses are given (0: DC).
+    #[arg(long, value_name = "HZ", default_value_t = 0.0, value_parser = reference_frequency)]
+    reference_frequency: f64,
+    /// Output (responses.tsv; responses_sd.tsv, responses_quadrature.tsv, responses_phase.tsv and
+    /// responses_frequency_response.tsv beside it).
     #[arg(short, long)]
     output: PathBuf,
 }
@@ -75,6 +91,26 @@ fn correlation(s: &str) -> Result<f64, String> {
     )
 }
 
+fn spread(s: &str) -> Result<f64, String> {
+    number_in(
+        s,
+        |x| x > 0.0 && x <= 90.0,
+        "an angle above 0 and at most 90 (degrees)",
+    )
+}
+
+fn latency(s: &str) -> Result<f64, String> {
+    number_in(s, |x| (0.0..=1.0).contains(&x), "a latency from 0 to 1 (s)")
+}
+
+fn reference_frequency(s: &str) -> Result<f64, String> {
+    number_in(
+        s,
+        |x| (0.0..=1e6).contains(&x),
+        "a frequency from 0 to 1e6 (Hz)",
+    )
+}
+
 /// `coilcal lockin`.
 pub fn run(args: Args) -> Result<()> {
     let sidecar = io::raw::sidecar_json(&args.recording);
@@ -85,8 +121,16 @@ pub fn run(args: Args) -> Result<()> {
     let quadrature = io::sidecar_path(&args.output, "quadrature");
     let quadrature_sd = io::sidecar_path(&quadrature, "sd");
     let phase = io::sidecar_path(&args.output, "phase");
+    let response = io::sidecar_path(&args.output, "frequency_response");
     check_outputs(
-        &[&args.output, &sd, &quadrature, &quadrature_sd, &phase],
+        &[
+            &args.output,
+            &sd,
+            &quadrature,
+            &quadrature_sd,
+            &phase,
+            &response,
+        ],
         &inputs,
     )?;
     check_folder(&args.output)?;
@@ -98,6 +142,10 @@ pub fn run(args: Args) -> Result<()> {
         amplitude_slope: args.amplitude_slope.into(),
         allow_line_collision: args.allow_line_collision,
         min_correlation: args.min_correlation,
+        max_phase_spread: args.max_phase_spread.to_radians(),
+        frequency_response: !args.no_frequency_response,
+        latency: args.latency,
+        reference_frequency: args.reference_frequency,
     };
     job::check_options(&options).map_err(refusal)?;
     let rec = io::read_recording(&args.recording)?;
@@ -151,14 +199,39 @@ pub fn run(args: Args) -> Result<()> {
     let mut tx = io::Outputs::new();
     tx.stage_responses(&args.output, &result.responses)?;
     tx.stage_responses(&quadrature, &result.quadrature)?;
-    let header: Vec<String> = coilcal::lockin::PHASE_HEADER.map(String::from).to_vec();
+    let header: Vec<String> = coilcal::schema::PHASE_COLUMNS.map(String::from).to_vec();
     tx.stage_table(&phase, &header, &result.phase_rows())?;
+    if outcome.frequency_response.is_empty() {
+        tx.stage_removal(&response)?;
+    } else {
+        let header: Vec<String> = coilcal::schema::FREQUENCY_RESPONSE_COLUMNS
+            .map(String::from)
+            .to_vec();
+        let rows = coilcal::lockin::response::rows(&rec.channels, &outcome.frequency_response);
+        tx.stage_table(&response, &header, &rows)?;
+    }
     commit(tx, &inputs)?;
+    let corrected = outcome
+        .frequency_response
+        .iter()
+        .filter(|r| r.corrected)
+        .count();
     crate::out!(
         "wrote {} (+ _sd, _quadrature and _phase: one-sigma errors, out-of-phase amplitudes and each \
          channel's phase per drive frequency)",
         args.output.display()
     );
+    if corrected > 0 {
+        crate::out!(
+            "{corrected} channels lag their drives: their responses are read at {} through their \
+             fitted first-order response (_frequency_response)",
+            if args.reference_frequency == 0.0 {
+                "DC".to_string()
+            } else {
+                format!("{} Hz", fmt_num(args.reference_frequency))
+            }
+        );
+    }
     Ok(())
 }
 
@@ -181,7 +254,11 @@ fn say(w: &Warning) {
         } => eprintln!(
             "warning: {channel} / {excitation}: correlation {correlation:.3} with the drive reference is below --min-correlation {min}; response set to n/a"
         ),
-        Warning::PastEnd { .. } => eprintln!("warning: {w}"),
+        Warning::PhaseInconsistent { .. } => {
+            eprintln!("warning: {w} (--max-phase-spread)")
+        }
+        Warning::OneFrequency { .. } => eprintln!("warning: {w} (--latency)"),
+        Warning::PastEnd { .. } | Warning::NotFirstOrder { .. } => eprintln!("warning: {w}"),
     }
 }
 

@@ -201,6 +201,10 @@ use crate::types::Responses;
 use crate::types::{window_of, Drive, Recording};
 use crate::{Error, Refused, Result};
 
+pub mod response;
+
+pub use response::FrequencyResponse;
+
 /// The most samples per block of the streamed fit (module doc): the rows of the phase-0 block design
 /// X₀ (76 terms: 0.6 MB), which stays in the core's cache while a task's blocks stream past it.
 pub const BLOCK: usize = 1024;
@@ -348,17 +352,6 @@ pub struct LockinResult {
     /// One per excitation, in the recording's order.
     pub windows: Vec<WindowInfo>,
 }
-
-/// The header of `NAME_phase.tsv` ([`LockinResult::phase_rows`]).
-pub const PHASE_HEADER: [&str; 7] = [
-    "channel",
-    "frequency",
-    "phase_deg",
-    "phase_sd_deg",
-    "excitations",
-    "projected",
-    "chi2",
-];
 
 impl LockinResult {
     /// The rows of `NAME_phase.tsv` (FORMATS.md): per channel and drive frequency the channel's
