@@ -60,7 +60,7 @@ fn documented(section: &str) -> Vec<String> {
 #[test]
 fn every_table_has_the_columns_formats_md_lists() {
     let doc = formats();
-    let tables: [(&str, &[&str]); 13] = [
+    let tables: [(&str, &[&str]); 15] = [
         ("calibration.tsv", &schema::CALIBRATION_COLUMNS),
         ("fit.tsv", &schema::FIT_COLUMNS),
         ("scales.tsv", &schema::SCALES_COLUMNS),
@@ -74,6 +74,8 @@ fn every_table_has_the_columns_formats_md_lists() {
         ("dipoles.tsv", &schema::DIPOLES_COLUMNS),
         ("positions.tsv", &schema::POSITIONS_COLUMNS),
         ("points.tsv", &schema::BASIS_COLUMNS),
+        ("NAME_phase.tsv", &schema::PHASE_COLUMNS),
+        ("NAME_frequency_response.tsv", &schema::FREQUENCY_RESPONSE_COLUMNS),
     ];
     for (file, columns) in tables {
         assert_eq!(

@@ -155,6 +155,8 @@
 //!   which is a / A_e itself when ψ is not significant. Because the reference carries the drive's
 //!   phase φ_e, a sensor that reads +g·I(t) gives +g whatever φ_e (0 or π alike). The in-phase
 //!   amplitudes a / A_e stay in [`LockinResult::in_phase`].
+//!   This is |H(f_e)| times the DC response; the lock-in job ([`crate::jobs::lockin`]) divides the
+//!   fitted |H| out ([`response`]).
 //! - **The channel's phase** ([`LockinResult::phases`], `NAME_phase.tsv`): a sensor with a frequency
 //!   response H reads g A |H| sin(θ + ψ), ψ = arg H(f) (a first-order OPM of cut-off f_c: ψ =
 //!   −atan(f/f_c), |H| = cos ψ), so every excitation at f gives (a, b)/A = r (cos ψ, sin ψ) with r =
