@@ -114,6 +114,44 @@ def test_lockin_equals_cli_and_recovers_the_responses(tmp_path, cli):
     assert (r.correlation > 0.9).all()
 
 
+def test_lockin_divides_out_a_lagging_sensors_response(tmp_path, cli):
+    """Two first-order sensors (cut-offs 100 and 150 Hz) read three coils at 20, 40 and 80 Hz: the
+    responses come out at DC, the cut-offs are fitted, as the command line gives them."""
+    sfreq, n = 1000.0, 6000
+    t = np.arange(n) / sfreq
+    freqs, cutoffs = [20.0, 40.0, 80.0], [100.0, 150.0]
+    schedule = [dict(name=f"coil0{e + 1}", start=2.0 * e, stop=2.0 * e + 2.0, frequency=f,
+                     amplitude=0.01, phase=0.3 * e) for e, f in enumerate(freqs)]
+    truth = np.array([[120.0, -35.0, 80.0], [-40.0, 60.0, 210.0]])  # V/A at DC
+    rng = np.random.default_rng(5)
+    data = rng.normal(scale=1e-3, size=(2, n)) + 0.3
+    for c in range(2):
+        for e, d in enumerate(schedule):
+            x = d["frequency"] / cutoffs[c]
+            on = (t >= d["start"]) & (t < d["stop"])
+            wave = np.sin(2 * np.pi * d["frequency"] * t + d["phase"] - np.arctan(x))
+            data[c] += np.where(on, truth[c, e] * d["amplitude"] * wave / np.hypot(1.0, x), 0.0)
+    r = coilcal.lockin(data, sfreq, schedule, ["a", "b"])
+    assert (np.abs(r.values - truth) < 5 * r.sd).all(), (r.values, r.sd)
+    fr = r.frequency_response
+    assert list(fr["corrected"]) == [True, True]
+    assert (np.abs(fr["cutoff"] - cutoffs) < 5 * fr["cutoff_sd"]).all(), fr
+    assert len(r.phases["channel"]) == 2 * len(freqs) and r.inconsistent_phase == []
+    # The in-phase part alone is biased by cos^2 of the lag.
+    x = np.array(freqs)[None, :] / np.array(cutoffs)[:, None]
+    np.testing.assert_allclose(r.in_phase / truth, 1 / (1 + x**2), rtol=0.01)
+    raw = coilcal.lockin(data, sfreq, schedule, ["a", "b"], frequency_response=False)
+    np.testing.assert_allclose(raw.values / truth, 1 / np.hypot(1, x), rtol=0.01)
+    with pytest.raises(ValueError, match="^latency must be from 0 to 1 s"):
+        coilcal.lockin(data, sfreq, schedule, ["a", "b"], latency=-1e-3)
+    np.save(tmp_path / "rec.npy", data)
+    (tmp_path / "rec.json").write_text(json.dumps(
+        {"sampling_frequency": sfreq, "channels": ["a", "b"], "excitations": schedule}))
+    coilcal.write_responses(tmp_path / "py.tsv", r)
+    cli("lockin", tmp_path / "rec.npy", "-o", tmp_path / "cli.tsv")
+    assert (tmp_path / "py.tsv").read_bytes() == (tmp_path / "cli.tsv").read_bytes()
+
+
 def test_lockin_refuses_a_drive_at_the_mains_frequency():
     data = np.zeros((1, 2000))
     with pytest.raises(ValueError, match="mains|line") as e:
