@@ -172,7 +172,7 @@ def track(
     model: Model, calibration: Calibration, recording: dict, *, window: float = ..., step: float = ...,
     update: str = ..., prior: str = ..., process_noise: float = ..., axis_noise: float = ...,
     false_alarm: float = ..., line_frequency: Optional[float] = ..., harmonics: int = ..., rigid: bool = ...,
-    verbose: _Verbose = ...,
+    frequency_response: Union[_Path, dict, None] = ..., verbose: _Verbose = ...,
 ) -> dict: ...
 def design(
     model: Union[Model, _Path], channels: Union[Channels, Calibration, None] = ..., *, grid: Optional[float] = ...,

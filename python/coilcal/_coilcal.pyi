@@ -92,7 +92,9 @@ def track(
     schedule: list[tuple[str, float, float, float, float, float]], window: float, step: float, update: str,
     prior: str, process_noise: float, axis_noise: float, false_alarm: float, line_frequency: Optional[float],
     harmonics: int, rigid: bool,
+    frequency_response: Optional[tuple[list[str], list[float], list[float]]] = None,
 ) -> dict: ...
+def read_frequency_response(path: _Path) -> tuple[list[str], list[float], list[float]]: ...
 def self_calibrate(
     channels: list[str], excitation_names: list[str], values: F64, sd: Optional[F64], references: Any,
     excitations: Optional[tuple[list[str], list[str], F64]], info: Any, model: Optional[Model], lmax: int,

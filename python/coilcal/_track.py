@@ -21,6 +21,7 @@ def track(
     line_frequency=50.0,
     harmonics=3,
     rigid=False,
+    frequency_response=None,
     verbose=None,
 ):
     """Track every calibrated channel window by window, as ``coilcal track``.
@@ -58,6 +59,11 @@ def track(
         Its harmonics fitted too.
     rigid : bool
         Also return the rigid head movement after every window.
+    frequency_response : path-like | dict | None
+        Each channel's first-order response, so that sensors that lag their drives are read at DC as
+        the calibration's gains are: a ``NAME_frequency_response.tsv`` from ``coilcal lockin``, or the
+        ``frequency_response`` of :func:`lockin`'s result (``channel``, ``cutoff`` in Hz with NaN for
+        an instant sensor, ``latency`` in s). None: instant sensors.
     verbose : bool | str | int | None
         Control verbosity of the logging output.
 
@@ -79,12 +85,22 @@ def track(
         except KeyError as e:
             raise ValueError(f"schedule entry {d!r} has no {e}") from None
     data = np.ascontiguousarray(recording["data"], dtype=float)
+    if frequency_response is None or isinstance(frequency_response, dict):
+        fr = frequency_response
+        if fr is not None:
+            try:
+                fr = ([str(c) for c in fr["channel"]], [float(x) for x in fr["cutoff"]],
+                      [float(x) for x in fr["latency"]])
+            except KeyError as e:
+                raise ValueError(f"frequency_response has no {e}: give channel, cutoff and latency") from None
+    else:
+        fr = _coilcal.read_frequency_response(str(frequency_response))
     with use_log_level(verbose):
         with _step(f"Tracking {data.shape[0]} channels with {len(sched)} drives"):
             r = _coilcal.track(
                 model._m, calibration, data, float(recording["sfreq"]), [str(c) for c in recording["channels"]],
                 sched, float(window), float(step), str(update), str(prior), float(process_noise),
-                float(axis_noise), float(false_alarm), line_frequency, int(harmonics), bool(rigid),
+                float(axis_noise), float(false_alarm), line_frequency, int(harmonics), bool(rigid), fr,
             )
         for w in r["warnings"]:
             logger.warning(f"warning: {w}")

@@ -1113,6 +1113,7 @@ fn _coilcal(m: &Bound<'_, PyModule>) -> PyResult<()> {
     more::register(m)?;
     cli::register(m)?;
     m.add_function(wrap_pyfunction!(track::track_py, m)?)?;
+    m.add_function(wrap_pyfunction!(track::read_frequency_response, m)?)?;
     m.add_function(wrap_pyfunction!(selfcal::self_calibrate_py, m)?)?;
     m.add_function(wrap_pyfunction!(design::design_py, m)?)?;
     m.add_function(wrap_pyfunction!(design::design_mapping_py, m)?)?;

@@ -225,10 +225,15 @@ fn lockin_py<'py>(
     d.set_item("low_correlation", low)?;
     d.set_item("in_phase", none_to_nan(py, &r.in_phase.values, n))?;
     d.set_item("phases", phase_dict(py, r)?)?;
-    d.set_item(
-        "frequency_response",
-        response_dict(py, &out.frequency_response)?,
+    let fr = response_dict(py, &out.frequency_response)?;
+    fr.set_item(
+        "channel",
+        out.frequency_response
+            .iter()
+            .map(|x| r.responses.channels[x.channel].clone())
+            .collect::<Vec<_>>(),
     )?;
+    d.set_item("frequency_response", fr)?;
     d.set_item(
         "inconsistent_phase",
         out.inconsistent_phase

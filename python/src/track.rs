@@ -76,8 +76,59 @@ impl Trace {
     }
 }
 
+/// A frequency-response table's columns: channel names, cut-offs (Hz; NaN or inf for an instant
+/// sensor) and latencies (s).
+type ResponseColumns = (Vec<String>, Vec<f64>, Vec<f64>);
+
+/// The first-order responses of `columns`, each checked.
+fn first_orders(
+    (names, cutoffs, latencies): ResponseColumns,
+) -> PyResult<Vec<(String, coilcal::types::FirstOrder)>> {
+    if cutoffs.len() != names.len() || latencies.len() != names.len() {
+        return Err(pyo3::exceptions::PyValueError::new_err(format!(
+            "frequency_response has {} channels, {} cut-offs and {} latencies; give one of each per channel",
+            names.len(),
+            cutoffs.len(),
+            latencies.len()
+        )));
+    }
+    names
+        .into_iter()
+        .zip(cutoffs.into_iter().zip(latencies))
+        .map(|(name, (cutoff, latency))| {
+            let cutoff = if cutoff.is_nan() { f64::INFINITY } else { cutoff };
+            if cutoff <= 0.0 || !(latency.is_finite() && latency >= 0.0) {
+                return Err(pyo3::exceptions::PyValueError::new_err(format!(
+                    "frequency_response of {name}: the cut-off must be above 0 (Hz, NaN for an instant \
+                     sensor) and the latency ≥ 0 (s), got {cutoff} and {latency}"
+                )));
+            }
+            Ok((name, coilcal::types::FirstOrder { cutoff, latency }))
+        })
+        .collect()
+}
+
+/// `NAME_frequency_response.tsv`'s channels, cut-offs (NaN for an instant sensor) and latencies.
 #[pyfunction]
-#[pyo3(name = "track", signature = (model, calibration, data, sfreq, channels, schedule, window, step, update, prior, process_noise, axis_noise, false_alarm, line_frequency, harmonics, rigid))]
+pub(crate) fn read_frequency_response(path: std::path::PathBuf) -> PyResult<ResponseColumns> {
+    let rows = coilcal::io::read_frequency_response(&path).map_err(crate::file_err)?;
+    Ok((
+        rows.iter().map(|r| r.0.clone()).collect(),
+        rows.iter()
+            .map(|r| {
+                if r.1.cutoff.is_finite() {
+                    r.1.cutoff
+                } else {
+                    f64::NAN
+                }
+            })
+            .collect(),
+        rows.iter().map(|r| r.1.latency).collect(),
+    ))
+}
+
+#[pyfunction]
+#[pyo3(name = "track", signature = (model, calibration, data, sfreq, channels, schedule, window, step, update, prior, process_noise, axis_noise, false_alarm, line_frequency, harmonics, rigid, frequency_response=None))]
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn track_py<'py>(
     py: Python<'py>,
@@ -97,7 +148,12 @@ pub(crate) fn track_py<'py>(
     line_frequency: Option<f64>,
     harmonics: usize,
     rigid: bool,
+    frequency_response: Option<ResponseColumns>,
 ) -> PyResult<Bound<'py, PyDict>> {
+    let sensor_responses = match frequency_response {
+        None => Vec::new(),
+        Some(columns) => first_orders(columns)?,
+    };
     let options = Options {
         window,
         step,
@@ -109,6 +165,7 @@ pub(crate) fn track_py<'py>(
         line_frequency,
         harmonics,
         rigid,
+        sensor_responses,
     };
     let rows = rows_of(calibration)?;
     let recording = recording_of(data, sfreq, channels, schedule)?;

@@ -176,7 +176,7 @@ use crate::calibrate::Status;
 use crate::damped::LmParams;
 use crate::lockin::{self, LockinOptions};
 use crate::model::Model;
-use crate::types::Drive;
+use crate::types::{Drive, FirstOrder};
 use crate::{Error, Mat3, Result, Vec3};
 
 /// Standard deviation (m/s) of the velocity when a [`Prior::Velocity`] filter starts: head movements
@@ -1369,6 +1369,9 @@ pub struct Session<'m> {
     windows: lockin::SlidingWindows,
     /// What the tracking found so far (module doc, "Warnings").
     warnings: Vec<Warning>,
+    /// Per tracked channel, its frequency response, whose |H| and phase each drive is read through
+    /// ([`Session::with_sensor_responses`]); empty: instant sensors.
+    sensors: Vec<Option<FirstOrder>>,
 }
 
 /// Share of a window's samples at its extreme value that marks a channel as saturated (a
@@ -1650,7 +1653,49 @@ impl<'m> Session<'m> {
             step: ((st * fs).round() as usize).max(1),
             next: begin,
             end,
+            sensors: Vec::new(),
         })
+    }
+
+    /// The session with each tracked channel's frequency response (in the order of the tracker's
+    /// channels; `None` for an instant one): every window's response to a drive at f is then read
+    /// on the channel's phase there, arg H(f), and divided by |H(f)|, (a cos ψ + b sin ψ)/|H| with
+    /// sd √(σ_a² cos²ψ + σ_b² sin²ψ)/|H|, so that it is the DC response the calibration gave.
+    ///
+    /// # Errors
+    /// [`Error::Inconsistent`] when `sensors` is not one per tracked channel.
+    pub fn with_sensor_responses(mut self, sensors: Vec<Option<FirstOrder>>) -> Result<Self> {
+        if sensors.len() != self.rows.len() {
+            return Err(Error::Inconsistent(format!(
+                "{} sensor responses for {} tracked channels",
+                sensors.len(),
+                self.rows.len()
+            )));
+        }
+        self.sensors = sensors;
+        Ok(self)
+    }
+
+    /// Channel `i`'s response to drive `e` in a window and its sd (see
+    /// [`Session::with_sensor_responses`]).
+    fn response(&self, i: usize, e: usize, d: &lockin::DriveAmplitude) -> (f64, f64) {
+        match self
+            .sensors
+            .get(i)
+            .copied()
+            .flatten()
+            .filter(FirstOrder::lags)
+        {
+            None => (d.in_phase, d.sd_in_phase),
+            Some(h) => {
+                let (gain, phase) = h.at(self.drives[e].frequency);
+                let (cs, sn) = (phase.cos(), phase.sin());
+                (
+                    (d.in_phase * cs + d.quadrature * sn) / gain,
+                    (d.sd_in_phase * cs).hypot(d.sd_quadrature * sn) / gain,
+                )
+            }
+        }
     }
 
     /// The tracker.
@@ -1795,9 +1840,7 @@ impl<'m> Session<'m> {
                 let mut sd = DMatrix::from_element(n, nc, f64::NAN);
                 for (i, &row) in self.rows.iter().enumerate() {
                     for e in 0..nc {
-                        let d = &fit.amplitudes[row][e];
-                        values[(i, e)] = d.in_phase;
-                        sd[(i, e)] = d.sd_in_phase;
+                        (values[(i, e)], sd[(i, e)]) = self.response(i, e, &fit.amplitudes[row][e]);
                     }
                 }
                 // A saturated channel's responses are not its responses.

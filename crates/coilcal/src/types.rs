@@ -143,6 +143,32 @@ pub struct Drive {
     pub phase: f64,
 }
 
+/// A channel's first-order frequency response, a row of `NAME_frequency_response.tsv`:
+/// H(f) = e^{−2πifL} / (1 + i f/f_c).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FirstOrder {
+    /// The cut-off f_c (Hz); infinite for an instant sensor.
+    pub cutoff: f64,
+    /// The latency L (s).
+    pub latency: f64,
+}
+
+impl FirstOrder {
+    /// |H(f)| and arg H(f) (rad) at `f` (Hz).
+    pub fn at(&self, f: f64) -> (f64, f64) {
+        let x = f / self.cutoff;
+        (
+            1.0 / (1.0 + x * x).sqrt(),
+            -x.atan() - std::f64::consts::TAU * f * self.latency,
+        )
+    }
+
+    /// Whether the sensor lags at all (a finite cut-off or a latency).
+    pub fn lags(&self) -> bool {
+        self.cutoff.is_finite() || self.latency != 0.0
+    }
+}
+
 /// A raw recording: `NAME.npy` with its `NAME.json` sidecar.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Recording {

@@ -75,7 +75,10 @@ fn every_table_has_the_columns_formats_md_lists() {
         ("positions.tsv", &schema::POSITIONS_COLUMNS),
         ("points.tsv", &schema::BASIS_COLUMNS),
         ("NAME_phase.tsv", &schema::PHASE_COLUMNS),
-        ("NAME_frequency_response.tsv", &schema::FREQUENCY_RESPONSE_COLUMNS),
+        (
+            "NAME_frequency_response.tsv",
+            &schema::FREQUENCY_RESPONSE_COLUMNS,
+        ),
     ];
     for (file, columns) in tables {
         assert_eq!(

@@ -400,9 +400,11 @@ fn a_channel_that_reads_one_coil_at_another_phase_is_flagged_and_the_rest_are_no
     }
 }
 
-/// Calibrates `lab`'s OPMs from the job's responses of [`many_frequencies`]: per channel (gain
-/// error relative, sd_gain relative, position error (m), angle error (rad)).
-fn calibrate_many_frequencies(lab: &PaperLab) -> Vec<(f64, f64, f64, f64)> {
+/// Per channel: relative gain error, sd_gain (relative), position error (m), angle error (rad).
+type CalErrors = (f64, f64, f64, f64);
+
+/// Calibrates `lab`'s OPMs from the job's responses of [`many_frequencies`].
+fn calibrate_many_frequencies(lab: &PaperLab) -> Vec<CalErrors> {
     use coilcal::jobs::{calibrate, fit_model, CoilModel};
     let input = fit_model::Input {
         mapping: &lab.mapping,
@@ -444,7 +446,7 @@ fn calibrate_many_frequencies(lab: &PaperLab) -> Vec<(f64, f64, f64, f64)> {
 
 #[test]
 fn lagging_sensors_calibrate_as_well_as_instant_ones() {
-    let rms = |v: &[(f64, f64, f64, f64)], f: &dyn Fn(&(f64, f64, f64, f64)) -> f64| {
+    let rms = |v: &[CalErrors], f: &dyn Fn(&CalErrors) -> f64| {
         (v.iter().map(|x| f(x).powi(2)).sum::<f64>() / v.len() as f64).sqrt()
     };
     for seed in [2022, 2027] {
@@ -485,5 +487,145 @@ fn lagging_sensors_calibrate_as_well_as_instant_ones() {
         assert!(gain < 1.1 * rms(&instant, &|x| x.0), "gain RMS {gain}");
         assert!(pos < 1.1 * pos0, "{pos} against {pos0}");
         assert!(ang < 1.1 * ang0, "{ang} against {ang0}");
+    }
+}
+
+/// Tracks the moving array of a lab like `lagging_lab(seed)` (cut-offs from `bandwidth`, 0 for
+/// instant sensors) for 6 s from its true start, each channel's response given by `responses`:
+/// the RMS position error against the true trajectory over the ok rows, and the share of rows ok;
+/// `None` when no row is ok.
+fn track_error(
+    seed: u64,
+    bandwidth: f64,
+    responses: &dyn Fn(&PaperLab) -> Vec<(String, coilcal::types::FirstOrder)>,
+) -> Option<(f64, f64)> {
+    use coilcal::jobs::track;
+    let mut c = PaperConfig {
+        seed,
+        ..Default::default()
+    };
+    c.opm.bandwidth = bandwidth;
+    c.opm.bandwidth_spread = 60.0 / 140.0;
+    c.recording.multiplex_spacing = 2.0;
+    c.recording.motion_duration = 6.0;
+    let lab = PaperLab::new(&c).unwrap();
+    let (model, _) = coilcal::model::fit(
+        &lab.mapping,
+        &coilcal::model::FitParams {
+            lmax: 5,
+            origin: None,
+        },
+    )
+    .unwrap();
+    let (s, trajectory) = lab.motion_recording().unwrap();
+    let calibration: Vec<coilcal::types::CalibrationRow> = lab
+        .opm
+        .iter()
+        .map(|t| coilcal::types::CalibrationRow {
+            channel: t.name.clone(),
+            sensor: t.sensor.clone(),
+            position: t.position,
+            axis: t.axis,
+            gain: t.gain,
+            sd_pos: 1e-4,
+            sd_angle: 1e-3,
+            sd_gain: 1e-3,
+            rel_residual: 1e-3,
+            status: "ok".into(),
+        })
+        .collect();
+    let options = track::Options {
+        sensor_responses: responses(&lab),
+        step: 0.25,
+        ..Default::default()
+    };
+    let (mut e2, mut ok, mut all) = (0.0, 0usize, 0usize);
+    let outcome = track::run(
+        &model,
+        &calibration,
+        &s.recording,
+        &options,
+        |step, tracker, _| {
+            let pose = trajectory.pose(step.time);
+            for (c, start) in step.channels.iter().zip(tracker.channels()) {
+                all += 1;
+                if c.status != coilcal::calibrate::Status::Ok {
+                    continue;
+                }
+                ok += 1;
+                let truth = pose.rotation * start.position + pose.translation;
+                e2 += (c.position - truth).norm_squared();
+            }
+        },
+    );
+    match outcome {
+        Err(coilcal::Error::Refused(coilcal::Refused::NothingTracked { .. })) => None,
+        other => {
+            other.unwrap();
+            Some(((e2 / ok as f64).sqrt(), ok as f64 / all as f64))
+        }
+    }
+}
+
+#[test]
+fn tracking_lagging_sensors_through_their_responses_is_as_good_as_instant_ones() {
+    let none = |_: &PaperLab| Vec::new();
+    let truth = |lab: &PaperLab| {
+        lab.opm
+            .iter()
+            .zip(&lab.opm_response)
+            .map(|(t, r)| {
+                let h = coilcal::types::FirstOrder {
+                    cutoff: r.cutoff,
+                    latency: r.latency,
+                };
+                (t.name.clone(), h)
+            })
+            .collect()
+    };
+    // What a lab has: the cut-offs the lock-in fitted to a multiplexed calibration recording.
+    let fitted = |lab: &PaperLab| {
+        let mux = lab.multiplexed_recording().unwrap();
+        let input = coilcal::jobs::lockin::Input {
+            recording: &mux.recording,
+        };
+        let out = coilcal::jobs::lockin::run(&input, &Default::default()).unwrap();
+        out.frequency_response
+            .iter()
+            .map(|r| {
+                let h = coilcal::types::FirstOrder {
+                    cutoff: r.cutoff,
+                    latency: r.latency,
+                };
+                (mux.recording.channels[r.channel].clone(), h)
+            })
+            .collect()
+    };
+    for seed in [2022, 21] {
+        let (instant, ok0) = track_error(seed, 0.0, &none).unwrap();
+        let raw = track_error(seed, 140.0, &none);
+        let (known, ok1) = track_error(seed, 140.0, &truth).unwrap();
+        let (lab, ok2) = track_error(seed, 140.0, &fitted).unwrap();
+        eprintln!(
+            "seed {seed}: RMS error instant {:.3} mm (ok {:.1} %), lagging read in phase {}, \
+             through the true responses {:.3} mm ({:.1} %), through the fitted ones {:.3} mm \
+             ({:.1} %)",
+            1e3 * instant,
+            100.0 * ok0,
+            raw.map_or("refused: no row ok".to_string(), |(e, ok)| format!(
+                "{:.3} mm ({:.1} % ok)",
+                1e3 * e,
+                100.0 * ok
+            )),
+            1e3 * known,
+            100.0 * ok1,
+            1e3 * lab,
+            100.0 * ok2
+        );
+        // Read in phase, the lagging sensors' responses are |H| cos ψ off theirs: not ok.
+        assert!(raw.is_none_or(|(_, ok)| ok < 0.5 * ok0), "{raw:?}");
+        assert!(known < 1.2 * instant, "{known} against {instant}");
+        assert!(lab < 1.2 * instant, "{lab} against {instant}");
+        assert!(ok2 > 0.9 * ok0, "{ok2} against {ok0}");
     }
 }

@@ -60,6 +60,10 @@ pub struct Args {
     /// Mains harmonics to fit (0 to 1000).
     #[arg(long, default_value_t = 3, value_parser = clap::builder::RangedU64ValueParser::<usize>::new().range(0..=coilcal::lockin::MAX_HARMONICS as u64))]
     harmonics: usize,
+    /// Each channel's frequency response (NAME_frequency_response.tsv from `coilcal lockin`):
+    /// sensors that lag their drives are read at DC, as the calibration's gains are.
+    #[arg(long, value_name = "FILE")]
+    frequency_response: Option<PathBuf>,
     /// Read the recording while it is being written (FORMATS.md), printing each update.
     #[arg(long)]
     follow: bool,
@@ -127,6 +131,7 @@ pub fn run(args: Args) -> Result<()> {
         rigid: args.rigid.as_deref(),
         line_frequency: &args.line_frequency,
         harmonics: args.harmonics,
+        frequency_response: args.frequency_response.as_deref(),
         follow: args.follow,
         idle: args.idle,
         output: &args.output,
@@ -150,6 +155,7 @@ pub struct TrackArgs<'a> {
     pub rigid: Option<&'a Path>,
     pub line_frequency: &'a str,
     pub harmonics: usize,
+    pub frequency_response: Option<&'a Path>,
     pub follow: bool,
     pub idle: f64,
     pub output: &'a Path,
@@ -213,6 +219,10 @@ fn job_options(args: &TrackArgs) -> Result<job::Options> {
         line_frequency,
         harmonics: args.harmonics,
         rigid: args.rigid.is_some(),
+        sensor_responses: match args.frequency_response {
+            Some(path) => io::read_frequency_response(path)?,
+            None => Vec::new(),
+        },
     })
 }
 
@@ -384,12 +394,15 @@ fn refusal(e: coilcal::Error, args: &TrackArgs, context: Option<String>) -> anyh
 
 fn track(args: TrackArgs) -> Result<()> {
     let sidecar = io::raw::sidecar_json(args.recording);
-    let inputs = [
+    let inputs: Vec<&Path> = [
         args.recording,
         sidecar.as_path(),
         args.model,
         args.calibration,
-    ];
+    ]
+    .into_iter()
+    .chain(args.frequency_response)
+    .collect();
     let outputs: Vec<&Path> = std::iter::once(args.output).chain(args.rigid).collect();
     check_outputs(&outputs, &inputs)?;
     for o in &outputs {

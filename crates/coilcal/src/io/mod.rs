@@ -47,9 +47,9 @@ pub use raw::{
 };
 pub use tables::{
     parse_calibration, parse_channels, parse_excitations, parse_mapping, parse_points,
-    parse_responses, read_calibration, read_channels, read_excitations, read_mapping, read_points,
-    read_responses, renormalised, sidecar_path, write_calibration, write_channels,
-    write_excitations, write_mapping, write_responses,
+    parse_responses, read_calibration, read_channels, read_excitations, read_frequency_response,
+    read_mapping, read_points, read_responses, renormalised, sidecar_path, write_calibration,
+    write_channels, write_excitations, write_mapping, write_responses,
 };
 pub(crate) use tsv::read_text;
 pub use tsv::{decode_text, write_table, Row, Table, TableWriter};

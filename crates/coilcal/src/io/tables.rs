@@ -930,6 +930,38 @@ pub fn parse_points(path: &Path, text: &str) -> Result<Vec<Vec3>, FileError> {
         .collect()
 }
 
+/// Reads `NAME_frequency_response.tsv` (FORMATS.md): per channel its first-order response, the
+/// cut-off infinite where the file says `n/a` (an instant sensor). Only `channel`, `cutoff` and
+/// `latency` are read.
+///
+/// # Errors
+/// A missing column, a duplicate channel, a cut-off that is not > 0 or a latency that is not ≥ 0,
+/// each with its line and column.
+pub fn read_frequency_response(
+    path: &Path,
+) -> Result<Vec<(String, crate::types::FirstOrder)>, FileError> {
+    let t = Table::parse_nonempty(path, &read_text(path)?)?;
+    let req = t.require_all(&["channel", "cutoff", "latency"])?;
+    let names = t.unique_names(req[0], "channel")?;
+    let mut out = Vec::with_capacity(names.len());
+    for (row, channel) in names.into_iter().enumerate() {
+        let cutoff = t.optional_number(row, req[1])?.unwrap_or(f64::INFINITY);
+        if cutoff.is_nan() || cutoff <= 0.0 {
+            return Err(t.cell_error(
+                row,
+                req[1],
+                "a cut-off must be a frequency above 0 (Hz), or n/a for an instant sensor",
+            ));
+        }
+        let latency = t.number(row, req[2])?;
+        if !(latency.is_finite() && latency >= 0.0) {
+            return Err(t.cell_error(row, req[2], "a latency must be a time ≥ 0 (s)"));
+        }
+        out.push((channel, crate::types::FirstOrder { cutoff, latency }));
+    }
+    Ok(out)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

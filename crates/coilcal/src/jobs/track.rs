@@ -7,7 +7,8 @@
 //!    calibration (a channel the calibration lacks is refused; one it did not calibrate is not
 //!    tracked, with a warning; none left is refused);
 //! 2. [`Prepared::session`]: the sliding windows over the time every drive is on; drives that leave
-//!    part of the recording untracked are refused (the track would end there without a word);
+//!    part of the recording untracked are refused (the track would end there without a word); with
+//!    [`Options::sensor_responses`], each lagging channel's responses are read at DC;
 //! 3. each window's lock-in and update, streamed to the caller's `on_step` with the head movement
 //!    when asked ([`Tally::add`]);
 //! 4. [`Tally::finish`]: a recording with no complete window, or with no `ok` channel in any window,
@@ -25,7 +26,7 @@ use crate::track::{
     self, HeadPosition, Prior, Session, StartChannel, Step, TrackParams, Tracker, Update, Windowing,
 };
 use crate::types::CalibrationRow;
-use crate::types::{Drive, Recording};
+use crate::types::{Drive, FirstOrder, Recording};
 use crate::{Refused, Result};
 
 /// How the array is tracked. The defaults: 1 s windows every 0.1 s, LM updates, no motion prior,
@@ -53,6 +54,9 @@ pub struct Options {
     pub harmonics: usize,
     /// The rigid head movement of the array after every window.
     pub rigid: bool,
+    /// Each channel's frequency response (by channel name; those not listed are instant), through
+    /// which every window's responses are read at DC ([`Session::with_sensor_responses`]).
+    pub sensor_responses: Vec<(String, FirstOrder)>,
 }
 
 impl Default for Options {
@@ -69,6 +73,7 @@ impl Default for Options {
             line_frequency: Some(50.0),
             harmonics: 3,
             rigid: false,
+            sensor_responses: Vec::new(),
         }
     }
 }
@@ -197,6 +202,22 @@ impl Prepared {
             options.windowing(),
             options.params(),
         )?;
+        let session = if options.sensor_responses.is_empty() {
+            session
+        } else {
+            let sensors = self
+                .start
+                .iter()
+                .map(|c| {
+                    options
+                        .sensor_responses
+                        .iter()
+                        .find(|(name, _)| *name == c.name)
+                        .map(|(_, h)| *h)
+                })
+                .collect();
+            session.with_sensor_responses(sensors)?
+        };
         if let Some(track::Warning::Shortened {
             drive,
             from,
