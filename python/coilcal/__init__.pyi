@@ -179,7 +179,7 @@ def track(
     model: Model, calibration: Calibration, recording: dict, *, window: float = ..., step: float = ...,
     update: str = ..., prior: str = ..., process_noise: float = ..., axis_noise: float = ...,
     false_alarm: float = ..., line_frequency: Optional[float] = ..., harmonics: int = ..., rigid: bool = ...,
-    verbose: _Verbose = ...,
+    frequency_response: Union[_Path, dict, None] = ..., verbose: _Verbose = ...,
 ) -> dict: ...
 def design(
     model: Union[Model, _Path], channels: Union[Channels, Calibration, None] = ..., *, grid: Optional[float] = ...,
@@ -213,7 +213,8 @@ def lockin(
     data: ArrayLike, sfreq: float, schedule: Sequence[dict], channels: Optional[Sequence[str]] = ..., *,
     line_frequency: Optional[float] = ..., harmonics: int = ..., slope: bool = ...,
     allow_line_collision: bool = ..., min_correlation: Optional[float] = ..., amplitude_slope: str = ...,
-    verbose: _Verbose = ...,
+    max_phase_spread: float = ..., frequency_response: bool = ..., latency: float = ...,
+    reference_frequency: float = ..., verbose: _Verbose = ...,
 ) -> Responses: ...
 def localize(
     calibration: Union[Calibration, Channels], data: ArrayLike, sources: Optional[Sequence[str]] = ..., *,

@@ -75,6 +75,8 @@ def lockin(
     data: F64, sfreq: float, channels: list[str], schedule: list[tuple[str, float, float, float, float, float]],
     line_frequency: Optional[float] = 50.0, harmonics: int = 3, slope: bool = True,
     allow_line_collision: bool = False, min_correlation: Optional[float] = None, amplitude_slope: str = "auto",
+    max_phase_spread: float = 2.0, frequency_response: bool = True, latency: float = 0.0,
+    reference_frequency: float = 0.0,
 ) -> dict[str, Any]: ...
 def read_recording(path: _Path) -> dict[str, Any]: ...
 def design_currents(
@@ -93,7 +95,9 @@ def track(
     schedule: list[tuple[str, float, float, float, float, float]], window: float, step: float, update: str,
     prior: str, process_noise: float, axis_noise: float, false_alarm: float, line_frequency: Optional[float],
     harmonics: int, rigid: bool,
+    frequency_response: Optional[tuple[list[str], list[float], list[float]]] = None,
 ) -> dict: ...
+def read_frequency_response(path: _Path) -> tuple[list[str], list[float], list[float]]: ...
 def self_calibrate(
     channels: list[str], excitation_names: list[str], values: F64, sd: Optional[F64], references: Any,
     excitations: Optional[tuple[list[str], list[str], F64]], info: Any, model: Optional[Model], lmax: int,

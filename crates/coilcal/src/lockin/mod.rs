@@ -155,6 +155,8 @@
 //!   which is a / A_e itself when ψ is not significant. Because the reference carries the drive's
 //!   phase φ_e, a sensor that reads +g·I(t) gives +g whatever φ_e (0 or π alike). The in-phase
 //!   amplitudes a / A_e stay in [`LockinResult::in_phase`].
+//!   This is |H(f_e)| times the DC response; the lock-in job ([`crate::jobs::lockin`]) divides the
+//!   fitted |H| out ([`response`]).
 //! - **The channel's phase** ([`LockinResult::phases`], `NAME_phase.tsv`): a sensor with a frequency
 //!   response H reads g A |H| sin(θ + ψ), ψ = arg H(f) (a first-order OPM of cut-off f_c: ψ =
 //!   −atan(f/f_c), |H| = cos ψ), so every excitation at f gives (a, b)/A = r (cos ψ, sin ψ) with r =
@@ -200,6 +202,10 @@ use crate::num::fmt_num;
 use crate::types::Responses;
 use crate::types::{window_of, Drive, Recording};
 use crate::{Error, Refused, Result};
+
+pub mod response;
+
+pub use response::FrequencyResponse;
 
 /// The most samples per block of the streamed fit (module doc): the rows of the phase-0 block design
 /// X₀ (76 terms: 0.6 MB), which stays in the core's cache while a task's blocks stream past it.
@@ -348,17 +354,6 @@ pub struct LockinResult {
     /// One per excitation, in the recording's order.
     pub windows: Vec<WindowInfo>,
 }
-
-/// The header of `NAME_phase.tsv` ([`LockinResult::phase_rows`]).
-pub const PHASE_HEADER: [&str; 7] = [
-    "channel",
-    "frequency",
-    "phase_deg",
-    "phase_sd_deg",
-    "excitations",
-    "projected",
-    "chi2",
-];
 
 impl LockinResult {
     /// The rows of `NAME_phase.tsv` (FORMATS.md): per channel and drive frequency the channel's
