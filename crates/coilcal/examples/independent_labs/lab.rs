@@ -13,9 +13,9 @@ use coilcal::currents::{self, CurrentsParams};
 use coilcal::field::biot_savart::{CircularLoop, Polyline, Superposition};
 use coilcal::model::refine::{self, RefineParams};
 use coilcal::model::{self, FitParams, Model};
-use coilcal_sim::lab::{self, CoilSet, TrueChannel};
 use coilcal::types::{Excitations, Mapping, Responses};
 use coilcal::{Mat3, Vec3};
+use coilcal_sim::lab::{self, CoilSet, TrueChannel};
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 
