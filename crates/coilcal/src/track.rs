@@ -1380,6 +1380,7 @@ pub const SATURATED_SHARE: f64 = 0.01;
 
 /// Something a [`Session`] found that the user must know: the statuses say which rows it spoils,
 /// this says why (module doc, "Warnings").
+#[non_exhaustive]
 #[derive(Clone, Debug, PartialEq)]
 pub enum Warning {
     /// Not every drive is on for the whole time the drives are on: only `from`..`to` s, the time

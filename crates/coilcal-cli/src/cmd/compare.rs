@@ -99,6 +99,7 @@ fn compare(
                     named.join(", ")
                 );
             }
+            _ => eprintln!("warning: {w}"),
         }
     }
     let c = &outcome.comparison;

@@ -258,7 +258,7 @@ fn say(w: &Warning) {
             eprintln!("warning: {w} (--max-phase-spread)")
         }
         Warning::OneFrequency { .. } => eprintln!("warning: {w} (--latency)"),
-        Warning::PastEnd { .. } | Warning::NotFirstOrder { .. } => eprintln!("warning: {w}"),
+        _ => eprintln!("warning: {w}"),
     }
 }
 

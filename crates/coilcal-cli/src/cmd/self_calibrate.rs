@@ -223,7 +223,6 @@ fn warn(args: &Args, warnings: &[job::Warning]) {
             job::Warning::ReferencesNotOk(_) | job::Warning::ReferencesWithoutResponses(_) => {
                 eprintln!("warning: {references}: {w}")
             }
-            job::Warning::Inputs(_) => eprintln!("warning: {w}"),
             job::Warning::OneSession => eprintln!(
                 "warning: --sessions: every channel of {} is in one session (no `session` column, or one value): \
                  no drift between sessions is fitted",
@@ -231,6 +230,7 @@ fn warn(args: &Args, warnings: &[job::Warning]) {
                     .as_deref()
                     .map_or("--channels".into(), |p| p.display().to_string())
             ),
+            _ => eprintln!("warning: {w}"),
         }
     }
 }

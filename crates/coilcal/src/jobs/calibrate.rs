@@ -136,6 +136,7 @@ impl RecordedDrives {
 }
 
 /// Something worth telling that did not stop the calibration.
+#[non_exhaustive]
 #[derive(Clone, Debug, PartialEq)]
 pub enum Warning {
     /// The VSH model has no error estimate: the uncertainties count the noise alone, and the model

@@ -53,6 +53,7 @@ impl fmt::Display for Side {
 }
 
 /// Something worth telling that did not stop the comparison.
+#[non_exhaustive]
 #[derive(Clone, Debug, PartialEq)]
 pub enum Warning {
     /// Names on one side only: not in `missing_from`.

@@ -108,6 +108,7 @@ impl FineCalOutcome {
 }
 
 /// Something worth telling that did not stop the export.
+#[non_exhaustive]
 #[derive(Clone, Debug, PartialEq)]
 pub enum Warning {
     /// Names matched through an OPM suffix convention: (ours, the recording's).

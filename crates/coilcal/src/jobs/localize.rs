@@ -132,6 +132,7 @@ impl fmt::Display for Status {
 }
 
 /// Something worth telling that did not stop the localization.
+#[non_exhaustive]
 #[derive(Clone, Debug, PartialEq)]
 pub enum Warning {
     /// Rows of a calibration table whose status is not `ok`, left out ([`read_sensors`]).

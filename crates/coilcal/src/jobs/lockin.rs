@@ -97,6 +97,7 @@ impl Options {
 }
 
 /// Something worth telling that did not stop the detection.
+#[non_exhaustive]
 #[derive(Clone, Debug, PartialEq)]
 pub enum Warning {
     /// A drive's window runs past the end of the recording: fitted over the samples there are.

@@ -81,6 +81,7 @@ impl Default for Options {
 }
 
 /// Something worth telling that did not stop the self-calibration.
+#[non_exhaustive]
 #[derive(Clone, Debug, PartialEq)]
 pub enum Warning {
     /// Reference rows whose status is not `ok`, not used.

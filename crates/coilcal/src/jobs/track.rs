@@ -104,6 +104,7 @@ impl Options {
 }
 
 /// Something worth telling that did not stop the tracking.
+#[non_exhaustive]
 #[derive(Clone, Debug, PartialEq)]
 pub enum Warning {
     /// A channel of the recording whose calibration is not `ok`: not tracked.
