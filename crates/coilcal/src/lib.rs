@@ -43,7 +43,8 @@
 //! - [`num`]: numbers as coilcal writes them, reading back bit for bit.
 //! - [`error`]: the error type, and [`error::FileError`] for a place in a file.
 //! - [`jobs`]: one call per user job (calibrate, ...), with typed options, outcomes and warnings:
-//!   what the command-line tool and the Python package call.
+//!   what the command-line tool and the Python package call; [`prelude`] brings them and the types
+//!   they take into scope at once.
 
 #![warn(missing_docs)]
 
@@ -62,6 +63,7 @@ pub mod jobs;
 pub mod lockin;
 pub mod model;
 pub mod num;
+pub mod prelude;
 pub mod schema;
 pub mod track;
 pub mod types;

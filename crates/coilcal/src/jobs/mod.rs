@@ -27,7 +27,7 @@
 //!
 //! ```
 //! use std::path::Path;
-//! use coilcal::jobs::{calibrate, fit_model, CoilModel};
+//! use coilcal::prelude::*;
 //! use coilcal_sim::paper::{PaperConfig, PaperLab};
 //!
 //! let lab = PaperLab::new(&PaperConfig::default())?;
