@@ -1019,7 +1019,7 @@ fn calibrate_py<'py>(
     // numbers as floats (NaN for `n/a`).
     let fit_rows: Vec<Vec<String>> = cal.results.iter().map(|r| r.fit_row()).collect();
     let fit = PyDict::new(py);
-    for (k, name) in calibrate::ChannelResult::FIT_HEADER.iter().enumerate() {
+    for (k, name) in coilcal::schema::FIT_COLUMNS.iter().enumerate() {
         let col: Vec<&str> = fit_rows.iter().map(|r| r[k].as_str()).collect();
         match *name {
             "channel" => {}
@@ -1054,7 +1054,7 @@ fn calibrate_py<'py>(
     // `--coil-scales`: scales.tsv's columns and what the estimate did; the drives' notes.
     let scales = match &cal.coil_scales {
         Some((scales, report)) => {
-            let header = calibrate::scales::CoilScale::HEADER.map(String::from);
+            let header = coilcal::schema::SCALES_COLUMNS.map(String::from);
             let rows: Vec<Vec<String>> = scales.iter().map(|s| s.row()).collect();
             let t = table_dict(
                 py,

@@ -1264,10 +1264,6 @@ pub fn trajectory_rows(trajectory: &Trajectory, duration: f64, rate: f64) -> Vec
         .collect()
 }
 
-/// The header of `trajectory.tsv`: [`coilcal::schema::TRAJECTORY_COLUMNS`], where every table's
-/// columns are defined.
-pub const TRAJECTORY_HEADER: [&str; 7] = coilcal::schema::TRAJECTORY_COLUMNS;
-
 /// Rate of the rows of `trajectory.tsv` (Hz).
 pub const TRAJECTORY_RATE: f64 = 100.0;
 
@@ -1310,7 +1306,9 @@ pub fn stage_recordings(
     all.push(("multiplexed".into(), lab.multiplexed_recording()?));
     if motion {
         let (s, trajectory) = lab.motion_recording()?;
-        let header: Vec<String> = TRAJECTORY_HEADER.map(String::from).to_vec();
+        let header: Vec<String> = coilcal::schema::TRAJECTORY_COLUMNS
+            .map(String::from)
+            .to_vec();
         let rows = trajectory_rows(&trajectory, s.recording.duration(), TRAJECTORY_RATE);
         tx.stage_table(&dir.join("trajectory.tsv"), &header, &rows)?;
         all.push(("motion".into(), s));

@@ -181,11 +181,7 @@ pub(crate) fn designed_against_single(
 }
 
 impl super::ChannelResult {
-    /// The columns of fit.tsv (`calibrate --fit-output`, docs/FORMATS.md): how the channel's final
-    /// fit was made; [`crate::schema::FIT_COLUMNS`], where every table's columns are defined.
-    pub const FIT_HEADER: [&'static str; 11] = crate::schema::FIT_COLUMNS;
-
-    /// Its row of fit.tsv, as [`super::ChannelResult::FIT_HEADER`]: the final fit's responses
+    /// Its row of fit.tsv, as [`crate::schema::FIT_COLUMNS`]: the final fit's responses
     /// (`all`, `single-coils`, `-`) and the test's p-value; the designed excitations' tilt (`fitted`,
     /// `not-fitted`, `-`), **t** (V/T), the angle between **g** and **g** + **t** (rad) and its
     /// relative change of gain along **g** (with `--tilt-gain`; else 0), the tilt's F-test p-value;

@@ -226,11 +226,7 @@ pub struct CoilScale {
 }
 
 impl CoilScale {
-    /// The columns of scales.tsv (docs/FORMATS.md); [`crate::schema::SCALES_COLUMNS`], where every
-    /// table's columns are defined.
-    pub const HEADER: [&'static str; 6] = crate::schema::SCALES_COLUMNS;
-
-    /// Its row of scales.tsv, as [`CoilScale::HEADER`].
+    /// Its row of scales.tsv, as [`crate::schema::SCALES_COLUMNS`].
     pub fn row(&self) -> Vec<String> {
         vec![
             self.session.clone(),
