@@ -974,9 +974,10 @@ def calibrate(
         One-sigma standard errors of the responses (same shape, NaN where unknown); taken from
         ``responses.sd`` when None.
     channels : list of str | None
-        Channel names, for an array ``responses``.
+        Channel names, for an array ``responses`` (a ``Responses`` table has its own: refused with
+        one).
     excitation_names : list of str | None
-        Column names of an array ``responses``.
+        Column names of an array ``responses`` (refused with a ``Responses`` table).
     bad : array-like of bool | None
         Channels to exclude, with ``sensors`` given as a list.
     stage : "full" | "first-order"
@@ -1031,6 +1032,11 @@ def calibrate(
         raise ValueError(f'stage must be "full" or "first-order", got {stage!r}')
     exc = _excitations_arg(excitations, model)
     if isinstance(responses, Responses):
+        if channels is not None or excitation_names is not None:
+            raise ValueError(
+                "channels and excitation_names name the columns of an array of responses; a Responses "
+                "table has its own (responses.channels, responses.excitations): do not give them too"
+            )
         names, columns = list(responses.channels), list(responses.excitations)
         values = _f2(responses.values, "responses")
         if responses_sd is None:

@@ -101,3 +101,13 @@ def test_unknown_keywords_are_errors(dataset, model):
         coilcal.fit_model(coilcal.read_mapping(dataset / "mapping.tsv"), lmx=5)
     with pytest.raises(TypeError, match="unexpected keyword"):
         coilcal.mne.apply_calibration_to_raw(None, None, 1.0, cpy=False)
+
+
+def test_names_given_beside_a_responses_table_are_refused(dataset, model):
+    """A Responses table names its own rows and columns: channel or excitation names given with it
+    would be ignored, so they are refused, naming the keywords."""
+    r = coilcal.read_responses(dataset / "responses.tsv")
+    with pytest.raises(ValueError, match="channels and excitation_names"):
+        coilcal.calibrate(model, r, channels=list(reversed(r.channels)))
+    with pytest.raises(ValueError, match="do not give them too"):
+        coilcal.calibrate(model, r, excitation_names=r.excitations)
