@@ -374,7 +374,8 @@ class Model:
         ``refine_sensor``, else None), ``nrmse_before``/``nrmse_after`` (per coil),
         ``cv_nrmse_before``/``cv_nrmse_after``, ``iterations``, ``converged``, ``prior_dominated``,
         ``rms_translation`` (m), ``rms_rotation`` (rad), ``scale_sd`` (relative sd of the frame's
-        scale), ``reference`` and ``warnings``. None otherwise (and for a model read from a file,
+        scale), ``frame_sd`` (sd per axis of the frame's translation, m, and rotation, rad, which no
+        reading can tell, about ``frame_centre``, m), ``reference`` and ``warnings``. None otherwise (and for a model read from a file,
         whose ``fit.refinement`` in model.json keeps only the summary).
     """
 

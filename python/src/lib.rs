@@ -507,6 +507,11 @@ fn refinement_dict<'py>(
     d.set_item("rms_translation", r.rms_translation)?;
     d.set_item("rms_rotation", r.rms_rotation)?;
     d.set_item("scale_sd", r.scale_sd)?;
+    d.set_item("frame_sd", (r.frame_sd[0], r.frame_sd[1]))?;
+    d.set_item(
+        "frame_centre",
+        array1(py, r.frame_centre.iter().copied().collect()),
+    )?;
     d.set_item("reference", r.reference.clone())?;
     d.set_item("warnings", r.warnings.clone())?;
     Ok(d)

@@ -46,6 +46,11 @@ def test_refined_placements_recover_the_known_shifts_and_the_true_field(shifted)
         return np.sqrt(np.mean((model.field(mapping.positions) - truth.field(mapping.positions)[:, coils]) ** 2))
     assert error(refined) < 0.5 * error(plain)
     assert refined.refinement["rms_translation"] == pytest.approx(np.sqrt(np.mean(np.sum(est**2, 1))), rel=1e-6)
+    # The frame's pose, which no reading tells: the placements' pose spread over sqrt(P) per axis.
+    frame_t, frame_r = refined.refinement["frame_sd"]
+    expected = SHIFT_SD / np.sqrt(len(places))
+    assert 0.5 * expected < frame_t < 2.0 * expected, (frame_t, expected)
+    assert frame_r > 0 and refined.refinement["frame_centre"].shape == (3,)
 
 
 def test_refinement_options_are_checked_naming_the_argument(shifted):
