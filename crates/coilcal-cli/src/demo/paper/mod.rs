@@ -41,6 +41,8 @@ struct Demo<'a> {
     config: PaperConfig,
     lab: PaperLab,
     tx: io::Outputs,
+    /// The lock-in job's warnings, printed after the tables.
+    warnings: Vec<String>,
 }
 
 /// Step 1: the coil models every later step uses (refined with --refine-placements), their fit,
@@ -151,6 +153,7 @@ pub fn paper(args: DemoArgs) -> Result<ReportTable> {
         config,
         lab,
         tx,
+        warnings: Vec::new(),
     };
     progress.step("fitting coil models");
     let models = demo.coil_models()?;
@@ -339,7 +342,7 @@ impl Demo<'_> {
         // OPMs' below.
         let line = config.recording.line_frequency;
         let fluxgate_recordings = lab.fluxgate_recordings(Some(exc_fg))?;
-        let fg_resp = lock_in(&fluxgate_recordings, line)?;
+        let fg_resp = lock_in(&fluxgate_recordings, line, &mut self.warnings)?;
         let fg_truth = truth_records(&lab.fluxgate);
         // The paper's pipeline stage by stage (`pipeline`), each channel on its own.
         let (e, ch) = channels_for(model, &fg_resp, exc_fg, is_designed, None)?;
@@ -409,7 +412,7 @@ impl Demo<'_> {
         // From raw recordings, as in the lab: the B_x and B_y sessions, single coils and excitations,
         // each locked in and merged into one table.
         let opm_recordings = lab.opm_recordings(Some(exc_opm))?;
-        let opm_resp = lock_in(&opm_recordings, line)?;
+        let opm_resp = lock_in(&opm_recordings, line, &mut self.warnings)?;
         let assembled = calibrate::assemble(model, &opm_resp, Some(exc_opm), Some(&lab.opm_cad))?;
         let robust = calibrate::RobustParams::default();
         // The paper's pipeline (`pipeline`: single coils last, no tilt), joint and separate: the
@@ -502,7 +505,7 @@ impl Demo<'_> {
             ..
         } = opm;
         let phantom_recordings = self.lab.phantom_recordings()?;
-        let ph = lock_in(&phantom_recordings, line)?;
+        let ph = lock_in(&phantom_recordings, line, &mut self.warnings)?;
         let (ph_channels, sources) = (ph.channels.clone(), ph.excitations.clone());
         let data: Vec<Vec<f64>> = ph
             .values
@@ -753,24 +756,43 @@ fn channels_for(
     Ok((assembled.excitations, channels))
 }
 
-/// Lock-in of every recording (mains at `line` Hz), merged into one responses table.
+/// The lock-in job (`coilcal::jobs::lockin::run`, mains at `line` Hz, the other options its
+/// defaults: each channel's first-order response fitted to its phases and divided out) of every
+/// recording, merged into one responses table; the job's warnings go to `warnings`, each after the
+/// recording's name.
 fn lock_in(
     recordings: &[(String, coilcal_sim::recording::Synthesized)],
     line: f64,
+    warnings: &mut Vec<String>,
 ) -> Result<coilcal::types::Responses> {
-    let opts = coilcal::lockin::LockinOptions {
-        line_frequency: Some(line),
-        ..Default::default()
-    };
     let parts = recordings
         .iter()
         .map(|(name, s)| {
-            Ok(coilcal::lockin::lockin(&s.recording, &opts)
-                .with_context(|| format!("lock-in of the recording {name}"))?
-                .responses)
+            let outcome = lock_in_job(name, s, line)?;
+            warnings.extend(outcome.warnings.iter().map(|w| format!("{name}: {w}")));
+            Ok(outcome.result.responses)
         })
         .collect::<Result<Vec<_>>>()?;
     Ok(coilcal::lockin::merge(&parts)?)
+}
+
+/// The lock-in job of the recording `name` (as [`lock_in`]).
+fn lock_in_job(
+    name: &str,
+    s: &coilcal_sim::recording::Synthesized,
+    line: f64,
+) -> Result<coilcal::jobs::lockin::Outcome> {
+    let options = coilcal::jobs::lockin::Options {
+        line_frequency: Some(line),
+        ..Default::default()
+    };
+    coilcal::jobs::lockin::run(
+        &coilcal::jobs::lockin::Input {
+            recording: &s.recording,
+        },
+        &options,
+    )
+    .with_context(|| format!("lock-in of the recording {name}"))
 }
 
 /// Stages `results` as calibration.tsv at `path`, with the refined frame's scale and pose in their

@@ -270,6 +270,10 @@ impl Demo<'_> {
                     .join(", ")
             );
         }
+        // The lock-in job's warnings, as `coilcal lockin` gives them.
+        for w in &self.warnings {
+            crate::out!("lock-in: {w}");
+        }
     }
 
     /// report.html: the introduction, the tables and the figures; returns its path.
