@@ -1,6 +1,8 @@
 //! The demo's tracking step: the lab's moving-array recording (every coil multiplexed while the array
 //! moves along its trajectory, `sim::recording`) tracked from the demo's own OPM calibration
-//! (`coilcal::track`), and its figure.
+//! (`coilcal::track`) through each channel's frequency response, and its figure; and the sensors'
+//! frequency responses themselves, from the lock-in job of the lab's stationary multiplexed
+//! recording (every coil at its own frequency), and their figure.
 
 use std::path::Path;
 
@@ -8,11 +10,14 @@ use anyhow::Result;
 
 use coilcal::calibrate::ChannelResult;
 use coilcal::io;
+use coilcal::jobs::lockin as lockin_job;
+use coilcal::lockin::response::FrequencyResponse;
 use coilcal::model::Model;
 use coilcal::track::{self, Session, StartChannel, TrackParams, Update, Windowing};
+use coilcal::types::FirstOrder;
 use coilcal_sim::paper::PaperLab;
 
-use crate::figures::{self, Drawn, TrackFig};
+use crate::figures::{self, Drawn, LagChannel, LagFig, TrackFig};
 
 /// Window and step of the demo's tracking (s).
 const WINDOW: f64 = 1.0;
@@ -26,15 +31,105 @@ fn deg(v: &coilcal::Vec3) -> [f64; 3] {
     [v[0].to_degrees(), v[1].to_degrees(), v[2].to_degrees()]
 }
 
+/// The OPM channels' frequency responses: the lock-in job (mains at `line` Hz, the other options
+/// its defaults) of the lab's stationary multiplexed recording, whose coils each run at their own
+/// frequency, so that each channel's phases span the drive frequencies. Returns the channels'
+/// names and the job's outcome.
+pub fn sensor_responses(lab: &PaperLab, line: f64) -> Result<(Vec<String>, lockin_job::Outcome)> {
+    let s = lab.multiplexed_recording()?;
+    let outcome = lockin_job::run(
+        &lockin_job::Input {
+            recording: &s.recording,
+        },
+        &lockin_job::Options {
+            line_frequency: Some(line),
+            ..Default::default()
+        },
+    )?;
+    Ok((s.recording.channels.clone(), outcome))
+}
+
+/// The channels whose lag figure is drawn in colour.
+const HIGHLIGHTED: usize = 4;
+
+/// "fig9_sensor_lag" from [`sensor_responses`]: every channel's measured phase lag −ψ per drive
+/// frequency (faint), four of them in colour with their sd and the fitted first-order curve.
+/// Returns the figure and its caption.
+pub fn lag_figure(
+    tx: &mut io::Outputs,
+    dir: &Path,
+    channels: &[String],
+    outcome: &lockin_job::Outcome,
+) -> Result<(Drawn, String)> {
+    let result = &outcome.result;
+    let lag: Vec<LagChannel> = outcome
+        .frequency_response
+        .iter()
+        .map(|r| {
+            let mut phases: Vec<(f64, f64, f64)> = result
+                .phases
+                .iter()
+                .filter(|p| p.channel == r.channel)
+                .map(|p| (p.frequency, -p.phase.to_degrees(), p.sd.to_degrees()))
+                .collect();
+            phases.sort_by(|a, b| a.0.total_cmp(&b.0));
+            LagChannel {
+                name: channels[r.channel].clone(),
+                phases,
+                cutoff: r.cutoff,
+                latency: r.latency,
+            }
+        })
+        .collect();
+    // Spread over the array: every (n / 4)-th channel.
+    let n = lag.len();
+    let highlighted: Vec<usize> = (0..HIGHLIGHTED.min(n))
+        .map(|k| k * n / HIGHLIGHTED.min(n).max(1))
+        .collect();
+    let frequencies = lag.first().map_or(0, |c| c.phases.len());
+    let lagging: Vec<&FrequencyResponse> = outcome
+        .frequency_response
+        .iter()
+        .filter(|r| r.corrected)
+        .collect();
+    let f = LagFig {
+        channels: lag,
+        highlighted,
+        title: format!(
+            "Sensor lag: {n} OPM channels at {frequencies} drive frequencies (multiplexed recording)"
+        ),
+    };
+    let drawn = figures::lag_figure(tx, dir, &f)?;
+    let summary = if lagging.is_empty() {
+        "No channel lags: every phase is within four standard errors of 0 (an instant sensor; no curve is fitted, and the responses are the in-phase amplitudes)."
+            .to_string()
+    } else {
+        let cut: Vec<f64> = lagging.iter().map(|r| r.cutoff).collect();
+        let lo = cut.iter().copied().fold(f64::INFINITY, f64::min);
+        let hi = cut.iter().copied().fold(0.0, f64::max);
+        format!(
+            "{} of {n} channels lag, fitted cut-offs {lo:.0}–{hi:.0} Hz: each response at f is divided by |H(f)| = 1/√(1 + (f/f_c)²), so that the calibration and the tracking see the DC response.",
+            lagging.len()
+        )
+    };
+    let caption = format!(
+        "Sensor dynamics (the lock-in job on the lab's stationary multiplexed recording, every coil at its own frequency): each channel's phase lag −ψ against the drive frequency, all channels in grey, four in colour with their one-sigma error bars and the first-order response fitted to their phases, atan(f/f_c) (the latency taken as 0). {summary} Drawn on every preset: on instant sensors (the paper preset) it shows the phases at 0 within their sd."
+    );
+    Ok((drawn[1].clone(), caption))
+}
+
 /// Tracks the lab's moving recording from `calibration` (the demo's joint OPM fit; only `ok`
-/// channels) with LM updates, and draws "fig7_tracking". Returns the figure and its caption, and the
-/// RMS error of the tracked centroid displacement (m) and rotation (rad) against the truth.
+/// channels) with LM updates, each window's responses read at DC through the channels' frequency
+/// responses `sensors` (by name, from [`sensor_responses`]; a channel not there as instant), and
+/// draws "fig7_tracking". Returns the figure and its caption, and the RMS error of the tracked
+/// centroid displacement (m) and rotation (rad) against the truth.
 pub fn tracking(
     tx: &mut io::Outputs,
     dir: &Path,
     lab: &PaperLab,
     model: &Model,
     calibration: &[ChannelResult],
+    sensors: &[(String, FirstOrder)],
 ) -> Result<(Drawn, String, f64, f64)> {
     let (s, trajectory) = lab.motion_recording()?;
     let rec = &s.recording;
@@ -49,6 +144,15 @@ pub fn tracking(
         })
         .collect();
     let driven = track::driven_model(model, &rec.excitations)?;
+    let responses = start
+        .iter()
+        .map(|c| {
+            sensors
+                .iter()
+                .find(|(name, _)| *name == c.name)
+                .map(|(_, h)| *h)
+        })
+        .collect();
     let mut session = Session::new(
         &driven,
         &start,
@@ -64,7 +168,8 @@ pub fn tracking(
             update: Update::Lm,
             ..Default::default()
         },
-    )?;
+    )?
+    .with_sensor_responses(responses)?;
     let shown = 0usize;
     let truth_of = lab
         .opm

@@ -21,6 +21,7 @@ use plotters::style::text_anchor::{HPos, Pos, VPos};
 
 mod design;
 mod excitations;
+mod lag;
 mod models;
 mod panels;
 mod phantom;
@@ -30,6 +31,7 @@ mod stages;
 mod track;
 pub use design::{design_map, DesignMap};
 pub use excitations::{fig3_currents, Excitation, Fig3};
+pub use lag::{lag_figure, LagChannel, LagFig};
 pub use models::{fig2_models, Fig2};
 pub use phantom::{fig6_phantom, phantom_as, Dipole3d, Fig6};
 pub use selfcal::{selfcal_figure, SelfCalFig};

@@ -174,8 +174,9 @@ impl Demo<'_> {
         Ok(figs)
     }
 
-    /// Step 7, the figures beyond the paper: fig7 (tracking the moving array) and, with
-    /// --self-calibrate, fig8 (self-calibration).
+    /// Step 7, the figures beyond the paper: fig7 (tracking the moving array through the sensors'
+    /// frequency responses), with --self-calibrate fig8 (self-calibration), and fig9 (the sensors'
+    /// lag against the drive frequency, with their fitted responses).
     pub(super) fn tracking_figures(
         &mut self,
         models: &Models,
@@ -189,7 +190,30 @@ impl Demo<'_> {
             assembled, joint, ..
         } = opm;
         let mut figs: Vec<(Drawn, String)> = Vec::new();
-        let (f7, caption, _, _) = track::tracking(tx, out, lab, model, &joint.results)?;
+        // The sensors' frequency responses, from the stationary multiplexed recording's lock-in:
+        // the tracking reads its windows through them, and the lag figure draws them.
+        let (channels, dynamics) =
+            track::sensor_responses(lab, self.config.recording.line_frequency)?;
+        self.warnings.extend(
+            dynamics
+                .warnings
+                .iter()
+                .map(|w| format!("multiplexed: {w}")),
+        );
+        let sensors: Vec<(String, coilcal::types::FirstOrder)> = dynamics
+            .frequency_response
+            .iter()
+            .map(|r| {
+                (
+                    channels[r.channel].clone(),
+                    coilcal::types::FirstOrder {
+                        cutoff: r.cutoff,
+                        latency: r.latency,
+                    },
+                )
+            })
+            .collect();
+        let (f7, caption, _, _) = track::tracking(tx, out, lab, model, &joint.results, &sensors)?;
         figs.push((
             f7,
             format!(
@@ -205,6 +229,7 @@ impl Demo<'_> {
                 format!("{caption} The mapping-based calibration is the paper's pipeline's (joint, single coils last)."),
             ));
         }
+        figs.push(track::lag_figure(tx, out, &channels, &dynamics)?);
         Ok(figs)
     }
 
