@@ -268,9 +268,9 @@ pub struct OpmConfig {
     /// sensors. A zero-field OPM is a low-pass sensor: a channel with cut-off f_c reads a drive at f
     /// through H(f) = 1/(1 + i f/f_c), attenuated by |H| and lagging by atan(f/f_c) (10–33° at
     /// 23–89 Hz for 135 Hz; [`super::recording::SensorResponse`]). About 135 Hz is the figure
-    /// usually quoted for QuSpin's zero-field OPMs; it is not checked against a datasheet here, so
-    /// no preset uses it yet: `paper-realistic` keeps instant sensors until the calibration divides
-    /// |H(f)| out of the responses.
+    /// usually quoted for QuSpin's zero-field OPMs (not checked against a datasheet here);
+    /// `paper-realistic` uses it ([`PaperConfig::paper_realistic`]), the other presets keep instant
+    /// sensors.
     pub bandwidth: f64,
     /// Per-channel cut-offs are bandwidth·(1 + u), u uniform in ±bandwidth_spread (each cell's
     /// linewidth and its electronics' filter differ; assumed ±30 %, 95–175 Hz about 135 Hz).
@@ -654,6 +654,16 @@ impl PaperConfig {
         // from that result, not measured independently).
         c.drive.drift_since_mapping = 0.0;
         c.drive.change_since_mapping = 0.005;
+        // Sensor dynamics (issue 24): a zero-field OPM is a first-order low pass, which at the
+        // 20 Hz drive and the multiplexed drives (up to ~90 Hz) lags by 8-34° and reads 1-15 % low.
+        // 135 Hz is the 3 dB bandwidth the issue quotes for QuSpin's third-generation zero-field
+        // OPMs; no datasheet giving it could be found to check it against, so it is that quoted
+        // figure, not a verified datasheet value. The cells' linewidths and their electronics'
+        // filters differ: ±30 % per channel (assumed, the default spread). No latency: the lock-in
+        // reads the phases with none, and a lab that knows its chain's delay gives it.
+        c.opm.bandwidth = 135.0;
+        c.opm.bandwidth_spread = 0.3;
+        c.opm.latency = 0.0;
         c
     }
 

@@ -22,7 +22,8 @@ pub fn lagging_lab(seed: u64) -> PaperLab {
 }
 
 #[test]
-fn the_defaults_keep_instant_sensors_and_a_bandwidth_draws_cut_offs_around_it() {
+fn the_defaults_keep_instant_sensors_paper_realistic_lags_and_a_bandwidth_draws_cut_offs_around_it()
+{
     let lab = PaperLab::new(&PaperConfig::default()).unwrap();
     assert!(lab.opm_response.iter().all(SensorResponse::is_instant));
     let lag = lagging_lab(2022);
@@ -35,9 +36,14 @@ fn the_defaults_keep_instant_sensors_and_a_bandwidth_draws_cut_offs_around_it() 
     for (a, b) in lab.opm.iter().zip(&lag.opm) {
         assert_eq!((a.position, a.axis, a.gain), (b.position, b.axis, b.gain));
     }
-    // Every preset keeps instant sensors until the calibration divides |H(f)| out.
+    // `paper` keeps instant sensors (the default above); `paper-realistic` lags, 135 Hz ± 30 %.
     let real = PaperLab::new(&PaperConfig::paper_realistic()).unwrap();
-    assert!(real.opm_response.iter().all(SensorResponse::is_instant));
+    assert!(real.opm_response.iter().all(|r| !r.is_instant()));
+    for r in &real.opm_response {
+        assert!((94.5..=175.5).contains(&r.cutoff), "{}", r.cutoff);
+        assert_eq!(r.latency, 0.0);
+    }
+    assert!(real.sensor_response(&real.fluxgate[0].name).is_instant());
     // The fluxgate stays instant, also in a lab with lagging OPMs.
     assert!(lag.sensor_response(&lag.fluxgate[0].name).is_instant());
     let h = SensorResponse {
