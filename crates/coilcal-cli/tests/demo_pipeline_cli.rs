@@ -78,9 +78,10 @@ fn the_demos_paper_rows_are_the_single_coil_calibration_of_its_dataset() {
     let d = dir.path();
     let demo = coilcal(d, ["demo", "--preset", "paper-realistic", "-o", "ds"]);
     demo.assert_ok();
-    // The OPM responses as the demo locked them in: its four recordings, in its order.
+    // The OPM responses as the demo locked them in (the lock-in job: each channel's frequency
+    // response divided out, the lab's OPMs lag): its four recordings, in its order.
     let config = PaperConfig::from_toml_file(&d.join("ds/dataset/config.toml")).unwrap();
-    let opts = coilcal::lockin::LockinOptions {
+    let opts = coilcal::jobs::lockin::Options {
         line_frequency: Some(config.recording.line_frequency),
         ..Default::default()
     };
@@ -93,7 +94,10 @@ fn the_demos_paper_rows_are_the_single_coil_calibration_of_its_dataset() {
     .iter()
     .map(|name| {
         let rec = io::read_recording(&d.join(format!("ds/dataset/recordings/{name}.npy"))).unwrap();
-        coilcal::lockin::lockin(&rec, &opts).unwrap().responses
+        coilcal::jobs::lockin::run(&coilcal::jobs::lockin::Input { recording: &rec }, &opts)
+            .unwrap()
+            .result
+            .responses
     })
     .collect();
     io::write_responses(
