@@ -233,22 +233,90 @@ fn inject(lab: &PaperLab, exc: &Excitations, resp: &mut Responses, how: &str, se
     }
 }
 
-fn main() {
-    let seed: u64 = std::env::args()
-        .nth(1)
-        .and_then(|s| s.parse().ok())
-        .unwrap_or(2022);
-    // The paper's 48 channels carry lmax 4 (at lmax 5 the unknowns nearly equal the responses); a
-    // helmet's wider cap needs lmax 6 to bring the truncation near the noise.
-    let lmax_of = |channels: usize| -> usize {
-        std::env::var("SC_LMAX")
+/// The run's options, read from the argument and the environment (see the module doc).
+struct Config {
+    /// The lab's seed (the first argument).
+    seed: u64,
+    /// `SC_LMAX`: the self-calibration's degree (default per array size, see [`lmax_of`]).
+    lmax: Option<usize>,
+    /// `SC_PRESET=paper-realistic`: that preset's lab.
+    realistic: bool,
+    /// `SC_DAC_BITS`: the lab's DAC bits.
+    dac_bits: Option<u32>,
+    /// `SC_NOISE`: the factor on the OPM noise.
+    noise: Option<f64>,
+    /// `SC_SIM_DRIFT=0`: the lab without current drift.
+    no_sim_drift: bool,
+    /// `SC_CURRENT_SD`, as given (read once the DAC's error is known, see [`current_sd`]).
+    current_sd: Result<String, std::env::VarError>,
+    /// `SC_SINGLE=1`: the paper lab's single-coil responses only.
+    single: bool,
+    /// `SC_INJECT`: the designed-current errors added (see [`inject`]).
+    inject: Option<String>,
+    /// `SC_ARRAYS`: the words of the arrays' names run.
+    only: Option<String>,
+    /// Not `SC_DRIFT=0`: the paper lab's session drift modelled.
+    drift: bool,
+    /// `SC_COMMON=1`: one drift per run common to all coils.
+    common: bool,
+    /// `SC_ITER`: the most LM iterations.
+    max_iterations: usize,
+    /// `SC_TAIL`: the degrees beyond lmax counted in the sd.
+    tail: usize,
+    /// `SC_REF_EFFECTIVE=1`: the paper lab's references at their effective axis and gain.
+    ref_effective: bool,
+    /// `SC_CHECKS=1`: every reference sensor's line of the reference check.
+    checks: bool,
+}
+
+/// Reads the run's options from the argument and the environment.
+fn read_config() -> Config {
+    let is = |var: &str, value: &str| std::env::var(var).is_ok_and(|v| v == value);
+    Config {
+        seed: std::env::args()
+            .nth(1)
+            .and_then(|s| s.parse().ok())
+            .unwrap_or(2022),
+        lmax: std::env::var("SC_LMAX").ok().and_then(|s| s.parse().ok()),
+        realistic: is("SC_PRESET", "paper-realistic"),
+        dac_bits: std::env::var("SC_DAC_BITS")
+            .ok()
+            .and_then(|s| s.parse().ok()),
+        noise: std::env::var("SC_NOISE")
+            .ok()
+            .and_then(|s| s.parse::<f64>().ok()),
+        no_sim_drift: is("SC_SIM_DRIFT", "0"),
+        current_sd: std::env::var("SC_CURRENT_SD"),
+        single: is("SC_SINGLE", "1"),
+        inject: std::env::var("SC_INJECT").ok(),
+        only: std::env::var("SC_ARRAYS").ok(),
+        drift: std::env::var("SC_DRIFT").map_or(true, |v| v != "0"),
+        common: is("SC_COMMON", "1"),
+        max_iterations: std::env::var("SC_ITER")
             .ok()
             .and_then(|s| s.parse().ok())
-            .unwrap_or(if channels <= 48 { 4 } else { 6 })
-    };
+            .unwrap_or(1000),
+        tail: std::env::var("SC_TAIL")
+            .ok()
+            .and_then(|s| s.parse().ok())
+            .unwrap_or(3),
+        ref_effective: is("SC_REF_EFFECTIVE", "1"),
+        checks: is("SC_CHECKS", "1"),
+    }
+}
+
+/// The self-calibration's degree for an array of `channels` channels.
+fn lmax_of(c: &Config, channels: usize) -> usize {
+    // The paper's 48 channels carry lmax 4 (at lmax 5 the unknowns nearly equal the responses); a
+    // helmet's wider cap needs lmax 6 to bring the truncation near the noise.
+    c.lmax.unwrap_or(if channels <= 48 { 4 } else { 6 })
+}
+
+/// The paper lab's configuration, with the diagnostics' changes.
+fn lab_config(c: &Config) -> PaperConfig {
     let mut config = PaperConfig {
-        seed,
-        ..if std::env::var("SC_PRESET").is_ok_and(|v| v == "paper-realistic") {
+        seed: c.seed,
+        ..if c.realistic {
             PaperConfig::paper_realistic()
         } else {
             PaperConfig::default()
@@ -256,40 +324,40 @@ fn main() {
     };
     // Diagnostics: the lab without its DAC quantization (SC_DAC_BITS=0) or its drift
     // (SC_SIM_DRIFT=0), to see which error source the residual comes from.
-    if let Some(b) = std::env::var("SC_DAC_BITS")
-        .ok()
-        .and_then(|s| s.parse().ok())
-    {
+    if let Some(b) = c.dac_bits {
         config.drive.dac_bits = b;
     }
-    if let Some(f) = std::env::var("SC_NOISE")
-        .ok()
-        .and_then(|s| s.parse::<f64>().ok())
-    {
+    if let Some(f) = c.noise {
         config.opm.noise *= f;
     }
-    if std::env::var("SC_SIM_DRIFT").is_ok_and(|v| v == "0") {
+    if c.no_sim_drift {
         config.drive.drift_common = 0.0;
         config.drive.drift_per_coil = 0.0;
     }
-    let lab = PaperLab::new(&config).unwrap();
-    let (mapped, _) = model::fit(
-        &lab.mapping,
-        &FitParams {
-            lmax: 5,
-            origin: None,
-        },
-    )
-    .unwrap();
-    let exc = design(&mapped, &lab);
-    // The designed currents' error the sd count on the paper lab (SC_CURRENT_SD=0: none; a number:
-    // that sd, A; a factor `x0.5`: the DAC's error size times it; `oracle`: each current's own
-    // error, a diagnostic): by default the size of the lab's own DAC error at the OPM drive
-    // (sim::acceptance::dac_error_rms), the same for every designed current.
+    config
+}
+
+/// The designed currents' error the sd count on the paper lab.
+struct CurrentSd {
+    /// The sd counted (A).
+    sd: f64,
+    /// The size of the lab's own DAC error (A).
+    dac_sd: f64,
+    /// `SC_CURRENT_SD=oracle`: each current's own error instead.
+    oracle: bool,
+    /// Per designed excitation, per coil: the DAC's error of the current (A).
+    errors: Vec<Vec<f64>>,
+}
+
+/// The designed currents' error the sd count on the paper lab, from `SC_CURRENT_SD`.
+fn current_sd(c: &Config, lab: &PaperLab, exc: &Excitations) -> CurrentSd {
+    // SC_CURRENT_SD=0: none; a number: that sd, A; a factor `x0.5`: the DAC's error size times it;
+    // `oracle`: each current's own error, a diagnostic. By default the size of the lab's own DAC
+    // error at the OPM drive (sim::acceptance::dac_error_rms), the same for every designed current.
     let peak = lab.config.opm.drive_peak;
-    let dac_sd = acceptance::dac_error_rms(&lab, &exc, peak).unwrap();
-    let oracle = std::env::var("SC_CURRENT_SD").is_ok_and(|v| v == "oracle");
-    let current_sd = match std::env::var("SC_CURRENT_SD") {
+    let dac_sd = acceptance::dac_error_rms(lab, exc, peak).unwrap();
+    let oracle = c.current_sd.as_deref().is_ok_and(|v| v == "oracle");
+    let sd = match &c.current_sd {
         Ok(v) if v == "oracle" => dac_sd,
         Ok(v) => match v.strip_prefix('x') {
             Some(f) => dac_sd * f.parse::<f64>().expect("SC_CURRENT_SD=xFACTOR"),
@@ -299,190 +367,279 @@ fn main() {
         },
         Err(_) => dac_sd,
     };
-    let errors = acceptance::dac_current_errors(&lab, &exc, peak).unwrap();
-    // Per excitation of `a` (assembled), per coil of the model: the sd the self-calibration counts.
-    let sd_table = |a: &[calibrate::Excitation]| -> Vec<Vec<f64>> {
-        if !oracle {
-            return selfcal::designed_current_sd(a, current_sd);
+    let errors = acceptance::dac_current_errors(lab, exc, peak).unwrap();
+    CurrentSd {
+        sd,
+        dac_sd,
+        oracle,
+        errors,
+    }
+}
+
+impl CurrentSd {
+    /// Per excitation of `a` (assembled), per model coil: the sd the self-calibration counts.
+    fn table(&self, exc: &Excitations, a: &[calibrate::Excitation]) -> Vec<Vec<f64>> {
+        if !self.oracle {
+            return selfcal::designed_current_sd(a, self.sd);
         }
         a.iter()
             .map(|e| match exc.names.iter().position(|n| *n == e.name) {
-                Some(k) => errors[k].iter().map(|x| x.abs()).collect(),
+                Some(k) => self.errors[k].iter().map(|x| x.abs()).collect(),
                 None => vec![0.0; e.currents.len()],
             })
             .collect()
-    };
-    println!("designed currents' sd counted on the paper lab: {current_sd:.3e} A (the DAC's error: {dac_sd:.3e} A)");
-    println!("seed {seed}; RMS errors against the truth of the non-reference channels");
+    }
+}
+
+/// Prints the table's title and header (stdout).
+fn print_header(c: &Config, sd: &CurrentSd) {
+    println!(
+        "designed currents' sd counted on the paper lab: {:.3e} A (the DAC's error: {:.3e} A)",
+        sd.sd, sd.dac_sd
+    );
+    println!(
+        "seed {}; RMS errors against the truth of the non-reference channels",
+        c.seed
+    );
     println!(
         "array, refs, lmax             | method       n |  position   angle     gain   | RMS z: pos angle gain | within 1/2 sd: pos angle gain"
     );
     println!(
         "  (honest: RMS z near 1; within 1/2 sd 68/95 % for position per axis and gain, 63/98 % for the angle)"
     );
-    let single = std::env::var("SC_SINGLE").is_ok_and(|v| v == "1");
-    let arrays: Vec<(String, Vec<TrueChannel>, Responses)> = {
-        let mut paper = lab.opm_responses((!single).then_some(&exc)).unwrap();
-        if let Ok(how) = std::env::var("SC_INJECT") {
-            inject(&lab, &exc, &mut paper, &how, seed);
-        }
-        let mut v = vec![("paper 48".to_string(), lab.opm.clone(), paper)];
-        for cells in [50, 100, 150] {
-            let truth = helmet(&lab, cells, seed + cells as u64);
-            // The OPM's relative noise: 10.6 fT in a 0.5 nT drive (single coils, V/A at ~2 mA), and
-            // in the designed excitations (V).
-            let resp = lab::responses(
-                &lab.coils,
-                Some(&exc),
-                &truth,
-                2.7e9 * 4e-13,
-                2.7e9 * 2.1e-14 * 25.0,
-                seed,
-            );
-            v.push((format!("helmet {}", 2 * cells), truth, resp));
-        }
-        v
-    };
-    let only = std::env::var("SC_ARRAYS").ok();
-    for (name, truth, resp) in &arrays {
-        if only
-            .as_ref()
-            .is_some_and(|o| !o.split(',').any(|w| name.contains(w)))
-        {
-            continue;
-        }
-        let info = sensor_infos(truth);
-        let a = calibrate::assemble(&mapped, resp, Some(&exc), Some(&info)).unwrap();
-        let res = calibrate::calibrate(
-            &mapped,
-            &a.excitations,
-            &a.channels,
-            &CalibrateParams::default(),
+}
+
+/// What every array's run shares: the options, the lab, its mapped model and designed excitations.
+struct Setup {
+    c: Config,
+    lab: PaperLab,
+    mapped: Model,
+    exc: Excitations,
+    sd: CurrentSd,
+}
+
+/// One array: its name, true channels and responses.
+struct Array {
+    name: String,
+    truth: Vec<TrueChannel>,
+    resp: Responses,
+}
+
+/// The arrays: the paper lab's OPMs and the helmets, with their responses.
+fn arrays(s: &Setup) -> Vec<Array> {
+    let (c, lab, exc) = (&s.c, &s.lab, &s.exc);
+    let mut paper = lab.opm_responses((!c.single).then_some(exc)).unwrap();
+    if let Some(how) = &c.inject {
+        inject(lab, exc, &mut paper, how, c.seed);
+    }
+    let mut v = vec![Array {
+        name: "paper 48".to_string(),
+        truth: lab.opm.clone(),
+        resp: paper,
+    }];
+    for cells in [50, 100, 150] {
+        let truth = helmet(lab, cells, c.seed + cells as u64);
+        // The OPM's relative noise: 10.6 fT in a 0.5 nT drive (single coils, V/A at ~2 mA), and
+        // in the designed excitations (V).
+        let resp = lab::responses(
+            &lab.coils,
+            Some(exc),
+            &truth,
+            2.7e9 * 4e-13,
+            2.7e9 * 2.1e-14 * 25.0,
+            c.seed,
         );
-        let ref_cells: &[usize] = if truth.len() <= 48 {
-            &[2, 4, 8]
-        } else {
-            &[2, 8]
-        };
-        // The simulator's sessions (sim::paper): the OPM B_x and B_y channels are recorded in
-        // different sessions, each in a single-coil and a designed-excitation run whose coil
-        // currents drift apart. The helmets' responses have no drift: one run.
-        let drift =
-            std::env::var("SC_DRIFT").map_or(true, |v| v != "0") && name.starts_with("paper");
-        let sessions: Vec<usize> = if drift {
-            truth
-                .iter()
-                .map(|t| usize::from(t.name.ends_with("-by")))
-                .collect()
-        } else {
-            vec![]
-        };
-        for &refs_cells in ref_cells {
-            // Reference cells spread over the array (two channels per cell, in truth order).
-            let cells = lab::spread_indices(truth.len() / 2, refs_cells);
-            let is_ref = |i: usize| cells.contains(&(i / 2));
-            let which: Vec<usize> = (0..truth.len()).filter(|&i| !is_ref(i)).collect();
-            // SC_REF_EFFECTIVE=1: the paper lab's references at the effective axis and gain of
-            // their single-coil session (with the OPMs' cross-axis projection error,
-            // PaperLab::opm_axis) rather than the true ones, a diagnostic of paper-realistic.
-            let effective = std::env::var("SC_REF_EFFECTIVE").is_ok_and(|v| v == "1")
-                && name.starts_with("paper");
-            let refs: Vec<Option<Reference>> = truth
-                .iter()
-                .enumerate()
-                .map(|(i, t)| {
-                    let (axis, gain) = if effective {
-                        let a = lab.opm_axis(i, lab.opm_session(i, 0));
-                        (a.normalize(), t.gain * a.norm())
-                    } else {
-                        (t.axis, t.gain)
-                    };
-                    is_ref(i).then_some(Reference {
-                        position: t.position,
-                        axis,
-                        gain,
-                    })
-                })
-                .collect();
-            let started = std::time::Instant::now();
-            let out = selfcal::self_calibrate(
-                &mapped.coils,
-                &a.excitations,
-                &a.channels,
-                &refs,
-                SelfStart::Prior(&mapped),
-                &SelfCalParams {
-                    lmax: lmax_of(truth.len()),
-                    sessions: sessions.clone(),
-                    separate_runs: drift,
-                    common_drift: std::env::var("SC_COMMON").is_ok_and(|v| v == "1"),
-                    max_iterations: std::env::var("SC_ITER")
-                        .ok()
-                        .and_then(|s| s.parse().ok())
-                        .unwrap_or(1000),
-                    tail_degrees: std::env::var("SC_TAIL")
-                        .ok()
-                        .and_then(|s| s.parse().ok())
-                        .unwrap_or(3),
-                    current_sd: if name.starts_with("paper") {
-                        sd_table(&a.excitations)
-                    } else {
-                        Vec::new()
-                    },
-                    ..Default::default()
-                },
-            );
-            let label = format!(
-                "{name}, {:>2} refs, lmax {}",
-                2 * refs_cells,
-                lmax_of(truth.len())
-            );
-            println!(
-                "{label:<30}| {}",
-                row("mapping", &score(&res, truth, &which))
-            );
-            match out {
-                Ok(out) => {
-                    println!(
-                        "{:<30}| {}   ({} iterations, {:.2} s, cond {:.1e}, coil nRMSE {:.2e}; residual: \
-                         currents {:.0} %, truncation {:.0} %, noise x {:.2})",
-                        "",
-                        row("self-cal", &score(&out.results, truth, &which)),
-                        out.report.iterations,
-                        started.elapsed().as_secs_f64(),
-                        out.report.condition,
-                        out.report.coil_nrmse.iter().sum::<f64>()
-                            / out.report.coil_nrmse.len() as f64,
-                        out.report.current_error_share * 100.0,
-                        out.report.model_error_share * 100.0,
-                        out.report.noise_scale
-                    );
-                    let r = &out.report;
-                    let ok = which
-                        .iter()
-                        .filter(|&&i| out.results[i].status == Status::Ok)
-                        .count();
-                    println!(
-                        "{:<30}|   references {}; {ok} of {} free channels ok",
-                        "",
-                        match (r.references_consistent, r.largest_reference_deviate()) {
-                            (Some(c), Some((worst, freed))) => format!(
-                                "{} (largest z {:.1} over {freed} freed)",
-                                if c { "agree" } else { "DISAGREE" },
-                                worst.outcome.as_ref().map_or(f64::NAN, |f| f.z)
-                            ),
-                            _ => "not judged".to_string(),
-                        },
-                        which.len()
-                    );
-                    if std::env::var("SC_CHECKS").is_ok_and(|v| v == "1") {
-                        for c in &r.reference_checks {
-                            println!("{:<30}|     {}", "", c.describe());
-                        }
-                    }
-                }
-                Err(e) => println!("{:<30}| self-cal refused: {e}", ""),
-            }
+        v.push(Array {
+            name: format!("helmet {}", 2 * cells),
+            truth,
+            resp,
+        });
+    }
+    v
+}
+
+/// Prints (stdout) array `arr`'s mapping and self-calibration rows per number of references.
+fn run_array(s: &Setup, arr: &Array) {
+    let info = sensor_infos(&arr.truth);
+    let a = calibrate::assemble(&s.mapped, &arr.resp, Some(&s.exc), Some(&info)).unwrap();
+    let res = calibrate::calibrate(
+        &s.mapped,
+        &a.excitations,
+        &a.channels,
+        &CalibrateParams::default(),
+    );
+    let ref_cells: &[usize] = if arr.truth.len() <= 48 {
+        &[2, 4, 8]
+    } else {
+        &[2, 8]
+    };
+    for &refs_cells in ref_cells {
+        run_refs(s, arr, &a, &res, refs_cells);
+    }
+}
+
+/// Array `arr`'s references: the channels `is_ref` picks, at their true (or effective) geometry.
+fn references(s: &Setup, arr: &Array, is_ref: impl Fn(usize) -> bool) -> Vec<Option<Reference>> {
+    // SC_REF_EFFECTIVE=1: the paper lab's references at the effective axis and gain of
+    // their single-coil session (with the OPMs' cross-axis projection error,
+    // PaperLab::opm_axis) rather than the true ones, a diagnostic of paper-realistic.
+    let effective = s.c.ref_effective && arr.name.starts_with("paper");
+    arr.truth
+        .iter()
+        .enumerate()
+        .map(|(i, t)| {
+            let (axis, gain) = if effective {
+                let a = s.lab.opm_axis(i, s.lab.opm_session(i, 0));
+                (a.normalize(), t.gain * a.norm())
+            } else {
+                (t.axis, t.gain)
+            };
+            is_ref(i).then_some(Reference {
+                position: t.position,
+                axis,
+                gain,
+            })
+        })
+        .collect()
+}
+
+/// Prints (stdout) array `arr`'s rows with `refs_cells` reference cells: mapping, then self-cal.
+fn run_refs(
+    s: &Setup,
+    arr: &Array,
+    a: &calibrate::Assembled,
+    res: &[ChannelResult],
+    refs_cells: usize,
+) {
+    let (name, truth) = (&arr.name, &arr.truth);
+    // The simulator's sessions (sim::paper): the OPM B_x and B_y channels are recorded in
+    // different sessions, each in a single-coil and a designed-excitation run whose coil
+    // currents drift apart. The helmets' responses have no drift: one run.
+    let drift = s.c.drift && name.starts_with("paper");
+    let sessions: Vec<usize> = if drift {
+        truth
+            .iter()
+            .map(|t| usize::from(t.name.ends_with("-by")))
+            .collect()
+    } else {
+        vec![]
+    };
+    // Reference cells spread over the array (two channels per cell, in truth order).
+    let cells = lab::spread_indices(truth.len() / 2, refs_cells);
+    let is_ref = |i: usize| cells.contains(&(i / 2));
+    let which: Vec<usize> = (0..truth.len()).filter(|&i| !is_ref(i)).collect();
+    let refs = references(s, arr, is_ref);
+    let started = std::time::Instant::now();
+    let out = selfcal::self_calibrate(
+        &s.mapped.coils,
+        &a.excitations,
+        &a.channels,
+        &refs,
+        SelfStart::Prior(&s.mapped),
+        &SelfCalParams {
+            lmax: lmax_of(&s.c, truth.len()),
+            sessions,
+            separate_runs: drift,
+            common_drift: s.c.common,
+            max_iterations: s.c.max_iterations,
+            tail_degrees: s.c.tail,
+            current_sd: if name.starts_with("paper") {
+                s.sd.table(&s.exc, &a.excitations)
+            } else {
+                Vec::new()
+            },
+            ..Default::default()
+        },
+    );
+    let label = format!(
+        "{name}, {:>2} refs, lmax {}",
+        2 * refs_cells,
+        lmax_of(&s.c, truth.len())
+    );
+    println!(
+        "{label:<30}| {}",
+        row("mapping", &score(res, truth, &which))
+    );
+    match out {
+        Ok(out) => print_selfcal(s.c.checks, &out, truth, &which, started),
+        Err(e) => println!("{:<30}| self-cal refused: {e}", ""),
+    }
+}
+
+/// Prints (stdout) the self-calibration's row, its report and its references' check.
+fn print_selfcal(
+    checks: bool,
+    out: &selfcal::SelfCalibration,
+    truth: &[TrueChannel],
+    which: &[usize],
+    started: std::time::Instant,
+) {
+    println!(
+        "{:<30}| {}   ({} iterations, {:.2} s, cond {:.1e}, coil nRMSE {:.2e}; residual: \
+         currents {:.0} %, truncation {:.0} %, noise x {:.2})",
+        "",
+        row("self-cal", &score(&out.results, truth, which)),
+        out.report.iterations,
+        started.elapsed().as_secs_f64(),
+        out.report.condition,
+        out.report.coil_nrmse.iter().sum::<f64>() / out.report.coil_nrmse.len() as f64,
+        out.report.current_error_share * 100.0,
+        out.report.model_error_share * 100.0,
+        out.report.noise_scale
+    );
+    let r = &out.report;
+    let ok = which
+        .iter()
+        .filter(|&&i| out.results[i].status == Status::Ok)
+        .count();
+    println!(
+        "{:<30}|   references {}; {ok} of {} free channels ok",
+        "",
+        match (r.references_consistent, r.largest_reference_deviate()) {
+            (Some(c), Some((worst, freed))) => format!(
+                "{} (largest z {:.1} over {freed} freed)",
+                if c { "agree" } else { "DISAGREE" },
+                worst.outcome.as_ref().map_or(f64::NAN, |f| f.z)
+            ),
+            _ => "not judged".to_string(),
+        },
+        which.len()
+    );
+    if checks {
+        for check in &r.reference_checks {
+            println!("{:<30}|     {}", "", check.describe());
+        }
+    }
+}
+
+fn main() {
+    let c = read_config();
+    let lab = PaperLab::new(&lab_config(&c)).unwrap();
+    let (mapped, _) = model::fit(
+        &lab.mapping,
+        &FitParams {
+            lmax: 5,
+            origin: None,
+        },
+    )
+    .unwrap();
+    let exc = design(&mapped, &lab);
+    let sd = current_sd(&c, &lab, &exc);
+    print_header(&c, &sd);
+    let s = Setup {
+        c,
+        lab,
+        mapped,
+        exc,
+        sd,
+    };
+    for arr in &arrays(&s) {
+        let skip =
+            s.c.only
+                .as_ref()
+                .is_some_and(|o| !o.split(',').any(|w| arr.name.contains(w)));
+        if !skip {
+            run_array(&s, arr);
         }
     }
 }
