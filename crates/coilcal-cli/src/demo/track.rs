@@ -232,16 +232,25 @@ pub fn tracking(
         (e_t / n.max(1) as f64).sqrt(),
         (e_r / n.max(1) as f64).sqrt(),
     );
+    // With no window of three or more sensors updated there is no head trace to judge.
+    let head = if n == 0 {
+        "no window had three non-collinear sensors `ok` to give a head movement, so that trace is empty"
+            .to_string()
+    } else {
+        format!(
+            "RMS errors {:.3} mm and {:.3}°",
+            rms_t * 1e3,
+            rms_r.to_degrees()
+        )
+    };
     let caption = format!(
         "Tracking (the paper's proposal): the array moves along a smooth trajectory while all {} coils are \
          driven at once at their own frequencies; lock-in on {WINDOW} s windows every {STEP} s and a \
          Levenberg–Marquardt update per window from the calibration. Top: sensor {} (true lines, tracked dots), \
          displacement from its calibrated position; below: the rigid head-movement trace of the array \
-         (centroid displacement and rotation vector) against the true movement; RMS errors {:.3} mm and {:.3}°.",
+         (centroid displacement and rotation vector) against the true movement; {head}.",
         driven.coils.len(),
         truth_of.sensor,
-        rms_t * 1e3,
-        rms_r.to_degrees()
     );
     Ok((drawn[1].clone(), caption, rms_t, rms_r))
 }
