@@ -138,26 +138,34 @@ fn every_recording_of_the_lab_reads_through_the_sensors() {
     assert!(n > 50, "{n}");
 }
 
-/// The held-out case of issue 24: each coil alone at one of 20, 35, 47, 70, 95 Hz, cut-offs
-/// 80–200 Hz. Per frequency: (mean relative bias of the in-phase part against κ, mean of
-/// cos²ψ − 1, RMS of the projected responses' error over their sd, RMS relative error of the
-/// projection against |H|·κ, RMS relative sd).
-fn held_out(seed: u64) -> Vec<(f64, f64, f64, f64, f64, f64)> {
+/// The drive frequencies of [`each_coil_at_its_frequency`] (Hz).
+const FREQUENCIES: [f64; 5] = [20.0, 35.0, 47.0, 70.0, 95.0];
+
+/// `lab`'s OPMs recording session 3's drives, each coil alone at one of [`FREQUENCIES`] in turn,
+/// with noise drawn from `noise_seed`.
+fn each_coil_at_its_frequency(lab: &PaperLab, noise_seed: u64) -> Synthesized {
     use coilcal_sim::recording::synthesize;
-    let lab = lagging_lab(seed);
-    let freqs = [20.0, 35.0, 47.0, 70.0, 95.0];
     let mut drives = lab.sequential_drives(None, 3).unwrap();
     for (k, d) in drives.iter_mut().enumerate() {
-        d.drive.frequency = freqs[k % freqs.len()];
+        d.drive.frequency = FREQUENCIES[k % FREQUENCIES.len()];
     }
     let rc = &lab.config.recording;
     let fs = rc.sampling_frequency;
     let n = (drives.last().unwrap().drive.stop * fs).round() as usize;
     let noise = rc.noise(lab.config.opm.noise);
-    let s = synthesize(&lab, &lab.opm, &drives, n, fs, &noise, None, seed, 77).unwrap();
+    synthesize(lab, &lab.opm, &drives, n, fs, &noise, None, noise_seed, 77).unwrap()
+}
+
+/// The held-out case of issue 24: each coil alone at one of 20, 35, 47, 70, 95 Hz, cut-offs
+/// 80–200 Hz. Per frequency: (mean relative bias of the in-phase part against κ, mean of
+/// cos²ψ − 1, RMS of the projected responses' error over their sd, RMS relative error of the
+/// projection against |H|·κ, RMS relative sd).
+fn held_out(seed: u64) -> Vec<(f64, f64, f64, f64, f64, f64)> {
+    let lab = lagging_lab(seed);
+    let s = each_coil_at_its_frequency(&lab, seed);
     let out = lockin(&s.recording, &LockinOptions::default()).unwrap();
     let mut rows = Vec::new();
-    for &f in &freqs {
+    for &f in &FREQUENCIES {
         let (mut bias, mut cos2, mut z2, mut rel2, mut sd2, mut count) =
             (0.0, 0.0, 0.0, 0.0, 0.0, 0.0);
         for (c, row) in s.responses.iter().enumerate() {
@@ -165,7 +173,7 @@ fn held_out(seed: u64) -> Vec<(f64, f64, f64, f64, f64, f64)> {
             for (e, kappa) in row.iter().enumerate() {
                 let sd = out.responses.sd.as_ref().unwrap()[c][e].unwrap();
                 let truth = gain * kappa;
-                if drives[e].drive.frequency != f || truth.abs() < 50.0 * sd {
+                if s.recording.excitations[e].frequency != f || truth.abs() < 50.0 * sd {
                     continue;
                 }
                 let est = out.responses.values[c][e].unwrap();
@@ -237,24 +245,13 @@ fn instant_sensors_keep_their_in_phase_responses_exactly() {
     }
 }
 
-/// The lock-in job on one recording of `lab`'s OPMs with each coil alone at one of 20, 35, 47, 70
-/// and 95 Hz (session 3's drives): the job's outcome, the truth κ (DC) per channel and excitation,
-/// and the channels' true responses.
+/// The lock-in job on [`each_coil_at_its_frequency`]'s recording of `lab`: the job's outcome and
+/// the recording with its truth.
 fn many_frequencies(
     lab: &PaperLab,
     options: &coilcal::jobs::lockin::Options,
 ) -> (coilcal::jobs::lockin::Outcome, Synthesized) {
-    use coilcal_sim::recording::synthesize;
-    let freqs = [20.0, 35.0, 47.0, 70.0, 95.0];
-    let mut drives = lab.sequential_drives(None, 3).unwrap();
-    for (k, d) in drives.iter_mut().enumerate() {
-        d.drive.frequency = freqs[k % freqs.len()];
-    }
-    let rc = &lab.config.recording;
-    let fs = rc.sampling_frequency;
-    let n = (drives.last().unwrap().drive.stop * fs).round() as usize;
-    let noise = rc.noise(lab.config.opm.noise);
-    let s = synthesize(lab, &lab.opm, &drives, n, fs, &noise, None, 11, 77).unwrap();
+    let s = each_coil_at_its_frequency(lab, 11);
     let input = coilcal::jobs::lockin::Input {
         recording: &s.recording,
     };
