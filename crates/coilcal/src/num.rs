@@ -13,10 +13,28 @@ pub fn fmt_num(x: f64) -> String {
     }
 }
 
+/// [`fmt_num`] for a finite number, `n/a` for any other (an infinite sd, a statistic that could not
+/// be computed): the cells of the tables whose readers take `n/a` as "not known".
+pub fn fmt_finite(x: f64) -> String {
+    if x.is_finite() {
+        fmt_num(x)
+    } else {
+        "n/a".to_string()
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
     use proptest::prelude::*;
+
+    #[test]
+    fn fmt_finite_writes_na_for_anything_not_finite() {
+        assert_eq!(fmt_finite(f64::INFINITY), "n/a");
+        assert_eq!(fmt_finite(f64::NEG_INFINITY), "n/a");
+        assert_eq!(fmt_finite(f64::NAN), "n/a");
+        assert_eq!(fmt_finite(1e-9), fmt_num(1e-9));
+    }
 
     #[test]
     fn fmt_num_examples() {

@@ -823,13 +823,7 @@ impl Outputs {
         rows: &[CalibrationRow],
     ) -> Result<(), FileError> {
         let header = schema::header(&CALIBRATION_COLUMNS);
-        let num = |x: f64| {
-            if x.is_finite() {
-                fmt_num(x)
-            } else {
-                "n/a".to_string()
-            }
-        };
+        let num = crate::num::fmt_finite;
         let out = rows
             .iter()
             .map(|r| {

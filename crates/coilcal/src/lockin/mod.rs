@@ -360,13 +360,7 @@ impl LockinResult {
     /// phase and its sd (degrees; `n/a` for an infinite sd), the number of excitations, whether the
     /// responses were read on it (`yes`/`no`) and χ² across it.
     pub fn phase_rows(&self) -> Vec<Vec<String>> {
-        let num = |x: f64| {
-            if x.is_finite() {
-                fmt_num(x)
-            } else {
-                "n/a".to_string()
-            }
-        };
+        let num = crate::num::fmt_finite;
         self.phases
             .iter()
             .map(|p| {

@@ -293,13 +293,7 @@ pub fn consistency_p(phase: &ChannelPhase) -> f64 {
 /// `n/a` for an instant sensor), the latency (s), the number of frequencies, χ² and whether its
 /// responses were corrected (`yes`/`no`).
 pub fn rows(channels: &[String], fitted: &[FrequencyResponse]) -> Vec<Vec<String>> {
-    let num = |x: f64| {
-        if x.is_finite() {
-            crate::num::fmt_num(x)
-        } else {
-            "n/a".to_string()
-        }
-    };
+    let num = crate::num::fmt_finite;
     fitted
         .iter()
         .map(|r| {
