@@ -104,20 +104,23 @@ impl FrequencyResponse {
     }
 }
 
-/// Per channel of `result`, its first-order response fitted to its phases with latency `latency`
-/// (s), leaving out the phases in `skip` (`(channel, frequency)` pairs flagged inconsistent).
+/// Per channel of `result`, in order, its first-order response fitted to its phases with latency
+/// `latency` (s), leaving out the phases in `skip` (`(channel, frequency)` pairs flagged
+/// inconsistent).
 pub fn fit(result: &LockinResult, latency: f64, skip: &[(usize, f64)]) -> Vec<FrequencyResponse> {
-    let nch = result.responses.channels.len();
-    (0..nch)
-        .map(|c| {
-            let phases: Vec<&ChannelPhase> = result
-                .phases
-                .iter()
-                .filter(|p| p.channel == c && !skip.contains(&(c, p.frequency)))
-                .filter(|p| p.sd.is_finite())
-                .collect();
-            fit_channel(c, &phases, latency)
-        })
+    let skip: std::collections::HashSet<(usize, u64)> =
+        skip.iter().map(|&(c, f)| (c, f.to_bits())).collect();
+    // One pass over the phases, so that the cost is linear in the channels.
+    let mut by_channel: Vec<Vec<&ChannelPhase>> = vec![Vec::new(); result.responses.channels.len()];
+    for p in &result.phases {
+        if p.sd.is_finite() && !skip.contains(&(p.channel, p.frequency.to_bits())) {
+            by_channel[p.channel].push(p);
+        }
+    }
+    by_channel
+        .iter()
+        .enumerate()
+        .map(|(c, phases)| fit_channel(c, phases, latency))
         .collect()
 }
 
@@ -239,21 +242,27 @@ impl levenberg_marquardt::LeastSquaresProblem<f64, nalgebra::Dyn, nalgebra::U1> 
 
 /// Every response of `result` multiplied by its channel's k_f (module doc, "The responses at a
 /// reference frequency"), its sd likewise with the fit's uncertainty added; the responses of the
-/// channels not `corrected` unchanged.
+/// channels not `corrected` unchanged. `responses` are [`fit`]'s: one per channel, in order.
 pub fn correct(result: &mut LockinResult, responses: &[FrequencyResponse], reference: f64) {
-    for r in responses.iter().filter(|r| r.corrected) {
-        for p in result.phases.iter().filter(|p| p.channel == r.channel) {
-            let (k, sd_ln) = r.factor(p.frequency, reference);
-            for &e in &p.excitations {
-                let v = result.responses.values[r.channel][e];
-                if let Some(v) = v {
-                    result.responses.values[r.channel][e] = Some(v * k);
-                    if let Some(sd) = result.responses.sd.as_mut() {
-                        if let Some(s) = sd[r.channel][e] {
-                            sd[r.channel][e] = Some((s * k).hypot(v * k * sd_ln));
-                        }
-                    }
-                }
+    let LockinResult {
+        phases,
+        responses: table,
+        ..
+    } = result;
+    for p in phases.iter() {
+        let r = &responses[p.channel];
+        debug_assert_eq!(r.channel, p.channel);
+        if !r.corrected {
+            continue;
+        }
+        let (k, sd_ln) = r.factor(p.frequency, reference);
+        for &e in &p.excitations {
+            let Some(v) = table.values[p.channel][e] else {
+                continue;
+            };
+            table.values[p.channel][e] = Some(v * k);
+            if let Some(s) = table.sd.as_mut().and_then(|sd| sd[p.channel][e].as_mut()) {
+                *s = (*s * k).hypot(v * k * sd_ln);
             }
         }
     }
@@ -308,4 +317,49 @@ pub fn rows(channels: &[String], fitted: &[FrequencyResponse]) -> Vec<Vec<String
             ]
         })
         .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use levenberg_marquardt::{differentiate_numerically, LeastSquaresProblem};
+
+    /// The cut-off fit's Jacobian against finite differences, at and away from its minimum.
+    #[test]
+    fn the_lag_jacobian_matches_finite_differences() {
+        let data: Vec<(f64, f64, f64)> =
+            [(20.0, 0.15, 1e-3), (47.0, 0.31, 2e-3), (95.0, 0.62, 1e-3)].to_vec();
+        for x in [0.0, 0.4, 0.7, 2.0] {
+            let mut problem = LagProblem {
+                data: &data,
+                fmax: 95.0,
+                x: nalgebra::Vector1::new(x),
+            };
+            let numeric = differentiate_numerically(&mut problem).unwrap();
+            let analytic = problem.jacobian().unwrap();
+            for (a, n) in analytic.iter().zip(numeric.iter()) {
+                assert!(
+                    (a - n).abs() < 1e-6 * n.abs().max(1.0),
+                    "x {x}: {a} against {n}"
+                );
+            }
+        }
+    }
+
+    /// The fit recovers the cut-off of exact first-order phases, and with one frequency reads it
+    /// off that phase alone (u = tan φ / f).
+    #[test]
+    fn exact_first_order_phases_give_their_cut_off() {
+        let fc: f64 = 120.0;
+        let data: Vec<(f64, f64, f64)> = [20.0, 47.0, 95.0]
+            .iter()
+            .map(|&f: &f64| (f, (f / fc).atan(), 1.0))
+            .collect();
+        let (u, su, chi2) = fit_u(&data, true).unwrap();
+        assert!((1.0 / u - fc).abs() < 1e-6 * fc, "{}", 1.0 / u);
+        assert_eq!(su, 0.0);
+        assert!(chi2 < 1e-20, "{chi2}");
+        let (u, _, _) = fit_u(&data[..1], true).unwrap();
+        assert!((u - (20.0f64 / fc).atan().tan() / 20.0).abs() < 1e-12 * u);
+    }
 }
