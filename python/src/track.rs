@@ -83,7 +83,7 @@ type ResponseColumns = (Vec<String>, Vec<f64>, Vec<f64>);
 /// The first-order responses of `columns`, each checked.
 fn first_orders(
     (names, cutoffs, latencies): ResponseColumns,
-) -> PyResult<Vec<(String, coilcal::types::FirstOrder)>> {
+) -> PyResult<Vec<(String, coilcal::types::FirstOrderResponse)>> {
     if cutoffs.len() != names.len() || latencies.len() != names.len() {
         return Err(pyo3::exceptions::PyValueError::new_err(format!(
             "frequency_response has {} channels, {} cut-offs and {} latencies; give one of each per channel",
@@ -103,7 +103,7 @@ fn first_orders(
                      sensor) and the latency ≥ 0 (s), got {cutoff} and {latency}"
                 )));
             }
-            Ok((name, coilcal::types::FirstOrder { cutoff, latency }))
+            Ok((name, coilcal::types::FirstOrderResponse { cutoff, latency }))
         })
         .collect()
 }

@@ -70,11 +70,7 @@ fn main() {
         let view = rec.data.slice(ndarray::s![.., first..first + win]);
         let fit = fit_window(view, first, fs, &rec.excitations, &LockinOptions::default()).unwrap();
         for (c, row) in s.responses.iter().enumerate() {
-            let h = &whole.frequency_response[c];
-            let model = coilcal::types::FirstOrder {
-                cutoff: h.cutoff,
-                latency: h.latency,
-            };
+            let model = whole.frequency_response[c].first_order();
             for (e, kappa) in row.iter().enumerate() {
                 if !strong(c, e) {
                     continue;

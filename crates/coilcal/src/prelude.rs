@@ -16,7 +16,7 @@ pub use crate::jobs::{
     localize, lockin, self_calibrate, track, CoilModel, Words,
 };
 pub use crate::types::{
-    CalibrationRow, ChannelInfo, DipoleRow, Drive, Excitations, FirstOrder, Mapping, Recording,
-    Responses,
+    CalibrationRow, ChannelInfo, DipoleRow, Drive, Excitations, FirstOrderResponse, Mapping,
+    Recording, Responses,
 };
 pub use crate::{Error, Mat3, Result, Vec3};

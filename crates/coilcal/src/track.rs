@@ -176,7 +176,7 @@ use crate::calibrate::Status;
 use crate::damped::LmParams;
 use crate::lockin::{self, LockinOptions};
 use crate::model::Model;
-use crate::types::{Drive, FirstOrder};
+use crate::types::{Drive, FirstOrderResponse};
 use crate::{Error, Mat3, Result, Vec3};
 
 /// Standard deviation (m/s) of the velocity when a [`Prior::Velocity`] filter starts: head movements
@@ -1371,7 +1371,7 @@ pub struct Session<'m> {
     warnings: Vec<Warning>,
     /// Per tracked channel, its frequency response, whose |H| and phase each drive is read through
     /// ([`Session::with_sensor_responses`]); empty: instant sensors.
-    sensors: Vec<Option<FirstOrder>>,
+    sensors: Vec<Option<FirstOrderResponse>>,
 }
 
 /// Share of a window's samples at its extreme value that marks a channel as saturated (a
@@ -1665,7 +1665,10 @@ impl<'m> Session<'m> {
     ///
     /// # Errors
     /// [`Error::Inconsistent`] when `sensors` is not one per tracked channel.
-    pub fn with_sensor_responses(mut self, sensors: Vec<Option<FirstOrder>>) -> Result<Self> {
+    pub fn with_sensor_responses(
+        mut self,
+        sensors: Vec<Option<FirstOrderResponse>>,
+    ) -> Result<Self> {
         if sensors.len() != self.rows.len() {
             return Err(Error::Inconsistent(format!(
                 "{} sensor responses for {} tracked channels",
@@ -1685,7 +1688,7 @@ impl<'m> Session<'m> {
             .get(i)
             .copied()
             .flatten()
-            .filter(FirstOrder::lags)
+            .filter(FirstOrderResponse::lags)
         {
             None => (d.in_phase, d.sd_in_phase),
             Some(h) => {

@@ -146,14 +146,14 @@ pub struct Drive {
 /// A channel's first-order frequency response, a row of `NAME_frequency_response.tsv`:
 /// H(f) = e^{−2πifL} / (1 + i f/f_c).
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub struct FirstOrder {
+pub struct FirstOrderResponse {
     /// The cut-off f_c (Hz); infinite for an instant sensor.
     pub cutoff: f64,
     /// The latency L (s).
     pub latency: f64,
 }
 
-impl FirstOrder {
+impl FirstOrderResponse {
     /// |H(f)| and arg H(f) (rad) at `f` (Hz).
     pub fn at(&self, f: f64) -> (f64, f64) {
         let x = f / self.cutoff;

@@ -500,7 +500,7 @@ fn lagging_sensors_calibrate_as_well_as_instant_ones() {
 fn track_error(
     seed: u64,
     bandwidth: f64,
-    responses: &dyn Fn(&PaperLab) -> Vec<(String, coilcal::types::FirstOrder)>,
+    responses: &dyn Fn(&PaperLab) -> Vec<(String, coilcal::types::FirstOrderResponse)>,
 ) -> Option<(f64, f64)> {
     use coilcal::jobs::track;
     let mut c = PaperConfig {
@@ -578,7 +578,7 @@ fn tracking_lagging_sensors_through_their_responses_is_as_good_as_instant_ones()
             .iter()
             .zip(&lab.opm_response)
             .map(|(t, r)| {
-                let h = coilcal::types::FirstOrder {
+                let h = coilcal::types::FirstOrderResponse {
                     cutoff: r.cutoff,
                     latency: r.latency,
                 };
@@ -592,17 +592,9 @@ fn tracking_lagging_sensors_through_their_responses_is_as_good_as_instant_ones()
         let input = coilcal::jobs::lockin::Input {
             recording: &mux.recording,
         };
-        let out = coilcal::jobs::lockin::run(&input, &Default::default()).unwrap();
-        out.frequency_response
-            .iter()
-            .map(|r| {
-                let h = coilcal::types::FirstOrder {
-                    cutoff: r.cutoff,
-                    latency: r.latency,
-                };
-                (mux.recording.channels[r.channel].clone(), h)
-            })
-            .collect()
+        coilcal::jobs::lockin::run(&input, &Default::default())
+            .unwrap()
+            .sensor_responses()
     };
     for seed in [2022, 21] {
         let (instant, ok0) = track_error(seed, 0.0, &none).unwrap();

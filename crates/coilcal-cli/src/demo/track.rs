@@ -14,7 +14,7 @@ use coilcal::jobs::lockin as lockin_job;
 use coilcal::lockin::response::FrequencyResponse;
 use coilcal::model::Model;
 use coilcal::track::{self, Session, StartChannel, TrackParams, Update, Windowing};
-use coilcal::types::FirstOrder;
+use coilcal::types::FirstOrderResponse;
 use coilcal_sim::paper::PaperLab;
 
 use crate::figures::{self, Drawn, LagChannel, LagFig, TrackFig};
@@ -33,9 +33,9 @@ fn deg(v: &coilcal::Vec3) -> [f64; 3] {
 
 /// The OPM channels' frequency responses: the lock-in job (mains at `line` Hz, the other options
 /// its defaults) of the lab's stationary multiplexed recording, whose coils each run at their own
-/// frequency, so that each channel's phases span the drive frequencies. Returns the channels'
-/// names and the job's outcome.
-pub fn sensor_responses(lab: &PaperLab, line: f64) -> Result<(Vec<String>, lockin_job::Outcome)> {
+/// frequency, so that each channel's phases span the drive frequencies (the channels' names are
+/// its responses').
+pub fn sensor_responses(lab: &PaperLab, line: f64) -> Result<lockin_job::Outcome> {
     let s = lab.multiplexed_recording()?;
     let outcome = lockin_job::run(
         &lockin_job::Input {
@@ -46,7 +46,7 @@ pub fn sensor_responses(lab: &PaperLab, line: f64) -> Result<(Vec<String>, locki
             ..Default::default()
         },
     )?;
-    Ok((s.recording.channels.clone(), outcome))
+    Ok(outcome)
 }
 
 /// The channels whose lag figure is drawn in colour.
@@ -58,9 +58,9 @@ const HIGHLIGHTED: usize = 4;
 pub fn lag_figure(
     tx: &mut io::Outputs,
     dir: &Path,
-    channels: &[String],
     outcome: &lockin_job::Outcome,
 ) -> Result<(Drawn, String)> {
+    let channels = &outcome.result.responses.channels;
     let result = &outcome.result;
     let lag: Vec<LagChannel> = outcome
         .frequency_response
@@ -129,7 +129,7 @@ pub fn tracking(
     lab: &PaperLab,
     model: &Model,
     calibration: &[ChannelResult],
-    sensors: &[(String, FirstOrder)],
+    sensors: &[(String, FirstOrderResponse)],
 ) -> Result<(Drawn, String, f64, f64)> {
     let (s, trajectory) = lab.motion_recording()?;
     let rec = &s.recording;

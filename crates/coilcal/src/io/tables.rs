@@ -933,7 +933,7 @@ pub fn parse_points(path: &Path, text: &str) -> Result<Vec<Vec3>, FileError> {
 /// each with its line and column.
 pub fn read_frequency_response(
     path: &Path,
-) -> Result<Vec<(String, crate::types::FirstOrder)>, FileError> {
+) -> Result<Vec<(String, crate::types::FirstOrderResponse)>, FileError> {
     let t = Table::parse_nonempty(path, &read_text(path)?)?;
     let req = t.require_all(&["channel", "cutoff", "latency"])?;
     let names = t.unique_names(req[0], "channel")?;
@@ -951,7 +951,10 @@ pub fn read_frequency_response(
         if !(latency.is_finite() && latency >= 0.0) {
             return Err(t.cell_error(row, req[2], "a latency must be a time ≥ 0 (s)"));
         }
-        out.push((channel, crate::types::FirstOrder { cutoff, latency }));
+        out.push((
+            channel,
+            crate::types::FirstOrderResponse { cutoff, latency },
+        ));
     }
     Ok(out)
 }

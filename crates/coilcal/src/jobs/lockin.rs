@@ -244,6 +244,22 @@ pub struct Outcome {
     pub warnings: Vec<Warning>,
 }
 
+impl Outcome {
+    /// Each channel's fitted response by name, as tracking takes them
+    /// ([`crate::jobs::track::Options::sensor_responses`]).
+    pub fn sensor_responses(&self) -> Vec<(String, crate::types::FirstOrderResponse)> {
+        self.frequency_response
+            .iter()
+            .map(|r| {
+                (
+                    self.result.responses.channels[r.channel].clone(),
+                    r.first_order(),
+                )
+            })
+            .collect()
+    }
+}
+
 /// Step 1.
 pub fn check_options(options: &Options) -> Result<()> {
     if let Some(c) = options.min_correlation {

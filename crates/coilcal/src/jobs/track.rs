@@ -26,7 +26,7 @@ use crate::track::{
     self, HeadPosition, Prior, Session, StartChannel, Step, TrackParams, Tracker, Update, Windowing,
 };
 use crate::types::CalibrationRow;
-use crate::types::{Drive, FirstOrder, Recording};
+use crate::types::{Drive, FirstOrderResponse, Recording};
 use crate::{Refused, Result};
 
 /// How the array is tracked. The defaults: 1 s windows every 0.1 s, LM updates, no motion prior,
@@ -56,7 +56,7 @@ pub struct Options {
     pub rigid: bool,
     /// Each channel's frequency response (by channel name; those not listed are instant), through
     /// which every window's responses are read at DC ([`Session::with_sensor_responses`]).
-    pub sensor_responses: Vec<(String, FirstOrder)>,
+    pub sensor_responses: Vec<(String, FirstOrderResponse)>,
 }
 
 impl Default for Options {

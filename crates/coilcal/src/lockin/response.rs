@@ -88,6 +88,15 @@ impl FrequencyResponse {
         }
     }
 
+    /// The response as tracking and the frequency-response table take it: the cut-off and the
+    /// latency.
+    pub fn first_order(&self) -> crate::types::FirstOrderResponse {
+        crate::types::FirstOrderResponse {
+            cutoff: self.cutoff,
+            latency: self.latency,
+        }
+    }
+
     /// |H(f)| = 1/√(1 + (f/f_c)²).
     pub fn gain_at(&self, f: f64) -> f64 {
         1.0 / (1.0 + (f * self.u.0).powi(2)).sqrt()

@@ -192,27 +192,14 @@ impl Demo<'_> {
         let mut figs: Vec<(Drawn, String)> = Vec::new();
         // The sensors' frequency responses, from the stationary multiplexed recording's lock-in:
         // the tracking reads its windows through them, and the lag figure draws them.
-        let (channels, dynamics) =
-            track::sensor_responses(lab, self.config.recording.line_frequency)?;
+        let dynamics = track::sensor_responses(lab, self.config.recording.line_frequency)?;
         self.warnings.extend(
             dynamics
                 .warnings
                 .iter()
                 .map(|w| format!("multiplexed: {w}")),
         );
-        let sensors: Vec<(String, coilcal::types::FirstOrder)> = dynamics
-            .frequency_response
-            .iter()
-            .map(|r| {
-                (
-                    channels[r.channel].clone(),
-                    coilcal::types::FirstOrder {
-                        cutoff: r.cutoff,
-                        latency: r.latency,
-                    },
-                )
-            })
-            .collect();
+        let sensors = dynamics.sensor_responses();
         let (f7, caption, _, _) = track::tracking(tx, out, lab, model, &joint.results, &sensors)?;
         figs.push((
             f7,
@@ -229,7 +216,7 @@ impl Demo<'_> {
                 format!("{caption} The mapping-based calibration is the paper's pipeline's (joint, single coils last)."),
             ));
         }
-        figs.push(track::lag_figure(tx, out, &channels, &dynamics)?);
+        figs.push(track::lag_figure(tx, out, &dynamics)?);
         Ok(figs)
     }
 
