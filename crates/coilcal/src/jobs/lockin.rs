@@ -435,18 +435,13 @@ fn response_caveats(
     fitted: &[FrequencyResponse],
     options: &Options,
 ) -> Vec<Warning> {
-    use statrs::distribution::{ChiSquared, ContinuousCDF};
     let mut out: Vec<Warning> = fitted
         .iter()
-        .filter(|r| r.corrected && r.frequencies.len() > 1)
-        .filter_map(|r| {
-            let dof = r.frequencies.len() - 1;
-            let p = ChiSquared::new(dof as f64).map_or(1.0, |law| law.sf(r.chi2));
-            (p < PHASE_CONSISTENCY_P).then(|| Warning::NotFirstOrder {
-                channel: result.responses.channels[r.channel].clone(),
-                chi2: r.chi2,
-                dof,
-            })
+        .filter(|r| r.misfit_p() < PHASE_CONSISTENCY_P)
+        .map(|r| Warning::NotFirstOrder {
+            channel: result.responses.channels[r.channel].clone(),
+            chi2: r.chi2,
+            dof: r.frequencies.len() - 1,
         })
         .collect();
     let first = result.phases.first().map(|p| p.frequency);

@@ -97,6 +97,16 @@ impl FrequencyResponse {
         }
     }
 
+    /// The p-value of the phases' χ² about the fitted response (frequencies − 1 degrees of
+    /// freedom): small when the channel is not first order or the latency is wrong; 1 for an
+    /// uncorrected channel or one frequency.
+    pub fn misfit_p(&self) -> f64 {
+        if !self.corrected {
+            return 1.0;
+        }
+        chi2_sf(self.chi2, self.frequencies.len().saturating_sub(1))
+    }
+
     /// |H(f)| = 1/√(1 + (f/f_c)²).
     pub fn gain_at(&self, f: f64) -> f64 {
         1.0 / (1.0 + (f * self.u.0).powi(2)).sqrt()
@@ -300,11 +310,18 @@ pub fn phase_spread(result: &LockinResult, phase: &ChannelPhase) -> f64 {
 /// The p-value of a phase's χ² across its line ([`ChannelPhase::chi2`], excitations − 1 degrees of
 /// freedom); 1 with fewer than two excitations or for noise-free data.
 pub fn consistency_p(phase: &ChannelPhase) -> f64 {
-    let dof = phase.excitations.len().saturating_sub(1);
-    if dof == 0 || phase.sd == 0.0 {
+    if phase.sd == 0.0 {
         return 1.0;
     }
-    ChiSquared::new(dof as f64).map_or(1.0, |law| law.sf(phase.chi2))
+    chi2_sf(phase.chi2, phase.excitations.len().saturating_sub(1))
+}
+
+/// P(χ²_dof > `chi2`); 1 with no degree of freedom.
+fn chi2_sf(chi2: f64, dof: usize) -> f64 {
+    if dof == 0 {
+        return 1.0;
+    }
+    ChiSquared::new(dof as f64).map_or(1.0, |law| law.sf(chi2))
 }
 
 /// The rows of `NAME_frequency_response.tsv` (FORMATS.md): per channel its cut-off and sd (Hz;
