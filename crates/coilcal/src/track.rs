@@ -1369,9 +1369,10 @@ pub struct Session<'m> {
     windows: lockin::SlidingWindows,
     /// What the tracking found so far (module doc, "Warnings").
     warnings: Vec<Warning>,
-    /// Per tracked channel, its frequency response, whose |H| and phase each drive is read through
-    /// ([`Session::with_sensor_responses`]); empty: instant sensors.
-    sensors: Vec<Option<FirstOrderResponse>>,
+    /// Per tracked channel and drive, (|H(f)|, cos ψ, sin ψ) of its frequency response, through
+    /// which each window's response is read ([`Session::with_sensor_responses`]); empty for an
+    /// instant channel, and for every channel without responses.
+    sensors: Vec<Vec<(f64, f64, f64)>>,
 }
 
 /// Share of a window's samples at its extreme value that marks a channel as saturated (a
@@ -1676,29 +1677,32 @@ impl<'m> Session<'m> {
                 self.rows.len()
             )));
         }
-        self.sensors = sensors;
+        let drives = &self.drives;
+        self.sensors = sensors
+            .iter()
+            .map(|h| match h.filter(FirstOrderResponse::lags) {
+                None => Vec::new(),
+                Some(h) => drives
+                    .iter()
+                    .map(|d| {
+                        let (gain, phase) = h.at(d.frequency);
+                        (gain, phase.cos(), phase.sin())
+                    })
+                    .collect(),
+            })
+            .collect();
         Ok(self)
     }
 
     /// Channel `i`'s response to drive `e` in a window and its sd (see
     /// [`Session::with_sensor_responses`]).
     fn response(&self, i: usize, e: usize, d: &lockin::DriveAmplitude) -> (f64, f64) {
-        match self
-            .sensors
-            .get(i)
-            .copied()
-            .flatten()
-            .filter(FirstOrderResponse::lags)
-        {
+        match self.sensors.get(i).and_then(|h| h.get(e)) {
             None => (d.in_phase, d.sd_in_phase),
-            Some(h) => {
-                let (gain, phase) = h.at(self.drives[e].frequency);
-                let (cs, sn) = (phase.cos(), phase.sin());
-                (
-                    (d.in_phase * cs + d.quadrature * sn) / gain,
-                    (d.sd_in_phase * cs).hypot(d.sd_quadrature * sn) / gain,
-                )
-            }
+            Some(&(gain, cs, sn)) => (
+                (d.in_phase * cs + d.quadrature * sn) / gain,
+                (d.sd_in_phase * cs).hypot(d.sd_quadrature * sn) / gain,
+            ),
         }
     }
 
