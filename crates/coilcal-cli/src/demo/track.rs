@@ -76,8 +76,7 @@ pub fn lag_figure(
             LagChannel {
                 name: channels[r.channel].clone(),
                 phases,
-                cutoff: r.cutoff,
-                latency: r.latency,
+                response: r.first_order(),
             }
         })
         .collect();

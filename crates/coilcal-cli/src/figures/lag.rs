@@ -13,10 +13,9 @@ pub struct LagChannel {
     pub name: String,
     /// Per drive frequency (Hz): the measured lag −ψ and its sd (deg).
     pub phases: Vec<(f64, f64, f64)>,
-    /// The fitted cut-off (Hz); infinite for an instant sensor (no curve drawn).
-    pub cutoff: f64,
-    /// The latency the phases were read with (s).
-    pub latency: f64,
+    /// The fitted response (its cut-off infinite for an instant sensor: no curve drawn) with the
+    /// latency the phases were read with.
+    pub response: coilcal::types::FirstOrderResponse,
 }
 
 /// Data of the lag figure: every channel faint, `highlighted` of them in colour.
@@ -40,9 +39,9 @@ pub fn lag_figure(
 
 const COLOURS: [RGBColor; 4] = [BLUE_C, VERMILION_C, GREEN_C, ORANGE_C];
 
-/// The fitted lag atan(f/f_c) + 2πfL (deg).
+/// The fitted lag −arg H(f) = atan(f/f_c) + 2πfL (deg).
 fn fitted(c: &LagChannel, f: f64) -> f64 {
-    ((f / c.cutoff).atan() + std::f64::consts::TAU * f * c.latency).to_degrees()
+    (-c.response.at(f).1).to_degrees()
 }
 
 impl Figure for LagFig {
@@ -75,7 +74,7 @@ impl Figure for LagFig {
             .draw()
             .ctx("lag mesh")?;
         let curve = |c: &LagChannel| -> Vec<(f64, f64)> {
-            if !c.cutoff.is_finite() && c.latency == 0.0 {
+            if !c.response.lags() {
                 return Vec::new();
             }
             (0..=100)
@@ -117,8 +116,8 @@ impl Figure for LagFig {
                     ErrorBar::new_vertical(p.0, p.1 - p.2, p.1, p.1 + p.2, colour.filled(), 6)
                 }))
                 .ctx("error bars")?;
-            let label = if c.cutoff.is_finite() {
-                format!("{}: f_c {:.0} Hz", c.name, c.cutoff)
+            let label = if c.response.cutoff.is_finite() {
+                format!("{}: f_c {:.0} Hz", c.name, c.response.cutoff)
             } else {
                 format!("{}: instant", c.name)
             };
