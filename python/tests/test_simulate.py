@@ -130,18 +130,59 @@ def test_the_package_command_is_the_cli(name, command, cli, dataset, tmp_path):
     assert _tree(tmp_path / "dataset") == _tree(dataset)
 
 
+def _package_command(*args):
+    return subprocess.Popen(
+        [sys.executable, "-m", "coilcal._cli", *map(str, args)],
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+    )
+
+
 @pytest.mark.skipif(os.name == "nt", reason="POSIX signals")
 @pytest.mark.parametrize("signame, code", [("SIGINT", 130), ("SIGTERM", 143)])
-def test_the_package_command_exits_128_plus_the_signal_and_leaves_no_temporaries(signame, code, tmp_path):
+def test_the_package_command_exits_128_plus_the_signal(signame, code, tmp_path):
+    import errno
     import signal
     import time
 
-    p = subprocess.Popen(
-        [sys.executable, "-m", "coilcal._cli", "demo", "-o", str(tmp_path / "demo")],
-        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-    )
-    time.sleep(1.5)  # past the interpreter's start, into the demo's work
-    p.send_signal(getattr(signal, signame))
-    assert p.wait(timeout=60) == code
-    left = [p.name for p in tmp_path.rglob("*") if ".tmp-" in p.name]
+    # The command reads its mapping from a FIFO: it waits there until it is signalled, however fast
+    # the machine. A writer's non-blocking open succeeds only once the reader has opened the FIFO,
+    # so the signal comes when the command's own code is running, past the interpreter's start.
+    fifo = tmp_path / "mapping.tsv"
+    os.mkfifo(fifo)
+    p = _package_command("fit-model", fifo, "-o", tmp_path / "model.json")
+    deadline = time.monotonic() + 60
+    while True:
+        try:
+            writer = os.open(fifo, os.O_WRONLY | os.O_NONBLOCK)
+            break
+        except OSError as e:
+            assert e.errno == errno.ENXIO, e
+        assert p.poll() is None, "the command ended before it read its input"
+        assert time.monotonic() < deadline, "the command never opened its input"
+        time.sleep(0.005)
+    try:
+        p.send_signal(getattr(signal, signame))
+        assert p.wait(timeout=60) == code
+    finally:
+        os.close(writer)
+    assert not (tmp_path / "model.json").exists()
+
+
+@pytest.mark.skipif(os.name == "nt", reason="POSIX signals")
+@pytest.mark.parametrize("signame, code", [("SIGINT", 130), ("SIGTERM", 143)])
+def test_a_signal_while_the_package_command_writes_leaves_no_temporaries(signame, code, tmp_path):
+    import signal
+    import time
+
+    # Signalled as soon as an output's temporary appears; the demo may also have committed that
+    # file just before (exit 0), or finished first on a fast machine: no temporary remains either way.
+    p = _package_command("demo", "-o", tmp_path / "demo")
+    deadline = time.monotonic() + 120
+    while p.poll() is None and time.monotonic() < deadline:
+        if any(".tmp-" in f.name for f in tmp_path.rglob("*")):
+            p.send_signal(getattr(signal, signame))
+            break
+        time.sleep(0.001)
+    assert p.wait(timeout=60) in (0, code)
+    left = [f.name for f in tmp_path.rglob("*") if ".tmp-" in f.name]
     assert not left, left
