@@ -259,9 +259,22 @@ pub struct Outcome {
     pub frame_pose: Option<([f64; 2], crate::Vec3)>,
     /// What is worth telling, in the order it was met.
     pub warnings: Vec<Warning>,
+    /// Each result's position and angle sd as fitted, before step 4 added the frame's.
+    fitted_sd: Vec<(f64, f64)>,
 }
 
 impl Outcome {
+    /// The results as fitted: each position and angle sd without the frame's scale and pose that
+    /// step 4 adds. The frame's error is the same for every channel, so a comparison between
+    /// channels (of one sensor's separately fitted positions, say) leaves it out.
+    pub fn fitted(&self) -> Vec<ChannelResult> {
+        let mut results = self.results.clone();
+        for (r, &(sd_pos, sd_angle)) in results.iter_mut().zip(&self.fitted_sd) {
+            (r.sd_pos, r.sd_angle) = (sd_pos, sd_angle);
+        }
+        results
+    }
+
     /// The rows of calibration.tsv.
     pub fn rows(&self) -> Vec<CalibrationRow> {
         self.results.iter().map(CalibrationRow::from).collect()
@@ -376,6 +389,11 @@ pub fn calibrate(model: &CoilModel, prepared: &Prepared, options: &Options) -> R
         )?,
         None => robust(field, &prepared.assembled, &params, options, &mut warnings),
     };
+    outcome.fitted_sd = outcome
+        .results
+        .iter()
+        .map(|r| (r.sd_pos, r.sd_angle))
+        .collect();
     outcome.frame_scale = model.vsh_file().and_then(model::frame_scale);
     if let Some((sd, centre)) = &outcome.frame_scale {
         calibrate::add_frame_scale(&mut outcome.results, *sd, centre);
@@ -459,6 +477,7 @@ fn robust(
         frame_scale: None,
         frame_pose: None,
         warnings: Vec::new(),
+        fitted_sd: Vec::new(),
     }
 }
 
@@ -497,6 +516,7 @@ fn with_scales(
         frame_scale: None,
         frame_pose: None,
         warnings: Vec::new(),
+        fitted_sd: Vec::new(),
     })
 }
 
