@@ -4,14 +4,17 @@
 use std::path::Path;
 
 use anyhow::Result;
-use coilcal::calibrate::{self, CalibrateParams, Status};
-use coilcal::io;
+use coilcal::calibrate::ChannelResult;
+use coilcal::dipole::SensorChannel;
+use coilcal::io::{self, GeometryFile};
+use coilcal::jobs::{calibrate, localize, CoilModel};
+use coilcal::types::Responses;
 use coilcal_sim::halo::HaloLab;
 use coilcal_sim::simulate::{self, halo_config, Options, Preset};
 
 use crate::cmd::fit_geometry::fit_geometry;
 use crate::cmd::simulate::{error, print_report};
-use crate::common::{calibration_row, commit};
+use crate::common::commit;
 use crate::figures::{self, Dipole3d, Fig6, StageErrors};
 use crate::report::table;
 
@@ -28,12 +31,25 @@ pub fn demo_halo(seed: Option<u64>, output: &Path) -> Result<()> {
     let refined = output.join("geometry_refined.json");
     fit_geometry(&data, &output.join("mapping.tsv"), 1e6, false, &refined)?;
     let lab = HaloLab::new(halo_config(seed))?;
+    let truth = GeometryFile {
+        model: lab.truth.clone(),
+        fit: Vec::new(),
+    };
     let models = [
-        ("drawn", io::read_geometry(&data)?.model),
-        ("refined", io::read_geometry(&refined)?.model),
-        ("true", lab.truth.clone()),
+        ("drawn", CoilModel::read(&data)?),
+        ("refined", CoilModel::read(&refined)?),
+        ("true", CoilModel::Geometry(Box::new(truth))),
     ];
-    let (_, _, phantom) = lab.phantom_values();
+    let (channels, sources, values) = lab.phantom_values();
+    let phantom = Responses {
+        channels,
+        excitations: sources,
+        values: values
+            .into_iter()
+            .map(|row| row.into_iter().map(Some).collect())
+            .collect(),
+        sd: None,
+    };
     let header: Vec<String> = [
         "geometry",
         "ok",
@@ -49,66 +65,43 @@ pub fn demo_halo(seed: Option<u64>, output: &Path) -> Result<()> {
     let mut stages = Vec::new();
     let mut located: Vec<Vec<Dipole3d>> = Vec::new();
     for (label, model) in &models {
-        let assembled = calibrate::assemble(model, &lab.responses, None, Some(&lab.channel_infos))?;
-        let res = calibrate::calibrate(
+        // The calibrate job as `coilcal calibrate --keep-all-excitations` runs it.
+        let input = calibrate::Input {
             model,
-            &assembled.excitations,
-            &assembled.channels,
-            &CalibrateParams::default(),
-        );
-        let (mut p, mut a, mut g, mut n) = (0.0, 0.0, 0.0, 0usize);
-        let mut errors = StageErrors {
-            stage: format!("{label} geometry"),
-            gain_pct: Vec::new(),
-            angle_deg: Vec::new(),
-            position_mm: Vec::new(),
+            responses: &lab.responses,
+            excitations: None,
+            channels: Some(&lab.channel_infos),
         };
-        // Every estimate counts, ok or not: the drawn geometry's are poor-fit (it claims to be exact,
-        // and the responses show its build errors), and the table shows what they would give.
-        let estimated = |r: &calibrate::ChannelResult| r.position.iter().all(|x| x.is_finite());
-        let ok = res.iter().filter(|r| r.status == Status::Ok).count();
-        for (r, t) in res.iter().zip(&lab.channels) {
-            if estimated(r) {
-                let (dp, da, dg) = (
-                    (r.position - t.position).norm(),
-                    r.axis().dot(&t.axis).clamp(-1.0, 1.0).acos(),
-                    (r.gain() - t.gain) / t.gain,
-                );
-                p += dp * dp;
-                a += da * da;
-                g += dg * dg;
-                n += 1;
-                errors.position_mm.push(dp * 1e3);
-                errors.angle_deg.push(da.to_degrees());
-                errors.gain_pct.push(dg * 100.0);
-            }
-        }
+        let options = calibrate::Options {
+            keep_all_excitations: true,
+            ..Default::default()
+        };
+        let calibrated = calibrate::run(&input, &options)?;
+        let res = &calibrated.results;
+        let (errors, [p, a, g]) = channel_errors(label, res, &lab);
         stages.push(errors);
-        let nn = n.max(1) as f64;
-        let calib: Vec<coilcal::types::CalibrationRow> = res.iter().map(calibration_row).collect();
-        tx.stage_calibration(&output.join(format!("calibration_{label}.tsv")), &calib)?;
-        // The phantom dipoles localized with this calibration's geometry.
-        let sensors: Vec<coilcal::dipole::SensorChannel> = res
+        tx.stage_calibration(
+            &output.join(format!("calibration_{label}.tsv")),
+            &calibrated.rows(),
+        )?;
+        // The phantom dipoles localized by the localize job with this calibration's geometry.
+        let sensors: Vec<localize::Sensor> = res
             .iter()
             .filter(|r| estimated(r))
-            .map(|r| coilcal::dipole::SensorChannel {
-                position: r.position,
-                axis: r.axis(),
-                gain: r.gain(),
+            .map(|r| localize::Sensor {
+                name: r.channel.clone(),
+                channel: SensorChannel::new(r.position, r.axis(), r.gain()),
             })
             .collect();
-        let index: Vec<usize> = res
-            .iter()
-            .enumerate()
-            .filter(|(_, r)| estimated(r))
-            .map(|(i, _)| i)
-            .collect();
+        let input = localize::Input {
+            sensors: &sensors,
+            phantom: &phantom,
+        };
+        let dipoles = localize::run(&input, &localize::Options::default())?;
         let mut dsum = 0.0;
         let mut found = Vec::new();
-        for (s, (_, pos, _)) in lab.phantom.iter().enumerate() {
-            let y: Vec<f64> = index.iter().map(|&i| phantom[i][s]).collect();
-            let fit =
-                coilcal::dipole::localize(&sensors, &y, &coilcal::dipole::DipoleParams::default())?;
+        for (source, (_, pos, _)) in dipoles.sources.into_iter().zip(&lab.phantom) {
+            let fit = source.result?.fit;
             dsum += (fit.position - pos).norm_squared();
             found.push(Dipole3d {
                 position: fit.position.into(),
@@ -118,10 +111,10 @@ pub fn demo_halo(seed: Option<u64>, output: &Path) -> Result<()> {
         located.push(found);
         rows.push(vec![
             label.to_string(),
-            format!("{ok}/{}", res.len()),
-            format!("{:.1}", (p / nn).sqrt() * 1e6),
-            format!("{:.4}", (a / nn).sqrt().to_degrees()),
-            format!("{:.3}", (g / nn).sqrt() * 100.0),
+            format!("{}/{}", calibrated.ok(), res.len()),
+            format!("{p:.1}"),
+            format!("{a:.4}"),
+            format!("{g:.3}"),
             format!("{:.3}", (dsum / lab.phantom.len() as f64).sqrt() * 1e3),
         ]);
     }
@@ -167,4 +160,49 @@ pub fn demo_halo(seed: Option<u64>, output: &Path) -> Result<()> {
         output.display()
     );
     Ok(())
+}
+
+/// Every estimate counts, ok or not: the drawn geometry's are poor-fit (it claims to be exact, and
+/// the responses show its build errors), and the table shows what they would give.
+fn estimated(r: &ChannelResult) -> bool {
+    r.position.iter().all(|x| x.is_finite())
+}
+
+/// The errors of every estimate of `results` against the lab's truth (the histograms' stage
+/// `label`), and their RMS: position (µm), angle (deg), relative gain (%).
+fn channel_errors(
+    label: &str,
+    results: &[ChannelResult],
+    lab: &HaloLab,
+) -> (StageErrors, [f64; 3]) {
+    let (mut p, mut a, mut g, mut n) = (0.0, 0.0, 0.0, 0usize);
+    let mut errors = StageErrors {
+        stage: format!("{label} geometry"),
+        gain_pct: Vec::new(),
+        angle_deg: Vec::new(),
+        position_mm: Vec::new(),
+    };
+    for (r, t) in results.iter().zip(&lab.channels) {
+        if estimated(r) {
+            let (dp, da, dg) = (
+                (r.position - t.position).norm(),
+                r.axis().dot(&t.axis).clamp(-1.0, 1.0).acos(),
+                (r.gain() - t.gain) / t.gain,
+            );
+            p += dp * dp;
+            a += da * da;
+            g += dg * dg;
+            n += 1;
+            errors.position_mm.push(dp * 1e3);
+            errors.angle_deg.push(da.to_degrees());
+            errors.gain_pct.push(dg * 100.0);
+        }
+    }
+    let nn = n.max(1) as f64;
+    let rms = [
+        (p / nn).sqrt() * 1e6,
+        (a / nn).sqrt().to_degrees(),
+        (g / nn).sqrt() * 100.0,
+    ];
+    (errors, rms)
 }

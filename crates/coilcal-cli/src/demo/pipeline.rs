@@ -23,34 +23,52 @@
 //! options) is shown beside it on rows whose paper value is "n/a".
 
 use coilcal::calibrate::{CalibrateParams, DesignedTilt, FinalFit, Stage};
+use coilcal::jobs::calibrate::Options;
 
-/// The paper's final fit: Eq. 2 on the single-coil responses, from the start of Eqs. 5–6, no tilt.
-pub fn paper(joint: bool) -> CalibrateParams {
-    CalibrateParams {
+/// The paper's final fit: Eq. 2 on the single-coil responses, from the start of Eqs. 5–6, no tilt;
+/// the broken excitations searched for as `coilcal calibrate` does.
+pub fn paper(joint: bool) -> Options {
+    Options {
         stage: Stage::Full,
         final_fit: FinalFit::SingleCoils,
         joint,
-        prefer_nominal: false,
         designed_tilt: DesignedTilt::Off,
         tilt_gain: false,
-        ..CalibrateParams::default()
+        ..Options::default()
     }
 }
 
 /// The paper's fine-tuning: Eq. 2 on the responses given (the designed first-order fields only,
-/// chosen by the caller) with the full models, from the start of Eqs. 5–6, no tilt.
-pub fn fine_tune(joint: bool) -> CalibrateParams {
-    CalibrateParams {
+/// chosen by the caller) with the full models, from the start of Eqs. 5–6, no tilt, every
+/// excitation kept.
+pub fn fine_tune(joint: bool) -> Options {
+    Options {
         final_fit: FinalFit::AllResponses,
+        keep_all_excitations: true,
         ..paper(joint)
     }
 }
 
 /// The paper's start alone (Eqs. 5–6).
-pub fn first_order(joint: bool) -> CalibrateParams {
-    CalibrateParams {
+pub fn first_order(joint: bool) -> Options {
+    Options {
         stage: Stage::FirstOrder,
         ..fine_tune(joint)
+    }
+}
+
+/// The paper's final fit started from an earlier estimate (each channel's nominal geometry, the
+/// fine-tuned one) rather than from Eqs. 5–6: the fluxgate's last stage. The calibrate job has no
+/// such start, so this is the fit's own parameters.
+pub fn from_start(joint: bool) -> CalibrateParams {
+    CalibrateParams {
+        stage: Stage::Full,
+        final_fit: FinalFit::SingleCoils,
+        joint,
+        prefer_nominal: true,
+        designed_tilt: DesignedTilt::Off,
+        tilt_gain: false,
+        ..CalibrateParams::default()
     }
 }
 
@@ -64,10 +82,14 @@ mod tests {
             let p = paper(joint);
             assert_eq!(p.final_fit, FinalFit::SingleCoils);
             assert_eq!(p.designed_tilt, DesignedTilt::Off);
-            assert!(!p.tilt_gain && !p.prefer_nominal);
+            assert!(!p.tilt_gain && !p.keep_all_excitations);
             assert_eq!((p.stage, p.joint), (Stage::Full, joint));
             assert_eq!(fine_tune(joint).final_fit, FinalFit::AllResponses);
+            assert!(fine_tune(joint).keep_all_excitations);
             assert_eq!(first_order(joint).stage, Stage::FirstOrder);
+            let s = from_start(joint);
+            assert!(s.prefer_nominal && !s.tilt_gain);
+            assert_eq!((s.final_fit, s.joint), (FinalFit::SingleCoils, joint));
         }
     }
 }

@@ -1,4 +1,5 @@
-//! `demo --self-calibrate`: the demo's OPM array self-calibrated ([`coilcal::calibrate::selfcal`])
+//! `demo --self-calibrate`: the demo's OPM array self-calibrated by the self-calibration job
+//! ([`coilcal::jobs::self_calibrate`])
 //! from the mapping model with 4, 8 and 16 of its channels (2, 4, 8 cells spread over the array, from
 //! the truth) as references, next to the mapping-based calibration of the same channels: the figure
 //! `fig8_selfcal` and a line per case.
@@ -6,10 +7,11 @@
 use std::path::Path;
 
 use anyhow::Result;
-use coilcal::calibrate::selfcal::{self, Reference, SelfCalParams, SelfStart};
-use coilcal::calibrate::{Assembled, ChannelResult, Status};
+use coilcal::calibrate::{ChannelResult, Status};
 use coilcal::io;
+use coilcal::jobs::self_calibrate as job;
 use coilcal::model::Model;
+use coilcal::types::{CalibrationRow, ChannelInfo, Excitations, Responses};
 use coilcal_sim::lab::TrueChannel;
 
 use crate::figures::{self, Drawn, SelfCalFig};
@@ -37,13 +39,43 @@ fn rms(
     s.map(|x| (x / n).sqrt())
 }
 
+/// What the cases self-calibrate: the OPM array's responses, with its designed excitations and its
+/// channel table (the CAD geometry).
+pub struct Array<'a> {
+    pub responses: &'a Responses,
+    pub excitations: &'a Excitations,
+    pub channels: &'a [ChannelInfo],
+}
+
+/// The references of a case: the true geometry of the channels `is_ref` picks (by their index in
+/// `truth`), as calibration.tsv rows.
+fn references(truth: &[TrueChannel], is_ref: &dyn Fn(usize) -> bool) -> Vec<CalibrationRow> {
+    truth
+        .iter()
+        .enumerate()
+        .filter(|(k, _)| is_ref(*k))
+        .map(|(_, t)| CalibrationRow {
+            channel: t.name.clone(),
+            sensor: t.sensor.clone(),
+            position: t.position,
+            axis: t.axis,
+            gain: t.gain,
+            sd_pos: f64::NAN,
+            sd_angle: f64::NAN,
+            sd_gain: f64::NAN,
+            rel_residual: f64::NAN,
+            status: "ok".into(),
+        })
+        .collect()
+}
+
 /// Runs the cases and draws the figure; returns it with its caption.
 pub fn figure(
     tx: &mut io::Outputs,
     dir: &Path,
     truth: &[TrueChannel],
     model: &Model,
-    assembled: &Assembled,
+    array: &Array,
     mapping_results: &[ChannelResult],
 ) -> Result<(Drawn, String)> {
     let mut fig = SelfCalFig {
@@ -58,29 +90,18 @@ pub fn figure(
         // Reference cells spread over the array (two channels per cell, in truth order).
         let spread = coilcal_sim::lab::spread_indices(truth.len() / 2, cells);
         let is_ref = |k: usize| spread.contains(&(k / 2));
-        let refs: Vec<Option<Reference>> = assembled
-            .channels
-            .iter()
-            .map(|c| {
-                truth
-                    .iter()
-                    .enumerate()
-                    .find(|(k, t)| t.name == c.name && is_ref(*k))
-                    .map(|(_, t)| t)
-                    .map(|t| Reference {
-                        position: t.position,
-                        axis: t.axis,
-                        gain: t.gain,
-                    })
-            })
-            .collect();
-        let out = selfcal::self_calibrate(
-            &model.coils,
-            &assembled.excitations,
-            &assembled.channels,
-            &refs,
-            SelfStart::Prior(model),
-            &SelfCalParams {
+        let references = references(truth, &is_ref);
+        let input = job::Input {
+            responses: array.responses,
+            references: &references,
+            references_source: Path::new("truth.tsv"),
+            channels: Some(array.channels),
+            excitations: Some(array.excitations),
+            prior: Some(model),
+        };
+        let out = job::run(
+            &input,
+            &job::Options {
                 lmax: 4,
                 ..Default::default()
             },

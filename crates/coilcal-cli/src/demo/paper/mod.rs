@@ -8,17 +8,16 @@
 use std::path::Path;
 
 use anyhow::{Context, Result};
-use coilcal::calibrate::{
-    self, Assembled, CalibrateParams, Calibration, Channel, ChannelResult, Excitation, Nominal,
-    Status,
-};
-use coilcal::compare::{self, Alignment, Comparison, Record};
-use coilcal::currents::{self, CurrentsParams, CurrentsReport};
-use coilcal::dipole::{self, DipoleParams, SensorChannel};
+use coilcal::calibrate::{self, Channel, ChannelResult, Excitation, Nominal, Status};
+use coilcal::compare::{Alignment, Comparison, Record};
+use coilcal::currents::CurrentsReport;
+use coilcal::dipole::SensorChannel;
 use coilcal::io;
-use coilcal::model::{self, FitParams, FitReport, Model};
-use coilcal::types::Excitations;
-use coilcal::types::ModelRefinementInfo;
+use coilcal::jobs::calibrate as job;
+use coilcal::jobs::{compare as compare_job, currents, fit_model, localize, CoilModel};
+use coilcal::model::refine::{self, RefineReport, SensorPrior};
+use coilcal::model::{FitReport, Model};
+use coilcal::types::{CalibrationRow, DipoleRow, Excitations, ModelFile, Responses};
 use coilcal::Vec3;
 use coilcal_sim::lab::TrueChannel;
 use coilcal_sim::paper::{PaperConfig, PaperLab};
@@ -27,7 +26,7 @@ use indicatif::{ProgressBar, ProgressStyle};
 
 use super::joint::JointSeparate;
 use super::{pipeline, usable, DemoArgs};
-use crate::common::{calibration_row, check_dataset_folder, commit};
+use crate::common::{check_dataset_folder, commit};
 use crate::html::ReportTable;
 
 mod report;
@@ -45,18 +44,14 @@ struct Demo<'a> {
     warnings: Vec<String>,
 }
 
-/// Step 1: the coil models every later step uses (refined with --refine-placements), their fit,
-/// the refinement's table, and the refined frame's scale and pose (sd, centre; [`Frame`]).
+/// Step 1: the coil models every later step uses (refined with --refine-placements) as the jobs
+/// take them and as the figures draw them, their fit, and the refinement's table.
 struct Models {
+    coils: CoilModel,
     model: Model,
     fit: FitReport,
     refinement: Option<ReportTable>,
-    frame: Option<Frame>,
 }
-
-/// A refined frame's scale (sd, centre) and pose (translation and rotation sd, centre), which no
-/// reading can tell: added to the written calibrations' sd as `coilcal calibrate` adds them.
-type Frame = ((f64, Vec3), ([f64; 2], Vec3));
 
 /// Step 2: the designed excitations, for the fluxgate and (scaled) for the OPMs.
 struct Drives {
@@ -79,9 +74,10 @@ struct Fluxgate {
 /// coilcal's default fit, the tilted fit) and their comparisons.
 struct Opm {
     opm_recordings: Vec<(String, Synthesized)>,
-    assembled: Assembled,
-    joint: Calibration,
-    sep: Calibration,
+    /// The responses locked in from them (the self-calibration's too).
+    opm_resp: Responses,
+    joint: job::Outcome,
+    sep: job::Outcome,
     tilted_truth: Comparison,
     tilted_ok: usize,
     tilted_n: usize,
@@ -91,15 +87,15 @@ struct Opm {
     default_ok: usize,
     versus: JointSeparate,
     cad_truth: Comparison,
-    default_fit: Calibration,
+    default_fit: job::Outcome,
 }
 
 /// Step 5: the phantom's recordings, its dipoles localized with the calibrated and the CAD
 /// geometry, and the errors of each geometry's dipoles.
 struct Phantom {
     phantom_recordings: Vec<(String, Synthesized)>,
-    dip_cal: Vec<coilcal::types::DipoleRow>,
-    dip_cad: Vec<coilcal::types::DipoleRow>,
+    dip_cal: Vec<DipoleRow>,
+    dip_cad: Vec<DipoleRow>,
     ph_cal: Comparison,
     ph_cad: Comparison,
     ph_cal_raw: Comparison,
@@ -182,7 +178,7 @@ pub fn paper(args: DemoArgs) -> Result<ReportTable> {
     progress.step("drawing figures");
     let mut figs = demo.model_figures(&models, &drives)?;
     figs.extend(demo.calibration_figures(&fluxgate, &opm, &phantom)?);
-    figs.extend(demo.tracking_figures(&models, &opm, &progress)?);
+    figs.extend(demo.tracking_figures(&models, &drives, &opm, &progress)?);
 
     // 8. The summary table, printed and in the report.
     progress.step("writing the report");
@@ -207,117 +203,98 @@ pub fn paper(args: DemoArgs) -> Result<ReportTable> {
 }
 
 impl Demo<'_> {
-    /// Step 1: the coil models fitted to the lab's mapping (lmax 5), refined with
-    /// --refine-placements, and model.json.
+    /// Step 1: the coil models fitted to the lab's mapping by the model job (lmax 5; with
+    /// --refine-placements, with the placements' poses refined), and model.json.
     fn coil_models(&mut self) -> Result<Models> {
-        let out = self.args.output;
-        let (model, fit) = model::fit(
-            &self.lab.mapping,
-            &FitParams {
-                lmax: 5,
-                origin: None,
+        let (args, lab) = (self.args, &self.lab);
+        let out = args.output;
+        let refine = args.refine_placements.then(|| fit_model::RefineOptions {
+            sensor: args.refine_sensor.then(SensorPrior::default),
+            ..Default::default()
+        });
+        let input = fit_model::Input {
+            mapping: &lab.mapping,
+            source: &out.join("dataset").join("mapping.tsv"),
+        };
+        let fitted = fit_model::run(
+            &input,
+            &fit_model::Options {
+                refine,
+                ..Default::default()
             },
         )?;
-        let (model, fit, refinement, frame, record) = self.refine_models(model, fit)?;
+        let refinement = match &fitted.refinement {
+            Some(report) => Some(self.stage_refinement(report, &fitted.file)?),
+            None => None,
+        };
         // model.json is the model every later step uses (the refined one, with its record).
-        let mut file = model.to_file(&fit);
-        file.fit.refinement = record;
-        self.tx.stage_model(&out.join("model.json"), &file)?;
+        self.tx.stage_model(&out.join("model.json"), &fitted.file)?;
         Ok(Models {
-            model,
-            fit,
+            coils: CoilModel::from_vsh(fitted.model.clone(), fitted.file),
+            model: fitted.model,
+            fit: fitted.report,
             refinement,
-            frame,
         })
     }
 
-    /// With --refine-placements (and --refine-sensor), the models refined with the placements' poses
-    /// (sensor.tsv, placements.tsv, model_refined.json staged), the refinement's table, the refined
-    /// frame's scale and the refinement's record; else the models as fitted.
-    #[allow(clippy::type_complexity)]
-    fn refine_models(
-        &mut self,
-        model: Model,
-        fit: FitReport,
-    ) -> Result<(
-        Model,
-        FitReport,
-        Option<ReportTable>,
-        Option<Frame>,
-        Option<ModelRefinementInfo>,
-    )> {
-        let (args, lab, tx) = (self.args, &self.lab, &mut self.tx);
-        let out = args.output;
-        // With --refine-placements every later step uses the models fitted at the refined poses.
-        // The refined frame's scale (`RefineReport::scale_sd`), added to the written calibrations'
-        // position sd as `coilcal calibrate` adds it.
-        Ok(if args.refine_placements {
-            let params = model::refine::RefineParams {
-                sensor: args.refine_sensor.then(model::refine::SensorPrior::default),
-                ..Default::default()
-            };
-            let (refined, refined_fit, _, report) = model::refine::refine(&lab.mapping, &params)?;
-            if let Some(sensor) = &report.sensor {
-                let (header, rows) = model::refine::sensor_table(sensor);
-                tx.stage_table(&out.join("sensor.tsv"), &header, &rows)?;
-            }
-            let pooled = |v: &[f64]| (v.iter().map(|x| x * x).sum::<f64>() / v.len() as f64).sqrt();
-            let pct = |x: Option<f64>| x.map_or("n/a".to_string(), |v| format!("{:.3}", v * 100.0));
-            let table = ReportTable {
-                title: format!(
-                    "Placement refinement ({} placements, prior 1 mm / 1 deg; corrections RMS {:.3} mm, {:.3} deg)",
-                    report.corrections.len(),
-                    report.rms_translation * 1e3,
-                    report.rms_rotation.to_degrees()
-                ),
-                header: ["", "before", "after"].map(String::from).to_vec(),
-                rows: vec![
-                    vec![
-                        "mapping nRMSE % (RMS over coils)".into(),
-                        format!("{:.3}", pooled(&report.nrmse_before) * 100.0),
-                        format!("{:.3}", pooled(&report.nrmse_after) * 100.0),
-                    ],
-                    vec![
-                        "CV nRMSE % (placements held out)".into(),
-                        pct(report.cv_nrmse_before),
-                        pct(report.cv_nrmse_after),
-                    ],
+    /// With --refine-placements (and --refine-sensor), the refinement's files (sensor.tsv,
+    /// placements.tsv, model_refined.json) and its table.
+    fn stage_refinement(&mut self, report: &RefineReport, file: &ModelFile) -> Result<ReportTable> {
+        let (tx, out) = (&mut self.tx, self.args.output);
+        if let Some(sensor) = &report.sensor {
+            let (header, rows) = refine::sensor_table(sensor);
+            tx.stage_table(&out.join("sensor.tsv"), &header, &rows)?;
+        }
+        let pooled = |v: &[f64]| (v.iter().map(|x| x * x).sum::<f64>() / v.len() as f64).sqrt();
+        let pct = |x: Option<f64>| x.map_or("n/a".to_string(), |v| format!("{:.3}", v * 100.0));
+        let table = ReportTable {
+            title: format!(
+                "Placement refinement ({} placements, prior 1 mm / 1 deg; corrections RMS {:.3} mm, {:.3} deg)",
+                report.corrections.len(),
+                report.rms_translation * 1e3,
+                report.rms_rotation.to_degrees()
+            ),
+            header: ["", "before", "after"].map(String::from).to_vec(),
+            rows: vec![
+                vec![
+                    "mapping nRMSE % (RMS over coils)".into(),
+                    format!("{:.3}", pooled(&report.nrmse_before) * 100.0),
+                    format!("{:.3}", pooled(&report.nrmse_after) * 100.0),
                 ],
-            };
-            let (header, rows) = model::refine::correction_table(&report.corrections);
-            tx.stage_table(&out.join("placements.tsv"), &header, &rows)?;
-            let record = report.to_info(&params);
-            let mut file = refined.to_file(&refined_fit);
-            file.fit.refinement = Some(record.clone());
-            tx.stage_model(&out.join("model_refined.json"), &file)?;
-            let frame = (
-                (report.scale_sd, report.scale_centre),
-                (report.frame_sd, report.frame_centre),
-            );
-            (refined, refined_fit, Some(table), Some(frame), Some(record))
-        } else {
-            (model, fit, None, None, None)
-        })
+                vec![
+                    "CV nRMSE % (placements held out)".into(),
+                    pct(report.cv_nrmse_before),
+                    pct(report.cv_nrmse_after),
+                ],
+            ],
+        };
+        let (header, rows) = refine::correction_table(&report.corrections);
+        tx.stage_table(&out.join("placements.tsv"), &header, &rows)?;
+        tx.stage_model(&out.join("model_refined.json"), file)?;
+        Ok(table)
     }
 
-    /// Step 2: the excitations of Eq. 7 for the fluxgate (its drive peak) and the same patterns
-    /// scaled to the OPMs' peak (excitations_fluxgate.tsv, excitations.tsv).
+    /// Step 2: the excitations of Eq. 7 by the currents job for the fluxgate (its drive peak over
+    /// the mapped points) and the same patterns scaled to the OPMs' peak (excitations_fluxgate.tsv,
+    /// excitations.tsv).
     fn drives(&mut self, model: &Model) -> Result<Drives> {
         let (config, lab, tx) = (&self.config, &self.lab, &mut self.tx);
         let out = self.args.output;
-        let points = lab.mapping.positions.clone();
-        let components = currents::parse_components("l1,l2", model.lmax())?;
         let peak_fg = config.fluxgate.drive_peak;
-        let design = currents::design(
-            model,
-            &points,
-            &CurrentsParams {
-                components,
+        let designed = currents::run(
+            &currents::Input {
+                model,
+                points: currents::PeakPoints::Points(&lab.mapping.positions),
+            },
+            &currents::Options {
+                components: "l1,l2".into(),
                 peak: peak_fg,
                 max_current: None,
+                check_units: true,
             },
         )?;
-        let exc_fg = design.excitations(&model.coils, 1.0);
+        let design = designed.report;
+        let exc_fg = designed.excitations;
         let exc_opm = design.excitations(&model.coils, config.opm.drive_peak / peak_fg);
         tx.stage_excitations(&out.join("excitations_fluxgate.tsv"), &exc_fg)?;
         tx.stage_excitations(&out.join("excitations.tsv"), &exc_opm)?;
@@ -332,10 +309,8 @@ impl Demo<'_> {
     /// Step 3: the fluxgate calibrated from its raw recordings by the paper's pipeline, stage by
     /// stage, against the truth, the nominal geometry and the probe's known geometry.
     fn fluxgate(&mut self, models: &Models, drives: &Drives) -> Result<Fluxgate> {
-        let (config, lab, tx) = (&self.config, &self.lab, &mut self.tx);
+        let (config, lab) = (&self.config, &self.lab);
         let out = self.args.output;
-        let Models { model, frame, .. } = models;
-        let frame = *frame;
         let exc_fg = &drives.exc_fg;
         let is_designed = |name: &str| name.starts_with("vsh_");
         // From the fluxgate's raw recordings (single coils, then the excitations), locked in as the
@@ -344,20 +319,22 @@ impl Demo<'_> {
         let fluxgate_recordings = lab.fluxgate_recordings(Some(exc_fg))?;
         let fg_resp = lock_in(&fluxgate_recordings, line, &mut self.warnings)?;
         let fg_truth = truth_records(&lab.fluxgate);
-        // The paper's pipeline stage by stage (`pipeline`), each channel on its own.
-        let (e, ch) = channels_for(model, &fg_resp, exc_fg, is_designed, None)?;
-        let first = calibrate::calibrate(model, &e, &ch, &pipeline::first_order(false));
-        let tuned = calibrate::calibrate(model, &e, &ch, &pipeline::fine_tune(false));
-        let (e, ch) = channels_for(model, &fg_resp, exc_fg, |n| !is_designed(n), Some(&tuned))?;
-        let last = calibrate::calibrate(
-            model,
-            &e,
-            &ch,
-            &CalibrateParams {
-                prefer_nominal: true,
-                ..pipeline::paper(false)
-            },
-        );
+        // The paper's pipeline stage by stage (`pipeline`), each channel on its own: the start and
+        // the fine-tuning are the calibrate job on the designed excitations' responses.
+        let designed = only(&fg_resp, is_designed);
+        let input = job::Input {
+            model: &models.coils,
+            responses: &designed,
+            excitations: Some(exc_fg),
+            channels: None,
+        };
+        let first = job::run(&input, &pipeline::first_order(false))?.results;
+        let tuned = job::run(&input, &pipeline::fine_tune(false))?.results;
+        // The last stage has no job: the single-coil fit started from the fine-tuned estimate
+        // (`pipeline::from_start`), where the job starts from Eqs. 5-6.
+        let model = &models.model;
+        let (e, ch) = channels_for(model, &fg_resp, exc_fg, |n| !is_designed(n), &tuned)?;
+        let mut last = calibrate::calibrate(model, &e, &ch, &pipeline::from_start(false));
         let stages = [
             ("first-order (Eqs. 5-6)", &first),
             ("fine-tuned on superpositions", &tuned),
@@ -367,30 +344,18 @@ impl Demo<'_> {
         for (name, results) in stages {
             stage_cmp.push((
                 name,
-                compare::compare(&records(results), &fg_truth, Alignment::None)?,
+                compare(&records(results), &fg_truth, Alignment::None)?,
             ));
         }
-        stage_calibration(tx, &out.join("fluxgate_calibration.tsv"), &last, frame)?;
+        let fg_nominal = truth_records(&lab.fluxgate_nominal);
+        let fg_relative = relative(&records(&last), &fg_nominal)?;
         // Against the geometry a lab knows (the holder's nominal placements, the probe's specified
         // element spacing and axes), aligned rigidly as one set.
-        let fg_nominal = compare::compare(
-            &records(&last),
-            &truth_records(&lab.fluxgate_nominal),
-            Alignment::Rigid,
-        )?;
-        // What the paper computed (Sec. 3.3: "the known gains and relative positions/orientations of the
-        // fluxgate channels"): each placement's three channels aligned on their own to the probe's known
-        // geometry (elements `spacing` apart on its axis, orthogonal axes), gains against the nominal
-        // one. No truth: the placement's own pose error drops out, and what is left is the error of the
-        // channels' relative geometry. The axes are weighed at RELATIVE_AXIS_LENGTH, so that the rotation
-        // is the axes' (positions 2 cm apart, each ~0.5 mm off, would tilt it by ~1°).
-        let placement_of = |name: &str| name.rsplit_once('-').map_or(name, |(p, _)| p).to_string();
-        let (fg_relative, _) = compare::compare_per_body(
-            &records(&last),
-            &truth_records(&lab.fluxgate_nominal),
-            placement_of,
-            RELATIVE_AXIS_LENGTH,
-        )?;
+        let fg_nominal = compare(&records(&last), &fg_nominal, Alignment::Rigid)?;
+        add_frame(&mut last, &models.coils);
+        let rows: Vec<CalibrationRow> = last.iter().map(CalibrationRow::from).collect();
+        self.tx
+            .stage_calibration(&out.join("fluxgate_calibration.tsv"), &rows)?;
         Ok(Fluxgate {
             fluxgate_recordings,
             stage_cmp,
@@ -399,102 +364,85 @@ impl Demo<'_> {
         })
     }
 
-    /// Step 4: the OPM array calibrated from its raw recordings: the paper's pipeline joint and
-    /// separate (calibration.tsv, calibration_separate.tsv), coilcal's default fit
-    /// (calibration_default.tsv) and a fit with designed tilts, against the truth and the CAD.
+    /// Step 4: the OPM array calibrated from its raw recordings by the calibrate job: the paper's
+    /// pipeline joint and separate (calibration.tsv, calibration_separate.tsv), coilcal's default
+    /// fit (calibration_default.tsv) and a fit with designed tilts, against the truth and the CAD.
     fn opm(&mut self, models: &Models, drives: &Drives) -> Result<Opm> {
-        let (lab, tx) = (&self.lab, &mut self.tx);
+        let lab = &self.lab;
         let out = self.args.output;
         let line = self.config.recording.line_frequency;
-        let Models { model, frame, .. } = models;
-        let frame = *frame;
         let exc_opm = &drives.exc_opm;
         // From raw recordings, as in the lab: the B_x and B_y sessions, single coils and excitations,
         // each locked in and merged into one table.
         let opm_recordings = lab.opm_recordings(Some(exc_opm))?;
         let opm_resp = lock_in(&opm_recordings, line, &mut self.warnings)?;
-        let assembled = calibrate::assemble(model, &opm_resp, Some(exc_opm), Some(&lab.opm_cad))?;
-        let robust = calibrate::RobustParams::default();
+        let input = job::Input {
+            model: &models.coils,
+            responses: &opm_resp,
+            excitations: Some(exc_opm),
+            channels: Some(&lab.opm_cad),
+        };
         // The paper's pipeline (`pipeline`: single coils last, no tilt), joint and separate: the
         // rows with a paper value, the figures, the phantom and the tracking use these.
-        let opm_fit = |params: &CalibrateParams| {
-            calibrate::calibrate_robust(
-                model,
-                &assembled.excitations,
-                &assembled.channels,
-                params,
-                &robust,
-            )
-        };
-        let joint = opm_fit(&pipeline::paper(true));
-        let sep = opm_fit(&pipeline::paper(false));
+        let joint = job::run(&input, &pipeline::paper(true))?;
+        let sep = job::run(&input, &pipeline::paper(false))?;
         // coilcal's default fit (`coilcal calibrate` without options), beside them on "n/a" rows.
-        let default_fit = opm_fit(&CalibrateParams::default());
-        stage_calibration(tx, &out.join("calibration.tsv"), &joint.results, frame)?;
-        stage_calibration(
-            tx,
-            &out.join("calibration_separate.tsv"),
-            &sep.results,
-            frame,
-        )?;
-        stage_calibration(
-            tx,
-            &out.join("calibration_default.tsv"),
-            &default_fit.results,
-            frame,
-        )?;
+        let default_fit = job::run(&input, &job::Options::default())?;
+        let tx = &mut self.tx;
+        tx.stage_calibration(&out.join("calibration.tsv"), &joint.rows())?;
+        tx.stage_calibration(&out.join("calibration_separate.tsv"), &sep.rows())?;
+        tx.stage_calibration(&out.join("calibration_default.tsv"), &default_fit.rows())?;
         // Beyond the paper: every response fitted, the designed excitations read along a tilt where
         // the F-test finds one (`--final-fit all --designed-tilt auto --tilt-gain`: the OPMs'
         // cross-axis error differs between the single-coil and the designed sessions); shown beside
         // the default fit, not used below. (The default `--final-fit auto` fits a sensor whose
         // sessions disagree on its single coils, which leave nothing to tilt.)
-        let tilted = opm_fit(&CalibrateParams {
-            final_fit: calibrate::FinalFit::AllResponses,
-            designed_tilt: calibrate::DesignedTilt::Auto,
-            tilt_gain: true,
-            ..Default::default()
-        });
+        let tilted = job::run(
+            &input,
+            &job::Options {
+                final_fit: calibrate::FinalFit::AllResponses,
+                designed_tilt: calibrate::DesignedTilt::Auto,
+                tilt_gain: true,
+                ..Default::default()
+            },
+        )?;
         let opm_truth = truth_records(&lab.opm);
-        let ok_count =
-            |results: &[ChannelResult]| results.iter().filter(|r| r.status == Status::Ok).count();
-        let tilted_truth =
-            compare::compare(&records(&tilted.results), &opm_truth, Alignment::None)?;
-        let tilted_ok = ok_count(&tilted.results);
+        let tilted_truth = compare(&records(&tilted.results), &opm_truth, Alignment::None)?;
         let tilted_n = tilted
             .results
             .iter()
             .filter(|r| matches!(r.tilt, calibrate::TiltOutcome::Fitted { .. }))
             .count();
         let cad: Vec<Record> = lab.opm_cad.iter().filter_map(Record::nominal).collect();
-        let vs_cad = compare::compare(&records(&joint.results), &cad, Alignment::Rigid)?;
-        let default_cad = compare::compare(&records(&default_fit.results), &cad, Alignment::Rigid)?;
-        let default_truth =
-            compare::compare(&records(&default_fit.results), &opm_truth, Alignment::None)?;
-        let default_ok = ok_count(&default_fit.results);
+        let vs_cad = compare(&records(&joint.results), &cad, Alignment::Rigid)?;
+        let default_cad = compare(&records(&default_fit.results), &cad, Alignment::Rigid)?;
+        let default_truth = compare(&records(&default_fit.results), &opm_truth, Alignment::None)?;
         // Joint against separate on the channels both estimate (each fit's `ok` channels differ: the
-        // separate fit flags its worst ones `poor-fit`), and the check of the shared positions.
-        let versus = JointSeparate::new(&joint.results, &sep.results, &lab.opm);
-        let cad_truth = compare::compare(&cad, &opm_truth, Alignment::None)?;
+        // separate fit flags its worst ones `poor-fit`), and the check of the shared positions, with
+        // the fits' own sd (the frame's error is common to every channel).
+        let versus = JointSeparate::new(&joint.fitted(), &sep.fitted(), &lab.opm);
+        let cad_truth = compare(&cad, &opm_truth, Alignment::None)?;
         Ok(Opm {
             opm_recordings,
-            assembled,
-            joint,
-            sep,
+            opm_resp,
             tilted_truth,
-            tilted_ok,
+            tilted_ok: tilted.ok(),
             tilted_n,
             vs_cad,
             default_cad,
             default_truth,
-            default_ok,
+            default_ok: default_fit.ok(),
             versus,
             cad_truth,
+            joint,
+            sep,
             default_fit,
         })
     }
 
-    /// Step 5: the phantom's dipoles localized with the calibrated (joint, separate, default) and
-    /// the CAD geometry (dipoles.tsv, dipoles_cad.tsv, dipoles_separate.tsv), against the phantom's CAD.
+    /// Step 5: the phantom's dipoles localized by the localize job with the calibrated (joint,
+    /// separate, default) and the CAD geometry (dipoles.tsv, dipoles_cad.tsv,
+    /// dipoles_separate.tsv), against the phantom's CAD.
     fn phantom(&mut self, opm: &Opm) -> Result<Phantom> {
         let line = self.config.recording.line_frequency;
         let Opm {
@@ -506,69 +454,51 @@ impl Demo<'_> {
         } = opm;
         let phantom_recordings = self.lab.phantom_recordings()?;
         let ph = lock_in(&phantom_recordings, line, &mut self.warnings)?;
-        let (ph_channels, sources) = (ph.channels.clone(), ph.excitations.clone());
-        let data: Vec<Vec<f64>> = ph
-            .values
-            .iter()
-            .map(|row| row.iter().map(|v| v.unwrap_or(f64::NAN)).collect())
-            .collect();
-        let geometry = |results: &[ChannelResult]| phantom_geometry(&ph_channels, results);
-        let geometry_cal = geometry(&joint.results);
-        let geometry_default = geometry(&default_fit.results);
-        let geometry_cad = self.cad_geometry(&ph_channels);
-        let region = self.phantom_region();
-        let localize = |geometry: &[Option<SensorChannel>]| {
-            localize_sources(geometry, &sources, &data, region)
-        };
-        let (lab, tx) = (&self.lab, &mut self.tx);
-        let out = self.args.output;
+        let ph_channels = &ph.channels;
+        let geometry_cal = phantom_geometry(ph_channels, &joint.results);
+        let geometry_default = phantom_geometry(ph_channels, &default_fit.results);
+        let geometry_cad = self.cad_geometry(ph_channels);
         // The separate fit's geometry on the same channels (paper, Discussion: 3.3 mm joint, 4.0 separate).
-        let geometry_sep = versus.separate_geometry(&ph_channels, &geometry_cal, &sep.results);
+        let geometry_sep = versus.separate_geometry(ph_channels, &geometry_cal, &sep.results);
+        let options = localize::Options {
+            region: Some(self.phantom_region()),
+            ..Default::default()
+        };
+        let localize = |geometry: &[Option<SensorChannel>]| -> Result<Vec<DipoleRow>> {
+            let sensors = sensors(ph_channels, geometry);
+            let input = localize::Input {
+                sensors: &sensors,
+                phantom: &ph,
+            };
+            Ok(localize::run(&input, &options)?.rows())
+        };
         let dip_sep = localize(&geometry_sep)?;
         let dip_cal = localize(&geometry_cal)?;
         let dip_cad = localize(&geometry_cad)?;
         let dip_default = localize(&geometry_default)?;
+        let (lab, tx) = (&self.lab, &mut self.tx);
+        let out = self.args.output;
         tx.stage_dipoles(&out.join("dipoles.tsv"), &dip_cal)?;
         tx.stage_dipoles(&out.join("dipoles_cad.tsv"), &dip_cad)?;
         tx.stage_dipoles(&out.join("dipoles_separate.tsv"), &dip_sep)?;
-        let dip_records = |rows: &[coilcal::types::DipoleRow]| -> Vec<Record> {
-            rows.iter()
-                .map(|d| Record {
-                    name: d.source.clone(),
-                    position: d.position,
-                    axis: Some(d.moment.normalize()),
-                    gain: Some(d.moment.norm()),
-                    status: None,
-                })
-                .collect()
-        };
         // The paper compares the dipole fits with the phantom's CAD (equal to the truth unless the
         // preset gives the hand-wound coils their own errors).
         let ph_truth: Vec<Record> = lab
             .phantom_cad
             .iter()
-            .map(|p| Record {
-                name: p.name.clone(),
-                position: p.position,
-                axis: Some(p.moment.normalize()),
-                gain: Some(p.moment.norm()),
-                status: None,
-            })
+            .map(|p| dipole_record(&p.name, p.position, p.moment))
             .collect();
-        let ph_cal = compare::compare(&dip_records(&dip_cal), &ph_truth, Alignment::Rigid)?;
-        let ph_cad = compare::compare(&dip_records(&dip_cad), &ph_truth, Alignment::Rigid)?;
-        let ph_cal_raw = compare::compare(&dip_records(&dip_cal), &ph_truth, Alignment::None)?;
-        let ph_sep = compare::compare(&dip_records(&dip_sep), &ph_truth, Alignment::Rigid)?;
-        let ph_default = compare::compare(&dip_records(&dip_default), &ph_truth, Alignment::Rigid)?;
+        let against =
+            |rows: &[DipoleRow], alignment| compare(&dip_records(rows), &ph_truth, alignment);
         Ok(Phantom {
+            ph_cal: against(&dip_cal, Alignment::Rigid)?,
+            ph_cad: against(&dip_cad, Alignment::Rigid)?,
+            ph_cal_raw: against(&dip_cal, Alignment::None)?,
+            ph_sep: against(&dip_sep, Alignment::Rigid)?,
+            ph_default: against(&dip_default, Alignment::Rigid)?,
             phantom_recordings,
             dip_cal,
             dip_cad,
-            ph_cal,
-            ph_cad,
-            ph_cal_raw,
-            ph_sep,
-            ph_default,
         })
     }
 
@@ -597,7 +527,7 @@ impl Demo<'_> {
     /// 5 cm, cut at the lowest cell. Over the whole box a mirror dipole above the array can win
     /// outright (gof 0.975 against the true side's ~0.97 on paper-realistic seed 2024, separate
     /// geometry), with no rival left for the side rule.
-    fn phantom_region(&self) -> dipole::SearchRegion {
+    fn phantom_region(&self) -> Vec<f64> {
         let lab = &self.lab;
         let cells: Vec<coilcal::Vec3> = lab
             .opm_cad
@@ -614,10 +544,11 @@ impl Demo<'_> {
             corner(f64::max, f64::NEG_INFINITY),
         );
         let margin = coilcal::Vec3::repeat(0.05);
-        dipole::SearchRegion::Box {
-            min: low - margin,
-            max: coilcal::Vec3::new(high.x + margin.x, low.y, high.z + margin.z),
-        }
+        let (min, max) = (
+            low - margin,
+            coilcal::Vec3::new(high.x + margin.x, low.y, high.z + margin.z),
+        );
+        vec![min.x, min.y, min.z, max.x, max.y, max.z]
     }
 
     /// Step 6: the dataset (`dataset/`, with its recordings), for the individual commands.
@@ -666,46 +597,44 @@ fn phantom_geometry(
         .collect()
 }
 
-/// The dipoles of `sources` localized with `geometry` (`None`: a channel left out) in `region`.
-fn localize_sources(
-    geometry: &[Option<SensorChannel>],
-    sources: &[String],
-    data: &[Vec<f64>],
-    region: dipole::SearchRegion,
-) -> Result<Vec<coilcal::types::DipoleRow>> {
-    let mask: Vec<bool> = geometry.iter().map(Option::is_some).collect();
-    let channels: Vec<SensorChannel> = geometry
+/// The localize job's sensors: the phantom's channels with a geometry (`None`: left out).
+fn sensors(ph_channels: &[String], geometry: &[Option<SensorChannel>]) -> Vec<localize::Sensor> {
+    ph_channels
         .iter()
-        .map(|g| {
-            g.unwrap_or_else(|| SensorChannel::new(coilcal::Vec3::zeros(), coilcal::Vec3::x(), 1.0))
-        })
-        .collect();
-    let params = DipoleParams {
-        mask: Some(mask),
-        region,
-        ..Default::default()
-    };
-    sources
-        .iter()
-        .enumerate()
-        .map(|(s, name)| {
-            let y: Vec<f64> = data.iter().map(|row| row[s]).collect();
-            let fit = dipole::localize(&channels, &y, &params)?;
-            Ok(coilcal::types::DipoleRow {
-                source: name.clone(),
-                position: fit.position,
-                moment: fit.moment,
-                gof: fit.gof,
-                sd_pos: fit.sd_position.unwrap_or(f64::NAN),
-                status: if fit.rivals.is_empty() {
-                    "ok"
-                } else {
-                    "side-rule"
-                }
-                .into(),
+        .zip(geometry)
+        .filter_map(|(name, g)| {
+            g.map(|channel| localize::Sensor {
+                name: name.clone(),
+                channel,
             })
         })
         .collect()
+}
+
+/// A dipole as a record: its position, and its moment's direction and size.
+fn dipole_record(name: &str, position: Vec3, moment: Vec3) -> Record {
+    Record {
+        name: name.to_string(),
+        position,
+        axis: Some(moment.normalize()),
+        gain: Some(moment.norm()),
+        status: None,
+    }
+}
+
+fn dip_records(rows: &[DipoleRow]) -> Vec<Record> {
+    rows.iter()
+        .map(|d| dipole_record(&d.source, d.position, d.moment))
+        .collect()
+}
+
+/// The compare job of `estimated` against `reference`.
+fn compare(estimated: &[Record], reference: &[Record], alignment: Alignment) -> Result<Comparison> {
+    let input = compare_job::Input {
+        estimated,
+        reference,
+    };
+    Ok(compare_job::run(&input, &compare_job::Options { alignment })?.comparison)
 }
 
 /// The length (m) at which the fluxgate validation's relative comparison weighs the channels' axes
@@ -713,6 +642,20 @@ fn localize_sources(
 /// 1.7 mm of position, so the axes (known to ~0.1°) fix each placement's rotation and the positions
 /// (known to ~1 mm on a 2-cm lever) its translation.
 const RELATIVE_AXIS_LENGTH: f64 = 1.0;
+
+/// What the paper computed (Sec. 3.3: "the known gains and relative positions/orientations of the
+/// fluxgate channels"): each placement's three channels aligned on their own to the probe's known
+/// geometry (elements `spacing` apart on its axis, orthogonal axes), gains against the nominal
+/// one. No truth: the placement's own pose error drops out, and what is left is the error of the
+/// channels' relative geometry. The axes are weighed at RELATIVE_AXIS_LENGTH, so that the rotation
+/// is the axes' (positions 2 cm apart, each ~0.5 mm off, would tilt it by ~1°). No job compares
+/// per body: this is the library's comparison itself.
+fn relative(estimated: &[Record], nominal: &[Record]) -> Result<Comparison> {
+    let placement_of = |name: &str| name.rsplit_once('-').map_or(name, |(p, _)| p).to_string();
+    let (relative, _) =
+        coilcal::compare::compare_per_body(estimated, nominal, placement_of, RELATIVE_AXIS_LENGTH)?;
+    Ok(relative)
+}
 
 fn records(results: &[ChannelResult]) -> Vec<Record> {
     results
@@ -732,26 +675,45 @@ fn truth_records(truth: &[TrueChannel]) -> Vec<Record> {
     truth.iter().map(Record::from).collect()
 }
 
-/// Calibration inputs for `responses`, restricted to the excitations `keep` accepts.
+/// `responses` with only the columns `keep` accepts (the others `n/a`).
+fn only(responses: &Responses, keep: impl Fn(&str) -> bool) -> Responses {
+    let kept: Vec<bool> = responses.excitations.iter().map(|n| keep(n)).collect();
+    let mask = |rows: &[Vec<Option<f64>>]| -> Vec<Vec<Option<f64>>> {
+        rows.iter()
+            .map(|row| {
+                row.iter()
+                    .zip(&kept)
+                    .map(|(v, &k)| v.filter(|_| k))
+                    .collect()
+            })
+            .collect()
+    };
+    Responses {
+        channels: responses.channels.clone(),
+        excitations: responses.excitations.clone(),
+        values: mask(&responses.values),
+        sd: responses.sd.as_deref().map(mask),
+    }
+}
+
+/// Calibration inputs for `responses`, restricted to the excitations `keep` accepts, each channel
+/// starting from its `start` where that is `ok`.
 fn channels_for(
     model: &Model,
-    responses: &coilcal::types::Responses,
+    responses: &Responses,
     excitations: &Excitations,
     keep: impl Fn(&str) -> bool,
-    start: Option<&[ChannelResult]>,
+    start: &[ChannelResult],
 ) -> Result<(Vec<Excitation>, Vec<Channel>)> {
     let assembled = calibrate::assemble(model, responses, Some(excitations), None)?;
     let mut channels = assembled.channels;
-    for (i, c) in channels.iter_mut().enumerate() {
+    for (c, s) in channels.iter_mut().zip(start) {
         c.responses
             .retain(|r| keep(&assembled.excitations[r.excitation].name));
-        if let Some(s) = start {
-            let s = &s[i];
-            c.nominal = (s.status == Status::Ok).then(|| Nominal {
-                position: s.position,
-                axis: s.axis(),
-            });
-        }
+        c.nominal = (s.status == Status::Ok).then(|| Nominal {
+            position: s.position,
+            axis: s.axis(),
+        });
     }
     Ok((assembled.excitations, channels))
 }
@@ -795,20 +757,14 @@ fn lock_in_job(
     .with_context(|| format!("lock-in of the recording {name}"))
 }
 
-/// Stages `results` as calibration.tsv at `path`, with the refined frame's scale and pose in their
-/// sd where given (`calibrate::add_frame_scale`, `calibrate::add_frame_pose`).
-fn stage_calibration(
-    tx: &mut io::Outputs,
-    path: &Path,
-    results: &[ChannelResult],
-    frame: Option<Frame>,
-) -> Result<()> {
-    let mut results = results.to_vec();
-    if let Some(((sd, centre), (pose_sd, pose_centre))) = frame {
-        calibrate::add_frame_scale(&mut results, sd, &centre);
-        calibrate::add_frame_pose(&mut results, pose_sd, &pose_centre);
+/// The frame's scale and pose a placement-refined model records, added to the sd of `results` as
+/// the calibrate job's step 4 adds them (for the fluxgate's last stage, which has no job).
+fn add_frame(results: &mut [ChannelResult], coils: &CoilModel) {
+    let file = coils.vsh_file();
+    if let Some((sd, centre)) = file.and_then(coilcal::model::frame_scale) {
+        calibrate::add_frame_scale(results, sd, &centre);
     }
-    let rows: Vec<coilcal::types::CalibrationRow> = results.iter().map(calibration_row).collect();
-    tx.stage_calibration(path, &rows)?;
-    Ok(())
+    if let Some((sd, centre)) = file.and_then(coilcal::model::frame_pose) {
+        calibrate::add_frame_pose(results, sd, &centre);
+    }
 }

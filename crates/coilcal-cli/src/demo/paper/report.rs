@@ -180,6 +180,7 @@ impl Demo<'_> {
     pub(super) fn tracking_figures(
         &mut self,
         models: &Models,
+        drives: &Drives,
         opm: &Opm,
         progress: &Progress,
     ) -> Result<Vec<(Drawn, String)>> {
@@ -187,7 +188,7 @@ impl Demo<'_> {
         let out = args.output;
         let model = &models.model;
         let Opm {
-            assembled, joint, ..
+            opm_resp, joint, ..
         } = opm;
         let mut figs: Vec<(Drawn, String)> = Vec::new();
         // The sensors' frequency responses, from the stationary multiplexed recording's lock-in:
@@ -209,8 +210,12 @@ impl Demo<'_> {
         ));
         if args.self_calibrate {
             progress.step("self-calibrating the OPM array");
-            let (f8, caption) =
-                selfcal::figure(tx, out, &lab.opm, model, assembled, &joint.results)?;
+            let array = selfcal::Array {
+                responses: opm_resp,
+                excitations: &drives.exc_opm,
+                channels: &lab.opm_cad,
+            };
+            let (f8, caption) = selfcal::figure(tx, out, &lab.opm, model, &array, &joint.results)?;
             figs.push((
                 f8,
                 format!("{caption} The mapping-based calibration is the paper's pipeline's (joint, single coils last)."),
