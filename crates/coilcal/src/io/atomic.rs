@@ -46,8 +46,30 @@ fn live() -> MutexGuard<'static, Live> {
     LIVE.lock().unwrap_or_else(|e| e.into_inner())
 }
 
-/// Removes every live temporary file of this process and refuses new ones from now on; returns how many
-/// were removed. For a signal handler that then exits: staging or committing after it fails.
+/// Stops this process's writing for good: removes every temporary file that an unfinished
+/// [`Outputs`] (or [`write_atomic`]) has staged, and makes every later staging or commit fail, so
+/// that no destination is replaced after it. Returns how many temporaries were removed.
+///
+/// This is the one piece of process-wide state the library keeps, and this function its only
+/// public handle: it is for a program's SIGINT/SIGTERM handler, which calls it and then exits (the
+/// library itself never installs a handler, nor exits). A commit holds the same lock while it
+/// renames, so the handler either comes before the renames (nothing is replaced) or waits until
+/// they are all done. It cannot be undone: call it only when the process is about to end.
+///
+/// # Examples
+/// A signal handler's call, here made directly while an [`Outputs`] is staged:
+/// ```
+/// use coilcal::io::{remove_temporaries, Outputs};
+/// use std::io::Write;
+///
+/// let dir = tempfile::tempdir()?;
+/// let mut tx = Outputs::new();
+/// tx.stage(&dir.path().join("a.tsv"), |w| w.write_all(b"a"))?;
+/// assert_eq!(remove_temporaries(), 1); // the staged temporary is gone
+/// assert_eq!(std::fs::read_dir(dir.path())?.count(), 0);
+/// assert!(tx.commit().is_err()); // and nothing is written after it
+/// # Ok::<(), Box<dyn std::error::Error>>(())
+/// ```
 pub fn remove_temporaries() -> usize {
     let mut l = live();
     l.closed = true;
@@ -58,8 +80,9 @@ pub fn remove_temporaries() -> usize {
     n
 }
 
-/// The paths of this process's live temporary files (for tests).
-pub fn live_temporaries() -> Vec<PathBuf> {
+/// The paths of this process's live temporary files.
+#[cfg(test)]
+fn live_temporaries() -> Vec<PathBuf> {
     live().paths.clone()
 }
 

@@ -32,10 +32,7 @@ use std::path::Path;
 
 use crate::error::FileError;
 
-pub use atomic::{
-    file_id, live_temporaries, remove_temporaries, same_file, write_atomic, FileId, Outputs,
-    Staging,
-};
+pub use atomic::{file_id, remove_temporaries, same_file, write_atomic, FileId, Outputs, Staging};
 pub use dipoles::{parse_dipoles, read_dipoles, write_dipoles};
 pub use geometry_json::{
     geometry_text, parse_geometry, read_geometry, sniff_model_kind, write_geometry, CoilFitInfo,
