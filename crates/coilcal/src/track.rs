@@ -26,12 +26,12 @@
 //!   d_ck = 1/|a_ck|² the row scaling of Eq. 6's solve and N = Σ d_ck a_ck a_ckᵀ; so
 //!   R = Σ_c J_c diag(σ_c²) J_cᵀ with J_c the rows above (the change of a_ck with **g**_c moves r by
 //!   O(σ_g/g · |r − r⁻|) and is left out). The estimate is kept only where one Gauss–Newton step of
-//!   Eq. 2 from it ([`fit::GroupProblem::position_step`]) moves the position by at most
+//!   Eq. 2 from it (`fit::GroupProblem::position_step`) moves the position by at most
 //!   [`FIRST_ORDER_MAX_STEP`] times √tr R_r: further, it is not the window's minimum (a step beyond
 //!   the expansion's reach, which ran sensors off by centimetres), and LM from θ⁻ replaces it.
 //! - **Levenberg–Marquardt** ([`Update::Lm`]): a few iterations of the group's full problem Eq. 2
-//!   ([`fit::GroupProblem`]) over this window's responses, weights 1/σ_ce, from θ⁻, and its covariance
-//!   (JᵀJ)⁻¹ with known noise ([`fit::GroupProblem::uncertainty`], without its chi-square inflation).
+//!   (`fit::GroupProblem`) over this window's responses, weights 1/σ_ce, from θ⁻, and its covariance
+//!   (JᵀJ)⁻¹ with known noise (`fit::GroupProblem::uncertainty`, without its chi-square inflation).
 //!
 //! The covariance counts the window's noise only, as the lock-in's standard errors σ_ce give it. The
 //! coil models' own errors are the same in every window (the array moves slowly through a fixed,
@@ -87,7 +87,7 @@
 //! hold where the sensor is leave a residual that the window's noise cannot explain; a good sensor in
 //! a noisy window leaves a large residual too, but one its standard errors σ_ce predict. So each
 //! group's weighted residual ρ_ce = (y_ce − **g**_c · B_e(r))/σ_ce at the window's own estimate θ̂
-//! (before the motion prior) is tested as `calibrate` tests a fit ([`fit::GroupProblem::residual_test`]):
+//! (before the motion prior) is tested as `calibrate` tests a fit (`fit::GroupProblem::residual_test`):
 //! χ² = ‖(I − H)ρ‖² (the minimum's residual to first order, so that it holds at the first-order
 //! estimate as well as at LM's), against the noise's n − p degrees of freedom and the coil models'
 //! error allowance, the covariance Ω_m = L Lᵀ of the residuals that the models' error estimate
@@ -133,7 +133,7 @@
 //! dies, whose current halves, or whose amplitude or frequency the recording states wrongly raises
 //! every sensor's misfit alike, so k rises with it (sensors were left `ok` 60–90 mm off). A coil,
 //! though, is one column of every sensor's responses. So each window leaves every coil e out of
-//! each tested group in turn ([`fit::GroupProblem::excitation_deletions`]): the drop d_ge of the
+//! each tested group in turn (`fit::GroupProblem::excitation_deletions`): the drop d_ge of the
 //! group's χ² over its expectation under the noise and the models' error, and the coil's scale
 //! s_ge, its responses over what the other coils predict. Per coil, Q_e = median_g d_ge/E(d_ge)
 //! and s_e = median_g s_ge; coil e is faulty in the window when Q_e exceeds

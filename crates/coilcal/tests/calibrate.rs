@@ -1,8 +1,9 @@
 //! Calibration against simulated truth: exact VSH models (parameters recovered to round-off), noise
 //! (errors shrink with it), Biot–Savart coils (the full fit beats the first-order estimate), joint
-//! sensors, identifiability, and the fit's Jacobian against finite differences.
+//! sensors, identifiability. (The fit's Jacobian is checked against finite differences in the unit
+//! tests of `calibrate::fit`.)
 
-use coilcal::calibrate::{self, fit, CalibrateParams, Channel, Excitation, Response, Stage};
+use coilcal::calibrate::{self, CalibrateParams, Channel, Excitation, Response, Stage};
 use coilcal::model::{self, FitParams, Model};
 use coilcal::Vec3;
 use coilcal_sim::lab::{self, CoilSet, TrueChannel};
@@ -337,31 +338,6 @@ fn helmholtz_set_is_reported_unidentifiable_with_the_missing_gradients() {
         );
         assert!(r.position.x.is_nan());
     }
-}
-
-#[test]
-fn fit_jacobian_matches_finite_differences() {
-    use levenberg_marquardt::{differentiate_numerically, LeastSquaresProblem};
-    let model = synthetic_model(40);
-    let exc = excitations(&model);
-    let table: Vec<f64> = exc.iter().flat_map(|e| e.beta.iter().copied()).collect();
-    let obs: Vec<fit::Observation> = (0..exc.len())
-        .flat_map(|e| {
-            (0..2).map(move |c| fit::Observation {
-                channel: c,
-                excitation: e,
-                y: 1e-3 * (e as f64 + c as f64).sin(),
-                weight: 2.0,
-            })
-        })
-        .collect();
-    let gains = [Vec3::new(3e4, -5e4, 8e4), Vec3::new(-1e5, 2e4, 1e4)];
-    let mut problem =
-        fit::GroupProblem::new(&model, &table, &obs, Vec3::new(0.03, -0.05, 0.06), &gains);
-    let analytic = problem.jacobian().unwrap();
-    let numeric = differentiate_numerically(&mut problem).unwrap();
-    let scale = analytic.abs().max();
-    assert!((analytic - numeric).abs().max() < 1e-6 * scale);
 }
 
 #[test]

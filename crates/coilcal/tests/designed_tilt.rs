@@ -1,7 +1,8 @@
 //! The designed excitations' tilt (`CalibrateParams::designed_tilt`, `calibrate --designed-tilt`):
 //! each channel's designed-excitation responses read along **g** + **t**, **t** ⊥ **g** fitted with 2
 //! parameters, the single-coil responses along **g** (calibrate/fit.rs, "The designed excitations'
-//! tilt"). Checked: the tilted Jacobian against finite differences; simulated channels whose
+//! tilt"; its Jacobian is checked against finite differences in that module's unit tests). Checked
+//! here: simulated channels whose
 //! designed responses read along an axis tilted by 5° are recovered to the noise with the tilt and
 //! biased without it; the sd are honest; without a tilt in the data the tilt costs little; `auto`
 //! takes the tilt where it is and leaves it where it is not; the fall-backs; and the tilt under
@@ -14,7 +15,6 @@ use coilcal::calibrate::{
 };
 use coilcal::field::CoilField;
 use coilcal::model::Model;
-use coilcal::Vec3;
 use coilcal_sim::lab::{self, TrueChannel};
 use rand::Rng;
 
@@ -126,92 +126,6 @@ fn errors(results: &[ChannelResult], truth: &[TrueChannel]) -> Vec<(f64, f64, f6
 fn rms(v: impl Iterator<Item = f64>) -> f64 {
     let (s, n) = v.fold((0.0, 0usize), |(s, n), x| (s + x * x, n + 1));
     (s / n.max(1) as f64).sqrt()
-}
-
-#[test]
-fn tilted_jacobian_matches_finite_differences() {
-    let (model, exc, _) = setup(40, 1);
-    let table: Vec<f64> = exc.iter().flat_map(|e| e.beta.iter().copied()).collect();
-    let obs: Vec<fit::Observation> = (0..exc.len())
-        .flat_map(|e| {
-            (0..2).map(move |c| fit::Observation {
-                channel: c,
-                excitation: e,
-                y: 1e-3 * (e as f64 + c as f64).sin(),
-                weight: 2.0 + c as f64,
-            })
-        })
-        .collect();
-    let gains = [Vec3::new(3e4, -5e4, 8e4), Vec3::new(-1e5, 2e4, 1e4)];
-    let rows: Vec<bool> = exc.iter().map(|e| !e.is_single_coil()).collect();
-    for gain in [false, true] {
-        let spec = fit::TiltSpec {
-            gain,
-            ..fit::TiltSpec::new(rows.clone(), &gains)
-        };
-        // Tilts of a few degrees, in the tangents' span (and a 3 % gain change).
-        let tilts: Vec<Vec3> = gains
-            .iter()
-            .zip(&spec.basis)
-            .map(|(g, b)| {
-                let along = if gain {
-                    g.normalize() * 0.03
-                } else {
-                    Vec3::zeros()
-                };
-                (b[0] * 0.05 - b[1] * 0.08 + along) * g.norm()
-            })
-            .collect();
-        check_tilted_jacobian(&model, &table, &obs, &gains, &spec, &tilts);
-    }
-}
-
-fn check_tilted_jacobian(
-    model: &Model,
-    table: &[f64],
-    obs: &[fit::Observation],
-    gains: &[Vec3],
-    spec: &fit::TiltSpec,
-    tilts: &[Vec3],
-) {
-    use levenberg_marquardt::{differentiate_numerically, LeastSquaresProblem};
-    let k = spec.per_channel();
-    let mut problem = fit::GroupProblem::with_tilt(
-        model,
-        table,
-        obs,
-        Vec3::new(0.03, -0.05, 0.06),
-        gains,
-        spec,
-        tilts,
-    );
-    assert_eq!(problem.params().len(), 3 + 3 * 2 + k * 2);
-    for (c, t) in tilts.iter().enumerate() {
-        assert!((problem.tilt(c) - t).norm() < 1e-9 * t.norm());
-    }
-    let analytic = problem.jacobian().unwrap();
-    let numeric = differentiate_numerically(&mut problem).unwrap();
-    let scale = analytic.abs().max();
-    assert!(
-        (&analytic - &numeric).abs().max() < 1e-6 * scale,
-        "{}",
-        (&analytic - &numeric).abs().max() / scale
-    );
-    // The tilt columns are not zero: the designed rows depend on them.
-    assert!(analytic.columns(9, 2 * k).abs().max() > 1e-3 * scale);
-    // With zero tilts the problem predicts what the plain one does.
-    let zero = vec![Vec3::zeros(); 2];
-    let tilted = fit::GroupProblem::with_tilt(
-        model,
-        table,
-        obs,
-        Vec3::new(0.03, -0.05, 0.06),
-        gains,
-        spec,
-        &zero,
-    );
-    let plain = fit::GroupProblem::new(model, table, obs, Vec3::new(0.03, -0.05, 0.06), gains);
-    assert_eq!(tilted.residuals(), plain.residuals());
 }
 
 #[test]

@@ -525,33 +525,6 @@ fn fit_geometry_refuses_undetermined_coils() {
                 .contains("6 readings for 6 parameters")));
 }
 
-/// The fit's Jacobian (Eq. 2 residuals with respect to position and gains) with a geometric model,
-/// against central differences of its residuals, near the coils.
-#[test]
-fn fit_jacobian_with_a_geometric_model_matches_finite_differences() {
-    use coilcal::calibrate::fit::{GroupProblem, Observation};
-    use levenberg_marquardt::{differentiate_numerically, LeastSquaresProblem};
-    let g = GeometricModel::new(test_coils(), None).unwrap();
-    let exc = Excitation::single_coils(&g);
-    let table: Vec<f64> = exc.iter().flat_map(|e| e.beta.iter().copied()).collect();
-    let obs: Vec<Observation> = (0..2)
-        .flat_map(|c| {
-            (0..exc.len()).map(move |e| Observation {
-                channel: c,
-                excitation: e,
-                y: 1e-3 * (e as f64 + 2.0 * c as f64).cos(),
-                weight: 3.0,
-            })
-        })
-        .collect();
-    let gains = [Vec3::new(3e4, -5e4, 8e4), Vec3::new(-1e5, 2e4, 1e4)];
-    let mut problem = GroupProblem::new(&g, &table, &obs, Vec3::new(0.05, 0.04, 0.02), &gains);
-    let analytic = problem.jacobian().unwrap();
-    let numeric = differentiate_numerically(&mut problem).unwrap();
-    let scale = analytic.abs().max();
-    assert!((analytic - numeric).abs().max() < 1e-6 * scale);
-}
-
 /// Shield images: with κ = 1 (μ_r → ∞) the tangential field vanishes on the wall, the images keep
 /// the field curl- and divergence-free, and the pose Jacobian (images moving with the coil) matches
 /// central differences.

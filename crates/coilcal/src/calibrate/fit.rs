@@ -18,28 +18,28 @@
 //! the model's centre and scale, [`CoilField::centre`] and [`CoilField::scale`]: a VSH model's origin
 //! and reference radius; s_c the size of the start gain), so that every parameter is O(1).
 //!
-//! ## The designed excitations' tilt ([`GroupProblem::with_tilt`])
+//! ## The designed excitations' tilt (`GroupProblem::with_tilt`)
 //!
 //! A sensor's designed-excitation responses may come from another session than its single-coil
 //! ones, in which its effective axis differs: an OPM's cross-axis projection error in the shield's
 //! residual field reads a + ε b (ε = B₀/Γ · cos φ, redrawn per session), a vector of magnitude
 //! √(1 + ε²) — a linear tilt, not a rotation. With the tilt, the rows of the designed excitations
-//! ([`TiltSpec::rows`]) read along **g**_c + **t**_c,
+//! (`TiltSpec::rows`) read along **g**_c + **t**_c,
 //!
 //! ρ_ce = w_ce (y_ce − (**g**_c + **t**_c) · B_e(r)),   **t**_c = s_c (u_c1 **b**_c1 + u_c2 **b**_c2),
 //!
-//! **b**_c1, **b**_c2 fixed unit tangents ⊥ the start axis ([`TiltSpec::new`]), and the single-coil
+//! **b**_c1, **b**_c2 fixed unit tangents ⊥ the start axis (`TiltSpec::new`), and the single-coil
 //! rows along **g**_c; the position is common. The parameters are [p_r, p_1 … p_C, u_1 … u_C] (the
 //! 2C tilt parameters last, so that a covariance's position and gain blocks stay where they are), with
 //! ∂ρ_ce/∂u_ck = −w_ce s_c **b**_ck · B_e(r) on the tilted rows, and ∂ρ_ce/∂r = −w_ce J_eᵀ(**g**_c + **t**_c)
-//! there. The reported gain **g**_c is the single-coil session's. With [`TiltSpec::gain`] the tilt has
+//! there. The reported gain **g**_c is the single-coil session's. With `TiltSpec::gain` the tilt has
 //! a third part s_c u_c3 **n**_c along the start axis **n**_c = **b**_c1 × **b**_c2: the designed rows'
 //! reading vector is then free (3 parameters), for a sensor whose gain also differs between the
 //! sessions — and, for the cross-axis reading, because the single-coil session's axis a + ε₃b is not
 //! ⊥ the tilt (ε₄ − ε₃)b: its part along ĝ, (ε₄ − ε₃)ε₃/√(1 + ε₃²), is a gain change of about 2 %
 //! at 6.6° RMS. Without a tilt the problem is the one above, unchanged.
 //!
-//! ## Uncertainty ([`GroupProblem::uncertainty`])
+//! ## Uncertainty (`GroupProblem::uncertainty`)
 //!
 //! With J the Jacobian of ρ at the estimate, A = (JᵀJ)⁻¹Jᵀ and H = JA, the covariance of the
 //! parameters is the sandwich Σ = k · A Ω Aᵀ, Ω the covariance of ρ:
@@ -72,7 +72,7 @@ pub const RANK_TOL: f64 = 1e-9;
 
 /// One observation: channel (within the group), excitation (within the group's table), response, weight.
 #[derive(Clone, Copy, Debug)]
-pub struct Observation {
+pub(crate) struct Observation {
     /// Channel index within the group.
     pub channel: usize,
     /// Row of the group's excitation table.
@@ -84,9 +84,9 @@ pub struct Observation {
 }
 
 /// Which rows of a group's table read along a tilted gain, and each channel's tilt directions
-/// ([`GroupProblem::with_tilt`], module doc).
+/// (`GroupProblem::with_tilt`, module doc).
 #[derive(Clone, Debug, PartialEq)]
-pub struct TiltSpec {
+pub(crate) struct TiltSpec {
     /// Per row of the group's excitation table: whether it reads along **g**_c + **t**_c.
     pub rows: Vec<bool>,
     /// Per channel: the unit tangents **b**_c1, **b**_c2 that span its tilt.
@@ -106,7 +106,7 @@ impl TiltSpec {
         }
     }
 
-    /// Parameters per channel: 2, or 3 with [`TiltSpec::gain`].
+    /// Parameters per channel: 2, or 3 with `TiltSpec::gain`.
     pub fn per_channel(&self) -> usize {
         2 + usize::from(self.gain)
     }
@@ -136,7 +136,7 @@ pub fn tangents(v: &Vec3) -> [Vec3; 2] {
 }
 
 /// A group's fitting problem.
-pub struct GroupProblem<'a> {
+pub(crate) struct GroupProblem<'a> {
     model: &'a dyn CoilField,
     origin: Vec3,
     radius: f64,
@@ -170,7 +170,7 @@ impl<'a> GroupProblem<'a> {
         Self::build(model, table, observations, position, gains, None)
     }
 
-    /// As [`GroupProblem::new`], with the rows `tilt.rows` read along **g**_c + **t**_c (module doc),
+    /// As `GroupProblem::new`, with the rows `tilt.rows` read along **g**_c + **t**_c (module doc),
     /// starting from the tilts `tilts` (V/T, one per channel; their parts outside the span of
     /// `tilt.basis` are dropped).
     pub fn with_tilt(
@@ -287,7 +287,7 @@ impl<'a> GroupProblem<'a> {
 
     /// The vector gains the rows read with ("readers"), channels × 2: channel c's untilted rows read
     /// with **g**_c (reader c), its tilted rows with **g**_c + **t**_c (reader C + c; **g**_c again
-    /// without a tilt). [`GroupProblem::reader`] names each observation's.
+    /// without a tilt). `GroupProblem::reader` names each observation's.
     pub(crate) fn readers(&self) -> Vec<Vec3> {
         let channels = self.gain_scale.len();
         (0..channels)
@@ -296,7 +296,7 @@ impl<'a> GroupProblem<'a> {
             .collect()
     }
 
-    /// The index into [`GroupProblem::readers`] of the gain observation `o` reads with.
+    /// The index into `GroupProblem::readers` of the gain observation `o` reads with.
     pub(crate) fn reader(&self, o: &Observation) -> usize {
         let tilted = self.tilt.is_some_and(|s| s.rows[o.excitation]);
         o.channel + self.gain_scale.len() * usize::from(tilted)
@@ -426,7 +426,7 @@ impl GroupProblem<'_> {
         })
     }
 
-    /// Ω_m = L Lᵀ ([`GroupProblem::model_error_rows`]) formed directly, n × n:
+    /// Ω_m = L Lᵀ (`GroupProblem::model_error_rows`) formed directly, n × n:
     /// Ω_m[i, j] = w_i w_j (u_{e_i} · u_{e_j}) (**g**_{c_i}ᵀ Γ **g**_{c_j}).
     pub(crate) fn model_error_covariance(&self, err: &ModelError, u: &[&[f64]]) -> DMatrix<f64> {
         let gamma = err.spatial_factor(&self.w);
@@ -500,7 +500,7 @@ impl GroupProblem<'_> {
 
     /// The position change (m) of one Gauss–Newton step from the current parameters, A ρ's position
     /// part: about zero at the minimum, so it tells how far a start (a first-order estimate) is
-    /// from it. `None` as [`GroupProblem::residual_test`].
+    /// from it. `None` as `GroupProblem::residual_test`.
     pub fn position_step(&self) -> Option<Vec3> {
         let pr = self.projection(None)?;
         let step = &pr.a * &pr.rho;
@@ -511,7 +511,7 @@ impl GroupProblem<'_> {
 
     /// Each excitation left out in turn ([`Deletion`]), for the excitations `0..excitations` of the
     /// table, at the current parameters, with the models' error allowance as in
-    /// [`GroupProblem::residual_test`].
+    /// `GroupProblem::residual_test`.
     ///
     /// With B the rows of excitation e, the residual of B when the other rows alone determine the
     /// parameters is, to first order, r₍B₎ = P_BB⁻¹ (P ρ)_B (the block form of the deleted
@@ -519,7 +519,7 @@ impl GroupProblem<'_> {
     /// E(d) = tr(P_BB⁻¹ M_BB) = |B| + tr(P_BB⁻¹ (P Ω_m P)_BB) under the noise and the models' error
     /// (M = P (I + Ω_m) P). The excitation's scale is s = (ŷ₍B₎ · w y_B) / |ŷ₍B₎|², ŷ₍B₎ = w y_B − r₍B₎
     /// the responses the other rows predict (weighted): 1 for a coil that runs as stated, 0 for a
-    /// dead one. `None` as [`GroupProblem::residual_test`]; an excitation without rows, or whose
+    /// dead one. `None` as `GroupProblem::residual_test`; an excitation without rows, or whose
     /// rows the others cannot predict (P_BB singular), gets NaN.
     pub fn excitation_deletions(
         &self,
@@ -546,7 +546,7 @@ impl GroupProblem<'_> {
     }
 }
 
-/// [`GroupProblem::excitation_deletions`] for the rows `rows`: `hat` = H, `r` = P ρ, `pop` =
+/// `GroupProblem::excitation_deletions` for the rows `rows`: `hat` = H, `r` = P ρ, `pop` =
 /// P Ω_m P, `wy(i)` row i's weighted response.
 fn deletion(
     rows: &[usize],
@@ -582,7 +582,7 @@ fn deletion(
     }
 }
 
-/// J, ρ, A, P ρ and P Ω_m of a group at its parameters ([`GroupProblem::residual_test`]).
+/// J, ρ, A, P ρ and P Ω_m of a group at its parameters (`GroupProblem::residual_test`).
 struct Projection {
     jac: DMatrix<f64>,
     rho: DVector<f64>,
@@ -591,7 +591,7 @@ struct Projection {
     po: Option<DMatrix<f64>>,
 }
 
-/// One excitation of a group left out ([`GroupProblem::excitation_deletions`]).
+/// One excitation of a group left out (`GroupProblem::excitation_deletions`).
 #[derive(Clone, Copy, Debug)]
 pub struct Deletion {
     /// d: how much the group's χ² drops when the excitation is left out.
@@ -603,7 +603,7 @@ pub struct Deletion {
     pub scale: f64,
 }
 
-/// The chi-square test of a group's residual ([`GroupProblem::residual_test`]): χ² against a scaled
+/// The chi-square test of a group's residual (`GroupProblem::residual_test`): χ² against a scaled
 /// chi-square law c·χ²_ν with its mean and variance (Satterthwaite), c = Var / (2 E) and
 /// ν = 2 E² / Var, exact (c = 1, ν = n − p) when the models have no error.
 #[derive(Clone, Copy, Debug)]
@@ -646,7 +646,7 @@ impl ResidualTest {
     }
 }
 
-/// The uncertainty of a group's estimate ([`GroupProblem::uncertainty`]).
+/// The uncertainty of a group's estimate (`GroupProblem::uncertainty`).
 #[derive(Clone, Debug)]
 pub struct Uncertainty {
     /// Covariance of the physical parameters [r (m), **g**_1 (V/T), …].
@@ -791,7 +791,7 @@ impl LeastSquaresProblem<f64, Dyn, Dyn> for GroupProblem<'_> {
 }
 
 /// Runs LM on `problem`; returns it at the minimum and whether the solver reports convergence.
-pub fn minimize<'a>(
+pub(crate) fn minimize<'a>(
     problem: GroupProblem<'a>,
     params: &LmParams,
 ) -> (GroupProblem<'a>, bool, usize) {
@@ -807,6 +807,9 @@ pub fn minimize<'a>(
 mod tests {
     use super::*;
     use crate::calibrate::fixtures as lab;
+    use crate::calibrate::Excitation;
+    use crate::geometry::{Coil, Element, GeometricModel};
+    use crate::model::Model;
 
     /// The residual test's moments from Ω_m formed directly equal those from L (Ω_m = L Lᵀ) through
     /// the eigenvalues of M = P (I + L Lᵀ) P: tr M and tr M².
@@ -869,5 +872,164 @@ mod tests {
         );
         // The model error is a real share of it.
         assert!(t.mean > 1.5 * t.dof as f64, "mean {}", t.mean);
+    }
+
+    /// Central differences of a problem's residuals against its analytic Jacobian.
+    fn assert_jacobian_matches(problem: &mut GroupProblem) -> DMatrix<f64> {
+        use levenberg_marquardt::differentiate_numerically;
+        let analytic = problem.jacobian().unwrap();
+        let numeric = differentiate_numerically(problem).unwrap();
+        let scale = analytic.abs().max();
+        assert!(
+            (&analytic - &numeric).abs().max() < 1e-6 * scale,
+            "{}",
+            (&analytic - &numeric).abs().max() / scale
+        );
+        analytic
+    }
+
+    /// Observations of two channels for every row of `exc`, responses `y(c, e)`, weights `w(c)`.
+    fn two_channels(
+        exc: &[Excitation],
+        y: impl Fn(usize, usize) -> f64,
+        w: impl Fn(usize) -> f64,
+    ) -> Vec<Observation> {
+        (0..exc.len())
+            .flat_map(|e| (0..2).map(move |c| (c, e)))
+            .map(|(c, e)| Observation {
+                channel: c,
+                excitation: e,
+                y: y(c, e),
+                weight: w(c),
+            })
+            .collect()
+    }
+
+    /// The synthetic model (17 coils, lmax 5) and its single coils with the 8 designed l ≤ 2
+    /// fields at 12.5 nT, as one excitation table.
+    fn protocol(seed: u64) -> (Model, Vec<Excitation>, Vec<f64>) {
+        let model = lab::synthetic_model(17, 5, seed).unwrap();
+        let exc = lab::protocol_excitations(&model, 12.5e-9).unwrap();
+        let table: Vec<f64> = exc.iter().flat_map(|e| e.beta.iter().copied()).collect();
+        (model, exc, table)
+    }
+
+    const GAINS: [Vec3; 2] = [Vec3::new(3e4, -5e4, 8e4), Vec3::new(-1e5, 2e4, 1e4)];
+
+    /// The fit's Jacobian (Eq. 2 residuals with respect to position and gains) against central
+    /// differences of its residuals.
+    #[test]
+    fn fit_jacobian_matches_finite_differences() {
+        let (model, exc, table) = protocol(40);
+        let obs = two_channels(&exc, |c, e| 1e-3 * (e as f64 + c as f64).sin(), |_| 2.0);
+        let position = Vec3::new(0.03, -0.05, 0.06);
+        assert_jacobian_matches(&mut GroupProblem::new(
+            &model, &table, &obs, position, &GAINS,
+        ));
+    }
+
+    /// The tilted problem's Jacobian, with and without the tilt's gain part, against central
+    /// differences; its tilt columns are not zero, and with zero tilts it predicts what the plain
+    /// problem does.
+    #[test]
+    fn tilted_jacobian_matches_finite_differences() {
+        let (model, exc, table) = protocol(40);
+        let obs = two_channels(
+            &exc,
+            |c, e| 1e-3 * (e as f64 + c as f64).sin(),
+            |c| 2.0 + c as f64,
+        );
+        let rows: Vec<bool> = exc.iter().map(|e| !e.is_single_coil()).collect();
+        let position = Vec3::new(0.03, -0.05, 0.06);
+        for gain in [false, true] {
+            let spec = TiltSpec {
+                gain,
+                ..TiltSpec::new(rows.clone(), &GAINS)
+            };
+            // Tilts of a few degrees, in the tangents' span (and a 3 % gain change).
+            let tilts: Vec<Vec3> = GAINS
+                .iter()
+                .zip(&spec.basis)
+                .map(|(g, b)| {
+                    let along = if gain {
+                        g.normalize() * 0.03
+                    } else {
+                        Vec3::zeros()
+                    };
+                    (b[0] * 0.05 - b[1] * 0.08 + along) * g.norm()
+                })
+                .collect();
+            let k = spec.per_channel();
+            let mut problem =
+                GroupProblem::with_tilt(&model, &table, &obs, position, &GAINS, &spec, &tilts);
+            assert_eq!(problem.params().len(), 3 + 3 * 2 + k * 2);
+            for (c, t) in tilts.iter().enumerate() {
+                assert!((problem.tilt(c) - t).norm() < 1e-9 * t.norm());
+            }
+            let analytic = assert_jacobian_matches(&mut problem);
+            let scale = analytic.abs().max();
+            assert!(analytic.columns(9, 2 * k).abs().max() > 1e-3 * scale);
+            let zero = vec![Vec3::zeros(); 2];
+            let tilted =
+                GroupProblem::with_tilt(&model, &table, &obs, position, &GAINS, &spec, &zero);
+            let plain = GroupProblem::new(&model, &table, &obs, position, &GAINS);
+            assert_eq!(tilted.residuals(), plain.residuals());
+        }
+    }
+
+    /// Two coils of every element kind: two coaxial loops; a closed polyline with a dipole.
+    fn test_coils() -> Vec<Coil> {
+        let normal = Vec3::new(-1.0, 0.1, 0.2);
+        let centre = Vec3::new(0.1, 0.02, 0.05);
+        let loops = vec![
+            Element::Loop {
+                centre,
+                normal,
+                radius: 0.01,
+                turns: 10.0,
+            },
+            Element::Loop {
+                centre: centre + normal.normalize() * 0.004,
+                normal,
+                radius: 0.012,
+                turns: 5.0,
+            },
+        ];
+        let figure = vec![
+            Element::Polyline {
+                points: vec![
+                    Vec3::new(-0.02, 0.09, 0.0),
+                    Vec3::new(0.02, 0.09, 0.0),
+                    Vec3::new(0.02, 0.1, 0.03),
+                    Vec3::new(-0.02, 0.1, 0.04),
+                ],
+                closed: true,
+                turns: 3.0,
+            },
+            Element::Dipole {
+                position: Vec3::new(0.0, 0.1, -0.02),
+                moment: Vec3::new(1e-4, -2e-4, 5e-5),
+            },
+        ];
+        vec![
+            Coil::new("loops", loops).unwrap(),
+            Coil::new("figure", figure).unwrap(),
+        ]
+    }
+
+    /// The fit's Jacobian with a geometric model, against central differences of its residuals,
+    /// near the coils.
+    #[test]
+    fn fit_jacobian_with_a_geometric_model_matches_finite_differences() {
+        let g = GeometricModel::new(test_coils(), None).unwrap();
+        let exc = Excitation::single_coils(&g);
+        let table: Vec<f64> = exc.iter().flat_map(|e| e.beta.iter().copied()).collect();
+        let obs = two_channels(
+            &exc,
+            |c, e| 1e-3 * (e as f64 + 2.0 * c as f64).cos(),
+            |_| 3.0,
+        );
+        let position = Vec3::new(0.05, 0.04, 0.02);
+        assert_jacobian_matches(&mut GroupProblem::new(&g, &table, &obs, position, &GAINS));
     }
 }

@@ -251,7 +251,7 @@ pub enum TiltOutcome {
         tilt: Vec3,
         /// The unit tangents that span it.
         basis: [Vec3; 2],
-        /// Whether it has a part along the axis b₁ × b₂ too ([`fit::TiltSpec::gain`]).
+        /// Whether it has a part along the axis b₁ × b₂ too (`fit::TiltSpec::gain`).
         gain: bool,
         /// The F-test's upper tail.
         p_value: f64,
@@ -313,7 +313,7 @@ pub struct CalibrateParams {
     /// coils are fitted alone.
     pub tilt_test_p: f64,
     /// With a tilt: a change of the designed rows' gain too (a third parameter per channel,
-    /// [`fit::TiltSpec::gain`]), so that the designed rows' reading vector is free.
+    /// `fit::TiltSpec::gain`), so that the designed rows' reading vector is free.
     pub tilt_gain: bool,
     /// An `ok` channel whose `sd_pos` is more than this many times the median of the `ok`
     /// channels' of the array (at least [`MIN_ARRAY_FOR_SD_CHECK`] of them) is `poor-fit`
@@ -747,7 +747,7 @@ fn channel_fault(usable: &[&Response]) -> Option<String> {
 }
 
 /// The observations of a group of channels as the fit weighs them ([`fit`]'s module doc): the
-/// group's excitation table, one [`Observation`] per finite response, and whether the weights are
+/// group's excitation table, one `Observation` per finite response, and whether the weights are
 /// 1/σ of known standard errors. Shared by [`group::calibrate_group`] and the linearized
 /// leave-one-out of [`robust`], which needs the fit's Jacobian and residuals at its estimate.
 pub(crate) struct GroupData {
@@ -819,7 +819,7 @@ impl GroupData {
         }
     }
 
-    /// The designed excitations' tilt of the group at the start `position`, `gains` ([`TiltSpec`]:
+    /// The designed excitations' tilt of the group at the start `position`, `gains` (`TiltSpec`:
     /// its designed rows, tangents ⊥ the start gains, and with `gain` the part along the axis too),
     /// or why it cannot be fitted: no designed or no single-coil response among the fit's, or a
     /// Jacobian with the tilt (as it will be fitted, gain part included) that loses rank at the start
@@ -874,7 +874,7 @@ impl GroupData {
 
     /// The designed excitations' tilt of calibrated `results` (one per channel of the group), if
     /// every one of them has one ([`TiltOutcome::Fitted`]): the spec and the tilts, to rebuild the
-    /// group's problem at its estimate ([`GroupProblem::with_tilt`]).
+    /// group's problem at its estimate (`GroupProblem::with_tilt`).
     pub fn fitted_tilt(
         &self,
         excitations: &[Excitation],

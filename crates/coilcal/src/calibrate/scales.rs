@@ -24,7 +24,7 @@
 //! for a single-coil excitation e, with s_k(c,e) its scale in channel c's session; for a designed
 //! excitation (a superposition from `coilcal currents`) the field is Σ_j s_{j,σ}^D i_ej B_j(r), each
 //! coil's current in the session's designed excitations scaled by its own s_{j,σ}^D (see below).
-//! The derivatives are those of [`super::fit::GroupProblem`] with the rows of the table scaled, and
+//! The derivatives are those of `super::fit::GroupProblem` with the rows of the table scaled, and
 //! ∂ρ_ce/∂θ_k = −w_ce ŷ_ce,k, ŷ_ce,k the part of the prediction that s_k multiplies: all of it for a
 //! single coil, **g**_c · s_j^D i_ej B_j(r_c) for coil j of a designed excitation (the group's table
 //! carries these parts as extra rows, predicted and not observed). The Gaussian prior on log s has
@@ -325,7 +325,7 @@ impl Key {
 /// A sensor group in the joint fit. Its table holds a row per (excitation, session) it observed,
 /// then, for the designed ones, one row per driven coil (i_ec times the coil's terms), so that each
 /// part's prediction **g** · i_ec s_c B_c(r), the derivative by θ_c, comes from the same
-/// [`super::fit::GroupProblem`].
+/// `super::fit::GroupProblem`.
 struct Group {
     /// Indices into the channel list.
     members: Vec<usize>,
@@ -698,7 +698,7 @@ fn step(nm: &Normal, z: &DMatrix<f64>, lambda: f64) -> Option<(DVector<f64>, Vec
     Some((dtheta, dp))
 }
 
-/// The groups moved by `dp` (in [`fit::GroupProblem`]'s scaled parameters).
+/// The groups moved by `dp` (in `fit::GroupProblem`'s scaled parameters).
 #[allow(clippy::type_complexity)]
 fn moved(
     model: &dyn CoilField,

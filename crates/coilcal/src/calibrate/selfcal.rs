@@ -41,7 +41,7 @@
 //!
 //! Weighted residuals ρ_ce = w_ce (y_ce − **g**_c · B_e(r_c)) (weights as in [`super::fit`]), minimised
 //! jointly over β and the free channels by Levenberg–Marquardt with the analytic Jacobian:
-//! ∂ρ/∂β_kj = −w i_ej a_ck, and the per-group derivatives of [`GroupProblem`] (∂/∂**g**_c = −w B_e,
+//! ∂ρ/∂β_kj = −w i_ej a_ck, and the per-group derivatives of `GroupProblem` (∂/∂**g**_c = −w B_e,
 //! ∂/∂r = −w J_eᵀ **g**_c). The normal matrix has the structure of a bundle adjustment: per sensor group
 //! a small block U_g, a dense coefficient block V = Σ_e (i_e i_eᵀ) ⊗ (Σ_c w² a_c a_cᵀ) and couplings
 //! W_g; each step eliminates the groups (Schur complement S = V − Σ_g W_g U_g⁻¹ W_gᵀ), solves for the
@@ -2749,7 +2749,7 @@ mod tests {
 
     /// The normal equations (V, W_g, U_g, b) against JᵀJ and Jᵀρ with J by central differences of
     /// the residuals in the solver's own parameters (coefficients at unit radius, group parameters
-    /// scaled as in [`GroupProblem`]).
+    /// scaled as in `GroupProblem`).
     #[test]
     fn normal_equations_match_finite_differences() {
         normal_equations_match_finite_differences_with(false);

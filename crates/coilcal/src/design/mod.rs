@@ -9,7 +9,7 @@
 //! y_ce = **g**_c · B_e(r) + ε_ce,   ε_ce ~ N(0, σ_ce²),   σ_ce = |**g**_c| · σ_B,
 //!
 //! with σ_B the white field noise (T) of the sensor. With θ = (r, **g**_1, …, **g**_C) and the weighted
-//! Jacobian J (rows (c, e): ∂y_ce/∂θ / σ_ce, the Jacobian of [`crate::calibrate::fit::GroupProblem`] at the
+//! Jacobian J (rows (c, e): ∂y_ce/∂θ / σ_ce, the Jacobian of `crate::calibrate::fit::GroupProblem` at the
 //! true parameters), the Fisher information is F = JᵀJ and every unbiased estimator has covariance
 //! Σ ⪰ F⁻¹ (Cramér–Rao). Least squares weighted by 1/σ (what `calibrate` does with known noise) reaches
 //! it when the noise is small enough for the model to be linear over the error.
