@@ -1,5 +1,6 @@
 //! `coilcal demo --preset halo`: the head-mounted coil array's chain on its simulated lab (simulate,
-//! fit-geometry, calibrate with the drawn, refined and true geometry, localize the phantom).
+//! fit-geometry, calibrate with the drawn, refined and true geometry, localize the phantom), each
+//! step the command's own job.
 
 use std::path::Path;
 
@@ -8,7 +9,7 @@ use coilcal::calibrate::ChannelResult;
 use coilcal::dipole::SensorChannel;
 use coilcal::io::{self, GeometryFile};
 use coilcal::jobs::{calibrate, localize, CoilModel};
-use coilcal::types::Responses;
+use coilcal::types::{CalibrationRow, Responses};
 use coilcal_sim::halo::HaloLab;
 use coilcal_sim::simulate::{self, halo_config, Options, Preset};
 
@@ -40,16 +41,20 @@ pub fn demo_halo(seed: Option<u64>, output: &Path) -> Result<()> {
         ("refined", CoilModel::read(&refined)?),
         ("true", CoilModel::Geometry(Box::new(truth))),
     ];
-    let (channels, sources, values) = lab.phantom_values();
-    let phantom = Responses {
-        channels,
-        excitations: sources,
-        values: values
-            .into_iter()
-            .map(|row| row.into_iter().map(Some).collect())
-            .collect(),
-        sd: None,
-    };
+    let phantom = phantom_responses(&lab);
+    let mut tx = io::Outputs::new();
+    let (mut rows, mut stages, mut located) = (Vec::new(), Vec::new(), Vec::new());
+    for (label, model) in &models {
+        let geometry = with_geometry(label, model, &lab, &phantom)?;
+        tx.stage_calibration(
+            &output.join(format!("calibration_{label}.tsv")),
+            &geometry.rows,
+        )?;
+        rows.push(geometry.summary);
+        stages.push(geometry.errors);
+        located.push(geometry.dipoles);
+    }
+    draw(&mut tx, output, &lab, stages, located)?;
     let header: Vec<String> = [
         "geometry",
         "ok",
@@ -60,66 +65,115 @@ pub fn demo_halo(seed: Option<u64>, output: &Path) -> Result<()> {
     ]
     .map(String::from)
     .to_vec();
-    let mut rows = Vec::new();
-    let mut tx = io::Outputs::new();
-    let mut stages = Vec::new();
-    let mut located: Vec<Vec<Dipole3d>> = Vec::new();
-    for (label, model) in &models {
-        // The calibrate job as `coilcal calibrate --keep-all-excitations` runs it.
-        let input = calibrate::Input {
-            model,
-            responses: &lab.responses,
-            excitations: None,
-            channels: Some(&lab.channel_infos),
-        };
-        let options = calibrate::Options {
-            keep_all_excitations: true,
-            ..Default::default()
-        };
-        let calibrated = calibrate::run(&input, &options)?;
-        let res = &calibrated.results;
-        let (errors, [p, a, g]) = channel_errors(label, res, &lab);
-        stages.push(errors);
-        tx.stage_calibration(
-            &output.join(format!("calibration_{label}.tsv")),
-            &calibrated.rows(),
-        )?;
-        // The phantom dipoles localized by the localize job with this calibration's geometry.
-        let sensors: Vec<localize::Sensor> = res
-            .iter()
-            .filter(|r| estimated(r))
-            .map(|r| localize::Sensor {
-                name: r.channel.clone(),
-                channel: SensorChannel::new(r.position, r.axis(), r.gain()),
-            })
-            .collect();
-        let input = localize::Input {
-            sensors: &sensors,
-            phantom: &phantom,
-        };
-        let dipoles = localize::run(&input, &localize::Options::default())?;
-        let mut dsum = 0.0;
-        let mut found = Vec::new();
-        for (source, (_, pos, _)) in dipoles.sources.into_iter().zip(&lab.phantom) {
-            let fit = source.result?.fit;
-            dsum += (fit.position - pos).norm_squared();
-            found.push(Dipole3d {
-                position: fit.position.into(),
-                moment: fit.moment.into(),
-            });
-        }
-        located.push(found);
-        rows.push(vec![
-            label.to_string(),
-            format!("{}/{}", calibrated.ok(), res.len()),
-            format!("{p:.1}"),
-            format!("{a:.4}"),
-            format!("{g:.3}"),
-            format!("{:.3}", (dsum / lab.phantom.len() as f64).sqrt() * 1e3),
-        ]);
+    crate::out!(
+        "halo chain: calibration and phantom errors against the truth, per geometry used (over every \
+         estimate; `ok` counts those that pass the residual test):"
+    );
+    table(&header, &rows);
+    tx.stage_table(&output.join("halo_summary.tsv"), &header, &rows)?;
+    commit(tx, &[])?;
+    crate::out!(
+        "wrote calibration_{{drawn,refined,true}}.tsv, halo_summary.tsv and the figures halo_calibration_errors and \
+         halo_phantom (.png, .svg; in the phantom figure \"calibrated\" is the refined geometry, \"CAD\" the drawn one) to {}",
+        output.display()
+    );
+    Ok(())
+}
+
+/// The phantom's data as the localize job takes them: one row per channel, one column per source.
+fn phantom_responses(lab: &HaloLab) -> Responses {
+    let (channels, sources, values) = lab.phantom_values();
+    Responses {
+        channels,
+        excitations: sources,
+        values: values
+            .into_iter()
+            .map(|row| row.into_iter().map(Some).collect())
+            .collect(),
+        sd: None,
     }
+}
+
+/// What one coil geometry gives: the calibration's rows, its errors, the phantom's dipoles, and the
+/// summary's row.
+struct WithGeometry {
+    rows: Vec<CalibrationRow>,
+    errors: StageErrors,
+    dipoles: Vec<Dipole3d>,
+    summary: Vec<String>,
+}
+
+/// The array calibrated with the coil geometry `model` by the calibrate job (as `coilcal calibrate
+/// --keep-all-excitations`), and the phantom localized by the localize job with that calibration.
+fn with_geometry(
+    label: &str,
+    model: &CoilModel,
+    lab: &HaloLab,
+    phantom: &Responses,
+) -> Result<WithGeometry> {
+    let input = calibrate::Input {
+        model,
+        responses: &lab.responses,
+        excitations: None,
+        channels: Some(&lab.channel_infos),
+    };
+    let options = calibrate::Options {
+        keep_all_excitations: true,
+        ..Default::default()
+    };
+    let calibrated = calibrate::run(&input, &options)?;
+    let res = &calibrated.results;
+    let (errors, [p, a, g]) = channel_errors(label, res, lab);
+    let sensors: Vec<localize::Sensor> = res
+        .iter()
+        .filter(|r| estimated(r))
+        .map(|r| localize::Sensor {
+            name: r.channel.clone(),
+            channel: SensorChannel::new(r.position, r.axis(), r.gain()),
+        })
+        .collect();
+    let input = localize::Input {
+        sensors: &sensors,
+        phantom,
+    };
+    let localized = localize::run(&input, &localize::Options::default())?;
+    let mut dsum = 0.0;
+    let mut dipoles = Vec::new();
+    for (source, (_, pos, _)) in localized.sources.into_iter().zip(&lab.phantom) {
+        let fit = source.result?.fit;
+        dsum += (fit.position - pos).norm_squared();
+        dipoles.push(Dipole3d {
+            position: fit.position.into(),
+            moment: fit.moment.into(),
+        });
+    }
+    let summary = vec![
+        label.to_string(),
+        format!("{}/{}", calibrated.ok(), res.len()),
+        format!("{p:.1}"),
+        format!("{a:.4}"),
+        format!("{g:.3}"),
+        format!("{:.3}", (dsum / lab.phantom.len() as f64).sqrt() * 1e3),
+    ];
+    Ok(WithGeometry {
+        rows: calibrated.rows(),
+        errors,
+        dipoles,
+        summary,
+    })
+}
+
+/// The figures: the calibration errors per geometry, and the phantom's dipoles with the refined
+/// ("calibrated") and the drawn ("CAD") geometry.
+fn draw(
+    tx: &mut io::Outputs,
+    output: &Path,
+    lab: &HaloLab,
+    stages: Vec<StageErrors>,
+    located: Vec<Vec<Dipole3d>>,
+) -> Result<()> {
     figures::error_histograms(
-        &mut tx,
+        tx,
         output,
         "halo_calibration_errors",
         "OPM calibration errors with the drawn, refined (fit-geometry) and true coil geometry",
@@ -137,7 +191,7 @@ pub fn demo_halo(seed: Option<u64>, output: &Path) -> Result<()> {
     let drawn = located.next().unwrap_or_default();
     let refined = located.next().unwrap_or_default();
     figures::phantom_as(
-        &mut tx,
+        tx,
         output,
         "halo_phantom",
         &Fig6 {
@@ -146,19 +200,6 @@ pub fn demo_halo(seed: Option<u64>, output: &Path) -> Result<()> {
             cad: drawn,
         },
     )?;
-    crate::out!(
-        "halo chain: calibration and phantom errors against the truth, per geometry used (over every \
-         estimate; `ok` counts those that pass the residual test):"
-    );
-    table(&header, &rows);
-    let lines: Vec<Vec<String>> = rows.clone();
-    tx.stage_table(&output.join("halo_summary.tsv"), &header, &lines)?;
-    commit(tx, &[])?;
-    crate::out!(
-        "wrote calibration_{{drawn,refined,true}}.tsv, halo_summary.tsv and the figures halo_calibration_errors and \
-         halo_phantom (.png, .svg; in the phantom figure \"calibrated\" is the refined geometry, \"CAD\" the drawn one) to {}",
-        output.display()
-    );
     Ok(())
 }
 

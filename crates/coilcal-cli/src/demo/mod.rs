@@ -1,7 +1,8 @@
 //! `coilcal demo`: the paper's experiment end to end on the simulated lab (`paper`), once, per
 //! preset and refinement (`presets`) or per seed (`seeds`); or the head-mounted array's chain
-//! (`halo`). Glue over the library: every number comes from `coilcal::…`, nothing is computed here
-//! that the commands would not compute.
+//! (`halo`). Each step is the library's job that the command of its name calls
+//! (`coilcal::jobs`), so that the demo reads as the jobs a user runs; nothing is computed here that
+//! the commands would not compute.
 
 use std::path::{Path, PathBuf};
 

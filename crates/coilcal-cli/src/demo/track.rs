@@ -14,8 +14,9 @@ use coilcal::jobs::lockin as lockin_job;
 use coilcal::lockin::response::FrequencyResponse;
 use coilcal::model::Model;
 use coilcal::track::{self, Session, StartChannel, TrackParams, Update, Windowing};
-use coilcal::types::FirstOrderResponse;
+use coilcal::types::{FirstOrderResponse, Recording};
 use coilcal_sim::paper::PaperLab;
+use coilcal_sim::recording::Trajectory;
 
 use crate::figures::{self, Drawn, LagChannel, LagFig, TrackFig};
 
@@ -132,43 +133,9 @@ pub fn tracking(
 ) -> Result<(Drawn, String, f64, f64)> {
     let (s, trajectory) = lab.motion_recording()?;
     let rec = &s.recording;
-    let start: Vec<StartChannel> = calibration
-        .iter()
-        .filter(|c| super::usable(c))
-        .map(|c| StartChannel {
-            name: c.channel.clone(),
-            sensor: c.sensor.clone(),
-            position: c.position,
-            gain_vector: c.gain_vector,
-        })
-        .collect();
+    let start = start_channels(calibration);
     let driven = track::driven_model(model, &rec.excitations)?;
-    let responses = start
-        .iter()
-        .map(|c| {
-            sensors
-                .iter()
-                .find(|(name, _)| *name == c.name)
-                .map(|(_, h)| *h)
-        })
-        .collect();
-    let mut session = Session::new(
-        &driven,
-        &start,
-        &rec.channels,
-        &rec.excitations,
-        rec.sampling_frequency,
-        Windowing {
-            window: WINDOW,
-            step: STEP,
-            lockin: Default::default(),
-        },
-        TrackParams {
-            update: Update::Lm,
-            ..Default::default()
-        },
-    )?
-    .with_sensor_responses(responses)?;
+    let mut session = session(&driven, &start, rec, sensors)?;
     let shown = 0usize;
     let truth_of = lab
         .opm
@@ -215,17 +182,13 @@ pub fn tracking(
             f.rotation.push(deg(&h.rotation));
         }
     })?;
-    let k = (rec.duration() * 20.0) as usize;
-    for i in 0..=k {
-        let t = i as f64 / 20.0;
-        let pose = trajectory.pose(t);
-        f.truth_time.push(t);
-        f.truth_sensor
-            .push(mm(&(pose.apply(&truth_of.position) - truth_of.position)));
-        f.truth_translation
-            .push(mm(&(pose.apply(&centre) - centre)));
-        f.truth_rotation.push(deg(&pose.rotation_vector()));
-    }
+    truth_traces(
+        &mut f,
+        rec.duration(),
+        &trajectory,
+        &truth_of.position,
+        &centre,
+    );
     let drawn = figures::track_figure(tx, dir, &f)?;
     let (rms_t, rms_r) = (
         (e_t / n.max(1) as f64).sqrt(),
@@ -252,4 +215,78 @@ pub fn tracking(
         truth_of.sensor,
     );
     Ok((drawn[1].clone(), caption, rms_t, rms_r))
+}
+
+/// The tracking's start: every channel of the calibration with an estimate ([`super::usable`]).
+/// (The track job starts from calibration.tsv's `ok` rows, each vector gain re-formed from its
+/// axis and gain: the demo tracks its `poor-fit` channels too, half of them on paper-realistic.)
+fn start_channels(calibration: &[ChannelResult]) -> Vec<StartChannel> {
+    calibration
+        .iter()
+        .filter(|c| super::usable(c))
+        .map(|c| StartChannel {
+            name: c.channel.clone(),
+            sensor: c.sensor.clone(),
+            position: c.position,
+            gain_vector: c.gain_vector,
+        })
+        .collect()
+}
+
+/// The true movement of the shown sensor (at `sensor`) and of the centroid `centre` over the
+/// recording's `duration` (s), every 50 ms, into the figure.
+fn truth_traces(
+    f: &mut TrackFig,
+    duration: f64,
+    trajectory: &Trajectory,
+    sensor: &coilcal::Vec3,
+    centre: &coilcal::Vec3,
+) {
+    let k = (duration * 20.0) as usize;
+    for i in 0..=k {
+        let t = i as f64 / 20.0;
+        let pose = trajectory.pose(t);
+        f.truth_time.push(t);
+        f.truth_sensor.push(mm(&(pose.apply(sensor) - sensor)));
+        f.truth_translation.push(mm(&(pose.apply(centre) - centre)));
+        f.truth_rotation.push(deg(&pose.rotation_vector()));
+    }
+}
+
+/// The tracking session of `start` over the recording `rec` (the demo's windows, LM updates), each
+/// window's responses read at DC through the channels' frequency responses `sensors` (by name; a
+/// channel not there as instant).
+fn session<'m>(
+    driven: &'m Model,
+    start: &[StartChannel],
+    rec: &Recording,
+    sensors: &[(String, FirstOrderResponse)],
+) -> Result<Session<'m>> {
+    let responses = start
+        .iter()
+        .map(|c| {
+            sensors
+                .iter()
+                .find(|(name, _)| *name == c.name)
+                .map(|(_, h)| *h)
+        })
+        .collect();
+    let session = Session::new(
+        driven,
+        start,
+        &rec.channels,
+        &rec.excitations,
+        rec.sampling_frequency,
+        Windowing {
+            window: WINDOW,
+            step: STEP,
+            lockin: Default::default(),
+        },
+        TrackParams {
+            update: Update::Lm,
+            ..Default::default()
+        },
+    )?
+    .with_sensor_responses(responses)?;
+    Ok(session)
 }

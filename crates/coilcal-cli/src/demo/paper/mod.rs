@@ -2,8 +2,11 @@
 //! Iivanainen et al. (Sensors 2022) end to end on the simulated lab, with its figures and a report,
 //! one function per step: 1. the coil models, 2. the excitations, 3. the fluxgate validation, 4. the
 //! OPM calibration, 5. the phantom localization, 6. the dataset, 7. the figures, 8. the summary and
-//! the report. Glue over the library: every number comes from `coilcal::…`, nothing is computed here
-//! that the commands would not compute.
+//! the report. Each step is the job a user runs (`coilcal::jobs`: fit-model, currents, lock-in,
+//! calibrate, compare, localize, as the commands call them), with the options spelled out
+//! (`pipeline`). What no job does is done here and says so: the lab itself (`coilcal_sim`), the
+//! fluxgate's last stage (started from the fine-tuned estimate), the comparison per placement, the
+//! tracking (`demo::track`) and the figures.
 
 use std::path::Path;
 
