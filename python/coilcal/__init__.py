@@ -34,18 +34,31 @@ __all__ = [
     "CalibrationChannel",
     "Channels",
     "Comparison",
+    "Design",
     "Dipoles",
     "Excitations",
+    "ExportReport",
+    "FineCalibrationReport",
+    "GeometryFit",
+    "LockinResponses",
     "Mapping",
+    "MappingDesign",
     "Model",
     "Responses",
+    "SelfCalibration",
+    "SelfCalibrationReport",
     "Simulated",
     "Stats",
+    "Track",
+    "basis",
     "calibrate",
     "compare",
+    "currents",
+    "demo",
     "design",
     "design_currents",
     "design_mapping",
+    "export",
     "export_fil",
     "fit_geometry",
     "fit_model",
@@ -60,6 +73,8 @@ __all__ = [
     "read_points",
     "read_recording",
     "read_responses",
+    "read_schedule",
+    "schedule",
     "self_calibrate",
     "set_log_level",
     "simulate",
@@ -1162,7 +1177,7 @@ def export_fil(root, calibration, *, units="m", fiducials=None, channels=None, v
 
     Returns
     -------
-    report : dict
+    report : ExportReport
         ``positions``, ``channels``, ``coordsystem`` (paths written or None), ``written`` (channels),
         ``nominal`` (failed channels written with their nominal geometry),
         ``marked_bad`` (name, why), ``marked_good`` (names), ``changed`` (name, status before, status
@@ -1190,7 +1205,60 @@ def export_fil(root, calibration, *, units="m", fiducials=None, channels=None, v
         if r["channels"] is not None:
             _logger.info(f"    {len(r['marked_good'])} channels set to status good, {len(r['marked_bad'])} to bad")
         _logger.info(f"    wrote {r['written']} channels to {r['positions']}")
-    return r
+    return ExportReport(**r)
+
+
+def export(calibration, *, fil=None, fine_cal=None, nominal_gain=None, units="m", fiducials=None,
+           channels=None, info=None, allow_large_factors=False, verbose=None):
+    """Export a calibration for MNE-Python, as ``coilcal export``: the FIL-OPMEG files and/or a
+    fine-calibration file.
+
+    :func:`export_fil` with ``fil``, then :func:`write_fine_calibration` with ``fine_cal`` (each
+    writes all its files or none).
+
+    Parameters
+    ----------
+    calibration : Calibration | path-like
+        The calibration, or its ``calibration.tsv``.
+    fil : path-like | None
+        The FIL recording's root (``<root>_meg.bin``): see :func:`export_fil`.
+    fine_cal : path-like | None
+        The fine-calibration file (``.dat``) to write: see :func:`write_fine_calibration`.
+    nominal_gain : float | None
+        With ``fine_cal``: the gain (V/T) the recording's data were scaled to tesla with.
+    units : "m" | "mm"
+        With ``fil``: the length unit of the FIL files.
+    fiducials : array-like, shape (3, 3) | dict | None
+        With ``fil``: nasion, LPA, RPA (m).
+    channels : Channels | None
+        With ``fil``: the nominal (CAD) geometry of the failed channels.
+    info : mne.Info | None
+        With ``fine_cal``: the recording, so that every MEG channel is written.
+    allow_large_factors : bool
+        With ``fine_cal``: write factors outside 0.5 to 2.
+    verbose : bool | str | int | None
+        Control verbosity of the logging output.
+
+    Returns
+    -------
+    fil, fine_cal : ExportReport | None, FineCalibrationReport | None
+        What each export wrote (None for the one not asked for).
+    """
+    if fil is None and fine_cal is None:
+        raise ValueError("give fil (a FIL recording's root) and/or fine_cal (a .dat to write)")
+    if fine_cal is None and (nominal_gain is not None or info is not None or allow_large_factors):
+        raise ValueError("nominal_gain, info and allow_large_factors are for fine_cal: give fine_cal too")
+    if fine_cal is not None and nominal_gain is None:
+        raise ValueError("fine_cal needs nominal_gain (V/T): the gain the recording's data were scaled with")
+    if fil is None and (fiducials is not None or channels is not None or units != "m"):
+        raise ValueError("units, fiducials and channels are for fil: give fil too")
+    if isinstance(calibration, (str, _os.PathLike)):
+        calibration = read_calibration(calibration)
+    a = None if fil is None else export_fil(fil, calibration, units=units, fiducials=fiducials,
+                                            channels=channels, verbose=verbose)
+    b = None if fine_cal is None else write_fine_calibration(
+        fine_cal, calibration, nominal_gain, info, allow_large_factors=allow_large_factors, verbose=verbose)
+    return a, b
 
 
 def _log_warnings(r, notes=()):
@@ -1233,7 +1301,7 @@ def write_fine_calibration(fname, calibration, nominal_gain, info=None, *, allow
 
     Returns
     -------
-    report : dict
+    report : FineCalibrationReport
         ``written``, ``cad`` (name, why: written with the recording's values), ``renamed``,
         ``unmatched``, ``large`` (name, factor: outside 0.5 to 2, written as allowed), ``warnings``
         (kind, message) of the export job (the same as ``coilcal export --fine-cal``), kinds
@@ -1258,23 +1326,38 @@ def write_fine_calibration(fname, calibration, nominal_gain, info=None, *, allow
                 + ", ".join(f"{n} ({why})" for n, why in r["cad"])
             )
         _logger.info(f"    wrote {r['written']} channels to {fname}")
-    return r
+    return FineCalibrationReport(**r)
 
 
+from ._results import (  # noqa: E402
+    Design,
+    ExportReport,
+    FineCalibrationReport,
+    GeometryFit,
+    MappingDesign,
+    SelfCalibration,
+    SelfCalibrationReport,
+    Track,
+)
 from ._more import (  # noqa: E402
     Comparison,
     Dipoles,
+    LockinResponses,
     Stats,
+    basis,
     compare,
+    currents,
     design_currents,
     localize,
     lockin,
     read_dipoles,
     read_recording,
+    read_schedule,
+    schedule,
 )
 from ._design import design, design_mapping, fit_geometry  # noqa: E402
 from ._selfcal import self_calibrate  # noqa: E402
-from ._simulate import Simulated, simulate  # noqa: E402
+from ._simulate import Simulated, demo, simulate  # noqa: E402
 from ._track import track  # noqa: E402
 from . import mne  # noqa: E402,F401
 

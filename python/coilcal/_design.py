@@ -99,7 +99,7 @@ def design(
 
     Returns
     -------
-    design : dict
+    design : Design
         One entry per predicted channel, as ``design.tsv``'s columns but in SI units: ``channels``,
         ``sensors`` (lists of str), ``positions`` and ``orientations`` (n, 3), ``gains``, ``sd_pos``
         (m, RMS per axis), ``sd_angle`` (rad), ``sd_gain`` (relative), ``condition`` (arrays; ``inf``
@@ -138,7 +138,9 @@ def design(
             )
         ok = sum(s == "ok" for s in r["status"])
         logger.info(f"    {ok} of {len(r['status'])} channels identifiable")
-    return r
+    from ._results import Design
+
+    return Design(**r)
 
 
 def design_mapping(
@@ -183,7 +185,7 @@ def design_mapping(
 
     Returns
     -------
-    design : dict
+    design : MappingDesign
         ``order`` (indices into the candidate placements, in the order chosen), ``placements`` (their
         names), ``positions`` (count, 3; each placement's centre, m), ``readings`` (per placement),
         ``d_ratio`` ((det M_k / det M_all)^(1/n) after each step k, 0 while singular) and ``a_ratio``
@@ -217,7 +219,9 @@ def design_mapping(
                 int(lmax), int(count), str(criterion), o,
             )
         logger.info(f"    chose {len(r['order'])} of {r['candidates']} candidate placements")
-    return r
+    from ._results import MappingDesign
+
+    return MappingDesign(**r)
 
 
 def fit_geometry(geometry_path, mapping, *, max_condition=1e6, fixed_moment=False, check_units=True, verbose=None):
@@ -245,7 +249,7 @@ def fit_geometry(geometry_path, mapping, *, max_condition=1e6, fixed_moment=Fals
 
     Returns
     -------
-    refined : dict
+    refined : GeometryFit
         One entry per coil, in the model's order: ``coils``, ``status`` (``refined``, ``poor-fit``
         or why it was kept), ``messages`` (str | None), ``readings`` (int), and arrays ``shift`` (m),
         ``tilt`` (rad), ``moment_change`` (relative), ``sd_shift`` (m), ``sd_tilt`` (rad),
@@ -283,4 +287,6 @@ def fit_geometry(geometry_path, mapping, *, max_condition=1e6, fixed_moment=Fals
             if status != "refined":
                 logger.warning(f"{status}: {coil}: {msg or ''}")
         logger.info(f"    refined {r['refined']} of {len(r['coils'])} coils; {r['poor']} poor-fit")
-    return r
+    from ._results import GeometryFit
+
+    return GeometryFit(**r)

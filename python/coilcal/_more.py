@@ -6,7 +6,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from . import _coilcal
+from . import Responses as _Responses, _coilcal
 from ._logging import logger, step as _step, use_log_level
 
 
@@ -14,6 +14,16 @@ def _f2(a, name, cols=None):
     from . import _f2
 
     return _f2(a, name, cols)
+
+
+_DRIVE_KEYS = ("name", "start", "stop", "frequency", "amplitude", "phase")
+
+#: The most windows :func:`schedule` makes (a larger count is a unit slip: a step in ms for s).
+MAX_WINDOWS = 1_000_000
+
+
+def _drive_dicts(tuples):
+    return [dict(zip(_DRIVE_KEYS, d)) for d in tuples]
 
 
 def read_recording(fname):
@@ -28,21 +38,275 @@ def read_recording(fname):
     -------
     recording : dict
         ``data`` (n_channels, n_samples; V), ``sfreq`` (Hz), ``channels`` (names) and ``schedule``
-        (list of dicts with ``name``, ``start``, ``stop``, ``frequency``, ``amplitude``, ``phase``),
-        the arguments of :func:`lockin`.
+        (list of dicts with ``name``, ``start`` and ``stop`` (s from the first sample),
+        ``frequency`` (Hz), ``amplitude`` (A), ``phase`` (rad)), the arguments of :func:`lockin`
+        (which also takes this dict whole as its ``data``).
     """
     r = _coilcal.read_recording(os.fspath(fname))
-    keys = ("name", "start", "stop", "frequency", "amplitude", "phase")
-    r["schedule"] = [dict(zip(keys, d)) for d in r["schedule"]]
+    r["schedule"] = _drive_dicts(r["schedule"])
     return r
+
+
+def read_schedule(fname):
+    """Read the drive schedule of a recording from its JSON sidecar alone (docs/FORMATS.md, "Raw recordings").
+
+    The sidecar's own checks are made (those that need the samples aside), as ``coilcal calibrate
+    --drives`` reads it; the ``.npy`` is not read.
+
+    Parameters
+    ----------
+    fname : path-like
+        ``NAME.json``, or the ``NAME.npy`` beside it.
+
+    Returns
+    -------
+    schedule : list of dict
+        One dict per excitation: ``name``, ``start`` and ``stop`` (s from the first sample),
+        ``frequency`` (Hz), ``amplitude`` (A) and ``phase`` (rad), as :func:`read_recording`'s.
+    """
+    return _drive_dicts(_coilcal.read_drives(os.fspath(fname))[1])
+
+
+def _number(d, key, where, default=None):
+    if key not in d:
+        if default is not None:
+            return default
+        raise ValueError(f"{where} has no {key!r} (a drive needs name, frequency and amplitude; start, stop "
+                         f"and phase are optional)" if key in ("name", "frequency", "amplitude") else
+                         f"{where} has no {key!r}")
+    try:
+        x = float(d[key])
+    except (TypeError, ValueError):
+        raise TypeError(f"{where}[{key!r}] must be a number, got {d[key]!r}") from None
+    return x
+
+
+def _drive_list(drives, name):
+    """Drives as dicts, from a list of mappings or a sidecar path."""
+    if isinstance(drives, (str, os.PathLike)):
+        return read_schedule(drives)
+    if isinstance(drives, dict) or not hasattr(drives, "__iter__"):
+        raise TypeError(f"{name} must be a list of dicts (name, start, stop, frequency, amplitude, phase) or "
+                        f"the path of a recording's sidecar, got {type(drives).__name__}")
+    out = []
+    for i, d in enumerate(drives):
+        if not hasattr(d, "keys"):
+            raise TypeError(f"{name}[{i}] must be a dict with name, start, stop, frequency, amplitude (and "
+                            f"phase), got {type(d).__name__} {d!r}")
+        out.append(d)
+    return out
+
+
+def _schedule_tuples(schedule, name="schedule"):
+    out = []
+    for i, d in enumerate(_drive_list(schedule, name)):
+        where = f"{name}[{i}]"
+        if "name" not in d:
+            raise ValueError(f"{where} has no 'name'")
+        out.append((str(d["name"]), _number(d, "start", where), _number(d, "stop", where),
+                    _number(d, "frequency", where), _number(d, "amplitude", where),
+                    _number(d, "phase", where, 0.0)))
+    return out
+
+
+def _seconds(x, name):
+    try:
+        x = float(x)
+    except (TypeError, ValueError):
+        raise TypeError(f"{name} must be a time in s, got {x!r}") from None
+    if not (np.isfinite(x) and 0 < x <= 86400):
+        raise ValueError(f"{name} must be a time in s above 0 and at most 86400 (a day), got {x}")
+    return x
+
+
+def _windows(drives, duration, window, step, name="drives"):
+    """(drive index, window index, (name, start, stop, frequency, amplitude, phase), drive name) per window."""
+    drives = _drive_list(drives, name)
+    if duration is not None:
+        duration = _seconds(duration, "duration")
+    if window is None:
+        if step is not None:
+            raise ValueError("step is the time between window starts and needs window (s)")
+    else:
+        window = _seconds(window, "window")
+        step = window if step is None else _seconds(step, "step")
+    out = []
+    for i, d in enumerate(drives):
+        where = f"{name}[{i}]"
+        if "name" not in d:
+            raise ValueError(f"{where} has no 'name'")
+        nm = str(d["name"])
+        f, a = _number(d, "frequency", where), _number(d, "amplitude", where)
+        ph = _number(d, "phase", where, 0.0)
+        t0 = _number(d, "start", where, 0.0)
+        if "stop" in d:
+            t1 = _number(d, "stop", where)
+        elif duration is not None:
+            t1 = duration
+        else:
+            raise ValueError(f"{where} ({nm}) has no 'stop': give duration (s), the recording's length")
+        if window is None:
+            out.append((i, 0, (nm, t0, t1, f, a, ph), nm))
+            continue
+        n = int(np.floor((t1 - t0 - window) / step + 1e-9)) + 1
+        if n < 1:
+            raise ValueError(f"window={window:g} s is longer than drive {nm}, on from {t0:g} to {t1:g} s")
+        if len(out) + n > MAX_WINDOWS:
+            raise ValueError(f"window={window:g} s every step={step:g} s makes more than {MAX_WINDOWS} windows: "
+                             "are they in seconds?")
+        for k in range(n):
+            s0 = t0 + k * step
+            out.append((i, k, (f"{nm}@{k}", s0, min(s0 + window, t1), f, a, ph), nm))
+    return out
+
+
+def schedule(drives, duration=None, *, window=None, step=None):
+    """A drive schedule for :func:`lockin`, optionally cut into (sliding) windows.
+
+    Parameters
+    ----------
+    drives : list of dict | path-like
+        One dict per drive: ``name``, ``frequency`` (Hz), ``amplitude`` (A), ``phase`` (rad, default
+        0) of the current ``amplitude * sin(2 pi frequency t + phase)``, t in s from the recording's
+        first sample, and optionally ``start`` and ``stop`` (s; default 0 and ``duration``); or the
+        path of a recording's sidecar (``NAME.json``), whose drives are read (:func:`read_schedule`).
+    duration : float | None
+        The recording's length (s): the ``stop`` of every drive that gives none.
+    window : float | None
+        Window length (s). None: one entry per drive over the time it is on (the sidecar's layout).
+    step : float | None
+        Time between the starts of one drive's windows (s); ``window`` when None (windows side by
+        side). A step below ``window`` makes overlapping windows, which :func:`lockin` fits in turn.
+
+    Returns
+    -------
+    schedule : list of dict
+        ``name``, ``start``, ``stop`` (s), ``frequency`` (Hz), ``amplitude`` (A), ``phase`` (rad) per
+        entry, drives in the order given, each drive's windows in time order. Window k of drive
+        ``NAME`` is named ``NAME@k`` (k from 0) and runs from ``start + k * step`` for ``window`` s;
+        its ``phase`` is the drive's (it refers to the recording's first sample). This is the list a
+        sidecar's ``excitations`` holds: written as one, ``coilcal lockin`` reads the same windows
+        (with ``step`` below ``window``, only windows that do not overlap may share a sidecar).
+
+    Examples
+    --------
+    Eight coils driven together for 60 s, in 0.25 s windows (1920 entries)::
+
+        drives = [dict(name=f"coil{c:02d}", frequency=17.0 + 2 * c, amplitude=0.01) for c in range(8)]
+        sched = coilcal.schedule(drives, duration=60.0, window=0.25)
+    """
+    return _drive_dicts([w[2] for w in _windows(drives, duration, window, step)])
+
+
+def _is_raw(x):
+    return hasattr(x, "get_data") and hasattr(x, "info") and hasattr(x, "ch_names")
+
+
+def _from_raw(raw, channels, nominal_gain):
+    """(data, sfreq, names) of a Raw's channels: tesla channels times ``nominal_gain`` when given."""
+    from mne.io.constants import FIFF
+
+    names = list(raw.ch_names) if channels is None else [str(c) for c in channels]
+    missing = [n for n in names if n not in raw.ch_names]
+    if missing:
+        raise ValueError(f"channels names channels that are not in the Raw: {missing[:10]}")
+    picks = [raw.ch_names.index(n) for n in names]
+    data = raw.get_data(picks=picks)
+    if nominal_gain is not None:
+        g = float(nominal_gain)
+        if not (np.isfinite(g) and g > 0):
+            raise ValueError(f"nominal_gain must be a positive gain in V/T, got {nominal_gain!r}")
+        tesla = np.array([raw.info["chs"][p]["unit"] == FIFF.FIFF_UNIT_T for p in picks], bool)
+        data[tesla] *= g
+    return data, float(raw.info["sfreq"]), names
+
+
+@dataclass(eq=False, repr=False)
+class LockinResponses(_Responses):
+    """The responses :func:`lockin` detects, and how the fit went.
+
+    A :class:`coilcal.Responses` (its subclass: ``channels``, ``excitations``, ``values``, ``sd``: what
+    :func:`coilcal.write_responses` writes and :func:`coilcal.calibrate` takes) with the fit's
+    diagnostics; each array is (n_channels, n_excitations), one column per schedule entry.
+
+    Attributes
+    ----------
+    in_phase, quadrature : ndarray
+        The amplitudes in phase and in quadrature with the drive, per ampere of it (V/A for data in
+        V, T/A for data in T), NaN where a response was set to n/a.
+    correlation : ndarray
+        Correlation of the fitted drive with the cleaned data (-1 to 1).
+    phase_lag : ndarray
+        Lag of the channel behind the drive, atan2(-quadrature, in_phase), in **radians**.
+    residual_rms : ndarray
+        RMS of the fit's residual over the window (the data's unit).
+    phases : dict | list of dict
+        Per channel and drive frequency, the columns of ``NAME_phase.tsv`` (``phase_deg`` and
+        ``phase_sd_deg`` in degrees, ``frequency`` in Hz); with overlapping windows, one such dict
+        per pass (see :func:`lockin`).
+    frequency_response : dict | list of dict
+        Per channel, the columns of ``NAME_frequency_response.tsv`` (``cutoff`` and ``cutoff_sd`` in
+        Hz, NaN for an instant sensor; ``latency`` in s); one per pass with overlapping windows.
+    inconsistent_phase : list of (str, float)
+        (channel, frequency in Hz) pairs set to NaN for a phase that depends on the coil.
+    drive : list of str
+        The drive of each column (its name without the ``@k`` of a window).
+    window_index : ndarray of int
+        The window of each column within its drive (0 without windows).
+    time : ndarray
+        The centre of each column's window (s from the first sample).
+    """
+
+    in_phase: np.ndarray = None
+    quadrature: np.ndarray = None
+    correlation: np.ndarray = None
+    phase_lag: np.ndarray = None
+    residual_rms: np.ndarray = None
+    phases: object = None
+    frequency_response: object = None
+    inconsistent_phase: list = field(default_factory=list)
+    drive: list = field(default_factory=list)
+    window_index: np.ndarray = None
+    time: np.ndarray = None
+
+    def window(self, k):
+        """The responses of every drive's window ``k``, as a :class:`coilcal.Responses` whose
+        excitations are the drives' names (what :func:`coilcal.calibrate` takes for single coils).
+
+        Parameters
+        ----------
+        k : int
+            The window (0 is each drive's first); a drive with fewer windows is left out.
+
+        Returns
+        -------
+        responses : Responses
+            Values and sd (V/A or T/A) of those columns.
+        """
+        from . import Responses
+
+        cols = np.flatnonzero(self.window_index == int(k))
+        if cols.size == 0:
+            raise IndexError(f"no drive has a window {k} (the most is {int(self.window_index.max()) + 1})")
+        return Responses(channels=list(self.channels), excitations=[self.drive[j] for j in cols],
+                         values=self.values[:, cols].copy(),
+                         sd=None if self.sd is None else self.sd[:, cols].copy())
+
+    def __repr__(self):
+        n = int(self.window_index.max()) + 1 if self.window_index is not None and len(self.window_index) else 0
+        return (f"<LockinResponses | {len(self.channels)} channels x {len(self.excitations)} excitations, "
+                f"{len(dict.fromkeys(self.drive))} drives, up to {n} windows each>")
 
 
 def lockin(
     data,
-    sfreq,
-    schedule,
+    sfreq=None,
+    schedule=None,
     channels=None,
     *,
+    window=None,
+    step=None,
+    nominal_gain=None,
     line_frequency=50.0,
     harmonics=3,
     slope=True,
@@ -63,18 +327,39 @@ def lockin(
     drive amplitude, and, for a channel that lags its drives, divided by its fitted first-order
     response |H(f)| (read at ``reference_frequency``, DC by default).
 
+    With ``window`` (and ``step``), every drive is cut into windows (:func:`schedule`), each one
+    detected as an excitation of its own: a response per drive and window. Windows of one drive
+    that overlap (``step < window``) cannot be one fit (two excitations at one frequency at once), so
+    they are fitted in ``ceil(window / step)`` passes of windows that do not, each pass the lock-in
+    of the command line on the schedule of its windows; every pass fits its own phases and frequency
+    responses.
+
     Parameters
     ----------
-    data : array-like, shape (n_channels, n_samples)
-        The samples (V).
-    sfreq : float
-        Sampling frequency (Hz).
-    schedule : list of dict
+    data : array-like, shape (n_channels, n_samples) | mne.io.Raw | dict
+        The samples (V, or T), or an :class:`mne.io.Raw` (channel names from ``raw.ch_names``,
+        ``sfreq`` from ``raw.info["sfreq"]``, the data in each channel's unit: T for magnetometers,
+        V for others; see ``nominal_gain``), or a dict as :func:`read_recording` returns (``data``,
+        ``sfreq``, ``channels``, ``schedule``).
+    sfreq : float | None
+        Sampling frequency (Hz); from the Raw or the dict when None. With a Raw, a list given here
+        is taken as the ``schedule``.
+    schedule : list of dict | path-like
         One dict per excitation: ``name``, ``start`` and ``stop`` (s from the first sample),
         ``frequency`` (Hz), ``amplitude`` (A) and ``phase`` (rad, default 0) of the drive current
-        ``amplitude * sin(2 pi frequency t + phase)``.
+        ``amplitude * sin(2 pi frequency t + phase)``, as :func:`schedule` builds; or the path of a
+        recording's JSON sidecar, whose excitations are read (:func:`read_schedule`).
     channels : list of str | None
-        Channel names; ``ch000``, ``ch001``, ... when None.
+        Channel names; ``ch000``, ``ch001``, ... when None. With a Raw: the channels to read
+        (default every channel).
+    window : float | None
+        Cut every drive into windows of this length (s); None: one response per schedule entry.
+    step : float | None
+        Time between the starts of one drive's windows (s; default ``window``).
+    nominal_gain : float | None
+        With a Raw, the gain (V/T) its tesla channels were scaled with: their data are multiplied by
+        it, so that the responses are in V/A as from the recording's volts (and the calibration's
+        gains in V/T). None: the responses of tesla channels are in T/A (gains near 1).
     line_frequency : float | None
         Mains frequency to fit and remove (Hz), or None.
     harmonics : int
@@ -92,8 +377,8 @@ def lockin(
         at the window's centre): ``"auto"`` in windows where several drives are on together only.
     max_phase_spread : float
         A channel whose coils at one drive frequency see it at phases more than this far apart (RMS,
-        degrees) and significantly so has its responses there set to NaN (a cross-axis projection
-        error).
+        **degrees**) and significantly so has its responses there set to NaN (a cross-axis
+        projection error).
     frequency_response : bool
         Fit each channel's first-order response (cut-off) to its phases and divide |H(f)| out; False
         keeps the responses at each drive's own frequency.
@@ -107,45 +392,99 @@ def lockin(
 
     Returns
     -------
-    responses : Responses
-        Amplitudes (V/A for single coils) with their standard errors in ``sd``; the fit's
-        ``in_phase``, ``quadrature``, ``correlation``, ``phase_lag`` and ``residual_rms`` (channels x
-        excitations) are attributes of it too, and so are ``phases`` (per channel and drive
-        frequency, the columns of ``NAME_phase.tsv``), ``frequency_response`` (per channel, the
-        columns of ``NAME_frequency_response.tsv``, cut-off in Hz, NaN for an instant sensor) and
-        ``inconsistent_phase`` ((channel, frequency) pairs set to NaN).
+    responses : LockinResponses
+        Amplitudes (V/A for single coils and data in V) with their standard errors in ``sd``, a
+        :class:`coilcal.Responses` in all but name (write it, calibrate with it), with the fit's
+        diagnostics; ``window(k)`` gives every drive's window ``k`` under the drives' names.
     """
     from . import Responses
 
+    if isinstance(data, dict):
+        rec = data
+        try:
+            data = rec["data"]
+        except KeyError:
+            raise ValueError("a recording dict needs data, sfreq, channels and schedule (read_recording)") from None
+        sfreq = rec.get("sfreq") if sfreq is None else sfreq
+        schedule = rec.get("schedule") if schedule is None else schedule
+        channels = rec.get("channels") if channels is None else channels
+    elif _is_raw(data):
+        if schedule is None and sfreq is not None and not isinstance(sfreq, (int, float, np.number)):
+            sfreq, schedule = None, sfreq
+        arr, fs, channels = _from_raw(data, channels, nominal_gain)
+        if sfreq is not None and float(sfreq) != fs:
+            raise ValueError(f"sfreq={sfreq} differs from the Raw's info['sfreq'] = {fs} Hz: leave sfreq out")
+        data, sfreq = arr, fs
+    elif nominal_gain is not None:
+        raise ValueError("nominal_gain scales the tesla channels of an mne.io.Raw; scale an array of data yourself")
+    if sfreq is None:
+        raise ValueError("give sfreq (Hz) with an array of data")
+    if schedule is None:
+        raise ValueError("give the schedule: a list of dicts (coilcal.schedule) or a recording's sidecar path")
     data = _f2(data, "data")
     if channels is None:
         channels = [f"ch{i:03d}" for i in range(data.shape[0])]
-    sched = []
-    for d in schedule:
-        try:
-            sched.append((str(d["name"]), float(d["start"]), float(d["stop"]), float(d["frequency"]),
-                          float(d["amplitude"]), float(d.get("phase", 0.0))))
-        except KeyError as e:
-            raise ValueError(f"schedule entry {d!r} has no {e}") from None
+    channels = [str(c) for c in channels]
+    if len(channels) != data.shape[0]:
+        raise ValueError(f"data has {data.shape[0]} rows for {len(channels)} channels: data must be "
+                         f"(n_channels, n_samples)")
+    if window is None and step is not None:
+        raise ValueError("step is the time between window starts and needs window (s)")
+    if window is None:
+        tuples = _schedule_tuples(schedule)
+        entries = [(i, 0, t, t[0]) for i, t in enumerate(tuples)]
+    else:
+        entries = _windows(schedule, None, window, step, name="schedule")
+    passes = 1
+    if window is not None:
+        w, st = float(window), float(window if step is None else step)
+        passes = max(1, int(np.ceil(w / st - 1e-9)))
+    args = (line_frequency, int(harmonics), bool(slope), bool(allow_line_collision), min_correlation,
+            str(amplitude_slope), float(max_phase_spread), bool(frequency_response), float(latency),
+            float(reference_frequency))
+    n_ch, n_ex = data.shape[0], len(entries)
+    tables = {k: np.full((n_ch, n_ex), np.nan) for k in
+              ("values", "sd", "in_phase", "quadrature", "correlation", "phase_lag", "residual_rms")}
+    has_sd = True
+    phases, responses, inconsistent, low, seen = [], [], [], 0, set()
     with use_log_level(verbose):
-        with _step(f"Lock-in of {data.shape[0]} channels, {len(sched)} excitations"):
-            r = _coilcal.lockin(data, float(sfreq), [str(c) for c in channels], sched,
-                                line_frequency, int(harmonics), bool(slope), bool(allow_line_collision),
-                                min_correlation, str(amplitude_slope), float(max_phase_spread),
-                                bool(frequency_response), float(latency), float(reference_frequency))
-        for w in r["warnings"]:
-            logger.warning(f"warning: {w}")
-        if r["low_correlation"]:
-            logger.warning(f"warning: {len(r['low_correlation'])} responses below min_correlation set to NaN")
-    out = Responses(channels=r["channels"], excitations=r["excitations"], values=r["values"], sd=r["sd"])
-    for k in ("in_phase", "quadrature", "correlation", "phase_lag", "residual_rms", "phases",
-              "frequency_response", "inconsistent_phase"):
-        setattr(out, k, r[k])
-    return out
+        what = f"{len(entries)} excitations" + (f" ({passes} passes)" if passes > 1 else "")
+        with _step(f"Lock-in of {n_ch} channels, {what}"):
+            for p in range(passes):
+                cols = [j for j, e in enumerate(entries) if e[1] % passes == p]
+                if not cols:
+                    continue
+                r = _coilcal.lockin(data, float(sfreq), channels, [entries[j][2] for j in cols], *args)
+                for k, table in tables.items():
+                    if k == "sd" and r["sd"] is None:
+                        has_sd = False
+                        continue
+                    table[:, cols] = r[k]
+                phases.append(r["phases"])
+                responses.append(r["frequency_response"])
+                inconsistent.extend(x for x in r["inconsistent_phase"] if tuple(x) not in seen)
+                seen.update(tuple(x) for x in r["inconsistent_phase"])
+                low += len(r["low_correlation"])
+                for warning in r["warnings"]:
+                    logger.warning(f"warning: {warning}")
+        if low:
+            logger.warning(f"warning: {low} responses below min_correlation set to NaN")
+    one = passes == 1
+    return LockinResponses(
+        channels=channels, excitations=[e[2][0] for e in entries], values=tables["values"],
+        sd=tables["sd"] if has_sd else None, in_phase=tables["in_phase"], quadrature=tables["quadrature"],
+        correlation=tables["correlation"], phase_lag=tables["phase_lag"], residual_rms=tables["residual_rms"],
+        phases=phases[0] if one else phases, frequency_response=responses[0] if one else responses,
+        inconsistent_phase=inconsistent, drive=[e[3] for e in entries],
+        window_index=np.array([e[1] for e in entries], int),
+        time=np.array([(e[2][1] + e[2][2]) / 2 for e in entries], float),
+    )
 
 
-def design_currents(model, components=None, peak=0.5e-9, *, points=None, max_current=None, verbose=None):
+def currents(model, components=None, peak=0.5e-9, *, points=None, max_current=None, verbose=None):
     """Coil currents that make homogeneous and gradient fields (Eq. 7), as ``coilcal currents``.
+
+    ``design_currents`` is another name of this function.
 
     Parameters
     ----------
@@ -179,6 +518,36 @@ def design_currents(model, components=None, peak=0.5e-9, *, points=None, max_cur
     out = Excitations(names=r["names"], coils=r["coils"], currents=r["currents"])
     out.purity, out.max_current, out.condition = r["purity"], r["max_current"], r["condition"]
     return out
+
+
+#: The former name of :func:`currents`.
+design_currents = currents
+
+
+def basis(points, lmax):
+    """The VSH basis fields at points, as ``coilcal basis`` (bfieldtools "energy" convention, R = 1 m).
+
+    Parameters
+    ----------
+    points : array-like, shape (n_points, 3)
+        Where (m, relative to the expansion origin).
+    lmax : int
+        Highest degree l (1 to 60).
+
+    Returns
+    -------
+    fields : ndarray, shape (n_points, lmax * (lmax + 2), 3)
+        Basis field k at each point (T per unit coefficient), k = l**2 - 1 + (m + l).
+    degrees : list of (int, int)
+        (l, m) of each k.
+
+    See Also
+    --------
+    Model.basis : the same about a model's origin.
+    """
+    if isinstance(lmax, bool) or not hasattr(lmax, "__index__"):
+        raise TypeError(f"lmax must be an int, got {type(lmax).__name__}")
+    return _coilcal.basis(_f2(points, "points", 3), int(lmax))
 
 
 class Dipoles:

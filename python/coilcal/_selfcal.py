@@ -67,11 +67,13 @@ def self_calibrate(
 
     Returns
     -------
+    result : SelfCalibration
+        A named tuple ``(calibration, model, report)``:
     calibration : Calibration
         One entry per channel of the responses; references at their given geometry.
     model : Model
         The estimated coil fields.
-    report : dict
+    report : SelfCalibrationReport
         ``iterations``, ``converged``, ``references``, ``fitted``, ``unknowns``, ``residual_sd`` and
         ``references_consistent`` (None where the references could not be checked).
     """
@@ -116,4 +118,6 @@ def self_calibrate(
         report = out.pop("report")
         cal = Calibration(**out)
         logger.info(f"    {int(cal.ok.sum())} of {len(cal)} channels ok")
-    return cal, fitted, report
+    from ._results import SelfCalibration, SelfCalibrationReport
+
+    return SelfCalibration(cal, fitted, SelfCalibrationReport(**report))

@@ -90,3 +90,56 @@ def simulate(output, *, preset="paper", seed=None, config=None, excitations=None
         for line in r["report"]:
             logger.info(f"    {line}")
     return Simulated(folder=Path(r["folder"]), paths=tuple(Path(p) for p in r["paths"]), seed=int(r["seed"]))
+
+
+def demo(output="coilcal-demo", *, preset="paper", seed=None, config=None, refine_placements=False,
+         refine_sensor=False, self_calibrate=False):
+    """Run the paper's whole experiment on the simulated lab, as ``coilcal demo``.
+
+    The command line's own demo (the same code, run inside this package): models, excitations,
+    fluxgate validation, OPM calibration, phantom localization; its report is printed and its
+    figures, tables and ``report.html`` written into ``output``. It takes minutes.
+
+    Parameters
+    ----------
+    output : path-like
+        The output folder.
+    preset : "paper" | "paper-realistic" | "halo"
+        The lab (see :func:`simulate`).
+    seed : int | None
+        Random seed; None keeps the configuration's.
+    config : path-like | None
+        Lab configuration (TOML).
+    refine_placements, refine_sensor, self_calibrate : bool
+        Fit the coil models with placement refinement (and the fluxgate's own elements); also
+        self-calibrate the OPM array.
+
+    Returns
+    -------
+    folder : pathlib.Path
+        The output folder.
+
+    Raises
+    ------
+    ValueError
+        For bad input (the command line's exit code 2); RuntimeError for a failed computation.
+    """
+    if not isinstance(preset, str):
+        raise TypeError(f"preset must be a str, got {type(preset).__name__}")
+    argv = ["coilcal", "demo", "--output", os.fspath(output), "--preset", preset.replace("_", "-")]
+    if seed is not None:
+        if isinstance(seed, bool) or not hasattr(seed, "__index__"):
+            raise TypeError(f"seed must be an int or None, got {type(seed).__name__}")
+        argv += ["--seed", str(seed.__index__())]
+    if config is not None:
+        argv += ["--config", os.fspath(config)]
+    for flag, on in (("--refine-placements", refine_placements), ("--refine-sensor", refine_sensor),
+                     ("--self-calibrate", self_calibrate)):
+        if on:
+            argv.append(flag)
+    code = _coilcal.cli_main(argv)
+    if code == 2:
+        raise ValueError("the demo refused its input (its message is above)")
+    if code != 0:
+        raise RuntimeError(f"the demo failed (exit code {code}; its message is above)")
+    return Path(output)

@@ -69,7 +69,7 @@ def track(
 
     Returns
     -------
-    track : dict
+    track : Track
         ``channels`` (the tracked ones), ``time`` (n_windows,; s, window centres), ``positions`` and
         ``orientations`` (n_windows, n_channels, 3), ``gains``, ``sd_pos``, ``rel_residual``,
         ``misfit``, ``noise_ratio`` (n_windows, n_channels), ``status`` and ``reason`` (lists of lists
@@ -105,4 +105,6 @@ def track(
         for w in r["warnings"]:
             logger.warning(f"warning: {w}")
         logger.info(f"    {r['ok']} of {r['updates']} channel updates ok over {len(r['time'])} windows")
-    return r
+    from ._results import Track
+
+    return Track(**r)

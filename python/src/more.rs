@@ -263,6 +263,51 @@ fn read_recording<'py>(py: Python<'py>, path: std::path::PathBuf) -> PyResult<Bo
     Ok(d)
 }
 
+/// basis[i, k, :] = VSH basis field k at points[i] (bfieldtools "energy" convention, R = 1 m, the
+/// points relative to the expansion origin), as `coilcal basis` writes it; also each k's (l, m).
+#[pyfunction]
+#[allow(clippy::type_complexity)]
+fn basis<'py>(
+    py: Python<'py>,
+    points: PyReadonlyArray2<'py, f64>,
+    lmax: usize,
+) -> PyResult<(Bound<'py, numpy::PyArray3<f64>>, Vec<(usize, i64)>)> {
+    let pts = vec3s(&points.as_array(), "points")?;
+    let b = coilcal::vsh::Basis::new(lmax).map_err(crate::lib_err)?;
+    let n = b.len();
+    let mut out = numpy::ndarray::Array3::zeros((pts.len(), n, 3));
+    let mut w = vec![coilcal::Vec3::zeros(); n];
+    for (i, p) in pts.iter().enumerate() {
+        b.fields(p, &mut w);
+        for (k, v) in w.iter().enumerate() {
+            for d in 0..3 {
+                out[(i, k, d)] = v[d];
+            }
+        }
+    }
+    let lm = (0..n)
+        .map(|k| {
+            let (l, m) = coilcal::vsh::degree_order(k);
+            (l as usize, m as i64)
+        })
+        .collect();
+    Ok((out.into_pyarray(py), lm))
+}
+
+/// The channels and drives of a recording from its JSON sidecar alone (`NAME.json`, or the sidecar
+/// of a `NAME.npy`), with the sidecar's checks (`io::raw::read_drives`, as `calibrate --drives`).
+#[pyfunction]
+fn read_drives(path: std::path::PathBuf) -> PyResult<(Vec<String>, Vec<DriveTuple>)> {
+    let (channels, drives) = io::raw::read_drives(&path).map_err(file_err)?;
+    Ok((
+        channels,
+        drives
+            .into_iter()
+            .map(|e| (e.name, e.start, e.stop, e.frequency, e.amplitude, e.phase))
+            .collect(),
+    ))
+}
+
 #[pyfunction]
 #[pyo3(signature = (model, components="l1,l2", peak=0.5e-9, points=None, max_current=None))]
 fn design_currents<'py>(
@@ -567,6 +612,8 @@ fn compare_py<'py>(
 pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(lockin_py, m)?)?;
     m.add_function(wrap_pyfunction!(read_recording, m)?)?;
+    m.add_function(wrap_pyfunction!(read_drives, m)?)?;
+    m.add_function(wrap_pyfunction!(basis, m)?)?;
     m.add_function(wrap_pyfunction!(design_currents, m)?)?;
     m.add_function(wrap_pyfunction!(localize, m)?)?;
     m.add_function(wrap_pyfunction!(read_dipoles, m)?)?;
