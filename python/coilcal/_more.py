@@ -397,8 +397,8 @@ def lockin(
         :class:`coilcal.Responses` in all but name (write it, calibrate with it), with the fit's
         diagnostics; ``window(k)`` gives every drive's window ``k`` under the drives' names.
     """
-    from . import Responses
-
+    if nominal_gain is not None and not _is_raw(data):
+        raise ValueError("nominal_gain scales the tesla channels of an mne.io.Raw; scale an array of data yourself")
     if isinstance(data, dict):
         rec = data
         try:
@@ -415,8 +415,6 @@ def lockin(
         if sfreq is not None and float(sfreq) != fs:
             raise ValueError(f"sfreq={sfreq} differs from the Raw's info['sfreq'] = {fs} Hz: leave sfreq out")
         data, sfreq = arr, fs
-    elif nominal_gain is not None:
-        raise ValueError("nominal_gain scales the tesla channels of an mne.io.Raw; scale an array of data yourself")
     if sfreq is None:
         raise ValueError("give sfreq (Hz) with an array of data")
     if schedule is None:
@@ -430,11 +428,7 @@ def lockin(
                          f"(n_channels, n_samples)")
     if window is None and step is not None:
         raise ValueError("step is the time between window starts and needs window (s)")
-    if window is None:
-        tuples = _schedule_tuples(schedule)
-        entries = [(i, 0, t, t[0]) for i, t in enumerate(tuples)]
-    else:
-        entries = _windows(schedule, None, window, step, name="schedule")
+    entries = _windows(schedule, data.shape[1] / float(sfreq), window, step, name="schedule")
     passes = 1
     if window is not None:
         w, st = float(window), float(window if step is None else step)
