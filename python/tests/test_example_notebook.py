@@ -30,3 +30,17 @@ def test_the_notebook_example_runs_and_the_calibration_improves_the_dipole_fits(
                      for name in raw.ch_names])
     np.testing.assert_allclose(factor, want, rtol=1e-9)
     assert all(ch["coil_type"] == 8002 for ch in raw.info["chs"])
+
+
+def test_the_readme_python_example_runs_and_says_what_it_prints(tmp_path, monkeypatch, capsys):
+    pytest.importorskip("mne")
+    readme = (Path(__file__).resolve().parents[2] / "README.md").read_text()
+    section = readme.split("## Python and MNE-Python")[1]
+    code = section.split("```python\n")[1].split("```")[0]
+    monkeypatch.chdir(tmp_path)
+    g = {}
+    exec(compile(code, "README.md", "exec"), g)
+    printed = capsys.readouterr().out
+    assert "<Calibration | 24 of 24 channels ok>" in printed
+    assert g["cal"].ok.all() and float(printed.strip().splitlines()[-1]) < 1e-3
+    assert all(ch["coil_type"] == 8002 for ch in g["raw"].info["chs"])
