@@ -144,7 +144,7 @@ class Responses:
     values : ndarray, shape (n_channels, n_excitations)
         Outputs (V, or V/A for a coil name); NaN where ``n/a``.
     sd : ndarray | None
-        One-sigma standard errors in the same layout (NaN where unknown).
+        One-sigma standard errors in the same layout and unit (V or V/A; NaN where unknown).
     """
 
     channels: list

@@ -420,6 +420,9 @@ def lockin(
     if schedule is None:
         raise ValueError("give the schedule: a list of dicts (coilcal.schedule) or a recording's sidecar path")
     data = _f2(data, "data")
+    if data.shape[0] > data.shape[1]:
+        raise ValueError(f"data has shape {data.shape}: more channels than samples; data must be "
+                         f"(n_channels, n_samples) (transposed? give data.T)")
     if channels is None:
         channels = [f"ch{i:03d}" for i in range(data.shape[0])]
     channels = [str(c) for c in channels]

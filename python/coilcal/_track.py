@@ -1,5 +1,7 @@
 """Tracking of a moving array from a multiplexed recording."""
 
+import os
+
 import numpy as np
 
 from . import _coilcal
@@ -22,6 +24,8 @@ def track(
     harmonics=3,
     rigid=False,
     frequency_response=None,
+    schedule=None,
+    nominal_gain=None,
     verbose=None,
 ):
     """Track every calibrated channel window by window, as ``coilcal track``.
@@ -37,10 +41,11 @@ def track(
         The coil models.
     calibration : Calibration
         The array's calibration (the start of every channel; channels not ``ok`` are not tracked).
-    recording : dict
+    recording : dict | mne.io.Raw | path-like
         ``data`` (n_channels, n_samples; V), ``sfreq`` (Hz), ``channels`` and ``schedule`` (a list of
-        dicts with ``name``, ``start``, ``stop``, ``frequency``, ``amplitude``, ``phase``), as
-        :func:`read_recording` returns.
+        dicts with ``name``, ``start`` and ``stop`` in s, ``frequency`` in Hz, ``amplitude`` in A,
+        ``phase`` in rad), as :func:`read_recording` returns; or the path of the ``.npy``; or an
+        :class:`mne.io.Raw` (names from ``raw.ch_names``, ``sfreq`` from its info) with ``schedule``.
     window, step : float
         Window length and the step between windows (s).
     update : "lm" | "first-order"
@@ -64,6 +69,12 @@ def track(
         the calibration's gains are: a ``NAME_frequency_response.tsv`` from ``coilcal lockin``, or the
         ``frequency_response`` of :func:`lockin`'s result (``channel``, ``cutoff`` in Hz with NaN for
         an instant sensor, ``latency`` in s). None: instant sensors.
+    schedule : list of dict | path-like | None
+        The drives (as :func:`lockin` takes them, e.g. a sidecar's path); needed with a Raw, and
+        replaces a dict's own.
+    nominal_gain : float | None
+        With a Raw, the gain (V/T) its tesla channels were scaled with: their data are multiplied by
+        it, so that the gains tracked are in V/T as the calibration's.
     verbose : bool | str | int | None
         Control verbosity of the logging output.
 
@@ -77,13 +88,21 @@ def track(
         with ``rigid``, ``head`` (n_windows, 7): translation (m), rotation vector (rad) and RMS
         residual (m), NaN where fewer than three sensors were updated.
     """
-    sched = []
-    for d in recording["schedule"]:
-        try:
-            sched.append((str(d["name"]), float(d["start"]), float(d["stop"]), float(d["frequency"]),
-                          float(d["amplitude"]), float(d.get("phase", 0.0))))
-        except KeyError as e:
-            raise ValueError(f"schedule entry {d!r} has no {e}") from None
+    from ._more import _from_raw, _is_raw, _schedule_tuples, read_recording
+
+    if isinstance(recording, (str, os.PathLike)):
+        recording = read_recording(recording)
+    if _is_raw(recording):
+        if schedule is None:
+            raise ValueError("tracking from an mne.io.Raw needs schedule= (the drives, or a sidecar's path)")
+        data, sfreq, names = _from_raw(recording, None, nominal_gain)
+        recording = dict(data=data, sfreq=sfreq, channels=names, schedule=schedule)
+    elif nominal_gain is not None:
+        raise ValueError("nominal_gain scales the tesla channels of an mne.io.Raw; scale an array of data yourself")
+    elif not isinstance(recording, dict):
+        raise TypeError(f"recording must be a dict (read_recording), an mne.io.Raw or a .npy path, got "
+                        f"{type(recording).__name__}")
+    sched = _schedule_tuples(recording["schedule"] if schedule is None else schedule)
     data = np.ascontiguousarray(recording["data"], dtype=float)
     if frequency_response is None or isinstance(frequency_response, dict):
         fr = frequency_response

@@ -288,7 +288,7 @@ fn basis<'py>(
     let lm = (0..n)
         .map(|k| {
             let (l, m) = coilcal::vsh::degree_order(k);
-            (l as usize, m as i64)
+            (l, i64::from(m))
         })
         .collect();
     Ok((out.into_pyarray(py), lm))

@@ -110,3 +110,8 @@ def test_window_errors_name_the_python_arguments(dataset):
         coilcal.schedule([dict(name="c", frequency=20.0, amplitude=1.0)], window=1.0)
     with pytest.raises(ValueError, match="nominal_gain scales the tesla channels"):
         coilcal.lockin(rec, nominal_gain=2.7e9)
+
+
+def test_transposed_data_is_refused_with_a_hint():
+    with pytest.raises(ValueError, match=r"data must be \(n_channels, n_samples\) \(transposed\? give data.T\)"):
+        coilcal.lockin(np.zeros((2000, 2)), 1000.0, [dict(name="c", start=0, stop=2, frequency=20.0, amplitude=1.0)])

@@ -54,3 +54,24 @@ def test_track_refuses_a_calibration_without_the_recordings_channels(moving):
         coilcal.track(model, cal, rec)
     with pytest.raises(ValueError, match="update must be one of"):
         coilcal.track(model, cal, coilcal.read_recording(_recording(d)), update="kalman")
+
+
+def test_track_from_a_raw_equals_track_from_the_array(moving):
+    mne = pytest.importorskip("mne")
+    d = moving
+    rec = coilcal.read_recording(_recording(d))
+    model = coilcal.read_model(d / "model.json")
+    cal = coilcal.read_calibration(d / "lab" / "truth.tsv")
+    gain = 2.7e9
+    raw = mne.io.RawArray(rec["data"] / gain, mne.create_info(rec["channels"], rec["sfreq"], "mag"),
+                          verbose="error")
+    raw.crop(tmax=4.0)
+    rec["data"] = rec["data"][:, : raw.n_times]
+    sched = [dict(d, stop=min(d["stop"], raw.n_times / rec["sfreq"])) for d in rec["schedule"]]
+    a = coilcal.track(model, cal, dict(rec, schedule=sched), step=1.0)
+    b = coilcal.track(model, cal, raw, schedule=sched, nominal_gain=gain, step=1.0)
+    assert isinstance(b, coilcal.Track) and b.channels == a.channels
+    np.testing.assert_allclose(b.positions, a.positions, rtol=1e-6, atol=1e-9)
+    np.testing.assert_allclose(b.gains, a.gains, rtol=1e-6)
+    with pytest.raises(ValueError, match="needs schedule="):
+        coilcal.track(model, cal, raw)
