@@ -935,6 +935,10 @@ def _excitations_arg(excitations, model):
     )
 
 
+def _is_dataframe(x):
+    return hasattr(x, "to_numpy") and hasattr(x, "index") and hasattr(x, "columns")
+
+
 def calibrate(
     model,
     responses,
@@ -972,9 +976,10 @@ def calibrate(
     ----------
     model : Model
         The coil models.
-    responses : Responses | array-like, shape (n_channels, n_excitations)
+    responses : Responses | pandas.DataFrame | array-like, shape (n_channels, n_excitations)
         Channel outputs (V; V/A for single coils), NaN where missing. An array needs ``channels``
-        and, unless its columns are the model's coils in order, ``excitation_names``.
+        and, unless its columns are the model's coils in order, ``excitation_names``; a DataFrame
+        has the channels as its index and the excitations as its columns.
     excitations : Excitations | dict | None
         Named current patterns that response columns refer to (coil names are implicit
         excitations: 1 A in that coil).
@@ -1047,6 +1052,15 @@ def calibrate(
     if stage not in ("full", "first-order"):
         raise ValueError(f'stage must be "full" or "first-order", got {stage!r}')
     exc = _excitations_arg(excitations, model)
+    if _is_dataframe(responses):
+        if channels is not None or excitation_names is not None:
+            raise ValueError("a DataFrame of responses names its rows (channels) and columns (excitations): "
+                             "do not give channels or excitation_names too")
+        responses = Responses(channels=[str(c) for c in responses.index],
+                              excitations=[str(e) for e in responses.columns],
+                              values=responses.to_numpy(dtype=float, na_value=_np.nan))
+    if _is_dataframe(responses_sd):
+        responses_sd = responses_sd.to_numpy(dtype=float, na_value=_np.nan)
     if isinstance(responses, Responses):
         if channels is not None or excitation_names is not None:
             raise ValueError(

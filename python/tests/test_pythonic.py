@@ -111,3 +111,18 @@ def test_names_given_beside_a_responses_table_are_refused(dataset, model):
         coilcal.calibrate(model, r, channels=list(reversed(r.channels)))
     with pytest.raises(ValueError, match="do not give them too"):
         coilcal.calibrate(model, r, excitation_names=r.excitations)
+
+
+def test_calibrate_takes_a_dataframe_of_responses(cli_run, dataset):
+    pd = pytest.importorskip("pandas")
+    model = coilcal.read_model(cli_run / "model.json")
+    r = coilcal.read_responses(dataset / "responses.tsv")
+    channels = coilcal.read_channels(dataset / "channels.tsv")
+    df = pd.DataFrame(r.values, index=r.channels, columns=r.excitations)
+    sd = pd.DataFrame(r.sd, index=r.channels, columns=r.excitations)
+    a = coilcal.calibrate(model, r, sensors=channels, verbose="error")
+    b = coilcal.calibrate(model, df, sensors=channels, responses_sd=sd, verbose="error")
+    np.testing.assert_array_equal(a.positions, b.positions)
+    np.testing.assert_array_equal(a.gains, b.gains)
+    with pytest.raises(ValueError, match="do not give channels"):
+        coilcal.calibrate(model, df, channels=r.channels)
