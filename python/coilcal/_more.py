@@ -192,7 +192,7 @@ def schedule(drives, duration=None, *, window=None, step=None):
     --------
     Eight coils driven together for 60 s, in 0.25 s windows (1920 entries)::
 
-        drives = [dict(name=f"coil{c:02d}", frequency=17.0 + 2 * c, amplitude=0.01) for c in range(8)]
+        drives = [dict(name=f"coil{c:02d}", frequency=11.0 + 4 * c, amplitude=0.01) for c in range(8)]
         sched = coilcal.schedule(drives, duration=60.0, window=0.25)
     """
     return _drive_dicts([w[2] for w in _windows(drives, duration, window, step)])
@@ -345,8 +345,9 @@ def lockin(
         Sampling frequency (Hz); from the Raw or the dict when None. With a Raw, a list given here
         is taken as the ``schedule``.
     schedule : list of dict | path-like
-        One dict per excitation: ``name``, ``start`` and ``stop`` (s from the first sample),
-        ``frequency`` (Hz), ``amplitude`` (A) and ``phase`` (rad, default 0) of the drive current
+        One dict per excitation: ``name``, ``start`` and ``stop`` (s from the first sample; default
+        0 and the end of the data), ``frequency`` (Hz), ``amplitude`` (A) and ``phase`` (rad,
+        default 0) of the drive current
         ``amplitude * sin(2 pi frequency t + phase)``, as :func:`schedule` builds; or the path of a
         recording's JSON sidecar, whose excitations are read (:func:`read_schedule`).
     channels : list of str | None

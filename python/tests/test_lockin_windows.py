@@ -33,10 +33,10 @@ def test_a_schedule_built_by_the_function_equals_the_sidecars(dataset):
     assert coilcal.schedule(side) == read
     assert coilcal.read_recording(side.with_suffix(".npy"))["schedule"] == read
     # The case: 8 coils for 60 s in 0.25 s windows, built by one call.
-    eight = [dict(name=f"coil{c:02d}", frequency=17.0 + 2 * c, amplitude=0.01) for c in range(8)]
+    eight = [dict(name=f"coil{c:02d}", frequency=11.0 + 4 * c, amplitude=0.01) for c in range(8)]
     s = coilcal.schedule(eight, duration=60.0, window=0.25)
     assert len(s) == 1920
-    assert s[0] == dict(name="coil00@0", start=0.0, stop=0.25, frequency=17.0, amplitude=0.01, phase=0.0)
+    assert s[0] == dict(name="coil00@0", start=0.0, stop=0.25, frequency=11.0, amplitude=0.01, phase=0.0)
     assert s[239]["name"] == "coil00@239" and s[239]["stop"] == pytest.approx(60.0)
     assert len(coilcal.schedule(eight, duration=60.0, window=0.5, step=0.25)) == 8 * 239
 
