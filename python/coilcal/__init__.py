@@ -1,17 +1,21 @@
 """coilcal: calibrate and localize magnetometers (OPMs) with electromagnetic coils.
 
 The Python face of the coilcal Rust library (Iivanainen et al., Sensors 2022): the same readers,
-writers and estimators as the ``coilcal`` command line, with NumPy arrays in and out. SI units
-everywhere (m, T, A, V); positions and directions in the frame of the coil mapping.
+writers and estimators as the ``coilcal`` command line, with NumPy arrays and MNE-Python objects in
+and out. SI units everywhere (m, T, A, V, s, Hz; angles in rad, but in degrees where a name or
+docstring says so: ``max_phase_spread``, ``*_deg``); positions and directions in the frame of the
+coil mapping.
 
 Typical use::
 
-    import coilcal
-    mapping = coilcal.read_mapping("mapping.tsv")
-    model = coilcal.fit_model(mapping, lmax=5)
-    cal = coilcal.calibrate(model, coilcal.read_responses("responses.tsv"),
-                            sensors=coilcal.read_channels("channels.tsv"))
-    info = coilcal.mne.apply_calibration(raw.info, cal, nominal_gain=2.7e9)
+    import coilcal, coilcal.mne
+    model = coilcal.fit_model(coilcal.read_mapping("mapping.tsv"), lmax=5)
+    responses = coilcal.lockin(raw, coilcal.read_schedule("coils.json"), nominal_gain=2.7e9)
+    cal = coilcal.calibrate(model, responses, sensors=coilcal.read_channels("channels.tsv"))
+    raw = coilcal.mne.apply_calibration_to_raw(raw, cal, nominal_gain=2.7e9)
+
+Every ``coilcal`` subcommand is a function of its name, dashes as underscores (``fit-model`` is
+:func:`fit_model`, ``currents`` :func:`currents`, ``self-calibrate`` :func:`self_calibrate`, ...).
 
 Bad input raises :class:`ValueError` with the command line's message (file, line, column and what to
 do); a failed computation raises :class:`RuntimeError`; a channel that cannot be calibrated does not
