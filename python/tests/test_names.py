@@ -48,3 +48,12 @@ def test_the_stubs_declare_every_exported_name():
     stub = (Path(coilcal.__file__).parent / "__init__.pyi").read_text()
     for name in coilcal.__all__:
         assert re.search(rf"^(def|class) {name}\b|^{name} = |\b{name} as {name}\b|^{name}:", stub, re.M), name
+
+
+def test_demo_refuses_bad_input_as_a_value_error(tmp_path):
+    import pytest
+
+    with pytest.raises(ValueError, match="refused"):
+        coilcal.demo(tmp_path / "demo", preset="no-such-lab")
+    with pytest.raises(TypeError, match="seed must be an int"):
+        coilcal.demo(tmp_path / "demo", seed="1")
