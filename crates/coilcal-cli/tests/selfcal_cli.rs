@@ -235,9 +235,60 @@ fn a_reference_given_off_its_place_fails_the_reference_check() {
         "{}",
         run.text()
     );
+    // Unchecked, nothing names S6B, and no free channel is `ok` either: nothing verified them.
     let run = self_calibrate(d, &["--reference-check", "off"]);
     run.assert_ok();
-    assert!(!run.text().contains("reference check"), "{}", run.text());
+    assert!(!run.text().contains("S6B"), "{}", run.text());
+    assert!(
+        run.stderr.contains("unverified: 40 channels (")
+            && run.stderr.contains("the reference check was turned off"),
+        "{}",
+        run.text()
+    );
     let cal = io::read_calibration(&d.join("cal.tsv")).unwrap();
-    assert!(cal.iter().all(|c| c.status == "ok"));
+    for c in &cal {
+        let want = if is_ref(&c.channel) {
+            "ok"
+        } else {
+            "unverified"
+        };
+        assert_eq!(c.status, want, "{}", c.channel);
+    }
+}
+
+/// Two reference sensors fix the gauge but cannot be checked against each other: no free channel
+/// is `ok`, however far off it is (before, many were `ok` more than 1 mm, 1° or 1 % off). They are
+/// `unverified`, with their estimates and sd, and the run says why.
+#[test]
+fn with_two_reference_sensors_no_free_channel_is_ok() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    setup(d, &["S1A", "S6B"]);
+    let run = self_calibrate(d, &[]);
+    run.assert_ok();
+    assert!(
+        run.stderr
+            .contains("could not be checked against each other (2 reference sensors")
+            && run.stderr.contains("they are `unverified`"),
+        "{}",
+        run.text()
+    );
+    let cal = io::read_calibration(&d.join("cal.tsv")).unwrap();
+    let truth = io::read_calibration(&d.join("ds/truth.tsv")).unwrap();
+    let mut far = 0;
+    for (c, t) in cal.iter().zip(&truth) {
+        assert_eq!(c.channel, t.channel);
+        if c.channel.starts_with("S1A-") || c.channel.starts_with("S6B-") {
+            continue;
+        }
+        assert_eq!(c.status, "unverified", "{}", c.channel);
+        assert!(c.position.iter().all(|x| x.is_finite()) && c.sd_pos > 0.0);
+        let off = (c.position - t.position).norm() > 1e-3
+            || c.axis.angle(&t.axis) > 1f64.to_radians()
+            || (c.gain / t.gain - 1.0).abs() > 0.01;
+        far += usize::from(off);
+    }
+    // What the status guards against: free channels far off after a fit that passed (37 of 44
+    // here, each `ok` before).
+    assert!(far > 0, "no free channel more than 1 mm, 1 deg or 1 % off");
 }

@@ -160,7 +160,14 @@ fn current_sd_0a_is_an_exact_dac_and_recovers_the_truth() {
     let (mut sq, mut z2, mut n) = (0.0, 0.0, 0);
     for (p, q) in plain.iter().zip(&exact) {
         assert_eq!(p.channel, q.channel);
-        assert_eq!(q.status, "ok", "{}", q.channel);
+        // The references `ok`; the free channels `unverified` (the reference check is off here).
+        let want = if q.sd_pos > 0.0 { "unverified" } else { "ok" };
+        assert_eq!(
+            (p.status.as_str(), q.status.as_str()),
+            (want, want),
+            "{}",
+            q.channel
+        );
         assert_eq!((p.position, p.gain), (q.position, q.gain), "{}", p.channel);
         assert!(
             (p.sd_pos - q.sd_pos).abs() <= 1e-9 * p.sd_pos.max(1e-12),

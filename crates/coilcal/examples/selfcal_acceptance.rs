@@ -103,9 +103,7 @@ fn score(res: &[ChannelResult], truth: &[TrueChannel], which: &[usize]) -> Score
     let mut n = 0;
     for &i in which {
         let (r, t) = (&res[i], &truth[i]);
-        if !matches!(r.status, Status::Ok | Status::PoorFit)
-            || !r.position.iter().all(|x| x.is_finite())
-        {
+        if !r.status.is_estimated() || !r.position.iter().all(|x| x.is_finite()) {
             continue;
         }
         let d = r.position - t.position;

@@ -61,7 +61,13 @@ fn errors(
         if rf.is_some() {
             continue;
         }
-        assert_eq!(r.status, Status::Ok, "{}: {:?}", r.channel, r.message);
+        // `unverified` where the references could not be checked against each other.
+        assert!(
+            matches!(r.status, Status::Ok | Status::Unverified),
+            "{}: {:?}",
+            r.channel,
+            r.message
+        );
         let dp = (r.position - t.position).norm();
         let da = r.axis().angle(&t.axis);
         let dg = r.gain() / t.gain - 1.0;
@@ -98,6 +104,14 @@ fn recovers_channels_and_fields_from_nominal_start_with_honest_sd() {
     .unwrap();
     let e = errors(&out.results, &truth, &refs);
     assert!(out.report.converged);
+    // Two reference sensors cannot be checked against each other: the free channels are
+    // `unverified`, with their estimates and sd.
+    assert_eq!(out.report.references_consistent, None);
+    for (r, rf) in out.results.iter().zip(&refs) {
+        if rf.is_none() {
+            assert_eq!(r.status, Status::Unverified, "{}", r.channel);
+        }
+    }
     // Field noise 1e-10 T against ~1e-6 T fields (1e-4 relative): tens of micrometres, far below
     // the 2 mm / 2 degree start (with four references, the gauge's uncertainty is in every channel's).
     assert!(e[0] < 1e-4, "position {} m", e[0]);
@@ -234,7 +248,7 @@ fn z_sums(
     acc: &mut [(f64, usize); 3],
 ) {
     for ((r, t), rf) in res.iter().zip(truth).zip(refs) {
-        if rf.is_some() || !matches!(r.status, Status::Ok | Status::PoorFit) {
+        if rf.is_some() || !r.status.is_estimated() {
             continue;
         }
         let d = r.position - t.position;
@@ -480,7 +494,13 @@ fn the_reference_check_names_the_reference_that_disagrees() {
     let quiet = run(&bad, None);
     assert_eq!(quiet.report.references_consistent, None);
     assert!(quiet.report.reference_checks.is_empty());
-    assert!(free_statuses(&quiet, &bad).iter().all(|s| *s == Status::Ok));
+    // ... were it `ok`: unchecked, it is `unverified`, and says so.
+    assert!(free_statuses(&quiet, &bad)
+        .iter()
+        .all(|s| *s == Status::Unverified));
+    let free = quiet.results.iter().zip(&bad).find(|(_, r)| r.is_none());
+    let m = free.unwrap().0.message.as_deref().unwrap();
+    assert!(m.contains("the reference check was turned off"), "{m}");
     let e = errors(&quiet.results, &truth, &bad);
     assert!(e[3] > 5.0, "position RMS z {} of the unchecked fit", e[3]);
 
@@ -517,7 +537,15 @@ fn the_reference_check_names_the_reference_that_disagrees() {
         let why = c.outcome.as_ref().unwrap_err();
         assert!(why.contains("dilation about"), "{why}");
     }
-    assert!(free_statuses(&out, &two).iter().all(|s| *s == Status::Ok));
+    assert!(free_statuses(&out, &two)
+        .iter()
+        .all(|s| *s == Status::Unverified));
+    let free = out.results.iter().zip(&two).find(|(_, r)| r.is_none());
+    let m = free.unwrap().0.message.as_deref().unwrap();
+    assert!(
+        m.contains("2 reference sensors") && m.contains("give three"),
+        "{m}"
+    );
 }
 
 /// A restart from a solution (`SelfStart::Solution`, what the reference check refits from) is the

@@ -8,7 +8,7 @@
 //! the term's own model, they are near 1.
 
 use coilcal::calibrate::selfcal::{self, Reference, SelfCalParams, SelfCalibration, SelfStart};
-use coilcal::calibrate::{self, ChannelResult, Status};
+use coilcal::calibrate::{self, ChannelResult};
 use coilcal::model::{self, FitParams};
 use coilcal_sim::acceptance::{dac_error_rms, design_excitations};
 use coilcal_sim::lab::{self, sensor_infos, TrueChannel};
@@ -25,7 +25,7 @@ fn z_sums(
     for &i in fitted {
         let (r, t) = (&res[i], &truth[i]);
         assert!(
-            matches!(r.status, Status::Ok | Status::PoorFit),
+            r.status.is_estimated(),
             "{}: {:?} {:?}",
             r.channel,
             r.status,

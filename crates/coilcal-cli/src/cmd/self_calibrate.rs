@@ -73,8 +73,9 @@ pub struct Args {
     /// The reference check: each reference sensor is freed in turn and refitted; one that lands farther
     /// from its given geometry than this many sd (the normal deviate of the χ² of its position and gains
     /// against the refit's covariance) says that the references disagree with the data (or that the sd
-    /// are too small), and no free channel is then `ok`. `off`: not checked (saves one refit per
-    /// reference sensor). Needs three reference sensors or more.
+    /// are too small), and no free channel is then `ok`. Needs three reference sensors or more; with
+    /// fewer, or `off` (not checked: saves one refit per reference sensor), the free channels whose fit
+    /// passed are `unverified`, not `ok`.
     #[arg(long, default_value = "7", value_parser = parse_reference_check, value_name = "SD|off")]
     pub reference_check: ReferenceCheckArg,
     /// Output (calibration.tsv).
@@ -110,8 +111,8 @@ fn report_reference_check(rep: &selfcal::SelfCalReport, limit: Option<f64>) {
     match rep.references_consistent {
         None if rep.reference_checks.len() < 3 => eprintln!(
             "warning: the references could not be checked against each other ({} reference sensors; {}): \
-             nothing here tells a reference whose given geometry the responses contradict; give three reference \
-             sensors or more",
+             nothing here tells a reference whose given geometry the responses contradict, so no free channel is \
+             `ok` (they are `unverified`); give three reference sensors or more",
             rep.reference_checks.len(),
             first.describe()
         ),
@@ -119,7 +120,7 @@ fn report_reference_check(rep: &selfcal::SelfCalReport, limit: Option<f64>) {
             eprintln!(
                 "warning: the references could not be checked against each other: no refit of a freed reference \
                  sensor could be judged, so nothing here tells a reference whose given geometry the responses \
-                 contradict:"
+                 contradict, and no free channel is `ok` (they are `unverified`):"
             );
             for c in &rep.reference_checks {
                 eprintln!("  {}", c.describe());
@@ -339,10 +340,11 @@ fn report_uncertainty(
     rep: &selfcal::SelfCalReport,
     results: &[calibrate::ChannelResult],
 ) {
-    // Every fitted channel (a failed reference check leaves them `poor-fit`, with sd).
+    // Every fitted channel (a failed reference check leaves them `poor-fit`, one that could not run
+    // `unverified`, with sd).
     let good: Vec<&calibrate::ChannelResult> = results
         .iter()
-        .filter(|r| matches!(r.status, Status::Ok | Status::PoorFit) && r.sd_pos > 0.0)
+        .filter(|r| r.status.is_estimated() && r.sd_pos > 0.0)
         .collect();
     if !good.is_empty() {
         let med = |f: &dyn Fn(&calibrate::ChannelResult) -> f64| median_of(&good, f);

@@ -7,7 +7,7 @@ use std::path::Path;
 
 use anyhow::Result;
 use coilcal::calibrate::selfcal::{self, Reference, SelfCalParams, SelfStart};
-use coilcal::calibrate::{Assembled, ChannelResult, Status};
+use coilcal::calibrate::{Assembled, ChannelResult};
 use coilcal::io;
 use coilcal::model::Model;
 use coilcal_sim::lab::TrueChannel;
@@ -27,7 +27,7 @@ fn rms(
             continue;
         };
         let t = &truth[k];
-        if !is_ref(k) && (r.status == Status::Ok || r.status == Status::PoorFit) {
+        if !is_ref(k) && r.status.is_estimated() {
             s[0] += (r.position - t.position).norm_squared() * 1e6;
             s[1] += r.axis().angle(&t.axis).to_degrees().powi(2);
             s[2] += (1e2 * (r.gain() / t.gain - 1.0)).powi(2);

@@ -372,6 +372,10 @@ pub enum Status {
     /// coil models' errors predict (a broken coil, wrong excitation currents, a wrong model, not a
     /// magnetometer at all). Its numbers are written but are not to be trusted.
     PoorFit,
+    /// Estimated, but nothing tested the estimate against a known geometry: a self-calibration whose
+    /// references could not be checked against each other (fewer than three reference sensors). Its
+    /// numbers and sd are written; its fit passed, but its errors can be many times its sd.
+    Unverified,
 }
 
 impl Status {
@@ -386,7 +390,14 @@ impl Status {
             Status::NoStart => "no-start",
             Status::Excluded => "excluded",
             Status::PoorFit => "poor-fit",
+            Status::Unverified => "unverified",
         }
+    }
+
+    /// Whether the channel's numbers are its estimate, to be read with its status: `ok`,
+    /// `poor-fit` or `unverified` (the other statuses have no estimate, or the start's).
+    pub fn is_estimated(&self) -> bool {
+        matches!(self, Status::Ok | Status::PoorFit | Status::Unverified)
     }
 }
 

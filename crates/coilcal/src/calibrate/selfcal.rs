@@ -212,7 +212,9 @@ pub struct SelfCalParams {
     /// The reference check ([`references`]): each reference sensor is freed in turn and refitted
     /// from the solution; when one lands farther from its given geometry than this many sd (7, as
     /// the normal deviate of its χ²), the references disagree with the data (or the sd are too
-    /// small) and no free channel is `ok`. `None`: not checked.
+    /// small) and no free channel is `ok`. A free channel is `ok` only when the check ran and
+    /// passed: `None` (not checked), or fewer than three reference sensors (it cannot run), leaves
+    /// every free channel that passed its fit `unverified`.
     pub reference_check: Option<f64>,
 }
 
@@ -1448,8 +1450,8 @@ pub fn self_calibrate(
         )));
     }
     let mut out = fit_jointly(coils, excitations, channels, references, start, params)?;
-    if let Some(limit) = params.reference_check {
-        references::check(
+    match params.reference_check {
+        Some(limit) => references::check(
             coils,
             excitations,
             channels,
@@ -1457,7 +1459,8 @@ pub fn self_calibrate(
             params,
             limit,
             &mut out,
-        );
+        ),
+        None => references::mark_unverified(&mut out, references, references::Unchecked::Off),
     }
     Ok(out)
 }

@@ -17,7 +17,7 @@ use std::collections::HashMap;
 use std::path::Path;
 
 use crate::calibrate::selfcal::{self, Reference, SelfCalParams, SelfCalReport, SelfStart};
-use crate::calibrate::{self, CalibrateParams, Channel, ChannelResult, Status};
+use crate::calibrate::{self, CalibrateParams, Channel, ChannelResult};
 use crate::model::{FitReport, Model};
 use crate::types::ModelFile;
 use crate::types::{CalibrationRow, ChannelInfo, Excitations, Responses};
@@ -272,15 +272,13 @@ pub fn fit(input: &Input, prepared: &Prepared, options: &Options) -> Result<Outc
 
 impl Outcome {
     /// Step 4: the refusal of a run that calibrated none of its free channels (a failed reference
-    /// check leaves them `poor-fit`, with sd: they count).
+    /// check leaves them `poor-fit`, one that could not run `unverified`, with sd: they count).
     pub fn check(&self) -> Result<()> {
         let calibrated = self
             .results
             .iter()
             .zip(&self.is_reference)
-            .filter(|(r, reference)| {
-                !**reference && matches!(r.status, Status::Ok | Status::PoorFit)
-            })
+            .filter(|(r, reference)| !**reference && r.status.is_estimated())
             .count();
         if calibrated == 0 {
             return Err(Refused::NoFreeChannel.into());

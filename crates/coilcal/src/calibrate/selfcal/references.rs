@@ -43,7 +43,11 @@
 //!
 //! Beyond the limit, every free channel's `ok` becomes `poor-fit`, naming the reference that
 //! disagrees most: either a reference is wrong, or the estimates are less certain than their sd say
-//! (the fourth row: too few references for the sd's linearisation); either way not `ok`.
+//! (the fourth row: too few references for the sd's linearisation); either way not `ok`. When no
+//! reference could be judged, every free channel's `ok` becomes `unverified`: a fit that passed,
+//! with nothing to test it against (with two reference cells on the simulated paper dataset, 37 of
+//! the 44 free channels are more than 1 mm, 1° or 1 % off). Turned off, the check leaves them
+//! `unverified` too.
 //!
 //! It is a test against the sd, so as strong as they are honest: where they are far too large (the
 //! demo's `paper` lab without `--current-sd`, whose designed-current errors the truncation term takes
@@ -131,7 +135,8 @@ impl ReferenceCheck {
 }
 
 /// Runs the check on `out`, the self-calibration of these inputs, and records it in its report;
-/// when the references disagree, every free `ok` channel becomes `poor-fit` (module doc).
+/// when the references disagree, every free `ok` channel becomes `poor-fit`, and when none could be
+/// judged, `unverified` (module doc).
 pub(super) fn check(
     coils: &[String],
     excitations: &[Excitation],
@@ -210,6 +215,14 @@ pub(super) fn check(
             }
         }
     }
+    if out.report.references_consistent.is_none() {
+        let why = if sensors.len() < 3 {
+            Unchecked::TooFew(sensors.len())
+        } else {
+            Unchecked::NoneJudged
+        };
+        mark_unverified(out, references, why);
+    }
     for (c, (_, members)) in out.report.reference_checks.iter().zip(&sensors) {
         for &i in members {
             let r = &mut out.results[i];
@@ -218,6 +231,48 @@ pub(super) fn check(
                 r.message.as_deref().unwrap_or("reference"),
                 c.describe()
             ));
+        }
+    }
+}
+
+/// Why the references were not judged.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub(super) enum Unchecked {
+    /// The check was turned off.
+    Off,
+    /// Only this many reference sensors: freeing one leaves the array's scale free.
+    TooFew(usize),
+    /// No refit of a freed reference could be judged.
+    NoneJudged,
+}
+
+/// Every free `ok` channel of `out` becomes `unverified`: nothing tested its estimate against a
+/// known geometry (module doc), for the reason `why`.
+pub(super) fn mark_unverified(
+    out: &mut SelfCalibration,
+    references: &[Option<Reference>],
+    why: Unchecked,
+) {
+    let cause = match why {
+        Unchecked::Off => "the reference check was turned off".to_string(),
+        Unchecked::TooFew(n) => format!(
+            "the references could not be checked against each other ({n} reference sensor{}; the check \
+             frees each in turn, and with fewer than three that leaves the array's scale free; give three \
+             or more)",
+            if n == 1 { "" } else { "s" }
+        ),
+        Unchecked::NoneJudged => {
+            "no refit of a freed reference sensor could be judged (the report says why)".to_string()
+        }
+    };
+    let message = format!(
+        "unverified: {cause}: the fit passed, but nothing tested this estimate against a known geometry, \
+         and its errors can be several times its sd"
+    );
+    for (r, reference) in out.results.iter_mut().zip(references) {
+        if reference.is_none() && r.status == Status::Ok {
+            r.status = Status::Unverified;
+            r.message = Some(message.clone());
         }
     }
 }
