@@ -146,6 +146,26 @@
 //! onset of a fault sees the step leak into the neighbouring drive frequencies, so a neighbour
 //! may be named there too.
 //!
+//! # Drive scales
+//!
+//! A drive's realised amplitude can differ from the one its recording states by per cent, for
+//! the whole recording: a DAC's quantization of a small current (a few LSB: 3–7 % on the
+//! `paper-realistic` lab), a driver's gain. To the test above that coil is faulty in every window,
+//! and nothing is tracked. So the first window measures it: every group updated from its start,
+//! each coil left out in turn, s_e the coil's median scale; a coil that stands out by a third of
+//! the faults' misfit ([`DRIVE_SCALE_MISFIT`]: one drive's error raises the others' misfit, and
+//! hides a smaller one) and whose s_e departs from 1 by more than
+//! [`TrackParams::coil_scale_tolerance`] and at most [`TrackParams::max_drive_scale`] (20 %: a
+//! sidecar 2× off, a dead coil, stays a fault) has its responses divided by s_e in every window (the window is
+//! tried again with the scales applied, since a scaled coil also misleads the others' prediction).
+//! When a coil of the first window is beyond the bound, nothing is scaled: that coil misleads the
+//! others' scales, and its neighbours in frequency leak. [`Warning::DriveScales`] names the scaled
+//! drives. The scales are held from then on, so a coil that changes later is a fault as before.
+//! A sensor that lags its drives cuts its in-phase responses by cos ψ/√(1 + (f/f_c)²) at each
+//! drive's frequency, which would pass for the drives' scales (tracked `ok` 4 mm off): so nothing
+//! is scaled when a drive's responses, read through the channels' frequency responses where
+//! given, keep a common phase beyond [`DRIVE_SCALE_MAX_PHASE`] (1°) in the first window.
+//!
 //! # Faults of the channels
 //!
 //! A channel's gain and axis change slowly: the head turns the axis by degrees, drifts change the
@@ -248,12 +268,30 @@ pub struct TrackParams {
     /// The largest angle (rad) a channel's tracked axis may turn from its calibrated one before it
     /// is `poor-fit`: far more than a head turns in a helmet, and less than a flipped polarity.
     pub max_axis_turn: f64,
+    /// The largest |s − 1| of a drive's realised amplitude against the recording's stated one that
+    /// the first window's estimate takes as the drive's own (module doc, "Drive scales"); a drive
+    /// further off stays a faulty coil. 0: no estimate.
+    pub max_drive_scale: f64,
 }
 
 /// The largest Gauss–Newton step from a first-order estimate, in units of its position's total sd
 /// √tr R_r, that keeps it (module doc): Eqs. 5–6 weigh the responses otherwise than the window's
 /// least squares, so their estimate lies about one sd from its minimum.
 pub const FIRST_ORDER_MAX_STEP: f64 = 3.0;
+
+/// The most times the first window is tried again with the drive scales found so far (module doc,
+/// "Drive scales").
+pub const DRIVE_SCALE_PASSES: usize = 3;
+
+/// Over how many times less the coils' median misfit a coil is measured for its drive scale than
+/// it is flagged faulty for (module doc, "Drive scales"): a drive's error hides another's.
+pub const DRIVE_SCALE_MISFIT: f64 = 3.0;
+
+/// The largest common phase (rad) of a drive's responses over the channels, in the first window,
+/// at which its drive scale is measured (module doc, "Drive scales"): a lagging sensor's in-phase
+/// response is cut by cos ψ / √(1 + (f/f_c)²) at each drive's frequency, which would pass for the
+/// drives' scales.
+pub const DRIVE_SCALE_MAX_PHASE: f64 = 1.0 * std::f64::consts::PI / 180.0;
 
 /// Unsteady windows in a row after which a channel's new noise level becomes its baseline.
 pub const UNSTEADY_RESET: usize = 30;
@@ -279,6 +317,7 @@ impl Default for TrackParams {
             coil_scale_tolerance: 0.01,
             max_gain_change: 2.0,
             max_axis_turn: 45f64.to_radians(),
+            max_drive_scale: 0.2,
         }
     }
 }
@@ -408,6 +447,7 @@ pub struct HeadPosition {
     pub sensors: usize,
 }
 
+#[derive(Clone)]
 struct Group {
     /// Channel indices.
     members: Vec<usize>,
@@ -438,6 +478,9 @@ pub struct Tracker<'m> {
     last_time: Option<f64>,
     /// Per channel, its noise baseline and how many unsteady windows in a row it has had.
     noise: Vec<(Option<f64>, usize)>,
+    /// Per coil, its drive's realised amplitude over the stated one (module doc, "Drive scales"),
+    /// from the first window; `None` before it.
+    drive_scales: Option<Vec<f64>>,
 }
 
 /// Fields B_e(r) and Jacobians J_e(r) of every coil at r.
@@ -485,6 +528,12 @@ fn check_track_params(model: &Model, start: &[StartChannel], params: &TrackParam
         return Err(Error::InvalidOption(format!(
             "false-alarm probability {}; expected a value in (0, 1), such as 0.001",
             params.false_alarm
+        )));
+    }
+    if !(params.max_drive_scale >= 0.0 && params.max_drive_scale < 1.0) {
+        return Err(Error::InvalidOption(format!(
+            "largest drive scale error {}; expected a share in [0, 1), such as 0.05 (0: no estimate)",
+            params.max_drive_scale
         )));
     }
     if model.lmax() < 2 {
@@ -594,6 +643,7 @@ impl<'m> Tracker<'m> {
             table,
             last_time: None,
             noise: vec![(None, 0); start.len()],
+            drive_scales: None,
         };
         if !tracker.groups.iter().any(|g| tracker.identifiable(g)) {
             return Err(Error::Unidentifiable(format!(
@@ -702,6 +752,7 @@ impl<'m> Tracker<'m> {
             None => 0.0,
         };
         self.last_time = Some(time);
+        // Field by field, so that the groups can be updated in place.
         let error_rows: Option<Vec<&[f64]>> = self
             .error_rows
             .as_ref()
@@ -713,6 +764,15 @@ impl<'m> Tracker<'m> {
             table: &self.table,
             error: self.model.error.as_ref().zip(error_rows.as_deref()),
         };
+        if self.drive_scales.is_none() {
+            self.drive_scales = Some(ctx.drive_scales(&self.groups, amp));
+        }
+        let scaled = self
+            .drive_scales
+            .as_deref()
+            .filter(|s| s.iter().any(|&v| v != 1.0))
+            .map(|s| scaled_amplitudes(amp, s));
+        let amp = scaled.as_ref().unwrap_or(amp);
         let results: Vec<GroupUpdate> = self
             .groups
             .par_iter_mut()
@@ -767,38 +827,82 @@ impl<'m> Tracker<'m> {
         })
     }
 
+    /// Per coil, its drive's realised amplitude over the recording's stated one, as the first
+    /// window estimated it (module doc, "Drive scales"); `None` before the first window.
+    pub fn drive_scales(&self) -> Option<&[f64]> {
+        self.drive_scales.as_deref()
+    }
+
+    /// Takes every drive at its stated amplitude: no drive scale is estimated (before the first
+    /// window; afterwards the scales stay as they are).
+    pub fn hold_drive_scales(&mut self) {
+        if self.drive_scales.is_none() {
+            self.drive_scales = Some(vec![1.0; self.model.coils.len()]);
+        }
+    }
+
     /// The coils whose window residuals stand out from the other coils' on the array's sensors
     /// (module doc, "Faults of the coils"), most misfitting first.
     fn coil_faults(&self, results: &[GroupUpdate]) -> Vec<CoilFault> {
-        let deletions: Vec<&Vec<fit::Deletion>> = results
-            .iter()
-            .filter_map(|r| r.deletions.as_ref())
-            .collect();
-        let per_coil: Vec<(f64, f64)> = (0..self.model.coils.len())
-            .map(|e| {
-                let misfit = median(deletions.iter().map(|d| d[e].chi2 / d[e].mean));
-                let scale = median(deletions.iter().map(|d| d[e].scale));
-                (misfit.unwrap_or(f64::NAN), scale.unwrap_or(f64::NAN))
-            })
-            .collect();
-        let typical = median(per_coil.iter().map(|c| c.0)).unwrap_or(1.0).max(1.0);
-        let mut faults: Vec<CoilFault> = per_coil
-            .iter()
-            .enumerate()
-            .map(|(coil, &(m, scale))| CoilFault {
-                coil,
-                misfit: m / typical,
-                scale,
-            })
-            .filter(|f| {
-                f.misfit > self.params.max_coil_misfit
-                    && (f.scale.is_nan()
-                        || (f.scale - 1.0).abs() > self.params.coil_scale_tolerance)
-            })
-            .collect();
-        faults.sort_by(|a, b| b.misfit.total_cmp(&a.misfit));
-        faults
+        coil_faults(
+            &self.params,
+            self.params.max_coil_misfit,
+            self.model.coils.len(),
+            results,
+        )
     }
+}
+
+/// The coils of `results` that the rule of the module doc ("Faults of the coils") finds faulty,
+/// most misfitting first.
+fn coil_faults(
+    params: &TrackParams,
+    misfit_limit: f64,
+    coils: usize,
+    results: &[GroupUpdate],
+) -> Vec<CoilFault> {
+    let per_coil = per_coil(coils, results);
+    let typical = median(per_coil.iter().map(|c| c.0)).unwrap_or(1.0).max(1.0);
+    let mut faults: Vec<CoilFault> = per_coil
+        .iter()
+        .enumerate()
+        .map(|(coil, &(m, scale))| CoilFault {
+            coil,
+            misfit: m / typical,
+            scale,
+        })
+        .filter(|f| {
+            f.misfit > misfit_limit
+                && (f.scale.is_nan() || (f.scale - 1.0).abs() > params.coil_scale_tolerance)
+        })
+        .collect();
+    faults.sort_by(|a, b| b.misfit.total_cmp(&a.misfit));
+    faults
+}
+
+/// Per coil, the median over the groups left without it of (its misfit, its scale) ([`fit::Deletion`]).
+fn per_coil(coils: usize, results: &[GroupUpdate]) -> Vec<(f64, f64)> {
+    let deletions: Vec<&Vec<fit::Deletion>> = results
+        .iter()
+        .filter_map(|r| r.deletions.as_ref())
+        .collect();
+    (0..coils)
+        .map(|e| {
+            let misfit = median(deletions.iter().map(|d| d[e].chi2 / d[e].mean));
+            let scale = median(deletions.iter().map(|d| d[e].scale));
+            (misfit.unwrap_or(f64::NAN), scale.unwrap_or(f64::NAN))
+        })
+        .collect()
+}
+
+/// `amp` with each coil's column divided by its drive scale (values and sd).
+fn scaled_amplitudes(amp: &Amplitudes, scales: &[f64]) -> Amplitudes {
+    let mut out = amp.clone();
+    for (e, &s) in scales.iter().enumerate().filter(|(_, s)| **s != 1.0) {
+        out.values.column_mut(e).unscale_mut(s);
+        out.sd.column_mut(e).unscale_mut(s);
+    }
+    out
 }
 
 /// The median of the finite values, `None` when there are none.
@@ -956,6 +1060,55 @@ impl Ctx<'_> {
     /// prediction, the window's measurement of its channels with a full set of responses
     /// ([`Ctx::measure`]), the filter's update ([`Ctx::filter`]) and each channel's step
     /// ([`Ctx::steps`]).
+    /// Per coil, its drive's realised amplitude over the recording's stated one (module doc,
+    /// "Drive scales"), from the first window `amp`: every group updated from its start; each coil
+    /// found faulty there takes its scale (its responses over what the other coils predict), and
+    /// the window is tried again with the scales applied, until no coil is found (at most
+    /// [`DRIVE_SCALE_PASSES`] times); scales within [`TrackParams::coil_scale_tolerance`] of 1 are
+    /// 1. All stay 1 when a fault's scale is more than [`TrackParams::max_drive_scale`] from 1.
+    fn drive_scales(&self, groups: &[Group], amp: &Amplitudes) -> Vec<f64> {
+        let p = self.params;
+        let n = self.model.coils.len();
+        let mut scales = vec![1.0; n];
+        if p.max_drive_scale == 0.0 {
+            return scales;
+        }
+        for _ in 0..DRIVE_SCALE_PASSES {
+            let scaled = scaled_amplitudes(amp, &scales);
+            let results: Vec<GroupUpdate> = groups
+                .par_iter()
+                .map(|g| self.update_group(&mut g.clone(), 0.0, &scaled))
+                .collect();
+            let faults = coil_faults(p, p.max_coil_misfit / DRIVE_SCALE_MISFIT, n, &results);
+            let next: Vec<(usize, f64)> = faults
+                .iter()
+                .map(|f| (f.coil, scales[f.coil] * f.scale))
+                .collect();
+            if next.is_empty() {
+                break;
+            }
+            if next
+                .iter()
+                .any(|(_, s)| !((s - 1.0).abs() <= p.max_drive_scale))
+            {
+                // A fault beyond any drive's error: the window is not one to measure in (the
+                // others' scales are off too, and a neighbour in frequency leaks).
+                return vec![1.0; n];
+            }
+            for (coil, s) in next {
+                scales[coil] = s;
+            }
+        }
+        // A coil a first pass scaled for another's error and a later one brought back within the
+        // tolerance runs as stated.
+        for s in &mut scales {
+            if (*s - 1.0).abs() <= p.coil_scale_tolerance {
+                *s = 1.0;
+            }
+        }
+        scales
+    }
+
     fn update_group(&self, g: &mut Group, dt: f64, amp: &Amplitudes) -> GroupUpdate {
         self.predict(g, dt);
         let window = self.window(g, amp);
@@ -1373,6 +1526,8 @@ pub struct Session<'m> {
     /// which each window's response is read ([`Session::with_sensor_responses`]); empty for an
     /// instant channel, and for every channel without responses.
     sensors: Vec<Vec<(f64, f64, f64)>>,
+    /// Whether the drive scales of the first window are in the warnings.
+    scales_noted: bool,
 }
 
 /// Share of a window's samples at its extreme value that marks a channel as saturated (a
@@ -1410,6 +1565,13 @@ pub enum Warning {
         windows: usize,
         /// Smallest and largest [`CoilFault::scale`].
         scale: (f64, f64),
+    },
+    /// The first window found drives whose realised amplitude is not the stated one (module doc,
+    /// "Drive scales"): their responses were divided by these scales throughout.
+    DriveScales {
+        /// Per such drive: its name, its drive frequency (Hz) and its realised over its stated
+        /// amplitude.
+        drives: Vec<(String, f64, f64)>,
     },
     /// A channel was flagged for a fault of its own ([`Flag::Gain`], [`Flag::Axis`],
     /// [`Flag::Saturated`]).
@@ -1456,6 +1618,21 @@ impl std::fmt::Display for Warning {
                 scale.0,
                 scale.1
             ),
+            Warning::DriveScales { drives } => {
+                let list: Vec<String> = drives
+                    .iter()
+                    .map(|(name, f, s)| format!("`{name}` ({} Hz) {s:.4}", n(*f)))
+                    .collect();
+                write!(
+                    f,
+                    "the first window found {} drive(s) whose realised amplitude is not the recording's \
+                     stated one ({}: realised over stated, from what the other coils predict at the \
+                     sensors; a coil driver's quantization or gain): their responses are divided by it \
+                     throughout, and a later change of it is a fault",
+                    drives.len(),
+                    list.join(", ")
+                )
+            }
             Warning::Channel {
                 channel,
                 flag,
@@ -1656,6 +1833,7 @@ impl<'m> Session<'m> {
             next: begin,
             end,
             sensors: Vec::new(),
+            scales_noted: false,
         })
     }
 
@@ -1706,6 +1884,33 @@ impl<'m> Session<'m> {
         }
     }
 
+    /// The largest over the drives of |ψ_e| (rad), the common phase of drive e's responses over the
+    /// tracked channels in `fit`, tan ψ_e = Σ_c a_ce b_ce / Σ_c a_ce² (a, b the in-phase and
+    /// quadrature responses, read through the channels' frequency responses where given).
+    fn largest_drive_phase(&self, fit: &lockin::WindowFit) -> f64 {
+        (0..self.drives.len())
+            .map(|e| {
+                let (mut ab, mut aa) = (0.0, 0.0);
+                for (i, &row) in self.rows.iter().enumerate() {
+                    let d = &fit.amplitudes[row][e];
+                    let (a, b) = match self.sensors.get(i).and_then(|h| h.get(e)) {
+                        None => (d.in_phase, d.quadrature),
+                        Some(&(_, cs, sn)) => (
+                            d.in_phase * cs + d.quadrature * sn,
+                            d.quadrature * cs - d.in_phase * sn,
+                        ),
+                    };
+                    if a.is_finite() && b.is_finite() {
+                        ab += a * b;
+                        aa += a * a;
+                    }
+                }
+                (ab / aa).atan().abs()
+            })
+            .filter(|v| !v.is_nan())
+            .fold(0.0, f64::max)
+    }
+
     /// The tracker.
     pub fn tracker(&self) -> &Tracker<'m> {
         &self.tracker
@@ -1717,9 +1922,25 @@ impl<'m> Session<'m> {
         &self.warnings
     }
 
-    /// Adds a step's faulty coils and channels to the warnings.
+    /// Adds a step's faulty coils and channels to the warnings, and after the first window the
+    /// drives it scaled.
     fn note(&mut self, step: &Step) {
         let t = step.time;
+        if !self.scales_noted {
+            self.scales_noted = true;
+            let drives: Vec<(String, f64, f64)> = self
+                .tracker
+                .drive_scales()
+                .unwrap_or_default()
+                .iter()
+                .zip(&self.drives)
+                .filter(|(s, _)| **s != 1.0)
+                .map(|(s, d)| (d.name.clone(), d.frequency, *s))
+                .collect();
+            if !drives.is_empty() {
+                self.warnings.push(Warning::DriveScales { drives });
+            }
+        }
         for f in &step.coil_faults {
             let coil = &self.drives[f.coil];
             let found = self.warnings.iter_mut().find_map(|w| match w {
@@ -1858,6 +2079,11 @@ impl<'m> Session<'m> {
                     .collect();
                 for &i in &clipped {
                     values.row_mut(i).fill(f64::NAN);
+                }
+                if self.tracker.drive_scales().is_none()
+                    && self.largest_drive_phase(&fit) > DRIVE_SCALE_MAX_PHASE
+                {
+                    self.tracker.hold_drive_scales();
                 }
                 let time = (first as f64 + (len as f64 - 1.0) / 2.0) / fs;
                 let mut step = self.tracker.update(time, &Amplitudes { values, sd })?;

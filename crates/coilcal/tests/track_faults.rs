@@ -211,6 +211,59 @@ fn a_wrong_amplitude_or_frequency_in_the_sidecar_names_the_coil() {
     }
 }
 
+/// A drive whose realised amplitude is 2.5 % below what the sidecar states for the whole recording
+/// (a DAC's quantization of a small current): the first window measures its scale and divides it
+/// out, so every sensor stays `ok` and close to the truth, and a warning names the drive and its
+/// scale. Without that estimate the coil is faulty in every window and nothing is `ok`.
+#[test]
+fn a_drive_a_few_per_cent_off_its_stated_amplitude_is_scaled_not_faulty() {
+    let fault = Fault::StatedAmplitude {
+        drive: DRIVE,
+        factor: 1.025,
+    };
+    let (m, runs) = tracked(&[fault]);
+    let coil = &m.recording.0.recording.excitations[DRIVE].name;
+    for (steps, warnings) in &runs {
+        let e = errors(&m, steps, 0.0);
+        let ok = e.iter().filter(|x| x.0).count();
+        let worst = e.iter().map(|x| x.1).fold(0.0, f64::max);
+        eprintln!(
+            "{fault:?}: ok {ok}/{}, worst {worst:.5} m; {warnings:?}",
+            e.len()
+        );
+        assert_eq!(ok, e.len(), "{}", summary(&m, steps, 0.0));
+        assert!(worst < 1e-3, "{worst} m");
+        let [track::Warning::DriveScales { drives }] = warnings.as_slice() else {
+            panic!("{warnings:?}");
+        };
+        assert_eq!(drives.len(), 1, "{drives:?}");
+        let (name, _, scale) = &drives[0];
+        assert_eq!(name, coil);
+        // Within the leave-one-coil-out estimate's scatter in one window (a few 0.1 %).
+        assert!((scale * 1.025 - 1.0).abs() < 3e-3, "scale {scale}");
+    }
+    let (steps, warnings) = run(
+        &m,
+        TrackParams {
+            max_drive_scale: 0.0,
+            ..Default::default()
+        },
+        1.0,
+        0.25,
+    );
+    assert!(
+        errors(&m, &steps, 0.0).iter().all(|x| !x.0),
+        "{}",
+        summary(&m, &steps, 0.0)
+    );
+    assert!(
+        warnings
+            .iter()
+            .any(|w| matches!(w, track::Warning::Coil { coil: c, .. } if c == coil)),
+        "{warnings:?}"
+    );
+}
+
 /// A channel that saturates at 30 % of its peak, whose gain collapses 10⁹× or whose polarity flips:
 /// that channel is not `ok` (with the reason) from the onset on, and named in a warning; the others
 /// stay `ok`.
