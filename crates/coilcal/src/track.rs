@@ -1089,7 +1089,7 @@ impl Ctx<'_> {
             }
             if next
                 .iter()
-                .any(|(_, s)| !((s - 1.0).abs() <= p.max_drive_scale))
+                .any(|(_, s)| (s - 1.0).abs().is_nan() || (s - 1.0).abs() > p.max_drive_scale)
             {
                 // A fault beyond any drive's error: the window is not one to measure in (the
                 // others' scales are off too, and a neighbour in frequency leaks).
