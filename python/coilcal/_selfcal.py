@@ -58,8 +58,10 @@ def self_calibrate(
         The sd (in the excitations' current units, A) of every nonzero current of every designed
         excitation.
     reference_check : float | None
-        Each reference sensor freed in turn must land within this many sd of its given geometry;
-        None: not checked.
+        Each reference sensor freed in turn must land within this many sd of its given geometry
+        (a number of sd). A free channel is ``ok`` only when the check ran and passed: with None
+        (not checked), or fewer than three reference sensors, those whose fit passed are
+        ``unverified``.
     check_units : bool
         Refuse reference positions that do not look like metres.
     verbose : bool | str | int | None
