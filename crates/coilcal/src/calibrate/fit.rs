@@ -146,6 +146,9 @@ pub struct GroupProblem<'a> {
     block: DMatrix<f64>,
     /// `table · block`: per excitation, B_e and the upper triangle of J_e.
     product: DMatrix<f64>,
+    /// Per row of the table, its one non-zero term (k, t_ek), where every row has one (single coils
+    /// of a geometric model) and the product takes the matrix-multiply path (`single_terms`).
+    single: Option<Vec<(usize, f64)>>,
     observations: &'a [Observation],
     gain_scale: Vec<f64>,
     p: DVector<f64>,
@@ -219,10 +222,12 @@ impl<'a> GroupProblem<'a> {
             p.fixed_rows_mut::<3>(3 + 3 * c)
                 .copy_from(&(g / gain_scale[c]));
         }
+        let single = single_terms(&table);
         let mut problem = GroupProblem {
             model,
             origin,
             radius,
+            single,
             table,
             block: DMatrix::zeros(k, 9),
             product: DMatrix::zeros(n_exc, 9),
@@ -732,6 +737,25 @@ impl LeastSquaresProblem<f64, Dyn, Dyn> for GroupProblem<'_> {
         let r = self.position();
         self.model
             .term_fields_and_jacobians(&r, &mut self.w, &mut self.j);
+        if let Some(single) = &self.single {
+            let finite = self.w.iter().all(|w| w.iter().all(|v| v.is_finite()))
+                && self.j.iter().all(|j| j.iter().all(|v| v.is_finite()));
+            if finite {
+                // The product's rows, each one term: t·f_k + 0 is what the matrix product gives
+                // (`single_terms`).
+                for (e, &(k, t)) in single.iter().enumerate() {
+                    self.fields[e] = self.w[k].map(|v| v * t + 0.0);
+                    let (jk, mut jac) = (&self.j[k], Mat3::zeros());
+                    for &(a, b) in HESSIAN_PAIRS.iter() {
+                        let v = jk[(a, b)] * t + 0.0;
+                        jac[(a, b)] = v;
+                        jac[(b, a)] = v;
+                    }
+                    self.jacobians[e] = jac;
+                }
+                return;
+            }
+        }
         for (k, (w, j)) in self.w.iter().zip(&self.j).enumerate() {
             for a in 0..3 {
                 self.block[(k, a)] = w[a];
@@ -790,6 +814,30 @@ impl LeastSquaresProblem<f64, Dyn, Dyn> for GroupProblem<'_> {
     }
 }
 
+/// Per row of `table`, its one non-zero term (column, value), when every row has exactly one and
+/// the product `table · block` of `GroupProblem::set_params` takes nalgebra's matrix-multiply path
+/// (both dimensions of the table above 5; its column-by-column path for smaller ones starts its
+/// sums from the first product, which may be −0). That path sums each entry's products from +0, so
+/// with finite fields a row's entry is t·f + (±0 terms) = t·f + 0 to the bit (+0 + −0 is +0, and a
+/// sum started from +0 is never −0): the single-term rows are copied, not multiplied. None
+/// otherwise.
+fn single_terms(table: &DMatrix<f64>) -> Option<Vec<(usize, f64)>> {
+    const MATRIX_MULTIPLY_ABOVE: usize = 5;
+    if table.nrows() <= MATRIX_MULTIPLY_ABOVE || table.ncols() <= MATRIX_MULTIPLY_ABOVE {
+        return None;
+    }
+    table
+        .row_iter()
+        .map(|row| {
+            let mut nonzero = row.iter().enumerate().filter(|(_, t)| **t != 0.0);
+            match (nonzero.next(), nonzero.next()) {
+                (Some((k, &t)), None) if t.is_finite() => Some((k, t)),
+                _ => None,
+            }
+        })
+        .collect()
+}
+
 /// Runs LM on `problem`; returns it at the minimum and whether the solver reports convergence.
 pub fn minimize<'a>(
     problem: GroupProblem<'a>,
@@ -807,6 +855,41 @@ pub fn minimize<'a>(
 mod tests {
     use super::*;
     use crate::calibrate::fixtures as lab;
+
+    /// Single-term rows copied (`single_terms`) are the matrix product's to the bit, zeros' signs
+    /// included: a permuted, scaled identity against fields of both signs and exact zeros.
+    #[test]
+    fn single_term_rows_are_the_matrix_product_to_the_bit() {
+        let (n, k) = (9, 7);
+        let mut table = DMatrix::zeros(n, k);
+        for e in 0..n {
+            table[(e, (3 * e + 1) % k)] = [1.0, -2.5, 0.75][e % 3];
+        }
+        let single = single_terms(&table).expect("one term per row");
+        let block = DMatrix::from_fn(k, 9, |a, b| match (a + 2 * b) % 5 {
+            0 => 0.0,
+            1 => -0.0,
+            2 => -(a as f64 + 1.0) / (b as f64 + 3.0),
+            _ => (a as f64 * 1.7 + b as f64).sin() * 1e-9,
+        });
+        let mut product = DMatrix::zeros(n, 9);
+        product.gemm(1.0, &table, &block, 0.0);
+        for (e, &(c, t)) in single.iter().enumerate() {
+            for col in 0..9 {
+                let copied: f64 = block[(c, col)] * t + 0.0;
+                assert_eq!(
+                    copied.to_bits(),
+                    product[(e, col)].to_bits(),
+                    "row {e} col {col}"
+                );
+            }
+        }
+        let mut two = table.clone();
+        two[(0, 0)] += 1.0;
+        two[(0, 1)] += 1.0;
+        assert!(single_terms(&two).is_none());
+        assert!(single_terms(&DMatrix::identity(5, 5)).is_none());
+    }
 
     /// The residual test's moments from Ω_m formed directly equal those from L (Ω_m = L Lᵀ) through
     /// the eigenvalues of M = P (I + L Lᵀ) P: tr M and tr M².

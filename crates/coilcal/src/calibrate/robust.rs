@@ -60,6 +60,17 @@
 //! only rank the candidates: the [`RobustParams::confirm`] best by the linear F_e are re-fitted for
 //! real as above, and the choice is made on the real scores.
 //!
+//! **Searched only where a residual calls for it.** The array is calibrated first with every
+//! excitation that passed the consistency check. A broken excitation's garbage is in every
+//! channel's responses, so it fails the residual test of the sensors that read it (χ² against the
+//! noise and the coil models' errors, as [`calibrate`] judges every fit). Where every channel is
+//! `ok` by that test (or says nothing: excluded, no usable data, no start), the search is skipped
+//! and that calibration is the result; it runs, as above, where some channel is not `ok` for a
+//! reason a broken excitation can cause or where no test was made (unknown noise, a model without
+//! an error estimate, the first-order stage). A search that excludes nothing returns that same
+//! first calibration, to the bit; so does a skipped one, unless the search would have excluded an
+//! excitation that no channel's test notices.
+//!
 //! This leave-one-out was chosen over a robust loss (Huber) in the LM: the fit stays a plain
 //! least-squares problem with an honest covariance, the broken coil is named, and a broken coil is an
 //! all-or-nothing fault of the setup rather than scattered outliers.
@@ -569,6 +580,22 @@ fn best_candidate(
         .min_by(|a, b| a.1.total_cmp(&b.1))
 }
 
+/// Whether a calibration's residuals leave room for a broken excitation, so that the search for
+/// one must run (module doc, "Searched only where a residual calls for it"): some channel is not
+/// `ok` for a reason a broken excitation can cause (`poor-fit`, `not-converged`, `outside-model`,
+/// `unidentifiable`), or is `ok` without having been tested against the noise and the coil models'
+/// errors (no known noise, no model error estimate, the first-order stage: its misfit is NaN).
+/// Channels the user excluded, or without usable data or a start, say nothing either way.
+fn may_be_broken(results: &[ChannelResult]) -> bool {
+    results.iter().any(|r| match r.status {
+        Status::Ok => r.misfit.is_nan(),
+        Status::Excluded | Status::BadInput | Status::NoStart => false,
+        Status::PoorFit | Status::NotConverged | Status::OutsideModel | Status::Unidentifiable => {
+            true
+        }
+    })
+}
+
 /// [`calibrate`], then the exclusion of inconsistent and broken excitations described in the module
 /// doc.
 pub fn calibrate_robust(
@@ -594,8 +621,16 @@ pub fn calibrate_robust(
     }
     let mut excluded: Vec<(usize, Excluded)> = Vec::new();
     let mut limit_reached = None;
+    // The calibration of `current` as it stands: the result where the search excludes nothing, and
+    // what says whether to search at all.
+    let mut plain = None;
     if robust.max_excluded > 0 {
-        while let Some((e, _, score)) = best_candidate(model, excitations, &current, params, robust)
+        let first = calibrate(model, excitations, &current, params);
+        let search = may_be_broken(&first);
+        plain = Some(first);
+        while let Some((e, _, score)) = search
+            .then(|| best_candidate(model, excitations, &current, params, robust))
+            .flatten()
         {
             if score <= robust.min_relative {
                 break;
@@ -640,7 +675,10 @@ pub fn calibrate_robust(
             c.responses.retain(|r| !gone.contains(&r.excitation));
         }
     }
-    let mut results = calibrate(model, excitations, &current, params);
+    let mut results = match plain {
+        Some(plain) if excluded.is_empty() && back.is_empty() => plain,
+        _ => calibrate(model, excitations, &current, params),
+    };
     let mut dependent = Vec::new();
     if let Some(kept) = &limit_reached {
         dependent = mark_dependent(
@@ -710,4 +748,91 @@ fn mark_dependent(
         marked.push(i);
     }
     marked
+}
+
+#[cfg(test)]
+mod tests {
+    use rand::Rng;
+
+    use super::*;
+    use crate::calibrate::fixtures::{model_channels, random_channels, rng};
+    use crate::calibrate::Nominal;
+    use crate::geometry::{Coil, Element, GeometricModel};
+    use crate::Vec3;
+
+    /// 14 dipole coils on a sphere of radius 66 mm with tangential moments, and 12 single-axis
+    /// sensors inside it, each with its nominal pose 1 mm off and its noise (sd 0.1 % of its largest
+    /// response) known: a geometric model, so every fit is tested against the noise.
+    fn dipole_jig() -> (GeometricModel, Vec<Excitation>, Vec<Channel>) {
+        let coils: Vec<Coil> = (0..14)
+            .map(|c| {
+                let (t, p) = (0.3 + 1.1 * (c % 2) as f64, 0.45 * c as f64);
+                let dir = Vec3::new(t.sin() * p.cos(), t.sin() * p.sin(), t.cos());
+                let along = Vec3::new(-p.sin(), p.cos(), 0.0);
+                let element = Element::Dipole {
+                    position: dir * 0.066,
+                    moment: along * 2e-4,
+                };
+                Coil::new(&format!("c{c:02}"), vec![element]).unwrap()
+            })
+            .collect();
+        let model = GeometricModel::new(coils, None).unwrap();
+        let exc = Excitation::single_coils(&model);
+        let truth = random_channels(12, 1, &Vec3::zeros(), 0.04, 2.7e9, 3);
+        let mut channels = model_channels(&model, &exc, &truth, 0.0, 4);
+        let mut rng = rng(5);
+        for (c, t) in channels.iter_mut().zip(&truth) {
+            let sd = 1e-3 * c.responses.iter().fold(0.0f64, |a, r| a.max(r.value.abs()));
+            for r in &mut c.responses {
+                r.value += sd * rng.sample::<f64, _>(rand_distr::StandardNormal);
+                r.sd = Some(sd);
+            }
+            c.nominal = Some(Nominal {
+                position: t.position + Vec3::new(1e-3, -0.5e-3, 0.5e-3),
+                axis: t.axis,
+            });
+        }
+        (model, exc, channels)
+    }
+
+    /// Where every channel passes its residual test the search is skipped and the result is the
+    /// plain calibration's to the bit; a broken coil fails the tests, so the search runs and finds it.
+    #[test]
+    fn the_search_runs_where_a_residual_test_fails_and_finds_the_broken_coil() {
+        let (model, exc, channels) = dipole_jig();
+        let params = CalibrateParams::default();
+        let plain = calibrate(&model, &exc, &channels, &params);
+        assert!(plain
+            .iter()
+            .all(|r| r.status == Status::Ok && r.misfit.is_finite()));
+        assert!(!may_be_broken(&plain));
+        let run = calibrate_robust(&model, &exc, &channels, &params, &RobustParams::default());
+        assert!(run.excluded.is_empty());
+        for (a, b) in run.results.iter().zip(&plain) {
+            let bits = |r: &ChannelResult| {
+                r.position
+                    .iter()
+                    .chain(r.gain_vector.iter())
+                    .chain([r.sd_pos, r.sd_angle, r.sd_gain, r.rel_residual, r.misfit].iter())
+                    .map(|v| v.to_bits())
+                    .collect::<Vec<_>>()
+            };
+            assert_eq!(bits(a), bits(b));
+        }
+        // Coil 3's connector is broken: its responses are noise of the size of a real response.
+        let mut rng = rng(6);
+        let mut broken = channels.clone();
+        for c in &mut broken {
+            let typical =
+                c.responses.iter().map(|r| r.value.abs()).sum::<f64>() / c.responses.len() as f64;
+            for r in c.responses.iter_mut().filter(|r| r.excitation == 3) {
+                r.value = typical * rng.sample::<f64, _>(rand_distr::StandardNormal);
+            }
+        }
+        assert!(may_be_broken(&calibrate(&model, &exc, &broken, &params)));
+        let run = calibrate_robust(&model, &exc, &broken, &params, &RobustParams::default());
+        let names: Vec<&str> = run.excluded.iter().map(|x| x.name.as_str()).collect();
+        assert_eq!(names, ["c03"]);
+        assert!(run.results.iter().all(|r| r.status == Status::Ok));
+    }
 }

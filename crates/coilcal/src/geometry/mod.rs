@@ -746,6 +746,22 @@ impl CoilField for GeometricModel {
         }
     }
 
+    /// Only the coils that carry current are evaluated (a single coil: one of them). The sum is
+    /// the trait's, Σ_c t_c B_c from zero in coil order, less its zero terms: adding 0·B_c (±0)
+    /// leaves every partial sum as it is (one started from +0 is never −0), so the result is the
+    /// same to the bit wherever the coils' fields are finite.
+    fn excitation_field_and_jacobian(&self, terms: &[f64], r: &Vec3) -> (Vec3, Mat3) {
+        let (mut b, mut jac) = (Vec3::zeros(), Mat3::zeros());
+        for (coil, &t) in self.coils.iter().zip(terms) {
+            if t != 0.0 {
+                let (w, j) = coil.field_and_jacobian(r);
+                b += w * t;
+                jac += j * t;
+            }
+        }
+        (b, jac)
+    }
+
     fn centre(&self) -> Vec3 {
         self.region().centre
     }
