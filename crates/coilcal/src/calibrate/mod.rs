@@ -770,7 +770,10 @@ impl GroupData {
                 .filter(|r| r.value.is_finite())
                 .all(|r| r.sd.is_some_and(|s| s > 0.0))
         });
-        let mut row_of = std::collections::HashMap::new();
+        // Per excitation: its row in the table once it has one, and whether it is a single coil
+        // (found once, not once per response).
+        let mut row_of: Vec<Option<usize>> = vec![None; excitations.len()];
+        let single: Vec<bool> = excitations.iter().map(Excitation::is_single_coil).collect();
         let (mut table, mut observations, mut row_excitation) =
             (Vec::new(), Vec::new(), Vec::new());
         for (c, ch) in channels.iter().enumerate() {
@@ -782,21 +785,21 @@ impl GroupData {
             // Without known noise, each response is weighted by the RMS size of its kind (single
             // coils in V/A, designed excitations in V: different quantities), so that a relative noise
             // common to all responses gives weighted residuals of one variance.
-            let norm_of = |single: bool| {
+            let norm_of = |kind: bool| {
                 let (sum, n) = usable
                     .iter()
-                    .filter(|r| excitations[r.excitation].is_single_coil() == single)
+                    .filter(|r| single[r.excitation] == kind)
                     .fold((0.0, 0usize), |(s, n), r| (s + r.value * r.value, n + 1));
                 (sum / n.max(1) as f64).sqrt()
             };
             let norms = [norm_of(false), norm_of(true)];
             for r in usable {
-                let row = *row_of.entry(r.excitation).or_insert_with(|| {
+                let row = *row_of[r.excitation].get_or_insert_with(|| {
                     table.extend_from_slice(&excitations[r.excitation].beta);
                     row_excitation.push(r.excitation);
                     row_excitation.len() - 1
                 });
-                let norm = norms[excitations[r.excitation].is_single_coil() as usize];
+                let norm = norms[single[r.excitation] as usize];
                 observations.push(Observation {
                     channel: c,
                     excitation: row,
