@@ -588,7 +588,8 @@ fn best_candidate(
 /// Channels the user excluded, or without usable data or a start, say nothing either way.
 fn may_be_broken(results: &[ChannelResult]) -> bool {
     results.iter().any(|r| match r.status {
-        Status::Ok => r.misfit.is_nan(),
+        // `unverified` is self-calibration's, never calibrate's: as `ok`.
+        Status::Ok | Status::Unverified => r.misfit.is_nan(),
         Status::Excluded | Status::BadInput | Status::NoStart => false,
         Status::PoorFit | Status::NotConverged | Status::OutsideModel | Status::Unidentifiable => {
             true
