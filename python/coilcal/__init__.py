@@ -379,19 +379,27 @@ class Model:
     reference_radius : float
         Radius of the mapped volume (m).
     coefficients : ndarray, shape (lmax * (lmax + 2), n_coils)
-        Coefficients per ampere.
+        Coefficients per ampere (1/A): times the basis fields (T per unit coefficient,
+        :meth:`basis`) they give each coil's field per ampere (T/A).
     nrmse : ndarray, shape (n_coils,)
-        In-sample normalised RMS error of each coil's fit.
+        In-sample normalised RMS error of each coil's fit, ``|m - S beta| / |m|`` over its
+        readings (relative: 0.01 is 1 %).
     cv_nrmse : ndarray | None
-        Cross-validated nRMSE (placements held out), when known.
+        Cross-validated nRMSE (placements held out; relative), when known.
     refinement : dict | None
         With :func:`fit_model`'s ``refine_placements``, what ``coilcal fit-model
         --refine-placements`` reports and writes: ``placements`` (the columns of its
         ``--placements-output`` placements.tsv, docs/FORMATS.md: ``placement``, ``readings``, centre
-        ``cx cy cz`` (m), translation ``tx ty tz`` (m), rotation ``rx ry rz`` (rad), ... one entry per
-        placement), ``sensor`` (the columns of ``--sensor-output``'s sensor.tsv with
-        ``refine_sensor``, else None), ``nrmse_before``/``nrmse_after`` (per coil),
-        ``cv_nrmse_before``/``cv_nrmse_after``, ``iterations``, ``converged``, ``prior_dominated``,
+        ``cx cy cz`` (m), translation ``tx ty tz`` (m), rotation vector ``wx wy wz`` (axis x
+        angle, rad), their sizes ``translation`` (m) and ``angle`` (rad), posterior sd per axis
+        ``sd_translation`` (m) and ``sd_angle`` (rad), ``residual_before``/``residual_after``
+        (relative), one entry per placement), ``sensor`` (the columns of ``--sensor-output``'s
+        sensor.tsv with ``refine_sensor``, else None: offsets ``ox oy oz`` and ``dx dy dz`` (m), axes
+        ``ax ay az`` and ``nx ny nz`` (unit vectors), ``tilt`` (rad), ``gain`` (relative
+        correction), ``sd_offset`` (m), ``sd_tilt`` (rad), ``sd_gain`` (relative)),
+        ``nrmse_before``/``nrmse_after`` (per coil, relative), ``cv_nrmse_before``/``cv_nrmse_after``
+        (relative, None when not computed), ``iterations``, ``converged``, ``prior_dominated`` (pose
+        directions the readings determine less than the prior),
         ``rms_translation`` (m), ``rms_rotation`` (rad), ``scale_sd`` (relative sd of the frame's
         scale), ``frame_sd`` (sd per axis of the frame's translation, m, and rotation, rad, which no
         reading can tell, about ``frame_centre``, m), ``reference`` and ``warnings``. None otherwise (and for a model read from a file,
@@ -524,7 +532,7 @@ def fit_model(
         Reading positions (m), or a :class:`Mapping` (then ``directions``, ``values``, ``coils`` and
         ``placements`` come from it).
     directions : array-like, shape (n_readings, 3)
-        Sensitive axis of each reading (renormalised).
+        Sensitive axis of each reading (unit vectors; renormalised if slightly off).
     values : array-like, shape (n_readings, n_coils)
         Field along the axis per ampere in each coil (T/A).
     lmax : int
@@ -537,8 +545,8 @@ def fit_model(
     coils : list of str | None
         Coil names; ``coil01``, ``coil02``, ... when None.
     max_model_nrmse : float | None
-        Refuse (``ValueError``) models whose cross-validated nRMSE exceeds this, as the command line's
-        ``--max-model-nrmse``; None skips the check.
+        Refuse (``ValueError``) models whose cross-validated nRMSE exceeds this (relative: 0.05 is
+        5 %), as the command line's ``--max-model-nrmse``; None skips the check.
     check_units : bool
         Refuse (``ValueError``) positions that do not look like metres (spanning more than 3 m) and
         fields that do not look like T/A (above 0.1 T/A), as the command line does; False skips the
@@ -649,11 +657,12 @@ class CalibrationChannel:
     orientation : ndarray, shape (3,)
         Unit sensitive axis.
     gain : float
-        Gain (V/T).
+        Gain (V/T: the responses' unit per tesla).
     sd_pos, sd_angle, sd_gain : float
-        One-sigma uncertainties: position (m, RMS per axis), axis (rad), relative gain.
+        One-sigma uncertainties: position (m, RMS per axis), axis (rad), gain (relative: 0.01 is
+        1 %).
     rel_residual : float
-        ``|y - y_hat| / |y|`` of the final fit.
+        ``|y - y_hat| / |y|`` of the final fit (relative).
     status : str
         ``ok`` or what went wrong.
     message : str | None
@@ -689,11 +698,12 @@ class Calibration:
     orientations : ndarray, shape (n_channels, 3)
         Estimated unit sensitive axes.
     gains : ndarray, shape (n_channels,)
-        Estimated gains (V/T).
+        Estimated gains (V/T: the responses' unit per tesla, so T/T for responses in T/A).
     sd_pos, sd_angle, sd_gain : ndarray, shape (n_channels,)
-        One-sigma uncertainties: position (m, RMS per axis), axis (rad), relative gain.
+        One-sigma uncertainties: position (m, RMS per axis), axis (rad), gain (relative: 0.01 is
+        1 %).
     rel_residual : ndarray, shape (n_channels,)
-        ``|y - y_hat| / |y|`` of the final fit.
+        ``|y - y_hat| / |y|`` of the final fit (relative).
     status : list of str
         ``ok``, or what went wrong (``poor-fit``, ``unidentifiable``, ``bad-input``, ...).
     messages : list of (str | None)
@@ -702,17 +712,21 @@ class Calibration:
         How each channel's final fit was made, as ``calibrate --fit-output``'s fit.tsv
         (docs/FORMATS.md): ``final_fit`` (``all``, ``single-coils`` or ``-``), ``final_fit_p``,
         ``tilt`` (``fitted``, ``not-fitted`` or ``-``), ``tilt_x``/``tilt_y``/``tilt_z`` (V/T),
-        ``tilt_angle`` (rad), ``tilt_gain``, ``tilt_p`` (arrays, NaN where not made) and ``reason``.
-        None when read from a file.
+        ``tilt_angle`` (rad), ``tilt_gain`` (relative: the tilt's part along the gain over the
+        gain's size), ``tilt_p`` (``final_fit_p`` and ``tilt_p`` are upper-tail probabilities;
+        arrays, NaN where not made) and ``reason``. None when read from a file.
     coil_scales : dict | None
         With :func:`calibrate`'s ``coil_scales``, the estimated session scales of the coil
         currents, the columns of ``calibrate --scales-output``'s scales.tsv (docs/FORMATS.md):
         ``session``, ``coil``, ``excitation`` (lists), ``scale`` and ``sd`` (arrays: the coil's
-        field in that session over its model's, and its one-sigma uncertainty), ``channels``.
-        None otherwise.
+        current in that session over the one its model and excitations assume, dimensionless, 1 =
+        as given, and its one-sigma uncertainty), ``channels`` (counts). None otherwise.
     coil_scales_report : dict | None
-        What that estimate did: ``iterations``, ``converged``, ``cost_start``, ``cost_end``,
-        ``residual_sd``, ``condition`` and ``sessions`` (session, channels, sensors, gauge fixed).
+        What that estimate did: ``iterations``, ``converged``, ``cost_start``, ``cost_end`` (the
+        weighted cost with the prior, dimensionless), ``residual_sd`` (sd of the weighted
+        residuals, dimensionless: in units of the responses' sd when they are known, and then at
+        least 1; else relative to each channel's RMS response), ``condition`` and ``sessions``
+        (session, channels, sensors, gauge fixed).
 
     Per-channel fields are NumPy arrays for numbers and lists for strings (``channels``, ``sensors``,
     ``status``, ``messages``). A calibration is indexed like a table of channels: ``cal["S1A-bx"]`` and
@@ -996,8 +1010,8 @@ def calibrate(
     joint : bool
         Fit the channels of one sensor with a shared position.
     responses_sd : array-like | None
-        One-sigma standard errors of the responses (same shape, NaN where unknown); taken from
-        ``responses.sd`` when None.
+        One-sigma standard errors of the responses (same shape and unit, NaN where unknown); taken
+        from ``responses.sd`` when None.
     channels : list of str | None
         Channel names, for an array ``responses`` (a ``Responses`` table has its own: refused with
         one).
@@ -1012,7 +1026,9 @@ def calibrate(
     max_excluded : int
         Most excitations left out as broken.
     max_model_nrmse : float | None
-        Refuse models worse than this (cross-validated where the model has it); None skips.
+        Refuse models whose nRMSE (relative: 0.05 is 5 %) exceeds this: the larger of the
+        cross-validated and the in-sample nRMSE where the model has an error estimate, else the
+        in-sample one; None skips.
     final_fit : "auto" | "all" | "single-coils"
         The responses of the final fit, as ``--final-fit``: per sensor every response where the
         designed responses are what the single coils predict and the single coils alone where
@@ -1185,8 +1201,8 @@ def export_fil(root, calibration, *, units="m", fiducials=None, channels=None, v
         Length unit of the files (FIL's own use mm). MNE guesses the unit from the spread of the
         positions; a unit it would misread is refused.
     fiducials : array-like, shape (3, 3) | dict | None
-        Nasion, LPA and RPA (m, in the calibration's frame), e.g. from :func:`localize` of the HPI
-        coils; a dict with keys ``nas``, ``lpa``, ``rpa`` also works. Fiducials that define no head
+        Nasion, LPA and RPA (m whatever ``units``, in the calibration's frame), e.g. from
+        :func:`localize` of the HPI coils; a dict with keys ``nas``, ``lpa``, ``rpa`` also works. Fiducials that define no head
         frame (two within 1 mm, or the three on one line) are refused.
     channels : Channels | None
         The nominal (CAD) geometry written for the failed channels (matched by our channel names).
@@ -1247,7 +1263,7 @@ def export(calibration, *, fil=None, fine_cal=None, nominal_gain=None, units="m"
     units : "m" | "mm"
         With ``fil``: the length unit of the FIL files.
     fiducials : array-like, shape (3, 3) | dict | None
-        With ``fil``: nasion, LPA, RPA (m).
+        With ``fil``: nasion, LPA, RPA (m whatever ``units``).
     channels : Channels | None
         With ``fil``: the nominal (CAD) geometry of the failed channels.
     info : mne.Info | None
