@@ -235,18 +235,21 @@ class LockinResponses(_Responses):
         The amplitudes in phase and in quadrature with the drive, per ampere of it (V/A for data in
         V, T/A for data in T), NaN where a response was set to n/a.
     correlation : ndarray
-        Correlation of the fitted drive with the cleaned data (-1 to 1).
+        Pearson correlation of the fitted drive with the cleaned data (dimensionless, -1 to 1).
     phase_lag : ndarray
-        Lag of the channel behind the drive, atan2(-quadrature, in_phase), in **radians**.
+        Lag of the channel behind the drive, atan2(-quadrature, in_phase), in **radians**, in
+        (-pi, pi].
     residual_rms : ndarray
-        RMS of the fit's residual over the window (the data's unit).
+        RMS of the fit's residual over the window (the data's unit: V, or T; not per ampere).
     phases : dict | list of dict
-        Per channel and drive frequency, the columns of ``NAME_phase.tsv`` (``phase_deg`` and
-        ``phase_sd_deg`` in degrees, ``frequency`` in Hz); with overlapping windows, one such dict
-        per pass (see :func:`lockin`).
+        Per channel and drive frequency, the columns of ``NAME_phase.tsv`` (``frequency`` in Hz,
+        ``phase_deg`` and ``phase_sd_deg`` in **degrees**, ``excitations`` a count, ``projected``
+        bool, ``chi2`` dimensionless); with overlapping windows, one such dict per pass (see
+        :func:`lockin`).
     frequency_response : dict | list of dict
         Per channel, the columns of ``NAME_frequency_response.tsv`` (``cutoff`` and ``cutoff_sd`` in
-        Hz, NaN for an instant sensor; ``latency`` in s); one per pass with overlapping windows.
+        Hz, NaN for an instant sensor; ``latency`` in s; ``frequencies`` a count, ``chi2``
+        dimensionless, ``corrected`` bool); one per pass with overlapping windows.
     inconsistent_phase : list of (str, float)
         (channel, frequency in Hz) pairs set to NaN for a phase that depends on the coil.
     drive : list of str
@@ -370,8 +373,8 @@ def lockin(
     allow_line_collision : bool
         Accept drives at the mains frequency or a fitted harmonic (their responses include the pickup).
     min_correlation : float | None
-        Set to NaN the responses whose correlation with the drive is below this (the paper used 0.9);
-        from -1 to 1.
+        Set to NaN the responses whose correlation with the drive is below this (a Pearson
+        correlation, dimensionless, from -1 to 1; the paper used 0.9).
     amplitude_slope : "auto" | "on" | "off"
         When each drive's amplitude slope is fitted, so that a response that changes across the
         window (a moving array) does not leak into the other drives (the response is then the one
@@ -394,7 +397,8 @@ def lockin(
     Returns
     -------
     responses : LockinResponses
-        Amplitudes (V/A for single coils and data in V) with their standard errors in ``sd``, a
+        Amplitudes per unit drive amplitude (V/A for single coils and data in V, T/A for data in
+        T) with their standard errors (same unit) in ``sd``, a
         :class:`coilcal.Responses` in all but name (write it, calibrate with it), with the fit's
         diagnostics; ``window(k)`` gives every drive's window ``k`` under the drives' names.
     """
@@ -503,9 +507,10 @@ def currents(model, components=None, peak=0.5e-9, *, points=None, max_current=No
     Returns
     -------
     excitations : Excitations
-        One named pattern per component (``vsh_l1_m0``, ...); ``purity`` (share of the field energy in
-        the wanted component), ``max_current`` and ``condition`` (of the coil coefficient matrix) are
-        attributes of it too.
+        One named pattern per component (``vsh_l1_m0``, ...), currents in A; ``purity`` (per
+        pattern, the share of the field energy in the wanted component, 0 to 1), ``max_current``
+        (per pattern, its largest absolute current, A) and ``condition`` (of the energy-scaled coil
+        coefficient matrix, dimensionless) are attributes of it too.
     """
     from . import Excitations
 
@@ -560,9 +565,9 @@ class Dipoles:
     moments : ndarray, shape (n, 3)
         Moments (A m^2).
     gof : ndarray, shape (n,)
-        Goodness of fit, 0..1.
+        Goodness of fit (dimensionless, 0..1).
     sd_pos : ndarray, shape (n,)
-        One-sigma position uncertainty (m).
+        One-sigma position uncertainty (m, RMS over axes); NaN with no degrees of freedom.
     status : list of str
         ``ok``, ``side-rule``, ``region-boundary``, ``no-dof`` or ``not-localized``.
     messages : list of (str | None)
@@ -628,13 +633,13 @@ def localize(calibration, data, sources=None, *, gain=None, region=None, side="h
         Which of two mirror-image candidates to report: ``"head"``, ``"away"``, ``"best-fit"``, or a
         direction ``"x,y,z"``.
     min_gof : float
-        Report a source as not localized below this goodness of fit (0 to 1).
+        Report a source as not localized below this goodness of fit (dimensionless, 0 to 1).
     exclude : list of str | None
         Channels to leave out.
     reject_outliers : float | None
         As ``coilcal localize --reject-outliers K``: after each fit, drop the channel with the
         largest residual if it exceeds K times the RMS residual, and fit again (down to 12
-        channels). K must be above 1; 3 to 5 is usual. The dropped channels are in
+        channels). K (dimensionless) must be above 1; 3 to 5 is usual. The dropped channels are in
         ``Dipoles.rejected``.
     verbose : bool | str | int | None
         Control verbosity of the logging output.
@@ -708,7 +713,17 @@ def _side(x, what):
 
 
 class Stats(NamedTuple):
-    """Summary of one error over the ``ok`` records of a :class:`Comparison`."""
+    """Summary of one error over the ``ok`` records of a :class:`Comparison`.
+
+    Attributes
+    ----------
+    mean, rms, max : float
+        Arithmetic mean, root mean square and largest value, in the error's unit (m for
+        ``position_stats``, rad for ``angle_stats``, relative for ``gain_stats``); NaN with no
+        values.
+    count : int
+        Number of values.
+    """
 
     mean: float
     rms: float
@@ -727,11 +742,13 @@ class Comparison:
     names : list of str
         The matched records.
     position : ndarray, shape (n,)
-        Position error (m), NaN where unknown.
+        Position error ``|T(r_est) - r_ref|`` (m, T the alignment), NaN where unknown.
     angle : ndarray, shape (n,)
-        Axis error (rad).
+        Angle between the (aligned) estimated and the reference axis, or moment direction for
+        dipoles (rad, 0 to pi); NaN where either has none.
     gain : ndarray, shape (n,)
-        Relative gain error (estimated / reference - 1).
+        Relative gain error ``|g_est - g_ref| / |g_ref|`` (unsigned; the moment's size for
+        dipoles); NaN where either has none.
     status : list of str
         The estimate's status of each record.
     position_stats, angle_stats, gain_stats : Stats
@@ -741,7 +758,7 @@ class Comparison:
     translation : ndarray, shape (3,)
         Its translation (m).
     scale : float
-        Its scale.
+        Its scale (dimensionless; 1 without ``align="similarity"``).
     unmatched, excluded : list of str
         Records with no counterpart, and those left out (status not ``ok``, or no position).
     """
@@ -784,7 +801,8 @@ def compare(estimated, reference, align="none"):
     Returns
     -------
     comparison : Comparison
-        Per matched record ``names``, ``position`` (m), ``angle`` (rad), ``gain`` (relative) errors and
+        Per matched record ``names``, ``position`` (m), ``angle`` (rad), ``gain`` (relative,
+        unsigned) errors and
         ``status``; ``position_stats``, ``angle_stats``, ``gain_stats`` as :class:`Stats` (mean, rms,
         max, count) of the ``ok`` records; the alignment ``rotation``, ``translation``, ``scale``;
         ``unmatched`` and ``excluded`` names.
