@@ -323,11 +323,15 @@ class SelfCalibrationReport(_Named):
     Attributes
     ----------
     iterations : int
+        Levenberg-Marquardt iterations.
     converged : bool
+        Whether the cost stopped decreasing within the tolerance.
     references, fitted, unknowns : int
         Reference channels, channels fitted, and the unknowns of the joint fit.
     residual_sd : float
-        The residual's sd (the responses' unit, V/A).
+        The sd of the weighted residuals, sqrt(rho' rho / (n - p)): dimensionless, in units of the
+        responses' sd when they are known (about 1 for a fit at the noise), else relative to each
+        channel's RMS response of its kind.
     references_consistent : bool | None
         Whether each reference freed in turn landed within its given geometry; None where not checked.
     """

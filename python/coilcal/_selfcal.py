@@ -31,7 +31,8 @@ def self_calibrate(
     Parameters
     ----------
     responses : Responses
-        Every channel's response to every coil (V/A), with their standard errors in ``sd`` when known.
+        Every channel's response to every coil (V/A; columns of designed excitations in V), with
+        their standard errors (same units) in ``sd`` when known.
     references : Calibration
         The reference channels (rows whose status is not ``ok`` are not used): their geometry and
         gain are held.
@@ -59,7 +60,8 @@ def self_calibrate(
         excitation.
     reference_check : float | None
         Each reference sensor freed in turn must land within this many sd of its given geometry
-        (a number of sd). A free channel is ``ok`` only when the check ran and passed: with None
+        (dimensionless: the one-sided normal deviate of the chi-square of its position and vector
+        gains against the given ones). A free channel is ``ok`` only when the check ran and passed: with None
         (not checked), or fewer than three reference sensors, those whose fit passed are
         ``unverified``.
     check_units : bool
@@ -76,8 +78,9 @@ def self_calibrate(
     model : Model
         The estimated coil fields.
     report : SelfCalibrationReport
-        ``iterations``, ``converged``, ``references``, ``fitted``, ``unknowns``, ``residual_sd`` and
-        ``references_consistent`` (None where the references could not be checked).
+        ``iterations``, ``converged``, ``references``, ``fitted``, ``unknowns``, ``residual_sd`` (the
+        sd of the weighted residuals, dimensionless) and ``references_consistent`` (None where the
+        references could not be checked).
     """
     from . import Calibration, Channels, Model, Responses, _excitations_arg, _f2
 
