@@ -124,12 +124,16 @@ class Track(_Named):
     sd_pos : ndarray, shape (n_windows, n_channels)
         Position sd (m, RMS per axis).
     rel_residual, misfit, noise_ratio : ndarray, shape (n_windows, n_channels)
-        Relative residual, misfit statistic and window noise over its running baseline.
+        Relative residual ``|y - y_hat| / |y|``, misfit (the window's chi-square over its
+        prediction: about 1 for a good fit) and window noise over its running baseline (about 1
+        in a steady recording); all dimensionless, NaN where not made.
     status, reason : list of list of str
         Per window and channel, as track.tsv's columns.
     head : ndarray, shape (n_windows, 7) | None
-        With ``rigid``: translation (m), rotation vector (rad) and RMS residual (m); NaN where fewer
-        than three sensors were updated.
+        With ``rigid``, the rigid motion p -> R p + t of the array, as head.tsv's columns but in m
+        and rad: the displacement of the array's centroid c0, R c0 + t - c0 (m; not t), the
+        rotation vector of R (axis x angle, rad) and the RMS distance of the sensors from the rigid
+        fit (m); NaN where fewer than three sensors were updated.
     ok, updates : int
         Channel updates ``ok``, and in all.
     warnings : list of str

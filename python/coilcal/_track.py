@@ -57,7 +57,7 @@ def track(
     axis_noise : float
         The random walk of every vector gain relative to its size (rad/sqrt(s)).
     false_alarm : float
-        False-alarm probability of each window's residual test.
+        False-alarm probability of each window's residual test (0 to 1).
     line_frequency : float | None
         Mains frequency fitted out of every window (Hz), or None.
     harmonics : int
@@ -81,12 +81,15 @@ def track(
     Returns
     -------
     track : Track
-        ``channels`` (the tracked ones), ``time`` (n_windows,; s, window centres), ``positions`` and
-        ``orientations`` (n_windows, n_channels, 3), ``gains``, ``sd_pos``, ``rel_residual``,
-        ``misfit``, ``noise_ratio`` (n_windows, n_channels), ``status`` and ``reason`` (lists of lists
-        of str, as track.tsv's columns), ``warnings`` (list of str), ``ok`` and ``updates`` (counts);
-        with ``rigid``, ``head`` (n_windows, 7): translation (m), rotation vector (rad) and RMS
-        residual (m), NaN where fewer than three sensors were updated.
+        ``channels`` (the tracked ones), ``time`` (n_windows,; s, window centres), ``positions`` (m)
+        and ``orientations`` (unit axes) (n_windows, n_channels, 3), ``gains`` (V/T), ``sd_pos`` (m,
+        RMS per axis), ``rel_residual``, ``misfit``, ``noise_ratio`` (dimensionless) (n_windows,
+        n_channels), ``status`` and ``reason`` (lists of lists of str, as track.tsv's columns),
+        ``warnings`` (list of str), ``ok`` and ``updates`` (counts); with ``rigid``, ``head``
+        (n_windows, 7): the displacement of the array's centroid R c0 + t - c0 (m, not the
+        translation t of p -> R p + t), the rotation vector of R (axis x angle, rad) and the RMS
+        distance of the sensors from the rigid fit (m), as head.tsv's columns but in m and rad; NaN
+        where fewer than three sensors were updated.
     """
     from ._more import _from_raw, _is_raw, _schedule_tuples, read_recording
 
