@@ -101,15 +101,18 @@ def design(
     -------
     design : Design
         One entry per predicted channel, as ``design.tsv``'s columns but in SI units: ``channels``,
-        ``sensors`` (lists of str), ``positions`` and ``orientations`` (n, 3), ``gains``, ``sd_pos``
-        (m, RMS per axis), ``sd_angle`` (rad), ``sd_gain`` (relative), ``condition`` (arrays; ``inf``
-        where the bound is infinite), ``rank`` and ``params`` (int arrays), ``status`` (list of str:
-        ``ok`` or ``unidentifiable``) and ``note`` (list of str | None: why). Also ``currents`` (A, of
-        each single coil at the peak), ``designed`` (the designed excitations used), ``peak_points``
-        (``"given"``, ``"sphere"`` or ``"channels"``) and ``worst`` (the worst ``ok`` sd_pos, sd_angle,
-        sd_gain). With ``suggest`` or ``candidates``, ``ranking``: a dict of ``candidates`` (names,
-        best first), ``worst_sd_pos``, ``worst_sd_angle``, ``worst_sd_gain`` (with that candidate
-        added) and ``unidentifiable`` (channels left unidentifiable), over every candidate.
+        ``sensors`` (lists of str), ``positions`` (m) and ``orientations`` (unit axes) (n, 3),
+        ``gains`` (V/T), ``sd_pos`` (m, RMS per axis), ``sd_angle`` (rad), ``sd_gain`` (relative),
+        ``condition`` (dimensionless, parameters in the solver's units: position in reference
+        radii, gains relative) (arrays; ``inf`` where the bound is infinite), ``rank`` and
+        ``params`` (int arrays), ``status`` (list of str: ``ok`` or ``unidentifiable``) and ``note``
+        (list of str | None: why). Also ``currents`` (A, of each single coil at the peak),
+        ``designed`` (how many designed excitations were added), ``peak_points`` (``"given"``,
+        ``"sphere"`` or ``"channels"``) and ``worst`` (the worst ``ok`` sd_pos in m, sd_angle in
+        rad, sd_gain relative). With ``suggest`` or ``candidates``, ``ranking``: a dict of
+        ``candidates`` (names, best first), ``worst_sd_pos`` (m), ``worst_sd_angle`` (rad),
+        ``worst_sd_gain`` (relative) (with that candidate added) and ``unidentifiable`` (how many
+        channels it leaves unidentifiable), over every candidate.
     """
     from . import Excitations, Mapping, Model, _excitations_arg
 
@@ -187,9 +190,12 @@ def design_mapping(
     -------
     design : MappingDesign
         ``order`` (indices into the candidate placements, in the order chosen), ``placements`` (their
-        names), ``positions`` (count, 3; each placement's centre, m), ``readings`` (per placement),
-        ``d_ratio`` ((det M_k / det M_all)^(1/n) after each step k, 0 while singular) and ``a_ratio``
-        (tr M_k^-1 / tr M_all^-1, ``inf`` while singular), as ``design_mapping.tsv``; ``coefficients`` (per coil), ``origin``, ``radius`` and ``candidates`` (how many).
+        names), ``positions`` (count, 3; the mean position of each placement's readings, m),
+        ``readings`` (per placement), ``d_ratio`` ((det M_k / det M_all)^(1/n) after each step k, 0
+        while singular) and ``a_ratio`` (tr M_k^-1 / tr M_all^-1, ``inf`` while singular), both
+        dimensionless, as ``design_mapping.tsv``; ``coefficients`` (how many per coil), ``origin``
+        (m), ``radius`` (m: the largest distance of a candidate reading from the origin, which
+        scales the information) and ``candidates`` (how many).
     """
     from . import Mapping
 
@@ -239,7 +245,8 @@ def fit_geometry(geometry_path, mapping, *, max_condition=1e6, fixed_moment=Fals
         Reference-magnetometer readings of the coils (a ``mapping.tsv`` path names the file in the
         unit check's message).
     max_condition : float
-        A coil whose pose the mapping determines worse than this condition number is kept as drawn.
+        A coil whose pose the mapping determines worse than this condition number (dimensionless)
+        is kept as drawn.
     fixed_moment : bool
         Keep each coil's turns x area; fit only its centre and normal.
     check_units : bool
@@ -251,9 +258,11 @@ def fit_geometry(geometry_path, mapping, *, max_condition=1e6, fixed_moment=Fals
     -------
     refined : GeometryFit
         One entry per coil, in the model's order: ``coils``, ``status`` (``refined``, ``poor-fit``
-        or why it was kept), ``messages`` (str | None), ``readings`` (int), and arrays ``shift`` (m),
-        ``tilt`` (rad), ``moment_change`` (relative), ``sd_shift`` (m), ``sd_tilt`` (rad),
-        ``nrmse_before``, ``nrmse_after``, ``model_error`` (relative) and ``condition``; the counts
+        or why it was kept), ``messages`` (str | None), ``readings`` (int), and arrays ``shift`` (m,
+        the length of the coil's translation), ``tilt`` (rad, its rotation angle),
+        ``moment_change`` (relative), ``sd_shift`` (m, RMS over axes), ``sd_tilt`` (rad),
+        ``nrmse_before``, ``nrmse_after``, ``model_error`` (all three relative) and ``condition``
+        (dimensionless); the counts
         ``refined`` and ``poor``; and ``geometry``: the refined model as the text of
         ``geometry.json``, the same bytes ``coilcal fit-geometry -o`` writes. Write it with
         ``pathlib.Path("geometry.json").write_text(refined["geometry"])``; :func:`design` and

@@ -179,26 +179,28 @@ class Design(_Named):
     sd_angle : ndarray
         Of the axis (rad).
     sd_gain : ndarray
-        Of the gain (relative).
+        Of the gain (relative: 0.01 is 1 %).
     condition : ndarray
-        Condition number of each channel's problem.
+        Condition number of each channel's linearised problem (dimensionless; parameters in the
+        solver's units: position in reference radii, gains relative).
     rank, params : ndarray of int
-        Rank of its information matrix and its parameters.
+        Rank of its linearised system and its number of parameters (3 + 3 per channel).
     status : list of str
         ``ok`` or ``unidentifiable``.
     note : list of (str | None)
         Why.
     currents : ndarray
         Current (A) of each single coil at the peak field.
-    designed : object
-        The designed excitations used, or None.
+    designed : int
+        How many designed excitations were added to the single coils.
     peak_points : str
         ``"given"``, ``"sphere"`` or ``"channels"``.
     worst : tuple
-        The worst ``ok`` sd_pos (m), sd_angle (rad), sd_gain.
+        The worst ``ok`` sd_pos (m), sd_angle (rad), sd_gain (relative).
     ranking : dict | None
         With ``suggest`` or ``candidates``: ``candidates`` (best first), ``worst_sd_pos`` (m),
-        ``worst_sd_angle`` (rad), ``worst_sd_gain`` and ``unidentifiable``.
+        ``worst_sd_angle`` (rad), ``worst_sd_gain`` (relative), each with that candidate added, and
+        ``unidentifiable`` (how many channels it leaves unidentifiable).
     """
 
     channels: list
@@ -235,17 +237,19 @@ class MappingDesign(_Named):
     placements : list of str
         Their names.
     positions : ndarray, shape (count, 3)
-        Each placement's centre (m).
+        Each placement's centre: the mean position of its readings (m).
     readings : list of int
         Readings per placement.
     d_ratio, a_ratio : ndarray
-        (det M_k / det M_all)^(1/n) and tr M_k^-1 / tr M_all^-1 after each step.
+        (det M_k / det M_all)^(1/n) (0 while singular) and tr M_k^-1 / tr M_all^-1 (``inf`` while
+        singular) after each step; dimensionless.
     coefficients : int
-        Coefficients per coil.
+        Coefficients per coil, n = lmax (lmax + 2).
     origin : ndarray, shape (3,)
         Expansion origin (m).
     radius : float
-        Radius of the candidate volume (m).
+        The largest distance of a candidate reading from the origin (m), by which the information
+        is scaled.
     candidates : int
         How many candidate placements.
     """
@@ -278,17 +282,19 @@ class GeometryFit(_Named):
     readings : list of int
         Readings used per coil.
     shift, sd_shift : ndarray
-        Centre correction and its sd (m).
+        Length of the coil's translation and its sd (m, the sd RMS over axes); NaN sd where not
+        refined.
     tilt, sd_tilt : ndarray
-        Normal correction and its sd (rad).
+        Rotation angle of the coil and its sd (rad).
     moment_change : ndarray
-        Relative change of turns x area.
+        Relative change of turns x area (0.01 is 1 %).
     nrmse_before, nrmse_after : ndarray
-        Normalised RMS error of the coil's model against the mapping.
+        Normalised RMS error of the coil's model against the mapping (relative).
     model_error : ndarray
-        Relative error of the model.
+        Relative RMS error of the coil's field model as refined (``model_error`` of geometry.json,
+        0.01 is 1 %).
     condition : ndarray
-        Condition number of each coil's fit.
+        Condition number of each coil's fit (dimensionless).
     refined, poor : int
         Counts.
     geometry : str
