@@ -381,8 +381,8 @@ def lockin(
         at the window's centre): ``"auto"`` in windows where several drives are on together only.
     max_phase_spread : float
         A channel whose coils at one drive frequency see it at phases more than this far apart (RMS,
-        **degrees**) and significantly so has its responses there set to NaN (a cross-axis
-        projection error).
+        **degrees**, above 0 and at most 90) and significantly so has its responses there set to NaN
+        (a cross-axis projection error).
     frequency_response : bool
         Fit each channel's first-order response (cut-off) to its phases and divide |H(f)| out; False
         keeps the responses at each drive's own frequency.

@@ -86,7 +86,8 @@ class FineCalibrationReport(_Named):
     cad : list of (str, str)
         (channel, why) written with the recording's own geometry and factor 1.
     large : list of (str, float)
-        (channel, factor nominal / calibrated gain) outside 0.5 to 2, written as allowed.
+        (channel, factor nominal / calibrated gain, dimensionless) outside 0.5 to 2, written as
+        allowed.
     renamed : list of (str, str)
         (ours, the recording's) names matched by the OPM suffix conventions.
     unmatched : list of str
