@@ -61,9 +61,9 @@ def self_calibrate(
     reference_check : float | None
         Each reference sensor freed in turn must land within this many sd of its given geometry
         (dimensionless: the one-sided normal deviate of the chi-square of its position and vector
-        gains against the given ones). A free channel is ``ok`` only when the check ran and passed: with None
-        (not checked), or fewer than three reference sensors, those whose fit passed are
-        ``unverified``.
+        gains against the given ones). A free channel is ``ok`` only when the check ran and
+        passed: with None (not checked), or fewer than three reference sensors, those whose fit
+        passed are ``unverified``.
     check_units : bool
         Refuse reference positions that do not look like metres.
     verbose : bool | str | int | None
