@@ -1202,8 +1202,9 @@ def export_fil(root, calibration, *, units="m", fiducials=None, channels=None, v
         positions; a unit it would misread is refused.
     fiducials : array-like, shape (3, 3) | dict | None
         Nasion, LPA and RPA (m whatever ``units``, in the calibration's frame), e.g. from
-        :func:`localize` of the HPI coils; a dict with keys ``nas``, ``lpa``, ``rpa`` also works. Fiducials that define no head
-        frame (two within 1 mm, or the three on one line) are refused.
+        :func:`localize` of the HPI coils; a dict with keys ``nas``, ``lpa``, ``rpa`` also works.
+        Fiducials that define no head frame (two within 1 mm, or the three on one line) are
+        refused.
     channels : Channels | None
         The nominal (CAD) geometry written for the failed channels (matched by our channel names).
     verbose : bool | str | int | None
