@@ -86,7 +86,8 @@ class FineCalibrationReport(_Named):
     cad : list of (str, str)
         (channel, why) written with the recording's own geometry and factor 1.
     large : list of (str, float)
-        (channel, factor nominal / calibrated gain) outside 0.5 to 2, written as allowed.
+        (channel, factor nominal / calibrated gain, dimensionless) outside 0.5 to 2, written as
+        allowed.
     renamed : list of (str, str)
         (ours, the recording's) names matched by the OPM suffix conventions.
     unmatched : list of str
@@ -124,12 +125,16 @@ class Track(_Named):
     sd_pos : ndarray, shape (n_windows, n_channels)
         Position sd (m, RMS per axis).
     rel_residual, misfit, noise_ratio : ndarray, shape (n_windows, n_channels)
-        Relative residual, misfit statistic and window noise over its running baseline.
+        Relative residual ``|y - y_hat| / |y|``, misfit (the window's chi-square over its
+        prediction: about 1 for a good fit) and window noise over its running baseline (about 1
+        in a steady recording); all dimensionless, NaN where not made.
     status, reason : list of list of str
         Per window and channel, as track.tsv's columns.
     head : ndarray, shape (n_windows, 7) | None
-        With ``rigid``: translation (m), rotation vector (rad) and RMS residual (m); NaN where fewer
-        than three sensors were updated.
+        With ``rigid``, the rigid motion p -> R p + t of the array, as head.tsv's columns but in m
+        and rad: the displacement of the array's centroid c0, R c0 + t - c0 (m; not t), the
+        rotation vector of R (axis x angle, rad) and the RMS distance of the sensors from the rigid
+        fit (m); NaN where fewer than three sensors were updated.
     ok, updates : int
         Channel updates ``ok``, and in all.
     warnings : list of str
@@ -175,26 +180,28 @@ class Design(_Named):
     sd_angle : ndarray
         Of the axis (rad).
     sd_gain : ndarray
-        Of the gain (relative).
+        Of the gain (relative: 0.01 is 1 %).
     condition : ndarray
-        Condition number of each channel's problem.
+        Condition number of each channel's linearised problem (dimensionless; parameters in the
+        solver's units: position in reference radii, gains relative).
     rank, params : ndarray of int
-        Rank of its information matrix and its parameters.
+        Rank of its linearised system and its number of parameters (3 + 3 per channel).
     status : list of str
         ``ok`` or ``unidentifiable``.
     note : list of (str | None)
         Why.
     currents : ndarray
         Current (A) of each single coil at the peak field.
-    designed : object
-        The designed excitations used, or None.
+    designed : int
+        How many designed excitations were added to the single coils.
     peak_points : str
         ``"given"``, ``"sphere"`` or ``"channels"``.
     worst : tuple
-        The worst ``ok`` sd_pos (m), sd_angle (rad), sd_gain.
+        The worst ``ok`` sd_pos (m), sd_angle (rad), sd_gain (relative).
     ranking : dict | None
         With ``suggest`` or ``candidates``: ``candidates`` (best first), ``worst_sd_pos`` (m),
-        ``worst_sd_angle`` (rad), ``worst_sd_gain`` and ``unidentifiable``.
+        ``worst_sd_angle`` (rad), ``worst_sd_gain`` (relative), each with that candidate added, and
+        ``unidentifiable`` (how many channels it leaves unidentifiable).
     """
 
     channels: list
@@ -231,17 +238,19 @@ class MappingDesign(_Named):
     placements : list of str
         Their names.
     positions : ndarray, shape (count, 3)
-        Each placement's centre (m).
+        Each placement's centre: the mean position of its readings (m).
     readings : list of int
         Readings per placement.
     d_ratio, a_ratio : ndarray
-        (det M_k / det M_all)^(1/n) and tr M_k^-1 / tr M_all^-1 after each step.
+        (det M_k / det M_all)^(1/n) (0 while singular) and tr M_k^-1 / tr M_all^-1 (``inf`` while
+        singular) after each step; dimensionless.
     coefficients : int
-        Coefficients per coil.
+        Coefficients per coil, n = lmax (lmax + 2).
     origin : ndarray, shape (3,)
         Expansion origin (m).
     radius : float
-        Radius of the candidate volume (m).
+        The largest distance of a candidate reading from the origin (m), by which the information
+        is scaled.
     candidates : int
         How many candidate placements.
     """
@@ -274,17 +283,19 @@ class GeometryFit(_Named):
     readings : list of int
         Readings used per coil.
     shift, sd_shift : ndarray
-        Centre correction and its sd (m).
+        Length of the coil's translation and its sd (m, the sd RMS over axes); NaN sd where not
+        refined.
     tilt, sd_tilt : ndarray
-        Normal correction and its sd (rad).
+        Rotation angle of the coil and its sd (rad).
     moment_change : ndarray
-        Relative change of turns x area.
+        Relative change of turns x area (0.01 is 1 %).
     nrmse_before, nrmse_after : ndarray
-        Normalised RMS error of the coil's model against the mapping.
+        Normalised RMS error of the coil's model against the mapping (relative).
     model_error : ndarray
-        Relative error of the model.
+        Relative RMS error of the coil's field model as refined (``model_error`` of geometry.json,
+        0.01 is 1 %).
     condition : ndarray
-        Condition number of each coil's fit.
+        Condition number of each coil's fit (dimensionless).
     refined, poor : int
         Counts.
     geometry : str
@@ -323,11 +334,15 @@ class SelfCalibrationReport(_Named):
     Attributes
     ----------
     iterations : int
+        Levenberg-Marquardt iterations.
     converged : bool
+        Whether the cost stopped decreasing within the tolerance.
     references, fitted, unknowns : int
         Reference channels, channels fitted, and the unknowns of the joint fit.
     residual_sd : float
-        The residual's sd (the responses' unit, V/A).
+        The sd of the weighted residuals, sqrt(rho' rho / (n - p)): dimensionless, in units of the
+        responses' sd when they are known (about 1 for a fit at the noise), else relative to each
+        channel's RMS response of its kind.
     references_consistent : bool | None
         Whether each reference freed in turn landed within its given geometry; None where not checked.
     """
