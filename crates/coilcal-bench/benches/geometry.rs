@@ -22,11 +22,12 @@ use coilcal::calibrate::{
 };
 use coilcal::field::CoilField;
 use coilcal::geometry::refine::{self, RefineParams};
-use coilcal::geometry::{Coil, Element, GeometricModel, Region};
+use coilcal::geometry::{Element, GeometricModel};
 use coilcal::io;
 use coilcal::types::{ChannelInfo, Responses};
 use coilcal::Vec3;
 use coilcal_sim::halo::{HaloConfig, HaloLab};
+use coilcal_sim::jig::{self, random_perpendicular};
 use coilcal_sim::lab;
 use criterion::{criterion_group, criterion_main, Criterion};
 use rand::Rng;
@@ -86,63 +87,22 @@ fn bench_geometry(c: &mut Criterion) {
 /// The jig's 37 coils: point dipoles (`loops: None`), or each coil as `layers` × `turns` coaxial
 /// loops of radius `a` (m), `pitch` (m) apart along the axis, with the dipole's moment in all.
 fn jig(loops: Option<(usize, usize, f64, f64)>) -> GeometricModel {
-    let moment = 2.06e-4;
-    let mut coils = Vec::new();
-    for (ring, (count, polar)) in [(1, 0.0f64), (6, 25.0), (12, 50.0), (18, 75.0)]
-        .iter()
-        .enumerate()
-    {
-        for k in 0..*count {
-            let (t, p) = (
-                polar.to_radians(),
-                std::f64::consts::TAU * k as f64 / *count as f64,
-            );
-            let dir = Vec3::new(t.sin() * p.cos(), t.sin() * p.sin(), t.cos());
-            let along = if (ring + k) % 2 == 0 {
-                Vec3::new(-p.sin(), p.cos(), 0.0)
-            } else {
-                Vec3::new(t.cos() * p.cos(), t.cos() * p.sin(), -t.sin())
-            };
-            let position = dir * 0.066;
-            let elements = match loops {
-                None => vec![Element::Dipole {
-                    position,
-                    moment: along * moment,
-                }],
-                Some((layers, turns, a, pitch)) => {
-                    let n = (layers * turns) as f64;
-                    (0..layers * turns)
-                        .map(|j| Element::Loop {
-                            centre: position
-                                + along
-                                    * (pitch * (j % turns) as f64
-                                        - 0.5 * pitch * (turns - 1) as f64),
-                            normal: along,
-                            radius: a * (1.0 + 0.1 * (j / turns) as f64),
-                            turns: moment / (n * std::f64::consts::PI * a * a),
-                        })
-                        .collect()
-                }
-            };
-            let name = format!("c{:02}", coils.len() + 1);
-            coils.push(Coil::new(&name, elements).expect("valid coil"));
-        }
-    }
-    let region = Region {
-        centre: Vec3::zeros(),
-        radius: 0.11,
+    let Some((layers, turns, a, pitch)) = loops else {
+        return jig::dipoles();
     };
-    GeometricModel::new(coils, Some(region)).expect("valid jig")
-}
-
-/// A unit vector perpendicular to the unit `n`, at random.
-fn random_perpendicular(n: &Vec3, rng: &mut impl Rng) -> Vec3 {
-    let v = Vec3::new(
-        rng.sample(StandardNormal),
-        rng.sample(StandardNormal),
-        rng.sample(StandardNormal),
-    );
-    (v - n * n.dot(&v)).normalize()
+    jig::coils(|position, along, moment| {
+        let n = (layers * turns) as f64;
+        (0..layers * turns)
+            .map(|j| Element::Loop {
+                centre: position
+                    + along * (pitch * (j % turns) as f64 - 0.5 * pitch * (turns - 1) as f64),
+                normal: along,
+                radius: a * (1.0 + 0.1 * (j / turns) as f64),
+                turns: moment / (n * std::f64::consts::PI * a * a),
+            })
+            .collect()
+    })
+    .expect("valid jig")
 }
 
 /// The jig's 16 radial single-axis OPMs: each sensor's nominal pose on its layout (a golden-angle
@@ -151,12 +111,9 @@ fn random_perpendicular(n: &Vec3, rng: &mut impl Rng) -> Vec3 {
 fn jig_channels(model: &GeometricModel, seed: u64) -> (Vec<Excitation>, Vec<Channel>) {
     let mut rng = lab::rng(seed);
     let exc = Excitation::single_coils(model);
-    let golden = std::f64::consts::PI * (3.0 - 5f64.sqrt());
-    let channels = (0..16)
+    let channels = (0..jig::SENSORS)
         .map(|s| {
-            let z = 1.0 - 0.85 * (s as f64 + 0.5) / 16.0;
-            let (rho, phi) = ((1.0 - z * z).sqrt(), golden * s as f64);
-            let dir = Vec3::new(rho * phi.cos(), rho * phi.sin(), z);
+            let dir = jig::sensor_direction(s);
             let nominal = dir * rng.random_range(0.087..0.096);
             let shift = random_perpendicular(&dir, &mut rng) * rng.random_range(2e-3..5e-3);
             let turn =

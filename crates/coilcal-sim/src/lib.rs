@@ -22,6 +22,7 @@
 
 pub mod acceptance;
 pub mod halo;
+pub mod jig;
 pub mod lab;
 pub mod paper;
 pub mod recording;

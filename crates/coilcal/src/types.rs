@@ -65,6 +65,25 @@ pub struct Responses {
     pub sd: Option<Vec<Vec<Option<f64>>>>,
 }
 
+impl Responses {
+    /// A table with every value given (`values[channel][excitation]`) and no standard errors.
+    pub fn complete(
+        channels: Vec<String>,
+        excitations: Vec<String>,
+        values: Vec<Vec<f64>>,
+    ) -> Self {
+        Responses {
+            channels,
+            excitations,
+            values: values
+                .into_iter()
+                .map(|row| row.into_iter().map(Some).collect())
+                .collect(),
+            sd: None,
+        }
+    }
+}
+
 /// One row of `channels.tsv`.
 #[derive(Debug, Clone, PartialEq)]
 pub struct ChannelInfo {

@@ -13,6 +13,7 @@ use coilcal::io;
 use coilcal::model::{self, FitParams};
 use coilcal::{Vec3, MU0};
 use coilcal_sim::halo::{HaloConfig, HaloLab};
+use coilcal_sim::jig::{self, random_perpendicular};
 use coilcal_sim::lab::{self, CoilSet};
 
 /// A conformance table of `../shared/conformance/`, copied with its provenance header into `tests/data/`
@@ -606,7 +607,7 @@ fn shield_images_satisfy_the_wall_condition_and_their_pose_jacobians() {
 // ---- Issue 21: a geometric model's calibration is judged as a VSH one is ----
 
 use coilcal::calibrate::{Channel, ChannelResult, Nominal, Response};
-use coilcal::geometry::{Plane, Region, Shield};
+use coilcal::geometry::{Plane, Shield};
 use rand::Rng;
 use rand_distr::StandardNormal;
 
@@ -782,55 +783,18 @@ fn the_drawn_halo_geometry_gives_no_ok_channel_far_off() {
 /// meridian) of 2.06·10⁻⁴ A·m² per A; as point dipoles, or with `loop_radius` as the finite loops
 /// of that moment, the coil's axis along it. The region is the ball of 110 mm about the centre.
 fn jig(loop_radius: Option<f64>) -> GeometricModel {
-    let moment = 2.06e-4;
-    let mut coils = Vec::new();
-    for (ring, (count, polar)) in [(1, 0.0f64), (6, 25.0), (12, 50.0), (18, 75.0)]
-        .iter()
-        .enumerate()
-    {
-        for k in 0..*count {
-            let (t, p) = (
-                polar.to_radians(),
-                std::f64::consts::TAU * k as f64 / *count as f64,
-            );
-            let dir = Vec3::new(t.sin() * p.cos(), t.sin() * p.sin(), t.cos());
-            let along = if (ring + k) % 2 == 0 {
-                Vec3::new(-p.sin(), p.cos(), 0.0)
-            } else {
-                Vec3::new(t.cos() * p.cos(), t.cos() * p.sin(), -t.sin())
-            };
-            let position = dir * 0.066;
-            let element = match loop_radius {
-                None => Element::Dipole {
-                    position,
-                    moment: along * moment,
-                },
-                Some(a) => Element::Loop {
-                    centre: position,
-                    normal: along,
-                    radius: a,
-                    turns: moment / (std::f64::consts::PI * a * a),
-                },
-            };
-            let name = format!("c{:02}", coils.len() + 1);
-            coils.push(Coil::new(&name, vec![element]).unwrap());
-        }
+    match loop_radius {
+        None => jig::dipoles(),
+        Some(a) => jig::coils(|centre, normal, moment| {
+            vec![Element::Loop {
+                centre,
+                normal,
+                radius: a,
+                turns: moment / (std::f64::consts::PI * a * a),
+            }]
+        })
+        .unwrap(),
     }
-    let region = Region {
-        centre: Vec3::zeros(),
-        radius: 0.11,
-    };
-    GeometricModel::new(coils, Some(region)).unwrap()
-}
-
-/// A unit vector perpendicular to the unit `n`, at random.
-fn random_perpendicular(n: &Vec3, rng: &mut impl Rng) -> Vec3 {
-    let v = Vec3::new(
-        rng.sample(StandardNormal),
-        rng.sample(StandardNormal),
-        rng.sample(StandardNormal),
-    );
-    (v - n * n.dot(&v)).normalize()
 }
 
 /// The jig's 16 single-axis (radial) OPMs 21–30 mm above the coils (87–96 mm from the centre), each
@@ -840,11 +804,8 @@ fn jig_sensors(offset: f64, tilt: f64, seed: u64) -> (Vec<lab::TrueChannel>, Vec
     let mut rng = lab::rng(seed);
     let mut truth = Vec::new();
     let mut nominal = Vec::new();
-    let golden = std::f64::consts::PI * (3.0 - 5f64.sqrt());
-    for s in 0..16 {
-        let z = 1.0 - 0.85 * (s as f64 + 0.5) / 16.0;
-        let (rho, phi) = ((1.0 - z * z).sqrt(), golden * s as f64);
-        let dir = Vec3::new(rho * phi.cos(), rho * phi.sin(), z);
+    for s in 0..jig::SENSORS {
+        let dir = jig::sensor_direction(s);
         let radius = rng.random_range(0.087..0.096);
         let shift = random_perpendicular(&dir, &mut rng) * rng.random_range(2e-3..5e-3);
         let turn = random_perpendicular(&dir, &mut rng) * rng.random_range(2f64..5.0).to_radians();

@@ -28,15 +28,7 @@ fn phantom_lab() -> (PaperLab, Vec<Sensor>, Responses) {
         })
         .collect();
     let (channels, sources, values) = lab.phantom();
-    let phantom = Responses {
-        channels,
-        excitations: sources,
-        values: values
-            .into_iter()
-            .map(|row| row.into_iter().map(Some).collect())
-            .collect(),
-        sd: None,
-    };
+    let phantom = Responses::complete(channels, sources, values);
     (lab, sensors, phantom)
 }
 

@@ -83,15 +83,7 @@ pub fn demo_halo(seed: Option<u64>, output: &Path) -> Result<()> {
 /// The phantom's data as the localize job takes them: one row per channel, one column per source.
 fn phantom_responses(lab: &HaloLab) -> Responses {
     let (channels, sources, values) = lab.phantom_values();
-    Responses {
-        channels,
-        excitations: sources,
-        values: values
-            .into_iter()
-            .map(|row| row.into_iter().map(Some).collect())
-            .collect(),
-        sd: None,
-    }
+    Responses::complete(channels, sources, values)
 }
 
 /// What one coil geometry gives: the calibration's rows, its errors, the phantom's dipoles, and the

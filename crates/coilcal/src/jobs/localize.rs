@@ -609,8 +609,7 @@ fn source_warning(source: &SourceResult, side: Side) -> Option<Warning> {
 ///     .map(|c| Sensor { name: c.name.clone(), channel: SensorChannel::new(c.position, c.axis, c.gain) })
 ///     .collect();
 /// let (channels, sources, values) = lab.phantom();
-/// let values = values.into_iter().map(|row| row.into_iter().map(Some).collect()).collect();
-/// let phantom = Responses { channels, excitations: sources, values, sd: None };
+/// let phantom = Responses::complete(channels, sources, values);
 /// let out = run(&Input { sensors: &sensors, phantom: &phantom }, &Options::default())?;
 /// for (source, truth) in out.sources.iter().zip(&lab.phantom) {
 ///     let fit = source.result.as_ref().expect("localized");
