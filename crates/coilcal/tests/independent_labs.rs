@@ -40,3 +40,94 @@ fn refined_models_sd_match_errors_on_independent_labs() {
     }
     assert!(failures.is_empty(), "{}", failures.join("\n"));
 }
+
+/// Plain (unrefined) models on the easy and hard labs (0.3 mm / 0.3° and 1 mm / 1° placement
+/// errors), the models' error dominating: the model error's point share, read off the mapping's
+/// held-out split ([`coilcal::model::fit_estimating_point_share`]), makes the sd neither
+/// conservative nor optimistic. (With `model::fit`'s constant share τ = 0.1 and C scaled to the
+/// held-out mean square, error / sd is 0.74–0.83 over these labs.)
+#[test]
+fn estimated_point_share_sd_match_errors_on_independent_labs() {
+    let mut failures = Vec::new();
+    for (placement, pname) in [(0.3e-3, "easy"), (1e-3, "hard")] {
+        for array in [Array::Fluxgate, Array::Opm] {
+            let mut t = [Tally::default(); 2];
+            for seed in 1..=8 {
+                let case = Case {
+                    seed,
+                    array,
+                    placement: (placement, (placement * 1e3).to_radians()),
+                    noise: 1e-5,
+                };
+                let m = lab::measure_estimated(&case);
+                t[0].merge(&m[0]);
+                t[1].merge(&m[1]);
+            }
+            for (k, known) in t.iter().zip(["known noise", "noise unknown"]) {
+                let [pos, ang, _] = k.ratios();
+                eprintln!("{pname} {array:?}, {known}: error/sd position {pos:.2}, angle {ang:.2}");
+                for (what, r) in [("position", pos), ("angle", ang)] {
+                    if !(0.85..=1.3).contains(&r) || k.not_ok > 0 {
+                        failures.push(format!(
+                            "{pname} {array:?}, {known}: {what} {r:.2}, {} not ok",
+                            k.not_ok
+                        ));
+                    }
+                }
+            }
+        }
+    }
+    assert!(failures.is_empty(), "{}", failures.join("\n"));
+}
+
+/// The model error a plain model with the estimated point share states
+/// ([`coilcal::model::fit_estimating_point_share`]) against its actual error at
+/// the sensors, B_c(r) − B̂_c(r) from the simulator's coils: the RMS over coils, sensors and field
+/// components against the stated E|δB|²/3 = C_cc tr(τ I₃ + W G Wᵀ)/3, pooled over labs. The point
+/// share it finds is small (under 0.09): the mapping's placement errors, not the truncation, make
+/// most of its error. (`model::fit`, τ = 0.1 and C scaled to the held-out mean square, states
+/// 1.15–1.6 times the actual error per lab.)
+#[test]
+fn stated_model_error_matches_the_actual_one_at_the_sensors() {
+    use coilcal::model::{self, FitParams};
+    use coilcal::Vec3;
+    let mut failures = Vec::new();
+    for (placement, pname) in [(0.3e-3, "easy"), (1e-3, "hard")] {
+        for array in [Array::Fluxgate, Array::Opm] {
+            let (mut actual, mut stated, mut tau) = (0.0, 0.0, 0.0f64);
+            for seed in 1..=6 {
+                let l = lab::lab(&Case {
+                    seed,
+                    array,
+                    placement: (placement, (placement * 1e3).to_radians()),
+                    noise: 1e-5,
+                });
+                let fit = FitParams {
+                    lmax: 5,
+                    origin: None,
+                };
+                let (m, _) = model::fit_estimating_point_share(&l.mapping, &fit).unwrap();
+                let err = m.error.as_ref().unwrap();
+                tau = tau.max(err.point_share);
+                let mut sensors: Vec<Vec3> = l.truth.iter().map(|t| t.position).collect();
+                sensors.dedup();
+                let mut w = vec![Vec3::zeros(); m.basis().len()];
+                for r in &sensors {
+                    m.basis().fields(&(r - m.origin), &mut w);
+                    let gamma = err.spatial_factor(&w);
+                    for c in 0..m.coils.len() {
+                        let fitted = m.field(m.coefficients.column(c).as_slice(), r);
+                        actual += (l.coils.field(c, r) - fitted).norm_squared() / 3.0;
+                        stated += err.covariance[(c, c)] * gamma.trace() / 3.0;
+                    }
+                }
+            }
+            let ratio = (actual / stated).sqrt();
+            eprintln!("{pname} {array:?}: actual / stated model error {ratio:.2}, τ ≤ {tau:.3}");
+            if !(0.85..=1.2).contains(&ratio) {
+                failures.push(format!("{pname} {array:?}: ratio {ratio:.2}, τ {tau:.3}"));
+            }
+        }
+    }
+    assert!(failures.is_empty(), "{}", failures.join("\n"));
+}

@@ -374,16 +374,30 @@ pub fn run(
 pub fn measure(case: &Case, refined: bool) -> [Tally; 2] {
     let l = lab(case);
     let (model, frame) = models(&l, refined);
+    measure_with(case, &l, &model, frame)
+}
+
+/// [`measure`] for a plain model whose point share is read off the mapping
+/// ([`model::fit_estimating_point_share`]).
+pub fn measure_estimated(case: &Case) -> [Tally; 2] {
+    let l = lab(case);
+    let fit = FitParams {
+        lmax: 5,
+        origin: None,
+    };
+    let (model, _) = model::fit_estimating_point_share(&l.mapping, &fit).unwrap();
+    measure_with(case, &l, &model, None)
+}
+
+/// Tallies of lab `l` calibrated with `model` (and `frame`, [`run`]), known and unknown noise.
+pub fn measure_with(case: &Case, l: &Lab, model: &Model, frame: Option<Frame>) -> [Tally; 2] {
     let peak = 10e-9;
-    let exc = design(&model, &l.mapping.positions, peak);
-    let r = responses(&l, &exc, peak, case.noise, case.seed + 77);
+    let exc = design(model, &l.mapping.positions, peak);
+    let r = responses(l, &exc, peak, case.noise, case.seed + 77);
     let mut t = [Tally::default(); 2];
-    t[0].add(&run(&model, frame, &r, &exc, &l, case.seed), &l.truth);
+    t[0].add(&run(model, frame, &r, &exc, l, case.seed), &l.truth);
     let mut stripped = r;
     stripped.sd = None;
-    t[1].add(
-        &run(&model, frame, &stripped, &exc, &l, case.seed),
-        &l.truth,
-    );
+    t[1].add(&run(model, frame, &stripped, &exc, l, case.seed), &l.truth);
     t
 }

@@ -52,8 +52,11 @@ pub struct Model {
     basis: Basis,
 }
 
-/// τ of [`ModelError`]: the share of a held-out mapping reading's error that is the model's own error
-/// at a point (its truncation), beyond the error of its coefficients.
+/// τ of [`ModelError`] as [`fit`] (and so `fit-model`) sets it: the share of a held-out mapping
+/// reading's error taken as the model's own error at a point, beyond the error of its coefficients.
+/// Tuned on coilcal's own simulated labs (`tests/uncertainty.rs`); [`fit_estimating_point_share`]
+/// reads τ off the mapping instead. Geometric models refined by `fit-geometry` use it too (one
+/// coil's pose fit has no held-out error to split).
 pub const POINT_ERROR_SHARE: f64 = 0.1;
 
 /// The models' own errors, as their mapping shows them: the model-error term of a calibration's
@@ -67,20 +70,33 @@ pub const POINT_ERROR_SHARE: f64 = 0.1;
 /// W(r) the 3 × K matrix of basis fields at r. The second term is the error of the fitted
 /// coefficients, Cov(β_c, β_c') = C_cc' G with G = (SᵀS)⁻¹: largest where the mapping is sparse (its
 /// edge), and smooth in r, so that much of it moves the fitted position and gain rather than showing
-/// in the residual. The first is the model's error at a point beyond that, its truncation at lmax:
-/// a share τ ([`POINT_ERROR_SHARE`]) of the error that a held-out reading shows. The rest of a
-/// held-out reading's error belongs to the reading (the reference sensor's placement error and noise),
-/// not to the model. τ is the one constant of the estimator not read off the data: on simulated labs
-/// whose truth is known (placement-error-dominated and truncation-dominated, `tests/uncertainty.rs`),
-/// τ = 0.1 puts the actual position and angle errors at 0.6–1.8 times the reported ones, with and
-/// without known noise, where τ = 0 or τ = 1 misses by up to 3 times.
+/// in the residual. The first is the model's error at a point beyond that (its truncation at lmax,
+/// and what the coefficients alias of it).
 ///
 /// C is the covariance of the per-reading residuals between coils, RᵀR / (M − K) for the residual
-/// matrix R (readings × coils) of the fit to all M readings, rescaled per coil so that its diagonal is
-/// the mean-square residual of readings *held out* by placement (k-fold cross-validation): a placement
-/// error that the fit absorbs in-sample shows in full when its placement is held out. Coils share the
-/// reference sensor's placement errors, so their residuals correlate, and so do the errors of
-/// excitations that combine them.
+/// matrix R (readings × coils) of the fit to all M readings, rescaled per coil (its correlations
+/// kept: coils share the reference sensor's placement errors, so their residuals correlate, and so
+/// do the errors of excitations that combine them). Two rules set its diagonal and τ:
+///
+/// - [`fit`]: the diagonal is the mean-square error of readings *held out* by placement (k-fold
+///   cross-validation), and τ = [`POINT_ERROR_SHARE`], a constant. On simulated labs not used to
+///   tune it (`examples/independent_labs`: random coil sets, probes and arrays, placement errors
+///   0.3–1 mm) this states 1.15–1.6 times the models' actual error at the sensors, and the
+///   calibrations' position and angle errors are 0.72–0.86 times their sd.
+/// - [`fit_estimating_point_share`]: the split of the held-out error into the readings' own error
+///   and the model's. With readings whose own errors (noise, placement error) are independent, of
+///   variance σ²_c, the in-sample residual gives σ̂²_c = RSS_c / (M − K), and a held-out reading k has
+///   a prediction error of variance σ²_c (1 + h_k), h_k = s_k G_f s_kᵀ its leverage under its
+///   fold's fit (G_f that fit's (SᵀS)⁻¹). What the held-out readings show beyond that is the
+///   model's own error at a point, ε²_c = max(0, e_c − σ̂²_c (1 + h̄)), e_c the held-out mean square
+///   and h̄ the mean of h_k. The diagonal is σ̂²_c + ε²_c, and τ = Σ_c ε²_c / Σ_c C_cc (one share for
+///   all coils): about 0 where the readings' errors explain the held-out error, near 1 where a
+///   truncation that the fit absorbs in-sample shows held out. On the same labs it states
+///   0.96–1.03 times the actual error at the sensors, and the calibrations' errors are 0.91–1.06
+///   times their sd. It is not yet the default: on the paper lab's OPMs (`tests/uncertainty.rs`,
+///   `tests/refine.rs`) the smaller allowance turns fits `poor-fit` whose residual is ~10 times what
+///   the noise and the models' error explain (a simulated sensor effect that neither holds), which
+///   the constant share left `ok`.
 #[derive(Clone, Debug, PartialEq)]
 pub struct ModelError {
     /// C, coils × coils ((T/A)² per field component).
@@ -90,7 +106,8 @@ pub struct ModelError {
     /// Per coil, the nRMSE of readings held out by placement (cross-validated), when it could be
     /// computed.
     pub cv_nrmse: Vec<f64>,
-    /// τ ([`POINT_ERROR_SHARE`] for models this version fits).
+    /// τ, the model's share of C at a point ([`POINT_ERROR_SHARE`] from [`fit`], estimated by
+    /// [`fit_estimating_point_share`]).
     pub point_share: f64,
 }
 
@@ -370,8 +387,28 @@ fn rhs_for(mapping: &Mapping, rows: &[usize]) -> DMatrix<f64> {
 }
 
 /// Fits every coil of `mapping` (Eq. 4), and estimates the models' own errors ([`ModelError`]) from
-/// the residuals and a 10-fold cross-validation over placements.
+/// the residuals and a 10-fold cross-validation over placements, with the constant point share
+/// [`POINT_ERROR_SHARE`] and C's diagonal the held-out mean square (what `fit-model` writes).
+/// [`fit_estimating_point_share`] reads the point share off the mapping instead.
 pub fn fit(mapping: &Mapping, params: &FitParams) -> Result<(Model, FitReport), Error> {
+    fit_with_share(mapping, params, false)
+}
+
+/// [`fit`], with the point share τ and C estimated from the split of the mapping's held-out error
+/// into the readings' own error and the model's ([`ModelError`]) instead of the constant
+/// [`POINT_ERROR_SHARE`].
+pub fn fit_estimating_point_share(
+    mapping: &Mapping,
+    params: &FitParams,
+) -> Result<(Model, FitReport), Error> {
+    fit_with_share(mapping, params, true)
+}
+
+fn fit_with_share(
+    mapping: &Mapping,
+    params: &FitParams,
+    estimate: bool,
+) -> Result<(Model, FitReport), Error> {
     let (mut model, mut report, gram_inverse) = fit_core(mapping, params)?;
     let m = mapping.positions.len();
     let k = model.basis.len();
@@ -381,48 +418,102 @@ pub fn fit(mapping: &Mapping, params: &FitParams) -> Result<(Model, FitReport), 
     // In-sample residual covariance between coils, with the degrees of freedom the fit used.
     let dof = m.saturating_sub(k).max(1) as f64;
     let mut c = r.transpose() * &r / dof;
-    // Held-out (cross-validated) mean-square errors, per coil.
     let held = held_out_errors(mapping, params.lmax, model.origin, 10);
-    let cv_nrmse = held.as_ref().map(|(err, data)| {
-        err.iter()
-            .zip(data)
+    let cv_nrmse = held.as_ref().map(|h| {
+        h.err
+            .iter()
+            .zip(&h.data)
             .map(|(e, d)| (e / d).sqrt())
             .collect::<Vec<f64>>()
     });
-    if let Some((err, _)) = &held {
-        // Rescale C so that its diagonal is the held-out mean square (its correlations kept).
-        let scale: Vec<f64> = (0..nc)
-            .map(|i| {
-                let held_ms = err[i] / m as f64;
-                if c[(i, i)] > 0.0 && held_ms.is_finite() {
-                    (held_ms / c[(i, i)]).max(1.0).sqrt()
-                } else {
-                    1.0
-                }
-            })
-            .collect();
-        for i in 0..nc {
-            for j in 0..nc {
-                c[(i, j)] *= scale[i] * scale[j];
-            }
+    let point_share = match &held {
+        Some(h) if estimate => split_held_out(&mut c, h, m),
+        Some(h) => {
+            scale_to_held_out(&mut c, h, m);
+            POINT_ERROR_SHARE
         }
-        // A coil fitted exactly in-sample (no residual to correlate) keeps its held-out error alone.
-        for i in 0..nc {
-            let held_ms = err[i] / m as f64;
-            if c[(i, i)] <= 0.0 && held_ms.is_finite() {
-                c[(i, i)] = held_ms;
-            }
-        }
-    }
+        None if estimate => 0.0,
+        None => POINT_ERROR_SHARE,
+    };
     report.cv_nrmse = cv_nrmse.clone();
-
     model.error = Some(ModelError {
         covariance: c,
         gram_inverse,
         cv_nrmse: cv_nrmse.unwrap_or_else(|| vec![f64::NAN; nc]),
-        point_share: POINT_ERROR_SHARE,
+        point_share,
     });
     Ok((model, report))
+}
+
+/// Rescales the in-sample covariance `c` per coil so that its diagonal is the held-out mean square
+/// (its correlations kept; never below the in-sample one), as [`fit`] does.
+fn scale_to_held_out(c: &mut DMatrix<f64>, held: &HeldOut, m: usize) {
+    let nc = c.nrows();
+    let held_ms = |i: usize| held.err[i] / m as f64;
+    let scale: Vec<f64> = (0..nc)
+        .map(|i| {
+            if c[(i, i)] > 0.0 && held_ms(i).is_finite() {
+                (held_ms(i) / c[(i, i)]).max(1.0).sqrt()
+            } else {
+                1.0
+            }
+        })
+        .collect();
+    for i in 0..nc {
+        for j in 0..nc {
+            c[(i, j)] *= scale[i] * scale[j];
+        }
+    }
+    // A coil fitted exactly in-sample (no residual to correlate) keeps its held-out error alone.
+    for i in 0..nc {
+        if c[(i, i)] <= 0.0 && held_ms(i).is_finite() {
+            c[(i, i)] = held_ms(i);
+        }
+    }
+}
+
+/// The split of the held-out error into the readings' own error and the model's error at a point
+/// ([`ModelError`], [`fit_estimating_point_share`]): with `c` the in-sample covariance RᵀR/(M − K) (the readings' own error, σ²_c on
+/// its diagonal), coil c's point error is the held-out mean square beyond what errors of that size,
+/// independent between readings, would give, ε²_c = max(0, e_c − σ²_c (1 + h̄)), e_c the held-out
+/// mean square and h̄ the held-out readings' mean leverage under the folds' fits. Rescales `c` (its
+/// correlations kept) so that its diagonal is σ²_c + ε²_c and returns τ = Σ_c ε²_c / Σ_c (σ²_c + ε²_c).
+fn split_held_out(c: &mut DMatrix<f64>, held: &HeldOut, m: usize) -> f64 {
+    let nc = c.nrows();
+    let lift = 1.0 + held.leverage / m as f64;
+    let mut point = vec![0.0; nc];
+    for (i, p) in point.iter_mut().enumerate() {
+        let held_ms = held.err[i] / m as f64;
+        if held_ms.is_finite() {
+            *p = (held_ms - c[(i, i)] * lift).max(0.0);
+        }
+    }
+    let scale: Vec<f64> = (0..nc)
+        .map(|i| {
+            if c[(i, i)] > 0.0 {
+                ((c[(i, i)] + point[i]) / c[(i, i)]).sqrt()
+            } else {
+                1.0
+            }
+        })
+        .collect();
+    for i in 0..nc {
+        for j in 0..nc {
+            c[(i, j)] *= scale[i] * scale[j];
+        }
+    }
+    // A coil fitted exactly in-sample (no residual to correlate) keeps its point error alone.
+    for (i, p) in point.iter().enumerate() {
+        if c[(i, i)] <= 0.0 {
+            c[(i, i)] = *p;
+        }
+    }
+    let total: f64 = (0..nc).map(|i| c[(i, i)]).sum();
+    if total > 0.0 {
+        (point.iter().sum::<f64>() / total).clamp(0.0, 1.0)
+    } else {
+        0.0
+    }
 }
 
 /// The fit of Eq. 4 alone (no error estimate): the model, its report, and G = (SᵀS)⁻¹.
@@ -666,14 +757,21 @@ fn folds_of(mapping: &Mapping, folds: usize) -> Result<(Vec<Vec<usize>>, bool), 
     Ok((fold_of, by_placement))
 }
 
-/// Per coil, the sums of squared held-out errors and of squared data over the k-fold partition
-/// [`folds_of`] at degree `lmax`; `None` when a fold cannot be fitted (too few readings left).
-fn held_out_errors(
-    mapping: &Mapping,
-    lmax: usize,
-    origin: Vec3,
-    folds: usize,
-) -> Option<(Vec<f64>, Vec<f64>)> {
+/// What a k-fold cross-validation's held-out readings give ([`held_out_over`]).
+struct HeldOut {
+    /// Per coil, Σ of squared held-out errors.
+    err: Vec<f64>,
+    /// Per coil, Σ of squared data.
+    data: Vec<f64>,
+    /// Σ over held-out readings of their leverage s_k G_f s_kᵀ under their fold's fit (G_f the
+    /// fold's (SᵀS)⁻¹): a held-out error of variance σ² (1 + s_k G_f s_kᵀ) for readings whose own
+    /// errors are independent, of variance σ².
+    leverage: f64,
+}
+
+/// The held-out readings of the k-fold partition [`folds_of`] at degree `lmax`; `None` when a fold
+/// cannot be fitted (too few readings left).
+fn held_out_errors(mapping: &Mapping, lmax: usize, origin: Vec3, folds: usize) -> Option<HeldOut> {
     let (fold_of, _) = folds_of(mapping, folds).ok()?;
     held_out_over(mapping, lmax, origin, &fold_of)
 }
@@ -683,17 +781,21 @@ fn held_out_over(
     lmax: usize,
     origin: Vec3,
     fold_of: &[Vec<usize>],
-) -> Option<(Vec<f64>, Vec<f64>)> {
+) -> Option<HeldOut> {
     let m = mapping.positions.len();
     let nc = mapping.coils.len();
-    let (mut err, mut data) = (vec![0.0; nc], vec![0.0; nc]);
+    let mut out = HeldOut {
+        err: vec![0.0; nc],
+        data: vec![0.0; nc],
+        leverage: 0.0,
+    };
     let mut held_mask = vec![false; m];
     for held in fold_of {
         held.iter().for_each(|&k| held_mask[k] = true);
         let train: Vec<usize> = (0..m).filter(|&k| !held_mask[k]).collect();
         held.iter().for_each(|&k| held_mask[k] = false);
         let sub = mapping.readings(&train);
-        let (model, _, _) = fit_core(
+        let (model, _, gram) = fit_core(
             &sub,
             &FitParams {
                 lmax,
@@ -703,11 +805,19 @@ fn held_out_over(
         .ok()?;
         let (e, d) = squared_errors(&model, mapping, held);
         for c in 0..nc {
-            err[c] += e[c];
-            data[c] += d[c];
+            out.err[c] += e[c];
+            out.data[c] += d[c];
+        }
+        let mut row = vec![0.0; model.basis.len()];
+        for &k in held {
+            model
+                .basis
+                .projections(&(mapping.positions[k] - origin), &mapping.axes[k], &mut row);
+            let s = DVector::from_column_slice(&row);
+            out.leverage += s.dot(&(&gram * &s));
         }
     }
-    Some((err, data))
+    Some(out)
 }
 
 /// k-fold cross-validation of lmax = 1..=`max_lmax` over placements (over readings when the mapping
@@ -729,7 +839,7 @@ pub fn cross_validate(
         if basis.len() > smallest_train {
             break;
         }
-        let Some((err, data)) = held_out_over(mapping, lmax, origin, &fold_of) else {
+        let Some(HeldOut { err, data, .. }) = held_out_over(mapping, lmax, origin, &fold_of) else {
             break;
         };
         let (model, _, _) = fit_core(
