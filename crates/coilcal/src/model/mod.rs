@@ -90,13 +90,14 @@ pub const POINT_ERROR_SHARE: f64 = 0.1;
 ///   fold's fit (G_f that fit's (SᵀS)⁻¹). What the held-out readings show beyond that is the
 ///   model's own error at a point, ε²_c = max(0, e_c − σ̂²_c (1 + h̄)), e_c the held-out mean square
 ///   and h̄ the mean of h_k. The diagonal is σ̂²_c + ε²_c, and τ = Σ_c ε²_c / Σ_c C_cc (one share for
-///   all coils): about 0 where the readings' errors explain the held-out error, near 1 where a
-///   truncation that the fit absorbs in-sample shows held out. On the same labs it states
-///   0.96–1.03 times the actual error at the sensors, and the calibrations' errors are 0.91–1.06
+///   all coils): about 0 where the readings' errors explain the held-out error (0–0.09 on the
+///   independent labs, 0–0.03 on the paper lab), larger where a truncation that the fit absorbs in-sample shows
+///   held out (0.27–0.33 on the coil lab of `tests/uncertainty.rs`). On the independent labs it
+///   states 0.96–1.03 times the actual error at the sensors, and the calibrations' errors are 0.91–1.06
 ///   times their sd. It is not yet the default: on the paper lab's OPMs (`tests/uncertainty.rs`,
 ///   `tests/refine.rs`) the smaller allowance turns fits `poor-fit` whose residual is ~10 times what
-///   the noise and the models' error explain (a simulated sensor effect that neither holds), which
-///   the constant share left `ok`.
+///   the noise and the models' error explain (an effect of the simulated lab that neither holds,
+///   not yet identified), which the constant share leaves `ok`.
 #[derive(Clone, Debug, PartialEq)]
 pub struct ModelError {
     /// C, coils × coils ((T/A)² per field component).
