@@ -27,6 +27,15 @@ fn selfcal_err(e: Error) -> PyErr {
             "no single-coil column: without a model the coils are the response columns that are not \
              excitations",
         ),
+        Error::Refused(r @ Refused::SelfCalDegree { carries, .. }) => {
+            PyValueError::new_err(format!(
+                "lmax: {r}{}",
+                match carries {
+                    Some(l) => format!(" (lmax={l}, or model= a mapping model to inform the coefficients)"),
+                    None => String::new(),
+                }
+            ))
+        }
         _ => lib_err(e),
     }
 }

@@ -265,6 +265,17 @@ struct Config {
     ref_effective: bool,
     /// `SC_CHECKS=1`: every reference sensor's line of the reference check.
     checks: bool,
+    /// `SC_LAB=easy|hard`: the mapping's placement errors 0.3 mm / 0.5° (easy) or 1 mm / 1° with
+    /// 3× the OPM and fluxgate noise (hard); the preset's otherwise.
+    lab: Option<String>,
+    /// `SC_REFS=2,3,4,6`: the paper array's numbers of reference cells.
+    refs: Option<Vec<usize>>,
+    /// Not `SC_INFO=0`: the mapping model as information, not only as the start.
+    information: bool,
+    /// `SC_START=cad`: start from the OPMs' CAD geometry, no mapping model.
+    cad: bool,
+    /// `SC_OFF=MM`: the first reference cell given MM millimetres off its true position.
+    off: f64,
 }
 
 /// Reads the run's options from the argument and the environment.
@@ -300,6 +311,18 @@ fn read_config() -> Config {
             .unwrap_or(3),
         ref_effective: is("SC_REF_EFFECTIVE", "1"),
         checks: is("SC_CHECKS", "1"),
+        lab: std::env::var("SC_LAB").ok(),
+        refs: std::env::var("SC_REFS").ok().map(|v| {
+            v.split(',')
+                .map(|x| x.parse().expect("SC_REFS=2,4"))
+                .collect()
+        }),
+        information: std::env::var("SC_INFO").map_or(true, |v| v != "0"),
+        cad: is("SC_START", "cad"),
+        off: std::env::var("SC_OFF")
+            .ok()
+            .and_then(|s| s.parse().ok())
+            .unwrap_or(0.0),
     }
 }
 
@@ -327,6 +350,19 @@ fn lab_config(c: &Config) -> PaperConfig {
     }
     if let Some(f) = c.noise {
         config.opm.noise *= f;
+    }
+    match c.lab.as_deref() {
+        Some("easy") => {
+            config.fluxgate.placement_position_error = 0.3e-3;
+            config.fluxgate.placement_angle_error_deg = 0.5;
+        }
+        Some("hard") => {
+            config.fluxgate.placement_position_error = 1e-3;
+            config.fluxgate.placement_angle_error_deg = 1.0;
+            config.fluxgate.noise *= 3.0;
+            config.opm.noise *= 3.0;
+        }
+        _ => {}
     }
     if c.no_sim_drift {
         config.drive.drift_common = 0.0;
@@ -458,7 +494,11 @@ fn arrays(s: &Setup) -> Vec<Array> {
 
 /// Prints (stdout) array `arr`'s mapping and self-calibration rows per number of references.
 fn run_array(s: &Setup, arr: &Array) {
-    let info = sensor_infos(&arr.truth);
+    let info = if s.c.cad && arr.name.starts_with("paper") {
+        s.lab.opm_cad.clone()
+    } else {
+        sensor_infos(&arr.truth)
+    };
     let a = calibrate::assemble(&s.mapped, &arr.resp, Some(&s.exc), Some(&info)).unwrap();
     let res = calibrate::calibrate(
         &s.mapped,
@@ -466,10 +506,10 @@ fn run_array(s: &Setup, arr: &Array) {
         &a.channels,
         &CalibrateParams::default(),
     );
-    let ref_cells: &[usize] = if arr.truth.len() <= 48 {
-        &[2, 4, 8]
-    } else {
-        &[2, 8]
+    let ref_cells: &[usize] = match &s.c.refs {
+        Some(r) if arr.truth.len() <= 48 => r,
+        _ if arr.truth.len() <= 48 => &[2, 4, 8],
+        _ => &[2, 8],
     };
     for &refs_cells in ref_cells {
         run_refs(s, arr, &a, &res, refs_cells);
@@ -526,15 +566,26 @@ fn run_refs(
     let cells = lab::spread_indices(truth.len() / 2, refs_cells);
     let is_ref = |i: usize| cells.contains(&(i / 2));
     let which: Vec<usize> = (0..truth.len()).filter(|&i| !is_ref(i)).collect();
-    let refs = references(s, arr, is_ref);
+    let mut refs = references(s, arr, is_ref);
+    if s.c.off != 0.0 {
+        // The first reference cell given off its true position (both its channels).
+        for r in refs.iter_mut().flatten().take(2) {
+            r.position += Vec3::new(1.0, 1.0, 0.0).normalize() * s.c.off * 1e-3;
+        }
+    }
     let started = std::time::Instant::now();
     let out = selfcal::self_calibrate(
         &s.mapped.coils,
         &a.excitations,
         &a.channels,
         &refs,
-        SelfStart::Prior(&s.mapped),
+        if s.c.cad {
+            SelfStart::Nominal
+        } else {
+            SelfStart::Prior(&s.mapped)
+        },
         &SelfCalParams {
+            mapping_information: s.c.information,
             lmax: lmax_of(&s.c, truth.len()),
             sessions,
             separate_runs: drift,
@@ -590,6 +641,31 @@ fn print_selfcal(
         .iter()
         .filter(|&&i| out.results[i].status == Status::Ok)
         .count();
+    // `ok` and more than 1 mm, 1° or 1 % off.
+    let far = which
+        .iter()
+        .filter(|&&i| {
+            let (r, t) = (&out.results[i], &truth[i]);
+            r.status == Status::Ok
+                && ((r.position - t.position).norm() > 1e-3
+                    || r.axis().angle(&t.axis) > 1f64.to_radians()
+                    || (r.gain() / t.gain - 1.0).abs() > 0.01)
+        })
+        .count();
+    let statuses: std::collections::BTreeMap<&str, usize> =
+        which.iter().fold(Default::default(), |mut m, &i| {
+            *m.entry(out.results[i].status.as_str()).or_default() += 1;
+            m
+        });
+    println!(
+        "{:<30}|   informed {} coefficients (chi2 {:.0}){}; statuses {statuses:?}; {far} ok beyond 1 mm/1 deg/1 %",
+        "",
+        r.informed,
+        r.prior_chi2,
+        r.prior_unused
+            .as_ref()
+            .map_or(String::new(), |w| format!(" ({w})"))
+    );
     println!(
         "{:<30}|   references {}; {ok} of {} free channels ok",
         "",

@@ -211,6 +211,50 @@ pub enum Refused {
     )]
     NoFreeChannel,
 
+    /// A self-calibration whose degree the responses cannot carry: after the coils' coefficients
+    /// (less those a mapping model informs) too few responses are left for the free channels'
+    /// geometry ([`crate::calibrate::selfcal`], "What the data determine").
+    #[error(
+        "lmax {lmax} asks {coefficients} coefficients of {coils} coils from {responses} independent responses \
+         ({channels} channels, each at most one per coil{}), which leaves {spare} for the {geometry} geometric \
+         unknowns of the free channels (3 per position of {sensors} sensors, 3 per gain of {free} channels): \
+         at least {} are needed, {} per geometric unknown, so that the residual can show a misfit in every \
+         direction of the geometry; {}",
+        if *informed > 0 { format!(", and {informed} coefficients informed by the mapping model") } else { String::new() },
+        crate::num::fmt_num(*redundancy * *geometry as f64),
+        crate::num::fmt_num(*redundancy),
+        match carries {
+            Some(l) => format!("lmax {l} is the highest these channels carry"),
+            None => "no lmax is carried: add channels or references".to_string(),
+        }
+    )]
+    SelfCalDegree {
+        /// The degree asked for.
+        lmax: usize,
+        /// Its coefficients (all coils).
+        coefficients: usize,
+        /// Coils.
+        coils: usize,
+        /// Independent responses (per channel at most one per coil).
+        responses: usize,
+        /// Coefficients a mapping model's covariance informs (counted as responses).
+        informed: usize,
+        /// Channels taking part.
+        channels: usize,
+        /// Responses and informed coefficients beyond the coefficients.
+        spare: usize,
+        /// Geometric unknowns of the free channels.
+        geometry: usize,
+        /// Free sensors (positions).
+        sensors: usize,
+        /// Free channels (gains).
+        free: usize,
+        /// Responses needed beyond the coefficients per geometric unknown.
+        redundancy: f64,
+        /// The highest degree the same channels carry, if any.
+        carries: Option<usize>,
+    },
+
     /// A geometric model none of whose coils could be refined from the mapping.
     #[error("no coil could be refined (see the coils' reasons)")]
     NothingRefined,

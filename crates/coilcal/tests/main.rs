@@ -28,6 +28,7 @@ mod relative_compare;
 mod schema;
 mod selfcal;
 mod selfcal_dac;
+mod selfcal_mapping;
 mod sensor_dynamics;
 mod track;
 mod track_faults;

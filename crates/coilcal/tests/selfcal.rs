@@ -222,10 +222,27 @@ fn refuses_what_the_references_cannot_fix() {
     let p = truth[0].position * 1e3;
     assert!(m.contains("dilation about"), "{m}");
     assert!(m.contains(&format!("{:.1}", p.x)), "{m}");
-    // Too many coefficients for the channels: 12 coils x 48 at lmax 7 = 756, + 360, > 80 x 12.
-    let m = msg(run(&refs_of(&truth, &[0, 1, 2, 3]), 7));
+    // Too many coefficients for the channels: 12 coils x 63 at lmax 7 = 756 of 960 responses,
+    // the rest 204 for 342 geometric unknowns (fewer than 2 each; lmax 4 leaves 672, lmax 3 780).
+    // Refused as asked, before the continuation fits lmax 3.
+    let r = run(&refs_of(&truth, &[0, 1, 2, 3]), 7);
     assert!(
-        m.contains("not enough data") && m.contains("lower lmax to") && !m.contains("--"),
+        matches!(
+            r,
+            Err(Error::Refused(coilcal::Refused::SelfCalDegree {
+                lmax: 7,
+                carries: Some(3),
+                ..
+            }))
+        ),
+        "{:?}",
+        r.as_ref().err()
+    );
+    let m = msg(r);
+    assert!(
+        m.contains("lmax 7 asks 756 coefficients")
+            && m.contains("lmax 3 is the highest")
+            && !m.contains("--"),
         "{m}"
     );
 }

@@ -288,6 +288,19 @@ fn refusal(e: coilcal::Error, args: &Args, sd_path: &Path) -> anyhow::Error {
              channel's axis",
             pairs.join("; ")
         ),
+        r @ Refused::SelfCalDegree { .. } => {
+            let Refused::SelfCalDegree { carries, .. } = &r else {
+                unreachable!("matched")
+            };
+            format!(
+                "--lmax {}: {r}{}",
+                args.lmax,
+                match carries {
+                    Some(l) => format!(" (--lmax {l}, or --model with a mapping model to inform the coefficients)"),
+                    None => String::new(),
+                }
+            )
+        }
         Refused::NoFreeChannel => {
             return anyhow::anyhow!(
                 "no free channel could be calibrated (see the reasons above): only the references have a geometry; \

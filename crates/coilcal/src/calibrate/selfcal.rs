@@ -32,10 +32,37 @@
 //! whose positions all lie on one line and whose axes are all along it leave the rotation about that
 //! line free. A free mode is an error naming it, never an arbitrary answer.
 //!
-//! Beyond the gauge, the data must outnumber the unknowns: K N coefficients plus 3 per free sensor
-//! position and 3 per free channel gain, against at most min(responses, N) independent responses per
-//! channel (designed excitations are combinations of the coils). Too few is refused before fitting,
-//! with the largest lmax that the channels could carry.
+//! Beyond the gauge, the data must carry the degree. Per channel at most min(responses, N)
+//! responses are independent (designed excitations are combinations of the coils); the K N
+//! coefficients take K N of them (less those a mapping model informs, "The mapping as information", each of which
+//! counts as a response), and what is left must hold at least [`MIN_REDUNDANCY`] = 2 per
+//! geometric unknown of the free channels (3 per free sensor position, 3 per free channel gain),
+//! so that the residual's degrees of freedom at least equal the geometry's. Too few is refused
+//! before fitting ([`crate::Refused::SelfCalDegree`]), with the numbers and the highest lmax the
+//! channels carry, rather than fitted at a lower degree than asked: the degree is the coil model's
+//! that the fit returns, and a lab that asks for lmax 5 should learn that its array carries 4, not
+//! receive a model of degree 4 under the name of 5. (On the simulated paper lab, 48 channels and 17
+//! coils: at lmax 5, 595 coefficients from 816 responses leave 221 for 162–198 geometric unknowns,
+//! and the fit ran 1000 iterations without converging; lmax 4 leaves 408, and converges.)
+//!
+//! ## The mapping as information
+//!
+//! A prior model fitted to a mapping ([`SelfStart::Prior`]) that carries its error estimate
+//! ([`crate::model::ModelError`]: the coils' residual covariance C and the mapping's G =
+//! (SᵀS)⁻¹, so Cov(β_c, β_c′) = C_cc′ G) enters the objective as a Gaussian prior on the
+//! coefficients of degree ≤ its own ([`SelfCalParams::mapping_information`]):
+//!
+//! ρᵀρ + (x − x₀)ᵀ P (x − x₀),  P = (C ⊗ G)⁻¹ (at unit radius, x = β R^(l−1)),
+//!
+//! x₀ the model's coefficients: P adds to the coefficient block V of the normal equations, P (x −
+//! x₀) to its gradient, so that the Schur complement, the steps and the covariance (its H⁻¹ now
+//! holding the mapping's information) are as without it. The array sees the coils where the
+//! sensors are, the mapping fixes the fields' scale and their far part, and the estimate is at
+//! least as certain as either alone. The prior's coefficients count as data in the residual's
+//! degrees of freedom. It needs lmax at least the model's: the coefficients of degree ≤ lmax of a
+//! fit of higher degree are not those of the self-calibration's truncated expansion (the omitted
+//! degrees are absorbed differently over the mapped volume and over the array), so below it the
+//! model is a start only, and the report says why ([`SelfCalReport::prior_unused`]).
 //!
 //! ## The fit
 //!
@@ -47,7 +74,8 @@
 //! W_g; each step eliminates the groups (Schur complement S = V − Σ_g W_g U_g⁻¹ W_gᵀ), solves for the
 //! coefficients, then back-substitutes every group. The start is a prior model (each channel calibrated
 //! with it by [`super::calibrate`]) or the nominal geometry of the channels (coefficients linear, then
-//! each channel alone, twice), the references always at their known values.
+//! each channel alone, twice; above lmax [`CONTINUATION_FROM`] a continuation in the degree,
+//! from that degree up, each from the solution below it), the references always at their known values.
 //!
 //! ## Session drift
 //!
@@ -144,7 +172,7 @@ use super::{Nominal, Start, Status};
 use crate::damped;
 use crate::model::Model;
 use crate::vsh;
-use crate::{Error, Vec3};
+use crate::{Error, Refused, Vec3};
 
 /// The known geometry and gain of a reference channel.
 #[derive(Clone, Copy, Debug)]
@@ -216,6 +244,10 @@ pub struct SelfCalParams {
     /// passed: `None` (not checked), or fewer than three reference sensors (it cannot run), leaves
     /// every free channel that passed its fit `unverified`.
     pub reference_check: Option<f64>,
+    /// Whether a prior model ([`SelfStart::Prior`]) that carries its error estimate
+    /// ([`crate::model::ModelError`]) enters the fit as information, a Gaussian prior on the
+    /// coefficients (module doc, "The mapping as information"), not only as its start.
+    pub mapping_information: bool,
 }
 
 /// [`SelfCalParams::current_sd`] with `sd` for every nonzero coil current of every designed (not
@@ -249,6 +281,7 @@ impl Default for SelfCalParams {
             tail_degrees: 3,
             current_sd: Vec::new(),
             reference_check: Some(7.0),
+            mapping_information: true,
         }
     }
 }
@@ -313,6 +346,15 @@ pub struct SelfCalReport {
     /// judged (none could be made, e.g. two reference sensors each fix the gauge and a third is
     /// needed; or none converged within the limit).
     pub references_consistent: Option<bool>,
+    /// Coefficients the mapping model's covariance informed (module doc, "The mapping as
+    /// information"; 0: none).
+    pub informed: usize,
+    /// (x − x₀)ᵀ P (x − x₀) of the informed coefficients at the solution: how far the array moved
+    /// the mapping model's coefficients, against their covariance (of the order of `informed`
+    /// where the two agree; NaN when none were informed).
+    pub prior_chi2: f64,
+    /// Why a mapping model given to start from did not inform the fit (it was a start only).
+    pub prior_unused: Option<String>,
 }
 
 impl SelfCalReport {
@@ -568,6 +610,8 @@ struct Frame<'a> {
     runs: usize,
     /// Whether a run's drift is one scale common to all coils rather than one per coil.
     common: bool,
+    /// The mapping model's coefficients as information ([`Prior`]), when given.
+    prior: Option<&'a Prior>,
 }
 
 impl Frame<'_> {
@@ -649,6 +693,122 @@ impl Frame<'_> {
             .basis()
             .fields(&((r - self.origin) / self.radius), &mut w);
         DVector::from_iterator(self.k(), w.iter().map(|w| g.dot(w)))
+    }
+}
+
+/// A mapping model's coefficients as information (module doc, "The mapping as information"): a
+/// Gaussian prior on the fit's coefficients of degree ≤ the model's, mean the model's coefficients
+/// x₀ and covariance C ⊗ G ([`crate::model::ModelError`]: C the coils' residual covariance, G the
+/// mapping's (SᵀS)⁻¹), both at unit radius (x = β R^(l−1)).
+pub(super) struct Prior {
+    /// x₀, K_p × N (K_p the model's coefficients per coil).
+    x0: DMatrix<f64>,
+    /// P = C⁻¹ ⊗ G⁻¹ at unit radius, (K_p N)², coil-major (row j K_p + a).
+    info: DMatrix<f64>,
+}
+
+/// The pseudo-inverse of a symmetric positive semi-definite matrix (eigenvalues below 1e-12 of
+/// the largest dropped).
+fn spd_pinv(a: &DMatrix<f64>) -> DMatrix<f64> {
+    let eig = a.clone().symmetric_eigen();
+    let top = eig.eigenvalues.amax();
+    let inv = eig
+        .eigenvalues
+        .map(|x| if x > 1e-12 * top { 1.0 / x } else { 0.0 });
+    &eig.eigenvectors * DMatrix::from_diagonal(&inv) * eig.eigenvectors.transpose()
+}
+
+impl Prior {
+    /// The information of `model` for a fit about `origin` with reference radius `radius` at
+    /// `lmax`, or why there is none: the model carries no error estimate, is about another
+    /// origin, or has more degrees than the fit (its coefficients of degree ≤ lmax would be a
+    /// marginal of a different expansion than the fit's truncated one).
+    pub(super) fn new(
+        model: &Model,
+        origin: &Vec3,
+        radius: f64,
+        lmax: usize,
+    ) -> Result<Prior, String> {
+        let Some(err) = &model.error else {
+            return Err(
+                "the mapping model carries no error estimate (model.json's `error`)".into(),
+            );
+        };
+        if (model.origin - origin).norm() != 0.0 {
+            return Err(
+                "the mapping model is about another origin than the self-calibration".into(),
+            );
+        }
+        let kp = model.coefficients.nrows();
+        if kp > vsh::n_coeffs(lmax) {
+            return Err(format!(
+                "the mapping model has lmax {}, above the self-calibration's {lmax}: its coefficients \
+                 of degree <= {lmax} are not the truncated fit's; self-calibrate at lmax {} or more to use them",
+                model.lmax(),
+                model.lmax()
+            ));
+        }
+        let n = model.coils.len();
+        if err.covariance.shape() != (n, n) || err.gram_inverse.shape() != (kp, kp) {
+            return Err(
+                "the mapping model's error estimate does not match its coefficients".into(),
+            );
+        }
+        let scale: Vec<f64> = (0..kp)
+            .map(|a| radius.powi(vsh::degree_order(a).0 as i32 - 1))
+            .collect();
+        let (cinv, ginv) = (spd_pinv(&err.covariance), spd_pinv(&err.gram_inverse));
+        let info = DMatrix::from_fn(kp * n, kp * n, |r, c| {
+            let (j, a, jj, b) = (r / kp, r % kp, c / kp, c % kp);
+            cinv[(j, jj)] * ginv[(a, b)] / (scale[a] * scale[b])
+        });
+        let x0 = DMatrix::from_fn(kp, n, |a, j| model.coefficients[(a, j)] * scale[a]);
+        Ok(Prior { x0, info })
+    }
+
+    /// x − x₀ of the informed coefficients, coil-major.
+    fn deviation(&self, x: &DMatrix<f64>) -> DVector<f64> {
+        let kp = self.x0.nrows();
+        DVector::from_fn(self.info.nrows(), |r, _| {
+            x[(r % kp, r / kp)] - self.x0[(r % kp, r / kp)]
+        })
+    }
+
+    /// (x − x₀)ᵀ P (x − x₀) at the coefficients β (of the frame's degree, `scale` their
+    /// [`Frame::coefficient_scale`]).
+    fn chi2(&self, beta: &DMatrix<f64>, scale: &[f64]) -> f64 {
+        let x = DMatrix::from_fn(beta.nrows(), beta.ncols(), |a, j| beta[(a, j)] * scale[a]);
+        let d = self.deviation(&x);
+        d.dot(&(&self.info * &d))
+    }
+
+    /// Coefficients informed (K_p N).
+    fn informed(&self) -> usize {
+        self.info.nrows()
+    }
+
+    /// Adds the prior's terms to the normal equations (v, b) of the coefficients at unit radius
+    /// `x` (per-coil layout, `k` coefficients per coil): P to v, P (x − x₀) to b; returns its cost
+    /// (x − x₀)ᵀ P (x − x₀).
+    fn add_to(
+        &self,
+        x: &DMatrix<f64>,
+        k: usize,
+        v: &mut DMatrix<f64>,
+        b: &mut DVector<f64>,
+    ) -> f64 {
+        let kp = self.x0.nrows();
+        let m = self.info.nrows();
+        let at = |r: usize| (r / kp) * k + r % kp;
+        let d = self.deviation(x);
+        let pd = &self.info * &d;
+        for r in 0..m {
+            b[at(r)] += pd[r];
+            for c in 0..m {
+                v[(at(r), at(c))] += self.info[(r, c)];
+            }
+        }
+        d.dot(&pd)
     }
 }
 
@@ -867,6 +1027,9 @@ fn normal(
         couplings.push(q);
     }
     let (mut v, mut b) = coefficient_block(&at, &sums);
+    if let Some(p) = frame.prior {
+        cost += p.add_to(&x, k, &mut v, &mut b);
+    }
     if let Some(t) = frame.reduction() {
         let tt = t.transpose();
         v = &tt * v * &t;
@@ -1035,6 +1198,7 @@ fn truncation_term(
         run: frame.run.clone(),
         runs: frame.runs,
         common: frame.common,
+        prior: None,
     };
     let (k, kx, n) = (frame.k(), ext.k(), frame.coils.len());
     let mut beta_ext = DMatrix::zeros(kx, n);
@@ -1425,7 +1589,8 @@ fn check_normal_size(lmax: usize, tail: usize, n_coils: usize) -> Result<(), Err
 /// # Errors
 /// - [`Error::Unidentifiable`] when the references leave a gauge mode free (named), or the channels
 ///   cannot determine the coefficients (the reduced normal matrix is singular);
-/// - [`Error::NotEnoughData`] when the unknowns outnumber the independent responses;
+/// - [`Refused::SelfCalDegree`] when the responses cannot carry lmax (module doc, "What the data
+///   determine");
 /// - [`Error::Inconsistent`] for mismatched inputs (also a [`SelfCalParams::current_sd`] not of one
 ///   row per excitation and one sd per coil), [`Error::InvalidOption`] for a negative sd or a
 ///   [`SelfCalParams::reference_check`] limit that is not above 0;
@@ -1449,20 +1614,110 @@ pub fn self_calibrate(
             "the reference check's limit is {l}: it must be a number of sd above 0"
         )));
     }
-    let mut out = fit_jointly(coils, excitations, channels, references, start, params)?;
-    match params.reference_check {
-        Some(limit) => references::check(
+    // The mapping model, where given, as information as well as the start.
+    let information = match start {
+        SelfStart::Prior(m) if params.mapping_information => Some(m),
+        _ => None,
+    };
+    let mut out = match start {
+        SelfStart::Nominal if params.lmax > CONTINUATION_FROM => {
+            continuation(coils, excitations, channels, references, params)?
+        }
+        _ => fit_jointly(
             coils,
             excitations,
             channels,
             references,
+            start,
+            information,
             params,
+        )?,
+    };
+    match params.reference_check {
+        Some(limit) => references::check(
+            &references::Problem {
+                coils,
+                excitations,
+                channels,
+                references,
+                information,
+                params,
+            },
             limit,
             &mut out,
         ),
         None => references::mark_unverified(&mut out, references, references::Unchecked::Off),
     }
     Ok(out)
+}
+
+/// The degree a fit from the nominal geometry starts at ([`continuation`]): at lmax 3 the paper
+/// lab's 48 channels converge from their CAD geometry (0.44 mm with 6 reference cells, as from the
+/// mapping), at lmax 4 the coefficient solve at the CAD geometry is not even definite.
+pub const CONTINUATION_FROM: usize = 3;
+
+/// A fit from the nominal geometry above [`CONTINUATION_FROM`]: a continuation in the degree.
+/// The channels' CAD geometry is millimetres and degrees off, and a field of high degree fitted
+/// to it bends to meet the wrong positions (its coefficients of high degree are those the few
+/// places of an array determine least, so they take up the geometry's error); so the fit starts
+/// at lmax [`CONTINUATION_FROM`], whose coefficients the array's places determine well, and each
+/// degree up starts from the solution below it ([`SelfStart::Solution`]), the new degree's
+/// coefficients at zero. The intermediate fits count no tail, currents or reference check: only
+/// their estimates are used.
+fn continuation(
+    coils: &[String],
+    excitations: &[Excitation],
+    channels: &[Channel],
+    references: &[Option<Reference>],
+    params: &SelfCalParams,
+) -> Result<SelfCalibration, Error> {
+    let stage = |lmax: usize| SelfCalParams {
+        lmax,
+        tail_degrees: 0,
+        current_sd: Vec::new(),
+        reference_check: None,
+        ..params.clone()
+    };
+    check_degree(coils, channels, references, params)?;
+    let mut out = fit_jointly(
+        coils,
+        excitations,
+        channels,
+        references,
+        SelfStart::Nominal,
+        None,
+        &stage(CONTINUATION_FROM),
+    )?;
+    for lmax in CONTINUATION_FROM + 1..=params.lmax {
+        let p = if lmax == params.lmax {
+            params.clone()
+        } else {
+            stage(lmax)
+        };
+        let start = SelfStart::Solution(&out);
+        out = fit_jointly(coils, excitations, channels, references, start, None, &p)?;
+    }
+    Ok(out)
+}
+
+/// The count of [`count_unknowns`] for a fit from the nominal geometry, before a
+/// [`continuation`] fits any lower degree: a degree the responses cannot carry is refused as
+/// asked, not at a stage below it. (Without sessions: the drifts are counted with the unknowns
+/// only, and the rule does not depend on them.)
+fn check_degree(
+    coils: &[String],
+    channels: &[Channel],
+    references: &[Option<Reference>],
+    params: &SelfCalParams,
+) -> Result<(), Error> {
+    if references.len() != channels.len() {
+        return Ok(());
+    }
+    let mut roster = Roster::new(channels, references);
+    let at = roster.start_from_nominal(channels);
+    roster.free.retain(|&i| at[i].is_some());
+    let members = sensor_groups(channels, &roster.free, params.calibrate.joint);
+    count_unknowns(channels, &roster, &members, 1, coils.len(), 0, params).map(|_| ())
 }
 
 /// What groups channel `c` with others: its sensor in a joint fit, else its own name.
@@ -1483,6 +1738,7 @@ fn fit_jointly(
     channels: &[Channel],
     references: &[Option<Reference>],
     start: SelfStart,
+    information: Option<&Model>,
     params: &SelfCalParams,
 ) -> Result<SelfCalibration, Error> {
     check_inputs(coils, excitations, channels, references, params)?;
@@ -1514,12 +1770,19 @@ fn fit_jointly(
         &members,
         params.separate_runs,
     )?;
+    // The mapping model as information, where it can be (else why not).
+    let prior = information.map(|m| Prior::new(m, &origin, radius, params.lmax));
+    let informed = match &prior {
+        Some(Ok(p)) => p.informed(),
+        _ => 0,
+    };
     let counts = count_unknowns(
         channels,
         &roster,
         &members,
         runs.keys.len(),
         coils.len(),
+        informed,
         params,
     )?;
     let frame = Frame {
@@ -1532,6 +1795,7 @@ fn fit_jointly(
         run: runs.run.clone(),
         runs: runs.keys.len(),
         common: params.common_drift,
+        prior: prior.as_ref().and_then(|p| p.as_ref().ok()),
     };
     let (beta, drift) = start_coefficients(&frame, previous, start_model)?;
     let exc0 = frame.excitations(&frame.model(&beta), &drift);
@@ -1569,6 +1833,7 @@ fn fit_jointly(
         counts,
         known_noise,
         dof,
+        prior_unused: prior.as_ref().and_then(|p| p.as_ref().err().cloned()),
     };
     Ok(joint.finish(fitted, &schur, &components, roster))
 }
@@ -1933,24 +2198,41 @@ struct Counts {
     unknowns: usize,
     /// Independent responses: per channel taking part, at most one per coil.
     data: usize,
-    /// Responses used.
+    /// Responses used, and the coefficients the mapping model informs (each a datum of the
+    /// residual's degrees of freedom).
     observations: usize,
+    /// Coefficients the mapping model's covariance informs ([`Prior`]).
+    informed: usize,
 }
 
-/// The unknowns against the data ([`Counts`]): an error where the unknowns are not fewer, with
-/// the largest lmax that the channels could carry.
+/// Responses beyond the coils' coefficients that a self-calibration needs per geometric unknown of
+/// its free channels ([`count_unknowns`]): 2, so that the residual's degrees of freedom at least
+/// equal the geometry's and a misfit can show in every direction of it. On the simulated paper lab
+/// (48 channels at 24 cells, 17 coils) lmax 4 leaves 408 responses for the 162–198 geometric
+/// unknowns of 18–22 free cells, and converges; lmax 5 leaves 221, and from a mapping model it
+/// ran 1000 iterations without converging, 2.5–4.4 mm off.
+pub const MIN_REDUNDANCY: f64 = 2.0;
+
+/// The unknowns against the data ([`Counts`], module doc "What the data determine"): refused
+/// ([`Refused::SelfCalDegree`]) where the responses beyond the coefficients (those a mapping
+/// model informs counting as responses, `informed`) are fewer than [`MIN_REDUNDANCY`] per
+/// geometric unknown (3 per free position, 3 per free gain), with the highest lmax the channels
+/// carry; an error where the unknowns are not fewer than the data. The drifts of the coil
+/// currents are told by their runs' responses and are counted with the unknowns only.
 fn count_unknowns(
     channels: &[Channel],
     roster: &Roster,
     members: &[Vec<usize>],
     runs: usize,
     n_coils: usize,
+    informed: usize,
     params: &SelfCalParams,
 ) -> Result<Counts, Error> {
     let k = vsh::n_coeffs(params.lmax);
     let (free, refs) = (&roster.free, &roster.refs);
     let drifts = (runs - 1) * if params.common_drift { 1 } else { n_coils };
-    let unknowns = k * n_coils + drifts + 3 * members.len() + 3 * free.len();
+    let geometry = 3 * members.len() + 3 * free.len();
+    let unknowns = k * n_coils + drifts + geometry;
     let data: usize = free
         .iter()
         .chain(refs)
@@ -1961,33 +2243,37 @@ fn count_unknowns(
         .chain(refs)
         .map(|&i| usable(&channels[i]).len())
         .sum();
-    if unknowns >= data {
-        let fits = (1..params.lmax)
-            .rev()
-            .find(|&l| vsh::n_coeffs(l) * n_coils + unknowns - k * n_coils < data);
-        return Err(Error::NotEnoughData(format!(
-            "{unknowns} unknowns ({k} coefficients for each of {n_coils} coils at lmax {}, 3 per position of {} \
-             sensors, 3 per gain of {} channels{}) against {data} independent responses ({} channels, each at \
-             most one per coil); {}",
-            params.lmax,
-            members.len(),
-            free.len(),
-            if drifts > 0 {
-                format!(", {drifts} drifts of the coil currents")
-            } else {
-                String::new()
-            },
-            free.len() + refs.len(),
-            match fits {
-                Some(l) => format!("lower lmax to {l} or less, or add channels"),
-                None => "add channels or references: no lmax fits".to_string(),
-            }
-        )));
+    // Responses (and informed coefficients) beyond the coefficients of degree l.
+    let spare = |l: usize| {
+        (data + informed.min(vsh::n_coeffs(l) * n_coils)) as f64
+            - (vsh::n_coeffs(l) * n_coils) as f64
+    };
+    let carried = |l: usize| {
+        spare(l) >= MIN_REDUNDANCY * geometry as f64 && spare(l) > (drifts + geometry) as f64
+    };
+    if !carried(params.lmax) {
+        return Err(Refused::SelfCalDegree {
+            lmax: params.lmax,
+            coefficients: k * n_coils,
+            coils: n_coils,
+            responses: data,
+            informed: informed.min(k * n_coils),
+            channels: free.len() + refs.len(),
+            spare: spare(params.lmax).max(0.0) as usize,
+            geometry,
+            sensors: members.len(),
+            free: free.len(),
+            redundancy: MIN_REDUNDANCY,
+            carries: (1..params.lmax).rev().find(|&l| carried(l)),
+        }
+        .into());
     }
+    let informed = informed.min(k * n_coils);
     Ok(Counts {
         unknowns,
         data,
-        observations,
+        observations: observations + informed,
+        informed,
     })
 }
 
@@ -2103,9 +2389,8 @@ fn refine_start(
             &mut state.fixed,
         )
         .ok_or_else(|| numerical("non-finite residuals at the start"))?;
-        let (dx, _) = step(&nm, 0.0, true).ok_or_else(|| {
-            numerical("the coefficients cannot be solved at the start geometry (too few channels?)")
-        })?;
+        let (dx, _) =
+            step(&nm, 0.0, true).ok_or_else(|| undetermined_at_start(frame, state, &nm))?;
         (state.beta, state.drift, _) = apply(frame, &state.beta, &state.drift, &[], &dx, &[]);
         if round == rounds {
             break;
@@ -2113,6 +2398,44 @@ fn refine_start(
         recalibrate_groups(frame, state, channels, params);
     }
     Ok(())
+}
+
+/// Why the coefficients cannot be solved at the start geometry, in terms of it: how many places
+/// the channels sit at, how many coefficients per coil lmax asks, and the condition of the
+/// equilibrated normal matrix of the coefficients there (module doc, "The fit").
+fn undetermined_at_start(frame: &Frame, state: &State, nm: &Normal) -> Error {
+    let mut places: Vec<Vec3> = Vec::new();
+    let positions = state
+        .groups
+        .iter()
+        .map(|g| g.position)
+        .chain(state.fixed.iter().map(|f| f.position));
+    for p in positions {
+        if !places.iter().any(|q| (q - p).norm() < 1e-4) {
+            places.push(p);
+        }
+    }
+    let channels: usize =
+        state.groups.iter().map(|g| g.members.len()).sum::<usize>() + state.fixed.len();
+    let d: Vec<f64> = (0..nm.v.nrows())
+        .map(|i| 1.0 / nm.v[(i, i)].max(f64::MIN_POSITIVE).sqrt())
+        .collect();
+    let eq = DMatrix::from_fn(nm.v.nrows(), nm.v.ncols(), |i, j| {
+        nm.v[(i, j)] * d[i] * d[j]
+    });
+    let ev = eq.symmetric_eigenvalues();
+    let condition = ev.amax() / ev.min().max(f64::MIN_POSITIVE);
+    Error::Unidentifiable(format!(
+        "the coils' coefficients cannot be solved at the start geometry: {channels} channels at {} places \
+         within {:.1} mm of the origin do not determine the {} coefficients per coil of lmax {} (the \
+         equilibrated normal matrix of the coefficients has condition {condition:.1e}, beyond working \
+         precision): the places do not sample the fields in enough independent positions and directions \
+         for that degree; lower lmax, start from a mapping model, or add channels at other places",
+        places.len(),
+        frame.radius * 1e3,
+        frame.k(),
+        frame.lmax
+    ))
 }
 
 /// Each free group calibrated alone ([`calibrate`], from its current geometry as the nominal one)
@@ -2416,6 +2739,8 @@ struct Joint<'a> {
     known_noise: bool,
     /// The residual's degrees of freedom, max(1, n − p).
     dof: usize,
+    /// Why a mapping model given as information was not used as such.
+    prior_unused: Option<String>,
 }
 
 impl Joint<'_> {
@@ -2487,6 +2812,11 @@ impl Joint<'_> {
                 known_noise,
                 reference_checks: Vec::new(),
                 references_consistent: None,
+                informed: counts.informed,
+                prior_chi2: frame.prior.map_or(f64::NAN, |p| {
+                    p.chi2(&fitted.state.beta, &frame.coefficient_scale())
+                }),
+                prior_unused: self.prior_unused,
             },
             covariances,
             took_part,
@@ -2849,6 +3179,7 @@ mod tests {
                 run: self.run.clone(),
                 runs: 4,
                 common: self.common,
+                prior: None,
             }
         }
 
@@ -3164,6 +3495,7 @@ mod tests {
             run: vec![0; exc.len()],
             runs: 1,
             common: false,
+            prior: None,
         };
         let mut groups: Vec<Group> = (0..20)
             .map(|s| {

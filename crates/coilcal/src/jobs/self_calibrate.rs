@@ -9,7 +9,9 @@
 //!    (each more than 60° from its own nominal axis and within 30° of a sibling's) are refused;
 //! 2. the coils: the prior model's, else every response column that is not a designed excitation;
 //!    the inputs assembled as for a calibration;
-//! 3. the joint fit ([`selfcal::self_calibrate`]) from the prior model or the nominal geometry;
+//! 3. the joint fit ([`selfcal::self_calibrate`]) from the prior model (with its error estimate
+//!    also information on the coefficients, where lmax is at least its degree) or the nominal
+//!    geometry (a continuation from a low degree);
 //! 4. a run that calibrates none of its free channels is refused: only the references have a
 //!    geometry.
 
@@ -92,6 +94,8 @@ pub enum Warning {
     Inputs(String),
     /// Sessions asked for, and every channel is in one: no drift between sessions is fitted.
     OneSession,
+    /// The prior model was a start only, not information on the coefficients, and why.
+    PriorStartOnly(String),
 }
 
 impl std::fmt::Display for Warning {
@@ -108,6 +112,10 @@ impl std::fmt::Display for Warning {
                 listed(names)
             ),
             Warning::Inputs(text) => f.write_str(text),
+            Warning::PriorStartOnly(why) => write!(
+                f,
+                "the prior model informs only the start of the self-calibration, not its coefficients: {why}"
+            ),
             Warning::OneSession => write!(
                 f,
                 "every channel is in one session (no `session` column, or one value): no drift between \
@@ -261,6 +269,9 @@ pub fn fit(input: &Input, prepared: &Prepared, options: &Options) -> Result<Outc
         start,
         &params,
     )?;
+    if let Some(why) = &out.report.prior_unused {
+        warnings.push(Warning::PriorStartOnly(why.clone()));
+    }
     Ok(Outcome {
         results: out.results,
         model: out.model,

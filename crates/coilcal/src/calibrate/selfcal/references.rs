@@ -66,6 +66,7 @@ use nalgebra::{DMatrix, DVector};
 
 use super::{fit_jointly, group_key, Reference, SelfCalParams, SelfCalibration, SelfStart};
 use crate::calibrate::{Channel, Excitation, Status};
+use crate::model::Model;
 use crate::Vec3;
 
 /// A reference sensor freed and refitted.
@@ -134,18 +135,29 @@ impl ReferenceCheck {
     }
 }
 
+/// The inputs of a self-calibration, as its refits take them.
+pub(super) struct Problem<'a> {
+    pub coils: &'a [String],
+    pub excitations: &'a [Excitation],
+    pub channels: &'a [Channel],
+    pub references: &'a [Option<Reference>],
+    /// The mapping model as information, where it is.
+    pub information: Option<&'a Model>,
+    pub params: &'a SelfCalParams,
+}
+
 /// Runs the check on `out`, the self-calibration of these inputs, and records it in its report;
 /// when the references disagree, every free `ok` channel becomes `poor-fit`, and when none could be
 /// judged, `unverified` (module doc).
-pub(super) fn check(
-    coils: &[String],
-    excitations: &[Excitation],
-    channels: &[Channel],
-    references: &[Option<Reference>],
-    params: &SelfCalParams,
-    limit: f64,
-    out: &mut SelfCalibration,
-) {
+pub(super) fn check(problem: &Problem, limit: f64, out: &mut SelfCalibration) {
+    let Problem {
+        coils,
+        excitations,
+        channels,
+        references,
+        information,
+        params,
+    } = *problem;
     // The references that took part (held at their given geometry), by sensor.
     let mut sensors: Vec<(String, Vec<usize>)> = Vec::new();
     for (i, c) in channels.iter().enumerate() {
@@ -177,6 +189,7 @@ pub(super) fn check(
                 channels,
                 &freed,
                 SelfStart::Solution(out),
+                information,
                 &inner,
             )
             .map_err(|e| e.to_string())
