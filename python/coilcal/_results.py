@@ -345,6 +345,10 @@ class SelfCalibrationReport(_Named):
         channel's RMS response of its kind.
     references_consistent : bool | None
         Whether each reference freed in turn landed within its given geometry; None where not checked.
+    informed : int
+        Coefficients the mapping model's covariance informed (0: the model, if any, was a start only).
+    prior_scale : float
+        The factor on the mapping model's sd that the array's responses asked (nan when none informed).
     """
 
     iterations: int
@@ -354,6 +358,8 @@ class SelfCalibrationReport(_Named):
     unknowns: int
     residual_sd: float
     references_consistent: Optional[bool] = None
+    informed: int = 0
+    prior_scale: float = float("nan")
 
     def __repr__(self):
         return f"<SelfCalibrationReport | {self.iterations} iterations, converged {self.converged}>"

@@ -79,8 +79,9 @@ def self_calibrate(
         The estimated coil fields.
     report : SelfCalibrationReport
         ``iterations``, ``converged``, ``references``, ``fitted``, ``unknowns``, ``residual_sd`` (the
-        sd of the weighted residuals, dimensionless) and ``references_consistent`` (None where the
-        references could not be checked).
+        sd of the weighted residuals, dimensionless), ``references_consistent`` (None where the
+        references could not be checked), ``informed`` (coefficients the mapping model informed)
+        and ``prior_scale`` (the factor on its sd the responses asked).
     """
     from . import Calibration, Channels, Model, Responses, _excitations_arg, _f2
 

@@ -108,6 +108,8 @@ pub(crate) fn self_calibrate_py<'py>(
     report.set_item("unknowns", rep.unknowns)?;
     report.set_item("residual_sd", rep.residual_sd)?;
     report.set_item("references_consistent", rep.references_consistent)?;
+    report.set_item("informed", rep.informed)?;
+    report.set_item("prior_scale", rep.prior_scale)?;
     d.set_item("report", report)?;
     Ok(d)
 }

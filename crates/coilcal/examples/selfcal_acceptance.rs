@@ -658,10 +658,11 @@ fn print_selfcal(
             m
         });
     println!(
-        "{:<30}|   informed {} coefficients (chi2 {:.0}){}; statuses {statuses:?}; {far} ok beyond 1 mm/1 deg/1 %",
+        "{:<30}|   informed {} coefficients (chi2 {:.0}, sd x {:.2}){}; statuses {statuses:?}; {far} ok beyond 1 mm/1 deg/1 %",
         "",
         r.informed,
         r.prior_chi2,
+        r.prior_scale,
         r.prior_unused
             .as_ref()
             .map_or(String::new(), |w| format!(" ({w})"))

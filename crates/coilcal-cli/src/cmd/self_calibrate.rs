@@ -330,6 +330,15 @@ fn report_fit(args: &Args, rep: &selfcal::SelfCalReport, elapsed: std::time::Dur
         args.lmax,
         rep.data
     );
+    if rep.informed > 0 {
+        crate::out!(
+            "  the mapping model (--model) informs {} coefficients, its covariance (model.json's `error`) \
+             scaled by {:.2} in sd to what the array's responses say of it (chi2 {:.0} at the solution)",
+            rep.informed,
+            rep.prior_scale,
+            rep.prior_chi2
+        );
+    }
     crate::out!(
         "  the responses determine the array and the coil fields up to a similarity (3 translations, 3 rotations, \
          a dilation) and a common gain scale; the references fix these 8 (singular values of their gauge matrix \

@@ -59,7 +59,18 @@
 //! holding the mapping's information) are as without it. The array sees the coils where the
 //! sensors are, the mapping fixes the fields' scale and their far part, and the estimate is at
 //! least as certain as either alone. The prior's coefficients count as data in the residual's
-//! degrees of freedom. It needs lmax at least the model's: the coefficients of degree ≤ lmax of a
+//! degrees of freedom.
+//!
+//! C ⊗ G counts the mapping's readings as independent, but a probe's placement error is common to
+//! a placement's readings and moves the fitted coefficients coherently; the held-out rescaling of
+//! C counts it only in part. On the paper lab the prior's χ² at the solution is 2–4.5 times the
+//! 595 it would be (seeds 2022–2025). So the prior's scale is a variance component, like σ₀²:
+//! φ² = (x̂ − x₀)ᵀ P (x̂ − x₀) / (m − tr(P S⁻¹)) (m informed coefficients; m − tr(P S⁻¹) the
+//! expectation of the χ² at the estimate, S⁻¹ their block of H⁻¹), P divided by φ² and the fit
+//! repeated while φ² > 1.05 (never below 1: the data do not sharpen the mapping's covariance), at
+//! most four times; the reference check's refits hold the solution's φ². (Measured on the paper
+//! lab's single-coil responses with 6 reference cells: φ 2.7–3.9, and the free channels' RMS
+//! error / sd 0.77–0.94 in position, 1.12–1.15 in angle, against 0.75 and 1.47 with φ = 1.) It needs lmax at least the model's: the coefficients of degree ≤ lmax of a
 //! fit of higher degree are not those of the self-calibration's truncated expansion (the omitted
 //! degrees are absorbed differently over the mapped volume and over the array), so below it the
 //! model is a start only, and the report says why ([`SelfCalReport::prior_unused`]).
@@ -353,6 +364,9 @@ pub struct SelfCalReport {
     /// the mapping model's coefficients, against their covariance (of the order of `informed`
     /// where the two agree; NaN when none were informed).
     pub prior_chi2: f64,
+    /// φ: the factor on the mapping model's sd that the data asked (module doc, "The mapping as
+    /// information"; at least 1, NaN when none were informed).
+    pub prior_scale: f64,
     /// Why a mapping model given to start from did not inform the fit (it was a start only).
     pub prior_unused: Option<String>,
 }
@@ -696,6 +710,10 @@ impl Frame<'_> {
     }
 }
 
+/// A mapping model as information, and the scale φ² of its covariance where it is held (the
+/// reference check's refits keep the solution's) rather than estimated.
+pub(super) type Information<'a> = (&'a Model, Option<f64>);
+
 /// A mapping model's coefficients as information (module doc, "The mapping as information"): a
 /// Gaussian prior on the fit's coefficients of degree ≤ the model's, mean the model's coefficients
 /// x₀ and covariance C ⊗ G ([`crate::model::ModelError`]: C the coils' residual covariance, G the
@@ -703,8 +721,13 @@ impl Frame<'_> {
 pub(super) struct Prior {
     /// x₀, K_p × N (K_p the model's coefficients per coil).
     x0: DMatrix<f64>,
-    /// P = C⁻¹ ⊗ G⁻¹ at unit radius, (K_p N)², coil-major (row j K_p + a).
-    info: DMatrix<f64>,
+    /// P = C⁻¹ ⊗ G⁻¹ at unit radius, (K_p N)², coil-major (row j K_p + a), divided by φ²
+    /// ([`fit_with_prior_scale`]).
+    info: std::cell::RefCell<DMatrix<f64>>,
+    /// φ², the factor on the mapping's covariance C ⊗ G that the data ask (1 as given).
+    scale: std::cell::Cell<f64>,
+    /// Whether φ² is held as given, not estimated.
+    held: std::cell::Cell<bool>,
 }
 
 /// The pseudo-inverse of a symmetric positive semi-definite matrix (eigenvalues below 1e-12 of
@@ -763,13 +786,45 @@ impl Prior {
             cinv[(j, jj)] * ginv[(a, b)] / (scale[a] * scale[b])
         });
         let x0 = DMatrix::from_fn(kp, n, |a, j| model.coefficients[(a, j)] * scale[a]);
-        Ok(Prior { x0, info })
+        Ok(Prior {
+            x0,
+            info: std::cell::RefCell::new(info),
+            scale: std::cell::Cell::new(1.0),
+            held: std::cell::Cell::new(false),
+        })
+    }
+
+    /// Divides P by `ratio` (φ² times it).
+    fn rescale(&self, ratio: f64) {
+        *self.info.borrow_mut() /= ratio;
+        self.scale.set(self.scale.get() * ratio);
+    }
+
+    /// The prior's χ² at β against its expectation m − tr(P S⁻¹) (`s_inv` the fit's S⁻¹, whose
+    /// leading rows are the coefficients at unit radius with `k` per coil; at least 1).
+    fn variance_ratio(
+        &self,
+        beta: &DMatrix<f64>,
+        scale: &[f64],
+        s_inv: &DMatrix<f64>,
+        k: usize,
+    ) -> f64 {
+        let info = self.info.borrow();
+        let (kp, m) = (self.x0.nrows(), info.nrows());
+        let at = |r: usize| (r / kp) * k + r % kp;
+        let mut trace = 0.0;
+        for r in 0..m {
+            for c in 0..m {
+                trace += info[(r, c)] * s_inv[(at(c), at(r))];
+            }
+        }
+        self.chi2(beta, scale) / (m as f64 - trace).max(1.0)
     }
 
     /// x − x₀ of the informed coefficients, coil-major.
     fn deviation(&self, x: &DMatrix<f64>) -> DVector<f64> {
         let kp = self.x0.nrows();
-        DVector::from_fn(self.info.nrows(), |r, _| {
+        DVector::from_fn(self.x0.len(), |r, _| {
             x[(r % kp, r / kp)] - self.x0[(r % kp, r / kp)]
         })
     }
@@ -779,12 +834,12 @@ impl Prior {
     fn chi2(&self, beta: &DMatrix<f64>, scale: &[f64]) -> f64 {
         let x = DMatrix::from_fn(beta.nrows(), beta.ncols(), |a, j| beta[(a, j)] * scale[a]);
         let d = self.deviation(&x);
-        d.dot(&(&self.info * &d))
+        d.dot(&(&*self.info.borrow() * &d))
     }
 
     /// Coefficients informed (K_p N).
     fn informed(&self) -> usize {
-        self.info.nrows()
+        self.x0.len()
     }
 
     /// Adds the prior's terms to the normal equations (v, b) of the coefficients at unit radius
@@ -798,14 +853,15 @@ impl Prior {
         b: &mut DVector<f64>,
     ) -> f64 {
         let kp = self.x0.nrows();
-        let m = self.info.nrows();
+        let m = self.x0.len();
         let at = |r: usize| (r / kp) * k + r % kp;
+        let info = self.info.borrow();
         let d = self.deviation(x);
-        let pd = &self.info * &d;
+        let pd = &*info * &d;
         for r in 0..m {
             b[at(r)] += pd[r];
             for c in 0..m {
-                v[(at(r), at(c))] += self.info[(r, c)];
+                v[(at(r), at(c))] += info[(r, c)];
             }
         }
         d.dot(&pd)
@@ -1615,8 +1671,8 @@ pub fn self_calibrate(
         )));
     }
     // The mapping model, where given, as information as well as the start.
-    let information = match start {
-        SelfStart::Prior(m) if params.mapping_information => Some(m),
+    let information: Option<Information> = match start {
+        SelfStart::Prior(m) if params.mapping_information => Some((m, None)),
         _ => None,
     };
     let mut out = match start {
@@ -1738,7 +1794,7 @@ fn fit_jointly(
     channels: &[Channel],
     references: &[Option<Reference>],
     start: SelfStart,
-    information: Option<&Model>,
+    information: Option<Information>,
     params: &SelfCalParams,
 ) -> Result<SelfCalibration, Error> {
     check_inputs(coils, excitations, channels, references, params)?;
@@ -1771,7 +1827,14 @@ fn fit_jointly(
         params.separate_runs,
     )?;
     // The mapping model as information, where it can be (else why not).
-    let prior = information.map(|m| Prior::new(m, &origin, radius, params.lmax));
+    let prior = information.map(|(m, held)| {
+        Prior::new(m, &origin, radius, params.lmax).inspect(|p| {
+            if let Some(phi2) = held {
+                p.rescale(phi2);
+                p.held.set(true);
+            }
+        })
+    });
     let informed = match &prior {
         Some(Ok(p)) => p.informed(),
         _ => 0,
@@ -1808,8 +1871,7 @@ fn fit_jointly(
     // Without a prior at the origin: coefficients linear, then each channel alone, twice.
     let prior_usable = start_model.is_some_and(|m| (m.origin - origin).norm() == 0.0);
     refine_start(&frame, &mut state, channels, params, prior_usable)?;
-    let mut fitted = joint_fit(&frame, state, params)?;
-    let schur = schur_inverse(&fitted.nm, params)?;
+    let (mut fitted, schur) = fit_with_prior_scale(&frame, state, params)?;
     let known_noise = fitted.state.groups.iter().all(|g| g.data.known_noise)
         && fitted.state.fixed.iter().all(|f| f.data.known_noise);
     let dof = counts.observations.saturating_sub(counts.unknowns).max(1);
@@ -2550,6 +2612,41 @@ fn joint_fit(frame: &Frame, state: State, params: &SelfCalParams) -> Result<Fitt
     })
 }
 
+/// Most refits that rescale the mapping model's prior ([`fit_with_prior_scale`]).
+const PRIOR_ROUNDS: usize = 4;
+
+/// The joint fit ([`joint_fit`]) and its [`Schur`], with the mapping model's prior (where the
+/// frame has one) scaled to what the data say of it (module doc, "The mapping as information"):
+/// while φ² = (x − x₀)ᵀ P (x − x₀) / (m − tr(P S⁻¹)) (the prior's χ² against its expectation, m
+/// the informed coefficients, S⁻¹ their block of H⁻¹) exceeds 1.05, P is divided by it and the fit
+/// repeated from where it stopped, at most [`PRIOR_ROUNDS`] times. Never sharpened: φ² < 1 keeps P.
+fn fit_with_prior_scale(
+    frame: &Frame,
+    state: State,
+    params: &SelfCalParams,
+) -> Result<(Fitted, Schur), Error> {
+    let mut fitted = joint_fit(frame, state, params)?;
+    let mut schur = schur_inverse(&fitted.nm, params)?;
+    let Some(prior) = frame.prior.filter(|p| !p.held.get()) else {
+        return Ok((fitted, schur));
+    };
+    let scale = frame.coefficient_scale();
+    for _ in 0..PRIOR_ROUNDS {
+        let ratio = prior.variance_ratio(&fitted.state.beta, &scale, &schur.s_inv, frame.k());
+        if ratio.is_nan() || ratio <= 1.05 {
+            break;
+        }
+        prior.rescale(ratio);
+        let iterations = fitted.out.iterations;
+        let cost_start = fitted.cost_start;
+        fitted = joint_fit(frame, fitted.state, params)?;
+        fitted.out.iterations += iterations;
+        fitted.cost_start = cost_start;
+        schur = schur_inverse(&fitted.nm, params)?;
+    }
+    Ok((fitted, schur))
+}
+
 /// The Schur complement at the minimum (λ = 0; module doc, "Uncertainty").
 struct Schur {
     /// Per group, U_g⁻¹ and U_g⁻¹ W_gᵀ; `None` for a singular block.
@@ -2816,6 +2913,7 @@ impl Joint<'_> {
                 prior_chi2: frame.prior.map_or(f64::NAN, |p| {
                     p.chi2(&fitted.state.beta, &frame.coefficient_scale())
                 }),
+                prior_scale: frame.prior.map_or(f64::NAN, |p| p.scale.get().sqrt()),
                 prior_unused: self.prior_unused,
             },
             covariances,

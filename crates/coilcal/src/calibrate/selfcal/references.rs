@@ -64,9 +64,10 @@
 
 use nalgebra::{DMatrix, DVector};
 
-use super::{fit_jointly, group_key, Reference, SelfCalParams, SelfCalibration, SelfStart};
+use super::{
+    fit_jointly, group_key, Information, Reference, SelfCalParams, SelfCalibration, SelfStart,
+};
 use crate::calibrate::{Channel, Excitation, Status};
-use crate::model::Model;
 use crate::Vec3;
 
 /// A reference sensor freed and refitted.
@@ -142,7 +143,7 @@ pub(super) struct Problem<'a> {
     pub channels: &'a [Channel],
     pub references: &'a [Option<Reference>],
     /// The mapping model as information, where it is.
-    pub information: Option<&'a Model>,
+    pub information: Option<Information<'a>>,
     pub params: &'a SelfCalParams,
 }
 
@@ -189,7 +190,11 @@ pub(super) fn check(problem: &Problem, limit: f64, out: &mut SelfCalibration) {
                 channels,
                 &freed,
                 SelfStart::Solution(out),
-                information,
+                // The solution's scale of the mapping's covariance, held.
+                information.map(|(m, _)| {
+                    let phi2 = out.report.prior_scale.powi(2);
+                    (m, phi2.is_finite().then_some(phi2))
+                }),
                 &inner,
             )
             .map_err(|e| e.to_string())
