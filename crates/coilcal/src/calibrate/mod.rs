@@ -761,6 +761,7 @@ fn channel_fault(usable: &[&Response]) -> Option<String> {
 /// group's excitation table, one `Observation` per finite response, and whether the weights are
 /// 1/σ of known standard errors. Shared by [`group::calibrate_group`] and the linearized
 /// leave-one-out of [`robust`], which needs the fit's Jacobian and residuals at its estimate.
+#[derive(Clone)]
 pub(crate) struct GroupData {
     /// Term rows of the group's excitations, `row_excitation.len() × model.terms()`.
     pub table: Vec<f64>,

@@ -68,9 +68,14 @@
 //! φ² = (x̂ − x₀)ᵀ P (x̂ − x₀) / (m − tr(P S⁻¹)) (m informed coefficients; m − tr(P S⁻¹) the
 //! expectation of the χ² at the estimate, S⁻¹ their block of H⁻¹), P divided by φ² and the fit
 //! repeated while φ² > 1.05 (never below 1: the data do not sharpen the mapping's covariance), at
-//! most four times; the reference check's refits hold the solution's φ². (Measured on the paper
-//! lab's single-coil responses with 6 reference cells: φ 2.7–3.9, and the free channels' RMS
-//! error / sd 0.77–0.94 in position, 1.12–1.15 in angle, against 0.75 and 1.47 with φ = 1.) It needs lmax at least the model's: the coefficients of degree ≤ lmax of a
+//! most four times; the reference check's refits hold the solution's φ². Only from single-coil
+//! responses: a designed excitation's current errors move the coefficients too, and would read as
+//! the prior's misfit (with them φ = 1). (Measured on the paper
+//! lab's single-coil responses with 6 reference cells, seeds 2022–2025: φ 2.7–5.0, the free
+//! channels' RMS error / sd 0.50–0.94 in position and 0.53–1.15 in angle, the reference check's
+//! largest deviate 0.4–2.2; with φ = 1, seed 2022, 0.75 and 1.47. One scale for every direction
+//! is too much where the prior's misfit is in a few: a placement error's pattern in the
+//! coefficients, which a low-rank term would hold better.) It needs lmax at least the model's: the coefficients of degree ≤ lmax of a
 //! fit of higher degree are not those of the self-calibration's truncated expansion (the omitted
 //! degrees are absorbed differently over the mapped volume and over the array), so below it the
 //! model is a start only, and the report says why ([`SelfCalReport::prior_unused`]).
@@ -573,6 +578,7 @@ fn describe_mode(v: &DVector<f64>, origin: &Vec3, radius: f64) -> String {
 }
 
 /// A sensor group of free channels: shared position, one gain vector per channel.
+#[derive(Clone)]
 struct Group {
     /// Indices into the channel list.
     members: Vec<usize>,
@@ -582,6 +588,7 @@ struct Group {
 }
 
 /// A reference channel in the fit: its data, fixed geometry.
+#[derive(Clone)]
 struct Fixed {
     index: usize,
     data: GroupData,
@@ -2418,6 +2425,7 @@ fn held_references(exc: &[Excitation], channels: &[Channel], roster: &Roster) ->
 
 /// The joint fit's unknowns as they stand (coefficients β, drifts d, the free groups) and the
 /// references it holds.
+#[derive(Clone)]
 struct State {
     beta: DMatrix<f64>,
     drift: DMatrix<f64>,
@@ -2615,11 +2623,22 @@ fn joint_fit(frame: &Frame, state: State, params: &SelfCalParams) -> Result<Fitt
 /// Most refits that rescale the mapping model's prior ([`fit_with_prior_scale`]).
 const PRIOR_ROUNDS: usize = 4;
 
+/// Most LM iterations of one such refit from the solution before it (10–15 on the paper lab); one
+/// that has not converged by then is not taken.
+const PRIOR_ITERATIONS: usize = 100;
+
 /// The joint fit ([`joint_fit`]) and its [`Schur`], with the mapping model's prior (where the
 /// frame has one) scaled to what the data say of it (module doc, "The mapping as information"):
 /// while φ² = (x − x₀)ᵀ P (x − x₀) / (m − tr(P S⁻¹)) (the prior's χ² against its expectation, m
 /// the informed coefficients, S⁻¹ their block of H⁻¹) exceeds 1.05, P is divided by it and the fit
 /// repeated from where it stopped, at most [`PRIOR_ROUNDS`] times. Never sharpened: φ² < 1 keeps P.
+/// Only from a converged fit, and a refit that does not converge within [`PRIOR_ITERATIONS`] (or
+/// whose coefficients are not determined) is dropped with its scale: a misfit the data model lacks
+/// can read as the prior's and weaken it until the degree is no longer carried. With designed
+/// excitations φ² is not estimated (held at 1): their current errors (a DAC's) are common to all
+/// channels of an excitation and move the coefficients, and the prior's χ² reads that as the
+/// mapping's misfit (on the paper lab with its DAC, 6 reference cells: φ ran to 43 and the free
+/// channels to 0.8 mm and 2.8°, against 0.09 mm and 0.27° at φ = 1).
 fn fit_with_prior_scale(
     frame: &Frame,
     state: State,
@@ -2627,22 +2646,44 @@ fn fit_with_prior_scale(
 ) -> Result<(Fitted, Schur), Error> {
     let mut fitted = joint_fit(frame, state, params)?;
     let mut schur = schur_inverse(&fitted.nm, params)?;
-    let Some(prior) = frame.prior.filter(|p| !p.held.get()) else {
+    // Designed excitations (more than one coil driven) carry current errors common to all
+    // channels, which move the coefficients: not the prior's misfit.
+    let designed = frame
+        .currents
+        .iter()
+        .any(|c| c.iter().filter(|i| **i != 0.0).count() > 1);
+    let Some(prior) = frame
+        .prior
+        .filter(|p| !p.held.get() && fitted.out.converged && !designed)
+    else {
         return Ok((fitted, schur));
     };
     let scale = frame.coefficient_scale();
+    let round = SelfCalParams {
+        max_iterations: params.max_iterations.min(PRIOR_ITERATIONS),
+        ..params.clone()
+    };
     for _ in 0..PRIOR_ROUNDS {
         let ratio = prior.variance_ratio(&fitted.state.beta, &scale, &schur.s_inv, frame.k());
         if ratio.is_nan() || ratio <= 1.05 {
             break;
         }
         prior.rescale(ratio);
-        let iterations = fitted.out.iterations;
-        let cost_start = fitted.cost_start;
-        fitted = joint_fit(frame, fitted.state, params)?;
-        fitted.out.iterations += iterations;
-        fitted.cost_start = cost_start;
-        schur = schur_inverse(&fitted.nm, params)?;
+        let mut trial = joint_fit(frame, fitted.state.clone(), &round)?;
+        let trial_schur = trial
+            .out
+            .converged
+            .then(|| schur_inverse(&trial.nm, params).ok())
+            .flatten();
+        let Some(trial_schur) = trial_schur else {
+            // A weaker prior the data cannot carry (the fit creeps, or the coefficients are not
+            // determined): the last converged fit and its scale stand.
+            prior.rescale(1.0 / ratio);
+            break;
+        };
+        trial.out.iterations += fitted.out.iterations;
+        trial.cost_start = fitted.cost_start;
+        (fitted, schur) = (trial, trial_schur);
     }
     Ok((fitted, schur))
 }
