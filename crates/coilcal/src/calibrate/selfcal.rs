@@ -1714,7 +1714,7 @@ pub fn self_calibrate(
     Ok(out)
 }
 
-/// The degree a fit from the nominal geometry starts at ([`continuation`]): at lmax 3 the paper
+/// The degree a fit from the nominal geometry starts at (a continuation in the degree): at lmax 3 the paper
 /// lab's 48 channels converge from their CAD geometry (0.44 mm with 6 reference cells, as from the
 /// mapping), at lmax 4 the coefficient solve at the CAD geometry is not even definite.
 pub const CONTINUATION_FROM: usize = 3;
@@ -2275,7 +2275,7 @@ struct Counts {
 }
 
 /// Responses beyond the coils' coefficients that a self-calibration needs per geometric unknown of
-/// its free channels ([`count_unknowns`]): 2, so that the residual's degrees of freedom at least
+/// its free channels (module doc, "What the data determine"): 2, so that the residual's degrees of freedom at least
 /// equal the geometry's and a misfit can show in every direction of it. On the simulated paper lab
 /// (48 channels at 24 cells, 17 coils) lmax 4 leaves 408 responses for the 162–198 geometric
 /// unknowns of 18–22 free cells, and converges; lmax 5 leaves 221, and from a mapping model it
