@@ -27,6 +27,15 @@ fn selfcal_err(e: Error) -> PyErr {
             "no single-coil column: without a model the coils are the response columns that are not \
              excitations",
         ),
+        Error::Refused(r @ Refused::SelfCalDegree { carries, .. }) => {
+            PyValueError::new_err(format!(
+                "lmax: {r}{}",
+                match carries {
+                    Some(l) => format!(" (lmax={l}, or model= a mapping model to inform the coefficients)"),
+                    None => String::new(),
+                }
+            ))
+        }
         _ => lib_err(e),
     }
 }
@@ -99,6 +108,8 @@ pub(crate) fn self_calibrate_py<'py>(
     report.set_item("unknowns", rep.unknowns)?;
     report.set_item("residual_sd", rep.residual_sd)?;
     report.set_item("references_consistent", rep.references_consistent)?;
+    report.set_item("informed", rep.informed)?;
+    report.set_item("prior_scale", rep.prior_scale)?;
     d.set_item("report", report)?;
     Ok(d)
 }

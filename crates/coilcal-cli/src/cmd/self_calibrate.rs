@@ -288,6 +288,19 @@ fn refusal(e: coilcal::Error, args: &Args, sd_path: &Path) -> anyhow::Error {
              channel's axis",
             pairs.join("; ")
         ),
+        r @ Refused::SelfCalDegree { .. } => {
+            let Refused::SelfCalDegree { carries, .. } = &r else {
+                unreachable!("matched")
+            };
+            format!(
+                "--lmax {}: {r}{}",
+                args.lmax,
+                match carries {
+                    Some(l) => format!(" (--lmax {l}, or --model with a mapping model to inform the coefficients)"),
+                    None => String::new(),
+                }
+            )
+        }
         Refused::NoFreeChannel => {
             return anyhow::anyhow!(
                 "no free channel could be calibrated (see the reasons above): only the references have a geometry; \
@@ -317,6 +330,15 @@ fn report_fit(args: &Args, rep: &selfcal::SelfCalReport, elapsed: std::time::Dur
         args.lmax,
         rep.data
     );
+    if rep.informed > 0 {
+        crate::out!(
+            "  the mapping model (--model) informs {} coefficients, its covariance (model.json's `error`) \
+             scaled by {:.2} in sd to what the array's responses say of it (chi2 {:.0} at the solution)",
+            rep.informed,
+            rep.prior_scale,
+            rep.prior_chi2
+        );
+    }
     crate::out!(
         "  the responses determine the array and the coil fields up to a similarity (3 translations, 3 rotations, \
          a dilation) and a common gain scale; the references fix these 8 (singular values of their gauge matrix \
