@@ -15,6 +15,12 @@
 //! - `lockin/multiplexed_constant`: the same with constant amplitudes
 //!   (`AmplitudeSlope::Off`: 42 terms).
 //!
+//! - `lockin/windows_8_coils_60s`: the lock-in job ([`coilcal::jobs::lockin::run`], what `coilcal
+//!   lockin` runs between reading the recording and writing its tables) on a cHPI-style amplitude
+//!   track: 48 channels, 60 s at 1 kHz, 8 coils at once, 240 windows of 0.25 s (1920 excitations;
+//!   `PaperLab::windowed_recording`, the recording `examples/lockin_data.rs` writes for the
+//!   command's own timing).
+//!
 //! The large sequential recording that `tests/lockin.rs` once timed is `lockin/sequential` here.
 //!
 //! The recordings come from `sim::recording` (white and 1/f OPM noise, mains, offsets, drift).
@@ -43,6 +49,10 @@ fn recordings() -> Vec<(&'static str, Recording)> {
         ("sequential", sequential),
         ("multiplexed", multiplexed.clone()),
         ("multiplexed_constant", multiplexed),
+        (
+            "windows_8_coils_60s",
+            lab.windowed_recording().expect("windowed"),
+        ),
     ]
 }
 
@@ -90,6 +100,23 @@ fn bench(c: &mut Criterion) {
             } else {
                 LockinOptions::default()
             };
+            if *name == "windows_8_coils_60s" {
+                let job = coilcal::jobs::lockin::Options::default();
+                g.bench_function(BenchmarkId::new(*name, &tag), |b| {
+                    b.iter(|| {
+                        pool.install(|| {
+                            coilcal::jobs::lockin::run(
+                                &coilcal::jobs::lockin::Input {
+                                    recording: black_box(rec),
+                                },
+                                &job,
+                            )
+                            .expect("lock-in")
+                        })
+                    })
+                });
+                continue;
+            }
             if threads == 1 && *name != "multiplexed_constant" {
                 g.bench_function(BenchmarkId::new(format!("sum_{name}"), &tag), |b| {
                     b.iter(|| plain_sum(black_box(data)))

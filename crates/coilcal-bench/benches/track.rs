@@ -1,7 +1,8 @@
 //! Tracking latency: one update of every sensor of an array from one window's lock-in amplitudes
-//! (`coilcal::track::Tracker::update`), 48 and 500 channels (two channels per sensor), first-order and
-//! LM, on one core. The goal is well under the window step: ≤ 1 ms for 48 channels, so that tracking
-//! at 10 Hz and more runs in real time.
+//! (`coilcal::track::Tracker::update`), 48 and 500 channels (two channels per sensor) and one channel
+//! alone (a single-axis sensor: position and gain from its 17 responses), first-order and LM, on one
+//! core. The goal is well under the window step: ≤ 1 ms for 48 channels and ≤ 20 µs for one, so that
+//! tracking at 10 Hz and more runs in real time.
 //!
 //! Set-up as `tests/track.rs`: a random 17-coil lmax-5 model, responses from the model itself at the
 //! calibrated pose with relative noise 1e-3 (the model stating that it is exact, so that each
@@ -25,8 +26,9 @@ fn bench_update(c: &mut Criterion) {
         .expect("a one-thread pool");
     let mut group = c.benchmark_group("track_update");
     group.measurement_time(Duration::from_secs(4));
-    for n in [48usize, 500] {
-        let truth = lab::random_channels(n, 2, &model.origin, 0.06, 1e9, 12);
+    for n in [1usize, 48, 500] {
+        let per_sensor = if n == 1 { 1 } else { 2 };
+        let truth = lab::random_channels(n, per_sensor, &model.origin, 0.06, 1e9, 12);
         let start = tracking::start_channels(&truth);
         let amp = tracking::model_amplitudes(&model, &truth, 1e-3, &mut lab::rng(13));
         for (name, update) in [("first_order", Update::FirstOrder), ("lm", Update::Lm)] {
@@ -36,7 +38,12 @@ fn bench_update(c: &mut Criterion) {
             };
             let mut tracker = Tracker::new(&model, &start, params).expect("valid start");
             let mut t = 0.0;
-            group.bench_function(format!("{n}_channels_{name}"), |b| {
+            let label = if n == 1 {
+                "1_channel".to_string()
+            } else {
+                format!("{n}_channels")
+            };
+            group.bench_function(format!("{label}_{name}"), |b| {
                 b.iter(|| {
                     t += 0.1;
                     single.install(|| black_box(tracker.update(t, &amp).expect("valid window")))

@@ -18,25 +18,27 @@ pub fn table(header: &[String], rows: &[Vec<String>]) {
             *w = (*w).max(cell.chars().count());
         }
     }
-    let line = |cells: &[String]| {
-        let parts: Vec<String> = cells
-            .iter()
-            .zip(&width)
-            .enumerate()
-            .map(|(i, (c, w))| {
-                if i == 0 {
-                    format!("{c:<w$}")
-                } else {
-                    format!("{c:>w$}")
-                }
-            })
-            .collect();
-        crate::out!("  {}", parts.join("  "));
+    // The whole table in one write: stdout is line-buffered, a write per row costs a system call
+    // each (1920 rows for a windowed lock-in).
+    let mut text = String::new();
+    let mut line = |cells: &[String]| {
+        use std::fmt::Write as _;
+        text.push_str("  ");
+        for (i, (c, w)) in cells.iter().zip(&width).enumerate() {
+            let _ = if i == 0 {
+                write!(text, "{c:<w$}")
+            } else {
+                write!(text, "  {c:>w$}")
+            };
+        }
+        text.push('\n');
     };
     line(header);
     for row in rows {
         line(row);
     }
+    use std::io::Write as _;
+    let _ = std::io::stdout().lock().write_all(text.as_bytes());
 }
 
 /// Formats a share (0..1) as a percentage with two decimals.

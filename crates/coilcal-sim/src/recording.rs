@@ -1056,6 +1056,53 @@ impl PaperLab {
         )
     }
 
+    /// A cHPI-style amplitude track: all 48 OPM channels for 60 s while 8 coils are driven at once
+    /// at 23–89 Hz (the first 8 of the multiplexed drives, each frequency ≥ 6 Hz from the next, as
+    /// 0.25 s windows need 4 Hz), the schedule cut into 0.25 s windows side by side: 8 × 240
+    /// excitations named `COIL@k`, window k from k/4 s (the lock-in speed benchmark's recording).
+    ///
+    /// # Errors
+    /// As [`PaperLab::multiplexed_recording`].
+    pub fn windowed_recording(&self) -> Result<Recording, Error> {
+        const FREQUENCIES: [f64; 8] = [23.0, 29.0, 37.0, 43.0, 57.0, 67.0, 79.0, 89.0];
+        const DURATION: f64 = 60.0;
+        const WINDOW: f64 = 0.25;
+        let rc = &self.config.recording;
+        let fs = rc.sampling_frequency;
+        let mut drives = self.multiplexed_drives(DURATION, 7)?;
+        drives.truncate(FREQUENCIES.len());
+        for (d, f) in drives.iter_mut().zip(FREQUENCIES) {
+            d.drive.frequency = f;
+        }
+        let n = samples_for(&drives, fs);
+        let noise = rc.noise(self.config.opm.noise);
+        let mut rec = synthesize(
+            self,
+            &self.opm,
+            &drives,
+            n,
+            fs,
+            &noise,
+            None,
+            self.config.seed,
+            recording_stream(6),
+        )?
+        .recording;
+        let windows = (DURATION / WINDOW).round() as usize;
+        rec.excitations = drives
+            .iter()
+            .flat_map(|d| {
+                (0..windows).map(move |k| Drive {
+                    name: format!("{}@{k}", d.drive.name),
+                    start: k as f64 * WINDOW,
+                    stop: (k + 1) as f64 * WINDOW,
+                    ..d.drive.clone()
+                })
+            })
+            .collect();
+        Ok(rec)
+    }
+
     /// `motion`: the multiplexed drives while the array moves along [`Trajectory::from_config`], for
     /// `recording.motion_duration` s; returns the recording and the trajectory.
     ///

@@ -26,11 +26,83 @@ pub fn sidecar_json(npy: &Path) -> PathBuf {
 }
 
 /// Reads `NAME.npy` and its sidecar `NAME.json` (see [`parse_recording`] for the checks).
+///
+/// The samples are read in one pass: the header first, then the payload in chunks decoded straight
+/// into the array (one copy of the samples in memory, not the file's bytes beside them). A file
+/// whose header or length is not that of a complete array is read whole and parsed by
+/// [`parse_recording`], whose errors say what is wrong.
 pub fn read_recording(npy: &Path) -> Result<Recording, FileError> {
-    let bytes = super::tsv::read_input(npy).map_err(|e| FileError::from_io(npy, "read", &e))?;
+    use std::io::Read;
+    let io_err = |e: std::io::Error| FileError::from_io(npy, "read", &e);
+    super::tsv::check_not_device(npy).map_err(io_err)?;
+    if !std::fs::metadata(npy).map_err(io_err)?.is_file() {
+        // A pipe is read once, whole.
+        let bytes = super::tsv::read_input(npy).map_err(io_err)?;
+        return parse_recording(&bytes, &read_sidecar_text(npy)?, npy);
+    }
+    let mut file = std::fs::File::open(npy).map_err(io_err)?;
+    let len = file.metadata().map_err(io_err)?.len();
+    let mut prefix = Vec::new();
+    (&mut file)
+        .take(HEADER_PREFIX)
+        .read_to_end(&mut prefix)
+        .map_err(io_err)?;
     let text = read_sidecar_text(npy)?;
-    parse_recording(&bytes, &text, npy)
+    match complete_head(&prefix, len, npy) {
+        Some(head) => recording_of(&head, |h| stream_payload(&mut file, h, npy), &text, npy),
+        None => {
+            let bytes = super::tsv::read_input(npy).map_err(io_err)?;
+            parse_recording(&bytes, &text, npy)
+        }
+    }
 }
+
+/// The header of a complete array of `len` bytes whose header lies in `prefix`: `None` for any
+/// other file (an error, a header longer than the prefix, a payload shorter or longer than the
+/// shape), which [`parse_recording`] then reads and explains.
+fn complete_head(prefix: &[u8], len: u64, path: &Path) -> Option<NpyHead> {
+    let (hend, layout) = npy_header(prefix, path).ok()?;
+    let nbytes = layout.shape[0]
+        .checked_mul(layout.shape[1])?
+        .checked_mul(layout.itemsize)
+        .filter(|&n| n <= isize::MAX as u64)?;
+    (len.checked_sub(hend as u64)? == nbytes).then(|| NpyHead {
+        rows: layout.shape[0] as usize,
+        cols: layout.shape[1] as usize,
+        fortran: layout.fortran,
+        big_endian: layout.big_endian,
+        itemsize: layout.itemsize,
+        data_start: hend,
+    })
+}
+
+/// The payload of `file` after its header `head`, read in chunks of [`PAYLOAD_CHUNK`] bytes and
+/// decoded as it comes ([`decode_into`]).
+fn stream_payload(
+    file: &mut std::fs::File,
+    head: &NpyHead,
+    path: &Path,
+) -> Result<Array2<f64>, FileError> {
+    use std::io::{Read, Seek, SeekFrom};
+    let io_err = |e: std::io::Error| FileError::from_io(path, "read", &e);
+    let n = head.rows * head.cols;
+    file.seek(SeekFrom::Start(head.data_start as u64))
+        .map_err(io_err)?;
+    let mut vals = Vec::with_capacity(n);
+    let mut buf = vec![0u8; PAYLOAD_CHUNK];
+    let mut left = n * head.itemsize as usize;
+    while left > 0 {
+        let chunk = &mut buf[..left.min(PAYLOAD_CHUNK)];
+        file.read_exact(chunk).map_err(io_err)?;
+        decode_into(&mut vals, chunk, head.itemsize, head.big_endian);
+        left -= chunk.len();
+    }
+    Ok(head.array(vals))
+}
+
+/// The bytes [`stream_payload`] reads at a time: a multiple of both item sizes, small enough to
+/// stay in cache between the read and the decoding.
+const PAYLOAD_CHUNK: usize = 256 * 1024;
 
 /// The channels and drives of a recording read from its sidecar alone (`NAME.json`, or the sidecar
 /// of a `NAME.npy`), without its samples: who recorded what was driven, at which amplitude
@@ -96,6 +168,17 @@ pub fn parse_recording(
     npy_path: &Path,
 ) -> Result<Recording, FileError> {
     let npy = parse_npy(npy_bytes, npy_path)?;
+    recording_of(&npy.head(), |_| Ok(npy.decode()), json_text, npy_path)
+}
+
+/// [`parse_recording`]'s checks past the `.npy` header `npy`, with the samples from `decode` (run
+/// once the sidecar's checks passed).
+fn recording_of(
+    npy: &NpyHead,
+    decode: impl FnOnce(&NpyHead) -> Result<Array2<f64>, FileError>,
+    json_text: &str,
+    npy_path: &Path,
+) -> Result<Recording, FileError> {
     let json_path = sidecar_json(npy_path);
     let side = parse_sidecar(json_text, &json_path)?;
     let (rows, cols) = (npy.rows, npy.cols);
@@ -118,7 +201,7 @@ pub fn parse_recording(
     }
     let fs = side.sampling_frequency;
     check_drives(&side.excitations, fs, cols, &json_path)?;
-    let data = npy.decode();
+    let data = decode(npy)?;
     // Every sample finite; report the first bad one in file order.
     if let Some((r, c)) = first_non_finite(&data) {
         let k = if npy.fortran {
@@ -569,38 +652,75 @@ struct Npy<'a> {
 }
 
 impl Npy<'_> {
+    /// The header's fields without the payload.
+    fn head(&self) -> NpyHead {
+        NpyHead {
+            rows: self.rows,
+            cols: self.cols,
+            fortran: self.fortran,
+            big_endian: self.big_endian,
+            itemsize: self.itemsize,
+            data_start: self.data_start,
+        }
+    }
+
     /// The samples as f64 in standard layout. The payload length was checked against the shape.
     fn decode(&self) -> Array2<f64> {
+        let mut vals = Vec::with_capacity(self.rows * self.cols);
+        decode_into(&mut vals, self.payload, self.itemsize, self.big_endian);
+        self.head().array(vals)
+    }
+}
+
+/// What a `.npy` header says of its array (an [`Npy`] without its payload).
+struct NpyHead {
+    rows: usize,
+    cols: usize,
+    fortran: bool,
+    big_endian: bool,
+    itemsize: u64,
+    data_start: usize,
+}
+
+impl NpyHead {
+    /// The array of the decoded samples `vals` (in file order, rows · cols of them) in standard
+    /// layout.
+    fn array(&self, vals: Vec<f64>) -> Array2<f64> {
         let (rows, cols) = (self.rows, self.cols);
-        let vals: Vec<f64> = match (self.itemsize, self.big_endian) {
-            (8, false) => self
-                .payload
-                .chunks_exact(8)
-                .map(|c| f64::from_le_bytes(c.try_into().unwrap_or([0; 8])))
-                .collect(),
-            (8, true) => self
-                .payload
-                .chunks_exact(8)
-                .map(|c| f64::from_be_bytes(c.try_into().unwrap_or([0; 8])))
-                .collect(),
-            (_, false) => self
-                .payload
-                .chunks_exact(4)
-                .map(|c| f32::from_le_bytes(c.try_into().unwrap_or([0; 4])) as f64)
-                .collect(),
-            (_, true) => self
-                .payload
-                .chunks_exact(4)
-                .map(|c| f32::from_be_bytes(c.try_into().unwrap_or([0; 4])) as f64)
-                .collect(),
-        };
         let shape = ndarray::ShapeBuilder::set_f(ndarray::Ix2(rows, cols), self.fortran);
         match Array2::from_shape_vec(shape, vals) {
             Ok(a) if self.fortran => a.as_standard_layout().into_owned(),
             Ok(a) => a,
-            // Unreachable: parse_npy checked rows · cols · itemsize == payload length.
+            // Unreachable: the payload's length was checked against the shape.
             Err(_) => Array2::zeros((rows, cols)),
         }
+    }
+}
+
+/// Appends the samples of `bytes` (whole items of `itemsize` 4 or 8 bytes, in the given byte
+/// order) to `vals` as f64.
+fn decode_into(vals: &mut Vec<f64>, bytes: &[u8], itemsize: u64, big_endian: bool) {
+    match (itemsize, big_endian) {
+        (8, false) => vals.extend(
+            bytes
+                .chunks_exact(8)
+                .map(|c| f64::from_le_bytes(c.try_into().unwrap_or([0; 8]))),
+        ),
+        (8, true) => vals.extend(
+            bytes
+                .chunks_exact(8)
+                .map(|c| f64::from_be_bytes(c.try_into().unwrap_or([0; 8]))),
+        ),
+        (_, false) => vals.extend(
+            bytes
+                .chunks_exact(4)
+                .map(|c| f32::from_le_bytes(c.try_into().unwrap_or([0; 4])) as f64),
+        ),
+        (_, true) => vals.extend(
+            bytes
+                .chunks_exact(4)
+                .map(|c| f32::from_be_bytes(c.try_into().unwrap_or([0; 4])) as f64),
+        ),
     }
 }
 
@@ -629,6 +749,13 @@ fn parse_npy<'a>(b: &'a [u8], path: &Path) -> Result<Npy<'a>, FileError> {
 /// ([`header_fields`]), the dtype and shape ([`header_layout`]), the payload's length
 /// ([`npy_payload`]).
 fn parse_npy_as<'a>(b: &'a [u8], path: &Path, growing: bool) -> Result<Npy<'a>, FileError> {
+    let (hend, layout) = npy_header(b, path)?;
+    let (hstart, _) = header_span(b, path)?;
+    npy_payload(b, path, (hstart, hend), &layout, growing)
+}
+
+/// The checks of [`parse_npy_as`] up to the payload: where the header ends and the layout it gives.
+fn npy_header(b: &[u8], path: &Path) -> Result<(usize, NpyLayout), FileError> {
     check_magic(b, path)?;
     let (hstart, hend) = header_span(b, path)?;
     let header = std::str::from_utf8(&b[hstart..hend]).map_err(|e| {
@@ -637,8 +764,7 @@ fn parse_npy_as<'a>(b: &'a [u8], path: &Path, growing: bool) -> Result<Npy<'a>, 
             .with_hint("the file is corrupt; save it again with `numpy.save`")
     })?;
     let (descr, fortran, shape) = header_fields(header, path, hstart)?;
-    let layout = header_layout(&descr, fortran, shape, path, hstart)?;
-    npy_payload(b, path, (hstart, hend), &layout, growing)
+    Ok((hend, header_layout(&descr, fortran, shape, path, hstart)?))
 }
 
 /// The .npy magic bytes `\x93NUMPY` at the start, else an error saying what the file looks like.

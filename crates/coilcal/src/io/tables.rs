@@ -592,21 +592,6 @@ fn check_grid(
     Ok(())
 }
 
-fn response_rows(channels: &[String], v: &[Vec<Option<f64>>]) -> Vec<Vec<String>> {
-    channels
-        .iter()
-        .zip(v)
-        .map(|(ch, r)| {
-            let mut row = vec![ch.clone()];
-            row.extend(
-                r.iter()
-                    .map(|x| x.map_or_else(|| "n/a".to_string(), fmt_num)),
-            );
-            row
-        })
-        .collect()
-}
-
 /// Writes `NAME.tsv`, and `NAME_sd.tsv` when `sd` is `Some`. When `sd` is `None`, a `NAME_sd.tsv` left
 /// from an earlier run is removed, since it would be read back as belonging to the new responses.
 /// `None` and NaN values are written as `n/a`.
@@ -635,9 +620,9 @@ impl Outputs {
         }
         let mut header = vec!["channel".to_string()];
         header.extend(r.excitations.iter().cloned());
-        self.stage_table(path, &header, &response_rows(&r.channels, &r.values))?;
+        self.stage_grid(path, &header, &r.channels, &r.values)?;
         match &r.sd {
-            Some(sd) => self.stage_table(&sd_path, &header, &response_rows(&r.channels, sd)),
+            Some(sd) => self.stage_grid(&sd_path, &header, &r.channels, sd),
             None => self.stage_removal(&sd_path),
         }
     }

@@ -51,6 +51,12 @@ pub fn read_text(path: &Path) -> Result<String, FileError> {
 /// symbolic link), which would be read without end, is refused as not a file (a pipe or FIFO,
 /// which ends, is read).
 pub(crate) fn read_input(path: &Path) -> std::io::Result<Vec<u8>> {
+    check_not_device(path)?;
+    std::fs::read(path)
+}
+
+/// An error for a character or block device (reading one would not end, or read a disk).
+pub(crate) fn check_not_device(path: &Path) -> std::io::Result<()> {
     #[cfg(unix)]
     {
         use std::os::unix::fs::FileTypeExt;
@@ -62,7 +68,7 @@ pub(crate) fn read_input(path: &Path) -> std::io::Result<Vec<u8>> {
             ));
         }
     }
-    std::fs::read(path)
+    Ok(())
 }
 
 /// Decodes a file's bytes as UTF-8 text (BOM removed), exactly as the readers do; `path` is only used in
@@ -558,19 +564,7 @@ fn check_row(header: &[String], i: usize, row: &[String]) -> Result<(), String> 
         ));
     }
     for (j, c) in row.iter().enumerate() {
-        if c.contains(['\t', '\n', '\r']) {
-            return Err(format!(
-                "{what}, column `{}`: `{}` contains a tab or line break",
-                header[j],
-                c.escape_debug()
-            ));
-        }
-        if c.trim() != c {
-            return Err(format!(
-                "{what}, column `{}`: `{c}` has leading or trailing spaces, which would be lost",
-                header[j]
-            ));
-        }
+        check_cell(&what, &header[j], c)?;
     }
     if is_skipped(&row.join("\t")) {
         return Err(format!(
@@ -579,6 +573,61 @@ fn check_row(header: &[String], i: usize, row: &[String]) -> Result<(), String> 
         ));
     }
     Ok(())
+}
+
+/// Why cell `c` of `column` (in `what`: the header, row i) would not read back as itself.
+fn check_cell(what: &str, column: &str, c: &str) -> Result<(), String> {
+    if c.contains(['\t', '\n', '\r']) {
+        return Err(format!(
+            "{what}, column `{column}`: `{}` contains a tab or line break",
+            c.escape_debug()
+        ));
+    }
+    if c.trim() != c {
+        return Err(format!(
+            "{what}, column `{column}`: `{c}` has leading or trailing spaces, which would be lost"
+        ));
+    }
+    Ok(())
+}
+
+/// The line of a grid row (see [`Outputs::stage_grid`]): `name`, then each value as
+/// [`crate::num::fmt_num`] writes it (`n/a` for none), tab-separated, checked as [`check_row`]
+/// checks a row (a number's cell holds no tab, space or line break, so only the name's is looked
+/// at).
+fn grid_line(
+    header: &[String],
+    i: usize,
+    name: &str,
+    values: &[Option<f64>],
+) -> Result<String, String> {
+    let what = || format!("row {i}");
+    if values.len() + 1 != header.len() {
+        return Err(format!(
+            "{} has {} cells but the header has {}",
+            what(),
+            values.len() + 1,
+            header.len()
+        ));
+    }
+    check_cell(&what(), &header[0], name)?;
+    let mut line = String::with_capacity(name.len() + 1 + 24 * values.len());
+    line.push_str(name);
+    for v in values {
+        line.push('\t');
+        match v {
+            Some(x) => crate::num::push_num(&mut line, *x),
+            None => line.push_str("n/a"),
+        }
+    }
+    if is_skipped(&line) {
+        return Err(format!(
+            "{} would read back as a comment or blank line (first cell `{name}`)",
+            what()
+        ));
+    }
+    line.push('\n');
+    Ok(line)
 }
 
 /// A table written row by row into a staged output ([`Outputs::open_table`]), so that a long one
@@ -623,6 +672,41 @@ impl Outputs {
             writeln!(w, "{}", header.join("\t"))?;
             for row in rows {
                 writeln!(w, "{}", row.join("\t"))?;
+            }
+            Ok(())
+        })
+    }
+
+    /// Stages a table whose rows are a name and numbers (`responses.tsv` and its sidecars): row i is
+    /// `names[i]` and `values[i]` as [`crate::num::fmt_num`] writes them (`n/a` for `None`), the
+    /// bytes [`stage_table`](Self::stage_table) would write for those cells, with its checks. The
+    /// rows are formatted in parallel, each straight into its line.
+    pub fn stage_grid(
+        &mut self,
+        path: &Path,
+        header: &[String],
+        names: &[String],
+        values: &[Vec<Option<f64>>],
+    ) -> Result<(), FileError> {
+        use rayon::prelude::*;
+        let refuse = |m: String| FileError::new(path, format!("cannot write: {m}"));
+        check_header(header).map_err(refuse)?;
+        check_row(header, 0, header).map_err(refuse)?;
+        let lines: Vec<Result<String, String>> = names
+            .par_iter()
+            .zip(values)
+            .enumerate()
+            .map(|(i, (name, row))| grid_line(header, i + 1, name, row))
+            .collect();
+        // The first bad row in file order, as stage_table reports it.
+        let lines: Vec<String> = lines
+            .into_iter()
+            .collect::<Result<_, _>>()
+            .map_err(refuse)?;
+        self.stage(path, |w| {
+            writeln!(w, "{}", header.join("\t"))?;
+            for line in &lines {
+                w.write_all(line.as_bytes())?;
             }
             Ok(())
         })
