@@ -133,7 +133,7 @@
 //! dies, whose current halves, or whose amplitude or frequency the recording states wrongly raises
 //! every sensor's misfit alike, so k rises with it (sensors were left `ok` 60–90 mm off). A coil,
 //! though, is one column of every sensor's responses. So each window leaves every coil e out of
-//! each tested group in turn (`fit::GroupProblem::excitation_deletions`): the drop d_ge of the
+//! each tested group in turn (`fit::GroupProblem::residual_test_and_deletions`): the drop d_ge of the
 //! group's χ² over its expectation under the noise and the models' error, and the coil's scale
 //! s_ge, its responses over what the other coils predict. Per coil, Q_e = median_g d_ge/E(d_ge)
 //! and s_e = median_g s_ge; coil e is faulty in the window when Q_e exceeds
@@ -1456,11 +1456,8 @@ impl Ctx<'_> {
         &self,
         problem: &GroupProblem,
     ) -> (Option<fit::ResidualTest>, Option<Vec<fit::Deletion>>) {
-        let test = self
-            .error
-            .and_then(|error| problem.residual_test(Some(error)));
-        let deletions = problem.excitation_deletions(self.model.coils.len(), self.error);
-        (test, deletions)
+        // One projection for both (it holds the model error's covariance, the costly part).
+        problem.residual_test_and_deletions(self.model.coils.len(), self.error)
     }
 }
 

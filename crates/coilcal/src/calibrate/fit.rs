@@ -480,7 +480,11 @@ impl GroupProblem<'_> {
         &self,
         model_error: Option<(&ModelError, &[&[f64]])>,
     ) -> Option<ResidualTest> {
-        let pr = self.projection(model_error)?;
+        self.test_of(&self.projection(model_error)?)
+    }
+
+    /// [`Self::residual_test`] from the projection `pr`.
+    fn test_of(&self, pr: &Projection) -> Option<ResidualTest> {
         let (n, p) = (self.observations.len(), self.p.len());
         let chi2 = pr.r.norm_squared();
         let dof = n.saturating_sub(p);
@@ -516,7 +520,9 @@ impl GroupProblem<'_> {
 
     /// Each excitation left out in turn ([`Deletion`]), for the excitations `0..excitations` of the
     /// table, at the current parameters, with the models' error allowance as in
-    /// `GroupProblem::residual_test`.
+    /// `GroupProblem::residual_test`, and beside them that residual test itself (with the model error
+    /// only: `None` without it), both from one projection (the pair tracking checks in every
+    /// window; the projection holds the model error's covariance, the costly part).
     ///
     /// With B the rows of excitation e, the residual of B when the other rows alone determine the
     /// parameters is, to first order, r₍B₎ = P_BB⁻¹ (P ρ)_B (the block form of the deleted
@@ -526,32 +532,38 @@ impl GroupProblem<'_> {
     /// the responses the other rows predict (weighted): 1 for a coil that runs as stated, 0 for a
     /// dead one. `None` as `GroupProblem::residual_test`; an excitation without rows, or whose
     /// rows the others cannot predict (P_BB singular), gets NaN.
-    pub fn excitation_deletions(
+    pub fn residual_test_and_deletions(
         &self,
         excitations: usize,
         model_error: Option<(&ModelError, &[&[f64]])>,
-    ) -> Option<Vec<Deletion>> {
-        let pr = self.projection(model_error)?;
+    ) -> (Option<ResidualTest>, Option<Vec<Deletion>>) {
+        let Some(pr) = self.projection(model_error) else {
+            return (None, None);
+        };
+        let test = model_error.and_then(|_| self.test_of(&pr));
+        (test, Some(self.deletions_of(excitations, &pr)))
+    }
+
+    /// The deletions of [`Self::residual_test_and_deletions`] from the projection `pr`.
+    fn deletions_of(&self, excitations: usize, pr: &Projection) -> Vec<Deletion> {
         let pop = pr.po.as_ref().map(|po| po - po * pr.jac.clone() * &pr.a);
         let n = self.observations.len();
         let hat = &pr.jac * &pr.a;
-        Some(
-            (0..excitations)
-                .map(|e| {
-                    let rows: Vec<usize> = (0..n)
-                        .filter(|&i| self.observations[i].excitation == e)
-                        .collect();
-                    deletion(&rows, &hat, &pr.r, pop.as_ref(), |i| {
-                        let o = &self.observations[i];
-                        o.weight * o.y
-                    })
+        (0..excitations)
+            .map(|e| {
+                let rows: Vec<usize> = (0..n)
+                    .filter(|&i| self.observations[i].excitation == e)
+                    .collect();
+                deletion(&rows, &hat, &pr.r, pop.as_ref(), |i| {
+                    let o = &self.observations[i];
+                    o.weight * o.y
                 })
-                .collect(),
-        )
+            })
+            .collect()
     }
 }
 
-/// `GroupProblem::excitation_deletions` for the rows `rows`: `hat` = H, `r` = P ρ, `pop` =
+/// `GroupProblem::residual_test_and_deletions` for the rows `rows`: `hat` = H, `r` = P ρ, `pop` =
 /// P Ω_m P, `wy(i)` row i's weighted response.
 fn deletion(
     rows: &[usize],
@@ -596,7 +608,7 @@ struct Projection {
     po: Option<DMatrix<f64>>,
 }
 
-/// One excitation of a group left out (`GroupProblem::excitation_deletions`).
+/// One excitation of a group left out (`GroupProblem::residual_test_and_deletions`).
 #[derive(Clone, Copy, Debug)]
 pub struct Deletion {
     /// d: how much the group's χ² drops when the excitation is left out.
@@ -937,6 +949,14 @@ mod tests {
             .collect();
         let u: Vec<&[f64]> = u.iter().map(|r| r.as_slice()).collect();
         let t = problem.residual_test(Some((&err, &u))).unwrap();
+        // The same test, bit for bit, beside the deletions from one projection.
+        let (both, deletions) = problem.residual_test_and_deletions(e, Some((&err, &u)));
+        let both = both.unwrap();
+        assert_eq!(
+            (both.chi2, both.dof, both.mean, both.variance),
+            (t.chi2, t.dof, t.mean, t.variance)
+        );
+        assert_eq!(deletions.map(|d| d.len()), Some(e));
         // The factor form.
         let jac = problem.jacobian().unwrap();
         let n = obs.len();
