@@ -2,7 +2,9 @@
 //! (`coilcal::track::Tracker::update`), 48 and 500 channels (two channels per sensor) and one channel
 //! alone (a single-axis sensor: position and gain from its 17 responses), first-order and LM, on one
 //! core. The goal is well under the window step: ≤ 1 ms for 48 channels and ≤ 20 µs for one, so that
-//! tracking at 10 Hz and more runs in real time.
+//! tracking at 10 Hz and more runs in real time. Measured on a loaded 2-core machine: 1 channel
+//! 67 µs first-order, 53 µs LM; 48 channels 1.84 ms and 1.49 ms (the residual test and the coil
+//! deletions, each a projection with the model error's covariance, are about half of an update).
 //!
 //! Set-up as `tests/track.rs`: a random 17-coil lmax-5 model, responses from the model itself at the
 //! calibrated pose with relative noise 1e-3 (the model stating that it is exact, so that each

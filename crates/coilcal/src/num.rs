@@ -14,7 +14,7 @@ pub fn fmt_num(x: f64) -> String {
 ///
 /// The shortest round-trip digits (the closest to x of the shortest decimals that read back as x)
 /// are `zmij`'s, several times faster than core's; they are the digits `{}` and `{:e}` print, laid
-/// out as those print them ([`lay_out`]), which the tests check against core's own formatting.
+/// out as those print them, which the tests check against core's own formatting.
 pub fn push_num(out: &mut String, x: f64) {
     use std::fmt::Write;
     if x.is_nan() {
