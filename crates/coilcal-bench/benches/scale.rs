@@ -9,6 +9,12 @@
 //!   exclusion search (`--stage first-order --keep-all-excitations`): everything but the LM fits.
 //! - `scale/first_order_robust`: the same with the broken-excitation search of the CLI's default.
 //!
+//! The whole command (`coilcal calibrate` on `examples/scale_data.rs`'s files, robust search on, a
+//! loaded 2-core machine, `/usr/bin/time -v`): 1,000 channels 0.30 s (0.13 s user, 11 MB peak),
+//! 10,080 1.99 s (1.15 s, 41 MB), 100,800 20.2 s (12.0 s, 281 MB): linear, 119 µs of CPU per
+//! channel, of which the LM fits are about a third, the shared-position test's hat matrices and
+//! the final-fit choice a sixth, and allocation a fifth.
+//!
 //! The set-up follows `core.rs` (a seeded 17-coil lmax-5 model, 25 excitations, noise-free
 //! responses); the full fit's cost per channel is `core.rs`'s `calibrate/10000_channels`.
 
