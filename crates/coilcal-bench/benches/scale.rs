@@ -12,8 +12,8 @@
 //! The whole command (`coilcal calibrate` on `examples/scale_data.rs`'s files, robust search on, a
 //! loaded 2-core machine, `/usr/bin/time -v`): 1,000 channels 0.30 s (0.13 s user, 11 MB peak),
 //! 10,080 1.99 s (1.15 s, 41 MB), 100,800 20.2 s (12.0 s, 281 MB): linear, 119 µs of CPU per
-//! channel, of which the LM fits are about a third, the shared-position test's hat matrices and
-//! the final-fit choice a sixth, and allocation a fifth.
+//! channel; in a `perf` profile at 10,080 the LM fits take 35 % (their pivoted QR 16 %), the
+//! shared-position test's hat matrices (an SVD and (JᵀJ)⁻¹ each) 11 %, malloc and free about 20 %.
 //!
 //! The set-up follows `core.rs` (a seeded 17-coil lmax-5 model, 25 excitations, noise-free
 //! responses); the full fit's cost per channel is `core.rs`'s `calibrate/10000_channels`.
