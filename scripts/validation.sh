@@ -13,7 +13,8 @@
 #     scales    example scales_acceptance on LAB=paper, realistic, clean: coil scales, 5 seeds
 #     finalfit  example final_fit_choice: --final-fit all / single-coils / auto, 5 seeds
 #     joint     example joint_separate: joint against separate OPM fits, one error source at a time
-#     selfcal   example selfcal_acceptance on the paper lab's array (SC_ARRAYS=paper), seed 2022
+#     selfcal   example selfcal_acceptance on the paper lab's array (SC_ARRAYS=paper), seed 2022, and at
+#               lmax 5 with the mapping as information (single coils, then with designed excitations)
 #     bench     cargo bench -p coilcal-bench --bench core, then the medians of every criterion run found
 #   Sections not asked for are kept as they are in the existing docs/VALIDATION.md.
 # Environment: VALIDATION_WORK (scratch folder, default target/validation), SELFCAL_ARRAYS (the
@@ -26,7 +27,7 @@ ORDER=(demo seeds halo refine scales finalfit joint selfcal bench)
 DEFAULT=(demo seeds halo refine scales finalfit joint selfcal)
 
 if [ "$#" -gt 0 ] && { [ "$1" = "-h" ] || [ "$1" = "--help" ]; }; then
-    sed -n '2,20p' "$0" | sed 's/^# \{0,1\}//'
+    sed -n '2,21p' "$0" | sed 's/^# \{0,1\}//'
     exit 0
 fi
 SECTIONS=("$@")
@@ -177,6 +178,13 @@ section_selfcal() {
     echo
     run selfcal env SC_ARRAYS="$arrays" "$EX/selfcal_acceptance" 2022
     show selfcal "\`SC_ARRAYS=$arrays cargo run --release -p coilcal --example selfcal_acceptance 2022\`:"
+    echo "At the mapping model's own degree (lmax 5) the mapping enters as information (a prior on the"
+    echo "coefficients), on the paper lab's single-coil responses and with its designed excitations too:"
+    echo
+    run selfcal5s env SC_ARRAYS=paper SC_LMAX=5 SC_REFS=2,3,4,6 SC_SINGLE=1 "$EX/selfcal_acceptance" 2022
+    show selfcal5s '`SC_ARRAYS=paper SC_LMAX=5 SC_REFS=2,3,4,6 SC_SINGLE=1 cargo run --release -p coilcal --example selfcal_acceptance 2022`:'
+    run selfcal5 env SC_ARRAYS=paper SC_LMAX=5 SC_REFS=2,3,4,6 "$EX/selfcal_acceptance" 2022
+    show selfcal5 '`SC_ARRAYS=paper SC_LMAX=5 SC_REFS=2,3,4,6 cargo run --release -p coilcal --example selfcal_acceptance 2022`:'
 }
 
 section_bench() {
