@@ -333,3 +333,54 @@ fn a_channel_with_one_response_ten_percent_off_is_poor_fit_when_the_noise_is_kno
         assert_eq!(r.status, Status::Ok, "{}: {:?}", r.channel, r.message);
     }
 }
+
+#[test]
+fn the_paper_lab_opm_residual_is_the_coil_currents_error_not_the_models() {
+    // With the point share read off the mapping (0.02 here, against the constant 0.1), the central
+    // sensor's `by` channels have misfits of ~95: their responses are dominated by the two loops
+    // (2-2.7 µT/A of B_z), whose OPM drives are the smallest currents, so the DAC realises them
+    // 0.3-0.75 % off, and their single-coil and designed sessions drift apart by 0.5 %. Neither is an
+    // error of the coil models, whose actual error at that sensor is below the stated one. With
+    // an ideal DAC and no drift the same lab, model and designs leave every channel's residual
+    // within what the noise and the models' error predict.
+    let params = FitParams {
+        lmax: 5,
+        origin: None,
+    };
+    let misfits = |config: &PaperConfig| {
+        let lab = PaperLab::new(config).unwrap();
+        let (model, _) = model::fit_estimating_point_share(&lab.mapping, &params).unwrap();
+        let exc = design(&model, &lab.mapping.positions, 12.5e-9);
+        let res = run(
+            &model,
+            &lab.opm_responses(Some(&exc)).unwrap(),
+            &exc,
+            &lab.opm_cad,
+        );
+        res.iter()
+            .map(|r| (r.channel.clone(), r.misfit))
+            .collect::<Vec<_>>()
+    };
+    let mut config = PaperConfig {
+        seed: 4,
+        ..Default::default()
+    };
+    let worst = |m: &[(String, f64)], prefix: &str| {
+        m.iter()
+            .filter(|(c, _)| c.starts_with(prefix))
+            .map(|(_, x)| *x)
+            .fold(0.0, f64::max)
+    };
+    let with = misfits(&config);
+    assert!(worst(&with, "S4") > 30.0, "{with:?}");
+    config.drive.dac_bits = 0;
+    config.drive.drift_common = 0.0;
+    config.drive.drift_per_coil = 0.0;
+    let without = misfits(&config);
+    eprintln!(
+        "largest misfit: S4 {:.1} with the DAC and drift, every channel {:.2} without",
+        worst(&with, "S4"),
+        worst(&without, "S")
+    );
+    assert!(worst(&without, "S") < 3.0, "{without:?}");
+}
