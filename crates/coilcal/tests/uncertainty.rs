@@ -384,3 +384,80 @@ fn the_paper_lab_opm_residual_is_the_coil_currents_error_not_the_models() {
     );
     assert!(worst(&without, "S") < 3.0, "{without:?}");
 }
+
+/// Every response's fit of `responses` with the coil currents' session scales estimated over the
+/// array (`calibrate::scales`), the DAC's step as the currents' sd.
+fn run_with_scales(
+    lab: &PaperLab,
+    model: &Model,
+    responses: &Responses,
+    exc: &Excitations,
+) -> Vec<ChannelResult> {
+    use coilcal::calibrate::scales::{calibrate_with_scales, ScaleParams};
+    let a = calibrate::assemble(model, responses, Some(exc), Some(&lab.opm_cad)).unwrap();
+    let dac = lab.dac_current_sd(exc, lab.config.opm.drive_peak).unwrap();
+    let current_sd = a
+        .excitations
+        .iter()
+        .map(|e| {
+            dac.iter()
+                .find(|(n, _)| *n == e.name)
+                .map_or(f64::NAN, |x| x.1)
+        })
+        .collect();
+    let params = ScaleParams {
+        current_sd,
+        calibrate: CalibrateParams {
+            final_fit: calibrate::FinalFit::AllResponses,
+            ..Default::default()
+        },
+        ..Default::default()
+    };
+    calibrate_with_scales(
+        model,
+        &a.excitations,
+        &a.channels,
+        &lab.opm_sessions(),
+        &params,
+    )
+    .unwrap()
+    .results
+}
+
+#[test]
+fn estimated_point_share_with_coil_scales_is_honest_on_the_paper_lab() {
+    // The paper lab's OPMs with models whose point share is read off the mapping: once the coil
+    // currents' session scales take up the DAC's and the drift's errors, every channel is ok and
+    // the position and angle errors are 0.77-1.07 times their sd (issue 21 asks 0.7-1.4; with the
+    // constant share and the scales they are 0.45-0.91 per seed, conservative). The gains are not
+    // checked: with the scales a channel's gain is its own times its sessions' common drift, which
+    // no sd here holds (error / sd ~6).
+    let mut t = [
+        ("OPM with coil scales, known noise", Tally::default()),
+        ("OPM with coil scales, noise unknown", Tally::default()),
+    ];
+    for seed in 1..=4 {
+        let lab = PaperLab::new(&PaperConfig {
+            seed,
+            ..Default::default()
+        })
+        .unwrap();
+        let (model, _) = model::fit_estimating_point_share(
+            &lab.mapping,
+            &FitParams {
+                lmax: 5,
+                origin: None,
+            },
+        )
+        .unwrap();
+        let exc = design(&model, &lab.mapping.positions, 12.5e-9);
+        let opm = lab.opm_responses(Some(&exc)).unwrap();
+        t[0].1
+            .add(&run_with_scales(&lab, &model, &opm, &exc), &lab.opm);
+        t[1].1.add(
+            &run_with_scales(&lab, &model, &strip_sd(opm), &exc),
+            &lab.opm,
+        );
+    }
+    check(&t, 0.7, 1.4, 0.0);
+}

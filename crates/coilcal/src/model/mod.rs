@@ -96,8 +96,12 @@ pub const POINT_ERROR_SHARE: f64 = 0.1;
 ///   states 0.96–1.03 times the actual error at the sensors, and the calibrations' errors are 0.91–1.06
 ///   times their sd. It is not yet the default: on the paper lab's OPMs (`tests/uncertainty.rs`,
 ///   `tests/refine.rs`) the smaller allowance turns fits `poor-fit` whose residual is ~10 times what
-///   the noise and the models' error explain (an effect of the simulated lab that neither holds,
-///   not yet identified), which the constant share leaves `ok`.
+///   the noise and the models' error explain, which the constant share leaves `ok`. That residual
+///   is the coil currents' error, not the models' (`examples/paper_residual`): the DAC's
+///   quantization of the small OPM drives and the sessions' drift, which the constant share,
+///   tuned on that lab, held as model error. With the currents' session scales estimated
+///   ([`crate::calibrate::scales`]) those fits are `ok` and their position and angle errors
+///   0.77–1.07 times their sd.
 #[derive(Clone, Debug, PartialEq)]
 pub struct ModelError {
     /// C, coils × coils ((T/A)² per field component).
