@@ -35,8 +35,10 @@ pub struct Args {
     /// Named current patterns the responses refer to (excitations.tsv).
     #[arg(long)]
     pub excitations: Option<PathBuf>,
-    /// A prior coil model (model.json, e.g. from a mapping) to start from; without it every channel
-    /// starts from its nominal geometry in --channels.
+    /// A prior coil model (model.json, e.g. from a mapping) to start from; at an --lmax of at least
+    /// its degree, a model that carries its error estimate is also information (its coefficients,
+    /// with their covariance, a prior of the fit). Without it every channel starts from its nominal
+    /// geometry in --channels.
     #[arg(long)]
     pub model: Option<PathBuf>,
     /// Highest VSH degree of the estimated coil fields.
