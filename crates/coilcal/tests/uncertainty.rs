@@ -425,6 +425,7 @@ fn run_with_scales(
 }
 
 #[test]
+#[ignore = "acceptance run (minutes in a debug build): scripts/test-slow.sh, which CI runs"]
 fn estimated_point_share_with_coil_scales_is_honest_on_the_paper_lab() {
     // The paper lab's OPMs with models whose point share is read off the mapping: once the coil
     // currents' session scales take up the DAC's and the drift's errors, every channel is ok and
