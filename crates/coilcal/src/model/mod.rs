@@ -453,28 +453,17 @@ fn fit_with_share(
 /// Rescales the in-sample covariance `c` per coil so that its diagonal is the held-out mean square
 /// (its correlations kept; never below the in-sample one), as [`fit`] does.
 fn scale_to_held_out(c: &mut DMatrix<f64>, held: &HeldOut, m: usize) {
-    let nc = c.nrows();
-    let held_ms = |i: usize| held.err[i] / m as f64;
-    let scale: Vec<f64> = (0..nc)
+    let target: Vec<f64> = (0..c.nrows())
         .map(|i| {
-            if c[(i, i)] > 0.0 && held_ms(i).is_finite() {
-                (held_ms(i) / c[(i, i)]).max(1.0).sqrt()
+            let held_ms = held.err[i] / m as f64;
+            if held_ms.is_finite() {
+                held_ms.max(c[(i, i)])
             } else {
-                1.0
+                c[(i, i)]
             }
         })
         .collect();
-    for i in 0..nc {
-        for j in 0..nc {
-            c[(i, j)] *= scale[i] * scale[j];
-        }
-    }
-    // A coil fitted exactly in-sample (no residual to correlate) keeps its held-out error alone.
-    for i in 0..nc {
-        if c[(i, i)] <= 0.0 && held_ms(i).is_finite() {
-            c[(i, i)] = held_ms(i);
-        }
-    }
+    rescale_to_diagonal(c, &target);
 }
 
 /// The split of the held-out error into the readings' own error and the model's error at a point
@@ -493,10 +482,25 @@ fn split_held_out(c: &mut DMatrix<f64>, held: &HeldOut, m: usize) -> f64 {
             *p = (held_ms - c[(i, i)] * lift).max(0.0);
         }
     }
+    let target: Vec<f64> = (0..nc).map(|i| c[(i, i)] + point[i]).collect();
+    rescale_to_diagonal(c, &target);
+    let total: f64 = (0..nc).map(|i| c[(i, i)]).sum();
+    if total > 0.0 {
+        (point.iter().sum::<f64>() / total).clamp(0.0, 1.0)
+    } else {
+        0.0
+    }
+}
+
+/// Rescales `c` so that its diagonal is `target`: row and column i by √(target_i / c_ii), so that
+/// its correlations are kept. A coil fitted exactly in-sample (c_ii = 0, no residual to correlate)
+/// gets `target_i` alone.
+fn rescale_to_diagonal(c: &mut DMatrix<f64>, target: &[f64]) {
+    let nc = c.nrows();
     let scale: Vec<f64> = (0..nc)
         .map(|i| {
             if c[(i, i)] > 0.0 {
-                ((c[(i, i)] + point[i]) / c[(i, i)]).sqrt()
+                (target[i] / c[(i, i)]).sqrt()
             } else {
                 1.0
             }
@@ -507,17 +511,10 @@ fn split_held_out(c: &mut DMatrix<f64>, held: &HeldOut, m: usize) -> f64 {
             c[(i, j)] *= scale[i] * scale[j];
         }
     }
-    // A coil fitted exactly in-sample (no residual to correlate) keeps its point error alone.
-    for (i, p) in point.iter().enumerate() {
+    for (i, t) in target.iter().enumerate() {
         if c[(i, i)] <= 0.0 {
-            c[(i, i)] = *p;
+            c[(i, i)] = *t;
         }
-    }
-    let total: f64 = (0..nc).map(|i| c[(i, i)]).sum();
-    if total > 0.0 {
-        (point.iter().sum::<f64>() / total).clamp(0.0, 1.0)
-    } else {
-        0.0
     }
 }
 
