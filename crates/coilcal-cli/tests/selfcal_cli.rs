@@ -292,3 +292,36 @@ fn with_two_reference_sensors_no_free_channel_is_ok() {
     // here, each `ok` before).
     assert!(far > 0, "no free channel more than 1 mm, 1 deg or 1 % off");
 }
+
+#[test]
+fn a_degree_the_channels_cannot_carry_from_the_nominal_geometry_is_refused_in_the_commands_words() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    setup(d, &["S1A", "S3B", "S6B"]);
+    // Without a model (the CAD start) lmax 6 asks 816 coefficients of 816 responses.
+    let run = common::coilcal(
+        d,
+        [
+            "self-calibrate",
+            "--responses",
+            "ds/responses.tsv",
+            "--references",
+            "refs.tsv",
+            "--channels",
+            "ds/channels.tsv",
+            "--lmax",
+            "6",
+            "-o",
+            "cal.tsv",
+        ],
+    );
+    run.assert_code(2);
+    assert!(
+        run.stderr
+            .contains("--lmax 6: lmax 6 asks 816 coefficients")
+            && run.stderr.contains("(--lmax 4, or --model"),
+        "{}",
+        run.text()
+    );
+    assert!(!d.join("cal.tsv").exists());
+}

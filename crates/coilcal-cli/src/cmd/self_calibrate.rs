@@ -200,7 +200,12 @@ pub fn run(args: Args) -> Result<()> {
     };
     let prepared = job::prepare(&input, &options).map_err(|e| refusal(e, &args, &sd_path))?;
     let started = std::time::Instant::now();
-    let out = job::fit(&input, &prepared, &options)?;
+    // The fit refuses too (a degree the channels cannot carry, from the nominal geometry): its
+    // refusals in this command's words, its other errors as they are.
+    let out = job::fit(&input, &prepared, &options).map_err(|e| match e {
+        coilcal::Error::Refused(_) => refusal(e, &args, &sd_path),
+        other => other.into(),
+    })?;
     warn(&args, &out.warnings);
     let rep = &out.report;
     report_fit(&args, rep, started.elapsed());
