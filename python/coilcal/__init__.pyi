@@ -179,7 +179,7 @@ def self_calibrate(
     excitations: Union[Excitations, dict, None] = ..., model: Optional[Model] = ..., lmax: int = ...,
     joint: bool = ..., separate_runs: bool = ..., sessions: bool = ..., common_drift: bool = ...,
     tail_degrees: int = ..., current_sd: Optional[float] = ..., reference_check: Optional[float] = ...,
-    check_units: bool = ..., verbose: _Verbose = ...,
+    check_units: bool = ..., mapping_information: bool = ..., verbose: _Verbose = ...,
 ) -> SelfCalibration: ...
 def track(
     model: Model, calibration: Calibration, recording: dict, *, window: float = ..., step: float = ...,

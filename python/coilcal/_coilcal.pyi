@@ -105,6 +105,7 @@ def self_calibrate(
     excitations: Optional[tuple[list[str], list[str], F64]], info: Any, model: Optional[Model], lmax: int,
     joint: bool, separate_runs: bool, sessions: bool, common_drift: bool, tail_degrees: int,
     current_sd: Optional[float], reference_check: Optional[float], check_units: bool,
+    mapping_information: bool,
 ) -> dict: ...
 def design(
     model: Model | _Path, channels: Optional[tuple[list[str], list[str], F64, F64, list[float]]],

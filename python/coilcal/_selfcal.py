@@ -20,6 +20,7 @@ def self_calibrate(
     current_sd=None,
     reference_check=7.0,
     check_units=True,
+    mapping_information=True,
     verbose=None,
 ):
     """The coils' fields and every channel's gain, position and orientation together, as
@@ -41,7 +42,9 @@ def self_calibrate(
     excitations : Excitations | dict | None
         Designed current patterns that response columns refer to.
     model : Model | None
-        A prior coil model (e.g. from a mapping) to start from.
+        A prior coil model (e.g. from a mapping) to start from; at an ``lmax`` of at least its
+        degree, a model that carries its error estimate is also information (its coefficients, with
+        their covariance, a prior of the fit).
     lmax : int
         Highest VSH degree of the estimated coil fields.
     joint : bool
@@ -66,6 +69,9 @@ def self_calibrate(
         passed are ``unverified``.
     check_units : bool
         Refuse reference positions that do not look like metres.
+    mapping_information : bool
+        With ``model``: False takes its coefficients as the start only, not as information on the
+        fit's (a mapping the coils may have changed since).
     verbose : bool | str | int | None
         Control verbosity of the logging output.
 
@@ -117,6 +123,7 @@ def self_calibrate(
                 bool(sessions), bool(common_drift), int(tail_degrees),
                 None if current_sd is None else float(current_sd),
                 None if reference_check is None else float(reference_check), bool(check_units),
+                bool(mapping_information),
             )
         for w in out.pop("warnings"):
             logger.warning(f"warning: {w}")

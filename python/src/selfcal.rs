@@ -41,7 +41,7 @@ fn selfcal_err(e: Error) -> PyErr {
 }
 
 #[pyfunction]
-#[pyo3(name = "self_calibrate", signature = (channels, excitation_names, values, sd, references, excitations, info, model, lmax, joint, separate_runs, sessions, common_drift, tail_degrees, current_sd, reference_check, check_units))]
+#[pyo3(name = "self_calibrate", signature = (channels, excitation_names, values, sd, references, excitations, info, model, lmax, joint, separate_runs, sessions, common_drift, tail_degrees, current_sd, reference_check, check_units, mapping_information))]
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn self_calibrate_py<'py>(
     py: Python<'py>,
@@ -62,6 +62,7 @@ pub(crate) fn self_calibrate_py<'py>(
     current_sd: Option<f64>,
     reference_check: Option<f64>,
     check_units: bool,
+    mapping_information: bool,
 ) -> PyResult<Bound<'py, PyDict>> {
     let responses = responses_of(channels, excitation_names, values, sd)?;
     let references = rows_of(references)?;
@@ -86,6 +87,7 @@ pub(crate) fn self_calibrate_py<'py>(
         current_sd,
         reference_check,
         check_units,
+        mapping_information,
     };
     let out = py
         .detach(|| self_calibrate::run(&input, &options))

@@ -325,3 +325,48 @@ fn a_degree_the_channels_cannot_carry_from_the_nominal_geometry_is_refused_in_th
     );
     assert!(!d.join("cal.tsv").exists());
 }
+
+#[test]
+fn a_mapping_model_of_the_fits_degree_informs_the_coefficients_unless_it_is_the_start_only() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    setup(d, &["S1A", "S4D", "S6B", "S3C"]);
+    // A model of the fit's own degree (4), with its error estimate: information on every
+    // coefficient.
+    common::coilcal(
+        d,
+        [
+            "fit-model",
+            "ds/mapping.tsv",
+            "--lmax",
+            "4",
+            "-o",
+            "model.json",
+        ],
+    )
+    .assert_ok();
+    // (The reference check's refits are left out: they answer another question.)
+    let informed = self_calibrate(d, &["--reference-check", "off"]);
+    informed.assert_ok();
+    assert!(
+        informed
+            .stdout
+            .contains("the mapping model (--model) informs 408 coefficients"),
+        "{}",
+        informed.text()
+    );
+    let with_prior = std::fs::read_to_string(d.join("cal.tsv")).unwrap();
+    let start_only = self_calibrate(d, &["--reference-check", "off", "--model-start-only"]);
+    start_only.assert_ok();
+    assert!(
+        !start_only.stdout.contains("informs")
+            && !start_only.stderr.contains("informs only the start"),
+        "{}",
+        start_only.text()
+    );
+    // The same start, another objective: another solution.
+    assert_ne!(
+        std::fs::read_to_string(d.join("cal.tsv")).unwrap(),
+        with_prior
+    );
+}

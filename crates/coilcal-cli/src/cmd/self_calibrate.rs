@@ -41,6 +41,10 @@ pub struct Args {
     /// geometry in --channels.
     #[arg(long)]
     pub model: Option<PathBuf>,
+    /// With --model: its coefficients are the start only, not information on the fit's (for a
+    /// mapping the coils may have changed since, e.g. a coil moved or rewound).
+    #[arg(long, requires = "model")]
+    pub model_start_only: bool,
     /// Highest VSH degree of the estimated coil fields.
     #[arg(long, default_value_t = 3)]
     pub lmax: usize,
@@ -197,6 +201,7 @@ pub fn run(args: Args) -> Result<()> {
         current_sd: args.current_sd,
         reference_check: args.reference_check.0,
         check_units: unit_check(),
+        mapping_information: !args.model_start_only,
     };
     let prepared = job::prepare(&input, &options).map_err(|e| refusal(e, &args, &sd_path))?;
     let started = std::time::Instant::now();

@@ -64,6 +64,9 @@ pub struct Options {
     pub reference_check: Option<f64>,
     /// Whether the references' positions must look like metres.
     pub check_units: bool,
+    /// Whether a prior model that carries its error estimate is information on the coefficients
+    /// (a Gaussian prior of the fit), not only the start ([`SelfCalParams::mapping_information`]).
+    pub mapping_information: bool,
 }
 
 impl Default for Options {
@@ -78,6 +81,7 @@ impl Default for Options {
             current_sd: None,
             reference_check: Some(7.0),
             check_units: true,
+            mapping_information: true,
         }
     }
 }
@@ -255,6 +259,7 @@ pub fn fit(input: &Input, prepared: &Prepared, options: &Options) -> Result<Outc
             selfcal::designed_current_sd(&assembled.excitations, sd)
         }),
         reference_check: options.reference_check,
+        mapping_information: options.mapping_information,
         ..Default::default()
     };
     let start = match input.prior {
