@@ -1814,7 +1814,62 @@ pub struct SlidingWindows {
     fs: f64,
     drives: Vec<Drive>,
     opts: LockinOptions,
-    references: std::sync::Mutex<Vec<std::sync::Arc<Reference>>>,
+    references: References,
+}
+
+/// The [`Reference`]s of one set of windows, made on first use: one per window length and terms,
+/// shared by every window of that length and terms where each wave is on throughout (module doc,
+/// "Sliding windows"). Safe to use from several threads.
+#[derive(Default)]
+struct References(std::sync::Mutex<Vec<std::sync::Arc<Reference>>>);
+
+impl References {
+    /// The reference for `plan`'s terms, made on first use.
+    fn get(&self, plan: &Plan) -> Result<std::sync::Arc<Reference>> {
+        let find =
+            |refs: &[std::sync::Arc<Reference>]| refs.iter().find(|r| r.matches(plan)).cloned();
+        // A poisoned lock only means another thread panicked; the list itself is always whole.
+        if let Some(r) = find(&self.0.lock().unwrap_or_else(|e| e.into_inner())) {
+            return Ok(r);
+        }
+        let made = std::sync::Arc::new(Reference::new(plan)?);
+        let mut refs = self.0.lock().unwrap_or_else(|e| e.into_inner());
+        Ok(match find(&refs) {
+            Some(r) => r,
+            None => {
+                refs.push(made.clone());
+                made
+            }
+        })
+    }
+
+    /// The fit of the planned window `data`: by the reference's G and (XᵀX)⁻¹ rotated to the
+    /// window where every wave is on throughout and the reference is well-conditioned, else
+    /// [`fit_window`]'s own path (`fit_planned`).
+    fn fit(
+        &self,
+        plan: &Plan,
+        data: &ArrayView2<f64>,
+        drives: &[Drive],
+        names: Option<&[String]>,
+    ) -> Result<WindowFit> {
+        if plan.waves.iter().all(|w| w.on == (0..plan.n)) {
+            let r = self.get(plan)?;
+            if let Some((cov, condition)) = &r.inverse {
+                let y0 = first_samples(data);
+                let (z, ss) = streamed(plan, data, &y0, names)?;
+                let solved = solved_from(
+                    &z,
+                    &ss,
+                    r.rotated(cov, plan),
+                    r.rotated(&r.g, plan),
+                    *condition,
+                );
+                return Ok(assemble(plan, drives, &solved));
+            }
+        }
+        fit_planned(plan, data, drives, names)
+    }
 }
 
 /// The window at sample 0 whose G and (XᵀX)⁻¹ are reused; `inverse` is `None` when it is too
@@ -1911,27 +1966,8 @@ impl SlidingWindows {
             fs: sampling_frequency,
             drives: drives.to_vec(),
             opts: opts.clone(),
-            references: std::sync::Mutex::new(Vec::new()),
+            references: References::default(),
         }
-    }
-
-    /// The reference for `plan`'s terms, made on first use.
-    fn reference(&self, plan: &Plan) -> Result<std::sync::Arc<Reference>> {
-        let find =
-            |refs: &[std::sync::Arc<Reference>]| refs.iter().find(|r| r.matches(plan)).cloned();
-        // A poisoned lock only means another thread panicked; the list itself is always whole.
-        if let Some(r) = find(&self.references.lock().unwrap_or_else(|e| e.into_inner())) {
-            return Ok(r);
-        }
-        let made = std::sync::Arc::new(Reference::new(plan)?);
-        let mut refs = self.references.lock().unwrap_or_else(|e| e.into_inner());
-        Ok(match find(&refs) {
-            Some(r) => r,
-            None => {
-                refs.push(made.clone());
-                made
-            }
-        })
     }
 
     /// [`fit_window`]`(data, first_sample, …)` with this set's drives and options: the same result to
@@ -1939,22 +1975,7 @@ impl SlidingWindows {
     /// reference's), and the same errors.
     pub fn fit(&self, data: ArrayView2<f64>, first_sample: usize) -> Result<WindowFit> {
         let plan = plan_of(&data, first_sample, self.fs, &self.drives, &self.opts)?;
-        let y0 = first_samples(&data);
-        if plan.waves.iter().all(|w| w.on == (0..plan.n)) {
-            let r = self.reference(&plan)?;
-            if let Some((cov, condition)) = &r.inverse {
-                let (z, ss) = streamed(&plan, &data, &y0, None)?;
-                let solved = solved_from(
-                    &z,
-                    &ss,
-                    r.rotated(cov, &plan),
-                    r.rotated(&r.g, &plan),
-                    *condition,
-                );
-                return Ok(assemble(&plan, &self.drives, &solved));
-            }
-        }
-        fit_planned(&plan, &data, &self.drives, None)
+        self.references.fit(&plan, &data, &self.drives, None)
     }
 }
 
@@ -1962,7 +1983,7 @@ impl SlidingWindows {
 ///
 /// Only the samples inside some drive's window are read. The excitations with one window are
 /// fitted together (`fit_shared_window`), the windows in parallel; the tables collect each
-/// excitation's amplitudes from its window's fit (`LockinTables::add`).
+/// excitation's amplitudes from its window's fit (`LockinTables::new`).
 ///
 /// Errors: [`Error::Inconsistent`] for a recording whose fields do not fit together (as
 /// `io::parse_recording` would reject), for a non-finite sample in a window, or for two drives on at
@@ -1980,17 +2001,24 @@ pub fn lockin(rec: &Recording, opts: &LockinOptions) -> Result<LockinResult> {
             None => groups.push((w.clone(), vec![e])),
         }
     }
+    // Windows of one length and terms share their G and (XᵀX)⁻¹ (cHPI-style tracks: hundreds of
+    // windows of one length over the same drives).
+    let references = References::default();
     let fits: Vec<Result<(Vec<usize>, WindowFit)>> = groups
         .par_iter()
-        .map(|(win, members)| fit_shared_window(rec, &own, win, members, opts))
+        .map(|(win, members)| fit_shared_window(rec, &own, win, members, opts, &references))
         .collect();
-    let mut tables = LockinTables::new(rec.channels.len(), rec.excitations.len());
-    for ((_, members), fit) in groups.iter().zip(fits) {
-        let (fitted, fit) = fit?;
-        for &e in members {
-            tables.add(rec, e, &fitted, &fit);
-        }
-    }
+    let fits = fits.into_iter().collect::<Result<Vec<_>>>()?;
+    // Each window's excitations and their places among its fitted drives.
+    let places: Vec<Vec<(usize, usize)>> = groups
+        .iter()
+        .zip(&fits)
+        .map(|((_, members), (fitted, _))| {
+            let k = |e| fitted.iter().position(|&o| o == e).expect("member fitted");
+            members.iter().map(|&e| (e, k(e))).collect()
+        })
+        .collect();
+    let tables = LockinTables::new(rec, &places, &fits);
     Ok(tables.result(rec))
 }
 
@@ -2002,6 +2030,7 @@ fn fit_shared_window(
     win: &Range<usize>,
     members: &[usize],
     opts: &LockinOptions,
+    references: &References,
 ) -> Result<(Vec<usize>, WindowFit)> {
     let fs = rec.sampling_frequency;
     let fitted: Vec<usize> = (0..rec.excitations.len())
@@ -2011,7 +2040,7 @@ fn fit_shared_window(
     let primary: Vec<bool> = fitted.iter().map(|o| members.contains(o)).collect();
     let plan = plan_window(win.start, win.len(), fs, &drives, &primary, opts)?;
     let data = rec.data.slice(s![.., win.clone()]);
-    let fit = fit_planned(&plan, &data, &drives, Some(&rec.channels))?;
+    let fit = references.fit(&plan, &data, &drives, Some(&rec.channels))?;
     Ok((fitted, fit))
 }
 
@@ -2023,77 +2052,145 @@ struct LockinTables {
     quad: Vec<Vec<Option<f64>>>,
     quad_sds: Vec<Vec<Option<f64>>>,
     diagnostics: Vec<Vec<Diagnostic>>,
-    windows: Vec<Option<WindowInfo>>,
+    windows: Vec<WindowInfo>,
+}
+
+/// One channel's row of every table of [`LockinTables`].
+struct Row {
+    values: Vec<Option<f64>>,
+    sds: Vec<Option<f64>>,
+    quad: Vec<Option<f64>>,
+    quad_sds: Vec<Option<f64>>,
+    diagnostics: Vec<Diagnostic>,
+}
+
+/// Channels per task of [`LockinTables::new`].
+const ROWS_PER_TASK: usize = 8;
+
+impl Row {
+    /// The rows of the channels `cs` (`LockinTables::new`).
+    fn block(
+        cs: Range<usize>,
+        rec: &Recording,
+        places: &[Vec<(usize, usize)>],
+        fits: &[(Vec<usize>, WindowFit)],
+    ) -> Vec<Row> {
+        let nex = rec.excitations.len();
+        let nan = Diagnostic {
+            in_phase: f64::NAN,
+            quadrature: f64::NAN,
+            quadrature_ratio: f64::NAN,
+            phase_lag: f64::NAN,
+            residual_rms: f64::NAN,
+            correlation: f64::NAN,
+            reference_correlation: f64::NAN,
+        };
+        let mut rows: Vec<Row> = cs
+            .clone()
+            .map(|_| Row {
+                values: vec![None; nex],
+                sds: vec![None; nex],
+                quad: vec![None; nex],
+                quad_sds: vec![None; nex],
+                diagnostics: vec![nan.clone(); nex],
+            })
+            .collect();
+        let positive = |s: f64| (s > 0.0 && s.is_finite()).then_some(s);
+        for ((_, fit), places) in fits.iter().zip(places) {
+            for &(e, k) in places {
+                let amp = rec.excitations[e].amplitude;
+                for (r, c) in rows.iter_mut().zip(cs.clone()) {
+                    let x = &fit.amplitudes[c][k];
+                    r.values[e] = Some(x.in_phase);
+                    r.quad[e] = Some(x.quadrature);
+                    r.sds[e] = positive(x.sd_in_phase);
+                    r.quad_sds[e] = positive(x.sd_quadrature);
+                    let (a, b) = (x.in_phase * amp, x.quadrature * amp);
+                    r.diagnostics[e] = Diagnostic {
+                        in_phase: a,
+                        quadrature: b,
+                        quadrature_ratio: b / a,
+                        phase_lag: (-b).atan2(a),
+                        residual_rms: fit.residual_rms[c],
+                        correlation: x.correlation,
+                        reference_correlation: x.reference_correlation,
+                    };
+                }
+            }
+        }
+        rows
+    }
+}
+
+/// Excitation `e`'s window, from the fit `fit` of the excitations `fitted` (e the `k`-th).
+fn window_info(
+    rec: &Recording,
+    e: usize,
+    k: usize,
+    fitted: &[usize],
+    fit: &WindowFit,
+) -> WindowInfo {
+    WindowInfo {
+        excitation: rec.excitations[e].name.clone(),
+        samples: fit.samples.clone(),
+        terms: fit.terms,
+        line_harmonics: fit.line_harmonics.clone(),
+        skipped_harmonics: fit.skipped_harmonics.clone(),
+        line_collisions: fit.line_collisions[k].clone(),
+        concurrent: fitted
+            .iter()
+            .filter(|&&o| o != e)
+            .map(|&o| rec.excitations[o].name.clone())
+            .collect(),
+        condition: fit.condition,
+        amplitude_slope: fit.amplitude_slope[k],
+        phase_lag: fit.phase_lag[k],
+    }
 }
 
 impl LockinTables {
-    /// Empty tables (diagnostics NaN) of `nch` channels and `nex` excitations.
-    fn new(nch: usize, nex: usize) -> Self {
-        LockinTables {
-            values: vec![vec![None; nex]; nch],
-            sds: vec![vec![None; nex]; nch],
-            quad: vec![vec![None; nex]; nch],
-            quad_sds: vec![vec![None; nex]; nch],
-            diagnostics: vec![
-                vec![
-                    Diagnostic {
-                        in_phase: f64::NAN,
-                        quadrature: f64::NAN,
-                        quadrature_ratio: f64::NAN,
-                        phase_lag: f64::NAN,
-                        residual_rms: f64::NAN,
-                        correlation: f64::NAN,
-                        reference_correlation: f64::NAN,
-                    };
-                    nex
-                ];
-                nch
-            ],
-            windows: vec![None; nex],
+    /// The tables from the windows' fits `fits` (each with its fitted excitations), the `k`-th
+    /// drive of fit g being excitation e for every (e, k) in `places[g]`: the amplitudes a/A_e,
+    /// b/A_e (a zero or non-finite sd left out), the diagnostics of a, b (phase lag atan2(−b, a)),
+    /// and the windows. Filled [`ROWS_PER_TASK`] channels at a time, window by window, so that
+    /// the rows being written stay in cache (the tables are large; a task's in parallel).
+    fn new(
+        rec: &Recording,
+        places: &[Vec<(usize, usize)>],
+        fits: &[(Vec<usize>, WindowFit)],
+    ) -> Self {
+        let nch = rec.channels.len();
+        let blocks: Vec<Range<usize>> = (0..nch)
+            .step_by(ROWS_PER_TASK)
+            .map(|c| c..(c + ROWS_PER_TASK).min(nch))
+            .collect();
+        let rows: Vec<Vec<Row>> = blocks
+            .into_par_iter()
+            .map(|cs| Row::block(cs, rec, places, fits))
+            .collect();
+        let mut t = LockinTables {
+            values: Vec::with_capacity(nch),
+            sds: Vec::with_capacity(nch),
+            quad: Vec::with_capacity(nch),
+            quad_sds: Vec::with_capacity(nch),
+            diagnostics: Vec::with_capacity(nch),
+            windows: Vec::new(),
+        };
+        for r in rows.into_iter().flatten() {
+            t.values.push(r.values);
+            t.sds.push(r.sds);
+            t.quad.push(r.quad);
+            t.quad_sds.push(r.quad_sds);
+            t.diagnostics.push(r.diagnostics);
         }
-    }
-
-    /// Excitation `e`'s column from its window's fit `fit` of the excitations `fitted`: the
-    /// amplitudes a/A_e, b/A_e (a zero or non-finite sd left out), the diagnostics of a, b (phase
-    /// lag atan2(−b, a)), and the window.
-    fn add(&mut self, rec: &Recording, e: usize, fitted: &[usize], fit: &WindowFit) {
-        let k = fitted.iter().position(|&o| o == e).expect("member fitted");
-        let amp = rec.excitations[e].amplitude;
-        for c in 0..rec.channels.len() {
-            let x = fit.amplitudes[c][k];
-            self.values[c][e] = Some(x.in_phase);
-            self.quad[c][e] = Some(x.quadrature);
-            self.sds[c][e] =
-                (x.sd_in_phase > 0.0 && x.sd_in_phase.is_finite()).then_some(x.sd_in_phase);
-            self.quad_sds[c][e] =
-                (x.sd_quadrature > 0.0 && x.sd_quadrature.is_finite()).then_some(x.sd_quadrature);
-            let (a, b) = (x.in_phase * amp, x.quadrature * amp);
-            self.diagnostics[c][e] = Diagnostic {
-                in_phase: a,
-                quadrature: b,
-                quadrature_ratio: b / a,
-                phase_lag: (-b).atan2(a),
-                residual_rms: fit.residual_rms[c],
-                correlation: x.correlation,
-                reference_correlation: x.reference_correlation,
-            };
+        let mut windows = vec![None; rec.excitations.len()];
+        for (g, (fitted, fit)) in fits.iter().enumerate() {
+            for &(e, k) in &places[g] {
+                windows[e] = Some(window_info(rec, e, k, fitted, fit));
+            }
         }
-        self.windows[e] = Some(WindowInfo {
-            excitation: rec.excitations[e].name.clone(),
-            samples: fit.samples.clone(),
-            terms: fit.terms,
-            line_harmonics: fit.line_harmonics.clone(),
-            skipped_harmonics: fit.skipped_harmonics.clone(),
-            line_collisions: fit.line_collisions[k].clone(),
-            concurrent: fitted
-                .iter()
-                .filter(|&&o| o != e)
-                .map(|&o| rec.excitations[o].name.clone())
-                .collect(),
-            condition: fit.condition,
-            amplitude_slope: fit.amplitude_slope[k],
-            phase_lag: fit.phase_lag[k],
-        });
+        t.windows = windows.into_iter().flatten().collect();
+        t
     }
 
     /// The result: the responses (with their sd), the quadrature amplitudes, the diagnostics and
@@ -2122,7 +2219,7 @@ impl LockinTables {
                 sd: None,
             },
             diagnostics: self.diagnostics,
-            windows: self.windows.into_iter().flatten().collect(),
+            windows: self.windows,
         }
     }
 }
