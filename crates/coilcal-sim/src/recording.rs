@@ -1064,6 +1064,16 @@ impl PaperLab {
     /// # Errors
     /// As [`PaperLab::multiplexed_recording`].
     pub fn windowed_recording(&self) -> Result<Recording, Error> {
+        Ok(self.windowed()?.recording)
+    }
+
+    /// [`PaperLab::windowed_recording`] with its truth: `responses[channel][coil]` for the 8
+    /// coils (each coil's every window, `COIL@k`, has its coil's response) and the channels'
+    /// frequency responses.
+    ///
+    /// # Errors
+    /// As [`PaperLab::multiplexed_recording`].
+    pub fn windowed(&self) -> Result<Synthesized, Error> {
         const FREQUENCIES: [f64; 8] = [23.0, 29.0, 37.0, 43.0, 57.0, 67.0, 79.0, 89.0];
         const DURATION: f64 = 60.0;
         const WINDOW: f64 = 0.25;
@@ -1076,7 +1086,7 @@ impl PaperLab {
         }
         let n = samples_for(&drives, fs);
         let noise = rc.noise(self.config.opm.noise);
-        let mut rec = synthesize(
+        let mut syn = synthesize(
             self,
             &self.opm,
             &drives,
@@ -1086,10 +1096,9 @@ impl PaperLab {
             None,
             self.config.seed,
             recording_stream(6),
-        )?
-        .recording;
+        )?;
         let windows = (DURATION / WINDOW).round() as usize;
-        rec.excitations = drives
+        syn.recording.excitations = drives
             .iter()
             .flat_map(|d| {
                 (0..windows).map(move |k| Drive {
@@ -1100,7 +1109,7 @@ impl PaperLab {
                 })
             })
             .collect();
-        Ok(rec)
+        Ok(syn)
     }
 
     /// `motion`: the multiplexed drives while the array moves along [`Trajectory::from_config`], for
