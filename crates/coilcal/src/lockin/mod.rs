@@ -73,7 +73,8 @@
 //! closed-form G takes ~p²/2 sin/cos evaluations, its reduction, Cholesky factor and inverse O(p³).
 //! With amplitude slopes p grows from 42 to 76 for the paper lab's 17 drives: the product costs
 //! ~1.8× as much and the per-window work ~5×, a few tenths of a millisecond, which dominates short
-//! sliding windows (tracking). Windows of one length share that work ([`SlidingWindows`], below).
+//! sliding windows (tracking). Windows of one length and terms share that work ([`lockin`] and
+//! [`SlidingWindows`], below): each is then its streamed product and an O(p²) rotation.
 //!
 //! ## Sliding windows: [`SlidingWindows`]
 //!
@@ -94,6 +95,14 @@
 //! changes the column norms a little), so a rotated window reports the reference's condition; a
 //! reference with κ above a tenth of [`NORMAL_EQUATIONS_MAX_CONDITION`] is not reused, and a window
 //! with a drive switching inside it takes [`fit_window`]'s path.
+//!
+//! [`lockin`] shares references the same way among the windows of a recording: every window of one
+//! length and terms (the same drive and mains frequencies, amplitude slopes and drift) where each
+//! drive is on throughout is fitted from one reference, whatever its drives' amplitudes and phases
+//! (a cHPI-style track of 240 windows of 0.25 s over 8 coils plans one). Its responses equal the
+//! per-window fit's to rounding (~10⁻¹³ relative; the standard errors, from RSS = ‖y − y₀‖² − βᵀz,
+//! a little more where the signal dominates); windows of one drive that switches on or off inside
+//! another's keep their own G, as before.
 //!
 //! ## The window primitive: [`fit_window`]
 //!
