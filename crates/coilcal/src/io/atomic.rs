@@ -1,8 +1,10 @@
 //! How coilcal writes files: never a partial file, never a damaged one, all of a command's outputs or none.
 //!
 //! An [`Outputs`] is a transaction over the files one command writes. Each output is *staged* first:
-//! written to a temporary file `.NAME.tmp-PID-N` in the destination's folder, flushed and fsynced. Only
-//! when every output is staged does [`Outputs::commit`] rename the temporaries over their destinations;
+//! written to a temporary file `.NAME.tmp-PID-N` in the destination's folder and flushed. Only when
+//! every output is staged does [`Outputs::commit`] fsync the temporaries (all at once, one thread each,
+//! so that the file system commits them together rather than one after another) and then rename them
+//! over their destinations;
 //! dropping an uncommitted `Outputs` (an error, a panic) removes its temporaries and leaves every
 //! destination as it was. [`write_atomic`] is the one-file case.
 //!
@@ -256,8 +258,13 @@ pub fn same_file(a: &Path, b: &Path) -> bool {
 /// One staged output.
 #[derive(Debug)]
 enum Staged {
-    /// A temporary beside a regular destination, renamed over it at commit.
-    File { tmp: PathBuf, dest: PathBuf },
+    /// A temporary beside a regular destination (flushed, kept open until it is fsynced), fsynced
+    /// and renamed over it at commit.
+    File {
+        tmp: PathBuf,
+        dest: PathBuf,
+        file: Option<File>,
+    },
     /// Bytes for a FIFO or device, written through at commit.
     Stream { bytes: Vec<u8>, dest: PathBuf },
     /// A stale file to remove at commit (e.g. an old sidecar that would be read as the new one's).
@@ -443,8 +450,8 @@ impl Outputs {
         })
     }
 
-    /// Finishes an output [`open`](Self::open)ed in this transaction: flushed and fsynced, it is
-    /// staged; on an error its temporary is removed.
+    /// Finishes an output [`open`](Self::open)ed in this transaction: flushed, it is staged (and
+    /// fsynced at [`commit`](Self::commit)); on an error its temporary is removed.
     pub fn close(&mut self, mut staging: Staging) -> Result<(), FileError> {
         let path = staging.path.clone();
         self.opened.retain(|(p, _)| *p != path);
@@ -453,20 +460,17 @@ impl Outputs {
                 bytes,
                 dest: staging.dest.path().to_path_buf(),
             },
-            Sink::File { tmp, w } => {
-                let written = (|| -> io::Result<()> {
-                    let file = w.into_inner().map_err(|e| e.into_error())?;
-                    file.sync_all()
-                })();
-                if let Err(e) = written {
-                    discard_temporary(&tmp);
-                    return Err(FileError::from_io(&path, "write", &e));
-                }
-                Staged::File {
+            Sink::File { tmp, w } => match w.into_inner() {
+                Ok(file) => Staged::File {
                     tmp,
                     dest: staging.dest.path().to_path_buf(),
+                    file: Some(file),
+                },
+                Err(e) => {
+                    discard_temporary(&tmp);
+                    return Err(FileError::from_io(&path, "write", e.error()));
                 }
-            }
+            },
             Sink::Done => return Err(FileError::new(&path, "cannot write: already closed")),
         };
         self.staged.push((path, staging.dest.clone(), staged));
@@ -495,9 +499,47 @@ impl Outputs {
         }
     }
 
-    /// Makes every staged output visible: first writes through to FIFOs and devices (a failure there
-    /// replaces nothing), then renames every temporary over its destination and removes stale files.
+    /// fsyncs and closes every staged temporary, each on a thread of its own when there are several
+    /// (the file system then commits them together); the first failure as the error of its output.
+    fn sync_staged(&mut self) -> Result<(), FileError> {
+        let files: Vec<(PathBuf, File)> = self
+            .staged
+            .iter_mut()
+            .filter_map(|(shown, _, s)| match s {
+                Staged::File { file, .. } => file.take().map(|f| (shown.clone(), f)),
+                _ => None,
+            })
+            .collect();
+        let results: Vec<io::Result<()>> = match files.as_slice() {
+            [] => Vec::new(),
+            [(_, f)] => vec![f.sync_all()],
+            _ => std::thread::scope(|s| {
+                let handles: Vec<_> = files
+                    .iter()
+                    .map(|(_, f)| s.spawn(move || f.sync_all()))
+                    .collect();
+                handles
+                    .into_iter()
+                    .map(|h| {
+                        h.join()
+                            .unwrap_or_else(|_| Err(io::Error::other("fsync panicked")))
+                    })
+                    .collect()
+            }),
+        };
+        for ((shown, _), r) in files.iter().zip(results) {
+            if let Err(e) = r {
+                return Err(FileError::from_io(shown, "write", &e));
+            }
+        }
+        Ok(())
+    }
+
+    /// Makes every staged output visible: first fsyncs every temporary and writes through to FIFOs
+    /// and devices (a failure there replaces nothing), then renames every temporary over its
+    /// destination and removes stale files.
     pub fn commit(mut self) -> Result<(), FileError> {
+        self.sync_staged()?;
         for (shown, _, s) in &self.staged {
             if let Staged::Stream { bytes, dest } = s {
                 let result = OpenOptions::new()
@@ -531,7 +573,7 @@ impl Outputs {
             let mut failure = None;
             for (shown, _, s) in &staged {
                 let result = match s {
-                    Staged::File { tmp, dest } if failure.is_none() => {
+                    Staged::File { tmp, dest, .. } if failure.is_none() => {
                         let r = fs::rename(tmp, dest);
                         if r.is_ok() {
                             l.paths.retain(|p| p != tmp);

@@ -300,10 +300,25 @@ pub fn parse_recording_growing(
 }
 
 fn first_non_finite(data: &Array2<f64>) -> Option<(usize, usize)> {
+    if data.as_slice_memory_order().is_some_and(all_finite) {
+        return None;
+    }
     data.rows()
         .into_iter()
         .enumerate()
         .find_map(|(r, row)| row.iter().position(|x| !x.is_finite()).map(|c| (r, c)))
+}
+
+/// Whether every sample is finite (its exponent bits not all ones): an OR over the samples,
+/// which the compiler vectorizes, unlike a search that stops at the first bad sample (which then
+/// finds it).
+fn all_finite(v: &[f64]) -> bool {
+    const EXPONENT: u64 = 0x7ff0_0000_0000_0000;
+    v.chunks(4096).all(|c| {
+        c.iter().fold(0u64, |bad, x| {
+            bad | u64::from(x.to_bits() & EXPONENT == EXPONENT)
+        }) == 0
+    })
 }
 
 /// The most bytes [`GrowingReader::open`] reads to find the header: a NumPy header is at most a
