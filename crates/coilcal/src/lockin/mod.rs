@@ -2101,7 +2101,7 @@ impl Row {
                 sds: vec![None; nex],
                 quad: vec![None; nex],
                 quad_sds: vec![None; nex],
-                diagnostics: vec![nan.clone(); nex],
+                diagnostics: vec![nan; nex],
             })
             .collect();
         let positive = |s: f64| (s > 0.0 && s.is_finite()).then_some(s);
