@@ -19,9 +19,9 @@
 //!   lockin` runs between reading the recording and writing its tables) on a cHPI-style amplitude
 //!   track: 48 channels, 60 s at 1 kHz, 8 coils at once, 240 windows of 0.25 s (1920 excitations;
 //!   `PaperLab::windowed_recording`, the recording `examples/lockin_data.rs` writes for the
-//!   command's own timing). Measured on a loaded 2-core machine, medians of two runs each, old and
-//!   new in turn: 22–32 ms on 1 thread and 34–42 ms on 2 since the windows share one planned Gram
-//!   matrix (57–59 and 36–50 ms before; 2 threads gain nothing while other builds hold a core);
+//!   command's own timing). Measured on a loaded 2-core machine, medians of four runs each, old and
+//!   new in turn: 22–36 ms on 1 thread and 24–43 ms on 2 since the windows share one planned Gram
+//!   matrix (35–59 and 35–50 ms before; 2 threads gain little while other builds hold a core);
 //!   `coilcal lockin` on the same files 0.20 s whole process (0.10 s CPU), MNE-Python's
 //!   `compute_chpi_amplitudes` (numba) 54 ms on 1 thread and 237 ms at its default threads, and
 //!   `coilcal.lockin` from Python 47 and 50 ms, on the same recording
