@@ -3,8 +3,8 @@
 //! the true channels (the simulator's fields against the models') against the error the models
 //! state (C_cc a·Γ(r) a), with the DAC's and the sessions' current errors beside it.
 //! `CAL=default,no-dac,...`: instead, the OPMs' calibrations (every response's fit, noise known or
-//! not, with and without the coil currents' session scales) against models with the constant and
-//! the estimated point share, on the default lab and with one error source switched off.
+//! not, with and without the coil currents' session scales), on the default lab and with one error
+//! source switched off.
 //! `cargo run --release -p coilcal --example paper_residual [SEED] [SENSOR]`
 
 use coilcal::model::{self, FitParams, Model};
@@ -33,46 +33,41 @@ fn main() {
             .filter(|v| only.is_empty() || only.split(',').any(|o| o == v.0))
         {
             let lab = PaperLab::new(&cfg).unwrap();
-            let (est, _) = model::fit_estimating_point_share(&lab.mapping, &params).unwrap();
-            let (plain, _) = model::fit(&lab.mapping, &params).unwrap();
-            for (mname, m) in [("plain", &plain), ("est", &est)] {
-                for (known, scaled) in [(true, false), (false, false), (true, true), (false, true)]
-                {
-                    let res = if scaled {
-                        calibrate_opms_scaled(&lab, m, known)
-                    } else {
-                        calibrate_opms(&lab, m, known)
-                    };
-                    let rms = (res
-                        .iter()
-                        .filter(|r| r.2 == "ok")
-                        .map(|r| r.3 * r.3)
-                        .sum::<f64>()
-                        / res.iter().filter(|r| r.2 == "ok").count().max(1) as f64)
-                        .sqrt();
-                    let bad = res.iter().filter(|r| r.2 != "ok").count();
-                    let focus_rows: Vec<String> = res
-                        .iter()
-                        .filter(|r| r.0.starts_with(&focus))
-                        .map(|r| format!("{}:{:.1}/{}/{:.2}", &r.0[2..], r.1, &r.2[..2], r.3))
-                        .collect();
-                    println!(
-                        "{name:10} {mname:5} known={known:5} scales={scaled:5} not-ok {bad:2} err/sd {rms:.2} | {}",
+            let (m, _) = model::fit(&lab.mapping, &params).unwrap();
+            let m = &m;
+            for (known, scaled) in [(true, false), (false, false), (true, true), (false, true)] {
+                let res = if scaled {
+                    calibrate_opms_scaled(&lab, m, known)
+                } else {
+                    calibrate_opms(&lab, m, known)
+                };
+                let rms = (res
+                    .iter()
+                    .filter(|r| r.2 == "ok")
+                    .map(|r| r.3 * r.3)
+                    .sum::<f64>()
+                    / res.iter().filter(|r| r.2 == "ok").count().max(1) as f64)
+                    .sqrt();
+                let bad = res.iter().filter(|r| r.2 != "ok").count();
+                let focus_rows: Vec<String> = res
+                    .iter()
+                    .filter(|r| r.0.starts_with(&focus))
+                    .map(|r| format!("{}:{:.1}/{}/{:.2}", &r.0[2..], r.1, &r.2[..2], r.3))
+                    .collect();
+                println!(
+                        "{name:10} known={known:5} scales={scaled:5} not-ok {bad:2} err/sd {rms:.2} | {}",
                         focus_rows.join(" ")
                     );
-                }
             }
         }
         return;
     }
     let (plain, _) = model::fit(&lab.mapping, &params).unwrap();
-    let (est, _) = model::fit_estimating_point_share(&lab.mapping, &params).unwrap();
     println!(
-        "seed {seed}: origin {:.4?} R {:.4} m; tau plain {:.3} estimated {:.3}",
+        "seed {seed}: origin {:.4?} R {:.4} m; point share {:.3}",
         plain.origin.as_slice(),
         plain.reference_radius,
-        plain.error.as_ref().unwrap().point_share,
-        est.error.as_ref().unwrap().point_share
+        plain.error.as_ref().unwrap().point_share
     );
     let dac = dac_errors(&lab);
     println!(
@@ -87,9 +82,7 @@ fn main() {
             spread(&d)
         );
     }
-    println!(
-        "sensor |r-o|/R  | actual/stated (plain) | actual/stated (estimated) | RMS actual rel"
-    );
+    println!("sensor |r-o|/R  | actual/stated | RMS actual rel");
     let mut sensors: Vec<String> = lab.opm.iter().map(|c| c.sensor.clone()).collect();
     sensors.dedup();
     for s in &sensors {
@@ -102,31 +95,25 @@ fn main() {
             .fold(0.0, f64::max)
             / plain.reference_radius;
         let (a1, s1, rel) = errors(&lab, &plain, &chans);
-        let (_, s2, _) = errors(&lab, &est, &chans);
         println!(
-            "{s:6} {radius:.3} | {:.2} | {:.2} | {:.4}",
+            "{s:6} {radius:.3} | {:.2} | {:.4}",
             (a1 / s1).sqrt(),
-            (a1 / s2).sqrt(),
             rel.sqrt()
         );
     }
     for k in (0..lab.opm.len()).filter(|&k| lab.opm[k].sensor.starts_with(&focus)) {
         let ch = &lab.opm[k];
-        println!(
-            "{} per coil: truth, model error, stated sd (plain, est), DAC",
-            ch.name
-        );
+        println!("{} per coil: truth, model error, stated sd, DAC", ch.name);
         for (c, d) in dac.iter().enumerate() {
             let t = ch.axis.dot(&lab.coils.field(c, &ch.position));
             let e = t - ch.axis.dot(&model_field(&plain, c, &ch.position));
             let sd = |m: &Model| stated(m, c, &ch.position, &ch.axis).sqrt();
             println!(
-                "  {} {:+.3e} {:+.3e} {:.3e} {:.3e} {:+.4}",
+                "  {} {:+.3e} {:+.3e} {:.3e} {:+.4}",
                 lab.coils.names[c],
                 t,
                 e,
                 sd(&plain),
-                sd(&est),
                 d
             );
         }

@@ -43,11 +43,11 @@ fn refined_models_sd_match_errors_on_independent_labs() {
 
 /// Plain (unrefined) models on the easy and hard labs (0.3 mm / 0.3° and 1 mm / 1° placement
 /// errors), the models' error dominating: the model error's point share, read off the mapping's
-/// held-out split ([`coilcal::model::fit_estimating_point_share`]), makes the sd neither
-/// conservative nor optimistic. (With `model::fit`'s constant share τ = 0.1 and C scaled to the
-/// held-out mean square, error / sd is 0.74–0.83 over these labs.)
+/// held-out split ([`coilcal::model::fit`]), makes the sd neither conservative nor optimistic.
+/// (With the constant share τ = 0.1 and C scaled to the held-out mean square that `model::fit`
+/// used before, error / sd was 0.74–0.83 over these labs.)
 #[test]
-fn estimated_point_share_sd_match_errors_on_independent_labs() {
+fn plain_models_sd_match_errors_on_independent_labs() {
     let mut failures = Vec::new();
     for (placement, pname) in [(0.3e-3, "easy"), (1e-3, "hard")] {
         for array in [Array::Fluxgate, Array::Opm] {
@@ -59,7 +59,7 @@ fn estimated_point_share_sd_match_errors_on_independent_labs() {
                     placement: (placement, (placement * 1e3).to_radians()),
                     noise: 1e-5,
                 };
-                let m = lab::measure_estimated(&case);
+                let m = lab::measure(&case, false);
                 t[0].merge(&m[0]);
                 t[1].merge(&m[1]);
             }
@@ -80,13 +80,12 @@ fn estimated_point_share_sd_match_errors_on_independent_labs() {
     assert!(failures.is_empty(), "{}", failures.join("\n"));
 }
 
-/// The model error a plain model with the estimated point share states
-/// ([`coilcal::model::fit_estimating_point_share`]) against its actual error at
+/// The model error a plain model states ([`coilcal::model::fit`]) against its actual error at
 /// the sensors, B_c(r) − B̂_c(r) from the simulator's coils: the RMS over coils, sensors and field
 /// components against the stated E|δB|²/3 = C_cc tr(τ I₃ + W G Wᵀ)/3, pooled over labs. The point
 /// share it finds is small (under 0.09): the mapping's placement errors, not the truncation, make
-/// most of its error. (`model::fit`, τ = 0.1 and C scaled to the held-out mean square, states
-/// 1.15–1.6 times the actual error per lab.)
+/// most of its error. (The constant τ = 0.1 with C scaled to the held-out mean square, the rule
+/// before, stated 1.15–1.6 times the actual error per lab.)
 #[test]
 fn stated_model_error_matches_the_actual_one_at_the_sensors() {
     use coilcal::model::{self, FitParams};
@@ -106,7 +105,7 @@ fn stated_model_error_matches_the_actual_one_at_the_sensors() {
                     lmax: 5,
                     origin: None,
                 };
-                let (m, _) = model::fit_estimating_point_share(&l.mapping, &fit).unwrap();
+                let (m, _) = model::fit(&l.mapping, &fit).unwrap();
                 let err = m.error.as_ref().unwrap();
                 tau = tau.max(err.point_share);
                 let mut sensors: Vec<Vec3> = l.truth.iter().map(|t| t.position).collect();

@@ -336,7 +336,7 @@ fn a_channel_with_one_response_ten_percent_off_is_poor_fit_when_the_noise_is_kno
 
 #[test]
 fn the_paper_lab_opm_residual_is_the_coil_currents_error_not_the_models() {
-    // With the point share read off the mapping (0.02 here, against the constant 0.1), the central
+    // With the point share read off the mapping (0.02 here), the central
     // sensor's `by` channels have misfits of ~95: their responses are dominated by the two loops
     // (2-2.7 µT/A of B_z), whose OPM drives are the smallest currents, so the DAC realises them
     // 0.3-0.75 % off, and their single-coil and designed sessions drift apart by 0.5 %. Neither is an
@@ -349,7 +349,7 @@ fn the_paper_lab_opm_residual_is_the_coil_currents_error_not_the_models() {
     };
     let misfits = |config: &PaperConfig| {
         let lab = PaperLab::new(config).unwrap();
-        let (model, _) = model::fit_estimating_point_share(&lab.mapping, &params).unwrap();
+        let (model, _) = model::fit(&lab.mapping, &params).unwrap();
         let exc = design(&model, &lab.mapping.positions, 12.5e-9);
         let res = run(
             &model,
@@ -443,7 +443,7 @@ fn estimated_point_share_with_coil_scales_is_honest_on_the_paper_lab() {
             ..Default::default()
         })
         .unwrap();
-        let (model, _) = model::fit_estimating_point_share(
+        let (model, _) = model::fit(
             &lab.mapping,
             &FitParams {
                 lmax: 5,

@@ -377,18 +377,6 @@ pub fn measure(case: &Case, refined: bool) -> [Tally; 2] {
     measure_with(case, &l, &model, frame)
 }
 
-/// [`measure`] for a plain model whose point share is read off the mapping
-/// ([`model::fit_estimating_point_share`]).
-pub fn measure_estimated(case: &Case) -> [Tally; 2] {
-    let l = lab(case);
-    let fit = FitParams {
-        lmax: 5,
-        origin: None,
-    };
-    let (model, _) = model::fit_estimating_point_share(&l.mapping, &fit).unwrap();
-    measure_with(case, &l, &model, None)
-}
-
 /// Tallies of lab `l` calibrated with `model` (and `frame`, [`run`]), known and unknown noise.
 pub fn measure_with(case: &Case, l: &Lab, model: &Model, frame: Option<Frame>) -> [Tally; 2] {
     let peak = 10e-9;

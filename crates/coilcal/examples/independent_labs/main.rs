@@ -3,8 +3,8 @@
 //! (fluxgate, OPM), placement error (easy 0.3 mm / 0.3°, hard 1 mm / 1° per axis), models plain or
 //! placement-refined, noise known or not, model error dominating (noise 1e-5 of the responses) or
 //! the noise (3e-2).
-//! `cargo run --release -p coilcal --example independent_labs [SEEDS]` (`ESTIMATED=1`: plain models
-//! with [`coilcal::model::fit_estimating_point_share`]).
+//! `cargo run --release -p coilcal --example independent_labs [SEEDS]` (`ONLY=all`: the
+//! noise-dominated rows with placement-refined models too).
 
 mod lab;
 
@@ -16,8 +16,6 @@ fn main() {
         .and_then(|s| s.parse().ok())
         .unwrap_or(6);
     let only = std::env::var("ONLY").unwrap_or_default();
-    // ESTIMATED=1: plain models with the point share read off the mapping.
-    let estimated = std::env::var("ESTIMATED").is_ok();
     println!("RMS error/sd over {seeds} labs: position | angle | gain  (ok / not ok)");
     println!("array    placement noise    model   | known noise          | noise unknown");
     for (noise, noise_name) in [(1e-5, "model"), (3e-2, "noise")] {
@@ -38,11 +36,7 @@ fn main() {
                             placement,
                             noise,
                         };
-                        let m = if estimated && !refined {
-                            lab::measure_estimated(&case)
-                        } else {
-                            lab::measure(&case, refined)
-                        };
+                        let m = lab::measure(&case, refined);
                         t[0].merge(&m[0]);
                         t[1].merge(&m[1]);
                     }

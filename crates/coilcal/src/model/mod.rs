@@ -52,11 +52,11 @@ pub struct Model {
     basis: Basis,
 }
 
-/// τ of [`ModelError`] as [`fit`] (and so `fit-model`) sets it: the share of a held-out mapping
-/// reading's error taken as the model's own error at a point, beyond the error of its coefficients.
-/// Tuned on coilcal's own simulated labs (`tests/uncertainty.rs`); [`fit_estimating_point_share`]
-/// reads τ off the mapping instead. Geometric models refined by `fit-geometry` use it too (one
-/// coil's pose fit has no held-out error to split).
+/// The point share τ of [`ModelError`] for a model with no held-out error to split: the geometric
+/// models refined by `fit-geometry` ([`crate::geometry::refine`]; one coil's pose fit has no
+/// placements held out), the model's own error at a point taken as this share of the residual's mean
+/// square. A constant tuned on coilcal's own simulated labs; VSH models fitted by [`fit`] do not use
+/// it (their τ is read off the mapping, [`ModelError`]).
 pub const POINT_ERROR_SHARE: f64 = 0.1;
 
 /// The models' own errors, as their mapping shows them: the model-error term of a calibration's
@@ -76,32 +76,25 @@ pub const POINT_ERROR_SHARE: f64 = 0.1;
 /// C is the covariance of the per-reading residuals between coils, RᵀR / (M − K) for the residual
 /// matrix R (readings × coils) of the fit to all M readings, rescaled per coil (its correlations
 /// kept: coils share the reference sensor's placement errors, so their residuals correlate, and so
-/// do the errors of excitations that combine them). Two rules set its diagonal and τ:
+/// do the errors of excitations that combine them). Its diagonal and τ come from the split of the
+/// held-out error into the readings' own error and the model's ([`fit`]): with readings whose own
+/// errors (noise, placement error) are independent, of variance σ²_c, the in-sample residual gives
+/// σ̂²_c = RSS_c / (M − K), and a reading k held out by placement (10-fold cross-validation) has a
+/// prediction error of variance σ²_c (1 + h_k), h_k = s_k G_f s_kᵀ its leverage under its fold's
+/// fit (G_f that fit's (SᵀS)⁻¹). What the held-out readings show beyond that is the model's own
+/// error at a point, ε²_c = max(0, e_c − σ̂²_c (1 + h̄)), e_c the held-out mean square and h̄ the
+/// mean of h_k. The diagonal is σ̂²_c + ε²_c, and τ = Σ_c ε²_c / Σ_c C_cc (one share for all
+/// coils): about 0 where the readings' errors explain the held-out error, larger where a truncation
+/// that the fit absorbs in-sample shows held out. A mapping too small to cross-validate gives τ = 0
+/// and C the in-sample covariance. No constant is tuned: on simulated labs that nothing was tuned
+/// on (`examples/independent_labs`: random coil sets, probes and arrays, placement errors 0.3–1 mm)
+/// the stated error is 0.96–1.03 times the models' actual error at the sensors, and the
+/// calibrations' position and angle errors are 0.91–1.06 times their sd.
 ///
-/// - [`fit`]: the diagonal is the mean-square error of readings *held out* by placement (k-fold
-///   cross-validation), and τ = [`POINT_ERROR_SHARE`], a constant. On simulated labs not used to
-///   tune it (`examples/independent_labs`: random coil sets, probes and arrays, placement errors
-///   0.3–1 mm) this states 1.15–1.6 times the models' actual error at the sensors, and the
-///   calibrations' position and angle errors are 0.72–0.86 times their sd.
-/// - [`fit_estimating_point_share`]: the split of the held-out error into the readings' own error
-///   and the model's. With readings whose own errors (noise, placement error) are independent, of
-///   variance σ²_c, the in-sample residual gives σ̂²_c = RSS_c / (M − K), and a held-out reading k has
-///   a prediction error of variance σ²_c (1 + h_k), h_k = s_k G_f s_kᵀ its leverage under its
-///   fold's fit (G_f that fit's (SᵀS)⁻¹). What the held-out readings show beyond that is the
-///   model's own error at a point, ε²_c = max(0, e_c − σ̂²_c (1 + h̄)), e_c the held-out mean square
-///   and h̄ the mean of h_k. The diagonal is σ̂²_c + ε²_c, and τ = Σ_c ε²_c / Σ_c C_cc (one share for
-///   all coils): about 0 where the readings' errors explain the held-out error (0–0.09 on the
-///   independent labs, 0–0.03 on the paper lab), larger where a truncation that the fit absorbs in-sample shows
-///   held out (0.27–0.33 on the coil lab of `tests/uncertainty.rs`). On the independent labs it
-///   states 0.96–1.03 times the actual error at the sensors, and the calibrations' errors are 0.91–1.06
-///   times their sd. It is not yet the default: on the paper lab's OPMs (`tests/uncertainty.rs`,
-///   `tests/refine.rs`) the smaller allowance turns fits `poor-fit` whose residual is ~10 times what
-///   the noise and the models' error explain, which the constant share leaves `ok`. That residual
-///   is the coil currents' error, not the models' (`examples/paper_residual`): the DAC's
-///   quantization of the small OPM drives and the sessions' drift, which the constant share,
-///   tuned on that lab, held as model error. With the currents' session scales estimated
-///   ([`crate::calibrate::scales`]) those fits are `ok` and their position and angle errors
-///   0.77–1.07 times their sd.
+/// The error of the coil currents (a DAC's quantization, drift between sessions) is not the models'
+/// and is not in C: a calibration whose residual it dominates is `poor-fit` unless the calibration
+/// states it ([`crate::calibrate::scales`]). Geometric models refined by `fit-geometry` take τ =
+/// [`POINT_ERROR_SHARE`] instead.
 #[derive(Clone, Debug, PartialEq)]
 pub struct ModelError {
     /// C, coils × coils ((T/A)² per field component).
@@ -111,8 +104,8 @@ pub struct ModelError {
     /// Per coil, the nRMSE of readings held out by placement (cross-validated), when it could be
     /// computed.
     pub cv_nrmse: Vec<f64>,
-    /// τ, the model's share of C at a point ([`POINT_ERROR_SHARE`] from [`fit`], estimated by
-    /// [`fit_estimating_point_share`]).
+    /// τ, the model's share of C at a point (read off the mapping's held-out split by [`fit`];
+    /// [`POINT_ERROR_SHARE`] for a geometric model refined by `fit-geometry`).
     pub point_share: f64,
 }
 
@@ -392,28 +385,10 @@ fn rhs_for(mapping: &Mapping, rows: &[usize]) -> DMatrix<f64> {
 }
 
 /// Fits every coil of `mapping` (Eq. 4), and estimates the models' own errors ([`ModelError`]) from
-/// the residuals and a 10-fold cross-validation over placements, with the constant point share
-/// [`POINT_ERROR_SHARE`] and C's diagonal the held-out mean square (what `fit-model` writes).
-/// [`fit_estimating_point_share`] reads the point share off the mapping instead.
+/// the residuals and a 10-fold cross-validation over placements: C and the point share τ from the
+/// split of the held-out error into the readings' own error and the model's (what `fit-model`
+/// writes).
 pub fn fit(mapping: &Mapping, params: &FitParams) -> Result<(Model, FitReport), Error> {
-    fit_with_share(mapping, params, false)
-}
-
-/// [`fit`], with the point share τ and C estimated from the split of the mapping's held-out error
-/// into the readings' own error and the model's ([`ModelError`]) instead of the constant
-/// [`POINT_ERROR_SHARE`].
-pub fn fit_estimating_point_share(
-    mapping: &Mapping,
-    params: &FitParams,
-) -> Result<(Model, FitReport), Error> {
-    fit_with_share(mapping, params, true)
-}
-
-fn fit_with_share(
-    mapping: &Mapping,
-    params: &FitParams,
-    estimate: bool,
-) -> Result<(Model, FitReport), Error> {
     let (mut model, mut report, gram_inverse) = fit_core(mapping, params)?;
     let m = mapping.positions.len();
     let k = model.basis.len();
@@ -431,15 +406,9 @@ fn fit_with_share(
             .map(|(e, d)| (e / d).sqrt())
             .collect::<Vec<f64>>()
     });
-    let point_share = match &held {
-        Some(h) if estimate => split_held_out(&mut c, h, m),
-        Some(h) => {
-            scale_to_held_out(&mut c, h, m);
-            POINT_ERROR_SHARE
-        }
-        None if estimate => 0.0,
-        None => POINT_ERROR_SHARE,
-    };
+    // Without a held-out error (too few placements to cross-validate) the in-sample residual is
+    // all the mapping tells: the readings' own error, no point share.
+    let point_share = held.as_ref().map_or(0.0, |h| split_held_out(&mut c, h, m));
     report.cv_nrmse = cv_nrmse.clone();
     model.error = Some(ModelError {
         covariance: c,
@@ -450,25 +419,9 @@ fn fit_with_share(
     Ok((model, report))
 }
 
-/// Rescales the in-sample covariance `c` per coil so that its diagonal is the held-out mean square
-/// (its correlations kept; never below the in-sample one), as [`fit`] does.
-fn scale_to_held_out(c: &mut DMatrix<f64>, held: &HeldOut, m: usize) {
-    let target: Vec<f64> = (0..c.nrows())
-        .map(|i| {
-            let held_ms = held.err[i] / m as f64;
-            if held_ms.is_finite() {
-                held_ms.max(c[(i, i)])
-            } else {
-                c[(i, i)]
-            }
-        })
-        .collect();
-    rescale_to_diagonal(c, &target);
-}
-
 /// The split of the held-out error into the readings' own error and the model's error at a point
-/// ([`ModelError`], [`fit_estimating_point_share`]): with `c` the in-sample covariance RᵀR/(M − K) (the readings' own error, σ²_c on
-/// its diagonal), coil c's point error is the held-out mean square beyond what errors of that size,
+/// ([`ModelError`]): with `c` the in-sample covariance RᵀR/(M − K) (the readings' own error, σ²_c
+/// on its diagonal), coil c's point error is the held-out mean square beyond what errors of that size,
 /// independent between readings, would give, ε²_c = max(0, e_c − σ²_c (1 + h̄)), e_c the held-out
 /// mean square and h̄ the held-out readings' mean leverage under the folds' fits. Rescales `c` (its
 /// correlations kept) so that its diagonal is σ²_c + ε²_c and returns τ = Σ_c ε²_c / Σ_c (σ²_c + ε²_c).
