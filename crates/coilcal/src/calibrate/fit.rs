@@ -44,7 +44,13 @@
 //! With J the Jacobian of ρ at the estimate, A = (JᵀJ)⁻¹Jᵀ and H = JA, the covariance of the
 //! parameters is the sandwich Σ = k · A Ω Aᵀ, Ω the covariance of ρ:
 //!
-//! - noise: I for known σ; σ̂² I with σ̂² = Σρ²/(n − p) otherwise (residual-scaled);
+//! - noise: I for known σ; otherwise diag(σ̂²_b), residual-scaled per block b of responses that
+//!   share a noise level: a channel's responses of one kind (single coils, designed excitations),
+//!   weighted alike (1/RMS of the kind), whose noise in those units need not be the other kinds' or
+//!   the other channels' (a sensor's noise is not proportional to its responses' size). With the
+//!   leverages h_ii = (JA)_ii, σ̂²_b = Σ_b ρ² / Σ_b (1 − h_ii), unbiased for white noise of one level
+//!   per block, so that Σ_b σ̂²_b (1 − h_ii) = ρᵀρ. A block of fewer than [`MIN_BLOCK_DOF`] degrees
+//!   of freedom takes the group's σ̂² = ρᵀρ/(n − p);
 //! - model error (when the model has [`ModelError`]: a VSH model fitted by this version; a geometric
 //!   model has none, and its uncertainty is the noise term with the inflation k below): Ω_m = L Lᵀ with
 //!   L[(c, e), (k, j)] = w_ce u_ek (Vᵀ **g**_ce)_j (**g**_ce the vector gain row e reads with: **g**_c, or
@@ -69,6 +75,10 @@ use crate::{Mat3, Vec3};
 
 /// Relative singular value below which a direction of the fit's Jacobian counts as lost.
 pub const RANK_TOL: f64 = 1e-9;
+
+/// The fewest degrees of freedom, Σ (1 − h_ii), from which a block of responses gets its own noise
+/// level without known noise (`GroupProblem::noise_levels`); fewer take the group's.
+pub const MIN_BLOCK_DOF: f64 = 2.0;
 
 /// One observation: channel (within the group), excitation (within the group's table), response, weight.
 #[derive(Clone, Copy, Debug)]
@@ -374,18 +384,18 @@ impl<'a> GroupProblem<'a> {
         };
         let model_part = |i: usize| ql.as_ref().map_or(0.0, |q| q.row(i).norm_squared());
         let rss = rho.norm_squared();
-        let noise_variance = if known_noise {
-            1.0
+        let noise = if known_noise {
+            vec![1.0; n]
         } else {
             if n <= p {
                 return None;
             }
-            rss / (n - p) as f64
+            self.noise_levels(&rho, &leverage)
         };
         let (mut chi2, mut expected) = (vec![0.0; channels], vec![0.0; channels]);
         for (i, o) in self.observations.iter().enumerate() {
             chi2[o.channel] += rho[i] * rho[i];
-            expected[o.channel] += noise_variance * (1.0 - leverage[i]).max(0.0) + model_part(i);
+            expected[o.channel] += noise[i] * (1.0 - leverage[i]).max(0.0) + model_part(i);
         }
         let total_expected: f64 = expected.iter().sum();
         // With no degree of freedom left (n = p) the residual is zero whatever the data: no test.
@@ -395,7 +405,13 @@ impl<'a> GroupProblem<'a> {
         } else {
             1.0
         };
-        let mut cov = &inv * noise_variance;
+        // A Ω Aᵀ with Ω = diag(noise): (JᵀJ)⁻¹ itself when every level is one.
+        let mut cov = if known_noise {
+            inv
+        } else {
+            let scaled = DMatrix::from_fn(p, n, |r, i| a[(r, i)] * noise[i].sqrt());
+            &scaled * scaled.transpose()
+        };
         if let Some(al) = &al {
             cov += al * al.transpose();
         }
@@ -412,6 +428,40 @@ impl<'a> GroupProblem<'a> {
 }
 
 impl GroupProblem<'_> {
+    /// Without known noise, each weighted residual's noise variance (module doc): the observations
+    /// of one channel that share a weight (its responses of one kind, weighted alike by
+    /// [`super::GroupData`]) share a noise level, σ̂²_b = Σ_b ρ² / Σ_b (1 − h_ii), h the leverages;
+    /// a block with fewer than [`MIN_BLOCK_DOF`] degrees of freedom takes the level of all the
+    /// group's residuals, ρᵀρ / (n − p).
+    fn noise_levels(&self, rho: &DVector<f64>, leverage: &[f64]) -> Vec<f64> {
+        let obs = self.observations;
+        let pooled = rho.norm_squared() / (obs.len() - self.p.len()) as f64;
+        let key = |o: &Observation| (o.channel, o.weight.to_bits());
+        let mut blocks: Vec<((usize, u64), f64, f64)> = Vec::new();
+        for (i, o) in obs.iter().enumerate() {
+            let k = key(o);
+            let at = match blocks.iter().position(|b| b.0 == k) {
+                Some(at) => at,
+                None => {
+                    blocks.push((k, 0.0, 0.0));
+                    blocks.len() - 1
+                }
+            };
+            blocks[at].1 += rho[i] * rho[i];
+            blocks[at].2 += (1.0 - leverage[i]).max(0.0);
+        }
+        obs.iter()
+            .map(|o| {
+                let (_, ss, d) = blocks.iter().find(|b| b.0 == key(o)).expect("every key");
+                if *d >= MIN_BLOCK_DOF {
+                    ss / d
+                } else {
+                    pooled
+                }
+            })
+            .collect()
+    }
+
     /// L with Ω_m = L Lᵀ the model error's covariance of the weighted residuals (module doc):
     /// L[i, (c, k)] = w_i u_{e_i, c} (Vᵀ g_{ch_i})_k, with Γ = V Vᵀ the spatial factor at r.
     fn model_error_rows(&self, err: &ModelError, u: &[&[f64]]) -> DMatrix<f64> {
