@@ -118,7 +118,16 @@ impl MovingLab {
         };
         config.recording.multiplex_spacing = spacing;
         config.recording.motion_duration = duration;
-        let lab = PaperLab::new(&config)?;
+        Self::with_config(&config, faults)
+    }
+
+    /// [`MovingLab::with_faults`] of the lab `config` (its seed, drives and recording: e.g. without
+    /// the sessions' current drift, [`crate::acceptance::without_drift`]).
+    ///
+    /// # Errors
+    /// As [`MovingLab::with_faults`].
+    pub fn with_config(config: &PaperConfig, faults: &[Fault]) -> Result<Self, Error> {
+        let lab = PaperLab::new(config)?;
         let (model, _) = model::fit(
             &lab.mapping,
             &FitParams {

@@ -130,3 +130,33 @@ fn stated_model_error_matches_the_actual_one_at_the_sensors() {
     }
     assert!(failures.is_empty(), "{}", failures.join("\n"));
 }
+
+/// Plain models on the easy labs with the noise dominating (3 % of the responses) and no standard
+/// errors given: the noise level fitted per channel and kind of response (`calibrate::fit`'s
+/// module doc) makes the sd neither conservative nor optimistic. (One level pooled over a sensor's
+/// residuals, whose 1/RMS weights leave the single-coil and designed responses at different
+/// levels, gave position error / sd 1.24–1.26 over these labs; with known noise it is 0.94–0.95.)
+#[test]
+fn noise_unknown_sd_match_errors_when_noise_dominates() {
+    let mut failures = Vec::new();
+    for array in [Array::Fluxgate, Array::Opm] {
+        let mut t = Tally::default();
+        for seed in 1..=6 {
+            let case = Case {
+                seed,
+                array,
+                placement: (0.3e-3, 0.3f64.to_radians()),
+                noise: 3e-2,
+            };
+            t.merge(&lab::measure(&case, false)[1]);
+        }
+        let [pos, ang, _] = t.ratios();
+        eprintln!("{array:?}, noise unknown: error/sd position {pos:.2}, angle {ang:.2}");
+        for (what, r) in [("position", pos), ("angle", ang)] {
+            if !(0.85..=1.2).contains(&r) || t.not_ok > 0 {
+                failures.push(format!("{array:?}: {what} {r:.2}, {} not ok", t.not_ok));
+            }
+        }
+    }
+    assert!(failures.is_empty(), "{}", failures.join("\n"));
+}

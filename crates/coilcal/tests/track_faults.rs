@@ -90,6 +90,21 @@ fn tracked(faults: &[Fault]) -> (MovingLab, Vec<Run>) {
     (m, out)
 }
 
+/// The moving lab of `seed`, its drives ideal: no drift of the coil currents between
+/// sessions or since the mapping (a current error is not the models', and the tracker, told the
+/// models' error alone, rightly finds a sensor whose residual it dominates poor-fit now and then).
+fn ideal_drives(seed: u64) -> MovingLab {
+    let mut config = coilcal_sim::paper::PaperConfig {
+        seed,
+        ..Default::default()
+    };
+    config.recording.multiplex_spacing = 2.0;
+    config.recording.motion_duration = DURATION;
+    coilcal_sim::acceptance::without_drift(&mut config);
+    coilcal_sim::acceptance::without_dac(&mut config);
+    MovingLab::with_config(&config, &[]).unwrap()
+}
+
 /// [`run`] with `update` and the other defaults, 1 s windows every 0.25 s.
 fn run_update(m: &MovingLab, update: Update) -> Run {
     run(
@@ -332,13 +347,13 @@ fn a_saturating_collapsing_or_flipped_channel_is_flagged() {
     }
 }
 
-/// No crying wolf: a clean recording of three labs is `ok` in every row with either update, with no
-/// warning, and within the models' error of the truth (below 1 mm; the first-order update lost the
-/// central sensor on lab 2022 and left `ok` rows 3-20 mm off).
+/// No crying wolf: a clean recording of three labs (ideal drives: [`ideal_drives`]) is `ok` in every
+/// row with either update, with no warning, and within the models' error of the truth (below 1 mm;
+/// the first-order update lost the central sensor on lab 2022 and left `ok` rows 3-20 mm off).
 #[test]
 fn a_clean_recording_stays_ok_and_close_to_the_truth() {
     for seed in [2022, 21, 5] {
-        let m = MovingLab::new(seed, 2.0, DURATION).unwrap();
+        let m = ideal_drives(seed);
         for update in [Update::Lm, Update::FirstOrder] {
             let (steps, warnings) = run_update(&m, update);
             let e = errors(&m, &steps, 0.0);

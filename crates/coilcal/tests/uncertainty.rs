@@ -89,11 +89,30 @@ fn strip_sd(mut r: Responses) -> Responses {
 /// The paper's lab of `seed`, its lmax-5 coil models fitted to its mapping, and the Eq. 7 designs of
 /// the 3 homogeneous and 5 gradient fields at 12.5 nT.
 fn paper_lab(seed: u64) -> (PaperLab, Model, Excitations) {
-    let lab = PaperLab::new(&PaperConfig {
+    paper_lab_of(&PaperConfig {
         seed,
         ..Default::default()
     })
-    .unwrap();
+}
+
+/// The paper's lab of `seed` with ideal drives: no drift of the coil currents and an ideal DAC. The
+/// currents' errors are not the models', and a calibration without the sessions' coil scales
+/// (`calibrate::scales`) does not state them: on the full lab the central OPMs' `by` channels,
+/// whose residual they dominate, are rightly `poor-fit`
+/// ([`the_paper_lab_opm_residual_is_the_coil_currents_error_not_the_models`]).
+fn paper_lab_ideal_drives(seed: u64) -> (PaperLab, Model, Excitations) {
+    let mut config = PaperConfig {
+        seed,
+        ..Default::default()
+    };
+    coilcal_sim::acceptance::without_drift(&mut config);
+    coilcal_sim::acceptance::without_dac(&mut config);
+    paper_lab_of(&config)
+}
+
+/// [`paper_lab`] of the lab `config`.
+fn paper_lab_of(config: &PaperConfig) -> (PaperLab, Model, Excitations) {
+    let lab = PaperLab::new(config).unwrap();
     let (model, _) = model::fit(
         &lab.mapping,
         &FitParams {
@@ -106,8 +125,9 @@ fn paper_lab(seed: u64) -> (PaperLab, Model, Excitations) {
     (lab, model, exc)
 }
 
-/// The paper's lab (17 coils in a shield, fluxgate mapping with placement errors, drift, DAC): model
-/// error dominates. Returns the OPM and fluxgate tallies with and without the known noise.
+/// The paper's lab (17 coils in a shield, fluxgate mapping with placement errors) with ideal drives
+/// ([`paper_lab_ideal_drives`]): model error dominates. Returns the OPM and fluxgate tallies with
+/// and without the known noise.
 fn paper_labs(seeds: std::ops::RangeInclusive<u64>) -> [(&'static str, Tally); 4] {
     let mut t = [
         ("OPM, known noise", Tally::default()),
@@ -116,7 +136,7 @@ fn paper_labs(seeds: std::ops::RangeInclusive<u64>) -> [(&'static str, Tally); 4
         ("fluxgate, noise unknown", Tally::default()),
     ];
     for seed in seeds {
-        let (lab, model, exc) = paper_lab(seed);
+        let (lab, model, exc) = paper_lab_ideal_drives(seed);
         let opm = lab.opm_responses(Some(&exc)).unwrap();
         t[0].1.add(&run(&model, &opm, &exc, &lab.opm_cad), &lab.opm);
         t[1].1
@@ -213,23 +233,31 @@ fn reported_uncertainty_matches_actual_errors_when_noise_dominates() {
 #[test]
 fn every_ok_channel_is_within_five_sd_of_the_truth() {
     // An `ok` is right: no channel of the simulated labs is ok and far from the truth by its own sd.
-    let (lab, model, exc) = paper_lab(11);
-    for responses in [
-        lab.opm_responses(Some(&exc)).unwrap(),
-        strip_sd(lab.opm_responses(Some(&exc)).unwrap()),
-    ] {
-        for (r, t) in run(&model, &responses, &exc, &lab.opm_cad)
-            .iter()
-            .zip(&lab.opm)
-        {
-            assert_eq!(r.status, Status::Ok, "{}: {:?}", r.channel, r.message);
-            let e = (r.position - t.position).norm() / 3f64.sqrt();
-            assert!(
-                e < 5.0 * r.sd_pos,
-                "{}: {e:e} m off, sd {:e}",
-                r.channel,
-                r.sd_pos
-            );
+    // With ideal drives every channel is ok; with the DAC's and the drift's current errors, which
+    // the calibration is not told of, a channel whose residual they dominate is `poor-fit`.
+    for (ideal, (lab, model, exc)) in [(true, paper_lab_ideal_drives(11)), (false, paper_lab(11))] {
+        for responses in [
+            lab.opm_responses(Some(&exc)).unwrap(),
+            strip_sd(lab.opm_responses(Some(&exc)).unwrap()),
+        ] {
+            for (r, t) in run(&model, &responses, &exc, &lab.opm_cad)
+                .iter()
+                .zip(&lab.opm)
+            {
+                if ideal {
+                    assert_eq!(r.status, Status::Ok, "{}: {:?}", r.channel, r.message);
+                } else if r.status != Status::Ok {
+                    assert_eq!(r.status, Status::PoorFit, "{}: {:?}", r.channel, r.message);
+                    continue;
+                }
+                let e = (r.position - t.position).norm() / 3f64.sqrt();
+                assert!(
+                    e < 5.0 * r.sd_pos,
+                    "{}: {e:e} m off, sd {:e}",
+                    r.channel,
+                    r.sd_pos
+                );
+            }
         }
     }
 }

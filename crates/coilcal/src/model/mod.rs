@@ -89,7 +89,8 @@ pub const POINT_ERROR_SHARE: f64 = 0.1;
 /// and C the in-sample covariance. No constant is tuned: on simulated labs that nothing was tuned
 /// on (`examples/independent_labs`: random coil sets, probes and arrays, placement errors 0.3–1 mm)
 /// the stated error is 0.96–1.03 times the models' actual error at the sensors, and the
-/// calibrations' position and angle errors are 0.91–1.06 times their sd.
+/// calibrations' position and angle errors are 0.89–1.06 times their sd (0.78–1.15 with the
+/// models placement-refined; noise known or not).
 ///
 /// The error of the coil currents (a DAC's quantization, drift between sessions) is not the models'
 /// and is not in C: a calibration whose residual it dominates is `poor-fit` unless the calibration
