@@ -149,7 +149,10 @@ fn refinement_does_no_harm_when_the_placements_are_exact() {
         report.rms_rotation
     );
     let (p, r) = (lab_errors(&lab, &plain(&lab)), lab_errors(&lab, &refined));
-    for (what, p, r) in [("fluxgate", &p.fluxgate, &r.fluxgate), ("OPM", &p.opm, &r.opm)] {
+    for (what, p, r) in [
+        ("fluxgate", &p.fluxgate, &r.fluxgate),
+        ("OPM", &p.opm, &r.opm),
+    ] {
         eprintln!(
             "{what}: {:.3} -> {:.3} mm, sd {:.3} mm",
             p.aligned * 1e3,
