@@ -341,6 +341,7 @@ pub struct ModelErrorInfo {
     pub gram_inverse: Vec<Vec<f64>>,
     /// Per coil, the nRMSE of readings held out by placement (`null` where unknown).
     pub cv_nrmse: Vec<f64>,
-    /// τ: the share of a held-out reading's error that is the model's error at a point.
+    /// τ: the models' own error at a point as a share of `covariance`'s diagonal
+    /// ([`crate::model::ModelError`]).
     pub point_share: f64,
 }
