@@ -43,11 +43,11 @@ fn refined_models_sd_match_errors_on_independent_labs() {
 
 /// Plain (unrefined) models on the easy and hard labs (0.3 mm / 0.3° and 1 mm / 1° placement
 /// errors), the models' error dominating: the model error's point share, read off the mapping's
-/// held-out split ([`coilcal::model::fit_estimating_point_share`]), makes the sd neither
-/// conservative nor optimistic. (With `model::fit`'s constant share τ = 0.1 and C scaled to the
-/// held-out mean square, error / sd is 0.74–0.83 over these labs.)
+/// held-out split ([`coilcal::model::fit`]), makes the sd neither conservative nor optimistic.
+/// (With the constant share τ = 0.1 and C scaled to the held-out mean square that `model::fit`
+/// used before, error / sd was 0.74–0.83 over these labs.)
 #[test]
-fn estimated_point_share_sd_match_errors_on_independent_labs() {
+fn plain_models_sd_match_errors_on_independent_labs() {
     let mut failures = Vec::new();
     for (placement, pname) in [(0.3e-3, "easy"), (1e-3, "hard")] {
         for array in [Array::Fluxgate, Array::Opm] {
@@ -59,7 +59,7 @@ fn estimated_point_share_sd_match_errors_on_independent_labs() {
                     placement: (placement, (placement * 1e3).to_radians()),
                     noise: 1e-5,
                 };
-                let m = lab::measure_estimated(&case);
+                let m = lab::measure(&case, false);
                 t[0].merge(&m[0]);
                 t[1].merge(&m[1]);
             }
@@ -80,13 +80,12 @@ fn estimated_point_share_sd_match_errors_on_independent_labs() {
     assert!(failures.is_empty(), "{}", failures.join("\n"));
 }
 
-/// The model error a plain model with the estimated point share states
-/// ([`coilcal::model::fit_estimating_point_share`]) against its actual error at
+/// The model error a plain model states ([`coilcal::model::fit`]) against its actual error at
 /// the sensors, B_c(r) − B̂_c(r) from the simulator's coils: the RMS over coils, sensors and field
 /// components against the stated E|δB|²/3 = C_cc tr(τ I₃ + W G Wᵀ)/3, pooled over labs. The point
 /// share it finds is small (under 0.09): the mapping's placement errors, not the truncation, make
-/// most of its error. (`model::fit`, τ = 0.1 and C scaled to the held-out mean square, states
-/// 1.15–1.6 times the actual error per lab.)
+/// most of its error. (The constant τ = 0.1 with C scaled to the held-out mean square, the rule
+/// before, stated 1.15–1.6 times the actual error per lab.)
 #[test]
 fn stated_model_error_matches_the_actual_one_at_the_sensors() {
     use coilcal::model::{self, FitParams};
@@ -106,7 +105,7 @@ fn stated_model_error_matches_the_actual_one_at_the_sensors() {
                     lmax: 5,
                     origin: None,
                 };
-                let (m, _) = model::fit_estimating_point_share(&l.mapping, &fit).unwrap();
+                let (m, _) = model::fit(&l.mapping, &fit).unwrap();
                 let err = m.error.as_ref().unwrap();
                 tau = tau.max(err.point_share);
                 let mut sensors: Vec<Vec3> = l.truth.iter().map(|t| t.position).collect();
@@ -126,6 +125,36 @@ fn stated_model_error_matches_the_actual_one_at_the_sensors() {
             eprintln!("{pname} {array:?}: actual / stated model error {ratio:.2}, τ ≤ {tau:.3}");
             if !(0.85..=1.2).contains(&ratio) {
                 failures.push(format!("{pname} {array:?}: ratio {ratio:.2}, τ {tau:.3}"));
+            }
+        }
+    }
+    assert!(failures.is_empty(), "{}", failures.join("\n"));
+}
+
+/// Plain models on the easy labs with the noise dominating (3 % of the responses) and no standard
+/// errors given: the noise level fitted per channel and kind of response (`calibrate::fit`'s
+/// module doc) makes the sd neither conservative nor optimistic. (One level pooled over a sensor's
+/// residuals, whose 1/RMS weights leave the single-coil and designed responses at different
+/// levels, gave position error / sd 1.24–1.26 over these labs; with known noise it is 0.94–0.95.)
+#[test]
+fn noise_unknown_sd_match_errors_when_noise_dominates() {
+    let mut failures = Vec::new();
+    for array in [Array::Fluxgate, Array::Opm] {
+        let mut t = Tally::default();
+        for seed in 1..=6 {
+            let case = Case {
+                seed,
+                array,
+                placement: (0.3e-3, 0.3f64.to_radians()),
+                noise: 3e-2,
+            };
+            t.merge(&lab::measure(&case, false)[1]);
+        }
+        let [pos, ang, _] = t.ratios();
+        eprintln!("{array:?}, noise unknown: error/sd position {pos:.2}, angle {ang:.2}");
+        for (what, r) in [("position", pos), ("angle", ang)] {
+            if !(0.85..=1.2).contains(&r) || t.not_ok > 0 {
+                failures.push(format!("{array:?}: {what} {r:.2}, {} not ok", t.not_ok));
             }
         }
     }
