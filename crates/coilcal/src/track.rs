@@ -1409,13 +1409,14 @@ impl Ctx<'_> {
         // noise: away from the minimum (a step beyond the expansion's reach) the caller runs LM.
         let obs = observations(y, sd);
         let problem = GroupProblem::new(self.model, self.table, &obs, est.position, &est.gains);
-        let step = problem.position_step()?;
+        let pr = problem.projection()?;
+        let step = problem.position_step(&pr);
         let limit = FIRST_ORDER_MAX_STEP * FIRST_ORDER_MAX_STEP;
         let settled = step.norm_squared() <= limit * cov.view((0, 0), (3, 3)).trace();
         if !settled {
             return None;
         }
-        let (test, deletions) = self.checks(&problem);
+        let (test, deletions) = self.checks(&problem, pr);
         Some(Measurement {
             z,
             r: cov,
@@ -1430,7 +1431,8 @@ impl Ctx<'_> {
         let observations = observations(y, sd);
         let problem = GroupProblem::new(self.model, self.table, &observations, *r0, g0);
         let (problem, converged, _) = fit::minimize(problem, &self.params.lm);
-        let unc = problem.uncertainty(true, None, y.len())?;
+        let pr = problem.projection()?;
+        let unc = problem.uncertainty_of(&pr, true, None, y.len())?;
         let np = 3 + 3 * y.len();
         let mut z = DVector::zeros(np);
         z.fixed_rows_mut::<3>(0).copy_from(&problem.position());
@@ -1440,7 +1442,7 @@ impl Ctx<'_> {
         // The noise's covariance alone, (JᵀJ)⁻¹ with known noise: the chi-square inflation that
         // `calibrate` applies when the residual exceeds the noise would count the models' error,
         // which is the same in every window (a bias of the trace, not a scatter).
-        let (test, deletions) = self.checks(&problem);
+        let (test, deletions) = self.checks(&problem, pr);
         Some(Measurement {
             z,
             r: unc.covariance / unc.inflation,
@@ -1451,13 +1453,15 @@ impl Ctx<'_> {
     }
 
     /// The residual test at a window's estimate (only where it can judge: a model with an error
-    /// estimate) and each coil left out in turn.
+    /// estimate) and each coil left out in turn, from the estimate's projection `pr` (the one its
+    /// position step or covariance came from).
     fn checks(
         &self,
         problem: &GroupProblem,
+        pr: fit::Projection,
     ) -> (Option<fit::ResidualTest>, Option<Vec<fit::Deletion>>) {
         // One projection for both (it holds the model error's covariance, the costly part).
-        problem.residual_test_and_deletions(self.model.coils.len(), self.error)
+        problem.residual_test_and_deletions(pr, self.model.coils.len(), self.error)
     }
 }
 

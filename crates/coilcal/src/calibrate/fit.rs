@@ -354,20 +354,28 @@ impl<'a> GroupProblem<'a> {
         model_error: Option<(&ModelError, &[&[f64]])>,
         channels: usize,
     ) -> Option<Uncertainty> {
-        let jac = self.jacobian()?;
-        let rho = self.residuals()?;
+        self.uncertainty_of(&self.projection()?, known_noise, model_error, channels)
+    }
+
+    /// [`Self::uncertainty`] from the projection `pr` at the current parameters.
+    pub(crate) fn uncertainty_of(
+        &self,
+        pr: &Projection,
+        known_noise: bool,
+        model_error: Option<(&ModelError, &[&[f64]])>,
+        channels: usize,
+    ) -> Option<Uncertainty> {
+        let (jac, rho, inv, a) = (&pr.jac, &pr.rho, &pr.inv, &pr.a);
         let n = self.observations.len();
         let p = self.p.len();
-        let inv = (jac.transpose() * &jac).try_inverse()?;
         // A = (JᵀJ)⁻¹Jᵀ maps residual perturbations to parameter changes; 1 − h_ii = diag(I − JA).
-        let a = &inv * jac.transpose();
         let leverage: Vec<f64> = (0..n).map(|i| (jac.row(i) * a.column(i))[(0, 0)]).collect();
         let l = model_error.map(|(err, u)| self.model_error_rows(err, u));
         // Residuals the model error leaves: (I − H) L = L − J (A L).
         let (al, ql) = match &l {
             Some(l) => {
-                let al = &a * l;
-                let ql = l - &jac * &al;
+                let al = a * l;
+                let ql = l - jac * &al;
                 (Some(al), Some(ql))
             }
             None => (None, None),
@@ -395,7 +403,7 @@ impl<'a> GroupProblem<'a> {
         } else {
             1.0
         };
-        let mut cov = &inv * noise_variance;
+        let mut cov = inv * noise_variance;
         if let Some(al) = &al {
             cov += al * al.transpose();
         }
@@ -442,29 +450,50 @@ impl GroupProblem<'_> {
         let uu = DMatrix::from_fn(ne, ne, |a, b| {
             u[a].iter().zip(u[b]).map(|(x, y)| x * y).sum::<f64>()
         });
-        let obs = self.observations;
-        DMatrix::from_fn(obs.len(), obs.len(), |i, j| {
-            let (a, b) = (&obs[i], &obs[j]);
-            a.weight
-                * b.weight
-                * uu[(a.excitation, b.excitation)]
-                * gg[(self.reader(a), self.reader(b))]
-        })
+        // Per observation its weight, excitation and reader, looked up once.
+        let obs: Vec<(f64, usize, usize)> = self
+            .observations
+            .iter()
+            .map(|o| (o.weight, o.excitation, self.reader(o)))
+            .collect();
+        let n = obs.len();
+        let mut omega = DMatrix::zeros(n, n);
+        for (j, &(wb, eb, rb)) in obs.iter().enumerate() {
+            let (uu, gg) = (uu.column(eb), gg.column(rb));
+            for (o, &(wa, ea, ra)) in omega.column_mut(j).iter_mut().zip(&obs) {
+                *o = wa * wb * uu[ea] * gg[ra];
+            }
+        }
+        omega
     }
 
-    /// J, ρ, A = (JᵀJ)⁻¹Jᵀ and P ρ = ρ − J A ρ at the current parameters, and P Ω_m (Ω_m the
-    /// models' error covariance of ρ, when given); `None` when the Jacobian is singular or not finite.
-    fn projection(&self, model_error: Option<(&ModelError, &[&[f64]])>) -> Option<Projection> {
+    /// J, ρ, (JᵀJ)⁻¹, A = (JᵀJ)⁻¹Jᵀ and P ρ = ρ − J A ρ at the current parameters, without the
+    /// models' error (`Projection::with_model_error` adds it); `None` when the Jacobian is
+    /// singular or not finite.
+    pub(crate) fn projection(&self) -> Option<Projection> {
         let jac = self.jacobian()?;
         let rho = self.residuals()?;
         // Hx = J (A x) with A = (JᵀJ)⁻¹Jᵀ (p × n).
-        let a = (jac.transpose() * &jac).try_inverse()? * jac.transpose();
+        let inv = (jac.transpose() * &jac).try_inverse()?;
+        let a = &inv * jac.transpose();
         let r = &rho - &jac * (&a * &rho);
-        let po = model_error.map(|(err, u)| {
-            let omega = self.model_error_covariance(err, u);
-            &omega - &jac * (&a * &omega)
-        });
-        Some(Projection { jac, rho, a, r, po })
+        Some(Projection {
+            jac,
+            rho,
+            inv,
+            a,
+            r,
+            po: None,
+        })
+    }
+
+    /// [`Self::projection`] with P Ω_m (Ω_m the models' error covariance of ρ, when given).
+    fn projection_with(&self, model_error: Option<(&ModelError, &[&[f64]])>) -> Option<Projection> {
+        let pr = self.projection()?;
+        Some(match model_error {
+            Some((err, u)) => pr.with_model_error(self.model_error_covariance(err, u)),
+            None => pr,
+        })
     }
 
     /// The chi-square test of the group's residual against known standard errors (weights 1/σ) and
@@ -480,7 +509,7 @@ impl GroupProblem<'_> {
         &self,
         model_error: Option<(&ModelError, &[&[f64]])>,
     ) -> Option<ResidualTest> {
-        self.test_of(&self.projection(model_error)?)
+        self.test_of(&self.projection_with(model_error)?)
     }
 
     /// [`Self::residual_test`] from the projection `pr`.
@@ -509,13 +538,12 @@ impl GroupProblem<'_> {
 
     /// The position change (m) of one Gauss–Newton step from the current parameters, A ρ's position
     /// part: about zero at the minimum, so it tells how far a start (a first-order estimate) is
-    /// from it. `None` as `GroupProblem::residual_test`.
-    pub fn position_step(&self) -> Option<Vec3> {
-        let pr = self.projection(None)?;
+    /// from it; from the projection `pr` at the current parameters ([`Self::projection`]).
+    pub(crate) fn position_step(&self, pr: &Projection) -> Vec3 {
         let step = &pr.a * &pr.rho;
         // ρ = w (y − ŷ) and J = ∂ρ/∂p, so the step towards the minimum is −A ρ; its size is what
         // matters here.
-        Some(Vec3::new(step[0], step[1], step[2]) * -self.radius)
+        Vec3::new(step[0], step[1], step[2]) * -self.radius
     }
 
     /// Each excitation left out in turn ([`Deletion`]), for the excitations `0..excitations` of the
@@ -532,13 +560,20 @@ impl GroupProblem<'_> {
     /// the responses the other rows predict (weighted): 1 for a coil that runs as stated, 0 for a
     /// dead one. `None` as `GroupProblem::residual_test`; an excitation without rows, or whose
     /// rows the others cannot predict (P_BB singular), gets NaN.
-    pub fn residual_test_and_deletions(
+    ///
+    /// Only the diagonal blocks are formed: H_BB = J_B A_{·B} and (P Ω_m P)_BB = (P Ω_m)_BB −
+    /// (P Ω_m J)_B A_{·B}, from the one n × p product P Ω_m J (the n × n products H and P Ω_m P are
+    /// never formed). From the projection `pr` at the current parameters ([`Self::projection`],
+    /// without the models' error: it is added here).
+    pub(crate) fn residual_test_and_deletions(
         &self,
+        pr: Projection,
         excitations: usize,
         model_error: Option<(&ModelError, &[&[f64]])>,
     ) -> (Option<ResidualTest>, Option<Vec<Deletion>>) {
-        let Some(pr) = self.projection(model_error) else {
-            return (None, None);
+        let pr = match model_error {
+            Some((err, u)) => pr.with_model_error(self.model_error_covariance(err, u)),
+            None => pr,
         };
         let test = model_error.and_then(|_| self.test_of(&pr));
         (test, Some(self.deletions_of(excitations, &pr)))
@@ -546,15 +581,17 @@ impl GroupProblem<'_> {
 
     /// The deletions of [`Self::residual_test_and_deletions`] from the projection `pr`.
     fn deletions_of(&self, excitations: usize, pr: &Projection) -> Vec<Deletion> {
-        let pop = pr.po.as_ref().map(|po| po - po * pr.jac.clone() * &pr.a);
-        let n = self.observations.len();
-        let hat = &pr.jac * &pr.a;
-        (0..excitations)
-            .map(|e| {
-                let rows: Vec<usize> = (0..n)
-                    .filter(|&i| self.observations[i].excitation == e)
-                    .collect();
-                deletion(&rows, &hat, &pr.r, pop.as_ref(), |i| {
+        let poj = pr.po.as_ref().map(|po| po * &pr.jac);
+        let mut rows: Vec<Vec<usize>> = vec![Vec::new(); excitations];
+        for (i, o) in self.observations.iter().enumerate() {
+            if let Some(r) = rows.get_mut(o.excitation) {
+                r.push(i);
+            }
+        }
+        rows.iter()
+            .map(|rows| {
+                let pop = pr.po.as_ref().zip(poj.as_ref());
+                deletion(rows, pr, pop, |i| {
                     let o = &self.observations[i];
                     o.weight * o.y
                 })
@@ -563,13 +600,21 @@ impl GroupProblem<'_> {
     }
 }
 
-/// `GroupProblem::residual_test_and_deletions` for the rows `rows`: `hat` = H, `r` = P ρ, `pop` =
-/// P Ω_m P, `wy(i)` row i's weighted response.
+/// Σ_k x[(i, k)] y[(k, j)]: one entry of a product.
+fn entry(x: &DMatrix<f64>, i: usize, y: &DMatrix<f64>, j: usize) -> f64 {
+    x.row(i)
+        .iter()
+        .zip(y.column(j).iter())
+        .map(|(a, b)| a * b)
+        .sum()
+}
+
+/// `GroupProblem::residual_test_and_deletions` for the rows `rows` from the projection `pr`:
+/// `pop` = (P Ω_m, P Ω_m J), `wy(i)` row i's weighted response.
 fn deletion(
     rows: &[usize],
-    hat: &DMatrix<f64>,
-    r: &DVector<f64>,
-    pop: Option<&DMatrix<f64>>,
+    pr: &Projection,
+    pop: Option<(&DMatrix<f64>, &DMatrix<f64>)>,
     wy: impl Fn(usize) -> f64,
 ) -> Deletion {
     let nan = Deletion {
@@ -578,17 +623,25 @@ fn deletion(
         scale: f64::NAN,
     };
     let m = rows.len();
+    // P_BB = I − J_B A_{·B}.
     let pbb = DMatrix::from_fn(m, m, |a, b| {
-        f64::from(u8::from(a == b)) - hat[(rows[a], rows[b])]
+        f64::from(u8::from(a == b)) - entry(&pr.jac, rows[a], &pr.a, rows[b])
     });
     let (Some(inv), false) = (pbb.try_inverse(), m == 0) else {
         return nan;
     };
-    let rb = DVector::from_fn(m, |a, _| r[rows[a]]);
+    let rb = DVector::from_fn(m, |a, _| pr.r[rows[a]]);
     let deleted = &inv * &rb;
-    let extra = pop.map_or(0.0, |pop| {
-        let block = DMatrix::from_fn(m, m, |a, b| pop[(rows[a], rows[b])]);
-        (&inv * block).trace()
+    // tr(P_BB⁻¹ (P Ω_m P)_BB), (P Ω_m P)_BB = (P Ω_m)_BB − (P Ω_m J)_B A_{·B}.
+    let extra = pop.map_or(0.0, |(po, poj)| {
+        let mut tr = 0.0;
+        for a in 0..m {
+            for b in 0..m {
+                let block = po[(rows[b], rows[a])] - entry(poj, rows[b], &pr.a, rows[a]);
+                tr += inv[(a, b)] * block;
+            }
+        }
+        tr
     });
     let wyb = DVector::from_fn(m, |a, _| wy(rows[a]));
     let predicted = &wyb - &deleted;
@@ -599,13 +652,24 @@ fn deletion(
     }
 }
 
-/// J, ρ, A, P ρ and P Ω_m of a group at its parameters (`GroupProblem::residual_test`).
-struct Projection {
+/// J, ρ, (JᵀJ)⁻¹, A, P ρ and P Ω_m of a group at its parameters (`GroupProblem::projection`).
+pub(crate) struct Projection {
     jac: DMatrix<f64>,
     rho: DVector<f64>,
+    inv: DMatrix<f64>,
     a: DMatrix<f64>,
     r: DVector<f64>,
     po: Option<DMatrix<f64>>,
+}
+
+impl Projection {
+    /// The projection with P Ω_m = Ω_m − J (A Ω_m) of the models' error covariance `omega`.
+    fn with_model_error(mut self, mut omega: DMatrix<f64>) -> Self {
+        let part = &self.jac * (&self.a * &omega);
+        omega -= part;
+        self.po = Some(omega);
+        self
+    }
 }
 
 /// One excitation of a group left out (`GroupProblem::residual_test_and_deletions`).
@@ -950,13 +1014,14 @@ mod tests {
         let u: Vec<&[f64]> = u.iter().map(|r| r.as_slice()).collect();
         let t = problem.residual_test(Some((&err, &u))).unwrap();
         // The same test, bit for bit, beside the deletions from one projection.
-        let (both, deletions) = problem.residual_test_and_deletions(e, Some((&err, &u)));
+        let pr = problem.projection().unwrap();
+        let (both, deletions) = problem.residual_test_and_deletions(pr, e, Some((&err, &u)));
         let both = both.unwrap();
         assert_eq!(
             (both.chi2, both.dof, both.mean, both.variance),
             (t.chi2, t.dof, t.mean, t.variance)
         );
-        assert_eq!(deletions.map(|d| d.len()), Some(e));
+        assert_eq!(deletions.as_ref().map(|d| d.len()), Some(e));
         // The factor form.
         let jac = problem.jacobian().unwrap();
         let n = obs.len();
@@ -975,6 +1040,28 @@ mod tests {
         );
         // The model error is a real share of it.
         assert!(t.mean > 1.5 * t.dof as f64, "mean {}", t.mean);
+        // The deletions from the diagonal blocks equal the block forms of the full n × n P and
+        // P Ω_m P: d = r_Bᵀ P_BB⁻¹ r_B, E(d) = |B| + tr(P_BB⁻¹ (P Ω_m P)_BB), and the scale.
+        let omega = problem.model_error_covariance(&err, &u);
+        let pop = &pm * &omega * &pm;
+        let r = &pm * problem.residuals().unwrap();
+        for (x, d) in deletions.as_ref().unwrap().iter().enumerate() {
+            let rows: Vec<usize> = (0..n).filter(|&i| obs[i].excitation == x).collect();
+            let block = |m: &DMatrix<f64>| DMatrix::from_fn(2, 2, |a, b| m[(rows[a], rows[b])]);
+            let inv = block(&pm).try_inverse().unwrap();
+            let rb = DVector::from_fn(2, |a, _| r[rows[a]]);
+            let deleted = &inv * &rb;
+            let wy = DVector::from_fn(2, |a, _| obs[rows[a]].weight * obs[rows[a]].y);
+            let predicted = &wy - &deleted;
+            let close = |a: f64, b: f64| (a - b).abs() <= 1e-9 * b.abs();
+            assert!(close(d.chi2, rb.dot(&deleted)), "coil {x}: {d:?}");
+            assert!(
+                close(d.mean, 2.0 + (&inv * block(&pop)).trace()),
+                "coil {x}: {d:?}"
+            );
+            let scale = predicted.dot(&wy) / predicted.norm_squared();
+            assert!(close(d.scale, scale), "coil {x}: {d:?} vs {scale}");
+        }
     }
 
     /// Central differences of a problem's residuals against its analytic Jacobian.
