@@ -472,9 +472,10 @@ pub struct Tracker<'m> {
     groups: Vec<Group>,
     /// Coil coefficients as the rows of an excitation table (coils × K, row-major).
     table: Vec<f64>,
-    /// Per coil at 1 A, its share u_e = Uᵀ i_e of the models' error ([`fit::ModelErrorFactor`]),
-    /// when the model has an error estimate.
-    error_rows: Option<Vec<Vec<f64>>>,
+    /// Per pair of coils at 1 A, the product u_e · u_e' of their shares u_e = Uᵀ i_e of the
+    /// models' error ([`fit::ModelErrorFactor`], `fit::share_products`), when the model has an
+    /// error estimate.
+    error_products: Option<DMatrix<f64>>,
     last_time: Option<f64>,
     /// Per channel, its noise baseline and how many unsteady windows in a row it has had.
     noise: Vec<(Option<f64>, usize)>,
@@ -483,25 +484,33 @@ pub struct Tracker<'m> {
     drive_scales: Option<Vec<f64>>,
 }
 
-/// Fields B_e(r) and Jacobians J_e(r) of every coil at r.
-fn coil_fields(model: &Model, r: &Vec3) -> (Vec<Vec3>, Vec<Mat3>) {
+/// Fields B_e(r) and, with `jacobians`, Jacobians J_e(r) of every coil at r (none without).
+fn coil_fields(model: &Model, r: &Vec3, jacobians: bool) -> (Vec<Vec3>, Vec<Mat3>) {
     let basis = model.basis();
     let n = basis.len();
     let (mut w, mut j) = (vec![Vec3::zeros(); n], vec![Mat3::zeros(); n]);
     basis.fields_and_jacobians(&(r - model.origin), &mut w, &mut j);
     let coef = &model.coefficients;
-    (0..coef.ncols())
+    let (fields, mut jac): (Vec<Vec3>, Vec<Mat3>) = (0..coef.ncols())
         .map(|e| {
             let col = coef.column(e);
             let mut b = Vec3::zeros();
             let mut jac = Mat3::zeros();
             for k in 0..n {
                 b += w[k] * col[k];
-                jac += j[k] * col[k];
+            }
+            if jacobians {
+                for k in 0..n {
+                    jac += j[k] * col[k];
+                }
             }
             (b, jac)
         })
-        .unzip()
+        .unzip();
+    if !jacobians {
+        jac.clear();
+    }
+    (fields, jac)
 }
 
 /// The options and start that [`Tracker::new`] refuses: a process or axis noise not finite and
@@ -602,24 +611,27 @@ fn start_groups(start: &[StartChannel], prior: Prior) -> Result<Vec<Group>> {
 }
 
 /// The coil coefficients as the rows of an excitation table (coils × K, row-major), and with the
-/// model's error estimate each coil's share u_e = Uᵀ i_e of it at 1 A ([`fit::ModelErrorFactor`]).
-fn coefficient_rows(model: &Model) -> (Vec<f64>, Option<Vec<Vec<f64>>>) {
+/// model's error estimate the products u_e · u_e' of the coils' shares u_e = Uᵀ i_e of it at 1 A
+/// ([`fit::ModelErrorFactor`]).
+fn coefficient_rows(model: &Model) -> (Vec<f64>, Option<DMatrix<f64>>) {
     let (k, e) = model.coefficients.shape();
     let table = (0..e)
         .flat_map(|e| (0..k).map(move |k| (e, k)))
         .map(|(e, k)| model.coefficients[(k, e)])
         .collect();
-    let error_rows = model.error.as_ref().map(|err| {
+    let error_products = model.error.as_ref().map(|err| {
         let factor = fit::ModelErrorFactor::new(err);
-        (0..e)
+        let rows: Vec<Vec<f64>> = (0..e)
             .map(|c| {
                 let mut i = vec![0.0; e];
                 i[c] = 1.0;
                 factor.project(&i)
             })
-            .collect()
+            .collect();
+        let rows: Vec<&[f64]> = rows.iter().map(Vec::as_slice).collect();
+        fit::share_products(&rows)
     });
-    (table, error_rows)
+    (table, error_products)
 }
 
 impl<'m> Tracker<'m> {
@@ -632,12 +644,12 @@ impl<'m> Tracker<'m> {
     pub fn new(model: &'m Model, start: &[StartChannel], params: TrackParams) -> Result<Self> {
         check_track_params(model, start, &params)?;
         let groups = start_groups(start, params.prior)?;
-        let (table, error_rows) = coefficient_rows(model);
+        let (table, error_products) = coefficient_rows(model);
         let tracker = Tracker {
             model,
             low: LowOrder::new(model.reference_radius),
             params,
-            error_rows,
+            error_products,
             channels: start.to_vec(),
             groups,
             table,
@@ -753,16 +765,12 @@ impl<'m> Tracker<'m> {
         };
         self.last_time = Some(time);
         // Field by field, so that the groups can be updated in place.
-        let error_rows: Option<Vec<&[f64]>> = self
-            .error_rows
-            .as_ref()
-            .map(|rows| rows.iter().map(|r| r.as_slice()).collect());
         let ctx = Ctx {
             model: self.model,
             low: &self.low,
             params: &self.params,
             table: &self.table,
-            error: self.model.error.as_ref().zip(error_rows.as_deref()),
+            error: self.model.error.as_ref().zip(self.error_products.as_ref()),
         };
         if self.drive_scales.is_none() {
             self.drive_scales = Some(ctx.drive_scales(&self.groups, amp));
@@ -980,8 +988,8 @@ struct Ctx<'a> {
     low: &'a LowOrder,
     params: &'a TrackParams,
     table: &'a [f64],
-    /// The models' error and each coil's share of it.
-    error: Option<(&'a crate::model::ModelError, &'a [&'a [f64]])>,
+    /// The models' error and the products of the coils' shares of it.
+    error: Option<(&'a crate::model::ModelError, &'a DMatrix<f64>)>,
 }
 
 /// A window's estimate of a group's [r, g_active…] and its covariance.
@@ -1260,7 +1268,7 @@ impl Ctx<'_> {
     fn steps(&self, g: &mut Group, window: &GroupWindow, m: Measurement) -> GroupUpdate {
         let (active, y) = (&window.active, &window.y);
         let pos = Vec3::new(g.x[0], g.x[1], g.x[2]);
-        let (fields, _) = coil_fields(self.model, &pos);
+        let (fields, _) = coil_fields(self.model, &pos, false);
         let p = g.p.as_ref().expect("just set");
         let sd_pos = (p.view((0, 0), (3, 3)).trace() / 3.0).max(0.0).sqrt();
         let outside =
@@ -1328,7 +1336,7 @@ impl Ctx<'_> {
     /// Eqs. 5–6 about r0 and the propagated covariance (module doc).
     fn first_order(&self, r0: &Vec3, y: &[Vec<f64>], sd: &[Vec<f64>]) -> Option<Measurement> {
         let low = self.low;
-        let (fields, jacobians) = coil_fields(self.model, r0);
+        let (fields, jacobians) = coil_fields(self.model, r0, true);
         let coefs: Vec<[f64; 8]> = fields
             .iter()
             .zip(&jacobians)

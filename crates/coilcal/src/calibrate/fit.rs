@@ -442,14 +442,16 @@ impl GroupProblem<'_> {
     /// Ω_m = L Lᵀ (`GroupProblem::model_error_rows`) formed directly, n × n:
     /// Ω_m[i, j] = w_i w_j (u_{e_i} · u_{e_j}) (**g**_{c_i}ᵀ Γ **g**_{c_j}).
     pub(crate) fn model_error_covariance(&self, err: &ModelError, u: &[&[f64]]) -> DMatrix<f64> {
+        self.model_error_covariance_of(err, &share_products(u))
+    }
+
+    /// [`Self::model_error_covariance`] from the rows' share products `uu` =
+    /// [`share_products`]`(u)` (which do not change with the parameters).
+    fn model_error_covariance_of(&self, err: &ModelError, uu: &DMatrix<f64>) -> DMatrix<f64> {
         let gamma = err.spatial_factor(&self.w);
         // The readers' vector gains (the channels' untilted and tilted rows).
         let g = self.readers();
         let gg = DMatrix::from_fn(g.len(), g.len(), |a, b| g[a].dot(&(gamma * g[b])));
-        let ne = u.len();
-        let uu = DMatrix::from_fn(ne, ne, |a, b| {
-            u[a].iter().zip(u[b]).map(|(x, y)| x * y).sum::<f64>()
-        });
         // Per observation its weight, excitation and reader, looked up once.
         let obs: Vec<(f64, usize, usize)> = self
             .observations
@@ -565,14 +567,17 @@ impl GroupProblem<'_> {
     /// (P Ω_m J)_B A_{·B}, from the one n × p product P Ω_m J (the n × n products H and P Ω_m P are
     /// never formed). From the projection `pr` at the current parameters ([`Self::projection`],
     /// without the models' error: it is added here).
+    ///
+    /// `model_error`: the models' error estimate and the products of the table rows' shares of
+    /// it ([`share_products`]).
     pub(crate) fn residual_test_and_deletions(
         &self,
         pr: Projection,
         excitations: usize,
-        model_error: Option<(&ModelError, &[&[f64]])>,
+        model_error: Option<(&ModelError, &DMatrix<f64>)>,
     ) -> (Option<ResidualTest>, Option<Vec<Deletion>>) {
         let pr = match model_error {
-            Some((err, u)) => pr.with_model_error(self.model_error_covariance(err, u)),
+            Some((err, uu)) => pr.with_model_error(self.model_error_covariance_of(err, uu)),
             None => pr,
         };
         let test = model_error.and_then(|_| self.test_of(&pr));
@@ -598,6 +603,15 @@ impl GroupProblem<'_> {
             })
             .collect()
     }
+}
+
+/// The products u_e · u_e' of the table rows' shares of the models' error (`u`, one per row:
+/// u_e = Uᵀ i_e, [`ModelErrorFactor`]): Cov(δy_ae, δy_be') = (u_e · u_e') **g**_aᵀ Γ **g**_b.
+pub(crate) fn share_products(u: &[&[f64]]) -> DMatrix<f64> {
+    let ne = u.len();
+    DMatrix::from_fn(ne, ne, |a, b| {
+        u[a].iter().zip(u[b]).map(|(x, y)| x * y).sum::<f64>()
+    })
 }
 
 /// Σ_k x[(i, k)] y[(k, j)]: one entry of a product.
@@ -630,8 +644,6 @@ fn deletion(
     let (Some(inv), false) = (pbb.try_inverse(), m == 0) else {
         return nan;
     };
-    let rb = DVector::from_fn(m, |a, _| pr.r[rows[a]]);
-    let deleted = &inv * &rb;
     // tr(P_BB⁻¹ (P Ω_m P)_BB), (P Ω_m P)_BB = (P Ω_m)_BB − (P Ω_m J)_B A_{·B}.
     let extra = pop.map_or(0.0, |(po, poj)| {
         let mut tr = 0.0;
@@ -643,12 +655,20 @@ fn deletion(
         }
         tr
     });
-    let wyb = DVector::from_fn(m, |a, _| wy(rows[a]));
-    let predicted = &wyb - &deleted;
+    // r_B, the deleted residual P_BB⁻¹ r_B and the prediction w y_B − P_BB⁻¹ r_B, row by row.
+    let (mut chi2, mut num, mut den) = (0.0, 0.0, 0.0);
+    for a in 0..m {
+        let deleted: f64 = (0..m).map(|b| inv[(a, b)] * pr.r[rows[b]]).sum();
+        let wya = wy(rows[a]);
+        let predicted = wya - deleted;
+        chi2 += pr.r[rows[a]] * deleted;
+        num += predicted * wya;
+        den += predicted * predicted;
+    }
     Deletion {
-        chi2: rb.dot(&deleted),
+        chi2,
         mean: m as f64 + extra,
-        scale: predicted.dot(&wyb) / predicted.norm_squared(),
+        scale: num / den,
     }
 }
 
@@ -1015,7 +1035,8 @@ mod tests {
         let t = problem.residual_test(Some((&err, &u))).unwrap();
         // The same test, bit for bit, beside the deletions from one projection.
         let pr = problem.projection().unwrap();
-        let (both, deletions) = problem.residual_test_and_deletions(pr, e, Some((&err, &u)));
+        let uu = share_products(&u);
+        let (both, deletions) = problem.residual_test_and_deletions(pr, e, Some((&err, &uu)));
         let both = both.unwrap();
         assert_eq!(
             (both.chi2, both.dof, both.mean, both.variance),
