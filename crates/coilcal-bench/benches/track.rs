@@ -2,9 +2,17 @@
 //! (`coilcal::track::Tracker::update`), 48 and 500 channels (two channels per sensor) and one channel
 //! alone (a single-axis sensor: position and gain from its 17 responses), first-order and LM, on one
 //! core. The goal is well under the window step: ≤ 1 ms for 48 channels and ≤ 20 µs for one, so that
-//! tracking at 10 Hz and more runs in real time. Measured on a loaded 2-core machine: 1 channel
-//! 67 µs first-order, 53 µs LM; 48 channels 1.84 ms and 1.49 ms (the residual test and the coil
-//! deletions, each a projection with the model error's covariance, are about half of an update).
+//! tracking at 10 Hz and more runs in real time. Measured on a loaded 2-core machine (two runs):
+//! 1 channel 40–57 µs first-order, 28–30 µs LM; 48 channels 1.33–1.54 ms and 0.97–1.05 ms. The
+//! residual test and the coil deletions share the estimate's projection (J, (JᵀJ)⁻¹, A); their n × n
+//! part is P Ω_m = Ω_m − J (A Ω_m) and P Ω_m J, 3 n²p = 31 k multiply-adds for a two-channel sensor
+//! (n = 34, p = 9). With the coil fields and Jacobians (9 k), the spatial factor of the models'
+//! error (4 k) and the Jacobian's products (6 k), a sensor's update is about 60 k multiply-adds, a
+//! 48-channel update 1.5 M (0.3–0.5 ms at the 3–5 G/s a core reaches on such small matrices) and a
+//! single channel's 25 k (5–8 µs): the rest is the small matrices' overheads (allocations, eigen-
+//! and singular-value decompositions of 3 × 3 to 8 × 8 matrices in the first-order step). Each
+//! iteration runs on the one-thread pool already: handing an update over to it costs a thread
+//! wake-up (about 23 µs here) that a caller on one thread does not pay.
 //!
 //! Set-up as `tests/track.rs`: a random 17-coil lmax-5 model, responses from the model itself at the
 //! calibrated pose with relative noise 1e-3 (the model stating that it is exact, so that each
@@ -45,10 +53,15 @@ fn bench_update(c: &mut Criterion) {
             } else {
                 format!("{n}_channels")
             };
+            // The whole measurement on the pool's one thread: handing each update over to it
+            // costs a thread wake-up (about 20 µs on a loaded machine) that a caller on one
+            // thread does not pay.
             group.bench_function(format!("{label}_{name}"), |b| {
-                b.iter(|| {
-                    t += 0.1;
-                    single.install(|| black_box(tracker.update(t, &amp).expect("valid window")))
+                single.install(|| {
+                    b.iter(|| {
+                        t += 0.1;
+                        black_box(tracker.update(t, &amp).expect("valid window"))
+                    })
                 })
             });
         }
