@@ -460,9 +460,15 @@ impl GroupProblem<'_> {
             .collect();
         let n = obs.len();
         let mut omega = DMatrix::zeros(n, n);
-        for (j, &(wb, eb, rb)) in obs.iter().enumerate() {
-            let (uu, gg) = (uu.column(eb), gg.column(rb));
-            for (o, &(wa, ea, ra)) in omega.column_mut(j).iter_mut().zip(&obs) {
+        if n == 0 {
+            return omega;
+        }
+        // Column by column over the contiguous storage (column-major).
+        let (ne, ng) = (uu.nrows(), gg.nrows());
+        let (uu, gg) = (uu.as_slice(), gg.as_slice());
+        for (column, &(wb, eb, rb)) in omega.as_mut_slice().chunks_exact_mut(n).zip(&obs) {
+            let (uu, gg) = (&uu[eb * ne..][..ne], &gg[rb * ng..][..ng]);
+            for (o, &(wa, ea, ra)) in column.iter_mut().zip(&obs) {
                 *o = wa * wb * uu[ea] * gg[ra];
             }
         }
