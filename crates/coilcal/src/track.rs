@@ -141,7 +141,14 @@
 //! on most sensors, not on one) *and* |s_e − 1| exceeds [`TrackParams::coil_scale_tolerance`]
 //! (1 %: the currents of a lab's coils drift from the mapping's by parts per thousand, which the
 //! significance alone would flag where responses are far above the noise; a coil 2 % off moves
-//! the sensors by about 0.7 mm, 5 % by 1.5–2 mm). Every sensor is then `poor-fit`
+//! the sensors by about 0.7 mm, 5 % by 1.5–2 mm). A coil more than [`GROSS_COIL_SCALE`] (5 %)
+//! off is faulty once it stands out by a third of that ([`DRIVE_SCALE_MISFIT`]) where no coil
+//! passed the rule above (beside a named fault the other coils' scales carry its error): a gross fault
+//! raises the other coils' misfit with its own (their predictions of it leave it out, and its
+//! error is in theirs), so that its own Q_e over the coils' median can fall below the limit where
+//! it is largest (a sidecar frequency 0.3 Hz off: a coil 10 % off in the windows where its phase
+//! comes round, with Q_e 9 times the median, left every sensor `ok` 2.5 mm off); on clean and
+//! channel-fault recordings no coil was 3 % off. Every sensor is then `poor-fit`
 //! ([`Flag::Coil`]) and the step lists the coil ([`Step::coil_faults`]). A window that holds the
 //! onset of a fault sees the step leak into the neighbouring drive frequencies, so a neighbour
 //! may be named there too.
@@ -286,6 +293,12 @@ pub const DRIVE_SCALE_PASSES: usize = 3;
 /// Over how many times less the coils' median misfit a coil is measured for its drive scale than
 /// it is flagged faulty for (module doc, "Drive scales"): a drive's error hides another's.
 pub const DRIVE_SCALE_MISFIT: f64 = 3.0;
+
+/// A coil whose responses are more than this share off what the other coils predict (|s_e − 1|)
+/// is faulty once its misfit exceeds a [`DRIVE_SCALE_MISFIT`]th of
+/// [`TrackParams::max_coil_misfit`] (module doc, "Faults of the coils"): it moves the sensors by
+/// 1.5–2 mm, beyond any calibration, and its own error raises the other coils' misfit.
+pub const GROSS_COIL_SCALE: f64 = 0.05;
 
 /// The largest common phase (rad) of a drive's responses over the channels, in the first window,
 /// at which its drive scale is measured (module doc, "Drive scales"): a lagging sensor's in-phase
@@ -871,7 +884,7 @@ fn coil_faults(
 ) -> Vec<CoilFault> {
     let per_coil = per_coil(coils, results);
     let typical = median(per_coil.iter().map(|c| c.0)).unwrap_or(1.0).max(1.0);
-    let mut faults: Vec<CoilFault> = per_coil
+    let all: Vec<CoilFault> = per_coil
         .iter()
         .enumerate()
         .map(|(coil, &(m, scale))| CoilFault {
@@ -879,11 +892,23 @@ fn coil_faults(
             misfit: m / typical,
             scale,
         })
-        .filter(|f| {
-            f.misfit > misfit_limit
-                && (f.scale.is_nan() || (f.scale - 1.0).abs() > params.coil_scale_tolerance)
-        })
         .collect();
+    let off = |f: &CoilFault| (f.scale - 1.0).abs();
+    let mut faults: Vec<CoilFault> = all
+        .iter()
+        .filter(|f| {
+            f.misfit > misfit_limit && (f.scale.is_nan() || off(f) > params.coil_scale_tolerance)
+        })
+        .copied()
+        .collect();
+    // A gross fault whose error, spread into the other coils' misfit, hid it from the rule
+    // above (only where that found none: beside a named fault the others' scales carry its error).
+    if faults.is_empty() {
+        faults = all
+            .into_iter()
+            .filter(|f| f.misfit > misfit_limit / DRIVE_SCALE_MISFIT && off(f) > GROSS_COIL_SCALE)
+            .collect();
+    }
     faults.sort_by(|a, b| b.misfit.total_cmp(&a.misfit));
     faults
 }

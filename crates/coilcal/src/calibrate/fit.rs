@@ -398,7 +398,7 @@ impl<'a> GroupProblem<'a> {
             if n <= p {
                 return None;
             }
-            self.noise_levels(&rho, &leverage)
+            self.noise_levels(rho, &leverage)
         };
         let (mut chi2, mut expected) = (vec![0.0; channels], vec![0.0; channels]);
         for (i, o) in self.observations.iter().enumerate() {
