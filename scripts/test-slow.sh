@@ -14,6 +14,9 @@ SLOW=(
     integration:uncertainty::estimated_point_share_with_coil_scales_is_honest_on_the_paper_lab
     cli:cli::demo_seeds_tabulates_the_paper_rows_and_paper_realistic_lands_within_30_percent
     cli:cli::demo_compare_presets_puts_both_labs_and_refinement_side_by_side
+    cli:coil_scales_cli::drive_amplitudes_size_each_drives_realisation_error
+    cli:selfcal_dac_cli::current_sd_counts_the_dac_error_and_leaves_the_estimates
+    cli:selfcal_cli::sessions_from_the_channels_table_get_their_own_coil_currents
 )
 if cargo nextest --version >/dev/null 2>&1; then
     filter=""

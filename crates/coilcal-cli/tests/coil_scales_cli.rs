@@ -155,6 +155,7 @@ fn aligned_rms(cal: &Path, truth: &Path) -> (f64, usize) {
 /// worse, the scales take what each drive's size allows: the OPMs' positions (after rigid alignment
 /// to the truth) go from 0.73 mm with 35 of 48 channels `ok` to 0.33 mm with all 48 (seed 2022).
 #[test]
+#[ignore = "acceptance run (minutes in a debug build): scripts/test-slow.sh, which CI runs"]
 fn drive_amplitudes_size_each_drives_realisation_error() {
     let dir = tempfile::tempdir().unwrap();
     let d = dir.path();

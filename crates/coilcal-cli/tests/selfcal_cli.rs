@@ -97,6 +97,7 @@ fn rms_position_error(d: &Path) -> f64 {
 }
 
 #[test]
+#[ignore = "acceptance run (minutes in a debug build): scripts/test-slow.sh, which CI runs"]
 fn sessions_from_the_channels_table_get_their_own_coil_currents() {
     let dir = tempfile::tempdir().unwrap();
     let d = dir.path();

@@ -63,6 +63,7 @@ fn median(mut v: Vec<f64>) -> f64 {
 }
 
 #[test]
+#[ignore = "acceptance run (minutes in a debug build): scripts/test-slow.sh, which CI runs"]
 fn current_sd_counts_the_dac_error_and_leaves_the_estimates() {
     let dir = tempfile::tempdir().unwrap();
     let d = dir.path();
