@@ -1038,15 +1038,21 @@ impl PaperLab {
     /// # Errors
     /// As [`PaperLab::opm_responses`], and [`Error::InvalidOption`] if the frequencies do not fit.
     pub fn multiplexed_recording(&self) -> Result<Synthesized, Error> {
+        let drives = self.multiplexed_drives(self.config.recording.multiplex_duration, 7)?;
+        self.opm_recording(&drives)
+    }
+
+    /// The OPM array's recording of `drives` (multiplexed at once), with the lab's OPM noise, at
+    /// the recording's sampling frequency, long enough for every drive.
+    fn opm_recording(&self, drives: &[DriveSpec]) -> Result<Synthesized, Error> {
         let rc = &self.config.recording;
         let fs = rc.sampling_frequency;
-        let drives = self.multiplexed_drives(rc.multiplex_duration, 7)?;
-        let n = samples_for(&drives, fs);
+        let n = samples_for(drives, fs);
         let noise = rc.noise(self.config.opm.noise);
         synthesize(
             self,
             &self.opm,
-            &drives,
+            drives,
             n,
             fs,
             &noise,
@@ -1077,26 +1083,12 @@ impl PaperLab {
         const FREQUENCIES: [f64; 8] = [23.0, 29.0, 37.0, 43.0, 57.0, 67.0, 79.0, 89.0];
         const DURATION: f64 = 60.0;
         const WINDOW: f64 = 0.25;
-        let rc = &self.config.recording;
-        let fs = rc.sampling_frequency;
         let mut drives = self.multiplexed_drives(DURATION, 7)?;
         drives.truncate(FREQUENCIES.len());
         for (d, f) in drives.iter_mut().zip(FREQUENCIES) {
             d.drive.frequency = f;
         }
-        let n = samples_for(&drives, fs);
-        let noise = rc.noise(self.config.opm.noise);
-        let mut syn = synthesize(
-            self,
-            &self.opm,
-            &drives,
-            n,
-            fs,
-            &noise,
-            None,
-            self.config.seed,
-            recording_stream(6),
-        )?;
+        let mut syn = self.opm_recording(&drives)?;
         let windows = (DURATION / WINDOW).round() as usize;
         syn.recording.excitations = drives
             .iter()
