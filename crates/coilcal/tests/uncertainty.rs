@@ -466,20 +466,10 @@ fn estimated_point_share_with_coil_scales_is_honest_on_the_paper_lab() {
         ("OPM with coil scales, noise unknown", Tally::default()),
     ];
     for seed in 1..=4 {
-        let lab = PaperLab::new(&PaperConfig {
+        let (lab, model, exc) = paper_lab_of(&PaperConfig {
             seed,
             ..Default::default()
-        })
-        .unwrap();
-        let (model, _) = model::fit(
-            &lab.mapping,
-            &FitParams {
-                lmax: 5,
-                origin: None,
-            },
-        )
-        .unwrap();
-        let exc = design(&model, &lab.mapping.positions, 12.5e-9);
+        });
         let opm = lab.opm_responses(Some(&exc)).unwrap();
         t[0].1
             .add(&run_with_scales(&lab, &model, &opm, &exc), &lab.opm);
