@@ -38,14 +38,16 @@ fn refine_placements_writes_the_corrections_and_records_them_in_the_model() {
     assert!((r.prior_position - 5e-4).abs() < 1e-12);
     assert!((r.prior_angle - 0.5f64.to_radians()).abs() < 1e-12);
     assert!(r.cv_nrmse_before.is_some() && r.cv_nrmse_after.is_some());
-    // The frame's scale, which the readings cannot tell: its sd for the 0.5 mm prior, said and kept
-    // (the paper lab's 108 placements: 0.1 % for 0.5 mm per axis, `RefineReport::scale_sd`).
+    // The frame's scale, which the readings cannot tell: its sd for the placements' errors as the
+    // refinement finds them, said and kept. The quick start's placements are exact, so it is the
+    // corrections' posterior alone (0.018 %), far below the 0.1 % that errors of the prior's size
+    // (0.5 mm per axis) would leave (`RefineReport::scale_sd`).
     assert!(
         out.contains("scale: the readings cannot tell a dilation"),
         "{out}"
     );
     let sd = r.scale_sd.expect("fit.refinement.scale_sd is written");
-    assert!((5e-4..2e-3).contains(&sd), "scale sd {sd}");
+    assert!((5e-5..5e-4).contains(&sd), "scale sd {sd}");
     let text = std::fs::read_to_string(dir.path().join("placements.tsv")).unwrap();
     let lines: Vec<&str> = text.lines().collect();
     assert_eq!(lines.len(), r.placements + 1);
@@ -180,10 +182,12 @@ fn aligned_position_z(cal: &Path, truth: &Path) -> f64 {
     (z2 / ok.len() as f64).sqrt()
 }
 
-/// The frame's scale in the calibration's sd: with placement refinement (priors of the simulated
-/// lab's sizes) and coil scales, the OPMs' positions are off mostly by the dilation the jig leaves
-/// (0.20 % sd); `calibrate` adds it to their sd (`fit.refinement.scale_sd`), and the positions are
-/// then within their sd. A model without the record (`scale_sd` null) gives sd far too small.
+/// The frame's scale in the calibration's sd: with placement refinement (the default priors, wider
+/// than the simulated lab's errors) and coil scales, the OPMs' positions are off mostly by the
+/// dilation the jig leaves (0.23 % sd, from the placements' and the probe elements' spread as the
+/// refinement finds them: the priors' sizes would give 0.59 %); `calibrate` adds it to their sd
+/// (`fit.refinement.scale_sd`), and the positions are then within their sd. A model without the
+/// record (`scale_sd` null) gives sd far too small.
 #[test]
 fn the_frames_scale_is_in_the_position_sd() {
     let dir = tempfile::tempdir().unwrap();
@@ -201,16 +205,14 @@ fn the_frames_scale_is_in_the_position_sd() {
         "5",
         "--refine-placements",
         "--refine-sensor",
-        "--pose-prior",
-        "0.58mm,0.58deg",
-        "--sensor-prior",
-        "0.29mm,0.25deg,0.1%",
         "-o",
         "refined.json",
     ]);
-    assert!(out.contains("uncertain by 0.20"), "{out}");
+    assert!(out.contains("uncertain by 0.2"), "{out}");
     let text = std::fs::read_to_string(d.join("refined.json")).unwrap();
     let mut v: serde_json::Value = serde_json::from_str(&text).unwrap();
+    let sd = v["fit"]["refinement"]["scale_sd"].as_f64().unwrap();
+    assert!((1.5e-3..3e-3).contains(&sd), "scale sd {sd}");
     v["fit"]["refinement"]["scale_sd"] = serde_json::Value::Null;
     // The frame's pose (a rigid motion, which the alignment takes out) held at zero in both, so that
     // the scale alone differs.

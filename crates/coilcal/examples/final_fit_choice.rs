@@ -4,7 +4,8 @@
 //! channels' positions, z² = |r̂ − r|² / (3 sd_pos²), both as estimated (`z`) and after the rigid
 //! alignment (`z_al`, the relative geometry), for the plain calibration (the plain coil model, no
 //! scales) and for the refined model with the coil scales (`--refine-placements`, `--coil-scales`,
-//! the lab's DAC told).
+//! the lab's DAC told). The refined model's sd include the frame's pose and scale that its record
+//! holds, as `calibrate` adds them (`jobs::calibrate::add_frame`).
 //!
 //! `cargo run --release -p coilcal --example final_fit_choice [SEEDS]`; `LABS` a comma-separated list
 //! of `clean`, `paper`, `realistic` (default all three), `SIZES` the mapping's placement errors (mm
@@ -18,7 +19,7 @@ use coilcal::calibrate::{
 };
 use coilcal::model::refine::{self, RefineParams, SensorPrior};
 use coilcal::model::{self, FitParams, Model};
-use coilcal::types::{ChannelInfo, Excitations, Responses};
+use coilcal::types::{ChannelInfo, Excitations, ModelFile, Responses};
 use coilcal_sim::acceptance::{self, design_excitations};
 use coilcal_sim::lab::{sensor_infos, TrueChannel};
 use coilcal_sim::paper::{PaperConfig, PaperLab};
@@ -103,6 +104,7 @@ type Sessions<'a> = (&'a [String], &'a [(String, f64)]);
 #[allow(clippy::too_many_arguments)]
 fn run(
     model: &Model,
+    file: Option<&ModelFile>,
     responses: &Responses,
     exc: &Excitations,
     info: &[ChannelInfo],
@@ -148,6 +150,10 @@ fn run(
             }
         }
     };
+    let mut results = results;
+    if let Some(file) = file {
+        coilcal::jobs::calibrate::add_frame(&mut results, file);
+    }
     measure(&results, truth, s);
 }
 
@@ -203,16 +209,23 @@ fn main() {
                     },
                 )
                 .expect("model");
+                // The refined model with its record: the job adds the frame's pose and scale that
+                // the record holds to the sd (`jobs::calibrate::add_frame`), and so does `run`.
                 let refined = with_scales.then(|| {
                     let rp = RefineParams {
                         folds: 0,
                         sensor: (!clean).then(SensorPrior::default),
                         ..Default::default()
                     };
-                    refine::refine(&lab.mapping, &rp).expect("refine").0
+                    let (m, report, _, refinement) =
+                        refine::refine(&lab.mapping, &rp).expect("refine");
+                    let mut file = m.to_file(&report);
+                    file.fit.refinement = Some(refinement.to_info(&rp));
+                    (m, file)
                 });
-                for (m, k) in [(Some(&plain), 0), (refined.as_ref(), 1)] {
-                    let Some(m) = m else { continue };
+                let refined_pair = refined.as_ref().map(|(m, f)| (m, Some(f)));
+                for (pair, k) in [(Some((&plain, None)), 0), (refined_pair, 1)] {
+                    let Some((m, file)) = pair else { continue };
                     let exc = design_excitations(m, &lab).expect("excitations");
                     let fg = lab.fluxgate_responses(Some(&exc)).expect("fluxgate");
                     let opm = lab.opm_responses(Some(&exc)).expect("opm");
@@ -236,8 +249,8 @@ fn main() {
                                 Some((opm_sessions.as_slice(), opm_dac.as_slice())),
                             )
                         };
-                        run(m, &fg, &exc, &fg_info, &lab.fluxgate, fs, &cp, f);
-                        run(m, &opm, &exc, &lab.opm_cad, &lab.opm, os, &cp, o);
+                        run(m, file, &fg, &exc, &fg_info, &lab.fluxgate, fs, &cp, f);
+                        run(m, file, &opm, &exc, &lab.opm_cad, &lab.opm, os, &cp, o);
                     }
                 }
                 eprintln!("  {lab_name} {size} mm/deg seed {} done", config.seed);

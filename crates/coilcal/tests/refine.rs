@@ -325,7 +325,8 @@ fn sensor_refinement_recovers_the_fluxgate_elements_and_lowers_the_errors_furthe
     // after rigid alignment), and the OPM array's shape (0.080 -> 0.057 mm after alignment with a
     // scale). The OPM array as a whole is dilated by 0.3 % (0.11 -> 0.14 mm after rigid
     // alignment): the frame's scale, which no reading tells ("The gauge" of `model::refine`),
-    // within the refinement's stated scale sd (0.6 % with the probe's geometry free).
+    // within two of the refinement's stated scale sd (0.23 % with the probe's geometry free: the
+    // placements' and the elements' spread as the refinement estimates them).
     let (p, b) = (lab_errors(&lab, &poses), lab_errors(&lab, &both));
     eprintln!(
         "fluxgate {:.3} -> {:.3} mm; OPM shape {:.3} -> {:.3} mm, dilation {:+.3} % (scale sd {:.3} %)",
@@ -338,7 +339,7 @@ fn sensor_refinement_recovers_the_fluxgate_elements_and_lowers_the_errors_furthe
     );
     assert!(b.fluxgate.aligned < p.fluxgate.aligned);
     assert!(b.opm.similar < p.opm.similar);
-    assert!(b.opm.dilation.abs() < report.scale_sd);
+    assert!(b.opm.dilation.abs() < 2.0 * report.scale_sd);
 }
 
 #[test]
@@ -423,5 +424,48 @@ fn the_frames_scale_sd_is_the_spread_of_the_placements_dilation() {
         .sum();
     let rms_z = (z2 / n as f64).sqrt();
     eprintln!("RMS z of {n} labs' dilation {rms_z:.2}");
+    assert!((0.7..1.35).contains(&rms_z), "RMS z {rms_z}");
+}
+
+/// The frame's translation, which no reading can tell (`model::refine` module doc, "The frame's
+/// pose"), with the probe's elements refined: the elements' common offset δ̄ moves every placement
+/// by F_p δ̄, so the refined frame is off by the mean of F_p δ̄, the mean offset of the true reading
+/// positions from the nominal ones when the placements are exact. Its sd in
+/// [`refine::RefineReport::frame_sd`] (per axis, from one lab's refinement: the elements' spread as
+/// it estimates it) is the sd of that offset over independent labs (their probes redrawn). Without
+/// the elements' term the frame sd is the placements' posterior alone, about a tenth of it.
+#[test]
+fn the_frames_translation_sd_counts_the_probe_elements_common_offset() {
+    let mut base = PaperConfig::default();
+    base.fluxgate.placement_position_error = 0.0;
+    base.fluxgate.placement_angle_error_deg = 0.0;
+    let rp = RefineParams {
+        sensor: Some(SensorPrior::default()),
+        ..params()
+    };
+    let first = PaperLab::new(&base).unwrap();
+    let report = refine::refine(&first.mapping, &rp).unwrap().3;
+    let sd = report.frame_sd[0];
+    let n = 40;
+    let z2: f64 = (0..n)
+        .map(|k| {
+            let mut c = base.clone();
+            c.seed = 7000 + k;
+            let lab = PaperLab::new(&c).unwrap();
+            let offset = lab
+                .mapping_truth
+                .iter()
+                .zip(&lab.mapping.positions)
+                .map(|(t, nominal)| t.position - nominal)
+                .sum::<Vec3>()
+                / lab.mapping.positions.len() as f64;
+            offset.norm_squared() / (3.0 * sd * sd)
+        })
+        .sum();
+    let rms_z = (z2 / n as f64).sqrt();
+    eprintln!(
+        "frame translation sd {:.4} mm; RMS z of {n} labs' frame offset {rms_z:.2}",
+        sd * 1e3
+    );
     assert!((0.7..1.35).contains(&rms_z), "RMS z {rms_z}");
 }

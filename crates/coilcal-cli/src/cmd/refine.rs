@@ -145,11 +145,11 @@ pub fn report(refined: &RefineReport, args: &RefineArgs) {
     if refined.scale_sd.is_finite() {
         crate::out!(
             "scale: the readings cannot tell a dilation of every placement, so the frame keeps the jig's \
-             nominal scale; placement errors of the pose prior's size{} leave it uncertain by {:.3} % (sd): \
+             nominal scale; the placements' errors as the refinement finds them{} leave it uncertain by {:.3} % (sd): \
              {:.3} mm at 10 cm from the mapped placements' centre, the same dilation for every sensor \
              calibrated with this model",
             if refined.sensor.is_some() {
-                " and a common offset of the probe's elements of the sensor prior's"
+                " and a common offset of the probe's elements of their spread"
             } else {
                 ""
             },

@@ -394,17 +394,31 @@ pub fn calibrate(model: &CoilModel, prepared: &Prepared, options: &Options) -> R
         .iter()
         .map(|r| (r.sd_pos, r.sd_angle))
         .collect();
-    outcome.frame_scale = model.vsh_file().and_then(model::frame_scale);
-    if let Some((sd, centre)) = &outcome.frame_scale {
-        calibrate::add_frame_scale(&mut outcome.results, *sd, centre);
-    }
-    outcome.frame_pose = model.vsh_file().and_then(model::frame_pose);
-    if let Some((sd, centre)) = &outcome.frame_pose {
-        calibrate::add_frame_pose(&mut outcome.results, *sd, centre);
+    if let Some(file) = model.vsh_file() {
+        (outcome.frame_scale, outcome.frame_pose) = add_frame(&mut outcome.results, file);
     }
     outcome.warnings = warnings;
     Ok(outcome)
 }
+
+/// Step 4: the frame's scale and pose that a placement-refined model's record holds
+/// ([`model::frame_scale`], [`model::frame_pose`]) added to the position and angle sd of
+/// `results`; what was added (`None`: the record has none, nothing added).
+pub fn add_frame(results: &mut [ChannelResult], file: &crate::types::ModelFile) -> FrameTerms {
+    let scale = model::frame_scale(file);
+    if let Some((sd, centre)) = &scale {
+        calibrate::add_frame_scale(results, *sd, centre);
+    }
+    let pose = model::frame_pose(file);
+    if let Some((sd, centre)) = &pose {
+        calibrate::add_frame_pose(results, *sd, centre);
+    }
+    (scale, pose)
+}
+
+/// The frame's scale sd and centre, and its pose sd (translation m, rotation rad, per axis) and
+/// centre, as [`Outcome::frame_scale`] and [`Outcome::frame_pose`].
+pub type FrameTerms = (Option<(f64, crate::Vec3)>, Option<([f64; 2], crate::Vec3)>);
 
 /// Options that contradict each other.
 pub fn check_options(options: &Options) -> Result<()> {

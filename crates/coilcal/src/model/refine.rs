@@ -62,15 +62,22 @@
 //! centre. The placements' pose errors per axis are estimated from the refinement itself, σ̂_t² =
 //! mean_p (|t̂_p|²/3 + sd(t_p)²) (the spread of the corrections plus their posterior variance:
 //! Var t = Var E[t | data] + E Var[t | data]) and σ̂_ω² likewise, so that T and Ω have sd σ̂/√P
-//! per axis under the mean gauge (σ̂ with a reference placement; [`RefineReport::frame_sd`]). A
-//! calibration with the model adds σ_T² + (2/3) σ_Ω² |r − c̄|² to `sd_pos`² and 2 σ_Ω² to
-//! `sd_angle`² ([`crate::calibrate::add_frame_pose`]).
+//! per axis under the mean gauge (σ̂ with a reference placement; [`RefineReport::frame_sd`]).
+//! With the probe's elements refined, their common offset δ̄ is a translation F_p δ̄ of every
+//! placement (below), which the poses absorb: the frame is off by M δ̄ besides, M = mean_p F_p
+//! (the held placement's F_p with a reference), and δ̄ has sd σ̂_e/√E per axis, σ̂_e² =
+//! Σ_e (|δ̂_e|²/3 + sd(δ_e)²)/(E − 1) the elements' estimated spread (their mean is the gauge's
+//! zero); T's sd per axis takes (σ̂_e²/E) ‖M‖²_F/3 more. (On the simulated paper lab the probe's
+//! rotations about one axis cancel M δ̄ in the other two: the OPM array sits 0.1–0.3 mm off along
+//! that axis after refinement, the bulk of its error.) A calibration with the model adds σ_T² +
+//! (2/3) σ_Ω² |r − c̄|² to `sd_pos`² and 2 σ_Ω² to `sd_angle`²
+//! ([`crate::calibrate::add_frame_pose`]).
 //!
 //! The jig's scale is then the frame's, and the true placements' own net dilation against it,
 //! which no reading can tell, is an error of every position found with the model: a dilation of
 //! the calibrated array, which a rigid alignment leaves. [`RefineReport::scale_sd`] gives its sd for
-//! the priors' sizes (0.20 % on the simulated paper lab at 1 mm of placement error: 0.1 mm at 5 cm
-//! from the centre; there it is most of the OPMs' error left after refinement and coil scales).
+//! the spreads σ̂_t and σ̂_e (0.1–0.23 % on the simulated paper lab: 0.05–0.12 mm at 5 cm from the
+//! centre).
 //!
 //! ## The reference magnetometer's elements (`--refine-sensor`)
 //!
@@ -290,14 +297,14 @@ pub struct RefineReport {
     pub rms_rotation: f64,
     /// Relative sd of the refined frame's scale (module doc, "The gauge"): no reading can tell a
     /// dilation of every placement, so the frame keeps the nominal jig's scale, and translation
-    /// errors of the prior's size σ (per axis) leave the true placements dilated against it by ε,
-    /// ε = Σ_p a_p·t_p / Σ_p |a_p|² (a_p = c_p − c̄), sd(ε)² = σ² / Σ_p |a_p|²; with
-    /// `--refine-sensor` a common offset δ̄ of the probe's E elements (sd σ_e/√E per axis, σ_e their
-    /// prior) moves placement p by F_p δ̄ and adds (σ_e/√E)² |Σ_p F_pᵀ a_p|² / (Σ_p |a_p|²)². A
-    /// position found with the model is uncertain by sd(ε) times its distance from c̄ along that
-    /// line, the same dilation for every sensor (a rigid alignment does not take it out). On the
-    /// simulated paper lab, with the priors at the lab's sizes, 0.20 %: the RMS z of 40 labs' own
-    /// dilation is 1.08 (`tests/refine.rs`).
+    /// errors of size σ̂_t (per axis, as the refinement estimates them: module doc, "The frame's
+    /// pose") leave the true placements dilated against it by ε, ε = Σ_p a_p·t_p / Σ_p |a_p|²
+    /// (a_p = c_p − c̄), sd(ε)² = σ̂_t² / Σ_p |a_p|²; with the probe's elements refined a common
+    /// offset δ̄ of its E elements (sd σ̂_e/√E per axis, σ̂_e their estimated spread) moves placement
+    /// p by F_p δ̄ and adds (σ̂_e/√E)² |Σ_p F_pᵀ a_p|² / (Σ_p |a_p|²)². A position found with the
+    /// model is uncertain by sd(ε) times its distance from c̄ along that line, the same dilation for
+    /// every sensor (a rigid alignment does not take it out). Checked against 40 simulated paper
+    /// labs' own dilation (`tests/refine.rs`).
     pub scale_sd: f64,
     /// The centre c̄ of that dilation: the mean of the placements' nominal centres (m).
     pub scale_centre: Vec3,
@@ -1355,9 +1362,18 @@ fn refine_poses(
     };
     let rms_translation = rms(&|c| c.translation.norm());
     let rms_rotation = rms(&|c| c.rotation.norm());
-    let (scale_sd, centroid) = problem.scale_sd(params);
-    let (frame_sd, frame_centre) =
-        frame_pose_sd(&corrections, params.reference.as_deref(), centroid);
+    let spread = Spread::of(&corrections, params.reference.as_deref(), sensor.as_ref());
+    let (scale_sd, centroid) = problem.scale_sd(&spread);
+    let held = params
+        .reference
+        .as_deref()
+        .and_then(|r| corrections.iter().position(|c| c.placement == r));
+    let (frame_sd, frame_centre) = spread.frame_pose(
+        &corrections,
+        held,
+        centroid,
+        problem.common_offset_gain(held),
+    );
     let warnings = problem.warnings(prior_dominated, sensor.as_ref(), &fit);
     Ok(RefineReport {
         corrections,
@@ -1383,29 +1399,71 @@ fn refine_poses(
     })
 }
 
-/// [`RefineReport::frame_sd`] and its centre (module doc, "The frame's pose"): the placements' pose
-/// error per axis estimated as σ̂² = mean_p (|t̂_p|²/3 + sd_p²) over the placements not held (t̂_p
-/// the correction, sd_p its posterior sd; the same for rotations), then σ̂/√P about c̄ for the mean
-/// gauge, σ̂ about the reference placement's centre when one is held.
-fn frame_pose_sd(
-    corrections: &[PoseCorrection],
-    reference: Option<&str>,
-    centroid: Vec3,
-) -> ([f64; 2], Vec3) {
-    let free: Vec<&PoseCorrection> = corrections
-        .iter()
-        .filter(|c| Some(c.placement.as_str()) != reference)
-        .collect();
-    let n = free.len().max(1) as f64;
-    let var = |f: &dyn Fn(&PoseCorrection) -> f64| free.iter().map(|c| f(c)).sum::<f64>() / n;
-    let t = var(&|c| c.translation.norm_squared() / 3.0 + c.sd_translation.powi(2)).sqrt();
-    let w = var(&|c| c.rotation.norm_squared() / 3.0 + c.sd_rotation.powi(2)).sqrt();
-    match reference.and_then(|r| corrections.iter().find(|c| c.placement == r)) {
-        Some(held) => ([t, w], held.centre),
-        None => {
-            let root = (corrections.len().max(1) as f64).sqrt();
-            ([t / root, w / root], centroid)
+/// The spread of the true poses and probe offsets about the estimated ones, per axis, as the
+/// refinement itself estimates it (module doc, "The frame's pose"): what the frame's pose and scale
+/// sd are made of.
+struct Spread {
+    /// σ̂_t: a placement's translation error (m), over the placements not held.
+    translation: f64,
+    /// σ̂_ω: its rotation error (rad).
+    rotation: f64,
+    /// σ̂_e: a probe element's offset from its nominal place (m), with the probe's elements refined.
+    element: Option<(f64, usize)>,
+}
+
+impl Spread {
+    /// σ̂² = mean_p (|t̂_p|²/3 + sd_p²) over the placements not held (t̂_p the correction, sd_p its
+    /// posterior sd; the same for rotations), and σ̂_e² = Σ_e (|δ̂_e|²/3 + sd_e²)/(E − 1) over the
+    /// E elements (their mean correction is the gauge's zero, which takes one element's worth).
+    fn of(
+        corrections: &[PoseCorrection],
+        reference: Option<&str>,
+        sensor: Option<&SensorReport>,
+    ) -> Spread {
+        let free: Vec<&PoseCorrection> = corrections
+            .iter()
+            .filter(|c| Some(c.placement.as_str()) != reference)
+            .collect();
+        let n = free.len().max(1) as f64;
+        let var = |f: &dyn Fn(&PoseCorrection) -> f64| free.iter().map(|c| f(c)).sum::<f64>() / n;
+        let element = sensor.filter(|s| s.elements.len() > 1).map(|s| {
+            let e = s.elements.len();
+            let sum: f64 = s
+                .elements
+                .iter()
+                .map(|x| x.offset.norm_squared() / 3.0 + x.sd_offset.powi(2))
+                .sum();
+            ((sum / (e - 1) as f64).sqrt(), e)
+        });
+        Spread {
+            translation: var(&|c| c.translation.norm_squared() / 3.0 + c.sd_translation.powi(2))
+                .sqrt(),
+            rotation: var(&|c| c.rotation.norm_squared() / 3.0 + c.sd_rotation.powi(2)).sqrt(),
+            element,
         }
+    }
+
+    /// [`RefineReport::frame_sd`] and its centre: σ̂/√P about c̄ for the mean gauge, σ̂ about the
+    /// held placement's centre; the translation with the probe elements' common offset δ̄ (sd
+    /// σ̂_e/√E per axis), which moves every placement p by F_p δ̄ and the frame by M δ̄ (`common`:
+    /// M = mean_p F_p, or the held placement's F_p), added as (σ̂_e²/E) ‖M‖²_F/3.
+    fn frame_pose(
+        &self,
+        corrections: &[PoseCorrection],
+        held: Option<usize>,
+        centroid: Vec3,
+        common: Option<Mat3>,
+    ) -> ([f64; 2], Vec3) {
+        let probe = match (self.element, common) {
+            (Some((sd, e)), Some(m)) => sd * sd / e as f64 * m.norm_squared() / 3.0,
+            _ => 0.0,
+        };
+        let (root, centre) = match held {
+            Some(h) => (1.0, corrections[h].centre),
+            None => ((corrections.len().max(1) as f64).sqrt(), centroid),
+        };
+        let t = ((self.translation / root).powi(2) + probe).sqrt();
+        ([t, self.rotation / root], centre)
     }
 }
 
@@ -1617,30 +1675,44 @@ impl Problem<'_> {
         (corrections, prior_dominated)
     }
 
-    /// [`RefineReport::scale_sd`] and the centre c̄ of its dilation: sd(ε)² = σ²/Σ_p |a_p|² (a_p =
-    /// c_p − c̄, σ the position prior), plus with the probe's elements refined (σ_e/√E)² |Σ_p F_pᵀ
-    /// a_p|² / (Σ_p |a_p|²)²; NaN for placements all at one centre.
-    fn scale_sd(&self, params: &RefineParams) -> (f64, Vec3) {
+    /// [`RefineReport::scale_sd`] and the centre c̄ of its dilation: sd(ε)² = σ̂_t²/Σ_p |a_p|² (a_p =
+    /// c_p − c̄, σ̂_t the placements' estimated translation error, [`Spread`]), plus with the probe's
+    /// elements refined (σ̂_e/√E)² |Σ_p F_pᵀ a_p|² / (Σ_p |a_p|²)²; NaN for placements all at one
+    /// centre.
+    fn scale_sd(&self, spread: &Spread) -> (f64, Vec3) {
         let (centroid, arm) = arms(&self.groups);
-        let spread: f64 = arm.iter().map(|a| a.norm_squared()).sum();
-        // With the probe's elements refined, a common offset δ̄ of them (sd σ_e/√E per axis, the mean
-        // of the E elements' priors) moves placement p by F_p δ̄: its dilation δ̄·v / Σ|a_p|², v = Σ_p F_pᵀ a_p.
-        let common: f64 = self.sensor.as_ref().map_or(0.0, |(g, prior)| {
-            let v: Vec3 = g
-                .frames
-                .iter()
-                .zip(&arm)
-                .map(|(f, a)| f.transpose() * a)
-                .sum();
-            prior[0] / (g.elements() as f64).sqrt() * v.norm() / spread
-        });
+        let extent: f64 = arm.iter().map(|a| a.norm_squared()).sum();
+        // With the probe's elements refined, a common offset δ̄ of them (sd σ̂_e/√E per axis) moves
+        // placement p by F_p δ̄: its dilation δ̄·v / Σ|a_p|², v = Σ_p F_pᵀ a_p.
+        let common = match (&self.sensor, spread.element) {
+            (Some((g, _)), Some((sd, e))) => {
+                let v: Vec3 = g
+                    .frames
+                    .iter()
+                    .zip(&arm)
+                    .map(|(f, a)| f.transpose() * a)
+                    .sum();
+                sd / (e as f64).sqrt() * v.norm() / extent
+            }
+            _ => 0.0,
+        };
         // Placements all at one centre have no scale to keep (NaN: not recorded, not counted).
-        let scale_sd = if spread > 0.0 {
-            ((params.prior_position.powi(2) / spread) + common.powi(2)).sqrt()
+        let scale_sd = if extent > 0.0 {
+            ((spread.translation.powi(2) / extent) + common.powi(2)).sqrt()
         } else {
             f64::NAN
         };
         (scale_sd, centroid)
+    }
+
+    /// M of [`Spread::frame_pose`], with the probe's elements refined: the mean of the placements'
+    /// probe frames F_p (the mean gauge), or the held placement's.
+    fn common_offset_gain(&self, held: Option<usize>) -> Option<Mat3> {
+        let (g, _) = self.sensor.as_ref()?;
+        Some(match held {
+            Some(h) => g.frames[h],
+            None => g.frames.iter().sum::<Mat3>() / g.frames.len().max(1) as f64,
+        })
     }
 
     /// The warnings of the refinement: pose directions or probe element directions that rest on
