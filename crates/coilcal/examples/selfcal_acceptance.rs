@@ -22,7 +22,8 @@
 //! single-coil session's effective axis and gain (with the OPMs' cross-axis error); `SC_CHECKS=1` every
 //! reference sensor's line of the reference check (`selfcal::references`; its outcome is printed
 //! always); `SC_NOISE=F` the OPM
-//! noise times F; `SC_INJECT` designed-current errors added through the true fields (see `inject`). `SC_DRIFT=0 SC_TAIL=0` is the self-calibration without either uncertainty model.
+//! noise times F; `SC_INJECT` designed-current errors added through the true fields (see `inject`);
+//! `SC_FIT_CURRENTS=0` the designed currents' errors as a known error of the sd, not unknowns. `SC_DRIFT=0 SC_TAIL=0` is the self-calibration without either uncertainty model.
 
 use coilcal::calibrate::selfcal::{self, Reference, SelfCalParams, SelfStart};
 use coilcal::calibrate::{self, CalibrateParams, ChannelResult, Status};
@@ -276,6 +277,8 @@ struct Config {
     cad: bool,
     /// `SC_OFF=MM`: the first reference cell given MM millimetres off its true position.
     off: f64,
+    /// Not `SC_FIT_CURRENTS=0`: the designed currents with an sd are unknowns of the fit.
+    fit_currents: bool,
 }
 
 /// Reads the run's options from the argument and the environment.
@@ -323,6 +326,7 @@ fn read_config() -> Config {
             .ok()
             .and_then(|s| s.parse().ok())
             .unwrap_or(0.0),
+        fit_currents: std::env::var("SC_FIT_CURRENTS").map_or(true, |v| v != "0"),
     }
 }
 
@@ -586,6 +590,7 @@ fn run_refs(
         },
         &SelfCalParams {
             mapping_information: s.c.information,
+            fit_designed_currents: s.c.fit_currents,
             lmax: lmax_of(&s.c, truth.len()),
             sessions,
             separate_runs: drift,
@@ -658,14 +663,15 @@ fn print_selfcal(
             m
         });
     println!(
-        "{:<30}|   informed {} coefficients (chi2 {:.0}, sd x {:.2}){}; statuses {statuses:?}; {far} ok beyond 1 mm/1 deg/1 %",
+        "{:<30}|   informed {} coefficients (chi2 {:.0}, sd x {:.2}){}; {} currents fitted; statuses {statuses:?}; {far} ok beyond 1 mm/1 deg/1 %",
         "",
         r.informed,
         r.prior_chi2,
         r.prior_scale,
         r.prior_unused
             .as_ref()
-            .map_or(String::new(), |w| format!(" ({w})"))
+            .map_or(String::new(), |w| format!(" ({w})")),
+        r.fitted_currents
     );
     println!(
         "{:<30}|   references {}; {ok} of {} free channels ok",

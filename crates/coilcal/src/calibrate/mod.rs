@@ -773,15 +773,18 @@ pub(crate) struct GroupData {
     pub known_noise: bool,
 }
 
+/// Whether every finite response of `c` has a known standard error.
+pub(crate) fn known_noise(c: &Channel) -> bool {
+    c.responses
+        .iter()
+        .filter(|r| r.value.is_finite())
+        .all(|r| r.sd.is_some_and(|s| s > 0.0))
+}
+
 impl GroupData {
     /// The data of `channels` (all active: not excluded, usable).
     pub fn new(excitations: &[Excitation], channels: &[&Channel]) -> Self {
-        let known_noise = channels.iter().all(|c| {
-            c.responses
-                .iter()
-                .filter(|r| r.value.is_finite())
-                .all(|r| r.sd.is_some_and(|s| s > 0.0))
-        });
+        let known_noise = channels.iter().all(|c| known_noise(c));
         // Per excitation: its row in the table once it has one, and whether it is a single coil
         // (found once, not once per response).
         let mut row_of: Vec<Option<usize>> = vec![None; excitations.len()];

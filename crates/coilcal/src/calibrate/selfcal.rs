@@ -264,6 +264,11 @@ pub struct SelfCalParams {
     /// ([`crate::model::ModelError`]) enters the fit as information, a Gaussian prior on the
     /// coefficients (module doc, "The mapping as information"), not only as its start.
     pub mapping_information: bool,
+    /// Whether the designed excitations' currents with an sd in [`SelfCalParams::current_sd`]
+    /// are unknowns of the fit, each offset with a Gaussian prior of that sd (module doc, "The
+    /// excitations' currents"), rather than a known error the uncertainty counts. Used with
+    /// known standard errors only.
+    pub fit_designed_currents: bool,
 }
 
 /// [`SelfCalParams::current_sd`] with `sd` for every nonzero coil current of every designed (not
@@ -298,6 +303,7 @@ impl Default for SelfCalParams {
             current_sd: Vec::new(),
             reference_check: Some(7.0),
             mapping_information: true,
+            fit_designed_currents: true,
         }
     }
 }
@@ -374,6 +380,11 @@ pub struct SelfCalReport {
     pub prior_scale: f64,
     /// Why a mapping model given to start from did not inform the fit (it was a start only).
     pub prior_unused: Option<String>,
+    /// Designed currents fitted as unknowns ([`SelfCalParams::fit_designed_currents`]; 0: none).
+    pub fitted_currents: usize,
+    /// Per input excitation, per coil, the fitted offset δi of its current from the given one (A;
+    /// 0 where the current is not an unknown).
+    pub current_offsets: Vec<Vec<f64>>,
 }
 
 impl SelfCalReport {
@@ -633,7 +644,20 @@ struct Frame<'a> {
     common: bool,
     /// The mapping model's coefficients as information ([`Prior`]), when given.
     prior: Option<&'a Prior>,
+    /// Per excitation, the input excitation it is a run of (the row of its currents' offsets in
+    /// the drive, [`Frame::set_current`]).
+    source: Vec<usize>,
+    /// The designed currents that are unknowns (module doc, "The excitations' currents"): (input
+    /// excitation E, coil j, prior sd σ_Ej in A), sorted; their offsets δi_Ej follow the drifts
+    /// in the global parameters.
+    unknown_currents: Vec<(usize, usize, f64)>,
 }
+
+/// The drive's state, (runs + input excitations) × N: row r < runs holds run r's drifts d_rj (row
+/// 0 zero), row runs + E the offsets δi_Ej (A) of input excitation E's currents from their given
+/// values (zero but where [`Frame::unknown_currents`] has them). With only `runs` rows there are
+/// no offsets.
+type Drive = DMatrix<f64>;
 
 impl Frame<'_> {
     fn k(&self) -> usize {
@@ -645,20 +669,63 @@ impl Frame<'_> {
             .expect("coefficient shape set by the frame")
     }
 
-    /// The currents of excitation `e` as they flowed in its run: i_ej (1 + d_rj).
-    fn effective(&self, e: usize, drift: &DMatrix<f64>) -> Vec<f64> {
-        let r = self.run[e];
-        self.currents[e]
-            .iter()
-            .enumerate()
-            .map(|(j, i)| {
-                if r == 0 {
-                    *i
-                } else {
-                    i * (1.0 + drift[(r, j)])
-                }
-            })
+    /// The currents of excitation `e` as they flowed in its run: (i_ej + δi_ej) (1 + d_rj).
+    fn effective(&self, e: usize, drive: &Drive) -> Vec<f64> {
+        (0..self.coils.len())
+            .map(|j| self.set_current(e, j, drive) * self.run_gain(e, j, drive))
             .collect()
+    }
+
+    /// The current of coil j in excitation `e` as the drive set it, i_ej + δi_ej (δ the offset
+    /// of its input excitation where that is an unknown; a zero current stays zero).
+    fn set_current(&self, e: usize, j: usize, drive: &Drive) -> f64 {
+        let i = self.currents[e][j];
+        let row = self.runs + self.source.get(e).copied().unwrap_or(0);
+        if i == 0.0 || drive.nrows() <= row {
+            i
+        } else {
+            i + drive[(row, j)]
+        }
+    }
+
+    /// 1 + d_rj: coil j's drift in excitation `e`'s run (1 in the first run).
+    fn run_gain(&self, e: usize, j: usize, drive: &Drive) -> f64 {
+        let r = self.run[e];
+        if r == 0 {
+            1.0
+        } else {
+            1.0 + drive[(r, j)]
+        }
+    }
+
+    /// The unknown offset of coil j's current in excitation `e` (its index among
+    /// [`Frame::unknown_currents`]), if it is one.
+    fn offset_of(&self, e: usize, j: usize) -> Option<usize> {
+        let src = *self.source.get(e)?;
+        self.unknown_currents
+            .binary_search_by(|&(s, c, _)| (s, c).cmp(&(src, j)))
+            .ok()
+    }
+
+    /// The global parameters (per-coil layout) that scale coil j's current ĩ_ej = (i_ej +
+    /// δi_ej) (1 + d_rj) in excitation `e`, each with ∂ĩ_ej/∂(it): its drift d_rj (run r > 0)
+    /// with i_ej + δi_ej, its offset δi_ej (an unknown) with 1 + d_rj. Its derivative of the
+    /// residuals is then ∂ρ/∂p = −w (∂ĩ_ej/∂p) a·x_j.
+    fn scales(&self, e: usize, j: usize, drive: &Drive) -> Vec<(usize, f64)> {
+        let (r, n) = (self.run[e], self.coils.len());
+        let mut out = Vec::with_capacity(2);
+        if r > 0 {
+            out.push((self.k() * n + (r - 1) * n + j, self.set_current(e, j, drive)));
+        }
+        if let Some(u) = self.offset_of(e, j) {
+            out.push((self.offset_row(u), self.run_gain(e, j, drive)));
+        }
+        out
+    }
+
+    /// The global row (per-coil layout) of unknown current `u`.
+    fn offset_row(&self, u: usize) -> usize {
+        (self.k() + self.runs - 1) * self.coils.len() + u
     }
 
     fn excitations(&self, model: &Model, drift: &DMatrix<f64>) -> Vec<Excitation> {
@@ -667,15 +734,16 @@ impl Frame<'_> {
             .collect()
     }
 
-    /// Global parameters of the per-coil layout: the K N coefficients, then (runs − 1) N drifts.
+    /// Global parameters of the per-coil layout: the K N coefficients, then (runs − 1) N drifts,
+    /// then the unknown currents' offsets.
     fn n_global_full(&self) -> usize {
-        (self.k() + self.runs - 1) * self.coils.len()
+        (self.k() + self.runs - 1) * self.coils.len() + self.unknown_currents.len()
     }
 
     /// Global parameters of the fit: the per-coil layout, or one drift per run if common.
     fn n_global(&self) -> usize {
         if self.common {
-            self.k() * self.coils.len() + self.runs - 1
+            self.k() * self.coils.len() + self.runs - 1 + self.unknown_currents.len()
         } else {
             self.n_global_full()
         }
@@ -696,6 +764,9 @@ impl Frame<'_> {
             for j in 0..n {
                 t[(kn + (r - 1) * n + j, kn + r - 1)] = 1.0;
             }
+        }
+        for u in 0..self.unknown_currents.len() {
+            t[(self.offset_row(u), kn + self.runs - 1 + u)] = 1.0;
         }
         Some(t)
     }
@@ -1018,20 +1089,21 @@ fn add_coefficient_terms(
         }
     }
     let j = jg?;
-    let n = frame.coils.len();
     let mut w_g = DMatrix::zeros(frame.n_global_full(), j.ncols());
     for (&e, q) in &q {
         let eff = frame.effective(e, drift);
-        let r = frame.run[e];
         for (jc, (&ij, &ie)) in frame.currents[e].iter().zip(&eff).enumerate() {
             if ij != 0.0 {
                 let mut blk = w_g.view_mut((jc * k, 0), (k, q.ncols()));
                 blk += q * ie;
-                if r > 0 {
-                    // ∂ρ/∂d_rj = −w i_ej a·x_j: row x_jᵀ Q_e i_ej.
-                    let row = x.column(jc).transpose() * q * ij;
-                    let mut dst = w_g.row_mut(k * n + (r - 1) * n + jc);
-                    dst += row;
+                // A drift or offset p of the current: ∂ρ/∂p = −w f a·x_j, row f x_jᵀ Q_e.
+                let scales = frame.scales(e, jc, drift);
+                if !scales.is_empty() {
+                    let row = x.column(jc).transpose() * q;
+                    for (p, f) in scales {
+                        let mut dst = w_g.row_mut(p);
+                        dst += &row * f;
+                    }
                 }
             }
         }
@@ -1093,6 +1165,7 @@ fn normal(
     if let Some(p) = frame.prior {
         cost += p.add_to(&x, k, &mut v, &mut b);
     }
+    cost += add_current_prior(frame, drift, &mut v, &mut b);
     if let Some(t) = frame.reduction() {
         let tt = t.transpose();
         v = &tt * v * &t;
@@ -1122,47 +1195,69 @@ fn coefficient_block(
 ) -> (DMatrix<f64>, DVector<f64>) {
     let (frame, x, drift) = (at.frame, at.x, at.drift);
     let (k, n) = (frame.k(), frame.coils.len());
-    let kn = k * n;
     let ng = frame.n_global_full();
     let mut v = DMatrix::zeros(ng, ng);
     let mut b = DVector::zeros(ng);
     for (e, (m, mv)) in sums.iter().enumerate() {
         let i_e = &frame.currents[e];
         let eff = frame.effective(e, drift);
-        let r = frame.run[e];
-        // M x_j and m·x_j per coil, for the drift rows.
-        let mx: Vec<DVector<f64>> = if r > 0 {
+        // Per coil, the drifts and offsets of its current ([`Frame::scales`]).
+        let scales: Vec<Vec<(usize, f64)>> = (0..n).map(|j| frame.scales(e, j, drift)).collect();
+        // M x_j per coil, for their rows.
+        let mx: Vec<DVector<f64>> = if scales.iter().any(|s| !s.is_empty()) {
             (0..n).map(|j| m * x.column(j)).collect()
         } else {
             vec![]
         };
-        let drow = |j: usize| kn + (r - 1) * n + j;
         for (jc, &ij) in i_e.iter().enumerate() {
             if ij == 0.0 {
                 continue;
             }
             b.rows_mut(jc * k, k).axpy(-eff[jc], mv, 1.0);
-            if r > 0 {
-                b[drow(jc)] -= ij * x.column(jc).dot(mv);
+            for &(p, f) in &scales[jc] {
+                b[p] -= f * x.column(jc).dot(mv);
             }
             for (jd, &id) in i_e.iter().enumerate() {
-                if id != 0.0 {
-                    let mut blk = v.view_mut((jc * k, jd * k), (k, k));
-                    blk += m * (eff[jc] * eff[jd]);
-                    if r > 0 {
-                        // d_rjc against x_jd, both ways, and d against d.
-                        let c = &mx[jc] * (ij * eff[jd]);
-                        for kk in 0..k {
-                            v[(drow(jc), jd * k + kk)] += c[kk];
-                            v[(jd * k + kk, drow(jc))] += c[kk];
-                        }
-                        v[(drow(jc), drow(jd))] += ij * id * x.column(jc).dot(&mx[jd]);
+                if id == 0.0 {
+                    continue;
+                }
+                let mut blk = v.view_mut((jc * k, jd * k), (k, k));
+                blk += m * (eff[jc] * eff[jd]);
+                for &(p, f) in &scales[jc] {
+                    // p (of coil jc) against x_jd, both ways, and against those of coil jd.
+                    let c = &mx[jc] * (f * eff[jd]);
+                    for kk in 0..k {
+                        v[(p, jd * k + kk)] += c[kk];
+                        v[(jd * k + kk, p)] += c[kk];
+                    }
+                    for &(p2, f2) in &scales[jd] {
+                        v[(p, p2)] += f * f2 * x.column(jc).dot(&mx[jd]);
                     }
                 }
             }
         }
     }
     (v, b)
+}
+
+/// Adds the unknown currents' prior (module doc, "The excitations' currents") to the normal
+/// equations (v, b) of the per-coil layout: each offset δi_Ej a residual δi_Ej / σ_Ej, so 1/σ² on
+/// its diagonal and δi/σ² in its gradient; returns its cost Σ (δi/σ)².
+fn add_current_prior(
+    frame: &Frame,
+    drive: &Drive,
+    v: &mut DMatrix<f64>,
+    b: &mut DVector<f64>,
+) -> f64 {
+    let mut cost = 0.0;
+    for (u, &(src, j, sd)) in frame.unknown_currents.iter().enumerate() {
+        let delta = drive[(frame.runs + src, j)];
+        let row = frame.offset_row(u);
+        v[(row, row)] += 1.0 / (sd * sd);
+        b[row] += delta / (sd * sd);
+        cost += (delta / sd).powi(2);
+    }
+    cost
 }
 
 /// Solves a symmetric positive-definite system after Jacobi equilibration; `None` if not definite.
@@ -1262,6 +1357,8 @@ fn truncation_term(
         runs: frame.runs,
         common: frame.common,
         prior: None,
+        source: frame.source.clone(),
+        unknown_currents: frame.unknown_currents.clone(),
     };
     let (k, kx, n) = (frame.k(), ext.k(), frame.coils.len());
     let mut beta_ext = DMatrix::zeros(kx, n);
@@ -1430,15 +1527,16 @@ fn current_term(
     sd: &[Vec<f64>],
 ) -> Option<(CurrentCols, DMatrix<f64>, Vec<DMatrix<f64>>, f64)> {
     let (k, n) = (frame.k(), frame.coils.len());
-    let kn = k * n;
     let scale = frame.coefficient_scale();
     let x = DMatrix::from_fn(k, n, |kk, j| beta[(kk, j)] * scale[kk]);
-    // Columns: (input excitation, coil) of every designed nonzero current that some response saw.
+    // Columns: (input excitation, coil) of every nonzero current with an sd that some response
+    // saw and that is not an unknown of the fit.
     let sd_of = |src: usize, j: usize| sd.get(src).and_then(|r| r.get(j)).copied().unwrap_or(0.0);
     let mut cols: Vec<(usize, usize)> = Vec::new();
     for (e, &src) in source.iter().enumerate() {
         for (j, &i) in frame.currents[e].iter().enumerate() {
-            if i != 0.0 && sd_of(src, j) > 0.0 && !cols.contains(&(src, j)) {
+            let known = frame.offset_of(e, j).is_none();
+            if i != 0.0 && known && sd_of(src, j) > 0.0 && !cols.contains(&(src, j)) {
                 cols.push((src, j));
             }
         }
@@ -1460,7 +1558,6 @@ fn current_term(
     let mut gram = DMatrix::zeros(m, m);
     let mut proj = DVector::zeros(m);
     for (e, &src) in source.iter().enumerate() {
-        let r = frame.run[e];
         let eff = frame.effective(e, drift);
         let m_e = &nm.sums[e];
         for (j, &ij) in frame.currents[e].iter().enumerate() {
@@ -1468,7 +1565,7 @@ fn current_term(
                 continue;
             };
             // σ (1 + d_rj): the derivative of the drifted current by the current as given.
-            let f = sd_of(src, j) * eff[j] / ij;
+            let f = sd_of(src, j) * frame.run_gain(e, j, drift);
             entries[e].push((c, j, f));
             let mx = m_e * x.column(j);
             norm_f2 += f * f * x.column(j).dot(&mx);
@@ -1478,8 +1575,8 @@ fn current_term(
                     continue;
                 }
                 g_b.column_mut(c).rows_mut(jc * k, k).axpy(ec * f, &mx, 1.0);
-                if r > 0 {
-                    g_b[(kn + (r - 1) * n + jc, c)] += ic * f * x.column(jc).dot(&mx);
+                for (p, fp) in frame.scales(e, jc, drift) {
+                    g_b[(p, c)] += fp * f * x.column(jc).dot(&mx);
                 }
             }
             for (gg, q) in g_g.iter_mut().zip(&nm.q) {
@@ -1578,12 +1675,15 @@ fn apply(
         }
     }
     let mut nd = drift.clone();
-    if frame.runs > 1 && dx.len() > k * n {
+    if dx.len() > k * n {
         let full = frame.reduction().map_or_else(|| dx.clone(), |t| t * dx);
         for r in 1..frame.runs {
             for j in 0..n {
                 nd[(r, j)] += full[k * n + (r - 1) * n + j];
             }
+        }
+        for (u, &(src, j, _)) in frame.unknown_currents.iter().enumerate() {
+            nd[(frame.runs + src, j)] += full[frame.offset_row(u)];
         }
     }
     let model = frame.model(beta);
@@ -1805,6 +1905,7 @@ fn fit_jointly(
     params: &SelfCalParams,
 ) -> Result<SelfCalibration, Error> {
     check_inputs(coils, excitations, channels, references, params)?;
+    let inputs = excitations.len();
     // Runs and the fit's excitations (pairs of an input excitation and its run), the channels'
     // responses renumbered to them.
     let runs = runs(
@@ -1846,7 +1947,7 @@ fn fit_jointly(
         Some(Ok(p)) => p.informed(),
         _ => 0,
     };
-    let counts = count_unknowns(
+    let mut counts = count_unknowns(
         channels,
         &roster,
         &members,
@@ -1855,6 +1956,10 @@ fn fit_jointly(
         informed,
         params,
     )?;
+    let unknown_currents = unknown_currents(&runs, channels, &roster, params);
+    // Each offset an unknown and its prior a datum.
+    counts.unknowns += unknown_currents.len();
+    counts.observations += unknown_currents.len();
     let frame = Frame {
         coils,
         currents: excitations.iter().map(|e| e.currents.clone()).collect(),
@@ -1866,8 +1971,10 @@ fn fit_jointly(
         runs: runs.keys.len(),
         common: params.common_drift,
         prior: prior.as_ref().and_then(|p| p.as_ref().ok()),
+        source: runs.source.clone(),
+        unknown_currents,
     };
-    let (beta, drift) = start_coefficients(&frame, previous, start_model)?;
+    let (beta, drift) = start_coefficients(&frame, inputs, previous, start_model)?;
     let exc0 = frame.excitations(&frame.model(&beta), &drift);
     let mut state = State {
         groups: start_groups(&exc0, channels, &members, &starts),
@@ -1905,6 +2012,43 @@ fn fit_jointly(
         prior_unused: prior.as_ref().and_then(|p| p.as_ref().err().cloned()),
     };
     Ok(joint.finish(fitted, &schur, &components, roster))
+}
+
+/// The designed currents that the fit takes as unknowns (module doc, "The excitations'
+/// currents"), as [`Frame::unknown_currents`]: with [`SelfCalParams::fit_designed_currents`] and
+/// known standard errors (the prior's weight is in their units), every nonzero current with an sd
+/// of an input excitation that drives more than one coil and that some response saw. A
+/// single-coil excitation's current error is its coil's scale (the coefficients' or a drift's).
+fn unknown_currents(
+    runs: &Runs,
+    channels: &[Channel],
+    roster: &Roster,
+    params: &SelfCalParams,
+) -> Vec<(usize, usize, f64)> {
+    let known_noise = roster
+        .free
+        .iter()
+        .chain(&roster.refs)
+        .all(|&i| super::known_noise(&channels[i]));
+    if !params.fit_designed_currents || !known_noise {
+        return Vec::new();
+    }
+    let sd = &params.current_sd;
+    let mut out: Vec<(usize, usize, f64)> = Vec::new();
+    for (exc, &src) in runs.excitations.iter().zip(&runs.source) {
+        if exc.is_single_coil() {
+            continue;
+        }
+        for (j, &i) in exc.currents.iter().enumerate() {
+            let s = sd.get(src).and_then(|r| r.get(j)).copied().unwrap_or(0.0);
+            if i != 0.0 && s > 0.0 {
+                out.push((src, j, s));
+            }
+        }
+    }
+    out.sort_by(|a, b| (a.0, a.1).cmp(&(b.0, b.1)));
+    out.dedup_by(|a, b| (a.0, a.1) == (b.0, b.1));
+    out
 }
 
 /// The inputs' checks before anything is fitted: one reference entry per channel, lmax in range
@@ -2346,17 +2490,18 @@ fn count_unknowns(
     })
 }
 
-/// The coefficients β (K × N) and drifts d (runs × N) to start from: the previous solution's
-/// drifts (zero otherwise), and the start model's coefficients (truncated or padded to lmax) where
+/// The coefficients β (K × N) and the drive ([`Drive`], `inputs` input excitations) to start
+/// from: the previous solution's drifts and current offsets (zero otherwise), and the start model's coefficients (truncated or padded to lmax) where
 /// it is about the frame's origin (zero otherwise: the first coefficient solve of
 /// [`refine_start`] starts them).
 fn start_coefficients(
     frame: &Frame,
+    inputs: usize,
     previous: Option<&SelfCalibration>,
     start_model: Option<&Model>,
-) -> Result<(DMatrix<f64>, DMatrix<f64>), Error> {
+) -> Result<(DMatrix<f64>, Drive), Error> {
     let (runs_n, n_coils, k) = (frame.runs, frame.coils.len(), frame.k());
-    let mut drift = DMatrix::zeros(runs_n, n_coils);
+    let mut drift = DMatrix::zeros(runs_n + inputs, n_coils);
     if let Some(prev) = previous {
         let d = &prev.report.drift;
         if d.len() != runs_n || d.iter().any(|r| r.len() != n_coils) {
@@ -2365,7 +2510,16 @@ fn start_coefficients(
                 d.len()
             )));
         }
-        drift = DMatrix::from_fn(runs_n, n_coils, |r, j| d[r][j]);
+        for (r, row) in d.iter().enumerate() {
+            drift.row_mut(r).iter_mut().zip(row).for_each(|(a, b)| *a = *b);
+        }
+        // Its offsets of the currents that are unknowns here (zero elsewhere).
+        let o = &prev.report.current_offsets;
+        for &(src, j, _) in &frame.unknown_currents {
+            if let Some(x) = o.get(src).and_then(|r| r.get(j)) {
+                drift[(runs_n + src, j)] = *x;
+            }
+        }
     }
     let mut beta = DMatrix::zeros(k, n_coils);
     if let Some(prior) = start_model {
@@ -2956,6 +3110,10 @@ impl Joint<'_> {
                 }),
                 prior_scale: frame.prior.map_or(f64::NAN, |p| p.scale.get().sqrt()),
                 prior_unused: self.prior_unused,
+                fitted_currents: frame.unknown_currents.len(),
+                current_offsets: (frame.runs..fitted.state.drift.nrows())
+                    .map(|r| fitted.state.drift.row(r).iter().copied().collect())
+                    .collect(),
             },
             covariances,
             took_part,
@@ -3216,6 +3374,10 @@ mod tests {
                     .iter(),
             );
         }
+        // The unknown currents' prior, each offset a residual δi/σ.
+        for &(src, j, sd) in &frame.unknown_currents {
+            out.push(drift[(frame.runs + src, j)] / sd);
+        }
         DVector::from_vec(out)
     }
 
@@ -3226,6 +3388,23 @@ mod tests {
     fn normal_equations_match_finite_differences() {
         normal_equations_match_finite_differences_with(false);
         normal_equations_match_finite_differences_with(true);
+        // The designed pattern's currents as unknowns (off their given values), beside the
+        // drifts, per coil and common.
+        for common in [false, true] {
+            let mut fx = Fixture::new(common);
+            let runs = fx.drift.nrows();
+            let pattern = 6;
+            let mut drive = DMatrix::zeros(runs + pattern + 1, fx.drift.ncols());
+            drive.rows_mut(0, runs).copy_from(&fx.drift);
+            for (j, &i) in fx.exc.last().unwrap().currents.iter().enumerate() {
+                if i != 0.0 {
+                    fx.unknown_currents.push((pattern, j, 0.02));
+                    drive[(runs + pattern, j)] = 0.003 * (j as f64 + 1.0);
+                }
+            }
+            fx.drift = drive;
+            check_normal_equations(&fx);
+        }
     }
 
     /// The normal equations, then the current-error term, then the cross Gram of the joint
@@ -3251,6 +3430,8 @@ mod tests {
         common: bool,
         beta: DMatrix<f64>,
         drift: DMatrix<f64>,
+        /// The pattern's currents as unknowns ([`Frame::unknown_currents`]), when tested.
+        unknown_currents: Vec<(usize, usize, f64)>,
     }
 
     impl Fixture {
@@ -3303,6 +3484,7 @@ mod tests {
                 common,
                 beta,
                 drift,
+                unknown_currents: Vec::new(),
             }
         }
 
@@ -3319,6 +3501,8 @@ mod tests {
                 runs: 4,
                 common: self.common,
                 prior: None,
+                source: self.source.clone(),
+                unknown_currents: self.unknown_currents.clone(),
             }
         }
 
@@ -3635,6 +3819,8 @@ mod tests {
             runs: 1,
             common: false,
             prior: None,
+            source: vec![],
+            unknown_currents: vec![],
         };
         let mut groups: Vec<Group> = (0..20)
             .map(|s| {
