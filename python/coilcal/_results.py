@@ -349,6 +349,8 @@ class SelfCalibrationReport(_Named):
         Coefficients the mapping model's covariance informed (0: the model, if any, was a start only).
     prior_scale : float
         The factor on the mapping model's sd that the array's responses asked (nan when none informed).
+    fitted_currents : int
+        The designed excitations' coil currents fitted as unknowns (with ``current_sd``; 0 otherwise).
     """
 
     iterations: int
@@ -360,6 +362,7 @@ class SelfCalibrationReport(_Named):
     references_consistent: Optional[bool] = None
     informed: int = 0
     prior_scale: float = float("nan")
+    fitted_currents: int = 0
 
     def __repr__(self):
         return f"<SelfCalibrationReport | {self.iterations} iterations, converged {self.converged}>"

@@ -60,7 +60,9 @@ def self_calibrate(
         Degrees above ``lmax`` whose fields the sd count as model error (needs ``responses.sd``).
     current_sd : float | None
         The sd (in the excitations' current units, A) of every nonzero current of every designed
-        excitation.
+        excitation (a drive DAC's resolution): each such current is an unknown of the fit, its
+        offset from the given value with a prior of this sd, common to all channels of the
+        excitation; its remaining uncertainty is in the sd.
     reference_check : float | None
         Each reference sensor freed in turn must land within this many sd of its given geometry
         (dimensionless: the one-sided normal deviate of the chi-square of its position and vector
@@ -87,7 +89,8 @@ def self_calibrate(
         ``iterations``, ``converged``, ``references``, ``fitted``, ``unknowns``, ``residual_sd`` (the
         sd of the weighted residuals, dimensionless), ``references_consistent`` (None where the
         references could not be checked), ``informed`` (coefficients the mapping model informed)
-        and ``prior_scale`` (the factor on its sd the responses asked).
+        ``prior_scale`` (the factor on its sd the responses asked) and ``fitted_currents`` (the
+        designed currents fitted as unknowns, with ``current_sd``).
     """
     from . import Calibration, Channels, Model, Responses, _excitations_arg, _f2
 

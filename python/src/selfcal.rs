@@ -112,6 +112,7 @@ pub(crate) fn self_calibrate_py<'py>(
     report.set_item("references_consistent", rep.references_consistent)?;
     report.set_item("informed", rep.informed)?;
     report.set_item("prior_scale", rep.prior_scale)?;
+    report.set_item("fitted_currents", rep.fitted_currents)?;
     d.set_item("report", report)?;
     Ok(d)
 }

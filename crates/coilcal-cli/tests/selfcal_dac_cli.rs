@@ -1,6 +1,6 @@
-//! `coilcal self-calibrate --current-sd`: the designed excitations' coil-current errors (the drive
-//! DAC's) counted in the sd, on the simulated paper lab with designed excitations; the estimates
-//! unchanged, the options' misuse refused with nothing written.
+//! `coilcal self-calibrate --current-sd`: the designed excitations' coil currents (off by the drive
+//! DAC's quantization) fitted as unknowns with a prior of that sd, on the simulated paper lab with
+//! designed excitations; the options' misuse refused with nothing written.
 
 use std::path::Path;
 
@@ -57,14 +57,9 @@ fn self_calibrate(d: &Path, responses: &str, output: &str, extra: &[&str]) -> co
     common::coilcal(d, args)
 }
 
-fn median(mut v: Vec<f64>) -> f64 {
-    v.sort_by(f64::total_cmp);
-    v[v.len() / 2]
-}
-
 #[test]
 #[ignore = "acceptance run (minutes in a debug build): scripts/test-slow.sh, which CI runs"]
-fn current_sd_counts_the_dac_error_and_leaves_the_estimates() {
+fn current_sd_fits_the_designed_currents_and_the_estimates_move_nearer_the_truth() {
     let dir = tempfile::tempdir().unwrap();
     let d = dir.path();
     setup(d);
@@ -86,50 +81,37 @@ fn current_sd_counts_the_dac_error_and_leaves_the_estimates() {
     );
     run.assert_ok();
     assert!(
-        run.stdout
-            .contains("the designed excitations' current errors"),
+        run.stdout.contains("coil currents fitted as unknowns"),
         "{}",
         run.text()
     );
     let plain = io::read_calibration(&d.join("plain.tsv")).unwrap();
     let dac = io::read_calibration(&d.join("dac.tsv")).unwrap();
     let truth = io::read_calibration(&d.join("ds2/truth.tsv")).unwrap();
-    let fitted = |c: &&coilcal::types::CalibrationRow| c.sd_pos > 0.0;
-    // The same estimates; the sd no longer carry the current errors' residual as if it were the
-    // truncated fields' (seed 2022: median position sd 0.45 mm without, 0.11 mm with; RMS position
-    // error 2.4 mm).
-    for (p, q) in plain.iter().zip(&dac) {
-        assert_eq!(p.position, q.position, "{}", p.channel);
-        assert_eq!(p.gain, q.gain, "{}", p.channel);
-    }
-    let med = |rows: &[coilcal::types::CalibrationRow]| {
-        median(rows.iter().filter(fitted).map(|c| c.sd_pos).collect())
+    // RMS position error of the fitted channels and RMS z per axis.
+    let score = |rows: &[coilcal::types::CalibrationRow]| {
+        let (mut e2, mut z2, mut n) = (0.0, 0.0, 0);
+        for c in rows.iter().filter(|c| c.sd_pos > 0.0) {
+            let t = truth.iter().find(|t| t.channel == c.channel).unwrap();
+            let d2 = (c.position - t.position).norm_squared();
+            e2 += d2;
+            z2 += d2 / (3.0 * c.sd_pos * c.sd_pos);
+            n += 1;
+        }
+        ((e2 / n as f64).sqrt(), (z2 / n as f64).sqrt())
     };
-    assert!(
-        med(&dac) < 0.5 * med(&plain),
-        "{} vs {}",
-        med(&dac),
-        med(&plain)
+    let ((e_plain, z_plain), (e_dac, z_dac)) = (score(&plain), score(&dac));
+    eprintln!(
+        "RMS position error {:.3} mm (z {z_plain:.2}) without, {:.3} mm (z {z_dac:.2}) with the currents fitted",
+        e_plain * 1e3,
+        e_dac * 1e3
     );
-    // Both sets of sd cover the errors within a factor of 3 at this one seed (RMS z per axis: 0.39
-    // without, 2.3 with; over seeds, tests/selfcal_dac.rs).
-    let z = |rows: &[coilcal::types::CalibrationRow]| {
-        let v: Vec<f64> = rows
-            .iter()
-            .filter(fitted)
-            .map(|c| {
-                let t = truth.iter().find(|t| t.channel == c.channel).unwrap();
-                (c.position - t.position).norm_squared() / (3.0 * c.sd_pos * c.sd_pos)
-            })
-            .collect();
-        (v.iter().sum::<f64>() / v.len() as f64).sqrt()
-    };
-    assert!(
-        z(&plain) < 0.8 && (1.0..3.0).contains(&z(&dac)),
-        "{} {}",
-        z(&plain),
-        z(&dac)
-    );
+    // Seed 2022: 2.41 mm (z 0.39) without, 0.53 mm (z 2.03) with. At lmax 4 with the mapping
+    // model as the start only, the fields above lmax dominate what is left, and their term's
+    // extrapolated spectrum holds about half of it (the lmax-4 rows of VALIDATION's selfcal
+    // section: z 1.6-2.8); without the unknowns the currents' misfit had inflated the sd instead.
+    assert!(e_dac < 0.5 * e_plain, "{e_dac} vs {e_plain}");
+    assert!((1.0..3.0).contains(&z_dac), "RMS z {z_dac:.2}");
 
     // Without standard errors: refused, naming the missing file; nothing written.
     std::fs::copy(d.join("ds2/responses.tsv"), d.join("bare.tsv")).unwrap();

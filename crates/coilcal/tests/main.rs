@@ -27,6 +27,7 @@ mod refine;
 mod relative_compare;
 mod schema;
 mod selfcal;
+mod selfcal_currents;
 mod selfcal_dac;
 mod selfcal_mapping;
 mod sensor_dynamics;

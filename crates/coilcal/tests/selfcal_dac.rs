@@ -114,6 +114,8 @@ fn paper_lab(
                     },
                     // The sd's honesty over seeds is measured here, not the references'.
                     reference_check: None,
+                    // The current errors as a known error of the sd (their term), not unknowns.
+                    fit_designed_currents: false,
                     ..Default::default()
                 },
             )
@@ -247,6 +249,8 @@ fn gaussian_current_errors_of_known_sd_give_honest_sd() {
                     lmax: 3,
                     current_sd,
                     reference_check: None,
+                    // The term's own model: the errors as a known error of the sd.
+                    fit_designed_currents: false,
                     ..Default::default()
                 },
             )

@@ -72,8 +72,9 @@ pub struct Args {
     pub tail_degrees: usize,
     /// The sd of every nonzero coil current of every designed excitation of --excitations, in its
     /// units, with a unit (A, mA, uA): the drive's resolution, e.g. a DAC's quantization (a sine of
-    /// many steps q at N samples per period: about q·√(2/(3N)); larger for currents of a few steps),
-    /// counted in the sd as an error common to all channels of an excitation. Needs responses_sd.tsv.
+    /// many steps q at N samples per period: about q·√(2/(3N)); larger for currents of a few steps):
+    /// each such current becomes an unknown of the fit, its offset from the table's value with a
+    /// prior of this sd, common to all channels of the excitation. Needs responses_sd.tsv.
     #[arg(long, value_parser = scales::parse_current_sd, requires = "excitations")]
     pub current_sd: Option<f64>,
     /// The reference check: each reference sensor is freed in turn and refitted; one that lands farther
@@ -402,6 +403,24 @@ fn report_uncertainty(
                 rep.current_error_share * 100.0
             );
         }
+        if rep.fitted_currents > 0 {
+            let offsets: Vec<f64> = rep
+                .current_offsets
+                .iter()
+                .flatten()
+                .copied()
+                .filter(|x| *x != 0.0)
+                .collect();
+            let rms =
+                (offsets.iter().map(|x| x * x).sum::<f64>() / offsets.len().max(1) as f64).sqrt();
+            crate::out!(
+                "  the designed excitations' {} coil currents fitted as unknowns (prior sd {} A each): RMS offset \
+                 {} A from the table's; their uncertainty is in the sd",
+                rep.fitted_currents,
+                fmt_num(args.current_sd.unwrap_or(f64::NAN)),
+                fmt_num(rms)
+            );
+        }
         if rep.known_noise && rep.model_error_share > 0.0 {
             crate::out!(
                 "  the sd count the noise (x {:.2}), the coefficients' uncertainty and the fields above lmax {} \
@@ -410,7 +429,7 @@ fn report_uncertainty(
                 args.lmax,
                 rep.model_error_share * 100.0
             );
-        } else if rep.current_error_share == 0.0 {
+        } else if rep.current_error_share == 0.0 && rep.fitted_currents == 0 {
             eprintln!(
                 "warning: these sd count the noise (scaled by the residual) and the coefficients' uncertainty, \
                  not the coil fields above lmax {}{}: where those matter the sd are too small (3 to 11 times on \

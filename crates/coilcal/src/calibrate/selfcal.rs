@@ -69,8 +69,12 @@
 //! expectation of the χ² at the estimate, S⁻¹ their block of H⁻¹), P divided by φ² and the fit
 //! repeated while φ² > 1.05 (never below 1: the data do not sharpen the mapping's covariance), at
 //! most four times; the reference check's refits hold the solution's φ². Only from single-coil
-//! responses: a designed excitation's current errors move the coefficients too, and would read as
-//! the prior's misfit (with them φ = 1). (Measured on the paper
+//! responses: with designed excitations φ = 1. Their current errors, left in the estimates, move
+//! the coefficients and read as the prior's misfit; fitted as unknowns they do not, but the
+//! designed responses then fix the coefficients so firmly that the prior's misfit in a few
+//! directions drives φ to 5.0–9.1 (paper lab, 6 reference cells, seeds 2022–2024), which gives
+//! away the mapping's information in every other direction: the free channels 0.10–0.20 mm /
+//! 0.13–0.24° against 0.08–0.10 mm / 0.12–0.16° at φ = 1. (Measured on the paper
 //! lab's single-coil responses with 6 reference cells, seeds 2022–2025: φ 2.7–5.0, the free
 //! channels' RMS error / sd 0.50–0.94 in position and 0.53–1.15 in angle, the reference check's
 //! largest deviate 0.4–2.2; with φ = 1, seed 2022, 0.75 and 1.47. One scale for every direction
@@ -139,7 +143,27 @@
 //! that flowed were i_Ej + δi_Ej, δi_Ej independent, zero-mean, of a known sd σ_Ej
 //! ([`SelfCalParams::current_sd`]), the same in every run of excitation E (a drive sets the same
 //! pattern at the same level to the same currents). A current error is common to all channels of
-//! the excitation: Cov(δy_cE, δy_c′E) = Σ_j σ_Ej² (**g**_c · B_j(r_c)) (**g**_c′ · B_j(r_c′)). In the
+//! the excitation, a global unknown that the array's channels see together, and so it is one
+//! ([`SelfCalParams::fit_designed_currents`], the default): every nonzero current with an sd of
+//! an excitation that drives more than one coil gets its offset δi_Ej as an unknown with the
+//! prior N(0, σ_Ej²). The responses are a_cᵀ β ĩ_e with ĩ_ej = (i_ej + δi_Ej)(1 + d_rj), so
+//! ∂ρ/∂δi_Ej = −w (1 + d_rj) a·x_j (and ∂ρ/∂d_rj = −w (i_ej + δi_Ej) a·x_j), and the prior adds
+//! a residual δi_Ej/σ_Ej (1/σ² to the normal matrix's diagonal). The offsets are global
+//! parameters after the drifts: the Schur complement, the steps and the covariance are as
+//! without them, their posterior uncertainty is in every channel's sd through S⁻¹, and no other
+//! term counts them. Each counts as an unknown and its prior as a datum. Only the nonzero currents
+//! are unknowns: the paper lab's l = 1, 2 designs drive 136 currents, beside 595 coefficients and
+//! 51 drifts at lmax 5, a dense global block of 782 (the fit 2–3 times slower than without them;
+//! a design's zero currents are not driven, and no DAC error moves them). A single-coil
+//! excitation's current error is a per-coil scale: the coefficients (first run) or the drifts
+//! (later runs) take it, and it needs neither an unknown nor a term. (Paper lab, lmax 5, the mapping model as information, 6
+//! reference channels, seeds 2022–2024: the free channels 0.08–0.10 mm / 0.12–0.16° / 0.23–0.52 %
+//! off, the RMS z of position and angle 0.93–1.41 and 0.79–1.40, against 0.10–0.28 mm / 0.18–0.33°
+//! / 0.24–0.54 % with the errors as the known term below; the mapping-based calibration 0.25–0.45
+//! mm / 0.11° / 0.43–1.58 %.)
+//!
+//! Without the unknowns, the current errors are a known error of the sd:
+//! Cov(δy_cE, δy_c′E) = Σ_j σ_Ej² (**g**_c · B_j(r_c)) (**g**_c′ · B_j(r_c′)). In the
 //! weighted residuals it is F_i ξ, F_i = J_i diag(σ) (J_i the Jacobian columns of the currents as
 //! if they were parameters: ∂ρ_cE/∂i_Ej = −w (1 + d_rj) a_c · x_j), and it enters the sandwich as the
 //! truncation does, with its size known rather than fitted: Z_i = H⁻¹ Jᵀ F_i, Jᵀ F_i from the per-excitation sums of the normal equations (M_e x_j for the coefficients, Q_eᵀ
@@ -170,9 +194,8 @@
 //! spectrum would be (with the true coefficients' magnitudes as the prior, the fitted τ² is 0.4–0.6
 //! and the RMS z still 1.1–1.7), which no scale fitted to the residual can see. A single-coil
 //! excitation's current error is a per-coil scale: the coefficients (first run) or the drifts
-//! (later runs) take it, and it needs no term. The terms change the sd only, not the estimate; the
-//! currents as free unknowns instead (N more per designed excitation) would take as many of each
-//! excitation's responses.
+//! (later runs) take it, and it needs no term. The terms change the sd only, not the estimate,
+//! which keeps the current errors.
 
 use std::collections::{BTreeMap, HashMap};
 
@@ -248,10 +271,12 @@ pub struct SelfCalParams {
     /// residual-scaled σ² alone). Used with known standard errors only.
     pub tail_degrees: usize,
     /// Per input excitation, per coil, the sd of its current, in the units of the excitations'
-    /// currents (A): the coil drive's resolution (a DAC's quantization), which the uncertainty
-    /// counts as a known error common to all channels of an excitation (module doc,
-    /// "Uncertainty"; [`designed_current_sd`] gives one sd to every designed current). Empty, or
-    /// 0 where the current is exact. Used with known standard errors only.
+    /// currents (A): the coil drive's resolution (a DAC's quantization), an error common to all
+    /// channels of an excitation. A designed excitation's currents with an sd are unknowns of the
+    /// fit with a prior of it ([`SelfCalParams::fit_designed_currents`]); otherwise (and for a
+    /// single coil) the uncertainty counts it as a known error (module doc, "Uncertainty";
+    /// [`designed_current_sd`] gives one sd to every designed current). Empty, or 0 where the
+    /// current is exact. Used with known standard errors only.
     pub current_sd: Vec<Vec<f64>>,
     /// The reference check ([`references`]): each reference sensor is freed in turn and refitted
     /// from the solution; when one lands farther from its given geometry than this many sd (7, as
@@ -715,7 +740,10 @@ impl Frame<'_> {
         let (r, n) = (self.run[e], self.coils.len());
         let mut out = Vec::with_capacity(2);
         if r > 0 {
-            out.push((self.k() * n + (r - 1) * n + j, self.set_current(e, j, drive)));
+            out.push((
+                self.k() * n + (r - 1) * n + j,
+                self.set_current(e, j, drive),
+            ));
         }
         if let Some(u) = self.offset_of(e, j) {
             out.push((self.offset_row(u), self.run_gain(e, j, drive)));
@@ -1185,10 +1213,11 @@ fn normal(
     })
 }
 
-/// The coefficients' and drifts' block of the normal equations (per-coil layout) from the
-/// per-excitation sums `sums` (M_e, m_e): V = Σ_e (ĩ_e ĩ_eᵀ) ⊗ M_e and b = J_Bᵀ ρ = −Σ_e ĩ_e ⊗ m_e
-/// (∂ρ/∂x_kj = −w ĩ_ej a_k, ĩ the currents as they flowed); for the drifts of run r > 0,
-/// ∂ρ/∂d_rj = −w i_ej a·x_j.
+/// The global block of the normal equations (per-coil layout) from the per-excitation sums `sums`
+/// (M_e, m_e): V = Σ_e (ĩ_e ĩ_eᵀ) ⊗ M_e and b = J_Bᵀ ρ = −Σ_e ĩ_e ⊗ m_e (∂ρ/∂x_kj = −w ĩ_ej a_k, ĩ
+/// the currents as they flowed); for a drift or an offset p of coil j's current
+/// ([`Frame::scales`]), ∂ρ/∂p = −w (∂ĩ_ej/∂p) a·x_j. Without the offsets' prior
+/// ([`add_current_prior`]).
 fn coefficient_block(
     at: &Point,
     sums: &[(DMatrix<f64>, DVector<f64>)],
@@ -2046,7 +2075,7 @@ fn unknown_currents(
             }
         }
     }
-    out.sort_by(|a, b| (a.0, a.1).cmp(&(b.0, b.1)));
+    out.sort_by_key(|a| (a.0, a.1));
     out.dedup_by(|a, b| (a.0, a.1) == (b.0, b.1));
     out
 }
@@ -2511,7 +2540,11 @@ fn start_coefficients(
             )));
         }
         for (r, row) in d.iter().enumerate() {
-            drift.row_mut(r).iter_mut().zip(row).for_each(|(a, b)| *a = *b);
+            drift
+                .row_mut(r)
+                .iter_mut()
+                .zip(row)
+                .for_each(|(a, b)| *a = *b);
         }
         // Its offsets of the currents that are unknowns here (zero elsewhere).
         let o = &prev.report.current_offsets;
@@ -2792,7 +2825,9 @@ const PRIOR_ITERATIONS: usize = 100;
 /// excitations φ² is not estimated (held at 1): their current errors (a DAC's) are common to all
 /// channels of an excitation and move the coefficients, and the prior's χ² reads that as the
 /// mapping's misfit (on the paper lab with its DAC, 6 reference cells: φ ran to 43 and the free
-/// channels to 0.8 mm and 2.8°, against 0.09 mm and 0.27° at φ = 1).
+/// channels to 0.8 mm and 2.8°, against 0.09 mm and 0.27° at φ = 1); with the currents as
+/// unknowns the designed responses fix the coefficients so that the prior's misfit in a few
+/// directions still drives φ to 5–9 and the free channels lose (module doc).
 fn fit_with_prior_scale(
     frame: &Frame,
     state: State,

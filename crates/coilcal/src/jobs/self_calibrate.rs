@@ -58,7 +58,8 @@ pub struct Options {
     pub common_drift: bool,
     /// Degrees above lmax whose fields the sd count as model error.
     pub tail_degrees: usize,
-    /// The sd of every nonzero current of every designed excitation, in its units.
+    /// The sd of every nonzero current of every designed excitation, in its units: each such
+    /// current an unknown of the fit with a prior of this sd (`SelfCalParams::current_sd`).
     pub current_sd: Option<f64>,
     /// The reference check's limit in sd; `None`: not checked.
     pub reference_check: Option<f64>,
