@@ -11,7 +11,7 @@ def self_calibrate(
     channels=None,
     excitations=None,
     model=None,
-    lmax=3,
+    lmax=None,
     joint=True,
     separate_runs=False,
     sessions=False,
@@ -45,8 +45,9 @@ def self_calibrate(
         A prior coil model (e.g. from a mapping) to start from; at an ``lmax`` of at least its
         degree, a model that carries its error estimate is also information (its coefficients, with
         their covariance, a prior of the fit).
-    lmax : int
-        Highest VSH degree of the estimated coil fields.
+    lmax : int | None
+        Highest VSH degree of the estimated coil fields. None: the model's degree where it informs
+        the coefficients (it carries its error estimate and ``mapping_information`` is true), else 3.
     joint : bool
         Channels of one sensor share a position.
     separate_runs : bool
@@ -122,7 +123,7 @@ def self_calibrate(
         with _step(f"Self-calibrating {len(names)} channels with {int(references.ok.sum())} references"):
             out = _coilcal.self_calibrate(
                 names, list(responses.excitations), _f2(responses.values, "responses"), sd, references,
-                exc, info, None if model is None else model._m, int(lmax), bool(joint), bool(separate_runs),
+                exc, info, None if model is None else model._m, None if lmax is None else int(lmax), bool(joint), bool(separate_runs),
                 bool(sessions), bool(common_drift), int(tail_degrees),
                 None if current_sd is None else float(current_sd),
                 None if reference_check is None else float(reference_check), bool(check_units),

@@ -53,7 +53,7 @@ pub(crate) fn self_calibrate_py<'py>(
     excitations: Option<ExcitationArgs<'py>>,
     info: Option<ChannelInfoArgs<'py>>,
     model: Option<PyRef<'py, PyModel>>,
-    lmax: usize,
+    lmax: Option<usize>,
     joint: bool,
     separate_runs: bool,
     sessions: bool,

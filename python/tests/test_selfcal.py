@@ -39,7 +39,8 @@ def test_self_calibrate_equals_the_cli(dataset, cli_run, cli, references, tmp_pa
     assert list(cal.status) == list(want.status)
     np.testing.assert_allclose(cal.positions, want.positions, rtol=1e-6, atol=1e-9)
     np.testing.assert_allclose(cal.gains, want.gains, rtol=1e-6)
-    assert model.lmax == 3
+    # The model informs the coefficients, so the degree is its own.
+    assert model.lmax == 5
     assert report["references"] == 8 and report["fitted"] > 0
     # The references are held where they were given.
     given = coilcal.read_calibration(references)

@@ -45,9 +45,11 @@ pub struct Args {
     /// mapping the coils may have changed since, e.g. a coil moved or rewound).
     #[arg(long, requires = "model")]
     pub model_start_only: bool,
-    /// Highest VSH degree of the estimated coil fields.
-    #[arg(long, default_value_t = 3)]
-    pub lmax: usize,
+    /// Highest VSH degree of the estimated coil fields. Default: the --model's degree where it
+    /// informs the coefficients (it carries its error estimate, as fit-model writes it, and
+    /// --model-start-only is not given), else 3.
+    #[arg(long)]
+    pub lmax: Option<usize>,
     /// Fit channels of one sensor with their own positions instead of a shared one.
     #[arg(long)]
     pub separate: bool,
@@ -204,23 +206,24 @@ pub fn run(args: Args) -> Result<()> {
         check_units: unit_check(),
         mapping_information: !args.model_start_only,
     };
-    let prepared = job::prepare(&input, &options).map_err(|e| refusal(e, &args, &sd_path))?;
+    let lmax = options.degree(prior.as_ref());
+    let prepared = job::prepare(&input, &options).map_err(|e| refusal(e, &args, lmax, &sd_path))?;
     let started = std::time::Instant::now();
     // The fit refuses too (a degree the channels cannot carry, from the nominal geometry): its
     // refusals in this command's words, its other errors as they are.
     let out = job::fit(&input, &prepared, &options).map_err(|e| match e {
-        coilcal::Error::Refused(_) => refusal(e, &args, &sd_path),
+        coilcal::Error::Refused(_) => refusal(e, &args, lmax, &sd_path),
         other => other.into(),
     })?;
     warn(&args, &out.warnings);
     let rep = &out.report;
-    report_fit(&args, rep, started.elapsed());
+    report_fit(rep, lmax, started.elapsed());
     let results = &out.results;
-    report_uncertainty(&args, rep, results);
+    report_uncertainty(&args, lmax, rep, results);
     report_reference_check(rep, args.reference_check.0);
     say_statuses(results);
     // A run that calibrates none of its free channels has failed, whatever it writes of the references.
-    out.check().map_err(|e| refusal(e, &args, &sd_path))?;
+    out.check().map_err(|e| refusal(e, &args, lmax, &sd_path))?;
     write_outputs(&args, &out, &inputs)?;
     for o in &outputs {
         crate::out!("wrote {}", o.display());
@@ -250,7 +253,7 @@ fn warn(args: &Args, warnings: &[job::Warning]) {
 }
 
 /// The job's refusals in the words of this command; an assembly error named by its responses file.
-fn refusal(e: coilcal::Error, args: &Args, sd_path: &Path) -> anyhow::Error {
+fn refusal(e: coilcal::Error, args: &Args, lmax: usize, sd_path: &Path) -> anyhow::Error {
     let references = args.references.display();
     let refused = match e {
         coilcal::Error::Refused(r) => r,
@@ -306,8 +309,7 @@ fn refusal(e: coilcal::Error, args: &Args, sd_path: &Path) -> anyhow::Error {
                 unreachable!("matched")
             };
             format!(
-                "--lmax {}: {r}{}",
-                args.lmax,
+                "--lmax {lmax}: {r}{}",
                 match carries {
                     Some(l) => format!(" (--lmax {l}, or --model with a mapping model to inform the coefficients)"),
                     None => String::new(),
@@ -326,7 +328,7 @@ fn refusal(e: coilcal::Error, args: &Args, sd_path: &Path) -> anyhow::Error {
 }
 
 /// The log of the fit: its size, how well the references fix the gauge, the residual.
-fn report_fit(args: &Args, rep: &selfcal::SelfCalReport, elapsed: std::time::Duration) {
+fn report_fit(rep: &selfcal::SelfCalReport, lmax: usize, elapsed: std::time::Duration) {
     crate::out!(
         "self-calibrated {} channels with {} references in {:.2} s ({} LM iterations{}): {} unknowns (coil \
          coefficients at lmax {}, positions, gains) from {} independent responses",
@@ -340,7 +342,7 @@ fn report_fit(args: &Args, rep: &selfcal::SelfCalReport, elapsed: std::time::Dur
             ", NOT converged"
         },
         rep.unknowns,
-        args.lmax,
+        lmax,
         rep.data
     );
     if rep.informed > 0 {
@@ -372,6 +374,7 @@ fn report_fit(args: &Args, rep: &selfcal::SelfCalReport, elapsed: std::time::Dur
 /// fields above lmax), with the warnings of what they leave out.
 fn report_uncertainty(
     args: &Args,
+    lmax: usize,
     rep: &selfcal::SelfCalReport,
     results: &[calibrate::ChannelResult],
 ) {
@@ -426,7 +429,7 @@ fn report_uncertainty(
                 "  the sd count the noise (x {:.2}), the coefficients' uncertainty and the fields above lmax {} \
                  ({:.0} % of the residual, from the fitted spectrum's decay)",
                 rep.noise_scale,
-                args.lmax,
+                lmax,
                 rep.model_error_share * 100.0
             );
         } else if rep.current_error_share == 0.0 && rep.fitted_currents == 0 {
@@ -434,13 +437,13 @@ fn report_uncertainty(
                 "warning: these sd count the noise (scaled by the residual) and the coefficients' uncertainty, \
                  not the coil fields above lmax {}{}: where those matter the sd are too small (3 to 11 times on \
                  simulated helmets); check that the estimates hold at lmax {}",
-                args.lmax,
+                lmax,
                 if rep.known_noise {
                     ""
                 } else {
                     " (counting those needs the responses' standard errors, responses_sd.tsv)"
                 },
-                args.lmax + 1
+                lmax + 1
             );
         }
         if rep.known_noise && rep.noise_scale > 3.0 {

@@ -102,7 +102,7 @@ pub fn figure(
         let out = job::run(
             &input,
             &job::Options {
-                lmax: 4,
+                lmax: Some(4),
                 ..Default::default()
             },
         );

@@ -41,12 +41,13 @@ pub struct Input<'a> {
     pub prior: Option<&'a Model>,
 }
 
-/// How the array is self-calibrated. The defaults: lmax 3, channels of a sensor sharing a position,
-/// three degrees of tail counted in the sd, the reference check at 7 sd, units checked.
+/// How the array is self-calibrated. The defaults: the degree of [`Options::degree`], channels of a
+/// sensor sharing a position, three degrees of tail counted in the sd, the reference check at 7
+/// sd, units checked.
 #[derive(Clone, Debug)]
 pub struct Options {
-    /// Highest VSH degree of the estimated coil fields.
-    pub lmax: usize,
+    /// Highest VSH degree of the estimated coil fields; `None`: [`Options::degree`]'s default.
+    pub lmax: Option<usize>,
     /// Channels of one sensor fitted with a shared position.
     pub joint: bool,
     /// The single-coil and the designed responses are separate recordings: a scale per coil for
@@ -73,7 +74,7 @@ pub struct Options {
 impl Default for Options {
     fn default() -> Self {
         Options {
-            lmax: 3,
+            lmax: None,
             joint: true,
             separate_runs: false,
             sessions: false,
@@ -83,6 +84,25 @@ impl Default for Options {
             reference_check: Some(7.0),
             check_units: true,
             mapping_information: true,
+        }
+    }
+}
+
+/// The degree of a self-calibration without a prior model that informs it: the paper lab's 48
+/// channels carry lmax 4 alone, and converge from their CAD geometry at 3 ([`selfcal`], "What the data
+/// determine, what the references fix").
+pub const DEFAULT_LMAX: usize = 3;
+
+impl Options {
+    /// The degree fitted: `lmax` where given; else the prior model's degree where the model can
+    /// inform the coefficients (it carries its error estimate and `mapping_information` is on),
+    /// since its information enters only at a degree of at least its own (below it the mapping's
+    /// coefficients are not the truncated fit's); else [`DEFAULT_LMAX`].
+    pub fn degree(&self, prior: Option<&Model>) -> usize {
+        match (self.lmax, prior) {
+            (Some(l), _) => l,
+            (None, Some(m)) if self.mapping_information && m.error.is_some() => m.lmax(),
+            _ => DEFAULT_LMAX,
         }
     }
 }
@@ -247,7 +267,7 @@ pub fn fit(input: &Input, prepared: &Prepared, options: &Options) -> Result<Outc
         warnings.push(Warning::OneSession);
     }
     let params = SelfCalParams {
-        lmax: options.lmax,
+        lmax: options.degree(input.prior),
         calibrate: CalibrateParams {
             joint: options.joint,
             ..Default::default()
