@@ -11,6 +11,7 @@ SLOW=(
     integration:selfcal_mapping::the_mapping_as_information_beats_the_mapping_and_the_reference_check_is_honest
     integration:selfcal_currents::the_designed_currents_as_unknowns_take_the_dacs_error_out_of_the_estimates
     integration:selfcal_mapping::from_the_cad_geometry_a_continuation_in_the_degree_converges
+    integration:independent_labs::self_calibration_from_an_lmax_6_mapping_model_beats_the_mapping_with_honest_sd
     integration:coil_scales::clean_lab_exact_placements_no_worse_with_scales
     integration:uncertainty::estimated_point_share_with_coil_scales_is_honest_on_the_paper_lab
     cli:cli::demo_seeds_tabulates_the_paper_rows_and_paper_realistic_lands_within_30_percent

@@ -14,7 +14,8 @@
 #     finalfit  example final_fit_choice: --final-fit all / single-coils / auto, 5 seeds
 #     joint     example joint_separate: joint against separate OPM fits, one error source at a time
 #     selfcal   example selfcal_acceptance on the paper lab's array (SC_ARRAYS=paper), seed 2022, and at
-#               lmax 5 with the mapping as information (single coils, then with designed excitations)
+#               lmax 5 with the mapping as information (single coils, then with designed excitations);
+#               example selfcal_independent on 6 independent labs, mapping models at lmax 5 and 6
 #     bench     cargo bench -p coilcal-bench --bench core, then the medians of every criterion run found
 #   Sections not asked for are kept as they are in the existing docs/VALIDATION.md.
 # Environment: VALIDATION_WORK (scratch folder, default target/validation), SELFCAL_ARRAYS (the
@@ -27,7 +28,7 @@ ORDER=(demo seeds halo refine scales finalfit joint selfcal bench)
 DEFAULT=(demo seeds halo refine scales finalfit joint selfcal)
 
 if [ "$#" -gt 0 ] && { [ "$1" = "-h" ] || [ "$1" = "--help" ]; }; then
-    sed -n '2,21p' "$0" | sed 's/^# \{0,1\}//'
+    sed -n '2,22p' "$0" | sed 's/^# \{0,1\}//'
     exit 0
 fi
 SECTIONS=("$@")
@@ -185,6 +186,13 @@ section_selfcal() {
     show selfcal5s '`SC_ARRAYS=paper SC_LMAX=5 SC_REFS=2,3,4,6 SC_SINGLE=1 cargo run --release -p coilcal --example selfcal_acceptance 2022`:'
     run selfcal5 env SC_ARRAYS=paper SC_LMAX=5 SC_REFS=2,3,4,6 "$EX/selfcal_acceptance" 2022
     show selfcal5 '`SC_ARRAYS=paper SC_LMAX=5 SC_REFS=2,3,4,6 cargo run --release -p coilcal --example selfcal_acceptance 2022`:'
+    echo "On the independent labs (random coil sets, probes and OPM arrays that nothing was tuned on; 6 labs"
+    echo "per row), from the mapping model at lmax 5 and at lmax 6, the self-calibration at the model's degree:"
+    echo
+    run selfcal_ind5 env SCI_REFS=2,3,6 "$EX/selfcal_independent" 6
+    show selfcal_ind5 '`SCI_REFS=2,3,6 cargo run --release -p coilcal --example selfcal_independent 6`:'
+    run selfcal_ind6 env SCI_LMAX=6 SCI_REFS=2,3,6 "$EX/selfcal_independent" 6
+    show selfcal_ind6 '`SCI_LMAX=6 SCI_REFS=2,3,6 cargo run --release -p coilcal --example selfcal_independent 6`:'
 }
 
 section_bench() {

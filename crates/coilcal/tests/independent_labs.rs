@@ -160,3 +160,73 @@ fn noise_unknown_sd_match_errors_when_noise_dominates() {
     }
     assert!(failures.is_empty(), "{}", failures.join("\n"));
 }
+
+/// Self-calibration from the mapping model as information, on three easy OPM labs (0.3 mm / 0.3°
+/// placement errors; single coils and the l = 1, 2 designs), 6 reference cells at their truth, at
+/// the model's degree. With an lmax-6 mapping model: the reference check passes on every lab, every
+/// free channel is `ok`, the free channels are nearer the truth than `calibrate` with the same
+/// model in position, angle and gain (pooled RMS 0.21 mm / 0.18° / 0.21 % against 0.65 / 0.41 /
+/// 0.40), and the RMS error / sd is 1.25 in position and 1.18 in angle (per lab 0.89–1.87 and
+/// 0.98–1.39). (With an lmax-5 model the self-calibration loses to the mapping on these labs: its
+/// coefficients alias the fields above degree 5 as the mapping's volume samples them, not as the
+/// array does, and the prior's misfit is 6–13 times its sd; `examples/selfcal_independent`.)
+#[test]
+#[ignore = "acceptance run (a minute in a debug build): scripts/test-slow.sh, which CI runs"]
+fn self_calibration_from_an_lmax_6_mapping_model_beats_the_mapping_with_honest_sd() {
+    use coilcal::calibrate::Status;
+    use coilcal::model::{self, FitParams};
+    let (mut e2, mut e2_map, mut z2, mut n) = ([0.0; 3], [0.0; 3], [0.0; 2], 0usize);
+    for seed in 1..=3 {
+        let case = Case {
+            seed,
+            array: Array::Opm,
+            placement: (0.3e-3, 0.3f64.to_radians()),
+            noise: 1e-5,
+        };
+        let l = lab::lab(&case);
+        let fit = FitParams {
+            lmax: 6,
+            origin: None,
+        };
+        let (m, _) = model::fit(&l.mapping, &fit).unwrap();
+        let (mapped, out, free) = lab::self_calibration(&case, &l, &m, 6, false);
+        let out = out.unwrap();
+        assert_eq!(out.report.references_consistent, Some(true), "seed {seed}");
+        for &i in &free {
+            let (r, q, t) = (&out.results[i], &mapped[i], &l.truth[i]);
+            assert_eq!(
+                r.status,
+                Status::Ok,
+                "seed {seed}, {}: {:?}",
+                r.channel,
+                r.message
+            );
+            for (sums, c) in [(&mut e2, r), (&mut e2_map, q)] {
+                sums[0] += (c.position - t.position).norm_squared();
+                sums[1] += c.axis().angle(&t.axis).powi(2);
+                sums[2] += (c.gain() / t.gain - 1.0).powi(2);
+            }
+            z2[0] += (r.position - t.position).norm_squared() / (3.0 * r.sd_pos * r.sd_pos);
+            z2[1] += (r.axis().angle(&t.axis) / r.sd_angle).powi(2);
+            n += 1;
+        }
+    }
+    let rms = |x: f64| (x / n as f64).sqrt();
+    let (e, em) = (e2.map(rms), e2_map.map(rms));
+    let z = z2.map(rms);
+    eprintln!(
+        "self-calibration {:.3} mm / {:.3} deg / {:.3} %, z {z:.2?}; the mapping's {:.3} / {:.3} / {:.3}",
+        e[0] * 1e3,
+        e[1].to_degrees(),
+        e[2] * 100.0,
+        em[0] * 1e3,
+        em[1].to_degrees(),
+        em[2] * 100.0
+    );
+    for q in 0..3 {
+        assert!(e[q] < em[q], "{q}: {e:?} against the mapping's {em:?}");
+    }
+    for (what, zq) in [("position", z[0]), ("angle", z[1])] {
+        assert!((0.7..=1.4).contains(&zq), "{what}: error / sd {zq:.2}");
+    }
+}

@@ -8,6 +8,7 @@
 
 #![allow(dead_code)]
 
+use coilcal::calibrate::selfcal::{self, Reference, SelfCalParams, SelfCalibration, SelfStart};
 use coilcal::calibrate::{self, CalibrateParams, ChannelResult, Status};
 use coilcal::currents::{self, CurrentsParams};
 use coilcal::field::biot_savart::{CircularLoop, Polyline, Superposition};
@@ -388,4 +389,80 @@ pub fn measure_with(case: &Case, l: &Lab, model: &Model, frame: Option<Frame>) -
     stripped.sd = None;
     t[1].add(&run(model, frame, &stripped, &exc, l, case.seed), &l.truth);
     t
+}
+
+/// Lab `l`'s responses (its coils and the l = 1, 2 designs of `model`, or with `single` its coils
+/// alone), calibrated with `model`, and self-calibrated from `model` as start and information at
+/// its degree, with the sensors of `cells` reference cells (spread over the array) at their truth:
+/// the calibration, the self-calibration (or why it failed) and the free channels.
+pub fn self_calibration(
+    case: &Case,
+    l: &Lab,
+    model: &Model,
+    cells: usize,
+    single: bool,
+) -> (
+    Vec<ChannelResult>,
+    Result<SelfCalibration, coilcal::Error>,
+    Vec<usize>,
+) {
+    let peak = 10e-9;
+    let exc = design(model, &l.mapping.positions, peak);
+    let mut r = responses(l, &exc, peak, case.noise, case.seed + 77);
+    if single {
+        let keep: Vec<usize> = (0..r.excitations.len())
+            .filter(|&e| model.coils.contains(&r.excitations[e]))
+            .collect();
+        let pick = |rows: &Vec<Vec<Option<f64>>>| -> Vec<Vec<Option<f64>>> {
+            rows.iter()
+                .map(|row| keep.iter().map(|&e| row[e]).collect())
+                .collect()
+        };
+        r = Responses {
+            channels: r.channels.clone(),
+            excitations: keep.iter().map(|&e| r.excitations[e].clone()).collect(),
+            values: pick(&r.values),
+            sd: r.sd.as_ref().map(pick),
+        };
+    }
+    let info = lab::sensor_infos(&l.truth);
+    let a = calibrate::assemble(model, &r, (!single).then_some(&exc), Some(&info)).unwrap();
+    let mapped = calibrate::calibrate(
+        model,
+        &a.excitations,
+        &a.channels,
+        &CalibrateParams::default(),
+    );
+    let per_cell = l
+        .truth
+        .iter()
+        .filter(|t| t.sensor == l.truth[0].sensor)
+        .count();
+    let ref_cells = lab::spread_indices(l.truth.len() / per_cell, cells);
+    let is_ref = |i: usize| ref_cells.contains(&(i / per_cell));
+    let references: Vec<Option<Reference>> = l
+        .truth
+        .iter()
+        .enumerate()
+        .map(|(i, t)| {
+            is_ref(i).then_some(Reference {
+                position: t.position,
+                axis: t.axis,
+                gain: t.gain,
+            })
+        })
+        .collect();
+    let out = selfcal::self_calibrate(
+        &model.coils,
+        &a.excitations,
+        &a.channels,
+        &references,
+        SelfStart::Prior(model),
+        &SelfCalParams {
+            lmax: model.lmax(),
+            ..Default::default()
+        },
+    );
+    let free = (0..l.truth.len()).filter(|&i| !is_ref(i)).collect();
+    (mapped, out, free)
 }
