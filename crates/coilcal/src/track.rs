@@ -483,8 +483,8 @@ pub struct Tracker<'m> {
     params: TrackParams,
     channels: Vec<StartChannel>,
     groups: Vec<Group>,
-    /// Coil coefficients as the rows of an excitation table (coils × K, row-major).
-    table: Vec<f64>,
+    /// Coil coefficients as the rows of an excitation table (coils × K), built once.
+    table: fit::Table,
     /// Per pair of coils at 1 A, the product u_e · u_e' of their shares u_e = Uᵀ i_e of the
     /// models' error ([`fit::ModelErrorFactor`], `fit::share_products`), when the model has an
     /// error estimate.
@@ -623,15 +623,16 @@ fn start_groups(start: &[StartChannel], prior: Prior) -> Result<Vec<Group>> {
     Ok(groups)
 }
 
-/// The coil coefficients as the rows of an excitation table (coils × K, row-major), and with the
+/// The coil coefficients as the rows of an excitation table (coils × K), and with the
 /// model's error estimate the products u_e · u_e' of the coils' shares u_e = Uᵀ i_e of it at 1 A
 /// ([`fit::ModelErrorFactor`]).
-fn coefficient_rows(model: &Model) -> (Vec<f64>, Option<DMatrix<f64>>) {
+fn coefficient_rows(model: &Model) -> (fit::Table, Option<DMatrix<f64>>) {
     let (k, e) = model.coefficients.shape();
-    let table = (0..e)
+    let rows: Vec<f64> = (0..e)
         .flat_map(|e| (0..k).map(move |k| (e, k)))
         .map(|(e, k)| model.coefficients[(k, e)])
         .collect();
+    let table = fit::Table::new(&rows, k);
     let error_products = model.error.as_ref().map(|err| {
         let factor = fit::ModelErrorFactor::new(err);
         let rows: Vec<Vec<f64>> = (0..e)
@@ -701,7 +702,7 @@ impl<'m> Tracker<'m> {
             .iter()
             .map(|&i| self.channels[i].gain_vector)
             .collect();
-        let problem = GroupProblem::new(self.model, &self.table, &obs, g.initial, &gains);
+        let problem = GroupProblem::with_table(self.model, &self.table, &obs, g.initial, &gains);
         let (rank, p) = problem.rank();
         rank == p
     }
@@ -919,10 +920,11 @@ fn per_coil(coils: usize, results: &[GroupUpdate]) -> Vec<(f64, f64)> {
         .iter()
         .filter_map(|r| r.deletions.as_ref())
         .collect();
+    let mut buf = Vec::with_capacity(deletions.len());
     (0..coils)
         .map(|e| {
-            let misfit = median(deletions.iter().map(|d| d[e].chi2 / d[e].mean));
-            let scale = median(deletions.iter().map(|d| d[e].scale));
+            let misfit = median_in(&mut buf, deletions.iter().map(|d| d[e].chi2 / d[e].mean));
+            let scale = median_in(&mut buf, deletions.iter().map(|d| d[e].scale));
             (misfit.unwrap_or(f64::NAN), scale.unwrap_or(f64::NAN))
         })
         .collect()
@@ -940,7 +942,14 @@ fn scaled_amplitudes(amp: &Amplitudes, scales: &[f64]) -> Amplitudes {
 
 /// The median of the finite values, `None` when there are none.
 fn median(values: impl Iterator<Item = f64>) -> Option<f64> {
-    let mut v: Vec<f64> = values.filter(|x| x.is_finite()).collect();
+    median_in(&mut Vec::new(), values)
+}
+
+/// [`median`] sorting in `buf` (emptied first): one buffer for many medians.
+fn median_in(buf: &mut Vec<f64>, values: impl Iterator<Item = f64>) -> Option<f64> {
+    buf.clear();
+    buf.extend(values.filter(|x| x.is_finite()));
+    let v = buf;
     v.sort_by(f64::total_cmp);
     let n = v.len();
     match n {
@@ -1012,7 +1021,7 @@ struct Ctx<'a> {
     model: &'a Model,
     low: &'a LowOrder,
     params: &'a TrackParams,
-    table: &'a [f64],
+    table: &'a fit::Table,
     /// The models' error and the products of the coils' shares of it.
     error: Option<(&'a crate::model::ModelError, &'a DMatrix<f64>)>,
 }
@@ -1041,6 +1050,77 @@ fn observations(y: &[Vec<f64>], sd: &[Vec<f64>]) -> Vec<Observation> {
             })
         })
         .collect()
+}
+
+/// The covariance R of a first-order estimate with gains `gains` from the virtual excitations
+/// `virt` and the responses' sd `sd` (module doc, "first order"): **g**_c = M y_c with
+/// M = H_v⁻¹ A_H, r − r⁻ = Σ_c J_r,c y_c with J_r,c = N⁻¹ Σ_k d_ck a_ck (A_k − H_kᵀ M), and
+/// R = Σ_c J_c diag(σ_c²) J_cᵀ, formed per coil e from the columns j_e of J_r,c and m_e of M:
+/// R_rr = Σ_ce σ_ce² j_e j_eᵀ, R_rg_c = Σ_e σ_ce² j_e m_eᵀ, R_g_c g_c = Σ_e σ_ce² m_e m_eᵀ.
+/// `None` where H_v or N is singular.
+fn first_order_covariance(
+    low: &LowOrder,
+    virt: &Virtual,
+    gains: &[Vec3],
+    sd: &[Vec<f64>],
+) -> Option<DMatrix<f64>> {
+    let ne = virt.weights[0].len();
+    // g_c = M y_c, M = H_v⁻¹ A_H (3 × E, column e is m_e).
+    let hv = Mat3::from_rows(&[
+        low.homogeneous(&virt.betas[0]).transpose(),
+        low.homogeneous(&virt.betas[1]).transpose(),
+        low.homogeneous(&virt.betas[2]).transpose(),
+    ]);
+    let hinv = hv.try_inverse()?;
+    let m: Vec<Vec3> = (0..ne)
+        .map(|e| hinv * Vec3::new(virt.weights[0][e], virt.weights[1][e], virt.weights[2][e]))
+        .collect();
+    // Gradient rows a_ck = G_k g_c, weights d_ck, N = Σ d a aᵀ.
+    let mut nmat = Mat3::zeros();
+    let rows: Vec<Vec<(Vec3, f64, usize)>> = gains
+        .iter()
+        .map(|gc| {
+            (3..8)
+                .filter_map(|k| {
+                    let a = low.gradient(&virt.betas[k]) * gc;
+                    let n2 = a.norm_squared();
+                    (n2 > 0.0).then(|| {
+                        nmat += a * a.transpose() / n2;
+                        (a, 1.0 / n2, k)
+                    })
+                })
+                .collect()
+        })
+        .collect();
+    let ninv = nmat.try_inverse()?;
+    let np = 3 + 3 * gains.len();
+    let mut cov = DMatrix::<f64>::zeros(np, np);
+    let mut jr = vec![Vec3::zeros(); ne];
+    for (c, rows) in rows.iter().enumerate() {
+        // j_e = N⁻¹ Σ_k d_ck a_ck (A_k − H_kᵀ M)_e.
+        jr.fill(Vec3::zeros());
+        for &(a, d, k) in rows {
+            let hk = low.homogeneous(&virt.betas[k]);
+            let u = ninv * a * d;
+            for (e, j) in jr.iter_mut().enumerate() {
+                *j += u * (virt.weights[k][e] - hk.dot(&m[e]));
+            }
+        }
+        let (mut rr, mut rg, mut gg) = (Mat3::zeros(), Mat3::zeros(), Mat3::zeros());
+        for (e, s) in sd[c].iter().enumerate() {
+            let (j, me) = (jr[e] * (s * s), &m[e]);
+            rr += j * jr[e].transpose();
+            rg += j * me.transpose();
+            gg += me * (me.transpose() * (s * s));
+        }
+        let s = 3 + 3 * c;
+        let mut v = cov.fixed_view_mut::<3, 3>(0, 0);
+        v += rr;
+        cov.fixed_view_mut::<3, 3>(0, s).copy_from(&rg);
+        cov.fixed_view_mut::<3, 3>(s, 0).copy_from(&rg.transpose());
+        cov.fixed_view_mut::<3, 3>(s, s).copy_from(&gg);
+    }
+    Some(cov)
 }
 
 impl Ctx<'_> {
@@ -1374,65 +1454,8 @@ impl Ctx<'_> {
         }
         let ys: Vec<&[f64]> = y.iter().map(|v| v.as_slice()).collect();
         let est = first_order::estimate_virtual(low, r0, &self.params.first_order, &virt, &ys)?;
-        let ne = betas.len();
-        // g_c = M y_c, M = H_v⁻¹ A_H.
-        let hv = Mat3::from_rows(&[
-            low.homogeneous(&virt.betas[0]).transpose(),
-            low.homogeneous(&virt.betas[1]).transpose(),
-            low.homogeneous(&virt.betas[2]).transpose(),
-        ]);
-        let hinv = hv.try_inverse()?;
-        let ah = DMatrix::from_fn(3, ne, |k, e| virt.weights[k][e]);
-        let m = DMatrix::from_fn(3, 3, |i, j| hinv[(i, j)]) * ah;
-        // Gradient rows a_ck = G_k g_c, weights d_ck, N = Σ d a aᵀ; per channel the 3 × E map J_c.
-        let nch = y.len();
-        let mut nmat = Mat3::zeros();
-        let mut rows: Vec<Vec<(Vec3, f64, usize)>> = vec![Vec::new(); nch];
-        for (c, gc) in est.gains.iter().enumerate() {
-            for k in 3..8 {
-                let a = low.gradient(&virt.betas[k]) * gc;
-                let n2 = a.norm_squared();
-                if n2 > 0.0 {
-                    nmat += a * a.transpose() / n2;
-                    rows[c].push((a, 1.0 / n2, k));
-                }
-            }
-        }
-        let ninv = nmat.try_inverse()?;
-        let np = 3 + 3 * nch;
-        let mut cov = DMatrix::<f64>::zeros(np, np);
-        for c in 0..nch {
-            // J_r,c (3 × E) = N⁻¹ Σ_k d_ck a_ck (A_k − H_kᵀ M).
-            let mut jr = DMatrix::<f64>::zeros(3, ne);
-            for &(a, d, k) in &rows[c] {
-                let hk = low.homogeneous(&virt.betas[k]);
-                let u = ninv * a * d;
-                for e in 0..ne {
-                    let mut coef = virt.weights[k][e];
-                    for i in 0..3 {
-                        coef -= hk[i] * m[(i, e)];
-                    }
-                    for i in 0..3 {
-                        jr[(i, e)] += u[i] * coef;
-                    }
-                }
-            }
-            // J diag(σ²): scale the columns.
-            let (mut jrs, mut ms) = (jr.clone(), m.clone());
-            for (e, s) in sd[c].iter().enumerate() {
-                jrs.column_mut(e).scale_mut(s * s);
-                ms.column_mut(e).scale_mut(s * s);
-            }
-            let s = 3 + 3 * c;
-            let rr = &jrs * jr.transpose();
-            let rg = &jrs * m.transpose();
-            let gg = &ms * m.transpose();
-            let mut v = cov.view_mut((0, 0), (3, 3));
-            v += &rr;
-            cov.view_mut((0, s), (3, 3)).copy_from(&rg);
-            cov.view_mut((s, 0), (3, 3)).copy_from(&rg.transpose());
-            cov.view_mut((s, s), (3, 3)).copy_from(&gg);
-        }
+        let cov = first_order_covariance(low, &virt, &est.gains, sd)?;
+        let np = cov.nrows();
         let mut z = DVector::zeros(np);
         z.fixed_rows_mut::<3>(0).copy_from(&est.position);
         for (c, gc) in est.gains.iter().enumerate() {
@@ -1441,7 +1464,8 @@ impl Ctx<'_> {
         // The estimate is the window's only where one Gauss–Newton step from it stays within its
         // noise: away from the minimum (a step beyond the expansion's reach) the caller runs LM.
         let obs = observations(y, sd);
-        let problem = GroupProblem::new(self.model, self.table, &obs, est.position, &est.gains);
+        let problem =
+            GroupProblem::with_table(self.model, self.table, &obs, est.position, &est.gains);
         let pr = problem.projection()?;
         let step = problem.position_step(&pr);
         let limit = FIRST_ORDER_MAX_STEP * FIRST_ORDER_MAX_STEP;
@@ -1462,7 +1486,7 @@ impl Ctx<'_> {
     /// A few LM iterations of Eq. 2 from (r0, g0) and the covariance with known noise.
     fn lm(&self, r0: &Vec3, g0: &[Vec3], y: &[Vec<f64>], sd: &[Vec<f64>]) -> Option<Measurement> {
         let observations = observations(y, sd);
-        let problem = GroupProblem::new(self.model, self.table, &observations, *r0, g0);
+        let problem = GroupProblem::with_table(self.model, self.table, &observations, *r0, g0);
         let (problem, converged, _) = fit::minimize(problem, &self.params.lm);
         let pr = problem.projection()?;
         let unc = problem.uncertainty_of(&pr, true, None, y.len())?;

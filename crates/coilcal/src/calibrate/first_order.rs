@@ -27,6 +27,9 @@ use nalgebra::{DMatrix, DVector, SVD};
 use crate::vsh::{self, Basis};
 use crate::{Mat3, Vec3};
 
+/// The number of coefficients of degrees l ≤ 2 (3 homogeneous, 5 gradient).
+const LOW_TERMS: usize = 8;
+
 /// Thresholds of the classification (shares of the field energy in the reference ball).
 #[derive(Clone, Debug)]
 pub struct FirstOrderParams {
@@ -57,7 +60,7 @@ pub struct LowOrder {
     /// Inverse of the 3×3 map from the l = 1 coefficients to the homogeneous field.
     homogeneous_inverse: Mat3,
     /// Pseudo-inverse (5 × 9) of the map from the l = 2 coefficients to the gradient's 9 entries.
-    gradient_pinv: DMatrix<f64>,
+    gradient_pinv: nalgebra::SMatrix<f64, 5, 9>,
 }
 
 impl LowOrder {
@@ -76,9 +79,12 @@ impl LowOrder {
             homogeneous_inverse: h
                 .try_inverse()
                 .expect("the l = 1 fields span three directions"),
-            gradient_pinv: g
-                .pseudo_inverse(1e-12)
-                .expect("the l = 2 Jacobians are independent"),
+            gradient_pinv: nalgebra::SMatrix::from_iterator(
+                g.pseudo_inverse(1e-12)
+                    .expect("the l = 2 Jacobians are independent")
+                    .iter()
+                    .copied(),
+            ),
         }
     }
 
@@ -89,8 +95,9 @@ impl LowOrder {
     /// [`LowOrder::gradient`] read.
     pub fn coefficients_of(&self, field: &Vec3, jacobian: &Mat3) -> [f64; 8] {
         let h = self.homogeneous_inverse * field;
-        let jv = DVector::from_fn(9, |i, _| jacobian[(i % 3, i / 3)]);
-        let g = &self.gradient_pinv * jv;
+        // The Jacobian's entries column by column, as its column-major storage holds them.
+        let jv = nalgebra::SVector::<f64, 9>::from_column_slice(jacobian.as_slice());
+        let g = self.gradient_pinv * jv;
         [h[0], h[1], h[2], g[0], g[1], g[2], g[3], g[4]]
     }
 
@@ -212,14 +219,19 @@ impl Virtual {
         let weight: Vec<f64> = (0..n)
             .map(|k| low.radius.powi(vsh::degree_order(k).0 as i32 - 1))
             .collect();
+        if n == LOW_TERMS && betas.len() >= n {
+            if let Some(v) = Self::low_order(betas, &weight) {
+                return v;
+            }
+        }
         let a = DMatrix::from_fn(n, betas.len(), |k, e| {
             betas[e].get(k).copied().unwrap_or(0.0) * weight[k]
         });
-        // With as many excitations as coefficients or more and a well-conditioned A (the tracking
-        // case: 8 coefficients, all coils), the minimum-norm solution Aᵀ(AAᵀ)⁻¹t from the eigen-
-        // decomposition of the small Gram matrix AAᵀ; otherwise (or when cond A > 10⁶, nearer the
-        // cut) the SVD of A with singular values below 10⁻⁸ of the largest dropped. Both give the same
-        // solution where both apply.
+        // With as many excitations as coefficients or more and a well-conditioned A (with 8
+        // coefficients alone, tracking's, `low_order` has solved it already), the minimum-norm
+        // solution Aᵀ(AAᵀ)⁻¹t from the eigen-decomposition of the small Gram matrix AAᵀ; otherwise
+        // (or when cond A > 10⁶, nearer the cut) the SVD of A with singular values below 10⁻⁸ of
+        // the largest dropped. Both give the same solution where both apply.
         let gram = (n <= betas.len())
             .then(|| (&a * a.transpose()).symmetric_eigen())
             .filter(|eig| {
@@ -252,6 +264,62 @@ impl Virtual {
             out.betas.push(beta);
         }
         out
+    }
+
+    /// [`Virtual::new`] for excitations of the l ≤ 2 coefficients alone (tracking's coil fields
+    /// re-expanded about a point, [`LowOrder::coefficients_of`]), at least 8 of them, on the stack:
+    /// the minimum-norm weights w_k = Aᵀ(AAᵀ)⁻¹ t_k (t_k = R^(l−1) **e**_k), W = diag(t) G⁻¹ A with
+    /// G = AAᵀ = L Lᵀ by its Cholesky factor. This is the solution of the eigen-decomposition
+    /// Q Λ⁻¹ Qᵀ = G⁻¹ that the general path forms (the same linear system, by another
+    /// factorization: the two differ by rounding). Its guard is stricter than the general path's
+    /// λ_min > 10⁻¹² λ_max: tr G · ‖G⁻¹‖_F < 10¹², which bounds it (λ_max ≤ tr G and
+    /// 1/λ_min = ‖G⁻¹‖₂ ≤ ‖G⁻¹‖_F ≤ √8 ‖G⁻¹‖₂), so that where it fails (a G not positive definite,
+    /// or cond G above 10¹²/(8√8)) the SVD path is taken as before. `None` there.
+    fn low_order(betas: &[&[f64]], weight: &[f64]) -> Option<Self> {
+        type M8 = nalgebra::SMatrix<f64, LOW_TERMS, LOW_TERMS>;
+        let a = |k: usize, e: usize| betas[e].get(k).copied().unwrap_or(0.0) * weight[k];
+        let mut gram = M8::zeros();
+        for e in 0..betas.len() {
+            for k in 0..LOW_TERMS {
+                for l in 0..=k {
+                    gram[(k, l)] += a(k, e) * a(l, e);
+                }
+            }
+        }
+        for k in 0..LOW_TERMS {
+            for l in 0..k {
+                gram[(l, k)] = gram[(k, l)];
+            }
+        }
+        let inv = nalgebra::Cholesky::new(gram)?.inverse();
+        let (trace, norm) = (gram.trace(), inv.norm());
+        if !(trace > 0.0 && trace * norm < 1e12) {
+            return None;
+        }
+        let mut out = Virtual {
+            weights: Vec::with_capacity(LOW_TERMS),
+            betas: Vec::with_capacity(LOW_TERMS),
+        };
+        for k in 0..LOW_TERMS {
+            let w: Vec<f64> = (0..betas.len())
+                .map(|e| {
+                    let mut v = 0.0;
+                    for l in 0..LOW_TERMS {
+                        v += a(l, e) * inv[(l, k)];
+                    }
+                    v * weight[k]
+                })
+                .collect();
+            let mut beta = vec![0.0; LOW_TERMS];
+            for (e, b) in betas.iter().enumerate() {
+                for (acc, v) in beta.iter_mut().zip(b.iter()) {
+                    *acc += w[e] * v;
+                }
+            }
+            out.weights.push(w);
+            out.betas.push(beta);
+        }
+        Some(out)
     }
 
     /// The (coefficients, response) pairs of the virtual excitations for the responses `y` to the

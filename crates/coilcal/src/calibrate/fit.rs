@@ -63,6 +63,8 @@
 //! Per channel, Σρ² over its prediction is its misfit ([`Uncertainty::misfit`]), and
 //! [`standard_deviations`] turns Σ into the `sd_pos`, `sd_angle`, `sd_gain` of calibration.tsv.
 
+use std::borrow::Cow;
+
 use levenberg_marquardt::LeastSquaresProblem;
 use nalgebra::storage::Owned;
 use nalgebra::{DMatrix, DVector, Dyn};
@@ -150,15 +152,13 @@ pub(crate) struct GroupProblem<'a> {
     model: &'a dyn CoilField,
     origin: Vec3,
     radius: f64,
-    /// Excitation table: per row the excitation's terms, `excitations × model.terms()`.
-    table: DMatrix<f64>,
+    /// Excitation table: per row the excitation's terms, `excitations × model.terms()`, and its
+    /// single-term rows (owned, or borrowed where one table serves many problems: tracking's).
+    table: Cow<'a, Table>,
     /// Per term: its field (3) and the upper triangle of its Jacobian (6) at r.
     block: DMatrix<f64>,
     /// `table · block`: per excitation, B_e and the upper triangle of J_e.
     product: DMatrix<f64>,
-    /// Per row of the table, its one non-zero term (k, t_ek), where every row has one (single coils
-    /// of a geometric model) and the product takes the matrix-multiply path (`single_terms`).
-    single: Option<Vec<(usize, f64)>>,
     observations: &'a [Observation],
     gain_scale: Vec<f64>,
     p: DVector<f64>,
@@ -168,6 +168,26 @@ pub(crate) struct GroupProblem<'a> {
     j: Vec<Mat3>,
     /// The designed excitations' tilt, if fitted (module doc).
     tilt: Option<&'a TiltSpec>,
+}
+
+/// A group's excitation table as [`GroupProblem`] multiplies it: per row the excitation's terms
+/// (`excitations × model.terms()`), and per row its one non-zero term (k, t_ek) where every row has
+/// one (single coils of a geometric model) and the product takes the matrix-multiply path
+/// (`single_terms`).
+#[derive(Clone, Debug)]
+pub(crate) struct Table {
+    matrix: DMatrix<f64>,
+    single: Option<Vec<(usize, f64)>>,
+}
+
+impl Table {
+    /// The table of `rows` (the terms of each row's excitation, row after row) for a model of
+    /// `terms` terms.
+    pub fn new(rows: &[f64], terms: usize) -> Self {
+        let matrix = DMatrix::from_row_slice(rows.len() / terms, terms, rows);
+        let single = single_terms(&matrix);
+        Table { matrix, single }
+    }
 }
 
 impl<'a> GroupProblem<'a> {
@@ -180,7 +200,27 @@ impl<'a> GroupProblem<'a> {
         position: Vec3,
         gains: &[Vec3],
     ) -> Self {
+        let table = Cow::Owned(Table::new(table, model.terms()));
         Self::build(model, table, observations, position, gains, None)
+    }
+
+    /// As `GroupProblem::new` with the table built once ([`Table::new`]), for one that serves many
+    /// problems.
+    pub fn with_table(
+        model: &'a dyn CoilField,
+        table: &'a Table,
+        observations: &'a [Observation],
+        position: Vec3,
+        gains: &[Vec3],
+    ) -> Self {
+        Self::build(
+            model,
+            Cow::Borrowed(table),
+            observations,
+            position,
+            gains,
+            None,
+        )
     }
 
     /// As `GroupProblem::new`, with the rows `tilt.rows` read along **g**_c + **t**_c (module doc),
@@ -195,6 +235,7 @@ impl<'a> GroupProblem<'a> {
         tilt: &'a TiltSpec,
         tilts: &[Vec3],
     ) -> Self {
+        let table = Cow::Owned(Table::new(table, model.terms()));
         let mut problem = Self::build(model, table, observations, position, gains, Some(tilt));
         let mut p = problem.p.clone();
         let off = 3 + 3 * gains.len();
@@ -210,7 +251,7 @@ impl<'a> GroupProblem<'a> {
 
     fn build(
         model: &'a dyn CoilField,
-        table: &'a [f64],
+        table: Cow<'a, Table>,
         observations: &'a [Observation],
         position: Vec3,
         gains: &[Vec3],
@@ -218,8 +259,7 @@ impl<'a> GroupProblem<'a> {
     ) -> Self {
         let (origin, radius) = (model.centre(), model.scale());
         let k = model.terms();
-        let n_exc = table.len() / k;
-        let table = DMatrix::from_row_slice(n_exc, k, table);
+        let n_exc = table.matrix.nrows();
         let gain_scale: Vec<f64> = gains
             .iter()
             .map(|g| g.norm().max(f64::MIN_POSITIVE))
@@ -232,12 +272,10 @@ impl<'a> GroupProblem<'a> {
             p.fixed_rows_mut::<3>(3 + 3 * c)
                 .copy_from(&(g / gain_scale[c]));
         }
-        let single = single_terms(&table);
         let mut problem = GroupProblem {
             model,
             origin,
             radius,
-            single,
             table,
             block: DMatrix::zeros(k, 9),
             product: DMatrix::zeros(n_exc, 9),
@@ -889,7 +927,7 @@ impl LeastSquaresProblem<f64, Dyn, Dyn> for GroupProblem<'_> {
         let r = self.position();
         self.model
             .term_fields_and_jacobians(&r, &mut self.w, &mut self.j);
-        if let Some(single) = &self.single {
+        if let Some(single) = &self.table.single {
             let finite = self.w.iter().all(|w| w.iter().all(|v| v.is_finite()))
                 && self.j.iter().all(|j| j.iter().all(|v| v.is_finite()));
             if finite {
@@ -917,7 +955,7 @@ impl LeastSquaresProblem<f64, Dyn, Dyn> for GroupProblem<'_> {
             }
         }
         // One matrix product for every excitation at once: B_e = Σ_k t_ek f_k, J_e = Σ_k t_ek J_k.
-        self.product.gemm(1.0, &self.table, &self.block, 0.0);
+        self.product.gemm(1.0, &self.table.matrix, &self.block, 0.0);
         for e in 0..self.fields.len() {
             let row = self.product.row(e);
             self.fields[e] = Vec3::new(row[0], row[1], row[2]);
