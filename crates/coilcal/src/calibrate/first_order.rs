@@ -144,34 +144,80 @@ const RANK_TOL: f64 = 2e-2;
 
 /// Least squares for 3 unknowns with every row scaled to unit norm first: excitations recorded at very
 /// different scales (single coils per ampere, designed fields at nanotesla) then weigh alike, and the
-/// rank test sees directions rather than amplitudes. `None` if the rows do not span three directions.
-fn solve_ls(a: &DMatrix<f64>, b: &DVector<f64>) -> Option<(Vec3, f64)> {
-    if a.nrows() < 3 {
-        return None;
-    }
-    let (mut a, mut b) = (a.clone(), b.clone());
-    for i in 0..a.nrows() {
-        let norm = a.row(i).norm();
-        if norm > 0.0 {
-            a.row_mut(i).scale_mut(1.0 / norm);
-            b[i] /= norm;
+/// rank test sees directions rather than amplitudes.
+///
+/// The rows are folded in one at a time by Givens rotations into the 3 × 3 triangular factor R of
+/// A = QR and Qᵀb, on the stack: A's singular values are R's, and the least-squares solution is
+/// R⁻¹ (Qᵀb)₀..₃, the one the SVD of A gives up to rounding.
+#[derive(Clone, Copy, Debug)]
+struct Ls3 {
+    r: Mat3,
+    qtb: Vec3,
+    rows: usize,
+}
+
+impl Ls3 {
+    fn new() -> Self {
+        Ls3 {
+            r: Mat3::zeros(),
+            qtb: Vec3::zeros(),
+            rows: 0,
         }
     }
-    let svd = SVD::new(a, true, true);
-    let sv = &svd.singular_values;
-    let ratio = sv.min() / sv.max();
-    if ratio.is_nan() || ratio <= RANK_TOL {
-        return None;
+
+    /// Adds the row `a` with right-hand side `b` (both scaled by 1/‖a‖ where a ≠ 0).
+    fn add(&mut self, a: &Vec3, b: f64) {
+        self.rows += 1;
+        let norm = a.norm();
+        let (mut v, mut b) = if norm > 0.0 {
+            (a / norm, b / norm)
+        } else {
+            (*a, b)
+        };
+        for i in 0..3 {
+            if v[i] == 0.0 {
+                continue;
+            }
+            // Rows of unit norm: no overflow to guard against.
+            let h = (self.r[(i, i)] * self.r[(i, i)] + v[i] * v[i]).sqrt();
+            let (c, s) = (self.r[(i, i)] / h, v[i] / h);
+            self.r[(i, i)] = h;
+            for j in i + 1..3 {
+                let (rij, vj) = (self.r[(i, j)], v[j]);
+                self.r[(i, j)] = c * rij + s * vj;
+                v[j] = c * vj - s * rij;
+            }
+            let q = self.qtb[i];
+            self.qtb[i] = c * q + s * b;
+            b = c * b - s * q;
+            v[i] = 0.0;
+        }
     }
-    let x = svd.solve(&b, 0.0).ok()?;
-    Some((Vec3::new(x[0], x[1], x[2]), ratio))
+
+    /// The solution and the ratio of A's smallest to largest singular value; `None` if the rows do
+    /// not span three directions (fewer than 3 of them, a ratio at or below [`RANK_TOL`], or
+    /// entries not finite).
+    fn solve(&self) -> Option<(Vec3, f64)> {
+        if self.rows < 3 || !self.r.iter().all(|v| v.is_finite()) {
+            return None;
+        }
+        let sv = self.r.singular_values();
+        let ratio = sv.min() / sv.max();
+        if ratio.is_nan() || ratio <= RANK_TOL {
+            return None;
+        }
+        let x = self.r.solve_upper_triangular(&self.qtb)?;
+        Some((x, ratio))
+    }
 }
 
 /// Eq. 5 for one channel from its homogeneous readings.
 fn gain_from(homogeneous: &[(Vec3, f64)]) -> Option<Vec3> {
-    let a = DMatrix::from_fn(homogeneous.len(), 3, |i, j| homogeneous[i].0[j]);
-    let b = DVector::from_iterator(homogeneous.len(), homogeneous.iter().map(|h| h.1));
-    solve_ls(&a, &b).map(|x| x.0)
+    let mut ls = Ls3::new();
+    for (h, y) in homogeneous {
+        ls.add(h, *y);
+    }
+    ls.solve().map(|x| x.0)
 }
 
 /// Split readings into homogeneous (H_e, y) and gradient (H_e, G_e, y) sets.
@@ -389,19 +435,17 @@ fn solve(
     params: &FirstOrderParams,
     sets: &[Vec<(&[f64], f64)>],
 ) -> Option<(Vec3, Vec<Vec3>)> {
-    let mut gains = Vec::new();
-    let mut rows: Vec<(Vec3, f64)> = Vec::new();
+    let mut gains = Vec::with_capacity(sets.len());
+    let mut rows = Ls3::new();
     for channel in sets {
         let (h, g) = classify(low, params, channel);
         let gain = gain_from(&h)?;
         for (he, ge, y) in g {
-            rows.push((ge * gain, y - he.dot(&gain)));
+            rows.add(&(ge * gain), y - he.dot(&gain));
         }
         gains.push(gain);
     }
-    let a = DMatrix::from_fn(rows.len(), 3, |i, j| rows[i].0[j]);
-    let b = DVector::from_iterator(rows.len(), rows.iter().map(|r| r.1));
-    let (rel, _) = solve_ls(&a, &b)?;
+    let (rel, _) = rows.solve()?;
     Some((origin + rel, gains))
 }
 
@@ -523,4 +567,72 @@ fn missing_components(block: &DMatrix<f64>, l: usize) -> Vec<String> {
 /// The matrix whose rows are (G_e g)ᵀ, for tests.
 pub fn gradient_rows(low: &LowOrder, betas: &[&[f64]], g: &Vec3) -> Vec<Vec3> {
     betas.iter().map(|b| low.gradient(b) * g).collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The Givens fold gives what the SVD of the row-scaled matrix gives (the solution and the
+    /// singular-value ratio), rows of very different scales and a zero row among them; and it
+    /// refuses rows that span fewer than three directions, too few rows and rows not finite.
+    #[test]
+    fn givens_least_squares_is_the_svd_one() {
+        let mut state = 7u64;
+        let mut next = move || {
+            state = state
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            (state >> 11) as f64 / (1u64 << 53) as f64 - 0.5
+        };
+        for n in [3usize, 4, 8, 13, 40] {
+            let rows: Vec<(Vec3, f64)> = (0..n)
+                .map(|i| {
+                    let scale = 10f64.powi(i as i32 % 7 - 3);
+                    let a = Vec3::new(next(), next(), next()) * if i == 1 { 0.0 } else { scale };
+                    (a, next() * scale)
+                })
+                .collect();
+            let mut ls = Ls3::new();
+            for (a, b) in &rows {
+                ls.add(a, *b);
+            }
+            let mut a = DMatrix::from_fn(n, 3, |i, j| rows[i].0[j]);
+            let mut b = DVector::from_iterator(n, rows.iter().map(|r| r.1));
+            for i in 0..n {
+                let norm = a.row(i).norm();
+                if norm > 0.0 {
+                    a.row_mut(i).scale_mut(1.0 / norm);
+                    b[i] /= norm;
+                }
+            }
+            let svd = SVD::new(a, true, true);
+            let x = svd.solve(&b, 0.0).unwrap();
+            let sv = &svd.singular_values;
+            let ratio = sv.min() / sv.max();
+            match ls.solve() {
+                Some((y, r)) => {
+                    assert!((r - ratio).abs() < 1e-12, "n {n}: ratio {r} vs {ratio}");
+                    for k in 0..3 {
+                        assert!((y[k] - x[k]).abs() < 1e-10 * (1.0 + x.norm()), "n {n}");
+                    }
+                }
+                None => assert!(ratio <= RANK_TOL, "n {n}: refused a ratio {ratio}"),
+            }
+        }
+        let mut flat = Ls3::new();
+        for i in 0..5 {
+            flat.add(&Vec3::new(1.0, i as f64, 0.0), 1.0);
+        }
+        assert!(flat.solve().is_none());
+        let mut two = Ls3::new();
+        two.add(&Vec3::x(), 1.0);
+        two.add(&Vec3::y(), 1.0);
+        assert!(two.solve().is_none());
+        let mut nan = Ls3::new();
+        for a in [Vec3::x(), Vec3::y(), Vec3::new(0.0, f64::NAN, 1.0)] {
+            nan.add(&a, 1.0);
+        }
+        assert!(nan.solve().is_none());
+    }
 }
