@@ -2,15 +2,20 @@
 //! (`coilcal::track::Tracker::update`), 48 and 500 channels (two channels per sensor) and one channel
 //! alone (a single-axis sensor: position and gain from its 17 responses), first-order and LM, on one
 //! core. The goal is well under the window step: ≤ 1 ms for 48 channels and ≤ 20 µs for one, so that
-//! tracking at 10 Hz and more runs in real time. Measured on a loaded 2-core machine (two runs):
-//! 1 channel 40–57 µs first-order, 28–30 µs LM; 48 channels 1.33–1.54 ms and 0.97–1.05 ms. The
+//! tracking at 10 Hz and more runs in real time. Measured on a 2-core machine loaded by other
+//! builds, criterion medians of two runs: 1 channel 20–22 µs first-order, 17–21 µs LM; 48 channels
+//! 1.00–1.09 ms and 0.71–0.92 ms. The load moved the medians by a third from run to run; the
+//! fastest samples of three runs interleaved with the previous build's (the least disturbed) were
+//! 19 µs and 17 µs, 0.70 ms and 0.64 ms, against 28 µs and 18.5 µs, 0.90 ms and 0.63 ms before the
+//! first-order step's small matrices moved to the stack and the excitation table was built once
+//! per tracker (whose medians, one run under the same load, were 44 µs, 27 µs, 1.51 ms, 0.87 ms). The
 //! residual test and the coil deletions share the estimate's projection (J, (JᵀJ)⁻¹, A); their n × n
 //! part is P Ω_m = Ω_m − J (A Ω_m) and P Ω_m J, 3 n²p = 31 k multiply-adds for a two-channel sensor
 //! (n = 34, p = 9). With the coil fields and Jacobians (9 k), the spatial factor of the models'
 //! error (4 k) and the Jacobian's products (6 k), a sensor's update is about 60 k multiply-adds, a
 //! 48-channel update 1.5 M (0.3–0.5 ms at the 3–5 G/s a core reaches on such small matrices) and a
-//! single channel's 25 k (5–8 µs): the rest is the small matrices' overheads (allocations, eigen-
-//! and singular-value decompositions of 3 × 3 to 8 × 8 matrices in the first-order step). Each
+//! single channel's 25 k (5–8 µs): the rest is the small matrices' overheads (allocations; in the
+//! first-order step the Cholesky factor of an 8 × 8 Gram matrix and 3 × 3 decompositions). Each
 //! iteration runs on the one-thread pool already: handing an update over to it costs a thread
 //! wake-up (about 23 µs here) that a caller on one thread does not pay.
 //!
