@@ -27,6 +27,9 @@ use nalgebra::{DMatrix, DVector, SVD};
 use crate::vsh::{self, Basis};
 use crate::{Mat3, Vec3};
 
+/// The number of coefficients of degrees l ≤ 2 (3 homogeneous, 5 gradient).
+const LOW_TERMS: usize = 8;
+
 /// Thresholds of the classification (shares of the field energy in the reference ball).
 #[derive(Clone, Debug)]
 pub struct FirstOrderParams {
@@ -57,7 +60,7 @@ pub struct LowOrder {
     /// Inverse of the 3×3 map from the l = 1 coefficients to the homogeneous field.
     homogeneous_inverse: Mat3,
     /// Pseudo-inverse (5 × 9) of the map from the l = 2 coefficients to the gradient's 9 entries.
-    gradient_pinv: DMatrix<f64>,
+    gradient_pinv: nalgebra::SMatrix<f64, 5, 9>,
 }
 
 impl LowOrder {
@@ -76,9 +79,12 @@ impl LowOrder {
             homogeneous_inverse: h
                 .try_inverse()
                 .expect("the l = 1 fields span three directions"),
-            gradient_pinv: g
-                .pseudo_inverse(1e-12)
-                .expect("the l = 2 Jacobians are independent"),
+            gradient_pinv: nalgebra::SMatrix::from_iterator(
+                g.pseudo_inverse(1e-12)
+                    .expect("the l = 2 Jacobians are independent")
+                    .iter()
+                    .copied(),
+            ),
         }
     }
 
@@ -89,8 +95,9 @@ impl LowOrder {
     /// [`LowOrder::gradient`] read.
     pub fn coefficients_of(&self, field: &Vec3, jacobian: &Mat3) -> [f64; 8] {
         let h = self.homogeneous_inverse * field;
-        let jv = DVector::from_fn(9, |i, _| jacobian[(i % 3, i / 3)]);
-        let g = &self.gradient_pinv * jv;
+        // The Jacobian's entries column by column, as its column-major storage holds them.
+        let jv = nalgebra::SVector::<f64, 9>::from_column_slice(jacobian.as_slice());
+        let g = self.gradient_pinv * jv;
         [h[0], h[1], h[2], g[0], g[1], g[2], g[3], g[4]]
     }
 
@@ -137,34 +144,80 @@ const RANK_TOL: f64 = 2e-2;
 
 /// Least squares for 3 unknowns with every row scaled to unit norm first: excitations recorded at very
 /// different scales (single coils per ampere, designed fields at nanotesla) then weigh alike, and the
-/// rank test sees directions rather than amplitudes. `None` if the rows do not span three directions.
-fn solve_ls(a: &DMatrix<f64>, b: &DVector<f64>) -> Option<(Vec3, f64)> {
-    if a.nrows() < 3 {
-        return None;
-    }
-    let (mut a, mut b) = (a.clone(), b.clone());
-    for i in 0..a.nrows() {
-        let norm = a.row(i).norm();
-        if norm > 0.0 {
-            a.row_mut(i).scale_mut(1.0 / norm);
-            b[i] /= norm;
+/// rank test sees directions rather than amplitudes.
+///
+/// The rows are folded in one at a time by Givens rotations into the 3 × 3 triangular factor R of
+/// A = QR and Qᵀb, on the stack: A's singular values are R's, and the least-squares solution is
+/// R⁻¹ (Qᵀb)₀..₃, the one the SVD of A gives up to rounding.
+#[derive(Clone, Copy, Debug)]
+struct Ls3 {
+    r: Mat3,
+    qtb: Vec3,
+    rows: usize,
+}
+
+impl Ls3 {
+    fn new() -> Self {
+        Ls3 {
+            r: Mat3::zeros(),
+            qtb: Vec3::zeros(),
+            rows: 0,
         }
     }
-    let svd = SVD::new(a, true, true);
-    let sv = &svd.singular_values;
-    let ratio = sv.min() / sv.max();
-    if ratio.is_nan() || ratio <= RANK_TOL {
-        return None;
+
+    /// Adds the row `a` with right-hand side `b` (both scaled by 1/‖a‖ where a ≠ 0).
+    fn add(&mut self, a: &Vec3, b: f64) {
+        self.rows += 1;
+        let norm = a.norm();
+        let (mut v, mut b) = if norm > 0.0 {
+            (a / norm, b / norm)
+        } else {
+            (*a, b)
+        };
+        for i in 0..3 {
+            if v[i] == 0.0 {
+                continue;
+            }
+            // Rows of unit norm: no overflow to guard against.
+            let h = (self.r[(i, i)] * self.r[(i, i)] + v[i] * v[i]).sqrt();
+            let (c, s) = (self.r[(i, i)] / h, v[i] / h);
+            self.r[(i, i)] = h;
+            for j in i + 1..3 {
+                let (rij, vj) = (self.r[(i, j)], v[j]);
+                self.r[(i, j)] = c * rij + s * vj;
+                v[j] = c * vj - s * rij;
+            }
+            let q = self.qtb[i];
+            self.qtb[i] = c * q + s * b;
+            b = c * b - s * q;
+            v[i] = 0.0;
+        }
     }
-    let x = svd.solve(&b, 0.0).ok()?;
-    Some((Vec3::new(x[0], x[1], x[2]), ratio))
+
+    /// The solution and the ratio of A's smallest to largest singular value; `None` if the rows do
+    /// not span three directions (fewer than 3 of them, a ratio at or below [`RANK_TOL`], or
+    /// entries not finite).
+    fn solve(&self) -> Option<(Vec3, f64)> {
+        if self.rows < 3 || !self.r.iter().all(|v| v.is_finite()) {
+            return None;
+        }
+        let sv = self.r.singular_values();
+        let ratio = sv.min() / sv.max();
+        if ratio.is_nan() || ratio <= RANK_TOL {
+            return None;
+        }
+        let x = self.r.solve_upper_triangular(&self.qtb)?;
+        Some((x, ratio))
+    }
 }
 
 /// Eq. 5 for one channel from its homogeneous readings.
 fn gain_from(homogeneous: &[(Vec3, f64)]) -> Option<Vec3> {
-    let a = DMatrix::from_fn(homogeneous.len(), 3, |i, j| homogeneous[i].0[j]);
-    let b = DVector::from_iterator(homogeneous.len(), homogeneous.iter().map(|h| h.1));
-    solve_ls(&a, &b).map(|x| x.0)
+    let mut ls = Ls3::new();
+    for (h, y) in homogeneous {
+        ls.add(h, *y);
+    }
+    ls.solve().map(|x| x.0)
 }
 
 /// Split readings into homogeneous (H_e, y) and gradient (H_e, G_e, y) sets.
@@ -212,14 +265,19 @@ impl Virtual {
         let weight: Vec<f64> = (0..n)
             .map(|k| low.radius.powi(vsh::degree_order(k).0 as i32 - 1))
             .collect();
+        if n == LOW_TERMS && betas.len() >= n {
+            if let Some(v) = Self::low_order(betas, &weight) {
+                return v;
+            }
+        }
         let a = DMatrix::from_fn(n, betas.len(), |k, e| {
             betas[e].get(k).copied().unwrap_or(0.0) * weight[k]
         });
-        // With as many excitations as coefficients or more and a well-conditioned A (the tracking
-        // case: 8 coefficients, all coils), the minimum-norm solution Aᵀ(AAᵀ)⁻¹t from the eigen-
-        // decomposition of the small Gram matrix AAᵀ; otherwise (or when cond A > 10⁶, nearer the
-        // cut) the SVD of A with singular values below 10⁻⁸ of the largest dropped. Both give the same
-        // solution where both apply.
+        // With as many excitations as coefficients or more and a well-conditioned A (with 8
+        // coefficients alone, tracking's, `low_order` has solved it already), the minimum-norm
+        // solution Aᵀ(AAᵀ)⁻¹t from the eigen-decomposition of the small Gram matrix AAᵀ; otherwise
+        // (or when cond A > 10⁶, nearer the cut) the SVD of A with singular values below 10⁻⁸ of
+        // the largest dropped. Both give the same solution where both apply.
         let gram = (n <= betas.len())
             .then(|| (&a * a.transpose()).symmetric_eigen())
             .filter(|eig| {
@@ -252,6 +310,62 @@ impl Virtual {
             out.betas.push(beta);
         }
         out
+    }
+
+    /// [`Virtual::new`] for excitations of the l ≤ 2 coefficients alone (tracking's coil fields
+    /// re-expanded about a point, [`LowOrder::coefficients_of`]), at least 8 of them, on the stack:
+    /// the minimum-norm weights w_k = Aᵀ(AAᵀ)⁻¹ t_k (t_k = R^(l−1) **e**_k), W = diag(t) G⁻¹ A with
+    /// G = AAᵀ = L Lᵀ by its Cholesky factor. This is the solution of the eigen-decomposition
+    /// Q Λ⁻¹ Qᵀ = G⁻¹ that the general path forms (the same linear system, by another
+    /// factorization: the two differ by rounding). Its guard is stricter than the general path's
+    /// λ_min > 10⁻¹² λ_max: tr G · ‖G⁻¹‖_F < 10¹², which bounds it (λ_max ≤ tr G and
+    /// 1/λ_min = ‖G⁻¹‖₂ ≤ ‖G⁻¹‖_F ≤ √8 ‖G⁻¹‖₂), so that where it fails (a G not positive definite,
+    /// or cond G above 10¹²/(8√8)) the SVD path is taken as before. `None` there.
+    fn low_order(betas: &[&[f64]], weight: &[f64]) -> Option<Self> {
+        type M8 = nalgebra::SMatrix<f64, LOW_TERMS, LOW_TERMS>;
+        let a = |k: usize, e: usize| betas[e].get(k).copied().unwrap_or(0.0) * weight[k];
+        let mut gram = M8::zeros();
+        for e in 0..betas.len() {
+            for k in 0..LOW_TERMS {
+                for l in 0..=k {
+                    gram[(k, l)] += a(k, e) * a(l, e);
+                }
+            }
+        }
+        for k in 0..LOW_TERMS {
+            for l in 0..k {
+                gram[(l, k)] = gram[(k, l)];
+            }
+        }
+        let inv = nalgebra::Cholesky::new(gram)?.inverse();
+        let (trace, norm) = (gram.trace(), inv.norm());
+        if !(trace > 0.0 && trace * norm < 1e12) {
+            return None;
+        }
+        let mut out = Virtual {
+            weights: Vec::with_capacity(LOW_TERMS),
+            betas: Vec::with_capacity(LOW_TERMS),
+        };
+        for k in 0..LOW_TERMS {
+            let w: Vec<f64> = (0..betas.len())
+                .map(|e| {
+                    let mut v = 0.0;
+                    for l in 0..LOW_TERMS {
+                        v += a(l, e) * inv[(l, k)];
+                    }
+                    v * weight[k]
+                })
+                .collect();
+            let mut beta = vec![0.0; LOW_TERMS];
+            for (e, b) in betas.iter().enumerate() {
+                for (acc, v) in beta.iter_mut().zip(b.iter()) {
+                    *acc += w[e] * v;
+                }
+            }
+            out.weights.push(w);
+            out.betas.push(beta);
+        }
+        Some(out)
     }
 
     /// The (coefficients, response) pairs of the virtual excitations for the responses `y` to the
@@ -321,19 +435,17 @@ fn solve(
     params: &FirstOrderParams,
     sets: &[Vec<(&[f64], f64)>],
 ) -> Option<(Vec3, Vec<Vec3>)> {
-    let mut gains = Vec::new();
-    let mut rows: Vec<(Vec3, f64)> = Vec::new();
+    let mut gains = Vec::with_capacity(sets.len());
+    let mut rows = Ls3::new();
     for channel in sets {
         let (h, g) = classify(low, params, channel);
         let gain = gain_from(&h)?;
         for (he, ge, y) in g {
-            rows.push((ge * gain, y - he.dot(&gain)));
+            rows.add(&(ge * gain), y - he.dot(&gain));
         }
         gains.push(gain);
     }
-    let a = DMatrix::from_fn(rows.len(), 3, |i, j| rows[i].0[j]);
-    let b = DVector::from_iterator(rows.len(), rows.iter().map(|r| r.1));
-    let (rel, _) = solve_ls(&a, &b)?;
+    let (rel, _) = rows.solve()?;
     Some((origin + rel, gains))
 }
 
@@ -455,4 +567,72 @@ fn missing_components(block: &DMatrix<f64>, l: usize) -> Vec<String> {
 /// The matrix whose rows are (G_e g)ᵀ, for tests.
 pub fn gradient_rows(low: &LowOrder, betas: &[&[f64]], g: &Vec3) -> Vec<Vec3> {
     betas.iter().map(|b| low.gradient(b) * g).collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The Givens fold gives what the SVD of the row-scaled matrix gives (the solution and the
+    /// singular-value ratio), rows of very different scales and a zero row among them; and it
+    /// refuses rows that span fewer than three directions, too few rows and rows not finite.
+    #[test]
+    fn givens_least_squares_is_the_svd_one() {
+        let mut state = 7u64;
+        let mut next = move || {
+            state = state
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            (state >> 11) as f64 / (1u64 << 53) as f64 - 0.5
+        };
+        for n in [3usize, 4, 8, 13, 40] {
+            let rows: Vec<(Vec3, f64)> = (0..n)
+                .map(|i| {
+                    let scale = 10f64.powi(i as i32 % 7 - 3);
+                    let a = Vec3::new(next(), next(), next()) * if i == 1 { 0.0 } else { scale };
+                    (a, next() * scale)
+                })
+                .collect();
+            let mut ls = Ls3::new();
+            for (a, b) in &rows {
+                ls.add(a, *b);
+            }
+            let mut a = DMatrix::from_fn(n, 3, |i, j| rows[i].0[j]);
+            let mut b = DVector::from_iterator(n, rows.iter().map(|r| r.1));
+            for i in 0..n {
+                let norm = a.row(i).norm();
+                if norm > 0.0 {
+                    a.row_mut(i).scale_mut(1.0 / norm);
+                    b[i] /= norm;
+                }
+            }
+            let svd = SVD::new(a, true, true);
+            let x = svd.solve(&b, 0.0).unwrap();
+            let sv = &svd.singular_values;
+            let ratio = sv.min() / sv.max();
+            match ls.solve() {
+                Some((y, r)) => {
+                    assert!((r - ratio).abs() < 1e-12, "n {n}: ratio {r} vs {ratio}");
+                    for k in 0..3 {
+                        assert!((y[k] - x[k]).abs() < 1e-10 * (1.0 + x.norm()), "n {n}");
+                    }
+                }
+                None => assert!(ratio <= RANK_TOL, "n {n}: refused a ratio {ratio}"),
+            }
+        }
+        let mut flat = Ls3::new();
+        for i in 0..5 {
+            flat.add(&Vec3::new(1.0, i as f64, 0.0), 1.0);
+        }
+        assert!(flat.solve().is_none());
+        let mut two = Ls3::new();
+        two.add(&Vec3::x(), 1.0);
+        two.add(&Vec3::y(), 1.0);
+        assert!(two.solve().is_none());
+        let mut nan = Ls3::new();
+        for a in [Vec3::x(), Vec3::y(), Vec3::new(0.0, f64::NAN, 1.0)] {
+            nan.add(&a, 1.0);
+        }
+        assert!(nan.solve().is_none());
+    }
 }
