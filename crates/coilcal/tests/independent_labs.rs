@@ -165,7 +165,7 @@ fn noise_unknown_sd_match_errors_when_noise_dominates() {
 /// placement errors; single coils and the l = 1, 2 designs), 6 reference cells at their truth, at
 /// the model's degree. With an lmax-6 mapping model: the reference check passes on every lab, every
 /// free channel is `ok`, the free channels are nearer the truth than `calibrate` with the same
-/// model in position, angle and gain (pooled RMS 0.21 mm / 0.18° / 0.21 % against 0.65 / 0.41 /
+/// model in position, angle and gain (pooled RMS 0.20 mm / 0.17° / 0.20 % against 0.65 / 0.40 /
 /// 0.40), and the RMS error / sd is 1.25 in position and 1.18 in angle (per lab 0.89–1.87 and
 /// 0.98–1.39). (With an lmax-5 model the self-calibration loses to the mapping on these labs: its
 /// coefficients alias the fields above degree 5 as the mapping's volume samples them, not as the
