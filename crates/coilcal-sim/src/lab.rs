@@ -420,6 +420,41 @@ pub fn sensor_infos(channels: &[TrueChannel]) -> Vec<ChannelInfo> {
         .collect()
 }
 
+/// The channels of `cells` sensors spread over the array ([`spread_indices`] over the sensors in the
+/// order they first appear) as self-calibration references at their truth, and the other channels'
+/// indices (the free ones).
+pub fn reference_cells(
+    truth: &[TrueChannel],
+    cells: usize,
+) -> (
+    Vec<Option<coilcal::calibrate::selfcal::Reference>>,
+    Vec<usize>,
+) {
+    let mut sensors: Vec<&str> = Vec::new();
+    for t in truth {
+        if !sensors.contains(&t.sensor.as_str()) {
+            sensors.push(&t.sensor);
+        }
+    }
+    let chosen: Vec<&str> = spread_indices(sensors.len(), cells)
+        .into_iter()
+        .map(|i| sensors[i])
+        .collect();
+    let is_ref = |t: &TrueChannel| chosen.contains(&t.sensor.as_str());
+    let refs = truth
+        .iter()
+        .map(|t| {
+            is_ref(t).then_some(coilcal::calibrate::selfcal::Reference {
+                position: t.position,
+                axis: t.axis,
+                gain: t.gain,
+            })
+        })
+        .collect();
+    let free = (0..truth.len()).filter(|&i| !is_ref(&truth[i])).collect();
+    (refs, free)
+}
+
 /// `k` of the indices 0..`n`, spread evenly (0, n/k, 2n/k, …): e.g. which sensors of an array to take
 /// as references so that they span it.
 pub fn spread_indices(n: usize, k: usize) -> Vec<usize> {

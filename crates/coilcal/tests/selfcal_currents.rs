@@ -5,7 +5,7 @@
 //! a prior of the DAC's sd, the array's channels estimate it, and the free channels land nearer
 //! the truth than the mapping-based calibration.
 
-use coilcal::calibrate::selfcal::{self, Reference, SelfCalParams, SelfCalibration, SelfStart};
+use coilcal::calibrate::selfcal::{self, SelfCalParams, SelfCalibration, SelfStart};
 use coilcal::calibrate::{self, CalibrateParams, ChannelResult};
 use coilcal::model::{self, FitParams};
 use coilcal_sim::acceptance::{dac_current_errors, dac_error_rms, design_excitations};
@@ -66,20 +66,7 @@ fn paper_lab() -> (
         &a.channels,
         &CalibrateParams::default(),
     );
-    let ref_cells = lab::spread_indices(truth.len() / 2, 3);
-    let is_ref = |i: usize| ref_cells.contains(&(i / 2));
-    let refs: Vec<Option<Reference>> = truth
-        .iter()
-        .enumerate()
-        .map(|(i, t)| {
-            is_ref(i).then_some(Reference {
-                position: t.position,
-                axis: t.axis,
-                gain: t.gain,
-            })
-        })
-        .collect();
-    let fitted: Vec<usize> = (0..truth.len()).filter(|&i| !is_ref(i)).collect();
+    let (refs, fitted) = lab::reference_cells(&truth, 3);
     let peak = lab.config.opm.drive_peak;
     let sd = dac_error_rms(&lab, &exc, peak).unwrap();
     let fits = [false, true].map(|unknowns| {

@@ -74,20 +74,7 @@ fn paper_lab(
     let truth = lab.opm.clone();
     let resp = lab.opm_responses(Some(&exc)).unwrap();
     let a = calibrate::assemble(&mapped, &resp, Some(&exc), Some(&sensor_infos(&truth))).unwrap();
-    let ref_cells = lab::spread_indices(truth.len() / 2, cells);
-    let is_ref = |i: usize| ref_cells.contains(&(i / 2));
-    let refs: Vec<Option<Reference>> = truth
-        .iter()
-        .enumerate()
-        .map(|(i, t)| {
-            is_ref(i).then_some(Reference {
-                position: t.position,
-                axis: t.axis,
-                gain: t.gain,
-            })
-        })
-        .collect();
-    let fitted: Vec<usize> = (0..truth.len()).filter(|&i| !is_ref(i)).collect();
+    let (refs, fitted) = lab::reference_cells(&truth, cells);
     let sessions: Vec<usize> = truth
         .iter()
         .map(|t| usize::from(t.name.ends_with("-by")))

@@ -49,21 +49,7 @@ impl Lab {
 
     /// `cells` reference cells spread over the array, at their truth; the free channels.
     fn references(&self, cells: usize) -> (Vec<Option<Reference>>, Vec<usize>) {
-        let truth = self.truth();
-        let ref_cells = lab::spread_indices(truth.len() / 2, cells);
-        let is_ref = |i: usize| ref_cells.contains(&(i / 2));
-        let refs = truth
-            .iter()
-            .enumerate()
-            .map(|(i, t)| {
-                is_ref(i).then_some(Reference {
-                    position: t.position,
-                    axis: t.axis,
-                    gain: t.gain,
-                })
-            })
-            .collect();
-        (refs, (0..truth.len()).filter(|&i| !is_ref(i)).collect())
+        lab::reference_cells(self.truth(), cells)
     }
 
     /// The self-calibration of the single-coil responses (one session per OPM axis, as the lab

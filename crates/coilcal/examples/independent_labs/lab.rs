@@ -8,7 +8,7 @@
 
 #![allow(dead_code)]
 
-use coilcal::calibrate::selfcal::{self, Reference, SelfCalParams, SelfCalibration, SelfStart};
+use coilcal::calibrate::selfcal::{self, SelfCalParams, SelfCalibration, SelfStart};
 use coilcal::calibrate::{self, CalibrateParams, ChannelResult, Status};
 use coilcal::currents::{self, CurrentsParams};
 use coilcal::field::biot_savart::{CircularLoop, Polyline, Superposition};
@@ -433,25 +433,7 @@ pub fn self_calibration(
         &a.channels,
         &CalibrateParams::default(),
     );
-    let per_cell = l
-        .truth
-        .iter()
-        .filter(|t| t.sensor == l.truth[0].sensor)
-        .count();
-    let ref_cells = lab::spread_indices(l.truth.len() / per_cell, cells);
-    let is_ref = |i: usize| ref_cells.contains(&(i / per_cell));
-    let references: Vec<Option<Reference>> = l
-        .truth
-        .iter()
-        .enumerate()
-        .map(|(i, t)| {
-            is_ref(i).then_some(Reference {
-                position: t.position,
-                axis: t.axis,
-                gain: t.gain,
-            })
-        })
-        .collect();
+    let (references, free) = lab::reference_cells(&l.truth, cells);
     let out = selfcal::self_calibrate(
         &model.coils,
         &a.excitations,
@@ -463,6 +445,5 @@ pub fn self_calibration(
             ..Default::default()
         },
     );
-    let free = (0..l.truth.len()).filter(|&i| !is_ref(i)).collect();
     (mapped, out, free)
 }
