@@ -10,7 +10,9 @@
 //! `cargo run --release -p coilcal --example final_fit_choice [SEEDS]`; `LABS` a comma-separated list
 //! of `clean`, `paper`, `realistic` (default all three), `SIZES` the mapping's placement errors (mm
 //! and deg; default 0,1), `VARIANTS` a comma-separated subset of `all`, `auto`, `auto+gain`,
-//! `single`, `pick` (default all), `SCALES=0` skips the refined + scales rows.
+//! `single`, `pick` (default all), `SCALES=0` skips the refined + scales rows, `ELEMENT_ERROR` the
+//! probe elements' RMS position error (m; the lab's own by default: 0 shows how much of the plain
+//! model's fluxgate z is theirs).
 //! `pick` is [`FinalFit::Auto`].
 
 use coilcal::calibrate::scales::{calibrate_with_scales, ScaleParams};
@@ -196,6 +198,12 @@ fn main() {
                 config.seed = 2022 + seed;
                 config.fluxgate.placement_position_error = size * 1e-3;
                 config.fluxgate.placement_angle_error_deg = size;
+                if let Some(e) = std::env::var("ELEMENT_ERROR")
+                    .ok()
+                    .and_then(|v| v.parse().ok())
+                {
+                    config.fluxgate.element_position_error = e;
+                }
                 let clean = lab_name == "clean";
                 if clean {
                     acceptance::clean(&mut config);
