@@ -737,18 +737,20 @@ impl Frame<'_> {
     /// with i_ej + δi_ej, its offset δi_ej (an unknown) with 1 + d_rj. Its derivative of the
     /// residuals is then ∂ρ/∂p = −w (∂ĩ_ej/∂p) a·x_j.
     fn scales(&self, e: usize, j: usize, drive: &Drive) -> Vec<(usize, f64)> {
-        let (r, n) = (self.run[e], self.coils.len());
+        let r = self.run[e];
         let mut out = Vec::with_capacity(2);
         if r > 0 {
-            out.push((
-                self.k() * n + (r - 1) * n + j,
-                self.set_current(e, j, drive),
-            ));
+            out.push((self.drift_row(r, j), self.set_current(e, j, drive)));
         }
         if let Some(u) = self.offset_of(e, j) {
             out.push((self.offset_row(u), self.run_gain(e, j, drive)));
         }
         out
+    }
+
+    /// The global row (per-coil layout) of coil j's drift in run r > 0.
+    fn drift_row(&self, r: usize, j: usize) -> usize {
+        (self.k() + r - 1) * self.coils.len() + j
     }
 
     /// The global row (per-coil layout) of unknown current `u`.
@@ -790,7 +792,7 @@ impl Frame<'_> {
         }
         for r in 1..self.runs {
             for j in 0..n {
-                t[(kn + (r - 1) * n + j, kn + r - 1)] = 1.0;
+                t[(self.drift_row(r, j), kn + r - 1)] = 1.0;
             }
         }
         for u in 0..self.unknown_currents.len() {
@@ -1708,7 +1710,7 @@ fn apply(
         let full = frame.reduction().map_or_else(|| dx.clone(), |t| t * dx);
         for r in 1..frame.runs {
             for j in 0..n {
-                nd[(r, j)] += full[k * n + (r - 1) * n + j];
+                nd[(r, j)] += full[frame.drift_row(r, j)];
             }
         }
         for (u, &(src, j, _)) in frame.unknown_currents.iter().enumerate() {
