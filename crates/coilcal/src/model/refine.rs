@@ -1362,17 +1362,13 @@ fn refine_poses(
     };
     let rms_translation = rms(&|c| c.translation.norm());
     let rms_rotation = rms(&|c| c.rotation.norm());
-    let spread = Spread::of(&corrections, params.reference.as_deref(), sensor.as_ref());
+    let spread = Spread::of(&corrections, problem.reference, sensor.as_ref());
     let (scale_sd, centroid) = problem.scale_sd(&spread);
-    let held = params
-        .reference
-        .as_deref()
-        .and_then(|r| corrections.iter().position(|c| c.placement == r));
     let (frame_sd, frame_centre) = spread.frame_pose(
         &corrections,
-        held,
+        problem.reference,
         centroid,
-        problem.common_offset_gain(held),
+        problem.common_offset_gain(),
     );
     let warnings = problem.warnings(prior_dominated, sensor.as_ref(), &fit);
     Ok(RefineReport {
@@ -1417,12 +1413,14 @@ impl Spread {
     /// E elements (their mean correction is the gauge's zero, which takes one element's worth).
     fn of(
         corrections: &[PoseCorrection],
-        reference: Option<&str>,
+        held: Option<usize>,
         sensor: Option<&SensorReport>,
     ) -> Spread {
         let free: Vec<&PoseCorrection> = corrections
             .iter()
-            .filter(|c| Some(c.placement.as_str()) != reference)
+            .enumerate()
+            .filter(|&(p, _)| Some(p) != held)
+            .map(|(_, c)| c)
             .collect();
         let n = free.len().max(1) as f64;
         let var = |f: &dyn Fn(&PoseCorrection) -> f64| free.iter().map(|c| f(c)).sum::<f64>() / n;
@@ -1707,9 +1705,9 @@ impl Problem<'_> {
 
     /// M of [`Spread::frame_pose`], with the probe's elements refined: the mean of the placements'
     /// probe frames F_p (the mean gauge), or the held placement's.
-    fn common_offset_gain(&self, held: Option<usize>) -> Option<Mat3> {
+    fn common_offset_gain(&self) -> Option<Mat3> {
         let (g, _) = self.sensor.as_ref()?;
-        Some(match held {
+        Some(match self.reference {
             Some(h) => g.frames[h],
             None => g.frames.iter().sum::<Mat3>() / g.frames.len().max(1) as f64,
         })
