@@ -300,16 +300,22 @@ impl Virtual {
                 },
                 (None, None) => continue,
             };
-            let mut beta = vec![0.0; n];
-            for (e, b) in betas.iter().enumerate() {
-                for (acc, v) in beta.iter_mut().zip(b.iter()) {
-                    *acc += w[e] * v;
-                }
-            }
-            out.weights.push(w.iter().copied().collect());
-            out.betas.push(beta);
+            out.push(w.iter().copied().collect(), betas, n);
         }
         out
+    }
+
+    /// Adds the virtual excitation of weights `w` on the recorded excitations `betas`, its
+    /// coefficients Σ_e w_e β_e (the first `n`).
+    fn push(&mut self, w: Vec<f64>, betas: &[&[f64]], n: usize) {
+        let mut beta = vec![0.0; n];
+        for (e, b) in betas.iter().enumerate() {
+            for (acc, v) in beta.iter_mut().zip(b.iter()) {
+                *acc += w[e] * v;
+            }
+        }
+        self.weights.push(w);
+        self.betas.push(beta);
     }
 
     /// [`Virtual::new`] for excitations of the l ≤ 2 coefficients alone (tracking's coil fields
@@ -356,14 +362,7 @@ impl Virtual {
                     v * weight[k]
                 })
                 .collect();
-            let mut beta = vec![0.0; LOW_TERMS];
-            for (e, b) in betas.iter().enumerate() {
-                for (acc, v) in beta.iter_mut().zip(b.iter()) {
-                    *acc += w[e] * v;
-                }
-            }
-            out.weights.push(w);
-            out.betas.push(beta);
+            out.push(w, betas, LOW_TERMS);
         }
         Some(out)
     }
