@@ -54,11 +54,7 @@ fn bench_selfcal(c: &mut Criterion) {
             })
         })
         .collect();
-    let sessions: Vec<usize> = lab
-        .opm
-        .iter()
-        .map(|t| usize::from(t.name.ends_with("-by")))
-        .collect();
+    let sessions = coilcal::calibrate::session_indices(&lab.opm_sessions()).0;
     // The fit alone; `reference_check` costs one refit per reference sensor on top.
     let plain = SelfCalParams {
         lmax: 4,

@@ -165,6 +165,24 @@ pub fn design_excitations(model: &Model, lab: &PaperLab) -> Result<Excitations, 
     .excitations(&model.coils, 1.0))
 }
 
+/// The paper lab of `config`, its mapping's model at `lmax` and that model's l = 1, 2 excitations
+/// ([`design_excitations`]): the start of the experiments with designed excitations.
+///
+/// # Errors
+/// Those of [`PaperLab::new`], [`coilcal::model::fit`] and [`design_excitations`].
+pub fn designed_lab(
+    config: &PaperConfig,
+    lmax: usize,
+) -> Result<(PaperLab, Model, Excitations), Error> {
+    let lab = PaperLab::new(config)?;
+    let (model, _) = coilcal::model::fit(
+        &lab.mapping,
+        &coilcal::model::FitParams { lmax, origin: None },
+    )?;
+    let exc = design_excitations(&model, &lab)?;
+    Ok((lab, model, exc))
+}
+
 /// Calibrates `responses` with `model` and measures the positions against `truth` (module docs).
 ///
 /// # Errors

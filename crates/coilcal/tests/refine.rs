@@ -413,18 +413,27 @@ fn the_frames_scale_sd_is_the_spread_of_the_placements_dilation() {
     );
     assert!((refined - own).abs() < 1e-3, "{refined} against {own}");
     // Over independent labs (their placements and probes redrawn), RMS z about 1.
-    let n = 40;
-    let z2: f64 = (0..n)
+    let rms_z = rms_over_labs(&base, |lab| {
+        (acceptance::placement_dilation(&lab.mapping, &lab.mapping_truth).unwrap() / sd).powi(2)
+    });
+    eprintln!("RMS z of {LABS} labs' dilation {rms_z:.2}");
+    assert!((0.7..1.35).contains(&rms_z), "RMS z {rms_z}");
+}
+
+/// The independent labs of the frame tests: `base` with seeds 7000.. (placements and probes
+/// redrawn).
+const LABS: u64 = 40;
+
+/// The root of the mean of `z2` (a squared z-score) over [`LABS`] labs.
+fn rms_over_labs(base: &PaperConfig, z2: impl Fn(&PaperLab) -> f64) -> f64 {
+    let sum: f64 = (0..LABS)
         .map(|k| {
             let mut c = base.clone();
             c.seed = 7000 + k;
-            let lab = PaperLab::new(&c).unwrap();
-            (acceptance::placement_dilation(&lab.mapping, &lab.mapping_truth).unwrap() / sd).powi(2)
+            z2(&PaperLab::new(&c).unwrap())
         })
         .sum();
-    let rms_z = (z2 / n as f64).sqrt();
-    eprintln!("RMS z of {n} labs' dilation {rms_z:.2}");
-    assert!((0.7..1.35).contains(&rms_z), "RMS z {rms_z}");
+    (sum / LABS as f64).sqrt()
 }
 
 /// The frame's translation, which no reading can tell (`model::refine` module doc, "The frame's
@@ -446,25 +455,18 @@ fn the_frames_translation_sd_counts_the_probe_elements_common_offset() {
     let first = PaperLab::new(&base).unwrap();
     let report = refine::refine(&first.mapping, &rp).unwrap().3;
     let sd = report.frame_sd[0];
-    let n = 40;
-    let z2: f64 = (0..n)
-        .map(|k| {
-            let mut c = base.clone();
-            c.seed = 7000 + k;
-            let lab = PaperLab::new(&c).unwrap();
-            let offset = lab
-                .mapping_truth
-                .iter()
-                .zip(&lab.mapping.positions)
-                .map(|(t, nominal)| t.position - nominal)
-                .sum::<Vec3>()
-                / lab.mapping.positions.len() as f64;
-            offset.norm_squared() / (3.0 * sd * sd)
-        })
-        .sum();
-    let rms_z = (z2 / n as f64).sqrt();
+    let rms_z = rms_over_labs(&base, |lab| {
+        let offset = lab
+            .mapping_truth
+            .iter()
+            .zip(&lab.mapping.positions)
+            .map(|(t, nominal)| t.position - nominal)
+            .sum::<Vec3>()
+            / lab.mapping.positions.len() as f64;
+        offset.norm_squared() / (3.0 * sd * sd)
+    });
     eprintln!(
-        "frame translation sd {:.4} mm; RMS z of {n} labs' frame offset {rms_z:.2}",
+        "frame translation sd {:.4} mm; RMS z of {LABS} labs' frame offset {rms_z:.2}",
         sd * 1e3
     );
     assert!((0.7..1.35).contains(&rms_z), "RMS z {rms_z}");

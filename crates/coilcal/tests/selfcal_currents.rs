@@ -7,10 +7,9 @@
 
 use coilcal::calibrate::selfcal::{self, SelfCalParams, SelfCalibration, SelfStart};
 use coilcal::calibrate::{self, CalibrateParams, ChannelResult};
-use coilcal::model::{self, FitParams};
-use coilcal_sim::acceptance::{dac_current_errors, dac_error_rms, design_excitations};
+use coilcal_sim::acceptance::{dac_current_errors, dac_error_rms, designed_lab};
 use coilcal_sim::lab::{self, sensor_infos, TrueChannel};
-use coilcal_sim::paper::{PaperConfig, PaperLab};
+use coilcal_sim::paper::PaperConfig;
 
 /// RMS position (m), angle (rad) and relative gain errors of `fitted` against the truth, and the
 /// RMS z-scores of position (per axis component) and angle.
@@ -46,17 +45,11 @@ fn paper_lab() -> (
     Vec<usize>,
     Vec<Vec<f64>>,
 ) {
-    let lab = PaperLab::new(&PaperConfig {
+    let config = PaperConfig {
         seed: 2022,
         ..Default::default()
-    })
-    .unwrap();
-    let fit = FitParams {
-        lmax: 5,
-        origin: None,
     };
-    let (mapped, _) = model::fit(&lab.mapping, &fit).unwrap();
-    let exc = design_excitations(&mapped, &lab).unwrap();
+    let (lab, mapped, exc) = designed_lab(&config, 5).unwrap();
     let truth = lab.opm.clone();
     let resp = lab.opm_responses(Some(&exc)).unwrap();
     let a = calibrate::assemble(&mapped, &resp, Some(&exc), Some(&sensor_infos(&truth))).unwrap();
@@ -78,10 +71,7 @@ fn paper_lab() -> (
             SelfStart::Prior(&mapped),
             &SelfCalParams {
                 lmax: 5,
-                sessions: truth
-                    .iter()
-                    .map(|t| usize::from(t.name.ends_with("-by")))
-                    .collect(),
+                sessions: calibrate::session_indices(&lab.opm_sessions()).0,
                 separate_runs: true,
                 current_sd: selfcal::designed_current_sd(&a.excitations, sd),
                 fit_designed_currents: unknowns,

@@ -9,10 +9,9 @@
 
 use coilcal::calibrate::selfcal::{self, Reference, SelfCalParams, SelfCalibration, SelfStart};
 use coilcal::calibrate::{self, ChannelResult};
-use coilcal::model::{self, FitParams};
-use coilcal_sim::acceptance::{dac_error_rms, design_excitations};
+use coilcal_sim::acceptance::{dac_error_rms, designed_lab};
 use coilcal_sim::lab::{self, sensor_infos, TrueChannel};
-use coilcal_sim::paper::{PaperConfig, PaperLab};
+use coilcal_sim::paper::PaperConfig;
 
 /// Sums of squared z-scores (position per axis component, angle, gain) and their counts over the
 /// fitted channels with an estimate.
@@ -57,28 +56,16 @@ fn paper_lab(
     cells: usize,
     variants: &[(usize, bool)],
 ) -> (Vec<SelfCalibration>, Vec<TrueChannel>, Vec<usize>, f64) {
-    let lab = PaperLab::new(&PaperConfig {
+    let config = PaperConfig {
         seed,
         ..Default::default()
-    })
-    .unwrap();
-    let (mapped, _) = model::fit(
-        &lab.mapping,
-        &FitParams {
-            lmax: 5,
-            origin: None,
-        },
-    )
-    .unwrap();
-    let exc = design_excitations(&mapped, &lab).unwrap();
+    };
+    let (lab, mapped, exc) = designed_lab(&config, 5).unwrap();
     let truth = lab.opm.clone();
     let resp = lab.opm_responses(Some(&exc)).unwrap();
     let a = calibrate::assemble(&mapped, &resp, Some(&exc), Some(&sensor_infos(&truth))).unwrap();
     let (refs, fitted) = lab::reference_cells(&truth, cells);
-    let sessions: Vec<usize> = truth
-        .iter()
-        .map(|t| usize::from(t.name.ends_with("-by")))
-        .collect();
+    let sessions = calibrate::session_indices(&lab.opm_sessions()).0;
     let sd = dac_error_rms(&lab, &exc, lab.config.opm.drive_peak).unwrap();
     let fits = variants
         .iter()

@@ -62,11 +62,7 @@ impl Lab {
         lmax: usize,
         information: bool,
     ) -> Result<SelfCalibration, Error> {
-        let sessions = self
-            .truth()
-            .iter()
-            .map(|t| usize::from(t.name.ends_with("-by")))
-            .collect();
+        let sessions = calibrate::session_indices(&self.lab.opm_sessions()).0;
         selfcal::self_calibrate(
             &self.mapped.coils,
             &a.excitations,
